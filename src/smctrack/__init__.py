@@ -1,0 +1,37 @@
+"""smctrack: robust path tracking of wheeled mobile robots with sliding-mode control.
+
+The public API: parameters (:class:`RobotParams`, :class:`Uncertainty`, :class:`KinematicGains`,
+the dynamic-law parameters), the plant :func:`plant_derivative`, references, the simulator
+(:class:`Setup`, :func:`simulate`), the :class:`Result`, metrics, claims and scenarios.
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("smctrack")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0+unknown"
+
+from .claims import evaluate_claims
+from .controller import TrackingController
+from .disturbance import Disturbance, Pulse
+from .kinematic import KinematicGains, kinematic_law
+from .metrics import METRIC_KEYS, compute_metrics
+from .reference import TRAJECTORIES, FunctionCurve, ReferenceSamples, Sinusoid, reference_robot
+from .result import Result
+from .robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
+from .scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
+from .simulate import Setup, rk4_plant, simulate, time_grid
+from .smc import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams
+from .study import builtin_scenario, reproduce, run_scenario
+
+__all__ = [
+    "__version__",
+    "CONTROLLERS", "TRAJECTORIES", "METRIC_KEYS",
+    "RobotParams", "Uncertainty", "KinematicGains", "NTSMParams", "NFTSMParams", "TNTSMParams",
+    "Disturbance", "Pulse", "Sinusoid", "FunctionCurve", "ReferenceSamples",
+    "plant_derivative", "kinetic_energy", "reference_robot", "kinematic_law", "rk4_plant",
+    "TrackingController", "Setup", "simulate", "time_grid", "Result", "compute_metrics",
+    "evaluate_claims", "Scenario", "ScenarioError", "load_scenario", "loads_scenario",
+    "dump_scenario", "builtin_scenario", "run_scenario", "reproduce",
+]

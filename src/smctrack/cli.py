@@ -1,0 +1,110 @@
+"""Command line: thin wrappers that parse, call the library and print."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from . import __version__
+
+__all__ = ["main"]
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def _fail(lines, code: int = 2):
+    for line in lines:
+        click.echo(f"error: {line}", err=True)
+    sys.exit(code)
+
+
+def _guard(fn):
+    """Turn the library's validation errors into one line each and exit status 2."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from pydantic import ValidationError
+
+        from .scenario import ScenarioError
+
+        try:
+            return fn(*args, **kwargs)
+        except ScenarioError as exc:
+            _fail(exc.lines)
+        except ValidationError as exc:
+            _fail([f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()])
+        except ValueError as exc:
+            _fail([str(exc)])
+
+    return wrapper
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="smctrack")
+def main():
+    """smctrack: sliding-mode path tracking of wheeled mobile robots."""
+
+
+@main.command()
+@click.argument("scenario")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              required=True, help="output folder")
+@click.option("--signals/--no-signals", default=False,
+              help="also save every signal of every run (.npz)")
+@click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
+@_guard
+def simulate(scenario, out_dir, signals, figures):
+    """Run every controller of SCENARIO (a .toml file or a built-in name)."""
+    from .report import metrics_table_markdown
+    from .study import metrics_document, resolve_scenario, run_scenario, write_run_outputs
+
+    con = _console()
+    sc = resolve_scenario(scenario)
+    t0 = time.perf_counter()
+    results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
+    write_run_outputs(sc, results, out_dir, signals=signals)
+    if figures:
+        from .plots import paper_figures
+
+        paper_figures(results, out_dir, sc.disturbance.pulses)
+    doc = metrics_document(sc, results)
+    click.echo(metrics_table_markdown(doc["controllers"]))
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@main.command()
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              default=Path("out/reproduce"), show_default=True, help="output folder")
+@click.option("--scenario", default="paper", show_default=True,
+              help="scenario file or built-in name")
+@click.option("--sensitivity/--no-sensitivity", default=True,
+              help="rerun at h = 0.1 ms and with a boundary layer")
+@click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
+@_guard
+def reproduce(out_dir, scenario, sensitivity, signals):
+    """Reproduce the paper's simulation study: Table I, Figs. 2-7, claims, sensitivity."""
+    from .claims import claims_markdown
+    from .study import reproduce as run
+    from .study import resolve_scenario
+
+    con = _console()
+    t0 = time.perf_counter()
+    res = run(out_dir, resolve_scenario(scenario),
+              progress=lambda m: con.print(f"[dim]{m}[/dim]"), sensitivity=sensitivity,
+              signals=signals)
+    table = (Path(out_dir) / "table.md").read_text()
+    click.echo(table)
+    click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[:4 + len(res["claims"]) + 2]))
+    con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

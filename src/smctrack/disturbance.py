@@ -1,0 +1,89 @@
+"""External disturbances: rectangular pulses on one input channel.
+
+The paper prints tau_d = [10 rectpuls(t - 10, 2); 10 rectpuls(t - 17, 2)] as a 2-vector although
+taubar_d = J^T tau_d would need a 3-vector (paper-notes, section 2).  smctrack therefore makes the
+channel explicit:
+
+* ``frame = "reduced"`` (default): the pulses act directly on taubar_d, channel ``u`` as a force
+  [N] on the linear-velocity equation, channel ``w`` as a torque [N m] on the angular one;
+* ``frame = "wheel"``: the pulses are wheel torques [N m] on channel ``right`` / ``left`` and enter
+  as taubar_d = Bbar tau_d (true plant's Bbar).
+
+A pulse is on for start <= t < start + width (MATLAB's rectpuls(t - c, w) is on for
+c - w/2 <= t < c + w/2, so the paper's pulses are start = 9 s and 16 s, width = 2 s).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["Pulse", "Disturbance"]
+
+CHANNELS = {"reduced": ("u", "w"), "wheel": ("right", "left")}
+FRAMES = {"reduced": 0, "wheel": 1}
+
+
+class Pulse(BaseModel):
+    """amplitude on ``channel`` for start <= t < start + width."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    start: float = Field(allow_inf_nan=False, description="switch-on time [s]")
+    width: float = Field(ge=0, allow_inf_nan=False, description="duration [s]")
+    channel: Literal["u", "w", "right", "left"]
+    amplitude: float = Field(allow_inf_nan=False, description="N, N m")
+
+
+class Disturbance(BaseModel):
+    """A list of pulses in one frame."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    frame: Literal["reduced", "wheel"] = "reduced"
+    pulses: tuple[Pulse, ...] = ()
+
+    @model_validator(mode="after")
+    def _channels_match_frame(self):
+        allowed = CHANNELS[self.frame]
+        for i, p in enumerate(self.pulses):
+            if p.channel not in allowed:
+                raise ValueError(
+                    f"pulses[{i}].channel: must be one of {allowed} for frame '{self.frame}', "
+                    f"got '{p.channel}'"
+                )
+        return self
+
+    def as_array(self) -> np.ndarray:
+        """(n_pulses, 4) rows of (start, width, channel index, amplitude) for the kernel."""
+        allowed = CHANNELS[self.frame]
+        rows = [(p.start, p.width, allowed.index(p.channel), p.amplitude) for p in self.pulses]
+        return np.array(rows, dtype=float).reshape(-1, 4)
+
+    @property
+    def frame_code(self) -> int:
+        return FRAMES[self.frame]
+
+    def evaluate(self, t) -> np.ndarray:
+        """Channel values at times t, shape (len(t), 2), in this disturbance's own frame."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        out = np.zeros((t.size, 2))
+        arr = self.as_array()
+        for k in range(t.size):
+            out[k] = _pulses_at(t[k], arr)
+        return out
+
+
+@njit(cache=True)
+def _pulses_at(t, pulses):
+    """Sum of the pulses on each of the two channels at time t."""
+    d0 = 0.0
+    d1 = 0.0
+    for i in range(pulses.shape[0]):
+        if pulses[i, 0] <= t < pulses[i, 0] + pulses[i, 1]:
+            if pulses[i, 2] == 0.0:
+                d0 += pulses[i, 3]
+            else:
+                d1 += pulses[i, 3]
+    return d0, d1

@@ -1,0 +1,138 @@
+"""Adaptive kinematic controller: velocity command V_d (eq. 9) and the estimate d-hat.
+
+Errors in the robot frame (eq. 7)::
+
+    e1 =  cos(phi) (x_r - x) + sin(phi) (y_r - y)
+    e2 = -sin(phi) (x_r - x) + cos(phi) (y_r - y)
+    e3 =  phi_r - phi
+
+Velocity command (eq. 9), the Kanayama law on the axle-midpoint error with d-hat for d::
+
+    u_d = u_r cos e3 + k1 (e1 + dhat (1 - cos e3))
+    w_d = w_r + u_r (e2 - dhat sin e3) + k2 sin e3
+
+Adaptive law.  Erratum: (10) as printed has the wrong sign on its second term; the law consistent
+with (12)-(13) -- the one used here -- is::
+
+    dhat' = gamma_d [ (u_r cos e3 - u)(1 - cos e3) - u_r sin^2 e3 ]
+
+(gamma_d = 1 in the paper).  With u = u_d and w = w_d this gives L1' = -k1 (e1 + dhat(1 - cos e3))^2
+- k2 sin^2 e3 <= 0 for the Lyapunov function (11) with dtilde^2 / (2 gamma_d).  An optional
+projection keeps dhat in [dhat_min, dhat_max] (dhat' is set to 0 when it would leave the interval).
+
+The time derivative V_d' (the Z_d'' of the dynamic laws) is analytic: the chain rule through
+e', dhat', u_r' and w_r'.  e' is evaluated from the *measured* velocity of the tracked point
+(x', y') rather than from (8) with the unknown d, so it is the exact derivative of the errors::
+
+    e1' =  w e2 + cos(phi)(x_r' - x') + sin(phi)(y_r' - y')
+    e2' = -w e1 - sin(phi)(x_r' - x') + cos(phi)(y_r' - y')
+    e3' =  w_r - w
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["KinematicGains", "kinematic_law"]
+
+
+class KinematicGains(BaseModel):
+    """Gains and adaptation settings of the kinematic law (9)-(10)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    k1: float = Field(0.19, gt=0, allow_inf_nan=False)
+    k2: float = Field(0.19, gt=0, allow_inf_nan=False)
+    adaptation_gain: float = Field(1.0, ge=0, allow_inf_nan=False, description="gamma_d; 0 = off")
+    dhat0: float = Field(0.0, allow_inf_nan=False, description="initial estimate of d [m]")
+    dhat_min: float | None = Field(
+        None, allow_inf_nan=False, description="projection lower bound [m]; none if absent"
+    )
+    dhat_max: float | None = Field(
+        None, allow_inf_nan=False, description="projection upper bound [m]; none if absent"
+    )
+
+    @model_validator(mode="after")
+    def _bounds(self):
+        lo = -math.inf if self.dhat_min is None else self.dhat_min
+        hi = math.inf if self.dhat_max is None else self.dhat_max
+        if not lo <= self.dhat0 <= hi:
+            raise ValueError(
+                f"dhat0: must lie in [dhat_min, dhat_max] = [{lo}, {hi}], got {self.dhat0}"
+            )
+        return self
+
+    def as_array(self) -> np.ndarray:
+        """Layout read by the compiled kernel."""
+        lo = -math.inf if self.dhat_min is None else self.dhat_min
+        hi = math.inf if self.dhat_max is None else self.dhat_max
+        return np.array([self.k1, self.k2, self.adaptation_gain, self.dhat0, lo, hi])
+
+
+K_K1, K_K2, K_GAMMA, K_DHAT0, K_DMIN, K_DMAX = range(6)
+
+
+@njit(cache=True)
+def _kinematic(ref, X, xdot, ydot, dhat, kp, out):
+    """Eq. (7), (9), (10) and the analytic V_d'.
+
+    ref: one row of ReferenceSamples.data; X: measured state (x, y, phi, u, w);
+    (xdot, ydot): measured velocity of the tracked point.
+    Writes (e1, e2, e3, u_d, w_d, u_d', w_d', dhat') into ``out``.
+    """
+    xr, yr, phr, ur, wr, urd, wrd, xrd, yrd = (
+        ref[0], ref[1], ref[2], ref[3], ref[4], ref[5], ref[6], ref[7], ref[8],
+    )
+    x, y, phi, u, w = X[0], X[1], X[2], X[3], X[4]
+    k1, k2, gam = kp[K_K1], kp[K_K2], kp[K_GAMMA]
+    c, s = math.cos(phi), math.sin(phi)
+    dx, dy = xr - x, yr - y
+    e1 = c * dx + s * dy
+    e2 = -s * dx + c * dy
+    e3 = phr - phi
+    c3, s3 = math.cos(e3), math.sin(e3)
+    # eq. (9)
+    ud = ur * c3 + k1 * (e1 + dhat * (1.0 - c3))
+    wd = wr + ur * (e2 - dhat * s3) + k2 * s3
+    # eq. (10), consistent sign (see module docstring), with projection
+    dd = gam * ((ur * c3 - u) * (1.0 - c3) - ur * s3 * s3)
+    if (dhat <= kp[K_DMIN] and dd < 0.0) or (dhat >= kp[K_DMAX] and dd > 0.0):
+        dd = 0.0
+    # exact error derivatives from measured velocities
+    dxd, dyd = xrd - xdot, yrd - ydot
+    e1d = w * e2 + c * dxd + s * dyd
+    e2d = -w * e1 - s * dxd + c * dyd
+    e3d = wr - w
+    ud_dot = urd * c3 - ur * s3 * e3d + k1 * (e1d + dd * (1.0 - c3) + dhat * s3 * e3d)
+    wd_dot = (
+        wrd
+        + urd * (e2 - dhat * s3)
+        + ur * (e2d - dd * s3 - dhat * c3 * e3d)
+        + k2 * c3 * e3d
+    )
+    out[0] = e1
+    out[1] = e2
+    out[2] = e3
+    out[3] = ud
+    out[4] = wd
+    out[5] = ud_dot
+    out[6] = wd_dot
+    out[7] = dd
+
+
+def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> dict:
+    """Evaluate the kinematic controller once (Python convenience around the compiled law).
+
+    Returns a dict with e (3,), vd (2,), vd_dot (2,) and dhat_dot.
+    """
+    out = np.empty(8)
+    _kinematic(
+        np.asarray(ref_row, dtype=float), np.asarray(state, dtype=float),
+        float(xdot), float(ydot), float(dhat), gains.as_array(), out,
+    )
+    return {"e": out[0:3].copy(), "vd": out[3:5].copy(), "vd_dot": out[5:7].copy(),
+            "dhat_dot": float(out[7])}

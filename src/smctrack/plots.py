@@ -1,0 +1,161 @@
+"""Figures of a study (paper Figs. 2-7).  Reads Results, never simulates; matplotlib is imported
+lazily so that the core does not pay for it."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from .result import Result
+
+__all__ = ["paper_figures", "FIGURES"]
+
+ZOOM = 0.5  # s, the zoom panels of Figs. 6 and 7
+COLORS = {"ntsm": "#1f77b4", "nftsm": "#2ca02c", "tntsm": "#d62728"}
+TITLES = {"ntsm": "NTSM", "nftsm": "NFTSM", "tntsm": "T-NTSM"}
+FIGURES = {
+    "fig2_trajectory.png": "Fig. 2: trajectory tracking",
+    "fig3_errors.png": "Fig. 3: tracking errors e1, e2, e3",
+    "fig4_linear_velocity.png": "Fig. 4: desired and actual linear velocity",
+    "fig5_angular_velocity.png": "Fig. 5: desired and actual angular velocity",
+    "fig6_torques.png": "Fig. 6: input torques",
+    "fig7_surfaces.png": "Fig. 7: sliding manifolds s1, s2",
+    "fig_dhat.png": "Estimate of d (adaptive law)",
+}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3,
+                         "axes.spines.top": False, "axes.spines.right": False,
+                         "font.size": 9, "legend.fontsize": 8, "legend.frameon": False})
+    return plt
+
+
+def _color(label: str, i: int) -> str:
+    return COLORS.get(label, f"C{i}")
+
+
+def _title(r: Result) -> str:
+    return TITLES.get(r.label, r.label)
+
+
+def _shade(ax, pulses):
+    for p in pulses:
+        ax.axvspan(p.start, p.start + p.width, color="0.85", alpha=0.5, lw=0, zorder=0)
+
+
+def _save(fig, path: Path) -> Path:
+    import io
+
+    from .io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", bbox_inches="tight")
+    _plt().close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Path]:
+    """Write Figs. 2-7 (and the d-hat figure) for the runs in ``results`` into ``out_dir``."""
+    plt = _plt()
+    out_dir = Path(out_dir)
+    runs = list(results.values())
+    written = []
+    ref = runs[0]
+
+    # Fig. 2 trajectory
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference")
+    for i, r in enumerate(runs):
+        ax.plot(r["x"], r["y"], color=_color(r.label, i), lw=1.1, label=_title(r))
+    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"], aspect="equal")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=len(runs) + 1)
+    written.append(_save(fig, out_dir / "fig2_trajectory.png"))
+
+    # Fig. 3 errors
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
+    for j, (name, unit) in enumerate([("e1", "m"), ("e2", "m"), ("e3", "rad")]):
+        for i, r in enumerate(runs):
+            axes[j].plot(r.t, r.error[:, j], color=_color(r.label, i), lw=1, label=_title(r))
+        _shade(axes[j], pulses)
+        axes[j].set_ylabel(f"{name} [{unit}]")
+    axes[0].legend(ncol=len(runs))
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(FIGURES["fig3_errors.png"])
+    written.append(_save(fig, out_dir / "fig3_errors.png"))
+
+    # Figs. 4, 5 velocities, one panel per controller
+    for fname, j, sym, unit in [("fig4_linear_velocity.png", 0, "u", "m/s"),
+                                ("fig5_angular_velocity.png", 1, "w", "rad/s")]:
+        fig, axes = plt.subplots(len(runs), 1, figsize=(7, 2.2 * len(runs)), sharex=True,
+                                 squeeze=False)
+        for i, r in enumerate(runs):
+            ax = axes[i, 0]
+            ax.plot(r.t, r.velocity[:, j], color=_color(r.label, i), lw=0.9,
+                    label=f"{sym} (actual)")
+            ax.plot(r.t, r.velocity_cmd[:, j], color="k", ls="--", lw=1.2, zorder=3,
+                    label=f"{sym}_d (desired)")
+            _shade(ax, pulses)
+            lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
+            pad = 0.15 * (hi - lo + 1e-9)
+            ax.set_ylim(lo - pad, hi + pad)
+            ax.set(ylabel=f"{sym} [{unit}]", title=f"({'abc'[i % 3]}) {_title(r)}")
+            ax.legend(loc="upper right", ncol=2)
+        axes[-1, 0].set_xlabel("t [s]")
+        fig.suptitle(FIGURES[fname])
+        written.append(_save(fig, out_dir / fname))
+
+    # Fig. 6 torques: whole run and the first ZOOM seconds
+    fig, axes = plt.subplots(len(runs), 2, figsize=(9, 2.2 * len(runs)), squeeze=False,
+                             gridspec_kw={"width_ratios": [3, 1]})
+    for i, r in enumerate(runs):
+        for col, sel in enumerate((slice(None, -1), r.t[:-1] <= r.t[0] + ZOOM)):
+            ax = axes[i, col]
+            t, tau = r.t[:-1][sel], r.torque[:-1][sel]
+            ax.plot(t, tau[:, 0], lw=0.6, color="#9467bd", label="tau_r")
+            ax.plot(t, tau[:, 1], lw=0.6, color="#ff7f0e", alpha=0.8, label="tau_l")
+            if col == 0:
+                _shade(ax, pulses)
+                ax.set(ylabel="torque [N m]", title=f"({'abc'[i % 3]}) {_title(r)}")
+                ax.legend(loc="upper right", ncol=2)
+            else:
+                ax.set_title(f"first {ZOOM:g} s")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    fig.suptitle(FIGURES["fig6_torques.png"])
+    written.append(_save(fig, out_dir / "fig6_torques.png"))
+
+    # Fig. 7 surfaces: whole run and the first ZOOM seconds
+    fig, axes = plt.subplots(2, 2, figsize=(9, 4.8), gridspec_kw={"width_ratios": [3, 1]})
+    for j in range(2):
+        for i, r in enumerate(runs):
+            for col, sel in enumerate((slice(None), r.t <= r.t[0] + ZOOM)):
+                axes[j, col].plot(r.t[sel], r.surface[sel, j], color=_color(r.label, i), lw=0.8,
+                                  label=_title(r))
+        _shade(axes[j, 0], pulses)
+        axes[j, 0].set_ylabel(f"s{j + 1}")
+        axes[j, 1].set_title(f"first {ZOOM:g} s" if j == 0 else "")
+    axes[0, 0].legend(ncol=len(runs))
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[-1, 1].set_xlabel("t [s]")
+    fig.suptitle(FIGURES["fig7_surfaces.png"])
+    written.append(_save(fig, out_dir / "fig7_surfaces.png"))
+
+    # d-hat
+    fig, ax = plt.subplots(figsize=(7, 2.8))
+    for i, r in enumerate(runs):
+        ax.plot(r.t, r.dhat, color=_color(r.label, i), lw=1, label=_title(r))
+    if "true_d" in ref.meta:
+        ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true d")
+    ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
+    ax.legend(ncol=len(runs) + 1)
+    written.append(_save(fig, out_dir / "fig_dhat.png"))
+    return written

@@ -1,0 +1,185 @@
+"""Differential-drive robot: parameters and the reduced torque-level plant.
+
+The paper (eq. 1-3) uses the reduced model in V = (u, w) but does not print it.  The model below is
+the standard one (Fukao, Nakagawa & Adachi, IEEE T-RA 2000) for a platform whose tracked point P_c
+(centre of mass) lies a distance d ahead of the axle midpoint::
+
+    m    = m_c + 2 m_w,            I    = m_c d^2 + 2 m_w b^2 + I_c + 2 I_m
+    mbar = m + 2 I_w / r^2,        Ibar = I + 2 b^2 I_w / r^2
+    mbar u' - m_c d w^2 = (tau_r + tau_l) / r + taubar_d1
+    Ibar w' + m_c d u w = b (tau_r - tau_l) / r + taubar_d2
+    x' = u cos(phi) - d w sin(phi),  y' = u sin(phi) + d w cos(phi),  phi' = w      (eq. 2-3)
+
+i.e. Mbar V' + Cbar(w) V = Bbar tau + taubar_d with Mbar = diag(mbar, Ibar),
+Cbar = [[0, -m_c d w], [m_c d w, 0]] and Bbar = (1/r) [[1, 1], [b, -b]].  Cbar is skew, so with no
+input the kinetic energy (1/2) V^T Mbar V is conserved.
+
+State layout everywhere: ``(x, y, phi, u, w)``; torque layout: ``(tau_r, tau_l)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = [
+    "RobotParams",
+    "Uncertainty",
+    "plant_derivative",
+    "kinetic_energy",
+    "wheel_to_reduced",
+    "reduced_to_wheel",
+]
+
+_FROZEN = ConfigDict(frozen=True, extra="forbid")
+
+#: Parameters that describe mass or inertia and may be perturbed by an uncertainty factor.
+INERTIAL_FIELDS = ("m_c", "m_w", "I_c", "I_w", "I_m")
+
+
+class RobotParams(BaseModel):
+    """Physical parameters of the differential-drive robot (SI units).
+
+    Defaults are the standard set used with this model (paper-notes, section 1).
+    """
+
+    model_config = _FROZEN
+
+    b: float = Field(0.75, gt=0, allow_inf_nan=False, description="half axle width [m]")
+    d: float = Field(0.3, ge=0, allow_inf_nan=False, description="offset of tracked point [m]")
+    r: float = Field(0.15, gt=0, allow_inf_nan=False, description="wheel radius [m]")
+    m_c: float = Field(30.0, gt=0, allow_inf_nan=False, description="platform mass [kg]")
+    m_w: float = Field(1.0, ge=0, allow_inf_nan=False, description="wheel mass [kg]")
+    I_c: float = Field(15.625, gt=0, allow_inf_nan=False, description="platform inertia [kg m^2]")
+    I_w: float = Field(0.005, ge=0, allow_inf_nan=False, description="wheel spin inertia [kg m^2]")
+    I_m: float = Field(0.0025, ge=0, allow_inf_nan=False, description="wheel diameter inertia")
+
+    @property
+    def m(self) -> float:
+        return self.m_c + 2.0 * self.m_w
+
+    @property
+    def I(self) -> float:  # noqa: E743 - the paper's symbol
+        return self.m_c * self.d**2 + 2.0 * self.m_w * self.b**2 + self.I_c + 2.0 * self.I_m
+
+    @property
+    def mbar(self) -> float:
+        return self.m + 2.0 * self.I_w / self.r**2
+
+    @property
+    def Ibar(self) -> float:
+        return self.I + 2.0 * self.b**2 * self.I_w / self.r**2
+
+    @property
+    def M(self) -> np.ndarray:
+        """Reduced mass matrix Mbar = diag(mbar, Ibar)."""
+        return np.diag([self.mbar, self.Ibar])
+
+    @property
+    def B(self) -> np.ndarray:
+        """Reduced input matrix Bbar: taubar = Bbar @ (tau_r, tau_l)."""
+        return np.array([[1.0, 1.0], [self.b, -self.b]]) / self.r
+
+    def C(self, w: float) -> np.ndarray:
+        """Reduced Coriolis matrix Cbar(w)."""
+        k = self.m_c * self.d * w
+        return np.array([[0.0, -k], [k, 0.0]])
+
+    def perturbed(self, uncertainty: Uncertainty) -> RobotParams:
+        """The true plant: each inertial parameter multiplied by its uncertainty factor."""
+        return self.model_copy(
+            update={f: getattr(self, f) * getattr(uncertainty, f) for f in INERTIAL_FIELDS}
+        )
+
+    def as_array(self) -> np.ndarray:
+        """Flat layout used by the compiled kernels: (mbar, Ibar, m_c d, d, r, b)."""
+        return np.array([self.mbar, self.Ibar, self.m_c * self.d, self.d, self.r, self.b])
+
+
+class Uncertainty(BaseModel):
+    """Multiplicative factor on each inertial parameter of the true plant (1 = exact model).
+
+    The paper's study uses 1.2 on every field ("+20 %"); b, r and d are not perturbed.
+    """
+
+    model_config = _FROZEN
+
+    m_c: float = Field(1.0, gt=0, allow_inf_nan=False)
+    m_w: float = Field(1.0, gt=0, allow_inf_nan=False)
+    I_c: float = Field(1.0, gt=0, allow_inf_nan=False)
+    I_w: float = Field(1.0, gt=0, allow_inf_nan=False)
+    I_m: float = Field(1.0, gt=0, allow_inf_nan=False)
+
+
+# --------------------------------------------------------------------------------------------
+# compiled physics (written once; the Python API and the closed-loop kernel both call these)
+
+#: indices into RobotParams.as_array()
+P_MBAR, P_IBAR, P_MCD, P_D, P_R, P_B = range(6)
+
+
+@njit(cache=True, inline="always")
+def _wheel_to_reduced(tau_r, tau_l, p):
+    """taubar = Bbar tau."""
+    return (tau_r + tau_l) / p[P_R], p[P_B] * (tau_r - tau_l) / p[P_R]
+
+
+@njit(cache=True, inline="always")
+def _reduced_to_wheel(force, torque, p):
+    """tau = Bbar^-1 taubar."""
+    half_r = 0.5 * p[P_R]
+    return half_r * (force + torque / p[P_B]), half_r * (force - torque / p[P_B])
+
+
+@njit(cache=True)
+def _rhs(X, force, torque, p, out):
+    """Plant derivative for state X = (x, y, phi, u, w) under reduced force/torque (eq. 1-3).
+
+    ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d.
+    Writes the derivative into ``out``; no other side effects.
+    """
+    phi, u, w = X[2], X[3], X[4]
+    c, s = math.cos(phi), math.sin(phi)
+    d = p[P_D]
+    out[0] = u * c - d * w * s
+    out[1] = u * s + d * w * c
+    out[2] = w
+    out[3] = (force + p[P_MCD] * w * w) / p[P_MBAR]
+    out[4] = (torque - p[P_MCD] * u * w) / p[P_IBAR]
+
+
+def plant_derivative(
+    state, torque, params: RobotParams, disturbance=(0.0, 0.0)
+) -> np.ndarray:
+    """f(state, torque, params) -> d(state)/dt for the reduced model.
+
+    ``state`` = (x, y, phi, u, w); ``torque`` = wheel torques (tau_r, tau_l) [N m];
+    ``disturbance`` = taubar_d = (force [N], torque [N m]) in reduced coordinates.
+    """
+    X = np.asarray(state, dtype=float)
+    if X.shape != (5,):
+        raise ValueError(f"state: expected shape (5,), got {X.shape}")
+    p = params.as_array()
+    f, t = _wheel_to_reduced(float(torque[0]), float(torque[1]), p)
+    out = np.empty(5)
+    _rhs(X, f + float(disturbance[0]), t + float(disturbance[1]), p, out)
+    return out
+
+
+def kinetic_energy(state, params: RobotParams) -> float:
+    """(1/2) V^T Mbar V for state (..., u, w)."""
+    X = np.asarray(state, dtype=float)
+    return 0.5 * (params.mbar * X[..., 3] ** 2 + params.Ibar * X[..., 4] ** 2)
+
+
+def wheel_to_reduced(tau, params: RobotParams) -> np.ndarray:
+    """Map wheel torques (..., 2) to reduced (force, torque) = Bbar tau."""
+    return np.asarray(tau, dtype=float) @ params.B.T
+
+
+def reduced_to_wheel(taubar, params: RobotParams) -> np.ndarray:
+    """Map reduced (force, torque) (..., 2) to wheel torques = Bbar^-1 taubar."""
+    return np.asarray(taubar, dtype=float) @ np.linalg.inv(params.B).T

@@ -1,0 +1,219 @@
+"""Dynamic sliding-mode controllers: NTSM (16, 22), NFTSM (24, 25) and T-NTSM (33, 34).
+
+Velocity-tracking errors per channel i in {u, w} (eq. 14-15)::
+
+    eps2 = V_d - V,      eps1 = integral of eps2 (eps1(0) = 0, an assumption),  eps1' = eps2
+
+With sig^a(x) = |x|^a sign(x), alpha = p/q in (1, 2), lam = lam' and the nominal model
+(Mbar0, Cbar0), every law has the form::
+
+    taubar = Mbar0 [ V_d' + a(eps1, eps2, t) + eta s + kappa sw(s) ] + Cbar0(w) V
+
+(applied as wheel torques tau = Bbar0^-1 taubar).  Surfaces and terms a, as derived from the
+surface by requiring s' = lam alpha |eps2|^(alpha-1) (-eta s - kappa sw(s)) on the nominal plant:
+
+NTSM    s = eps1 + lam sig^alpha(eps2)                                              (16)
+        a = sig^(2-alpha)(eps2) / (lam alpha)                                       (22)*
+NFTSM   s = eps1 + mu sig^gamma(eps1) + lam sig^alpha(eps2)                         (24)
+        a = (1 + mu gamma |eps1|^(gamma-1)) sig^(2-alpha)(eps2) / (lam alpha)       (25)*
+T-NTSM  s = eps1 + lam sig^alpha(eps2) - exp(-theta t) s0,  s0 = s(0) without it    (33)
+        a = [sig^(2-alpha)(eps2) + theta exp(-theta t) s0 max(|eps2|, delta)^(1-alpha)]
+            / (lam alpha)                                                           (34)*
+
+(*) Errata (paper-notes, section 2): as printed, (20)/(22) and (34) lack sign(eps2) and carry the
+eps-terms with the opposite sign, which destabilises the loop, and (25) drops the feedforward
+V_d' and Cbar0 V.  The forms above are the consistent ones.  In (34) the factor |eps2|^(1-alpha) is
+singular at eps2 = 0 (1 - alpha < 0) while exp(-theta t) s0 is not negligible; it is regularised
+by flooring |eps2| at ``singular_floor`` (delta).  The eps2 |eps2|^(1-alpha) part is sig^(2-alpha),
+which is regular, and is not floored.
+
+Switching function sw: ``sign`` (paper), ``sat`` = clip(s / phi, -1, 1) or ``tanh`` = tanh(s / phi)
+with boundary-layer width phi.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = [
+    "NTSMParams",
+    "NFTSMParams",
+    "TNTSMParams",
+    "ControllerSpec",
+    "CONTROLLERS",
+    "SWITCHING",
+    "surface_and_term",
+]
+
+SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}
+Switching = Literal["sign", "sat", "tanh"]
+
+#: kernel codes of the dynamic laws
+NTSM, NFTSM, TNTSM = 0, 1, 2
+#: layout of the gain vector read by the kernel
+(G_ETA, G_KAPPA, G_LAM, G_ALPHA, G_MU, G_GAMMA, G_THETA, G_FLOOR, G_SWITCH, G_PHI) = range(10)
+N_GAINS = 10
+
+
+class _SMCParams(BaseModel):
+    """Gains shared by the terminal sliding-mode laws (paper, section V)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    eta: float = Field(50.0, gt=0, allow_inf_nan=False, description="linear reaching gain")
+    kappa: float = Field(90.0, ge=0, allow_inf_nan=False, description="switching gain")
+    lam: float = Field(15.0, gt=0, allow_inf_nan=False, description="lambda' of the surface")
+    p: int = Field(7, gt=0, description="numerator of p/q (positive odd integer)")
+    q: int = Field(5, gt=0, description="denominator of p/q (positive odd integer)")
+    switching: Switching = "sign"
+    boundary_layer: float = Field(
+        0.05, gt=0, allow_inf_nan=False, description="phi for sat/tanh switching"
+    )
+
+    @model_validator(mode="after")
+    def _check_pq(self):
+        if self.p % 2 == 0 or self.q % 2 == 0:
+            raise ValueError(f"p, q: must be positive odd integers, got p={self.p}, q={self.q}")
+        if not 1.0 < self.p / self.q < 2.0:
+            raise ValueError(f"p/q: must satisfy 1 < p/q < 2, got {self.p}/{self.q}")
+        return self
+
+    @property
+    def alpha(self) -> float:
+        return self.p / self.q
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(N_GAINS)
+        g[G_ETA], g[G_KAPPA], g[G_LAM], g[G_ALPHA] = self.eta, self.kappa, self.lam, self.alpha
+        g[G_SWITCH], g[G_PHI] = SWITCHING[self.switching], self.boundary_layer
+        return g
+
+
+class NTSMParams(_SMCParams):
+    """Nonsingular terminal sliding mode, eq. (16), (22)."""
+
+    kind: Literal["ntsm"] = "ntsm"
+
+
+class NFTSMParams(_SMCParams):
+    """Nonsingular fast terminal sliding mode, eq. (24), (25)."""
+
+    kind: Literal["nftsm"] = "nftsm"
+    mu: float = Field(30.0, ge=0, allow_inf_nan=False)
+    gamma: float = Field(2.1, allow_inf_nan=False, description="exponent, gamma > p/q")
+
+    @model_validator(mode="after")
+    def _check_gamma(self):
+        if not self.gamma > self.alpha:
+            raise ValueError(f"gamma: must exceed p/q = {self.alpha:g}, got {self.gamma}")
+        return self
+
+    def as_array(self) -> np.ndarray:
+        g = super().as_array()
+        g[G_MU], g[G_GAMMA] = self.mu, self.gamma
+        return g
+
+
+class TNTSMParams(_SMCParams):
+    """Time-varying nonsingular terminal sliding mode, eq. (33), (34)."""
+
+    kind: Literal["tntsm"] = "tntsm"
+    theta: float = Field(10.0, gt=0, allow_inf_nan=False, description="decay rate [1/s]")
+    singular_floor: float = Field(
+        1e-3, gt=0, allow_inf_nan=False, description="delta: floor on |eps2| in (34)"
+    )
+
+    def as_array(self) -> np.ndarray:
+        g = super().as_array()
+        g[G_THETA], g[G_FLOOR] = self.theta, self.singular_floor
+        return g
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Registry entry: a dynamic controller selectable by name."""
+
+    name: str
+    code: int
+    params: type[_SMCParams]
+    title: str
+    equations: str
+
+
+CONTROLLERS: dict[str, ControllerSpec] = {
+    "ntsm": ControllerSpec("ntsm", NTSM, NTSMParams, "NTSM", "(16), (22)"),
+    "nftsm": ControllerSpec("nftsm", NFTSM, NFTSMParams, "NFTSM", "(24), (25)"),
+    "tntsm": ControllerSpec("tntsm", TNTSM, TNTSMParams, "T-NTSM", "(33), (34)"),
+}
+
+
+# --------------------------------------------------------------------------------------------
+# compiled laws
+
+
+@njit(cache=True, inline="always")
+def _sig(x, a):
+    """sig^a(x) = |x|^a sign(x), exactly 0 at x = 0 for a > 0."""
+    if x > 0.0:
+        return x**a
+    if x < 0.0:
+        return -((-x) ** a)
+    return 0.0
+
+
+@njit(cache=True, inline="always")
+def _switch(s, code, phi):
+    if code == 0:
+        if s > 0.0:
+            return 1.0
+        if s < 0.0:
+            return -1.0
+        return 0.0
+    if code == 1:
+        v = s / phi
+        return min(1.0, max(-1.0, v))
+    return math.tanh(s / phi)
+
+
+@njit(cache=True)
+def _surface_term(kind, g, t, eps1, eps2, s0):
+    """One channel: surface s and the acceleration a + eta s + kappa sw(s) of the law.
+
+    Returns (s, accel) so that taubar_i = Mbar0_i (V_d'_i + accel) + (Cbar0 V)_i.
+    """
+    lam, alpha = g[G_LAM], g[G_ALPHA]
+    la = lam * alpha
+    base = _sig(eps2, 2.0 - alpha) / la
+    if kind == NTSM:
+        s = eps1 + lam * _sig(eps2, alpha)
+        a = base
+    elif kind == NFTSM:
+        mu, gam = g[G_MU], g[G_GAMMA]
+        s = eps1 + mu * _sig(eps1, gam) + lam * _sig(eps2, alpha)
+        a = (1.0 + mu * gam * abs(eps1) ** (gam - 1.0)) * base
+    else:  # TNTSM
+        decay = math.exp(-g[G_THETA] * t) * s0
+        s = eps1 + lam * _sig(eps2, alpha) - decay
+        a = base + g[G_THETA] * decay * max(abs(eps2), g[G_FLOOR]) ** (1.0 - alpha) / la
+    return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
+
+
+@njit(cache=True)
+def _initial_offset(kind, g, eps1, eps2):
+    """s0 of eq. (33): the value of the time-invariant part of the surface at t = 0."""
+    if kind == TNTSM:
+        return eps1 + g[G_LAM] * _sig(eps2, g[G_ALPHA])
+    return 0.0
+
+
+def surface_and_term(params: _SMCParams, t: float, eps1: float, eps2: float, s0: float = 0.0):
+    """Python access to one channel of a law: returns (s, accel)."""
+    spec = CONTROLLERS[params.kind]
+    return _surface_term(spec.code, params.as_array(), float(t), float(eps1), float(eps2),
+                         float(s0))

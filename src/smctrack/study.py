@@ -1,0 +1,147 @@
+"""Running studies: all controllers of a scenario, and the paper reproduction with sensitivity."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from importlib import resources
+from pathlib import Path
+
+from .claims import claims_markdown, evaluate_claims
+from .io import atomic_write_json, atomic_write_text
+from .metrics import compute_metrics
+from .result import Result
+from .scenario import Scenario, load_scenario
+from .simulate import simulate
+
+__all__ = [
+    "builtin_scenario",
+    "BUILTIN_SCENARIOS",
+    "run_scenario",
+    "write_run_outputs",
+    "reproduce",
+    "SENSITIVITY_VARIANTS",
+    "PAPER_TABLE_I",
+]
+
+#: Table I of the paper, as printed (IAE of u_d - u and w_d - w; ISV of tau_l and tau_r)
+PAPER_TABLE_I = {
+    "tntsm": {"iae_u": 0.8925, "iae_w": 1.8655, "isv_l": 1.0355, "isv_r": 1.0626},
+    "nftsm": {"iae_u": 1.0303, "iae_w": 2.1725, "isv_l": 1.4067, "isv_r": 1.7621},
+    "ntsm": {"iae_u": 1.1136, "iae_w": 2.6163, "isv_l": 1.5296, "isv_r": 1.8132},
+}
+
+#: the reproduction's sensitivity study: label -> changes applied to every controller/control
+SENSITIVITY_VARIANTS = {
+    "h = 1 ms, sign (paper study)": {},
+    "h = 0.1 ms, sign": {"control": {"period": 1e-4}},
+    "h = 1 ms, sat, boundary layer 1.0": {"switching": "sat", "boundary_layer": 1.0},
+}
+
+Progress = Callable[[str], None]
+
+
+def _scenario_dir():
+    return resources.files("smctrack") / "scenarios"
+
+
+BUILTIN_SCENARIOS = ("paper",)
+
+
+def builtin_scenario(name: str) -> Scenario:
+    """A scenario shipped with the package, by name (e.g. ``paper``)."""
+    path = _scenario_dir() / f"{name}.toml"
+    if not path.is_file():
+        raise ValueError(f"scenario: no built-in scenario '{name}' (known: {BUILTIN_SCENARIOS})")
+    with resources.as_file(path) as p:
+        return load_scenario(p)
+
+
+def resolve_scenario(name_or_path) -> Scenario:
+    """A path to a TOML file, or the name of a built-in scenario."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return load_scenario(p)
+    return builtin_scenario(str(name_or_path))
+
+
+def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[str, Result]:
+    """Simulate every controller of ``scenario`` (the reference is sampled once)."""
+    setups = scenario.setups()
+    ref = setups[0].reference_samples()
+    results = {}
+    for s in setups:
+        if progress:
+            progress(f"simulating {s.label} (h = {s.period:g} s, {ref.t.size - 1} steps)")
+        results[s.label] = simulate(s, reference=ref)
+    return results
+
+
+def metrics_document(scenario: Scenario, results: dict[str, Result]) -> dict:
+    return {
+        "scenario": scenario.name,
+        "period": scenario.control.period,
+        "final_time": scenario.final_time,
+        "controllers": {k: compute_metrics(r) for k, r in results.items()},
+    }
+
+
+def write_run_outputs(scenario: Scenario, results: dict[str, Result], out_dir,
+                      signals: bool = False) -> list[Path]:
+    """metrics.json (+ optional per-controller signals .npz) for one scenario run."""
+    out_dir = Path(out_dir)
+    written = [atomic_write_json(out_dir / "metrics.json", metrics_document(scenario, results))]
+    if signals:
+        for label, r in results.items():
+            written.append(r.save(out_dir / f"signals_{label}.npz"))
+    return written
+
+
+def _variant(scenario: Scenario, changes: dict) -> Scenario:
+    ctrl_changes = {k: v for k, v in changes.items() if k in ("switching", "boundary_layer")}
+    other = {k: v for k, v in changes.items() if k not in ctrl_changes}
+    if ctrl_changes:
+        other["controllers"] = {
+            lab: {**c.model_dump(), **ctrl_changes} for lab, c in scenario.controllers.items()
+        }
+    return scenario.with_changes(**other) if other else scenario
+
+
+def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | None = None,
+              sensitivity: bool = True, signals: bool = False) -> dict:
+    """The paper study: metrics, Table I, Figs. 2-7, claims and the sensitivity section."""
+    from . import plots, report
+
+    scenario = scenario or builtin_scenario("paper")
+    if not {"ntsm", "nftsm", "tntsm"} <= set(scenario.controllers):
+        raise ValueError("scenario: reproduce needs controllers ntsm, nftsm and tntsm")
+    out_dir = Path(out_dir)
+    pulses = scenario.disturbance.pulses
+    true_d = scenario.robot.d
+    results = run_scenario(scenario, progress)
+    written = write_run_outputs(scenario, results, out_dir, signals=signals)
+    claims = evaluate_claims(results, pulses, true_d)
+    written.append(atomic_write_json(out_dir / "claims.json", {"claims": claims}))
+    written.append(atomic_write_text(out_dir / "claims.md", claims_markdown(claims)))
+    metrics = metrics_document(scenario, results)["controllers"]
+    written.append(atomic_write_text(out_dir / "table.md", report.table_i_markdown(metrics)))
+    if progress:
+        progress("drawing figures")
+    written += plots.paper_figures(results, out_dir, pulses)
+    del results
+
+    sens = {}
+    if sensitivity:
+        for label, changes in SENSITIVITY_VARIANTS.items():
+            if not changes:
+                sens[label] = {"metrics": metrics, "claims": claims}
+                continue
+            v = _variant(scenario, changes)
+            res = run_scenario(v, progress)
+            sens[label] = {"metrics": {k: compute_metrics(r) for k, r in res.items()},
+                           "claims": evaluate_claims(res, pulses, true_d)}
+            del res
+        written.append(atomic_write_json(out_dir / "sensitivity.json", sens))
+    written.append(atomic_write_text(
+        out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)))
+    return {"metrics": metrics, "claims": claims, "sensitivity": sens,
+            "files": [str(p) for p in written]}

@@ -1,0 +1,74 @@
+"""The CLI end to end on short scenarios."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from smctrack import __version__, dump_scenario
+from smctrack.cli import main
+
+
+@pytest.fixture
+def short_scenario(paper, tmp_path):
+    sc = paper.with_changes(final_time=1.0, name="short")
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(sc))
+    return f
+
+
+def test_version():
+    res = CliRunner().invoke(main, ["--version"])
+    assert res.exit_code == 0 and __version__ in res.output
+
+
+def test_simulate_writes_metrics(short_scenario, tmp_path):
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["simulate", str(short_scenario), "--out", str(out),
+                                    "--no-figures", "--signals"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert set(doc["controllers"]) == {"ntsm", "nftsm", "tntsm"}
+    for m in doc["controllers"].values():
+        assert all(math.isfinite(m[k]) for k in ("iae_u", "isv_r", "chattering"))
+    assert (out / "signals_tntsm.npz").is_file()
+    assert not list(out.glob(".*.tmp"))
+
+
+def test_reproduce_end_to_end(short_scenario, tmp_path):
+    out = tmp_path / "rep"
+    res = CliRunner().invoke(main, ["reproduce", "--scenario", str(short_scenario), "--out",
+                                    str(out), "--no-sensitivity"])
+    assert res.exit_code == 0, res.output
+    for name in ("metrics.json", "table.md", "claims.json", "claims.md", "report.md",
+                 "fig2_trajectory.png", "fig3_errors.png", "fig4_linear_velocity.png",
+                 "fig5_angular_velocity.png", "fig6_torques.png", "fig7_surfaces.png"):
+        assert (out / name).stat().st_size > 0, name
+    claims = json.loads((out / "claims.json").read_text())["claims"]
+    assert {c["verdict"] for c in claims} <= {"holds", "does not hold", "inconclusive"}
+    ids = {c["id"] for c in claims}
+    assert {"no_reaching_phase", "finite_time_convergence", "smaller_initial_torques",
+            "lower_iae", "lower_isv", "disturbance_peaks_removed", "d_estimated"} <= ids
+    assert "(0.8925)" in (out / "table.md").read_text()
+    png = (out / "fig2_trajectory.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_invalid_scenario_exits_2_with_one_line_per_problem(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text('name = "x"\n[robot]\nm_c = -1\nbb = 2\n[controllers.ntsm]\n')
+    out = tmp_path / "o"
+    res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(out)])
+    assert res.exit_code == 2
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 2 and all(ln.startswith("error: ") and "bad.toml" in ln for ln in lines)
+    assert not out.exists()
+
+
+def test_console_script_runs():
+    res = subprocess.run([sys.executable, "-m", "smctrack.cli", "--help"], capture_output=True,
+                         text=True, check=False)
+    assert res.returncode == 0 and "reproduce" in res.stdout

@@ -1,0 +1,109 @@
+"""Plant: equations, energy, nonholonomic constraint, RK4 order."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from smctrack import Uncertainty, kinetic_energy, plant_derivative, rk4_plant
+from smctrack.robot import reduced_to_wheel, wheel_to_reduced
+
+
+def test_derived_quantities_match_notes(robot):
+    assert robot.m == pytest.approx(32.0)
+    assert robot.I == pytest.approx(19.455)
+    assert robot.mbar == pytest.approx(32.444, abs=1e-3)
+    assert robot.Ibar == pytest.approx(19.705, abs=1e-3)
+
+
+def test_perturbed_scales_only_inertial_fields(robot):
+    true = robot.perturbed(Uncertainty(m_c=1.2, m_w=1.2, I_c=1.2, I_w=1.2, I_m=1.2))
+    assert (true.b, true.d, true.r) == (robot.b, robot.d, robot.r)
+    assert true.m_c == pytest.approx(36.0) and true.I_m == pytest.approx(0.003)
+
+
+def test_derivative_equals_matrix_form(robot):
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        X = rng.normal(size=5)
+        tau = rng.normal(size=2) * 10
+        dist = rng.normal(size=2)
+        f = plant_derivative(X, tau, robot, dist)
+        V = X[3:]
+        Vdot = np.linalg.solve(robot.M, robot.B @ tau + dist - robot.C(V[1]) @ V)
+        c, s = math.cos(X[2]), math.sin(X[2])
+        J = np.array([[c, -robot.d * s], [s, robot.d * c], [0, 1]])
+        np.testing.assert_allclose(f[:3], J @ V, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(f[3:], Vdot, rtol=1e-12, atol=1e-12)
+
+
+def test_coriolis_is_skew(robot):
+    C = robot.C(0.7)
+    np.testing.assert_allclose(C + C.T, 0.0)
+
+
+def test_wheel_reduced_maps_are_inverse(robot):
+    tau = np.array([[3.0, -1.5], [0.2, 7.0]])
+    np.testing.assert_allclose(reduced_to_wheel(wheel_to_reduced(tau, robot), robot), tau)
+
+
+def test_energy_conserved_with_zero_input(robot):
+    t = np.linspace(0, 10, 10001)
+    X0 = np.array([0.0, 0.0, 0.3, 0.8, 1.5])
+    X = rk4_plant(X0, np.zeros((t.size - 1, 2)), t, robot)
+    E = kinetic_energy(X, robot)
+    assert np.max(np.abs(E / E[0] - 1)) < 1e-9
+    # and the test can fail: a constant torque does change the energy
+    Xf = rk4_plant(X0, np.full((t.size - 1, 2), 1.0), t, robot)
+    assert abs(kinetic_energy(Xf[-1], robot) / E[0] - 1) > 1e-2
+
+
+def test_nonholonomic_constraint_along_closed_loop(paper):
+    """The axle midpoint never moves sideways: checked by finite differences of positions."""
+    from smctrack import simulate
+
+    setup = paper.with_changes(final_time=3.0).setups(["tntsm"])[0]
+    r = simulate(setup)
+    d = setup.robot.d
+    x0 = r["x"] - d * np.cos(r["phi"])
+    y0 = r["y"] - d * np.sin(r["phi"])
+    h = r.period
+    vx, vy = np.gradient(x0, h), np.gradient(y0, h)
+    lateral = -np.sin(r["phi"]) * vx + np.cos(r["phi"]) * vy
+    forward = np.cos(r["phi"]) * vx + np.sin(r["phi"]) * vy
+    sl = slice(5, -5)  # central differences only; torque jumps make one-sided ends O(h)
+    assert np.max(np.abs(lateral[sl])) < 2e-3 * max(1.0, np.max(np.abs(forward[sl])))
+    # the tracked point itself does move sideways (d w != 0), so the check can fail
+    lat_pc = -np.sin(r["phi"]) * np.gradient(r["x"], h) + np.cos(r["phi"]) * np.gradient(r["y"], h)
+    assert np.max(np.abs(lat_pc[sl])) > 1e-2
+
+
+def test_rk4_fourth_order_convergence(robot):
+    """Halving the step divides the error by ~16 (measured order in [3.7, 4.3])."""
+    T = 2.0
+    X0 = np.array([0.1, -0.2, 0.4, 0.5, 0.8])
+    tau = np.array([2.0, -1.0])
+
+    def rhs(_, X):
+        return plant_derivative(X, tau, robot)
+
+    exact = solve_ivp(rhs, (0, T), X0, method="DOP853", rtol=1e-13, atol=1e-13).y[:, -1]
+    errs = []
+    for n in (25, 50, 100, 200):
+        t = np.linspace(0, T, n + 1)
+        X = rk4_plant(X0, np.tile(tau, (n, 1)), t, robot)
+        errs.append(np.max(np.abs(X[-1] - exact)))
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((orders > 3.7) & (orders < 4.3)), orders
+    # substeps are equivalent to a finer grid
+    t = np.linspace(0, T, 26)
+    X_sub = rk4_plant(X0, np.tile(tau, (25, 1)), t, robot, substeps=8)
+    t200 = np.linspace(0, T, 201)
+    X200 = rk4_plant(X0, np.tile(tau, (200, 1)), t200, robot)
+    np.testing.assert_allclose(X_sub[-1], X200[-1], rtol=0, atol=1e-12)
+
+
+def test_plant_derivative_rejects_bad_state(robot):
+    with pytest.raises(ValueError, match="state"):
+        plant_derivative([1, 2, 3], [0, 0], robot)

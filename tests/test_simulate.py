@@ -1,0 +1,117 @@
+"""Simulator: grid, divergence, torque limits, disturbance channel, controller API."""
+
+import math
+
+import numpy as np
+import pytest
+
+from smctrack import (
+    Disturbance,
+    KinematicGains,
+    NTSMParams,
+    Pulse,
+    RobotParams,
+    Setup,
+    TrackingController,
+    simulate,
+    time_grid,
+)
+
+
+def test_time_grid_is_computed_not_accumulated():
+    t = time_grid(0.0, 30.0, 1e-4)
+    assert t.size == 300001 and t[-1] == 30.0
+    assert t[123456] == 123456 * 1e-4
+    with pytest.raises(ValueError, match="whole number"):
+        time_grid(0.0, 1.0, 0.3)
+
+
+def test_torque_limit_is_respected_and_reported(paper):
+    setup = paper.with_changes(final_time=1.0, control={"torque_limit": 20.0}).setups(["ntsm"])[0]
+    r = simulate(setup)
+    assert np.max(np.abs(r.torque)) <= 20.0
+    assert np.max(np.abs(r.torque_cmd)) > 20.0
+    assert r.meta["saturated_fraction"] > 0
+    from smctrack import compute_metrics
+
+    assert compute_metrics(r)["status"] == "saturated"
+
+
+def test_divergence_is_detected_with_time():
+    """eta h lam (p/q) |eps2|^(p/q-1) >> 2: the sampled loop is unstable and blows up."""
+    ctrl = NTSMParams(eta=200.0, kappa=0.0, lam=15.0, switching="sat")
+    r = simulate(Setup(controller=ctrl, period=0.01, final_time=10.0, state_bound=1e3))
+    assert r.status == "diverged"
+    assert r.t_stop is not None and 0 <= r.t_stop < 10.0
+    assert np.all(np.isfinite(r.data))
+    from smctrack import compute_metrics
+
+    m = compute_metrics(r)
+    assert m["status"] == "diverged" and m["iae_u"] is None
+    # control: a gentle gain at the same period is stable
+    ok = simulate(Setup(controller=NTSMParams(eta=5.0, kappa=0.0, switching="sat"), period=0.01,
+                        final_time=10.0, state_bound=1e3))
+    assert ok.status == "ok"
+
+
+def test_wheel_frame_disturbance_enters_through_B(robot):
+    """A wheel-torque pulse equals the reduced pulse Bbar tau_d."""
+    base = dict(controller=NTSMParams(switching="sat", boundary_layer=1.0), final_time=2.0)
+    wheel = Disturbance(frame="wheel", pulses=(Pulse(start=0.5, width=0.5, channel="right",
+                                                     amplitude=3.0),))
+    f, t = 3.0 / robot.r, robot.b * 3.0 / robot.r
+    red = Disturbance(pulses=(Pulse(start=0.5, width=0.5, channel="u", amplitude=f),
+                              Pulse(start=0.5, width=0.5, channel="w", amplitude=t)))
+    a = simulate(Setup(disturbance=wheel, **base))
+    b = simulate(Setup(disturbance=red, **base))
+    np.testing.assert_allclose(a.data, b.data, rtol=1e-12, atol=1e-12)
+    assert a["dist_f"][600] == pytest.approx(f) and a["dist_f"][400] == 0.0
+
+
+def test_pulse_is_on_for_start_inclusive_end_exclusive():
+    d = Disturbance(pulses=(Pulse(start=9.0, width=2.0, channel="u", amplitude=10.0),))
+    v = d.evaluate([8.999, 9.0, 10.999, 11.0])[:, 0]
+    np.testing.assert_array_equal(v, [0, 10, 10, 0])
+
+
+def test_tracking_controller_step_matches_simulator(paper):
+    setup = paper.with_changes(final_time=0.01).setups(["tntsm"])[0]
+    r = simulate(setup)
+    ctrl = TrackingController(setup.controller, setup.kinematic, setup.robot, setup.period)
+    state = ctrl.init()
+    robot = setup.true_robot
+    for k in range(5):
+        X = r.data[k, :5]
+        c, s = math.cos(X[2]), math.sin(X[2])
+        xy_dot = (X[3] * c - robot.d * X[4] * s, X[3] * s + robot.d * X[4] * c)
+        out, state = ctrl.step(r.t[k], r.ref[k], X, xy_dot, state)
+        np.testing.assert_allclose(out["tau"], r.torque[k], rtol=1e-12)
+        np.testing.assert_allclose(out["s"], r.surface[k], rtol=1e-12, atol=1e-15)
+
+
+def test_same_inputs_same_bits(paper):
+    s = paper.with_changes(final_time=1.0).setups(["nftsm"])[0]
+    assert np.array_equal(simulate(s).data, simulate(s).data)
+
+
+def test_result_export_and_reload(paper, tmp_path):
+    from smctrack import Result
+
+    r = simulate(paper.with_changes(final_time=0.05).setups(["ntsm"])[0])
+    r.save(tmp_path / "r.npz")
+    back = Result.load(tmp_path / "r.npz")
+    np.testing.assert_array_equal(back.data, r.data)
+    assert back.label == "ntsm"
+    cols = r.to_columns()
+    assert set(("t", "tau_r", "s1", "ref_x", "dhat")) <= set(cols)
+    p = r.to_csv(tmp_path / "r.csv")
+    lines = p.read_text().splitlines()
+    assert len(lines) == r.n + 1 and lines[0].startswith("t,x,y,phi")
+
+
+def test_bad_setup_values():
+    with pytest.raises(ValueError, match="torque_limit"):
+        simulate(Setup(torque_limit=-1.0, final_time=0.01))
+    with pytest.raises(ValueError, match="initial"):
+        simulate(Setup(initial=(0, 0, math.nan, 0, 0), final_time=0.01))
+    _ = KinematicGains, RobotParams

@@ -1,0 +1,135 @@
+"""Dynamic laws: contract over the registry, surfaces, errata forms, switching."""
+
+import math
+
+import numpy as np
+import pytest
+from _helpers import PAPER_UNCERTAINTY
+
+from smctrack import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams, simulate
+from smctrack.smc import surface_and_term
+
+
+@pytest.fixture(params=sorted(CONTROLLERS))
+def spec(request):
+    return CONTROLLERS[request.param]
+
+
+def test_contract_every_registered_controller(spec, paper):
+    """Defaults validate, cite equations, run the paper task briefly with finite torques."""
+    p = spec.params()
+    assert p.kind == spec.name and spec.equations.startswith("(")
+    setup = paper.with_changes(final_time=2.0).setups([spec.name])[0]
+    r = simulate(setup)
+    assert r.ok and np.all(np.isfinite(r.torque))
+    assert r.controller == spec.name
+
+
+def test_each_law_drives_s_to_zero_on_nominal_plant(spec, paper):
+    """Nominal plant, no disturbance, boundary layer: |s| collapses from its initial value."""
+    sc = paper.with_changes(final_time=3.0, uncertainty={k: 1.0 for k in ("m_c", "m_w", "I_c",
+                                                                             "I_w", "I_m")},
+                            disturbance={"pulses": []})
+    setup = sc.setups([spec.name])[0]
+    setup = setup.__class__(**{**setup.__dict__, "controller": spec.params(
+        switching="sat", boundary_layer=1.0)})
+    r = simulate(setup)
+    s = np.abs(r.surface)
+    tail = s[r.t > 2.0]
+    assert np.max(tail) < 1e-4
+    # and the run had something to converge from: NTSM/NFTSM start off the surface
+    if spec.name != "tntsm":
+        assert np.max(s[0]) > 1.0
+
+
+def test_tntsm_starts_on_its_surface(paper):
+    r = simulate(paper.with_changes(final_time=0.1).setups(["tntsm"])[0])
+    assert np.max(np.abs(r.surface[0])) == 0.0
+    r_n = simulate(paper.with_changes(final_time=0.1).setups(["ntsm"])[0])
+    assert np.max(np.abs(r_n.surface[0])) > 1.0
+
+
+def test_ntsm_term_is_consistent_form():
+    """accel = sig^(2-a)(eps2)/(lam a) + eta s + kappa sign(s), s = eps1 + lam sig^a(eps2)."""
+    p = NTSMParams()
+    a = p.alpha
+    for eps1, eps2 in [(0.01, 0.2), (-0.3, 0.05), (0.02, -0.1)]:
+        s, acc = surface_and_term(p, 0.0, eps1, eps2)
+        s_ref = eps1 + p.lam * abs(eps2) ** a * math.copysign(1, eps2)
+        acc_ref = (abs(eps2) ** (2 - a) * math.copysign(1, eps2) / (p.lam * a)
+                   + p.eta * s_ref + p.kappa * math.copysign(1, s_ref))
+        assert s == pytest.approx(s_ref) and acc == pytest.approx(acc_ref)
+
+
+def test_nominal_closed_loop_surface_derivative_matches_design():
+    """On the nominal plant, s' = lam a |eps2|^(a-1) (-eta s - kappa sw(s)) (continuous time).
+
+    Checked on the NFTSM law by differentiating the surface along the ideal error dynamics
+    eps2' = -accel, eps1' = eps2."""
+    p = NFTSMParams(switching="tanh", boundary_layer=0.5)
+    a = p.alpha
+    for eps1, eps2 in [(0.01, 0.2), (-0.03, 0.05), (0.02, -0.1)]:
+        s, acc = surface_and_term(p, 0.0, eps1, eps2)
+        h = 1e-7
+        s_next, _ = surface_and_term(p, 0.0, eps1 + h * eps2, eps2 - h * acc)
+        ds = (s_next - s) / h
+        pred = p.lam * a * abs(eps2) ** (a - 1) * (-p.eta * s - p.kappa * math.tanh(s / 0.5))
+        assert ds == pytest.approx(pred, rel=1e-4)
+
+
+def test_tntsm_surface_derivative_matches_design():
+    p = TNTSMParams(switching="sat", boundary_layer=0.5)
+    a, th = p.alpha, p.theta
+    s0 = 0.7
+    for t, eps1, eps2 in [(0.05, 0.01, 0.2), (0.1, -0.03, 0.05)]:
+        s, acc = surface_and_term(p, t, eps1, eps2, s0)
+        h = 1e-7
+        s_next, _ = surface_and_term(p, t + h, eps1 + h * eps2, eps2 - h * acc, s0)
+        ds = (s_next - s) / h
+        pred = p.lam * a * abs(eps2) ** (a - 1) * (-p.eta * s - p.kappa * max(-1, min(1, s / .5)))
+        assert ds == pytest.approx(pred, rel=1e-4)
+        assert s == pytest.approx(eps1 + p.lam * eps2 ** a - math.exp(-th * t) * s0)
+
+
+@pytest.mark.parametrize("params", [NTSMParams(), NFTSMParams(), TNTSMParams()])
+def test_laws_are_finite_at_zero_error(params):
+    for t in (0.0, 0.05, 5.0):
+        s, acc = surface_and_term(params, t, 0.0, 0.0, 0.5)
+        assert math.isfinite(s) and math.isfinite(acc)
+
+
+def test_tntsm_singular_term_is_floored():
+    p = TNTSMParams(singular_floor=1e-3)
+    _, a0 = surface_and_term(p, 0.0, 0.0, 0.0, 1.0)
+    _, a_tiny = surface_and_term(p, 0.0, 0.0, 1e-12, 1.0)
+    bound = p.theta * 1.0 * (1e-3) ** (1 - p.alpha) / (p.lam * p.alpha)
+    assert a0 - p.eta * (-1.0) - p.kappa * (-1.0) == pytest.approx(bound)
+    assert abs(a_tiny) < 1e4
+
+
+def test_switching_functions():
+    p_sign, p_sat = NTSMParams(eta=1e-9, kappa=1.0), NTSMParams(eta=1e-9, kappa=1.0,
+                                                               switching="sat", boundary_layer=2.0)
+    p_tanh = NTSMParams(eta=1e-9, kappa=1.0, switching="tanh", boundary_layer=2.0)
+    # eps2 = 0 -> accel is eta s + kappa sw(s) with s = eps1
+    assert surface_and_term(p_sign, 0, 0.5, 0.0)[1] == pytest.approx(1.0)
+    assert surface_and_term(p_sat, 0, 0.5, 0.0)[1] == pytest.approx(0.25)
+    assert surface_and_term(p_sat, 0, 5.0, 0.0)[1] == pytest.approx(1.0)
+    assert surface_and_term(p_tanh, 0, 0.5, 0.0)[1] == pytest.approx(math.tanh(0.25))
+    assert surface_and_term(p_sign, 0, 0.0, 0.0)[1] == 0.0
+
+
+@pytest.mark.parametrize("kw,msg", [({"p": 6}, "odd"), ({"p": 11, "q": 5}, "1 < p/q < 2"),
+                                    ({"p": 5, "q": 5}, "1 < p/q < 2"), ({"eta": 0}, "greater")])
+def test_gain_validation(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        NTSMParams(**kw)
+
+
+def test_nftsm_gamma_must_exceed_p_over_q():
+    with pytest.raises(ValueError, match="gamma"):
+        NFTSMParams(gamma=1.2)
+
+
+def test_paper_uncertainty_changes_the_plant(paper):
+    assert paper.uncertainty == PAPER_UNCERTAINTY
