@@ -9,7 +9,8 @@ One step at sample t_k (compiled; the simulator and :class:`TrackingController` 
 4. controller state update for the next sample (forward Euler at the control period, as a digital
    controller does): eps1 += h eps2, dhat += h dhat' (projected).
 
-Controller state: ``(eps1_u, eps1_w, dhat, s0_u, s0_w)``; s0 is set on the first step (eq. 33).
+Controller state: ``(eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w)``; s0 is set on the first step
+(eq. 33); z is a per-channel internal state for laws that need one.
 """
 
 from __future__ import annotations
@@ -20,62 +21,58 @@ import numpy as np
 from numba import njit
 
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
-from .result import COL
 from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel
-from .smc import CONTROLLERS, _initial_offset, _SMCParams, _surface_term
+from .smc import CONTROLLERS, _channel_law, _initial_offset, _SMCParams
 
 __all__ = ["TrackingController"]
 
-N_CSTATE = 5
-C_EPS1U, C_EPS1W, C_DHAT, C_S0U, C_S0W = range(N_CSTATE)
+N_CSTATE = 7
+C_EPS1U, C_EPS1W, C_DHAT, C_S0U, C_S0W, C_ZU, C_ZW = range(N_CSTATE)
+#: signals returned by one step, in this order (the simulator writes them to its result)
+STEP_SIGNALS = ("e1", "e2", "e3", "u_d", "w_d", "u_d_dot", "w_d_dot", "s1", "s2", "eps1_u",
+                "eps1_w", "dhat", "tau_r_cmd", "tau_l_cmd")
 
 
-@njit(cache=True)
-def _init_cstate(kp, cs):
-    cs[C_EPS1U] = 0.0
-    cs[C_EPS1W] = 0.0
-    cs[C_DHAT] = kp[K_DHAT0]
-    cs[C_S0U] = 0.0
-    cs[C_S0W] = 0.0
+@njit(cache=True, inline="always")
+def _init_cstate(kp):
+    """Controller state at t0: (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w)."""
+    return (0.0, 0.0, kp[K_DHAT0], 0.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True)
-def _controller_step(t_rel, first, ref, X, xdot, ydot, cs, kp, kind, g, nomp, tau_max, h, row,
-                     kin):
-    """One control step; writes the signals of ``row`` (see result.SIGNAL_COLUMNS) and updates
-    the controller state ``cs`` in place for the next sample.  Returns (tau_r, tau_l)."""
-    dhat = cs[C_DHAT]
-    _kinematic(ref, X, xdot, ydot, dhat, kp, kin)
-    u, w = X[3], X[4]
-    e2u = kin[3] - u
-    e2w = kin[4] - w
+@njit(cache=True, inline="always")
+def _control(t_rel, first, ref, x, y, phi, u, w, xdot, ydot, cs, kp, kind, g, nomp, tau_max,
+             h):
+    """One control step at sample time t_rel (time since t0).
+
+    Returns (tau_r, tau_l, next controller state, signals of STEP_SIGNALS).
+    """
+    eps1u, eps1w, dhat, s0u, s0w, zu, zw = cs
+    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, x, y, phi, u, w, xdot, ydot, dhat, kp)
+    e2u = ud - u
+    e2w = wd - w
     if first:
-        cs[C_S0U] = _initial_offset(kind, g, cs[C_EPS1U], e2u)
-        cs[C_S0W] = _initial_offset(kind, g, cs[C_EPS1W], e2w)
-    s1, a1 = _surface_term(kind, g, t_rel, cs[C_EPS1U], e2u, cs[C_S0U])
-    s2, a2 = _surface_term(kind, g, t_rel, cs[C_EPS1W], e2w, cs[C_S0W])
+        s0u = _initial_offset(kind, g, eps1u, e2u)
+        s0w = _initial_offset(kind, g, eps1w, e2w)
+    s1, a1, zu_n = _channel_law(kind, g, t_rel, h, eps1u, e2u, s0u, zu)
+    s2, a2, zw_n = _channel_law(kind, g, t_rel, h, eps1w, e2w, s0w, zw)
     mcd = nomp[P_MCD]
-    force = nomp[P_MBAR] * (kin[5] + a1) - mcd * w * w
-    torque = nomp[P_IBAR] * (kin[6] + a2) + mcd * u * w
+    force = nomp[P_MBAR] * (udd + a1) - mcd * w * w
+    torque = nomp[P_IBAR] * (wdd + a2) + mcd * u * w
     tr_cmd, tl_cmd = _reduced_to_wheel(force, torque, nomp)
     tr = min(tau_max, max(-tau_max, tr_cmd))
     tl = min(tau_max, max(-tau_max, tl_cmd))
-    for i in range(7):
-        row[5 + i] = kin[i]
-    row[12] = tr
-    row[13] = tl
-    row[14] = s1
-    row[15] = s2
-    row[16] = cs[C_EPS1U]
-    row[17] = cs[C_EPS1W]
-    row[18] = dhat
-    row[21] = tr_cmd
-    row[22] = tl_cmd
-    # state update for t_{k+1}
-    cs[C_EPS1U] += h * e2u
-    cs[C_EPS1W] += h * e2w
-    cs[C_DHAT] = min(kp[K_DMAX], max(kp[K_DMIN], dhat + h * kin[7]))
-    return tr, tl
+    nxt = (eps1u + h * e2u, eps1w + h * e2w,
+           min(kp[K_DMAX], max(kp[K_DMIN], dhat + h * dd)), s0u, s0w, zu_n, zw_n)
+    sig = (e1, e2, e3, ud, wd, udd, wdd, s1, s2, eps1u, eps1w, dhat, tr_cmd, tl_cmd)
+    return tr, tl, nxt, sig
+
+
+@njit(cache=True)
+def _control_py(t_rel, first, ref, X, xdot, ydot, cs, kp, kind, g, nomp, tau_max, h):
+    tr, tl, nxt, sig = _control(t_rel, first, ref, X[0], X[1], X[2], X[3], X[4], xdot, ydot,
+                                (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]), kp, kind, g,
+                                nomp, tau_max, h)
+    return tr, tl, np.array(nxt), np.array(sig)
 
 
 class TrackingController:
@@ -98,28 +95,24 @@ class TrackingController:
         self._nomp = nominal.as_array()
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
-        self._row = np.zeros(len(COL))
-        self._kin = np.zeros(8)
 
     def init(self) -> np.ndarray:
-        cs = np.zeros(N_CSTATE)
-        _init_cstate(self._kp, cs)
-        return np.append(cs, 1.0)  # last entry: "first step pending"
+        """Initial controller state (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w, first)."""
+        return np.array([*_init_cstate_py(self._kp), 1.0])
 
     def step(self, t, ref_row, state_meas, xy_dot, state):
-        cs = np.array(state[:N_CSTATE], dtype=float)
-        first = bool(state[N_CSTATE])
-        tr, tl = _controller_step(
-            float(t), first, np.asarray(ref_row, dtype=float), np.asarray(state_meas, dtype=float),
-            float(xy_dot[0]), float(xy_dot[1]), cs, self._kp, self.spec.code, self._g,
-            self._nomp, self._tmax, self._h, self._row, self._kin,
+        """(out, next_state) for measured state (x, y, phi, u, w) and tracked-point velocity."""
+        tr, tl, nxt, sig = _control_py(
+            float(t), bool(state[N_CSTATE]), np.asarray(ref_row, dtype=float),
+            np.asarray(state_meas, dtype=float), float(xy_dot[0]), float(xy_dot[1]),
+            np.asarray(state, dtype=float), self._kp, self.spec.code, self._g, self._nomp,
+            self._tmax, self._h,
         )
-        out = {
-            "tau": np.array([tr, tl]),
-            "e": self._row[5:8].copy(),
-            "vd": self._row[8:10].copy(),
-            "vd_dot": self._row[10:12].copy(),
-            "s": self._row[14:16].copy(),
-            "dhat": float(self._row[18]),
-        }
-        return out, np.append(cs, 0.0)
+        out = {"tau": np.array([tr, tl]), "e": sig[0:3], "vd": sig[3:5], "vd_dot": sig[5:7],
+               "s": sig[7:9], "dhat": float(sig[11])}
+        return out, np.append(nxt, 0.0)
+
+
+@njit(cache=True)
+def _init_cstate_py(kp):
+    return np.array(_init_cstate(kp))

@@ -76,18 +76,16 @@ class KinematicGains(BaseModel):
 K_K1, K_K2, K_GAMMA, K_DHAT0, K_DMIN, K_DMAX = range(6)
 
 
-@njit(cache=True)
-def _kinematic(ref, X, xdot, ydot, dhat, kp, out):
+@njit(cache=True, inline="always")
+def _kinematic(ref, x, y, phi, u, w, xdot, ydot, dhat, kp):
     """Eq. (7), (9), (10) and the analytic V_d'.
 
-    ref: one row of ReferenceSamples.data; X: measured state (x, y, phi, u, w);
-    (xdot, ydot): measured velocity of the tracked point.
-    Writes (e1, e2, e3, u_d, w_d, u_d', w_d', dhat') into ``out``.
+    ref: one row of ReferenceSamples.data; (x, y, phi, u, w): measured state;
+    (xdot, ydot): measured velocity of the tracked point; kp: KinematicGains.as_array().
+    Returns (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
     """
-    xr, yr, phr, ur, wr, urd, wrd, xrd, yrd = (
-        ref[0], ref[1], ref[2], ref[3], ref[4], ref[5], ref[6], ref[7], ref[8],
-    )
-    x, y, phi, u, w = X[0], X[1], X[2], X[3], X[4]
+    xr, yr, phr, ur, wr = ref[0], ref[1], ref[2], ref[3], ref[4]
+    urd, wrd, xrd, yrd = ref[5], ref[6], ref[7], ref[8]
     k1, k2, gam = kp[K_K1], kp[K_K2], kp[K_GAMMA]
     c, s = math.cos(phi), math.sin(phi)
     dx, dy = xr - x, yr - y
@@ -114,14 +112,12 @@ def _kinematic(ref, X, xdot, ydot, dhat, kp, out):
         + ur * (e2d - dd * s3 - dhat * c3 * e3d)
         + k2 * c3 * e3d
     )
-    out[0] = e1
-    out[1] = e2
-    out[2] = e3
-    out[3] = ud
-    out[4] = wd
-    out[5] = ud_dot
-    out[6] = wd_dot
-    out[7] = dd
+    return e1, e2, e3, ud, wd, ud_dot, wd_dot, dd
+
+
+@njit(cache=True)
+def _kinematic_array(ref, X, xdot, ydot, dhat, kp):
+    return np.array(_kinematic(ref, X[0], X[1], X[2], X[3], X[4], xdot, ydot, dhat, kp))
 
 
 def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> dict:
@@ -129,10 +125,9 @@ def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> di
 
     Returns a dict with e (3,), vd (2,), vd_dot (2,) and dhat_dot.
     """
-    out = np.empty(8)
-    _kinematic(
+    out = _kinematic_array(
         np.asarray(ref_row, dtype=float), np.asarray(state, dtype=float),
-        float(xdot), float(ydot), float(dhat), gains.as_array(), out,
+        float(xdot), float(ydot), float(dhat), gains.as_array(),
     )
     return {"e": out[0:3].copy(), "vd": out[3:5].copy(), "vd_dot": out[5:7].copy(),
             "dhat_dot": float(out[7])}

@@ -134,21 +134,27 @@ def _reduced_to_wheel(force, torque, p):
     return half_r * (force + torque / p[P_B]), half_r * (force - torque / p[P_B])
 
 
-@njit(cache=True)
-def _rhs(X, force, torque, p, out):
-    """Plant derivative for state X = (x, y, phi, u, w) under reduced force/torque (eq. 1-3).
+@njit(cache=True, inline="always")
+def _rhs(phi, u, w, force, torque, p):
+    """Plant derivative (eq. 1-3) at heading phi and velocities (u, w) -> 5-tuple.
 
-    ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d.
-    Writes the derivative into ``out``; no other side effects.
+    ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d; ``p`` is the
+    tuple/array layout of :meth:`RobotParams.as_array`.  Pure: no side effects.
     """
-    phi, u, w = X[2], X[3], X[4]
     c, s = math.cos(phi), math.sin(phi)
     d = p[P_D]
-    out[0] = u * c - d * w * s
-    out[1] = u * s + d * w * c
-    out[2] = w
-    out[3] = (force + p[P_MCD] * w * w) / p[P_MBAR]
-    out[4] = (torque - p[P_MCD] * u * w) / p[P_IBAR]
+    return (
+        u * c - d * w * s,
+        u * s + d * w * c,
+        w,
+        (force + p[P_MCD] * w * w) / p[P_MBAR],
+        (torque - p[P_MCD] * u * w) / p[P_IBAR],
+    )
+
+
+@njit(cache=True)
+def _rhs_array(X, force, torque, p):
+    return np.array(_rhs(X[2], X[3], X[4], force, torque, p))
 
 
 def plant_derivative(
@@ -164,9 +170,7 @@ def plant_derivative(
         raise ValueError(f"state: expected shape (5,), got {X.shape}")
     p = params.as_array()
     f, t = _wheel_to_reduced(float(torque[0]), float(torque[1]), p)
-    out = np.empty(5)
-    _rhs(X, f + float(disturbance[0]), t + float(disturbance[1]), p, out)
-    return out
+    return _rhs_array(X, f + float(disturbance[0]), t + float(disturbance[1]), p)
 
 
 def kinetic_energy(state, params: RobotParams) -> float:

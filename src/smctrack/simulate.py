@@ -19,12 +19,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from .controller import N_CSTATE, _controller_step, _init_cstate
+from .controller import _control, _init_cstate
 from .disturbance import Disturbance, _pulses_at
 from .kinematic import KinematicGains
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
-from .robot import RobotParams, Uncertainty, _rhs, _wheel_to_reduced
+from .robot import P_D, RobotParams, Uncertainty, _rhs, _wheel_to_reduced
 from .smc import CONTROLLERS, NTSMParams, _SMCParams
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
@@ -44,7 +44,7 @@ def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
     return t0 + period * np.arange(n + 1)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _disturbance_reduced(t, pulses, frame, truep):
     d0, d1 = _pulses_at(t, pulses)
     if frame == 1:
@@ -52,28 +52,31 @@ def _disturbance_reduced(t, pulses, frame, truep):
     return d0, d1
 
 
-@njit(cache=True)
-def _rk4_hold(X, tau_r, tau_l, t, h, n_sub, truep, pulses, frame, k1, k2, k3, k4, tmp):
-    """Integrate the plant over [t, t + h] with held wheel torques; X is updated in place."""
+@njit(cache=True, inline="always")
+def _rk4_hold(x, y, phi, u, w, tau_r, tau_l, t, h, n_sub, truep, pulses, frame):
+    """Integrate the plant over [t, t + h] with held wheel torques; returns the new 5-tuple."""
     fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
     hs = h / n_sub
+    hh = 0.5 * hs
     for j in range(n_sub):
         ts = t + j * hs
         d0, d1 = _disturbance_reduced(ts, pulses, frame, truep)
-        _rhs(X, fb + d0, tb + d1, truep, k1)
-        for i in range(5):
-            tmp[i] = X[i] + 0.5 * hs * k1[i]
-        d0, d1 = _disturbance_reduced(ts + 0.5 * hs, pulses, frame, truep)
-        _rhs(tmp, fb + d0, tb + d1, truep, k2)
-        for i in range(5):
-            tmp[i] = X[i] + 0.5 * hs * k2[i]
-        _rhs(tmp, fb + d0, tb + d1, truep, k3)
-        for i in range(5):
-            tmp[i] = X[i] + hs * k3[i]
+        a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d0, tb + d1, truep)
+        d0, d1 = _disturbance_reduced(ts + hh, pulses, frame, truep)
+        b0, b1, b2, b3, b4 = _rhs(phi + hh * a2, u + hh * a3, w + hh * a4, fb + d0, tb + d1,
+                                  truep)
+        c0, c1, c2, c3, c4 = _rhs(phi + hh * b2, u + hh * b3, w + hh * b4, fb + d0, tb + d1,
+                                  truep)
         d0, d1 = _disturbance_reduced(ts + hs, pulses, frame, truep)
-        _rhs(tmp, fb + d0, tb + d1, truep, k4)
-        for i in range(5):
-            X[i] += hs / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        e0, e1, e2, e3, e4 = _rhs(phi + hs * c2, u + hs * c3, w + hs * c4, fb + d0, tb + d1,
+                                  truep)
+        k = hs / 6.0
+        x += k * (a0 + 2.0 * b0 + 2.0 * c0 + e0)
+        y += k * (a1 + 2.0 * b1 + 2.0 * c1 + e1)
+        phi += k * (a2 + 2.0 * b2 + 2.0 * c2 + e2)
+        u += k * (a3 + 2.0 * b3 + 2.0 * c3 + e3)
+        w += k * (a4 + 2.0 * b4 + 2.0 * c4 + e4)
+    return x, y, phi, u, w
 
 
 @njit(cache=True)
@@ -84,34 +87,41 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     Returns (status, last_index): status 0 = ok, 1 = diverged (rows after last_index unfilled).
     """
     n = t.shape[0]
-    X = x0.copy()
-    cs = np.empty(N_CSTATE)
-    _init_cstate(kp, cs)
-    kin = np.empty(8)
-    k1 = np.empty(5)
-    k2 = np.empty(5)
-    k3 = np.empty(5)
-    k4 = np.empty(5)
-    tmp = np.empty(5)
-    xd = np.empty(5)
+    x, y, phi, u, w = x0[0], x0[1], x0[2], x0[3], x0[4]
+    cs = _init_cstate(kp)
+    dpos = truep[P_D]
     for k in range(n):
         row = out[k]
-        for i in range(5):
-            row[i] = X[i]
+        row[0] = x
+        row[1] = y
+        row[2] = phi
+        row[3] = u
+        row[4] = w
         d0, d1 = _disturbance_reduced(t[k], pulses, frame, truep)
         row[19] = d0
         row[20] = d1
         # measured velocity of the tracked point (pose kinematics, true d)
-        _rhs(X, 0.0, 0.0, truep, xd)
+        c, s = math.cos(phi), math.sin(phi)
+        xdot = u * c - dpos * w * s
+        ydot = u * s + dpos * w * c
         h = t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
-        tr, tl = _controller_step(t[k] - t[0], k == 0, ref[k], X, xd[0], xd[1], cs, kp, kind, g,
-                                  nomp, tau_max, h, row, kin)
+        tr, tl, cs, sig = _control(t[k] - t[0], k == 0, ref[k], x, y, phi, u, w, xdot, ydot, cs,
+                                   kp, kind, g, nomp, tau_max, h)
+        for i in range(7):
+            row[5 + i] = sig[i]          # e1 e2 e3 u_d w_d u_d' w_d'
+        row[12] = tr
+        row[13] = tl
+        for i in range(5):
+            row[14 + i] = sig[7 + i]     # s1 s2 eps1_u eps1_w dhat
+        row[21] = sig[12]
+        row[22] = sig[13]
         if k + 1 == n:
             break
-        _rk4_hold(X, tr, tl, t[k], h, n_sub, truep, pulses, frame, k1, k2, k3, k4, tmp)
-        for i in range(5):
-            if not (abs(X[i]) <= state_bound):  # catches NaN too
-                return 1, k
+        x, y, phi, u, w = _rk4_hold(x, y, phi, u, w, tr, tl, t[k], h, n_sub, truep, pulses,
+                                    frame)
+        if not (abs(x) <= state_bound and abs(y) <= state_bound and abs(phi) <= state_bound
+                and abs(u) <= state_bound and abs(w) <= state_bound):  # catches NaN too
+            return 1, k
     return 0, n - 1
 
 
@@ -120,17 +130,16 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     """Open-loop run with torques tau (n-1, 2) held over each interval of t; returns (n, 5)."""
     n = t.shape[0]
     out = np.empty((n, 5))
-    X = x0.copy()
-    k1 = np.empty(5)
-    k2 = np.empty(5)
-    k3 = np.empty(5)
-    k4 = np.empty(5)
-    tmp = np.empty(5)
-    out[0] = X
+    x, y, phi, u, w = x0[0], x0[1], x0[2], x0[3], x0[4]
+    out[0] = x0
     for k in range(n - 1):
-        _rk4_hold(X, tau[k, 0], tau[k, 1], t[k], t[k + 1] - t[k], n_sub, truep, pulses, frame,
-                  k1, k2, k3, k4, tmp)
-        out[k + 1] = X
+        x, y, phi, u, w = _rk4_hold(x, y, phi, u, w, tau[k, 0], tau[k, 1], t[k], t[k + 1] - t[k],
+                                    n_sub, truep, pulses, frame)
+        out[k + 1, 0] = x
+        out[k + 1, 1] = y
+        out[k + 1, 2] = phi
+        out[k + 1, 3] = u
+        out[k + 1, 4] = w
     return out
 
 

@@ -181,30 +181,48 @@ def _switch(s, code, phi):
     return math.tanh(s / phi)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _surface_term(kind, g, t, eps1, eps2, s0):
     """One channel: surface s and the acceleration a + eta s + kappa sw(s) of the law.
 
     Returns (s, accel) so that taubar_i = Mbar0_i (V_d'_i + accel) + (Cbar0 V)_i.
+    One pow per channel: |e|^(2-alpha) = e^2 / |e|^alpha and |e|^(1-alpha) = |e| / |e|^alpha.
     """
     lam, alpha = g[G_LAM], g[G_ALPHA]
     la = lam * alpha
-    base = _sig(eps2, 2.0 - alpha) / la
+    ae = abs(eps2)
+    pa = ae**alpha                                   # |eps2|^alpha
+    sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)
+    base = eps2 * ae / pa / la if ae > 0.0 else 0.0  # sig^(2-alpha)(eps2) / (lam alpha)
     if kind == NTSM:
-        s = eps1 + lam * _sig(eps2, alpha)
+        s = eps1 + lam * sig_a
         a = base
     elif kind == NFTSM:
         mu, gam = g[G_MU], g[G_GAMMA]
-        s = eps1 + mu * _sig(eps1, gam) + lam * _sig(eps2, alpha)
-        a = (1.0 + mu * gam * abs(eps1) ** (gam - 1.0)) * base
+        a1 = abs(eps1)
+        pg1 = a1 ** (gam - 1.0)                      # |eps1|^(gamma-1)
+        s = eps1 + mu * eps1 * pg1 + lam * sig_a     # eps1 |eps1|^(gamma-1) = sig^gamma(eps1)
+        a = (1.0 + mu * gam * pg1) * base
     else:  # TNTSM
         decay = math.exp(-g[G_THETA] * t) * s0
-        s = eps1 + lam * _sig(eps2, alpha) - decay
-        a = base + g[G_THETA] * decay * max(abs(eps2), g[G_FLOOR]) ** (1.0 - alpha) / la
+        s = eps1 + lam * sig_a - decay
+        fl = g[G_FLOOR]
+        sing = ae / pa if ae >= fl else fl ** (1.0 - alpha)  # max(|eps2|, delta)^(1-alpha)
+        a = base + g[G_THETA] * decay * sing / la
     return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
+def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
+    """One channel of any registered law: returns (s, accel, z_next).
+
+    ``z`` is a per-channel internal state for laws that need one (unused by NTSM/NFTSM/T-NTSM).
+    """
+    s, a = _surface_term(kind, g, t, eps1, eps2, s0)
+    return s, a, z
+
+
+@njit(cache=True, inline="always")
 def _initial_offset(kind, g, eps1, eps2):
     """s0 of eq. (33): the value of the time-invariant part of the surface at t = 0."""
     if kind == TNTSM:
@@ -212,8 +230,13 @@ def _initial_offset(kind, g, eps1, eps2):
     return 0.0
 
 
+@njit(cache=True)
+def _surface_term_py(kind, g, t, eps1, eps2, s0):
+    return _surface_term(kind, g, t, eps1, eps2, s0)
+
+
 def surface_and_term(params: _SMCParams, t: float, eps1: float, eps2: float, s0: float = 0.0):
     """Python access to one channel of a law: returns (s, accel)."""
     spec = CONTROLLERS[params.kind]
-    return _surface_term(spec.code, params.as_array(), float(t), float(eps1), float(eps2),
-                         float(s0))
+    return _surface_term_py(spec.code, params.as_array(), float(t), float(eps1), float(eps2),
+                            float(s0))
