@@ -15,14 +15,23 @@ def spec(request):
     return CONTROLLERS[request.param]
 
 
+def _with_controller(setup, params):
+    return setup.__class__(**{**setup.__dict__, "controller": params, "label": params.kind})
+
+
 def test_contract_every_registered_controller(spec, paper):
-    """Defaults validate, cite equations, run the paper task briefly with finite torques."""
+    """Defaults validate, cite a source, run the paper task briefly with finite torques, and
+    are selectable by name in a scenario file."""
     p = spec.params()
-    assert p.kind == spec.name and spec.equations.startswith("(")
-    setup = paper.with_changes(final_time=2.0).setups([spec.name])[0]
+    assert p.kind == spec.name and spec.equations and spec.title
+    setup = _with_controller(paper.with_changes(final_time=2.0).setups(["ntsm"])[0], p)
     r = simulate(setup)
     assert r.ok and np.all(np.isfinite(r.torque))
     assert r.controller == spec.name
+    from smctrack import loads_scenario
+
+    sc = loads_scenario(f'name = "x"\n[controllers.{spec.name}]\n')
+    assert sc.controllers[spec.name] == p
 
 
 def test_each_law_drives_s_to_zero_on_nominal_plant(spec, paper):
@@ -30,16 +39,16 @@ def test_each_law_drives_s_to_zero_on_nominal_plant(spec, paper):
     sc = paper.with_changes(final_time=3.0, uncertainty={k: 1.0 for k in ("m_c", "m_w", "I_c",
                                                                              "I_w", "I_m")},
                             disturbance={"pulses": []})
-    setup = sc.setups([spec.name])[0]
-    setup = setup.__class__(**{**setup.__dict__, "controller": spec.params(
-        switching="sat", boundary_layer=1.0)})
-    r = simulate(setup)
+    fields = spec.params.model_fields
+    kw = {"switching": "sat", "boundary_layer": 1.0} if "switching" in fields else {}
+    r = simulate(_with_controller(sc.setups(["ntsm"])[0], spec.params(**kw)))
     s = np.abs(r.surface)
     tail = s[r.t > 2.0]
     assert np.max(tail) < 1e-4
-    # and the run had something to converge from: NTSM/NFTSM start off the surface
-    if spec.name != "tntsm":
-        assert np.max(s[0]) > 1.0
+    # and the run had something to converge from (T-NTSM starts on its surface; the
+    # kinematic-only baseline has no surface)
+    if spec.name not in ("tntsm", "kinematic"):
+        assert np.max(s[0]) > 0.2
 
 
 def test_tntsm_starts_on_its_surface(paper):

@@ -12,6 +12,7 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
+from .actuation import MotorParams, NoiseParams
 from .claims import evaluate_claims
 from .controller import TrackingController
 from .disturbance import Disturbance, Pulse
@@ -22,13 +23,24 @@ from .result import Result
 from .robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
 from .scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
 from .simulate import Setup, rk4_plant, simulate, time_grid
-from .smc import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams
+from .smc import (
+    CONTROLLERS,
+    CTCParams,
+    KinematicOnlyParams,
+    LinearSMCParams,
+    NFTSMParams,
+    NTSMParams,
+    SuperTwistingParams,
+    TNTSMParams,
+)
 from .study import builtin_scenario, reproduce, run_scenario
 
 __all__ = [
     "__version__",
     "CONTROLLERS", "TRAJECTORIES", "METRIC_KEYS",
     "RobotParams", "Uncertainty", "KinematicGains", "NTSMParams", "NFTSMParams", "TNTSMParams",
+    "CTCParams", "LinearSMCParams", "SuperTwistingParams", "KinematicOnlyParams", "MotorParams",
+    "NoiseParams",
     "Disturbance", "Pulse", "Sinusoid", "FunctionCurve", "ReferenceSamples",
     "plant_derivative", "kinetic_energy", "reference_robot", "kinematic_law", "rk4_plant",
     "TrackingController", "Setup", "simulate", "time_grid", "Result", "compute_metrics",

@@ -22,6 +22,8 @@ SIGNAL_COLUMNS = (
     "dhat",                               # estimate of d
     "dist_f", "dist_t",                   # disturbance taubar_d at t_k (reduced: N, N m)
     "tau_r_cmd", "tau_l_cmd",             # commanded wheel torques before limits
+    "i_r", "i_l",                         # motor currents [A] (0 without a motor model)
+    "v_r", "v_l",                         # motor voltages held over the period [V]
 )
 COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
 

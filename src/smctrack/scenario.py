@@ -15,18 +15,32 @@ from typing import Annotated, Any
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from .actuation import MotorParams, NoiseParams
 from .disturbance import Disturbance
 from .kinematic import KinematicGains
 from .reference import Sinusoid
 from .robot import RobotParams, Uncertainty
 from .simulate import Setup
-from .smc import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams
+from .smc import (
+    CONTROLLERS,
+    CTCParams,
+    KinematicOnlyParams,
+    LinearSMCParams,
+    NFTSMParams,
+    NTSMParams,
+    SuperTwistingParams,
+    TNTSMParams,
+)
 
 __all__ = ["Scenario", "ScenarioError", "load_scenario", "loads_scenario", "dump_scenario"]
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
-ControllerParams = Annotated[NTSMParams | NFTSMParams | TNTSMParams, Field(discriminator="kind")]
+ControllerParams = Annotated[
+    NTSMParams | NFTSMParams | TNTSMParams | CTCParams | LinearSMCParams | SuperTwistingParams
+    | KinematicOnlyParams,
+    Field(discriminator="kind"),
+]
 ReferenceParams = Annotated[Sinusoid, Field(discriminator="kind")]
 
 
@@ -68,6 +82,8 @@ class Scenario(BaseModel):
     kinematic: KinematicGains = KinematicGains()
     disturbance: Disturbance = Disturbance()
     control: ControlSettings = ControlSettings()
+    motor: MotorParams | None = None
+    noise: NoiseParams | None = None
     controllers: dict[str, ControllerParams] = Field(min_length=1)
     assumptions: dict[str, str] = {}
 
@@ -108,6 +124,7 @@ class Scenario(BaseModel):
                 initial=self.initial.as_tuple(), period=self.control.period,
                 final_time=self.final_time, substeps=self.control.substeps,
                 torque_limit=self.control.torque_limit, state_bound=self.control.state_bound,
+                motor=self.motor, noise=self.noise,
             )
             for lab in labels
         ]

@@ -19,13 +19,28 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from .actuation import NO_MOTOR, MotorParams, NoiseParams
 from .controller import _control, _init_cstate
 from .disturbance import Disturbance, _pulses_at
 from .kinematic import KinematicGains
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
-from .robot import P_D, RobotParams, Uncertainty, _rhs, _wheel_to_reduced
-from .smc import CONTROLLERS, NTSMParams, _SMCParams
+from .robot import (
+    P_B,
+    P_D,
+    P_IBAR,
+    P_MBAR,
+    P_MCD,
+    P_R,
+    RobotParams,
+    Uncertainty,
+    _reduced_to_wheel,
+    _rhs,
+    _wheel_to_reduced,
+)
+from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
+
+NO_MOTOR_K = NO_MOTOR  # module constant read by the compiled open-loop integrator
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
 
@@ -53,74 +68,151 @@ def _disturbance_reduced(t, pulses, frame, truep):
 
 
 @njit(cache=True, inline="always")
-def _rk4_hold(x, y, phi, u, w, tau_r, tau_l, t, h, n_sub, truep, pulses, frame):
-    """Integrate the plant over [t, t + h] with held wheel torques; returns the new 5-tuple."""
+def _stage(phi, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal):
+    """Derivative of the 7-state plant (x, y, phi, u, w, i_r, i_l) at one RK4 stage."""
+    if motor[0] != 0.0:
+        ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
+        tau_r = gear * kt * ir
+        tau_l = gear * kt * il
+        om_r = (u + truep[P_B] * w) / truep[P_R]
+        om_l = (u - truep[P_B] * w) / truep[P_R]
+        dir_ = (vr - ra * ir - kb * gear * om_r) / la
+        dil = (vl - ra * il - kb * gear * om_l) / la
+    else:
+        dir_ = 0.0
+        dil = 0.0
     fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
+    a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d0, tb + d1, truep)
+    if ideal:
+        a3 = 0.0
+        a4 = 0.0
+    return a0, a1, a2, a3, a4, dir_, dil
+
+
+@njit(cache=True, inline="always")
+def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
+    """Integrate the plant over [t, t + h] with inputs held (ZOH); X, result: 7-tuples."""
+    x, y, phi, u, w, ir, il = X
     hs = h / n_sub
     hh = 0.5 * hs
     for j in range(n_sub):
         ts = t + j * hs
         d0, d1 = _disturbance_reduced(ts, pulses, frame, truep)
-        a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d0, tb + d1, truep)
+        a = _stage(phi, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         d0, d1 = _disturbance_reduced(ts + hh, pulses, frame, truep)
-        b0, b1, b2, b3, b4 = _rhs(phi + hh * a2, u + hh * a3, w + hh * a4, fb + d0, tb + d1,
-                                  truep)
-        c0, c1, c2, c3, c4 = _rhs(phi + hh * b2, u + hh * b3, w + hh * b4, fb + d0, tb + d1,
-                                  truep)
+        b = _stage(phi + hh * a[2], u + hh * a[3], w + hh * a[4], ir + hh * a[5],
+                   il + hh * a[6], tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
+        c = _stage(phi + hh * b[2], u + hh * b[3], w + hh * b[4], ir + hh * b[5],
+                   il + hh * b[6], tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         d0, d1 = _disturbance_reduced(ts + hs, pulses, frame, truep)
-        e0, e1, e2, e3, e4 = _rhs(phi + hs * c2, u + hs * c3, w + hs * c4, fb + d0, tb + d1,
-                                  truep)
+        e = _stage(phi + hs * c[2], u + hs * c[3], w + hs * c[4], ir + hs * c[5],
+                   il + hs * c[6], tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         k = hs / 6.0
-        x += k * (a0 + 2.0 * b0 + 2.0 * c0 + e0)
-        y += k * (a1 + 2.0 * b1 + 2.0 * c1 + e1)
-        phi += k * (a2 + 2.0 * b2 + 2.0 * c2 + e2)
-        u += k * (a3 + 2.0 * b3 + 2.0 * c3 + e3)
-        w += k * (a4 + 2.0 * b4 + 2.0 * c4 + e4)
-    return x, y, phi, u, w
+        x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
+        y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
+        phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
+        u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
+        w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
+        ir += k * (a[5] + 2.0 * b[5] + 2.0 * c[5] + e[5])
+        il += k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6])
+    return x, y, phi, u, w, ir, il
+
+
+@njit(cache=True, inline="always")
+def _motor_voltage(tau, i, omega_wheel, motor):
+    """Current loop: v = clip(Ra i_ref + Kb N omega + kc (i_ref - i), +-v_max)."""
+    gear, kt = motor[5], motor[3]
+    i_ref = tau / (gear * kt)
+    v = motor[1] * i_ref + motor[4] * gear * omega_wheel + motor[7] * (i_ref - i)
+    return min(motor[6], max(-motor[6], v))
+
+
+@njit(cache=True, inline="always")
+def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, motor,
+          noise, row):
+    """One sample of the closed loop: record row k, control, integrate to t_{k+1}.
+
+    Returns (X_next, cs_next).  ``row`` receives the signals of result.SIGNAL_COLUMNS.
+    """
+    n = t.shape[0]
+    x, y, phi, u, w, ir, il = X
+    ideal = kind == KINEMATIC
+    d0, d1 = _disturbance_reduced(t[k], pulses, frame, truep)
+    # measurements: pose and velocities (+ noise); velocity of the tracked point from them
+    if noise.shape[0] > 0:
+        mx, my, mphi = x + noise[k, 0], y + noise[k, 1], phi + noise[k, 2]
+        mu_, mw = u + noise[k, 3], w + noise[k, 4]
+    else:
+        mx, my, mphi, mu_, mw = x, y, phi, u, w
+    c, s = math.cos(mphi), math.sin(mphi)
+    dpos = truep[P_D]
+    xdot = mu_ * c - dpos * mw * s
+    ydot = mu_ * s + dpos * mw * c
+    h = t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
+    tr, tl, cs, sig = _control(t[k] - t[0], k == 0, ref[k], mx, my, mphi, mu_, mw, xdot, ydot,
+                               cs, kp, kind, g, nomp, tau_max, h)
+    vr = 0.0
+    vl = 0.0
+    if ideal:
+        # V = V_d over the period; report the torque the true plant would need for it
+        u, w = sig[3], sig[4]
+        mcd = truep[P_MCD]
+        force = truep[P_MBAR] * sig[5] - mcd * w * w - d0
+        torque = truep[P_IBAR] * sig[6] + mcd * u * w - d1
+        tr, tl = _reduced_to_wheel(force, torque, truep)
+    elif motor[0] != 0.0:
+        vr = _motor_voltage(tr, ir, (mu_ + truep[P_B] * mw) / truep[P_R], motor)
+        vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) / truep[P_R], motor)
+        tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
+        tl = motor[5] * motor[3] * il
+    row[0] = x
+    row[1] = y
+    row[2] = phi
+    row[3] = u
+    row[4] = w
+    for i in range(7):
+        row[5 + i] = sig[i]          # e1 e2 e3 u_d w_d u_d' w_d'
+    row[12] = tr
+    row[13] = tl
+    for i in range(5):
+        row[14 + i] = sig[7 + i]     # s1 s2 eps1_u eps1_w dhat
+    row[19] = d0
+    row[20] = d1
+    row[21] = sig[12]
+    row[22] = sig[13]
+    row[23] = ir
+    row[24] = il
+    row[25] = vr
+    row[26] = vl
+    if k + 1 == n:
+        return (x, y, phi, u, w, ir, il), cs
+    Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, t[k], h, n_sub, truep, pulses,
+                   frame, motor, ideal)
+    return Xn, cs
+
+
+@njit(cache=True, inline="always")
+def _diverged(X, bound):
+    for v in X:
+        if not abs(v) <= bound:  # catches NaN too
+            return True
+    return False
 
 
 @njit(cache=True)
 def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-                 state_bound, out):
+                 state_bound, motor, noise, out):
     """Run the loop over the grid t; fills ``out`` (n, len(SIGNAL_COLUMNS)).
 
     Returns (status, last_index): status 0 = ok, 1 = diverged (rows after last_index unfilled).
     """
     n = t.shape[0]
-    x, y, phi, u, w = x0[0], x0[1], x0[2], x0[3], x0[4]
+    X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
-    dpos = truep[P_D]
     for k in range(n):
-        row = out[k]
-        row[0] = x
-        row[1] = y
-        row[2] = phi
-        row[3] = u
-        row[4] = w
-        d0, d1 = _disturbance_reduced(t[k], pulses, frame, truep)
-        row[19] = d0
-        row[20] = d1
-        # measured velocity of the tracked point (pose kinematics, true d)
-        c, s = math.cos(phi), math.sin(phi)
-        xdot = u * c - dpos * w * s
-        ydot = u * s + dpos * w * c
-        h = t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
-        tr, tl, cs, sig = _control(t[k] - t[0], k == 0, ref[k], x, y, phi, u, w, xdot, ydot, cs,
-                                   kp, kind, g, nomp, tau_max, h)
-        for i in range(7):
-            row[5 + i] = sig[i]          # e1 e2 e3 u_d w_d u_d' w_d'
-        row[12] = tr
-        row[13] = tl
-        for i in range(5):
-            row[14 + i] = sig[7 + i]     # s1 s2 eps1_u eps1_w dhat
-        row[21] = sig[12]
-        row[22] = sig[13]
-        if k + 1 == n:
-            break
-        x, y, phi, u, w = _rk4_hold(x, y, phi, u, w, tr, tl, t[k], h, n_sub, truep, pulses,
-                                    frame)
-        if not (abs(x) <= state_bound and abs(y) <= state_bound and abs(phi) <= state_bound
-                and abs(u) <= state_bound and abs(w) <= state_bound):  # catches NaN too
+        X, cs = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub,
+                      tau_max, motor, noise, out[k])
+        if k + 1 < n and _diverged(X, state_bound):
             return 1, k
     return 0, n - 1
 
@@ -130,16 +222,13 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     """Open-loop run with torques tau (n-1, 2) held over each interval of t; returns (n, 5)."""
     n = t.shape[0]
     out = np.empty((n, 5))
-    x, y, phi, u, w = x0[0], x0[1], x0[2], x0[3], x0[4]
+    X = (x0[0], x0[1], x0[2], x0[3], x0[4], 0.0, 0.0)
     out[0] = x0
     for k in range(n - 1):
-        x, y, phi, u, w = _rk4_hold(x, y, phi, u, w, tau[k, 0], tau[k, 1], t[k], t[k + 1] - t[k],
-                                    n_sub, truep, pulses, frame)
-        out[k + 1, 0] = x
-        out[k + 1, 1] = y
-        out[k + 1, 2] = phi
-        out[k + 1, 3] = u
-        out[k + 1, 4] = w
+        X = _rk4_hold(X, tau[k, 0], tau[k, 1], 0.0, 0.0, t[k], t[k + 1] - t[k], n_sub, truep,
+                      pulses, frame, NO_MOTOR_K, False)
+        for i in range(5):
+            out[k + 1, i] = X[i]
     return out
 
 
@@ -157,7 +246,7 @@ def rk4_plant(state0, torques, t, params: RobotParams, substeps: int = 1,
 class Setup:
     """Everything one closed-loop run needs (what a scenario builds for each controller)."""
 
-    controller: _SMCParams = field(default_factory=NTSMParams)
+    controller: _LawParams = field(default_factory=NTSMParams)
     label: str | None = None
     robot: RobotParams = field(default_factory=RobotParams)          # nominal (controller's)
     uncertainty: Uncertainty = field(default_factory=Uncertainty)    # true = robot * factors
@@ -171,6 +260,8 @@ class Setup:
     torque_limit: float | None = None
     t0: float = 0.0
     state_bound: float = 1e4
+    motor: MotorParams | None = None                                 # None: ideal torque source
+    noise: NoiseParams | None = None                                 # None: exact measurements
 
     @property
     def true_robot(self) -> RobotParams:
@@ -205,18 +296,24 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None) -> Result:
     spec = CONTROLLERS[setup.controller.kind]
     out = np.full((t.size, len(SIGNAL_COLUMNS)), np.nan)
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
+    motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
+    noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
     status, last = _closed_loop(
-        x0, t, ref.data, setup.true_robot.as_array(), setup.robot.as_array(),
+        np.r_[x0, 0.0, 0.0], t, ref.data, setup.true_robot.as_array(), setup.robot.as_array(),
         setup.kinematic.as_array(), spec.code, setup.controller.as_array(),
         setup.disturbance.as_array(), setup.disturbance.frame_code, int(setup.substeps),
-        tau_max, float(setup.state_bound), out,
+        tau_max, float(setup.state_bound), motor, noise, out,
     )
     n_ok = last + 1
     sat = (np.abs(out[:n_ok, COL["tau_r_cmd"]]) > tau_max) | (
         np.abs(out[:n_ok, COL["tau_l_cmd"]]) > tau_max)
+    if setup.motor is not None:
+        vmax = setup.motor.v_max
+        sat |= (np.abs(out[:n_ok, COL["v_r"]]) >= vmax) | (np.abs(out[:n_ok, COL["v_l"]]) >= vmax)
     meta = {"saturated_fraction": float(np.mean(sat)), "period": setup.period,
             "substeps": setup.substeps, "torque_limit": setup.torque_limit,
-            "true_d": setup.true_robot.d}
+            "true_d": setup.true_robot.d, "motor": setup.motor is not None,
+            "noise": setup.noise is not None}
     return Result(
         t=t[:n_ok], data=out[:n_ok], ref=ref.data[:n_ok], controller=spec.name,
         label=setup.label or spec.name, status=STATUS[int(status)],

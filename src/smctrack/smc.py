@@ -45,6 +45,10 @@ __all__ = [
     "NTSMParams",
     "NFTSMParams",
     "TNTSMParams",
+    "CTCParams",
+    "LinearSMCParams",
+    "SuperTwistingParams",
+    "KinematicOnlyParams",
     "ControllerSpec",
     "CONTROLLERS",
     "SWITCHING",
@@ -57,14 +61,24 @@ Switching = Literal["sign", "sat", "tanh"]
 #: kernel codes of the dynamic laws
 NTSM, NFTSM, TNTSM = 0, 1, 2
 #: layout of the gain vector read by the kernel
-(G_ETA, G_KAPPA, G_LAM, G_ALPHA, G_MU, G_GAMMA, G_THETA, G_FLOOR, G_SWITCH, G_PHI) = range(10)
-N_GAINS = 10
+(G_ETA, G_KAPPA, G_LAM, G_ALPHA, G_MU, G_GAMMA, G_THETA, G_FLOOR, G_SWITCH, G_PHI,
+ G_C, G_K1, G_K2, G_KP, G_KD) = range(15)
+N_GAINS = 15
+#: kernel codes of the baseline laws
+CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 
 
-class _SMCParams(BaseModel):
-    """Gains shared by the terminal sliding-mode laws (paper, section V)."""
+class _LawParams(BaseModel):
+    """Base of every dynamic-law parameter set: frozen, unknown keys rejected."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    def as_array(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class _SMCParams(_LawParams):
+    """Gains shared by the terminal sliding-mode laws (paper, section V)."""
 
     eta: float = Field(50.0, gt=0, allow_inf_nan=False, description="linear reaching gain")
     kappa: float = Field(90.0, ge=0, allow_inf_nan=False, description="switching gain")
@@ -135,21 +149,98 @@ class TNTSMParams(_SMCParams):
         return g
 
 
+class CTCParams(_LawParams):
+    """Computed-torque control: feedback linearisation with PD on the integrated velocity error.
+
+    a = kd eps2 + kp eps1, so the nominal closed loop is eps1'' + kd eps1' + kp eps1 = 0
+    (Lewis, Dawson & Abdallah, *Robot Manipulator Control*, 2004, sec. 3.3).  The reported
+    "surface" is s = eps2 + (kp / kd) eps1.
+    """
+
+    kind: Literal["ctc"] = "ctc"
+    kp: float = Field(100.0, gt=0, allow_inf_nan=False, description="[1/s^2]")
+    kd: float = Field(20.0, gt=0, allow_inf_nan=False, description="[1/s]")
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(N_GAINS)
+        g[G_KP], g[G_KD] = self.kp, self.kd
+        return g
+
+
+class LinearSMCParams(_LawParams):
+    """Conventional sliding mode on the linear surface s = eps2 + c eps1.
+
+    a = c eps2 + eta s + kappa sw(s), so that s' = -eta s - kappa sw(s) on the nominal plant
+    (Slotine & Li, *Applied Nonlinear Control*, 1991, ch. 7; Utkin 1977).
+    """
+
+    kind: Literal["lsmc"] = "lsmc"
+    c: float = Field(5.0, gt=0, allow_inf_nan=False, description="surface slope [1/s]")
+    eta: float = Field(10.0, gt=0, allow_inf_nan=False)
+    kappa: float = Field(2.0, ge=0, allow_inf_nan=False)
+    switching: Switching = "sat"
+    boundary_layer: float = Field(0.05, gt=0, allow_inf_nan=False)
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(N_GAINS)
+        g[G_C], g[G_ETA], g[G_KAPPA] = self.c, self.eta, self.kappa
+        g[G_SWITCH], g[G_PHI] = SWITCHING[self.switching], self.boundary_layer
+        return g
+
+
+class SuperTwistingParams(_LawParams):
+    """Super-twisting (second-order sliding mode) on s = eps2 + c eps1, continuous torque.
+
+    a = c eps2 + k1 sig^(1/2)(s) + z,  z' = k2 sign(s)  (Levant 1993; gains as in Moreno &
+    Osorio 2012: k1 = 1.5 sqrt(L), k2 = 1.1 L for a perturbation with |derivative| <= L).
+    z is integrated at the control rate (forward Euler).
+    """
+
+    kind: Literal["sta"] = "sta"
+    c: float = Field(5.0, gt=0, allow_inf_nan=False, description="surface slope [1/s]")
+    k1: float = Field(5.0, gt=0, allow_inf_nan=False)
+    k2: float = Field(11.0, gt=0, allow_inf_nan=False)
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(N_GAINS)
+        g[G_C], g[G_K1], g[G_K2] = self.c, self.k1, self.k2
+        return g
+
+
+class KinematicOnlyParams(_LawParams):
+    """Kinematic-only baseline: the velocity command V_d fed straight to an ideal
+    velocity-controlled robot (V = V_d at every sample; no dynamics, no disturbance effect).
+
+    The torque columns report what the true plant would need to realise V_d exactly:
+    tau = Bbar^-1 (Mbar V_d' + Cbar(w_d) V_d - taubar_d) with the true parameters.
+    """
+
+    kind: Literal["kinematic"] = "kinematic"
+
+    def as_array(self) -> np.ndarray:
+        return np.zeros(N_GAINS)
+
+
 @dataclass(frozen=True)
 class ControllerSpec:
     """Registry entry: a dynamic controller selectable by name."""
 
     name: str
     code: int
-    params: type[_SMCParams]
+    params: type[_LawParams]
     title: str
-    equations: str
+    equations: str  # equation numbers of the paper, or the literature source of a baseline
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
     "ntsm": ControllerSpec("ntsm", NTSM, NTSMParams, "NTSM", "(16), (22)"),
     "nftsm": ControllerSpec("nftsm", NFTSM, NFTSMParams, "NFTSM", "(24), (25)"),
     "tntsm": ControllerSpec("tntsm", TNTSM, TNTSMParams, "T-NTSM", "(33), (34)"),
+    "ctc": ControllerSpec("ctc", CTC, CTCParams, "CTC", "Lewis, Dawson & Abdallah 2004"),
+    "lsmc": ControllerSpec("lsmc", LSMC, LinearSMCParams, "linear SMC", "Slotine & Li 1991"),
+    "sta": ControllerSpec("sta", STA, SuperTwistingParams, "super-twisting", "Levant 1993"),
+    "kinematic": ControllerSpec("kinematic", KINEMATIC, KinematicOnlyParams, "kinematic only",
+                                "ideal velocity tracking"),
 }
 
 
@@ -216,10 +307,26 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
 def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     """One channel of any registered law: returns (s, accel, z_next).
 
-    ``z`` is a per-channel internal state for laws that need one (unused by NTSM/NFTSM/T-NTSM).
+    ``z`` is a per-channel internal state for laws that need one (super-twisting's integrator).
     """
-    s, a = _surface_term(kind, g, t, eps1, eps2, s0)
-    return s, a, z
+    if kind <= TNTSM:
+        s, a = _surface_term(kind, g, t, eps1, eps2, s0)
+        return s, a, z
+    if kind == CTC:
+        kp, kd = g[G_KP], g[G_KD]
+        return eps2 + (kp / kd) * eps1, kd * eps2 + kp * eps1, z
+    if kind == LSMC:
+        c = g[G_C]
+        s = eps2 + c * eps1
+        return s, c * eps2 + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]),
+                                                                 g[G_PHI]), z
+    if kind == STA:
+        c = g[G_C]
+        s = eps2 + c * eps1
+        sq = math.sqrt(abs(s))
+        sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
+        return s, c * eps2 + g[G_K1] * sq * sgn + z, z + h * g[G_K2] * sgn
+    return 0.0, 0.0, z  # KINEMATIC: the simulator imposes V = V_d
 
 
 @njit(cache=True, inline="always")
@@ -238,5 +345,7 @@ def _surface_term_py(kind, g, t, eps1, eps2, s0):
 def surface_and_term(params: _SMCParams, t: float, eps1: float, eps2: float, s0: float = 0.0):
     """Python access to one channel of a law: returns (s, accel)."""
     spec = CONTROLLERS[params.kind]
+    if spec.code > TNTSM:
+        raise ValueError(f"surface_and_term: only for ntsm/nftsm/tntsm, got {params.kind}")
     return _surface_term_py(spec.code, params.as_array(), float(t), float(eps1), float(eps2),
                             float(s0))

@@ -44,7 +44,7 @@ def _scenario_dir():
     return resources.files("smctrack") / "scenarios"
 
 
-BUILTIN_SCENARIOS = ("paper",)
+BUILTIN_SCENARIOS = ("paper", "realistic")
 
 
 def builtin_scenario(name: str) -> Scenario:
