@@ -20,7 +20,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
+from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic, augment_reference
 from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel
 from .smc import CONTROLLERS, _channel_law, _initial_offset, _SMCParams
 
@@ -40,14 +40,15 @@ def _init_cstate(kp):
 
 
 @njit(cache=True, inline="always")
-def _control(t_rel, first, ref, x, y, phi, u, w, xdot, ydot, cs, kp, kind, g, nomp, tau_max,
-             h):
-    """One control step at sample time t_rel (time since t0).
+def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp,
+             tau_max, h):
+    """One control step at sample time t_rel (time since t0); (c, s) = (cos phi, sin phi).
 
     Returns (tau_r, tau_l, next controller state, signals of STEP_SIGNALS).
     """
     eps1u, eps1w, dhat, s0u, s0w, zu, zw = cs
-    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, x, y, phi, u, w, xdot, ydot, dhat, kp)
+    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat,
+                                                  kp)
     e2u = ud - u
     e2w = wd - w
     if first:
@@ -69,9 +70,10 @@ def _control(t_rel, first, ref, x, y, phi, u, w, xdot, ydot, cs, kp, kind, g, no
 
 @njit(cache=True)
 def _control_py(t_rel, first, ref, X, xdot, ydot, cs, kp, kind, g, nomp, tau_max, h):
-    tr, tl, nxt, sig = _control(t_rel, first, ref, X[0], X[1], X[2], X[3], X[4], xdot, ydot,
-                                (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]), kp, kind, g,
-                                nomp, tau_max, h)
+    c, s = math.cos(X[2]), math.sin(X[2])
+    tr, tl, nxt, sig = _control(t_rel, first, ref, X[0], X[1], X[2], c, s, X[3], X[4], xdot,
+                                ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]), kp, kind,
+                                g, nomp, tau_max, h)
     return tr, tl, np.array(nxt), np.array(sig)
 
 
@@ -103,7 +105,7 @@ class TrackingController:
     def step(self, t, ref_row, state_meas, xy_dot, state):
         """(out, next_state) for measured state (x, y, phi, u, w) and tracked-point velocity."""
         tr, tl, nxt, sig = _control_py(
-            float(t), bool(state[N_CSTATE]), np.asarray(ref_row, dtype=float),
+            float(t), bool(state[N_CSTATE]), augment_reference(ref_row)[0],
             np.asarray(state_meas, dtype=float), float(xy_dot[0]), float(xy_dot[1]),
             np.asarray(state, dtype=float), self._kp, self.spec.code, self._g, self._nomp,
             self._tmax, self._h,

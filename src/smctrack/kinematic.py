@@ -77,22 +77,24 @@ K_K1, K_K2, K_GAMMA, K_DHAT0, K_DMIN, K_DMAX = range(6)
 
 
 @njit(cache=True, inline="always")
-def _kinematic(ref, x, y, phi, u, w, xdot, ydot, dhat, kp):
+def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     """Eq. (7), (9), (10) and the analytic V_d'.
 
-    ref: one row of ReferenceSamples.data; (x, y, phi, u, w): measured state;
-    (xdot, ydot): measured velocity of the tracked point; kp: KinematicGains.as_array().
+    ref: one row of the kernel's reference (ReferenceSamples.data plus cos phi_r, sin phi_r);
+    (x, y, phi, u, w): measured state with (c, s) = (cos phi, sin phi); (xdot, ydot): measured
+    velocity of the tracked point; kp: KinematicGains.as_array().
     Returns (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
     """
     xr, yr, phr, ur, wr = ref[0], ref[1], ref[2], ref[3], ref[4]
     urd, wrd, xrd, yrd = ref[5], ref[6], ref[7], ref[8]
+    cr, sr = ref[9], ref[10]
     k1, k2, gam = kp[K_K1], kp[K_K2], kp[K_GAMMA]
-    c, s = math.cos(phi), math.sin(phi)
     dx, dy = xr - x, yr - y
     e1 = c * dx + s * dy
     e2 = -s * dx + c * dy
     e3 = phr - phi
-    c3, s3 = math.cos(e3), math.sin(e3)
+    c3 = cr * c + sr * s          # cos(phi_r - phi)
+    s3 = sr * c - cr * s          # sin(phi_r - phi)
     # eq. (9)
     ud = ur * c3 + k1 * (e1 + dhat * (1.0 - c3))
     wd = wr + ur * (e2 - dhat * s3) + k2 * s3
@@ -115,9 +117,16 @@ def _kinematic(ref, x, y, phi, u, w, xdot, ydot, dhat, kp):
     return e1, e2, e3, ud, wd, ud_dot, wd_dot, dd
 
 
+def augment_reference(data: np.ndarray) -> np.ndarray:
+    """Reference rows as the kernels read them: the 9 columns plus cos(phi_r), sin(phi_r)."""
+    data = np.atleast_2d(np.asarray(data, dtype=float))
+    return np.column_stack([data[:, :9], np.cos(data[:, 2]), np.sin(data[:, 2])])
+
+
 @njit(cache=True)
 def _kinematic_array(ref, X, xdot, ydot, dhat, kp):
-    return np.array(_kinematic(ref, X[0], X[1], X[2], X[3], X[4], xdot, ydot, dhat, kp))
+    c, s = math.cos(X[2]), math.sin(X[2])
+    return np.array(_kinematic(ref, X[0], X[1], X[2], c, s, X[3], X[4], xdot, ydot, dhat, kp))
 
 
 def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> dict:
@@ -126,7 +135,7 @@ def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> di
     Returns a dict with e (3,), vd (2,), vd_dot (2,) and dhat_dot.
     """
     out = _kinematic_array(
-        np.asarray(ref_row, dtype=float), np.asarray(state, dtype=float),
+        augment_reference(ref_row)[0], np.asarray(state, dtype=float),
         float(xdot), float(ydot), float(dhat), gains.as_array(),
     )
     return {"e": out[0:3].copy(), "vd": out[3:5].copy(), "vd_dot": out[5:7].copy(),

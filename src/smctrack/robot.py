@@ -135,13 +135,29 @@ def _reduced_to_wheel(force, torque, p):
 
 
 @njit(cache=True, inline="always")
-def _rhs(phi, u, w, force, torque, p):
-    """Plant derivative (eq. 1-3) at heading phi and velocities (u, w) -> 5-tuple.
+def _rotate(c, s, delta):
+    """(cos, sin) of phi + delta from (c, s) = (cos phi, sin phi).
+
+    For |delta| < 0.05 (every RK4 stage increment in practice) cos and sin of delta come from
+    their Taylor series to delta^8 / delta^9, whose truncation error (< 3e-20) is far below one
+    ulp; otherwise from libm.  Saves six of the eight trigonometric calls of an RK4 step.
+    """
+    if abs(delta) < 0.05:
+        d2 = delta * delta
+        cd = 1.0 - 0.5 * d2 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0)))
+        sd = delta * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0))))
+    else:
+        cd, sd = math.cos(delta), math.sin(delta)
+    return c * cd - s * sd, s * cd + c * sd
+
+
+@njit(cache=True, inline="always")
+def _rhs_cs(c, s, u, w, force, torque, p):
+    """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 
     ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d; ``p`` is the
-    tuple/array layout of :meth:`RobotParams.as_array`.  Pure: no side effects.
+    layout of :meth:`RobotParams.as_array`.  Returns a 5-tuple; pure, no side effects.
     """
-    c, s = math.cos(phi), math.sin(phi)
     d = p[P_D]
     return (
         u * c - d * w * s,
@@ -150,6 +166,12 @@ def _rhs(phi, u, w, force, torque, p):
         (force + p[P_MCD] * w * w) / p[P_MBAR],
         (torque - p[P_MCD] * u * w) / p[P_IBAR],
     )
+
+
+@njit(cache=True, inline="always")
+def _rhs(phi, u, w, force, torque, p):
+    """Plant derivative at heading phi (see :func:`_rhs_cs`)."""
+    return _rhs_cs(math.cos(phi), math.sin(phi), u, w, force, torque, p)
 
 
 @njit(cache=True)

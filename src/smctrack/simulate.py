@@ -22,7 +22,7 @@ from numba import njit
 from .actuation import NO_MOTOR, MotorParams, NoiseParams
 from .controller import _control, _init_cstate
 from .disturbance import Disturbance, _pulses_at
-from .kinematic import KinematicGains
+from .kinematic import KinematicGains, augment_reference
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 from .robot import (
@@ -35,7 +35,8 @@ from .robot import (
     RobotParams,
     Uncertainty,
     _reduced_to_wheel,
-    _rhs,
+    _rhs_cs,
+    _rotate,
     _wheel_to_reduced,
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
@@ -68,7 +69,7 @@ def _disturbance_reduced(t, pulses, frame, truep):
 
 
 @njit(cache=True, inline="always")
-def _stage(phi, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal):
+def _stage(c, s, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal):
     """Derivative of the 7-state plant (x, y, phi, u, w, i_r, i_l) at one RK4 stage."""
     if motor[0] != 0.0:
         ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
@@ -82,7 +83,7 @@ def _stage(phi, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         dir_ = 0.0
         dil = 0.0
     fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
-    a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d0, tb + d1, truep)
+    a0, a1, a2, a3, a4 = _rhs_cs(c, s, u, w, fb + d0, tb + d1, truep)
     if ideal:
         a3 = 0.0
         a4 = 0.0
@@ -90,23 +91,31 @@ def _stage(phi, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
 
 
 @njit(cache=True, inline="always")
-def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
-    """Integrate the plant over [t, t + h] with inputs held (ZOH); X, result: 7-tuples."""
+def _rk4_hold(X, c0, s0, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
+    """Integrate the plant over [t, t + h] with inputs held (ZOH); X, result: 7-tuples.
+
+    (c0, s0) = (cos, sin) of X's heading; stage headings are rotations of it (see _rotate).
+    """
     x, y, phi, u, w, ir, il = X
     hs = h / n_sub
     hh = 0.5 * hs
     for j in range(n_sub):
+        if j > 0:
+            c0, s0 = math.cos(phi), math.sin(phi)
         ts = t + j * hs
         d0, d1 = _disturbance_reduced(ts, pulses, frame, truep)
-        a = _stage(phi, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
+        a = _stage(c0, s0, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         d0, d1 = _disturbance_reduced(ts + hh, pulses, frame, truep)
-        b = _stage(phi + hh * a[2], u + hh * a[3], w + hh * a[4], ir + hh * a[5],
-                   il + hh * a[6], tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
-        c = _stage(phi + hh * b[2], u + hh * b[3], w + hh * b[4], ir + hh * b[5],
-                   il + hh * b[6], tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
+        cb, sb = _rotate(c0, s0, hh * a[2])
+        b = _stage(cb, sb, u + hh * a[3], w + hh * a[4], ir + hh * a[5], il + hh * a[6],
+                   tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
+        cc, sc = _rotate(c0, s0, hh * b[2])
+        c = _stage(cc, sc, u + hh * b[3], w + hh * b[4], ir + hh * b[5], il + hh * b[6],
+                   tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         d0, d1 = _disturbance_reduced(ts + hs, pulses, frame, truep)
-        e = _stage(phi + hs * c[2], u + hs * c[3], w + hs * c[4], ir + hs * c[5],
-                   il + hs * c[6], tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
+        ce, se = _rotate(c0, s0, hs * c[2])
+        e = _stage(ce, se, u + hs * c[3], w + hs * c[4], ir + hs * c[5], il + hs * c[6],
+                   tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
         k = hs / 6.0
         x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
         y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
@@ -138,19 +147,21 @@ def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_
     x, y, phi, u, w, ir, il = X
     ideal = kind == KINEMATIC
     d0, d1 = _disturbance_reduced(t[k], pulses, frame, truep)
+    c0, s0 = math.cos(phi), math.sin(phi)
     # measurements: pose and velocities (+ noise); velocity of the tracked point from them
     if noise.shape[0] > 0:
         mx, my, mphi = x + noise[k, 0], y + noise[k, 1], phi + noise[k, 2]
         mu_, mw = u + noise[k, 3], w + noise[k, 4]
+        c, s = math.cos(mphi), math.sin(mphi)
     else:
         mx, my, mphi, mu_, mw = x, y, phi, u, w
-    c, s = math.cos(mphi), math.sin(mphi)
+        c, s = c0, s0
     dpos = truep[P_D]
     xdot = mu_ * c - dpos * mw * s
     ydot = mu_ * s + dpos * mw * c
     h = t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
-    tr, tl, cs, sig = _control(t[k] - t[0], k == 0, ref[k], mx, my, mphi, mu_, mw, xdot, ydot,
-                               cs, kp, kind, g, nomp, tau_max, h)
+    tr, tl, cs, sig = _control(t[k] - t[0], k == 0, ref[k], mx, my, mphi, c, s, mu_, mw, xdot,
+                               ydot, cs, kp, kind, g, nomp, tau_max, h)
     vr = 0.0
     vl = 0.0
     if ideal:
@@ -186,8 +197,8 @@ def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_
     row[26] = vl
     if k + 1 == n:
         return (x, y, phi, u, w, ir, il), cs
-    Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, t[k], h, n_sub, truep, pulses,
-                   frame, motor, ideal)
+    Xn = _rk4_hold((x, y, phi, u, w, ir, il), c0, s0, tr, tl, vr, vl, t[k], h, n_sub, truep,
+                   pulses, frame, motor, ideal)
     return Xn, cs
 
 
@@ -225,8 +236,8 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], 0.0, 0.0)
     out[0] = x0
     for k in range(n - 1):
-        X = _rk4_hold(X, tau[k, 0], tau[k, 1], 0.0, 0.0, t[k], t[k + 1] - t[k], n_sub, truep,
-                      pulses, frame, NO_MOTOR_K, False)
+        X = _rk4_hold(X, math.cos(X[2]), math.sin(X[2]), tau[k, 0], tau[k, 1], 0.0, 0.0, t[k],
+                      t[k + 1] - t[k], n_sub, truep, pulses, frame, NO_MOTOR_K, False)
         for i in range(5):
             out[k + 1, i] = X[i]
     return out
@@ -299,7 +310,8 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None) -> Result:
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
     status, last = _closed_loop(
-        np.r_[x0, 0.0, 0.0], t, ref.data, setup.true_robot.as_array(), setup.robot.as_array(),
+        np.r_[x0, 0.0, 0.0], t, augment_reference(ref.data), setup.true_robot.as_array(),
+        setup.robot.as_array(),
         setup.kinematic.as_array(), spec.code, setup.controller.as_array(),
         setup.disturbance.as_array(), setup.disturbance.frame_code, int(setup.substeps),
         tau_max, float(setup.state_bound), motor, noise, out,
