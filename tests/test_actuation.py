@@ -17,15 +17,15 @@ def test_motor_current_step_response_closed_form():
     X = (0.0,) * 7
     v, h, n = 12.0, 1e-4, 200
     for k in range(n):
-        X = _rk4_hold(X, 1.0, 0.0, 0.0, 0.0, v, -v, k * h, h, 1, p, np.zeros((0, 4)), 0,
-                      m.as_array(), False)
+        X = _rk4_hold(X, 0.0, 0.0, v, -v, k * h, h, 1, p, np.zeros((0, 4)), 0, m.as_array(),
+                      False)
     t = n * h
     expect = v / m.Ra * (1 - math.exp(-m.Ra * t / m.La))
     assert X[5] == pytest.approx(expect, rel=1e-9)
     assert X[6] == pytest.approx(-expect, rel=1e-9)
     # without the motor the currents stay zero
-    Y = _rk4_hold((0.0,) * 7, 1.0, 0.0, 1.0, 1.0, v, v, 0.0, h, 1, p, np.zeros((0, 4)), 0,
-                  NO_MOTOR, False)
+    Y = _rk4_hold((0.0,) * 7, 1.0, 1.0, v, v, 0.0, h, 1, p, np.zeros((0, 4)), 0, NO_MOTOR,
+                  False)
     assert Y[5] == 0.0 and Y[6] == 0.0
 
 

@@ -135,23 +135,6 @@ def _reduced_to_wheel(force, torque, p):
 
 
 @njit(cache=True, inline="always")
-def _rotate(c, s, delta):
-    """(cos, sin) of phi + delta from (c, s) = (cos phi, sin phi).
-
-    For |delta| < 0.05 (every RK4 stage increment in practice) cos and sin of delta come from
-    their Taylor series to delta^8 / delta^9, whose truncation error (< 3e-20) is far below one
-    ulp; otherwise from libm.  Saves six of the eight trigonometric calls of an RK4 step.
-    """
-    if abs(delta) < 0.05:
-        d2 = delta * delta
-        cd = 1.0 - 0.5 * d2 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0)))
-        sd = delta * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0))))
-    else:
-        cd, sd = math.cos(delta), math.sin(delta)
-    return c * cd - s * sd, s * cd + c * sd
-
-
-@njit(cache=True, inline="always")
 def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 

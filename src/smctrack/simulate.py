@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from .actuation import NO_MOTOR, MotorParams, NoiseParams
 from .controller import _control, _init_cstate
@@ -35,13 +35,14 @@ from .robot import (
     RobotParams,
     Uncertainty,
     _reduced_to_wheel,
+    _rhs,
     _rhs_cs,
-    _rotate,
     _wheel_to_reduced,
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
 
 NO_MOTOR_K = NO_MOTOR  # module constant read by the compiled open-loop integrator
+N_SIGNALS = len(SIGNAL_COLUMNS)
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
 
@@ -69,61 +70,96 @@ def _disturbance_reduced(t, pulses, frame, truep):
 
 
 @njit(cache=True, inline="always")
-def _stage(c, s, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal):
-    """Derivative of the 7-state plant (x, y, phi, u, w, i_r, i_l) at one RK4 stage."""
-    if motor[0] != 0.0:
-        ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
-        tau_r = gear * kt * ir
-        tau_l = gear * kt * il
-        om_r = (u + truep[P_B] * w) / truep[P_R]
-        om_l = (u - truep[P_B] * w) / truep[P_R]
-        dir_ = (vr - ra * ir - kb * gear * om_r) / la
-        dil = (vl - ra * il - kb * gear * om_l) / la
-    else:
-        dir_ = 0.0
-        dil = 0.0
-    fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
-    a0, a1, a2, a3, a4 = _rhs_cs(c, s, u, w, fb + d0, tb + d1, truep)
-    if ideal:
-        a3 = 0.0
-        a4 = 0.0
-    return a0, a1, a2, a3, a4, dir_, dil
+def _rk4_torque(x, y, phi, u, w, fb, tb, t, hs, truep, pulses, frame):
+    """One RK4 step of the mechanics under held reduced inputs (fb, tb) + disturbance."""
+    hh = 0.5 * hs
+    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
+    a = _rhs_cs(math.cos(phi), math.sin(phi), u, w, fb + d0, tb + d1, truep)
+    d0, d1 = _disturbance_reduced(t + hh, pulses, frame, truep)
+    p2 = phi + hh * a[2]
+    b = _rhs_cs(math.cos(p2), math.sin(p2), u + hh * a[3], w + hh * a[4], fb + d0, tb + d1,
+                truep)
+    p3 = phi + hh * b[2]
+    c = _rhs_cs(math.cos(p3), math.sin(p3), u + hh * b[3], w + hh * b[4], fb + d0, tb + d1,
+                truep)
+    d0, d1 = _disturbance_reduced(t + hs, pulses, frame, truep)
+    p4 = phi + hs * c[2]
+    e = _rhs_cs(math.cos(p4), math.sin(p4), u + hs * c[3], w + hs * c[4], fb + d0, tb + d1,
+                truep)
+    k = hs / 6.0
+    x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
+    y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
+    phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
+    u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
+    w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
+    return x, y, phi, u, w
 
 
 @njit(cache=True, inline="always")
-def _rk4_hold(X, c0, s0, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
-    """Integrate the plant over [t, t + h] with inputs held (ZOH); X, result: 7-tuples.
+def _motor_rhs(phi, u, w, ir, il, vr, vl, d0, d1, truep, motor):
+    """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py)."""
+    ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
+    om_r = (u + truep[P_B] * w) / truep[P_R]
+    om_l = (u - truep[P_B] * w) / truep[P_R]
+    fb, tb = _wheel_to_reduced(gear * kt * ir, gear * kt * il, truep)
+    a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d0, tb + d1, truep)
+    return (a0, a1, a2, a3, a4, (vr - ra * ir - kb * gear * om_r) / la,
+            (vl - ra * il - kb * gear * om_l) / la)
 
-    (c0, s0) = (cos, sin) of X's heading; stage headings are rotations of it (see _rotate).
+
+@njit(cache=True, inline="always")
+def _rk4_motor(X, vr, vl, t, hs, truep, pulses, frame, motor):
+    """One RK4 step of mechanics + motor currents under held voltages."""
+    x, y, phi, u, w, ir, il = X
+    hh = 0.5 * hs
+    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
+    a = _motor_rhs(phi, u, w, ir, il, vr, vl, d0, d1, truep, motor)
+    d0, d1 = _disturbance_reduced(t + hh, pulses, frame, truep)
+    b = _motor_rhs(phi + hh * a[2], u + hh * a[3], w + hh * a[4], ir + hh * a[5],
+                   il + hh * a[6], vr, vl, d0, d1, truep, motor)
+    c = _motor_rhs(phi + hh * b[2], u + hh * b[3], w + hh * b[4], ir + hh * b[5],
+                   il + hh * b[6], vr, vl, d0, d1, truep, motor)
+    d0, d1 = _disturbance_reduced(t + hs, pulses, frame, truep)
+    e = _motor_rhs(phi + hs * c[2], u + hs * c[3], w + hs * c[4], ir + hs * c[5],
+                   il + hs * c[6], vr, vl, d0, d1, truep, motor)
+    k = hs / 6.0
+    return (x + k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0]),
+            y + k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1]),
+            phi + k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2]),
+            u + k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3]),
+            w + k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4]),
+            ir + k * (a[5] + 2.0 * b[5] + 2.0 * c[5] + e[5]),
+            il + k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6]))
+
+
+@njit(cache=True, inline="always")
+def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
+    """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 steps.
+
+    X = (x, y, phi, u, w, i_r, i_l).  Without a motor the wheel torques are held; with one the
+    voltages are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
+    Each case is its own straight-line RK4 so that the compiler sees no per-stage branches.
     """
     x, y, phi, u, w, ir, il = X
     hs = h / n_sub
-    hh = 0.5 * hs
+    if ideal:
+        fb, tb = 0.0, 0.0
+    else:
+        fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
     for j in range(n_sub):
-        if j > 0:
-            c0, s0 = math.cos(phi), math.sin(phi)
         ts = t + j * hs
-        d0, d1 = _disturbance_reduced(ts, pulses, frame, truep)
-        a = _stage(c0, s0, u, w, ir, il, tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
-        d0, d1 = _disturbance_reduced(ts + hh, pulses, frame, truep)
-        cb, sb = _rotate(c0, s0, hh * a[2])
-        b = _stage(cb, sb, u + hh * a[3], w + hh * a[4], ir + hh * a[5], il + hh * a[6],
-                   tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
-        cc, sc = _rotate(c0, s0, hh * b[2])
-        c = _stage(cc, sc, u + hh * b[3], w + hh * b[4], ir + hh * b[5], il + hh * b[6],
-                   tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
-        d0, d1 = _disturbance_reduced(ts + hs, pulses, frame, truep)
-        ce, se = _rotate(c0, s0, hs * c[2])
-        e = _stage(ce, se, u + hs * c[3], w + hs * c[4], ir + hs * c[5], il + hs * c[6],
-                   tau_r, tau_l, vr, vl, d0, d1, truep, motor, ideal)
-        k = hs / 6.0
-        x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
-        y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
-        phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
-        u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
-        w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
-        ir += k * (a[5] + 2.0 * b[5] + 2.0 * c[5] + e[5])
-        il += k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6])
+        if ideal:  # V held: exact heading, midpoint-rule free RK4 of the kinematics
+            k1x, k1y, _, _, _ = _rhs(phi, u, w, 0.0, 0.0, truep)
+            k2x, k2y, _, _, _ = _rhs(phi + 0.5 * hs * w, u, w, 0.0, 0.0, truep)
+            k4x, k4y, _, _, _ = _rhs(phi + hs * w, u, w, 0.0, 0.0, truep)
+            x += hs / 6.0 * (k1x + 4.0 * k2x + k4x)
+            y += hs / 6.0 * (k1y + 4.0 * k2y + k4y)
+            phi += hs * w
+        elif motor[0] != 0.0:
+            x, y, phi, u, w, ir, il = _rk4_motor((x, y, phi, u, w, ir, il), vr, vl, ts, hs,
+                                                 truep, pulses, frame, motor)
+        else:
+            x, y, phi, u, w = _rk4_torque(x, y, phi, u, w, fb, tb, ts, hs, truep, pulses, frame)
     return x, y, phi, u, w, ir, il
 
 
@@ -138,24 +174,22 @@ def _motor_voltage(tau, i, omega_wheel, motor):
 
 @njit(cache=True, inline="always")
 def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, motor,
-          noise, row):
-    """One sample of the closed loop: record row k, control, integrate to t_{k+1}.
+          noise):
+    """One sample of the closed loop: control at t_k, then integrate to t_{k+1}.
 
-    Returns (X_next, cs_next).  ``row`` receives the signals of result.SIGNAL_COLUMNS.
+    Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
     """
     n = t.shape[0]
     x, y, phi, u, w, ir, il = X
     ideal = kind == KINEMATIC
     d0, d1 = _disturbance_reduced(t[k], pulses, frame, truep)
-    c0, s0 = math.cos(phi), math.sin(phi)
     # measurements: pose and velocities (+ noise); velocity of the tracked point from them
     if noise.shape[0] > 0:
         mx, my, mphi = x + noise[k, 0], y + noise[k, 1], phi + noise[k, 2]
         mu_, mw = u + noise[k, 3], w + noise[k, 4]
-        c, s = math.cos(mphi), math.sin(mphi)
     else:
         mx, my, mphi, mu_, mw = x, y, phi, u, w
-        c, s = c0, s0
+    c, s = math.cos(mphi), math.sin(mphi)
     dpos = truep[P_D]
     xdot = mu_ * c - dpos * mw * s
     ydot = mu_ * s + dpos * mw * c
@@ -176,30 +210,13 @@ def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_
         vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) / truep[P_R], motor)
         tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
-    row[0] = x
-    row[1] = y
-    row[2] = phi
-    row[3] = u
-    row[4] = w
-    for i in range(7):
-        row[5 + i] = sig[i]          # e1 e2 e3 u_d w_d u_d' w_d'
-    row[12] = tr
-    row[13] = tl
-    for i in range(5):
-        row[14 + i] = sig[7 + i]     # s1 s2 eps1_u eps1_w dhat
-    row[19] = d0
-    row[20] = d1
-    row[21] = sig[12]
-    row[22] = sig[13]
-    row[23] = ir
-    row[24] = il
-    row[25] = vr
-    row[26] = vl
+    rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
+           sig[7], sig[8], sig[9], sig[10], sig[11], d0, d1, sig[12], sig[13], ir, il, vr, vl)
     if k + 1 == n:
-        return (x, y, phi, u, w, ir, il), cs
-    Xn = _rk4_hold((x, y, phi, u, w, ir, il), c0, s0, tr, tl, vr, vl, t[k], h, n_sub, truep,
-                   pulses, frame, motor, ideal)
-    return Xn, cs
+        return (x, y, phi, u, w, ir, il), cs, rec
+    Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, t[k], h, n_sub, truep, pulses,
+                   frame, motor, ideal)
+    return Xn, cs, rec
 
 
 @njit(cache=True, inline="always")
@@ -221,11 +238,98 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
     for k in range(n):
-        X, cs = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub,
-                      tau_max, motor, noise, out[k])
+        X, cs, rec = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub,
+                           tau_max, motor, noise)
+        for i in range(N_SIGNALS):
+            out[k, i] = rec[i]
         if k + 1 < n and _diverged(X, state_bound):
             return 1, k
     return 0, n - 1
+
+
+#: columns of the batch kernel's metric output (first the metrics of metrics.METRIC_KEYS)
+BATCH_COLUMNS = ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque", "final_position_error",
+                 "rms_position_error", "chattering", "status", "t_stop", "saturated_fraction")
+
+
+@njit(cache=True)  # not inlined: parfors' array analysis must not see the tuple-heavy body
+def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
+                 state_bound, motor, noise, vmax, res):
+    """One run of the loop that accumulates the metrics of :mod:`smctrack.metrics` on the fly
+    (same definitions: trapezoidal IAE and RMS, exact ISV of held torques) into ``res``."""
+    n = t.shape[0]
+    X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
+    cs = _init_cstate(kp)
+    iae_u = 0.0
+    iae_w = 0.0
+    isv_r = 0.0
+    isv_l = 0.0
+    peak = 0.0
+    pe2 = 0.0
+    tv = 0.0
+    sat = 0
+    last_r = 0.0
+    last_l = 0.0
+    pe = 0.0
+    status = 0
+    kstop = n - 1
+    for k in range(n):
+        X, cs, rec = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub,
+                           tau_max, motor, noise)
+        hw_prev = 0.5 * (t[k] - t[k - 1]) if k > 0 else 0.0
+        hw_next = 0.5 * (t[k + 1] - t[k]) if k + 1 < n else 0.0
+        wt = hw_prev + hw_next                       # trapezoid weight of sample k
+        iae_u += wt * abs(rec[8] - rec[3])
+        iae_w += wt * abs(rec[9] - rec[4])
+        pe = math.hypot(rec[5], rec[6])
+        pe2 += wt * pe * pe
+        tr, tl = rec[12], rec[13]
+        if abs(rec[21]) > tau_max or abs(rec[22]) > tau_max or (
+                motor[0] != 0.0 and (abs(rec[25]) >= vmax or abs(rec[26]) >= vmax)):
+            sat += 1
+        if k + 1 < n:                                # held samples: [t_k, t_k+1)
+            hk = t[k + 1] - t[k]
+            isv_r += hk * tr * tr
+            isv_l += hk * tl * tl
+            peak = max(peak, abs(tr), abs(tl))
+            if k > 0:
+                tv += abs(tr - last_r) + abs(tl - last_l)
+            last_r = tr
+            last_l = tl
+            if _diverged(X, state_bound):
+                status = 1
+                kstop = k
+                break
+    dur = t[n - 1] - t[0]
+    res[0] = iae_u
+    res[1] = iae_w
+    res[2] = isv_r
+    res[3] = isv_l
+    res[4] = peak
+    res[5] = pe
+    res[6] = math.sqrt(pe2 / dur)
+    res[7] = 0.5 * tv / dur
+    res[8] = status
+    res[9] = t[kstop]
+    res[10] = sat / (kstop + 1)
+
+
+@njit(cache=True, parallel=True)
+def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
+           motor, noise, out):
+    """Many runs of one controller kind, one per row of the per-run parameter matrices
+    (x0 (R, 7), truep/nomp (R, 6), kp (R, 6), g (R, N_GAINS), pulses (R, P, 4), tau_max (R,),
+    motor (R, 8)); ``ref`` is (1 or R, n, 11) and ``noise`` (1 or R, n or 0, 5).  Runs are
+    spread over the cores; each thread keeps its run's state in registers.
+    ``out``: (R, len(BATCH_COLUMNS)).
+    """
+    R = x0.shape[0]
+    ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)
+    noise_of = np.arange(R) if noise.shape[0] > 1 else np.zeros(R, dtype=np.int64)
+    for r in prange(R):
+        _run_metrics(x0[r], t, ref[ref_of[r]], truep[r], nomp[r], kp[r], kind, g[r], pulses[r],
+                     frame, n_sub, tau_max[r], state_bound, motor[r], noise[noise_of[r]],
+                     motor[r, 6], out[r])
 
 
 @njit(cache=True)
@@ -236,8 +340,8 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], 0.0, 0.0)
     out[0] = x0
     for k in range(n - 1):
-        X = _rk4_hold(X, math.cos(X[2]), math.sin(X[2]), tau[k, 0], tau[k, 1], 0.0, 0.0, t[k],
-                      t[k + 1] - t[k], n_sub, truep, pulses, frame, NO_MOTOR_K, False)
+        X = _rk4_hold(X, tau[k, 0], tau[k, 1], 0.0, 0.0, t[k], t[k + 1] - t[k], n_sub, truep,
+                      pulses, frame, NO_MOTOR_K, False)
         for i in range(5):
             out[k + 1, i] = X[i]
     return out

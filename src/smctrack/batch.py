@@ -1,0 +1,112 @@
+"""Many closed-loop runs in one compiled call, with metrics computed on the fly.
+
+The batch kernel runs the very same compiled step as :func:`smctrack.simulate` (so its metrics
+equal :func:`smctrack.compute_metrics` of a single run up to summation order) but keeps no
+signals: each run's state stays in registers and only its metrics are written.  Runs are spread
+over the cores with ``numba.prange``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from .actuation import NO_MOTOR
+from .kinematic import augment_reference
+from .metrics import METRIC_KEYS
+from .reference import ReferenceSamples
+from .simulate import BATCH_COLUMNS, Setup, _batch
+from .smc import CONTROLLERS
+
+__all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
+
+
+def _check_compatible(setups: Sequence[Setup]) -> None:
+    first = setups[0]
+    for i, s in enumerate(setups):
+        if CONTROLLERS[s.controller.kind].code != CONTROLLERS[first.controller.kind].code:
+            raise ValueError(f"setups[{i}].controller: one batch runs one controller kind")
+        if (s.period, s.final_time, s.t0, s.substeps) != (
+                first.period, first.final_time, first.t0, first.substeps):
+            raise ValueError(f"setups[{i}]: period, final_time, t0 and substeps must be shared")
+        if s.disturbance.frame != first.disturbance.frame:
+            raise ValueError(f"setups[{i}].disturbance.frame: must be shared within a batch")
+        if (s.motor is None) != (first.motor is None):
+            raise ValueError(f"setups[{i}].motor: all runs of a batch need a motor, or none")
+
+
+def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = None) -> dict:
+    """The per-run parameter matrices the kernel reads (structure of arrays, one row a run)."""
+    if not setups:
+        raise ValueError("setups: need at least one run")
+    _check_compatible(setups)
+    first = setups[0]
+    t = first.grid()
+    R = len(setups)
+    n_p = max(len(s.disturbance.pulses) for s in setups)
+    pulses = np.zeros((R, max(n_p, 1), 4))
+    for i, s in enumerate(setups):
+        arr = s.disturbance.as_array()
+        pulses[i, : arr.shape[0]] = arr
+        pulses[i, arr.shape[0]:, 0] = math.inf  # padding: never on
+    if reference is not None:
+        ref = augment_reference(reference.data)[None]
+    elif all(s.reference == first.reference and s.true_robot.d == first.true_robot.d
+             for s in setups):
+        ref = augment_reference(first.reference_samples(t).data)[None]
+    else:
+        ref = np.stack([augment_reference(s.reference_samples(t).data) for s in setups])
+    if any(s.noise is not None for s in setups):
+        noise = np.stack([np.zeros((t.size, 5)) if s.noise is None else s.noise.sample(t.size)
+                          for s in setups])
+    else:
+        noise = np.zeros((1, 0, 5))
+    return {
+        "x0": np.array([[*s.initial, 0.0, 0.0] for s in setups], dtype=float),
+        "t": t,
+        "ref": ref,
+        "truep": np.stack([s.true_robot.as_array() for s in setups]),
+        "nomp": np.stack([s.robot.as_array() for s in setups]),
+        "kp": np.stack([s.kinematic.as_array() for s in setups]),
+        "kind": CONTROLLERS[first.controller.kind].code,
+        "g": np.stack([s.controller.as_array() for s in setups]),
+        "pulses": pulses,
+        "frame": first.disturbance.frame_code,
+        "n_sub": int(first.substeps),
+        "tau_max": np.array([math.inf if s.torque_limit is None else s.torque_limit
+                             for s in setups]),
+        "state_bound": float(first.state_bound),
+        "motor": np.stack([NO_MOTOR if s.motor is None else s.motor.as_array() for s in setups]),
+        "noise": noise,
+    }
+
+
+def run_batch_arrays(a: dict) -> np.ndarray:
+    """Run the compiled batch kernel on :func:`batch_arrays` output: (R, len(BATCH_COLUMNS))."""
+    out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
+    _batch(a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], a["kind"], a["g"],
+           a["pulses"], a["frame"], a["n_sub"], a["tau_max"], a["state_bound"], a["motor"],
+           a["noise"], out)
+    return out
+
+
+def rows_to_metrics(rows: np.ndarray) -> list[dict]:
+    """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs)."""
+    out = []
+    for row in rows:
+        if row[8] != 0:
+            m = {k: None for k in METRIC_KEYS}
+            m.update(status="diverged", t_stop=float(row[9]))
+        else:
+            m = {k: float(row[i]) for i, k in enumerate(METRIC_KEYS)}
+            m["status"] = "saturated" if row[10] > 0 else "ok"
+        out.append(m)
+    return out
+
+
+def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None = None
+                   ) -> list[dict]:
+    """Metrics of many runs of one controller kind (one dict per setup, as compute_metrics)."""
+    return rows_to_metrics(run_batch_arrays(batch_arrays(setups, reference)))
