@@ -106,5 +106,64 @@ def reproduce(out_dir, scenario, sensitivity, signals):
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
+@main.command()
+@click.argument("scenario")
+@click.option("--runs", type=click.IntRange(1, 10_000_000), default=None,
+              help="number of runs (default: the scenario's sweep.runs)")
+@click.option("--seed", type=click.IntRange(0), default=None,
+              help="root seed (default: the scenario's sweep.seed)")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              required=True, help="output folder")
+@click.option("--chunk-size", type=click.IntRange(1, 100_000), default=100, show_default=True,
+              help="runs per chunk file")
+@click.option("--resume", is_flag=True, help="keep finished chunks of an interrupted sweep")
+@click.option("--scheduler", default=None, help="Dask distributed scheduler address")
+@click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
+@_guard
+def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures):
+    """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from .scenario import dump_scenario
+    from .study import resolve_scenario
+    from .sweep import SweepPlan, read_rows, run_sweep, summary_markdown, worst_run_results
+
+    sc = resolve_scenario(scenario)
+    if sc.sweep is None:
+        raise ValueError(f"{scenario}: sweep: the scenario has no [sweep.vary] table")
+    plan = SweepPlan(dump_scenario(sc), runs or sc.sweep.runs,
+                     sc.sweep.seed if seed is None else seed, chunk_size)
+    con = _console()
+    columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(), TextColumn("ETA"),
+               TimeRemainingColumn())
+    t0 = time.perf_counter()
+    with Progress(*columns, console=con, transient=False) as bar:
+        task = bar.add_task("sweep", total=plan.runs, rate="-")
+        start = {}
+
+        def progress(done, total):
+            start.setdefault("done", done)
+            dt = time.perf_counter() - t0
+            rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
+            bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
+
+        summary = run_sweep(plan, out_dir, resume=resume, scheduler=scheduler, progress=progress)
+    if figures:
+        from .plots import sweep_figures
+
+        rows = read_rows(Path(out_dir) / "runs.csv")
+        sweep_figures(rows, worst_run_results(plan, summary["worst"]), out_dir)
+    click.echo(summary_markdown(summary))
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -3,6 +3,7 @@ lazily so that the core does not pay for it."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -158,4 +159,54 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
     ax.legend(ncol=len(runs) + 1)
     written.append(_save(fig, out_dir / "fig_dhat.png"))
+    return written
+
+
+def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
+    """Distributions of every metric per controller, and each controller's worst run.
+
+    ``rows``: sweep rows (smctrack.sweep); ``worst``: label -> (run index, Result).
+    """
+    from .metrics import METRIC_KEYS
+
+    plt = _plt()
+    out_dir = Path(out_dir)
+    labels = list(dict.fromkeys(r["controller"] for r in rows))
+    written = []
+    ncol = 4
+    nrow = math.ceil(len(METRIC_KEYS) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.8 * nrow), squeeze=False)
+    for ax, key in zip(axes.flat, METRIC_KEYS, strict=False):
+        data = [[r[key] for r in rows if r["controller"] == lab and r[key] is not None]
+                for lab in labels]
+        keep = [i for i, d in enumerate(data) if d]
+        if keep:
+            bp = ax.boxplot([data[i] for i in keep], tick_labels=[TITLES.get(labels[i], labels[i])
+                                                                  for i in keep],
+                            showfliers=True, patch_artist=True, widths=0.6)
+            for patch, i in zip(bp["boxes"], keep, strict=True):
+                patch.set_facecolor(_color(labels[i], i))
+                patch.set_alpha(0.55)
+        ax.set_title(key)
+        ax.tick_params(axis="x", rotation=30, labelsize=7)
+        positive = all(v > 0 for d in data for v in d)
+        if positive and any(data) and max(max(d) for d in data if d) > 50 * min(
+                min(d) for d in data if d):
+            ax.set_yscale("log")
+    for ax in list(axes.flat)[len(METRIC_KEYS):]:
+        ax.set_visible(False)
+    fig.suptitle(f"Metric distributions over {len({r['run'] for r in rows})} runs")
+    fig.tight_layout()
+    written.append(_save(fig, out_dir / "distributions.png"))
+
+    if worst:
+        fig, axes = plt.subplots(len(worst), 1, figsize=(8, 2.6 * len(worst)), squeeze=False)
+        for ax, (i, (label, (idx, r))) in zip(axes[:, 0], enumerate(worst.items()), strict=True):
+            ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2, label="reference")
+            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.1, label=TITLES.get(label, label))
+            ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
+                   title=f"{TITLES.get(label, label)}: worst run #{idx} ({r.status})")
+            ax.legend(loc="upper right", ncol=2)
+        fig.tight_layout()
+        written.append(_save(fig, out_dir / "worst_runs.png"))
     return written

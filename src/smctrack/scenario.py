@@ -31,6 +31,7 @@ from .smc import (
     SuperTwistingParams,
     TNTSMParams,
 )
+from .sweep import SweepSpec
 
 __all__ = ["Scenario", "ScenarioError", "load_scenario", "loads_scenario", "dump_scenario"]
 
@@ -84,6 +85,7 @@ class Scenario(BaseModel):
     control: ControlSettings = ControlSettings()
     motor: MotorParams | None = None
     noise: NoiseParams | None = None
+    sweep: SweepSpec | None = None
     controllers: dict[str, ControllerParams] = Field(min_length=1)
     assumptions: dict[str, str] = {}
 

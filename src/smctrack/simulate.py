@@ -395,8 +395,33 @@ class Setup:
         return reference_robot(self.reference, t, d=self.true_robot.d)
 
 
-def simulate(setup: Setup, reference: ReferenceSamples | None = None) -> Result:
-    """Run one closed loop.  ``reference`` may pass precomputed samples on the setup's grid."""
+_PLAIN: dict = {}
+
+
+def plain_kernel(channel_law=None):
+    """The closed-loop kernel as plain Python (see :mod:`smctrack.purepy`), optionally with a
+    user-supplied per-channel law ``channel_law(kind, g, t, h, eps1, eps2, s0, z) -> (s, accel,
+    z_next)`` in place of the built-in ones (accel enters taubar = Mbar0 (V_d' + accel) + Cbar0 V).
+    """
+    key = id(channel_law)
+    if key not in _PLAIN:
+        from .purepy import pure_python
+
+        over = {"_channel_law": channel_law} if channel_law is not None else {}
+        _PLAIN[key] = (channel_law, pure_python(_closed_loop, over))
+    return _PLAIN[key][1]
+
+
+def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: str = "compiled",
+             channel_law=None) -> Result:
+    """Run one closed loop.  ``reference`` may pass precomputed samples on the setup's grid.
+
+    ``backend``: ``"compiled"`` (numba kernel) or ``"python"`` (the same source, uncompiled).
+    ``channel_law``: a Python per-channel law replacing the built-in one (plain path only; see
+    :func:`plain_kernel`).
+    """
+    if backend not in ("compiled", "python"):
+        raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
     if setup.substeps < 1:
         raise ValueError(f"substeps: must be >= 1, got {setup.substeps}")
     if setup.torque_limit is not None and not setup.torque_limit > 0:
@@ -413,7 +438,9 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None) -> Result:
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
-    status, last = _closed_loop(
+    kernel = _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(
+        channel_law)
+    status, last = kernel(
         np.r_[x0, 0.0, 0.0], t, augment_reference(ref.data), setup.true_robot.as_array(),
         setup.robot.as_array(),
         setup.kinematic.as_array(), spec.code, setup.controller.as_array(),
