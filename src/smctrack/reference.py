@@ -12,25 +12,50 @@ offset d)::
 so a robot that starts on the reference and applies V_r tracks it with zero error (paper-notes,
 section 4).  phi_r is integrated once with a high-order adaptive solver (DOP853, rtol 1e-11); every
 other quantity is analytic given phi_r.
+
+The trajectory library (:data:`TRAJECTORIES`, selectable by ``kind`` in scenario files): the
+paper's :class:`Sinusoid`, :class:`Line`, :class:`Circle`, :class:`FigureEight` (lemniscate of
+Gerono), :class:`Waypoints` (a C2 cubic spline in time through (t, x, y) rows) and
+:class:`CsvPath` (the same spline through the rows of a CSV file).  The reference robot must move
+forward (u_r >= 0): a path that turns more tightly than the offset d allows, or reverses, is
+rejected by :func:`reference_robot`.
 """
 
 from __future__ import annotations
 
+import csv
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from pathlib import Path
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from scipy.integrate import solve_ivp
 
 __all__ = [
     "Curve",
     "Sinusoid",
+    "Line",
+    "Circle",
+    "FigureEight",
+    "Waypoints",
+    "CsvPath",
     "FunctionCurve",
     "ReferenceSamples",
     "reference_robot",
+    "start_heading",
+    "read_path_csv",
     "TRAJECTORIES",
     "REF_COLUMNS",
 ]
@@ -38,9 +63,16 @@ __all__ = [
 #: column order of ReferenceSamples.data (the compiled kernel reads this layout)
 REF_COLUMNS = ("x", "y", "phi", "u", "w", "u_dot", "w_dot", "x_dot", "y_dot")
 
+#: a tangent speed below this [m/s] counts as "at rest" (the heading is then undefined)
+REST_SPEED = 1e-9
+
 
 class Curve:
-    """Interface of a reference path for the tracked point; methods are vectorised over t."""
+    """Interface of a reference path for the tracked point; methods are vectorised over t.
+
+    ``time_span`` (None: any t) and ``initial_heading`` (None: the tangent angle at t0) have
+    defaults; a curve defined on a finite interval or at rest at its start overrides them.
+    """
 
     def position(self, t: np.ndarray) -> np.ndarray:  # (n, 2)
         raise NotImplementedError
@@ -51,11 +83,23 @@ class Curve:
     def acceleration(self, t: np.ndarray) -> np.ndarray:  # (n, 2)
         raise NotImplementedError
 
+    def time_span(self) -> tuple[float, float] | None:
+        """The interval [t_a, t_b] on which the curve is defined, or None for all t."""
+        return None
+
+    def initial_heading(self) -> float | None:
+        """The reference robot's heading at t0 [rad]; None: the curve's tangent angle."""
+        return None
+
+
+_STRICT = ConfigDict(frozen=True, extra="forbid")
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+
 
 class Sinusoid(BaseModel, Curve):
     """The paper's path (section V): x_r = a t + x0, y_r = y0 + A sin(omega t)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = _STRICT
     kind: Literal["sinusoid"] = "sinusoid"
     a: float = Field(0.2, gt=0, allow_inf_nan=False, description="forward speed along x [m/s]")
     x0: float = Field(0.3, allow_inf_nan=False, description="x offset [m]")
@@ -79,6 +123,281 @@ class Sinusoid(BaseModel, Curve):
         return np.stack(
             [np.zeros_like(t), -self.amplitude * self.omega**2 * np.sin(self.omega * t)], -1
         )
+
+
+class Line(BaseModel, Curve):
+    """A straight line at constant speed: p_r = (x0, y0) + speed t (cos heading, sin heading)."""
+
+    model_config = _STRICT
+    kind: Literal["line"] = "line"
+    x0: float = Field(0.3, allow_inf_nan=False, description="start x [m]")
+    y0: float = Field(0.5, allow_inf_nan=False, description="start y [m]")
+    heading: float = Field(0.0, allow_inf_nan=False, description="direction [rad]")
+    speed: float = Field(0.2, gt=0, allow_inf_nan=False, description="[m/s]")
+
+    def position(self, t):
+        t = np.asarray(t, dtype=float)
+        return np.stack([self.x0 + self.speed * math.cos(self.heading) * t,
+                         self.y0 + self.speed * math.sin(self.heading) * t], -1)
+
+    def velocity(self, t):
+        t = np.asarray(t, dtype=float)
+        one = np.ones_like(t)
+        return np.stack([self.speed * math.cos(self.heading) * one,
+                         self.speed * math.sin(self.heading) * one], -1)
+
+    def acceleration(self, t):
+        t = np.asarray(t, dtype=float)
+        return np.zeros(t.shape + (2,))
+
+
+class Circle(BaseModel, Curve):
+    """A circle at constant speed: p_r = c + R (cos th, sin th), th = phase + sense (speed/R) t.
+
+    ``phase`` is the angle of the start point seen from the centre; ``direction`` "ccw" or "cw".
+    The reference robot needs radius > d (a tighter circle would make it reverse).
+    """
+
+    model_config = _STRICT
+    kind: Literal["circle"] = "circle"
+    cx: float = Field(0.3, allow_inf_nan=False, description="centre x [m]")
+    cy: float = Field(1.5, allow_inf_nan=False, description="centre y [m]")
+    radius: float = Field(1.0, gt=0, allow_inf_nan=False, description="R [m]")
+    speed: float = Field(0.2, gt=0, allow_inf_nan=False, description="tangential speed [m/s]")
+    phase: float = Field(-0.5 * math.pi, allow_inf_nan=False, description="start angle [rad]")
+    direction: Literal["ccw", "cw"] = "ccw"
+
+    @property
+    def rate(self) -> float:
+        """Signed angular rate of the point about the centre [rad/s]."""
+        return (1.0 if self.direction == "ccw" else -1.0) * self.speed / self.radius
+
+    def position(self, t):
+        th = self.phase + self.rate * np.asarray(t, dtype=float)
+        return np.stack([self.cx + self.radius * np.cos(th), self.cy + self.radius * np.sin(th)],
+                        -1)
+
+    def velocity(self, t):
+        th = self.phase + self.rate * np.asarray(t, dtype=float)
+        k = self.radius * self.rate
+        return np.stack([-k * np.sin(th), k * np.cos(th)], -1)
+
+    def acceleration(self, t):
+        th = self.phase + self.rate * np.asarray(t, dtype=float)
+        k = self.radius * self.rate**2
+        return np.stack([-k * np.cos(th), -k * np.sin(th)], -1)
+
+
+class FigureEight(BaseModel, Curve):
+    """A figure-eight: x_r = cx + a sin(th), y_r = cy + b sin(2 th), th = phase + omega t.
+
+    With b = a/2 this is the lemniscate of Gerono (x^4 = a^2 (x^2 - y^2) about the centre).  The
+    tangent speed omega sqrt(a^2 cos^2 th + 4 b^2 cos^2 2th) never vanishes for a, b > 0 (cos th
+    and cos 2th are not zero together), so the path always moves forward.  One loop takes
+    2 pi / omega.  For b = a/2 the tightest turn has radius 0.209 a (at th = 0.90 rad and its
+    mirror images); it must stay well above d.  The defaults start at the paper's start point.
+    """
+
+    model_config = _STRICT
+    kind: Literal["figure_eight"] = "figure_eight"
+    cx: float = Field(0.3, allow_inf_nan=False, description="centre x [m]")
+    cy: float = Field(0.5, allow_inf_nan=False, description="centre y [m]")
+    a: float = Field(2.0, gt=0, allow_inf_nan=False, description="half width [m]")
+    b: float = Field(1.0, gt=0, allow_inf_nan=False, description="half height [m]")
+    omega: float = Field(0.2, gt=0, allow_inf_nan=False, description="[rad/s]")
+    phase: float = Field(0.0, allow_inf_nan=False, description="th at t = 0 [rad]")
+
+    def _th(self, t):
+        return self.phase + self.omega * np.asarray(t, dtype=float)
+
+    def position(self, t):
+        th = self._th(t)
+        return np.stack([self.cx + self.a * np.sin(th), self.cy + self.b * np.sin(2 * th)], -1)
+
+    def velocity(self, t):
+        th, w = self._th(t), self.omega
+        return np.stack([self.a * w * np.cos(th), 2 * self.b * w * np.cos(2 * th)], -1)
+
+    def acceleration(self, t):
+        th, w = self._th(t), self.omega
+        return np.stack([-self.a * w**2 * np.sin(th), -4 * self.b * w**2 * np.sin(2 * th)], -1)
+
+
+Boundary = Literal["natural", "not-a-knot", "clamped"]
+
+
+@functools.lru_cache(maxsize=32)
+def _spline(table: bytes, n: int, boundary: str):
+    """The C2 cubic spline (x(t), y(t)) through n rows (t, x, y) stored as float64 bytes."""
+    from scipy.interpolate import CubicSpline
+
+    rows = np.frombuffer(table, dtype=float).reshape(n, 3)
+    return CubicSpline(rows[:, 0], rows[:, 1:], axis=0, bc_type=boundary)
+
+
+class _SplineCurve(Curve):
+    """Shared evaluation of the spline paths through the rows (t, x, y) of ``_table()``."""
+
+    def _table(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _sp(self):
+        rows = self._table()
+        return _spline(np.ascontiguousarray(rows, dtype=float).tobytes(), rows.shape[0],
+                       self.boundary)
+
+    def position(self, t):
+        return self._sp()(np.asarray(t, dtype=float))
+
+    def velocity(self, t):
+        return self._sp()(np.asarray(t, dtype=float), 1)
+
+    def acceleration(self, t):
+        return self._sp()(np.asarray(t, dtype=float), 2)
+
+    def time_span(self):
+        rows = self._table()
+        return float(rows[0, 0]), float(rows[-1, 0])
+
+    def initial_heading(self):
+        return self.heading
+
+    def _check_start(self, what: str):
+        rows = self._table()
+        v = self.velocity(rows[:1, 0])[0]
+        if self.heading is None and math.hypot(v[0], v[1]) < REST_SPEED:
+            raise ValueError(
+                f"heading: {what} is at rest at its first time t = {rows[0, 0]:g} s "
+                f"(boundary = '{self.boundary}'); give the start heading [rad]"
+            )
+
+
+def _check_times(t: np.ndarray, where: Callable[[int], str]) -> None:
+    if t.size < 2:
+        raise ValueError(f"expected at least 2 rows (t, x, y), got {t.size}")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        raise ValueError(f"times must increase strictly: {where(i)} has t = {t[i]:g} after "
+                         f"t = {t[i - 1]:g}")
+
+
+class Waypoints(BaseModel, _SplineCurve):
+    """A smooth path through user waypoints: a cubic spline x(t), y(t) through rows (t, x, y).
+
+    The spline is C2 (continuous acceleration); ``boundary`` sets the end conditions: "natural"
+    (zero acceleration at both ends), "not-a-knot" or "clamped" (zero velocity at both ends, so a
+    ``heading`` is needed).  The path is defined for t between the first and last times.
+    """
+
+    model_config = _STRICT
+    kind: Literal["waypoints"] = "waypoints"
+    points: tuple[tuple[Finite, Finite, Finite], ...] = Field(
+        description="rows (t [s], x [m], y [m]) with strictly increasing t")
+    boundary: Boundary = "natural"
+    heading: float | None = Field(None, allow_inf_nan=False,
+                                  description="start heading [rad]; needed at rest")
+
+    @field_validator("points")
+    @classmethod
+    def _times_increase(cls, v):
+        _check_times(np.array([p[0] for p in v], dtype=float), lambda i: f"point {i}")
+        return v
+
+    @model_validator(mode="after")
+    def _start(self):
+        self._check_start("the waypoint path")
+        return self
+
+    def _table(self):
+        return np.array(self.points, dtype=float)
+
+
+def read_path_csv(path) -> np.ndarray:
+    """Rows (t, x, y) of a CSV file, shape (n, 3).
+
+    Lines that are blank or start with '#' are skipped.  A first line that is not numeric is a
+    header naming the columns (``t``, ``x``, ``y`` in any order, others ignored); without a header
+    the first three columns are t, x, y.  Raises ValueError naming the file and line.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read: {exc}") from None
+    cols, rows, lines = None, [], []
+    for no, rec in enumerate(csv.reader(text.splitlines()), start=1):
+        if not rec or not "".join(rec).strip() or rec[0].lstrip().startswith("#"):
+            continue
+        cells = [c.strip() for c in rec]
+        if cols is None:
+            try:
+                [float(c) for c in cells[:3]]
+                cols = (0, 1, 2)
+            except ValueError:
+                names = [c.lower() for c in cells]
+                missing = [k for k in ("t", "x", "y") if k not in names]
+                if missing:
+                    raise ValueError(f"{path}: line {no}: the header needs columns t, x, y "
+                                     f"(missing {', '.join(missing)})") from None
+                cols = tuple(names.index(k) for k in ("t", "x", "y"))
+                continue
+        if len(cells) <= max(cols):
+            raise ValueError(f"{path}: line {no}: expected {max(cols) + 1} columns, "
+                             f"got {len(cells)}")
+        try:
+            vals = [float(cells[i]) for i in cols]
+        except ValueError:
+            raise ValueError(f"{path}: line {no}: not a number in {cells!r}") from None
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"{path}: line {no}: non-finite value in {cells!r}")
+        rows.append(vals)
+        lines.append(no)
+    arr = np.array(rows, dtype=float).reshape(-1, 3)
+    try:
+        _check_times(arr[:, 0], lambda i: f"line {lines[i]}")
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    return arr
+
+
+class CsvPath(BaseModel, _SplineCurve):
+    """A path read from a CSV file of rows (t, x, y), fitted with the spline of :class:`Waypoints`.
+
+    ``file`` is resolved against the scenario file's folder (or the working directory) and stored
+    as an absolute path; the file is read once, when the model is validated.
+    """
+
+    model_config = _STRICT
+    kind: Literal["csv"] = "csv"
+    file: str = Field(min_length=1, description="CSV file of rows t, x, y")
+    boundary: Boundary = "natural"
+    heading: float | None = Field(None, allow_inf_nan=False,
+                                  description="start heading [rad]; needed at rest")
+    _rows: bytes = PrivateAttr(b"")
+
+    @field_validator("file")
+    @classmethod
+    def _resolve(cls, v: str, info: ValidationInfo) -> str:
+        p = Path(v).expanduser()
+        base = (info.context or {}).get("base_dir")
+        if not p.is_absolute() and base is not None:
+            p = Path(base) / p
+        return str(p.resolve())
+
+    @model_validator(mode="after")
+    def _load(self):
+        try:
+            self._rows = read_path_csv(self.file).tobytes()
+        except ValueError as exc:
+            raise ValueError(f"file: {exc}") from None
+        self._check_start("the CSV path")
+        return self
+
+    def _table(self):
+        return np.frombuffer(self._rows, dtype=float).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -132,20 +451,40 @@ class ReferenceSamples:
         return self.data[:, 3:5]
 
 
+def start_heading(curve: Curve, t0: float = 0.0) -> float:
+    """phi_r(t0): the curve's ``initial_heading`` or else its tangent angle at t0."""
+    h = curve.initial_heading() if isinstance(curve, Curve) else None
+    if h is not None:
+        return float(h)
+    v0 = curve.velocity(np.array([t0], dtype=float))[0]
+    if math.hypot(v0[0], v0[1]) < REST_SPEED:
+        raise ValueError("reference: the curve is at rest at t0; give phi0 explicitly")
+    return math.atan2(v0[1], v0[0])
+
+
 def reference_robot(
     curve: Curve, t: np.ndarray, d: float, phi0: float | None = None
 ) -> ReferenceSamples:
-    """Sample the reference robot that drives its tracked point along ``curve`` (offset ``d``)."""
+    """Sample the reference robot that drives its tracked point along ``curve`` (offset ``d``).
+
+    Raises ValueError when the grid leaves the curve's time span or when the reference robot would
+    have to reverse (u_r < 0: the path turns more tightly than d allows, or reverses).
+    """
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or t.size < 2 or np.any(np.diff(t) <= 0):
         raise ValueError("t: expected an increasing 1-D time grid with at least 2 points")
     if not d > 0:
         raise ValueError(f"d: the reference robot needs an offset d > 0, got {d}")
-    v0 = curve.velocity(t[:1])[0]
+    span = curve.time_span() if isinstance(curve, Curve) else None
+    if span is not None:
+        tol = 1e-9 * max(1.0, abs(span[0]), abs(span[1]))
+        if t[0] < span[0] - tol or t[-1] > span[1] + tol:
+            raise ValueError(
+                f"reference: the {getattr(curve, 'kind', 'curve')} path is defined for "
+                f"{span[0]:g} <= t <= {span[1]:g} s, the run needs {t[0]:g} <= t <= {t[-1]:g} s"
+            )
     if phi0 is None:
-        if math.hypot(v0[0], v0[1]) == 0.0:
-            raise ValueError("reference: the curve is at rest at t0; give phi0 explicitly")
-        phi0 = math.atan2(v0[1], v0[0])
+        phi0 = start_heading(curve, t[0])
 
     def rhs(tt, phi):
         v = curve.velocity(np.atleast_1d(tt))[0]
@@ -161,11 +500,26 @@ def reference_robot(
     c, s = np.cos(phi), np.sin(phi)
     u = vel[:, 0] * c + vel[:, 1] * s
     w = (-vel[:, 0] * s + vel[:, 1] * c) / d
+    back = u < -1e-9 * max(1.0, float(np.max(np.abs(u))))
+    if np.any(back):
+        i = int(np.argmax(back))
+        raise ValueError(
+            f"reference: the reference robot would have to reverse (u_r = {u[i]:.3g} m/s at "
+            f"t = {t[i]:g} s): the path turns more tightly than the offset d = {d:g} m allows, "
+            f"or reverses; keep it forward-moving"
+        )
     u_dot = acc[:, 0] * c + acc[:, 1] * s + d * w**2
     w_dot = (-acc[:, 0] * s + acc[:, 1] * c - u * w) / d
     data = np.column_stack([pos[:, 0], pos[:, 1], phi, u, w, u_dot, w_dot, vel[:, 0], vel[:, 1]])
     return ReferenceSamples(t=t, data=data)
 
 
-#: trajectories selectable by name in scenario files
-TRAJECTORIES: dict[str, type[BaseModel]] = {"sinusoid": Sinusoid}
+#: trajectories selectable by name (``kind``) in scenario files
+TRAJECTORIES: dict[str, type[BaseModel]] = {
+    "sinusoid": Sinusoid,
+    "line": Line,
+    "circle": Circle,
+    "figure_eight": FigureEight,
+    "waypoints": Waypoints,
+    "csv": CsvPath,
+}
