@@ -1,6 +1,6 @@
 import pytest
 
-from smctrack import RobotParams, builtin_scenario
+from smctrack import RobotParams, builtin_scenario, dump_scenario
 
 
 @pytest.fixture(scope="session")
@@ -11,3 +11,51 @@ def paper():
 @pytest.fixture
 def robot():
     return RobotParams()
+
+
+@pytest.fixture(scope="session")
+def compare_scenario_file(paper, tmp_path_factory):
+    """1 s of the paper's task: ntsm, tntsm and a controller that diverges ("wild", eta = 5000
+    at h = 1 ms) on the sinusoid, a line and a circle."""
+    from smctrack import Scenario
+
+    d = tmp_path_factory.mktemp("cmp")
+    sc = Scenario.model_validate({
+        **paper.model_dump(), "final_time": 1.0, "name": "short-compare",
+        "controllers": {"ntsm": paper.controllers["ntsm"].model_dump(),
+                        "tntsm": paper.controllers["tntsm"].model_dump(),
+                        "wild": {**paper.controllers["ntsm"].model_dump(), "eta": 5000.0}},
+        "trajectories": {"line": {"kind": "line", "heading": 0.7, "speed": 0.25},
+                         "circle": {"kind": "circle", "radius": 1.5, "direction": "cw"}},
+    })
+    f = d / "compare.toml"
+    f.write_text(dump_scenario(sc))
+    return f
+
+
+@pytest.fixture(scope="session")
+def compare_run(compare_scenario_file, tmp_path_factory):
+    """(CliRunner result, output folder) of `smctrack compare` on compare_scenario_file."""
+    from click.testing import CliRunner
+
+    from smctrack.cli import main
+
+    out = tmp_path_factory.mktemp("cmp_out") / "out"
+    res = CliRunner().invoke(main, ["compare", str(compare_scenario_file), "--out", str(out)])
+    return res, out
+
+
+@pytest.fixture(scope="session")
+def reproduce_run(paper, tmp_path_factory):
+    """(CliRunner result, output folder) of `smctrack reproduce` on 1 s of the paper's task."""
+    from click.testing import CliRunner
+
+    from smctrack.cli import main
+
+    d = tmp_path_factory.mktemp("rep")
+    f = d / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=1.0, name="short")))
+    out = d / "rep"
+    res = CliRunner().invoke(main, ["reproduce", "--scenario", str(f), "--out", str(out),
+                                    "--no-sensitivity"])
+    return res, out

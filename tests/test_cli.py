@@ -38,14 +38,13 @@ def test_simulate_writes_metrics(short_scenario, tmp_path):
     assert not list(out.glob(".*.tmp"))
 
 
-def test_reproduce_end_to_end(short_scenario, tmp_path):
-    out = tmp_path / "rep"
-    res = CliRunner().invoke(main, ["reproduce", "--scenario", str(short_scenario), "--out",
-                                    str(out), "--no-sensitivity"])
+def test_reproduce_end_to_end(reproduce_run):
+    res, out = reproduce_run
     assert res.exit_code == 0, res.output
     for name in ("metrics.json", "table.md", "claims.json", "claims.md", "report.md",
-                 "fig2_trajectory.png", "fig3_errors.png", "fig4_linear_velocity.png",
-                 "fig5_angular_velocity.png", "fig6_torques.png", "fig7_surfaces.png"):
+                 "report.html", "fig2_trajectory.png", "fig3_errors.png",
+                 "fig4_linear_velocity.png", "fig5_angular_velocity.png", "fig6_torques.png",
+                 "fig7_surfaces.png"):
         assert (out / name).stat().st_size > 0, name
     claims = json.loads((out / "claims.json").read_text())["claims"]
     assert {c["verdict"] for c in claims} <= {"holds", "does not hold", "inconclusive"}

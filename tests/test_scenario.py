@@ -67,3 +67,68 @@ def test_invalid_scenarios_give_one_line_errors(text, needle):
 def test_missing_file():
     with pytest.raises(ScenarioError, match="no such file"):
         load_scenario("/nonexistent/x.toml")
+
+
+# ------------------------------------------------------------------------------------------------
+# trajectories in scenario files
+
+def test_every_trajectory_kind_is_selectable_by_name(tmp_path):
+    from _helpers import example_trajectories
+
+    from smctrack import TRAJECTORIES
+
+    for kind, curve in example_trajectories(tmp_path).items():
+        body = dump_scenario(loads_scenario('name = "x"\nfinal_time = 10.0\n[controllers.ntsm]\n')
+                             .with_changes(reference=curve.model_dump()))
+        sc = loads_scenario(body)
+        assert isinstance(sc.reference, TRAJECTORIES[kind]) and sc.reference == curve
+
+
+def test_trajectory_tables_kind_defaults_and_csv_path_is_relative_to_the_file(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "p.csv").write_text("t,x,y\n0,0,0\n5,1,0.2\n10,2,0\n")
+    f = tmp_path / "sub" / "s.toml"
+    f.write_text('name = "x"\nfinal_time = 10.0\n[reference]\na = 0.3\n[controllers.ntsm]\n'
+                 '[trajectories.circle]\nradius = 2.0\n'
+                 '[trajectories.logged]\nkind = "csv"\nfile = "p.csv"\n'
+                 '[compare]\ntrajectories = ["logged", "reference"]\n')
+    sc = load_scenario(f)
+    assert sc.reference.kind == "sinusoid" and sc.reference.a == 0.3
+    assert sc.trajectories["circle"].kind == "circle" and sc.trajectories["circle"].radius == 2
+    assert sc.trajectories["logged"].file == str(tmp_path / "sub" / "p.csv")
+    assert sc.compare.trajectories == ("logged", "reference")
+    again = loads_scenario(dump_scenario(sc))  # read back from anywhere: the path is absolute
+    assert again == sc
+
+
+def test_paper_dump_has_no_empty_tables(paper):
+    text = dump_scenario(paper)
+    assert "[trajectories]" not in text and "[compare]" not in text
+
+
+@pytest.mark.parametrize("extra,needle", [
+    ('[reference]\nkind = "circle"\nradius = -1\n', "f.toml: reference.radius: "),
+    ('[reference]\nkind = "spiral"\n', "f.toml: reference: Input tag 'spiral'"),
+    ('[trajectories.circle]\nradus = 2\n', "trajectories.circle.radus: unknown key; did you mean "
+                                            "'radius'?"),
+    ('[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [0, 1, 1]]\n',
+     "trajectories.w.points: times must increase strictly"),
+    ('[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [10, 1, 1]]\n',
+     "trajectories.w: the path is defined for 0 <= t <= 10 s; the run needs 0 <= t <= 30 s"),
+    ('[trajectories.c]\nkind = "csv"\nfile = "/nonexistent/p.csv"\n',
+     "trajectories.c: file: /nonexistent/p.csv: no such file"),
+    ('[trajectories.reference]\nkind = "line"\n', "trajectories.reference: the name"),
+    ('[compare]\ntrajectories = ["nope"]\n', "compare.trajectories: unknown trajectory 'nope'"),
+    ('[compare]\ncontrollers = ["ntsm", "ntsm"]\n', "compare.controllers: "),
+    ('[compare]\ncontrollers = ["smc"]\n', "compare.controllers: unknown controller 'smc'"),
+    ('[compare]\nrank_metrics = ["iae"]\n', "compare.rank_metrics: unknown metric 'iae'"),
+    ('[compare]\ninitial = "here"\n', "compare.initial: "),
+    ('[compare]\ntie_tolerance = 2\n', "compare.tie_tolerance: "),
+    ('[compare]\ntrajectory = ["reference"]\n', "compare.trajectory: unknown key; did you mean "
+                                                "'trajectories'?"),
+])
+def test_trajectory_and_compare_errors_name_the_field(extra, needle):
+    with pytest.raises(ScenarioError) as exc:
+        loads_scenario('name = "x"\n[controllers.ntsm]\n' + extra, "f.toml")
+    assert len(exc.value.lines) == 1, exc.value.lines
+    assert needle in exc.value.lines[0], exc.value.lines

@@ -17,7 +17,18 @@ from .controller import TrackingController
 from .disturbance import Disturbance, Pulse
 from .kinematic import KinematicGains, kinematic_law
 from .metrics import METRIC_KEYS, compute_metrics
-from .reference import TRAJECTORIES, FunctionCurve, ReferenceSamples, Sinusoid, reference_robot
+from .reference import (
+    TRAJECTORIES,
+    Circle,
+    CsvPath,
+    FigureEight,
+    FunctionCurve,
+    Line,
+    ReferenceSamples,
+    Sinusoid,
+    Waypoints,
+    reference_robot,
+)
 from .result import Result
 from .robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
 from .scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
@@ -29,7 +40,8 @@ __all__ = [
     "__version__",
     "CONTROLLERS", "TRAJECTORIES", "METRIC_KEYS",
     "RobotParams", "Uncertainty", "KinematicGains", "NTSMParams", "NFTSMParams", "TNTSMParams",
-    "Disturbance", "Pulse", "Sinusoid", "FunctionCurve", "ReferenceSamples",
+    "Disturbance", "Pulse", "Sinusoid", "Line", "Circle", "FigureEight", "Waypoints", "CsvPath",
+    "FunctionCurve", "ReferenceSamples",
     "plant_derivative", "kinetic_energy", "reference_robot", "kinematic_law", "rk4_plant",
     "TrackingController", "Setup", "simulate", "time_grid", "Result", "compute_metrics",
     "evaluate_claims", "Scenario", "ScenarioError", "load_scenario", "loads_scenario",

@@ -106,5 +106,86 @@ def reproduce(out_dir, scenario, sensitivity, signals):
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
+@main.command()
+@click.argument("scenario")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
+              required=True, help="output folder")
+@click.option("--figures/--no-figures", default=True,
+              help="path overlays per trajectory and a bar chart per metric")
+@_guard
+def compare(scenario, out_dir, figures):
+    """Run SCENARIO's controllers x trajectories ([compare] table) and rank them."""
+    from .compare import compare as run
+    from .study import resolve_scenario
+
+    con = _console()
+    sc = resolve_scenario(scenario)
+    t0 = time.perf_counter()
+    res = run(sc, out_dir, progress=lambda m: con.print(f"[dim]{m}[/dim]"), figures=figures)
+    md = (Path(out_dir) / "ranking.md").read_text()
+    overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
+    click.echo("Overall ranking (mean rank over trajectories x metrics, lower is better)\n")
+    click.echo(overall + "\n")
+    con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@main.command()
+@click.argument("source")
+@click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=Path),
+              required=True, help="FILE.gif or FILE.mp4 (FILE.png with --still)")
+@click.option("--controller", default=None,
+              help="label of the controller to simulate when SOURCE is a scenario "
+                   "(default: the first)")
+@click.option("--frames", type=click.IntRange(2, 5000), default=100, show_default=True,
+              help="number of frames, spread evenly over the run")
+@click.option("--fps", type=click.FloatRange(0, 120, min_open=True), default=20.0,
+              show_default=True, help="frames per second of the animation")
+@click.option("--dpi", type=click.FloatRange(10, 600), default=100.0, show_default=True)
+@click.option("--still", "still_t", type=float, default=None,
+              help="write only the frame at this time [s], as a PNG")
+@_guard
+def animate(source, out_file, controller, frames, fps, dpi, still_t):
+    """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario."""
+    from . import animate as anim
+
+    con = _console()
+    t0 = time.perf_counter()
+    anim.check_output(out_file, still=still_t is not None)  # before any simulation
+    result, robot = _load_run(source, controller, con)
+    if still_t is not None:
+        path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
+    else:
+        con.print(f"[dim]drawing {frames} frames[/dim]")
+        path = anim.animate(result, out_file, frames=frames, fps=fps, dpi=dpi, robot=robot)
+    con.print(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
+
+
+def _load_run(source: str, controller: str | None, con):
+    """(Result, RobotParams or None) from a saved .npz or by simulating a scenario."""
+    from .result import Result
+
+    p = Path(source)
+    if p.suffix == ".npz":
+        if controller is not None:
+            raise ValueError("controller: --controller only applies when SOURCE is a scenario")
+        if not p.is_file():
+            raise ValueError(f"{p}: no such file")
+        try:
+            return Result.load(p), None
+        except (OSError, KeyError, ValueError) as exc:
+            raise ValueError(f"{p}: not a saved smctrack result: {exc}") from None
+    from .simulate import simulate
+    from .study import resolve_scenario
+
+    sc = resolve_scenario(source)
+    label = controller or next(iter(sc.controllers))
+    if label not in sc.controllers:
+        raise ValueError(f"controller: '{label}' is not in the scenario "
+                         f"(known: {', '.join(sc.controllers)})")
+    setup = sc.setups([label])[0]
+    con.print(f"[dim]simulating {label} (h = {setup.period:g} s)[/dim]")
+    return simulate(setup), sc.robot
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -1,5 +1,5 @@
-"""Figures of a study (paper Figs. 2-7).  Reads Results, never simulates; matplotlib is imported
-lazily so that the core does not pay for it."""
+"""Figures of a study (paper Figs. 2-7) and of a comparison.  Reads Results and metrics, never
+simulates; matplotlib is imported lazily so that the core does not pay for it."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ import numpy as np
 
 from .result import Result
 
-__all__ = ["paper_figures", "FIGURES"]
+__all__ = ["paper_figures", "FIGURES", "palette", "title_of", "compare_path_figure",
+           "compare_bar_figures"]
 
 ZOOM = 0.5  # s, the zoom panels of Figs. 6 and 7
 COLORS = {"ntsm": "#1f77b4", "nftsm": "#2ca02c", "tntsm": "#d62728"}
@@ -42,8 +43,31 @@ def _color(label: str, i: int) -> str:
     return COLORS.get(label, f"C{i}")
 
 
+def title_of(label: str) -> str:
+    """Display name of a controller label: the paper's names, a registry title, or the label."""
+    if label in TITLES:
+        return TITLES[label]
+    from .smc import CONTROLLERS
+
+    spec = CONTROLLERS.get(label)
+    return getattr(spec, "title", label) if spec is not None else label
+
+
 def _title(r: Result) -> str:
-    return TITLES.get(r.label, r.label)
+    return title_of(r.label)
+
+
+_TAB10 = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+          "#7f7f7f", "#bcbd22", "#17becf")
+
+
+def palette(labels) -> dict[str, str]:
+    """One colour per label, the paper's three fixed, the others distinct from them."""
+    out = {lab: COLORS[lab] for lab in labels if lab in COLORS}
+    free = [c for c in _TAB10 if c not in out.values()]
+    for i, lab in enumerate(lab for lab in labels if lab not in out):
+        out[lab] = free[i % len(free)]
+    return {lab: out[lab] for lab in labels}
 
 
 def _shade(ax, pulses):
@@ -158,4 +182,85 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
     ax.legend(ncol=len(runs) + 1)
     written.append(_save(fig, out_dir / "fig_dhat.png"))
+    return written
+
+
+def compare_path_figure(results: Mapping[str, Result], path, title: str,
+                        colors: Mapping[str, str] | None = None) -> Path:
+    """Overlay of the reference and every controller's path on one trajectory."""
+    plt = _plt()
+    runs = list(results.values())
+    colors = colors or palette([r.label for r in runs])
+    ref = max(runs, key=lambda r: r.n)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference", zorder=4)
+    for r in runs:
+        lab = _title(r) + ("" if r.ok else f" (diverged at {r.t_stop:g} s)")
+        ax.plot(r["x"], r["y"], color=colors.get(r.label), lw=1.1, label=lab)
+        if not r.ok:
+            ax.plot(r["x"][-1], r["y"][-1], "x", color=colors.get(r.label), ms=8, mew=2)
+    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Paths: {title}", aspect="equal")
+    # limits: the reference and the runs that finished (a diverged path may run off far away)
+    xy = np.vstack([ref.ref[:, :2], *(r.pose[:, :2] for r in runs if r.ok)])
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    pad = 0.08 * max(hi - lo) + 0.1
+    ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad))
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    return _save(fig, Path(path))
+
+
+def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
+                        colors: Mapping[str, str] | None = None, keys=None) -> dict[str, Path]:
+    """One grouped bar chart per metric: trajectories on the axis, one bar per controller.
+
+    ``metrics[trajectory][controller]`` as :func:`smctrack.compute_metrics` returns them;
+    diverged runs get a red cross instead of a bar.  Log scale when the values span > 50x.
+    """
+    from .metrics import METRIC_KEYS
+
+    plt = _plt()
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    out_dir = Path(out_dir)
+    trajs = list(metrics)
+    ctrls: list[str] = []
+    for row in metrics.values():
+        ctrls += [c for c in row if c not in ctrls]
+    colors = colors or palette(ctrls)
+    width = 0.8 / max(1, len(ctrls))
+    written = {}
+    for key in keys or METRIC_KEYS:
+        fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(trajs) * len(ctrls) + 1.5), 3.6))
+        vals = [metrics[t][c].get(key) for t in trajs for c in ctrls if c in metrics[t]]
+        pos = [v for v in vals if v is not None and np.isfinite(v) and v > 0]
+        log = bool(pos) and max(pos) / min(pos) > 50
+        diverged = False
+        for j, c in enumerate(ctrls):
+            xs = np.arange(len(trajs)) + (j - (len(ctrls) - 1) / 2) * width
+            for i, t in enumerate(trajs):
+                m = metrics[t].get(c)
+                if m is None:
+                    continue
+                v = m.get(key)
+                if v is None or not np.isfinite(v):
+                    if m.get("status") == "diverged":
+                        diverged = True
+                        ax.plot(xs[i], 0.02, "x", color="#c00000", ms=8, mew=2, clip_on=False,
+                                transform=ax.get_xaxis_transform())
+                    continue
+                ax.bar(xs[i], v, width, color=colors[c])
+        ax.set_xticks(np.arange(len(trajs)), trajs)
+        if log:
+            ax.set_yscale("log")
+        ax.set(ylabel=key, title=f"{key} per trajectory (lower is better)")
+        handles = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
+        if diverged:
+            handles.append(Line2D([], [], ls="", marker="x", color="#c00000", mew=2,
+                                  label="diverged"))
+        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14),
+                  ncol=min(8, len(handles)))
+        written[key] = _save(fig, out_dir / f"bar_{key}.png")
     return written

@@ -227,24 +227,28 @@ Boundary = Literal["natural", "not-a-knot", "clamped"]
 
 
 @functools.lru_cache(maxsize=32)
-def _spline(table: bytes, n: int, boundary: str):
-    """The C2 cubic spline (x(t), y(t)) through n rows (t, x, y) stored as float64 bytes."""
+def _spline(table: bytes, boundary: str):
+    """The C2 cubic spline (x(t), y(t)) through the rows (t, x, y) stored as float64 bytes."""
     from scipy.interpolate import CubicSpline
 
-    rows = np.frombuffer(table, dtype=float).reshape(n, 3)
+    rows = np.frombuffer(table, dtype=float).reshape(-1, 3)
     return CubicSpline(rows[:, 0], rows[:, 1:], axis=0, bc_type=boundary)
 
 
 class _SplineCurve(Curve):
-    """Shared evaluation of the spline paths through the rows (t, x, y) of ``_table()``."""
+    """Shared evaluation of the spline paths through the rows (t, x, y) kept in ``_rows``.
+
+    ``_rows`` (float64 bytes, set when the model is validated) is hashable and compares by value,
+    so equal models stay equal and the spline is built once per table (cached by the bytes).
+    """
+
+    _rows: bytes
 
     def _table(self) -> np.ndarray:
-        raise NotImplementedError
+        return np.frombuffer(self._rows, dtype=float).reshape(-1, 3)
 
     def _sp(self):
-        rows = self._table()
-        return _spline(np.ascontiguousarray(rows, dtype=float).tobytes(), rows.shape[0],
-                       self.boundary)
+        return _spline(self._rows, self.boundary)
 
     def position(self, t):
         return self._sp()(np.asarray(t, dtype=float))
@@ -304,13 +308,13 @@ class Waypoints(BaseModel, _SplineCurve):
         _check_times(np.array([p[0] for p in v], dtype=float), lambda i: f"point {i}")
         return v
 
+    _rows: bytes = PrivateAttr(b"")
+
     @model_validator(mode="after")
     def _start(self):
+        self._rows = np.array(self.points, dtype=float).tobytes()
         self._check_start("the waypoint path")
         return self
-
-    def _table(self):
-        return np.array(self.points, dtype=float)
 
 
 def read_path_csv(path) -> np.ndarray:
@@ -395,9 +399,6 @@ class CsvPath(BaseModel, _SplineCurve):
             raise ValueError(f"file: {exc}") from None
         self._check_start("the CSV path")
         return self
-
-    def _table(self):
-        return np.frombuffer(self._rows, dtype=float).reshape(-1, 3)
 
 
 @dataclass(frozen=True)

@@ -1,12 +1,31 @@
-"""Markdown tables and the study report.  Reads metrics and claims; never simulates."""
+"""Markdown tables, the study report and the self-contained HTML reports.
+
+Reads metrics, claims and figure files; never simulates.  The HTML reports embed every figure as a
+base64 PNG data URI and need no server, script or network.
+"""
 
 from __future__ import annotations
 
+import base64
+import html
+from pathlib import Path
+
 from .claims import REL_TOL
 from .metrics import METRIC_KEYS
-from .plots import FIGURES, TITLES
+from .plots import FIGURES, TITLES, title_of
 
-__all__ = ["table_i_markdown", "metrics_table_markdown", "study_markdown"]
+__all__ = ["table_i_markdown", "metrics_table_markdown", "study_markdown", "compare_markdown",
+           "study_html", "compare_html", "RANKING_RULE"]
+
+#: how compare ranks, in one paragraph (ranking.md and report.html)
+RANKING_RULE = (
+    "Lower is better for every metric.  Per trajectory and metric the controllers are ranked "
+    "1..n; values within the tie tolerance of the best of their group share the mean place; "
+    "diverged runs take the last places.  A "
+    "controller's score is its mean rank over the ranked metrics, per trajectory and overall "
+    "(all trajectories x metrics); the overall rank orders the scores, ties broken by fewer "
+    "diverged runs."
+)
 
 ORDER = ("tntsm", "nftsm", "ntsm")
 
@@ -105,3 +124,229 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
     lines += [f"- [{title}]({name})" for name, title in FIGURES.items()]
     lines.append("")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# compare
+
+
+def _score(x) -> str:
+    return "n/a" if x is None else f"{x:.2f}"
+
+
+def _rank(x) -> str:
+    return "-" if x is None else (f"{x:g}")
+
+
+def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
+    rk, trajs = doc["ranking"], list(doc["metrics"])
+    head = ["rank", "controller", "score (mean rank)"] + [f"{t}: score (rank)" for t in trajs] + [
+        "diverged runs"]
+    rows = []
+    for c in rk["order"]:
+        cells = [str(rk["rank"][c]), title_of(c), _score(rk["score"][c])]
+        for t in trajs:
+            if c in rk["trajectory_score"][t]:
+                cells.append(f"{_score(rk['trajectory_score'][t][c])} "
+                             f"({rk['trajectory_rank'][t][c]})")
+            else:
+                cells.append("-")
+        cells.append(f"{rk['diverged'][c]} / {len(trajs)}")
+        rows.append(cells)
+    return head, rows
+
+
+def _compare_traj_rows(doc: dict, traj: str) -> tuple[list[str], list[list[str]]]:
+    rk = doc["ranking"]
+    keys = rk["keys"]
+    row = doc["metrics"][traj]
+    head = ["rank", "controller", "status"] + [
+        f"{k} (rank)" if k in keys else k for k in METRIC_KEYS] + ["score"]
+    order = sorted(row, key=lambda c: (rk["trajectory_rank"][traj][c], rk["order"].index(c)))
+    rows = []
+    for c in order:
+        m = row[c]
+        status = m["status"] + (f" at {m['t_stop']:g} s" if m.get("t_stop") is not None else "")
+        cells = [str(rk["trajectory_rank"][traj][c]), title_of(c), status]
+        for k in METRIC_KEYS:
+            v = _g(m.get(k))
+            cells.append(f"{v} ({_rank(rk['ranks'][traj][c][k])})" if k in keys else v)
+        cells.append(_score(rk["trajectory_score"][traj][c]))
+        rows.append(cells)
+    return head, rows
+
+
+def _md_table(head, rows) -> list[str]:
+    return (["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def compare_markdown(doc: dict) -> str:
+    """ranking.md: the overall ranking and one table per trajectory (value (rank) per metric)."""
+    lines = [f"# Controller comparison: {doc['scenario']}", "",
+             f"{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
+             f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same plant, "
+             f"disturbances and seeds; start pose `{doc['initial']}` to each path.", "",
+             RANKING_RULE, "", f"Ranked metrics: {', '.join(doc['ranking']['keys'])}; tie "
+             f"tolerance {100 * doc['ranking']['tie_tolerance']:g} %.", "",
+             "## Overall ranking", ""]
+    lines += _md_table(*_compare_overview_rows(doc))
+    for t in doc["metrics"]:
+        kind = doc["trajectories"].get(t, {}).get("kind", "")
+        lines += ["", f"## Trajectory `{t}` ({kind})", ""]
+        lines += _md_table(*_compare_traj_rows(doc, t))
+    lines.append("")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# HTML
+
+_CSS = """
+body{font-family:-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1100px;
+color:#222;line-height:1.45;padding:0 1em}
+h1{border-bottom:3px solid #1f77b4;padding-bottom:.2em}h2{margin-top:1.8em;color:#1f4e79}
+table{border-collapse:collapse;margin:.8em 0;font-size:.86em}
+th,td{border:1px solid #ccc;padding:.3em .6em;text-align:left;vertical-align:top}
+th{background:#eef3f8}tr:nth-child(even) td{background:#fafafa}
+td.num{text-align:right;font-variant-numeric:tabular-nums}
+.holds{background:#d4edda !important;color:#155724;font-weight:bold}
+.fails{background:#f8d7da !important;color:#721c24;font-weight:bold}
+.unsure{background:#fff3cd !important;color:#856404;font-weight:bold}
+.diverged{background:#f8d7da !important}
+figure{margin:1.2em 0;text-align:center}figure img{max-width:100%;border:1px solid #ddd}
+figcaption{font-size:.9em;color:#555}.note{color:#555;font-size:.9em}
+details{font-size:.85em}code{background:#f3f3f3;padding:0 .2em}
+"""
+
+_VERDICT_CLASS = {"holds": "holds", "does not hold": "fails", "inconclusive": "unsure"}
+
+
+def _e(x) -> str:
+    return html.escape(str(x))
+
+
+def _html_table(head, rows, classes=None) -> str:
+    out = ["<table>", "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+    for i, r in enumerate(rows):
+        cls = (classes or {}).get(i, {})
+        cells = []
+        for j, c in enumerate(r):
+            k = cls.get(j, "")
+            cells.append(f'<td class="{k}">{_e(c)}</td>' if k else f"<td>{_e(c)}</td>")
+        out.append("<tr>" + "".join(cells) + "</tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def _figure(path, caption: str) -> str:
+    """An <img> with the PNG at ``path`` embedded as a data URI ('' when the file is missing)."""
+    p = Path(path)
+    if not p.is_file():
+        return ""
+    data = base64.b64encode(p.read_bytes()).decode("ascii")
+    return (f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{_e(caption)}</figcaption></figure>")
+
+
+def _page(title: str, body: list[str]) -> str:
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
+            + "\n".join(body) + "\n</body></html>\n")
+
+
+def _metrics_rows(metrics: dict) -> tuple[list[str], list[list[str]], dict]:
+    head = ["controller", *METRIC_KEYS, "status"]
+    rows, classes = [], {}
+    for i, (k, m) in enumerate(metrics.items()):
+        rows.append([title_of(k), *(_g(m.get(c)) for c in METRIC_KEYS), m["status"]])
+        if m["status"] == "diverged":
+            classes[i] = {len(head) - 1: "diverged"}
+    return head, rows, classes
+
+
+def _claims_html(claims: list) -> str:
+    rows, classes = [], {}
+    for i, c in enumerate(claims):
+        rows.append([c["claim"], c.get("source", ""), c["verdict"], c.get("criterion", "")])
+        classes[i] = {2: _VERDICT_CLASS.get(c["verdict"], "")}
+    out = [_html_table(["claim", "source", "verdict", "criterion"], rows, classes),
+           "<h3>Evidence</h3>"]
+    for c in claims:
+        ev = "".join(f"<li><code>{_e(k)}</code>: {_e(v)}</li>"
+                     for k, v in c.get("evidence", {}).items())
+        out.append(f"<details><summary>{_e(c['id'])}: {_e(c['verdict'])}</summary>"
+                   f"<ul>{ev}</ul></details>")
+    return "\n".join(out)
+
+
+def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir) -> str:
+    """report.html of ``reproduce``: setup, Table I, metrics, claims, sensitivity, figures."""
+    from .study import PAPER_TABLE_I
+
+    out_dir = Path(out_dir)
+    body = [f"<h1>smctrack reproduction: {_e(scenario.name)}</h1>",
+            f"<p>{_e(scenario.description)}</p>", "<h2>Setup</h2><ul>",
+            f"<li>final time {scenario.final_time:g} s, control period "
+            f"{scenario.control.period:g} s (zero-order hold, RK4 with "
+            f"{scenario.control.substeps} step(s) per period)</li>",
+            f"<li>uncertainty factors: {_e(scenario.uncertainty.model_dump())}</li>",
+            f"<li>disturbance frame <code>{_e(scenario.disturbance.frame)}</code>, pulses: "
+            + _e("; ".join(f"{p.amplitude:g} on {p.channel} for {p.start:g} <= t < "
+                           f"{p.start + p.width:g} s" for p in scenario.disturbance.pulses))
+            + "</li></ul>"]
+    if scenario.assumptions:
+        body.append("<h3>Assumptions (the paper leaves these open)</h3><ul>"
+                    + "".join(f"<li><code>{_e(k)}</code>: {_e(v)}</li>"
+                              for k, v in scenario.assumptions.items()) + "</ul>")
+    cols = ("iae_u", "iae_w", "isv_l", "isv_r")
+    rows = [[TITLES[k], *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
+            for k in ORDER if k in metrics]
+    body += ["<h2>Table I: ours (paper's)</h2>",
+             _html_table(["controller", "IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l",
+                          "ISV tau_r"], rows),
+             "<h2>All metrics</h2>", _html_table(*_metrics_rows(metrics)),
+             "<h2>Claims of the paper, checked</h2>",
+             f"<p class=note>Ties within {REL_TOL:.0%}; verdicts are computed from this run.</p>",
+             _claims_html(claims)]
+    if sensitivity:
+        body.append("<h2>Sensitivity: how much the verdicts depend on h and switching</h2>")
+        ids = [c["id"] for c in claims]
+        rows, classes = [], {}
+        for i, cid in enumerate(ids):
+            row = [cid]
+            for j, s in enumerate(sensitivity.values()):
+                v = next((c["verdict"] for c in s["claims"] if c["id"] == cid), "n/a")
+                row.append(v)
+                classes.setdefault(i, {})[j + 1] = _VERDICT_CLASS.get(v, "")
+            rows.append(row)
+        body.append(_html_table(["claim", *sensitivity], rows, classes))
+        for label, s in sensitivity.items():
+            body += [f"<h3>{_e(label)}</h3>", _html_table(*_metrics_rows(s["metrics"]))]
+    body.append("<h2>Figures</h2>")
+    body += [_figure(out_dir / name, title) for name, title in FIGURES.items()]
+    return _page(f"smctrack reproduction: {scenario.name}", body)
+
+
+def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
+    """report.html of ``compare``: the ranking, per-trajectory tables, overlays and bar charts."""
+    body = [f"<h1>Controller comparison: {_e(doc['scenario'])}</h1>",
+            f"<p>{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
+            f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same "
+            f"plant, disturbances and seeds; start pose <code>{_e(doc['initial'])}</code> to "
+            "each path.</p>", f"<p class=note>{_e(RANKING_RULE)} Ranked metrics: "
+            f"{_e(', '.join(doc['ranking']['keys']))}; tie tolerance "
+            f"{100 * doc['ranking']['tie_tolerance']:g} %.</p>",
+            "<h2>Overall ranking</h2>", _html_table(*_compare_overview_rows(doc))]
+    for t in doc["metrics"]:
+        kind = doc["trajectories"].get(t, {}).get("kind", "")
+        head, rows = _compare_traj_rows(doc, t)
+        classes = {i: {2: "diverged"} for i, r in enumerate(rows) if r[2].startswith("diverged")}
+        body += [f"<h2>Trajectory <code>{_e(t)}</code> ({_e(kind)})</h2>",
+                 _html_table(head, rows, classes)]
+        if t in path_figs:
+            body.append(_figure(path_figs[t], f"Paths on {t}"))
+    if bar_figs:
+        body.append("<h2>Metrics per trajectory</h2>")
+        body += [_figure(p, k) for k, p in bar_figs.items()]
+    return _page(f"smctrack compare: {doc['scenario']}", body)

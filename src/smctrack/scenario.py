@@ -7,27 +7,35 @@ collected into a :class:`ScenarioError` whose lines name the file and the field 
 from __future__ import annotations
 
 import difflib
+import functools
 import math
+import operator
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .disturbance import Disturbance
 from .kinematic import KinematicGains
-from .reference import Sinusoid
+from .metrics import METRIC_KEYS
+from .reference import TRAJECTORIES, Sinusoid
 from .robot import RobotParams, Uncertainty
 from .simulate import Setup
 from .smc import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams
 
-__all__ = ["Scenario", "ScenarioError", "load_scenario", "loads_scenario", "dump_scenario"]
+__all__ = ["Scenario", "ScenarioError", "CompareSettings", "load_scenario", "loads_scenario",
+           "dump_scenario", "OWN_REFERENCE"]
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
 ControllerParams = Annotated[NTSMParams | NFTSMParams | TNTSMParams, Field(discriminator="kind")]
-ReferenceParams = Annotated[Sinusoid, Field(discriminator="kind")]
+#: any trajectory of the library, chosen by its ``kind``
+ReferenceParams = Annotated[functools.reduce(operator.or_, TRAJECTORIES.values()),
+                            Field(discriminator="kind")]
+#: the name under which ``[compare]`` refers to the scenario's own ``[reference]``
+OWN_REFERENCE = "reference"
 
 
 class InitialState(BaseModel):
@@ -54,6 +62,42 @@ class ControlSettings(BaseModel):
     state_bound: float = Field(1e4, gt=0, allow_inf_nan=False)
 
 
+def _unique(v: tuple[str, ...] | None, what: str):
+    if v is not None:
+        dup = sorted({x for x in v if v.count(x) > 1})
+        if dup:
+            raise ValueError(f"each {what} at most once, repeated: {', '.join(dup)}")
+    return v
+
+
+class CompareSettings(BaseModel):
+    """What ``smctrack compare`` runs: controllers x trajectories, and how it ranks them."""
+
+    model_config = _STRICT
+    trajectories: tuple[str, ...] | None = Field(
+        None, min_length=1, description="names of [trajectories.NAME] or 'reference'; "
+        "default: the reference, then every [trajectories.NAME]")
+    controllers: tuple[str, ...] | None = Field(
+        None, min_length=1, description="labels of [controllers.LABEL]; default: all")
+    initial: Literal["relative", "absolute"] = "relative"
+    rank_metrics: tuple[str, ...] = Field(METRIC_KEYS, min_length=1)
+    tie_tolerance: float = Field(0.01, ge=0, lt=1, allow_inf_nan=False,
+                                 description="relative tolerance within which values tie")
+
+    @field_validator("trajectories", "controllers")
+    @classmethod
+    def _no_repeats(cls, v):
+        return _unique(v, "name")
+
+    @field_validator("rank_metrics")
+    @classmethod
+    def _known_metrics(cls, v):
+        bad = [k for k in v if k not in METRIC_KEYS]
+        if bad:
+            raise ValueError(f"unknown metric {bad[0]!r} (known: {', '.join(METRIC_KEYS)})")
+        return _unique(v, "metric")
+
+
 class Scenario(BaseModel):
     """A validated scenario; :meth:`setups` builds one :class:`Setup` per controller."""
 
@@ -69,19 +113,28 @@ class Scenario(BaseModel):
     disturbance: Disturbance = Disturbance()
     control: ControlSettings = ControlSettings()
     controllers: dict[str, ControllerParams] = Field(min_length=1)
+    trajectories: dict[str, ReferenceParams] = {}
+    compare: CompareSettings | None = None
     assumptions: dict[str, str] = {}
 
     @model_validator(mode="before")
     @classmethod
     def _kind_from_label(cls, data: Any):
-        """``[controllers.ntsm]`` without ``kind`` means kind = "ntsm"."""
-        if isinstance(data, dict) and isinstance(data.get("controllers"), dict):
-            ctrls = {}
-            for label, params in data["controllers"].items():
-                if isinstance(params, dict) and "kind" not in params and label in CONTROLLERS:
-                    params = {**params, "kind": label}
-                ctrls[label] = params
-            data = {**data, "controllers": ctrls}
+        """``[controllers.ntsm]`` / ``[trajectories.circle]`` without ``kind`` mean kind = label;
+        ``[reference]`` without ``kind`` is the paper's sinusoid."""
+        if not isinstance(data, dict):
+            return data
+        for table, registry in (("controllers", CONTROLLERS), ("trajectories", TRAJECTORIES)):
+            if isinstance(data.get(table), dict):
+                entries = {}
+                for label, params in data[table].items():
+                    if isinstance(params, dict) and "kind" not in params and label in registry:
+                        params = {**params, "kind": label}
+                    entries[label] = params
+                data = {**data, table: entries}
+        ref = data.get("reference")
+        if isinstance(ref, dict) and "kind" not in ref:
+            data = {**data, "reference": {**ref, "kind": "sinusoid"}}
         return data
 
     @model_validator(mode="after")
@@ -96,6 +149,29 @@ class Scenario(BaseModel):
             raise ValueError("final_time: must be a whole number of control periods")
         if n > 50_000_000:
             raise ValueError(f"final_time / control.period: at most 5e7 samples, got {n}")
+        return self
+
+    @model_validator(mode="after")
+    def _trajectories(self):
+        if OWN_REFERENCE in self.trajectories:
+            raise ValueError(f"trajectories.{OWN_REFERENCE}: the name '{OWN_REFERENCE}' means "
+                             "the scenario's [reference]; choose another name")
+        for name, curve in [("reference", self.reference),
+                            *((f"trajectories.{k}", v) for k, v in self.trajectories.items())]:
+            span = curve.time_span()
+            if span is not None and not (span[0] <= 0.0 and span[1] >= self.final_time):
+                raise ValueError(f"{name}: the path is defined for {span[0]:g} <= t <= "
+                                 f"{span[1]:g} s; the run needs 0 <= t <= {self.final_time:g} s")
+        if self.compare is not None:
+            known = [OWN_REFERENCE, *self.trajectories]
+            for n in self.compare.trajectories or ():
+                if n not in known:
+                    raise ValueError(f"compare.trajectories: unknown trajectory {n!r} "
+                                     f"(known: {', '.join(known)})")
+            for n in self.compare.controllers or ():
+                if n not in self.controllers:
+                    raise ValueError(f"compare.controllers: unknown controller {n!r} "
+                                     f"(known: {', '.join(self.controllers)})")
         return self
 
     def setups(self, only: list[str] | None = None) -> list[Setup]:
@@ -113,7 +189,10 @@ class Scenario(BaseModel):
         ]
 
     def with_changes(self, **update) -> Scenario:
-        """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``."""
+        """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``.
+
+        A table whose ``kind`` changes (e.g. ``reference={"kind": "circle"}``) is replaced whole.
+        """
         data = self.model_dump(mode="python")
         for key, val in update.items():
             if isinstance(val, dict) and isinstance(data.get(key), dict):
@@ -124,6 +203,8 @@ class Scenario(BaseModel):
 
 
 def _merge(a: dict, b: dict) -> dict:
+    if "kind" in b and b["kind"] != a.get("kind", b["kind"]):
+        return dict(b)
     out = dict(a)
     for k, v in b.items():
         out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
@@ -199,8 +280,8 @@ def _format_errors(exc: ValidationError, source: str) -> list[str]:
     lines = []
     for err in exc.errors(include_url=False):
         loc = tuple(err["loc"])
-        if not loc:
-            lines.append(f"{source}: (top level): {err['msg']}")
+        if not loc:  # a model-level check: its message starts with the field it names
+            lines.append(f"{source}: {err['msg'].removeprefix('Value error, ')}")
             continue
         known, path = _walk(loc)
         msg = err["msg"].removeprefix("Value error, ")
@@ -211,14 +292,15 @@ def _format_errors(exc: ValidationError, source: str) -> list[str]:
     return lines
 
 
-def loads_scenario(text: str, source: str = "<string>") -> Scenario:
-    """Parse and validate TOML text."""
+def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenario:
+    """Parse and validate TOML text; relative file names (CSV paths) resolve against
+    ``base_dir`` (default: the working directory)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([f"{source}: not valid TOML: {exc}"]) from None
     try:
-        return Scenario.model_validate(data)
+        return Scenario.model_validate(data, context={"base_dir": base_dir})
     except ValidationError as exc:
         raise ScenarioError(_format_errors(exc, source)) from None
 
@@ -232,9 +314,12 @@ def load_scenario(path) -> Scenario:
         raise ScenarioError([f"{path}: no such file"]) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError([f"{path}: cannot read: {exc}"]) from None
-    return loads_scenario(text, str(path))
+    return loads_scenario(text, str(path), base_dir=path.parent)
 
 
 def dump_scenario(scenario: Scenario) -> str:
     """TOML text that :func:`loads_scenario` reads back to an equal Scenario."""
-    return tomli_w.dumps(scenario.model_dump(mode="python", exclude_none=True))
+    data = scenario.model_dump(mode="python", exclude_none=True)
+    if not data.get("trajectories"):
+        data.pop("trajectories", None)
+    return tomli_w.dumps(data)

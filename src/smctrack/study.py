@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from importlib import resources
 from pathlib import Path
 
@@ -44,7 +45,7 @@ def _scenario_dir():
     return resources.files("smctrack") / "scenarios"
 
 
-BUILTIN_SCENARIOS = ("paper",)
+BUILTIN_SCENARIOS = ("paper", "library")
 
 
 def builtin_scenario(name: str) -> Scenario:
@@ -87,11 +88,16 @@ def metrics_document(scenario: Scenario, results: dict[str, Result]) -> dict:
 
 def write_run_outputs(scenario: Scenario, results: dict[str, Result], out_dir,
                       signals: bool = False) -> list[Path]:
-    """metrics.json (+ optional per-controller signals .npz) for one scenario run."""
+    """metrics.json (+ optional per-controller signals .npz) for one scenario run.
+
+    The saved signals carry the robot's nominal geometry in ``meta["robot"]`` (for ``animate``).
+    """
     out_dir = Path(out_dir)
     written = [atomic_write_json(out_dir / "metrics.json", metrics_document(scenario, results))]
     if signals:
+        robot = scenario.robot.model_dump()
         for label, r in results.items():
+            r = replace(r, meta={**r.meta, "robot": robot})
             written.append(r.save(out_dir / f"signals_{label}.npz"))
     return written
 
@@ -143,5 +149,7 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
         written.append(atomic_write_json(out_dir / "sensitivity.json", sens))
     written.append(atomic_write_text(
         out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)))
+    written.append(atomic_write_text(
+        out_dir / "report.html", report.study_html(scenario, metrics, claims, sens, out_dir)))
     return {"metrics": metrics, "claims": claims, "sensitivity": sens,
             "files": [str(p) for p in written]}

@@ -1,0 +1,138 @@
+"""animate: the robot moves in the GIF, still frames, CLI inputs and errors."""
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from smctrack import dump_scenario
+from smctrack.animate import PLATFORM_COLOR, Geometry, _footprint
+from smctrack.cli import main
+
+PLATFORM = np.array([int(PLATFORM_COLOR[i:i + 2], 16) for i in (1, 3, 5)])
+
+
+def _robot_centroid(im: Image.Image):
+    """Pixel centroid (x, y) and pixel count of the platform's colour in one frame."""
+    a = np.asarray(im.convert("RGB")).astype(int)
+    mask = np.all(np.abs(a - PLATFORM) <= 20, axis=-1)
+    ys, xs = np.nonzero(mask)
+    return (xs.mean(), ys.mean(), int(mask.sum())) if xs.size else (None, None, 0)
+
+
+@pytest.fixture(scope="module")
+def saved_run(paper, tmp_path_factory):
+    """A 3 s scenario and the signals of its runs, saved by `smctrack simulate --signals`."""
+    d = tmp_path_factory.mktemp("anim")
+    f = d / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=3.0, name="short")))
+    res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(d / "run"), "--signals",
+                                    "--no-figures"])
+    assert res.exit_code == 0, res.output
+    return f, d / "run" / "signals_tntsm.npz"
+
+
+def test_footprint_geometry():
+    g = Geometry(b=0.75, r=0.15, d=0.3)
+    platform, right, left, (mx, my) = _footprint(1.0, 2.0, np.pi / 2, g)
+    assert (mx, my) == pytest.approx((1.0, 1.7))            # axle midpoint d behind P_c
+    assert np.mean(right, axis=0) == pytest.approx((1.75, 1.7))  # right wheel at +b, heading +y
+    assert np.mean(left, axis=0) == pytest.approx((0.25, 1.7))
+    span = np.ptp(np.array(right), axis=0)
+    assert span[1] == pytest.approx(2 * g.r)                 # wheel length = diameter
+
+
+def test_gif_shows_the_robot_moving(saved_run, tmp_path):
+    _, npz = saved_run
+    gif = tmp_path / "a.gif"
+    res = CliRunner().invoke(main, ["animate", str(npz), "--out", str(gif), "--frames", "4",
+                                    "--dpi", "40", "--fps", "5"])
+    assert res.exit_code == 0, res.output
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames == 4
+        frames = []
+        for i in range(im.n_frames):
+            im.seek(i)
+            frames.append(im.convert("RGB").copy())
+    cents = [_robot_centroid(f) for f in frames]
+    assert all(n > 50 for _, _, n in cents), cents            # the platform is drawn in each
+    xs = [c[0] for c in cents]
+    assert xs[-1] - xs[0] > 5 and np.all(np.diff(xs) > 0), xs  # moving right along the path
+    a0, a3 = (np.asarray(f).astype(int) for f in (frames[0], frames[3]))
+    assert np.mean(np.any(a0 != a3, axis=-1)) > 0.001
+
+
+def test_still_frame_is_the_robot_at_that_time(saved_run, tmp_path):
+    _, npz = saved_run
+    out = {}
+    for t in ("0", "3"):
+        png = tmp_path / f"s{t}.png"
+        res = CliRunner().invoke(main, ["animate", str(npz), "--out", str(png), "--still", t,
+                                        "--dpi", "40"])
+        assert res.exit_code == 0, res.output
+        with Image.open(png) as im:
+            assert im.format == "PNG"
+            a = np.asarray(im.convert("RGB"))
+            assert len(np.unique(a.reshape(-1, 3), axis=0)) > 20   # not blank
+            out[t] = _robot_centroid(im)
+    assert out["0"][2] > 50 and out["3"][2] > 50
+    assert out["3"][0] - out["0"][0] > 5
+
+
+def test_animate_from_a_scenario_with_a_controller(saved_run, tmp_path):
+    sc, _ = saved_run
+    gif = tmp_path / "b.gif"
+    res = CliRunner().invoke(main, ["animate", str(sc), "--controller", "ntsm", "--out",
+                                    str(gif), "--frames", "3", "--dpi", "30"])
+    assert res.exit_code == 0, res.output
+    with Image.open(gif) as im:
+        assert im.n_frames == 3
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--controller", "nope", "--out", "x.gif"], "controller: 'nope' is not in the scenario"),
+    (["--out", "x.avi"], "out: expected a .gif or .mp4"),
+    (["--out", "x.png", "--still", "99"], "still: the time must be in [0, 3] s"),
+    (["--out", "x.gif", "--still", "1"], "a still frame is a .png"),
+])
+def test_animate_errors_are_one_line_exit_2(saved_run, tmp_path, args, needle):
+    sc, _ = saved_run
+    args = [a if a not in ("x.gif", "x.avi", "x.png") else str(tmp_path / a) for a in args]
+    res = CliRunner().invoke(main, ["animate", str(sc), "--frames", "2", *args])
+    assert res.exit_code == 2
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and needle in errors[0], res.output
+    assert not list(tmp_path.iterdir())
+
+
+def test_mp4_without_ffmpeg_names_ffmpeg(saved_run, tmp_path, monkeypatch):
+    import smctrack.animate as anim
+
+    _, npz = saved_run
+    monkeypatch.setattr(anim.shutil, "which", lambda name: None)
+    res = CliRunner().invoke(main, ["animate", str(npz), "--out", str(tmp_path / "a.mp4"),
+                                    "--frames", "2"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines()[-1].startswith("error: out: writing .mp4 needs ffmpeg")
+    assert not (tmp_path / "a.mp4").exists()
+
+
+@pytest.mark.skipif(__import__("shutil").which("ffmpeg") is None, reason="ffmpeg not installed")
+def test_mp4_with_ffmpeg(saved_run, tmp_path):
+    _, npz = saved_run
+    mp4 = tmp_path / "a.mp4"
+    res = CliRunner().invoke(main, ["animate", str(npz), "--out", str(mp4), "--frames", "3",
+                                    "--dpi", "30"])
+    assert res.exit_code == 0, res.output
+    data = mp4.read_bytes()
+    assert data[4:8] == b"ftyp" and len(data) > 1000
+
+
+def test_missing_or_bad_npz(tmp_path):
+    res = CliRunner().invoke(main, ["animate", str(tmp_path / "no.npz"), "--out",
+                                    str(tmp_path / "a.gif")])
+    assert res.exit_code == 2 and "no such file" in res.output
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    res = CliRunner().invoke(main, ["animate", str(bad), "--out", str(tmp_path / "a.gif")])
+    assert res.exit_code == 2 and "not a saved smctrack result" in res.output

@@ -1,0 +1,145 @@
+"""compare: the ranking rule, the start pose, same plant/disturbances, and the CLI outputs."""
+
+import csv
+import io
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from smctrack import METRIC_KEYS, load_scenario
+from smctrack.cli import main
+from smctrack.compare import compare_plan, rank_table, run_compare, start_state
+
+
+def _m(status="ok", **vals):
+    return {**{k: None for k in METRIC_KEYS}, **vals, "status": status}
+
+
+DIV = _m("diverged", t_stop=0.1)
+
+
+def test_ranks_lower_is_better_ties_share_and_diverged_last():
+    metrics = {"p": {"a": _m(iae_u=1.0, chattering=5.0), "b": _m(iae_u=2.0, chattering=5.02),
+                     "c": DIV}}
+    rk = rank_table(metrics, ("iae_u", "chattering"))
+    r = rk["ranks"]["p"]
+    assert r["a"] == {"iae_u": 1, "chattering": 1.5}  # 5.02 is within 1 % of 5.0: a tie
+    assert r["b"] == {"iae_u": 2, "chattering": 1.5}
+    assert r["c"] == {"iae_u": 3, "chattering": 3}
+    assert rk["trajectory_score"]["p"] == {"a": 1.25, "b": 1.75, "c": 3.0}
+    assert rk["order"] == ["a", "b", "c"] and rk["rank"] == {"a": 1, "b": 2, "c": 3}
+    assert rk["diverged"] == {"a": 0, "b": 0, "c": 1}
+    strict = rank_table(metrics, ("iae_u", "chattering"), tie_tolerance=0.0)["ranks"]["p"]
+    assert strict["a"]["chattering"] == 1 and strict["b"]["chattering"] == 2
+
+
+def test_two_diverged_share_the_last_places_and_na_is_not_ranked():
+    metrics = {"p": {"a": _m(iae_u=3.0, chattering=math.nan), "b": _m(iae_u=1.0, chattering=2.0),
+                     "c": DIV, "d": DIV}}
+    r = rank_table(metrics, ("iae_u", "chattering"))["ranks"]["p"]
+    assert r["b"]["iae_u"] == 1 and r["a"]["iae_u"] == 2
+    assert r["c"]["iae_u"] == r["d"]["iae_u"] == 3.5
+    assert r["a"]["chattering"] is None and r["b"]["chattering"] == 1
+    assert r["c"]["chattering"] == 2.5
+
+
+def test_overall_is_the_mean_rank_over_trajectories_and_metrics():
+    metrics = {"p": {"a": _m(iae_u=1.0), "b": _m(iae_u=2.0), "c": _m(iae_u=3.0)},
+               "q": {"a": _m(iae_u=3.0), "b": _m(iae_u=1.0), "c": _m(iae_u=2.0)},
+               "r": {"a": _m(iae_u=3.0), "b": _m(iae_u=1.0), "c": DIV}}
+    rk = rank_table(metrics, ("iae_u",))
+    assert rk["score"] == {"a": pytest.approx(6 / 3), "b": pytest.approx(4 / 3),
+                           "c": pytest.approx(8 / 3)}
+    assert rk["order"] == ["b", "a", "c"] and rk["rank"] == {"b": 1, "a": 2, "c": 3}
+    assert rk["trajectory_rank"]["q"] == {"b": 1, "c": 2, "a": 3}
+    # equal scores: fewer diverged runs first
+    tie = {"p": {"a": _m(iae_u=1.0), "b": _m(iae_u=2.0)}, "q": {"a": DIV, "b": _m(iae_u=1.0)}}
+    rk = rank_table(tie, ("iae_u",))
+    assert rk["score"]["a"] == rk["score"]["b"] == 1.5
+    assert rk["rank"] == {"b": 1, "a": 2}
+
+
+def test_plan_defaults_and_relative_start(compare_scenario_file):
+    sc = load_scenario(compare_scenario_file)
+    plan = compare_plan(sc)
+    assert list(plan.trajectories) == ["reference", "line", "circle"]  # default: all, in order
+    assert plan.controllers == ("ntsm", "tntsm", "wild") and plan.initial == "relative"
+    assert start_state(sc, sc.reference) == pytest.approx(sc.initial.as_tuple(), abs=1e-12)
+    assert start_state(sc, sc.trajectories["line"], "absolute") == sc.initial.as_tuple()
+
+
+def test_same_start_error_and_same_disturbance_on_every_path(compare_scenario_file):
+    """relative start: each path starts with the scenario's initial tracking error; the
+    disturbance (and every other setting) is the scenario's on every run."""
+    sc = load_scenario(compare_scenario_file).with_changes(
+        compare={"controllers": ["ntsm"]}, final_time=0.5,
+        disturbance={"pulses": [{"start": 0.1, "width": 0.2, "channel": "u", "amplitude": 7.0}]})
+    seen = {}
+    metrics = run_compare(sc, on_results=lambda name, res: seen.update({name: res["ntsm"]}))
+    assert set(metrics) == set(seen) == {"reference", "line", "circle"}
+    e0 = {n: r.error[0] for n, r in seen.items()}
+    for n in ("line", "circle"):
+        np.testing.assert_allclose(e0[n], e0["reference"], atol=1e-12)
+        np.testing.assert_array_equal(seen[n]["dist_f"], seen["reference"]["dist_f"])
+        assert seen[n].meta == seen["reference"].meta
+    assert np.max(seen["reference"]["dist_f"]) == 7.0
+    assert not np.allclose(seen["line"].ref[:, :2], seen["reference"].ref[:, :2])
+
+
+def test_compare_cli_writes_ranked_tables_and_figures(compare_run):
+    res, out = compare_run
+    assert res.exit_code == 0, res.output
+    assert "Overall ranking" in res.output and "T-NTSM" in res.output
+    for name in ("compare.json", "ranking.md", "ranking.csv", "report.html",
+                 "paths_reference.png", "paths_line.png", "paths_circle.png",
+                 *(f"bar_{k}.png" for k in METRIC_KEYS)):
+        assert (out / name).stat().st_size > 0, name
+    rows = list(csv.DictReader(io.StringIO((out / "ranking.csv").read_text())))
+    assert len(rows) == 9
+    assert {(r["trajectory"], r["controller"]) for r in rows} == {
+        (t, c) for t in ("reference", "line", "circle") for c in ("ntsm", "tntsm", "wild")}
+    for r in rows:
+        if r["controller"] == "wild":  # diverges: last on every metric and overall
+            assert r["status"] == "diverged" and float(r["t_stop"]) < 0.1
+            assert all(r[f"rank_{k}"] == "3" for k in METRIC_KEYS) and r["iae_u"] == ""
+            assert r["trajectory_rank"] == "3" and r["overall_rank"] == "3"
+        else:
+            assert r["status"] == "ok" and float(r["iae_u"]) > 0
+            assert float(r[f"rank_{METRIC_KEYS[0]}"]) in (1.0, 1.5, 2.0)
+    doc = json.loads((out / "compare.json").read_text())
+    assert doc["ranking"]["order"][-1] == "wild" and doc["trajectories"]["circle"]["radius"] == 1.5
+    md = (out / "ranking.md").read_text()
+    assert "## Trajectory `circle` (circle)" in md and "diverged at" in md
+
+
+def test_compare_bad_path_fails_before_simulating(compare_scenario_file, tmp_path):
+    sc = load_scenario(compare_scenario_file)
+    f = tmp_path / "tight.toml"
+    from smctrack import dump_scenario
+
+    f.write_text(dump_scenario(sc.with_changes(
+        trajectories={"line": {"kind": "circle", "radius": 0.1, "speed": 0.5}})))  # R < d
+    res = CliRunner().invoke(main, ["compare", str(f), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1
+    assert errors[0].startswith("error: trajectories.line: reference: the reference robot would "
+                                "have to reverse")
+    assert "simulating" not in res.output and not (tmp_path / "o").exists()
+
+
+def test_builtin_library_scenario_covers_every_trajectory_kind():
+    from dataclasses import replace
+
+    from smctrack import TRAJECTORIES, builtin_scenario
+
+    sc = builtin_scenario("library")
+    plan = compare_plan(sc)
+    assert {c.kind for c in plan.trajectories.values()} == set(TRAJECTORIES)
+    setup = sc.setups()[0]
+    for curve in plan.trajectories.values():  # every reference robot is valid for the whole run
+        ref = replace(setup, reference=curve).reference_samples()
+        assert ref.t[-1] == sc.final_time and np.min(ref.column("u")) > 0.05

@@ -1,0 +1,80 @@
+"""report.html of reproduce and compare: self-contained, and rendered by headless Chromium."""
+
+import base64
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None,
+    reason="headless Chromium is not installed (apt-get install chromium); .ci/run installs it")
+
+# verdict and status cell backgrounds of report.py's CSS
+HOLDS, FAILS, UNSURE = (212, 237, 218), (248, 215, 218), (255, 243, 205)
+TNTSM_RED = (214, 39, 40)  # T-NTSM's line colour in the figures
+
+
+def _run(fixture_value):
+    res, out = fixture_value
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.mark.parametrize("which,n_figures", [("reproduce_run", 7), ("compare_run", 11)])
+def test_report_html_is_self_contained(which, n_figures, request):
+    out = _run(request.getfixturevalue(which))
+    text = (out / "report.html").read_text()
+    assert text.startswith("<!DOCTYPE html>") and text.rstrip().endswith("</html>")
+    assert not re.search(r"""(src|href)\s*=\s*["'](https?:|//|file:)""", text)
+    assert "<script" not in text and "<link" not in text
+    uris = re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)
+    assert len(uris) == n_figures
+    assert all(base64.b64decode(u)[:8] == b"\x89PNG\r\n\x1a\n" for u in uris)
+
+
+def test_study_report_colours_every_verdict(reproduce_run):
+    out = _run(reproduce_run)
+    text = (out / "report.html").read_text()
+    import json
+
+    claims = json.loads((out / "claims.json").read_text())["claims"]
+    cls = {"holds": "holds", "does not hold": "fails", "inconclusive": "unsure"}
+    for c in claims:
+        assert f'<td class="{cls[c["verdict"]]}">{c["verdict"]}</td>' in text
+
+
+def _screenshot(html, png, tmp_path):
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+           "--no-first-run", "--disable-background-networking", "--disable-component-update",
+           "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={png}",
+           "--window-size=1200,2000", html.resolve().as_uri()]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    assert png.is_file(), proc.stderr[-2000:]
+    from PIL import Image
+
+    with Image.open(png) as im:
+        return np.asarray(im.convert("RGB")).astype(int)
+
+
+def _count(img, rgb, tol=4) -> int:
+    return int(np.sum(np.all(np.abs(img - np.array(rgb)) <= tol, axis=-1)))
+
+
+@needs_chromium
+@pytest.mark.parametrize("which", ["reproduce_run", "compare_run"])
+def test_report_renders_in_headless_chromium(which, request, tmp_path):
+    out = _run(request.getfixturevalue(which))
+    img = _screenshot(out / "report.html", tmp_path / "shot.png", tmp_path)
+    assert img.shape == (2000, 1200, 3)
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 50   # not one colour
+    ink = np.mean(np.any(img < 235, axis=-1))
+    assert 0.03 < ink < 0.8, ink                               # text and tables, not blank
+    if which == "reproduce_run":  # the coloured verdict cells are on the first screen
+        assert sum(_count(img, c) for c in (HOLDS, FAILS, UNSURE)) > 2000
+    else:  # the diverged run's status cell and the first embedded path figure
+        assert _count(img, FAILS) > 500
+        assert _count(img, TNTSM_RED, tol=30) > 100
