@@ -89,6 +89,20 @@ def test_animate_from_a_scenario_with_a_controller(saved_run, tmp_path):
         assert im.n_frames == 3
 
 
+def test_animate_a_named_trajectory_of_a_scenario(compare_scenario_file, tmp_path):
+    png = {}
+    for extra in ([], ["--trajectory", "circle"]):
+        out = tmp_path / f"s{len(extra)}.png"
+        res = CliRunner().invoke(main, ["animate", str(compare_scenario_file), "--out", str(out),
+                                        "--still", "1", "--dpi", "30", *extra])
+        assert res.exit_code == 0, res.output
+        png[len(extra)] = np.asarray(Image.open(out).convert("RGB")).astype(int)
+    assert np.mean(np.any(png[0] != png[2], axis=-1)) > 0.01  # another path is drawn
+    res = CliRunner().invoke(main, ["animate", str(compare_scenario_file), "--out",
+                                    str(tmp_path / "x.gif"), "--trajectory", "nope"])
+    assert res.exit_code == 2 and "trajectory: 'nope' is not in" in res.output
+
+
 @pytest.mark.parametrize("args,needle", [
     (["--controller", "nope", "--out", "x.gif"], "controller: 'nope' is not in the scenario"),
     (["--out", "x.avi"], "out: expected a .gif or .mp4"),

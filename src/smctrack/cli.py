@@ -136,6 +136,9 @@ def compare(scenario, out_dir, figures):
 @click.option("--controller", default=None,
               help="label of the controller to simulate when SOURCE is a scenario "
                    "(default: the first)")
+@click.option("--trajectory", default=None,
+              help="with a scenario: run on this [trajectories.NAME] (start pose as in compare) "
+                   "instead of [reference]")
 @click.option("--frames", type=click.IntRange(2, 5000), default=100, show_default=True,
               help="number of frames, spread evenly over the run")
 @click.option("--fps", type=click.FloatRange(0, 120, min_open=True), default=20.0,
@@ -144,14 +147,14 @@ def compare(scenario, out_dir, figures):
 @click.option("--still", "still_t", type=float, default=None,
               help="write only the frame at this time [s], as a PNG")
 @_guard
-def animate(source, out_file, controller, frames, fps, dpi, still_t):
+def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario."""
     from . import animate as anim
 
     con = _console()
     t0 = time.perf_counter()
     anim.check_output(out_file, still=still_t is not None)  # before any simulation
-    result, robot = _load_run(source, controller, con)
+    result, robot = _load_run(source, controller, trajectory, con)
     if still_t is not None:
         path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
     else:
@@ -160,14 +163,15 @@ def animate(source, out_file, controller, frames, fps, dpi, still_t):
     con.print(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
 
 
-def _load_run(source: str, controller: str | None, con):
+def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     """(Result, RobotParams or None) from a saved .npz or by simulating a scenario."""
     from .result import Result
 
     p = Path(source)
     if p.suffix == ".npz":
-        if controller is not None:
-            raise ValueError("controller: --controller only applies when SOURCE is a scenario")
+        if controller is not None or trajectory is not None:
+            raise ValueError("controller: --controller and --trajectory only apply when SOURCE "
+                             "is a scenario")
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
         try:
@@ -183,6 +187,17 @@ def _load_run(source: str, controller: str | None, con):
         raise ValueError(f"controller: '{label}' is not in the scenario "
                          f"(known: {', '.join(sc.controllers)})")
     setup = sc.setups([label])[0]
+    if trajectory is not None:
+        from dataclasses import replace
+
+        from .compare import compare_plan, start_state
+
+        if trajectory not in sc.trajectories:
+            raise ValueError(f"trajectory: '{trajectory}' is not in the scenario's "
+                             f"[trajectories] (known: {', '.join(sc.trajectories) or 'none'})")
+        curve = sc.trajectories[trajectory]
+        setup = replace(setup, reference=curve,
+                        initial=start_state(sc, curve, compare_plan(sc).initial, setup.t0))
     con.print(f"[dim]simulating {label} (h = {setup.period:g} s)[/dim]")
     return simulate(setup), sc.robot
 
