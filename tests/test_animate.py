@@ -12,6 +12,12 @@ from smctrack.cli import main
 PLATFORM = np.array([int(PLATFORM_COLOR[i:i + 2], 16) for i in (1, 3, 5)])
 
 
+
+def _n_colours(img) -> int:
+    """Number of distinct RGB colours of an (h, w, 3) image."""
+    a = np.asarray(img).astype(np.int64)
+    return int(np.unique((a[..., 0] << 16) | (a[..., 1] << 8) | a[..., 2]).size)
+
 def _robot_centroid(im: Image.Image):
     """Pixel centroid (x, y) and pixel count of the platform's colour in one frame."""
     a = np.asarray(im.convert("RGB")).astype(int)
@@ -73,7 +79,7 @@ def test_still_frame_is_the_robot_at_that_time(saved_run, tmp_path):
         with Image.open(png) as im:
             assert im.format == "PNG"
             a = np.asarray(im.convert("RGB"))
-            assert len(np.unique(a.reshape(-1, 3), axis=0)) > 20   # not blank
+            assert _n_colours(a) > 20   # not blank
             out[t] = _robot_centroid(im)
     assert out["0"][2] > 50 and out["3"][2] > 50
     assert out["3"][0] - out["0"][0] > 5

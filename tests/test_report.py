@@ -18,6 +18,12 @@ HOLDS, FAILS, UNSURE = (212, 237, 218), (248, 215, 218), (255, 243, 205)
 TNTSM_RED = (214, 39, 40)  # T-NTSM's line colour in the figures
 
 
+
+def _n_colours(img) -> int:
+    """Number of distinct RGB colours of an (h, w, 3) image."""
+    a = np.asarray(img).astype(np.int64)
+    return int(np.unique((a[..., 0] << 16) | (a[..., 1] << 8) | a[..., 2]).size)
+
 def _run(fixture_value):
     res, out = fixture_value
     assert res.exit_code == 0, res.output
@@ -70,7 +76,7 @@ def test_report_renders_in_headless_chromium(which, request, tmp_path):
     out = _run(request.getfixturevalue(which))
     img = _screenshot(out / "report.html", tmp_path / "shot.png", tmp_path)
     assert img.shape == (2000, 1200, 3)
-    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 50   # not one colour
+    assert _n_colours(img) > 50   # not one colour
     ink = np.mean(np.any(img < 235, axis=-1))
     assert 0.03 < ink < 0.8, ink                               # text and tables, not blank
     if which == "reproduce_run":  # the coloured verdict cells are on the first screen
