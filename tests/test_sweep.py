@@ -1,0 +1,179 @@
+"""Batch kernel and Monte-Carlo sweeps: agreement, determinism, resume, Dask."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from smctrack import CONTROLLERS, METRIC_KEYS, compute_metrics, dump_scenario, simulate
+from smctrack.actuation import MotorParams, NoiseParams
+from smctrack.batch import simulate_batch
+from smctrack.sweep import SweepPlan, draw_values, read_rows, run_sweep
+
+SWEEP = """
+[sweep]
+runs = 6
+seed = 11
+
+[sweep.vary."uncertainty.m_c"]
+dist = "uniform"
+low = 0.8
+high = 1.4
+
+[sweep.vary."disturbance.pulses.0.amplitude"]
+dist = "normal"
+mean = 10.0
+std = 3.0
+
+[sweep.vary."controllers.*.kappa"]
+dist = "choice"
+values = [60.0, 90.0]
+
+[sweep.vary."initial.phi"]
+dist = "uniform"
+low = 0.0
+high = 2.0
+"""
+
+
+@pytest.fixture
+def sweep_toml(paper):
+    sc = paper.with_changes(final_time=0.5, disturbance={"pulses": [
+        {"start": 0.1, "width": 0.2, "channel": "u", "amplitude": 10.0}]})
+    return dump_scenario(sc) + SWEEP
+
+
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_batch_metrics_equal_single_runs(paper, name):
+    base = paper.with_changes(final_time=0.5).setups(["ntsm"])[0]
+    kw = {"switching": "sat", "boundary_layer": 1.0} if "switching" in CONTROLLERS[
+        name].params.model_fields else {}
+    setups = [dataclasses.replace(base, controller=CONTROLLERS[name].params(**kw),
+                                  initial=(0.0, 0.0, 1.0 + 0.1 * i, 0.0, 0.0)) for i in range(3)]
+    for s, b in zip(setups, simulate_batch(setups), strict=True):
+        m = compute_metrics(simulate(s))
+        assert m["status"] == b["status"]
+        for k in METRIC_KEYS:
+            assert b[k] == pytest.approx(m[k], rel=1e-9, abs=1e-12)
+
+
+def test_batch_with_motor_noise_limits_and_divergence(paper):
+    base = paper.with_changes(final_time=0.3, control={"substeps": 4}).setups(["tntsm"])[0]
+    setups = [
+        dataclasses.replace(base, motor=MotorParams(), torque_limit=20.0,
+                            noise=NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), seed=i))
+        for i in range(2)]
+    for s, b in zip(setups, simulate_batch(setups), strict=True):
+        m = compute_metrics(simulate(s))
+        assert m["status"] == b["status"] == "saturated"
+        for k in METRIC_KEYS:
+            assert b[k] == pytest.approx(m[k], rel=1e-9, abs=1e-12)
+    from smctrack import NTSMParams, Setup
+
+    bad = Setup(controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"), period=0.01,
+                final_time=2.0, state_bound=1e3)
+    (b,) = simulate_batch([bad])
+    r = simulate(bad)
+    assert b["status"] == "diverged" and b["iae_u"] is None
+    assert b["t_stop"] == pytest.approx(r.t_stop)
+
+
+def test_draws_depend_on_seed_and_index_only(sweep_toml):
+    plan = SweepPlan(sweep_toml, runs=6, seed=11)
+    spec = plan.spec
+    a = [draw_values(spec, 11, i) for i in range(6)]
+    assert a == [draw_values(spec, 11, i) for i in range(6)]
+    assert a != [draw_values(spec, 12, i) for i in range(6)]
+    assert all(v["controllers.*.kappa"] in (60.0, 90.0) for v in a)
+
+
+def _csv(path):
+    return (path / "runs.csv").read_text()
+
+
+def test_same_seed_same_results_whatever_the_chunking(sweep_toml, tmp_path):
+    run_sweep(SweepPlan(sweep_toml, 6, 11, chunk_size=2), tmp_path / "a")
+    run_sweep(SweepPlan(sweep_toml, 6, 11, chunk_size=6), tmp_path / "b")
+    assert _csv(tmp_path / "a") == _csv(tmp_path / "b")
+    rows = read_rows(tmp_path / "a" / "runs.csv")
+    assert len(rows) == 6 * 3 and {r["controller"] for r in rows} == {"ntsm", "nftsm", "tntsm"}
+    assert all(math.isfinite(r["iae_u"]) for r in rows)
+    # drawn values differ between runs and the metrics react to them
+    assert len({r["uncertainty.m_c"] for r in rows}) == 6
+    assert len({r["iae_u"] for r in rows if r["controller"] == "ntsm"}) == 6
+
+
+def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(sweep_toml, tmp_path,
+                                                                   monkeypatch):
+    import smctrack.sweep as sw
+
+    plan = SweepPlan(sweep_toml, 6, 11, chunk_size=2)
+    calls = []
+    real = sw.compute_chunk
+
+    def counting(p, idx):
+        calls.append(list(idx))
+        return real(p, idx)
+
+    monkeypatch.setattr(sw, "compute_chunk", counting)
+
+    def stop_after_two(done, total):
+        if done >= 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_sweep(plan, tmp_path / "s", progress=stop_after_two)
+    chunks = sorted((tmp_path / "s" / "chunks").glob("chunk_*.csv"))
+    assert [c.name for c in chunks] == ["chunk_000000.csv", "chunk_000001.csv"]
+    assert not list((tmp_path / "s").rglob("*.tmp"))
+    calls.clear()
+    run_sweep(plan, tmp_path / "s", resume=True)
+    assert calls == [[4, 5]]  # only the missing chunk ran
+    run_sweep(plan, tmp_path / "fresh")
+    assert _csv(tmp_path / "s") == _csv(tmp_path / "fresh")
+    with pytest.raises(ValueError, match="different sweep"):
+        run_sweep(SweepPlan(sweep_toml, 6, 99, chunk_size=2), tmp_path / "s", resume=True)
+
+
+def test_dask_local_cluster_gives_identical_results(sweep_toml, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    plan = SweepPlan(sweep_toml, 6, 11, chunk_size=2)
+    run_sweep(plan, tmp_path / "local")
+    with distributed.LocalCluster(n_workers=3, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        run_sweep(plan, tmp_path / "dask", scheduler=cluster.scheduler_address)
+    assert _csv(tmp_path / "local") == _csv(tmp_path / "dask")
+
+
+def test_sweep_cli_end_to_end(sweep_toml, tmp_path):
+    from smctrack.cli import main
+
+    f = tmp_path / "s.toml"
+    f.write_text(sweep_toml)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["sweep", str(f), "--runs", "4", "--seed", "3", "--out",
+                                    str(out), "--chunk-size", "2"])
+    assert res.exit_code == 0, res.output
+    for name in ("runs.csv", "summary.md", "summary.json", "distributions.png",
+                 "worst_runs.png", "sweep.json"):
+        assert (out / name).stat().st_size > 0, name
+    assert "p95" in (out / "summary.md").read_text()
+
+
+@pytest.mark.parametrize("extra,needle", [
+    ('[sweep.vary."robot.nope"]\ndist = "uniform"\nlow = 0.0\nhigh = 1.0\n', "no such field"),
+    ('[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 2.0\nhigh = 1.0\n', "low <= high"),
+    ('[sweep.vary."uncertainty.m_c"]\ndist = "normal"\nmean = 1.0\n', "std"),
+])
+def test_sweep_spec_errors(paper, tmp_path, extra, needle):
+    from smctrack.cli import main
+
+    f = tmp_path / "bad.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 2\n"
+                 + extra)
+    res = CliRunner().invoke(main, ["sweep", str(f), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    assert needle in res.output and "Traceback" not in res.output
+    _ = np
