@@ -80,7 +80,7 @@ class _SMCParams(BaseModel):
     def _check_pq(self):
         if self.p % 2 == 0 or self.q % 2 == 0:
             raise ValueError(f"p, q: must be positive odd integers, got p={self.p}, q={self.q}")
-        if not 1.0 < self.p / self.q < 2.0:
+        if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):  # ints first
             raise ValueError(f"p/q: must satisfy 1 < p/q < 2, got {self.p}/{self.q}")
         return self
 
@@ -193,7 +193,7 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     ae = abs(eps2)
     pa = ae**alpha                                   # |eps2|^alpha
     sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)
-    base = eps2 * ae / pa / la if ae > 0.0 else 0.0  # sig^(2-alpha)(eps2) / (lam alpha)
+    base = eps2 * ae / pa / la if pa > 0.0 else 0.0  # sig^(2-alpha)(eps2) / (lam alpha)
     if kind == NTSM:
         s = eps1 + lam * sig_a
         a = base
@@ -207,7 +207,7 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
         decay = math.exp(-g[G_THETA] * t) * s0
         s = eps1 + lam * sig_a - decay
         fl = g[G_FLOOR]
-        sing = ae / pa if ae >= fl else fl ** (1.0 - alpha)  # max(|eps2|, delta)^(1-alpha)
+        sing = ae / pa if ae >= fl and pa > 0.0 else fl ** (1.0 - alpha)  # max(|e|, delta)^(1-a)
         a = base + g[G_THETA] * decay * sing / la
     return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
 
