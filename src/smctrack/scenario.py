@@ -1,17 +1,24 @@
 """Scenario files (TOML): one study = robot, uncertainty, task, disturbances, controllers, settings.
 
-See ``docs/scenario-format.md`` for the format.  Loading validates every field; problems are
-collected into a :class:`ScenarioError` whose lines name the file and the field path.
+See ``docs/scenario-format.md`` for the format.  Loading validates every field (strictly: a TOML
+boolean or string is never taken for a number) and the cross-field conditions; problems are
+collected into a :class:`ScenarioError` whose lines name the file, the field path and the allowed
+values.
 """
 
 from __future__ import annotations
 
+import datetime
 import difflib
 import math
+import re
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any
 
+import annotated_types as at
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -20,11 +27,20 @@ from .kinematic import KinematicGains
 from .reference import Sinusoid
 from .robot import RobotParams, Uncertainty
 from .simulate import Setup
-from .smc import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams
+from .smc import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams, _SMCParams
 
-__all__ = ["Scenario", "ScenarioError", "load_scenario", "loads_scenario", "dump_scenario"]
+__all__ = ["Scenario", "ScenarioError", "load_scenario", "loads_scenario", "dump_scenario",
+           "MAX_SAMPLES", "MAX_RK4_STEPS", "MAX_HEADING_STIFFNESS"]
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
+
+#: most control samples per run (the signals of one run take ~200 bytes per sample)
+MAX_SAMPLES = 10_000_000
+#: most RK4 steps per run (samples x substeps)
+MAX_RK4_STEPS = 1_000_000_000
+#: most final_time * peak reference speed / d: beyond it the reference robot's heading ODE is too
+#: stiff for its explicit solver (the solver's work grows linearly with this number)
+MAX_HEADING_STIFFNESS = 1e5
 
 ControllerParams = Annotated[NTSMParams | NFTSMParams | TNTSMParams, Field(discriminator="kind")]
 ReferenceParams = Annotated[Sinusoid, Field(discriminator="kind")]
@@ -52,6 +68,14 @@ class ControlSettings(BaseModel):
     substeps: int = Field(1, ge=1, le=1000)
     torque_limit: float | None = Field(None, gt=0, allow_inf_nan=False, description="[N m]")
     state_bound: float = Field(1e4, gt=0, allow_inf_nan=False)
+
+
+class _Problems(ValueError):
+    """Several cross-field problems at once, each ``(field path, message)``."""
+
+    def __init__(self, items: list[tuple[str, str]]):
+        super().__init__("; ".join(f"{p}: {m}" for p, m in items))
+        self.items = items
 
 
 class Scenario(BaseModel):
@@ -85,17 +109,10 @@ class Scenario(BaseModel):
         return data
 
     @model_validator(mode="after")
-    def _grid(self):
-        if self.control.period > self.final_time:
-            raise ValueError(
-                f"control.period: must be <= final_time ({self.final_time}), "
-                f"got {self.control.period}"
-            )
-        n = round(self.final_time / self.control.period)
-        if abs(n * self.control.period - self.final_time) > 1e-9 * max(1.0, self.final_time):
-            raise ValueError("final_time: must be a whole number of control periods")
-        if n > 50_000_000:
-            raise ValueError(f"final_time / control.period: at most 5e7 samples, got {n}")
+    def _cross_checks(self):
+        problems = _cross_field_problems(self)
+        if problems:
+            raise _Problems(problems)
         return self
 
     def setups(self, only: list[str] | None = None) -> list[Setup]:
@@ -113,14 +130,20 @@ class Scenario(BaseModel):
         ]
 
     def with_changes(self, **update) -> Scenario:
-        """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``."""
+        """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``.
+
+        Raises :class:`ScenarioError` (lines start with ``<name> (changed)``) when invalid.
+        """
         data = self.model_dump(mode="python")
         for key, val in update.items():
             if isinstance(val, dict) and isinstance(data.get(key), dict):
                 data[key] = _merge(data[key], val)
             else:
                 data[key] = val
-        return Scenario.model_validate(data)
+        try:
+            return _validate(data)
+        except ValidationError as exc:
+            raise ScenarioError(_format_errors(exc, f"{self.name} (changed)")) from None
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -128,6 +151,76 @@ def _merge(a: dict, b: dict) -> dict:
     for k, v in b.items():
         out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# cross-field conditions
+
+
+def _safe(fn) -> float:
+    """fn() as a float; inf when it overflows or divides by an underflowed zero."""
+    try:
+        return float(fn())
+    except (ArithmeticError, ValueError):
+        return math.inf
+
+
+def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """Conditions that involve several fields (or derived quantities), as (path, message)."""
+    out: list[tuple[str, str]] = []
+    T, h, bound = sc.final_time, sc.control.period, sc.control.state_bound
+    if h > T:
+        out.append(("control.period", f"must be <= final_time = {T:g}, got {h:g}"))
+    else:
+        ratio = T / h
+        n = round(ratio) if ratio <= MAX_SAMPLES else 0
+        if not ratio <= MAX_SAMPLES:
+            out.append(("final_time", f"final_time / control.period = {ratio:.3g} samples, "
+                                      f"at most {MAX_SAMPLES:.0e} allowed"))
+        elif abs(n * h - T) > 1e-9 * max(1.0, T):
+            out.append(("final_time", f"must be a whole number of control periods "
+                                      f"({h:g} s), got {T:g} s = {ratio:.6g} periods"))
+        elif n * sc.control.substeps > MAX_RK4_STEPS:
+            out.append(("control.substeps", f"samples x substeps = {n * sc.control.substeps:.3g}"
+                                            f" RK4 steps, at most {MAX_RK4_STEPS:.0e} allowed"))
+    rb = sc.robot
+    if not rb.d > 0:
+        out.append(("robot.d", f"must be > 0: the reference robot is built with the plant's "
+                               f"tracked-point offset d, got {rb.d!r}"))
+    for where, p in (("robot", rb), ("uncertainty", rb.perturbed(sc.uncertainty))):
+        bad = [name for name, fn in (("mbar", lambda p=p: p.mbar), ("Ibar", lambda p=p: p.Ibar),
+                                     ("m_c d", lambda p=p: p.m_c * p.d))
+               if not math.isfinite(_safe(fn))]
+        if bad:
+            plant = "nominal" if where == "robot" else "true (nominal x uncertainty)"
+            out.append((where, f"the {plant} plant's {', '.join(bad)} overflow(s): the values "
+                               "are too large (or r too small) to simulate"))
+            break  # the true plant inherits the nominal plant's overflow
+    for k, v in zip("x y phi u w".split(), sc.initial.as_tuple(), strict=True):
+        if abs(v) > bound:
+            out.append((f"initial.{k}", f"must lie within control.state_bound = {bound:g}, "
+                                        f"got {v:g}"))
+    ref = sc.reference
+    speed = _safe(lambda: math.hypot(ref.a, ref.amplitude * ref.omega))
+    accel = _safe(lambda: ref.amplitude * ref.omega * ref.omega)
+    x_far = _safe(lambda: max(abs(ref.x0), abs(ref.x0 + ref.a * T)))
+    y_far = _safe(lambda: abs(ref.y0) + ref.amplitude)
+    if not (math.isfinite(speed) and math.isfinite(accel)):
+        out.append(("reference", "amplitude * omega^2 overflows; use smaller values"))
+    elif not (x_far <= bound and y_far <= bound):
+        out.append(("reference", f"the path reaches |x| = {x_far:.3g}, |y| = {y_far:.3g} "
+                                 f"before final_time, beyond control.state_bound = {bound:g} "
+                                 "(the run would stop as diverged)"))
+    elif rb.d > 0 and T * speed / rb.d > MAX_HEADING_STIFFNESS:
+        out.append(("robot.d", f"too small for this reference: final_time x peak speed / d = "
+                               f"{T * speed / rb.d:.3g} exceeds {MAX_HEADING_STIFFNESS:.0e} (the "
+                               "reference robot's heading is too stiff to integrate); need "
+                               f"d >= {T * speed / MAX_HEADING_STIFFNESS:.3g}"))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# errors: one line per problem, naming file, field path and allowed values
 
 
 class ScenarioError(ValueError):
@@ -148,77 +241,274 @@ def _models_in(ann) -> list:
     return [m for a in args for m in _models_in(a)]
 
 
-def _walk(loc: tuple) -> tuple[list[str], str]:
+def _is_model(x) -> bool:
+    return isinstance(x, type) and issubclass(x, BaseModel)
+
+
+def _oneline(text: str, limit: int = 400) -> str:
+    """Escape every non-printable character (newlines, line separators, controls); clip."""
+    text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
+                   for c in text)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _segment(part) -> str:
+    if isinstance(part, int):
+        return f"[{part}]"
+    s = str(part)
+    if re.fullmatch(r"[A-Za-z0-9_-]+", s):
+        return s
+    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _join(parts: list) -> str:
+    out = ""
+    for p in parts:
+        seg = _segment(p)
+        out += seg if (seg.startswith("[") or not out) else "." + seg
+    return out
+
+
+def _walk(loc: tuple) -> tuple[list, type | None, Any]:
     """Follow a pydantic error location through the Scenario schema.
 
-    Returns (valid field names at the last step, the location as a user writes it), dropping the
-    discriminator tags that pydantic inserts for tagged unions.
+    Returns (the location as a user writes it, the model in which the last key was looked up,
+    the FieldInfo or annotation of the last key), dropping the discriminator tags pydantic
+    inserts for tagged unions.
     """
-    model: Any = Scenario
-    shown: list[str] = []
+    node: Any = Scenario
+    shown: list = []
+    parent, target = None, None
     i = 0
-    while i < len(loc) - 1:
+    while i < len(loc):
         part = loc[i]
-        shown.append(str(part))
-        if isinstance(part, int):
+        if _is_model(node):
+            kind = node.model_fields.get("kind")
+            if part not in node.model_fields and kind is not None and kind.default == part:
+                i += 1  # the tag pydantic inserts for a one-member tagged union
+                continue
+            parent, target = node, node.model_fields.get(part)
+            shown.append(part)
+            node = target.annotation if target is not None else None
             i += 1
             continue
-        if not (isinstance(model, type) and issubclass(model, BaseModel)):
-            return [], ".".join(shown + [str(p) for p in loc[i + 1:]])
-        field = model.model_fields.get(part)
-        if field is None:
-            return [], ".".join(shown + [str(p) for p in loc[i + 1:]])
-        ann = field.annotation
-        origin = getattr(ann, "__origin__", None)
-        i += 1
-        if origin is dict:  # dict[str, X]: the next part is the user's key
-            shown.append(str(loc[i]))
+        origin = typing.get_origin(node)
+        if origin is dict:          # dict[str, X]: the user's key
+            shown.append(part)
+            node = target = typing.get_args(node)[1]
+            parent = None
             i += 1
-            ann = ann.__args__[1]
-        elif origin is tuple:  # tuple[X, ...]: the next part is an index
-            if i < len(loc) and isinstance(loc[i], int):
-                shown.append(str(loc[i]))
-                i += 1
-            ann = ann.__args__[0]
-        cands = _models_in(ann)
-        if i < len(loc):
-            tagged = [c for c in cands if "kind" in c.model_fields
-                      and c.model_fields["kind"].default == loc[i]]
-            if tagged:  # skip the discriminator tag pydantic inserts for tagged unions
-                cands = tagged
-                i += 1
-        model = cands[0] if len(cands) == 1 else None
-    if i < len(loc):
-        shown.append(str(loc[-1]))
-    known = list(model.model_fields) if isinstance(model, type) and issubclass(
-        model, BaseModel) else []
-    return known, ".".join(shown)
+            continue
+        if origin is tuple and isinstance(part, int):
+            shown.append(part)
+            node = target = typing.get_args(node)[0]
+            i += 1
+            continue
+        cands = _models_in(node) if node is not None else []
+        tagged = [c for c in cands if "kind" in c.model_fields
+                  and c.model_fields["kind"].default == part]
+        if tagged:                  # the discriminator tag pydantic inserts for tagged unions
+            node = tagged[0]
+            i += 1
+        elif len(cands) == 1:
+            node = cands[0]
+        else:                       # outside the schema: show the rest as it is
+            shown += list(loc[i:])
+            return shown, None, None
+    return shown, parent, target
+
+
+_TOML_TYPES = ((bool, "boolean"), (int, "integer"), (float, "float"), (str, "string"),
+               (dict, "table"), (list, "array"), (tuple, "array"),
+               (datetime.datetime, "date-time"), (datetime.date, "date"),
+               (datetime.time, "time"))
+
+
+def _type_name(v) -> str:
+    return next((name for t, name in _TOML_TYPES if isinstance(v, t)), type(v).__name__)
+
+
+def _value(v, with_type: bool = False) -> str:
+    """A short rendering of a user's value, in TOML terms."""
+    if isinstance(v, bool):
+        text = "true" if v else "false"
+    elif isinstance(v, int):
+        digits = str(abs(v))
+        if len(digits) > 20:
+            digits = f"{digits[:6]}...({len(digits)} digits)"
+        text = ("-" if v < 0 else "") + digits
+    elif isinstance(v, float):
+        text = repr(v)
+    elif isinstance(v, str):
+        text = '"' + (v if len(v) <= 40 else v[:37] + "...") + '"'
+    elif isinstance(v, dict):
+        return "a table"
+    elif isinstance(v, list | tuple):
+        return "an array"
+    elif isinstance(v, datetime.date | datetime.time):
+        text = v.isoformat()
+    else:
+        text = type(v).__name__
+    return f"{text} ({_type_name(v)})" if with_type else text
+
+
+def _num(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+#: extra conditions stated in the allowed values of some fields
+_NOTES = {"p": "odd, with 1 < p/q < 2", "q": "odd, with 1 < p/q < 2", "gamma": "> p/q"}
+
+
+def _allowed(parent, target) -> str:
+    """What a field accepts, e.g. 'a finite number in (0, 1]' or "one of 'sign', 'sat'"."""
+    if target is None:
+        return ""
+    ann = getattr(target, "annotation", target)
+    meta = list(getattr(target, "metadata", ()))
+    args = [a for a in typing.get_args(ann) if a is not type(None)]
+    if typing.get_origin(ann) in (typing.Union, types.UnionType) and len(args) == 1:
+        ann = args[0]  # X | None
+    origin = typing.get_origin(ann)
+    nonempty = any(isinstance(m, at.MinLen) for m in meta)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(f"'{v}'" for v in typing.get_args(ann))
+    if ann is str:
+        return "a non-empty string" if nonempty else "a string"
+    if origin is dict:
+        if target is Scenario.model_fields["controllers"]:
+            return "a table of at least one controller table ([controllers.NAME])"
+        return "a table"
+    if origin is tuple:
+        return "an array of tables"
+    if _models_in(ann):
+        return "a table"
+    if ann not in (int, float):
+        return ""
+    lo = next(((m.gt, "(") for m in meta if isinstance(m, at.Gt)), None) or next(
+        ((m.ge, "[") for m in meta if isinstance(m, at.Ge)), None)
+    hi = next(((m.lt, ")") for m in meta if isinstance(m, at.Lt)), None) or next(
+        ((m.le, "]") for m in meta if isinstance(m, at.Le)), None)
+    text = "an integer" if ann is int else "a finite number"
+    if lo and hi:
+        text += f" in {lo[1]}{_num(lo[0])}, {_num(hi[0])}{hi[1]}"
+    elif lo:
+        text += f" {'>' if lo[1] == '(' else '>='} {_num(lo[0])}"
+    elif hi:
+        text += f" {'<' if hi[1] == ')' else '<='} {_num(hi[0])}"
+    note = None
+    if parent is not None and issubclass(parent, _SMCParams):
+        name = next((k for k, f in parent.model_fields.items() if f is target), None)
+        note = _NOTES.get(name)
+    if not note:
+        return text
+    return f"{text} {note}" if note.startswith(">") else f"{text}, {note}"
+
+
+def _unknown_key(key: str, parent) -> str:
+    known = list(parent.model_fields) if parent is not None else []
+    if parent is not None and issubclass(parent, _SMCParams):
+        owners = [n for n, spec in CONTROLLERS.items() if key in spec.params.model_fields]
+        if owners:
+            return (f"unknown key for kind '{parent.model_fields['kind'].default}'; "
+                    f"'{key}' is a parameter of {', '.join(owners)}")
+    close = difflib.get_close_matches(key, known, n=1)
+    return "unknown key" + (f"; did you mean '{close[0]}'?" if close else "")
+
+
+def _did_you_mean(value, options) -> str:
+    if not isinstance(value, str):
+        return ""
+    close = difflib.get_close_matches(value, [str(o) for o in options], n=1)
+    return f"; did you mean '{close[0]}'?" if close else ""
+
+
+_PREFIX = re.compile(r"([A-Za-z_]\w*(?:\[\d+\])?(?:\.[A-Za-z_]\w*(?:\[\d+\])?)*): (.+)")
+_TYPE_ERRORS = {"float_type", "float_parsing", "int_type", "int_parsing", "int_from_float",
+                "string_type", "bool_type", "bool_parsing", "model_type",
+                "model_attributes_type", "dict_type", "tuple_type", "list_type",
+                "int_parsing_size"}
+
+
+def _error_lines(err: dict) -> list[tuple[str, str]]:
+    """(path, message) pairs for one pydantic error."""
+    loc, kind, value = tuple(err["loc"]), err["type"], err.get("input")
+    ctx = err.get("ctx") or {}
+    shown, parent, target = _walk(loc) if loc else ([], None, None)
+    path = _join(shown)
+    allowed = _allowed(parent, target)
+    if kind == "value_error":
+        exc = ctx.get("error")
+        items = exc.items if isinstance(exc, _Problems) else [("", err["msg"].removeprefix(
+            "Value error, "))]
+        out = []
+        for sub, msg in items:
+            m = _PREFIX.fullmatch(msg) if not sub else None
+            if m:
+                sub, msg = m.group(1), m.group(2)
+            full = ".".join(x for x in (path, sub) if x).replace(".[", "[")
+            out.append((full or "(top level)", msg))
+        return out
+    if kind == "extra_forbidden":
+        return [(path, _unknown_key(str(loc[-1]), parent))]
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        cands = _models_in(target.annotation if hasattr(target, "annotation") else target)
+        tags = [c.model_fields["kind"].default for c in cands]
+        expected = ", ".join(f"'{t}'" for t in tags)
+        kpath = _join([*shown, "kind"])
+        if kind == "union_tag_not_found":
+            hint = " (or name the table after one)" if parent is None and shown and \
+                shown[0] == "controllers" else ""
+            return [(kpath, f"missing; must be one of {expected}{hint}")]
+        tag = ctx.get("tag")
+        return [(kpath, f"must be one of {expected}, got \"{tag}\"{_did_you_mean(tag, tags)}")]
+    if kind == "missing":
+        return [(path, f"missing; must be {allowed}" if allowed else "missing")]
+    if kind == "literal_error":
+        options = typing.get_args(getattr(target, "annotation", target))
+        return [(path, f"must be {allowed}, got {_value(value, not isinstance(value, str))}"
+                       f"{_did_you_mean(value, options)}")]
+    if kind in _TYPE_ERRORS:
+        return [(path, f"must be {allowed or 'of another type'}, got {_value(value, True)}")]
+    if kind in ("finite_number", "greater_than", "greater_than_equal", "less_than",
+                "less_than_equal"):
+        return [(path, f"must be {allowed}, got {_value(value)}")]
+    if kind in ("too_short", "string_too_short"):
+        return [(path, f"must be {allowed}" if allowed else err["msg"])]
+    return [(path or "(top level)", err["msg"])]
 
 
 def _format_errors(exc: ValidationError, source: str) -> list[str]:
-    lines = []
-    for err in exc.errors(include_url=False):
-        loc = tuple(err["loc"])
-        if not loc:
-            lines.append(f"{source}: (top level): {err['msg']}")
-            continue
-        known, path = _walk(loc)
-        msg = err["msg"].removeprefix("Value error, ")
-        if err["type"] == "extra_forbidden":
-            close = difflib.get_close_matches(str(loc[-1]), known, n=1)
-            msg = "unknown key" + (f"; did you mean '{close[0]}'?" if close else "")
-        lines.append(f"{source}: {path}: {msg}")
-    return lines
+    return [_oneline(f"{source}: {path}: {msg}")
+            for err in exc.errors(include_url=False) for path, msg in _error_lines(err)]
+
+
+# --------------------------------------------------------------------------------------------
+# reading and writing
+
+
+def _tuples(data):
+    """TOML arrays -> tuples, so strict validation accepts them for tuple fields."""
+    if isinstance(data, dict):
+        return {k: _tuples(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return tuple(_tuples(v) for v in data)
+    return data
+
+
+def _validate(data) -> Scenario:
+    """Strict validation: no boolean or string is taken for a number, no float for an integer."""
+    return Scenario.model_validate(_tuples(data), strict=True)
 
 
 def loads_scenario(text: str, source: str = "<string>") -> Scenario:
-    """Parse and validate TOML text."""
+    """Parse and validate TOML text; raises :class:`ScenarioError` listing every problem."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError([f"{source}: not valid TOML: {exc}"]) from None
+        raise ScenarioError([_oneline(f"{source}: not valid TOML: {exc}")]) from None
     try:
-        return Scenario.model_validate(data)
+        return _validate(data)
     except ValidationError as exc:
         raise ScenarioError(_format_errors(exc, source)) from None
 
@@ -227,11 +517,14 @@ def load_scenario(path) -> Scenario:
     """Read and validate a scenario file."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a leading byte-order mark is fine
     except FileNotFoundError:
-        raise ScenarioError([f"{path}: no such file"]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError([f"{path}: cannot read: {exc}"]) from None
+        raise ScenarioError([_oneline(f"{path}: no such file")]) from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError([_oneline(f"{path}: not UTF-8 text: {exc.reason} at byte "
+                                      f"{exc.start}")]) from None
+    except OSError as exc:
+        raise ScenarioError([_oneline(f"{path}: cannot read: {exc.strerror or exc}")]) from None
     return loads_scenario(text, str(path))
 
 
