@@ -27,7 +27,9 @@ OTHERS = ("ntsm", "nftsm")
 PROPOSED = "tntsm"
 
 
-def _cmp(a: float, b: float) -> str:
+def _cmp(a: float | None, b: float | None) -> str:
+    if a is None or b is None:  # a metric that overflowed: no comparison
+        return "n/a"
     if a < (1.0 - REL_TOL) * b:
         return "lower"
     if a > (1.0 + REL_TOL) * b:
@@ -81,8 +83,10 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         raise ValueError(f"claims: need runs of ntsm, nftsm and tntsm; missing {sorted(missing)}")
     if any(not results[k].ok for k in (PROPOSED, *OTHERS)):
         bad = {k: r.status for k, r in results.items() if not r.ok}
-        return [{"id": "all", "claim": "every claim", "source": "-", "verdict": UNSURE,
-                 "criterion": "runs must finish", "evidence": {"status": bad}}]
+        t_stop = {k: r.t_stop for k, r in results.items() if not r.ok}
+        return [{"id": "all", "claim": "every claim (not evaluated: a run did not finish)",
+                 "source": "-", "verdict": UNSURE, "criterion": "runs must finish",
+                 "evidence": {"status": bad, "t_stop_s": t_stop}}]
     m = {k: compute_metrics(results[k]) for k in (PROPOSED, *OTHERS)}
     names = (PROPOSED, *OTHERS)
     t_end = float(results[PROPOSED].t[-1])

@@ -26,7 +26,11 @@ def _fail(lines, code: int = 2):
 
 
 def _guard(fn):
-    """Turn the library's validation errors into one line each and exit status 2."""
+    """Turn the library's validation errors into one line each and exit status 2.
+
+    Input problems exit with status 2, failures to write the outputs (or out of memory) with 1;
+    neither prints a traceback.
+    """
     import functools
 
     @functools.wraps(fn)
@@ -43,8 +47,27 @@ def _guard(fn):
             _fail([f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()])
         except ValueError as exc:
             _fail([str(exc)])
+        except OSError as exc:
+            where = f"{exc.filename}: " if exc.filename else ""
+            _fail([f"cannot write the outputs: {where}{exc.strerror or exc}"], code=1)
+        except MemoryError:
+            _fail(["out of memory: use a shorter final_time or a longer control.period"], code=1)
 
     return wrapper
+
+
+def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
+    """One warning per run that did not simply finish: diverged (when) or hit the torque limit."""
+    notes = []
+    for label, m in metrics.items():
+        if m["status"] == "diverged":
+            notes.append(f"{label}: diverged at t = {m['t_stop']:g} s (state non-finite or beyond "
+                         f"control.state_bound = {scenario.control.state_bound:g}); its metrics "
+                         f"are null{diverged_suffix}")
+        elif m["status"] == "saturated":
+            notes.append(f"{label}: hit the torque limit "
+                         f"({scenario.control.torque_limit:g} N m) during the run")
+    return notes
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -77,6 +100,8 @@ def simulate(scenario, out_dir, signals, figures):
         paper_figures(results, out_dir, sc.disturbance.pulses)
     doc = metrics_document(sc, results)
     click.echo(metrics_table_markdown(doc["controllers"]))
+    for note in _run_notes(doc["controllers"], sc):
+        click.echo(f"warning: {note}", err=True)
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
@@ -97,12 +122,29 @@ def reproduce(out_dir, scenario, sensitivity, signals):
 
     con = _console()
     t0 = time.perf_counter()
-    res = run(out_dir, resolve_scenario(scenario),
-              progress=lambda m: con.print(f"[dim]{m}[/dim]"), sensitivity=sensitivity,
-              signals=signals)
+    sc = resolve_scenario(scenario)
+    missing = sorted({"ntsm", "nftsm", "tntsm"} - set(sc.controllers))
+    if missing:  # checked before anything is written
+        _fail([f"{scenario}: controllers: reproduce needs tables ntsm, nftsm and tntsm; "
+               f"missing {', '.join(missing)}"])
+    if sensitivity:  # the variants must be valid too, before anything is written
+        from .scenario import ScenarioError
+        from .study import SENSITIVITY_VARIANTS, _variant
+
+        for label, changes in SENSITIVITY_VARIANTS.items():
+            try:
+                _variant(sc, changes)
+            except ScenarioError as exc:
+                _fail([f"{scenario}: {ln.removeprefix(f'{sc.name} (changed): ')} (in the "
+                       f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
+                       for ln in exc.lines])
+    res = run(out_dir, sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+              sensitivity=sensitivity, signals=signals)
     table = (Path(out_dir) / "table.md").read_text()
     click.echo(table)
     click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[:4 + len(res["claims"]) + 2]))
+    for note in _run_notes(res["metrics"], sc, "; the claims are inconclusive"):
+        click.echo(f"warning: {note}", err=True)
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 

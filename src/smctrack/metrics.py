@@ -56,10 +56,23 @@ def total_variation_rate(t: np.ndarray, x: np.ndarray) -> float:
 
 
 def compute_metrics(result: Result) -> dict:
-    """The metrics of :data:`METRIC_KEYS` plus ``status``; all None for a run that diverged."""
+    """The metrics of :data:`METRIC_KEYS` plus ``status`` (``ok``, ``saturated`` or ``diverged``).
+
+    All metrics are None for a run that diverged (with its ``t_stop``); a single metric that
+    overflowed is None too.  No value is ever NaN or infinite.
+    """
     if not result.ok:
         return {**{k: None for k in METRIC_KEYS}, "status": result.status,
                 "t_stop": result.t_stop}
+    with np.errstate(over="ignore", invalid="ignore"):
+        m = _run_metrics(result)
+    # a value that overflowed is reported as missing, never as inf or NaN
+    m = {k: (v if math.isfinite(v) else None) for k, v in m.items()}
+    m["status"] = "saturated" if result.meta.get("saturated_fraction", 0.0) > 0 else "ok"
+    return m
+
+
+def _run_metrics(result: Result) -> dict:
     t = result.t
     eps2 = result.eps2
     tau = result.torque
@@ -75,5 +88,4 @@ def compute_metrics(result: Result) -> dict:
         "chattering": 0.5 * (total_variation_rate(t, tau[:-1, 0])
                              + total_variation_rate(t, tau[:-1, 1])),
     }
-    m["status"] = "saturated" if result.meta.get("saturated_fraction", 0.0) > 0 else "ok"
     return m
