@@ -118,23 +118,20 @@ def test_every_controller_short_run_is_finite_and_within_limits(robot, unc, kin,
                       torque_limit=limit)
         r = simulate(setup, reference=samples)
         event(r.status)
-        # the sampled loop is stable when its linear gain h eta lam alpha (and, with a boundary
-        # layer, h kappa / phi lam alpha) is small; larger gains may diverge within 50 steps
-        gain = h * params.lam * params.alpha * max(
-            params.eta, 0.0 if params.switching == "sign" else params.kappa / params.boundary_layer)
-        if gain <= 0.5:
-            assert r.status == "ok", (name, gain)
-        if r.status == "diverged":  # reported with its time, never as NaN
-            assert r.t_stop is not None and r.t_stop in r.t
+        if limit is not None:  # applied torques never exceed the limit, whatever happens
+            assert np.all(np.abs(r.torque) <= limit), (name, r.torque)
+            sat = r.meta["saturated_fraction"]
+            assert (sat > 0) == bool(np.any(np.abs(r.torque_cmd) > limit))
+        if r.status == "diverged":
+            # allowed: random gains include sampled loops that are unstable at h (e.g. with the
+            # true mass half the nominal one, or T-NTSM's singular term near its floor); the run
+            # stops with its time, and every sample before the stop is finite
+            assert r.t_stop is not None and r.t_stop == r.t[-1] < steps * h
             assert np.all(np.isfinite(r.data[:-1]))
             continue
         assert r.status == "ok" and r.t_stop is None and r.n == steps + 1
         assert np.all(np.isfinite(r.torque)), name
         assert np.all(np.isfinite(r.data)), name
-        if limit is not None:
-            assert np.max(np.abs(r.torque)) <= limit
-            sat = r.meta["saturated_fraction"]
-            assert (sat > 0) == bool(np.any(np.abs(r.torque_cmd) > limit))
 
 
 @PROPERTY
