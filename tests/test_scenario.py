@@ -108,7 +108,7 @@ def test_paper_dump_has_no_empty_tables(paper):
 
 @pytest.mark.parametrize("extra,needle", [
     ('[reference]\nkind = "circle"\nradius = -1\n', "f.toml: reference.radius: "),
-    ('[reference]\nkind = "spiral"\n', "f.toml: reference: Input tag 'spiral'"),
+    ('[reference]\nkind = "spiral"\n', "f.toml: reference.kind: must be one of 'sinusoid'"),
     ('[trajectories.circle]\nradus = 2\n', "trajectories.circle.radus: unknown key; did you mean "
                                             "'radius'?"),
     ('[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [0, 1, 1]]\n',
@@ -116,7 +116,7 @@ def test_paper_dump_has_no_empty_tables(paper):
     ('[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [10, 1, 1]]\n',
      "trajectories.w: the path is defined for 0 <= t <= 10 s; the run needs 0 <= t <= 30 s"),
     ('[trajectories.c]\nkind = "csv"\nfile = "/nonexistent/p.csv"\n',
-     "trajectories.c: file: /nonexistent/p.csv: no such file"),
+     "trajectories.c.file: /nonexistent/p.csv: no such file"),
     ('[trajectories.reference]\nkind = "line"\n', "trajectories.reference: the name"),
     ('[compare]\ntrajectories = ["nope"]\n', "compare.trajectories: unknown trajectory 'nope'"),
     ('[compare]\ncontrollers = ["ntsm", "ntsm"]\n', "compare.controllers: "),
