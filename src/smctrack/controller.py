@@ -39,7 +39,7 @@ def _init_cstate(kp):
     return (0.0, 0.0, kp[K_DHAT0], 0.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp,
              tau_max, h):
     """One control step at sample time t_rel (time since t0); (c, s) = (cos phi, sin phi).

@@ -132,7 +132,7 @@ def _rk4_motor(X, vr, vl, t, hs, truep, pulses, frame, motor):
             il + k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6]))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
     """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 steps.
 
@@ -172,7 +172,7 @@ def _motor_voltage(tau, i, omega_wheel, motor):
     return min(motor[6], max(-motor[6], v))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, motor,
           noise):
     """One sample of the closed loop: control at t_k, then integrate to t_{k+1}.
