@@ -20,9 +20,9 @@ import math
 import numpy as np
 from numba import njit
 
-from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic, augment_reference
+from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
 from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel
-from .smc import CONTROLLERS, _channel_law, _initial_offset, _SMCParams
+from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 
 __all__ = ["TrackingController"]
 
@@ -69,12 +69,26 @@ def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind,
 
 
 @njit(cache=True)
-def _control_py(t_rel, first, ref, X, xdot, ydot, cs, kp, kind, g, nomp, tau_max, h):
+def _control_py(t_rel, ref, X, xdot, ydot, cs, par, kind, nxt, sig):
+    """One step for TrackingController: writes the next state (and first = 0) and the signals
+    (STEP_SIGNALS, then tau_r, tau_l) into ``nxt`` and ``sig``.  ``par`` packs
+    (kinematic gains (6), law gains (N_GAINS), nominal robot (6), tau_max, h)."""
+    kp = par[0:6]
+    g = par[6:6 + N_GAINS]
+    nomp = par[6 + N_GAINS:12 + N_GAINS]
+    tau_max = par[12 + N_GAINS]
+    h = par[13 + N_GAINS]
     c, s = math.cos(X[2]), math.sin(X[2])
-    tr, tl, nxt, sig = _control(t_rel, first, ref, X[0], X[1], X[2], c, s, X[3], X[4], xdot,
-                                ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]), kp, kind,
-                                g, nomp, tau_max, h)
-    return tr, tl, np.array(nxt), np.array(sig)
+    tr, tl, n, g_ = _control(t_rel, cs[N_CSTATE] != 0.0, ref, X[0], X[1], X[2], c, s, X[3],
+                             X[4], xdot, ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),
+                             kp, kind, g, nomp, tau_max, h)
+    for i in range(N_CSTATE):
+        nxt[i] = n[i]
+    nxt[N_CSTATE] = 0.0
+    for i in range(len(g_)):
+        sig[i] = g_[i]
+    sig[-2] = tr
+    sig[-1] = tl
 
 
 class TrackingController:
@@ -87,7 +101,7 @@ class TrackingController:
     ``out`` is a dict with the wheel torques ``tau`` (2,) and the signals of the step.
     """
 
-    def __init__(self, dynamic: _SMCParams, kinematic: KinematicGains, nominal: RobotParams,
+    def __init__(self, dynamic: _LawParams, kinematic: KinematicGains, nominal: RobotParams,
                  period: float, torque_limit: float | None = None):
         if not period > 0:
             raise ValueError(f"period: must be > 0, got {period}")
@@ -97,6 +111,8 @@ class TrackingController:
         self._nomp = nominal.as_array()
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
+        self._ref = np.empty(11)
+        self._par = np.concatenate([self._kp, self._g, self._nomp, [self._tmax, self._h]])
 
     def init(self) -> np.ndarray:
         """Initial controller state (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w, first)."""
@@ -104,15 +120,18 @@ class TrackingController:
 
     def step(self, t, ref_row, state_meas, xy_dot, state):
         """(out, next_state) for measured state (x, y, phi, u, w) and tracked-point velocity."""
-        tr, tl, nxt, sig = _control_py(
-            float(t), bool(state[N_CSTATE]), augment_reference(ref_row)[0],
-            np.asarray(state_meas, dtype=float), float(xy_dot[0]), float(xy_dot[1]),
-            np.asarray(state, dtype=float), self._kp, self.spec.code, self._g, self._nomp,
-            self._tmax, self._h,
-        )
-        out = {"tau": np.array([tr, tl]), "e": sig[0:3], "vd": sig[3:5], "vd_dot": sig[5:7],
-               "s": sig[7:9], "dhat": float(sig[11])}
-        return out, np.append(nxt, 0.0)
+        ref = self._ref
+        ref[:9] = ref_row
+        ref[9] = math.cos(ref[2])
+        ref[10] = math.sin(ref[2])
+        nxt = np.empty(N_CSTATE + 1)
+        sig = np.empty(len(STEP_SIGNALS) + 2)
+        _control_py(float(t), ref, np.asarray(state_meas, dtype=float), float(xy_dot[0]),
+                    float(xy_dot[1]), np.asarray(state, dtype=float), self._par, self.spec.code,
+                    nxt, sig)
+        out = {"tau": sig[-2:], "e": sig[0:3], "vd": sig[3:5], "vd_dot": sig[5:7],
+               "s": sig[7:9], "dhat": sig[11]}
+        return out, nxt
 
 
 @njit(cache=True)
