@@ -33,13 +33,13 @@ STEP_SIGNALS = ("e1", "e2", "e3", "u_d", "w_d", "u_d_dot", "w_d_dot", "s1", "s2"
                 "eps1_w", "dhat", "tau_r_cmd", "tau_l_cmd")
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _init_cstate(kp):
     """Controller state at t0: (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w)."""
     return (0.0, 0.0, kp[K_DHAT0], 0.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp,
              tau_max, h):
     """One control step at sample time t_rel (time since t0); (c, s) = (cos phi, sin phi).
@@ -68,7 +68,7 @@ def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind,
     return tr, tl, nxt, sig
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _control_py(t_rel, ref, X, xdot, ydot, cs, par, kind, nxt, sig):
     """One step for TrackingController: writes the next state (and first = 0) and the signals
     (STEP_SIGNALS, then tau_r, tau_l) into ``nxt`` and ``sig``.  ``par`` packs
@@ -134,6 +134,6 @@ class TrackingController:
         return out, nxt
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _init_cstate_py(kp):
     return np.array(_init_cstate(kp))

@@ -75,7 +75,7 @@ class Disturbance(BaseModel):
         return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _pulses_at(t, pulses):
     """Sum of the pulses on each of the two channels at time t."""
     d0 = 0.0

@@ -76,7 +76,7 @@ class KinematicGains(BaseModel):
 K_K1, K_K2, K_GAMMA, K_DHAT0, K_DMIN, K_DMAX = range(6)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     """Eq. (7), (9), (10) and the analytic V_d'.
 
@@ -123,7 +123,7 @@ def augment_reference(data: np.ndarray) -> np.ndarray:
     return np.column_stack([data[:, :9], np.cos(data[:, 2]), np.sin(data[:, 2])])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _kinematic_array(ref, X, xdot, ydot, dhat, kp):
     c, s = math.cos(X[2]), math.sin(X[2])
     return np.array(_kinematic(ref, X[0], X[1], X[2], c, s, X[3], X[4], xdot, ydot, dhat, kp))

@@ -121,20 +121,20 @@ class Uncertainty(BaseModel):
 P_MBAR, P_IBAR, P_MCD, P_D, P_R, P_B = range(6)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _wheel_to_reduced(tau_r, tau_l, p):
     """taubar = Bbar tau."""
     return (tau_r + tau_l) / p[P_R], p[P_B] * (tau_r - tau_l) / p[P_R]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _reduced_to_wheel(force, torque, p):
     """tau = Bbar^-1 taubar."""
     half_r = 0.5 * p[P_R]
     return half_r * (force + torque / p[P_B]), half_r * (force - torque / p[P_B])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 
@@ -151,13 +151,13 @@ def _rhs_cs(c, s, u, w, force, torque, p):
     )
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rhs(phi, u, w, force, torque, p):
     """Plant derivative at heading phi (see :func:`_rhs_cs`)."""
     return _rhs_cs(math.cos(phi), math.sin(phi), u, w, force, torque, p)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rhs_array(X, force, torque, p):
     return np.array(_rhs(X[2], X[3], X[4], force, torque, p))
 

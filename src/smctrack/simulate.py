@@ -61,7 +61,7 @@ def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
     return t0 + period * np.arange(n + 1)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _disturbance_reduced(t, pulses, frame, truep):
     d0, d1 = _pulses_at(t, pulses)
     if frame == 1:
@@ -69,7 +69,7 @@ def _disturbance_reduced(t, pulses, frame, truep):
     return d0, d1
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _rk4_torque(x, y, phi, u, w, fb, tb, t, hs, truep, pulses, frame):
     """One RK4 step of the mechanics under held reduced inputs (fb, tb) + disturbance."""
     hh = 0.5 * hs
@@ -95,7 +95,7 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, t, hs, truep, pulses, frame):
     return x, y, phi, u, w
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _motor_rhs(phi, u, w, ir, il, vr, vl, d0, d1, truep, motor):
     """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py)."""
     ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
@@ -107,7 +107,7 @@ def _motor_rhs(phi, u, w, ir, il, vr, vl, d0, d1, truep, motor):
             (vl - ra * il - kb * gear * om_l) / la)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy")
 def _rk4_motor(X, vr, vl, t, hs, truep, pulses, frame, motor):
     """One RK4 step of mechanics + motor currents under held voltages."""
     x, y, phi, u, w, ir, il = X
@@ -132,7 +132,7 @@ def _rk4_motor(X, vr, vl, t, hs, truep, pulses, frame, motor):
             il + k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6]))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
     """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 steps.
 
@@ -163,7 +163,7 @@ def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor,
     return x, y, phi, u, w, ir, il
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _motor_voltage(tau, i, omega_wheel, motor):
     """Current loop: v = clip(Ra i_ref + Kb N omega + kc (i_ref - i), +-v_max)."""
     gear, kt = motor[5], motor[3]
@@ -172,12 +172,12 @@ def _motor_voltage(tau, i, omega_wheel, motor):
     return min(motor[6], max(-motor[6], v))
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, motor,
-          noise):
+          noise, rec):
     """One sample of the closed loop: control at t_k, then integrate to t_{k+1}.
 
-    Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
+    Writes the signals of result.SIGNAL_COLUMNS at t_k into ``rec``; returns (X_next, cs_next).
     """
     n = t.shape[0]
     x, y, phi, u, w, ir, il = X
@@ -210,16 +210,33 @@ def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_
         vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) / truep[P_R], motor)
         tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
-    rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
-           sig[7], sig[8], sig[9], sig[10], sig[11], d0, d1, sig[12], sig[13], ir, il, vr, vl)
+    rec[0] = x
+    rec[1] = y
+    rec[2] = phi
+    rec[3] = u
+    rec[4] = w
+    for i in range(7):
+        rec[5 + i] = sig[i]          # e1 e2 e3 u_d w_d u_d' w_d'
+    rec[12] = tr
+    rec[13] = tl
+    for i in range(5):
+        rec[14 + i] = sig[7 + i]     # s1 s2 eps1_u eps1_w dhat
+    rec[19] = d0
+    rec[20] = d1
+    rec[21] = sig[12]
+    rec[22] = sig[13]
+    rec[23] = ir
+    rec[24] = il
+    rec[25] = vr
+    rec[26] = vl
     if k + 1 == n:
-        return (x, y, phi, u, w, ir, il), cs, rec
+        return (x, y, phi, u, w, ir, il), cs
     Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, t[k], h, n_sub, truep, pulses,
                    frame, motor, ideal)
-    return Xn, cs, rec
+    return Xn, cs
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _diverged(X, bound):
     for v in X:
         if not abs(v) <= bound:  # catches NaN too
@@ -227,7 +244,7 @@ def _diverged(X, bound):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
                  state_bound, motor, noise, out):
     """Run the loop over the grid t; fills ``out`` (n, len(SIGNAL_COLUMNS)).
@@ -238,10 +255,8 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
     for k in range(n):
-        X, cs, rec = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub,
-                           tau_max, motor, noise)
-        for i in range(N_SIGNALS):
-            out[k, i] = rec[i]
+        X, cs = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
+                      motor, noise, out[k])
         if k + 1 < n and _diverged(X, state_bound):
             return 1, k
     return 0, n - 1
@@ -252,7 +267,8 @@ BATCH_COLUMNS = ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque", "final_p
                  "rms_position_error", "chattering", "status", "t_stop", "saturated_fraction")
 
 
-@njit(cache=True)  # not inlined: parfors' array analysis must not see the tuple-heavy body
+# not inlined: parfors' array analysis must not see the tuple-heavy body
+@njit(cache=True, error_model="numpy")
 def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
                  state_bound, motor, noise, vmax, res):
     """One run of the loop that accumulates the metrics of :mod:`smctrack.metrics` on the fly
@@ -260,6 +276,7 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
+    rec = np.empty(N_SIGNALS)
     iae_u = 0.0
     iae_w = 0.0
     isv_r = 0.0
@@ -274,8 +291,8 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     status = 0
     kstop = n - 1
     for k in range(n):
-        X, cs, rec = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub,
-                           tau_max, motor, noise)
+        X, cs = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
+                      motor, noise, rec)
         hw_prev = 0.5 * (t[k] - t[k - 1]) if k > 0 else 0.0
         hw_next = 0.5 * (t[k + 1] - t[k]) if k + 1 < n else 0.0
         wt = hw_prev + hw_next                       # trapezoid weight of sample k
@@ -314,7 +331,7 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     res[10] = sat / (kstop + 1)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, error_model="numpy", parallel=True)
 def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
            motor, noise, out):
     """Many runs of one controller kind, one per row of the per-run parameter matrices
@@ -332,7 +349,7 @@ def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, 
                      motor[r, 6], out[r])
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     """Open-loop run with torques tau (n-1, 2) held over each interval of t; returns (n, 5)."""
     n = t.shape[0]

@@ -248,7 +248,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 # compiled laws
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sig(x, a):
     """sig^a(x) = |x|^a sign(x), exactly 0 at x = 0 for a > 0."""
     if x > 0.0:
@@ -258,7 +258,7 @@ def _sig(x, a):
     return 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _switch(s, code, phi):
     if code == 0:
         if s > 0.0:
@@ -272,7 +272,7 @@ def _switch(s, code, phi):
     return math.tanh(s / phi)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _surface_term(kind, g, t, eps1, eps2, s0):
     """One channel: surface s and the acceleration a + eta s + kappa sw(s) of the law.
 
@@ -303,7 +303,7 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy")
 def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     """One channel of any registered law: returns (s, accel, z_next).
 
@@ -329,7 +329,7 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     return 0.0, 0.0, z  # KINEMATIC: the simulator imposes V = V_d
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _initial_offset(kind, g, eps1, eps2):
     """s0 of eq. (33): the value of the time-invariant part of the surface at t = 0."""
     if kind == TNTSM:
@@ -337,7 +337,7 @@ def _initial_offset(kind, g, eps1, eps2):
     return 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _surface_term_py(kind, g, t, eps1, eps2, s0):
     return _surface_term(kind, g, t, eps1, eps2, s0)
 
