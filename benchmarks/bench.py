@@ -44,7 +44,6 @@ def main() -> None:
 
     import smctrack as st
     from smctrack.batch import batch_arrays, run_batch_arrays
-    from smctrack.kinematic import augment_reference
     from smctrack.robot import plant_derivative
 
     print(f"smctrack {st.__version__}, numba {numba.__version__}, {os.cpu_count()} cores, "
@@ -64,7 +63,6 @@ def main() -> None:
     # 2. plain Python path (same source, uncompiled) ---------------------------------------------
     short = 3.0 if args.quick else 30.0
     s_py = setup if short == 30.0 else st.Setup(**{**setup.__dict__, "final_time": short})
-    st.simulate(s_py, backend="python") if short < 30 else None
     t_py = best_of(lambda: st.simulate(s_py, backend="python"), 1) * (30.0 / short)
     print(f"[2] plain Python path: {t_py:.2f} s -> compiled is {t_py / t_comp:.0f}x faster"
           + ("" if short == 30.0 else f" (measured on {short:g} s, scaled)"))
@@ -84,7 +82,8 @@ def main() -> None:
             xy = (X[3] * c - true.d * X[4] * s, X[3] * s + true.d * X[4] * c)
             out, state = ctrl.step(t_grid[k], ref.data[k], X, xy, state)
             tau = out["tau"]
-            sol = solve_ivp(lambda tt, x: plant_derivative(x, tau, true, pulses.evaluate(tt)[0]),
+            sol = solve_ivp(lambda tt, x, tau=tau: plant_derivative(x, tau, true,
+                                                                    pulses.evaluate(tt)[0]),
                             (t_grid[k], t_grid[k + 1]), X, method="RK45", rtol=1e-8, atol=1e-10)
             X = sol.y[:, -1]
         return X
@@ -134,8 +133,6 @@ def main() -> None:
     state = ctrl.init()
     X = np.array(setup.initial, dtype=float)
     row = ref.data[100]
-    aug = augment_reference(row)[0]
-    _ = aug
     ctrl.step(0.1, row, X, (0.1, 0.0), state)
     lat = []
     for _ in range(2000):

@@ -13,6 +13,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 from .actuation import MotorParams, NoiseParams
+from .batch import simulate_batch
 from .claims import evaluate_claims
 from .controller import TrackingController
 from .disturbance import Disturbance, Pulse
@@ -55,7 +56,8 @@ __all__ = [
     "Disturbance", "Pulse", "Sinusoid", "Line", "Circle", "FigureEight", "Waypoints", "CsvPath",
     "FunctionCurve", "ReferenceSamples",
     "plant_derivative", "kinetic_energy", "reference_robot", "kinematic_law", "rk4_plant",
-    "TrackingController", "Setup", "simulate", "time_grid", "Result", "compute_metrics",
+    "TrackingController", "Setup", "simulate", "simulate_batch", "time_grid", "Result",
+    "compute_metrics",
     "evaluate_claims", "Scenario", "ScenarioError", "load_scenario", "loads_scenario",
     "dump_scenario", "builtin_scenario", "run_scenario", "reproduce",
 ]

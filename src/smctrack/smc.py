@@ -1,4 +1,5 @@
-"""Dynamic sliding-mode controllers: NTSM (16, 22), NFTSM (24, 25) and T-NTSM (33, 34).
+"""Dynamic controllers: the paper's NTSM (16, 22), NFTSM (24, 25) and T-NTSM (33, 34), and the
+baselines CTC, linear SMC, super-twisting and kinematic-only (see their classes).
 
 Velocity-tracking errors per channel i in {u, w} (eq. 14-15)::
 
