@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
-from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel
+from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel, _t6, _t15
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 
 __all__ = ["TrackingController"]
@@ -73,9 +73,9 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, kind, nxt, sig):
     """One step for TrackingController: writes the next state (and first = 0) and the signals
     (STEP_SIGNALS, then tau_r, tau_l) into ``nxt`` and ``sig``.  ``par`` packs
     (kinematic gains (6), law gains (N_GAINS), nominal robot (6), tau_max, h)."""
-    kp = par[0:6]
-    g = par[6:6 + N_GAINS]
-    nomp = par[6 + N_GAINS:12 + N_GAINS]
+    kp = _t6(par[0:6])
+    g = _t15(par[6:6 + N_GAINS])
+    nomp = _t6(par[6 + N_GAINS:12 + N_GAINS])
     tau_max = par[12 + N_GAINS]
     h = par[13 + N_GAINS]
     c, s = math.cos(X[2]), math.sin(X[2])

@@ -192,3 +192,22 @@ def wheel_to_reduced(tau, params: RobotParams) -> np.ndarray:
 def reduced_to_wheel(taubar, params: RobotParams) -> np.ndarray:
     """Map reduced (force, torque) (..., 2) to wheel torques = Bbar^-1 taubar."""
     return np.asarray(taubar, dtype=float) @ np.linalg.inv(params.B).T
+
+
+# tuples of parameter arrays: passed by value into compiled calls (no reference counting)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _t6(a):
+    return (a[0], a[1], a[2], a[3], a[4], a[5])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _t8(a):
+    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _t15(a):
+    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12],
+            a[13], a[14])

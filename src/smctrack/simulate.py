@@ -37,6 +37,9 @@ from .robot import (
     _reduced_to_wheel,
     _rhs,
     _rhs_cs,
+    _t6,
+    _t8,
+    _t15,
     _wheel_to_reduced,
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
@@ -173,28 +176,25 @@ def _motor_voltage(tau, i, omega_wheel, motor):
 
 
 @njit(cache=True, error_model="numpy")
-def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, motor,
-          noise, rec):
-    """One sample of the closed loop: control at t_k, then integrate to t_{k+1}.
+def _step(tk, h, t_rel, first, last, X, cs, ref, nz, truep, nomp, kp, kind, g, pulses, frame,
+          n_sub, tau_max, motor):
+    """One sample of the closed loop: control at t_k, then (unless ``last``) integrate to t_{k+1}.
 
-    Writes the signals of result.SIGNAL_COLUMNS at t_k into ``rec``; returns (X_next, cs_next).
+    ``ref`` (11 values) and ``nz`` (5 noise values) are this sample's rows; the parameter sets
+    are tuples (passed by value: no reference counting in the hot loop).
+    Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
     """
-    n = t.shape[0]
     x, y, phi, u, w, ir, il = X
     ideal = kind == KINEMATIC
-    d0, d1 = _disturbance_reduced(t[k], pulses, frame, truep)
+    d0, d1 = _disturbance_reduced(tk, pulses, frame, truep)
     # measurements: pose and velocities (+ noise); velocity of the tracked point from them
-    if noise.shape[0] > 0:
-        mx, my, mphi = x + noise[k, 0], y + noise[k, 1], phi + noise[k, 2]
-        mu_, mw = u + noise[k, 3], w + noise[k, 4]
-    else:
-        mx, my, mphi, mu_, mw = x, y, phi, u, w
+    mx, my, mphi = x + nz[0], y + nz[1], phi + nz[2]
+    mu_, mw = u + nz[3], w + nz[4]
     c, s = math.cos(mphi), math.sin(mphi)
     dpos = truep[P_D]
     xdot = mu_ * c - dpos * mw * s
     ydot = mu_ * s + dpos * mw * c
-    h = t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
-    tr, tl, cs, sig = _control(t[k] - t[0], k == 0, ref[k], mx, my, mphi, c, s, mu_, mw, xdot,
+    tr, tl, cs, sig = _control(t_rel, first, ref, mx, my, mphi, c, s, mu_, mw, xdot,
                                ydot, cs, kp, kind, g, nomp, tau_max, h)
     vr = 0.0
     vl = 0.0
@@ -210,30 +210,32 @@ def _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_
         vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) / truep[P_R], motor)
         tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
-    rec[0] = x
-    rec[1] = y
-    rec[2] = phi
-    rec[3] = u
-    rec[4] = w
-    for i in range(7):
-        rec[5 + i] = sig[i]          # e1 e2 e3 u_d w_d u_d' w_d'
-    rec[12] = tr
-    rec[13] = tl
-    for i in range(5):
-        rec[14 + i] = sig[7 + i]     # s1 s2 eps1_u eps1_w dhat
-    rec[19] = d0
-    rec[20] = d1
-    rec[21] = sig[12]
-    rec[22] = sig[13]
-    rec[23] = ir
-    rec[24] = il
-    rec[25] = vr
-    rec[26] = vl
-    if k + 1 == n:
-        return (x, y, phi, u, w, ir, il), cs
-    Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, t[k], h, n_sub, truep, pulses,
+    rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
+           sig[7], sig[8], sig[9], sig[10], sig[11], d0, d1, sig[12], sig[13], ir, il, vr, vl)
+    if last:
+        return (x, y, phi, u, w, ir, il), cs, rec
+    Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, tk, h, n_sub, truep, pulses,
                    frame, motor, ideal)
-    return Xn, cs
+    return Xn, cs, rec
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _row11(a, k):
+    return (a[k, 0], a[k, 1], a[k, 2], a[k, 3], a[k, 4], a[k, 5], a[k, 6], a[k, 7], a[k, 8],
+            a[k, 9], a[k, 10])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _noise_row(a, k):
+    if a.shape[0] > 0:
+        return (a[k, 0], a[k, 1], a[k, 2], a[k, 3], a[k, 4])
+    return (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _period(t, k):
+    n = t.shape[0]
+    return t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -254,9 +256,13 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
+    tp, npar, kpt, gt, mt = _t6(truep), _t6(nomp), _t6(kp), _t15(g), _t8(motor)
     for k in range(n):
-        X, cs = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-                      motor, noise, out[k])
+        X, cs, rec = _step(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n, X, cs,
+                           _row11(ref, k), _noise_row(noise, k), tp, npar, kpt, kind, gt, pulses,
+                           frame, n_sub, tau_max, mt)
+        for i in range(N_SIGNALS):
+            out[k, i] = rec[i]
         if k + 1 < n and _diverged(X, state_bound):
             return 1, k
     return 0, n - 1
@@ -276,7 +282,7 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
-    rec = np.empty(N_SIGNALS)
+    tp, npar, kpt, gt, mt = _t6(truep), _t6(nomp), _t6(kp), _t15(g), _t8(motor)
     iae_u = 0.0
     iae_w = 0.0
     isv_r = 0.0
@@ -291,8 +297,9 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     status = 0
     kstop = n - 1
     for k in range(n):
-        X, cs = _step(k, t, X, cs, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-                      motor, noise, rec)
+        X, cs, rec = _step(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n, X, cs,
+                           _row11(ref, k), _noise_row(noise, k), tp, npar, kpt, kind, gt, pulses,
+                           frame, n_sub, tau_max, mt)
         hw_prev = 0.5 * (t[k] - t[k - 1]) if k > 0 else 0.0
         hw_next = 0.5 * (t[k + 1] - t[k]) if k + 1 < n else 0.0
         wt = hw_prev + hw_next                       # trapezoid weight of sample k
