@@ -177,3 +177,15 @@ def test_sweep_spec_errors(paper, tmp_path, extra, needle):
     assert res.exit_code == 2
     assert needle in res.output and "Traceback" not in res.output
     _ = np
+
+
+def test_sweep_of_a_scenario_with_a_csv_path(tmp_path):
+    """Scenario data with file paths survives the per-run copy (library: a CSV trajectory)."""
+    from smctrack.study import builtin_scenario
+
+    sc = builtin_scenario("library").with_changes(final_time=0.3)
+    toml = dump_scenario(sc) + ('\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\n'
+                                'low = 0.9\nhigh = 1.1\n')
+    summary = run_sweep(SweepPlan(toml, 2, 0, 2), tmp_path / "s")
+    assert set(summary["controllers"]) == set(sc.controllers)
+    assert all(e["status"]["ok"] == 2 for e in summary["controllers"].values())

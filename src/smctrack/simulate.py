@@ -44,7 +44,6 @@ from .robot import (
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
 
-NO_MOTOR_K = NO_MOTOR  # module constant read by the compiled open-loop integrator
 N_SIGNALS = len(SIGNAL_COLUMNS)
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
@@ -365,7 +364,7 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     out[0] = x0
     for k in range(n - 1):
         X = _rk4_hold(X, tau[k, 0], tau[k, 1], 0.0, 0.0, t[k], t[k + 1] - t[k], n_sub, truep,
-                      pulses, frame, NO_MOTOR_K, False)
+                      pulses, frame, NO_MOTOR, False)
         for i in range(5):
             out[k + 1, i] = X[i]
     return out

@@ -188,7 +188,7 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
 
     sc0 = plan.scenario
     spec = plan.spec
-    base = sc0.model_dump(mode="python", exclude_none=True)
+    base = sc0.model_dump(mode="json", exclude_none=True)
     base.pop("sweep", None)
     base = json.loads(json.dumps(base))
     indices = list(indices)
@@ -319,7 +319,7 @@ def worst_run_results(plan: SweepPlan, worst: dict[str, int | None]) -> dict:
     """Re-simulate each controller's worst run with full signals (for its figure)."""
     from .simulate import simulate
 
-    base = plan.scenario.model_dump(mode="python", exclude_none=True)
+    base = plan.scenario.model_dump(mode="json", exclude_none=True)
     base.pop("sweep", None)
     base = json.loads(json.dumps(base))
     out = {}
