@@ -35,3 +35,20 @@ def test_run_metrics_are_consistent_with_signals(paper):
     assert m["peak_abs_torque"] == pytest.approx(np.max(np.abs(r.torque[:-1])))
     assert m["final_position_error"] == pytest.approx(np.hypot(r["e1"][-1], r["e2"][-1]))
     assert all(math.isfinite(v) for k, v in m.items() if k != "status")
+
+
+def test_plot_envelope_keeps_every_bin_extreme():
+    from smctrack.plots import envelope
+
+    t = np.linspace(0, 30, 30001)
+    y = np.sin(t) + 0.05 * (-1.0) ** np.arange(t.size)  # a chattering band around a sine
+    te, ye = envelope(t, y, max_points=2000)
+    assert te.size <= 2000 + 30001 % 1000 and np.all(np.diff(te) > 0)
+    assert ye.max() == y.max() and ye.min() == y.min()
+    # the band is kept: the drawn upper and lower envelopes stay 0.1 apart
+    w = t.size // 1000
+    hi = np.maximum.reduceat(ye, np.arange(0, ye.size, 2))
+    lo = np.minimum.reduceat(ye, np.arange(0, ye.size, 2))
+    assert np.median(hi - lo) > 0.09 and w > 1
+    ts, ys = envelope(t[:100], y[:100])
+    assert np.array_equal(ts, t[:100]) and np.array_equal(ys, y[:100])

@@ -40,6 +40,27 @@ def _plt():
     return plt
 
 
+def envelope(t, y, max_points: int = 6000):
+    """Points to draw for a long signal: per bin its minimum and maximum, in time order.
+
+    A chattering signal keeps its band exactly (every local extreme of a bin is drawn) while the
+    figure gets a few thousand points instead of 10^5; short signals are returned unchanged.
+    """
+    t = np.asarray(t)
+    y = np.asarray(y)
+    n = y.shape[0]
+    bins = max_points // 2
+    if n <= max_points:
+        return t, y
+    w = n // bins
+    m = bins * w
+    blocks = y[:m].reshape(bins, w)
+    base = np.arange(bins) * w
+    lo, hi = base + np.argmin(blocks, axis=1), base + np.argmax(blocks, axis=1)
+    idx = np.sort(np.concatenate([lo, hi, np.arange(m, n)]))
+    return t[idx], y[idx]
+
+
 def _color(label: str, i: int) -> str:
     return COLORS.get(label, f"C{i}")
 
@@ -109,7 +130,8 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
     for j, (name, unit) in enumerate([("e1", "m"), ("e2", "m"), ("e3", "rad")]):
         for i, r in enumerate(runs):
-            axes[j].plot(r.t, r.error[:, j], color=_color(r.label, i), lw=1, label=_title(r))
+            axes[j].plot(*envelope(r.t, r.error[:, j]), color=_color(r.label, i), lw=1,
+                         label=_title(r))
         _shade(axes[j], pulses)
         axes[j].set_ylabel(f"{name} [{unit}]")
     axes[0].legend(ncol=len(runs))
@@ -124,9 +146,9 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
                                  squeeze=False)
         for i, r in enumerate(runs):
             ax = axes[i, 0]
-            ax.plot(r.t, r.velocity[:, j], color=_color(r.label, i), lw=0.9,
+            ax.plot(*envelope(r.t, r.velocity[:, j]), color=_color(r.label, i), lw=0.9,
                     label=f"{sym} (actual)")
-            ax.plot(r.t, r.velocity_cmd[:, j], color="k", ls="--", lw=1.2, zorder=3,
+            ax.plot(*envelope(r.t, r.velocity_cmd[:, j]), color="k", ls="--", lw=1.2, zorder=3,
                     label=f"{sym}_d (desired)")
             _shade(ax, pulses)
             lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
@@ -145,8 +167,8 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
         for col, sel in enumerate((slice(None, -1), r.t[:-1] <= r.t[0] + ZOOM)):
             ax = axes[i, col]
             t, tau = r.t[:-1][sel], r.torque[:-1][sel]
-            ax.plot(t, tau[:, 0], lw=0.6, color="#9467bd", label="tau_r")
-            ax.plot(t, tau[:, 1], lw=0.6, color="#ff7f0e", alpha=0.8, label="tau_l")
+            ax.plot(*envelope(t, tau[:, 0]), lw=0.6, color="#9467bd", label="tau_r")
+            ax.plot(*envelope(t, tau[:, 1]), lw=0.6, color="#ff7f0e", alpha=0.8, label="tau_l")
             if col == 0:
                 _shade(ax, pulses)
                 ax.set(ylabel="torque [N m]", title=f"({'abc'[i % 3]}) {_title(r)}")
@@ -163,7 +185,8 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     for j in range(2):
         for i, r in enumerate(runs):
             for col, sel in enumerate((slice(None), r.t <= r.t[0] + ZOOM)):
-                axes[j, col].plot(r.t[sel], r.surface[sel, j], color=_color(r.label, i), lw=0.8,
+                axes[j, col].plot(*envelope(r.t[sel], r.surface[sel, j]), color=_color(r.label, i),
+                                  lw=0.8,
                                   label=_title(r))
         _shade(axes[j, 0], pulses)
         axes[j, 0].set_ylabel(f"s{j + 1}")
@@ -177,7 +200,7 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     # d-hat
     fig, ax = plt.subplots(figsize=(7, 2.8))
     for i, r in enumerate(runs):
-        ax.plot(r.t, r.dhat, color=_color(r.label, i), lw=1, label=_title(r))
+        ax.plot(*envelope(r.t, r.dhat), color=_color(r.label, i), lw=1, label=_title(r))
     if "true_d" in ref.meta:
         ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true d")
     ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
