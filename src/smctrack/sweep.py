@@ -21,6 +21,7 @@ import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Literal
 
@@ -139,8 +140,9 @@ class SweepPlan:
     seed: int
     chunk_size: int = 100
 
-    @property
+    @cached_property
     def scenario(self):
+        """The parsed, validated scenario (parsed once per plan)."""
         from .scenario import loads_scenario
 
         return loads_scenario(self.scenario_toml, "<sweep>")
@@ -151,6 +153,14 @@ class SweepPlan:
         if sc.sweep is None:
             raise ValueError("sweep: the scenario has no [sweep] table with [sweep.vary] fields")
         return sc.sweep
+
+    @cached_property
+    def base_data(self) -> dict:
+        """The scenario as plain (JSON-mode) data without its [sweep] table: what each run's
+        draws are applied to (run_scenario_of copies it)."""
+        base = self.scenario.model_dump(mode="json", exclude_none=True)
+        base.pop("sweep", None)
+        return base
 
     @property
     def fingerprint(self) -> str:
@@ -188,13 +198,10 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
 
     sc0 = plan.scenario
     spec = plan.spec
-    base = sc0.model_dump(mode="json", exclude_none=True)
-    base.pop("sweep", None)
-    base = json.loads(json.dumps(base))
     indices = list(indices)
     scenarios, drawn = [], []
     for i in indices:
-        sc, values = run_scenario_of(base, spec, plan.seed, i)
+        sc, values = run_scenario_of(plan.base_data, spec, plan.seed, i)
         scenarios.append(sc)
         drawn.append(values)
     rows = []
@@ -291,7 +298,8 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
     rows = []
     for ci in range(len(chunks)):
         rows += read_rows(chunk_dir / f"chunk_{ci:06d}.csv")
-    rows.sort(key=lambda r: (r["run"], list(plan.scenario.controllers).index(r["controller"])))
+    order = {label: i for i, label in enumerate(plan.scenario.controllers)}
+    rows.sort(key=lambda r: (r["run"], order[r["controller"]]))
     atomic_write_text(out_dir / "runs.csv", _rows_to_csv(rows, cols))
     summary = summarize(rows)
     summary["elapsed_s"] = elapsed
@@ -319,14 +327,11 @@ def worst_run_results(plan: SweepPlan, worst: dict[str, int | None]) -> dict:
     """Re-simulate each controller's worst run with full signals (for its figure)."""
     from .simulate import simulate
 
-    base = plan.scenario.model_dump(mode="json", exclude_none=True)
-    base.pop("sweep", None)
-    base = json.loads(json.dumps(base))
     out = {}
     for label, idx in worst.items():
         if idx is None:
             continue
-        sc, _ = run_scenario_of(base, plan.spec, plan.seed, idx)
+        sc, _ = run_scenario_of(plan.base_data, plan.spec, plan.seed, idx)
         out[label] = (idx, simulate(sc.setups([label])[0]))
     return out
 
