@@ -57,7 +57,7 @@ def envelope(t, y, max_points: int = 6000):
     blocks = y[:m].reshape(bins, w)
     base = np.arange(bins) * w
     lo, hi = base + np.argmin(blocks, axis=1), base + np.argmax(blocks, axis=1)
-    idx = np.sort(np.concatenate([lo, hi, np.arange(m, n)]))
+    idx = np.unique(np.concatenate([lo, hi, np.arange(m, n)]))  # sorted, no repeats
     return t[idx], y[idx]
 
 
@@ -309,7 +309,7 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
                 for lab in labels]
         keep = [i for i, d in enumerate(data) if d]
         if keep:
-            bp = ax.boxplot([data[i] for i in keep], tick_labels=[TITLES.get(labels[i], labels[i])
+            bp = ax.boxplot([data[i] for i in keep], tick_labels=[title_of(labels[i])
                                                                   for i in keep],
                             showfliers=True, patch_artist=True, widths=0.6)
             for patch, i in zip(bp["boxes"], keep, strict=True):
@@ -331,9 +331,9 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
         fig, axes = plt.subplots(len(worst), 1, figsize=(8, 2.6 * len(worst)), squeeze=False)
         for ax, (i, (label, (idx, r))) in zip(axes[:, 0], enumerate(worst.items()), strict=True):
             ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2, label="reference")
-            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.1, label=TITLES.get(label, label))
+            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.1, label=title_of(label))
             ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
-                   title=f"{TITLES.get(label, label)}: worst run #{idx} ({r.status})")
+                   title=f"{title_of(label)}: worst run #{idx} ({r.status})")
             ax.legend(loc="upper right", ncol=2)
         fig.tight_layout()
         written.append(_save(fig, out_dir / "worst_runs.png"))

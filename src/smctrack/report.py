@@ -62,14 +62,14 @@ def metrics_table_markdown(metrics: dict) -> str:
     lines = ["| controller | " + " | ".join(METRIC_KEYS) + " | status |",
              "|---|" + "---|" * (len(METRIC_KEYS) + 1)]
     for k, m in metrics.items():
-        lines.append(f"| {TITLES.get(k, k)} | " + " | ".join(_g(m[c]) for c in METRIC_KEYS)
+        lines.append(f"| {title_of(k)} | " + " | ".join(_g(m[c]) for c in METRIC_KEYS)
                      + f" | {m['status']} |")
     return "\n".join(lines) + "\n"
 
 
 def _ranking(metrics: dict, key: str) -> str:
     vals = [(m[key], k) for k, m in metrics.items() if m[key] is not None]
-    return " < ".join(TITLES.get(k, k) for _, k in sorted(vals))
+    return " < ".join(title_of(k) for _, k in sorted(vals))
 
 
 def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> str:
