@@ -1,9 +1,15 @@
 """Many closed-loop runs in one compiled call, with metrics computed on the fly.
 
-The batch kernel runs the very same compiled step as :func:`smctrack.simulate` (so its metrics
-equal :func:`smctrack.compute_metrics` of a single run up to summation order) but keeps no
-signals: each run's state stays in registers and only its metrics are written.  Runs are spread
-over the cores with ``numba.prange``.
+The batch kernels run the very same compiled pieces as :func:`smctrack.simulate` (so their
+metrics equal :func:`smctrack.compute_metrics` of a single run up to summation order) but keep no
+signals, only each run's metrics.  Two layouts:
+
+* ``"soa"`` (default, :mod:`smctrack.soa`): structure of arrays, blocks of robots advanced
+  together by SIMD loops across robots, blocks spread over the cores;
+* ``"per-run"``: one run per thread at a time with its state in registers (``numba.prange``);
+  the baseline the benchmark compares against.
+
+Both give the same numbers, bit for bit.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from .metrics import METRIC_KEYS
 from .reference import ReferenceSamples
 from .simulate import BATCH_COLUMNS, Setup, _batch
 from .smc import CONTROLLERS
+from .soa import run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
 
@@ -83,9 +90,20 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
     }
 
 
-def run_batch_arrays(a: dict) -> np.ndarray:
-    """Run the compiled batch kernel on :func:`batch_arrays` output: (R, len(BATCH_COLUMNS))."""
+LAYOUTS = ("soa", "per-run")
+
+
+def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -> np.ndarray:
+    """Run a compiled batch kernel on :func:`batch_arrays` output: (R, len(BATCH_COLUMNS)).
+
+    ``threads``: cores to use for the ``"soa"`` layout (default all); ``"per-run"`` uses
+    numba's thread count.
+    """
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")
     out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
+    if layout == "soa":
+        return run_soa(a, out, threads)
     _batch(a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], a["kind"], a["g"],
            a["pulses"], a["frame"], a["n_sub"], a["tau_max"], a["state_bound"], a["motor"],
            a["noise"], out)
@@ -106,7 +124,7 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
     return out
 
 
-def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None = None
-                   ) -> list[dict]:
+def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None = None,
+                   layout: str = "soa", threads: int | None = None) -> list[dict]:
     """Metrics of many runs of one controller kind (one dict per setup, as compute_metrics)."""
-    return rows_to_metrics(run_batch_arrays(batch_arrays(setups, reference)))
+    return rows_to_metrics(run_batch_arrays(batch_arrays(setups, reference), layout, threads))

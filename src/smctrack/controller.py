@@ -23,6 +23,7 @@ from numba import njit
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
 from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel, _t6, _t15
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
+from .vmath import vsincos
 
 __all__ = ["TrackingController"]
 
@@ -33,13 +34,13 @@ STEP_SIGNALS = ("e1", "e2", "e3", "u_d", "w_d", "u_d_dot", "w_d_dot", "s1", "s2"
                 "eps1_w", "dhat", "tau_r_cmd", "tau_l_cmd")
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _init_cstate(kp):
     """Controller state at t0: (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w)."""
     return (0.0, 0.0, kp[K_DHAT0], 0.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp,
              tau_max, h):
     """One control step at sample time t_rel (time since t0); (c, s) = (cos phi, sin phi).
@@ -78,7 +79,7 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, kind, nxt, sig):
     nomp = _t6(par[6 + N_GAINS:12 + N_GAINS])
     tau_max = par[12 + N_GAINS]
     h = par[13 + N_GAINS]
-    c, s = math.cos(X[2]), math.sin(X[2])
+    s, c = vsincos(X[2])
     tr, tl, n, g_ = _control(t_rel, cs[N_CSTATE] != 0.0, ref, X[0], X[1], X[2], c, s, X[3],
                              X[4], xdot, ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),
                              kp, kind, g, nomp, tau_max, h)

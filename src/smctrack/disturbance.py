@@ -75,15 +75,21 @@ class Disturbance(BaseModel):
         return out
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _pulse_value(t, start, width, channel, amplitude):
+    """One pulse (a row of Disturbance.as_array()) at time t, as (channel 0, channel 1)."""
+    on = (start <= t) & (t < start + width)
+    v = amplitude if on else 0.0
+    return (v, 0.0) if channel == 0.0 else (0.0, v)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _pulses_at(t, pulses):
     """Sum of the pulses on each of the two channels at time t."""
     d0 = 0.0
     d1 = 0.0
     for i in range(pulses.shape[0]):
-        if pulses[i, 0] <= t < pulses[i, 0] + pulses[i, 1]:
-            if pulses[i, 2] == 0.0:
-                d0 += pulses[i, 3]
-            else:
-                d1 += pulses[i, 3]
+        a, b = _pulse_value(t, pulses[i, 0], pulses[i, 1], pulses[i, 2], pulses[i, 3])
+        d0 += a
+        d1 += b
     return d0, d1

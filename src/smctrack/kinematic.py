@@ -37,6 +37,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .vmath import vsincos
+
 __all__ = ["KinematicGains", "kinematic_law"]
 
 
@@ -76,7 +78,7 @@ class KinematicGains(BaseModel):
 K_K1, K_K2, K_GAMMA, K_DHAT0, K_DMIN, K_DMAX = range(6)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     """Eq. (7), (9), (10) and the analytic V_d'.
 
@@ -125,7 +127,7 @@ def augment_reference(data: np.ndarray) -> np.ndarray:
 
 @njit(cache=True, error_model="numpy")
 def _kinematic_array(ref, X, xdot, ydot, dhat, kp):
-    c, s = math.cos(X[2]), math.sin(X[2])
+    s, c = vsincos(X[2])
     return np.array(_kinematic(ref, X[0], X[1], X[2], c, s, X[3], X[4], xdot, ydot, dhat, kp))
 
 

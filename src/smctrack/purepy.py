@@ -5,6 +5,7 @@ Every numba-compiled function keeps its Python original (``dispatcher.py_func``)
 their module globals) as plain Python functions, so the "plain path" is not a second copy of the
 physics: the compiled/plain agreement test checks the compiler, not two implementations.  It also
 lets a user replace one piece -- e.g. the per-channel law -- with their own Python function.
+The bit-cast intrinsics of :mod:`smctrack.vmath` map to their ``struct`` equivalents.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from collections.abc import Callable
 
 from numba.core.registry import CPUDispatcher
 
+from .vmath import PY_EQUIVALENTS
+
 __all__ = ["pure_python"]
 
 
@@ -22,7 +25,11 @@ def pure_python(fn, overrides: dict[str, Callable] | None = None) -> Callable:
     overrides = overrides or {}
     memo: dict[int, Callable] = {}
 
+    py_of = {id(k): v for k, v in PY_EQUIVALENTS.items()}
+
     def convert(obj):
+        if id(obj) in py_of:
+            return py_of[id(obj)]
         if not isinstance(obj, CPUDispatcher):
             return obj
         key = id(obj)

@@ -19,11 +19,11 @@ State layout everywhere: ``(x, y, phi, u, w)``; torque layout: ``(tau_r, tau_l)`
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
+
+from .vmath import vsincos
 
 __all__ = [
     "RobotParams",
@@ -121,20 +121,20 @@ class Uncertainty(BaseModel):
 P_MBAR, P_IBAR, P_MCD, P_D, P_R, P_B = range(6)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _wheel_to_reduced(tau_r, tau_l, p):
     """taubar = Bbar tau."""
     return (tau_r + tau_l) / p[P_R], p[P_B] * (tau_r - tau_l) / p[P_R]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _reduced_to_wheel(force, torque, p):
     """tau = Bbar^-1 taubar."""
     half_r = 0.5 * p[P_R]
     return half_r * (force + torque / p[P_B]), half_r * (force - torque / p[P_B])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 
@@ -151,10 +151,11 @@ def _rhs_cs(c, s, u, w, force, torque, p):
     )
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _rhs(phi, u, w, force, torque, p):
     """Plant derivative at heading phi (see :func:`_rhs_cs`)."""
-    return _rhs_cs(math.cos(phi), math.sin(phi), u, w, force, torque, p)
+    s, c = vsincos(phi)
+    return _rhs_cs(c, s, u, w, force, torque, p)
 
 
 @njit(cache=True, error_model="numpy")
@@ -197,17 +198,17 @@ def reduced_to_wheel(taubar, params: RobotParams) -> np.ndarray:
 # tuples of parameter arrays: passed by value into compiled calls (no reference counting)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _t6(a):
     return (a[0], a[1], a[2], a[3], a[4], a[5])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _t8(a):
     return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _t15(a):
     return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12],
             a[13], a[14])

@@ -43,6 +43,7 @@ from .robot import (
     _wheel_to_reduced,
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
+from .vmath import vsincos
 
 N_SIGNALS = len(SIGNAL_COLUMNS)
 
@@ -63,31 +64,33 @@ def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
     return t0 + period * np.arange(n + 1)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _disturbance_reduced(t, pulses, frame, truep):
-    d0, d1 = _pulses_at(t, pulses)
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _dist_reduced(d0, d1, frame, truep):
+    """A disturbance of ``frame`` (0 reduced, 1 wheel) as reduced (force, torque)."""
     if frame == 1:
         return _wheel_to_reduced(d0, d1, truep)
     return d0, d1
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _rk4_torque(x, y, phi, u, w, fb, tb, t, hs, truep, pulses, frame):
-    """One RK4 step of the mechanics under held reduced inputs (fb, tb) + disturbance."""
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _disturbance_reduced(t, pulses, frame, truep):
+    d0, d1 = _pulses_at(t, pulses)
+    return _dist_reduced(d0, d1, frame, truep)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
+    """One RK4 step of the mechanics under held reduced inputs (fb, tb) plus the reduced
+    disturbance da, db, dc at the stage times t, t + hs/2, t + hs."""
     hh = 0.5 * hs
-    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
-    a = _rhs_cs(math.cos(phi), math.sin(phi), u, w, fb + d0, tb + d1, truep)
-    d0, d1 = _disturbance_reduced(t + hh, pulses, frame, truep)
-    p2 = phi + hh * a[2]
-    b = _rhs_cs(math.cos(p2), math.sin(p2), u + hh * a[3], w + hh * a[4], fb + d0, tb + d1,
-                truep)
-    p3 = phi + hh * b[2]
-    c = _rhs_cs(math.cos(p3), math.sin(p3), u + hh * b[3], w + hh * b[4], fb + d0, tb + d1,
-                truep)
-    d0, d1 = _disturbance_reduced(t + hs, pulses, frame, truep)
-    p4 = phi + hs * c[2]
-    e = _rhs_cs(math.cos(p4), math.sin(p4), u + hs * c[3], w + hs * c[4], fb + d0, tb + d1,
-                truep)
+    sn, cn = vsincos(phi)
+    a = _rhs_cs(cn, sn, u, w, fb + da[0], tb + da[1], truep)
+    sn, cn = vsincos(phi + hh * a[2])
+    b = _rhs_cs(cn, sn, u + hh * a[3], w + hh * a[4], fb + db[0], tb + db[1], truep)
+    sn, cn = vsincos(phi + hh * b[2])
+    c = _rhs_cs(cn, sn, u + hh * b[3], w + hh * b[4], fb + db[0], tb + db[1], truep)
+    sn, cn = vsincos(phi + hs * c[2])
+    e = _rhs_cs(cn, sn, u + hs * c[3], w + hs * c[4], fb + dc[0], tb + dc[1], truep)
     k = hs / 6.0
     x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
     y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
@@ -97,33 +100,30 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, t, hs, truep, pulses, frame):
     return x, y, phi, u, w
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _motor_rhs(phi, u, w, ir, il, vr, vl, d0, d1, truep, motor):
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
     """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py)."""
     ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
     om_r = (u + truep[P_B] * w) / truep[P_R]
     om_l = (u - truep[P_B] * w) / truep[P_R]
     fb, tb = _wheel_to_reduced(gear * kt * ir, gear * kt * il, truep)
-    a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d0, tb + d1, truep)
+    a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d[0], tb + d[1], truep)
     return (a0, a1, a2, a3, a4, (vr - ra * ir - kb * gear * om_r) / la,
             (vl - ra * il - kb * gear * om_l) / la)
 
 
-@njit(cache=True, error_model="numpy")
-def _rk4_motor(X, vr, vl, t, hs, truep, pulses, frame, motor):
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
     """One RK4 step of mechanics + motor currents under held voltages."""
     x, y, phi, u, w, ir, il = X
     hh = 0.5 * hs
-    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
-    a = _motor_rhs(phi, u, w, ir, il, vr, vl, d0, d1, truep, motor)
-    d0, d1 = _disturbance_reduced(t + hh, pulses, frame, truep)
+    a = _motor_rhs(phi, u, w, ir, il, vr, vl, da, truep, motor)
     b = _motor_rhs(phi + hh * a[2], u + hh * a[3], w + hh * a[4], ir + hh * a[5],
-                   il + hh * a[6], vr, vl, d0, d1, truep, motor)
+                   il + hh * a[6], vr, vl, db, truep, motor)
     c = _motor_rhs(phi + hh * b[2], u + hh * b[3], w + hh * b[4], ir + hh * b[5],
-                   il + hh * b[6], vr, vl, d0, d1, truep, motor)
-    d0, d1 = _disturbance_reduced(t + hs, pulses, frame, truep)
+                   il + hh * b[6], vr, vl, db, truep, motor)
     e = _motor_rhs(phi + hs * c[2], u + hs * c[3], w + hs * c[4], ir + hs * c[5],
-                   il + hs * c[6], vr, vl, d0, d1, truep, motor)
+                   il + hs * c[6], vr, vl, dc, truep, motor)
     k = hs / 6.0
     return (x + k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0]),
             y + k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1]),
@@ -134,38 +134,43 @@ def _rk4_motor(X, vr, vl, t, hs, truep, pulses, frame, motor):
             il + k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6]))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
-    """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 steps.
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal):
+    """One RK4 substep of length hs of the held plant, X = (x, y, phi, u, w, i_r, i_l).
 
-    X = (x, y, phi, u, w, i_r, i_l).  Without a motor the wheel torques are held; with one the
-    voltages are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
+    Without a motor the reduced inputs (fb, tb) are held; with one (``motor_on``) the voltages
+    are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
     Each case is its own straight-line RK4 so that the compiler sees no per-stage branches.
     """
     x, y, phi, u, w, ir, il = X
-    hs = h / n_sub
-    if ideal:
-        fb, tb = 0.0, 0.0
-    else:
-        fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
-    for j in range(n_sub):
-        ts = t + j * hs
-        if ideal:  # V held: exact heading, midpoint-rule free RK4 of the kinematics
-            k1x, k1y, _, _, _ = _rhs(phi, u, w, 0.0, 0.0, truep)
-            k2x, k2y, _, _, _ = _rhs(phi + 0.5 * hs * w, u, w, 0.0, 0.0, truep)
-            k4x, k4y, _, _, _ = _rhs(phi + hs * w, u, w, 0.0, 0.0, truep)
-            x += hs / 6.0 * (k1x + 4.0 * k2x + k4x)
-            y += hs / 6.0 * (k1y + 4.0 * k2y + k4y)
-            phi += hs * w
-        elif motor[0] != 0.0:
-            x, y, phi, u, w, ir, il = _rk4_motor((x, y, phi, u, w, ir, il), vr, vl, ts, hs,
-                                                 truep, pulses, frame, motor)
-        else:
-            x, y, phi, u, w = _rk4_torque(x, y, phi, u, w, fb, tb, ts, hs, truep, pulses, frame)
+    if ideal:  # V held: exact heading, midpoint-rule free RK4 of the kinematics
+        k1x, k1y, _, _, _ = _rhs(phi, u, w, 0.0, 0.0, truep)
+        k2x, k2y, _, _, _ = _rhs(phi + 0.5 * hs * w, u, w, 0.0, 0.0, truep)
+        k4x, k4y, _, _, _ = _rhs(phi + hs * w, u, w, 0.0, 0.0, truep)
+        return (x + hs / 6.0 * (k1x + 4.0 * k2x + k4x), y + hs / 6.0 * (k1y + 4.0 * k2y + k4y),
+                phi + hs * w, u, w, ir, il)
+    if motor_on:
+        return _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor)
+    x, y, phi, u, w = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
     return x, y, phi, u, w, ir, il
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
+    """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 substeps."""
+    hs = h / n_sub
+    fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
+    motor_on = motor[0] != 0.0
+    for j in range(n_sub):
+        ts = t + j * hs
+        da = _disturbance_reduced(ts, pulses, frame, truep)
+        db = _disturbance_reduced(ts + 0.5 * hs, pulses, frame, truep)
+        dc = _disturbance_reduced(ts + hs, pulses, frame, truep)
+        X = _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal)
+    return X
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _motor_voltage(tau, i, omega_wheel, motor):
     """Current loop: v = clip(Ra i_ref + Kb N omega + kc (i_ref - i), +-v_max)."""
     gear, kt = motor[5], motor[3]
@@ -174,22 +179,21 @@ def _motor_voltage(tau, i, omega_wheel, motor):
     return min(motor[6], max(-motor[6], v))
 
 
-@njit(cache=True, error_model="numpy")
-def _step(tk, h, t_rel, first, last, X, cs, ref, nz, truep, nomp, kp, kind, g, pulses, frame,
-          n_sub, tau_max, motor):
-    """One sample of the closed loop: control at t_k, then (unless ``last``) integrate to t_{k+1}.
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, tau_max, motor,
+            motor_on):
+    """The controller's part of one sample: measure, control, actuate.
 
-    ``ref`` (11 values) and ``nz`` (5 noise values) are this sample's rows; the parameter sets
-    are tuples (passed by value: no reference counting in the hot loop).
-    Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
+    ``ref`` (11 values) and ``nz`` (5 noise values) are this sample's rows; (d0, d1) is the
+    reduced disturbance at the sample time.  Returns (X, cs_next, rec, tau_r, tau_l, v_r, v_l):
+    X is the state the plant holds from here (the kinematic-only baseline imposes V = V_d),
+    ``rec`` the signals of result.SIGNAL_COLUMNS at this sample, then the held inputs.
     """
     x, y, phi, u, w, ir, il = X
-    ideal = kind == KINEMATIC
-    d0, d1 = _disturbance_reduced(tk, pulses, frame, truep)
     # measurements: pose and velocities (+ noise); velocity of the tracked point from them
     mx, my, mphi = x + nz[0], y + nz[1], phi + nz[2]
     mu_, mw = u + nz[3], w + nz[4]
-    c, s = math.cos(mphi), math.sin(mphi)
+    s, c = vsincos(mphi)
     dpos = truep[P_D]
     xdot = mu_ * c - dpos * mw * s
     ydot = mu_ * s + dpos * mw * c
@@ -197,52 +201,67 @@ def _step(tk, h, t_rel, first, last, X, cs, ref, nz, truep, nomp, kp, kind, g, p
                                ydot, cs, kp, kind, g, nomp, tau_max, h)
     vr = 0.0
     vl = 0.0
-    if ideal:
+    if kind == KINEMATIC:
         # V = V_d over the period; report the torque the true plant would need for it
         u, w = sig[3], sig[4]
         mcd = truep[P_MCD]
         force = truep[P_MBAR] * sig[5] - mcd * w * w - d0
         torque = truep[P_IBAR] * sig[6] + mcd * u * w - d1
         tr, tl = _reduced_to_wheel(force, torque, truep)
-    elif motor[0] != 0.0:
+    elif motor_on:
         vr = _motor_voltage(tr, ir, (mu_ + truep[P_B] * mw) / truep[P_R], motor)
         vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) / truep[P_R], motor)
         tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
     rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
            sig[7], sig[8], sig[9], sig[10], sig[11], d0, d1, sig[12], sig[13], ir, il, vr, vl)
+    return (x, y, phi, u, w, ir, il), cs, rec, tr, tl, vr, vl
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _step(tk, h, t_rel, first, last, X, cs, ref, nz, truep, nomp, kp, kind, g, pulses, frame,
+          n_sub, tau_max, motor):
+    """One sample of the closed loop: control at t_k, then (unless ``last``) integrate to t_{k+1}.
+
+    The parameter sets are tuples (passed by value: no reference counting in the hot loop).
+    Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
+    """
+    d0, d1 = _disturbance_reduced(tk, pulses, frame, truep)
+    X, cs, rec, tr, tl, vr, vl = _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp,
+                                         kp, kind, g, tau_max, motor, motor[0] != 0.0)
     if last:
-        return (x, y, phi, u, w, ir, il), cs, rec
-    Xn = _rk4_hold((x, y, phi, u, w, ir, il), tr, tl, vr, vl, tk, h, n_sub, truep, pulses,
-                   frame, motor, ideal)
+        return X, cs, rec
+    Xn = _rk4_hold(X, tr, tl, vr, vl, tk, h, n_sub, truep, pulses, frame, motor,
+                   kind == KINEMATIC)
     return Xn, cs, rec
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _row11(a, k):
     return (a[k, 0], a[k, 1], a[k, 2], a[k, 3], a[k, 4], a[k, 5], a[k, 6], a[k, 7], a[k, 8],
             a[k, 9], a[k, 10])
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _noise_row(a, k):
     if a.shape[0] > 0:
         return (a[k, 0], a[k, 1], a[k, 2], a[k, 3], a[k, 4])
     return (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _period(t, k):
     n = t.shape[0]
     return t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _diverged(X, bound):
+    """True when a state component is non-finite or beyond ``bound`` (branch-free)."""
+    ok = True
     for v in X:
-        if not abs(v) <= bound:  # catches NaN too
-            return True
-    return False
+        ok = ok & (abs(v) <= bound)  # NaN compares false
+    return not ok
 
 
 @njit(cache=True, error_model="numpy")
@@ -267,84 +286,96 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     return 0, n - 1
 
 
-#: columns of the batch kernel's metric output (first the metrics of metrics.METRIC_KEYS)
+#: columns of the batch kernels' metric output (first the metrics of metrics.METRIC_KEYS)
 BATCH_COLUMNS = ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque", "final_position_error",
                  "rms_position_error", "chattering", "status", "t_stop", "saturated_fraction")
+#: metric accumulators: iae_u, iae_w, isv_r, isv_l, peak, int pe^2, total variation,
+#: saturated samples, last tau_r, last tau_l, position error
+N_ACC = 11
+ACC0 = (0.0,) * N_ACC
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
+    """Add sample k to the metrics of :mod:`smctrack.metrics` (same definitions: trapezoidal IAE
+    and RMS with weight ``wt``, exact ISV of the torques held over [t_k, t_k + hk) when ``held``).
+    """
+    iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe = acc
+    iae_u += wt * abs(rec[8] - rec[3])
+    iae_w += wt * abs(rec[9] - rec[4])
+    pe = math.sqrt(rec[5] * rec[5] + rec[6] * rec[6])
+    pe2 += wt * pe * pe
+    tr, tl = rec[12], rec[13]
+    if (abs(rec[21]) > tau_max) | (abs(rec[22]) > tau_max) | (
+            motor_on & ((abs(rec[25]) >= vmax) | (abs(rec[26]) >= vmax))):
+        sat += 1.0
+    if held:                                     # held samples: [t_k, t_k+1)
+        isv_r += hk * tr * tr
+        isv_l += hk * tl * tl
+        peak = max(peak, max(abs(tr), abs(tl)))
+        if k > 0:
+            tv += abs(tr - last_r) + abs(tl - last_l)
+        last_r = tr
+        last_l = tl
+    return iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _finish(acc, dur, diverged, t_stop, n_done, res):
+    """Write the metrics (BATCH_COLUMNS) of accumulators ``acc`` into ``res``."""
+    res[0] = acc[0]
+    res[1] = acc[1]
+    res[2] = acc[2]
+    res[3] = acc[3]
+    res[4] = acc[4]
+    res[5] = acc[10]
+    res[6] = math.sqrt(acc[5] / dur)
+    res[7] = 0.5 * acc[6] / dur
+    res[8] = 1.0 if diverged else 0.0
+    res[9] = t_stop
+    res[10] = acc[7] / n_done
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _weights(t, k):
+    """(trapezoid weight of sample k, length of the held interval after it)."""
+    n = t.shape[0]
+    hw_prev = 0.5 * (t[k] - t[k - 1]) if k > 0 else 0.0
+    hw_next = 0.5 * (t[k + 1] - t[k]) if k + 1 < n else 0.0
+    return hw_prev + hw_next, (t[k + 1] - t[k] if k + 1 < n else 0.0)
 
 
 # not inlined: parfors' array analysis must not see the tuple-heavy body
 @njit(cache=True, error_model="numpy")
 def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
                  state_bound, motor, noise, vmax, res):
-    """One run of the loop that accumulates the metrics of :mod:`smctrack.metrics` on the fly
-    (same definitions: trapezoidal IAE and RMS, exact ISV of held torques) into ``res``."""
+    """One run of the loop that accumulates the metrics on the fly into ``res``."""
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
     tp, npar, kpt, gt, mt = _t6(truep), _t6(nomp), _t6(kp), _t15(g), _t8(motor)
-    iae_u = 0.0
-    iae_w = 0.0
-    isv_r = 0.0
-    isv_l = 0.0
-    peak = 0.0
-    pe2 = 0.0
-    tv = 0.0
-    sat = 0
-    last_r = 0.0
-    last_l = 0.0
-    pe = 0.0
-    status = 0
+    motor_on = motor[0] != 0.0
+    acc = ACC0
+    diverged = False
     kstop = n - 1
     for k in range(n):
         X, cs, rec = _step(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n, X, cs,
                            _row11(ref, k), _noise_row(noise, k), tp, npar, kpt, kind, gt, pulses,
                            frame, n_sub, tau_max, mt)
-        hw_prev = 0.5 * (t[k] - t[k - 1]) if k > 0 else 0.0
-        hw_next = 0.5 * (t[k + 1] - t[k]) if k + 1 < n else 0.0
-        wt = hw_prev + hw_next                       # trapezoid weight of sample k
-        iae_u += wt * abs(rec[8] - rec[3])
-        iae_w += wt * abs(rec[9] - rec[4])
-        pe = math.hypot(rec[5], rec[6])
-        pe2 += wt * pe * pe
-        tr, tl = rec[12], rec[13]
-        if abs(rec[21]) > tau_max or abs(rec[22]) > tau_max or (
-                motor[0] != 0.0 and (abs(rec[25]) >= vmax or abs(rec[26]) >= vmax)):
-            sat += 1
-        if k + 1 < n:                                # held samples: [t_k, t_k+1)
-            hk = t[k + 1] - t[k]
-            isv_r += hk * tr * tr
-            isv_l += hk * tl * tl
-            peak = max(peak, abs(tr), abs(tl))
-            if k > 0:
-                tv += abs(tr - last_r) + abs(tl - last_l)
-            last_r = tr
-            last_l = tl
-            if _diverged(X, state_bound):
-                status = 1
-                kstop = k
-                break
-    dur = t[n - 1] - t[0]
-    res[0] = iae_u
-    res[1] = iae_w
-    res[2] = isv_r
-    res[3] = isv_l
-    res[4] = peak
-    res[5] = pe
-    res[6] = math.sqrt(pe2 / dur)
-    res[7] = 0.5 * tv / dur
-    res[8] = status
-    res[9] = t[kstop]
-    res[10] = sat / (kstop + 1)
+        wt, hk = _weights(t, k)
+        acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)
+        if k + 1 < n and _diverged(X, state_bound):
+            diverged = True
+            kstop = k
+            break
+    _finish(acc, t[n - 1] - t[0], diverged, t[kstop], kstop + 1, res)
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
            motor, noise, out):
-    """Many runs of one controller kind, one per row of the per-run parameter matrices
-    (x0 (R, 7), truep/nomp (R, 6), kp (R, 6), g (R, N_GAINS), pulses (R, P, 4), tau_max (R,),
-    motor (R, 8)); ``ref`` is (1 or R, n, 11) and ``noise`` (1 or R, n or 0, 5).  Runs are
-    spread over the cores; each thread keeps its run's state in registers.
-    ``out``: (R, len(BATCH_COLUMNS)).
+    """Many runs of one controller kind, one run per thread at a time (the baseline of the
+    structure-of-arrays kernel in :mod:`smctrack.soa`; same arguments as ``soa._soa_batch``).
     """
     R = x0.shape[0]
     ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)

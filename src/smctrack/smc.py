@@ -42,6 +42,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .vmath import vexp, vpow, vtanh
+
 __all__ = [
     "NTSMParams",
     "NFTSMParams",
@@ -249,17 +251,14 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 # compiled laws
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _sig(x, a):
     """sig^a(x) = |x|^a sign(x), exactly 0 at x = 0 for a > 0."""
-    if x > 0.0:
-        return x**a
-    if x < 0.0:
-        return -((-x) ** a)
-    return 0.0
+    p = vpow(abs(x), a)
+    return p if x > 0.0 else (-p if x < 0.0 else 0.0)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _switch(s, code, phi):
     if code == 0:
         if s > 0.0:
@@ -270,10 +269,10 @@ def _switch(s, code, phi):
     if code == 1:
         v = s / phi
         return min(1.0, max(-1.0, v))
-    return math.tanh(s / phi)
+    return vtanh(s / phi)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _surface_term(kind, g, t, eps1, eps2, s0):
     """One channel: surface s and the acceleration a + eta s + kappa sw(s) of the law.
 
@@ -283,7 +282,7 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     lam, alpha = g[G_LAM], g[G_ALPHA]
     la = lam * alpha
     ae = abs(eps2)
-    pa = ae**alpha                                   # |eps2|^alpha
+    pa = vpow(ae, alpha)                             # |eps2|^alpha
     sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)
     base = eps2 * ae / pa / la if pa > 0.0 else 0.0  # sig^(2-alpha)(eps2) / (lam alpha)
     if kind == NTSM:
@@ -292,19 +291,19 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     elif kind == NFTSM:
         mu, gam = g[G_MU], g[G_GAMMA]
         a1 = abs(eps1)
-        pg1 = a1 ** (gam - 1.0)                      # |eps1|^(gamma-1)
+        pg1 = vpow(a1, gam - 1.0)                    # |eps1|^(gamma-1)
         s = eps1 + mu * eps1 * pg1 + lam * sig_a     # eps1 |eps1|^(gamma-1) = sig^gamma(eps1)
         a = (1.0 + mu * gam * pg1) * base
     else:  # TNTSM
-        decay = math.exp(-g[G_THETA] * t) * s0
+        decay = vexp(-g[G_THETA] * t) * s0
         s = eps1 + lam * sig_a - decay
         fl = g[G_FLOOR]
-        sing = ae / pa if ae >= fl and pa > 0.0 else fl ** (1.0 - alpha)  # max(|e|, delta)^(1-a)
+        sing = ae / pa if ae >= fl and pa > 0.0 else vpow(fl, 1.0 - alpha)  # max(|e|, d)^(1-a)
         a = base + g[G_THETA] * decay * sing / la
     return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     """One channel of any registered law: returns (s, accel, z_next).
 
@@ -330,7 +329,7 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     return 0.0, 0.0, z  # KINEMATIC: the simulator imposes V = V_d
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _initial_offset(kind, g, eps1, eps2):
     """s0 of eq. (33): the value of the time-invariant part of the surface at t = 0."""
     if kind == TNTSM:
