@@ -98,7 +98,7 @@ def test_the_lane_loops_are_vectorised(paper):
     out = np.empty((1, 11))
     fresh(0, 1, a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], a["kind"], a["g"],
           a["pulses"], a["frame"], a["n_sub"], a["tau_max"], a["state_bound"], a["motor"],
-          a["noise"], False, out)
+          a["noise"], False, 0, out)
     ir = fresh.inspect_llvm(fresh.signatures[0])
     packed = re.findall(r"fmul <(\d+) x double>", ir)
     assert len(packed) > 100, "the lane loops were not vectorised"

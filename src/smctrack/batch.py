@@ -20,7 +20,6 @@ from collections.abc import Sequence
 import numpy as np
 
 from .actuation import NO_MOTOR
-from .kinematic import augment_reference
 from .metrics import METRIC_KEYS
 from .reference import ReferenceSamples
 from .simulate import BATCH_COLUMNS, Setup, _batch
@@ -59,12 +58,12 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         pulses[i, : arr.shape[0]] = arr
         pulses[i, arr.shape[0]:, 0] = math.inf  # padding: never on
     if reference is not None:
-        ref = augment_reference(reference.data)[None]
+        ref = reference.kernel_rows[None]
     elif all(s.reference == first.reference and s.true_robot.d == first.true_robot.d
              for s in setups):
-        ref = augment_reference(first.reference_samples(t).data)[None]
+        ref = first.reference_samples(t).kernel_rows[None]
     else:
-        ref = np.stack([augment_reference(s.reference_samples(t).data) for s in setups])
+        ref = np.stack([s.reference_samples(t).kernel_rows for s in setups])
     if any(s.noise is not None for s in setups):
         noise = np.stack([np.zeros((t.size, 5)) if s.noise is None else s.noise.sample(t.size)
                           for s in setups])

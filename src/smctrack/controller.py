@@ -21,7 +21,17 @@ import numpy as np
 from numba import njit
 
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
-from .robot import P_IBAR, P_MBAR, P_MCD, RobotParams, _reduced_to_wheel, _t6, _t15
+from .robot import (
+    N_ROBOT,
+    P_IBAR,
+    P_MBAR,
+    P_MCD,
+    RobotParams,
+    _reduced_to_wheel,
+    _t6,
+    _t16,
+    _trobot,
+)
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 from .vmath import vsincos
 
@@ -73,12 +83,12 @@ def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind,
 def _control_py(t_rel, ref, X, xdot, ydot, cs, par, kind, nxt, sig):
     """One step for TrackingController: writes the next state (and first = 0) and the signals
     (STEP_SIGNALS, then tau_r, tau_l) into ``nxt`` and ``sig``.  ``par`` packs
-    (kinematic gains (6), law gains (N_GAINS), nominal robot (6), tau_max, h)."""
+    (kinematic gains (6), law gains (N_GAINS), nominal robot (N_ROBOT), tau_max, h)."""
     kp = _t6(par[0:6])
-    g = _t15(par[6:6 + N_GAINS])
-    nomp = _t6(par[6 + N_GAINS:12 + N_GAINS])
-    tau_max = par[12 + N_GAINS]
-    h = par[13 + N_GAINS]
+    g = _t16(par[6:6 + N_GAINS])
+    nomp = _trobot(par[6 + N_GAINS:6 + N_GAINS + N_ROBOT])
+    tau_max = par[6 + N_GAINS + N_ROBOT]
+    h = par[7 + N_GAINS + N_ROBOT]
     s, c = vsincos(X[2])
     tr, tl, n, g_ = _control(t_rel, cs[N_CSTATE] != 0.0, ref, X[0], X[1], X[2], c, s, X[3],
                              X[4], xdot, ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),

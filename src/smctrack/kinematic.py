@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .reference import augment_reference
 from .vmath import vsincos
 
 __all__ = ["KinematicGains", "kinematic_law"]
@@ -117,12 +118,6 @@ def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
         + k2 * c3 * e3d
     )
     return e1, e2, e3, ud, wd, ud_dot, wd_dot, dd
-
-
-def augment_reference(data: np.ndarray) -> np.ndarray:
-    """Reference rows as the kernels read them: the 9 columns plus cos(phi_r), sin(phi_r)."""
-    data = np.atleast_2d(np.asarray(data, dtype=float))
-    return np.column_stack([data[:, :9], np.cos(data[:, 2]), np.sin(data[:, 2])])
 
 
 @njit(cache=True, error_model="numpy")

@@ -420,6 +420,12 @@ class FunctionCurve(Curve):
         return np.asarray(self.acc(np.asarray(t, dtype=float)), dtype=float)
 
 
+def augment_reference(data: np.ndarray) -> np.ndarray:
+    """Reference rows as the kernels read them: the 9 columns plus cos(phi_r), sin(phi_r)."""
+    data = np.atleast_2d(np.asarray(data, dtype=float))
+    return np.column_stack([data[:, :9], np.cos(data[:, 2]), np.sin(data[:, 2])])
+
+
 @dataclass(frozen=True)
 class ReferenceSamples:
     """Reference robot sampled on a time grid.
@@ -442,6 +448,11 @@ class ReferenceSamples:
 
     def column(self, name: str) -> np.ndarray:
         return self.data[:, REF_COLUMNS.index(name)]
+
+    @functools.cached_property
+    def kernel_rows(self) -> np.ndarray:
+        """(n, 11): what the compiled kernels read (:func:`augment_reference`), built once."""
+        return augment_reference(self.data)
 
     @property
     def pose(self) -> np.ndarray:

@@ -95,8 +95,11 @@ class RobotParams(BaseModel):
         )
 
     def as_array(self) -> np.ndarray:
-        """Flat layout used by the compiled kernels: (mbar, Ibar, m_c d, d, r, b)."""
-        return np.array([self.mbar, self.Ibar, self.m_c * self.d, self.d, self.r, self.b])
+        """Flat layout used by the compiled kernels: (mbar, Ibar, m_c d, d, r, b) and the
+        reciprocals 1/mbar, 1/Ibar, 1/r, 1/b (the kernels multiply instead of dividing)."""
+        mbar, ibar = self.mbar, self.Ibar
+        return np.array([mbar, ibar, self.m_c * self.d, self.d, self.r, self.b, 1.0 / mbar,
+                         1.0 / ibar, 1.0 / self.r, 1.0 / self.b])
 
 
 class Uncertainty(BaseModel):
@@ -118,20 +121,22 @@ class Uncertainty(BaseModel):
 # compiled physics (written once; the Python API and the closed-loop kernel both call these)
 
 #: indices into RobotParams.as_array()
-P_MBAR, P_IBAR, P_MCD, P_D, P_R, P_B = range(6)
+P_MBAR, P_IBAR, P_MCD, P_D, P_R, P_B, P_INV_MBAR, P_INV_IBAR, P_INV_R, P_INV_B = range(10)
+N_ROBOT = 10
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _wheel_to_reduced(tau_r, tau_l, p):
     """taubar = Bbar tau."""
-    return (tau_r + tau_l) / p[P_R], p[P_B] * (tau_r - tau_l) / p[P_R]
+    return (tau_r + tau_l) * p[P_INV_R], p[P_B] * (tau_r - tau_l) * p[P_INV_R]
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _reduced_to_wheel(force, torque, p):
     """tau = Bbar^-1 taubar."""
     half_r = 0.5 * p[P_R]
-    return half_r * (force + torque / p[P_B]), half_r * (force - torque / p[P_B])
+    tb = torque * p[P_INV_B]
+    return half_r * (force + tb), half_r * (force - tb)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -146,8 +151,8 @@ def _rhs_cs(c, s, u, w, force, torque, p):
         u * c - d * w * s,
         u * s + d * w * c,
         w,
-        (force + p[P_MCD] * w * w) / p[P_MBAR],
-        (torque - p[P_MCD] * u * w) / p[P_IBAR],
+        (force + p[P_MCD] * w * w) * p[P_INV_MBAR],
+        (torque - p[P_MCD] * u * w) * p[P_INV_IBAR],
     )
 
 
@@ -204,11 +209,17 @@ def _t6(a):
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
+def _trobot(a):
+    """RobotParams.as_array() as a tuple."""
+    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9])
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _t8(a):
     return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7])
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _t15(a):
+def _t16(a):
     return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12],
-            a[13], a[14])
+            a[13], a[14], a[15])

@@ -303,34 +303,47 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
     paths = [("reference", sc.reference)] + [(f"trajectories.{k}", v)
                                              for k, v in sc.trajectories.items()]
     for where, ref in paths:
-        try:  # sampled on the run's span (every curve of the library is vectorised over t)
-            tt = np.linspace(0.0, T, 2001)
-            with np.errstate(all="ignore"):
-                pos = np.asarray(ref.position(tt), dtype=float)
-                vel = np.asarray(ref.velocity(tt), dtype=float)
-                acc = np.asarray(ref.acceleration(tt), dtype=float)
-        except (OverflowError, FloatingPointError):
-            out.append((where, "its speed or acceleration overflows; use smaller values"))
-            continue
-        except Exception:  # noqa: BLE001 - the curve's own validator reports its problems
-            continue
-        with np.errstate(all="ignore"):
-            speed = float(np.max(np.hypot(vel[:, 0], vel[:, 1])))
-            accel = float(np.max(np.hypot(acc[:, 0], acc[:, 1])))
-        if not (np.all(np.isfinite(pos)) and math.isfinite(speed) and math.isfinite(accel)):
-            out.append((where, "its speed or acceleration overflows; use smaller values"))
-            continue
-        x_far, y_far = float(np.max(np.abs(pos[:, 0]))), float(np.max(np.abs(pos[:, 1])))
-        if not (x_far <= bound and y_far <= bound):
-            out.append((where, f"the path reaches |x| = {x_far:.3g}, |y| = {y_far:.3g} "
-                               f"before final_time, beyond control.state_bound = {bound:g} "
-                               "(the run would stop as diverged)"))
-        elif rb.d > 0 and T * speed / rb.d > MAX_HEADING_STIFFNESS:
-            out.append(("robot.d", f"too small for {where}: final_time x peak speed / d = "
-                                   f"{T * speed / rb.d:.3g} exceeds {MAX_HEADING_STIFFNESS:.0e} "
-                                   "(the reference robot's heading is too stiff to integrate); "
-                                   f"need d >= {T * speed / MAX_HEADING_STIFFNESS:.3g}"))
+        try:  # the same path is checked once (a sweep validates one scenario per run)
+            out.extend(_path_problems_cached(where, ref, T, bound, rb.d))
+        except TypeError:  # an unhashable curve
+            out.extend(_path_problems(where, ref, T, bound, rb.d))
     return out
+
+
+@functools.lru_cache(maxsize=256)
+def _path_problems_cached(where, ref, T, bound, d) -> tuple:
+    return tuple(_path_problems(where, ref, T, bound, d))
+
+
+def _path_problems(where, ref, T, bound, d) -> list[tuple[str, str]]:
+    """Problems of one path over [0, T]: overflow, leaving state_bound, too stiff for d."""
+    overflow = [(where, "its speed or acceleration overflows; use smaller values")]
+    try:  # sampled on the run's span (every curve of the library is vectorised over t)
+        tt = np.linspace(0.0, T, 2001)
+        with np.errstate(all="ignore"):
+            pos = np.asarray(ref.position(tt), dtype=float)
+            vel = np.asarray(ref.velocity(tt), dtype=float)
+            acc = np.asarray(ref.acceleration(tt), dtype=float)
+    except (OverflowError, FloatingPointError):
+        return overflow
+    except Exception:  # noqa: BLE001 - the curve's own validator reports its problems
+        return []
+    with np.errstate(all="ignore"):
+        speed = float(np.max(np.hypot(vel[:, 0], vel[:, 1])))
+        accel = float(np.max(np.hypot(acc[:, 0], acc[:, 1])))
+    if not (np.all(np.isfinite(pos)) and math.isfinite(speed) and math.isfinite(accel)):
+        return overflow
+    x_far, y_far = float(np.max(np.abs(pos[:, 0]))), float(np.max(np.abs(pos[:, 1])))
+    if not (x_far <= bound and y_far <= bound):
+        return [(where, f"the path reaches |x| = {x_far:.3g}, |y| = {y_far:.3g} "
+                        f"before final_time, beyond control.state_bound = {bound:g} "
+                        "(the run would stop as diverged)")]
+    if d > 0 and T * speed / d > MAX_HEADING_STIFFNESS:
+        return [("robot.d", f"too small for {where}: final_time x peak speed / d = "
+                            f"{T * speed / d:.3g} exceeds {MAX_HEADING_STIFFNESS:.0e} "
+                            "(the reference robot's heading is too stiff to integrate); "
+                            f"need d >= {T * speed / MAX_HEADING_STIFFNESS:.3g}")]
+    return []
 
 
 # --------------------------------------------------------------------------------------------

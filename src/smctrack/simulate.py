@@ -22,16 +22,16 @@ from numba import njit, prange
 from .actuation import NO_MOTOR, MotorParams, NoiseParams
 from .controller import _control, _init_cstate
 from .disturbance import Disturbance, _pulses_at
-from .kinematic import KinematicGains, augment_reference
+from .kinematic import KinematicGains
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 from .robot import (
     P_B,
     P_D,
     P_IBAR,
+    P_INV_R,
     P_MBAR,
     P_MCD,
-    P_R,
     RobotParams,
     Uncertainty,
     _reduced_to_wheel,
@@ -39,7 +39,8 @@ from .robot import (
     _rhs_cs,
     _t6,
     _t8,
-    _t15,
+    _t16,
+    _trobot,
     _wheel_to_reduced,
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
@@ -104,8 +105,8 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
 def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
     """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py)."""
     ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
-    om_r = (u + truep[P_B] * w) / truep[P_R]
-    om_l = (u - truep[P_B] * w) / truep[P_R]
+    om_r = (u + truep[P_B] * w) * truep[P_INV_R]
+    om_l = (u - truep[P_B] * w) * truep[P_INV_R]
     fb, tb = _wheel_to_reduced(gear * kt * ir, gear * kt * il, truep)
     a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d[0], tb + d[1], truep)
     return (a0, a1, a2, a3, a4, (vr - ra * ir - kb * gear * om_r) / la,
@@ -209,8 +210,8 @@ def _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, t
         torque = truep[P_IBAR] * sig[6] + mcd * u * w - d1
         tr, tl = _reduced_to_wheel(force, torque, truep)
     elif motor_on:
-        vr = _motor_voltage(tr, ir, (mu_ + truep[P_B] * mw) / truep[P_R], motor)
-        vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) / truep[P_R], motor)
+        vr = _motor_voltage(tr, ir, (mu_ + truep[P_B] * mw) * truep[P_INV_R], motor)
+        vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) * truep[P_INV_R], motor)
         tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
     rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
@@ -274,7 +275,7 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
-    tp, npar, kpt, gt, mt = _t6(truep), _t6(nomp), _t6(kp), _t15(g), _t8(motor)
+    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
     for k in range(n):
         X, cs, rec = _step(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n, X, cs,
                            _row11(ref, k), _noise_row(noise, k), tp, npar, kpt, kind, gt, pulses,
@@ -290,7 +291,7 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
 BATCH_COLUMNS = ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque", "final_position_error",
                  "rms_position_error", "chattering", "status", "t_stop", "saturated_fraction")
 #: metric accumulators: iae_u, iae_w, isv_r, isv_l, peak, int pe^2, total variation,
-#: saturated samples, last tau_r, last tau_l, position error
+#: saturated samples, last tau_r, last tau_l, squared position error
 N_ACC = 11
 ACC0 = (0.0,) * N_ACC
 
@@ -300,11 +301,11 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     """Add sample k to the metrics of :mod:`smctrack.metrics` (same definitions: trapezoidal IAE
     and RMS with weight ``wt``, exact ISV of the torques held over [t_k, t_k + hk) when ``held``).
     """
-    iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe = acc
+    iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq = acc
     iae_u += wt * abs(rec[8] - rec[3])
     iae_w += wt * abs(rec[9] - rec[4])
-    pe = math.sqrt(rec[5] * rec[5] + rec[6] * rec[6])
-    pe2 += wt * pe * pe
+    pe_sq = rec[5] * rec[5] + rec[6] * rec[6]   # (e1, e2): the square root only at the end
+    pe2 += wt * pe_sq
     tr, tl = rec[12], rec[13]
     if (abs(rec[21]) > tau_max) | (abs(rec[22]) > tau_max) | (
             motor_on & ((abs(rec[25]) >= vmax) | (abs(rec[26]) >= vmax))):
@@ -317,7 +318,7 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
             tv += abs(tr - last_r) + abs(tl - last_l)
         last_r = tr
         last_l = tl
-    return iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe
+    return iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -328,7 +329,7 @@ def _finish(acc, dur, diverged, t_stop, n_done, res):
     res[2] = acc[2]
     res[3] = acc[3]
     res[4] = acc[4]
-    res[5] = acc[10]
+    res[5] = math.sqrt(acc[10])
     res[6] = math.sqrt(acc[5] / dur)
     res[7] = 0.5 * acc[6] / dur
     res[8] = 1.0 if diverged else 0.0
@@ -353,7 +354,7 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
-    tp, npar, kpt, gt, mt = _t6(truep), _t6(nomp), _t6(kp), _t15(g), _t8(motor)
+    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
     motor_on = motor[0] != 0.0
     acc = ACC0
     diverged = False
@@ -488,14 +489,14 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: s
     if ref.t.shape != t.shape:
         raise ValueError("reference: samples do not match the run's time grid")
     spec = CONTROLLERS[setup.controller.kind]
-    out = np.full((t.size, len(SIGNAL_COLUMNS)), np.nan)
+    out = np.empty((t.size, len(SIGNAL_COLUMNS)))   # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
     kernel = _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(
         channel_law)
     status, last = kernel(
-        np.r_[x0, 0.0, 0.0], t, augment_reference(ref.data), setup.true_robot.as_array(),
+        np.r_[x0, 0.0, 0.0], t, ref.kernel_rows, setup.true_robot.as_array(),
         setup.robot.as_array(),
         setup.kinematic.as_array(), spec.code, setup.controller.as_array(),
         setup.disturbance.as_array(), setup.disturbance.frame_code, int(setup.substeps),

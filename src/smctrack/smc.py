@@ -65,8 +65,8 @@ Switching = Literal["sign", "sat", "tanh"]
 NTSM, NFTSM, TNTSM = 0, 1, 2
 #: layout of the gain vector read by the kernel
 (G_ETA, G_KAPPA, G_LAM, G_ALPHA, G_MU, G_GAMMA, G_THETA, G_FLOOR, G_SWITCH, G_PHI,
- G_C, G_K1, G_K2, G_KP, G_KD) = range(15)
-N_GAINS = 15
+ G_C, G_K1, G_K2, G_KP, G_KD, G_FLOOR_POW) = range(16)
+N_GAINS = 16
 #: kernel codes of the baseline laws
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 
@@ -149,6 +149,7 @@ class TNTSMParams(_SMCParams):
     def as_array(self) -> np.ndarray:
         g = super().as_array()
         g[G_THETA], g[G_FLOOR] = self.theta, self.singular_floor
+        g[G_FLOOR_POW] = self.singular_floor ** (1.0 - self.alpha)  # delta^(1-alpha), once
         return g
 
 
@@ -284,22 +285,23 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     ae = abs(eps2)
     pa = vpow(ae, alpha)                             # |eps2|^alpha
     sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)
-    base = eps2 * ae / pa / la if pa > 0.0 else 0.0  # sig^(2-alpha)(eps2) / (lam alpha)
+    q = ae / pa if pa > 0.0 else 0.0                 # |eps2|^(1-alpha)
+    num = eps2 * q                                   # sig^(2-alpha)(eps2)
     if kind == NTSM:
         s = eps1 + lam * sig_a
-        a = base
+        a = num / la
     elif kind == NFTSM:
         mu, gam = g[G_MU], g[G_GAMMA]
         a1 = abs(eps1)
         pg1 = vpow(a1, gam - 1.0)                    # |eps1|^(gamma-1)
         s = eps1 + mu * eps1 * pg1 + lam * sig_a     # eps1 |eps1|^(gamma-1) = sig^gamma(eps1)
-        a = (1.0 + mu * gam * pg1) * base
+        a = (1.0 + mu * gam * pg1) * num / la
     else:  # TNTSM
         decay = vexp(-g[G_THETA] * t) * s0
         s = eps1 + lam * sig_a - decay
         fl = g[G_FLOOR]
-        sing = ae / pa if ae >= fl and pa > 0.0 else vpow(fl, 1.0 - alpha)  # max(|e|, d)^(1-a)
-        a = base + g[G_THETA] * decay * sing / la
+        sing = q if ae >= fl else g[G_FLOOR_POW]     # max(|eps2|, delta)^(1-alpha)
+        a = (num + g[G_THETA] * decay * sing) / la
     return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
 
 

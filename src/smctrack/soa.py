@@ -26,11 +26,12 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 from .controller import N_CSTATE, _init_cstate
 from .disturbance import _pulse_value
-from .robot import _wheel_to_reduced
+from .robot import N_ROBOT, _wheel_to_reduced
 from .simulate import (
     N_ACC,
     _accumulate,
@@ -42,7 +43,7 @@ from .simulate import (
     _substep,
     _weights,
 )
-from .smc import KINEMATIC, N_GAINS
+from .smc import G_SWITCH, KINEMATIC, N_GAINS
 
 __all__ = ["LANES", "run_soa"]
 
@@ -57,9 +58,9 @@ R_HOLD = R_ACC + N_ACC     # 4: held tau_r, tau_l, v_r, v_l
 R_DIST = R_HOLD + 4        # 6: pulses (their own frame) at t_s, t_s + hs/2, t_s + hs
 R_REF = R_DIST + 6         # 11: reference row
 R_NZ = R_REF + 11          # 5: measurement noise row
-R_TP = R_NZ + 5            # 6: true robot
-R_NP = R_TP + 6            # 6: nominal robot
-R_KP = R_NP + 6            # 6: kinematic gains
+R_TP = R_NZ + 5            # N_ROBOT: true robot
+R_NP = R_TP + N_ROBOT      # N_ROBOT: nominal robot
+R_KP = R_NP + N_ROBOT      # 6: kinematic gains
 R_G = R_KP + 6             # N_GAINS: law gains
 R_MOT = R_G + N_GAINS      # 8: motor
 R_TMAX = R_MOT + 8         # torque limit
@@ -68,6 +69,21 @@ R_KSTOP = R_ALIVE + 1      # index of the last accumulated sample
 N_ROWS = R_KSTOP + 1
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
+
+
+@intrinsic
+def _prefer_wide_vectors(typingctx):
+    """Let LLVM use the widest vectors the CPU has in the calling function (AVX-512: 8 robots
+    per instruction).  LLVM's default on Intel server cores is 256 bits, a tuning choice for
+    code that mixes vector and scalar work; the lane loops are nothing but vector work."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        # a key="value" attribute, which llvmlite's attribute set does not list
+        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        return context.get_dummy_value()
+
+    return sig, codegen
 
 
 @_J
@@ -92,13 +108,27 @@ def _g8(W, row, i):
 
 
 @_J
+def _g10(W, row, i):
+    return _g5(W, row, i) + _g5(W, row + 5, i)
+
+
+@_J
 def _g11(W, row, i):
     return _g6(W, row, i) + _g5(W, row + 6, i)
 
 
 @_J
-def _g15(W, row, i):
-    return _g8(W, row, i) + _g7(W, row + 8, i)
+def _g16(W, row, i):
+    return _g8(W, row, i) + _g8(W, row + 8, i)
+
+
+assert G_SWITCH == 8
+
+
+@_J
+def _with_switch(g, code):
+    """Gains with the switching code replaced by the (compile-time) constant ``code``."""
+    return g[:8] + (code,) + g[9:]
 
 
 @_J
@@ -125,11 +155,16 @@ def _fill_dist(W, PL, n_pulses, ts, slot):
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-               state_bound, motor, noise, motor_on, out):
+               state_bound, motor, noise, motor_on, switch, out):
     """Runs lo..hi-1 (at most LANES) of a batch (arguments as ``simulate._batch``); writes
-    their metric rows into ``out``.  ``kind`` and ``motor_on`` are compile-time constants."""
+    their metric rows into ``out``.  ``kind``, ``frame``, ``motor_on`` and the switching code
+    ``switch`` (shared by the batch) are compile-time constants: no lane computes the branches
+    of the other laws."""
     numba.literally(kind)
+    numba.literally(frame)
     numba.literally(motor_on)
+    numba.literally(switch)
+    _prefer_wide_vectors()
     ideal = kind == KINEMATIC
     n = t.shape[0]
     n_real = hi - lo
@@ -142,9 +177,10 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
         run[i] = r
         _put(W, R_X, i, (x0[r, 0], x0[r, 1], x0[r, 2], x0[r, 3], x0[r, 4], x0[r, 5], x0[r, 6]))
         _put(W, R_CS, i, _init_cstate(kp[r]))
-        for j in range(6):
+        for j in range(N_ROBOT):
             W[(R_TP + j) * LANES + i] = truep[r, j]
             W[(R_NP + j) * LANES + i] = nomp[r, j]
+        for j in range(6):
             W[(R_KP + j) * LANES + i] = kp[r, j]
         for j in range(N_GAINS):
             W[(R_G + j) * LANES + i] = g[r, j]
@@ -180,15 +216,16 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
                     W[(R_NZ + j) * LANES + i] = noise[run[i] if per_noise else 0, k, j]
         _fill_dist(W, PL, n_pulses, t[k], 0)
         for i in range(LANES):              # control
-            tp = _g6(W, R_TP, i)
+            tp = _g10(W, R_TP, i)
             mt = _g8(W, R_MOT, i)
             tmax = W[R_TMAX * LANES + i]
             d0, d1 = _dist_reduced(W[R_DIST * LANES + i], W[(R_DIST + 1) * LANES + i], frame,
                                    tp)
+            gl = _with_switch(_g16(W, R_G, i), float(switch))
             X, cs, rec, tr, tl, vr, vl = _sample(
                 t_rel, h, first, _g7(W, R_X, i), _g7(W, R_CS, i), _g11(W, R_REF, i),
-                _g5(W, R_NZ, i), d0, d1, tp, _g6(W, R_NP, i), _g6(W, R_KP, i), kind,
-                _g15(W, R_G, i), tmax, mt, motor_on)
+                _g5(W, R_NZ, i), d0, d1, tp, _g10(W, R_NP, i), _g6(W, R_KP, i), kind, gl,
+                tmax, mt, motor_on)
             acc = _g11(W, R_ACC, i)
             nxt = _accumulate(acc, rec, wt, hk, k, held, tmax, motor_on, mt[6])
             alive = W[R_ALIVE * LANES + i] != 0.0
@@ -206,7 +243,7 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
             _fill_dist(W, PL, n_pulses, ts + 0.5 * hs, 1)
             _fill_dist(W, PL, n_pulses, ts + hs, 2)
             for i in range(LANES):
-                tp = _g6(W, R_TP, i)
+                tp = _g10(W, R_TP, i)
                 D = _g6(W, R_DIST, i)
                 fb, tb = _wheel_to_reduced(W[R_HOLD * LANES + i], W[(R_HOLD + 1) * LANES + i],
                                            tp)
@@ -234,14 +271,13 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
                 out[lo + i])
 
 
-def _specialised(kind: int, motor_on: bool):
+def _specialised(constants: dict):
     """The compiled entry point of _soa_block for these constants (None before the first call).
 
     Calling the dispatcher with ``literally`` arguments re-runs type inference on every call
     (~0.2 s); the entry point of the matching overload is called directly instead."""
     for sig, cres in _soa_block.overloads.items():
-        if (getattr(sig[8], "literal_value", None) == kind
-                and getattr(sig[17], "literal_value", None) is motor_on):
+        if all(getattr(sig[i], "literal_value", None) == v for i, v in constants.items()):
             return cres.entry_point
     return None
 
@@ -250,17 +286,21 @@ def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
     """Run the batch of :func:`smctrack.batch.batch_arrays` output ``a`` into ``out``
     (R, len(BATCH_COLUMNS)), blocks of LANES spread over ``threads`` (default: all cores)."""
     R = a["x0"].shape[0]
-    kind = int(a["kind"])
+    kind, frame = int(a["kind"]), int(a["frame"])
     motor_on = bool(np.any(a["motor"][:, 0] != 0.0))
+    switch = int(a["g"][0, G_SWITCH])
+    if np.any(a["g"][:, G_SWITCH] != switch):
+        raise ValueError("switching: must be the same for every run of a batch")
     threads = threads or len(os.sched_getaffinity(0))
     args = (a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], kind, a["g"],
-            a["pulses"], int(a["frame"]), int(a["n_sub"]), a["tau_max"],
-            float(a["state_bound"]), a["motor"], a["noise"], motor_on, out)
+            a["pulses"], frame, int(a["n_sub"]), a["tau_max"], float(a["state_bound"]),
+            a["motor"], a["noise"], motor_on, switch, out)
+    constants = {8: kind, 11: frame, 17: motor_on, 18: switch}
     starts = range(0, R, LANES)
-    kernel = _specialised(kind, motor_on)
+    kernel = _specialised(constants)
     if kernel is None:   # first use: compile (or load from the cache) on the first block
         _soa_block(0, min(LANES, R), *args)
-        kernel = _specialised(kind, motor_on)
+        kernel = _specialised(constants)
         starts = starts[1:]
 
     def block(lo):

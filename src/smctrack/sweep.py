@@ -162,6 +162,11 @@ class SweepPlan:
         base.pop("sweep", None)
         return base
 
+    @cached_property
+    def base_reference(self):
+        """The reference robot of the scenario (shared by runs that do not vary it)."""
+        return self.scenario.setups()[0].reference_samples()
+
     @property
     def fingerprint(self) -> str:
         h = hashlib.sha256(f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}"
@@ -206,8 +211,8 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
         drawn.append(values)
     rows = []
     ref_shared = None
-    if not any(p.startswith(("reference", "robot.d")) for p in spec.vary):
-        ref_shared = scenarios[0].setups()[0].reference_samples()
+    if all(sc.reference == sc0.reference and sc.robot.d == sc0.robot.d for sc in scenarios):
+        ref_shared = plan.base_reference  # the runs share the reference robot: build it once
     for label in sc0.controllers:
         setups = [sc.setups([label])[0] for sc in scenarios]
         arrays = batch_arrays(setups, ref_shared)

@@ -108,6 +108,10 @@ _LG7 = 1.479819860511658591e-01
 _SQRT2 = 1.41421356237309504880
 _TINY = 2.2250738585072014e-308         # smallest normal
 _TWO54 = 1.8014398509481984e16
+_EXP_MAX = 7.09782712893383973096e02   # above: e^x overflows
+_EXP_MIN = -7.45133219101941108420e02  # below: e^x rounds to 0
+_EXP_TINY = 8.673617379884035e-19     # 2^-60: below, e^x rounds to 1
+_SC_TINY = 7.450580596923828e-09      # 2^-27: below, sin x rounds to x, cos x to 1
 _INF = float("inf")
 _NAN = float("nan")
 
@@ -115,6 +119,9 @@ _NAN = float("nan")
 @njit(cache=True, error_model="numpy", forceinline=True)
 def vsincos(x):
     """(sin x, cos x)."""
+    tiny = abs(x) < _SC_TINY
+    x0 = x
+    x = 0.0 if tiny else x               # (avoids underflow in the polynomials)
     kf = x * _INVPIO2 + _MAGIC
     q = _f2i(kf) & 3                     # quadrant = round(x / (pi/2)) mod 4
     fn = kf - _MAGIC
@@ -135,7 +142,9 @@ def vsincos(x):
     c = sn if odd else cn
     s = -s if (q & 2) != 0 else s
     c = -c if ((q + 1) & 2) != 0 else c
-    if not abs(x) < _SC_MAX:             # out of domain, inf or NaN
+    if tiny:
+        s = x0
+    elif not abs(x) < _SC_MAX:           # out of domain, inf or NaN
         s = c = _NAN
     return s, c
 
@@ -143,7 +152,12 @@ def vsincos(x):
 @njit(cache=True, error_model="numpy", forceinline=True)
 def vexp(x):
     """e^x."""
-    xc = min(710.0, max(-746.0, x))
+    big = x > _EXP_MAX
+    small = x < _EXP_MIN
+    # the polynomial runs on a harmless argument where the answer is known (inf, 0, NaN, or 1
+    # for |x| < 2^-60): no underflow/overflow inside, which would cost a microcode assist
+    # per lane in the vectorised loops, where every branch is evaluated
+    xc = x if abs(x) >= _EXP_TINY and not (big or small) else 0.0
     kf = xc * _INVLN2 + _MAGIC
     k = _f2i(kf) - _MAGIC_BITS           # round(x / ln 2) as an integer
     fk = kf - _MAGIC
@@ -155,7 +169,13 @@ def vexp(x):
     y = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
     k1 = k >> 1                          # 2^k as two normal factors (subnormal results too)
     y = y * _i2f((k1 + 1023) << 52) * _i2f((k - k1 + 1023) << 52)
-    return x if x != x else y
+    if big:
+        y = _INF
+    elif small:
+        y = 0.0
+    elif x != x:
+        y = x
+    return y
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -188,8 +208,8 @@ def vlog(x):
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def vpow(x, a):
-    """x^a for x >= 0 (exactly 0 at x = 0 when a > 0)."""
-    return vexp(a * vlog(x))
+    """x^a for x >= 0 (exactly 0 at x = 0 when a > 0; 1 for a = 0)."""
+    return 1.0 if a == 0.0 else vexp(a * vlog(x))
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
