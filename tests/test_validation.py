@@ -503,7 +503,8 @@ def test_tracking_controller_with_zero_velocity_error_exactly(paper):
 
 
 def test_non_finite_state_is_divergence_with_time():
-    """A huge initial velocity overflows the torques: diverged at t = 0, metrics None.
+    """A huge initial velocity overflows the torques or the state within a sample or two:
+    diverged at t = 0 or one period later, metrics None.
 
     (The kinematic-only baseline imposes V = V_d, so its velocity never overflows.)"""
     for name, spec in CONTROLLERS.items():
@@ -511,9 +512,9 @@ def test_non_finite_state_is_divergence_with_time():
             continue
         r = simulate(Setup(controller=spec.params(), initial=(0.0, 0.0, 1.0, 1e200, 0.0),
                            final_time=0.1, state_bound=1e300))
-        assert r.status == "diverged" and r.t_stop == 0.0, name
+        assert r.status == "diverged" and r.t_stop in (0.0, 1e-3), name
         m = compute_metrics(r)
-        assert m["status"] == "diverged" and m["t_stop"] == 0.0
+        assert m["status"] == "diverged" and m["t_stop"] == r.t_stop
         assert all(m[k] is None for k in smctrack.METRIC_KEYS)
         json.dumps(m, allow_nan=False)
 

@@ -16,6 +16,7 @@ Controller state: ``(eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w)``; s0 is set on
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 from numba import njit
@@ -80,26 +81,57 @@ def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind,
 
 
 @njit(cache=True, error_model="numpy")
-def _control_py(t_rel, ref, X, xdot, ydot, cs, par, kind, nxt, sig):
-    """One step for TrackingController: writes the next state (and first = 0) and the signals
-    (STEP_SIGNALS, then tau_r, tau_l) into ``nxt`` and ``sig``.  ``par`` packs
-    (kinematic gains (6), law gains (N_GAINS), nominal robot (N_ROBOT), tau_max, h)."""
+def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
+    """One step for TrackingController (few arguments: each costs dispatch time).
+
+    ``ref``: a reference row (REF_COLUMNS); ``par`` packs (kinematic gains (6), law gains
+    (N_GAINS), nominal robot (N_ROBOT), tau_max, h, kind).  Writes the next state (first = 0)
+    into out[:N_CSTATE + 1], then the signals STEP_SIGNALS and tau_r, tau_l.
+    """
     kp = _t6(par[0:6])
     g = _t16(par[6:6 + N_GAINS])
     nomp = _trobot(par[6 + N_GAINS:6 + N_GAINS + N_ROBOT])
     tau_max = par[6 + N_GAINS + N_ROBOT]
     h = par[7 + N_GAINS + N_ROBOT]
+    kind = int(par[8 + N_GAINS + N_ROBOT])
+    sr, cr = vsincos(ref[2])
+    rr = (ref[0], ref[1], ref[2], ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], cr, sr)
     s, c = vsincos(X[2])
-    tr, tl, n, g_ = _control(t_rel, cs[N_CSTATE] != 0.0, ref, X[0], X[1], X[2], c, s, X[3],
+    tr, tl, n, g_ = _control(t_rel, cs[N_CSTATE] != 0.0, rr, X[0], X[1], X[2], c, s, X[3],
                              X[4], xdot, ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),
                              kp, kind, g, nomp, tau_max, h)
     for i in range(N_CSTATE):
-        nxt[i] = n[i]
-    nxt[N_CSTATE] = 0.0
+        out[i] = n[i]
+    out[N_CSTATE] = 0.0
     for i in range(len(g_)):
-        sig[i] = g_[i]
-    sig[-2] = tr
-    sig[-1] = tl
+        out[N_CSTATE + 1 + i] = g_[i]
+    out[-2] = tr
+    out[-1] = tl
+
+
+class StepOutput(Mapping):
+    """Signals of one controller step, as a read-only mapping of views into one array:
+    ``tau`` (tau_r, tau_l) [N m], ``e`` (e1, e2, e3), ``vd`` (u_d, w_d), ``vd_dot``,
+    ``s`` (surfaces), ``dhat``.  Built lazily: a step pays for what it reads."""
+
+    __slots__ = ("_sig",)
+    _FIELDS = {"tau": slice(14, 16), "e": slice(0, 3), "vd": slice(3, 5),
+               "vd_dot": slice(5, 7), "s": slice(7, 9), "dhat": 11}
+
+    def __init__(self, sig: np.ndarray):
+        self._sig = sig
+
+    def __getitem__(self, key):
+        return self._sig[self._FIELDS[key]]
+
+    def __iter__(self):
+        return iter(self._FIELDS)
+
+    def __len__(self) -> int:
+        return len(self._FIELDS)
+
+    def __repr__(self) -> str:
+        return f"StepOutput({ {k: self[k] for k in self} })"
 
 
 class TrackingController:
@@ -109,7 +141,8 @@ class TrackingController:
     >>> state = ctrl.init()
     >>> out, state = ctrl.step(t, ref_row, measured_state, measured_xy_dot, state)
 
-    ``out`` is a dict with the wheel torques ``tau`` (2,) and the signals of the step.
+    ``out`` is a :class:`StepOutput` (a mapping) with the wheel torques ``tau`` (2,) and the
+    signals of the step; ``state`` a new array (the old one is left as it was).
     """
 
     def __init__(self, dynamic: _LawParams, kinematic: KinematicGains, nominal: RobotParams,
@@ -122,27 +155,22 @@ class TrackingController:
         self._nomp = nominal.as_array()
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
-        self._ref = np.empty(11)
-        self._par = np.concatenate([self._kp, self._g, self._nomp, [self._tmax, self._h]])
+        self._par = np.concatenate([self._kp, self._g, self._nomp,
+                                    [self._tmax, self._h, self.spec.code]])
+        self._n_out = N_CSTATE + 1 + len(STEP_SIGNALS) + 2
 
     def init(self) -> np.ndarray:
         """Initial controller state (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w, first)."""
         return np.array([*_init_cstate_py(self._kp), 1.0])
 
     def step(self, t, ref_row, state_meas, xy_dot, state):
-        """(out, next_state) for measured state (x, y, phi, u, w) and tracked-point velocity."""
-        ref = self._ref
-        ref[:9] = ref_row
-        ref[9] = math.cos(ref[2])
-        ref[10] = math.sin(ref[2])
-        nxt = np.empty(N_CSTATE + 1)
-        sig = np.empty(len(STEP_SIGNALS) + 2)
-        _control_py(float(t), ref, np.asarray(state_meas, dtype=float), float(xy_dot[0]),
-                    float(xy_dot[1]), np.asarray(state, dtype=float), self._par, self.spec.code,
-                    nxt, sig)
-        out = {"tau": sig[-2:], "e": sig[0:3], "vd": sig[3:5], "vd_dot": sig[5:7],
-               "s": sig[7:9], "dhat": sig[11]}
-        return out, nxt
+        """(out, next_state) for a reference row (REF_COLUMNS), the measured state
+        (x, y, phi, u, w) and the measured velocity (x', y') of the tracked point."""
+        buf = np.empty(self._n_out)
+        _control_py(float(t), np.asarray(ref_row, dtype=float), np.asarray(state_meas,
+                    dtype=float), float(xy_dot[0]), float(xy_dot[1]),
+                    np.asarray(state, dtype=float), self._par, buf)
+        return StepOutput(buf[N_CSTATE + 1:]), buf[:N_CSTATE + 1]
 
 
 @njit(cache=True, error_model="numpy")
