@@ -5,7 +5,8 @@ measured in the same run on the same machine.
 
 Prints: steps/s of one paper run (30 s at 1 kHz) compiled; the same run on the plain Python path
 and with scipy.integrate.solve_ivp (same plant, same control period, controller evaluated at each
-sample) as ratios; robot-steps/s of a batch of 1,000 paper runs on all cores; a 1,000-run sweep
+sample) as ratios; robot-steps/s of a batch of 1,000 paper runs on all cores (the
+structure-of-arrays kernel, and the one-run-per-thread kernel as its baseline); a 1,000-run sweep
 of the paper scenario with results written; cold (empty cache) and warm time of
 ``smctrack reproduce``; median latency of one controller step called from Python.
 """
@@ -97,11 +98,16 @@ def main() -> None:
     setups = [st.Setup(**{**setup.__dict__, "uncertainty": st.Uncertainty(
         m_c=1.0 + 0.4 * i / n_runs, I_c=1.2)}) for i in range(n_runs)]
     arrays = batch_arrays(setups, ref)
-    run_batch_arrays(batch_arrays(setups[:2], ref))
-    t_b = best_of(lambda: run_batch_arrays(arrays), 1 if not args.quick else 1)
-    print(f"[4] batch of {n_runs} paper runs: {t_b:.2f} s = "
-          f"{n_runs * n_steps / t_b / 1e6:.1f} M robot-steps/s on {numba.get_num_threads()} "
-          f"threads ({t_b / n_runs / n_steps * 1e9 * numba.get_num_threads():.0f} ns/step/thread)")
+    n_thr = numba.get_num_threads()
+    for layout in ("soa", "per-run"):   # compile / load cache
+        run_batch_arrays(batch_arrays(setups[:2], ref), layout)
+    t_b = best_of(lambda: run_batch_arrays(arrays, "soa"), 2)
+    t_p = best_of(lambda: run_batch_arrays(arrays, "per-run"), 1)
+    print(f"[4] batch of {n_runs} paper runs on {n_thr} cores, structure of arrays (SIMD across "
+          f"robots): {t_b:.2f} s = {n_runs * n_steps / t_b / 1e6:.1f} M robot-steps/s "
+          f"({t_b / n_runs / n_steps * 1e9 * n_thr:.0f} ns/step/core)")
+    print(f"    one run per thread (baseline): {t_p:.2f} s = "
+          f"{n_runs * n_steps / t_p / 1e6:.1f} M robot-steps/s -> SoA is {t_p / t_b:.1f}x faster")
 
     # 5. a 1,000-run sweep of the paper scenario (3 controllers), results written ------------------
     from smctrack.scenario import dump_scenario

@@ -36,12 +36,14 @@ def _both(setups):
     return run_batch_arrays(a, "soa"), run_batch_arrays(a, "per-run")
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
-@pytest.mark.parametrize("switching", ["sign", "sat", "tanh"])
+# every law with sign switching (where it has one), and the other switching functions once:
+# each combination is a compiled specialisation of the kernel (a few seconds each)
+CASES = [(name, "sign") for name in sorted(CONTROLLERS)] + [("tntsm", "sat"), ("ntsm", "tanh")]
+
+
+@pytest.mark.parametrize(("name", "switching"), CASES)
 def test_soa_equals_per_run_bit_for_bit(paper, name, switching):
     fields = CONTROLLERS[name].params.model_fields
-    if switching != "sign" and "switching" not in fields:
-        pytest.skip("law without a switching function")
     kw = {"switching": switching, "boundary_layer": 0.5} if "switching" in fields else {}
     base = paper.with_changes(final_time=0.4).setups(["ntsm"])[0]
     base = dataclasses.replace(base, controller=CONTROLLERS[name].params(**kw))

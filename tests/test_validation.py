@@ -618,6 +618,8 @@ def test_cli_reproduce_diverged_run_claims_inconclusive_all_files_atomic(
         return real(path, data)
 
     monkeypatch.setattr(smctrack.io, "atomic_write_bytes", spy)
+    # figures in this process (forked figure workers would write through the spy unseen)
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
     out = tmp_path / "o"
     res = runner.invoke(main, ["reproduce", "--scenario", str(diverging_file), "--out",
                                str(out), "--no-sensitivity", "--signals"])

@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.integrate import trapezoid
 
 from .result import Result
 
@@ -37,7 +36,7 @@ METRIC_KEYS = (
 
 def integral_abs(t: np.ndarray, x: np.ndarray) -> float:
     """Trapezoidal integral of |x| over t."""
-    return float(trapezoid(np.abs(x), t))
+    return float(np.trapezoid(np.abs(x), t))
 
 
 def integral_square_held(t: np.ndarray, x: np.ndarray) -> float:
@@ -47,7 +46,7 @@ def integral_square_held(t: np.ndarray, x: np.ndarray) -> float:
 
 def rms(t: np.ndarray, x: np.ndarray) -> float:
     """Root mean square over the interval: sqrt(integral x^2 dt / (t_end - t_0))."""
-    return math.sqrt(trapezoid(np.asarray(x) ** 2, t) / (t[-1] - t[0]))
+    return math.sqrt(np.trapezoid(np.asarray(x) ** 2, t) / (t[-1] - t[0]))
 
 
 def total_variation_rate(t: np.ndarray, x: np.ndarray) -> float:

@@ -4,15 +4,15 @@ simulates; matplotlib is imported lazily so that the core does not pay for it.""
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
 
 from .result import Result
 
-__all__ = ["paper_figures", "FIGURES", "palette", "title_of", "compare_path_figure",
-           "compare_bar_figures"]
+__all__ = ["paper_figures", "start_paper_figures", "FIGURES", "palette", "title_of",
+           "compare_path_figure", "compare_bar_figures"]
 
 ZOOM = 0.5  # s, the zoom panels of Figs. 6 and 7
 COLORS = {"ntsm": "#1f77b4", "nftsm": "#2ca02c", "tntsm": "#d62728"}
@@ -34,13 +34,14 @@ def _plt():
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update({"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3,
+    plt.rcParams.update({"figure.dpi": 110, "figure.constrained_layout.use": True,
+                         "axes.grid": True, "grid.alpha": 0.3,
                          "axes.spines.top": False, "axes.spines.right": False,
                          "font.size": 9, "legend.fontsize": 8, "legend.frameon": False})
     return plt
 
 
-def envelope(t, y, max_points: int = 6000):
+def envelope(t, y, max_points: int = 2000):
     """Points to draw for a long signal: per bin its minimum and maximum, in time order.
 
     A chattering signal keeps its band exactly (every local extreme of a bin is drawn) while the
@@ -103,20 +104,13 @@ def _save(fig, path: Path) -> Path:
     from .io import atomic_write_bytes
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", bbox_inches="tight")
+    fig.savefig(buf, format="png")  # constrained layout (a tight bbox would draw twice)
     _plt().close(fig)
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Path]:
-    """Write Figs. 2-7 (and the d-hat figure) for the runs in ``results`` into ``out_dir``."""
-    plt = _plt()
-    out_dir = Path(out_dir)
-    runs = list(results.values())
-    written = []
+def _fig_trajectory(plt, runs, pulses):
     ref = runs[0]
-
-    # Fig. 2 trajectory
     fig, ax = plt.subplots(figsize=(8, 3.4))
     ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference")
     for i, r in enumerate(runs):
@@ -124,9 +118,10 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
     ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"], aspect="equal")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=len(runs) + 1)
-    written.append(_save(fig, out_dir / "fig2_trajectory.png"))
+    return fig
 
-    # Fig. 3 errors
+
+def _fig_errors(plt, runs, pulses):
     fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
     for j, (name, unit) in enumerate([("e1", "m"), ("e2", "m"), ("e3", "rad")]):
         for i, r in enumerate(runs):
@@ -137,30 +132,32 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     axes[0].legend(ncol=len(runs))
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(FIGURES["fig3_errors.png"])
-    written.append(_save(fig, out_dir / "fig3_errors.png"))
+    return fig
 
-    # Figs. 4, 5 velocities, one panel per controller
-    for fname, j, sym, unit in [("fig4_linear_velocity.png", 0, "u", "m/s"),
-                                ("fig5_angular_velocity.png", 1, "w", "rad/s")]:
-        fig, axes = plt.subplots(len(runs), 1, figsize=(7, 2.2 * len(runs)), sharex=True,
-                                 squeeze=False)
-        for i, r in enumerate(runs):
-            ax = axes[i, 0]
-            ax.plot(*envelope(r.t, r.velocity[:, j]), color=_color(r.label, i), lw=0.9,
-                    label=f"{sym} (actual)")
-            ax.plot(*envelope(r.t, r.velocity_cmd[:, j]), color="k", ls="--", lw=1.2, zorder=3,
-                    label=f"{sym}_d (desired)")
-            _shade(ax, pulses)
-            lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
-            pad = 0.15 * (hi - lo + 1e-9)
-            ax.set_ylim(lo - pad, hi + pad)
-            ax.set(ylabel=f"{sym} [{unit}]", title=f"({'abc'[i % 3]}) {_title(r)}")
-            ax.legend(loc="upper right", ncol=2)
-        axes[-1, 0].set_xlabel("t [s]")
-        fig.suptitle(FIGURES[fname])
-        written.append(_save(fig, out_dir / fname))
 
-    # Fig. 6 torques: whole run and the first ZOOM seconds
+def _fig_velocity(plt, runs, pulses, fname, j, sym, unit):
+    """Figs. 4, 5: one panel per controller, desired and actual."""
+    fig, axes = plt.subplots(len(runs), 1, figsize=(7, 2.2 * len(runs)), sharex=True,
+                             squeeze=False)
+    for i, r in enumerate(runs):
+        ax = axes[i, 0]
+        ax.plot(*envelope(r.t, r.velocity[:, j]), color=_color(r.label, i), lw=0.9,
+                label=f"{sym} (actual)")
+        ax.plot(*envelope(r.t, r.velocity_cmd[:, j]), color="k", ls="--", lw=1.2, zorder=3,
+                label=f"{sym}_d (desired)")
+        _shade(ax, pulses)
+        lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
+        pad = 0.15 * (hi - lo + 1e-9)
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.set(ylabel=f"{sym} [{unit}]", title=f"({'abc'[i % 3]}) {_title(r)}")
+        ax.legend(loc="upper right", ncol=2)
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(FIGURES[fname])
+    return fig
+
+
+def _fig_torques(plt, runs, pulses):
+    """Fig. 6: whole run and the first ZOOM seconds."""
     fig, axes = plt.subplots(len(runs), 2, figsize=(9, 2.2 * len(runs)), squeeze=False,
                              gridspec_kw={"width_ratios": [3, 1]})
     for i, r in enumerate(runs):
@@ -178,16 +175,17 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     axes[-1, 0].set_xlabel("t [s]")
     axes[-1, 1].set_xlabel("t [s]")
     fig.suptitle(FIGURES["fig6_torques.png"])
-    written.append(_save(fig, out_dir / "fig6_torques.png"))
+    return fig
 
-    # Fig. 7 surfaces: whole run and the first ZOOM seconds
+
+def _fig_surfaces(plt, runs, pulses):
+    """Fig. 7: whole run and the first ZOOM seconds."""
     fig, axes = plt.subplots(2, 2, figsize=(9, 4.8), gridspec_kw={"width_ratios": [3, 1]})
     for j in range(2):
         for i, r in enumerate(runs):
             for col, sel in enumerate((slice(None), r.t <= r.t[0] + ZOOM)):
-                axes[j, col].plot(*envelope(r.t[sel], r.surface[sel, j]), color=_color(r.label, i),
-                                  lw=0.8,
-                                  label=_title(r))
+                axes[j, col].plot(*envelope(r.t[sel], r.surface[sel, j]),
+                                  color=_color(r.label, i), lw=0.8, label=_title(r))
         _shade(axes[j, 0], pulses)
         axes[j, 0].set_ylabel(f"s{j + 1}")
         axes[j, 1].set_title(f"first {ZOOM:g} s" if j == 0 else "")
@@ -195,9 +193,11 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
     axes[-1, 0].set_xlabel("t [s]")
     axes[-1, 1].set_xlabel("t [s]")
     fig.suptitle(FIGURES["fig7_surfaces.png"])
-    written.append(_save(fig, out_dir / "fig7_surfaces.png"))
+    return fig
 
-    # d-hat
+
+def _fig_dhat(plt, runs, pulses):
+    ref = runs[0]
     fig, ax = plt.subplots(figsize=(7, 2.8))
     for i, r in enumerate(runs):
         ax.plot(*envelope(r.t, r.dhat), color=_color(r.label, i), lw=1, label=_title(r))
@@ -205,8 +205,64 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=()) -> list[Pat
         ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true d")
     ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
     ax.legend(ncol=len(runs) + 1)
-    written.append(_save(fig, out_dir / "fig_dhat.png"))
-    return written
+    return fig
+
+
+_PAPER = {
+    "fig2_trajectory.png": (_fig_trajectory, ()),
+    "fig3_errors.png": (_fig_errors, ()),
+    "fig4_linear_velocity.png": (_fig_velocity, ("fig4_linear_velocity.png", 0, "u", "m/s")),
+    "fig5_angular_velocity.png": (_fig_velocity, ("fig5_angular_velocity.png", 1, "w",
+                                                  "rad/s")),
+    "fig6_torques.png": (_fig_torques, ()),
+    "fig7_surfaces.png": (_fig_surfaces, ()),
+    "fig_dhat.png": (_fig_dhat, ()),
+}
+_JOB: dict = {}  # what forked figure workers read (inherited, never pickled)
+
+
+def _draw_paper_figure(name: str) -> Path:
+    runs, out_dir, pulses = _JOB["runs"], _JOB["out_dir"], _JOB["pulses"]
+    fn, extra = _PAPER[name]
+    return _save(fn(_plt(), runs, pulses, *extra), out_dir / name)
+
+
+def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
+                        workers: int | None = None) -> Callable[[], list[Path]]:
+    """Start drawing Figs. 2-7 and the d-hat figure into ``out_dir``; returns ``wait()``, which
+    returns the written paths.  With ``workers`` > 1 (default: the CPU count) and a fork-capable
+    OS the figures are drawn by forked worker processes while the caller goes on (matplotlib
+    spends most of a figure in Python); otherwise they are drawn here, before returning."""
+    import multiprocessing as mp
+    import os
+
+    _plt()  # import matplotlib once, before forking
+    _JOB.update(runs=list(results.values()), out_dir=Path(out_dir), pulses=tuple(pulses))
+    names = list(_PAPER)
+    if workers is None:
+        workers = os.cpu_count() or 1
+    if workers <= 1 or "fork" not in mp.get_all_start_methods():
+        paths = [_draw_paper_figure(n) for n in names]
+        return lambda: paths
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("fork"))
+    futures = [pool.submit(_draw_paper_figure, n) for n in names]
+
+    def wait() -> list[Path]:
+        try:
+            return [f.result() for f in futures]
+        finally:
+            pool.shutdown()
+            _JOB.clear()
+
+    return wait
+
+
+def paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
+                  workers: int | None = 1) -> list[Path]:
+    """Write Figs. 2-7 (and the d-hat figure) for the runs in ``results`` into ``out_dir``."""
+    return start_paper_figures(results, out_dir, pulses, workers)()
 
 
 def compare_path_figure(results: Mapping[str, Result], path, title: str,
@@ -324,7 +380,6 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
     for ax in list(axes.flat)[len(METRIC_KEYS):]:
         ax.set_visible(False)
     fig.suptitle(f"Metric distributions over {len({r['run'] for r in rows})} runs")
-    fig.tight_layout()
     written.append(_save(fig, out_dir / "distributions.png"))
 
     if worst:
@@ -335,6 +390,5 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
             ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
                    title=f"{title_of(label)}: worst run #{idx} ({r.status})")
             ax.legend(loc="upper right", ncol=2)
-        fig.tight_layout()
         written.append(_save(fig, out_dir / "worst_runs.png"))
     return written

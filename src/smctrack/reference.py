@@ -41,7 +41,6 @@ from pydantic import (
     field_validator,
     model_validator,
 )
-from scipy.integrate import solve_ivp
 
 __all__ = [
     "Curve",
@@ -501,6 +500,8 @@ def reference_robot(
     def rhs(tt, phi):
         v = curve.velocity(np.atleast_1d(tt))[0]
         return [(-v[0] * math.sin(phi[0]) + v[1] * math.cos(phi[0])) / d]
+
+    from scipy.integrate import solve_ivp  # lazily: scipy.integrate costs 0.6 s to import
 
     sol = solve_ivp(
         rhs, (t[0], t[-1]), [phi0], method="DOP853", rtol=1e-11, atol=1e-12, dense_output=True

@@ -132,7 +132,7 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
     written.append(atomic_write_text(out_dir / "table.md", report.table_i_markdown(metrics)))
     if progress:
         progress("drawing figures")
-    written += plots.paper_figures(results, out_dir, pulses)
+    figures = plots.start_paper_figures(results, out_dir, pulses)  # drawn while we go on
     del results
 
     sens = {}
@@ -147,6 +147,7 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
                            "claims": evaluate_claims(res, pulses, true_d)}
             del res
         written.append(atomic_write_json(out_dir / "sensitivity.json", sens))
+    written += figures()  # the report embeds them
     written.append(atomic_write_text(
         out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)))
     written.append(atomic_write_text(
