@@ -111,13 +111,14 @@ def _save(fig, path: Path) -> Path:
 
 def _fig_trajectory(plt, runs, pulses):
     ref = runs[0]
-    fig, ax = plt.subplots(figsize=(8, 3.4))
+    fig, ax = plt.subplots(figsize=(8, 2.6))
     ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference")
     for i, r in enumerate(runs):
         ax.plot(r["x"], r["y"], color=_color(r.label, i), lw=1.1, label=_title(r))
     ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"], aspect="equal")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.25), ncol=len(runs) + 1)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"])
+    ax.set_aspect("equal", adjustable="datalim")  # equal scales, the axes fill the figure
+    fig.legend(loc="outside lower center", ncol=len(runs) + 1)
     return fig
 
 
