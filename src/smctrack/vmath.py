@@ -33,26 +33,20 @@ from numba.extending import intrinsic
 __all__ = ["vsincos", "vexp", "vlog", "vpow", "vtanh"]
 
 
-@intrinsic
-def _f2i(typingctx, x):
-    """The bits of a float64 as int64 (a bitcast: no conversion)."""
-    sig = types.int64(types.float64)
+def _bitcast(src, dst):
+    """An intrinsic reinterpreting the bits of a ``src`` value as ``dst`` (no conversion)."""
 
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], context.get_value_type(types.int64))
+    def cast(typingctx, x):
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], context.get_value_type(dst))
 
-    return sig, codegen
+        return dst(src), codegen
+
+    return intrinsic(cast)
 
 
-@intrinsic
-def _i2f(typingctx, n):
-    """The float64 whose bits are the int64 n."""
-    sig = types.float64(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], context.get_value_type(types.float64))
-
-    return sig, codegen
+_f2i = _bitcast(types.float64, types.int64)   # the bits of a float64 as int64
+_i2f = _bitcast(types.int64, types.float64)   # the float64 whose bits are an int64
 
 
 def _f2i_py(x: float) -> int:
