@@ -252,7 +252,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
               help="root seed (default: the scenario's sweep.seed)")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               required=True, help="output folder")
-@click.option("--chunk-size", type=click.IntRange(1, 100_000), default=100, show_default=True,
+@click.option("--chunk-size", type=click.IntRange(1, 100_000), default=256, show_default=True,
               help="runs per chunk file")
 @click.option("--resume", is_flag=True, help="keep finished chunks of an interrupted sweep")
 @click.option("--scheduler", default=None, help="Dask distributed scheduler address")

@@ -138,7 +138,7 @@ class SweepPlan:
     scenario_toml: str
     runs: int
     seed: int
-    chunk_size: int = 100
+    chunk_size: int = 256  # runs per chunk file: 16 SoA blocks of 16, an even split over cores
 
     @cached_property
     def scenario(self):
