@@ -36,7 +36,7 @@ from .robot import (
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 from .vmath import vsincos
 
-__all__ = ["TrackingController"]
+__all__ = ["TrackingController", "StepOutput"]
 
 N_CSTATE = 7
 C_EPS1U, C_EPS1W, C_DHAT, C_S0U, C_S0W, C_ZU, C_ZW = range(N_CSTATE)

@@ -376,7 +376,7 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
 def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
            motor, noise, out):
     """Many runs of one controller kind, one run per thread at a time (the baseline of the
-    structure-of-arrays kernel in :mod:`smctrack.soa`; same arguments as ``soa._soa_batch``).
+    structure-of-arrays kernel in :mod:`smctrack.soa`, which takes the same arrays).
     """
     R = x0.shape[0]
     ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)
