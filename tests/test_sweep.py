@@ -189,3 +189,24 @@ def test_sweep_of_a_scenario_with_a_csv_path(tmp_path):
     summary = run_sweep(SweepPlan(toml, 2, 0, 2), tmp_path / "s")
     assert set(summary["controllers"]) == set(sc.controllers)
     assert all(e["status"]["ok"] == 2 for e in summary["controllers"].values())
+
+
+def test_sweep_that_changes_the_grid_builds_the_runs_reference(paper, tmp_path):
+    """Every run draws a control period other than the scenario's: the scenario's reference
+    robot (sampled on its own grid) must not be shared with them."""
+    sc = paper.with_changes(final_time=0.2)
+    toml = dump_scenario(sc) + ('\n[sweep]\n[sweep.vary."control.period"]\ndist = "choice"\n'
+                                'values = [0.002]\n')
+    run_sweep(SweepPlan(toml, 2, 0), tmp_path / "s")
+    rows = read_rows(tmp_path / "s" / "runs.csv")
+    single = compute_metrics(simulate(sc.with_changes(control={"period": 0.002}).setups(
+        ["ntsm"])[0]))
+    row = next(r for r in rows if r["controller"] == "ntsm")
+    assert row["iae_u"] == pytest.approx(single["iae_u"], rel=1e-9)
+
+
+def test_batch_rejects_a_reference_of_another_grid(paper):
+    s = paper.with_changes(final_time=0.2).setups(["ntsm"])[0]
+    other = dataclasses.replace(s, final_time=0.4).reference_samples()
+    with pytest.raises(ValueError, match="reference: samples do not match"):
+        simulate_batch([s], reference=other)

@@ -58,6 +58,8 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         pulses[i, : arr.shape[0]] = arr
         pulses[i, arr.shape[0]:, 0] = math.inf  # padding: never on
     if reference is not None:
+        if reference.t.shape != t.shape:
+            raise ValueError("reference: samples do not match the runs' time grid")
         ref = reference.kernel_rows[None]
     elif all(s.reference == first.reference and s.true_robot.d == first.true_robot.d
              for s in setups):

@@ -211,7 +211,9 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
         drawn.append(values)
     rows = []
     ref_shared = None
-    if all(sc.reference == sc0.reference and sc.robot.d == sc0.robot.d for sc in scenarios):
+    same_path = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
+    if all((sc.reference, sc.robot.d, sc.final_time, sc.control.period) == same_path
+           for sc in scenarios):
         ref_shared = plan.base_reference  # the runs share the reference robot: build it once
     for label in sc0.controllers:
         setups = [sc.setups([label])[0] for sc in scenarios]
