@@ -116,7 +116,7 @@ def main() -> None:
     sweep_toml = dump_scenario(sc) + (
         '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n')
     with tempfile.TemporaryDirectory() as d:
-        plan = SweepPlan(sweep_toml, n_runs, 0, chunk_size=250)
+        plan = SweepPlan(sweep_toml, n_runs, 0)
         t0 = time.perf_counter()
         run_sweep(plan, Path(d) / "sweep")
         t_sw = time.perf_counter() - t0

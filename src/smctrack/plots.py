@@ -222,10 +222,13 @@ _PAPER = {
 _JOB: dict = {}  # what forked figure workers read (inherited, never pickled)
 
 
-def _draw_paper_figure(name: str) -> Path:
-    runs, out_dir, pulses = _JOB["runs"], _JOB["out_dir"], _JOB["pulses"]
+def _draw_paper_figure(name: str, runs, out_dir: Path, pulses) -> Path:
     fn, extra = _PAPER[name]
     return _save(fn(_plt(), runs, pulses, *extra), out_dir / name)
+
+
+def _draw_forked(name: str) -> Path:
+    return _draw_paper_figure(name, **_JOB)
 
 
 def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
@@ -238,17 +241,18 @@ def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     import os
 
     _plt()  # import matplotlib once, before forking
-    _JOB.update(runs=list(results.values()), out_dir=Path(out_dir), pulses=tuple(pulses))
+    job = {"runs": list(results.values()), "out_dir": Path(out_dir), "pulses": tuple(pulses)}
     names = list(_PAPER)
     if workers is None:
         workers = os.cpu_count() or 1
     if workers <= 1 or "fork" not in mp.get_all_start_methods():
-        paths = [_draw_paper_figure(n) for n in names]
+        paths = [_draw_paper_figure(n, **job) for n in names]
         return lambda: paths
     from concurrent.futures import ProcessPoolExecutor
 
+    _JOB.update(job)
     pool = ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("fork"))
-    futures = [pool.submit(_draw_paper_figure, n) for n in names]
+    futures = [pool.submit(_draw_forked, n) for n in names]
 
     def wait() -> list[Path]:
         try:

@@ -171,18 +171,21 @@ class Circle(BaseModel, Curve):
         """Signed angular rate of the point about the centre [rad/s]."""
         return (1.0 if self.direction == "ccw" else -1.0) * self.speed / self.radius
 
+    def _th(self, t):
+        return self.phase + self.rate * np.asarray(t, dtype=float)
+
     def position(self, t):
-        th = self.phase + self.rate * np.asarray(t, dtype=float)
+        th = self._th(t)
         return np.stack([self.cx + self.radius * np.cos(th), self.cy + self.radius * np.sin(th)],
                         -1)
 
     def velocity(self, t):
-        th = self.phase + self.rate * np.asarray(t, dtype=float)
+        th = self._th(t)
         k = self.radius * self.rate
         return np.stack([-k * np.sin(th), k * np.cos(th)], -1)
 
     def acceleration(self, t):
-        th = self.phase + self.rate * np.asarray(t, dtype=float)
+        th = self._th(t)
         k = self.radius * self.rate**2
         return np.stack([-k * np.cos(th), -k * np.sin(th)], -1)
 
