@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 
 ## reproduce the paper's simulation study into out/reproduce
 reproduce: $(STAMP)
-	$(BIN)/smctrack reproduce --out out/reproduce
+	$(BIN)/smctrack reproduce --out out/reproduce --overwrite
 
 ## run the test suite
 test: $(STAMP)

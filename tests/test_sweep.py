@@ -133,7 +133,7 @@ def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(sweep_toml, tm
     assert calls == [[4, 5]]  # only the missing chunk ran
     run_sweep(plan, tmp_path / "fresh")
     assert _csv(tmp_path / "s") == _csv(tmp_path / "fresh")
-    with pytest.raises(ValueError, match="different sweep"):
+    with pytest.raises(ValueError, match="another `smctrack sweep` job"):
         run_sweep(SweepPlan(sweep_toml, 6, 99, chunk_size=2), tmp_path / "s", resume=True)
 
 

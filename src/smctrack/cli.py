@@ -25,11 +25,21 @@ def _fail(lines, code: int = 2):
     sys.exit(code)
 
 
+_OOM_HINTS = {
+    "sweep": "out of memory in the sweep: use a smaller --chunk-size (memory of the simulations "
+             "in flight) or fewer --runs (memory of the aggregation)",
+    "animate": "out of memory while simulating or drawing: use a shorter final_time, a longer "
+               "control.period, fewer --frames or a lower --dpi",
+}
+_OOM_DEFAULT = ("out of memory while simulating: the runs have too many samples; use a shorter "
+                "final_time or a longer control.period")
+
+
 def _guard(fn):
     """Turn the library's validation errors into one line each and exit status 2.
 
-    Input problems exit with status 2, failures to write the outputs (or out of memory) with 1;
-    neither prints a traceback.
+    Input problems (and an output folder that cannot be used as asked) exit with status 2,
+    failures to write the outputs (or out of memory) with 1; neither prints a traceback.
     """
     import functools
 
@@ -50,8 +60,10 @@ def _guard(fn):
         except OSError as exc:
             where = f"{exc.filename}: " if exc.filename else ""
             _fail([f"cannot write the outputs: {where}{exc.strerror or exc}"], code=1)
-        except MemoryError:
-            _fail(["out of memory: use a shorter final_time or a longer control.period"], code=1)
+        except MemoryError as exc:
+            hint = str(exc) if str(exc).startswith("out of memory") else _OOM_HINTS.get(
+                fn.__name__, _OOM_DEFAULT)
+            _fail([hint], code=1)
 
     return wrapper
 
@@ -70,7 +82,49 @@ def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
     return notes
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that every job cleans up as on Ctrl-C."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
+class _Group(click.Group):
+    """The command group: Ctrl-C exits with status 130 and SIGTERM with 143, each with one line
+    (a sweep says how many chunks it kept), never a traceback."""
+
+    def invoke(self, ctx):
+        import signal
+
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:
+            code, what = (143, "terminated") if isinstance(exc, _Terminated) else (130,
+                                                                                  "interrupted")
+            click.echo(f"{what}: {_interrupt_note(exc)}", err=True)
+            raise click.exceptions.Exit(code) from None
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt_note(exc: BaseException) -> str:
+    ctx = exc.__context__ if not hasattr(exc, "done_chunks") else exc
+    for e in (exc, ctx):
+        if hasattr(e, "done_chunks"):
+            return (f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to "
+                    "finish")
+    return "the output folder is marked INCOMPLETE; rerun the command to complete it"
+
+
+_overwrite_option = click.option(
+    "--overwrite", is_flag=True,
+    help="write into a folder that holds another job's outputs or other files: first remove the "
+         "files an earlier smctrack job wrote there (and nothing else)")
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="smctrack")
 def main():
     """smctrack: sliding-mode path tracking of wheeled mobile robots."""
@@ -83,21 +137,25 @@ def main():
 @click.option("--signals/--no-signals", default=False,
               help="also save every signal of every run (.npz)")
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
+@_overwrite_option
 @_guard
-def simulate(scenario, out_dir, signals, figures):
+def simulate(scenario, out_dir, signals, figures, overwrite):
     """Run every controller of SCENARIO (a .toml file or a built-in name)."""
+    from .outdir import job_fingerprint, output_folder
     from .report import metrics_table_markdown
     from .study import metrics_document, resolve_scenario, run_scenario, write_run_outputs
 
     con = _console()
     sc = resolve_scenario(scenario)
     t0 = time.perf_counter()
-    results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
-    write_run_outputs(sc, results, out_dir, signals=signals)
-    if figures:
-        from .plots import paper_figures
+    job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
+    with output_folder(out_dir, "simulate", job, overwrite=overwrite) as out:
+        results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
+        write_run_outputs(sc, results, out_dir, signals=signals)
+        if figures:
+            from .plots import paper_figures
 
-        paper_figures(results, out_dir, sc.disturbance.pulses)
+            out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
     doc = metrics_document(sc, results)
     click.echo(metrics_table_markdown(doc["controllers"]))
     for note in _run_notes(doc["controllers"], sc):
@@ -113,8 +171,9 @@ def simulate(scenario, out_dir, signals, figures):
 @click.option("--sensitivity/--no-sensitivity", default=True,
               help="rerun at h = 0.1 ms and with a boundary layer")
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
+@_overwrite_option
 @_guard
-def reproduce(out_dir, scenario, sensitivity, signals):
+def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     """Reproduce the paper's simulation study: Table I, Figs. 2-7, claims, sensitivity."""
     from .claims import claims_markdown
     from .study import reproduce as run
@@ -139,7 +198,7 @@ def reproduce(out_dir, scenario, sensitivity, signals):
                        f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
                        for ln in exc.lines])
     res = run(out_dir, sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"),
-              sensitivity=sensitivity, signals=signals)
+              sensitivity=sensitivity, signals=signals, overwrite=overwrite)
     table = (Path(out_dir) / "table.md").read_text()
     click.echo(table)
     click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[:4 + len(res["claims"]) + 2]))
@@ -154,8 +213,9 @@ def reproduce(out_dir, scenario, sensitivity, signals):
               required=True, help="output folder")
 @click.option("--figures/--no-figures", default=True,
               help="path overlays per trajectory and a bar chart per metric")
+@_overwrite_option
 @_guard
-def compare(scenario, out_dir, figures):
+def compare(scenario, out_dir, figures, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them."""
     from .compare import compare as run
     from .study import resolve_scenario
@@ -163,7 +223,8 @@ def compare(scenario, out_dir, figures):
     con = _console()
     sc = resolve_scenario(scenario)
     t0 = time.perf_counter()
-    res = run(sc, out_dir, progress=lambda m: con.print(f"[dim]{m}[/dim]"), figures=figures)
+    res = run(sc, out_dir, progress=lambda m: con.print(f"[dim]{m}[/dim]"), figures=figures,
+              overwrite=overwrite)
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     click.echo("Overall ranking (mean rank over trajectories x metrics, lower is better)\n")
@@ -254,11 +315,13 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
               required=True, help="output folder")
 @click.option("--chunk-size", type=click.IntRange(1, 100_000), default=256, show_default=True,
               help="runs per chunk file")
-@click.option("--resume", is_flag=True, help="keep finished chunks of an interrupted sweep")
+@click.option("--resume", is_flag=True,
+              help="keep the finished (verified) chunks of an interrupted run of the same sweep")
+@_overwrite_option
 @click.option("--scheduler", default=None, help="Dask distributed scheduler address")
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_guard
-def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures):
+def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, scheduler, figures):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table."""
     from rich.progress import (
         BarColumn,
@@ -269,6 +332,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures)
         TimeRemainingColumn,
     )
 
+    from .outdir import output_folder
     from .scenario import dump_scenario
     from .study import resolve_scenario
     from .sweep import SweepPlan, read_rows, run_sweep, summary_markdown, worst_run_results
@@ -293,12 +357,15 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures)
             rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
             bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
 
-        summary = run_sweep(plan, out_dir, resume=resume, scheduler=scheduler, progress=progress)
-    if figures:
-        from .plots import sweep_figures
+        with output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite,
+                           resume=resume):
+            summary = run_sweep(plan, out_dir, resume=resume, scheduler=scheduler,
+                                progress=progress)
+            if figures:
+                from .plots import sweep_figures
 
-        rows = read_rows(Path(out_dir) / "runs.csv")
-        sweep_figures(rows, worst_run_results(plan, summary["worst"]), out_dir)
+                rows = read_rows(Path(out_dir) / "runs.csv")
+                sweep_figures(rows, worst_run_results(plan, summary["worst"]), out_dir)
     click.echo(summary_markdown(summary))
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 

@@ -245,8 +245,21 @@ def slug(name: str) -> str:
 
 
 def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
-            figures: bool = True, html: bool = True) -> dict:
-    """Run the comparison and write compare.json, ranking.md/.csv, figures and report.html."""
+            figures: bool = True, html: bool = True, overwrite: bool = False) -> dict:
+    """Run the comparison and write compare.json, ranking.md/.csv, figures and report.html.
+
+    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
+    holding another job's files needs ``overwrite=True``).
+    """
+    from .outdir import claim, job_fingerprint
+
+    job = job_fingerprint("compare", scenario, figures=figures, html=html)
+    with claim(out_dir, "compare", job, overwrite=overwrite):
+        return _compare_into(scenario, out_dir, progress, figures, html)
+
+
+def _compare_into(scenario: Scenario, out_dir, progress: Progress | None, figures: bool,
+                  html: bool) -> dict:
     from . import report
 
     out_dir = Path(out_dir)

@@ -1,7 +1,8 @@
 """Atomic file output: write to a temporary name in the same folder, then rename.
 
 A reader (or a rerun after an interruption) sees either the old file or the whole new one, never a
-half-written file, and no temporary file is left behind when the write fails.
+half-written file, and no temporary file is left behind when the write fails.  While a command's
+output folder is open (:func:`smctrack.outdir.output_folder`), every write must land inside it.
 """
 
 from __future__ import annotations
@@ -26,7 +27,23 @@ def _new_file_mode(path: Path) -> int:
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one."""
+    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one.
+
+    Inside an open output folder, a path outside it raises :class:`smctrack.outdir.UnsafePath`
+    and the written file is recorded as the job's.
+    """
+    from .outdir import active
+
+    out = active()
+    if out is None:
+        return _atomic_write_unchecked(path, data)
+    target = out.check(path)
+    out.intend(target)
+    _atomic_write_unchecked(target, data)
+    return Path(path)
+
+
+def _atomic_write_unchecked(path, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     mode = _new_file_mode(path)

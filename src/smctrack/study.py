@@ -87,18 +87,25 @@ def metrics_document(scenario: Scenario, results: dict[str, Result]) -> dict:
 
 
 def write_run_outputs(scenario: Scenario, results: dict[str, Result], out_dir,
-                      signals: bool = False) -> list[Path]:
+                      signals: bool = False, overwrite: bool = False) -> list[Path]:
     """metrics.json (+ optional per-controller signals .npz) for one scenario run.
 
     The saved signals carry the robot's nominal geometry in ``meta["robot"]`` (for ``animate``).
+    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes, unless
+    the caller (``smctrack simulate``) holds it already.
     """
+    from .outdir import claim, job_fingerprint
+
     out_dir = Path(out_dir)
-    written = [atomic_write_json(out_dir / "metrics.json", metrics_document(scenario, results))]
-    if signals:
-        robot = scenario.robot.model_dump()
-        for label, r in results.items():
-            r = replace(r, meta={**r.meta, "robot": robot})
-            written.append(r.save(out_dir / f"signals_{label}.npz"))
+    with claim(out_dir, "simulate", job_fingerprint("simulate", scenario, signals=signals),
+               overwrite=overwrite):
+        written = [atomic_write_json(out_dir / "metrics.json",
+                                     metrics_document(scenario, results))]
+        if signals:
+            robot = scenario.robot.model_dump()
+            for label, r in results.items():
+                r = replace(r, meta={**r.meta, "robot": robot})
+                written.append(r.save(out_dir / f"signals_{label}.npz"))
     return written
 
 
@@ -113,14 +120,29 @@ def _variant(scenario: Scenario, changes: dict) -> Scenario:
 
 
 def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | None = None,
-              sensitivity: bool = True, signals: bool = False) -> dict:
-    """The paper study: metrics, Table I, Figs. 2-7, claims and the sensitivity section."""
-    from . import plots, report
+              sensitivity: bool = True, signals: bool = False, overwrite: bool = False) -> dict:
+    """The paper study: metrics, Table I, Figs. 2-7, claims and the sensitivity section.
+
+    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
+    holding another job's files needs ``overwrite=True``); it is marked ``INCOMPLETE`` until the
+    last file is written.
+    """
+    from .outdir import claim, job_fingerprint
 
     scenario = scenario or builtin_scenario("paper")
     if not {"ntsm", "nftsm", "tntsm"} <= set(scenario.controllers):
         raise ValueError("scenario: reproduce needs controllers ntsm, nftsm and tntsm")
-    out_dir = Path(out_dir)
+    job = job_fingerprint("reproduce", scenario, sensitivity=sensitivity, signals=signals)
+    with claim(out_dir, "reproduce", job, overwrite=overwrite) as out:
+        res = _reproduce_into(Path(out_dir), scenario, progress, sensitivity, signals)
+        out.record(res["files"])  # figures are drawn by forked workers
+    return res
+
+
+def _reproduce_into(out_dir: Path, scenario: Scenario, progress: Progress | None,
+                    sensitivity: bool, signals: bool) -> dict:
+    from . import plots, report
+
     pulses = scenario.disturbance.pulses
     true_d = scenario.robot.d
     results = run_scenario(scenario, progress)

@@ -254,29 +254,29 @@ def read_rows(path: Path) -> list[dict]:
 
 
 def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None) -> dict:
+              progress: Callable[[int, int], None] | None = None,
+              overwrite: bool = False) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary.
 
     ``progress(done_runs, total_runs)`` is called after each chunk.  With ``scheduler`` (a Dask
     distributed address, or a ``distributed.Client``) the chunks run on that cluster.
+    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes: finished
+    chunks of the same sweep are reused only with ``resume``; a folder of another job needs
+    ``overwrite``.
     """
-    out_dir = Path(out_dir)
+    from .outdir import claim
+
+    plan.spec  # validates  # noqa: B018
+    with claim(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume):
+        return _sweep_into(plan, Path(out_dir), scheduler, progress)
+
+
+def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress) -> dict:
     chunk_dir = out_dir / "chunks"
-    spec = plan.spec  # validates
+    spec = plan.spec
     manifest = {"fingerprint": plan.fingerprint, "runs": plan.runs, "seed": plan.seed,
                 "chunk_size": plan.chunk_size, "vary": sorted(spec.vary)}
     mpath = out_dir / "sweep.json"
-    if mpath.exists():
-        old = json.loads(mpath.read_text())
-        if old.get("fingerprint") != plan.fingerprint:
-            if resume:
-                raise ValueError(f"--resume: {out_dir} holds a different sweep (scenario, runs, "
-                                 "seed or chunk size changed); use a new --out")
-            for f in chunk_dir.glob("chunk_*.csv"):
-                f.unlink()
-    elif not resume:
-        for f in chunk_dir.glob("chunk_*.csv"):
-            f.unlink()
     chunk_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(mpath, manifest)
     atomic_write_text(out_dir / "scenario.toml", plan.scenario_toml)

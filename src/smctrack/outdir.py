@@ -1,0 +1,340 @@
+"""Output folders: one writer at a time, only its own files, complete or marked incomplete.
+
+Every command that writes a folder (``simulate``, ``reproduce``, ``compare``, ``sweep``) does so
+inside :func:`output_folder`:
+
+- **Lock.** An exclusive ``flock`` on ``OUT/.smctrack.lock`` for the whole job; a second writer
+  gets :class:`OutputBusy` naming the holder's pid and command.
+- **Ownership.** ``OUT/.smctrack.json`` records the command, the job's fingerprint (its inputs and
+  options) and every file the job wrote; while the job runs, each file is appended to
+  ``OUT/.smctrack.files`` before it is written, so even a killed job's files stay known.  A
+  folder holding anything else (the outputs of another job, or files smctrack did not write) is
+  refused unless ``overwrite=True``, which first removes the files the manifest lists, and
+  nothing else.  A rerun of the same job removes its own old files first too; ``resume=True``
+  (the sweep) keeps them instead.
+- **Completeness.** ``OUT/INCOMPLETE`` exists from the start of the job until it has finished; an
+  interrupted or failed job leaves it (and a manifest with ``"complete": false``) behind.
+- **Confinement.** While the job runs, :mod:`smctrack.io`'s writers refuse any path that resolves
+  outside ``OUT`` (:class:`UnsafePath`), whatever name a caller built.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import datetime
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import re
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = [
+    "OutputError",
+    "OutputBusy",
+    "OutputNotEmpty",
+    "UnsafePath",
+    "OutputFolder",
+    "output_folder",
+    "claim",
+    "job_fingerprint",
+    "LOCK_NAME",
+    "MANIFEST_NAME",
+    "MARKER_NAME",
+]
+
+LOCK_NAME = ".smctrack.lock"
+MANIFEST_NAME = ".smctrack.json"
+JOURNAL_NAME = ".smctrack.files"
+MARKER_NAME = "INCOMPLETE"
+_RESERVED = frozenset({LOCK_NAME, MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME})
+#: the temporary files of smctrack.io's atomic writes: ".NAME.RANDOM.tmp" beside NAME
+_TMP = re.compile(r"(?:(.*)/)?\.(.+)\.[A-Za-z0-9_]{8}\.tmp")
+
+_ACTIVE: contextvars.ContextVar[OutputFolder | None] = contextvars.ContextVar(
+    "smctrack_output_folder", default=None)
+
+
+class OutputError(ValueError):
+    """The output folder cannot be used as asked (one line, naming the folder)."""
+
+
+class OutputBusy(OutputError):
+    """Another smctrack process holds the folder's lock."""
+
+
+class OutputNotEmpty(OutputError):
+    """The folder holds files that are not this job's (use ``overwrite``)."""
+
+
+class UnsafePath(OutputError):
+    """A write would land outside the output folder (or on one of its bookkeeping files)."""
+
+
+def job_fingerprint(command: str, scenario=None, **options) -> str:
+    """sha256 of what a job's outputs depend on: the command, the scenario (its canonical TOML and
+    the contents of every data file it read) and the options."""
+    h = hashlib.sha256(command.encode())
+    if scenario is not None:
+        from .scenario import dump_scenario
+
+        h.update(dump_scenario(scenario).encode())
+        for blob in _data_of(scenario):
+            h.update(hashlib.sha256(blob).digest())
+    h.update(json.dumps(options, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:20]
+
+
+def _data_of(scenario) -> Iterator[bytes]:
+    """The parsed contents of the data files a scenario read (CSV paths), in a fixed order."""
+    trajectories = scenario.trajectories
+    curves = [scenario.reference, *(trajectories[k] for k in sorted(trajectories))]
+    for c in curves:
+        rows = getattr(c, "_rows", None)
+        if rows:
+            yield rows
+
+
+@dataclass
+class OutputFolder:
+    """A locked output folder during one job (see the module docstring)."""
+
+    root: Path
+    command: str
+    job: str
+    kept: list[str] = field(default_factory=list)
+    written: set[str] = field(default_factory=set)
+    _present: set[str] = field(default_factory=set, repr=False)
+
+    # -- used by the writers ---------------------------------------------------------------
+    def check(self, path) -> Path:
+        """``path`` made absolute; :class:`UnsafePath` unless it lies inside the folder."""
+        p = Path(path)
+        full = (p if p.is_absolute() else Path.cwd() / p)
+        resolved = Path(os.path.realpath(full))
+        root = Path(os.path.realpath(self.root))
+        if resolved == root or not resolved.is_relative_to(root):
+            raise UnsafePath(f"{path}: refusing to write outside the output folder {self.root}")
+        rel = resolved.relative_to(root).as_posix()
+        if rel in _RESERVED:
+            raise UnsafePath(f"{path}: reserved for smctrack's bookkeeping of {self.root}")
+        return resolved
+
+    def intend(self, target: Path) -> None:
+        """Journal ``target`` (checked, absolute) as this job's before it is written."""
+        rel = target.relative_to(Path(os.path.realpath(self.root))).as_posix()
+        if rel not in self.written:
+            self.written.add(rel)
+            with open(self.root / JOURNAL_NAME, "a", encoding="utf-8") as fh:
+                fh.write(rel + "\n")
+
+    def record(self, paths: Iterable) -> None:
+        """Note files as written by this job (for writers outside this process, e.g. forked
+        figure workers; writers in this process journal their files themselves)."""
+        root = Path(os.path.realpath(self.root))
+        for p in paths:
+            rp = Path(os.path.realpath(p))
+            if rp.is_relative_to(root):
+                self.intend(rp)
+
+    def path(self, name: str) -> Path:
+        """``root / name`` after checking that it stays inside the folder."""
+        return self.check(self.root / name)
+
+    # -- bookkeeping ---------------------------------------------------------------------------
+    def _files_now(self) -> set[str]:
+        return {p.relative_to(self.root).as_posix() for p in self.root.rglob("*")
+                if p.is_file() and p.relative_to(self.root).as_posix() not in _RESERVED}
+
+    def owned(self) -> list[str]:
+        """Every file of this job: kept from before (resume), written, or new in the folder."""
+        now = self._files_now()
+        return sorted((set(self.kept) | self.written | (now - self._present)) & now)
+
+    def _write_manifest(self, complete: bool) -> None:
+        from .io import _atomic_write_unchecked
+
+        doc = {"smctrack": _version(), "command": self.command, "job": self.job,
+               "complete": complete, "files": self.owned()}
+        _atomic_write_unchecked(self.root / MANIFEST_NAME,
+                                (json.dumps(doc, indent=2) + "\n").encode())
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _read_manifest(root: Path) -> dict | None:
+    try:
+        doc = json.loads((root / MANIFEST_NAME).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(doc, dict) or not isinstance(doc.get("files"), list):
+        return None
+    doc["files"] = [f for f in doc["files"] if isinstance(f, str)]
+    return doc
+
+
+def _read_journal(root: Path) -> set[str]:
+    try:
+        text = (root / JOURNAL_NAME).read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return set()
+    lines = text.split("\n")
+    return {ln for ln in lines[:-1] if ln}  # the last line is complete only if "\n"-terminated
+
+
+def _leftover_tmp(files: set[str], owned: set[str]) -> set[str]:
+    """Temporary files of interrupted atomic writes of ``owned`` files."""
+    out = set()
+    for f in files:
+        m = _TMP.fullmatch(f)
+        if m and (f"{m[1]}/{m[2]}" if m[1] else m[2]) in owned:
+            out.add(f)
+    return out
+
+
+def _remove_owned(root: Path, files: Iterable[str]) -> None:
+    """Delete the listed files (only regular files inside ``root``) and folders left empty."""
+    rroot = Path(os.path.realpath(root))
+    parents = set()
+    for f in files:
+        p = root / f
+        rp = Path(os.path.realpath(p))
+        if not rp.is_relative_to(rroot) or rp == rroot or p.is_symlink() or not p.is_file():
+            continue
+        p.unlink(missing_ok=True)
+        parents.update(q for q in p.parents if q != root and q.is_relative_to(root))
+    for d in sorted(parents, key=lambda q: len(q.parts), reverse=True):
+        with contextlib.suppress(OSError):
+            d.rmdir()  # only when empty
+
+
+def _lock(root: Path, command: str):
+    """Open and lock ``root/.smctrack.lock``; :class:`OutputBusy` when another process holds it."""
+    fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        holder = os.pread(fd, 200, 0).decode("utf-8", "replace").split()
+        os.close(fd)
+        if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+            raise
+        who = (f"pid {holder[0]}, smctrack {holder[1]}" if len(holder) >= 2
+               else "another process")
+        raise OutputBusy(f"{root}: in use by another smctrack command ({who}); wait for it to "
+                         "finish or choose another --out") from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
+    return fd
+
+
+def _describe(root: Path, old: dict | None, foreign: set[str]) -> str:
+    if old is not None:
+        what = f"the outputs of another `smctrack {old.get('command', '?')}` job"
+        if old.get("command") == "sweep":
+            what += " (other scenario, data files, runs, seed or chunk size)"
+        if foreign:
+            what += f" and {len(foreign)} file(s) smctrack did not write"
+        return what
+    return f"{len(foreign)} file(s) smctrack did not write (e.g. {sorted(foreign)[0]})"
+
+
+@contextlib.contextmanager
+def output_folder(path, command: str, job: str, overwrite: bool = False,
+                  resume: bool = False) -> Iterator[OutputFolder]:
+    """Lock ``path`` (created if missing) for one job of ``command`` with fingerprint ``job``.
+
+    Raises :class:`OutputBusy`, or :class:`OutputNotEmpty` when the folder holds files that are
+    not this job's and ``overwrite`` is false.  With ``resume`` the files of the same job are
+    kept (``OutputFolder.kept``); otherwise a job's own old files are removed before it starts.
+    """
+    root = Path(path)
+    if root.exists() and not root.is_dir():
+        raise OutputError(f"{root}: exists and is not a folder")
+    created = not root.exists()
+    root.mkdir(parents=True, exist_ok=True)
+    fd = _lock(root, command)
+    token, out = None, None
+    started = False  # the folder's bookkeeping is this job's
+    try:
+        old = _read_manifest(root)
+        out = OutputFolder(root, command, job)
+        present = out._files_now()
+        listed = (set(old["files"]) if old else set()) | _read_journal(root)
+        if listed and old is None:  # a journal without a manifest: not a job we can name
+            old = {"command": "?", "job": None, "files": []}
+        _remove_owned(root, _leftover_tmp(present, listed))  # debris of a killed job
+        present = out._files_now()
+        owned_before = listed & present
+        foreign = present - owned_before
+        same_job = old is not None and old.get("command") == command and old.get("job") == job
+        if resume and present and not same_job:
+            raise OutputNotEmpty(f"{root}: --resume: the folder holds "
+                                 f"{_describe(root, old, foreign)}, not an earlier run of this "
+                                 "job; use a new --out or drop --resume")
+        if foreign and not overwrite:
+            raise OutputNotEmpty(f"{root}: holds {_describe(root, None, foreign)}; use --overwrite "
+                                 "to write into it anyway or choose another --out")
+        if owned_before and not same_job and not overwrite:
+            raise OutputNotEmpty(f"{root}: holds {_describe(root, old, set())}; use --overwrite "
+                                 "to replace them or choose another --out")
+        if resume and same_job:
+            out.kept = sorted(owned_before)
+        else:
+            _remove_owned(root, owned_before)
+        out._present = out._files_now()
+        started = True
+        out._write_manifest(complete=False)
+        (root / JOURNAL_NAME).unlink(missing_ok=True)
+        from .io import _atomic_write_unchecked
+
+        stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        _atomic_write_unchecked(root / MARKER_NAME, (
+            f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
+            "and has not finished: the files here are incomplete. Rerun the command"
+            + (" with --resume" if command == "sweep" else "") + " to complete them.\n").encode())
+        token = _ACTIVE.set(out)
+        yield out
+        out._write_manifest(complete=True)
+        (root / JOURNAL_NAME).unlink(missing_ok=True)
+        (root / MARKER_NAME).unlink(missing_ok=True)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            wrote = started and bool(out.owned())
+            if wrote:  # record what the job left, marked incomplete
+                out._write_manifest(complete=False)
+            elif started:  # nothing written: leave no bookkeeping of this job
+                for name in (MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME):
+                    (root / name).unlink(missing_ok=True)
+            if created and not wrote:  # a folder this call made and nothing went into
+                (root / LOCK_NAME).unlink(missing_ok=True)
+                root.rmdir()
+        raise
+    finally:
+        if token is not None:
+            _ACTIVE.reset(token)
+        os.close(fd)  # releases the lock
+
+
+def active() -> OutputFolder | None:
+    """The output folder of the job running in this context, if any."""
+    return _ACTIVE.get()
+
+
+@contextlib.contextmanager
+def claim(path, command: str, job: str, overwrite: bool = False,
+          resume: bool = False) -> Iterator[OutputFolder]:
+    """The active output folder when it is ``path`` (the CLI opened it), else a new one."""
+    cur = _ACTIVE.get()
+    if cur is not None and os.path.realpath(cur.root) == os.path.realpath(path):
+        yield cur
+        return
+    with output_folder(path, command, job, overwrite=overwrite, resume=resume) as out:
+        yield out

@@ -1,0 +1,260 @@
+"""Output folders: the lock, ownership, --overwrite, the INCOMPLETE marker, confinement, signals."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from smctrack import dump_scenario
+from smctrack.cli import main
+from smctrack.io import atomic_write_text
+from smctrack.outdir import (
+    MANIFEST_NAME,
+    MARKER_NAME,
+    OutputBusy,
+    OutputNotEmpty,
+    UnsafePath,
+    output_folder,
+)
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+@pytest.fixture
+def short(paper, tmp_path):
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.3, name="short")))
+    return f
+
+
+@pytest.fixture
+def sweep_file(paper, tmp_path):
+    from test_sweep import SWEEP
+
+    sc = paper.with_changes(final_time=0.3, disturbance={"pulses": [
+        {"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 10.0}]},
+        controllers={"ntsm": paper.controllers["ntsm"].model_dump()})
+    f = tmp_path / "sweep.toml"
+    f.write_text(dump_scenario(sc) + SWEEP)
+    return f
+
+
+def _run(*args):
+    return CliRunner().invoke(main, [str(a) for a in args])
+
+
+def _errors(res):
+    return [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def _manifest(out: Path) -> dict:
+    return json.loads((out / MANIFEST_NAME).read_text())
+
+
+# -- ownership and --overwrite ----------------------------------------------------------------
+
+def test_simulate_refuses_another_jobs_folder_and_overwrite_removes_only_its_files(short,
+                                                                                  tmp_path):
+    out = tmp_path / "o"
+    assert _run("simulate", short, "--out", out).exit_code == 0
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs and not (out / MARKER_NAME).exists()
+    m = _manifest(out)
+    assert m["complete"] and m["command"] == "simulate" and set(pngs) < set(m["files"])
+    (out / "my_notes.txt").write_text("mine")
+    # another job (no figures this time) into the same folder: refused, nothing touched
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == 2
+    assert _errors(res) == [f"error: {out}: holds 1 file(s) smctrack did not write (e.g. "
+                            "my_notes.txt); use --overwrite to write into it anyway or choose "
+                            "another --out"]
+    assert sorted(p.name for p in out.glob("*.png")) == pngs
+    (out / "my_notes.txt").unlink()
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == 2 and "the outputs of another `smctrack simulate` job" in res.output
+    (out / "my_notes.txt").write_text("mine")
+    res = _run("simulate", short, "--out", out, "--no-figures", "--overwrite")
+    assert res.exit_code == 0, res.output
+    assert not list(out.glob("*.png"))  # the old job's figures are gone ...
+    assert (out / "my_notes.txt").read_text() == "mine"  # ... and what it did not write stays
+    assert _manifest(out)["files"] == ["metrics.json"]
+
+
+def test_rerun_of_the_same_job_is_allowed(short, tmp_path):
+    out = tmp_path / "o"
+    for _ in range(2):
+        res = _run("simulate", short, "--out", out, "--no-figures")
+        assert res.exit_code == 0, res.output
+    assert _manifest(out)["files"] == ["metrics.json"]
+
+
+def test_compare_into_a_simulate_folder_is_refused(short, tmp_path):
+    out = tmp_path / "o"
+    assert _run("simulate", short, "--out", out, "--no-figures").exit_code == 0
+    res = _run("compare", short, "--out", out, "--no-figures")
+    assert res.exit_code == 2
+    assert "another `smctrack simulate` job" in _errors(res)[0]
+
+
+def test_sweep_never_deletes_another_sweeps_chunks(sweep_file, tmp_path):
+    out = tmp_path / "s"
+    assert _run("sweep", sweep_file, "--out", out, "--no-figures").exit_code == 0
+    chunks = {p.name: p.read_bytes() for p in (out / "chunks").iterdir()}
+    runs = (out / "runs.csv").read_bytes()
+    for extra in ([], ["--resume"]):
+        res = _run("sweep", sweep_file, "--out", out, "--seed", 5, "--no-figures", *extra)
+        assert res.exit_code == 2, res.output
+        assert "another `smctrack sweep` job" in _errors(res)[0]
+        assert {p.name: p.read_bytes() for p in (out / "chunks").iterdir()} == chunks
+        assert (out / "runs.csv").read_bytes() == runs
+    res = _run("sweep", sweep_file, "--out", out, "--seed", 5, "--no-figures", "--overwrite")
+    assert res.exit_code == 0, res.output
+    assert (out / "runs.csv").read_bytes() != runs
+    assert _manifest(out)["complete"]
+
+
+# -- the lock -----------------------------------------------------------------------------------
+
+def test_second_writer_gets_the_holders_pid(short, tmp_path):
+    out = tmp_path / "o"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from smctrack.outdir import output_folder
+        with output_folder({str(out)!r}, "sweep", "job"):
+            print("locked", flush=True)
+            time.sleep(60)
+        """)], stdout=subprocess.PIPE, text=True, env=_env())
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        res = _run("simulate", short, "--out", out, "--no-figures")
+        assert res.exit_code == 2
+        assert _errors(res) == [f"error: {out}: in use by another smctrack command (pid "
+                                f"{holder.pid}, smctrack sweep); wait for it to finish or choose "
+                                "another --out"]
+        with pytest.raises(OutputBusy), output_folder(out, "simulate", "x"):
+            pass
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died: its lock went with it, and its (empty) job left nothing to protect
+    assert _run("simulate", short, "--out", out, "--no-figures").exit_code == 0
+
+
+# -- completeness ---------------------------------------------------------------------------
+
+def test_interrupted_reproduce_is_marked_incomplete(short, tmp_path, monkeypatch):
+    from smctrack import report
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "study_html", boom)  # the last file of the study
+    out = tmp_path / "r"
+    res = _run("reproduce", "--scenario", short, "--out", out, "--no-sensitivity")
+    assert res.exit_code == 130
+    assert "interrupted: the output folder is marked INCOMPLETE" in res.output
+    assert (out / MARKER_NAME).is_file() and "has not finished" in (out / MARKER_NAME).read_text()
+    m = _manifest(out)
+    assert not m["complete"] and "table.md" in m["files"] and "report.html" not in m["files"]
+    monkeypatch.undo()
+    # the same job again completes the folder and removes the marker
+    res = _run("reproduce", "--scenario", short, "--out", out, "--no-sensitivity")
+    assert res.exit_code == 0, res.output
+    assert not (out / MARKER_NAME).exists() and _manifest(out)["complete"]
+
+
+def test_failure_before_any_output_leaves_no_folder(tmp_path):
+    out = tmp_path / "new" / "o"
+    with pytest.raises(RuntimeError), output_folder(out, "simulate", "j"):
+        raise RuntimeError
+    assert not out.exists()
+
+
+def test_killed_job_files_stay_known(tmp_path):
+    """A SIGKILLed job cannot write its manifest; its journal still names its files."""
+    out = tmp_path / "k"
+    code = textwrap.dedent(f"""
+        import os
+        from smctrack.io import atomic_write_text
+        from smctrack.outdir import output_folder
+        with output_folder({str(out)!r}, "sweep", "J1") as o:
+            atomic_write_text({str(out / "chunks" / "c0.csv")!r}, "x")
+            o.intend(o.path("runs.csv"))  # a write cut between its temp file and the rename
+            open({str(out / ".runs.csv.abcd1234.tmp")!r}, "w").write("half")
+            os.kill(os.getpid(), 9)
+        """)
+    proc = subprocess.run([sys.executable, "-c", code], env=_env(), check=False)
+    assert proc.returncode == -9
+    assert (out / MARKER_NAME).is_file()
+    with pytest.raises(OutputNotEmpty, match="another `smctrack sweep` job"), \
+            output_folder(out, "sweep", "J2"):
+        pass
+    with output_folder(out, "sweep", "J1", resume=True) as o:
+        assert o.kept == ["chunks/c0.csv"]
+    assert not list(out.glob("*.tmp"))  # debris of the killed write removed
+    assert _manifest(out)["files"] == ["chunks/c0.csv"]
+
+
+# -- confinement ----------------------------------------------------------------------------
+
+def test_writes_outside_the_open_folder_are_refused(tmp_path):
+    out = tmp_path / "o"
+    (tmp_path / "elsewhere").mkdir()
+    (out / "link").parent.mkdir()
+    (out / "link").symlink_to(tmp_path / "elsewhere")
+    with output_folder(out, "simulate", "j", overwrite=True):
+        for bad in (out / ".." / "victim", tmp_path / "victim", out / "link" / "x",
+                    out / MANIFEST_NAME, out):
+            with pytest.raises(UnsafePath):
+                atomic_write_text(bad, "x")
+        atomic_write_text(out / "sub" / "ok.txt", "fine")
+    assert not (tmp_path / "victim").exists() and not list((tmp_path / "elsewhere").iterdir())
+    assert "sub/ok.txt" in _manifest(out)["files"]
+
+
+def test_npz_result_save_outside_the_folder_is_refused(paper, tmp_path):
+    from smctrack import simulate
+
+    r = simulate(paper.with_changes(final_time=0.05).setups(["ntsm"])[0])
+    with output_folder(tmp_path / "o", "simulate", "j"), pytest.raises(UnsafePath):
+        r.save(tmp_path / "o" / ".." / "x.npz")
+    assert not (tmp_path / "x.npz").exists()
+
+
+# -- signals ------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "interrupted"),
+                                           (signal.SIGTERM, 143, "terminated")])
+def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word):
+    out = tmp_path / "s"
+    proc = subprocess.Popen([sys.executable, "-m", "smctrack.cli", "sweep", str(sweep_file),
+                             "--out", str(out), "--runs", "4000", "--chunk-size", "4",
+                             "--no-figures"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            text=True, env=_env())
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and len(list(out.glob("chunks/chunk_*.csv"))) < 2:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"{word}: kept ") and last.endswith(
+        " of 1000 chunks; rerun with --resume to finish"), last
+    kept = int(last.split()[2])
+    assert kept == len(list(out.glob("chunks/chunk_*.csv"))) >= 2
+    assert (out / MARKER_NAME).is_file() and "Traceback" not in err
+    res = _run("sweep", sweep_file, "--out", out, "--runs", 4000, "--chunk-size", 4,
+               "--no-figures", "--resume")
+    assert res.exit_code == 0, res.output
+    assert not (out / MARKER_NAME).exists()
