@@ -7,10 +7,8 @@ import pytest
 
 from smctrack import (
     Disturbance,
-    KinematicGains,
     NTSMParams,
     Pulse,
-    RobotParams,
     Setup,
     TrackingController,
     simulate,
@@ -114,4 +112,23 @@ def test_bad_setup_values():
         simulate(Setup(torque_limit=-1.0, final_time=0.01))
     with pytest.raises(ValueError, match="initial"):
         simulate(Setup(initial=(0, 0, math.nan, 0, 0), final_time=0.01))
-    _ = KinematicGains, RobotParams
+
+
+def test_kinematic_baseline_reports_the_torque_the_true_plant_needs():
+    """Kinematic only imposes V = V_d; its torque is the one under which the true plant, with
+    the disturbance acting, accelerates at V_d' (Mbar V' = Bbar tau + C(V) V + taubar_d)."""
+    from smctrack import KinematicOnlyParams, Uncertainty, plant_derivative
+
+    dist = Disturbance(pulses=(Pulse(start=0.2, width=0.4, channel="u", amplitude=7.0),
+                               Pulse(start=0.3, width=0.4, channel="w", amplitude=-4.0)))
+    setup = Setup(controller=KinematicOnlyParams(), disturbance=dist, final_time=1.0,
+                  uncertainty=Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1))
+    r = simulate(setup)
+    checked = 0
+    for k in (100, 250, 350, 500, 800):
+        d = (r["dist_f"][k], r["dist_t"][k])
+        checked += d != (0.0, 0.0)
+        acc = plant_derivative(r.data[k, :5], r.torque[k], setup.true_robot, d)[3:]
+        np.testing.assert_allclose(acc, (r["u_d_dot"][k], r["w_d_dot"][k]), rtol=1e-9,
+                                   atol=1e-9)
+    assert checked == 3  # samples inside the pulses are among them

@@ -1,5 +1,6 @@
 """Dynamic laws: contract over the registry, surfaces, errata forms, switching."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -141,4 +142,18 @@ def test_nftsm_gamma_must_exceed_p_over_q():
 
 
 def test_paper_uncertainty_changes_the_plant(paper):
+    """The paper's +20 % on every mass and inertia scales the true plant's Mbar by exactly 1.2
+    (Mbar and Ibar are linear in them), and the closed loop then differs from the nominal one."""
+    from smctrack import Uncertainty
+
     assert paper.uncertainty == PAPER_UNCERTAINTY
+    setup = paper.with_changes(final_time=0.5).setups(["ntsm"])[0]
+    nom, true = setup.robot, setup.true_robot
+    for k in ("m_c", "m_w", "I_c", "I_w", "I_m"):
+        assert getattr(true, k) == pytest.approx(1.2 * getattr(nom, k), rel=1e-15)
+    np.testing.assert_allclose(true.M, 1.2 * nom.M, rtol=1e-14)
+    assert (true.d, true.r, true.b) == (nom.d, nom.r, nom.b)
+    perturbed = simulate(setup)
+    nominal = simulate(dataclasses.replace(setup, uncertainty=Uncertainty()))
+    assert np.max(np.abs(perturbed.torque - nominal.torque)) > 1.0  # N m
+    assert not np.array_equal(perturbed.pose, nominal.pose)
