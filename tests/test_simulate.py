@@ -132,3 +132,38 @@ def test_kinematic_baseline_reports_the_torque_the_true_plant_needs():
         np.testing.assert_allclose(acc, (r["u_d_dot"][k], r["w_d_dot"][k]), rtol=1e-9,
                                    atol=1e-9)
     assert checked == 3  # samples inside the pulses are among them
+
+
+def test_step_into_equals_step_and_allocates_nothing(paper):
+    import itertools
+    import tracemalloc
+
+    setup = paper.with_changes(final_time=0.01).setups(["tntsm"])[0]
+    r = simulate(setup)
+    ctrl = TrackingController(setup.controller, setup.kinematic, setup.robot, setup.period)
+    state, bufs = ctrl.init(), ctrl.buffers()
+    robot = setup.true_robot
+    rows = [np.ascontiguousarray(r.ref[k]) for k in range(5)]
+    for k in range(5):
+        X = np.ascontiguousarray(r.data[k, :5])
+        c, s = math.cos(X[2]), math.sin(X[2])
+        xd, yd = X[3] * c - robot.d * X[4] * s, X[3] * s + robot.d * X[4] * c
+        out, state = ctrl.step(r.t[k], rows[k], X, (xd, yd), state)
+        ctrl.step_into(float(r.t[k]), rows[k], X, xd, yd, bufs)
+        np.testing.assert_array_equal(bufs.state, state)
+        np.testing.assert_array_equal(bufs.tau, out["tau"])
+        np.testing.assert_array_equal(bufs.out["s"], out["s"])
+    # a warm step keeps no memory, and what numba's dispatch allocates while it runs (a few
+    # hundred bytes for the arguments) is released before it returns: no growth over 1000 steps
+    t, row, X = 0.004, rows[4], np.ascontiguousarray(r.data[4, :5])
+    ctrl.step_into(t, row, X, 0.1, 0.0, bufs)
+    tracemalloc.start()
+    try:
+        before = tracemalloc.get_traced_memory()[0]
+        tracemalloc.reset_peak()
+        for _ in itertools.repeat(None, 1000):  # (range would allocate ints > 256)
+            ctrl.step_into(t, row, X, 0.1, 0.0, bufs)
+        current, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert current == before and peak - before < 1024

@@ -36,7 +36,7 @@ from .robot import (
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 from .vmath import vsincos
 
-__all__ = ["TrackingController", "StepOutput"]
+__all__ = ["TrackingController", "StepOutput", "StepBuffers"]
 
 N_CSTATE = 7
 C_EPS1U, C_EPS1W, C_DHAT, C_S0U, C_S0W, C_ZU, C_ZW = range(N_CSTATE)
@@ -86,7 +86,8 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
 
     ``ref``: a reference row (REF_COLUMNS); ``par`` packs (kinematic gains (6), law gains
     (N_GAINS), nominal robot (N_ROBOT), tau_max, h, kind).  Writes the next state (first = 0)
-    into out[:N_CSTATE + 1], then the signals STEP_SIGNALS and tau_r, tau_l.
+    into out[:N_CSTATE + 1], then the signals STEP_SIGNALS and tau_r, tau_l.  ``cs`` is read
+    completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     kp = _t6(par[0:6])
     g = _t16(par[6:6 + N_GAINS])
@@ -171,6 +172,36 @@ class TrackingController:
                     dtype=float), float(xy_dot[0]), float(xy_dot[1]),
                     np.asarray(state, dtype=float), self._par, buf)
         return StepOutput(buf[N_CSTATE + 1:]), buf[:N_CSTATE + 1]
+
+    def buffers(self) -> StepBuffers:
+        """Preallocated state and outputs for :meth:`step_into` (set to the initial state)."""
+        buf = np.empty(self._n_out)
+        buf[:N_CSTATE + 1] = self.init()
+        return StepBuffers(buf)
+
+    def step_into(self, t: float, ref_row: np.ndarray, state_meas: np.ndarray, xdot: float,
+                  ydot: float, bufs: StepBuffers) -> None:
+        """:meth:`step` without allocating: advances ``bufs.state`` in place and writes this
+        step's signals into ``bufs`` (``bufs.tau`` [N m] and ``bufs.out``).
+
+        For a real-time loop: ``ref_row`` and ``state_meas`` must be float64 arrays (REF_COLUMNS;
+        x, y, phi, u, w), ``t``, ``xdot`` and ``ydot`` floats; nothing is converted or checked.
+        """
+        _control_py(t, ref_row, state_meas, xdot, ydot, bufs.array, self._par, bufs.array)
+
+
+class StepBuffers:
+    """State and outputs of :meth:`TrackingController.step_into`, one float64 array with views:
+    ``state`` (the controller state, advanced in place), ``out`` (a :class:`StepOutput` of this
+    step's signals) and ``tau`` (tau_r, tau_l) [N m]."""
+
+    __slots__ = ("array", "state", "out", "tau")
+
+    def __init__(self, array: np.ndarray):
+        self.array = array
+        self.state = array[:N_CSTATE + 1]
+        self.out = StepOutput(array[N_CSTATE + 1:])
+        self.tau = array[-2:]
 
 
 @njit(cache=True, error_model="numpy")
