@@ -65,9 +65,30 @@ def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
                          f"control.state_bound = {scenario.control.state_bound:g}); its metrics "
                          f"are null{diverged_suffix}")
         elif m["status"] == "saturated":
-            notes.append(f"{label}: hit the torque limit "
-                         f"({scenario.control.torque_limit:g} N m) during the run")
+            notes.append(f"{label}: {_saturation_note(m, scenario)}")
     return notes
+
+
+def _parquet_note(name: str) -> None:
+    """One line when a Parquet table was skipped for want of pyarrow (smctrack.tables)."""
+    from .tables import MISSING_NOTE, have_pyarrow
+
+    if not have_pyarrow():
+        click.echo(MISSING_NOTE.format(name=name), err=True)
+
+
+def _saturation_note(m: dict, scenario) -> str:
+    """Which limit a saturated run hit: the torque limit bounds the commanded torque, a motor's
+    applied torque can overshoot it (metrics.py); otherwise the motor voltage saturated."""
+    lim = scenario.control.torque_limit
+    cmd, applied = m.get("peak_abs_torque_command"), m.get("peak_abs_torque")
+    peaks = "" if cmd is None or applied is None else (
+        f" (control.torque_limit bounds the commanded torque: peak commanded {cmd:.4g} N m, "
+        f"peak applied {applied:.4g} N m)")
+    if lim is not None and cmd is not None and cmd >= lim * (1 - 1e-12):
+        return f"hit the torque limit ({lim:g} N m) during the run{peaks}"
+    v_max = scenario.motor.v_max if scenario.motor is not None else float("nan")
+    return f"the motor voltage reached motor.v_max ({v_max:g} V) during the run{peaks}"
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -168,6 +189,7 @@ def compare(scenario, out_dir, figures):
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     click.echo("Overall ranking (mean rank over trajectories x metrics, lower is better)\n")
     click.echo(overall + "\n")
+    _parquet_note("ranking.parquet")
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
@@ -300,6 +322,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures)
         rows = read_rows(Path(out_dir) / "runs.csv")
         sweep_figures(rows, worst_run_results(plan, summary["worst"]), out_dir)
     click.echo(summary_markdown(summary))
+    _parquet_note("runs.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 

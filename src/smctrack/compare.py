@@ -13,7 +13,10 @@ Ranking (:func:`rank_table`), lower is better for every metric of :data:`METRIC_
   n/a for a run that finished (None or NaN) gives that run no rank for it;
 * a controller's score on a trajectory is its mean rank over ``rank_metrics``; its overall score is
   its mean rank over all (trajectory, metric) pairs; the overall rank orders the scores (ties: fewer
-  diverged runs first, then equal rank).
+  diverged runs first, then equal rank);
+* an ideal bound (a registry entry with ``ideal_bound``, the kinematic-only baseline) is no
+  realisable controller: it is run and reported as a reference row (a reference line in the bar
+  charts) but takes no place in the ranking.
 
 Simulation is here, figures in :mod:`smctrack.plots`, tables and HTML in :mod:`smctrack.report`.
 """
@@ -30,7 +33,7 @@ import numpy as np
 
 from .claims import REL_TOL
 from .io import atomic_write_json, atomic_write_text
-from .metrics import METRIC_KEYS, compute_metrics
+from .metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
 from .reference import Curve, start_heading
 from .result import Result
 from .scenario import OWN_REFERENCE, Scenario
@@ -43,6 +46,8 @@ Progress = Callable[[str], None]
 
 #: the files :func:`compare` writes besides the figures
 COMPARE_FILES = ("compare.json", "ranking.md", "ranking.csv", "report.html")
+#: written besides them when pyarrow is installed (smctrack.tables)
+COMPARE_PARQUET = "ranking.parquet"
 
 
 @dataclass(frozen=True)
@@ -54,21 +59,27 @@ class ComparePlan:
     initial: str
     rank_metrics: tuple[str, ...]
     tie_tolerance: float = REL_TOL
+    references: tuple[str, ...] = ()  # labels of ideal bounds: reported, not ranked
 
 
 def compare_plan(scenario: Scenario) -> ComparePlan:
     """Controllers and trajectories of ``scenario``'s ``[compare]`` table, with the defaults."""
+    from .smc import CONTROLLERS
+
     c = scenario.compare
     names = (c.trajectories if c and c.trajectories
              else (OWN_REFERENCE, *scenario.trajectories))
     curves = {n: scenario.reference if n == OWN_REFERENCE else scenario.trajectories[n]
               for n in names}
+    controllers = tuple(c.controllers if c and c.controllers else scenario.controllers)
     return ComparePlan(
-        controllers=tuple(c.controllers if c and c.controllers else scenario.controllers),
+        controllers=controllers,
         trajectories=curves,
         initial=c.initial if c else "relative",
         rank_metrics=tuple(c.rank_metrics if c else METRIC_KEYS),
         tie_tolerance=c.tie_tolerance if c else REL_TOL,
+        references=tuple(lab for lab in controllers
+                         if CONTROLLERS[scenario.controllers[lab].kind].ideal_bound),
     )
 
 
@@ -173,16 +184,22 @@ def _mean(xs) -> float | None:
 
 
 def rank_table(metrics: Mapping[str, Mapping[str, Mapping]],
-               keys: tuple[str, ...] = METRIC_KEYS, tie_tolerance: float = REL_TOL) -> dict:
+               keys: tuple[str, ...] = METRIC_KEYS, tie_tolerance: float = REL_TOL,
+               references: tuple[str, ...] = ()) -> dict:
     """Ranks of metrics[trajectory][controller] (module docstring has the definition).
 
     Returns ``ranks[traj][ctrl][key]``, ``trajectory_score[traj][ctrl]`` (mean rank),
     ``trajectory_rank[traj][ctrl]``, ``score[ctrl]`` (overall mean rank), ``rank[ctrl]``,
-    ``diverged[ctrl]`` (number of diverged runs) and ``order`` (controllers, best first).
+    ``diverged[ctrl]`` (number of diverged runs), ``order`` (controllers, best first) and
+    ``references``: the controllers of ``references`` found in ``metrics``, left out of all the
+    rest (ideal bounds, reported beside the ranking).
     """
     ranks, tscore, trank = {}, {}, {}
     ctrls: list[str] = []
+    refs = [c for c in dict.fromkeys(c for row in metrics.values() for c in row)
+            if c in references]
     for traj, row in metrics.items():
+        row = {c: m for c, m in row.items() if c not in refs}
         ctrls += [c for c in row if c not in ctrls]
         failed = {c for c, m in row.items() if _failed(m)}
         per = {c: {} for c in row}
@@ -201,16 +218,17 @@ def rank_table(metrics: Mapping[str, Mapping[str, Mapping]],
     order = sorted(ctrls, key=lambda c: (rank[c], ctrls.index(c)))
     return {"keys": list(keys), "tie_tolerance": tie_tolerance, "ranks": ranks,
             "trajectory_score": tscore, "trajectory_rank": trank, "score": score,
-            "rank": rank, "diverged": diverged, "order": order}
+            "rank": rank, "diverged": diverged, "order": order, "references": refs}
 
 
 def ranking_csv(metrics: Mapping[str, Mapping[str, Mapping]], ranking: dict,
                 kinds: Mapping[str, str] | None = None) -> str:
-    """One row per (trajectory, controller): status, every metric, its rank, the scores."""
+    """One row per (trajectory, controller): role (``ranked`` or ``ideal bound``), status, every
+    metric, its rank, the scores (empty for an ideal bound)."""
     kinds = kinds or {}
     keys = ranking["keys"]
-    head = (["trajectory", "trajectory_kind", "controller", "status", "t_stop"]
-            + list(METRIC_KEYS) + [f"rank_{k}" for k in keys]
+    head = (["trajectory", "trajectory_kind", "controller", "role", "status", "t_stop"]
+            + list(REPORTED_KEYS) + [f"rank_{k}" for k in keys]
             + ["trajectory_score", "trajectory_rank", "overall_score", "overall_rank"])
 
     def cell(v):
@@ -222,15 +240,18 @@ def ranking_csv(metrics: Mapping[str, Mapping[str, Mapping]], ranking: dict,
 
     lines = [",".join(head)]
     for traj, row in metrics.items():
-        for c in ranking["order"]:
+        for c in [*ranking["order"], *ranking.get("references", ())]:
             if c not in row:
                 continue
             m = row[c]
-            vals = ([traj, kinds.get(traj, ""), c, m.get("status"), m.get("t_stop")]
-                    + [m.get(k) for k in METRIC_KEYS]
-                    + [ranking["ranks"][traj][c][k] for k in keys]
-                    + [ranking["trajectory_score"][traj][c], ranking["trajectory_rank"][traj][c],
-                       ranking["score"][c], ranking["rank"][c]])
+            ranked = c in ranking["rank"]
+            vals = ([traj, kinds.get(traj, ""), c, "ranked" if ranked else "ideal bound",
+                     m.get("status"), m.get("t_stop")]
+                    + [m.get(k) for k in REPORTED_KEYS]
+                    + ([ranking["ranks"][traj][c][k] for k in keys]
+                       + [ranking["trajectory_score"][traj][c],
+                          ranking["trajectory_rank"][traj][c], ranking["score"][c],
+                          ranking["rank"][c]] if ranked else [None] * (len(keys) + 4)))
             lines.append(",".join(_csv_quote(cell(v)) for v in vals))
     return "\n".join(lines) + "\n"
 
@@ -246,8 +267,9 @@ def slug(name: str) -> str:
 
 def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
             figures: bool = True, html: bool = True) -> dict:
-    """Run the comparison and write compare.json, ranking.md/.csv, figures and report.html."""
-    from . import report
+    """Run the comparison and write compare.json, ranking.md/.csv (and ranking.parquet with
+    pyarrow), figures and report.html."""
+    from . import report, tables
 
     out_dir = Path(out_dir)
     plan = compare_plan(scenario)
@@ -265,7 +287,7 @@ def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
     else:
         draw = None
     metrics = run_compare(scenario, progress, on_results=draw)
-    ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance)
+    ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance, plan.references)
     kinds = {n: c.kind for n, c in plan.trajectories.items()}
     doc = {"scenario": scenario.name, "period": scenario.control.period,
            "final_time": scenario.final_time, "initial": plan.initial,
@@ -276,12 +298,15 @@ def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
     written = [atomic_write_json(out_dir / "compare.json", doc),
                atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
                atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds))]
+    written += [p for p in [tables.csv_to_parquet(out_dir / "ranking.csv",
+                                                  out_dir / "ranking.parquet")] if p]
     written += list(path_figs.values())
     bar_figs: dict[str, Path] = {}
     if figures:
         if progress:
             progress("drawing figures")
-        bar_figs = plots.compare_bar_figures(metrics, out_dir, colors, ranking["keys"])
+        bar_figs = plots.compare_bar_figures(metrics, out_dir, colors, ranking["keys"],
+                                             references=plan.references)
         written += list(bar_figs.values())
     if html:
         written.append(atomic_write_text(

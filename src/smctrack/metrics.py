@@ -5,22 +5,34 @@ Definitions (t_f = run length, signals on the control grid):
 * ``iae_u``, ``iae_w``: integral of |u_d - u| and |w_d - w| (eq. 40), trapezoidal rule;
 * ``isv_r``, ``isv_l``: integral of tau_r^2 and tau_l^2 (eq. 41).  The torques are held constant
   over each control period, so the integral is exact: h * sum of tau_k^2 over the held samples;
-* ``peak_abs_torque``: max |tau| over both wheels [N m];
+* ``peak_abs_torque``: max |tau| over both wheels of the torque *applied* to the wheels [N m];
+* ``peak_abs_torque_command`` (reported, not ranked): the same for the torque the controller
+  *commands* after ``control.torque_limit`` (the limit bounds the command; with a motor model the
+  applied torque N Kt i follows it through the current loop and may overshoot it);
 * ``final_position_error``: |(e1, e2)| at t_f [m];  ``rms_position_error``: RMS of it over the run;
 * ``chattering``: total variation of the torques per second, averaged over the two wheels,
   (TV(tau_r) + TV(tau_l)) / (2 t_f) [N m / s].
+
+:data:`METRICS` holds one :class:`MetricDef` per metric (name, symbol, unit, meaning); figure
+titles, axis labels, report tables and the table in ``docs/results.md`` are derived from it.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from .result import Result
+from .result import COL, Result
 
 __all__ = [
     "METRIC_KEYS",
+    "REPORTED_KEYS",
+    "METRICS",
+    "MetricDef",
+    "metric_definitions_markdown",
+    "commanded_torque",
     "integral_abs",
     "integral_square_held",
     "rms",
@@ -28,10 +40,64 @@ __all__ = [
     "compute_metrics",
 ]
 
-METRIC_KEYS = (
-    "iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque", "final_position_error",
-    "rms_position_error", "chattering",
+
+@dataclass(frozen=True)
+class MetricDef:
+    """What a metric is: its key, a human name, a symbol, its unit and a one-line meaning."""
+
+    key: str
+    name: str
+    symbol: str
+    unit: str
+    meaning: str
+    lower_is_better: bool = True
+
+    @property
+    def label(self) -> str:
+        """Axis label: ``name [unit]``."""
+        return f"{self.name} [{self.unit}]"
+
+    @property
+    def heading(self) -> str:
+        """Table heading: ``symbol [unit]``."""
+        return f"{self.symbol} [{self.unit}]"
+
+
+_DEFS = (
+    MetricDef("iae_u", "IAE of the linear velocity", "IAE u", "m",
+              "integral of |u_d - u| dt (eq. 40)"),
+    MetricDef("iae_w", "IAE of the angular velocity", "IAE w", "rad",
+              "integral of |w_d - w| dt (eq. 40)"),
+    MetricDef("isv_r", "ISV of the right torque", "ISV tau_r", "N^2 m^2 s",
+              "integral of tau_r^2 dt, torques held per period (eq. 41)"),
+    MetricDef("isv_l", "ISV of the left torque", "ISV tau_l", "N^2 m^2 s",
+              "integral of tau_l^2 dt, torques held per period (eq. 41)"),
+    MetricDef("peak_abs_torque", "peak applied torque", "max |tau|", "N m",
+              "largest |tau_r|, |tau_l| applied to the wheels"),
+    MetricDef("final_position_error", "final position error", "|e|(t_f)", "m",
+              "distance |(e1, e2)| to the reference at the final time"),
+    MetricDef("rms_position_error", "RMS position error", "RMS |e|", "m",
+              "root mean square of |(e1, e2)| over the run"),
+    MetricDef("chattering", "chattering", "TV(tau)/t_f", "N m/s",
+              "total variation of the torques per second, mean of both wheels"),
+    MetricDef("peak_abs_torque_command", "peak commanded torque", "max |tau_cmd|", "N m",
+              "largest |tau| the controller commands, after control.torque_limit (reported, "
+              "not ranked)"),
 )
+#: every metric's definition, by key
+METRICS: dict[str, MetricDef] = {d.key: d for d in _DEFS}
+#: the ranked metrics, the ones the batch kernels compute too
+METRIC_KEYS = tuple(METRICS)[:8]
+#: every metric :func:`compute_metrics` reports
+REPORTED_KEYS = tuple(METRICS)
+
+
+def metric_definitions_markdown() -> str:
+    """The table of :data:`METRICS` as Markdown (``docs/results.md`` holds a copy)."""
+    lines = ["| key | metric | symbol | unit | meaning | better |", "|---|---|---|---|---|---|"]
+    lines += [f"| `{d.key}` | {d.name} | {d.symbol} | {d.unit} | {d.meaning} | "
+              f"{'lower' if d.lower_is_better else 'higher'} |" for d in _DEFS]
+    return "\n".join(lines) + "\n"
 
 
 def integral_abs(t: np.ndarray, x: np.ndarray) -> float:
@@ -54,14 +120,29 @@ def total_variation_rate(t: np.ndarray, x: np.ndarray) -> float:
     return float(np.sum(np.abs(np.diff(x))) / (t[-1] - t[0]))
 
 
+def commanded_torque(result: Result) -> np.ndarray:
+    """(n, 2) torques the controller commands, after ``control.torque_limit``.
+
+    Without a motor model they are the applied torques; with one the applied torque is the motor's
+    N Kt i, which follows the command through the current loop.  The kinematic-only bound has no
+    torque command: its applied (inverse-dynamics) torques are returned.
+    """
+    if result.controller == "kinematic":
+        return result.torque
+    lim = result.meta.get("torque_limit")
+    cmd = result.data[:, [COL["tau_r_cmd"], COL["tau_l_cmd"]]]
+    return cmd if lim is None else np.clip(cmd, -lim, lim)
+
+
 def compute_metrics(result: Result) -> dict:
-    """The metrics of :data:`METRIC_KEYS` plus ``status`` (``ok``, ``saturated`` or ``diverged``).
+    """The metrics of :data:`REPORTED_KEYS` plus ``status`` (``ok``, ``saturated`` or
+    ``diverged``).
 
     All metrics are None for a run that diverged (with its ``t_stop``); a single metric that
     overflowed is None too.  No value is ever NaN or infinite.
     """
     if not result.ok:
-        return {**{k: None for k in METRIC_KEYS}, "status": result.status,
+        return {**{k: None for k in REPORTED_KEYS}, "status": result.status,
                 "t_stop": result.t_stop}
     with np.errstate(over="ignore", invalid="ignore"):
         m = _run_metrics(result)
@@ -86,5 +167,6 @@ def _run_metrics(result: Result) -> dict:
         "rms_position_error": rms(t, pe),
         "chattering": 0.5 * (total_variation_rate(t, tau[:-1, 0])
                              + total_variation_rate(t, tau[:-1, 1])),
+        "peak_abs_torque_command": float(np.max(np.abs(commanded_torque(result)[:-1]))),
     }
     return m

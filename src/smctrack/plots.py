@@ -12,9 +12,14 @@ import numpy as np
 from .result import Result
 
 __all__ = ["paper_figures", "start_paper_figures", "FIGURES", "palette", "title_of",
-           "compare_path_figure", "compare_bar_figures"]
+           "compare_path_figure", "compare_bar_figures", "panel_letter", "line_style"]
 
-ZOOM = 0.5  # s, the zoom panels of Figs. 6 and 7
+ZOOM_PERIODS = 20  # control periods shown by the chattering panels of Figs. 6 and 7
+#: line styles in legend order, so that curves lying on top of each other stay distinguishable
+_DASHES = ("-", (0, (6, 2)), (0, (1, 1.5)), (0, (6, 2, 1, 2)), (0, (3, 1.5)),
+           (0, (8, 2, 1, 2, 1, 2)), (0, (2, 3)), (0, (10, 3)))
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+DISTURBANCE = "disturbance pulse"
 COLORS = {"ntsm": "#1f77b4", "nftsm": "#2ca02c", "tntsm": "#d62728"}
 TITLES = {"ntsm": "NTSM", "nftsm": "NFTSM", "tntsm": "T-NTSM"}
 FIGURES = {
@@ -66,6 +71,26 @@ def _color(label: str, i: int) -> str:
     return COLORS.get(label, f"C{i}")
 
 
+def panel_letter(i: int) -> str:
+    """Panel letter of the i-th panel: a, b, ..., z, aa, ab, ... (never repeats)."""
+    letters = "abcdefghijklmnopqrstuvwxyz"
+    out = ""
+    i += 1
+    while i > 0:
+        i, r = divmod(i - 1, 26)
+        out = letters[r] + out
+    return out
+
+
+def line_style(i: int, n: int = 1) -> dict:
+    """Matplotlib style of the i-th of n curves: its own dash pattern and marker (placed at
+    staggered positions, so coinciding curves show every marker); the first is solid and widest,
+    later ones narrower, so each stays visible on top of the ones before it."""
+    return {"ls": _DASHES[i % len(_DASHES)], "marker": _MARKERS[i % len(_MARKERS)], "ms": 4,
+            "markevery": (0.03 + 0.09 * (i % 8) / 8, 0.09), "lw": max(0.9, 2.0 - 0.25 * i),
+            "mfc": "none" if i % 2 else None}
+
+
 def title_of(label: str) -> str:
     """Display name of a controller label: the paper's names, a registry title, or the label."""
     if label in TITLES:
@@ -94,8 +119,17 @@ def palette(labels) -> dict[str, str]:
 
 
 def _shade(ax, pulses):
-    for p in pulses:
-        ax.axvspan(p.start, p.start + p.width, color="0.85", alpha=0.5, lw=0, zorder=0)
+    """Grey bands over the disturbance pulses; returns the legend handles (none without)."""
+    for i, p in enumerate(pulses):
+        ax.axvspan(p.start, p.start + p.width, color="0.85", alpha=0.5, lw=0, zorder=0,
+                   label=DISTURBANCE if i == 0 else None)
+    return _disturbance_handles(pulses)
+
+
+def _disturbance_handles(pulses) -> list:
+    from matplotlib.patches import Patch
+
+    return [Patch(color="0.85", alpha=0.5, lw=0, label=DISTURBANCE)] if len(pulses) else []
 
 
 def _save(fig, path: Path) -> Path:
@@ -114,7 +148,8 @@ def _fig_trajectory(plt, runs, pulses):
     fig, ax = plt.subplots(figsize=(8, 2.6))
     ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference")
     for i, r in enumerate(runs):
-        ax.plot(r["x"], r["y"], color=_color(r.label, i), lw=1.1, label=_title(r))
+        ax.plot(r["x"], r["y"], color=_color(r.label, i), label=_title(r),
+                **line_style(i, len(runs)))
     ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
     ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"])
     ax.set_aspect("equal", adjustable="datalim")  # equal scales, the axes fill the figure
@@ -126,11 +161,11 @@ def _fig_errors(plt, runs, pulses):
     fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
     for j, (name, unit) in enumerate([("e1", "m"), ("e2", "m"), ("e3", "rad")]):
         for i, r in enumerate(runs):
-            axes[j].plot(*envelope(r.t, r.error[:, j]), color=_color(r.label, i), lw=1,
-                         label=_title(r))
+            axes[j].plot(*envelope(r.t, r.error[:, j]), color=_color(r.label, i),
+                         label=_title(r), **line_style(i, len(runs)))
         _shade(axes[j], pulses)
         axes[j].set_ylabel(f"{name} [{unit}]")
-    axes[0].legend(ncol=len(runs))
+    axes[0].legend(ncol=len(runs) + 1)
     axes[-1].set_xlabel("t [s]")
     fig.suptitle(FIGURES["fig3_errors.png"])
     return fig
@@ -146,62 +181,83 @@ def _fig_velocity(plt, runs, pulses, fname, j, sym, unit):
                 label=f"{sym} (actual)")
         ax.plot(*envelope(r.t, r.velocity_cmd[:, j]), color="k", ls="--", lw=1.2, zorder=3,
                 label=f"{sym}_d (desired)")
-        _shade(ax, pulses)
+        dist = _shade(ax, pulses)
         lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
         pad = 0.15 * (hi - lo + 1e-9)
         ax.set_ylim(lo - pad, hi + pad)
-        ax.set(ylabel=f"{sym} [{unit}]", title=f"({'abc'[i % 3]}) {_title(r)}")
-        ax.legend(loc="upper right", ncol=2)
+        ax.set(ylabel=f"{sym} [{unit}]", title=f"({panel_letter(i)}) {_title(r)}")
+        ax.legend(loc="upper right", ncol=3 if dist else 2)
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(FIGURES[fname])
     return fig
 
 
-def _fig_torques(plt, runs, pulses):
-    """Fig. 6: whole run and the first ZOOM seconds."""
-    fig, axes = plt.subplots(len(runs), 2, figsize=(9, 2.2 * len(runs)), squeeze=False,
-                             gridspec_kw={"width_ratios": [3, 1]})
+def _chatter_window(r: Result) -> tuple[np.ndarray, float]:
+    """Samples of the ZOOM_PERIODS control periods from the middle of the run (mask, start)."""
+    k0 = max(0, r.n // 2 - ZOOM_PERIODS // 2)
+    sel = np.zeros(r.n, dtype=bool)
+    sel[k0:k0 + ZOOM_PERIODS + 1] = True
+    return sel, float(r.t[k0])
+
+
+_PAIR_STYLE = (("#9467bd", "-"), ("#ff7f0e", (0, (4, 1.5))))
+
+
+def _pair_figure(plt, runs, pulses, fname, signal, names, unit, steps):
+    """One row per run: each of the two channels of ``signal(r)`` over the whole run in a panel
+    of its own (same y scale), and both over ZOOM_PERIODS control periods, so that the
+    chattering of each shows (drawn as steps when the values are held over the period)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import MaxNLocator
+
+    fig, axes = plt.subplots(len(runs), 3, figsize=(11, 2.3 * len(runs)), squeeze=False,
+                             gridspec_kw={"width_ratios": [2.2, 2.2, 1.4]})
     for i, r in enumerate(runs):
-        for col, sel in enumerate((slice(None, -1), r.t[:-1] <= r.t[0] + ZOOM)):
-            ax = axes[i, col]
-            t, tau = r.t[:-1][sel], r.torque[:-1][sel]
-            ax.plot(*envelope(t, tau[:, 0]), lw=0.6, color="#9467bd", label="tau_r")
-            ax.plot(*envelope(t, tau[:, 1]), lw=0.6, color="#ff7f0e", alpha=0.8, label="tau_l")
-            if col == 0:
-                _shade(ax, pulses)
-                ax.set(ylabel="torque [N m]", title=f"({'abc'[i % 3]}) {_title(r)}")
-                ax.legend(loc="upper right", ncol=2)
-            else:
-                ax.set_title(f"first {ZOOM:g} s")
-    axes[-1, 0].set_xlabel("t [s]")
-    axes[-1, 1].set_xlabel("t [s]")
-    fig.suptitle(FIGURES["fig6_torques.png"])
+        y = signal(r)
+        for j, (color, _) in enumerate(_PAIR_STYLE):
+            ax = axes[i, j]
+            ax.plot(*envelope(r.t[:len(y)], y[:, j]), lw=0.6, color=color)
+            _shade(ax, pulses)
+            ax.set_title(f"({panel_letter(2 * i + j)}) {_title(r)}: {names[j]}")
+            ax.set_ylabel(f"{names[j]} [{unit}]" if unit else names[j])
+        axes[i, 1].sharey(axes[i, 0])
+        sel, ta = _chatter_window(r)
+        sel = sel[:len(y)]
+        ax = axes[i, 2]
+        for j, (color, ls) in enumerate(_PAIR_STYLE):
+            ax.plot(1e3 * (r.t[:len(y)][sel] - ta), y[sel, j], color=color, ls=ls, lw=1.1,
+                    **({"drawstyle": "steps-post"} if steps else {"marker": ".", "ms": 4}))
+        ax.set_title(f"{ZOOM_PERIODS} control periods")
+        ax.set_xlabel(f"t - {ta:g} s [ms]")
+        ax.xaxis.set_major_locator(MaxNLocator(5))
+    for ax in axes[-1, :2]:
+        ax.set_xlabel("t [s]")
+    handles = [Line2D([], [], color=c, ls=ls, lw=1.2, label=n)
+               for n, (c, ls) in zip(names, _PAIR_STYLE, strict=True)]
+    fig.legend(handles=handles + _disturbance_handles(pulses), loc="outside lower center",
+               ncol=3)
+    fig.suptitle(FIGURES[fname])
     return fig
+
+
+def _fig_torques(plt, runs, pulses):
+    """Fig. 6: tau_r and tau_l, each in its own panel, and both over a few control periods."""
+    return _pair_figure(plt, runs, pulses, "fig6_torques.png", lambda r: r.torque[:-1],
+                        ("tau_r", "tau_l"), "N m", steps=True)
 
 
 def _fig_surfaces(plt, runs, pulses):
-    """Fig. 7: whole run and the first ZOOM seconds."""
-    fig, axes = plt.subplots(2, 2, figsize=(9, 4.8), gridspec_kw={"width_ratios": [3, 1]})
-    for j in range(2):
-        for i, r in enumerate(runs):
-            for col, sel in enumerate((slice(None), r.t <= r.t[0] + ZOOM)):
-                axes[j, col].plot(*envelope(r.t[sel], r.surface[sel, j]),
-                                  color=_color(r.label, i), lw=0.8, label=_title(r))
-        _shade(axes[j, 0], pulses)
-        axes[j, 0].set_ylabel(f"s{j + 1}")
-        axes[j, 1].set_title(f"first {ZOOM:g} s" if j == 0 else "")
-    axes[0, 0].legend(ncol=len(runs))
-    axes[-1, 0].set_xlabel("t [s]")
-    axes[-1, 1].set_xlabel("t [s]")
-    fig.suptitle(FIGURES["fig7_surfaces.png"])
-    return fig
+    """Fig. 7: s1 and s2, each in its own panel, and both over a few control periods."""
+    return _pair_figure(plt, runs, pulses, "fig7_surfaces.png", lambda r: r.surface,
+                        ("s1", "s2"), "", steps=False)
 
 
 def _fig_dhat(plt, runs, pulses):
     ref = runs[0]
     fig, ax = plt.subplots(figsize=(7, 2.8))
     for i, r in enumerate(runs):
-        ax.plot(*envelope(r.t, r.dhat), color=_color(r.label, i), lw=1, label=_title(r))
+        ax.plot(*envelope(r.t, r.dhat), color=_color(r.label, i), label=_title(r),
+                **line_style(i, len(runs)))
     if "true_d" in ref.meta:
         ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true d")
     ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
@@ -270,40 +326,66 @@ def paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     return start_paper_figures(results, out_dir, pulses, workers)()
 
 
+ERROR_WINDOWS = 150  # windows of the RMS position-error curve of the path figures
+
+
+def _windowed_rms(t, x, windows: int):
+    """(window centre times, RMS of x per window): a noisy error as a readable curve."""
+    t, x = np.asarray(t), np.asarray(x)
+    w = max(1, t.size // windows)
+    m = (t.size // w) * w
+    tc = t[:m].reshape(-1, w).mean(axis=1)
+    return tc, np.maximum(np.sqrt(np.mean(x[:m].reshape(-1, w) ** 2, axis=1)), 1e-12)
+
+
 def compare_path_figure(results: Mapping[str, Result], path, title: str,
                         colors: Mapping[str, str] | None = None) -> Path:
-    """Overlay of the reference and every controller's path on one trajectory."""
+    """Overlay of the reference and every controller's path on one trajectory (each controller
+    with its own dash pattern and markers), and below it each one's position error |(e1, e2)|
+    over time on a log scale, where paths too close to tell apart on the map separate."""
     plt = _plt()
     runs = list(results.values())
     colors = colors or palette([r.label for r in runs])
     ref = max(runs, key=lambda r: r.n)
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference", zorder=4)
-    for r in runs:
-        lab = _title(r) + ("" if r.ok else f" (diverged at {r.t_stop:g} s)")
-        ax.plot(r["x"], r["y"], color=colors.get(r.label), lw=1.1, label=lab)
-        if not r.ok:
-            ax.plot(r["x"][-1], r["y"][-1], "x", color=colors.get(r.label), ms=8, mew=2)
-    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Paths: {title}", aspect="equal")
     # limits: the reference and the runs that finished (a diverged path may run off far away)
     xy = np.vstack([ref.ref[:, :2], *(r.pose[:, :2] for r in runs if r.ok)])
     xy = xy[np.all(np.isfinite(xy), axis=1)]
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     pad = 0.08 * max(hi - lo) + 0.1
+    span = hi - lo + 2 * pad
+    map_h = float(np.clip(5.4 * span[1] / span[0], 1.6, 5.5))  # the map's height at equal scales
+    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(7.5, map_h + 2.6),
+                                   gridspec_kw={"height_ratios": [map_h, 2.0]})
+    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference", zorder=4)
+    for i, r in enumerate(runs):
+        lab = _title(r) + ("" if r.ok else f" (diverged at {r.t_stop:g} s)")
+        style = line_style(i, len(runs))
+        ax.plot(r["x"], r["y"], color=colors.get(r.label), label=lab, **style)
+        ax_e.plot(*_windowed_rms(r.t, np.hypot(r["e1"], r["e2"]), ERROR_WINDOWS),
+                  color=colors.get(r.label), **style)
+        if not r.ok:
+            ax.plot(r["x"][-1], r["y"][-1], "x", color=colors.get(r.label), ms=8, mew=2)
+    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Paths: {title}", aspect="equal")
     ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad))
-    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    ax_e.set(xlabel="t [s]", ylabel="|(e1, e2)| [m]", yscale="log",
+             title=f"position error (RMS over {ERROR_WINDOWS} windows of the run)")
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper")
     return _save(fig, Path(path))
 
 
 def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
-                        colors: Mapping[str, str] | None = None, keys=None) -> dict[str, Path]:
+                        colors: Mapping[str, str] | None = None, keys=None,
+                        references=()) -> dict[str, Path]:
     """One grouped bar chart per metric: trajectories on the axis, one bar per controller.
 
     ``metrics[trajectory][controller]`` as :func:`smctrack.compute_metrics` returns them;
-    diverged runs get a red cross instead of a bar.  Log scale when the values span > 50x.
+    diverged runs get a red cross instead of a bar; the controllers of ``references`` (ideal
+    bounds) get a black dashed line across their trajectory's group instead of a bar.  Titles
+    and axis labels come from :data:`smctrack.metrics.METRICS`.  Log scale when the values span
+    > 50x.
     """
-    from .metrics import METRIC_KEYS
+    from .metrics import METRIC_KEYS, METRICS
 
     plt = _plt()
     from matplotlib.lines import Line2D
@@ -315,11 +397,13 @@ def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
     for row in metrics.values():
         ctrls += [c for c in row if c not in ctrls]
     colors = colors or palette(ctrls)
+    refs = [c for c in ctrls if c in references]
+    ctrls = [c for c in ctrls if c not in refs]
     width = 0.8 / max(1, len(ctrls))
     written = {}
     for key in keys or METRIC_KEYS:
         fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(trajs) * len(ctrls) + 1.5), 3.6))
-        vals = [metrics[t][c].get(key) for t in trajs for c in ctrls if c in metrics[t]]
+        vals = [metrics[t][c].get(key) for t in trajs for c in ctrls + refs if c in metrics[t]]
         pos = [v for v in vals if v is not None and np.isfinite(v) and v > 0]
         log = bool(pos) and max(pos) / min(pos) > 50
         diverged = False
@@ -337,26 +421,40 @@ def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
                                 transform=ax.get_xaxis_transform())
                     continue
                 ax.bar(xs[i], v, width, color=colors[c])
+        for j, c in enumerate(refs):
+            for i, t in enumerate(trajs):
+                v = metrics[t].get(c, {}).get(key)
+                if v is not None and np.isfinite(v):
+                    ax.hlines(v, i - 0.45, i + 0.45, colors="k", linestyles=_DASHES[1 + j],
+                              lw=1.4, zorder=3)
         ax.set_xticks(np.arange(len(trajs)), trajs)
         if log:
             ax.set_yscale("log")
-        ax.set(ylabel=key, title=f"{key} per trajectory (lower is better)")
+        d = METRICS.get(key)
+        better = "" if d is None else (" (lower is better)" if d.lower_is_better
+                                       else " (higher is better)")
+        ax.set(ylabel=d.label if d else key,
+               title=f"{d.name if d else key} per trajectory{better}")
         handles = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
+        handles += [Line2D([], [], color="k", ls=_DASHES[1 + j], lw=1.4,
+                           label=f"{title_of(c)} (ideal bound, not ranked)")
+                    for j, c in enumerate(refs)]
         if diverged:
             handles.append(Line2D([], [], ls="", marker="x", color="#c00000", mew=2,
                                   label="diverged"))
-        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.14),
-                  ncol=min(8, len(handles)))
+        fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)))
         written[key] = _save(fig, out_dir / f"bar_{key}.png")
     return written
 
 
-def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
+def sweep_figures(rows: list[dict], worst: dict, out_dir,
+                  worst_key: str = "rms_position_error") -> list[Path]:
     """Distributions of every metric per controller, and each controller's worst run.
 
-    ``rows``: sweep rows (smctrack.sweep); ``worst``: label -> (run index, Result).
+    ``rows``: sweep rows (smctrack.sweep); ``worst``: label -> (run index, Result), the run with
+    the largest ``worst_key`` (as :func:`smctrack.sweep.worst_runs` picks it).
     """
-    from .metrics import METRIC_KEYS
+    from .metrics import METRIC_KEYS, METRICS, compute_metrics
 
     plt = _plt()
     out_dir = Path(out_dir)
@@ -372,11 +470,12 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
         if keep:
             bp = ax.boxplot([data[i] for i in keep], tick_labels=[title_of(labels[i])
                                                                   for i in keep],
-                            showfliers=True, patch_artist=True, widths=0.6)
+                            showfliers=True, patch_artist=True, widths=0.6,
+                            medianprops={"color": "k", "lw": 1.8})
             for patch, i in zip(bp["boxes"], keep, strict=True):
                 patch.set_facecolor(_color(labels[i], i))
-                patch.set_alpha(0.55)
-        ax.set_title(key)
+                patch.set_alpha(0.45)
+        ax.set(title=METRICS[key].name, ylabel=f"{METRICS[key].symbol} [{METRICS[key].unit}]")
         ax.tick_params(axis="x", rotation=30, labelsize=7)
         positive = all(v > 0 for d in data for v in d)
         if positive and any(data) and max(max(d) for d in data if d) > 50 * min(
@@ -388,12 +487,29 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
     written.append(_save(fig, out_dir / "distributions.png"))
 
     if worst:
-        fig, axes = plt.subplots(len(worst), 1, figsize=(8, 2.6 * len(worst)), squeeze=False)
-        for ax, (i, (label, (idx, r))) in zip(axes[:, 0], enumerate(worst.items()), strict=True):
-            ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2, label="reference")
-            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.1, label=title_of(label))
+        d = METRICS[worst_key]
+        ncol = min(3, len(worst))
+        nrow = math.ceil(len(worst) / ncol)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4),
+                                 squeeze=False)
+        for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
+            ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
+            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
+            ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
+            v = compute_metrics(r)[worst_key]
+            why = (f"diverged at t = {r.t_stop:g} s" if not r.ok
+                   else f"{d.symbol} = {v:.3g} {d.unit}")
             ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
-                   title=f"{title_of(label)}: worst run #{idx} ({r.status})")
-            ax.legend(loc="upper right", ncol=2)
+                   title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}")
+            ax.set_aspect("equal", adjustable="datalim")  # the axes fill their cell
+        for ax in list(axes.flat)[len(worst):]:
+            ax.set_visible(False)
+        from matplotlib.lines import Line2D
+
+        fig.legend(handles=[Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
+                            Line2D([], [], color="0.3", lw=1.3, marker="o", ms=4,
+                                   markevery=[0], label="robot (start marked)")],
+                   loc="outside lower center", ncol=2)
+        fig.suptitle(f"Worst run of each controller: the largest {d.name}")
         written.append(_save(fig, out_dir / "worst_runs.png"))
     return written

@@ -11,7 +11,7 @@ import html
 from pathlib import Path
 
 from .claims import REL_TOL
-from .metrics import METRIC_KEYS
+from .metrics import METRICS, REPORTED_KEYS
 from .plots import FIGURES, TITLES, title_of
 
 __all__ = ["table_i_markdown", "metrics_table_markdown", "study_markdown", "compare_markdown",
@@ -58,11 +58,17 @@ def table_i_markdown(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def _heading(key: str) -> str:
+    """A metric's table heading, ``symbol [unit]`` (from :data:`smctrack.metrics.METRICS`)."""
+    return METRICS[key].heading if key in METRICS else key
+
+
 def metrics_table_markdown(metrics: dict) -> str:
-    lines = ["| controller | " + " | ".join(METRIC_KEYS) + " | status |",
-             "|---|" + "---|" * (len(METRIC_KEYS) + 1)]
+    """Every reported metric of each controller, headed by symbol and unit."""
+    lines = ["| controller | " + " | ".join(_heading(k) for k in REPORTED_KEYS) + " | status |",
+             "|---|" + "---|" * (len(REPORTED_KEYS) + 1)]
     for k, m in metrics.items():
-        lines.append(f"| {title_of(k)} | " + " | ".join(_g(m[c]) for c in METRIC_KEYS)
+        lines.append(f"| {title_of(k)} | " + " | ".join(_g(m.get(c)) for c in REPORTED_KEYS)
                      + f" | {m['status']} |")
     return "\n".join(lines) + "\n"
 
@@ -93,8 +99,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
     lines += [f"- `{k}`: {v}" for k, v in scenario.assumptions.items()]
     lines += ["", table_i_markdown(metrics).replace("# Table I", "## Table I", 1), "",
               "## All metrics", "", metrics_table_markdown(metrics),
-              "Definitions: see `smctrack.metrics` (IAE trapezoidal; ISV exact for held torques; "
-              "chattering = total variation of the torques per second, mean of both wheels).", "",
+              "Definitions (`smctrack.metrics.METRICS`):", "", _definitions_markdown(), "",
               "## Claims", "", f"Ties within {REL_TOL:.0%}; criteria and numbers in `claims.md`.",
               "", "| claim | verdict |", "|---|---|"]
     lines += [f"| {c['claim']} | **{c['verdict']}** |" for c in claims]
@@ -126,8 +131,16 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
     return "\n".join(lines)
 
 
+def _definitions_markdown() -> str:
+    from .metrics import metric_definitions_markdown
+
+    return metric_definitions_markdown()
+
+
 # --------------------------------------------------------------------------------------------
 # compare
+
+REFERENCE_NOTE = "ideal bound, not ranked"
 
 
 def _score(x) -> str:
@@ -153,6 +166,10 @@ def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
                 cells.append("-")
         cells.append(f"{rk['diverged'][c]} / {len(trajs)}")
         rows.append(cells)
+    for c in rk.get("references", ()):
+        n_div = sum(1 for t in trajs if doc["metrics"][t].get(c, {}).get("status") == "diverged")
+        rows.append(["ref.", f"{title_of(c)} ({REFERENCE_NOTE})", "-", *("-" for _ in trajs),
+                     f"{n_div} / {len(trajs)}"])
     return head, rows
 
 
@@ -161,14 +178,21 @@ def _compare_traj_rows(doc: dict, traj: str) -> tuple[list[str], list[list[str]]
     keys = rk["keys"]
     row = doc["metrics"][traj]
     head = ["rank", "controller", "status"] + [
-        f"{k} (rank)" if k in keys else k for k in METRIC_KEYS] + ["score"]
-    order = sorted(row, key=lambda c: (rk["trajectory_rank"][traj][c], rk["order"].index(c)))
+        f"{_heading(k)} (rank)" if k in keys else _heading(k) for k in REPORTED_KEYS] + ["score"]
+    refs = [c for c in rk.get("references", ()) if c in row]
+    ranked = [c for c in row if c not in refs]
+    order = sorted(ranked, key=lambda c: (rk["trajectory_rank"][traj][c], rk["order"].index(c)))
     rows = []
-    for c in order:
+    for c in [*order, *refs]:
         m = row[c]
         status = m["status"] + (f" at {m['t_stop']:g} s" if m.get("t_stop") is not None else "")
+        if c in refs:
+            cells = ["ref.", f"{title_of(c)} ({REFERENCE_NOTE})", status]
+            cells += [_g(m.get(k)) for k in REPORTED_KEYS] + ["-"]
+            rows.append(cells)
+            continue
         cells = [str(rk["trajectory_rank"][traj][c]), title_of(c), status]
-        for k in METRIC_KEYS:
+        for k in REPORTED_KEYS:
             v = _g(m.get(k))
             cells.append(f"{v} ({_rank(rk['ranks'][traj][c][k])})" if k in keys else v)
         cells.append(_score(rk["trajectory_score"][traj][c]))
@@ -181,6 +205,14 @@ def _md_table(head, rows) -> list[str]:
             + ["| " + " | ".join(r) + " |" for r in rows])
 
 
+def _reference_lines(doc: dict) -> list[str]:
+    refs = doc["ranking"].get("references", ())
+    if not refs:
+        return []
+    return [f"Reference rows ({REFERENCE_NOTE}): {', '.join(title_of(c) for c in refs)}: an "
+            "ideal bound, not a realisable controller, shown beside the ranking.", ""]
+
+
 def compare_markdown(doc: dict) -> str:
     """ranking.md: the overall ranking and one table per trajectory (value (rank) per metric)."""
     lines = [f"# Controller comparison: {doc['scenario']}", "",
@@ -188,7 +220,8 @@ def compare_markdown(doc: dict) -> str:
              f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same plant, "
              f"disturbances and seeds; start pose `{doc['initial']}` to each path.", "",
              RANKING_RULE, "", f"Ranked metrics: {', '.join(doc['ranking']['keys'])}; tie "
-             f"tolerance {100 * doc['ranking']['tie_tolerance']:g} %.", "",
+             f"tolerance {100 * doc['ranking']['tie_tolerance']:g} %.", "", *_reference_lines(doc),
+             "Metric definitions:", "", _definitions_markdown(),
              "## Overall ranking", ""]
     lines += _md_table(*_compare_overview_rows(doc))
     for t in doc["metrics"]:
@@ -203,8 +236,11 @@ def compare_markdown(doc: dict) -> str:
 # HTML
 
 _CSS = """
+*{box-sizing:border-box}
 body{font-family:-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1100px;
-color:#222;line-height:1.45;padding:0 1em}
+color:#222;line-height:1.45;padding:0 1em;overflow-wrap:break-word}
+.scroll{overflow-x:auto;max-width:100%;margin:.8em 0}.scroll table{margin:0}
+tr.ref td{font-style:italic;color:#555;background:#f3f3f3}
 h1{border-bottom:3px solid #1f77b4;padding-bottom:.2em}h2{margin-top:1.8em;color:#1f4e79}
 table{border-collapse:collapse;margin:.8em 0;font-size:.86em}
 th,td{border:1px solid #ccc;padding:.3em .6em;text-align:left;vertical-align:top}
@@ -214,9 +250,12 @@ td.num{text-align:right;font-variant-numeric:tabular-nums}
 .fails{background:#f8d7da !important;color:#721c24;font-weight:bold}
 .unsure{background:#fff3cd !important;color:#856404;font-weight:bold}
 .diverged{background:#f8d7da !important}
-figure{margin:1.2em 0;text-align:center}figure img{max-width:100%;border:1px solid #ddd}
+figure{margin:1.2em 0;text-align:center}
+figure img{max-width:100%;height:auto;border:1px solid #ddd}
 figcaption{font-size:.9em;color:#555}.note{color:#555;font-size:.9em}
 details{font-size:.85em}code{background:#f3f3f3;padding:0 .2em}
+@media (max-width:600px){body{margin:1em auto;padding:0 .6em}h1{font-size:1.5em}
+table{font-size:.78em}th,td{padding:.25em .4em}}
 """
 
 _VERDICT_CLASS = {"holds": "holds", "does not hold": "fails", "inconclusive": "unsure"}
@@ -226,17 +265,30 @@ def _e(x) -> str:
     return html.escape(str(x))
 
 
-def _html_table(head, rows, classes=None) -> str:
-    out = ["<table>", "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+def _html_table(head, rows, classes=None, row_classes=None) -> str:
+    """A table in a horizontally scrolling box (wide tables never widen the page)."""
+    out = ['<div class="scroll"><table>',
+           "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
     for i, r in enumerate(rows):
         cls = (classes or {}).get(i, {})
         cells = []
         for j, c in enumerate(r):
             k = cls.get(j, "")
             cells.append(f'<td class="{k}">{_e(c)}</td>' if k else f"<td>{_e(c)}</td>")
-        out.append("<tr>" + "".join(cells) + "</tr>")
-    out.append("</table>")
+        rc = (row_classes or {}).get(i)
+        out.append((f'<tr class="{rc}">' if rc else "<tr>") + "".join(cells) + "</tr>")
+    out.append("</table></div>")
     return "\n".join(out)
+
+
+def _ref_rows(rows) -> dict:
+    return {i: "ref" for i, r in enumerate(rows) if r and r[0] == "ref."}
+
+
+def _definitions_html() -> str:
+    rows = [[d.key, d.name, d.symbol, d.unit, d.meaning,
+             "lower" if d.lower_is_better else "higher"] for d in METRICS.values()]
+    return _html_table(["key", "metric", "symbol", "unit", "meaning", "better"], rows)
 
 
 def _figure(path, caption: str) -> str:
@@ -251,15 +303,16 @@ def _figure(path, caption: str) -> str:
 
 def _page(title: str, body: list[str]) -> str:
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            '<meta name="viewport" content="width=device-width, initial-scale=1">'
             f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
             + "\n".join(body) + "\n</body></html>\n")
 
 
 def _metrics_rows(metrics: dict) -> tuple[list[str], list[list[str]], dict]:
-    head = ["controller", *METRIC_KEYS, "status"]
+    head = ["controller", *(_heading(k) for k in REPORTED_KEYS), "status"]
     rows, classes = [], {}
     for i, (k, m) in enumerate(metrics.items()):
-        rows.append([title_of(k), *(_g(m.get(c)) for c in METRIC_KEYS), m["status"]])
+        rows.append([title_of(k), *(_g(m.get(c)) for c in REPORTED_KEYS), m["status"]])
         if m["status"] == "diverged":
             classes[i] = {len(head) - 1: "diverged"}
     return head, rows, classes
@@ -306,6 +359,7 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
              _html_table(["controller", "IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l",
                           "ISV tau_r"], rows),
              "<h2>All metrics</h2>", _html_table(*_metrics_rows(metrics)),
+             "<details><summary>Metric definitions</summary>", _definitions_html(), "</details>",
              "<h2>Claims of the paper, checked</h2>",
              f"<p class=note>Ties within {REL_TOL:.0%}; verdicts are computed from this run.</p>",
              _claims_html(claims)]
@@ -337,16 +391,21 @@ def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
             "each path.</p>", f"<p class=note>{_e(RANKING_RULE)} Ranked metrics: "
             f"{_e(', '.join(doc['ranking']['keys']))}; tie tolerance "
             f"{100 * doc['ranking']['tie_tolerance']:g} %.</p>",
-            "<h2>Overall ranking</h2>", _html_table(*_compare_overview_rows(doc))]
+            "<h2>Overall ranking</h2>"]
+    head, rows = _compare_overview_rows(doc)
+    body.append(_html_table(head, rows, row_classes=_ref_rows(rows)))
+    body += [f"<p class=note>{_e(line)}</p>" for line in _reference_lines(doc) if line]
+    body += ["<details><summary>Metric definitions</summary>", _definitions_html(), "</details>"]
     for t in doc["metrics"]:
         kind = doc["trajectories"].get(t, {}).get("kind", "")
         head, rows = _compare_traj_rows(doc, t)
         classes = {i: {2: "diverged"} for i, r in enumerate(rows) if r[2].startswith("diverged")}
         body += [f"<h2>Trajectory <code>{_e(t)}</code> ({_e(kind)})</h2>",
-                 _html_table(head, rows, classes)]
+                 _html_table(head, rows, classes, _ref_rows(rows))]
         if t in path_figs:
             body.append(_figure(path_figs[t], f"Paths on {t}"))
     if bar_figs:
         body.append("<h2>Metrics per trajectory</h2>")
-        body += [_figure(p, k) for k, p in bar_figs.items()]
+        body += [_figure(p, METRICS[k].name if k in METRICS else k)
+                 for k, p in bar_figs.items()]
     return _page(f"smctrack compare: {doc['scenario']}", body)

@@ -234,6 +234,8 @@ class ControllerSpec:
     params: type[_LawParams]
     title: str
     equations: str  # equation numbers of the paper, or the literature source of a baseline
+    #: an ideal bound (not a realisable controller): compare shows it as a reference, unranked
+    ideal_bound: bool = False
 
 
 CONTROLLERS: dict[str, ControllerSpec] = {
@@ -244,7 +246,7 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "lsmc": ControllerSpec("lsmc", LSMC, LinearSMCParams, "linear SMC", "Slotine & Li 1991"),
     "sta": ControllerSpec("sta", STA, SuperTwistingParams, "super-twisting", "Levant 1993"),
     "kinematic": ControllerSpec("kinematic", KINEMATIC, KinematicOnlyParams, "kinematic only",
-                                "ideal velocity tracking"),
+                                "ideal velocity tracking", ideal_bound=True),
 }
 
 

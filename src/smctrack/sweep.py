@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from . import tables
 from .io import atomic_write_json, atomic_write_text
 from .metrics import METRIC_KEYS
 
@@ -308,6 +309,7 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
     order = {label: i for i, label in enumerate(plan.scenario.controllers)}
     rows.sort(key=lambda r: (r["run"], order[r["controller"]]))
     atomic_write_text(out_dir / "runs.csv", _rows_to_csv(rows, cols))
+    tables.csv_to_parquet(out_dir / "runs.csv", out_dir / "runs.parquet")  # None w/o pyarrow
     summary = summarize(rows)
     summary["elapsed_s"] = elapsed
     summary["runs"] = plan.runs
