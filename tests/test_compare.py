@@ -143,3 +143,35 @@ def test_builtin_library_scenario_covers_every_trajectory_kind():
     for curve in plan.trajectories.values():  # every reference robot is valid for the whole run
         ref = replace(setup, reference=curve).reference_samples()
         assert ref.t[-1] == sc.final_time and np.min(ref.column("u")) > 0.05
+
+
+def test_ideal_bound_is_reported_beside_the_ranking_not_in_it(paper, tmp_path):
+    from smctrack import CONTROLLERS
+    from smctrack.compare import ranking_csv
+    from smctrack.report import compare_html, compare_markdown
+
+    assert CONTROLLERS["kinematic"].ideal_bound
+    assert not any(s.ideal_bound for k, s in CONTROLLERS.items() if k != "kinematic")
+    metrics = {"p": {"a": _m(iae_u=2.0), "b": _m(iae_u=3.0), "kin": _m(iae_u=0.0)},
+               "q": {"a": _m(iae_u=2.0), "b": _m(iae_u=1.0), "kin": _m(iae_u=0.5)}}
+    rk = rank_table(metrics, ("iae_u",), references=("kin",))
+    assert rk["order"] == ["a", "b"] and rk["rank"] == {"a": 1, "b": 1}
+    assert rk["references"] == ["kin"] and "kin" not in rk["ranks"]["p"]
+    assert rk["ranks"]["q"] == {"a": {"iae_u": 2}, "b": {"iae_u": 1}}  # no place taken by kin
+    rows = list(csv.DictReader(io.StringIO(ranking_csv(metrics, rk))))
+    kin = [r for r in rows if r["controller"] == "kin"]
+    assert len(kin) == 2 and all(r["role"] == "ideal bound" and r["overall_rank"] == ""
+                                 and r["rank_iae_u"] == "" for r in kin)
+    assert float(kin[0]["iae_u"]) == 0.0
+    doc = {"scenario": "s", "period": 1e-3, "final_time": 1.0, "initial": "relative",
+           "controllers": {"a": {}, "b": {}, "kin": {}}, "trajectories": {"p": {}, "q": {}},
+           "metrics": metrics, "ranking": rk}
+    md = compare_markdown(doc)
+    overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0]
+    assert "| ref. | kin (ideal bound, not ranked) |" in overall
+    assert "| 1 | kin" not in md
+    assert '<tr class="ref"><td>ref.</td>' in compare_html(doc, {}, {})
+    # the plan knows the bound from the registry, whatever its label
+    sc = paper.with_changes(controllers={"ideal": {"kind": "kinematic"},
+                                         "ntsm": paper.controllers["ntsm"].model_dump()})
+    assert compare_plan(sc).references == ("ideal",)

@@ -52,3 +52,39 @@ def test_plot_envelope_keeps_every_bin_extreme():
     assert np.median(hi - lo) > 0.09 and w > 1
     ts, ys = envelope(t[:100], y[:100])
     assert np.array_equal(ts, t[:100]) and np.array_equal(ys, y[:100])
+
+
+def _realistic(**changes):
+    from smctrack import builtin_scenario
+
+    return builtin_scenario("realistic").with_changes(final_time=0.3, **changes)
+
+
+def test_torque_limit_bounds_the_command_and_both_peaks_are_reported(paper):
+    r = simulate(_realistic().setups(["ntsm"])[0])  # DC motors, 30 N m limit
+    m = compute_metrics(r)
+    assert m["status"] == "saturated"
+    assert m["peak_abs_torque_command"] == pytest.approx(30.0, rel=1e-12)
+    assert m["peak_abs_torque"] > 30.0          # the motor current overshoots the command
+    # without a motor the applied torque is the (limited) command
+    plain = compute_metrics(simulate(paper.with_changes(
+        final_time=0.3, control={"torque_limit": 20.0}).setups(["ntsm"])[0]))
+    assert plain["peak_abs_torque_command"] == plain["peak_abs_torque"] == pytest.approx(20.0)
+
+
+@pytest.mark.parametrize("limit,needle", [
+    (30.0, "hit the torque limit (30 N m) during the run (control.torque_limit bounds the "
+           "commanded torque: peak commanded 30 N m, peak applied 30."),
+    (None, "the motor voltage reached motor.v_max (24 V) during the run")])
+def test_cli_says_which_limit_a_saturated_run_hit(tmp_path, limit, needle):
+    from click.testing import CliRunner
+
+    from smctrack import dump_scenario
+    from smctrack.cli import main
+
+    f = tmp_path / "s.toml"
+    f.write_text(dump_scenario(_realistic(control={"torque_limit": limit})))
+    res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(tmp_path / "o"),
+                                    "--no-figures"])
+    assert res.exit_code == 0, res.output
+    assert f"warning: ntsm: {needle}" in res.output

@@ -84,3 +84,26 @@ def test_report_renders_in_headless_chromium(which, request, tmp_path):
     else:  # the diverged run's status cell and the first embedded path figure
         assert _count(img, FAILS) > 500
         assert _count(img, TNTSM_RED, tol=30) > 100
+
+
+@needs_chromium
+@pytest.mark.parametrize("which", ["reproduce_run", "compare_run"])
+def test_narrow_report_does_not_widen_the_page(which, request, tmp_path):
+    """At 400 px wide tables scroll in their own box and figures shrink: the page is no wider
+    than the window (measured by a script added to a copy of the report)."""
+    out = _run(request.getfixturevalue(which))
+    text = (out / "report.html").read_text()
+    assert '<meta name="viewport"' in text and 'class="scroll"' in text
+    probe = tmp_path / "probe.html"
+    probe.write_text(text.replace("</body>", "<script>document.body.setAttribute('data-w', "
+                                  "document.documentElement.scrollWidth + ',' + "
+                                  "window.innerWidth)</script></body>"))
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync",
+           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=400,2000", "--dump-dom",
+           probe.resolve().as_uri()]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    width = re.search(r'data-w="(\d+),(\d+)"', proc.stdout)
+    assert width, proc.stderr[-2000:]
+    page, window = int(width.group(1)), int(width.group(2))
+    assert window < 600 and page <= window   # (Chromium's narrowest window is about 500 px)

@@ -65,23 +65,23 @@ class MetricDef:
 
 _DEFS = (
     MetricDef("iae_u", "IAE of the linear velocity", "IAE u", "m",
-              "integral of |u_d - u| dt (eq. 40)"),
+              "integral of abs(u_d - u) dt (eq. 40)"),
     MetricDef("iae_w", "IAE of the angular velocity", "IAE w", "rad",
-              "integral of |w_d - w| dt (eq. 40)"),
+              "integral of abs(w_d - w) dt (eq. 40)"),
     MetricDef("isv_r", "ISV of the right torque", "ISV tau_r", "N^2 m^2 s",
               "integral of tau_r^2 dt, torques held per period (eq. 41)"),
     MetricDef("isv_l", "ISV of the left torque", "ISV tau_l", "N^2 m^2 s",
               "integral of tau_l^2 dt, torques held per period (eq. 41)"),
-    MetricDef("peak_abs_torque", "peak applied torque", "max |tau|", "N m",
-              "largest |tau_r|, |tau_l| applied to the wheels"),
-    MetricDef("final_position_error", "final position error", "|e|(t_f)", "m",
-              "distance |(e1, e2)| to the reference at the final time"),
-    MetricDef("rms_position_error", "RMS position error", "RMS |e|", "m",
-              "root mean square of |(e1, e2)| over the run"),
+    MetricDef("peak_abs_torque", "peak applied torque", "max abs(tau)", "N m",
+              "largest abs(tau_r), abs(tau_l) applied to the wheels"),
+    MetricDef("final_position_error", "final position error", "e(t_f)", "m",
+              "distance e = sqrt(e1^2 + e2^2) to the reference at the final time"),
+    MetricDef("rms_position_error", "RMS position error", "RMS e", "m",
+              "root mean square of e = sqrt(e1^2 + e2^2) over the run"),
     MetricDef("chattering", "chattering", "TV(tau)/t_f", "N m/s",
               "total variation of the torques per second, mean of both wheels"),
-    MetricDef("peak_abs_torque_command", "peak commanded torque", "max |tau_cmd|", "N m",
-              "largest |tau| the controller commands, after control.torque_limit (reported, "
+    MetricDef("peak_abs_torque_command", "peak commanded torque", "max abs(tau_cmd)", "N m",
+              "largest abs(tau) the controller commands, after control.torque_limit (reported, "
               "not ranked)"),
 )
 #: every metric's definition, by key
