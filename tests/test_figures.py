@@ -118,13 +118,17 @@ def test_worst_runs_name_the_metric_and_fill_the_figure(captured, runs, tmp_path
     titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
     assert len(titles) == 3 and all("RMS e = " in t and " m," in t for t in titles)
     assert "RMS position error" in fig.get_suptitle()
-    w, h = fig.get_size_inches()
-    assert w > h  # one row of three, not three thin panels stacked with white margins
+    fig.canvas.draw()
+    for ax in fig.axes:   # equal scales by the data limits: each map fills its cell
+        full, drawn = ax.get_position(original=True), ax.get_position(original=False)
+        assert drawn.width > 0.95 * full.width and drawn.height > 0.95 * full.height
     dist = captured["distributions.png"]
     for ax in dist.axes:
         if ax.get_visible():
-            med = [ln for ln in ax.get_lines() if ln.get_color() in ("k", "black")]
-            assert len(med) >= 3, ax.get_title()       # one black median per box
+            med = [ln for ln in ax.get_lines() if ln.get_gid() == "median"]
+            assert len(med) == 3 and all(ln.get_color() == "k" for ln in med), ax.get_title()
+            box = {tuple(p.get_facecolor()[:3]) for p in ax.patches}
+            assert (0.0, 0.0, 0.0) not in box  # black medians on coloured boxes
             assert ax.get_ylabel().endswith("]")       # with its unit
 
 

@@ -471,7 +471,7 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir,
             bp = ax.boxplot([data[i] for i in keep], tick_labels=[title_of(labels[i])
                                                                   for i in keep],
                             showfliers=True, patch_artist=True, widths=0.6,
-                            medianprops={"color": "k", "lw": 1.8})
+                            medianprops={"color": "k", "lw": 1.8, "gid": "median"})
             for patch, i in zip(bp["boxes"], keep, strict=True):
                 patch.set_facecolor(_color(labels[i], i))
                 patch.set_alpha(0.45)
