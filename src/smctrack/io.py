@@ -7,13 +7,16 @@ output folder is open (:func:`smctrack.outdir.output_folder`), every write must 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "atomic_write_json", "json_safe"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
+           "json_safe"]
 
 
 def _new_file_mode(path: Path) -> int:
@@ -26,39 +29,49 @@ def _new_file_mode(path: Path) -> int:
         return 0o666 & ~mask
 
 
-def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one.
+@contextlib.contextmanager
+def atomic_path(path, _checked: bool = True) -> Iterator[Path]:
+    """A temporary file name beside ``path`` for a writer that needs a path (e.g. pyarrow);
+    when the block succeeds the file is renamed onto ``path``, when it fails it is removed.
 
     Inside an open output folder, a path outside it raises :class:`smctrack.outdir.UnsafePath`
-    and the written file is recorded as the job's.
+    and the file is recorded as the job's before it is written.
     """
     from .outdir import active
 
-    out = active()
-    if out is None:
-        return _atomic_write_unchecked(path, data)
-    target = out.check(path)
-    out.intend(target)
-    _atomic_write_unchecked(target, data)
+    target = Path(path)
+    out = active() if _checked else None
+    if out is not None:
+        target = out.check(path)
+        out.intend(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    mode = _new_file_mode(target)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.chmod(tmp, mode)  # mkstemp creates 0o600
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_bytes(path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` so that readers see either the old file or the whole new one
+    (checked and recorded as :func:`atomic_path` describes)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
     return Path(path)
 
 
 def _atomic_write_unchecked(path, data: bytes) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mode = _new_file_mode(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, mode)  # mkstemp creates 0o600
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """:func:`atomic_write_bytes` for smctrack's own bookkeeping files of an output folder."""
+    with atomic_path(path, _checked=False) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
 
 
 def atomic_write_text(path, text: str) -> Path:
