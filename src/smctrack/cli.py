@@ -271,7 +271,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures)
 
     from .scenario import dump_scenario
     from .study import resolve_scenario
-    from .sweep import SweepPlan, read_rows, run_sweep, summary_markdown, worst_run_results
+    from .sweep import SweepPlan, read_columns, run_sweep, summary_markdown, worst_run_results
 
     sc = resolve_scenario(scenario)
     if sc.sweep is None:
@@ -297,8 +297,8 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures)
     if figures:
         from .plots import sweep_figures
 
-        rows = read_rows(Path(out_dir) / "runs.csv")
-        sweep_figures(rows, worst_run_results(plan, summary["worst"]), out_dir)
+        columns = read_columns(Path(out_dir) / "runs.csv")
+        sweep_figures(columns, worst_run_results(plan, summary["worst"]), out_dir)
     click.echo(summary_markdown(summary))
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 

@@ -351,24 +351,27 @@ def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
     return written
 
 
-def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
+def sweep_figures(columns, worst: dict, out_dir) -> list[Path]:
     """Distributions of every metric per controller, and each controller's worst run.
 
-    ``rows``: sweep rows (smctrack.sweep); ``worst``: label -> (run index, Result).
+    ``columns``: the sweep's :class:`smctrack.sweep.SweepColumns` (or its rows as dicts);
+    ``worst``: label -> (run index, Result).
     """
     from .metrics import METRIC_KEYS
+    from .sweep import SweepColumns
 
+    if not isinstance(columns, SweepColumns):
+        columns = SweepColumns.from_rows(columns)
     plt = _plt()
     out_dir = Path(out_dir)
-    labels = list(dict.fromkeys(r["controller"] for r in rows))
+    labels = list(columns.labels)
     written = []
     ncol = 4
     nrow = math.ceil(len(METRIC_KEYS) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.8 * nrow), squeeze=False)
     for ax, key in zip(axes.flat, METRIC_KEYS, strict=False):
-        data = [[r[key] for r in rows if r["controller"] == lab and r[key] is not None]
-                for lab in labels]
-        keep = [i for i, d in enumerate(data) if d]
+        data = [columns.metric(key, lab) for lab in labels]
+        keep = [i for i, d in enumerate(data) if d.size]
         if keep:
             bp = ax.boxplot([data[i] for i in keep], tick_labels=[title_of(labels[i])
                                                                   for i in keep],
@@ -378,13 +381,13 @@ def sweep_figures(rows: list[dict], worst: dict, out_dir) -> list[Path]:
                 patch.set_alpha(0.55)
         ax.set_title(key)
         ax.tick_params(axis="x", rotation=30, labelsize=7)
-        positive = all(v > 0 for d in data for v in d)
-        if positive and any(data) and max(max(d) for d in data if d) > 50 * min(
-                min(d) for d in data if d):
+        positive = all(bool((d > 0).all()) for d in data)
+        if positive and keep and max(d.max() for d in data if d.size) > 50 * min(
+                d.min() for d in data if d.size):
             ax.set_yscale("log")
     for ax in list(axes.flat)[len(METRIC_KEYS):]:
         ax.set_visible(False)
-    fig.suptitle(f"Metric distributions over {len({r['run'] for r in rows})} runs")
+    fig.suptitle(f"Metric distributions over {columns.runs} runs")
     written.append(_save(fig, out_dir / "distributions.png"))
 
     if worst:

@@ -395,6 +395,8 @@ class CsvPath(BaseModel, _SplineCurve):
 
     @model_validator(mode="after")
     def _load(self):
+        if self._rows:  # a validated instance passed in (the runs of a sweep share one)
+            return self
         try:
             self._rows = read_path_csv(self.file).tobytes()
         except ValueError as exc:

@@ -7,8 +7,16 @@ in sorted path order, so run i's values depend on (seed, i) only: same seed, sam
 the chunking or the number of workers.  Every controller of the scenario runs on the same draws.
 
 Runs are grouped in chunks; each chunk is simulated with the compiled batch kernel (one call per
-controller) and written atomically to ``chunks/chunk_NNNNNN.csv`` as soon as it is done, so an
-interrupted sweep loses at most the chunks in flight and ``resume`` skips the finished ones.
+controller) and written atomically to ``chunks/chunk_NNNNNN.csv`` (rows sorted by run, then
+controller) with a manifest ``chunk_NNNNNN.json`` (sweep fingerprint, runs, controllers, row count,
+sha256) as soon as it is done, so an interrupted sweep loses at most the chunks in flight; a rerun
+keeps the chunks whose manifest and contents check out and recomputes the others.  The summary
+and ``runs.csv`` are streamed from the chunk files (column arrays, never one dict per row), and
+fail with one line unless every (run, controller) appears exactly once.
+
+The fingerprint covers the scenario text, runs, seed, chunk size and the contents (sha256) of
+every file the scenario reads (CSV paths); those files are parsed once per sweep and the parsed
+curves are shared by the runs.
 """
 
 from __future__ import annotations
@@ -16,6 +24,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
+import itertools
 import json
 import math
 import time
@@ -28,10 +37,32 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .io import atomic_write_json, atomic_write_text
+from .io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
 from .metrics import METRIC_KEYS
 
-__all__ = ["Distribution", "SweepSpec", "SweepPlan", "run_sweep", "summarize", "draw_values"]
+__all__ = ["Distribution", "SweepSpec", "SweepPlan", "SweepColumns", "SweepInterrupted",
+           "SchedulerError", "SweepIntegrityError", "run_sweep", "summarize", "draw_values",
+           "read_columns"]
+
+#: the statuses of a run, in the order of the summary's counts
+STATUSES = ("ok", "saturated", "diverged")
+
+
+class SweepInterrupted(KeyboardInterrupt):
+    """The sweep was interrupted; every finished chunk is on disk (``--resume`` keeps them)."""
+
+    def __init__(self, done_chunks: int, total_chunks: int):
+        super().__init__(f"sweep interrupted: {done_chunks} of {total_chunks} chunks on disk")
+        self.done_chunks = done_chunks
+        self.total_chunks = total_chunks
+
+
+class SchedulerError(ValueError, ConnectionError):
+    """The Dask scheduler cannot be reached, or has no workers."""
+
+
+class SweepIntegrityError(ValueError):
+    """The chunk files do not hold every (run, controller) exactly once."""
 
 
 class Distribution(BaseModel):
@@ -167,26 +198,76 @@ class SweepPlan:
         """The reference robot of the scenario (shared by runs that do not vary it)."""
         return self.scenario.setups()[0].reference_samples()
 
+    @cached_property
+    def curves(self) -> dict[tuple, object]:
+        """The scenario's parsed paths ([reference], [trajectories.NAME]) by key path, for the
+        runs to share: a CSV path is read once per sweep, not once per run."""
+        sc = self.scenario
+        return {("reference",): sc.reference,
+                **{("trajectories", k): v for k, v in sc.trajectories.items()}}
+
+    @cached_property
+    def data_files(self) -> tuple[tuple[str, str], ...]:
+        """(file, sha256 of its bytes) of every file the scenario reads (its CSV paths)."""
+        files = sorted({c.file for c in self.curves.values() if _is_file_curve(c)})
+        return tuple((f, _file_sha256(f)) for f in files)
+
     @property
     def fingerprint(self) -> str:
-        h = hashlib.sha256(f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}"
-                           .encode()).hexdigest()
+        files = "|".join(f"{f}={digest}" for f, digest in self.data_files)
+        h = hashlib.sha256(f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}|"
+                           f"{files}".encode()).hexdigest()
         return h[:16]
 
     def chunks(self) -> list[range]:
         return [range(i, min(i + self.chunk_size, self.runs))
                 for i in range(0, self.runs, self.chunk_size)]
 
+    def run_scenario(self, index: int):
+        """The validated Scenario of run ``index`` and its drawn values."""
+        return run_scenario_of(self.base_data, self.spec, self.seed, index, self.curves)
 
-def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int):
-    """The validated Scenario of run ``index`` and its drawn values."""
+
+def _is_file_curve(curve) -> bool:
+    from .reference import CsvPath
+
+    return isinstance(curve, CsvPath)
+
+
+def _file_sha256(path: str) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return h.hexdigest()
+
+
+def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
+                    curves: dict[tuple, object] | None = None):
+    """The validated Scenario of run ``index`` and its drawn values.
+
+    ``curves`` (key path -> parsed path, :attr:`SweepPlan.curves`): the paths that no draw
+    changes are shared as they are (a CSV file is not read again); a changed CSV path is read
+    again and must hold the same rows as the shared one.
+    """
     from .scenario import Scenario
 
     values = draw_values(spec, seed, index)
     data = json.loads(json.dumps(base))  # deep copy of plain data
+    touched = set()
     for path, v in values.items():
         for keys in _expand(data, path):
             _set(data, keys, v)
+            touched.add(keys[:2] if keys[0] == "trajectories" else keys[:1])
+    for keys, curve in (curves or {}).items():
+        if keys not in touched:
+            node = data
+            for p in keys[:-1]:
+                node = node[p]
+            node[keys[-1]] = curve
     if data.get("noise") is not None:  # each run its own noise stream
         data["noise"]["seed"] = int(run_rng(seed, index, 1).integers(2**62))
     try:
@@ -194,6 +275,11 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int):
     except Exception as exc:
         raise ValueError(f"sweep run {index}: drawn values {values} give an invalid "
                          f"scenario: {exc}".splitlines()[0]) from None
+    for keys in touched & set(curves or {}):
+        old = curves[keys]
+        new = sc.reference if keys == ("reference",) else sc.trajectories[keys[1]]
+        if _is_file_curve(old) and new._rows != old._rows:
+            raise ValueError(f"{'.'.join(keys)}.file: {old.file} changed during the sweep")
     return sc, values
 
 
@@ -202,11 +288,10 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
     from .batch import batch_arrays, rows_to_metrics, run_batch_arrays
 
     sc0 = plan.scenario
-    spec = plan.spec
     indices = list(indices)
     scenarios, drawn = [], []
     for i in indices:
-        sc, values = run_scenario_of(plan.base_data, spec, plan.seed, i)
+        sc, values = plan.run_scenario(i)
         scenarios.append(sc)
         drawn.append(values)
     rows = []
@@ -242,91 +327,339 @@ def _rows_to_csv(rows: list[dict], cols: list[str]) -> str:
     return buf.getvalue()
 
 
-def read_rows(path: Path) -> list[dict]:
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for r in rows:
+def _parse_rows(lines: Iterable[str], where: str) -> list[dict]:
+    rows = list(csv.DictReader(lines))
+    for no, r in enumerate(rows, start=2):
+        if None in r or None in r.values():
+            raise ValueError(f"{where}: line {no}: expected {len(r) - (None in r)} fields")
         for k, v in r.items():
             if k in ("controller", "status"):
                 continue
-            r[k] = None if v == "" else (int(v) if k == "run" else float(v))
+            try:
+                r[k] = None if v == "" else (int(v) if k == "run" else float(v))
+            except ValueError:
+                raise ValueError(f"{where}: line {no}: {k}: not a number: {v!r}") from None
     return rows
 
 
+def read_rows(path: Path) -> list[dict]:
+    """The rows of a sweep CSV file (runs.csv or a chunk) as dicts; ValueError naming the line
+    of a short or malformed row."""
+    with open(path, newline="") as fh:
+        return _parse_rows(fh, str(path))
+
+
+def _chunk_bytes(rows: list[dict], cols: list[str], labels: tuple[str, ...]) -> bytes:
+    """A chunk file: rows sorted by (run, controller order), every value exactly as runs.csv
+    writes it after reading it back (so runs.csv is the concatenation of the chunks)."""
+    order = {label: i for i, label in enumerate(labels)}
+    rows = _parse_rows(io.StringIO(_rows_to_csv(rows, cols)), "<chunk>")
+    rows.sort(key=lambda r: (r["run"], order[r["controller"]]))
+    return _rows_to_csv(rows, cols).encode()
+
+
+def _chunk_paths(chunk_dir: Path, ci: int) -> tuple[Path, Path]:
+    return chunk_dir / f"chunk_{ci:06d}.csv", chunk_dir / f"chunk_{ci:06d}.json"
+
+
+def _chunk_record(plan: SweepPlan, ci: int, runs: range, labels, data: bytes) -> dict:
+    return {"fingerprint": plan.fingerprint, "chunk": ci, "runs": [runs.start, runs.stop],
+            "controllers": list(labels), "rows": len(runs) * len(labels),
+            "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _check_keys(body: list[list[str]], runs: range, labels, ncols: int) -> str | None:
+    """None when the rows hold (run, controller) for every run of ``runs`` x ``labels`` in order,
+    each with ``ncols`` fields; else what is wrong."""
+    want = len(runs) * len(labels)
+    if len(body) != want:
+        return f"{len(body)} rows, expected {want} (runs {runs.start}..{runs.stop - 1} x " \
+               f"{len(labels)} controllers)"
+    for n, rec in enumerate(body):
+        i, lab = runs.start + n // len(labels), labels[n % len(labels)]
+        if len(rec) != ncols:
+            return f"row {n + 1} has {len(rec)} fields, expected {ncols}"
+        if rec[0] != str(i) or rec[1] != lab:
+            return (f"row {n + 1} is {rec[:2]!r}, expected run {i} of {lab!r} (runs "
+                    f"{runs.start}..{runs.stop - 1} x {', '.join(labels)}, each once)")
+    return None
+
+
+def _split_chunk(data: bytes, header: str) -> tuple[list[list[str]] | None, str | None]:
+    """(rows as lists of fields, None) of a chunk file's bytes, or (None, what is wrong)."""
+    try:
+        lines = data.decode().split("\n")
+    except UnicodeDecodeError:
+        return None, "not UTF-8 text"
+    if lines[0] != header:
+        return None, "bad header"
+    if lines[-1] != "":
+        return None, "the last line is cut"
+    return list(csv.reader(lines[1:-1])), None
+
+
+def _chunk_problem(plan: SweepPlan, chunk_dir: Path, ci: int, runs: range, labels,
+                   header: str) -> str | None:
+    """Why chunk ``ci`` cannot be kept (None when it checks out)."""
+    path, mpath = _chunk_paths(chunk_dir, ci)
+    if not path.exists():
+        return "missing"
+    try:
+        record = json.loads(mpath.read_text())
+        data = path.read_bytes()
+    except (OSError, ValueError):
+        return "no readable manifest"
+    if record != _chunk_record(plan, ci, runs, labels, data):
+        return "the manifest does not match the sweep or the file's sha256"
+    body, problem = _split_chunk(data, header)
+    return problem or _check_keys(body, runs, labels, header.count(",") + 1)
+
+
+def _remove_stale_temps(out_dir: Path) -> None:
+    """Temporary files of the sweep's own atomic writes left by a killed process."""
+    chunk_dir = out_dir / "chunks"
+    stale = list(chunk_dir.glob(".chunk_*.tmp"))
+    for name in ("runs.csv", "summary.json", "summary.md", "sweep.json", "scenario.toml"):
+        stale += out_dir.glob(f".{name}.*.tmp")
+    for f in stale:
+        f.unlink(missing_ok=True)
+
+
+@dataclass(frozen=True)
+class SweepColumns:
+    """A sweep's results as arrays: ``values[metric]`` and ``present[metric]`` are (controllers,
+    runs) float64 / bool arrays (a missing value is NaN and not present), ``status`` the
+    (controllers, runs) index into :data:`STATUSES` (-1: another status)."""
+
+    labels: tuple[str, ...]
+    values: dict[str, np.ndarray]
+    present: dict[str, np.ndarray]
+    status: np.ndarray
+
+    @classmethod
+    def empty(cls, labels, runs: int) -> SweepColumns:
+        shape = (len(labels), runs)
+        return cls(tuple(labels), {k: np.full(shape, np.nan) for k in METRIC_KEYS},
+                   {k: np.zeros(shape, dtype=bool) for k in METRIC_KEYS},
+                   np.full(shape, -1, dtype=np.int8))
+
+    @classmethod
+    def from_rows(cls, rows: list[dict]) -> SweepColumns:
+        """Columns of rows (dicts as :func:`read_rows` gives, runs numbered 0..n-1)."""
+        labels = tuple(dict.fromkeys(r["controller"] for r in rows))
+        order = {lab: i for i, lab in enumerate(labels)}
+        out = cls.empty(labels, max((r["run"] for r in rows), default=-1) + 1)
+        for r in rows:
+            j, i = order[r["controller"]], r["run"]
+            for k in METRIC_KEYS:
+                if r.get(k) is not None:
+                    out.values[k][j, i] = r[k]
+                    out.present[k][j, i] = True
+            out.status[j, i] = STATUSES.index(r["status"]) if r["status"] in STATUSES else -1
+        return out
+
+    @property
+    def runs(self) -> int:
+        return self.status.shape[1]
+
+    def metric(self, key: str, label: str) -> np.ndarray:
+        """The values of ``key`` that ``label`` has, in run order."""
+        j = self.labels.index(label)
+        return self.values[key][j][self.present[key][j]]
+
+    def fill(self, body: list[list[str]], runs: range, cols: list[str]) -> None:
+        """Store the parsed rows (run-major, controllers in order) of the runs ``runs``."""
+        shape = (len(runs), len(self.labels))
+        fields = list(zip(*body, strict=True)) if body else [()] * len(cols)
+        sl = slice(runs.start, runs.stop)
+        for k in METRIC_KEYS:
+            text = np.array(fields[cols.index(k)], dtype=str)
+            missing = text == ""
+            text[missing] = "nan"
+            self.values[k][:, sl] = text.astype(np.float64).reshape(shape).T
+            self.present[k][:, sl] = ~missing.reshape(shape).T
+        codes = {s: i for i, s in enumerate(STATUSES)}
+        st = np.array([codes.get(s, -1) for s in fields[cols.index("status")]], dtype=np.int8)
+        self.status[:, sl] = st.reshape(shape).T
+
+
+def _stream_chunks(plan: SweepPlan, chunk_dir: Path, cols: list[str], labels,
+                   sink) -> SweepColumns:
+    """Read every chunk in run order into columns, checking it holds exactly its runs x
+    controllers; ``sink(bytes)`` gets each chunk's rows (without the header)."""
+    header = _header(cols)
+    columns = SweepColumns.empty(labels, plan.runs)
+    for ci, runs in enumerate(plan.chunks()):
+        path, mpath = _chunk_paths(chunk_dir, ci)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise SweepIntegrityError(f"{path}: missing: runs {runs.start}..{runs.stop - 1} "
+                                      "have no results") from None
+        body, problem = _split_chunk(data, header)
+        problem = problem or _check_keys(body, runs, labels, len(cols))
+        if problem:
+            raise SweepIntegrityError(f"{path}: {problem}; every (run, controller) must "
+                                      "appear exactly once (rerun with --resume)")
+        columns.fill(body, runs, cols)
+        sink(data[len(header) + 1:])
+    return columns
+
+
+def _header(cols: list[str]) -> str:
+    return _rows_to_csv([], cols).rstrip("\n")
+
+
+def read_columns(path, block_runs: int = 4096) -> SweepColumns:
+    """The columns of a runs.csv file, read ``block_runs`` runs at a time (never one dict per
+    row); SweepIntegrityError unless it holds runs 0..n-1 x its controllers, each once."""
+    path = Path(path)
+    with open(path, "rb") as fh:
+        nrows = sum(block.count(b"\n") for block in iter(lambda: fh.read(1 << 22), b"")) - 1
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.reader(fh)
+        cols = next(reader, [])
+        first = list(itertools.islice(reader, 1))
+        if not first:
+            return SweepColumns.empty((), 0)
+        labels = [first[0][1]]
+        rec = next(reader, None)
+        while rec is not None and rec[0] == first[0][0]:
+            labels.append(rec[1])
+            first.append(rec)
+            rec = next(reader, None)
+        labels = tuple(labels)
+        rows = itertools.chain(first, [] if rec is None else [rec], reader)
+        columns = SweepColumns.empty(labels, nrows // len(labels))
+        for start in range(0, max(columns.runs, 1), block_runs):
+            runs = range(start, min(start + block_runs, columns.runs))
+            body = list(itertools.islice(rows, len(runs) * len(labels)))
+            problem = _check_keys(body, runs, labels, len(cols))
+            if problem:
+                raise SweepIntegrityError(f"{path}: {problem}")
+            columns.fill(body, runs, cols)
+        extra = next(rows, None)
+        if extra is not None or nrows % len(labels):
+            raise SweepIntegrityError(f"{path}: {nrows} rows are not whole runs x "
+                                      f"{len(labels)} controllers")
+    return columns
+
+
 def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None) -> dict:
+              progress: Callable[[int, int], None] | None = None,
+              scheduler_timeout: float = 10.0) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary.
 
     ``progress(done_runs, total_runs)`` is called after each chunk.  With ``scheduler`` (a Dask
-    distributed address, or a ``distributed.Client``) the chunks run on that cluster.
+    distributed address, or a ``distributed.Client``) the chunks run on that cluster;
+    :class:`SchedulerError` when it does not answer, or has no worker, within
+    ``scheduler_timeout`` seconds.  Chunks already on disk are kept when their manifest and
+    contents check out, else recomputed: ``summary["chunks"]``, ``["kept_chunks"]``,
+    ``["recomputed_chunks"]`` (found bad and redone) and ``["computed_chunks"]`` (all chunks
+    simulated by this call) count them.  An interrupt raises :class:`SweepInterrupted` once
+    every finished chunk is on disk.
     """
+    if not scheduler_timeout > 0:
+        raise ValueError(f"scheduler_timeout: must be > 0 s, got {scheduler_timeout}")
     out_dir = Path(out_dir)
     chunk_dir = out_dir / "chunks"
     spec = plan.spec  # validates
     manifest = {"fingerprint": plan.fingerprint, "runs": plan.runs, "seed": plan.seed,
-                "chunk_size": plan.chunk_size, "vary": sorted(spec.vary)}
+                "chunk_size": plan.chunk_size, "vary": sorted(spec.vary),
+                "data_files": dict(plan.data_files)}
     mpath = out_dir / "sweep.json"
     if mpath.exists():
         old = json.loads(mpath.read_text())
         if old.get("fingerprint") != plan.fingerprint:
             if resume:
-                raise ValueError(f"--resume: {out_dir} holds a different sweep (scenario, runs, "
-                                 "seed or chunk size changed); use a new --out")
+                raise ValueError(f"--resume: {out_dir} holds a different sweep (scenario, its "
+                                 "data files, runs, seed or chunk size changed); use a new --out")
             for f in chunk_dir.glob("chunk_*.csv"):
                 f.unlink()
     elif not resume:
         for f in chunk_dir.glob("chunk_*.csv"):
             f.unlink()
     chunk_dir.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(out_dir)
     atomic_write_json(mpath, manifest)
     atomic_write_text(out_dir / "scenario.toml", plan.scenario_toml)
     cols = _columns(spec)
+    header = _header(cols)
+    labels = tuple(plan.scenario.controllers)
     chunks = plan.chunks()
-    todo = [(ci, c) for ci, c in enumerate(chunks)
-            if not (chunk_dir / f"chunk_{ci:06d}.csv").exists()]
+    todo, bad = [], 0
+    for ci, c in enumerate(chunks):
+        problem = _chunk_problem(plan, chunk_dir, ci, c, labels, header)
+        if problem is not None:
+            todo.append((ci, c))
+            bad += problem != "missing"
     done_runs = plan.runs - sum(len(c) for _, c in todo)
-    if progress:
-        progress(done_runs, plan.runs)
+    done_chunks = len(chunks) - len(todo)
 
     def finish(ci: int, rows: list[dict]):
-        nonlocal done_runs
-        atomic_write_text(chunk_dir / f"chunk_{ci:06d}.csv", _rows_to_csv(rows, cols))
+        nonlocal done_runs, done_chunks
+        data = _chunk_bytes(rows, cols, labels)
+        path, rpath = _chunk_paths(chunk_dir, ci)
+        atomic_write_bytes(path, data)
+        atomic_write_json(rpath, _chunk_record(plan, ci, chunks[ci], labels, data))
         done_runs += len(chunks[ci])
+        done_chunks += 1
         if progress:
             progress(done_runs, plan.runs)
 
     t0 = time.perf_counter()
-    if scheduler is None:
-        for ci, c in todo:
-            finish(ci, compute_chunk(plan, c))
-    else:
-        _run_distributed(plan, todo, scheduler, finish)
-    elapsed = time.perf_counter() - t0
-    rows = []
-    for ci in range(len(chunks)):
-        rows += read_rows(chunk_dir / f"chunk_{ci:06d}.csv")
-    order = {label: i for i, label in enumerate(plan.scenario.controllers)}
-    rows.sort(key=lambda r: (r["run"], order[r["controller"]]))
-    atomic_write_text(out_dir / "runs.csv", _rows_to_csv(rows, cols))
-    summary = summarize(rows)
+    try:
+        if progress:
+            progress(done_runs, plan.runs)
+        if scheduler is None:
+            for ci, c in todo:
+                finish(ci, compute_chunk(plan, c))
+        elif todo:
+            _run_distributed(plan, todo, scheduler, finish, scheduler_timeout)
+        elapsed = time.perf_counter() - t0
+        summary = _aggregate(plan, out_dir, cols, labels)
+    except SweepInterrupted:
+        raise
+    except KeyboardInterrupt:
+        raise SweepInterrupted(done_chunks, len(chunks)) from None
     summary["elapsed_s"] = elapsed
     summary["runs"] = plan.runs
-    summary["worst"] = worst_runs(rows)
+    summary["chunks"] = len(chunks)
+    summary["kept_chunks"] = len(chunks) - len(todo)
+    summary["recomputed_chunks"] = bad
+    summary["computed_chunks"] = len(todo)
     atomic_write_json(out_dir / "summary.json", summary)
     atomic_write_text(out_dir / "summary.md", summary_markdown(summary))
     return summary
 
 
+def _aggregate(plan: SweepPlan, out_dir: Path, cols: list[str], labels) -> dict:
+    """runs.csv (streamed from the chunk files) and the summary (from column arrays)."""
+    with atomic_open(out_dir / "runs.csv") as fh:
+        fh.write((_header(cols) + "\n").encode())
+        columns = _stream_chunks(plan, out_dir / "chunks", cols, labels, fh.write)
+    summary = summarize_columns(columns)
+    summary["worst"] = worst_of_columns(columns)
+    return summary
+
+
 def worst_runs(rows: list[dict], key: str = "rms_position_error") -> dict[str, int | None]:
     """Per controller, the run with the largest ``key`` (a diverged run counts as worst)."""
+    return worst_of_columns(SweepColumns.from_rows(rows), key)
+
+
+def worst_of_columns(c: SweepColumns, key: str = "rms_position_error") -> dict[str, int | None]:
+    """Per controller, the run with the largest ``key``; the first diverged run if any."""
     worst: dict[str, int | None] = {}
-    for label in dict.fromkeys(r["controller"] for r in rows):
-        rs = [r for r in rows if r["controller"] == label]
-        div = [r for r in rs if r["status"] == "diverged"]
-        if div:
-            worst[label] = div[0]["run"]
+    for j, label in enumerate(c.labels):
+        div = np.flatnonzero(c.status[j] == STATUSES.index("diverged"))
+        if div.size:
+            worst[label] = int(div[0])
+        elif c.present[key][j].any():
+            worst[label] = int(np.argmax(np.where(c.present[key][j], c.values[key][j],
+                                                  -np.inf)))
         else:
-            worst[label] = max(rs, key=lambda r: r[key])["run"] if rs else None
+            worst[label] = None
     return worst
 
 
@@ -338,37 +671,58 @@ def worst_run_results(plan: SweepPlan, worst: dict[str, int | None]) -> dict:
     for label, idx in worst.items():
         if idx is None:
             continue
-        sc, _ = run_scenario_of(plan.base_data, plan.spec, plan.seed, idx)
+        sc, _ = plan.run_scenario(idx)
         out[label] = (idx, simulate(sc.setups([label])[0]))
     return out
 
 
-def _run_distributed(plan: SweepPlan, todo, scheduler, finish) -> None:
+def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -> None:
     try:
         from distributed import Client, as_completed
     except ImportError:
         raise ImportError("--scheduler needs Dask distributed: pip install "
                           "'smctrack[distributed]'") from None
-    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    own = not isinstance(scheduler, Client)
+    if own:
+        try:
+            client = Client(scheduler, timeout=timeout)
+        except (OSError, TimeoutError):
+            raise SchedulerError(f"cannot connect to the Dask scheduler {scheduler} within "
+                                 f"{timeout:g} s") from None
+    else:
+        client = scheduler
+    futures = {}
     try:
+        try:
+            client.wait_for_workers(1, timeout=timeout)
+        except TimeoutError:
+            addr = scheduler if own else client.scheduler.address
+            raise SchedulerError(f"the Dask scheduler {addr} has no "
+                                 f"workers (none joined within {timeout:g} s)") from None
         futures = {client.submit(compute_chunk, plan, list(c), pure=False): ci
                    for ci, c in todo}
         for fut in as_completed(futures):
             finish(futures[fut], fut.result())
     finally:
-        if not isinstance(scheduler, Client):
+        if futures:
+            client.cancel(list(futures))
+        if own:
             client.close()
 
 
 def summarize(rows: list[dict]) -> dict:
     """mean, p5, p50, p95 of every metric per controller, and the status counts."""
+    return summarize_columns(SweepColumns.from_rows(rows))
+
+
+def summarize_columns(c: SweepColumns) -> dict:
+    """:func:`summarize` of columns (the same numbers, without one dict per row)."""
     out: dict = {"controllers": {}}
-    for label in dict.fromkeys(r["controller"] for r in rows):
-        rs = [r for r in rows if r["controller"] == label]
-        entry = {"status": {s: sum(r["status"] == s for r in rs)
-                            for s in ("ok", "saturated", "diverged")}}
+    for j, label in enumerate(c.labels):
+        entry = {"status": {s: int(np.count_nonzero(c.status[j] == i))
+                            for i, s in enumerate(STATUSES)}}
         for k in METRIC_KEYS:
-            vals = np.array([r[k] for r in rs if r[k] is not None], dtype=float)
+            vals = c.values[k][j][c.present[k][j]]
             if vals.size == 0:
                 entry[k] = None
                 continue
