@@ -588,13 +588,7 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
     labels = tuple(plan.scenario.controllers)
     chunks = plan.chunks()
     todo, bad = [], 0
-    for ci, c in enumerate(chunks):
-        problem = _chunk_problem(plan, chunk_dir, ci, c, labels, header)
-        if problem is not None:
-            todo.append((ci, c))
-            bad += problem != "missing"
-    done_runs = plan.runs - sum(len(c) for _, c in todo)
-    done_chunks = len(chunks) - len(todo)
+    done_runs = done_chunks = 0  # known good on disk (verified, or written by this call)
 
     def finish(ci: int, rows: list[dict]):
         nonlocal done_runs, done_chunks
@@ -607,10 +601,18 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
         if progress:
             progress(done_runs, plan.runs)
 
-    t0 = time.perf_counter()
     try:
+        for ci, c in enumerate(chunks):
+            problem = _chunk_problem(plan, chunk_dir, ci, c, labels, header)
+            if problem is None:
+                done_runs += len(c)
+                done_chunks += 1
+            else:
+                todo.append((ci, c))
+                bad += problem != "missing"
         if progress:
             progress(done_runs, plan.runs)
+        t0 = time.perf_counter()
         if scheduler is None:
             for ci, c in todo:
                 finish(ci, compute_chunk(plan, c))
@@ -618,18 +620,18 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
             _run_distributed(plan, todo, scheduler, finish, scheduler_timeout)
         elapsed = time.perf_counter() - t0
         summary = _aggregate(plan, out_dir, cols, labels)
+        summary["elapsed_s"] = elapsed
+        summary["runs"] = plan.runs
+        summary["chunks"] = len(chunks)
+        summary["kept_chunks"] = len(chunks) - len(todo)
+        summary["recomputed_chunks"] = bad
+        summary["computed_chunks"] = len(todo)
+        atomic_write_json(out_dir / "summary.json", summary)
+        atomic_write_text(out_dir / "summary.md", summary_markdown(summary))
     except SweepInterrupted:
         raise
     except KeyboardInterrupt:
         raise SweepInterrupted(done_chunks, len(chunks)) from None
-    summary["elapsed_s"] = elapsed
-    summary["runs"] = plan.runs
-    summary["chunks"] = len(chunks)
-    summary["kept_chunks"] = len(chunks) - len(todo)
-    summary["recomputed_chunks"] = bad
-    summary["computed_chunks"] = len(todo)
-    atomic_write_json(out_dir / "summary.json", summary)
-    atomic_write_text(out_dir / "summary.md", summary_markdown(summary))
     return summary
 
 
