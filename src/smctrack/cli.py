@@ -341,9 +341,13 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
               help="keep the finished (verified) chunks of an interrupted run of the same sweep")
 @_overwrite_option
 @click.option("--scheduler", default=None, help="Dask distributed scheduler address")
+@click.option("--scheduler-timeout", type=click.FloatRange(0, 3600, min_open=True), default=10.0,
+              show_default=True,
+              help="seconds to wait for the Dask scheduler to answer and for a worker to join")
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_guard
-def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, scheduler, figures):
+def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, scheduler,
+          scheduler_timeout, figures):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table."""
     from rich.progress import (
         BarColumn,
@@ -357,7 +361,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
     from .outdir import output_folder
     from .scenario import dump_scenario
     from .study import resolve_scenario
-    from .sweep import SweepPlan, read_rows, run_sweep, summary_markdown, worst_run_results
+    from .sweep import SweepPlan, read_columns, run_sweep, summary_markdown, worst_run_results
 
     sc = resolve_scenario(scenario)
     if sc.sweep is None:
@@ -382,13 +386,17 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
         with output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite,
                            resume=resume):
             summary = run_sweep(plan, out_dir, resume=resume, scheduler=scheduler,
-                                progress=progress)
+                                progress=progress, scheduler_timeout=scheduler_timeout)
             if figures:
                 from .plots import sweep_figures
 
-                rows = read_rows(Path(out_dir) / "runs.csv")
-                sweep_figures(rows, worst_run_results(plan, summary["worst"]), out_dir)
+                columns = read_columns(Path(out_dir) / "runs.csv")
+                sweep_figures(columns, worst_run_results(plan, summary["worst"]), out_dir)
     click.echo(summary_markdown(summary))
+    if resume:
+        con.print(f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"
+                  + (f" ({summary['recomputed_chunks']} damaged ones recomputed)"
+                     if summary["recomputed_chunks"] else ""))
     _parquet_note("runs.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 

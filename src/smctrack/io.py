@@ -15,8 +15,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
-           "json_safe"]
+__all__ = ["atomic_path", "atomic_open", "atomic_write_bytes", "atomic_write_text",
+           "atomic_write_json", "json_safe"]
 
 
 def _new_file_mode(path: Path) -> int:
@@ -72,6 +72,16 @@ def _atomic_write_unchecked(path, data: bytes) -> Path:
     with atomic_path(path, _checked=False) as tmp:
         tmp.write_bytes(data)
     return Path(path)
+
+
+@contextlib.contextmanager
+def atomic_open(path) -> Iterator:
+    """A binary file handle for streaming a large file into ``path`` atomically: written to a
+    temporary name and renamed when the block ends; removed, ``path`` untouched, on any error
+    (checked and recorded as :func:`atomic_path` describes)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        yield fh
+        fh.flush()
 
 
 def atomic_write_text(path, text: str) -> Path:
