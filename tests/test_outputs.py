@@ -252,9 +252,11 @@ def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word)
     assert last.startswith(f"{word}: kept ") and last.endswith(
         " of 1000 chunks; rerun with --resume to finish"), last
     kept = int(last.split()[2])
-    assert kept == len(list(out.glob("chunks/chunk_*.csv"))) >= 2
+    # chunks with their manifests (a chunk written just before the signal may lack its own)
+    assert kept >= 2 and kept == len(list(out.glob("chunks/chunk_*.json")))
     assert (out / MARKER_NAME).is_file() and "Traceback" not in err
     res = _run("sweep", sweep_file, "--out", out, "--runs", 4000, "--chunk-size", 4,
                "--no-figures", "--resume")
     assert res.exit_code == 0, res.output
+    assert f"kept {kept} of 1000 chunks" in res.output
     assert not (out / MARKER_NAME).exists()

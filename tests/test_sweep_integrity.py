@@ -194,7 +194,7 @@ def test_interrupt_raises_sweep_interrupted_with_the_chunks_on_disk(toml, tmp_pa
 
 def test_resume_removes_temporary_files_of_a_killed_sweep(done, toml, tmp_path):
     out = _copy(done, tmp_path)
-    for f in (out / "chunks" / ".chunk_000001.csv.abc123.tmp", out / ".runs.csv.xyz.tmp"):
+    for f in (out / "chunks" / ".chunk_000001.csv.abc12345.tmp", out / ".runs.csv.xyz_9876.tmp"):
         f.write_text("half")
     run_sweep(SweepPlan(toml, 6, 5, chunk_size=2), out, resume=True)
     assert not list(out.rglob("*.tmp"))

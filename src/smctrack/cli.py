@@ -122,17 +122,26 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt as exc:
-            code, what = (143, "terminated") if isinstance(exc, _Terminated) else (130,
-                                                                                  "interrupted")
-            click.echo(f"{what}: {_interrupt_note(exc)}", err=True)
+            chain = _chain(exc)  # (a sweep re-raises the signal's exception as SweepInterrupted)
+            term = any(isinstance(e, _Terminated) for e in chain)
+            code, what = (143, "terminated") if term else (130, "interrupted")
+            click.echo(f"{what}: {_interrupt_note(chain)}", err=True)
             raise click.exceptions.Exit(code) from None
         finally:
             signal.signal(signal.SIGTERM, previous)
 
 
-def _interrupt_note(exc: BaseException) -> str:
-    ctx = exc.__context__ if not hasattr(exc, "done_chunks") else exc
-    for e in (exc, ctx):
+def _chain(exc: BaseException | None) -> list[BaseException]:
+    """``exc`` and the exceptions it was raised from or during."""
+    out: list[BaseException] = []
+    while exc is not None and exc not in out:
+        out.append(exc)
+        exc = exc.__cause__ or exc.__context__
+    return out
+
+
+def _interrupt_note(chain: list[BaseException]) -> str:
+    for e in chain:
         if hasattr(e, "done_chunks"):
             return (f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to "
                     "finish")
@@ -395,7 +404,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
     click.echo(summary_markdown(summary))
     if resume:
         con.print(f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"
-                  + (f" ({summary['recomputed_chunks']} damaged ones recomputed)"
+                  + (f" ({summary['recomputed_chunks']} incomplete or damaged, recomputed)"
                      if summary["recomputed_chunks"] else ""))
     _parquet_note("runs.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
