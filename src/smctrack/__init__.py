@@ -12,6 +12,7 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
+from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
 from .actuation import MotorParams, NoiseParams
 from .batch import simulate_batch
 from .claims import evaluate_claims

@@ -1,0 +1,161 @@
+"""Where numba caches smctrack's compiled kernels, and when that cache is stale.
+
+numba keys its on-disk cache of a function on the function's own source file only, so a kernel
+that inlines a law from another module (``smc.py`` into ``simulate.py``) would keep running the
+old law after that module is edited.  smctrack therefore registers a cache locator for its own
+functions that files every kernel under a directory named by a hash of *all* kernel sources: the
+modules that define numba functions and, transitively, the package modules they import (whose
+constants and functions are compiled into the kernels).  Editing any of them selects a new, empty
+directory, so everything is recompiled once; editing anything else (the CLI, plots, reports)
+keeps the cache.
+
+The cache lives outside the source tree, in ``$SMCTRACK_CACHE_DIR`` when set, else in
+``$NUMBA_CACHE_DIR/smctrack`` when that is set, else in the user cache directory
+(``~/.cache/smctrack`` on Linux).  Old hash directories are never read again and may be deleted.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import hashlib
+import os
+from pathlib import Path
+
+from numba.core import caching, config
+from numba.misc.appdirs import AppDirs
+
+__all__ = ["PACKAGE_DIR", "cache_root", "kernel_sources", "kernel_hash", "cache_dir",
+           "install", "needs_compile"]
+
+#: the directory of the smctrack package whose kernels this module caches
+PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+def cache_root() -> Path:
+    """The folder that holds one sub-folder of compiled kernels per kernel-source hash."""
+    if os.environ.get("SMCTRACK_CACHE_DIR"):
+        return Path(os.environ["SMCTRACK_CACHE_DIR"]).expanduser()
+    if config.CACHE_DIR:
+        return Path(config.CACHE_DIR) / "smctrack"
+    return Path(AppDirs(appname="smctrack", appauthor=False).user_cache_dir)
+
+
+def _imports(path: Path) -> tuple[bool, set[str]]:
+    """(whether ``path`` imports numba, the package modules it imports: ``from .x import y``,
+    ``from . import x``), at any depth of the file."""
+    uses_numba, local = False, set()
+    for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
+        if isinstance(node, ast.Import):
+            uses_numba |= any(a.name.split(".")[0] == "numba" for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                uses_numba |= (node.module or "").split(".")[0] == "numba"
+            elif node.level == 1 and node.module:
+                local.add(node.module.split(".")[0])
+            elif node.level == 1:
+                local.update(a.name for a in node.names)
+    return uses_numba, local
+
+
+def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
+    """The package's .py files that import numba (they define the kernels; this module aside)
+    and the package modules they import, transitively; sorted."""
+    files = {p.stem: p for p in package_dir.glob("*.py")}
+    parsed = {name: _imports(p) for name, p in files.items()}
+    todo = [name for name, (numba, _) in parsed.items() if numba and name != "jitcache"]
+    seen: set[str] = set()
+    while todo:
+        name = todo.pop()
+        if name not in seen:
+            seen.add(name)
+            todo += [m for m in parsed[name][1] if m in files and m not in seen]
+    return sorted(files[name] for name in seen)
+
+
+@functools.cache
+def _hash_of(package_dir: Path, stamps: tuple) -> str:
+    h = hashlib.sha256()
+    for p in kernel_sources(package_dir):
+        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
+    """16 hex digits of SHA-256 over the names and contents of :func:`kernel_sources`
+    (recomputed when a file of the package changes size or modification time)."""
+    stamps = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size)
+                   for p in sorted(package_dir.glob("*.py")))
+    return _hash_of(package_dir, stamps)
+
+
+def cache_dir(package_dir: Path = PACKAGE_DIR) -> Path:
+    """The folder of the compiled kernels of the current sources."""
+    return cache_root() / kernel_hash(package_dir)
+
+
+class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLocator):
+    """numba cache locator for functions defined in the smctrack package: the cache folder and
+    the source stamp are the hash of all kernel sources (:func:`kernel_hash`)."""
+
+    def __init__(self, py_func, py_file):
+        self._py_file = py_file
+        self._lineno = py_func.__code__.co_firstlineno
+        self._package = Path(py_file).resolve().parent
+        self._cache_path = str(cache_dir(self._package))
+
+    def get_cache_path(self):
+        return self._cache_path
+
+    def get_source_stamp(self):
+        return kernel_hash(self._package)
+
+    @classmethod
+    def from_function(cls, py_func, py_file):
+        p = Path(py_file)
+        if not (p.is_file() and (p.parent / "jitcache.py").is_file()
+                and p.parent.name == "smctrack"):
+            return None  # not one of our modules: numba's own locators decide
+        return super().from_function(py_func, py_file)
+
+
+def install() -> None:
+    """Put :class:`KernelCacheLocator` first in numba's locator list (idempotent).  Must run
+    before the package's ``@njit(cache=True)`` functions are defined: importing this module
+    does it, and ``smctrack/__init__`` imports it first."""
+    classes = caching.CacheImpl._locator_classes
+    if not any(c.__name__ == KernelCacheLocator.__name__
+               and c.__module__ == KernelCacheLocator.__module__ for c in classes):
+        classes.insert(0, KernelCacheLocator)
+
+
+install()
+
+
+def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool:
+    """Whether calling ``dispatcher`` will compile rather than load from memory or disk.
+
+    True unless it already holds a compiled overload in memory or its on-disk index has an
+    entry for this machine (codegen magic tuple) and this bytecode.  ``literals`` (argument
+    position -> value) restricts the match to specialisations on those literal values
+    (``numba.literally`` kernels).  The argument types of smctrack's kernels are fixed by
+    their callers (float64 arrays, int64, float64), so any entry for the machine is the
+    signature the call needs.
+    """
+    literals = literals or {}
+
+    def matches(sig) -> bool:
+        return all(getattr(sig[i], "literal_value", None) == v for i, v in literals.items())
+
+    if any(matches(sig) for sig in dispatcher.overloads):
+        return False
+    cache = getattr(dispatcher, "_cache", None)
+    if cache is None or not hasattr(cache, "_cache_file"):
+        return True
+    try:
+        index = cache._cache_file._load_index()
+    except (OSError, EOFError, ValueError):  # pragma: no cover - unreadable index
+        return True
+    magic = dispatcher.targetctx.codegen().magic_tuple()
+    code = hashlib.sha256(dispatcher.py_func.__code__.co_code).hexdigest()
+    return not any(key[1] == magic and key[2][0] == code and matches(key[0]) for key in index)

@@ -1,0 +1,68 @@
+"""The kernel cache follows the kernel sources: an edited law runs as edited, never stale."""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import smctrack
+from smctrack import jitcache
+
+PROBE = """
+import smctrack as st
+from smctrack import jitcache
+from smctrack.simulate import _closed_loop
+print(jitcache.cache_dir())
+r = st.simulate(st.Setup(controller=st.CTCParams(), final_time=0.2))
+print(repr(float(abs(r.torque).sum())))
+print(jitcache.needs_compile(_closed_loop))
+"""
+
+CTC_LINE = "return eps2 + (kp / kd) * eps1, kd * eps2 + kp * eps1, z"
+
+
+def _probe(pkg_parent: Path, env: dict) -> list[str]:
+    out = subprocess.run([sys.executable, "-c", PROBE], env={**env, "PYTHONPATH": str(pkg_parent)},
+                         capture_output=True, text=True, timeout=600, cwd=pkg_parent)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
+
+
+def test_editing_a_law_in_a_copy_of_the_package_recompiles(tmp_path):
+    src = Path(smctrack.__file__).parent
+    pkg = tmp_path / "smctrack"
+    shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    before = _probe(tmp_path, env)
+    smc = pkg / "smc.py"
+    text = smc.read_text()
+    assert CTC_LINE in text
+    # the CTC law now commands no acceleration: different torques
+    smc.write_text(text.replace(CTC_LINE, CTC_LINE.replace("kd * eps2 + kp * eps1",
+                                                           "0.0 * (kd * eps2 + kp * eps1)")))
+    after = _probe(tmp_path, env)
+    assert before[0] != after[0]                     # another cache folder ...
+    assert before[1] != after[1]                     # ... and the edited law's torques
+    assert after[2] == "False"                       # the compiled overload is in memory
+    assert not (pkg / "__pycache__").exists() or not list((pkg / "__pycache__").glob("*.nbi"))
+
+
+def test_kernel_sources_hold_the_laws_and_not_the_cli():
+    names = {p.name for p in jitcache.kernel_sources()}
+    assert {"smc.py", "simulate.py", "soa.py", "robot.py", "vmath.py", "result.py"} <= names
+    assert not names & {"cli.py", "plots.py", "report.py", "jitcache.py", "__init__.py"}
+
+
+def test_cache_root_is_overridable(monkeypatch, tmp_path):
+    monkeypatch.setenv("SMCTRACK_CACHE_DIR", str(tmp_path / "c"))
+    assert jitcache.cache_root() == tmp_path / "c"
+    assert jitcache.cache_dir().parent == tmp_path / "c"
+
+
+def test_the_package_kernels_are_cached_outside_the_source_tree():
+    from smctrack.simulate import _closed_loop
+
+    path = Path(_closed_loop._cache.cache_path)
+    assert path == jitcache.cache_dir()
+    assert Path(smctrack.__file__).parent not in path.parents
