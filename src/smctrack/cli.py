@@ -70,13 +70,71 @@ def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
     return notes
 
 
+def _compile_notice(con, scenario, batch: bool = False) -> None:
+    """Say so before a run that must first compile its kernels (first run of these sources)."""
+    from .jitcache import compile_estimate
+
+    seconds = compile_estimate(scenario, batch=batch)
+    if seconds > 0:
+        con.print(f"compiling kernels (first run only, about {seconds:.0f} s)")
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="smctrack")
 def main():
-    """smctrack: sliding-mode path tracking of wheeled mobile robots."""
+    """smctrack: sliding-mode path tracking of wheeled mobile robots.
+
+    SCENARIO is a TOML file or the name of a built-in scenario (smctrack scenarios lists them).
+    Every command writes only into its --out folder; bad input gives one "error:" line per
+    problem and exit status 2.
+
+    \b
+    Examples:
+      smctrack scenarios                         # the built-in scenarios
+      smctrack show paper > my.toml              # a complete scenario file to edit
+      smctrack reproduce --out out/reproduce     # the paper's study
+      smctrack simulate my.toml --out out/my     # every controller of a scenario
+      smctrack compare realistic --out out/cmp   # controllers x paths, ranked
+      smctrack sweep paper --runs 200 --out out/sweep
+      smctrack animate paper --out run.gif --controller tntsm
+
+    Run "smctrack COMMAND --help" for the options of a command.
+    """
 
 
-@main.command()
+@main.command(short_help="List the built-in scenarios, one line each.")
+def scenarios():
+    """List the built-in scenarios (name and description), one line each.
+
+    \b
+    Example:
+      smctrack scenarios
+    """
+    from .study import builtin_descriptions
+
+    items = builtin_descriptions()
+    width = max(map(len, items))
+    for name, description in items.items():
+        click.echo(f"{name:<{width}}  {description}")
+
+
+@main.command(short_help="Print a built-in scenario's TOML file.")
+@click.argument("name")
+@_guard
+def show(name):
+    """Print the TOML file of the built-in scenario NAME, exactly as shipped (with its comments),
+    ready to redirect into a file and edit.
+
+    \b
+    Example:
+      smctrack show paper > my.toml && smctrack simulate my.toml --out out/my
+    """
+    from .study import builtin_scenario_text
+
+    click.echo(builtin_scenario_text(name), nl=False)
+
+
+@main.command(short_help="Run every controller of a scenario.")
 @click.argument("scenario")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               required=True, help="output folder")
@@ -85,12 +143,20 @@ def main():
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
 @_guard
 def simulate(scenario, out_dir, signals, figures):
-    """Run every controller of SCENARIO (a .toml file or a built-in name)."""
+    """Run every controller of SCENARIO (a .toml file or a built-in name): metrics.json,
+    a metrics table and Figs. 2-7 style plots in --out.
+
+    \b
+    Examples:
+      smctrack simulate paper --out out/paper
+      smctrack simulate my.toml --out out/my --signals --no-figures
+    """
     from .report import metrics_table_markdown
     from .study import metrics_document, resolve_scenario, run_scenario, write_run_outputs
 
     con = _console()
     sc = resolve_scenario(scenario)
+    _compile_notice(con, sc)
     t0 = time.perf_counter()
     results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
     write_run_outputs(sc, results, out_dir, signals=signals)
@@ -105,7 +171,7 @@ def simulate(scenario, out_dir, signals, figures):
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
-@main.command()
+@main.command(short_help="Reproduce the paper's study (Table I, Figs. 2-7, claims).")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               default=Path("out/reproduce"), show_default=True, help="output folder")
 @click.option("--scenario", default="paper", show_default=True,
@@ -115,7 +181,14 @@ def simulate(scenario, out_dir, signals, figures):
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
 @_guard
 def reproduce(out_dir, scenario, sensitivity, signals):
-    """Reproduce the paper's simulation study: Table I, Figs. 2-7, claims, sensitivity."""
+    """Reproduce the paper's simulation study: Table I, Figs. 2-7, the claims with verdicts,
+    the sensitivity study and report.html, in --out.
+
+    \b
+    Examples:
+      smctrack reproduce --out out/reproduce
+      smctrack reproduce --scenario my.toml --out out/mine --no-sensitivity
+    """
     from .claims import claims_markdown
     from .study import reproduce as run
     from .study import resolve_scenario
@@ -138,6 +211,7 @@ def reproduce(out_dir, scenario, sensitivity, signals):
                 _fail([f"{scenario}: {ln.removeprefix(f'{sc.name} (changed): ')} (in the "
                        f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
                        for ln in exc.lines])
+    _compile_notice(con, sc)
     res = run(out_dir, sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"),
               sensitivity=sensitivity, signals=signals)
     table = (Path(out_dir) / "table.md").read_text()
@@ -148,7 +222,7 @@ def reproduce(out_dir, scenario, sensitivity, signals):
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
-@main.command()
+@main.command(short_help="Rank controllers x trajectories ([compare] table).")
 @click.argument("scenario")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
               required=True, help="output folder")
@@ -156,12 +230,20 @@ def reproduce(out_dir, scenario, sensitivity, signals):
               help="path overlays per trajectory and a bar chart per metric")
 @_guard
 def compare(scenario, out_dir, figures):
-    """Run SCENARIO's controllers x trajectories ([compare] table) and rank them."""
+    """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
+    ranking.csv, compare.json, figures and report.html in --out.
+
+    \b
+    Examples:
+      smctrack compare realistic --out out/compare
+      smctrack compare library --out out/library --no-figures
+    """
     from .compare import compare as run
     from .study import resolve_scenario
 
     con = _console()
     sc = resolve_scenario(scenario)
+    _compile_notice(con, sc)
     t0 = time.perf_counter()
     res = run(sc, out_dir, progress=lambda m: con.print(f"[dim]{m}[/dim]"), figures=figures)
     md = (Path(out_dir) / "ranking.md").read_text()
@@ -171,7 +253,7 @@ def compare(scenario, out_dir, figures):
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 
-@main.command()
+@main.command(short_help="Animate a saved run or a scenario (GIF, MP4, PNG).")
 @click.argument("source")
 @click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=Path),
               required=True, help="FILE.gif or FILE.mp4 (FILE.png with --still)")
@@ -185,12 +267,21 @@ def compare(scenario, out_dir, figures):
               help="number of frames, spread evenly over the run")
 @click.option("--fps", type=click.FloatRange(0, 120, min_open=True), default=20.0,
               show_default=True, help="frames per second of the animation")
-@click.option("--dpi", type=click.FloatRange(10, 600), default=100.0, show_default=True)
+@click.option("--dpi", type=click.FloatRange(10, 600), default=100.0, show_default=True,
+              help="resolution of the frames in dots per inch (pixels = figure inches x dpi)")
 @click.option("--still", "still_t", type=float, default=None,
               help="write only the frame at this time [s], as a PNG")
 @_guard
 def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t):
-    """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario."""
+    """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
+    of which one controller is simulated.  .mp4 needs ffmpeg.
+
+    \b
+    Examples:
+      smctrack animate paper --out tntsm.gif --controller tntsm
+      smctrack animate realistic --out eight.mp4 --trajectory eight --fps 30
+      smctrack animate out/paper/signals_ntsm.npz --out ntsm.png --still 10
+    """
     from . import animate as anim
 
     con = _console()
@@ -224,6 +315,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     from .study import resolve_scenario
 
     sc = resolve_scenario(source)
+    _compile_notice(con, sc)
     label = controller or next(iter(sc.controllers))
     if label not in sc.controllers:
         raise ValueError(f"controller: '{label}' is not in the scenario "
@@ -244,7 +336,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     return simulate(setup), sc.robot
 
 
-@main.command()
+@main.command(short_help="Monte-Carlo sweep over a scenario's [sweep.vary] table.")
 @click.argument("scenario")
 @click.option("--runs", type=click.IntRange(1, 10_000_000), default=None,
               help="number of runs (default: the scenario's sweep.runs)")
@@ -259,7 +351,15 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_guard
 def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures):
-    """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table."""
+    """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table: runs.csv,
+    summary.md, summary.json and figures in --out, streamed in chunks (--resume continues).
+
+    \b
+    Examples:
+      smctrack sweep paper --runs 200 --out out/sweep
+      smctrack sweep realistic --runs 10000 --seed 7 --out out/big
+      smctrack sweep realistic --runs 10000 --seed 7 --out out/big --resume
+    """
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -279,6 +379,8 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, scheduler, figures)
     plan = SweepPlan(dump_scenario(sc), runs or sc.sweep.runs,
                      sc.sweep.seed if seed is None else seed, chunk_size)
     con = _console()
+    if scheduler is None:  # a cluster's workers compile on their own
+        _compile_notice(con, sc, batch=True)
     columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(), TextColumn("ETA"),
                TimeRemainingColumn())

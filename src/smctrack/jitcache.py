@@ -26,7 +26,7 @@ from numba.core import caching, config
 from numba.misc.appdirs import AppDirs
 
 __all__ = ["PACKAGE_DIR", "cache_root", "kernel_sources", "kernel_hash", "cache_dir",
-           "install", "needs_compile"]
+           "install", "needs_compile", "compile_estimate", "COMPILE_SECONDS"]
 
 #: the directory of the smctrack package whose kernels this module caches
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -159,3 +159,35 @@ def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool
     magic = dispatcher.targetctx.codegen().magic_tuple()
     code = hashlib.sha256(dispatcher.py_func.__code__.co_code).hexdigest()
     return not any(key[1] == magic and key[2][0] == code and matches(key[0]) for key in index)
+
+
+#: measured cold compile times [s] on 2 shared cores (numba 0.68): the closed loop of
+#: ``simulate`` 9 s; the first structure-of-arrays batch specialisation 11 s, each further 6 s
+COMPILE_SECONDS = {"closed_loop": 9.0, "soa_first": 11.0, "soa_next": 6.0}
+
+
+def compile_estimate(scenario, batch: bool = False) -> float:
+    """Seconds of kernel compilation that running ``scenario`` will take before its first
+    result (0.0 when every kernel it needs is compiled in memory or cached on disk).
+
+    Single runs (``simulate``, ``reproduce``, ``compare``, ``animate``) need the closed loop;
+    with ``batch`` (``sweep``) each controller also needs its batch specialisation (controller
+    kind, disturbance frame, motor, switching function).
+    """
+    from .simulate import _closed_loop
+    from .smc import CONTROLLERS, G_SWITCH
+    from .soa import _soa_block
+
+    seconds = COMPILE_SECONDS["closed_loop"] if needs_compile(_closed_loop) else 0.0
+    if batch:
+        pending = set()
+        for setup in scenario.setups():
+            constants = {8: CONTROLLERS[setup.controller.kind].code,
+                         11: setup.disturbance.frame_code, 17: setup.motor is not None,
+                         18: int(setup.controller.as_array()[G_SWITCH])}
+            if needs_compile(_soa_block, constants):
+                pending.add(tuple(constants.values()))
+        if pending:
+            seconds += COMPILE_SECONDS["soa_first"] + COMPILE_SECONDS["soa_next"] * (
+                len(pending) - 1)
+    return seconds

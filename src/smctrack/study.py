@@ -16,6 +16,8 @@ from .simulate import simulate
 
 __all__ = [
     "builtin_scenario",
+    "builtin_scenario_text",
+    "builtin_descriptions",
     "BUILTIN_SCENARIOS",
     "run_scenario",
     "write_run_outputs",
@@ -55,6 +57,22 @@ def builtin_scenario(name: str) -> Scenario:
         raise ValueError(f"scenario: no built-in scenario '{name}' (known: {BUILTIN_SCENARIOS})")
     with resources.as_file(path) as p:
         return load_scenario(p)
+
+
+def builtin_scenario_text(name: str) -> str:
+    """The TOML text of a built-in scenario, exactly as shipped (comments included); loading
+    it gives :func:`builtin_scenario` ``(name)``."""
+    path = _scenario_dir() / f"{name}.toml"
+    if name not in BUILTIN_SCENARIOS or not path.is_file():
+        raise ValueError(f"scenario: no built-in scenario '{name}' (known: "
+                         f"{', '.join(BUILTIN_SCENARIOS)})")
+    return path.read_text(encoding="utf-8")
+
+
+def builtin_descriptions() -> dict[str, str]:
+    """name -> the ``description`` of each built-in scenario, in :data:`BUILTIN_SCENARIOS`
+    order."""
+    return {name: builtin_scenario(name).description for name in BUILTIN_SCENARIOS}
 
 
 def resolve_scenario(name_or_path) -> Scenario:

@@ -1,0 +1,155 @@
+"""A newcomer's view of the command line: help, examples, built-in scenarios, compile notice."""
+
+import subprocess
+import sys
+
+import click
+import pytest
+from click.testing import CliRunner
+
+from smctrack import builtin_scenario, dump_scenario, load_scenario
+from smctrack.cli import main
+from smctrack.study import BUILTIN_SCENARIOS, _scenario_dir
+
+
+def _commands():
+    return sorted(main.commands.items())
+
+
+def test_every_option_of_every_command_has_help():
+    missing = [f"{name} {p.opts[0]}" for name, cmd in _commands() for p in cmd.params
+               if isinstance(p, click.Option) and not (p.help or "").strip()]
+    assert missing == []
+
+
+@pytest.mark.parametrize("name", sorted(main.commands))
+def test_every_command_has_an_example_in_its_help(name):
+    res = CliRunner().invoke(main, [name, "--help"])
+    assert res.exit_code == 0, res.output
+    assert "Example" in res.output and f"smctrack {name}" in res.output
+
+
+def test_top_level_help_lists_whole_summaries_and_examples():
+    res = CliRunner().invoke(main, ["--help"])
+    assert res.exit_code == 0
+    commands = res.output.split("Commands:", 1)[1]
+    assert "..." not in commands
+    for name in main.commands:
+        assert f"\n  {name} " in commands
+    assert "Examples:" in res.output and "smctrack show paper > my.toml" in res.output
+    # click truncates a summary at the first ". ": every one is a whole sentence
+    for name, cmd in _commands():
+        short = cmd.get_short_help_str(limit=200)
+        assert short.endswith("."), (name, short)
+
+
+def test_builtin_list_matches_the_shipped_files():
+    shipped = {p.name.removesuffix(".toml") for p in _scenario_dir().iterdir()
+               if p.name.endswith(".toml")}
+    assert shipped == set(BUILTIN_SCENARIOS)
+
+
+def test_scenarios_lists_every_builtin_with_its_description():
+    res = CliRunner().invoke(main, ["scenarios"])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert len(lines) == len(BUILTIN_SCENARIOS)
+    for name, line in zip(BUILTIN_SCENARIOS, lines, strict=True):
+        assert line.split()[0] == name
+        assert line.split(None, 1)[1].strip() == builtin_scenario(name).description
+
+
+@pytest.mark.parametrize("name", BUILTIN_SCENARIOS)
+def test_show_prints_the_file_and_it_loads_to_the_same_scenario(name, tmp_path, monkeypatch):
+    res = CliRunner().invoke(main, ["show", name])
+    assert res.exit_code == 0, res.output
+    assert res.output == (_scenario_dir() / f"{name}.toml").read_text(encoding="utf-8")
+    f = tmp_path / f"{name}.toml"
+    f.write_text(res.output, encoding="utf-8")
+    if name == "library":  # its CSV path is relative to the scenario file
+        (tmp_path / "library_path.csv").write_bytes(
+            (_scenario_dir() / "library_path.csv").read_bytes())
+    # (the library's CSV path is resolved against the file's folder)
+    assert (dump_scenario(load_scenario(f)).replace(str(tmp_path), str(_scenario_dir()))
+            == dump_scenario(builtin_scenario(name)))
+
+
+def test_show_unknown_name_is_one_error_line():
+    res = CliRunner().invoke(main, ["show", "nope"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines() == [
+        "error: scenario: no built-in scenario 'nope' (known: paper, realistic, library)"]
+
+
+@pytest.mark.parametrize("name", ["paper", "realistic"])
+def test_paper_and_realistic_sweep_out_of_the_box_without_changing_their_runs(name):
+    sc = builtin_scenario(name)
+    assert sc.sweep is not None and len(sc.sweep.vary) >= 4
+    # the [sweep] table does not enter the runs that simulate / reproduce / compare make
+    assert sc.setups() == sc.model_copy(update={"sweep": None}).setups()
+
+
+def test_sweep_paper_runs_out_of_the_box(tmp_path):
+    out = tmp_path / "sw"
+    res = CliRunner().invoke(main, ["sweep", "paper", "--runs", "2", "--chunk-size", "2",
+                                    "--out", str(out), "--no-figures"])
+    assert res.exit_code == 0, res.output
+    rows = (out / "runs.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 3 and "initial.phi" in rows[0]
+
+
+@pytest.fixture
+def short_file(paper, tmp_path):
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.2, name="short")))
+    return f
+
+
+@pytest.mark.parametrize("seconds", [12.0, 0.0])
+def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_path,
+                                                       monkeypatch):
+    from smctrack import jitcache
+
+    calls = []
+
+    def estimate(scenario, batch=False):
+        calls.append(batch)
+        return seconds
+
+    monkeypatch.setattr(jitcache, "compile_estimate", estimate)
+    res = CliRunner().invoke(main, ["simulate", str(short_file), "--out", str(tmp_path / "o"),
+                                    "--no-figures"])
+    assert res.exit_code == 0, res.output
+    assert calls == [False]
+    notice = "compiling kernels (first run only, about 12 s)"
+    assert (notice in res.output) == (seconds > 0)
+
+
+NEEDS = """
+import sys
+sys.path.insert(0, {d!r})
+from smctrack import jitcache
+import probe_mod
+print(jitcache.needs_compile(probe_mod.f))
+probe_mod.f(1.0)
+print(jitcache.needs_compile(probe_mod.f))
+"""
+
+
+def test_needs_compile_reads_the_on_disk_index(tmp_path):
+    """Cold: True until called; a second process finds the cached overload on disk."""
+    (tmp_path / "probe_mod.py").write_text(
+        "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + 1.0\n")
+    script = NEEDS.format(d=str(tmp_path))
+    runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                           cwd=tmp_path, timeout=300) for _ in range(2)]
+    assert [r.stdout.split() for r in runs] == [["True", "False"], ["False", "False"]], (
+        runs[0].stderr)
+
+
+def test_compile_estimate_is_zero_once_compiled(short_file):
+    from smctrack import jitcache, simulate
+
+    sc = load_scenario(short_file)
+    simulate(sc.setups()[0])
+    assert jitcache.compile_estimate(sc) == 0.0
