@@ -53,9 +53,9 @@ def test_user_supplied_python_law(paper):
     base = paper.with_changes(final_time=0.5).setups(["ntsm"])[0]
     setup = dataclasses.replace(base, controller=LinearSMCParams())
     ref = simulate(setup)
-    mine = simulate(setup, channel_law=my_lsmc)
+    mine = simulate(setup, channel_law=my_lsmc, backend="python")
     np.testing.assert_allclose(mine.data, ref.data, rtol=0, atol=1e-12)
-    other = simulate(setup, channel_law=lazy)
+    other = simulate(setup, channel_law=lazy, backend="python")
     assert np.max(np.abs(other.eps2 - ref.eps2)) > 1e-3
     assert math.isfinite(compute_metrics(other)["iae_u"])
 

@@ -26,6 +26,7 @@ __all__ = [
     "rms",
     "total_variation_rate",
     "compute_metrics",
+    "run_status",
 ]
 
 METRIC_KEYS = (
@@ -67,8 +68,17 @@ def compute_metrics(result: Result) -> dict:
         m = _run_metrics(result)
     # a value that overflowed is reported as missing, never as inf or NaN
     m = {k: (v if math.isfinite(v) else None) for k, v in m.items()}
-    m["status"] = "saturated" if result.meta.get("saturated_fraction", 0.0) > 0 else "ok"
+    m["status"] = run_status(False, result.meta.get("saturated_fraction", 0.0))
     return m
+
+
+def run_status(diverged: bool, saturated_fraction: float) -> str:
+    """``diverged``; else ``saturated`` when any sample hit the torque (or voltage) limit
+    (``saturated_fraction > 0``); else ``ok``.  The one rule behind :func:`compute_metrics`'s
+    ``status`` and :attr:`smctrack.Result.status`."""
+    if diverged:
+        return "diverged"
+    return "saturated" if saturated_fraction > 0 else "ok"
 
 
 def _run_metrics(result: Result) -> dict:

@@ -13,6 +13,7 @@ before the loop, so user-supplied references run compiled too.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -472,11 +473,17 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: s
     """Run one closed loop.  ``reference`` may pass precomputed samples on the setup's grid.
 
     ``backend``: ``"compiled"`` (numba kernel) or ``"python"`` (the same source, uncompiled).
-    ``channel_law``: a Python per-channel law replacing the built-in one (plain path only; see
-    :func:`plain_kernel`).
+    ``channel_law``: a Python per-channel law replacing the built-in one (see
+    :func:`plain_kernel`).  It runs on the plain Python path only, a few hundred times slower
+    than the kernel: pass ``backend="python"`` with it; with the default backend the run still
+    takes the Python path but warns (``UserWarning``) that it does.
     """
     if backend not in ("compiled", "python"):
         raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
+    if channel_law is not None and backend == "compiled":
+        warnings.warn("simulate: channel_law runs on the plain Python path (backend='python'), "
+                      "not the compiled kernel; pass backend='python' to say so", UserWarning,
+                      stacklevel=2)
     if setup.substeps < 1:
         raise ValueError(f"substeps: must be >= 1, got {setup.substeps}")
     if setup.torque_limit is not None and not setup.torque_limit > 0:
