@@ -5,7 +5,8 @@ from smctrack import RobotParams, builtin_scenario, dump_scenario
 
 @pytest.fixture(scope="session")
 def paper():
-    return builtin_scenario("paper")
+    """The built-in paper scenario without its [sweep] table (tests append their own)."""
+    return builtin_scenario("paper").model_copy(update={"sweep": None})
 
 
 @pytest.fixture

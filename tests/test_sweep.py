@@ -107,7 +107,9 @@ def test_same_seed_same_results_whatever_the_chunking(sweep_toml, tmp_path):
 
 def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(sweep_toml, tmp_path,
                                                                    monkeypatch):
-    import smctrack.sweep as sw
+    import importlib
+
+    sw = importlib.import_module("smctrack.sweep")  # smctrack.sweep itself is the function
 
     plan = SweepPlan(sweep_toml, 6, 11, chunk_size=2)
     calls = []

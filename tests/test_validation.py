@@ -256,7 +256,8 @@ def _numeric_leaves(obj, path=()):
 
 
 def _shown(path) -> str:
-    return "".join(f"[{p}]" if isinstance(p, int) else ("." if i else "") + p
+    return "".join(f"[{p}]" if isinstance(p, int) else ("." if i else "")
+                   + (f'"{p}"' if "." in p else p)  # dotted keys: [sweep.vary."a.b"]
                    for i, p in enumerate(path))
 
 

@@ -5,6 +5,7 @@ the dynamic-law parameters), the plant :func:`plant_derivative`, references, the
 (:class:`Setup`, :func:`simulate`), the :class:`Result`, metrics, claims and scenarios.
 """
 
+import importlib
 from importlib.metadata import PackageNotFoundError, version
 
 try:
@@ -48,6 +49,13 @@ from .smc import (
 )
 from .study import builtin_scenario, reproduce, run_scenario
 
+# The modules smctrack.compare and smctrack.sweep are loaded first, so that importing them later
+# does not rebind the package's names: smctrack.compare and smctrack.sweep are the functions of
+# smctrack.api (use `from smctrack.sweep import ...` or importlib for the modules' contents).
+importlib.import_module(".compare", __name__)
+importlib.import_module(".sweep", __name__)
+from .api import CompareResult, SweepResult, compare, sweep  # noqa: E402
+
 __all__ = [
     "__version__",
     "CONTROLLERS", "TRAJECTORIES", "METRIC_KEYS",
@@ -61,4 +69,5 @@ __all__ = [
     "compute_metrics",
     "evaluate_claims", "Scenario", "ScenarioError", "load_scenario", "loads_scenario",
     "dump_scenario", "builtin_scenario", "run_scenario", "reproduce",
+    "compare", "sweep", "CompareResult", "SweepResult",
 ]

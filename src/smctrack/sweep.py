@@ -140,6 +140,18 @@ class SweepPlan:
     seed: int
     chunk_size: int = 256  # runs per chunk file: 16 SoA blocks of 16, an even split over cores
 
+    @classmethod
+    def from_scenario(cls, scenario, runs: int | None = None, seed: int | None = None,
+                      chunk_size: int = 256) -> SweepPlan:
+        """The plan of a :class:`~smctrack.Scenario` (not only TOML text); ``runs`` and
+        ``seed`` default to its ``[sweep]`` table."""
+        from .scenario import dump_scenario
+
+        if scenario.sweep is None:
+            raise ValueError(f"{scenario.name}: sweep: the scenario has no [sweep.vary] table")
+        return cls(dump_scenario(scenario), scenario.sweep.runs if runs is None else runs,
+                   scenario.sweep.seed if seed is None else seed, chunk_size)
+
     @cached_property
     def scenario(self):
         """The parsed, validated scenario (parsed once per plan)."""

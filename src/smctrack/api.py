@@ -1,0 +1,157 @@
+"""Studies from Python, returning pandas DataFrames: :func:`compare` and :func:`sweep`.
+
+Both take a :class:`~smctrack.Scenario`, a TOML file or a built-in name.  Without ``out`` nothing
+is written anywhere (a sweep streams its chunks through a temporary folder that is removed
+before it returns); with ``out`` the folder gets exactly what ``smctrack compare`` /
+``smctrack sweep`` write.  Both need the ``pandas`` extra.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .metrics import METRIC_KEYS
+from .scenario import Scenario
+
+__all__ = ["CompareResult", "SweepResult", "compare", "sweep"]
+
+
+def _pandas():
+    try:
+        import pandas as pd
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("smctrack.compare and smctrack.sweep return pandas DataFrames: "
+                          "pip install 'smctrack[pandas]'") from exc
+    return pd
+
+
+def _scenario(scenario) -> Scenario:
+    from .study import resolve_scenario
+
+    return scenario if isinstance(scenario, Scenario) else resolve_scenario(scenario)
+
+
+@dataclass(frozen=True)
+class CompareResult:
+    """What :func:`compare` returns.
+
+    ``frame``: one row per (trajectory, controller): ``status``, ``t_stop`` [s], every metric
+    of :data:`~smctrack.METRIC_KEYS` (units as in :mod:`smctrack.metrics`), ``rank_METRIC`` for
+    each ranked metric, ``trajectory_score`` (mean rank on that trajectory) and
+    ``trajectory_rank``.  ``ranking``: one row per controller, best first, indexed by
+    controller: ``score`` (mean rank over trajectories x metrics, lower is better), ``rank``
+    and ``diverged`` (number of diverged runs).  ``out``: the folder written, or None.
+    """
+
+    frame: object
+    ranking: object
+    out: Path | None = None
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What :func:`sweep` returns.
+
+    ``frame``: one row per (run, controller), as ``runs.csv``: ``run``, ``controller``, the
+    drawn value of every ``[sweep.vary]`` path, every metric, ``status`` and ``t_stop`` [s].
+    ``summary``: one row per (controller, metric) with ``mean``, ``p5``, ``p50``, ``p95``.
+    ``out``: the folder written, or None.
+    """
+
+    frame: object
+    summary: object
+    out: Path | None = None
+
+
+def compare(scenario, out=None, figures: bool | None = None,
+            progress: Callable[[str], None] | None = None) -> CompareResult:
+    """Run the scenario's ``[compare]`` table (controllers x trajectories) and rank it.
+
+    ``out``: also write the folder of ``smctrack compare`` there (``figures`` default True
+    with ``out``; without ``out`` nothing is written).  ``progress(message)`` sees each step.
+
+    Example:
+        >>> import smctrack as st
+        >>> res = st.compare("library")                       # doctest: +SKIP
+        >>> res.ranking                                       # doctest: +SKIP
+        >>> res.frame.pivot(index="trajectory", columns="controller",
+        ...                 values="rms_position_error")      # doctest: +SKIP
+    """
+    from .compare import compare as write_compare
+    from .compare import compare_plan, rank_table, run_compare
+
+    pd = _pandas()
+    sc = _scenario(scenario)
+    if out is not None:
+        out = Path(out)
+        res = write_compare(sc, out, progress=progress,
+                          figures=True if figures is None else figures)
+        metrics, ranking = res["metrics"], res["ranking"]
+    else:
+        plan = compare_plan(sc)
+        metrics = run_compare(sc, progress)
+        ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance)
+    rows = []
+    for traj, per in metrics.items():
+        for ctrl in ranking["order"]:
+            if ctrl not in per:
+                continue
+            m = per[ctrl]
+            rows.append({"trajectory": traj, "controller": ctrl, "status": m.get("status"),
+                         "t_stop": m.get("t_stop"), **{k: m.get(k) for k in METRIC_KEYS},
+                         **{f"rank_{k}": ranking["ranks"][traj][ctrl][k]
+                            for k in ranking["keys"]},
+                         "trajectory_score": ranking["trajectory_score"][traj][ctrl],
+                         "trajectory_rank": ranking["trajectory_rank"][traj][ctrl]})
+    overall = pd.DataFrame(
+        {"score": [ranking["score"][c] for c in ranking["order"]],
+         "rank": [ranking["rank"][c] for c in ranking["order"]],
+         "diverged": [ranking["diverged"][c] for c in ranking["order"]]},
+        index=pd.Index(ranking["order"], name="controller"))
+    return CompareResult(frame=pd.DataFrame(rows), ranking=overall, out=out)
+
+
+def sweep(scenario, runs: int | None = None, seed: int | None = None, out=None,
+          chunk_size: int = 256, figures: bool | None = None, resume: bool = False,
+          scheduler=None, progress: Callable[[int, int], None] | None = None) -> SweepResult:
+    """Monte-Carlo sweep over the scenario's ``[sweep.vary]`` table.
+
+    ``runs`` / ``seed`` default to the scenario's ``[sweep]`` values; run i depends on
+    (seed, i) only.  ``out``: also keep the folder of ``smctrack sweep`` there (``figures``
+    default True with ``out``; ``resume`` keeps its finished chunks); without ``out`` the
+    chunks go through a temporary folder that is removed before returning.  ``scheduler``: a
+    Dask distributed address or client.  ``progress(done_runs, total_runs)`` after each chunk.
+
+    Example:
+        >>> import smctrack as st
+        >>> res = st.sweep("paper", runs=32, seed=1)          # doctest: +SKIP
+        >>> res.frame.groupby("controller")["rms_position_error"].describe()  # doctest: +SKIP
+    """
+    from .sweep import SweepPlan, read_rows, run_sweep, worst_run_results
+
+    pd = _pandas()
+    plan = SweepPlan.from_scenario(_scenario(scenario), runs=runs, seed=seed,
+                                   chunk_size=chunk_size)
+
+    def run_into(folder: Path):
+        summary = run_sweep(plan, folder, resume=resume, scheduler=scheduler,
+                            progress=progress)
+        return summary, read_rows(folder / "runs.csv")
+
+    if out is None:
+        with tempfile.TemporaryDirectory(prefix="smctrack-sweep-") as tmp:
+            summary, rows = run_into(Path(tmp))
+    else:
+        out = Path(out)
+        summary, rows = run_into(out)
+        if figures is None or figures:
+            from .plots import sweep_figures
+
+            sweep_figures(rows, worst_run_results(plan, summary["worst"]), out)
+    stats = [{"controller": label, "metric": k, **(entry[k] or {})}
+             for label, entry in summary["controllers"].items() for k in METRIC_KEYS]
+    table = pd.DataFrame(stats, columns=["controller", "metric", "mean", "p5", "p50", "p95"])
+    return SweepResult(frame=pd.DataFrame(rows), summary=table, out=out)
