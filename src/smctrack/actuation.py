@@ -34,7 +34,20 @@ _FROZEN = ConfigDict(frozen=True, extra="forbid")
 
 
 class MotorParams(BaseModel):
-    """DC motor + gearbox on each wheel (defaults: a 24 V, 250 W class drive)."""
+    """DC motor + gearbox on each wheel (the ``[motor]`` table; defaults: a 24 V, 250 W class
+    drive).
+
+    ``Ra`` [ohm], ``La`` [H], torque constant ``Kt`` [N m/A], back-EMF constant ``Kb``
+    [V s/rad], gear ratio ``N``, supply voltage ``v_max`` [V] (the voltage is clipped to
+    +-v_max) and current-loop gain ``kc`` [V/A].  The controller's wheel torque becomes the
+    current reference tau / (N Kt); the torque on the wheel is N Kt i.
+
+    Example:
+        >>> import smctrack as st
+        >>> m = st.MotorParams(v_max=48.0)
+        >>> m.N * m.Kt          # wheel torque per ampere [N m/A]
+        1.5
+    """
 
     model_config = _FROZEN
     Ra: float = Field(0.3, gt=0, allow_inf_nan=False, description="armature resistance [ohm]")
@@ -55,7 +68,17 @@ NO_MOTOR = np.zeros(8)
 
 
 class NoiseParams(BaseModel):
-    """Standard deviations of the measurement noise and its seed."""
+    """Gaussian measurement noise (the ``[noise]`` table): standard deviations and seed.
+
+    ``pose_std`` = (x [m], y [m], phi [rad]), ``velocity_std`` = (u [m/s], w [rad/s]), each
+    >= 0, added independently at every sample; ``seed`` (>= 0) makes it reproducible: the
+    same seed gives the same bits.
+
+    Example:
+        >>> import smctrack as st
+        >>> st.NoiseParams(pose_std=(0.001, 0.001, 0.002), seed=7).sample(3).shape
+        (3, 5)
+    """
 
     model_config = _FROZEN
     pose_std: tuple[float, float, float] = Field(

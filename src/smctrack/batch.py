@@ -127,5 +127,21 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
 
 def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None = None,
                    layout: str = "soa", threads: int | None = None) -> list[dict]:
-    """Metrics of many runs of one controller kind (one dict per setup, as compute_metrics)."""
+    """Metrics of many runs of one controller kind in one compiled call: one dict per setup,
+    as :func:`compute_metrics` gives (no signals are kept).
+
+    All setups must share the controller kind, disturbance frame, time grid and having a
+    motor or not.  ``layout="soa"`` (default): 16 runs per SIMD loop, blocks spread over
+    ``threads`` cores (default all); ``"per-run"``: one run per thread.  ``reference``:
+    samples shared by every run.  The first batch of each controller kind compiles its own
+    specialisation (seconds, cached on disk).
+
+    Example:
+        >>> import dataclasses, smctrack as st
+        >>> base = st.Setup(final_time=1.0)
+        >>> runs = [dataclasses.replace(base, uncertainty=st.Uncertainty(m_c=f))
+        ...         for f in (0.8, 1.0, 1.2)]
+        >>> [m["status"] for m in st.simulate_batch(runs)]
+        ['ok', 'ok', 'ok']
+    """
     return rows_to_metrics(run_batch_arrays(batch_arrays(setups, reference), layout, threads))

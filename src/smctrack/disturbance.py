@@ -28,7 +28,17 @@ FRAMES = {"reduced": 0, "wheel": 1}
 
 
 class Pulse(BaseModel):
-    """amplitude on ``channel`` for start <= t < start + width."""
+    """A rectangular disturbance pulse: ``amplitude`` on ``channel`` for
+    ``start`` <= t < ``start`` + ``width`` (times in s).
+
+    ``channel`` is ``"u"`` (force [N]) or ``"w"`` (torque [N m]) in the reduced frame, or
+    ``"right"`` / ``"left"`` (wheel torques [N m]) in the wheel frame.
+
+    Example:
+        >>> import smctrack as st
+        >>> st.Pulse(start=9.0, width=2.0, channel="u", amplitude=10.0).width
+        2.0
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     start: float = Field(allow_inf_nan=False, description="switch-on time [s]")
@@ -38,7 +48,17 @@ class Pulse(BaseModel):
 
 
 class Disturbance(BaseModel):
-    """A list of pulses in one frame."""
+    """The external disturbance (the ``[disturbance]`` table): pulses in one frame.
+
+    ``frame = "reduced"``: channels u (force [N]) and w (torque [N m]) of the reduced
+    dynamics; ``"wheel"``: channels right and left (wheel torques [N m]).  Pulses add up.
+
+    Example:
+        >>> import smctrack as st
+        >>> d = st.Disturbance(pulses=[st.Pulse(start=9, width=2, channel="u", amplitude=10)])
+        >>> len(d.pulses)
+        1
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     frame: Literal["reduced", "wheel"] = "reduced"

@@ -44,7 +44,18 @@ __all__ = ["KinematicGains", "kinematic_law"]
 
 
 class KinematicGains(BaseModel):
-    """Gains and adaptation settings of the kinematic law (9)-(10)."""
+    """Gains and adaptation settings of the kinematic law (9)-(10) (the ``[kinematic]`` table).
+
+    ``k1``, ``k2`` [1/s] weigh the tracking errors in the velocity command V_d;
+    ``adaptation_gain`` (gamma_d; 0 freezes the estimate) drives the estimate of the offset d,
+    which starts at ``dhat0`` [m] and is projected onto [``dhat_min``, ``dhat_max``] [m] when
+    they are given.
+
+    Example:
+        >>> import smctrack as st
+        >>> st.KinematicGains(k1=0.3, k2=0.3, dhat_min=0.0, dhat_max=0.5).k1
+        0.3
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 

@@ -96,7 +96,16 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class Sinusoid(BaseModel, Curve):
-    """The paper's path (section V): x_r = a t + x0, y_r = y0 + A sin(omega t)."""
+    """The paper's path (section V): x_r = a t + x0, y_r = y0 + A sin(omega t).
+
+    ``a`` > 0 forward speed along x [m/s], ``x0``, ``y0`` offsets [m], ``amplitude`` A >= 0
+    [m], ``omega`` >= 0 [rad/s] (default 0.2 pi: one period in 10 s).
+
+    Example:
+        >>> import smctrack as st
+        >>> st.Sinusoid().position([0.0]).round(3).tolist()
+        [[0.3, 0.5]]
+    """
 
     model_config = _STRICT
     kind: Literal["sinusoid"] = "sinusoid"
@@ -125,7 +134,15 @@ class Sinusoid(BaseModel, Curve):
 
 
 class Line(BaseModel, Curve):
-    """A straight line at constant speed: p_r = (x0, y0) + speed t (cos heading, sin heading)."""
+    """A straight line at constant speed: p_r = (x0, y0) + speed t (cos heading, sin heading).
+
+    ``x0``, ``y0`` start [m], ``heading`` [rad], ``speed`` > 0 [m/s].
+
+    Example:
+        >>> import smctrack as st
+        >>> st.Line(heading=0.0, speed=0.5).position([2.0]).round(3).tolist()
+        [[1.3, 0.5]]
+    """
 
     model_config = _STRICT
     kind: Literal["line"] = "line"
@@ -405,7 +422,18 @@ class CsvPath(BaseModel, _SplineCurve):
 
 @dataclass(frozen=True)
 class FunctionCurve(Curve):
-    """A user-supplied path from three vectorised callables t -> (n, 2)."""
+    """A user-supplied path from three vectorised callables t -> (n, 2): position [m],
+    velocity [m/s] and acceleration [m/s^2] of the tracked point (the reference robot follows
+    them; give exact derivatives).  Construct it as ``FunctionCurve(pos, vel, acc)``.
+
+    Example:
+        >>> import numpy as np, smctrack as st
+        >>> c = st.FunctionCurve(lambda t: np.c_[0.2 * t, 0 * t],
+        ...                      lambda t: np.c_[0.2 + 0 * t, 0 * t],
+        ...                      lambda t: np.c_[0 * t, 0 * t])
+        >>> c.position(np.array([1.0])).tolist()
+        [[0.2, 0.0]]
+    """
 
     pos: Callable[[np.ndarray], np.ndarray]
     vel: Callable[[np.ndarray], np.ndarray]

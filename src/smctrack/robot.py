@@ -185,7 +185,14 @@ def plant_derivative(
 
 
 def kinetic_energy(state, params: RobotParams) -> float:
-    """(1/2) V^T Mbar V for state (..., u, w)."""
+    """Kinetic energy (1/2) V^T Mbar V [J] of state(s) ``(..., u, w)`` (u [m/s], w [rad/s]):
+    (1/2) (mbar u^2 + Ibar w^2); any leading shape.
+
+    Example:
+        >>> import smctrack as st
+        >>> float(st.kinetic_energy([0, 0, 0, 0.0, 0.0], st.RobotParams()))
+        0.0
+    """
     X = np.asarray(state, dtype=float)
     return 0.5 * (params.mbar * X[..., 3] ** 2 + params.Ibar * X[..., 4] ** 2)
 

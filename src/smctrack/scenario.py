@@ -140,7 +140,19 @@ class _Problems(ValueError):
 
 
 class Scenario(BaseModel):
-    """A validated scenario; :meth:`setups` builds one :class:`Setup` per controller."""
+    """A validated scenario (one study): the tables of a scenario file as frozen pydantic
+    models; :meth:`setups` builds one :class:`Setup` per controller.
+
+    Every field is checked (types, ranges, conditions across fields, docs/scenario-format.md);
+    invalid data raises :class:`ScenarioError`.  ``with_changes(**tables)`` returns a
+    validated variant.
+
+    Example:
+        >>> import smctrack as st
+        >>> sc = st.builtin_scenario("paper").with_changes(final_time=1.0)
+        >>> [s.label for s in sc.setups()]
+        ['ntsm', 'nftsm', 'tntsm']
+    """
 
     model_config = _STRICT
     name: str = Field(min_length=1)
@@ -351,7 +363,17 @@ def _path_problems(where, ref, T, bound, d) -> list[tuple[str, str]]:
 
 
 class ScenarioError(ValueError):
-    """Invalid scenario; ``lines`` holds one message per problem, each naming file and field."""
+    """Invalid scenario (a ``ValueError``): ``lines`` holds one message per problem, each
+    ``FILE: field.path: message`` naming the allowed values and what the file holds.
+
+    Example:
+        >>> import smctrack as st
+        >>> try:
+        ...     st.builtin_scenario("paper").with_changes(final_time=-1.0)
+        ... except st.ScenarioError as exc:
+        ...     print(exc.lines[0])                       # doctest: +ELLIPSIS
+        paper (changed): final_time: must be a finite number ..., got -1.0
+    """
 
     def __init__(self, lines: list[str]):
         super().__init__("\n".join(lines))
@@ -644,7 +666,16 @@ def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenar
 
 
 def load_scenario(path) -> Scenario:
-    """Read and validate a scenario file."""
+    """Read and validate a scenario file (TOML, docs/scenario-format.md).
+
+    Raises :class:`ScenarioError` listing every problem, each naming the file and the field
+    (also for a missing file, non-UTF-8 bytes or TOML syntax errors).  Relative paths inside
+    the file (a ``csv`` path's ``file``) are resolved against the file's folder.
+
+    Example:
+        >>> import smctrack as st
+        >>> sc = st.load_scenario("my.toml")                 # doctest: +SKIP
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8-sig")  # a leading byte-order mark is fine
@@ -659,7 +690,16 @@ def load_scenario(path) -> Scenario:
 
 
 def dump_scenario(scenario: Scenario) -> str:
-    """TOML text that :func:`loads_scenario` reads back to an equal Scenario."""
+    """TOML text of ``scenario`` that :func:`loads_scenario` reads back to an equal Scenario
+    (every field written out, defaults included; comments are not kept: ``smctrack show``
+    prints a built-in file with its comments).
+
+    Example:
+        >>> import smctrack as st
+        >>> sc = st.builtin_scenario("paper")
+        >>> st.loads_scenario(st.dump_scenario(sc)) == sc
+        True
+    """
     data = scenario.model_dump(mode="python", exclude_none=True)
     if not data.get("trajectories"):
         data.pop("trajectories", None)

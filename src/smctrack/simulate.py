@@ -53,7 +53,14 @@ __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
 
 
 def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
-    """t_k = t0 + k h, k = 0..N with N = final_time / h (must be an integer to 1e-9)."""
+    """The control grid t_k = t0 + k h [s], k = 0..N, with N = final_time / h (which must be an
+    integer to 1e-9: otherwise ``ValueError``).
+
+    Example:
+        >>> import smctrack as st
+        >>> st.time_grid(0.0, 1.0, 0.25).tolist()
+        [0.0, 0.25, 0.5, 0.75, 1.0]
+    """
     if not period > 0:
         raise ValueError(f"period: must be > 0, got {period}")
     if not final_time >= period:
@@ -405,7 +412,18 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
 
 def rk4_plant(state0, torques, t, params: RobotParams, substeps: int = 1,
               disturbance: Disturbance | None = None) -> np.ndarray:
-    """Integrate the plant open loop with ZOH torques ``torques`` (len(t) - 1, 2): (len(t), 5)."""
+    """Integrate the plant open loop with zero-order-hold wheel torques.
+
+    ``state0`` = (x [m], y [m], phi [rad], u [m/s], w [rad/s]); ``torques`` (len(t) - 1, 2)
+    [N m] (tau_r, tau_l held over each interval of ``t`` [s]); ``substeps`` RK4 steps per
+    interval; an optional ``disturbance``.  Returns the states at ``t``, (len(t), 5).
+
+    Example:
+        >>> import numpy as np, smctrack as st
+        >>> t = np.linspace(0.0, 1.0, 11)
+        >>> st.rk4_plant([0, 0, 0, 0, 0], np.ones((10, 2)), t, st.RobotParams()).shape
+        (11, 5)
+    """
     dist = disturbance or Disturbance()
     t = np.asarray(t, dtype=float)
     tau = np.asarray(torques, dtype=float).reshape(t.size - 1, 2)
@@ -415,7 +433,23 @@ def rk4_plant(state0, torques, t, params: RobotParams, substeps: int = 1,
 
 @dataclass(frozen=True)
 class Setup:
-    """Everything one closed-loop run needs (what a scenario builds for each controller)."""
+    """Everything one closed-loop run needs (what a scenario builds for each controller).
+
+    ``controller`` (any of :data:`CONTROLLERS`' parameter classes), nominal ``robot`` (the
+    controller's model) and ``uncertainty`` (true plant = robot x factors), ``reference``
+    (a path or precomputed samples), ``kinematic`` gains, ``disturbance``, ``initial`` state
+    (x [m], y [m], phi [rad], u [m/s], w [rad/s]), control ``period`` h [s], ``final_time``
+    [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
+    (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
+    diverged), optional ``motor`` and ``noise``.  Frozen: derive variants with
+    ``dataclasses.replace``.
+
+    Example:
+        >>> import smctrack as st
+        >>> s = st.Setup(controller=st.TNTSMParams(), final_time=1.0, torque_limit=30.0)
+        >>> st.simulate(s).n
+        1001
+    """
 
     controller: _LawParams = field(default_factory=NTSMParams)
     label: str | None = None

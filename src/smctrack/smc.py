@@ -113,13 +113,38 @@ class _SMCParams(_LawParams):
 
 
 class NTSMParams(_SMCParams):
-    """Nonsingular terminal sliding mode, eq. (16), (22)."""
+    """Nonsingular terminal sliding mode (NTSM), eq. (16), (22), in consistent form.
+
+    Fields (shared by NTSM, NFTSM and T-NTSM; the same values act on the u and the w channel):
+    ``eta`` linear reaching gain and ``kappa`` switching gain of the reaching law, ``lam``
+    (lambda') and the odd integers ``p``, ``q`` (1 < p/q < 2) of the surface, ``switching``
+    (``"sign"``, ``"sat"`` or ``"tanh"``) with its ``boundary_layer`` phi for sat/tanh.
+    Equations and errata: docs/model.md.
+
+    Example:
+        >>> import smctrack as st
+        >>> st.NTSMParams(switching="sat", boundary_layer=1.0).alpha   # p/q
+        1.4
+    """
 
     kind: Literal["ntsm"] = "ntsm"
 
 
 class NFTSMParams(_SMCParams):
-    """Nonsingular fast terminal sliding mode, eq. (24), (25)."""
+    """Nonsingular fast terminal sliding mode (NFTSM), eq. (24), (25), in consistent form.
+
+    Fields (shared by NTSM, NFTSM and T-NTSM; the same values act on the u and the w channel):
+    ``eta`` linear reaching gain and ``kappa`` switching gain of the reaching law, ``lam``
+    (lambda') and the odd integers ``p``, ``q`` (1 < p/q < 2) of the surface, ``switching``
+    (``"sign"``, ``"sat"`` or ``"tanh"``) with its ``boundary_layer`` phi for sat/tanh.
+    Equations and errata: docs/model.md.
+    NFTSM adds the fast term's gain ``mu`` and its exponent ``gamma`` (> p/q).
+
+    Example:
+        >>> import smctrack as st
+        >>> st.NFTSMParams(mu=20.0, gamma=2.1).kind
+        'nftsm'
+    """
 
     kind: Literal["nftsm"] = "nftsm"
     mu: float = Field(30.0, ge=0, allow_inf_nan=False)
@@ -138,7 +163,22 @@ class NFTSMParams(_SMCParams):
 
 
 class TNTSMParams(_SMCParams):
-    """Time-varying nonsingular terminal sliding mode, eq. (33), (34)."""
+    """Time-varying nonsingular terminal sliding mode (T-NTSM, the paper's), eq. (33), (34).
+
+    Fields (shared by NTSM, NFTSM and T-NTSM; the same values act on the u and the w channel):
+    ``eta`` linear reaching gain and ``kappa`` switching gain of the reaching law, ``lam``
+    (lambda') and the odd integers ``p``, ``q`` (1 < p/q < 2) of the surface, ``switching``
+    (``"sign"``, ``"sat"`` or ``"tanh"``) with its ``boundary_layer`` phi for sat/tanh.
+    Equations and errata: docs/model.md.
+    T-NTSM adds the decay rate ``theta`` [1/s] of the surface's time-varying offset (the
+    surface is zero at t = 0 and reaches the NTSM one as exp(-theta t)) and ``singular_floor``
+    (delta > 0, the floor on |eps2| in the singular factor |eps2|^(1 - p/q) of (34)).
+
+    Example:
+        >>> import smctrack as st
+        >>> st.TNTSMParams(theta=5.0).theta
+        5.0
+    """
 
     kind: Literal["tntsm"] = "tntsm"
     theta: float = Field(10.0, gt=0, allow_inf_nan=False, description="decay rate [1/s]")

@@ -51,7 +51,16 @@ BUILTIN_SCENARIOS = ("paper", "realistic", "library")
 
 
 def builtin_scenario(name: str) -> Scenario:
-    """A scenario shipped with the package, by name (e.g. ``paper``)."""
+    """A scenario shipped with the package, by name: ``paper`` (the paper's study),
+    ``realistic`` (its task with motors, limits, noise and seven controllers) or ``library``
+    (the paper's controllers on every kind of path).  ``smctrack scenarios`` lists them and
+    ``smctrack show NAME`` prints the file.
+
+    Example:
+        >>> import smctrack as st
+        >>> st.builtin_scenario("paper").control.period
+        0.001
+    """
     path = _scenario_dir() / f"{name}.toml"
     if not path.is_file():
         raise ValueError(f"scenario: no built-in scenario '{name}' (known: {BUILTIN_SCENARIOS})")
@@ -84,7 +93,15 @@ def resolve_scenario(name_or_path) -> Scenario:
 
 
 def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[str, Result]:
-    """Simulate every controller of ``scenario`` (the reference is sampled once)."""
+    """Simulate every controller of ``scenario`` on its ``[reference]``: label -> Result (the
+    reference robot is sampled once for all).  ``progress(message)`` sees each run start.
+
+    Example:
+        >>> import smctrack as st
+        >>> res = st.run_scenario(st.builtin_scenario("paper").with_changes(final_time=1.0))
+        >>> sorted(res)
+        ['nftsm', 'ntsm', 'tntsm']
+    """
     setups = scenario.setups()
     ref = setups[0].reference_samples()
     results = {}
@@ -132,7 +149,16 @@ def _variant(scenario: Scenario, changes: dict) -> Scenario:
 
 def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | None = None,
               sensitivity: bool = True, signals: bool = False) -> dict:
-    """The paper study: metrics, Table I, Figs. 2-7, claims and the sensitivity section."""
+    """The paper study into ``out_dir``: metrics.json, Table I, Figs. 2-7, the claims with
+    verdicts, the sensitivity section (unless ``sensitivity=False``) and report.html, as
+    ``smctrack reproduce`` writes them.  ``scenario`` (default the built-in ``paper``) needs
+    controllers ntsm, nftsm and tntsm; ``signals`` also saves every run's signals (.npz).
+    Returns a dict with ``metrics``, ``claims`` and the written ``files``.
+
+    Example:
+        >>> import smctrack as st
+        >>> res = st.reproduce("out/reproduce")               # doctest: +SKIP
+    """
     from . import plots, report
 
     scenario = scenario or builtin_scenario("paper")
