@@ -42,7 +42,7 @@ class MotorParams(BaseModel):
     +-v_max) and current-loop gain ``kc`` [V/A].  The controller's wheel torque becomes the
     current reference tau / (N Kt); the torque on the wheel is N Kt i.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> m = st.MotorParams(v_max=48.0)
         >>> m.N * m.Kt          # wheel torque per ampere [N m/A]
@@ -74,7 +74,7 @@ class NoiseParams(BaseModel):
     >= 0, added independently at every sample; ``seed`` (>= 0) makes it reproducible: the
     same seed gives the same bits.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.NoiseParams(pose_std=(0.001, 0.001, 0.002), seed=7).sample(3).shape
         (3, 5)

@@ -73,7 +73,7 @@ def compare(scenario, out=None, figures: bool | None = None,
     ``out``: also write the folder of ``smctrack compare`` there (``figures`` default True
     with ``out``; without ``out`` nothing is written).  ``progress(message)`` sees each step.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> res = st.compare("library")                       # doctest: +SKIP
         >>> res.ranking                                       # doctest: +SKIP
@@ -125,7 +125,7 @@ def sweep(scenario, runs: int | None = None, seed: int | None = None, out=None,
     chunks go through a temporary folder that is removed before returning.  ``scheduler``: a
     Dask distributed address or client.  ``progress(done_runs, total_runs)`` after each chunk.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> res = st.sweep("paper", runs=32, seed=1)          # doctest: +SKIP
         >>> res.frame.groupby("controller")["rms_position_error"].describe()  # doctest: +SKIP

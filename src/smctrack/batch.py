@@ -136,7 +136,7 @@ def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None =
     samples shared by every run.  The first batch of each controller kind compiles its own
     specialisation (seconds, cached on disk).
 
-    Example:
+    Examples:
         >>> import dataclasses, smctrack as st
         >>> base = st.Setup(final_time=1.0)
         >>> runs = [dataclasses.replace(base, uncertainty=st.Uncertainty(m_c=f))

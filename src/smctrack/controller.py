@@ -137,9 +137,15 @@ class StepOutput(Mapping):
 class TrackingController:
     """Kinematic + dynamic controller with explicit state, for use outside the simulator.
 
-    >>> ctrl = TrackingController(NTSMParams(), KinematicGains(), RobotParams(), period=1e-3)
+    >>> import numpy as np, smctrack as st
+    >>> ctrl = st.TrackingController(st.NTSMParams(), st.KinematicGains(), st.RobotParams(),
+    ...                              period=1e-3)
+    >>> ref = st.reference_robot(st.Sinusoid(), np.array([0.0, 1e-3]), d=0.3)
     >>> state = ctrl.init()
-    >>> out, state = ctrl.step(t, ref_row, measured_state, measured_xy_dot, state)
+    >>> measured, xy_dot = [0.0, 0.0, np.pi / 3, 0.0, 0.0], [0.0, 0.0]   # (x, y, phi, u, w)
+    >>> out, state = ctrl.step(0.0, ref.data[0], measured, xy_dot, state)
+    >>> out["tau"].shape                           # wheel torques [N m]
+    (2,)
 
     ``out`` is a :class:`StepOutput` (a mapping) with the wheel torques ``tau`` (2,) and the
     signals of the step; ``state`` a new array (the old one is left as it was).

@@ -34,7 +34,7 @@ class Pulse(BaseModel):
     ``channel`` is ``"u"`` (force [N]) or ``"w"`` (torque [N m]) in the reduced frame, or
     ``"right"`` / ``"left"`` (wheel torques [N m]) in the wheel frame.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.Pulse(start=9.0, width=2.0, channel="u", amplitude=10.0).width
         2.0
@@ -53,7 +53,7 @@ class Disturbance(BaseModel):
     ``frame = "reduced"``: channels u (force [N]) and w (torque [N m]) of the reduced
     dynamics; ``"wheel"``: channels right and left (wheel torques [N m]).  Pulses add up.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> d = st.Disturbance(pulses=[st.Pulse(start=9, width=2, channel="u", amplitude=10)])
         >>> len(d.pulses)

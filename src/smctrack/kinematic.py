@@ -48,10 +48,10 @@ class KinematicGains(BaseModel):
 
     ``k1``, ``k2`` [1/s] weigh the tracking errors in the velocity command V_d;
     ``adaptation_gain`` (gamma_d; 0 freezes the estimate) drives the estimate of the offset d,
-    which starts at ``dhat0`` [m] and is projected onto [``dhat_min``, ``dhat_max``] [m] when
-    they are given.
+    which starts at ``dhat0`` [m] and is projected onto the interval from ``dhat_min`` to
+    ``dhat_max`` [m] when they are given.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.KinematicGains(k1=0.3, k2=0.3, dhat_min=0.0, dhat_max=0.5).k1
         0.3

@@ -101,7 +101,7 @@ class Sinusoid(BaseModel, Curve):
     ``a`` > 0 forward speed along x [m/s], ``x0``, ``y0`` offsets [m], ``amplitude`` A >= 0
     [m], ``omega`` >= 0 [rad/s] (default 0.2 pi: one period in 10 s).
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.Sinusoid().position([0.0]).round(3).tolist()
         [[0.3, 0.5]]
@@ -138,7 +138,7 @@ class Line(BaseModel, Curve):
 
     ``x0``, ``y0`` start [m], ``heading`` [rad], ``speed`` > 0 [m/s].
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.Line(heading=0.0, speed=0.5).position([2.0]).round(3).tolist()
         [[1.3, 0.5]]
@@ -426,7 +426,7 @@ class FunctionCurve(Curve):
     velocity [m/s] and acceleration [m/s^2] of the tracked point (the reference robot follows
     them; give exact derivatives).  Construct it as ``FunctionCurve(pos, vel, acc)``.
 
-    Example:
+    Examples:
         >>> import numpy as np, smctrack as st
         >>> c = st.FunctionCurve(lambda t: np.c_[0.2 * t, 0 * t],
         ...                      lambda t: np.c_[0.2 + 0 * t, 0 * t],

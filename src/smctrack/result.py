@@ -49,7 +49,7 @@ class Result:
     hit the torque or voltage limit: the same rule as :func:`smctrack.compute_metrics`) or
     ``"diverged"`` (the run stopped at ``t_stop``; the rows after it are cut off).
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> r = st.simulate(st.Setup(final_time=1.0))
         >>> r.n, r.status

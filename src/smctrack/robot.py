@@ -188,7 +188,7 @@ def kinetic_energy(state, params: RobotParams) -> float:
     """Kinetic energy (1/2) V^T Mbar V [J] of state(s) ``(..., u, w)`` (u [m/s], w [rad/s]):
     (1/2) (mbar u^2 + Ibar w^2); any leading shape.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> float(st.kinetic_energy([0, 0, 0, 0.0, 0.0], st.RobotParams()))
         0.0

@@ -147,7 +147,7 @@ class Scenario(BaseModel):
     invalid data raises :class:`ScenarioError`.  ``with_changes(**tables)`` returns a
     validated variant.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> sc = st.builtin_scenario("paper").with_changes(final_time=1.0)
         >>> [s.label for s in sc.setups()]
@@ -366,7 +366,7 @@ class ScenarioError(ValueError):
     """Invalid scenario (a ``ValueError``): ``lines`` holds one message per problem, each
     ``FILE: field.path: message`` naming the allowed values and what the file holds.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> try:
         ...     st.builtin_scenario("paper").with_changes(final_time=-1.0)
@@ -672,7 +672,7 @@ def load_scenario(path) -> Scenario:
     (also for a missing file, non-UTF-8 bytes or TOML syntax errors).  Relative paths inside
     the file (a ``csv`` path's ``file``) are resolved against the file's folder.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> sc = st.load_scenario("my.toml")                 # doctest: +SKIP
     """
@@ -694,7 +694,7 @@ def dump_scenario(scenario: Scenario) -> str:
     (every field written out, defaults included; comments are not kept: ``smctrack show``
     prints a built-in file with its comments).
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> sc = st.builtin_scenario("paper")
         >>> st.loads_scenario(st.dump_scenario(sc)) == sc

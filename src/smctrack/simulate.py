@@ -56,7 +56,7 @@ def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
     """The control grid t_k = t0 + k h [s], k = 0..N, with N = final_time / h (which must be an
     integer to 1e-9: otherwise ``ValueError``).
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.time_grid(0.0, 1.0, 0.25).tolist()
         [0.0, 0.25, 0.5, 0.75, 1.0]
@@ -418,7 +418,7 @@ def rk4_plant(state0, torques, t, params: RobotParams, substeps: int = 1,
     [N m] (tau_r, tau_l held over each interval of ``t`` [s]); ``substeps`` RK4 steps per
     interval; an optional ``disturbance``.  Returns the states at ``t``, (len(t), 5).
 
-    Example:
+    Examples:
         >>> import numpy as np, smctrack as st
         >>> t = np.linspace(0.0, 1.0, 11)
         >>> st.rk4_plant([0, 0, 0, 0, 0], np.ones((10, 2)), t, st.RobotParams()).shape
@@ -444,7 +444,7 @@ class Setup:
     diverged), optional ``motor`` and ``noise``.  Frozen: derive variants with
     ``dataclasses.replace``.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> s = st.Setup(controller=st.TNTSMParams(), final_time=1.0, torque_limit=30.0)
         >>> st.simulate(s).n

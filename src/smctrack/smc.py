@@ -121,7 +121,7 @@ class NTSMParams(_SMCParams):
     (``"sign"``, ``"sat"`` or ``"tanh"``) with its ``boundary_layer`` phi for sat/tanh.
     Equations and errata: docs/model.md.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.NTSMParams(switching="sat", boundary_layer=1.0).alpha   # p/q
         1.4
@@ -140,7 +140,7 @@ class NFTSMParams(_SMCParams):
     Equations and errata: docs/model.md.
     NFTSM adds the fast term's gain ``mu`` and its exponent ``gamma`` (> p/q).
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.NFTSMParams(mu=20.0, gamma=2.1).kind
         'nftsm'
@@ -174,7 +174,7 @@ class TNTSMParams(_SMCParams):
     surface is zero at t = 0 and reaches the NTSM one as exp(-theta t)) and ``singular_floor``
     (delta > 0, the floor on |eps2| in the singular factor |eps2|^(1 - p/q) of (34)).
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.TNTSMParams(theta=5.0).theta
         5.0

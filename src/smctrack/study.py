@@ -56,7 +56,7 @@ def builtin_scenario(name: str) -> Scenario:
     (the paper's controllers on every kind of path).  ``smctrack scenarios`` lists them and
     ``smctrack show NAME`` prints the file.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> st.builtin_scenario("paper").control.period
         0.001
@@ -96,7 +96,7 @@ def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[s
     """Simulate every controller of ``scenario`` on its ``[reference]``: label -> Result (the
     reference robot is sampled once for all).  ``progress(message)`` sees each run start.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> res = st.run_scenario(st.builtin_scenario("paper").with_changes(final_time=1.0))
         >>> sorted(res)
@@ -155,7 +155,7 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
     controllers ntsm, nftsm and tntsm; ``signals`` also saves every run's signals (.npz).
     Returns a dict with ``metrics``, ``claims`` and the written ``files``.
 
-    Example:
+    Examples:
         >>> import smctrack as st
         >>> res = st.reproduce("out/reproduce")               # doctest: +SKIP
     """

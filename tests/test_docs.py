@@ -1,0 +1,59 @@
+"""The documentation stays true: README snippets run, public objects have real docstrings whose
+examples pass."""
+
+import doctest
+import inspect
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import smctrack
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+
+
+def _python_blocks(text: str) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+
+
+def _public():
+    for name in smctrack.__all__:
+        obj = getattr(smctrack, name)
+        if not (name.isupper() or name.startswith("__")):
+            yield name, obj
+
+
+def test_readme_python_snippets_run_in_order(tmp_path):
+    blocks = _python_blocks(README.read_text(encoding="utf-8"))
+    assert len(blocks) >= 4
+    script = tmp_path / "readme_snippets.py"
+    script.write_text("\n\n".join(blocks), encoding="utf-8")
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    env.pop("PYTHONPATH", None)
+    env["PYTHONPATH"] = str(Path(smctrack.__file__).parent.parent)
+    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "<Result 'tntsm' (tntsm): 5001 samples" in out.stdout
+    assert {"tntsm.png", "tntsm.csv", "tntsm.npz"} <= {p.name for p in tmp_path.iterdir()}
+
+
+@pytest.mark.parametrize("name,obj", list(_public()), ids=[n for n, _ in _public()])
+def test_public_objects_have_more_than_a_one_line_docstring(name, obj):
+    doc = inspect.getdoc(obj) or ""
+    assert len([ln for ln in doc.splitlines() if ln.strip()]) >= 2, name
+
+
+@pytest.mark.parametrize("name,obj", list(_public()), ids=[n for n, _ in _public()])
+def test_docstring_examples_of_public_objects_pass(name, obj, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    finder = doctest.DocTestFinder(recurse=False)
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    for test in finder.find(obj, name, globs={}):
+        runner.run(test)
+    assert runner.failures == 0, name
