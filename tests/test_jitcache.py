@@ -66,3 +66,20 @@ def test_the_package_kernels_are_cached_outside_the_source_tree():
     path = Path(_closed_loop._cache.cache_path)
     assert path == jitcache.cache_dir()
     assert Path(smctrack.__file__).parent not in path.parents
+
+
+def test_hash_follows_code_not_comments_or_docstrings(tmp_path):
+    pkg = tmp_path / "smctrack"
+    shutil.copytree(Path(smctrack.__file__).parent, pkg,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    base = jitcache.kernel_hash(pkg)
+    smc = pkg / "smc.py"
+    text = smc.read_text()
+    smc.write_text(text.replace('"""One channel of any registered law', '"""One channel (edited)')
+                   + "\n# a comment\n")
+    assert jitcache.kernel_hash(pkg) == base
+    smc.write_text(text.replace(CTC_LINE, CTC_LINE.replace("kp * eps1, z", "kp * eps1 * 2, z")))
+    assert jitcache.kernel_hash(pkg) != base
+    (pkg / "cli.py").write_text((pkg / "cli.py").read_text() + "\nX = 1\n")  # not a kernel source
+    smc.write_text(text)
+    assert jitcache.kernel_hash(pkg) == base

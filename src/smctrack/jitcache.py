@@ -6,8 +6,8 @@ old law after that module is edited.  smctrack therefore registers a cache locat
 functions that files every kernel under a directory named by a hash of *all* kernel sources: the
 modules that define numba functions and, transitively, the package modules they import (whose
 constants and functions are compiled into the kernels).  Editing any of them selects a new, empty
-directory, so everything is recompiled once; editing anything else (the CLI, plots, reports)
-keeps the cache.
+directory, so everything is recompiled once; editing anything else (the CLI, plots, reports),
+or only comments and docstrings, keeps the cache.
 
 The cache lives outside the source tree, in ``$SMCTRACK_CACHE_DIR`` when set, else in
 ``$NUMBA_CACHE_DIR/smctrack`` when that is set, else in the user cache directory
@@ -20,6 +20,7 @@ import ast
 import functools
 import hashlib
 import os
+import re
 from pathlib import Path
 
 from numba.core import caching, config
@@ -41,26 +42,27 @@ def cache_root() -> Path:
     return Path(AppDirs(appname="smctrack", appauthor=False).user_cache_dir)
 
 
+_NUMBA_IMPORT = re.compile(r"^(?:import numba\b|from numba\b)", re.M)
+_LOCAL_IMPORT = re.compile(r"^from \.(\w*) import \(?([\w, ]+)", re.M)
+
+
 def _imports(path: Path) -> tuple[bool, set[str]]:
     """(whether ``path`` imports numba, the package modules it imports: ``from .x import y``,
-    ``from . import x``), at any depth of the file."""
-    uses_numba, local = False, set()
-    for node in ast.walk(ast.parse(path.read_bytes(), str(path))):
-        if isinstance(node, ast.Import):
-            uses_numba |= any(a.name.split(".")[0] == "numba" for a in node.names)
-        elif isinstance(node, ast.ImportFrom):
-            if node.level == 0:
-                uses_numba |= (node.module or "").split(".")[0] == "numba"
-            elif node.level == 1 and node.module:
-                local.add(node.module.split(".")[0])
-            elif node.level == 1:
-                local.update(a.name for a in node.names)
-    return uses_numba, local
+    ``from . import x``) at module level, where the globals that kernels compile in come from
+    (imports inside functions serve Python code only).  A line scan: parsing costs 0.1 s."""
+    text = path.read_text(encoding="utf-8")
+    local = set()
+    for module, names in _LOCAL_IMPORT.findall(text):
+        if module:
+            local.add(module)
+        else:
+            local.update(n.split(" as ")[0].strip() for n in names.split(",") if n.strip())
+    return bool(_NUMBA_IMPORT.search(text)), local
 
 
 def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
     """The package's .py files that import numba (they define the kernels; this module aside)
-    and the package modules they import, transitively; sorted."""
+    and the package modules they import at module level, transitively; sorted."""
     files = {p.stem: p for p in package_dir.glob("*.py")}
     parsed = {name: _imports(p) for name, p in files.items()}
     todo = [name for name, (numba, _) in parsed.items() if numba and name != "jitcache"]
@@ -73,17 +75,31 @@ def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
     return sorted(files[name] for name in seen)
 
 
+def _code_of(path: Path) -> str:
+    """The module's syntax tree without docstrings (comments are not in it): what is compiled."""
+    tree = ast.parse(path.read_bytes(), str(path))
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+                and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
+
+
 @functools.cache
 def _hash_of(package_dir: Path, stamps: tuple) -> str:
     h = hashlib.sha256()
     for p in kernel_sources(package_dir):
-        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+        h.update(p.name.encode() + b"\0" + _code_of(p).encode() + b"\0")
     return h.hexdigest()[:16]
 
 
 def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
-    """16 hex digits of SHA-256 over the names and contents of :func:`kernel_sources`
-    (recomputed when a file of the package changes size or modification time)."""
+    """16 hex digits of SHA-256 over the names and the code of :func:`kernel_sources` (their
+    syntax trees: editing a comment or a docstring keeps the cache); recomputed when a file of
+    the package changes size or modification time."""
     stamps = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size)
                    for p in sorted(package_dir.glob("*.py")))
     return _hash_of(package_dir, stamps)
