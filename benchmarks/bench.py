@@ -113,7 +113,7 @@ def main() -> None:
     from smctrack.scenario import dump_scenario
     from smctrack.sweep import SweepPlan, run_sweep
 
-    sweep_toml = dump_scenario(sc) + (
+    sweep_toml = dump_scenario(sc.model_copy(update={"sweep": None})) + (  # its own [sweep]
         '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n')
     with tempfile.TemporaryDirectory() as d:
         plan = SweepPlan(sweep_toml, n_runs, 0)

@@ -57,3 +57,22 @@ def test_docstring_examples_of_public_objects_pass(name, obj, tmp_path, monkeypa
     for test in finder.find(obj, name, globs={}):
         runner.run(test)
     assert runner.failures == 0, name
+
+
+def test_readme_lists_every_extra_once():
+    import tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    text = README.read_text(encoding="utf-8")
+    for name in extras:
+        assert text.count(f"| `{name}` |") == 1, name
+
+
+def test_readme_tells_how_to_get_the_venv_into_the_shell():
+    text = README.read_text(encoding="utf-8")
+    quick = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    first = re.search(r"```bash\n(.*?)```", quick, flags=re.S).group(1)
+    assert [ln.split()[0:2] for ln in first.splitlines()] == [["make", "reproduce"],
+                                                              ["make", "test"]]
+    assert ". .venv/bin/activate" in quick and "pip install -e ." in text

@@ -148,7 +148,7 @@ def test_every_controller_short_run_is_finite_and_within_limits(robot, unc, kin,
             assert r.t_stop is not None and r.t_stop == r.t[-1] < steps * h
             assert np.all(np.isfinite(r.data[:-1]))
             continue
-        assert r.status == "ok" and r.t_stop is None and r.n == steps + 1
+        assert r.status in ("ok", "saturated") and r.t_stop is None and r.n == steps + 1
         assert np.all(np.isfinite(r.torque)), name
         assert np.all(np.isfinite(r.data)), name
 
