@@ -5,6 +5,7 @@ the dynamic-law parameters), the plant :func:`plant_derivative`, references, the
 (:class:`Setup`, :func:`simulate`), the :class:`Result`, metrics, claims and scenarios.
 """
 
+import importlib
 from importlib.metadata import PackageNotFoundError, version
 
 try:
@@ -12,6 +13,7 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
+from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
 from .actuation import MotorParams, NoiseParams
 from .batch import simulate_batch
 from .claims import evaluate_claims
@@ -47,6 +49,13 @@ from .smc import (
 )
 from .study import builtin_scenario, reproduce, run_scenario
 
+# The modules smctrack.compare and smctrack.sweep are loaded first, so that importing them later
+# does not rebind the package's names: smctrack.compare and smctrack.sweep are the functions of
+# smctrack.api (use `from smctrack.sweep import ...` or importlib for the modules' contents).
+importlib.import_module(".compare", __name__)
+importlib.import_module(".sweep", __name__)
+from .api import CompareResult, SweepResult, compare, sweep  # noqa: E402
+
 __all__ = [
     "__version__",
     "CONTROLLERS", "TRAJECTORIES", "METRIC_KEYS",
@@ -60,4 +69,5 @@ __all__ = [
     "compute_metrics",
     "evaluate_claims", "Scenario", "ScenarioError", "load_scenario", "loads_scenario",
     "dump_scenario", "builtin_scenario", "run_scenario", "reproduce",
+    "compare", "sweep", "CompareResult", "SweepResult",
 ]

@@ -16,6 +16,8 @@ from .simulate import simulate
 
 __all__ = [
     "builtin_scenario",
+    "builtin_scenario_text",
+    "builtin_descriptions",
     "BUILTIN_SCENARIOS",
     "run_scenario",
     "write_run_outputs",
@@ -49,12 +51,37 @@ BUILTIN_SCENARIOS = ("paper", "realistic", "library")
 
 
 def builtin_scenario(name: str) -> Scenario:
-    """A scenario shipped with the package, by name (e.g. ``paper``)."""
+    """A scenario shipped with the package, by name: ``paper`` (the paper's study),
+    ``realistic`` (its task with motors, limits, noise and seven controllers) or ``library``
+    (the paper's controllers on every kind of path).  ``smctrack scenarios`` lists them and
+    ``smctrack show NAME`` prints the file.
+
+    Examples:
+        >>> import smctrack as st
+        >>> st.builtin_scenario("paper").control.period
+        0.001
+    """
     path = _scenario_dir() / f"{name}.toml"
     if not path.is_file():
         raise ValueError(f"scenario: no built-in scenario '{name}' (known: {BUILTIN_SCENARIOS})")
     with resources.as_file(path) as p:
         return load_scenario(p)
+
+
+def builtin_scenario_text(name: str) -> str:
+    """The TOML text of a built-in scenario, exactly as shipped (comments included); loading
+    it gives :func:`builtin_scenario` ``(name)``."""
+    path = _scenario_dir() / f"{name}.toml"
+    if name not in BUILTIN_SCENARIOS or not path.is_file():
+        raise ValueError(f"scenario: no built-in scenario '{name}' (known: "
+                         f"{', '.join(BUILTIN_SCENARIOS)})")
+    return path.read_text(encoding="utf-8")
+
+
+def builtin_descriptions() -> dict[str, str]:
+    """name -> the ``description`` of each built-in scenario, in :data:`BUILTIN_SCENARIOS`
+    order."""
+    return {name: builtin_scenario(name).description for name in BUILTIN_SCENARIOS}
 
 
 def resolve_scenario(name_or_path) -> Scenario:
@@ -66,7 +93,15 @@ def resolve_scenario(name_or_path) -> Scenario:
 
 
 def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[str, Result]:
-    """Simulate every controller of ``scenario`` (the reference is sampled once)."""
+    """Simulate every controller of ``scenario`` on its ``[reference]``: label -> Result (the
+    reference robot is sampled once for all).  ``progress(message)`` sees each run start.
+
+    Examples:
+        >>> import smctrack as st
+        >>> res = st.run_scenario(st.builtin_scenario("paper").with_changes(final_time=1.0))
+        >>> sorted(res)
+        ['nftsm', 'ntsm', 'tntsm']
+    """
     setups = scenario.setups()
     ref = setups[0].reference_samples()
     results = {}
@@ -121,11 +156,19 @@ def _variant(scenario: Scenario, changes: dict) -> Scenario:
 
 def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | None = None,
               sensitivity: bool = True, signals: bool = False, overwrite: bool = False) -> dict:
-    """The paper study: metrics, Table I, Figs. 2-7, claims and the sensitivity section.
+    """The paper study into ``out_dir``: metrics.json, Table I, Figs. 2-7, the claims with
+    verdicts, the sensitivity section (unless ``sensitivity=False``) and report.html, as
+    ``smctrack reproduce`` writes them.  ``scenario`` (default the built-in ``paper``) needs
+    controllers ntsm, nftsm and tntsm; ``signals`` also saves every run's signals (.npz).
+    Returns a dict with ``metrics``, ``claims`` and the written ``files``.
 
     ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
     holding another job's files needs ``overwrite=True``); it is marked ``INCOMPLETE`` until the
     last file is written.
+
+    Examples:
+        >>> import smctrack as st
+        >>> res = st.reproduce("out/reproduce")               # doctest: +SKIP
     """
     from .outdir import claim, job_fingerprint
 

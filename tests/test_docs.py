@@ -1,0 +1,78 @@
+"""The documentation stays true: README snippets run, public objects have real docstrings whose
+examples pass."""
+
+import doctest
+import inspect
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import smctrack
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+
+
+def _python_blocks(text: str) -> list[str]:
+    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+
+
+def _public():
+    for name in smctrack.__all__:
+        obj = getattr(smctrack, name)
+        if not (name.isupper() or name.startswith("__")):
+            yield name, obj
+
+
+def test_readme_python_snippets_run_in_order(tmp_path):
+    blocks = _python_blocks(README.read_text(encoding="utf-8"))
+    assert len(blocks) >= 4
+    script = tmp_path / "readme_snippets.py"
+    script.write_text("\n\n".join(blocks), encoding="utf-8")
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    env.pop("PYTHONPATH", None)
+    env["PYTHONPATH"] = str(Path(smctrack.__file__).parent.parent)
+    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "<Result 'tntsm' (tntsm): 5001 samples" in out.stdout
+    assert {"tntsm.png", "tntsm.csv", "tntsm.npz"} <= {p.name for p in tmp_path.iterdir()}
+
+
+@pytest.mark.parametrize("name,obj", list(_public()), ids=[n for n, _ in _public()])
+def test_public_objects_have_more_than_a_one_line_docstring(name, obj):
+    doc = inspect.getdoc(obj) or ""
+    assert len([ln for ln in doc.splitlines() if ln.strip()]) >= 2, name
+
+
+@pytest.mark.parametrize("name,obj", list(_public()), ids=[n for n, _ in _public()])
+def test_docstring_examples_of_public_objects_pass(name, obj, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    finder = doctest.DocTestFinder(recurse=False)
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    for test in finder.find(obj, name, globs={}):
+        runner.run(test)
+    assert runner.failures == 0, name
+
+
+def test_readme_lists_every_extra_once():
+    import tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    text = README.read_text(encoding="utf-8")
+    for name in extras:
+        assert text.count(f"| `{name}` |") == 1, name
+
+
+def test_readme_tells_how_to_get_the_venv_into_the_shell():
+    text = README.read_text(encoding="utf-8")
+    quick = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
+    first = re.search(r"```bash\n(.*?)```", quick, flags=re.S).group(1)
+    assert [ln.split()[0:2] for ln in first.splitlines()] == [["make", "reproduce"],
+                                                              ["make", "test"]]
+    assert ". .venv/bin/activate" in quick and "pip install -e ." in text
