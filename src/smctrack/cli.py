@@ -216,10 +216,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
                              "is a scenario")
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
-        try:
-            return Result.load(p), None
-        except (OSError, KeyError, ValueError) as exc:
-            raise ValueError(f"{p}: not a saved smctrack result: {exc}") from None
+        return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
     from .simulate import simulate
     from .study import resolve_scenario
 

@@ -21,7 +21,6 @@ Simulation is here, figures in :mod:`smctrack.plots`, tables and HTML in :mod:`s
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,7 +32,7 @@ from .io import atomic_write_json, atomic_write_text
 from .metrics import METRIC_KEYS, compute_metrics
 from .reference import Curve, start_heading
 from .result import Result
-from .scenario import OWN_REFERENCE, Scenario
+from .scenario import OWN_REFERENCE, Scenario, check_name
 from .simulate import simulate
 
 __all__ = ["ComparePlan", "compare_plan", "start_state", "run_compare", "rank_table",
@@ -240,8 +239,9 @@ def _csv_quote(s: str) -> str:
 
 
 def slug(name: str) -> str:
-    """A file-name-safe version of a trajectory name."""
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("._") or "path"
+    """A trajectory name as a file name: names are file-safe once validated
+    (:func:`~smctrack.scenario.check_name`), so this is the name itself, or ValueError."""
+    return check_name(name)
 
 
 def compare(scenario: Scenario, out_dir, progress: Progress | None = None,

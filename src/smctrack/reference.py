@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -319,51 +320,83 @@ class Waypoints(BaseModel, _SplineCurve):
         return self
 
 
+def _cell(text: str) -> str:
+    """A CSV cell as a message shows it: quoted, escaped, clipped."""
+    return repr(text if len(text) <= 40 else text[:37] + "...")
+
+
 def read_path_csv(path) -> np.ndarray:
     """Rows (t, x, y) of a CSV file, shape (n, 3).
 
-    Lines that are blank or start with '#' are skipped.  A first line that is not numeric is a
-    header naming the columns (``t``, ``x``, ``y`` in any order, others ignored); without a header
-    the first three columns are t, x, y.  Raises ValueError naming the file and line.
+    UTF-8 text (a leading byte-order mark is ignored).  Lines that are blank or start with '#'
+    are skipped.  A first line that is not numeric is a header naming the columns (``t``, ``x``,
+    ``y`` in any order, others ignored); without a header the first three columns are t, x, y.
+    Every row has as many cells as the first one; t, x, y are finite numbers and t increases
+    strictly.  Raises ValueError naming the file, the line and the column.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        if path.exists() and not path.is_file():  # a folder, a device, a pipe: never read
+            raise ValueError(f"{path}: cannot read: not a regular file")
+        raw = path.read_bytes()
     except FileNotFoundError:
         raise ValueError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: cannot read: {exc}") from None
-    cols, rows, lines = None, [], []
-    for no, rec in enumerate(csv.reader(text.splitlines()), start=1):
-        if not rec or not "".join(rec).strip() or rec[0].lstrip().startswith("#"):
-            continue
-        cells = [c.strip() for c in rec]
-        if cols is None:
-            try:
-                [float(c) for c in cells[:3]]
-                cols = (0, 1, 2)
-            except ValueError:
-                names = [c.lower() for c in cells]
-                missing = [k for k in ("t", "x", "y") if k not in names]
-                if missing:
-                    raise ValueError(f"{path}: line {no}: the header needs columns t, x, y "
-                                     f"(missing {', '.join(missing)})") from None
-                cols = tuple(names.index(k) for k in ("t", "x", "y"))
-                continue
-        if len(cells) <= max(cols):
-            raise ValueError(f"{path}: line {no}: expected {max(cols) + 1} columns, "
-                             f"got {len(cells)}")
-        try:
-            vals = [float(cells[i]) for i in cols]
-        except ValueError:
-            raise ValueError(f"{path}: line {no}: not a number in {cells!r}") from None
-        if not all(math.isfinite(v) for v in vals):
-            raise ValueError(f"{path}: line {no}: non-finite value in {cells!r}")
-        rows.append(vals)
-        lines.append(no)
-    arr = np.array(rows, dtype=float).reshape(-1, 3)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if not raw.strip():
+        raise ValueError(f"{path}: empty file: expected rows t, x, y")
     try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: cannot read: not UTF-8 text: {exc.reason} at byte "
+                         f"{exc.start}") from None
+    reader = csv.reader(io.StringIO(text, newline=""))
+    cols = width = first = None
+    names: list[str] = []
+    rows, lines = [], []
+    try:
+        for rec in reader:
+            no = reader.line_num
+            if not rec or not "".join(rec).strip() or rec[0].lstrip().startswith("#"):
+                continue
+            cells = [c.strip() for c in rec]
+            if cols is None:
+                width, first = len(cells), no
+                try:
+                    [float(c) for c in cells[:3]]
+                    cols, names = (0, 1, 2), ["t", "x", "y"]
+                except ValueError:
+                    names = [c.lower() for c in cells]
+                    missing = [k for k in ("t", "x", "y") if k not in names]
+                    if missing:
+                        raise ValueError(f"line {no}: the header needs columns t, x, y "
+                                         f"(missing {', '.join(missing)})") from None
+                    twice = [k for k in ("t", "x", "y") if names.count(k) > 1]
+                    if twice:
+                        raise ValueError(f"line {no}: the header names column "
+                                         f"{', '.join(twice)} more than once") from None
+                    cols = tuple(names.index(k) for k in ("t", "x", "y"))
+                    continue
+            if len(cells) != width:
+                raise ValueError(f"line {no}: expected {width} columns (as line {first}), "
+                                 f"got {len(cells)}")
+            vals = []
+            for k, i in zip("txy", cols, strict=True):
+                try:
+                    v = float(cells[i])
+                except ValueError:
+                    raise ValueError(f"line {no}: not a number in column {k} ({i + 1}): "
+                                     f"{_cell(cells[i])}") from None
+                if not math.isfinite(v):
+                    raise ValueError(f"line {no}: non-finite value in column {k} ({i + 1}): "
+                                     f"{_cell(cells[i])}")
+                vals.append(v)
+            rows.append(vals)
+            lines.append(no)
+        arr = np.array(rows, dtype=float).reshape(-1, 3)
         _check_times(arr[:, 0], lambda i: f"line {lines[i]}")
+    except csv.Error as exc:  # e.g. a field longer than the csv module's limit
+        raise ValueError(f"{path}: line {reader.line_num}: not valid CSV: {exc}") from None
     except ValueError as exc:
         raise ValueError(f"{path}: {exc}") from None
     return arr

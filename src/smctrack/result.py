@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import json
+import math
+import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Result", "SIGNAL_COLUMNS"]
+__all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
+
+#: most samples a saved result may hold: a run has at most scenario.MAX_SAMPLES + 1
+MAX_RESULT_SAMPLES = 10_000_001
+#: most characters of a saved result's JSON header (names, status, meta)
+MAX_HEADER_CHARS = 1_000_000
 
 #: columns of the kernel's output matrix, in order (one row per control sample t_k)
 SIGNAL_COLUMNS = (
@@ -28,6 +36,126 @@ SIGNAL_COLUMNS = (
 COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
 
 STATUS = {0: "ok", 1: "diverged"}
+#: number of reference columns (reference.REF_COLUMNS)
+_REF_WIDTH = 9
+
+
+class ResultFileError(ValueError):
+    """A file :meth:`Result.load` cannot read: ``FILE: not a saved smctrack result: reason``."""
+
+    def __init__(self, path, reason: str):
+        reason = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
+                         for c in reason)
+        super().__init__(f"{path}: not a saved smctrack result: {reason}")
+        self.path, self.reason = str(path), reason
+
+
+def _npy_header(fh, name: str) -> tuple[tuple, bool, np.dtype]:
+    """(shape, fortran_order, dtype) of an .npy member, read without its data."""
+    fmt = np.lib.format
+    version = fmt.read_magic(fh)
+    if version == (1, 0):
+        return fmt.read_array_header_1_0(fh)
+    if version == (2, 0):
+        return fmt.read_array_header_2_0(fh)
+    raise ValueError(f"{name}: unsupported .npy version {version}")
+
+
+def _check_members(zf: zipfile.ZipFile) -> int:
+    """Check every member's dtype and shape against a saved result's layout before any data
+    is read; returns the number of samples n."""
+    names = sorted(zf.namelist())
+    want = {"t": None, "data": len(SIGNAL_COLUMNS), "ref": _REF_WIDTH}
+    expected = sorted([*(f"{k}.npy" for k in want), "header.npy"])
+    if names != expected:
+        extra = sorted(set(names) - set(expected))
+        missing = sorted(set(expected) - set(names))
+        raise ValueError(f"expected the arrays {', '.join(expected)}; "
+                         + (f"missing {', '.join(missing)}" if missing else "")
+                         + ("; " if missing and extra else "")
+                         + (f"unexpected {', '.join(map(repr, extra))}"[:200] if extra else ""))
+    n = None
+    for key, width in want.items():
+        with zf.open(f"{key}.npy") as fh:
+            shape, _, dtype = _npy_header(fh, key)
+            start = fh.tell()
+        if dtype != np.dtype(float):
+            raise ValueError(f"{key}: expected float64 values, got dtype {dtype.str!r}")
+        ok = (len(shape) == 1) if width is None else (len(shape) == 2 and shape[1] == width)
+        if not ok:
+            need = "(n,)" if width is None else f"(n, {width})"
+            raise ValueError(f"{key}: expected shape {need}, got {shape}")
+        if n is None:
+            n = shape[0]
+            if not 1 <= n <= MAX_RESULT_SAMPLES:
+                raise ValueError(f"t: expected 1 to {MAX_RESULT_SAMPLES} samples, got {n}")
+        elif shape[0] != n:
+            raise ValueError(f"{key}: expected {n} rows (as t), got {shape[0]}")
+        size = zf.getinfo(f"{key}.npy").file_size
+        if size != start + math.prod(shape) * dtype.itemsize:
+            raise ValueError(f"{key}: the member holds {size} bytes, its header announces "
+                             f"{start + math.prod(shape) * dtype.itemsize}")
+    with zf.open("header.npy") as fh:
+        shape, _, dtype = _npy_header(fh, "header")
+    if shape != () or dtype.kind != "U" or dtype.itemsize > 4 * MAX_HEADER_CHARS:
+        raise ValueError(f"header: expected one string of at most {MAX_HEADER_CHARS} "
+                         f"characters, got shape {shape} dtype {dtype.str!r}")
+    return n
+
+
+def _read(zf: zipfile.ZipFile, key: str) -> np.ndarray:
+    with zf.open(f"{key}.npy") as fh:
+        return np.lib.format.read_array(fh, allow_pickle=False)
+
+
+_HEADER_TYPES = {"controller": (str,), "label": (str,), "status": (str,),
+                 "t_stop": (int, float, type(None)), "meta": (dict,)}
+
+
+def _parse_header(text: str) -> dict:
+    try:
+        header = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"header: not valid JSON: {str(exc)[:200]}") from None
+    if not isinstance(header, dict):
+        raise ValueError("header: expected a JSON object")
+    for key in header:
+        if key not in _HEADER_TYPES:
+            raise ValueError(f"header: unknown key {key[:60]!r} (known: "
+                             f"{', '.join(_HEADER_TYPES)})")
+    for key, types in _HEADER_TYPES.items():
+        if key in ("controller", "label") and key not in header:
+            raise ValueError(f"header: missing {key!r}")
+        if key in header and (not isinstance(header[key], types)
+                              or isinstance(header[key], bool)):
+            raise ValueError(f"header: {key}: expected "
+                             f"{'a string' if str in types else types[0].__name__}, got "
+                             f"{type(header[key]).__name__}")
+    status = header.get("status", "ok")
+    if status not in STATUS.values():
+        raise ValueError(f"header: status: expected one of {', '.join(STATUS.values())}, "
+                         f"got {status[:40]!r}")
+    t_stop = header.get("t_stop")
+    if t_stop is not None and not math.isfinite(t_stop):
+        raise ValueError(f"header: t_stop: expected a finite number, got {t_stop}")
+    meta = header.get("meta", {})
+    if "robot" in meta:
+        from pydantic import ValidationError
+
+        from .robot import RobotParams
+
+        try:
+            RobotParams.model_validate(meta["robot"])
+        except ValidationError as exc:
+            e = exc.errors(include_url=False)[0]
+            where = ".".join(map(str, e["loc"]))[:60]
+            raise ValueError(f"header: meta.robot{'.' + where if where else ''}: "
+                             f"{e['msg']}") from None
+    d = meta.get("true_d")
+    if d is not None and not (isinstance(d, int | float) and not isinstance(d, bool)
+                              and math.isfinite(d) and d > 0):
+        raise ValueError("header: meta.true_d: expected a finite number > 0")
+    return header
 
 
 @dataclass(frozen=True)
@@ -156,6 +284,37 @@ class Result:
 
     @classmethod
     def load(cls, path) -> Result:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(str(z["header"]))
-            return cls(t=z["t"], data=z["data"], ref=z["ref"], **header)
+        """Read a file written by :meth:`save`.
+
+        Every array's dtype, shape and length is checked against the layout (at most
+        :data:`MAX_RESULT_SAMPLES` samples) before its data is read; pickles are never loaded.
+        Raises :class:`ResultFileError` (a ValueError) for anything else.
+        """
+        path = Path(path)
+        try:
+            if not path.is_file():
+                raise ValueError("no such file" if not path.exists() else "not a regular file")
+            if not zipfile.is_zipfile(path):
+                raise ValueError("not an .npz archive (no zip directory)"
+                                 if path.stat().st_size else "empty file")
+            with zipfile.ZipFile(path) as zf:
+                _check_members(zf)
+                header = _parse_header(str(_read(zf, "header")))
+                t, data, ref = (_read(zf, k) for k in ("t", "data", "ref"))
+        except ResultFileError:
+            raise
+        except (OSError, EOFError, ValueError, KeyError, RuntimeError, NotImplementedError,
+                OverflowError, zipfile.BadZipFile, zlib.error) as exc:
+            raise ResultFileError(path, _reason(exc)) from None
+        if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
+            raise ResultFileError(path, "t: the times are not finite and strictly increasing")
+        return cls(t=t, data=data, ref=ref, **header)
+
+
+def _reason(exc: BaseException) -> str:
+    """One short line for an exception."""
+    text = str(exc) or type(exc).__name__
+    if isinstance(exc, OSError) and exc.strerror:
+        text = exc.strerror
+    text = " ".join(text.split())
+    return text if len(text) <= 200 else text[:197] + "..."

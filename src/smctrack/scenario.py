@@ -23,7 +23,15 @@ from typing import Annotated, Any, Literal
 import annotated_types as at
 import numpy as np
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from .actuation import MotorParams, NoiseParams
 from .disturbance import Disturbance
@@ -46,8 +54,9 @@ from .smc import (
 from .sweep import SweepSpec
 
 __all__ = ["Scenario", "ScenarioError", "CompareSettings", "load_scenario", "loads_scenario",
-           "dump_scenario", "OWN_REFERENCE", "MAX_SAMPLES", "MAX_RK4_STEPS",
-           "MAX_HEADING_STIFFNESS"]
+           "dump_scenario", "validation_error_lines", "check_name", "OWN_REFERENCE",
+           "MAX_SAMPLES", "MAX_RK4_STEPS", "MAX_HEADING_STIFFNESS", "MAX_NAME_LENGTH",
+           "MAX_NESTING", "MAX_PATH_CYCLES", "MIN_SAMPLES_PER_CYCLE"]
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -58,6 +67,39 @@ MAX_RK4_STEPS = 1_000_000_000
 #: most final_time * peak reference speed / d: beyond it the reference robot's heading ODE is too
 #: stiff for its explicit solver (the solver's work grows linearly with this number)
 MAX_HEADING_STIFFNESS = 1e5
+#: most cycles of the reference velocity over a run (oscillations of a sinusoid or figure-eight,
+#: turns of a circle, pieces of a spline path): the reference robot's heading solver needs
+#: about ten steps per cycle (~2-3 ms per cycle measured), so 1e4 cycles cost ~20-30 s, as much
+#: as the worst heading stiffness allowed above
+MAX_PATH_CYCLES = 1e4
+#: fewest control samples per cycle of an oscillating reference: the loop sees the path only at
+#: the sample times (2 per cycle is the Nyquist limit; a tracking loop needs a margin above it)
+MIN_SAMPLES_PER_CYCLE = 10
+#: longest controller label, trajectory name or scenario name (labels become file names)
+MAX_NAME_LENGTH = 64
+#: deepest nesting of tables and arrays in a scenario file (the schema needs 4)
+MAX_NESTING = 32
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+#: the form of a name, as the error messages state it
+NAME_FORM = (f"letters, digits, '.', '_' and '-', starting with a letter or digit, without "
+             f"'..', at most {MAX_NAME_LENGTH} characters")
+
+
+def check_name(name: str) -> str:
+    """``name`` if it is safe as (part of) a file name on every platform, else ValueError.
+
+    Controller labels, trajectory names and the scenario name become file names
+    (``signals_LABEL.npz``, ``paths_NAME.png``) as they are.
+    """
+    if not (isinstance(name, str) and len(name) <= MAX_NAME_LENGTH and _NAME.fullmatch(name)
+            and ".." not in name):
+        raise ValueError(f"not a valid name: use {NAME_FORM}")
+    return name
+
+
+#: a name that may become a file name (see :func:`check_name`)
+Name = Annotated[str, AfterValidator(check_name)]
 
 ControllerParams = Annotated[
     NTSMParams | NFTSMParams | TNTSMParams | CTCParams | LinearSMCParams | SuperTwistingParams
@@ -143,7 +185,7 @@ class Scenario(BaseModel):
     """A validated scenario; :meth:`setups` builds one :class:`Setup` per controller."""
 
     model_config = _STRICT
-    name: str = Field(min_length=1)
+    name: Name = Field(min_length=1)
     description: str = ""
     final_time: float = Field(30.0, gt=0, le=1e5, allow_inf_nan=False, description="[s]")
     robot: RobotParams = RobotParams()
@@ -156,8 +198,8 @@ class Scenario(BaseModel):
     motor: MotorParams | None = None
     noise: NoiseParams | None = None
     sweep: SweepSpec | None = None
-    controllers: dict[str, ControllerParams] = Field(min_length=1)
-    trajectories: dict[str, ReferenceParams] = {}
+    controllers: dict[Name, ControllerParams] = Field(min_length=1)
+    trajectories: dict[Name, ReferenceParams] = {}
     compare: CompareSettings | None = None
     assumptions: dict[str, str] = {}
 
@@ -300,13 +342,97 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
         if abs(v) > bound:
             out.append((f"initial.{k}", f"must lie within control.state_bound = {bound:g}, "
                                         f"got {v:g}"))
-    paths = [("reference", sc.reference)] + [(f"trajectories.{k}", v)
+    out.extend(_name_problems(sc))
+    if sc.sweep is not None:
+        out.extend(_sweep_problems(sc))
+    paths = [("reference", sc.reference)] + [(f"trajectories.{_segment(k)}", v)
                                              for k, v in sc.trajectories.items()]
     for where, ref in paths:
+        out.extend(_cycle_problems(where, ref, T, h))
         try:  # the same path is checked once (a sweep validates one scenario per run)
             out.extend(_path_problems_cached(where, ref, T, bound, rb.d))
         except TypeError:  # an unhashable curve
             out.extend(_path_problems(where, ref, T, bound, rb.d))
+    return out
+
+
+def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """Names of one table that differ only in case (they name the same file on macOS and
+    Windows)."""
+    out = []
+    for table, names in (("controllers", list(sc.controllers)),
+                         ("trajectories", [OWN_REFERENCE, *sc.trajectories])):
+        seen: dict[str, str] = {}
+        for n in names:
+            first = seen.setdefault(n.lower(), n)
+            if first != n:
+                out.append((f"{table}.{n}", f"differs from '{first}' only in case (the two "
+                                            "would name the same file on a case-insensitive "
+                                            "file system); rename one"))
+    return out
+
+
+def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """[sweep.vary] paths that name no numeric field of the scenario (checked at load, not at the
+    first run)."""
+    from .sweep import _expand
+
+    data = sc.model_dump(mode="json", exclude_none=True)
+    data.pop("sweep", None)
+    out = []
+    for path in sc.sweep.vary:
+        try:
+            _expand(data, path)
+        except ValueError as exc:
+            out.append((_join(["sweep", "vary", path]),
+                        str(exc).removeprefix(f"sweep.vary.{path}: ")))
+    return out
+
+
+def _cycle_problems(where: str, ref, T: float, h: float) -> list[tuple[str, str]]:
+    """The reference robot's cost and the loop's view of the path, bounded (see
+    :data:`MAX_PATH_CYCLES`, :data:`MIN_SAMPLES_PER_CYCLE`).
+
+    A sinusoid's velocity oscillates at omega, a figure-eight's y motion at 2 omega, a circle's
+    velocity turns at speed / radius; a spline path has one piece per row interval.
+    """
+    kind = getattr(ref, "kind", None)
+    if kind in ("waypoints", "csv"):
+        t = ref._table()[:, 0]
+        pieces = int(np.count_nonzero((t > 0.0) & (t < T))) + 1
+        if pieces > MAX_PATH_CYCLES:
+            field = "points" if kind == "waypoints" else "file"
+            return [(f"{where}.{field}", f"the spline has {pieces} pieces within the run "
+                                         f"(0 <= t <= final_time), at most "
+                                         f"{MAX_PATH_CYCLES:.0e} allowed (the reference robot's "
+                                         "heading solver needs ~10 steps per piece); use "
+                                         "fewer rows")]
+        return []
+    if kind == "sinusoid" and ref.amplitude > 0:
+        field, what, rate, per = "omega", "omega", ref.omega, 1.0
+    elif kind == "figure_eight":
+        field, what, rate, per = "omega", "2 omega (the y motion)", 2 * ref.omega, 2.0
+    elif kind == "circle":
+        field, what, per = "speed", "speed / radius", 1.0 / ref.radius
+        rate = _safe(lambda: abs(ref.rate))
+    else:
+        return []
+    # largest rate allowed by each bound, then as the field's largest value (rate = per x field)
+    most_cost = 2 * math.pi * MAX_PATH_CYCLES / T
+    most_samples = 2 * math.pi / (MIN_SAMPLES_PER_CYCLE * h)
+    cycles = _safe(lambda: rate * T / (2 * math.pi))
+    out = []
+    if cycles > MAX_PATH_CYCLES * (1 + 1e-9):
+        out.append((f"{where}.{field}",
+                    f"{what} x final_time / 2 pi = {cycles:.3g} cycles of the path in the run, "
+                    f"at most {MAX_PATH_CYCLES:.0e} allowed (the reference robot's heading "
+                    f"solver needs ~10 steps per cycle); need {field} <= "
+                    f"{most_cost / per:.3g}"))
+    if rate * h * MIN_SAMPLES_PER_CYCLE > 2 * math.pi * (1 + 1e-9):
+        out.append((f"{where}.{field}",
+                    f"{what} = {rate:.3g} rad/s leaves {2 * math.pi / (rate * h):.3g} control "
+                    f"samples per cycle (control.period = {h:g} s), at least "
+                    f"{MIN_SAMPLES_PER_CYCLE} needed; need {field} <= {most_samples / per:.3g}"))
     return out
 
 
@@ -561,6 +687,8 @@ def _error_lines(err: dict) -> list[tuple[str, str]]:
     """(path, message) pairs for one pydantic error."""
     loc, kind, value = tuple(err["loc"]), err["type"], err.get("input")
     ctx = err.get("ctx") or {}
+    if loc and loc[-1] == "[key]":  # a table key (a controller label, a trajectory name)
+        loc = loc[:-1]
     shown, parent, target = _walk(loc) if loc else ([], None, None)
     path = _join(shown)
     allowed = _allowed(parent, target)
@@ -605,9 +733,20 @@ def _error_lines(err: dict) -> list[tuple[str, str]]:
     return [(path or "(top level)", err["msg"])]
 
 
-def _format_errors(exc: ValidationError, source: str) -> list[str]:
-    return [_oneline(f"{source}: {path}: {msg}")
+def validation_error_lines(exc: Exception, source: str | None = None) -> list[str]:
+    """One printable line ``SOURCE: field.path: message`` per problem of a pydantic
+    ValidationError of :class:`Scenario`, as the loader reports them (e.g. for a sweep draw);
+    without ``source`` the lines start at the field path.  Another exception gives one line."""
+    head = "" if source is None else f"{source}: "
+    if isinstance(exc, ScenarioError):
+        return [_oneline(head + ln) for ln in exc.lines]
+    if not isinstance(exc, ValidationError):
+        return [_oneline(f"{head}{exc}")]
+    return [_oneline(f"{head}{path}: {msg}")
             for err in exc.errors(include_url=False) for path, msg in _error_lines(err)]
+
+
+_format_errors = validation_error_lines
 
 
 # --------------------------------------------------------------------------------------------
@@ -633,14 +772,39 @@ def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenar
 
     Relative file names (CSV paths) resolve against ``base_dir`` (default: the working
     directory)."""
+    too_deep = (f"tables and arrays nested more than {MAX_NESTING} levels deep "
+                f"(at most {MAX_NESTING} allowed)")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([_oneline(f"{source}: not valid TOML: {exc}")]) from None
+    except RecursionError:  # the parser recurses per level of nested arrays / inline tables
+        raise ScenarioError([_oneline(f"{source}: not valid TOML: {too_deep}")]) from None
+    deep = _too_deep(data, MAX_NESTING)
+    if deep is not None:
+        raise ScenarioError([_oneline(f"{source}: {_join(deep)}: {too_deep}")])
     try:
-        return _validate(data, base_dir)
+        sc = _validate(data, base_dir)
     except ValidationError as exc:
-        raise ScenarioError(_format_errors(exc, source)) from None
+        raise ScenarioError(validation_error_lines(exc, source)) from None
+    except RecursionError:  # pragma: no cover - the nesting is bounded above
+        raise ScenarioError([_oneline(f"{source}: {too_deep}")]) from None
+    return sc
+
+
+def _too_deep(data, most: int) -> list | None:
+    """The top-level key under which tables / arrays nest deeper than ``most`` levels, else
+    None (iterative: a TOML table header can hold 50,000 dotted keys)."""
+    stack = [(data, [])]
+    while stack:
+        node, path = stack.pop()
+        if len(path) > most:
+            return path[:1]
+        if isinstance(node, dict):
+            stack.extend((v, [*path, k]) for k, v in node.items())
+        elif isinstance(node, list | tuple):
+            stack.extend((v, [*path, i]) for i, v in enumerate(node))
+    return None
 
 
 def load_scenario(path) -> Scenario:

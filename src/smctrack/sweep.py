@@ -180,7 +180,7 @@ class SweepPlan:
 
 def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int):
     """The validated Scenario of run ``index`` and its drawn values."""
-    from .scenario import Scenario
+    from .scenario import Scenario, validation_error_lines
 
     values = draw_values(spec, seed, index)
     data = json.loads(json.dumps(base))  # deep copy of plain data
@@ -193,7 +193,7 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int):
         sc = Scenario.model_validate(data)
     except Exception as exc:
         raise ValueError(f"sweep run {index}: drawn values {values} give an invalid "
-                         f"scenario: {exc}".splitlines()[0]) from None
+                         f"scenario: {'; '.join(validation_error_lines(exc))}") from None
     return sc, values
 
 
