@@ -11,8 +11,11 @@ invalid UTF-8 is covered too).  A sample goes through the CLI.  Interesting case
 
 from __future__ import annotations
 
+import io
+import json
 import math
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +24,12 @@ from click.testing import CliRunner
 
 import smctrack
 from smctrack import ScenarioError, dump_scenario, load_scenario, loads_scenario
+from smctrack.animate import geometry_of
 from smctrack.cli import main
+from smctrack.compare import slug
+from smctrack.reference import read_path_csv
+from smctrack.result import SIGNAL_COLUMNS, Result, ResultFileError
+from smctrack.study import write_run_outputs
 
 BASE = (Path(smctrack.__file__).parent / "scenarios" / "paper.toml").read_text()
 CORPUS = sorted((Path(__file__).parent / "fuzz_corpus").glob("*.toml"))
@@ -245,3 +253,263 @@ def test_fuzz_corpus_case(path, tmp_path):
 
 def test_fuzz_corpus_is_present():
     assert len(CORPUS) >= 20
+
+
+# --------------------------------------------------------------------------------------------
+# names that become file names: mutated labels, trajectory names and scenario names, through
+# loading and then through the file naming of the outputs (signals_LABEL.npz, paths_NAME.png)
+
+N_NAMES = 2000
+NAME_SEEDS = ["ntsm", "tntsm", "eight", "a.b", "x-1_y", "reference", "..", "../../victim",
+              "/abs/path", "a/b", "a\\b", "a b", ".hidden", "C:", "nul", "CON", "A", "\u00e9",
+              "x" * 64]
+NAME_CHARS = ["/", "\\", ".", "..", "\x00", " ", ":", "*", "?", "\n", "\u202e", "\u00e9",
+              "\U0001F600", "\u2028", "~", "$", "-", "_", "a", "Z", "9", "%2e", "\t", "'"]
+
+
+def mutate_name(rng: np.random.Generator) -> str:
+    name = _pick(rng, NAME_SEEDS)
+    for _ in range(int(rng.integers(0, 4))):
+        op, pos = int(rng.integers(6)), int(rng.integers(len(name) + 1))
+        if op == 0:
+            name = name[:pos] + _pick(rng, NAME_CHARS) + name[pos:]
+        elif op == 1 and name:
+            name = name[:pos] + name[pos + 1:]
+        elif op == 2:
+            name = name.swapcase()
+        elif op == 3:
+            name = name * int(rng.integers(2, 40))
+        elif op == 4:
+            name = _pick(rng, ["../", "/", "./", "~/", ""]) + name
+        else:
+            name = name + _pick(rng, ["/..", ".", "/", ".npz", "\x00", ""])
+    return name
+
+
+def _toml_string(s: str) -> str:
+    """``s`` as a TOML basic string (JSON escapes are TOML escapes for these characters)."""
+    return json.dumps(s)
+
+
+def _fake_result(label: str) -> Result:
+    t = np.linspace(0.0, 0.01, 11)
+    return Result(t=t, data=np.zeros((t.size, len(SIGNAL_COLUMNS))), ref=np.zeros((t.size, 9)),
+                  controller="ntsm", label=label)
+
+
+def test_fuzz_names_never_write_outside_the_output_folder(tmp_path):
+    rng = np.random.default_rng(SEED + 2)
+    root = tmp_path / "root"
+    root.mkdir()
+    counts = {"ok": 0, "error": 0}
+    unexpected = []
+    for k in range(N_NAMES):
+        label, traj, name = (mutate_name(rng) if rng.random() < 0.5 else safe
+                             for safe in ("ntsm", "eight", "x"))
+        text = (f"name = {_toml_string(name)}\nfinal_time = 0.01\n"
+                f"[controllers.{_toml_string(label)}]\nkind = \"ntsm\"\n"
+                f"[trajectories.{_toml_string(traj)}]\nkind = \"line\"\n")
+        out = root / "o"
+        try:
+            try:
+                sc = loads_scenario(text, SOURCE)
+            except ScenarioError as exc:
+                _check_error(exc, SOURCE)
+                counts["error"] += 1
+                continue
+            counts["ok"] += 1
+            files = write_run_outputs(sc, {lab: _fake_result(lab) for lab in sc.controllers},
+                                      out, signals=True)
+            files += [out / f"paths_{slug(n)}.png" for n in sc.trajectories]
+            for f in files:
+                assert f.resolve().parent == out.resolve(), f
+            assert sorted(p.name for p in root.iterdir()) == ["o"]
+            assert all(p.parent == out for p in out.rglob("*")), list(out.rglob("*"))
+        except Exception as exc:  # noqa: BLE001 - the point of the test
+            unexpected.append((k, f"{type(exc).__name__}: {exc}"[:300], text[:500]))
+        finally:
+            shutil.rmtree(out, ignore_errors=True)
+    assert not unexpected, f"{len(unexpected)} unexpected, first: {unexpected[:3]}"
+    assert sorted(root.iterdir()) == [] and sorted(p.name for p in tmp_path.iterdir()) == ["root"]
+    assert counts["ok"] > 0.05 * N_NAMES and counts["error"] > 0.4 * N_NAMES, counts
+
+
+# --------------------------------------------------------------------------------------------
+# CSV path files: mutated copies of a valid file either load or raise one-line ValueErrors
+
+N_CSV = 2000
+CSV_BASE = "t,x,y\n" + "".join(f"{i},{0.2 * i:.6f},{0.5 + 0.1 * math.sin(i):.6f}\n"
+                               for i in range(12))
+CSV_VALUES = ["nan", "inf", "-inf", "", " ", "1e999", "-0", "0x10", "1_0", "abc", '"1"', '"',
+              "1,2", "\x00", "\u00e9", "1e-320", "5e-324", "#", "t", "\ufeff1", "1.5.2", "--1"]
+
+
+def mutate_csv(rng: np.random.Generator, raw: bytes) -> bytes:
+    """One random mutation of CSV bytes (invalid UTF-8 passes through as it is)."""
+    lines = raw.decode("utf-8", "surrogateescape").split("\n")
+    op = int(rng.integers(10))
+    if op == 0 and len(lines) > 1:                       # delete a line (maybe the header)
+        del lines[int(rng.integers(len(lines)))]
+    elif op == 1:                                        # a cell swapped for an odd value
+        i = int(rng.integers(len(lines)))
+        cells = lines[i].split(",")
+        cells[int(rng.integers(len(cells)))] = _pick(rng, CSV_VALUES)
+        lines[i] = ",".join(cells)
+    elif op == 2:                                        # duplicated or moved line
+        i, j = int(rng.integers(len(lines))), int(rng.integers(len(lines) + 1))
+        lines.insert(j, lines[i] if rng.random() < 0.5 else lines.pop(i))
+    elif op == 3:                                        # ragged rows
+        i = int(rng.integers(len(lines)))
+        lines[i] = lines[i] + ",1" if rng.random() < 0.5 else lines[i].rsplit(",", 1)[0]
+    elif op == 4:                                        # header variants
+        lines[0] = _pick(rng, ["x,y,t", "T, X, Y", "t,x", "t,t,x,y", "a,b,c", "# t,x,y",
+                               "\ufefft,x,y", "t;x;y", '"t","x","y"', ""])
+    elif op == 5:                                        # truncation
+        s = "\n".join(lines)
+        return s[: int(rng.integers(len(s) + 1))].encode("utf-8", "surrogateescape")
+    elif op == 6:                                        # random bytes (invalid UTF-8 too)
+        b = "\n".join(lines).encode("utf-8", "surrogateescape")
+        pos = int(rng.integers(len(b) + 1))
+        return b[:pos] + rng.bytes(int(rng.integers(1, 12))) + b[pos:]
+    elif op == 7:                                        # line endings and a BOM
+        s = "\n".join(lines).replace("\n", _pick(rng, ["\r\n", "\r", "\n\n", "\u2028"]))
+        return (b"\xef\xbb\xbf" if rng.random() < 0.5 else b"") + s.encode("utf-8", "surrogateescape")
+    elif op == 8:                                        # a huge field, now and then
+        if rng.random() < 0.05 and len(lines) > 1:
+            i = 1 + int(rng.integers(len(lines) - 1))
+            lines[i] = lines[i] + "1" * 140_000
+        else:
+            lines = lines[:1] + lines[1:][::-1]           # decreasing times
+    else:                                                # an unterminated quote
+        i = int(rng.integers(len(lines)))
+        lines[i] = '"' + lines[i]
+    return "\n".join(lines).encode("utf-8", "surrogateescape")
+
+
+def test_fuzz_csv_path_files(tmp_path):
+    rng = np.random.default_rng(SEED + 3)
+    f = tmp_path / "p.csv"
+    counts = {"ok": 0, "error": 0}
+    unexpected = []
+    for k in range(N_CSV):
+        raw = CSV_BASE.encode()
+        for _ in range(int(rng.integers(1, 4))):
+            raw = mutate_csv(rng, raw)
+        f.write_bytes(raw)
+        try:
+            try:
+                rows = read_path_csv(f)
+            except ValueError as exc:
+                msg = str(exc)
+                assert msg.startswith(f"{f}: ") and msg.isprintable() and len(msg) < 400, msg
+                counts["error"] += 1
+                continue
+            counts["ok"] += 1
+            assert rows.ndim == 2 and rows.shape[1] == 3 and rows.shape[0] >= 2
+            assert np.all(np.isfinite(rows)) and np.all(np.diff(rows[:, 0]) > 0)
+        except Exception as exc:  # noqa: BLE001 - the point of the test
+            unexpected.append((k, f"{type(exc).__name__}: {exc}"[:300], raw[:300]))
+    assert not unexpected, f"{len(unexpected)} unexpected, first: {unexpected[:3]}"
+    assert counts["ok"] > 0.1 * N_CSV and counts["error"] > 0.3 * N_CSV, counts
+
+
+def test_fuzz_csv_sample_through_the_scenario_loader(tmp_path):
+    """Every 20th mutated file as a scenario's trajectory: ScenarioError lines name the
+    scenario file first."""
+    rng = np.random.default_rng(SEED + 4)
+    s = tmp_path / "s.toml"
+    s.write_text('name = "x"\nfinal_time = 5.0\n[controllers.ntsm]\n'
+                 '[trajectories.logged]\nkind = "csv"\nfile = "p.csv"\n')
+    for _ in range(100):
+        raw = CSV_BASE.encode()
+        for _ in range(int(rng.integers(1, 4))):
+            raw = mutate_csv(rng, raw)
+        (tmp_path / "p.csv").write_bytes(raw)
+        _outcome(lambda: load_scenario(s), str(s))
+
+
+# --------------------------------------------------------------------------------------------
+# saved results (.npz) for Result.load / animate: mutated files give ResultFileError only
+
+N_NPZ = 2000
+
+
+def _npz_bytes(arrays: dict, compressed: bool) -> bytes:
+    buf = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buf, **arrays)
+    return buf.getvalue()
+
+
+def _npz_arrays(rng: np.random.Generator) -> dict:
+    n = int(rng.integers(2, 6))
+    header = {"controller": "ntsm", "label": "ntsm", "status": "ok", "t_stop": None, "meta": {}}
+    arrays = {"t": np.linspace(0.0, 1.0, n), "data": np.zeros((n, len(SIGNAL_COLUMNS))),
+              "ref": np.zeros((n, 9))}
+    op = int(rng.integers(8))
+    key = _pick(rng, ["t", "data", "ref"])
+    if op == 0:                                          # another dtype
+        arrays[key] = arrays[key].astype(_pick(rng, [np.int64, np.float32, ">f8", np.complex128,
+                                                     bool, "U3"]))
+    elif op == 1:                                        # another shape
+        arrays[key] = np.zeros(_pick(rng, [(n,), (n, 3), (n + 1, 27), (0,), (n, 27, 1), ()]))
+    elif op == 2:                                        # header values and keys
+        k = _pick(rng, [*header, "foo"])
+        header[k] = _pick(rng, [1, None, "x", [], {}, 1e308, True, "diverged", {"robot": 1},
+                                {"robot": {"d": -1}}, {"true_d": "x"}])
+    elif op == 3:                                        # header of another type
+        return {**arrays, "header": _pick(rng, [np.arange(3), np.array(b"{}"), np.array(["{}"]),
+                                               np.array("[" * 5000), np.array("\ud800", "U1")
+                                               if False else np.array('"x"')])}
+    elif op == 4 and rng.random() < 0.5:                 # a missing or an extra member
+        arrays.pop(key)
+    elif op == 4:
+        arrays["extra"] = np.zeros(3)
+    elif op == 5:                                        # non-finite or unordered times
+        arrays["t"] = arrays["t"][::-1].copy() if rng.random() < 0.5 else np.full(n, np.nan)
+    return {**arrays, "header": np.array(json.dumps(header))}
+
+
+def mutate_npz(rng: np.random.Generator) -> bytes:
+    raw = _npz_bytes(_npz_arrays(rng), compressed=bool(rng.random() < 0.5))
+    for _ in range(int(rng.integers(0, 3))):
+        op, pos = int(rng.integers(5)), int(rng.integers(len(raw) + 1))
+        if op == 0:                                      # flipped bytes
+            raw = raw[:pos] + rng.bytes(int(rng.integers(1, 4))) + raw[pos + 3:]
+        elif op == 1:                                    # truncation
+            raw = raw[:pos]
+        elif op == 2:                                    # inserted junk
+            raw = raw[:pos] + rng.bytes(int(rng.integers(1, 64))) + raw[pos:]
+        elif op == 3:                                    # a shape in an .npy header changed
+            raw = raw.replace(b"'shape': (", _pick(rng, [b"'shape': (40000000", b"'shape': (-",
+                                                         b"'shape': (1e3", b"'shape': ((",
+                                                         b"'shape': (9" * 2]), 1)
+        else:                                            # another file altogether
+            raw = _pick(rng, [b"", b"PK\x05\x06" + bytes(18), raw[::-1], b"\x93NUMPY" + raw])
+    return raw
+
+
+def test_fuzz_saved_results(tmp_path):
+    rng = np.random.default_rng(SEED + 5)
+    f = tmp_path / "r.npz"
+    counts = {"ok": 0, "error": 0}
+    unexpected = []
+    for k in range(N_NPZ):
+        raw = mutate_npz(rng)
+        f.write_bytes(raw)
+        try:
+            try:
+                r = Result.load(f)
+            except ResultFileError as exc:
+                msg = str(exc)
+                assert msg.startswith(f"{f}: not a saved smctrack result: "), msg
+                assert msg.isprintable() and len(msg) < 500, msg
+                counts["error"] += 1
+                continue
+            counts["ok"] += 1
+            assert r.data.shape == (r.n, len(SIGNAL_COLUMNS)) and r.ref.shape == (r.n, 9)
+            assert r.t.dtype == np.float64 and np.all(np.diff(r.t) > 0)
+            geometry_of(r)  # what animate reads of the header
+        except Exception as exc:  # noqa: BLE001 - the point of the test
+            unexpected.append((k, f"{type(exc).__name__}: {exc}"[:300]))
+    assert not unexpected, f"{len(unexpected)} unexpected, first: {unexpected[:3]}"
+    assert counts["ok"] > 0.05 * N_NPZ and counts["error"] > 0.4 * N_NPZ, counts

@@ -110,6 +110,8 @@ def _read(zf: zipfile.ZipFile, key: str) -> np.ndarray:
 
 _HEADER_TYPES = {"controller": (str,), "label": (str,), "status": (str,),
                  "t_stop": (int, float, type(None)), "meta": (dict,)}
+_TYPE_NAMES = {"controller": "a string", "label": "a string", "status": "a string",
+               "t_stop": "a number or null", "meta": "an object"}
 
 
 def _parse_header(text: str) -> dict:
@@ -128,8 +130,7 @@ def _parse_header(text: str) -> dict:
             raise ValueError(f"header: missing {key!r}")
         if key in header and (not isinstance(header[key], types)
                               or isinstance(header[key], bool)):
-            raise ValueError(f"header: {key}: expected "
-                             f"{'a string' if str in types else types[0].__name__}, got "
+            raise ValueError(f"header: {key}: expected {_TYPE_NAMES[key]}, got "
                              f"{type(header[key]).__name__}")
     status = header.get("status", "ok")
     if status not in STATUS.values():
@@ -291,21 +292,27 @@ class Result:
         Raises :class:`ResultFileError` (a ValueError) for anything else.
         """
         path = Path(path)
+        if not path.is_file():
+            raise ResultFileError(path, "no such file" if not path.exists()
+                                  else "not a regular file")
         try:
-            if not path.is_file():
-                raise ValueError("no such file" if not path.exists() else "not a regular file")
-            if not zipfile.is_zipfile(path):
-                raise ValueError("not an .npz archive (no zip directory)"
-                                 if path.stat().st_size else "empty file")
-            with zipfile.ZipFile(path) as zf:
-                _check_members(zf)
-                header = _parse_header(str(_read(zf, "header")))
-                t, data, ref = (_read(zf, k) for k in ("t", "data", "ref"))
-        except ResultFileError:
-            raise
-        except (OSError, EOFError, ValueError, KeyError, RuntimeError, NotImplementedError,
-                OverflowError, zipfile.BadZipFile, zlib.error) as exc:
-            raise ResultFileError(path, _reason(exc)) from None
+            fh = path.open("rb")
+        except OSError as exc:
+            raise ResultFileError(path, f"cannot read: {_reason(exc)}") from None
+        with fh:
+            try:
+                if not zipfile.is_zipfile(fh):
+                    raise ValueError("not an .npz archive (no zip directory)"
+                                     if path.stat().st_size else "empty file")
+                with zipfile.ZipFile(fh) as zf:
+                    _check_members(zf)
+                    header = _parse_header(str(_read(zf, "header")))
+                    t, data, ref = (_read(zf, k) for k in ("t", "data", "ref"))
+            except ValueError as exc:  # the checks above, or numpy's of an .npy header
+                raise ResultFileError(path, _reason(exc)) from None
+            except (OSError, EOFError, KeyError, RuntimeError, NotImplementedError,
+                    OverflowError, zipfile.BadZipFile, zlib.error) as exc:
+                raise ResultFileError(path, f"damaged zip archive: {_reason(exc)}") from None
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise ResultFileError(path, "t: the times are not finite and strictly increasing")
         return cls(t=t, data=data, ref=ref, **header)
