@@ -373,7 +373,8 @@ def mutate_csv(rng: np.random.Generator, raw: bytes) -> bytes:
         return b[:pos] + rng.bytes(int(rng.integers(1, 12))) + b[pos:]
     elif op == 7:                                        # line endings and a BOM
         s = "\n".join(lines).replace("\n", _pick(rng, ["\r\n", "\r", "\n\n", "\u2028"]))
-        return (b"\xef\xbb\xbf" if rng.random() < 0.5 else b"") + s.encode("utf-8", "surrogateescape")
+        bom = b"\xef\xbb\xbf" if rng.random() < 0.5 else b""
+        return bom + s.encode("utf-8", "surrogateescape")
     elif op == 8:                                        # a huge field, now and then
         if rng.random() < 0.05 and len(lines) > 1:
             i = 1 + int(rng.integers(len(lines) - 1))
@@ -458,8 +459,7 @@ def _npz_arrays(rng: np.random.Generator) -> dict:
                                 {"robot": {"d": -1}}, {"true_d": "x"}])
     elif op == 3:                                        # header of another type
         return {**arrays, "header": _pick(rng, [np.arange(3), np.array(b"{}"), np.array(["{}"]),
-                                               np.array("[" * 5000), np.array("\ud800", "U1")
-                                               if False else np.array('"x"')])}
+                                               np.array("[" * 5000), np.array('"x"')])}
     elif op == 4 and rng.random() < 0.5:                 # a missing or an extra member
         arrays.pop(key)
     elif op == 4:
@@ -513,3 +513,38 @@ def test_fuzz_saved_results(tmp_path):
             unexpected.append((k, f"{type(exc).__name__}: {exc}"[:300]))
     assert not unexpected, f"{len(unexpected)} unexpected, first: {unexpected[:3]}"
     assert counts["ok"] > 0.05 * N_NPZ and counts["error"] > 0.4 * N_NPZ, counts
+
+
+# --------------------------------------------------------------------------------------------
+# regression files: CSV path files and saved results
+
+CSV_CORPUS = sorted((Path(__file__).parent / "fuzz_corpus" / "csv").glob("*.csv"))
+NPZ_DIR = Path(__file__).parent / "fuzz_corpus" / "npz"
+NPZ_EXPECT = json.loads((NPZ_DIR / "expect.json").read_text())
+
+
+@pytest.mark.parametrize("path", CSV_CORPUS, ids=[p.stem for p in CSV_CORPUS])
+def test_fuzz_corpus_csv(path):
+    expect = _expectation(path)
+    if expect == "ok":
+        assert read_path_csv(path).shape[1] == 3
+        return
+    with pytest.raises(ValueError) as exc:
+        read_path_csv(path)
+    assert str(exc.value).startswith(f"{path}: ") and expect in str(exc.value), str(exc.value)
+
+
+@pytest.mark.parametrize("name", sorted(NPZ_EXPECT))
+def test_fuzz_corpus_npz(name):
+    path, expect = NPZ_DIR / name, NPZ_EXPECT[name]
+    if expect == "ok":
+        assert Result.load(path).n == 5
+        return
+    with pytest.raises(ResultFileError) as exc:
+        Result.load(path)
+    assert str(exc.value).startswith(f"{path}: not a saved smctrack result: {expect}"), exc.value
+
+
+def test_fuzz_corpus_of_every_kind_is_present():
+    assert len(CSV_CORPUS) >= 8 and len(NPZ_EXPECT) >= 8
+    assert sorted(p.name for p in NPZ_DIR.glob("*.npz")) == sorted(NPZ_EXPECT)
