@@ -121,7 +121,9 @@ def test_compare_bad_path_fails_before_simulating(compare_scenario_file, tmp_pat
     from smctrack import dump_scenario
 
     f.write_text(dump_scenario(sc.with_changes(
-        trajectories={"line": {"kind": "circle", "radius": 0.1, "speed": 0.5}})))  # R < d
+        trajectories={"line": {"kind": "figure_eight", "a": 0.3, "b": 0.15, "omega": 2.0}})))
+    # the tightest turn, radius 0.209 a, is below d: found when the reference robot is built
+    # (a circle with radius < d is rejected at load, test_input.py)
     res = CliRunner().invoke(main, ["compare", str(f), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2
     errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]

@@ -291,6 +291,17 @@ def test_other_periodic_paths_are_bounded(text, line):
     assert line in _lines(H + text + C), _lines(H + text + C)
 
 
+def test_circle_tighter_than_d_is_rejected_at_load(tmp_path):
+    """R > d is exactly the condition: the heading error a = phi_r - tangent angle obeys
+    a' = -(v/d) sin a - v/R, which settles at sin a = -d/R (u_r > 0) iff R > d."""
+    assert _lines(H + C + '[trajectories.c]\nkind = "circle"\nradius = 0.29\n') == [
+        "s.toml: trajectories.c.radius: must be > robot.d = 0.3 (a tighter circle makes the "
+        "reference robot reverse), got 0.29"]
+    sc = loads_scenario(H + "final_time = 5.0\n" + C + "[reference]\nkind = \"circle\"\n"
+                        "radius = 0.31\n")
+    sc.setups()[0].reference_samples()  # just above d: builds, never reverses
+
+
 def test_spline_with_too_many_pieces_is_rejected(tmp_path):
     n = int(MAX_PATH_CYCLES) + 2
     f = tmp_path / "p.csv"

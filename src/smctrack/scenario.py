@@ -349,6 +349,13 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                                              for k, v in sc.trajectories.items()]
     for where, ref in paths:
         out.extend(_cycle_problems(where, ref, T, h))
+        if getattr(ref, "kind", None) == "circle" and rb.d > 0 and not ref.radius > rb.d:
+            # the heading error a = phi_r - tangent angle obeys a' = -(speed/d) sin a - speed/R:
+            # from a = 0 it settles at sin a = -d/R (u_r > 0 throughout) iff R > d, else it
+            # passes -pi/2 and the reference robot reverses
+            out.append((f"{where}.radius", f"must be > robot.d = {rb.d:g} (a tighter circle "
+                                           f"makes the reference robot reverse), got "
+                                           f"{ref.radius:g}"))
         try:  # the same path is checked once (a sweep validates one scenario per run)
             out.extend(_path_problems_cached(where, ref, T, bound, rb.d))
         except TypeError:  # an unhashable curve
