@@ -193,6 +193,9 @@ def test_energy_is_conserved_with_zero_input(robot, pose, v, steps, substeps):
 # scenario files
 
 labels = st.text(min_size=1, max_size=12)
+#: controller labels and scenario names become file names (scenario.check_name); lower case, so
+#: that two labels never differ only in case
+names = st.from_regex(r"[a-z0-9][a-z0-9_-]{0,11}", fullmatch=True)
 free_text = st.text(max_size=40)
 
 
@@ -208,11 +211,11 @@ def scenario_dicts(draw):
                                    "channel": st.sampled_from(chans),
                                    "amplitude": fl(-1e6, 1e6)})
     kinds = st.sampled_from(sorted(CONTROLLERS))
-    ctrls = draw(st.dictionaries(labels, st.tuples(kinds, gains()), min_size=1, max_size=3))
+    ctrls = draw(st.dictionaries(names, st.tuples(kinds, gains()), min_size=1, max_size=3))
     lo = draw(st.one_of(st.none(), fl(-10.0, 0.0)))
     hi = draw(st.one_of(st.none(), fl(0.0, 10.0)))
     return {
-        "name": draw(st.text(min_size=1, max_size=20)),
+        "name": draw(names),
         "description": draw(free_text),
         "final_time": n * period,
         "robot": draw(robots).model_dump(),

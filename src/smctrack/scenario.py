@@ -373,9 +373,9 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
         for n in names:
             first = seen.setdefault(n.lower(), n)
             if first != n:
-                out.append((f"{table}.{n}", f"differs from '{first}' only in case (the two "
-                                            "would name the same file on a case-insensitive "
-                                            "file system); rename one"))
+                out.append((_join([table, n]),
+                            f"differs from '{first}' only in case (the two would name the same "
+                            "file on a case-insensitive file system); rename one"))
     return out
 
 
