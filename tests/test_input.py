@@ -272,7 +272,7 @@ def test_invalid_sweep_draw_names_the_field_and_reason():
 def test_fast_sinusoid_is_rejected_at_load_naming_the_field():
     assert _lines(H + C + "[reference]\nomega = 1e6\namplitude = 1e-9\n") == [
         "s.toml: reference.omega: omega x final_time / 2 pi = 4.77e+06 cycles of the path in "
-        "the run, at most 1e+04 allowed (the reference robot's heading solver needs ~10 steps "
+        "the run, at most 1e+04 allowed (the reference robot's heading solver needs 5-12 steps "
         "per cycle); need omega <= 2.09e+03",
         "s.toml: reference.omega: omega = 1e+06 rad/s leaves 0.00628 control samples per cycle "
         "(control.period = 0.001 s), at least 10 needed; need omega <= 628"]
@@ -284,7 +284,7 @@ def test_fast_sinusoid_is_rejected_at_load_naming_the_field():
      "samples per cycle (control.period = 0.001 s), at least 10 needed; need omega <= 314"),
     ('final_time = 1000.0\n[trajectories.c]\nkind = "circle"\nradius = 0.5\nspeed = 40.0\n',
      "s.toml: trajectories.c.speed: speed / radius x final_time / 2 pi = 1.27e+04 cycles of the "
-     "path in the run, at most 1e+04 allowed (the reference robot's heading solver needs ~10 "
+     "path in the run, at most 1e+04 allowed (the reference robot's heading solver needs 5-12 "
      "steps per cycle); need speed <= 31.4"),
 ])
 def test_other_periodic_paths_are_bounded(text, line):
@@ -314,7 +314,7 @@ def test_spline_with_too_many_pieces_is_rejected(tmp_path):
     assert exc.value.lines == [
         f"{s}: trajectories.logged.file: the spline has {n - 1} pieces within the run "
         "(0 <= t <= final_time), at most 1e+04 allowed (the reference robot's heading solver "
-        "needs ~10 steps per piece); use fewer rows"]
+        "needs several steps per piece); use fewer rows"]
 
 
 def test_paths_within_the_bounds_are_valid():
@@ -327,7 +327,7 @@ def test_paths_within_the_bounds_are_valid():
 
 def test_sinusoid_at_the_cost_bound_builds_quickly():
     """A path at the cycle bound per second of run: the reference robot costs what the bound
-    says (~2-3 ms per cycle on the development machine; generous margin here)."""
+    says (1-2.3 ms per cycle on the development machine; generous margin here)."""
     sc = loads_scenario(H + "final_time = 1.0\n" + C + "[reference]\nomega = 600.0\n"
                         "amplitude = 1e-5\n")
     t0 = time.perf_counter()

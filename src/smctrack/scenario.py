@@ -68,9 +68,10 @@ MAX_RK4_STEPS = 1_000_000_000
 #: stiff for its explicit solver (the solver's work grows linearly with this number)
 MAX_HEADING_STIFFNESS = 1e5
 #: most cycles of the reference velocity over a run (oscillations of a sinusoid or figure-eight,
-#: turns of a circle, pieces of a spline path): the reference robot's heading solver needs
-#: about ten steps per cycle (~2-3 ms per cycle measured), so 1e4 cycles cost ~20-30 s, as much
-#: as the worst heading stiffness allowed above
+#: turns of a circle, pieces of a spline path): the reference robot's heading solver (DOP853,
+#: rtol 1e-11) takes 5-12 steps per cycle whatever the frequency (1-2.3 ms per cycle measured,
+#: 3 ms per spline piece), so its work grows linearly with the cycles and 1e4 cycles cost
+#: ~10-30 s, about the cost of the stiffest heading allowed above (19 s measured)
 MAX_PATH_CYCLES = 1e4
 #: fewest control samples per cycle of an oscillating reference: the loop sees the path only at
 #: the sample times (2 per cycle is the Nyquist limit; a tracking loop needs a margin above it)
@@ -412,7 +413,7 @@ def _cycle_problems(where: str, ref, T: float, h: float) -> list[tuple[str, str]
             return [(f"{where}.{field}", f"the spline has {pieces} pieces within the run "
                                          f"(0 <= t <= final_time), at most "
                                          f"{MAX_PATH_CYCLES:.0e} allowed (the reference robot's "
-                                         "heading solver needs ~10 steps per piece); use "
+                                         "heading solver needs several steps per piece); use "
                                          "fewer rows")]
         return []
     if kind == "sinusoid" and ref.amplitude > 0:
@@ -433,7 +434,7 @@ def _cycle_problems(where: str, ref, T: float, h: float) -> list[tuple[str, str]
         out.append((f"{where}.{field}",
                     f"{what} x final_time / 2 pi = {cycles:.3g} cycles of the path in the run, "
                     f"at most {MAX_PATH_CYCLES:.0e} allowed (the reference robot's heading "
-                    f"solver needs ~10 steps per cycle); need {field} <= "
+                    f"solver needs 5-12 steps per cycle); need {field} <= "
                     f"{most_cost / per:.3g}"))
     if rate * h * MIN_SAMPLES_PER_CYCLE > 2 * math.pi * (1 + 1e-9):
         out.append((f"{where}.{field}",
