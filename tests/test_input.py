@@ -225,6 +225,15 @@ def test_csv_that_is_a_folder_or_a_device_is_never_read(tmp_path):
             read_path_csv("/dev/zero")
 
 
+def test_scenario_that_is_a_device_or_a_pipe_is_never_read(tmp_path):
+    fifo = tmp_path / "pipe.toml"
+    os.mkfifo(fifo)  # reading it would block for ever
+    for target in (fifo, tmp_path, *([Path("/dev/zero")] if os.path.exists("/dev/zero") else [])):
+        with pytest.raises(ScenarioError) as exc:
+            load_scenario(target)
+        assert exc.value.lines == [f"{target}: cannot read: not a regular file"]
+
+
 # --------------------------------------------------------------------------------------------
 # cross-field problems found at load, with the file name: [sweep.vary] paths
 

@@ -819,6 +819,8 @@ def load_scenario(path) -> Scenario:
     """Read and validate a scenario file."""
     path = Path(path)
     try:
+        if path.exists() and not path.is_file():  # a folder, a device, a pipe: never read
+            raise ScenarioError([_oneline(f"{path}: cannot read: not a regular file")])
         text = path.read_text(encoding="utf-8-sig")  # a leading byte-order mark is fine
     except FileNotFoundError:
         raise ScenarioError([_oneline(f"{path}: no such file")]) from None
