@@ -78,7 +78,8 @@ MAX_PATH_CYCLES = 1e4
 MIN_SAMPLES_PER_CYCLE = 10
 #: longest controller label, trajectory name or scenario name (labels become file names)
 MAX_NAME_LENGTH = 64
-#: deepest nesting of tables and arrays in a scenario file (the schema needs 4)
+#: deepest nesting of tables and arrays in a scenario file (the schema needs 5:
+#: trajectories.NAME.points[i][j])
 MAX_NESTING = 32
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
