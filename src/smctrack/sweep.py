@@ -266,7 +266,7 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
     changes are shared as they are (a CSV file is not read again); a changed CSV path is read
     again and must hold the same rows as the shared one.
     """
-    from .scenario import Scenario
+    from .scenario import Scenario, validation_error_lines
 
     values = draw_values(spec, seed, index)
     data = json.loads(json.dumps(base))  # deep copy of plain data
@@ -287,7 +287,7 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
         sc = Scenario.model_validate(data)
     except Exception as exc:
         raise ValueError(f"sweep run {index}: drawn values {values} give an invalid "
-                         f"scenario: {exc}".splitlines()[0]) from None
+                         f"scenario: {'; '.join(validation_error_lines(exc))}") from None
     for keys in touched & set(curves or {}):
         old = curves[keys]
         new = sc.reference if keys == ("reference",) else sc.trajectories[keys[1]]
