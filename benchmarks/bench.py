@@ -166,7 +166,7 @@ def main() -> None:
 
     # 5. a 1,000-run sweep of the paper scenario (3 controllers), results written ------------------
     from smctrack.scenario import dump_scenario
-    from smctrack.sweep import SweepPlan, run_sweep
+    from smctrack.studies.sweep import SweepPlan, run_sweep
 
     sweep_toml = dump_scenario(sc.model_copy(update={"sweep": None})) + (  # its own [sweep]
         '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n')

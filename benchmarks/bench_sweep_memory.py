@@ -43,7 +43,7 @@ values = [60.0, 90.0]
 
 CHILD = """
 import json, resource, sys, time
-from smctrack.sweep import SweepPlan, run_sweep
+from smctrack.studies.sweep import SweepPlan, run_sweep
 a = json.loads(sys.argv[1])
 plan = SweepPlan(open(a["toml"]).read(), a["runs"], 0, a["chunk"])
 t0 = time.perf_counter()
@@ -58,7 +58,7 @@ FIGURES = """
 import json, resource, sys, time
 from pathlib import Path
 from smctrack.plots import sweep_figures
-from smctrack.sweep import read_columns
+from smctrack.studies.sweep import read_columns
 out = Path(json.loads(sys.argv[1])["out"])
 t0 = time.perf_counter()
 c = read_columns(out / "runs.csv")
@@ -71,7 +71,7 @@ print(json.dumps({"read": t1 - t0, "draw": time.perf_counter() - t1,
 
 def synthesize(plan, out: Path, pool_rows: int = 1 << 15) -> int:
     """Write every chunk of ``plan`` (and its manifest) into ``out``/chunks; returns the bytes."""
-    import smctrack.sweep as sw
+    import smctrack.studies.sweep as sw
 
     rng = np.random.default_rng(0)
     labels = tuple(plan.scenario.controllers)
@@ -114,7 +114,7 @@ def main() -> None:
                     "one, removed afterwards); needs about 0.9 GB per 10^6 runs, twice")
     args = ap.parse_args()
     from smctrack import builtin_scenario, dump_scenario
-    from smctrack.sweep import SweepPlan
+    from smctrack.studies.sweep import SweepPlan
 
     work = Path(tempfile.mkdtemp(prefix="bench_sweep_", dir=args.dir))
     try:

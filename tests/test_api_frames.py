@@ -7,7 +7,7 @@ import pytest
 
 import smctrack as st
 from smctrack import dump_scenario, load_scenario
-from smctrack.sweep import SweepPlan
+from smctrack.studies.sweep import SweepPlan
 
 pd = pytest.importorskip("pandas")
 
@@ -80,10 +80,10 @@ def test_sweep_plan_from_a_scenario(sweep_scenario):
 def test_package_names_stay_the_functions_after_importing_the_modules():
     import importlib
 
-    importlib.import_module("smctrack.compare")
-    importlib.import_module("smctrack.sweep")
-    from smctrack.compare import compare_plan  # noqa: F401
-    from smctrack.sweep import run_sweep  # noqa: F401
+    importlib.import_module("smctrack.studies.compare")
+    importlib.import_module("smctrack.studies.sweep")
+    from smctrack.studies.compare import compare_plan  # noqa: F401
+    from smctrack.studies.sweep import run_sweep  # noqa: F401
 
     assert callable(st.compare) and st.compare.__module__ == "smctrack.api"
     assert callable(st.sweep) and st.sweep.__module__ == "smctrack.api"

@@ -11,7 +11,7 @@ from click.testing import CliRunner
 
 from smctrack import METRIC_KEYS, load_scenario
 from smctrack.cli import main
-from smctrack.compare import compare_plan, rank_table, run_compare, start_state
+from smctrack.studies.compare import compare_plan, rank_table, run_compare, start_state
 
 
 def _m(status="ok", **vals):
@@ -128,8 +128,8 @@ def test_compare_bad_path_fails_before_simulating(compare_scenario_file, tmp_pat
     assert res.exit_code == 2
     errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
     assert len(errors) == 1
-    assert errors[0].startswith("error: trajectories.line: reference: the reference robot would "
-                                "have to reverse")
+    assert errors[0].startswith(f"error: {f}: trajectories.line: reference: the reference robot "
+                                "would have to reverse")  # named by file, as load errors are
     assert "simulating" not in res.output and not (tmp_path / "o").exists()
 
 
@@ -149,8 +149,8 @@ def test_builtin_library_scenario_covers_every_trajectory_kind():
 
 def test_ideal_bound_is_reported_beside_the_ranking_not_in_it(paper, tmp_path):
     from smctrack import CONTROLLERS
-    from smctrack.compare import ranking_csv
     from smctrack.report import compare_html, compare_markdown
+    from smctrack.studies.compare import ranking_csv
 
     assert CONTROLLERS["kinematic"].ideal_bound
     assert not any(s.ideal_bound for k, s in CONTROLLERS.items() if k != "kinematic")

@@ -20,7 +20,6 @@ from pydantic import ValidationError
 import smctrack
 from smctrack import ScenarioError, load_scenario, loads_scenario
 from smctrack.cli import main
-from smctrack.compare import slug
 from smctrack.reference import read_path_csv
 from smctrack.result import MAX_RESULT_SAMPLES, Result, ResultFileError
 from smctrack.scenario import (
@@ -33,7 +32,8 @@ from smctrack.scenario import (
     validation_error_lines,
 )
 from smctrack.smc import NTSMParams
-from smctrack.sweep import SweepPlan, run_scenario_of
+from smctrack.studies.compare import slug
+from smctrack.studies.sweep import SweepPlan, run_scenario_of
 
 H = 'name = "x"\n'
 C = "[controllers.ntsm]\n"

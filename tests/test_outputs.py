@@ -260,3 +260,20 @@ def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word)
     assert res.exit_code == 0, res.output
     assert f"kept {kept} of 1000 chunks" in res.output
     assert not (out / MARKER_NAME).exists()
+
+
+def test_rerun_of_the_same_job_replaces_its_files_and_drops_the_stale_ones(tmp_path):
+    out = tmp_path / "o"
+    with output_folder(out, "simulate", "J"):
+        atomic_write_text(out / "a.txt", "old a")
+        atomic_write_text(out / "b.txt", "old b")
+    with output_folder(out, "simulate", "J") as o:
+        assert (out / "a.txt").read_text() == "old a"  # still whole while the rerun goes on
+        assert o.kept == ["a.txt", "b.txt"]
+        atomic_write_text(out / "a.txt", "new a")
+    assert (out / "a.txt").read_text() == "new a" and not (out / "b.txt").exists()
+    assert _manifest(out)["files"] == ["a.txt"]
+    # with --resume (the sweep) the earlier files are results and stay
+    with output_folder(out, "simulate", "J", resume=True) as o:
+        atomic_write_text(out / "c.txt", "c")
+    assert _manifest(out)["files"] == ["a.txt", "c.txt"]

@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from smctrack import CONTROLLERS, METRIC_KEYS, compute_metrics, dump_scenario, simulate
 from smctrack.actuation import MotorParams, NoiseParams
 from smctrack.batch import simulate_batch
-from smctrack.sweep import SweepPlan, draw_values, read_rows, run_sweep
+from smctrack.studies.sweep import SweepPlan, draw_values, read_rows, run_sweep
 
 SWEEP = """
 [sweep]
@@ -109,7 +109,7 @@ def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(sweep_toml, tm
                                                                    monkeypatch):
     import importlib
 
-    sw = importlib.import_module("smctrack.sweep")  # smctrack.sweep itself is the function
+    sw = importlib.import_module("smctrack.studies.sweep")
 
     plan = SweepPlan(sweep_toml, 6, 11, chunk_size=2)
     calls = []

@@ -11,9 +11,9 @@ import time
 import numpy as np
 import pytest
 
-import smctrack.sweep as sw
+import smctrack.studies.sweep as sw
 from smctrack import METRIC_KEYS, dump_scenario
-from smctrack.sweep import (
+from smctrack.studies.sweep import (
     SchedulerError,
     SweepIntegrityError,
     SweepInterrupted,

@@ -633,7 +633,9 @@ def test_cli_reproduce_diverged_run_claims_inconclusive_all_files_atomic(
     assert claims[0]["evidence"]["t_stop_s"]["ntsm"] == pytest.approx(0.02)
     assert "n/a" in (out / "table.md").read_text()
     assert _strict_json(out / "metrics.json")["controllers"]["nftsm"]["iae_w"] is None
-    on_disk = sorted(p.name for p in out.iterdir())
+    # (smctrack's bookkeeping of the folder, docs/outputs.md, is written by smctrack.outdir)
+    on_disk = sorted(p.name for p in out.iterdir() if p.name not in (".smctrack.json",
+                                                                   ".smctrack.lock"))
     assert on_disk == sorted(written) and len(on_disk) >= 14, (on_disk, written)
     assert {"signals_tntsm.npz", "fig6_torques.png", "report.md"} <= set(on_disk)
     assert all((out / n).stat().st_size > 0 for n in on_disk)
@@ -744,16 +746,22 @@ def test_cli_interrupted_rerun_keeps_old_metrics_then_overwrites_cleanly(runner,
     assert runner.invoke(main, ["simulate", str(short), "--out", str(out),
                                 "--no-figures"]).exit_code == 0
     before = (out / "metrics.json").read_bytes()
+    # a rerun of the same job whose writes fail: the old file stays whole, no temporary file
     _half_writer(monkeypatch, OSError)
-    res = runner.invoke(main, ["simulate", str(longer), "--out", str(out), "--no-figures"])
+    res = runner.invoke(main, ["simulate", str(short), "--out", str(out), "--no-figures"])
     assert res.exit_code == 1 and isinstance(res.exception, SystemExit)
     assert res.output.splitlines()[-1] == ("error: cannot write the outputs: "
                                            "interrupted mid-write")
     assert (out / "metrics.json").read_bytes() == before and _temps(out) == []
     monkeypatch.undo()
+    # another job needs --overwrite (docs/outputs.md), then replaces the old one cleanly
     res = runner.invoke(main, ["simulate", str(longer), "--out", str(out), "--no-figures"])
+    assert res.exit_code == 2 and (out / "metrics.json").read_bytes() == before
+    res = runner.invoke(main, ["simulate", str(longer), "--out", str(out), "--no-figures",
+                               "--overwrite"])
     assert res.exit_code == 0
     assert _strict_json(out / "metrics.json")["final_time"] == 0.2 and _temps(out) == []
+    assert not (out / "INCOMPLETE").exists()
 
 
 def test_scenario_model_is_frozen(paper):

@@ -5,7 +5,6 @@ the dynamic-law parameters), the plant :func:`plant_derivative`, references, the
 (:class:`Setup`, :func:`simulate`), the :class:`Result`, metrics, claims and scenarios.
 """
 
-import importlib
 from importlib.metadata import PackageNotFoundError, version
 
 try:
@@ -15,6 +14,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
 from .actuation import MotorParams, NoiseParams
+from .api import CompareResult, SweepResult, compare, sweep
 from .batch import simulate_batch
 from .claims import evaluate_claims
 from .controller import TrackingController
@@ -48,13 +48,6 @@ from .smc import (
     TNTSMParams,
 )
 from .study import builtin_scenario, reproduce, run_scenario
-
-# The modules smctrack.compare and smctrack.sweep are loaded first, so that importing them later
-# does not rebind the package's names: smctrack.compare and smctrack.sweep are the functions of
-# smctrack.api (use `from smctrack.sweep import ...` or importlib for the modules' contents).
-importlib.import_module(".compare", __name__)
-importlib.import_module(".sweep", __name__)
-from .api import CompareResult, SweepResult, compare, sweep  # noqa: E402
 
 __all__ = [
     "__version__",

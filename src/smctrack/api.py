@@ -80,8 +80,8 @@ def compare(scenario, out=None, figures: bool | None = None,
         >>> res.frame.pivot(index="trajectory", columns="controller",
         ...                 values="rms_position_error")      # doctest: +SKIP
     """
-    from .compare import compare as write_compare
-    from .compare import compare_plan, rank_table, run_compare
+    from .studies.compare import compare as write_compare
+    from .studies.compare import compare_plan, rank_table, run_compare
 
     pd = _pandas()
     sc = _scenario(scenario)
@@ -130,7 +130,7 @@ def sweep(scenario, runs: int | None = None, seed: int | None = None, out=None,
         >>> res = st.sweep("paper", runs=32, seed=1)          # doctest: +SKIP
         >>> res.frame.groupby("controller")["rms_position_error"].describe()  # doctest: +SKIP
     """
-    from .sweep import SweepPlan, read_rows, run_sweep, worst_run_results
+    from .studies.sweep import SweepPlan, read_rows, run_sweep, worst_run_results
 
     pd = _pandas()
     plan = SweepPlan.from_scenario(_scenario(scenario), runs=runs, seed=seed,

@@ -47,16 +47,20 @@ def _guard(fn):
     def wrapper(*args, **kwargs):
         from pydantic import ValidationError
 
-        from .scenario import ScenarioError
+        from .outdir import OutputError
+        from .scenario import ScenarioError, validation_error_lines
 
+        source = kwargs.get("scenario") or kwargs.get("source")
         try:
             return fn(*args, **kwargs)
         except ScenarioError as exc:
             _fail(exc.lines)
         except ValidationError as exc:
-            _fail([f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors()])
-        except ValueError as exc:
+            _fail(validation_error_lines(exc, source))
+        except OutputError as exc:
             _fail([str(exc)])
+        except ValueError as exc:
+            _fail([_with_source(str(exc), source)])
         except OSError as exc:
             where = f"{exc.filename}: " if exc.filename else ""
             _fail([f"cannot write the outputs: {where}{exc.strerror or exc}"], code=1)
@@ -66,6 +70,17 @@ def _guard(fn):
             _fail([hint], code=1)
 
     return wrapper
+
+
+def _with_source(message: str, source: str | None) -> str:
+    """``message`` prefixed with the scenario's file (or built-in name) when it is about one of
+    the scenario's fields (a problem found while running, e.g. building a reference robot)."""
+    from .scenario import Scenario
+
+    head = message.split(":", 1)[0].split(".", 1)[0]
+    if source and head in Scenario.model_fields and not message.startswith(f"{source}:"):
+        return f"{source}: {message}"
+    return message
 
 
 def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
@@ -329,7 +344,7 @@ def compare(scenario, out_dir, figures, overwrite):
       smctrack compare realistic --out out/compare
       smctrack compare library --out out/library --no-figures
     """
-    from .compare import compare as run
+    from .studies.compare import compare as run
     from .study import resolve_scenario
 
     con = _console()
@@ -414,7 +429,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     if trajectory is not None:
         from dataclasses import replace
 
-        from .compare import compare_plan, start_state
+        from .studies.compare import compare_plan, start_state
 
         if trajectory not in sc.trajectories:
             raise ValueError(f"trajectory: '{trajectory}' is not in the scenario's "
@@ -467,8 +482,14 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
 
     from .outdir import output_folder
     from .scenario import dump_scenario
+    from .studies.sweep import (
+        SweepPlan,
+        read_columns,
+        run_sweep,
+        summary_markdown,
+        worst_run_results,
+    )
     from .study import resolve_scenario
-    from .sweep import SweepPlan, read_columns, run_sweep, summary_markdown, worst_run_results
 
     sc = resolve_scenario(scenario)
     if sc.sweep is None:

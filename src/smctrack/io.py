@@ -32,7 +32,8 @@ def _new_file_mode(path: Path) -> int:
 @contextlib.contextmanager
 def atomic_path(path, _checked: bool = True) -> Iterator[Path]:
     """A temporary file name beside ``path`` for a writer that needs a path (e.g. pyarrow);
-    when the block succeeds the file is renamed onto ``path``, when it fails it is removed.
+    when the block succeeds the file is synced and renamed onto ``path``, when it fails it is
+    removed and ``path`` is left as it was.
 
     Inside an open output folder, a path outside it raises :class:`smctrack.outdir.UnsafePath`
     and the file is recorded as the job's before it is written.
@@ -59,29 +60,29 @@ def atomic_path(path, _checked: bool = True) -> Iterator[Path]:
         raise
 
 
+@contextlib.contextmanager
+def atomic_open(path, _checked: bool = True) -> Iterator:
+    """A binary file handle for streaming a file into ``path`` atomically (see
+    :func:`atomic_path`): written to a temporary name and renamed when the block ends; removed,
+    ``path`` untouched, on any error."""
+    with atomic_path(path, _checked) as tmp, os.fdopen(os.open(tmp, os.O_WRONLY), "wb") as fh:
+        yield fh
+        fh.flush()
+
+
 def atomic_write_bytes(path, data: bytes) -> Path:
     """Write ``data`` to ``path`` so that readers see either the old file or the whole new one
     (checked and recorded as :func:`atomic_path` describes)."""
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+    with atomic_open(path) as fh:
+        fh.write(data)
     return Path(path)
 
 
 def _atomic_write_unchecked(path, data: bytes) -> Path:
     """:func:`atomic_write_bytes` for smctrack's own bookkeeping files of an output folder."""
-    with atomic_path(path, _checked=False) as tmp:
-        tmp.write_bytes(data)
+    with atomic_open(path, _checked=False) as fh:
+        fh.write(data)
     return Path(path)
-
-
-@contextlib.contextmanager
-def atomic_open(path) -> Iterator:
-    """A binary file handle for streaming a large file into ``path`` atomically: written to a
-    temporary name and renamed when the block ends; removed, ``path`` untouched, on any error
-    (checked and recorded as :func:`atomic_path` describes)."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        yield fh
-        fh.flush()
 
 
 def atomic_write_text(path, text: str) -> Path:

@@ -10,8 +10,8 @@ inside :func:`output_folder`:
   ``OUT/.smctrack.files`` before it is written, so even a killed job's files stay known.  A
   folder holding anything else (the outputs of another job, or files smctrack did not write) is
   refused unless ``overwrite=True``, which first removes the files the manifest lists, and
-  nothing else.  A rerun of the same job removes its own old files first too; ``resume=True``
-  (the sweep) keeps them instead.
+  nothing else.  A rerun of the same job replaces its files one by one (atomically) and removes,
+  at its end, those it did not write again; ``resume=True`` (the sweep) keeps them as results.
 - **Completeness.** ``OUT/INCOMPLETE`` exists from the start of the job until it has finished; an
   interrupted or failed job leaves it (and a manifest with ``"complete": false``) behind.
 - **Confinement.** While the job runs, :mod:`smctrack.io`'s writers refuse any path that resolves
@@ -107,6 +107,7 @@ class OutputFolder:
     command: str
     job: str
     kept: list[str] = field(default_factory=list)
+    refresh: bool = False  # remove the kept files this job does not write again, at its end
     written: set[str] = field(default_factory=set)
     _present: set[str] = field(default_factory=set, repr=False)
 
@@ -252,8 +253,9 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
     """Lock ``path`` (created if missing) for one job of ``command`` with fingerprint ``job``.
 
     Raises :class:`OutputBusy`, or :class:`OutputNotEmpty` when the folder holds files that are
-    not this job's and ``overwrite`` is false.  With ``resume`` the files of the same job are
-    kept (``OutputFolder.kept``); otherwise a job's own old files are removed before it starts.
+    not this job's and ``overwrite`` is false.  The files of an earlier run of the same job are
+    ``OutputFolder.kept``: as results with ``resume``, else until this run has written its own
+    (the ones it did not write again are removed when it finishes).
     """
     root = Path(path)
     if root.exists() and not root.is_dir():
@@ -285,8 +287,9 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
         if owned_before and not same_job and not overwrite:
             raise OutputNotEmpty(f"{root}: holds {_describe(root, old, set())}; use --overwrite "
                                  "to replace them or choose another --out")
-        if resume and same_job:
+        if same_job:  # kept as results (resume), or replaced as the job rewrites them
             out.kept = sorted(owned_before)
+            out.refresh = not resume
         else:
             _remove_owned(root, owned_before)
         out._present = out._files_now()
@@ -302,6 +305,9 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
             + (" with --resume" if command == "sweep" else "") + " to complete them.\n").encode())
         token = _ACTIVE.set(out)
         yield out
+        if out.refresh:  # the earlier run's files this run did not write again are stale
+            _remove_owned(root, set(out.kept) - out.written)
+            out.kept = []
         out._write_manifest(complete=True)
         (root / JOURNAL_NAME).unlink(missing_ok=True)
         (root / MARKER_NAME).unlink(missing_ok=True)

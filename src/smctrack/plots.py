@@ -451,12 +451,12 @@ def sweep_figures(columns, worst: dict, out_dir,
                   worst_key: str = "rms_position_error") -> list[Path]:
     """Distributions of every metric per controller, and each controller's worst run.
 
-    ``columns``: the sweep's :class:`smctrack.sweep.SweepColumns` (or its rows as dicts);
+    ``columns``: the sweep's :class:`smctrack.studies.sweep.SweepColumns` (or its rows as dicts);
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
-    :func:`smctrack.sweep.worst_runs` picks it).
+    :func:`smctrack.studies.sweep.worst_runs` picks it).
     """
     from .metrics import METRIC_KEYS, METRICS, compute_metrics
-    from .sweep import SweepColumns
+    from .studies.sweep import SweepColumns
 
     if not isinstance(columns, SweepColumns):
         columns = SweepColumns.from_rows(columns)

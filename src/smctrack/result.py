@@ -36,6 +36,8 @@ SIGNAL_COLUMNS = (
 COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
 
 STATUS = {0: "ok", 1: "diverged"}
+#: every status a run can end with (:func:`smctrack.metrics.run_status`), in report order
+RUN_STATUSES = ("ok", "saturated", "diverged")
 #: number of reference columns (reference.REF_COLUMNS)
 _REF_WIDTH = 9
 
@@ -133,8 +135,8 @@ def _parse_header(text: str) -> dict:
             raise ValueError(f"header: {key}: expected {_TYPE_NAMES[key]}, got "
                              f"{type(header[key]).__name__}")
     status = header.get("status", "ok")
-    if status not in STATUS.values():
-        raise ValueError(f"header: status: expected one of {', '.join(STATUS.values())}, "
+    if status not in RUN_STATUSES:
+        raise ValueError(f"header: status: expected one of {', '.join(RUN_STATUSES)}, "
                          f"got {status[:40]!r}")
     t_stop = header.get("t_stop")
     if t_stop is not None and not math.isfinite(t_stop):

@@ -51,7 +51,7 @@ from .smc import (
     TNTSMParams,
     _SMCParams,
 )
-from .sweep import SweepSpec
+from .studies.sweep import SweepSpec
 
 __all__ = ["Scenario", "ScenarioError", "CompareSettings", "load_scenario", "loads_scenario",
            "dump_scenario", "validation_error_lines", "check_name", "OWN_REFERENCE",
@@ -396,7 +396,7 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
 def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
     """[sweep.vary] paths that name no numeric field of the scenario (checked at load, not at the
     first run)."""
-    from .sweep import _expand
+    from .studies.sweep import _expand
 
     data = sc.model_dump(mode="json", exclude_none=True)
     data.pop("sweep", None)

@@ -61,21 +61,23 @@ def builtin_scenario(name: str) -> Scenario:
         >>> st.builtin_scenario("paper").control.period
         0.001
     """
-    path = _scenario_dir() / f"{name}.toml"
-    if not path.is_file():
-        raise ValueError(f"scenario: no built-in scenario '{name}' (known: {BUILTIN_SCENARIOS})")
-    with resources.as_file(path) as p:
+    with resources.as_file(_builtin_path(name)) as p:
         return load_scenario(p)
+
+
+def _builtin_path(name: str):
+    """The shipped file of a built-in scenario (ValueError for any other name)."""
+    path = _scenario_dir() / f"{name}.toml"
+    if name not in BUILTIN_SCENARIOS or not path.is_file():
+        raise ValueError(f"scenario: no built-in scenario '{name}' (known: "
+                         f"{', '.join(BUILTIN_SCENARIOS)})")
+    return path
 
 
 def builtin_scenario_text(name: str) -> str:
     """The TOML text of a built-in scenario, exactly as shipped (comments included); loading
     it gives :func:`builtin_scenario` ``(name)``."""
-    path = _scenario_dir() / f"{name}.toml"
-    if name not in BUILTIN_SCENARIOS or not path.is_file():
-        raise ValueError(f"scenario: no built-in scenario '{name}' (known: "
-                         f"{', '.join(BUILTIN_SCENARIOS)})")
-    return path.read_text(encoding="utf-8")
+    return _builtin_path(name).read_text(encoding="utf-8")
 
 
 def builtin_descriptions() -> dict[str, str]:

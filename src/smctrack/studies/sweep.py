@@ -37,16 +37,17 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from . import tables
-from .io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
-from .metrics import METRIC_KEYS
+from .. import tables
+from ..io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
+from ..metrics import METRIC_KEYS
+from ..result import RUN_STATUSES
 
 __all__ = ["Distribution", "SweepSpec", "SweepPlan", "SweepColumns", "SweepInterrupted",
            "SchedulerError", "SweepIntegrityError", "run_sweep", "summarize", "draw_values",
            "read_columns"]
 
 #: the statuses of a run, in the order of the summary's counts
-STATUSES = ("ok", "saturated", "diverged")
+STATUSES = RUN_STATUSES
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -177,7 +178,7 @@ class SweepPlan:
                       chunk_size: int = 256) -> SweepPlan:
         """The plan of a :class:`~smctrack.Scenario` (not only TOML text); ``runs`` and
         ``seed`` default to its ``[sweep]`` table."""
-        from .scenario import dump_scenario
+        from ..scenario import dump_scenario
 
         if scenario.sweep is None:
             raise ValueError(f"{scenario.name}: sweep: the scenario has no [sweep.vary] table")
@@ -187,7 +188,7 @@ class SweepPlan:
     @cached_property
     def scenario(self):
         """The parsed, validated scenario (parsed once per plan)."""
-        from .scenario import loads_scenario
+        from ..scenario import loads_scenario
 
         return loads_scenario(self.scenario_toml, "<sweep>")
 
@@ -242,7 +243,7 @@ class SweepPlan:
 
 
 def _is_file_curve(curve) -> bool:
-    from .reference import CsvPath
+    from ..reference import CsvPath
 
     return isinstance(curve, CsvPath)
 
@@ -266,7 +267,7 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
     changes are shared as they are (a CSV file is not read again); a changed CSV path is read
     again and must hold the same rows as the shared one.
     """
-    from .scenario import Scenario, validation_error_lines
+    from ..scenario import Scenario, validation_error_lines
 
     values = draw_values(spec, seed, index)
     data = json.loads(json.dumps(base))  # deep copy of plain data
@@ -298,7 +299,7 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
 
 def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
     """Simulate the runs ``indices`` (every controller) and return one row per run x controller."""
-    from .batch import batch_arrays, rows_to_metrics, run_batch_arrays
+    from ..batch import batch_arrays, rows_to_metrics, run_batch_arrays
 
     sc0 = plan.scenario
     indices = list(indices)
@@ -564,17 +565,17 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
     ``["computed_chunks"]`` (all chunks simulated by this call) count them.  An interrupt raises
     :class:`SweepInterrupted` once every finished chunk is on disk.
     """
-    from .outdir import claim
+    from ..outdir import claim
 
     if not scheduler_timeout > 0:
         raise ValueError(f"scheduler_timeout: must be > 0 s, got {scheduler_timeout}")
     plan.spec  # validates  # noqa: B018
     with claim(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume):
-        return _sweep_into(plan, Path(out_dir), scheduler, progress, scheduler_timeout)
+        return _sweep_into(plan, Path(out_dir), scheduler, progress, scheduler_timeout, resume)
 
 
-def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress,
-                scheduler_timeout: float) -> dict:
+def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_timeout: float,
+                resume: bool) -> dict:
     chunk_dir = out_dir / "chunks"
     spec = plan.spec
     manifest = {"fingerprint": plan.fingerprint, "runs": plan.runs, "seed": plan.seed,
@@ -603,14 +604,15 @@ def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress,
             progress(done_runs, plan.runs)
 
     try:
-        for ci, c in enumerate(chunks):
-            problem = _chunk_problem(plan, chunk_dir, ci, c, labels, header)
+        for ci, c in enumerate(chunks):  # without resume every chunk is computed anew
+            problem = _chunk_problem(plan, chunk_dir, ci, c, labels, header) if resume else (
+                "not resuming")
             if problem is None:
                 done_runs += len(c)
                 done_chunks += 1
             else:
                 todo.append((ci, c))
-                bad += problem != "missing"
+                bad += problem not in ("missing", "not resuming")
         if progress:
             progress(done_runs, plan.runs)
         t0 = time.perf_counter()
@@ -669,7 +671,7 @@ def worst_of_columns(c: SweepColumns, key: str = "rms_position_error") -> dict[s
 
 def worst_run_results(plan: SweepPlan, worst: dict[str, int | None]) -> dict:
     """Re-simulate each controller's worst run with full signals (for its figure)."""
-    from .simulate import simulate
+    from ..simulate import simulate
 
     out = {}
     for label, idx in worst.items():

@@ -30,13 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .claims import REL_TOL
-from .io import atomic_write_json, atomic_write_text
-from .metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
-from .reference import Curve, start_heading
-from .result import Result
-from .scenario import OWN_REFERENCE, Scenario, check_name
-from .simulate import simulate
+from ..claims import REL_TOL
+from ..io import atomic_write_json, atomic_write_text
+from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
+from ..reference import Curve, start_heading
+from ..result import Result
+from ..scenario import OWN_REFERENCE, Scenario, check_name
+from ..simulate import simulate
 
 __all__ = ["ComparePlan", "compare_plan", "start_state", "run_compare", "rank_table",
            "ranking_csv", "compare", "COMPARE_FILES"]
@@ -63,7 +63,7 @@ class ComparePlan:
 
 def compare_plan(scenario: Scenario) -> ComparePlan:
     """Controllers and trajectories of ``scenario``'s ``[compare]`` table, with the defaults."""
-    from .smc import CONTROLLERS
+    from ..smc import CONTROLLERS
 
     c = scenario.compare
     names = (c.trajectories if c and c.trajectories
@@ -273,7 +273,7 @@ def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
     ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
     holding another job's files needs ``overwrite=True``).
     """
-    from .outdir import claim, job_fingerprint
+    from ..outdir import claim, job_fingerprint
 
     job = job_fingerprint("compare", scenario, figures=figures, html=html)
     with claim(out_dir, "compare", job, overwrite=overwrite):
@@ -282,14 +282,14 @@ def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
 
 def _compare_into(scenario: Scenario, out_dir, progress: Progress | None, figures: bool,
                   html: bool) -> dict:
-    from . import report, tables
+    from .. import report, tables
 
     out_dir = Path(out_dir)
     plan = compare_plan(scenario)
     path_figs: dict[str, Path] = {}
     colors = None
     if figures:
-        from . import plots
+        from .. import plots
 
         colors = plots.palette(plan.controllers)
 
