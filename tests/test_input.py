@@ -402,7 +402,7 @@ NPZ_CASES = {
                                {"controller": "a", "label": 3}))}),
                            "header: label: expected a string, got int"),
     "unknown status": (lambda g: _npz(**{**GOOD, "header": _header(status="weird")}),
-                       "header: status: expected one of ok, diverged, got 'weird'"),
+                       "header: status: expected one of ok, saturated, diverged, got 'weird'"),
     "bad robot geometry": (lambda g: _npz(**{**GOOD,
                                              "header": _header(meta={"robot": {"d": "x"}})}),
                            "header: meta.robot.d: Input should be a valid number, unable to parse "
