@@ -227,3 +227,18 @@ def test_unreadable_csv(tmp_path):
     f.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(ValidationError, match="cannot read"):
         CsvPath(file=str(f))
+
+
+def test_equal_tables_are_one_object_so_the_spline_cache_finds_them_by_identity(tmp_path):
+    """A CLI and its sweep plan each load the scenario: the second copy of a large CSV path must
+    not cost a comparison of its whole table on every spline evaluation."""
+    from _helpers import CSV_TEXT
+
+    from smctrack.reference import CsvPath, Waypoints
+
+    f = tmp_path / "p.csv"
+    f.write_text(CSV_TEXT)
+    a, b = CsvPath(file=str(f)), CsvPath(file=str(f))
+    assert a._rows is b._rows and a == b
+    pts = ((0, 0.0, 0.0), (1, 1.0, 0.5), (2, 2.0, 0.0))
+    assert Waypoints(points=pts)._rows is Waypoints(points=pts)._rows

@@ -23,8 +23,10 @@ rejected by :func:`reference_robot`.
 
 from __future__ import annotations
 
+import collections
 import csv
 import functools
+import hashlib
 import io
 import math
 from collections.abc import Callable
@@ -246,6 +248,21 @@ class FigureEight(BaseModel, Curve):
 Boundary = Literal["natural", "not-a-knot", "clamped"]
 
 
+#: one bytes object per distinct table of rows (by sha256), so that equal tables read twice (a
+#: CLI and its sweep plan each load the scenario) are the same object: the spline cache below then
+#: finds them by identity instead of comparing megabytes on every evaluation
+_INTERNED: collections.OrderedDict[bytes, bytes] = collections.OrderedDict()
+
+
+def _interned(rows: bytes) -> bytes:
+    key = hashlib.sha256(rows).digest()
+    got = _INTERNED.setdefault(key, rows)
+    _INTERNED.move_to_end(key)
+    while len(_INTERNED) > 32:
+        _INTERNED.popitem(last=False)
+    return got
+
+
 @functools.lru_cache(maxsize=32)
 def _spline(table: bytes, boundary: str):
     """The C2 cubic spline (x(t), y(t)) through the rows (t, x, y) stored as float64 bytes."""
@@ -332,7 +349,7 @@ class Waypoints(BaseModel, _SplineCurve):
 
     @model_validator(mode="after")
     def _start(self):
-        self._rows = np.array(self.points, dtype=float).tobytes()
+        self._rows = _interned(np.array(self.points, dtype=float).tobytes())
         self._check_start("the waypoint path")
         return self
 
@@ -448,7 +465,7 @@ class CsvPath(BaseModel, _SplineCurve):
         if self._rows:  # a validated instance passed in (the runs of a sweep share one)
             return self
         try:
-            self._rows = read_path_csv(self.file).tobytes()
+            self._rows = _interned(read_path_csv(self.file).tobytes())
         except ValueError as exc:
             raise ValueError(f"file: {exc}") from None
         self._check_start("the CSV path")
