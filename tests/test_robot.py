@@ -107,3 +107,36 @@ def test_rk4_fourth_order_convergence(robot):
 def test_plant_derivative_rejects_bad_state(robot):
     with pytest.raises(ValueError, match="state"):
         plant_derivative([1, 2, 3], [0, 0], robot)
+
+
+def test_inverse_dynamics_inverts_the_plant():
+    """robot._inverse_dynamics (the controller's taubar = Mbar0 (V_d' + a) + Cbar0 V and the
+    kinematic baseline's true-plant torque) gives the torque under which plant_derivative
+    accelerates at the asked rate, with and without an external input."""
+    from smctrack import RobotParams
+    from smctrack.robot import _inverse_dynamics
+
+    params = RobotParams().perturbed(Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1))
+    p = params.as_array()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        state = rng.normal(size=5)
+        du, dw, f_ext, t_ext = rng.normal(size=4) * 3.0
+        for ext in ((0.0, 0.0), (f_ext, t_ext)):
+            tau = _inverse_dynamics(du, dw, state[3], state[4], ext[0], ext[1], p)
+            acc = plant_derivative(state, tau, params, ext)[3:]
+            np.testing.assert_allclose(acc, (du, dw), rtol=1e-12, atol=1e-12)
+
+
+def test_wheel_speeds_do_the_work_of_the_reduced_inputs():
+    """robot._wheel_speeds (motor back-EMF and current loop) is the transpose of Bbar: the wheel
+    torques do the work of the reduced inputs, tau . omega = taubar . V."""
+    from smctrack import RobotParams
+    from smctrack.robot import _wheel_speeds, _wheel_to_reduced
+
+    p = RobotParams().as_array()
+    u, w, tau_r, tau_l = 0.7, -1.3, 2.0, -0.5
+    om_r, om_l = _wheel_speeds(u, w, p)
+    force, torque = _wheel_to_reduced(tau_r, tau_l, p)
+    assert tau_r * om_r + tau_l * om_l == pytest.approx(force * u + torque * w, rel=1e-14)
+    assert (om_r, om_l) == pytest.approx(((u + p[5] * w) / p[4], (u - p[5] * w) / p[4]))

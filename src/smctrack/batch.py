@@ -20,7 +20,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .actuation import NO_MOTOR
-from .metrics import METRIC_KEYS
+from .metrics import METRIC_KEYS, run_status
 from .reference import ReferenceSamples
 from .simulate import BATCH_COLUMNS, Setup, _batch
 from .smc import CONTROLLERS
@@ -112,7 +112,8 @@ def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -
 
 
 def rows_to_metrics(rows: np.ndarray) -> list[dict]:
-    """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs)."""
+    """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs; the
+    metrics of METRIC_KEYS, the status by :func:`smctrack.metrics.run_status`)."""
     out = []
     for row in rows:
         if row[8] != 0:
@@ -120,7 +121,7 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
             m.update(status="diverged", t_stop=float(row[9]))
         else:
             m = {k: float(row[i]) for i, k in enumerate(METRIC_KEYS)}
-            m["status"] = "saturated" if row[10] > 0 else "ok"
+            m["status"] = run_status(False, float(row[10]))
         out.append(m)
     return out
 
@@ -128,7 +129,8 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
 def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None = None,
                    layout: str = "soa", threads: int | None = None) -> list[dict]:
     """Metrics of many runs of one controller kind in one compiled call: one dict per setup,
-    as :func:`compute_metrics` gives (no signals are kept).
+    as :func:`compute_metrics` gives, less ``peak_abs_torque_command`` (no signals are kept,
+    the commanded torques neither).
 
     All setups must share the controller kind, disturbance frame, time grid and having a
     motor or not.  ``layout="soa"`` (default): 16 runs per SIMD loop, blocks spread over

@@ -4,8 +4,8 @@ One step at sample t_k (compiled; the simulator and :class:`TrackingController` 
 
 1. errors, V_d, V_d' and dhat' from the kinematic law (eq. 7, 9, 10);
 2. eps2 = V_d - V; surfaces and accelerations of the dynamic law per channel;
-3. taubar = Mbar0 (V_d' + accel) + Cbar0(w) V, wheel torques tau = Bbar0^-1 taubar, clipped to
-   +-tau_max;
+3. taubar = Mbar0 (V_d' + accel) + Cbar0(w) V, wheel torques tau = Bbar0^-1 taubar (the nominal
+   model's inverse dynamics, :func:`smctrack.robot._inverse_dynamics`), clipped to +-tau_max;
 4. controller state update for the next sample (forward Euler at the control period, as a digital
    controller does): eps1 += h eps2, dhat += h dhat' (projected).
 
@@ -22,17 +22,7 @@ import numpy as np
 from numba import njit
 
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
-from .robot import (
-    N_ROBOT,
-    P_IBAR,
-    P_MBAR,
-    P_MCD,
-    RobotParams,
-    _reduced_to_wheel,
-    _t6,
-    _t16,
-    _trobot,
-)
+from .robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _t16, _trobot
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 from .vmath import vsincos
 
@@ -68,10 +58,7 @@ def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind,
         s0w = _initial_offset(kind, g, eps1w, e2w)
     s1, a1, zu_n = _channel_law(kind, g, t_rel, h, eps1u, e2u, s0u, zu)
     s2, a2, zw_n = _channel_law(kind, g, t_rel, h, eps1w, e2w, s0w, zw)
-    mcd = nomp[P_MCD]
-    force = nomp[P_MBAR] * (udd + a1) - mcd * w * w
-    torque = nomp[P_IBAR] * (wdd + a2) + mcd * u * w
-    tr_cmd, tl_cmd = _reduced_to_wheel(force, torque, nomp)
+    tr_cmd, tl_cmd = _inverse_dynamics(udd + a1, wdd + a2, u, w, 0.0, 0.0, nomp)
     tr = min(tau_max, max(-tau_max, tr_cmd))
     tl = min(tau_max, max(-tau_max, tl_cmd))
     nxt = (eps1u + h * e2u, eps1w + h * e2w,

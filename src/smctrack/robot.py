@@ -140,6 +140,28 @@ def _reduced_to_wheel(force, torque, p):
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
+def _wheel_speeds(u, w, p):
+    """Wheel angular velocities (omega_r, omega_l) [rad/s] = ((u +- b w) / r)."""
+    return (u + p[P_B] * w) * p[P_INV_R], (u - p[P_B] * w) * p[P_INV_R]
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _inverse_dynamics(du, dw, u, w, f_ext, t_ext, p):
+    """Wheel torques (tau_r, tau_l) under which the model ``p`` at velocities (u, w), with the
+    reduced external input (f_ext, t_ext) acting too, accelerates at (du, dw): the inverse of
+    :func:`_rhs_cs`, tau = Bbar^-1 (Mbar V' - C(w) V - taubar_ext).
+
+    The controller calls it with its nominal model and no external input (taubar = Mbar0
+    (V_d' + accel) + Cbar0 V), the kinematic-only baseline with the true plant and the
+    disturbance (the torque the true plant needs for V = V_d).
+    """
+    mcd = p[P_MCD]
+    force = p[P_MBAR] * du - mcd * w * w - f_ext
+    torque = p[P_IBAR] * dw + mcd * u * w - t_ext
+    return _reduced_to_wheel(force, torque, p)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 

@@ -27,27 +27,24 @@ from .kinematic import KinematicGains
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 from .robot import (
-    P_B,
     P_D,
-    P_IBAR,
-    P_INV_R,
-    P_MBAR,
-    P_MCD,
     RobotParams,
     Uncertainty,
-    _reduced_to_wheel,
+    _inverse_dynamics,
     _rhs,
     _rhs_cs,
     _t6,
     _t8,
     _t16,
     _trobot,
+    _wheel_speeds,
     _wheel_to_reduced,
 )
 from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
 from .vmath import vsincos
 
 N_SIGNALS = len(SIGNAL_COLUMNS)
+_TR_CMD, _TL_CMD, _V_R, _V_L = COL["tau_r_cmd"], COL["tau_l_cmd"], COL["v_r"], COL["v_l"]
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
 
@@ -90,7 +87,10 @@ def _disturbance_reduced(t, pulses, frame, truep):
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
     """One RK4 step of the mechanics under held reduced inputs (fb, tb) plus the reduced
-    disturbance da, db, dc at the stage times t, t + hs/2, t + hs."""
+    disturbance da, db, dc at the stage times t, t + hs/2, t + hs.
+
+    Separate from :func:`_rk4_motor` because it is the default (torque-source) path: it carries
+    only the five mechanical states through the stages, no motor currents or voltages."""
     hh = 0.5 * hs
     sn, cn = vsincos(phi)
     a = _rhs_cs(cn, sn, u, w, fb + da[0], tb + da[1], truep)
@@ -113,8 +113,7 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
 def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
     """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py)."""
     ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
-    om_r = (u + truep[P_B] * w) * truep[P_INV_R]
-    om_l = (u - truep[P_B] * w) * truep[P_INV_R]
+    om_r, om_l = _wheel_speeds(u, w, truep)
     fb, tb = _wheel_to_reduced(gear * kt * ir, gear * kt * il, truep)
     a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d[0], tb + d[1], truep)
     return (a0, a1, a2, a3, a4, (vr - ra * ir - kb * gear * om_r) / la,
@@ -123,7 +122,10 @@ def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
-    """One RK4 step of mechanics + motor currents under held voltages."""
+    """One RK4 step of mechanics + motor currents under held voltages.
+
+    Separate from :func:`_rk4_torque` because with a motor the currents are states of the ODE
+    (the wheel torque N Kt i changes within the step) and the held inputs are voltages."""
     x, y, phi, u, w, ir, il = X
     hh = 0.5 * hs
     a = _motor_rhs(phi, u, w, ir, il, vr, vl, da, truep, motor)
@@ -150,9 +152,12 @@ def _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal):
     Without a motor the reduced inputs (fb, tb) are held; with one (``motor_on``) the voltages
     are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
     Each case is its own straight-line RK4 so that the compiler sees no per-stage branches.
+    The ``ideal`` one is written here, apart from the other two, because with V held u and w
+    are constant and phi is exact: its stages integrate the position only (k2 = k3, three
+    evaluations) and the plant's dynamics play no part.
     """
     x, y, phi, u, w, ir, il = X
-    if ideal:  # V held: exact heading, midpoint-rule free RK4 of the kinematics
+    if ideal:  # V held: exact heading, RK4 of the position (see above)
         k1x, k1y, _, _, _ = _rhs(phi, u, w, 0.0, 0.0, truep)
         k2x, k2y, _, _, _ = _rhs(phi + 0.5 * hs * w, u, w, 0.0, 0.0, truep)
         k4x, k4y, _, _, _ = _rhs(phi + hs * w, u, w, 0.0, 0.0, truep)
@@ -213,13 +218,11 @@ def _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, t
     if kind == KINEMATIC:
         # V = V_d over the period; report the torque the true plant would need for it
         u, w = sig[3], sig[4]
-        mcd = truep[P_MCD]
-        force = truep[P_MBAR] * sig[5] - mcd * w * w - d0
-        torque = truep[P_IBAR] * sig[6] + mcd * u * w - d1
-        tr, tl = _reduced_to_wheel(force, torque, truep)
+        tr, tl = _inverse_dynamics(sig[5], sig[6], u, w, d0, d1, truep)
     elif motor_on:
-        vr = _motor_voltage(tr, ir, (mu_ + truep[P_B] * mw) * truep[P_INV_R], motor)
-        vl = _motor_voltage(tl, il, (mu_ - truep[P_B] * mw) * truep[P_INV_R], motor)
+        om_r, om_l = _wheel_speeds(mu_, mw, truep)   # measured
+        vr = _motor_voltage(tr, ir, om_r, motor)
+        vl = _motor_voltage(tl, il, om_l, motor)
         tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
     rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
@@ -305,6 +308,25 @@ ACC0 = (0.0,) * N_ACC
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
+def _saturated(rec, tau_max, motor_on, vmax):
+    """The saturation flag of one sample (``rec``: a row of SIGNAL_COLUMNS): the commanded
+    torque beyond ``tau_max`` or, with a motor (``motor_on``), a voltage at ``vmax``.  The one
+    definition behind ``saturated_fraction`` (single runs and batches alike)."""
+    return (abs(rec[_TR_CMD]) > tau_max) | (abs(rec[_TL_CMD]) > tau_max) | (
+        motor_on & ((abs(rec[_V_R]) >= vmax) | (abs(rec[_V_L]) >= vmax)))
+
+
+@njit(cache=True, error_model="numpy")
+def _saturated_fraction(out, n_ok, tau_max, motor_on, vmax):
+    """Fraction of the first ``n_ok`` rows of a run's signals (SIGNAL_COLUMNS) that are
+    :func:`_saturated`."""
+    n = 0
+    for k in range(n_ok):
+        n += _saturated(out[k], tau_max, motor_on, vmax)
+    return n / n_ok
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     """Add sample k to the metrics of :mod:`smctrack.metrics` (same definitions: trapezoidal IAE
     and RMS with weight ``wt``, exact ISV of the torques held over [t_k, t_k + hk) when ``held``).
@@ -315,8 +337,7 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     pe_sq = rec[5] * rec[5] + rec[6] * rec[6]   # (e1, e2): the square root only at the end
     pe2 += wt * pe_sq
     tr, tl = rec[12], rec[13]
-    if (abs(rec[21]) > tau_max) | (abs(rec[22]) > tau_max) | (
-            motor_on & ((abs(rec[25]) >= vmax) | (abs(rec[26]) >= vmax))):
+    if _saturated(rec, tau_max, motor_on, vmax):
         sat += 1.0
     if held:                                     # held samples: [t_k, t_k+1)
         isv_r += hk * tr * tr
@@ -544,12 +565,8 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: s
         tau_max, float(setup.state_bound), motor, noise, out,
     )
     n_ok = last + 1
-    sat = (np.abs(out[:n_ok, COL["tau_r_cmd"]]) > tau_max) | (
-        np.abs(out[:n_ok, COL["tau_l_cmd"]]) > tau_max)
-    if setup.motor is not None:
-        vmax = setup.motor.v_max
-        sat |= (np.abs(out[:n_ok, COL["v_r"]]) >= vmax) | (np.abs(out[:n_ok, COL["v_l"]]) >= vmax)
-    meta = {"saturated_fraction": float(np.mean(sat)), "period": setup.period,
+    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
+    meta = {"saturated_fraction": float(sat), "period": setup.period,
             "substeps": setup.substeps, "torque_limit": setup.torque_limit,
             "true_d": setup.true_robot.d, "motor": setup.motor is not None,
             "noise": setup.noise is not None}
