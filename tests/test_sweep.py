@@ -7,9 +7,24 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from smctrack import CONTROLLERS, METRIC_KEYS, compute_metrics, dump_scenario, simulate
+from smctrack import (
+    CONTROLLERS,
+    METRIC_KEYS,
+    NTSMParams,
+    Setup,
+    compute_metrics,
+    dump_scenario,
+    simulate,
+)
 from smctrack.actuation import MotorParams, NoiseParams
-from smctrack.batch import simulate_batch
+from smctrack.batch import (
+    BATCH_COLUMNS,
+    batch_arrays,
+    rows_to_metrics,
+    run_batch_arrays,
+    simulate_batch,
+)
+from smctrack.metrics import REPORTED_KEYS
 from smctrack.studies.sweep import SweepPlan, draw_values, read_rows, run_sweep
 
 SWEEP = """
@@ -45,39 +60,54 @@ def sweep_toml(paper):
     return dump_scenario(sc) + SWEEP
 
 
+def _equal_metrics(setups, layout):
+    """Batch rows of ``setups`` against compute_metrics of single runs: every metric of
+    METRIC_KEYS (to summation order), status, t_stop and saturated_fraction (exactly)."""
+    rows = run_batch_arrays(batch_arrays(setups), layout)
+    statuses = []
+    for s, row, b in zip(setups, rows, rows_to_metrics(rows), strict=True):
+        r = simulate(s)
+        m = compute_metrics(r)
+        assert m["status"] == b["status"] == r.status
+        assert row[BATCH_COLUMNS.index("saturated_fraction")] == r.meta["saturated_fraction"]
+        if m["status"] == "diverged":
+            assert b["t_stop"] == m["t_stop"] == r.t_stop
+            assert all(b[k] is None and m[k] is None for k in METRIC_KEYS)
+        for k in METRIC_KEYS:
+            if m[k] is not None:
+                assert b[k] == pytest.approx(m[k], rel=1e-9, abs=1e-12), k
+        statuses.append(m["status"])
+    return statuses
+
+
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
-def test_batch_metrics_equal_single_runs(paper, name):
+def test_compute_metrics_equals_the_batch_accumulator(paper, name):
+    """The one place that proves metrics.compute_metrics (numpy, from a Result) and the
+    kernels' accumulator (simulate._accumulate/_finish) compute the same metrics: every
+    controller kind, sign and sat switching, torque limits, noise, a motor, a diverging run."""
+    # peak_abs_torque_command is reported by compute_metrics only (the batch keeps no commands)
+    assert set(REPORTED_KEYS) - set(METRIC_KEYS) == {"peak_abs_torque_command"}
+    spec = CONTROLLERS[name]
     base = paper.with_changes(final_time=0.5).setups(["ntsm"])[0]
-    kw = {"switching": "sat", "boundary_layer": 1.0} if "switching" in CONTROLLERS[
-        name].params.model_fields else {}
-    setups = [dataclasses.replace(base, controller=CONTROLLERS[name].params(**kw),
-                                  initial=(0.0, 0.0, 1.0 + 0.1 * i, 0.0, 0.0)) for i in range(3)]
-    for s, b in zip(setups, simulate_batch(setups), strict=True):
-        m = compute_metrics(simulate(s))
-        assert m["status"] == b["status"]
-        for k in METRIC_KEYS:
-            assert b[k] == pytest.approx(m[k], rel=1e-9, abs=1e-12)
-
-
-def test_batch_with_motor_noise_limits_and_divergence(paper):
-    base = paper.with_changes(final_time=0.3, control={"substeps": 4}).setups(["tntsm"])[0]
-    setups = [
-        dataclasses.replace(base, motor=MotorParams(), torque_limit=20.0,
-                            noise=NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), seed=i))
-        for i in range(2)]
-    for s, b in zip(setups, simulate_batch(setups), strict=True):
-        m = compute_metrics(simulate(s))
-        assert m["status"] == b["status"] == "saturated"
-        for k in METRIC_KEYS:
-            assert b[k] == pytest.approx(m[k], rel=1e-9, abs=1e-12)
-    from smctrack import NTSMParams, Setup
-
-    bad = Setup(controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"), period=0.01,
-                final_time=2.0, state_bound=1e3)
-    (b,) = simulate_batch([bad])
-    r = simulate(bad)
-    assert b["status"] == "diverged" and b["iae_u"] is None
-    assert b["t_stop"] == pytest.approx(r.t_stop)
+    base = dataclasses.replace(base, controller=spec.params())
+    noise = NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), velocity_std=(1e-3, 1e-3), seed=5)
+    runs = [dataclasses.replace(base, initial=(0.0, 0.0, 1.0 + 0.1 * i, 0.0, 0.0))
+            for i in range(2)]
+    runs += [dataclasses.replace(base, torque_limit=2.0), dataclasses.replace(base, noise=noise)]
+    got = _equal_metrics(runs, "soa")
+    assert "ok" in got and ("saturated" in got or name == "kinematic")  # it commands no torque
+    if "switching" in spec.params.model_fields:
+        sat = spec.params(switching="sat", boundary_layer=1.0)
+        _equal_metrics([dataclasses.replace(r, controller=sat) for r in runs[:2]], "soa")
+    # a motor (voltage limit, applied torque N Kt i) with noise, limits and substeps: the
+    # per-run layout (test_soa proves the SoA kernel equal to it bit for bit)
+    motor = [dataclasses.replace(base, motor=MotorParams(), torque_limit=20.0, substeps=4,
+                                 noise=noise.model_copy(update={"seed": i})) for i in range(2)]
+    _equal_metrics(motor, "per-run")
+    if name == "ntsm":
+        bad = Setup(controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"), period=0.01,
+                    final_time=2.0, state_bound=1e3)
+        assert _equal_metrics([bad], "per-run") == ["diverged"]
 
 
 def test_draws_depend_on_seed_and_index_only(sweep_toml):

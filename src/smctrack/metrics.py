@@ -8,13 +8,18 @@ Definitions (t_f = run length, signals on the control grid):
 * ``peak_abs_torque``: max |tau| over both wheels of the torque *applied* to the wheels [N m];
 * ``peak_abs_torque_command`` (reported, not ranked): the same for the torque the controller
   *commands* after ``control.torque_limit`` (the limit bounds the command; with a motor model the
-  applied torque N Kt i follows it through the current loop and may overshoot it);
+  applied torque N Kt i follows it through the current loop and may overshoot it).  Only
+  :func:`compute_metrics` reports it: the batch kernels (sweeps) compute :data:`METRIC_KEYS`;
 * ``final_position_error``: |(e1, e2)| at t_f [m];  ``rms_position_error``: RMS of it over the run;
 * ``chattering``: total variation of the torques per second, averaged over the two wheels,
   (TV(tau_r) + TV(tau_l)) / (2 t_f) [N m / s].
 
 :data:`METRICS` holds one :class:`MetricDef` per metric (name, symbol, unit, meaning); figure
 titles, axis labels, report tables and the table in ``docs/results.md`` are derived from it.
+
+The batch kernels accumulate the same metrics on the fly (``simulate._accumulate`` and
+``_finish``); ``tests/test_sweep.py::test_compute_metrics_equals_the_batch_accumulator`` is the
+one place that proves the two equal (to summation order) for every metric and controller.
 """
 
 from __future__ import annotations
@@ -87,7 +92,7 @@ _DEFS = (
 )
 #: every metric's definition, by key
 METRICS: dict[str, MetricDef] = {d.key: d for d in _DEFS}
-#: the ranked metrics, the ones the batch kernels compute too
+#: the ranked metrics, the ones the batch kernels compute too (all but peak_abs_torque_command)
 METRIC_KEYS = tuple(METRICS)[:8]
 #: every metric :func:`compute_metrics` reports
 REPORTED_KEYS = tuple(METRICS)
