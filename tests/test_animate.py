@@ -156,3 +156,26 @@ def test_missing_or_bad_npz(tmp_path):
     bad.write_bytes(b"not a zip")
     res = CliRunner().invoke(main, ["animate", str(bad), "--out", str(tmp_path / "a.gif")])
     assert res.exit_code == 2 and "not a saved smctrack result" in res.output
+
+
+def test_side_panels_draw_the_plots_envelope(saved_run):
+    """The torque and error panels draw smctrack.plots.envelope (one envelope helper): every
+    point drawn is a sample of the run, each bin's extremes are among them."""
+    from smctrack import Result
+    from smctrack.animate import ENVELOPE_POINTS, _Scene, geometry_of
+    from smctrack.plots import envelope
+
+    r = Result.load(saved_run[1])
+    assert r.n > ENVELOPE_POINTS                      # the envelope thins these signals
+    scene = _Scene(r, geometry_of(r), dpi=50)
+    try:
+        at, ae = scene.fig.axes[1], scene.fig.axes[2]
+        for line, (t, y) in zip(at.get_lines()[:2] + ae.get_lines()[:1],
+                                [(r.t[:-1], r.torque[:-1, 0]), (r.t[:-1], r.torque[:-1, 1]),
+                                 (r.t, r.position_error)], strict=True):
+            te, ye = envelope(t, y, ENVELOPE_POINTS)
+            np.testing.assert_array_equal(line.get_xdata(), te)
+            np.testing.assert_array_equal(line.get_ydata(), ye)
+            assert ye.max() == y.max() and ye.min() == y.min() and np.all(np.isin(te, t))
+    finally:
+        scene.close()

@@ -28,6 +28,8 @@ __all__ = ["Geometry", "geometry_of", "animate", "still", "frame_times", "check_
 PLATFORM_COLOR = "#e4572e"
 WHEEL_COLOR = "#222222"
 FORMATS = (".gif", ".mp4")
+#: points drawn per signal of the side panels (:func:`smctrack.plots.envelope`)
+ENVELOPE_POINTS = 1200
 
 
 @dataclass(frozen=True)
@@ -60,19 +62,6 @@ def frame_times(result: Result, frames: int) -> np.ndarray:
     return np.unique(np.round(np.linspace(0, result.n - 1, frames)).astype(int))
 
 
-def _envelope(t: np.ndarray, y: np.ndarray, bins: int = 600):
-    """(t, y) reduced to the min and max of each of ``bins`` equal slices, alternating: the same
-    picture as every sample at screen resolution (chattering stays a band), far fewer points."""
-    n = t.size
-    if n <= 2 * bins:
-        return t, y
-    edges = np.linspace(0, n, bins + 1).astype(int)
-    lo = np.minimum.reduceat(y, edges[:-1])
-    hi = np.maximum.reduceat(y, edges[:-1])
-    tm = t[(edges[:-1] + edges[1:]) // 2]
-    return np.repeat(tm, 2), np.column_stack([lo, hi]).ravel()
-
-
 def _thin(n: int, most: int = 2000) -> np.ndarray:
     """Indices of at most ``most`` samples of a smooth signal of length n (last one included)."""
     if n <= most:
@@ -101,7 +90,7 @@ class _Scene:
     """The figure and its artists; :meth:`draw` moves everything to sample k."""
 
     def __init__(self, r: Result, g: Geometry, dpi: float):
-        from .plots import _plt, title_of
+        from .plots import _plt, envelope, title_of
 
         plt = _plt()
         from matplotlib.patches import Polygon
@@ -138,11 +127,11 @@ class _Scene:
         self.time = ax.text(0.99, 0.02, "", transform=ax.transAxes, ha="right", va="bottom")
         held = slice(None, -1) if r.n > 1 else slice(None)
         for j, (name, col) in enumerate((("tau_r", "#9467bd"), ("tau_l", "#ff7f0e"))):
-            at.plot(*_envelope(r.t[held], r.torque[held, j]), lw=0.6, color=col, alpha=0.7,
-                    label=name)
+            at.plot(*envelope(r.t[held], r.torque[held, j], ENVELOPE_POINTS), lw=0.6, color=col,
+                    alpha=0.7, label=name)
         at.set(ylabel="torque [N m]", title="wheel torques")
         at.legend(loc="lower right", ncol=2, fontsize=7, framealpha=0.8, frameon=True)
-        ae.plot(*_envelope(r.t, r.position_error), color="#2ca02c", lw=1.0)
+        ae.plot(*envelope(r.t, r.position_error, ENVELOPE_POINTS), color="#2ca02c", lw=1.0)
         ae.set(xlabel="t [s]", ylabel="|(e1, e2)| [m]", title="position error")
         self.cursors = [a.axvline(r.t[0], color="#c00000", lw=1.2) for a in (at, ae)]
 
