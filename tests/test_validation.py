@@ -426,6 +426,35 @@ def test_cli_reproduce_checks_controllers_and_variants_before_writing(runner, tm
     assert not out.exists()
 
 
+def test_reproduce_checks_its_preconditions_before_writing(tmp_path):
+    """study.check_reproducible is the one check (the CLI calls it too): st.reproduce refuses a
+    scenario without the paper's controllers, or whose sensitivity variant is invalid, with the
+    CLI's lines and before anything is written."""
+    out = tmp_path / "o"
+    few = loads_scenario(H + C, "few.toml")
+    with pytest.raises(ScenarioError) as exc:
+        smctrack.reproduce(out, few)
+    assert exc.value.lines == ["x: controllers: reproduce needs tables ntsm, nftsm and tntsm; "
+                               "missing nftsm, tntsm"]
+    long = loads_scenario(H + "final_time = 2000.0\n" + C + "[controllers.nftsm]\n"
+                          "[controllers.tntsm]\n", "long.toml")
+    with pytest.raises(ScenarioError) as exc:
+        smctrack.reproduce(out, long)
+    assert exc.value.lines == ["x: final_time: final_time / control.period = 2e+07 samples, at "
+                               "most 1e+07 allowed (in the sensitivity run 'h = 0.1 ms, sign'; "
+                               "use --no-sensitivity to skip it)"]
+    assert not out.exists()
+    smctrack.check_reproducible(long, sensitivity=False)     # the variants are not run then
+    with pytest.raises(ScenarioError) as exc:
+        smctrack.check_reproducible(few, source="my.toml")
+    assert exc.value.lines[0].startswith("my.toml: controllers: ")
+    import inspect
+
+    from smctrack import cli
+
+    assert "_variant" not in inspect.getsource(cli)   # the CLI only parses and calls
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root can write anywhere")
 def test_cli_unwritable_output_exits_1_without_traceback(runner, tmp_path, paper):
     f = _bad_file(tmp_path, dump_scenario(paper.with_changes(final_time=0.01)), "ok.toml")

@@ -47,7 +47,7 @@ from .smc import (
     SuperTwistingParams,
     TNTSMParams,
 )
-from .study import builtin_scenario, reproduce, run_scenario
+from .study import builtin_scenario, check_reproducible, reproduce, run_scenario
 
 __all__ = [
     "__version__",
@@ -62,5 +62,6 @@ __all__ = [
     "compute_metrics",
     "evaluate_claims", "Scenario", "ScenarioError", "load_scenario", "loads_scenario",
     "dump_scenario", "builtin_scenario", "run_scenario", "reproduce",
+    "check_reproducible",
     "compare", "sweep", "CompareResult", "SweepResult",
 ]

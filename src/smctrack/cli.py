@@ -295,27 +295,13 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
       smctrack reproduce --scenario my.toml --out out/mine --no-sensitivity
     """
     from .claims import claims_markdown
+    from .study import check_reproducible, resolve_scenario
     from .study import reproduce as run
-    from .study import resolve_scenario
 
     con = _console()
     t0 = time.perf_counter()
     sc = resolve_scenario(scenario)
-    missing = sorted({"ntsm", "nftsm", "tntsm"} - set(sc.controllers))
-    if missing:  # checked before anything is written
-        _fail([f"{scenario}: controllers: reproduce needs tables ntsm, nftsm and tntsm; "
-               f"missing {', '.join(missing)}"])
-    if sensitivity:  # the variants must be valid too, before anything is written
-        from .scenario import ScenarioError
-        from .study import SENSITIVITY_VARIANTS, _variant
-
-        for label, changes in SENSITIVITY_VARIANTS.items():
-            try:
-                _variant(sc, changes)
-            except ScenarioError as exc:
-                _fail([f"{scenario}: {ln.removeprefix(f'{sc.name} (changed): ')} (in the "
-                       f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
-                       for ln in exc.lines])
+    check_reproducible(sc, sensitivity, source=str(scenario))  # before anything is written
     _compile_notice(con, sc)
     res = run(out_dir, sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"),
               sensitivity=sensitivity, signals=signals, overwrite=overwrite)

@@ -11,7 +11,7 @@ from .claims import claims_markdown, evaluate_claims
 from .io import atomic_write_json, atomic_write_text
 from .metrics import compute_metrics
 from .result import Result
-from .scenario import Scenario, load_scenario
+from .scenario import Scenario, ScenarioError, load_scenario
 from .simulate import simulate
 
 __all__ = [
@@ -22,6 +22,8 @@ __all__ = [
     "run_scenario",
     "write_run_outputs",
     "reproduce",
+    "check_reproducible",
+    "REPRODUCE_CONTROLLERS",
     "SENSITIVITY_VARIANTS",
     "PAPER_TABLE_I",
 ]
@@ -156,12 +158,47 @@ def _variant(scenario: Scenario, changes: dict) -> Scenario:
     return scenario.with_changes(**other) if other else scenario
 
 
+#: the controllers (labels) the paper study compares
+REPRODUCE_CONTROLLERS = ("ntsm", "nftsm", "tntsm")
+
+
+def check_reproducible(scenario: Scenario, sensitivity: bool = True,
+                       source: str | None = None) -> None:
+    """Raise :class:`~smctrack.ScenarioError` (one line per problem, ``SOURCE: field: message``)
+    unless :func:`reproduce` can run ``scenario``: it needs the controllers ntsm, nftsm and
+    tntsm and, with ``sensitivity``, every variant of :data:`SENSITIVITY_VARIANTS` must be a
+    valid scenario too.  ``source`` names the scenario in the lines (default its name).
+
+    Examples:
+        >>> import smctrack as st
+        >>> st.check_reproducible(st.builtin_scenario("paper"))     # None: it can run
+    """
+    source = source or scenario.name
+    missing = [c for c in REPRODUCE_CONTROLLERS if c not in scenario.controllers]
+    if missing:
+        raise ScenarioError([f"{source}: controllers: reproduce needs tables ntsm, nftsm and "
+                             f"tntsm; missing {', '.join(sorted(missing))}"])
+    if not sensitivity:
+        return
+    lines = []
+    for label, changes in SENSITIVITY_VARIANTS.items():
+        try:
+            _variant(scenario, changes)
+        except ScenarioError as exc:
+            lines += [f"{source}: {ln.removeprefix(f'{scenario.name} (changed): ')} (in the "
+                      f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
+                      for ln in exc.lines]
+    if lines:
+        raise ScenarioError(lines)
+
+
 def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | None = None,
               sensitivity: bool = True, signals: bool = False, overwrite: bool = False) -> dict:
     """The paper study into ``out_dir``: metrics.json, Table I, Figs. 2-7, the claims with
     verdicts, the sensitivity section (unless ``sensitivity=False``) and report.html, as
     ``smctrack reproduce`` writes them.  ``scenario`` (default the built-in ``paper``) needs
-    controllers ntsm, nftsm and tntsm; ``signals`` also saves every run's signals (.npz).
+    controllers ntsm, nftsm and tntsm, and valid sensitivity variants (:func:`check_reproducible`,
+    checked before anything is written); ``signals`` also saves every run's signals (.npz).
     Returns a dict with ``metrics``, ``claims`` and the written ``files``.
 
     ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
@@ -175,8 +212,7 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
     from .outdir import claim, job_fingerprint
 
     scenario = scenario or builtin_scenario("paper")
-    if not {"ntsm", "nftsm", "tntsm"} <= set(scenario.controllers):
-        raise ValueError("scenario: reproduce needs controllers ntsm, nftsm and tntsm")
+    check_reproducible(scenario, sensitivity)   # before anything is written
     job = job_fingerprint("reproduce", scenario, sensitivity=sensitivity, signals=signals)
     with claim(out_dir, "reproduce", job, overwrite=overwrite) as out:
         res = _reproduce_into(Path(out_dir), scenario, progress, sensitivity, signals)
