@@ -115,6 +115,7 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
     """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs)."""
     out = []
     for row in rows:
+        m: dict[str, float | str | None]
         if row[8] != 0:
             m = {k: None for k in METRIC_KEYS}
             m.update(status="diverged", t_stop=float(row[9]))

@@ -164,7 +164,8 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         add("disturbance_peaks_removed", "velocity peaks under the pulses are removed by T-NTSM",
             "section V", UNSURE, "needs disturbance pulses", {})
     else:
-        peaks, tq = {}, {}
+        peaks: dict[str, list[float]] = {}
+        tq: dict[str, list[float]] = {}
         for k in names:
             r = results[k]
             peaks[k], tq[k] = [], []
@@ -200,7 +201,7 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         v = FAILS if st[PROPOSED] is None else UNSURE
         out = {}
     else:
-        v, out = _lower_verdict({k: {"t": st[k]} for k in names}, ["t"])
+        v, out = _lower_verdict({k: {"t": t} for k, t in st.items() if t is not None}, ["t"])
     add("faster_convergence", "T-NTSM converges faster than NTSM and NFTSM", "conclusion", v,
         f"time after which the position error stays below {POSITION_TOL} m is shorter",
         {"settling_time_s": st, "comparison": out})

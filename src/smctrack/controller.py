@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import ClassVar
 
 import numpy as np
 from numba import njit
@@ -33,7 +34,7 @@ from .robot import (
     _t16,
     _trobot,
 )
-from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
+from .smc import CONTROLLERS, N_GAINS, LawParams, _channel_law, _initial_offset
 from .vmath import vsincos
 
 __all__ = ["TrackingController", "StepOutput", "StepBuffers"]
@@ -116,8 +117,9 @@ class StepOutput(Mapping):
     ``s`` (surfaces), ``dhat``.  Built lazily: a step pays for what it reads."""
 
     __slots__ = ("_sig",)
-    _FIELDS = {"tau": slice(14, 16), "e": slice(0, 3), "vd": slice(3, 5),
-               "vd_dot": slice(5, 7), "s": slice(7, 9), "dhat": 11}
+    _FIELDS: ClassVar[dict[str, slice | int]] = {
+        "tau": slice(14, 16), "e": slice(0, 3), "vd": slice(3, 5), "vd_dot": slice(5, 7),
+        "s": slice(7, 9), "dhat": 11}
 
     def __init__(self, sig: np.ndarray):
         self._sig = sig
@@ -152,7 +154,7 @@ class TrackingController:
     signals of the step; ``state`` a new array (the old one is left as it was).
     """
 
-    def __init__(self, dynamic: _LawParams, kinematic: KinematicGains, nominal: RobotParams,
+    def __init__(self, dynamic: LawParams, kinematic: KinematicGains, nominal: RobotParams,
                  period: float, torque_limit: float | None = None):
         if not period > 0:
             raise ValueError(f"period: must be > 0, got {period}")

@@ -37,8 +37,9 @@ def cache_root() -> Path:
     """The folder that holds one sub-folder of compiled kernels per kernel-source hash."""
     if os.environ.get("SMCTRACK_CACHE_DIR"):
         return Path(os.environ["SMCTRACK_CACHE_DIR"]).expanduser()
-    if config.CACHE_DIR:
-        return Path(config.CACHE_DIR) / "smctrack"
+    numba_dir = config.CACHE_DIR  # type: ignore[attr-defined]  # set when numba reads the env
+    if numba_dir:
+        return Path(numba_dir) / "smctrack"
     return Path(AppDirs(appname="smctrack", appauthor=False).user_cache_dir)
 
 

@@ -204,7 +204,7 @@ def _leftover_tmp(files: set[str], owned: set[str]) -> set[str]:
 def _remove_owned(root: Path, files: Iterable[str]) -> None:
     """Delete the listed files (only regular files inside ``root``) and folders left empty."""
     rroot = Path(os.path.realpath(root))
-    parents = set()
+    parents: set[Path] = set()
     for f in files:
         p = root / f
         rp = Path(os.path.realpath(p))
@@ -313,8 +313,8 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
         (root / MARKER_NAME).unlink(missing_ok=True)
     except BaseException:
         with contextlib.suppress(OSError):
-            wrote = started and bool(out.owned())
-            if wrote:  # record what the job left, marked incomplete
+            wrote = out is not None and started and bool(out.owned())
+            if out is not None and wrote:  # record what the job left, marked incomplete
                 out._write_manifest(complete=False)
             elif started:  # nothing written: leave no bookkeeping of this job
                 for name in (MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME):

@@ -30,7 +30,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, ClassVar, Literal
+from typing import TYPE_CHECKING, Annotated, ClassVar, Literal
 
 import numpy as np
 from pydantic import (
@@ -263,6 +263,9 @@ class _SplineCurve(Curve):
     """
 
     _rows: bytes
+    if TYPE_CHECKING:  # fields of the models that use this mixin
+        boundary: str
+        heading: float | None
 
     def _table(self) -> np.ndarray:
         return np.frombuffer(self._rows, dtype=float).reshape(-1, 3)
@@ -368,7 +371,8 @@ def read_path_csv(path) -> np.ndarray:
         raise ValueError(f"{path}: cannot read: not UTF-8 text: {exc.reason} at byte "
                          f"{exc.start}") from None
     reader = csv.reader(io.StringIO(text, newline=""))
-    cols = width = first = None
+    cols: tuple[int, ...] | None = None
+    width = first = None
     names: list[str] = []
     rows, lines = [], []
     try:

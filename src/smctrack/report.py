@@ -366,7 +366,8 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
     if sensitivity:
         body.append("<h2>Sensitivity: how much the verdicts depend on h and switching</h2>")
         ids = [c["id"] for c in claims]
-        rows, classes = [], {}
+        rows = []
+        classes: dict[int, dict[int, str]] = {}
         for i, cid in enumerate(ids):
             row = [cid]
             for j, s in enumerate(sensitivity.values()):

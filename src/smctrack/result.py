@@ -97,6 +97,7 @@ def _check_members(zf: zipfile.ZipFile) -> int:
         if size != start + math.prod(shape) * dtype.itemsize:
             raise ValueError(f"{key}: the member holds {size} bytes, its header announces "
                              f"{start + math.prod(shape) * dtype.itemsize}")
+    assert n is not None  # set by "t", the first member checked
     with zf.open("header.npy") as fh:
         shape, _, dtype = _npy_header(fh, "header")
     if shape != () or dtype.kind != "U" or dtype.itemsize > 4 * MAX_HEADER_CHARS:

@@ -184,7 +184,7 @@ def plant_derivative(
     return _rhs_array(X, f + float(disturbance[0]), t + float(disturbance[1]), p)
 
 
-def kinetic_energy(state, params: RobotParams) -> float:
+def kinetic_energy(state, params: RobotParams) -> float | np.ndarray:
     """Kinetic energy (1/2) V^T Mbar V [J] of state(s) ``(..., u, w)`` (u [m/s], w [rad/s]):
     (1/2) (mbar u^2 + Ibar w^2); any leading shape.
 

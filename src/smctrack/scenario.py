@@ -12,13 +12,12 @@ import datetime
 import difflib
 import functools
 import math
-import operator
 import re
 import tomllib
 import types
 import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import annotated_types as at
 import numpy as np
@@ -37,7 +36,7 @@ from .actuation import MotorParams, NoiseParams
 from .disturbance import Disturbance
 from .kinematic import KinematicGains
 from .metrics import METRIC_KEYS
-from .reference import TRAJECTORIES, Sinusoid
+from .reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
 from .robot import RobotParams, Uncertainty
 from .simulate import Setup
 from .smc import (
@@ -52,6 +51,9 @@ from .smc import (
     _SMCParams,
 )
 from .studies.sweep import SweepSpec
+
+if TYPE_CHECKING:
+    from pydantic_core import ErrorDetails
 
 __all__ = ["Scenario", "ScenarioError", "CompareSettings", "load_scenario", "loads_scenario",
            "dump_scenario", "validation_error_lines", "check_name", "OWN_REFERENCE",
@@ -108,9 +110,11 @@ ControllerParams = Annotated[
     | KinematicOnlyParams,
     Field(discriminator="kind"),
 ]
-#: any trajectory of the library, chosen by its ``kind``
-ReferenceParams = Annotated[functools.reduce(operator.or_, TRAJECTORIES.values()),
-                            Field(discriminator="kind")]
+#: any trajectory of the library (:data:`~smctrack.reference.TRAJECTORIES`), chosen by its ``kind``
+ReferenceParams = Annotated[
+    Sinusoid | Line | Circle | FigureEight | Waypoints | CsvPath,
+    Field(discriminator="kind"),
+]
 #: the name under which ``[compare]`` refers to the scenario's own ``[reference]``
 OWN_REFERENCE = "reference"
 
@@ -363,7 +367,7 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                                              for k, v in sc.trajectories.items()]
     for where, ref in paths:
         out.extend(_cycle_problems(where, ref, T, h))
-        if getattr(ref, "kind", None) == "circle" and rb.d > 0 and not ref.radius > rb.d:
+        if isinstance(ref, Circle) and rb.d > 0 and not ref.radius > rb.d:
             # the heading error a = phi_r - tangent angle obeys a' = -(speed/d) sin a - speed/R:
             # from a = 0 it settles at sin a = -d/R (u_r > 0 throughout) iff R > d, else it
             # passes -pi/2 and the reference robot reverses
@@ -400,7 +404,9 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
 
     data = sc.model_dump(mode="json", exclude_none=True)
     data.pop("sweep", None)
-    out = []
+    out: list[tuple[str, str]] = []
+    if sc.sweep is None:
+        return out
     for path in sc.sweep.vary:
         try:
             _expand(data, path)
@@ -516,7 +522,7 @@ class ScenarioError(ValueError):
 
 
 def _models_in(ann) -> list:
-    args = getattr(ann, "__args__", ())
+    args: tuple[Any, ...] = getattr(ann, "__args__", ())
     meta = getattr(ann, "__metadata__", ())
     if meta:  # Annotated[X, ...]
         return _models_in(args[0])
@@ -683,7 +689,7 @@ def _allowed(parent, target) -> str:
     note = None
     if parent is not None and issubclass(parent, _SMCParams):
         name = next((k for k, f in parent.model_fields.items() if f is target), None)
-        note = _NOTES.get(name)
+        note = _NOTES.get(name) if name is not None else None
     if not note:
         return text
     return f"{text} {note}" if note.startswith(">") else f"{text}, {note}"
@@ -714,7 +720,7 @@ _TYPE_ERRORS = {"float_type", "float_parsing", "int_type", "int_parsing", "int_f
                 "int_parsing_size"}
 
 
-def _error_lines(err: dict) -> list[tuple[str, str]]:
+def _error_lines(err: ErrorDetails) -> list[tuple[str, str]]:
     """(path, message) pairs for one pydantic error."""
     loc, kind, value = tuple(err["loc"]), err["type"], err.get("input")
     ctx = err.get("ctx") or {}
@@ -738,7 +744,7 @@ def _error_lines(err: dict) -> list[tuple[str, str]]:
     if kind == "extra_forbidden":
         return [(path, _unknown_key(str(loc[-1]), parent))]
     if kind in ("union_tag_invalid", "union_tag_not_found"):
-        cands = _models_in(target.annotation if hasattr(target, "annotation") else target)
+        cands = _models_in(getattr(target, "annotation", target))
         tags = [c.model_fields["kind"].default for c in cands]
         expected = ", ".join(f"'{t}'" for t in tags)
         kpath = _join([*shown, "kind"])
@@ -826,7 +832,7 @@ def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenar
 def _too_deep(data, most: int) -> list | None:
     """The top-level key under which tables / arrays nest deeper than ``most`` levels, else
     None (iterative: a TOML table header can hold 50,000 dotted keys)."""
-    stack = [(data, [])]
+    stack: list[tuple[Any, list]] = [(data, [])]
     while stack:
         node, path = stack.pop()
         if len(path) > most:

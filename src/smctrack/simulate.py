@@ -44,7 +44,7 @@ from .robot import (
     _trobot,
     _wheel_to_reduced,
 )
-from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
+from .smc import CONTROLLERS, KINEMATIC, LawParams, NTSMParams
 from .vmath import vsincos
 
 N_SIGNALS = len(SIGNAL_COLUMNS)
@@ -451,7 +451,7 @@ class Setup:
         1001
     """
 
-    controller: _LawParams = field(default_factory=NTSMParams)
+    controller: LawParams = field(default_factory=NTSMParams)
     label: str | None = None
     robot: RobotParams = field(default_factory=RobotParams)          # nominal (controller's)
     uncertainty: Uncertainty = field(default_factory=Uncertainty)    # true = robot * factors

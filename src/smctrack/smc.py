@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 from numba import njit
@@ -45,6 +45,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from .vmath import vexp, vpow, vtanh
 
 __all__ = [
+    "LawParams",
     "NTSMParams",
     "NFTSMParams",
     "TNTSMParams",
@@ -71,16 +72,25 @@ N_GAINS = 16
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 
 
-class _LawParams(BaseModel):
-    """Base of every dynamic-law parameter set: frozen, unknown keys rejected."""
+class LawParams(BaseModel):
+    """Base of every dynamic-law parameter set: frozen, unknown keys rejected.
+
+    Each law sets ``kind`` (its name in :data:`CONTROLLERS`, a literal tag) and
+    :meth:`as_array` (the gain vector its kernel reads).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    if TYPE_CHECKING:
+        # declared for the type checker only: as a pydantic field here it would move ``kind``
+        # to the front of every law's fields (and of its dumped table)
+        kind: str
 
     def as_array(self) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
 
-class _SMCParams(_LawParams):
+class _SMCParams(LawParams):
     """Gains shared by the terminal sliding-mode laws (paper, section V)."""
 
     eta: float = Field(50.0, gt=0, allow_inf_nan=False, description="linear reaching gain")
@@ -193,7 +203,7 @@ class TNTSMParams(_SMCParams):
         return g
 
 
-class CTCParams(_LawParams):
+class CTCParams(LawParams):
     """Computed-torque control: feedback linearisation with PD on the integrated velocity error.
 
     a = kd eps2 + kp eps1, so the nominal closed loop is eps1'' + kd eps1' + kp eps1 = 0
@@ -211,7 +221,7 @@ class CTCParams(_LawParams):
         return g
 
 
-class LinearSMCParams(_LawParams):
+class LinearSMCParams(LawParams):
     """Conventional sliding mode on the linear surface s = eps2 + c eps1.
 
     a = c eps2 + eta s + kappa sw(s), so that s' = -eta s - kappa sw(s) on the nominal plant
@@ -232,7 +242,7 @@ class LinearSMCParams(_LawParams):
         return g
 
 
-class SuperTwistingParams(_LawParams):
+class SuperTwistingParams(LawParams):
     """Super-twisting (second-order sliding mode) on s = eps2 + c eps1, continuous torque.
 
     a = c eps2 + k1 sig^(1/2)(s) + z,  z' = k2 sign(s)  (Levant 1993; gains as in Moreno &
@@ -251,7 +261,7 @@ class SuperTwistingParams(_LawParams):
         return g
 
 
-class KinematicOnlyParams(_LawParams):
+class KinematicOnlyParams(LawParams):
     """Kinematic-only baseline: the velocity command V_d fed straight to an ideal
     velocity-controlled robot (V = V_d at every sample; no dynamics, no disturbance effect).
 
@@ -271,7 +281,7 @@ class ControllerSpec:
 
     name: str
     code: int
-    params: type[_LawParams]
+    params: type[LawParams]
     title: str
     equations: str  # equation numbers of the paper, or the literature source of a baseline
     #: an ideal bound (not a realisable controller): compare shows it as a reference, unranked
@@ -386,7 +396,7 @@ def _surface_term_py(kind, g, t, eps1, eps2, s0):
     return _surface_term(kind, g, t, eps1, eps2, s0)
 
 
-def surface_and_term(params: _SMCParams, t: float, eps1: float, eps2: float, s0: float = 0.0):
+def surface_and_term(params: LawParams, t: float, eps1: float, eps2: float, s0: float = 0.0):
     """Python access to one channel of a law: returns (s, accel)."""
     spec = CONTROLLERS[params.kind]
     if spec.code > TNTSM:

@@ -164,7 +164,7 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
     numba.literally(frame)
     numba.literally(motor_on)
     numba.literally(switch)
-    _prefer_wide_vectors()
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     ideal = kind == KINEMATIC
     n = t.shape[0]
     n_real = hi - lo
@@ -278,7 +278,7 @@ def _specialised(constants: dict):
     (~0.2 s); the entry point of the matching overload is called directly instead."""
     for sig, cres in _soa_block.overloads.items():
         if all(getattr(sig[i], "literal_value", None) == v for i, v in constants.items()):
-            return cres.entry_point
+            return cres.entry_point  # type: ignore[attr-defined]  # a namedtuple built from a list
     return None
 
 
