@@ -41,6 +41,7 @@ from .smc import (
     CONTROLLERS,
     CTCParams,
     KinematicOnlyParams,
+    LawParams,
     LinearSMCParams,
     NFTSMParams,
     NTSMParams,
@@ -52,7 +53,8 @@ from .study import builtin_scenario, reproduce, run_scenario
 __all__ = [
     "__version__",
     "CONTROLLERS", "TRAJECTORIES", "METRIC_KEYS",
-    "RobotParams", "Uncertainty", "KinematicGains", "NTSMParams", "NFTSMParams", "TNTSMParams",
+    "RobotParams", "Uncertainty", "KinematicGains", "LawParams", "NTSMParams", "NFTSMParams",
+    "TNTSMParams",
     "CTCParams", "LinearSMCParams", "SuperTwistingParams", "KinematicOnlyParams", "MotorParams",
     "NoiseParams",
     "Disturbance", "Pulse", "Sinusoid", "Line", "Circle", "FigureEight", "Waypoints", "CsvPath",

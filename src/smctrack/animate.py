@@ -224,7 +224,7 @@ def animate(result: Result, out, frames: int = 100, fps: float = 20.0, dpi: floa
         if suffix == ".gif":
             data = _gif(scene.frames(idx), fps)
         else:
-            data = _mp4(scene.frames(idx), fps, shutil.which("ffmpeg"))
+            data = _mp4(scene.frames(idx), fps, shutil.which("ffmpeg") or "ffmpeg")
     finally:
         scene.close()
     return atomic_write_bytes(out, data)
@@ -261,7 +261,9 @@ def _mp4(frames, fps: float, ffmpeg: str) -> bytes:
                          "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-vcodec", "libx264",
                          "-pix_fmt", "yuv420p", str(path)],
                         stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+                assert proc.stdin is not None  # stdin=PIPE
                 proc.stdin.write(f.tobytes())
+            assert proc is not None  # frame_times gives at least one frame
             _, err = proc.communicate()
         finally:
             if proc is not None and proc.poll() is None:

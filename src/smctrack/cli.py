@@ -166,8 +166,10 @@ def _chain(exc: BaseException | None) -> list[BaseException]:
 
 
 def _interrupt_note(chain: list[BaseException]) -> str:
+    from .studies.sweep import SweepInterrupted  # imported with the package already
+
     for e in chain:
-        if hasattr(e, "done_chunks"):
+        if isinstance(e, SweepInterrupted):
             return (f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to "
                     "finish")
     return "the output folder is marked INCOMPLETE; rerun the command to complete it"
@@ -505,7 +507,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
     t0 = time.perf_counter()
     with Progress(*columns, console=con, transient=False) as bar:
         task = bar.add_task("sweep", total=plan.runs, rate="-")
-        start = {}
+        start: dict[str, int] = {}
 
         def progress(done, total):
             start.setdefault("done", done)
@@ -520,8 +522,8 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
             if figures:
                 from .plots import sweep_figures
 
-                columns = read_columns(Path(out_dir) / "runs.csv")
-                sweep_figures(columns, worst_run_results(plan, summary["worst"]), out_dir)
+                sweep_figures(read_columns(Path(out_dir) / "runs.csv"),
+                              worst_run_results(plan, summary["worst"]), out_dir)
     click.echo(summary_markdown(summary))
     if resume:
         con.print(f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"

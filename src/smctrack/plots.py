@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -265,7 +266,7 @@ def _fig_dhat(plt, runs, pulses):
     return fig
 
 
-_PAPER = {
+_PAPER: dict[str, tuple[Callable[..., Any], tuple]] = {
     "fig2_trajectory.png": (_fig_trajectory, ()),
     "fig3_errors.png": (_fig_errors, ()),
     "fig4_linear_velocity.png": (_fig_velocity, ("fig4_linear_velocity.png", 0, "u", "m/s")),
@@ -297,7 +298,8 @@ def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     import os
 
     _plt()  # import matplotlib once, before forking
-    job = {"runs": list(results.values()), "out_dir": Path(out_dir), "pulses": tuple(pulses)}
+    job: dict[str, Any] = {"runs": list(results.values()), "out_dir": Path(out_dir),
+                           "pulses": tuple(pulses)}
     names = list(_PAPER)
     if workers is None:
         workers = os.cpu_count() or 1
@@ -388,6 +390,7 @@ def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
     from .metrics import METRIC_KEYS, METRICS
 
     plt = _plt()
+    from matplotlib.artist import Artist
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -435,7 +438,7 @@ def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
                                        else " (higher is better)")
         ax.set(ylabel=d.label if d else key,
                title=f"{d.name if d else key} per trajectory{better}")
-        handles = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
+        handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
         handles += [Line2D([], [], color="k", ls=_DASHES[1 + j], lw=1.4,
                            label=f"{title_of(c)} (ideal bound, not ranked)")
                     for j, c in enumerate(refs)]

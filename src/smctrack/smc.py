@@ -73,10 +73,17 @@ CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 
 
 class LawParams(BaseModel):
-    """Base of every dynamic-law parameter set: frozen, unknown keys rejected.
+    """Base of every dynamic-law parameter set (the type of ``Setup.controller``): frozen,
+    unknown keys rejected.
 
-    Each law sets ``kind`` (its name in :data:`CONTROLLERS`, a literal tag) and
-    :meth:`as_array` (the gain vector its kernel reads).
+    Each law sets ``kind`` (its key in ``CONTROLLERS``, a literal tag) and ``as_array()`` (the
+    gain vector its kernel reads).
+
+    Examples:
+        >>> import smctrack as st
+        >>> law = st.TNTSMParams()
+        >>> isinstance(law, st.LawParams), law.kind, st.CONTROLLERS[law.kind].params is type(law)
+        (True, 'tntsm', True)
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")

@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 from .claims import claims_markdown, evaluate_claims
 from .io import atomic_write_json, atomic_write_text
@@ -34,7 +35,7 @@ PAPER_TABLE_I = {
 }
 
 #: the reproduction's sensitivity study: label -> changes applied to every controller/control
-SENSITIVITY_VARIANTS = {
+SENSITIVITY_VARIANTS: dict[str, dict[str, Any]] = {
     "h = 1 ms, sign (paper study)": {},
     "h = 0.1 ms, sign": {"control": {"period": 1e-4}},
     "h = 1 ms, sat, boundary layer 1.0": {"switching": "sat", "boundary_layer": 1.0},
@@ -110,7 +111,8 @@ def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[s
     for s in setups:
         if progress:
             progress(f"simulating {s.label} (h = {s.period:g} s, {ref.t.size - 1} steps)")
-        results[s.label] = simulate(s, reference=ref)
+        r = simulate(s, reference=ref)
+        results[r.label] = r  # the setup's label
     return results
 
 

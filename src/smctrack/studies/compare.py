@@ -35,7 +35,7 @@ from ..io import atomic_write_json, atomic_write_text
 from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
 from ..reference import Curve, start_heading
 from ..result import Result
-from ..scenario import OWN_REFERENCE, Scenario, check_name
+from ..scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name
 from ..simulate import simulate
 
 __all__ = ["ComparePlan", "compare_plan", "start_state", "run_compare", "rank_table",
@@ -54,7 +54,7 @@ class ComparePlan:
     """The resolved ``[compare]`` table: what to run and how to rank it."""
 
     controllers: tuple[str, ...]
-    trajectories: dict[str, Curve]
+    trajectories: dict[str, ReferenceParams]
     initial: str
     rank_metrics: tuple[str, ...]
     tie_tolerance: float = REL_TOL
@@ -134,7 +134,8 @@ def run_compare(scenario: Scenario, progress: Progress | None = None,
             if progress:
                 progress(f"simulating {s.label} on {name} (h = {s.period:g} s, "
                          f"{ref.t.size - 1} steps)")
-            results[s.label] = simulate(s, reference=ref)
+            r = simulate(s, reference=ref)
+            results[r.label] = r  # the setup's label
         table[name] = {lab: compute_metrics(r) for lab, r in results.items()}
         if on_results:
             on_results(name, results)
@@ -201,7 +202,7 @@ def rank_table(metrics: Mapping[str, Mapping[str, Mapping]],
         row = {c: m for c, m in row.items() if c not in refs}
         ctrls += [c for c in row if c not in ctrls]
         failed = {c for c, m in row.items() if _failed(m)}
-        per = {c: {} for c in row}
+        per: dict[str, dict[str, float]] = {c: {} for c in row}
         for key in keys:
             for c, r in _fractional_ranks({c: _value(m, key) for c, m in row.items()},
                                           failed, tie_tolerance).items():
@@ -288,17 +289,18 @@ def _compare_into(scenario: Scenario, out_dir, progress: Progress | None, figure
     plan = compare_plan(scenario)
     path_figs: dict[str, Path] = {}
     colors = None
+    draw: Callable[[str, dict[str, Result]], None] | None = None
     if figures:
         from .. import plots
 
         colors = plots.palette(plan.controllers)
 
-        def draw(name, results):
+        def draw_paths(name: str, results: dict[str, Result]) -> None:
             path_figs[name] = plots.compare_path_figure(
                 results, out_dir / f"paths_{slug(name)}.png",
                 f"{name} ({plan.trajectories[name].kind})", colors)
-    else:
-        draw = None
+
+        draw = draw_paths
     metrics = run_compare(scenario, progress, on_results=draw)
     ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance, plan.references)
     kinds = {n: c.kind for n, c in plan.trajectories.items()}

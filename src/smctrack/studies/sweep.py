@@ -32,7 +32,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeGuard
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -41,6 +41,10 @@ from .. import tables
 from ..io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
 from ..metrics import METRIC_KEYS
 from ..result import RUN_STATUSES
+
+if TYPE_CHECKING:  # scenario.py imports this module
+    from ..reference import CsvPath
+    from ..scenario import ReferenceParams, Scenario
 
 __all__ = ["Distribution", "SweepSpec", "SweepPlan", "SweepColumns", "SweepInterrupted",
            "SchedulerError", "SweepIntegrityError", "run_sweep", "summarize", "draw_values",
@@ -88,18 +92,24 @@ class Distribution(BaseModel):
         for k in sorted(others):
             if getattr(self, k) is not None:
                 raise ValueError(f"{k}: not a parameter of dist = '{self.dist}'")
-        if self.dist == "uniform" and not self.low <= self.high:
-            raise ValueError(f"low, high: need low <= high, got {self.low} > {self.high}")
+        if self.dist == "uniform":
+            assert self.low is not None and self.high is not None  # checked above
+            if not self.low <= self.high:
+                raise ValueError(f"low, high: need low <= high, got {self.low} > {self.high}")
         if self.dist == "choice" and (not self.values or not all(map(math.isfinite,
                                                                      self.values))):
             raise ValueError("values: need at least one finite number")
         return self
 
     def draw(self, rng: np.random.Generator) -> float:
+        # the validator has checked that the parameters of ``dist`` are set
         if self.dist == "uniform":
+            assert self.low is not None and self.high is not None
             return float(rng.uniform(self.low, self.high))
         if self.dist == "normal":
+            assert self.mean is not None and self.std is not None
             return float(rng.normal(self.mean, self.std))
+        assert self.values is not None
         return float(self.values[int(rng.integers(len(self.values)))])
 
 
@@ -118,11 +128,11 @@ class SweepSpec(BaseModel):
 
 def _expand(data: dict, path: str) -> list[tuple]:
     """Concrete key paths matched by a dotted path (``*`` matches every key of a table)."""
-    out = [()]
+    out: list[tuple] = [()]
     for part in path.split("."):
-        nxt = []
+        nxt: list[tuple] = []
         for prefix in out:
-            node = data
+            node: Any = data
             for p in prefix:
                 node = node[p]
             if part == "*":
@@ -186,7 +196,7 @@ class SweepPlan:
                    scenario.sweep.seed if seed is None else seed, chunk_size)
 
     @cached_property
-    def scenario(self):
+    def scenario(self) -> Scenario:
         """The parsed, validated scenario (parsed once per plan)."""
         from ..scenario import loads_scenario
 
@@ -213,7 +223,7 @@ class SweepPlan:
         return self.scenario.setups()[0].reference_samples()
 
     @cached_property
-    def curves(self) -> dict[tuple, object]:
+    def curves(self) -> dict[tuple, ReferenceParams]:
         """The scenario's parsed paths ([reference], [trajectories.NAME]) by key path, for the
         runs to share: a CSV path is read once per sweep, not once per run."""
         sc = self.scenario
@@ -242,7 +252,7 @@ class SweepPlan:
         return run_scenario_of(self.base_data, self.spec, self.seed, index, self.curves)
 
 
-def _is_file_curve(curve) -> bool:
+def _is_file_curve(curve) -> TypeGuard[CsvPath]:
     from ..reference import CsvPath
 
     return isinstance(curve, CsvPath)
@@ -260,7 +270,7 @@ def _file_sha256(path: str) -> str:
 
 
 def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
-                    curves: dict[tuple, object] | None = None):
+                    curves: dict[tuple, ReferenceParams] | None = None):
     """The validated Scenario of run ``index`` and its drawn values.
 
     ``curves`` (key path -> parsed path, :attr:`SweepPlan.curves`): the paths that no draw
@@ -276,7 +286,8 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
         for keys in _expand(data, path):
             _set(data, keys, v)
             touched.add(keys[:2] if keys[0] == "trajectories" else keys[:1])
-    for keys, curve in (curves or {}).items():
+    shared = curves or {}
+    for keys, curve in shared.items():
         if keys not in touched:
             node = data
             for p in keys[:-1]:
@@ -289,10 +300,10 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
     except Exception as exc:
         raise ValueError(f"sweep run {index}: drawn values {values} give an invalid "
                          f"scenario: {'; '.join(validation_error_lines(exc))}") from None
-    for keys in touched & set(curves or {}):
-        old = curves[keys]
+    for keys in touched & set(shared):
+        old = shared[keys]
         new = sc.reference if keys == ("reference",) else sc.trajectories[keys[1]]
-        if _is_file_curve(old) and new._rows != old._rows:
+        if _is_file_curve(old) and _is_file_curve(new) and new._rows != old._rows:
             raise ValueError(f"{'.'.join(keys)}.file: {old.file} changed during the sweep")
     return sc, values
 
@@ -426,7 +437,7 @@ def _chunk_problem(plan: SweepPlan, chunk_dir: Path, ci: int, runs: range, label
     if record != _chunk_record(plan, ci, runs, labels, data):
         return "the manifest does not match the sweep or the file's sha256"
     body, problem = _split_chunk(data, header)
-    return problem or _check_keys(body, runs, labels, header.count(",") + 1)
+    return problem if body is None else _check_keys(body, runs, labels, header.count(",") + 1)
 
 
 @dataclass(frozen=True)
@@ -501,8 +512,9 @@ def _stream_chunks(plan: SweepPlan, chunk_dir: Path, cols: list[str], labels,
             raise SweepIntegrityError(f"{path}: missing: runs {runs.start}..{runs.stop - 1} "
                                       "have no results") from None
         body, problem = _split_chunk(data, header)
-        problem = problem or _check_keys(body, runs, labels, len(cols))
-        if problem:
+        if body is not None:
+            problem = _check_keys(body, runs, labels, len(cols))
+        if problem or body is None:
             raise SweepIntegrityError(f"{path}: {problem}; every (run, controller) must "
                                       "appear exactly once (rerun with --resume)")
         columns.fill(body, runs, cols)
@@ -526,13 +538,13 @@ def read_columns(path, block_runs: int = 4096) -> SweepColumns:
         first = list(itertools.islice(reader, 1))
         if not first:
             return SweepColumns.empty((), 0)
-        labels = [first[0][1]]
+        names = [first[0][1]]
         rec = next(reader, None)
         while rec is not None and rec[0] == first[0][0]:
-            labels.append(rec[1])
+            names.append(rec[1])
             first.append(rec)
             rec = next(reader, None)
-        labels = tuple(labels)
+        labels = tuple(names)
         rows = itertools.chain(first, [] if rec is None else [rec], reader)
         columns = SweepColumns.empty(labels, nrows // len(labels))
         for start in range(0, max(columns.runs, 1), block_runs):
@@ -702,7 +714,8 @@ def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -
         try:
             client.wait_for_workers(1, timeout=timeout)
         except TimeoutError:
-            addr = scheduler if own else client.scheduler.address
+            rpc = client.scheduler
+            addr = scheduler if own or rpc is None else rpc.address
             raise SchedulerError(f"the Dask scheduler {addr} has no "
                                  f"workers (none joined within {timeout:g} s)") from None
         futures = {client.submit(compute_chunk, plan, list(c), pure=False): ci
@@ -725,7 +738,7 @@ def summarize_columns(c: SweepColumns) -> dict:
     """:func:`summarize` of columns (the same numbers, without one dict per row)."""
     out: dict = {"controllers": {}}
     for j, label in enumerate(c.labels):
-        entry = {"status": {s: int(np.count_nonzero(c.status[j] == i))
+        entry: dict[str, Any] = {"status": {s: int(np.count_nonzero(c.status[j] == i))
                             for i, s in enumerate(STATUSES)}}
         for k in METRIC_KEYS:
             vals = c.values[k][j][c.present[k][j]]
