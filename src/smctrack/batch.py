@@ -116,6 +116,7 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
     metrics of METRIC_KEYS, the status by :func:`smctrack.metrics.run_status`)."""
     out = []
     for row in rows:
+        m: dict[str, float | str | None]
         if row[8] != 0:
             m = {k: None for k in METRIC_KEYS}
             m.update(status="diverged", t_stop=float(row[9]))
