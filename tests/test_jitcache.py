@@ -83,3 +83,18 @@ def test_hash_follows_code_not_comments_or_docstrings(tmp_path):
     (pkg / "cli.py").write_text((pkg / "cli.py").read_text() + "\nX = 1\n")  # not a kernel source
     smc.write_text(text)
     assert jitcache.kernel_hash(pkg) == base
+
+
+def test_bounds_checked_kernels_have_their_own_cache_folder(monkeypatch):
+    """numba's cache index does not key on NUMBA_BOUNDSCHECK: checked and unchecked code must
+    not share a folder (the bounds-check CI job would otherwise run cached unchecked code)."""
+    from numba.core import config
+
+    monkeypatch.setattr(config, "BOUNDSCHECK", None)
+    plain = jitcache.cache_dir()
+    monkeypatch.setattr(config, "BOUNDSCHECK", 1)
+    checked = jitcache.cache_dir()
+    assert checked != plain and checked.parent == plain.parent
+    assert checked.name == plain.name + "-boundscheck"
+    monkeypatch.setattr(config, "BOUNDSCHECK", 0)
+    assert jitcache.cache_dir() == plain

@@ -12,6 +12,9 @@ or only comments and docstrings, keeps the cache.
 The cache lives outside the source tree, in ``$SMCTRACK_CACHE_DIR`` when set, else in
 ``$NUMBA_CACHE_DIR/smctrack`` when that is set, else in the user cache directory
 (``~/.cache/smctrack`` on Linux).  Old hash directories are never read again and may be deleted.
+Kernels compiled with ``NUMBA_BOUNDSCHECK=1`` go to their own ``<hash>-boundscheck`` directory:
+numba's cache index keys on the bytecode and the machine, not on the bounds-check flag, so a
+shared directory would hand unchecked code to a checked run and the reverse.
 """
 
 from __future__ import annotations
@@ -106,8 +109,11 @@ def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
 
 
 def cache_dir(package_dir: Path = PACKAGE_DIR) -> Path:
-    """The folder of the compiled kernels of the current sources."""
-    return cache_root() / kernel_hash(package_dir)
+    """The folder of the compiled kernels of the current sources; ``<hash>-boundscheck`` when
+    numba compiles with bounds checks (``NUMBA_BOUNDSCHECK=1``), whose code numba's cache
+    index does not tell apart from the unchecked code."""
+    suffix = "-boundscheck" if config.BOUNDSCHECK else ""
+    return cache_root() / (kernel_hash(package_dir) + suffix)
 
 
 class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLocator):
