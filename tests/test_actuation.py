@@ -7,13 +7,17 @@ import pytest
 
 from smctrack import CTCParams, KinematicOnlyParams, Setup, simulate
 from smctrack.actuation import MotorParams, NoiseParams
+from smctrack.robot import N_ROBOT
 from smctrack.simulate import NO_MOTOR, _rk4_hold
 
 
 def test_motor_current_step_response_closed_form():
     """Robot held still (huge inertia): i(t) = v/Ra (1 - exp(-Ra t / La))."""
     m = MotorParams(Ra=0.5, La=2e-3)
-    p = np.array([1e15, 1e15, 0.0, 0.3, 0.15, 0.75])  # mbar, Ibar, m_c d, d, r, b
+    # the layout of RobotParams.as_array(): mbar, Ibar, m_c d, d, r, b and 1/mbar, 1/Ibar,
+    # 1/r, 1/b (the kernel reads all ten)
+    p = np.array([1e15, 1e15, 0.0, 0.3, 0.15, 0.75, 1e-15, 1e-15, 1 / 0.15, 1 / 0.75])
+    assert p.shape == (N_ROBOT,)
     X = (0.0,) * 7
     v, h, n = 12.0, 1e-4, 200
     for k in range(n):
