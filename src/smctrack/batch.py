@@ -24,7 +24,7 @@ from .metrics import METRIC_KEYS
 from .reference import ReferenceSamples
 from .simulate import BATCH_COLUMNS, Setup, _batch
 from .smc import CONTROLLERS
-from .soa import run_soa
+from .soa import check_batch_arrays, run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
 
@@ -98,13 +98,15 @@ def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -
     """Run a compiled batch kernel on :func:`batch_arrays` output: (R, len(BATCH_COLUMNS)).
 
     ``threads``: cores to use for the ``"soa"`` layout (default all); ``"per-run"`` uses
-    numba's thread count.
+    numba's thread count.  The arrays are checked against the kernels' layout first
+    (:func:`smctrack.soa.check_batch_arrays`: ``ValueError`` naming the argument).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")
     out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
     if layout == "soa":
         return run_soa(a, out, threads)
+    check_batch_arrays(a, out)
     _batch(a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], a["kind"], a["g"],
            a["pulses"], a["frame"], a["n_sub"], a["tau_max"], a["state_bound"], a["motor"],
            a["noise"], out)

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
+from .reference import REF_COLUMNS
 from .robot import (
     N_ROBOT,
     P_IBAR,
@@ -33,6 +34,7 @@ from .robot import (
     _t16,
     _trobot,
 )
+from .shapes import check_array, float_vector
 from .smc import CONTROLLERS, N_GAINS, _channel_law, _initial_offset, _LawParams
 from .vmath import vsincos
 
@@ -162,6 +164,9 @@ class TrackingController:
         self._nomp = nominal.as_array()
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
+        check_array("kinematic", self._kp, (6,))
+        check_array("dynamic", self._g, (N_GAINS,))
+        check_array("nominal", self._nomp, (N_ROBOT,))
         self._par = np.concatenate([self._kp, self._g, self._nomp,
                                     [self._tmax, self._h, self.spec.code]])
         self._n_out = N_CSTATE + 1 + len(STEP_SIGNALS) + 2
@@ -172,11 +177,14 @@ class TrackingController:
 
     def step(self, t, ref_row, state_meas, xy_dot, state):
         """(out, next_state) for a reference row (REF_COLUMNS), the measured state
-        (x, y, phi, u, w) and the measured velocity (x', y') of the tracked point."""
+        (x, y, phi, u, w), the measured velocity (x', y') of the tracked point and the
+        controller state (:meth:`init`); ``ValueError`` naming an argument of the wrong shape."""
+        ref = float_vector("ref_row", ref_row, len(REF_COLUMNS))
+        meas = float_vector("state_meas", state_meas, 5)
+        xd = float_vector("xy_dot", xy_dot, 2)
+        cs = float_vector("state", state, N_CSTATE + 1)
         buf = np.empty(self._n_out)
-        _control_py(float(t), np.asarray(ref_row, dtype=float), np.asarray(state_meas,
-                    dtype=float), float(xy_dot[0]), float(xy_dot[1]),
-                    np.asarray(state, dtype=float), self._par, buf)
+        _control_py(float(t), ref, meas, xd[0], xd[1], cs, self._par, buf)
         return StepOutput(buf[N_CSTATE + 1:]), buf[:N_CSTATE + 1]
 
     def buffers(self) -> StepBuffers:

@@ -21,6 +21,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .shapes import check_array
+
 __all__ = ["Pulse", "Disturbance"]
 
 CHANNELS = {"reduced": ("u", "w"), "wheel": ("right", "left")}
@@ -90,6 +92,7 @@ class Disturbance(BaseModel):
         t = np.atleast_1d(np.asarray(t, dtype=float))
         out = np.zeros((t.size, 2))
         arr = self.as_array()
+        check_array("pulses", arr, ("p", 4))
         for k in range(t.size):
             out[k] = _pulses_at(t[k], arr)
         return out

@@ -37,7 +37,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .reference import augment_reference
+from .reference import REF_COLUMNS, augment_reference
+from .shapes import float_vector
 from .vmath import vsincos
 
 __all__ = ["KinematicGains", "kinematic_law"]
@@ -140,10 +141,13 @@ def _kinematic_array(ref, X, xdot, ydot, dhat, kp):
 def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> dict:
     """Evaluate the kinematic controller once (Python convenience around the compiled law).
 
-    Returns a dict with e (3,), vd (2,), vd_dot (2,) and dhat_dot.
+    ``ref_row``: one reference sample (REF_COLUMNS, 9 values); ``state``: (x, y, phi, u, w);
+    ``ValueError`` naming either when it has another shape.  Returns a dict with e (3,),
+    vd (2,), vd_dot (2,) and dhat_dot.
     """
+    ref = float_vector("ref_row", ref_row, len(REF_COLUMNS))
     out = _kinematic_array(
-        augment_reference(ref_row)[0], np.asarray(state, dtype=float),
+        augment_reference(ref)[0], float_vector("state", state, 5),
         float(xdot), float(ydot), float(dhat), gains.as_array(),
     )
     return {"e": out[0:3].copy(), "vd": out[3:5].copy(), "vd_dot": out[5:7].copy(),

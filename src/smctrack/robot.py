@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
+from .shapes import float_vector
 from .vmath import vsincos
 
 __all__ = [
@@ -175,13 +176,14 @@ def plant_derivative(
 
     ``state`` = (x, y, phi, u, w); ``torque`` = wheel torques (tau_r, tau_l) [N m];
     ``disturbance`` = taubar_d = (force [N], torque [N m]) in reduced coordinates.
+    ``ValueError`` naming the argument when one has another length.
     """
-    X = np.asarray(state, dtype=float)
-    if X.shape != (5,):
-        raise ValueError(f"state: expected shape (5,), got {X.shape}")
+    X = float_vector("state", state, 5)
+    tau = float_vector("torque", torque, 2)
+    dist = float_vector("disturbance", disturbance, 2)
     p = params.as_array()
-    f, t = _wheel_to_reduced(float(torque[0]), float(torque[1]), p)
-    return _rhs_array(X, f + float(disturbance[0]), t + float(disturbance[1]), p)
+    f, t = _wheel_to_reduced(tau[0], tau[1], p)
+    return _rhs_array(X, f + dist[0], t + dist[1], p)
 
 
 def kinetic_energy(state, params: RobotParams) -> float:

@@ -27,6 +27,7 @@ from .kinematic import KinematicGains
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 from .robot import (
+    N_ROBOT,
     P_B,
     P_D,
     P_IBAR,
@@ -44,7 +45,8 @@ from .robot import (
     _trobot,
     _wheel_to_reduced,
 )
-from .smc import CONTROLLERS, KINEMATIC, NTSMParams, _LawParams
+from .shapes import check_array, float_vector
+from .smc import CONTROLLERS, KINEMATIC, N_GAINS, NTSMParams, _LawParams
 from .vmath import vsincos
 
 N_SIGNALS = len(SIGNAL_COLUMNS)
@@ -425,10 +427,16 @@ def rk4_plant(state0, torques, t, params: RobotParams, substeps: int = 1,
         (11, 5)
     """
     dist = disturbance or Disturbance()
-    t = np.asarray(t, dtype=float)
-    tau = np.asarray(torques, dtype=float).reshape(t.size - 1, 2)
-    return _rk4_plant_run(np.asarray(state0, dtype=float), tau, t, int(substeps),
-                          params.as_array(), dist.as_array(), dist.frame_code)
+    t = np.ascontiguousarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t: expected at least 2 sample times, shape (n,), got shape {t.shape}")
+    x0 = float_vector("state0", state0, 5)
+    tau = np.ascontiguousarray(torques, dtype=float)
+    check_array("torques", tau, (t.size - 1, 2))
+    truep, pulses = params.as_array(), dist.as_array()
+    check_array("params", truep, (N_ROBOT,))
+    check_array("disturbance", pulses, ("p", 4))
+    return _rk4_plant_run(x0, tau, t, int(substeps), truep, pulses, dist.frame_code)
 
 
 @dataclass(frozen=True)
@@ -485,6 +493,25 @@ class Setup:
         return reference_robot(self.reference, t, d=self.true_robot.d)
 
 
+#: the layout of each array argument of _closed_loop (n: samples, p: disturbance pulses)
+LOOP_LAYOUT = {"x0": (7,), "t": ("n",), "ref": ("n", 11), "truep": (N_ROBOT,),
+               "nomp": (N_ROBOT,), "kp": (6,), "g": (N_GAINS,), "pulses": ("p", 4),
+               "motor": (8,), "out": ("n", N_SIGNALS)}
+
+
+def check_loop_arrays(a: dict) -> None:
+    """Check the arrays of one :func:`_closed_loop` call (``a``: argument name -> array)
+    against :data:`LOOP_LAYOUT`; ``noise`` is (n, 5) or (0, 5).  ``ValueError`` naming the
+    first argument that does not match."""
+    dims: dict[str, int] = {}
+    for name, shape in LOOP_LAYOUT.items():
+        check_array(name, a[name], shape, dims)
+    m = check_array("noise", a["noise"], ("m", 5))["m"]
+    if m not in (0, dims["n"]):
+        raise ValueError(f"noise: expected shape (0, 5) or ({dims['n']}, 5), "
+                         f"got shape {a['noise'].shape}")
+
+
 _PLAIN: dict = {}
 
 
@@ -536,12 +563,15 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: s
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
     kernel = _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(
         channel_law)
+    a = {"x0": np.r_[x0, 0.0, 0.0], "t": t, "ref": ref.kernel_rows,
+         "truep": setup.true_robot.as_array(), "nomp": setup.robot.as_array(),
+         "kp": setup.kinematic.as_array(), "g": setup.controller.as_array(),
+         "pulses": setup.disturbance.as_array(), "motor": motor, "noise": noise, "out": out}
+    check_loop_arrays(a)
     status, last = kernel(
-        np.r_[x0, 0.0, 0.0], t, ref.kernel_rows, setup.true_robot.as_array(),
-        setup.robot.as_array(),
-        setup.kinematic.as_array(), spec.code, setup.controller.as_array(),
-        setup.disturbance.as_array(), setup.disturbance.frame_code, int(setup.substeps),
-        tau_max, float(setup.state_bound), motor, noise, out,
+        a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], spec.code, a["g"],
+        a["pulses"], setup.disturbance.frame_code, int(setup.substeps), tau_max,
+        float(setup.state_bound), a["motor"], a["noise"], a["out"],
     )
     n_ok = last + 1
     sat = (np.abs(out[:n_ok, COL["tau_r_cmd"]]) > tau_max) | (

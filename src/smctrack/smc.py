@@ -42,6 +42,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .shapes import check_array
 from .vmath import vexp, vpow, vtanh
 
 __all__ = [
@@ -391,5 +392,6 @@ def surface_and_term(params: _SMCParams, t: float, eps1: float, eps2: float, s0:
     spec = CONTROLLERS[params.kind]
     if spec.code > TNTSM:
         raise ValueError(f"surface_and_term: only for ntsm/nftsm/tntsm, got {params.kind}")
-    return _surface_term_py(spec.code, params.as_array(), float(t), float(eps1), float(eps2),
-                            float(s0))
+    g = params.as_array()
+    check_array("params", g, (N_GAINS,))
+    return _surface_term_py(spec.code, g, float(t), float(eps1), float(eps2), float(s0))

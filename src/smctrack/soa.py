@@ -32,7 +32,9 @@ from numba.extending import intrinsic
 from .controller import N_CSTATE, _init_cstate
 from .disturbance import _pulse_value
 from .robot import N_ROBOT, _wheel_to_reduced
+from .shapes import check_array
 from .simulate import (
+    BATCH_COLUMNS,
     N_ACC,
     _accumulate,
     _dist_reduced,
@@ -45,7 +47,7 @@ from .simulate import (
 )
 from .smc import G_SWITCH, KINEMATIC, N_GAINS
 
-__all__ = ["LANES", "run_soa"]
+__all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT"]
 
 #: robots per block (one SIMD loop runs over them)
 LANES = 16
@@ -282,9 +284,40 @@ def _specialised(constants: dict):
     return None
 
 
+#: layout of the array arguments of the batch kernels (``simulate._batch`` and
+#: :func:`_soa_block`): R runs, n samples, p pulses (``ref`` and ``noise`` below)
+BATCH_LAYOUT = {"x0": ("R", 7), "t": ("n",), "truep": ("R", N_ROBOT), "nomp": ("R", N_ROBOT),
+                "kp": ("R", 6), "g": ("R", N_GAINS), "pulses": ("R", "p", 4),
+                "tau_max": ("R",), "motor": ("R", 8)}
+
+
+def check_batch_arrays(a: dict, out: np.ndarray) -> None:
+    """Check :func:`smctrack.batch.batch_arrays` output ``a`` and the result ``out`` against
+    the batch kernels' layout (:data:`BATCH_LAYOUT`; ``ref`` (1 or R, n, 11), ``noise``
+    (1 or R, n or 0, 5), ``out`` (R, len(BATCH_COLUMNS)), R >= 1): ``ValueError`` naming the
+    first argument that does not match."""
+    dims: dict[str, int] = {}
+    for name, shape in BATCH_LAYOUT.items():
+        check_array(name, a[name], shape, dims)
+    R, n = dims["R"], dims["n"]
+    if R < 1:
+        raise ValueError("x0: expected shape (R, 7) with R >= 1 runs, got shape (0, 7)")
+    check_array("out", out, (R, len(BATCH_COLUMNS)))
+    m = check_array("ref", a["ref"], ("m", n, 11))["m"]
+    if m not in (1, R):
+        raise ValueError(f"ref: expected shape (1, {n}, 11) or ({R}, {n}, 11), "
+                         f"got shape {a['ref'].shape}")
+    q = check_array("noise", a["noise"], ("q", "k", 5))
+    if q["q"] not in (1, R) or q["k"] not in (0, n):
+        raise ValueError(f"noise: expected shape (1 or {R}, 0 or {n}, 5), "
+                         f"got shape {a['noise'].shape}")
+
+
 def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
     """Run the batch of :func:`smctrack.batch.batch_arrays` output ``a`` into ``out``
-    (R, len(BATCH_COLUMNS)), blocks of LANES spread over ``threads`` (default: all cores)."""
+    (R, len(BATCH_COLUMNS)), blocks of LANES spread over ``threads`` (default: all cores).
+    The arrays are checked first (:func:`check_batch_arrays`)."""
+    check_batch_arrays(a, out)
     R = a["x0"].shape[0]
     kind, frame = int(a["kind"]), int(a["frame"])
     motor_on = bool(np.any(a["motor"][:, 0] != 0.0))
