@@ -184,7 +184,7 @@ class TrackingController:
         xd = float_vector("xy_dot", xy_dot, 2)
         cs = float_vector("state", state, N_CSTATE + 1)
         buf = np.empty(self._n_out)
-        _control_py(float(t), ref, meas, xd[0], xd[1], cs, self._par, buf)
+        _control_py(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
         return StepOutput(buf[N_CSTATE + 1:]), buf[:N_CSTATE + 1]
 
     def buffers(self) -> StepBuffers:

@@ -182,8 +182,8 @@ def plant_derivative(
     tau = float_vector("torque", torque, 2)
     dist = float_vector("disturbance", disturbance, 2)
     p = params.as_array()
-    f, t = _wheel_to_reduced(tau[0], tau[1], p)
-    return _rhs_array(X, f + dist[0], t + dist[1], p)
+    f, t = _wheel_to_reduced(float(tau[0]), float(tau[1]), p)
+    return _rhs_array(X, f + float(dist[0]), t + float(dist[1]), p)
 
 
 def kinetic_energy(state, params: RobotParams) -> float:

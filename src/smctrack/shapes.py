@@ -30,27 +30,30 @@ def check_array(name: str, a, shape: tuple[Dim, ...], dims: dict[str, int] | Non
     Raises ``ValueError("NAME: expected a C-contiguous float64 array of shape (...), got ...")``.
     """
     dims = {} if dims is None else dims
-    want = f"{name}: expected a C-contiguous {np.dtype(dtype).name} array of shape"
-    if not isinstance(a, np.ndarray):
-        raise ValueError(f"{want} {_fmt(shape, dims)}, got {type(a).__name__}")
-    ok = a.ndim == len(shape)
+    if (type(a) is np.ndarray and a.shape == shape and a.dtype == dtype
+            and a.flags.c_contiguous):
+        return dims  # fixed lengths only, all as expected: the fast path
+    ok = isinstance(a, np.ndarray) and a.ndim == len(shape)
+    bound = dict(dims)
     if ok:
-        bound = dict(dims)
         for d, n in zip(shape, a.shape, strict=True):
             if isinstance(d, str):
-                bound.setdefault(d, n)
-                d = bound[d]
+                d = bound.setdefault(d, n)
             if d != n:
                 ok = False
                 break
+    if ok and a.dtype == dtype and a.flags.c_contiguous:
+        dims.update(bound)
+        return dims
+    # the message only on failure: formatting a dtype's name costs microseconds
+    want = f"{name}: expected a C-contiguous {np.dtype(dtype).name} array of shape"
+    if not isinstance(a, np.ndarray):
+        raise ValueError(f"{want} {_fmt(shape, dims)}, got {type(a).__name__}")
     if not ok:
         raise ValueError(f"{want} {_fmt(shape, dims)}, got shape {a.shape}")
     if a.dtype != dtype:
         raise ValueError(f"{want} {_fmt(shape, bound)}, got dtype {a.dtype}")
-    if not a.flags.c_contiguous:
-        raise ValueError(f"{want} {_fmt(shape, bound)}, got a non-contiguous array")
-    dims.update(bound)
-    return dims
+    raise ValueError(f"{want} {_fmt(shape, bound)}, got a non-contiguous array")
 
 
 def float_vector(name: str, values, n: int) -> np.ndarray:
@@ -60,5 +63,6 @@ def float_vector(name: str, values, n: int) -> np.ndarray:
         a = np.ascontiguousarray(values, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: expected {n} numbers, shape ({n},): {exc}") from None
-    check_array(name, a, (n,))
+    if a.shape != (n,):
+        check_array(name, a, (n,))
     return a
