@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 DOCS_STAMP := $(VENV)/.docs-stamp
 
-.PHONY: reproduce test lint bench docs clean
+.PHONY: reproduce test test-bounds lint bench docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,15 @@ reproduce: $(STAMP)
 ## run the test suite
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+## run the tests with numba's bounds checks compiled in (an index past an array's end raises
+## IndexError instead of reading whatever memory follows), all but the `simd` ones (their vector
+## code is what bounds checks change), with throw-away kernel caches: numba's cache index does
+## not tell checked code from unchecked code
+test-bounds: $(STAMP)
+	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
+	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
+	$(BIN)/python -m pytest -m "not simd"
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks

@@ -148,3 +148,29 @@ def test_parameter_layouts_are_checked_where_they_enter(monkeypatch, robot):
     monkeypatch.setattr(st.Disturbance, "as_array", lambda self: np.zeros((1, 3)))
     with pytest.raises(ValueError, match=r"pulses: .* shape \(p, 4\), got shape \(1, 3\)"):
         st.Disturbance().evaluate([0.0])
+
+
+def test_bounds_checks_are_compiled_in_under_numba_boundscheck():
+    """In the NUMBA_BOUNDSCHECK=1 run (make test-bounds) the package's kernels really are
+    compiled with bounds checks (not loaded from a cache of unchecked code): an index past the
+    end raises IndexError."""
+    from numba import njit
+    from numba.core import config
+
+    from smctrack import jitcache
+    from smctrack.simulate import _rk4_plant_run
+
+    if not config.BOUNDSCHECK:
+        pytest.skip("runs under NUMBA_BOUNDSCHECK=1 (make test-bounds)")
+
+    @njit
+    def past_the_end(a):
+        return a[a.shape[0]]
+
+    with pytest.raises(IndexError):
+        past_the_end(np.zeros(3))
+    assert jitcache.cache_dir().name.endswith("-boundscheck")
+    t = np.array([0.0, 0.1])
+    with pytest.raises(IndexError):   # x0 has 3 of the 5 values the kernel reads
+        _rk4_plant_run(np.zeros(3), np.zeros((1, 2)), t, 1, RobotParams().as_array(),
+                       np.zeros((0, 4)), 0)

@@ -91,6 +91,7 @@ def test_thread_count_does_not_change_results(paper):
     assert np.array_equal(one, run_batch_arrays(a, "soa", threads=3))
 
 
+@pytest.mark.simd
 def test_the_lane_loops_are_vectorised(paper):
     """The point of the layout: LLVM emits packed double arithmetic for the loops over robots.
     (Compiled afresh, uncached, so that its IR can be inspected.)"""
