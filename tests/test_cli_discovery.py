@@ -63,15 +63,15 @@ def test_scenarios_lists_every_builtin_with_its_description():
 def test_show_prints_the_file_and_it_loads_to_the_same_scenario(name, tmp_path, monkeypatch):
     res = CliRunner().invoke(main, ["show", name])
     assert res.exit_code == 0, res.output
-    assert res.output == (_scenario_dir() / f"{name}.toml").read_text(encoding="utf-8")
-    f = tmp_path / f"{name}.toml"
+    shipped = (_scenario_dir() / f"{name}.toml").read_text(encoding="utf-8")
+    changed = [(a, b) for a, b in zip(shipped.splitlines(), res.output.splitlines(),
+                                      strict=True) if a != b]
+    # as shipped, but for the library's relative CSV path, now absolute (runs from anywhere)
+    assert [a for a, _ in changed] == (['file = "library_path.csv"'] if name == "library"
+                                       else [])
+    f = tmp_path / f"{name}.toml"  # a folder without the CSV file
     f.write_text(res.output, encoding="utf-8")
-    if name == "library":  # its CSV path is relative to the scenario file
-        (tmp_path / "library_path.csv").write_bytes(
-            (_scenario_dir() / "library_path.csv").read_bytes())
-    # (the library's CSV path is resolved against the file's folder)
-    assert (dump_scenario(load_scenario(f)).replace(str(tmp_path), str(_scenario_dir()))
-            == dump_scenario(builtin_scenario(name)))
+    assert dump_scenario(load_scenario(f)) == dump_scenario(builtin_scenario(name))
 
 
 def test_show_unknown_name_is_one_error_line():

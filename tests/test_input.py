@@ -188,6 +188,8 @@ CSV_CASES = {
     "header naming t twice": (b"t,x,y,t\n0,0,0,0\n1,1,1,1\n",
                               "line 1: the header names column t more than once"),
     "NUL byte": (b"t,x,y\n0,0\x00,0\n1,1,1\n", "line 2: not a number in column x (2): '0\\x00'"),
+    "a row of commas only": (b"t,x,y\n0,0,0\n,,\n1,1,1\n",
+                             "line 3: not a number in column t (1): ''"),
     "long garbage cell": (b"t,x,y\n0," + b"z" * 500 + b",0\n",
                           "line 2: not a number in column x (2): '" + "z" * 37 + "...'"),
 }
@@ -271,8 +273,19 @@ def test_invalid_sweep_draw_names_the_field_and_reason():
     with pytest.raises(ValueError) as exc:
         run_scenario_of(plan.base_data, plan.spec, plan.seed, 0)
     msg = str(exc.value)
-    assert "\n" not in msg and msg.startswith("sweep run 0: drawn values {'robot.d': -")
+    assert "\n" not in msg and msg.startswith("sweep.vary: run 0: drawn values {'robot.d': -")
     assert "give an invalid scenario: robot.d: must be a finite number >= 0, got -" in msg
+
+
+def test_invalid_sweep_draw_from_the_cli_names_the_file(tmp_path):
+    f = tmp_path / "bad_draw.toml"
+    f.write_text(H + "final_time = 0.2\n" + C + '[sweep]\nruns = 2\n'
+                 '[sweep.vary."robot.d"]\ndist = "uniform"\nlow = -1.0\nhigh = -0.5\n')
+    res = CliRunner().invoke(main, ["sweep", str(f), "--out", str(tmp_path / "o"),
+                                    "--no-figures"])
+    assert res.exit_code == 2
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and errors[0].startswith(f"error: {f}: sweep.vary: run 0: ")
 
 
 # --------------------------------------------------------------------------------------------

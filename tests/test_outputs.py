@@ -277,3 +277,55 @@ def test_rerun_of_the_same_job_replaces_its_files_and_drops_the_stale_ones(tmp_p
     with output_folder(out, "simulate", "J", resume=True) as o:
         atomic_write_text(out / "c.txt", "c")
     assert _manifest(out)["files"] == ["a.txt", "c.txt"]
+
+
+def test_the_lock_file_is_never_followed_through_a_link(short, tmp_path):
+    out, precious = tmp_path / "o", tmp_path / "precious"
+    out.mkdir()
+    precious.write_text("keep me")
+    (out / ".smctrack.lock").symlink_to(precious)
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == 2 and "is a symbolic link" in _errors(res)[0]
+    assert precious.read_text() == "keep me"
+
+
+def test_a_forked_child_does_not_keep_the_folder_locked(tmp_path):
+    """Forked workers (the figures of reproduce) inherit the lock's descriptor; they drop it, so
+    a parent killed with SIGKILL leaves the folder free even while such a child lives on."""
+    out = tmp_path / "o"
+    code = textwrap.dedent(f"""
+        import os, sys, time
+        from smctrack.outdir import output_folder
+        with output_folder({str(out)!r}, "reproduce", "J"):
+            child = os.fork()
+            if child == 0:              # a child that outlives its parent
+                time.sleep(20)
+                os._exit(0)
+            print(child, flush=True)
+            os.kill(os.getpid(), 9)
+        """)
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                            env=_env())
+    child = int(proc.stdout.readline())
+    proc.wait()
+    try:
+        os.kill(child, 0)  # still alive
+        with output_folder(out, "reproduce", "J", resume=True):
+            pass  # not OutputBusy, although the child still runs
+    finally:
+        os.kill(child, signal.SIGKILL)
+
+
+def test_files_accepted_with_overwrite_stay_accepted_for_reruns_and_resume(sweep_file,
+                                                                            tmp_path):
+    out = tmp_path / "s"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    args = ("sweep", sweep_file, "--out", out, "--no-figures")
+    assert _run(*args).exit_code == 2
+    assert _run(*args, "--overwrite").exit_code == 0
+    res = _run(*args, "--resume")
+    assert res.exit_code == 0 and "kept 1 of 1 chunks" in res.output, res.output
+    assert _run(*args).exit_code == 0
+    assert (out / "notes.txt").read_text() == "mine"
+    assert "notes.txt" not in _manifest(out)["files"]

@@ -313,3 +313,82 @@ def test_scheduler_without_workers_says_so(toml, tmp_path):
                       scheduler=cluster.scheduler_address, scheduler_timeout=1)
     with pytest.raises(ValueError, match="scheduler_timeout"):
         run_sweep(SweepPlan(toml, 2, 0, 2), tmp_path / "t", scheduler_timeout=0)
+
+
+def _server(behaviour: str):
+    """A local TCP server that is not Dask: ``silent`` accepts and never answers, ``junk``
+    answers with bytes that are no Dask message (the handshake once read them as a 3 EiB frame
+    length)."""
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    conns = []
+
+    def serve():
+        while True:
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                return
+            conns.append(c)
+            if behaviour == "junk":
+                c.sendall(b"\xff" * 64)
+
+    threading.Thread(target=serve, daemon=True).start()
+    return srv, conns, f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+
+
+@pytest.mark.parametrize("behaviour", ["silent", "junk"])
+def test_a_server_that_is_not_dask_is_reported_within_the_timeout(behaviour):
+    pytest.importorskip("distributed")
+    from smctrack.studies.sweep import connect_scheduler
+
+    srv, conns, addr = _server(behaviour)
+    t0 = time.perf_counter()
+    try:
+        with pytest.raises(SchedulerError) as err:
+            connect_scheduler(addr, timeout=1)
+    finally:
+        srv.close()
+        for c in conns:
+            c.close()
+    assert str(err.value) in (f"cannot connect to the Dask scheduler {addr} within 1 s",
+                              *(f"{addr} does not answer as a Dask scheduler ({n})"
+                                for n in ("MemoryError", "ValueError", "TypeError",
+                                          "CommClosedError", "RuntimeError")))
+    assert time.perf_counter() - t0 < 10
+
+
+def test_cli_connects_before_touching_the_output_folder(toml, tmp_path):
+    from click.testing import CliRunner
+
+    from smctrack.cli import main
+
+    f = tmp_path / "s.toml"
+    f.write_text(toml)
+    addr = f"tcp://127.0.0.1:{_unused_port()}"
+    res = CliRunner().invoke(main, ["sweep", str(f), "--runs", "2", "--out", str(tmp_path / "o"),
+                                    "--scheduler", addr, "--scheduler-timeout", "1"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines()[-1] == (
+        f"error: cannot connect to the Dask scheduler {addr} within 1 s")
+    assert not (tmp_path / "o").exists()
+
+
+def test_resume_never_mixes_chunks_of_another_version_of_the_code(done, toml, tmp_path,
+                                                                   monkeypatch):
+    import smctrack.jitcache as jc
+
+    out = _copy(done, tmp_path)
+    monkeypatch.setattr(jc, "code_hash", lambda *a: "an edited law")
+    with pytest.raises(ValueError, match="another `smctrack sweep` job"):
+        run_sweep(SweepPlan(toml, 6, 5, chunk_size=2), out, resume=True)
+
+
+def test_deeply_nested_chunk_manifest_is_recomputed(done, toml, tmp_path):
+    out = _copy(done, tmp_path)
+    (out / "chunks" / "chunk_000000.json").write_text("[" * 100_000 + "]" * 100_000)
+    summary = run_sweep(SweepPlan(toml, 6, 5, chunk_size=2), out, resume=True)
+    assert summary["recomputed_chunks"] == 1 and summary["kept_chunks"] == 2

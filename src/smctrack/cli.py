@@ -64,6 +64,8 @@ def _guard(fn):
         except OSError as exc:
             where = f"{exc.filename}: " if exc.filename else ""
             _fail([f"cannot write the outputs: {where}{exc.strerror or exc}"], code=1)
+        except RecursionError:
+            _fail([f"{source or 'input'}: nested too deeply to read"])
         except MemoryError as exc:
             hint = str(exc) if str(exc).startswith("out of memory") else _OOM_HINTS.get(
                 fn.__name__, _OOM_DEFAULT)
@@ -224,8 +226,9 @@ def scenarios():
 @click.argument("name")
 @_guard
 def show(name):
-    """Print the TOML file of the built-in scenario NAME, exactly as shipped (with its comments),
-    ready to redirect into a file and edit.
+    """Print the TOML file of the built-in scenario NAME as shipped (with its comments), ready
+    to redirect into a file and edit; data files it names (the library's CSV path) are given by
+    their absolute path, so the file runs from any folder.
 
     \b
     Example:
@@ -233,7 +236,7 @@ def show(name):
     """
     from .study import builtin_scenario_text
 
-    click.echo(builtin_scenario_text(name), nl=False)
+    click.echo(builtin_scenario_text(name, portable=True), nl=False)
 
 
 @main.command(short_help="Run every controller of a scenario.")
@@ -472,6 +475,7 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
     from .scenario import dump_scenario
     from .studies.sweep import (
         SweepPlan,
+        connect_scheduler,
         read_columns,
         run_sweep,
         summary_markdown,
@@ -491,25 +495,30 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
                TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(), TextColumn("ETA"),
                TimeRemainingColumn())
     t0 = time.perf_counter()
-    with Progress(*columns, console=con, transient=False) as bar:
-        task = bar.add_task("sweep", total=plan.runs, rate="-")
-        start: dict[str, int] = {}
-
-        def progress(done, total):
-            start.setdefault("done", done)
-            dt = time.perf_counter() - t0
-            rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
-            bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
-
+    # the cluster first: an address that does not answer is bad input, found before --out
+    client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)
+    try:
         with output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite,
-                           resume=resume):
-            summary = run_sweep(plan, out_dir, resume=resume, scheduler=scheduler,
+                           resume=resume), Progress(*columns, console=con) as bar:
+            task = bar.add_task("sweep", total=plan.runs, rate="-")
+            start: dict[str, int] = {}
+
+            def progress(done, total):
+                start.setdefault("done", done)
+                dt = time.perf_counter() - t0
+                rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
+                bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
+
+            summary = run_sweep(plan, out_dir, resume=resume, scheduler=client,
                                 progress=progress, scheduler_timeout=scheduler_timeout)
             if figures:
                 from .plots import sweep_figures
 
                 sweep_figures(read_columns(Path(out_dir) / "runs.csv"),
                               worst_run_results(plan, summary["worst"]), out_dir)
+    finally:
+        if client is not None:
+            client.close()
     click.echo(summary_markdown(summary))
     if resume:
         con.print(f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"

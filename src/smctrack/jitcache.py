@@ -109,6 +109,25 @@ def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
     return _hash_of(package_dir, stamps)
 
 
+@functools.cache
+def _code_hash_of(files: tuple, stamps: tuple) -> str:
+    """(``stamps``, the files' sizes and times, only key the cache.)"""
+    h = hashlib.sha256()
+    for name, path in files:
+        h.update(name.encode() + b"\0" + Path(path).read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def code_hash(package_dir: Path = PACKAGE_DIR) -> str:
+    """16 hex digits of SHA-256 over every .py file of the package (subpackages too): what
+    results depend on beyond the inputs (a sweep's fingerprint includes it, so ``--resume`` never
+    mixes chunks computed by two versions of a law, a metric or the draws)."""
+    paths = sorted(package_dir.rglob("*.py"))
+    files = tuple((p.relative_to(package_dir).as_posix(), str(p)) for p in paths)
+    stamps = tuple((p.stat().st_mtime_ns, p.stat().st_size) for p in paths)
+    return _code_hash_of(files, stamps)
+
+
 def cache_dir(package_dir: Path = PACKAGE_DIR) -> Path:
     """The folder of the compiled kernels of the current sources; ``<hash>-boundscheck`` when
     numba compiles with bounds checks (``NUMBA_BOUNDSCHECK=1``), whose code numba's cache

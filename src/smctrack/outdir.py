@@ -29,6 +29,7 @@ import hashlib
 import json
 import os
 import re
+import stat
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -108,6 +109,7 @@ class OutputFolder:
     job: str
     kept: list[str] = field(default_factory=list)
     refresh: bool = False  # remove the kept files this job does not write again, at its end
+    accepted: list[str] = field(default_factory=list)  # files not smctrack's, there at the start
     written: set[str] = field(default_factory=set)
     _present: set[str] = field(default_factory=set, repr=False)
 
@@ -130,7 +132,9 @@ class OutputFolder:
         rel = target.relative_to(Path(os.path.realpath(self.root))).as_posix()
         if rel not in self.written:
             self.written.add(rel)
-            with open(self.root / JOURNAL_NAME, "a", encoding="utf-8") as fh:
+            fd = os.open(self.root / JOURNAL_NAME,
+                         os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            with os.fdopen(fd, "a", encoding="utf-8") as fh:
                 fh.write(rel + "\n")
 
     def record(self, paths: Iterable) -> None:
@@ -160,7 +164,7 @@ class OutputFolder:
         from .io import _atomic_write_unchecked
 
         doc = {"smctrack": _version(), "command": self.command, "job": self.job,
-               "complete": complete, "files": self.owned()}
+               "complete": complete, "files": self.owned(), "accepted": self.accepted}
         _atomic_write_unchecked(self.root / MANIFEST_NAME,
                                 (json.dumps(doc, indent=2) + "\n").encode())
 
@@ -172,9 +176,12 @@ def _version() -> str:
 
 
 def _read_manifest(root: Path) -> dict | None:
+    path = root / MANIFEST_NAME
     try:
-        doc = json.loads((root / MANIFEST_NAME).read_text())
-    except (OSError, ValueError):
+        if path.is_symlink():  # not smctrack's (it writes the file itself, atomically)
+            return None
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError):
         return None
     if not isinstance(doc, dict) or not isinstance(doc.get("files"), list):
         return None
@@ -183,8 +190,11 @@ def _read_manifest(root: Path) -> dict | None:
 
 
 def _read_journal(root: Path) -> set[str]:
+    path = root / JOURNAL_NAME
     try:
-        text = (root / JOURNAL_NAME).read_text(encoding="utf-8", errors="replace")
+        if path.is_symlink():
+            return set()
+        text = path.read_text(encoding="utf-8", errors="replace")
     except OSError:
         return set()
     lines = text.split("\n")
@@ -217,9 +227,34 @@ def _remove_owned(root: Path, files: Iterable[str]) -> None:
             d.rmdir()  # only when empty
 
 
+#: the lock files this process holds open: a forked child closes its copies (it must not keep
+#: a folder locked after its parent has gone, e.g. a figure worker of a killed reproduce)
+_HELD: set[int] = set()
+
+
+def _close_inherited_locks() -> None:
+    for fd in _HELD:
+        with contextlib.suppress(OSError):
+            os.close(fd)  # the parent's descriptor (and lock) is not affected
+    _HELD.clear()
+
+
+os.register_at_fork(after_in_child=_close_inherited_locks)
+
+
 def _lock(root: Path, command: str):
-    """Open and lock ``root/.smctrack.lock``; :class:`OutputBusy` when another process holds it."""
-    fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    """Open and lock ``root/.smctrack.lock``; :class:`OutputBusy` when another process holds it.
+    The lock file is never followed through a symbolic link, and must be a regular file."""
+    try:
+        fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as exc:
+        if exc.errno != errno.ELOOP:
+            raise
+        raise OutputError(f"{root / LOCK_NAME}: is a symbolic link; smctrack's lock file must be "
+                          "a regular file (remove it)") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise OutputError(f"{root / LOCK_NAME}: is not a regular file (remove it)")
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -233,6 +268,7 @@ def _lock(root: Path, command: str):
                          "finish or choose another --out") from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
+    _HELD.add(fd)
     return fd
 
 
@@ -275,12 +311,16 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
         _remove_owned(root, _leftover_tmp(present, listed))  # debris of a killed job
         present = out._files_now()
         owned_before = listed & present
-        foreign = present - owned_before
         same_job = old is not None and old.get("command") == command and old.get("job") == job
+        # files smctrack did not write; those an earlier run of this job was allowed to write
+        # beside (--overwrite) stay allowed for its reruns and resumes
+        accepted = {f for f in (old or {}).get("accepted", []) if isinstance(f, str)}
+        foreign = present - owned_before - (accepted if same_job else set())
         if resume and present and not same_job:
             raise OutputNotEmpty(f"{root}: --resume: the folder holds "
                                  f"{_describe(root, old, foreign)}, not an earlier run of this "
-                                 "job; use a new --out or drop --resume")
+                                 "job; use a new --out, or --overwrite without --resume to "
+                                 "replace it")
         if foreign and not overwrite:
             raise OutputNotEmpty(f"{root}: holds {_describe(root, None, foreign)}; use --overwrite "
                                  "to write into it anyway or choose another --out")
@@ -293,6 +333,7 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
         else:
             _remove_owned(root, owned_before)
         out._present = out._files_now()
+        out.accepted = sorted(out._present - set(out.kept))
         started = True
         out._write_manifest(complete=False)
         (root / JOURNAL_NAME).unlink(missing_ok=True)
@@ -326,6 +367,7 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
     finally:
         if token is not None:
             _ACTIVE.reset(token)
+        _HELD.discard(fd)
         os.close(fd)  # releases the lock
 
 

@@ -288,6 +288,24 @@ def _draw_forked(name: str) -> Path:
     return _draw_paper_figure(name, **_JOB)
 
 
+def _forked_worker_init() -> None:
+    """A figure worker leaves interrupts to its parent (which shuts the pool down and reports
+    them once), ends silently on SIGTERM, and dies with its parent (Linux: PR_SET_PDEATHSIG), so
+    that a killed command leaves no idle worker behind."""
+    import ctypes
+    import os
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the pool's own shutdown still ends it
+        pass
+    if os.getppid() == 1:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
                         workers: int | None = None) -> Callable[[], list[Path]]:
     """Start drawing Figs. 2-7 and the d-hat figure into ``out_dir``; returns ``wait()``, which
@@ -309,7 +327,8 @@ def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     from concurrent.futures import ProcessPoolExecutor
 
     _JOB.update(job)
-    pool = ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("fork"))
+    pool = ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("fork"),
+                               initializer=_forked_worker_init)
     futures = [pool.submit(_draw_forked, n) for n in names]
 
     def wait() -> list[Path]:

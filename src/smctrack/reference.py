@@ -395,7 +395,7 @@ def read_path_csv(path) -> np.ndarray:
     try:
         for rec in reader:
             no = reader.line_num
-            if not rec or not "".join(rec).strip() or rec[0].lstrip().startswith("#"):
+            if not rec or (len(rec) == 1 and not rec[0].strip()) or rec[0].lstrip().startswith("#"):
                 continue
             cells = [c.strip() for c in rec]
             if cols is None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import re
 from collections.abc import Callable
 from dataclasses import replace
 from importlib import resources
@@ -77,10 +79,23 @@ def _builtin_path(name: str):
     return path
 
 
-def builtin_scenario_text(name: str) -> str:
+def builtin_scenario_text(name: str, portable: bool = False) -> str:
     """The TOML text of a built-in scenario, exactly as shipped (comments included); loading
-    it gives :func:`builtin_scenario` ``(name)``."""
-    return _builtin_path(name).read_text(encoding="utf-8")
+    it gives :func:`builtin_scenario` ``(name)``.  With ``portable`` the data files it names
+    relative to itself (the library's CSV path) are named by their absolute path in the installed
+    package, so that the text still loads when saved anywhere else (``smctrack show``)."""
+    path = _builtin_path(name)
+    text = path.read_text(encoding="utf-8")
+    if not portable:
+        return text
+
+    def absolute(m: re.Match) -> str:
+        data = Path(str(path)).parent / m[2]
+        if Path(m[2]).is_absolute() or not data.is_file():
+            return m[0]
+        return f"{m[1]}{json.dumps(str(data.resolve()))}  # shipped with smctrack"
+
+    return re.sub(r'(?m)^(\s*file\s*=\s*)"([^"\n]+)"', absolute, text)
 
 
 def builtin_descriptions() -> dict[str, str]:

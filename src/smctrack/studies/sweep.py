@@ -47,8 +47,8 @@ if TYPE_CHECKING:  # scenario.py imports this module
     from ..scenario import ReferenceParams, Scenario
 
 __all__ = ["Distribution", "SweepSpec", "SweepPlan", "SweepColumns", "SweepInterrupted",
-           "SchedulerError", "SweepIntegrityError", "run_sweep", "summarize", "draw_values",
-           "read_columns"]
+           "SchedulerError", "connect_scheduler", "SweepIntegrityError", "run_sweep", "summarize",
+           "draw_values", "read_columns"]
 
 #: the statuses of a run, in the order of the summary's counts
 STATUSES = RUN_STATUSES
@@ -238,9 +238,13 @@ class SweepPlan:
 
     @property
     def fingerprint(self) -> str:
+        """What the sweep's results depend on: the scenario, the contents of its data files,
+        runs, seed, chunk size and the package's code (:func:`smctrack.jitcache.code_hash`)."""
+        from ..jitcache import code_hash
+
         files = "|".join(f"{f}={digest}" for f, digest in self.data_files)
         h = hashlib.sha256(f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}|"
-                           f"{files}".encode()).hexdigest()
+                           f"{files}|{code_hash()}".encode()).hexdigest()
         return h[:16]
 
     def chunks(self) -> list[range]:
@@ -298,7 +302,7 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
     try:
         sc = Scenario.model_validate(data)
     except Exception as exc:
-        raise ValueError(f"sweep run {index}: drawn values {values} give an invalid "
+        raise ValueError(f"sweep.vary: run {index}: drawn values {values} give an invalid "
                          f"scenario: {'; '.join(validation_error_lines(exc))}") from None
     for keys in touched & set(shared):
         old = shared[keys]
@@ -432,7 +436,7 @@ def _chunk_problem(plan: SweepPlan, chunk_dir: Path, ci: int, runs: range, label
     try:
         record = json.loads(mpath.read_text())
         data = path.read_bytes()
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return "no readable manifest"
     if record != _chunk_record(plan, ci, runs, labels, data):
         return "the manifest does not match the sweep or the file's sha256"
@@ -588,11 +592,13 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
 
 def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_timeout: float,
                 resume: bool) -> dict:
+    from ..jitcache import code_hash
+
     chunk_dir = out_dir / "chunks"
     spec = plan.spec
     manifest = {"fingerprint": plan.fingerprint, "runs": plan.runs, "seed": plan.seed,
                 "chunk_size": plan.chunk_size, "vary": sorted(spec.vary),
-                "data_files": dict(plan.data_files)}
+                "data_files": dict(plan.data_files), "code": code_hash()}
     mpath = out_dir / "sweep.json"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(mpath, manifest)
@@ -694,30 +700,65 @@ def worst_run_results(plan: SweepPlan, worst: dict[str, int | None]) -> dict:
     return out
 
 
-def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -> None:
+def connect_scheduler(address: str, timeout: float = 10.0):
+    """A ``distributed.Client`` of the Dask scheduler at ``address`` with at least one worker.
+
+    :class:`SchedulerError` (one line) when nothing answers within ``timeout`` seconds, when what
+    answers is not a Dask scheduler, or when no worker joins within ``timeout``.  The connection
+    is made in a thread with a hard deadline: a server that accepts the connection and then stays
+    silent cannot hang the sweep.
+    """
+    import threading
+
     try:
-        from distributed import Client, as_completed
+        from distributed import Client
     except ImportError:
         raise ImportError("--scheduler needs Dask distributed: pip install "
                           "'smctrack[distributed]'") from None
+    got: dict[str, Any] = {}
+
+    def connect():
+        try:
+            got["client"] = Client(address, timeout=timeout)
+        except BaseException as exc:  # noqa: BLE001 - reported to the caller below
+            got["error"] = exc
+
+    thread = threading.Thread(target=connect, name="smctrack-dask-connect", daemon=True)
+    thread.start()
+    thread.join(timeout + 5.0)
+    err = got.get("error")
+    if "client" not in got:
+        if err is None or isinstance(err, OSError | TimeoutError):
+            raise SchedulerError(f"cannot connect to the Dask scheduler {address} within "
+                                 f"{timeout:g} s") from None
+        raise SchedulerError(f"{address} does not answer as a Dask scheduler "
+                             f"({type(err).__name__})") from None
+    client = got["client"]
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except TimeoutError:
+        client.close()
+        raise SchedulerError(f"the Dask scheduler {address} has no workers (none joined within "
+                             f"{timeout:g} s)") from None
+    return client
+
+
+def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -> None:
+    from distributed import Client, as_completed
+
     own = not isinstance(scheduler, Client)
     if own:
-        try:
-            client = Client(scheduler, timeout=timeout)
-        except (OSError, TimeoutError):
-            raise SchedulerError(f"cannot connect to the Dask scheduler {scheduler} within "
-                                 f"{timeout:g} s") from None
+        client = connect_scheduler(scheduler, timeout)
     else:
         client = scheduler
-    futures = {}
-    try:
         try:
             client.wait_for_workers(1, timeout=timeout)
         except TimeoutError:
-            rpc = client.scheduler
-            addr = scheduler if own or rpc is None else rpc.address
-            raise SchedulerError(f"the Dask scheduler {addr} has no "
-                                 f"workers (none joined within {timeout:g} s)") from None
+            addr = client.scheduler.address if client.scheduler is not None else "?"
+            raise SchedulerError(f"the Dask scheduler {addr} has no workers (none joined "
+                                 f"within {timeout:g} s)") from None
+    futures = {}
+    try:
         futures = {client.submit(compute_chunk, plan, list(c), pure=False): ci
                    for ci, c in todo}
         for fut in as_completed(futures):
