@@ -329,3 +329,14 @@ def test_files_accepted_with_overwrite_stay_accepted_for_reruns_and_resume(sweep
     assert _run(*args).exit_code == 0
     assert (out / "notes.txt").read_text() == "mine"
     assert "notes.txt" not in _manifest(out)["files"]
+
+
+def test_animate_never_replaces_a_file_unless_asked(short, tmp_path):
+    out = tmp_path / "frame.png"
+    out.write_bytes(b"a user's picture")
+    res = _run("animate", short, "--out", out, "--still", "0.1")
+    assert res.exit_code == 2
+    assert _errors(res) == [f"error: {out}: exists already; use --overwrite to replace it"]
+    assert out.read_bytes() == b"a user's picture"
+    res = _run("animate", short, "--out", out, "--still", "0.1", "--overwrite")
+    assert res.exit_code == 0 and out.read_bytes().startswith(b"\x89PNG")

@@ -370,8 +370,9 @@ def compare(scenario, out_dir, figures, overwrite):
               help="resolution of the frames in dots per inch (pixels = figure inches x dpi)")
 @click.option("--still", "still_t", type=float, default=None,
               help="write only the frame at this time [s], as a PNG")
+@click.option("--overwrite", is_flag=True, help="replace FILE if it exists already")
 @_guard
-def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t):
+def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, overwrite):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
     of which one controller is simulated.  .mp4 needs ffmpeg.
 
@@ -382,10 +383,13 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t)
       smctrack animate out/paper/signals_ntsm.npz --out ntsm.png --still 10
     """
     from . import animate as anim
+    from .outdir import OutputError
 
     con = _console()
     t0 = time.perf_counter()
     anim.check_output(out_file, still=still_t is not None)  # before any simulation
+    if out_file.exists() and not overwrite:  # (the command writes one file, never another's)
+        raise OutputError(f"{out_file}: exists already; use --overwrite to replace it")
     result, robot = _load_run(source, controller, trajectory, con)
     if still_t is not None:
         path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
