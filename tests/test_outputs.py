@@ -340,3 +340,14 @@ def test_animate_never_replaces_a_file_unless_asked(short, tmp_path):
     assert out.read_bytes() == b"a user's picture"
     res = _run("animate", short, "--out", out, "--still", "0.1", "--overwrite")
     assert res.exit_code == 0 and out.read_bytes().startswith(b"\x89PNG")
+
+
+def test_short_runs_draw_no_pulse_after_their_end(paper, tmp_path):
+    """The paper's pulses start at 9 s: a 0.3 s run's figures end at 0.3 s, without a pulse."""
+    from smctrack import run_scenario
+    from smctrack.plots import _fig_errors, _plt
+
+    sc = paper.with_changes(final_time=0.3)
+    fig = _fig_errors(_plt(), list(run_scenario(sc).values()), sc.disturbance.pulses)
+    ax = fig.axes[0]
+    assert ax.get_xlim()[1] < 0.5 and not ax.patches

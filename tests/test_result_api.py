@@ -73,9 +73,9 @@ def test_csv_round_trip(run, tmp_path):
     assert header == list(run.to_columns())
     back = np.loadtxt(p, delimiter=",", skiprows=1)
     want = np.column_stack(list(run.to_columns().values()))
-    np.testing.assert_allclose(back, want, rtol=1e-9, atol=1e-300)
+    np.testing.assert_array_equal(back, want)  # %.17g: every float64 comes back exactly
     every = np.loadtxt(run.to_csv(tmp_path / "e.csv", every=3), delimiter=",", skiprows=1)
-    np.testing.assert_allclose(every, want[::3], rtol=1e-9, atol=1e-300)
+    np.testing.assert_array_equal(every, want[::3])
     with pytest.raises(ValueError, match="every"):
         run.to_csv(tmp_path / "x.csv", every=0)
 

@@ -797,3 +797,15 @@ def test_scenario_model_is_frozen(paper):
     with pytest.raises(ValidationError, match="frozen"):
         paper.final_time = 1.0  # type: ignore[misc]
     assert isinstance(paper, Scenario)
+
+
+def test_disk_full_names_the_file(tmp_path, monkeypatch):
+    import errno
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(smctrack.io.os, "replace", full)
+    with pytest.raises(OSError) as exc:
+        atomic_write_text(tmp_path / "table.md", "x")
+    assert exc.value.filename == str(tmp_path / "table.md") and _temps(tmp_path) == []

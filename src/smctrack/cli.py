@@ -406,7 +406,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     p = Path(source)
     if p.suffix == ".npz":
         if controller is not None or trajectory is not None:
-            raise ValueError("controller: --controller and --trajectory only apply when SOURCE "
+            raise ValueError("source: --controller and --trajectory only apply when SOURCE "
                              "is a scenario")
         if not p.is_file():
             raise ValueError(f"{p}: no such file")

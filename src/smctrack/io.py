@@ -55,8 +55,10 @@ def atomic_path(path, _checked: bool = True) -> Iterator[Path]:
             os.fsync(fh.fileno())
         os.chmod(tmp, mode)  # mkstemp creates 0o600
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.errno is not None and exc.filename is None:
+            exc.filename = str(target)  # e.g. ENOSPC on a write: say which file
         raise
 
 

@@ -120,11 +120,15 @@ def palette(labels) -> dict[str, str]:
 
 
 def _shade(ax, pulses):
-    """Grey bands over the disturbance pulses; returns the legend handles (none without)."""
-    for i, p in enumerate(pulses):
-        ax.axvspan(p.start, p.start + p.width, color="0.85", alpha=0.5, lw=0, zorder=0,
-                   label=DISTURBANCE if i == 0 else None)
-    return _disturbance_handles(pulses)
+    """Grey bands over the disturbance pulses within the time the axes show (drawn after the
+    curves: a pulse after the end of a short run neither widens the axis nor enters the
+    legend); returns the legend handles (none without)."""
+    lo, hi = ax.dataLim.intervalx if ax.has_data() else (-np.inf, np.inf)
+    shown = [p for p in pulses if p.start < hi and p.start + p.width > lo]
+    for i, p in enumerate(shown):
+        ax.axvspan(max(p.start, lo), min(p.start + p.width, hi), color="0.85", alpha=0.5, lw=0,
+                   zorder=0, label=DISTURBANCE if i == 0 else None)
+    return _disturbance_handles(shown)
 
 
 def _disturbance_handles(pulses) -> list:

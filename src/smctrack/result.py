@@ -365,7 +365,7 @@ class Result:
             raise ValueError(f"every: must be an integer >= 1, got {every!r}")
         cols = self.to_columns()
         buf = io.StringIO()
-        np.savetxt(buf, np.column_stack(list(cols.values()))[::every], fmt="%.10g",
+        np.savetxt(buf, np.column_stack(list(cols.values()))[::every], fmt="%.17g",
                    delimiter=",", header=",".join(cols), comments="")
         return atomic_write_text(path, buf.getvalue())
 

@@ -85,6 +85,8 @@ MAX_NAME_LENGTH = 64
 MAX_NESTING = 32
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+#: device names Windows reserves, with any extension (``nul.png`` cannot be a file there)
+_RESERVED_NAME = re.compile(r"(?i)(CON|PRN|AUX|NUL|COM[0-9]|LPT[0-9])")
 #: the form of a name, as the error messages state it
 NAME_FORM = (f"letters, digits, '.', '_' and '-', starting with a letter or digit, without "
              f"'..', at most {MAX_NAME_LENGTH} characters")
@@ -99,6 +101,8 @@ def check_name(name: str) -> str:
     if not (isinstance(name, str) and len(name) <= MAX_NAME_LENGTH and _NAME.fullmatch(name)
             and ".." not in name):
         raise ValueError(f"not a valid name: use {NAME_FORM}")
+    if _RESERVED_NAME.fullmatch(name.split(".", 1)[0]):
+        raise ValueError(f"not a valid name: {name!r} is reserved as a file name on Windows")
     return name
 
 
