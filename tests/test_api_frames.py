@@ -87,3 +87,13 @@ def test_package_names_stay_the_functions_after_importing_the_modules():
 
     assert callable(st.compare) and st.compare.__module__ == "smctrack.api"
     assert callable(st.sweep) and st.sweep.__module__ == "smctrack.api"
+
+
+def test_sweep_plan_takes_a_scenario_as_it_is(sweep_scenario):
+    from smctrack import dump_scenario
+
+    plan = SweepPlan(sweep_scenario, 4, 3)
+    assert plan.scenario_toml == dump_scenario(sweep_scenario)
+    assert plan.fingerprint == SweepPlan(dump_scenario(sweep_scenario), 4, 3).fingerprint
+    with pytest.raises(TypeError, match="expected TOML text or a Scenario"):
+        SweepPlan(42, 4, 3)  # type: ignore[arg-type]

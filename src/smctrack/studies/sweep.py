@@ -176,12 +176,22 @@ def draw_values(spec: SweepSpec, seed: int, index: int) -> dict[str, float]:
 
 @dataclass(frozen=True)
 class SweepPlan:
-    """A validated sweep: base scenario (as a dict), spec, runs, seed."""
+    """A validated sweep: base scenario, spec, runs, seed.  ``scenario_toml`` is the scenario's
+    TOML text, or a :class:`~smctrack.Scenario` (stored as its TOML text)."""
 
     scenario_toml: str
     runs: int
     seed: int
     chunk_size: int = 256  # runs per chunk file: 16 SoA blocks of 16, an even split over cores
+
+    def __post_init__(self):
+        if not isinstance(self.scenario_toml, str):
+            from ..scenario import Scenario, dump_scenario
+
+            if not isinstance(self.scenario_toml, Scenario):
+                raise TypeError("scenario_toml: expected TOML text or a Scenario, got "
+                                f"{type(self.scenario_toml).__name__}")
+            object.__setattr__(self, "scenario_toml", dump_scenario(self.scenario_toml))
 
     @classmethod
     def from_scenario(cls, scenario, runs: int | None = None, seed: int | None = None,
