@@ -143,8 +143,19 @@ def test_projection_keeps_dhat_in_bounds():
     free = kinematic_law(ref, X, 0.0, 0.0, 0.0, KinematicGains())
     assert free["dhat_dot"] < 0  # the unprojected law pushes below the bound here
     assert out["dhat_dot"] == 0.0
+    # at the upper bound the law is projected when it pushes up, and free when it pushes down
+    X_up = np.array([0.0, 0.0, 1.2, -2.0, 0.0])  # backing away: the law raises dhat
+    up = kinematic_law(ref, X_up, 0.0, 0.0, 0.5, KinematicGains())
+    assert up["dhat_dot"] > 0
+    assert kinematic_law(ref, X_up, 0.0, 0.0, 0.5, g)["dhat_dot"] == 0.0
+    assert kinematic_law(ref, X, 0.0, 0.0, 0.5, g)["dhat_dot"] == free["dhat_dot"] < 0
 
 
 def test_gains_validate_bounds():
     with pytest.raises(ValueError, match="dhat0"):
         KinematicGains(dhat0=1.0, dhat_max=0.5)
+    with pytest.raises(ValueError, match="dhat0"):
+        KinematicGains(dhat0=-0.1, dhat_min=0.0)
+    # the interval is closed: dhat0 may sit on either bound
+    assert KinematicGains(dhat0=0.5, dhat_min=0.0, dhat_max=0.5).dhat0 == 0.5
+    assert KinematicGains(dhat0=0.0, dhat_min=0.0, dhat_max=0.5).dhat0 == 0.0

@@ -107,3 +107,46 @@ def test_rk4_fourth_order_convergence(robot):
 def test_plant_derivative_rejects_bad_state(robot):
     with pytest.raises(ValueError, match="state"):
         plant_derivative([1, 2, 3], [0, 0], robot)
+
+
+def test_kinetic_energy_changes_at_the_input_power(robot):
+    """Work-energy theorem of the reduced model: Cbar is skew, so d/dt (1/2) V^T Mbar V equals
+    the power V . (Bbar tau + taubar_d) of the inputs.  The energy is quadratic in V, so the
+    central difference along V' is exact up to rounding."""
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        X = rng.normal(size=5)
+        tau, dist = rng.normal(size=2) * 5, rng.normal(size=2)
+        f = plant_derivative(X, tau, robot, dist)
+        h = 1e-3
+        rate = (kinetic_energy(X + h * f, robot) - kinetic_energy(X - h * f, robot)) / (2 * h)
+        power = X[3:] @ (robot.B @ tau + dist)
+        assert rate == pytest.approx(power, rel=1e-8, abs=1e-10)
+    # at rest the energy is zero, and it grows as u^2 and w^2
+    assert kinetic_energy([0, 0, 0, 0.0, 0.0], robot) == 0.0
+    E1 = kinetic_energy([[0, 0, 0, 1.0, 0.0], [0, 0, 0, 0.0, 1.0]], robot)
+    E2 = kinetic_energy([[0, 0, 0, 2.0, 0.0], [0, 0, 0, 0.0, -2.0]], robot)
+    np.testing.assert_allclose(E2, 4 * E1, rtol=1e-15)
+
+
+def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
+    """The kernels' taubar = Bbar tau and tau = Bbar^-1 taubar (the ones the closed loop uses)
+    against the matrix Bbar."""
+    from smctrack.robot import _reduced_to_wheel, _wheel_to_reduced
+
+    p = robot.as_array()
+    for tau in ([3.0, -1.5], [0.2, 7.0], [-4.0, -4.0]):
+        fb = _wheel_to_reduced(tau[0], tau[1], p)
+        np.testing.assert_allclose(fb, robot.B @ tau, rtol=1e-14)
+        np.testing.assert_allclose(_reduced_to_wheel(fb[0], fb[1], p), tau, rtol=1e-13)
+        np.testing.assert_allclose(_reduced_to_wheel(tau[0], tau[1], p),
+                                   np.linalg.solve(robot.B, tau), rtol=1e-13)
+
+
+@pytest.mark.parametrize("name,n", [("_t6", 6), ("_t8", 8), ("_t16", 16), ("_trobot", 10)])
+def test_parameter_tuples_keep_every_entry_in_order(name, n):
+    """The kernels receive their parameter arrays as tuples: entry i of the tuple is a[i]."""
+    from smctrack import robot as rb
+
+    a = np.arange(n, dtype=float) * 1.5 + 0.25
+    assert getattr(rb, name)(a) == tuple(a)

@@ -11,6 +11,11 @@ from smctrack import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams, simulate
 from smctrack.smc import surface_and_term
 
 
+def _sig(x, a):
+    """sig^a(x) = |x|^a sign(x)."""
+    return math.copysign(abs(x) ** a, x) if x != 0.0 else 0.0
+
+
 @pytest.fixture(params=sorted(CONTROLLERS))
 def spec(request):
     return CONTROLLERS[request.param]
@@ -99,6 +104,9 @@ def test_tntsm_surface_derivative_matches_design():
         pred = p.lam * a * abs(eps2) ** (a - 1) * (-p.eta * s - p.kappa * max(-1, min(1, s / .5)))
         assert ds == pytest.approx(pred, rel=1e-4)
         assert s == pytest.approx(eps1 + p.lam * eps2 ** a - math.exp(-th * t) * s0)
+    # without s0 (default 0) the surface is the time-invariant NTSM one
+    s, _ = surface_and_term(p, 0.1, 0.02, -0.1)
+    assert s == pytest.approx(0.02 + p.lam * _sig(-0.1, a), rel=1e-12)
 
 
 @pytest.mark.parametrize("params", [NTSMParams(), NFTSMParams(), TNTSMParams()])
@@ -129,16 +137,25 @@ def test_switching_functions():
     assert surface_and_term(p_sign, 0, 0.0, 0.0)[1] == 0.0
 
 
-@pytest.mark.parametrize("kw,msg", [({"p": 6}, "odd"), ({"p": 11, "q": 5}, "1 < p/q < 2"),
+@pytest.mark.parametrize("kw,msg", [({"p": 6}, "odd"), ({"p": 8}, "odd"),
+                                    ({"p": 7, "q": 4}, "odd"), ({"p": 11, "q": 5}, "1 < p/q < 2"),
                                     ({"p": 5, "q": 5}, "1 < p/q < 2"), ({"eta": 0}, "greater")])
 def test_gain_validation(kw, msg):
     with pytest.raises(ValueError, match=msg):
         NTSMParams(**kw)
 
 
-def test_nftsm_gamma_must_exceed_p_over_q():
+@pytest.mark.parametrize("p,q", [(9, 5), (5, 3), (11, 7), (13, 9), (15, 13)])
+def test_every_odd_ratio_in_1_2_is_accepted(p, q):
+    assert NTSMParams(p=p, q=q).alpha == p / q
+
+
+@pytest.mark.parametrize("gamma", [1.2, 1.4])
+def test_nftsm_gamma_must_exceed_p_over_q(gamma):
+    """gamma > p/q strictly (p/q = 7/5 = 1.4 by default); just above it is accepted."""
     with pytest.raises(ValueError, match="gamma"):
-        NFTSMParams(gamma=1.2)
+        NFTSMParams(gamma=gamma)
+    assert NFTSMParams(gamma=1.4 + 1e-9).gamma > 1.4
 
 
 def test_paper_uncertainty_changes_the_plant(paper):
@@ -157,3 +174,81 @@ def test_paper_uncertainty_changes_the_plant(paper):
     nominal = simulate(dataclasses.replace(setup, uncertainty=Uncertainty()))
     assert np.max(np.abs(perturbed.torque - nominal.torque)) > 1.0  # N m
     assert not np.array_equal(perturbed.pose, nominal.pose)
+
+
+def test_nftsm_surface_and_term_are_equations_24_25():
+    """NFTSM: s = eps1 + mu sig^gamma(eps1) + lam sig^a(eps2) (24) and
+    accel = (1 + mu gamma |eps1|^(gamma-1)) sig^(2-a)(eps2) / (lam a) + eta s + kappa sw(s) (25),
+    in closed form; the fast term makes it differ from NTSM at the same gains."""
+    p = NFTSMParams(mu=3.0, gamma=2.1, switching="tanh", boundary_layer=0.5)
+    a, g = p.alpha, p.gamma
+    for eps1, eps2 in [(0.4, 0.2), (-0.3, 0.05), (0.7, -0.1), (-0.2, 0.0)]:
+        s, acc = surface_and_term(p, 0.0, eps1, eps2)
+        s_ref = eps1 + p.mu * _sig(eps1, g) + p.lam * _sig(eps2, a)
+        acc_ref = ((1 + p.mu * g * abs(eps1) ** (g - 1)) * _sig(eps2, 2 - a) / (p.lam * a)
+                   + p.eta * s_ref + p.kappa * math.tanh(s_ref / 0.5))
+        assert s == pytest.approx(s_ref, rel=1e-12) and acc == pytest.approx(acc_ref, rel=1e-12)
+        ntsm = NTSMParams(**p.model_dump(exclude={"kind", "mu", "gamma"}))
+        assert abs(surface_and_term(ntsm, 0.0, eps1, eps2)[0] - s) > 1e-3
+
+
+def _law_accel(params, t, eps1, eps2, s0, z, h):
+    """(s, accel, z_next) of one channel from the laws' formulas (smc.py docstrings)."""
+    sgn = float(np.sign(eps2 + getattr(params, "c", 0.0) * eps1))
+    if params.kind in ("ntsm", "nftsm", "tntsm"):
+        s, acc = surface_and_term(params, t, eps1, eps2, s0)
+        return s, acc, z
+    if params.kind == "ctc":
+        return (eps2 + params.kp / params.kd * eps1, params.kd * eps2 + params.kp * eps1, z)
+    if params.kind == "lsmc":
+        s = eps2 + params.c * eps1
+        sat = min(1.0, max(-1.0, s / params.boundary_layer))
+        return s, params.c * eps2 + params.eta * s + params.kappa * sat, z
+    if params.kind == "sta":
+        s = eps2 + params.c * eps1
+        return (s, params.c * eps2 + params.k1 * math.sqrt(abs(s)) * sgn + z,
+                z + h * params.k2 * sgn)
+    return 0.0, 0.0, z  # kinematic only: no dynamic law
+
+
+@pytest.mark.parametrize("exact", [False, True], ids=["V_off_V_d", "V_eq_V_d"])
+def test_controller_step_applies_the_law(spec, exact):
+    """One TrackingController step against the closed form of the loop: eps2 = V_d - V,
+    taubar = Mbar0 (V_d' + accel) + Cbar0(w) V, tau = Bbar0^-1 taubar, and the next controller
+    state eps1 + h eps2, dhat + h dhat', s0 kept, z advanced.  ``V_eq_V_d`` puts the robot at
+    V = V_d exactly (eps2 = 0: T-NTSM's floored singular factor, super-twisting at s = 0)."""
+    from smctrack import KinematicGains, RobotParams, Sinusoid, TrackingController
+    from smctrack.kinematic import kinematic_law
+    from smctrack.reference import reference_robot
+
+    params = spec.params()
+    gains = KinematicGains(k1=0.7, k2=1.1, adaptation_gain=2.0, dhat0=0.1)
+    nominal, h = RobotParams(m_c=25.0, I_c=12.0), 2e-3
+    ref = reference_robot(Sinusoid(), np.linspace(0.0, 1.0, 201), nominal.d).data[150]
+    X = np.array([0.2, 0.5, 0.4, 0.3, -0.2])
+    xy_dot = (0.25, 0.1)
+    eps1 = (0.0, 0.0) if exact else (0.03, -0.02)
+    cstate = np.array([*eps1, 0.15, 0.4, -0.3, 0.5, -0.25, 0.0])  # not the first step
+    kin = kinematic_law(ref, X, *xy_dot, cstate[2], gains)
+    if exact:
+        X[3:] = kin["vd"]
+        kin = kinematic_law(ref, X, *xy_dot, cstate[2], gains)
+    eps2 = kin["vd"] - X[3:]
+    t = 0.05
+    law = [_law_accel(params, t, eps1[i], eps2[i], cstate[3 + i], cstate[5 + i], h)
+           for i in range(2)]
+    accel = np.array([law[0][1], law[1][1]])
+    V = X[3:]
+    taubar = nominal.M @ (kin["vd_dot"] + accel) + nominal.C(V[1]) @ V
+    ctrl = TrackingController(params, gains, nominal, h)
+    out, nxt = ctrl.step(t, ref, X, xy_dot, cstate)
+    np.testing.assert_allclose(out["tau"], np.linalg.solve(nominal.B, taubar), rtol=1e-10,
+                               atol=1e-9)
+    np.testing.assert_allclose(out["s"], [law[0][0], law[1][0]], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(nxt[:2], np.array(eps1) + h * eps2, rtol=1e-14, atol=1e-15)
+    assert nxt[2] == pytest.approx(cstate[2] + h * kin["dhat_dot"], rel=1e-14)
+    np.testing.assert_array_equal(nxt[3:5], cstate[3:5])
+    np.testing.assert_allclose(nxt[5:7], [law[0][2], law[1][2]], rtol=1e-14)
+    if exact and spec.name == "tntsm":  # eps2 = 0 < delta: the floor is what acts
+        assert abs(accel[0] - params.eta * law[0][0]
+                   - params.kappa * np.sign(law[0][0])) > 1.0

@@ -25,7 +25,7 @@ Usage (by hand only: too slow for CI; about 30 s per surviving mutant on 2 cores
 
     PYTHONPATH=src python tools/mutation_check.py --list            # every mutant, not run
     PYTHONPATH=src python tools/mutation_check.py --sample 60 --seed 1
-    PYTHONPATH=src python tools/mutation_check.py --only 'smc.py:312:18:Add>Sub' [...]
+    PYTHONPATH=src python tools/mutation_check.py --only 'smc.py:313:12-19:Div>Mult' [...]
     options: --files smc.py robot.py  -j 1  --timeout SEC  --tests tests/test_x.py ...
 
 It prints one line per mutant, then the kill rate and the surviving mutants (file:line, the
@@ -59,26 +59,34 @@ _BINOPS = {ast.Add: ast.Sub, ast.Sub: ast.Add, ast.Mult: ast.Div, ast.Div: ast.M
 _CMPOPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
            ast.Eq: ast.NotEq, ast.NotEq: ast.Eq}
 
-#: mutants that cannot change behaviour, keyed by (module, the original line without comment, the
-#: change) so that edits elsewhere keep the key; each with the reason.  Found as survivors of
-#: this tool's runs and checked by hand.
+#: mutants that cannot change behaviour, keyed by (module, enclosing function, the original line
+#: without its comment, the change) so that edits elsewhere keep the key; each with the reason.
+#: Found as survivors of this tool's runs and checked by hand.
 _REDUNDANT_PQ = ("redundant guard: 'q < p < 2 q' on the integers and '1 < p/q < 2' on their "
                  "ratio reject the same pairs (p = q and p = 2 q fail both, p = 2 q is even)")
-EQUIVALENT: dict[tuple[str, str, str], str] = {
-    ("smc.py", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", "13>14"):
-        "a kernel code is only compared by name; 14 collides with no other code",
-    **{("smc.py", "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):", k):
-       _REDUNDANT_PQ for k in ("Lt>LtE", "Lt>LtE#1", "2>3", "1.0>0.0", "2.0>3.0")},
-    **{(m, line, k): "sig^a(0): at x = 0 both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it "
-                     "is only added or multiplied)"
-       for m, line in (("smc.py", "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"),
-                       ("smc.py", "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"))
+_SIG_ZERO = ("sig^a(0): at x = 0 both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it is only "
+             "added or multiplied)")
+_CODE = "a kernel code is only compared by name; the new value collides with no other code"
+EQUIVALENT: dict[tuple[str, str, str, str], str] = {
+    ("smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", "13>14"): _CODE,
+    ("smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", "2>3"): _CODE + " (kind <= TNTSM holds too)",
+    ("smc.py", "", 'SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}', "2>3"):
+        "_switch takes every code other than 0 (sign) and 1 (sat) as tanh",
+    ("smc.py", "_initial_offset", "return 0.0", "0.0>1.0"):
+        "s0 of a law other than T-NTSM: only the T-NTSM law reads s0",
+    **{("smc.py", "_SMCParams._check_pq",
+        "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):", k): _REDUNDANT_PQ
+       for k in ("Lt>LtE", "Lt>LtE#1", "2>3", "1.0>0.0", "2.0>3.0")},
+    **{("smc.py", f, line, k): _SIG_ZERO
+       for f, line in (("_sig", "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"),
+                       ("_surface_term",
+                        "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"))
        for k in ("Gt>GtE", "Lt>LtE")},
-    ("smc.py", "sing = q if ae >= fl else g[G_FLOOR_POW]", "GtE>Gt"):
+    ("smc.py", "_surface_term", "sing = q if ae >= fl else g[G_FLOOR_POW]", "GtE>Gt"):
         "max(|eps2|, delta)^(1-alpha) is continuous: at |eps2| = delta both branches are "
         "delta^(1-alpha) (to rounding)",
-    **{("kinematic.py", "if (dhat <= kp[K_DMIN] and dd < 0.0) or "
-                        "(dhat >= kp[K_DMAX] and dd > 0.0):", k):
+    **{("kinematic.py", "_kinematic", "if (dhat <= kp[K_DMIN] and dd < 0.0) or "
+        "(dhat >= kp[K_DMAX] and dd > 0.0):", k):
        "the projection sets dhat' = 0, which it already is at dd = 0"
        for k in ("Lt>LtE", "Gt>GtE")},
 }
@@ -93,13 +101,14 @@ class Mutant:
     kind: str  # e.g. "Add>Sub", "USub>del", "Lt>LtE", "0>1"
     line: int
     col: int
+    end_col: int
     function: str
     before: str
     after: str
 
     @property
     def ident(self) -> str:
-        return f"{self.module}:{self.line}:{self.col}:{self.kind}"
+        return f"{self.module}:{self.line}:{self.col}-{self.end_col}:{self.kind}"
 
 
 def _skipped_nodes(tree: ast.Module) -> set[int]:
@@ -208,8 +217,10 @@ def mutants(module: str) -> list[Mutant]:
             fresh = ast.parse(source)
             new = _mutate_tree(fresh, index, kind)
             found.append(Mutant(module, index, kind, node.lineno, node.col_offset,
-                                owner.get(id(node), ""), before, ast.unparse(new)))
-    return sorted(found, key=lambda m: (m.line, m.col, m.kind))
+                                node.end_col_offset, owner.get(id(node), ""), before,
+                                ast.unparse(new)))
+    assert len({m.ident for m in found}) == len(found), "mutant ids must be unique"
+    return sorted(found, key=lambda m: (m.line, m.col, m.end_col, m.kind))
 
 
 def mutated_source(m: Mutant) -> str:
@@ -219,7 +230,7 @@ def mutated_source(m: Mutant) -> str:
 
 
 def equivalent_reason(m: Mutant) -> str | None:
-    return EQUIVALENT.get((m.module, _line_of(m.module, m.line), m.kind))
+    return EQUIVALENT.get((m.module, m.function, _line_of(m.module, m.line), m.kind))
 
 
 def _line_of(module: str, line: int) -> str:
@@ -314,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.list:
         for m in every:
             tag = "  [equivalent]" if equivalent_reason(m) else ""
-            print(f"{m.ident:34s} {m.function:28s} {m.before!r} -> {m.after!r}{tag}")
+            print(f"{m.ident:38s} {m.function:28s} {m.before!r} -> {m.after!r}{tag}")
         return 0
     if args.only:
         known = {m.ident: m for m in every}
@@ -340,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
 
         def check(m: Mutant) -> Outcome:
             o = run_one(m, selection(m.module, args.tests), timeout, workroot)
-            print(f"{o.status:8s} {o.seconds:5.1f} s  {m.ident:30s} {m.before!r} -> {m.after!r}"
+            print(f"{o.status:8s} {o.seconds:5.1f} s  {m.ident:34s} {m.before!r} -> {m.after!r}"
                   f"  {o.detail}", flush=True)
             return o
 
