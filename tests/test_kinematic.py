@@ -149,6 +149,9 @@ def test_projection_keeps_dhat_in_bounds():
     assert up["dhat_dot"] > 0
     assert kinematic_law(ref, X_up, 0.0, 0.0, 0.5, g)["dhat_dot"] == 0.0
     assert kinematic_law(ref, X, 0.0, 0.0, 0.5, g)["dhat_dot"] == free["dhat_dot"] < 0
+    # and at the lower bound a law that pushes up is left free
+    low = kinematic_law(ref, X_up, 0.0, 0.0, 0.0, KinematicGains())["dhat_dot"]
+    assert low > 0 and kinematic_law(ref, X_up, 0.0, 0.0, 0.0, g)["dhat_dot"] == low
 
 
 def test_gains_validate_bounds():

@@ -135,6 +135,9 @@ def test_switching_functions():
     assert surface_and_term(p_sat, 0, 5.0, 0.0)[1] == pytest.approx(1.0)
     assert surface_and_term(p_tanh, 0, 0.5, 0.0)[1] == pytest.approx(math.tanh(0.25))
     assert surface_and_term(p_sign, 0, 0.0, 0.0)[1] == 0.0
+    # sign is +-1 inside the (unused) boundary layer too; sat there is linear
+    assert surface_and_term(p_sign, 0, 0.01, 0.0)[1] == pytest.approx(1.0)
+    assert surface_and_term(p_sign, 0, -0.01, 0.0)[1] == pytest.approx(-1.0)
 
 
 @pytest.mark.parametrize("kw,msg", [({"p": 6}, "odd"), ({"p": 8}, "odd"),
@@ -252,3 +255,18 @@ def test_controller_step_applies_the_law(spec, exact):
     if exact and spec.name == "tntsm":  # eps2 = 0 < delta: the floor is what acts
         assert abs(accel[0] - params.eta * law[0][0]
                    - params.kappa * np.sign(law[0][0])) > 1.0
+    # the first step sets s0 by eq. (33) (T-NTSM starts on its surface) and applies the law
+    first = cstate.copy()
+    first[7] = 1.0
+    out, nxt = ctrl.step(0.0, ref, X, xy_dot, first)
+    if spec.name == "tntsm":
+        s0 = [eps1[i] + params.lam * _sig(eps2[i], params.alpha) for i in range(2)]
+        np.testing.assert_allclose(nxt[3:5], s0, rtol=1e-13)
+    s0 = nxt[3:5]  # the stored s0 (to the bit: the switching function sees s = 0 exactly)
+    law = [_law_accel(params, 0.0, eps1[i], eps2[i], s0[i], first[5 + i], h) for i in range(2)]
+    taubar = nominal.M @ (kin["vd_dot"] + [law[0][1], law[1][1]]) + nominal.C(V[1]) @ V
+    np.testing.assert_allclose(out["tau"], np.linalg.solve(nominal.B, taubar), rtol=1e-10,
+                               atol=1e-9)
+    np.testing.assert_allclose(out["s"], [law[0][0], law[1][0]], rtol=1e-12, atol=1e-15)
+    if spec.name == "tntsm":
+        np.testing.assert_array_equal(out["s"], 0.0)

@@ -27,6 +27,7 @@ Usage (by hand only: too slow for CI; about 30 s per surviving mutant on 2 cores
     PYTHONPATH=src python tools/mutation_check.py --sample 60 --seed 1
     PYTHONPATH=src python tools/mutation_check.py --only 'smc.py:313:12-19:Div>Mult' [...]
     options: --files smc.py robot.py  -j 1  --timeout SEC  --tests tests/test_x.py ...
+             --tests-dir DIR (the same selection from another copy of tests/, e.g. an old one)
 
 It prints one line per mutant, then the kill rate and the surviving mutants (file:line, the
 change, the mutated line).  Exit status 0 when no mutant survived, 1 otherwise.
@@ -82,6 +83,9 @@ EQUIVALENT: dict[tuple[str, str, str, str], str] = {
                        ("_surface_term",
                         "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"))
        for k in ("Gt>GtE", "Lt>LtE")},
+    ("smc.py", "_surface_term", "q = ae / pa if pa > 0.0 else 0.0", "0.0>1.0"):
+        "q at pa = 0 (|eps2| = 0 or below 1e-229) is read only as eps2 q (0, or below 1e-229) "
+        "and by the floor branch, which |eps2| >= delta never takes there",
     ("smc.py", "_surface_term", "sing = q if ae >= fl else g[G_FLOOR_POW]", "GtE>Gt"):
         "max(|eps2|, delta)^(1-alpha) is continuous: at |eps2| = delta both branches are "
         "delta^(1-alpha) (to rounding)",
@@ -254,8 +258,11 @@ def _first_failure(output: str) -> str:
     return output.strip().splitlines()[-1][:160] if output.strip() else ""
 
 
-def run_one(m: Mutant | None, tests: list[str], timeout: float, workroot: Path) -> Outcome:
-    """Run ``tests`` against a copy of the package with ``m`` applied (None: the baseline)."""
+def run_one(m: Mutant | None, tests: list[str], timeout: float, workroot: Path,
+            live: set | None = None) -> Outcome:
+    """Run ``tests`` against a copy of the package with ``m`` applied (None: the baseline);
+    the running test process is kept in ``live`` (so that an interrupt can end it)."""
+    live = set() if live is None else live
     work = Path(tempfile.mkdtemp(prefix="mut-", dir=workroot))
     try:
         shutil.copytree(PACKAGE, work / "src" / "smctrack",
@@ -279,12 +286,19 @@ def run_one(m: Mutant | None, tests: list[str], timeout: float, workroot: Path) 
         start = time.monotonic()
         proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        live.add(proc)
         try:
             out, _ = proc.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
             return Outcome(m, "timeout", time.monotonic() - start, f"> {timeout:.0f} s")
+        except BaseException:  # interrupted: take the test run down too
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+            raise
+        finally:
+            live.discard(proc)
         seconds = time.monotonic() - start
         if m is None:
             status = "baseline-ok" if proc.returncode == 0 else "baseline-failed"
@@ -296,12 +310,17 @@ def run_one(m: Mutant | None, tests: list[str], timeout: float, workroot: Path) 
         shutil.rmtree(work, ignore_errors=True)
 
 
-def selection(module: str, extra: list[str] | None) -> list[str]:
+def selection(module: str, extra: list[str] | None, tests_dir: Path | None) -> list[str]:
     """The test files run against a mutant of ``module``: its own first (pytest -x)."""
     if extra:
         return extra
     others = [OWN_TESTS[k] for k in MODULES if k != module]
-    return [OWN_TESTS[module], *COMMON_TESTS, *others]
+    files = [OWN_TESTS[module], *COMMON_TESTS, *others]
+    return [str(tests_dir / Path(f).name) for f in files] if tests_dir else files
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM cleans up like Ctrl-C: test runs killed, copies removed
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -315,7 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-j", "--jobs", type=int, default=1, help="mutants run at once (default 1)")
     ap.add_argument("--timeout", type=float, help="seconds per mutant (default 3 x baseline)")
     ap.add_argument("--tests", nargs="+", help="test files instead of the default selection")
+    ap.add_argument("--tests-dir", type=Path,
+                    help="take the default selection from this copy of tests/ (e.g. an older "
+                         "one: the kill rate before a change of the tests)")
     args = ap.parse_args(argv)
+    signal.signal(signal.SIGTERM, _interrupt)
 
     every = [m for f in args.files for m in mutants(f)]
     equivalent = [m for m in every if equivalent_reason(m)]
@@ -343,20 +366,34 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="smctrack-mutation-") as tmp:
         workroot = Path(tmp)
-        base = run_one(None, selection(args.files[0], args.tests), args.timeout or 3600, workroot)
+        base = run_one(None, selection(args.files[0], args.tests, args.tests_dir),
+                       args.timeout or 3600, workroot)
         print(f"baseline: {base.status} in {base.seconds:.1f} s {base.detail}", flush=True)
         if base.status != "baseline-ok":
             return 2
         timeout = args.timeout or max(60.0, 3.0 * base.seconds)
 
+        live: set = set()
+
         def check(m: Mutant) -> Outcome:
-            o = run_one(m, selection(m.module, args.tests), timeout, workroot)
+            o = run_one(m, selection(m.module, args.tests, args.tests_dir), timeout, workroot,
+                        live)
             print(f"{o.status:8s} {o.seconds:5.1f} s  {m.ident:34s} {m.before!r} -> {m.after!r}"
                   f"  {o.detail}", flush=True)
             return o
 
-        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as ex:
-            outcomes = list(ex.map(check, chosen))
+        if args.jobs <= 1:
+            outcomes = [check(m) for m in chosen]
+        else:
+            ex = ThreadPoolExecutor(max_workers=args.jobs)
+            try:
+                outcomes = list(ex.map(check, chosen))
+            except BaseException:
+                ex.shutdown(wait=False, cancel_futures=True)
+                for proc in list(live):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                raise
+            ex.shutdown()
 
     killed = [o for o in outcomes if o.status in ("killed", "timeout")]
     survived = [o for o in outcomes if o.status == "survived"]
@@ -374,4 +411,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except KeyboardInterrupt:
+        print("interrupted: test runs ended, copies removed", file=sys.stderr)
+        raise SystemExit(130) from None
