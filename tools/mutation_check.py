@@ -61,38 +61,45 @@ _CMPOPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
            ast.Eq: ast.NotEq, ast.NotEq: ast.Eq}
 
 #: mutants that cannot change behaviour, keyed by (module, enclosing function, the original line
-#: without its comment, the change) so that edits elsewhere keep the key; each with the reason.
+#: without its comment, the node's column in it, the change) so that edits elsewhere keep the
+#: key; each with the reason.
 #: Found as survivors of this tool's runs and checked by hand.
 _REDUNDANT_PQ = ("redundant guard: 'q < p < 2 q' on the integers and '1 < p/q < 2' on their "
                  "ratio reject the same pairs (p = q and p = 2 q fail both, p = 2 q is even)")
 _SIG_ZERO = ("sig^a(0): at x = 0 both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it is only "
              "added or multiplied)")
 _CODE = "a kernel code is only compared by name; the new value collides with no other code"
-EQUIVALENT: dict[tuple[str, str, str, str], str] = {
-    ("smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", "13>14"): _CODE,
-    ("smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", "2>3"): _CODE + " (kind <= TNTSM holds too)",
-    ("smc.py", "", 'SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}', "2>3"):
+_PQ_LINE = "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):"
+_SIG_LINE = "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"
+_SIGA_LINE = "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"
+_PROJ_LINE = "if (dhat <= kp[K_DMIN] and dd < 0.0) or (dhat >= kp[K_DMAX] and dd > 0.0):"
+EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
+    ("smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", 40, "13>14"): _CODE,
+    ("smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", 27, "2>3"):
+        _CODE + " (kind <= TNTSM holds too)",
+    ("smc.py", "", "N_GAINS = 16", 10, "16>17"):
+        "a layout length only: every gain array and offset uses N_GAINS, the 16 named gains "
+        "keep their places (one unused entry more)",
+    ("smc.py", "", 'SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}', 42, "2>3"):
         "_switch takes every code other than 0 (sign) and 1 (sat) as tanh",
-    ("smc.py", "_initial_offset", "return 0.0", "0.0>1.0"):
+    ("smc.py", "_initial_offset", "return 0.0", 11, "0.0>1.0"):
         "s0 of a law other than T-NTSM: only the T-NTSM law reads s0",
-    **{("smc.py", "_SMCParams._check_pq",
-        "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):", k): _REDUNDANT_PQ
-       for k in ("Lt>LtE", "Lt>LtE#1", "2>3", "1.0>0.0", "2.0>3.0")},
-    **{("smc.py", f, line, k): _SIG_ZERO
-       for f, line in (("_sig", "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"),
-                       ("_surface_term",
-                        "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"))
-       for k in ("Gt>GtE", "Lt>LtE")},
-    ("smc.py", "_surface_term", "q = ae / pa if pa > 0.0 else 0.0", "0.0>1.0"):
+    **{("smc.py", "_SMCParams._check_pq", _PQ_LINE, col, k): _REDUNDANT_PQ
+       for col, k in ((16, "Lt>LtE"), (16, "Lt>LtE#1"), (34, "2>3"), (49, "1.0>0.0"),
+                      (49, "Lt>LtE"), (49, "Lt>LtE#1"), (73, "2.0>3.0"))},
+    **{("smc.py", f, line, col, k): _SIG_ZERO
+       for f, line, cols in (("_sig", _SIG_LINE, (16, 36)),
+                             ("_surface_term", _SIGA_LINE, (18, 42)))
+       for col, k in zip(cols, ("Gt>GtE", "Lt>LtE"), strict=True)},
+    ("smc.py", "_surface_term", "q = ae / pa if pa > 0.0 else 0.0", 33, "0.0>1.0"):
         "q at pa = 0 (|eps2| = 0 or below 1e-229) is read only as eps2 q (0, or below 1e-229) "
         "and by the floor branch, which |eps2| >= delta never takes there",
-    ("smc.py", "_surface_term", "sing = q if ae >= fl else g[G_FLOOR_POW]", "GtE>Gt"):
+    ("smc.py", "_surface_term", "sing = q if ae >= fl else g[G_FLOOR_POW]", 20, "GtE>Gt"):
         "max(|eps2|, delta)^(1-alpha) is continuous: at |eps2| = delta both branches are "
         "delta^(1-alpha) (to rounding)",
-    **{("kinematic.py", "_kinematic", "if (dhat <= kp[K_DMIN] and dd < 0.0) or "
-        "(dhat >= kp[K_DMAX] and dd > 0.0):", k):
+    **{("kinematic.py", "_kinematic", _PROJ_LINE, col, k):
        "the projection sets dhat' = 0, which it already is at dd = 0"
-       for k in ("Lt>LtE", "Gt>GtE")},
+       for col, k in ((31, "Lt>LtE"), (68, "Gt>GtE"))},
 }
 
 
@@ -234,7 +241,7 @@ def mutated_source(m: Mutant) -> str:
 
 
 def equivalent_reason(m: Mutant) -> str | None:
-    return EQUIVALENT.get((m.module, m.function, _line_of(m.module, m.line), m.kind))
+    return EQUIVALENT.get((m.module, m.function, _line_of(m.module, m.line), m.col, m.kind))
 
 
 def _line_of(module: str, line: int) -> str:
