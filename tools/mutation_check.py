@@ -18,8 +18,11 @@ copy and a fresh ``SMCTRACK_CACHE_DIR`` / ``NUMBA_CACHE_DIR``: the kernel cache 
 of the kernel sources (:mod:`smctrack.jitcache`), so a mutant always compiles its own kernels
 (about 10-20 s on 2 cores).  The selection is the mutated module's own test file first, then
 test_simulate.py and the other two (``pytest -x``: the first failure kills the mutant).  A mutant
-whose tests run past ``--timeout`` counts as killed by timeout.  The unmutated copy runs first
-(the baseline: it must pass, and its time sets the default timeout).
+whose tests run past ``--timeout`` counts as killed by timeout.  The unmutated copy, in the same
+``ast.unparse`` form as the mutants, runs first (the baseline: it must pass, and its time sets
+the default timeout).  The mutants run compiled, as shipped: with the kernels compiling in about
+10 s per mutant the plain-Python path (``backend="python"``) would save little and would not
+see numba's semantics (``error_model="numpy"``: 0/0 is NaN, not an exception).
 
 Usage (by hand only: too slow for CI; about 30 s per surviving mutant on 2 cores)::
 
@@ -30,7 +33,8 @@ Usage (by hand only: too slow for CI; about 30 s per surviving mutant on 2 cores
              --tests-dir DIR (the same selection from another copy of tests/, e.g. an old one)
 
 It prints one line per mutant, then the kill rate and the surviving mutants (file:line, the
-change, the mutated line).  Exit status 0 when no mutant survived, 1 otherwise.
+change, the source line).  Exit status 0 when no mutant survived, 1 when some did, 2 when the
+baseline fails or an ``--only`` id is unknown.
 """
 
 from __future__ import annotations
