@@ -427,3 +427,6 @@ if __name__ == "__main__":
     except KeyboardInterrupt:
         print("interrupted: test runs ended, copies removed", file=sys.stderr)
         raise SystemExit(130) from None
+    except BrokenPipeError:  # e.g. --list | head
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        raise SystemExit(1) from None
