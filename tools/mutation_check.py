@@ -70,8 +70,8 @@ _CMPOPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
 #: Found as survivors of this tool's runs and checked by hand.
 _REDUNDANT_PQ = ("redundant guard: 'q < p < 2 q' on the integers and '1 < p/q < 2' on their "
                  "ratio reject the same pairs (p = q and p = 2 q fail both, p = 2 q is even)")
-_SIG_ZERO = ("sig^a(0): at x = 0 both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it is only "
-             "added or multiplied)")
+_SIG_ZERO = ("sig^a(x) at x = 0: both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it is only "
+             "added or multiplied); x < 1 instead of x < 0 differs only there")
 _CODE = "a kernel code is only compared by name; the new value collides with no other code"
 _PQ_LINE = "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):"
 _SIG_LINE = "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"
@@ -92,9 +92,9 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
        for col, k in ((16, "Lt>LtE"), (16, "Lt>LtE#1"), (34, "2>3"), (49, "1.0>0.0"),
                       (49, "Lt>LtE"), (49, "Lt>LtE#1"), (73, "2.0>3.0"))},
     **{("smc.py", f, line, col, k): _SIG_ZERO
-       for f, line, cols in (("_sig", _SIG_LINE, (16, 36)),
-                             ("_surface_term", _SIGA_LINE, (18, 42)))
-       for col, k in zip(cols, ("Gt>GtE", "Lt>LtE"), strict=True)},
+       for f, line, cols in (("_sig", _SIG_LINE, (16, 36, 40)),
+                             ("_surface_term", _SIGA_LINE, (18, 42, 49)))
+       for col, k in zip(cols, ("Gt>GtE", "Lt>LtE", "0.0>1.0"), strict=True)},
     ("smc.py", "_surface_term", "q = ae / pa if pa > 0.0 else 0.0", 33, "0.0>1.0"):
         "q at pa = 0 (|eps2| = 0 or below 1e-229) is read only as eps2 q (0, or below 1e-229) "
         "and by the floor branch, which |eps2| >= delta never takes there",
