@@ -243,7 +243,7 @@ def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word)
                              "--no-figures"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
                             text=True, env=_env())
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and len(list(out.glob("chunks/chunk_*.csv"))) < 2:
+    while time.monotonic() < deadline and len(list(out.glob("chunks/chunk_*.json"))) < 2:
         time.sleep(0.05)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
