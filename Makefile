@@ -30,8 +30,10 @@ test-bounds: $(STAMP)
 	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
 	$(BIN)/python -m pytest -m "not simd"
 
+## ruff: lint and formatting (the same checks as .ci/run and .pre-commit-config.yaml)
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks tools examples
+	$(BIN)/ruff format --check src tests benchmarks tools examples
 
 ## type-check src/smctrack (mypy with the pydantic plugin, configured in pyproject.toml)
 typecheck: $(STAMP)

@@ -67,12 +67,18 @@ def main() -> None:
     from smctrack.batch import batch_arrays, run_batch_arrays
     from smctrack.robot import plant_derivative
 
-    fig: dict = {"date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                 "smctrack": st.__version__, "numba": numba.__version__,
-                 "cores": os.cpu_count(), "threads": numba.get_num_threads(),
-                 "quick": args.quick}
-    print(f"smctrack {st.__version__}, numba {numba.__version__}, {os.cpu_count()} cores, "
-          f"{numba.get_num_threads()} numba threads, {fig['date']}")
+    fig: dict = {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "smctrack": st.__version__,
+        "numba": numba.__version__,
+        "cores": os.cpu_count(),
+        "threads": numba.get_num_threads(),
+        "quick": args.quick,
+    }
+    print(
+        f"smctrack {st.__version__}, numba {numba.__version__}, {os.cpu_count()} cores, "
+        f"{numba.get_num_threads()} numba threads, {fig['date']}"
+    )
     sc = st.builtin_scenario("paper")
     setup = sc.setups(["tntsm"])[0]
     ref = setup.reference_samples()
@@ -91,12 +97,15 @@ def main() -> None:
 
     # 1. one paper run, compiled -----------------------------------------------------------
     st.simulate(setup, reference=ref)  # compile / load cache
-    t = interleaved({"run": lambda: st.simulate(setup, reference=ref), "index": host_index},
-                    rounds * 2)
+    t = interleaved(
+        {"run": lambda: st.simulate(setup, reference=ref), "index": host_index}, rounds * 2
+    )
     fig["one_run_ms"] = stats(t["run"], 1e3)
     fig["one_run_ns_per_step"] = stats(t["run"], 1e9 / n_steps)
-    print(f"\n[1] one paper run ({n_steps} steps), compiled: {fmt(fig['one_run_ms'], 'ms')} "
-          f"({fig['one_run_ns_per_step']['min']:.0f} ns/step at best)")
+    print(
+        f"\n[1] one paper run ({n_steps} steps), compiled: {fmt(fig['one_run_ms'], 'ms')} "
+        f"({fig['one_run_ns_per_step']['min']:.0f} ns/step at best)"
+    )
 
     # 2. plain Python path (same source, uncompiled) ---------------------------------------------
     short = 3.0 if args.quick else 10.0
@@ -104,14 +113,21 @@ def main() -> None:
     ref_py = s_py.reference_samples()
     st.simulate(s_py, reference=ref_py)
     n_py = ref_py.t.size - 1
-    t = interleaved({"python": lambda: st.simulate(s_py, backend="python", reference=ref_py),
-                     "compiled": lambda: st.simulate(s_py, reference=ref_py),
-                     "index": host_index}, 2 if args.quick else 3)
+    t = interleaved(
+        {
+            "python": lambda: st.simulate(s_py, backend="python", reference=ref_py),
+            "compiled": lambda: st.simulate(s_py, reference=ref_py),
+            "index": host_index,
+        },
+        2 if args.quick else 3,
+    )
     ratio = [p / c for p, c in zip(t["python"], t["compiled"], strict=True)]
     fig["python_ns_per_step"] = stats(t["python"], 1e9 / n_py)
     fig["python_ratio"] = stats(ratio)
-    print(f"[2] plain Python path ({short:g} s): {fmt(fig['python_ns_per_step'], 'ns/step', 0)}"
-          f" -> compiled is {fmt(fig['python_ratio'], 'x', 0)} faster (per-round ratios)")
+    print(
+        f"[2] plain Python path ({short:g} s): {fmt(fig['python_ns_per_step'], 'ns/step', 0)}"
+        f" -> compiled is {fmt(fig['python_ratio'], 'x', 0)} faster (per-round ratios)"
+    )
 
     # 3. solve_ivp path ---------------------------------------------------------------------
     ivp_T = 0.5 if args.quick else 2.0
@@ -127,57 +143,82 @@ def main() -> None:
             xy = (X[3] * c - true.d * X[4] * s, X[3] * s + true.d * X[4] * c)
             out, state = ctrl.step(ref.t[k], ref.data[k], X, xy, state)
             tau = out["tau"]
-            sol = solve_ivp(lambda tt, x, tau=tau: plant_derivative(x, tau, true,
-                                                                    pulses.evaluate(tt)[0]),
-                            (ref.t[k], ref.t[k + 1]), X, method="RK45", rtol=1e-8, atol=1e-10)
+            sol = solve_ivp(
+                lambda tt, x, tau=tau: plant_derivative(x, tau, true, pulses.evaluate(tt)[0]),
+                (ref.t[k], ref.t[k + 1]),
+                X,
+                method="RK45",
+                rtol=1e-8,
+                atol=1e-10,
+            )
             X = sol.y[:, -1]
         return X
 
     t = interleaved({"ivp": ivp_run, "index": host_index}, 2)
     n_ivp = int(round(ivp_T / setup.period))
-    fig["solve_ivp_ratio"] = stats([x / n_ivp / (fig["one_run_ms"]["median"] / 1e3 / n_steps)
-                                    for x in t["ivp"]])
-    print(f"[3] solve_ivp per control period (RK45, {ivp_T:g} s): compiled is "
-          f"{fmt(fig['solve_ivp_ratio'], 'x', 0)} faster (against the median of [1])")
+    fig["solve_ivp_ratio"] = stats(
+        [x / n_ivp / (fig["one_run_ms"]["median"] / 1e3 / n_steps) for x in t["ivp"]]
+    )
+    print(
+        f"[3] solve_ivp per control period (RK45, {ivp_T:g} s): compiled is "
+        f"{fmt(fig['solve_ivp_ratio'], 'x', 0)} faster (against the median of [1])"
+    )
 
     # 4. batch of 1,000 paper runs ---------------------------------------------------------------
     n_runs = 200 if args.quick else 1000
-    setups = [st.Setup(**{**setup.__dict__, "uncertainty": st.Uncertainty(
-        m_c=1.0 + 0.4 * i / n_runs, I_c=1.2)}) for i in range(n_runs)]
+    setups = [
+        st.Setup(
+            **{**setup.__dict__, "uncertainty": st.Uncertainty(m_c=1.0 + 0.4 * i / n_runs, I_c=1.2)}
+        )
+        for i in range(n_runs)
+    ]
     arrays = batch_arrays(setups, ref)
-    for layout in ("soa", "per-run"):   # compile / load cache
+    for layout in ("soa", "per-run"):  # compile / load cache
         run_batch_arrays(batch_arrays(setups[:2], ref), layout)
-    t = interleaved({"soa": lambda: run_batch_arrays(arrays, "soa"),
-                     "per-run": lambda: run_batch_arrays(arrays, "per-run"),
-                     "index": host_index}, 2 if args.quick else 3)
+    t = interleaved(
+        {
+            "soa": lambda: run_batch_arrays(arrays, "soa"),
+            "per-run": lambda: run_batch_arrays(arrays, "per-run"),
+            "index": host_index,
+        },
+        2 if args.quick else 3,
+    )
     work = n_runs * n_steps / 1e6
-    fig["batch_soa_Msteps"] = {"max": work / min(t["soa"]),
-                               "median": work / statistics.median(t["soa"])}
-    fig["batch_per_run_Msteps"] = {"max": work / min(t["per-run"]),
-                                   "median": work / statistics.median(t["per-run"])}
-    fig["batch_soa_speedup"] = stats([p / s for p, s in zip(t["per-run"], t["soa"],
-                                                             strict=True)])
-    print(f"[4] batch of {n_runs} paper runs, structure of arrays: best "
-          f"{fig['batch_soa_Msteps']['max']:.1f} / median {fig['batch_soa_Msteps']['median']:.1f}"
-          f" M robot-steps/s; one run per thread (baseline): best "
-          f"{fig['batch_per_run_Msteps']['max']:.1f} / median "
-          f"{fig['batch_per_run_Msteps']['median']:.1f} -> SoA "
-          f"{fmt(fig['batch_soa_speedup'], 'x', 1)} faster")
+    fig["batch_soa_Msteps"] = {
+        "max": work / min(t["soa"]),
+        "median": work / statistics.median(t["soa"]),
+    }
+    fig["batch_per_run_Msteps"] = {
+        "max": work / min(t["per-run"]),
+        "median": work / statistics.median(t["per-run"]),
+    }
+    fig["batch_soa_speedup"] = stats([p / s for p, s in zip(t["per-run"], t["soa"], strict=True)])
+    print(
+        f"[4] batch of {n_runs} paper runs, structure of arrays: best "
+        f"{fig['batch_soa_Msteps']['max']:.1f} / median {fig['batch_soa_Msteps']['median']:.1f}"
+        f" M robot-steps/s; one run per thread (baseline): best "
+        f"{fig['batch_per_run_Msteps']['max']:.1f} / median "
+        f"{fig['batch_per_run_Msteps']['median']:.1f} -> SoA "
+        f"{fmt(fig['batch_soa_speedup'], 'x', 1)} faster"
+    )
 
     # 5. a 1,000-run sweep of the paper scenario (3 controllers), results written ------------------
     from smctrack.scenario import dump_scenario
     from smctrack.studies.sweep import SweepPlan, run_sweep
 
     sweep_toml = dump_scenario(sc.model_copy(update={"sweep": None})) + (  # its own [sweep]
-        '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n')
+        '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n'
+    )
     with tempfile.TemporaryDirectory() as d:
         plan = SweepPlan(sweep_toml, n_runs, 0)
         k = itertools.count()
-        t = interleaved({"sweep": lambda: run_sweep(plan, Path(d) / f"s{next(k)}"),
-                         "index": host_index}, 2)
+        t = interleaved(
+            {"sweep": lambda: run_sweep(plan, Path(d) / f"s{next(k)}"), "index": host_index}, 2
+        )
     fig["sweep_s"] = stats(t["sweep"])
-    print(f"[5] sweep of {n_runs} runs x 3 controllers (results written): "
-          f"{fmt(fig['sweep_s'], 's')}")
+    print(
+        f"[5] sweep of {n_runs} runs x 3 controllers (results written): {fmt(fig['sweep_s'], 's')}"
+    )
 
     # 6. reproduce, cold and warm -------------------------------------------------------------
     exe = [sys.executable, "-m", "smctrack.cli", "reproduce", "--overwrite"]
@@ -191,8 +232,10 @@ def main() -> None:
             host_index()
     fig["reproduce_cold_s"] = times[0]
     fig["reproduce_warm_s"] = stats(times[1:])
-    print(f"[6] smctrack reproduce: cold (empty numba cache) {times[0]:.1f} s, warm "
-          f"{fmt(fig['reproduce_warm_s'], 's', 1)}")
+    print(
+        f"[6] smctrack reproduce: cold (empty numba cache) {times[0]:.1f} s, warm "
+        f"{fmt(fig['reproduce_warm_s'], 's', 1)}"
+    )
 
     # 7. one controller step from Python ----------------------------------------------------------
     state = ctrl.init()
@@ -225,22 +268,28 @@ def main() -> None:
             tracemalloc.stop()
         return (c - b) / 1000, p - b
 
-    calls = {"step": lambda: ctrl.step(0.1, row, X, (0.1, 0.0), state),
-             "step_into": lambda: ctrl.step_into(0.1, row, X, 0.1, 0.0, bufs)}
+    calls = {
+        "step": lambda: ctrl.step(0.1, row, X, (0.1, 0.0), state),
+        "step_into": lambda: ctrl.step_into(0.1, row, X, 0.1, 0.0, bufs),
+    }
     for name, call in calls.items():
         p50, p99, p999 = latencies(call)
         kept, peak = memory(call)
         fig[f"{name}_us"] = {"p50": p50, "p99": p99, "p99.9": p999}
         fig[f"{name}_bytes"] = {"kept_per_call": kept, "transient_peak": peak}
-        print(f"[7] one controller {name}() from Python ({n_calls} calls): p50 {p50:.2f} us, "
-              f"p99 {p99:.2f} us, p99.9 {p999:.2f} us; memory kept per call {kept:.0f} B, "
-              f"transient peak {peak} B")
+        print(
+            f"[7] one controller {name}() from Python ({n_calls} calls): p50 {p50:.2f} us, "
+            f"p99 {p99:.2f} us, p99.9 {p999:.2f} us; memory kept per call {kept:.0f} B, "
+            f"transient peak {peak} B"
+        )
         host_index()
 
     fig["host_index_ns_per_step"] = stats(index_ns, 1.0)
-    print(f"\nhost-speed index (plain Python path, 0.2 s paper run, {len(index_ns)} samples "
-          f"spread over the whole run): {fmt(fig['host_index_ns_per_step'], 'ns/step', 0)}; "
-          "a slower host shows a larger index")
+    print(
+        f"\nhost-speed index (plain Python path, 0.2 s paper run, {len(index_ns)} samples "
+        f"spread over the whole run): {fmt(fig['host_index_ns_per_step'], 'ns/step', 0)}; "
+        "a slower host shows a larger index"
+    )
     if args.json:
         args.json.write_text(json.dumps(fig, indent=2) + "\n")
         print(f"wrote {args.json}")

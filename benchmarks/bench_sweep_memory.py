@@ -110,8 +110,13 @@ def synthesize(plan, out: Path, pool_rows: int = 1 << 15) -> int:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=1_000_000)
-    ap.add_argument("--dir", type=Path, default=None, help="work folder (default: a temporary "
-                    "one, removed afterwards); needs about 0.9 GB per 10^6 runs, twice")
+    ap.add_argument(
+        "--dir",
+        type=Path,
+        default=None,
+        help="work folder (default: a temporary "
+        "one, removed afterwards); needs about 0.9 GB per 10^6 runs, twice",
+    )
     args = ap.parse_args()
     from smctrack import builtin_scenario, dump_scenario
     from smctrack.studies.sweep import SweepPlan
@@ -123,28 +128,39 @@ def main() -> None:
         plan = SweepPlan(toml, args.runs, 0)
         t0 = time.perf_counter()
         nbytes = synthesize(plan, work / "out")
-        print(f"synthesized {len(plan.chunks())} chunks of {args.runs:,} runs x "
-              f"{len(plan.scenario.controllers)} controllers ({nbytes / 1e6:.0f} MB) in "
-              f"{time.perf_counter() - t0:.1f} s")
-        spec = json.dumps({"toml": str(work / "s.toml"), "runs": args.runs,
-                           "chunk": plan.chunk_size, "out": str(work / "out")})
+        print(
+            f"synthesized {len(plan.chunks())} chunks of {args.runs:,} runs x "
+            f"{len(plan.scenario.controllers)} controllers ({nbytes / 1e6:.0f} MB) in "
+            f"{time.perf_counter() - t0:.1f} s"
+        )
+        spec = json.dumps(
+            {
+                "toml": str(work / "s.toml"),
+                "runs": args.runs,
+                "chunk": plan.chunk_size,
+                "out": str(work / "out"),
+            }
+        )
         res = subprocess.run([sys.executable, "-c", CHILD, spec], capture_output=True, text=True)
         if res.returncode != 0:
             sys.exit(res.stderr)
         r = json.loads(res.stdout.strip().splitlines()[-1])
         peak = r["peak_rss_kb"] * 1024 / 2**30
-        print(f"aggregation (verify every chunk, stream runs.csv, summary): peak RSS "
-              f"{peak:.2f} GiB, {r['seconds']:.1f} s  [target < 1 GB: "
-              f"{'met' if peak * 2**30 < 1e9 else 'NOT met'}]")
+        print(
+            f"aggregation (verify every chunk, stream runs.csv, summary): peak RSS "
+            f"{peak:.2f} GiB, {r['seconds']:.1f} s  [target < 1 GB: "
+            f"{'met' if peak * 2**30 < 1e9 else 'NOT met'}]"
+        )
         print(f"status counts: {r['ok']}")
-        res = subprocess.run([sys.executable, "-c", FIGURES, spec], capture_output=True,
-                             text=True)
+        res = subprocess.run([sys.executable, "-c", FIGURES, spec], capture_output=True, text=True)
         if res.returncode != 0:
             sys.exit(res.stderr)
         r = json.loads(res.stdout.strip().splitlines()[-1])
-        print(f"figures (runs.csv read back as columns, distributions.png): peak RSS "
-              f"{r['peak_rss_kb'] / 2**20:.2f} GiB, read {r['read']:.1f} s, "
-              f"draw {r['draw']:.1f} s")
+        print(
+            f"figures (runs.csv read back as columns, distributions.png): peak RSS "
+            f"{r['peak_rss_kb'] / 2**20:.2f} GiB, read {r['read']:.1f} s, "
+            f"draw {r['draw']:.1f} s"
+        )
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -10,8 +10,12 @@ from smctrack import (
 )
 
 PAPER_UNCERTAINTY = Uncertainty(m_c=1.2, m_w=1.2, I_c=1.2, I_w=1.2, I_m=1.2)
-PAPER_PULSES = Disturbance(pulses=(Pulse(start=9, width=2, channel="u", amplitude=10),
-                                   Pulse(start=16, width=2, channel="w", amplitude=10)))
+PAPER_PULSES = Disturbance(
+    pulses=(
+        Pulse(start=9, width=2, channel="u", amplitude=10),
+        Pulse(start=16, width=2, channel="w", amplitude=10),
+    )
+)
 
 
 def ideal_setup(controller, reference=None, **kw):
@@ -22,16 +26,25 @@ def ideal_setup(controller, reference=None, **kw):
     t = np.array([0.0, 1e-3])
     ref = reference_robot(reference, t, d=RobotParams().d)
     x0 = (*ref.data[0, :3], ref.data[0, 3], ref.data[0, 4])
-    base = dict(controller=controller, initial=x0, reference=reference,
-                kinematic=KinematicGains(dhat0=RobotParams().d), final_time=5.0)
+    base = dict(
+        controller=controller,
+        initial=x0,
+        reference=reference,
+        kinematic=KinematicGains(dhat0=RobotParams().d),
+        final_time=5.0,
+    )
     base.update(kw)
     return Setup(**base)
 
 
 #: a CSV path (t, x, y) for the tests: a gentle S through 7 points over 12 s
-CSV_TEXT = "# test path\nt,x,y\n" + "\n".join(
-    f"{t:g},{0.3 + 0.2 * t:.6f},{0.5 + 0.3 * np.sin(0.4 * t):.6f}" for t in range(0, 13, 2)
-) + "\n"
+CSV_TEXT = (
+    "# test path\nt,x,y\n"
+    + "\n".join(
+        f"{t:g},{0.3 + 0.2 * t:.6f},{0.5 + 0.3 * np.sin(0.4 * t):.6f}" for t in range(0, 13, 2)
+    )
+    + "\n"
+)
 
 
 def example_trajectories(tmp_path) -> dict:
@@ -45,7 +58,8 @@ def example_trajectories(tmp_path) -> dict:
         "line": Line(heading=0.7, speed=0.25),
         "circle": Circle(radius=1.2, speed=0.2, direction="cw"),
         "figure_eight": FigureEight(),
-        "waypoints": Waypoints(points=((0, 0.3, 0.5), (4, 1.1, 0.9), (8, 1.9, 0.6),
-                                       (12, 2.6, 1.1))),
+        "waypoints": Waypoints(
+            points=((0, 0.3, 0.5), (4, 1.1, 0.9), (8, 1.9, 0.6), (12, 2.6, 1.1))
+        ),
         "csv": CsvPath(file=str(f)),
     }

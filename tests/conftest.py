@@ -21,14 +21,22 @@ def compare_scenario_file(paper, tmp_path_factory):
     from smctrack import Scenario
 
     d = tmp_path_factory.mktemp("cmp")
-    sc = Scenario.model_validate({
-        **paper.model_dump(), "final_time": 1.0, "name": "short-compare",
-        "controllers": {"ntsm": paper.controllers["ntsm"].model_dump(),
-                        "tntsm": paper.controllers["tntsm"].model_dump(),
-                        "wild": {**paper.controllers["ntsm"].model_dump(), "eta": 5000.0}},
-        "trajectories": {"line": {"kind": "line", "heading": 0.7, "speed": 0.25},
-                         "circle": {"kind": "circle", "radius": 1.5, "direction": "cw"}},
-    })
+    sc = Scenario.model_validate(
+        {
+            **paper.model_dump(),
+            "final_time": 1.0,
+            "name": "short-compare",
+            "controllers": {
+                "ntsm": paper.controllers["ntsm"].model_dump(),
+                "tntsm": paper.controllers["tntsm"].model_dump(),
+                "wild": {**paper.controllers["ntsm"].model_dump(), "eta": 5000.0},
+            },
+            "trajectories": {
+                "line": {"kind": "line", "heading": 0.7, "speed": 0.25},
+                "circle": {"kind": "circle", "radius": 1.5, "direction": "cw"},
+            },
+        }
+    )
     f = d / "compare.toml"
     f.write_text(dump_scenario(sc))
     return f
@@ -57,6 +65,7 @@ def reproduce_run(paper, tmp_path_factory):
     f = d / "short.toml"
     f.write_text(dump_scenario(paper.with_changes(final_time=1.0, name="short")))
     out = d / "rep"
-    res = CliRunner().invoke(main, ["reproduce", "--scenario", str(f), "--out", str(out),
-                                    "--no-sensitivity"])
+    res = CliRunner().invoke(
+        main, ["reproduce", "--scenario", str(f), "--out", str(out), "--no-sensitivity"]
+    )
     return res, out

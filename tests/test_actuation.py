@@ -21,21 +21,20 @@ def test_motor_current_step_response_closed_form():
     X = (0.0,) * 7
     v, h, n = 12.0, 1e-4, 200
     for k in range(n):
-        X = _rk4_hold(X, 0.0, 0.0, v, -v, k * h, h, 1, p, np.zeros((0, 4)), 0, m.as_array(),
-                      False)
+        X = _rk4_hold(X, 0.0, 0.0, v, -v, k * h, h, 1, p, np.zeros((0, 4)), 0, m.as_array(), False)
     t = n * h
     expect = v / m.Ra * (1 - math.exp(-m.Ra * t / m.La))
     assert X[5] == pytest.approx(expect, rel=1e-9)
     assert X[6] == pytest.approx(-expect, rel=1e-9)
     # without the motor the currents stay zero
-    Y = _rk4_hold((0.0,) * 7, 1.0, 1.0, v, v, 0.0, h, 1, p, np.zeros((0, 4)), 0, NO_MOTOR,
-                  False)
+    Y = _rk4_hold((0.0,) * 7, 1.0, 1.0, v, v, 0.0, h, 1, p, np.zeros((0, 4)), 0, NO_MOTOR, False)
     assert Y[5] == 0.0 and Y[6] == 0.0
 
 
 def test_motor_in_the_loop_tracks_and_reports_currents(paper):
-    base = paper.with_changes(final_time=10.0, disturbance={"pulses": []},
-                              control={"substeps": 10}).setups(["ntsm"])[0]
+    base = paper.with_changes(
+        final_time=10.0, disturbance={"pulses": []}, control={"substeps": 10}
+    ).setups(["ntsm"])[0]
     setup = Setup(**{**base.__dict__, "controller": CTCParams(), "motor": MotorParams()})
     r = simulate(setup)
     ideal = simulate(Setup(**{**setup.__dict__, "motor": None}))
@@ -44,8 +43,10 @@ def test_motor_in_the_loop_tracks_and_reports_currents(paper):
     np.testing.assert_allclose(r.torque[:, 0], m.N * m.Kt * r["i_r"], rtol=1e-12)
     # the current loop makes the applied torque follow the command after the start-up
     late = r.t > 2.0
-    assert np.max(np.abs(r.torque[late] - r.torque_cmd[late])) < 0.05 * np.max(
-        np.abs(r.torque_cmd[late])) + 0.05
+    assert (
+        np.max(np.abs(r.torque[late] - r.torque_cmd[late]))
+        < 0.05 * np.max(np.abs(r.torque_cmd[late])) + 0.05
+    )
     assert np.max(np.abs(r.position_error[-1] - ideal.position_error[-1])) < 5e-3
     assert np.max(np.abs(r["v_r"])) <= m.v_max
 

@@ -39,8 +39,9 @@ def test_compare_returns_frames_and_writes_nothing(compare_scenario_file, clean_
     assert {"rms_position_error", "rank_iae_u", "trajectory_rank"} <= set(res.frame.columns)
 
 
-def test_compare_with_out_writes_the_cli_folder_and_the_same_frames(compare_scenario_file,
-                                                                    tmp_path):
+def test_compare_with_out_writes_the_cli_folder_and_the_same_frames(
+    compare_scenario_file, tmp_path
+):
     mem = st.compare(load_scenario(compare_scenario_file))
     res = st.compare(compare_scenario_file, out=tmp_path / "cmp", figures=False)
     assert res.out == tmp_path / "cmp" and (res.out / "ranking.csv").is_file()
@@ -63,8 +64,9 @@ def test_sweep_with_out_matches_runs_csv(sweep_scenario, tmp_path):
     res = st.sweep(sweep_scenario, runs=3, seed=5, out=tmp_path / "sw", figures=False)
     disk = pd.read_csv(tmp_path / "sw" / "runs.csv")
     assert list(disk.columns) == list(res.frame.columns)
-    pd.testing.assert_frame_equal(res.frame[list(st.METRIC_KEYS)].astype(float),
-                                  disk[list(st.METRIC_KEYS)].astype(float))
+    pd.testing.assert_frame_equal(
+        res.frame[list(st.METRIC_KEYS)].astype(float), disk[list(st.METRIC_KEYS)].astype(float)
+    )
     again = st.sweep(sweep_scenario, runs=3, seed=5)
     pd.testing.assert_frame_equal(again.frame, res.frame)
 

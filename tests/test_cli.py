@@ -27,8 +27,9 @@ def test_version():
 
 def test_simulate_writes_metrics(short_scenario, tmp_path):
     out = tmp_path / "out"
-    res = CliRunner().invoke(main, ["simulate", str(short_scenario), "--out", str(out),
-                                    "--no-figures", "--signals"])
+    res = CliRunner().invoke(
+        main, ["simulate", str(short_scenario), "--out", str(out), "--no-figures", "--signals"]
+    )
     assert res.exit_code == 0, res.output
     doc = json.loads((out / "metrics.json").read_text())
     assert set(doc["controllers"]) == {"ntsm", "nftsm", "tntsm"}
@@ -41,16 +42,33 @@ def test_simulate_writes_metrics(short_scenario, tmp_path):
 def test_reproduce_end_to_end(reproduce_run):
     res, out = reproduce_run
     assert res.exit_code == 0, res.output
-    for name in ("metrics.json", "table.md", "claims.json", "claims.md", "report.md",
-                 "report.html", "fig2_trajectory.png", "fig3_errors.png",
-                 "fig4_linear_velocity.png", "fig5_angular_velocity.png", "fig6_torques.png",
-                 "fig7_surfaces.png"):
+    for name in (
+        "metrics.json",
+        "table.md",
+        "claims.json",
+        "claims.md",
+        "report.md",
+        "report.html",
+        "fig2_trajectory.png",
+        "fig3_errors.png",
+        "fig4_linear_velocity.png",
+        "fig5_angular_velocity.png",
+        "fig6_torques.png",
+        "fig7_surfaces.png",
+    ):
         assert (out / name).stat().st_size > 0, name
     claims = json.loads((out / "claims.json").read_text())["claims"]
     assert {c["verdict"] for c in claims} <= {"holds", "does not hold", "inconclusive"}
     ids = {c["id"] for c in claims}
-    assert {"no_reaching_phase", "finite_time_convergence", "smaller_initial_torques",
-            "lower_iae", "lower_isv", "disturbance_peaks_removed", "d_estimated"} <= ids
+    assert {
+        "no_reaching_phase",
+        "finite_time_convergence",
+        "smaller_initial_torques",
+        "lower_iae",
+        "lower_isv",
+        "disturbance_peaks_removed",
+        "d_estimated",
+    } <= ids
     assert "(0.8925)" in (out / "table.md").read_text()
     png = (out / "fig2_trajectory.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
@@ -68,6 +86,10 @@ def test_invalid_scenario_exits_2_with_one_line_per_problem(tmp_path):
 
 
 def test_console_script_runs():
-    res = subprocess.run([sys.executable, "-m", "smctrack.cli", "--help"], capture_output=True,
-                         text=True, check=False)
+    res = subprocess.run(
+        [sys.executable, "-m", "smctrack.cli", "--help"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert res.returncode == 0 and "reproduce" in res.stdout

@@ -17,8 +17,12 @@ def _commands():
 
 
 def test_every_option_of_every_command_has_help():
-    missing = [f"{name} {p.opts[0]}" for name, cmd in _commands() for p in cmd.params
-               if isinstance(p, click.Option) and not (p.help or "").strip()]
+    missing = [
+        f"{name} {p.opts[0]}"
+        for name, cmd in _commands()
+        for p in cmd.params
+        if isinstance(p, click.Option) and not (p.help or "").strip()
+    ]
     assert missing == []
 
 
@@ -44,8 +48,9 @@ def test_top_level_help_lists_whole_summaries_and_examples():
 
 
 def test_builtin_list_matches_the_shipped_files():
-    shipped = {p.name.removesuffix(".toml") for p in _scenario_dir().iterdir()
-               if p.name.endswith(".toml")}
+    shipped = {
+        p.name.removesuffix(".toml") for p in _scenario_dir().iterdir() if p.name.endswith(".toml")
+    }
     assert shipped == set(BUILTIN_SCENARIOS)
 
 
@@ -64,11 +69,11 @@ def test_show_prints_the_file_and_it_loads_to_the_same_scenario(name, tmp_path, 
     res = CliRunner().invoke(main, ["show", name])
     assert res.exit_code == 0, res.output
     shipped = (_scenario_dir() / f"{name}.toml").read_text(encoding="utf-8")
-    changed = [(a, b) for a, b in zip(shipped.splitlines(), res.output.splitlines(),
-                                      strict=True) if a != b]
+    changed = [
+        (a, b) for a, b in zip(shipped.splitlines(), res.output.splitlines(), strict=True) if a != b
+    ]
     # as shipped, but for the library's relative CSV path, now absolute (runs from anywhere)
-    assert [a for a, _ in changed] == (['file = "library_path.csv"'] if name == "library"
-                                       else [])
+    assert [a for a, _ in changed] == (['file = "library_path.csv"'] if name == "library" else [])
     f = tmp_path / f"{name}.toml"  # a folder without the CSV file
     f.write_text(res.output, encoding="utf-8")
     assert dump_scenario(load_scenario(f)) == dump_scenario(builtin_scenario(name))
@@ -78,7 +83,8 @@ def test_show_unknown_name_is_one_error_line():
     res = CliRunner().invoke(main, ["show", "nope"])
     assert res.exit_code == 2
     assert res.output.strip().splitlines() == [
-        "error: scenario: no built-in scenario 'nope' (known: paper, realistic, library)"]
+        "error: scenario: no built-in scenario 'nope' (known: paper, realistic, library)"
+    ]
 
 
 @pytest.mark.parametrize("name", ["paper", "realistic"])
@@ -91,8 +97,10 @@ def test_paper_and_realistic_sweep_out_of_the_box_without_changing_their_runs(na
 
 def test_sweep_paper_runs_out_of_the_box(tmp_path):
     out = tmp_path / "sw"
-    res = CliRunner().invoke(main, ["sweep", "paper", "--runs", "2", "--chunk-size", "2",
-                                    "--out", str(out), "--no-figures"])
+    res = CliRunner().invoke(
+        main,
+        ["sweep", "paper", "--runs", "2", "--chunk-size", "2", "--out", str(out), "--no-figures"],
+    )
     assert res.exit_code == 0, res.output
     rows = (out / "runs.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 3 and "initial.phi" in rows[0]
@@ -106,8 +114,7 @@ def short_file(paper, tmp_path):
 
 
 @pytest.mark.parametrize("seconds", [12.0, 0.0])
-def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_path,
-                                                       monkeypatch):
+def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_path, monkeypatch):
     from smctrack import jitcache
 
     calls = []
@@ -117,8 +124,9 @@ def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_
         return seconds
 
     monkeypatch.setattr(jitcache, "compile_estimate", estimate)
-    res = CliRunner().invoke(main, ["simulate", str(short_file), "--out", str(tmp_path / "o"),
-                                    "--no-figures"])
+    res = CliRunner().invoke(
+        main, ["simulate", str(short_file), "--out", str(tmp_path / "o"), "--no-figures"]
+    )
     assert res.exit_code == 0, res.output
     assert calls == [False]
     notice = "compiling kernels (first run only, about 12 s)"
@@ -139,12 +147,22 @@ print(jitcache.needs_compile(probe_mod.f))
 def test_needs_compile_reads_the_on_disk_index(tmp_path):
     """Cold: True until called; a second process finds the cached overload on disk."""
     (tmp_path / "probe_mod.py").write_text(
-        "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + 1.0\n")
+        "from numba import njit\n\n\n@njit(cache=True)\ndef f(x):\n    return x + 1.0\n"
+    )
     script = NEEDS.format(d=str(tmp_path))
-    runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                           cwd=tmp_path, timeout=300) for _ in range(2)]
-    assert [r.stdout.split() for r in runs] == [["True", "False"], ["False", "False"]], (
-        runs[0].stderr)
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", script],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            timeout=300,
+        )
+        for _ in range(2)
+    ]
+    assert [r.stdout.split() for r in runs] == [["True", "False"], ["False", "False"]], runs[
+        0
+    ].stderr
 
 
 def test_compile_estimate_is_zero_once_compiled(short_file):

@@ -22,8 +22,9 @@ DIV = _m("diverged", t_stop=0.1)
 
 
 def test_ranks_lower_is_better_ties_share_and_diverged_last():
-    metrics = {"p": {"a": _m(iae_u=1.0, chattering=5.0), "b": _m(iae_u=2.0, chattering=5.02),
-                     "c": DIV}}
+    metrics = {
+        "p": {"a": _m(iae_u=1.0, chattering=5.0), "b": _m(iae_u=2.0, chattering=5.02), "c": DIV}
+    }
     rk = rank_table(metrics, ("iae_u", "chattering"))
     r = rk["ranks"]["p"]
     assert r["a"] == {"iae_u": 1, "chattering": 1.5}  # 5.02 is within 1 % of 5.0: a tie
@@ -37,8 +38,14 @@ def test_ranks_lower_is_better_ties_share_and_diverged_last():
 
 
 def test_two_diverged_share_the_last_places_and_na_is_not_ranked():
-    metrics = {"p": {"a": _m(iae_u=3.0, chattering=math.nan), "b": _m(iae_u=1.0, chattering=2.0),
-                     "c": DIV, "d": DIV}}
+    metrics = {
+        "p": {
+            "a": _m(iae_u=3.0, chattering=math.nan),
+            "b": _m(iae_u=1.0, chattering=2.0),
+            "c": DIV,
+            "d": DIV,
+        }
+    }
     r = rank_table(metrics, ("iae_u", "chattering"))["ranks"]["p"]
     assert r["b"]["iae_u"] == 1 and r["a"]["iae_u"] == 2
     assert r["c"]["iae_u"] == r["d"]["iae_u"] == 3.5
@@ -47,12 +54,17 @@ def test_two_diverged_share_the_last_places_and_na_is_not_ranked():
 
 
 def test_overall_is_the_mean_rank_over_trajectories_and_metrics():
-    metrics = {"p": {"a": _m(iae_u=1.0), "b": _m(iae_u=2.0), "c": _m(iae_u=3.0)},
-               "q": {"a": _m(iae_u=3.0), "b": _m(iae_u=1.0), "c": _m(iae_u=2.0)},
-               "r": {"a": _m(iae_u=3.0), "b": _m(iae_u=1.0), "c": DIV}}
+    metrics = {
+        "p": {"a": _m(iae_u=1.0), "b": _m(iae_u=2.0), "c": _m(iae_u=3.0)},
+        "q": {"a": _m(iae_u=3.0), "b": _m(iae_u=1.0), "c": _m(iae_u=2.0)},
+        "r": {"a": _m(iae_u=3.0), "b": _m(iae_u=1.0), "c": DIV},
+    }
     rk = rank_table(metrics, ("iae_u",))
-    assert rk["score"] == {"a": pytest.approx(6 / 3), "b": pytest.approx(4 / 3),
-                           "c": pytest.approx(8 / 3)}
+    assert rk["score"] == {
+        "a": pytest.approx(6 / 3),
+        "b": pytest.approx(4 / 3),
+        "c": pytest.approx(8 / 3),
+    }
     assert rk["order"] == ["b", "a", "c"] and rk["rank"] == {"b": 1, "a": 2, "c": 3}
     assert rk["trajectory_rank"]["q"] == {"b": 1, "c": 2, "a": 3}
     # equal scores: fewer diverged runs first
@@ -75,8 +87,10 @@ def test_same_start_error_and_same_disturbance_on_every_path(compare_scenario_fi
     """relative start: each path starts with the scenario's initial tracking error; the
     disturbance (and every other setting) is the scenario's on every run."""
     sc = load_scenario(compare_scenario_file).with_changes(
-        compare={"controllers": ["ntsm"]}, final_time=0.5,
-        disturbance={"pulses": [{"start": 0.1, "width": 0.2, "channel": "u", "amplitude": 7.0}]})
+        compare={"controllers": ["ntsm"]},
+        final_time=0.5,
+        disturbance={"pulses": [{"start": 0.1, "width": 0.2, "channel": "u", "amplitude": 7.0}]},
+    )
     seen = {}
     metrics = run_compare(sc, on_results=lambda name, res: seen.update({name: res["ntsm"]}))
     assert set(metrics) == set(seen) == {"reference", "line", "circle"}
@@ -93,14 +107,22 @@ def test_compare_cli_writes_ranked_tables_and_figures(compare_run):
     res, out = compare_run
     assert res.exit_code == 0, res.output
     assert "Overall ranking" in res.output and "T-NTSM" in res.output
-    for name in ("compare.json", "ranking.md", "ranking.csv", "report.html",
-                 "paths_reference.png", "paths_line.png", "paths_circle.png",
-                 *(f"bar_{k}.png" for k in METRIC_KEYS)):
+    for name in (
+        "compare.json",
+        "ranking.md",
+        "ranking.csv",
+        "report.html",
+        "paths_reference.png",
+        "paths_line.png",
+        "paths_circle.png",
+        *(f"bar_{k}.png" for k in METRIC_KEYS),
+    ):
         assert (out / name).stat().st_size > 0, name
     rows = list(csv.DictReader(io.StringIO((out / "ranking.csv").read_text())))
     assert len(rows) == 9
     assert {(r["trajectory"], r["controller"]) for r in rows} == {
-        (t, c) for t in ("reference", "line", "circle") for c in ("ntsm", "tntsm", "wild")}
+        (t, c) for t in ("reference", "line", "circle") for c in ("ntsm", "tntsm", "wild")
+    }
     for r in rows:
         if r["controller"] == "wild":  # diverges: last on every metric and overall
             assert r["status"] == "diverged" and float(r["t_stop"]) < 0.1
@@ -120,16 +142,22 @@ def test_compare_bad_path_fails_before_simulating(compare_scenario_file, tmp_pat
     f = tmp_path / "tight.toml"
     from smctrack import dump_scenario
 
-    f.write_text(dump_scenario(sc.with_changes(
-        trajectories={"line": {"kind": "figure_eight", "a": 0.3, "b": 0.15, "omega": 2.0}})))
+    f.write_text(
+        dump_scenario(
+            sc.with_changes(
+                trajectories={"line": {"kind": "figure_eight", "a": 0.3, "b": 0.15, "omega": 2.0}}
+            )
+        )
+    )
     # the tightest turn, radius 0.209 a, is below d: found when the reference robot is built
     # (a circle with radius < d is rejected at load, test_input.py)
     res = CliRunner().invoke(main, ["compare", str(f), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2
     errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
     assert len(errors) == 1
-    assert errors[0].startswith(f"error: {f}: trajectories.line: reference: the reference robot "
-                                "would have to reverse")  # named by file, as load errors are
+    assert errors[0].startswith(
+        f"error: {f}: trajectories.line: reference: the reference robot would have to reverse"
+    )  # named by file, as load errors are
     assert "simulating" not in res.output and not (tmp_path / "o").exists()
 
 
@@ -154,26 +182,38 @@ def test_ideal_bound_is_reported_beside_the_ranking_not_in_it(paper, tmp_path):
 
     assert CONTROLLERS["kinematic"].ideal_bound
     assert not any(s.ideal_bound for k, s in CONTROLLERS.items() if k != "kinematic")
-    metrics = {"p": {"a": _m(iae_u=2.0), "b": _m(iae_u=3.0), "kin": _m(iae_u=0.0)},
-               "q": {"a": _m(iae_u=2.0), "b": _m(iae_u=1.0), "kin": _m(iae_u=0.5)}}
+    metrics = {
+        "p": {"a": _m(iae_u=2.0), "b": _m(iae_u=3.0), "kin": _m(iae_u=0.0)},
+        "q": {"a": _m(iae_u=2.0), "b": _m(iae_u=1.0), "kin": _m(iae_u=0.5)},
+    }
     rk = rank_table(metrics, ("iae_u",), references=("kin",))
     assert rk["order"] == ["a", "b"] and rk["rank"] == {"a": 1, "b": 1}
     assert rk["references"] == ["kin"] and "kin" not in rk["ranks"]["p"]
     assert rk["ranks"]["q"] == {"a": {"iae_u": 2}, "b": {"iae_u": 1}}  # no place taken by kin
     rows = list(csv.DictReader(io.StringIO(ranking_csv(metrics, rk))))
     kin = [r for r in rows if r["controller"] == "kin"]
-    assert len(kin) == 2 and all(r["role"] == "ideal bound" and r["overall_rank"] == ""
-                                 and r["rank_iae_u"] == "" for r in kin)
+    assert len(kin) == 2 and all(
+        r["role"] == "ideal bound" and r["overall_rank"] == "" and r["rank_iae_u"] == ""
+        for r in kin
+    )
     assert float(kin[0]["iae_u"]) == 0.0
-    doc = {"scenario": "s", "period": 1e-3, "final_time": 1.0, "initial": "relative",
-           "controllers": {"a": {}, "b": {}, "kin": {}}, "trajectories": {"p": {}, "q": {}},
-           "metrics": metrics, "ranking": rk}
+    doc = {
+        "scenario": "s",
+        "period": 1e-3,
+        "final_time": 1.0,
+        "initial": "relative",
+        "controllers": {"a": {}, "b": {}, "kin": {}},
+        "trajectories": {"p": {}, "q": {}},
+        "metrics": metrics,
+        "ranking": rk,
+    }
     md = compare_markdown(doc)
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0]
     assert "| ref. | kin (ideal bound, not ranked) |" in overall
     assert "| 1 | kin" not in md
     assert '<tr class="ref"><td>ref.</td>' in compare_html(doc, {}, {})
     # the plan knows the bound from the registry, whatever its label
-    sc = paper.with_changes(controllers={"ideal": {"kind": "kinematic"},
-                                         "ntsm": paper.controllers["ntsm"].model_dump()})
+    sc = paper.with_changes(
+        controllers={"ideal": {"kind": "kinematic"}, "ntsm": paper.controllers["ntsm"].model_dump()}
+    )
     assert compare_plan(sc).references == ("ideal",)

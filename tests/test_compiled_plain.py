@@ -12,7 +12,7 @@ from smctrack.actuation import MotorParams, NoiseParams
 CASES = []
 for name, spec in sorted(CONTROLLERS.items()):
     fields = spec.params.model_fields
-    for sw in (("sign", "sat", "tanh") if "switching" in fields else (None,)):
+    for sw in ("sign", "sat", "tanh") if "switching" in fields else (None,):
         CASES.append((name, sw))
 
 
@@ -32,10 +32,12 @@ def test_compiled_equals_plain_python(paper, name, switching):
 
 def test_plain_path_with_motor_and_noise(paper):
     base = paper.with_changes(final_time=0.1, control={"substeps": 4}).setups(["tntsm"])[0]
-    setup = dataclasses.replace(base, motor=MotorParams(),
-                                noise=NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), seed=4))
-    np.testing.assert_allclose(simulate(setup).data, simulate(setup, backend="python").data,
-                               rtol=0, atol=1e-9)
+    setup = dataclasses.replace(
+        base, motor=MotorParams(), noise=NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), seed=4)
+    )
+    np.testing.assert_allclose(
+        simulate(setup).data, simulate(setup, backend="python").data, rtol=0, atol=1e-9
+    )
 
 
 def test_user_supplied_python_law(paper):

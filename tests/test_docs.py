@@ -36,8 +36,14 @@ def test_readme_python_snippets_run_in_order(tmp_path):
     env = {**os.environ, "MPLBACKEND": "Agg"}
     env.pop("PYTHONPATH", None)
     env["PYTHONPATH"] = str(Path(smctrack.__file__).parent.parent)
-    out = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env,
-                         capture_output=True, text=True, timeout=900)
+    out = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert "<Result 'tntsm' (tntsm): 5001 samples" in out.stdout
     assert {"tntsm.png", "tntsm.csv", "tntsm.npz"} <= {p.name for p in tmp_path.iterdir()}
@@ -63,7 +69,8 @@ def test_readme_lists_every_extra_once():
     import tomllib
 
     extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
-        "optional-dependencies"]
+        "optional-dependencies"
+    ]
     text = README.read_text(encoding="utf-8")
     for name in extras:
         assert text.count(f"| `{name}` |") == 1, name
@@ -73,6 +80,8 @@ def test_readme_tells_how_to_get_the_venv_into_the_shell():
     text = README.read_text(encoding="utf-8")
     quick = text.split("## Quick start", 1)[1].split("\n## ", 1)[0]
     first = re.search(r"```bash\n(.*?)```", quick, flags=re.S).group(1)
-    assert [ln.split()[0:2] for ln in first.splitlines()] == [["make", "reproduce"],
-                                                              ["make", "test"]]
+    assert [ln.split()[0:2] for ln in first.splitlines()] == [
+        ["make", "reproduce"],
+        ["make", "test"],
+    ]
     assert ". .venv/bin/activate" in quick and "pip install -e ." in text

@@ -36,8 +36,10 @@ def runs(paper):
 
 
 def _metrics(**per):
-    return {t: {c: {**{k: v for k in METRIC_KEYS}, "status": "ok"} for c, v in row.items()}
-            for t, row in per.items()}
+    return {
+        t: {c: {**{k: v for k in METRIC_KEYS}, "status": "ok"} for c, v in row.items()}
+        for t, row in per.items()
+    }
 
 
 def test_every_metric_has_a_definition_with_a_unit():
@@ -57,17 +59,28 @@ def test_bar_titles_and_labels_come_from_the_metric_table(captured, tmp_path):
     plots.compare_bar_figures(_metrics(p={"a": 1.0, "b": 2.0}), tmp_path)
     for key in METRIC_KEYS:
         ax = captured[f"bar_{key}.png"].axes[0]
-        assert ax.get_ylabel() == METRICS[key].label            # e.g. "chattering [N m/s]"
+        assert ax.get_ylabel() == METRICS[key].label  # e.g. "chattering [N m/s]"
         assert ax.get_title().startswith(METRICS[key].name) and "_" not in ax.get_title()
 
 
 def test_panel_letters_never_repeat(captured, runs, tmp_path):
     assert [plots.panel_letter(i) for i in (0, 1, 2, 3, 25, 26, 27)] == [
-        "a", "b", "c", "d", "z", "aa", "ab"]
+        "a",
+        "b",
+        "c",
+        "d",
+        "z",
+        "aa",
+        "ab",
+    ]
     r = next(iter(runs.values()))
     seven = {f"c{i}": dataclasses.replace(r, label=f"c{i}") for i in range(7)}
-    plots._save(plots._fig_velocity(plots._plt(), list(seven.values()), (),
-                                    "fig4_linear_velocity.png", 0, "u", "m/s"), tmp_path / "f4.png")
+    plots._save(
+        plots._fig_velocity(
+            plots._plt(), list(seven.values()), (), "fig4_linear_velocity.png", 0, "u", "m/s"
+        ),
+        tmp_path / "f4.png",
+    )
     letters = [ax.get_title().split(")")[0] + ")" for ax in captured["f4.png"].axes]
     assert letters == [f"({c})" for c in "abcdefg"]
 
@@ -84,15 +97,14 @@ def test_coinciding_curves_get_distinct_styles(captured, runs, tmp_path):
 
 def test_torques_get_a_panel_each_and_a_few_period_zoom(captured, runs, tmp_path):
     pulses = (Pulse(start=0.1, width=0.05, channel="u", amplitude=5.0),)
-    plots._save(plots._fig_torques(plots._plt(), list(runs.values()), pulses),
-                tmp_path / "f6.png")
+    plots._save(plots._fig_torques(plots._plt(), list(runs.values()), pulses), tmp_path / "f6.png")
     fig = captured["f6.png"]
     axes = np.array(fig.axes).reshape(3, 3)
     for row in axes:
-        assert len(row[0].get_lines()) == len(row[1].get_lines()) == 1   # tau_r, tau_l alone
+        assert len(row[0].get_lines()) == len(row[1].get_lines()) == 1  # tau_r, tau_l alone
         assert row[0].get_title().endswith("tau_r") and row[1].get_title().endswith("tau_l")
         t = row[2].get_lines()[0].get_xdata()
-        assert t.size == plots.ZOOM_PERIODS + 1                   # a few control periods
+        assert t.size == plots.ZOOM_PERIODS + 1  # a few control periods
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
     assert labels == ["tau_r", "tau_l", plots.DISTURBANCE]
 
@@ -104,14 +116,20 @@ def test_disturbance_bands_are_in_the_legend(captured, runs, tmp_path):
             continue
         plots._save(fn(plots._plt(), list(runs.values()), pulses, *extra), tmp_path / name)
         fig = captured[name]
-        texts = [t.get_text() for leg in [*fig.legends, *(a.get_legend() for a in fig.axes)]
-                 if leg is not None for t in leg.get_texts()]
+        texts = [
+            t.get_text()
+            for leg in [*fig.legends, *(a.get_legend() for a in fig.axes)]
+            if leg is not None
+            for t in leg.get_texts()
+        ]
         assert texts.count(plots.DISTURBANCE) >= 1, name
 
 
 def test_worst_runs_name_the_metric_and_fill_the_figure(captured, runs, tmp_path):
-    rows = [{"run": 0, "controller": c, **{k: 1.0 for k in METRIC_KEYS}, "status": "ok",
-             "t_stop": None} for c in runs]
+    rows = [
+        {"run": 0, "controller": c, **{k: 1.0 for k in METRIC_KEYS}, "status": "ok", "t_stop": None}
+        for c in runs
+    ]
     worst = {lab: (0, r) for lab, r in runs.items()}
     plots.sweep_figures(rows, worst, tmp_path)
     fig = captured["worst_runs.png"]
@@ -119,7 +137,7 @@ def test_worst_runs_name_the_metric_and_fill_the_figure(captured, runs, tmp_path
     assert len(titles) == 3 and all("RMS e = " in t and " m," in t for t in titles)
     assert "RMS position error" in fig.get_suptitle()
     fig.canvas.draw()
-    for ax in fig.axes:   # equal scales by the data limits: each map fills its cell
+    for ax in fig.axes:  # equal scales by the data limits: each map fills its cell
         full, drawn = ax.get_position(original=True), ax.get_position(original=False)
         assert drawn.width > 0.95 * full.width and drawn.height > 0.95 * full.height
     dist = captured["distributions.png"]
@@ -129,7 +147,7 @@ def test_worst_runs_name_the_metric_and_fill_the_figure(captured, runs, tmp_path
             assert len(med) == 3 and all(ln.get_color() == "k" for ln in med), ax.get_title()
             box = {tuple(p.get_facecolor()[:3]) for p in ax.patches}
             assert (0.0, 0.0, 0.0) not in box  # black medians on coloured boxes
-            assert ax.get_ylabel().endswith("]")       # with its unit
+            assert ax.get_ylabel().endswith("]")  # with its unit
 
 
 def test_ideal_bound_is_a_reference_line_not_a_bar(captured, tmp_path):
@@ -137,7 +155,7 @@ def test_ideal_bound_is_a_reference_line_not_a_bar(captured, tmp_path):
     plots.compare_bar_figures(metrics, tmp_path, references=("kin",))
     fig = captured["bar_iae_u.png"]
     ax = fig.axes[0]
-    assert len(ax.patches) == 4                                  # a, b on two trajectories
+    assert len(ax.patches) == 4  # a, b on two trajectories
     segs = [s for c in ax.collections for s in c.get_segments()]
     assert sorted(round(s[0][1], 6) for s in segs) == [0.1, 0.5]
     labels = [t.get_text() for t in fig.legends[0].get_texts()]

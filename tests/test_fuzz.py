@@ -38,17 +38,88 @@ SEED = 20240604
 SOURCE = "fuzz.toml"
 
 VALUES = [
-    '"text"', '""', "true", "false", "0", "-0", "1", "-1", "3", "5", "7", "2", "0.0", "-0.0",
-    "1e308", "-1e308", "1e400", "-1e400", "1e-308", "5e-324", "1e-320", "nan", "+nan", "-nan",
-    "inf", "+inf", "-inf", "9223372036854775807", "-9223372036854775808",
-    "123456789012345678901234567890", "1" + "0" * 400, "0x7fffffff", "0o17", "0b101", "1_000",
-    "1e5", "1e-9", "[1, 2]", "[]", "{}", "{ a = 1 }", "[[1], [2]]", "1979-05-27T07:32:00Z",
-    "1979-05-27", "07:32:00", '"\u00e9\u4e2d\U0001F600"', "'''multi\nline'''", '"a\\nb"',
-    '"\\u0000"', '"sign"', '"sat"', '"tanh"', '"ntsm"', '"wheel"', '"right"', "3.5", "0.5",
+    '"text"',
+    '""',
+    "true",
+    "false",
+    "0",
+    "-0",
+    "1",
+    "-1",
+    "3",
+    "5",
+    "7",
+    "2",
+    "0.0",
+    "-0.0",
+    "1e308",
+    "-1e308",
+    "1e400",
+    "-1e400",
+    "1e-308",
+    "5e-324",
+    "1e-320",
+    "nan",
+    "+nan",
+    "-nan",
+    "inf",
+    "+inf",
+    "-inf",
+    "9223372036854775807",
+    "-9223372036854775808",
+    "123456789012345678901234567890",
+    "1" + "0" * 400,
+    "0x7fffffff",
+    "0o17",
+    "0b101",
+    "1_000",
+    "1e5",
+    "1e-9",
+    "[1, 2]",
+    "[]",
+    "{}",
+    "{ a = 1 }",
+    "[[1], [2]]",
+    "1979-05-27T07:32:00Z",
+    "1979-05-27",
+    "07:32:00",
+    '"\u00e9\u4e2d\U0001f600"',
+    "'''multi\nline'''",
+    '"a\\nb"',
+    '"\\u0000"',
+    '"sign"',
+    '"sat"',
+    '"tanh"',
+    '"ntsm"',
+    '"wheel"',
+    '"right"',
+    "3.5",
+    "0.5",
 ]
-UNICODE = ["\u00e9", "\u4e2d", "\U0001F600", "\u200b", "\u202e", "\u0301", "\ufeff", "\x00",
-           "\x07", "\x1b", "\u2028", "\x85", "\r", "\t", "\\", '"', "'", "=", "[", "]", "#",
-           "\ud800"]
+UNICODE = [
+    "\u00e9",
+    "\u4e2d",
+    "\U0001f600",
+    "\u200b",
+    "\u202e",
+    "\u0301",
+    "\ufeff",
+    "\x00",
+    "\x07",
+    "\x1b",
+    "\u2028",
+    "\x85",
+    "\r",
+    "\t",
+    "\\",
+    '"',
+    "'",
+    "=",
+    "[",
+    "]",
+    "#",
+    "\ud800",
+]
 
 
 def _key_lines(lines):
@@ -68,70 +139,105 @@ def mutate(rng: np.random.Generator, text: str) -> str:
     lines = text.split("\n")
     op = int(rng.integers(14))
     keys = _key_lines(lines)
-    if op == 0 and len(lines) > 1:                       # delete a line
+    if op == 0 and len(lines) > 1:  # delete a line
         del lines[int(rng.integers(len(lines)))]
-    elif op == 1 and keys:                               # delete a key
+    elif op == 1 and keys:  # delete a key
         del lines[_pick(rng, keys)]
-    elif op in (2, 3) and keys:                          # type swap / odd value
+    elif op in (2, 3) and keys:  # type swap / odd value
         i = _pick(rng, keys)
         key = lines[i].split("=", 1)[0]
         lines[i] = f"{key}= {_pick(rng, VALUES)}"
-    elif op == 4 and keys:                               # huge / tiny / negated numbers
+    elif op == 4 and keys:  # huge / tiny / negated numbers
         i = _pick(rng, keys)
         key, val = lines[i].split("=", 1)
         num = re.search(r"-?\d+(\.\d+)?([eE][-+]?\d+)?", val)
         if num:
             x = float(num.group())
             k = int(rng.integers(-400, 401))
-            new = _pick(rng, [f"{x}e{k}", f"{-x!r}", f"{x * 10.0 ** min(k, 300)!r}",
-                              str(int(rng.integers(-(2**62), 2**62)))])
+            new = _pick(
+                rng,
+                [
+                    f"{x}e{k}",
+                    f"{-x!r}",
+                    f"{x * 10.0 ** min(k, 300)!r}",
+                    str(int(rng.integers(-(2**62), 2**62))),
+                ],
+            )
             lines[i] = f"{key}= {new}"
-    elif op == 5 and keys:                               # random float bit pattern
+    elif op == 5 and keys:  # random float bit pattern
         i = _pick(rng, keys)
         key = lines[i].split("=", 1)[0]
         x = float(np.frombuffer(rng.bytes(8), dtype=np.float64)[0])
         lines[i] = f"{key}= {x!r}"
-    elif op == 6:                                        # unicode / control characters
+    elif op == 6:  # unicode / control characters
         s = "\n".join(lines)
         pos = int(rng.integers(len(s) + 1))
         return s[:pos] + _pick(rng, UNICODE) + s[pos:]
-    elif op == 7:                                        # truncation
+    elif op == 7:  # truncation
         s = "\n".join(lines)
         return s[: int(rng.integers(len(s) + 1))]
-    elif op == 8 and lines:                              # duplicated line or table header
+    elif op == 8 and lines:  # duplicated line or table header
         pool = _pick(rng, [list(range(len(lines))), _header_lines(lines) or [0]])
         i = _pick(rng, pool)
         lines.insert(int(rng.integers(len(lines) + 1)), lines[i])
-    elif op == 9 and keys:                               # renamed key (typo)
+    elif op == 9 and keys:  # renamed key (typo)
         i = _pick(rng, keys)
         key, val = lines[i].split("=", 1)
         k = key.strip()
         if len(k) > 1:
             j = int(rng.integers(len(k)))
-            k = _pick(rng, [k[:j] + k[j + 1:], k[:j] + "x" + k[j:], k.upper(), k + "_"])
+            k = _pick(rng, [k[:j] + k[j + 1 :], k[:j] + "x" + k[j:], k.upper(), k + "_"])
         lines[i] = f"{k} ={val}"
-    elif op == 10:                                       # renamed / broken table header
+    elif op == 10:  # renamed / broken table header
         heads = _header_lines(lines)
         if heads:
             i = _pick(rng, heads)
-            lines[i] = _pick(rng, ["[robt]", "[controllers]", "[controllers.ntsm.extra]",
-                                   "[disturbance.pulses]", "[[robot]]", "[reference]",
-                                   "[controllers.nftsm]", "[[disturbance.pulses]]", "[]",
-                                   "[initial", "[controllers.\"\u00e9\"]"])
-    elif op == 11 and lines:                             # move a line to another table
+            lines[i] = _pick(
+                rng,
+                [
+                    "[robt]",
+                    "[controllers]",
+                    "[controllers.ntsm.extra]",
+                    "[disturbance.pulses]",
+                    "[[robot]]",
+                    "[reference]",
+                    "[controllers.nftsm]",
+                    "[[disturbance.pulses]]",
+                    "[]",
+                    "[initial",
+                    '[controllers."\u00e9"]',
+                ],
+            )
+    elif op == 11 and lines:  # move a line to another table
         i = int(rng.integers(len(lines)))
         ln = lines.pop(i)
         lines.insert(int(rng.integers(len(lines) + 1)), ln)
-    elif op == 12:                                       # random bytes (as latin-1 text)
+    elif op == 12:  # random bytes (as latin-1 text)
         s = "\n".join(lines)
         pos = int(rng.integers(len(s) + 1))
         junk = rng.bytes(int(rng.integers(1, 16))).decode("latin-1")
-        return s[:pos] + junk + s[pos + int(rng.integers(0, 8)):]
-    else:                                                # inject an unknown key or kind
+        return s[:pos] + junk + s[pos + int(rng.integers(0, 8)) :]
+    else:  # inject an unknown key or kind
         pos = int(rng.integers(len(lines) + 1))
-        lines.insert(pos, _pick(rng, ["foo = 1", 'kind = "bar"', "theta = 3.0", "mu = 1.0",
-                                      'kind = "tntsm"', "torque_limit = 0", "p = 9", "q = 7",
-                                      "gamma = 1.0", "d = 0.0", "singular_floor = 0"]))
+        lines.insert(
+            pos,
+            _pick(
+                rng,
+                [
+                    "foo = 1",
+                    'kind = "bar"',
+                    "theta = 3.0",
+                    "mu = 1.0",
+                    'kind = "tntsm"',
+                    "torque_limit = 0",
+                    "p = 9",
+                    "q = 7",
+                    "gamma = 1.0",
+                    "d = 0.0",
+                    "singular_floor = 0",
+                ],
+            ),
+        )
     return "\n".join(lines)
 
 
@@ -260,11 +366,53 @@ def test_fuzz_corpus_is_present():
 # loading and then through the file naming of the outputs (signals_LABEL.npz, paths_NAME.png)
 
 N_NAMES = 2000
-NAME_SEEDS = ["ntsm", "tntsm", "eight", "a.b", "x-1_y", "reference", "..", "../../victim",
-              "/abs/path", "a/b", "a\\b", "a b", ".hidden", "C:", "nul", "CON", "A", "\u00e9",
-              "x" * 64]
-NAME_CHARS = ["/", "\\", ".", "..", "\x00", " ", ":", "*", "?", "\n", "\u202e", "\u00e9",
-              "\U0001F600", "\u2028", "~", "$", "-", "_", "a", "Z", "9", "%2e", "\t", "'"]
+NAME_SEEDS = [
+    "ntsm",
+    "tntsm",
+    "eight",
+    "a.b",
+    "x-1_y",
+    "reference",
+    "..",
+    "../../victim",
+    "/abs/path",
+    "a/b",
+    "a\\b",
+    "a b",
+    ".hidden",
+    "C:",
+    "nul",
+    "CON",
+    "A",
+    "\u00e9",
+    "x" * 64,
+]
+NAME_CHARS = [
+    "/",
+    "\\",
+    ".",
+    "..",
+    "\x00",
+    " ",
+    ":",
+    "*",
+    "?",
+    "\n",
+    "\u202e",
+    "\u00e9",
+    "\U0001f600",
+    "\u2028",
+    "~",
+    "$",
+    "-",
+    "_",
+    "a",
+    "Z",
+    "9",
+    "%2e",
+    "\t",
+    "'",
+]
 
 
 def mutate_name(rng: np.random.Generator) -> str:
@@ -274,7 +422,7 @@ def mutate_name(rng: np.random.Generator) -> str:
         if op == 0:
             name = name[:pos] + _pick(rng, NAME_CHARS) + name[pos:]
         elif op == 1 and name:
-            name = name[:pos] + name[pos + 1:]
+            name = name[:pos] + name[pos + 1 :]
         elif op == 2:
             name = name.swapcase()
         elif op == 3:
@@ -293,8 +441,13 @@ def _toml_string(s: str) -> str:
 
 def _fake_result(label: str) -> Result:
     t = np.linspace(0.0, 0.01, 11)
-    return Result(t=t, data=np.zeros((t.size, len(SIGNAL_COLUMNS))), ref=np.zeros((t.size, 9)),
-                  controller="ntsm", label=label)
+    return Result(
+        t=t,
+        data=np.zeros((t.size, len(SIGNAL_COLUMNS))),
+        ref=np.zeros((t.size, 9)),
+        controller="ntsm",
+        label=label,
+    )
 
 
 def test_fuzz_names_never_write_outside_the_output_folder(tmp_path):
@@ -304,11 +457,14 @@ def test_fuzz_names_never_write_outside_the_output_folder(tmp_path):
     counts = {"ok": 0, "error": 0}
     unexpected = []
     for k in range(N_NAMES):
-        label, traj, name = (mutate_name(rng) if rng.random() < 0.5 else safe
-                             for safe in ("ntsm", "eight", "x"))
-        text = (f"name = {_toml_string(name)}\nfinal_time = 0.01\n"
-                f"[controllers.{_toml_string(label)}]\nkind = \"ntsm\"\n"
-                f"[trajectories.{_toml_string(traj)}]\nkind = \"line\"\n")
+        label, traj, name = (
+            mutate_name(rng) if rng.random() < 0.5 else safe for safe in ("ntsm", "eight", "x")
+        )
+        text = (
+            f"name = {_toml_string(name)}\nfinal_time = 0.01\n"
+            f'[controllers.{_toml_string(label)}]\nkind = "ntsm"\n'
+            f'[trajectories.{_toml_string(traj)}]\nkind = "line"\n'
+        )
         out = root / "o"
         try:
             try:
@@ -318,8 +474,9 @@ def test_fuzz_names_never_write_outside_the_output_folder(tmp_path):
                 counts["error"] += 1
                 continue
             counts["ok"] += 1
-            files = write_run_outputs(sc, {lab: _fake_result(lab) for lab in sc.controllers},
-                                      out, signals=True)
+            files = write_run_outputs(
+                sc, {lab: _fake_result(lab) for lab in sc.controllers}, out, signals=True
+            )
             files += [out / f"paths_{slug(n)}.png" for n in sc.trajectories]
             for f in files:
                 assert f.resolve().parent == out.resolve(), f
@@ -338,50 +495,86 @@ def test_fuzz_names_never_write_outside_the_output_folder(tmp_path):
 # CSV path files: mutated copies of a valid file either load or raise one-line ValueErrors
 
 N_CSV = 2000
-CSV_BASE = "t,x,y\n" + "".join(f"{i},{0.2 * i:.6f},{0.5 + 0.1 * math.sin(i):.6f}\n"
-                               for i in range(12))
-CSV_VALUES = ["nan", "inf", "-inf", "", " ", "1e999", "-0", "0x10", "1_0", "abc", '"1"', '"',
-              "1,2", "\x00", "\u00e9", "1e-320", "5e-324", "#", "t", "\ufeff1", "1.5.2", "--1"]
+CSV_BASE = "t,x,y\n" + "".join(
+    f"{i},{0.2 * i:.6f},{0.5 + 0.1 * math.sin(i):.6f}\n" for i in range(12)
+)
+CSV_VALUES = [
+    "nan",
+    "inf",
+    "-inf",
+    "",
+    " ",
+    "1e999",
+    "-0",
+    "0x10",
+    "1_0",
+    "abc",
+    '"1"',
+    '"',
+    "1,2",
+    "\x00",
+    "\u00e9",
+    "1e-320",
+    "5e-324",
+    "#",
+    "t",
+    "\ufeff1",
+    "1.5.2",
+    "--1",
+]
 
 
 def mutate_csv(rng: np.random.Generator, raw: bytes) -> bytes:
     """One random mutation of CSV bytes (invalid UTF-8 passes through as it is)."""
     lines = raw.decode("utf-8", "surrogateescape").split("\n")
     op = int(rng.integers(10))
-    if op == 0 and len(lines) > 1:                       # delete a line (maybe the header)
+    if op == 0 and len(lines) > 1:  # delete a line (maybe the header)
         del lines[int(rng.integers(len(lines)))]
-    elif op == 1:                                        # a cell swapped for an odd value
+    elif op == 1:  # a cell swapped for an odd value
         i = int(rng.integers(len(lines)))
         cells = lines[i].split(",")
         cells[int(rng.integers(len(cells)))] = _pick(rng, CSV_VALUES)
         lines[i] = ",".join(cells)
-    elif op == 2:                                        # duplicated or moved line
+    elif op == 2:  # duplicated or moved line
         i, j = int(rng.integers(len(lines))), int(rng.integers(len(lines) + 1))
         lines.insert(j, lines[i] if rng.random() < 0.5 else lines.pop(i))
-    elif op == 3:                                        # ragged rows
+    elif op == 3:  # ragged rows
         i = int(rng.integers(len(lines)))
         lines[i] = lines[i] + ",1" if rng.random() < 0.5 else lines[i].rsplit(",", 1)[0]
-    elif op == 4:                                        # header variants
-        lines[0] = _pick(rng, ["x,y,t", "T, X, Y", "t,x", "t,t,x,y", "a,b,c", "# t,x,y",
-                               "\ufefft,x,y", "t;x;y", '"t","x","y"', ""])
-    elif op == 5:                                        # truncation
+    elif op == 4:  # header variants
+        lines[0] = _pick(
+            rng,
+            [
+                "x,y,t",
+                "T, X, Y",
+                "t,x",
+                "t,t,x,y",
+                "a,b,c",
+                "# t,x,y",
+                "\ufefft,x,y",
+                "t;x;y",
+                '"t","x","y"',
+                "",
+            ],
+        )
+    elif op == 5:  # truncation
         s = "\n".join(lines)
         return s[: int(rng.integers(len(s) + 1))].encode("utf-8", "surrogateescape")
-    elif op == 6:                                        # random bytes (invalid UTF-8 too)
+    elif op == 6:  # random bytes (invalid UTF-8 too)
         b = "\n".join(lines).encode("utf-8", "surrogateescape")
         pos = int(rng.integers(len(b) + 1))
         return b[:pos] + rng.bytes(int(rng.integers(1, 12))) + b[pos:]
-    elif op == 7:                                        # line endings and a BOM
+    elif op == 7:  # line endings and a BOM
         s = "\n".join(lines).replace("\n", _pick(rng, ["\r\n", "\r", "\n\n", "\u2028"]))
         bom = b"\xef\xbb\xbf" if rng.random() < 0.5 else b""
         return bom + s.encode("utf-8", "surrogateescape")
-    elif op == 8:                                        # a huge field, now and then
+    elif op == 8:  # a huge field, now and then
         if rng.random() < 0.05 and len(lines) > 1:
             i = 1 + int(rng.integers(len(lines) - 1))
             lines[i] = lines[i] + "1" * 140_000
         else:
-            lines = lines[:1] + lines[1:][::-1]           # decreasing times
-    else:                                                # an unterminated quote
+            lines = lines[:1] + lines[1:][::-1]  # decreasing times
+    else:  # an unterminated quote
         i = int(rng.integers(len(lines)))
         lines[i] = '"' + lines[i]
     return "\n".join(lines).encode("utf-8", "surrogateescape")
@@ -419,8 +612,10 @@ def test_fuzz_csv_sample_through_the_scenario_loader(tmp_path):
     scenario file first."""
     rng = np.random.default_rng(SEED + 4)
     s = tmp_path / "s.toml"
-    s.write_text('name = "x"\nfinal_time = 5.0\n[controllers.ntsm]\n'
-                 '[trajectories.logged]\nkind = "csv"\nfile = "p.csv"\n')
+    s.write_text(
+        'name = "x"\nfinal_time = 5.0\n[controllers.ntsm]\n'
+        '[trajectories.logged]\nkind = "csv"\nfile = "p.csv"\n'
+    )
     for _ in range(100):
         raw = CSV_BASE.encode()
         for _ in range(int(rng.integers(1, 4))):
@@ -444,27 +639,56 @@ def _npz_bytes(arrays: dict, compressed: bool) -> bytes:
 def _npz_arrays(rng: np.random.Generator) -> dict:
     n = int(rng.integers(2, 6))
     header = {"controller": "ntsm", "label": "ntsm", "status": "ok", "t_stop": None, "meta": {}}
-    arrays = {"t": np.linspace(0.0, 1.0, n), "data": np.zeros((n, len(SIGNAL_COLUMNS))),
-              "ref": np.zeros((n, 9))}
+    arrays = {
+        "t": np.linspace(0.0, 1.0, n),
+        "data": np.zeros((n, len(SIGNAL_COLUMNS))),
+        "ref": np.zeros((n, 9)),
+    }
     op = int(rng.integers(8))
     key = _pick(rng, ["t", "data", "ref"])
-    if op == 0:                                          # another dtype
-        arrays[key] = arrays[key].astype(_pick(rng, [np.int64, np.float32, ">f8", np.complex128,
-                                                     bool, "U3"]))
-    elif op == 1:                                        # another shape
+    if op == 0:  # another dtype
+        arrays[key] = arrays[key].astype(
+            _pick(rng, [np.int64, np.float32, ">f8", np.complex128, bool, "U3"])
+        )
+    elif op == 1:  # another shape
         arrays[key] = np.zeros(_pick(rng, [(n,), (n, 3), (n + 1, 27), (0,), (n, 27, 1), ()]))
-    elif op == 2:                                        # header values and keys
+    elif op == 2:  # header values and keys
         k = _pick(rng, [*header, "foo"])
-        header[k] = _pick(rng, [1, None, "x", [], {}, 1e308, True, "diverged", {"robot": 1},
-                                {"robot": {"d": -1}}, {"true_d": "x"}])
-    elif op == 3:                                        # header of another type
-        return {**arrays, "header": _pick(rng, [np.arange(3), np.array(b"{}"), np.array(["{}"]),
-                                               np.array("[" * 5000), np.array('"x"')])}
-    elif op == 4 and rng.random() < 0.5:                 # a missing or an extra member
+        header[k] = _pick(
+            rng,
+            [
+                1,
+                None,
+                "x",
+                [],
+                {},
+                1e308,
+                True,
+                "diverged",
+                {"robot": 1},
+                {"robot": {"d": -1}},
+                {"true_d": "x"},
+            ],
+        )
+    elif op == 3:  # header of another type
+        return {
+            **arrays,
+            "header": _pick(
+                rng,
+                [
+                    np.arange(3),
+                    np.array(b"{}"),
+                    np.array(["{}"]),
+                    np.array("[" * 5000),
+                    np.array('"x"'),
+                ],
+            ),
+        }
+    elif op == 4 and rng.random() < 0.5:  # a missing or an extra member
         arrays.pop(key)
     elif op == 4:
         arrays["extra"] = np.zeros(3)
-    elif op == 5:                                        # non-finite or unordered times
+    elif op == 5:  # non-finite or unordered times
         arrays["t"] = arrays["t"][::-1].copy() if rng.random() < 0.5 else np.full(n, np.nan)
     return {**arrays, "header": np.array(json.dumps(header))}
 
@@ -473,17 +697,28 @@ def mutate_npz(rng: np.random.Generator) -> bytes:
     raw = _npz_bytes(_npz_arrays(rng), compressed=bool(rng.random() < 0.5))
     for _ in range(int(rng.integers(0, 3))):
         op, pos = int(rng.integers(5)), int(rng.integers(len(raw) + 1))
-        if op == 0:                                      # flipped bytes
-            raw = raw[:pos] + rng.bytes(int(rng.integers(1, 4))) + raw[pos + 3:]
-        elif op == 1:                                    # truncation
+        if op == 0:  # flipped bytes
+            raw = raw[:pos] + rng.bytes(int(rng.integers(1, 4))) + raw[pos + 3 :]
+        elif op == 1:  # truncation
             raw = raw[:pos]
-        elif op == 2:                                    # inserted junk
+        elif op == 2:  # inserted junk
             raw = raw[:pos] + rng.bytes(int(rng.integers(1, 64))) + raw[pos:]
-        elif op == 3:                                    # a shape in an .npy header changed
-            raw = raw.replace(b"'shape': (", _pick(rng, [b"'shape': (40000000", b"'shape': (-",
-                                                         b"'shape': (1e3", b"'shape': ((",
-                                                         b"'shape': (9" * 2]), 1)
-        else:                                            # another file altogether
+        elif op == 3:  # a shape in an .npy header changed
+            raw = raw.replace(
+                b"'shape': (",
+                _pick(
+                    rng,
+                    [
+                        b"'shape': (40000000",
+                        b"'shape': (-",
+                        b"'shape': (1e3",
+                        b"'shape': ((",
+                        b"'shape': (9" * 2,
+                    ],
+                ),
+                1,
+            )
+        else:  # another file altogether
             raw = _pick(rng, [b"", b"PK\x05\x06" + bytes(18), raw[::-1], b"\x93NUMPY" + raw])
     return raw
 

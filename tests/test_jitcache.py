@@ -23,8 +23,14 @@ CTC_LINE = "return eps2 + (kp / kd) * eps1, kd * eps2 + kp * eps1, z"
 
 
 def _probe(pkg_parent: Path, env: dict) -> list[str]:
-    out = subprocess.run([sys.executable, "-c", PROBE], env={**env, "PYTHONPATH": str(pkg_parent)},
-                         capture_output=True, text=True, timeout=600, cwd=pkg_parent)
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE],
+        env={**env, "PYTHONPATH": str(pkg_parent)},
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=pkg_parent,
+    )
     assert out.returncode == 0, out.stderr
     return out.stdout.split()
 
@@ -39,12 +45,15 @@ def test_editing_a_law_in_a_copy_of_the_package_recompiles(tmp_path):
     text = smc.read_text()
     assert CTC_LINE in text
     # the CTC law now commands no acceleration: different torques
-    smc.write_text(text.replace(CTC_LINE, CTC_LINE.replace("kd * eps2 + kp * eps1",
-                                                           "0.0 * (kd * eps2 + kp * eps1)")))
+    smc.write_text(
+        text.replace(
+            CTC_LINE, CTC_LINE.replace("kd * eps2 + kp * eps1", "0.0 * (kd * eps2 + kp * eps1)")
+        )
+    )
     after = _probe(tmp_path, env)
-    assert before[0] != after[0]                     # another cache folder ...
-    assert before[1] != after[1]                     # ... and the edited law's torques
-    assert after[2] == "False"                       # the compiled overload is in memory
+    assert before[0] != after[0]  # another cache folder ...
+    assert before[1] != after[1]  # ... and the edited law's torques
+    assert after[2] == "False"  # the compiled overload is in memory
     assert not (pkg / "__pycache__").exists() or not list((pkg / "__pycache__").glob("*.nbi"))
 
 
@@ -70,13 +79,16 @@ def test_the_package_kernels_are_cached_outside_the_source_tree():
 
 def test_hash_follows_code_not_comments_or_docstrings(tmp_path):
     pkg = tmp_path / "smctrack"
-    shutil.copytree(Path(smctrack.__file__).parent, pkg,
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(
+        Path(smctrack.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__")
+    )
     base = jitcache.kernel_hash(pkg)
     smc = pkg / "smc.py"
     text = smc.read_text()
-    smc.write_text(text.replace('"""One channel of any registered law', '"""One channel (edited)')
-                   + "\n# a comment\n")
+    smc.write_text(
+        text.replace('"""One channel of any registered law', '"""One channel (edited)')
+        + "\n# a comment\n"
+    )
     assert jitcache.kernel_hash(pkg) == base
     smc.write_text(text.replace(CTC_LINE, CTC_LINE.replace("kp * eps1, z", "kp * eps1 * 2, z")))
     assert jitcache.kernel_hash(pkg) != base

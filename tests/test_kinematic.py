@@ -75,8 +75,12 @@ def _lyapunov(sol, ref_at, ts):
         z = sol.sol(t)
         e1, e2, e3 = _errors(ref_at(t), z)
         dt = D - z[3]
-        L.append(0.5 * (e1 + D * (1 - np.cos(e3))) ** 2 + 0.5 * (e2 - D * np.sin(e3)) ** 2
-                 + (1 - np.cos(e3)) + 0.5 * dt**2)
+        L.append(
+            0.5 * (e1 + D * (1 - np.cos(e3))) ** 2
+            + 0.5 * (e2 - D * np.sin(e3)) ** 2
+            + (1 - np.cos(e3))
+            + 0.5 * dt**2
+        )
     return np.array(L)
 
 
@@ -116,6 +120,7 @@ def test_analytic_vd_dot_matches_finite_differences():
     sol, ref_at = _closed_kinematic_loop(6.0, g, ideal=False)
     h = 1e-4
     for t in (1.0, 2.3, 4.7):
+
         def vd(tt):
             z = sol.sol(tt)
             u = 0.0

@@ -16,7 +16,7 @@ def test_iae_of_sine_is_four_over_two_pi():
 
 def test_held_square_integral_is_exact():
     t = np.linspace(0, 3, 301)
-    x = np.where(t < 1, 2.0, -3.0)        # 2 on [0, 1), -3 on [1, 3)
+    x = np.where(t < 1, 2.0, -3.0)  # 2 on [0, 1), -3 on [1, 3)
     assert integral_square_held(t, x) == pytest.approx(4 * 1 + 9 * 2, rel=1e-12)
 
 
@@ -65,17 +65,27 @@ def test_torque_limit_bounds_the_command_and_both_peaks_are_reported(paper):
     m = compute_metrics(r)
     assert m["status"] == "saturated"
     assert m["peak_abs_torque_command"] == pytest.approx(30.0, rel=1e-12)
-    assert m["peak_abs_torque"] > 30.0          # the motor current overshoots the command
+    assert m["peak_abs_torque"] > 30.0  # the motor current overshoots the command
     # without a motor the applied torque is the (limited) command
-    plain = compute_metrics(simulate(paper.with_changes(
-        final_time=0.3, control={"torque_limit": 20.0}).setups(["ntsm"])[0]))
+    plain = compute_metrics(
+        simulate(
+            paper.with_changes(final_time=0.3, control={"torque_limit": 20.0}).setups(["ntsm"])[0]
+        )
+    )
     assert plain["peak_abs_torque_command"] == plain["peak_abs_torque"] == pytest.approx(20.0)
 
 
-@pytest.mark.parametrize("limit,needle", [
-    (30.0, "hit the torque limit (30 N m) during the run (control.torque_limit bounds the "
-           "commanded torque: peak commanded 30 N m, peak applied 30."),
-    (None, "the motor voltage reached motor.v_max (24 V) during the run")])
+@pytest.mark.parametrize(
+    "limit,needle",
+    [
+        (
+            30.0,
+            "hit the torque limit (30 N m) during the run (control.torque_limit bounds the "
+            "commanded torque: peak commanded 30 N m, peak applied 30.",
+        ),
+        (None, "the motor voltage reached motor.v_max (24 V) during the run"),
+    ],
+)
 def test_cli_says_which_limit_a_saturated_run_hit(tmp_path, limit, needle):
     from click.testing import CliRunner
 
@@ -84,7 +94,8 @@ def test_cli_says_which_limit_a_saturated_run_hit(tmp_path, limit, needle):
 
     f = tmp_path / "s.toml"
     f.write_text(dump_scenario(_realistic(control={"torque_limit": limit})))
-    res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(tmp_path / "o"),
-                                    "--no-figures"])
+    res = CliRunner().invoke(
+        main, ["simulate", str(f), "--out", str(tmp_path / "o"), "--no-figures"]
+    )
     assert res.exit_code == 0, res.output
     assert f"warning: ntsm: {needle}" in res.output

@@ -38,9 +38,11 @@ def short(paper, tmp_path):
 def sweep_file(paper, tmp_path):
     from test_sweep import SWEEP
 
-    sc = paper.with_changes(final_time=0.3, disturbance={"pulses": [
-        {"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 10.0}]},
-        controllers={"ntsm": paper.controllers["ntsm"].model_dump()})
+    sc = paper.with_changes(
+        final_time=0.3,
+        disturbance={"pulses": [{"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 10.0}]},
+        controllers={"ntsm": paper.controllers["ntsm"].model_dump()},
+    )
     f = tmp_path / "sweep.toml"
     f.write_text(dump_scenario(sc) + SWEEP)
     return f
@@ -64,8 +66,8 @@ def _manifest(out: Path) -> dict:
 
 # -- ownership and --overwrite ----------------------------------------------------------------
 
-def test_simulate_refuses_another_jobs_folder_and_overwrite_removes_only_its_files(short,
-                                                                                  tmp_path):
+
+def test_simulate_refuses_another_jobs_folder_and_overwrite_removes_only_its_files(short, tmp_path):
     out = tmp_path / "o"
     assert _run("simulate", short, "--out", out).exit_code == 0
     pngs = sorted(p.name for p in out.glob("*.png"))
@@ -76,9 +78,11 @@ def test_simulate_refuses_another_jobs_folder_and_overwrite_removes_only_its_fil
     # another job (no figures this time) into the same folder: refused, nothing touched
     res = _run("simulate", short, "--out", out, "--no-figures")
     assert res.exit_code == 2
-    assert _errors(res) == [f"error: {out}: holds 1 file(s) smctrack did not write (e.g. "
-                            "my_notes.txt); use --overwrite to write into it anyway or choose "
-                            "another --out"]
+    assert _errors(res) == [
+        f"error: {out}: holds 1 file(s) smctrack did not write (e.g. "
+        "my_notes.txt); use --overwrite to write into it anyway or choose "
+        "another --out"
+    ]
     assert sorted(p.name for p in out.glob("*.png")) == pngs
     (out / "my_notes.txt").unlink()
     res = _run("simulate", short, "--out", out, "--no-figures")
@@ -126,22 +130,34 @@ def test_sweep_never_deletes_another_sweeps_chunks(sweep_file, tmp_path):
 
 # -- the lock -----------------------------------------------------------------------------------
 
+
 def test_second_writer_gets_the_holders_pid(short, tmp_path):
     out = tmp_path / "o"
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            textwrap.dedent(f"""
         import sys, time
         from smctrack.outdir import output_folder
         with output_folder({str(out)!r}, "sweep", "job"):
             print("locked", flush=True)
             time.sleep(60)
-        """)], stdout=subprocess.PIPE, text=True, env=_env())
+        """),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=_env(),
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         res = _run("simulate", short, "--out", out, "--no-figures")
         assert res.exit_code == 2
-        assert _errors(res) == [f"error: {out}: in use by another smctrack command (pid "
-                                f"{holder.pid}, smctrack sweep); wait for it to finish or choose "
-                                "another --out"]
+        assert _errors(res) == [
+            f"error: {out}: in use by another smctrack command (pid "
+            f"{holder.pid}, smctrack sweep); wait for it to finish or choose "
+            "another --out"
+        ]
         with pytest.raises(OutputBusy), output_folder(out, "simulate", "x"):
             pass
     finally:
@@ -152,6 +168,7 @@ def test_second_writer_gets_the_holders_pid(short, tmp_path):
 
 
 # -- completeness ---------------------------------------------------------------------------
+
 
 def test_interrupted_reproduce_is_marked_incomplete(short, tmp_path, monkeypatch):
     from smctrack import report
@@ -197,8 +214,10 @@ def test_killed_job_files_stay_known(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], env=_env(), check=False)
     assert proc.returncode == -9
     assert (out / MARKER_NAME).is_file()
-    with pytest.raises(OutputNotEmpty, match="another `smctrack sweep` job"), \
-            output_folder(out, "sweep", "J2"):
+    with (
+        pytest.raises(OutputNotEmpty, match="another `smctrack sweep` job"),
+        output_folder(out, "sweep", "J2"),
+    ):
         pass
     with output_folder(out, "sweep", "J1", resume=True) as o:
         assert o.kept == ["chunks/c0.csv"]
@@ -208,14 +227,20 @@ def test_killed_job_files_stay_known(tmp_path):
 
 # -- confinement ----------------------------------------------------------------------------
 
+
 def test_writes_outside_the_open_folder_are_refused(tmp_path):
     out = tmp_path / "o"
     (tmp_path / "elsewhere").mkdir()
     (out / "link").parent.mkdir()
     (out / "link").symlink_to(tmp_path / "elsewhere")
     with output_folder(out, "simulate", "j", overwrite=True):
-        for bad in (out / ".." / "victim", tmp_path / "victim", out / "link" / "x",
-                    out / MANIFEST_NAME, out):
+        for bad in (
+            out / ".." / "victim",
+            tmp_path / "victim",
+            out / "link" / "x",
+            out / MANIFEST_NAME,
+            out,
+        ):
             with pytest.raises(UnsafePath):
                 atomic_write_text(bad, "x")
         atomic_write_text(out / "sub" / "ok.txt", "fine")
@@ -234,14 +259,32 @@ def test_npz_result_save_outside_the_folder_is_refused(paper, tmp_path):
 
 # -- signals ------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("sig,code,word", [(signal.SIGINT, 130, "interrupted"),
-                                           (signal.SIGTERM, 143, "terminated")])
+
+@pytest.mark.parametrize(
+    "sig,code,word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
 def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word):
     out = tmp_path / "s"
-    proc = subprocess.Popen([sys.executable, "-m", "smctrack.cli", "sweep", str(sweep_file),
-                             "--out", str(out), "--runs", "4000", "--chunk-size", "4",
-                             "--no-figures"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                            text=True, env=_env())
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "smctrack.cli",
+            "sweep",
+            str(sweep_file),
+            "--out",
+            str(out),
+            "--runs",
+            "4000",
+            "--chunk-size",
+            "4",
+            "--no-figures",
+        ],
+        stderr=subprocess.PIPE,
+        stdout=subprocess.DEVNULL,
+        text=True,
+        env=_env(),
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and len(list(out.glob("chunks/chunk_*.json"))) < 2:
         time.sleep(0.05)
@@ -250,13 +293,24 @@ def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word)
     assert proc.returncode == code, err
     last = err.strip().splitlines()[-1]
     assert last.startswith(f"{word}: kept ") and last.endswith(
-        " of 1000 chunks; rerun with --resume to finish"), last
+        " of 1000 chunks; rerun with --resume to finish"
+    ), last
     kept = int(last.split()[2])
     # chunks with their manifests (a chunk written just before the signal may lack its own)
     assert kept >= 2 and kept == len(list(out.glob("chunks/chunk_*.json")))
     assert (out / MARKER_NAME).is_file() and "Traceback" not in err
-    res = _run("sweep", sweep_file, "--out", out, "--runs", 4000, "--chunk-size", 4,
-               "--no-figures", "--resume")
+    res = _run(
+        "sweep",
+        sweep_file,
+        "--out",
+        out,
+        "--runs",
+        4000,
+        "--chunk-size",
+        4,
+        "--no-figures",
+        "--resume",
+    )
     assert res.exit_code == 0, res.output
     assert f"kept {kept} of 1000 chunks" in res.output
     assert not (out / MARKER_NAME).exists()
@@ -304,8 +358,9 @@ def test_a_forked_child_does_not_keep_the_folder_locked(tmp_path):
             print(child, flush=True)
             os.kill(os.getpid(), 9)
         """)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
-                            env=_env())
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=_env()
+    )
     child = int(proc.stdout.readline())
     proc.wait()
     try:
@@ -316,8 +371,7 @@ def test_a_forked_child_does_not_keep_the_folder_locked(tmp_path):
         os.kill(child, signal.SIGKILL)
 
 
-def test_files_accepted_with_overwrite_stay_accepted_for_reruns_and_resume(sweep_file,
-                                                                            tmp_path):
+def test_files_accepted_with_overwrite_stay_accepted_for_reruns_and_resume(sweep_file, tmp_path):
     out = tmp_path / "s"
     out.mkdir()
     (out / "notes.txt").write_text("mine")

@@ -39,16 +39,40 @@ def fl(lo, hi):
 
 
 robots = st.builds(
-    RobotParams, b=fl(0.1, 2.0), d=fl(0.05, 1.0), r=fl(0.05, 0.5), m_c=fl(1.0, 100.0),
-    m_w=fl(0.0, 5.0), I_c=fl(0.1, 50.0), I_w=fl(0.0, 0.1), I_m=fl(0.0, 0.05))
-uncertainties = st.builds(Uncertainty, m_c=fl(0.5, 2.0), m_w=fl(0.5, 2.0), I_c=fl(0.5, 2.0),
-                          I_w=fl(0.5, 2.0), I_m=fl(0.5, 2.0))
-references = st.builds(Sinusoid, a=fl(0.05, 1.0), x0=fl(-2.0, 2.0), y0=fl(-2.0, 2.0),
-                       amplitude=fl(0.0, 1.0), omega=fl(0.0, 2.0))
-kinematics = st.builds(KinematicGains, k1=fl(0.01, 5.0), k2=fl(0.01, 5.0),
-                       adaptation_gain=fl(0.0, 5.0), dhat0=fl(-1.0, 1.0))
-poses = st.tuples(fl(-3.0, 3.0), fl(-3.0, 3.0), fl(-math.pi, math.pi), fl(-1.0, 1.0),
-                  fl(-1.0, 1.0))
+    RobotParams,
+    b=fl(0.1, 2.0),
+    d=fl(0.05, 1.0),
+    r=fl(0.05, 0.5),
+    m_c=fl(1.0, 100.0),
+    m_w=fl(0.0, 5.0),
+    I_c=fl(0.1, 50.0),
+    I_w=fl(0.0, 0.1),
+    I_m=fl(0.0, 0.05),
+)
+uncertainties = st.builds(
+    Uncertainty,
+    m_c=fl(0.5, 2.0),
+    m_w=fl(0.5, 2.0),
+    I_c=fl(0.5, 2.0),
+    I_w=fl(0.5, 2.0),
+    I_m=fl(0.5, 2.0),
+)
+references = st.builds(
+    Sinusoid,
+    a=fl(0.05, 1.0),
+    x0=fl(-2.0, 2.0),
+    y0=fl(-2.0, 2.0),
+    amplitude=fl(0.0, 1.0),
+    omega=fl(0.0, 2.0),
+)
+kinematics = st.builds(
+    KinematicGains,
+    k1=fl(0.01, 5.0),
+    k2=fl(0.01, 5.0),
+    adaptation_gain=fl(0.0, 5.0),
+    dhat0=fl(-1.0, 1.0),
+)
+poses = st.tuples(fl(-3.0, 3.0), fl(-3.0, 3.0), fl(-math.pi, math.pi), fl(-1.0, 1.0), fl(-1.0, 1.0))
 limits = st.one_of(st.none(), fl(0.5, 200.0))
 
 
@@ -65,21 +89,37 @@ def _forward_reference(ref, t, d):
 def gains(draw):
     """Gains shared by every law, plus the extra ones of NFTSM and T-NTSM."""
     p, q = draw(st.sampled_from(ODD_PAIRS))
-    common = dict(eta=draw(fl(0.1, 100.0)), kappa=draw(fl(0.0, 100.0)), lam=draw(fl(0.1, 50.0)),
-                  p=p, q=q, switching=draw(st.sampled_from(["sign", "sat", "tanh"])),
-                  boundary_layer=draw(fl(0.01, 5.0)))
-    extra = {"nftsm": dict(mu=draw(fl(0.0, 50.0)), gamma=p / q + draw(fl(0.05, 2.0))),
-             "tntsm": dict(theta=draw(fl(0.1, 50.0)), singular_floor=draw(fl(1e-6, 1e-1)))}
+    common = dict(
+        eta=draw(fl(0.1, 100.0)),
+        kappa=draw(fl(0.0, 100.0)),
+        lam=draw(fl(0.1, 50.0)),
+        p=p,
+        q=q,
+        switching=draw(st.sampled_from(["sign", "sat", "tanh"])),
+        boundary_layer=draw(fl(0.01, 5.0)),
+    )
+    extra = {
+        "nftsm": dict(mu=draw(fl(0.0, 50.0)), gamma=p / q + draw(fl(0.05, 2.0))),
+        "tntsm": dict(theta=draw(fl(0.1, 50.0)), singular_floor=draw(fl(1e-6, 1e-1))),
+    }
     baseline = {
         "ctc": dict(kp=draw(fl(0.1, 400.0)), kd=draw(fl(0.1, 50.0))),
-        "lsmc": dict(c=draw(fl(0.1, 20.0)), eta=common["eta"], kappa=common["kappa"],
-                     switching=common["switching"], boundary_layer=common["boundary_layer"]),
+        "lsmc": dict(
+            c=draw(fl(0.1, 20.0)),
+            eta=common["eta"],
+            kappa=common["kappa"],
+            switching=common["switching"],
+            boundary_layer=common["boundary_layer"],
+        ),
         "sta": dict(c=draw(fl(0.1, 20.0)), k1=draw(fl(0.1, 20.0)), k2=draw(fl(0.1, 50.0))),
         "kinematic": {},
     }
-    return {name: spec.params(**baseline[name]) if name in baseline
-            else spec.params(**common, **extra.get(name, {}))
-            for name, spec in CONTROLLERS.items()}
+    return {
+        name: spec.params(**baseline[name])
+        if name in baseline
+        else spec.params(**common, **extra.get(name, {}))
+        for name, spec in CONTROLLERS.items()
+    }
 
 
 # --------------------------------------------------------------------------------------------
@@ -87,11 +127,21 @@ def gains(draw):
 
 
 @PROPERTY
-@given(robot=robots, kin=kinematics, ctrl=gains(), ref=references, pose=poses,
-       eps1=st.tuples(fl(-5.0, 5.0), fl(-5.0, 5.0)), t=fl(0.0, 3.0), limit=limits,
-       first=st.booleans(), exact=st.booleans())
-def test_every_controller_step_gives_finite_torques_within_limits(robot, kin, ctrl, ref, pose,
-                                                                  eps1, t, limit, first, exact):
+@given(
+    robot=robots,
+    kin=kinematics,
+    ctrl=gains(),
+    ref=references,
+    pose=poses,
+    eps1=st.tuples(fl(-5.0, 5.0), fl(-5.0, 5.0)),
+    t=fl(0.0, 3.0),
+    limit=limits,
+    first=st.booleans(),
+    exact=st.booleans(),
+)
+def test_every_controller_step_gives_finite_torques_within_limits(
+    robot, kin, ctrl, ref, pose, eps1, t, limit, first, exact
+):
     """TrackingController.step: finite torques for any valid input; |tau| <= limit when set.
 
     ``exact`` puts the plant on the reference velocity's command so that eps2 = 0 exactly in the
@@ -122,17 +172,34 @@ def test_every_controller_step_gives_finite_torques_within_limits(robot, kin, ct
 
 
 @PROPERTY
-@given(robot=robots, unc=uncertainties, kin=kinematics, ctrl=gains(), ref=references,
-       pose=poses, limit=limits, steps=st.integers(20, 50))
-def test_every_controller_short_run_is_finite_and_within_limits(robot, unc, kin, ctrl, ref, pose,
-                                                                limit, steps):
+@given(
+    robot=robots,
+    unc=uncertainties,
+    kin=kinematics,
+    ctrl=gains(),
+    ref=references,
+    pose=poses,
+    limit=limits,
+    steps=st.integers(20, 50),
+)
+def test_every_controller_short_run_is_finite_and_within_limits(
+    robot, unc, kin, ctrl, ref, pose, limit, steps
+):
     h = 1e-3
     t = np.arange(steps + 1) * h
     samples = _forward_reference(ref, t, robot.d)
     for name, params in ctrl.items():
-        setup = Setup(controller=params, robot=robot, uncertainty=unc, reference=samples,
-                      kinematic=kin, initial=pose, period=h, final_time=steps * h,
-                      torque_limit=limit)
+        setup = Setup(
+            controller=params,
+            robot=robot,
+            uncertainty=unc,
+            reference=samples,
+            kinematic=kin,
+            initial=pose,
+            period=h,
+            final_time=steps * h,
+            torque_limit=limit,
+        )
         r = simulate(setup, reference=samples)
         event(r.status)
         # applied torques never exceed the limit, whatever happens (the kinematic-only baseline
@@ -154,13 +221,29 @@ def test_every_controller_short_run_is_finite_and_within_limits(robot, unc, kin,
 
 
 @PROPERTY
-@given(robot=robots, unc=uncertainties, kin=kinematics, ctrl=gains(), ref=references,
-       pose=poses, limit=limits, steps=st.integers(20, 50))
+@given(
+    robot=robots,
+    unc=uncertainties,
+    kin=kinematics,
+    ctrl=gains(),
+    ref=references,
+    pose=poses,
+    limit=limits,
+    steps=st.integers(20, 50),
+)
 def test_same_inputs_give_bit_identical_runs(robot, unc, kin, ctrl, ref, pose, limit, steps):
     name = sorted(ctrl)[steps % len(ctrl)]
-    setup = Setup(controller=ctrl[name], robot=robot, uncertainty=unc, reference=ref,
-                  kinematic=kin, initial=pose, period=1e-3, final_time=steps * 1e-3,
-                  torque_limit=limit)
+    setup = Setup(
+        controller=ctrl[name],
+        robot=robot,
+        uncertainty=unc,
+        reference=ref,
+        kinematic=kin,
+        initial=pose,
+        period=1e-3,
+        final_time=steps * 1e-3,
+        torque_limit=limit,
+    )
     a, b = simulate(setup), simulate(setup)
     assert a.status == b.status and a.t_stop == b.t_stop
     assert np.array_equal(a.data, b.data, equal_nan=True)
@@ -173,8 +256,13 @@ def test_same_inputs_give_bit_identical_runs(robot, unc, kin, ctrl, ref, pose, l
 
 
 @PROPERTY
-@given(robot=robots, pose=poses, v=st.tuples(fl(-2.0, 2.0), fl(-3.0, 3.0)),
-       steps=st.integers(20, 50), substeps=st.integers(1, 4))
+@given(
+    robot=robots,
+    pose=poses,
+    v=st.tuples(fl(-2.0, 2.0), fl(-3.0, 3.0)),
+    steps=st.integers(20, 50),
+    substeps=st.integers(1, 4),
+)
 def test_energy_is_conserved_with_zero_input(robot, pose, v, steps, substeps):
     X0 = np.array([*pose[:3], *v])
     e0 = float(kinetic_energy(X0, robot))
@@ -203,13 +291,19 @@ free_text = st.text(max_size=40)
 def scenario_dicts(draw):
     """Random valid scenario data (every table drawn, wide float ranges)."""
     period = draw(st.sampled_from([1e-4, 5e-4, 1e-3, 2e-3, 0.01, 0.05])) * draw(
-        st.sampled_from([1.0, 1.5, 3.0]))
+        st.sampled_from([1.0, 1.5, 3.0])
+    )
     n = draw(st.integers(1, 10_000))
     frame = draw(st.sampled_from(["reduced", "wheel"]))
     chans = ("u", "w") if frame == "reduced" else ("right", "left")
-    pulse = st.fixed_dictionaries({"start": fl(-1e6, 1e6), "width": fl(0.0, 1e6),
-                                   "channel": st.sampled_from(chans),
-                                   "amplitude": fl(-1e6, 1e6)})
+    pulse = st.fixed_dictionaries(
+        {
+            "start": fl(-1e6, 1e6),
+            "width": fl(0.0, 1e6),
+            "channel": st.sampled_from(chans),
+            "amplitude": fl(-1e6, 1e6),
+        }
+    )
     kinds = st.sampled_from(sorted(CONTROLLERS))
     ctrls = draw(st.dictionaries(names, st.tuples(kinds, gains()), min_size=1, max_size=3))
     lo = draw(st.one_of(st.none(), fl(-10.0, 0.0)))
@@ -220,15 +314,23 @@ def scenario_dicts(draw):
         "final_time": n * period,
         "robot": draw(robots).model_dump(),
         "uncertainty": draw(uncertainties).model_dump(),
-        "initial": dict(zip("x y phi u w".split(), draw(st.tuples(*[fl(-1e3, 1e3)] * 5)),
-                            strict=True)),
+        "initial": dict(
+            zip("x y phi u w".split(), draw(st.tuples(*[fl(-1e3, 1e3)] * 5)), strict=True)
+        ),
         "reference": {**draw(references).model_dump(), "a": draw(fl(1e-3, 0.05))},
-        "kinematic": {**draw(kinematics).model_dump(), "dhat0": 0.0, "dhat_min": lo,
-                      "dhat_max": hi},
+        "kinematic": {
+            **draw(kinematics).model_dump(),
+            "dhat0": 0.0,
+            "dhat_min": lo,
+            "dhat_max": hi,
+        },
         "disturbance": {"frame": frame, "pulses": draw(st.lists(pulse, max_size=3))},
-        "control": {"period": period, "substeps": draw(st.integers(1, 10)),
-                    "torque_limit": draw(st.one_of(st.none(), fl(1e-3, 1e6))),
-                    "state_bound": draw(fl(1e4, 1e12))},
+        "control": {
+            "period": period,
+            "substeps": draw(st.integers(1, 10)),
+            "torque_limit": draw(st.one_of(st.none(), fl(1e-3, 1e6))),
+            "state_bound": draw(fl(1e4, 1e12)),
+        },
         "controllers": {lab: g[kind].model_dump() for lab, (kind, g) in ctrls.items()},
         "assumptions": draw(st.dictionaries(labels, free_text, max_size=3)),
     }
@@ -237,9 +339,14 @@ def scenario_dicts(draw):
 @PROPERTY
 @given(data=scenario_dicts())
 def test_scenario_write_then_read_is_identity(data):
-    data = {k: ({kk: vv for kk, vv in v.items() if vv is not None} if k in ("kinematic",
-                                                                             "control") else v)
-            for k, v in data.items()}
+    data = {
+        k: (
+            {kk: vv for kk, vv in v.items() if vv is not None}
+            if k in ("kinematic", "control")
+            else v
+        )
+        for k, v in data.items()
+    }
     sc = Scenario.model_validate(data)
     text = dump_scenario(sc)
     again = loads_scenario(text)

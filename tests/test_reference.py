@@ -47,8 +47,7 @@ def test_user_function_curve_equals_builtin():
     s = Sinusoid(amplitude=0.4, omega=0.5)
     fc = FunctionCurve(s.position, s.velocity, s.acceleration)
     t = np.linspace(0, 5, 501)
-    np.testing.assert_array_equal(reference_robot(fc, t, 0.3).data,
-                                  reference_robot(s, t, 0.3).data)
+    np.testing.assert_array_equal(reference_robot(fc, t, 0.3).data, reference_robot(s, t, 0.3).data)
 
 
 @pytest.mark.parametrize("kind", ["ntsm", "nftsm", "tntsm"])
@@ -140,8 +139,9 @@ def test_shapes_are_what_the_docs_say():
     g = FigureEight(cx=0, cy=0, a=1.5, b=0.75).position(t)  # Gerono: x^4 = a^2 (x^2 - y^2)
     np.testing.assert_allclose(g[:, 0] ** 4, 1.5**2 * (g[:, 0] ** 2 - g[:, 1] ** 2), atol=1e-12)
     w = Waypoints(points=((0, 0, 0), (5, 1, 2), (9, 3, 1)))
-    np.testing.assert_allclose(w.position(np.array([0.0, 5.0, 9.0])), [[0, 0], [1, 2], [3, 1]],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        w.position(np.array([0.0, 5.0, 9.0])), [[0, 0], [1, 2], [3, 1]], atol=1e-12
+    )
     np.testing.assert_allclose(w.acceleration(np.array([0.0, 9.0])), 0, atol=1e-12)  # natural
 
 
@@ -152,18 +152,21 @@ def test_spline_acceleration_is_continuous_at_the_knots():
         np.testing.assert_allclose(a[0], a[1], atol=1e-6)
 
 
-@pytest.mark.parametrize("make,needle", [
-    (lambda: Circle(radius=0), "radius"),
-    (lambda: Circle(speed=-1), "speed"),
-    (lambda: Line(speed=0), "speed"),
-    (lambda: FigureEight(a=-1), "a"),
-    (lambda: FigureEight(b=0), "b"),
-    (lambda: FigureEight(omega=0), "omega"),
-    (lambda: Waypoints(points=((0, 0, 0),)), "at least 2 rows"),
-    (lambda: Waypoints(points=((0, 0, 0), (2, 1, 1), (2, 2, 2))), "increase strictly"),
-    (lambda: Waypoints(points=((0, 0, 0), (1, 1, math.nan))), "finite"),
-    (lambda: Waypoints(points=((0, 0, 0), (1, 1, 1)), boundary="clamped"), "heading"),
-])
+@pytest.mark.parametrize(
+    "make,needle",
+    [
+        (lambda: Circle(radius=0), "radius"),
+        (lambda: Circle(speed=-1), "speed"),
+        (lambda: Line(speed=0), "speed"),
+        (lambda: FigureEight(a=-1), "a"),
+        (lambda: FigureEight(b=0), "b"),
+        (lambda: FigureEight(omega=0), "omega"),
+        (lambda: Waypoints(points=((0, 0, 0),)), "at least 2 rows"),
+        (lambda: Waypoints(points=((0, 0, 0), (2, 1, 1), (2, 2, 2))), "increase strictly"),
+        (lambda: Waypoints(points=((0, 0, 0), (1, 1, math.nan))), "finite"),
+        (lambda: Waypoints(points=((0, 0, 0), (1, 1, 1)), boundary="clamped"), "heading"),
+    ],
+)
 def test_bad_trajectory_parameters_give_a_clear_error(make, needle):
     with pytest.raises(ValidationError) as exc:
         make()
@@ -193,8 +196,7 @@ def test_reference_robot_rejects_reversing_and_out_of_span():
 def test_csv_header_comments_and_column_order(tmp_path):
     f = tmp_path / "a.csv"
     f.write_text("# logged\n\ny, t ,x,speed\n0.5,0,0.3,1\n0.6,1,0.5,1\n0.8,2,0.7,1\n")
-    np.testing.assert_array_equal(read_path_csv(f), [[0, 0.3, 0.5], [1, 0.5, 0.6],
-                                                      [2, 0.7, 0.8]])
+    np.testing.assert_array_equal(read_path_csv(f), [[0, 0.3, 0.5], [1, 0.5, 0.6], [2, 0.7, 0.8]])
     g = tmp_path / "b.csv"
     g.write_text("0,0.3,0.5\n1,0.5,0.6\n")
     np.testing.assert_array_equal(read_path_csv(g), [[0, 0.3, 0.5], [1, 0.5, 0.6]])
@@ -203,15 +205,18 @@ def test_csv_header_comments_and_column_order(tmp_path):
     assert c.time_span() == (0.0, 2.0)
 
 
-@pytest.mark.parametrize("text,needle", [
-    (None, "no such file"),
-    ("t,x\n0,1\n1,2\n", "missing y"),
-    ("t,x,y\n0,0,0\n1,abc,0\n", "line 3: not a number"),
-    ("t,x,y\n0,0,0\n2,1,1\n1,2,2\n", "line 4 has t = 1 after t = 2"),
-    ("t,x,y\n0,0,0\n", "at least 2 rows"),
-    ("t,x,y\n0,0,0\n1,1\n", "line 3: expected 3 columns"),
-    ("t,x,y\n0,0,0\n1,inf,0\n", "non-finite"),
-])
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        (None, "no such file"),
+        ("t,x\n0,1\n1,2\n", "missing y"),
+        ("t,x,y\n0,0,0\n1,abc,0\n", "line 3: not a number"),
+        ("t,x,y\n0,0,0\n2,1,1\n1,2,2\n", "line 4 has t = 1 after t = 2"),
+        ("t,x,y\n0,0,0\n", "at least 2 rows"),
+        ("t,x,y\n0,0,0\n1,1\n", "line 3: expected 3 columns"),
+        ("t,x,y\n0,0,0\n1,inf,0\n", "non-finite"),
+    ],
+)
 def test_bad_csv_gives_one_clear_error(tmp_path, text, needle):
     f = tmp_path / "p.csv"
     if text is not None:

@@ -11,18 +11,19 @@ import pytest
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 needs_chromium = pytest.mark.skipif(
     CHROMIUM is None,
-    reason="headless Chromium is not installed (apt-get install chromium); .ci/run installs it")
+    reason="headless Chromium is not installed (apt-get install chromium); .ci/run installs it",
+)
 
 # verdict and status cell backgrounds of report.py's CSS
 HOLDS, FAILS, UNSURE = (212, 237, 218), (248, 215, 218), (255, 243, 205)
 TNTSM_RED = (214, 39, 40)  # T-NTSM's line colour in the figures
 
 
-
 def _n_colours(img) -> int:
     """Number of distinct RGB colours of an (h, w, 3) image."""
     a = np.asarray(img).astype(np.int64)
     return int(np.unique((a[..., 0] << 16) | (a[..., 1] << 8) | a[..., 2]).size)
+
 
 def _run(fixture_value):
     res, out = fixture_value
@@ -54,10 +55,21 @@ def test_study_report_colours_every_verdict(reproduce_run):
 
 
 def _screenshot(html, png, tmp_path):
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-           "--no-first-run", "--disable-background-networking", "--disable-component-update",
-           "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={png}",
-           "--window-size=1200,2000", html.resolve().as_uri()]
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        f"--screenshot={png}",
+        "--window-size=1200,2000",
+        html.resolve().as_uri(),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
     assert png.is_file(), proc.stderr[-2000:]
     from PIL import Image
@@ -76,9 +88,9 @@ def test_report_renders_in_headless_chromium(which, request, tmp_path):
     out = _run(request.getfixturevalue(which))
     img = _screenshot(out / "report.html", tmp_path / "shot.png", tmp_path)
     assert img.shape == (2000, 1200, 3)
-    assert _n_colours(img) > 50   # not one colour
+    assert _n_colours(img) > 50  # not one colour
     ink = np.mean(np.any(img < 235, axis=-1))
-    assert 0.03 < ink < 0.8, ink                               # text and tables, not blank
+    assert 0.03 < ink < 0.8, ink  # text and tables, not blank
     if which == "reproduce_run":  # the coloured verdict cells are on the first screen
         assert sum(_count(img, c) for c in (HOLDS, FAILS, UNSURE)) > 2000
     else:  # the diverged run's status cell and the first embedded path figure
@@ -95,15 +107,30 @@ def test_narrow_report_does_not_widen_the_page(which, request, tmp_path):
     text = (out / "report.html").read_text()
     assert '<meta name="viewport"' in text and 'class="scroll"' in text
     probe = tmp_path / "probe.html"
-    probe.write_text(text.replace("</body>", "<script>document.body.setAttribute('data-w', "
-                                  "document.documentElement.scrollWidth + ',' + "
-                                  "window.innerWidth)</script></body>"))
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync",
-           f"--user-data-dir={tmp_path / 'profile'}", "--window-size=400,2000", "--dump-dom",
-           probe.resolve().as_uri()]
+    probe.write_text(
+        text.replace(
+            "</body>",
+            "<script>document.body.setAttribute('data-w', "
+            "document.documentElement.scrollWidth + ',' + "
+            "window.innerWidth)</script></body>",
+        )
+    )
+    cmd = [
+        CHROMIUM,
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={tmp_path / 'profile'}",
+        "--window-size=400,2000",
+        "--dump-dom",
+        probe.resolve().as_uri(),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
     width = re.search(r'data-w="(\d+),(\d+)"', proc.stdout)
     assert width, proc.stderr[-2000:]
     page, window = int(width.group(1)), int(width.group(2))
-    assert window < 600 and page <= window   # (Chromium's narrowest window is about 500 px)
+    assert window < 600 and page <= window  # (Chromium's narrowest window is about 500 px)

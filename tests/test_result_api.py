@@ -17,17 +17,24 @@ def run(paper):
 
 @pytest.fixture(scope="module")
 def saturated(paper):
-    return simulate(paper.with_changes(final_time=0.5, control={"torque_limit": 20.0})
-                    .setups(["ntsm"])[0])
+    return simulate(
+        paper.with_changes(final_time=0.5, control={"torque_limit": 20.0}).setups(["ntsm"])[0]
+    )
 
 
 def test_repr_is_one_short_line_with_the_key_numbers(run):
     text = repr(run)
     assert "\n" not in text and len(text) < 250
     m = compute_metrics(run)
-    for part in ("'tntsm'", "501 samples", "0.5 s", "h = 0.001 s", "ok",
-                 f"rms_position_error={m['rms_position_error']:.4g}",
-                 f"peak_abs_torque={m['peak_abs_torque']:.4g}"):
+    for part in (
+        "'tntsm'",
+        "501 samples",
+        "0.5 s",
+        "h = 0.001 s",
+        "ok",
+        f"rms_position_error={m['rms_position_error']:.4g}",
+        f"peak_abs_torque={m['peak_abs_torque']:.4g}",
+    ):
         assert part in text, (part, text)
 
 
@@ -53,8 +60,14 @@ def test_saved_saturated_result_loads_saturated(saturated, tmp_path):
 def test_diverged_result_status(paper):
     from smctrack import NTSMParams, Setup
 
-    r = simulate(Setup(controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"),
-                       period=0.01, final_time=10.0, state_bound=1e3))
+    r = simulate(
+        Setup(
+            controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"),
+            period=0.01,
+            final_time=10.0,
+            state_bound=1e3,
+        )
+    )
     assert r.status == "diverged" and not r.ok and "diverged at t = " in repr(r)
 
 
@@ -88,10 +101,11 @@ def test_plot_returns_a_figure_and_simulating_never_imports_pyplot(run):
 
     fig = run.plot()
     assert isinstance(fig, Figure) and len(fig.axes) == 3
-    code = ("import sys, smctrack as st; st.simulate(st.Setup(final_time=0.01));"
-            "print('matplotlib' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=300)
+    code = (
+        "import sys, smctrack as st; st.simulate(st.Setup(final_time=0.01));"
+        "print('matplotlib' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.stdout.strip() == "False", out.stderr
 
 
@@ -106,8 +120,9 @@ def _law(kind, g, t, h, eps1, eps2, s0, z):
 
 
 def test_channel_law_with_the_default_backend_warns(paper):
-    setup = dataclasses.replace(paper.with_changes(final_time=0.05).setups(["ntsm"])[0],
-                                controller=LinearSMCParams())
+    setup = dataclasses.replace(
+        paper.with_changes(final_time=0.05).setups(["ntsm"])[0], controller=LinearSMCParams()
+    )
     with pytest.warns(UserWarning, match="backend='python'"):
         a = simulate(setup, channel_law=_law)
     with warnings.catch_warnings():

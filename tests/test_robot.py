@@ -172,8 +172,9 @@ def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
         fb = _wheel_to_reduced(tau[0], tau[1], p)
         np.testing.assert_allclose(fb, robot.B @ tau, rtol=1e-14)
         np.testing.assert_allclose(_reduced_to_wheel(fb[0], fb[1], p), tau, rtol=1e-13)
-        np.testing.assert_allclose(_reduced_to_wheel(tau[0], tau[1], p),
-                                   np.linalg.solve(robot.B, tau), rtol=1e-13)
+        np.testing.assert_allclose(
+            _reduced_to_wheel(tau[0], tau[1], p), np.linalg.solve(robot.B, tau), rtol=1e-13
+        )
 
 
 @pytest.mark.parametrize("name,n", [("_t6", 6), ("_t8", 8), ("_t16", 16), ("_trobot", 10)])

@@ -47,16 +47,25 @@ def test_unknown_key_suggests_closest(tmp_path):
     assert any("controllers.ntsm.kapa: unknown key; did you mean 'kappa'?" in ln for ln in lines)
 
 
-@pytest.mark.parametrize("text,needle", [
-    ('name = "x"\n[controllers.ntsm]\np = 6\n', "odd"),
-    ('name = "x"\n[robot]\nm_c = -1\n[controllers.ntsm]\n', "robot.m_c"),
-    ('name = "x"\nfinal_time = 1.0\n[control]\nperiod = 0.3\n[controllers.ntsm]\n', "whole number"),
-    ('name = "x"\n[controllers.foo]\nkind = "bar"\n', "controllers.foo"),
-    ('name = "x"\n', "controllers"),
-    ('name = "x"\n[[disturbance.pulses]]\nstart=1\nwidth=1\nchannel="right"\namplitude=1\n'
-     '[controllers.ntsm]\n', "frame"),
-    ("name = \n", "not valid TOML"),
-])
+@pytest.mark.parametrize(
+    "text,needle",
+    [
+        ('name = "x"\n[controllers.ntsm]\np = 6\n', "odd"),
+        ('name = "x"\n[robot]\nm_c = -1\n[controllers.ntsm]\n', "robot.m_c"),
+        (
+            'name = "x"\nfinal_time = 1.0\n[control]\nperiod = 0.3\n[controllers.ntsm]\n',
+            "whole number",
+        ),
+        ('name = "x"\n[controllers.foo]\nkind = "bar"\n', "controllers.foo"),
+        ('name = "x"\n', "controllers"),
+        (
+            'name = "x"\n[[disturbance.pulses]]\nstart=1\nwidth=1\nchannel="right"\namplitude=1\n'
+            "[controllers.ntsm]\n",
+            "frame",
+        ),
+        ("name = \n", "not valid TOML"),
+    ],
+)
 def test_invalid_scenarios_give_one_line_errors(text, needle):
     with pytest.raises(ScenarioError) as exc:
         loads_scenario(text, "f.toml")
@@ -72,14 +81,18 @@ def test_missing_file():
 # ------------------------------------------------------------------------------------------------
 # trajectories in scenario files
 
+
 def test_every_trajectory_kind_is_selectable_by_name(tmp_path):
     from _helpers import example_trajectories
 
     from smctrack import TRAJECTORIES
 
     for kind, curve in example_trajectories(tmp_path).items():
-        body = dump_scenario(loads_scenario('name = "x"\nfinal_time = 10.0\n[controllers.ntsm]\n')
-                             .with_changes(reference=curve.model_dump()))
+        body = dump_scenario(
+            loads_scenario('name = "x"\nfinal_time = 10.0\n[controllers.ntsm]\n').with_changes(
+                reference=curve.model_dump()
+            )
+        )
         sc = loads_scenario(body)
         assert isinstance(sc.reference, TRAJECTORIES[kind]) and sc.reference == curve
 
@@ -88,10 +101,12 @@ def test_trajectory_tables_kind_defaults_and_csv_path_is_relative_to_the_file(tm
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "p.csv").write_text("t,x,y\n0,0,0\n5,1,0.2\n10,2,0\n")
     f = tmp_path / "sub" / "s.toml"
-    f.write_text('name = "x"\nfinal_time = 10.0\n[reference]\na = 0.3\n[controllers.ntsm]\n'
-                 '[trajectories.circle]\nradius = 2.0\n'
-                 '[trajectories.logged]\nkind = "csv"\nfile = "p.csv"\n'
-                 '[compare]\ntrajectories = ["logged", "reference"]\n')
+    f.write_text(
+        'name = "x"\nfinal_time = 10.0\n[reference]\na = 0.3\n[controllers.ntsm]\n'
+        "[trajectories.circle]\nradius = 2.0\n"
+        '[trajectories.logged]\nkind = "csv"\nfile = "p.csv"\n'
+        '[compare]\ntrajectories = ["logged", "reference"]\n'
+    )
     sc = load_scenario(f)
     assert sc.reference.kind == "sinusoid" and sc.reference.a == 0.3
     assert sc.trajectories["circle"].kind == "circle" and sc.trajectories["circle"].radius == 2
@@ -106,27 +121,40 @@ def test_paper_dump_has_no_empty_tables(paper):
     assert "[trajectories]" not in text and "[compare]" not in text
 
 
-@pytest.mark.parametrize("extra,needle", [
-    ('[reference]\nkind = "circle"\nradius = -1\n', "f.toml: reference.radius: "),
-    ('[reference]\nkind = "spiral"\n', "f.toml: reference.kind: must be one of 'sinusoid'"),
-    ('[trajectories.circle]\nradus = 2\n', "trajectories.circle.radus: unknown key; did you mean "
-                                            "'radius'?"),
-    ('[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [0, 1, 1]]\n',
-     "trajectories.w.points: times must increase strictly"),
-    ('[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [10, 1, 1]]\n',
-     "trajectories.w: the path is defined for 0 <= t <= 10 s; the run needs 0 <= t <= 30 s"),
-    ('[trajectories.c]\nkind = "csv"\nfile = "/nonexistent/p.csv"\n',
-     "trajectories.c.file: /nonexistent/p.csv: no such file"),
-    ('[trajectories.reference]\nkind = "line"\n', "trajectories.reference: the name"),
-    ('[compare]\ntrajectories = ["nope"]\n', "compare.trajectories: unknown trajectory 'nope'"),
-    ('[compare]\ncontrollers = ["ntsm", "ntsm"]\n', "compare.controllers: "),
-    ('[compare]\ncontrollers = ["smc"]\n', "compare.controllers: unknown controller 'smc'"),
-    ('[compare]\nrank_metrics = ["iae"]\n', "compare.rank_metrics: unknown metric 'iae'"),
-    ('[compare]\ninitial = "here"\n', "compare.initial: "),
-    ('[compare]\ntie_tolerance = 2\n', "compare.tie_tolerance: "),
-    ('[compare]\ntrajectory = ["reference"]\n', "compare.trajectory: unknown key; did you mean "
-                                                "'trajectories'?"),
-])
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        ('[reference]\nkind = "circle"\nradius = -1\n', "f.toml: reference.radius: "),
+        ('[reference]\nkind = "spiral"\n', "f.toml: reference.kind: must be one of 'sinusoid'"),
+        (
+            "[trajectories.circle]\nradus = 2\n",
+            "trajectories.circle.radus: unknown key; did you mean 'radius'?",
+        ),
+        (
+            '[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [0, 1, 1]]\n',
+            "trajectories.w.points: times must increase strictly",
+        ),
+        (
+            '[trajectories.w]\nkind = "waypoints"\npoints = [[0, 0, 0], [10, 1, 1]]\n',
+            "trajectories.w: the path is defined for 0 <= t <= 10 s; the run needs 0 <= t <= 30 s",
+        ),
+        (
+            '[trajectories.c]\nkind = "csv"\nfile = "/nonexistent/p.csv"\n',
+            "trajectories.c.file: /nonexistent/p.csv: no such file",
+        ),
+        ('[trajectories.reference]\nkind = "line"\n', "trajectories.reference: the name"),
+        ('[compare]\ntrajectories = ["nope"]\n', "compare.trajectories: unknown trajectory 'nope'"),
+        ('[compare]\ncontrollers = ["ntsm", "ntsm"]\n', "compare.controllers: "),
+        ('[compare]\ncontrollers = ["smc"]\n', "compare.controllers: unknown controller 'smc'"),
+        ('[compare]\nrank_metrics = ["iae"]\n', "compare.rank_metrics: unknown metric 'iae'"),
+        ('[compare]\ninitial = "here"\n', "compare.initial: "),
+        ("[compare]\ntie_tolerance = 2\n", "compare.tie_tolerance: "),
+        (
+            '[compare]\ntrajectory = ["reference"]\n',
+            "compare.trajectory: unknown key; did you mean 'trajectories'?",
+        ),
+    ],
+)
 def test_trajectory_and_compare_errors_name_the_field(extra, needle):
     with pytest.raises(ScenarioError) as exc:
         loads_scenario('name = "x"\n[controllers.ntsm]\n' + extra, "f.toml")

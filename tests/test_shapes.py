@@ -20,8 +20,11 @@ def test_check_array_names_the_argument_and_the_expected_shape():
     dims = check_array("t", np.zeros(4), ("n",))
     assert dims == {"n": 4}
     check_array("ref", np.zeros((4, 11)), ("n", 11), dims)
-    with pytest.raises(ValueError, match=r"^ref: expected a C-contiguous float64 array of shape "
-                                         r"\(4, 11\), got shape \(3, 11\)$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^ref: expected a C-contiguous float64 array of shape "
+        r"\(4, 11\), got shape \(3, 11\)$",
+    ):
         check_array("ref", np.zeros((3, 11)), ("n", 11), dims)
     with pytest.raises(ValueError, match=r"^p: .* shape \(10,\), got shape \(6,\)$"):
         check_array("p", np.zeros(6), (10,))
@@ -40,24 +43,34 @@ def test_check_array_names_the_argument_and_the_expected_shape():
 
 def _loop_arrays(setup):
     t = setup.grid()
-    return {"x0": np.r_[np.asarray(setup.initial, dtype=float), 0.0, 0.0], "t": t,
-            "ref": setup.reference_samples(t).kernel_rows, "truep": setup.true_robot.as_array(),
-            "nomp": setup.robot.as_array(), "kp": setup.kinematic.as_array(),
-            "g": setup.controller.as_array(), "pulses": setup.disturbance.as_array(),
-            "motor": np.zeros(8), "noise": np.zeros((0, 5)),
-            "out": np.empty((t.size, len(SIGNAL_COLUMNS)))}
+    return {
+        "x0": np.r_[np.asarray(setup.initial, dtype=float), 0.0, 0.0],
+        "t": t,
+        "ref": setup.reference_samples(t).kernel_rows,
+        "truep": setup.true_robot.as_array(),
+        "nomp": setup.robot.as_array(),
+        "kp": setup.kinematic.as_array(),
+        "g": setup.controller.as_array(),
+        "pulses": setup.disturbance.as_array(),
+        "motor": np.zeros(8),
+        "noise": np.zeros((0, 5)),
+        "out": np.empty((t.size, len(SIGNAL_COLUMNS))),
+    }
 
 
-@pytest.mark.parametrize(("name", "bad", "message"), [
-    ("truep", np.zeros(6), r"truep: .* shape \(10,\), got shape \(6,\)"),
-    ("x0", np.zeros(5), r"x0: .* shape \(7,\), got shape \(5,\)"),
-    ("ref", np.zeros((11, 11)), r"ref: .* shape \(101, 11\), got shape \(11, 11\)"),
-    ("g", np.zeros(15), r"g: .* shape \(16,\), got shape \(15,\)"),
-    ("motor", np.zeros(8, dtype=np.float32), r"motor: .*, got dtype float32"),
-    ("pulses", np.zeros((2, 3)), r"pulses: .* shape \(p, 4\), got shape \(2, 3\)"),
-    ("noise", np.zeros((5, 5)), r"noise: expected shape \(0, 5\) or \(101, 5\)"),
-    ("out", np.zeros((101, 3)), r"out: .* shape \(101, 27\), got shape \(101, 3\)"),
-])
+@pytest.mark.parametrize(
+    ("name", "bad", "message"),
+    [
+        ("truep", np.zeros(6), r"truep: .* shape \(10,\), got shape \(6,\)"),
+        ("x0", np.zeros(5), r"x0: .* shape \(7,\), got shape \(5,\)"),
+        ("ref", np.zeros((11, 11)), r"ref: .* shape \(101, 11\), got shape \(11, 11\)"),
+        ("g", np.zeros(15), r"g: .* shape \(16,\), got shape \(15,\)"),
+        ("motor", np.zeros(8, dtype=np.float32), r"motor: .*, got dtype float32"),
+        ("pulses", np.zeros((2, 3)), r"pulses: .* shape \(p, 4\), got shape \(2, 3\)"),
+        ("noise", np.zeros((5, 5)), r"noise: expected shape \(0, 5\) or \(101, 5\)"),
+        ("out", np.zeros((101, 3)), r"out: .* shape \(101, 27\), got shape \(101, 3\)"),
+    ],
+)
 def test_closed_loop_arrays_are_checked(name, bad, message):
     a = _loop_arrays(st.Setup(final_time=0.1))
     check_loop_arrays(a)
@@ -76,16 +89,35 @@ def test_simulate_checks_before_the_kernel_runs(monkeypatch):
 
 
 @pytest.mark.parametrize("layout", ["soa", "per-run"])
-@pytest.mark.parametrize(("name", "bad", "message"), [
-    ("truep", lambda a: a["truep"][:, :6].copy(), r"truep: .* shape \(3, 10\), got shape \(3, 6\)"),
-    ("kp", lambda a: a["kp"][:2].copy(), r"kp: .* shape \(3, 6\), got shape \(2, 6\)"),
-    ("t", lambda a: a["t"][:-1].copy(), r"ref: .* shape \(m, 100, 11\), got shape \(1, 101, 11\)"),
-    ("ref", lambda a: np.zeros((2, 101, 11)), r"ref: expected shape \(1, 101, 11\) or \(3, 101"),
-    ("noise", lambda a: np.zeros((1, 7, 5)), r"noise: expected shape \(1 or 3, 0 or 101, 5\)"),
-    ("motor", lambda a: np.asfortranarray(a["motor"]), r"motor: .*, got a non-contiguous array"),
-    ("pulses", lambda a: a["pulses"][:, :, :3].copy(), r"pulses: .* \(3, p, 4\), got shape"),
-    ("tau_max", lambda a: np.zeros(3, dtype=np.int64), r"tau_max: .*, got dtype int64"),
-])
+@pytest.mark.parametrize(
+    ("name", "bad", "message"),
+    [
+        (
+            "truep",
+            lambda a: a["truep"][:, :6].copy(),
+            r"truep: .* shape \(3, 10\), got shape \(3, 6\)",
+        ),
+        ("kp", lambda a: a["kp"][:2].copy(), r"kp: .* shape \(3, 6\), got shape \(2, 6\)"),
+        (
+            "t",
+            lambda a: a["t"][:-1].copy(),
+            r"ref: .* shape \(m, 100, 11\), got shape \(1, 101, 11\)",
+        ),
+        (
+            "ref",
+            lambda a: np.zeros((2, 101, 11)),
+            r"ref: expected shape \(1, 101, 11\) or \(3, 101",
+        ),
+        ("noise", lambda a: np.zeros((1, 7, 5)), r"noise: expected shape \(1 or 3, 0 or 101, 5\)"),
+        (
+            "motor",
+            lambda a: np.asfortranarray(a["motor"]),
+            r"motor: .*, got a non-contiguous array",
+        ),
+        ("pulses", lambda a: a["pulses"][:, :, :3].copy(), r"pulses: .* \(3, p, 4\), got shape"),
+        ("tau_max", lambda a: np.zeros(3, dtype=np.int64), r"tau_max: .*, got dtype int64"),
+    ],
+)
 def test_batch_arrays_are_checked(layout, name, bad, message):
     base = st.Setup(final_time=0.1)
     setups = [dataclasses.replace(base, uncertainty=st.Uncertainty(m_c=f)) for f in (0.9, 1, 1.1)]
@@ -101,8 +133,10 @@ def test_batch_output_and_empty_batches_are_checked():
     check_batch_arrays(a, np.empty((1, 11)))
     with pytest.raises(ValueError, match=r"out: .* shape \(1, 11\), got shape \(2, 11\)"):
         check_batch_arrays(a, np.empty((2, 11)))
-    empty = {k: (v[:0] if k in ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max", "motor")
-                 else v) for k, v in a.items()}
+    empty = {
+        k: (v[:0] if k in ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max", "motor") else v)
+        for k, v in a.items()
+    }
     with pytest.raises(ValueError, match=r"x0: expected shape \(R, 7\) with R >= 1"):
         check_batch_arrays(empty, np.empty((0, 11)))
 
@@ -171,6 +205,7 @@ def test_bounds_checks_are_compiled_in_under_numba_boundscheck():
         past_the_end(np.zeros(3))
     assert jitcache.cache_dir().name.endswith("-boundscheck")
     t = np.array([0.0, 0.1])
-    with pytest.raises(IndexError):   # x0 has 3 of the 5 values the kernel reads
-        _rk4_plant_run(np.zeros(3), np.zeros((1, 2)), t, 1, RobotParams().as_array(),
-                       np.zeros((0, 4)), 0)
+    with pytest.raises(IndexError):  # x0 has 3 of the 5 values the kernel reads
+        _rk4_plant_run(
+            np.zeros(3), np.zeros((1, 2)), t, 1, RobotParams().as_array(), np.zeros((0, 4)), 0
+        )

@@ -47,19 +47,30 @@ def test_divergence_is_detected_with_time():
     m = compute_metrics(r)
     assert m["status"] == "diverged" and m["iae_u"] is None
     # control: a gentle gain at the same period is stable
-    ok = simulate(Setup(controller=NTSMParams(eta=5.0, kappa=0.0, switching="sat"), period=0.01,
-                        final_time=10.0, state_bound=1e3))
+    ok = simulate(
+        Setup(
+            controller=NTSMParams(eta=5.0, kappa=0.0, switching="sat"),
+            period=0.01,
+            final_time=10.0,
+            state_bound=1e3,
+        )
+    )
     assert ok.status == "ok"
 
 
 def test_wheel_frame_disturbance_enters_through_B(robot):
     """A wheel-torque pulse equals the reduced pulse Bbar tau_d."""
     base = dict(controller=NTSMParams(switching="sat", boundary_layer=1.0), final_time=2.0)
-    wheel = Disturbance(frame="wheel", pulses=(Pulse(start=0.5, width=0.5, channel="right",
-                                                     amplitude=3.0),))
+    wheel = Disturbance(
+        frame="wheel", pulses=(Pulse(start=0.5, width=0.5, channel="right", amplitude=3.0),)
+    )
     f, t = 3.0 / robot.r, robot.b * 3.0 / robot.r
-    red = Disturbance(pulses=(Pulse(start=0.5, width=0.5, channel="u", amplitude=f),
-                              Pulse(start=0.5, width=0.5, channel="w", amplitude=t)))
+    red = Disturbance(
+        pulses=(
+            Pulse(start=0.5, width=0.5, channel="u", amplitude=f),
+            Pulse(start=0.5, width=0.5, channel="w", amplitude=t),
+        )
+    )
     a = simulate(Setup(disturbance=wheel, **base))
     b = simulate(Setup(disturbance=red, **base))
     np.testing.assert_allclose(a.data, b.data, rtol=1e-12, atol=1e-12)
@@ -119,18 +130,25 @@ def test_kinematic_baseline_reports_the_torque_the_true_plant_needs():
     the disturbance acting, accelerates at V_d' (Mbar V' = Bbar tau + C(V) V + taubar_d)."""
     from smctrack import KinematicOnlyParams, Uncertainty, plant_derivative
 
-    dist = Disturbance(pulses=(Pulse(start=0.2, width=0.4, channel="u", amplitude=7.0),
-                               Pulse(start=0.3, width=0.4, channel="w", amplitude=-4.0)))
-    setup = Setup(controller=KinematicOnlyParams(), disturbance=dist, final_time=1.0,
-                  uncertainty=Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1))
+    dist = Disturbance(
+        pulses=(
+            Pulse(start=0.2, width=0.4, channel="u", amplitude=7.0),
+            Pulse(start=0.3, width=0.4, channel="w", amplitude=-4.0),
+        )
+    )
+    setup = Setup(
+        controller=KinematicOnlyParams(),
+        disturbance=dist,
+        final_time=1.0,
+        uncertainty=Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1),
+    )
     r = simulate(setup)
     checked = 0
     for k in (100, 250, 350, 500, 800):
         d = (r["dist_f"][k], r["dist_t"][k])
         checked += d != (0.0, 0.0)
         acc = plant_derivative(r.data[k, :5], r.torque[k], setup.true_robot, d)[3:]
-        np.testing.assert_allclose(acc, (r["u_d_dot"][k], r["w_d_dot"][k]), rtol=1e-9,
-                                   atol=1e-9)
+        np.testing.assert_allclose(acc, (r["u_d_dot"][k], r["w_d_dot"][k]), rtol=1e-9, atol=1e-9)
     assert checked == 3  # samples inside the pulses are among them
 
 

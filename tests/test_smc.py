@@ -42,9 +42,11 @@ def test_contract_every_registered_controller(spec, paper):
 
 def test_each_law_drives_s_to_zero_on_nominal_plant(spec, paper):
     """Nominal plant, no disturbance, boundary layer: |s| collapses from its initial value."""
-    sc = paper.with_changes(final_time=3.0, uncertainty={k: 1.0 for k in ("m_c", "m_w", "I_c",
-                                                                             "I_w", "I_m")},
-                            disturbance={"pulses": []})
+    sc = paper.with_changes(
+        final_time=3.0,
+        uncertainty={k: 1.0 for k in ("m_c", "m_w", "I_c", "I_w", "I_m")},
+        disturbance={"pulses": []},
+    )
     fields = spec.params.model_fields
     kw = {"switching": "sat", "boundary_layer": 1.0} if "switching" in fields else {}
     r = simulate(_with_controller(sc.setups(["ntsm"])[0], spec.params(**kw)))
@@ -71,8 +73,11 @@ def test_ntsm_term_is_consistent_form():
     for eps1, eps2 in [(0.01, 0.2), (-0.3, 0.05), (0.02, -0.1)]:
         s, acc = surface_and_term(p, 0.0, eps1, eps2)
         s_ref = eps1 + p.lam * abs(eps2) ** a * math.copysign(1, eps2)
-        acc_ref = (abs(eps2) ** (2 - a) * math.copysign(1, eps2) / (p.lam * a)
-                   + p.eta * s_ref + p.kappa * math.copysign(1, s_ref))
+        acc_ref = (
+            abs(eps2) ** (2 - a) * math.copysign(1, eps2) / (p.lam * a)
+            + p.eta * s_ref
+            + p.kappa * math.copysign(1, s_ref)
+        )
         assert s == pytest.approx(s_ref) and acc == pytest.approx(acc_ref)
 
 
@@ -101,9 +106,9 @@ def test_tntsm_surface_derivative_matches_design():
         h = 1e-7
         s_next, _ = surface_and_term(p, t + h, eps1 + h * eps2, eps2 - h * acc, s0)
         ds = (s_next - s) / h
-        pred = p.lam * a * abs(eps2) ** (a - 1) * (-p.eta * s - p.kappa * max(-1, min(1, s / .5)))
+        pred = p.lam * a * abs(eps2) ** (a - 1) * (-p.eta * s - p.kappa * max(-1, min(1, s / 0.5)))
         assert ds == pytest.approx(pred, rel=1e-4)
-        assert s == pytest.approx(eps1 + p.lam * eps2 ** a - math.exp(-th * t) * s0)
+        assert s == pytest.approx(eps1 + p.lam * eps2**a - math.exp(-th * t) * s0)
     # without s0 (default 0) the surface is the time-invariant NTSM one
     s, _ = surface_and_term(p, 0.1, 0.02, -0.1)
     assert s == pytest.approx(0.02 + p.lam * _sig(-0.1, a), rel=1e-12)
@@ -126,8 +131,10 @@ def test_tntsm_singular_term_is_floored():
 
 
 def test_switching_functions():
-    p_sign, p_sat = NTSMParams(eta=1e-9, kappa=1.0), NTSMParams(eta=1e-9, kappa=1.0,
-                                                               switching="sat", boundary_layer=2.0)
+    p_sign, p_sat = (
+        NTSMParams(eta=1e-9, kappa=1.0),
+        NTSMParams(eta=1e-9, kappa=1.0, switching="sat", boundary_layer=2.0),
+    )
     p_tanh = NTSMParams(eta=1e-9, kappa=1.0, switching="tanh", boundary_layer=2.0)
     # eps2 = 0 -> accel is eta s + kappa sw(s) with s = eps1
     assert surface_and_term(p_sign, 0, 0.5, 0.0)[1] == pytest.approx(1.0)
@@ -140,9 +147,17 @@ def test_switching_functions():
     assert surface_and_term(p_sign, 0, -0.01, 0.0)[1] == pytest.approx(-1.0)
 
 
-@pytest.mark.parametrize("kw,msg", [({"p": 6}, "odd"), ({"p": 8}, "odd"),
-                                    ({"p": 7, "q": 4}, "odd"), ({"p": 11, "q": 5}, "1 < p/q < 2"),
-                                    ({"p": 5, "q": 5}, "1 < p/q < 2"), ({"eta": 0}, "greater")])
+@pytest.mark.parametrize(
+    "kw,msg",
+    [
+        ({"p": 6}, "odd"),
+        ({"p": 8}, "odd"),
+        ({"p": 7, "q": 4}, "odd"),
+        ({"p": 11, "q": 5}, "1 < p/q < 2"),
+        ({"p": 5, "q": 5}, "1 < p/q < 2"),
+        ({"eta": 0}, "greater"),
+    ],
+)
 def test_gain_validation(kw, msg):
     with pytest.raises(ValueError, match=msg):
         NTSMParams(**kw)
@@ -188,8 +203,11 @@ def test_nftsm_surface_and_term_are_equations_24_25():
     for eps1, eps2 in [(0.4, 0.2), (-0.3, 0.05), (0.7, -0.1), (-0.2, 0.0)]:
         s, acc = surface_and_term(p, 0.0, eps1, eps2)
         s_ref = eps1 + p.mu * _sig(eps1, g) + p.lam * _sig(eps2, a)
-        acc_ref = ((1 + p.mu * g * abs(eps1) ** (g - 1)) * _sig(eps2, 2 - a) / (p.lam * a)
-                   + p.eta * s_ref + p.kappa * math.tanh(s_ref / 0.5))
+        acc_ref = (
+            (1 + p.mu * g * abs(eps1) ** (g - 1)) * _sig(eps2, 2 - a) / (p.lam * a)
+            + p.eta * s_ref
+            + p.kappa * math.tanh(s_ref / 0.5)
+        )
         assert s == pytest.approx(s_ref, rel=1e-12) and acc == pytest.approx(acc_ref, rel=1e-12)
         ntsm = NTSMParams(**p.model_dump(exclude={"kind", "mu", "gamma"}))
         assert abs(surface_and_term(ntsm, 0.0, eps1, eps2)[0] - s) > 1e-3
@@ -209,8 +227,11 @@ def _law_accel(params, t, eps1, eps2, s0, z, h):
         return s, params.c * eps2 + params.eta * s + params.kappa * sat, z
     if params.kind == "sta":
         s = eps2 + params.c * eps1
-        return (s, params.c * eps2 + params.k1 * math.sqrt(abs(s)) * sgn + z,
-                z + h * params.k2 * sgn)
+        return (
+            s,
+            params.c * eps2 + params.k1 * math.sqrt(abs(s)) * sgn + z,
+            z + h * params.k2 * sgn,
+        )
     return 0.0, 0.0, z  # kinematic only: no dynamic law
 
 
@@ -238,23 +259,24 @@ def test_controller_step_applies_the_law(spec, exact):
         kin = kinematic_law(ref, X, *xy_dot, cstate[2], gains)
     eps2 = kin["vd"] - X[3:]
     t = 0.05
-    law = [_law_accel(params, t, eps1[i], eps2[i], cstate[3 + i], cstate[5 + i], h)
-           for i in range(2)]
+    law = [
+        _law_accel(params, t, eps1[i], eps2[i], cstate[3 + i], cstate[5 + i], h) for i in range(2)
+    ]
     accel = np.array([law[0][1], law[1][1]])
     V = X[3:]
     taubar = nominal.M @ (kin["vd_dot"] + accel) + nominal.C(V[1]) @ V
     ctrl = TrackingController(params, gains, nominal, h)
     out, nxt = ctrl.step(t, ref, X, xy_dot, cstate)
-    np.testing.assert_allclose(out["tau"], np.linalg.solve(nominal.B, taubar), rtol=1e-10,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        out["tau"], np.linalg.solve(nominal.B, taubar), rtol=1e-10, atol=1e-9
+    )
     np.testing.assert_allclose(out["s"], [law[0][0], law[1][0]], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(nxt[:2], np.array(eps1) + h * eps2, rtol=1e-14, atol=1e-15)
     assert nxt[2] == pytest.approx(cstate[2] + h * kin["dhat_dot"], rel=1e-14)
     np.testing.assert_array_equal(nxt[3:5], cstate[3:5])
     np.testing.assert_allclose(nxt[5:7], [law[0][2], law[1][2]], rtol=1e-14)
     if exact and spec.name == "tntsm":  # eps2 = 0 < delta: the floor is what acts
-        assert abs(accel[0] - params.eta * law[0][0]
-                   - params.kappa * np.sign(law[0][0])) > 1.0
+        assert abs(accel[0] - params.eta * law[0][0] - params.kappa * np.sign(law[0][0])) > 1.0
     # the first step sets s0 by eq. (33) (T-NTSM starts on its surface) and applies the law
     first = cstate.copy()
     first[7] = 1.0
@@ -265,8 +287,9 @@ def test_controller_step_applies_the_law(spec, exact):
     s0 = nxt[3:5]  # the stored s0 (to the bit: the switching function sees s = 0 exactly)
     law = [_law_accel(params, 0.0, eps1[i], eps2[i], s0[i], first[5 + i], h) for i in range(2)]
     taubar = nominal.M @ (kin["vd_dot"] + [law[0][1], law[1][1]]) + nominal.C(V[1]) @ V
-    np.testing.assert_allclose(out["tau"], np.linalg.solve(nominal.B, taubar), rtol=1e-10,
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        out["tau"], np.linalg.solve(nominal.B, taubar), rtol=1e-10, atol=1e-9
+    )
     np.testing.assert_allclose(out["s"], [law[0][0], law[1][0]], rtol=1e-12, atol=1e-15)
     if spec.name == "tntsm":
         np.testing.assert_array_equal(out["s"], 0.0)

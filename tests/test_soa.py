@@ -21,13 +21,24 @@ def _varied(base, n, seed=0, **extra):
     out = []
     for i in range(n):
         f = rng.uniform(0.8, 1.4)
-        pulses = tuple(Pulse(start=rng.uniform(0.0, 0.3), width=rng.uniform(0.05, 0.2),
-                             channel=("u", "w")[j % 2], amplitude=rng.normal(10.0, 3.0))
-                       for j in range(i % 3))                      # 0, 1 or 2 pulses per run
-        out.append(dataclasses.replace(
-            base, uncertainty=Uncertainty(m_c=f, I_c=2.0 - f),
-            initial=(rng.normal(0, 0.1), rng.normal(0, 0.1), rng.uniform(0.5, 1.5), 0.0, 0.0),
-            disturbance=Disturbance(pulses=pulses), **extra))
+        pulses = tuple(
+            Pulse(
+                start=rng.uniform(0.0, 0.3),
+                width=rng.uniform(0.05, 0.2),
+                channel=("u", "w")[j % 2],
+                amplitude=rng.normal(10.0, 3.0),
+            )
+            for j in range(i % 3)
+        )  # 0, 1 or 2 pulses per run
+        out.append(
+            dataclasses.replace(
+                base,
+                uncertainty=Uncertainty(m_c=f, I_c=2.0 - f),
+                initial=(rng.normal(0, 0.1), rng.normal(0, 0.1), rng.uniform(0.5, 1.5), 0.0, 0.0),
+                disturbance=Disturbance(pulses=pulses),
+                **extra,
+            )
+        )
     return out
 
 
@@ -47,38 +58,46 @@ def test_soa_equals_per_run_bit_for_bit(paper, name, switching):
     kw = {"switching": switching, "boundary_layer": 0.5} if "switching" in fields else {}
     base = paper.with_changes(final_time=0.4).setups(["ntsm"])[0]
     base = dataclasses.replace(base, controller=CONTROLLERS[name].params(**kw))
-    soa, per_run = _both(_varied(base, LANES + 5))   # one full block and a padded one
+    soa, per_run = _both(_varied(base, LANES + 5))  # one full block and a padded one
     assert np.array_equal(soa, per_run, equal_nan=True)
-    assert np.all(soa[:, 8] == 0)                      # all ok: the comparison is not vacuous
+    assert np.all(soa[:, 8] == 0)  # all ok: the comparison is not vacuous
     assert np.all(np.isfinite(soa[:, :8]))
 
 
 def test_soa_with_motor_noise_substeps_limits_and_own_references(paper):
     base = paper.with_changes(final_time=0.3, control={"substeps": 3}).setups(["tntsm"])[0]
-    setups = [dataclasses.replace(s, motor=MotorParams(), torque_limit=25.0,
-                                  noise=NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), seed=i),
-                                  reference=Circle(radius=2.0 + 0.1 * i) if i % 2 else s.reference)
-              for i, s in enumerate(_varied(base, 7, seed=1))]
+    setups = [
+        dataclasses.replace(
+            s,
+            motor=MotorParams(),
+            torque_limit=25.0,
+            noise=NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), seed=i),
+            reference=Circle(radius=2.0 + 0.1 * i) if i % 2 else s.reference,
+        )
+        for i, s in enumerate(_varied(base, 7, seed=1))
+    ]
     a = batch_arrays(setups)
     assert a["ref"].shape[0] == 7 and a["noise"].shape[0] == 7
     soa, per_run = run_batch_arrays(a, "soa"), run_batch_arrays(a, "per-run")
     assert np.array_equal(soa, per_run, equal_nan=True)
-    assert np.all(soa[:, 10] > 0)                      # saturated: the limit is exercised
+    assert np.all(soa[:, 10] > 0)  # saturated: the limit is exercised
 
 
 def test_diverging_lanes_are_frozen_and_the_others_unaffected(paper):
     from smctrack import NTSMParams
 
     base = paper.with_changes(final_time=2.0, control={"period": 0.01}).setups(["ntsm"])[0]
-    good = dataclasses.replace(base, state_bound=1e3, controller=NTSMParams(
-        eta=5.0, kappa=1.0, switching="sat", boundary_layer=1.0))
-    bad = dataclasses.replace(good, controller=NTSMParams(eta=200.0, kappa=0.0,
-                                                           switching="sat"))
+    good = dataclasses.replace(
+        base,
+        state_bound=1e3,
+        controller=NTSMParams(eta=5.0, kappa=1.0, switching="sat", boundary_layer=1.0),
+    )
+    bad = dataclasses.replace(good, controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"))
     setups = [good, bad, good, bad, good]
     soa, per_run = _both(setups)
     assert np.array_equal(soa, per_run, equal_nan=True)
     assert list(soa[:, 8]) == [0, 1, 0, 1, 0]
-    assert 0 < soa[1, 9] < 2.0                         # t_stop of the diverged runs
+    assert 0 < soa[1, 9] < 2.0  # t_stop of the diverged runs
     alone, _ = _both([good])
     assert np.array_equal(soa[0], alone[0])
 
@@ -99,9 +118,28 @@ def test_the_lane_loops_are_vectorised(paper):
     a = batch_arrays([base])
     fresh = njit(error_model="numpy", nogil=True)(_soa_block.py_func)
     out = np.empty((1, 11))
-    fresh(0, 1, a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], a["kind"], a["g"],
-          a["pulses"], a["frame"], a["n_sub"], a["tau_max"], a["state_bound"], a["motor"],
-          a["noise"], False, 0, out)
+    fresh(
+        0,
+        1,
+        a["x0"],
+        a["t"],
+        a["ref"],
+        a["truep"],
+        a["nomp"],
+        a["kp"],
+        a["kind"],
+        a["g"],
+        a["pulses"],
+        a["frame"],
+        a["n_sub"],
+        a["tau_max"],
+        a["state_bound"],
+        a["motor"],
+        a["noise"],
+        False,
+        0,
+        out,
+    )
     ir = fresh.inspect_llvm(fresh.signatures[0])
     packed = re.findall(r"fmul <(\d+) x double>", ir)
     assert len(packed) > 100, "the lane loops were not vectorised"

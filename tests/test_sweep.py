@@ -55,8 +55,10 @@ high = 2.0
 
 @pytest.fixture
 def sweep_toml(paper):
-    sc = paper.with_changes(final_time=0.5, disturbance={"pulses": [
-        {"start": 0.1, "width": 0.2, "channel": "u", "amplitude": 10.0}]})
+    sc = paper.with_changes(
+        final_time=0.5,
+        disturbance={"pulses": [{"start": 0.1, "width": 0.2, "channel": "u", "amplitude": 10.0}]},
+    )
     return dump_scenario(sc) + SWEEP
 
 
@@ -91,8 +93,9 @@ def test_compute_metrics_equals_the_batch_accumulator(paper, name):
     base = paper.with_changes(final_time=0.5).setups(["ntsm"])[0]
     base = dataclasses.replace(base, controller=spec.params())
     noise = NoiseParams(pose_std=(1e-3, 1e-3, 1e-3), velocity_std=(1e-3, 1e-3), seed=5)
-    runs = [dataclasses.replace(base, initial=(0.0, 0.0, 1.0 + 0.1 * i, 0.0, 0.0))
-            for i in range(2)]
+    runs = [
+        dataclasses.replace(base, initial=(0.0, 0.0, 1.0 + 0.1 * i, 0.0, 0.0)) for i in range(2)
+    ]
     runs += [dataclasses.replace(base, torque_limit=2.0), dataclasses.replace(base, noise=noise)]
     got = _equal_metrics(runs, "soa")
     assert "ok" in got and ("saturated" in got or name == "kinematic")  # it commands no torque
@@ -101,12 +104,24 @@ def test_compute_metrics_equals_the_batch_accumulator(paper, name):
         _equal_metrics([dataclasses.replace(r, controller=sat) for r in runs[:2]], "soa")
     # a motor (voltage limit, applied torque N Kt i) with noise, limits and substeps: the
     # per-run layout (test_soa proves the SoA kernel equal to it bit for bit)
-    motor = [dataclasses.replace(base, motor=MotorParams(), torque_limit=20.0, substeps=4,
-                                 noise=noise.model_copy(update={"seed": i})) for i in range(2)]
+    motor = [
+        dataclasses.replace(
+            base,
+            motor=MotorParams(),
+            torque_limit=20.0,
+            substeps=4,
+            noise=noise.model_copy(update={"seed": i}),
+        )
+        for i in range(2)
+    ]
     _equal_metrics(motor, "per-run")
     if name == "ntsm":
-        bad = Setup(controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"), period=0.01,
-                    final_time=2.0, state_bound=1e3)
+        bad = Setup(
+            controller=NTSMParams(eta=200.0, kappa=0.0, switching="sat"),
+            period=0.01,
+            final_time=2.0,
+            state_bound=1e3,
+        )
         assert _equal_metrics([bad], "per-run") == ["diverged"]
 
 
@@ -135,8 +150,9 @@ def test_same_seed_same_results_whatever_the_chunking(sweep_toml, tmp_path):
     assert len({r["iae_u"] for r in rows if r["controller"] == "ntsm"}) == 6
 
 
-def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(sweep_toml, tmp_path,
-                                                                   monkeypatch):
+def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(
+    sweep_toml, tmp_path, monkeypatch
+):
     import importlib
 
     sw = importlib.import_module("smctrack.studies.sweep")
@@ -173,8 +189,9 @@ def test_dask_local_cluster_gives_identical_results(sweep_toml, tmp_path):
     distributed = pytest.importorskip("distributed")
     plan = SweepPlan(sweep_toml, 6, 11, chunk_size=2)
     run_sweep(plan, tmp_path / "local")
-    with distributed.LocalCluster(n_workers=3, threads_per_worker=1, processes=False,
-                                  dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=3, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as cluster:
         run_sweep(plan, tmp_path / "dask", scheduler=cluster.scheduler_address)
     assert _csv(tmp_path / "local") == _csv(tmp_path / "dask")
 
@@ -185,26 +202,41 @@ def test_sweep_cli_end_to_end(sweep_toml, tmp_path):
     f = tmp_path / "s.toml"
     f.write_text(sweep_toml)
     out = tmp_path / "out"
-    res = CliRunner().invoke(main, ["sweep", str(f), "--runs", "4", "--seed", "3", "--out",
-                                    str(out), "--chunk-size", "2"])
+    res = CliRunner().invoke(
+        main,
+        ["sweep", str(f), "--runs", "4", "--seed", "3", "--out", str(out), "--chunk-size", "2"],
+    )
     assert res.exit_code == 0, res.output
-    for name in ("runs.csv", "summary.md", "summary.json", "distributions.png",
-                 "worst_runs.png", "sweep.json"):
+    for name in (
+        "runs.csv",
+        "summary.md",
+        "summary.json",
+        "distributions.png",
+        "worst_runs.png",
+        "sweep.json",
+    ):
         assert (out / name).stat().st_size > 0, name
     assert "p95" in (out / "summary.md").read_text()
 
 
-@pytest.mark.parametrize("extra,needle", [
-    ('[sweep.vary."robot.nope"]\ndist = "uniform"\nlow = 0.0\nhigh = 1.0\n', "no such field"),
-    ('[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 2.0\nhigh = 1.0\n', "low <= high"),
-    ('[sweep.vary."uncertainty.m_c"]\ndist = "normal"\nmean = 1.0\n', "std"),
-])
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        ('[sweep.vary."robot.nope"]\ndist = "uniform"\nlow = 0.0\nhigh = 1.0\n', "no such field"),
+        (
+            '[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 2.0\nhigh = 1.0\n',
+            "low <= high",
+        ),
+        ('[sweep.vary."uncertainty.m_c"]\ndist = "normal"\nmean = 1.0\n', "std"),
+    ],
+)
 def test_sweep_spec_errors(paper, tmp_path, extra, needle):
     from smctrack.cli import main
 
     f = tmp_path / "bad.toml"
-    f.write_text(dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 2\n"
-                 + extra)
+    f.write_text(
+        dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 2\n" + extra
+    )
     res = CliRunner().invoke(main, ["sweep", str(f), "--out", str(tmp_path / "o")])
     assert res.exit_code == 2
     assert needle in res.output and "Traceback" not in res.output
@@ -216,8 +248,9 @@ def test_sweep_of_a_scenario_with_a_csv_path(tmp_path):
     from smctrack.study import builtin_scenario
 
     sc = builtin_scenario("library").with_changes(final_time=0.3)
-    toml = dump_scenario(sc) + ('\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\n'
-                                'low = 0.9\nhigh = 1.1\n')
+    toml = dump_scenario(sc) + (
+        '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
+    )
     summary = run_sweep(SweepPlan(toml, 2, 0, 2), tmp_path / "s")
     assert set(summary["controllers"]) == set(sc.controllers)
     assert all(e["status"]["ok"] == 2 for e in summary["controllers"].values())
@@ -227,12 +260,14 @@ def test_sweep_that_changes_the_grid_builds_the_runs_reference(paper, tmp_path):
     """Every run draws a control period other than the scenario's: the scenario's reference
     robot (sampled on its own grid) must not be shared with them."""
     sc = paper.with_changes(final_time=0.2)
-    toml = dump_scenario(sc) + ('\n[sweep]\n[sweep.vary."control.period"]\ndist = "choice"\n'
-                                'values = [0.002]\n')
+    toml = dump_scenario(sc) + (
+        '\n[sweep]\n[sweep.vary."control.period"]\ndist = "choice"\nvalues = [0.002]\n'
+    )
     run_sweep(SweepPlan(toml, 2, 0), tmp_path / "s")
     rows = read_rows(tmp_path / "s" / "runs.csv")
-    single = compute_metrics(simulate(sc.with_changes(control={"period": 0.002}).setups(
-        ["ntsm"])[0]))
+    single = compute_metrics(
+        simulate(sc.with_changes(control={"period": 0.002}).setups(["ntsm"])[0])
+    )
     row = next(r for r in rows if r["controller"] == "ntsm")
     assert row["iae_u"] == pytest.approx(single["iae_u"], rel=1e-9)
 

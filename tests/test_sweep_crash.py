@@ -33,13 +33,29 @@ def test_sigkilled_sweep_resumes_to_identical_results(paper, tmp_path):
     f = tmp_path / "crash.toml"
     f.write_text(dump_scenario(paper.with_changes(final_time=0.3)) + VARY)
     src = str(Path(smctrack.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        p for p in (src, os.environ.get("PYTHONPATH")) if p)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH")) if p),
+    }
 
     def cmd(out):
-        return [sys.executable, "-m", "smctrack.cli", "sweep", str(f), "--runs", "256",
-                "--seed", "7", "--chunk-size", "4", "--out", str(out), "--resume",
-                "--no-figures"]
+        return [
+            sys.executable,
+            "-m",
+            "smctrack.cli",
+            "sweep",
+            str(f),
+            "--runs",
+            "256",
+            "--seed",
+            "7",
+            "--chunk-size",
+            "4",
+            "--out",
+            str(out),
+            "--resume",
+            "--no-figures",
+        ]
 
     def started(proc, out, since):
         """Seconds until the sweep begins its work (sweep.json written), None if it ended."""
@@ -53,8 +69,9 @@ def test_sigkilled_sweep_resumes_to_identical_results(paper, tmp_path):
         return
 
     since = time.time_ns()
-    ref = subprocess.Popen(cmd(tmp_path / "ref"), env=env, stdout=subprocess.DEVNULL,
-                           stderr=subprocess.PIPE)
+    ref = subprocess.Popen(
+        cmd(tmp_path / "ref"), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     started(ref, tmp_path / "ref", since)
     t0 = time.perf_counter()
     _, err = ref.communicate()
@@ -66,8 +83,9 @@ def test_sigkilled_sweep_resumes_to_identical_results(paper, tmp_path):
     kills = 0
     for _ in range(20):
         since = time.time_ns()
-        proc = subprocess.Popen(cmd(out), env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE)
+        proc = subprocess.Popen(
+            cmd(out), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+        )
         started(proc, out, since)
         left = 1 - len(list((out / "chunks").glob("chunk_*.json"))) / 64  # work left, roughly
         try:

@@ -61,12 +61,20 @@ def _copy(done, tmp_path):
 
 def _csv_toml(paper, path, extra=None):
     t = np.linspace(0.0, 2.0, 41)
-    np.savetxt(path, np.c_[t, 0.3 + 0.2 * t, 0.5 + 0.05 * t**2], delimiter=",", fmt="%.6g",
-               header="t,x,y", comments="")
-    sc = paper.with_changes(final_time=0.2, reference={"kind": "csv", "file": str(path),
-                                                         **(extra or {})})
-    return dump_scenario(sc) + ('\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\n'
-                                'low = 0.9\nhigh = 1.1\n')
+    np.savetxt(
+        path,
+        np.c_[t, 0.3 + 0.2 * t, 0.5 + 0.05 * t**2],
+        delimiter=",",
+        fmt="%.6g",
+        header="t,x,y",
+        comments="",
+    )
+    sc = paper.with_changes(
+        final_time=0.2, reference={"kind": "csv", "file": str(path), **(extra or {})}
+    )
+    return dump_scenario(sc) + (
+        '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
+    )
 
 
 def test_fingerprint_covers_the_contents_of_csv_files(paper, tmp_path):
@@ -75,7 +83,8 @@ def test_fingerprint_covers_the_contents_of_csv_files(paper, tmp_path):
     plan = SweepPlan(toml, 2, 0, 1)
     run_sweep(plan, tmp_path / "s")
     assert json.loads((tmp_path / "s" / "sweep.json").read_text())["data_files"] == {
-        str(f.resolve()): plan.data_files[0][1]}
+        str(f.resolve()): plan.data_files[0][1]
+    }
     rows = f.read_text().splitlines()
     rows[2] = "0.05,0.3105,0.5"  # move one point of the path: the same TOML, another path
     f.write_text("\n".join(rows) + "\n")
@@ -103,8 +112,10 @@ def test_csv_file_is_read_once_per_sweep(paper, tmp_path, monkeypatch):
 def test_a_varied_csv_path_must_keep_its_rows(paper, tmp_path):
     f = tmp_path / "path.csv"
     toml = _csv_toml(paper, f, {"heading": 0.1}).replace(
-        "[sweep.vary.", '[sweep.vary."reference.heading"]\ndist = "uniform"\nlow = 0.0\n'
-        'high = 0.2\n\n[sweep.vary.', 1)
+        "[sweep.vary.",
+        '[sweep.vary."reference.heading"]\ndist = "uniform"\nlow = 0.0\nhigh = 0.2\n\n[sweep.vary.',
+        1,
+    )
     plan = SweepPlan(toml, 2, 0, 1)
     sc, values = plan.run_scenario(0)
     assert sc.reference.heading == values["reference.heading"]
@@ -119,8 +130,12 @@ def test_a_varied_csv_path_must_keep_its_rows(paper, tmp_path):
 
 def test_fresh_sweep_counts_its_chunks_and_writes_manifests(done):
     out, summary = done
-    assert (summary["chunks"], summary["kept_chunks"], summary["computed_chunks"],
-            summary["recomputed_chunks"]) == (3, 0, 3, 0)
+    assert (
+        summary["chunks"],
+        summary["kept_chunks"],
+        summary["computed_chunks"],
+        summary["recomputed_chunks"],
+    ) == (3, 0, 3, 0)
     rec = json.loads((out / "chunks" / "chunk_000001.json").read_text())
     assert rec["runs"] == [2, 4] and rec["rows"] == 6
     assert rec["controllers"] == ["ntsm", "nftsm", "tntsm"]
@@ -155,14 +170,18 @@ def test_resume_recomputes_a_bad_chunk(done, toml, tmp_path, monkeypatch, damage
     monkeypatch.setattr(sw, "compute_chunk", lambda p, idx: calls.append(list(idx)) or real(p, idx))
     summary = run_sweep(SweepPlan(toml, 6, 5, chunk_size=2), out, resume=True)
     assert calls == [[4, 5]]
-    assert (summary["kept_chunks"], summary["recomputed_chunks"], summary["computed_chunks"]) \
-        == (2, 1, 1)
+    assert (summary["kept_chunks"], summary["recomputed_chunks"], summary["computed_chunks"]) == (
+        2,
+        1,
+        1,
+    )
     assert (out / "runs.csv").read_bytes() == (done[0] / "runs.csv").read_bytes()
     assert summary["controllers"] == done[1]["controllers"]
 
 
-def test_aggregation_fails_in_one_line_unless_every_run_appears_once(done, toml, tmp_path,
-                                                                      monkeypatch):
+def test_aggregation_fails_in_one_line_unless_every_run_appears_once(
+    done, toml, tmp_path, monkeypatch
+):
     out = _copy(done, tmp_path)
     shutil.copy(out / "chunks" / "chunk_000000.csv", out / "chunks" / "chunk_000001.csv")
     monkeypatch.setattr(sw, "_chunk_problem", lambda *a: None)  # trust every chunk on disk
@@ -186,7 +205,11 @@ def test_interrupt_raises_sweep_interrupted_with_the_chunks_on_disk(toml, tmp_pa
     assert isinstance(err.value, KeyboardInterrupt)
     assert (err.value.done_chunks, err.value.total_chunks) == (2, 3)
     assert sorted(p.name for p in (tmp_path / "s" / "chunks").iterdir()) == [
-        "chunk_000000.csv", "chunk_000000.json", "chunk_000001.csv", "chunk_000001.json"]
+        "chunk_000000.csv",
+        "chunk_000000.json",
+        "chunk_000001.csv",
+        "chunk_000001.json",
+    ]
     assert not list((tmp_path / "s").rglob("*.tmp"))
     summary = run_sweep(plan, tmp_path / "s", resume=True)
     assert (summary["kept_chunks"], summary["computed_chunks"]) == (2, 1)
@@ -209,8 +232,12 @@ def _old_rows_to_csv(rows, cols):
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float)
-                                                     else r[k])) for k in cols})
+        w.writerow(
+            {
+                k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float) else r[k]))
+                for k in cols
+            }
+        )
     return buf.getvalue()
 
 
@@ -228,16 +255,23 @@ def _old_summarize(rows):
     out = {"controllers": {}}
     for label in dict.fromkeys(r["controller"] for r in rows):
         rs = [r for r in rows if r["controller"] == label]
-        entry = {"status": {s: sum(r["status"] == s for r in rs)
-                            for s in ("ok", "saturated", "diverged")}}
+        entry = {
+            "status": {
+                s: sum(r["status"] == s for r in rs) for s in ("ok", "saturated", "diverged")
+            }
+        }
         for k in METRIC_KEYS:
             vals = np.array([r[k] for r in rs if r[k] is not None], dtype=float)
             if vals.size == 0:
                 entry[k] = None
                 continue
             p5, p50, p95 = np.percentile(vals, [5, 50, 95])
-            entry[k] = {"mean": float(vals.mean()), "p5": float(p5), "p50": float(p50),
-                        "p95": float(p95)}
+            entry[k] = {
+                "mean": float(vals.mean()),
+                "p5": float(p5),
+                "p50": float(p50),
+                "p95": float(p95),
+            }
         out["controllers"][label] = entry
     return out
 
@@ -306,11 +340,16 @@ def test_unreachable_scheduler_is_a_connection_error(toml, tmp_path):
 
 def test_scheduler_without_workers_says_so(toml, tmp_path):
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=0, processes=False, host="127.0.0.1", protocol="tcp",
-                                  dashboard_address=None) as cluster:
+    with distributed.LocalCluster(
+        n_workers=0, processes=False, host="127.0.0.1", protocol="tcp", dashboard_address=None
+    ) as cluster:
         with pytest.raises(SchedulerError, match="has no workers"):
-            run_sweep(SweepPlan(toml, 2, 0, 2), tmp_path / "s",
-                      scheduler=cluster.scheduler_address, scheduler_timeout=1)
+            run_sweep(
+                SweepPlan(toml, 2, 0, 2),
+                tmp_path / "s",
+                scheduler=cluster.scheduler_address,
+                scheduler_timeout=1,
+            )
     with pytest.raises(ValueError, match="scheduler_timeout"):
         run_sweep(SweepPlan(toml, 2, 0, 2), tmp_path / "t", scheduler_timeout=0)
 
@@ -354,10 +393,13 @@ def test_a_server_that_is_not_dask_is_reported_within_the_timeout(behaviour):
         srv.close()
         for c in conns:
             c.close()
-    assert str(err.value) in (f"cannot connect to the Dask scheduler {addr} within 1 s",
-                              *(f"{addr} does not answer as a Dask scheduler ({n})"
-                                for n in ("MemoryError", "ValueError", "TypeError",
-                                          "CommClosedError", "RuntimeError")))
+    assert str(err.value) in (
+        f"cannot connect to the Dask scheduler {addr} within 1 s",
+        *(
+            f"{addr} does not answer as a Dask scheduler ({n})"
+            for n in ("MemoryError", "ValueError", "TypeError", "CommClosedError", "RuntimeError")
+        ),
+    )
     assert time.perf_counter() - t0 < 10
 
 
@@ -369,16 +411,31 @@ def test_cli_connects_before_touching_the_output_folder(toml, tmp_path):
     f = tmp_path / "s.toml"
     f.write_text(toml)
     addr = f"tcp://127.0.0.1:{_unused_port()}"
-    res = CliRunner().invoke(main, ["sweep", str(f), "--runs", "2", "--out", str(tmp_path / "o"),
-                                    "--scheduler", addr, "--scheduler-timeout", "1"])
+    res = CliRunner().invoke(
+        main,
+        [
+            "sweep",
+            str(f),
+            "--runs",
+            "2",
+            "--out",
+            str(tmp_path / "o"),
+            "--scheduler",
+            addr,
+            "--scheduler-timeout",
+            "1",
+        ],
+    )
     assert res.exit_code == 2
     assert res.output.strip().splitlines()[-1] == (
-        f"error: cannot connect to the Dask scheduler {addr} within 1 s")
+        f"error: cannot connect to the Dask scheduler {addr} within 1 s"
+    )
     assert not (tmp_path / "o").exists()
 
 
-def test_resume_never_mixes_chunks_of_another_version_of_the_code(done, toml, tmp_path,
-                                                                   monkeypatch):
+def test_resume_never_mixes_chunks_of_another_version_of_the_code(
+    done, toml, tmp_path, monkeypatch
+):
     import smctrack.jitcache as jc
 
     out = _copy(done, tmp_path)

@@ -51,8 +51,10 @@ def test_without_pyarrow_no_file_and_a_note(tmp_path, monkeypatch, sweep_cli_arg
     assert not (tmp_path / "r.parquet").exists()
     res = CliRunner().invoke(main, sweep_cli_args(tmp_path / "out"))
     assert res.exit_code == 0, res.output
-    assert ("note: runs.parquet not written: Parquet output needs pyarrow "
-            "(pip install 'smctrack[parquet]')") in res.output
+    assert (
+        "note: runs.parquet not written: Parquet output needs pyarrow "
+        "(pip install 'smctrack[parquet]')"
+    ) in res.output
     assert not (tmp_path / "out" / "runs.parquet").exists()
 
 

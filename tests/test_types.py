@@ -25,7 +25,17 @@ def test_law_base_declares_no_runtime_kind_field():
     # it to the front of every law's fields, and so of its table in a dumped scenario
     assert "kind" not in st.LawParams.model_fields
     assert list(st.NFTSMParams.model_fields) == [
-        "eta", "kappa", "lam", "p", "q", "switching", "boundary_layer", "kind", "mu", "gamma"]
+        "eta",
+        "kappa",
+        "lam",
+        "p",
+        "q",
+        "switching",
+        "boundary_layer",
+        "kind",
+        "mu",
+        "gamma",
+    ]
     assert list(st.CTCParams.model_fields) == ["kind", "kp", "kd"]
 
 

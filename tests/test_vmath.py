@@ -39,12 +39,16 @@ def ulps(got, want):
 RNG = np.random.default_rng(20261212)
 
 
-@pytest.mark.parametrize("x", [
-    RNG.uniform(-np.pi, np.pi, 100_000),
-    RNG.uniform(-1e4, 1e4, 100_000),
-    # near multiples of pi/2, where the reduction loses the most bits
-    np.outer(np.arange(-2000, 2000) * (np.pi / 2), [1.0]).ravel() + RNG.uniform(-1e-7, 1e-7, 4000),
-])
+@pytest.mark.parametrize(
+    "x",
+    [
+        RNG.uniform(-np.pi, np.pi, 100_000),
+        RNG.uniform(-1e4, 1e4, 100_000),
+        # near multiples of pi/2, where the reduction loses the most bits
+        np.outer(np.arange(-2000, 2000) * (np.pi / 2), [1.0]).ravel()
+        + RNG.uniform(-1e-7, 1e-7, 4000),
+    ],
+)
 def test_sincos_within_one_ulp_of_libm(x):
     v = evaluate(x)
     for name, ref in (("sin", np.sin(x)), ("cos", np.cos(x))):
@@ -57,7 +61,7 @@ def test_exp_log_within_one_ulp_over_the_whole_range():
     x = np.concatenate([RNG.uniform(-745, 709.7, 100_000), RNG.uniform(-1, 1, 10_000)])
     v = evaluate(x)
     assert ulps(v["exp"], np.exp(x)).max() <= 1.0
-    xp = 10.0 ** RNG.uniform(-320, 307, 100_000)       # subnormals included
+    xp = 10.0 ** RNG.uniform(-320, 307, 100_000)  # subnormals included
     assert ulps(evaluate(xp)["log"], np.log(xp)).max() <= 1.0
 
 

@@ -56,22 +56,35 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "smctrack"
 MODULES = ("smc.py", "robot.py", "kinematic.py")
-OWN_TESTS = {"smc.py": "tests/test_smc.py", "robot.py": "tests/test_robot.py",
-             "kinematic.py": "tests/test_kinematic.py"}
+OWN_TESTS = {
+    "smc.py": "tests/test_smc.py",
+    "robot.py": "tests/test_robot.py",
+    "kinematic.py": "tests/test_kinematic.py",
+}
 COMMON_TESTS = ("tests/test_simulate.py",)
 
 _BINOPS = {ast.Add: ast.Sub, ast.Sub: ast.Add, ast.Mult: ast.Div, ast.Div: ast.Mult}
-_CMPOPS = {ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Gt: ast.GtE, ast.GtE: ast.Gt,
-           ast.Eq: ast.NotEq, ast.NotEq: ast.Eq}
+_CMPOPS = {
+    ast.Lt: ast.LtE,
+    ast.LtE: ast.Lt,
+    ast.Gt: ast.GtE,
+    ast.GtE: ast.Gt,
+    ast.Eq: ast.NotEq,
+    ast.NotEq: ast.Eq,
+}
 
 #: mutants that cannot change behaviour, keyed by (module, enclosing function, the original line
 #: without its comment, the node's column in it, the change) so that edits elsewhere keep the
 #: key; each with the reason.
 #: Found as survivors of this tool's runs and checked by hand.
-_REDUNDANT_PQ = ("redundant guard: 'q < p < 2 q' on the integers and '1 < p/q < 2' on their "
-                 "ratio reject the same pairs (p = q and p = 2 q fail both, p = 2 q is even)")
-_SIG_ZERO = ("sig^a(x) at x = 0: both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it is only "
-             "added or multiplied); x < 1 instead of x < 0 differs only there")
+_REDUNDANT_PQ = (
+    "redundant guard: 'q < p < 2 q' on the integers and '1 < p/q < 2' on their "
+    "ratio reject the same pairs (p = q and p = 2 q fail both, p = 2 q is even)"
+)
+_SIG_ZERO = (
+    "sig^a(x) at x = 0: both branches give 0 (|0|^a = 0; -0.0 == 0.0 and it is only "
+    "added or multiplied); x < 1 instead of x < 0 differs only there"
+)
 _CODE = "a kernel code is only compared by name; the new value collides with no other code"
 _PQ_LINE = "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):"
 _SIG_LINE = "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"
@@ -79,31 +92,75 @@ _SIGA_LINE = "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"
 _PROJ_LINE = "if (dhat <= kp[K_DMIN] and dd < 0.0) or (dhat >= kp[K_DMAX] and dd > 0.0):"
 EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
     ("smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", 40, "13>14"): _CODE,
-    ("smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", 27, "2>3"):
-        _CODE + " (kind <= TNTSM holds too)",
-    ("smc.py", "", "N_GAINS = 16", 10, "16>17"):
-        "a layout length only: every gain array and offset uses N_GAINS, the 16 named gains "
-        "keep their places (one unused entry more)",
-    ("smc.py", "", 'SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}', 42, "2>3"):
-        "_switch takes every code other than 0 (sign) and 1 (sat) as tanh",
-    ("smc.py", "_initial_offset", "return 0.0", 11, "0.0>1.0"):
-        "s0 of a law other than T-NTSM: only the T-NTSM law reads s0",
-    **{("smc.py", "_SMCParams._check_pq", _PQ_LINE, col, k): _REDUNDANT_PQ
-       for col, k in ((16, "Lt>LtE"), (16, "Lt>LtE#1"), (34, "2>3"), (49, "1.0>0.0"),
-                      (49, "Lt>LtE"), (49, "Lt>LtE#1"), (73, "2.0>3.0"))},
-    **{("smc.py", f, line, col, k): _SIG_ZERO
-       for f, line, cols in (("_sig", _SIG_LINE, (16, 36, 40)),
-                             ("_surface_term", _SIGA_LINE, (18, 42, 49)))
-       for col, k in zip(cols, ("Gt>GtE", "Lt>LtE", "0.0>1.0"), strict=True)},
-    ("smc.py", "_surface_term", "q = ae / pa if pa > 0.0 else 0.0", 33, "0.0>1.0"):
-        "q at pa = 0 (|eps2| = 0 or below 1e-229) is read only as eps2 q (0, or below 1e-229) "
-        "and by the floor branch, which |eps2| >= delta never takes there",
-    ("smc.py", "_surface_term", "sing = q if ae >= fl else g[G_FLOOR_POW]", 20, "GtE>Gt"):
-        "max(|eps2|, delta)^(1-alpha) is continuous: at |eps2| = delta both branches are "
-        "delta^(1-alpha) (to rounding)",
-    **{("kinematic.py", "_kinematic", _PROJ_LINE, col, k):
-       "the projection sets dhat' = 0, which it already is at dd = 0"
-       for col, k in ((31, "Lt>LtE"), (68, "Gt>GtE"))},
+    ("smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", 27, "2>3"): _CODE + " (kind <= TNTSM holds too)",
+    (
+        "smc.py",
+        "",
+        "N_GAINS = 16",
+        10,
+        "16>17",
+    ): "a layout length only: every gain array and offset uses N_GAINS, the 16 named gains "
+    "keep their places (one unused entry more)",
+    (
+        "smc.py",
+        "",
+        'SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}',
+        42,
+        "2>3",
+    ): "_switch takes every code other than 0 (sign) and 1 (sat) as tanh",
+    (
+        "smc.py",
+        "_initial_offset",
+        "return 0.0",
+        11,
+        "0.0>1.0",
+    ): "s0 of a law other than T-NTSM: only the T-NTSM law reads s0",
+    **{
+        ("smc.py", "_SMCParams._check_pq", _PQ_LINE, col, k): _REDUNDANT_PQ
+        for col, k in (
+            (16, "Lt>LtE"),
+            (16, "Lt>LtE#1"),
+            (34, "2>3"),
+            (49, "1.0>0.0"),
+            (49, "Lt>LtE"),
+            (49, "Lt>LtE#1"),
+            (73, "2.0>3.0"),
+        )
+    },
+    **{
+        ("smc.py", f, line, col, k): _SIG_ZERO
+        for f, line, cols in (
+            ("_sig", _SIG_LINE, (16, 36, 40)),
+            ("_surface_term", _SIGA_LINE, (18, 42, 49)),
+        )
+        for col, k in zip(cols, ("Gt>GtE", "Lt>LtE", "0.0>1.0"), strict=True)
+    },
+    (
+        "smc.py",
+        "_surface_term",
+        "q = ae / pa if pa > 0.0 else 0.0",
+        33,
+        "0.0>1.0",
+    ): "q at pa = 0 (|eps2| = 0 or below 1e-229) is read only as eps2 q (0, or below 1e-229) "
+    "and by the floor branch, which |eps2| >= delta never takes there",
+    (
+        "smc.py",
+        "_surface_term",
+        "sing = q if ae >= fl else g[G_FLOOR_POW]",
+        20,
+        "GtE>Gt",
+    ): "max(|eps2|, delta)^(1-alpha) is continuous: at |eps2| = delta both branches are "
+    "delta^(1-alpha) (to rounding)",
+    **{
+        (
+            "kinematic.py",
+            "_kinematic",
+            _PROJ_LINE,
+            col,
+            k,
+        ): "the projection sets dhat' = 0, which it already is at dd = 0"
+        for col, k in ((31, "Lt>LtE"), (68, "Gt>GtE"))
+    },
 }
 
 
@@ -132,14 +189,21 @@ def _skipped_nodes(tree: ast.Module) -> set[int]:
     roots: list[ast.AST] = []
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if (isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef) and body
-                and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)):
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+        ):
             roots.append(body[0])
         if isinstance(node, ast.FunctionDef | ast.ClassDef):
             roots += node.decorator_list
             if isinstance(node, ast.FunctionDef):
-                roots += [a.annotation for a in ast.walk(node.args)
-                          if isinstance(a, ast.arg) and a.annotation is not None]
+                roots += [
+                    a.annotation
+                    for a in ast.walk(node.args)
+                    if isinstance(a, ast.arg) and a.annotation is not None
+                ]
                 if node.returns is not None:
                     roots.append(node.returns)
         if isinstance(node, ast.AnnAssign):
@@ -148,8 +212,9 @@ def _skipped_nodes(tree: ast.Module) -> set[int]:
             roots.append(node)
         if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Field":
             roots.append(node)
-        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__"
-                                                for t in node.targets):
+        if isinstance(node, ast.Assign) and any(
+            getattr(t, "id", None) == "__all__" for t in node.targets
+        ):
             roots.append(node)
     return {id(n) for r in roots for n in ast.walk(r)}
 
@@ -177,10 +242,16 @@ def _mutations(node: ast.AST) -> list[str]:
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
         return ["USub>del"]
     if isinstance(node, ast.Compare):
-        return [f"{type(op).__name__}>{_CMPOPS[type(op)].__name__}" + (f"#{i}" if i else "")
-                for i, op in enumerate(node.ops) if type(op) in _CMPOPS]
-    if (isinstance(node, ast.Constant) and isinstance(node.value, int | float)
-            and not isinstance(node.value, bool)):
+        return [
+            f"{type(op).__name__}>{_CMPOPS[type(op)].__name__}" + (f"#{i}" if i else "")
+            for i, op in enumerate(node.ops)
+            if type(op) in _CMPOPS
+        ]
+    if (
+        isinstance(node, ast.Constant)
+        and isinstance(node.value, int | float)
+        and not isinstance(node.value, bool)
+    ):
         v = node.value
         new = 1 if v == 0 else (0 if v == 1 else v + 1)
         return [f"{v!r}>{type(v)(new)!r}"]
@@ -231,9 +302,19 @@ def mutants(module: str) -> list[Mutant]:
             before = ast.unparse(node)
             fresh = ast.parse(source)
             new = _mutate_tree(fresh, index, kind)
-            found.append(Mutant(module, index, kind, node.lineno, node.col_offset,
-                                node.end_col_offset, owner.get(id(node), ""), before,
-                                ast.unparse(new)))
+            found.append(
+                Mutant(
+                    module,
+                    index,
+                    kind,
+                    node.lineno,
+                    node.col_offset,
+                    node.end_col_offset,
+                    owner.get(id(node), ""),
+                    before,
+                    ast.unparse(new),
+                )
+            )
     assert len({m.ident for m in found}) == len(found), "mutant ids must be unique"
     return sorted(found, key=lambda m: (m.line, m.col, m.end_col, m.kind))
 
@@ -269,34 +350,54 @@ def _first_failure(output: str) -> str:
     return output.strip().splitlines()[-1][:160] if output.strip() else ""
 
 
-def run_one(m: Mutant | None, tests: list[str], timeout: float, workroot: Path,
-            live: set | None = None) -> Outcome:
+def run_one(
+    m: Mutant | None, tests: list[str], timeout: float, workroot: Path, live: set | None = None
+) -> Outcome:
     """Run ``tests`` against a copy of the package with ``m`` applied (None: the baseline);
     the running test process is kept in ``live`` (so that an interrupt can end it)."""
     live = set() if live is None else live
     work = Path(tempfile.mkdtemp(prefix="mut-", dir=workroot))
     try:
-        shutil.copytree(PACKAGE, work / "src" / "smctrack",
-                        ignore=shutil.ignore_patterns("__pycache__"))
+        shutil.copytree(
+            PACKAGE, work / "src" / "smctrack", ignore=shutil.ignore_patterns("__pycache__")
+        )
         if m is not None:
             (work / "src" / "smctrack" / m.module).write_text(mutated_source(m), encoding="utf-8")
         else:  # the baseline runs the same unparsed form the mutants have
             for name in MODULES:
                 f = work / "src" / "smctrack" / name
-                f.write_text(ast.unparse(ast.parse(f.read_text(encoding="utf-8"))),
-                             encoding="utf-8")
-        env = {**os.environ, "PYTHONPATH": str(work / "src"), "PYTHONDONTWRITEBYTECODE": "1",
-               "SMCTRACK_CACHE_DIR": str(work / "cache"), "NUMBA_CACHE_DIR": str(work / "numba")}
+                f.write_text(
+                    ast.unparse(ast.parse(f.read_text(encoding="utf-8"))), encoding="utf-8"
+                )
+        env = {
+            **os.environ,
+            "PYTHONPATH": str(work / "src"),
+            "PYTHONDONTWRITEBYTECODE": "1",
+            "SMCTRACK_CACHE_DIR": str(work / "cache"),
+            "NUMBA_CACHE_DIR": str(work / "numba"),
+        }
         cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests]
         if m is None:  # check that the copy, not an installed smctrack, is what runs
             where = subprocess.run(
                 [sys.executable, "-c", "import smctrack; print(smctrack.__file__)"],
-                env=env, cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+                env=env,
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+                check=True,
+            ).stdout.strip()
             if not where.startswith(str(work)):
                 raise SystemExit(f"error: the copy is not what runs: smctrack from {where}")
         start = time.monotonic()
-        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        proc = subprocess.Popen(
+            cmd,
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,
+        )
         live.add(proc)
         try:
             out, _ = proc.communicate(timeout=timeout)
@@ -335,8 +436,9 @@ def _interrupt(signum, frame):
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--files", nargs="+", choices=MODULES, default=list(MODULES))
     ap.add_argument("--sample", type=int, help="check a random subset of N mutants")
     ap.add_argument("--seed", type=int, default=0, help="seed of --sample (default 0)")
@@ -345,17 +447,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-j", "--jobs", type=int, default=1, help="mutants run at once (default 1)")
     ap.add_argument("--timeout", type=float, help="seconds per mutant (default 3 x baseline)")
     ap.add_argument("--tests", nargs="+", help="test files instead of the default selection")
-    ap.add_argument("--tests-dir", type=Path,
-                    help="take the default selection from this copy of tests/ (e.g. an older "
-                         "one: the kill rate before a change of the tests)")
+    ap.add_argument(
+        "--tests-dir",
+        type=Path,
+        help="take the default selection from this copy of tests/ (e.g. an older "
+        "one: the kill rate before a change of the tests)",
+    )
     args = ap.parse_args(argv)
     signal.signal(signal.SIGTERM, _interrupt)
 
     every = [m for f in args.files for m in mutants(f)]
     equivalent = [m for m in every if equivalent_reason(m)]
     pool = [m for m in every if not equivalent_reason(m)]
-    print(f"{len(every)} mutants in {', '.join(args.files)} "
-          f"({len(equivalent)} known equivalent, not run)")
+    print(
+        f"{len(every)} mutants in {', '.join(args.files)} "
+        f"({len(equivalent)} known equivalent, not run)"
+    )
     if args.list:
         for m in every:
             tag = "  [equivalent]" if equivalent_reason(m) else ""
@@ -369,16 +476,22 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         chosen = [known[i] for i in args.only]
     elif args.sample is not None and args.sample < len(pool):
-        chosen = sorted(random.Random(args.seed).sample(pool, args.sample),
-                        key=lambda m: (m.module, m.line, m.col))
+        chosen = sorted(
+            random.Random(args.seed).sample(pool, args.sample),
+            key=lambda m: (m.module, m.line, m.col),
+        )
     else:
         chosen = pool
     print(f"checking {len(chosen)} mutants")
 
     with tempfile.TemporaryDirectory(prefix="smctrack-mutation-") as tmp:
         workroot = Path(tmp)
-        base = run_one(None, selection(args.files[0], args.tests, args.tests_dir),
-                       args.timeout or 3600, workroot)
+        base = run_one(
+            None,
+            selection(args.files[0], args.tests, args.tests_dir),
+            args.timeout or 3600,
+            workroot,
+        )
         print(f"baseline: {base.status} in {base.seconds:.1f} s {base.detail}", flush=True)
         if base.status != "baseline-ok":
             return 2
@@ -387,10 +500,12 @@ def main(argv: list[str] | None = None) -> int:
         live: set = set()
 
         def check(m: Mutant) -> Outcome:
-            o = run_one(m, selection(m.module, args.tests, args.tests_dir), timeout, workroot,
-                        live)
-            print(f"{o.status:8s} {o.seconds:5.1f} s  {m.ident:34s} {m.before!r} -> {m.after!r}"
-                  f"  {o.detail}", flush=True)
+            o = run_one(m, selection(m.module, args.tests, args.tests_dir), timeout, workroot, live)
+            print(
+                f"{o.status:8s} {o.seconds:5.1f} s  {m.ident:34s} {m.before!r} -> {m.after!r}"
+                f"  {o.detail}",
+                flush=True,
+            )
             return o
 
         if args.jobs <= 1:
@@ -410,14 +525,18 @@ def main(argv: list[str] | None = None) -> int:
     survived = [o for o in outcomes if o.status == "survived"]
     n = len(outcomes)
     rate = 100.0 * len(killed) / n if n else 100.0
-    print(f"\nkilled {len(killed)} of {n} ({rate:.1f} %), "
-          f"{sum(o.status == 'timeout' for o in outcomes)} by timeout; "
-          f"{len(survived)} survived; {len(equivalent)} known equivalent not run")
+    print(
+        f"\nkilled {len(killed)} of {n} ({rate:.1f} %), "
+        f"{sum(o.status == 'timeout' for o in outcomes)} by timeout; "
+        f"{len(survived)} survived; {len(equivalent)} known equivalent not run"
+    )
     lines = {f: (PACKAGE / f).read_text(encoding="utf-8").splitlines() for f in args.files}
     for o in survived:
         m = o.mutant
-        print(f"  SURVIVED {m.ident}  in {m.function}: {m.before!r} -> {m.after!r}\n"
-              f"           {lines[m.module][m.line - 1].strip()}")
+        print(
+            f"  SURVIVED {m.ident}  in {m.function}: {m.before!r} -> {m.after!r}\n"
+            f"           {lines[m.module][m.line - 1].strip()}"
+        )
     return 0 if not survived else 1
 
 

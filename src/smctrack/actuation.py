@@ -96,8 +96,11 @@ class NoiseParams(BaseModel):
 
     def sample(self, n: int, seed: int | np.random.SeedSequence | None = None) -> np.ndarray:
         """(n, 5) noise on (x, y, phi, u, w); ``seed`` overrides the configured one."""
-        ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(
-            self.seed if seed is None else seed)
+        ss = (
+            seed
+            if isinstance(seed, np.random.SeedSequence)
+            else np.random.SeedSequence(self.seed if seed is None else seed)
+        )
         rng = np.random.Generator(np.random.PCG64(ss))
         std = np.array([*self.pose_std, *self.velocity_std])
         return rng.standard_normal((n, 5)) * std

@@ -21,8 +21,15 @@ import numpy as np
 from .io import atomic_write_bytes
 from .result import Result
 
-__all__ = ["Geometry", "geometry_of", "animate", "still", "frame_times", "check_output",
-           "PLATFORM_COLOR"]
+__all__ = [
+    "Geometry",
+    "geometry_of",
+    "animate",
+    "still",
+    "frame_times",
+    "check_output",
+    "PLATFORM_COLOR",
+]
 
 #: fill colour of the platform (a test finds the robot in the frames by it)
 PLATFORM_COLOR = "#e4572e"
@@ -73,13 +80,13 @@ def _footprint(x, y, phi, g: Geometry):
     """Polygons (platform, right wheel, left wheel) and the axle midpoint, for the tracked point
     at (x, y) with heading phi."""
     c, s = math.cos(phi), math.sin(phi)
-    mx, my = x - g.d * c, y - g.d * s          # axle midpoint
+    mx, my = x - g.d * c, y - g.d * s  # axle midpoint
 
     def rect(cx, cy, front, back, half):
         pts = [(front, half), (-back, half), (-back, -half), (front, -half)]
         return [(cx + c * a - s * b_, cy + s * a + c * b_) for a, b_ in pts]
 
-    tw = 0.45 * g.r                             # wheel half thickness
+    tw = 0.45 * g.r  # wheel half thickness
     platform = rect(mx, my, max(g.d, 0.5 * g.b) + 0.1 * g.b, 0.6 * g.b, g.b - 1.1 * tw)
     right = rect(mx + g.b * s, my - g.b * c, g.r, g.r, tw)
     left = rect(mx - g.b * s, my + g.b * c, g.r, g.r, tw)
@@ -98,8 +105,17 @@ class _Scene:
         self.r, self.g = r, g
         self._trail_idx = _thin(r.n)
         self.fig = fig = plt.figure(figsize=(10, 4.6), dpi=dpi)
-        gs = fig.add_gridspec(2, 2, width_ratios=[1.6, 1], hspace=0.45, wspace=0.22,
-                              left=0.07, right=0.98, top=0.92, bottom=0.11)
+        gs = fig.add_gridspec(
+            2,
+            2,
+            width_ratios=[1.6, 1],
+            hspace=0.45,
+            wspace=0.22,
+            left=0.07,
+            right=0.98,
+            top=0.92,
+            bottom=0.11,
+        )
         ax = fig.add_subplot(gs[:, 0])
         at, ae = fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
         ref = r.ref
@@ -107,10 +123,13 @@ class _Scene:
         ax.plot(ref[sel, 0], ref[sel, 1], "k--", lw=1.2, label="reference")
         (self.trail,) = ax.plot([], [], color="#1f77b4", lw=1.4, label="tracked point")
         (self.refpt,) = ax.plot([], [], "kx", ms=8, mew=2, label="reference point", zorder=6)
-        self.platform = Polygon(np.zeros((4, 2)), closed=True, fc=PLATFORM_COLOR, ec="k",
-                                lw=0.8, zorder=4)
-        self.wheels = [Polygon(np.zeros((4, 2)), closed=True, fc=WHEEL_COLOR, ec="k", lw=0.5,
-                               zorder=5) for _ in range(2)]
+        self.platform = Polygon(
+            np.zeros((4, 2)), closed=True, fc=PLATFORM_COLOR, ec="k", lw=0.8, zorder=4
+        )
+        self.wheels = [
+            Polygon(np.zeros((4, 2)), closed=True, fc=WHEEL_COLOR, ec="k", lw=0.5, zorder=5)
+            for _ in range(2)
+        ]
         for p in (self.platform, *self.wheels):
             ax.add_patch(p)
         (self.axle,) = ax.plot([], [], color="k", lw=1.0, zorder=5)
@@ -120,15 +139,25 @@ class _Scene:
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
         pad = 1.3 * (g.b + g.r) + 0.05 * max(hi - lo)
-        ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad), aspect="equal",
-               xlabel="x [m]", ylabel="y [m]")
+        ax.set(
+            xlim=(lo[0] - pad, hi[0] + pad),
+            ylim=(lo[1] - pad, hi[1] + pad),
+            aspect="equal",
+            xlabel="x [m]",
+            ylabel="y [m]",
+        )
         ax.set_title(f"{title_of(r.label)}" + ("" if r.ok else f" (diverged at {r.t_stop:g} s)"))
         ax.legend(loc="upper left", fontsize=7)
         self.time = ax.text(0.99, 0.02, "", transform=ax.transAxes, ha="right", va="bottom")
         held = slice(None, -1) if r.n > 1 else slice(None)
         for j, (name, col) in enumerate((("tau_r", "#9467bd"), ("tau_l", "#ff7f0e"))):
-            at.plot(*envelope(r.t[held], r.torque[held, j], ENVELOPE_POINTS), lw=0.6, color=col,
-                    alpha=0.7, label=name)
+            at.plot(
+                *envelope(r.t[held], r.torque[held, j], ENVELOPE_POINTS),
+                lw=0.6,
+                color=col,
+                alpha=0.7,
+                label=name,
+            )
         at.set(ylabel="torque [N m]", title="wheel torques")
         at.legend(loc="lower right", ncol=2, fontsize=7, framealpha=0.8, frameon=True)
         ae.plot(*envelope(r.t, r.position_error, ENVELOPE_POINTS), color="#2ca02c", lw=1.0)
@@ -136,8 +165,17 @@ class _Scene:
         self.cursors = [a.axvline(r.t[0], color="#c00000", lw=1.2) for a in (at, ae)]
 
     def artists(self):
-        return [self.platform, *self.wheels, self.axle, self.arm, self.point, self.trail,
-                self.refpt, self.time, *self.cursors]
+        return [
+            self.platform,
+            *self.wheels,
+            self.axle,
+            self.arm,
+            self.point,
+            self.trail,
+            self.refpt,
+            self.time,
+            *self.cursors,
+        ]
 
     def frames(self, indices):
         """RGBA arrays (h, w, 4) of the frames at ``indices``.
@@ -193,13 +231,16 @@ def check_output(out, still: bool = False) -> str:
     if suffix not in FORMATS:
         raise ValueError(f"out: expected a .gif or .mp4 file name, got '{out.name}'")
     if suffix == ".mp4" and shutil.which("ffmpeg") is None:
-        raise ValueError("out: writing .mp4 needs ffmpeg, which is not on the PATH; "
-                         "install ffmpeg or write a .gif")
+        raise ValueError(
+            "out: writing .mp4 needs ffmpeg, which is not on the PATH; "
+            "install ffmpeg or write a .gif"
+        )
     return suffix
 
 
-def animate(result: Result, out, frames: int = 100, fps: float = 20.0, dpi: float = 100.0,
-            robot=None) -> Path:
+def animate(
+    result: Result, out, frames: int = 100, fps: float = 20.0, dpi: float = 100.0, robot=None
+) -> Path:
     """Write an animation of ``result`` to ``out`` (.gif, or .mp4 when ffmpeg is present)."""
     out = Path(out)
     suffix = check_output(out)
@@ -225,11 +266,20 @@ def _gif(frames, fps: float) -> bytes:
 
     from PIL import Image
 
-    ims = [Image.fromarray(f[..., :3]).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
-           for f in frames]
+    ims = [
+        Image.fromarray(f[..., :3]).quantize(colors=255, method=Image.Quantize.MEDIANCUT)
+        for f in frames
+    ]
     buf = io.BytesIO()
-    ims[0].save(buf, format="GIF", save_all=True, append_images=ims[1:],
-                duration=max(10, round(1000 / fps)), loop=0, disposal=1)
+    ims[0].save(
+        buf,
+        format="GIF",
+        save_all=True,
+        append_images=ims[1:],
+        duration=max(10, round(1000 / fps)),
+        loop=0,
+        disposal=1,
+    )
     return buf.getvalue()
 
 
@@ -245,11 +295,32 @@ def _mp4(frames, fps: float, ffmpeg: str) -> bytes:
                 if proc is None:
                     h, w = f.shape[:2]
                     proc = subprocess.Popen(
-                        [ffmpeg, "-y", "-loglevel", "error", "-f", "rawvideo", "-pix_fmt", "rgba",
-                         "-s", f"{w}x{h}", "-r", f"{fps:g}", "-i", "-",
-                         "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2", "-vcodec", "libx264",
-                         "-pix_fmt", "yuv420p", str(path)],
-                        stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+                        [
+                            ffmpeg,
+                            "-y",
+                            "-loglevel",
+                            "error",
+                            "-f",
+                            "rawvideo",
+                            "-pix_fmt",
+                            "rgba",
+                            "-s",
+                            f"{w}x{h}",
+                            "-r",
+                            f"{fps:g}",
+                            "-i",
+                            "-",
+                            "-vf",
+                            "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+                            "-vcodec",
+                            "libx264",
+                            "-pix_fmt",
+                            "yuv420p",
+                            str(path),
+                        ],
+                        stdin=subprocess.PIPE,
+                        stderr=subprocess.PIPE,
+                    )
                 assert proc.stdin is not None  # stdin=PIPE
                 proc.stdin.write(f.tobytes())
             assert proc is not None  # frame_times gives at least one frame

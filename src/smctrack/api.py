@@ -23,8 +23,10 @@ def _pandas():
     try:
         import pandas as pd
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("smctrack.compare and smctrack.sweep return pandas DataFrames: "
-                          "pip install 'smctrack[pandas]'") from exc
+        raise ImportError(
+            "smctrack.compare and smctrack.sweep return pandas DataFrames: "
+            "pip install 'smctrack[pandas]'"
+        ) from exc
     return pd
 
 
@@ -66,8 +68,9 @@ class SweepResult:
     out: Path | None = None
 
 
-def compare(scenario, out=None, figures: bool | None = None,
-            progress: Callable[[str], None] | None = None) -> CompareResult:
+def compare(
+    scenario, out=None, figures: bool | None = None, progress: Callable[[str], None] | None = None
+) -> CompareResult:
     """Run the scenario's ``[compare]`` table (controllers x trajectories) and rank it.
 
     ``out``: also write the folder of ``smctrack compare`` there (``figures`` default True
@@ -87,8 +90,9 @@ def compare(scenario, out=None, figures: bool | None = None,
     sc = _scenario(scenario)
     if out is not None:
         out = Path(out)
-        res = write_compare(sc, out, progress=progress,
-                          figures=True if figures is None else figures)
+        res = write_compare(
+            sc, out, progress=progress, figures=True if figures is None else figures
+        )
         metrics, ranking = res["metrics"], res["ranking"]
     else:
         plan = compare_plan(sc)
@@ -100,23 +104,40 @@ def compare(scenario, out=None, figures: bool | None = None,
             if ctrl not in per:
                 continue
             m = per[ctrl]
-            rows.append({"trajectory": traj, "controller": ctrl, "status": m.get("status"),
-                         "t_stop": m.get("t_stop"), **{k: m.get(k) for k in METRIC_KEYS},
-                         **{f"rank_{k}": ranking["ranks"][traj][ctrl][k]
-                            for k in ranking["keys"]},
-                         "trajectory_score": ranking["trajectory_score"][traj][ctrl],
-                         "trajectory_rank": ranking["trajectory_rank"][traj][ctrl]})
+            rows.append(
+                {
+                    "trajectory": traj,
+                    "controller": ctrl,
+                    "status": m.get("status"),
+                    "t_stop": m.get("t_stop"),
+                    **{k: m.get(k) for k in METRIC_KEYS},
+                    **{f"rank_{k}": ranking["ranks"][traj][ctrl][k] for k in ranking["keys"]},
+                    "trajectory_score": ranking["trajectory_score"][traj][ctrl],
+                    "trajectory_rank": ranking["trajectory_rank"][traj][ctrl],
+                }
+            )
     overall = pd.DataFrame(
-        {"score": [ranking["score"][c] for c in ranking["order"]],
-         "rank": [ranking["rank"][c] for c in ranking["order"]],
-         "diverged": [ranking["diverged"][c] for c in ranking["order"]]},
-        index=pd.Index(ranking["order"], name="controller"))
+        {
+            "score": [ranking["score"][c] for c in ranking["order"]],
+            "rank": [ranking["rank"][c] for c in ranking["order"]],
+            "diverged": [ranking["diverged"][c] for c in ranking["order"]],
+        },
+        index=pd.Index(ranking["order"], name="controller"),
+    )
     return CompareResult(frame=pd.DataFrame(rows), ranking=overall, out=out)
 
 
-def sweep(scenario, runs: int | None = None, seed: int | None = None, out=None,
-          chunk_size: int = 256, figures: bool | None = None, resume: bool = False,
-          scheduler=None, progress: Callable[[int, int], None] | None = None) -> SweepResult:
+def sweep(
+    scenario,
+    runs: int | None = None,
+    seed: int | None = None,
+    out=None,
+    chunk_size: int = 256,
+    figures: bool | None = None,
+    resume: bool = False,
+    scheduler=None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SweepResult:
     """Monte-Carlo sweep over the scenario's ``[sweep.vary]`` table.
 
     ``runs`` / ``seed`` default to the scenario's ``[sweep]`` values; run i depends on
@@ -133,12 +154,10 @@ def sweep(scenario, runs: int | None = None, seed: int | None = None, out=None,
     from .studies.sweep import SweepPlan, read_rows, run_sweep, worst_run_results
 
     pd = _pandas()
-    plan = SweepPlan.from_scenario(_scenario(scenario), runs=runs, seed=seed,
-                                   chunk_size=chunk_size)
+    plan = SweepPlan.from_scenario(_scenario(scenario), runs=runs, seed=seed, chunk_size=chunk_size)
 
     def run_into(folder: Path):
-        summary = run_sweep(plan, folder, resume=resume, scheduler=scheduler,
-                            progress=progress)
+        summary = run_sweep(plan, folder, resume=resume, scheduler=scheduler, progress=progress)
         return summary, read_rows(folder / "runs.csv")
 
     if out is None:
@@ -151,7 +170,10 @@ def sweep(scenario, runs: int | None = None, seed: int | None = None, out=None,
             from .plots import sweep_figures
 
             sweep_figures(rows, worst_run_results(plan, summary["worst"]), out)
-    stats = [{"controller": label, "metric": k, **(entry[k] or {})}
-             for label, entry in summary["controllers"].items() for k in METRIC_KEYS]
+    stats = [
+        {"controller": label, "metric": k, **(entry[k] or {})}
+        for label, entry in summary["controllers"].items()
+        for k in METRIC_KEYS
+    ]
     table = pd.DataFrame(stats, columns=["controller", "metric", "mean", "p5", "p50", "p95"])
     return SweepResult(frame=pd.DataFrame(rows), summary=table, out=out)

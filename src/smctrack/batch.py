@@ -35,7 +35,11 @@ def _check_compatible(setups: Sequence[Setup]) -> None:
         if CONTROLLERS[s.controller.kind].code != CONTROLLERS[first.controller.kind].code:
             raise ValueError(f"setups[{i}].controller: one batch runs one controller kind")
         if (s.period, s.final_time, s.t0, s.substeps) != (
-                first.period, first.final_time, first.t0, first.substeps):
+            first.period,
+            first.final_time,
+            first.t0,
+            first.substeps,
+        ):
             raise ValueError(f"setups[{i}]: period, final_time, t0 and substeps must be shared")
         if s.disturbance.frame != first.disturbance.frame:
             raise ValueError(f"setups[{i}].disturbance.frame: must be shared within a batch")
@@ -56,19 +60,21 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
     for i, s in enumerate(setups):
         arr = s.disturbance.as_array()
         pulses[i, : arr.shape[0]] = arr
-        pulses[i, arr.shape[0]:, 0] = math.inf  # padding: never on
+        pulses[i, arr.shape[0] :, 0] = math.inf  # padding: never on
     if reference is not None:
         if reference.t.shape != t.shape:
             raise ValueError("reference: samples do not match the runs' time grid")
         ref = reference.kernel_rows[None]
-    elif all(s.reference == first.reference and s.true_robot.d == first.true_robot.d
-             for s in setups):
+    elif all(
+        s.reference == first.reference and s.true_robot.d == first.true_robot.d for s in setups
+    ):
         ref = first.reference_samples(t).kernel_rows[None]
     else:
         ref = np.stack([s.reference_samples(t).kernel_rows for s in setups])
     if any(s.noise is not None for s in setups):
-        noise = np.stack([np.zeros((t.size, 5)) if s.noise is None else s.noise.sample(t.size)
-                          for s in setups])
+        noise = np.stack(
+            [np.zeros((t.size, 5)) if s.noise is None else s.noise.sample(t.size) for s in setups]
+        )
     else:
         noise = np.zeros((1, 0, 5))
     return {
@@ -83,8 +89,9 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         "pulses": pulses,
         "frame": first.disturbance.frame_code,
         "n_sub": int(first.substeps),
-        "tau_max": np.array([math.inf if s.torque_limit is None else s.torque_limit
-                             for s in setups]),
+        "tau_max": np.array(
+            [math.inf if s.torque_limit is None else s.torque_limit for s in setups]
+        ),
         "state_bound": float(first.state_bound),
         "motor": np.stack([NO_MOTOR if s.motor is None else s.motor.as_array() for s in setups]),
         "noise": noise,
@@ -107,9 +114,24 @@ def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -
     if layout == "soa":
         return run_soa(a, out, threads)
     check_batch_arrays(a, out)
-    _batch(a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], a["kind"], a["g"],
-           a["pulses"], a["frame"], a["n_sub"], a["tau_max"], a["state_bound"], a["motor"],
-           a["noise"], out)
+    _batch(
+        a["x0"],
+        a["t"],
+        a["ref"],
+        a["truep"],
+        a["nomp"],
+        a["kp"],
+        a["kind"],
+        a["g"],
+        a["pulses"],
+        a["frame"],
+        a["n_sub"],
+        a["tau_max"],
+        a["state_bound"],
+        a["motor"],
+        a["noise"],
+        out,
+    )
     return out
 
 
@@ -129,8 +151,12 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
     return out
 
 
-def simulate_batch(setups: Sequence[Setup], reference: ReferenceSamples | None = None,
-                   layout: str = "soa", threads: int | None = None) -> list[dict]:
+def simulate_batch(
+    setups: Sequence[Setup],
+    reference: ReferenceSamples | None = None,
+    layout: str = "soa",
+    threads: int | None = None,
+) -> list[dict]:
     """Metrics of many runs of one controller kind in one compiled call: one dict per setup,
     as :func:`compute_metrics` gives, less ``peak_abs_torque_command`` (no signals are kept,
     the commanded torques neither).

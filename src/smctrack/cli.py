@@ -27,12 +27,14 @@ def _fail(lines, code: int = 2):
 
 _OOM_HINTS = {
     "sweep": "out of memory in the sweep: use a smaller --chunk-size (memory of the simulations "
-             "in flight) or fewer --runs (memory of the aggregation)",
+    "in flight) or fewer --runs (memory of the aggregation)",
     "animate": "out of memory while simulating or drawing: use a shorter final_time, a longer "
-               "control.period, fewer --frames or a lower --dpi",
+    "control.period, fewer --frames or a lower --dpi",
 }
-_OOM_DEFAULT = ("out of memory while simulating: the runs have too many samples; use a shorter "
-                "final_time or a longer control.period")
+_OOM_DEFAULT = (
+    "out of memory while simulating: the runs have too many samples; use a shorter "
+    "final_time or a longer control.period"
+)
 
 
 def _guard(fn):
@@ -67,8 +69,11 @@ def _guard(fn):
         except RecursionError:
             _fail([f"{source or 'input'}: nested too deeply to read"])
         except MemoryError as exc:
-            hint = str(exc) if str(exc).startswith("out of memory") else _OOM_HINTS.get(
-                fn.__name__, _OOM_DEFAULT)
+            hint = (
+                str(exc)
+                if str(exc).startswith("out of memory")
+                else _OOM_HINTS.get(fn.__name__, _OOM_DEFAULT)
+            )
             _fail([hint], code=1)
 
     return wrapper
@@ -90,9 +95,11 @@ def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
     notes = []
     for label, m in metrics.items():
         if m["status"] == "diverged":
-            notes.append(f"{label}: diverged at t = {m['t_stop']:g} s (state non-finite or beyond "
-                         f"control.state_bound = {scenario.control.state_bound:g}); its metrics "
-                         f"are null{diverged_suffix}")
+            notes.append(
+                f"{label}: diverged at t = {m['t_stop']:g} s (state non-finite or beyond "
+                f"control.state_bound = {scenario.control.state_bound:g}); its metrics "
+                f"are null{diverged_suffix}"
+            )
         elif m["status"] == "saturated":
             notes.append(f"{label}: {_saturation_note(m, scenario)}")
     return notes
@@ -105,7 +112,6 @@ def _compile_notice(con, scenario, batch: bool = False) -> None:
     seconds = compile_estimate(scenario, batch=batch)
     if seconds > 0:
         con.print(f"compiling kernels (first run only, about {seconds:.0f} s)")
-
 
 
 def _parquet_note(name: str) -> None:
@@ -121,9 +127,14 @@ def _saturation_note(m: dict, scenario) -> str:
     applied torque can overshoot it (metrics.py); otherwise the motor voltage saturated."""
     lim = scenario.control.torque_limit
     cmd, applied = m.get("peak_abs_torque_command"), m.get("peak_abs_torque")
-    peaks = "" if cmd is None or applied is None else (
-        f" (control.torque_limit bounds the commanded torque: peak commanded {cmd:.4g} N m, "
-        f"peak applied {applied:.4g} N m)")
+    peaks = (
+        ""
+        if cmd is None or applied is None
+        else (
+            f" (control.torque_limit bounds the commanded torque: peak commanded {cmd:.4g} N m, "
+            f"peak applied {applied:.4g} N m)"
+        )
+    )
     if lim is not None and cmd is not None and cmd >= lim * (1 - 1e-12):
         return f"hit the torque limit ({lim:g} N m) during the run{peaks}"
     v_max = scenario.motor.v_max if scenario.motor is not None else float("nan")
@@ -172,15 +183,16 @@ def _interrupt_note(chain: list[BaseException]) -> str:
 
     for e in chain:
         if isinstance(e, SweepInterrupted):
-            return (f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to "
-                    "finish")
+            return f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to finish"
     return "the output folder is marked INCOMPLETE; rerun the command to complete it"
 
 
 _overwrite_option = click.option(
-    "--overwrite", is_flag=True,
+    "--overwrite",
+    is_flag=True,
     help="write into a folder that holds another job's outputs or other files: first remove the "
-         "files an earlier smctrack job wrote there (and nothing else)")
+    "files an earlier smctrack job wrote there (and nothing else)",
+)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -241,10 +253,16 @@ def show(name):
 
 @main.command(short_help="Run every controller of a scenario.")
 @click.argument("scenario")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              required=True, help="output folder")
-@click.option("--signals/--no-signals", default=False,
-              help="also save every signal of every run (.npz)")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="output folder",
+)
+@click.option(
+    "--signals/--no-signals", default=False, help="also save every signal of every run (.npz)"
+)
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
 @_overwrite_option
 @_guard
@@ -281,12 +299,22 @@ def simulate(scenario, out_dir, signals, figures, overwrite):
 
 
 @main.command(short_help="Reproduce the paper's study (Table I, Figs. 2-7, claims).")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              default=Path("out/reproduce"), show_default=True, help="output folder")
-@click.option("--scenario", default="paper", show_default=True,
-              help="scenario file or built-in name")
-@click.option("--sensitivity/--no-sensitivity", default=True,
-              help="rerun at h = 0.1 ms and with a boundary layer")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/reproduce"),
+    show_default=True,
+    help="output folder",
+)
+@click.option(
+    "--scenario", default="paper", show_default=True, help="scenario file or built-in name"
+)
+@click.option(
+    "--sensitivity/--no-sensitivity",
+    default=True,
+    help="rerun at h = 0.1 ms and with a boundary layer",
+)
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
 @_overwrite_option
 @_guard
@@ -308,11 +336,17 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     sc = resolve_scenario(scenario)
     check_reproducible(sc, sensitivity, source=str(scenario))  # before anything is written
     _compile_notice(con, sc)
-    res = run(out_dir, sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"),
-              sensitivity=sensitivity, signals=signals, overwrite=overwrite)
+    res = run(
+        out_dir,
+        sc,
+        progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+        sensitivity=sensitivity,
+        signals=signals,
+        overwrite=overwrite,
+    )
     table = (Path(out_dir) / "table.md").read_text()
     click.echo(table)
-    click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[:4 + len(res["claims"]) + 2]))
+    click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[: 4 + len(res["claims"]) + 2]))
     for note in _run_notes(res["metrics"], sc, "; the claims are inconclusive"):
         click.echo(f"warning: {note}", err=True)
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
@@ -320,10 +354,18 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
 
 @main.command(short_help="Rank controllers x trajectories ([compare] table).")
 @click.argument("scenario")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              required=True, help="output folder")
-@click.option("--figures/--no-figures", default=True,
-              help="path overlays per trajectory and a bar chart per metric")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="output folder",
+)
+@click.option(
+    "--figures/--no-figures",
+    default=True,
+    help="path overlays per trajectory and a bar chart per metric",
+)
 @_overwrite_option
 @_guard
 def compare(scenario, out_dir, figures, overwrite):
@@ -342,8 +384,13 @@ def compare(scenario, out_dir, figures, overwrite):
     sc = resolve_scenario(scenario)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
-    res = run(sc, out_dir, progress=lambda m: con.print(f"[dim]{m}[/dim]"), figures=figures,
-              overwrite=overwrite)
+    res = run(
+        sc,
+        out_dir,
+        progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+        figures=figures,
+        overwrite=overwrite,
+    )
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     click.echo("Overall ranking (mean rank over trajectories x metrics, lower is better)\n")
@@ -354,22 +401,52 @@ def compare(scenario, out_dir, figures, overwrite):
 
 @main.command(short_help="Animate a saved run or a scenario (GIF, MP4, PNG).")
 @click.argument("source")
-@click.option("--out", "out_file", type=click.Path(dir_okay=False, path_type=Path),
-              required=True, help="FILE.gif or FILE.mp4 (FILE.png with --still)")
-@click.option("--controller", default=None,
-              help="label of the controller to simulate when SOURCE is a scenario "
-                   "(default: the first)")
-@click.option("--trajectory", default=None,
-              help="with a scenario: run on this [trajectories.NAME] (start pose as in compare) "
-                   "instead of [reference]")
-@click.option("--frames", type=click.IntRange(2, 5000), default=100, show_default=True,
-              help="number of frames, spread evenly over the run")
-@click.option("--fps", type=click.FloatRange(0, 120, min_open=True), default=20.0,
-              show_default=True, help="frames per second of the animation")
-@click.option("--dpi", type=click.FloatRange(10, 600), default=100.0, show_default=True,
-              help="resolution of the frames in dots per inch (pixels = figure inches x dpi)")
-@click.option("--still", "still_t", type=float, default=None,
-              help="write only the frame at this time [s], as a PNG")
+@click.option(
+    "--out",
+    "out_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="FILE.gif or FILE.mp4 (FILE.png with --still)",
+)
+@click.option(
+    "--controller",
+    default=None,
+    help="label of the controller to simulate when SOURCE is a scenario (default: the first)",
+)
+@click.option(
+    "--trajectory",
+    default=None,
+    help="with a scenario: run on this [trajectories.NAME] (start pose as in compare) "
+    "instead of [reference]",
+)
+@click.option(
+    "--frames",
+    type=click.IntRange(2, 5000),
+    default=100,
+    show_default=True,
+    help="number of frames, spread evenly over the run",
+)
+@click.option(
+    "--fps",
+    type=click.FloatRange(0, 120, min_open=True),
+    default=20.0,
+    show_default=True,
+    help="frames per second of the animation",
+)
+@click.option(
+    "--dpi",
+    type=click.FloatRange(10, 600),
+    default=100.0,
+    show_default=True,
+    help="resolution of the frames in dots per inch (pixels = figure inches x dpi)",
+)
+@click.option(
+    "--still",
+    "still_t",
+    type=float,
+    default=None,
+    help="write only the frame at this time [s], as a PNG",
+)
 @click.option("--overwrite", is_flag=True, help="replace FILE if it exists already")
 @_guard
 def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, overwrite):
@@ -406,8 +483,9 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     p = Path(source)
     if p.suffix == ".npz":
         if controller is not None or trajectory is not None:
-            raise ValueError("source: --controller and --trajectory only apply when SOURCE "
-                             "is a scenario")
+            raise ValueError(
+                "source: --controller and --trajectory only apply when SOURCE is a scenario"
+            )
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
@@ -418,8 +496,9 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     _compile_notice(con, sc)
     label = controller or next(iter(sc.controllers))
     if label not in sc.controllers:
-        raise ValueError(f"controller: '{label}' is not in the scenario "
-                         f"(known: {', '.join(sc.controllers)})")
+        raise ValueError(
+            f"controller: '{label}' is not in the scenario (known: {', '.join(sc.controllers)})"
+        )
     setup = sc.setups([label])[0]
     if trajectory is not None:
         from dataclasses import replace
@@ -427,36 +506,76 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
         from .studies.compare import compare_plan, start_state
 
         if trajectory not in sc.trajectories:
-            raise ValueError(f"trajectory: '{trajectory}' is not in the scenario's "
-                             f"[trajectories] (known: {', '.join(sc.trajectories) or 'none'})")
+            raise ValueError(
+                f"trajectory: '{trajectory}' is not in the scenario's "
+                f"[trajectories] (known: {', '.join(sc.trajectories) or 'none'})"
+            )
         curve = sc.trajectories[trajectory]
-        setup = replace(setup, reference=curve,
-                        initial=start_state(sc, curve, compare_plan(sc).initial, setup.t0))
+        setup = replace(
+            setup,
+            reference=curve,
+            initial=start_state(sc, curve, compare_plan(sc).initial, setup.t0),
+        )
     con.print(f"[dim]simulating {label} (h = {setup.period:g} s)[/dim]")
     return simulate(setup), sc.robot
 
 
 @main.command(short_help="Monte-Carlo sweep over a scenario's [sweep.vary] table.")
 @click.argument("scenario")
-@click.option("--runs", type=click.IntRange(1, 10_000_000), default=None,
-              help="number of runs (default: the scenario's sweep.runs)")
-@click.option("--seed", type=click.IntRange(0), default=None,
-              help="root seed (default: the scenario's sweep.seed)")
-@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path),
-              required=True, help="output folder")
-@click.option("--chunk-size", type=click.IntRange(1, 100_000), default=256, show_default=True,
-              help="runs per chunk file")
-@click.option("--resume", is_flag=True,
-              help="keep the finished (verified) chunks of an interrupted run of the same sweep")
+@click.option(
+    "--runs",
+    type=click.IntRange(1, 10_000_000),
+    default=None,
+    help="number of runs (default: the scenario's sweep.runs)",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(0),
+    default=None,
+    help="root seed (default: the scenario's sweep.seed)",
+)
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="output folder",
+)
+@click.option(
+    "--chunk-size",
+    type=click.IntRange(1, 100_000),
+    default=256,
+    show_default=True,
+    help="runs per chunk file",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="keep the finished (verified) chunks of an interrupted run of the same sweep",
+)
 @_overwrite_option
 @click.option("--scheduler", default=None, help="Dask distributed scheduler address")
-@click.option("--scheduler-timeout", type=click.FloatRange(0, 3600, min_open=True), default=10.0,
-              show_default=True,
-              help="seconds to wait for the Dask scheduler to answer and for a worker to join")
+@click.option(
+    "--scheduler-timeout",
+    type=click.FloatRange(0, 3600, min_open=True),
+    default=10.0,
+    show_default=True,
+    help="seconds to wait for the Dask scheduler to answer and for a worker to join",
+)
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_guard
-def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, scheduler,
-          scheduler_timeout, figures):
+def sweep(
+    scenario,
+    runs,
+    seed,
+    out_dir,
+    chunk_size,
+    resume,
+    overwrite,
+    scheduler,
+    scheduler_timeout,
+    figures,
+):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table: runs.csv,
     summary.md, summary.json and figures in --out, streamed in chunks (--resume continues).
 
@@ -490,20 +609,32 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
     sc = resolve_scenario(scenario)
     if sc.sweep is None:
         raise ValueError(f"{scenario}: sweep: the scenario has no [sweep.vary] table")
-    plan = SweepPlan(dump_scenario(sc), runs or sc.sweep.runs,
-                     sc.sweep.seed if seed is None else seed, chunk_size)
+    plan = SweepPlan(
+        dump_scenario(sc),
+        runs or sc.sweep.runs,
+        sc.sweep.seed if seed is None else seed,
+        chunk_size,
+    )
     con = _console()
     if scheduler is None:  # a cluster's workers compile on their own
         _compile_notice(con, sc, batch=True)
-    columns = (TextColumn("sweep"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("{task.fields[rate]} runs/s"), TimeElapsedColumn(), TextColumn("ETA"),
-               TimeRemainingColumn())
+    columns = (
+        TextColumn("sweep"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]} runs/s"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
     t0 = time.perf_counter()
     # the cluster first: an address that does not answer is bad input, found before --out
     client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)
     try:
-        with output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite,
-                           resume=resume), Progress(*columns, console=con) as bar:
+        with (
+            output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
+            Progress(*columns, console=con) as bar,
+        ):
             task = bar.add_task("sweep", total=plan.runs, rate="-")
             start: dict[str, int] = {}
 
@@ -513,21 +644,35 @@ def sweep(scenario, runs, seed, out_dir, chunk_size, resume, overwrite, schedule
                 rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
                 bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
 
-            summary = run_sweep(plan, out_dir, resume=resume, scheduler=client,
-                                progress=progress, scheduler_timeout=scheduler_timeout)
+            summary = run_sweep(
+                plan,
+                out_dir,
+                resume=resume,
+                scheduler=client,
+                progress=progress,
+                scheduler_timeout=scheduler_timeout,
+            )
             if figures:
                 from .plots import sweep_figures
 
-                sweep_figures(read_columns(Path(out_dir) / "runs.csv"),
-                              worst_run_results(plan, summary["worst"]), out_dir)
+                sweep_figures(
+                    read_columns(Path(out_dir) / "runs.csv"),
+                    worst_run_results(plan, summary["worst"]),
+                    out_dir,
+                )
     finally:
         if client is not None:
             client.close()
     click.echo(summary_markdown(summary))
     if resume:
-        con.print(f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"
-                  + (f" ({summary['recomputed_chunks']} incomplete or damaged, recomputed)"
-                     if summary["recomputed_chunks"] else ""))
+        con.print(
+            f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"
+            + (
+                f" ({summary['recomputed_chunks']} incomplete or damaged, recomputed)"
+                if summary["recomputed_chunks"]
+                else ""
+            )
+        )
     _parquet_note("runs.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 

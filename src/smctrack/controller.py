@@ -34,8 +34,22 @@ __all__ = ["TrackingController", "StepOutput", "StepBuffers"]
 N_CSTATE = 7
 C_EPS1U, C_EPS1W, C_DHAT, C_S0U, C_S0W, C_ZU, C_ZW = range(N_CSTATE)
 #: signals returned by one step, in this order (the simulator writes them to its result)
-STEP_SIGNALS = ("e1", "e2", "e3", "u_d", "w_d", "u_d_dot", "w_d_dot", "s1", "s2", "eps1_u",
-                "eps1_w", "dhat", "tau_r_cmd", "tau_l_cmd")
+STEP_SIGNALS = (
+    "e1",
+    "e2",
+    "e3",
+    "u_d",
+    "w_d",
+    "u_d_dot",
+    "w_d_dot",
+    "s1",
+    "s2",
+    "eps1_u",
+    "eps1_w",
+    "dhat",
+    "tau_r_cmd",
+    "tau_l_cmd",
+)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -45,15 +59,15 @@ def _init_cstate(kp):
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp,
-             tau_max, h):
+def _control(
+    t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp, tau_max, h
+):
     """One control step at sample time t_rel (time since t0); (c, s) = (cos phi, sin phi).
 
     Returns (tau_r, tau_l, next controller state, signals of STEP_SIGNALS).
     """
     eps1u, eps1w, dhat, s0u, s0w, zu, zw = cs
-    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat,
-                                                  kp)
+    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp)
     e2u = ud - u
     e2w = wd - w
     if first:
@@ -64,8 +78,15 @@ def _control(t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind,
     tr_cmd, tl_cmd = _inverse_dynamics(udd + a1, wdd + a2, u, w, 0.0, 0.0, nomp)
     tr = min(tau_max, max(-tau_max, tr_cmd))
     tl = min(tau_max, max(-tau_max, tl_cmd))
-    nxt = (eps1u + h * e2u, eps1w + h * e2w,
-           min(kp[K_DMAX], max(kp[K_DMIN], dhat + h * dd)), s0u, s0w, zu_n, zw_n)
+    nxt = (
+        eps1u + h * e2u,
+        eps1w + h * e2w,
+        min(kp[K_DMAX], max(kp[K_DMIN], dhat + h * dd)),
+        s0u,
+        s0w,
+        zu_n,
+        zw_n,
+    )
     sig = (e1, e2, e3, ud, wd, udd, wdd, s1, s2, eps1u, eps1w, dhat, tr_cmd, tl_cmd)
     return tr, tl, nxt, sig
 
@@ -80,17 +101,35 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     kp = _t6(par[0:6])
-    g = _t16(par[6:6 + N_GAINS])
-    nomp = _trobot(par[6 + N_GAINS:6 + N_GAINS + N_ROBOT])
+    g = _t16(par[6 : 6 + N_GAINS])
+    nomp = _trobot(par[6 + N_GAINS : 6 + N_GAINS + N_ROBOT])
     tau_max = par[6 + N_GAINS + N_ROBOT]
     h = par[7 + N_GAINS + N_ROBOT]
     kind = int(par[8 + N_GAINS + N_ROBOT])
     sr, cr = vsincos(ref[2])
     rr = (ref[0], ref[1], ref[2], ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], cr, sr)
     s, c = vsincos(X[2])
-    tr, tl, n, g_ = _control(t_rel, cs[N_CSTATE] != 0.0, rr, X[0], X[1], X[2], c, s, X[3],
-                             X[4], xdot, ydot, (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),
-                             kp, kind, g, nomp, tau_max, h)
+    tr, tl, n, g_ = _control(
+        t_rel,
+        cs[N_CSTATE] != 0.0,
+        rr,
+        X[0],
+        X[1],
+        X[2],
+        c,
+        s,
+        X[3],
+        X[4],
+        xdot,
+        ydot,
+        (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),
+        kp,
+        kind,
+        g,
+        nomp,
+        tau_max,
+        h,
+    )
     for i in range(N_CSTATE):
         out[i] = n[i]
     out[N_CSTATE] = 0.0
@@ -107,8 +146,13 @@ class StepOutput(Mapping):
 
     __slots__ = ("_sig",)
     _FIELDS: ClassVar[dict[str, slice | int]] = {
-        "tau": slice(14, 16), "e": slice(0, 3), "vd": slice(3, 5), "vd_dot": slice(5, 7),
-        "s": slice(7, 9), "dhat": 11}
+        "tau": slice(14, 16),
+        "e": slice(0, 3),
+        "vd": slice(3, 5),
+        "vd_dot": slice(5, 7),
+        "s": slice(7, 9),
+        "dhat": 11,
+    }
 
     def __init__(self, sig: np.ndarray):
         self._sig = sig
@@ -143,8 +187,14 @@ class TrackingController:
     signals of the step; ``state`` a new array (the old one is left as it was).
     """
 
-    def __init__(self, dynamic: LawParams, kinematic: KinematicGains, nominal: RobotParams,
-                 period: float, torque_limit: float | None = None):
+    def __init__(
+        self,
+        dynamic: LawParams,
+        kinematic: KinematicGains,
+        nominal: RobotParams,
+        period: float,
+        torque_limit: float | None = None,
+    ):
         if not period > 0:
             raise ValueError(f"period: must be > 0, got {period}")
         self.spec = CONTROLLERS[dynamic.kind]
@@ -156,8 +206,9 @@ class TrackingController:
         check_array("kinematic", self._kp, (6,))
         check_array("dynamic", self._g, (N_GAINS,))
         check_array("nominal", self._nomp, (N_ROBOT,))
-        self._par = np.concatenate([self._kp, self._g, self._nomp,
-                                    [self._tmax, self._h, self.spec.code]])
+        self._par = np.concatenate(
+            [self._kp, self._g, self._nomp, [self._tmax, self._h, self.spec.code]]
+        )
         self._n_out = N_CSTATE + 1 + len(STEP_SIGNALS) + 2
 
     def init(self) -> np.ndarray:
@@ -174,16 +225,23 @@ class TrackingController:
         cs = float_vector("state", state, N_CSTATE + 1)
         buf = np.empty(self._n_out)
         _control_py(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
-        return StepOutput(buf[N_CSTATE + 1:]), buf[:N_CSTATE + 1]
+        return StepOutput(buf[N_CSTATE + 1 :]), buf[: N_CSTATE + 1]
 
     def buffers(self) -> StepBuffers:
         """Preallocated state and outputs for :meth:`step_into` (set to the initial state)."""
         buf = np.empty(self._n_out)
-        buf[:N_CSTATE + 1] = self.init()
+        buf[: N_CSTATE + 1] = self.init()
         return StepBuffers(buf)
 
-    def step_into(self, t: float, ref_row: np.ndarray, state_meas: np.ndarray, xdot: float,
-                  ydot: float, bufs: StepBuffers) -> None:
+    def step_into(
+        self,
+        t: float,
+        ref_row: np.ndarray,
+        state_meas: np.ndarray,
+        xdot: float,
+        ydot: float,
+        bufs: StepBuffers,
+    ) -> None:
         """:meth:`step` without allocating: advances ``bufs.state`` in place and writes this
         step's signals into ``bufs`` (``bufs.tau`` [N m] and ``bufs.out``).
 
@@ -202,8 +260,8 @@ class StepBuffers:
 
     def __init__(self, array: np.ndarray):
         self.array = array
-        self.state = array[:N_CSTATE + 1]
-        self.out = StepOutput(array[N_CSTATE + 1:])
+        self.state = array[: N_CSTATE + 1]
+        self.out = StepOutput(array[N_CSTATE + 1 :])
         self.tau = array[-2:]
 
 

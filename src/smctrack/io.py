@@ -15,8 +15,14 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_open", "atomic_write_bytes", "atomic_write_text",
-           "atomic_write_json", "json_safe"]
+__all__ = [
+    "atomic_path",
+    "atomic_open",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "json_safe",
+]
 
 
 def _new_file_mode(path: Path) -> int:

@@ -29,8 +29,17 @@ from pathlib import Path
 from numba.core import caching, config
 from numba.misc.appdirs import AppDirs
 
-__all__ = ["PACKAGE_DIR", "cache_root", "kernel_sources", "kernel_hash", "cache_dir",
-           "install", "needs_compile", "compile_estimate", "COMPILE_SECONDS"]
+__all__ = [
+    "PACKAGE_DIR",
+    "cache_root",
+    "kernel_sources",
+    "kernel_hash",
+    "cache_dir",
+    "install",
+    "needs_compile",
+    "compile_estimate",
+    "COMPILE_SECONDS",
+]
 
 #: the directory of the smctrack package whose kernels this module caches
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -84,10 +93,13 @@ def _code_of(path: Path) -> str:
     tree = ast.parse(path.read_bytes(), str(path))
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
-        if (isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
-                and body and isinstance(body[0], ast.Expr)
-                and isinstance(body[0].value, ast.Constant)
-                and isinstance(body[0].value.value, str)):
+        if (
+            isinstance(node, ast.Module | ast.ClassDef | ast.FunctionDef | ast.AsyncFunctionDef)
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
             node.body = body[1:] or [ast.Pass()]
     return ast.dump(tree)
 
@@ -104,8 +116,9 @@ def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
     """16 hex digits of SHA-256 over the names and the code of :func:`kernel_sources` (their
     syntax trees: editing a comment or a docstring keeps the cache); recomputed when a file of
     the package changes size or modification time."""
-    stamps = tuple((p.name, p.stat().st_mtime_ns, p.stat().st_size)
-                   for p in sorted(package_dir.glob("*.py")))
+    stamps = tuple(
+        (p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(package_dir.glob("*.py"))
+    )
     return _hash_of(package_dir, stamps)
 
 
@@ -156,8 +169,9 @@ class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLo
     @classmethod
     def from_function(cls, py_func, py_file):
         p = Path(py_file)
-        if not (p.is_file() and (p.parent / "jitcache.py").is_file()
-                and p.parent.name == "smctrack"):
+        if not (
+            p.is_file() and (p.parent / "jitcache.py").is_file() and p.parent.name == "smctrack"
+        ):
             return None  # not one of our modules: numba's own locators decide
         return super().from_function(py_func, py_file)
 
@@ -167,8 +181,10 @@ def install() -> None:
     before the package's ``@njit(cache=True)`` functions are defined: importing this module
     does it, and ``smctrack/__init__`` imports it first."""
     classes = caching.CacheImpl._locator_classes
-    if not any(c.__name__ == KernelCacheLocator.__name__
-               and c.__module__ == KernelCacheLocator.__module__ for c in classes):
+    if not any(
+        c.__name__ == KernelCacheLocator.__name__ and c.__module__ == KernelCacheLocator.__module__
+        for c in classes
+    ):
         classes.insert(0, KernelCacheLocator)
 
 
@@ -225,12 +241,16 @@ def compile_estimate(scenario, batch: bool = False) -> float:
     if batch:
         pending = set()
         for setup in scenario.setups():
-            constants = {8: CONTROLLERS[setup.controller.kind].code,
-                         11: setup.disturbance.frame_code, 17: setup.motor is not None,
-                         18: int(setup.controller.as_array()[G_SWITCH])}
+            constants = {
+                8: CONTROLLERS[setup.controller.kind].code,
+                11: setup.disturbance.frame_code,
+                17: setup.motor is not None,
+                18: int(setup.controller.as_array()[G_SWITCH]),
+            }
             if needs_compile(_soa_block, constants):
                 pending.add(tuple(constants.values()))
         if pending:
             seconds += COMPILE_SECONDS["soa_first"] + COMPILE_SECONDS["soa_next"] * (
-                len(pending) - 1)
+                len(pending) - 1
+            )
     return seconds

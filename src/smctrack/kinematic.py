@@ -108,8 +108,8 @@ def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     e1 = c * dx + s * dy
     e2 = -s * dx + c * dy
     e3 = phr - phi
-    c3 = cr * c + sr * s          # cos(phi_r - phi)
-    s3 = sr * c - cr * s          # sin(phi_r - phi)
+    c3 = cr * c + sr * s  # cos(phi_r - phi)
+    s3 = sr * c - cr * s  # sin(phi_r - phi)
     # eq. (9)
     ud = ur * c3 + k1 * (e1 + dhat * (1.0 - c3))
     wd = wr + ur * (e2 - dhat * s3) + k2 * s3
@@ -123,12 +123,7 @@ def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     e2d = -w * e1 - s * dxd + c * dyd
     e3d = wr - w
     ud_dot = urd * c3 - ur * s3 * e3d + k1 * (e1d + dd * (1.0 - c3) + dhat * s3 * e3d)
-    wd_dot = (
-        wrd
-        + urd * (e2 - dhat * s3)
-        + ur * (e2d - dd * s3 - dhat * c3 * e3d)
-        + k2 * c3 * e3d
-    )
+    wd_dot = wrd + urd * (e2 - dhat * s3) + ur * (e2d - dd * s3 - dhat * c3 * e3d) + k2 * c3 * e3d
     return e1, e2, e3, ud, wd, ud_dot, wd_dot, dd
 
 
@@ -147,8 +142,16 @@ def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> di
     """
     ref = float_vector("ref_row", ref_row, len(REF_COLUMNS))
     out = _kinematic_array(
-        augment_reference(ref)[0], float_vector("state", state, 5),
-        float(xdot), float(ydot), float(dhat), gains.as_array(),
+        augment_reference(ref)[0],
+        float_vector("state", state, 5),
+        float(xdot),
+        float(ydot),
+        float(dhat),
+        gains.as_array(),
     )
-    return {"e": out[0:3].copy(), "vd": out[3:5].copy(), "vd_dot": out[5:7].copy(),
-            "dhat_dot": float(out[7])}
+    return {
+        "e": out[0:3].copy(),
+        "vd": out[3:5].copy(),
+        "vd_dot": out[5:7].copy(),
+        "dhat_dot": float(out[7]),
+    }

@@ -70,25 +70,66 @@ class MetricDef:
 
 
 _DEFS = (
-    MetricDef("iae_u", "IAE of the linear velocity", "IAE u", "m",
-              "integral of abs(u_d - u) dt (eq. 40)"),
-    MetricDef("iae_w", "IAE of the angular velocity", "IAE w", "rad",
-              "integral of abs(w_d - w) dt (eq. 40)"),
-    MetricDef("isv_r", "ISV of the right torque", "ISV tau_r", "N^2 m^2 s",
-              "integral of tau_r^2 dt, torques held per period (eq. 41)"),
-    MetricDef("isv_l", "ISV of the left torque", "ISV tau_l", "N^2 m^2 s",
-              "integral of tau_l^2 dt, torques held per period (eq. 41)"),
-    MetricDef("peak_abs_torque", "peak applied torque", "max abs(tau)", "N m",
-              "largest abs(tau_r), abs(tau_l) applied to the wheels"),
-    MetricDef("final_position_error", "final position error", "e(t_f)", "m",
-              "distance e = sqrt(e1^2 + e2^2) to the reference at the final time"),
-    MetricDef("rms_position_error", "RMS position error", "RMS e", "m",
-              "root mean square of e = sqrt(e1^2 + e2^2) over the run"),
-    MetricDef("chattering", "chattering", "TV(tau)/t_f", "N m/s",
-              "total variation of the torques per second, mean of both wheels"),
-    MetricDef("peak_abs_torque_command", "peak commanded torque", "max abs(tau_cmd)", "N m",
-              "largest abs(tau) the controller commands, after control.torque_limit (reported, "
-              "not ranked)"),
+    MetricDef(
+        "iae_u", "IAE of the linear velocity", "IAE u", "m", "integral of abs(u_d - u) dt (eq. 40)"
+    ),
+    MetricDef(
+        "iae_w",
+        "IAE of the angular velocity",
+        "IAE w",
+        "rad",
+        "integral of abs(w_d - w) dt (eq. 40)",
+    ),
+    MetricDef(
+        "isv_r",
+        "ISV of the right torque",
+        "ISV tau_r",
+        "N^2 m^2 s",
+        "integral of tau_r^2 dt, torques held per period (eq. 41)",
+    ),
+    MetricDef(
+        "isv_l",
+        "ISV of the left torque",
+        "ISV tau_l",
+        "N^2 m^2 s",
+        "integral of tau_l^2 dt, torques held per period (eq. 41)",
+    ),
+    MetricDef(
+        "peak_abs_torque",
+        "peak applied torque",
+        "max abs(tau)",
+        "N m",
+        "largest abs(tau_r), abs(tau_l) applied to the wheels",
+    ),
+    MetricDef(
+        "final_position_error",
+        "final position error",
+        "e(t_f)",
+        "m",
+        "distance e = sqrt(e1^2 + e2^2) to the reference at the final time",
+    ),
+    MetricDef(
+        "rms_position_error",
+        "RMS position error",
+        "RMS e",
+        "m",
+        "root mean square of e = sqrt(e1^2 + e2^2) over the run",
+    ),
+    MetricDef(
+        "chattering",
+        "chattering",
+        "TV(tau)/t_f",
+        "N m/s",
+        "total variation of the torques per second, mean of both wheels",
+    ),
+    MetricDef(
+        "peak_abs_torque_command",
+        "peak commanded torque",
+        "max abs(tau_cmd)",
+        "N m",
+        "largest abs(tau) the controller commands, after control.torque_limit (reported, "
+        "not ranked)",
+    ),
 )
 #: every metric's definition, by key
 METRICS: dict[str, MetricDef] = {d.key: d for d in _DEFS}
@@ -101,8 +142,11 @@ REPORTED_KEYS = tuple(METRICS)
 def metric_definitions_markdown() -> str:
     """The table of :data:`METRICS` as Markdown (``docs/results.md`` holds a copy)."""
     lines = ["| key | metric | symbol | unit | meaning | better |", "|---|---|---|---|---|---|"]
-    lines += [f"| `{d.key}` | {d.name} | {d.symbol} | {d.unit} | {d.meaning} | "
-              f"{'lower' if d.lower_is_better else 'higher'} |" for d in _DEFS]
+    lines += [
+        f"| `{d.key}` | {d.name} | {d.symbol} | {d.unit} | {d.meaning} | "
+        f"{'lower' if d.lower_is_better else 'higher'} |"
+        for d in _DEFS
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -148,8 +192,11 @@ def compute_metrics(result: Result) -> dict:
     overflowed is None too.  No value is ever NaN or infinite.
     """
     if not result.ok:
-        return {**{k: None for k in REPORTED_KEYS}, "status": result.status,
-                "t_stop": result.t_stop}
+        return {
+            **{k: None for k in REPORTED_KEYS},
+            "status": result.status,
+            "t_stop": result.t_stop,
+        }
     with np.errstate(over="ignore", invalid="ignore"):
         m = _run_metrics(result)
     # a value that overflowed is reported as missing, never as inf or NaN
@@ -180,8 +227,8 @@ def _run_metrics(result: Result) -> dict:
         "peak_abs_torque": float(np.max(np.abs(tau[:-1]))),
         "final_position_error": float(pe[-1]),
         "rms_position_error": rms(t, pe),
-        "chattering": 0.5 * (total_variation_rate(t, tau[:-1, 0])
-                             + total_variation_rate(t, tau[:-1, 1])),
+        "chattering": 0.5
+        * (total_variation_rate(t, tau[:-1, 0]) + total_variation_rate(t, tau[:-1, 1])),
         "peak_abs_torque_command": float(np.max(np.abs(commanded_torque(result)[:-1]))),
     }
     return m

@@ -57,7 +57,8 @@ _RESERVED = frozenset({LOCK_NAME, MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME})
 _TMP = re.compile(r"(?:(.*)/)?\.(.+)\.[A-Za-z0-9_]{8}\.tmp")
 
 _ACTIVE: contextvars.ContextVar[OutputFolder | None] = contextvars.ContextVar(
-    "smctrack_output_folder", default=None)
+    "smctrack_output_folder", default=None
+)
 
 
 class OutputError(ValueError):
@@ -117,7 +118,7 @@ class OutputFolder:
     def check(self, path) -> Path:
         """``path`` made absolute; :class:`UnsafePath` unless it lies inside the folder."""
         p = Path(path)
-        full = (p if p.is_absolute() else Path.cwd() / p)
+        full = p if p.is_absolute() else Path.cwd() / p
         resolved = Path(os.path.realpath(full))
         root = Path(os.path.realpath(self.root))
         if resolved == root or not resolved.is_relative_to(root):
@@ -132,8 +133,11 @@ class OutputFolder:
         rel = target.relative_to(Path(os.path.realpath(self.root))).as_posix()
         if rel not in self.written:
             self.written.add(rel)
-            fd = os.open(self.root / JOURNAL_NAME,
-                         os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+            fd = os.open(
+                self.root / JOURNAL_NAME,
+                os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW,
+                0o644,
+            )
             with os.fdopen(fd, "a", encoding="utf-8") as fh:
                 fh.write(rel + "\n")
 
@@ -152,8 +156,11 @@ class OutputFolder:
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def _files_now(self) -> set[str]:
-        return {p.relative_to(self.root).as_posix() for p in self.root.rglob("*")
-                if p.is_file() and p.relative_to(self.root).as_posix() not in _RESERVED}
+        return {
+            p.relative_to(self.root).as_posix()
+            for p in self.root.rglob("*")
+            if p.is_file() and p.relative_to(self.root).as_posix() not in _RESERVED
+        }
 
     def owned(self) -> list[str]:
         """Every file of this job: kept from before (resume), written, or new in the folder."""
@@ -163,10 +170,17 @@ class OutputFolder:
     def _write_manifest(self, complete: bool) -> None:
         from .io import _atomic_write_unchecked
 
-        doc = {"smctrack": _version(), "command": self.command, "job": self.job,
-               "complete": complete, "files": self.owned(), "accepted": self.accepted}
-        _atomic_write_unchecked(self.root / MANIFEST_NAME,
-                                (json.dumps(doc, indent=2) + "\n").encode())
+        doc = {
+            "smctrack": _version(),
+            "command": self.command,
+            "job": self.job,
+            "complete": complete,
+            "files": self.owned(),
+            "accepted": self.accepted,
+        }
+        _atomic_write_unchecked(
+            self.root / MANIFEST_NAME, (json.dumps(doc, indent=2) + "\n").encode()
+        )
 
 
 def _version() -> str:
@@ -250,8 +264,10 @@ def _lock(root: Path, command: str):
     except OSError as exc:
         if exc.errno != errno.ELOOP:
             raise
-        raise OutputError(f"{root / LOCK_NAME}: is a symbolic link; smctrack's lock file must be "
-                          "a regular file (remove it)") from None
+        raise OutputError(
+            f"{root / LOCK_NAME}: is a symbolic link; smctrack's lock file must be "
+            "a regular file (remove it)"
+        ) from None
     if not stat.S_ISREG(os.fstat(fd).st_mode):
         os.close(fd)
         raise OutputError(f"{root / LOCK_NAME}: is not a regular file (remove it)")
@@ -262,10 +278,11 @@ def _lock(root: Path, command: str):
         os.close(fd)
         if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
             raise
-        who = (f"pid {holder[0]}, smctrack {holder[1]}" if len(holder) >= 2
-               else "another process")
-        raise OutputBusy(f"{root}: in use by another smctrack command ({who}); wait for it to "
-                         "finish or choose another --out") from None
+        who = f"pid {holder[0]}, smctrack {holder[1]}" if len(holder) >= 2 else "another process"
+        raise OutputBusy(
+            f"{root}: in use by another smctrack command ({who}); wait for it to "
+            "finish or choose another --out"
+        ) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
     _HELD.add(fd)
@@ -284,8 +301,9 @@ def _describe(root: Path, old: dict | None, foreign: set[str]) -> str:
 
 
 @contextlib.contextmanager
-def output_folder(path, command: str, job: str, overwrite: bool = False,
-                  resume: bool = False) -> Iterator[OutputFolder]:
+def output_folder(
+    path, command: str, job: str, overwrite: bool = False, resume: bool = False
+) -> Iterator[OutputFolder]:
     """Lock ``path`` (created if missing) for one job of ``command`` with fingerprint ``job``.
 
     Raises :class:`OutputBusy`, or :class:`OutputNotEmpty` when the folder holds files that are
@@ -317,16 +335,22 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
         accepted = {f for f in (old or {}).get("accepted", []) if isinstance(f, str)}
         foreign = present - owned_before - (accepted if same_job else set())
         if resume and present and not same_job:
-            raise OutputNotEmpty(f"{root}: --resume: the folder holds "
-                                 f"{_describe(root, old, foreign)}, not an earlier run of this "
-                                 "job; use a new --out, or --overwrite without --resume to "
-                                 "replace it")
+            raise OutputNotEmpty(
+                f"{root}: --resume: the folder holds "
+                f"{_describe(root, old, foreign)}, not an earlier run of this "
+                "job; use a new --out, or --overwrite without --resume to "
+                "replace it"
+            )
         if foreign and not overwrite:
-            raise OutputNotEmpty(f"{root}: holds {_describe(root, None, foreign)}; use --overwrite "
-                                 "to write into it anyway or choose another --out")
+            raise OutputNotEmpty(
+                f"{root}: holds {_describe(root, None, foreign)}; use --overwrite "
+                "to write into it anyway or choose another --out"
+            )
         if owned_before and not same_job and not overwrite:
-            raise OutputNotEmpty(f"{root}: holds {_describe(root, old, set())}; use --overwrite "
-                                 "to replace them or choose another --out")
+            raise OutputNotEmpty(
+                f"{root}: holds {_describe(root, old, set())}; use --overwrite "
+                "to replace them or choose another --out"
+            )
         if same_job:  # kept as results (resume), or replaced as the job rewrites them
             out.kept = sorted(owned_before)
             out.refresh = not resume
@@ -340,10 +364,15 @@ def output_folder(path, command: str, job: str, overwrite: bool = False,
         from .io import _atomic_write_unchecked
 
         stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-        _atomic_write_unchecked(root / MARKER_NAME, (
-            f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
-            "and has not finished: the files here are incomplete. Rerun the command"
-            + (" with --resume" if command == "sweep" else "") + " to complete them.\n").encode())
+        _atomic_write_unchecked(
+            root / MARKER_NAME,
+            (
+                f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
+                "and has not finished: the files here are incomplete. Rerun the command"
+                + (" with --resume" if command == "sweep" else "")
+                + " to complete them.\n"
+            ).encode(),
+        )
         token = _ACTIVE.set(out)
         yield out
         if out.refresh:  # the earlier run's files this run did not write again are stale
@@ -377,8 +406,9 @@ def active() -> OutputFolder | None:
 
 
 @contextlib.contextmanager
-def claim(path, command: str, job: str, overwrite: bool = False,
-          resume: bool = False) -> Iterator[OutputFolder]:
+def claim(
+    path, command: str, job: str, overwrite: bool = False, resume: bool = False
+) -> Iterator[OutputFolder]:
     """The active output folder when it is ``path`` (the CLI opened it), else a new one."""
     cur = _ACTIVE.get()
     if cur is not None and os.path.realpath(cur.root) == os.path.realpath(path):

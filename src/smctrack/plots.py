@@ -12,13 +12,30 @@ import numpy as np
 
 from .result import Result
 
-__all__ = ["paper_figures", "start_paper_figures", "FIGURES", "palette", "title_of",
-           "compare_path_figure", "compare_bar_figures", "panel_letter", "line_style"]
+__all__ = [
+    "paper_figures",
+    "start_paper_figures",
+    "FIGURES",
+    "palette",
+    "title_of",
+    "compare_path_figure",
+    "compare_bar_figures",
+    "panel_letter",
+    "line_style",
+]
 
 ZOOM_PERIODS = 20  # control periods shown by the chattering panels of Figs. 6 and 7
 #: line styles in legend order, so that curves lying on top of each other stay distinguishable
-_DASHES = ("-", (0, (6, 2)), (0, (1, 1.5)), (0, (6, 2, 1, 2)), (0, (3, 1.5)),
-           (0, (8, 2, 1, 2, 1, 2)), (0, (2, 3)), (0, (10, 3)))
+_DASHES = (
+    "-",
+    (0, (6, 2)),
+    (0, (1, 1.5)),
+    (0, (6, 2, 1, 2)),
+    (0, (3, 1.5)),
+    (0, (8, 2, 1, 2, 1, 2)),
+    (0, (2, 3)),
+    (0, (10, 3)),
+)
 _MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 DISTURBANCE = "disturbance pulse"
 COLORS = {"ntsm": "#1f77b4", "nftsm": "#2ca02c", "tntsm": "#d62728"}
@@ -40,10 +57,19 @@ def _plt():
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update({"figure.dpi": 110, "figure.constrained_layout.use": True,
-                         "axes.grid": True, "grid.alpha": 0.3,
-                         "axes.spines.top": False, "axes.spines.right": False,
-                         "font.size": 9, "legend.fontsize": 8, "legend.frameon": False})
+    plt.rcParams.update(
+        {
+            "figure.dpi": 110,
+            "figure.constrained_layout.use": True,
+            "axes.grid": True,
+            "grid.alpha": 0.3,
+            "axes.spines.top": False,
+            "axes.spines.right": False,
+            "font.size": 9,
+            "legend.fontsize": 8,
+            "legend.frameon": False,
+        }
+    )
     return plt
 
 
@@ -87,9 +113,14 @@ def line_style(i: int, n: int = 1) -> dict:
     """Matplotlib style of the i-th of n curves: its own dash pattern and marker (placed at
     staggered positions, so coinciding curves show every marker); the first is solid and widest,
     later ones narrower, so each stays visible on top of the ones before it."""
-    return {"ls": _DASHES[i % len(_DASHES)], "marker": _MARKERS[i % len(_MARKERS)], "ms": 4,
-            "markevery": (0.03 + 0.09 * (i % 8) / 8, 0.09), "lw": max(0.9, 2.0 - 0.25 * i),
-            "mfc": "none" if i % 2 else None}
+    return {
+        "ls": _DASHES[i % len(_DASHES)],
+        "marker": _MARKERS[i % len(_MARKERS)],
+        "ms": 4,
+        "markevery": (0.03 + 0.09 * (i % 8) / 8, 0.09),
+        "lw": max(0.9, 2.0 - 0.25 * i),
+        "mfc": "none" if i % 2 else None,
+    }
 
 
 def title_of(label: str) -> str:
@@ -106,8 +137,18 @@ def _title(r: Result) -> str:
     return title_of(r.label)
 
 
-_TAB10 = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
-          "#7f7f7f", "#bcbd22", "#17becf")
+_TAB10 = (
+    "#1f77b4",
+    "#ff7f0e",
+    "#2ca02c",
+    "#d62728",
+    "#9467bd",
+    "#8c564b",
+    "#e377c2",
+    "#7f7f7f",
+    "#bcbd22",
+    "#17becf",
+)
 
 
 def palette(labels) -> dict[str, str]:
@@ -126,8 +167,15 @@ def _shade(ax, pulses):
     lo, hi = ax.dataLim.intervalx if ax.has_data() else (-np.inf, np.inf)
     shown = [p for p in pulses if p.start < hi and p.start + p.width > lo]
     for i, p in enumerate(shown):
-        ax.axvspan(max(p.start, lo), min(p.start + p.width, hi), color="0.85", alpha=0.5, lw=0,
-                   zorder=0, label=DISTURBANCE if i == 0 else None)
+        ax.axvspan(
+            max(p.start, lo),
+            min(p.start + p.width, hi),
+            color="0.85",
+            alpha=0.5,
+            lw=0,
+            zorder=0,
+            label=DISTURBANCE if i == 0 else None,
+        )
     return _disturbance_handles(shown)
 
 
@@ -153,8 +201,9 @@ def _fig_trajectory(plt, runs, pulses):
     fig, ax = plt.subplots(figsize=(8, 2.6))
     ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference")
     for i, r in enumerate(runs):
-        ax.plot(r["x"], r["y"], color=_color(r.label, i), label=_title(r),
-                **line_style(i, len(runs)))
+        ax.plot(
+            r["x"], r["y"], color=_color(r.label, i), label=_title(r), **line_style(i, len(runs))
+        )
     ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
     ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"])
     ax.set_aspect("equal", adjustable="datalim")  # equal scales, the axes fill the figure
@@ -166,8 +215,12 @@ def _fig_errors(plt, runs, pulses):
     fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
     for j, (name, unit) in enumerate([("e1", "m"), ("e2", "m"), ("e3", "rad")]):
         for i, r in enumerate(runs):
-            axes[j].plot(*envelope(r.t, r.error[:, j]), color=_color(r.label, i),
-                         label=_title(r), **line_style(i, len(runs)))
+            axes[j].plot(
+                *envelope(r.t, r.error[:, j]),
+                color=_color(r.label, i),
+                label=_title(r),
+                **line_style(i, len(runs)),
+            )
         _shade(axes[j], pulses)
         axes[j].set_ylabel(f"{name} [{unit}]")
     axes[0].legend(ncol=len(runs) + 1)
@@ -178,14 +231,23 @@ def _fig_errors(plt, runs, pulses):
 
 def _fig_velocity(plt, runs, pulses, fname, j, sym, unit):
     """Figs. 4, 5: one panel per controller, desired and actual."""
-    fig, axes = plt.subplots(len(runs), 1, figsize=(7, 2.2 * len(runs)), sharex=True,
-                             squeeze=False)
+    fig, axes = plt.subplots(len(runs), 1, figsize=(7, 2.2 * len(runs)), sharex=True, squeeze=False)
     for i, r in enumerate(runs):
         ax = axes[i, 0]
-        ax.plot(*envelope(r.t, r.velocity[:, j]), color=_color(r.label, i), lw=0.9,
-                label=f"{sym} (actual)")
-        ax.plot(*envelope(r.t, r.velocity_cmd[:, j]), color="k", ls="--", lw=1.2, zorder=3,
-                label=f"{sym}_d (desired)")
+        ax.plot(
+            *envelope(r.t, r.velocity[:, j]),
+            color=_color(r.label, i),
+            lw=0.9,
+            label=f"{sym} (actual)",
+        )
+        ax.plot(
+            *envelope(r.t, r.velocity_cmd[:, j]),
+            color="k",
+            ls="--",
+            lw=1.2,
+            zorder=3,
+            label=f"{sym}_d (desired)",
+        )
         dist = _shade(ax, pulses)
         lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
         pad = 0.15 * (hi - lo + 1e-9)
@@ -201,7 +263,7 @@ def _chatter_window(r: Result) -> tuple[np.ndarray, float]:
     """Samples of the ZOOM_PERIODS control periods from the middle of the run (mask, start)."""
     k0 = max(0, r.n // 2 - ZOOM_PERIODS // 2)
     sel = np.zeros(r.n, dtype=bool)
-    sel[k0:k0 + ZOOM_PERIODS + 1] = True
+    sel[k0 : k0 + ZOOM_PERIODS + 1] = True
     return sel, float(r.t[k0])
 
 
@@ -215,54 +277,79 @@ def _pair_figure(plt, runs, pulses, fname, signal, names, unit, steps):
     from matplotlib.lines import Line2D
     from matplotlib.ticker import MaxNLocator
 
-    fig, axes = plt.subplots(len(runs), 3, figsize=(11, 2.3 * len(runs)), squeeze=False,
-                             gridspec_kw={"width_ratios": [2.2, 2.2, 1.4]})
+    fig, axes = plt.subplots(
+        len(runs),
+        3,
+        figsize=(11, 2.3 * len(runs)),
+        squeeze=False,
+        gridspec_kw={"width_ratios": [2.2, 2.2, 1.4]},
+    )
     for i, r in enumerate(runs):
         y = signal(r)
         for j, (color, _) in enumerate(_PAIR_STYLE):
             ax = axes[i, j]
-            ax.plot(*envelope(r.t[:len(y)], y[:, j]), lw=0.6, color=color)
+            ax.plot(*envelope(r.t[: len(y)], y[:, j]), lw=0.6, color=color)
             _shade(ax, pulses)
             ax.set_title(f"({panel_letter(2 * i + j)}) {_title(r)}: {names[j]}")
             ax.set_ylabel(f"{names[j]} [{unit}]" if unit else names[j])
         axes[i, 1].sharey(axes[i, 0])
         sel, ta = _chatter_window(r)
-        sel = sel[:len(y)]
+        sel = sel[: len(y)]
         ax = axes[i, 2]
         for j, (color, ls) in enumerate(_PAIR_STYLE):
-            ax.plot(1e3 * (r.t[:len(y)][sel] - ta), y[sel, j], color=color, ls=ls, lw=1.1,
-                    **({"drawstyle": "steps-post"} if steps else {"marker": ".", "ms": 4}))
+            ax.plot(
+                1e3 * (r.t[: len(y)][sel] - ta),
+                y[sel, j],
+                color=color,
+                ls=ls,
+                lw=1.1,
+                **({"drawstyle": "steps-post"} if steps else {"marker": ".", "ms": 4}),
+            )
         ax.set_title(f"{ZOOM_PERIODS} control periods")
         ax.set_xlabel(f"t - {ta:g} s [ms]")
         ax.xaxis.set_major_locator(MaxNLocator(5))
     for ax in axes[-1, :2]:
         ax.set_xlabel("t [s]")
-    handles = [Line2D([], [], color=c, ls=ls, lw=1.2, label=n)
-               for n, (c, ls) in zip(names, _PAIR_STYLE, strict=True)]
-    fig.legend(handles=handles + _disturbance_handles(pulses), loc="outside lower center",
-               ncol=3)
+    handles = [
+        Line2D([], [], color=c, ls=ls, lw=1.2, label=n)
+        for n, (c, ls) in zip(names, _PAIR_STYLE, strict=True)
+    ]
+    fig.legend(handles=handles + _disturbance_handles(pulses), loc="outside lower center", ncol=3)
     fig.suptitle(FIGURES[fname])
     return fig
 
 
 def _fig_torques(plt, runs, pulses):
     """Fig. 6: tau_r and tau_l, each in its own panel, and both over a few control periods."""
-    return _pair_figure(plt, runs, pulses, "fig6_torques.png", lambda r: r.torque[:-1],
-                        ("tau_r", "tau_l"), "N m", steps=True)
+    return _pair_figure(
+        plt,
+        runs,
+        pulses,
+        "fig6_torques.png",
+        lambda r: r.torque[:-1],
+        ("tau_r", "tau_l"),
+        "N m",
+        steps=True,
+    )
 
 
 def _fig_surfaces(plt, runs, pulses):
     """Fig. 7: s1 and s2, each in its own panel, and both over a few control periods."""
-    return _pair_figure(plt, runs, pulses, "fig7_surfaces.png", lambda r: r.surface,
-                        ("s1", "s2"), "", steps=False)
+    return _pair_figure(
+        plt, runs, pulses, "fig7_surfaces.png", lambda r: r.surface, ("s1", "s2"), "", steps=False
+    )
 
 
 def _fig_dhat(plt, runs, pulses):
     ref = runs[0]
     fig, ax = plt.subplots(figsize=(7, 2.8))
     for i, r in enumerate(runs):
-        ax.plot(*envelope(r.t, r.dhat), color=_color(r.label, i), label=_title(r),
-                **line_style(i, len(runs)))
+        ax.plot(
+            *envelope(r.t, r.dhat),
+            color=_color(r.label, i),
+            label=_title(r),
+            **line_style(i, len(runs)),
+        )
     if "true_d" in ref.meta:
         ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true d")
     ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
@@ -274,8 +361,7 @@ _PAPER: dict[str, tuple[Callable[..., Any], tuple]] = {
     "fig2_trajectory.png": (_fig_trajectory, ()),
     "fig3_errors.png": (_fig_errors, ()),
     "fig4_linear_velocity.png": (_fig_velocity, ("fig4_linear_velocity.png", 0, "u", "m/s")),
-    "fig5_angular_velocity.png": (_fig_velocity, ("fig5_angular_velocity.png", 1, "w",
-                                                  "rad/s")),
+    "fig5_angular_velocity.png": (_fig_velocity, ("fig5_angular_velocity.png", 1, "w", "rad/s")),
     "fig6_torques.png": (_fig_torques, ()),
     "fig7_surfaces.png": (_fig_surfaces, ()),
     "fig_dhat.png": (_fig_dhat, ()),
@@ -310,8 +396,9 @@ def _forked_worker_init() -> None:
         os._exit(1)
 
 
-def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
-                        workers: int | None = None) -> Callable[[], list[Path]]:
+def start_paper_figures(
+    results: Mapping[str, Result], out_dir, pulses=(), workers: int | None = None
+) -> Callable[[], list[Path]]:
     """Start drawing Figs. 2-7 and the d-hat figure into ``out_dir``; returns ``wait()``, which
     returns the written paths.  With ``workers`` > 1 (default: the CPU count) and a fork-capable
     OS the figures are drawn by forked worker processes while the caller goes on (matplotlib
@@ -320,8 +407,11 @@ def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     import os
 
     _plt()  # import matplotlib once, before forking
-    job: dict[str, Any] = {"runs": list(results.values()), "out_dir": Path(out_dir),
-                           "pulses": tuple(pulses)}
+    job: dict[str, Any] = {
+        "runs": list(results.values()),
+        "out_dir": Path(out_dir),
+        "pulses": tuple(pulses),
+    }
     names = list(_PAPER)
     if workers is None:
         workers = os.cpu_count() or 1
@@ -331,8 +421,9 @@ def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     from concurrent.futures import ProcessPoolExecutor
 
     _JOB.update(job)
-    pool = ProcessPoolExecutor(min(workers, len(names)), mp_context=mp.get_context("fork"),
-                               initializer=_forked_worker_init)
+    pool = ProcessPoolExecutor(
+        min(workers, len(names)), mp_context=mp.get_context("fork"), initializer=_forked_worker_init
+    )
     futures = [pool.submit(_draw_forked, n) for n in names]
 
     def wait() -> list[Path]:
@@ -345,8 +436,9 @@ def start_paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
     return wait
 
 
-def paper_figures(results: Mapping[str, Result], out_dir, pulses=(),
-                  workers: int | None = 1) -> list[Path]:
+def paper_figures(
+    results: Mapping[str, Result], out_dir, pulses=(), workers: int | None = 1
+) -> list[Path]:
     """Write Figs. 2-7 (and the d-hat figure) for the runs in ``results`` into ``out_dir``."""
     return start_paper_figures(results, out_dir, pulses, workers)()
 
@@ -363,8 +455,9 @@ def _windowed_rms(t, x, windows: int):
     return tc, np.maximum(np.sqrt(np.mean(x[:m].reshape(-1, w) ** 2, axis=1)), 1e-12)
 
 
-def compare_path_figure(results: Mapping[str, Result], path, title: str,
-                        colors: Mapping[str, str] | None = None) -> Path:
+def compare_path_figure(
+    results: Mapping[str, Result], path, title: str, colors: Mapping[str, str] | None = None
+) -> Path:
     """Overlay of the reference and every controller's path on one trajectory (each controller
     with its own dash pattern and markers), and below it each one's position error |(e1, e2)|
     over time on a log scale, where paths too close to tell apart on the map separate."""
@@ -379,29 +472,41 @@ def compare_path_figure(results: Mapping[str, Result], path, title: str,
     pad = 0.08 * max(hi - lo) + 0.1
     span = hi - lo + 2 * pad
     map_h = float(np.clip(5.4 * span[1] / span[0], 1.6, 5.5))  # the map's height at equal scales
-    fig, (ax, ax_e) = plt.subplots(2, 1, figsize=(7.5, map_h + 2.6),
-                                   gridspec_kw={"height_ratios": [map_h, 2.0]})
+    fig, (ax, ax_e) = plt.subplots(
+        2, 1, figsize=(7.5, map_h + 2.6), gridspec_kw={"height_ratios": [map_h, 2.0]}
+    )
     ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference", zorder=4)
     for i, r in enumerate(runs):
         lab = _title(r) + ("" if r.ok else f" (diverged at {r.t_stop:g} s)")
         style = line_style(i, len(runs))
         ax.plot(r["x"], r["y"], color=colors.get(r.label), label=lab, **style)
-        ax_e.plot(*_windowed_rms(r.t, np.hypot(r["e1"], r["e2"]), ERROR_WINDOWS),
-                  color=colors.get(r.label), **style)
+        ax_e.plot(
+            *_windowed_rms(r.t, np.hypot(r["e1"], r["e2"]), ERROR_WINDOWS),
+            color=colors.get(r.label),
+            **style,
+        )
         if not r.ok:
             ax.plot(r["x"][-1], r["y"][-1], "x", color=colors.get(r.label), ms=8, mew=2)
     ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
     ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Paths: {title}", aspect="equal")
     ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad))
-    ax_e.set(xlabel="t [s]", ylabel="|(e1, e2)| [m]", yscale="log",
-             title=f"position error (RMS over {ERROR_WINDOWS} windows of the run)")
+    ax_e.set(
+        xlabel="t [s]",
+        ylabel="|(e1, e2)| [m]",
+        yscale="log",
+        title=f"position error (RMS over {ERROR_WINDOWS} windows of the run)",
+    )
     fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper")
     return _save(fig, Path(path))
 
 
-def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
-                        colors: Mapping[str, str] | None = None, keys=None,
-                        references=()) -> dict[str, Path]:
+def compare_bar_figures(
+    metrics: Mapping[str, Mapping[str, Mapping]],
+    out_dir,
+    colors: Mapping[str, str] | None = None,
+    keys=None,
+    references=(),
+) -> dict[str, Path]:
     """One grouped bar chart per metric: trajectories on the axis, one bar per controller.
 
     ``metrics[trajectory][controller]`` as :func:`smctrack.compute_metrics` returns them;
@@ -443,38 +548,65 @@ def compare_bar_figures(metrics: Mapping[str, Mapping[str, Mapping]], out_dir,
                 if v is None or not np.isfinite(v):
                     if m.get("status") == "diverged":
                         diverged = True
-                        ax.plot(xs[i], 0.02, "x", color="#c00000", ms=8, mew=2, clip_on=False,
-                                transform=ax.get_xaxis_transform())
+                        ax.plot(
+                            xs[i],
+                            0.02,
+                            "x",
+                            color="#c00000",
+                            ms=8,
+                            mew=2,
+                            clip_on=False,
+                            transform=ax.get_xaxis_transform(),
+                        )
                     continue
                 ax.bar(xs[i], v, width, color=colors[c])
         for j, c in enumerate(refs):
             for i, t in enumerate(trajs):
                 v = metrics[t].get(c, {}).get(key)
                 if v is not None and np.isfinite(v):
-                    ax.hlines(v, i - 0.45, i + 0.45, colors="k", linestyles=_DASHES[1 + j],
-                              lw=1.4, zorder=3)
+                    ax.hlines(
+                        v,
+                        i - 0.45,
+                        i + 0.45,
+                        colors="k",
+                        linestyles=_DASHES[1 + j],
+                        lw=1.4,
+                        zorder=3,
+                    )
         ax.set_xticks(np.arange(len(trajs)), trajs)
         if log:
             ax.set_yscale("log")
         d = METRICS.get(key)
-        better = "" if d is None else (" (lower is better)" if d.lower_is_better
-                                       else " (higher is better)")
-        ax.set(ylabel=d.label if d else key,
-               title=f"{d.name if d else key} per trajectory{better}")
+        better = (
+            ""
+            if d is None
+            else (" (lower is better)" if d.lower_is_better else " (higher is better)")
+        )
+        ax.set(ylabel=d.label if d else key, title=f"{d.name if d else key} per trajectory{better}")
         handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
-        handles += [Line2D([], [], color="k", ls=_DASHES[1 + j], lw=1.4,
-                           label=f"{title_of(c)} (ideal bound, not ranked)")
-                    for j, c in enumerate(refs)]
+        handles += [
+            Line2D(
+                [],
+                [],
+                color="k",
+                ls=_DASHES[1 + j],
+                lw=1.4,
+                label=f"{title_of(c)} (ideal bound, not ranked)",
+            )
+            for j, c in enumerate(refs)
+        ]
         if diverged:
-            handles.append(Line2D([], [], ls="", marker="x", color="#c00000", mew=2,
-                                  label="diverged"))
+            handles.append(
+                Line2D([], [], ls="", marker="x", color="#c00000", mew=2, label="diverged")
+            )
         fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)))
         written[key] = _save(fig, out_dir / f"bar_{key}.png")
     return written
 
 
-def sweep_figures(columns, worst: dict, out_dir,
-                  worst_key: str = "rms_position_error") -> list[Path]:
+def sweep_figures(
+    columns, worst: dict, out_dir, worst_key: str = "rms_position_error"
+) -> list[Path]:
     """Distributions of every metric per controller, and each controller's worst run.
 
     ``columns``: the sweep's :class:`smctrack.studies.sweep.SweepColumns` (or its rows as dicts);
@@ -497,20 +629,27 @@ def sweep_figures(columns, worst: dict, out_dir,
         data = [columns.metric(key, lab) for lab in labels]
         keep = [i for i, d in enumerate(data) if d.size]
         if keep:
-            bp = ax.boxplot([data[i] for i in keep], tick_labels=[title_of(labels[i])
-                                                                  for i in keep],
-                            showfliers=True, patch_artist=True, widths=0.6,
-                            medianprops={"color": "k", "lw": 1.8, "gid": "median"})
+            bp = ax.boxplot(
+                [data[i] for i in keep],
+                tick_labels=[title_of(labels[i]) for i in keep],
+                showfliers=True,
+                patch_artist=True,
+                widths=0.6,
+                medianprops={"color": "k", "lw": 1.8, "gid": "median"},
+            )
             for patch, i in zip(bp["boxes"], keep, strict=True):
                 patch.set_facecolor(_color(labels[i], i))
                 patch.set_alpha(0.45)
         ax.set(title=METRICS[key].name, ylabel=f"{METRICS[key].symbol} [{METRICS[key].unit}]")
         ax.tick_params(axis="x", rotation=30, labelsize=7)
         positive = all(bool((d > 0).all()) for d in data)
-        if positive and keep and max(d.max() for d in data if d.size) > 50 * min(
-                d.min() for d in data if d.size):
+        if (
+            positive
+            and keep
+            and max(d.max() for d in data if d.size) > 50 * min(d.min() for d in data if d.size)
+        ):
             ax.set_yscale("log")
-    for ax in list(axes.flat)[len(METRIC_KEYS):]:
+    for ax in list(axes.flat)[len(METRIC_KEYS) :]:
         ax.set_visible(False)
     fig.suptitle(f"Metric distributions over {columns.runs} runs")
     written.append(_save(fig, out_dir / "distributions.png"))
@@ -519,26 +658,43 @@ def sweep_figures(columns, worst: dict, out_dir,
         d = METRICS[worst_key]
         ncol = min(3, len(worst))
         nrow = math.ceil(len(worst) / ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4),
-                                 squeeze=False)
+        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4), squeeze=False)
         for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
             ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
             ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
             ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
             v = compute_metrics(r)[worst_key]
-            why = (f"diverged at t = {r.t_stop:g} s" if not r.ok
-                   else f"{d.symbol} = {v:.3g} {d.unit}")
-            ax.set(xlabel="x [m]", ylabel="y [m]", aspect="equal",
-                   title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}")
+            why = (
+                f"diverged at t = {r.t_stop:g} s" if not r.ok else f"{d.symbol} = {v:.3g} {d.unit}"
+            )
+            ax.set(
+                xlabel="x [m]",
+                ylabel="y [m]",
+                aspect="equal",
+                title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}",
+            )
             ax.set_aspect("equal", adjustable="datalim")  # the axes fill their cell
-        for ax in list(axes.flat)[len(worst):]:
+        for ax in list(axes.flat)[len(worst) :]:
             ax.set_visible(False)
         from matplotlib.lines import Line2D
 
-        fig.legend(handles=[Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
-                            Line2D([], [], color="0.3", lw=1.3, marker="o", ms=4,
-                                   markevery=[0], label="robot (start marked)")],
-                   loc="outside lower center", ncol=2)
+        fig.legend(
+            handles=[
+                Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
+                Line2D(
+                    [],
+                    [],
+                    color="0.3",
+                    lw=1.3,
+                    marker="o",
+                    ms=4,
+                    markevery=[0],
+                    label="robot (start marked)",
+                ),
+            ],
+            loc="outside lower center",
+            ncol=2,
+        )
         fig.suptitle(f"Worst run of each controller: the largest {d.name}")
         written.append(_save(fig, out_dir / "worst_runs.png"))
     return written

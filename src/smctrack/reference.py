@@ -156,14 +156,21 @@ class Line(BaseModel, Curve):
 
     def position(self, t):
         t = np.asarray(t, dtype=float)
-        return np.stack([self.x0 + self.speed * math.cos(self.heading) * t,
-                         self.y0 + self.speed * math.sin(self.heading) * t], -1)
+        return np.stack(
+            [
+                self.x0 + self.speed * math.cos(self.heading) * t,
+                self.y0 + self.speed * math.sin(self.heading) * t,
+            ],
+            -1,
+        )
 
     def velocity(self, t):
         t = np.asarray(t, dtype=float)
         one = np.ones_like(t)
-        return np.stack([self.speed * math.cos(self.heading) * one,
-                         self.speed * math.sin(self.heading) * one], -1)
+        return np.stack(
+            [self.speed * math.cos(self.heading) * one, self.speed * math.sin(self.heading) * one],
+            -1,
+        )
 
     def acceleration(self, t):
         t = np.asarray(t, dtype=float)
@@ -196,8 +203,9 @@ class Circle(BaseModel, Curve):
 
     def position(self, t):
         th = self._th(t)
-        return np.stack([self.cx + self.radius * np.cos(th), self.cy + self.radius * np.sin(th)],
-                        -1)
+        return np.stack(
+            [self.cx + self.radius * np.cos(th), self.cy + self.radius * np.sin(th)], -1
+        )
 
     def velocity(self, t):
         th = self._th(t)
@@ -322,8 +330,9 @@ def _check_times(t: np.ndarray, where: Callable[[int], str]) -> None:
     bad = np.flatnonzero(np.diff(t) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        raise ValueError(f"times must increase strictly: {where(i)} has t = {t[i]:g} after "
-                         f"t = {t[i - 1]:g}")
+        raise ValueError(
+            f"times must increase strictly: {where(i)} has t = {t[i]:g} after t = {t[i - 1]:g}"
+        )
 
 
 class Waypoints(BaseModel, _SplineCurve):
@@ -337,10 +346,12 @@ class Waypoints(BaseModel, _SplineCurve):
     model_config = _STRICT
     kind: Literal["waypoints"] = "waypoints"
     points: tuple[tuple[Finite, Finite, Finite], ...] = Field(
-        description="rows (t [s], x [m], y [m]) with strictly increasing t")
+        description="rows (t [s], x [m], y [m]) with strictly increasing t"
+    )
     boundary: Boundary = "natural"
-    heading: float | None = Field(None, allow_inf_nan=False,
-                                  description="start heading [rad]; needed at rest")
+    heading: float | None = Field(
+        None, allow_inf_nan=False, description="start heading [rad]; needed at rest"
+    )
 
     @field_validator("points")
     @classmethod
@@ -385,8 +396,9 @@ def read_path_csv(path) -> np.ndarray:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: cannot read: not UTF-8 text: {exc.reason} at byte "
-                         f"{exc.start}") from None
+        raise ValueError(
+            f"{path}: cannot read: not UTF-8 text: {exc.reason} at byte {exc.start}"
+        ) from None
     reader = csv.reader(io.StringIO(text, newline=""))
     cols: tuple[int, ...] | None = None
     width = first = None
@@ -407,27 +419,33 @@ def read_path_csv(path) -> np.ndarray:
                     names = [c.lower() for c in cells]
                     missing = [k for k in ("t", "x", "y") if k not in names]
                     if missing:
-                        raise ValueError(f"line {no}: the header needs columns t, x, y "
-                                         f"(missing {', '.join(missing)})") from None
+                        raise ValueError(
+                            f"line {no}: the header needs columns t, x, y "
+                            f"(missing {', '.join(missing)})"
+                        ) from None
                     twice = [k for k in ("t", "x", "y") if names.count(k) > 1]
                     if twice:
-                        raise ValueError(f"line {no}: the header names column "
-                                         f"{', '.join(twice)} more than once") from None
+                        raise ValueError(
+                            f"line {no}: the header names column {', '.join(twice)} more than once"
+                        ) from None
                     cols = tuple(names.index(k) for k in ("t", "x", "y"))
                     continue
             if len(cells) != width:
-                raise ValueError(f"line {no}: expected {width} columns (as line {first}), "
-                                 f"got {len(cells)}")
+                raise ValueError(
+                    f"line {no}: expected {width} columns (as line {first}), got {len(cells)}"
+                )
             vals = []
             for k, i in zip("txy", cols, strict=True):
                 try:
                     v = float(cells[i])
                 except ValueError:
-                    raise ValueError(f"line {no}: not a number in column {k} ({i + 1}): "
-                                     f"{_cell(cells[i])}") from None
+                    raise ValueError(
+                        f"line {no}: not a number in column {k} ({i + 1}): {_cell(cells[i])}"
+                    ) from None
                 if not math.isfinite(v):
-                    raise ValueError(f"line {no}: non-finite value in column {k} ({i + 1}): "
-                                     f"{_cell(cells[i])}")
+                    raise ValueError(
+                        f"line {no}: non-finite value in column {k} ({i + 1}): {_cell(cells[i])}"
+                    )
                 vals.append(v)
             rows.append(vals)
             lines.append(no)
@@ -451,8 +469,9 @@ class CsvPath(BaseModel, _SplineCurve):
     kind: Literal["csv"] = "csv"
     file: str = Field(min_length=1, description="CSV file of rows t, x, y")
     boundary: Boundary = "natural"
-    heading: float | None = Field(None, allow_inf_nan=False,
-                                  description="start heading [rad]; needed at rest")
+    heading: float | None = Field(
+        None, allow_inf_nan=False, description="start heading [rad]; needed at rest"
+    )
     _rows: bytes = PrivateAttr(b"")
 
     @field_validator("file")

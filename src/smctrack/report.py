@@ -14,8 +14,15 @@ from .claims import REL_TOL
 from .metrics import METRICS, REPORTED_KEYS
 from .plots import FIGURES, TITLES, title_of
 
-__all__ = ["table_i_markdown", "metrics_table_markdown", "study_markdown", "compare_markdown",
-           "study_html", "compare_html", "RANKING_RULE"]
+__all__ = [
+    "table_i_markdown",
+    "metrics_table_markdown",
+    "study_markdown",
+    "compare_markdown",
+    "study_html",
+    "compare_html",
+    "RANKING_RULE",
+]
 
 #: how compare ranks, in one paragraph (ranking.md and report.html)
 RANKING_RULE = (
@@ -65,11 +72,16 @@ def _heading(key: str) -> str:
 
 def metrics_table_markdown(metrics: dict) -> str:
     """Every reported metric of each controller, headed by symbol and unit."""
-    lines = ["| controller | " + " | ".join(_heading(k) for k in REPORTED_KEYS) + " | status |",
-             "|---|" + "---|" * (len(REPORTED_KEYS) + 1)]
+    lines = [
+        "| controller | " + " | ".join(_heading(k) for k in REPORTED_KEYS) + " | status |",
+        "|---|" + "---|" * (len(REPORTED_KEYS) + 1),
+    ]
     for k, m in metrics.items():
-        lines.append(f"| {title_of(k)} | " + " | ".join(_g(m.get(c)) for c in REPORTED_KEYS)
-                     + f" | {m['status']} |")
+        lines.append(
+            f"| {title_of(k)} | "
+            + " | ".join(_g(m.get(c)) for c in REPORTED_KEYS)
+            + f" | {m['status']} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -90,32 +102,59 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
         f"(zero-order hold, RK4 with {scenario.control.substeps} step(s) per period)",
         f"- uncertainty factors: {scenario.uncertainty.model_dump()}",
         f"- disturbance frame `{scenario.disturbance.frame}`, pulses: "
-        + "; ".join(f"{p.amplitude:g} on {p.channel} for {p.start:g} <= t < "
-                    f"{p.start + p.width:g} s" for p in scenario.disturbance.pulses),
+        + "; ".join(
+            f"{p.amplitude:g} on {p.channel} for {p.start:g} <= t < {p.start + p.width:g} s"
+            for p in scenario.disturbance.pulses
+        ),
         "",
         "### Assumptions (the paper leaves these open)",
         "",
     ]
     lines += [f"- `{k}`: {v}" for k, v in scenario.assumptions.items()]
-    lines += ["", table_i_markdown(metrics).replace("# Table I", "## Table I", 1), "",
-              "## All metrics", "", metrics_table_markdown(metrics),
-              "Definitions (`smctrack.metrics.METRICS`):", "", _definitions_markdown(), "",
-              "## Claims", "", f"Ties within {REL_TOL:.0%}; criteria and numbers in `claims.md`.",
-              "", "| claim | verdict |", "|---|---|"]
+    lines += [
+        "",
+        table_i_markdown(metrics).replace("# Table I", "## Table I", 1),
+        "",
+        "## All metrics",
+        "",
+        metrics_table_markdown(metrics),
+        "Definitions (`smctrack.metrics.METRICS`):",
+        "",
+        _definitions_markdown(),
+        "",
+        "## Claims",
+        "",
+        f"Ties within {REL_TOL:.0%}; criteria and numbers in `claims.md`.",
+        "",
+        "| claim | verdict |",
+        "|---|---|",
+    ]
     lines += [f"| {c['claim']} | **{c['verdict']}** |" for c in claims]
     if sensitivity:
         keys = [c["id"] for c in claims]
-        lines += ["", "## Sensitivity: how much the ranking depends on h and switching", "",
-                  "Ranking (lowest first) per metric and the claim verdicts, for each variant:", "",
-                  "| variant | IAE u | IAE w | ISV r | ISV l | peak torque |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Sensitivity: how much the ranking depends on h and switching",
+            "",
+            "Ranking (lowest first) per metric and the claim verdicts, for each variant:",
+            "",
+            "| variant | IAE u | IAE w | ISV r | ISV l | peak torque |",
+            "|---|---|---|---|---|---|",
+        ]
         for label, s in sensitivity.items():
             m = s["metrics"]
-            lines.append(f"| {label} | " + " | ".join(
-                _ranking(m, k) for k in ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque"))
-                + " |")
-        lines += ["", "| claim | " + " | ".join(sensitivity) + " |",
-                  "|---|" + "---|" * len(sensitivity)]
+            lines.append(
+                f"| {label} | "
+                + " | ".join(
+                    _ranking(m, k) for k in ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque")
+                )
+                + " |"
+            )
+        lines += [
+            "",
+            "| claim | " + " | ".join(sensitivity) + " |",
+            "|---|" + "---|" * len(sensitivity),
+        ]
         for cid in keys:
             row = []
             for s in sensitivity.values():
@@ -153,23 +192,34 @@ def _rank(x) -> str:
 
 def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
     rk, trajs = doc["ranking"], list(doc["metrics"])
-    head = ["rank", "controller", "score (mean rank)"] + [f"{t}: score (rank)" for t in trajs] + [
-        "diverged runs"]
+    head = (
+        ["rank", "controller", "score (mean rank)"]
+        + [f"{t}: score (rank)" for t in trajs]
+        + ["diverged runs"]
+    )
     rows = []
     for c in rk["order"]:
         cells = [str(rk["rank"][c]), title_of(c), _score(rk["score"][c])]
         for t in trajs:
             if c in rk["trajectory_score"][t]:
-                cells.append(f"{_score(rk['trajectory_score'][t][c])} "
-                             f"({rk['trajectory_rank'][t][c]})")
+                cells.append(
+                    f"{_score(rk['trajectory_score'][t][c])} ({rk['trajectory_rank'][t][c]})"
+                )
             else:
                 cells.append("-")
         cells.append(f"{rk['diverged'][c]} / {len(trajs)}")
         rows.append(cells)
     for c in rk.get("references", ()):
         n_div = sum(1 for t in trajs if doc["metrics"][t].get(c, {}).get("status") == "diverged")
-        rows.append(["ref.", f"{title_of(c)} ({REFERENCE_NOTE})", "-", *("-" for _ in trajs),
-                     f"{n_div} / {len(trajs)}"])
+        rows.append(
+            [
+                "ref.",
+                f"{title_of(c)} ({REFERENCE_NOTE})",
+                "-",
+                *("-" for _ in trajs),
+                f"{n_div} / {len(trajs)}",
+            ]
+        )
     return head, rows
 
 
@@ -177,8 +227,11 @@ def _compare_traj_rows(doc: dict, traj: str) -> tuple[list[str], list[list[str]]
     rk = doc["ranking"]
     keys = rk["keys"]
     row = doc["metrics"][traj]
-    head = ["rank", "controller", "status"] + [
-        f"{_heading(k)} (rank)" if k in keys else _heading(k) for k in REPORTED_KEYS] + ["score"]
+    head = (
+        ["rank", "controller", "status"]
+        + [f"{_heading(k)} (rank)" if k in keys else _heading(k) for k in REPORTED_KEYS]
+        + ["score"]
+    )
     refs = [c for c in rk.get("references", ()) if c in row]
     ranked = [c for c in row if c not in refs]
     order = sorted(ranked, key=lambda c: (rk["trajectory_rank"][traj][c], rk["order"].index(c)))
@@ -201,28 +254,43 @@ def _compare_traj_rows(doc: dict, traj: str) -> tuple[list[str], list[list[str]]
 
 
 def _md_table(head, rows) -> list[str]:
-    return (["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-            + ["| " + " | ".join(r) + " |" for r in rows])
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + [
+        "| " + " | ".join(r) + " |" for r in rows
+    ]
 
 
 def _reference_lines(doc: dict) -> list[str]:
     refs = doc["ranking"].get("references", ())
     if not refs:
         return []
-    return [f"Reference rows ({REFERENCE_NOTE}): {', '.join(title_of(c) for c in refs)}: an "
-            "ideal bound, not a realisable controller, shown beside the ranking.", ""]
+    return [
+        f"Reference rows ({REFERENCE_NOTE}): {', '.join(title_of(c) for c in refs)}: an "
+        "ideal bound, not a realisable controller, shown beside the ranking.",
+        "",
+    ]
 
 
 def compare_markdown(doc: dict) -> str:
     """ranking.md: the overall ranking and one table per trajectory (value (rank) per metric)."""
-    lines = [f"# Controller comparison: {doc['scenario']}", "",
-             f"{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
-             f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same plant, "
-             f"disturbances and seeds; start pose `{doc['initial']}` to each path.", "",
-             RANKING_RULE, "", f"Ranked metrics: {', '.join(doc['ranking']['keys'])}; tie "
-             f"tolerance {100 * doc['ranking']['tie_tolerance']:g} %.", "", *_reference_lines(doc),
-             "Metric definitions:", "", _definitions_markdown(),
-             "## Overall ranking", ""]
+    lines = [
+        f"# Controller comparison: {doc['scenario']}",
+        "",
+        f"{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
+        f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same plant, "
+        f"disturbances and seeds; start pose `{doc['initial']}` to each path.",
+        "",
+        RANKING_RULE,
+        "",
+        f"Ranked metrics: {', '.join(doc['ranking']['keys'])}; tie "
+        f"tolerance {100 * doc['ranking']['tie_tolerance']:g} %.",
+        "",
+        *_reference_lines(doc),
+        "Metric definitions:",
+        "",
+        _definitions_markdown(),
+        "## Overall ranking",
+        "",
+    ]
     lines += _md_table(*_compare_overview_rows(doc))
     for t in doc["metrics"]:
         kind = doc["trajectories"].get(t, {}).get("kind", "")
@@ -267,8 +335,10 @@ def _e(x) -> str:
 
 def _html_table(head, rows, classes=None, row_classes=None) -> str:
     """A table in a horizontally scrolling box (wide tables never widen the page)."""
-    out = ['<div class="scroll"><table>',
-           "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>"]
+    out = [
+        '<div class="scroll"><table>',
+        "<tr>" + "".join(f"<th>{_e(h)}</th>" for h in head) + "</tr>",
+    ]
     for i, r in enumerate(rows):
         cls = (classes or {}).get(i, {})
         cells = []
@@ -286,8 +356,10 @@ def _ref_rows(rows) -> dict:
 
 
 def _definitions_html() -> str:
-    rows = [[d.key, d.name, d.symbol, d.unit, d.meaning,
-             "lower" if d.lower_is_better else "higher"] for d in METRICS.values()]
+    rows = [
+        [d.key, d.name, d.symbol, d.unit, d.meaning, "lower" if d.lower_is_better else "higher"]
+        for d in METRICS.values()
+    ]
     return _html_table(["key", "metric", "symbol", "unit", "meaning", "better"], rows)
 
 
@@ -297,15 +369,20 @@ def _figure(path, caption: str) -> str:
     if not p.is_file():
         return ""
     data = base64.b64encode(p.read_bytes()).decode("ascii")
-    return (f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
-            f"<figcaption>{_e(caption)}</figcaption></figure>")
+    return (
+        f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
+        f"<figcaption>{_e(caption)}</figcaption></figure>"
+    )
 
 
 def _page(title: str, body: list[str]) -> str:
-    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
-            '<meta name="viewport" content="width=device-width, initial-scale=1">'
-            f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
-            + "\n".join(body) + "\n</body></html>\n")
+    return (
+        '<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">'
+        f"<title>{_e(title)}</title><style>{_CSS}</style></head><body>\n"
+        + "\n".join(body)
+        + "\n</body></html>\n"
+    )
 
 
 def _metrics_rows(metrics: dict) -> tuple[list[str], list[list[str]], dict]:
@@ -323,13 +400,17 @@ def _claims_html(claims: list) -> str:
     for i, c in enumerate(claims):
         rows.append([c["claim"], c.get("source", ""), c["verdict"], c.get("criterion", "")])
         classes[i] = {2: _VERDICT_CLASS.get(c["verdict"], "")}
-    out = [_html_table(["claim", "source", "verdict", "criterion"], rows, classes),
-           "<h3>Evidence</h3>"]
+    out = [
+        _html_table(["claim", "source", "verdict", "criterion"], rows, classes),
+        "<h3>Evidence</h3>",
+    ]
     for c in claims:
-        ev = "".join(f"<li><code>{_e(k)}</code>: {_e(v)}</li>"
-                     for k, v in c.get("evidence", {}).items())
-        out.append(f"<details><summary>{_e(c['id'])}: {_e(c['verdict'])}</summary>"
-                   f"<ul>{ev}</ul></details>")
+        ev = "".join(
+            f"<li><code>{_e(k)}</code>: {_e(v)}</li>" for k, v in c.get("evidence", {}).items()
+        )
+        out.append(
+            f"<details><summary>{_e(c['id'])}: {_e(c['verdict'])}</summary><ul>{ev}</ul></details>"
+        )
     return "\n".join(out)
 
 
@@ -338,31 +419,51 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
     from .study import PAPER_TABLE_I
 
     out_dir = Path(out_dir)
-    body = [f"<h1>smctrack reproduction: {_e(scenario.name)}</h1>",
-            f"<p>{_e(scenario.description)}</p>", "<h2>Setup</h2><ul>",
-            f"<li>final time {scenario.final_time:g} s, control period "
-            f"{scenario.control.period:g} s (zero-order hold, RK4 with "
-            f"{scenario.control.substeps} step(s) per period)</li>",
-            f"<li>uncertainty factors: {_e(scenario.uncertainty.model_dump())}</li>",
-            f"<li>disturbance frame <code>{_e(scenario.disturbance.frame)}</code>, pulses: "
-            + _e("; ".join(f"{p.amplitude:g} on {p.channel} for {p.start:g} <= t < "
-                           f"{p.start + p.width:g} s" for p in scenario.disturbance.pulses))
-            + "</li></ul>"]
+    body = [
+        f"<h1>smctrack reproduction: {_e(scenario.name)}</h1>",
+        f"<p>{_e(scenario.description)}</p>",
+        "<h2>Setup</h2><ul>",
+        f"<li>final time {scenario.final_time:g} s, control period "
+        f"{scenario.control.period:g} s (zero-order hold, RK4 with "
+        f"{scenario.control.substeps} step(s) per period)</li>",
+        f"<li>uncertainty factors: {_e(scenario.uncertainty.model_dump())}</li>",
+        f"<li>disturbance frame <code>{_e(scenario.disturbance.frame)}</code>, pulses: "
+        + _e(
+            "; ".join(
+                f"{p.amplitude:g} on {p.channel} for {p.start:g} <= t < {p.start + p.width:g} s"
+                for p in scenario.disturbance.pulses
+            )
+        )
+        + "</li></ul>",
+    ]
     if scenario.assumptions:
-        body.append("<h3>Assumptions (the paper leaves these open)</h3><ul>"
-                    + "".join(f"<li><code>{_e(k)}</code>: {_e(v)}</li>"
-                              for k, v in scenario.assumptions.items()) + "</ul>")
+        body.append(
+            "<h3>Assumptions (the paper leaves these open)</h3><ul>"
+            + "".join(
+                f"<li><code>{_e(k)}</code>: {_e(v)}</li>" for k, v in scenario.assumptions.items()
+            )
+            + "</ul>"
+        )
     cols = ("iae_u", "iae_w", "isv_l", "isv_r")
-    rows = [[TITLES[k], *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
-            for k in ORDER if k in metrics]
-    body += ["<h2>Table I: ours (paper's)</h2>",
-             _html_table(["controller", "IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l",
-                          "ISV tau_r"], rows),
-             "<h2>All metrics</h2>", _html_table(*_metrics_rows(metrics)),
-             "<details><summary>Metric definitions</summary>", _definitions_html(), "</details>",
-             "<h2>Claims of the paper, checked</h2>",
-             f"<p class=note>Ties within {REL_TOL:.0%}; verdicts are computed from this run.</p>",
-             _claims_html(claims)]
+    rows = [
+        [TITLES[k], *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
+        for k in ORDER
+        if k in metrics
+    ]
+    body += [
+        "<h2>Table I: ours (paper's)</h2>",
+        _html_table(
+            ["controller", "IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r"], rows
+        ),
+        "<h2>All metrics</h2>",
+        _html_table(*_metrics_rows(metrics)),
+        "<details><summary>Metric definitions</summary>",
+        _definitions_html(),
+        "</details>",
+        "<h2>Claims of the paper, checked</h2>",
+        f"<p class=note>Ties within {REL_TOL:.0%}; verdicts are computed from this run.</p>",
+        _claims_html(claims),
+    ]
     if sensitivity:
         body.append("<h2>Sensitivity: how much the verdicts depend on h and switching</h2>")
         ids = [c["id"] for c in claims]
@@ -385,14 +486,17 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
 
 def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
     """report.html of ``compare``: the ranking, per-trajectory tables, overlays and bar charts."""
-    body = [f"<h1>Controller comparison: {_e(doc['scenario'])}</h1>",
-            f"<p>{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
-            f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same "
-            f"plant, disturbances and seeds; start pose <code>{_e(doc['initial'])}</code> to "
-            "each path.</p>", f"<p class=note>{_e(RANKING_RULE)} Ranked metrics: "
-            f"{_e(', '.join(doc['ranking']['keys']))}; tie tolerance "
-            f"{100 * doc['ranking']['tie_tolerance']:g} %.</p>",
-            "<h2>Overall ranking</h2>"]
+    body = [
+        f"<h1>Controller comparison: {_e(doc['scenario'])}</h1>",
+        f"<p>{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
+        f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same "
+        f"plant, disturbances and seeds; start pose <code>{_e(doc['initial'])}</code> to "
+        "each path.</p>",
+        f"<p class=note>{_e(RANKING_RULE)} Ranked metrics: "
+        f"{_e(', '.join(doc['ranking']['keys']))}; tie tolerance "
+        f"{100 * doc['ranking']['tie_tolerance']:g} %.</p>",
+        "<h2>Overall ranking</h2>",
+    ]
     head, rows = _compare_overview_rows(doc)
     body.append(_html_table(head, rows, row_classes=_ref_rows(rows)))
     body += [f"<p class=note>{_e(line)}</p>" for line in _reference_lines(doc) if line]
@@ -401,12 +505,13 @@ def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
         kind = doc["trajectories"].get(t, {}).get("kind", "")
         head, rows = _compare_traj_rows(doc, t)
         classes = {i: {2: "diverged"} for i, r in enumerate(rows) if r[2].startswith("diverged")}
-        body += [f"<h2>Trajectory <code>{_e(t)}</code> ({_e(kind)})</h2>",
-                 _html_table(head, rows, classes, _ref_rows(rows))]
+        body += [
+            f"<h2>Trajectory <code>{_e(t)}</code> ({_e(kind)})</h2>",
+            _html_table(head, rows, classes, _ref_rows(rows)),
+        ]
         if t in path_figs:
             body.append(_figure(path_figs[t], f"Paths on {t}"))
     if bar_figs:
         body.append("<h2>Metrics per trajectory</h2>")
-        body += [_figure(p, METRICS[k].name if k in METRICS else k)
-                 for k, p in bar_figs.items()]
+        body += [_figure(p, METRICS[k].name if k in METRICS else k) for k, p in bar_figs.items()]
     return _page(f"smctrack compare: {doc['scenario']}", body)

@@ -20,18 +20,33 @@ MAX_HEADER_CHARS = 1_000_000
 
 #: columns of the kernel's output matrix, in order (one row per control sample t_k)
 SIGNAL_COLUMNS = (
-    "x", "y", "phi", "u", "w",            # plant state at t_k (tracked point pose, velocities)
-    "e1", "e2", "e3",                     # tracking errors, eq. (7)
-    "u_d", "w_d",                         # velocity command, eq. (9)
-    "u_d_dot", "w_d_dot",                 # analytic V_d' (Z_d'')
-    "tau_r", "tau_l",                     # applied wheel torques (after limits), held per period
-    "s1", "s2",                           # sliding surfaces, u and w channel
-    "eps1_u", "eps1_w",                   # integral velocity errors, eq. (14)
-    "dhat",                               # estimate of d
-    "dist_f", "dist_t",                   # disturbance taubar_d at t_k (reduced: N, N m)
-    "tau_r_cmd", "tau_l_cmd",             # commanded wheel torques before limits
-    "i_r", "i_l",                         # motor currents [A] (0 without a motor model)
-    "v_r", "v_l",                         # motor voltages held over the period [V]
+    "x",
+    "y",
+    "phi",
+    "u",
+    "w",  # plant state at t_k (tracked point pose, velocities)
+    "e1",
+    "e2",
+    "e3",  # tracking errors, eq. (7)
+    "u_d",
+    "w_d",  # velocity command, eq. (9)
+    "u_d_dot",
+    "w_d_dot",  # analytic V_d' (Z_d'')
+    "tau_r",
+    "tau_l",  # applied wheel torques (after limits), held per period
+    "s1",
+    "s2",  # sliding surfaces, u and w channel
+    "eps1_u",
+    "eps1_w",  # integral velocity errors, eq. (14)
+    "dhat",  # estimate of d
+    "dist_f",
+    "dist_t",  # disturbance taubar_d at t_k (reduced: N, N m)
+    "tau_r_cmd",
+    "tau_l_cmd",  # commanded wheel torques before limits
+    "i_r",
+    "i_l",  # motor currents [A] (0 without a motor model)
+    "v_r",
+    "v_l",  # motor voltages held over the period [V]
 )
 COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
 
@@ -46,8 +61,9 @@ class ResultFileError(ValueError):
     """A file :meth:`Result.load` cannot read: ``FILE: not a saved smctrack result: reason``."""
 
     def __init__(self, path, reason: str):
-        reason = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
-                         for c in reason)
+        reason = "".join(
+            c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in reason
+        )
         super().__init__(f"{path}: not a saved smctrack result: {reason}")
         self.path, self.reason = str(path), reason
 
@@ -72,10 +88,12 @@ def _check_members(zf: zipfile.ZipFile) -> int:
     if names != expected:
         extra = sorted(set(names) - set(expected))
         missing = sorted(set(expected) - set(names))
-        raise ValueError(f"expected the arrays {', '.join(expected)}; "
-                         + (f"missing {', '.join(missing)}" if missing else "")
-                         + ("; " if missing and extra else "")
-                         + (f"unexpected {', '.join(map(repr, extra))}"[:200] if extra else ""))
+        raise ValueError(
+            f"expected the arrays {', '.join(expected)}; "
+            + (f"missing {', '.join(missing)}" if missing else "")
+            + ("; " if missing and extra else "")
+            + (f"unexpected {', '.join(map(repr, extra))}"[:200] if extra else "")
+        )
     n = None
     for key, width in want.items():
         with zf.open(f"{key}.npy") as fh:
@@ -95,14 +113,18 @@ def _check_members(zf: zipfile.ZipFile) -> int:
             raise ValueError(f"{key}: expected {n} rows (as t), got {shape[0]}")
         size = zf.getinfo(f"{key}.npy").file_size
         if size != start + math.prod(shape) * dtype.itemsize:
-            raise ValueError(f"{key}: the member holds {size} bytes, its header announces "
-                             f"{start + math.prod(shape) * dtype.itemsize}")
+            raise ValueError(
+                f"{key}: the member holds {size} bytes, its header announces "
+                f"{start + math.prod(shape) * dtype.itemsize}"
+            )
     assert n is not None  # set by "t", the first member checked
     with zf.open("header.npy") as fh:
         shape, _, dtype = _npy_header(fh, "header")
     if shape != () or dtype.kind != "U" or dtype.itemsize > 4 * MAX_HEADER_CHARS:
-        raise ValueError(f"header: expected one string of at most {MAX_HEADER_CHARS} "
-                         f"characters, got shape {shape} dtype {dtype.str!r}")
+        raise ValueError(
+            f"header: expected one string of at most {MAX_HEADER_CHARS} "
+            f"characters, got shape {shape} dtype {dtype.str!r}"
+        )
     return n
 
 
@@ -111,10 +133,20 @@ def _read(zf: zipfile.ZipFile, key: str) -> np.ndarray:
         return np.lib.format.read_array(fh, allow_pickle=False)
 
 
-_HEADER_TYPES = {"controller": (str,), "label": (str,), "status": (str,),
-                 "t_stop": (int, float, type(None)), "meta": (dict,)}
-_TYPE_NAMES = {"controller": "a string", "label": "a string", "status": "a string",
-               "t_stop": "a number or null", "meta": "an object"}
+_HEADER_TYPES = {
+    "controller": (str,),
+    "label": (str,),
+    "status": (str,),
+    "t_stop": (int, float, type(None)),
+    "meta": (dict,),
+}
+_TYPE_NAMES = {
+    "controller": "a string",
+    "label": "a string",
+    "status": "a string",
+    "t_stop": "a number or null",
+    "meta": "an object",
+}
 
 
 def _parse_header(text: str) -> dict:
@@ -126,19 +158,21 @@ def _parse_header(text: str) -> dict:
         raise ValueError("header: expected a JSON object")
     for key in header:
         if key not in _HEADER_TYPES:
-            raise ValueError(f"header: unknown key {key[:60]!r} (known: "
-                             f"{', '.join(_HEADER_TYPES)})")
+            raise ValueError(
+                f"header: unknown key {key[:60]!r} (known: {', '.join(_HEADER_TYPES)})"
+            )
     for key, types in _HEADER_TYPES.items():
         if key in ("controller", "label") and key not in header:
             raise ValueError(f"header: missing {key!r}")
-        if key in header and (not isinstance(header[key], types)
-                              or isinstance(header[key], bool)):
-            raise ValueError(f"header: {key}: expected {_TYPE_NAMES[key]}, got "
-                             f"{type(header[key]).__name__}")
+        if key in header and (not isinstance(header[key], types) or isinstance(header[key], bool)):
+            raise ValueError(
+                f"header: {key}: expected {_TYPE_NAMES[key]}, got {type(header[key]).__name__}"
+            )
     status = header.get("status", "ok")
     if status not in RUN_STATUSES:
-        raise ValueError(f"header: status: expected one of {', '.join(RUN_STATUSES)}, "
-                         f"got {status[:40]!r}")
+        raise ValueError(
+            f"header: status: expected one of {', '.join(RUN_STATUSES)}, got {status[:40]!r}"
+        )
     t_stop = header.get("t_stop")
     if t_stop is not None and not math.isfinite(t_stop):
         raise ValueError(f"header: t_stop: expected a finite number, got {t_stop}")
@@ -153,13 +187,16 @@ def _parse_header(text: str) -> dict:
         except ValidationError as exc:
             e = exc.errors(include_url=False)[0]
             where = ".".join(map(str, e["loc"]))[:60]
-            raise ValueError(f"header: meta.robot{'.' + where if where else ''}: "
-                             f"{e['msg']}") from None
+            raise ValueError(
+                f"header: meta.robot{'.' + where if where else ''}: {e['msg']}"
+            ) from None
     d = meta.get("true_d")
-    if d is not None and not (isinstance(d, int | float) and not isinstance(d, bool)
-                              and math.isfinite(d) and d > 0):
+    if d is not None and not (
+        isinstance(d, int | float) and not isinstance(d, bool) and math.isfinite(d) and d > 0
+    ):
         raise ValueError("header: meta.true_d: expected a finite number > 0")
     return header
+
 
 #: the metrics that ``repr(result)`` and the notebook table show
 KEY_METRICS = ("rms_position_error", "final_position_error", "peak_abs_torque")
@@ -292,23 +329,34 @@ class Result:
         from .metrics import compute_metrics
 
         m = compute_metrics(self)
-        return {"label": self.label, "controller": self.controller, "samples": self.n,
-                "duration": self.duration, "period": self.period, "status": self.status,
-                **{k: m[k] for k in KEY_METRICS}}
+        return {
+            "label": self.label,
+            "controller": self.controller,
+            "samples": self.n,
+            "duration": self.duration,
+            "period": self.period,
+            "status": self.status,
+            **{k: m[k] for k in KEY_METRICS},
+        }
 
     def __repr__(self) -> str:
         d = self.summary()
         metrics = ", ".join(f"{k}={_fmt(d[k])}" for k in KEY_METRICS)
         stop = f" at t = {self.t_stop:g} s" if self.t_stop is not None else ""
-        return (f"<Result {d['label']!r} ({d['controller']}): {d['samples']} samples, "
-                f"{d['duration']:g} s at h = {d['period']:g} s, {d['status']}{stop}, {metrics}>")
+        return (
+            f"<Result {d['label']!r} ({d['controller']}): {d['samples']} samples, "
+            f"{d['duration']:g} s at h = {d['period']:g} s, {d['status']}{stop}, {metrics}>"
+        )
 
     def _repr_html_(self) -> str:
         import html
 
         d = self.summary()
-        rows = "".join(f"<tr><th style='text-align:left'>{html.escape(k)}</th>"
-                       f"<td>{html.escape(_fmt(v))}</td></tr>" for k, v in d.items())
+        rows = "".join(
+            f"<tr><th style='text-align:left'>{html.escape(k)}</th>"
+            f"<td>{html.escape(_fmt(v))}</td></tr>"
+            for k, v in d.items()
+        )
         return f"<table><caption>smctrack Result</caption>{rows}</table>"
 
     def to_columns(self) -> dict[str, np.ndarray]:
@@ -365,8 +413,14 @@ class Result:
             raise ValueError(f"every: must be an integer >= 1, got {every!r}")
         cols = self.to_columns()
         buf = io.StringIO()
-        np.savetxt(buf, np.column_stack(list(cols.values()))[::every], fmt="%.17g",
-                   delimiter=",", header=",".join(cols), comments="")
+        np.savetxt(
+            buf,
+            np.column_stack(list(cols.values()))[::every],
+            fmt="%.17g",
+            delimiter=",",
+            header=",".join(cols),
+            comments="",
+        )
         return atomic_write_text(path, buf.getvalue())
 
     def save(self, path) -> Path:
@@ -376,10 +430,16 @@ class Result:
         from .io import atomic_write_bytes
 
         buf = io.BytesIO()
-        header = {"controller": self.controller, "label": self.label, "status": self.status,
-                  "t_stop": self.t_stop, "meta": self.meta}
-        np.savez_compressed(buf, t=self.t, data=self.data, ref=self.ref,
-                            header=np.array(json.dumps(header)))
+        header = {
+            "controller": self.controller,
+            "label": self.label,
+            "status": self.status,
+            "t_stop": self.t_stop,
+            "meta": self.meta,
+        }
+        np.savez_compressed(
+            buf, t=self.t, data=self.data, ref=self.ref, header=np.array(json.dumps(header))
+        )
         return atomic_write_bytes(path, buf.getvalue())
 
     @classmethod
@@ -392,8 +452,9 @@ class Result:
         """
         path = Path(path)
         if not path.is_file():
-            raise ResultFileError(path, "no such file" if not path.exists()
-                                  else "not a regular file")
+            raise ResultFileError(
+                path, "no such file" if not path.exists() else "not a regular file"
+            )
         try:
             fh = path.open("rb")
         except OSError as exc:
@@ -401,16 +462,27 @@ class Result:
         with fh:
             try:
                 if not zipfile.is_zipfile(fh):
-                    raise ValueError("not an .npz archive (no zip directory)"
-                                     if path.stat().st_size else "empty file")
+                    raise ValueError(
+                        "not an .npz archive (no zip directory)"
+                        if path.stat().st_size
+                        else "empty file"
+                    )
                 with zipfile.ZipFile(fh) as zf:
                     _check_members(zf)
                     header = _parse_header(str(_read(zf, "header")))
                     t, data, ref = (_read(zf, k) for k in ("t", "data", "ref"))
             except ValueError as exc:  # the checks above, or numpy's of an .npy header
                 raise ResultFileError(path, _reason(exc)) from None
-            except (OSError, EOFError, KeyError, RuntimeError, NotImplementedError,
-                    OverflowError, zipfile.BadZipFile, zlib.error) as exc:
+            except (
+                OSError,
+                EOFError,
+                KeyError,
+                RuntimeError,
+                NotImplementedError,
+                OverflowError,
+                zipfile.BadZipFile,
+                zlib.error,
+            ) as exc:
                 raise ResultFileError(path, f"damaged zip archive: {_reason(exc)}") from None
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise ResultFileError(path, "t: the times are not finite and strictly increasing")

@@ -99,8 +99,20 @@ class RobotParams(BaseModel):
         """Flat layout used by the compiled kernels: (mbar, Ibar, m_c d, d, r, b) and the
         reciprocals 1/mbar, 1/Ibar, 1/r, 1/b (the kernels multiply instead of dividing)."""
         mbar, ibar = self.mbar, self.Ibar
-        return np.array([mbar, ibar, self.m_c * self.d, self.d, self.r, self.b, 1.0 / mbar,
-                         1.0 / ibar, 1.0 / self.r, 1.0 / self.b])
+        return np.array(
+            [
+                mbar,
+                ibar,
+                self.m_c * self.d,
+                self.d,
+                self.r,
+                self.b,
+                1.0 / mbar,
+                1.0 / ibar,
+                1.0 / self.r,
+                1.0 / self.b,
+            ]
+        )
 
 
 class Uncertainty(BaseModel):
@@ -191,9 +203,7 @@ def _rhs_array(X, force, torque, p):
     return np.array(_rhs(X[2], X[3], X[4], force, torque, p))
 
 
-def plant_derivative(
-    state, torque, params: RobotParams, disturbance=(0.0, 0.0)
-) -> np.ndarray:
+def plant_derivative(state, torque, params: RobotParams, disturbance=(0.0, 0.0)) -> np.ndarray:
     """f(state, torque, params) -> d(state)/dt for the reduced model.
 
     ``state`` = (x, y, phi, u, w); ``torque`` = wheel torques (tau_r, tau_l) [N m];
@@ -252,5 +262,21 @@ def _t8(a):
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _t16(a):
-    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12],
-            a[13], a[14], a[15])
+    return (
+        a[0],
+        a[1],
+        a[2],
+        a[3],
+        a[4],
+        a[5],
+        a[6],
+        a[7],
+        a[8],
+        a[9],
+        a[10],
+        a[11],
+        a[12],
+        a[13],
+        a[14],
+        a[15],
+    )

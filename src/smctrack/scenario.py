@@ -55,10 +55,24 @@ from .studies.sweep import SweepSpec
 if TYPE_CHECKING:
     from pydantic_core import ErrorDetails
 
-__all__ = ["Scenario", "ScenarioError", "CompareSettings", "load_scenario", "loads_scenario",
-           "dump_scenario", "validation_error_lines", "check_name", "OWN_REFERENCE",
-           "MAX_SAMPLES", "MAX_RK4_STEPS", "MAX_HEADING_STIFFNESS", "MAX_NAME_LENGTH",
-           "MAX_NESTING", "MAX_PATH_CYCLES", "MIN_SAMPLES_PER_CYCLE"]
+__all__ = [
+    "Scenario",
+    "ScenarioError",
+    "CompareSettings",
+    "load_scenario",
+    "loads_scenario",
+    "dump_scenario",
+    "validation_error_lines",
+    "check_name",
+    "OWN_REFERENCE",
+    "MAX_SAMPLES",
+    "MAX_RK4_STEPS",
+    "MAX_HEADING_STIFFNESS",
+    "MAX_NAME_LENGTH",
+    "MAX_NESTING",
+    "MAX_PATH_CYCLES",
+    "MIN_SAMPLES_PER_CYCLE",
+]
 
 _STRICT = ConfigDict(frozen=True, extra="forbid")
 
@@ -88,8 +102,10 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 #: device names Windows reserves, with any extension (``nul.png`` cannot be a file there)
 _RESERVED_NAME = re.compile(r"(?i)(CON|PRN|AUX|NUL|COM[0-9]|LPT[0-9])")
 #: the form of a name, as the error messages state it
-NAME_FORM = (f"letters, digits, '.', '_' and '-', starting with a letter or digit, without "
-             f"'..', at most {MAX_NAME_LENGTH} characters")
+NAME_FORM = (
+    f"letters, digits, '.', '_' and '-', starting with a letter or digit, without "
+    f"'..', at most {MAX_NAME_LENGTH} characters"
+)
 
 
 def check_name(name: str) -> str:
@@ -98,8 +114,12 @@ def check_name(name: str) -> str:
     Controller labels, trajectory names and the scenario name become file names
     (``signals_LABEL.npz``, ``paths_NAME.png``) as they are.
     """
-    if not (isinstance(name, str) and len(name) <= MAX_NAME_LENGTH and _NAME.fullmatch(name)
-            and ".." not in name):
+    if not (
+        isinstance(name, str)
+        and len(name) <= MAX_NAME_LENGTH
+        and _NAME.fullmatch(name)
+        and ".." not in name
+    ):
         raise ValueError(f"not a valid name: use {NAME_FORM}")
     if _RESERVED_NAME.fullmatch(name.split(".", 1)[0]):
         raise ValueError(f"not a valid name: {name!r} is reserved as a file name on Windows")
@@ -110,7 +130,12 @@ def check_name(name: str) -> str:
 Name = Annotated[str, AfterValidator(check_name)]
 
 ControllerParams = Annotated[
-    NTSMParams | NFTSMParams | TNTSMParams | CTCParams | LinearSMCParams | SuperTwistingParams
+    NTSMParams
+    | NFTSMParams
+    | TNTSMParams
+    | CTCParams
+    | LinearSMCParams
+    | SuperTwistingParams
     | KinematicOnlyParams,
     Field(discriminator="kind"),
 ]
@@ -160,14 +185,23 @@ class CompareSettings(BaseModel):
 
     model_config = _STRICT
     trajectories: tuple[str, ...] | None = Field(
-        None, min_length=1, description="names of [trajectories.NAME] or 'reference'; "
-        "default: the reference, then every [trajectories.NAME]")
+        None,
+        min_length=1,
+        description="names of [trajectories.NAME] or 'reference'; "
+        "default: the reference, then every [trajectories.NAME]",
+    )
     controllers: tuple[str, ...] | None = Field(
-        None, min_length=1, description="labels of [controllers.LABEL]; default: all")
+        None, min_length=1, description="labels of [controllers.LABEL]; default: all"
+    )
     initial: Literal["relative", "absolute"] = "relative"
     rank_metrics: tuple[str, ...] = Field(METRIC_KEYS, min_length=1)
-    tie_tolerance: float = Field(0.01, ge=0, lt=1, allow_inf_nan=False,
-                                 description="relative tolerance within which values tie")
+    tie_tolerance: float = Field(
+        0.01,
+        ge=0,
+        lt=1,
+        allow_inf_nan=False,
+        description="relative tolerance within which values tie",
+    )
 
     @field_validator("trajectories", "controllers")
     @classmethod
@@ -255,37 +289,55 @@ class Scenario(BaseModel):
     @model_validator(mode="after")
     def _trajectories(self):
         if OWN_REFERENCE in self.trajectories:
-            raise ValueError(f"trajectories.{OWN_REFERENCE}: the name '{OWN_REFERENCE}' means "
-                             "the scenario's [reference]; choose another name")
-        for name, curve in [("reference", self.reference),
-                            *((f"trajectories.{k}", v) for k, v in self.trajectories.items())]:
+            raise ValueError(
+                f"trajectories.{OWN_REFERENCE}: the name '{OWN_REFERENCE}' means "
+                "the scenario's [reference]; choose another name"
+            )
+        for name, curve in [
+            ("reference", self.reference),
+            *((f"trajectories.{k}", v) for k, v in self.trajectories.items()),
+        ]:
             span = curve.time_span()
             if span is not None and not (span[0] <= 0.0 and span[1] >= self.final_time):
-                raise ValueError(f"{name}: the path is defined for {span[0]:g} <= t <= "
-                                 f"{span[1]:g} s; the run needs 0 <= t <= {self.final_time:g} s")
+                raise ValueError(
+                    f"{name}: the path is defined for {span[0]:g} <= t <= "
+                    f"{span[1]:g} s; the run needs 0 <= t <= {self.final_time:g} s"
+                )
         if self.compare is not None:
             known = [OWN_REFERENCE, *self.trajectories]
             for n in self.compare.trajectories or ():
                 if n not in known:
-                    raise ValueError(f"compare.trajectories: unknown trajectory {n!r} "
-                                     f"(known: {', '.join(known)})")
+                    raise ValueError(
+                        f"compare.trajectories: unknown trajectory {n!r} "
+                        f"(known: {', '.join(known)})"
+                    )
             for n in self.compare.controllers or ():
                 if n not in self.controllers:
-                    raise ValueError(f"compare.controllers: unknown controller {n!r} "
-                                     f"(known: {', '.join(self.controllers)})")
+                    raise ValueError(
+                        f"compare.controllers: unknown controller {n!r} "
+                        f"(known: {', '.join(self.controllers)})"
+                    )
         return self
 
     def setups(self, only: list[str] | None = None) -> list[Setup]:
         labels = list(self.controllers) if only is None else only
         return [
             Setup(
-                controller=self.controllers[lab], label=lab, robot=self.robot,
-                uncertainty=self.uncertainty, reference=self.reference,
-                kinematic=self.kinematic, disturbance=self.disturbance,
-                initial=self.initial.as_tuple(), period=self.control.period,
-                final_time=self.final_time, substeps=self.control.substeps,
-                torque_limit=self.control.torque_limit, state_bound=self.control.state_bound,
-                motor=self.motor, noise=self.noise,
+                controller=self.controllers[lab],
+                label=lab,
+                robot=self.robot,
+                uncertainty=self.uncertainty,
+                reference=self.reference,
+                kinematic=self.kinematic,
+                disturbance=self.disturbance,
+                initial=self.initial.as_tuple(),
+                period=self.control.period,
+                final_time=self.final_time,
+                substeps=self.control.substeps,
+                torque_limit=self.control.torque_limit,
+                state_bound=self.control.state_bound,
+                motor=self.motor,
+                noise=self.noise,
             )
             for lab in labels
         ]
@@ -339,45 +391,83 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
         ratio = T / h
         n = round(ratio) if ratio <= MAX_SAMPLES else 0
         if not ratio <= MAX_SAMPLES:
-            out.append(("final_time", f"final_time / control.period = {ratio:.3g} samples, "
-                                      f"at most {MAX_SAMPLES:.0e} allowed"))
+            out.append(
+                (
+                    "final_time",
+                    f"final_time / control.period = {ratio:.3g} samples, "
+                    f"at most {MAX_SAMPLES:.0e} allowed",
+                )
+            )
         elif abs(n * h - T) > 1e-9 * max(1.0, T):
-            out.append(("final_time", f"must be a whole number of control periods "
-                                      f"({h:g} s), got {T:g} s = {ratio:.6g} periods"))
+            out.append(
+                (
+                    "final_time",
+                    f"must be a whole number of control periods "
+                    f"({h:g} s), got {T:g} s = {ratio:.6g} periods",
+                )
+            )
         elif n * sc.control.substeps > MAX_RK4_STEPS:
-            out.append(("control.substeps", f"samples x substeps = {n * sc.control.substeps:.3g}"
-                                            f" RK4 steps, at most {MAX_RK4_STEPS:.0e} allowed"))
+            out.append(
+                (
+                    "control.substeps",
+                    f"samples x substeps = {n * sc.control.substeps:.3g}"
+                    f" RK4 steps, at most {MAX_RK4_STEPS:.0e} allowed",
+                )
+            )
     rb = sc.robot
     if not rb.d > 0:
-        out.append(("robot.d", f"must be > 0: the reference robot is built with the plant's "
-                               f"tracked-point offset d, got {rb.d!r}"))
+        out.append(
+            (
+                "robot.d",
+                f"must be > 0: the reference robot is built with the plant's "
+                f"tracked-point offset d, got {rb.d!r}",
+            )
+        )
     for where, p in (("robot", rb), ("uncertainty", rb.perturbed(sc.uncertainty))):
-        bad = [name for name, fn in (("mbar", lambda p=p: p.mbar), ("Ibar", lambda p=p: p.Ibar),
-                                     ("m_c d", lambda p=p: p.m_c * p.d))
-               if not math.isfinite(_safe(fn))]
+        bad = [
+            name
+            for name, fn in (
+                ("mbar", lambda p=p: p.mbar),
+                ("Ibar", lambda p=p: p.Ibar),
+                ("m_c d", lambda p=p: p.m_c * p.d),
+            )
+            if not math.isfinite(_safe(fn))
+        ]
         if bad:
             plant = "nominal" if where == "robot" else "true (nominal x uncertainty)"
-            out.append((where, f"the {plant} plant's {', '.join(bad)} overflow(s): the values "
-                               "are too large (or r too small) to simulate"))
+            out.append(
+                (
+                    where,
+                    f"the {plant} plant's {', '.join(bad)} overflow(s): the values "
+                    "are too large (or r too small) to simulate",
+                )
+            )
             break  # the true plant inherits the nominal plant's overflow
     for k, v in zip("x y phi u w".split(), sc.initial.as_tuple(), strict=True):
         if abs(v) > bound:
-            out.append((f"initial.{k}", f"must lie within control.state_bound = {bound:g}, "
-                                        f"got {v:g}"))
+            out.append(
+                (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
+            )
     out.extend(_name_problems(sc))
     if sc.sweep is not None:
         out.extend(_sweep_problems(sc))
-    paths = [("reference", sc.reference)] + [(f"trajectories.{_segment(k)}", v)
-                                             for k, v in sc.trajectories.items()]
+    paths = [("reference", sc.reference)] + [
+        (f"trajectories.{_segment(k)}", v) for k, v in sc.trajectories.items()
+    ]
     for where, ref in paths:
         out.extend(_cycle_problems(where, ref, T, h))
         if isinstance(ref, Circle) and rb.d > 0 and not ref.radius > rb.d:
             # the heading error a = phi_r - tangent angle obeys a' = -(speed/d) sin a - speed/R:
             # from a = 0 it settles at sin a = -d/R (u_r > 0 throughout) iff R > d, else it
             # passes -pi/2 and the reference robot reverses
-            out.append((f"{where}.radius", f"must be > robot.d = {rb.d:g} (a tighter circle "
-                                           f"makes the reference robot reverse), got "
-                                           f"{ref.radius:g}"))
+            out.append(
+                (
+                    f"{where}.radius",
+                    f"must be > robot.d = {rb.d:g} (a tighter circle "
+                    f"makes the reference robot reverse), got "
+                    f"{ref.radius:g}",
+                )
+            )
         try:  # the same path is checked once (a sweep validates one scenario per run)
             out.extend(_path_problems_cached(where, ref, T, bound, rb.d))
         except TypeError:  # an unhashable curve
@@ -389,15 +479,21 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
     """Names of one table that differ only in case (they name the same file on macOS and
     Windows)."""
     out = []
-    for table, names in (("controllers", list(sc.controllers)),
-                         ("trajectories", [OWN_REFERENCE, *sc.trajectories])):
+    for table, names in (
+        ("controllers", list(sc.controllers)),
+        ("trajectories", [OWN_REFERENCE, *sc.trajectories]),
+    ):
         seen: dict[str, str] = {}
         for n in names:
             first = seen.setdefault(n.lower(), n)
             if first != n:
-                out.append((_join([table, n]),
-                            f"differs from '{first}' only in case (the two would name the same "
-                            "file on a case-insensitive file system); rename one"))
+                out.append(
+                    (
+                        _join([table, n]),
+                        f"differs from '{first}' only in case (the two would name the same "
+                        "file on a case-insensitive file system); rename one",
+                    )
+                )
     return out
 
 
@@ -415,8 +511,9 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
         try:
             _expand(data, path)
         except ValueError as exc:
-            out.append((_join(["sweep", "vary", path]),
-                        str(exc).removeprefix(f"sweep.vary.{path}: ")))
+            out.append(
+                (_join(["sweep", "vary", path]), str(exc).removeprefix(f"sweep.vary.{path}: "))
+            )
     return out
 
 
@@ -433,11 +530,16 @@ def _cycle_problems(where: str, ref, T: float, h: float) -> list[tuple[str, str]
         pieces = int(np.count_nonzero((t > 0.0) & (t < T))) + 1
         if pieces > MAX_PATH_CYCLES:
             field = "points" if kind == "waypoints" else "file"
-            return [(f"{where}.{field}", f"the spline has {pieces} pieces within the run "
-                                         f"(0 <= t <= final_time), at most "
-                                         f"{MAX_PATH_CYCLES:.0e} allowed (the reference robot's "
-                                         "heading solver needs several steps per piece); use "
-                                         "fewer rows")]
+            return [
+                (
+                    f"{where}.{field}",
+                    f"the spline has {pieces} pieces within the run "
+                    f"(0 <= t <= final_time), at most "
+                    f"{MAX_PATH_CYCLES:.0e} allowed (the reference robot's "
+                    "heading solver needs several steps per piece); use "
+                    "fewer rows",
+                )
+            ]
         return []
     if kind == "sinusoid" and ref.amplitude > 0:
         field, what, rate, per = "omega", "omega", ref.omega, 1.0
@@ -454,16 +556,24 @@ def _cycle_problems(where: str, ref, T: float, h: float) -> list[tuple[str, str]
     cycles = _safe(lambda: rate * T / (2 * math.pi))
     out = []
     if cycles > MAX_PATH_CYCLES * (1 + 1e-9):
-        out.append((f"{where}.{field}",
-                    f"{what} x final_time / 2 pi = {cycles:.3g} cycles of the path in the run, "
-                    f"at most {MAX_PATH_CYCLES:.0e} allowed (the reference robot's heading "
-                    f"solver needs 5-12 steps per cycle); need {field} <= "
-                    f"{most_cost / per:.3g}"))
+        out.append(
+            (
+                f"{where}.{field}",
+                f"{what} x final_time / 2 pi = {cycles:.3g} cycles of the path in the run, "
+                f"at most {MAX_PATH_CYCLES:.0e} allowed (the reference robot's heading "
+                f"solver needs 5-12 steps per cycle); need {field} <= "
+                f"{most_cost / per:.3g}",
+            )
+        )
     if rate * h * MIN_SAMPLES_PER_CYCLE > 2 * math.pi * (1 + 1e-9):
-        out.append((f"{where}.{field}",
-                    f"{what} = {rate:.3g} rad/s leaves {2 * math.pi / (rate * h):.3g} control "
-                    f"samples per cycle (control.period = {h:g} s), at least "
-                    f"{MIN_SAMPLES_PER_CYCLE} needed; need {field} <= {most_samples / per:.3g}"))
+        out.append(
+            (
+                f"{where}.{field}",
+                f"{what} = {rate:.3g} rad/s leaves {2 * math.pi / (rate * h):.3g} control "
+                f"samples per cycle (control.period = {h:g} s), at least "
+                f"{MIN_SAMPLES_PER_CYCLE} needed; need {field} <= {most_samples / per:.3g}",
+            )
+        )
     return out
 
 
@@ -492,14 +602,24 @@ def _path_problems(where, ref, T, bound, d) -> list[tuple[str, str]]:
         return overflow
     x_far, y_far = float(np.max(np.abs(pos[:, 0]))), float(np.max(np.abs(pos[:, 1])))
     if not (x_far <= bound and y_far <= bound):
-        return [(where, f"the path reaches |x| = {x_far:.3g}, |y| = {y_far:.3g} "
-                        f"before final_time, beyond control.state_bound = {bound:g} "
-                        "(the run would stop as diverged)")]
+        return [
+            (
+                where,
+                f"the path reaches |x| = {x_far:.3g}, |y| = {y_far:.3g} "
+                f"before final_time, beyond control.state_bound = {bound:g} "
+                "(the run would stop as diverged)",
+            )
+        ]
     if d > 0 and T * speed / d > MAX_HEADING_STIFFNESS:
-        return [("robot.d", f"too small for {where}: final_time x peak speed / d = "
-                            f"{T * speed / d:.3g} exceeds {MAX_HEADING_STIFFNESS:.0e} "
-                            "(the reference robot's heading is too stiff to integrate); "
-                            f"need d >= {T * speed / MAX_HEADING_STIFFNESS:.3g}")]
+        return [
+            (
+                "robot.d",
+                f"too small for {where}: final_time x peak speed / d = "
+                f"{T * speed / d:.3g} exceeds {MAX_HEADING_STIFFNESS:.0e} "
+                "(the reference robot's heading is too stiff to integrate); "
+                f"need d >= {T * speed / MAX_HEADING_STIFFNESS:.3g}",
+            )
+        ]
     return []
 
 
@@ -541,9 +661,10 @@ def _is_model(x) -> bool:
 
 def _oneline(text: str, limit: int = 400) -> str:
     """Escape every non-printable character (newlines, line separators, controls); clip."""
-    text = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
-                   for c in text)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    text = "".join(
+        c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text
+    )
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _segment(part) -> str:
@@ -587,7 +708,7 @@ def _walk(loc: tuple) -> tuple[list, type | None, Any]:
             i += 1
             continue
         origin = typing.get_origin(node)
-        if origin is dict:          # dict[str, X]: the user's key
+        if origin is dict:  # dict[str, X]: the user's key
             shown.append(part)
             node = target = typing.get_args(node)[1]
             parent = None
@@ -599,23 +720,32 @@ def _walk(loc: tuple) -> tuple[list, type | None, Any]:
             i += 1
             continue
         cands = _models_in(node) if node is not None else []
-        tagged = [c for c in cands if "kind" in c.model_fields
-                  and c.model_fields["kind"].default == part]
-        if tagged:                  # the discriminator tag pydantic inserts for tagged unions
+        tagged = [
+            c for c in cands if "kind" in c.model_fields and c.model_fields["kind"].default == part
+        ]
+        if tagged:  # the discriminator tag pydantic inserts for tagged unions
             node = tagged[0]
             i += 1
         elif len(cands) == 1:
             node = cands[0]
-        else:                       # outside the schema: show the rest as it is
+        else:  # outside the schema: show the rest as it is
             shown += list(loc[i:])
             return shown, None, None
     return shown, parent, target
 
 
-_TOML_TYPES = ((bool, "boolean"), (int, "integer"), (float, "float"), (str, "string"),
-               (dict, "table"), (list, "array"), (tuple, "array"),
-               (datetime.datetime, "date-time"), (datetime.date, "date"),
-               (datetime.time, "time"))
+_TOML_TYPES = (
+    (bool, "boolean"),
+    (int, "integer"),
+    (float, "float"),
+    (str, "string"),
+    (dict, "table"),
+    (list, "array"),
+    (tuple, "array"),
+    (datetime.datetime, "date-time"),
+    (datetime.date, "date"),
+    (datetime.time, "time"),
+)
 
 
 def _type_name(v) -> str:
@@ -680,9 +810,11 @@ def _allowed(parent, target) -> str:
     if ann not in (int, float):
         return ""
     lo = next(((m.gt, "(") for m in meta if isinstance(m, at.Gt)), None) or next(
-        ((m.ge, "[") for m in meta if isinstance(m, at.Ge)), None)
+        ((m.ge, "[") for m in meta if isinstance(m, at.Ge)), None
+    )
     hi = next(((m.lt, ")") for m in meta if isinstance(m, at.Lt)), None) or next(
-        ((m.le, "]") for m in meta if isinstance(m, at.Le)), None)
+        ((m.le, "]") for m in meta if isinstance(m, at.Le)), None
+    )
     text = "an integer" if ann is int else "a finite number"
     if lo and hi:
         text += f" in {lo[1]}{_num(lo[0])}, {_num(hi[0])}{hi[1]}"
@@ -704,8 +836,10 @@ def _unknown_key(key: str, parent) -> str:
     if parent is not None and issubclass(parent, _SMCParams):
         owners = [n for n, spec in CONTROLLERS.items() if key in spec.params.model_fields]
         if owners:
-            return (f"unknown key for kind '{parent.model_fields['kind'].default}'; "
-                    f"'{key}' is a parameter of {', '.join(owners)}")
+            return (
+                f"unknown key for kind '{parent.model_fields['kind'].default}'; "
+                f"'{key}' is a parameter of {', '.join(owners)}"
+            )
     close = difflib.get_close_matches(key, known, n=1)
     return "unknown key" + (f"; did you mean '{close[0]}'?" if close else "")
 
@@ -718,10 +852,22 @@ def _did_you_mean(value, options) -> str:
 
 
 _PREFIX = re.compile(r"([A-Za-z_]\w*(?:\[\d+\])?(?:\.[A-Za-z_]\w*(?:\[\d+\])?)*): (.+)")
-_TYPE_ERRORS = {"float_type", "float_parsing", "int_type", "int_parsing", "int_from_float",
-                "string_type", "bool_type", "bool_parsing", "model_type",
-                "model_attributes_type", "dict_type", "tuple_type", "list_type",
-                "int_parsing_size"}
+_TYPE_ERRORS = {
+    "float_type",
+    "float_parsing",
+    "int_type",
+    "int_parsing",
+    "int_from_float",
+    "string_type",
+    "bool_type",
+    "bool_parsing",
+    "model_type",
+    "model_attributes_type",
+    "dict_type",
+    "tuple_type",
+    "list_type",
+    "int_parsing_size",
+}
 
 
 def _error_lines(err: ErrorDetails) -> list[tuple[str, str]]:
@@ -735,8 +881,11 @@ def _error_lines(err: ErrorDetails) -> list[tuple[str, str]]:
     allowed = _allowed(parent, target)
     if kind == "value_error":
         exc = ctx.get("error")
-        items = exc.items if isinstance(exc, _Problems) else [("", err["msg"].removeprefix(
-            "Value error, "))]
+        items = (
+            exc.items
+            if isinstance(exc, _Problems)
+            else [("", err["msg"].removeprefix("Value error, "))]
+        )
         out = []
         for sub, msg in items:
             m = _PREFIX.fullmatch(msg) if not sub else None
@@ -753,21 +902,34 @@ def _error_lines(err: ErrorDetails) -> list[tuple[str, str]]:
         expected = ", ".join(f"'{t}'" for t in tags)
         kpath = _join([*shown, "kind"])
         if kind == "union_tag_not_found":
-            hint = " (or name the table after one)" if parent is None and shown and \
-                shown[0] == "controllers" else ""
+            hint = (
+                " (or name the table after one)"
+                if parent is None and shown and shown[0] == "controllers"
+                else ""
+            )
             return [(kpath, f"missing; must be one of {expected}{hint}")]
         tag = ctx.get("tag")
-        return [(kpath, f"must be one of {expected}, got \"{tag}\"{_did_you_mean(tag, tags)}")]
+        return [(kpath, f'must be one of {expected}, got "{tag}"{_did_you_mean(tag, tags)}')]
     if kind == "missing":
         return [(path, f"missing; must be {allowed}" if allowed else "missing")]
     if kind == "literal_error":
         options = typing.get_args(getattr(target, "annotation", target))
-        return [(path, f"must be {allowed}, got {_value(value, not isinstance(value, str))}"
-                       f"{_did_you_mean(value, options)}")]
+        return [
+            (
+                path,
+                f"must be {allowed}, got {_value(value, not isinstance(value, str))}"
+                f"{_did_you_mean(value, options)}",
+            )
+        ]
     if kind in _TYPE_ERRORS:
         return [(path, f"must be {allowed or 'of another type'}, got {_value(value, True)}")]
-    if kind in ("finite_number", "greater_than", "greater_than_equal", "less_than",
-                "less_than_equal"):
+    if kind in (
+        "finite_number",
+        "greater_than",
+        "greater_than_equal",
+        "less_than",
+        "less_than_equal",
+    ):
         return [(path, f"must be {allowed}, got {_value(value)}")]
     if kind in ("too_short", "string_too_short"):
         return [(path, f"must be {allowed}" if allowed else err["msg"])]
@@ -783,8 +945,11 @@ def validation_error_lines(exc: Exception, source: str | None = None) -> list[st
         return [_oneline(head + ln) for ln in exc.lines]
     if not isinstance(exc, ValidationError):
         return [_oneline(f"{head}{exc}")]
-    return [_oneline(f"{head}{path}: {msg}")
-            for err in exc.errors(include_url=False) for path, msg in _error_lines(err)]
+    return [
+        _oneline(f"{head}{path}: {msg}")
+        for err in exc.errors(include_url=False)
+        for path, msg in _error_lines(err)
+    ]
 
 
 _format_errors = validation_error_lines
@@ -813,8 +978,10 @@ def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenar
 
     Relative file names (CSV paths) resolve against ``base_dir`` (default: the working
     directory)."""
-    too_deep = (f"tables and arrays nested more than {MAX_NESTING} levels deep "
-                f"(at most {MAX_NESTING} allowed)")
+    too_deep = (
+        f"tables and arrays nested more than {MAX_NESTING} levels deep "
+        f"(at most {MAX_NESTING} allowed)"
+    )
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -867,8 +1034,9 @@ def load_scenario(path) -> Scenario:
     except FileNotFoundError:
         raise ScenarioError([_oneline(f"{path}: no such file")]) from None
     except UnicodeDecodeError as exc:
-        raise ScenarioError([_oneline(f"{path}: not UTF-8 text: {exc.reason} at byte "
-                                      f"{exc.start}")]) from None
+        raise ScenarioError(
+            [_oneline(f"{path}: not UTF-8 text: {exc.reason} at byte {exc.start}")]
+        ) from None
     except OSError as exc:
         raise ScenarioError([_oneline(f"{path}: cannot read: {exc.strerror or exc}")]) from None
     return loads_scenario(text, str(path), base_dir=path.parent)

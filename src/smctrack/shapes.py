@@ -20,8 +20,9 @@ def _fmt(shape: tuple[Dim, ...], dims: dict[str, int]) -> str:
     return "(" + ", ".join(parts) + ("," if len(parts) == 1 else "") + ")"
 
 
-def check_array(name: str, a, shape: tuple[Dim, ...], dims: dict[str, int] | None = None,
-                dtype=np.float64) -> dict[str, int]:
+def check_array(
+    name: str, a, shape: tuple[Dim, ...], dims: dict[str, int] | None = None, dtype=np.float64
+) -> dict[str, int]:
     """Check that ``a`` is a C-contiguous ``dtype`` ndarray of ``shape``; return ``dims``.
 
     ``shape`` holds fixed lengths (int) and named lengths (str): a name takes the length it
@@ -30,8 +31,7 @@ def check_array(name: str, a, shape: tuple[Dim, ...], dims: dict[str, int] | Non
     Raises ``ValueError("NAME: expected a C-contiguous float64 array of shape (...), got ...")``.
     """
     dims = {} if dims is None else dims
-    if (type(a) is np.ndarray and a.shape == shape and a.dtype == dtype
-            and a.flags.c_contiguous):
+    if type(a) is np.ndarray and a.shape == shape and a.dtype == dtype and a.flags.c_contiguous:
         return dims  # fixed lengths only, all as expected: the fast path
     ok = isinstance(a, np.ndarray) and a.ndim == len(shape)
     bound = dict(dims)

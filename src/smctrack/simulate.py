@@ -118,8 +118,15 @@ def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
     om_r, om_l = _wheel_speeds(u, w, truep)
     fb, tb = _wheel_to_reduced(gear * kt * ir, gear * kt * il, truep)
     a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d[0], tb + d[1], truep)
-    return (a0, a1, a2, a3, a4, (vr - ra * ir - kb * gear * om_r) / la,
-            (vl - ra * il - kb * gear * om_l) / la)
+    return (
+        a0,
+        a1,
+        a2,
+        a3,
+        a4,
+        (vr - ra * ir - kb * gear * om_r) / la,
+        (vl - ra * il - kb * gear * om_l) / la,
+    )
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -131,20 +138,52 @@ def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
     x, y, phi, u, w, ir, il = X
     hh = 0.5 * hs
     a = _motor_rhs(phi, u, w, ir, il, vr, vl, da, truep, motor)
-    b = _motor_rhs(phi + hh * a[2], u + hh * a[3], w + hh * a[4], ir + hh * a[5],
-                   il + hh * a[6], vr, vl, db, truep, motor)
-    c = _motor_rhs(phi + hh * b[2], u + hh * b[3], w + hh * b[4], ir + hh * b[5],
-                   il + hh * b[6], vr, vl, db, truep, motor)
-    e = _motor_rhs(phi + hs * c[2], u + hs * c[3], w + hs * c[4], ir + hs * c[5],
-                   il + hs * c[6], vr, vl, dc, truep, motor)
+    b = _motor_rhs(
+        phi + hh * a[2],
+        u + hh * a[3],
+        w + hh * a[4],
+        ir + hh * a[5],
+        il + hh * a[6],
+        vr,
+        vl,
+        db,
+        truep,
+        motor,
+    )
+    c = _motor_rhs(
+        phi + hh * b[2],
+        u + hh * b[3],
+        w + hh * b[4],
+        ir + hh * b[5],
+        il + hh * b[6],
+        vr,
+        vl,
+        db,
+        truep,
+        motor,
+    )
+    e = _motor_rhs(
+        phi + hs * c[2],
+        u + hs * c[3],
+        w + hs * c[4],
+        ir + hs * c[5],
+        il + hs * c[6],
+        vr,
+        vl,
+        dc,
+        truep,
+        motor,
+    )
     k = hs / 6.0
-    return (x + k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0]),
-            y + k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1]),
-            phi + k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2]),
-            u + k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3]),
-            w + k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4]),
-            ir + k * (a[5] + 2.0 * b[5] + 2.0 * c[5] + e[5]),
-            il + k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6]))
+    return (
+        x + k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0]),
+        y + k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1]),
+        phi + k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2]),
+        u + k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3]),
+        w + k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4]),
+        ir + k * (a[5] + 2.0 * b[5] + 2.0 * c[5] + e[5]),
+        il + k * (a[6] + 2.0 * b[6] + 2.0 * c[6] + e[6]),
+    )
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -163,8 +202,15 @@ def _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal):
         k1x, k1y, _, _, _ = _rhs(phi, u, w, 0.0, 0.0, truep)
         k2x, k2y, _, _, _ = _rhs(phi + 0.5 * hs * w, u, w, 0.0, 0.0, truep)
         k4x, k4y, _, _, _ = _rhs(phi + hs * w, u, w, 0.0, 0.0, truep)
-        return (x + hs / 6.0 * (k1x + 4.0 * k2x + k4x), y + hs / 6.0 * (k1y + 4.0 * k2y + k4y),
-                phi + hs * w, u, w, ir, il)
+        return (
+            x + hs / 6.0 * (k1x + 4.0 * k2x + k4x),
+            y + hs / 6.0 * (k1y + 4.0 * k2y + k4y),
+            phi + hs * w,
+            u,
+            w,
+            ir,
+            il,
+        )
     if motor_on:
         return _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor)
     x, y, phi, u, w = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
@@ -196,8 +242,9 @@ def _motor_voltage(tau, i, omega_wheel, motor):
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, tau_max, motor,
-            motor_on):
+def _sample(
+    t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, tau_max, motor, motor_on
+):
     """The controller's part of one sample: measure, control, actuate.
 
     ``ref`` (11 values) and ``nz`` (5 noise values) are this sample's rows; (d0, d1) is the
@@ -213,8 +260,27 @@ def _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, t
     dpos = truep[P_D]
     xdot = mu_ * c - dpos * mw * s
     ydot = mu_ * s + dpos * mw * c
-    tr, tl, cs, sig = _control(t_rel, first, ref, mx, my, mphi, c, s, mu_, mw, xdot,
-                               ydot, cs, kp, kind, g, nomp, tau_max, h)
+    tr, tl, cs, sig = _control(
+        t_rel,
+        first,
+        ref,
+        mx,
+        my,
+        mphi,
+        c,
+        s,
+        mu_,
+        mw,
+        xdot,
+        ydot,
+        cs,
+        kp,
+        kind,
+        g,
+        nomp,
+        tau_max,
+        h,
+    )
     vr = 0.0
     vl = 0.0
     if kind == KINEMATIC:
@@ -222,38 +288,111 @@ def _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, t
         u, w = sig[3], sig[4]
         tr, tl = _inverse_dynamics(sig[5], sig[6], u, w, d0, d1, truep)
     elif motor_on:
-        om_r, om_l = _wheel_speeds(mu_, mw, truep)   # measured
+        om_r, om_l = _wheel_speeds(mu_, mw, truep)  # measured
         vr = _motor_voltage(tr, ir, om_r, motor)
         vl = _motor_voltage(tl, il, om_l, motor)
-        tr = motor[5] * motor[3] * ir    # torque actually on the wheels at t_k
+        tr = motor[5] * motor[3] * ir  # torque actually on the wheels at t_k
         tl = motor[5] * motor[3] * il
-    rec = (x, y, phi, u, w, sig[0], sig[1], sig[2], sig[3], sig[4], sig[5], sig[6], tr, tl,
-           sig[7], sig[8], sig[9], sig[10], sig[11], d0, d1, sig[12], sig[13], ir, il, vr, vl)
+    rec = (
+        x,
+        y,
+        phi,
+        u,
+        w,
+        sig[0],
+        sig[1],
+        sig[2],
+        sig[3],
+        sig[4],
+        sig[5],
+        sig[6],
+        tr,
+        tl,
+        sig[7],
+        sig[8],
+        sig[9],
+        sig[10],
+        sig[11],
+        d0,
+        d1,
+        sig[12],
+        sig[13],
+        ir,
+        il,
+        vr,
+        vl,
+    )
     return (x, y, phi, u, w, ir, il), cs, rec, tr, tl, vr, vl
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _step(tk, h, t_rel, first, last, X, cs, ref, nz, truep, nomp, kp, kind, g, pulses, frame,
-          n_sub, tau_max, motor):
+def _step(
+    tk,
+    h,
+    t_rel,
+    first,
+    last,
+    X,
+    cs,
+    ref,
+    nz,
+    truep,
+    nomp,
+    kp,
+    kind,
+    g,
+    pulses,
+    frame,
+    n_sub,
+    tau_max,
+    motor,
+):
     """One sample of the closed loop: control at t_k, then (unless ``last``) integrate to t_{k+1}.
 
     The parameter sets are tuples (passed by value: no reference counting in the hot loop).
     Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
     """
     d0, d1 = _disturbance_reduced(tk, pulses, frame, truep)
-    X, cs, rec, tr, tl, vr, vl = _sample(t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp,
-                                         kp, kind, g, tau_max, motor, motor[0] != 0.0)
+    X, cs, rec, tr, tl, vr, vl = _sample(
+        t_rel,
+        h,
+        first,
+        X,
+        cs,
+        ref,
+        nz,
+        d0,
+        d1,
+        truep,
+        nomp,
+        kp,
+        kind,
+        g,
+        tau_max,
+        motor,
+        motor[0] != 0.0,
+    )
     if last:
         return X, cs, rec
-    Xn = _rk4_hold(X, tr, tl, vr, vl, tk, h, n_sub, truep, pulses, frame, motor,
-                   kind == KINEMATIC)
+    Xn = _rk4_hold(X, tr, tl, vr, vl, tk, h, n_sub, truep, pulses, frame, motor, kind == KINEMATIC)
     return Xn, cs, rec
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _row11(a, k):
-    return (a[k, 0], a[k, 1], a[k, 2], a[k, 3], a[k, 4], a[k, 5], a[k, 6], a[k, 7], a[k, 8],
-            a[k, 9], a[k, 10])
+    return (
+        a[k, 0],
+        a[k, 1],
+        a[k, 2],
+        a[k, 3],
+        a[k, 4],
+        a[k, 5],
+        a[k, 6],
+        a[k, 7],
+        a[k, 8],
+        a[k, 9],
+        a[k, 10],
+    )
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -279,8 +418,24 @@ def _diverged(X, bound):
 
 
 @njit(cache=True, error_model="numpy")
-def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-                 state_bound, motor, noise, out):
+def _closed_loop(
+    x0,
+    t,
+    ref,
+    truep,
+    nomp,
+    kp,
+    kind,
+    g,
+    pulses,
+    frame,
+    n_sub,
+    tau_max,
+    state_bound,
+    motor,
+    noise,
+    out,
+):
     """Run the loop over the grid t; fills ``out`` (n, len(SIGNAL_COLUMNS)).
 
     Returns (status, last_index): status 0 = ok, 1 = diverged (rows after last_index unfilled).
@@ -290,9 +445,27 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     cs = _init_cstate(kp)
     tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
     for k in range(n):
-        X, cs, rec = _step(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n, X, cs,
-                           _row11(ref, k), _noise_row(noise, k), tp, npar, kpt, kind, gt, pulses,
-                           frame, n_sub, tau_max, mt)
+        X, cs, rec = _step(
+            t[k],
+            _period(t, k),
+            t[k] - t[0],
+            k == 0,
+            k + 1 == n,
+            X,
+            cs,
+            _row11(ref, k),
+            _noise_row(noise, k),
+            tp,
+            npar,
+            kpt,
+            kind,
+            gt,
+            pulses,
+            frame,
+            n_sub,
+            tau_max,
+            mt,
+        )
         for i in range(N_SIGNALS):
             out[k, i] = rec[i]
         if k + 1 < n and _diverged(X, state_bound):
@@ -301,8 +474,19 @@ def _closed_loop(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
 
 
 #: columns of the batch kernels' metric output (first the metrics of metrics.METRIC_KEYS)
-BATCH_COLUMNS = ("iae_u", "iae_w", "isv_r", "isv_l", "peak_abs_torque", "final_position_error",
-                 "rms_position_error", "chattering", "status", "t_stop", "saturated_fraction")
+BATCH_COLUMNS = (
+    "iae_u",
+    "iae_w",
+    "isv_r",
+    "isv_l",
+    "peak_abs_torque",
+    "final_position_error",
+    "rms_position_error",
+    "chattering",
+    "status",
+    "t_stop",
+    "saturated_fraction",
+)
 #: metric accumulators: iae_u, iae_w, isv_r, isv_l, peak, int pe^2, total variation,
 #: saturated samples, last tau_r, last tau_l, squared position error
 N_ACC = 11
@@ -314,8 +498,11 @@ def _saturated(rec, tau_max, motor_on, vmax):
     """The saturation flag of one sample (``rec``: a row of SIGNAL_COLUMNS): the commanded
     torque beyond ``tau_max`` or, with a motor (``motor_on``), a voltage at ``vmax``.  The one
     definition behind ``saturated_fraction`` (single runs and batches alike)."""
-    return (abs(rec[_TR_CMD]) > tau_max) | (abs(rec[_TL_CMD]) > tau_max) | (
-        motor_on & ((abs(rec[_V_R]) >= vmax) | (abs(rec[_V_L]) >= vmax)))
+    return (
+        (abs(rec[_TR_CMD]) > tau_max)
+        | (abs(rec[_TL_CMD]) > tau_max)
+        | (motor_on & ((abs(rec[_V_R]) >= vmax) | (abs(rec[_V_L]) >= vmax)))
+    )
 
 
 @njit(cache=True, error_model="numpy")
@@ -336,12 +523,12 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq = acc
     iae_u += wt * abs(rec[8] - rec[3])
     iae_w += wt * abs(rec[9] - rec[4])
-    pe_sq = rec[5] * rec[5] + rec[6] * rec[6]   # (e1, e2): the square root only at the end
+    pe_sq = rec[5] * rec[5] + rec[6] * rec[6]  # (e1, e2): the square root only at the end
     pe2 += wt * pe_sq
     tr, tl = rec[12], rec[13]
     if _saturated(rec, tau_max, motor_on, vmax):
         sat += 1.0
-    if held:                                     # held samples: [t_k, t_k+1)
+    if held:  # held samples: [t_k, t_k+1)
         isv_r += hk * tr * tr
         isv_l += hk * tl * tl
         peak = max(peak, max(abs(tr), abs(tl)))
@@ -379,8 +566,25 @@ def _weights(t, k):
 
 # not inlined: parfors' array analysis must not see the tuple-heavy body
 @njit(cache=True, error_model="numpy")
-def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-                 state_bound, motor, noise, vmax, res):
+def _run_metrics(
+    x0,
+    t,
+    ref,
+    truep,
+    nomp,
+    kp,
+    kind,
+    g,
+    pulses,
+    frame,
+    n_sub,
+    tau_max,
+    state_bound,
+    motor,
+    noise,
+    vmax,
+    res,
+):
     """One run of the loop that accumulates the metrics on the fly into ``res``."""
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
@@ -391,9 +595,27 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
     diverged = False
     kstop = n - 1
     for k in range(n):
-        X, cs, rec = _step(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n, X, cs,
-                           _row11(ref, k), _noise_row(noise, k), tp, npar, kpt, kind, gt, pulses,
-                           frame, n_sub, tau_max, mt)
+        X, cs, rec = _step(
+            t[k],
+            _period(t, k),
+            t[k] - t[0],
+            k == 0,
+            k + 1 == n,
+            X,
+            cs,
+            _row11(ref, k),
+            _noise_row(noise, k),
+            tp,
+            npar,
+            kpt,
+            kind,
+            gt,
+            pulses,
+            frame,
+            n_sub,
+            tau_max,
+            mt,
+        )
         wt, hk = _weights(t, k)
         acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)
         if k + 1 < n and _diverged(X, state_bound):
@@ -404,8 +626,24 @@ def _run_metrics(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
-           motor, noise, out):
+def _batch(
+    x0,
+    t,
+    ref,
+    truep,
+    nomp,
+    kp,
+    kind,
+    g,
+    pulses,
+    frame,
+    n_sub,
+    tau_max,
+    state_bound,
+    motor,
+    noise,
+    out,
+):
     """Many runs of one controller kind, one run per thread at a time (the baseline of the
     structure-of-arrays kernel in :mod:`smctrack.soa`, which takes the same arrays).
     """
@@ -413,9 +651,25 @@ def _batch(x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, 
     ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)
     noise_of = np.arange(R) if noise.shape[0] > 1 else np.zeros(R, dtype=np.int64)
     for r in prange(R):
-        _run_metrics(x0[r], t, ref[ref_of[r]], truep[r], nomp[r], kp[r], kind, g[r], pulses[r],
-                     frame, n_sub, tau_max[r], state_bound, motor[r], noise[noise_of[r]],
-                     motor[r, 6], out[r])
+        _run_metrics(
+            x0[r],
+            t,
+            ref[ref_of[r]],
+            truep[r],
+            nomp[r],
+            kp[r],
+            kind,
+            g[r],
+            pulses[r],
+            frame,
+            n_sub,
+            tau_max[r],
+            state_bound,
+            motor[r],
+            noise[noise_of[r]],
+            motor[r, 6],
+            out[r],
+        )
 
 
 @njit(cache=True, error_model="numpy")
@@ -426,15 +680,34 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], 0.0, 0.0)
     out[0] = x0
     for k in range(n - 1):
-        X = _rk4_hold(X, tau[k, 0], tau[k, 1], 0.0, 0.0, t[k], t[k + 1] - t[k], n_sub, truep,
-                      pulses, frame, NO_MOTOR, False)
+        X = _rk4_hold(
+            X,
+            tau[k, 0],
+            tau[k, 1],
+            0.0,
+            0.0,
+            t[k],
+            t[k + 1] - t[k],
+            n_sub,
+            truep,
+            pulses,
+            frame,
+            NO_MOTOR,
+            False,
+        )
         for i in range(5):
             out[k + 1, i] = X[i]
     return out
 
 
-def rk4_plant(state0, torques, t, params: RobotParams, substeps: int = 1,
-              disturbance: Disturbance | None = None) -> np.ndarray:
+def rk4_plant(
+    state0,
+    torques,
+    t,
+    params: RobotParams,
+    substeps: int = 1,
+    disturbance: Disturbance | None = None,
+) -> np.ndarray:
     """Integrate the plant open loop with zero-order-hold wheel torques.
 
     ``state0`` = (x [m], y [m], phi [rad], u [m/s], w [rad/s]); ``torques`` (len(t) - 1, 2)
@@ -482,20 +755,20 @@ class Setup:
 
     controller: LawParams = field(default_factory=NTSMParams)
     label: str | None = None
-    robot: RobotParams = field(default_factory=RobotParams)          # nominal (controller's)
-    uncertainty: Uncertainty = field(default_factory=Uncertainty)    # true = robot * factors
+    robot: RobotParams = field(default_factory=RobotParams)  # nominal (controller's)
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)  # true = robot * factors
     reference: Curve | ReferenceSamples = field(default_factory=Sinusoid)
     kinematic: KinematicGains = field(default_factory=KinematicGains)
     disturbance: Disturbance = field(default_factory=Disturbance)
-    initial: Sequence[float] = (0.0, 0.0, math.pi / 3, 0.0, 0.0)     # x, y, phi, u, w
+    initial: Sequence[float] = (0.0, 0.0, math.pi / 3, 0.0, 0.0)  # x, y, phi, u, w
     period: float = 1e-3
     final_time: float = 30.0
     substeps: int = 1
     torque_limit: float | None = None
     t0: float = 0.0
     state_bound: float = 1e4
-    motor: MotorParams | None = None                                 # None: ideal torque source
-    noise: NoiseParams | None = None                                 # None: exact measurements
+    motor: MotorParams | None = None  # None: ideal torque source
+    noise: NoiseParams | None = None  # None: exact measurements
 
     @property
     def true_robot(self) -> RobotParams:
@@ -516,8 +789,17 @@ class Setup:
 
 #: the layout of each array argument of _closed_loop (n: samples, p: disturbance pulses)
 LOOP_LAYOUT: dict[str, tuple[int | str, ...]] = {
-    "x0": (7,), "t": ("n",), "ref": ("n", 11), "truep": (N_ROBOT,), "nomp": (N_ROBOT,),
-    "kp": (6,), "g": (N_GAINS,), "pulses": ("p", 4), "motor": (8,), "out": ("n", N_SIGNALS)}
+    "x0": (7,),
+    "t": ("n",),
+    "ref": ("n", 11),
+    "truep": (N_ROBOT,),
+    "nomp": (N_ROBOT,),
+    "kp": (6,),
+    "g": (N_GAINS,),
+    "pulses": ("p", 4),
+    "motor": (8,),
+    "out": ("n", N_SIGNALS),
+}
 
 
 def check_loop_arrays(a: dict) -> None:
@@ -529,8 +811,9 @@ def check_loop_arrays(a: dict) -> None:
         check_array(name, a[name], shape, dims)
     m = check_array("noise", a["noise"], ("m", 5))["m"]
     if m not in (0, dims["n"]):
-        raise ValueError(f"noise: expected shape (0, 5) or ({dims['n']}, 5), "
-                         f"got shape {a['noise'].shape}")
+        raise ValueError(
+            f"noise: expected shape (0, 5) or ({dims['n']}, 5), got shape {a['noise'].shape}"
+        )
 
 
 _PLAIN: dict = {}
@@ -550,8 +833,12 @@ def plain_kernel(channel_law=None):
     return _PLAIN[key][1]
 
 
-def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: str = "compiled",
-             channel_law=None) -> Result:
+def simulate(
+    setup: Setup,
+    reference: ReferenceSamples | None = None,
+    backend: str = "compiled",
+    channel_law=None,
+) -> Result:
     """Run one closed loop.  ``reference`` may pass precomputed samples on the setup's grid.
 
     ``backend``: ``"compiled"`` (numba kernel) or ``"python"`` (the same source, uncompiled).
@@ -563,9 +850,12 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: s
     if backend not in ("compiled", "python"):
         raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
     if channel_law is not None and backend == "compiled":
-        warnings.warn("simulate: channel_law runs on the plain Python path (backend='python'), "
-                      "not the compiled kernel; pass backend='python' to say so", UserWarning,
-                      stacklevel=2)
+        warnings.warn(
+            "simulate: channel_law runs on the plain Python path (backend='python'), "
+            "not the compiled kernel; pass backend='python' to say so",
+            UserWarning,
+            stacklevel=2,
+        )
     if setup.substeps < 1:
         raise ValueError(f"substeps: must be >= 1, got {setup.substeps}")
     if setup.torque_limit is not None and not setup.torque_limit > 0:
@@ -578,30 +868,63 @@ def simulate(setup: Setup, reference: ReferenceSamples | None = None, backend: s
     if ref.t.shape != t.shape:
         raise ValueError("reference: samples do not match the run's time grid")
     spec = CONTROLLERS[setup.controller.kind]
-    out = np.empty((t.size, len(SIGNAL_COLUMNS)))   # rows after a divergence are cut off
+    out = np.empty((t.size, len(SIGNAL_COLUMNS)))  # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
-    kernel = _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(
-        channel_law)
-    a = {"x0": np.r_[x0, 0.0, 0.0], "t": t, "ref": ref.kernel_rows,
-         "truep": setup.true_robot.as_array(), "nomp": setup.robot.as_array(),
-         "kp": setup.kinematic.as_array(), "g": setup.controller.as_array(),
-         "pulses": setup.disturbance.as_array(), "motor": motor, "noise": noise, "out": out}
+    kernel = (
+        _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(channel_law)
+    )
+    a = {
+        "x0": np.r_[x0, 0.0, 0.0],
+        "t": t,
+        "ref": ref.kernel_rows,
+        "truep": setup.true_robot.as_array(),
+        "nomp": setup.robot.as_array(),
+        "kp": setup.kinematic.as_array(),
+        "g": setup.controller.as_array(),
+        "pulses": setup.disturbance.as_array(),
+        "motor": motor,
+        "noise": noise,
+        "out": out,
+    }
     check_loop_arrays(a)
     status, last = kernel(
-        a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], spec.code, a["g"],
-        a["pulses"], setup.disturbance.frame_code, int(setup.substeps), tau_max,
-        float(setup.state_bound), a["motor"], a["noise"], a["out"],
+        a["x0"],
+        a["t"],
+        a["ref"],
+        a["truep"],
+        a["nomp"],
+        a["kp"],
+        spec.code,
+        a["g"],
+        a["pulses"],
+        setup.disturbance.frame_code,
+        int(setup.substeps),
+        tau_max,
+        float(setup.state_bound),
+        a["motor"],
+        a["noise"],
+        a["out"],
     )
     n_ok = last + 1
     sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
-    meta = {"saturated_fraction": float(sat), "period": setup.period,
-            "substeps": setup.substeps, "torque_limit": setup.torque_limit,
-            "true_d": setup.true_robot.d, "motor": setup.motor is not None,
-            "noise": setup.noise is not None}
+    meta = {
+        "saturated_fraction": float(sat),
+        "period": setup.period,
+        "substeps": setup.substeps,
+        "torque_limit": setup.torque_limit,
+        "true_d": setup.true_robot.d,
+        "motor": setup.motor is not None,
+        "noise": setup.noise is not None,
+    }
     return Result(
-        t=t[:n_ok], data=out[:n_ok], ref=ref.data[:n_ok], controller=spec.name,
-        label=setup.label or spec.name, status=STATUS[int(status)],
-        t_stop=float(t[last]) if status else None, meta=meta,
+        t=t[:n_ok],
+        data=out[:n_ok],
+        ref=ref.data[:n_ok],
+        controller=spec.name,
+        label=setup.label or spec.name,
+        status=STATUS[int(status)],
+        t_stop=float(t[last]) if status else None,
+        meta=meta,
     )

@@ -66,8 +66,24 @@ Switching = Literal["sign", "sat", "tanh"]
 #: kernel codes of the dynamic laws
 NTSM, NFTSM, TNTSM = 0, 1, 2
 #: layout of the gain vector read by the kernel
-(G_ETA, G_KAPPA, G_LAM, G_ALPHA, G_MU, G_GAMMA, G_THETA, G_FLOOR, G_SWITCH, G_PHI,
- G_C, G_K1, G_K2, G_KP, G_KD, G_FLOOR_POW) = range(16)
+(
+    G_ETA,
+    G_KAPPA,
+    G_LAM,
+    G_ALPHA,
+    G_MU,
+    G_GAMMA,
+    G_THETA,
+    G_FLOOR,
+    G_SWITCH,
+    G_PHI,
+    G_C,
+    G_K1,
+    G_K2,
+    G_KP,
+    G_KD,
+    G_FLOOR_POW,
+) = range(16)
 N_GAINS = 16
 #: kernel codes of the baseline laws
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
@@ -303,8 +319,14 @@ CONTROLLERS: dict[str, ControllerSpec] = {
     "ctc": ControllerSpec("ctc", CTC, CTCParams, "CTC", "Lewis, Dawson & Abdallah 2004"),
     "lsmc": ControllerSpec("lsmc", LSMC, LinearSMCParams, "linear SMC", "Slotine & Li 1991"),
     "sta": ControllerSpec("sta", STA, SuperTwistingParams, "super-twisting", "Levant 1993"),
-    "kinematic": ControllerSpec("kinematic", KINEMATIC, KinematicOnlyParams, "kinematic only",
-                                "ideal velocity tracking", ideal_bound=True),
+    "kinematic": ControllerSpec(
+        "kinematic",
+        KINEMATIC,
+        KinematicOnlyParams,
+        "kinematic only",
+        "ideal velocity tracking",
+        ideal_bound=True,
+    ),
 }
 
 
@@ -343,24 +365,24 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     lam, alpha = g[G_LAM], g[G_ALPHA]
     la = lam * alpha
     ae = abs(eps2)
-    pa = vpow(ae, alpha)                             # |eps2|^alpha
+    pa = vpow(ae, alpha)  # |eps2|^alpha
     sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)
-    q = ae / pa if pa > 0.0 else 0.0                 # |eps2|^(1-alpha)
-    num = eps2 * q                                   # sig^(2-alpha)(eps2)
+    q = ae / pa if pa > 0.0 else 0.0  # |eps2|^(1-alpha)
+    num = eps2 * q  # sig^(2-alpha)(eps2)
     if kind == NTSM:
         s = eps1 + lam * sig_a
         a = num / la
     elif kind == NFTSM:
         mu, gam = g[G_MU], g[G_GAMMA]
         a1 = abs(eps1)
-        pg1 = vpow(a1, gam - 1.0)                    # |eps1|^(gamma-1)
-        s = eps1 + mu * eps1 * pg1 + lam * sig_a     # eps1 |eps1|^(gamma-1) = sig^gamma(eps1)
+        pg1 = vpow(a1, gam - 1.0)  # |eps1|^(gamma-1)
+        s = eps1 + mu * eps1 * pg1 + lam * sig_a  # eps1 |eps1|^(gamma-1) = sig^gamma(eps1)
         a = (1.0 + mu * gam * pg1) * num / la
     else:  # TNTSM
         decay = vexp(-g[G_THETA] * t) * s0
         s = eps1 + lam * sig_a - decay
         fl = g[G_FLOOR]
-        sing = q if ae >= fl else g[G_FLOOR_POW]     # max(|eps2|, delta)^(1-alpha)
+        sing = q if ae >= fl else g[G_FLOOR_POW]  # max(|eps2|, delta)^(1-alpha)
         a = (num + g[G_THETA] * decay * sing) / la
     return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
 
@@ -380,8 +402,7 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     if kind == LSMC:
         c = g[G_C]
         s = eps2 + c * eps1
-        return s, c * eps2 + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]),
-                                                                 g[G_PHI]), z
+        return s, c * eps2 + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI]), z
     if kind == STA:
         c = g[G_C]
         s = eps2 + c * eps1

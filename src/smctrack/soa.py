@@ -53,21 +53,21 @@ __all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT"]
 LANES = 16
 
 # rows of the work buffer
-R_X = 0                    # 7: x, y, phi, u, w, i_r, i_l
-R_CS = R_X + 7             # 7: controller state
-R_ACC = R_CS + N_CSTATE    # N_ACC: metric accumulators
-R_HOLD = R_ACC + N_ACC     # 4: held tau_r, tau_l, v_r, v_l
-R_DIST = R_HOLD + 4        # 6: pulses (their own frame) at t_s, t_s + hs/2, t_s + hs
-R_REF = R_DIST + 6         # 11: reference row
-R_NZ = R_REF + 11          # 5: measurement noise row
-R_TP = R_NZ + 5            # N_ROBOT: true robot
-R_NP = R_TP + N_ROBOT      # N_ROBOT: nominal robot
-R_KP = R_NP + N_ROBOT      # 6: kinematic gains
-R_G = R_KP + 6             # N_GAINS: law gains
-R_MOT = R_G + N_GAINS      # 8: motor
-R_TMAX = R_MOT + 8         # torque limit
-R_ALIVE = R_TMAX + 1       # 1.0 until the lane diverges
-R_KSTOP = R_ALIVE + 1      # index of the last accumulated sample
+R_X = 0  # 7: x, y, phi, u, w, i_r, i_l
+R_CS = R_X + 7  # 7: controller state
+R_ACC = R_CS + N_CSTATE  # N_ACC: metric accumulators
+R_HOLD = R_ACC + N_ACC  # 4: held tau_r, tau_l, v_r, v_l
+R_DIST = R_HOLD + 4  # 6: pulses (their own frame) at t_s, t_s + hs/2, t_s + hs
+R_REF = R_DIST + 6  # 11: reference row
+R_NZ = R_REF + 11  # 5: measurement noise row
+R_TP = R_NZ + 5  # N_ROBOT: true robot
+R_NP = R_TP + N_ROBOT  # N_ROBOT: nominal robot
+R_KP = R_NP + N_ROBOT  # 6: kinematic gains
+R_G = R_KP + 6  # N_GAINS: law gains
+R_MOT = R_G + N_GAINS  # 8: motor
+R_TMAX = R_MOT + 8  # torque limit
+R_ALIVE = R_TMAX + 1  # 1.0 until the lane diverges
+R_KSTOP = R_ALIVE + 1  # index of the last accumulated sample
 N_ROWS = R_KSTOP + 1
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
@@ -149,15 +149,36 @@ def _fill_dist(W, PL, n_pulses, ts, slot):
     for p in range(n_pulses):
         b = 4 * p * LANES
         for i in range(LANES):
-            a, c = _pulse_value(ts, PL[b + i], PL[b + LANES + i], PL[b + 2 * LANES + i],
-                                PL[b + 3 * LANES + i])
+            a, c = _pulse_value(
+                ts, PL[b + i], PL[b + LANES + i], PL[b + 2 * LANES + i], PL[b + 3 * LANES + i]
+            )
             W[r0 + i] += a
             W[r0 + LANES + i] += c
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max,
-               state_bound, motor, noise, motor_on, switch, out):
+def _soa_block(
+    lo,
+    hi,
+    x0,
+    t,
+    ref,
+    truep,
+    nomp,
+    kp,
+    kind,
+    g,
+    pulses,
+    frame,
+    n_sub,
+    tau_max,
+    state_bound,
+    motor,
+    noise,
+    motor_on,
+    switch,
+    out,
+):
     """Runs lo..hi-1 (at most LANES) of a batch (arguments as ``simulate._batch``); writes
     their metric rows into ``out``.  ``kind``, ``frame``, ``motor_on`` and the switching code
     ``switch`` (shared by the batch) are compile-time constants: no lane computes the branches
@@ -174,7 +195,7 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
     W = np.zeros(N_ROWS * LANES)
     PL = np.empty(max(1, n_pulses) * 4 * LANES)
     run = np.empty(LANES, dtype=np.int64)
-    for i in range(LANES):                  # padding lanes repeat the block's first run
+    for i in range(LANES):  # padding lanes repeat the block's first run
         r = lo + i if i < n_real else lo
         run[i] = r
         _put(W, R_X, i, (x0[r, 0], x0[r, 1], x0[r, 2], x0[r, 3], x0[r, 4], x0[r, 5], x0[r, 6]))
@@ -204,7 +225,7 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
         first = k == 0
         held = k + 1 < n
         wt, hk = _weights(t, k)
-        for j in range(11):                 # this sample's reference (and noise) rows
+        for j in range(11):  # this sample's reference (and noise) rows
             if per_ref:
                 for i in range(LANES):
                     W[(R_REF + j) * LANES + i] = ref[run[i], k, j]
@@ -217,17 +238,31 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
                 for i in range(LANES):
                     W[(R_NZ + j) * LANES + i] = noise[run[i] if per_noise else 0, k, j]
         _fill_dist(W, PL, n_pulses, t[k], 0)
-        for i in range(LANES):              # control
+        for i in range(LANES):  # control
             tp = _g10(W, R_TP, i)
             mt = _g8(W, R_MOT, i)
             tmax = W[R_TMAX * LANES + i]
-            d0, d1 = _dist_reduced(W[R_DIST * LANES + i], W[(R_DIST + 1) * LANES + i], frame,
-                                   tp)
+            d0, d1 = _dist_reduced(W[R_DIST * LANES + i], W[(R_DIST + 1) * LANES + i], frame, tp)
             gl = _with_switch(_g16(W, R_G, i), float(switch))
             X, cs, rec, tr, tl, vr, vl = _sample(
-                t_rel, h, first, _g7(W, R_X, i), _g7(W, R_CS, i), _g11(W, R_REF, i),
-                _g5(W, R_NZ, i), d0, d1, tp, _g10(W, R_NP, i), _g6(W, R_KP, i), kind, gl,
-                tmax, mt, motor_on)
+                t_rel,
+                h,
+                first,
+                _g7(W, R_X, i),
+                _g7(W, R_CS, i),
+                _g11(W, R_REF, i),
+                _g5(W, R_NZ, i),
+                d0,
+                d1,
+                tp,
+                _g10(W, R_NP, i),
+                _g6(W, R_KP, i),
+                kind,
+                gl,
+                tmax,
+                mt,
+                motor_on,
+            )
             acc = _g11(W, R_ACC, i)
             nxt = _accumulate(acc, rec, wt, hk, k, held, tmax, motor_on, mt[6])
             alive = W[R_ALIVE * LANES + i] != 0.0
@@ -238,7 +273,7 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
             _put(W, R_HOLD, i, (tr, tl, vr, vl))
         if not held:
             break
-        for js in range(n_sub):             # integrate to t_{k+1}
+        for js in range(n_sub):  # integrate to t_{k+1}
             ts = t[k] + js * hs
             if js > 0:
                 _fill_dist(W, PL, n_pulses, ts, 0)
@@ -247,17 +282,25 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
             for i in range(LANES):
                 tp = _g10(W, R_TP, i)
                 D = _g6(W, R_DIST, i)
-                fb, tb = _wheel_to_reduced(W[R_HOLD * LANES + i], W[(R_HOLD + 1) * LANES + i],
-                                           tp)
-                X = _substep(_g7(W, R_X, i), fb, tb, W[(R_HOLD + 2) * LANES + i],
-                             W[(R_HOLD + 3) * LANES + i], hs, tp,
-                             _dist_reduced(D[0], D[1], frame, tp),
-                             _dist_reduced(D[2], D[3], frame, tp),
-                             _dist_reduced(D[4], D[5], frame, tp),
-                             _g8(W, R_MOT, i), motor_on, ideal)
+                fb, tb = _wheel_to_reduced(W[R_HOLD * LANES + i], W[(R_HOLD + 1) * LANES + i], tp)
+                X = _substep(
+                    _g7(W, R_X, i),
+                    fb,
+                    tb,
+                    W[(R_HOLD + 2) * LANES + i],
+                    W[(R_HOLD + 3) * LANES + i],
+                    hs,
+                    tp,
+                    _dist_reduced(D[0], D[1], frame, tp),
+                    _dist_reduced(D[2], D[3], frame, tp),
+                    _dist_reduced(D[4], D[5], frame, tp),
+                    _g8(W, R_MOT, i),
+                    motor_on,
+                    ideal,
+                )
                 _put(W, R_X, i, X)
         n_alive = 0
-        for i in range(LANES):              # divergence: freeze the lane's metrics
+        for i in range(LANES):  # divergence: freeze the lane's metrics
             alive = W[R_ALIVE * LANES + i] != 0.0
             if alive and _diverged(_g7(W, R_X, i), state_bound):
                 W[R_ALIVE * LANES + i] = 0.0
@@ -269,8 +312,9 @@ def _soa_block(lo, hi, x0, t, ref, truep, nomp, kp, kind, g, pulses, frame, n_su
     dur = t[n - 1] - t[0]
     for i in range(n_real):
         kstop = int(W[R_KSTOP * LANES + i])
-        _finish(_g11(W, R_ACC, i), dur, W[R_ALIVE * LANES + i] == 0.0, t[kstop], kstop + 1,
-                out[lo + i])
+        _finish(
+            _g11(W, R_ACC, i), dur, W[R_ALIVE * LANES + i] == 0.0, t[kstop], kstop + 1, out[lo + i]
+        )
 
 
 def _specialised(constants: dict):
@@ -286,9 +330,17 @@ def _specialised(constants: dict):
 
 #: layout of the array arguments of the batch kernels (``simulate._batch`` and
 #: :func:`_soa_block`): R runs, n samples, p pulses (``ref`` and ``noise`` below)
-BATCH_LAYOUT = {"x0": ("R", 7), "t": ("n",), "truep": ("R", N_ROBOT), "nomp": ("R", N_ROBOT),
-                "kp": ("R", 6), "g": ("R", N_GAINS), "pulses": ("R", "p", 4),
-                "tau_max": ("R",), "motor": ("R", 8)}
+BATCH_LAYOUT = {
+    "x0": ("R", 7),
+    "t": ("n",),
+    "truep": ("R", N_ROBOT),
+    "nomp": ("R", N_ROBOT),
+    "kp": ("R", 6),
+    "g": ("R", N_GAINS),
+    "pulses": ("R", "p", 4),
+    "tau_max": ("R",),
+    "motor": ("R", 8),
+}
 
 
 def check_batch_arrays(a: dict, out: np.ndarray) -> None:
@@ -305,12 +357,14 @@ def check_batch_arrays(a: dict, out: np.ndarray) -> None:
     check_array("out", out, (R, len(BATCH_COLUMNS)))
     m = check_array("ref", a["ref"], ("m", n, 11))["m"]
     if m not in (1, R):
-        raise ValueError(f"ref: expected shape (1, {n}, 11) or ({R}, {n}, 11), "
-                         f"got shape {a['ref'].shape}")
+        raise ValueError(
+            f"ref: expected shape (1, {n}, 11) or ({R}, {n}, 11), got shape {a['ref'].shape}"
+        )
     q = check_array("noise", a["noise"], ("q", "k", 5))
     if q["q"] not in (1, R) or q["k"] not in (0, n):
-        raise ValueError(f"noise: expected shape (1 or {R}, 0 or {n}, 5), "
-                         f"got shape {a['noise'].shape}")
+        raise ValueError(
+            f"noise: expected shape (1 or {R}, 0 or {n}, 5), got shape {a['noise'].shape}"
+        )
 
 
 def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
@@ -325,13 +379,30 @@ def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
     if np.any(a["g"][:, G_SWITCH] != switch):
         raise ValueError("switching: must be the same for every run of a batch")
     threads = threads or len(os.sched_getaffinity(0))
-    args = (a["x0"], a["t"], a["ref"], a["truep"], a["nomp"], a["kp"], kind, a["g"],
-            a["pulses"], frame, int(a["n_sub"]), a["tau_max"], float(a["state_bound"]),
-            a["motor"], a["noise"], motor_on, switch, out)
+    args = (
+        a["x0"],
+        a["t"],
+        a["ref"],
+        a["truep"],
+        a["nomp"],
+        a["kp"],
+        kind,
+        a["g"],
+        a["pulses"],
+        frame,
+        int(a["n_sub"]),
+        a["tau_max"],
+        float(a["state_bound"]),
+        a["motor"],
+        a["noise"],
+        motor_on,
+        switch,
+        out,
+    )
     constants = {8: kind, 11: frame, 17: motor_on, 18: switch}
     starts = range(0, R, LANES)
     kernel = _specialised(constants)
-    if kernel is None:   # first use: compile (or load from the cache) on the first block
+    if kernel is None:  # first use: compile (or load from the cache) on the first block
         _soa_block(0, min(LANES, R), *args)
         kernel = _specialised(constants)
         starts = starts[1:]

@@ -74,8 +74,9 @@ def _builtin_path(name: str):
     """The shipped file of a built-in scenario (ValueError for any other name)."""
     path = _scenario_dir() / f"{name}.toml"
     if name not in BUILTIN_SCENARIOS or not path.is_file():
-        raise ValueError(f"scenario: no built-in scenario '{name}' (known: "
-                         f"{', '.join(BUILTIN_SCENARIOS)})")
+        raise ValueError(
+            f"scenario: no built-in scenario '{name}' (known: {', '.join(BUILTIN_SCENARIOS)})"
+        )
     return path
 
 
@@ -142,8 +143,13 @@ def metrics_document(scenario: Scenario, results: dict[str, Result]) -> dict:
     }
 
 
-def write_run_outputs(scenario: Scenario, results: dict[str, Result], out_dir,
-                      signals: bool = False, overwrite: bool = False) -> list[Path]:
+def write_run_outputs(
+    scenario: Scenario,
+    results: dict[str, Result],
+    out_dir,
+    signals: bool = False,
+    overwrite: bool = False,
+) -> list[Path]:
     """metrics.json (+ optional per-controller signals .npz) for one scenario run.
 
     The saved signals carry the robot's nominal geometry in ``meta["robot"]`` (for ``animate``).
@@ -153,10 +159,13 @@ def write_run_outputs(scenario: Scenario, results: dict[str, Result], out_dir,
     from .outdir import claim, job_fingerprint
 
     out_dir = Path(out_dir)
-    with claim(out_dir, "simulate", job_fingerprint("simulate", scenario, signals=signals),
-               overwrite=overwrite):
-        written = [atomic_write_json(out_dir / "metrics.json",
-                                     metrics_document(scenario, results))]
+    with claim(
+        out_dir,
+        "simulate",
+        job_fingerprint("simulate", scenario, signals=signals),
+        overwrite=overwrite,
+    ):
+        written = [atomic_write_json(out_dir / "metrics.json", metrics_document(scenario, results))]
         if signals:
             robot = scenario.robot.model_dump()
             for label, r in results.items():
@@ -179,8 +188,9 @@ def _variant(scenario: Scenario, changes: dict) -> Scenario:
 REPRODUCE_CONTROLLERS = ("ntsm", "nftsm", "tntsm")
 
 
-def check_reproducible(scenario: Scenario, sensitivity: bool = True,
-                       source: str | None = None) -> None:
+def check_reproducible(
+    scenario: Scenario, sensitivity: bool = True, source: str | None = None
+) -> None:
     """Raise :class:`~smctrack.ScenarioError` (one line per problem, ``SOURCE: field: message``)
     unless :func:`reproduce` can run ``scenario``: it needs the controllers ntsm, nftsm and
     tntsm and, with ``sensitivity``, every variant of :data:`SENSITIVITY_VARIANTS` must be a
@@ -193,8 +203,12 @@ def check_reproducible(scenario: Scenario, sensitivity: bool = True,
     source = source or scenario.name
     missing = [c for c in REPRODUCE_CONTROLLERS if c not in scenario.controllers]
     if missing:
-        raise ScenarioError([f"{source}: controllers: reproduce needs tables ntsm, nftsm and "
-                             f"tntsm; missing {', '.join(sorted(missing))}"])
+        raise ScenarioError(
+            [
+                f"{source}: controllers: reproduce needs tables ntsm, nftsm and "
+                f"tntsm; missing {', '.join(sorted(missing))}"
+            ]
+        )
     if not sensitivity:
         return
     lines = []
@@ -202,15 +216,23 @@ def check_reproducible(scenario: Scenario, sensitivity: bool = True,
         try:
             _variant(scenario, changes)
         except ScenarioError as exc:
-            lines += [f"{source}: {ln.removeprefix(f'{scenario.name} (changed): ')} (in the "
-                      f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
-                      for ln in exc.lines]
+            lines += [
+                f"{source}: {ln.removeprefix(f'{scenario.name} (changed): ')} (in the "
+                f"sensitivity run '{label}'; use --no-sensitivity to skip it)"
+                for ln in exc.lines
+            ]
     if lines:
         raise ScenarioError(lines)
 
 
-def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | None = None,
-              sensitivity: bool = True, signals: bool = False, overwrite: bool = False) -> dict:
+def reproduce(
+    out_dir,
+    scenario: Scenario | None = None,
+    progress: Progress | None = None,
+    sensitivity: bool = True,
+    signals: bool = False,
+    overwrite: bool = False,
+) -> dict:
     """The paper study into ``out_dir``: metrics.json, Table I, Figs. 2-7, the claims with
     verdicts, the sensitivity section (unless ``sensitivity=False``) and report.html, as
     ``smctrack reproduce`` writes them.  ``scenario`` (default the built-in ``paper``) needs
@@ -229,7 +251,7 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
     from .outdir import claim, job_fingerprint
 
     scenario = scenario or builtin_scenario("paper")
-    check_reproducible(scenario, sensitivity)   # before anything is written
+    check_reproducible(scenario, sensitivity)  # before anything is written
     job = job_fingerprint("reproduce", scenario, sensitivity=sensitivity, signals=signals)
     with claim(out_dir, "reproduce", job, overwrite=overwrite) as out:
         res = _reproduce_into(Path(out_dir), scenario, progress, sensitivity, signals)
@@ -237,8 +259,9 @@ def reproduce(out_dir, scenario: Scenario | None = None, progress: Progress | No
     return res
 
 
-def _reproduce_into(out_dir: Path, scenario: Scenario, progress: Progress | None,
-                    sensitivity: bool, signals: bool) -> dict:
+def _reproduce_into(
+    out_dir: Path, scenario: Scenario, progress: Progress | None, sensitivity: bool, signals: bool
+) -> dict:
     from . import plots, report
 
     pulses = scenario.disturbance.pulses
@@ -263,14 +286,26 @@ def _reproduce_into(out_dir: Path, scenario: Scenario, progress: Progress | None
                 continue
             v = _variant(scenario, changes)
             res = run_scenario(v, progress)
-            sens[label] = {"metrics": {k: compute_metrics(r) for k, r in res.items()},
-                           "claims": evaluate_claims(res, pulses, true_d)}
+            sens[label] = {
+                "metrics": {k: compute_metrics(r) for k, r in res.items()},
+                "claims": evaluate_claims(res, pulses, true_d),
+            }
             del res
         written.append(atomic_write_json(out_dir / "sensitivity.json", sens))
     written += figures()  # the report embeds them
-    written.append(atomic_write_text(
-        out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)))
-    written.append(atomic_write_text(
-        out_dir / "report.html", report.study_html(scenario, metrics, claims, sens, out_dir)))
-    return {"metrics": metrics, "claims": claims, "sensitivity": sens,
-            "files": [str(p) for p in written]}
+    written.append(
+        atomic_write_text(
+            out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)
+        )
+    )
+    written.append(
+        atomic_write_text(
+            out_dir / "report.html", report.study_html(scenario, metrics, claims, sens, out_dir)
+        )
+    )
+    return {
+        "metrics": metrics,
+        "claims": claims,
+        "sensitivity": sens,
+        "files": [str(p) for p in written],
+    }

@@ -22,8 +22,9 @@ from .metrics import METRICS
 __all__ = ["have_pyarrow", "csv_to_parquet", "read_units", "column_units", "MISSING_NOTE"]
 
 #: what the CLI prints when pyarrow is missing
-MISSING_NOTE = ("note: {name} not written: Parquet output needs pyarrow "
-                "(pip install 'smctrack[parquet]')")
+MISSING_NOTE = (
+    "note: {name} not written: Parquet output needs pyarrow (pip install 'smctrack[parquet]')"
+)
 #: columns that hold text; every other column but ``run`` is read as float64
 TEXT_COLUMNS = ("controller", "status", "trajectory", "trajectory_kind", "role")
 BLOCK_SIZE = 1 << 22  # bytes of CSV per streamed block
@@ -75,15 +76,23 @@ def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path
     with pcsv.open_csv(csv_path, read_options=read) as probe:
         inferred = probe.schema
     names = inferred.names
-    convert = pcsv.ConvertOptions(column_types=_types(pa, names, inferred),
-                                  strings_can_be_null=True, quoted_strings_can_be_null=False)
+    convert = pcsv.ConvertOptions(
+        column_types=_types(pa, names, inferred),
+        strings_can_be_null=True,
+        quoted_strings_can_be_null=False,
+    )
     units = column_units(names)
-    with atomic_path(parquet_path) as tmp, \
-            pcsv.open_csv(csv_path, read_options=read, convert_options=convert) as reader:
+    with (
+        atomic_path(parquet_path) as tmp,
+        pcsv.open_csv(csv_path, read_options=read, convert_options=convert) as reader,
+    ):
         schema = pa.schema(
-            [f.with_metadata({"unit": units[f.name]}) if f.name in units else f
-             for f in reader.schema],
-            metadata={"smctrack.units": json.dumps(units), "smctrack.source": csv_path.name})
+            [
+                f.with_metadata({"unit": units[f.name]}) if f.name in units else f
+                for f in reader.schema
+            ],
+            metadata={"smctrack.units": json.dumps(units), "smctrack.source": csv_path.name},
+        )
         with pq.ParquetWriter(tmp, schema) as writer:
             for batch in reader:
                 writer.write_batch(pa.RecordBatch.from_arrays(batch.columns, schema=schema))
@@ -95,5 +104,6 @@ def read_units(parquet_path) -> dict[str, str]:
     from pyarrow import parquet as pq
 
     schema = pq.read_schema(parquet_path)
-    return {f.name: f.metadata[b"unit"].decode() for f in schema
-            if f.metadata and b"unit" in f.metadata}
+    return {
+        f.name: f.metadata[b"unit"].decode() for f in schema if f.metadata and b"unit" in f.metadata
+    }

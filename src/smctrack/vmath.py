@@ -45,8 +45,8 @@ def _bitcast(src, dst):
     return intrinsic(cast)
 
 
-_f2i = _bitcast(types.float64, types.int64)   # the bits of a float64 as int64
-_i2f = _bitcast(types.int64, types.float64)   # the float64 whose bits are an int64
+_f2i = _bitcast(types.float64, types.int64)  # the bits of a float64 as int64
+_i2f = _bitcast(types.int64, types.float64)  # the float64 whose bits are an int64
 
 
 def _f2i_py(x: float) -> int:
@@ -60,7 +60,7 @@ def _i2f_py(n: int) -> float:
 #: Python versions of the intrinsics, for the plain-Python path
 PY_EQUIVALENTS = {_f2i: _f2i_py, _i2f: _i2f_py}
 
-_MAGIC = 6755399441055744.0      # 1.5 * 2^52: x + MAGIC - MAGIC rounds x to an integer
+_MAGIC = 6755399441055744.0  # 1.5 * 2^52: x + MAGIC - MAGIC rounds x to an integer
 _MAGIC_BITS = 0x4338000000000000
 _MANT = 0x000FFFFFFFFFFFFF
 _ONE_BITS = 0x3FF0000000000000
@@ -79,9 +79,9 @@ _C4 = -2.75573143513906633035e-07
 _C5 = 2.08757232129817482790e-09
 _C6 = -1.13596475577881948265e-11
 _INVPIO2 = 6.36619772367581382433e-01
-_PIO2_1 = 1.57079632673412561417e00     # first 33 bits of pi/2
-_PIO2_1T = 6.07710050650619224932e-11   # pi/2 - _PIO2_1
-_SC_MAX = 1.125899906842624e15          # 2^50
+_PIO2_1 = 1.57079632673412561417e00  # first 33 bits of pi/2
+_PIO2_1T = 6.07710050650619224932e-11  # pi/2 - _PIO2_1
+_SC_MAX = 1.125899906842624e15  # 2^50
 
 # exp / log (fdlibm e_exp.c, e_log.c)
 _LN2_HI = 6.93147180369123816490e-01
@@ -100,12 +100,12 @@ _LG5 = 1.818357216161805012e-01
 _LG6 = 1.531383769920937332e-01
 _LG7 = 1.479819860511658591e-01
 _SQRT2 = 1.41421356237309504880
-_TINY = 2.2250738585072014e-308         # smallest normal
+_TINY = 2.2250738585072014e-308  # smallest normal
 _TWO54 = 1.8014398509481984e16
-_EXP_MAX = 7.09782712893383973096e02   # above: e^x overflows
+_EXP_MAX = 7.09782712893383973096e02  # above: e^x overflows
 _EXP_MIN = -7.45133219101941108420e02  # below: e^x rounds to 0
-_EXP_TINY = 8.673617379884035e-19     # 2^-60: below, e^x rounds to 1
-_SC_TINY = 7.450580596923828e-09      # 2^-27: below, sin x rounds to x, cos x to 1
+_EXP_TINY = 8.673617379884035e-19  # 2^-60: below, e^x rounds to 1
+_SC_TINY = 7.450580596923828e-09  # 2^-27: below, sin x rounds to x, cos x to 1
 _INF = float("inf")
 _NAN = float("nan")
 
@@ -115,14 +115,14 @@ def vsincos(x):
     """(sin x, cos x)."""
     tiny = abs(x) < _SC_TINY
     x0 = x
-    x = 0.0 if tiny else x               # (avoids underflow in the polynomials)
+    x = 0.0 if tiny else x  # (avoids underflow in the polynomials)
     kf = x * _INVPIO2 + _MAGIC
-    q = _f2i(kf) & 3                     # quadrant = round(x / (pi/2)) mod 4
+    q = _f2i(kf) & 3  # quadrant = round(x / (pi/2)) mod 4
     fn = kf - _MAGIC
-    r = x - fn * _PIO2_1                 # exact for |fn| < 2^20
+    r = x - fn * _PIO2_1  # exact for |fn| < 2^20
     w = fn * _PIO2_1T
     y = r - w
-    yl = (r - y) - w                     # y + yl = x - fn pi/2 to ~86 bits
+    yl = (r - y) - w  # y + yl = x - fn pi/2 to ~86 bits
     z = y * y
     v = z * y
     rs = _S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))
@@ -138,7 +138,7 @@ def vsincos(x):
     c = -c if ((q + 1) & 2) != 0 else c
     if tiny:
         s = x0
-    elif not abs(x) < _SC_MAX:           # out of domain, inf or NaN
+    elif not abs(x) < _SC_MAX:  # out of domain, inf or NaN
         s = c = _NAN
     return s, c
 
@@ -153,7 +153,7 @@ def vexp(x):
     # per lane in the vectorised loops, where every branch is evaluated
     xc = x if abs(x) >= _EXP_TINY and not (big or small) else 0.0
     kf = xc * _INVLN2 + _MAGIC
-    k = _f2i(kf) - _MAGIC_BITS           # round(x / ln 2) as an integer
+    k = _f2i(kf) - _MAGIC_BITS  # round(x / ln 2) as an integer
     fk = kf - _MAGIC
     hi = xc - fk * _LN2_HI
     lo = fk * _LN2_LO
@@ -161,7 +161,7 @@ def vexp(x):
     t = r * r
     c = r - t * (_P1 + t * (_P2 + t * (_P3 + t * (_P4 + t * _P5))))
     y = 1.0 - ((lo - (r * c) / (2.0 - c)) - hi)
-    k1 = k >> 1                          # 2^k as two normal factors (subnormal results too)
+    k1 = k >> 1  # 2^k as two normal factors (subnormal results too)
     y = y * _i2f((k1 + 1023) << 52) * _i2f((k - k1 + 1023) << 52)
     if big:
         y = _INF
@@ -176,12 +176,12 @@ def vexp(x):
 def vlog(x):
     """Natural logarithm."""
     sub = x < _TINY
-    xs = x * _TWO54 if sub else x        # subnormals: scale into the normal range
+    xs = x * _TWO54 if sub else x  # subnormals: scale into the normal range
     bits = _f2i(xs)
     k = (bits >> 52) - (1023 + 54 if sub else 1023)
     m = _i2f((bits & _MANT) | _ONE_BITS)  # mantissa in [1, 2)
     big = m > _SQRT2
-    m = 0.5 * m if big else m            # ... in [sqrt(2)/2, sqrt(2))
+    m = 0.5 * m if big else m  # ... in [sqrt(2)/2, sqrt(2))
     dk = float(k + 1 if big else k)
     f = m - 1.0
     hfsq = 0.5 * f * f
@@ -193,7 +193,7 @@ def vlog(x):
     y = dk * _LN2_HI - ((hfsq - (s * (hfsq + t2 + t1) + dk * _LN2_LO)) - f)
     if x == 0.0:
         y = -_INF
-    elif not x > 0.0:                    # negative or NaN
+    elif not x > 0.0:  # negative or NaN
         y = _NAN
     elif x == _INF:
         y = x

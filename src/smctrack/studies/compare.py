@@ -38,8 +38,16 @@ from ..result import Result
 from ..scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name
 from ..simulate import simulate
 
-__all__ = ["ComparePlan", "compare_plan", "start_state", "run_compare", "rank_table",
-           "ranking_csv", "compare", "COMPARE_FILES"]
+__all__ = [
+    "ComparePlan",
+    "compare_plan",
+    "start_state",
+    "run_compare",
+    "rank_table",
+    "ranking_csv",
+    "compare",
+    "COMPARE_FILES",
+]
 
 Progress = Callable[[str], None]
 
@@ -66,10 +74,10 @@ def compare_plan(scenario: Scenario) -> ComparePlan:
     from ..smc import CONTROLLERS
 
     c = scenario.compare
-    names = (c.trajectories if c and c.trajectories
-             else (OWN_REFERENCE, *scenario.trajectories))
-    curves = {n: scenario.reference if n == OWN_REFERENCE else scenario.trajectories[n]
-              for n in names}
+    names = c.trajectories if c and c.trajectories else (OWN_REFERENCE, *scenario.trajectories)
+    curves = {
+        n: scenario.reference if n == OWN_REFERENCE else scenario.trajectories[n] for n in names
+    }
     controllers = tuple(c.controllers if c and c.controllers else scenario.controllers)
     return ComparePlan(
         controllers=controllers,
@@ -77,13 +85,15 @@ def compare_plan(scenario: Scenario) -> ComparePlan:
         initial=c.initial if c else "relative",
         rank_metrics=tuple(c.rank_metrics if c else METRIC_KEYS),
         tie_tolerance=c.tie_tolerance if c else REL_TOL,
-        references=tuple(lab for lab in controllers
-                         if CONTROLLERS[scenario.controllers[lab].kind].ideal_bound),
+        references=tuple(
+            lab for lab in controllers if CONTROLLERS[scenario.controllers[lab].kind].ideal_bound
+        ),
     )
 
 
-def start_state(scenario: Scenario, curve: Curve, initial: str = "relative",
-                t0: float = 0.0) -> tuple[float, ...]:
+def start_state(
+    scenario: Scenario, curve: Curve, initial: str = "relative", t0: float = 0.0
+) -> tuple[float, ...]:
     """The plant's start state for a run on ``curve``.
 
     ``absolute``: the scenario's ``[initial]`` as it stands.  ``relative``: the pose that has the
@@ -100,13 +110,20 @@ def start_state(scenario: Scenario, curve: Curve, initial: str = "relative",
     ex, ey = c * (x - p0[0]) + s * (y - p0[1]), -s * (x - p0[0]) + c * (y - p0[1])
     q0, g0 = curve.position(np.array([t0]))[0], start_heading(curve, t0)
     c, s = math.cos(g0), math.sin(g0)
-    return (float(q0[0] + c * ex - s * ey), float(q0[1] + s * ex + c * ey),
-            float(phi - h0 + g0), u, w)
+    return (
+        float(q0[0] + c * ex - s * ey),
+        float(q0[1] + s * ex + c * ey),
+        float(phi - h0 + g0),
+        u,
+        w,
+    )
 
 
-def run_compare(scenario: Scenario, progress: Progress | None = None,
-                on_results: Callable[[str, dict[str, Result]], None] | None = None,
-                ) -> dict[str, dict[str, dict]]:
+def run_compare(
+    scenario: Scenario,
+    progress: Progress | None = None,
+    on_results: Callable[[str, dict[str, Result]], None] | None = None,
+) -> dict[str, dict[str, dict]]:
     """Simulate the plan; returns metrics[trajectory][controller] (:func:`compute_metrics`).
 
     Every reference robot is sampled before the first simulation, so a bad path fails fast.
@@ -119,8 +136,10 @@ def run_compare(scenario: Scenario, progress: Progress | None = None,
     for name, curve in plan.trajectories.items():
         if progress:
             progress(f"reference robot for trajectory {name}")
-        setups = [replace(s, reference=curve,
-                          initial=start_state(scenario, curve, plan.initial, s.t0)) for s in base]
+        setups = [
+            replace(s, reference=curve, initial=start_state(scenario, curve, plan.initial, s.t0))
+            for s in base
+        ]
         try:
             ref = setups[0].reference_samples()
         except ValueError as exc:
@@ -132,8 +151,9 @@ def run_compare(scenario: Scenario, progress: Progress | None = None,
         results = {}
         for s in setups:
             if progress:
-                progress(f"simulating {s.label} on {name} (h = {s.period:g} s, "
-                         f"{ref.t.size - 1} steps)")
+                progress(
+                    f"simulating {s.label} on {name} (h = {s.period:g} s, {ref.t.size - 1} steps)"
+                )
             r = simulate(s, reference=ref)
             results[r.label] = r  # the setup's label
         table[name] = {lab: compute_metrics(r) for lab, r in results.items()}
@@ -152,8 +172,7 @@ def _value(m: Mapping, key: str) -> float | None:
     return None if v is None or not math.isfinite(v) else float(v)
 
 
-def _fractional_ranks(values: dict[str, float | None], failed: set[str],
-                      tol: float = 0.0) -> dict:
+def _fractional_ranks(values: dict[str, float | None], failed: set[str], tol: float = 0.0) -> dict:
     """Ranks 1..n of ``values`` (ascending; a value within ``tol`` (relative) of the smallest of
     its group ties with it and the group shares the mean place), failed runs last."""
     ok = sorted((v, k) for k, v in values.items() if k not in failed and v is not None)
@@ -163,7 +182,7 @@ def _fractional_ranks(values: dict[str, float | None], failed: set[str],
         j = i
         while j + 1 < len(ok) and ok[j + 1][0] <= ok[i][0] + tol * abs(ok[i][0]):
             j += 1
-        for _, k in ok[i:j + 1]:
+        for _, k in ok[i : j + 1]:
             ranks[k] = (i + j) / 2 + 1
         i = j + 1
     bad = [k for k in values if k in failed]
@@ -183,9 +202,12 @@ def _mean(xs) -> float | None:
     return sum(xs) / len(xs) if xs else None
 
 
-def rank_table(metrics: Mapping[str, Mapping[str, Mapping]],
-               keys: tuple[str, ...] = METRIC_KEYS, tie_tolerance: float = REL_TOL,
-               references: tuple[str, ...] = ()) -> dict:
+def rank_table(
+    metrics: Mapping[str, Mapping[str, Mapping]],
+    keys: tuple[str, ...] = METRIC_KEYS,
+    tie_tolerance: float = REL_TOL,
+    references: tuple[str, ...] = (),
+) -> dict:
     """Ranks of metrics[trajectory][controller] (module docstring has the definition).
 
     Returns ``ranks[traj][ctrl][key]``, ``trajectory_score[traj][ctrl]`` (mean rank),
@@ -196,40 +218,57 @@ def rank_table(metrics: Mapping[str, Mapping[str, Mapping]],
     """
     ranks, tscore, trank = {}, {}, {}
     ctrls: list[str] = []
-    refs = [c for c in dict.fromkeys(c for row in metrics.values() for c in row)
-            if c in references]
+    refs = [c for c in dict.fromkeys(c for row in metrics.values() for c in row) if c in references]
     for traj, row in metrics.items():
         row = {c: m for c, m in row.items() if c not in refs}
         ctrls += [c for c in row if c not in ctrls]
         failed = {c for c, m in row.items() if _failed(m)}
         per: dict[str, dict[str, float]] = {c: {} for c in row}
         for key in keys:
-            for c, r in _fractional_ranks({c: _value(m, key) for c, m in row.items()},
-                                          failed, tie_tolerance).items():
+            for c, r in _fractional_ranks(
+                {c: _value(m, key) for c, m in row.items()}, failed, tie_tolerance
+            ).items():
                 per[c][key] = r
         ranks[traj] = per
         tscore[traj] = {c: _mean(per[c].values()) for c in row}
         trank[traj] = _competition({c: (tscore[traj][c], int(c in failed)) for c in row})
-    diverged = {c: sum(1 for row in metrics.values() if c in row and _failed(row[c]))
-                for c in ctrls}
-    score = {c: _mean(r for traj in ranks.values() if c in traj for r in traj[c].values())
-             for c in ctrls}
+    diverged = {
+        c: sum(1 for row in metrics.values() if c in row and _failed(row[c])) for c in ctrls
+    }
+    score = {
+        c: _mean(r for traj in ranks.values() if c in traj for r in traj[c].values()) for c in ctrls
+    }
     rank = _competition({c: (score[c], diverged[c]) for c in ctrls})
     order = sorted(ctrls, key=lambda c: (rank[c], ctrls.index(c)))
-    return {"keys": list(keys), "tie_tolerance": tie_tolerance, "ranks": ranks,
-            "trajectory_score": tscore, "trajectory_rank": trank, "score": score,
-            "rank": rank, "diverged": diverged, "order": order, "references": refs}
+    return {
+        "keys": list(keys),
+        "tie_tolerance": tie_tolerance,
+        "ranks": ranks,
+        "trajectory_score": tscore,
+        "trajectory_rank": trank,
+        "score": score,
+        "rank": rank,
+        "diverged": diverged,
+        "order": order,
+        "references": refs,
+    }
 
 
-def ranking_csv(metrics: Mapping[str, Mapping[str, Mapping]], ranking: dict,
-                kinds: Mapping[str, str] | None = None) -> str:
+def ranking_csv(
+    metrics: Mapping[str, Mapping[str, Mapping]],
+    ranking: dict,
+    kinds: Mapping[str, str] | None = None,
+) -> str:
     """One row per (trajectory, controller): role (``ranked`` or ``ideal bound``), status, every
     metric, its rank, the scores (empty for an ideal bound)."""
     kinds = kinds or {}
     keys = ranking["keys"]
-    head = (["trajectory", "trajectory_kind", "controller", "role", "status", "t_stop"]
-            + list(REPORTED_KEYS) + [f"rank_{k}" for k in keys]
-            + ["trajectory_score", "trajectory_rank", "overall_score", "overall_rank"])
+    head = (
+        ["trajectory", "trajectory_kind", "controller", "role", "status", "t_stop"]
+        + list(REPORTED_KEYS)
+        + [f"rank_{k}" for k in keys]
+        + ["trajectory_score", "trajectory_rank", "overall_score", "overall_rank"]
+    )
 
     def cell(v):
         if v is None:
@@ -245,13 +284,28 @@ def ranking_csv(metrics: Mapping[str, Mapping[str, Mapping]], ranking: dict,
                 continue
             m = row[c]
             ranked = c in ranking["rank"]
-            vals = ([traj, kinds.get(traj, ""), c, "ranked" if ranked else "ideal bound",
-                     m.get("status"), m.get("t_stop")]
-                    + [m.get(k) for k in REPORTED_KEYS]
-                    + ([ranking["ranks"][traj][c][k] for k in keys]
-                       + [ranking["trajectory_score"][traj][c],
-                          ranking["trajectory_rank"][traj][c], ranking["score"][c],
-                          ranking["rank"][c]] if ranked else [None] * (len(keys) + 4)))
+            vals = (
+                [
+                    traj,
+                    kinds.get(traj, ""),
+                    c,
+                    "ranked" if ranked else "ideal bound",
+                    m.get("status"),
+                    m.get("t_stop"),
+                ]
+                + [m.get(k) for k in REPORTED_KEYS]
+                + (
+                    [ranking["ranks"][traj][c][k] for k in keys]
+                    + [
+                        ranking["trajectory_score"][traj][c],
+                        ranking["trajectory_rank"][traj][c],
+                        ranking["score"][c],
+                        ranking["rank"][c],
+                    ]
+                    if ranked
+                    else [None] * (len(keys) + 4)
+                )
+            )
             lines.append(",".join(_csv_quote(cell(v)) for v in vals))
     return "\n".join(lines) + "\n"
 
@@ -266,8 +320,14 @@ def slug(name: str) -> str:
     return check_name(name)
 
 
-def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
-            figures: bool = True, html: bool = True, overwrite: bool = False) -> dict:
+def compare(
+    scenario: Scenario,
+    out_dir,
+    progress: Progress | None = None,
+    figures: bool = True,
+    html: bool = True,
+    overwrite: bool = False,
+) -> dict:
     """Run the comparison and write compare.json, ranking.md/.csv (and ranking.parquet with
     pyarrow), figures and report.html.
 
@@ -281,8 +341,9 @@ def compare(scenario: Scenario, out_dir, progress: Progress | None = None,
         return _compare_into(scenario, out_dir, progress, figures, html)
 
 
-def _compare_into(scenario: Scenario, out_dir, progress: Progress | None, figures: bool,
-                  html: bool) -> dict:
+def _compare_into(
+    scenario: Scenario, out_dir, progress: Progress | None, figures: bool, html: bool
+) -> dict:
     from .. import report, tables
 
     out_dir = Path(out_dir)
@@ -297,33 +358,51 @@ def _compare_into(scenario: Scenario, out_dir, progress: Progress | None, figure
 
         def draw_paths(name: str, results: dict[str, Result]) -> None:
             path_figs[name] = plots.compare_path_figure(
-                results, out_dir / f"paths_{slug(name)}.png",
-                f"{name} ({plan.trajectories[name].kind})", colors)
+                results,
+                out_dir / f"paths_{slug(name)}.png",
+                f"{name} ({plan.trajectories[name].kind})",
+                colors,
+            )
 
         draw = draw_paths
     metrics = run_compare(scenario, progress, on_results=draw)
     ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance, plan.references)
     kinds = {n: c.kind for n, c in plan.trajectories.items()}
-    doc = {"scenario": scenario.name, "period": scenario.control.period,
-           "final_time": scenario.final_time, "initial": plan.initial,
-           "trajectories": {n: c.model_dump(mode="json") for n, c in plan.trajectories.items()},
-           "controllers": {lab: scenario.controllers[lab].model_dump(mode="json")
-                           for lab in plan.controllers},
-           "metrics": metrics, "ranking": ranking}
-    written = [atomic_write_json(out_dir / "compare.json", doc),
-               atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
-               atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds))]
-    written += [p for p in [tables.csv_to_parquet(out_dir / "ranking.csv",
-                                                  out_dir / "ranking.parquet")] if p]
+    doc = {
+        "scenario": scenario.name,
+        "period": scenario.control.period,
+        "final_time": scenario.final_time,
+        "initial": plan.initial,
+        "trajectories": {n: c.model_dump(mode="json") for n, c in plan.trajectories.items()},
+        "controllers": {
+            lab: scenario.controllers[lab].model_dump(mode="json") for lab in plan.controllers
+        },
+        "metrics": metrics,
+        "ranking": ranking,
+    }
+    written = [
+        atomic_write_json(out_dir / "compare.json", doc),
+        atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
+        atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds)),
+    ]
+    written += [
+        p
+        for p in [tables.csv_to_parquet(out_dir / "ranking.csv", out_dir / "ranking.parquet")]
+        if p
+    ]
     written += list(path_figs.values())
     bar_figs: dict[str, Path] = {}
     if figures:
         if progress:
             progress("drawing figures")
-        bar_figs = plots.compare_bar_figures(metrics, out_dir, colors, ranking["keys"],
-                                             references=plan.references)
+        bar_figs = plots.compare_bar_figures(
+            metrics, out_dir, colors, ranking["keys"], references=plan.references
+        )
         written += list(bar_figs.values())
     if html:
-        written.append(atomic_write_text(
-            out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)))
+        written.append(
+            atomic_write_text(
+                out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)
+            )
+        )
     return {"metrics": metrics, "ranking": ranking, "files": [str(p) for p in written]}

@@ -46,9 +46,20 @@ if TYPE_CHECKING:  # scenario.py imports this module
     from ..reference import CsvPath
     from ..scenario import ReferenceParams, Scenario
 
-__all__ = ["Distribution", "SweepSpec", "SweepPlan", "SweepColumns", "SweepInterrupted",
-           "SchedulerError", "connect_scheduler", "SweepIntegrityError", "run_sweep", "summarize",
-           "draw_values", "read_columns"]
+__all__ = [
+    "Distribution",
+    "SweepSpec",
+    "SweepPlan",
+    "SweepColumns",
+    "SweepInterrupted",
+    "SchedulerError",
+    "connect_scheduler",
+    "SweepIntegrityError",
+    "run_sweep",
+    "summarize",
+    "draw_values",
+    "read_columns",
+]
 
 #: the statuses of a run, in the order of the summary's counts
 STATUSES = RUN_STATUSES
@@ -96,8 +107,7 @@ class Distribution(BaseModel):
             assert self.low is not None and self.high is not None  # checked above
             if not self.low <= self.high:
                 raise ValueError(f"low, high: need low <= high, got {self.low} > {self.high}")
-        if self.dist == "choice" and (not self.values or not all(map(math.isfinite,
-                                                                     self.values))):
+        if self.dist == "choice" and (not self.values or not all(map(math.isfinite, self.values))):
             raise ValueError("values: need at least one finite number")
         return self
 
@@ -165,8 +175,9 @@ def _set(data: dict, keys: tuple, value: float) -> None:
 
 def run_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
     """Generator of run ``index`` (stream 0: drawn values; 1: measurement noise)."""
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed,
-                                                                      spawn_key=(index, stream))))
+    return np.random.Generator(
+        np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(index, stream)))
+    )
 
 
 def draw_values(spec: SweepSpec, seed: int, index: int) -> dict[str, float]:
@@ -189,21 +200,28 @@ class SweepPlan:
             from ..scenario import Scenario, dump_scenario
 
             if not isinstance(self.scenario_toml, Scenario):
-                raise TypeError("scenario_toml: expected TOML text or a Scenario, got "
-                                f"{type(self.scenario_toml).__name__}")
+                raise TypeError(
+                    "scenario_toml: expected TOML text or a Scenario, got "
+                    f"{type(self.scenario_toml).__name__}"
+                )
             object.__setattr__(self, "scenario_toml", dump_scenario(self.scenario_toml))
 
     @classmethod
-    def from_scenario(cls, scenario, runs: int | None = None, seed: int | None = None,
-                      chunk_size: int = 256) -> SweepPlan:
+    def from_scenario(
+        cls, scenario, runs: int | None = None, seed: int | None = None, chunk_size: int = 256
+    ) -> SweepPlan:
         """The plan of a :class:`~smctrack.Scenario` (not only TOML text); ``runs`` and
         ``seed`` default to its ``[sweep]`` table."""
         from ..scenario import dump_scenario
 
         if scenario.sweep is None:
             raise ValueError(f"{scenario.name}: sweep: the scenario has no [sweep.vary] table")
-        return cls(dump_scenario(scenario), scenario.sweep.runs if runs is None else runs,
-                   scenario.sweep.seed if seed is None else seed, chunk_size)
+        return cls(
+            dump_scenario(scenario),
+            scenario.sweep.runs if runs is None else runs,
+            scenario.sweep.seed if seed is None else seed,
+            chunk_size,
+        )
 
     @cached_property
     def scenario(self) -> Scenario:
@@ -237,8 +255,10 @@ class SweepPlan:
         """The scenario's parsed paths ([reference], [trajectories.NAME]) by key path, for the
         runs to share: a CSV path is read once per sweep, not once per run."""
         sc = self.scenario
-        return {("reference",): sc.reference,
-                **{("trajectories", k): v for k, v in sc.trajectories.items()}}
+        return {
+            ("reference",): sc.reference,
+            **{("trajectories", k): v for k, v in sc.trajectories.items()},
+        }
 
     @cached_property
     def data_files(self) -> tuple[tuple[str, str], ...]:
@@ -253,13 +273,17 @@ class SweepPlan:
         from ..jitcache import code_hash
 
         files = "|".join(f"{f}={digest}" for f, digest in self.data_files)
-        h = hashlib.sha256(f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}|"
-                           f"{files}|{code_hash()}".encode()).hexdigest()
+        h = hashlib.sha256(
+            f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}|"
+            f"{files}|{code_hash()}".encode()
+        ).hexdigest()
         return h[:16]
 
     def chunks(self) -> list[range]:
-        return [range(i, min(i + self.chunk_size, self.runs))
-                for i in range(0, self.runs, self.chunk_size)]
+        return [
+            range(i, min(i + self.chunk_size, self.runs))
+            for i in range(0, self.runs, self.chunk_size)
+        ]
 
     def run_scenario(self, index: int):
         """The validated Scenario of run ``index`` and its drawn values."""
@@ -283,8 +307,13 @@ def _file_sha256(path: str) -> str:
     return h.hexdigest()
 
 
-def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
-                    curves: dict[tuple, ReferenceParams] | None = None):
+def run_scenario_of(
+    base: dict,
+    spec: SweepSpec,
+    seed: int,
+    index: int,
+    curves: dict[tuple, ReferenceParams] | None = None,
+):
     """The validated Scenario of run ``index`` and its drawn values.
 
     ``curves`` (key path -> parsed path, :attr:`SweepPlan.curves`): the paths that no draw
@@ -312,8 +341,10 @@ def run_scenario_of(base: dict, spec: SweepSpec, seed: int, index: int,
     try:
         sc = Scenario.model_validate(data)
     except Exception as exc:
-        raise ValueError(f"sweep.vary: run {index}: drawn values {values} give an invalid "
-                         f"scenario: {'; '.join(validation_error_lines(exc))}") from None
+        raise ValueError(
+            f"sweep.vary: run {index}: drawn values {values} give an invalid "
+            f"scenario: {'; '.join(validation_error_lines(exc))}"
+        ) from None
     for keys in touched & set(shared):
         old = shared[keys]
         new = sc.reference if keys == ("reference",) else sc.trajectories[keys[1]]
@@ -336,8 +367,10 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
     rows = []
     ref_shared = None
     same_path = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
-    if all((sc.reference, sc.robot.d, sc.final_time, sc.control.period) == same_path
-           for sc in scenarios):
+    if all(
+        (sc.reference, sc.robot.d, sc.final_time, sc.control.period) == same_path
+        for sc in scenarios
+    ):
         ref_shared = plan.base_reference  # the runs share the reference robot: build it once
     for label in sc0.controllers:
         setups = [sc.setups([label])[0] for sc in scenarios]
@@ -361,8 +394,12 @@ def _rows_to_csv(rows: list[dict], cols: list[str]) -> str:
     w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for r in rows:
-        w.writerow({k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float)
-                                                     else r[k])) for k in cols})
+        w.writerow(
+            {
+                k: ("" if r.get(k) is None else (repr(r[k]) if isinstance(r[k], float) else r[k]))
+                for k in cols
+            }
+        )
     return buf.getvalue()
 
 
@@ -402,9 +439,14 @@ def _chunk_paths(chunk_dir: Path, ci: int) -> tuple[Path, Path]:
 
 
 def _chunk_record(plan: SweepPlan, ci: int, runs: range, labels, data: bytes) -> dict:
-    return {"fingerprint": plan.fingerprint, "chunk": ci, "runs": [runs.start, runs.stop],
-            "controllers": list(labels), "rows": len(runs) * len(labels),
-            "sha256": hashlib.sha256(data).hexdigest()}
+    return {
+        "fingerprint": plan.fingerprint,
+        "chunk": ci,
+        "runs": [runs.start, runs.stop],
+        "controllers": list(labels),
+        "rows": len(runs) * len(labels),
+        "sha256": hashlib.sha256(data).hexdigest(),
+    }
 
 
 def _check_keys(body: list[list[str]], runs: range, labels, ncols: int) -> str | None:
@@ -412,15 +454,19 @@ def _check_keys(body: list[list[str]], runs: range, labels, ncols: int) -> str |
     each with ``ncols`` fields; else what is wrong."""
     want = len(runs) * len(labels)
     if len(body) != want:
-        return f"{len(body)} rows, expected {want} (runs {runs.start}..{runs.stop - 1} x " \
-               f"{len(labels)} controllers)"
+        return (
+            f"{len(body)} rows, expected {want} (runs {runs.start}..{runs.stop - 1} x "
+            f"{len(labels)} controllers)"
+        )
     for n, rec in enumerate(body):
         i, lab = runs.start + n // len(labels), labels[n % len(labels)]
         if len(rec) != ncols:
             return f"row {n + 1} has {len(rec)} fields, expected {ncols}"
         if rec[0] != str(i) or rec[1] != lab:
-            return (f"row {n + 1} is {rec[:2]!r}, expected run {i} of {lab!r} (runs "
-                    f"{runs.start}..{runs.stop - 1} x {', '.join(labels)}, each once)")
+            return (
+                f"row {n + 1} is {rec[:2]!r}, expected run {i} of {lab!r} (runs "
+                f"{runs.start}..{runs.stop - 1} x {', '.join(labels)}, each once)"
+            )
     return None
 
 
@@ -437,8 +483,9 @@ def _split_chunk(data: bytes, header: str) -> tuple[list[list[str]] | None, str 
     return list(csv.reader(lines[1:-1])), None
 
 
-def _chunk_problem(plan: SweepPlan, chunk_dir: Path, ci: int, runs: range, labels,
-                   header: str) -> str | None:
+def _chunk_problem(
+    plan: SweepPlan, chunk_dir: Path, ci: int, runs: range, labels, header: str
+) -> str | None:
     """Why chunk ``ci`` cannot be kept (None when it checks out)."""
     path, mpath = _chunk_paths(chunk_dir, ci)
     if not path.exists():
@@ -468,9 +515,12 @@ class SweepColumns:
     @classmethod
     def empty(cls, labels, runs: int) -> SweepColumns:
         shape = (len(labels), runs)
-        return cls(tuple(labels), {k: np.full(shape, np.nan) for k in METRIC_KEYS},
-                   {k: np.zeros(shape, dtype=bool) for k in METRIC_KEYS},
-                   np.full(shape, -1, dtype=np.int8))
+        return cls(
+            tuple(labels),
+            {k: np.full(shape, np.nan) for k in METRIC_KEYS},
+            {k: np.zeros(shape, dtype=bool) for k in METRIC_KEYS},
+            np.full(shape, -1, dtype=np.int8),
+        )
 
     @classmethod
     def from_rows(cls, rows: list[dict]) -> SweepColumns:
@@ -512,8 +562,7 @@ class SweepColumns:
         self.status[:, sl] = st.reshape(shape).T
 
 
-def _stream_chunks(plan: SweepPlan, chunk_dir: Path, cols: list[str], labels,
-                   sink) -> SweepColumns:
+def _stream_chunks(plan: SweepPlan, chunk_dir: Path, cols: list[str], labels, sink) -> SweepColumns:
     """Read every chunk in run order into columns, checking it holds exactly its runs x
     controllers; ``sink(bytes)`` gets each chunk's rows (without the header)."""
     header = _header(cols)
@@ -523,16 +572,19 @@ def _stream_chunks(plan: SweepPlan, chunk_dir: Path, cols: list[str], labels,
         try:
             data = path.read_bytes()
         except FileNotFoundError:
-            raise SweepIntegrityError(f"{path}: missing: runs {runs.start}..{runs.stop - 1} "
-                                      "have no results") from None
+            raise SweepIntegrityError(
+                f"{path}: missing: runs {runs.start}..{runs.stop - 1} have no results"
+            ) from None
         body, problem = _split_chunk(data, header)
         if body is not None:
             problem = _check_keys(body, runs, labels, len(cols))
         if problem or body is None:
-            raise SweepIntegrityError(f"{path}: {problem}; every (run, controller) must "
-                                      "appear exactly once (rerun with --resume)")
+            raise SweepIntegrityError(
+                f"{path}: {problem}; every (run, controller) must "
+                "appear exactly once (rerun with --resume)"
+            )
         columns.fill(body, runs, cols)
-        sink(data[len(header) + 1:])
+        sink(data[len(header) + 1 :])
     return columns
 
 
@@ -570,14 +622,21 @@ def read_columns(path, block_runs: int = 4096) -> SweepColumns:
             columns.fill(body, runs, cols)
         extra = next(rows, None)
         if extra is not None or nrows % len(labels):
-            raise SweepIntegrityError(f"{path}: {nrows} rows are not whole runs x "
-                                      f"{len(labels)} controllers")
+            raise SweepIntegrityError(
+                f"{path}: {nrows} rows are not whole runs x {len(labels)} controllers"
+            )
     return columns
 
 
-def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | None = None,
-              progress: Callable[[int, int], None] | None = None,
-              overwrite: bool = False, scheduler_timeout: float = 10.0) -> dict:
+def run_sweep(
+    plan: SweepPlan,
+    out_dir,
+    resume: bool = False,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    overwrite: bool = False,
+    scheduler_timeout: float = 10.0,
+) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary.
 
     ``progress(done_runs, total_runs)`` is called after each chunk.  With ``scheduler`` (a Dask
@@ -600,15 +659,22 @@ def run_sweep(plan: SweepPlan, out_dir, resume: bool = False, scheduler: str | N
         return _sweep_into(plan, Path(out_dir), scheduler, progress, scheduler_timeout, resume)
 
 
-def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_timeout: float,
-                resume: bool) -> dict:
+def _sweep_into(
+    plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_timeout: float, resume: bool
+) -> dict:
     from ..jitcache import code_hash
 
     chunk_dir = out_dir / "chunks"
     spec = plan.spec
-    manifest = {"fingerprint": plan.fingerprint, "runs": plan.runs, "seed": plan.seed,
-                "chunk_size": plan.chunk_size, "vary": sorted(spec.vary),
-                "data_files": dict(plan.data_files), "code": code_hash()}
+    manifest = {
+        "fingerprint": plan.fingerprint,
+        "runs": plan.runs,
+        "seed": plan.seed,
+        "chunk_size": plan.chunk_size,
+        "vary": sorted(spec.vary),
+        "data_files": dict(plan.data_files),
+        "code": code_hash(),
+    }
     mpath = out_dir / "sweep.json"
     chunk_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(mpath, manifest)
@@ -633,8 +699,11 @@ def _sweep_into(plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_t
 
     try:
         for ci, c in enumerate(chunks):  # without resume every chunk is computed anew
-            problem = _chunk_problem(plan, chunk_dir, ci, c, labels, header) if resume else (
-                "not resuming")
+            problem = (
+                _chunk_problem(plan, chunk_dir, ci, c, labels, header)
+                if resume
+                else ("not resuming")
+            )
             if problem is None:
                 done_runs += len(c)
                 done_chunks += 1
@@ -690,8 +759,7 @@ def worst_of_columns(c: SweepColumns, key: str = "rms_position_error") -> dict[s
         if div.size:
             worst[label] = int(div[0])
         elif c.present[key][j].any():
-            worst[label] = int(np.argmax(np.where(c.present[key][j], c.values[key][j],
-                                                  -np.inf)))
+            worst[label] = int(np.argmax(np.where(c.present[key][j], c.values[key][j], -np.inf)))
         else:
             worst[label] = None
     return worst
@@ -723,8 +791,9 @@ def connect_scheduler(address: str, timeout: float = 10.0):
     try:
         from distributed import Client
     except ImportError:
-        raise ImportError("--scheduler needs Dask distributed: pip install "
-                          "'smctrack[distributed]'") from None
+        raise ImportError(
+            "--scheduler needs Dask distributed: pip install 'smctrack[distributed]'"
+        ) from None
     got: dict[str, Any] = {}
 
     def connect():
@@ -739,17 +808,20 @@ def connect_scheduler(address: str, timeout: float = 10.0):
     err = got.get("error")
     if "client" not in got:
         if err is None or isinstance(err, OSError | TimeoutError):
-            raise SchedulerError(f"cannot connect to the Dask scheduler {address} within "
-                                 f"{timeout:g} s") from None
-        raise SchedulerError(f"{address} does not answer as a Dask scheduler "
-                             f"({type(err).__name__})") from None
+            raise SchedulerError(
+                f"cannot connect to the Dask scheduler {address} within {timeout:g} s"
+            ) from None
+        raise SchedulerError(
+            f"{address} does not answer as a Dask scheduler ({type(err).__name__})"
+        ) from None
     client = got["client"]
     try:
         client.wait_for_workers(1, timeout=timeout)
     except TimeoutError:
         client.close()
-        raise SchedulerError(f"the Dask scheduler {address} has no workers (none joined within "
-                             f"{timeout:g} s)") from None
+        raise SchedulerError(
+            f"the Dask scheduler {address} has no workers (none joined within {timeout:g} s)"
+        ) from None
     return client
 
 
@@ -765,12 +837,12 @@ def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -
             client.wait_for_workers(1, timeout=timeout)
         except TimeoutError:
             addr = client.scheduler.address if client.scheduler is not None else "?"
-            raise SchedulerError(f"the Dask scheduler {addr} has no workers (none joined "
-                                 f"within {timeout:g} s)") from None
+            raise SchedulerError(
+                f"the Dask scheduler {addr} has no workers (none joined within {timeout:g} s)"
+            ) from None
     futures = {}
     try:
-        futures = {client.submit(compute_chunk, plan, list(c), pure=False): ci
-                   for ci, c in todo}
+        futures = {client.submit(compute_chunk, plan, list(c), pure=False): ci for ci, c in todo}
         for fut in as_completed(futures):
             finish(futures[fut], fut.result())
     finally:
@@ -789,16 +861,21 @@ def summarize_columns(c: SweepColumns) -> dict:
     """:func:`summarize` of columns (the same numbers, without one dict per row)."""
     out: dict = {"controllers": {}}
     for j, label in enumerate(c.labels):
-        entry: dict[str, Any] = {"status": {s: int(np.count_nonzero(c.status[j] == i))
-                            for i, s in enumerate(STATUSES)}}
+        entry: dict[str, Any] = {
+            "status": {s: int(np.count_nonzero(c.status[j] == i)) for i, s in enumerate(STATUSES)}
+        }
         for k in METRIC_KEYS:
             vals = c.values[k][j][c.present[k][j]]
             if vals.size == 0:
                 entry[k] = None
                 continue
             p5, p50, p95 = np.percentile(vals, [5, 50, 95])
-            entry[k] = {"mean": float(vals.mean()), "p5": float(p5), "p50": float(p50),
-                        "p95": float(p95)}
+            entry[k] = {
+                "mean": float(vals.mean()),
+                "p5": float(p5),
+                "p50": float(p50),
+                "p95": float(p95),
+            }
         out["controllers"][label] = entry
     return out
 
@@ -807,15 +884,21 @@ def summary_markdown(summary: dict) -> str:
     lines = [f"# Sweep summary ({summary.get('runs', '?')} runs)", ""]
     for label, e in summary["controllers"].items():
         st = e["status"]
-        lines += [f"## {label}", "",
-                  f"status: {st['ok']} ok, {st['saturated']} saturated, {st['diverged']} diverged",
-                  "", "| metric | mean | p5 | p50 | p95 |", "|---|---|---|---|---|"]
+        lines += [
+            f"## {label}",
+            "",
+            f"status: {st['ok']} ok, {st['saturated']} saturated, {st['diverged']} diverged",
+            "",
+            "| metric | mean | p5 | p50 | p95 |",
+            "|---|---|---|---|---|",
+        ]
         for k in METRIC_KEYS:
             v = e[k]
             if v is None:
                 lines.append(f"| {k} | n/a | n/a | n/a | n/a |")
             else:
-                lines.append(f"| {k} | {v['mean']:.4g} | {v['p5']:.4g} | {v['p50']:.4g} | "
-                             f"{v['p95']:.4g} |")
+                lines.append(
+                    f"| {k} | {v['mean']:.4g} | {v['p5']:.4g} | {v['p50']:.4g} | {v['p95']:.4g} |"
+                )
         lines.append("")
     return "\n".join(lines)
