@@ -93,17 +93,24 @@ def synthesize(plan, out: Path, pool_rows: int = 1 << 15) -> int:
             else:
                 tails.append(f"{v},{','.join(map(repr, metrics[n].tolist()))},ok,")
         pools[lab] = tails
+    from smctrack.outdir import output_folder
+
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True)
     total = 0
-    for ci, runs in enumerate(plan.chunks()):
-        at = int(rng.integers(pool_rows - len(runs)))
-        lines = [f"{i},{lab},{pools[lab][at + n]}\n" for n, i in enumerate(runs) for lab in labels]
-        data = header + "".join(lines).encode()
-        path, mpath = sw._chunk_paths(chunk_dir, ci)
-        path.write_bytes(data)
-        mpath.write_text(json.dumps(sw._chunk_record(plan, ci, runs, labels, data)))
-        total += len(data)
+    # written as the sweep's own (interrupted) job would have, so that --resume may keep them
+    with output_folder(out, "sweep", plan.fingerprint) as folder:
+        for ci, runs in enumerate(plan.chunks()):
+            at = int(rng.integers(pool_rows - len(runs)))
+            lines = [
+                f"{i},{lab},{pools[lab][at + n]}\n" for n, i in enumerate(runs) for lab in labels
+            ]
+            data = header + "".join(lines).encode()
+            path, mpath = sw._chunk_paths(chunk_dir, ci)
+            folder.record([path, mpath])
+            path.write_bytes(data)
+            mpath.write_text(json.dumps(sw._chunk_record(plan, ci, runs, labels, data)))
+            total += len(data)
     return total
 
 
@@ -123,7 +130,7 @@ def main() -> None:
 
     work = Path(tempfile.mkdtemp(prefix="bench_sweep_", dir=args.dir))
     try:
-        toml = dump_scenario(builtin_scenario("paper")) + VARY
+        toml = dump_scenario(builtin_scenario("paper").model_copy(update={"sweep": None})) + VARY
         (work / "s.toml").write_text(toml)
         plan = SweepPlan(toml, args.runs, 0)
         t0 = time.perf_counter()
