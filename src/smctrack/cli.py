@@ -187,6 +187,14 @@ def _interrupt_note(chain: list[BaseException]) -> str:
     return "the output folder is marked INCOMPLETE; rerun the command to complete it"
 
 
+_out_dir_option = click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="output folder",
+)
+
 _overwrite_option = click.option(
     "--overwrite",
     is_flag=True,
@@ -253,13 +261,7 @@ def show(name):
 
 @main.command(short_help="Run every controller of a scenario.")
 @click.argument("scenario")
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="output folder",
-)
+@_out_dir_option
 @click.option(
     "--signals/--no-signals", default=False, help="also save every signal of every run (.npz)"
 )
@@ -354,13 +356,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
 
 @main.command(short_help="Rank controllers x trajectories ([compare] table).")
 @click.argument("scenario")
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="output folder",
-)
+@_out_dir_option
 @click.option(
     "--figures/--no-figures",
     default=True,
@@ -534,13 +530,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     default=None,
     help="root seed (default: the scenario's sweep.seed)",
 )
-@click.option(
-    "--out",
-    "out_dir",
-    type=click.Path(file_okay=False, path_type=Path),
-    required=True,
-    help="output folder",
-)
+@_out_dir_option
 @click.option(
     "--chunk-size",
     type=click.IntRange(1, 100_000),
