@@ -293,7 +293,7 @@ def _describe(root: Path, old: dict | None, foreign: set[str]) -> str:
     if old is not None:
         what = f"the outputs of another `smctrack {old.get('command', '?')}` job"
         if old.get("command") == "sweep":
-            what += " (other scenario, data files, runs, seed or chunk size)"
+            what += " (other scenario, data files, runs, seed, chunk size or smctrack code)"
         if foreign:
             what += f" and {len(foreign)} file(s) smctrack did not write"
         return what
