@@ -64,8 +64,8 @@ def main() -> None:
     from scipy.integrate import solve_ivp
 
     import smctrack as st
-    from smctrack.batch import batch_arrays, run_batch_arrays
-    from smctrack.robot import plant_derivative
+    from smctrack.engine.batch import batch_arrays, run_batch_arrays
+    from smctrack.model.robot import plant_derivative
 
     fig: dict = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -203,7 +203,7 @@ def main() -> None:
     )
 
     # 5. a 1,000-run sweep of the paper scenario (3 controllers), results written ------------------
-    from smctrack.scenario import dump_scenario
+    from smctrack.studies.scenario import dump_scenario
     from smctrack.studies.sweep import SweepPlan, run_sweep
 
     sweep_toml = dump_scenario(sc.model_copy(update={"sweep": None})) + (  # its own [sweep]

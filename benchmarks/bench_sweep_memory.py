@@ -57,7 +57,7 @@ print(json.dumps({"seconds": dt, "peak_rss_kb": resource.getrusage(resource.RUSA
 FIGURES = """
 import json, resource, sys, time
 from pathlib import Path
-from smctrack.plots import sweep_figures
+from smctrack.output.plots import sweep_figures
 from smctrack.studies.sweep import read_columns
 out = Path(json.loads(sys.argv[1])["out"])
 t0 = time.perf_counter()
@@ -93,7 +93,7 @@ def synthesize(plan, out: Path, pool_rows: int = 1 << 15) -> int:
             else:
                 tails.append(f"{v},{','.join(map(repr, metrics[n].tolist()))},ok,")
         pools[lab] = tails
-    from smctrack.outdir import output_folder
+    from smctrack.output.outdir import output_folder
 
     chunk_dir = out / "chunks"
     chunk_dir.mkdir(parents=True)

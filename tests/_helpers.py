@@ -49,7 +49,7 @@ CSV_TEXT = (
 
 def example_trajectories(tmp_path) -> dict:
     """One instance of every registered trajectory kind, each defined on at least [0, 12] s."""
-    from smctrack.reference import Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
+    from smctrack.model.reference import Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
 
     f = tmp_path / "path.csv"
     f.write_text(CSV_TEXT)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from smctrack import CTCParams, KinematicOnlyParams, Setup, simulate
-from smctrack.actuation import MotorParams, NoiseParams
-from smctrack.robot import N_ROBOT
+from smctrack.model.actuation import MotorParams, NoiseParams
+from smctrack.model.robot import N_ROBOT
 from smctrack.simulate import NO_MOTOR, _rk4_hold
 
 

@@ -6,8 +6,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from smctrack import dump_scenario
-from smctrack.animate import PLATFORM_COLOR, Geometry, _footprint
 from smctrack.cli import main
+from smctrack.output.animate import PLATFORM_COLOR, Geometry, _footprint
 
 PLATFORM = np.array([int(PLATFORM_COLOR[i : i + 2], 16) for i in (1, 3, 5)])
 
@@ -166,7 +166,7 @@ def test_animate_errors_are_one_line_exit_2(saved_run, tmp_path, args, needle):
 
 
 def test_mp4_without_ffmpeg_names_ffmpeg(saved_run, tmp_path, monkeypatch):
-    import smctrack.animate as anim
+    import smctrack.output.animate as anim
 
     _, npz = saved_run
     monkeypatch.setattr(anim.shutil, "which", lambda name: None)
@@ -202,11 +202,11 @@ def test_missing_or_bad_npz(tmp_path):
 
 
 def test_side_panels_draw_the_plots_envelope(saved_run):
-    """The torque and error panels draw smctrack.plots.envelope (one envelope helper): every
+    """The torque and error panels draw smctrack.output.plots.envelope (one envelope helper): every
     point drawn is a sample of the run, each bin's extremes are among them."""
     from smctrack import Result
-    from smctrack.animate import ENVELOPE_POINTS, _Scene, geometry_of
-    from smctrack.plots import envelope
+    from smctrack.output.animate import ENVELOPE_POINTS, _Scene, geometry_of
+    from smctrack.output.plots import envelope
 
     r = Result.load(saved_run[1])
     assert r.n > ENVELOPE_POINTS  # the envelope thins these signals

@@ -3,8 +3,8 @@
 import pytest
 
 from smctrack import evaluate_claims
-from smctrack.claims import _cmp, _lower_verdict
-from smctrack.study import run_scenario
+from smctrack.studies.claims import _cmp, _lower_verdict
+from smctrack.studies.reproduce import run_scenario
 
 
 def test_comparison_logic():

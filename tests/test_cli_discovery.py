@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from smctrack import builtin_scenario, dump_scenario, load_scenario
 from smctrack.cli import main
-from smctrack.study import BUILTIN_SCENARIOS, _scenario_dir
+from smctrack.studies.reproduce import BUILTIN_SCENARIOS, _scenario_dir
 
 
 def _commands():

@@ -177,7 +177,7 @@ def test_builtin_library_scenario_covers_every_trajectory_kind():
 
 def test_ideal_bound_is_reported_beside_the_ranking_not_in_it(paper, tmp_path):
     from smctrack import CONTROLLERS
-    from smctrack.report import compare_html, compare_markdown
+    from smctrack.output.report import compare_html, compare_markdown
     from smctrack.studies.compare import ranking_csv
 
     assert CONTROLLERS["kinematic"].ideal_bound

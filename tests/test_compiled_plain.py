@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from smctrack import CONTROLLERS, METRIC_KEYS, compute_metrics, simulate
-from smctrack.actuation import MotorParams, NoiseParams
+from smctrack.model.actuation import MotorParams, NoiseParams
 
 CASES = []
 for name, spec in sorted(CONTROLLERS.items()):

@@ -7,9 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from smctrack import METRIC_KEYS, plots, simulate
-from smctrack.disturbance import Pulse
+from smctrack import METRIC_KEYS, simulate
 from smctrack.metrics import METRICS, metric_definitions_markdown
+from smctrack.model.disturbance import Pulse
+from smctrack.output import plots
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 

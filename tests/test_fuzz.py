@@ -24,12 +24,12 @@ from click.testing import CliRunner
 
 import smctrack
 from smctrack import ScenarioError, dump_scenario, load_scenario, loads_scenario
-from smctrack.animate import geometry_of
 from smctrack.cli import main
-from smctrack.reference import read_path_csv
+from smctrack.model.reference import read_path_csv
+from smctrack.output.animate import geometry_of
 from smctrack.result import SIGNAL_COLUMNS, Result, ResultFileError
 from smctrack.studies.compare import slug
-from smctrack.study import write_run_outputs
+from smctrack.studies.reproduce import write_run_outputs
 
 BASE = (Path(smctrack.__file__).parent / "scenarios" / "paper.toml").read_text()
 CORPUS = sorted((Path(__file__).parent / "fuzz_corpus").glob("*.toml"))

@@ -20,9 +20,11 @@ from pydantic import ValidationError
 import smctrack
 from smctrack import ScenarioError, load_scenario, loads_scenario
 from smctrack.cli import main
-from smctrack.reference import read_path_csv
+from smctrack.control.smc import NTSMParams
+from smctrack.model.reference import read_path_csv
 from smctrack.result import MAX_RESULT_SAMPLES, Result, ResultFileError
-from smctrack.scenario import (
+from smctrack.studies.compare import slug
+from smctrack.studies.scenario import (
     MAX_NAME_LENGTH,
     MAX_PATH_CYCLES,
     MAX_SAMPLES,
@@ -31,8 +33,6 @@ from smctrack.scenario import (
     check_name,
     validation_error_lines,
 )
-from smctrack.smc import NTSMParams
-from smctrack.studies.compare import slug
 from smctrack.studies.sweep import SweepPlan, run_scenario_of
 
 H = 'name = "x"\n'

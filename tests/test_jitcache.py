@@ -41,7 +41,7 @@ def test_editing_a_law_in_a_copy_of_the_package_recompiles(tmp_path):
     shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__"))
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     before = _probe(tmp_path, env)
-    smc = pkg / "smc.py"
+    smc = pkg / "control" / "smc.py"
     text = smc.read_text()
     assert CTC_LINE in text
     # the CTC law now commands no acceleration: different torques
@@ -54,7 +54,7 @@ def test_editing_a_law_in_a_copy_of_the_package_recompiles(tmp_path):
     assert before[0] != after[0]  # another cache folder ...
     assert before[1] != after[1]  # ... and the edited law's torques
     assert after[2] == "False"  # the compiled overload is in memory
-    assert not (pkg / "__pycache__").exists() or not list((pkg / "__pycache__").glob("*.nbi"))
+    assert not list(pkg.rglob("*.nbi"))  # no numba cache files inside the package
 
 
 def test_kernel_sources_hold_the_laws_and_not_the_cli():
@@ -83,7 +83,7 @@ def test_hash_follows_code_not_comments_or_docstrings(tmp_path):
         Path(smctrack.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__")
     )
     base = jitcache.kernel_hash(pkg)
-    smc = pkg / "smc.py"
+    smc = pkg / "control" / "smc.py"
     text = smc.read_text()
     smc.write_text(
         text.replace('"""One channel of any registered law', '"""One channel (edited)')

@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from smctrack import KinematicGains, RobotParams, Sinusoid, kinematic_law
-from smctrack.reference import reference_robot
+from smctrack.model.reference import reference_robot
 
 D = RobotParams().d
 CURVE = Sinusoid()

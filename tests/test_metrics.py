@@ -38,7 +38,7 @@ def test_run_metrics_are_consistent_with_signals(paper):
 
 
 def test_plot_envelope_keeps_every_bin_extreme():
-    from smctrack.plots import envelope
+    from smctrack.output.plots import envelope
 
     t = np.linspace(0, 30, 30001)
     y = np.sin(t) + 0.05 * (-1.0) ** np.arange(t.size)  # a chattering band around a sine

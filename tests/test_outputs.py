@@ -14,8 +14,8 @@ from click.testing import CliRunner
 
 from smctrack import dump_scenario
 from smctrack.cli import main
-from smctrack.io import atomic_write_text
-from smctrack.outdir import (
+from smctrack.output.io import atomic_write_text
+from smctrack.output.outdir import (
     MANIFEST_NAME,
     MARKER_NAME,
     OutputBusy,
@@ -139,7 +139,7 @@ def test_second_writer_gets_the_holders_pid(short, tmp_path):
             "-c",
             textwrap.dedent(f"""
         import sys, time
-        from smctrack.outdir import output_folder
+        from smctrack.output.outdir import output_folder
         with output_folder({str(out)!r}, "sweep", "job"):
             print("locked", flush=True)
             time.sleep(60)
@@ -171,7 +171,7 @@ def test_second_writer_gets_the_holders_pid(short, tmp_path):
 
 
 def test_interrupted_reproduce_is_marked_incomplete(short, tmp_path, monkeypatch):
-    from smctrack import report
+    from smctrack.output import report
 
     def boom(*a, **k):
         raise KeyboardInterrupt
@@ -203,8 +203,8 @@ def test_killed_job_files_stay_known(tmp_path):
     out = tmp_path / "k"
     code = textwrap.dedent(f"""
         import os
-        from smctrack.io import atomic_write_text
-        from smctrack.outdir import output_folder
+        from smctrack.output.io import atomic_write_text
+        from smctrack.output.outdir import output_folder
         with output_folder({str(out)!r}, "sweep", "J1") as o:
             atomic_write_text({str(out / "chunks" / "c0.csv")!r}, "x")
             o.intend(o.path("runs.csv"))  # a write cut between its temp file and the rename
@@ -349,7 +349,7 @@ def test_a_forked_child_does_not_keep_the_folder_locked(tmp_path):
     out = tmp_path / "o"
     code = textwrap.dedent(f"""
         import os, sys, time
-        from smctrack.outdir import output_folder
+        from smctrack.output.outdir import output_folder
         with output_folder({str(out)!r}, "reproduce", "J"):
             child = os.fork()
             if child == 0:              # a child that outlives its parent
@@ -399,7 +399,7 @@ def test_animate_never_replaces_a_file_unless_asked(short, tmp_path):
 def test_short_runs_draw_no_pulse_after_their_end(paper, tmp_path):
     """The paper's pulses start at 9 s: a 0.3 s run's figures end at 0.3 s, without a pulse."""
     from smctrack import run_scenario
-    from smctrack.plots import _fig_errors, _plt
+    from smctrack.output.plots import _fig_errors, _plt
 
     sc = paper.with_changes(final_time=0.3)
     fig = _fig_errors(_plt(), list(run_scenario(sc).values()), sc.disturbance.pulses)

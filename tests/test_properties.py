@@ -26,7 +26,7 @@ from smctrack import (
     rk4_plant,
     simulate,
 )
-from smctrack.scenario import Scenario
+from smctrack.studies.scenario import Scenario
 
 PROPERTY = settings(max_examples=200, deadline=None)
 

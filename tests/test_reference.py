@@ -8,7 +8,8 @@ from _helpers import example_trajectories, ideal_setup
 from pydantic import ValidationError
 
 from smctrack import TRAJECTORIES, FunctionCurve, RobotParams, Sinusoid, reference_robot, simulate
-from smctrack.reference import (
+from smctrack.control.smc import TNTSMParams
+from smctrack.model.reference import (
     REF_COLUMNS,
     Circle,
     CsvPath,
@@ -17,7 +18,6 @@ from smctrack.reference import (
     Waypoints,
     read_path_csv,
 )
-from smctrack.smc import TNTSMParams
 
 
 def test_sinusoid_matches_paper_formula():
@@ -52,7 +52,7 @@ def test_user_function_curve_equals_builtin():
 
 @pytest.mark.parametrize("kind", ["ntsm", "nftsm", "tntsm"])
 def test_reference_tracked_exactly_from_zero_error(kind):
-    from smctrack.smc import CONTROLLERS
+    from smctrack.control.smc import CONTROLLERS
 
     ctrl = CONTROLLERS[kind].params(switching="sat", boundary_layer=1.0)
     r = simulate(ideal_setup(ctrl, final_time=10.0))
@@ -239,7 +239,7 @@ def test_equal_tables_are_one_object_so_the_spline_cache_finds_them_by_identity(
     not cost a comparison of its whole table on every spline evaluation."""
     from _helpers import CSV_TEXT
 
-    from smctrack.reference import CsvPath, Waypoints
+    from smctrack.model.reference import CsvPath, Waypoints
 
     f = tmp_path / "p.csv"
     f.write_text(CSV_TEXT)

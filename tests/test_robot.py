@@ -7,7 +7,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from smctrack import Uncertainty, kinetic_energy, plant_derivative, rk4_plant
-from smctrack.robot import reduced_to_wheel, wheel_to_reduced
+from smctrack.model.robot import reduced_to_wheel, wheel_to_reduced
 
 
 def test_derived_quantities_match_notes(robot):
@@ -114,7 +114,7 @@ def test_inverse_dynamics_inverts_the_plant():
     kinematic baseline's true-plant torque) gives the torque under which plant_derivative
     accelerates at the asked rate, with and without an external input."""
     from smctrack import RobotParams
-    from smctrack.robot import _inverse_dynamics
+    from smctrack.model.robot import _inverse_dynamics
 
     params = RobotParams().perturbed(Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1))
     p = params.as_array()
@@ -132,7 +132,7 @@ def test_wheel_speeds_do_the_work_of_the_reduced_inputs():
     """robot._wheel_speeds (motor back-EMF and current loop) is the transpose of Bbar: the wheel
     torques do the work of the reduced inputs, tau . omega = taubar . V."""
     from smctrack import RobotParams
-    from smctrack.robot import _wheel_speeds, _wheel_to_reduced
+    from smctrack.model.robot import _wheel_speeds, _wheel_to_reduced
 
     p = RobotParams().as_array()
     u, w, tau_r, tau_l = 0.7, -1.3, 2.0, -0.5
@@ -165,7 +165,7 @@ def test_kinetic_energy_changes_at_the_input_power(robot):
 def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
     """The kernels' taubar = Bbar tau and tau = Bbar^-1 taubar (the ones the closed loop uses)
     against the matrix Bbar."""
-    from smctrack.robot import _reduced_to_wheel, _wheel_to_reduced
+    from smctrack.model.robot import _reduced_to_wheel, _wheel_to_reduced
 
     p = robot.as_array()
     for tau in ([3.0, -1.5], [0.2, 7.0], [-4.0, -4.0]):
@@ -180,7 +180,7 @@ def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
 @pytest.mark.parametrize("name,n", [("_t6", 6), ("_t8", 8), ("_t16", 16), ("_trobot", 10)])
 def test_parameter_tuples_keep_every_entry_in_order(name, n):
     """The kernels receive their parameter arrays as tuples: entry i of the tuple is a[i]."""
-    from smctrack import robot as rb
+    from smctrack.model import robot as rb
 
     a = np.arange(n, dtype=float) * 1.5 + 0.25
     assert getattr(rb, name)(a) == tuple(a)

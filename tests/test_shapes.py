@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import smctrack as st
-from smctrack.batch import batch_arrays, run_batch_arrays
+from smctrack.control.smc import NTSMParams, surface_and_term
+from smctrack.engine.batch import batch_arrays, run_batch_arrays
+from smctrack.engine.shapes import check_array, float_vector
+from smctrack.model.robot import RobotParams
 from smctrack.result import SIGNAL_COLUMNS
-from smctrack.robot import RobotParams
-from smctrack.shapes import check_array, float_vector
 from smctrack.simulate import check_loop_arrays
-from smctrack.smc import NTSMParams, surface_and_term
 
 
 def test_check_array_names_the_argument_and_the_expected_shape():
@@ -127,7 +127,7 @@ def test_batch_arrays_are_checked(layout, name, bad, message):
 
 
 def test_batch_output_and_empty_batches_are_checked():
-    from smctrack.soa import check_batch_arrays
+    from smctrack.engine.soa import check_batch_arrays
 
     a = batch_arrays([st.Setup(final_time=0.1)])
     check_batch_arrays(a, np.empty((1, 11)))

@@ -8,7 +8,7 @@ import pytest
 from _helpers import PAPER_UNCERTAINTY
 
 from smctrack import CONTROLLERS, NFTSMParams, NTSMParams, TNTSMParams, simulate
-from smctrack.smc import surface_and_term
+from smctrack.control.smc import surface_and_term
 
 
 def _sig(x, a):
@@ -242,8 +242,8 @@ def test_controller_step_applies_the_law(spec, exact):
     state eps1 + h eps2, dhat + h dhat', s0 kept, z advanced.  ``V_eq_V_d`` puts the robot at
     V = V_d exactly (eps2 = 0: T-NTSM's floored singular factor, super-twisting at s = 0)."""
     from smctrack import KinematicGains, RobotParams, Sinusoid, TrackingController
-    from smctrack.kinematic import kinematic_law
-    from smctrack.reference import reference_robot
+    from smctrack.control.kinematic import kinematic_law
+    from smctrack.model.reference import reference_robot
 
     params = spec.params()
     gains = KinematicGains(k1=0.7, k2=1.1, adaptation_gain=2.0, dhat0=0.1)

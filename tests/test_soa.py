@@ -9,10 +9,10 @@ import pytest
 from numba import njit
 
 from smctrack import CONTROLLERS, Disturbance, Pulse, Uncertainty
-from smctrack.actuation import MotorParams, NoiseParams
-from smctrack.batch import batch_arrays, run_batch_arrays
-from smctrack.reference import Circle
-from smctrack.soa import LANES, _soa_block
+from smctrack.engine.batch import batch_arrays, run_batch_arrays
+from smctrack.engine.soa import LANES, _soa_block
+from smctrack.model.actuation import MotorParams, NoiseParams
+from smctrack.model.reference import Circle
 
 
 def _varied(base, n, seed=0, **extra):

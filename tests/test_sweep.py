@@ -16,8 +16,7 @@ from smctrack import (
     dump_scenario,
     simulate,
 )
-from smctrack.actuation import MotorParams, NoiseParams
-from smctrack.batch import (
+from smctrack.engine.batch import (
     BATCH_COLUMNS,
     batch_arrays,
     rows_to_metrics,
@@ -25,6 +24,7 @@ from smctrack.batch import (
     simulate_batch,
 )
 from smctrack.metrics import REPORTED_KEYS
+from smctrack.model.actuation import MotorParams, NoiseParams
 from smctrack.studies.sweep import SweepPlan, draw_values, read_rows, run_sweep
 
 SWEEP = """
@@ -245,7 +245,7 @@ def test_sweep_spec_errors(paper, tmp_path, extra, needle):
 
 def test_sweep_of_a_scenario_with_a_csv_path(tmp_path):
     """Scenario data with file paths survives the per-run copy (library: a CSV trajectory)."""
-    from smctrack.study import builtin_scenario
+    from smctrack.studies.reproduce import builtin_scenario
 
     sc = builtin_scenario("library").with_changes(final_time=0.3)
     toml = dump_scenario(sc) + (

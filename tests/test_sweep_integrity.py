@@ -96,7 +96,7 @@ def test_fingerprint_covers_the_contents_of_csv_files(paper, tmp_path):
 
 
 def test_csv_file_is_read_once_per_sweep(paper, tmp_path, monkeypatch):
-    import smctrack.reference as ref
+    import smctrack.model.reference as ref
 
     plan = SweepPlan(_csv_toml(paper, tmp_path / "path.csv"), 4, 0, 4)
     assert plan.spec  # parses the scenario: the one read

@@ -5,8 +5,8 @@ import io
 
 import pytest
 
-from smctrack import tables
 from smctrack.metrics import METRICS
+from smctrack.output import tables
 
 pq = pytest.importorskip("pyarrow.parquet")
 

@@ -32,9 +32,9 @@ from smctrack import (
     simulate,
 )
 from smctrack.cli import main
-from smctrack.io import atomic_write_bytes, atomic_write_json, atomic_write_text, json_safe
-from smctrack.scenario import Scenario, _format_errors, _validate
-from smctrack.smc import surface_and_term
+from smctrack.control.smc import surface_and_term
+from smctrack.output.io import atomic_write_bytes, atomic_write_json, atomic_write_text, json_safe
+from smctrack.studies.scenario import Scenario, _format_errors, _validate
 
 PAPER_TEXT = (Path(smctrack.__file__).parent / "scenarios" / "paper.toml").read_text()
 PAPER = tomllib.loads(PAPER_TEXT)
@@ -791,13 +791,13 @@ def test_cli_reproduce_diverged_run_claims_inconclusive_all_files_atomic(
     """reproduce on runs that diverge: no traceback, clear warnings, null metrics, inconclusive
     claims -- and every file it writes (figures, npz, json, md) goes through the atomic writer."""
     written = []
-    real = smctrack.io.atomic_write_bytes
+    real = smctrack.output.io.atomic_write_bytes
 
     def spy(path, data):
         written.append(Path(path).name)
         return real(path, data)
 
-    monkeypatch.setattr(smctrack.io, "atomic_write_bytes", spy)
+    monkeypatch.setattr(smctrack.output.io, "atomic_write_bytes", spy)
     # figures in this process (forked figure workers would write through the spy unseen)
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
     out = tmp_path / "o"
@@ -823,7 +823,7 @@ def test_cli_reproduce_diverged_run_claims_inconclusive_all_files_atomic(
     assert claims[0]["evidence"]["t_stop_s"]["ntsm"] == pytest.approx(0.02)
     assert "n/a" in (out / "table.md").read_text()
     assert _strict_json(out / "metrics.json")["controllers"]["nftsm"]["iae_w"] is None
-    # (smctrack's bookkeeping of the folder, docs/outputs.md, is written by smctrack.outdir)
+    # (smctrack's bookkeeping of the folder, docs/outputs.md, is written by smctrack.output.outdir)
     on_disk = sorted(
         p.name for p in out.iterdir() if p.name not in (".smctrack.json", ".smctrack.lock")
     )
@@ -858,7 +858,7 @@ class _Boom(Exception):
 
 
 def _half_writer(monkeypatch, exc=_Boom):
-    """Make every file written by smctrack.io stop half-way with ``exc``."""
+    """Make every file written by smctrack.output.io stop half-way with ``exc``."""
     real = os.fdopen
 
     class Half:
@@ -876,7 +876,7 @@ def _half_writer(monkeypatch, exc=_Boom):
             self.fh.flush()
             raise exc("interrupted mid-write")
 
-    monkeypatch.setattr(smctrack.io.os, "fdopen", lambda fd, mode: Half(real(fd, mode)))
+    monkeypatch.setattr(smctrack.output.io.os, "fdopen", lambda fd, mode: Half(real(fd, mode)))
 
 
 @pytest.mark.parametrize("exc", [_Boom, KeyboardInterrupt, OSError])
@@ -901,7 +901,7 @@ def test_failed_rename_keeps_the_old_file_and_no_temp(tmp_path, monkeypatch):
     def no_rename(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(smctrack.io.os, "replace", no_rename)
+    monkeypatch.setattr(smctrack.output.io.os, "replace", no_rename)
     with pytest.raises(OSError, match="disk full"):
         atomic_write_text(target, "new\n")
     assert target.read_text() == "old\n" and _temps(tmp_path) == []
@@ -973,7 +973,7 @@ def test_disk_full_names_the_file(tmp_path, monkeypatch):
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(smctrack.io.os, "replace", full)
+    monkeypatch.setattr(smctrack.output.io.os, "replace", full)
     with pytest.raises(OSError) as exc:
         atomic_write_text(tmp_path / "table.md", "x")
     assert exc.value.filename == str(tmp_path / "table.md") and _temps(tmp_path) == []

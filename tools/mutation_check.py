@@ -1,4 +1,5 @@
-"""Mutation check of the law and plant modules: src/smctrack/smc.py, robot.py, kinematic.py.
+"""Mutation check of the law and plant modules: src/smctrack/control/smc.py, model/robot.py and
+control/kinematic.py.
 
 Each mutant is one small change of one module's syntax tree:
 
@@ -28,8 +29,8 @@ Usage (by hand only: too slow for CI; about 30 s per surviving mutant on 2 cores
 
     PYTHONPATH=src python tools/mutation_check.py --list            # every mutant, not run
     PYTHONPATH=src python tools/mutation_check.py --sample 60 --seed 1
-    PYTHONPATH=src python tools/mutation_check.py --only 'smc.py:313:12-19:Div>Mult' [...]
-    options: --files smc.py robot.py  -j 1  --timeout SEC  --tests tests/test_x.py ...
+    PYTHONPATH=src python tools/mutation_check.py --only 'control/smc.py:313:12-19:Div>Mult' [...]
+    options: --files control/smc.py model/robot.py  -j 1  --timeout SEC  --tests tests/test_x.py ...
              --tests-dir DIR (the same selection from another copy of tests/, e.g. an old one)
 
 It prints one line per mutant, then the kill rate and the surviving mutants (file:line, the
@@ -55,11 +56,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "src" / "smctrack"
-MODULES = ("smc.py", "robot.py", "kinematic.py")
+MODULES = ("control/smc.py", "model/robot.py", "control/kinematic.py")
 OWN_TESTS = {
-    "smc.py": "tests/test_smc.py",
-    "robot.py": "tests/test_robot.py",
-    "kinematic.py": "tests/test_kinematic.py",
+    "control/smc.py": "tests/test_smc.py",
+    "model/robot.py": "tests/test_robot.py",
+    "control/kinematic.py": "tests/test_kinematic.py",
 }
 COMMON_TESTS = ("tests/test_simulate.py",)
 
@@ -91,10 +92,11 @@ _SIG_LINE = "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"
 _SIGA_LINE = "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"
 _PROJ_LINE = "if (dhat <= kp[K_DMIN] and dd < 0.0) or (dhat >= kp[K_DMAX] and dd > 0.0):"
 EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
-    ("smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", 40, "13>14"): _CODE,
-    ("smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", 27, "2>3"): _CODE + " (kind <= TNTSM holds too)",
+    ("control/smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", 40, "13>14"): _CODE,
+    ("control/smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", 27, "2>3"): _CODE
+    + " (kind <= TNTSM holds too)",
     (
-        "smc.py",
+        "control/smc.py",
         "",
         "N_GAINS = 16",
         10,
@@ -102,21 +104,21 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
     ): "a layout length only: every gain array and offset uses N_GAINS, the 16 named gains "
     "keep their places (one unused entry more)",
     (
-        "smc.py",
+        "control/smc.py",
         "",
         'SWITCHING = {"sign": 0, "sat": 1, "tanh": 2}',
         42,
         "2>3",
     ): "_switch takes every code other than 0 (sign) and 1 (sat) as tanh",
     (
-        "smc.py",
+        "control/smc.py",
         "_initial_offset",
         "return 0.0",
         11,
         "0.0>1.0",
     ): "s0 of a law other than T-NTSM: only the T-NTSM law reads s0",
     **{
-        ("smc.py", "_SMCParams._check_pq", _PQ_LINE, col, k): _REDUNDANT_PQ
+        ("control/smc.py", "_SMCParams._check_pq", _PQ_LINE, col, k): _REDUNDANT_PQ
         for col, k in (
             (16, "Lt>LtE"),
             (16, "Lt>LtE#1"),
@@ -128,7 +130,7 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
         )
     },
     **{
-        ("smc.py", f, line, col, k): _SIG_ZERO
+        ("control/smc.py", f, line, col, k): _SIG_ZERO
         for f, line, cols in (
             ("_sig", _SIG_LINE, (16, 36, 40)),
             ("_surface_term", _SIGA_LINE, (18, 42, 49)),
@@ -136,7 +138,7 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
         for col, k in zip(cols, ("Gt>GtE", "Lt>LtE", "0.0>1.0"), strict=True)
     },
     (
-        "smc.py",
+        "control/smc.py",
         "_surface_term",
         "q = ae / pa if pa > 0.0 else 0.0",
         33,
@@ -144,7 +146,7 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
     ): "q at pa = 0 (|eps2| = 0 or below 1e-229) is read only as eps2 q (0, or below 1e-229) "
     "and by the floor branch, which |eps2| >= delta never takes there",
     (
-        "smc.py",
+        "control/smc.py",
         "_surface_term",
         "sing = q if ae >= fl else g[G_FLOOR_POW]",
         20,
@@ -153,7 +155,7 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
     "delta^(1-alpha) (to rounding)",
     **{
         (
-            "kinematic.py",
+            "control/kinematic.py",
             "_kinematic",
             _PROJ_LINE,
             col,

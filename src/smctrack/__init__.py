@@ -13,15 +13,25 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
-from .actuation import MotorParams, NoiseParams
 from .api import CompareResult, SweepResult, compare, sweep
-from .batch import simulate_batch
-from .claims import evaluate_claims
-from .controller import TrackingController
-from .disturbance import Disturbance, Pulse
-from .kinematic import KinematicGains, kinematic_law
+from .control.controller import TrackingController
+from .control.kinematic import KinematicGains, kinematic_law
+from .control.smc import (
+    CONTROLLERS,
+    CTCParams,
+    KinematicOnlyParams,
+    LawParams,
+    LinearSMCParams,
+    NFTSMParams,
+    NTSMParams,
+    SuperTwistingParams,
+    TNTSMParams,
+)
+from .engine.batch import simulate_batch
 from .metrics import METRIC_KEYS, compute_metrics
-from .reference import (
+from .model.actuation import MotorParams, NoiseParams
+from .model.disturbance import Disturbance, Pulse
+from .model.reference import (
     TRAJECTORIES,
     Circle,
     CsvPath,
@@ -33,22 +43,12 @@ from .reference import (
     Waypoints,
     reference_robot,
 )
+from .model.robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
 from .result import Result
-from .robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
-from .scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
 from .simulate import Setup, rk4_plant, simulate, time_grid
-from .smc import (
-    CONTROLLERS,
-    CTCParams,
-    KinematicOnlyParams,
-    LawParams,
-    LinearSMCParams,
-    NFTSMParams,
-    NTSMParams,
-    SuperTwistingParams,
-    TNTSMParams,
-)
-from .study import builtin_scenario, check_reproducible, reproduce, run_scenario
+from .studies.claims import evaluate_claims
+from .studies.reproduce import builtin_scenario, check_reproducible, reproduce, run_scenario
+from .studies.scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
 
 __all__ = [
     "__version__",

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .metrics import METRIC_KEYS
-from .scenario import Scenario
+from .studies.scenario import Scenario
 
 __all__ = ["CompareResult", "SweepResult", "compare", "sweep"]
 
@@ -31,7 +31,7 @@ def _pandas():
 
 
 def _scenario(scenario) -> Scenario:
-    from .study import resolve_scenario
+    from .studies.reproduce import resolve_scenario
 
     return scenario if isinstance(scenario, Scenario) else resolve_scenario(scenario)
 
@@ -167,7 +167,7 @@ def sweep(
         out = Path(out)
         summary, rows = run_into(out)
         if figures is None or figures:
-            from .plots import sweep_figures
+            from .output.plots import sweep_figures
 
             sweep_figures(rows, worst_run_results(plan, summary["worst"]), out)
     stats = [

@@ -49,8 +49,8 @@ def _guard(fn):
     def wrapper(*args, **kwargs):
         from pydantic import ValidationError
 
-        from .outdir import OutputError
-        from .scenario import ScenarioError, validation_error_lines
+        from .output.outdir import OutputError
+        from .studies.scenario import ScenarioError, validation_error_lines
 
         source = kwargs.get("scenario") or kwargs.get("source")
         try:
@@ -82,7 +82,7 @@ def _guard(fn):
 def _with_source(message: str, source: str | None) -> str:
     """``message`` prefixed with the scenario's file (or built-in name) when it is about one of
     the scenario's fields (a problem found while running, e.g. building a reference robot)."""
-    from .scenario import Scenario
+    from .studies.scenario import Scenario
 
     head = message.split(":", 1)[0].split(".", 1)[0]
     if source and head in Scenario.model_fields and not message.startswith(f"{source}:"):
@@ -115,8 +115,8 @@ def _compile_notice(con, scenario, batch: bool = False) -> None:
 
 
 def _parquet_note(name: str) -> None:
-    """One line when a Parquet table was skipped for want of pyarrow (smctrack.tables)."""
-    from .tables import MISSING_NOTE, have_pyarrow
+    """One line when a Parquet table was skipped for want of pyarrow (smctrack.output.tables)."""
+    from .output.tables import MISSING_NOTE, have_pyarrow
 
     if not have_pyarrow():
         click.echo(MISSING_NOTE.format(name=name), err=True)
@@ -234,7 +234,7 @@ def scenarios():
     Example:
       smctrack scenarios
     """
-    from .study import builtin_descriptions
+    from .studies.reproduce import builtin_descriptions
 
     items = builtin_descriptions()
     width = max(map(len, items))
@@ -254,7 +254,7 @@ def show(name):
     Example:
       smctrack show paper > my.toml && smctrack simulate my.toml --out out/my
     """
-    from .study import builtin_scenario_text
+    from .studies.reproduce import builtin_scenario_text
 
     click.echo(builtin_scenario_text(name, portable=True), nl=False)
 
@@ -277,9 +277,14 @@ def simulate(scenario, out_dir, signals, figures, overwrite):
       smctrack simulate paper --out out/paper
       smctrack simulate my.toml --out out/my --signals --no-figures
     """
-    from .outdir import job_fingerprint, output_folder
-    from .report import metrics_table_markdown
-    from .study import metrics_document, resolve_scenario, run_scenario, write_run_outputs
+    from .output.outdir import job_fingerprint, output_folder
+    from .output.report import metrics_table_markdown
+    from .studies.reproduce import (
+        metrics_document,
+        resolve_scenario,
+        run_scenario,
+        write_run_outputs,
+    )
 
     con = _console()
     sc = resolve_scenario(scenario)
@@ -290,7 +295,7 @@ def simulate(scenario, out_dir, signals, figures, overwrite):
         results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
         write_run_outputs(sc, results, out_dir, signals=signals)
         if figures:
-            from .plots import paper_figures
+            from .output.plots import paper_figures
 
             out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
     doc = metrics_document(sc, results)
@@ -329,9 +334,9 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
       smctrack reproduce --out out/reproduce
       smctrack reproduce --scenario my.toml --out out/mine --no-sensitivity
     """
-    from .claims import claims_markdown
-    from .study import check_reproducible, resolve_scenario
-    from .study import reproduce as run
+    from .studies.claims import claims_markdown
+    from .studies.reproduce import check_reproducible, resolve_scenario
+    from .studies.reproduce import reproduce as run
 
     con = _console()
     t0 = time.perf_counter()
@@ -374,7 +379,7 @@ def compare(scenario, out_dir, figures, overwrite):
       smctrack compare library --out out/library --no-figures
     """
     from .studies.compare import compare as run
-    from .study import resolve_scenario
+    from .studies.reproduce import resolve_scenario
 
     con = _console()
     sc = resolve_scenario(scenario)
@@ -455,8 +460,8 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
       smctrack animate realistic --out eight.mp4 --trajectory eight --fps 30
       smctrack animate out/paper/signals_ntsm.npz --out ntsm.png --still 10
     """
-    from . import animate as anim
-    from .outdir import OutputError
+    from .output import animate as anim
+    from .output.outdir import OutputError
 
     con = _console()
     t0 = time.perf_counter()
@@ -486,7 +491,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
     from .simulate import simulate
-    from .study import resolve_scenario
+    from .studies.reproduce import resolve_scenario
 
     sc = resolve_scenario(source)
     _compile_notice(con, sc)
@@ -584,8 +589,9 @@ def sweep(
         TimeRemainingColumn,
     )
 
-    from .outdir import output_folder
-    from .scenario import dump_scenario
+    from .output.outdir import output_folder
+    from .studies.reproduce import resolve_scenario
+    from .studies.scenario import dump_scenario
     from .studies.sweep import (
         SweepPlan,
         connect_scheduler,
@@ -594,7 +600,6 @@ def sweep(
         summary_markdown,
         worst_run_results,
     )
-    from .study import resolve_scenario
 
     sc = resolve_scenario(scenario)
     if sc.sweep is None:
@@ -643,7 +648,7 @@ def sweep(
                 scheduler_timeout=scheduler_timeout,
             )
             if figures:
-                from .plots import sweep_figures
+                from .output.plots import sweep_figures
 
                 sweep_figures(
                     read_columns(Path(out_dir) / "runs.csv"),

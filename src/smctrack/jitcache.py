@@ -56,28 +56,50 @@ def cache_root() -> Path:
 
 
 _NUMBA_IMPORT = re.compile(r"^(?:import numba\b|from numba\b)", re.M)
-_LOCAL_IMPORT = re.compile(r"^from \.(\w*) import \(?([\w, ]+)", re.M)
+_LOCAL_IMPORT = re.compile(r"^from (\.+)([\w.]*) import \(?([\w, ]+)", re.M)
 
 
-def _imports(path: Path) -> tuple[bool, set[str]]:
+def _module_name(path: Path, package_dir: Path) -> str:
+    """``model.robot`` for ``<package>/model/robot.py``; ``model`` for its ``__init__.py``."""
+    parts = list(path.relative_to(package_dir).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _imports(path: Path, package_dir: Path) -> tuple[bool, set[str]]:
     """(whether ``path`` imports numba, the package modules it imports: ``from .x import y``,
-    ``from . import x``) at module level, where the globals that kernels compile in come from
-    (imports inside functions serve Python code only).  A line scan: parsing costs 0.1 s."""
+    ``from ..a.b import y``, ``from . import x``) at module level, where the globals that
+    kernels compile in come from (imports inside functions serve Python code only), as module
+    names relative to the package.  A line scan: parsing costs 0.1 s."""
     text = path.read_text(encoding="utf-8")
+    pkg = [p for p in _module_name(path, package_dir).split(".") if p]
+    if path.name != "__init__.py":
+        pkg = pkg[:-1]  # the package the module is in
     local = set()
-    for module, names in _LOCAL_IMPORT.findall(text):
+    for dots, module, names in _LOCAL_IMPORT.findall(text):
+        base = pkg[: len(pkg) - (len(dots) - 1)] if len(dots) > 1 else pkg
         if module:
-            local.add(module)
+            local.add(".".join([*base, module]))
         else:
-            local.update(n.split(" as ")[0].strip() for n in names.split(",") if n.strip())
+            for n in names.split(","):
+                if n.strip():
+                    local.add(".".join([*base, n.split(" as ")[0].strip()]))
     return bool(_NUMBA_IMPORT.search(text)), local
 
 
+def _package_files(package_dir: Path) -> dict[str, Path]:
+    return {
+        _module_name(p, package_dir): p
+        for p in sorted(package_dir.rglob("*.py"))
+        if "__pycache__" not in p.parts
+    }
+
+
 def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
-    """The package's .py files that import numba (they define the kernels; this module aside)
-    and the package modules they import at module level, transitively; sorted."""
-    files = {p.stem: p for p in package_dir.glob("*.py")}
-    parsed = {name: _imports(p) for name, p in files.items()}
+    """The package's .py files (subpackages included) that import numba (they define the
+    kernels; this module aside) and the package modules they import at module level,
+    transitively; sorted."""
+    files = _package_files(package_dir)
+    parsed = {name: _imports(p, package_dir) for name, p in files.items()}
     todo = [name for name, (numba, _) in parsed.items() if numba and name != "jitcache"]
     seen: set[str] = set()
     while todo:
@@ -108,7 +130,8 @@ def _code_of(path: Path) -> str:
 def _hash_of(package_dir: Path, stamps: tuple) -> str:
     h = hashlib.sha256()
     for p in kernel_sources(package_dir):
-        h.update(p.name.encode() + b"\0" + _code_of(p).encode() + b"\0")
+        name = p.relative_to(package_dir).as_posix()
+        h.update(name.encode() + b"\0" + _code_of(p).encode() + b"\0")
     return h.hexdigest()[:16]
 
 
@@ -117,7 +140,8 @@ def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
     syntax trees: editing a comment or a docstring keeps the cache); recomputed when a file of
     the package changes size or modification time."""
     stamps = tuple(
-        (p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in sorted(package_dir.glob("*.py"))
+        (name, p.stat().st_mtime_ns, p.stat().st_size)
+        for name, p in _package_files(package_dir).items()
     )
     return _hash_of(package_dir, stamps)
 
@@ -150,6 +174,15 @@ def cache_dir(package_dir: Path = PACKAGE_DIR) -> Path:
     return cache_root() / (kernel_hash(package_dir) + suffix)
 
 
+def _package_root(path: Path) -> Path | None:
+    """The smctrack package folder that holds ``path`` (in a subpackage or at the top), or
+    None for a file outside it."""
+    for parent in path.parents:
+        if parent.name == "smctrack" and (parent / "jitcache.py").is_file():
+            return parent
+    return None
+
+
 class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLocator):
     """numba cache locator for functions defined in the smctrack package: the cache folder and
     the source stamp are the hash of all kernel sources (:func:`kernel_hash`)."""
@@ -157,7 +190,9 @@ class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLo
     def __init__(self, py_func, py_file):
         self._py_file = py_file
         self._lineno = py_func.__code__.co_firstlineno
-        self._package = Path(py_file).resolve().parent
+        package = _package_root(Path(py_file).resolve())
+        assert package is not None  # from_function admits only the package's files
+        self._package = package
         self._cache_path = str(cache_dir(self._package))
 
     def get_cache_path(self):
@@ -169,9 +204,7 @@ class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLo
     @classmethod
     def from_function(cls, py_func, py_file):
         p = Path(py_file)
-        if not (
-            p.is_file() and (p.parent / "jitcache.py").is_file() and p.parent.name == "smctrack"
-        ):
+        if not (p.is_file() and _package_root(p.resolve()) is not None):
             return None  # not one of our modules: numba's own locators decide
         return super().from_function(py_func, py_file)
 
@@ -233,9 +266,9 @@ def compile_estimate(scenario, batch: bool = False) -> float:
     with ``batch`` (``sweep``) each controller also needs its batch specialisation (controller
     kind, disturbance frame, motor, switching function).
     """
+    from .control.smc import CONTROLLERS, G_SWITCH
+    from .engine.soa import _soa_block
     from .simulate import _closed_loop
-    from .smc import CONTROLLERS, G_SWITCH
-    from .soa import _soa_block
 
     seconds = COMPILE_SECONDS["closed_loop"] if needs_compile(_closed_loop) else 0.0
     if batch:

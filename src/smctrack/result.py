@@ -180,7 +180,7 @@ def _parse_header(text: str) -> dict:
     if "robot" in meta:
         from pydantic import ValidationError
 
-        from .robot import RobotParams
+        from .model.robot import RobotParams
 
         try:
             RobotParams.model_validate(meta["robot"])
@@ -361,7 +361,7 @@ class Result:
 
     def to_columns(self) -> dict[str, np.ndarray]:
         """All signals as flat columns (reference columns prefixed ``ref_``)."""
-        from .reference import REF_COLUMNS
+        from .model.reference import REF_COLUMNS
 
         cols = {"t": self.t}
         cols.update({name: self.data[:, i] for i, name in enumerate(SIGNAL_COLUMNS)})
@@ -407,7 +407,7 @@ class Result:
         row of their names) to a CSV file; 10 significant digits."""
         import io
 
-        from .io import atomic_write_text
+        from .output.io import atomic_write_text
 
         if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 1:
             raise ValueError(f"every: must be an integer >= 1, got {every!r}")
@@ -427,7 +427,7 @@ class Result:
         """Save to a compressed .npz that :meth:`load` reads back."""
         import io
 
-        from .io import atomic_write_bytes
+        from .output.io import atomic_write_bytes
 
         buf = io.BytesIO()
         header = {

@@ -20,13 +20,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from .actuation import NO_MOTOR, MotorParams, NoiseParams
-from .controller import _control, _init_cstate
-from .disturbance import Disturbance, _pulses_at
-from .kinematic import KinematicGains
-from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
-from .result import COL, SIGNAL_COLUMNS, STATUS, Result
-from .robot import (
+from .control.controller import _control, _init_cstate
+from .control.kinematic import KinematicGains
+from .control.smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
+from .engine.shapes import check_array, float_vector
+from .engine.vmath import vsincos
+from .model.actuation import NO_MOTOR, MotorParams, NoiseParams
+from .model.disturbance import Disturbance, _pulses_at
+from .model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
+from .model.robot import (
     N_ROBOT,
     P_D,
     RobotParams,
@@ -41,9 +43,7 @@ from .robot import (
     _wheel_speeds,
     _wheel_to_reduced,
 )
-from .shapes import check_array, float_vector
-from .smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
-from .vmath import vsincos
+from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 
 N_SIGNALS = len(SIGNAL_COLUMNS)
 _TR_CMD, _TL_CMD, _V_R, _V_L = COL["tau_r_cmd"], COL["tau_l_cmd"], COL["v_r"], COL["v_l"]
@@ -645,7 +645,7 @@ def _batch(
     out,
 ):
     """Many runs of one controller kind, one run per thread at a time (the baseline of the
-    structure-of-arrays kernel in :mod:`smctrack.soa`, which takes the same arrays).
+    structure-of-arrays kernel in :mod:`smctrack.engine.soa`, which takes the same arrays).
     """
     R = x0.shape[0]
     ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)
@@ -820,13 +820,13 @@ _PLAIN: dict = {}
 
 
 def plain_kernel(channel_law=None):
-    """The closed-loop kernel as plain Python (see :mod:`smctrack.purepy`), optionally with a
+    """The closed-loop kernel as plain Python (see :mod:`smctrack.engine.purepy`), optionally with a
     user-supplied per-channel law ``channel_law(kind, g, t, h, eps1, eps2, s0, z) -> (s, accel,
     z_next)`` in place of the built-in ones (accel enters taubar = Mbar0 (V_d' + accel) + Cbar0 V).
     """
     key = id(channel_law)
     if key not in _PLAIN:
-        from .purepy import pure_python
+        from .engine.purepy import pure_python
 
         over = {"_channel_law": channel_law} if channel_law is not None else {}
         _PLAIN[key] = (channel_law, pure_python(_closed_loop, over))

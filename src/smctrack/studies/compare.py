@@ -18,7 +18,8 @@ Ranking (:func:`rank_table`), lower is better for every metric of :data:`METRIC_
   realisable controller: it is run and reported as a reference row (a reference line in the bar
   charts) but takes no place in the ranking.
 
-Simulation is here, figures in :mod:`smctrack.plots`, tables and HTML in :mod:`smctrack.report`.
+Simulation is here, figures in :mod:`smctrack.output.plots`, tables and HTML in
+:mod:`smctrack.output.report`.
 """
 
 from __future__ import annotations
@@ -30,13 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..claims import REL_TOL
-from ..io import atomic_write_json, atomic_write_text
 from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
-from ..reference import Curve, start_heading
+from ..model.reference import Curve, start_heading
+from ..output.io import atomic_write_json, atomic_write_text
 from ..result import Result
-from ..scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name
 from ..simulate import simulate
+from .claims import REL_TOL
+from .scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name
 
 __all__ = [
     "ComparePlan",
@@ -53,7 +54,7 @@ Progress = Callable[[str], None]
 
 #: the files :func:`compare` writes besides the figures
 COMPARE_FILES = ("compare.json", "ranking.md", "ranking.csv", "report.html")
-#: written besides them when pyarrow is installed (smctrack.tables)
+#: written besides them when pyarrow is installed (smctrack.output.tables)
 COMPARE_PARQUET = "ranking.parquet"
 
 
@@ -71,7 +72,7 @@ class ComparePlan:
 
 def compare_plan(scenario: Scenario) -> ComparePlan:
     """Controllers and trajectories of ``scenario``'s ``[compare]`` table, with the defaults."""
-    from ..smc import CONTROLLERS
+    from ..control.smc import CONTROLLERS
 
     c = scenario.compare
     names = c.trajectories if c and c.trajectories else (OWN_REFERENCE, *scenario.trajectories)
@@ -316,7 +317,7 @@ def _csv_quote(s: str) -> str:
 
 def slug(name: str) -> str:
     """A trajectory name as a file name: names are file-safe once validated
-    (:func:`~smctrack.scenario.check_name`), so this is the name itself, or ValueError."""
+    (:func:`~smctrack.studies.scenario.check_name`), so this is the name itself, or ValueError."""
     return check_name(name)
 
 
@@ -331,10 +332,10 @@ def compare(
     """Run the comparison and write compare.json, ranking.md/.csv (and ranking.parquet with
     pyarrow), figures and report.html.
 
-    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
-    holding another job's files needs ``overwrite=True``).
+    ``out_dir`` is locked and checked as :func:`smctrack.output.outdir.output_folder` describes (a
+    folder holding another job's files needs ``overwrite=True``).
     """
-    from ..outdir import claim, job_fingerprint
+    from ..output.outdir import claim, job_fingerprint
 
     job = job_fingerprint("compare", scenario, figures=figures, html=html)
     with claim(out_dir, "compare", job, overwrite=overwrite):
@@ -344,7 +345,7 @@ def compare(
 def _compare_into(
     scenario: Scenario, out_dir, progress: Progress | None, figures: bool, html: bool
 ) -> dict:
-    from .. import report, tables
+    from ..output import report, tables
 
     out_dir = Path(out_dir)
     plan = compare_plan(scenario)
@@ -352,7 +353,7 @@ def _compare_into(
     colors = None
     draw: Callable[[str, dict[str, Result]], None] | None = None
     if figures:
-        from .. import plots
+        from ..output import plots
 
         colors = plots.palette(plan.controllers)
 

@@ -37,14 +37,14 @@ from typing import TYPE_CHECKING, Any, Literal, TypeGuard
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .. import tables
-from ..io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
 from ..metrics import METRIC_KEYS
+from ..output import tables
+from ..output.io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
 from ..result import RUN_STATUSES
 
 if TYPE_CHECKING:  # scenario.py imports this module
-    from ..reference import CsvPath
-    from ..scenario import ReferenceParams, Scenario
+    from ..model.reference import CsvPath
+    from .scenario import ReferenceParams, Scenario
 
 __all__ = [
     "Distribution",
@@ -197,7 +197,7 @@ class SweepPlan:
 
     def __post_init__(self):
         if not isinstance(self.scenario_toml, str):
-            from ..scenario import Scenario, dump_scenario
+            from .scenario import Scenario, dump_scenario
 
             if not isinstance(self.scenario_toml, Scenario):
                 raise TypeError(
@@ -212,7 +212,7 @@ class SweepPlan:
     ) -> SweepPlan:
         """The plan of a :class:`~smctrack.Scenario` (not only TOML text); ``runs`` and
         ``seed`` default to its ``[sweep]`` table."""
-        from ..scenario import dump_scenario
+        from .scenario import dump_scenario
 
         if scenario.sweep is None:
             raise ValueError(f"{scenario.name}: sweep: the scenario has no [sweep.vary] table")
@@ -226,7 +226,7 @@ class SweepPlan:
     @cached_property
     def scenario(self) -> Scenario:
         """The parsed, validated scenario (parsed once per plan)."""
-        from ..scenario import loads_scenario
+        from .scenario import loads_scenario
 
         return loads_scenario(self.scenario_toml, "<sweep>")
 
@@ -291,7 +291,7 @@ class SweepPlan:
 
 
 def _is_file_curve(curve) -> TypeGuard[CsvPath]:
-    from ..reference import CsvPath
+    from ..model.reference import CsvPath
 
     return isinstance(curve, CsvPath)
 
@@ -320,7 +320,7 @@ def run_scenario_of(
     changes are shared as they are (a CSV file is not read again); a changed CSV path is read
     again and must hold the same rows as the shared one.
     """
-    from ..scenario import Scenario, validation_error_lines
+    from .scenario import Scenario, validation_error_lines
 
     values = draw_values(spec, seed, index)
     data = json.loads(json.dumps(base))  # deep copy of plain data
@@ -355,7 +355,7 @@ def run_scenario_of(
 
 def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
     """Simulate the runs ``indices`` (every controller) and return one row per run x controller."""
-    from ..batch import batch_arrays, rows_to_metrics, run_batch_arrays
+    from ..engine.batch import batch_arrays, rows_to_metrics, run_batch_arrays
 
     sc0 = plan.scenario
     indices = list(indices)
@@ -643,14 +643,14 @@ def run_sweep(
     distributed address, or a ``distributed.Client``) the chunks run on that cluster;
     :class:`SchedulerError` when it does not answer, or has no worker, within
     ``scheduler_timeout`` seconds.  ``out_dir`` is locked and checked as
-    :func:`smctrack.outdir.output_folder` describes: finished chunks of the same sweep are kept
-    only with ``resume`` (a folder of another job needs ``overwrite``), and only when their
+    :func:`smctrack.output.outdir.output_folder` describes: finished chunks of the same sweep are
+    kept only with ``resume`` (a folder of another job needs ``overwrite``), and only when their
     manifest and contents check out, else they are recomputed: ``summary["chunks"]``,
     ``["kept_chunks"]``, ``["recomputed_chunks"]`` (found bad and redone) and
     ``["computed_chunks"]`` (all chunks simulated by this call) count them.  An interrupt raises
     :class:`SweepInterrupted` once every finished chunk is on disk.
     """
-    from ..outdir import claim
+    from ..output.outdir import claim
 
     if not scheduler_timeout > 0:
         raise ValueError(f"scheduler_timeout: must be > 0 s, got {scheduler_timeout}")

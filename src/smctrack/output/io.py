@@ -2,7 +2,8 @@
 
 A reader (or a rerun after an interruption) sees either the old file or the whole new one, never a
 half-written file, and no temporary file is left behind when the write fails.  While a command's
-output folder is open (:func:`smctrack.outdir.output_folder`), every write must land inside it.
+output folder is open (:func:`smctrack.output.outdir.output_folder`), every write must land inside
+it.
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ def atomic_path(path, _checked: bool = True) -> Iterator[Path]:
     when the block succeeds the file is synced and renamed onto ``path``, when it fails it is
     removed and ``path`` is left as it was.
 
-    Inside an open output folder, a path outside it raises :class:`smctrack.outdir.UnsafePath`
+    Inside an open output folder, a path outside it raises
+    :class:`smctrack.output.outdir.UnsafePath`
     and the file is recorded as the job's before it is written.
     """
     from .outdir import active

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..result import Result
 from .io import atomic_write_bytes
-from .result import Result
 
 __all__ = [
     "Geometry",
@@ -35,7 +35,7 @@ __all__ = [
 PLATFORM_COLOR = "#e4572e"
 WHEEL_COLOR = "#222222"
 FORMATS = (".gif", ".mp4")
-#: points drawn per signal of the side panels (:func:`smctrack.plots.envelope`)
+#: points drawn per signal of the side panels (:func:`smctrack.output.plots.envelope`)
 ENVELOPE_POINTS = 1200
 
 
@@ -51,7 +51,7 @@ class Geometry:
 def geometry_of(result: Result, robot=None) -> Geometry:
     """From ``robot`` (RobotParams), else the result's ``meta["robot"]``, else the defaults
     (d from ``meta["true_d"]`` when present)."""
-    from .robot import RobotParams
+    from ..model.robot import RobotParams
 
     if robot is None:
         meta = result.meta.get("robot")

@@ -5,7 +5,7 @@ One step at sample t_k (compiled; the simulator and :class:`TrackingController` 
 1. errors, V_d, V_d' and dhat' from the kinematic law (eq. 7, 9, 10);
 2. eps2 = V_d - V; surfaces and accelerations of the dynamic law per channel;
 3. taubar = Mbar0 (V_d' + accel) + Cbar0(w) V, wheel torques tau = Bbar0^-1 taubar (the nominal
-   model's inverse dynamics, :func:`smctrack.robot._inverse_dynamics`), clipped to +-tau_max;
+   model's inverse dynamics, :func:`smctrack.model.robot._inverse_dynamics`), clipped to +-tau_max;
 4. controller state update for the next sample (forward Euler at the control period, as a digital
    controller does): eps1 += h eps2, dhat += h dhat' (projected).
 
@@ -22,12 +22,12 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
+from ..engine.shapes import check_array, float_vector
+from ..engine.vmath import vsincos
+from ..model.reference import REF_COLUMNS
+from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _t16, _trobot
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
-from .reference import REF_COLUMNS
-from .robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _t16, _trobot
-from .shapes import check_array, float_vector
 from .smc import CONTROLLERS, N_GAINS, LawParams, _channel_law, _initial_offset
-from .vmath import vsincos
 
 __all__ = ["TrackingController", "StepOutput", "StepBuffers"]
 

@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .shapes import check_array
+from ..engine.shapes import check_array
 
 __all__ = ["Pulse", "Disturbance"]
 

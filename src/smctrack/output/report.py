@@ -10,8 +10,8 @@ import base64
 import html
 from pathlib import Path
 
-from .claims import REL_TOL
-from .metrics import METRICS, REPORTED_KEYS
+from ..metrics import METRICS, REPORTED_KEYS
+from ..studies.claims import REL_TOL
 from .plots import FIGURES, TITLES, title_of
 
 __all__ = [
@@ -43,7 +43,7 @@ def _g(x) -> str:
 
 def table_i_markdown(metrics: dict) -> str:
     """Our Table I beside the paper's (same rows and columns as the paper)."""
-    from .study import PAPER_TABLE_I
+    from ..studies.reproduce import PAPER_TABLE_I
 
     cols = ("iae_u", "iae_w", "isv_l", "isv_r")
     heads = ("IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r")
@@ -171,7 +171,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
 
 
 def _definitions_markdown() -> str:
-    from .metrics import metric_definitions_markdown
+    from ..metrics import metric_definitions_markdown
 
     return metric_definitions_markdown()
 
@@ -416,7 +416,7 @@ def _claims_html(claims: list) -> str:
 
 def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir) -> str:
     """report.html of ``reproduce``: setup, Table I, metrics, claims, sensitivity, figures."""
-    from .study import PAPER_TABLE_I
+    from ..studies.reproduce import PAPER_TABLE_I
 
     out_dir = Path(out_dir)
     body = [

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .metrics import compute_metrics
-from .result import Result
+from ..metrics import compute_metrics
+from ..result import Result
 
 __all__ = ["evaluate_claims", "claims_markdown", "REL_TOL", "SURFACE_BAND"]
 

@@ -14,7 +14,8 @@ inside :func:`output_folder`:
   at its end, those it did not write again; ``resume=True`` (the sweep) keeps them as results.
 - **Completeness.** ``OUT/INCOMPLETE`` exists from the start of the job until it has finished; an
   interrupted or failed job leaves it (and a manifest with ``"complete": false``) behind.
-- **Confinement.** While the job runs, :mod:`smctrack.io`'s writers refuse any path that resolves
+- **Confinement.** While the job runs, :mod:`smctrack.output.io`'s writers refuse any path that
+resolves
   outside ``OUT`` (:class:`UnsafePath`), whatever name a caller built.
 """
 
@@ -53,7 +54,7 @@ MANIFEST_NAME = ".smctrack.json"
 JOURNAL_NAME = ".smctrack.files"
 MARKER_NAME = "INCOMPLETE"
 _RESERVED = frozenset({LOCK_NAME, MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME})
-#: the temporary files of smctrack.io's atomic writes: ".NAME.RANDOM.tmp" beside NAME
+#: the temporary files of smctrack.output.io's atomic writes: ".NAME.RANDOM.tmp" beside NAME
 _TMP = re.compile(r"(?:(.*)/)?\.(.+)\.[A-Za-z0-9_]{8}\.tmp")
 
 _ACTIVE: contextvars.ContextVar[OutputFolder | None] = contextvars.ContextVar(
@@ -82,7 +83,7 @@ def job_fingerprint(command: str, scenario=None, **options) -> str:
     the contents of every data file it read) and the options."""
     h = hashlib.sha256(command.encode())
     if scenario is not None:
-        from .scenario import dump_scenario
+        from ..studies.scenario import dump_scenario
 
         h.update(dump_scenario(scenario).encode())
         for blob in _data_of(scenario):
@@ -184,7 +185,7 @@ class OutputFolder:
 
 
 def _version() -> str:
-    from . import __version__
+    from .. import __version__
 
     return __version__
 

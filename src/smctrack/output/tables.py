@@ -16,8 +16,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..metrics import METRICS
 from .io import atomic_path
-from .metrics import METRICS
 
 __all__ = ["have_pyarrow", "csv_to_parquet", "read_units", "column_units", "MISSING_NOTE"]
 
@@ -64,7 +64,7 @@ def _types(pa, names, inferred) -> dict:
 def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path | None:
     """Convert ``csv_path`` (a header row, then values; empty = missing) to ``parquet_path``,
     block by block, with the units in the schema.  Written atomically
-    (:func:`smctrack.io.atomic_path`).  Returns the path, or None when pyarrow is missing."""
+    (:func:`smctrack.output.io.atomic_path`).  Returns the path, or None when pyarrow is missing."""
     if not have_pyarrow():
         return None
     import pyarrow as pa

@@ -42,8 +42,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .shapes import check_array
-from .vmath import vexp, vpow, vtanh
+from ..engine.shapes import check_array
+from ..engine.vmath import vexp, vpow, vtanh
 
 __all__ = [
     "LawParams",

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .result import Result
+from ..result import Result
 
 __all__ = [
     "paper_figures",
@@ -127,7 +127,7 @@ def title_of(label: str) -> str:
     """Display name of a controller label: the paper's names, a registry title, or the label."""
     if label in TITLES:
         return TITLES[label]
-    from .smc import CONTROLLERS
+    from ..control.smc import CONTROLLERS
 
     spec = CONTROLLERS.get(label)
     return getattr(spec, "title", label) if spec is not None else label
@@ -515,7 +515,7 @@ def compare_bar_figures(
     and axis labels come from :data:`smctrack.metrics.METRICS`.  Log scale when the values span
     > 50x.
     """
-    from .metrics import METRIC_KEYS, METRICS
+    from ..metrics import METRIC_KEYS, METRICS
 
     plt = _plt()
     from matplotlib.artist import Artist
@@ -613,8 +613,8 @@ def sweep_figures(
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
     :func:`smctrack.studies.sweep.worst_runs` picks it).
     """
-    from .metrics import METRIC_KEYS, METRICS, compute_metrics
-    from .studies.sweep import SweepColumns
+    from ..metrics import METRIC_KEYS, METRICS, compute_metrics
+    from ..studies.sweep import SweepColumns
 
     if not isinstance(columns, SweepColumns):
         columns = SweepColumns.from_rows(columns)

@@ -4,7 +4,7 @@ The batch kernels run the very same compiled pieces as :func:`smctrack.simulate`
 metrics equal :func:`smctrack.compute_metrics` of a single run up to summation order) but keep no
 signals, only each run's metrics.  Two layouts:
 
-* ``"soa"`` (default, :mod:`smctrack.soa`): structure of arrays, blocks of robots advanced
+* ``"soa"`` (default, :mod:`smctrack.engine.soa`): structure of arrays, blocks of robots advanced
   together by SIMD loops across robots, blocks spread over the cores;
 * ``"per-run"``: one run per thread at a time with its state in registers (``numba.prange``);
   the baseline the benchmark compares against.
@@ -19,11 +19,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .actuation import NO_MOTOR
-from .metrics import METRIC_KEYS, run_status
-from .reference import ReferenceSamples
-from .simulate import BATCH_COLUMNS, Setup, _batch
-from .smc import CONTROLLERS
+from ..control.smc import CONTROLLERS
+from ..metrics import METRIC_KEYS, run_status
+from ..model.actuation import NO_MOTOR
+from ..model.reference import ReferenceSamples
+from ..simulate import BATCH_COLUMNS, Setup, _batch
 from .soa import check_batch_arrays, run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
@@ -106,7 +106,7 @@ def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -
 
     ``threads``: cores to use for the ``"soa"`` layout (default all); ``"per-run"`` uses
     numba's thread count.  The arrays are checked against the kernels' layout first
-    (:func:`smctrack.soa.check_batch_arrays`: ``ValueError`` naming the argument).
+    (:func:`smctrack.engine.soa.check_batch_arrays`: ``ValueError`` naming the argument).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")

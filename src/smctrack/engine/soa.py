@@ -13,7 +13,7 @@ Robots are processed in blocks of :data:`LANES`.  A block's state lives in one f
 5. the divergence check (a diverged lane keeps running, its metrics are frozen).
 
 The lane loops call the very same compiled pieces as the single-run kernel (the physics is
-written once), inlined by LLVM; with branch-free elementary functions (:mod:`smctrack.vmath`)
+written once), inlined by LLVM; with branch-free elementary functions (:mod:`smctrack.engine.vmath`)
 and the controller kind and actuator compiled in as constants (``numba.literally``) LLVM turns
 each lane loop into SIMD instructions.  Blocks run on all cores (threads; the kernel releases
 the GIL).  Results equal the one-robot-per-thread kernel (``simulate._batch``) bit for bit.
@@ -29,11 +29,11 @@ import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic
 
-from .controller import N_CSTATE, _init_cstate
-from .disturbance import _pulse_value
-from .robot import N_ROBOT, _wheel_to_reduced
-from .shapes import check_array
-from .simulate import (
+from ..control.controller import N_CSTATE, _init_cstate
+from ..control.smc import G_SWITCH, KINEMATIC, N_GAINS
+from ..model.disturbance import _pulse_value
+from ..model.robot import N_ROBOT, _wheel_to_reduced
+from ..simulate import (
     BATCH_COLUMNS,
     N_ACC,
     _accumulate,
@@ -45,7 +45,7 @@ from .simulate import (
     _substep,
     _weights,
 )
-from .smc import G_SWITCH, KINEMATIC, N_GAINS
+from .shapes import check_array
 
 __all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT"]
 
@@ -344,7 +344,7 @@ BATCH_LAYOUT = {
 
 
 def check_batch_arrays(a: dict, out: np.ndarray) -> None:
-    """Check :func:`smctrack.batch.batch_arrays` output ``a`` and the result ``out`` against
+    """Check :func:`smctrack.engine.batch.batch_arrays` output ``a`` and the result ``out`` against
     the batch kernels' layout (:data:`BATCH_LAYOUT`; ``ref`` (1 or R, n, 11), ``noise``
     (1 or R, n or 0, 5), ``out`` (R, len(BATCH_COLUMNS)), R >= 1): ``ValueError`` naming the
     first argument that does not match."""
@@ -368,7 +368,7 @@ def check_batch_arrays(a: dict, out: np.ndarray) -> None:
 
 
 def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
-    """Run the batch of :func:`smctrack.batch.batch_arrays` output ``a`` into ``out``
+    """Run the batch of :func:`smctrack.engine.batch.batch_arrays` output ``a`` into ``out``
     (R, len(BATCH_COLUMNS)), blocks of LANES spread over ``threads`` (default: all cores).
     The arrays are checked first (:func:`check_batch_arrays`)."""
     check_batch_arrays(a, out)

@@ -23,8 +23,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
-from .shapes import float_vector
-from .vmath import vsincos
+from ..engine.shapes import float_vector
+from ..engine.vmath import vsincos
 
 __all__ = [
     "RobotParams",

@@ -37,9 +37,9 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .reference import REF_COLUMNS, augment_reference
-from .shapes import float_vector
-from .vmath import vsincos
+from ..engine.shapes import float_vector
+from ..engine.vmath import vsincos
+from ..model.reference import REF_COLUMNS, augment_reference
 
 __all__ = ["KinematicGains", "kinematic_law"]
 

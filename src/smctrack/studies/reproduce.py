@@ -10,12 +10,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from ..metrics import compute_metrics
+from ..output.io import atomic_write_json, atomic_write_text
+from ..result import Result
+from ..simulate import simulate
 from .claims import claims_markdown, evaluate_claims
-from .io import atomic_write_json, atomic_write_text
-from .metrics import compute_metrics
-from .result import Result
 from .scenario import Scenario, ScenarioError, load_scenario
-from .simulate import simulate
 
 __all__ = [
     "builtin_scenario",
@@ -153,10 +153,10 @@ def write_run_outputs(
     """metrics.json (+ optional per-controller signals .npz) for one scenario run.
 
     The saved signals carry the robot's nominal geometry in ``meta["robot"]`` (for ``animate``).
-    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes, unless
-    the caller (``smctrack simulate``) holds it already.
+    ``out_dir`` is locked and checked as :func:`smctrack.output.outdir.output_folder` describes,
+    unless the caller (``smctrack simulate``) holds it already.
     """
-    from .outdir import claim, job_fingerprint
+    from ..output.outdir import claim, job_fingerprint
 
     out_dir = Path(out_dir)
     with claim(
@@ -240,7 +240,8 @@ def reproduce(
     checked before anything is written); ``signals`` also saves every run's signals (.npz).
     Returns a dict with ``metrics``, ``claims`` and the written ``files``.
 
-    ``out_dir`` is locked and checked as :func:`smctrack.outdir.output_folder` describes (a folder
+    ``out_dir`` is locked and checked as :func:`smctrack.output.outdir.output_folder` describes (a
+    folder
     holding another job's files needs ``overwrite=True``); it is marked ``INCOMPLETE`` until the
     last file is written.
 
@@ -248,7 +249,7 @@ def reproduce(
         >>> import smctrack as st
         >>> res = st.reproduce("out/reproduce")               # doctest: +SKIP
     """
-    from .outdir import claim, job_fingerprint
+    from ..output.outdir import claim, job_fingerprint
 
     scenario = scenario or builtin_scenario("paper")
     check_reproducible(scenario, sensitivity)  # before anything is written
@@ -262,7 +263,7 @@ def reproduce(
 def _reproduce_into(
     out_dir: Path, scenario: Scenario, progress: Progress | None, sensitivity: bool, signals: bool
 ) -> dict:
-    from . import plots, report
+    from ..output import plots, report
 
     pulses = scenario.disturbance.pulses
     true_d = scenario.robot.d

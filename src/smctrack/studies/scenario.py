@@ -32,14 +32,8 @@ from pydantic import (
     model_validator,
 )
 
-from .actuation import MotorParams, NoiseParams
-from .disturbance import Disturbance
-from .kinematic import KinematicGains
-from .metrics import METRIC_KEYS
-from .reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
-from .robot import RobotParams, Uncertainty
-from .simulate import Setup
-from .smc import (
+from ..control.kinematic import KinematicGains
+from ..control.smc import (
     CONTROLLERS,
     CTCParams,
     KinematicOnlyParams,
@@ -50,7 +44,13 @@ from .smc import (
     TNTSMParams,
     _SMCParams,
 )
-from .studies.sweep import SweepSpec
+from ..metrics import METRIC_KEYS
+from ..model.actuation import MotorParams, NoiseParams
+from ..model.disturbance import Disturbance
+from ..model.reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
+from ..model.robot import RobotParams, Uncertainty
+from ..simulate import Setup
+from .sweep import SweepSpec
 
 if TYPE_CHECKING:
     from pydantic_core import ErrorDetails
@@ -139,7 +139,8 @@ ControllerParams = Annotated[
     | KinematicOnlyParams,
     Field(discriminator="kind"),
 ]
-#: any trajectory of the library (:data:`~smctrack.reference.TRAJECTORIES`), chosen by its ``kind``
+#: any trajectory of the library (:data:`~smctrack.model.reference.TRAJECTORIES`), chosen by
+#: its ``kind``
 ReferenceParams = Annotated[
     Sinusoid | Line | Circle | FigureEight | Waypoints | CsvPath,
     Field(discriminator="kind"),
@@ -500,7 +501,7 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
 def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
     """[sweep.vary] paths that name no numeric field of the scenario (checked at load, not at the
     first run)."""
-    from .studies.sweep import _expand
+    from .sweep import _expand
 
     data = sc.model_dump(mode="json", exclude_none=True)
     data.pop("sweep", None)

@@ -1,0 +1,5 @@
+"""The plant: robot parameters and dynamics (:mod:`.robot`), motors and measurement noise
+(:mod:`.actuation`), disturbances (:mod:`.disturbance`) and reference paths (:mod:`.reference`).
+
+The public names are exported from ``smctrack`` itself.
+"""
