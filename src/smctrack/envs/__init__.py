@@ -1,0 +1,47 @@
+"""Gymnasium environments of smctrack (the ``gym`` extra: ``pip install 'smctrack[gym]'``).
+
+``import smctrack.envs`` registers ``smctrack/PathTracking-v0`` (:func:`register_envs`); with
+Gymnasium >= 1.0, which loads no plugins, ``gymnasium.make("smctrack.envs:smctrack/PathTracking-v0")``
+imports this module itself.  See docs/gym.md.
+"""
+
+from __future__ import annotations
+
+try:
+    import gymnasium
+except ImportError:  # pragma: no cover - exercised by a subprocess test
+    raise ImportError(
+        "smctrack.envs needs gymnasium: pip install 'smctrack[gym]'"
+    ) from None
+
+from ._kernel import ACTION_MODES, OBS_NAMES
+from .tracking import DEFAULT_TORQUE_BOUND, EnvConfig, PathTrackingEnv
+from .vector import PathTrackingVectorEnv
+
+__all__ = [
+    "ENV_ID",
+    "ACTION_MODES",
+    "OBS_NAMES",
+    "DEFAULT_TORQUE_BOUND",
+    "EnvConfig",
+    "PathTrackingEnv",
+    "PathTrackingVectorEnv",
+    "register_envs",
+]
+
+ENV_ID = "smctrack/PathTracking-v0"
+
+
+def register_envs() -> None:
+    """Register ``smctrack/PathTracking-v0`` (single and vector entry points) with Gymnasium;
+    calling it again does nothing."""
+    if ENV_ID in gymnasium.registry:
+        return
+    gymnasium.register(
+        id=ENV_ID,
+        entry_point="smctrack.envs.tracking:PathTrackingEnv",
+        vector_entry_point="smctrack.envs.vector:PathTrackingVectorEnv",
+    )
+
+
+register_envs()

@@ -1,0 +1,312 @@
+"""``PathTrackingEnv``: one robot of a scenario as a Gymnasium environment (docs/gym.md).
+
+The episode is the closed loop of :func:`smctrack.simulate` cut open at the control samples:
+each step holds the torques of one control period.  The plant, the disturbances, the motor,
+the noise and the metrics are the project's own (:mod:`smctrack.envs._kernel`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..batch import batch_arrays
+from ..metrics import compute_metrics
+from ..result import STATUS, Result
+from ..scenario import Scenario
+from ..simulate import N_SIGNALS, Setup
+from ..smc import CONTROLLERS, KINEMATIC, LawParams
+from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
+from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch
+
+__all__ = ["EnvConfig", "PathTrackingEnv", "DEFAULT_TORQUE_BOUND"]
+
+#: the action bound [N m] when the scenario has no torque limit and none is given
+DEFAULT_TORQUE_BOUND = 50.0
+#: [sweep.vary] paths that would change the time grid shared by all episodes
+_GRID_FIELDS = ("final_time", "control.period", "control.substeps", "control.state_bound")
+#: [sweep.vary] paths after which each episode needs its own reference samples
+_REF_FIELDS = ("reference", "robot.d", "trajectories")
+
+
+def _resolve(scenario) -> Scenario:
+    if isinstance(scenario, Scenario):
+        return scenario
+    if not isinstance(scenario, str):
+        raise ValueError(
+            f"scenario: expected a built-in name, a TOML file or a Scenario, "
+            f"got {type(scenario).__name__}"
+        )
+    from ..study import resolve_scenario
+
+    try:
+        return resolve_scenario(scenario)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"scenario: {exc}") from None
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """The validated arguments of the environments (docs/gym.md): ``scenario`` (a built-in
+    name, a TOML file or a Scenario), ``action`` (``"torque"`` or ``"residual"``),
+    ``controller`` (a label of the scenario's [controllers] or a registry name; its kinematic
+    loop gives the observation in both modes and its torques the base of ``residual``),
+    ``reward_weights`` (w_pos, w_vel, w_tau >= 0), ``torque_bound`` [N m] of the action box
+    (default: the scenario's torque limit, else :data:`DEFAULT_TORQUE_BOUND`) and
+    ``divergence_penalty`` (the reward of the step that diverges is minus it).
+    ``ValueError`` naming the argument for any bad one."""
+
+    scenario: Scenario | str = "paper"
+    action: str = "residual"
+    controller: str = "tntsm"
+    reward_weights: tuple[float, ...] = (1.0, 0.1, 1e-4)
+    torque_bound: float | None = None
+    divergence_penalty: float = 100.0
+
+    def __post_init__(self):
+        sc = _resolve(self.scenario)
+        object.__setattr__(self, "scenario", sc)
+        if self.action not in ACTION_MODES:
+            raise ValueError(f"action: must be one of {ACTION_MODES}, got {self.action!r}")
+        known = sorted(set(sc.controllers) | set(CONTROLLERS))
+        if not isinstance(self.controller, str) or self.controller not in known:
+            raise ValueError(
+                f"controller: unknown {self.controller!r} (known: {', '.join(known)})"
+            )
+        if CONTROLLERS[self.law.kind].code == KINEMATIC:
+            raise ValueError("controller: the kinematic-only bound takes no torques")
+        w = np.asarray(self.reward_weights, dtype=float)
+        if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(
+                "reward_weights: expected 3 finite numbers >= 0 (w_pos, w_vel, w_tau), "
+                f"got {self.reward_weights!r}"
+            )
+        object.__setattr__(self, "reward_weights", tuple(float(v) for v in w))
+        if self.torque_bound is not None and not (
+            math.isfinite(self.torque_bound) and self.torque_bound > 0
+        ):
+            raise ValueError(f"torque_bound: must be a finite number > 0, got {self.torque_bound}")
+        if not (math.isfinite(self.divergence_penalty) and self.divergence_penalty >= 0):
+            raise ValueError(
+                f"divergence_penalty: must be a finite number >= 0, got {self.divergence_penalty}"
+            )
+        for path in sc.sweep.vary if sc.sweep else ():
+            if path.startswith(_GRID_FIELDS):
+                raise ValueError(
+                    f"scenario: sweep.vary.{path}: the episodes of an environment share one "
+                    "time grid (final_time and [control] cannot be drawn)"
+                )
+
+    @property
+    def sc(self) -> Scenario:
+        assert isinstance(self.scenario, Scenario)  # __post_init__ resolved it
+        return self.scenario
+
+    @property
+    def law(self) -> LawParams:
+        """The controller of the undrawn scenario."""
+        if self.controller in self.sc.controllers:
+            return self.sc.controllers[self.controller]
+        return CONTROLLERS[self.controller].params()
+
+    @property
+    def bound(self) -> float:
+        """The action bound [N m]."""
+        if self.torque_bound is not None:
+            return float(self.torque_bound)
+        limit = self.sc.control.torque_limit
+        return float(limit) if limit is not None else DEFAULT_TORQUE_BOUND
+
+    @property
+    def per_episode_reference(self) -> bool:
+        """Whether a draw can change the reference samples."""
+        return any(p.startswith(_REF_FIELDS) for p in (self.sc.sweep.vary if self.sc.sweep else ()))
+
+    @cached_property
+    def plan(self) -> SweepPlan | None:
+        """The scenario's sweep, whose draws randomise the episodes (None: no [sweep.vary])."""
+        return SweepPlan.from_scenario(self.sc) if self.sc.sweep else None
+
+    @cached_property
+    def base_setup(self) -> Setup:
+        return self.setup_of(self.sc)
+
+    @cached_property
+    def base_reference(self):
+        return self.base_setup.reference_samples()
+
+    def setup_of(self, sc: Scenario) -> Setup:
+        first = sc.setups([next(iter(sc.controllers))])[0]
+        law = sc.controllers.get(self.controller) or CONTROLLERS[self.controller].params()
+        return dataclasses.replace(first, controller=law, label=self.controller)
+
+    def episode(self, episode_seed: int) -> tuple[Scenario, dict, Setup]:
+        """The scenario of an episode, its drawn values and its setup: the draw of
+        ``smctrack sweep`` run 0 with seed ``episode_seed`` (the same code); without a sweep
+        table the scenario itself, with its noise (if any) seeded from ``episode_seed``."""
+        if self.plan is not None:
+            p = self.plan
+            sc, values = run_scenario_of(p.base_data, p.spec, episode_seed, 0, p.curves)
+        else:
+            sc, values = self.sc, {}
+            if sc.noise is not None:
+                seed = int(run_rng(episode_seed, 0, 1).integers(2**62))
+                sc = sc.model_copy(update={"noise": sc.noise.model_copy(update={"seed": seed})})
+        return sc, values, self.setup_of(sc)
+
+    def batch(self, num: int, record: bool) -> RobotBatch:
+        """Kernel arrays for ``num`` robots of the base scenario (rows are reloaded per episode
+        by :meth:`load`)."""
+        a = batch_arrays([self.base_setup] * num, self.base_reference)
+        n = a["t"].size
+        ref = a["ref"]
+        if self.per_episode_reference:
+            ref = np.repeat(ref, num, axis=0)
+        shared = {k: a[k] for k in ("t", "kind", "frame", "n_sub", "state_bound")}
+        params = {k: a[k] for k in ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max")}
+        params["motor"] = a["motor"]
+        params["noise"] = (
+            np.zeros((num, n, 5)) if self.sc.noise is not None else np.zeros((1, 0, 5))
+        )
+        return RobotBatch(
+            shared=shared,
+            params=params,
+            ref=ref,
+            ref_of=np.arange(num) if self.per_episode_reference else np.zeros(num, np.int64),
+            residual=self.action == "residual",
+            weights=np.array([*self.reward_weights, self.divergence_penalty]),
+            record=np.zeros((n if record else 0, N_SIGNALS)),
+        )
+
+    def load(self, batch: RobotBatch, i: int, setup: Setup):
+        """Write the parameters of ``setup`` into robot ``i``'s rows; returns its reference."""
+        ref = setup.reference_samples() if self.per_episode_reference else self.base_reference
+        a = batch_arrays([setup], ref)
+        for k in batch.params:
+            if k == "noise":
+                if a["noise"].shape[1]:
+                    batch.params["noise"][i] = a["noise"][0]
+            else:
+                batch.params[k][i] = a[k][0]
+        if self.per_episode_reference:
+            batch.ref[i] = a["ref"][0]
+        return ref
+
+    def spaces(self) -> tuple[spaces.Box, spaces.Box]:
+        """(observation space, action space) of one robot."""
+        lo = np.full(N_OBS, -np.inf, dtype=np.float32)
+        hi = np.full(N_OBS, np.inf, dtype=np.float32)
+        lo[-1], hi[-1] = 0.0, 1.0  # phase
+        b = self.bound
+        return (
+            spaces.Box(lo, hi, dtype=np.float32),
+            spaces.Box(-b, b, shape=(2,), dtype=np.float32),
+        )
+
+
+class PathTrackingEnv(gym.Env):
+    """One robot of a scenario tracking its reference (``gymnasium.make(
+    "smctrack/PathTracking-v0", scenario="paper", action="residual", controller="tntsm")``).
+
+    Arguments: those of :class:`EnvConfig`, and ``render_mode`` (None or ``"rgb_array"``).
+    Observation: float32 (:data:`~smctrack.envs._kernel.OBS_NAMES`); action: the wheel
+    torques (tau_r, tau_l) [N m] or the residual added to the law's command; reward and
+    metrics: docs/gym.md.  ``reset(seed=...)`` draws the scenario's ``[sweep.vary]`` fields.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
+        self.config = EnvConfig(**kwargs)
+        self.render_mode = render_mode
+        self.observation_space, self.action_space = self.config.spaces()
+        self._batch = self.config.batch(1, record=True)
+        self._t = self._batch.shared["t"]
+        self._done = True
+        self.episode_scenario: Scenario | None = None
+        self.episode_setup: Setup | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        episode_seed = int(self.np_random.integers(2**62))
+        sc, values, setup = self.config.episode(episode_seed)
+        self.episode_scenario, self.episode_setup = sc, setup
+        self._ref = self.config.load(self._batch, 0, setup)
+        self._batch.step(np.zeros((1, 2)), np.ones(1, dtype=bool))
+        self._done = False
+        info = {"t": float(self._t[0]), "episode_seed": episode_seed, "drawn": values}
+        return self._batch.obs[0].copy(), info
+
+    def step(self, action):
+        if self._done:
+            raise RuntimeError("step: the episode is over; call reset() first")
+        b = self.config.bound
+        a = np.clip(np.asarray(action, dtype=float).reshape(1, 2), -b, b)
+        self._batch.step(a, np.zeros(1, dtype=bool))
+        st = int(self._batch.status[0])
+        terminated, truncated = st == DIVERGED, st == FINISHED
+        k = int(self._batch.k[0])
+        X = self._batch.X[0, :5]
+        info = {"t": float(self._t[k]), "state": X.copy()}
+        if terminated or truncated:
+            self._done = True
+            info["metrics"] = compute_metrics(self.episode_result())
+        return self._batch.obs[0].copy(), float(self._batch.reward[0]), terminated, truncated, info
+
+    def episode_result(self) -> Result:
+        """The episode so far as a :class:`~smctrack.Result` (the signals of the applied
+        samples; after the end, the same rows ``simulate`` gives)."""
+        if self.episode_setup is None:
+            raise RuntimeError("episode_result: call reset() first")
+        bt = self._batch
+        st, k = int(bt.status[0]), int(bt.k[0])
+        n = k + 1
+        data = bt.record[:n].copy()
+        if not self._done:
+            data[k] = bt.pend[0]  # the pending sample, before the action
+        diverged = st == DIVERGED
+        sat = float(bt.res[0, 10]) if self._done else float("nan")
+        setup = self.episode_setup
+        return Result(
+            t=self._t[:n].copy(),
+            data=data,
+            ref=self._ref.data[:n],
+            controller=CONTROLLERS[setup.controller.kind].name,
+            label=setup.label or self.config.controller,
+            status=STATUS[int(diverged)],
+            t_stop=float(self._t[k]) if diverged else None,
+            meta={
+                "saturated_fraction": sat,
+                "period": setup.period,
+                "substeps": setup.substeps,
+                "torque_limit": setup.torque_limit,
+                "true_d": setup.true_robot.d,
+                "motor": setup.motor is not None,
+                "noise": setup.noise is not None,
+            },
+        )
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        from ..animate import _Scene, geometry_of
+
+        r = self.episode_result()
+        assert self.episode_setup is not None
+        scene = _Scene(r, geometry_of(r, self.episode_setup.true_robot), dpi=60.0)
+        try:
+            frame = next(scene.frames([r.n - 1]))
+        finally:
+            scene.close()
+        return np.ascontiguousarray(frame[..., :3])
+
+
+assert len(OBS_NAMES) == N_OBS

@@ -1,0 +1,101 @@
+"""``PathTrackingVectorEnv``: N robots stepped by one compiled call (docs/gym.md).
+
+Robot i is the single :class:`~smctrack.envs.PathTrackingEnv` reset with robot i's seed
+(``seed + i`` for ``reset(seed=seed)``): the same draws, the same kernel, the same bits.
+Autoreset follows Gymnasium's ``next-step`` mode: the step after a robot's episode ends starts
+its next episode (the action is ignored, reward 0, neither terminated nor truncated).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from ..batch import rows_to_metrics
+from ._kernel import DIVERGED, FINISHED, RUNNING
+from .tracking import EnvConfig
+
+__all__ = ["PathTrackingVectorEnv"]
+
+
+class PathTrackingVectorEnv(VectorEnv):
+    """``num_envs`` robots of a scenario (arguments of :class:`~smctrack.envs.EnvConfig`).
+
+    ``info`` of a step: ``t`` (N,) [s]; where an episode ended, ``metrics`` (an object array:
+    the dict of :func:`smctrack.simulate_batch` for that robot, None elsewhere) with its mask
+    ``_metrics``; after a reset, ``episode_seed`` (N,).
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode: the vector env does not render, got {render_mode!r}")
+        self.config = EnvConfig(**kwargs)
+        self.num_envs = int(num_envs)
+        self.render_mode = None
+        self.single_observation_space, self.single_action_space = self.config.spaces()
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._batch = self.config.batch(self.num_envs, record=False)
+        self._t = self._batch.shared["t"]
+        self._rngs: list[np.random.Generator] = []
+        self._restart = np.zeros(self.num_envs, dtype=bool)
+        self._seeds = np.zeros(self.num_envs, dtype=np.int64)
+
+    def _new_episodes(self, robots) -> None:
+        """Draw and load the next episode of each robot in ``robots`` from its generator."""
+        for i in robots:
+            self._seeds[i] = int(self._rngs[i].integers(2**62))
+            _, _, setup = self.config.episode(int(self._seeds[i]))
+            self.config.load(self._batch, int(i), setup)
+
+    def reset(self, *, seed=None, options=None):
+        """``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot."""
+        super().reset(seed=seed)
+        N = self.num_envs
+        if seed is None:
+            seeds = [None] * N
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + i for i in range(N)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != N:
+                raise ValueError(f"seed: expected {N} seeds, got {len(seeds)}")
+        self._rngs = [seeding.np_random(s)[0] for s in seeds]
+        self._new_episodes(range(N))
+        self._batch.step(np.zeros((N, 2)), np.ones(N, dtype=bool))
+        self._restart[:] = False
+        info = {"t": np.full(N, self._t[0]), "episode_seed": self._seeds.copy()}
+        return self._batch.obs.copy(), info
+
+    def step(self, actions):
+        if not self._rngs:
+            raise RuntimeError("step: call reset() first")
+        b = self.config.bound
+        a = np.clip(np.asarray(actions, dtype=float).reshape(self.num_envs, 2), -b, b)
+        restart = self._restart.copy()
+        if restart.any():
+            self._new_episodes(np.flatnonzero(restart))
+        bt = self._batch
+        bt.step(a, restart)
+        st = bt.status
+        terminated = st == DIVERGED
+        truncated = st == FINISHED
+        self._restart = st != RUNNING
+        info: dict = {"t": self._t[bt.k]}
+        if restart.any():
+            info["episode_seed"] = self._seeds.copy()
+            info["_episode_seed"] = restart
+        if self._restart.any():
+            ended = np.flatnonzero(self._restart)
+            metrics = np.full(self.num_envs, None, dtype=object)
+            for i, m in zip(ended, rows_to_metrics(bt.res[ended]), strict=True):
+                metrics[i] = m
+            info["metrics"] = metrics
+            info["_metrics"] = self._restart.copy()
+        return bt.obs.copy(), bt.reward.copy(), terminated, truncated, info
