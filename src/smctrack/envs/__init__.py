@@ -1,7 +1,7 @@
 """Gymnasium environments of smctrack (the ``gym`` extra: ``pip install 'smctrack[gym]'``).
 
-``import smctrack.envs`` registers ``smctrack/PathTracking-v0`` (:func:`register_envs`); with
-Gymnasium >= 1.0, which loads no plugins, ``gymnasium.make("smctrack.envs:smctrack/PathTracking-v0")``
+``import smctrack.envs`` registers ``smctrack/PathTracking-v0`` (:func:`register_envs`).
+Gymnasium >= 1.0 loads no plugins: ``gymnasium.make("smctrack.envs:smctrack/PathTracking-v0")``
 imports this module itself.  See docs/gym.md.
 """
 
@@ -10,9 +10,7 @@ from __future__ import annotations
 try:
     import gymnasium
 except ImportError:  # pragma: no cover - exercised by a subprocess test
-    raise ImportError(
-        "smctrack.envs needs gymnasium: pip install 'smctrack[gym]'"
-    ) from None
+    raise ImportError("smctrack.envs needs gymnasium: pip install 'smctrack[gym]'") from None
 
 from ._kernel import ACTION_MODES, OBS_NAMES
 from .tracking import DEFAULT_TORQUE_BOUND, EnvConfig, PathTrackingEnv

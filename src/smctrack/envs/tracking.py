@@ -76,9 +76,7 @@ class EnvConfig:
             raise ValueError(f"action: must be one of {ACTION_MODES}, got {self.action!r}")
         known = sorted(set(sc.controllers) | set(CONTROLLERS))
         if not isinstance(self.controller, str) or self.controller not in known:
-            raise ValueError(
-                f"controller: unknown {self.controller!r} (known: {', '.join(known)})"
-            )
+            raise ValueError(f"controller: unknown {self.controller!r} (known: {', '.join(known)})")
         if CONTROLLERS[self.law.kind].code == KINEMATIC:
             raise ValueError("controller: the kinematic-only bound takes no torques")
         w = np.asarray(self.reward_weights, dtype=float)
@@ -113,7 +111,11 @@ class EnvConfig:
         """The controller of the undrawn scenario."""
         if self.controller in self.sc.controllers:
             return self.sc.controllers[self.controller]
-        return CONTROLLERS[self.controller].params()
+        return self._registry_law()
+
+    def _registry_law(self) -> LawParams:
+        """Default parameters of a registered controller that the scenario does not list."""
+        return CONTROLLERS[self.controller].params()  # type: ignore[call-arg]  # kind defaults
 
     @property
     def bound(self) -> float:
@@ -143,7 +145,7 @@ class EnvConfig:
 
     def setup_of(self, sc: Scenario) -> Setup:
         first = sc.setups([next(iter(sc.controllers))])[0]
-        law = sc.controllers.get(self.controller) or CONTROLLERS[self.controller].params()
+        law = sc.controllers.get(self.controller) or self._registry_law()
         return dataclasses.replace(first, controller=law, label=self.controller)
 
     def episode(self, episode_seed: int) -> tuple[Scenario, dict, Setup]:

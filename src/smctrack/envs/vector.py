@@ -56,8 +56,9 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options=None):
         """``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot."""
-        super().reset(seed=seed)
+        super().reset(seed=int(seed) if isinstance(seed, int | np.integer) else None)
         N = self.num_envs
+        seeds: list[int | None]
         if seed is None:
             seeds = [None] * N
         elif isinstance(seed, int | np.integer):

@@ -1,0 +1,249 @@
+"""The Gymnasium environments (smctrack.envs): Gymnasium's checks, the zero residual reproducing
+``simulate``, the vector env's robots equal to the single env, seeding, domain randomisation,
+autoreset, bad arguments and the missing extra."""
+
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+import smctrack as st  # noqa: E402
+from smctrack.envs import (  # noqa: E402
+    ENV_ID,
+    OBS_NAMES,
+    PathTrackingEnv,
+    PathTrackingVectorEnv,
+)
+from smctrack.result import SIGNAL_COLUMNS  # noqa: E402
+from smctrack.studies.sweep import draw_values  # noqa: E402
+
+SRC = str(Path(st.__file__).resolve().parent.parent)
+
+
+def _paper(T=0.3, **changes):
+    return st.builtin_scenario("paper").with_changes(final_time=T, **changes)
+
+
+def _realistic(T=0.3):
+    return st.builtin_scenario("realistic").with_changes(final_time=T)
+
+
+def _run_zero(env, seed):
+    obs, info = env.reset(seed=seed)
+    obs_all, rewards = [obs], []
+    while True:
+        obs, r, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
+        obs_all.append(obs)
+        rewards.append(r)
+        if terminated or truncated:
+            return np.array(obs_all), np.array(rewards), terminated, truncated, info
+
+
+@pytest.mark.parametrize("action", ["torque", "residual"])
+def test_check_env_passes(action):
+    env = PathTrackingEnv(scenario=_paper(0.05), action=action, render_mode="rgb_array")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # advice on unbounded / unnormalised boxes
+        check_env(env, skip_render_check=False)
+
+
+@pytest.mark.parametrize("make", [_paper, _realistic], ids=["paper", "realistic"])
+def test_zero_residual_reproduces_simulate_bit_for_bit(make):
+    """Uncertainty, pulses, drawn values (paper) and motor, torque limit, noise (realistic)."""
+    env = PathTrackingEnv(scenario=make(), action="residual", controller="tntsm")
+    _, _, terminated, truncated, info = _run_zero(env, seed=5)
+    assert truncated and not terminated
+    ref = st.simulate(env.unwrapped.episode_setup)
+    got = env.episode_result()
+    np.testing.assert_array_equal(got.t, ref.t)
+    np.testing.assert_array_equal(got.data, ref.data)
+    np.testing.assert_array_equal(got.ref, ref.ref)
+    assert info["metrics"] == st.compute_metrics(ref)
+    assert got.meta["saturated_fraction"] == ref.meta["saturated_fraction"]
+
+
+def test_zero_residual_reproduces_a_diverging_simulate():
+    sc = _paper(1.0, control={"period": 0.01})  # too slow a sample for the gains: diverges
+    env = PathTrackingEnv(scenario=sc, action="residual")
+    obs, rewards, terminated, truncated, info = _run_zero(env, seed=1)
+    ref = st.simulate(env.episode_setup)
+    assert ref.status == "diverged" and terminated and not truncated
+    assert rewards[-1] == -100.0
+    np.testing.assert_array_equal(env.episode_result().data, ref.data)
+    assert info["metrics"] == st.compute_metrics(ref)
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(np.zeros(2))
+
+
+def test_torque_action_is_the_applied_torque_clipped_to_the_box():
+    env = PathTrackingEnv(scenario=_paper(0.01), action="torque", torque_bound=20.0)
+    env.reset(seed=0)
+    assert env.action_space.high.tolist() == [20.0, 20.0]
+    env.step(np.array([5.0, -30.0]))
+    env.step(np.array([1.0, 2.0]))
+    assert env.episode_result().torque[:2].tolist() == [[5.0, -20.0], [1.0, 2.0]]
+
+
+def test_observation_and_reward_follow_the_documented_definitions():
+    env = PathTrackingEnv(scenario=_paper(0.01), reward_weights=(2.0, 0.5, 1e-3))
+    obs0, _ = env.reset(seed=2)
+    obs1, r, *_ = env.step(np.zeros(2))
+    res = env.episode_result()
+    row = dict(zip(SIGNAL_COLUMNS, res.data[1], strict=True))
+    want = [row["e1"], row["e2"], row["e3"], row["u_d"] - row["u"], row["w_d"] - row["w"],
+            row["u"], row["w"], res.ref[1, 3], res.ref[1, 4], 1 / 10]  # fmt: skip
+    assert len(OBS_NAMES) == obs1.size and obs1.dtype == np.float32
+    np.testing.assert_allclose(obs1, np.float32(want), rtol=1e-6, atol=1e-12)
+    tau = res.data[0, SIGNAL_COLUMNS.index("tau_r") :][:2]
+    pe2 = row["e1"] ** 2 + row["e2"] ** 2
+    ve2 = (row["u_d"] - row["u"]) ** 2 + (row["w_d"] - row["w"]) ** 2
+    expect = -1e-3 * (2.0 * pe2 + 0.5 * ve2 + 1e-3 * (tau[0] ** 2 + tau[1] ** 2))
+    assert r == pytest.approx(expect, rel=1e-12)
+    assert obs0[-1] == 0.0
+
+
+def test_reset_draws_the_sweep_values_and_same_seed_same_episode():
+    env = PathTrackingEnv(scenario=_paper(0.02), action="torque")
+    _, info = env.reset(seed=11)
+    sc = st.builtin_scenario("paper")
+    assert info["drawn"] == draw_values(sc.sweep, info["episode_seed"], 0)
+    assert env.episode_scenario.uncertainty.m_c == info["drawn"]["uncertainty.m_c"]
+    a = _run_zero(env, seed=11)
+    b = _run_zero(env, seed=11)
+    c = _run_zero(env, seed=12)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset():
+    sc, N, steps = _paper(0.05), 4, 120  # episodes of 50 steps: two autoresets
+    venv = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="torque")
+    obs, info = venv.reset(seed=100)
+    rng = np.random.default_rng(0)
+    acts = rng.uniform(-20, 20, (steps, N, 2))
+    V = {"obs": [obs], "r": [], "te": [], "tr": []}
+    metrics = []
+    for k in range(steps):
+        obs, r, te, tr, info = venv.step(acts[k])
+        for key, v in zip(("obs", "r", "te", "tr"), (obs, r, te, tr), strict=True):
+            V[key].append(v)
+        if "metrics" in info:
+            metrics.append((k, info["metrics"], info["_metrics"]))
+    assert [k for k, _, _ in metrics] == [49, 100]
+    for i in range(N):
+        env = PathTrackingEnv(scenario=sc, action="torque")
+        o, _ = env.reset(seed=100 + i)
+        obs_i, r_i, ended = [o], [], []
+        restart = False
+        for k in range(steps):
+            if restart:  # next-step autoreset: reward 0, not done
+                o, _ = env.reset()
+                r, te, tr = 0.0, False, False
+            else:
+                o, r, te, tr, inf = env.step(acts[k, i])
+                if te or tr:
+                    ended.append(inf["metrics"])
+            restart = te or tr
+            obs_i.append(o)
+            r_i.append(r)
+        np.testing.assert_array_equal(np.array(obs_i), np.array(V["obs"])[:, i])
+        np.testing.assert_array_equal(np.array(r_i), np.array(V["r"])[:, i])
+        for (_, m, mask), single in zip(metrics, ended, strict=True):
+            assert mask[i]
+            assert m[i]["status"] == single["status"]
+            for key in st.METRIC_KEYS:
+                assert m[i][key] == pytest.approx(single[key], rel=1e-12, abs=1e-14)
+
+
+def test_vector_env_spaces_autoreset_and_seeding():
+    venv = gym.make_vec(
+        ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", scenario=_paper(0.01)
+    )
+    assert isinstance(venv.unwrapped, PathTrackingVectorEnv)
+    assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.NEXT_STEP
+    assert venv.single_observation_space.shape == (len(OBS_NAMES),)
+    assert venv.action_space.shape == (3, 2)
+    obs, info = venv.reset(seed=[7, 8, 9])
+    assert venv.observation_space.contains(obs)
+    obs2, _ = venv.reset(seed=7)
+    np.testing.assert_array_equal(obs, obs2)
+    for _ in range(10):
+        obs, r, te, tr, info = venv.step(venv.action_space.sample())
+        assert venv.observation_space.contains(obs) and r.shape == (3,)
+    assert tr.all() and not te.any() and info["_metrics"].all()
+    assert [m["status"] for m in info["metrics"]] == ["ok"] * 3
+    obs, r, te, tr, info = venv.step(venv.action_space.sample())  # the autoreset step
+    assert (r == 0).all() and not te.any() and not tr.any()
+    assert info["_episode_seed"].all() and (obs[:, -1] == 0).all()
+
+
+def test_render_draws_an_rgb_frame():
+    env = PathTrackingEnv(scenario=_paper(0.01), render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(np.zeros(2))
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"scenario": "nosuch"}, "scenario: "),
+        ({"action": "force"}, "action: must be one of ('torque', 'residual'), got 'force'"),
+        ({"controller": "pid"}, "controller: unknown 'pid' (known: "),
+        ({"controller": "kinematic"}, "controller: the kinematic-only bound takes no torques"),
+        ({"reward_weights": (1.0, 2.0)}, "reward_weights: expected 3 finite numbers >= 0"),
+        ({"torque_bound": -1.0}, "torque_bound: must be a finite number > 0, got -1.0"),
+        ({"render_mode": "human"}, "render_mode: must be None or 'rgb_array', got 'human'"),
+    ],
+)
+def test_bad_arguments_name_the_argument(kwargs, message):
+    with pytest.raises(ValueError) as err:
+        PathTrackingEnv(**kwargs)
+    assert str(err.value).startswith(message)
+
+
+@pytest.mark.parametrize("num_envs", [0, -3, 2.5, True])
+def test_bad_num_envs(num_envs):
+    with pytest.raises(ValueError, match=r"^num_envs: must be an integer >= 1, got"):
+        PathTrackingVectorEnv(num_envs=num_envs, scenario=_paper(0.01))
+
+
+def test_a_drawn_time_grid_is_refused():
+    sc = st.builtin_scenario("paper")
+    vary = {**sc.model_dump()["sweep"]["vary"], "final_time": {"dist": "choice", "values": [1.0]}}
+    bad = sc.with_changes(sweep={"vary": vary})
+    with pytest.raises(ValueError, match=r"^scenario: sweep.vary.final_time: the episodes"):
+        PathTrackingEnv(scenario=bad)
+
+
+def _python(code: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": SRC, "MPLBACKEND": "Agg"}
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+    )
+
+
+def test_make_by_module_id_without_importing_smctrack_first():
+    out = _python(
+        "import gymnasium, sys\n"
+        "assert 'smctrack' not in sys.modules\n"
+        "env = gymnasium.make('smctrack.envs:smctrack/PathTracking-v0')\n"
+        "print(type(env.unwrapped).__name__)\n"
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "PathTrackingEnv"
+
+
+def test_without_the_extra_one_line_names_smctrack_gym():
+    out = _python("import sys; sys.modules['gymnasium'] = None\nimport smctrack.envs\n")
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert last == "ImportError: smctrack.envs needs gymnasium: pip install 'smctrack[gym]'"
