@@ -128,20 +128,19 @@ def _robot_period(
     return X, cs, acc, kn, status, rec
 
 
-@njit(cache=True, error_model="numpy", parallel=True)
-def _step_all(
-    action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kp, kind, g,
-    pulses, frame, n_sub, tau_max, state_bound, motor,
+@njit(cache=True, error_model="numpy", nogil=True)
+def _step_robots(
+    lo, hi, action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kp, kind,
+    g, pulses, frame, n_sub, tau_max, state_bound, motor,
     X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
 ):  # fmt: skip
-    """Start (``start[i]``) or step every robot by one control period (arrays of
+    """Start (``start[i]``) or step robots lo..hi-1 by one control period (arrays of
     :class:`RobotBatch`); writes ``obs``, ``reward``, ``status``, the finished robots' metric
     rows into ``res`` and, when ``record`` has rows, robot 0's applied rows into it."""
-    N = x0.shape[0]
     n = t.shape[0]
     dur = t[n - 1] - t[0]
     w_pos, w_vel, w_tau, penalty = weights[0], weights[1], weights[2], weights[3]
-    for i in prange(N):
+    for i in range(lo, hi):
         k = k_of[i]
         nz_all = noise[i] if noise.shape[0] > 1 else noise[0]
         Xi, csi, acci, kn, st, rec = _robot_period(
@@ -186,6 +185,26 @@ def _step_all(
             )
         if st == FINISHED:
             _finish(acci, dur, False, t[n - 1], n, res[i])
+
+
+#: robots per task of the parallel step; a batch of at most this many runs on the calling thread
+BLOCK = 64
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def _step_blocks(
+    action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kp, kind, g,
+    pulses, frame, n_sub, tau_max, state_bound, motor,
+    X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
+):  # fmt: skip
+    """:func:`_step_robots` of all robots, blocks of :data:`BLOCK` spread over the threads."""
+    N = x0.shape[0]
+    for b in prange((N + BLOCK - 1) // BLOCK):
+        _step_robots(
+            b * BLOCK, min(N, (b + 1) * BLOCK), action, start, residual, weights, t, ref, ref_of,
+            noise, x0, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
+            motor, X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
+        )  # fmt: skip
 
 
 @_J
@@ -243,7 +262,10 @@ class RobotBatch:
         """Start the robots where ``start`` (bool (N,)) is set, step the others with
         ``action`` (N, 2) [N m]: one compiled call."""
         s, p = self.shared, self.params
-        _step_all(
+        N = action.shape[0]
+        head = (0, N) if N <= BLOCK else ()
+        (_step_robots if N <= BLOCK else _step_blocks)(
+            *head,
             action, start, self.residual, self.weights, s["t"], self.ref, self.ref_of,
             p["noise"], p["x0"], p["truep"], p["nomp"], p["kp"], s["kind"], p["g"], p["pulses"],
             s["frame"], s["n_sub"], p["tau_max"], s["state_bound"], p["motor"],

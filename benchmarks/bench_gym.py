@@ -1,0 +1,123 @@
+"""Env-steps/s of the Gymnasium vector env (one compiled call per step for all N robots) beside
+Gymnasium's ``SyncVectorEnv`` of the single env at the same N, in the same run, interleaved.
+
+    python benchmarks/bench_gym.py [--quick] [--json FILE]
+
+The paper scenario (with its [sweep.vary] draws) shortened to ``--final-time`` seconds (default
+1 s: the SyncVectorEnv of 4,096 single envs keeps 4,096 signal records), ``residual`` action at
+zero.  At each N the two are timed in alternating rounds; no timed window crosses an episode end
+(the reset cost is printed apart, per robot).  The host-speed index of benchmarks/bench.py (the
+plain Python path's ns per step of a short paper run) is measured in every round.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="N = 1, 64 only, fewer rounds")
+    ap.add_argument("--final-time", type=float, default=1.0, help="episode length [s]")
+    ap.add_argument("--json", type=Path, default=None, help="also write every figure to FILE")
+    args = ap.parse_args()
+
+    import gymnasium as gym
+    import numba
+
+    import smctrack as st
+    from smctrack.envs import PathTrackingEnv, PathTrackingVectorEnv
+
+    sizes = (1, 64) if args.quick else (1, 64, 1024, 4096)
+    rounds = 3 if args.quick else 5
+    fig: dict = {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "smctrack": st.__version__,
+        "gymnasium": gym.__version__,
+        "numba": numba.__version__,
+        "cores": os.cpu_count(),
+        "threads": numba.get_num_threads(),
+        "final_time": args.final_time,
+        "rounds": rounds,
+        "sizes": {},
+    }
+    print(
+        f"smctrack {st.__version__}, gymnasium {gym.__version__}, numba {numba.__version__}, "
+        f"{os.cpu_count()} cores, {numba.get_num_threads()} numba threads, {fig['date']}"
+    )
+    sc = st.builtin_scenario("paper").with_changes(final_time=args.final_time)
+    n_steps = round(args.final_time / sc.control.period)
+
+    s_idx = st.Setup(**{**sc.setups(["tntsm"])[0].__dict__, "final_time": 0.2})
+    st.simulate(s_idx, backend="python")
+    index_ns: list[float] = []
+
+    def host_index():
+        t0 = time.perf_counter()
+        st.simulate(s_idx, backend="python")
+        index_ns.append((time.perf_counter() - t0) / 200 * 1e9)
+
+    def timed(env, calls: int, N: int) -> float:
+        a = np.zeros((N, 2))
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            env.step(a)
+        return N * calls / (time.perf_counter() - t0)
+
+    print(f"\nenv-steps/s, paper scenario ({args.final_time:g} s episodes), residual at zero")
+    for N in sizes:
+        t0 = time.perf_counter()
+        vec = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="residual")
+        vec.reset(seed=0)
+        t_vec_reset = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sync = gym.vector.SyncVectorEnv(
+            [lambda: PathTrackingEnv(scenario=sc, action="residual") for _ in range(N)]
+        )
+        sync.reset(seed=0)
+        t_sync_reset = time.perf_counter() - t0
+        calls_vec = min(150, (n_steps - 20) // rounds)
+        calls_sync = max(2, min(calls_vec, 4000 // N))
+        timed(vec, 10, N)  # warm up (compiled code, caches)
+        timed(sync, 2, N)
+        v, s = [], []
+        for _ in range(rounds):
+            v.append(timed(vec, calls_vec, N))
+            s.append(timed(sync, calls_sync, N))
+            host_index()
+        ratio = [a / b for a, b in zip(v, s, strict=True)]
+        row = {
+            "vector": {"max": max(v), "median": statistics.median(v)},
+            "sync": {"max": max(s), "median": statistics.median(s)},
+            "ratio": {"max": max(ratio), "median": statistics.median(ratio)},
+            "vector_reset_ms_per_robot": t_vec_reset / N * 1e3,
+            "sync_make_and_reset_ms_per_env": t_sync_reset / N * 1e3,
+        }
+        fig["sizes"][N] = row
+        print(
+            f"  N = {N:5d}: vector {row['vector']['max']:.3g} / {row['vector']['median']:.3g}, "
+            f"SyncVectorEnv {row['sync']['max']:.3g} / {row['sync']['median']:.3g} (best / "
+            f"median): {row['ratio']['median']:.0f}x (median of the rounds' ratios); "
+            f"reset {row['vector_reset_ms_per_robot']:.2f} ms per robot"
+        )
+        sync.close()
+        del sync, vec
+    fig["host_index_ns_per_step"] = {"min": min(index_ns), "median": statistics.median(index_ns)}
+    print(
+        f"host-speed index: min {min(index_ns):.0f} / median {statistics.median(index_ns):.0f} "
+        "ns per step (plain Python path, as benchmarks/bench.py)"
+    )
+    if args.json:
+        args.json.write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main()
