@@ -65,7 +65,7 @@ class EnvConfig:
     scenario: Scenario | str = "paper"
     action: str = "residual"
     controller: str = "tntsm"
-    reward_weights: tuple[float, ...] = (1.0, 0.1, 1e-4)
+    reward_weights: tuple[float, ...] = (1.0, 0.1, 1e-6)
     torque_bound: float | None = None
     divergence_penalty: float = 100.0
 
@@ -244,7 +244,12 @@ class PathTrackingEnv(gym.Env):
         self._ref = self.config.load(self._batch, 0, setup)
         self._batch.step(np.zeros((1, 2)), np.ones(1, dtype=bool))
         self._done = False
-        info = {"t": float(self._t[0]), "episode_seed": episode_seed, "drawn": values}
+        info = {
+            "t": float(self._t[0]),
+            "state": self._batch.X[0, :5].copy(),
+            "episode_seed": episode_seed,
+            "drawn": values,
+        }
         return self._batch.obs[0].copy(), info
 
     def step(self, action):
