@@ -25,7 +25,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..controller import _init_cstate
-from ..robot import _t6, _t8, _t16, _trobot, _wheel_speeds
+from ..robot import _wheel_speeds
 from ..simulate import (
     ACC0,
     BATCH_COLUMNS,
@@ -36,10 +36,8 @@ from ..simulate import (
     _diverged,
     _finish,
     _motor_voltage,
-    _noise_row,
     _period,
     _rk4_hold,
-    _row11,
     _sample,
     _weights,
 )
@@ -57,35 +55,88 @@ _J = njit(cache=True, error_model="numpy", forceinline=True)
 
 
 @_J
-def _tuple27(a):
+def _r27(a, i):
     return (
-        a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10], a[11], a[12], a[13],
-        a[14], a[15], a[16], a[17], a[18], a[19], a[20], a[21], a[22], a[23], a[24], a[25], a[26],
+        a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5], a[i, 6], a[i, 7], a[i, 8],
+        a[i, 9], a[i, 10], a[i, 11], a[i, 12], a[i, 13], a[i, 14], a[i, 15], a[i, 16],
+        a[i, 17], a[i, 18], a[i, 19], a[i, 20], a[i, 21], a[i, 22], a[i, 23], a[i, 24],
+        a[i, 25], a[i, 26],
     )  # fmt: skip
 
 
 @_J
+def _r6(a, i):
+    return (a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5])
+
+
+@_J
+def _r7(a, i):
+    return _r6(a, i) + (a[i, 6],)
+
+
+@_J
+def _r8(a, i):
+    return _r7(a, i) + (a[i, 7],)
+
+
+@_J
+def _r10(a, i):
+    return _r8(a, i) + (a[i, 8], a[i, 9])
+
+
+@_J
+def _r11(a, i):
+    return _r10(a, i) + (a[i, 10],)
+
+
+@_J
+def _r16(a, i):
+    return _r11(a, i) + (a[i, 11], a[i, 12], a[i, 13], a[i, 14], a[i, 15])
+
+
+@_J
+def _ref_row(ref, r, k):
+    return (
+        ref[r, k, 0], ref[r, k, 1], ref[r, k, 2], ref[r, k, 3], ref[r, k, 4], ref[r, k, 5],
+        ref[r, k, 6], ref[r, k, 7], ref[r, k, 8], ref[r, k, 9], ref[r, k, 10],
+    )  # fmt: skip
+
+
+@_J
+def _nz_row(noise, q, k):
+    if noise.shape[1] > 0:
+        return (noise[q, k, 0], noise[q, k, 1], noise[q, k, 2], noise[q, k, 3], noise[q, k, 4])
+    return (0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+@_J
+def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
+    """A row of SIGNAL_COLUMNS with the applied and commanded torques and the voltages set."""
+    return rec[:12] + (tr, tl) + rec[14:21] + (cmd_r, cmd_l) + rec[23:25] + (vr, vl)
+
+
+@_J
 def _robot_period(
-    start, k, a_r, a_l, residual, t, ref, nz_all, x0, truep, nomp, kp, kind, g, pulses, frame,
-    n_sub, tau_max, state_bound, motor, X, cs, acc, pend, hold,
+    start, k, a_r, a_l, residual, t, ref, r, noise, q, x0, tp, npar, kpt, kind, gt, pulses,
+    frame, n_sub, tau_max, state_bound, mt, X, cs, acc, pend, hold,
 ):  # fmt: skip
     """One robot: ``start`` an episode (sample 0) or step from pending sample ``k`` with action
-    (a_r, a_l) [N m].  ``pend`` (the pending sample's row of SIGNAL_COLUMNS, updated in place),
-    ``hold`` (its law torques and voltages) and the tuples X, cs, acc are the robot's state.
+    (a_r, a_l) [N m].  ``pend`` (the pending sample's row of SIGNAL_COLUMNS), ``hold`` (its law
+    torques and voltages), X, cs and acc are the robot's state (tuples); the parameters are
+    tuples too, the reference is row ``r`` of ``ref``, the noise row ``q`` of ``noise``.
 
-    Returns (X, cs, acc, k_next, status, rec) with ``rec`` the row of sample k as applied.
+    Returns (X, cs, acc, pend, hold, k_next, status, rec) with ``rec`` sample k as applied.
     The only function of this module that calls the kernel pieces of ``smctrack.simulate``.
     """
     n = t.shape[0]
-    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
     motor_on = mt[0] != 0.0
     status = RUNNING
+    rec = pend
     if start:
-        X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
+        X = x0
         cs = _init_cstate(kpt)
         acc = ACC0
         kn = 0
-        rec = _tuple27(pend)
     else:
         # 1. the action into sample k's torques
         cmd_r = a_r + (pend[21] if residual else 0.0)
@@ -94,38 +145,35 @@ def _robot_period(
         tl = min(tau_max, max(-tau_max, cmd_l))
         vr, vl = hold[2], hold[3]
         if motor_on:  # the current loop drives the new command; the wheels feel the currents
-            nz = _noise_row(nz_all, k)
+            nz = _nz_row(noise, q, k)
             om_r, om_l = _wheel_speeds(X[3] + nz[3], X[4] + nz[4], tp)
             vr = _motor_voltage(tr, X[5], om_r, mt)
             vl = _motor_voltage(tl, X[6], om_l, mt)
             tr, tl = pend[12], pend[13]
-        pend[12], pend[13], pend[21], pend[22], pend[25], pend[26] = tr, tl, cmd_r, cmd_l, vr, vl
-        rec = _tuple27(pend)
+        rec = _with_torques(pend, tr, tl, cmd_r, cmd_l, vr, vl)
         # 2. metrics of sample k, then the plant over [t_k, t_k+1]
         wt, hk = _weights(t, k)
-        acc = _accumulate(acc, pend, wt, hk, k, True, tau_max, motor_on, mt[6])
+        acc = _accumulate(acc, rec, wt, hk, k, True, tau_max, motor_on, mt[6])
         X = _rk4_hold(
             X, tr, tl, vr, vl, t[k], _period(t, k), n_sub, tp, pulses, frame, mt, kind == KINEMATIC
         )
         kn = k + 1
         if _diverged(X, state_bound):
-            return X, cs, acc, k, DIVERGED, rec
+            return X, cs, acc, pend, hold, k, DIVERGED, rec
     # 3. measure and control at sample kn (pending until the next action)
     d0, d1 = _disturbance_reduced(t[kn], pulses, frame, tp)
-    X, cs, nxt, tr, tl, vr, vl = _sample(
-        t[kn] - t[0], _period(t, kn), kn == 0, X, cs, _row11(ref, kn), _noise_row(nz_all, kn),
+    X, cs, pend, tr, tl, vr, vl = _sample(
+        t[kn] - t[0], _period(t, kn), kn == 0, X, cs, _ref_row(ref, r, kn), _nz_row(noise, q, kn),
         d0, d1, tp, npar, kpt, kind, gt, tau_max, mt, motor_on,
     )  # fmt: skip
-    for j in range(N_SIGNALS):
-        pend[j] = nxt[j]
-    hold[0], hold[1], hold[2], hold[3] = tr, tl, vr, vl
+    hold = (tr, tl, vr, vl)
     if kn + 1 == n:  # the grid's last sample: no torque is held after it
         if not residual:
-            pend[12] = pend[13] = pend[21] = pend[22] = 0.0
+            pend = _with_torques(pend, 0.0, 0.0, 0.0, 0.0, pend[25], pend[26])
         wt, hk = _weights(t, kn)
         acc = _accumulate(acc, pend, wt, hk, kn, False, tau_max, motor_on, mt[6])
         status = FINISHED
-    return X, cs, acc, kn, status, rec
+    return X, cs, acc, pend, hold, kn, status, rec
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -140,19 +188,27 @@ def _step_robots(
     n = t.shape[0]
     dur = t[n - 1] - t[0]
     w_pos, w_vel, w_tau, penalty = weights[0], weights[1], weights[2], weights[3]
+    per_noise = noise.shape[0] > 1
     for i in range(lo, hi):
         k = k_of[i]
-        nz_all = noise[i] if noise.shape[0] > 1 else noise[0]
-        Xi, csi, acci, kn, st, rec = _robot_period(
-            start[i], k, action[i, 0], action[i, 1], residual, t, ref[ref_of[i]], nz_all,
-            x0[i], truep[i], nomp[i], kp[i], kind, g[i], pulses[i], frame, n_sub, tau_max[i],
-            state_bound, motor[i], _t7(X[i]), _t7(cs[i]), _t11(acc[i]), pend[i], hold[i],
+        q = i if per_noise else 0
+        r = ref_of[i]
+        Xi, csi, acci, p, hd, kn, st, rec = _robot_period(
+            start[i], k, action[i, 0], action[i, 1], residual, t, ref, r, noise, q,
+            _r7(x0, i), _r10(truep, i), _r10(nomp, i), _r6(kp, i), kind, _r16(g, i), pulses[i],
+            frame, n_sub, tau_max[i], state_bound, _r8(motor, i),
+            _r7(X, i), _r7(cs, i), _r11(acc, i), _r27(pend, i), (hold[i, 0], hold[i, 1],
+            hold[i, 2], hold[i, 3]),
         )  # fmt: skip
         for j in range(7):
             X[i, j] = Xi[j]
             cs[i, j] = csi[j]
         for j in range(N_ACC):
             acc[i, j] = acci[j]
+        for j in range(N_SIGNALS):
+            pend[i, j] = p[j]
+        for j in range(4):
+            hold[i, j] = hd[j]
         k_of[i] = kn
         status[i] = st
         if i == 0 and record.shape[0] > 0:
@@ -161,19 +217,24 @@ def _step_robots(
                     record[k, j] = rec[j]
             if st == FINISHED:
                 for j in range(N_SIGNALS):
-                    record[kn, j] = pend[i, j]
+                    record[kn, j] = p[j]
         if st == DIVERGED:
             reward[i] = -penalty
             _finish(acci, dur, True, t[k], k + 1, res[i])
             continue
-        p = pend[i]
-        nz = _noise_row(nz_all, kn)
+        nz = _nz_row(noise, q, kn)
         mu, mw = p[3] + nz[3], p[4] + nz[4]
         eu, ew = p[8] - mu, p[9] - mw
-        ob = (p[5], p[6], p[7], eu, ew, mu, mw, ref[ref_of[i], kn, 3], ref[ref_of[i], kn, 4])
-        for j in range(N_OBS - 1):
-            obs[i, j] = ob[j]
-        obs[i, N_OBS - 1] = (t[kn] - t[0]) / dur
+        obs[i, 0] = p[5]
+        obs[i, 1] = p[6]
+        obs[i, 2] = p[7]
+        obs[i, 3] = eu
+        obs[i, 4] = ew
+        obs[i, 5] = mu
+        obs[i, 6] = mw
+        obs[i, 7] = ref[r, kn, 3]
+        obs[i, 8] = ref[r, kn, 4]
+        obs[i, 9] = (t[kn] - t[0]) / dur
         if start[i]:
             reward[i] = 0.0
         else:
@@ -205,16 +266,6 @@ def _step_blocks(
             noise, x0, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
             motor, X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
         )  # fmt: skip
-
-
-@_J
-def _t7(a):
-    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6])
-
-
-@_J
-def _t11(a):
-    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9], a[10])
 
 
 @dataclass
