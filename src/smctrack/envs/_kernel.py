@@ -313,13 +313,15 @@ class RobotBatch:
         """Start the robots where ``start`` (bool (N,)) is set, step the others with
         ``action`` (N, 2) [N m]: one compiled call."""
         s, p = self.shared, self.params
-        N = action.shape[0]
-        head = (0, N) if N <= BLOCK else ()
-        (_step_robots if N <= BLOCK else _step_blocks)(
-            *head,
+        args = (
             action, start, self.residual, self.weights, s["t"], self.ref, self.ref_of,
             p["noise"], p["x0"], p["truep"], p["nomp"], p["kp"], s["kind"], p["g"], p["pulses"],
             s["frame"], s["n_sub"], p["tau_max"], s["state_bound"], p["motor"],
             self.X, self.cs, self.acc, self.pend, self.hold, self.k, self.status, self.obs,
             self.reward, self.res, self.record,
         )  # fmt: skip
+        N = action.shape[0]
+        if N <= BLOCK:
+            _step_robots(0, N, *args)
+        else:
+            _step_blocks(*args)
