@@ -1,11 +1,12 @@
-"""Env-steps/s of the Gymnasium vector env (one compiled call per step for all N robots) beside
+"""Env-steps/s of the Gymnasium vector env (the compiled step kernel on arrays of N robots) beside
 Gymnasium's ``SyncVectorEnv`` of the single env at the same N, in the same run, interleaved.
 
     python benchmarks/bench_gym.py [--quick] [--json FILE]
 
 The paper scenario (with its [sweep.vary] draws) shortened to ``--final-time`` seconds (default
 1 s: the SyncVectorEnv of 4,096 single envs keeps 4,096 signal records), ``residual`` action at
-zero.  At each N the two are timed in alternating rounds; no timed window crosses an episode end
+zero.  At each N the vector env on all cores, the vector env on one thread and the
+SyncVectorEnv are timed in alternating rounds; no timed window crosses an episode end
 (the reset cost is printed apart, per robot).  The host-speed index of benchmarks/bench.py (the
 plain Python path's ns per step of a short paper run) is measured in every round.
 """
@@ -78,6 +79,8 @@ def main() -> None:
         vec = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="residual")
         vec.reset(seed=0)
         t_vec_reset = time.perf_counter() - t0
+        one = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="residual", threads=1)
+        one.reset(seed=0)
         t0 = time.perf_counter()
         sync = gym.vector.SyncVectorEnv(
             [lambda: PathTrackingEnv(scenario=sc, action="residual") for _ in range(N)]
@@ -87,15 +90,18 @@ def main() -> None:
         calls_vec = min(150, (n_steps - 20) // rounds)
         calls_sync = max(2, min(calls_vec, 4000 // N))
         timed(vec, 10, N)  # warm up (compiled code, caches)
+        timed(one, 10, N)
         timed(sync, 2, N)
-        v, s = [], []
+        v, v1, s = [], [], []
         for _ in range(rounds):
             v.append(timed(vec, calls_vec, N))
+            v1.append(timed(one, calls_vec, N))
             s.append(timed(sync, calls_sync, N))
             host_index()
         ratio = [a / b for a, b in zip(v, s, strict=True)]
         row = {
             "vector": {"max": max(v), "median": statistics.median(v)},
+            "vector_one_thread": {"max": max(v1), "median": statistics.median(v1)},
             "sync": {"max": max(s), "median": statistics.median(s)},
             "ratio": {"max": max(ratio), "median": statistics.median(ratio)},
             "vector_reset_ms_per_robot": t_vec_reset / N * 1e3,
@@ -103,13 +109,16 @@ def main() -> None:
         }
         fig["sizes"][N] = row
         print(
-            f"  N = {N:5d}: vector {row['vector']['max']:.3g} / {row['vector']['median']:.3g}, "
+            f"  N = {N:5d}: vector {row['vector']['max']:.3g} / {row['vector']['median']:.3g} "
+            f"(one thread {row['vector_one_thread']['max']:.3g} / "
+            f"{row['vector_one_thread']['median']:.3g}), "
             f"SyncVectorEnv {row['sync']['max']:.3g} / {row['sync']['median']:.3g} (best / "
             f"median): {row['ratio']['median']:.0f}x (median of the rounds' ratios); "
             f"reset {row['vector_reset_ms_per_robot']:.2f} ms per robot"
         )
-        sync.close()
-        del sync, vec
+        for env in (sync, vec, one):
+            env.close()
+        del sync, vec, one
     fig["host_index_ns_per_step"] = {"min": min(index_ns), "median": statistics.median(index_ns)}
     print(
         f"host-speed index: min {min(index_ns):.0f} / median {statistics.median(index_ns):.0f} "

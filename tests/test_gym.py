@@ -162,6 +162,21 @@ def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset
                 assert m[i][key] == pytest.approx(single[key], rel=1e-12, abs=1e-14)
 
 
+def test_vector_env_on_threads_equals_one_thread():
+    """200 robots: tasks of 64 spread over threads (the pool) give the same bits."""
+    sc = _paper(0.02)
+    envs = [PathTrackingVectorEnv(num_envs=200, scenario=sc, threads=t) for t in (1, 3)]
+    outs = [[e.reset(seed=4)[0]] for e in envs]
+    acts = np.random.default_rng(1).uniform(-5, 5, (25, 200, 2))
+    for a in acts:
+        for e, out in zip(envs, outs, strict=True):
+            out.append(np.column_stack([e.step(a)[0], e.unwrapped._batch.reward]))
+    for x, y in zip(*outs, strict=True):
+        np.testing.assert_array_equal(x, y)
+    for e in envs:
+        e.close()
+
+
 def test_vector_env_spaces_autoreset_and_seeding():
     venv = gym.make_vec(
         ENV_ID, num_envs=3, vectorization_mode="vector_entry_point", scenario=_paper(0.01)
@@ -214,6 +229,12 @@ def test_bad_arguments_name_the_argument(kwargs, message):
 def test_bad_num_envs(num_envs):
     with pytest.raises(ValueError, match=r"^num_envs: must be an integer >= 1, got"):
         PathTrackingVectorEnv(num_envs=num_envs, scenario=_paper(0.01))
+
+
+@pytest.mark.parametrize("threads", [0, 1.5])
+def test_bad_threads(threads):
+    with pytest.raises(ValueError, match=r"^threads: must be an integer >= 1 or None, got"):
+        PathTrackingVectorEnv(num_envs=2, threads=threads, scenario=_paper(0.01))
 
 
 def test_a_drawn_time_grid_is_refused():

@@ -19,10 +19,12 @@ is in :func:`_robot_period`: the physics, the laws and the metric definitions ar
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from ..controller import _init_cstate
 from ..robot import _wheel_speeds
@@ -248,24 +250,9 @@ def _step_robots(
             _finish(acci, dur, False, t[n - 1], n, res[i])
 
 
-#: robots per task of the parallel step; a batch of at most this many runs on the calling thread
+#: robots per task of a step spread over threads; a batch of at most this many runs on the
+#: calling thread
 BLOCK = 64
-
-
-@njit(cache=True, error_model="numpy", parallel=True)
-def _step_blocks(
-    action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kp, kind, g,
-    pulses, frame, n_sub, tau_max, state_bound, motor,
-    X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
-):  # fmt: skip
-    """:func:`_step_robots` of all robots, blocks of :data:`BLOCK` spread over the threads."""
-    N = x0.shape[0]
-    for b in prange((N + BLOCK - 1) // BLOCK):
-        _step_robots(
-            b * BLOCK, min(N, (b + 1) * BLOCK), action, start, residual, weights, t, ref, ref_of,
-            noise, x0, truep, nomp, kp, kind, g, pulses, frame, n_sub, tau_max, state_bound,
-            motor, X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
-        )  # fmt: skip
 
 
 @dataclass
@@ -285,6 +272,8 @@ class RobotBatch:
     residual: bool
     weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty
     record: np.ndarray  # (n, N_SIGNALS) rows of robot 0, or (0, N_SIGNALS)
+    threads: int = field(default_factory=lambda: len(os.sched_getaffinity(0)))
+    _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
     X: np.ndarray = field(init=False)
     cs: np.ndarray = field(init=False)
     acc: np.ndarray = field(init=False)
@@ -321,7 +310,27 @@ class RobotBatch:
             self.reward, self.res, self.record,
         )  # fmt: skip
         N = action.shape[0]
-        if N <= BLOCK:
+        if N <= BLOCK or self.threads <= 1:
             _step_robots(0, N, *args)
-        else:
-            _step_blocks(*args)
+            return
+        # tasks taken from a shared iterator by the calling thread and the pool's threads: a
+        # thread that the OS holds back (the cores are shared) delays at most one task
+        size = max(BLOCK, -(-N // (4 * self.threads)))
+        tasks = iter(range(0, N, size))
+
+        def work():
+            for lo in tasks:
+                _step_robots(lo, min(N, lo + size), *args)
+
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads - 1)
+        helpers = [self._pool.submit(work) for _ in range(self.threads - 1)]
+        work()
+        for f in helpers:
+            f.result()
+
+    def close(self) -> None:
+        """Stop the helper threads (a later step starts them again)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None

@@ -21,7 +21,8 @@ __all__ = ["PathTrackingVectorEnv"]
 
 
 class PathTrackingVectorEnv(VectorEnv):
-    """``num_envs`` robots of a scenario (arguments of :class:`~smctrack.envs.EnvConfig`).
+    """``num_envs`` robots of a scenario (arguments of :class:`~smctrack.envs.EnvConfig`);
+    ``threads``: cores a step uses (default all; batches of at most 64 robots use one).
 
     ``info`` of a step: ``t`` (N,) [s]; where an episode ended, ``metrics`` (an object array:
     the dict of :func:`smctrack.simulate_batch` for that robot, None elsewhere) with its mask
@@ -30,9 +31,19 @@ class PathTrackingVectorEnv(VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        render_mode: str | None = None,
+        threads: int | None = None,
+        **kwargs,
+    ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
             raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
+        if threads is not None and (
+            isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1
+        ):
+            raise ValueError(f"threads: must be an integer >= 1 or None, got {threads!r}")
         if render_mode is not None:
             raise ValueError(f"render_mode: the vector env does not render, got {render_mode!r}")
         self.config = EnvConfig(**kwargs)
@@ -42,6 +53,8 @@ class PathTrackingVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._batch = self.config.batch(self.num_envs, record=False)
+        if threads is not None:
+            self._batch.threads = int(threads)
         self._t = self._batch.shared["t"]
         self._rngs: list[np.random.Generator] = []
         self._restart = np.zeros(self.num_envs, dtype=bool)
@@ -73,6 +86,9 @@ class PathTrackingVectorEnv(VectorEnv):
         self._restart[:] = False
         info = {"t": np.full(N, self._t[0]), "episode_seed": self._seeds.copy()}
         return self._batch.obs.copy(), info
+
+    def close_extras(self, **kwargs):
+        self._batch.close()
 
     def step(self, actions):
         if not self._rngs:
