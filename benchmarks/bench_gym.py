@@ -73,6 +73,37 @@ def main() -> None:
             env.step(a)
         return N * calls / (time.perf_counter() - t0)
 
+    warm = PathTrackingVectorEnv(num_envs=2, scenario=sc, action="residual")
+    warm.reset(seed=0)  # compile or load the kernels before anything is timed
+    warm.step(np.zeros((2, 2)))
+
+    # CPU time per robot-step on one thread (thread_time: what other processes on the host do
+    # not change much): the env's step kernel and the SoA batch kernel of whole runs
+    from smctrack.batch import batch_arrays, run_batch_arrays
+
+    one = PathTrackingVectorEnv(num_envs=1024, scenario=sc, action="residual", threads=1)
+    one.reset(seed=0)
+    arrays = batch_arrays([one.config.setup_of(sc)] * 256)
+    run_batch_arrays(arrays, "soa", threads=1)
+    env_ns, soa_ns = [], []
+    for _ in range(rounds):
+        t0 = time.thread_time()
+        timed(one, 100, 1024)
+        env_ns.append((time.thread_time() - t0) / (100 * 1024) * 1e9)
+        t0 = time.thread_time()
+        run_batch_arrays(arrays, "soa", threads=1)
+        soa_ns.append((time.thread_time() - t0) / (256 * n_steps) * 1e9)
+    one.close()
+    fig["cpu_ns_per_robot_step"] = {
+        "env_step_kernel": {"min": min(env_ns), "median": statistics.median(env_ns)},
+        "soa_batch_kernel": {"min": min(soa_ns), "median": statistics.median(soa_ns)},
+    }
+    print(
+        f"CPU per robot-step, one thread: env step kernel {min(env_ns):.0f} / "
+        f"{statistics.median(env_ns):.0f} ns, SoA batch kernel (whole runs) {min(soa_ns):.0f} / "
+        f"{statistics.median(soa_ns):.0f} ns (min / median)"
+    )
+
     print(f"\nenv-steps/s, paper scenario ({args.final_time:g} s episodes), residual at zero")
     for N in sizes:
         t0 = time.perf_counter()
