@@ -1,4 +1,4 @@
-"""One control period of N robots in one compiled call (the step of the Gymnasium envs).
+"""One control period of N robots, compiled (the step of the Gymnasium envs).
 
 ``smctrack.soa`` runs whole simulations; an environment needs the loop cut open at the control
 samples, with the action mixed into the torques between the controller and the plant.  The state
@@ -120,12 +120,13 @@ def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
 @_J
 def _robot_period(
     start, k, a_r, a_l, residual, t, ref, r, noise, q, x0, tp, npar, kpt, kind, gt, pulses,
-    frame, n_sub, tau_max, state_bound, mt, X, cs, acc, pend, hold,
+    frame, n_sub, tau_max, state_bound, mt, X, cs, acc, pend, hold, res, i,
 ):  # fmt: skip
     """One robot: ``start`` an episode (sample 0) or step from pending sample ``k`` with action
     (a_r, a_l) [N m].  ``pend`` (the pending sample's row of SIGNAL_COLUMNS), ``hold`` (its law
     torques and voltages), X, cs and acc are the robot's state (tuples); the parameters are
-    tuples too, the reference is row ``r`` of ``ref``, the noise row ``q`` of ``noise``.
+    tuples too, the reference is row ``r`` of ``ref``, the noise row ``q`` of ``noise``.  An
+    episode that ends writes its metric row (BATCH_COLUMNS) into ``res[i]``.
 
     Returns (X, cs, acc, pend, hold, k_next, status, rec) with ``rec`` sample k as applied.
     The only function of this module that calls the kernel pieces of ``smctrack.simulate``.
@@ -161,6 +162,7 @@ def _robot_period(
         )
         kn = k + 1
         if _diverged(X, state_bound):
+            _finish(acc, t[n - 1] - t[0], True, t[k], k + 1, res[i])
             return X, cs, acc, pend, hold, k, DIVERGED, rec
     # 3. measure and control at sample kn (pending until the next action)
     d0, d1 = _disturbance_reduced(t[kn], pulses, frame, tp)
@@ -174,6 +176,7 @@ def _robot_period(
             pend = _with_torques(pend, 0.0, 0.0, 0.0, 0.0, pend[25], pend[26])
         wt, hk = _weights(t, kn)
         acc = _accumulate(acc, pend, wt, hk, kn, False, tau_max, motor_on, mt[6])
+        _finish(acc, t[n - 1] - t[0], False, t[n - 1], n, res[i])
         status = FINISHED
     return X, cs, acc, pend, hold, kn, status, rec
 
@@ -200,7 +203,7 @@ def _step_robots(
             _r7(x0, i), _r10(truep, i), _r10(nomp, i), _r6(kp, i), kind, _r16(g, i), pulses[i],
             frame, n_sub, tau_max[i], state_bound, _r8(motor, i),
             _r7(X, i), _r7(cs, i), _r11(acc, i), _r27(pend, i), (hold[i, 0], hold[i, 1],
-            hold[i, 2], hold[i, 3]),
+            hold[i, 2], hold[i, 3]), res, i,
         )  # fmt: skip
         for j in range(7):
             X[i, j] = Xi[j]
@@ -222,7 +225,6 @@ def _step_robots(
                     record[kn, j] = p[j]
         if st == DIVERGED:
             reward[i] = -penalty
-            _finish(acci, dur, True, t[k], k + 1, res[i])
             continue
         nz = _nz_row(noise, q, kn)
         mu, mw = p[3] + nz[3], p[4] + nz[4]
@@ -246,8 +248,6 @@ def _step_robots(
                 + w_vel * (eu * eu + ew * ew)
                 + w_tau * (rec[12] * rec[12] + rec[13] * rec[13])
             )
-        if st == FINISHED:
-            _finish(acci, dur, False, t[n - 1], n, res[i])
 
 
 #: robots per task of a step spread over threads; a batch of at most this many runs on the
