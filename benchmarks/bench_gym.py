@@ -79,7 +79,7 @@ def main() -> None:
 
     # CPU time per robot-step on one thread (thread_time: what other processes on the host do
     # not change much): the env's step kernel and the SoA batch kernel of whole runs
-    from smctrack.batch import batch_arrays, run_batch_arrays
+    from smctrack.engine.batch import batch_arrays, run_batch_arrays
 
     one = PathTrackingVectorEnv(num_envs=1024, scenario=sc, action="residual", threads=1)
     one.reset(seed=0)

@@ -26,8 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from ..controller import _init_cstate
-from ..robot import _wheel_speeds
+from ..control.controller import _init_cstate
+from ..control.smc import KINEMATIC
+from ..model.robot import _wheel_speeds
 from ..simulate import (
     ACC0,
     BATCH_COLUMNS,
@@ -43,7 +44,6 @@ from ..simulate import (
     _sample,
     _weights,
 )
-from ..smc import KINEMATIC
 
 #: observation vector (:data:`OBS_NAMES`), see docs/gym.md
 OBS_NAMES = ("e1", "e2", "e3", "e_u", "e_w", "u", "w", "u_r", "w_r", "phase")

@@ -16,12 +16,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..batch import batch_arrays
+from ..control.smc import CONTROLLERS, KINEMATIC, LawParams
+from ..engine.batch import batch_arrays
 from ..metrics import compute_metrics
 from ..result import STATUS, Result
-from ..scenario import Scenario
 from ..simulate import N_SIGNALS, Setup
-from ..smc import CONTROLLERS, KINEMATIC, LawParams
+from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
 from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch
 
@@ -43,7 +43,7 @@ def _resolve(scenario) -> Scenario:
             f"scenario: expected a built-in name, a TOML file or a Scenario, "
             f"got {type(scenario).__name__}"
         )
-    from ..study import resolve_scenario
+    from ..studies.reproduce import resolve_scenario
 
     try:
         return resolve_scenario(scenario)
@@ -304,7 +304,7 @@ class PathTrackingEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from ..animate import _Scene, geometry_of
+        from ..output.animate import _Scene, geometry_of
 
         r = self.episode_result()
         assert self.episode_setup is not None

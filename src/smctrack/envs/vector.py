@@ -13,7 +13,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from ..batch import rows_to_metrics
+from ..engine.batch import rows_to_metrics
 from ._kernel import DIVERGED, FINISHED, RUNNING
 from .tracking import EnvConfig
 
