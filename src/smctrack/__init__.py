@@ -14,7 +14,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
 from .actuation import MotorParams, NoiseParams
-from .api import CompareResult, SweepResult, compare, sweep
+from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
 from .batch import simulate_batch
 from .claims import evaluate_claims
 from .controller import TrackingController
@@ -102,6 +102,8 @@ __all__ = [
     "check_reproducible",
     "compare",
     "sweep",
+    "tune",
+    "TuneResult",
     "CompareResult",
     "SweepResult",
 ]

@@ -16,7 +16,7 @@ from pathlib import Path
 from .metrics import METRIC_KEYS
 from .scenario import Scenario
 
-__all__ = ["CompareResult", "SweepResult", "compare", "sweep"]
+__all__ = ["CompareResult", "SweepResult", "TuneResult", "compare", "sweep", "tune"]
 
 
 def _pandas():
@@ -177,3 +177,81 @@ def sweep(
     ]
     table = pd.DataFrame(stats, columns=["controller", "metric", "mean", "p5", "p50", "p95"])
     return SweepResult(frame=pd.DataFrame(rows), summary=table, out=out)
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    """What :func:`tune` returns: the tuned ``scenario`` (best.toml), the ``trials`` of each
+    controller (one DataFrame, column ``controller``), the summary document (``doc``, as
+    ``tune.json``) and the folder (``out``, None when nothing was kept)."""
+
+    scenario: Scenario
+    trials: object
+    doc: dict
+    out: Path | None
+
+
+def tune(
+    scenario,
+    controller: str | list[str] | None = None,
+    trials: int = 100,
+    out=None,
+    draws: int | None = None,
+    seed: int | None = None,
+    sampler: str = "tpe",
+    storage: str | None = None,
+    resume: bool = False,
+    workers: int = 1,
+    all: bool = False,  # noqa: A002 - the CLI's --all
+    figures: bool | None = None,
+    overwrite: bool = False,
+) -> TuneResult:
+    """Tune the gains of ``controller`` (a label or several; ``all=True``: every controller,
+    then ``compare`` on the tuned gains) as ``smctrack tune`` does (docs/tuning.md).
+
+    Without ``out`` the study goes through a temporary folder removed before returning
+    (``figures`` default: only with ``out``).  Needs the ``tune`` and ``pandas`` extras.
+
+    Examples:
+        >>> import smctrack as st
+        >>> res = st.tune("paper", "tntsm", trials=50, draws=16)   # doctest: +SKIP
+        >>> res.scenario.controllers["tntsm"]                        # doctest: +SKIP
+    """
+    from .scenario import load_scenario
+    from .studies.tune import run_tune, tunable_labels
+
+    pd = _pandas()
+    sc = _scenario(scenario)
+    if all:
+        labels = tunable_labels(sc)
+    elif controller is None:
+        raise ValueError("controller: name the controller to tune (or all=True)")
+    else:
+        labels = [controller] if isinstance(controller, str) else list(controller)
+    kw = dict(
+        draws=draws,
+        seed=seed,
+        sampler=sampler,
+        storage=storage,
+        resume=resume,
+        workers=workers,
+        overwrite=overwrite,
+        compare=all,
+    )
+
+    def run_into(folder: Path):
+        doc = run_tune(sc, folder, labels, trials, figures=bool(figures), **kw)
+        subs = {lab: folder if len(labels) == 1 else folder / lab for lab in labels}
+        frame = pd.concat(
+            [pd.read_csv(subs[lab] / "trials.csv").assign(controller=lab) for lab in labels],
+            ignore_index=True,
+        )
+        return doc, frame, load_scenario(folder / "best.toml")
+
+    if out is None:
+        with tempfile.TemporaryDirectory(prefix="smctrack-tune-") as tmp:
+            doc, frame, best = run_into(Path(tmp) / "tune")
+        return TuneResult(best, frame, doc, None)
+    figures = True if figures is None else figures
+    doc, frame, best = run_into(Path(out))
+    return TuneResult(best, frame, doc, Path(out))

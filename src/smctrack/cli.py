@@ -184,6 +184,8 @@ def _interrupt_note(chain: list[BaseException]) -> str:
     for e in chain:
         if isinstance(e, SweepInterrupted):
             return f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to finish"
+    if any(getattr(e, "tune_interrupted", False) for e in chain):
+        return "every finished trial is in the study; rerun with --resume to continue"
     return "the output folder is marked INCOMPLETE; rerun the command to complete it"
 
 
@@ -664,6 +666,107 @@ def sweep(
             )
         )
     _parquet_note("runs.parquet")
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@main.command(short_help="Tune a controller's gains on Monte-Carlo draws (Optuna).")
+@click.argument("scenario")
+@click.option("--controller", "controllers", multiple=True, help="label to tune (repeatable)")
+@click.option("--all", "all_", is_flag=True, help="tune every controller, then compare them")
+@click.option("--trials", type=click.IntRange(1, 1_000_000), required=True, help="trials in all")
+@_out_dir_option
+@click.option(
+    "--draws", type=click.IntRange(1, 100_000), default=None, help="K (default: tune.draws)"
+)
+@click.option("--seed", type=click.IntRange(0), default=None, help="default: tune.seed")
+@click.option(
+    "--sampler", type=click.Choice(["tpe", "cmaes", "random"]), default="tpe", show_default=True
+)
+@click.option("--storage", default=None, help="Optuna RDB URL (default: sqlite OUT/study.db)")
+@click.option("--resume", is_flag=True, help="continue the study in --out (or --storage)")
+@click.option(
+    "--workers",
+    type=click.IntRange(1, 256),
+    default=1,
+    show_default=True,
+    help="trials evaluated in parallel (threads) on the one study",
+)
+@click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
+@_overwrite_option
+@_guard
+def tune(
+    scenario,
+    controllers,
+    all_,
+    trials,
+    out_dir,
+    draws,
+    seed,
+    sampler,
+    storage,
+    resume,
+    workers,
+    figures,
+    overwrite,
+):
+    """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
+    --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
+    risk measure.  best.toml, trials.csv, validation.md, figures and study.db in --out.
+
+    \b
+    Examples:
+      smctrack tune paper --controller tntsm --trials 200 --out out/tune
+      smctrack tune paper --controller tntsm --trials 400 --out out/tune --resume
+      smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
+    """
+    from .studies.tune import run_tune, tunable_labels
+    from .study import resolve_scenario
+
+    sc = resolve_scenario(scenario)
+    if all_ and controllers:
+        raise ValueError("--all: give either --all or --controller, not both")
+    if not all_ and not controllers:
+        raise ValueError("--controller: missing; name the controller to tune (or --all)")
+    labels = tunable_labels(sc) if all_ else list(dict.fromkeys(controllers))
+    con = _console()
+    _compile_notice(con, sc, batch=True)
+    t0 = time.perf_counter()
+    last = {}
+
+    def progress(label, done, total):
+        if done != last.get(label):
+            last[label] = done
+            if done == total or done % max(1, total // 10) == 0:
+                con.print(f"[dim]{label}: {done}/{total} trials[/dim]")
+
+    try:
+        doc = run_tune(
+            sc,
+            out_dir,
+            labels,
+            trials,
+            draws=draws,
+            seed=seed,
+            sampler=sampler,
+            storage=storage,
+            resume=resume,
+            workers=workers,
+            overwrite=overwrite,
+            figures=figures,
+            compare=all_,
+            progress=progress,
+        )
+    except KeyboardInterrupt as exc:
+        exc.tune_interrupted = True  # type: ignore[attr-defined]
+        raise
+    for label, d in doc["controllers"].items():
+        v = d["validation"]
+        click.echo(
+            f"{label}: best trial {d['best_trials'][0]}; held-out "
+            f"{', '.join(f'{x:.4g}' for x in v['tuned'][0]['values'])} (untuned "
+            f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])})"
+        )
+    _parquet_note("trials.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 
 

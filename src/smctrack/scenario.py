@@ -51,6 +51,7 @@ from .smc import (
     _SMCParams,
 )
 from .studies.sweep import SweepSpec
+from .studies.tune import TuneSpec, tune_problems
 
 if TYPE_CHECKING:
     from pydantic_core import ErrorDetails
@@ -257,6 +258,7 @@ class Scenario(BaseModel):
     controllers: dict[Name, ControllerParams] = Field(min_length=1)
     trajectories: dict[Name, ReferenceParams] = {}
     compare: CompareSettings | None = None
+    tune: TuneSpec | None = None
     assumptions: dict[str, str] = {}
 
     @model_validator(mode="before")
@@ -451,6 +453,7 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
     out.extend(_name_problems(sc))
     if sc.sweep is not None:
         out.extend(_sweep_problems(sc))
+    out.extend(tune_problems(sc))
     paths = [("reference", sc.reference)] + [
         (f"trajectories.{_segment(k)}", v) for k, v in sc.trajectories.items()
     ]

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, ClassVar, Literal, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -56,6 +56,7 @@ __all__ = [
     "KinematicOnlyParams",
     "ControllerSpec",
     "CONTROLLERS",
+    "Tunable",
     "SWITCHING",
     "surface_and_term",
 ]
@@ -89,6 +90,20 @@ N_GAINS = 16
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 
 
+class Tunable(NamedTuple):
+    """A tunable gain's default search range (``smctrack tune``, :mod:`smctrack.studies.tune`).
+
+    ``scale``: ``"log"`` or ``"linear"`` sampling in [low, high]; ``"odd-ratio"`` (key ``pq``):
+    the pair of odd integers (p, q) with low < p/q < high, one choice among the valid pairs;
+    ``above="pq"``: the value sampled is the offset above p/q (NFTSM's gamma > p/q).
+    """
+
+    low: float
+    high: float
+    scale: str = "log"
+    above: str | None = None
+
+
 class LawParams(BaseModel):
     """Base of every dynamic-law parameter set (the type of ``Setup.controller``): frozen,
     unknown keys rejected.
@@ -110,6 +125,9 @@ class LawParams(BaseModel):
         # to the front of every law's fields (and of its dumped table)
         kind: str
 
+    #: the gains ``smctrack tune`` searches, with default ranges (none: not tunable)
+    TUNABLE: ClassVar[dict[str, Tunable]] = {}
+
     def as_array(self) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
@@ -126,6 +144,13 @@ class _SMCParams(LawParams):
     boundary_layer: float = Field(
         0.05, gt=0, allow_inf_nan=False, description="phi for sat/tanh switching"
     )
+    TUNABLE: ClassVar[dict[str, Tunable]] = {
+        "eta": Tunable(1.0, 1000.0),
+        "kappa": Tunable(0.1, 1000.0),
+        "lam": Tunable(0.1, 100.0),
+        "pq": Tunable(1.0, 2.0, "odd-ratio"),
+        "boundary_layer": Tunable(0.01, 100.0),
+    }
 
     @model_validator(mode="after")
     def _check_pq(self):
@@ -183,6 +208,11 @@ class NFTSMParams(_SMCParams):
     kind: Literal["nftsm"] = "nftsm"
     mu: float = Field(30.0, ge=0, allow_inf_nan=False)
     gamma: float = Field(2.1, allow_inf_nan=False, description="exponent, gamma > p/q")
+    TUNABLE: ClassVar[dict[str, Tunable]] = {
+        **_SMCParams.TUNABLE,
+        "mu": Tunable(0.1, 300.0),
+        "gamma": Tunable(0.01, 2.0, "linear", above="pq"),
+    }
 
     @model_validator(mode="after")
     def _check_gamma(self):
@@ -219,6 +249,11 @@ class TNTSMParams(_SMCParams):
     singular_floor: float = Field(
         1e-3, gt=0, allow_inf_nan=False, description="delta: floor on |eps2| in (34)"
     )
+    TUNABLE: ClassVar[dict[str, Tunable]] = {
+        **_SMCParams.TUNABLE,
+        "theta": Tunable(0.1, 100.0),
+        "singular_floor": Tunable(1e-5, 0.1),
+    }
 
     def as_array(self) -> np.ndarray:
         g = super().as_array()
@@ -238,6 +273,7 @@ class CTCParams(LawParams):
     kind: Literal["ctc"] = "ctc"
     kp: float = Field(100.0, gt=0, allow_inf_nan=False, description="[1/s^2]")
     kd: float = Field(20.0, gt=0, allow_inf_nan=False, description="[1/s]")
+    TUNABLE: ClassVar[dict[str, Tunable]] = {"kp": Tunable(1.0, 1e4), "kd": Tunable(0.1, 1000.0)}
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)
@@ -258,6 +294,12 @@ class LinearSMCParams(LawParams):
     kappa: float = Field(2.0, ge=0, allow_inf_nan=False)
     switching: Switching = "sat"
     boundary_layer: float = Field(0.05, gt=0, allow_inf_nan=False)
+    TUNABLE: ClassVar[dict[str, Tunable]] = {
+        "c": Tunable(0.1, 100.0),
+        "eta": Tunable(0.1, 1000.0),
+        "kappa": Tunable(0.01, 1000.0),
+        "boundary_layer": Tunable(0.001, 100.0),
+    }
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)
@@ -278,6 +320,11 @@ class SuperTwistingParams(LawParams):
     c: float = Field(5.0, gt=0, allow_inf_nan=False, description="surface slope [1/s]")
     k1: float = Field(5.0, gt=0, allow_inf_nan=False)
     k2: float = Field(11.0, gt=0, allow_inf_nan=False)
+    TUNABLE: ClassVar[dict[str, Tunable]] = {
+        "c": Tunable(0.1, 100.0),
+        "k1": Tunable(0.1, 1000.0),
+        "k2": Tunable(0.1, 1000.0),
+    }
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)

@@ -1,0 +1,1025 @@
+"""Robust gain tuning (``smctrack tune``): Optuna over a law's gains, scored on Monte-Carlo draws.
+
+Each trial evaluates one gain set on the same K draws of the scenario's ``[sweep.vary]`` table
+(run i of a sweep with the tuning seed: common random numbers) in one call of the compiled batch
+kernel; only the gain matrix changes between trials.  Per draw d the cost is::
+
+    J_d = sum_m w_m m_d / s_m + saturated_penalty * f_d          (a draw that did not diverge)
+    J_d = diverged_penalty                                         (a diverged draw)
+
+with the metrics m of ``[tune.objective] weights``, their scales s_m (the mean of m over the
+tuning draws with the scenario's own gains, so that the untuned gains score about sum w_m) and
+f_d the fraction of samples at the torque (or voltage) limit.  The trial's score is a risk
+measure over the K costs: ``mean``, ``quantile`` (the ``level`` quantile) or ``cvar`` (the mean
+of the worst 1 - level fraction).  With ``pareto = [m1, m2(, m3)]`` each named metric gets its
+own risk value (J_d of that metric alone) and the study is multi-objective.
+
+The study lives in Optuna's RDB storage (``OUT/study.db``, SQLite, by default), so a killed
+tune continues with ``resume=True``; trials whose process died are marked failed (reason
+``interrupted``) and not counted.  See docs/tuning.md.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+import os
+import sqlite3
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from ..smc import CONTROLLERS, N_GAINS, LawParams, Tunable
+
+if TYPE_CHECKING:
+    from ..scenario import Scenario
+
+__all__ = [
+    "OBJECTIVE_METRICS",
+    "GainRange",
+    "TuneObjective",
+    "TuneSpec",
+    "TrialFailed",
+    "search_space",
+    "odd_pairs",
+    "DrawSet",
+    "Objective",
+    "run_tune",
+    "tune_problems",
+    "tunable_labels",
+    "OPTUNA_MISSING",
+]
+
+OPTUNA_MISSING = "smctrack tune needs Optuna: pip install 'smctrack[tune]'"
+
+#: the metrics an objective may name (sums over the two channels / wheels where the batch
+#: kernel reports one value each)
+OBJECTIVE_METRICS = (
+    "iae",
+    "isv",
+    "chattering",
+    "peak_torque",
+    "rms_position_error",
+    "final_position_error",
+)
+RISKS = ("mean", "quantile", "cvar")
+SAMPLERS = ("tpe", "cmaes", "random")
+
+
+# --------------------------------------------------------------------------------------------
+# the [tune] table
+
+
+class GainRange(BaseModel):
+    """``[tune.gains.LABEL.NAME]``: a narrower or wider range than the law's default (either
+    bound may be left out), and the scale."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    low: float | None = Field(None, allow_inf_nan=False)
+    high: float | None = Field(None, allow_inf_nan=False)
+    scale: Literal["log", "linear"] | None = None
+
+
+class TuneObjective(BaseModel):
+    """``[tune.objective]``: weights of the metrics, risk measure, penalties."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    weights: dict[str, float] = Field(
+        default_factory=lambda: {"rms_position_error": 1.0, "chattering": 0.1}, min_length=1
+    )
+    risk: Literal["mean", "quantile", "cvar"] = "cvar"
+    level: float = Field(0.75, gt=0, lt=1, allow_inf_nan=False, description="quantile / CVaR level")
+    pareto: tuple[str, ...] | None = Field(None, min_length=2, max_length=3)
+    diverged_penalty: float = Field(1000.0, gt=0, allow_inf_nan=False)
+    saturated_penalty: float = Field(1.0, ge=0, allow_inf_nan=False)
+
+    @field_validator("weights")
+    @classmethod
+    def _weights(cls, v):
+        for k, w in v.items():
+            if k not in OBJECTIVE_METRICS:
+                raise ValueError(f"unknown metric {k!r} (known: {', '.join(OBJECTIVE_METRICS)})")
+            if not (math.isfinite(w) and w >= 0):
+                raise ValueError(f"{k}: weight must be a finite number >= 0, got {w!r}")
+        if not any(w > 0 for w in v.values()):
+            raise ValueError("need at least one weight > 0")
+        return v
+
+    @field_validator("pareto")
+    @classmethod
+    def _pareto(cls, v):
+        if v is not None:
+            for k in v:
+                if k not in OBJECTIVE_METRICS:
+                    raise ValueError(
+                        f"unknown metric {k!r} (known: {', '.join(OBJECTIVE_METRICS)})"
+                    )
+            if len(set(v)) != len(v):
+                raise ValueError("each metric at most once")
+        return v
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The study's objective names: ``("score",)`` or the Pareto metrics."""
+        return ("score",) if self.pareto is None else self.pareto
+
+
+class TuneSpec(BaseModel):
+    """The ``[tune]`` table of a scenario (every field optional)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    draws: int = Field(32, ge=1, le=100_000, description="K, draws per trial")
+    seed: int = Field(0, ge=0, description="seed of the tuning draws")
+    validation_draws: int = Field(64, ge=1, le=100_000, description="M, held-out draws")
+    validation_seed: int | None = Field(None, ge=0, description="default: seed + 1")
+    max_q: int = Field(15, ge=3, le=99, description="largest q of the (p, q) pairs")
+    gains: dict[str, dict[str, GainRange]] = {}
+    objective: TuneObjective = TuneObjective()
+
+    @model_validator(mode="after")
+    def _seeds(self):
+        if self.validation_seed is not None and self.validation_seed == self.seed:
+            raise ValueError("validation_seed: must differ from seed (held-out draws)")
+        return self
+
+    @property
+    def held_out_seed(self) -> int:
+        return self.seed + 1 if self.validation_seed is None else self.validation_seed
+
+
+def odd_pairs(low: float, high: float, max_q: int) -> list[tuple[int, int]]:
+    """Odd (p, q), q <= max_q, with low < p/q < high and 1 < p/q < 2, in lowest terms, by p/q."""
+    out = {}
+    for q in range(1, max_q + 1, 2):
+        for p in range(q + 2, 2 * q, 2):
+            r = p / q
+            if low < r < high and math.gcd(p, q) == 1:
+                out[(p, q)] = r
+    return sorted(out, key=out.__getitem__)
+
+
+def _field_floor(cls: type[LawParams], name: str) -> tuple[float, bool] | None:
+    """(bound, strict) of a field's lower limit (gt / ge), if it has one."""
+    for m in cls.model_fields[name].metadata:
+        if getattr(m, "gt", None) is not None:
+            return float(m.gt), True
+        if getattr(m, "ge", None) is not None:
+            return float(m.ge), False
+    return None
+
+
+def _space_of(law: LawParams, spec: TuneSpec | None, label: str) -> dict[str, Tunable]:
+    """The merged search space; ValueError('tune.gains...: ...') on a bad override."""
+    cls = type(law)
+    space = dict(cls.TUNABLE)
+    if getattr(law, "switching", None) == "sign":
+        space.pop("boundary_layer", None)  # unused by the sign switching function
+    over = {} if spec is None else spec.gains.get(label, {})
+    for name, rng in over.items():
+        where = f"tune.gains.{label}.{name}"
+        if name not in cls.TUNABLE:
+            known = ", ".join(cls.TUNABLE) or "none"
+            raise ValueError(f"{where}: unknown gain of {law.kind} (tunable: {known})")
+        if name not in space:
+            raise ValueError(f"{where}: not used with switching = 'sign'; remove it")
+        d = space[name]
+        low = d.low if rng.low is None else rng.low
+        high = d.high if rng.high is None else rng.high
+        scale = d.scale if rng.scale is None else rng.scale
+        if d.scale == "odd-ratio" and rng.scale is not None:
+            raise ValueError(f"{where}.scale: pq is a choice of (p, q) pairs and has no scale")
+        if not low < high:
+            raise ValueError(
+                f"{where}: empty or inverted range low = {low:g}, high = {high:g} (need low < high)"
+            )
+        if d.scale == "odd-ratio":
+            if not (low >= 1.0 and high <= 2.0):
+                raise ValueError(
+                    f"{where}: p/q range must lie within [1, 2], got [{low:g}, {high:g}]"
+                )
+        elif d.above is not None:
+            if not low > 0:
+                raise ValueError(f"{where}.low: the offset above p/q must be > 0, got {low:g}")
+        else:
+            floor = _field_floor(cls, name)
+            if scale == "log" and not low > 0:
+                raise ValueError(f"{where}.low: a log-scale range needs low > 0, got {low:g}")
+            if floor is not None and (low < floor[0] or (floor[1] and low == floor[0])):
+                op = ">" if floor[1] else ">="
+                raise ValueError(f"{where}.low: {name} must be {op} {floor[0]:g}, got {low:g}")
+        space[name] = Tunable(low, high, scale, d.above)
+    if "pq" in space:
+        t = space["pq"]
+        if not odd_pairs(t.low, t.high, spec.max_q if spec else 15):
+            raise ValueError(
+                f"tune.gains.{label}.pq: no odd p, q with q <= {spec.max_q if spec else 15} "
+                f"and {t.low:g} < p/q < {t.high:g} (widen the range or raise tune.max_q)"
+            )
+    return space
+
+
+def search_space(scenario: Scenario, label: str) -> dict[str, Tunable]:
+    """The gains of controller ``label`` that tune searches: the law's declared defaults
+    (``TUNABLE`` of its parameter class) with the scenario's ``[tune.gains.LABEL]`` applied."""
+    if label not in scenario.controllers:
+        raise ValueError(
+            f"--controller: unknown controller {label!r} (known: {', '.join(scenario.controllers)})"
+        )
+    law = scenario.controllers[label]
+    space = _space_of(law, scenario.tune, label)
+    if not space:
+        raise ValueError(f"--controller: {label} ({law.kind}) has no tunable gains")
+    return space
+
+
+def tunable_labels(scenario: Scenario) -> list[str]:
+    """The controllers of ``scenario`` with gains to tune (not the ideal bounds)."""
+    return [
+        lab
+        for lab, law in scenario.controllers.items()
+        if type(law).TUNABLE and not CONTROLLERS[law.kind].ideal_bound
+    ]
+
+
+def tune_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """(path, message) of the [tune] table's cross-field problems (checked at load)."""
+    out: list[tuple[str, str]] = []
+    spec = sc.tune
+    if spec is None:
+        return out
+    for label in spec.gains:
+        if label not in sc.controllers:
+            out.append(
+                (f"tune.gains.{label}", f"unknown controller (known: {', '.join(sc.controllers)})")
+            )
+            continue
+        try:
+            _space_of(sc.controllers[label], spec, label)
+        except ValueError as exc:
+            path, msg = str(exc).split(": ", 1)
+            out.append((path, msg))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# evaluation
+
+
+class TrialFailed(RuntimeError):
+    """A trial that cannot be scored (every draw diverged, or invalid gains); Optuna records
+    it as failed with this reason and the study goes on."""
+
+
+def metric_columns(rows: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """(metric -> per-draw values, diverged mask, saturated fraction) of batch rows."""
+    from ..simulate import BATCH_COLUMNS
+
+    c = {k: rows[:, i] for i, k in enumerate(BATCH_COLUMNS)}
+    m = {
+        "iae": c["iae_u"] + c["iae_w"],
+        "isv": c["isv_r"] + c["isv_l"],
+        "chattering": c["chattering"],
+        "peak_torque": c["peak_abs_torque"],
+        "rms_position_error": c["rms_position_error"],
+        "final_position_error": c["final_position_error"],
+    }
+    bad = c["status"] != 0
+    for v in m.values():
+        bad |= ~np.isfinite(v)
+    return m, bad, np.where(bad, 0.0, c["saturated_fraction"])
+
+
+def risk(values: np.ndarray, measure: str, level: float) -> float:
+    """Risk of per-draw costs: mean, the ``level`` quantile, or CVaR (mean of the worst
+    ceil((1 - level) K) draws)."""
+    if measure == "mean":
+        return float(np.mean(values))
+    if measure == "quantile":
+        return float(np.quantile(values, level))
+    k = max(1, math.ceil((1.0 - level) * values.size - 1e-9))
+    return float(np.mean(np.sort(values)[-k:]))
+
+
+@dataclass
+class DrawSet:
+    """The batch arrays of K draws of a scenario for one controller (built once per study);
+    :meth:`run` evaluates a gain set on all of them in one compiled call."""
+
+    label: str
+    base: LawParams
+    arrays: dict
+    seed: int
+    draws: int
+    threads: int | None = None
+
+    @classmethod
+    def build(cls, scenario: Scenario, label: str, draws: int, seed: int) -> DrawSet:
+        from ..batch import batch_arrays
+        from .sweep import SweepPlan, _expand
+
+        plan = SweepPlan.from_scenario(scenario, runs=draws, seed=seed)
+        for path in plan.spec.vary:
+            if any(k[:2] == ("controllers", label) for k in _expand(plan.base_data, path)):
+                raise ValueError(
+                    f"sweep.vary.{path}: varies a gain of controller {label!r}, which tune "
+                    "sets; remove it from [sweep.vary] to tune this controller"
+                )
+        scenarios = [plan.run_scenario(i)[0] for i in range(draws)]
+        sc0 = plan.scenario
+        same = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
+        shared = all(
+            (s.reference, s.robot.d, s.final_time, s.control.period) == same for s in scenarios
+        )
+        setups = [s.setups([label])[0] for s in scenarios]
+        arrays = batch_arrays(setups, plan.base_reference if shared else None)
+        return cls(label, scenario.controllers[label], arrays, seed, draws)
+
+    def run(self, law: LawParams) -> np.ndarray:
+        """Batch rows (K, len(BATCH_COLUMNS)) of ``law`` on every draw."""
+        from ..batch import run_batch_arrays
+
+        if CONTROLLERS[law.kind].code != self.arrays["kind"]:
+            raise ValueError(f"{law.kind}: not the kind of controller {self.label!r}")
+        a = dict(self.arrays)
+        a["g"] = np.ascontiguousarray(np.broadcast_to(law.as_array(), (self.draws, N_GAINS)))
+        return run_batch_arrays(a, threads=self.threads)
+
+
+@dataclass(frozen=True)
+class Score:
+    """A gain set's evaluation: objective values, risk of each metric, draw counts."""
+
+    values: tuple[float, ...]
+    metric_risk: dict[str, float]
+    metric_mean: dict[str, float | None]
+    diverged: int
+    saturated: int
+    draws: int
+
+
+@dataclass(frozen=True)
+class Objective:
+    """Turns batch rows into the study's objective values (see the module docstring)."""
+
+    spec: TuneObjective
+    scales: dict[str, float]
+
+    @classmethod
+    def from_baseline(cls, spec: TuneObjective, rows: np.ndarray) -> Objective:
+        m, bad, _ = metric_columns(rows)
+        scales = {}
+        for k, v in m.items():
+            ok = v[~bad]
+            s = float(np.mean(ok)) if ok.size else math.nan
+            scales[k] = s if math.isfinite(s) and s > 0 else 1.0
+        return cls(spec, scales)
+
+    def _cost(self, m, bad, sat, weights: dict[str, float]) -> np.ndarray:
+        with np.errstate(all="ignore"):
+            j = sum(w * m[k] / self.scales[k] for k, w in weights.items() if w > 0)
+            j = np.asarray(j, dtype=float) + self.spec.saturated_penalty * sat
+        j = np.where(bad | ~np.isfinite(j), self.spec.diverged_penalty, j)
+        return np.minimum(j, self.spec.diverged_penalty)
+
+    def score(self, rows: np.ndarray) -> Score:
+        m, bad, sat = metric_columns(rows)
+        o = self.spec
+        if o.pareto is None:
+            values: tuple[float, ...] = (risk(self._cost(m, bad, sat, o.weights), o.risk, o.level),)
+        else:
+            values = tuple(
+                risk(self._cost(m, bad, sat, {k: 1.0}), o.risk, o.level) for k in o.pareto
+            )
+        metric_risk = {
+            k: risk(self._cost(m, bad, sat, {k: 1.0}), o.risk, o.level) for k in OBJECTIVE_METRICS
+        }
+        ok = ~bad
+        metric_mean = {k: (float(np.mean(v[ok])) if ok.any() else None) for k, v in m.items()}
+        return Score(
+            values, metric_risk, metric_mean, int(bad.sum()), int((sat > 0).sum()), rows.shape[0]
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# sampling
+
+
+def _pair_label(p: int, q: int) -> str:
+    return f"{p}/{q}"
+
+
+def suggest(trial, space: dict[str, Tunable], base: LawParams, max_q: int) -> LawParams:
+    """The trial's gain set: every tunable of ``space`` drawn by ``trial``, the rest from
+    ``base``; (p, q) as one choice, offsets above p/q added."""
+    vals: dict[str, Any] = {}
+    for name, t in space.items():
+        if t.scale == "odd-ratio":
+            pick = trial.suggest_categorical(
+                name, [_pair_label(*pq) for pq in odd_pairs(t.low, t.high, max_q)]
+            )
+            p, q = map(int, pick.split("/"))
+            vals.update(p=p, q=q)
+        elif t.above is None:
+            vals[name] = trial.suggest_float(name, t.low, t.high, log=t.scale == "log")
+    for name, t in space.items():
+        if t.above is not None:
+            off = trial.suggest_float(
+                f"{name}_minus_{t.above}", t.low, t.high, log=t.scale == "log"
+            )
+            alpha = vals.get("p", base.p) / vals.get("q", base.q)  # type: ignore[attr-defined]
+            vals[name] = alpha + off
+    return law_with(base, vals)
+
+
+def law_with(base: LawParams, vals: dict[str, Any]) -> LawParams:
+    """``base`` with the values ``vals``, validated (TrialFailed when the law rejects them)."""
+    try:
+        return type(base).model_validate({**base.model_dump(), **vals})
+    except ValueError as exc:
+        raise TrialFailed(f"invalid gains {vals}: {exc}") from None
+
+
+def params_to_law(base: LawParams, space: dict[str, Tunable], params: dict) -> LawParams:
+    """The law of a finished trial's ``params`` (as :func:`suggest` drew them)."""
+    vals: dict[str, Any] = {}
+    for name, t in space.items():
+        if t.scale == "odd-ratio":
+            p, q = map(int, str(params[name]).split("/"))
+            vals.update(p=p, q=q)
+        elif t.above is None:
+            vals[name] = params[name]
+    for name, t in space.items():
+        if t.above is not None:
+            alpha = vals.get("p", base.p) / vals.get("q", base.q)  # type: ignore[attr-defined]
+            vals[name] = alpha + params[f"{name}_minus_{t.above}"]
+    return law_with(base, vals)
+
+
+# --------------------------------------------------------------------------------------------
+# the study
+
+
+def _optuna():
+    try:
+        import optuna
+    except ImportError:
+        raise ValueError(OPTUNA_MISSING) from None
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # failed trials: trials.csv says why
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    return optuna
+
+
+def _sampler(optuna, name: str, seed: int, multi: bool):
+    if name == "tpe":
+        return optuna.samplers.TPESampler(seed=seed)
+    if name == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    if multi:
+        raise ValueError(
+            "--sampler: cmaes is single-objective; use tpe or random with tune.objective.pareto"
+        )
+    return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
+
+
+def study_identity(scenario: Scenario, label: str, draws: int, seed: int) -> dict:
+    """What a study's trials depend on; a resumed or joined study must carry the same."""
+    from ..jitcache import code_hash
+    from ..scenario import dump_scenario
+
+    text = dump_scenario(scenario)
+    return {
+        "scenario": scenario.name,
+        "scenario_sha": hashlib.sha256(text.encode()).hexdigest()[:16],
+        "controller": label,
+        "draws": draws,
+        "seed": seed,
+        "code": code_hash(),
+    }
+
+
+def _mismatch(where: str, stored: dict, want: dict) -> str | None:
+    for key, what in (
+        ("scenario", "scenario"),
+        ("controller", "controller"),
+        ("scenario_sha", "scenario contents"),
+        ("draws", "--draws"),
+        ("seed", "--seed"),
+        ("code", "smctrack code"),
+    ):
+        if stored.get(key) != want.get(key):
+            return (
+                f"{where}: the study was made for scenario {stored.get('scenario')!r}, "
+                f"controller {stored.get('controller')!r} with another {what} "
+                f"({stored.get(key)!r}, this run: {want.get(key)!r}); use a new --out"
+            )
+    return None
+
+
+def check_sqlite_study(db: Path, study_name: str, want: dict) -> None:
+    """Read ``db`` (read-only) and raise ValueError when its study ``study_name`` was made for
+    other inputs (before anything is written)."""
+    if not db.is_file():
+        return
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        try:
+            rows = con.execute(
+                "SELECT a.key, a.value_json FROM study_user_attributes a JOIN studies s "
+                "ON a.study_id = s.study_id WHERE s.study_name = ?",
+                (study_name,),
+            ).fetchall()
+            names = [r[0] for r in con.execute("SELECT study_name FROM studies")]
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        raise ValueError(f"{db}: --resume: not an Optuna study database ({exc})") from None
+    attrs = {k: json.loads(v) for k, v in rows}
+    if "smctrack" not in attrs:
+        if names:
+            raise ValueError(
+                f"{db}: --resume: holds no study {study_name!r} (it holds "
+                f"{', '.join(map(repr, names))}): another controller; use a new --out"
+            )
+        return
+    msg = _mismatch(f"{db}: --resume", attrs["smctrack"], want)
+    if msg:
+        raise ValueError(msg)
+
+
+def _counted(t) -> bool:
+    """A finished trial that counts towards --trials (not one cut off by a kill or Ctrl-C)."""
+    import optuna
+
+    done = (
+        optuna.trial.TrialState.COMPLETE,
+        optuna.trial.TrialState.FAIL,
+        optuna.trial.TrialState.PRUNED,
+    )
+    return t.state in done and not t.user_attrs.get("interrupted")
+
+
+@dataclass
+class TuneRun:
+    """One controller's tuning, as :func:`run_tune` returns it."""
+
+    label: str
+    study: Any
+    space: dict[str, Tunable]
+    objective: Objective
+    best: list[LawParams]
+    best_numbers: list[int]
+    validation: list[dict]
+    untuned_validation: dict
+    seconds: float
+    kernel_seconds: float
+    trials_run: int
+    files: list[Path] = field(default_factory=list)
+
+
+def optimize(
+    scenario: Scenario,
+    label: str,
+    trials: int,
+    storage,
+    study_name: str,
+    draws: int,
+    seed: int,
+    sampler: str = "tpe",
+    workers: int = 1,
+    own_storage: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> TuneRun:
+    """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials."""
+    optuna = _optuna()
+    spec = scenario.tune or _default_spec()
+    space = search_space(scenario, label)
+    ident = study_identity(scenario, label, draws, seed)
+    t_start = time.perf_counter()
+    drawset = DrawSet.build(scenario, label, draws, seed)
+    cores = os.cpu_count() or 1
+    drawset.threads = max(1, cores // max(1, workers))
+    objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
+    multi = spec.objective.pareto is not None
+    directions = ["minimize"] * len(spec.objective.names)
+    study = optuna.create_study(
+        study_name=study_name,
+        storage=storage,
+        sampler=_sampler(optuna, sampler, seed, multi),
+        directions=directions,
+        load_if_exists=True,
+    )
+    stored = study.user_attrs.get("smctrack")
+    if stored is None:
+        study.set_user_attr("smctrack", ident)
+        study.set_user_attr("objective", spec.objective.model_dump(mode="json"))
+        study.set_metric_names(list(spec.objective.names))
+    else:
+        msg = _mismatch(f"study {study_name!r}", stored, ident)
+        if msg is None and study.user_attrs.get("objective") != spec.objective.model_dump(
+            mode="json"
+        ):
+            msg = f"study {study_name!r}: was made with another [tune.objective]; use a new --out"
+        if msg:
+            raise ValueError(msg)
+    if own_storage:  # the folder's lock says no other tune uses this study: a RUNNING trial died
+        for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+            study._storage.set_trial_user_attr(t._trial_id, "interrupted", True)
+            study._storage.set_trial_user_attr(t._trial_id, "fail_reason", "interrupted")
+            study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
+    kernel = [0.0]
+
+    def evaluate(trial):
+        try:
+            law = suggest(trial, space, drawset.base, spec.max_q)
+            t0 = time.perf_counter()
+            rows = drawset.run(law)
+            kernel[0] += time.perf_counter() - t0
+            sc = objective.score(rows)
+            trial.set_user_attr("diverged", sc.diverged)
+            trial.set_user_attr("saturated", sc.saturated)
+            trial.set_user_attr("risk", sc.metric_risk)
+            if sc.diverged == sc.draws:
+                raise TrialFailed(f"all {sc.draws} draws diverged")
+        except TrialFailed as exc:
+            trial.set_user_attr("fail_reason", str(exc))
+            raise
+        except KeyboardInterrupt:
+            trial.set_user_attr("interrupted", True)
+            trial.set_user_attr("fail_reason", "interrupted")
+            raise
+        return sc.values if multi else sc.values[0]
+
+    done = sum(map(_counted, study.get_trials(deepcopy=False)))
+    remaining = max(0, trials - done)
+
+    def on_trial(study_, trial):
+        if progress is not None:
+            progress(sum(map(_counted, study_.get_trials(deepcopy=False))), trials)
+
+    if progress is not None:
+        progress(done, trials)
+    if remaining:
+        study.optimize(
+            evaluate,
+            n_trials=remaining,
+            n_jobs=workers,
+            catch=(TrialFailed,),
+            callbacks=[on_trial],
+            gc_after_trial=False,
+        )
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not complete:
+        raise ValueError(
+            f"{label}: no trial finished with a score (every draw diverged in every trial); "
+            "narrow the ranges in [tune.gains]"
+        )
+    bests = study.best_trials if multi else [study.best_trial]
+    bests = sorted(bests, key=lambda t: t.number)[:10]
+    laws = [params_to_law(drawset.base, space, t.params) for t in bests]
+    # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
+    held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
+    held.threads = cores
+    untuned = objective.score(held.run(held.base))
+    validation = [_score_doc(objective.score(held.run(law))) for law in laws]
+    return TuneRun(
+        label,
+        study,
+        space,
+        objective,
+        laws,
+        [t.number for t in bests],
+        validation,
+        _score_doc(untuned),
+        time.perf_counter() - t_start,
+        kernel[0],
+        remaining,
+    )
+
+
+def _score_doc(s: Score) -> dict:
+    return {
+        "values": list(s.values),
+        "risk": s.metric_risk,
+        "mean": s.metric_mean,
+        "diverged": s.diverged,
+        "saturated": s.saturated,
+        "draws": s.draws,
+    }
+
+
+def _default_spec() -> TuneSpec:
+    return TuneSpec()
+
+
+# --------------------------------------------------------------------------------------------
+# outputs
+
+
+def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
+    """Every trial: number, state, objective values, risk per metric, draws, gains, reason."""
+    params = sorted({k for t in run.study.get_trials(deepcopy=False) for k in t.params})
+    cols = [
+        "number",
+        "state",
+        *names,
+        *(f"risk_{k}" for k in OBJECTIVE_METRICS),
+        "diverged",
+        "saturated",
+        *params,
+        "seconds",
+        "fail_reason",
+    ]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for t in run.study.get_trials(deepcopy=False):
+        vals = t.values or [None] * len(names)
+        r = t.user_attrs.get("risk", {})
+        dur = t.duration.total_seconds() if t.duration is not None else None
+        w.writerow(
+            [
+                t.number,
+                t.state.name,
+                *vals,
+                *(r.get(k) for k in OBJECTIVE_METRICS),
+                t.user_attrs.get("diverged"),
+                t.user_attrs.get("saturated"),
+                *(t.params.get(k) for k in params),
+                dur,
+                t.user_attrs.get("fail_reason", ""),
+            ]
+        )
+    return buf.getvalue().replace(",None", ",")
+
+
+def validation_markdown(run: TuneRun, spec: TuneSpec, names: tuple[str, ...]) -> str:
+    o = spec.objective
+    what = f"{o.risk}" + ("" if o.risk == "mean" else f" at level {o.level:g}")
+    lines = [
+        f"# Held-out validation: {run.label}",
+        "",
+        f"{spec.validation_draws} fresh draws of [sweep.vary] (seed {spec.held_out_seed}; the "
+        f"tuning used seed {spec.seed}); risk measure: {what}; lower is better.",
+        "",
+        "| gains | "
+        + " | ".join(names)
+        + " | diverged | saturated | "
+        + " | ".join(f"mean {k}" for k in ("rms_position_error", "isv", "chattering"))
+        + " |",
+        "|---|" + "---|" * (len(names) + 5),
+    ]
+
+    def row(title, d):
+        means = [d["mean"].get(k) for k in ("rms_position_error", "isv", "chattering")]
+        return (
+            f"| {title} | "
+            + " | ".join(f"{v:.4g}" for v in d["values"])
+            + f" | {d['diverged']}/{d['draws']} | {d['saturated']}/{d['draws']} | "
+            + " | ".join("-" if v is None else f"{v:.4g}" for v in means)
+            + " |"
+        )
+
+    lines.append(row("untuned (the scenario's)", run.untuned_validation))
+    for n, d in zip(run.best_numbers, run.validation, strict=True):
+        lines.append(row(f"tuned (trial {n})", d))
+    return "\n".join(lines) + "\n"
+
+
+def _history_png(run: TuneRun, path: Path, names) -> Path:
+    from ..plots import _plt, _save
+
+    plt = _plt()
+    trials = [t for t in run.study.get_trials(deepcopy=False) if t.values is not None]
+    fig, axes = plt.subplots(len(names), 1, figsize=(6.4, 2.4 * len(names)), squeeze=False)
+    for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
+        x = np.array([t.number for t in trials])
+        y = np.array([t.values[j] for t in trials])
+        ax.scatter(x, y, s=8, alpha=0.6, label="trial")
+        if y.size:
+            ax.step(x, np.minimum.accumulate(y), where="post", color="C3", label="running best")
+        ax.set_yscale("log")
+        ax.set_xlabel("trial")
+        ax.set_ylabel(name)
+        ax.legend()
+    axes[0, 0].set_title(f"tune {run.label}: score per trial")
+    return _save(fig, path)
+
+
+def _pareto_png(run: TuneRun, path: Path, names) -> Path:
+    from ..plots import _plt, _save
+
+    plt = _plt()
+    trials = [t for t in run.study.get_trials(deepcopy=False) if t.values is not None]
+    front = {t.number for t in run.study.best_trials}
+    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    v = np.array([t.values for t in trials])
+    on = np.array([t.number in front for t in trials])
+    c = v[:, 2] if v.shape[1] > 2 else None
+    ax.scatter(
+        v[~on, 0], v[~on, 1], s=10, alpha=0.4, c=None if c is None else c[~on], label="trial"
+    )
+    ax.scatter(v[on, 0], v[on, 1], s=30, color="C3", label="Pareto front")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.legend()
+    ax.set_title(f"tune {run.label}: Pareto front")
+    return _save(fig, path)
+
+
+def _importance_png(run: TuneRun, path: Path) -> Path:
+    import optuna
+
+    from ..plots import _plt, _save
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.2, 3.2))
+    try:
+        imp = optuna.importance.get_param_importances(
+            run.study,
+            evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
+            target=(lambda t: t.values[0]) if len(run.study.directions) > 1 else None,
+        )
+    except (ValueError, RuntimeError, ZeroDivisionError) as exc:
+        imp = {}
+        ax.text(0.5, 0.5, f"no importance: {exc}"[:80], ha="center", wrap=True)
+    names = list(imp)[::-1]
+    ax.barh(names, [imp[k] for k in names])
+    ax.set_xlabel("importance (PED-ANOVA)")
+    ax.set_title(f"tune {run.label}: parameter importance")
+    return _save(fig, path)
+
+
+def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool = True) -> dict:
+    """trials.csv (.parquet), validation.md, figures and the run's summary (returned)."""
+    from .. import tables
+    from ..io import atomic_write_text
+
+    spec = scenario.tune or _default_spec()
+    names = spec.objective.names
+    folder.mkdir(parents=True, exist_ok=True)
+    files = [
+        atomic_write_text(folder / "trials.csv", trials_csv(run, names)),
+        atomic_write_text(folder / "validation.md", validation_markdown(run, spec, names)),
+    ]
+    pq = tables.csv_to_parquet(folder / "trials.csv", folder / "trials.parquet")
+    if pq:
+        files.append(pq)
+    if figures:
+        files.append(_history_png(run, folder / "history.png", names))
+        files.append(_importance_png(run, folder / "importance.png"))
+        if len(names) > 1:
+            files.append(_pareto_png(run, folder / "pareto.png", names))
+    run.files = files
+    states: dict[str, int] = {}
+    for t in run.study.get_trials(deepcopy=False):
+        states[t.state.name] = states.get(t.state.name, 0) + 1
+    return {
+        "controller": run.label,
+        "objectives": list(names),
+        "best_trials": run.best_numbers,
+        "best_gains": [law.model_dump(mode="json") for law in run.best],
+        "best_values": [list(t.values) for t in run.study.best_trials][:10]
+        if len(names) > 1
+        else [[run.study.best_value]],
+        "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
+        "trial_states": states,
+        "trials_run": run.trials_run,
+        "seconds": run.seconds,
+        "kernel_seconds": run.kernel_seconds,
+        "scales": run.objective.scales,
+    }
+
+
+def _storage_url(out: Path, storage: str | None) -> str:
+    return storage if storage else f"sqlite:///{(out / 'study.db').resolve()}"
+
+
+def _rdb(optuna, url: str, own: bool):
+    kwargs: dict[str, Any] = {}
+    if url.startswith("sqlite"):
+        kwargs["engine_kwargs"] = {"connect_args": {"timeout": 120}}
+    if not own:  # other processes may share it: a trial whose process died fails after 60 s
+        kwargs.update(heartbeat_interval=10, grace_period=60)
+    return optuna.storages.RDBStorage(url, **kwargs)
+
+
+DB_FILES = ("study.db", "study.db-journal", "study.db-wal", "study.db-shm")
+
+
+def run_tune(
+    scenario: Scenario,
+    out,
+    controllers: list[str],
+    trials: int,
+    draws: int | None = None,
+    seed: int | None = None,
+    sampler: str = "tpe",
+    storage: str | None = None,
+    resume: bool = False,
+    workers: int = 1,
+    overwrite: bool = False,
+    figures: bool = True,
+    compare: bool = False,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
+    """Tune each of ``controllers`` with the same budget into ``out`` (one controller: its files
+    at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``, and with
+    ``compare`` run ``compare`` on the tuned gains into ``out/compare``.  Returns tune.json's
+    document."""
+    from ..io import atomic_write_json, atomic_write_text
+    from ..outdir import job_fingerprint, output_folder
+    from ..scenario import dump_scenario
+
+    _optuna()
+    out = Path(out)
+    if sampler not in SAMPLERS:
+        raise ValueError(f"--sampler: must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+    spec = scenario.tune or _default_spec()
+    if scenario.sweep is None:
+        raise ValueError(
+            f"{scenario.name}: sweep: tune draws from [sweep.vary]; the scenario has none"
+        )
+    draws = spec.draws if draws is None else draws
+    seed = spec.seed if seed is None else seed
+    if seed == spec.held_out_seed:
+        raise ValueError(f"--seed: {seed} is the held-out validation seed (tune.validation_seed)")
+    spaces = {lab: search_space(scenario, lab) for lab in controllers}  # bad input first
+    _sampler(_optuna(), sampler, seed, spec.objective.pareto is not None)
+    tuned_spec = spec.model_copy(update={"draws": draws, "seed": seed})
+    scenario = scenario.with_changes(tune=tuned_spec.model_dump(mode="python"))
+    own = storage is None
+    for lab in controllers:
+        if resume and own:
+            check_sqlite_study(
+                out / "study.db", f"tune-{lab}", study_identity(scenario, lab, draws, seed)
+            )
+    job = job_fingerprint(
+        "tune",
+        scenario,
+        controllers=controllers,
+        sampler=sampler,
+        storage=storage,
+        figures=figures,
+        compare=compare,
+    )
+    doc: dict[str, Any] = {
+        "scenario": scenario.name,
+        "draws": draws,
+        "seed": seed,
+        "sampler": sampler,
+        "trials": trials,
+        "workers": workers,
+        "controllers": {},
+    }
+    with output_folder(out, "tune", job, overwrite=overwrite, resume=resume) as folder:
+        url = _storage_url(out, storage)
+        if own:
+            for name in DB_FILES:  # the database and SQLite's side files are this job's
+                folder.intend(folder.path(name))
+            if not resume:
+                for name in DB_FILES:
+                    (out / name).unlink(missing_ok=True)
+        optuna = _optuna()
+        rdb = _rdb(optuna, url, own)
+        tuned = scenario
+        for lab in controllers:
+            cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
+            run = optimize(
+                scenario,
+                lab,
+                trials,
+                rdb,
+                f"tune-{lab}",
+                draws,
+                seed,
+                sampler,
+                workers,
+                own_storage=own,
+                progress=cb,
+            )
+            sub = out if len(controllers) == 1 else out / lab
+            doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
+            tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
+            del spaces[lab]
+        atomic_write_text(out / "best.toml", dump_scenario(tuned))
+        if compare:
+            from .compare import _compare_into
+
+            (out / "compare").mkdir(exist_ok=True)
+            res = _compare_into(tuned, out / "compare", None, figures, True)
+            doc["compare"] = res["ranking"]
+        atomic_write_json(out / "tune.json", doc)
+        if own:
+            folder.record(out / n for n in DB_FILES if (out / n).exists())
+    return doc
