@@ -719,7 +719,7 @@ def tune(
       smctrack tune paper --controller tntsm --trials 400 --out out/tune --resume
       smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
     """
-    from .studies.tune import run_tune, tunable_labels
+    from .studies.tune import run_tune, search_space, tunable_labels
     from .study import resolve_scenario
 
     sc = resolve_scenario(scenario)
@@ -728,8 +728,9 @@ def tune(
     if not all_ and not controllers:
         raise ValueError("--controller: missing; name the controller to tune (or --all)")
     labels = tunable_labels(sc) if all_ else list(dict.fromkeys(controllers))
+    for label in labels:
+        search_space(sc, label)  # bad input before anything is printed or written
     con = _console()
-    _compile_notice(con, sc, batch=True)
     t0 = time.perf_counter()
     last = {}
 
@@ -755,6 +756,7 @@ def tune(
             figures=figures,
             compare=all_,
             progress=progress,
+            on_start=lambda: _compile_notice(con, sc, batch=True),
         )
     except KeyboardInterrupt as exc:
         exc.tune_interrupted = True  # type: ignore[attr-defined]

@@ -932,11 +932,12 @@ def run_tune(
     figures: bool = True,
     compare: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
+    on_start: Callable[[], None] | None = None,
 ) -> dict:
     """Tune each of ``controllers`` with the same budget into ``out`` (one controller: its files
     at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``, and with
     ``compare`` run ``compare`` on the tuned gains into ``out/compare``.  Returns tune.json's
-    document."""
+    document.  ``on_start()`` is called once the inputs are checked, before any work."""
     from ..io import atomic_write_json, atomic_write_text
     from ..outdir import job_fingerprint, output_folder
     from ..scenario import dump_scenario
@@ -973,6 +974,8 @@ def run_tune(
         figures=figures,
         compare=compare,
     )
+    if on_start is not None:  # the inputs are checked: the work starts
+        on_start()
     doc: dict[str, Any] = {
         "scenario": scenario.name,
         "draws": draws,

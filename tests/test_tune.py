@@ -1,0 +1,432 @@
+"""smctrack tune: search space, robust objective, study on SQLite, resume, workers, bad input."""
+
+import csv
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+pytest.importorskip("optuna")
+
+from smctrack import CONTROLLERS, builtin_scenario, dump_scenario, load_scenario  # noqa: E402
+from smctrack.cli import main  # noqa: E402
+from smctrack.studies.tune import (  # noqa: E402
+    Objective,
+    TuneObjective,
+    odd_pairs,
+    risk,
+    run_tune,
+    search_space,
+    suggest,
+)
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": SRC + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+@pytest.fixture(scope="module")
+def short():
+    """The paper's scenario over 2 s (its [sweep.vary] table: mass, inertia, pulses, heading)."""
+    return builtin_scenario("paper").with_changes(final_time=2.0, name="short")
+
+
+@pytest.fixture
+def short_file(short, tmp_path):
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(short))
+    return f
+
+
+def _trials(folder: Path) -> list[dict]:
+    with open(folder / "trials.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _db_trials(db: Path) -> list[tuple]:
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        return con.execute("SELECT number, state FROM trials ORDER BY number").fetchall()
+    finally:
+        con.close()
+
+
+# -- search space -----------------------------------------------------------------------------
+
+
+def test_every_tunable_law_declares_its_gains_with_valid_defaults():
+    for name, spec in CONTROLLERS.items():
+        tun = spec.params.TUNABLE
+        if spec.ideal_bound:
+            assert tun == {}
+            continue
+        assert tun, name
+        for gain, t in tun.items():
+            assert t.low < t.high and t.scale in ("log", "linear", "odd-ratio"), (name, gain)
+            if t.scale not in ("odd-ratio",) and t.above is None:
+                assert gain in spec.params.model_fields, (name, gain)
+
+
+def test_pq_pairs_are_odd_in_lowest_terms_and_gamma_exceeds_pq(short):
+    import optuna
+
+    pairs = odd_pairs(1.0, 2.0, 15)
+    assert (7, 5) in pairs and (15, 9) not in pairs  # 15/9 is 5/3
+    assert all(p % 2 and q % 2 and 1 < p / q < 2 for p, q in pairs)
+    space = search_space(short.with_changes(controllers={"nftsm": {"kind": "nftsm"}}), "nftsm")
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=3))
+    base = short.controllers["nftsm"]
+    for _ in range(50):
+        law = suggest(study.ask(), space, base, 15)
+        assert law.gamma > law.p / law.q and (law.p, law.q) in pairs
+
+
+def test_boundary_layer_is_tuned_only_where_a_switching_function_uses_it(short):
+    assert "boundary_layer" not in search_space(short, "tntsm")  # switching = "sign"
+    sat = short.with_changes(controllers={"tntsm": {"switching": "sat"}})
+    assert "boundary_layer" in search_space(sat, "tntsm")
+
+
+def test_tune_table_narrows_a_range(short):
+    sc = short.with_changes(tune={"gains": {"tntsm": {"eta": {"low": 5.0, "high": 6.0}}}})
+    t = search_space(sc, "tntsm")["eta"]
+    assert (t.low, t.high, t.scale) == (5.0, 6.0, "log")
+
+
+# -- objective --------------------------------------------------------------------------------
+
+
+def test_risk_measures():
+    x = np.arange(1.0, 11.0)  # 1 .. 10
+    assert risk(x, "mean", 0.9) == 5.5
+    assert risk(x, "quantile", 0.5) == 5.5
+    assert risk(x, "cvar", 0.8) == 9.5  # the worst 2 of 10
+    assert risk(x, "cvar", 0.95) == 10.0  # at least one draw
+
+
+def test_diverged_and_saturated_draws_are_penalised_not_dropped():
+    from smctrack.simulate import BATCH_COLUMNS
+
+    rows = np.ones((4, len(BATCH_COLUMNS)))
+    rows[:, BATCH_COLUMNS.index("status")] = 0
+    rows[:, BATCH_COLUMNS.index("saturated_fraction")] = 0
+    obj = Objective.from_baseline(TuneObjective(weights={"iae": 1.0}, risk="mean"), rows)
+    assert obj.score(rows).values == (1.0,)
+    bad = rows.copy()
+    bad[0, BATCH_COLUMNS.index("status")] = 1  # diverged: the penalty, not left out
+    bad[1, BATCH_COLUMNS.index("saturated_fraction")] = 0.5
+    s = obj.score(bad)
+    assert s.values == pytest.approx(((1000.0 + 1.5 + 1 + 1) / 4,))
+    assert (s.diverged, s.saturated) == (1, 1)
+
+
+# -- a small tuning ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def small_tuning(short, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune") / "t"
+    doc = run_tune(short, out, ["tntsm"], trials=20, draws=8, seed=0)
+    return out, doc
+
+
+def test_small_tuning_beats_the_scenario_gains_on_held_out_draws(small_tuning):
+    out, doc = small_tuning
+    d = doc["controllers"]["tntsm"]
+    untuned, tuned = d["validation"]["untuned"], d["validation"]["tuned"][0]
+    assert untuned["draws"] == tuned["draws"] == 64
+    assert tuned["values"][0] < untuned["values"][0]
+    text = (out / "validation.md").read_text()
+    assert "untuned (the scenario's)" in text and f"tuned (trial {d['best_trials'][0]})" in text
+
+
+def test_outputs_and_best_toml_loads_with_the_tuned_gains(small_tuning):
+    out, doc = small_tuning
+    for name in (
+        "best.toml",
+        "trials.csv",
+        "history.png",
+        "importance.png",
+        "validation.md",
+        "tune.json",
+        "study.db",
+    ):
+        assert (out / name).is_file(), name
+    assert not (out / "INCOMPLETE").exists()
+    manifest = json.loads((out / ".smctrack.json").read_text())
+    assert "study.db" in manifest["files"] and manifest["complete"]
+    best = load_scenario(out / "best.toml")
+    gains = doc["controllers"]["tntsm"]["best_gains"][0]
+    assert best.controllers["tntsm"].model_dump(mode="json") == gains
+    rows = _trials(out)
+    assert [int(r["number"]) for r in rows] == list(range(20))
+    best_row = rows[doc["controllers"]["tntsm"]["best_trials"][0]]
+    assert float(best_row["eta"]) == gains["eta"]
+
+
+def test_same_seed_gives_the_same_best_trial(short, tmp_path, small_tuning):
+    _, doc = small_tuning
+    again = run_tune(
+        short, tmp_path / "again", ["tntsm"], trials=20, draws=8, seed=0, figures=False
+    )
+    a, b = doc["controllers"]["tntsm"], again["controllers"]["tntsm"]
+    assert a["best_trials"] == b["best_trials"] and a["best_gains"] == b["best_gains"]
+
+
+def test_a_trial_whose_draws_all_diverge_fails_with_its_reason_and_the_study_goes_on(
+    short, tmp_path
+):
+    sc = short.with_changes(
+        controllers={"ctc": {"kind": "ctc"}},
+        tune={"gains": {"ctc": {"kd": {"low": 1.0, "high": 1e5}}}},
+    )
+    out = tmp_path / "div"
+    run_tune(sc, out, ["ctc"], trials=12, draws=4, sampler="random", figures=False)
+    rows = _trials(out)
+    states = {r["state"] for r in rows}
+    assert len(rows) == 12 and states == {"COMPLETE", "FAIL"}
+    assert {r["fail_reason"] for r in rows if r["state"] == "FAIL"} == {"all 4 draws diverged"}
+
+
+def test_two_workers_finish_n_trials_with_unique_numbers(short_file, tmp_path):
+    out = tmp_path / "w"
+    res = CliRunner().invoke(
+        main,
+        [
+            "tune",
+            str(short_file),
+            "--controller",
+            "tntsm",
+            "--trials",
+            "10",
+            "--draws",
+            "4",
+            "--workers",
+            "2",
+            "--out",
+            str(out),
+            "--no-figures",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    numbers = [n for n, _ in _db_trials(out / "study.db")]
+    assert numbers == list(range(10))
+    rows = _trials(out)
+    assert [int(r["number"]) for r in rows] == list(range(10))
+    assert all(r["state"] == "COMPLETE" or r["fail_reason"] for r in rows)
+
+
+def test_resume_after_sigkill_keeps_finished_trials(short_file, tmp_path):
+    out = tmp_path / "k"
+    cmd = [
+        sys.executable,
+        "-m",
+        "smctrack.cli",
+        "tune",
+        str(short_file),
+        "--controller",
+        "tntsm",
+        "--draws",
+        "4",
+        "--out",
+        str(out),
+        "--no-figures",
+    ]
+    proc = subprocess.Popen(
+        [*cmd, "--trials", "100000"],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 180
+    done: list = []
+    while time.monotonic() < deadline:
+        time.sleep(0.2)
+        if (out / "study.db").exists():
+            try:
+                done = [n for n, s in _db_trials(out / "study.db") if s == "COMPLETE"]
+            except sqlite3.Error:
+                continue
+            if len(done) >= 3:
+                break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert len(done) >= 3
+    before = _db_trials(out / "study.db")
+    con = sqlite3.connect(out / "study.db")
+    params_before = con.execute(
+        "SELECT trial_id, param_name, param_value FROM trial_params ORDER BY trial_id, param_name"
+    ).fetchall()
+    con.close()
+    total = sum(s != "RUNNING" for _, s in before) + 5
+    r = subprocess.run(
+        [*cmd, "--trials", str(total), "--resume"],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    after = _db_trials(out / "study.db")
+    # every trial finished before the kill is kept as it was, none is run again
+    assert after[: len(before)] == [(n, "FAIL" if s == "RUNNING" else s) for n, s in before]
+    con = sqlite3.connect(out / "study.db")
+    params_after = con.execute(
+        "SELECT trial_id, param_name, param_value FROM trial_params ORDER BY trial_id, param_name"
+    ).fetchall()
+    con.close()
+    assert params_after[: len(params_before)] == params_before
+    rows = _trials(out)
+    counted = [r for r in rows if r["fail_reason"] != "interrupted"]
+    assert len(counted) == total
+    assert all(r["state"] == "COMPLETE" or r["fail_reason"].endswith("diverged") for r in counted)
+    assert all(r["state"] == "FAIL" for r in rows if r["fail_reason"] == "interrupted")
+    assert not (out / "INCOMPLETE").exists()
+
+
+# -- bad input ---------------------------------------------------------------------------------
+
+BAD = [
+    (
+        "[tune.gains.tntsm.zeta]\nlow = 1.0\n",
+        "tune.gains.tntsm.zeta: unknown gain of tntsm (tunable: eta, kappa, lam, pq, "
+        "boundary_layer, theta, singular_floor)",
+    ),
+    (
+        "[tune.gains.tntsm.eta]\nlow = 10.0\nhigh = 1.0\n",
+        "tune.gains.tntsm.eta: empty or inverted range low = 10, high = 1 (need low < high)",
+    ),
+    (
+        "[tune.gains.tntsm.eta]\nlow = 10.0\nhigh = 10.0\n",
+        "tune.gains.tntsm.eta: empty or inverted range low = 10, high = 10 (need low < high)",
+    ),
+    (
+        "[tune.gains.tntsm.pq]\nlow = 1.41\nhigh = 1.42\n",
+        "tune.gains.tntsm.pq: no odd p, q with q <= 15 and 1.41 < p/q < 1.42 (widen the range "
+        "or raise tune.max_q)",
+    ),
+    (
+        '[tune.gains.tntsm.eta]\nlow = 0.0\nscale = "linear"\n',
+        "tune.gains.tntsm.eta.low: eta must be > 0, got 0",
+    ),
+    (
+        "[tune.gains.nope.eta]\nlow = 1.0\n",
+        "tune.gains.nope: unknown controller (known: ntsm, nftsm, tntsm)",
+    ),
+    (
+        "[tune.objective.weights]\nisv = -1.0\n",
+        "tune.objective.weights.isv: weight must be a finite number >= 0, got -1.0",
+    ),
+    (
+        '[tune.objective]\nrisk = "quantile"\nlevel = 1.5\n',
+        "tune.objective.level: must be a finite number in (0, 1), got 1.5",
+    ),
+    (
+        '[tune.objective]\nrisk = "cvar"\nlevel = 0.0\n',
+        "tune.objective.level: must be a finite number in (0, 1), got 0.0",
+    ),
+    (
+        "[tune.objective.weights]\nfoo = 1.0\n",
+        "tune.objective.weights: unknown metric 'foo' (known: iae, isv, chattering, "
+        "peak_torque, rms_position_error, final_position_error)",
+    ),
+    (
+        '[tune.objective]\npareto = ["rms_position_error", "bar"]\n',
+        "tune.objective.pareto: unknown metric 'bar' (known: iae, isv, chattering, "
+        "peak_torque, rms_position_error, final_position_error)",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    "table,message", BAD, ids=[m.split(":")[0] + str(i) for i, (_, m) in enumerate(BAD)]
+)
+def test_bad_tune_table_is_one_line_and_writes_nothing(short, tmp_path, table, message):
+    f = tmp_path / "bad.toml"
+    f.write_text(dump_scenario(short) + "\n" + table)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        main, ["tune", str(f), "--controller", "tntsm", "--trials", "2", "--out", str(out)]
+    )
+    assert res.exit_code == 2
+    assert res.output == f"error: {f}: {message}\n"
+    assert not out.exists()
+
+
+def test_bad_controller_options(short_file, tmp_path):
+    out = tmp_path / "out"
+    cases = [
+        (
+            ["--controller", "zzz"],
+            "--controller: unknown controller 'zzz' (known: ntsm, nftsm, tntsm)",
+        ),
+        ([], "--controller: missing; name the controller to tune (or --all)"),
+    ]
+    for args, message in cases:
+        res = CliRunner().invoke(
+            main, ["tune", str(short_file), *args, "--trials", "2", "--out", str(out)]
+        )
+        assert (res.exit_code, res.output) == (2, f"error: {message}\n")
+        assert not out.exists()
+
+
+def test_resume_of_a_study_for_another_controller_or_scenario(short, short_file, tmp_path):
+    out = tmp_path / "r"
+    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    files = sorted(p.name for p in out.iterdir())
+    db = out / "study.db"
+    res = CliRunner().invoke(
+        main,
+        [
+            "tune",
+            str(short_file),
+            "--controller",
+            "ntsm",
+            "--trials",
+            "3",
+            "--draws",
+            "2",
+            "--out",
+            str(out),
+            "--resume",
+        ],
+    )
+    assert res.exit_code == 2
+    assert res.output == (
+        f"error: {db}: --resume: holds no study 'tune-ntsm' (it holds 'tune-tntsm'): "
+        "another controller; use a new --out\n"
+    )
+    other = tmp_path / "other.toml"
+    other.write_text(dump_scenario(short.with_changes(name="other")))
+    res = CliRunner().invoke(
+        main,
+        [
+            "tune",
+            str(other),
+            "--controller",
+            "tntsm",
+            "--trials",
+            "3",
+            "--draws",
+            "2",
+            "--out",
+            str(out),
+            "--resume",
+        ],
+    )
+    assert res.exit_code == 2
+    assert res.output == (
+        f"error: {db}: --resume: the study was made for scenario 'short', controller 'tntsm' "
+        "with another scenario ('short', this run: 'other'); use a new --out\n"
+    )
+    assert sorted(p.name for p in out.iterdir()) == files
