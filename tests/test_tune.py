@@ -430,3 +430,52 @@ def test_resume_of_a_study_for_another_controller_or_scenario(short, short_file,
         "with another scenario ('short', this run: 'other'); use a new --out\n"
     )
     assert sorted(p.name for p in out.iterdir()) == files
+
+
+@pytest.mark.parametrize(
+    "sig,code,word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
+def test_a_signal_stops_after_the_trial_in_flight_and_keeps_every_trial(
+    short_file, tmp_path, sig, code, word
+):
+    out = tmp_path / "s"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "smctrack.cli",
+            "tune",
+            str(short_file),
+            "--controller",
+            "tntsm",
+            "--draws",
+            "4",
+            "--trials",
+            "100000",
+            "--out",
+            str(out),
+            "--no-figures",
+        ],
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        time.sleep(0.2)
+        try:
+            if len(_db_trials(out / "study.db")) >= 3:
+                break
+        except sqlite3.Error:
+            continue
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert err.strip().splitlines()[-1] == (
+        f"{word}: every finished trial is in the study; rerun with --resume to continue"
+    )
+    states = [s for _, s in _db_trials(out / "study.db")]
+    assert "RUNNING" not in states and len(states) >= 3
+    assert (out / "INCOMPLETE").exists()

@@ -21,13 +21,16 @@ tune continues with ``resume=True``; trials whose process died are marked failed
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
 import json
 import math
 import os
+import signal
 import sqlite3
+import threading
 import time
 import warnings
 from collections.abc import Callable
@@ -555,6 +558,40 @@ def check_sqlite_study(db: Path, study_name: str, want: dict) -> None:
         raise ValueError(msg)
 
 
+@contextlib.contextmanager
+def _deferred_signals():
+    """Ctrl-C / SIGTERM while the study runs: the trial in flight finishes and is stored, the
+    study stops, then the signal's own handler runs (raises).  A second signal acts at once.
+    (A signal inside Optuna's bookkeeping of a trial would leave the trial RUNNING.)"""
+    got: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    previous = {}
+
+    def on_signal(signum, frame):
+        if got:  # the second one: do not wait
+            handler = previous[signum]
+            if callable(handler):
+                handler(signum, frame)
+            raise KeyboardInterrupt
+        got.append(signum)
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(sig) is not signal.SIG_IGN:
+            previous[sig] = signal.signal(sig, on_signal)
+    try:
+        yield got
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if got:
+        handler = previous[got[0]]
+        if callable(handler):
+            handler(got[0], None)
+        raise KeyboardInterrupt
+
+
 def _counted(t) -> bool:
     """A finished trial that counts towards --trials (not one cut off by a kill or Ctrl-C)."""
     import optuna
@@ -580,7 +617,8 @@ class TuneRun:
     validation: list[dict]
     untuned_validation: dict
     seconds: float
-    kernel_seconds: float
+    optimize_seconds: float  # the trials' wall time (study.optimize)
+    kernel_seconds: float  # of it, in the batch kernel
     trials_run: int
     files: list[Path] = field(default_factory=list)
 
@@ -644,9 +682,10 @@ def optimize(
             rows = drawset.run(law)
             kernel[0] += time.perf_counter() - t0
             sc = objective.score(rows)
-            trial.set_user_attr("diverged", sc.diverged)
-            trial.set_user_attr("saturated", sc.saturated)
-            trial.set_user_attr("risk", sc.metric_risk)
+            trial.set_user_attr(
+                "draws",
+                {"diverged": sc.diverged, "saturated": sc.saturated, "risk": sc.metric_risk},
+            )
             if sc.diverged == sc.draws:
                 raise TrialFailed(f"all {sc.draws} draws diverged")
         except TrialFailed as exc:
@@ -661,21 +700,28 @@ def optimize(
     done = sum(map(_counted, study.get_trials(deepcopy=False)))
     remaining = max(0, trials - done)
 
+    stop: list[int] = []
+
     def on_trial(study_, trial):
+        if stop:
+            study_.stop()
         if progress is not None:
             progress(sum(map(_counted, study_.get_trials(deepcopy=False))), trials)
 
     if progress is not None:
         progress(done, trials)
+    t_opt = time.perf_counter()
     if remaining:
-        study.optimize(
-            evaluate,
-            n_trials=remaining,
-            n_jobs=workers,
-            catch=(TrialFailed,),
-            callbacks=[on_trial],
-            gc_after_trial=False,
-        )
+        with _deferred_signals() as stop:
+            study.optimize(
+                evaluate,
+                n_trials=remaining,
+                n_jobs=workers,
+                catch=(TrialFailed,),
+                callbacks=[on_trial],
+                gc_after_trial=False,
+            )
+    t_opt = time.perf_counter() - t_opt
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
         raise ValueError(
@@ -700,6 +746,7 @@ def optimize(
         validation,
         _score_doc(untuned),
         time.perf_counter() - t_start,
+        t_opt,
         kernel[0],
         remaining,
     )
@@ -743,7 +790,8 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
     w.writerow(cols)
     for t in run.study.get_trials(deepcopy=False):
         vals = t.values or [None] * len(names)
-        r = t.user_attrs.get("risk", {})
+        d = t.user_attrs.get("draws", {})
+        r = d.get("risk", {})
         dur = t.duration.total_seconds() if t.duration is not None else None
         w.writerow(
             [
@@ -751,14 +799,14 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
                 t.state.name,
                 *vals,
                 *(r.get(k) for k in OBJECTIVE_METRICS),
-                t.user_attrs.get("diverged"),
-                t.user_attrs.get("saturated"),
+                d.get("diverged"),
+                d.get("saturated"),
                 *(t.params.get(k) for k in params),
                 dur,
                 t.user_attrs.get("fail_reason", ""),
             ]
         )
-    return buf.getvalue().replace(",None", ",")
+    return buf.getvalue()
 
 
 def validation_markdown(run: TuneRun, spec: TuneSpec, names: tuple[str, ...]) -> str:
@@ -896,6 +944,7 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "trial_states": states,
         "trials_run": run.trials_run,
         "seconds": run.seconds,
+        "optimize_seconds": run.optimize_seconds,
         "kernel_seconds": run.kernel_seconds,
         "scales": run.objective.scales,
     }
@@ -911,7 +960,21 @@ def _rdb(optuna, url: str, own: bool):
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 120}}
     if not own:  # other processes may share it: a trial whose process died fails after 60 s
         kwargs.update(heartbeat_interval=10, grace_period=60)
-    return optuna.storages.RDBStorage(url, **kwargs)
+    rdb = optuna.storages.RDBStorage(url, **kwargs)
+    if url.startswith("sqlite"):
+        from sqlalchemy import event
+
+        def pragmas(dbapi_conn, _record):
+            # write-ahead log, synced at checkpoints: a trial's writes cost no fsync each, and a
+            # killed process loses at most the trial in flight (the database stays consistent)
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+
+        event.listen(rdb.engine, "connect", pragmas)
+        rdb.engine.dispose()  # connections made so far lack the pragmas
+    return rdb
 
 
 DB_FILES = ("study.db", "study.db-journal", "study.db-wal", "study.db-shm")
@@ -1023,6 +1086,7 @@ def run_tune(
             res = _compare_into(tuned, out / "compare", None, figures, True)
             doc["compare"] = res["ranking"]
         atomic_write_json(out / "tune.json", doc)
+        rdb.engine.dispose()  # the last connection closed: SQLite folds its -wal file back in
         if own:
             folder.record(out / n for n in DB_FILES if (out / n).exists())
     return doc
