@@ -13,6 +13,7 @@ nav:
   - Model and errata: model.md
   - Scenario file format: scenario-format.md
   - Results: results.md
+  - Tuning: tuning.md
   - Outputs and safety: outputs.md
   - API reference:
       - Overview: api/index.md

@@ -479,3 +479,80 @@ def test_a_signal_stops_after_the_trial_in_flight_and_keeps_every_trial(
     states = [s for _, s in _db_trials(out / "study.db")]
     assert "RUNNING" not in states and len(states) >= 3
     assert (out / "INCOMPLETE").exists()
+
+
+# -- multi-objective, several controllers, the Python API ---------------------------------------
+
+
+def test_pareto_mode_gives_a_front_and_validates_each_point(short, tmp_path):
+    sc = short.with_changes(tune={"objective": {"pareto": ["rms_position_error", "isv"]}})
+    out = tmp_path / "p"
+    doc = run_tune(sc, out, ["tntsm"], trials=8, draws=4)
+    d = doc["controllers"]["tntsm"]
+    assert d["objectives"] == ["rms_position_error", "isv"]
+    assert len(d["best_trials"]) == len(d["validation"]["tuned"]) >= 1
+    assert all(len(v["values"]) == 2 for v in d["validation"]["tuned"])
+    assert (out / "pareto.png").is_file()
+    header = (out / "trials.csv").read_text().splitlines()[0].split(",")
+    assert header[2:4] == ["rms_position_error", "isv"]
+    # no single point is dominated by another of the front
+    vals = d["best_values"]
+    for a in vals:
+        assert not any(all(x <= y for x, y in zip(b, a, strict=True)) and b != a for b in vals)
+
+
+def test_pareto_mode_refuses_cmaes(short_file, tmp_path):
+    f = tmp_path / "p.toml"
+    f.write_text(short_file.read_text() + '\n[tune.objective]\npareto = ["iae", "isv"]\n')
+    res = CliRunner().invoke(
+        main,
+        [
+            "tune",
+            str(f),
+            "--controller",
+            "tntsm",
+            "--trials",
+            "2",
+            "--sampler",
+            "cmaes",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
+    assert (res.exit_code, res.output) == (
+        2,
+        "error: --sampler: cmaes is single-objective; use tpe or random with "
+        "tune.objective.pareto\n",
+    )
+    assert not (tmp_path / "o").exists()
+
+
+def test_several_controllers_share_the_budget_and_best_toml_holds_each(short, tmp_path):
+    out = tmp_path / "two"
+    doc = run_tune(short, out, ["ntsm", "tntsm"], trials=3, draws=2, figures=False)
+    best = load_scenario(out / "best.toml")
+    for lab in ("ntsm", "tntsm"):
+        assert len(_trials(out / lab)) == 3
+        assert (
+            best.controllers[lab].model_dump(mode="json")
+            == (doc["controllers"][lab]["best_gains"][0])
+        )
+    assert best.controllers["nftsm"] == short.controllers["nftsm"]  # not tuned: as it was
+    text = (out / "validation.md").read_text()
+    assert "Held-out validation: ntsm" in text and "Held-out validation: tntsm" in text
+
+
+def test_st_tune_returns_the_tuned_scenario_and_writes_nothing_without_out(
+    short, tmp_path, monkeypatch
+):
+    import smctrack as st
+
+    pytest.importorskip("pandas")
+    monkeypatch.chdir(tmp_path)
+    res = st.tune(short, "tntsm", trials=3, draws=2)
+    assert res.out is None and list(tmp_path.iterdir()) == []
+    assert len(res.trials) == 3 and set(res.trials["controller"]) == {"tntsm"}
+    assert (
+        res.scenario.controllers["tntsm"].model_dump(mode="json")
+        == (res.doc["controllers"]["tntsm"]["best_gains"][0])
+    )

@@ -369,7 +369,7 @@ def output_folder(
             (
                 f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
                 "and has not finished: the files here are incomplete. Rerun the command"
-                + (" with --resume" if command == "sweep" else "")
+                + (" with --resume" if command in ("sweep", "tune") else "")
                 + " to complete them.\n"
             ).encode(),
         )

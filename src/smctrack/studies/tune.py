@@ -532,19 +532,15 @@ def check_sqlite_study(db: Path, study_name: str, want: dict) -> None:
     other inputs (before anything is written)."""
     if not db.is_file():
         return
-    try:
-        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-        try:
-            rows = con.execute(
-                "SELECT a.key, a.value_json FROM study_user_attributes a JOIN studies s "
-                "ON a.study_id = s.study_id WHERE s.study_name = ?",
-                (study_name,),
-            ).fetchall()
-            names = [r[0] for r in con.execute("SELECT study_name FROM studies")]
-        finally:
-            con.close()
-    except sqlite3.Error as exc:
-        raise ValueError(f"{db}: --resume: not an Optuna study database ({exc})") from None
+    import shutil
+    import tempfile
+
+    # read a copy: SQLite would create -shm / -wal files beside a WAL database even read-only
+    with tempfile.TemporaryDirectory(prefix="smctrack-study-") as tmp:
+        for suffix in ("", "-wal"):
+            if Path(f"{db}{suffix}").is_file():
+                shutil.copyfile(f"{db}{suffix}", Path(tmp) / f"study.db{suffix}")
+        rows, names = _study_attrs(Path(tmp) / "study.db", db, study_name)
     attrs = {k: json.loads(v) for k, v in rows}
     if "smctrack" not in attrs:
         if names:
@@ -556,6 +552,23 @@ def check_sqlite_study(db: Path, study_name: str, want: dict) -> None:
     msg = _mismatch(f"{db}: --resume", attrs["smctrack"], want)
     if msg:
         raise ValueError(msg)
+
+
+def _study_attrs(copy: Path, db: Path, study_name: str) -> tuple[list, list]:
+    try:
+        con = sqlite3.connect(copy)
+        try:
+            rows = con.execute(
+                "SELECT a.key, a.value_json FROM study_user_attributes a JOIN studies s "
+                "ON a.study_id = s.study_id WHERE s.study_name = ?",
+                (study_name,),
+            ).fetchall()
+            names = [r[0] for r in con.execute("SELECT study_name FROM studies")]
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        raise ValueError(f"{db}: --resume: not an Optuna study database ({exc})") from None
+    return rows, names
 
 
 @contextlib.contextmanager
@@ -893,11 +906,13 @@ def _importance_png(run: TuneRun, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.2, 3.2))
     try:
-        imp = optuna.importance.get_param_importances(
-            run.study,
-            evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
-            target=(lambda t: t.values[0]) if len(run.study.directions) > 1 else None,
-        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # PED-ANOVA's note on "low targets"
+            imp = optuna.importance.get_param_importances(
+                run.study,
+                evaluator=optuna.importance.PedAnovaImportanceEvaluator(),
+                target=(lambda t: t.values[0]) if len(run.study.directions) > 1 else None,
+            )
     except (ValueError, RuntimeError, ZeroDivisionError) as exc:
         imp = {}
         ax.text(0.5, 0.5, f"no importance: {exc}"[:80], ha="center", wrap=True)
@@ -1079,6 +1094,11 @@ def run_tune(
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
             del spaces[lab]
         atomic_write_text(out / "best.toml", dump_scenario(tuned))
+        if len(controllers) > 1:  # every controller's held-out table in one place
+            atomic_write_text(
+                out / "validation.md",
+                "\n".join((out / lab / "validation.md").read_text() for lab in controllers),
+            )
         if compare:
             from .compare import _compare_into
 
