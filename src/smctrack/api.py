@@ -12,6 +12,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from .metrics import METRIC_KEYS
 from .scenario import Scenario
@@ -228,7 +229,7 @@ def tune(
         raise ValueError("controller: name the controller to tune (or all=True)")
     else:
         labels = [controller] if isinstance(controller, str) else list(controller)
-    kw = dict(
+    kw: dict[str, Any] = dict(
         draws=draws,
         seed=seed,
         sampler=sampler,

@@ -732,7 +732,7 @@ def tune(
         search_space(sc, label)  # bad input before anything is printed or written
     con = _console()
     t0 = time.perf_counter()
-    last = {}
+    last: dict[str, int] = {}
 
     def progress(label, done, total):
         if done != last.get(label):

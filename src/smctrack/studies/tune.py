@@ -438,7 +438,7 @@ def suggest(trial, space: dict[str, Tunable], base: LawParams, max_q: int) -> La
             off = trial.suggest_float(
                 f"{name}_minus_{t.above}", t.low, t.high, log=t.scale == "log"
             )
-            alpha = vals.get("p", base.p) / vals.get("q", base.q)  # type: ignore[attr-defined]
+            alpha = vals.get("p", getattr(base, "p", 1)) / vals.get("q", getattr(base, "q", 1))
             vals[name] = alpha + off
     return law_with(base, vals)
 
@@ -462,7 +462,7 @@ def params_to_law(base: LawParams, space: dict[str, Tunable], params: dict) -> L
             vals[name] = params[name]
     for name, t in space.items():
         if t.above is not None:
-            alpha = vals.get("p", base.p) / vals.get("q", base.q)  # type: ignore[attr-defined]
+            alpha = vals.get("p", getattr(base, "p", 1)) / vals.get("q", getattr(base, "q", 1))
             vals[name] = alpha + params[f"{name}_minus_{t.above}"]
     return law_with(base, vals)
 
@@ -580,7 +580,7 @@ def _deferred_signals():
     if threading.current_thread() is not threading.main_thread():
         yield got
         return
-    previous = {}
+    previous: dict[int, Any] = {}
 
     def on_signal(signum, frame):
         if got:  # the second one: do not wait
@@ -596,8 +596,8 @@ def _deferred_signals():
     try:
         yield got
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
     if got:
         handler = previous[got[0]]
         if callable(handler):
