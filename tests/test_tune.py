@@ -160,6 +160,7 @@ def test_outputs_and_best_toml_loads_with_the_tuned_gains(small_tuning):
         "validation.md",
         "tune.json",
         "study.db",
+        "report.html",
     ):
         assert (out / name).is_file(), name
     assert not (out / "INCOMPLETE").exists()
@@ -556,3 +557,23 @@ def test_st_tune_returns_the_tuned_scenario_and_writes_nothing_without_out(
         res.scenario.controllers["tntsm"].model_dump(mode="json")
         == (res.doc["controllers"]["tntsm"]["best_gains"][0])
     )
+
+
+def test_without_optuna_one_line_names_the_extra(short_file, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "optuna", None)  # import optuna raises ImportError
+    out = tmp_path / "o"
+    res = CliRunner().invoke(
+        main, ["tune", str(short_file), "--controller", "tntsm", "--trials", "2", "--out", str(out)]
+    )
+    assert (res.exit_code, res.output) == (
+        2,
+        "error: smctrack tune needs Optuna: pip install 'smctrack[tune]'\n",
+    )
+    assert not out.exists()
+
+
+def test_report_html_shows_the_held_out_table_and_figures(small_tuning):
+    out, _ = small_tuning
+    text = (out / "report.html").read_text()
+    assert "<h1>Gain tuning: short</h1>" in text and "Held-out validation" in text
+    assert text.count("data:image/png;base64,") == 2  # history and importance

@@ -965,6 +965,84 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
     }
 
 
+def tune_html(doc: dict, scenario: Scenario, folders: dict[str, Path]) -> str:
+    """report.html of ``tune``: per controller the held-out table, the tuned gains beside the
+    scenario's, and the figures (embedded), in the style of the other reports."""
+    from ..report import _e, _figure, _html_table, _page
+
+    spec = scenario.tune or _default_spec()
+    o = spec.objective
+    what = o.risk + ("" if o.risk == "mean" else f" at level {o.level:g}")
+    terms = " + ".join(f"{w:g} {k}/s_{k}" for k, w in o.weights.items() if w > 0)
+    body = [
+        f"<h1>Gain tuning: {_e(doc['scenario'])}</h1>",
+        f"<p>{doc['trials']} trials per controller ({_e(doc['sampler'])} sampler, seed "
+        f"{doc['seed']}), each on the same {doc['draws']} draws of [sweep.vary]; held-out: "
+        f"{spec.validation_draws} draws with seed {spec.held_out_seed}.</p>",
+        "<p class=note>Objective: "
+        + (
+            f"risk ({_e(what)}) of J = {_e(terms)}"
+            if o.pareto is None
+            else f"Pareto front of {_e(', '.join(o.pareto))}, each by its risk ({_e(what)})"
+        )
+        + f"; a diverged draw costs {o.diverged_penalty:g}, saturation "
+        f"{o.saturated_penalty:g} x the fraction of samples at the limit; lower is better "
+        "(docs/tuning.md).</p>",
+    ]
+    if "compare" in doc:
+        body.append(
+            '<p>Comparison on the tuned gains: <a href="compare/report.html">'
+            "compare/report.html</a>.</p>"
+        )
+    for lab, d in doc["controllers"].items():
+        v = d["validation"]
+        head = [
+            "gains",
+            *d["objectives"],
+            "diverged",
+            "saturated",
+            "mean rms_position_error",
+            "mean isv",
+            "mean chattering",
+        ]
+
+        def row(title, x):
+            means = [x["mean"].get(k) for k in ("rms_position_error", "isv", "chattering")]
+            return [
+                title,
+                *(f"{y:.4g}" for y in x["values"]),
+                f"{x['diverged']}/{x['draws']}",
+                f"{x['saturated']}/{x['draws']}",
+                *("-" if y is None else f"{y:.4g}" for y in means),
+            ]
+
+        rows = [row("untuned (the scenario's)", v["untuned"])]
+        rows += [
+            row(f"tuned (trial {n})", x) for n, x in zip(d["best_trials"], v["tuned"], strict=True)
+        ]
+        old = scenario.controllers[lab].model_dump(mode="json")
+        new = d["best_gains"][0]
+        gains = [[k, str(old[k]), str(new[k])] for k in new if k != "kind" and old[k] != new[k]]
+        states = ", ".join(f"{n} {k.lower()}" for k, n in d["trial_states"].items())
+        in_kernel = 100 * d["kernel_seconds"] / max(d["optimize_seconds"], 1e-9)
+        body += [
+            f"<h2>{_e(lab)} ({_e(old['kind'])})</h2>",
+            f"<p>Trials: {_e(states)}; {d['optimize_seconds']:.1f} s for the trials run now "
+            f"({d['trials_run']}), {in_kernel:.0f} % of it in the batch kernel.</p>",
+            "<h3>Held-out validation</h3>",
+            _html_table(head, rows),
+            "<h3>Gains</h3>",
+            _html_table(["gain", "scenario", "tuned"], gains),
+        ]
+        for name, cap in (
+            ("history.png", "score per trial, running best"),
+            ("pareto.png", "Pareto front"),
+            ("importance.png", "parameter importance"),
+        ):
+            body.append(_figure(folders[lab] / name, f"{lab}: {cap}"))
+    return _page(f"smctrack tune: {doc['scenario']}", body)
+
+
 def _storage_url(out: Path, storage: str | None) -> str:
     return storage if storage else f"sqlite:///{(out / 'study.db').resolve()}"
 
@@ -1106,6 +1184,8 @@ def run_tune(
             res = _compare_into(tuned, out / "compare", None, figures, True)
             doc["compare"] = res["ranking"]
         atomic_write_json(out / "tune.json", doc)
+        folders = {lab: out if len(controllers) == 1 else out / lab for lab in controllers}
+        atomic_write_text(out / "report.html", tune_html(doc, scenario, folders))
         rdb.engine.dispose()  # the last connection closed: SQLite folds its -wal file back in
         if own:
             folder.record(out / n for n in DB_FILES if (out / n).exists())
