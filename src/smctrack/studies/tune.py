@@ -742,7 +742,8 @@ def optimize(
             "narrow the ranges in [tune.gains]"
         )
     bests = study.best_trials if multi else [study.best_trial]
-    bests = sorted(bests, key=lambda t: t.number)[:10]
+    # the Pareto points by the sum of their (normalised) objectives: best.toml holds the first
+    bests = sorted(bests, key=lambda t: (sum(t.values), t.number))[:10]
     laws = [params_to_law(drawset.base, space, t.params) for t in bests]
     # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
     held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
@@ -952,9 +953,7 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "objectives": list(names),
         "best_trials": run.best_numbers,
         "best_gains": [law.model_dump(mode="json") for law in run.best],
-        "best_values": [list(t.values) for t in run.study.best_trials][:10]
-        if len(names) > 1
-        else [[run.study.best_value]],
+        "best_values": [list(run.study.trials[n].values) for n in run.best_numbers],
         "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
         "trial_states": states,
         "trials_run": run.trials_run,
