@@ -222,6 +222,7 @@ def main():
       smctrack simulate my.toml --out out/my     # every controller of a scenario
       smctrack compare realistic --out out/cmp   # controllers x paths, ranked
       smctrack sweep paper --runs 200 --out out/sweep
+      smctrack tune paper --controller tntsm --trials 200 --out out/tune
       smctrack animate paper --out run.gif --controller tntsm
 
     Run "smctrack COMMAND --help" for the options of a command.
@@ -680,7 +681,11 @@ def sweep(
 )
 @click.option("--seed", type=click.IntRange(0), default=None, help="default: tune.seed")
 @click.option(
-    "--sampler", type=click.Choice(["tpe", "cmaes", "random"]), default="tpe", show_default=True
+    "--sampler",
+    type=click.Choice(["tpe", "cmaes", "random"]),
+    default="tpe",
+    show_default=True,
+    help="Optuna sampler (seeded by --seed)",
 )
 @click.option("--storage", default=None, help="Optuna RDB URL (default: sqlite OUT/study.db)")
 @click.option("--resume", is_flag=True, help="continue the study in --out (or --storage)")
