@@ -577,3 +577,50 @@ def test_report_html_shows_the_held_out_table_and_figures(small_tuning):
     text = (out / "report.html").read_text()
     assert "<h1>Gain tuning: short</h1>" in text and "Held-out validation" in text
     assert text.count("data:image/png;base64,") == 2  # history and importance
+
+
+def test_processes_on_one_storage_share_the_study_and_a_bad_storage_is_one_line(
+    short, short_file, tmp_path
+):
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    run_tune(short, tmp_path / "a", ["tntsm"], trials=3, draws=2, storage=url, figures=False)
+    doc = run_tune(short, tmp_path / "b", ["tntsm"], trials=5, draws=2, storage=url, figures=False)
+    assert doc["controllers"]["tntsm"]["trials_run"] == 2  # joined: 3 there, 2 more
+    assert [int(r["number"]) for r in _trials(tmp_path / "b")] == list(range(5))
+    assert not (tmp_path / "b" / "study.db").exists()
+    other = tmp_path / "other.toml"
+    other.write_text(dump_scenario(short.with_changes(name="other")))
+    cases = [
+        (
+            str(other),
+            url,
+            "--storage: study 'tune-tntsm': the study was made for scenario 'short', controller "
+            "'tntsm' with another scenario ('short', this run: 'other'); use a new --out",
+        ),
+        (
+            str(short_file),
+            "nosuch://x",
+            "--storage: cannot open 'nosuch://x': Can't load plugin: sqlalchemy.dialects:nosuch",
+        ),
+    ]
+    for scenario, storage, message in cases:
+        out = tmp_path / "c"
+        res = CliRunner().invoke(
+            main,
+            [
+                "tune",
+                scenario,
+                "--controller",
+                "tntsm",
+                "--trials",
+                "6",
+                "--draws",
+                "2",
+                "--storage",
+                storage,
+                "--out",
+                str(out),
+            ],
+        )
+        assert (res.exit_code, res.output) == (2, f"error: {message}\n")
+        assert not out.exists()

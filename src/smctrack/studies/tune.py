@@ -1069,6 +1069,10 @@ def _rdb(optuna, url: str, own: bool):
     return rdb
 
 
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
 DB_FILES = ("study.db", "study.db-journal", "study.db-wal", "study.db-shm")
 
 
@@ -1108,18 +1112,35 @@ def run_tune(
         )
     draws = spec.draws if draws is None else draws
     seed = spec.seed if seed is None else seed
-    if seed == spec.held_out_seed:
+    if seed == spec.validation_seed:
         raise ValueError(f"--seed: {seed} is the held-out validation seed (tune.validation_seed)")
-    spaces = {lab: search_space(scenario, lab) for lab in controllers}  # bad input first
-    _sampler(_optuna(), sampler, seed, spec.objective.pareto is not None)
+    for lab in controllers:  # bad input first
+        search_space(scenario, lab)
+    optuna = _optuna()
+    _sampler(optuna, sampler, seed, spec.objective.pareto is not None)
     tuned_spec = spec.model_copy(update={"draws": draws, "seed": seed})
     scenario = scenario.with_changes(tune=tuned_spec.model_dump(mode="python"))
     own = storage is None
-    for lab in controllers:
-        if resume and own:
+    rdb = None
+    if own and resume:
+        for lab in controllers:
             check_sqlite_study(
                 out / "study.db", f"tune-{lab}", study_identity(scenario, lab, draws, seed)
             )
+    elif not own:  # another database: opened and checked before anything is written
+        assert storage is not None
+        try:
+            rdb = _rdb(optuna, storage, own=False)
+            summaries = {x.study_name: x.user_attrs for x in optuna.get_all_study_summaries(rdb)}
+        except Exception as exc:  # SQLAlchemy's errors are not ValueErrors
+            raise ValueError(f"--storage: cannot open {storage!r}: {_first_line(exc)}") from None
+        for lab in controllers:
+            stored = summaries.get(f"tune-{lab}", {}).get("smctrack")
+            msg = stored and _mismatch(
+                f"--storage: study 'tune-{lab}'", stored, study_identity(scenario, lab, draws, seed)
+            )
+            if msg:
+                raise ValueError(msg)
     job = job_fingerprint(
         "tune",
         scenario,
@@ -1148,8 +1169,8 @@ def run_tune(
             if not resume:
                 for name in DB_FILES:
                     (out / name).unlink(missing_ok=True)
-        optuna = _optuna()
-        rdb = _rdb(optuna, url, own)
+        if rdb is None:
+            rdb = _rdb(optuna, url, own)
         tuned = scenario
         for lab in controllers:
             cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
@@ -1169,7 +1190,6 @@ def run_tune(
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
-            del spaces[lab]
         atomic_write_text(out / "best.toml", dump_scenario(tuned))
         if len(controllers) > 1:  # every controller's held-out table in one place
             atomic_write_text(
