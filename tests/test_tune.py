@@ -624,3 +624,20 @@ def test_processes_on_one_storage_share_the_study_and_a_bad_storage_is_one_line(
         )
         assert (res.exit_code, res.output) == (2, f"error: {message}\n")
         assert not out.exists()
+
+
+def test_a_sweep_that_varies_the_tuned_gains_is_one_line(short, tmp_path):
+    from test_sweep import SWEEP  # varies controllers.*.kappa
+
+    f = tmp_path / "v.toml"
+    f.write_text(dump_scenario(short.model_copy(update={"sweep": None})) + SWEEP)
+    out = tmp_path / "o"
+    res = CliRunner().invoke(
+        main, ["tune", str(f), "--controller", "tntsm", "--trials", "2", "--out", str(out)]
+    )
+    assert (res.exit_code, res.output) == (
+        2,
+        f"error: {f}: sweep.vary.controllers.*.kappa: varies a gain of controller 'tntsm', "
+        "which tune sets; remove it from [sweep.vary] to tune this controller\n",
+    )
+    assert not out.exists()

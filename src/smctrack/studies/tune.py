@@ -312,6 +312,19 @@ def risk(values: np.ndarray, measure: str, level: float) -> float:
     return float(np.mean(np.sort(values)[-k:]))
 
 
+def check_vary(plan, label: str) -> None:
+    """ValueError when the [sweep.vary] table of ``plan`` (a SweepPlan) varies a gain of
+    controller ``label``, which tune sets itself."""
+    from .sweep import _expand
+
+    for path in plan.spec.vary:
+        if any(k[:2] == ("controllers", label) for k in _expand(plan.base_data, path)):
+            raise ValueError(
+                f"sweep.vary.{path}: varies a gain of controller {label!r}, which tune "
+                "sets; remove it from [sweep.vary] to tune this controller"
+            )
+
+
 @dataclass
 class DrawSet:
     """The batch arrays of K draws of a scenario for one controller (built once per study);
@@ -327,15 +340,10 @@ class DrawSet:
     @classmethod
     def build(cls, scenario: Scenario, label: str, draws: int, seed: int) -> DrawSet:
         from ..batch import batch_arrays
-        from .sweep import SweepPlan, _expand
+        from .sweep import SweepPlan
 
         plan = SweepPlan.from_scenario(scenario, runs=draws, seed=seed)
-        for path in plan.spec.vary:
-            if any(k[:2] == ("controllers", label) for k in _expand(plan.base_data, path)):
-                raise ValueError(
-                    f"sweep.vary.{path}: varies a gain of controller {label!r}, which tune "
-                    "sets; remove it from [sweep.vary] to tune this controller"
-                )
+        check_vary(plan, label)
         scenarios = [plan.run_scenario(i)[0] for i in range(draws)]
         sc0 = plan.scenario
         same = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
@@ -1114,8 +1122,12 @@ def run_tune(
     seed = spec.seed if seed is None else seed
     if seed == spec.validation_seed:
         raise ValueError(f"--seed: {seed} is the held-out validation seed (tune.validation_seed)")
+    from .sweep import SweepPlan
+
+    plan = SweepPlan.from_scenario(scenario)
     for lab in controllers:  # bad input first
         search_space(scenario, lab)
+        check_vary(plan, lab)
     optuna = _optuna()
     _sampler(optuna, sampler, seed, spec.objective.pareto is not None)
     tuned_spec = spec.model_copy(update={"draws": draws, "seed": seed})
