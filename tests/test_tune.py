@@ -641,3 +641,30 @@ def test_a_sweep_that_varies_the_tuned_gains_is_one_line(short, tmp_path):
         "which tune sets; remove it from [sweep.vary] to tune this controller\n",
     )
     assert not out.exists()
+
+
+def test_all_tunes_every_controller_then_compares_the_tuned_gains(short_file, tmp_path):
+    out = tmp_path / "all"
+    res = CliRunner().invoke(
+        main,
+        [
+            "tune",
+            str(short_file),
+            "--all",
+            "--trials",
+            "2",
+            "--draws",
+            "2",
+            "--out",
+            str(out),
+            "--no-figures",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    doc = json.loads((out / "tune.json").read_text())
+    assert list(doc["controllers"]) == ["ntsm", "nftsm", "tntsm"]
+    ranked = json.loads((out / "compare" / "compare.json").read_text())
+    best = load_scenario(out / "best.toml")
+    for lab in doc["controllers"]:
+        assert ranked["controllers"][lab] == best.controllers[lab].model_dump(mode="json")
+    assert "compare/report.html" in (out / "report.html").read_text()
