@@ -735,6 +735,8 @@ def tune(
     labels = tunable_labels(sc) if all_ else list(dict.fromkeys(controllers))
     for label in labels:
         search_space(sc, label)  # bad input before anything is printed or written
+    # the batch kernels of the tuned controllers (the others run only in --all's compare)
+    tuned_only = sc.model_copy(update={"controllers": {k: sc.controllers[k] for k in labels}})
     con = _console()
     t0 = time.perf_counter()
     last: dict[str, int] = {}
@@ -761,7 +763,7 @@ def tune(
             figures=figures,
             compare=all_,
             progress=progress,
-            on_start=lambda: _compile_notice(con, sc, batch=True),
+            on_start=lambda: _compile_notice(con, tuned_only, batch=True),
         )
     except KeyboardInterrupt as exc:
         exc.tune_interrupted = True  # type: ignore[attr-defined]
