@@ -668,3 +668,48 @@ def test_all_tunes_every_controller_then_compares_the_tuned_gains(short_file, tm
     for lab in doc["controllers"]:
         assert ranked["controllers"][lab] == best.controllers[lab].model_dump(mode="json")
     assert "compare/report.html" in (out / "report.html").read_text()
+
+
+def test_two_processes_on_one_sqlite_storage_finish_n_trials_in_all(short_file, tmp_path):
+    db = tmp_path / "shared.db"
+    url = f"sqlite:///{db}"
+    cmd = [
+        sys.executable,
+        "-m",
+        "smctrack.cli",
+        "tune",
+        str(short_file),
+        "--controller",
+        "tntsm",
+        "--draws",
+        "2",
+        "--trials",
+        "12",
+        "--storage",
+        url,
+        "--no-figures",
+    ]
+    procs = [
+        subprocess.Popen(
+            [*cmd, "--out", str(tmp_path / f"p{i}")],
+            env=_env(),
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err
+    rows = _db_trials(db)
+    assert [n for n, _ in rows] == list(range(len(rows)))  # no number twice
+    # each process counts the other's trials; a race at the very end may add one more
+    assert 12 <= len(rows) <= 13 and {s for _, s in rows} <= {"COMPLETE", "FAIL"}
+    ran = [
+        json.loads((tmp_path / f"p{i}" / "tune.json").read_text())["controllers"]["tntsm"][
+            "trials_run"
+        ]
+        for i in range(2)
+    ]
+    assert sum(ran) == len(rows)

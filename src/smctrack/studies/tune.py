@@ -580,11 +580,10 @@ def _study_attrs(copy: Path, db: Path, study_name: str) -> tuple[list, list]:
 
 
 @contextlib.contextmanager
-def _deferred_signals():
+def _deferred_signals(got: list[int]):
     """Ctrl-C / SIGTERM while the study runs: the trial in flight finishes and is stored, the
     study stops, then the signal's own handler runs (raises).  A second signal acts at once.
     (A signal inside Optuna's bookkeeping of a trial would leave the trial RUNNING.)"""
-    got: list[int] = []
     if threading.current_thread() is not threading.main_thread():
         yield got
         return
@@ -696,7 +695,10 @@ def optimize(
             study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
     kernel = [0.0]
 
+    ran = [0]
+
     def evaluate(trial):
+        ran[0] += 1
         try:
             law = suggest(trial, space, drawset.base, spec.max_q)
             t0 = time.perf_counter()
@@ -732,16 +734,29 @@ def optimize(
     if progress is not None:
         progress(done, trials)
     t_opt = time.perf_counter()
-    if remaining:
-        with _deferred_signals() as stop:
-            study.optimize(
-                evaluate,
-                n_trials=remaining,
-                n_jobs=workers,
-                catch=(TrialFailed,),
-                callbacks=[on_trial],
-                gc_after_trial=False,
-            )
+
+    def run(n: int) -> None:
+        study.optimize(
+            evaluate,
+            n_trials=n,
+            n_jobs=workers,
+            catch=(TrialFailed,),
+            callbacks=[on_trial],
+            gc_after_trial=False,
+        )
+
+    with _deferred_signals(stop):
+        if own_storage:  # this process alone: exactly the remaining trials
+            if remaining:
+                run(remaining)
+        else:  # other processes may run trials of the study: count theirs before each batch
+            while not stop:
+                now = study.get_trials(deepcopy=False)
+                running = optuna.trial.TrialState.RUNNING
+                busy = sum(map(_counted, now)) + sum(t.state == running for t in now)
+                if busy >= trials:
+                    break
+                run(min(workers, trials - busy))
     t_opt = time.perf_counter() - t_opt
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
@@ -770,7 +785,7 @@ def optimize(
         time.perf_counter() - t_start,
         t_opt,
         kernel[0],
-        remaining,
+        ran[0],
     )
 
 
@@ -1060,7 +1075,17 @@ def _rdb(optuna, url: str, own: bool):
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": 120}}
     if not own:  # other processes may share it: a trial whose process died fails after 60 s
         kwargs.update(heartbeat_interval=10, grace_period=60)
-    rdb = optuna.storages.RDBStorage(url, **kwargs)
+    from sqlalchemy.exc import IntegrityError, OperationalError
+
+    for attempt in range(10):
+        try:
+            rdb = optuna.storages.RDBStorage(url, **kwargs)
+            break
+        except (IntegrityError, OperationalError):
+            # two processes creating one new database race for its schema: the loser retries
+            if attempt == 9:
+                raise
+            time.sleep(0.2 * (attempt + 1))
     if url.startswith("sqlite"):
         from sqlalchemy import event
 
