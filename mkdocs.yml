@@ -14,6 +14,7 @@ nav:
   - Scenario file format: scenario-format.md
   - Results: results.md
   - Gymnasium environment: gym.md
+  - Tuning: tuning.md
   - Outputs and safety: outputs.md
   - API reference:
       - Overview: api/index.md

@@ -13,7 +13,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
 from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
-from .api import CompareResult, SweepResult, compare, sweep
+from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
 from .control.controller import TrackingController
 from .control.kinematic import KinematicGains, kinematic_law
 from .control.smc import (
@@ -102,6 +102,8 @@ __all__ = [
     "check_reproducible",
     "compare",
     "sweep",
+    "tune",
+    "TuneResult",
     "CompareResult",
     "SweepResult",
 ]

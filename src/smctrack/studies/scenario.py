@@ -51,6 +51,7 @@ from ..model.reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, 
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from .sweep import SweepSpec
+from .tune import TuneSpec, tune_problems
 
 if TYPE_CHECKING:
     from pydantic_core import ErrorDetails
@@ -258,6 +259,7 @@ class Scenario(BaseModel):
     controllers: dict[Name, ControllerParams] = Field(min_length=1)
     trajectories: dict[Name, ReferenceParams] = {}
     compare: CompareSettings | None = None
+    tune: TuneSpec | None = None
     assumptions: dict[str, str] = {}
 
     @model_validator(mode="before")
@@ -452,6 +454,7 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
     out.extend(_name_problems(sc))
     if sc.sweep is not None:
         out.extend(_sweep_problems(sc))
+    out.extend(tune_problems(sc))
     paths = [("reference", sc.reference)] + [
         (f"trajectories.{_segment(k)}", v) for k, v in sc.trajectories.items()
     ]
