@@ -270,18 +270,30 @@ def compile_estimate(scenario, batch: bool = False) -> float:
     from .engine.soa import _soa_block
     from .simulate import _closed_loop
 
-    seconds = COMPILE_SECONDS["closed_loop"] if needs_compile(_closed_loop) else 0.0
+    setups = scenario.setups()
+
+    def kernel_of(setup, base):
+        """``base``, or its copy linked to a law registered at run time (never on disk)."""
+        spec = CONTROLLERS[setup.controller.kind]
+        n_gains = setup.controller.as_array().size
+        return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
+
+    loops = {id(k): k for k in (kernel_of(s, _closed_loop) for s in setups)}.values()
+    seconds = COMPILE_SECONDS["closed_loop"] * sum(needs_compile(k) for k in loops)
     if batch:
         pending = set()
-        for setup in scenario.setups():
+        for setup in setups:
+            spec = CONTROLLERS[setup.controller.kind]
+            at = G_SWITCH if spec.builtin else spec.switch_index
             constants = {
-                8: CONTROLLERS[setup.controller.kind].code,
+                8: spec.code,
                 11: setup.disturbance.frame_code,
                 17: setup.motor is not None,
-                18: int(setup.controller.as_array()[G_SWITCH]),
+                18: 0 if at is None else int(setup.controller.as_array()[at]),
             }
-            if needs_compile(_soa_block, constants):
-                pending.add(tuple(constants.values()))
+            soa = kernel_of(setup, _soa_block)
+            if needs_compile(soa, constants):
+                pending.add((id(soa), *constants.values()))
         if pending:
             seconds += COMPILE_SECONDS["soa_first"] + COMPILE_SECONDS["soa_next"] * (
                 len(pending) - 1

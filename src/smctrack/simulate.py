@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
+from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from .control.controller import _control, _init_cstate
 from .control.kinematic import KinematicGains
@@ -38,7 +39,6 @@ from .model.robot import (
     _rhs_cs,
     _t6,
     _t8,
-    _t16,
     _trobot,
     _wheel_speeds,
     _wheel_to_reduced,
@@ -443,7 +443,8 @@ def _closed_loop(
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
-    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
+    tp, npar, kpt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t8(motor)
+    gt = to_fixed_tuple(g, N_GAINS)  # the law's gain vector, any length
     for k in range(n):
         X, cs, rec = _step(
             t[k],
@@ -589,7 +590,8 @@ def _run_metrics(
     n = t.shape[0]
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
-    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
+    tp, npar, kpt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t8(motor)
+    gt = to_fixed_tuple(g, N_GAINS)  # the law's gain vector, any length
     motor_on = motor[0] != 0.0
     acc = ACC0
     diverged = False
@@ -802,12 +804,13 @@ LOOP_LAYOUT: dict[str, tuple[int | str, ...]] = {
 }
 
 
-def check_loop_arrays(a: dict) -> None:
+def check_loop_arrays(a: dict, n_gains: int = N_GAINS) -> None:
     """Check the arrays of one :func:`_closed_loop` call (``a``: argument name -> array)
-    against :data:`LOOP_LAYOUT`; ``noise`` is (n, 5) or (0, 5).  ``ValueError`` naming the
-    first argument that does not match."""
+    against :data:`LOOP_LAYOUT` (with a gain vector of ``n_gains``: a registered law's may
+    differ); ``noise`` is (n, 5) or (0, 5).  ``ValueError`` naming the first argument that
+    does not match."""
     dims: dict[str, int] = {}
-    for name, shape in LOOP_LAYOUT.items():
+    for name, shape in {**LOOP_LAYOUT, "g": (n_gains,)}.items():
         check_array(name, a[name], shape, dims)
     m = check_array("noise", a["noise"], ("m", 5))["m"]
     if m not in (0, dims["n"]):
@@ -872,9 +875,17 @@ def simulate(
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
-    kernel = (
-        _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(channel_law)
-    )
+    gains = setup.controller.as_array()
+    if spec.builtin:
+        kernel = (
+            _closed_loop
+            if backend == "compiled" and channel_law is None
+            else plain_kernel(channel_law)
+        )
+    elif channel_law is not None:
+        raise ValueError(f"channel_law: {spec.name!r} is a registered law with its own channel")
+    else:  # a law registered at run time: the kernel relinked to its channel function
+        kernel = CONTROLLERS.kernel(spec.name, _closed_loop, gains.size, backend == "compiled")
     a = {
         "x0": np.r_[x0, 0.0, 0.0],
         "t": t,
@@ -882,13 +893,13 @@ def simulate(
         "truep": setup.true_robot.as_array(),
         "nomp": setup.robot.as_array(),
         "kp": setup.kinematic.as_array(),
-        "g": setup.controller.as_array(),
+        "g": gains,
         "pulses": setup.disturbance.as_array(),
         "motor": motor,
         "noise": noise,
         "out": out,
     }
-    check_loop_arrays(a)
+    check_loop_arrays(a, gains.size if not spec.builtin else N_GAINS)
     status, last = kernel(
         a["x0"],
         a["t"],

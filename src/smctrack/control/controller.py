@@ -21,11 +21,12 @@ from typing import ClassVar
 
 import numpy as np
 from numba import njit
+from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from ..engine.shapes import check_array, float_vector
 from ..engine.vmath import vsincos
 from ..model.reference import REF_COLUMNS
-from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _t16, _trobot
+from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _trobot
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
 from .smc import CONTROLLERS, N_GAINS, LawParams, _channel_law, _initial_offset
 
@@ -101,7 +102,7 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     kp = _t6(par[0:6])
-    g = _t16(par[6 : 6 + N_GAINS])
+    g = to_fixed_tuple(par[6 : 6 + N_GAINS], N_GAINS)
     nomp = _trobot(par[6 + N_GAINS : 6 + N_GAINS + N_ROBOT])
     tau_max = par[6 + N_GAINS + N_ROBOT]
     h = par[7 + N_GAINS + N_ROBOT]

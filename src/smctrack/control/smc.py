@@ -35,7 +35,6 @@ with boundary-layer width phi.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -44,6 +43,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..engine.shapes import check_array
 from ..engine.vmath import vexp, vpow, vtanh
+from .registry import LAWS, ControllerSpec
 
 __all__ = [
     "LawParams",
@@ -87,6 +87,8 @@ NTSM, NFTSM, TNTSM = 0, 1, 2
 N_GAINS = 16
 #: kernel codes of the baseline laws
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
+#: the laws compiled into the kernels (see :func:`_channel_law`)
+BUILTIN_CODES = frozenset({NTSM, NFTSM, TNTSM, CTC, LSMC, STA, KINEMATIC})
 
 
 class LawParams(BaseModel):
@@ -299,35 +301,34 @@ class KinematicOnlyParams(LawParams):
         return np.zeros(N_GAINS)
 
 
-@dataclass(frozen=True)
-class ControllerSpec:
-    """Registry entry: a dynamic controller selectable by name."""
-
-    name: str
-    code: int
-    params: type[LawParams]
-    title: str
-    equations: str  # equation numbers of the paper, or the literature source of a baseline
-    #: an ideal bound (not a realisable controller): compare shows it as a reference, unranked
-    ideal_bound: bool = False
-
-
-CONTROLLERS: dict[str, ControllerSpec] = {
-    "ntsm": ControllerSpec("ntsm", NTSM, NTSMParams, "NTSM", "(16), (22)"),
-    "nftsm": ControllerSpec("nftsm", NFTSM, NFTSMParams, "NFTSM", "(24), (25)"),
-    "tntsm": ControllerSpec("tntsm", TNTSM, TNTSMParams, "T-NTSM", "(33), (34)"),
-    "ctc": ControllerSpec("ctc", CTC, CTCParams, "CTC", "Lewis, Dawson & Abdallah 2004"),
-    "lsmc": ControllerSpec("lsmc", LSMC, LinearSMCParams, "linear SMC", "Slotine & Li 1991"),
-    "sta": ControllerSpec("sta", STA, SuperTwistingParams, "super-twisting", "Levant 1993"),
-    "kinematic": ControllerSpec(
+#: every law, built-in and registered (:class:`~smctrack.control.registry.LawRegistry`)
+CONTROLLERS = LAWS
+for _spec in (
+    ControllerSpec(
+        "ntsm", NTSMParams, "NTSM", "(16), (22)", NTSM, "#1f77b4", switch_index=G_SWITCH
+    ),
+    ControllerSpec(
+        "nftsm", NFTSMParams, "NFTSM", "(24), (25)", NFTSM, "#2ca02c", switch_index=G_SWITCH
+    ),
+    ControllerSpec(
+        "tntsm", TNTSMParams, "T-NTSM", "(33), (34)", TNTSM, "#d62728", switch_index=G_SWITCH
+    ),
+    ControllerSpec("ctc", CTCParams, "CTC", "Lewis, Dawson & Abdallah 2004", CTC),
+    ControllerSpec(
+        "lsmc", LinearSMCParams, "linear SMC", "Slotine & Li 1991", LSMC, switch_index=G_SWITCH
+    ),
+    ControllerSpec("sta", SuperTwistingParams, "super-twisting", "Levant 1993", STA),
+    ControllerSpec(
         "kinematic",
-        KINEMATIC,
         KinematicOnlyParams,
         "kinematic only",
         "ideal velocity tracking",
+        KINEMATIC,
         ideal_bound=True,
     ),
-}
+):
+    LAWS.register(_spec)
+del _spec
 
 
 # --------------------------------------------------------------------------------------------
@@ -393,7 +394,7 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
 
     ``z`` is a per-channel internal state for laws that need one (super-twisting's integrator).
     """
-    if kind <= TNTSM:
+    if kind == NTSM or kind == NFTSM or kind == TNTSM:
         s, a = _surface_term(kind, g, t, eps1, eps2, s0)
         return s, a, z
     if kind == CTC:
@@ -428,7 +429,7 @@ def _surface_term_py(kind, g, t, eps1, eps2, s0):
 def surface_and_term(params: LawParams, t: float, eps1: float, eps2: float, s0: float = 0.0):
     """Python access to one channel of a law: returns (s, accel)."""
     spec = CONTROLLERS[params.kind]
-    if spec.code > TNTSM:
+    if spec.code not in (NTSM, NFTSM, TNTSM):
         raise ValueError(f"surface_and_term: only for ntsm/nftsm/tntsm, got {params.kind}")
     g = params.as_array()
     check_array("params", g, (N_GAINS,))

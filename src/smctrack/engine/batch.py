@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..control.smc import CONTROLLERS
+from ..control.smc import CONTROLLERS, N_GAINS
 from ..metrics import METRIC_KEYS, run_status
 from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
@@ -113,8 +113,10 @@ def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -
     out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
     if layout == "soa":
         return run_soa(a, out, threads)
-    check_batch_arrays(a, out)
-    _batch(
+    spec = CONTROLLERS.of_code(int(a["kind"]))
+    kernel = _batch if spec.builtin else CONTROLLERS.kernel(spec.name, _batch, a["g"].shape[-1])
+    check_batch_arrays(a, out, N_GAINS if spec.builtin else a["g"].shape[-1])
+    kernel(
         a["x0"],
         a["t"],
         a["ref"],

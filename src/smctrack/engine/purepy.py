@@ -14,10 +14,15 @@ import types
 from collections.abc import Callable
 
 from numba.core.registry import CPUDispatcher
+from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from .vmath import PY_EQUIVALENTS
 
 __all__ = ["pure_python"]
+
+
+def _to_fixed_tuple_py(a, n):
+    return tuple(a[:n])
 
 
 def pure_python(fn, overrides: dict[str, Callable] | None = None) -> Callable:
@@ -26,6 +31,7 @@ def pure_python(fn, overrides: dict[str, Callable] | None = None) -> Callable:
     memo: dict[int, Callable] = {}
 
     py_of = {id(k): v for k, v in PY_EQUIVALENTS.items()}
+    py_of[id(to_fixed_tuple)] = _to_fixed_tuple_py
 
     def convert(obj):
         if id(obj) in py_of:

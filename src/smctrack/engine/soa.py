@@ -27,10 +27,13 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 from numba import njit, types
+from numba.core import typing
+from numba.core.errors import RequireLiteralValue
+from numba.cpython.unsafe.tuple import tuple_setitem
 from numba.extending import intrinsic
 
 from ..control.controller import N_CSTATE, _init_cstate
-from ..control.smc import G_SWITCH, KINEMATIC, N_GAINS
+from ..control.smc import CONTROLLERS, G_SWITCH, KINEMATIC, N_GAINS
 from ..model.disturbance import _pulse_value
 from ..model.robot import N_ROBOT, _wheel_to_reduced
 from ..simulate import (
@@ -63,8 +66,7 @@ R_NZ = R_REF + 11  # 5: measurement noise row
 R_TP = R_NZ + 5  # N_ROBOT: true robot
 R_NP = R_TP + N_ROBOT  # N_ROBOT: nominal robot
 R_KP = R_NP + N_ROBOT  # 6: kinematic gains
-R_G = R_KP + 6  # N_GAINS: law gains
-R_MOT = R_G + N_GAINS  # 8: motor
+R_MOT = R_KP + 6  # 8: motor (the law's gains have their own buffer, of N_GAINS rows)
 R_TMAX = R_MOT + 8  # torque limit
 R_ALIVE = R_TMAX + 1  # 1.0 until the lane diverges
 R_KSTOP = R_ALIVE + 1  # index of the last accumulated sample
@@ -119,18 +121,37 @@ def _g11(W, row, i):
     return _g6(W, row, i) + _g5(W, row + 6, i)
 
 
-@_J
-def _g16(W, row, i):
-    return _g8(W, row, i) + _g8(W, row + 8, i)
+@intrinsic
+def _lane_tuple(typingctx, buf, lane, length):
+    """(buf[lane], buf[LANES + lane], ..., buf[(length - 1) LANES + lane]) for a constant
+    ``length``: one lane's values of a buffer with one row per value (any number of rows)."""
+    if not isinstance(length, types.IntegerLiteral):
+        raise RequireLiteralValue("_lane_tuple: length must be a constant")
+    tuple_type = types.UniTuple(buf.dtype, int(length.literal_value))
+    sig = tuple_type(buf, lane, length)
 
+    def codegen(context, builder, signature, args):
+        def impl(buf, lane, length, empty):
+            out = empty
+            for j in range(length):
+                out = tuple_setitem(out, j, buf[j * LANES + lane])
+            return out
 
-assert G_SWITCH == 8
+        inner = typing.signature(tuple_type, buf, types.intp, types.intp, tuple_type)
+        ll_intp = context.get_value_type(types.intp)
+        lane_ = context.cast(builder, args[1], signature.args[1], types.intp)
+        empty = context.get_constant_undef(tuple_type)
+        return context.compile_internal(
+            builder, impl, inner, [args[0], lane_, ll_intp(tuple_type.count), empty]
+        )
+
+    return sig, codegen
 
 
 @_J
 def _with_switch(g, code):
-    """Gains with the switching code replaced by the (compile-time) constant ``code``."""
-    return g[:8] + (code,) + g[9:]
+    """Gains with the switching code (at ``G_SWITCH``) replaced by the compile-time ``code``."""
+    return tuple_setitem(g, G_SWITCH, code)
 
 
 @_J
@@ -193,6 +214,7 @@ def _soa_block(
     n_real = hi - lo
     n_pulses = pulses.shape[1]
     W = np.zeros(N_ROWS * LANES)
+    WG = np.zeros(N_GAINS * LANES)  # the law's gains, one row per gain
     PL = np.empty(max(1, n_pulses) * 4 * LANES)
     run = np.empty(LANES, dtype=np.int64)
     for i in range(LANES):  # padding lanes repeat the block's first run
@@ -206,7 +228,7 @@ def _soa_block(
         for j in range(6):
             W[(R_KP + j) * LANES + i] = kp[r, j]
         for j in range(N_GAINS):
-            W[(R_G + j) * LANES + i] = g[r, j]
+            WG[j * LANES + i] = g[r, j]
         for j in range(8):
             W[(R_MOT + j) * LANES + i] = motor[r, j]
         W[R_TMAX * LANES + i] = tau_max[r]
@@ -243,7 +265,7 @@ def _soa_block(
             mt = _g8(W, R_MOT, i)
             tmax = W[R_TMAX * LANES + i]
             d0, d1 = _dist_reduced(W[R_DIST * LANES + i], W[(R_DIST + 1) * LANES + i], frame, tp)
-            gl = _with_switch(_g16(W, R_G, i), float(switch))
+            gl = _with_switch(_lane_tuple(WG, i, N_GAINS), float(switch))
             X, cs, rec, tr, tl, vr, vl = _sample(
                 t_rel,
                 h,
@@ -317,12 +339,13 @@ def _soa_block(
         )
 
 
-def _specialised(constants: dict):
-    """The compiled entry point of _soa_block for these constants (None before the first call).
+def _specialised(constants: dict, kernel=_soa_block):
+    """The compiled entry point of ``kernel`` (_soa_block, or its copy linked to a registered
+    law) for these constants (None before the first call).
 
     Calling the dispatcher with ``literally`` arguments re-runs type inference on every call
     (~0.2 s); the entry point of the matching overload is called directly instead."""
-    for sig, cres in _soa_block.overloads.items():
+    for sig, cres in kernel.overloads.items():
         if all(getattr(sig[i], "literal_value", None) == v for i, v in constants.items()):
             return cres.entry_point  # type: ignore[attr-defined]  # a namedtuple built from a list
     return None
@@ -343,13 +366,13 @@ BATCH_LAYOUT = {
 }
 
 
-def check_batch_arrays(a: dict, out: np.ndarray) -> None:
+def check_batch_arrays(a: dict, out: np.ndarray, n_gains: int = N_GAINS) -> None:
     """Check :func:`smctrack.engine.batch.batch_arrays` output ``a`` and the result ``out`` against
     the batch kernels' layout (:data:`BATCH_LAYOUT`; ``ref`` (1 or R, n, 11), ``noise``
-    (1 or R, n or 0, 5), ``out`` (R, len(BATCH_COLUMNS)), R >= 1): ``ValueError`` naming the
-    first argument that does not match."""
+    (1 or R, n or 0, 5), ``out`` (R, len(BATCH_COLUMNS)), R >= 1; ``g`` (R, ``n_gains``)):
+    ``ValueError`` naming the first argument that does not match."""
     dims: dict[str, int] = {}
-    for name, shape in BATCH_LAYOUT.items():
+    for name, shape in {**BATCH_LAYOUT, "g": ("R", n_gains)}.items():
         check_array(name, a[name], shape, dims)
     R, n = dims["R"], dims["n"]
     if R < 1:
@@ -370,13 +393,18 @@ def check_batch_arrays(a: dict, out: np.ndarray) -> None:
 def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
     """Run the batch of :func:`smctrack.engine.batch.batch_arrays` output ``a`` into ``out``
     (R, len(BATCH_COLUMNS)), blocks of LANES spread over ``threads`` (default: all cores).
-    The arrays are checked first (:func:`check_batch_arrays`)."""
-    check_batch_arrays(a, out)
-    R = a["x0"].shape[0]
+    The arrays are checked first (:func:`check_batch_arrays`).  A law registered at run time
+    runs the kernel relinked to it (:meth:`~smctrack.control.registry.LawRegistry.kernel`)."""
     kind, frame = int(a["kind"]), int(a["frame"])
+    spec = CONTROLLERS.of_code(kind)
+    n_gains = N_GAINS if spec.builtin else a["g"].shape[-1]
+    check_batch_arrays(a, out, n_gains)
+    soa = _soa_block if spec.builtin else CONTROLLERS.kernel(spec.name, _soa_block, n_gains)
+    R = a["x0"].shape[0]
     motor_on = bool(np.any(a["motor"][:, 0] != 0.0))
-    switch = int(a["g"][0, G_SWITCH])
-    if np.any(a["g"][:, G_SWITCH] != switch):
+    at = G_SWITCH if spec.builtin else spec.switch_index
+    switch = 0 if at is None else int(a["g"][0, at])
+    if at is not None and np.any(a["g"][:, at] != switch):
         raise ValueError("switching: must be the same for every run of a batch")
     threads = threads or len(os.sched_getaffinity(0))
     args = (
@@ -401,10 +429,10 @@ def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
     )
     constants = {8: kind, 11: frame, 17: motor_on, 18: switch}
     starts = range(0, R, LANES)
-    kernel = _specialised(constants)
+    kernel = _specialised(constants, soa)
     if kernel is None:  # first use: compile (or load from the cache) on the first block
-        _soa_block(0, min(LANES, R), *args)
-        kernel = _specialised(constants)
+        soa(0, min(LANES, R), *args)
+        kernel = _specialised(constants, soa)
         starts = starts[1:]
 
     def block(lo):

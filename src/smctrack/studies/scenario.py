@@ -12,6 +12,7 @@ import datetime
 import difflib
 import functools
 import math
+import operator
 import re
 import tomllib
 import types
@@ -31,19 +32,10 @@ from pydantic import (
     field_validator,
     model_validator,
 )
+from pydantic.fields import FieldInfo
 
 from ..control.kinematic import KinematicGains
-from ..control.smc import (
-    CONTROLLERS,
-    CTCParams,
-    KinematicOnlyParams,
-    LinearSMCParams,
-    NFTSMParams,
-    NTSMParams,
-    SuperTwistingParams,
-    TNTSMParams,
-    _SMCParams,
-)
+from ..control.smc import CONTROLLERS, LawParams, _SMCParams
 from ..metrics import METRIC_KEYS
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
@@ -129,16 +121,18 @@ def check_name(name: str) -> str:
 #: a name that may become a file name (see :func:`check_name`)
 Name = Annotated[str, AfterValidator(check_name)]
 
-ControllerParams = Annotated[
-    NTSMParams
-    | NFTSMParams
-    | TNTSMParams
-    | CTCParams
-    | LinearSMCParams
-    | SuperTwistingParams
-    | KinematicOnlyParams,
-    Field(discriminator="kind"),
-]
+
+def controller_params_type() -> Any:
+    """The type of a ``[controllers.LABEL]`` table: the parameter classes of every registered
+    law (:data:`~smctrack.CONTROLLERS`), a union tagged by ``kind``."""
+    union = functools.reduce(operator.or_, CONTROLLERS.params_classes())
+    return Annotated[union, Field(discriminator="kind")]
+
+
+if TYPE_CHECKING:
+    ControllerParams = LawParams
+else:  # rebuilt when a law is registered (see _follow_registry below)
+    ControllerParams = controller_params_type()
 #: any trajectory of the library (:data:`~smctrack.model.reference.TRAJECTORIES`), chosen by
 #: its ``kind``
 ReferenceParams = Annotated[
@@ -380,6 +374,20 @@ def _safe(fn) -> float:
         return float(fn())
     except (ArithmeticError, ValueError):
         return math.inf
+
+
+def _follow_registry() -> None:
+    """Rebuild the schema's controller union after the registry changed (a law registered
+    after import is accepted by :func:`load_scenario`)."""
+    old = Scenario.model_fields["controllers"]
+    Scenario.model_fields["controllers"] = FieldInfo.merge_field_infos(
+        old,
+        annotation=dict[Name, controller_params_type()],  # type: ignore[misc]
+    )
+    Scenario.model_rebuild(force=True)
+
+
+CONTROLLERS.on_change(_follow_registry)
 
 
 def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:

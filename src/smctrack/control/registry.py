@@ -1,0 +1,225 @@
+"""The registry of dynamic control laws: the single source of what a law is.
+
+A law is one :class:`ControllerSpec`: its frozen pydantic parameter class (the ``kind`` tag, the
+gains, ``as_array()`` -- the gain vector its kernel reads), its title, colour and source.  The
+scenario schema, plot titles and colours, docs tables and test parametrisation read the registry
+(:data:`LAWS`, also published as ``smctrack.CONTROLLERS``).
+
+The built-in laws (``smctrack.control.smc``) are compiled into the kernels under their kernel
+``code`` (one compiled, disk-cached kernel runs them all).  A law registered at run time brings
+its per-channel function instead::
+
+    channel(g, t, h, eps1, eps2, s0, z) -> (s, accel, z_next)
+    offset(g, eps1, eps2) -> s0                        (optional: the surface offset at t = 0)
+
+(``g``: the gain tuple of ``as_array()``, ``t`` time since the start, ``h`` the control period,
+``accel`` enters taubar = Mbar0 (V_d' + accel) + Cbar0 V, ``z`` a per-channel state.)  The
+kernels are relinked to call it in place of the built-in dispatch (:mod:`smctrack.engine.relink`):
+compiled once per process and law, inlined as the built-in laws are.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .smc import LawParams
+
+__all__ = ["ControllerSpec", "LawRegistry", "LAWS", "register_law", "unregister_law"]
+
+#: first kernel code handed to a law registered at run time (built-in codes are below it)
+FIRST_REGISTERED_CODE = 100
+
+
+@dataclass(frozen=True)
+class ControllerSpec:
+    """Registry entry: a dynamic controller selectable by name (its params' ``kind`` tag).
+
+    ``params``: the frozen :class:`~smctrack.control.smc.LawParams` subclass; ``title`` its
+    display name; ``equations`` the paper's equation numbers or the literature source;
+    ``color`` its fixed plot colour (None: a free one of the palette); ``ideal_bound``: not a
+    realisable controller (compare shows it unranked).  A registered law gives ``channel`` (and
+    optionally ``offset``), see the module docstring; ``switch_index`` is the position of a
+    switching-function code (0 sign, 1 sat, 2 tanh) in its gain vector, if it has one (the
+    batch kernel compiles one specialisation per code).  ``code`` is the kernel's number for
+    the law: fixed for built-in laws, assigned by :meth:`LawRegistry.register` otherwise.
+    """
+
+    name: str
+    params: type[LawParams]
+    title: str
+    equations: str
+    code: int = -1
+    color: str | None = None
+    ideal_bound: bool = False
+    channel: Callable | None = None
+    offset: Callable | None = None
+    switch_index: int | None = None
+
+    @property
+    def builtin(self) -> bool:
+        """Compiled into the kernels (no ``channel`` of its own)."""
+        return self.channel is None
+
+
+@dataclass
+class _Entry:
+    spec: ControllerSpec
+    kernels: dict = field(default_factory=dict)  # (kernel name, n_gains, compiled) -> function
+
+
+class LawRegistry(Mapping[str, ControllerSpec]):
+    """Law name -> :class:`ControllerSpec`, in registration order; :meth:`register`,
+    :meth:`unregister` and :meth:`registered` (a context manager) change it, and whoever
+    derives from it (the scenario schema) is told through :meth:`on_change`.
+
+    Examples:
+        >>> import smctrack as st
+        >>> list(st.CONTROLLERS)[:3], st.CONTROLLERS["tntsm"].title
+        (['ntsm', 'nftsm', 'tntsm'], 'T-NTSM')
+    """
+
+    def __init__(self) -> None:
+        self._entries: dict[str, _Entry] = {}
+        self._listeners: list[Callable[[], None]] = []
+        self._codes = itertools.count(FIRST_REGISTERED_CODE)
+
+    # -- Mapping
+    def __getitem__(self, name: str) -> ControllerSpec:
+        return self._entries[name].spec
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def __repr__(self) -> str:
+        return f"LawRegistry({list(self._entries)})"
+
+    # -- changes
+    def register(self, spec: ControllerSpec) -> ControllerSpec:
+        """Add a law; returns its entry (with its kernel ``code``).  ``ValueError`` when the
+        name is taken, the params class does not carry ``kind = name``, or a law without
+        ``channel`` is not one of the built-in kernel codes."""
+        from .smc import BUILTIN_CODES, LawParams
+
+        if spec.name in self._entries:
+            raise ValueError(f"register: a law named {spec.name!r} is registered already")
+        if not (isinstance(spec.params, type) and issubclass(spec.params, LawParams)):
+            raise ValueError(f"register: params of {spec.name!r} must subclass LawParams")
+        kind = spec.params.model_fields.get("kind")
+        if kind is None or kind.default != spec.name:
+            raise ValueError(
+                f"register: {spec.params.__name__} needs the field "
+                f'kind: Literal["{spec.name}"] = "{spec.name}"'
+            )
+        if spec.channel is None:
+            if spec.code not in BUILTIN_CODES or any(
+                e.spec.code == spec.code for e in self._entries.values()
+            ):
+                raise ValueError(f"register: {spec.name!r} needs a channel function")
+        else:
+            if not callable(spec.channel) or (
+                spec.offset is not None and not callable(spec.offset)
+            ):
+                raise ValueError(f"register: channel and offset of {spec.name!r} must be callable")
+            if spec.ideal_bound:
+                raise ValueError("register: only the built-in kinematic law is an ideal bound")
+            spec = replace(spec, code=next(self._codes))
+        self._entries[spec.name] = _Entry(spec)
+        self._changed()
+        return spec
+
+    def unregister(self, name: str) -> None:
+        """Remove a law registered at run time (built-in laws stay)."""
+        entry = self._entries.get(name)
+        if entry is None:
+            raise KeyError(f"unregister: no law named {name!r}")
+        if entry.spec.builtin:
+            raise ValueError(f"unregister: {name!r} is a built-in law")
+        del self._entries[name]
+        self._changed()
+
+    @contextmanager
+    def registered(self, spec: ControllerSpec) -> Iterator[ControllerSpec]:
+        """``with LAWS.registered(spec) as entry:`` the law exists inside the block only."""
+        entry = self.register(spec)
+        try:
+            yield entry
+        finally:
+            self.unregister(entry.name)
+
+    def on_change(self, listener: Callable[[], None]) -> None:
+        """Call ``listener()`` after every later change."""
+        self._listeners.append(listener)
+
+    def _changed(self) -> None:
+        for listener in self._listeners:
+            listener()
+
+    # -- queries
+    def of_code(self, code: int) -> ControllerSpec:
+        """The law of kernel code ``code`` (``KeyError`` if none)."""
+        for e in self._entries.values():
+            if e.spec.code == code:
+                return e.spec
+        raise KeyError(f"no law has kernel code {code}")
+
+    def params_classes(self) -> tuple[type[LawParams], ...]:
+        """The registered parameter classes, in registration order."""
+        return tuple(e.spec.params for e in self._entries.values())
+
+    def kernel(self, name: str, base: Any, n_gains: int, compiled: bool = True) -> Any:
+        """``base`` (a compiled kernel) relinked to the registered law ``name`` with a gain
+        vector of ``n_gains``: compiled (numba, in memory) or plain Python; built once per
+        process."""
+        entry = self._entries[name]
+        key = (base.py_func.__qualname__, n_gains, compiled)
+        if key not in entry.kernels:
+            from ..engine.relink import law_kernel
+
+            entry.kernels[key] = law_kernel(base, entry.spec, n_gains, compiled)
+        return entry.kernels[key]
+
+
+#: the registry of every dynamic law (``smctrack.CONTROLLERS``)
+LAWS = LawRegistry()
+
+
+def register_law(
+    params: type[LawParams],
+    channel: Callable,
+    *,
+    title: str | None = None,
+    equations: str = "",
+    offset: Callable | None = None,
+    color: str | None = None,
+    switch_index: int | None = None,
+) -> ControllerSpec:
+    """Register a new dynamic law under its params' ``kind`` (see :class:`ControllerSpec` for
+    the arguments and the module docstring for ``channel`` / ``offset``); returns its entry.
+    Undo with :func:`unregister_law`."""
+    name = params.model_fields["kind"].default if "kind" in params.model_fields else None
+    if not isinstance(name, str):
+        raise ValueError(f"register_law: {params.__name__} has no kind tag with a default")
+    spec = ControllerSpec(
+        name,
+        params,
+        title or name,
+        equations,
+        color=color,
+        channel=channel,
+        offset=offset,
+        switch_index=switch_index,
+    )
+    return LAWS.register(spec)
+
+
+def unregister_law(name: str) -> None:
+    """Remove a law added by :func:`register_law`."""
+    LAWS.unregister(name)
