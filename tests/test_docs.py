@@ -85,3 +85,15 @@ def test_readme_tells_how_to_get_the_venv_into_the_shell():
         ["make", "test"],
     ]
     assert ". .venv/bin/activate" in quick and "pip install -e ." in text
+
+
+@pytest.mark.parametrize("doc", ["docs/scenario-format.md", "docs/api/parameters.md"])
+def test_docs_table_of_controllers_is_the_registry(doc):
+    """The controllers table between the markers is generated from the registry: a law added,
+    removed or retitled there without the docs fails here (the message holds the new table)."""
+    text = (ROOT / doc).read_text(encoding="utf-8")
+    block = r"<!-- controllers: generated[^\n]*-->\n\n(.*?)\n<!-- end controllers -->"
+    m = re.search(block, text, re.S)
+    assert m, f"{doc}: the generated controllers table is missing"
+    expected = smctrack.CONTROLLERS.markdown_table()
+    assert m.group(1) == expected, f"{doc}: replace the controllers table by\n{expected}"

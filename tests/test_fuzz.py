@@ -23,7 +23,7 @@ import pytest
 from click.testing import CliRunner
 
 import smctrack
-from smctrack import ScenarioError, dump_scenario, load_scenario, loads_scenario
+from smctrack import CONTROLLERS, ScenarioError, dump_scenario, load_scenario, loads_scenario
 from smctrack.cli import main
 from smctrack.model.reference import read_path_csv
 from smctrack.output.animate import geometry_of
@@ -336,7 +336,8 @@ def _expectation(path: Path) -> str:
     first = path.read_bytes().split(b"\n", 1)[0].decode("utf-8-sig")
     m = re.fullmatch(r"# expect: (.*)", first.strip())
     assert m, f"{path.name}: the first line must be '# expect: <substring>' or '# expect: ok'"
-    return m.group(1)
+    # {KINDS}: the registered law kinds, as the "must be one of" messages list them
+    return m.group(1).replace("{KINDS}", ", ".join(f"'{k}'" for k in CONTROLLERS))
 
 
 @pytest.mark.parametrize("path", CORPUS, ids=[p.stem for p in CORPUS])

@@ -39,6 +39,8 @@ from smctrack.studies.scenario import Scenario, _format_errors, _validate
 PAPER_TEXT = (Path(smctrack.__file__).parent / "scenarios" / "paper.toml").read_text()
 PAPER = tomllib.loads(PAPER_TEXT)
 H = 'name = "x"\n'
+#: the registered law kinds, as the "must be one of" messages list them
+KINDS = ", ".join(f"'{k}'" for k in smctrack.CONTROLLERS)
 C = "[controllers.ntsm]\n"
 PULSE = '[[disturbance.pulses]]\nstart = 1.0\nwidth = {w}\nchannel = "{c}"\namplitude = 1.0\n'
 
@@ -224,13 +226,13 @@ EXACT = {
     ),
     "unknown controller kind": (
         H + '[controllers.fast]\nkind = "tnstm"\n',
-        "s.toml: controllers.fast.kind: must be one of 'ntsm', 'nftsm', 'tntsm', 'ctc', 'lsmc', "
-        "'sta', 'kinematic', got \"tnstm\"; did you mean 'tntsm'?",
+        f's.toml: controllers.fast.kind: must be one of {KINDS}, got "tnstm"; '
+        "did you mean 'tntsm'?",
     ),
     "controller without kind": (
         H + "[controllers.fast]\neta = 5.0\n",
-        "s.toml: controllers.fast.kind: missing; must be one of 'ntsm', 'nftsm', 'tntsm', 'ctc', "
-        "'lsmc', 'sta', 'kinematic' (or name the table after one)",
+        f"s.toml: controllers.fast.kind: missing; must be one of {KINDS} "
+        "(or name the table after one)",
     ),
     "unknown switching": (
         H + C + 'switching = "sgn"\n',

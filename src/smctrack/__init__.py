@@ -16,6 +16,7 @@ from . import jitcache  # noqa: F401  (first: registers the kernel cache before 
 from .api import CompareResult, SweepResult, compare, sweep
 from .control.controller import TrackingController
 from .control.kinematic import KinematicGains, kinematic_law
+from .control.registry import ControllerSpec, register_law, unregister_law
 from .control.smc import (
     CONTROLLERS,
     CTCParams,
@@ -66,6 +67,9 @@ __all__ = [
     "LinearSMCParams",
     "SuperTwistingParams",
     "KinematicOnlyParams",
+    "ControllerSpec",
+    "register_law",
+    "unregister_law",
     "MotorParams",
     "NoiseParams",
     "Disturbance",

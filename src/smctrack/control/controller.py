@@ -205,7 +205,13 @@ class TrackingController:
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
         check_array("kinematic", self._kp, (6,))
-        check_array("dynamic", self._g, (N_GAINS,))
+        n_gains = N_GAINS if self.spec.builtin else self._g.size  # a registered law's own
+        check_array("dynamic", self._g, (n_gains,))
+        self._kernel = (
+            _control_py
+            if self.spec.builtin
+            else CONTROLLERS.kernel(self.spec.name, _control_py, n_gains)
+        )
         check_array("nominal", self._nomp, (N_ROBOT,))
         self._par = np.concatenate(
             [self._kp, self._g, self._nomp, [self._tmax, self._h, self.spec.code]]
@@ -225,7 +231,7 @@ class TrackingController:
         xd = float_vector("xy_dot", xy_dot, 2)
         cs = float_vector("state", state, N_CSTATE + 1)
         buf = np.empty(self._n_out)
-        _control_py(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
+        self._kernel(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
         return StepOutput(buf[N_CSTATE + 1 :]), buf[: N_CSTATE + 1]
 
     def buffers(self) -> StepBuffers:
@@ -249,7 +255,7 @@ class TrackingController:
         For a real-time loop: ``ref_row`` and ``state_meas`` must be float64 arrays (REF_COLUMNS;
         x, y, phi, u, w), ``t``, ``xdot`` and ``ydot`` floats; nothing is converted or checked.
         """
-        _control_py(t, ref_row, state_meas, xdot, ydot, bufs.array, self._par, bufs.array)
+        self._kernel(t, ref_row, state_meas, xdot, ydot, bufs.array, self._par, bufs.array)
 
 
 class StepBuffers:

@@ -174,6 +174,18 @@ class LawRegistry(Mapping[str, ControllerSpec]):
         """The registered parameter classes, in registration order."""
         return tuple(e.spec.params for e in self._entries.values())
 
+    def markdown_table(self) -> str:
+        """The docs' table of the laws (docs/scenario-format.md, docs/api/parameters.md; a test
+        checks that they hold exactly this)."""
+        lines = [
+            "| kind | parameters | title | equations / source |",
+            "|---|---|---|---|",
+        ]
+        for e in self._entries.values():
+            s = e.spec
+            lines.append(f"| `{s.name}` | `{s.params.__name__}` | {s.title} | {s.equations} |")
+        return "\n".join(lines) + "\n"
+
     def kernel(self, name: str, base: Any, n_gains: int, compiled: bool = True) -> Any:
         """``base`` (a compiled kernel) relinked to the registered law ``name`` with a gain
         vector of ``n_gains``: compiled (numba, in memory) or plain Python; built once per
@@ -221,5 +233,8 @@ def register_law(
 
 
 def unregister_law(name: str) -> None:
-    """Remove a law added by :func:`register_law`."""
+    """Remove a law added by :func:`register_law` (a built-in law stays: ``ValueError``).
+
+    Scenarios naming it no longer load; tests call it to leave no trace
+    (or use ``LAWS.registered(spec)``, a context manager)."""
     LAWS.unregister(name)

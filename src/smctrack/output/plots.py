@@ -38,8 +38,6 @@ _DASHES = (
 )
 _MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 DISTURBANCE = "disturbance pulse"
-COLORS = {"ntsm": "#1f77b4", "nftsm": "#2ca02c", "tntsm": "#d62728"}
-TITLES = {"ntsm": "NTSM", "nftsm": "NFTSM", "tntsm": "T-NTSM"}
 FIGURES = {
     "fig2_trajectory.png": "Fig. 2: trajectory tracking",
     "fig3_errors.png": "Fig. 3: tracking errors e1, e2, e3",
@@ -94,8 +92,16 @@ def envelope(t, y, max_points: int = 2000):
     return t[idx], y[idx]
 
 
+def fixed_color(label: str) -> str | None:
+    """The registry's colour of the law named ``label`` (the paper's three have one), or None."""
+    from ..control.smc import CONTROLLERS
+
+    spec = CONTROLLERS.get(label)
+    return spec.color if spec is not None else None
+
+
 def _color(label: str, i: int) -> str:
-    return COLORS.get(label, f"C{i}")
+    return fixed_color(label) or f"C{i}"
 
 
 def panel_letter(i: int) -> str:
@@ -124,9 +130,7 @@ def line_style(i: int, n: int = 1) -> dict:
 
 
 def title_of(label: str) -> str:
-    """Display name of a controller label: the paper's names, a registry title, or the label."""
-    if label in TITLES:
-        return TITLES[label]
+    """Display name of a controller label: the registry's title of that law, or the label."""
     from ..control.smc import CONTROLLERS
 
     spec = CONTROLLERS.get(label)
@@ -152,8 +156,9 @@ _TAB10 = (
 
 
 def palette(labels) -> dict[str, str]:
-    """One colour per label, the paper's three fixed, the others distinct from them."""
-    out = {lab: COLORS[lab] for lab in labels if lab in COLORS}
+    """One colour per label: a law's own (registry) colour, the others distinct from them."""
+    fixed = {lab: fixed_color(lab) for lab in labels}
+    out = {lab: c for lab, c in fixed.items() if c is not None}
     free = [c for c in _TAB10 if c not in out.values()]
     for i, lab in enumerate(lab for lab in labels if lab not in out):
         out[lab] = free[i % len(free)]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..metrics import METRICS, REPORTED_KEYS
 from ..studies.claims import REL_TOL
-from .plots import FIGURES, TITLES, title_of
+from .plots import FIGURES, title_of
 
 __all__ = [
     "table_i_markdown",
@@ -60,7 +60,7 @@ def table_i_markdown(metrics: dict) -> str:
         if k not in metrics:
             continue
         cells = [f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols]
-        lines.append(f"| {TITLES[k]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {title_of(k)} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
 
@@ -446,7 +446,7 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
         )
     cols = ("iae_u", "iae_w", "isv_l", "isv_r")
     rows = [
-        [TITLES[k], *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
+        [title_of(k), *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
         for k in ORDER
         if k in metrics
     ]

@@ -1,0 +1,228 @@
+"""Adding a control law touches one place: a law defined in this file only, registered through
+the public API, runs through a scenario file, ``simulate`` (compiled and plain),
+``simulate_batch`` (both layouts) and ``compare``.
+
+The law: PD on the integrated velocity error, accel = kp eps1 + kd eps2, reported surface
+s = eps2 + (kp / kd) eps1 -- the computed-torque law (``ctc``) written anew, so every result
+must equal CTC's with the same kp, kd, and another gain must change them.  Its gain vector has
+17 entries (kd last), longer than the built-in laws' 16: no packer elsewhere needs an edit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Literal
+
+import numpy as np
+import pytest
+from numba import njit
+from pydantic import Field
+
+import smctrack as st
+from smctrack.control.registry import LAWS, ControllerSpec
+from smctrack.engine.batch import batch_arrays
+from smctrack.engine.soa import _soa_block
+from smctrack.jitcache import COMPILE_SECONDS, compile_estimate, needs_compile
+from smctrack.simulate import _closed_loop
+
+N_PD = 17  # one more than the built-in laws' gain vector
+
+
+class PDParams(st.LawParams):
+    """PD law on the integrated velocity error (test only): accel = kp eps1 + kd eps2."""
+
+    kind: Literal["pd"] = "pd"
+    kp: float = Field(100.0, gt=0, allow_inf_nan=False)
+    kd: float = Field(20.0, gt=0, allow_inf_nan=False)
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(N_PD)
+        g[0], g[N_PD - 1] = self.kp, self.kd
+        return g
+
+
+@njit
+def pd_channel(g, t, h, eps1, eps2, s0, z):
+    kp, kd = g[0], g[N_PD - 1]
+    return eps2 + (kp / kd) * eps1, kd * eps2 + kp * eps1, z
+
+
+SCENARIO = """
+name = "pd_vs_ctc"
+final_time = 3.0
+
+[controllers.pd]
+kp = 100.0
+kd = 20.0
+
+[controllers.ctc]
+kp = 100.0
+kd = 20.0
+
+[controllers.pd_soft]
+kind = "pd"
+kp = 40.0
+kd = 20.0
+
+[trajectories.circle]
+radius = 1.0
+
+[compare]
+trajectories = ["reference", "circle"]
+"""
+
+
+@pytest.fixture(scope="module")
+def pd_law():
+    spec = st.register_law(PDParams, pd_channel, title="PD", equations="test law", color="#000")
+    try:
+        yield spec
+    finally:
+        st.unregister_law("pd")
+
+
+@pytest.fixture(scope="module")
+def scenario_file(tmp_path_factory, pd_law):
+    path = tmp_path_factory.mktemp("pd") / "pd.toml"
+    path.write_text(SCENARIO, encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def setups(scenario_file):
+    return {s.label: s for s in st.load_scenario(scenario_file).setups()}
+
+
+def test_the_registry_derives_schema_titles_and_colours(pd_law, scenario_file):
+    from smctrack.output.plots import palette, title_of
+
+    assert pd_law.code not in {s.code for s in st.CONTROLLERS.values() if s.builtin}
+    assert st.CONTROLLERS["pd"] is pd_law and not pd_law.builtin
+    sc = st.load_scenario(scenario_file)
+    assert isinstance(sc.controllers["pd"], PDParams)
+    assert sc.controllers["pd_soft"] == PDParams(kp=40.0)
+    assert title_of("pd") == "PD" and palette(["ctc", "pd"])["pd"] == "#000"
+    assert "| `pd` | `PDParams` | PD | test law |" in st.CONTROLLERS.markdown_table()
+    with pytest.raises(st.ScenarioError, match=r"kp: must be a finite number > 0"):
+        st.loads_scenario(SCENARIO.replace("kp = 40.0", "kp = -1.0"))
+
+
+def test_simulate_compiled_and_plain_equal_the_same_law_built_in(setups):
+    pd, ctc, soft = setups["pd"], setups["ctc"], setups["pd_soft"]
+    r_pd, r_ctc = st.simulate(pd), st.simulate(ctc)
+    assert r_pd.ok and r_pd.controller == "pd"
+    np.testing.assert_allclose(r_pd.data, r_ctc.data, rtol=0, atol=1e-12)
+    r_soft = st.simulate(soft)
+    assert np.max(np.abs(r_soft["e2"] - r_pd["e2"])) > 1e-3  # another gain, another run
+    short = {k: dataclasses.replace(v, final_time=0.05) for k, v in setups.items()}
+    p_pd = st.simulate(short["pd"], backend="python")
+    p_ctc = st.simulate(short["ctc"], backend="python")
+    np.testing.assert_allclose(p_pd.data, p_ctc.data, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(p_pd.data, st.simulate(short["pd"]).data, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="own channel"):
+        st.simulate(short["pd"], backend="python", channel_law=lambda *a: (0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("layout", ["soa", "per-run"])
+def test_simulate_batch_equals_the_same_law_built_in(setups, layout):
+    pd, ctc = setups["pd"], setups["ctc"]
+    gains = (40.0, 100.0, 250.0)
+    runs_pd = [dataclasses.replace(pd, controller=PDParams(kp=k)) for k in gains]
+    runs_ctc = [dataclasses.replace(ctc, controller=st.CTCParams(kp=k)) for k in gains]
+    m_pd, m_ctc = (
+        st.simulate_batch(runs_pd, layout=layout),
+        st.simulate_batch(runs_ctc, layout=layout),
+    )
+    for a, b in zip(m_pd, m_ctc, strict=True):
+        assert a.keys() == b.keys()
+        for k in a:
+            if isinstance(a[k], str):
+                assert a[k] == b[k]
+            else:
+                assert a[k] == pytest.approx(b[k], rel=1e-12, abs=1e-12), k
+    assert m_pd[0]["iae_u"] != m_pd[2]["iae_u"]
+    single = st.compute_metrics(st.simulate(runs_pd[1]))
+    assert m_pd[1]["iae_u"] == pytest.approx(single["iae_u"], rel=1e-9)
+
+
+def test_compare_ranks_the_registered_law_with_the_others(scenario_file):
+    res = st.compare(scenario_file)
+    frame = res.frame.set_index(["trajectory", "controller"])
+    assert set(res.ranking.index) == {"pd", "ctc", "pd_soft"}
+    for traj in ("reference", "circle"):
+        for metric in st.METRIC_KEYS:
+            a, b = frame.loc[(traj, "pd"), metric], frame.loc[(traj, "ctc"), metric]
+            assert a == pytest.approx(b, rel=1e-12, abs=1e-12), (traj, metric)
+    assert res.ranking.loc["pd", "score"] == res.ranking.loc["ctc", "score"]
+
+
+def test_the_tracking_controller_runs_a_registered_law(pd_law):
+    args = (st.KinematicGains(), st.RobotParams())
+    ref = st.reference_robot(st.Sinusoid(), np.array([0.0, 1e-3]), d=0.3)
+    outs = []
+    for law in (PDParams(kp=70.0), st.CTCParams(kp=70.0)):
+        ctrl = st.TrackingController(law, *args, period=1e-3)
+        out, _ = ctrl.step(0.0, ref.data[0], [0.1, 0.0, 1.0, 0.05, 0.0], [0.0, 0.0], ctrl.init())
+        outs.append(out["tau"].copy())
+    np.testing.assert_array_equal(outs[0], outs[1])
+
+
+def test_the_relinked_kernels_compile_in_memory_and_the_built_in_ones_stay_cached(setups, pd_law):
+    """compile_estimate knows that a registered law's kernels are compiled in each process
+    (numba cannot cache them on disk) and once only; the built-in ones keep loading."""
+    sc = st.loads_scenario(SCENARIO.replace("final_time = 3.0", "final_time = 0.5"))
+    st.simulate(setups["ctc"])
+    assert not needs_compile(_closed_loop)
+    st.simulate(setups["pd"])
+    assert compile_estimate(sc) == 0.0
+    fresh = ControllerSpec(
+        "pd",
+        PDParams,
+        "PD",
+        "",
+        channel=pd_channel.py_func,  # same law, new kernels
+    )
+    LAWS.unregister("pd")
+    try:
+        LAWS.register(fresh)
+        assert compile_estimate(sc) == COMPILE_SECONDS["closed_loop"]
+    finally:
+        LAWS.unregister("pd")
+        LAWS.register(pd_law)
+
+
+@pytest.mark.simd
+def test_the_lane_loops_of_a_registered_law_are_vectorised(setups, pd_law):
+    a = batch_arrays([setups["pd"]])
+    st.simulate_batch([setups["pd"]])
+    soa = st.CONTROLLERS.kernel("pd", _soa_block, N_PD)
+    ir = soa.inspect_llvm(soa.signatures[0])
+    assert len(re.findall(r"fmul <(\d+) x double>", ir)) > 100, "not vectorised"
+    assert a["g"].shape == (1, N_PD)
+
+
+def test_registration_is_checked_and_leaves_no_trace():
+    class Bad(st.LawParams):
+        kind: Literal["bad"] = "bad"
+
+        def as_array(self):
+            return np.zeros(1)
+
+    with pytest.raises(ValueError, match="registered already"):
+        st.register_law(st.CTCParams, pd_channel)
+    with pytest.raises(ValueError, match='kind: Literal\\["other"\\]'):
+        LAWS.register(ControllerSpec("other", Bad, "x", "", channel=pd_channel))
+    with pytest.raises(ValueError, match="needs a channel"):
+        LAWS.register(ControllerSpec("bad", Bad, "x", ""))
+    with pytest.raises(ValueError, match="built-in"):
+        st.unregister_law("ctc")
+    before = list(st.CONTROLLERS)
+    with LAWS.registered(ControllerSpec("bad", Bad, "x", "", channel=pd_channel)):
+        assert isinstance(st.loads_scenario(SCENARIO_BAD).controllers["b"], Bad)
+    assert list(st.CONTROLLERS) == before
+    with pytest.raises(st.ScenarioError, match="kind: must be one of"):
+        st.loads_scenario(SCENARIO_BAD)
+
+
+SCENARIO_BAD = 'name = "b"\nfinal_time = 1.0\n[controllers.b]\nkind = "bad"\n'
