@@ -27,9 +27,8 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 from numba import njit, types
-from numba.core import typing
+from numba.core import cgutils
 from numba.core.errors import RequireLiteralValue
-from numba.cpython.unsafe.tuple import tuple_setitem
 from numba.extending import intrinsic
 
 from ..control.controller import N_CSTATE, _init_cstate
@@ -124,34 +123,44 @@ def _g11(W, row, i):
 @intrinsic
 def _lane_tuple(typingctx, buf, lane, length):
     """(buf[lane], buf[LANES + lane], ..., buf[(length - 1) LANES + lane]) for a constant
-    ``length``: one lane's values of a buffer with one row per value (any number of rows)."""
+    ``length``: one lane's values of a buffer with one row per value (any number of rows).
+    Straight-line loads (no loop, no stack slot), so that the lane loops stay vectorisable."""
     if not isinstance(length, types.IntegerLiteral):
         raise RequireLiteralValue("_lane_tuple: length must be a constant")
     tuple_type = types.UniTuple(buf.dtype, int(length.literal_value))
-    sig = tuple_type(buf, lane, length)
 
     def codegen(context, builder, signature, args):
-        def impl(buf, lane, length, empty):
-            out = empty
-            for j in range(length):
-                out = tuple_setitem(out, j, buf[j * LANES + lane])
-            return out
-
-        inner = typing.signature(tuple_type, buf, types.intp, types.intp, tuple_type)
-        ll_intp = context.get_value_type(types.intp)
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
         lane_ = context.cast(builder, args[1], signature.args[1], types.intp)
-        empty = context.get_constant_undef(tuple_type)
-        return context.compile_internal(
-            builder, impl, inner, [args[0], lane_, ll_intp(tuple_type.count), empty]
-        )
+        out = context.get_constant_undef(tuple_type)
+        for j in range(tuple_type.count):
+            idx = builder.add(lane_, context.get_constant(types.intp, j * LANES))
+            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [idx], wraparound=False)
+            out = builder.insert_value(out, builder.load(ptr), j)
+        return out
 
-    return sig, codegen
+    return tuple_type(buf, lane, length), codegen
+
+
+@intrinsic
+def _tuple_with(typingctx, tup, index, value):
+    """``tup`` with item ``index`` (a constant) replaced by ``value`` (one insert, no copy)."""
+    if not isinstance(index, types.IntegerLiteral) or not isinstance(tup, types.UniTuple):
+        raise RequireLiteralValue("_tuple_with: index must be a constant")
+    at = int(index.literal_value)
+
+    def codegen(context, builder, signature, args):
+        val = context.cast(builder, args[2], signature.args[2], tup.dtype)
+        return builder.insert_value(args[0], val, at)
+
+    return tup(tup, index, value), codegen
 
 
 @_J
 def _with_switch(g, code):
     """Gains with the switching code (at ``G_SWITCH``) replaced by the compile-time ``code``."""
-    return tuple_setitem(g, G_SWITCH, code)
+    return _tuple_with(g, G_SWITCH, code)
 
 
 @_J
