@@ -21,9 +21,9 @@ from typing import ClassVar
 
 import numpy as np
 from numba import njit
-from numba.np.unsafe.ndarray import to_fixed_tuple
 
 from ..engine.shapes import check_array, float_vector
+from ..engine.tuples import strided_tuple
 from ..engine.vmath import vsincos
 from ..model.reference import REF_COLUMNS
 from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _trobot
@@ -102,7 +102,7 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     kp = _t6(par[0:6])
-    g = to_fixed_tuple(par[6 : 6 + N_GAINS], N_GAINS)
+    g = strided_tuple(par, 6, 1, N_GAINS)  # no view of par: no reference counting
     nomp = _trobot(par[6 + N_GAINS : 6 + N_GAINS + N_ROBOT])
     tau_max = par[6 + N_GAINS + N_ROBOT]
     h = par[7 + N_GAINS + N_ROBOT]

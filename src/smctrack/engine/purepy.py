@@ -16,6 +16,7 @@ from collections.abc import Callable
 from numba.core.registry import CPUDispatcher
 from numba.np.unsafe.ndarray import to_fixed_tuple
 
+from .tuples import PY_EQUIVALENTS as TUPLE_EQUIVALENTS
 from .vmath import PY_EQUIVALENTS
 
 __all__ = ["pure_python"]
@@ -32,6 +33,7 @@ def pure_python(fn, overrides: dict[str, Callable] | None = None) -> Callable:
 
     py_of = {id(k): v for k, v in PY_EQUIVALENTS.items()}
     py_of[id(to_fixed_tuple)] = _to_fixed_tuple_py
+    py_of.update({id(k): v for k, v in TUPLE_EQUIVALENTS.items()})
 
     def convert(obj):
         if id(obj) in py_of:

@@ -27,8 +27,6 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 from numba import njit, types
-from numba.core import cgutils
-from numba.core.errors import RequireLiteralValue
 from numba.extending import intrinsic
 
 from ..control.controller import N_CSTATE, _init_cstate
@@ -48,6 +46,7 @@ from ..simulate import (
     _weights,
 )
 from .shapes import check_array
+from .tuples import strided_tuple, tuple_with
 
 __all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT"]
 
@@ -120,47 +119,10 @@ def _g11(W, row, i):
     return _g6(W, row, i) + _g5(W, row + 6, i)
 
 
-@intrinsic
-def _lane_tuple(typingctx, buf, lane, length):
-    """(buf[lane], buf[LANES + lane], ..., buf[(length - 1) LANES + lane]) for a constant
-    ``length``: one lane's values of a buffer with one row per value (any number of rows).
-    Straight-line loads (no loop, no stack slot), so that the lane loops stay vectorisable."""
-    if not isinstance(length, types.IntegerLiteral):
-        raise RequireLiteralValue("_lane_tuple: length must be a constant")
-    tuple_type = types.UniTuple(buf.dtype, int(length.literal_value))
-
-    def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        lane_ = context.cast(builder, args[1], signature.args[1], types.intp)
-        out = context.get_constant_undef(tuple_type)
-        for j in range(tuple_type.count):
-            idx = builder.add(lane_, context.get_constant(types.intp, j * LANES))
-            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [idx], wraparound=False)
-            out = builder.insert_value(out, builder.load(ptr), j)
-        return out
-
-    return tuple_type(buf, lane, length), codegen
-
-
-@intrinsic
-def _tuple_with(typingctx, tup, index, value):
-    """``tup`` with item ``index`` (a constant) replaced by ``value`` (one insert, no copy)."""
-    if not isinstance(index, types.IntegerLiteral) or not isinstance(tup, types.UniTuple):
-        raise RequireLiteralValue("_tuple_with: index must be a constant")
-    at = int(index.literal_value)
-
-    def codegen(context, builder, signature, args):
-        val = context.cast(builder, args[2], signature.args[2], tup.dtype)
-        return builder.insert_value(args[0], val, at)
-
-    return tup(tup, index, value), codegen
-
-
 @_J
 def _with_switch(g, code):
     """Gains with the switching code (at ``G_SWITCH``) replaced by the compile-time ``code``."""
-    return _tuple_with(g, G_SWITCH, code)
+    return tuple_with(g, G_SWITCH, code)
 
 
 @_J
@@ -274,7 +236,7 @@ def _soa_block(
             mt = _g8(W, R_MOT, i)
             tmax = W[R_TMAX * LANES + i]
             d0, d1 = _dist_reduced(W[R_DIST * LANES + i], W[(R_DIST + 1) * LANES + i], frame, tp)
-            gl = _with_switch(_lane_tuple(WG, i, N_GAINS), float(switch))
+            gl = _with_switch(strided_tuple(WG, i, LANES, N_GAINS), float(switch))
             X, cs, rec, tr, tl, vr, vl = _sample(
                 t_rel,
                 h,

@@ -39,13 +39,15 @@ from ..control.smc import CONTROLLERS, LawParams, _SMCParams
 from ..metrics import METRIC_KEYS
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
-from ..model.reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
+from ..model.reference import TRAJECTORIES, Circle, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from .sweep import SweepSpec
 
 if TYPE_CHECKING:
     from pydantic_core import ErrorDetails
+
+    from ..model.reference import CsvPath, FigureEight, Line, Waypoints
 
 __all__ = [
     "Scenario",
@@ -135,10 +137,12 @@ else:  # rebuilt when a law is registered (see _follow_registry below)
     ControllerParams = controller_params_type()
 #: any trajectory of the library (:data:`~smctrack.model.reference.TRAJECTORIES`), chosen by
 #: its ``kind``
-ReferenceParams = Annotated[
-    Sinusoid | Line | Circle | FigureEight | Waypoints | CsvPath,
-    Field(discriminator="kind"),
-]
+if TYPE_CHECKING:
+    ReferenceParams = Sinusoid | Line | Circle | FigureEight | Waypoints | CsvPath
+else:  # derived: a class added to TRAJECTORIES is a trajectory kind of the schema
+    ReferenceParams = Annotated[
+        functools.reduce(operator.or_, TRAJECTORIES.values()), Field(discriminator="kind")
+    ]
 #: the name under which ``[compare]`` refers to the scenario's own ``[reference]``
 OWN_REFERENCE = "reference"
 
