@@ -444,7 +444,7 @@ def _closed_loop(
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
     tp, npar, kpt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t8(motor)
-    gt = to_fixed_tuple(g, N_GAINS)  # the law's gain vector, any length
+    gt: tuple = to_fixed_tuple(g, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
     for k in range(n):
         X, cs, rec = _step(
             t[k],
@@ -591,7 +591,7 @@ def _run_metrics(
     X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
     cs = _init_cstate(kp)
     tp, npar, kpt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t8(motor)
-    gt = to_fixed_tuple(g, N_GAINS)  # the law's gain vector, any length
+    gt: tuple = to_fixed_tuple(g, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
     motor_on = motor[0] != 0.0
     acc = ACC0
     diverged = False

@@ -102,7 +102,7 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     kp = _t6(par[0:6])
-    g = strided_tuple(par, 6, 1, N_GAINS)  # no view of par: no reference counting
+    g: tuple = strided_tuple(par, 6, 1, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
     nomp = _trobot(par[6 + N_GAINS : 6 + N_GAINS + N_ROBOT])
     tau_max = par[6 + N_GAINS + N_ROBOT]
     h = par[7 + N_GAINS + N_ROBOT]

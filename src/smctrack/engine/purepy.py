@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import types
 from collections.abc import Callable
+from typing import Any
 
 from numba.core.registry import CPUDispatcher
 from numba.np.unsafe.ndarray import to_fixed_tuple
@@ -26,12 +27,12 @@ def _to_fixed_tuple_py(a, n):
     return tuple(a[:n])
 
 
-def pure_python(fn, overrides: dict[str, Callable] | None = None) -> Callable:
+def pure_python(fn, overrides: dict[str, Any] | None = None) -> Callable:
     """Plain-Python version of the compiled ``fn``; ``overrides`` replace named callees."""
     overrides = overrides or {}
     memo: dict[int, Callable] = {}
 
-    py_of = {id(k): v for k, v in PY_EQUIVALENTS.items()}
+    py_of: dict[int, Callable[..., Any]] = {id(k): v for k, v in PY_EQUIVALENTS.items()}
     py_of[id(to_fixed_tuple)] = _to_fixed_tuple_py
     py_of.update({id(k): v for k, v in TUPLE_EQUIVALENTS.items()})
 

@@ -64,7 +64,9 @@ def relinked(fn: CPUDispatcher, overrides: dict[str, Any]) -> CPUDispatcher:
             py = obj.py_func
             env: dict = {}
             new = types.FunctionType(py.__code__, env, py.__name__, py.__defaults__, py.__closure__)
-            options = {k: v for k, v in obj.targetoptions.items() if k not in ("cache", "nopython")}
+            options: dict[str, Any] = {
+                k: v for k, v in obj.targetoptions.items() if k not in ("cache", "nopython")
+            }
             memo[key] = njit(**options)(new)
             env.update(py.__globals__)  # builtins and module names; compiled callees below
             for name, val in py.__globals__.items():
@@ -85,7 +87,7 @@ def law_overrides(spec: ControllerSpec, n_gains: int, compiled: bool) -> dict[st
     channel, offset = spec.channel, spec.offset or _zero_offset
     assert channel is not None
     if compiled:
-        opts = {"error_model": "numpy", "forceinline": True}
+        opts: dict[str, Any] = {"error_model": "numpy", "forceinline": True}
         ch = njit(**opts)(channel.py_func if isinstance(channel, CPUDispatcher) else channel)
         off = njit(**opts)(offset.py_func if isinstance(offset, CPUDispatcher) else offset)
     else:

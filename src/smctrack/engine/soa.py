@@ -122,7 +122,7 @@ def _g11(W, row, i):
 @_J
 def _with_switch(g, code):
     """Gains with the switching code (at ``G_SWITCH``) replaced by the compile-time ``code``."""
-    return tuple_with(g, G_SWITCH, code)
+    return tuple_with(g, G_SWITCH, code)  # type: ignore[call-arg]  # an @intrinsic
 
 
 @_J
@@ -318,7 +318,7 @@ def _specialised(constants: dict, kernel=_soa_block):
     (~0.2 s); the entry point of the matching overload is called directly instead."""
     for sig, cres in kernel.overloads.items():
         if all(getattr(sig[i], "literal_value", None) == v for i, v in constants.items()):
-            return cres.entry_point  # type: ignore[attr-defined]  # a namedtuple built from a list
+            return cres.entry_point
     return None
 
 

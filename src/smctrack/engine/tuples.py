@@ -9,6 +9,9 @@ without a hand-written packer.  :data:`PY_EQUIVALENTS` are their plain-Python ve
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 from numba import types
 from numba.core import cgutils
 from numba.core.errors import RequireLiteralValue
@@ -71,4 +74,7 @@ def _tuple_with_py(tup, index, value):
 
 
 #: plain-Python versions, for :mod:`smctrack.engine.purepy`
-PY_EQUIVALENTS = {strided_tuple: _strided_tuple_py, tuple_with: _tuple_with_py}
+PY_EQUIVALENTS: dict[Any, Callable[..., Any]] = {
+    strided_tuple: _strided_tuple_py,
+    tuple_with: _tuple_with_py,
+}
