@@ -11,19 +11,21 @@ must equal CTC's with the same kp, kd, and another gain must change them.  Its g
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from typing import Literal
 
 import numpy as np
 import pytest
 from numba import njit
-from pydantic import Field
+from pydantic import BaseModel, ConfigDict, Field
 
 import smctrack as st
 from smctrack.control.registry import LAWS, ControllerSpec
 from smctrack.engine.batch import batch_arrays
 from smctrack.engine.soa import _soa_block
 from smctrack.jitcache import COMPILE_SECONDS, compile_estimate, needs_compile
+from smctrack.model.reference import Curve
 from smctrack.simulate import _closed_loop
 
 N_PD = 17  # one more than the built-in laws' gain vector
@@ -226,3 +228,71 @@ def test_registration_is_checked_and_leaves_no_trace():
 
 
 SCENARIO_BAD = 'name = "b"\nfinal_time = 1.0\n[controllers.b]\nkind = "bad"\n'
+
+
+class Ellipse(BaseModel, Curve):
+    """Test trajectory: p = c + (a cos th, b sin th), th = phase + omega t (a = b: a circle)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    kind: Literal["ellipse"] = "ellipse"
+    cx: float = 0.3
+    cy: float = 1.5
+    a: float = Field(1.0, gt=0)
+    b: float = Field(1.0, gt=0)
+    omega: float = Field(0.2, gt=0)
+    phase: float = -0.5 * math.pi
+
+    def _th(self, t):
+        return self.phase + self.omega * np.asarray(t, dtype=float)
+
+    def position(self, t):
+        th = self._th(t)
+        return np.stack([self.cx + self.a * np.cos(th), self.cy + self.b * np.sin(th)], -1)
+
+    def velocity(self, t):
+        th = self._th(t)
+        return np.stack(
+            [-(self.a * self.omega) * np.sin(th), (self.b * self.omega) * np.cos(th)], -1
+        )
+
+    def acceleration(self, t):
+        th = self._th(t)
+        k = self.omega**2
+        return np.stack([-(self.a * k) * np.cos(th), -(self.b * k) * np.sin(th)], -1)
+
+
+TRAJ = """
+name = "ellipse"
+final_time = 2.0
+[reference]
+kind = "ellipse"
+[trajectories.circle]
+radius = 1.0
+[trajectories.flat]
+kind = "ellipse"
+b = 0.6
+[controllers.ntsm]
+"""
+
+
+def test_a_registered_trajectory_runs_through_a_scenario_and_compare():
+    st.register_trajectory(Ellipse)
+    try:
+        sc = st.loads_scenario(TRAJ)
+        assert isinstance(sc.reference, Ellipse) and sc.trajectories["flat"] == Ellipse(b=0.6)
+        r_e = st.simulate(sc.setups()[0])
+        r_c = st.simulate(dataclasses.replace(sc.setups()[0], reference=sc.trajectories["circle"]))
+        np.testing.assert_allclose(r_e.data, r_c.data, rtol=0, atol=1e-12)  # a = b: the circle
+        res = st.compare(sc).frame.set_index(["trajectory", "controller"])
+        assert res.loc[("reference", "ntsm"), "iae_u"] == pytest.approx(
+            res.loc[("circle", "ntsm"), "iae_u"], rel=1e-12
+        )
+        assert res.loc[("flat", "ntsm"), "iae_u"] != res.loc[("circle", "ntsm"), "iae_u"]
+        with pytest.raises(ValueError, match="exists already"):
+            st.register_trajectory(Ellipse)
+    finally:
+        st.unregister_trajectory("ellipse")
+    with pytest.raises(st.ScenarioError, match="reference.kind: must be one of"):
+        st.loads_scenario(TRAJ)
+    with pytest.raises(ValueError, match="library"):
+        st.unregister_trajectory("circle")

@@ -49,7 +49,15 @@ from .result import Result
 from .simulate import Setup, rk4_plant, simulate, time_grid
 from .studies.claims import evaluate_claims
 from .studies.reproduce import builtin_scenario, check_reproducible, reproduce, run_scenario
-from .studies.scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
+from .studies.scenario import (
+    Scenario,
+    ScenarioError,
+    dump_scenario,
+    load_scenario,
+    loads_scenario,
+    register_trajectory,
+    unregister_trajectory,
+)
 
 __all__ = [
     "__version__",
@@ -81,6 +89,8 @@ __all__ = [
     "Waypoints",
     "CsvPath",
     "FunctionCurve",
+    "register_trajectory",
+    "unregister_trajectory",
     "ReferenceSamples",
     "plant_derivative",
     "kinetic_energy",

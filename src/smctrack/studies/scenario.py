@@ -39,7 +39,7 @@ from ..control.smc import CONTROLLERS, LawParams, _SMCParams
 from ..metrics import METRIC_KEYS
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
-from ..model.reference import TRAJECTORIES, Circle, Sinusoid
+from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from .sweep import SweepSpec
@@ -50,6 +50,8 @@ if TYPE_CHECKING:
     from ..model.reference import CsvPath, FigureEight, Line, Waypoints
 
 __all__ = [
+    "register_trajectory",
+    "unregister_trajectory",
     "Scenario",
     "ScenarioError",
     "CompareSettings",
@@ -137,12 +139,20 @@ else:  # rebuilt when a law is registered (see _follow_registry below)
     ControllerParams = controller_params_type()
 #: any trajectory of the library (:data:`~smctrack.model.reference.TRAJECTORIES`), chosen by
 #: its ``kind``
-if TYPE_CHECKING:
-    ReferenceParams = Sinusoid | Line | Circle | FigureEight | Waypoints | CsvPath
-else:  # derived: a class added to TRAJECTORIES is a trajectory kind of the schema
-    ReferenceParams = Annotated[
+
+
+def reference_params_type() -> Any:
+    """The type of ``[reference]`` and ``[trajectories.NAME]``: the classes of
+    :data:`~smctrack.model.reference.TRAJECTORIES`, a union tagged by ``kind``."""
+    return Annotated[
         functools.reduce(operator.or_, TRAJECTORIES.values()), Field(discriminator="kind")
     ]
+
+
+if TYPE_CHECKING:
+    ReferenceParams = Sinusoid | Line | Circle | FigureEight | Waypoints | CsvPath
+else:  # derived: rebuilt by register_trajectory
+    ReferenceParams = reference_params_type()
 #: the name under which ``[compare]`` refers to the scenario's own ``[reference]``
 OWN_REFERENCE = "reference"
 
@@ -381,16 +391,47 @@ def _safe(fn) -> float:
 
 
 def _follow_registry() -> None:
-    """Rebuild the schema's controller union after the registry changed (a law registered
-    after import is accepted by :func:`load_scenario`)."""
-    old = Scenario.model_fields["controllers"]
-    Scenario.model_fields["controllers"] = FieldInfo.merge_field_infos(
-        old,
-        annotation=dict[Name, controller_params_type()],  # type: ignore[misc]
-    )
+    """Rebuild the schema's controller and trajectory unions after a registration (a law or
+    trajectory registered after import is accepted by :func:`load_scenario`)."""
+    fields = Scenario.model_fields
+    for name, ann in (
+        ("controllers", dict[Name, controller_params_type()]),  # type: ignore[misc]
+        ("reference", reference_params_type()),
+        ("trajectories", dict[Name, reference_params_type()]),  # type: ignore[misc]
+    ):
+        fields[name] = FieldInfo.merge_field_infos(fields[name], annotation=ann)
     Scenario.model_rebuild(force=True)
 
 
+def register_trajectory(cls: type) -> None:
+    """Add a trajectory kind: a frozen pydantic ``BaseModel`` and
+    :class:`~smctrack.model.reference.Curve` subclass with a ``kind: Literal["name"]`` tag
+    (``ValueError`` otherwise, or if the kind exists).  Scenario files accept it in
+    ``[reference]`` and ``[trajectories.NAME]`` from then on; :func:`unregister_trajectory`
+    removes it."""
+    kind = getattr(cls, "model_fields", {}).get("kind")
+    if not (isinstance(cls, type) and issubclass(cls, BaseModel) and issubclass(cls, Curve)):
+        raise ValueError("register_trajectory: the class must subclass BaseModel and Curve")
+    if kind is None or not isinstance(kind.default, str):
+        raise ValueError(f"register_trajectory: {cls.__name__} needs a kind tag with a default")
+    if kind.default in TRAJECTORIES:
+        raise ValueError(f"register_trajectory: kind {kind.default!r} exists already")
+    TRAJECTORIES[kind.default] = cls
+    _follow_registry()
+
+
+def unregister_trajectory(kind: str) -> None:
+    """Remove a trajectory kind added by :func:`register_trajectory` (the library's stay:
+    ``ValueError``)."""
+    if kind in _LIBRARY_TRAJECTORIES:
+        raise ValueError(f"unregister_trajectory: {kind!r} is a library trajectory")
+    if TRAJECTORIES.pop(kind, None) is None:
+        raise KeyError(f"unregister_trajectory: no trajectory kind {kind!r}")
+    _follow_registry()
+
+
+#: the trajectory kinds of the library (they cannot be unregistered)
+_LIBRARY_TRAJECTORIES = frozenset(TRAJECTORIES)
 CONTROLLERS.on_change(_follow_registry)
 
 
