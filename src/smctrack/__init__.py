@@ -16,6 +16,7 @@ from . import jitcache  # noqa: F401  (first: registers the kernel cache before 
 from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
 from .control.controller import TrackingController
 from .control.kinematic import KinematicGains, kinematic_law
+from .control.registry import ControllerSpec, register_law, unregister_law
 from .control.smc import (
     CONTROLLERS,
     CTCParams,
@@ -48,7 +49,15 @@ from .result import Result
 from .simulate import Setup, rk4_plant, simulate, time_grid
 from .studies.claims import evaluate_claims
 from .studies.reproduce import builtin_scenario, check_reproducible, reproduce, run_scenario
-from .studies.scenario import Scenario, ScenarioError, dump_scenario, load_scenario, loads_scenario
+from .studies.scenario import (
+    Scenario,
+    ScenarioError,
+    dump_scenario,
+    load_scenario,
+    loads_scenario,
+    register_trajectory,
+    unregister_trajectory,
+)
 
 __all__ = [
     "__version__",
@@ -66,6 +75,9 @@ __all__ = [
     "LinearSMCParams",
     "SuperTwistingParams",
     "KinematicOnlyParams",
+    "ControllerSpec",
+    "register_law",
+    "unregister_law",
     "MotorParams",
     "NoiseParams",
     "Disturbance",
@@ -77,6 +89,8 @@ __all__ = [
     "Waypoints",
     "CsvPath",
     "FunctionCurve",
+    "register_trajectory",
+    "unregister_trajectory",
     "ReferenceSamples",
     "plant_derivative",
     "kinetic_energy",

@@ -23,9 +23,10 @@ import numpy as np
 from numba import njit
 
 from ..engine.shapes import check_array, float_vector
+from ..engine.tuples import strided_tuple
 from ..engine.vmath import vsincos
 from ..model.reference import REF_COLUMNS
-from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _t16, _trobot
+from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _trobot
 from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
 from .smc import CONTROLLERS, N_GAINS, LawParams, _channel_law, _initial_offset
 
@@ -101,7 +102,7 @@ def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     kp = _t6(par[0:6])
-    g = _t16(par[6 : 6 + N_GAINS])
+    g: tuple = strided_tuple(par, 6, 1, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
     nomp = _trobot(par[6 + N_GAINS : 6 + N_GAINS + N_ROBOT])
     tau_max = par[6 + N_GAINS + N_ROBOT]
     h = par[7 + N_GAINS + N_ROBOT]
@@ -204,7 +205,13 @@ class TrackingController:
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
         check_array("kinematic", self._kp, (6,))
-        check_array("dynamic", self._g, (N_GAINS,))
+        n_gains = N_GAINS if self.spec.builtin else self._g.size  # a registered law's own
+        check_array("dynamic", self._g, (n_gains,))
+        self._kernel = (
+            _control_py
+            if self.spec.builtin
+            else CONTROLLERS.kernel(self.spec.name, _control_py, n_gains)
+        )
         check_array("nominal", self._nomp, (N_ROBOT,))
         self._par = np.concatenate(
             [self._kp, self._g, self._nomp, [self._tmax, self._h, self.spec.code]]
@@ -224,7 +231,7 @@ class TrackingController:
         xd = float_vector("xy_dot", xy_dot, 2)
         cs = float_vector("state", state, N_CSTATE + 1)
         buf = np.empty(self._n_out)
-        _control_py(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
+        self._kernel(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
         return StepOutput(buf[N_CSTATE + 1 :]), buf[: N_CSTATE + 1]
 
     def buffers(self) -> StepBuffers:
@@ -248,7 +255,7 @@ class TrackingController:
         For a real-time loop: ``ref_row`` and ``state_meas`` must be float64 arrays (REF_COLUMNS;
         x, y, phi, u, w), ``t``, ``xdot`` and ``ydot`` floats; nothing is converted or checked.
         """
-        _control_py(t, ref_row, state_meas, xdot, ydot, bufs.array, self._par, bufs.array)
+        self._kernel(t, ref_row, state_meas, xdot, ydot, bufs.array, self._par, bufs.array)
 
 
 class StepBuffers:
