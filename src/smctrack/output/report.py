@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ..metrics import METRICS, REPORTED_KEYS
 from ..studies.claims import REL_TOL
+from ..studies.paper import PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_ORDER
 from .plots import FIGURES, TITLES, title_of
 
 __all__ = [
@@ -34,8 +35,6 @@ RANKING_RULE = (
     "diverged runs."
 )
 
-ORDER = ("tntsm", "nftsm", "ntsm")
-
 
 def _g(x) -> str:
     return "n/a" if x is None else f"{x:.4g}"
@@ -43,9 +42,7 @@ def _g(x) -> str:
 
 def table_i_markdown(metrics: dict) -> str:
     """Our Table I beside the paper's (same rows and columns as the paper)."""
-    from ..studies.reproduce import PAPER_TABLE_I
-
-    cols = ("iae_u", "iae_w", "isv_l", "isv_r")
+    cols = TABLE_I_COLUMNS
     heads = ("IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r")
     lines = [
         "# Table I: quantitative analysis under uncertainties and external disturbances",
@@ -56,7 +53,7 @@ def table_i_markdown(metrics: dict) -> str:
         "| controller | " + " | ".join(heads) + " |",
         "|---|" + "---|" * len(cols),
     ]
-    for k in ORDER:
+    for k in TABLE_I_ORDER:
         if k not in metrics:
             continue
         cells = [f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols]
@@ -416,8 +413,6 @@ def _claims_html(claims: list) -> str:
 
 def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir) -> str:
     """report.html of ``reproduce``: setup, Table I, metrics, claims, sensitivity, figures."""
-    from ..studies.reproduce import PAPER_TABLE_I
-
     out_dir = Path(out_dir)
     body = [
         f"<h1>smctrack reproduction: {_e(scenario.name)}</h1>",
@@ -444,10 +439,10 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
             )
             + "</ul>"
         )
-    cols = ("iae_u", "iae_w", "isv_l", "isv_r")
+    cols = TABLE_I_COLUMNS
     rows = [
         [TITLES[k], *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
-        for k in ORDER
+        for k in TABLE_I_ORDER
         if k in metrics
     ]
     body += [

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..metrics import compute_metrics
 from ..result import Result
+from .paper import BASELINES, PROPOSED
 
 __all__ = ["evaluate_claims", "claims_markdown", "REL_TOL", "SURFACE_BAND"]
 
@@ -23,8 +24,7 @@ RECOVERY = 1.0  # s after a pulse ends that still counts as its response
 POSITION_TOL = 0.01  # m, settling band of the position error
 
 HOLDS, FAILS, UNSURE = "holds", "does not hold", "inconclusive"
-OTHERS = ("ntsm", "nftsm")
-PROPOSED = "tntsm"
+OTHERS = BASELINES
 
 
 def _cmp(a: float | None, b: float | None) -> str:

@@ -15,6 +15,7 @@ from ..output.io import atomic_write_json, atomic_write_text
 from ..result import Result
 from ..simulate import simulate
 from .claims import claims_markdown, evaluate_claims
+from .paper import PAPER_CONTROLLERS, PAPER_TABLE_I
 from .scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
@@ -30,13 +31,6 @@ __all__ = [
     "SENSITIVITY_VARIANTS",
     "PAPER_TABLE_I",
 ]
-
-#: Table I of the paper, as printed (IAE of u_d - u and w_d - w; ISV of tau_l and tau_r)
-PAPER_TABLE_I = {
-    "tntsm": {"iae_u": 0.8925, "iae_w": 1.8655, "isv_l": 1.0355, "isv_r": 1.0626},
-    "nftsm": {"iae_u": 1.0303, "iae_w": 2.1725, "isv_l": 1.4067, "isv_r": 1.7621},
-    "ntsm": {"iae_u": 1.1136, "iae_w": 2.6163, "isv_l": 1.5296, "isv_r": 1.8132},
-}
 
 #: the reproduction's sensitivity study: label -> changes applied to every controller/control
 SENSITIVITY_VARIANTS: dict[str, dict[str, Any]] = {
@@ -184,8 +178,8 @@ def _variant(scenario: Scenario, changes: dict) -> Scenario:
     return scenario.with_changes(**other) if other else scenario
 
 
-#: the controllers (labels) the paper study compares
-REPRODUCE_CONTROLLERS = ("ntsm", "nftsm", "tntsm")
+#: the controllers (labels) the paper study compares (:data:`.paper.PAPER_CONTROLLERS`)
+REPRODUCE_CONTROLLERS = PAPER_CONTROLLERS
 
 
 def check_reproducible(

@@ -5,6 +5,7 @@ A scenario's ``[sweep.vary]`` table maps a dotted field path (``uncertainty.m_c`
 distribution.  Run i draws its values from ``Generator(PCG64(SeedSequence(seed, spawn_key=(i,))))``
 in sorted path order, so run i's values depend on (seed, i) only: same seed, same bits, whatever
 the chunking or the number of workers.  Every controller of the scenario runs on the same draws.
+The distributions and the draws are part of the scenario schema (:mod:`.distributions`).
 
 Runs are grouped in chunks; each chunk is simulated with the compiled batch kernel (one call per
 controller) and written atomically to ``chunks/chunk_NNNNNN.csv`` (rows sorted by run, then
@@ -26,25 +27,28 @@ import hashlib
 import io
 import itertools
 import json
-import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, TypeGuard
+from typing import Any, TypeGuard
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..metrics import METRIC_KEYS
+from ..model.reference import CsvPath
 from ..output import tables
 from ..output.io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
 from ..result import RUN_STATUSES
-
-if TYPE_CHECKING:  # scenario.py imports this module
-    from ..model.reference import CsvPath
-    from .scenario import ReferenceParams, Scenario
+from .distributions import Distribution, SweepSpec, draw_values, field_paths, run_rng, set_field
+from .scenario import (
+    ReferenceParams,
+    Scenario,
+    dump_scenario,
+    loads_scenario,
+    validation_error_lines,
+)
 
 __all__ = [
     "Distribution",
@@ -58,6 +62,7 @@ __all__ = [
     "run_sweep",
     "summarize",
     "draw_values",
+    "run_rng",
     "read_columns",
 ]
 
@@ -82,109 +87,6 @@ class SweepIntegrityError(ValueError):
     """The chunk files do not hold every (run, controller) exactly once."""
 
 
-class Distribution(BaseModel):
-    """uniform(low, high), normal(mean, std) or choice(values)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    dist: Literal["uniform", "normal", "choice"]
-    low: float | None = Field(None, allow_inf_nan=False)
-    high: float | None = Field(None, allow_inf_nan=False)
-    mean: float | None = Field(None, allow_inf_nan=False)
-    std: float | None = Field(None, ge=0, allow_inf_nan=False)
-    values: tuple[float, ...] | None = None
-
-    @model_validator(mode="after")
-    def _params(self):
-        need = {"uniform": ("low", "high"), "normal": ("mean", "std"), "choice": ("values",)}
-        for k in need[self.dist]:
-            if getattr(self, k) is None:
-                raise ValueError(f"{k}: required for dist = '{self.dist}'")
-        others = {"low", "high", "mean", "std", "values"} - set(need[self.dist])
-        for k in sorted(others):
-            if getattr(self, k) is not None:
-                raise ValueError(f"{k}: not a parameter of dist = '{self.dist}'")
-        if self.dist == "uniform":
-            assert self.low is not None and self.high is not None  # checked above
-            if not self.low <= self.high:
-                raise ValueError(f"low, high: need low <= high, got {self.low} > {self.high}")
-        if self.dist == "choice" and (not self.values or not all(map(math.isfinite, self.values))):
-            raise ValueError("values: need at least one finite number")
-        return self
-
-    def draw(self, rng: np.random.Generator) -> float:
-        # the validator has checked that the parameters of ``dist`` are set
-        if self.dist == "uniform":
-            assert self.low is not None and self.high is not None
-            return float(rng.uniform(self.low, self.high))
-        if self.dist == "normal":
-            assert self.mean is not None and self.std is not None
-            return float(rng.normal(self.mean, self.std))
-        assert self.values is not None
-        return float(self.values[int(rng.integers(len(self.values)))])
-
-
-class SweepSpec(BaseModel):
-    """The ``[sweep]`` table of a scenario."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    vary: dict[str, Distribution] = Field(min_length=1)
-    runs: int = Field(100, ge=1, le=10_000_000, description="default number of runs")
-    seed: int = Field(0, ge=0, description="default root seed")
-
-
-# --------------------------------------------------------------------------------------------
-# applying draws to a scenario
-
-
-def _expand(data: dict, path: str) -> list[tuple]:
-    """Concrete key paths matched by a dotted path (``*`` matches every key of a table)."""
-    out: list[tuple] = [()]
-    for part in path.split("."):
-        nxt: list[tuple] = []
-        for prefix in out:
-            node: Any = data
-            for p in prefix:
-                node = node[p]
-            if part == "*":
-                if not isinstance(node, dict):
-                    raise ValueError(f"sweep.vary.{path}: '*' must stand for the keys of a table")
-                nxt += [(*prefix, k) for k in node]
-            elif isinstance(node, dict) and part in node:
-                nxt.append((*prefix, part))
-            elif isinstance(node, list | tuple) and part.isdigit() and int(part) < len(node):
-                nxt.append((*prefix, int(part)))
-            else:
-                raise ValueError(f"sweep.vary.{path}: no such field in the scenario")
-        out = nxt
-    for keys in out:
-        node = data
-        for p in keys:
-            node = node[p]
-        if isinstance(node, bool) or not isinstance(node, int | float):
-            raise ValueError(f"sweep.vary.{path}: field is not a number")
-    return out
-
-
-def _set(data: dict, keys: tuple, value: float) -> None:
-    node = data
-    for p in keys[:-1]:
-        node = node[p]
-    old = node[keys[-1]]
-    node[keys[-1]] = int(round(value)) if isinstance(old, int) else float(value)
-
-
-def run_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
-    """Generator of run ``index`` (stream 0: drawn values; 1: measurement noise)."""
-    return np.random.Generator(
-        np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(index, stream)))
-    )
-
-
-def draw_values(spec: SweepSpec, seed: int, index: int) -> dict[str, float]:
-    rng = run_rng(seed, index)
-    return {path: spec.vary[path].draw(rng) for path in sorted(spec.vary)}
-
-
 @dataclass(frozen=True)
 class SweepPlan:
     """A validated sweep: base scenario, spec, runs, seed.  ``scenario_toml`` is the scenario's
@@ -197,8 +99,6 @@ class SweepPlan:
 
     def __post_init__(self):
         if not isinstance(self.scenario_toml, str):
-            from .scenario import Scenario, dump_scenario
-
             if not isinstance(self.scenario_toml, Scenario):
                 raise TypeError(
                     "scenario_toml: expected TOML text or a Scenario, got "
@@ -212,8 +112,6 @@ class SweepPlan:
     ) -> SweepPlan:
         """The plan of a :class:`~smctrack.Scenario` (not only TOML text); ``runs`` and
         ``seed`` default to its ``[sweep]`` table."""
-        from .scenario import dump_scenario
-
         if scenario.sweep is None:
             raise ValueError(f"{scenario.name}: sweep: the scenario has no [sweep.vary] table")
         return cls(
@@ -226,8 +124,6 @@ class SweepPlan:
     @cached_property
     def scenario(self) -> Scenario:
         """The parsed, validated scenario (parsed once per plan)."""
-        from .scenario import loads_scenario
-
         return loads_scenario(self.scenario_toml, "<sweep>")
 
     @property
@@ -291,8 +187,6 @@ class SweepPlan:
 
 
 def _is_file_curve(curve) -> TypeGuard[CsvPath]:
-    from ..model.reference import CsvPath
-
     return isinstance(curve, CsvPath)
 
 
@@ -320,14 +214,12 @@ def run_scenario_of(
     changes are shared as they are (a CSV file is not read again); a changed CSV path is read
     again and must hold the same rows as the shared one.
     """
-    from .scenario import Scenario, validation_error_lines
-
     values = draw_values(spec, seed, index)
     data = json.loads(json.dumps(base))  # deep copy of plain data
     touched = set()
     for path, v in values.items():
-        for keys in _expand(data, path):
-            _set(data, keys, v)
+        for keys in field_paths(data, path):
+            set_field(data, keys, v)
             touched.add(keys[:2] if keys[0] == "trajectories" else keys[:1])
     shared = curves or {}
     for keys, curve in shared.items():

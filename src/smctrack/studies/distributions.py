@@ -1,0 +1,127 @@
+"""The ``[sweep]`` table of a scenario: distributions over its fields, and how a run draws them.
+
+Schema (:class:`Distribution`, :class:`SweepSpec`, used by :class:`smctrack.Scenario`) and the
+draws of run i (:func:`draw_values` from :func:`run_rng`, applied to plain scenario data with
+:func:`field_paths` / :func:`set_field`), without the machinery that runs a sweep
+(:mod:`.sweep`), so that the scenario schema and the sweep both import it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = [
+    "Distribution",
+    "SweepSpec",
+    "field_paths",
+    "set_field",
+    "run_rng",
+    "draw_values",
+]
+
+
+class Distribution(BaseModel):
+    """uniform(low, high), normal(mean, std) or choice(values)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    dist: Literal["uniform", "normal", "choice"]
+    low: float | None = Field(None, allow_inf_nan=False)
+    high: float | None = Field(None, allow_inf_nan=False)
+    mean: float | None = Field(None, allow_inf_nan=False)
+    std: float | None = Field(None, ge=0, allow_inf_nan=False)
+    values: tuple[float, ...] | None = None
+
+    @model_validator(mode="after")
+    def _params(self):
+        need = {"uniform": ("low", "high"), "normal": ("mean", "std"), "choice": ("values",)}
+        for k in need[self.dist]:
+            if getattr(self, k) is None:
+                raise ValueError(f"{k}: required for dist = '{self.dist}'")
+        others = {"low", "high", "mean", "std", "values"} - set(need[self.dist])
+        for k in sorted(others):
+            if getattr(self, k) is not None:
+                raise ValueError(f"{k}: not a parameter of dist = '{self.dist}'")
+        if self.dist == "uniform":
+            assert self.low is not None and self.high is not None  # checked above
+            if not self.low <= self.high:
+                raise ValueError(f"low, high: need low <= high, got {self.low} > {self.high}")
+        if self.dist == "choice" and (not self.values or not all(map(math.isfinite, self.values))):
+            raise ValueError("values: need at least one finite number")
+        return self
+
+    def draw(self, rng: np.random.Generator) -> float:
+        # the validator has checked that the parameters of ``dist`` are set
+        if self.dist == "uniform":
+            assert self.low is not None and self.high is not None
+            return float(rng.uniform(self.low, self.high))
+        if self.dist == "normal":
+            assert self.mean is not None and self.std is not None
+            return float(rng.normal(self.mean, self.std))
+        assert self.values is not None
+        return float(self.values[int(rng.integers(len(self.values)))])
+
+
+class SweepSpec(BaseModel):
+    """The ``[sweep]`` table of a scenario."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    vary: dict[str, Distribution] = Field(min_length=1)
+    runs: int = Field(100, ge=1, le=10_000_000, description="default number of runs")
+    seed: int = Field(0, ge=0, description="default root seed")
+
+
+def field_paths(data: dict, path: str) -> list[tuple]:
+    """Concrete key paths matched by a dotted path (``*`` matches every key of a table)."""
+    out: list[tuple] = [()]
+    for part in path.split("."):
+        nxt: list[tuple] = []
+        for prefix in out:
+            node: Any = data
+            for p in prefix:
+                node = node[p]
+            if part == "*":
+                if not isinstance(node, dict):
+                    raise ValueError(f"sweep.vary.{path}: '*' must stand for the keys of a table")
+                nxt += [(*prefix, k) for k in node]
+            elif isinstance(node, dict) and part in node:
+                nxt.append((*prefix, part))
+            elif isinstance(node, list | tuple) and part.isdigit() and int(part) < len(node):
+                nxt.append((*prefix, int(part)))
+            else:
+                raise ValueError(f"sweep.vary.{path}: no such field in the scenario")
+        out = nxt
+    for keys in out:
+        node = data
+        for p in keys:
+            node = node[p]
+        if isinstance(node, bool) or not isinstance(node, int | float):
+            raise ValueError(f"sweep.vary.{path}: field is not a number")
+    return out
+
+
+def set_field(data: dict, keys: tuple, value: float) -> None:
+    """Set the number at ``keys`` (as :func:`field_paths` gives) to ``value``, rounded for an
+    integer field."""
+    node = data
+    for p in keys[:-1]:
+        node = node[p]
+    old = node[keys[-1]]
+    node[keys[-1]] = int(round(value)) if isinstance(old, int) else float(value)
+
+
+def run_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
+    """Generator of run ``index`` (stream 0: drawn values; 1: measurement noise)."""
+    return np.random.Generator(
+        np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(index, stream)))
+    )
+
+
+def draw_values(spec: SweepSpec, seed: int, index: int) -> dict[str, float]:
+    """Run ``index``'s value of every ``[sweep.vary]`` path, drawn in sorted path order from
+    :func:`run_rng` ``(seed, index)``: the same (seed, index), the same values."""
+    rng = run_rng(seed, index)
+    return {path: spec.vary[path].draw(rng) for path in sorted(spec.vary)}

@@ -1,0 +1,198 @@
+"""The package's import structure: no import cycles where the design has none, a CLI that only
+parses and calls, and the public names kept where they were.
+
+The import graph is read with ``ast`` from the sources (imports inside functions included: a
+function-local import hides a cycle from Python, not from a reader)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+import smctrack
+
+ROOT = Path(smctrack.__file__).parent
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+MODULES = {_module_name(p): p for p in ROOT.rglob("*.py")}
+PACKAGES = {m for m, p in MODULES.items() if p.name == "__init__.py"}
+
+
+def _imports(tree: ast.Module, local: bool):
+    """The import statements of a module: top level only, or (``local``) anywhere, less those
+    under ``if TYPE_CHECKING:``."""
+    if not local:
+        yield from (n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom))
+        return
+    skip = {
+        id(c)
+        for n in ast.walk(tree)
+        if isinstance(n, ast.If) and "TYPE_CHECKING" in ast.unparse(n.test)
+        for c in ast.walk(n)
+    }
+    yield from (
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Import | ast.ImportFrom) and id(n) not in skip
+    )
+
+
+def _targets(module: str, node: ast.Import | ast.ImportFrom) -> list[tuple[str, str]]:
+    """(smctrack module, imported name) pairs of one import statement."""
+    if isinstance(node, ast.Import):
+        return [(a.name, "") for a in node.names if a.name in MODULES]
+    if node.level:
+        base = module.split(".") if module in PACKAGES else module.split(".")[:-1]
+        base = base[: len(base) - (node.level - 1)]
+        source = ".".join([*base, *([node.module] if node.module else [])])
+    else:
+        source = node.module or ""
+    out = []
+    for a in node.names:
+        sub = f"{source}.{a.name}"
+        if sub in MODULES:  # from package import module
+            out.append((sub, ""))
+        elif source in MODULES:
+            out.append((source, a.name))
+    return out
+
+
+def import_graph(local: bool) -> dict[str, set[str]]:
+    """module -> the smctrack modules it imports (package ``__init__`` files left out: they
+    only collect names)."""
+    graph = {}
+    for m, path in MODULES.items():
+        if m in PACKAGES:
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        graph[m] = {
+            t for n in _imports(tree, local) for t, _ in _targets(m, n) if t not in PACKAGES
+        } - {m}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[set[str]]:
+    """The strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[set[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = set()
+            while True:
+                w = stack.pop()
+                comp.add(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(comp)
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_graph_reader_finds_a_cycle():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [{"a", "b", "c"}]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+    graph = import_graph(local=True)
+    assert "smctrack.studies.reproduce" in graph["smctrack.cli"]  # a function-local import
+    assert "smctrack.simulate" in graph["smctrack.studies.scenario"]
+
+
+def test_no_import_cycle_between_modules_at_import_time():
+    assert cycles(import_graph(local=False)) == []
+
+
+@pytest.mark.parametrize(
+    "a, b",
+    [
+        ("smctrack.output.report", "smctrack.studies.reproduce"),
+        ("smctrack.studies.scenario", "smctrack.studies.sweep"),
+    ],
+)
+def test_report_and_reproduce_scenario_and_sweep_are_not_in_one_cycle(a, b):
+    """Not even through imports inside functions: Table I lives in studies/paper.py, the sweep
+    schema in studies/distributions.py."""
+    shared = [c for c in cycles(import_graph(local=True)) if {a, b} <= c]
+    assert not shared, f"{a} and {b} import each other (through {sorted(shared[0])})"
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "smctrack.studies.paper",
+        "smctrack.studies.distributions",
+        "smctrack.studies.errors",
+    ],
+)
+def test_leaf_modules_import_no_study_machinery(module):
+    """The paper's data imports nothing of smctrack; the sweep schema and the error walker
+    nothing from the studies (so that the schema, the sweep and the CLI can all import them)."""
+    deps = import_graph(local=True)[module]
+    if module.endswith("paper"):
+        assert deps == set()
+    else:
+        assert not {d for d in deps if d.startswith("smctrack.studies.")}, deps
+
+
+def test_cli_imports_no_private_name():
+    """cli.py parses and calls: it imports public names only (no ``from .x import _y``, no
+    ``module._y``)."""
+    tree = ast.parse((ROOT / "cli.py").read_text(encoding="utf-8"))
+    modules = set()  # local names bound to smctrack modules
+    private = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.ImportFrom):
+            for t, name in _targets("smctrack.cli", n):
+                alias = next(a for a in n.names if a.name in (name, t.rsplit(".", 1)[-1]))
+                if name.startswith("_") and name != "__version__":
+                    private.append(f"from {t} import {name}")
+                if not name:
+                    modules.add(alias.asname or alias.name)
+                if t.rsplit(".", 1)[-1].startswith("_"):
+                    private.append(f"module {t}")
+    for n in ast.walk(tree):
+        if (
+            isinstance(n, ast.Attribute)
+            and isinstance(n.value, ast.Name)
+            and n.value.id in modules
+            and n.attr.startswith("_")
+        ):
+            private.append(f"{n.value.id}.{n.attr}")
+    assert private == []
+
+
+def test_public_names_stay_where_they_were():
+    """``import smctrack as st`` keeps every public name, and the names that moved into the new
+    modules are still importable from the old ones (the same objects)."""
+    from smctrack.studies import distributions, errors, paper, reproduce, scenario, sweep
+
+    assert all(hasattr(smctrack, n) for n in smctrack.__all__)
+    for module in (distributions, errors, paper, reproduce, scenario, sweep):
+        assert all(hasattr(module, n) for n in module.__all__), module.__name__
+    assert sweep.SweepSpec is distributions.SweepSpec is scenario.SweepSpec
+    assert sweep.Distribution is distributions.Distribution
+    assert sweep.draw_values is distributions.draw_values
+    assert reproduce.PAPER_TABLE_I is paper.PAPER_TABLE_I
+    assert reproduce.REPRODUCE_CONTROLLERS == paper.PAPER_CONTROLLERS == ("ntsm", "nftsm", "tntsm")
+    assert scenario.ScenarioError is errors.ScenarioError is smctrack.ScenarioError
+    assert scenario.validation_error_lines is not None
