@@ -9,13 +9,23 @@ tuned toward the paper: the thresholds are fixed below and documented in the rep
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 
 from ..metrics import compute_metrics
 from ..result import Result
 from .paper import BASELINES, PROPOSED
 
-__all__ = ["evaluate_claims", "claims_markdown", "REL_TOL", "SURFACE_BAND"]
+__all__ = [
+    "evaluate_claims",
+    "claims_markdown",
+    "ClaimInputs",
+    "CLAIM_CHECKS",
+    "REL_TOL",
+    "SURFACE_BAND",
+]
 
 REL_TOL = 0.01  # ties within 1 %
 SURFACE_BAND = 0.01  # |s| below this counts as "on the surface" (finite-time convergence)
@@ -73,47 +83,49 @@ def _settling_time(r: Result) -> float | None:
     return float(r.t[0] if above.size == 0 else r.t[above[-1] + 1])
 
 
-def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None = None) -> list:
-    """Verdicts for the paper's claims; ``results`` maps ntsm / nftsm / tntsm to their runs.
+@dataclass(frozen=True)
+class ClaimInputs:
+    """What the claims read: the finished runs of the paper's controllers by label, their
+    metrics, the end time, the disturbance pulses the runs saw and the plant's true d."""
 
-    ``pulses`` are the disturbance pulses (objects with start and width); ``true_d`` the plant's d.
-    """
-    missing = {PROPOSED, *OTHERS} - set(results)
-    if missing:
-        raise ValueError(f"claims: need runs of ntsm, nftsm and tntsm; missing {sorted(missing)}")
-    if any(not results[k].ok for k in (PROPOSED, *OTHERS)):
-        bad = {k: r.status for k, r in results.items() if not r.ok}
-        t_stop = {k: r.t_stop for k, r in results.items() if not r.ok}
-        return [
-            {
-                "id": "all",
-                "claim": "every claim (not evaluated: a run did not finish)",
-                "source": "-",
-                "verdict": UNSURE,
-                "criterion": "runs must finish",
-                "evidence": {"status": bad, "t_stop_s": t_stop},
-            }
-        ]
-    m = {k: compute_metrics(results[k]) for k in (PROPOSED, *OTHERS)}
-    names = (PROPOSED, *OTHERS)
-    t_end = float(results[PROPOSED].t[-1])
-    pulses = [p for p in pulses if p.start < t_end]  # only pulses the run actually saw
-    claims = []
+    results: dict[str, Result]
+    metrics: dict[str, dict]
+    t_end: float
+    pulses: list
+    true_d: float | None
+    names: tuple[str, ...] = (PROPOSED, *OTHERS)
 
-    def add(cid, claim, source, verdict, criterion, evidence):
-        claims.append(
-            {
-                "id": cid,
-                "claim": claim,
-                "source": source,
-                "verdict": verdict,
-                "criterion": criterion,
-                "evidence": evidence,
-            }
+
+def _claim(cid: str, claim: str, source: str, verdict: str, criterion: str, evidence) -> dict:
+    return {
+        "id": cid,
+        "claim": claim,
+        "source": source,
+        "verdict": verdict,
+        "criterion": criterion,
+        "evidence": evidence,
+    }
+
+
+def _not_evaluated(results: dict[str, Result]) -> list:
+    """The one verdict when a run did not finish."""
+    bad = {k: r.status for k, r in results.items() if not r.ok}
+    t_stop = {k: r.t_stop for k, r in results.items() if not r.ok}
+    return [
+        _claim(
+            "all",
+            "every claim (not evaluated: a run did not finish)",
+            "-",
+            UNSURE,
+            "runs must finish",
+            {"status": bad, "t_stop_s": t_stop},
         )
+    ]
 
-    # 1. no reaching phase --------------------------------------------------------------
-    rt, rn = results[PROPOSED], results["ntsm"]
+
+def claim_no_reaching_phase(c: ClaimInputs) -> dict:
+    """1. T-NTSM starts on its surface and stays near it (abstract; Theorem 2)."""
+    rt, rn = c.results[PROPOSED], c.results["ntsm"]
     s0_t = float(np.max(np.abs(rt.surface[0])))
     s0_n = float(np.max(np.abs(rn.surface[0])))
     w = _window(rt, rt.t[0], rt.t[0] + INITIAL_WINDOW)
@@ -125,7 +137,7 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         v = HOLDS
     else:
         v = UNSURE
-    add(
+    return _claim(
         "no_reaching_phase",
         "T-NTSM removes the reaching phase (starts and stays on its surface)",
         "abstract; Theorem 2",
@@ -140,27 +152,20 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         },
     )
 
-    # 2. finite-time convergence of the surfaces ----------------------------------------
-    t_first = min((p.start for p in pulses), default=t_end)
-    reach = {k: _reach_time(results[k], t_first) for k in names}
-    band_before = {
-        k: float(
-            np.max(
-                np.abs(
-                    results[k].surface[
-                        _window(
-                            results[k],
-                            min(max(results[k].t[0], t_first - 3.0), t_first - results[k].period),
-                            t_first + 0.5 * results[k].period,
-                        )
-                    ]
-                )
-            )
-        )
-        for k in names
-    }
+
+def _max_abs_s_before(r: Result, t_first: float) -> float:
+    """max |s| over the last 3 s (at least one sample) before ``t_first``."""
+    start = min(max(r.t[0], t_first - 3.0), t_first - r.period)
+    return float(np.max(np.abs(r.surface[_window(r, start, t_first + 0.5 * r.period)])))
+
+
+def claim_finite_time_convergence(c: ClaimInputs) -> dict:
+    """2. Every surface reaches the band before the first disturbance (section V; Theorem 1)."""
+    t_first = min((p.start for p in c.pulses), default=c.t_end)
+    reach = {k: _reach_time(c.results[k], t_first) for k in c.names}
+    band_before = {k: _max_abs_s_before(c.results[k], t_first) for k in c.names}
     v = HOLDS if all(r is not None for r in reach.values()) else FAILS
-    add(
+    return _claim(
         "finite_time_convergence",
         "the surfaces converge in finite time (Fig. 7)",
         "section V; Theorem 1",
@@ -170,21 +175,15 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         {"reach_time_s": reach, "max_abs_s_before_first_pulse": band_before},
     )
 
-    # 3. smaller initial torques ---------------------------------------------------------
-    peak0 = {
-        k: float(
-            np.max(
-                np.abs(
-                    results[k].torque[
-                        _window(results[k], results[k].t[0], results[k].t[0] + INITIAL_WINDOW)
-                    ]
-                )
-            )
-        )
-        for k in names
-    }
-    v, out = _lower_verdict({k: {"peak": peak0[k]} for k in names}, ["peak"])
-    add(
+
+def claim_smaller_initial_torques(c: ClaimInputs) -> dict:
+    """3. T-NTSM's peak torque over the first second is the lowest (section V; Table I)."""
+    peak0 = {}
+    for k in c.names:
+        r = c.results[k]
+        peak0[k] = float(np.max(np.abs(r.torque[_window(r, r.t[0], r.t[0] + INITIAL_WINDOW)])))
+    v, out = _lower_verdict({k: {"peak": peak0[k]} for k in c.names}, ["peak"])
+    return _claim(
         "smaller_initial_torques",
         "T-NTSM produces smaller torques at the beginning of the motion",
         "section V; Table I",
@@ -193,52 +192,65 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         {"peak_abs_torque_first_second": peak0, "comparison": out},
     )
 
-    # 4./5. Table I ------------------------------------------------------------------------
+
+def claim_lower_iae(c: ClaimInputs) -> dict:
+    """4. Table I: lower IAE of the velocity errors."""
+    m = c.metrics
     v, out = _lower_verdict(m, ["iae_u", "iae_w"])
-    add(
+    return _claim(
         "lower_iae",
         "T-NTSM gives lower IAE of the velocity errors (Table I)",
         "section V",
         v,
         "iae_u and iae_w lower than NTSM's and NFTSM's",
         {
-            "iae_u": {k: m[k]["iae_u"] for k in names},
-            "iae_w": {k: m[k]["iae_w"] for k in names},
+            "iae_u": {k: m[k]["iae_u"] for k in c.names},
+            "iae_w": {k: m[k]["iae_w"] for k in c.names},
             "comparison": out,
         },
     )
+
+
+def claim_lower_isv(c: ClaimInputs) -> dict:
+    """5. Table I: lower ISV of the torques."""
+    m = c.metrics
     v, out = _lower_verdict(m, ["isv_r", "isv_l"])
-    add(
+    return _claim(
         "lower_isv",
         "T-NTSM gives lower ISV of the torques (Table I)",
         "section V; abstract",
         v,
         "isv_r and isv_l lower than NTSM's and NFTSM's",
         {
-            "isv_r": {k: m[k]["isv_r"] for k in names},
-            "isv_l": {k: m[k]["isv_l"] for k in names},
+            "isv_r": {k: m[k]["isv_r"] for k in c.names},
+            "isv_l": {k: m[k]["isv_l"] for k in c.names},
             "comparison": out,
         },
     )
 
-    # 6. posture tracking errors lower (Fig. 3) ----------------------------------------------
+
+def claim_lower_tracking_error(c: ClaimInputs) -> dict:
+    """6. Lower posture tracking errors (Fig. 3)."""
+    m = c.metrics
     v, out = _lower_verdict(m, ["rms_position_error"])
-    add(
+    return _claim(
         "lower_tracking_error",
         "T-NTSM's posture tracking errors are lower (Fig. 3)",
         "section V",
         v,
         "RMS position error lower than NTSM's and NFTSM's",
         {
-            "rms_position_error": {k: m[k]["rms_position_error"] for k in names},
-            "final_position_error": {k: m[k]["final_position_error"] for k in names},
+            "rms_position_error": {k: m[k]["rms_position_error"] for k in c.names},
+            "final_position_error": {k: m[k]["final_position_error"] for k in c.names},
             "comparison": out,
         },
     )
 
-    # 7. disturbance peaks removed -------------------------------------------------------------
-    if not pulses:
-        add(
+
+def claim_disturbance_peaks_removed(c: ClaimInputs) -> dict:
+    """7. The velocity peaks under the disturbance pulses are removed (Figs. 4-6)."""
+    if not c.pulses:
+        return _claim(
             "disturbance_peaks_removed",
             "velocity peaks under the pulses are removed by T-NTSM",
             "section V",
@@ -246,60 +258,64 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
             "needs disturbance pulses",
             {},
         )
+    peaks: dict[str, list[float]] = {}
+    tq: dict[str, list[float]] = {}
+    for k in c.names:
+        r = c.results[k]
+        peaks[k], tq[k] = [], []
+        for p in c.pulses:
+            sel = _window(r, p.start, p.start + p.width + RECOVERY)
+            peaks[k].append(float(np.max(np.abs(r.eps2[sel]))) if sel.any() else 0.0)
+            tq[k].append(float(np.max(np.abs(r.torque[sel]))) if sel.any() else 0.0)
+    ratios = [
+        peaks[PROPOSED][i] / max(peaks["ntsm"][i], peaks["nftsm"][i], 1e-300)
+        for i in range(len(c.pulses))
+    ]
+    if all(x <= 0.5 for x in ratios):
+        v = HOLDS
+    elif any(x >= 0.9 for x in ratios):
+        v = FAILS
     else:
-        peaks: dict[str, list[float]] = {}
-        tq: dict[str, list[float]] = {}
-        for k in names:
-            r = results[k]
-            peaks[k], tq[k] = [], []
-            for p in pulses:
-                sel = _window(r, p.start, p.start + p.width + RECOVERY)
-                peaks[k].append(float(np.max(np.abs(r.eps2[sel]))) if sel.any() else 0.0)
-                tq[k].append(float(np.max(np.abs(r.torque[sel]))) if sel.any() else 0.0)
-        ratios = [
-            peaks[PROPOSED][i] / max(peaks["ntsm"][i], peaks["nftsm"][i], 1e-300)
-            for i in range(len(pulses))
-        ]
-        if all(x <= 0.5 for x in ratios):
-            v = HOLDS
-        elif any(x >= 0.9 for x in ratios):
-            v = FAILS
-        else:
-            v = UNSURE
-        add(
-            "disturbance_peaks_removed",
-            "the velocity peaks at the pulses (10 s, 17 s) are removed by T-NTSM (Figs. 4-6)",
-            "section V",
-            v,
-            "peak |V_d - V| during each pulse (+1 s) for T-NTSM <= 0.5 x the larger of NTSM/NFTSM "
-            "(holds); >= 0.9 x for any pulse (does not hold)",
-            {
-                "pulse_windows": [[p.start, p.start + p.width + RECOVERY] for p in pulses],
-                "peak_abs_eps2": peaks,
-                "peak_abs_torque": tq,
-                "ratio_tntsm_to_worst": ratios,
-            },
-        )
+        v = UNSURE
+    return _claim(
+        "disturbance_peaks_removed",
+        "the velocity peaks at the pulses (10 s, 17 s) are removed by T-NTSM (Figs. 4-6)",
+        "section V",
+        v,
+        "peak |V_d - V| during each pulse (+1 s) for T-NTSM <= 0.5 x the larger of NTSM/NFTSM "
+        "(holds); >= 0.9 x for any pulse (does not hold)",
+        {
+            "pulse_windows": [[p.start, p.start + p.width + RECOVERY] for p in c.pulses],
+            "peak_abs_eps2": peaks,
+            "peak_abs_torque": tq,
+            "ratio_tntsm_to_worst": ratios,
+        },
+    )
 
-    # 8. smooth torques ---------------------------------------------------------------------
+
+def claim_smooth_torques(c: ClaimInputs) -> dict:
+    """8. Smooth torques (Fig. 6): lower chattering."""
+    m = c.metrics
     v, out = _lower_verdict(m, ["chattering"])
-    add(
+    return _claim(
         "smooth_torques",
         "T-NTSM's torques are smooth (Fig. 6)",
         "section V",
         v,
         "chattering (total variation of the torques per second) lower than NTSM's and NFTSM's",
-        {"chattering": {k: m[k]["chattering"] for k in names}, "comparison": out},
+        {"chattering": {k: m[k]["chattering"] for k in c.names}, "comparison": out},
     )
 
-    # 9. faster convergence ---------------------------------------------------------------------
-    st = {k: _settling_time(results[k]) for k in names}
+
+def claim_faster_convergence(c: ClaimInputs) -> dict:
+    """9. Faster convergence (conclusion): shorter settling time of the position error."""
+    st = {k: _settling_time(c.results[k]) for k in c.names}
     if any(x is None for x in st.values()):
         v = FAILS if st[PROPOSED] is None else UNSURE
         out = {}
     else:
         v, out = _lower_verdict({k: {"t": t} for k, t in st.items() if t is not None}, ["t"])
-    add(
+    return _claim(
         "faster_convergence",
         "T-NTSM converges faster than NTSM and NFTSM",
         "conclusion",
@@ -308,9 +324,11 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
         {"settling_time_s": st, "comparison": out},
     )
 
-    # 10. d estimated --------------------------------------------------------------------
-    if true_d is None:
-        add(
+
+def claim_d_estimated(c: ClaimInputs) -> dict:
+    """10. The adaptive kinematic law estimates d (section III; introduction)."""
+    if c.true_d is None:
+        return _claim(
             "d_estimated",
             "the adaptive law estimates d",
             "section III; introduction",
@@ -318,19 +336,55 @@ def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None 
             "needs the true d",
             {},
         )
-    else:
-        dh = {k: float(results[k].dhat[-1]) for k in names}
-        err = {k: abs(dh[k] - true_d) / true_d for k in names}
-        v = HOLDS if all(e <= 0.1 for e in err.values()) else FAILS
-        add(
-            "d_estimated",
-            "the adaptive kinematic law estimates d",
-            "section III; introduction",
-            v,
-            "|dhat(t_f) - d| <= 10 % of d for every controller",
-            {"true_d": true_d, "dhat_final": dh, "relative_error": err},
-        )
-    return claims
+    true_d = c.true_d
+    dh = {k: float(c.results[k].dhat[-1]) for k in c.names}
+    err = {k: abs(dh[k] - true_d) / true_d for k in c.names}
+    v = HOLDS if all(e <= 0.1 for e in err.values()) else FAILS
+    return _claim(
+        "d_estimated",
+        "the adaptive kinematic law estimates d",
+        "section III; introduction",
+        v,
+        "|dhat(t_f) - d| <= 10 % of d for every controller",
+        {"true_d": true_d, "dhat_final": dh, "relative_error": err},
+    )
+
+
+#: the checks, in the order of the report: each takes :class:`ClaimInputs`, gives one verdict
+CLAIM_CHECKS: tuple[Callable[[ClaimInputs], dict], ...] = (
+    claim_no_reaching_phase,
+    claim_finite_time_convergence,
+    claim_smaller_initial_torques,
+    claim_lower_iae,
+    claim_lower_isv,
+    claim_lower_tracking_error,
+    claim_disturbance_peaks_removed,
+    claim_smooth_torques,
+    claim_faster_convergence,
+    claim_d_estimated,
+)
+
+
+def evaluate_claims(results: dict[str, Result], pulses=(), true_d: float | None = None) -> list:
+    """Verdicts for the paper's claims (:data:`CLAIM_CHECKS`); ``results`` maps ntsm / nftsm /
+    tntsm to their runs.
+
+    ``pulses`` are the disturbance pulses (objects with start and width); ``true_d`` the plant's d.
+    """
+    missing = {PROPOSED, *OTHERS} - set(results)
+    if missing:
+        raise ValueError(f"claims: need runs of ntsm, nftsm and tntsm; missing {sorted(missing)}")
+    if any(not results[k].ok for k in (PROPOSED, *OTHERS)):
+        return _not_evaluated(results)
+    t_end = float(results[PROPOSED].t[-1])
+    inputs = ClaimInputs(
+        results=results,
+        metrics={k: compute_metrics(results[k]) for k in (PROPOSED, *OTHERS)},
+        t_end=t_end,
+        pulses=[p for p in pulses if p.start < t_end],  # only pulses the run actually saw
+        true_d=true_d,
+    )
+    return [check(inputs) for check in CLAIM_CHECKS]
 
 
 def _fmt(x) -> str:
