@@ -125,6 +125,28 @@ def test_bad_setup_values():
         simulate(Setup(initial=(0, 0, math.nan, 0, 0), final_time=0.01))
 
 
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("substeps", 0),
+        ("torque_limit", 0.0),
+        ("torque_limit", -1.0),
+        ("initial", (0.0, 0.0, math.nan, 0.0, 0.0)),
+        ("initial", (0.0, 0.0, 0.0)),
+    ],
+)
+def test_a_setup_is_checked_when_made_so_batches_get_the_same_checks(field, value):
+    """The checks live in Setup: a bad value never reaches a kernel, through simulate or
+    simulate_batch (which used to run substeps = 0 with a plant that never moved, and a torque
+    limit of -1 N m as a limit of 1 N m, without a word)."""
+    from dataclasses import replace
+
+    with pytest.raises(ValueError, match=f"^{field}: "):
+        Setup(**{field: value})
+    with pytest.raises(ValueError, match=f"^{field}: "):
+        replace(Setup(final_time=0.01), **{field: value})
+
+
 def test_kinematic_baseline_reports_the_torque_the_true_plant_needs():
     """Kinematic only imposes V = V_d; its torque is the one under which the true plant, with
     the disturbance acting, accelerates at V_d' (Mbar V' = Bbar tau + C(V) V + taubar_d)."""

@@ -744,7 +744,8 @@ class Setup:
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
     diverged), optional ``motor`` and ``noise``.  Frozen: derive variants with
-    ``dataclasses.replace``.
+    ``dataclasses.replace``; an invalid ``substeps``, ``torque_limit`` or ``initial`` raises
+    ``ValueError`` when the Setup is made.
 
     Examples:
         >>> import smctrack as st
@@ -769,6 +770,17 @@ class Setup:
     state_bound: float = 1e4
     motor: MotorParams | None = None  # None: ideal torque source
     noise: NoiseParams | None = None  # None: exact measurements
+
+    def __post_init__(self):
+        """Check the fields that no parameter class checks (``ValueError`` naming the field), so
+        that every Setup that exists can run, in :func:`simulate` and in a batch alike."""
+        if self.substeps < 1:
+            raise ValueError(f"substeps: must be >= 1, got {self.substeps}")
+        if self.torque_limit is not None and not self.torque_limit > 0:
+            raise ValueError(f"torque_limit: must be > 0, got {self.torque_limit}")
+        x0 = np.asarray(self.initial, dtype=float)
+        if x0.shape != (5,) or not np.all(np.isfinite(x0)):
+            raise ValueError("initial: expected 5 finite numbers (x, y, phi, u, w)")
 
     @property
     def true_robot(self) -> RobotParams:
@@ -856,13 +868,7 @@ def simulate(
             UserWarning,
             stacklevel=2,
         )
-    if setup.substeps < 1:
-        raise ValueError(f"substeps: must be >= 1, got {setup.substeps}")
-    if setup.torque_limit is not None and not setup.torque_limit > 0:
-        raise ValueError(f"torque_limit: must be > 0, got {setup.torque_limit}")
-    x0 = np.asarray(setup.initial, dtype=float)
-    if x0.shape != (5,) or not np.all(np.isfinite(x0)):
-        raise ValueError("initial: expected 5 finite numbers (x, y, phi, u, w)")
+    x0 = np.asarray(setup.initial, dtype=float)  # checked by Setup
     t = setup.grid()
     ref = reference if reference is not None else setup.reference_samples(t)
     if ref.t.shape != t.shape:
