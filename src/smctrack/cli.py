@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -580,65 +581,23 @@ def sweep(
       smctrack sweep realistic --runs 10000 --seed 7 --out out/big
       smctrack sweep realistic --runs 10000 --seed 7 --out out/big --resume
     """
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
     from .output.outdir import output_folder
     from .studies.reproduce import resolve_scenario
-    from .studies.scenario import dump_scenario
-    from .studies.sweep import (
-        SweepPlan,
-        connect_scheduler,
-        read_columns,
-        run_sweep,
-        summary_markdown,
-        worst_run_results,
-    )
+    from .studies.sweep import SweepPlan, connect_scheduler, run_sweep, summary_markdown
 
     sc = resolve_scenario(scenario)
-    if sc.sweep is None:
-        raise ValueError(f"{scenario}: sweep: the scenario has no [sweep.vary] table")
-    plan = SweepPlan(
-        dump_scenario(sc),
-        runs or sc.sweep.runs,
-        sc.sweep.seed if seed is None else seed,
-        chunk_size,
-    )
+    plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
     con = _console()
     if scheduler is None:  # a cluster's workers compile on their own
         _compile_notice(con, sc, batch=True)
-    columns = (
-        TextColumn("sweep"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]} runs/s"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-    )
     t0 = time.perf_counter()
     # the cluster first: an address that does not answer is bad input, found before --out
     client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)
     try:
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
-            Progress(*columns, console=con) as bar,
+            _sweep_bar(con, plan.runs, t0) as progress,
         ):
-            task = bar.add_task("sweep", total=plan.runs, rate="-")
-            start: dict[str, int] = {}
-
-            def progress(done, total):
-                start.setdefault("done", done)
-                dt = time.perf_counter() - t0
-                rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
-                bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
-
             summary = run_sweep(
                 plan,
                 out_dir,
@@ -648,28 +607,68 @@ def sweep(
                 scheduler_timeout=scheduler_timeout,
             )
             if figures:
-                from .output.plots import sweep_figures
-
-                sweep_figures(
-                    read_columns(Path(out_dir) / "runs.csv"),
-                    worst_run_results(plan, summary["worst"]),
-                    out_dir,
-                )
+                _sweep_figures(plan, summary, Path(out_dir))
     finally:
         if client is not None:
             client.close()
     click.echo(summary_markdown(summary))
     if resume:
-        con.print(
-            f"kept {summary['kept_chunks']} of {summary['chunks']} chunks"
-            + (
-                f" ({summary['recomputed_chunks']} incomplete or damaged, recomputed)"
-                if summary["recomputed_chunks"]
-                else ""
-            )
-        )
+        con.print(_kept_note(summary))
     _parquet_note("runs.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@contextlib.contextmanager
+def _sweep_bar(con, runs: int, t0: float):
+    """A progress bar of the sweep's runs (with runs/s since ``t0`` over the runs this call
+    computes); yields the ``progress(done, total)`` callback for :func:`run_sweep`."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (
+        TextColumn("sweep"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]} runs/s"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
+    with Progress(*columns, console=con) as bar:
+        task = bar.add_task("sweep", total=runs, rate="-")
+        start: dict[str, int] = {}
+
+        def progress(done, total):
+            start.setdefault("done", done)
+            dt = time.perf_counter() - t0
+            rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
+            bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
+
+        yield progress
+
+
+def _sweep_figures(plan, summary: dict, out_dir: Path) -> None:
+    """The distribution figures of runs.csv and each controller's worst run."""
+    from .output.plots import sweep_figures
+    from .studies.sweep import read_columns, worst_run_results
+
+    sweep_figures(
+        read_columns(out_dir / "runs.csv"), worst_run_results(plan, summary["worst"]), out_dir
+    )
+
+
+def _kept_note(summary: dict) -> str:
+    """How many chunks a resumed sweep kept (and recomputed)."""
+    redone = summary["recomputed_chunks"]
+    return f"kept {summary['kept_chunks']} of {summary['chunks']} chunks" + (
+        f" ({redone} incomplete or damaged, recomputed)" if redone else ""
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

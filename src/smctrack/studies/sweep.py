@@ -108,12 +108,20 @@ class SweepPlan:
 
     @classmethod
     def from_scenario(
-        cls, scenario, runs: int | None = None, seed: int | None = None, chunk_size: int = 256
+        cls,
+        scenario,
+        runs: int | None = None,
+        seed: int | None = None,
+        chunk_size: int = 256,
+        source: str | None = None,
     ) -> SweepPlan:
         """The plan of a :class:`~smctrack.Scenario` (not only TOML text); ``runs`` and
-        ``seed`` default to its ``[sweep]`` table."""
+        ``seed`` default to its ``[sweep]`` table.  ``ValueError`` (naming ``source``, default
+        the scenario's name) when it has no ``[sweep.vary]`` table."""
         if scenario.sweep is None:
-            raise ValueError(f"{scenario.name}: sweep: the scenario has no [sweep.vary] table")
+            raise ValueError(
+                f"{source or scenario.name}: sweep: the scenario has no [sweep.vary] table"
+            )
         return cls(
             dump_scenario(scenario),
             scenario.sweep.runs if runs is None else runs,
