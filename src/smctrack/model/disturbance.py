@@ -1,8 +1,8 @@
 """External disturbances: rectangular pulses on one input channel.
 
 The paper prints tau_d = [10 rectpuls(t - 10, 2); 10 rectpuls(t - 17, 2)] as a 2-vector although
-taubar_d = J^T tau_d would need a 3-vector (paper-notes, section 2).  smctrack therefore makes the
-channel explicit:
+taubar_d = J^T tau_d would need a 3-vector (docs/model.md, "Disturbance").  smctrack therefore
+makes the channel explicit:
 
 * ``frame = "reduced"`` (default): the pulses act directly on taubar_d, channel ``u`` as a force
   [N] on the linear-velocity equation, channel ``w`` as a torque [N m] on the angular one;

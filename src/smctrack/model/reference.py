@@ -9,9 +9,9 @@ offset d)::
     u_r'   =   x_r'' cos phi_r + y_r'' sin phi_r + d w_r^2
     w_r'   = (-x_r'' sin phi_r + y_r'' cos phi_r - u_r w_r) / d
 
-so a robot that starts on the reference and applies V_r tracks it with zero error (paper-notes,
-section 4).  phi_r is integrated once with a high-order adaptive solver (DOP853, rtol 1e-11); every
-other quantity is analytic given phi_r.
+so a robot that starts on the reference and applies V_r tracks it with zero error (docs/model.md,
+"Reference").  phi_r is integrated once with a high-order adaptive solver (DOP853, rtol 1e-11);
+every other quantity is analytic given phi_r.
 
 The trajectory library (:data:`TRAJECTORIES`, selectable by ``kind`` in scenario files): the
 paper's :class:`Sinusoid`, :class:`Line`, :class:`Circle`, :class:`FigureEight` (lemniscate of

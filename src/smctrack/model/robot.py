@@ -44,7 +44,7 @@ INERTIAL_FIELDS = ("m_c", "m_w", "I_c", "I_w", "I_m")
 class RobotParams(BaseModel):
     """Physical parameters of the differential-drive robot (SI units).
 
-    Defaults are the standard set used with this model (paper-notes, section 1).
+    Defaults are the standard set used with this model (docs/model.md, "Plant").
     """
 
     model_config = _FROZEN
