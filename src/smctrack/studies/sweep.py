@@ -562,26 +562,11 @@ def run_sweep(
 def _sweep_into(
     plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_timeout: float, resume: bool
 ) -> dict:
-    from ..jitcache import code_hash
-
     chunk_dir = out_dir / "chunks"
-    spec = plan.spec
-    manifest = {
-        "fingerprint": plan.fingerprint,
-        "runs": plan.runs,
-        "seed": plan.seed,
-        "chunk_size": plan.chunk_size,
-        "vary": sorted(spec.vary),
-        "data_files": dict(plan.data_files),
-        "code": code_hash(),
-    }
-    mpath = out_dir / "sweep.json"
-    chunk_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(mpath, manifest)
-    atomic_write_text(out_dir / "scenario.toml", plan.scenario_toml)
-    cols = _columns(spec)
-    header = _header(cols)
+    _write_manifest(plan, out_dir)
+    cols = _columns(plan.spec)
     labels = tuple(plan.scenario.controllers)
+    header = _header(cols)
     chunks = plan.chunks()
     todo, bad = [], 0
     done_runs = done_chunks = 0  # known good on disk (verified, or written by this call)
@@ -633,6 +618,24 @@ def _sweep_into(
     except KeyboardInterrupt:
         raise SweepInterrupted(done_chunks, len(chunks)) from None
     return summary
+
+
+def _write_manifest(plan: SweepPlan, out_dir: Path) -> None:
+    """sweep.json (what the results depend on) and scenario.toml; creates ``chunks/``."""
+    from ..jitcache import code_hash
+
+    manifest = {
+        "fingerprint": plan.fingerprint,
+        "runs": plan.runs,
+        "seed": plan.seed,
+        "chunk_size": plan.chunk_size,
+        "vary": sorted(plan.spec.vary),
+        "data_files": dict(plan.data_files),
+        "code": code_hash(),
+    }
+    (out_dir / "chunks").mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out_dir / "sweep.json", manifest)
+    atomic_write_text(out_dir / "scenario.toml", plan.scenario_toml)
 
 
 def _aggregate(plan: SweepPlan, out_dir: Path, cols: list[str], labels) -> dict:
