@@ -368,37 +368,56 @@ def _safe(fn) -> float:
 
 def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
     """Conditions that involve several fields (or derived quantities), as (path, message)."""
-    out: list[tuple[str, str]] = []
-    T, h, bound = sc.final_time, sc.control.period, sc.control.state_bound
+    out = _grid_problems(sc) + _plant_problems(sc)
+    bound = sc.control.state_bound
+    for k, v in zip("x y phi u w".split(), sc.initial.as_tuple(), strict=True):
+        if abs(v) > bound:
+            out.append(
+                (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
+            )
+    out.extend(_name_problems(sc))
+    if sc.sweep is not None:
+        out.extend(_sweep_problems(sc))
+    return out + _paths_problems(sc)
+
+
+def _grid_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """The time grid: a whole number of control periods, within the sample and RK4 budgets."""
+    T, h = sc.final_time, sc.control.period
     if h > T:
-        out.append(("control.period", f"must be <= final_time = {T:g}, got {h:g}"))
-    else:
-        ratio = T / h
-        n = round(ratio) if ratio <= MAX_SAMPLES else 0
-        if not ratio <= MAX_SAMPLES:
-            out.append(
-                (
-                    "final_time",
-                    f"final_time / control.period = {ratio:.3g} samples, "
-                    f"at most {MAX_SAMPLES:.0e} allowed",
-                )
+        return [("control.period", f"must be <= final_time = {T:g}, got {h:g}")]
+    ratio = T / h
+    if not ratio <= MAX_SAMPLES:
+        return [
+            (
+                "final_time",
+                f"final_time / control.period = {ratio:.3g} samples, "
+                f"at most {MAX_SAMPLES:.0e} allowed",
             )
-        elif abs(n * h - T) > 1e-9 * max(1.0, T):
-            out.append(
-                (
-                    "final_time",
-                    f"must be a whole number of control periods "
-                    f"({h:g} s), got {T:g} s = {ratio:.6g} periods",
-                )
+        ]
+    n = round(ratio)
+    if abs(n * h - T) > 1e-9 * max(1.0, T):
+        return [
+            (
+                "final_time",
+                f"must be a whole number of control periods "
+                f"({h:g} s), got {T:g} s = {ratio:.6g} periods",
             )
-        elif n * sc.control.substeps > MAX_RK4_STEPS:
-            out.append(
-                (
-                    "control.substeps",
-                    f"samples x substeps = {n * sc.control.substeps:.3g}"
-                    f" RK4 steps, at most {MAX_RK4_STEPS:.0e} allowed",
-                )
+        ]
+    if n * sc.control.substeps > MAX_RK4_STEPS:
+        return [
+            (
+                "control.substeps",
+                f"samples x substeps = {n * sc.control.substeps:.3g}"
+                f" RK4 steps, at most {MAX_RK4_STEPS:.0e} allowed",
             )
+        ]
+    return []
+
+
+def _plant_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """The plant: d > 0, and the nominal and true plants' derived masses are finite."""
+    out: list[tuple[str, str]] = []
     rb = sc.robot
     if not rb.d > 0:
         out.append(
@@ -428,35 +447,34 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                 )
             )
             break  # the true plant inherits the nominal plant's overflow
-    for k, v in zip("x y phi u w".split(), sc.initial.as_tuple(), strict=True):
-        if abs(v) > bound:
-            out.append(
-                (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
-            )
-    out.extend(_name_problems(sc))
-    if sc.sweep is not None:
-        out.extend(_sweep_problems(sc))
+    return out
+
+
+def _paths_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """Every path ([reference], [trajectories.NAME]) on the run's grid and robot."""
+    out: list[tuple[str, str]] = []
+    T, h, bound, d = sc.final_time, sc.control.period, sc.control.state_bound, sc.robot.d
     paths = [("reference", sc.reference)] + [
         (f"trajectories.{path_segment(k)}", v) for k, v in sc.trajectories.items()
     ]
     for where, ref in paths:
         out.extend(_cycle_problems(where, ref, T, h))
-        if isinstance(ref, Circle) and rb.d > 0 and not ref.radius > rb.d:
+        if isinstance(ref, Circle) and d > 0 and not ref.radius > d:
             # the heading error a = phi_r - tangent angle obeys a' = -(speed/d) sin a - speed/R:
             # from a = 0 it settles at sin a = -d/R (u_r > 0 throughout) iff R > d, else it
             # passes -pi/2 and the reference robot reverses
             out.append(
                 (
                     f"{where}.radius",
-                    f"must be > robot.d = {rb.d:g} (a tighter circle "
+                    f"must be > robot.d = {d:g} (a tighter circle "
                     f"makes the reference robot reverse), got "
                     f"{ref.radius:g}",
                 )
             )
         try:  # the same path is checked once (a sweep validates one scenario per run)
-            out.extend(_path_problems_cached(where, ref, T, bound, rb.d))
+            out.extend(_path_problems_cached(where, ref, T, bound, d))
         except TypeError:  # an unhashable curve
-            out.extend(_path_problems(where, ref, T, bound, rb.d))
+            out.extend(_path_problems(where, ref, T, bound, d))
     return out
 
 
