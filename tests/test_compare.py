@@ -9,9 +9,16 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+import smctrack
 from smctrack import METRIC_KEYS, load_scenario
 from smctrack.cli import main
-from smctrack.studies.compare import compare_plan, rank_table, run_compare, start_state
+from smctrack.studies.compare import (
+    compare_plan,
+    rank_table,
+    run_compare,
+    single_setup,
+    start_state,
+)
 
 
 def _m(status="ok", **vals):
@@ -81,6 +88,21 @@ def test_plan_defaults_and_relative_start(compare_scenario_file):
     assert plan.controllers == ("ntsm", "tntsm", "wild") and plan.initial == "relative"
     assert start_state(sc, sc.reference) == pytest.approx(sc.initial.as_tuple(), abs=1e-12)
     assert start_state(sc, sc.trajectories["line"], "absolute") == sc.initial.as_tuple()
+
+
+def test_one_controller_on_a_trajectory_is_the_run_compare_makes(compare_scenario_file):
+    """smctrack animate --trajectory runs the very Setup that compare runs (one function)."""
+    sc = load_scenario(compare_scenario_file).with_changes(final_time=0.2)
+    seen = {}
+    run_compare(sc, on_results=lambda name, res: seen.update({name: res["tntsm"]}))
+    for name in ("line", "circle"):
+        r = smctrack.simulate(single_setup(sc, "tntsm", name))
+        np.testing.assert_array_equal(r.data, seen[name].data)
+    assert single_setup(sc) == sc.setups()[0]  # default: the first controller, [reference]
+    with pytest.raises(ValueError, match="^trajectory: 'reference' is not in"):
+        single_setup(sc, trajectory="reference")  # the scenario's own path is the default
+    with pytest.raises(ValueError, match="^controller: 'x' is not in the scenario"):
+        single_setup(sc, "x")
 
 
 def test_same_start_error_and_same_disturbance_on_every_path(compare_scenario_file):

@@ -492,33 +492,13 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
     from .simulate import simulate
+    from .studies.compare import single_setup
     from .studies.reproduce import resolve_scenario
 
     sc = resolve_scenario(source)
     _compile_notice(con, sc)
-    label = controller or next(iter(sc.controllers))
-    if label not in sc.controllers:
-        raise ValueError(
-            f"controller: '{label}' is not in the scenario (known: {', '.join(sc.controllers)})"
-        )
-    setup = sc.setups([label])[0]
-    if trajectory is not None:
-        from dataclasses import replace
-
-        from .studies.compare import compare_plan, start_state
-
-        if trajectory not in sc.trajectories:
-            raise ValueError(
-                f"trajectory: '{trajectory}' is not in the scenario's "
-                f"[trajectories] (known: {', '.join(sc.trajectories) or 'none'})"
-            )
-        curve = sc.trajectories[trajectory]
-        setup = replace(
-            setup,
-            reference=curve,
-            initial=start_state(sc, curve, compare_plan(sc).initial, setup.t0),
-        )
-    con.print(f"[dim]simulating {label} (h = {setup.period:g} s)[/dim]")
+    setup = single_setup(sc, controller, trajectory)
+    con.print(f"[dim]simulating {setup.label} (h = {setup.period:g} s)[/dim]")
     return simulate(setup), sc.robot
 
 

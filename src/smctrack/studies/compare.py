@@ -35,7 +35,7 @@ from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
 from ..model.reference import Curve, start_heading
 from ..output.io import atomic_write_json, atomic_write_text
 from ..result import Result
-from ..simulate import simulate
+from ..simulate import Setup, simulate
 from .claims import REL_TOL
 from .scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name
 
@@ -43,6 +43,8 @@ __all__ = [
     "ComparePlan",
     "compare_plan",
     "start_state",
+    "on_curve",
+    "single_setup",
     "run_compare",
     "rank_table",
     "ranking_csv",
@@ -120,6 +122,36 @@ def start_state(
     )
 
 
+def on_curve(scenario: Scenario, setup: Setup, curve: Curve, initial: str) -> Setup:
+    """``setup`` run on ``curve`` instead of its reference, from :func:`start_state` (mode
+    ``initial``): how compare runs each controller on each trajectory."""
+    return replace(setup, reference=curve, initial=start_state(scenario, curve, initial, setup.t0))
+
+
+def single_setup(
+    scenario: Scenario, controller: str | None = None, trajectory: str | None = None
+) -> Setup:
+    """The Setup of one controller of ``scenario`` (by label; default the first) on its
+    ``[reference]``, or on ``[trajectories.NAME]`` started as compare starts it
+    (``smctrack animate``).  ``ValueError`` naming an unknown controller or trajectory."""
+    label = controller or next(iter(scenario.controllers))
+    if label not in scenario.controllers:
+        raise ValueError(
+            f"controller: '{label}' is not in the scenario "
+            f"(known: {', '.join(scenario.controllers)})"
+        )
+    setup = scenario.setups([label])[0]
+    if trajectory is None:
+        return setup
+    if trajectory not in scenario.trajectories:
+        raise ValueError(
+            f"trajectory: '{trajectory}' is not in the scenario's "
+            f"[trajectories] (known: {', '.join(scenario.trajectories) or 'none'})"
+        )
+    curve = scenario.trajectories[trajectory]
+    return on_curve(scenario, setup, curve, compare_plan(scenario).initial)
+
+
 def run_compare(
     scenario: Scenario,
     progress: Progress | None = None,
@@ -137,10 +169,7 @@ def run_compare(
     for name, curve in plan.trajectories.items():
         if progress:
             progress(f"reference robot for trajectory {name}")
-        setups = [
-            replace(s, reference=curve, initial=start_state(scenario, curve, plan.initial, s.t0))
-            for s in base
-        ]
+        setups = [on_curve(scenario, s, curve, plan.initial) for s in base]
         try:
             ref = setups[0].reference_samples()
         except ValueError as exc:
