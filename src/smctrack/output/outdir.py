@@ -321,37 +321,8 @@ def output_folder(
     token, out = None, None
     started = False  # the folder's bookkeeping is this job's
     try:
-        old = _read_manifest(root)
         out = OutputFolder(root, command, job)
-        present = out._files_now()
-        listed = (set(old["files"]) if old else set()) | _read_journal(root)
-        if listed and old is None:  # a journal without a manifest: not a job we can name
-            old = {"command": "?", "job": None, "files": []}
-        _remove_owned(root, _leftover_tmp(present, listed))  # debris of a killed job
-        present = out._files_now()
-        owned_before = listed & present
-        same_job = old is not None and old.get("command") == command and old.get("job") == job
-        # files smctrack did not write; those an earlier run of this job was allowed to write
-        # beside (--overwrite) stay allowed for its reruns and resumes
-        accepted = {f for f in (old or {}).get("accepted", []) if isinstance(f, str)}
-        foreign = present - owned_before - (accepted if same_job else set())
-        if resume and present and not same_job:
-            raise OutputNotEmpty(
-                f"{root}: --resume: the folder holds "
-                f"{_describe(root, old, foreign)}, not an earlier run of this "
-                "job; use a new --out, or --overwrite without --resume to "
-                "replace it"
-            )
-        if foreign and not overwrite:
-            raise OutputNotEmpty(
-                f"{root}: holds {_describe(root, None, foreign)}; use --overwrite "
-                "to write into it anyway or choose another --out"
-            )
-        if owned_before and not same_job and not overwrite:
-            raise OutputNotEmpty(
-                f"{root}: holds {_describe(root, old, set())}; use --overwrite "
-                "to replace them or choose another --out"
-            )
+        old, owned_before, same_job = _admit(out, overwrite, resume)
         if same_job:  # kept as results (resume), or replaced as the job rewrites them
             out.kept = sorted(owned_before)
             out.refresh = not resume
@@ -362,18 +333,7 @@ def output_folder(
         started = True
         out._write_manifest(complete=False)
         (root / JOURNAL_NAME).unlink(missing_ok=True)
-        from .io import _atomic_write_unchecked
-
-        stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-        _atomic_write_unchecked(
-            root / MARKER_NAME,
-            (
-                f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
-                "and has not finished: the files here are incomplete. Rerun the command"
-                + (" with --resume" if command == "sweep" else "")
-                + " to complete them.\n"
-            ).encode(),
-        )
+        _write_marker(root, command)
         token = _ACTIVE.set(out)
         yield out
         if out.refresh:  # the earlier run's files this run did not write again are stale
@@ -399,6 +359,61 @@ def output_folder(
             _ACTIVE.reset(token)
         _HELD.discard(fd)
         os.close(fd)  # releases the lock
+
+
+def _admit(out: OutputFolder, overwrite: bool, resume: bool) -> tuple[dict | None, set, bool]:
+    """Whether the job may write into its (locked) folder: ``OutputNotEmpty`` unless the files
+    there are its own or ``overwrite`` allows them.  Removes the temporary files a killed job
+    left; returns (the earlier manifest, the files an earlier job wrote, whether it was this
+    job)."""
+    root, command, job = out.root, out.command, out.job
+    old = _read_manifest(root)
+    present = out._files_now()
+    listed = (set(old["files"]) if old else set()) | _read_journal(root)
+    if listed and old is None:  # a journal without a manifest: not a job we can name
+        old = {"command": "?", "job": None, "files": []}
+    _remove_owned(root, _leftover_tmp(present, listed))  # debris of a killed job
+    present = out._files_now()
+    owned_before = listed & present
+    same_job = old is not None and old.get("command") == command and old.get("job") == job
+    # files smctrack did not write; those an earlier run of this job was allowed to write
+    # beside (--overwrite) stay allowed for its reruns and resumes
+    accepted = {f for f in (old or {}).get("accepted", []) if isinstance(f, str)}
+    foreign = present - owned_before - (accepted if same_job else set())
+    if resume and present and not same_job:
+        raise OutputNotEmpty(
+            f"{root}: --resume: the folder holds "
+            f"{_describe(root, old, foreign)}, not an earlier run of this "
+            "job; use a new --out, or --overwrite without --resume to "
+            "replace it"
+        )
+    if foreign and not overwrite:
+        raise OutputNotEmpty(
+            f"{root}: holds {_describe(root, None, foreign)}; use --overwrite "
+            "to write into it anyway or choose another --out"
+        )
+    if owned_before and not same_job and not overwrite:
+        raise OutputNotEmpty(
+            f"{root}: holds {_describe(root, old, set())}; use --overwrite "
+            "to replace them or choose another --out"
+        )
+    return old, owned_before, same_job
+
+
+def _write_marker(root: Path, command: str) -> None:
+    """The INCOMPLETE marker: who started writing the folder, and how to complete it."""
+    from .io import _atomic_write_unchecked
+
+    stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    _atomic_write_unchecked(
+        root / MARKER_NAME,
+        (
+            f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
+            "and has not finished: the files here are incomplete. Rerun the command"
+            + (" with --resume" if command == "sweep" else "")
+            + " to complete them.\n"
+        ).encode(),
+    )
 
 
 def active() -> OutputFolder | None:
