@@ -312,7 +312,7 @@ def claim_faster_convergence(c: ClaimInputs) -> dict:
     st = {k: _settling_time(c.results[k]) for k in c.names}
     if any(x is None for x in st.values()):
         v = FAILS if st[PROPOSED] is None else UNSURE
-        out = {}
+        out: dict = {}
     else:
         v, out = _lower_verdict({k: {"t": t} for k, t in st.items() if t is not None}, ["t"])
     return _claim(
