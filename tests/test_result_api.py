@@ -123,8 +123,9 @@ def test_channel_law_with_the_default_backend_warns(paper):
     setup = dataclasses.replace(
         paper.with_changes(final_time=0.05).setups(["ntsm"])[0], controller=LinearSMCParams()
     )
-    with pytest.warns(UserWarning, match="backend='python'"):
+    with pytest.warns(UserWarning, match="backend='python'") as seen:
         a = simulate(setup, channel_law=_law)
+    assert seen[0].filename == __file__  # the warning names the caller's line
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         b = simulate(setup, channel_law=_law, backend="python")

@@ -845,6 +845,23 @@ def plain_kernel(channel_law=None):
     return _PLAIN[key][1]
 
 
+def _loop_kernel(backend: str, channel_law):
+    """The closed-loop kernel :func:`simulate` runs: compiled, or the plain Python path (for
+    ``backend="python"`` and for a ``channel_law``, with a warning unless asked for)."""
+    if backend not in ("compiled", "python"):
+        raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
+    if channel_law is not None and backend == "compiled":
+        warnings.warn(
+            "simulate: channel_law runs on the plain Python path (backend='python'), "
+            "not the compiled kernel; pass backend='python' to say so",
+            UserWarning,
+            stacklevel=3,  # the caller of simulate
+        )
+    if backend == "compiled" and channel_law is None:
+        return _closed_loop
+    return plain_kernel(channel_law)
+
+
 def simulate(
     setup: Setup,
     reference: ReferenceSamples | None = None,
@@ -859,15 +876,7 @@ def simulate(
     than the kernel: pass ``backend="python"`` with it; with the default backend the run still
     takes the Python path but warns (``UserWarning``) that it does.
     """
-    if backend not in ("compiled", "python"):
-        raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
-    if channel_law is not None and backend == "compiled":
-        warnings.warn(
-            "simulate: channel_law runs on the plain Python path (backend='python'), "
-            "not the compiled kernel; pass backend='python' to say so",
-            UserWarning,
-            stacklevel=2,
-        )
+    kernel = _loop_kernel(backend, channel_law)
     x0 = np.asarray(setup.initial, dtype=float)  # checked by Setup
     t = setup.grid()
     ref = reference if reference is not None else setup.reference_samples(t)
@@ -878,9 +887,6 @@ def simulate(
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
-    kernel = (
-        _closed_loop if backend == "compiled" and channel_law is None else plain_kernel(channel_law)
-    )
     a = {
         "x0": np.r_[x0, 0.0, 0.0],
         "t": t,
