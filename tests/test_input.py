@@ -249,6 +249,14 @@ CSV_CASES = {
     "short row": (b"t,x,y\n0,0,0\n1,1\n", "line 3: expected 3 columns (as line 1), got 2"),
     "long row": (b"t,x,y\n0,0,0\n1,1,1,1\n", "line 3: expected 3 columns (as line 1), got 4"),
     "ragged without header": (b"0,0,0,5\n1,1,1\n", "line 2: expected 4 columns (as line 1), got 3"),
+    "two columns without header": (
+        b"0,1\n1,2\n",
+        "line 1: expected columns t, x, y (or a header naming them), got 2 columns",
+    ),
+    "one column without header": (
+        b"0\n1\n",
+        "line 1: expected columns t, x, y (or a header naming them), got 1 column",
+    ),
     "header missing y": (
         b"t,x\n0,1\n1,2\n",
         "line 1: the header needs columns t, x, y (missing y)",

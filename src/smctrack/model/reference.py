@@ -373,16 +373,9 @@ def _cell(text: str) -> str:
     return repr(text if len(text) <= 40 else text[:37] + "...")
 
 
-def read_path_csv(path) -> np.ndarray:
-    """Rows (t, x, y) of a CSV file, shape (n, 3).
-
-    UTF-8 text (a leading byte-order mark is ignored).  Lines that are blank or start with '#'
-    are skipped.  A first line that is not numeric is a header naming the columns (``t``, ``x``,
-    ``y`` in any order, others ignored); without a header the first three columns are t, x, y.
-    Every row has as many cells as the first one; t, x, y are finite numbers and t increases
-    strictly.  Raises ValueError naming the file, the line and the column.
-    """
-    path = Path(path)
+def _path_text(path: Path) -> str:
+    """The text of a path file (UTF-8, a byte-order mark ignored); ValueError naming the file
+    when it cannot be read, is empty or is not UTF-8."""
     try:
         if path.exists() and not path.is_file():  # a folder, a device, a pipe: never read
             raise ValueError(f"{path}: cannot read: not a regular file")
@@ -394,15 +387,46 @@ def read_path_csv(path) -> np.ndarray:
     if not raw.strip():
         raise ValueError(f"{path}: empty file: expected rows t, x, y")
     try:
-        text = raw.decode("utf-8-sig")
+        return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise ValueError(
             f"{path}: cannot read: not UTF-8 text: {exc.reason} at byte {exc.start}"
         ) from None
-    reader = csv.reader(io.StringIO(text, newline=""))
+
+
+def _header_columns(cells: list[str], no: int) -> tuple[int, ...] | None:
+    """The indices of columns t, x, y named by a header line (line ``no``); None when the line
+    is numeric data (no header)."""
+    try:
+        [float(c) for c in cells[:3]]
+        return None
+    except ValueError:
+        pass
+    names = [c.lower() for c in cells]
+    missing = [k for k in ("t", "x", "y") if k not in names]
+    if missing:
+        raise ValueError(
+            f"line {no}: the header needs columns t, x, y (missing {', '.join(missing)})"
+        )
+    twice = [k for k in ("t", "x", "y") if names.count(k) > 1]
+    if twice:
+        raise ValueError(f"line {no}: the header names column {', '.join(twice)} more than once")
+    return tuple(names.index(k) for k in ("t", "x", "y"))
+
+
+def read_path_csv(path) -> np.ndarray:
+    """Rows (t, x, y) of a CSV file, shape (n, 3).
+
+    UTF-8 text (a leading byte-order mark is ignored).  Lines that are blank or start with '#'
+    are skipped.  A first line that is not numeric is a header naming the columns (``t``, ``x``,
+    ``y`` in any order, others ignored); without a header the first three columns are t, x, y.
+    Every row has as many cells as the first one; t, x, y are finite numbers and t increases
+    strictly.  Raises ValueError naming the file, the line and the column.
+    """
+    path = Path(path)
+    reader = csv.reader(io.StringIO(_path_text(path), newline=""))
     cols: tuple[int, ...] | None = None
     width = first = None
-    names: list[str] = []
     rows, lines = [], []
     try:
         for rec in reader:
@@ -412,24 +436,15 @@ def read_path_csv(path) -> np.ndarray:
             cells = [c.strip() for c in rec]
             if cols is None:
                 width, first = len(cells), no
-                try:
-                    [float(c) for c in cells[:3]]
-                    cols, names = (0, 1, 2), ["t", "x", "y"]
-                except ValueError:
-                    names = [c.lower() for c in cells]
-                    missing = [k for k in ("t", "x", "y") if k not in names]
-                    if missing:
-                        raise ValueError(
-                            f"line {no}: the header needs columns t, x, y "
-                            f"(missing {', '.join(missing)})"
-                        ) from None
-                    twice = [k for k in ("t", "x", "y") if names.count(k) > 1]
-                    if twice:
-                        raise ValueError(
-                            f"line {no}: the header names column {', '.join(twice)} more than once"
-                        ) from None
-                    cols = tuple(names.index(k) for k in ("t", "x", "y"))
+                cols = _header_columns(cells, no)
+                if cols is not None:
                     continue
+                if width < 3:  # (numeric, so no header)
+                    raise ValueError(
+                        f"line {no}: expected columns t, x, y (or a header naming them), got "
+                        f"{width} column{'s' if width > 1 else ''}"
+                    )
+                cols = (0, 1, 2)
             if len(cells) != width:
                 raise ValueError(
                     f"line {no}: expected {width} columns (as line {first}), got {len(cells)}"
