@@ -518,10 +518,6 @@ def compare_bar_figures(
     from ..metrics import METRIC_KEYS, METRICS
 
     plt = _plt()
-    from matplotlib.artist import Artist
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
     out_dir = Path(out_dir)
     trajs = list(metrics)
     ctrls: list[str] = []
@@ -537,42 +533,8 @@ def compare_bar_figures(
         vals = [metrics[t][c].get(key) for t in trajs for c in ctrls + refs if c in metrics[t]]
         pos = [v for v in vals if v is not None and np.isfinite(v) and v > 0]
         log = bool(pos) and max(pos) / min(pos) > 50
-        diverged = False
-        for j, c in enumerate(ctrls):
-            xs = np.arange(len(trajs)) + (j - (len(ctrls) - 1) / 2) * width
-            for i, t in enumerate(trajs):
-                m = metrics[t].get(c)
-                if m is None:
-                    continue
-                v = m.get(key)
-                if v is None or not np.isfinite(v):
-                    if m.get("status") == "diverged":
-                        diverged = True
-                        ax.plot(
-                            xs[i],
-                            0.02,
-                            "x",
-                            color="#c00000",
-                            ms=8,
-                            mew=2,
-                            clip_on=False,
-                            transform=ax.get_xaxis_transform(),
-                        )
-                    continue
-                ax.bar(xs[i], v, width, color=colors[c])
-        for j, c in enumerate(refs):
-            for i, t in enumerate(trajs):
-                v = metrics[t].get(c, {}).get(key)
-                if v is not None and np.isfinite(v):
-                    ax.hlines(
-                        v,
-                        i - 0.45,
-                        i + 0.45,
-                        colors="k",
-                        linestyles=_DASHES[1 + j],
-                        lw=1.4,
-                        zorder=3,
-                    )
+        diverged = _bars(ax, metrics, key, trajs, ctrls, colors, width)
+        _bound_lines(ax, metrics, key, trajs, refs)
         ax.set_xticks(np.arange(len(trajs)), trajs)
         if log:
             ax.set_yscale("log")
@@ -583,25 +545,78 @@ def compare_bar_figures(
             else (" (lower is better)" if d.lower_is_better else " (higher is better)")
         )
         ax.set(ylabel=d.label if d else key, title=f"{d.name if d else key} per trajectory{better}")
-        handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
-        handles += [
-            Line2D(
-                [],
-                [],
-                color="k",
-                ls=_DASHES[1 + j],
-                lw=1.4,
-                label=f"{title_of(c)} (ideal bound, not ranked)",
-            )
-            for j, c in enumerate(refs)
-        ]
-        if diverged:
-            handles.append(
-                Line2D([], [], ls="", marker="x", color="#c00000", mew=2, label="diverged")
-            )
+        handles = _bar_legend(ctrls, refs, colors, diverged)
         fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)))
         written[key] = _save(fig, out_dir / f"bar_{key}.png")
     return written
+
+
+def _bars(ax, metrics, key: str, trajs, ctrls, colors, width: float) -> bool:
+    """The bars of metric ``key`` (a red cross where a run diverged): whether one did."""
+    diverged = False
+    for j, c in enumerate(ctrls):
+        xs = np.arange(len(trajs)) + (j - (len(ctrls) - 1) / 2) * width
+        for i, t in enumerate(trajs):
+            m = metrics[t].get(c)
+            if m is None:
+                continue
+            v = m.get(key)
+            if v is None or not np.isfinite(v):
+                if m.get("status") == "diverged":
+                    diverged = True
+                    ax.plot(
+                        xs[i],
+                        0.02,
+                        "x",
+                        color="#c00000",
+                        ms=8,
+                        mew=2,
+                        clip_on=False,
+                        transform=ax.get_xaxis_transform(),
+                    )
+                continue
+            ax.bar(xs[i], v, width, color=colors[c])
+    return diverged
+
+
+def _bound_lines(ax, metrics, key: str, trajs, refs) -> None:
+    """A dashed line across each trajectory's group per ideal bound (``refs``)."""
+    for j, c in enumerate(refs):
+        for i, t in enumerate(trajs):
+            v = metrics[t].get(c, {}).get(key)
+            if v is not None and np.isfinite(v):
+                ax.hlines(
+                    v,
+                    i - 0.45,
+                    i + 0.45,
+                    colors="k",
+                    linestyles=_DASHES[1 + j],
+                    lw=1.4,
+                    zorder=3,
+                )
+
+
+def _bar_legend(ctrls, refs, colors, diverged: bool) -> list:
+    """Legend handles: a patch per controller, a dashed line per ideal bound, the cross."""
+    from matplotlib.artist import Artist
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
+    handles += [
+        Line2D(
+            [],
+            [],
+            color="k",
+            ls=_DASHES[1 + j],
+            lw=1.4,
+            label=f"{title_of(c)} (ideal bound, not ranked)",
+        )
+        for j, c in enumerate(refs)
+    ]
+    if diverged:
+        handles.append(Line2D([], [], ls="", marker="x", color="#c00000", mew=2, label="diverged"))
+    return handles
 
 
 def sweep_figures(
