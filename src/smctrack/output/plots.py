@@ -628,15 +628,23 @@ def sweep_figures(
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
     :func:`smctrack.studies.sweep.worst_runs` picks it).
     """
-    from ..metrics import METRIC_KEYS, METRICS, compute_metrics
     from ..studies.sweep import SweepColumns
 
     if not isinstance(columns, SweepColumns):
         columns = SweepColumns.from_rows(columns)
     plt = _plt()
     out_dir = Path(out_dir)
+    written = [_save(_distributions_figure(plt, columns), out_dir / "distributions.png")]
+    if worst:
+        written.append(_save(_worst_runs_figure(plt, worst, worst_key), out_dir / "worst_runs.png"))
+    return written
+
+
+def _distributions_figure(plt, columns):
+    """A box plot per metric, one box per controller (log scale when the values span > 50x)."""
+    from ..metrics import METRIC_KEYS, METRICS
+
     labels = list(columns.labels)
-    written = []
     ncol = 4
     nrow = math.ceil(len(METRIC_KEYS) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.8 * nrow), squeeze=False)
@@ -667,49 +675,50 @@ def sweep_figures(
     for ax in list(axes.flat)[len(METRIC_KEYS) :]:
         ax.set_visible(False)
     fig.suptitle(f"Metric distributions over {columns.runs} runs")
-    written.append(_save(fig, out_dir / "distributions.png"))
+    return fig
 
-    if worst:
-        d = METRICS[worst_key]
-        ncol = min(3, len(worst))
-        nrow = math.ceil(len(worst) / ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4), squeeze=False)
-        for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
-            ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
-            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
-            ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
-            v = compute_metrics(r)[worst_key]
-            why = (
-                f"diverged at t = {r.t_stop:g} s" if not r.ok else f"{d.symbol} = {v:.3g} {d.unit}"
-            )
-            ax.set(
-                xlabel="x [m]",
-                ylabel="y [m]",
-                aspect="equal",
-                title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}",
-            )
-            ax.set_aspect("equal", adjustable="datalim")  # the axes fill their cell
-        for ax in list(axes.flat)[len(worst) :]:
-            ax.set_visible(False)
-        from matplotlib.lines import Line2D
 
-        fig.legend(
-            handles=[
-                Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
-                Line2D(
-                    [],
-                    [],
-                    color="0.3",
-                    lw=1.3,
-                    marker="o",
-                    ms=4,
-                    markevery=[0],
-                    label="robot (start marked)",
-                ),
-            ],
-            loc="outside lower center",
-            ncol=2,
+def _worst_runs_figure(plt, worst: dict, worst_key: str):
+    """The path of each controller's worst run beside the reference."""
+    from matplotlib.lines import Line2D
+
+    from ..metrics import METRICS, compute_metrics
+
+    d = METRICS[worst_key]
+    ncol = min(3, len(worst))
+    nrow = math.ceil(len(worst) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4), squeeze=False)
+    for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
+        ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
+        ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
+        ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
+        v = compute_metrics(r)[worst_key]
+        why = f"diverged at t = {r.t_stop:g} s" if not r.ok else f"{d.symbol} = {v:.3g} {d.unit}"
+        ax.set(
+            xlabel="x [m]",
+            ylabel="y [m]",
+            aspect="equal",
+            title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}",
         )
-        fig.suptitle(f"Worst run of each controller: the largest {d.name}")
-        written.append(_save(fig, out_dir / "worst_runs.png"))
-    return written
+        ax.set_aspect("equal", adjustable="datalim")  # the axes fill their cell
+    for ax in list(axes.flat)[len(worst) :]:
+        ax.set_visible(False)
+    fig.legend(
+        handles=[
+            Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
+            Line2D(
+                [],
+                [],
+                color="0.3",
+                lw=1.3,
+                marker="o",
+                ms=4,
+                markevery=[0],
+                label="robot (start marked)",
+            ),
+        ],
+        loc="outside lower center",
+        ncol=2,
+    )
+    fig.suptitle(f"Worst run of each controller: the largest {d.name}")
+    return fig
