@@ -136,6 +136,20 @@ def test_report_and_reproduce_scenario_and_sweep_are_not_in_one_cycle(a, b):
     assert not shared, f"{a} and {b} import each other (through {sorted(shared[0])})"
 
 
+def test_no_cycle_crosses_a_subpackage():
+    """Through imports inside functions too, the subpackages (and the top-level modules) form
+    layers: a cycle may only join modules of one package (today: ``Result.summary`` and
+    metrics.py, which reads a Result).  The output folder's writes no longer go back through
+    outdir (the active folder lives in io), so the schema, the engine and the output modules
+    form no cycle."""
+    crossing = [
+        sorted(c)
+        for c in cycles(import_graph(local=True))
+        if len({m.rsplit(".", 1)[0] for m in c}) > 1
+    ]
+    assert crossing == []
+
+
 @pytest.mark.parametrize(
     "module",
     [

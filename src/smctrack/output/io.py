@@ -9,12 +9,17 @@ it.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import json
 import math
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .outdir import OutputFolder
 
 __all__ = [
     "atomic_path",
@@ -24,6 +29,13 @@ __all__ = [
     "atomic_write_json",
     "json_safe",
 ]
+
+
+#: the output folder open in this context (set by :func:`smctrack.output.outdir.output_folder`):
+#: the checked writes below must land inside it
+ACTIVE_FOLDER: contextvars.ContextVar[OutputFolder | None] = contextvars.ContextVar(
+    "smctrack_output_folder", default=None
+)
 
 
 def _new_file_mode(path: Path) -> int:
@@ -46,10 +58,8 @@ def atomic_path(path, _checked: bool = True) -> Iterator[Path]:
     :class:`smctrack.output.outdir.UnsafePath`
     and the file is recorded as the job's before it is written.
     """
-    from .outdir import active
-
     target = Path(path)
-    out = active() if _checked else None
+    out = ACTIVE_FOLDER.get() if _checked else None
     if out is not None:
         target = out.check(path)
         out.intend(target)

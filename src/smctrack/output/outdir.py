@@ -22,7 +22,6 @@ resolves
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import datetime
 import errno
 import fcntl
@@ -34,6 +33,8 @@ import stat
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .io import ACTIVE_FOLDER, _atomic_write_unchecked
 
 __all__ = [
     "OutputError",
@@ -57,9 +58,7 @@ _RESERVED = frozenset({LOCK_NAME, MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME})
 #: the temporary files of smctrack.output.io's atomic writes: ".NAME.RANDOM.tmp" beside NAME
 _TMP = re.compile(r"(?:(.*)/)?\.(.+)\.[A-Za-z0-9_]{8}\.tmp")
 
-_ACTIVE: contextvars.ContextVar[OutputFolder | None] = contextvars.ContextVar(
-    "smctrack_output_folder", default=None
-)
+_ACTIVE = ACTIVE_FOLDER  # what smctrack.output.io checks its writes against
 
 
 class OutputError(ValueError):
@@ -169,8 +168,6 @@ class OutputFolder:
         return sorted((set(self.kept) | self.written | (now - self._present)) & now)
 
     def _write_manifest(self, complete: bool) -> None:
-        from .io import _atomic_write_unchecked
-
         doc = {
             "smctrack": _version(),
             "command": self.command,
@@ -402,8 +399,6 @@ def _admit(out: OutputFolder, overwrite: bool, resume: bool) -> tuple[dict | Non
 
 def _write_marker(root: Path, command: str) -> None:
     """The INCOMPLETE marker: who started writing the folder, and how to complete it."""
-    from .io import _atomic_write_unchecked
-
     stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     _atomic_write_unchecked(
         root / MARKER_NAME,
