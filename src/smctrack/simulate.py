@@ -746,7 +746,8 @@ class Setup:
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
     diverged), optional ``motor`` and ``noise``.  Frozen: derive variants with
-    ``dataclasses.replace``.
+    ``dataclasses.replace``; an invalid ``substeps``, ``torque_limit`` or ``initial`` raises
+    ``ValueError`` when the Setup is made.
 
     Examples:
         >>> import smctrack as st
@@ -771,6 +772,17 @@ class Setup:
     state_bound: float = 1e4
     motor: MotorParams | None = None  # None: ideal torque source
     noise: NoiseParams | None = None  # None: exact measurements
+
+    def __post_init__(self):
+        """Check the fields that no parameter class checks (``ValueError`` naming the field), so
+        that every Setup that exists can run, in :func:`simulate` and in a batch alike."""
+        if self.substeps < 1:
+            raise ValueError(f"substeps: must be >= 1, got {self.substeps}")
+        if self.torque_limit is not None and not self.torque_limit > 0:
+            raise ValueError(f"torque_limit: must be > 0, got {self.torque_limit}")
+        x0 = np.asarray(self.initial, dtype=float)
+        if x0.shape != (5,) or not np.all(np.isfinite(x0)):
+            raise ValueError("initial: expected 5 finite numbers (x, y, phi, u, w)")
 
     @property
     def true_robot(self) -> RobotParams:
@@ -836,6 +848,28 @@ def plain_kernel(channel_law=None):
     return _PLAIN[key][1]
 
 
+def _loop_kernel(backend: str, channel_law, spec, n_gains: int):
+    """The closed-loop kernel :func:`simulate` runs for the law ``spec``: compiled, or the
+    plain Python path (for ``backend="python"`` and for a ``channel_law``, with a warning unless
+    asked for); a law registered at run time gets the kernel relinked to its channel function."""
+    if backend not in ("compiled", "python"):
+        raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
+    if channel_law is not None and backend == "compiled":
+        warnings.warn(
+            "simulate: channel_law runs on the plain Python path (backend='python'), "
+            "not the compiled kernel; pass backend='python' to say so",
+            UserWarning,
+            stacklevel=3,  # the caller of simulate
+        )
+    if not spec.builtin:
+        if channel_law is not None:
+            raise ValueError(f"channel_law: {spec.name!r} is a registered law with its own channel")
+        return CONTROLLERS.kernel(spec.name, _closed_loop, n_gains, backend == "compiled")
+    if backend == "compiled" and channel_law is None:
+        return _closed_loop
+    return plain_kernel(channel_law)
+
+
 def simulate(
     setup: Setup,
     reference: ReferenceSamples | None = None,
@@ -850,42 +884,18 @@ def simulate(
     than the kernel: pass ``backend="python"`` with it; with the default backend the run still
     takes the Python path but warns (``UserWarning``) that it does.
     """
-    if backend not in ("compiled", "python"):
-        raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
-    if channel_law is not None and backend == "compiled":
-        warnings.warn(
-            "simulate: channel_law runs on the plain Python path (backend='python'), "
-            "not the compiled kernel; pass backend='python' to say so",
-            UserWarning,
-            stacklevel=2,
-        )
-    if setup.substeps < 1:
-        raise ValueError(f"substeps: must be >= 1, got {setup.substeps}")
-    if setup.torque_limit is not None and not setup.torque_limit > 0:
-        raise ValueError(f"torque_limit: must be > 0, got {setup.torque_limit}")
-    x0 = np.asarray(setup.initial, dtype=float)
-    if x0.shape != (5,) or not np.all(np.isfinite(x0)):
-        raise ValueError("initial: expected 5 finite numbers (x, y, phi, u, w)")
+    spec = CONTROLLERS[setup.controller.kind]
+    gains = setup.controller.as_array()
+    kernel = _loop_kernel(backend, channel_law, spec, gains.size)
+    x0 = np.asarray(setup.initial, dtype=float)  # checked by Setup
     t = setup.grid()
     ref = reference if reference is not None else setup.reference_samples(t)
     if ref.t.shape != t.shape:
         raise ValueError("reference: samples do not match the run's time grid")
-    spec = CONTROLLERS[setup.controller.kind]
     out = np.empty((t.size, len(SIGNAL_COLUMNS)))  # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((0, 5)) if setup.noise is None else setup.noise.sample(t.size)
-    gains = setup.controller.as_array()
-    if spec.builtin:
-        kernel = (
-            _closed_loop
-            if backend == "compiled" and channel_law is None
-            else plain_kernel(channel_law)
-        )
-    elif channel_law is not None:
-        raise ValueError(f"channel_law: {spec.name!r} is a registered law with its own channel")
-    else:  # a law registered at run time: the kernel relinked to its channel function
-        kernel = CONTROLLERS.kernel(spec.name, _closed_loop, gains.size, backend == "compiled")
     a = {
         "x0": np.r_[x0, 0.0, 0.0],
         "t": t,

@@ -523,10 +523,6 @@ def compare_bar_figures(
     from ..metrics import METRIC_KEYS, METRICS
 
     plt = _plt()
-    from matplotlib.artist import Artist
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
     out_dir = Path(out_dir)
     trajs = list(metrics)
     ctrls: list[str] = []
@@ -542,42 +538,8 @@ def compare_bar_figures(
         vals = [metrics[t][c].get(key) for t in trajs for c in ctrls + refs if c in metrics[t]]
         pos = [v for v in vals if v is not None and np.isfinite(v) and v > 0]
         log = bool(pos) and max(pos) / min(pos) > 50
-        diverged = False
-        for j, c in enumerate(ctrls):
-            xs = np.arange(len(trajs)) + (j - (len(ctrls) - 1) / 2) * width
-            for i, t in enumerate(trajs):
-                m = metrics[t].get(c)
-                if m is None:
-                    continue
-                v = m.get(key)
-                if v is None or not np.isfinite(v):
-                    if m.get("status") == "diverged":
-                        diverged = True
-                        ax.plot(
-                            xs[i],
-                            0.02,
-                            "x",
-                            color="#c00000",
-                            ms=8,
-                            mew=2,
-                            clip_on=False,
-                            transform=ax.get_xaxis_transform(),
-                        )
-                    continue
-                ax.bar(xs[i], v, width, color=colors[c])
-        for j, c in enumerate(refs):
-            for i, t in enumerate(trajs):
-                v = metrics[t].get(c, {}).get(key)
-                if v is not None and np.isfinite(v):
-                    ax.hlines(
-                        v,
-                        i - 0.45,
-                        i + 0.45,
-                        colors="k",
-                        linestyles=_DASHES[1 + j],
-                        lw=1.4,
-                        zorder=3,
-                    )
+        diverged = _bars(ax, metrics, key, trajs, ctrls, colors, width)
+        _bound_lines(ax, metrics, key, trajs, refs)
         ax.set_xticks(np.arange(len(trajs)), trajs)
         if log:
             ax.set_yscale("log")
@@ -588,25 +550,78 @@ def compare_bar_figures(
             else (" (lower is better)" if d.lower_is_better else " (higher is better)")
         )
         ax.set(ylabel=d.label if d else key, title=f"{d.name if d else key} per trajectory{better}")
-        handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
-        handles += [
-            Line2D(
-                [],
-                [],
-                color="k",
-                ls=_DASHES[1 + j],
-                lw=1.4,
-                label=f"{title_of(c)} (ideal bound, not ranked)",
-            )
-            for j, c in enumerate(refs)
-        ]
-        if diverged:
-            handles.append(
-                Line2D([], [], ls="", marker="x", color="#c00000", mew=2, label="diverged")
-            )
+        handles = _bar_legend(ctrls, refs, colors, diverged)
         fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)))
         written[key] = _save(fig, out_dir / f"bar_{key}.png")
     return written
+
+
+def _bars(ax, metrics, key: str, trajs, ctrls, colors, width: float) -> bool:
+    """The bars of metric ``key`` (a red cross where a run diverged): whether one did."""
+    diverged = False
+    for j, c in enumerate(ctrls):
+        xs = np.arange(len(trajs)) + (j - (len(ctrls) - 1) / 2) * width
+        for i, t in enumerate(trajs):
+            m = metrics[t].get(c)
+            if m is None:
+                continue
+            v = m.get(key)
+            if v is None or not np.isfinite(v):
+                if m.get("status") == "diverged":
+                    diverged = True
+                    ax.plot(
+                        xs[i],
+                        0.02,
+                        "x",
+                        color="#c00000",
+                        ms=8,
+                        mew=2,
+                        clip_on=False,
+                        transform=ax.get_xaxis_transform(),
+                    )
+                continue
+            ax.bar(xs[i], v, width, color=colors[c])
+    return diverged
+
+
+def _bound_lines(ax, metrics, key: str, trajs, refs) -> None:
+    """A dashed line across each trajectory's group per ideal bound (``refs``)."""
+    for j, c in enumerate(refs):
+        for i, t in enumerate(trajs):
+            v = metrics[t].get(c, {}).get(key)
+            if v is not None and np.isfinite(v):
+                ax.hlines(
+                    v,
+                    i - 0.45,
+                    i + 0.45,
+                    colors="k",
+                    linestyles=_DASHES[1 + j],
+                    lw=1.4,
+                    zorder=3,
+                )
+
+
+def _bar_legend(ctrls, refs, colors, diverged: bool) -> list:
+    """Legend handles: a patch per controller, a dashed line per ideal bound, the cross."""
+    from matplotlib.artist import Artist
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
+    handles += [
+        Line2D(
+            [],
+            [],
+            color="k",
+            ls=_DASHES[1 + j],
+            lw=1.4,
+            label=f"{title_of(c)} (ideal bound, not ranked)",
+        )
+        for j, c in enumerate(refs)
+    ]
+    if diverged:
+        handles.append(Line2D([], [], ls="", marker="x", color="#c00000", mew=2, label="diverged"))
+    return handles
 
 
 def sweep_figures(
@@ -618,15 +633,23 @@ def sweep_figures(
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
     :func:`smctrack.studies.sweep.worst_runs` picks it).
     """
-    from ..metrics import METRIC_KEYS, METRICS, compute_metrics
     from ..studies.sweep import SweepColumns
 
     if not isinstance(columns, SweepColumns):
         columns = SweepColumns.from_rows(columns)
     plt = _plt()
     out_dir = Path(out_dir)
+    written = [_save(_distributions_figure(plt, columns), out_dir / "distributions.png")]
+    if worst:
+        written.append(_save(_worst_runs_figure(plt, worst, worst_key), out_dir / "worst_runs.png"))
+    return written
+
+
+def _distributions_figure(plt, columns):
+    """A box plot per metric, one box per controller (log scale when the values span > 50x)."""
+    from ..metrics import METRIC_KEYS, METRICS
+
     labels = list(columns.labels)
-    written = []
     ncol = 4
     nrow = math.ceil(len(METRIC_KEYS) / ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.8 * nrow), squeeze=False)
@@ -657,49 +680,50 @@ def sweep_figures(
     for ax in list(axes.flat)[len(METRIC_KEYS) :]:
         ax.set_visible(False)
     fig.suptitle(f"Metric distributions over {columns.runs} runs")
-    written.append(_save(fig, out_dir / "distributions.png"))
+    return fig
 
-    if worst:
-        d = METRICS[worst_key]
-        ncol = min(3, len(worst))
-        nrow = math.ceil(len(worst) / ncol)
-        fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4), squeeze=False)
-        for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
-            ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
-            ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
-            ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
-            v = compute_metrics(r)[worst_key]
-            why = (
-                f"diverged at t = {r.t_stop:g} s" if not r.ok else f"{d.symbol} = {v:.3g} {d.unit}"
-            )
-            ax.set(
-                xlabel="x [m]",
-                ylabel="y [m]",
-                aspect="equal",
-                title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}",
-            )
-            ax.set_aspect("equal", adjustable="datalim")  # the axes fill their cell
-        for ax in list(axes.flat)[len(worst) :]:
-            ax.set_visible(False)
-        from matplotlib.lines import Line2D
 
-        fig.legend(
-            handles=[
-                Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
-                Line2D(
-                    [],
-                    [],
-                    color="0.3",
-                    lw=1.3,
-                    marker="o",
-                    ms=4,
-                    markevery=[0],
-                    label="robot (start marked)",
-                ),
-            ],
-            loc="outside lower center",
-            ncol=2,
+def _worst_runs_figure(plt, worst: dict, worst_key: str):
+    """The path of each controller's worst run beside the reference."""
+    from matplotlib.lines import Line2D
+
+    from ..metrics import METRICS, compute_metrics
+
+    d = METRICS[worst_key]
+    ncol = min(3, len(worst))
+    nrow = math.ceil(len(worst) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4), squeeze=False)
+    for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
+        ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
+        ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
+        ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
+        v = compute_metrics(r)[worst_key]
+        why = f"diverged at t = {r.t_stop:g} s" if not r.ok else f"{d.symbol} = {v:.3g} {d.unit}"
+        ax.set(
+            xlabel="x [m]",
+            ylabel="y [m]",
+            aspect="equal",
+            title=f"({panel_letter(i)}) {title_of(label)}: run #{idx}\n{why}, {r.status}",
         )
-        fig.suptitle(f"Worst run of each controller: the largest {d.name}")
-        written.append(_save(fig, out_dir / "worst_runs.png"))
-    return written
+        ax.set_aspect("equal", adjustable="datalim")  # the axes fill their cell
+    for ax in list(axes.flat)[len(worst) :]:
+        ax.set_visible(False)
+    fig.legend(
+        handles=[
+            Line2D([], [], color="k", ls="--", lw=1.2, label="reference"),
+            Line2D(
+                [],
+                [],
+                color="0.3",
+                lw=1.3,
+                marker="o",
+                ms=4,
+                markevery=[0],
+                label="robot (start marked)",
+            ),
+        ],
+        loc="outside lower center",
+        ncol=2,
+    )
+    fig.suptitle(f"Worst run of each controller: the largest {d.name}")
+    return fig
