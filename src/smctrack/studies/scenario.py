@@ -39,7 +39,7 @@ from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from .distributions import SweepSpec, field_paths
 from .errors import FieldProblems, ScenarioError, error_lines, field_path, oneline, path_segment
-from .tune import TuneSpec, tune_problems
+from .tunespec import TuneSpec, tune_problems
 
 if TYPE_CHECKING:
     from ..model.reference import CsvPath, FigureEight, Line, Waypoints

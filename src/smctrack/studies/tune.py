@@ -36,12 +36,24 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..control.smc import CONTROLLERS, N_GAINS, LawParams, Tunable
+from .tunespec import (  # noqa: F401  (re-exported: the schema side of tune)
+    OBJECTIVE_METRICS,
+    RISKS,
+    SAMPLERS,
+    GainRange,
+    TuneObjective,
+    TuneSpec,
+    _space_of,
+    odd_pairs,
+    search_space,
+    tunable_labels,
+    tune_problems,
+)
 
 if TYPE_CHECKING:
     from .scenario import Scenario
@@ -63,214 +75,6 @@ __all__ = [
 ]
 
 OPTUNA_MISSING = "smctrack tune needs Optuna: pip install 'smctrack[tune]'"
-
-#: the metrics an objective may name (sums over the two channels / wheels where the batch
-#: kernel reports one value each)
-OBJECTIVE_METRICS = (
-    "iae",
-    "isv",
-    "chattering",
-    "peak_torque",
-    "rms_position_error",
-    "final_position_error",
-)
-RISKS = ("mean", "quantile", "cvar")
-SAMPLERS = ("tpe", "cmaes", "random")
-
-
-# --------------------------------------------------------------------------------------------
-# the [tune] table
-
-
-class GainRange(BaseModel):
-    """``[tune.gains.LABEL.NAME]``: a narrower or wider range than the law's default (either
-    bound may be left out), and the scale."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    low: float | None = Field(None, allow_inf_nan=False)
-    high: float | None = Field(None, allow_inf_nan=False)
-    scale: Literal["log", "linear"] | None = None
-
-
-class TuneObjective(BaseModel):
-    """``[tune.objective]``: weights of the metrics, risk measure, penalties."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    weights: dict[str, float] = Field(
-        default_factory=lambda: {"rms_position_error": 1.0, "chattering": 0.1}, min_length=1
-    )
-    risk: Literal["mean", "quantile", "cvar"] = "cvar"
-    level: float = Field(0.75, gt=0, lt=1, allow_inf_nan=False, description="quantile / CVaR level")
-    pareto: tuple[str, ...] | None = Field(None, min_length=2, max_length=3)
-    diverged_penalty: float = Field(1000.0, gt=0, allow_inf_nan=False)
-    saturated_penalty: float = Field(1.0, ge=0, allow_inf_nan=False)
-
-    @field_validator("weights")
-    @classmethod
-    def _weights(cls, v):
-        for k, w in v.items():
-            if k not in OBJECTIVE_METRICS:
-                raise ValueError(f"unknown metric {k!r} (known: {', '.join(OBJECTIVE_METRICS)})")
-            if not (math.isfinite(w) and w >= 0):
-                raise ValueError(f"{k}: weight must be a finite number >= 0, got {w!r}")
-        if not any(w > 0 for w in v.values()):
-            raise ValueError("need at least one weight > 0")
-        return v
-
-    @field_validator("pareto")
-    @classmethod
-    def _pareto(cls, v):
-        if v is not None:
-            for k in v:
-                if k not in OBJECTIVE_METRICS:
-                    raise ValueError(
-                        f"unknown metric {k!r} (known: {', '.join(OBJECTIVE_METRICS)})"
-                    )
-            if len(set(v)) != len(v):
-                raise ValueError("each metric at most once")
-        return v
-
-    @property
-    def names(self) -> tuple[str, ...]:
-        """The study's objective names: ``("score",)`` or the Pareto metrics."""
-        return ("score",) if self.pareto is None else self.pareto
-
-
-class TuneSpec(BaseModel):
-    """The ``[tune]`` table of a scenario (every field optional)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    draws: int = Field(32, ge=1, le=100_000, description="K, draws per trial")
-    seed: int = Field(0, ge=0, description="seed of the tuning draws")
-    validation_draws: int = Field(64, ge=1, le=100_000, description="M, held-out draws")
-    validation_seed: int | None = Field(None, ge=0, description="default: seed + 1")
-    max_q: int = Field(15, ge=3, le=99, description="largest q of the (p, q) pairs")
-    gains: dict[str, dict[str, GainRange]] = {}
-    objective: TuneObjective = TuneObjective()
-
-    @model_validator(mode="after")
-    def _seeds(self):
-        if self.validation_seed is not None and self.validation_seed == self.seed:
-            raise ValueError("validation_seed: must differ from seed (held-out draws)")
-        return self
-
-    @property
-    def held_out_seed(self) -> int:
-        return self.seed + 1 if self.validation_seed is None else self.validation_seed
-
-
-def odd_pairs(low: float, high: float, max_q: int) -> list[tuple[int, int]]:
-    """Odd (p, q), q <= max_q, with low < p/q < high and 1 < p/q < 2, in lowest terms, by p/q."""
-    out = {}
-    for q in range(1, max_q + 1, 2):
-        for p in range(q + 2, 2 * q, 2):
-            r = p / q
-            if low < r < high and math.gcd(p, q) == 1:
-                out[(p, q)] = r
-    return sorted(out, key=out.__getitem__)
-
-
-def _field_floor(cls: type[LawParams], name: str) -> tuple[float, bool] | None:
-    """(bound, strict) of a field's lower limit (gt / ge), if it has one."""
-    for m in cls.model_fields[name].metadata:
-        if getattr(m, "gt", None) is not None:
-            return float(m.gt), True
-        if getattr(m, "ge", None) is not None:
-            return float(m.ge), False
-    return None
-
-
-def _space_of(law: LawParams, spec: TuneSpec | None, label: str) -> dict[str, Tunable]:
-    """The merged search space; ValueError('tune.gains...: ...') on a bad override."""
-    cls = type(law)
-    space = dict(cls.TUNABLE)
-    if getattr(law, "switching", None) == "sign":
-        space.pop("boundary_layer", None)  # unused by the sign switching function
-    over = {} if spec is None else spec.gains.get(label, {})
-    for name, rng in over.items():
-        where = f"tune.gains.{label}.{name}"
-        if name not in cls.TUNABLE:
-            known = ", ".join(cls.TUNABLE) or "none"
-            raise ValueError(f"{where}: unknown gain of {law.kind} (tunable: {known})")
-        if name not in space:
-            raise ValueError(f"{where}: not used with switching = 'sign'; remove it")
-        d = space[name]
-        low = d.low if rng.low is None else rng.low
-        high = d.high if rng.high is None else rng.high
-        scale = d.scale if rng.scale is None else rng.scale
-        if d.scale == "odd-ratio" and rng.scale is not None:
-            raise ValueError(f"{where}.scale: pq is a choice of (p, q) pairs and has no scale")
-        if not low < high:
-            raise ValueError(
-                f"{where}: empty or inverted range low = {low:g}, high = {high:g} (need low < high)"
-            )
-        if d.scale == "odd-ratio":
-            if not (low >= 1.0 and high <= 2.0):
-                raise ValueError(
-                    f"{where}: p/q range must lie within [1, 2], got [{low:g}, {high:g}]"
-                )
-        elif d.above is not None:
-            if not low > 0:
-                raise ValueError(f"{where}.low: the offset above p/q must be > 0, got {low:g}")
-        else:
-            floor = _field_floor(cls, name)
-            if scale == "log" and not low > 0:
-                raise ValueError(f"{where}.low: a log-scale range needs low > 0, got {low:g}")
-            if floor is not None and (low < floor[0] or (floor[1] and low == floor[0])):
-                op = ">" if floor[1] else ">="
-                raise ValueError(f"{where}.low: {name} must be {op} {floor[0]:g}, got {low:g}")
-        space[name] = Tunable(low, high, scale, d.above)
-    if "pq" in space:
-        t = space["pq"]
-        if not odd_pairs(t.low, t.high, spec.max_q if spec else 15):
-            raise ValueError(
-                f"tune.gains.{label}.pq: no odd p, q with q <= {spec.max_q if spec else 15} "
-                f"and {t.low:g} < p/q < {t.high:g} (widen the range or raise tune.max_q)"
-            )
-    return space
-
-
-def search_space(scenario: Scenario, label: str) -> dict[str, Tunable]:
-    """The gains of controller ``label`` that tune searches: the law's declared defaults
-    (``TUNABLE`` of its parameter class) with the scenario's ``[tune.gains.LABEL]`` applied."""
-    if label not in scenario.controllers:
-        raise ValueError(
-            f"--controller: unknown controller {label!r} (known: {', '.join(scenario.controllers)})"
-        )
-    law = scenario.controllers[label]
-    space = _space_of(law, scenario.tune, label)
-    if not space:
-        raise ValueError(f"--controller: {label} ({law.kind}) has no tunable gains")
-    return space
-
-
-def tunable_labels(scenario: Scenario) -> list[str]:
-    """The controllers of ``scenario`` with gains to tune (not the ideal bounds)."""
-    return [
-        lab
-        for lab, law in scenario.controllers.items()
-        if type(law).TUNABLE and not CONTROLLERS[law.kind].ideal_bound
-    ]
-
-
-def tune_problems(sc: Scenario) -> list[tuple[str, str]]:
-    """(path, message) of the [tune] table's cross-field problems (checked at load)."""
-    out: list[tuple[str, str]] = []
-    spec = sc.tune
-    if spec is None:
-        return out
-    for label in spec.gains:
-        if label not in sc.controllers:
-            out.append(
-                (f"tune.gains.{label}", f"unknown controller (known: {', '.join(sc.controllers)})")
-            )
-            continue
-        try:
-            _space_of(sc.controllers[label], spec, label)
-        except ValueError as exc:
-            path, msg = str(exc).split(": ", 1)
-            out.append((path, msg))
-    return out
 
 
 # --------------------------------------------------------------------------------------------
