@@ -21,6 +21,7 @@ from .controller import TrackingController
 from .disturbance import Disturbance, Pulse
 from .kinematic import KinematicGains, kinematic_law
 from .metrics import METRIC_KEYS, compute_metrics
+from .plant_mujoco import PlantParams
 from .reference import (
     TRAJECTORIES,
     Circle,
@@ -68,6 +69,7 @@ __all__ = [
     "KinematicOnlyParams",
     "MotorParams",
     "NoiseParams",
+    "PlantParams",
     "Disturbance",
     "Pulse",
     "Sinusoid",

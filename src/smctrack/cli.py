@@ -203,6 +203,20 @@ _overwrite_option = click.option(
 )
 
 
+_plant_option = click.option(
+    "--plant",
+    type=click.Choice(["reduced", "mujoco"]),
+    default=None,
+    help="the plant to drive (default: the scenario's [plant] kind; mujoco needs the "
+    "smctrack[mujoco] extra)",
+)
+
+
+def _with_plant(sc, plant: str | None):
+    """The scenario with ``[plant] kind`` replaced by ``--plant`` (validated again)."""
+    return sc if plant is None else sc.with_changes(plant={"kind": plant})
+
+
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="smctrack")
 def main():
@@ -266,9 +280,10 @@ def show(name):
     "--signals/--no-signals", default=False, help="also save every signal of every run (.npz)"
 )
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
+@_plant_option
 @_overwrite_option
 @_guard
-def simulate(scenario, out_dir, signals, figures, overwrite):
+def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     """Run every controller of SCENARIO (a .toml file or a built-in name): metrics.json,
     a metrics table and Figs. 2-7 style plots in --out.
 
@@ -282,7 +297,7 @@ def simulate(scenario, out_dir, signals, figures, overwrite):
     from .study import metrics_document, resolve_scenario, run_scenario, write_run_outputs
 
     con = _console()
-    sc = resolve_scenario(scenario)
+    sc = _with_plant(resolve_scenario(scenario), plant)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
@@ -362,9 +377,10 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     default=True,
     help="path overlays per trajectory and a bar chart per metric",
 )
+@_plant_option
 @_overwrite_option
 @_guard
-def compare(scenario, out_dir, figures, overwrite):
+def compare(scenario, out_dir, figures, plant, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.
 
@@ -377,7 +393,7 @@ def compare(scenario, out_dir, figures, overwrite):
     from .study import resolve_scenario
 
     con = _console()
-    sc = resolve_scenario(scenario)
+    sc = _with_plant(resolve_scenario(scenario), plant)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     res = run(
@@ -443,9 +459,10 @@ def compare(scenario, out_dir, figures, overwrite):
     default=None,
     help="write only the frame at this time [s], as a PNG",
 )
+@_plant_option
 @click.option("--overwrite", is_flag=True, help="replace FILE if it exists already")
 @_guard
-def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, overwrite):
+def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, overwrite):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
     of which one controller is simulated.  .mp4 needs ffmpeg.
 
@@ -463,7 +480,7 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     anim.check_output(out_file, still=still_t is not None)  # before any simulation
     if out_file.exists() and not overwrite:  # (the command writes one file, never another's)
         raise OutputError(f"{out_file}: exists already; use --overwrite to replace it")
-    result, robot = _load_run(source, controller, trajectory, con)
+    result, robot = _load_run(source, controller, trajectory, con, plant)
     if still_t is not None:
         path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
     else:
@@ -472,15 +489,18 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     con.print(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
 
 
-def _load_run(source: str, controller: str | None, trajectory: str | None, con):
+def _load_run(
+    source: str, controller: str | None, trajectory: str | None, con, plant: str | None = None
+):
     """(Result, RobotParams or None) from a saved .npz or by simulating a scenario."""
     from .result import Result
 
     p = Path(source)
     if p.suffix == ".npz":
-        if controller is not None or trajectory is not None:
+        if controller is not None or trajectory is not None or plant is not None:
             raise ValueError(
-                "source: --controller and --trajectory only apply when SOURCE is a scenario"
+                "source: --controller, --trajectory and --plant only apply when SOURCE is a "
+                "scenario"
             )
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
@@ -488,7 +508,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     from .simulate import simulate
     from .study import resolve_scenario
 
-    sc = resolve_scenario(source)
+    sc = _with_plant(resolve_scenario(source), plant)
     _compile_notice(con, sc)
     label = controller or next(iter(sc.controllers))
     if label not in sc.controllers:
@@ -553,6 +573,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     help="seconds to wait for the Dask scheduler to answer and for a worker to join",
 )
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
+@_plant_option
 @_guard
 def sweep(
     scenario,
@@ -565,6 +586,7 @@ def sweep(
     scheduler,
     scheduler_timeout,
     figures,
+    plant,
 ):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table: runs.csv,
     summary.md, summary.json and figures in --out, streamed in chunks (--resume continues).
@@ -596,7 +618,7 @@ def sweep(
     )
     from .study import resolve_scenario
 
-    sc = resolve_scenario(scenario)
+    sc = _with_plant(resolve_scenario(scenario), plant)
     if sc.sweep is None:
         raise ValueError(f"{scenario}: sweep: the scenario has no [sweep.vary] table")
     plan = SweepPlan(

@@ -36,6 +36,7 @@ from .actuation import MotorParams, NoiseParams
 from .disturbance import Disturbance
 from .kinematic import KinematicGains
 from .metrics import METRIC_KEYS
+from .plant_mujoco import PlantParams, model_problems, plant_problems
 from .reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
 from .robot import RobotParams, Uncertainty
 from .simulate import Setup
@@ -253,6 +254,7 @@ class Scenario(BaseModel):
     control: ControlSettings = ControlSettings()
     motor: MotorParams | None = None
     noise: NoiseParams | None = None
+    plant: PlantParams = PlantParams()
     sweep: SweepSpec | None = None
     controllers: dict[Name, ControllerParams] = Field(min_length=1)
     trajectories: dict[Name, ReferenceParams] = {}
@@ -338,6 +340,7 @@ class Scenario(BaseModel):
                 state_bound=self.control.state_bound,
                 motor=self.motor,
                 noise=self.noise,
+                plant=self.plant,
             )
             for lab in labels
         ]
@@ -449,6 +452,9 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                 (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
             )
     out.extend(_name_problems(sc))
+    out.extend(plant_problems(sc.plant, sc.control.period))
+    if not out:
+        out.extend(model_problems(rb.perturbed(sc.uncertainty), sc.plant))
     if sc.sweep is not None:
         out.extend(_sweep_problems(sc))
     paths = [("reference", sc.reference)] + [

@@ -24,6 +24,7 @@ from .actuation import NO_MOTOR, MotorParams, NoiseParams
 from .controller import _control, _init_cstate
 from .disturbance import Disturbance, _pulses_at
 from .kinematic import KinematicGains
+from .plant_mujoco import PlantParams
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 from .robot import (
@@ -743,7 +744,8 @@ class Setup:
     (x [m], y [m], phi [rad], u [m/s], w [rad/s]), control ``period`` h [s], ``final_time``
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
-    diverged), optional ``motor`` and ``noise``.  Frozen: derive variants with
+    diverged), optional ``motor`` and ``noise``, the ``plant`` (the reduced model or
+    MuJoCo: :mod:`smctrack.plant_mujoco`).  Frozen: derive variants with
     ``dataclasses.replace``.
 
     Examples:
@@ -769,6 +771,7 @@ class Setup:
     state_bound: float = 1e4
     motor: MotorParams | None = None  # None: ideal torque source
     noise: NoiseParams | None = None  # None: exact measurements
+    plant: PlantParams = field(default_factory=PlantParams)  # kind "reduced" or "mujoco"
 
     @property
     def true_robot(self) -> RobotParams:
@@ -867,6 +870,14 @@ def simulate(
     ref = reference if reference is not None else setup.reference_samples(t)
     if ref.t.shape != t.shape:
         raise ValueError("reference: samples do not match the run's time grid")
+    # the kinematic-only baseline imposes V = V_d (an ideal bound, no plant dynamics): it
+    # runs the same whatever the plant
+    if setup.plant.kind == "mujoco" and setup.controller.kind != "kinematic":
+        if backend != "compiled" or channel_law is not None:
+            raise ValueError("plant: the mujoco plant runs with the built-in laws only")
+        from .plant_mujoco import simulate_mujoco
+
+        return simulate_mujoco(setup, ref)
     spec = CONTROLLERS[setup.controller.kind]
     out = np.empty((t.size, len(SIGNAL_COLUMNS)))  # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)

@@ -374,8 +374,12 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
         ref_shared = plan.base_reference  # the runs share the reference robot: build it once
     for label in sc0.controllers:
         setups = [sc.setups([label])[0] for sc in scenarios]
-        arrays = batch_arrays(setups, ref_shared)
-        metrics = rows_to_metrics(run_batch_arrays(arrays))
+        if sc0.plant.kind == "mujoco":  # no batch kernel: one engine run after another
+            from ..plant_mujoco import run_metrics
+
+            metrics = run_metrics(setups, ref_shared)
+        else:
+            metrics = rows_to_metrics(run_batch_arrays(batch_arrays(setups, ref_shared)))
         for i, values, m in zip(indices, drawn, metrics, strict=True):
             rows.append({"run": i, "controller": label, **values, **m})
     return rows

@@ -1,0 +1,517 @@
+"""A second plant: the robot as rigid bodies with wheel contacts in MuJoCo (``[plant]``).
+
+The MJCF is generated from the true plant's parameters (nominal robot x uncertainty factors):
+a chassis on a free joint (its frame at the axle midpoint, its centre of mass m_c with yaw
+inertia I_c at the tracked point P_c, d ahead), two wheel bodies (m_w; I_w about the axle, I_m
+about a diameter) at +-b on torque-driven hinges with a sphere of radius r as the collision geom
+(one contact point each: a cylinder's several contact points resist yaw like a skid), a caster
+sphere (frictionless by default: ``condim="1"`` with ``priority="1"``, so that it does not inherit
+the floor's friction) and a floor plane.  A slope tilts gravity (uphill along world +x), a
+payload is a point mass fixed to the chassis that the controller does not know of.
+
+The closed loop (:func:`simulate_mujoco`, what :func:`smctrack.simulate` runs for
+``[plant] kind = "mujoco"``) samples the engine's state at each control period, computes the
+torques with :class:`smctrack.TrackingController` and holds them over the engine's steps (ZOH);
+measurement noise, motors (current loop and currents) and disturbances apply as on the reduced
+plant, and the :class:`~smctrack.Result` has the same signals and metrics.  Before t0 the robot
+settles on the floor for ``settle`` seconds with zero torque.
+
+``mujoco`` is imported only when a model is built (the ``smctrack[mujoco]`` extra).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from numba import njit
+from pydantic import BaseModel, ConfigDict, Field
+
+from .robot import RobotParams
+
+if TYPE_CHECKING:
+    from .reference import ReferenceSamples
+    from .result import Result
+    from .simulate import Setup
+
+__all__ = [
+    "PlantParams",
+    "plant_problems",
+    "mjcf",
+    "build_model",
+    "open_loop",
+    "simulate_mujoco",
+    "run_metrics",
+    "MUJOCO_EXTRA",
+]
+
+_STRICT = ConfigDict(frozen=True, extra="forbid")
+#: what to install for this plant
+MUJOCO_EXTRA = "pip install 'smctrack[mujoco]'"
+#: a run stops as diverged when the chassis' up axis tilts beyond this angle [rad]
+TIP_ANGLE = math.radians(60.0)
+#: ... or when the axle rises more than this fraction of r above its height on the floor
+LIFT_FRACTION = 0.5
+
+
+class PlantParams(BaseModel):
+    """The ``[plant]`` table: which plant the closed loop drives, and the MuJoCo model's
+    contact, integration and environment settings (used with ``kind = "mujoco"`` only).
+
+    Examples:
+        >>> import smctrack as st
+        >>> st.PlantParams(kind="mujoco", friction=0.3).kind
+        'mujoco'
+    """
+
+    model_config = _STRICT
+    kind: Literal["reduced", "mujoco"] = Field("reduced", description="the plant")
+    timestep: float = Field(5e-4, gt=0, le=0.01, allow_inf_nan=False, description="engine step [s]")
+    integrator: Literal["Euler", "implicitfast", "implicit", "RK4"] = "implicitfast"
+    friction: float = Field(
+        1.0, gt=0, le=100, allow_inf_nan=False, description="wheel-floor sliding friction"
+    )
+    torsional_friction: float = Field(
+        0.0, ge=0, le=1, allow_inf_nan=False, description="[m]; > 0 adds it (condim 4)"
+    )
+    rolling_friction: float = Field(
+        0.0, ge=0, le=1, allow_inf_nan=False, description="[m]; > 0 adds it (condim 6)"
+    )
+    contact_timeconst: float = Field(
+        0.002, gt=0, le=1, allow_inf_nan=False, description="contact softness: solref[0] [s]"
+    )
+    contact_dampratio: float = Field(
+        1.0, gt=0, le=10, allow_inf_nan=False, description="contact damping ratio: solref[1]"
+    )
+    caster_radius: float = Field(0.05, gt=0, le=1, allow_inf_nan=False, description="[m]")
+    caster_height: float = Field(
+        0.05,
+        gt=0,
+        le=1,
+        allow_inf_nan=False,
+        description="height of the caster's centre above the floor, chassis level [m]",
+    )
+    caster_x: float = Field(
+        0.6, ge=-10, le=10, allow_inf_nan=False, description="caster ahead of the axle [m]"
+    )
+    caster_friction: float = Field(
+        0.0, ge=0, le=100, allow_inf_nan=False, description="0: frictionless caster"
+    )
+    payload_mass: float = Field(0.0, ge=0, le=1e4, allow_inf_nan=False, description="[kg]")
+    payload_x: float = Field(0.0, ge=-10, le=10, allow_inf_nan=False, description="[m]")
+    payload_y: float = Field(0.0, ge=-10, le=10, allow_inf_nan=False, description="[m]")
+    slope: float = Field(
+        0.0, ge=-0.5, le=0.5, allow_inf_nan=False, description="floor incline [rad], uphill +x"
+    )
+    settle: float = Field(
+        0.5, ge=0, le=10, allow_inf_nan=False, description="zero-torque settling before t0 [s]"
+    )
+
+    def substeps(self, period: float) -> int:
+        """Engine steps per control period (``ValueError`` unless the timestep divides it)."""
+        n = round(period / self.timestep)
+        if n < 1 or abs(n * self.timestep - period) > 1e-9 * period:
+            raise ValueError(
+                f"timestep: must divide control.period = {period:g} s into a whole number of "
+                f"engine steps, got {self.timestep:g} s ({period / self.timestep:.6g} steps)"
+            )
+        return n
+
+
+def plant_problems(plant: PlantParams, period: float) -> list[tuple[str, str]]:
+    """Conditions between ``[plant]`` and the control period (field path, message), for the
+    scenario's cross-field checks; none for the reduced plant."""
+    if plant.kind != "mujoco":
+        return []
+    out = []
+    try:
+        plant.substeps(period)
+    except ValueError as exc:
+        out.append(("plant.timestep", str(exc).removeprefix("timestep: ")))
+    if plant.caster_radius > plant.caster_height * (1 + 1e-9):
+        out.append(
+            (
+                "plant.caster_radius",
+                f"must be <= plant.caster_height = {plant.caster_height:g} m (a larger caster "
+                "reaches below the floor the wheels stand on and lifts the chassis off their "
+                f"level), got {plant.caster_radius:g}",
+            )
+        )
+    if plant.contact_timeconst < 2 * plant.timestep:
+        out.append(
+            (
+                "plant.contact_timeconst",
+                f"must be >= 2 x plant.timestep = {2 * plant.timestep:g} s (MuJoCo cannot "
+                f"resolve a stiffer contact), got {plant.contact_timeconst:g}",
+            )
+        )
+    return out
+
+
+def _f(x: float) -> str:
+    return repr(float(x))
+
+
+def mjcf(robot: RobotParams, plant: PlantParams) -> str:
+    """The MJCF text of the true plant ``robot`` (uncertainty already applied) in ``plant``'s
+    environment.  Frames: x ahead, y left, z up; the right wheel at y = -b."""
+    rb, p = robot, plant
+    g = 9.81
+    gx, gz = -g * math.sin(p.slope), -g * math.cos(p.slope)
+    condim = 6 if p.rolling_friction > 0 else 4 if p.torsional_friction > 0 else 3
+    fr = f"{_f(p.friction)} {_f(p.torsional_friction)} {_f(p.rolling_friction)}"
+    caster = (
+        'condim="1" priority="1"'
+        if p.caster_friction == 0
+        else f'condim="3" priority="1" friction="{_f(p.caster_friction)} 0 0"'
+    )
+    payload = (
+        f'<body name="payload" pos="{_f(p.payload_x)} {_f(p.payload_y)} 0">'
+        f'<inertial pos="0 0 0" mass="{_f(p.payload_mass)}" diaginertia="1e-6 1e-6 1e-6"/>'
+        "</body>"
+        if p.payload_mass > 0
+        else ""
+    )
+    wheels = "".join(
+        f"""
+      <body name="wheel_{side}" pos="0 {_f(sign * rb.b)} 0">
+        <joint name="hinge_{side}" type="hinge" axis="0 1 0"/>
+        <inertial pos="0 0 0" mass="{_f(rb.m_w)}"
+                  diaginertia="{_f(rb.I_m)} {_f(rb.I_w)} {_f(rb.I_m)}"/>
+        <geom name="wheel_{side}" type="sphere" size="{_f(rb.r)}" mass="0" condim="{condim}"
+              friction="{fr}" rgba="0.1 0.1 0.1 1"/>
+      </body>"""
+        for side, sign in (("r", -1.0), ("l", 1.0))
+    )
+    return f"""<mujoco model="smctrack">
+  <compiler angle="radian" inertiafromgeom="false"/>
+  <option timestep="{_f(p.timestep)}" integrator="{p.integrator}" gravity="{_f(gx)} 0 {_f(gz)}"/>
+  <default><geom solref="{_f(p.contact_timeconst)} {_f(p.contact_dampratio)}"/></default>
+  <worldbody>
+    <geom name="floor" type="plane" size="0 0 1" condim="{condim}" friction="{fr}"/>
+    <body name="chassis" pos="0 0 {_f(rb.r)}">
+      <freejoint name="root"/>
+      <inertial pos="{_f(rb.d)} 0 0" mass="{_f(rb.m_c)}"
+                diaginertia="{_f(rb.I_c)} {_f(rb.I_c)} {_f(rb.I_c)}"/>
+      <geom name="body" type="box" size="{_f(0.6 * rb.b)} {_f(0.6 * rb.b)} {_f(0.2 * rb.r)}"
+            pos="{_f(rb.d)} 0 0" mass="0" contype="0" conaffinity="0" rgba="0.3 0.5 0.8 1"/>
+      <geom name="caster" type="sphere" size="{_f(p.caster_radius)}"
+            pos="{_f(p.caster_x)} 0 {_f(p.caster_height - rb.r)}" mass="0" {caster}/>
+      {payload}{wheels}
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="tau_r" joint="hinge_r"/>
+    <motor name="tau_l" joint="hinge_l"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _mujoco():
+    try:
+        import mujoco
+    except ImportError:
+        raise ImportError(f"the mujoco plant needs the mujoco package: {MUJOCO_EXTRA}") from None
+    return mujoco
+
+
+def build_model(robot: RobotParams, plant: PlantParams):
+    """The compiled ``mujoco.MjModel`` of :func:`mjcf`; ``ValueError`` with MuJoCo's reason
+    when it rejects the model (``ImportError`` naming the extra without mujoco)."""
+    mujoco = _mujoco()
+    try:
+        return mujoco.MjModel.from_xml_string(mjcf(robot, plant))
+    except ValueError as exc:
+        reason = " ".join(str(exc).split())
+        raise ValueError(f"MuJoCo rejects the generated model: {reason}") from None
+
+
+def model_problems(robot: RobotParams, plant: PlantParams) -> list[tuple[str, str]]:
+    """(field, message) when mujoco is missing or rejects the generated model."""
+    if plant.kind != "mujoco":
+        return []
+    try:
+        build_model(robot, plant)
+    except ImportError as exc:
+        return [("plant.kind", str(exc))]
+    except ValueError as exc:
+        return [("robot", f"{exc} (check the true plant: [robot] x [uncertainty])")]
+    return []
+
+
+# --------------------------------------------------------------------------------------------
+# the engine's state in the reduced model's terms
+
+#: layout of _measure's output
+M_X, M_Y, M_PHI, M_U, M_W, M_SLIP_R, M_SLIP_L, M_UPZ, M_Z = range(9)
+
+
+@njit(cache=True, error_model="numpy")
+def _measure(qpos, qvel, d, b, r, out):
+    """Tracked point (x, y), yaw (in (-pi, pi]), u, w, wheel slips (rim speed - ground speed
+    [m/s], right then left), the chassis' up axis' z component and the axle height."""
+    qw, qx, qy, qz = qpos[3], qpos[4], qpos[5], qpos[6]
+    # the rotation matrix' x column (ahead) and z row (world z of the body axes)
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    phi = math.atan2(r10, r00)
+    c, s = math.cos(phi), math.sin(phi)
+    u = qvel[0] * c + qvel[1] * s
+    w = r20 * qvel[3] + r21 * qvel[4] + r22 * qvel[5]  # world z of the body angular velocity
+    out[M_X] = qpos[0] + d * r00
+    out[M_Y] = qpos[1] + d * r10
+    out[M_PHI] = phi
+    out[M_U] = u
+    out[M_W] = w
+    out[M_SLIP_R] = r * qvel[6] - (u + b * w)
+    out[M_SLIP_L] = r * qvel[7] - (u - b * w)
+    out[M_UPZ] = r22
+    out[M_Z] = qpos[2]
+    return phi
+
+
+def _set_start(data, x0, robot: RobotParams) -> None:
+    """Pose the chassis so that the tracked point is at (x, y) with heading phi; velocities
+    u, w and the wheel speeds that roll without slip."""
+    x, y, phi, u, w = x0
+    c, s = math.cos(phi), math.sin(phi)
+    data.qpos[0:3] = (x - robot.d * c, y - robot.d * s, data.qpos[2])
+    data.qpos[3:7] = (math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2))
+    data.qvel[:] = 0.0
+    data.qvel[0:2] = (u * c, u * s)
+    data.qvel[5] = w
+    data.qvel[6] = (u + robot.b * w) / robot.r
+    data.qvel[7] = (u - robot.b * w) / robot.r
+
+
+def settled(model, robot: RobotParams, plant: PlantParams, x0):
+    """A new ``MjData`` at the start state ``x0`` (x, y, phi, u, w of the tracked point), after
+    ``plant.settle`` seconds on the floor at rest with zero torque (pose and velocities are
+    then set again; the settled height and tilt stay)."""
+    mujoco = _mujoco()
+    data = mujoco.MjData(model)
+    _set_start(data, (x0[0], x0[1], x0[2], 0.0, 0.0), robot)
+    n = round(plant.settle / plant.timestep)
+    if n:
+        mujoco.mj_step(model, data, nstep=n)
+    z, quat = float(data.qpos[2]), data.qpos[3:7].copy()
+    # keep the settled height and tilt; pose and velocity as asked
+    tilt = np.empty(4)
+    yaw_q = np.array([math.cos(x0[2] / 2), 0.0, 0.0, -math.sin(x0[2] / 2)])
+    mujoco.mju_mulQuat(tilt, yaw_q, quat)  # remove the start yaw: tilt only (small)
+    _set_start(data, x0, robot)
+    data.qpos[2] = z
+    q = np.empty(4)
+    mujoco.mju_mulQuat(q, data.qpos[3:7].copy(), tilt)
+    data.qpos[3:7] = q
+    data.qpos[7:9] = 0.0
+    data.time = 0.0
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def open_loop(
+    robot: RobotParams, plant: PlantParams, state0, torques, t
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drive the engine open loop with wheel torques (len(t) - 1, 2) [N m] held over each
+    interval of ``t`` (whose steps the timestep must divide); returns the states (x, y, phi,
+    u, w) at ``t`` (phi unwrapped) and the wheel slips (len(t), 2) [m/s].  The counterpart of
+    :func:`smctrack.rk4_plant`."""
+    mujoco = _mujoco()
+    model = build_model(robot, plant)
+    t = np.asarray(t, dtype=float)
+    tau = np.asarray(torques, dtype=float)
+    data = settled(model, robot, plant, state0)
+    m = np.empty(9)
+    states, slips = np.empty((t.size, 5)), np.empty((t.size, 2))
+    phi_prev = float(state0[2])
+    for k in range(t.size):
+        yaw = _measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
+        phi_prev += math.remainder(yaw - phi_prev, 2 * math.pi)
+        states[k] = (m[M_X], m[M_Y], phi_prev, m[M_U], m[M_W])
+        slips[k] = (m[M_SLIP_R], m[M_SLIP_L])
+        if k + 1 < t.size:
+            data.ctrl[:] = tau[k]
+            mujoco.mj_step(model, data, nstep=plant.substeps(t[k + 1] - t[k]))
+    return states, slips
+
+
+# --------------------------------------------------------------------------------------------
+# the closed loop
+
+
+@njit(cache=True, error_model="numpy")
+def _current_step(i, v, omega_wheel, dt, motor):
+    """Motor current after dt under voltage v with the wheel speed held (exact for La i' =
+    v - Ra i - Kb N omega; actuation.py's motor model)."""
+    ra, la, kb, gear = motor[1], motor[2], motor[4], motor[5]
+    i_ss = (v - kb * gear * omega_wheel) / ra
+    return i_ss + (i - i_ss) * math.exp(-dt * ra / la)
+
+
+def _diverged_reason(m: np.ndarray, robot: RobotParams, bound: float, z0: float) -> str | None:
+    if not np.all(np.isfinite(m)):
+        return "the engine's state is not finite"
+    if max(abs(m[M_X]), abs(m[M_Y]), abs(m[M_U]), abs(m[M_W])) > bound:
+        return f"the state left control.state_bound = {bound:g}"
+    if m[M_UPZ] < math.cos(TIP_ANGLE):
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, m[M_UPZ]))))
+        return f"the robot tipped over (chassis tilted {tilt:.0f} deg)"
+    if m[M_Z] - z0 > LIFT_FRACTION * robot.r:
+        return f"the robot left the floor (axle {m[M_Z] - z0:.3g} m above its settled height)"
+    return None
+
+
+def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
+    """One closed loop of ``setup`` on the MuJoCo plant (``setup.plant``), reference samples
+    ``ref`` on the setup's grid; the same :class:`~smctrack.Result` as the reduced plant."""
+    from .actuation import NO_MOTOR
+    from .controller import TrackingController
+    from .result import COL, SIGNAL_COLUMNS, Result
+    from .robot import _wheel_speeds
+    from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
+    from .smc import CONTROLLERS, KINEMATIC
+
+    mujoco = _mujoco()
+    plant = setup.plant
+    spec = CONTROLLERS[setup.controller.kind]
+    if spec.code == KINEMATIC:
+        raise ValueError("controller: the kinematic-only baseline runs on the reduced plant")
+    true = setup.true_robot
+    truep = true.as_array()
+    tp = tuple(truep)
+    t = setup.grid()
+    h = setup.period
+    n_sub = plant.substeps(h)
+    dt = plant.timestep
+    model = build_model(true, plant)
+    data = settled(model, true, plant, setup.initial)
+    ctrl = TrackingController(
+        setup.controller, setup.kinematic, setup.robot, period=h, torque_limit=setup.torque_limit
+    )
+    bufs = ctrl.buffers()
+    sig = bufs.array[len(bufs.state) :]
+    tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
+    motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
+    motor_on = setup.motor is not None
+    mt = tuple(motor)
+    noise = np.zeros((t.size, 5)) if setup.noise is None else setup.noise.sample(t.size)
+    pulses, frame = setup.disturbance.as_array(), setup.disturbance.frame_code
+    disturbed = pulses.shape[0] > 0
+    ref_rows = np.ascontiguousarray(ref.data)
+    out = np.zeros((t.size, len(SIGNAL_COLUMNS)))
+    slip = np.zeros((t.size, 2))
+    m = np.empty(9)
+    meas = np.empty(5)
+    d = true.d
+    ir = il = 0.0
+    phi = float(setup.initial[2])
+    z0 = float(data.qpos[2])
+    chassis = model.body("chassis").id
+    xfrc = data.xfrc_applied[chassis]
+    qvel = data.qvel
+    reason = None
+    last = t.size - 1
+    c_x, c_tr, c_tl = COL["x"], COL["tau_r"], COL["tau_l"]
+    c_df, c_dt, c_ir = COL["dist_f"], COL["dist_t"], COL["i_r"]
+    for k in range(t.size):
+        yaw = _measure(data.qpos, qvel, d, true.b, true.r, m)
+        phi += math.remainder(yaw - phi, 2 * math.pi)
+        reason = _diverged_reason(m, true, setup.state_bound, z0) if k else None
+        if reason is not None:
+            last = k - 1
+            break
+        nz = noise[k]
+        meas[0] = m[M_X] + nz[0]
+        meas[1] = m[M_Y] + nz[1]
+        meas[2] = phi + nz[2]
+        meas[3] = m[M_U] + nz[3]
+        meas[4] = m[M_W] + nz[4]
+        s_, c_ = math.sin(meas[2]), math.cos(meas[2])
+        xdot = meas[3] * c_ - d * meas[4] * s_
+        ydot = meas[3] * s_ + d * meas[4] * c_
+        ctrl.step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
+        tr, tl = float(bufs.tau[0]), float(bufs.tau[1])
+        vr = vl = 0.0
+        if motor_on:
+            om_r, om_l = _wheel_speeds(meas[3], meas[4], tp)
+            vr = _motor_voltage(tr, ir, om_r, mt)
+            vl = _motor_voltage(tl, il, om_l, mt)
+            tr, tl = motor[5] * motor[3] * ir, motor[5] * motor[3] * il
+        d0, d1 = _disturbance_reduced(t[k], pulses, frame, tp) if disturbed else (0.0, 0.0)
+        row = out[k]
+        row[c_x : c_x + 3] = (m[M_X], m[M_Y], phi)
+        row[COL["u"]], row[COL["w"]] = m[M_U], m[M_W]
+        row[COL["e1"] : COL["tau_r"]] = sig[0:7]
+        row[COL["s1"] : COL["dist_f"]] = sig[7:12]
+        row[c_tr], row[c_tl] = tr, tl
+        row[c_df], row[c_dt] = d0, d1
+        row[COL["tau_r_cmd"]], row[COL["tau_l_cmd"]] = sig[12], sig[13]
+        row[c_ir : c_ir + 4] = (ir, il, vr, vl)
+        slip[k] = (m[M_SLIP_R], m[M_SLIP_L])
+        if k == t.size - 1:
+            break
+        if not (motor_on or disturbed):
+            data.ctrl[0], data.ctrl[1] = tr, tl
+            mujoco.mj_step(model, data, nstep=n_sub)
+            continue
+        for j in range(n_sub):  # the currents and the disturbance change within the period
+            ts = t[k] + j * dt
+            if disturbed:
+                f, tq = _disturbance_reduced(ts, pulses, frame, tp)
+                xfrc[0], xfrc[1], xfrc[5] = f * math.cos(phi), f * math.sin(phi), tq
+            if motor_on:
+                om_r, om_l = float(qvel[6]), float(qvel[7])  # the engine's wheel speeds
+                data.ctrl[0] = motor[5] * motor[3] * ir
+                data.ctrl[1] = motor[5] * motor[3] * il
+                ir = _current_step(ir, vr, om_r, dt, mt)
+                il = _current_step(il, vl, om_l, dt, mt)
+            else:
+                data.ctrl[0], data.ctrl[1] = tr, tl
+            mujoco.mj_step(model, data)
+    n_ok = last + 1
+    sat = _saturated_fraction(out, n_ok, tau_max, motor_on, motor[6])
+    sl = np.abs(slip[:n_ok])
+    meta = {
+        "saturated_fraction": float(sat),
+        "period": setup.period,
+        "substeps": n_sub,
+        "torque_limit": setup.torque_limit,
+        "true_d": true.d,
+        "motor": motor_on,
+        "noise": setup.noise is not None,
+        "plant": plant.model_dump(),
+        "slip_max": float(sl.max()),
+        "slip_rms": float(np.sqrt(np.mean(sl**2))),
+    }
+    if reason is not None:
+        meta["diverged_reason"] = reason
+    return Result(
+        t=t[:n_ok],
+        data=out[:n_ok],
+        ref=ref.data[:n_ok],
+        controller=spec.name,
+        label=setup.label or spec.name,
+        status="diverged" if reason is not None else "ok",
+        t_stop=float(t[last]) if reason is not None else None,
+        meta=meta,
+    )
+
+
+def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]:
+    """The metrics of :data:`~smctrack.METRIC_KEYS`, ``status`` and ``t_stop`` of each setup
+    run on the MuJoCo plant, as the sweep's batch rows give them (one engine run after the
+    other: the engine has no batch kernel)."""
+    from .metrics import METRIC_KEYS, compute_metrics
+    from .simulate import simulate
+
+    out = []
+    for s in setups:
+        m = compute_metrics(simulate(s, reference=reference))
+        out.append({**{k: m[k] for k in METRIC_KEYS}, "status": m["status"], "t_stop": m["t_stop"]})
+    return out
