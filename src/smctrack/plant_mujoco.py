@@ -513,5 +513,8 @@ def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]
     out = []
     for s in setups:
         m = compute_metrics(simulate(s, reference=reference))
-        out.append({**{k: m[k] for k in METRIC_KEYS}, "status": m["status"], "t_stop": m["t_stop"]})
+        row = {**{k: m[k] for k in METRIC_KEYS}, "status": m["status"]}
+        if m["status"] == "diverged":
+            row["t_stop"] = m["t_stop"]
+        out.append(row)
     return out

@@ -1,0 +1,236 @@
+"""The MuJoCo plant (smctrack.plant_mujoco): the engine's model against the reduced one, the
+closed loop behind simulate / compare / sweep, bad input."""
+
+import builtins
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import smctrack as st
+from smctrack import plant_mujoco as pm
+from smctrack.cli import main
+from smctrack.result import SIGNAL_COLUMNS
+
+mujoco = pytest.importorskip("mujoco")
+
+TRUE = st.RobotParams().perturbed(st.Uncertainty(m_c=1.2, m_w=1.3, I_c=1.1, I_w=1.2, I_m=1.4))
+MJ = st.PlantParams(kind="mujoco")
+
+
+def _reduced_map(phi, robot):
+    """S(phi): (u, w) -> the engine's generalized velocities (free joint, two hinges) of a level
+    chassis rolling without slip."""
+    S = np.zeros((8, 2))
+    S[0, 0], S[1, 0], S[5, 1] = math.cos(phi), math.sin(phi), 1.0
+    S[6] = (1 / robot.r, robot.b / robot.r)
+    S[7] = (1 / robot.r, -robot.b / robot.r)
+    return S
+
+
+@pytest.mark.parametrize("robot", [st.RobotParams(), TRUE], ids=["nominal", "perturbed"])
+def test_engine_mass_matrix_and_coriolis_are_the_reduced_models(robot):
+    model = pm.build_model(robot, MJ)
+    model.opt.gravity[:] = 0.0
+    data = mujoco.MjData(model)
+    phi, u, w = 0.7, 1.3, -0.8
+    pm._set_start(data, (0.0, 0.0, phi, u, w), robot)
+    mujoco.mj_forward(model, data)
+    M = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, M)
+    S = _reduced_map(phi, robot)
+    Mbar = S.T @ M @ S
+    np.testing.assert_allclose(np.diag(Mbar), [robot.mbar, robot.Ibar], rtol=5e-3)
+    assert abs(Mbar[0, 1]) < 1e-9 * robot.mbar
+    # Cbar V = S^T (M S' V + c(q, q')): S' V is the turning of the heading at fixed (u, w)
+    Sdot_V = np.zeros(8)
+    Sdot_V[0], Sdot_V[1] = -u * math.sin(phi) * w, u * math.cos(phi) * w
+    coriolis = S.T @ (M @ Sdot_V + data.qfrc_bias)
+    mcd = robot.m_c * robot.d
+    np.testing.assert_allclose(coriolis, [-mcd * w * w, mcd * w * u], rtol=5e-3, atol=1e-9)
+
+
+def _torques(t):
+    return np.c_[2 + 1.5 * np.sin(1.3 * t[:-1]), 1.5 + 1.5 * np.cos(0.9 * t[:-1])]
+
+
+def test_open_loop_agrees_with_the_reduced_model_at_high_friction():
+    t = np.arange(5001) * 1e-3
+    x0 = (0.0, 0.0, 0.3, 0.0, 0.0)
+    mj, slip = pm.open_loop(TRUE, MJ.model_copy(update={"friction": 1.5}), x0, _torques(t), t)
+    red = st.rk4_plant(x0, _torques(t), t, TRUE, substeps=2)
+    assert np.hypot(*(mj[:, :2] - red[:, :2]).T).max() < 0.01  # m
+    assert np.abs(mj[:, 2] - red[:, 2]).max() < 0.01  # rad
+    assert np.hypot(*red[-1, :2]) > 5.0  # it went somewhere
+    assert np.abs(slip).max() < 0.01  # m/s: rolls
+
+
+def test_wheels_slip_at_low_friction():
+    t = np.arange(3001) * 1e-3
+    x0 = (0.0, 0.0, 0.3, 0.0, 0.0)
+    tau = 4.0 * _torques(t)  # needs more traction than 0.1 x the weight gives
+    mj, slip = pm.open_loop(TRUE, MJ.model_copy(update={"friction": 0.1}), x0, tau, t)
+    red = st.rk4_plant(x0, tau, t, TRUE, substeps=2)
+    assert np.abs(slip).max() > 1.0
+    assert np.hypot(*(mj[-1, :2] - red[-1, :2])) > 0.5
+
+
+def _setup(label="ctc", final_time=4.0, **plant):
+    sc = st.builtin_scenario("realistic").with_changes(final_time=final_time)
+    s = sc.setups([label])[0]
+    return dataclasses.replace(s, plant=MJ.model_copy(update=plant))
+
+
+def test_closed_loop_gives_the_same_result_as_the_reduced_plant():
+    s = _setup()
+    mj = st.simulate(s)
+    red = st.simulate(dataclasses.replace(s, plant=st.PlantParams()))
+    assert mj.status == "ok" and mj.data.shape == (4001, len(SIGNAL_COLUMNS))
+    assert mj.meta["plant"]["kind"] == "mujoco" and mj.meta["slip_max"] < 0.5
+    np.testing.assert_array_equal(mj.t, red.t)
+    np.testing.assert_array_equal(mj.ref, red.ref)
+    assert np.abs(mj.pose - red.pose).max() < 0.01
+    m_mj, m_red = st.compute_metrics(mj), st.compute_metrics(red)
+    for k in ("rms_position_error", "final_position_error", "isv_r", "isv_l"):
+        assert m_mj[k] == pytest.approx(m_red[k], rel=0.1), k
+    # the motor's current loop ran: currents and voltages recorded
+    assert np.abs(mj["i_r"]).max() > 0 and np.abs(mj["v_r"]).max() > 0
+    # the disturbance pulses (9 s and 16 s) are outside this run: none recorded
+    assert not np.any(mj["dist_f"])
+
+
+def test_a_disturbance_pulse_pushes_the_engine_as_the_reduced_plant():
+    s = _setup(final_time=2.0)
+    s = dataclasses.replace(
+        s,
+        motor=None,
+        noise=None,
+        disturbance=st.Disturbance(
+            pulses=(st.Pulse(start=0.5, width=1.0, channel="w", amplitude=10.0),)
+        ),
+    )
+    mj, red = st.simulate(s), st.simulate(dataclasses.replace(s, plant=st.PlantParams()))
+    np.testing.assert_array_equal(mj["dist_t"], red["dist_t"])
+    assert np.abs(mj["tau_r"] - red["tau_r"]).max() < 0.1 * np.abs(red["tau_r"]).max()
+
+
+def test_paper_torques_tip_the_robot_over_and_the_run_says_why():
+    sc = st.builtin_scenario("paper").with_changes(final_time=2.0, plant={"kind": "mujoco"})
+    r = st.simulate(sc.setups(["ntsm"])[0])
+    assert r.status == "diverged" and r.t_stop is not None and r.t_stop < 1.0
+    assert "left the floor" in r.meta["diverged_reason"] or "tipped" in r.meta["diverged_reason"]
+
+
+def test_the_kinematic_baseline_runs_unchanged_on_either_plant():
+    s = _setup("kinematic", final_time=1.0)
+    a, b = st.simulate(s), st.simulate(dataclasses.replace(s, plant=st.PlantParams()))
+    np.testing.assert_array_equal(a.data, b.data)
+
+
+def test_current_step_is_exact_for_a_held_wheel_speed():
+    motor = st.MotorParams().as_array()
+    i, v, om, dt = 2.0, 12.0, 30.0, 5e-4
+    ra, la, kb, n = motor[1], motor[2], motor[4], motor[5]
+    fine = i
+    for _ in range(20000):  # the ODE La i' = v - Ra i - Kb N om, tiny Euler steps
+        fine += dt / 20000 * (v - ra * fine - kb * n * om) / la
+    assert pm._current_step(i, v, om, dt, tuple(motor)) == pytest.approx(fine, rel=1e-4)
+
+
+# ------------------------------------------------------------------------------------------
+# scenario and CLI
+
+
+@pytest.fixture
+def mj_file(tmp_path):
+    def write(**changes):
+        sc = st.builtin_scenario("realistic").with_changes(final_time=1.0)
+        data = sc.model_dump(mode="python", exclude_none=True)
+        data["controllers"] = {"ctc": data["controllers"]["ctc"]}
+        data["plant"] = {"kind": "mujoco", **changes}
+        import tomli_w
+
+        f = tmp_path / "mj.toml"
+        f.write_text(tomli_w.dumps(data))
+        return f
+
+    return write
+
+
+@pytest.mark.parametrize(
+    ("changes", "field", "says"),
+    [
+        ({"friction": 0.0}, "plant.friction", "(0, 100]"),
+        ({"friction": -0.5}, "plant.friction", "(0, 100]"),
+        ({"timestep": 3e-4}, "plant.timestep", "whole number of engine steps"),
+        ({"caster_radius": 0.08}, "plant.caster_radius", "<= plant.caster_height"),
+        ({"contact_timeconst": 5e-4}, "plant.contact_timeconst", ">= 2 x plant.timestep"),
+        ({"integrator": "rk5"}, "plant.integrator", "'RK4'"),
+    ],
+)
+def test_bad_plant_gives_one_error_line_and_writes_nothing(mj_file, tmp_path, changes, field, says):
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["simulate", str(mj_file(**changes)), "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "mj.toml: " in lines[0]
+    assert f"{field}: " in lines[0] and says in lines[0], lines[0]
+    assert not out.exists()
+
+
+def test_a_model_mujoco_rejects_is_one_error_line(tmp_path):
+    out = tmp_path / "out"
+    # I_w x 3 breaks the wheel's triangle inequality (I_w <= 2 I_m)
+    sc = st.builtin_scenario("realistic").with_changes(uncertainty={"I_w": 3.0}, final_time=1.0)
+    f = tmp_path / "rej.toml"
+    f.write_text(st.dump_scenario(sc))
+    res = CliRunner().invoke(main, ["simulate", str(f), "--plant", "mujoco", "--out", str(out)])
+    assert res.exit_code == 2
+    (line,) = res.output.strip().splitlines()
+    assert line.startswith("error: ") and "robot: MuJoCo rejects the generated model" in line
+    assert "A + B >= C" in line and not out.exists()
+
+
+def test_without_mujoco_the_plant_names_the_extra(monkeypatch, tmp_path):
+    real = builtins.__import__
+
+    def no_mujoco(name, *a, **kw):
+        if name == "mujoco" or name.startswith("mujoco."):
+            raise ImportError("no mujoco")
+        return real(name, *a, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", no_mujoco)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["simulate", "paper", "--plant", "mujoco", "--out", str(out)])
+    assert res.exit_code == 2
+    (line,) = res.output.strip().splitlines()
+    assert line.startswith("error: ") and "plant.kind: " in line and "smctrack[mujoco]" in line
+    assert not out.exists()
+
+
+def test_cli_simulate_with_plant_option(mj_file, tmp_path):
+    out = tmp_path / "out"
+    f = mj_file()
+    res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(out), "--no-figures"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["controllers"]["ctc"]["status"] == "ok"
+
+
+def test_sweep_runs_on_the_mujoco_plant():
+    sc = st.builtin_scenario("realistic").with_changes(
+        final_time=1.0,
+        plant={"kind": "mujoco"},
+        sweep={"runs": 2, "vary": {"plant.friction": {"dist": "uniform", "low": 0.5, "high": 1}}},
+    )
+    from smctrack.studies.sweep import SweepPlan, compute_chunk
+
+    plan = SweepPlan(st.dump_scenario(sc), 2, 0, 2)
+    rows = compute_chunk(plan, range(2))
+    ctc = [r for r in rows if r["controller"] == "ctc"]
+    assert len(ctc) == 2 and all(r["status"] == "ok" for r in ctc)
+    assert ctc[0]["plant.friction"] != ctc[1]["plant.friction"]
+    assert ctc[0]["rms_position_error"] != ctc[1]["rms_position_error"]
