@@ -22,7 +22,7 @@ settles on the floor for ``settle`` seconds with zero torque.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from numba import njit
@@ -477,7 +477,7 @@ def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
     n_ok = last + 1
     sat = _saturated_fraction(out, n_ok, tau_max, motor_on, motor[6])
     sl = np.abs(slip[:n_ok])
-    meta = {
+    meta: dict[str, Any] = {
         "saturated_fraction": float(sat),
         "period": setup.period,
         "substeps": n_sub,
