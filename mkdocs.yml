@@ -12,6 +12,7 @@ nav:
   - Home: index.md
   - Model and errata: model.md
   - Scenario file format: scenario-format.md
+  - MuJoCo plant: mujoco.md
   - Results: results.md
   - Outputs and safety: outputs.md
   - API reference:

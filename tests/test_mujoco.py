@@ -117,11 +117,28 @@ def test_a_disturbance_pulse_pushes_the_engine_as_the_reduced_plant():
     assert np.abs(mj["tau_r"] - red["tau_r"]).max() < 0.1 * np.abs(red["tau_r"]).max()
 
 
-def test_paper_torques_tip_the_robot_over_and_the_run_says_why():
+def test_paper_torques_spin_the_wheels_and_the_run_stops_saying_why():
+    # 849 N m at t = 0 on a wheel that carries ~190 N: the wheels lose traction and spin up
     sc = st.builtin_scenario("paper").with_changes(final_time=2.0, plant={"kind": "mujoco"})
     r = st.simulate(sc.setups(["ntsm"])[0])
-    assert r.status == "diverged" and r.t_stop is not None and r.t_stop < 1.0
-    assert "left the floor" in r.meta["diverged_reason"] or "tipped" in r.meta["diverged_reason"]
+    assert r.status == "diverged" and r.t_stop is not None and r.t_stop < 0.5
+    assert r.meta["diverged_reason"].startswith("a wheel spins at")
+    assert r.meta["slip_max"] > 1.0
+
+
+def test_a_robot_lifted_off_the_floor_stops_as_diverged():
+    robot = st.RobotParams()
+    model = pm.build_model(robot, MJ)
+    data = pm.settled(model, robot, MJ, (0.0, 0.0, 0.0, 0.0, 0.0))
+    m = np.empty(9)
+    z0 = float(data.qpos[2])
+    data.qpos[2] += 0.6 * robot.r
+    pm._measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
+    assert "left the floor" in pm._diverged_reason(m, data.qvel, robot, MJ, 1e4, z0)
+    data.qpos[2] = z0
+    data.qpos[3:7] = (math.cos(0.6), math.sin(0.6), 0.0, 0.0)  # rolled 69 deg
+    pm._measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
+    assert "tipped over" in pm._diverged_reason(m, data.qvel, robot, MJ, 1e4, z0)
 
 
 def test_the_kinematic_baseline_runs_unchanged_on_either_plant():

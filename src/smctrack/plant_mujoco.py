@@ -53,6 +53,11 @@ MUJOCO_EXTRA = "pip install 'smctrack[mujoco]'"
 TIP_ANGLE = math.radians(60.0)
 #: ... or when the axle rises more than this fraction of r above its height on the floor
 LIFT_FRACTION = 0.5
+#: ... or when a wheel turns more than this per engine step [rad]: a sphere spinning faster on a
+#: soft contact gains height it should not (measured: a wheel held at 100 rad/s hops 1-4 mm at
+#: a 0.5 ms step, at 400 rad/s 2-6 cm); a slipping wheel driven by a torque source (no motor
+#: back-EMF to limit its speed) reaches it within tens of milliseconds
+MAX_SPIN_PER_STEP = 0.05
 
 
 class PlantParams(BaseModel):
@@ -79,7 +84,7 @@ class PlantParams(BaseModel):
         0.0, ge=0, le=1, allow_inf_nan=False, description="[m]; > 0 adds it (condim 6)"
     )
     contact_timeconst: float = Field(
-        0.002, gt=0, le=1, allow_inf_nan=False, description="contact softness: solref[0] [s]"
+        0.005, gt=0, le=1, allow_inf_nan=False, description="contact softness: solref[0] [s]"
     )
     contact_dampratio: float = Field(
         1.0, gt=0, le=10, allow_inf_nan=False, description="contact damping ratio: solref[1]"
@@ -186,7 +191,8 @@ def mjcf(robot: RobotParams, plant: PlantParams) -> str:
     )
     return f"""<mujoco model="smctrack">
   <compiler angle="radian" inertiafromgeom="false"/>
-  <option timestep="{_f(p.timestep)}" integrator="{p.integrator}" gravity="{_f(gx)} 0 {_f(gz)}"/>
+  <option timestep="{_f(p.timestep)}" integrator="{p.integrator}" cone="elliptic"
+          gravity="{_f(gx)} 0 {_f(gz)}"/>
   <default><geom solref="{_f(p.contact_timeconst)} {_f(p.contact_dampratio)}"/></default>
   <worldbody>
     <geom name="floor" type="plane" size="0 0 1" condim="{condim}" friction="{fr}"/>
@@ -354,7 +360,11 @@ def _current_step(i, v, omega_wheel, dt, motor):
     return i_ss + (i - i_ss) * math.exp(-dt * ra / la)
 
 
-def _diverged_reason(m: np.ndarray, robot: RobotParams, bound: float, z0: float) -> str | None:
+def _diverged_reason(
+    m: np.ndarray, qvel, robot: RobotParams, plant: PlantParams, bound: float, z0: float
+) -> str | None:
+    """Why the run must stop (None: it goes on): a non-finite or unbounded state, the chassis
+    tipped over, the robot off the floor or a wheel spinning faster than the engine resolves."""
     if not np.all(np.isfinite(m)):
         return "the engine's state is not finite"
     if max(abs(m[M_X]), abs(m[M_Y]), abs(m[M_U]), abs(m[M_W])) > bound:
@@ -364,6 +374,13 @@ def _diverged_reason(m: np.ndarray, robot: RobotParams, bound: float, z0: float)
         return f"the robot tipped over (chassis tilted {tilt:.0f} deg)"
     if m[M_Z] - z0 > LIFT_FRACTION * robot.r:
         return f"the robot left the floor (axle {m[M_Z] - z0:.3g} m above its settled height)"
+    spin = max(abs(qvel[6]), abs(qvel[7]))
+    if spin * plant.timestep > MAX_SPIN_PER_STEP:
+        return (
+            f"a wheel spins at {spin:.0f} rad/s (slip {max(abs(m[M_SLIP_R]), abs(m[M_SLIP_L])):.3g}"
+            f" m/s): beyond {MAX_SPIN_PER_STEP:g} rad per engine step the contact is not "
+            "resolved (lower plant.timestep, or add a [motor] whose back-EMF bounds the speed)"
+        )
     return None
 
 
@@ -422,7 +439,7 @@ def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
     for k in range(t.size):
         yaw = _measure(data.qpos, qvel, d, true.b, true.r, m)
         phi += math.remainder(yaw - phi, 2 * math.pi)
-        reason = _diverged_reason(m, true, setup.state_bound, z0) if k else None
+        reason = _diverged_reason(m, qvel, true, plant, setup.state_bound, z0) if k else None
         if reason is not None:
             last = k - 1
             break

@@ -52,13 +52,14 @@ def _scenario_dir():
     return resources.files("smctrack") / "scenarios"
 
 
-BUILTIN_SCENARIOS = ("paper", "realistic", "library")
+BUILTIN_SCENARIOS = ("paper", "realistic", "library", "mujoco")
 
 
 def builtin_scenario(name: str) -> Scenario:
     """A scenario shipped with the package, by name: ``paper`` (the paper's study),
-    ``realistic`` (its task with motors, limits, noise and seven controllers) or ``library``
-    (the paper's controllers on every kind of path).  ``smctrack scenarios`` lists them and
+    ``realistic`` (its task with motors, limits, noise and seven controllers), ``library``
+    (the paper's controllers on every kind of path) or ``mujoco`` (the task on the MuJoCo
+    plant, :mod:`smctrack.plant_mujoco`).  ``smctrack scenarios`` lists them and
     ``smctrack show NAME`` prints the file.
 
     Examples:
