@@ -36,6 +36,10 @@ def _g(v) -> str:
     return "-" if v is None else f"{v:.4g}"
 
 
+def _mm(m: dict) -> str:
+    return f"{1e3 * m['rms_position_error']:.1f} / {1e3 * m['final_position_error']:.2f}"
+
+
 def open_loop() -> list[str]:
     robot = st.RobotParams()
     t = np.arange(5001) * 1e-3
@@ -101,8 +105,8 @@ def environment() -> list[str]:
     base = st.builtin_scenario("mujoco")
     labels = list(base.controllers)
     out = [
-        "RMS position error [m] (max wheel slip [m/s]) on the `mujoco` scenario's sinusoid; "
-        "reduced plant in the first row\n",
+        "RMS position error / final position error [mm] (max wheel slip [m/s]) on the "
+        "`mujoco` scenario's sinusoid; the reduced plant in the first row\n",
         "| plant | " + " | ".join(labels) + " |",
         "|---|" + "---|" * len(labels),
     ]
@@ -110,7 +114,7 @@ def environment() -> list[str]:
         st.compute_metrics(st.simulate(s))
         for s in base.with_changes(plant={"kind": "reduced"}).setups()
     ]
-    out.append("| reduced model | " + " | ".join(_g(m["rms_position_error"]) for m in red) + " |")
+    out.append("| reduced model | " + " | ".join(_mm(m) for m in red) + " |")
     for title, change in VARIANTS.items():
         sc = base.with_changes(plant=change)
         cells = []
@@ -120,7 +124,7 @@ def environment() -> list[str]:
             if r.status == "diverged":
                 cells.append(f"diverged at {r.t_stop:g} s ({r.meta['diverged_reason']})")
             else:
-                cells.append(f"{_g(m['rms_position_error'])} ({r.meta['slip_max']:.2g})")
+                cells.append(f"{_mm(m)} ({r.meta['slip_max']:.2g})")
         out.append(f"| {title} | " + " | ".join(cells) + " |")
     return out
 

@@ -28,11 +28,12 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
-from .robot import RobotParams
+from .result import COL, SIGNAL_COLUMNS, Result
+from .robot import RobotParams, _wheel_speeds
+from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
 
 if TYPE_CHECKING:
     from .reference import ReferenceSamples
-    from .result import Result
     from .simulate import Setup
 
 __all__ = [
@@ -384,14 +385,116 @@ def _diverged_reason(
     return None
 
 
+#: columns of result.SIGNAL_COLUMNS that _record writes
+_C_X, _C_E1, _C_TR, _C_S1, _C_DF, _C_TRC, _C_IR = (
+    COL[k] for k in ("x", "e1", "tau_r", "s1", "dist_f", "tau_r_cmd", "i_r")
+)
+
+
+@njit(cache=True, error_model="numpy")
+def _measured(qpos, qvel, nz, geo, phi_prev, m, meas):
+    """The engine's state at a sample in the reduced model's terms into ``m`` (see
+    :func:`_measure`), the measured (x, y, phi, u, w) with noise row ``nz`` into ``meas``;
+    returns (phi unwrapped from ``phi_prev``, measured x', y' of the tracked point, ok).
+    ``geo`` = (d, b, r, highest axle, lowest up-axis z, fastest wheel, state bound); ``ok`` is
+    False when a quantity is not finite or beyond one of these (:func:`_diverged_reason`
+    says which)."""
+    yaw = _measure(qpos, qvel, geo[0], geo[1], geo[2], m)
+    dphi = yaw - phi_prev
+    phi = phi_prev + (dphi - 2.0 * math.pi * math.floor(dphi / (2.0 * math.pi) + 0.5))
+    meas[0] = m[M_X] + nz[0]
+    meas[1] = m[M_Y] + nz[1]
+    meas[2] = phi + nz[2]
+    meas[3] = m[M_U] + nz[3]
+    meas[4] = m[M_W] + nz[4]
+    s, c = math.sin(meas[2]), math.cos(meas[2])
+    ok = (
+        (m[M_Z] <= geo[3])
+        & (m[M_UPZ] >= geo[4])
+        & (max(abs(qvel[6]), abs(qvel[7])) <= geo[5])
+        & (max(max(abs(m[M_X]), abs(m[M_Y])), max(abs(m[M_U]), abs(m[M_W]))) <= geo[6])
+    )
+    for v in m:
+        ok = ok & math.isfinite(v)
+    return phi, meas[3] * c - geo[0] * meas[4] * s, meas[3] * s + geo[0] * meas[4] * c, ok
+
+
+@njit(cache=True, error_model="numpy")
+def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, dt, row, sched):
+    """After the controller's step at sample time ``t``: the held inputs and this sample's row.
+
+    ``sig``: the step's signals (controller.STEP_SIGNALS), ``tau`` its torques; ``cur`` the
+    motor currents (i_r, i_l), advanced in place to the next sample.  Writes the row of
+    result.SIGNAL_COLUMNS and, per engine step j of the period, ``sched[j]`` = (torque right,
+    torque left, force x, force y, yaw torque) to apply: the held torques, or with a motor
+    N Kt i as the currents follow the held voltages (the engine's wheel speeds at t held over
+    the period), plus the disturbance at the step's start (reduced force along the heading)."""
+    tr, tl = tau[0], tau[1]
+    vr = vl = 0.0
+    ir, il = cur[0], cur[1]
+    if motor[0] != 0.0:
+        om_r, om_l = _wheel_speeds(meas[3], meas[4], truep)  # measured
+        vr = _motor_voltage(tr, ir, om_r, motor)
+        vl = _motor_voltage(tl, il, om_l, motor)
+        tr, tl = motor[5] * motor[3] * ir, motor[5] * motor[3] * il
+    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
+    row[_C_X] = m[M_X]
+    row[_C_X + 1] = m[M_Y]
+    row[_C_X + 2] = phi
+    row[_C_X + 3] = m[M_U]
+    row[_C_X + 4] = m[M_W]
+    for i in range(7):
+        row[_C_E1 + i] = sig[i]
+    for i in range(5):
+        row[_C_S1 + i] = sig[7 + i]
+    row[_C_TR] = tr
+    row[_C_TR + 1] = tl
+    row[_C_DF] = d0
+    row[_C_DF + 1] = d1
+    row[_C_TRC] = sig[12]
+    row[_C_TRC + 1] = sig[13]
+    row[_C_IR] = ir
+    row[_C_IR + 1] = il
+    row[_C_IR + 2] = vr
+    row[_C_IR + 3] = vl
+    c, s = math.cos(phi), math.sin(phi)
+    for j in range(sched.shape[0]):
+        if motor[0] != 0.0:
+            sched[j, 0] = motor[5] * motor[3] * ir
+            sched[j, 1] = motor[5] * motor[3] * il
+            ir = _current_step(ir, vr, qvel[6], dt, motor)
+            il = _current_step(il, vl, qvel[7], dt, motor)
+        else:
+            sched[j, 0] = tr
+            sched[j, 1] = tl
+        f, tq = _disturbance_reduced(t + j * dt, pulses, frame, truep)
+        sched[j, 2] = f * c
+        sched[j, 3] = f * s
+        sched[j, 4] = tq
+    cur[0] = ir
+    cur[1] = il
+
+
+@njit(cache=True, error_model="numpy")
+def _apply(sched, j, ctrl, xfrc):
+    """Engine step j's inputs (a row of :func:`_record`'s schedule) into MuJoCo's arrays."""
+    ctrl[0] = sched[j, 0]
+    ctrl[1] = sched[j, 1]
+    xfrc[0] = sched[j, 2]
+    xfrc[1] = sched[j, 3]
+    xfrc[5] = sched[j, 4]
+
+
 def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
     """One closed loop of ``setup`` on the MuJoCo plant (``setup.plant``), reference samples
-    ``ref`` on the setup's grid; the same :class:`~smctrack.Result` as the reduced plant."""
+    ``ref`` on the setup's grid; the same :class:`~smctrack.Result` as the reduced plant.
+
+    Per control period: the engine's state is measured (:func:`_measured`), the controller
+    steps (:meth:`TrackingController.step_into`), the inputs of the period are set
+    (:func:`_record`) and the engine makes its steps: one call for held torques, one per step
+    with a motor or a disturbance (the torque or the force changes within the period)."""
     from .actuation import NO_MOTOR
     from .controller import TrackingController
-    from .result import COL, SIGNAL_COLUMNS, Result
-    from .robot import _wheel_speeds
-    from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
     from .smc import CONTROLLERS, KINEMATIC
 
     mujoco = _mujoco()
@@ -400,99 +503,69 @@ def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
     if spec.code == KINEMATIC:
         raise ValueError("controller: the kinematic-only baseline runs on the reduced plant")
     true = setup.true_robot
-    truep = true.as_array()
-    tp = tuple(truep)
+    tp = true.as_array()
     t = setup.grid()
-    h = setup.period
-    n_sub = plant.substeps(h)
-    dt = plant.timestep
+    n_sub = plant.substeps(setup.period)
     model = build_model(true, plant)
     data = settled(model, true, plant, setup.initial)
     ctrl = TrackingController(
-        setup.controller, setup.kinematic, setup.robot, period=h, torque_limit=setup.torque_limit
+        setup.controller,
+        setup.kinematic,
+        setup.robot,
+        period=setup.period,
+        torque_limit=setup.torque_limit,
     )
     bufs = ctrl.buffers()
     sig = bufs.array[len(bufs.state) :]
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
-    motor_on = setup.motor is not None
-    mt = tuple(motor)
     noise = np.zeros((t.size, 5)) if setup.noise is None else setup.noise.sample(t.size)
     pulses, frame = setup.disturbance.as_array(), setup.disturbance.frame_code
-    disturbed = pulses.shape[0] > 0
+    held = setup.motor is None and pulses.shape[0] == 0  # constant inputs over a period
     ref_rows = np.ascontiguousarray(ref.data)
     out = np.zeros((t.size, len(SIGNAL_COLUMNS)))
     slip = np.zeros((t.size, 2))
-    m = np.empty(9)
-    meas = np.empty(5)
-    d = true.d
-    ir = il = 0.0
+    m, meas, cur = np.empty(9), np.empty(5), np.zeros(2)
+    sched = np.zeros((n_sub, 5))
     phi = float(setup.initial[2])
     z0 = float(data.qpos[2])
-    chassis = model.body("chassis").id
-    xfrc = data.xfrc_applied[chassis]
-    qvel = data.qvel
+    bound = setup.state_bound
+    geo = np.array(
+        [
+            *(true.d, true.b, true.r),
+            z0 + LIFT_FRACTION * true.r,
+            math.cos(TIP_ANGLE),
+            MAX_SPIN_PER_STEP / plant.timestep,
+            bound,
+        ]
+    )
+    xfrc = data.xfrc_applied[model.body("chassis").id]
+    qpos, qvel, dctrl = data.qpos, data.qvel, data.ctrl
+    step_into, mj_step = ctrl.step_into, mujoco.mj_step
     reason = None
     last = t.size - 1
-    c_x, c_tr, c_tl = COL["x"], COL["tau_r"], COL["tau_l"]
-    c_df, c_dt, c_ir = COL["dist_f"], COL["dist_t"], COL["i_r"]
     for k in range(t.size):
-        yaw = _measure(data.qpos, qvel, d, true.b, true.r, m)
-        phi += math.remainder(yaw - phi, 2 * math.pi)
-        reason = _diverged_reason(m, qvel, true, plant, setup.state_bound, z0) if k else None
-        if reason is not None:
-            last = k - 1
-            break
-        nz = noise[k]
-        meas[0] = m[M_X] + nz[0]
-        meas[1] = m[M_Y] + nz[1]
-        meas[2] = phi + nz[2]
-        meas[3] = m[M_U] + nz[3]
-        meas[4] = m[M_W] + nz[4]
-        s_, c_ = math.sin(meas[2]), math.cos(meas[2])
-        xdot = meas[3] * c_ - d * meas[4] * s_
-        ydot = meas[3] * s_ + d * meas[4] * c_
-        ctrl.step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
-        tr, tl = float(bufs.tau[0]), float(bufs.tau[1])
-        vr = vl = 0.0
-        if motor_on:
-            om_r, om_l = _wheel_speeds(meas[3], meas[4], tp)
-            vr = _motor_voltage(tr, ir, om_r, mt)
-            vl = _motor_voltage(tl, il, om_l, mt)
-            tr, tl = motor[5] * motor[3] * ir, motor[5] * motor[3] * il
-        d0, d1 = _disturbance_reduced(t[k], pulses, frame, tp) if disturbed else (0.0, 0.0)
-        row = out[k]
-        row[c_x : c_x + 3] = (m[M_X], m[M_Y], phi)
-        row[COL["u"]], row[COL["w"]] = m[M_U], m[M_W]
-        row[COL["e1"] : COL["tau_r"]] = sig[0:7]
-        row[COL["s1"] : COL["dist_f"]] = sig[7:12]
-        row[c_tr], row[c_tl] = tr, tl
-        row[c_df], row[c_dt] = d0, d1
-        row[COL["tau_r_cmd"]], row[COL["tau_l_cmd"]] = sig[12], sig[13]
-        row[c_ir : c_ir + 4] = (ir, il, vr, vl)
-        slip[k] = (m[M_SLIP_R], m[M_SLIP_L])
+        phi, xdot, ydot, ok = _measured(qpos, qvel, noise[k], geo, phi, m, meas)
+        if k and not ok:
+            reason = _diverged_reason(m, qvel, true, plant, bound, z0)
+            if reason is not None:
+                last = k - 1
+                break
+        step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
+        _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
+                plant.timestep, out[k], sched)  # fmt: skip
+        slip[k, 0], slip[k, 1] = m[M_SLIP_R], m[M_SLIP_L]
         if k == t.size - 1:
             break
-        if not (motor_on or disturbed):
-            data.ctrl[0], data.ctrl[1] = tr, tl
-            mujoco.mj_step(model, data, nstep=n_sub)
+        if held:
+            dctrl[:] = sched[0, :2]
+            mj_step(model, data, nstep=n_sub)
             continue
-        for j in range(n_sub):  # the currents and the disturbance change within the period
-            ts = t[k] + j * dt
-            if disturbed:
-                f, tq = _disturbance_reduced(ts, pulses, frame, tp)
-                xfrc[0], xfrc[1], xfrc[5] = f * math.cos(phi), f * math.sin(phi), tq
-            if motor_on:
-                om_r, om_l = float(qvel[6]), float(qvel[7])  # the engine's wheel speeds
-                data.ctrl[0] = motor[5] * motor[3] * ir
-                data.ctrl[1] = motor[5] * motor[3] * il
-                ir = _current_step(ir, vr, om_r, dt, mt)
-                il = _current_step(il, vl, om_l, dt, mt)
-            else:
-                data.ctrl[0], data.ctrl[1] = tr, tl
-            mujoco.mj_step(model, data)
+        for j in range(n_sub):
+            _apply(sched, j, dctrl, xfrc)
+            mj_step(model, data)
     n_ok = last + 1
-    sat = _saturated_fraction(out, n_ok, tau_max, motor_on, motor[6])
+    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
     sl = np.abs(slip[:n_ok])
     meta: dict[str, Any] = {
         "saturated_fraction": float(sat),
@@ -500,7 +573,7 @@ def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
         "substeps": n_sub,
         "torque_limit": setup.torque_limit,
         "true_d": true.d,
-        "motor": motor_on,
+        "motor": setup.motor is not None,
         "noise": setup.noise is not None,
         "plant": plant.model_dump(),
         "slip_max": float(sl.max()),
