@@ -251,3 +251,25 @@ def test_sweep_runs_on_the_mujoco_plant():
     assert len(ctc) == 2 and all(r["status"] == "ok" for r in ctc)
     assert ctc[0]["plant.friction"] != ctc[1]["plant.friction"]
     assert ctc[0]["rms_position_error"] != ctc[1]["rms_position_error"]
+
+
+def test_compare_and_animate_take_the_plant_option(tmp_path):
+    sc = st.builtin_scenario("mujoco").with_changes(
+        final_time=1.0, compare={"trajectories": ["reference", "circle"]}
+    )
+    f = tmp_path / "mj.toml"
+    f.write_text(st.dump_scenario(sc))
+    out = tmp_path / "cmp"
+    res = CliRunner().invoke(main, ["compare", str(f), "--out", str(out), "--no-figures"])
+    assert res.exit_code == 0, res.output
+    doc = json.loads((out / "compare.json").read_text())
+    assert set(doc["trajectories"]) == {"reference", "circle"}
+    assert '"status": "diverged"' not in json.dumps(doc)
+    png = tmp_path / "still.png"
+    res = CliRunner().invoke(
+        main,
+        ["animate", str(f), "--plant", "mujoco", "--controller", "sta", "--out", str(png)]
+        + ["--still", "0.5", "--dpi", "30"],
+    )
+    assert res.exit_code == 0, res.output
+    assert png.stat().st_size > 0
