@@ -21,7 +21,7 @@ from .controller import TrackingController
 from .disturbance import Disturbance, Pulse
 from .kinematic import KinematicGains, kinematic_law
 from .metrics import METRIC_KEYS, compute_metrics
-from .plant_mujoco import PlantParams
+from .plant import PlantParams
 from .reference import (
     TRAJECTORIES,
     Circle,

@@ -36,7 +36,8 @@ from .actuation import MotorParams, NoiseParams
 from .disturbance import Disturbance
 from .kinematic import KinematicGains
 from .metrics import METRIC_KEYS
-from .plant_mujoco import PlantParams, model_problems, plant_problems
+from .plant import PlantParams, plant_problems
+from .plant_mujoco import model_problems
 from .reference import TRAJECTORIES, Circle, CsvPath, FigureEight, Line, Sinusoid, Waypoints
 from .robot import RobotParams, Uncertainty
 from .simulate import Setup

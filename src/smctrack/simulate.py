@@ -16,7 +16,6 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numba import njit, prange
@@ -25,6 +24,7 @@ from .actuation import NO_MOTOR, MotorParams, NoiseParams
 from .controller import _control, _init_cstate
 from .disturbance import Disturbance, _pulses_at
 from .kinematic import KinematicGains
+from .plant import PlantParams
 from .reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .result import COL, SIGNAL_COLUMNS, STATUS, Result
 from .robot import (
@@ -45,9 +45,6 @@ from .robot import (
 from .shapes import check_array, float_vector
 from .smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
 from .vmath import vsincos
-
-if TYPE_CHECKING:
-    from .plant_mujoco import PlantParams
 
 N_SIGNALS = len(SIGNAL_COLUMNS)
 _TR_CMD, _TL_CMD, _V_R, _V_L = COL["tau_r_cmd"], COL["tau_l_cmd"], COL["v_r"], COL["v_l"]
@@ -737,12 +734,6 @@ def rk4_plant(
     return _rk4_plant_run(x0, tau, t, int(substeps), truep, pulses, dist.frame_code)
 
 
-def _plant_params() -> PlantParams:
-    from .plant_mujoco import PlantParams  # (it imports this module)
-
-    return PlantParams()
-
-
 @dataclass(frozen=True)
 class Setup:
     """Everything one closed-loop run needs (what a scenario builds for each controller).
@@ -780,7 +771,7 @@ class Setup:
     state_bound: float = 1e4
     motor: MotorParams | None = None  # None: ideal torque source
     noise: NoiseParams | None = None  # None: exact measurements
-    plant: PlantParams = field(default_factory=_plant_params)  # kind "reduced" or "mujoco"
+    plant: PlantParams = field(default_factory=PlantParams)  # kind "reduced" or "mujoco"
 
     @property
     def true_robot(self) -> RobotParams:
