@@ -273,3 +273,18 @@ def test_compare_and_animate_take_the_plant_option(tmp_path):
     )
     assert res.exit_code == 0, res.output
     assert png.stat().st_size > 0
+
+
+def test_simulate_warns_with_the_engines_reason_for_a_stop(tmp_path):
+    sc = st.builtin_scenario("paper").with_changes(final_time=0.2, name="spin")
+    f = tmp_path / "spin.toml"
+    f.write_text(st.dump_scenario(sc))
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        main, ["simulate", str(f), "--plant", "mujoco", "--out", str(out), "--no-figures"]
+    )
+    assert res.exit_code == 0, res.output
+    warn = [ln for ln in res.output.splitlines() if ln.startswith("warning: ntsm: diverged")]
+    assert len(warn) == 1 and "a wheel spins at" in warn[0], res.output
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["controllers"]["ntsm"]["status"] == "diverged"

@@ -90,14 +90,21 @@ def _with_source(message: str, source: str | None) -> str:
     return message
 
 
-def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
-    """One warning per run that did not simply finish: diverged (when) or hit the torque limit."""
+def _run_notes(
+    metrics: dict, scenario, diverged_suffix: str = "", results: dict | None = None
+) -> list[str]:
+    """One warning per run that did not simply finish: diverged (when, and why where the plant
+    says: ``meta["diverged_reason"]`` of its result) or hit the torque limit."""
     notes = []
     for label, m in metrics.items():
         if m["status"] == "diverged":
+            why = (results or {}).get(label)
+            why = why.meta.get("diverged_reason") if why is not None else None
+            why = why or (
+                f"state non-finite or beyond control.state_bound = {scenario.control.state_bound:g}"
+            )
             notes.append(
-                f"{label}: diverged at t = {m['t_stop']:g} s (state non-finite or beyond "
-                f"control.state_bound = {scenario.control.state_bound:g}); its metrics "
+                f"{label}: diverged at t = {m['t_stop']:g} s ({why}); its metrics "
                 f"are null{diverged_suffix}"
             )
         elif m["status"] == "saturated":
@@ -310,7 +317,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
             out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
     doc = metrics_document(sc, results)
     click.echo(metrics_table_markdown(doc["controllers"]))
-    for note in _run_notes(doc["controllers"], sc):
+    for note in _run_notes(doc["controllers"], sc, results=results):
         click.echo(f"warning: {note}", err=True)
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 
