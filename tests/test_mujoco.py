@@ -5,6 +5,9 @@ import builtins
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -265,14 +268,32 @@ def test_compare_and_animate_take_the_plant_option(tmp_path):
     doc = json.loads((out / "compare.json").read_text())
     assert set(doc["trajectories"]) == {"reference", "circle"}
     assert '"status": "diverged"' not in json.dumps(doc)
-    png = tmp_path / "still.png"
+    png = tmp_path / "still.png"  # [plant] kind = "mujoco", no --plant: the 2-D drawing
     res = CliRunner().invoke(
         main,
-        ["animate", str(f), "--plant", "mujoco", "--controller", "sta", "--out", str(png)]
-        + ["--still", "0.5", "--dpi", "30"],
+        ["animate", str(f), "--controller", "sta", "--out", str(png), "--still", "0.5"]
+        + ["--dpi", "30"],
     )
     assert res.exit_code == 0, res.output
     assert png.stat().st_size > 0
+
+
+def test_animate_with_plant_mujoco_renders_the_engines_view(tmp_path):
+    sc = st.builtin_scenario("mujoco").with_changes(final_time=1.0)
+    f = tmp_path / "mj.toml"
+    f.write_text(st.dump_scenario(sc))
+    gif = tmp_path / "engine.gif"
+    cmd = [sys.executable, "-m", "smctrack.cli", "animate", str(f), "--plant", "mujoco"]
+    cmd += ["--controller", "ctc", "--frames", "4", "--dpi", "20", "--out", str(gif)]
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    if res.returncode == 2 and "needs an OpenGL context" in res.stderr:
+        pytest.skip("no headless OpenGL (EGL) here")
+    assert res.returncode == 0, res.stderr
+    from PIL import Image
+
+    with Image.open(gif) as im:
+        assert im.n_frames == 4 and im.size == (128, 96)
 
 
 def test_simulate_warns_with_the_engines_reason_for_a_stop(tmp_path):

@@ -471,13 +471,15 @@ def compare(scenario, out_dir, figures, plant, overwrite):
 @_guard
 def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, overwrite):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
-    of which one controller is simulated.  .mp4 needs ffmpeg.
+    of which one controller is simulated.  .mp4 needs ffmpeg.  --plant mujoco renders the
+    engine's own view (headless OpenGL: MUJOCO_GL=egl or osmesa).
 
     \b
     Examples:
       smctrack animate paper --out tntsm.gif --controller tntsm
       smctrack animate realistic --out eight.mp4 --trajectory eight --fps 30
       smctrack animate out/paper/signals_ntsm.npz --out ntsm.png --still 10
+      smctrack animate mujoco --plant mujoco --out engine.gif   # MuJoCo renders the run
     """
     from . import animate as anim
     from .outdir import OutputError
@@ -487,6 +489,10 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     anim.check_output(out_file, still=still_t is not None)  # before any simulation
     if out_file.exists() and not overwrite:  # (the command writes one file, never another's)
         raise OutputError(f"{out_file}: exists already; use --overwrite to replace it")
+    if plant == "mujoco":  # the engine's own view
+        _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con)
+        con.print(f"wrote {out_file} in {time.perf_counter() - t0:.1f} s")
+        return
     result, robot = _load_run(source, controller, trajectory, con, plant)
     if still_t is not None:
         path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
@@ -494,6 +500,51 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
         con.print(f"[dim]drawing {frames} frames[/dim]")
         path = anim.animate(result, out_file, frames=frames, fps=fps, dpi=dpi, robot=robot)
     con.print(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
+
+
+def _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con):
+    """``animate --plant mujoco``: MuJoCo renders the run (a camera following the robot)."""
+    import io
+    import os
+    import shutil
+
+    import numpy as np
+
+    from . import animate as anim
+    from .io import atomic_write_bytes
+
+    if "mujoco" not in sys.modules:  # headless rendering unless the user chose a backend
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from .plant_mujoco import render
+
+    if Path(source).suffix == ".npz":
+        raise ValueError("source: --plant mujoco renders a scenario's run, not a saved result")
+    setup, _ = _load_setup(source, controller, trajectory, con, "mujoco")
+    n = setup.grid().size
+    if still_t is not None:
+        t = setup.grid()
+        if not (t[0] <= still_t <= t[-1]):
+            raise ValueError(f"still: the time must be in [{t[0]:g}, {t[-1]:g}] s, got {still_t:g}")
+        idx = np.array([int(np.argmin(np.abs(t - still_t)))])
+    else:
+        idx = np.unique(np.round(np.linspace(0, n - 1, frames)).astype(int))
+    scale = dpi / 100.0
+    con.print(f"[dim]simulating and rendering {idx.size} frames[/dim]")
+    try:
+        _, images = render(setup, idx, width=int(640 * scale), height=int(480 * scale))
+    except RuntimeError as exc:
+        raise ValueError(f"plant: {exc}") from None
+    if still_t is not None:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(images[0]).save(buf, format="PNG")
+        atomic_write_bytes(out_file, buf.getvalue())
+    elif out_file.suffix.lower() == ".gif":
+        atomic_write_bytes(out_file, anim._gif(images, fps))
+    else:
+        rgba = [np.dstack([im, np.full(im.shape[:2], 255, np.uint8)]) for im in images]
+        atomic_write_bytes(out_file, anim._mp4(rgba, fps, shutil.which("ffmpeg") or "ffmpeg"))
 
 
 def _load_run(
@@ -513,6 +564,14 @@ def _load_run(
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
     from .simulate import simulate
+
+    setup, robot = _load_setup(source, controller, trajectory, con, plant)
+    return simulate(setup), robot
+
+
+def _load_setup(source: str, controller: str | None, trajectory: str | None, con, plant):
+    """(Setup, nominal RobotParams) of one controller of the scenario ``source``, on
+    ``trajectory`` when given."""
     from .study import resolve_scenario
 
     sc = _with_plant(resolve_scenario(source), plant)
@@ -540,7 +599,7 @@ def _load_run(
             initial=start_state(sc, curve, compare_plan(sc).initial, setup.t0),
         )
     con.print(f"[dim]simulating {label} (h = {setup.period:g} s)[/dim]")
-    return simulate(setup), sc.robot
+    return setup, sc.robot
 
 
 @main.command(short_help="Monte-Carlo sweep over a scenario's [sweep.vary] table.")

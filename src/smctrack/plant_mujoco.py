@@ -44,6 +44,7 @@ __all__ = [
     "open_loop",
     "simulate_mujoco",
     "run_metrics",
+    "render",
     "MUJOCO_EXTRA",
 ]
 
@@ -100,8 +101,15 @@ def mjcf(robot: RobotParams, plant: PlantParams) -> str:
   <option timestep="{_f(p.timestep)}" integrator="{p.integrator}" cone="elliptic"
           gravity="{_f(gx)} 0 {_f(gz)}"/>
   <default><geom solref="{_f(p.contact_timeconst)} {_f(p.contact_dampratio)}"/></default>
+  <visual><headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.6 0.65" rgb2="0.75 0.8 0.85"
+             width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="2 2" texuniform="true"/>
+  </asset>
   <worldbody>
-    <geom name="floor" type="plane" size="0 0 1" condim="{condim}" friction="{fr}"/>
+    <geom name="floor" type="plane" size="0 0 0.5" condim="{condim}" friction="{fr}"
+          material="grid"/>
     <body name="chassis" pos="0 0 {_f(rb.r)}">
       <freejoint name="root"/>
       <inertial pos="{_f(rb.d)} 0 0" mass="{_f(rb.m_c)}"
@@ -109,7 +117,8 @@ def mjcf(robot: RobotParams, plant: PlantParams) -> str:
       <geom name="body" type="box" size="{_f(0.6 * rb.b)} {_f(0.6 * rb.b)} {_f(0.2 * rb.r)}"
             pos="{_f(rb.d)} 0 0" mass="0" contype="0" conaffinity="0" rgba="0.3 0.5 0.8 1"/>
       <geom name="caster" type="sphere" size="{_f(p.caster_radius)}"
-            pos="{_f(p.caster_x)} 0 {_f(p.caster_height - rb.r)}" mass="0" {caster}/>
+            pos="{_f(p.caster_x)} 0 {_f(p.caster_height - rb.r)}" mass="0" {caster}
+            rgba="0.8 0.3 0.2 1"/>
       {payload}{wheels}
     </body>
   </worldbody>
@@ -390,14 +399,18 @@ def _apply(sched, j, ctrl, xfrc):
     xfrc[5] = sched[j, 4]
 
 
-def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
+def simulate_mujoco(
+    setup: Setup, ref: ReferenceSamples, capture: dict[int, np.ndarray | None] | None = None
+) -> Result:
     """One closed loop of ``setup`` on the MuJoCo plant (``setup.plant``), reference samples
     ``ref`` on the setup's grid; the same :class:`~smctrack.Result` as the reduced plant.
 
     Per control period: the engine's state is measured (:func:`_measured`), the controller
     steps (:meth:`TrackingController.step_into`), the inputs of the period are set
     (:func:`_record`) and the engine makes its steps: one call for held torques, one per step
-    with a motor or a disturbance (the torque or the force changes within the period)."""
+    with a motor or a disturbance (the torque or the force changes within the period).
+    ``capture``: sample indices whose engine positions (``qpos``) are copied into it (for
+    :func:`render`)."""
     from .actuation import NO_MOTOR
     from .controller import TrackingController
     from .smc import CONTROLLERS, KINEMATIC
@@ -456,6 +469,8 @@ def simulate_mujoco(setup: Setup, ref: ReferenceSamples) -> Result:
             if reason is not None:
                 last = k - 1
                 break
+        if capture and k in capture:
+            capture[k] = qpos.copy()
         step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
         _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
                 plant.timestep, out[k], sched)  # fmt: skip
@@ -513,3 +528,43 @@ def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]
             row["t_stop"] = m["t_stop"]
         out.append(row)
     return out
+
+
+def render(
+    setup: Setup, frames: np.ndarray, width: int = 640, height: int = 480
+) -> tuple[Result, list[np.ndarray]]:
+    """Run ``setup`` on the MuJoCo plant and render the engine's own view (a camera following
+    the chassis) at the sample indices ``frames``: (the result, RGB frames (height, width, 3)
+    of the samples the run reached).  Needs an OpenGL context: headless, ``MUJOCO_GL=egl`` (or
+    ``osmesa``) set before mujoco is first imported; ``RuntimeError`` naming it otherwise."""
+    mujoco = _mujoco()
+    capture: dict[int, np.ndarray | None] = {int(k): None for k in frames}
+    result = simulate_mujoco(setup, setup.reference_samples(), capture=capture)
+    model = build_model(setup.true_robot, setup.plant)
+    model.vis.global_.offwidth = max(width, int(model.vis.global_.offwidth))
+    model.vis.global_.offheight = max(height, int(model.vis.global_.offheight))
+    data = mujoco.MjData(model)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as exc:  # noqa: BLE001 - any GL failure: no context
+        raise RuntimeError(
+            "the engine's view needs an OpenGL context: set MUJOCO_GL=egl (or osmesa) "
+            f"for a headless one ({' '.join(str(exc).split())[:160]})"
+        ) from None
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = model.body("chassis").id
+    cam.distance, cam.elevation, cam.azimuth = 6.0, -35.0, 120.0
+    images = []
+    try:
+        for k in sorted(capture):
+            q = capture[k]
+            if q is None:  # after the run stopped
+                continue
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=cam)
+            images.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return result, images
