@@ -21,7 +21,7 @@ import smctrack
 from smctrack import ScenarioError, load_scenario, loads_scenario
 from smctrack.cli import main
 from smctrack.reference import read_path_csv
-from smctrack.result import MAX_RESULT_SAMPLES, Result, ResultFileError
+from smctrack.result import MAX_RESULT_SAMPLES, SIGNAL_COLUMNS, Result, ResultFileError
 from smctrack.scenario import (
     MAX_NAME_LENGTH,
     MAX_PATH_CYCLES,
@@ -468,7 +468,7 @@ def test_sinusoid_at_the_cost_bound_builds_quickly():
 def _result(n: int = 5) -> Result:
     return Result(
         t=np.linspace(0.0, 1.0, n),
-        data=np.zeros((n, 27)),
+        data=np.zeros((n, len(SIGNAL_COLUMNS))),
         ref=np.zeros((n, 9)),
         controller="ntsm",
         label="ntsm",
@@ -501,7 +501,7 @@ def _crafted(shapes: dict, header=None) -> bytes:
     return buf.getvalue()
 
 
-T5, D5, R5 = np.linspace(0, 1, 5), np.zeros((5, 27)), np.zeros((5, 9))
+T5, D5, R5 = np.linspace(0, 1, 5), np.zeros((5, len(SIGNAL_COLUMNS))), np.zeros((5, 9))
 GOOD = dict(t=T5, data=D5, ref=R5, header=_header())
 NPZ_CASES = {
     "empty file": (lambda g: b"", "empty file"),
@@ -547,7 +547,7 @@ NPZ_CASES = {
     ),
     "1-D data": (
         lambda g: _npz(**{**GOOD, "data": np.zeros(5)}),
-        "data: expected shape (n, 27), got (5,)",
+        "data: expected shape (n, 29) (or (n, 27): saved before the slip columns), got (5,)",
     ),
     "other length": (
         lambda g: _npz(**{**GOOD, "ref": np.zeros((4, 9))}),

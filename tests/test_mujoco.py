@@ -93,6 +93,9 @@ def test_closed_loop_gives_the_same_result_as_the_reduced_plant():
     red = st.simulate(dataclasses.replace(s, plant=st.PlantParams()))
     assert mj.status == "ok" and mj.data.shape == (4001, len(SIGNAL_COLUMNS))
     assert mj.meta["plant"]["kind"] == "mujoco" and mj.meta["slip_max"] < 0.5
+    # the slip signal: measured on the engine (it creeps a little), none on the reduced plant
+    assert np.abs(mj.slip).max() == pytest.approx(mj.meta["slip_max"]) and mj.slip.any()
+    assert not red.slip.any()
     np.testing.assert_array_equal(mj.t, red.t)
     np.testing.assert_array_equal(mj.ref, red.ref)
     assert np.abs(mj.pose - red.pose).max() < 0.01
@@ -309,3 +312,13 @@ def test_simulate_warns_with_the_engines_reason_for_a_stop(tmp_path):
     assert len(warn) == 1 and "a wheel spins at" in warn[0], res.output
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["controllers"]["ntsm"]["status"] == "diverged"
+
+
+def test_a_result_saved_before_the_slip_columns_loads_with_zero_slip(tmp_path):
+    r = st.simulate(st.Setup(final_time=0.01))
+    f = tmp_path / "old.npz"
+    header = {"controller": r.controller, "label": r.label, "status": r.status, "meta": {}}
+    np.savez(f, t=r.t, data=r.data[:, :-2], ref=r.ref, header=np.array(json.dumps(header)))
+    old = st.Result.load(f)
+    assert old.data.shape == r.data.shape and not old.slip.any()
+    np.testing.assert_array_equal(old.data[:, :-2], r.data[:, :-2])

@@ -68,7 +68,7 @@ def _loop_arrays(setup):
         ("motor", np.zeros(8, dtype=np.float32), r"motor: .*, got dtype float32"),
         ("pulses", np.zeros((2, 3)), r"pulses: .* shape \(p, 4\), got shape \(2, 3\)"),
         ("noise", np.zeros((5, 5)), r"noise: expected shape \(0, 5\) or \(101, 5\)"),
-        ("out", np.zeros((101, 3)), r"out: .* shape \(101, 27\), got shape \(101, 3\)"),
+        ("out", np.zeros((101, 3)), r"out: .* shape \(101, 29\), got shape \(101, 3\)"),
     ],
 )
 def test_closed_loop_arrays_are_checked(name, bad, message):

@@ -300,8 +300,8 @@ def _diverged_reason(
 
 
 #: columns of result.SIGNAL_COLUMNS that _record writes
-_C_X, _C_E1, _C_TR, _C_S1, _C_DF, _C_TRC, _C_IR = (
-    COL[k] for k in ("x", "e1", "tau_r", "s1", "dist_f", "tau_r_cmd", "i_r")
+_C_X, _C_E1, _C_TR, _C_S1, _C_DF, _C_TRC, _C_IR, _C_SLIP = (
+    COL[k] for k in ("x", "e1", "tau_r", "s1", "dist_f", "tau_r_cmd", "i_r", "slip_r")
 )
 
 
@@ -371,6 +371,8 @@ def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, d
     row[_C_IR + 1] = il
     row[_C_IR + 2] = vr
     row[_C_IR + 3] = vl
+    row[_C_SLIP] = m[M_SLIP_R]
+    row[_C_SLIP + 1] = m[M_SLIP_L]
     c, s = math.cos(phi), math.sin(phi)
     for j in range(sched.shape[0]):
         if motor[0] != 0.0:
@@ -442,7 +444,6 @@ def simulate_mujoco(
     held = setup.motor is None and pulses.shape[0] == 0  # constant inputs over a period
     ref_rows = np.ascontiguousarray(ref.data)
     out = np.zeros((t.size, len(SIGNAL_COLUMNS)))
-    slip = np.zeros((t.size, 2))
     m, meas, cur = np.empty(9), np.empty(5), np.zeros(2)
     sched = np.zeros((n_sub, 5))
     phi = float(setup.initial[2])
@@ -474,7 +475,6 @@ def simulate_mujoco(
         step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
         _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
                 plant.timestep, out[k], sched)  # fmt: skip
-        slip[k, 0], slip[k, 1] = m[M_SLIP_R], m[M_SLIP_L]
         if k == t.size - 1:
             break
         if held:
@@ -486,7 +486,7 @@ def simulate_mujoco(
             mj_step(model, data)
     n_ok = last + 1
     sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
-    sl = np.abs(slip[:n_ok])
+    sl = np.abs(out[:n_ok, _C_SLIP : _C_SLIP + 2])
     meta: dict[str, Any] = {
         "saturated_fraction": float(sat),
         "period": setup.period,

@@ -47,8 +47,13 @@ SIGNAL_COLUMNS = (
     "i_l",  # motor currents [A] (0 without a motor model)
     "v_r",
     "v_l",  # motor voltages held over the period [V]
+    "slip_r",
+    "slip_l",  # wheel slip: rim speed r omega - ground speed u +- b w [m/s] (0 on the reduced
+    # plant, whose wheels cannot slip; smctrack.plant_mujoco measures it)
 )
 COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
+#: columns of a result saved before the slip columns (it loads with zero slip)
+LEGACY_COLUMNS = len(SIGNAL_COLUMNS) - 2
 
 STATUS = {0: "ok", 1: "diverged"}
 #: every status a run can end with (:func:`smctrack.metrics.run_status`), in report order
@@ -101,9 +106,12 @@ def _check_members(zf: zipfile.ZipFile) -> int:
             start = fh.tell()
         if dtype != np.dtype(float):
             raise ValueError(f"{key}: expected float64 values, got dtype {dtype.str!r}")
-        ok = (len(shape) == 1) if width is None else (len(shape) == 2 and shape[1] == width)
+        widths = () if width is None else (width, LEGACY_COLUMNS) if key == "data" else (width,)
+        ok = (len(shape) == 1) if width is None else (len(shape) == 2 and shape[1] in widths)
         if not ok:
             need = "(n,)" if width is None else f"(n, {width})"
+            if key == "data":
+                need += f" (or (n, {LEGACY_COLUMNS}): saved before the slip columns)"
             raise ValueError(f"{key}: expected shape {need}, got {shape}")
         if n is None:
             n = shape[0]
@@ -292,6 +300,12 @@ class Result:
         e = self.data[:, 5:8].copy()
         e[:, 2] = np.arctan2(np.sin(e[:, 2]), np.cos(e[:, 2]))
         return e
+
+    @property
+    def slip(self):
+        """(n, 2): wheel slip, rim speed minus ground speed, right and left [m/s] (zero on the
+        reduced plant; measured on the MuJoCo plant)."""
+        return self.data[:, COL["slip_r"] : COL["slip_l"] + 1]
 
     @property
     def position_error(self) -> np.ndarray:
@@ -486,6 +500,10 @@ class Result:
                 raise ResultFileError(path, f"damaged zip archive: {_reason(exc)}") from None
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise ResultFileError(path, "t: the times are not finite and strictly increasing")
+        if data.shape[1] == LEGACY_COLUMNS:  # saved before the slip columns: no slip
+            data = np.hstack(
+                [data, np.zeros((data.shape[0], len(SIGNAL_COLUMNS) - LEGACY_COLUMNS))]
+            )
         return cls(t=t, data=data, ref=ref, **header)
 
 

@@ -322,6 +322,8 @@ def _sample(
         il,
         vr,
         vl,
+        0.0,  # wheel slip: none on the reduced plant
+        0.0,
     )
     return (x, y, phi, u, w, ir, il), cs, rec, tr, tl, vr, vl
 
