@@ -322,3 +322,24 @@ def test_a_result_saved_before_the_slip_columns_loads_with_zero_slip(tmp_path):
     old = st.Result.load(f)
     assert old.data.shape == r.data.shape and not old.slip.any()
     np.testing.assert_array_equal(old.data[:, :-2], r.data[:, :-2])
+
+
+def test_an_unstable_engine_state_stops_the_run_and_writes_no_log(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo's default handler would write MUJOCO_LOG.TXT here
+    s = _setup(final_time=0.5)
+    # a huge torque pulse in the wheel frame: the engine's accelerations blow up
+    s = dataclasses.replace(
+        s,
+        motor=None,
+        plant=s.plant.model_copy(update={"timestep": 0.01, "contact_timeconst": 0.02}),
+        period=0.01,
+        disturbance=st.Disturbance(
+            frame="wheel",
+            pulses=(st.Pulse(start=0.1, width=0.1, channel="right", amplitude=1e12),),
+        ),
+    )
+    with pytest.warns(RuntimeWarning, match="MuJoCo: "):
+        r = st.simulate(s)
+    assert r.status == "diverged" and r.t_stop == pytest.approx(0.1)
+    assert r.meta["diverged_reason"].startswith("the engine found its state unstable")
+    assert list(tmp_path.iterdir()) == []

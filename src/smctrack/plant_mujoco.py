@@ -135,7 +135,20 @@ def _mujoco():
         import mujoco
     except ImportError:
         raise ImportError(f"the mujoco plant needs the mujoco package: {MUJOCO_EXTRA}") from None
+    if mujoco.get_mju_user_warning() is None:  # MuJoCo's own handler appends to MUJOCO_LOG.TXT
+        mujoco.set_mju_user_warning(_engine_warning)  # in the working directory: never write
     return mujoco
+
+
+def _engine_warning(message: str) -> None:
+    """MuJoCo's warnings as Python warnings (a run it resets stops: :func:`_measured`)."""
+    import warnings
+
+    warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=1)
+
+
+#: MuJoCo's warnings (``mjtWarning``) after which it has reset the state: the run stops
+BAD_STATE_WARNINGS = (3, 4, 5)  # mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC
 
 
 def build_model(robot: RobotParams, plant: PlantParams):
@@ -276,10 +289,22 @@ def _current_step(i, v, omega_wheel, dt, motor):
 
 
 def _diverged_reason(
-    m: np.ndarray, qvel, robot: RobotParams, plant: PlantParams, bound: float, z0: float
+    m: np.ndarray,
+    qvel,
+    robot: RobotParams,
+    plant: PlantParams,
+    bound: float,
+    z0: float,
+    warn=None,
 ) -> str | None:
-    """Why the run must stop (None: it goes on): a non-finite or unbounded state, the chassis
-    tipped over, the robot off the floor or a wheel spinning faster than the engine resolves."""
+    """Why the run must stop (None: it goes on): the engine found its state unstable (and reset
+    it), a non-finite or unbounded state, the chassis tipped over, the robot off the floor or a
+    wheel spinning faster than the engine resolves."""
+    if warn is not None and any(warn[i] for i in BAD_STATE_WARNINGS):
+        return (
+            "the engine found its state unstable (a non-finite or huge position, velocity or "
+            "acceleration) and reset it"
+        )
     if not np.all(np.isfinite(m)):
         return "the engine's state is not finite"
     if max(abs(m[M_X]), abs(m[M_Y]), abs(m[M_U]), abs(m[M_W])) > bound:
@@ -306,10 +331,11 @@ _C_X, _C_E1, _C_TR, _C_S1, _C_DF, _C_TRC, _C_IR, _C_SLIP = (
 
 
 @njit(cache=True, error_model="numpy")
-def _measured(qpos, qvel, nz, geo, phi_prev, m, meas):
+def _measured(qpos, qvel, warn, nz, geo, phi_prev, m, meas):
     """The engine's state at a sample in the reduced model's terms into ``m`` (see
     :func:`_measure`), the measured (x, y, phi, u, w) with noise row ``nz`` into ``meas``;
     returns (phi unwrapped from ``phi_prev``, measured x', y' of the tracked point, ok).
+    ``warn``: MuJoCo's warning counters (``data.warning.number``).
     ``geo`` = (d, b, r, highest axle, lowest up-axis z, fastest wheel, state bound); ``ok`` is
     False when a quantity is not finite or beyond one of these (:func:`_diverged_reason`
     says which)."""
@@ -330,6 +356,8 @@ def _measured(qpos, qvel, nz, geo, phi_prev, m, meas):
     )
     for v in m:
         ok = ok & math.isfinite(v)
+    for i in range(3, 6):  # BAD_STATE_WARNINGS
+        ok = ok & (warn[i] == 0)
     return phi, meas[3] * c - geo[0] * meas[4] * s, meas[3] * s + geo[0] * meas[4] * c, ok
 
 
@@ -460,13 +488,14 @@ def simulate_mujoco(
     )
     xfrc = data.xfrc_applied[model.body("chassis").id]
     qpos, qvel, dctrl = data.qpos, data.qvel, data.ctrl
+    warn = data.warning.number
     step_into, mj_step = ctrl.step_into, mujoco.mj_step
     reason = None
     last = t.size - 1
     for k in range(t.size):
-        phi, xdot, ydot, ok = _measured(qpos, qvel, noise[k], geo, phi, m, meas)
+        phi, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
         if k and not ok:
-            reason = _diverged_reason(m, qvel, true, plant, bound, z0)
+            reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
             if reason is not None:
                 last = k - 1
                 break
