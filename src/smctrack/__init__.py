@@ -32,6 +32,7 @@ from .engine.batch import simulate_batch
 from .metrics import METRIC_KEYS, compute_metrics
 from .model.actuation import MotorParams, NoiseParams
 from .model.disturbance import Disturbance, Pulse
+from .model.plant import PlantParams
 from .model.reference import (
     TRAJECTORIES,
     Circle,
@@ -80,6 +81,7 @@ __all__ = [
     "unregister_law",
     "MotorParams",
     "NoiseParams",
+    "PlantParams",
     "Disturbance",
     "Pulse",
     "Sinusoid",

@@ -91,14 +91,21 @@ def _with_source(message: str, source: str | None) -> str:
     return message
 
 
-def _run_notes(metrics: dict, scenario, diverged_suffix: str = "") -> list[str]:
-    """One warning per run that did not simply finish: diverged (when) or hit the torque limit."""
+def _run_notes(
+    metrics: dict, scenario, diverged_suffix: str = "", results: dict | None = None
+) -> list[str]:
+    """One warning per run that did not simply finish: diverged (when, and why where the plant
+    says: ``meta["diverged_reason"]`` of its result) or hit the torque limit."""
     notes = []
     for label, m in metrics.items():
         if m["status"] == "diverged":
+            why = (results or {}).get(label)
+            why = why.meta.get("diverged_reason") if why is not None else None
+            why = why or (
+                f"state non-finite or beyond control.state_bound = {scenario.control.state_bound:g}"
+            )
             notes.append(
-                f"{label}: diverged at t = {m['t_stop']:g} s (state non-finite or beyond "
-                f"control.state_bound = {scenario.control.state_bound:g}); its metrics "
+                f"{label}: diverged at t = {m['t_stop']:g} s ({why}); its metrics "
                 f"are null{diverged_suffix}"
             )
         elif m["status"] == "saturated":
@@ -206,6 +213,20 @@ _overwrite_option = click.option(
 )
 
 
+_plant_option = click.option(
+    "--plant",
+    type=click.Choice(["reduced", "mujoco"]),
+    default=None,
+    help="the plant to drive (default: the scenario's [plant] kind; mujoco needs the "
+    "smctrack[mujoco] extra)",
+)
+
+
+def _with_plant(sc, plant: str | None):
+    """The scenario with ``[plant] kind`` replaced by ``--plant`` (validated again)."""
+    return sc if plant is None else sc.with_changes(plant={"kind": plant})
+
+
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="smctrack")
 def main():
@@ -270,9 +291,10 @@ def show(name):
     "--signals/--no-signals", default=False, help="also save every signal of every run (.npz)"
 )
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
+@_plant_option
 @_overwrite_option
 @_guard
-def simulate(scenario, out_dir, signals, figures, overwrite):
+def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     """Run every controller of SCENARIO (a .toml file or a built-in name): metrics.json,
     a metrics table and Figs. 2-7 style plots in --out.
 
@@ -291,7 +313,7 @@ def simulate(scenario, out_dir, signals, figures, overwrite):
     )
 
     con = _console()
-    sc = resolve_scenario(scenario)
+    sc = _with_plant(resolve_scenario(scenario), plant)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
@@ -304,7 +326,7 @@ def simulate(scenario, out_dir, signals, figures, overwrite):
             out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
     doc = metrics_document(sc, results)
     click.echo(metrics_table_markdown(doc["controllers"]))
-    for note in _run_notes(doc["controllers"], sc):
+    for note in _run_notes(doc["controllers"], sc, results=results):
         click.echo(f"warning: {note}", err=True)
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
 
@@ -371,9 +393,10 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     default=True,
     help="path overlays per trajectory and a bar chart per metric",
 )
+@_plant_option
 @_overwrite_option
 @_guard
-def compare(scenario, out_dir, figures, overwrite):
+def compare(scenario, out_dir, figures, plant, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.
 
@@ -386,7 +409,7 @@ def compare(scenario, out_dir, figures, overwrite):
     from .studies.reproduce import resolve_scenario
 
     con = _console()
-    sc = resolve_scenario(scenario)
+    sc = _with_plant(resolve_scenario(scenario), plant)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     res = run(
@@ -452,17 +475,20 @@ def compare(scenario, out_dir, figures, overwrite):
     default=None,
     help="write only the frame at this time [s], as a PNG",
 )
+@_plant_option
 @click.option("--overwrite", is_flag=True, help="replace FILE if it exists already")
 @_guard
-def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, overwrite):
+def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, overwrite):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
-    of which one controller is simulated.  .mp4 needs ffmpeg.
+    of which one controller is simulated.  .mp4 needs ffmpeg.  --plant mujoco renders the
+    engine's own view (headless OpenGL: MUJOCO_GL=egl or osmesa).
 
     \b
     Examples:
       smctrack animate paper --out tntsm.gif --controller tntsm
       smctrack animate realistic --out eight.mp4 --trajectory eight --fps 30
       smctrack animate out/paper/signals_ntsm.npz --out ntsm.png --still 10
+      smctrack animate mujoco --plant mujoco --out engine.gif   # MuJoCo renders the run
     """
     from .output import animate as anim
     from .output.outdir import OutputError
@@ -472,7 +498,11 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     anim.check_output(out_file, still=still_t is not None)  # before any simulation
     if out_file.exists() and not overwrite:  # (the command writes one file, never another's)
         raise OutputError(f"{out_file}: exists already; use --overwrite to replace it")
-    result, robot = _load_run(source, controller, trajectory, con)
+    if plant == "mujoco":  # the engine's own view
+        _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con)
+        con.print(f"wrote {out_file} in {time.perf_counter() - t0:.1f} s")
+        return
+    result, robot = _load_run(source, controller, trajectory, con, plant)
     if still_t is not None:
         path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
     else:
@@ -481,28 +511,84 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     con.print(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
 
 
-def _load_run(source: str, controller: str | None, trajectory: str | None, con):
+def _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con):
+    """``animate --plant mujoco``: MuJoCo renders the run (a camera following the robot)."""
+    import io
+    import os
+    import shutil
+
+    import numpy as np
+
+    from .output import animate as anim
+    from .output.io import atomic_write_bytes
+
+    if "mujoco" not in sys.modules:  # headless rendering unless the user chose a backend
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from .model.mujoco_plant import render
+
+    if Path(source).suffix == ".npz":
+        raise ValueError("source: --plant mujoco renders a scenario's run, not a saved result")
+    setup, _ = _load_setup(source, controller, trajectory, con, "mujoco")
+    n = setup.grid().size
+    if still_t is not None:
+        t = setup.grid()
+        if not (t[0] <= still_t <= t[-1]):
+            raise ValueError(f"still: the time must be in [{t[0]:g}, {t[-1]:g}] s, got {still_t:g}")
+        idx = np.array([int(np.argmin(np.abs(t - still_t)))])
+    else:
+        idx = np.unique(np.round(np.linspace(0, n - 1, frames)).astype(int))
+    scale = dpi / 100.0
+    con.print(f"[dim]simulating and rendering {idx.size} frames[/dim]")
+    try:
+        _, images = render(setup, idx, width=int(640 * scale), height=int(480 * scale))
+    except RuntimeError as exc:
+        raise ValueError(f"plant: {exc}") from None
+    if still_t is not None:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(images[0]).save(buf, format="PNG")
+        atomic_write_bytes(out_file, buf.getvalue())
+    elif out_file.suffix.lower() == ".gif":
+        atomic_write_bytes(out_file, anim._gif(images, fps))
+    else:
+        rgba = [np.dstack([im, np.full(im.shape[:2], 255, np.uint8)]) for im in images]
+        atomic_write_bytes(out_file, anim._mp4(rgba, fps, shutil.which("ffmpeg") or "ffmpeg"))
+
+
+def _load_run(
+    source: str, controller: str | None, trajectory: str | None, con, plant: str | None = None
+):
     """(Result, RobotParams or None) from a saved .npz or by simulating a scenario."""
     from .result import Result
 
     p = Path(source)
     if p.suffix == ".npz":
-        if controller is not None or trajectory is not None:
+        if controller is not None or trajectory is not None or plant is not None:
             raise ValueError(
-                "source: --controller and --trajectory only apply when SOURCE is a scenario"
+                "source: --controller, --trajectory and --plant only apply when SOURCE is a "
+                "scenario"
             )
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
     from .simulate import simulate
+
+    setup, robot = _load_setup(source, controller, trajectory, con, plant)
+    return simulate(setup), robot
+
+
+def _load_setup(source: str, controller: str | None, trajectory: str | None, con, plant):
+    """(Setup, nominal RobotParams) of one controller of the scenario ``source``, on
+    ``trajectory`` when given."""
     from .studies.compare import single_setup
     from .studies.reproduce import resolve_scenario
 
-    sc = resolve_scenario(source)
+    sc = _with_plant(resolve_scenario(source), plant)
     _compile_notice(con, sc)
     setup = single_setup(sc, controller, trajectory)
     con.print(f"[dim]simulating {setup.label} (h = {setup.period:g} s)[/dim]")
-    return simulate(setup), sc.robot
+    return setup, sc.robot
 
 
 @main.command(short_help="Monte-Carlo sweep over a scenario's [sweep.vary] table.")
@@ -542,6 +628,7 @@ def _load_run(source: str, controller: str | None, trajectory: str | None, con):
     help="seconds to wait for the Dask scheduler to answer and for a worker to join",
 )
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
+@_plant_option
 @_guard
 def sweep(
     scenario,
@@ -554,6 +641,7 @@ def sweep(
     scheduler,
     scheduler_timeout,
     figures,
+    plant,
 ):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table: runs.csv,
     summary.md, summary.json and figures in --out, streamed in chunks (--resume continues).
@@ -568,7 +656,7 @@ def sweep(
     from .studies.reproduce import resolve_scenario
     from .studies.sweep import SweepPlan, connect_scheduler, run_sweep, summary_markdown
 
-    sc = resolve_scenario(scenario)
+    sc = _with_plant(resolve_scenario(scenario), plant)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
     con = _console()
     if scheduler is None:  # a cluster's workers compile on their own

@@ -28,6 +28,7 @@ from .engine.shapes import check_array, float_vector
 from .engine.vmath import vsincos
 from .model.actuation import NO_MOTOR, MotorParams, NoiseParams
 from .model.disturbance import Disturbance, _pulses_at
+from .model.plant import PlantParams
 from .model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .model.robot import (
     N_ROBOT,
@@ -321,6 +322,8 @@ def _sample(
         il,
         vr,
         vl,
+        0.0,  # wheel slip: none on the reduced plant
+        0.0,
     )
     return (x, y, phi, u, w, ir, il), cs, rec, tr, tl, vr, vl
 
@@ -745,7 +748,8 @@ class Setup:
     (x [m], y [m], phi [rad], u [m/s], w [rad/s]), control ``period`` h [s], ``final_time``
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
-    diverged), optional ``motor`` and ``noise``.  Frozen: derive variants with
+    diverged), optional ``motor`` and ``noise``, the ``plant`` (the reduced model or
+    MuJoCo: :mod:`smctrack.model.mujoco_plant`).  Frozen: derive variants with
     ``dataclasses.replace``; an invalid ``substeps``, ``torque_limit`` or ``initial`` raises
     ``ValueError`` when the Setup is made.
 
@@ -772,6 +776,7 @@ class Setup:
     state_bound: float = 1e4
     motor: MotorParams | None = None  # None: ideal torque source
     noise: NoiseParams | None = None  # None: exact measurements
+    plant: PlantParams = field(default_factory=PlantParams)  # kind "reduced" or "mujoco"
 
     def __post_init__(self):
         """Check the fields that no parameter class checks (``ValueError`` naming the field), so
@@ -884,14 +889,22 @@ def simulate(
     than the kernel: pass ``backend="python"`` with it; with the default backend the run still
     takes the Python path but warns (``UserWarning``) that it does.
     """
-    spec = CONTROLLERS[setup.controller.kind]
-    gains = setup.controller.as_array()
-    kernel = _loop_kernel(backend, channel_law, spec, gains.size)
     x0 = np.asarray(setup.initial, dtype=float)  # checked by Setup
     t = setup.grid()
     ref = reference if reference is not None else setup.reference_samples(t)
     if ref.t.shape != t.shape:
         raise ValueError("reference: samples do not match the run's time grid")
+    # the kinematic-only baseline imposes V = V_d (an ideal bound, no plant dynamics): it
+    # runs the same whatever the plant
+    if setup.plant.kind == "mujoco" and setup.controller.kind != "kinematic":
+        if backend != "compiled" or channel_law is not None:
+            raise ValueError("plant: the mujoco plant runs with the compiled controller only")
+        from .model.mujoco_plant import simulate_mujoco
+
+        return simulate_mujoco(setup, ref)
+    spec = CONTROLLERS[setup.controller.kind]
+    gains = setup.controller.as_array()
+    kernel = _loop_kernel(backend, channel_law, spec, gains.size)
     out = np.empty((t.size, len(SIGNAL_COLUMNS)))  # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()

@@ -34,6 +34,8 @@ from ..control.smc import CONTROLLERS, LawParams
 from ..metrics import METRIC_KEYS
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
+from ..model.mujoco_plant import model_problems
+from ..model.plant import PlantParams, plant_problems
 from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
@@ -247,6 +249,7 @@ class Scenario(BaseModel):
     control: ControlSettings = ControlSettings()
     motor: MotorParams | None = None
     noise: NoiseParams | None = None
+    plant: PlantParams = PlantParams()
     sweep: SweepSpec | None = None
     controllers: dict[Name, ControllerParams] = Field(min_length=1)
     trajectories: dict[Name, ReferenceParams] = {}
@@ -333,6 +336,7 @@ class Scenario(BaseModel):
                 state_bound=self.control.state_bound,
                 motor=self.motor,
                 noise=self.noise,
+                plant=self.plant,
             )
             for lab in labels
         ]
@@ -431,6 +435,9 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                 (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
             )
     out.extend(_name_problems(sc))
+    out.extend(plant_problems(sc.plant, sc.control.period))
+    if not out:
+        out.extend(model_problems(sc.robot.perturbed(sc.uncertainty), sc.plant))
     if sc.sweep is not None:
         out.extend(_sweep_problems(sc))
     out.extend(tune_problems(sc))

@@ -1,0 +1,599 @@
+"""A second plant: the robot as rigid bodies with wheel contacts in MuJoCo (``[plant]``).
+
+The MJCF is generated from the true plant's parameters (nominal robot x uncertainty factors):
+a chassis on a free joint (its frame at the axle midpoint, its centre of mass m_c with yaw
+inertia I_c at the tracked point P_c, d ahead), two wheel bodies (m_w; I_w about the axle, I_m
+about a diameter) at +-b on torque-driven hinges with a sphere of radius r as the collision geom
+(one contact point each: a cylinder's several contact points resist yaw like a skid), a caster
+sphere (frictionless by default: ``condim="1"`` with ``priority="1"``, so that it does not inherit
+the floor's friction) and a floor plane.  A slope tilts gravity (uphill along world +x), a
+payload is a point mass fixed to the chassis that the controller does not know of.
+
+The closed loop (:func:`simulate_mujoco`, what :func:`smctrack.simulate` runs for
+``[plant] kind = "mujoco"``) samples the engine's state at each control period, computes the
+torques with :class:`smctrack.TrackingController` and holds them over the engine's steps (ZOH);
+measurement noise, motors (current loop and currents) and disturbances apply as on the reduced
+plant, and the :class:`~smctrack.Result` has the same signals and metrics.  Before t0 the robot
+settles on the floor for ``settle`` seconds with zero torque.
+
+``mujoco`` is imported only when a model is built (the ``smctrack[mujoco]`` extra).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numba import njit
+
+from ..result import COL, SIGNAL_COLUMNS, Result
+from ..simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
+from .plant import PlantParams, plant_problems
+from .robot import RobotParams, _wheel_speeds
+
+if TYPE_CHECKING:
+    from ..simulate import Setup
+    from .reference import ReferenceSamples
+
+__all__ = [
+    "PlantParams",
+    "plant_problems",
+    "mjcf",
+    "build_model",
+    "open_loop",
+    "simulate_mujoco",
+    "run_metrics",
+    "render",
+    "MUJOCO_EXTRA",
+]
+
+#: what to install for this plant
+MUJOCO_EXTRA = "pip install 'smctrack[mujoco]'"
+#: a run stops as diverged when the chassis' up axis tilts beyond this angle [rad]
+TIP_ANGLE = math.radians(60.0)
+#: ... or when the axle rises more than this fraction of r above its height on the floor
+LIFT_FRACTION = 0.5
+#: ... or when a wheel turns more than this per engine step [rad]: a sphere spinning faster on a
+#: soft contact gains height it should not (measured: a wheel held at 100 rad/s hops 1-4 mm at
+#: a 0.5 ms step, at 400 rad/s 2-6 cm); a slipping wheel driven by a torque source (no motor
+#: back-EMF to limit its speed) reaches it within tens of milliseconds
+MAX_SPIN_PER_STEP = 0.05
+
+
+def _f(x: float) -> str:
+    return repr(float(x))
+
+
+def mjcf(robot: RobotParams, plant: PlantParams) -> str:
+    """The MJCF text of the true plant ``robot`` (uncertainty already applied) in ``plant``'s
+    environment.  Frames: x ahead, y left, z up; the right wheel at y = -b."""
+    rb, p = robot, plant
+    g = 9.81
+    gx, gz = -g * math.sin(p.slope), -g * math.cos(p.slope)
+    condim = 6 if p.rolling_friction > 0 else 4 if p.torsional_friction > 0 else 3
+    fr = f"{_f(p.friction)} {_f(p.torsional_friction)} {_f(p.rolling_friction)}"
+    caster = (
+        'condim="1" priority="1"'
+        if p.caster_friction == 0
+        else f'condim="3" priority="1" friction="{_f(p.caster_friction)} 0 0"'
+    )
+    payload = (
+        f'<body name="payload" pos="{_f(p.payload_x)} {_f(p.payload_y)} 0">'
+        f'<inertial pos="0 0 0" mass="{_f(p.payload_mass)}" diaginertia="1e-6 1e-6 1e-6"/>'
+        "</body>"
+        if p.payload_mass > 0
+        else ""
+    )
+    wheels = "".join(
+        f"""
+      <body name="wheel_{side}" pos="0 {_f(sign * rb.b)} 0">
+        <joint name="hinge_{side}" type="hinge" axis="0 1 0"/>
+        <inertial pos="0 0 0" mass="{_f(rb.m_w)}"
+                  diaginertia="{_f(rb.I_m)} {_f(rb.I_w)} {_f(rb.I_m)}"/>
+        <geom name="wheel_{side}" type="sphere" size="{_f(rb.r)}" mass="0" condim="{condim}"
+              friction="{fr}" rgba="0.1 0.1 0.1 1"/>
+      </body>"""
+        for side, sign in (("r", -1.0), ("l", 1.0))
+    )
+    return f"""<mujoco model="smctrack">
+  <compiler angle="radian" inertiafromgeom="false"/>
+  <option timestep="{_f(p.timestep)}" integrator="{p.integrator}" cone="elliptic"
+          gravity="{_f(gx)} 0 {_f(gz)}"/>
+  <default><geom solref="{_f(p.contact_timeconst)} {_f(p.contact_dampratio)}"/></default>
+  <visual><headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/></visual>
+  <asset>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.55 0.6 0.65" rgb2="0.75 0.8 0.85"
+             width="256" height="256"/>
+    <material name="grid" texture="grid" texrepeat="2 2" texuniform="true"/>
+  </asset>
+  <worldbody>
+    <geom name="floor" type="plane" size="0 0 0.5" condim="{condim}" friction="{fr}"
+          material="grid"/>
+    <body name="chassis" pos="0 0 {_f(rb.r)}">
+      <freejoint name="root"/>
+      <inertial pos="{_f(rb.d)} 0 0" mass="{_f(rb.m_c)}"
+                diaginertia="{_f(rb.I_c)} {_f(rb.I_c)} {_f(rb.I_c)}"/>
+      <geom name="body" type="box" size="{_f(0.6 * rb.b)} {_f(0.6 * rb.b)} {_f(0.2 * rb.r)}"
+            pos="{_f(rb.d)} 0 0" mass="0" contype="0" conaffinity="0" rgba="0.3 0.5 0.8 1"/>
+      <geom name="caster" type="sphere" size="{_f(p.caster_radius)}"
+            pos="{_f(p.caster_x)} 0 {_f(p.caster_height - rb.r)}" mass="0" {caster}
+            rgba="0.8 0.3 0.2 1"/>
+      {payload}{wheels}
+    </body>
+  </worldbody>
+  <actuator>
+    <motor name="tau_r" joint="hinge_r"/>
+    <motor name="tau_l" joint="hinge_l"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def _mujoco():
+    try:
+        import mujoco
+    except ImportError:
+        raise ImportError(f"the mujoco plant needs the mujoco package: {MUJOCO_EXTRA}") from None
+    if mujoco.get_mju_user_warning() is None:  # MuJoCo's own handler appends to MUJOCO_LOG.TXT
+        mujoco.set_mju_user_warning(_engine_warning)  # in the working directory: never write
+    return mujoco
+
+
+def _engine_warning(message: str) -> None:
+    """MuJoCo's warnings as Python warnings (a run it resets stops: :func:`_measured`)."""
+    import warnings
+
+    warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=1)
+
+
+#: MuJoCo's warnings (``mjtWarning``) after which it has reset the state: the run stops
+BAD_STATE_WARNINGS = (3, 4, 5)  # mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC
+
+
+def build_model(robot: RobotParams, plant: PlantParams):
+    """The compiled ``mujoco.MjModel`` of :func:`mjcf`; ``ValueError`` with MuJoCo's reason
+    when it rejects the model (``ImportError`` naming the extra without mujoco)."""
+    mujoco = _mujoco()
+    try:
+        return mujoco.MjModel.from_xml_string(mjcf(robot, plant))
+    except ValueError as exc:
+        reason = " ".join(str(exc).split())
+        raise ValueError(f"MuJoCo rejects the generated model: {reason}") from None
+
+
+def model_problems(robot: RobotParams, plant: PlantParams) -> list[tuple[str, str]]:
+    """(field, message) when mujoco is missing or rejects the generated model."""
+    if plant.kind != "mujoco":
+        return []
+    try:
+        build_model(robot, plant)
+    except ImportError as exc:
+        return [("plant.kind", str(exc))]
+    except ValueError as exc:
+        return [("robot", f"{exc} (check the true plant: [robot] x [uncertainty])")]
+    return []
+
+
+# --------------------------------------------------------------------------------------------
+# the engine's state in the reduced model's terms
+
+#: layout of _measure's output
+M_X, M_Y, M_PHI, M_U, M_W, M_SLIP_R, M_SLIP_L, M_UPZ, M_Z = range(9)
+
+
+@njit(cache=True, error_model="numpy")
+def _measure(qpos, qvel, d, b, r, out):
+    """Tracked point (x, y), yaw (in (-pi, pi]), u, w, wheel slips (rim speed - ground speed
+    [m/s], right then left), the chassis' up axis' z component and the axle height."""
+    qw, qx, qy, qz = qpos[3], qpos[4], qpos[5], qpos[6]
+    # the rotation matrix' x column (ahead) and z row (world z of the body axes)
+    r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
+    r10 = 2.0 * (qx * qy + qw * qz)
+    r20 = 2.0 * (qx * qz - qw * qy)
+    r21 = 2.0 * (qy * qz + qw * qx)
+    r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+    phi = math.atan2(r10, r00)
+    c, s = math.cos(phi), math.sin(phi)
+    u = qvel[0] * c + qvel[1] * s
+    w = r20 * qvel[3] + r21 * qvel[4] + r22 * qvel[5]  # world z of the body angular velocity
+    out[M_X] = qpos[0] + d * r00
+    out[M_Y] = qpos[1] + d * r10
+    out[M_PHI] = phi
+    out[M_U] = u
+    out[M_W] = w
+    out[M_SLIP_R] = r * qvel[6] - (u + b * w)
+    out[M_SLIP_L] = r * qvel[7] - (u - b * w)
+    out[M_UPZ] = r22
+    out[M_Z] = qpos[2]
+    return phi
+
+
+def _set_start(data, x0, robot: RobotParams) -> None:
+    """Pose the chassis so that the tracked point is at (x, y) with heading phi; velocities
+    u, w and the wheel speeds that roll without slip."""
+    x, y, phi, u, w = x0
+    c, s = math.cos(phi), math.sin(phi)
+    data.qpos[0:3] = (x - robot.d * c, y - robot.d * s, data.qpos[2])
+    data.qpos[3:7] = (math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2))
+    data.qvel[:] = 0.0
+    data.qvel[0:2] = (u * c, u * s)
+    data.qvel[5] = w
+    data.qvel[6] = (u + robot.b * w) / robot.r
+    data.qvel[7] = (u - robot.b * w) / robot.r
+
+
+def settled(model, robot: RobotParams, plant: PlantParams, x0):
+    """A new ``MjData`` at the start state ``x0`` (x, y, phi, u, w of the tracked point), after
+    ``plant.settle`` seconds on the floor at rest with zero torque (pose and velocities are
+    then set again; the settled height and tilt stay)."""
+    mujoco = _mujoco()
+    data = mujoco.MjData(model)
+    _set_start(data, (x0[0], x0[1], x0[2], 0.0, 0.0), robot)
+    n = round(plant.settle / plant.timestep)
+    if n:
+        mujoco.mj_step(model, data, nstep=n)
+    z, quat = float(data.qpos[2]), data.qpos[3:7].copy()
+    # keep the settled height and tilt; pose and velocity as asked
+    tilt = np.empty(4)
+    yaw_q = np.array([math.cos(x0[2] / 2), 0.0, 0.0, -math.sin(x0[2] / 2)])
+    mujoco.mju_mulQuat(tilt, yaw_q, quat)  # remove the start yaw: tilt only (small)
+    _set_start(data, x0, robot)
+    data.qpos[2] = z
+    q = np.empty(4)
+    mujoco.mju_mulQuat(q, data.qpos[3:7].copy(), tilt)
+    data.qpos[3:7] = q
+    data.qpos[7:9] = 0.0
+    data.time = 0.0
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def open_loop(
+    robot: RobotParams, plant: PlantParams, state0, torques, t
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drive the engine open loop with wheel torques (len(t) - 1, 2) [N m] held over each
+    interval of ``t`` (whose steps the timestep must divide); returns the states (x, y, phi,
+    u, w) at ``t`` (phi unwrapped) and the wheel slips (len(t), 2) [m/s].  The counterpart of
+    :func:`smctrack.rk4_plant`."""
+    mujoco = _mujoco()
+    model = build_model(robot, plant)
+    t = np.asarray(t, dtype=float)
+    tau = np.asarray(torques, dtype=float)
+    data = settled(model, robot, plant, state0)
+    m = np.empty(9)
+    states, slips = np.empty((t.size, 5)), np.empty((t.size, 2))
+    phi_prev = float(state0[2])
+    for k in range(t.size):
+        yaw = _measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
+        phi_prev += math.remainder(yaw - phi_prev, 2 * math.pi)
+        states[k] = (m[M_X], m[M_Y], phi_prev, m[M_U], m[M_W])
+        slips[k] = (m[M_SLIP_R], m[M_SLIP_L])
+        if k + 1 < t.size:
+            data.ctrl[:] = tau[k]
+            mujoco.mj_step(model, data, nstep=plant.substeps(t[k + 1] - t[k]))
+    return states, slips
+
+
+# --------------------------------------------------------------------------------------------
+# the closed loop
+
+
+@njit(cache=True, error_model="numpy")
+def _current_step(i, v, omega_wheel, dt, motor):
+    """Motor current after dt under voltage v with the wheel speed held (exact for La i' =
+    v - Ra i - Kb N omega; actuation.py's motor model)."""
+    ra, la, kb, gear = motor[1], motor[2], motor[4], motor[5]
+    i_ss = (v - kb * gear * omega_wheel) / ra
+    return i_ss + (i - i_ss) * math.exp(-dt * ra / la)
+
+
+def _diverged_reason(
+    m: np.ndarray,
+    qvel,
+    robot: RobotParams,
+    plant: PlantParams,
+    bound: float,
+    z0: float,
+    warn=None,
+) -> str | None:
+    """Why the run must stop (None: it goes on): the engine found its state unstable (and reset
+    it), a non-finite or unbounded state, the chassis tipped over, the robot off the floor or a
+    wheel spinning faster than the engine resolves."""
+    if warn is not None and any(warn[i] for i in BAD_STATE_WARNINGS):
+        return (
+            "the engine found its state unstable (a non-finite or huge position, velocity or "
+            "acceleration) and reset it"
+        )
+    if not np.all(np.isfinite(m)):
+        return "the engine's state is not finite"
+    if max(abs(m[M_X]), abs(m[M_Y]), abs(m[M_U]), abs(m[M_W])) > bound:
+        return f"the state left control.state_bound = {bound:g}"
+    if m[M_UPZ] < math.cos(TIP_ANGLE):
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, m[M_UPZ]))))
+        return f"the robot tipped over (chassis tilted {tilt:.0f} deg)"
+    if m[M_Z] - z0 > LIFT_FRACTION * robot.r:
+        return f"the robot left the floor (axle {m[M_Z] - z0:.3g} m above its settled height)"
+    spin = max(abs(qvel[6]), abs(qvel[7]))
+    if spin * plant.timestep > MAX_SPIN_PER_STEP:
+        return (
+            f"a wheel spins at {spin:.0f} rad/s (slip {max(abs(m[M_SLIP_R]), abs(m[M_SLIP_L])):.3g}"
+            f" m/s): beyond {MAX_SPIN_PER_STEP:g} rad per engine step the contact is not "
+            "resolved (lower plant.timestep, or add a [motor] whose back-EMF bounds the speed)"
+        )
+    return None
+
+
+#: columns of result.SIGNAL_COLUMNS that _record writes
+_C_X, _C_E1, _C_TR, _C_S1, _C_DF, _C_TRC, _C_IR, _C_SLIP = (
+    COL[k] for k in ("x", "e1", "tau_r", "s1", "dist_f", "tau_r_cmd", "i_r", "slip_r")
+)
+
+
+@njit(cache=True, error_model="numpy")
+def _measured(qpos, qvel, warn, nz, geo, phi_prev, m, meas):
+    """The engine's state at a sample in the reduced model's terms into ``m`` (see
+    :func:`_measure`), the measured (x, y, phi, u, w) with noise row ``nz`` into ``meas``;
+    returns (phi unwrapped from ``phi_prev``, measured x', y' of the tracked point, ok).
+    ``warn``: MuJoCo's warning counters (``data.warning.number``).
+    ``geo`` = (d, b, r, highest axle, lowest up-axis z, fastest wheel, state bound); ``ok`` is
+    False when a quantity is not finite or beyond one of these (:func:`_diverged_reason`
+    says which)."""
+    yaw = _measure(qpos, qvel, geo[0], geo[1], geo[2], m)
+    dphi = yaw - phi_prev
+    phi = phi_prev + (dphi - 2.0 * math.pi * math.floor(dphi / (2.0 * math.pi) + 0.5))
+    meas[0] = m[M_X] + nz[0]
+    meas[1] = m[M_Y] + nz[1]
+    meas[2] = phi + nz[2]
+    meas[3] = m[M_U] + nz[3]
+    meas[4] = m[M_W] + nz[4]
+    s, c = math.sin(meas[2]), math.cos(meas[2])
+    ok = (
+        (m[M_Z] <= geo[3])
+        & (m[M_UPZ] >= geo[4])
+        & (max(abs(qvel[6]), abs(qvel[7])) <= geo[5])
+        & (max(max(abs(m[M_X]), abs(m[M_Y])), max(abs(m[M_U]), abs(m[M_W]))) <= geo[6])
+    )
+    for v in m:
+        ok = ok & math.isfinite(v)
+    for i in range(3, 6):  # BAD_STATE_WARNINGS
+        ok = ok & (warn[i] == 0)
+    return phi, meas[3] * c - geo[0] * meas[4] * s, meas[3] * s + geo[0] * meas[4] * c, ok
+
+
+@njit(cache=True, error_model="numpy")
+def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, dt, row, sched):
+    """After the controller's step at sample time ``t``: the held inputs and this sample's row.
+
+    ``sig``: the step's signals (controller.STEP_SIGNALS), ``tau`` its torques; ``cur`` the
+    motor currents (i_r, i_l), advanced in place to the next sample.  Writes the row of
+    result.SIGNAL_COLUMNS and, per engine step j of the period, ``sched[j]`` = (torque right,
+    torque left, force x, force y, yaw torque) to apply: the held torques, or with a motor
+    N Kt i as the currents follow the held voltages (the engine's wheel speeds at t held over
+    the period), plus the disturbance at the step's start (reduced force along the heading)."""
+    tr, tl = tau[0], tau[1]
+    vr = vl = 0.0
+    ir, il = cur[0], cur[1]
+    if motor[0] != 0.0:
+        om_r, om_l = _wheel_speeds(meas[3], meas[4], truep)  # measured
+        vr = _motor_voltage(tr, ir, om_r, motor)
+        vl = _motor_voltage(tl, il, om_l, motor)
+        tr, tl = motor[5] * motor[3] * ir, motor[5] * motor[3] * il
+    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
+    row[_C_X] = m[M_X]
+    row[_C_X + 1] = m[M_Y]
+    row[_C_X + 2] = phi
+    row[_C_X + 3] = m[M_U]
+    row[_C_X + 4] = m[M_W]
+    for i in range(7):
+        row[_C_E1 + i] = sig[i]
+    for i in range(5):
+        row[_C_S1 + i] = sig[7 + i]
+    row[_C_TR] = tr
+    row[_C_TR + 1] = tl
+    row[_C_DF] = d0
+    row[_C_DF + 1] = d1
+    row[_C_TRC] = sig[12]
+    row[_C_TRC + 1] = sig[13]
+    row[_C_IR] = ir
+    row[_C_IR + 1] = il
+    row[_C_IR + 2] = vr
+    row[_C_IR + 3] = vl
+    row[_C_SLIP] = m[M_SLIP_R]
+    row[_C_SLIP + 1] = m[M_SLIP_L]
+    c, s = math.cos(phi), math.sin(phi)
+    for j in range(sched.shape[0]):
+        if motor[0] != 0.0:
+            sched[j, 0] = motor[5] * motor[3] * ir
+            sched[j, 1] = motor[5] * motor[3] * il
+            ir = _current_step(ir, vr, qvel[6], dt, motor)
+            il = _current_step(il, vl, qvel[7], dt, motor)
+        else:
+            sched[j, 0] = tr
+            sched[j, 1] = tl
+        f, tq = _disturbance_reduced(t + j * dt, pulses, frame, truep)
+        sched[j, 2] = f * c
+        sched[j, 3] = f * s
+        sched[j, 4] = tq
+    cur[0] = ir
+    cur[1] = il
+
+
+@njit(cache=True, error_model="numpy")
+def _apply(sched, j, ctrl, xfrc):
+    """Engine step j's inputs (a row of :func:`_record`'s schedule) into MuJoCo's arrays."""
+    ctrl[0] = sched[j, 0]
+    ctrl[1] = sched[j, 1]
+    xfrc[0] = sched[j, 2]
+    xfrc[1] = sched[j, 3]
+    xfrc[5] = sched[j, 4]
+
+
+def simulate_mujoco(
+    setup: Setup, ref: ReferenceSamples, capture: dict[int, np.ndarray | None] | None = None
+) -> Result:
+    """One closed loop of ``setup`` on the MuJoCo plant (``setup.plant``), reference samples
+    ``ref`` on the setup's grid; the same :class:`~smctrack.Result` as the reduced plant.
+
+    Per control period: the engine's state is measured (:func:`_measured`), the controller
+    steps (:meth:`TrackingController.step_into`), the inputs of the period are set
+    (:func:`_record`) and the engine makes its steps: one call for held torques, one per step
+    with a motor or a disturbance (the torque or the force changes within the period).
+    ``capture``: sample indices whose engine positions (``qpos``) are copied into it (for
+    :func:`render`)."""
+    from ..control.controller import TrackingController
+    from ..control.smc import CONTROLLERS, KINEMATIC
+    from .actuation import NO_MOTOR
+
+    mujoco = _mujoco()
+    plant = setup.plant
+    spec = CONTROLLERS[setup.controller.kind]
+    if spec.code == KINEMATIC:
+        raise ValueError("controller: the kinematic-only baseline runs on the reduced plant")
+    true = setup.true_robot
+    tp = true.as_array()
+    t = setup.grid()
+    n_sub = plant.substeps(setup.period)
+    model = build_model(true, plant)
+    data = settled(model, true, plant, setup.initial)
+    ctrl = TrackingController(
+        setup.controller,
+        setup.kinematic,
+        setup.robot,
+        period=setup.period,
+        torque_limit=setup.torque_limit,
+    )
+    bufs = ctrl.buffers()
+    sig = bufs.array[len(bufs.state) :]
+    tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
+    motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
+    noise = np.zeros((t.size, 5)) if setup.noise is None else setup.noise.sample(t.size)
+    pulses, frame = setup.disturbance.as_array(), setup.disturbance.frame_code
+    held = setup.motor is None and pulses.shape[0] == 0  # constant inputs over a period
+    ref_rows = np.ascontiguousarray(ref.data)
+    out = np.zeros((t.size, len(SIGNAL_COLUMNS)))
+    m, meas, cur = np.empty(9), np.empty(5), np.zeros(2)
+    sched = np.zeros((n_sub, 5))
+    phi = float(setup.initial[2])
+    z0 = float(data.qpos[2])
+    bound = setup.state_bound
+    geo = np.array(
+        [
+            *(true.d, true.b, true.r),
+            z0 + LIFT_FRACTION * true.r,
+            math.cos(TIP_ANGLE),
+            MAX_SPIN_PER_STEP / plant.timestep,
+            bound,
+        ]
+    )
+    xfrc = data.xfrc_applied[model.body("chassis").id]
+    qpos, qvel, dctrl = data.qpos, data.qvel, data.ctrl
+    warn = data.warning.number
+    step_into, mj_step = ctrl.step_into, mujoco.mj_step
+    reason = None
+    last = t.size - 1
+    for k in range(t.size):
+        phi, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
+        if k and not ok:
+            reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
+            if reason is not None:
+                last = k - 1
+                break
+        if capture and k in capture:
+            capture[k] = qpos.copy()
+        step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
+        _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
+                plant.timestep, out[k], sched)  # fmt: skip
+        if k == t.size - 1:
+            break
+        if held:
+            dctrl[:] = sched[0, :2]
+            mj_step(model, data, nstep=n_sub)
+            continue
+        for j in range(n_sub):
+            _apply(sched, j, dctrl, xfrc)
+            mj_step(model, data)
+    n_ok = last + 1
+    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
+    sl = np.abs(out[:n_ok, _C_SLIP : _C_SLIP + 2])
+    meta: dict[str, Any] = {
+        "saturated_fraction": float(sat),
+        "period": setup.period,
+        "substeps": n_sub,
+        "torque_limit": setup.torque_limit,
+        "true_d": true.d,
+        "motor": setup.motor is not None,
+        "noise": setup.noise is not None,
+        "plant": plant.model_dump(),
+        "slip_max": float(sl.max()),
+        "slip_rms": float(np.sqrt(np.mean(sl**2))),
+    }
+    if reason is not None:
+        meta["diverged_reason"] = reason
+    return Result(
+        t=t[:n_ok],
+        data=out[:n_ok],
+        ref=ref.data[:n_ok],
+        controller=spec.name,
+        label=setup.label or spec.name,
+        status="diverged" if reason is not None else "ok",
+        t_stop=float(t[last]) if reason is not None else None,
+        meta=meta,
+    )
+
+
+def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]:
+    """The metrics of :data:`~smctrack.METRIC_KEYS`, ``status`` and ``t_stop`` of each setup
+    run on the MuJoCo plant, as the sweep's batch rows give them (one engine run after the
+    other: the engine has no batch kernel)."""
+    from ..metrics import METRIC_KEYS, compute_metrics
+    from ..simulate import simulate
+
+    out = []
+    for s in setups:
+        m = compute_metrics(simulate(s, reference=reference))
+        row = {**{k: m[k] for k in METRIC_KEYS}, "status": m["status"]}
+        if m["status"] == "diverged":
+            row["t_stop"] = m["t_stop"]
+        out.append(row)
+    return out
+
+
+def render(
+    setup: Setup, frames: np.ndarray, width: int = 640, height: int = 480
+) -> tuple[Result, list[np.ndarray]]:
+    """Run ``setup`` on the MuJoCo plant and render the engine's own view (a camera following
+    the chassis) at the sample indices ``frames``: (the result, RGB frames (height, width, 3)
+    of the samples the run reached).  Needs an OpenGL context: headless, ``MUJOCO_GL=egl`` (or
+    ``osmesa``) set before mujoco is first imported; ``RuntimeError`` naming it otherwise."""
+    mujoco = _mujoco()
+    capture: dict[int, np.ndarray | None] = {int(k): None for k in frames}
+    result = simulate_mujoco(setup, setup.reference_samples(), capture=capture)
+    model = build_model(setup.true_robot, setup.plant)
+    model.vis.global_.offwidth = max(width, int(model.vis.global_.offwidth))
+    model.vis.global_.offheight = max(height, int(model.vis.global_.offheight))
+    data = mujoco.MjData(model)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as exc:  # noqa: BLE001 - any GL failure: no context
+        raise RuntimeError(
+            "the engine's view needs an OpenGL context: set MUJOCO_GL=egl (or osmesa) "
+            f"for a headless one ({' '.join(str(exc).split())[:160]})"
+        ) from None
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = model.body("chassis").id
+    cam.distance, cam.elevation, cam.azimuth = 6.0, -35.0, 120.0
+    images = []
+    try:
+        for k in sorted(capture):
+            q = capture[k]
+            if q is None:  # after the run stopped
+                continue
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=cam)
+            images.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return result, images
