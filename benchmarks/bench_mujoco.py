@@ -28,7 +28,7 @@ import mujoco
 import numpy as np
 
 import smctrack as st
-from smctrack.model import mujoco_plant as pm
+from smctrack import simulate_mujoco as pm
 
 REPEATS = 3
 

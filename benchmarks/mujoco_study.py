@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 import smctrack as st
-from smctrack.model import mujoco_plant as pm
+from smctrack import simulate_mujoco as pm
 
 KEYS = (
     "rms_position_error",

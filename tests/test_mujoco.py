@@ -1,4 +1,4 @@
-"""The MuJoCo plant (smctrack.model.mujoco_plant): the engine's model against the reduced one, the
+"""The MuJoCo plant (smctrack.simulate_mujoco): the engine's model against the reduced one, the
 closed loop behind simulate / compare / sweep, bad input."""
 
 import builtins
@@ -14,8 +14,8 @@ import pytest
 from click.testing import CliRunner
 
 import smctrack as st
+from smctrack import simulate_mujoco as pm
 from smctrack.cli import main
-from smctrack.model import mujoco_plant as pm
 from smctrack.result import SIGNAL_COLUMNS
 
 mujoco = pytest.importorskip("mujoco")

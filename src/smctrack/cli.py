@@ -513,47 +513,12 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
 
 def _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con):
     """``animate --plant mujoco``: MuJoCo renders the run (a camera following the robot)."""
-    import io
-    import os
-    import shutil
-
-    import numpy as np
-
-    from .output import animate as anim
-    from .output.io import atomic_write_bytes
-
-    if "mujoco" not in sys.modules:  # headless rendering unless the user chose a backend
-        os.environ.setdefault("MUJOCO_GL", "egl")
-    from .model.mujoco_plant import render
+    from .output.animate import engine_view
 
     if Path(source).suffix == ".npz":
         raise ValueError("source: --plant mujoco renders a scenario's run, not a saved result")
     setup, _ = _load_setup(source, controller, trajectory, con, "mujoco")
-    n = setup.grid().size
-    if still_t is not None:
-        t = setup.grid()
-        if not (t[0] <= still_t <= t[-1]):
-            raise ValueError(f"still: the time must be in [{t[0]:g}, {t[-1]:g}] s, got {still_t:g}")
-        idx = np.array([int(np.argmin(np.abs(t - still_t)))])
-    else:
-        idx = np.unique(np.round(np.linspace(0, n - 1, frames)).astype(int))
-    scale = dpi / 100.0
-    con.print(f"[dim]simulating and rendering {idx.size} frames[/dim]")
-    try:
-        _, images = render(setup, idx, width=int(640 * scale), height=int(480 * scale))
-    except RuntimeError as exc:
-        raise ValueError(f"plant: {exc}") from None
-    if still_t is not None:
-        from PIL import Image
-
-        buf = io.BytesIO()
-        Image.fromarray(images[0]).save(buf, format="PNG")
-        atomic_write_bytes(out_file, buf.getvalue())
-    elif out_file.suffix.lower() == ".gif":
-        atomic_write_bytes(out_file, anim._gif(images, fps))
-    else:
-        rgba = [np.dstack([im, np.full(im.shape[:2], 255, np.uint8)]) for im in images]
-        atomic_write_bytes(out_file, anim._mp4(rgba, fps, shutil.which("ffmpeg") or "ffmpeg"))
+    engine_view(setup, out_file, frames, fps, dpi, still_t, log=con.print)
 
 
 def _load_run(

@@ -49,7 +49,7 @@ SIGNAL_COLUMNS = (
     "v_l",  # motor voltages held over the period [V]
     "slip_r",
     "slip_l",  # wheel slip: rim speed r omega - ground speed u +- b w [m/s] (0 on the reduced
-    # plant, whose wheels cannot slip; smctrack.model.mujoco_plant measures it)
+    # plant, whose wheels cannot slip; smctrack.simulate_mujoco measures it)
 )
 COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
 #: columns of a result saved before the slip columns (it loads with zero slip)

@@ -749,7 +749,7 @@ class Setup:
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
     diverged), optional ``motor`` and ``noise``, the ``plant`` (the reduced model or
-    MuJoCo: :mod:`smctrack.model.mujoco_plant`).  Frozen: derive variants with
+    MuJoCo: :mod:`smctrack.simulate_mujoco`).  Frozen: derive variants with
     ``dataclasses.replace``; an invalid ``substeps``, ``torque_limit`` or ``initial`` raises
     ``ValueError`` when the Setup is made.
 
@@ -899,7 +899,7 @@ def simulate(
     if setup.plant.kind == "mujoco" and setup.controller.kind != "kinematic":
         if backend != "compiled" or channel_law is not None:
             raise ValueError("plant: the mujoco plant runs with the compiled controller only")
-        from .model.mujoco_plant import simulate_mujoco
+        from .simulate_mujoco import simulate_mujoco
 
         return simulate_mujoco(setup, ref)
     spec = CONTROLLERS[setup.controller.kind]

@@ -26,6 +26,7 @@ __all__ = [
     "geometry_of",
     "animate",
     "still",
+    "engine_view",
     "frame_times",
     "check_output",
     "PLATFORM_COLOR",
@@ -351,3 +352,49 @@ def still(result: Result, out, t: float, dpi: float = 110.0, robot=None) -> Path
     finally:
         scene.close()
     return atomic_write_bytes(out, buf.getvalue())
+
+
+def engine_view(
+    setup, out, frames: int, fps: float, dpi: float, still_t: float | None = None, log=None
+) -> Path:
+    """The run of ``setup`` on the MuJoCo plant rendered by the engine itself (a camera that
+    follows the robot; headless EGL unless ``MUJOCO_GL`` says otherwise) into ``out``: a PNG
+    still at ``still_t``, else ``frames`` frames as GIF or MP4 at ``fps``."""
+    import io
+    import os
+    import shutil
+    import sys
+
+    from .io import atomic_write_bytes
+
+    if "mujoco" not in sys.modules:  # headless rendering unless the user chose a backend
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    from ..simulate_mujoco import render
+
+    out = Path(out)
+    t = setup.grid()
+    if still_t is not None:
+        if not (t[0] <= still_t <= t[-1]):
+            raise ValueError(f"still: the time must be in [{t[0]:g}, {t[-1]:g}] s, got {still_t:g}")
+        idx = np.array([int(np.argmin(np.abs(t - still_t)))])
+    else:
+        idx = np.unique(np.round(np.linspace(0, t.size - 1, frames)).astype(int))
+    scale = dpi / 100.0
+    if log is not None:
+        log(f"[dim]simulating and rendering {idx.size} frames[/dim]")
+    try:
+        _, images = render(setup, idx, width=int(640 * scale), height=int(480 * scale))
+    except RuntimeError as exc:
+        raise ValueError(f"plant: {exc}") from None
+    if still_t is not None:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.fromarray(images[0]).save(buf, format="PNG")
+        atomic_write_bytes(out, buf.getvalue())
+    elif out.suffix.lower() == ".gif":
+        atomic_write_bytes(out, _gif(images, fps))
+    else:
+        rgba = [np.dstack([im, np.full(im.shape[:2], 255, np.uint8)]) for im in images]
+        atomic_write_bytes(out, _mp4(rgba, fps, shutil.which("ffmpeg") or "ffmpeg"))
+    return out

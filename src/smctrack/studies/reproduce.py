@@ -53,7 +53,7 @@ def builtin_scenario(name: str) -> Scenario:
     """A scenario shipped with the package, by name: ``paper`` (the paper's study),
     ``realistic`` (its task with motors, limits, noise and seven controllers), ``library``
     (the paper's controllers on every kind of path) or ``mujoco`` (the task on the MuJoCo
-    plant, :mod:`smctrack.model.mujoco_plant`).  ``smctrack scenarios`` lists them and
+    plant, :mod:`smctrack.simulate_mujoco`).  ``smctrack scenarios`` lists them and
     ``smctrack show NAME`` prints the file.
 
     Examples:

@@ -34,11 +34,11 @@ from ..control.smc import CONTROLLERS, LawParams
 from ..metrics import METRIC_KEYS
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
-from ..model.mujoco_plant import model_problems
 from ..model.plant import PlantParams, plant_problems
 from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
+from ..simulate_mujoco import model_problems
 from .distributions import SweepSpec, field_paths
 from .errors import FieldProblems, ScenarioError, error_lines, field_path, oneline, path_segment
 from .tunespec import TuneSpec, tune_problems

@@ -275,7 +275,7 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
     for label in sc0.controllers:
         setups = [sc.setups([label])[0] for sc in scenarios]
         if sc0.plant.kind == "mujoco":  # no batch kernel: one engine run after another
-            from ..model.mujoco_plant import run_metrics
+            from ..simulate_mujoco import run_metrics
 
             metrics = run_metrics(setups, ref_shared)
         else:

@@ -27,14 +27,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
-from ..result import COL, SIGNAL_COLUMNS, Result
-from ..simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
-from .plant import PlantParams, plant_problems
-from .robot import RobotParams, _wheel_speeds
+from .model.plant import PlantParams, plant_problems
+from .model.robot import RobotParams, _wheel_speeds
+from .result import COL, SIGNAL_COLUMNS, Result
+from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
 
 if TYPE_CHECKING:
-    from ..simulate import Setup
-    from .reference import ReferenceSamples
+    from .model.reference import ReferenceSamples
+    from .simulate import Setup
 
 __all__ = [
     "PlantParams",
@@ -441,9 +441,9 @@ def simulate_mujoco(
     with a motor or a disturbance (the torque or the force changes within the period).
     ``capture``: sample indices whose engine positions (``qpos``) are copied into it (for
     :func:`render`)."""
-    from ..control.controller import TrackingController
-    from ..control.smc import CONTROLLERS, KINEMATIC
-    from .actuation import NO_MOTOR
+    from .control.controller import TrackingController
+    from .control.smc import CONTROLLERS, KINEMATIC
+    from .model.actuation import NO_MOTOR
 
     mujoco = _mujoco()
     plant = setup.plant
@@ -546,8 +546,8 @@ def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]
     """The metrics of :data:`~smctrack.METRIC_KEYS`, ``status`` and ``t_stop`` of each setup
     run on the MuJoCo plant, as the sweep's batch rows give them (one engine run after the
     other: the engine has no batch kernel)."""
-    from ..metrics import METRIC_KEYS, compute_metrics
-    from ..simulate import simulate
+    from .metrics import METRIC_KEYS, compute_metrics
+    from .simulate import simulate
 
     out = []
     for s in setups:
