@@ -351,10 +351,13 @@ def test_a_forked_child_does_not_keep_the_folder_locked(tmp_path):
         import os, sys, time
         from smctrack.output.outdir import output_folder
         with output_folder({str(out)!r}, "reproduce", "J"):
+            r, w = os.pipe()
             child = os.fork()
             if child == 0:              # a child that outlives its parent
+                os.write(w, b"x")       # running: its at-fork hook has dropped the lock
                 time.sleep(20)
                 os._exit(0)
+            os.read(r, 1)  # (without this wait a loaded host may kill the parent first)
             print(child, flush=True)
             os.kill(os.getpid(), 9)
         """)

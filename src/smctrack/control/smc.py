@@ -21,12 +21,12 @@ T-NTSM  s = eps1 + lam sig^alpha(eps2) - exp(-theta t) s0,  s0 = s(0) without it
         a = [sig^(2-alpha)(eps2) + theta exp(-theta t) s0 max(|eps2|, delta)^(1-alpha)]
             / (lam alpha)                                                           (34)*
 
-(*) Errata (paper-notes, section 2): as printed, (20)/(22) and (34) lack sign(eps2) and carry the
-eps-terms with the opposite sign, which destabilises the loop, and (25) drops the feedforward
-V_d' and Cbar0 V.  The forms above are the consistent ones.  In (34) the factor |eps2|^(1-alpha) is
-singular at eps2 = 0 (1 - alpha < 0) while exp(-theta t) s0 is not negligible; it is regularised
-by flooring |eps2| at ``singular_floor`` (delta).  The eps2 |eps2|^(1-alpha) part is sig^(2-alpha),
-which is regular, and is not floored.
+(*) Errata (docs/model.md, dynamic controllers): as printed, (20)/(22) and (34) lack sign(eps2)
+and carry the eps-terms with the opposite sign, which destabilises the loop, and (25) drops the
+feedforward V_d' and Cbar0 V. The forms above are the consistent ones. In (34) the factor
+|eps2|^(1-alpha) is singular at eps2 = 0 (1 - alpha < 0) while exp(-theta t) s0 is not
+negligible; it is regularised by flooring |eps2| at ``singular_floor`` (delta). The eps2
+|eps2|^(1-alpha) part is sig^(2-alpha), which is regular, and is not floored.
 
 Switching function sw: ``sign`` (paper), ``sat`` = clip(s / phi, -1, 1) or ``tanh`` = tanh(s / phi)
 with boundary-layer width phi.
