@@ -55,14 +55,18 @@ RUNNING, DIVERGED, FINISHED = 0, 1, 2
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
 
+if N_SIGNALS != 29:  # pragma: no cover - a signal added to SIGNAL_COLUMNS must reach _r29
+    raise ImportError(f"envs._kernel reads 29 signal columns, SIGNAL_COLUMNS has {N_SIGNALS}")
+
 
 @_J
-def _r27(a, i):
+def _r29(a, i):
+    """Row i of (N, N_SIGNALS) as a tuple (SIGNAL_COLUMNS has 29 columns: checked below)."""
     return (
         a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5], a[i, 6], a[i, 7], a[i, 8],
         a[i, 9], a[i, 10], a[i, 11], a[i, 12], a[i, 13], a[i, 14], a[i, 15], a[i, 16],
         a[i, 17], a[i, 18], a[i, 19], a[i, 20], a[i, 21], a[i, 22], a[i, 23], a[i, 24],
-        a[i, 25], a[i, 26],
+        a[i, 25], a[i, 26], a[i, 27], a[i, 28],
     )  # fmt: skip
 
 
@@ -114,7 +118,9 @@ def _nz_row(noise, q, k):
 @_J
 def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
     """A row of SIGNAL_COLUMNS with the applied and commanded torques and the voltages set."""
-    return rec[:12] + (tr, tl) + rec[14:21] + (cmd_r, cmd_l) + rec[23:25] + (vr, vl)
+    return (
+        rec[:12] + (tr, tl) + rec[14:21] + (cmd_r, cmd_l) + rec[23:25] + (vr, vl) + rec[27:]
+    )
 
 
 @_J
@@ -202,7 +208,7 @@ def _step_robots(
             start[i], k, action[i, 0], action[i, 1], residual, t, ref, r, noise, q,
             _r7(x0, i), _r10(truep, i), _r10(nomp, i), _r6(kp, i), kind, _r16(g, i), pulses[i],
             frame, n_sub, tau_max[i], state_bound, _r8(motor, i),
-            _r7(X, i), _r7(cs, i), _r11(acc, i), _r27(pend, i), (hold[i, 0], hold[i, 1],
+            _r7(X, i), _r7(cs, i), _r11(acc, i), _r29(pend, i), (hold[i, 0], hold[i, 1],
             hold[i, 2], hold[i, 3]), res, i,
         )  # fmt: skip
         for j in range(7):
