@@ -210,7 +210,14 @@ def test_render_draws_an_rgb_frame():
 @pytest.mark.parametrize(
     "kwargs,message",
     [
-        ({"scenario": "nosuch"}, "scenario: "),
+        ({"scenario": "nosuch"}, "scenario: no built-in scenario 'nosuch' (known: "),
+        ({"scenario": "nosuch.toml"}, "scenario: nosuch.toml: no such file"),
+        ({"scenario": 3}, "scenario: expected a built-in name, a TOML file or a Scenario"),
+        ({"reward_weights": "abc"}, "reward_weights: expected 3 finite numbers >= 0"),
+        ({"reward_weights": (1.0, "x", 2.0)}, "reward_weights: expected 3 finite numbers >= 0"),
+        ({"reward_weights": (1.0, float("nan"), 2.0)}, "reward_weights: expected 3 finite"),
+        ({"torque_bound": "big"}, "torque_bound: expected a number, got 'big'"),
+        ({"divergence_penalty": None}, "divergence_penalty: expected a number, got None"),
         ({"action": "force"}, "action: must be one of ('torque', 'residual'), got 'force'"),
         ({"controller": "pid"}, "controller: unknown 'pid' (known: "),
         ({"controller": "kinematic"}, "controller: the kinematic-only bound takes no torques"),
@@ -223,6 +230,71 @@ def test_bad_arguments_name_the_argument(kwargs, message):
     with pytest.raises(ValueError) as err:
         PathTrackingEnv(**kwargs)
     assert str(err.value).startswith(message)
+    assert "scenario: scenario:" not in str(err.value)
+
+
+def test_a_nan_action_is_refused_not_turned_into_reverse_torque():
+    """A NaN once clipped to -bound (full reverse torque) and, in residual mode, overrode the
+    law; now the step refuses it and the episode is left as it was."""
+    for action in ("torque", "residual"):
+        env = PathTrackingEnv(scenario=_paper(0.01), action=action)
+        env.reset(seed=0)
+        env.step(np.zeros(2))
+        for bad in ([np.nan, np.nan], [0.0, np.nan], [np.inf, 0.0], [-np.inf, -np.inf]):
+            with pytest.raises(ValueError, match=r"^action: must be finite \(shape \(2,\)"):
+                env.step(np.array(bad, dtype=np.float32))
+        obs, r, *_ = env.step(np.zeros(2))  # the episode goes on from where it was
+        assert np.isfinite(obs).all() and np.isfinite(r)
+        assert env.episode_result().n == 3
+
+
+def test_a_nan_action_in_the_vector_env_names_the_env():
+    venv = PathTrackingVectorEnv(num_envs=5, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    a = np.zeros((5, 2))
+    a[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"^action: must be finite .*got \[0.0, nan\] for env 3$"):
+        venv.step(a)
+    a[4, 0] = np.inf
+    with pytest.raises(ValueError, match=r"for env 3 \(and 1 more envs\)$"):
+        venv.step(a)
+    obs, r, *_ = venv.step(np.zeros((5, 2)))
+    assert np.isfinite(r).all() and (venv.unwrapped._batch.k == 1).all()
+
+
+@pytest.mark.parametrize(
+    "action,shape",
+    [
+        (np.zeros(3), "(3,)"),
+        (0.0, "()"),
+        (np.zeros((1, 2)), "(1, 2)"),
+        (np.zeros((2, 1)), "(2, 1)"),
+    ],
+)
+def test_a_wrong_shape_action_names_the_argument_and_the_shape(action, shape):
+    env = PathTrackingEnv(scenario=_paper(0.01))
+    env.reset(seed=0)
+    with pytest.raises(ValueError) as err:
+        env.step(action)
+    assert str(err.value) == (
+        "action: expected shape (2,) (tau_r, tau_l per robot) [N m], each finite, clipped to "
+        f"+-50, got shape {shape}"
+    )
+
+
+@pytest.mark.parametrize("action", [np.zeros((2, 2)), np.zeros(6), np.zeros((3, 3)), 1.0])
+def test_a_wrong_shape_vector_action_names_num_envs_shape(action):
+    venv = PathTrackingVectorEnv(num_envs=3, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^action: expected shape \(3, 2\) .* got shape"):
+        venv.step(action)
+
+
+def test_a_non_numeric_action_names_the_argument():
+    env = PathTrackingEnv(scenario=_paper(0.01))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^action: expected numbers of shape \(2,\)"):
+        env.step(["a", "b"])
 
 
 @pytest.mark.parametrize("num_envs", [0, -3, 2.5, True])

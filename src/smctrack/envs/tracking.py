@@ -25,7 +25,7 @@ from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
 from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch
 
-__all__ = ["EnvConfig", "PathTrackingEnv", "DEFAULT_TORQUE_BOUND"]
+__all__ = ["EnvConfig", "PathTrackingEnv", "DEFAULT_TORQUE_BOUND", "check_actions"]
 
 #: the action bound [N m] when the scenario has no torque limit and none is given
 DEFAULT_TORQUE_BOUND = 50.0
@@ -48,7 +48,44 @@ def _resolve(scenario) -> Scenario:
     try:
         return resolve_scenario(scenario)
     except (ValueError, OSError) as exc:
-        raise ValueError(f"scenario: {exc}") from None
+        msg = str(exc)  # the loader's message may already start with "scenario: "
+        raise ValueError(msg if msg.startswith("scenario: ") else f"scenario: {msg}") from None
+
+
+def _number(name: str, value) -> float:
+    """``value`` as a float, or ``ValueError`` naming ``name``."""
+    if isinstance(value, bool):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected a number, got {value!r}") from None
+
+
+def check_actions(action, num_envs: int | None, bound: float) -> np.ndarray:
+    """The action(s) as a (N, 2) float array clipped to ``[-bound, bound]`` [N m]:
+    ``num_envs`` None for the single env (shape (2,)), else the vector env's (num_envs, 2).
+    ``ValueError`` starting ``action:`` for a wrong shape, non-numbers or a non-finite value
+    (naming the env index in the vector env)."""
+    shape = (2,) if num_envs is None else (num_envs, 2)
+    want = f"shape {shape} (tau_r, tau_l per robot) [N m], each finite, clipped to +-{bound:g}"
+    try:
+        a = np.asarray(action, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"action: expected numbers of {want}, got {action!r:.80}") from None
+    if a.shape != shape:
+        raise ValueError(f"action: expected {want}, got shape {a.shape}")
+    bad = ~np.isfinite(a)
+    if bad.any():
+        if num_envs is None:
+            raise ValueError(f"action: must be finite ({want}), got {a.tolist()}")
+        envs = np.flatnonzero(bad.any(axis=1))
+        more = f" (and {envs.size - 1} more envs)" if envs.size > 1 else ""
+        raise ValueError(
+            f"action: must be finite ({want}), got {a[envs[0]].tolist()} for env "
+            f"{int(envs[0])}{more}"
+        )
+    return np.clip(a.reshape(-1, 2), -bound, bound)
 
 
 @dataclass(frozen=True)
@@ -79,21 +116,25 @@ class EnvConfig:
             raise ValueError(f"controller: unknown {self.controller!r} (known: {', '.join(known)})")
         if CONTROLLERS[self.law.kind].code == KINEMATIC:
             raise ValueError("controller: the kinematic-only bound takes no torques")
-        w = np.asarray(self.reward_weights, dtype=float)
+        try:
+            w = np.asarray(self.reward_weights, dtype=float)
+        except (TypeError, ValueError):
+            w = np.zeros(0)  # not numbers: the message below
         if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(
                 "reward_weights: expected 3 finite numbers >= 0 (w_pos, w_vel, w_tau), "
                 f"got {self.reward_weights!r}"
             )
         object.__setattr__(self, "reward_weights", tuple(float(v) for v in w))
-        if self.torque_bound is not None and not (
-            math.isfinite(self.torque_bound) and self.torque_bound > 0
-        ):
-            raise ValueError(f"torque_bound: must be a finite number > 0, got {self.torque_bound}")
-        if not (math.isfinite(self.divergence_penalty) and self.divergence_penalty >= 0):
-            raise ValueError(
-                f"divergence_penalty: must be a finite number >= 0, got {self.divergence_penalty}"
-            )
+        if self.torque_bound is not None:
+            tb = _number("torque_bound", self.torque_bound)
+            if not (math.isfinite(tb) and tb > 0):
+                raise ValueError(f"torque_bound: must be a finite number > 0, got {tb}")
+            object.__setattr__(self, "torque_bound", tb)
+        pen = _number("divergence_penalty", self.divergence_penalty)
+        if not (math.isfinite(pen) and pen >= 0):
+            raise ValueError(f"divergence_penalty: must be a finite number >= 0, got {pen}")
+        object.__setattr__(self, "divergence_penalty", pen)
         for path in sc.sweep.vary if sc.sweep else ():
             if path.startswith(_GRID_FIELDS):
                 raise ValueError(
@@ -255,8 +296,7 @@ class PathTrackingEnv(gym.Env):
     def step(self, action):
         if self._done:
             raise RuntimeError("step: the episode is over; call reset() first")
-        b = self.config.bound
-        a = np.clip(np.asarray(action, dtype=float).reshape(1, 2), -b, b)
+        a = check_actions(action, None, self.config.bound)
         self._batch.step(a, np.zeros(1, dtype=bool))
         st = int(self._batch.status[0])
         terminated, truncated = st == DIVERGED, st == FINISHED

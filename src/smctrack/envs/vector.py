@@ -15,7 +15,7 @@ from gymnasium.vector.utils import batch_space
 
 from ..engine.batch import rows_to_metrics
 from ._kernel import DIVERGED, FINISHED, RUNNING
-from .tracking import EnvConfig
+from .tracking import EnvConfig, check_actions
 
 __all__ = ["PathTrackingVectorEnv"]
 
@@ -93,8 +93,7 @@ class PathTrackingVectorEnv(VectorEnv):
     def step(self, actions):
         if not self._rngs:
             raise RuntimeError("step: call reset() first")
-        b = self.config.bound
-        a = np.clip(np.asarray(actions, dtype=float).reshape(self.num_envs, 2), -b, b)
+        a = check_actions(actions, self.num_envs, self.config.bound)
         restart = self._restart.copy()
         if restart.any():
             self._new_episodes(np.flatnonzero(restart))
