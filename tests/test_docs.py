@@ -97,3 +97,29 @@ def test_docs_table_of_controllers_is_the_registry(doc):
     assert m, f"{doc}: the generated controllers table is missing"
     expected = smctrack.CONTROLLERS.markdown_table()
     assert m.group(1) == expected, f"{doc}: replace the controllers table by\n{expected}"
+
+
+def _section(text: str, title: str) -> str:
+    return text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
+
+
+def test_readme_gym_section_runs_on_its_own(tmp_path):
+    """The blocks above run in one namespace in the test above; a newcomer copies only the
+    Gymnasium section, which must import what it uses (it once used ``st`` unimported)."""
+    pytest.importorskip("gymnasium")
+    blocks = _python_blocks(_section(README.read_text(encoding="utf-8"), "Gymnasium environment"))
+    assert blocks
+    script = tmp_path / "readme_gym.py"
+    script.write_text("\n\n".join(blocks), encoding="utf-8")
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    env["PYTHONPATH"] = str(Path(smctrack.__file__).parent.parent)
+    out = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.count("rms position error") == 3
