@@ -17,6 +17,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 import smctrack as st  # noqa: E402
 from smctrack.envs import (  # noqa: E402
     ENV_ID,
+    MAX_SAMPLE_BYTES,
     OBS_NAMES,
     PathTrackingEnv,
     PathTrackingVectorEnv,
@@ -307,6 +308,49 @@ def test_bad_num_envs(num_envs):
 def test_bad_threads(threads):
     with pytest.raises(ValueError, match=r"^threads: must be an integer >= 1 or None, got"):
         PathTrackingVectorEnv(num_envs=2, threads=threads, scenario=_paper(0.01))
+
+
+def test_a_vector_env_needing_more_than_the_sample_bound_is_refused_before_allocating():
+    """Realistic (noise) at N = 4,096 and 30 s would keep (N, 30001, 5) noise doubles, 4.9 GB:
+    refused with the bytes needed, naming num_envs; the check precedes any allocation."""
+    sc = st.builtin_scenario("realistic")
+    assert MAX_SAMPLE_BYTES == 2e9
+    with pytest.raises(ValueError) as err:
+        PathTrackingVectorEnv(num_envs=4096, scenario=sc)
+    assert str(err.value) == (
+        "num_envs: 4096 robots of this scenario keep 4.92 GB of noise and reference samples "
+        "(30001 samples each), more than max_sample_bytes = 2 GB: use fewer robots or a shorter "
+        "final_time, or raise max_sample_bytes"
+    )
+
+
+def test_max_sample_bytes_bounds_noise_and_per_robot_references():
+    real = _realistic(0.3)  # 301 samples; noise per robot, one shared reference
+    need = 8 * 301 * (11 + 10 * 5)
+    with pytest.raises(ValueError, match=r"^num_envs: 10 robots of this scenario keep"):
+        PathTrackingVectorEnv(num_envs=10, scenario=real, max_sample_bytes=need - 1)
+    venv = PathTrackingVectorEnv(num_envs=10, scenario=real, max_sample_bytes=need)
+    bt = venv.unwrapped._batch
+    assert bt.params["noise"].nbytes + bt.ref.nbytes == need and bt.ref.shape[0] == 1
+    # a drawn robot.d changes the path: one reference per robot, counted
+    sc = _paper(0.3)
+    vary = {
+        **sc.model_dump()["sweep"]["vary"],
+        "robot.d": {"dist": "uniform", "low": 0.1, "high": 0.2},
+    }
+    drawn_d = sc.with_changes(sweep={"vary": vary})
+    with pytest.raises(ValueError, match=r"^num_envs: 10 robots"):
+        PathTrackingVectorEnv(num_envs=10, scenario=drawn_d, max_sample_bytes=8 * 301 * 11 * 9)
+    venv = PathTrackingVectorEnv(num_envs=10, scenario=drawn_d, max_sample_bytes=8 * 301 * 11 * 10)
+    assert venv.unwrapped._batch.ref.shape == (10, 301, 11)
+    # without such a draw all robots share one reference
+    assert PathTrackingVectorEnv(num_envs=10, scenario=sc).unwrapped._batch.ref.shape[0] == 1
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("nan"), "2e9", True])
+def test_bad_max_sample_bytes(bad):
+    with pytest.raises(ValueError, match=r"^max_sample_bytes: must be a number > 0, got"):
+        PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01), max_sample_bytes=bad)
 
 
 def test_a_drawn_time_grid_is_refused():

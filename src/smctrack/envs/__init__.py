@@ -14,13 +14,14 @@ except ImportError:  # pragma: no cover - exercised by a subprocess test
 
 from ._kernel import ACTION_MODES, OBS_NAMES
 from .tracking import DEFAULT_TORQUE_BOUND, EnvConfig, PathTrackingEnv
-from .vector import PathTrackingVectorEnv
+from .vector import MAX_SAMPLE_BYTES, PathTrackingVectorEnv
 
 __all__ = [
     "ENV_ID",
     "ACTION_MODES",
     "OBS_NAMES",
     "DEFAULT_TORQUE_BOUND",
+    "MAX_SAMPLE_BYTES",
     "EnvConfig",
     "PathTrackingEnv",
     "PathTrackingVectorEnv",

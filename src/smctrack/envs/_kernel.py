@@ -118,9 +118,7 @@ def _nz_row(noise, q, k):
 @_J
 def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
     """A row of SIGNAL_COLUMNS with the applied and commanded torques and the voltages set."""
-    return (
-        rec[:12] + (tr, tl) + rec[14:21] + (cmd_r, cmd_l) + rec[23:25] + (vr, vl) + rec[27:]
-    )
+    return rec[:12] + (tr, tl) + rec[14:21] + (cmd_r, cmd_l) + rec[23:25] + (vr, vl) + rec[27:]
 
 
 @_J

@@ -203,17 +203,25 @@ class EnvConfig:
                 sc = sc.model_copy(update={"noise": sc.noise.model_copy(update={"seed": seed})})
         return sc, values, self.setup_of(sc)
 
+    def sample_bytes(self, num: int) -> int:
+        """Bytes of the per-robot samples ``num`` robots keep: noise (num, n, 5) doubles if the
+        scenario has noise, references (num, n, 11) if a draw can change the path, else one
+        shared (1, n, 11)."""
+        n = self.base_reference.t.size
+        refs = num if self.per_episode_reference else 1
+        return 8 * n * (11 * refs + (5 * num if self.sc.noise is not None else 0))
+
     def batch(self, num: int, record: bool) -> RobotBatch:
         """Kernel arrays for ``num`` robots of the base scenario (rows are reloaded per episode
         by :meth:`load`)."""
-        a = batch_arrays([self.base_setup] * num, self.base_reference)
+        a = batch_arrays([self.base_setup], self.base_reference)  # one row, repeated
         n = a["t"].size
         ref = a["ref"]
         if self.per_episode_reference:
             ref = np.repeat(ref, num, axis=0)
         shared = {k: a[k] for k in ("t", "kind", "frame", "n_sub", "state_bound")}
-        params = {k: a[k] for k in ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max")}
-        params["motor"] = a["motor"]
+        rows = ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max", "motor")
+        params = {k: np.repeat(a[k], num, axis=0) for k in rows}
         params["noise"] = (
             np.zeros((num, n, 5)) if self.sc.noise is not None else np.zeros((1, 0, 5))
         )

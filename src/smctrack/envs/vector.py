@@ -17,12 +17,18 @@ from ..engine.batch import rows_to_metrics
 from ._kernel import DIVERGED, FINISHED, RUNNING
 from .tracking import EnvConfig, check_actions
 
-__all__ = ["PathTrackingVectorEnv"]
+__all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES"]
+
+#: default bound [bytes] of the per-robot noise and reference samples a vector env keeps
+#: (``max_sample_bytes``, docs/gym.md)
+MAX_SAMPLE_BYTES = 2e9
 
 
 class PathTrackingVectorEnv(VectorEnv):
     """``num_envs`` robots of a scenario (arguments of :class:`~smctrack.envs.EnvConfig`);
-    ``threads``: cores a step uses (default all; batches of at most 64 robots use one).
+    ``threads``: cores a step uses (default all; batches of at most 64 robots use one);
+    ``max_sample_bytes``: the bound of :meth:`EnvConfig.sample_bytes` (``ValueError`` naming
+    ``num_envs`` above it).
 
     ``info`` of a step: ``t`` (N,) [s]; where an episode ended, ``metrics`` (an object array:
     the dict of :func:`smctrack.simulate_batch` for that robot, None elsewhere) with its mask
@@ -36,6 +42,7 @@ class PathTrackingVectorEnv(VectorEnv):
         num_envs: int = 1,
         render_mode: str | None = None,
         threads: int | None = None,
+        max_sample_bytes: float = MAX_SAMPLE_BYTES,
         **kwargs,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
@@ -46,7 +53,20 @@ class PathTrackingVectorEnv(VectorEnv):
             raise ValueError(f"threads: must be an integer >= 1 or None, got {threads!r}")
         if render_mode is not None:
             raise ValueError(f"render_mode: the vector env does not render, got {render_mode!r}")
+        if isinstance(max_sample_bytes, bool) or not (
+            isinstance(max_sample_bytes, int | float | np.integer | np.floating)
+            and max_sample_bytes > 0
+        ):
+            raise ValueError(f"max_sample_bytes: must be a number > 0, got {max_sample_bytes!r}")
         self.config = EnvConfig(**kwargs)
+        need = self.config.sample_bytes(int(num_envs))
+        if need > max_sample_bytes:
+            raise ValueError(
+                f"num_envs: {num_envs} robots of this scenario keep {need / 1e9:.3g} GB of "
+                f"noise and reference samples ({self.config.base_reference.t.size} samples "
+                f"each), more than max_sample_bytes = {max_sample_bytes / 1e9:.3g} GB: use "
+                "fewer robots or a shorter final_time, or raise max_sample_bytes"
+            )
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.single_observation_space, self.single_action_space = self.config.spaces()
