@@ -342,6 +342,31 @@ BAD = [
         "peak_torque, rms_position_error, final_position_error)",
     ),
     (
+        '[tune.objective]\npareto = ["iae"]\n',
+        "tune.objective.pareto: must be 2 or 3 metric names, got 1",
+    ),
+    (
+        '[tune.objective]\npareto = ["iae", "isv", "chattering", "peak_torque"]\n',
+        "tune.objective.pareto: must be 2 or 3 metric names, got 4",
+    ),
+    (
+        '[tune.objective]\npareto = "iae"\n',
+        'tune.objective.pareto: must be an array of strings, got "iae" (string)',
+    ),
+    (
+        "[tune.objective]\nweights = {}\n",
+        "tune.objective.weights: must name at least one metric with a weight > 0",
+    ),
+    (
+        "[tune.objective]\nweights = { iae = 0.0 }\n",
+        "tune.objective.weights: must name at least one metric with a weight > 0",
+    ),
+    (
+        "[tune.objective]\ndiverged_penalty = 0.5\n",
+        "tune.objective.diverged_penalty: must exceed 2.1 (the weights' sum, at least 1, + "
+        "saturated_penalty), got 0.5",
+    ),
+    (
         '[tune.objective]\npareto = ["rms_position_error", "bar"]\n',
         "tune.objective.pareto: unknown metric 'bar' (known: iae, isv, chattering, "
         "peak_torque, rms_position_error, final_position_error)",
@@ -713,3 +738,140 @@ def test_two_processes_on_one_sqlite_storage_finish_n_trials_in_all(short_file, 
         for i in range(2)
     ]
     assert sum(ran) == len(rows)
+
+
+# -- issue 12 ---------------------------------------------------------------------------------
+
+
+def test_a_diverged_draw_never_scores_better_than_a_finished_one():
+    from smctrack.simulate import BATCH_COLUMNS
+
+    rows = np.ones((4, len(BATCH_COLUMNS)))
+    rows[:, BATCH_COLUMNS.index("status")] = 0
+    rows[:, BATCH_COLUMNS.index("saturated_fraction")] = 0
+    spec = TuneObjective(weights={"iae": 1.0}, risk="mean", diverged_penalty=3.0)
+    obj = Objective.from_baseline(spec, rows)
+    bad = rows.copy()
+    bad[1, BATCH_COLUMNS.index("iae_u")] = 19.0  # cost 10 (scale 2): above the penalty, kept
+    bad[2, BATCH_COLUMNS.index("status")] = 1  # diverged: at least the worst finished draw
+    assert obj.score(bad).values == pytest.approx(((1 + 10 + 10 + 1) / 4,))
+    assert obj.unscaled == ()
+    rows[:, BATCH_COLUMNS.index("chattering")] = 0.0
+    assert Objective.from_baseline(spec, rows).unscaled == ("chattering",)
+
+
+def test_cmaes_runs_trials_and_without_cmaes_is_one_line(short, short_file, tmp_path, monkeypatch):
+    out = tmp_path / "c"
+    run_tune(short, out, ["tntsm"], trials=4, draws=2, sampler="cmaes", figures=False)
+    rows = _trials(out)
+    assert len(rows) == 4 and {r["state"] for r in rows} <= {"COMPLETE", "FAIL"}
+    assert any(r["state"] == "COMPLETE" for r in rows)
+    monkeypatch.setitem(sys.modules, "cmaes", None)  # import cmaes raises ImportError
+    out2 = tmp_path / "c2"
+    res = CliRunner().invoke(
+        main,
+        ["tune", str(short_file), "--controller", "tntsm", "--trials", "2", "--sampler", "cmaes"]
+        + ["--out", str(out2)],
+    )
+    assert (res.exit_code, res.output) == (
+        2,
+        "error: --sampler: cmaes needs the cmaes package: pip install 'smctrack[tune]'\n",
+    )
+    assert not out2.exists()
+
+
+def test_a_stale_running_trial_on_a_shared_storage_is_waited_for_and_not_listed(
+    short, tmp_path, monkeypatch
+):
+    import optuna
+
+    import smctrack.studies.tune as tune_mod
+
+    db = tmp_path / "shared.db"
+    url = f"sqlite:///{db}"
+    run_tune(short, tmp_path / "a", ["tntsm"], trials=2, draws=2, storage=url, figures=False)
+    # a process killed in the middle of a trial: RUNNING, its last heartbeat long ago
+    storage = optuna.storages.RDBStorage(url, heartbeat_interval=10, grace_period=60)
+    trial = optuna.load_study(study_name="tune-tntsm", storage=storage).ask()
+    storage.record_heartbeat(trial._trial_id)
+    storage.engine.dispose()
+    con = sqlite3.connect(db)
+    con.execute("UPDATE trial_heartbeats SET heartbeat = datetime('now', '-1 hour')")
+    con.commit()
+    con.close()
+    monkeypatch.setattr(tune_mod, "SHARED_POLL_S", 0.05)
+    doc = run_tune(short, tmp_path / "b", ["tntsm"], trials=4, draws=2, storage=url, figures=False)
+    states = [s for _, s in _db_trials(db)]
+    assert states.count("RUNNING") == 0 and len(states) == 4 + 1 - 1  # 2 + stale + 1 more
+    rows = _trials(tmp_path / "b")
+    assert [r["state"] for r in rows].count("RUNNING") == 0 and len(rows) == 4
+    assert doc["controllers"]["tntsm"]["trials_run"] == 1
+    assert "RUNNING" not in doc["controllers"]["tntsm"]["trial_states"]
+
+
+def test_sqlite_side_files_stay_the_jobs_own_for_a_resume(small_tuning, tmp_path, short):
+    import shutil
+
+    out, _ = small_tuning
+    assert not (out / "study.db-wal").exists() and not (out / "study.db-shm").exists()
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    for side in ("study.db-wal", "study.db-shm"):  # left by a connection closed late
+        (copy / side).write_bytes(b"")
+    doc = run_tune(short, copy, ["tntsm"], trials=21, draws=8, seed=0, resume=True)
+    assert doc["controllers"]["tntsm"]["trials_run"] == 1
+
+
+def test_resume_with_other_draws_seed_or_sampler_names_the_option(short, tmp_path):
+    out = tmp_path / "r"
+    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    db = out / "study.db"
+    head = f"{db}: --resume: the study was made for scenario 'short', controller 'tntsm' with "
+    for kw, what in (
+        ({"draws": 3}, "another --draws (2, this run: 3)"),
+        ({"seed": 5}, "another --seed (0, this run: 5)"),
+        ({"sampler": "random"}, "another --sampler ('tpe', this run: 'random')"),
+    ):
+        args = {"draws": 2, **kw}
+        with pytest.raises(ValueError) as err:
+            run_tune(short, out, ["tntsm"], trials=3, resume=True, figures=False, **args)
+        assert str(err.value) == head + what + "; use a new --out"
+
+
+@pytest.mark.parametrize(
+    "kw,message",
+    [
+        ({"trials": 0}, "trials: must be an integer in [1, 1000000], got 0"),
+        ({"draws": 0}, "draws: must be an integer in [1, 100000], got 0"),
+        ({"seed": -1}, "seed: must be an integer >= 0, got -1"),
+        ({"workers": 0}, "workers: must be an integer in [1, 256], got 0"),
+        ({"trials": 2.5}, "trials: must be an integer in [1, 1000000], got 2.5"),
+    ],
+)
+def test_st_tune_checks_its_arguments_like_the_cli(short, tmp_path, kw, message):
+    import smctrack as st
+
+    args = {"trials": 2, "draws": 2, **kw}
+    with pytest.raises(ValueError) as err:
+        st.tune(short, "tntsm", out=tmp_path / "o", **args)
+    assert str(err.value) == message
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_tune_whose_every_trial_diverges_says_what_to_do(short, tmp_path, monkeypatch):
+    from smctrack.simulate import BATCH_COLUMNS
+    from smctrack.studies.tune import DrawSet
+
+    def diverged(self, law):
+        rows = np.ones((self.draws, len(BATCH_COLUMNS)))
+        rows[:, BATCH_COLUMNS.index("status")] = 1
+        return rows
+
+    monkeypatch.setattr(DrawSet, "run", diverged)
+    with pytest.raises(ValueError) as err:
+        run_tune(short, tmp_path / "d", ["tntsm"], trials=2, draws=2, figures=False)
+    assert str(err.value) == (
+        "tntsm: no trial finished with a score (every draw diverged in every trial); narrow "
+        "the ranges in [tune.gains], then rerun with --overwrite (--resume would only add "
+        "trials to these failed ones)"
+    )

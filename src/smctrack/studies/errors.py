@@ -199,6 +199,19 @@ def _num(x) -> str:
 _NOTES = {"p": "odd, with 1 < p/q < 2", "q": "odd, with 1 < p/q < 2", "gamma": "> p/q"}
 
 
+def _count(meta) -> str:
+    """'at least 1' / '2 or 3' / 'at most 4' from a field's length limits, or ''."""
+    lo = next((m.min_length for m in meta if isinstance(m, at.MinLen)), None)
+    hi = next((m.max_length for m in meta if isinstance(m, at.MaxLen)), None)
+    if hi is None:
+        return "" if lo is None else f"at least {lo}"
+    if lo is None:
+        return f"at most {hi}"
+    if lo == hi:
+        return str(lo)
+    return f"{lo} or {hi}" if hi == lo + 1 else f"{lo} to {hi}"
+
+
 def _allowed(parent, target, schema: type[BaseModel] | None = None) -> str:
     """What a field accepts, e.g. 'a finite number in (0, 1]' or "one of 'sign', 'sat'"."""
     if target is None:
@@ -217,9 +230,17 @@ def _allowed(parent, target, schema: type[BaseModel] | None = None) -> str:
     if origin is dict:
         if parent is schema is not None and target is schema.model_fields.get("controllers"):
             return "a table of at least one controller table ([controllers.NAME])"
-        return "a table"
-    if origin is tuple:
-        return "an array of tables"
+        n = _count(meta)
+        noun = "entry" if n.split(" ")[-1] == "1" else "entries"
+        return f"a table of {n} {noun}" if n else "a table"
+    if origin in (tuple, list):
+        items = typing.get_args(ann)
+        item = items[0] if items else None
+        names: dict[Any, str] = {str: "strings", float: "numbers", int: "integers"}
+        what = "tables" if _models_in(item) else names.get(item, "values")
+        fixed = origin is tuple and items and Ellipsis not in items
+        n = str(len(items)) if fixed else _count(meta)
+        return f"an array of {n} {what}" if n else f"an array of {what}"
     if _models_in(ann):
         return "a table"
     if ann not in (int, float):
@@ -346,7 +367,7 @@ def _error_lines(err: ErrorDetails, schema: type[BaseModel]) -> list[tuple[str, 
         "less_than_equal",
     ):
         return [(path, f"must be {allowed}, got {_value(value)}")]
-    if kind in ("too_short", "string_too_short"):
+    if kind in ("too_short", "too_long", "string_too_short"):
         return [(path, f"must be {allowed}" if allowed else err["msg"])]
     return [(path or "(top level)", err["msg"])]
 

@@ -5,7 +5,7 @@ Each trial evaluates one gain set on the same K draws of the scenario's ``[sweep
 kernel; only the gain matrix changes between trials.  Per draw d the cost is::
 
     J_d = sum_m w_m m_d / s_m + saturated_penalty * f_d          (a draw that did not diverge)
-    J_d = diverged_penalty                                         (a diverged draw)
+    J_d = max(diverged_penalty, max of J over the trial's finished draws)   (a diverged draw)
 
 with the metrics m of ``[tune.objective] weights``, their scales s_m (the mean of m over the
 tuning draws with the scenario's own gains, so that the untuned gains score about sum w_m) and
@@ -75,6 +75,7 @@ __all__ = [
 ]
 
 OPTUNA_MISSING = "smctrack tune needs Optuna: pip install 'smctrack[tune]'"
+CMAES_MISSING = "--sampler: cmaes needs the cmaes package: pip install 'smctrack[tune]'"
 
 
 # --------------------------------------------------------------------------------------------
@@ -187,23 +188,29 @@ class Objective:
 
     spec: TuneObjective
     scales: dict[str, float]
+    #: the metrics whose scale fell back to 1.0 (every untuned draw diverged, or a mean <= 0)
+    unscaled: tuple[str, ...] = ()
 
     @classmethod
     def from_baseline(cls, spec: TuneObjective, rows: np.ndarray) -> Objective:
         m, bad, _ = metric_columns(rows)
-        scales = {}
+        scales, unscaled = {}, []
         for k, v in m.items():
             ok = v[~bad]
             s = float(np.mean(ok)) if ok.size else math.nan
-            scales[k] = s if math.isfinite(s) and s > 0 else 1.0
-        return cls(spec, scales)
+            if not (math.isfinite(s) and s > 0):
+                s = 1.0
+                unscaled.append(k)
+            scales[k] = s
+        return cls(spec, scales, tuple(unscaled))
 
     def _cost(self, m, bad, sat, weights: dict[str, float]) -> np.ndarray:
         with np.errstate(all="ignore"):
             j = sum(w * m[k] / self.scales[k] for k, w in weights.items() if w > 0)
             j = np.asarray(j, dtype=float) + self.spec.saturated_penalty * sat
-        j = np.where(bad | ~np.isfinite(j), self.spec.diverged_penalty, j)
-        return np.minimum(j, self.spec.diverged_penalty)
+        bad = bad | ~np.isfinite(j)
+        worst = float(np.max(j[~bad])) if (~bad).any() else 0.0
+        return np.where(bad, max(self.spec.diverged_penalty, worst), j)
 
     def score(self, rows: np.ndarray) -> Score:
         m, bad, sat = metric_columns(rows)
@@ -302,21 +309,31 @@ def _sampler(optuna, name: str, seed: int, multi: bool):
         raise ValueError(
             "--sampler: cmaes is single-objective; use tpe or random with tune.objective.pareto"
         )
+    try:
+        import cmaes  # noqa: F401  (Optuna imports it only at the first CMA-ES trial)
+    except ImportError:
+        raise ValueError(CMAES_MISSING) from None
     return optuna.samplers.CmaEsSampler(seed=seed, warn_independent_sampling=False)
 
 
-def study_identity(scenario: Scenario, label: str, draws: int, seed: int) -> dict:
-    """What a study's trials depend on; a resumed or joined study must carry the same."""
+def study_identity(
+    scenario: Scenario, label: str, draws: int, seed: int, sampler: str = "tpe"
+) -> dict:
+    """What a study's trials depend on; a resumed or joined study must carry the same.  The
+    scenario's hash leaves out ``[tune] draws`` and ``seed`` (compared on their own)."""
     from ..jitcache import code_hash
     from .scenario import dump_scenario
 
-    text = dump_scenario(scenario)
+    spec = scenario.tune or _default_spec()
+    plain = spec.model_copy(update={"draws": TuneSpec().draws, "seed": TuneSpec().seed})
+    text = dump_scenario(scenario.model_copy(update={"tune": plain}))
     return {
         "scenario": scenario.name,
         "scenario_sha": hashlib.sha256(text.encode()).hexdigest()[:16],
         "controller": label,
         "draws": draws,
         "seed": seed,
+        "sampler": sampler,
         "code": code_hash(),
     }
 
@@ -325,11 +342,14 @@ def _mismatch(where: str, stored: dict, want: dict) -> str | None:
     for key, what in (
         ("scenario", "scenario"),
         ("controller", "controller"),
-        ("scenario_sha", "scenario contents"),
         ("draws", "--draws"),
         ("seed", "--seed"),
+        ("sampler", "--sampler"),
+        ("scenario_sha", "scenario contents"),
         ("code", "smctrack code"),
     ):
+        if key == "sampler" and key not in stored:  # a study of an earlier smctrack
+            continue
         if stored.get(key) != want.get(key):
             return (
                 f"{where}: the study was made for scenario {stored.get('scenario')!r}, "
@@ -464,7 +484,7 @@ def optimize(
     optuna = _optuna()
     spec = scenario.tune or _default_spec()
     space = search_space(scenario, label)
-    ident = study_identity(scenario, label, draws, seed)
+    ident = study_identity(scenario, label, draws, seed, sampler)
     t_start = time.perf_counter()
     drawset = DrawSet.build(scenario, label, draws, seed)
     cores = os.cpu_count() or 1
@@ -555,18 +575,25 @@ def optimize(
                 run(remaining)
         else:  # other processes may run trials of the study: count theirs before each batch
             while not stop:
+                # a trial whose process died fails once its heartbeat is older than the grace
+                # period; until then it is waited for, so that the study ends with N finished
+                optuna.storages.fail_stale_trials(study)
                 now = study.get_trials(deepcopy=False)
-                running = optuna.trial.TrialState.RUNNING
-                busy = sum(map(_counted, now)) + sum(t.state == running for t in now)
-                if busy >= trials:
+                done = sum(map(_counted, now))
+                busy = done + sum(t.state == optuna.trial.TrialState.RUNNING for t in now)
+                if done >= trials:
                     break
+                if busy >= trials:  # the others' trials in flight finish (or go stale) first
+                    time.sleep(SHARED_POLL_S)
+                    continue
                 run(min(workers, trials - busy))
     t_opt = time.perf_counter() - t_opt
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
         raise ValueError(
             f"{label}: no trial finished with a score (every draw diverged in every trial); "
-            "narrow the ranges in [tune.gains]"
+            "narrow the ranges in [tune.gains], then rerun with --overwrite (--resume would "
+            "only add trials to these failed ones)"
         )
     bests = study.best_trials if multi else [study.best_trial]
     # the Pareto points by the sum of their (normalised) objectives: best.toml holds the first
@@ -612,9 +639,16 @@ def _default_spec() -> TuneSpec:
 # outputs
 
 
+def finished_trials(study) -> list:
+    """The study's trials that finished (not those another process is still running)."""
+    return [t for t in study.get_trials(deepcopy=False) if t.state.is_finished()]
+
+
 def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
-    """Every trial: number, state, objective values, risk per metric, draws, gains, reason."""
-    params = sorted({k for t in run.study.get_trials(deepcopy=False) for k in t.params})
+    """Every finished trial: number, state, objective values, risk per metric, draws, gains,
+    reason."""
+    trials = finished_trials(run.study)
+    params = sorted({k for t in trials for k in t.params})
     cols = [
         "number",
         "state",
@@ -629,7 +663,7 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
-    for t in run.study.get_trials(deepcopy=False):
+    for t in trials:
         vals = t.values or [None] * len(names)
         d = t.user_attrs.get("draws", {})
         r = d.get("risk", {})
@@ -680,6 +714,14 @@ def validation_markdown(run: TuneRun, spec: TuneSpec, names: tuple[str, ...]) ->
     lines.append(row("untuned (the scenario's)", run.untuned_validation))
     for n, d in zip(run.best_numbers, run.validation, strict=True):
         lines.append(row(f"tuned (trial {n})", d))
+    used = set(o.pareto or ()) | {k for k, w in o.weights.items() if w > 0}
+    flat = [k for k in run.objective.unscaled if k in used]
+    if flat:
+        lines += [
+            "",
+            f"Note: the scale of {', '.join(flat)} is 1.0 (unnormalised): every tuning draw "
+            "diverged with the untuned gains, or the metric's mean was 0.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -773,7 +815,7 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
             files.append(_pareto_png(run, folder / "pareto.png", names))
     run.files = files
     states: dict[str, int] = {}
-    for t in run.study.get_trials(deepcopy=False):
+    for t in finished_trials(run.study):
         states[t.state.name] = states.get(t.state.name, 0) + 1
     return {
         "controller": run.label,
@@ -906,11 +948,54 @@ def _rdb(optuna, url: str, own: bool):
     return rdb
 
 
+#: the allowed ranges of run_tune's counts (the CLI's click ranges): (low, high or None)
+COUNT_RANGES: dict[str, tuple[int, int | None]] = {
+    "trials": (1, 1_000_000),
+    "draws": (1, 100_000),
+    "seed": (0, None),
+    "workers": (1, 256),
+}
+
+
+def check_counts(**values: int | None) -> None:
+    """ValueError ``NAME: must be an integer >= LOW ...`` for a count out of its range
+    (``None``: the [tune] table's default)."""
+    for name, v in values.items():
+        lo, hi = COUNT_RANGES[name]
+        if v is None and name in ("draws", "seed"):
+            continue
+        if isinstance(v, int) and not isinstance(v, bool) and lo <= v and (hi is None or v <= hi):
+            continue
+        allowed = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise ValueError(f"{name}: must be an integer {allowed}, got {v!r}")
+
+
+#: seconds between two looks at the trials other processes run on a shared --storage
+SHARED_POLL_S = 1.0
+
+
 def _first_line(exc: BaseException) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 DB_FILES = ("study.db", "study.db-journal", "study.db-wal", "study.db-shm")
+
+
+def _close_wal(db: Path) -> None:
+    """Fold ``db``'s write-ahead log back in and leave it in rollback-journal mode, so that no
+    -wal / -shm file outlives the job (a resume turns WAL on again).  Best effort: a connection
+    still open elsewhere keeps them, and they are accepted as the job's files anyway."""
+    if not db.is_file():
+        return
+    try:
+        con = sqlite3.connect(db, timeout=5)
+        try:
+            con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            con.execute("PRAGMA journal_mode=DELETE")
+        finally:
+            con.close()
+    except sqlite3.Error:
+        pass
 
 
 def run_tune(
@@ -940,6 +1025,7 @@ def run_tune(
 
     _optuna()
     out = Path(out)
+    check_counts(trials=trials, draws=draws, seed=seed, workers=workers)
     if sampler not in SAMPLERS:
         raise ValueError(f"--sampler: must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
     spec = scenario.tune or _default_spec()
@@ -966,7 +1052,9 @@ def run_tune(
     if own and resume:
         for lab in controllers:
             check_sqlite_study(
-                out / "study.db", f"tune-{lab}", study_identity(scenario, lab, draws, seed)
+                out / "study.db",
+                f"tune-{lab}",
+                study_identity(scenario, lab, draws, seed, sampler),
             )
     elif not own:  # another database: opened and checked before anything is written
         assert storage is not None
@@ -978,7 +1066,9 @@ def run_tune(
         for lab in controllers:
             stored = summaries.get(f"tune-{lab}", {}).get("smctrack")
             msg = stored and _mismatch(
-                f"--storage: study 'tune-{lab}'", stored, study_identity(scenario, lab, draws, seed)
+                f"--storage: study 'tune-{lab}'",
+                stored,
+                study_identity(scenario, lab, draws, seed, sampler),
             )
             if msg:
                 raise ValueError(msg)
@@ -1007,6 +1097,9 @@ def run_tune(
         if own:
             for name in DB_FILES:  # the database and SQLite's side files are this job's
                 folder.intend(folder.path(name))
+            # and stay so whenever SQLite (re)creates or leaves them: accepted for this job's
+            # reruns and resumes even where they appear after the manifest was written
+            folder.accepted = sorted({*folder.accepted, *DB_FILES[1:]})
             if not resume:
                 for name in DB_FILES:
                     (out / name).unlink(missing_ok=True)
@@ -1048,5 +1141,6 @@ def run_tune(
         atomic_write_text(out / "report.html", tune_html(doc, scenario, folders))
         rdb.engine.dispose()  # the last connection closed: SQLite folds its -wal file back in
         if own:
+            _close_wal(out / "study.db")
             folder.record(out / n for n in DB_FILES if (out / n).exists())
     return doc

@@ -62,11 +62,11 @@ class TuneObjective(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     weights: dict[str, float] = Field(
-        default_factory=lambda: {"rms_position_error": 1.0, "chattering": 0.1}, min_length=1
+        default_factory=lambda: {"rms_position_error": 1.0, "chattering": 0.1}
     )
     risk: Literal["mean", "quantile", "cvar"] = "cvar"
     level: float = Field(0.75, gt=0, lt=1, allow_inf_nan=False, description="quantile / CVaR level")
-    pareto: tuple[str, ...] | None = Field(None, min_length=2, max_length=3)
+    pareto: tuple[str, ...] | None = None
     diverged_penalty: float = Field(1000.0, gt=0, allow_inf_nan=False)
     saturated_penalty: float = Field(1.0, ge=0, allow_inf_nan=False)
 
@@ -79,13 +79,15 @@ class TuneObjective(BaseModel):
             if not (math.isfinite(w) and w >= 0):
                 raise ValueError(f"{k}: weight must be a finite number >= 0, got {w!r}")
         if not any(w > 0 for w in v.values()):
-            raise ValueError("need at least one weight > 0")
+            raise ValueError("must name at least one metric with a weight > 0")
         return v
 
     @field_validator("pareto")
     @classmethod
     def _pareto(cls, v):
         if v is not None:
+            if not 2 <= len(v) <= 3:
+                raise ValueError(f"must be 2 or 3 metric names, got {len(v)}")
             for k in v:
                 if k not in OBJECTIVE_METRICS:
                     raise ValueError(
@@ -94,6 +96,22 @@ class TuneObjective(BaseModel):
             if len(set(v)) != len(v):
                 raise ValueError("each metric at most once")
         return v
+
+    @model_validator(mode="after")
+    def _penalty(self):
+        if not self.diverged_penalty > self.penalty_floor:
+            raise ValueError(
+                f"diverged_penalty: must exceed {self.penalty_floor:g} (the weights' sum, at "
+                f"least 1, + saturated_penalty), got {self.diverged_penalty:g}"
+            )
+        return self
+
+    @property
+    def penalty_floor(self) -> float:
+        """The bound diverged_penalty must exceed: the most a draw with every metric at its
+        scale costs (sum of the weights, at least 1 for a Pareto metric alone, plus the
+        saturation penalty at f = 1)."""
+        return max(1.0, sum(self.weights.values())) + self.saturated_penalty
 
     @property
     def names(self) -> tuple[str, ...]:
