@@ -802,9 +802,10 @@ def test_a_stale_running_trial_on_a_shared_storage_is_waited_for_and_not_listed(
     monkeypatch.setattr(tune_mod, "SHARED_POLL_S", 0.05)
     doc = run_tune(short, tmp_path / "b", ["tntsm"], trials=4, draws=2, storage=url, figures=False)
     states = [s for _, s in _db_trials(db)]
-    assert states.count("RUNNING") == 0 and len(states) == 4 + 1 - 1  # 2 + stale + 1 more
+    assert states.count("RUNNING") == 0 and len(states) == 4  # 2, the stale one, 1 more
     rows = _trials(tmp_path / "b")
     assert [r["state"] for r in rows].count("RUNNING") == 0 and len(rows) == 4
+    assert rows[2]["fail_reason"] == "no heartbeat (its process died)"
     assert doc["controllers"]["tntsm"]["trials_run"] == 1
     assert "RUNNING" not in doc["controllers"]["tntsm"]["trial_states"]
 

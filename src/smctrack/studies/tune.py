@@ -644,6 +644,16 @@ def finished_trials(study) -> list:
     return [t for t in study.get_trials(deepcopy=False) if t.state.is_finished()]
 
 
+#: the reason of a failed trial that did not record one: Optuna failed it when its process
+#: stopped sending heartbeats (a shared --storage)
+STALE_REASON = "no heartbeat (its process died)"
+
+
+def _fail_reason(t) -> str:
+    reason = t.user_attrs.get("fail_reason", "")
+    return reason or (STALE_REASON if t.state.name == "FAIL" else "")
+
+
 def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
     """Every finished trial: number, state, objective values, risk per metric, draws, gains,
     reason."""
@@ -678,7 +688,7 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
                 d.get("saturated"),
                 *(t.params.get(k) for k in params),
                 dur,
-                t.user_attrs.get("fail_reason", ""),
+                _fail_reason(t),
             ]
         )
     return buf.getvalue()
