@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from smctrack import CTCParams, KinematicOnlyParams, Setup, simulate
+from smctrack.engine.layouts import ROBOT, Motor, PlantParams, Robot, State
 from smctrack.model.actuation import MotorParams, NoiseParams
-from smctrack.model.robot import N_ROBOT
 from smctrack.simulate import NO_MOTOR, _rk4_hold
 
 
@@ -17,17 +17,19 @@ def test_motor_current_step_response_closed_form():
     # the layout of RobotParams.as_array(): mbar, Ibar, m_c d, d, r, b and 1/mbar, 1/Ibar,
     # 1/r, 1/b (the kernel reads all ten)
     p = np.array([1e15, 1e15, 0.0, 0.3, 0.15, 0.75, 1e-15, 1e-15, 1 / 0.15, 1 / 0.75])
-    assert p.shape == (N_ROBOT,)
-    X = (0.0,) * 7
+    assert p.shape == (ROBOT.size,)
+    plant = PlantParams(Robot(*p), Motor(*m.as_array()))
+    X = State(*(0.0,) * 7)
     v, h, n = 12.0, 1e-4, 200
     for k in range(n):
-        X = _rk4_hold(X, 0.0, 0.0, v, -v, k * h, h, 1, p, np.zeros((0, 4)), 0, m.as_array(), False)
+        X = _rk4_hold(X, 0.0, 0.0, v, -v, k * h, h, 1, plant, np.zeros((0, 4)), 0, False)
     t = n * h
     expect = v / m.Ra * (1 - math.exp(-m.Ra * t / m.La))
     assert X[5] == pytest.approx(expect, rel=1e-9)
     assert X[6] == pytest.approx(-expect, rel=1e-9)
     # without the motor the currents stay zero
-    Y = _rk4_hold((0.0,) * 7, 1.0, 1.0, v, v, 0.0, h, 1, p, np.zeros((0, 4)), 0, NO_MOTOR, False)
+    plant = PlantParams(Robot(*p), Motor(*NO_MOTOR))
+    Y = _rk4_hold(State(*(0.0,) * 7), 1.0, 1.0, v, v, 0.0, h, 1, plant, np.zeros((0, 4)), 0, False)
     assert Y[5] == 0.0 and Y[6] == 0.0
 
 

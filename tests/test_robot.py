@@ -117,7 +117,7 @@ def test_inverse_dynamics_inverts_the_plant():
     from smctrack.model.robot import _inverse_dynamics
 
     params = RobotParams().perturbed(Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1))
-    p = params.as_array()
+    p = params.layout()
     rng = np.random.default_rng(3)
     for _ in range(20):
         state = rng.normal(size=5)
@@ -134,7 +134,7 @@ def test_wheel_speeds_do_the_work_of_the_reduced_inputs():
     from smctrack import RobotParams
     from smctrack.model.robot import _wheel_speeds, _wheel_to_reduced
 
-    p = RobotParams().as_array()
+    p = RobotParams().layout()
     u, w, tau_r, tau_l = 0.7, -1.3, 2.0, -0.5
     om_r, om_l = _wheel_speeds(u, w, p)
     force, torque = _wheel_to_reduced(tau_r, tau_l, p)
@@ -167,7 +167,7 @@ def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
     against the matrix Bbar."""
     from smctrack.model.robot import _reduced_to_wheel, _wheel_to_reduced
 
-    p = robot.as_array()
+    p = robot.layout()
     for tau in ([3.0, -1.5], [0.2, 7.0], [-4.0, -4.0]):
         fb = _wheel_to_reduced(tau[0], tau[1], p)
         np.testing.assert_allclose(fb, robot.B @ tau, rtol=1e-14)
@@ -175,12 +175,3 @@ def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
         np.testing.assert_allclose(
             _reduced_to_wheel(tau[0], tau[1], p), np.linalg.solve(robot.B, tau), rtol=1e-13
         )
-
-
-@pytest.mark.parametrize("name,n", [("_t6", 6), ("_t8", 8), ("_t16", 16), ("_trobot", 10)])
-def test_parameter_tuples_keep_every_entry_in_order(name, n):
-    """The kernels receive their parameter arrays as tuples: entry i of the tuple is a[i]."""
-    from smctrack.model import robot as rb
-
-    a = np.arange(n, dtype=float) * 1.5 + 0.25
-    assert getattr(rb, name)(a) == tuple(a)

@@ -49,7 +49,7 @@ def _loop_arrays(setup):
         "ref": setup.reference_samples(t).kernel_rows,
         "truep": setup.true_robot.as_array(),
         "nomp": setup.robot.as_array(),
-        "kp": setup.kinematic.as_array(),
+        "kin": setup.kinematic.as_array(),
         "g": setup.controller.as_array(),
         "pulses": setup.disturbance.as_array(),
         "motor": np.zeros(8),
@@ -97,7 +97,7 @@ def test_simulate_checks_before_the_kernel_runs(monkeypatch):
             lambda a: a["truep"][:, :6].copy(),
             r"truep: .* shape \(3, 10\), got shape \(3, 6\)",
         ),
-        ("kp", lambda a: a["kp"][:2].copy(), r"kp: .* shape \(3, 6\), got shape \(2, 6\)"),
+        ("kin", lambda a: a["kin"][:2].copy(), r"kin: .* shape \(3, 6\), got shape \(2, 6\)"),
         (
             "t",
             lambda a: a["t"][:-1].copy(),
@@ -134,7 +134,7 @@ def test_batch_output_and_empty_batches_are_checked():
     with pytest.raises(ValueError, match=r"out: .* shape \(1, 11\), got shape \(2, 11\)"):
         check_batch_arrays(a, np.empty((2, 11)))
     empty = {
-        k: (v[:0] if k in ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max", "motor") else v)
+        k: (v[:0] if k in ("x0", "truep", "nomp", "kin", "g", "pulses", "tau_max", "motor") else v)
         for k, v in a.items()
     }
     with pytest.raises(ValueError, match=r"x0: expected shape \(R, 7\) with R >= 1"):

@@ -10,6 +10,7 @@ from numba import njit
 
 from smctrack import CONTROLLERS, Disturbance, Pulse, Uncertainty
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
+from smctrack.engine.layouts import BatchArrays
 from smctrack.engine.soa import LANES, _soa_block
 from smctrack.model.actuation import MotorParams, NoiseParams
 from smctrack.model.reference import Circle
@@ -119,26 +120,7 @@ def test_the_lane_loops_are_vectorised(paper):
     fresh = njit(error_model="numpy", nogil=True)(_soa_block.py_func)
     out = np.empty((1, 11))
     fresh(
-        0,
-        1,
-        a["x0"],
-        a["t"],
-        a["ref"],
-        a["truep"],
-        a["nomp"],
-        a["kp"],
-        a["kind"],
-        a["g"],
-        a["pulses"],
-        a["frame"],
-        a["n_sub"],
-        a["tau_max"],
-        a["state_bound"],
-        a["motor"],
-        a["noise"],
-        False,
-        0,
-        out,
+        0, 1, BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], False, 0, out
     )
     ir = fresh.inspect_llvm(fresh.signatures[0])
     packed = re.findall(r"fmul <(\d+) x double>", ir)

@@ -267,19 +267,19 @@ def compile_estimate(scenario, batch: bool = False) -> float:
     kind, disturbance frame, motor, switching function).
     """
     from .control.smc import CONTROLLERS, G_SWITCH
-    from .engine.soa import _soa_block
+    from .engine.soa import _soa_block, soa_constants
     from .simulate import _closed_loop
 
     seconds = COMPILE_SECONDS["closed_loop"] if needs_compile(_closed_loop) else 0.0
     if batch:
         pending = set()
         for setup in scenario.setups():
-            constants = {
-                8: CONTROLLERS[setup.controller.kind].code,
-                11: setup.disturbance.frame_code,
-                17: setup.motor is not None,
-                18: int(setup.controller.as_array()[G_SWITCH]),
-            }
+            constants = soa_constants(
+                kind=CONTROLLERS[setup.controller.kind].code,
+                frame=setup.disturbance.frame_code,
+                motor_on=setup.motor is not None,
+                switch=int(setup.controller.as_array()[G_SWITCH]),
+            )
             if needs_compile(_soa_block, constants):
                 pending.add(tuple(constants.values()))
         if pending:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .engine.layouts import REFERENCE, SIGNALS
+
 __all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
 
 #: most samples a saved result may hold: a run has at most scenario.MAX_SAMPLES + 1
@@ -18,43 +20,16 @@ MAX_RESULT_SAMPLES = 10_000_001
 #: most characters of a saved result's JSON header (names, status, meta)
 MAX_HEADER_CHARS = 1_000_000
 
-#: columns of the kernel's output matrix, in order (one row per control sample t_k)
-SIGNAL_COLUMNS = (
-    "x",
-    "y",
-    "phi",
-    "u",
-    "w",  # plant state at t_k (tracked point pose, velocities)
-    "e1",
-    "e2",
-    "e3",  # tracking errors, eq. (7)
-    "u_d",
-    "w_d",  # velocity command, eq. (9)
-    "u_d_dot",
-    "w_d_dot",  # analytic V_d' (Z_d'')
-    "tau_r",
-    "tau_l",  # applied wheel torques (after limits), held per period
-    "s1",
-    "s2",  # sliding surfaces, u and w channel
-    "eps1_u",
-    "eps1_w",  # integral velocity errors, eq. (14)
-    "dhat",  # estimate of d
-    "dist_f",
-    "dist_t",  # disturbance taubar_d at t_k (reduced: N, N m)
-    "tau_r_cmd",
-    "tau_l_cmd",  # commanded wheel torques before limits
-    "i_r",
-    "i_l",  # motor currents [A] (0 without a motor model)
-    "v_r",
-    "v_l",  # motor voltages held over the period [V]
-)
-COL = {name: i for i, name in enumerate(SIGNAL_COLUMNS)}
+#: columns of the kernel's output matrix, in order (one row per control sample t_k; names and
+#: units: :data:`smctrack.engine.layouts.SIGNALS`)
+SIGNAL_COLUMNS = SIGNALS.fields
+COL = SIGNALS.index
 
 STATUS = {0: "ok", 1: "diverged"}
 #: every status a run can end with (:func:`smctrack.metrics.run_status`), in report order
 RUN_STATUSES = ("ok", "saturated", "diverged")
 #: number of reference columns (reference.REF_COLUMNS)
-_REF_WIDTH = 9
+_REF_WIDTH = REFERENCE.size
 
 
 class ResultFileError(ValueError):
@@ -263,22 +238,22 @@ class Result:
     @property
     def pose(self):
         """(n, 3): tracked-point position x, y [m] and heading phi [rad] of the plant."""
-        return self.data[:, 0:3]
+        return self.data[:, SIGNALS.span("x", "phi")]
 
     @property
     def ref_pose(self):
         """(n, 3): the reference robot's x_r, y_r [m] and phi_r [rad]."""
-        return self.ref[:, 0:3]
+        return self.ref[:, REFERENCE.span("x", "phi")]
 
     @property
     def velocity(self):
         """(n, 2): linear velocity u [m/s] and angular velocity w [rad/s]."""
-        return self.data[:, 3:5]
+        return self.data[:, SIGNALS.span("u", "w")]
 
     @property
     def velocity_cmd(self):
         """(n, 2): the kinematic law's velocity command u_d [m/s], w_d [rad/s] (eq. 9)."""
-        return self.data[:, 8:10]
+        return self.data[:, SIGNALS.span("u_d", "w_d")]
 
     @property
     def eps2(self):
@@ -289,7 +264,7 @@ class Result:
     def error(self):
         """(n, 3): tracking errors e1, e2 [m] (robot frame) and e3 [rad] wrapped to (-pi, pi]
         (eq. 7)."""
-        e = self.data[:, 5:8].copy()
+        e = self.data[:, SIGNALS.span("e1", "e3")].copy()
         e[:, 2] = np.arctan2(np.sin(e[:, 2]), np.cos(e[:, 2]))
         return e
 
@@ -301,17 +276,17 @@ class Result:
     @property
     def torque(self):
         """(n, 2): wheel torques tau_r, tau_l applied over each period, after limits [N m]."""
-        return self.data[:, 12:14]
+        return self.data[:, SIGNALS.span("tau_r", "tau_l")]
 
     @property
     def torque_cmd(self):
         """(n, 2): wheel torques commanded by the controller, before limits [N m]."""
-        return self.data[:, 21:23]
+        return self.data[:, SIGNALS.span("tau_r_cmd", "tau_l_cmd")]
 
     @property
     def surface(self):
         """(n, 2): sliding surfaces s1 (u channel, [m/s]) and s2 (w channel, [rad/s])."""
-        return self.data[:, 14:16]
+        return self.data[:, SIGNALS.span("s1", "s2")]
 
     @property
     def dhat(self):

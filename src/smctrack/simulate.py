@@ -20,33 +20,54 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from .control.controller import _control, _init_cstate
+from .control.controller import _control, _gains, _init_cstate
 from .control.kinematic import KinematicGains
 from .control.smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
+from .engine.layouts import (
+    BATCH_ROW,
+    KIN_GAINS,
+    MOTOR,
+    NOISE,
+    REF_ROW,
+    ROBOT,
+    SIGNALS,
+    STATE,
+    ZERO_ACC,
+    ZERO_MOTOR,
+    ZERO_NOISE,
+    Acc,
+    BatchRow,
+    ControlParams,
+    Hold,
+    Measured,
+    PlantParams,
+    RunArrays,
+    Signals,
+    State,
+    Tick,
+    pack_kin_gains,
+    pack_motor,
+    pack_noise,
+    pack_ref_row,
+    pack_robot,
+    pack_signals,
+    pack_state,
+)
 from .engine.shapes import check_array, float_vector
 from .engine.vmath import vsincos
 from .model.actuation import NO_MOTOR, MotorParams, NoiseParams
 from .model.disturbance import Disturbance, _pulses_at
 from .model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from .model.robot import (
-    N_ROBOT,
-    P_D,
     RobotParams,
     Uncertainty,
     _inverse_dynamics,
     _rhs,
     _rhs_cs,
-    _t6,
-    _t8,
-    _t16,
-    _trobot,
     _wheel_speeds,
     _wheel_to_reduced,
 )
-from .result import COL, SIGNAL_COLUMNS, STATUS, Result
-
-N_SIGNALS = len(SIGNAL_COLUMNS)
-_TR_CMD, _TL_CMD, _V_R, _V_L = COL["tau_r_cmd"], COL["tau_l_cmd"], COL["v_r"], COL["v_l"]
+from .result import SIGNAL_COLUMNS, STATUS, Result
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
 
@@ -113,8 +134,9 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
-    """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py)."""
-    ra, la, kt, kb, gear = motor[1], motor[2], motor[3], motor[4], motor[5]
+    """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py);
+    ``motor`` a ``Motor``."""
+    ra, la, kt, kb, gear = motor.ra, motor.la, motor.kt, motor.kb, motor.gear
     om_r, om_l = _wheel_speeds(u, w, truep)
     fb, tb = _wheel_to_reduced(gear * kt * ir, gear * kt * il, truep)
     a0, a1, a2, a3, a4 = _rhs(phi, u, w, fb + d[0], tb + d[1], truep)
@@ -175,7 +197,7 @@ def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
         motor,
     )
     k = hs / 6.0
-    return (
+    return State(
         x + k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0]),
         y + k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1]),
         phi + k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2]),
@@ -187,22 +209,25 @@ def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal):
-    """One RK4 substep of length hs of the held plant, X = (x, y, phi, u, w, i_r, i_l).
+def _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
+    """One RK4 substep of length hs of the held plant, X a ``State`` (x, y, phi, u, w, i_r, i_l).
 
     Without a motor the reduced inputs (fb, tb) are held; with one (``motor_on``) the voltages
-    are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
+    (vr, vl) are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
+    ``plant``: :class:`~smctrack.engine.layouts.PlantParams`; (da, db, dc): the reduced
+    disturbance (force, torque) at the stage times t, t + hs/2, t + hs.
     Each case is its own straight-line RK4 so that the compiler sees no per-stage branches.
     The ``ideal`` one is written here, apart from the other two, because with V held u and w
     are constant and phi is exact: its stages integrate the position only (k2 = k3, three
     evaluations) and the plant's dynamics play no part.
     """
     x, y, phi, u, w, ir, il = X
+    truep = plant.robot
     if ideal:  # V held: exact heading, RK4 of the position (see above)
         k1x, k1y, _, _, _ = _rhs(phi, u, w, 0.0, 0.0, truep)
         k2x, k2y, _, _, _ = _rhs(phi + 0.5 * hs * w, u, w, 0.0, 0.0, truep)
         k4x, k4y, _, _, _ = _rhs(phi + hs * w, u, w, 0.0, 0.0, truep)
-        return (
+        return State(
             x + hs / 6.0 * (k1x + 4.0 * k2x + k4x),
             y + hs / 6.0 * (k1y + 4.0 * k2y + k4y),
             phi + hs * w,
@@ -212,194 +237,138 @@ def _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal):
             il,
         )
     if motor_on:
-        return _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor)
+        return _rk4_motor(X, vr, vl, hs, truep, da, db, dc, plant.motor)
     x, y, phi, u, w = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
-    return x, y, phi, u, w, ir, il
+    return State(x, y, phi, u, w, ir, il)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, truep, pulses, frame, motor, ideal):
+def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, plant, pulses, frame, ideal):
     """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 substeps."""
+    truep = plant.robot
     hs = h / n_sub
     fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
-    motor_on = motor[0] != 0.0
+    motor_on = plant.motor.on != 0.0
     for j in range(n_sub):
         ts = t + j * hs
         da = _disturbance_reduced(ts, pulses, frame, truep)
         db = _disturbance_reduced(ts + 0.5 * hs, pulses, frame, truep)
         dc = _disturbance_reduced(ts + hs, pulses, frame, truep)
-        X = _substep(X, fb, tb, vr, vl, hs, truep, da, db, dc, motor, motor_on, ideal)
+        X = _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal)
     return X
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _motor_voltage(tau, i, omega_wheel, motor):
     """Current loop: v = clip(Ra i_ref + Kb N omega + kc (i_ref - i), +-v_max)."""
-    gear, kt = motor[5], motor[3]
+    gear, kt = motor.gear, motor.kt
     i_ref = tau / (gear * kt)
-    v = motor[1] * i_ref + motor[4] * gear * omega_wheel + motor[7] * (i_ref - i)
-    return min(motor[6], max(-motor[6], v))
+    v = motor.ra * i_ref + motor.kb * gear * omega_wheel + motor.kc * (i_ref - i)
+    return min(motor.v_max, max(-motor.v_max, v))
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _sample(
-    t_rel, h, first, X, cs, ref, nz, d0, d1, truep, nomp, kp, kind, g, tau_max, motor, motor_on
-):
+def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
     """The controller's part of one sample: measure, control, actuate.
 
-    ``ref`` (11 values) and ``nz`` (5 noise values) are this sample's rows; (d0, d1) is the
-    reduced disturbance at the sample time.  Returns (X, cs_next, rec, tau_r, tau_l, v_r, v_l):
-    X is the state the plant holds from here (the kinematic-only baseline imposes V = V_d),
-    ``rec`` the signals of result.SIGNAL_COLUMNS at this sample, then the held inputs.
+    ``tick``: a :class:`~smctrack.engine.layouts.Tick`; ``X``: the plant's ``State``; ``cs``
+    the controller's ``CState``; ``ref`` (a ``RefRow``) and ``nz`` (a ``Noise``) this sample's
+    rows; ``dist``: the reduced disturbance (force, torque) at the sample time; ``ctrl``:
+    :class:`~smctrack.engine.layouts.ControlParams`; ``plant``:
+    :class:`~smctrack.engine.layouts.PlantParams`; ``kind`` the law's code, ``motor_on``
+    whether ``plant.motor`` is on.  Returns (X, cs_next, rec, hold): X is the state the plant
+    holds from here (the kinematic-only baseline imposes V = V_d), ``rec`` the ``Signals`` at
+    this sample (a row of result.SIGNAL_COLUMNS), ``hold`` the held inputs (a ``Hold``).
     """
     x, y, phi, u, w, ir, il = X
+    truep, motor = plant.robot, plant.motor
+    d0, d1 = dist
     # measurements: pose and velocities (+ noise); velocity of the tracked point from them
-    mx, my, mphi = x + nz[0], y + nz[1], phi + nz[2]
-    mu_, mw = u + nz[3], w + nz[4]
+    mx, my, mphi = x + nz.x, y + nz.y, phi + nz.phi
+    mu_, mw = u + nz.u, w + nz.w
     s, c = vsincos(mphi)
-    dpos = truep[P_D]
+    dpos = truep.d
     xdot = mu_ * c - dpos * mw * s
     ydot = mu_ * s + dpos * mw * c
-    tr, tl, cs, sig = _control(
-        t_rel,
-        first,
-        ref,
-        mx,
-        my,
-        mphi,
-        c,
-        s,
-        mu_,
-        mw,
-        xdot,
-        ydot,
-        cs,
-        kp,
-        kind,
-        g,
-        nomp,
-        tau_max,
-        h,
-    )
+    m = Measured(mx, my, mphi, c, s, mu_, mw, xdot, ydot)
+    tr, tl, cs, sig = _control(tick.t_rel, tick.h, tick.first, ref, m, cs, ctrl, kind)
     vr = 0.0
     vl = 0.0
     if kind == KINEMATIC:
         # V = V_d over the period; report the torque the true plant would need for it
-        u, w = sig[3], sig[4]
-        tr, tl = _inverse_dynamics(sig[5], sig[6], u, w, d0, d1, truep)
+        u, w = sig.u_d, sig.w_d
+        tr, tl = _inverse_dynamics(sig.u_d_dot, sig.w_d_dot, u, w, d0, d1, truep)
     elif motor_on:
         om_r, om_l = _wheel_speeds(mu_, mw, truep)  # measured
         vr = _motor_voltage(tr, ir, om_r, motor)
         vl = _motor_voltage(tl, il, om_l, motor)
-        tr = motor[5] * motor[3] * ir  # torque actually on the wheels at t_k
-        tl = motor[5] * motor[3] * il
-    rec = (
-        x,
-        y,
-        phi,
-        u,
-        w,
-        sig[0],
-        sig[1],
-        sig[2],
-        sig[3],
-        sig[4],
-        sig[5],
-        sig[6],
-        tr,
-        tl,
-        sig[7],
-        sig[8],
-        sig[9],
-        sig[10],
-        sig[11],
-        d0,
-        d1,
-        sig[12],
-        sig[13],
-        ir,
-        il,
-        vr,
-        vl,
+        tr = motor.gear * motor.kt * ir  # torque actually on the wheels at t_k
+        tl = motor.gear * motor.kt * il
+    rec = Signals(
+        x=x,
+        y=y,
+        phi=phi,
+        u=u,
+        w=w,
+        e1=sig.e1,
+        e2=sig.e2,
+        e3=sig.e3,
+        u_d=sig.u_d,
+        w_d=sig.w_d,
+        u_d_dot=sig.u_d_dot,
+        w_d_dot=sig.w_d_dot,
+        tau_r=tr,
+        tau_l=tl,
+        s1=sig.s1,
+        s2=sig.s2,
+        eps1_u=sig.eps1_u,
+        eps1_w=sig.eps1_w,
+        dhat=sig.dhat,
+        dist_f=d0,
+        dist_t=d1,
+        tau_r_cmd=sig.tau_r_cmd,
+        tau_l_cmd=sig.tau_l_cmd,
+        i_r=ir,
+        i_l=il,
+        v_r=vr,
+        v_l=vl,
     )
-    return (x, y, phi, u, w, ir, il), cs, rec, tr, tl, vr, vl
+    return State(x, y, phi, u, w, ir, il), cs, rec, Hold(tr, tl, vr, vl)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _step(
-    tk,
-    h,
-    t_rel,
-    first,
-    last,
-    X,
-    cs,
-    ref,
-    nz,
-    truep,
-    nomp,
-    kp,
-    kind,
-    g,
-    pulses,
-    frame,
-    n_sub,
-    tau_max,
-    motor,
-):
-    """One sample of the closed loop: control at t_k, then (unless ``last``) integrate to t_{k+1}.
-
-    The parameter sets are tuples (passed by value: no reference counting in the hot loop).
-    Returns (X_next, cs_next, rec) with ``rec`` the signals of result.SIGNAL_COLUMNS at t_k.
+def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, frame, n_sub):
+    """One sample of the closed loop: control at t_k, then (unless ``tick.last``) integrate to
+    t_{k+1} (arguments as :func:`_sample`; the disturbance ``pulses`` of ``frame``, ``n_sub``
+    RK4 substeps).  The parameter sets are tuples (passed by value: no reference counting in
+    the hot loop).  Returns (X_next, cs_next, rec) with ``rec`` the ``Signals`` at t_k.
     """
-    d0, d1 = _disturbance_reduced(tk, pulses, frame, truep)
-    X, cs, rec, tr, tl, vr, vl = _sample(
-        t_rel,
-        h,
-        first,
-        X,
-        cs,
-        ref,
-        nz,
-        d0,
-        d1,
-        truep,
-        nomp,
-        kp,
-        kind,
-        g,
-        tau_max,
-        motor,
-        motor[0] != 0.0,
-    )
-    if last:
+    dist = _disturbance_reduced(tick.t, pulses, frame, plant.robot)
+    X, cs, rec, hold = _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, plant.motor.on != 0.0)
+    if tick.last:
         return X, cs, rec
-    Xn = _rk4_hold(X, tr, tl, vr, vl, tk, h, n_sub, truep, pulses, frame, motor, kind == KINEMATIC)
-    return Xn, cs, rec
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _row11(a, k):
-    return (
-        a[k, 0],
-        a[k, 1],
-        a[k, 2],
-        a[k, 3],
-        a[k, 4],
-        a[k, 5],
-        a[k, 6],
-        a[k, 7],
-        a[k, 8],
-        a[k, 9],
-        a[k, 10],
+    Xn = _rk4_hold(
+        X,
+        hold.tau_r,
+        hold.tau_l,
+        hold.v_r,
+        hold.v_l,
+        tick.t,
+        tick.h,
+        n_sub,
+        plant,
+        pulses,
+        frame,
+        kind == KINEMATIC,
     )
+    return Xn, cs, rec
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _noise_row(a, k):
     if a.shape[0] > 0:
-        return (a[k, 0], a[k, 1], a[k, 2], a[k, 3], a[k, 4])
-    return (0.0, 0.0, 0.0, 0.0, 0.0)
+        return pack_noise(a[k])
+    return ZERO_NOISE
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -417,56 +386,48 @@ def _diverged(X, bound):
     return not ok
 
 
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _tick(t, k):
+    """The :class:`~smctrack.engine.layouts.Tick` of sample k of the grid t."""
+    n = t.shape[0]
+    return Tick(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _params(a, tau_max):
+    """(ControlParams, PlantParams) of a run's arrays ``a`` (a ``RunArrays``)."""
+    ctrl = ControlParams(pack_kin_gains(a.kin), _gains(a.g), pack_robot(a.nomp), tau_max)
+    return ctrl, PlantParams(pack_robot(a.truep), pack_motor(a.motor))
+
+
 @njit(cache=True, error_model="numpy")
-def _closed_loop(
-    x0,
-    t,
-    ref,
-    truep,
-    nomp,
-    kp,
-    kind,
-    g,
-    pulses,
-    frame,
-    n_sub,
-    tau_max,
-    state_bound,
-    motor,
-    noise,
-    out,
-):
-    """Run the loop over the grid t; fills ``out`` (n, len(SIGNAL_COLUMNS)).
+def _closed_loop(a, kind, frame, n_sub, tau_max, state_bound, out):
+    """Run the loop of one run's arrays ``a`` (a :class:`~smctrack.engine.layouts.RunArrays`)
+    over its grid ``a.t`` with law ``kind``, disturbance ``frame``, ``n_sub`` RK4 substeps, the
+    torque limit ``tau_max``; fills ``out`` (n, len(SIGNAL_COLUMNS)).
 
     Returns (status, last_index): status 0 = ok, 1 = diverged (rows after last_index unfilled).
     """
+    t = a.t
     n = t.shape[0]
-    X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
-    cs = _init_cstate(kp)
-    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
+    X = pack_state(a.x0)
+    ctrl, plant = _params(a, tau_max)
+    cs = _init_cstate(ctrl.kin)
     for k in range(n):
         X, cs, rec = _step(
-            t[k],
-            _period(t, k),
-            t[k] - t[0],
-            k == 0,
-            k + 1 == n,
+            _tick(t, k),
             X,
             cs,
-            _row11(ref, k),
-            _noise_row(noise, k),
-            tp,
-            npar,
-            kpt,
+            pack_ref_row(a.ref[k]),
+            _noise_row(a.noise, k),
+            ctrl,
+            plant,
             kind,
-            gt,
-            pulses,
+            a.pulses,
             frame,
             n_sub,
-            tau_max,
-            mt,
         )
-        for i in range(N_SIGNALS):
+        for i in range(len(rec)):
             out[k, i] = rec[i]
         if k + 1 < n and _diverged(X, state_bound):
             return 1, k
@@ -474,23 +435,7 @@ def _closed_loop(
 
 
 #: columns of the batch kernels' metric output (first the metrics of metrics.METRIC_KEYS)
-BATCH_COLUMNS = (
-    "iae_u",
-    "iae_w",
-    "isv_r",
-    "isv_l",
-    "peak_abs_torque",
-    "final_position_error",
-    "rms_position_error",
-    "chattering",
-    "status",
-    "t_stop",
-    "saturated_fraction",
-)
-#: metric accumulators: iae_u, iae_w, isv_r, isv_l, peak, int pe^2, total variation,
-#: saturated samples, last tau_r, last tau_l, squared position error
-N_ACC = 11
-ACC0 = (0.0,) * N_ACC
+BATCH_COLUMNS = BATCH_ROW.fields
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -499,9 +444,9 @@ def _saturated(rec, tau_max, motor_on, vmax):
     torque beyond ``tau_max`` or, with a motor (``motor_on``), a voltage at ``vmax``.  The one
     definition behind ``saturated_fraction`` (single runs and batches alike)."""
     return (
-        (abs(rec[_TR_CMD]) > tau_max)
-        | (abs(rec[_TL_CMD]) > tau_max)
-        | (motor_on & ((abs(rec[_V_R]) >= vmax) | (abs(rec[_V_L]) >= vmax)))
+        (abs(rec.tau_r_cmd) > tau_max)
+        | (abs(rec.tau_l_cmd) > tau_max)
+        | (motor_on & ((abs(rec.v_r) >= vmax) | (abs(rec.v_l) >= vmax)))
     )
 
 
@@ -511,7 +456,7 @@ def _saturated_fraction(out, n_ok, tau_max, motor_on, vmax):
     :func:`_saturated`."""
     n = 0
     for k in range(n_ok):
-        n += _saturated(out[k], tau_max, motor_on, vmax)
+        n += _saturated(pack_signals(out[k]), tau_max, motor_on, vmax)
     return n / n_ok
 
 
@@ -521,11 +466,11 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     and RMS with weight ``wt``, exact ISV of the torques held over [t_k, t_k + hk) when ``held``).
     """
     iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq = acc
-    iae_u += wt * abs(rec[8] - rec[3])
-    iae_w += wt * abs(rec[9] - rec[4])
-    pe_sq = rec[5] * rec[5] + rec[6] * rec[6]  # (e1, e2): the square root only at the end
+    iae_u += wt * abs(rec.u_d - rec.u)
+    iae_w += wt * abs(rec.w_d - rec.w)
+    pe_sq = rec.e1 * rec.e1 + rec.e2 * rec.e2  # the square root only at the end
     pe2 += wt * pe_sq
-    tr, tl = rec[12], rec[13]
+    tr, tl = rec.tau_r, rec.tau_l
     if _saturated(rec, tau_max, motor_on, vmax):
         sat += 1.0
     if held:  # held samples: [t_k, t_k+1)
@@ -536,23 +481,27 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
             tv += abs(tr - last_r) + abs(tl - last_l)
         last_r = tr
         last_l = tl
-    return iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq
+    return Acc(iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _finish(acc, dur, diverged, t_stop, n_done, res):
-    """Write the metrics (BATCH_COLUMNS) of accumulators ``acc`` into ``res``."""
-    res[0] = acc[0]
-    res[1] = acc[1]
-    res[2] = acc[2]
-    res[3] = acc[3]
-    res[4] = acc[4]
-    res[5] = math.sqrt(acc[10])
-    res[6] = math.sqrt(acc[5] / dur)
-    res[7] = 0.5 * acc[6] / dur
-    res[8] = 1.0 if diverged else 0.0
-    res[9] = t_stop
-    res[10] = acc[7] / n_done
+    """Write the metrics (a ``BatchRow``) of accumulators ``acc`` (an ``Acc``) into ``res``."""
+    row = BatchRow(
+        iae_u=acc.iae_u,
+        iae_w=acc.iae_w,
+        isv_r=acc.isv_r,
+        isv_l=acc.isv_l,
+        peak_abs_torque=acc.peak,
+        final_position_error=math.sqrt(acc.pe_sq),
+        rms_position_error=math.sqrt(acc.pe2 / dur),
+        chattering=0.5 * acc.tv / dur,
+        status=1.0 if diverged else 0.0,
+        t_stop=t_stop,
+        saturated_fraction=acc.sat / n_done,
+    )
+    for j in range(len(row)):
+        res[j] = row[j]
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -566,55 +515,32 @@ def _weights(t, k):
 
 # not inlined: parfors' array analysis must not see the tuple-heavy body
 @njit(cache=True, error_model="numpy")
-def _run_metrics(
-    x0,
-    t,
-    ref,
-    truep,
-    nomp,
-    kp,
-    kind,
-    g,
-    pulses,
-    frame,
-    n_sub,
-    tau_max,
-    state_bound,
-    motor,
-    noise,
-    vmax,
-    res,
-):
-    """One run of the loop that accumulates the metrics on the fly into ``res``."""
+def _run_metrics(a, kind, frame, n_sub, tau_max, state_bound, res):
+    """One run of the loop (arguments as :func:`_closed_loop`) that accumulates the metrics on
+    the fly into ``res`` (a ``BatchRow``)."""
+    t = a.t
     n = t.shape[0]
-    X = (x0[0], x0[1], x0[2], x0[3], x0[4], x0[5], x0[6])
-    cs = _init_cstate(kp)
-    tp, npar, kpt, gt, mt = _trobot(truep), _trobot(nomp), _t6(kp), _t16(g), _t8(motor)
-    motor_on = motor[0] != 0.0
-    acc = ACC0
+    X = pack_state(a.x0)
+    ctrl, plant = _params(a, tau_max)
+    cs = _init_cstate(ctrl.kin)
+    motor_on = plant.motor.on != 0.0
+    vmax = plant.motor.v_max
+    acc = ZERO_ACC
     diverged = False
     kstop = n - 1
     for k in range(n):
         X, cs, rec = _step(
-            t[k],
-            _period(t, k),
-            t[k] - t[0],
-            k == 0,
-            k + 1 == n,
+            _tick(t, k),
             X,
             cs,
-            _row11(ref, k),
-            _noise_row(noise, k),
-            tp,
-            npar,
-            kpt,
+            pack_ref_row(a.ref[k]),
+            _noise_row(a.noise, k),
+            ctrl,
+            plant,
             kind,
-            gt,
-            pulses,
+            a.pulses,
             frame,
             n_sub,
-            tau_max,
-            mt,
         )
         wt, hk = _weights(t, k)
         acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)
@@ -626,50 +552,29 @@ def _run_metrics(
 
 
 @njit(cache=True, error_model="numpy", parallel=True)
-def _batch(
-    x0,
-    t,
-    ref,
-    truep,
-    nomp,
-    kp,
-    kind,
-    g,
-    pulses,
-    frame,
-    n_sub,
-    tau_max,
-    state_bound,
-    motor,
-    noise,
-    out,
-):
-    """Many runs of one controller kind, one run per thread at a time (the baseline of the
-    structure-of-arrays kernel in :mod:`smctrack.engine.soa`, which takes the same arrays).
+def _batch(b, kind, frame, n_sub, state_bound, out):
+    """Many runs of one controller kind (``b``: a :class:`~smctrack.engine.layouts.BatchArrays`),
+    one run per thread at a time (the baseline of the structure-of-arrays kernel in
+    :mod:`smctrack.engine.soa`, which takes the same arrays).
     """
+    x0, t, ref, truep, nomp, kin, g, pulses, motor, noise, tau_max = b
     R = x0.shape[0]
     ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)
     noise_of = np.arange(R) if noise.shape[0] > 1 else np.zeros(R, dtype=np.int64)
     for r in prange(R):
-        _run_metrics(
+        run = RunArrays(
             x0[r],
             t,
             ref[ref_of[r]],
             truep[r],
             nomp[r],
-            kp[r],
-            kind,
+            kin[r],
             g[r],
             pulses[r],
-            frame,
-            n_sub,
-            tau_max[r],
-            state_bound,
             motor[r],
             noise[noise_of[r]],
-            motor[r, 6],
-            out[r],
         )
+        _run_metrics(run, kind, frame, n_sub, tau_max[r], state_bound, out[r])
 
 
 @njit(cache=True, error_model="numpy")
@@ -677,8 +582,9 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     """Open-loop run with torques tau (n-1, 2) held over each interval of t; returns (n, 5)."""
     n = t.shape[0]
     out = np.empty((n, 5))
-    X = (x0[0], x0[1], x0[2], x0[3], x0[4], 0.0, 0.0)
+    X = State(x0[0], x0[1], x0[2], x0[3], x0[4], 0.0, 0.0)
     out[0] = x0
+    plant = PlantParams(pack_robot(truep), ZERO_MOTOR)
     for k in range(n - 1):
         X = _rk4_hold(
             X,
@@ -689,10 +595,9 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
             t[k],
             t[k + 1] - t[k],
             n_sub,
-            truep,
+            plant,
             pulses,
             frame,
-            NO_MOTOR,
             False,
         )
         for i in range(5):
@@ -728,7 +633,7 @@ def rk4_plant(
     tau = np.ascontiguousarray(torques, dtype=float)
     check_array("torques", tau, (t.size - 1, 2))
     truep, pulses = params.as_array(), dist.as_array()
-    check_array("params", truep, (N_ROBOT,))
+    check_array("params", truep, (ROBOT.size,))
     check_array("disturbance", pulses, ("p", 4))
     return _rk4_plant_run(x0, tau, t, int(substeps), truep, pulses, dist.frame_code)
 
@@ -789,27 +694,27 @@ class Setup:
 
 #: the layout of each array argument of _closed_loop (n: samples, p: disturbance pulses)
 LOOP_LAYOUT: dict[str, tuple[int | str, ...]] = {
-    "x0": (7,),
+    "x0": (STATE.size,),
     "t": ("n",),
-    "ref": ("n", 11),
-    "truep": (N_ROBOT,),
-    "nomp": (N_ROBOT,),
-    "kp": (6,),
+    "ref": ("n", REF_ROW.size),
+    "truep": (ROBOT.size,),
+    "nomp": (ROBOT.size,),
+    "kin": (KIN_GAINS.size,),
     "g": (N_GAINS,),
     "pulses": ("p", 4),
-    "motor": (8,),
-    "out": ("n", N_SIGNALS),
+    "motor": (MOTOR.size,),
+    "out": ("n", SIGNALS.size),
 }
 
 
 def check_loop_arrays(a: dict) -> None:
     """Check the arrays of one :func:`_closed_loop` call (``a``: argument name -> array)
-    against :data:`LOOP_LAYOUT`; ``noise`` is (n, 5) or (0, 5).  ``ValueError`` naming the
-    first argument that does not match."""
+    against :data:`LOOP_LAYOUT`; ``noise`` is (n, 5) or (0, 5) (``NOISE``).  ``ValueError``
+    naming the first argument that does not match."""
     dims: dict[str, int] = {}
     for name, shape in LOOP_LAYOUT.items():
         check_array(name, a[name], shape, dims)
-    m = check_array("noise", a["noise"], ("m", 5))["m"]
+    m = check_array("noise", a["noise"], ("m", NOISE.size))["m"]
     if m not in (0, dims["n"]):
         raise ValueError(
             f"noise: expected shape (0, 5) or ({dims['n']}, 5), got shape {a['noise'].shape}"
@@ -881,7 +786,7 @@ def simulate(
         "ref": ref.kernel_rows,
         "truep": setup.true_robot.as_array(),
         "nomp": setup.robot.as_array(),
-        "kp": setup.kinematic.as_array(),
+        "kin": setup.kinematic.as_array(),
         "g": setup.controller.as_array(),
         "pulses": setup.disturbance.as_array(),
         "motor": motor,
@@ -890,25 +795,17 @@ def simulate(
     }
     check_loop_arrays(a)
     status, last = kernel(
-        a["x0"],
-        a["t"],
-        a["ref"],
-        a["truep"],
-        a["nomp"],
-        a["kp"],
+        RunArrays(*(a[f] for f in RunArrays._fields)),
         spec.code,
-        a["g"],
-        a["pulses"],
         setup.disturbance.frame_code,
         int(setup.substeps),
         tau_max,
         float(setup.state_bound),
-        a["motor"],
-        a["noise"],
-        a["out"],
+        out,
     )
     n_ok = last + 1
-    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
+    vmax = MOTOR.of(motor).v_max
+    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, vmax)
     meta = {
         "saturated_fraction": float(sat),
         "period": setup.period,

@@ -22,121 +22,127 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
+from ..engine.layouts import (
+    CSTATE,
+    KIN_GAINS,
+    REFERENCE,
+    ROBOT,
+    STEP,
+    Blocks,
+    ControlParams,
+    CState,
+    Measured,
+    RefRow,
+    Step,
+    pack_cstate,
+    pack_kin_gains,
+    pack_robot,
+    tuple_packer,
+)
 from ..engine.shapes import check_array, float_vector
 from ..engine.vmath import vsincos
 from ..model.reference import REF_COLUMNS
-from ..model.robot import N_ROBOT, RobotParams, _inverse_dynamics, _t6, _t16, _trobot
-from .kinematic import K_DHAT0, K_DMAX, K_DMIN, KinematicGains, _kinematic
+from ..model.robot import RobotParams, _inverse_dynamics
+from .kinematic import KinematicGains, _kinematic
 from .smc import CONTROLLERS, N_GAINS, LawParams, _channel_law, _initial_offset
 
 __all__ = ["TrackingController", "StepOutput", "StepBuffers"]
 
-N_CSTATE = 7
-C_EPS1U, C_EPS1W, C_DHAT, C_S0U, C_S0W, C_ZU, C_ZW = range(N_CSTATE)
 #: signals returned by one step, in this order (the simulator writes them to its result)
-STEP_SIGNALS = (
-    "e1",
-    "e2",
-    "e3",
-    "u_d",
-    "w_d",
-    "u_d_dot",
-    "w_d_dot",
-    "s1",
-    "s2",
-    "eps1_u",
-    "eps1_w",
-    "dhat",
-    "tau_r_cmd",
-    "tau_l_cmd",
-)
+STEP_SIGNALS = STEP.fields
+_gains = tuple_packer(N_GAINS)
+_ref_sample = tuple_packer(REFERENCE.size)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _init_cstate(kp):
-    """Controller state at t0: (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w)."""
-    return (0.0, 0.0, kp[K_DHAT0], 0.0, 0.0, 0.0, 0.0)
+def _init_cstate(kin):
+    """Controller state at t0 (a ``CState``) for kinematic gains ``kin`` (a ``KinGains``)."""
+    return CState(0.0, 0.0, kin.dhat0, 0.0, 0.0, 0.0, 0.0)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _control(
-    t_rel, first, ref, x, y, phi, c, s, u, w, xdot, ydot, cs, kp, kind, g, nomp, tau_max, h
-):
-    """One control step at sample time t_rel (time since t0); (c, s) = (cos phi, sin phi).
+def _control(t_rel, h, first, ref, m, cs, par, kind):
+    """One control step at sample time t_rel (time since t0), period h, law ``kind``.
 
-    Returns (tau_r, tau_l, next controller state, signals of STEP_SIGNALS).
+    ``ref``: the reference row (a ``RefRow``); ``m``: the measurements (:class:`Measured`);
+    ``cs``: the controller state (a ``CState``); ``par``: :class:`ControlParams`.
+    Returns (tau_r, tau_l, next controller state, the ``Step`` signals).
     """
     eps1u, eps1w, dhat, s0u, s0w, zu, zw = cs
-    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp)
-    e2u = ud - u
-    e2w = wd - w
+    g = par.gains
+    e1, e2, e3, ud, wd, udd, wdd, dd = _kinematic(ref, m, dhat, par.kin)
+    e2u = ud - m.u
+    e2w = wd - m.w
     if first:
         s0u = _initial_offset(kind, g, eps1u, e2u)
         s0w = _initial_offset(kind, g, eps1w, e2w)
     s1, a1, zu_n = _channel_law(kind, g, t_rel, h, eps1u, e2u, s0u, zu)
     s2, a2, zw_n = _channel_law(kind, g, t_rel, h, eps1w, e2w, s0w, zw)
-    tr_cmd, tl_cmd = _inverse_dynamics(udd + a1, wdd + a2, u, w, 0.0, 0.0, nomp)
+    tr_cmd, tl_cmd = _inverse_dynamics(udd + a1, wdd + a2, m.u, m.w, 0.0, 0.0, par.nominal)
+    tau_max = par.tau_max
     tr = min(tau_max, max(-tau_max, tr_cmd))
     tl = min(tau_max, max(-tau_max, tl_cmd))
-    nxt = (
+    kin = par.kin
+    nxt = CState(
         eps1u + h * e2u,
         eps1w + h * e2w,
-        min(kp[K_DMAX], max(kp[K_DMIN], dhat + h * dd)),
+        min(kin.dhat_max, max(kin.dhat_min, dhat + h * dd)),
         s0u,
         s0w,
         zu_n,
         zw_n,
     )
-    sig = (e1, e2, e3, ud, wd, udd, wdd, s1, s2, eps1u, eps1w, dhat, tr_cmd, tl_cmd)
+    sig = Step(e1, e2, e3, ud, wd, udd, wdd, s1, s2, eps1u, eps1w, dhat, tr_cmd, tl_cmd)
     return tr, tl, nxt, sig
+
+
+#: the parameter vector of :class:`TrackingController` (one array: each argument of a compiled
+#: call costs dispatch time)
+_PAR = Blocks(
+    (
+        ("kin", KIN_GAINS.size),
+        ("gains", N_GAINS),
+        ("nominal", ROBOT.size),
+        ("tau_max", 1),
+        ("h", 1),
+        ("kind", 1),
+    )
+)
+#: the controller state as stored by :class:`TrackingController`: a ``CState`` and a "first
+#: step" flag; its output buffer: that state, the ``Step`` signals, (tau_r, tau_l)
+_BUF = Blocks((("state", CSTATE.size), ("first", 1), ("step", STEP.size), ("tau", 2)))
+_P, _B = _PAR.offsets(), _BUF.offsets()
 
 
 @njit(cache=True, error_model="numpy")
 def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
-    """One step for TrackingController (few arguments: each costs dispatch time).
+    """One step for TrackingController.
 
-    ``ref``: a reference row (REF_COLUMNS); ``par`` packs (kinematic gains (6), law gains
-    (N_GAINS), nominal robot (N_ROBOT), tau_max, h, kind).  Writes the next state (first = 0)
-    into out[:N_CSTATE + 1], then the signals STEP_SIGNALS and tau_r, tau_l.  ``cs`` is read
+    ``ref``: a reference row (REF_COLUMNS); ``par``: the layout ``_PAR``.  Writes the buffer
+    ``_BUF``: the next state (first = 0), the signals and tau_r, tau_l.  ``cs`` is read
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
-    kp = _t6(par[0:6])
-    g = _t16(par[6 : 6 + N_GAINS])
-    nomp = _trobot(par[6 + N_GAINS : 6 + N_GAINS + N_ROBOT])
-    tau_max = par[6 + N_GAINS + N_ROBOT]
-    h = par[7 + N_GAINS + N_ROBOT]
-    kind = int(par[8 + N_GAINS + N_ROBOT])
-    sr, cr = vsincos(ref[2])
-    rr = (ref[0], ref[1], ref[2], ref[3], ref[4], ref[5], ref[6], ref[7], ref[8], cr, sr)
-    s, c = vsincos(X[2])
-    tr, tl, n, g_ = _control(
-        t_rel,
-        cs[N_CSTATE] != 0.0,
-        rr,
-        X[0],
-        X[1],
-        X[2],
-        c,
-        s,
-        X[3],
-        X[4],
-        xdot,
-        ydot,
-        (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6]),
-        kp,
-        kind,
-        g,
-        nomp,
-        tau_max,
-        h,
+    cp = ControlParams(
+        pack_kin_gains(par[_P.kin :]),
+        _gains(par[_P.gains :]),
+        pack_robot(par[_P.nominal :]),
+        par[_P.tau_max],
     )
-    for i in range(N_CSTATE):
-        out[i] = n[i]
-    out[N_CSTATE] = 0.0
-    for i in range(len(g_)):
-        out[N_CSTATE + 1 + i] = g_[i]
-    out[-2] = tr
-    out[-1] = tl
+    sr, cr = vsincos(ref[2])
+    rr = RefRow(*(_ref_sample(ref) + (cr, sr)))
+    s, c = vsincos(X[2])
+    m = Measured(X[0], X[1], X[2], c, s, X[3], X[4], xdot, ydot)
+    first = cs[_B.first] != 0.0
+    tr, tl, n, sig = _control(
+        t_rel, par[_P.h], first, rr, m, pack_cstate(cs), cp, int(par[_P.kind])
+    )
+    for i in range(len(n)):
+        out[_B.state + i] = n[i]
+    out[_B.first] = 0.0
+    for i in range(len(sig)):
+        out[_B.step + i] = sig[i]
+    out[_B.tau] = tr
+    out[_B.tau + 1] = tl
 
 
 class StepOutput(Mapping):
@@ -146,12 +152,12 @@ class StepOutput(Mapping):
 
     __slots__ = ("_sig",)
     _FIELDS: ClassVar[dict[str, slice | int]] = {
-        "tau": slice(14, 16),
-        "e": slice(0, 3),
-        "vd": slice(3, 5),
-        "vd_dot": slice(5, 7),
-        "s": slice(7, 9),
-        "dhat": 11,
+        "tau": slice(_B.tau - _B.step, _B.tau - _B.step + 2),
+        "e": STEP.span("e1", "e3"),
+        "vd": STEP.span("u_d", "w_d"),
+        "vd_dot": STEP.span("u_d_dot", "w_d_dot"),
+        "s": STEP.span("s1", "s2"),
+        "dhat": STEP["dhat"],
     }
 
     def __init__(self, sig: np.ndarray):
@@ -199,21 +205,22 @@ class TrackingController:
             raise ValueError(f"period: must be > 0, got {period}")
         self.spec = CONTROLLERS[dynamic.kind]
         self._g = dynamic.as_array()
-        self._kp = kinematic.as_array()
+        self._kin = kinematic.as_array()
         self._nomp = nominal.as_array()
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
-        check_array("kinematic", self._kp, (6,))
+        check_array("kinematic", self._kin, (KIN_GAINS.size,))
         check_array("dynamic", self._g, (N_GAINS,))
-        check_array("nominal", self._nomp, (N_ROBOT,))
+        check_array("nominal", self._nomp, (ROBOT.size,))
         self._par = np.concatenate(
-            [self._kp, self._g, self._nomp, [self._tmax, self._h, self.spec.code]]
+            [self._kin, self._g, self._nomp, [self._tmax, self._h, self.spec.code]]
         )
-        self._n_out = N_CSTATE + 1 + len(STEP_SIGNALS) + 2
+        assert self._par.shape == (_PAR.rows,)
+        self._n_out = _BUF.rows
 
     def init(self) -> np.ndarray:
         """Initial controller state (eps1_u, eps1_w, dhat, s0_u, s0_w, z_u, z_w, first)."""
-        return np.array([*_init_cstate_py(self._kp), 1.0])
+        return np.array([*_init_cstate_py(self._kin), 1.0])
 
     def step(self, t, ref_row, state_meas, xy_dot, state):
         """(out, next_state) for a reference row (REF_COLUMNS), the measured state
@@ -222,15 +229,15 @@ class TrackingController:
         ref = float_vector("ref_row", ref_row, len(REF_COLUMNS))
         meas = float_vector("state_meas", state_meas, 5)
         xd = float_vector("xy_dot", xy_dot, 2)
-        cs = float_vector("state", state, N_CSTATE + 1)
+        cs = float_vector("state", state, _B.step)
         buf = np.empty(self._n_out)
         _control_py(float(t), ref, meas, float(xd[0]), float(xd[1]), cs, self._par, buf)
-        return StepOutput(buf[N_CSTATE + 1 :]), buf[: N_CSTATE + 1]
+        return StepOutput(buf[_B.step :]), buf[: _B.step]
 
     def buffers(self) -> StepBuffers:
         """Preallocated state and outputs for :meth:`step_into` (set to the initial state)."""
         buf = np.empty(self._n_out)
-        buf[: N_CSTATE + 1] = self.init()
+        buf[: _B.step] = self.init()
         return StepBuffers(buf)
 
     def step_into(
@@ -260,11 +267,11 @@ class StepBuffers:
 
     def __init__(self, array: np.ndarray):
         self.array = array
-        self.state = array[: N_CSTATE + 1]
-        self.out = StepOutput(array[N_CSTATE + 1 :])
-        self.tau = array[-2:]
+        self.state = array[: _B.step]
+        self.out = StepOutput(array[_B.step :])
+        self.tau = array[_B.tau : _B.tau + 2]
 
 
 @njit(cache=True, error_model="numpy")
-def _init_cstate_py(kp):
-    return np.array(_init_cstate(kp))
+def _init_cstate_py(kin):
+    return np.array(_init_cstate(pack_kin_gains(kin)))

@@ -37,6 +37,14 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..engine.layouts import (
+    KIN_GAINS,
+    KIN_OUT,
+    KinOut,
+    Measured,
+    pack_kin_gains,
+    pack_ref_row,
+)
 from ..engine.shapes import float_vector
 from ..engine.vmath import vsincos
 from ..model.reference import REF_COLUMNS, augment_reference
@@ -82,28 +90,34 @@ class KinematicGains(BaseModel):
         return self
 
     def as_array(self) -> np.ndarray:
-        """Layout read by the compiled kernel."""
+        """Layout read by the compiled kernel (:data:`smctrack.engine.layouts.KIN_GAINS`)."""
         lo = -math.inf if self.dhat_min is None else self.dhat_min
         hi = math.inf if self.dhat_max is None else self.dhat_max
-        return np.array([self.k1, self.k2, self.adaptation_gain, self.dhat0, lo, hi])
-
-
-K_K1, K_K2, K_GAMMA, K_DHAT0, K_DMIN, K_DMAX = range(6)
+        return np.array(
+            KIN_GAINS.tuple(
+                k1=self.k1,
+                k2=self.k2,
+                gamma_d=self.adaptation_gain,
+                dhat0=self.dhat0,
+                dhat_min=lo,
+                dhat_max=hi,
+            )
+        )
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
-def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
+def _kinematic(ref, m, dhat, kin):
     """Eq. (7), (9), (10) and the analytic V_d'.
 
-    ref: one row of the kernel's reference (ReferenceSamples.data plus cos phi_r, sin phi_r);
-    (x, y, phi, u, w): measured state with (c, s) = (cos phi, sin phi); (xdot, ydot): measured
-    velocity of the tracked point; kp: KinematicGains.as_array().
-    Returns (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
+    ref: one reference row (a ``RefRow``: ReferenceSamples.data plus cos phi_r, sin phi_r);
+    m: the measurements (a :class:`~smctrack.engine.layouts.Measured`); kin: the gains (a
+    ``Kinematic``).  Returns (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
     """
-    xr, yr, phr, ur, wr = ref[0], ref[1], ref[2], ref[3], ref[4]
-    urd, wrd, xrd, yrd = ref[5], ref[6], ref[7], ref[8]
-    cr, sr = ref[9], ref[10]
-    k1, k2, gam = kp[K_K1], kp[K_K2], kp[K_GAMMA]
+    xr, yr, phr, ur, wr = ref.x, ref.y, ref.phi, ref.u, ref.w
+    urd, wrd, xrd, yrd = ref.u_dot, ref.w_dot, ref.x_dot, ref.y_dot
+    cr, sr = ref.cos_phi, ref.sin_phi
+    x, y, phi, c, s, u, w, xdot, ydot = m
+    k1, k2, gam = kin.k1, kin.k2, kin.gamma_d
     dx, dy = xr - x, yr - y
     e1 = c * dx + s * dy
     e2 = -s * dx + c * dy
@@ -115,7 +129,7 @@ def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     wd = wr + ur * (e2 - dhat * s3) + k2 * s3
     # eq. (10), consistent sign (see module docstring), with projection
     dd = gam * ((ur * c3 - u) * (1.0 - c3) - ur * s3 * s3)
-    if (dhat <= kp[K_DMIN] and dd < 0.0) or (dhat >= kp[K_DMAX] and dd > 0.0):
+    if (dhat <= kin.dhat_min and dd < 0.0) or (dhat >= kin.dhat_max and dd > 0.0):
         dd = 0.0
     # exact error derivatives from measured velocities
     dxd, dyd = xrd - xdot, yrd - ydot
@@ -124,13 +138,14 @@ def _kinematic(ref, x, y, phi, c, s, u, w, xdot, ydot, dhat, kp):
     e3d = wr - w
     ud_dot = urd * c3 - ur * s3 * e3d + k1 * (e1d + dd * (1.0 - c3) + dhat * s3 * e3d)
     wd_dot = wrd + urd * (e2 - dhat * s3) + ur * (e2d - dd * s3 - dhat * c3 * e3d) + k2 * c3 * e3d
-    return e1, e2, e3, ud, wd, ud_dot, wd_dot, dd
+    return KinOut(e1, e2, e3, ud, wd, ud_dot, wd_dot, dd)
 
 
 @njit(cache=True, error_model="numpy")
-def _kinematic_array(ref, X, xdot, ydot, dhat, kp):
+def _kinematic_array(ref, X, xdot, ydot, dhat, kin):
     s, c = vsincos(X[2])
-    return np.array(_kinematic(ref, X[0], X[1], X[2], c, s, X[3], X[4], xdot, ydot, dhat, kp))
+    m = Measured(X[0], X[1], X[2], c, s, X[3], X[4], xdot, ydot)
+    return np.array(_kinematic(pack_ref_row(ref), m, dhat, pack_kin_gains(kin)))
 
 
 def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> dict:
@@ -150,8 +165,8 @@ def kinematic_law(ref_row, state, xdot, ydot, dhat, gains: KinematicGains) -> di
         gains.as_array(),
     )
     return {
-        "e": out[0:3].copy(),
-        "vd": out[3:5].copy(),
-        "vd_dot": out[5:7].copy(),
-        "dhat_dot": float(out[7]),
+        "e": out[KIN_OUT.span("e1", "e3")].copy(),
+        "vd": out[KIN_OUT.span("u_d", "w_d")].copy(),
+        "vd_dot": out[KIN_OUT.span("u_d_dot", "w_d_dot")].copy(),
+        "dhat_dot": float(out[KIN_OUT["dhat_dot"]]),
     }

@@ -24,6 +24,7 @@ from ..metrics import METRIC_KEYS, run_status
 from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
 from ..simulate import BATCH_COLUMNS, Setup, _batch
+from .layouts import BATCH_ROW, BatchArrays
 from .soa import check_batch_arrays, run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
@@ -83,7 +84,7 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         "ref": ref,
         "truep": np.stack([s.true_robot.as_array() for s in setups]),
         "nomp": np.stack([s.robot.as_array() for s in setups]),
-        "kp": np.stack([s.kinematic.as_array() for s in setups]),
+        "kin": np.stack([s.kinematic.as_array() for s in setups]),
         "kind": CONTROLLERS[first.controller.kind].code,
         "g": np.stack([s.controller.as_array() for s in setups]),
         "pulses": pulses,
@@ -114,24 +115,7 @@ def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -
     if layout == "soa":
         return run_soa(a, out, threads)
     check_batch_arrays(a, out)
-    _batch(
-        a["x0"],
-        a["t"],
-        a["ref"],
-        a["truep"],
-        a["nomp"],
-        a["kp"],
-        a["kind"],
-        a["g"],
-        a["pulses"],
-        a["frame"],
-        a["n_sub"],
-        a["tau_max"],
-        a["state_bound"],
-        a["motor"],
-        a["noise"],
-        out,
-    )
+    _batch(BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
     return out
 
 
@@ -139,14 +123,15 @@ def rows_to_metrics(rows: np.ndarray) -> list[dict]:
     """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs; the
     metrics of METRIC_KEYS, the status by :func:`smctrack.metrics.run_status`)."""
     out = []
-    for row in rows:
+    for values in rows:
+        row = BATCH_ROW.of(values)
         m: dict[str, float | str | None]
-        if row[8] != 0:
+        if row.status != 0:
             m = {k: None for k in METRIC_KEYS}
-            m.update(status="diverged", t_stop=float(row[9]))
+            m.update(status="diverged", t_stop=row.t_stop)
         else:
-            m = {k: float(row[i]) for i, k in enumerate(METRIC_KEYS)}
-            m["status"] = run_status(False, float(row[10]))
+            m = {k: getattr(row, k) for k in METRIC_KEYS}
+            m["status"] = run_status(False, row.saturated_fraction)
         out.append(m)
     return out
 

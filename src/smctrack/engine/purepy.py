@@ -5,7 +5,8 @@ Every numba-compiled function keeps its Python original (``dispatcher.py_func``)
 their module globals) as plain Python functions, so the "plain path" is not a second copy of the
 physics: the compiled/plain agreement test checks the compiler, not two implementations.  It also
 lets a user replace one piece -- e.g. the per-channel law -- with their own Python function.
-The bit-cast intrinsics of :mod:`smctrack.engine.vmath` map to their ``struct`` equivalents.
+The bit-cast intrinsics of :mod:`smctrack.engine.vmath` map to their ``struct`` equivalents, the
+array-to-tuple intrinsic of :mod:`smctrack.engine.layouts` to ``tuple``.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from collections.abc import Callable
 
 from numba.core.registry import CPUDispatcher
 
-from .vmath import PY_EQUIVALENTS
+from . import layouts, vmath
 
 __all__ = ["pure_python"]
 
@@ -25,7 +26,7 @@ def pure_python(fn, overrides: dict[str, Callable] | None = None) -> Callable:
     overrides = overrides or {}
     memo: dict[int, Callable] = {}
 
-    py_of = {id(k): v for k, v in PY_EQUIVALENTS.items()}
+    py_of = {id(k): v for k, v in {**vmath.PY_EQUIVALENTS, **layouts.PY_EQUIVALENTS}.items()}
 
     def convert(obj):
         if id(obj) in py_of:

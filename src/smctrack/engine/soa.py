@@ -2,7 +2,10 @@
 
 Robots are processed in blocks of :data:`LANES`.  A block's state lives in one flat work buffer
 ``W`` with one row per quantity (``W[row * LANES + lane]``: x of 16 robots, then y of 16 robots,
-...), and every sample of the closed loop is a few short loops over the lanes:
+...; the blocks of rows are :data:`smctrack.engine.layouts.WORK`, each lane's values are read
+back as the same named tuples the single-run kernel passes).  :func:`_soa_setup` fills the
+buffer, :func:`_soa_finish` turns its accumulators into metric rows; in between, every sample
+of the closed loop is a few short loops over the lanes:
 
 1. the reference and noise rows of the sample are copied into the buffer;
 2. the disturbance pulses are evaluated at the sample time (pulse loop outside, lanes inside);
@@ -21,6 +24,7 @@ the GIL).  Results equal the one-robot-per-thread kernel (``simulate._batch``) b
 
 from __future__ import annotations
 
+import inspect
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -29,13 +33,12 @@ import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic
 
-from ..control.controller import N_CSTATE, _init_cstate
+from ..control.controller import _init_cstate
 from ..control.smc import G_SWITCH, KINEMATIC, N_GAINS
 from ..model.disturbance import _pulse_value
-from ..model.robot import N_ROBOT, _wheel_to_reduced
+from ..model.robot import _wheel_to_reduced
 from ..simulate import (
     BATCH_COLUMNS,
-    N_ACC,
     _accumulate,
     _dist_reduced,
     _diverged,
@@ -45,32 +48,46 @@ from ..simulate import (
     _substep,
     _weights,
 )
+from .layouts import (
+    KIN_GAINS,
+    LANES,
+    MOTOR,
+    NOISE,
+    REF_ROW,
+    ROBOT,
+    STATE,
+    WORK,
+    BatchArrays,
+    ControlParams,
+    PlantParams,
+    Tick,
+    gather_acc,
+    gather_cstate,
+    gather_dist,
+    gather_hold,
+    gather_kin_gains,
+    gather_motor,
+    gather_noise,
+    gather_ref_row,
+    gather_robot,
+    gather_state,
+    pack_kin_gains,
+    pack_motor,
+    pack_robot,
+    pack_state,
+    tuple_gatherer,
+)
 from .shapes import check_array
 
-__all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT"]
+__all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT", "soa_constants"]
 
-#: robots per block (one SIMD loop runs over them)
-LANES = 16
-
-# rows of the work buffer
-R_X = 0  # 7: x, y, phi, u, w, i_r, i_l
-R_CS = R_X + 7  # 7: controller state
-R_ACC = R_CS + N_CSTATE  # N_ACC: metric accumulators
-R_HOLD = R_ACC + N_ACC  # 4: held tau_r, tau_l, v_r, v_l
-R_DIST = R_HOLD + 4  # 6: pulses (their own frame) at t_s, t_s + hs/2, t_s + hs
-R_REF = R_DIST + 6  # 11: reference row
-R_NZ = R_REF + 11  # 5: measurement noise row
-R_TP = R_NZ + 5  # N_ROBOT: true robot
-R_NP = R_TP + N_ROBOT  # N_ROBOT: nominal robot
-R_KP = R_NP + N_ROBOT  # 6: kinematic gains
-R_G = R_KP + 6  # N_GAINS: law gains
-R_MOT = R_G + N_GAINS  # 8: motor
-R_TMAX = R_MOT + 8  # torque limit
-R_ALIVE = R_TMAX + 1  # 1.0 until the lane diverges
-R_KSTOP = R_ALIVE + 1  # index of the last accumulated sample
-N_ROWS = R_KSTOP + 1
+#: first row of each block of the work buffer (:data:`smctrack.engine.layouts.WORK`)
+_ROW = WORK.offsets()
+N_ROWS = WORK.rows
+_N_REF, _N_NOISE = REF_ROW.size, NOISE.size
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
+_g16 = tuple_gatherer(N_GAINS)
 
 
 @intrinsic
@@ -86,42 +103,6 @@ def _prefer_wide_vectors(typingctx):
         return context.get_dummy_value()
 
     return sig, codegen
-
-
-@_J
-def _g5(W, row, i):
-    b = row * LANES + i
-    return W[b], W[b + LANES], W[b + 2 * LANES], W[b + 3 * LANES], W[b + 4 * LANES]
-
-
-@_J
-def _g6(W, row, i):
-    return _g5(W, row, i) + (W[(row + 5) * LANES + i],)
-
-
-@_J
-def _g7(W, row, i):
-    return _g6(W, row, i) + (W[(row + 6) * LANES + i],)
-
-
-@_J
-def _g8(W, row, i):
-    return _g7(W, row, i) + (W[(row + 7) * LANES + i],)
-
-
-@_J
-def _g10(W, row, i):
-    return _g5(W, row, i) + _g5(W, row + 5, i)
-
-
-@_J
-def _g11(W, row, i):
-    return _g6(W, row, i) + _g5(W, row + 6, i)
-
-
-@_J
-def _g16(W, row, i):
-    return _g8(W, row, i) + _g8(W, row + 8, i)
 
 
 assert G_SWITCH == 8
@@ -142,7 +123,7 @@ def _put(W, row, i, values):
 @_J
 def _fill_dist(W, PL, n_pulses, ts, slot):
     """Pulses of every lane at time ts into the disturbance slot (0, 1, 2)."""
-    r0 = (R_DIST + 2 * slot) * LANES
+    r0 = (_ROW.dist + 2 * slot) * LANES
     for i in range(LANES):
         W[r0 + i] = 0.0
         W[r0 + LANES + i] = 0.0
@@ -157,120 +138,116 @@ def _fill_dist(W, PL, n_pulses, ts, slot):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _soa_block(
-    lo,
-    hi,
-    x0,
-    t,
-    ref,
-    truep,
-    nomp,
-    kp,
-    kind,
-    g,
-    pulses,
-    frame,
-    n_sub,
-    tau_max,
-    state_bound,
-    motor,
-    noise,
-    motor_on,
-    switch,
-    out,
-):
-    """Runs lo..hi-1 (at most LANES) of a batch (arguments as ``simulate._batch``); writes
-    their metric rows into ``out``.  ``kind``, ``frame``, ``motor_on`` and the switching code
-    ``switch`` (shared by the batch) are compile-time constants: no lane computes the branches
-    of the other laws."""
+def _soa_setup(lo, hi, b):
+    """The work buffer ``W`` of runs lo..hi-1 of the batch ``b`` (a ``BatchArrays``) at t0,
+    their pulses ``PL`` (lanes inside) and the run of each lane (padding lanes repeat the
+    block's first run)."""
+    n = b.t.shape[0]
+    n_real = hi - lo
+    n_pulses = b.pulses.shape[1]
+    W = np.zeros(N_ROWS * LANES)
+    PL = np.empty(max(1, n_pulses) * 4 * LANES)
+    run = np.empty(LANES, dtype=np.int64)
+    for i in range(LANES):
+        r = lo + i if i < n_real else lo
+        run[i] = r
+        _put(W, _ROW.x, i, pack_state(b.x0[r]))
+        _put(W, _ROW.cs, i, _init_cstate(pack_kin_gains(b.kin[r])))
+        _put(W, _ROW.truep, i, pack_robot(b.truep[r]))
+        _put(W, _ROW.nomp, i, pack_robot(b.nomp[r]))
+        _put(W, _ROW.kin, i, pack_kin_gains(b.kin[r]))
+        for j in range(N_GAINS):
+            W[(_ROW.gains + j) * LANES + i] = b.g[r, j]
+        _put(W, _ROW.motor, i, pack_motor(b.motor[r]))
+        W[_ROW.tau_max * LANES + i] = b.tau_max[r]
+        W[_ROW.alive * LANES + i] = 1.0
+        W[_ROW.kstop * LANES + i] = n - 1
+        for p in range(n_pulses):
+            for c in range(4):
+                PL[(4 * p + c) * LANES + i] = b.pulses[r, p, c]
+    return W, PL, run
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_finish(lo, hi, W, t, out):
+    """Write the metric rows of runs lo..hi-1 from their accumulators in ``W`` into ``out``."""
+    n = t.shape[0]
+    dur = t[n - 1] - t[0]
+    for i in range(hi - lo):
+        kstop = int(W[_ROW.kstop * LANES + i])
+        diverged = W[_ROW.alive * LANES + i] == 0.0
+        _finish(gather_acc(W, _ROW.acc, i), dur, diverged, t[kstop], kstop + 1, out[lo + i])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out):
+    """Runs lo..hi-1 (at most LANES) of the batch ``b`` (a ``BatchArrays``; arguments as
+    ``simulate._batch``); writes their metric rows into ``out``.  ``kind``, ``frame``,
+    ``motor_on`` and the switching code ``switch`` (shared by the batch) are compile-time
+    constants (:func:`soa_constants`): no lane computes the branches of the other laws."""
     numba.literally(kind)
     numba.literally(frame)
     numba.literally(motor_on)
     numba.literally(switch)
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     ideal = kind == KINEMATIC
+    t, ref, noise = b.t, b.ref, b.noise
     n = t.shape[0]
-    n_real = hi - lo
-    n_pulses = pulses.shape[1]
-    W = np.zeros(N_ROWS * LANES)
-    PL = np.empty(max(1, n_pulses) * 4 * LANES)
-    run = np.empty(LANES, dtype=np.int64)
-    for i in range(LANES):  # padding lanes repeat the block's first run
-        r = lo + i if i < n_real else lo
-        run[i] = r
-        _put(W, R_X, i, (x0[r, 0], x0[r, 1], x0[r, 2], x0[r, 3], x0[r, 4], x0[r, 5], x0[r, 6]))
-        _put(W, R_CS, i, _init_cstate(kp[r]))
-        for j in range(N_ROBOT):
-            W[(R_TP + j) * LANES + i] = truep[r, j]
-            W[(R_NP + j) * LANES + i] = nomp[r, j]
-        for j in range(6):
-            W[(R_KP + j) * LANES + i] = kp[r, j]
-        for j in range(N_GAINS):
-            W[(R_G + j) * LANES + i] = g[r, j]
-        for j in range(8):
-            W[(R_MOT + j) * LANES + i] = motor[r, j]
-        W[R_TMAX * LANES + i] = tau_max[r]
-        W[R_ALIVE * LANES + i] = 1.0
-        W[R_KSTOP * LANES + i] = n - 1
-        for p in range(n_pulses):
-            for c in range(4):
-                PL[(4 * p + c) * LANES + i] = pulses[r, p, c]
+    n_pulses = b.pulses.shape[1]
+    W, PL, run = _soa_setup(lo, hi, b)
     per_ref = ref.shape[0] > 1
     per_noise = noise.shape[0] > 1
     has_noise = noise.shape[1] > 0
     for k in range(n):
         h = _period(t, k)
         hs = h / n_sub
-        t_rel = t[k] - t[0]
-        first = k == 0
+        tick = Tick(t[k], h, t[k] - t[0], k == 0, k + 1 == n)
         held = k + 1 < n
         wt, hk = _weights(t, k)
-        for j in range(11):  # this sample's reference (and noise) rows
+        for j in range(_N_REF):  # this sample's reference (and noise) rows
             if per_ref:
                 for i in range(LANES):
-                    W[(R_REF + j) * LANES + i] = ref[run[i], k, j]
+                    W[(_ROW.ref + j) * LANES + i] = ref[run[i], k, j]
             else:
                 v = ref[0, k, j]
                 for i in range(LANES):
-                    W[(R_REF + j) * LANES + i] = v
+                    W[(_ROW.ref + j) * LANES + i] = v
         if has_noise:
-            for j in range(5):
+            for j in range(_N_NOISE):
                 for i in range(LANES):
-                    W[(R_NZ + j) * LANES + i] = noise[run[i] if per_noise else 0, k, j]
+                    W[(_ROW.noise + j) * LANES + i] = noise[run[i] if per_noise else 0, k, j]
         _fill_dist(W, PL, n_pulses, t[k], 0)
         for i in range(LANES):  # control
-            tp = _g10(W, R_TP, i)
-            mt = _g8(W, R_MOT, i)
-            tmax = W[R_TMAX * LANES + i]
-            d0, d1 = _dist_reduced(W[R_DIST * LANES + i], W[(R_DIST + 1) * LANES + i], frame, tp)
-            gl = _with_switch(_g16(W, R_G, i), float(switch))
-            X, cs, rec, tr, tl, vr, vl = _sample(
-                t_rel,
-                h,
-                first,
-                _g7(W, R_X, i),
-                _g7(W, R_CS, i),
-                _g11(W, R_REF, i),
-                _g5(W, R_NZ, i),
-                d0,
-                d1,
-                tp,
-                _g10(W, R_NP, i),
-                _g6(W, R_KP, i),
-                kind,
-                gl,
+            tp = gather_robot(W, _ROW.truep, i)
+            mt = gather_motor(W, _ROW.motor, i)
+            tmax = W[_ROW.tau_max * LANES + i]
+            D = gather_dist(W, _ROW.dist, i)
+            ctrl = ControlParams(
+                gather_kin_gains(W, _ROW.kin, i),
+                _with_switch(_g16(W, _ROW.gains, i), float(switch)),
+                gather_robot(W, _ROW.nomp, i),
                 tmax,
-                mt,
+            )
+            X, cs, rec, hold = _sample(
+                tick,
+                gather_state(W, _ROW.x, i),
+                gather_cstate(W, _ROW.cs, i),
+                gather_ref_row(W, _ROW.ref, i),
+                gather_noise(W, _ROW.noise, i),
+                _dist_reduced(D.a0, D.a1, frame, tp),
+                ctrl,
+                PlantParams(tp, mt),
+                kind,
                 motor_on,
             )
-            acc = _g11(W, R_ACC, i)
-            nxt = _accumulate(acc, rec, wt, hk, k, held, tmax, motor_on, mt[6])
-            alive = W[R_ALIVE * LANES + i] != 0.0
-            for j in range(N_ACC):
-                W[(R_ACC + j) * LANES + i] = nxt[j] if alive else acc[j]
-            _put(W, R_X, i, X)
-            _put(W, R_CS, i, cs)
-            _put(W, R_HOLD, i, (tr, tl, vr, vl))
+            acc = gather_acc(W, _ROW.acc, i)
+            nxt = _accumulate(acc, rec, wt, hk, k, held, tmax, motor_on, mt.v_max)
+            alive = W[_ROW.alive * LANES + i] != 0.0
+            for j in range(len(acc)):
+                W[(_ROW.acc + j) * LANES + i] = nxt[j] if alive else acc[j]
+            _put(W, _ROW.x, i, X)
+            _put(W, _ROW.cs, i, cs)
+            _put(W, _ROW.hold, i, hold)
         if not held:
             break
         for js in range(n_sub):  # integrate to t_{k+1}
@@ -280,41 +257,48 @@ def _soa_block(
             _fill_dist(W, PL, n_pulses, ts + 0.5 * hs, 1)
             _fill_dist(W, PL, n_pulses, ts + hs, 2)
             for i in range(LANES):
-                tp = _g10(W, R_TP, i)
-                D = _g6(W, R_DIST, i)
-                fb, tb = _wheel_to_reduced(W[R_HOLD * LANES + i], W[(R_HOLD + 1) * LANES + i], tp)
+                tp = gather_robot(W, _ROW.truep, i)
+                D = gather_dist(W, _ROW.dist, i)
+                hold = gather_hold(W, _ROW.hold, i)
+                fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, tp)
                 X = _substep(
-                    _g7(W, R_X, i),
+                    gather_state(W, _ROW.x, i),
                     fb,
                     tb,
-                    W[(R_HOLD + 2) * LANES + i],
-                    W[(R_HOLD + 3) * LANES + i],
+                    hold.v_r,
+                    hold.v_l,
                     hs,
-                    tp,
-                    _dist_reduced(D[0], D[1], frame, tp),
-                    _dist_reduced(D[2], D[3], frame, tp),
-                    _dist_reduced(D[4], D[5], frame, tp),
-                    _g8(W, R_MOT, i),
+                    PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+                    _dist_reduced(D.a0, D.a1, frame, tp),
+                    _dist_reduced(D.b0, D.b1, frame, tp),
+                    _dist_reduced(D.c0, D.c1, frame, tp),
                     motor_on,
                     ideal,
                 )
-                _put(W, R_X, i, X)
+                _put(W, _ROW.x, i, X)
         n_alive = 0
         for i in range(LANES):  # divergence: freeze the lane's metrics
-            alive = W[R_ALIVE * LANES + i] != 0.0
-            if alive and _diverged(_g7(W, R_X, i), state_bound):
-                W[R_ALIVE * LANES + i] = 0.0
-                W[R_KSTOP * LANES + i] = k
+            alive = W[_ROW.alive * LANES + i] != 0.0
+            if alive and _diverged(gather_state(W, _ROW.x, i), state_bound):
+                W[_ROW.alive * LANES + i] = 0.0
+                W[_ROW.kstop * LANES + i] = k
             else:
                 n_alive += alive
         if n_alive == 0:
             break
-    dur = t[n - 1] - t[0]
-    for i in range(n_real):
-        kstop = int(W[R_KSTOP * LANES + i])
-        _finish(
-            _g11(W, R_ACC, i), dur, W[R_ALIVE * LANES + i] == 0.0, t[kstop], kstop + 1, out[lo + i]
-        )
+    _soa_finish(lo, hi, W, t, out)
+
+
+#: the arguments of :func:`_soa_block` that are compile-time constants
+_LITERALS = ("kind", "frame", "motor_on", "switch")
+_POSITION = {name: i for i, name in enumerate(inspect.signature(_soa_block.py_func).parameters)}
+
+
+def soa_constants(kind: int, frame: int, motor_on: bool, switch: int) -> dict[int, object]:
+    """The compile-time constants of one :func:`_soa_block` specialisation, by argument
+    position (what ``numba`` keys the specialisation on)."""
+    values = {"kind": kind, "frame": frame, "motor_on": motor_on, "switch": switch}
+    return {_POSITION[name]: values[name] for name in _LITERALS}
 
 
 def _specialised(constants: dict):
@@ -331,15 +315,15 @@ def _specialised(constants: dict):
 #: layout of the array arguments of the batch kernels (``simulate._batch`` and
 #: :func:`_soa_block`): R runs, n samples, p pulses (``ref`` and ``noise`` below)
 BATCH_LAYOUT = {
-    "x0": ("R", 7),
+    "x0": ("R", STATE.size),
     "t": ("n",),
-    "truep": ("R", N_ROBOT),
-    "nomp": ("R", N_ROBOT),
-    "kp": ("R", 6),
+    "truep": ("R", ROBOT.size),
+    "nomp": ("R", ROBOT.size),
+    "kin": ("R", KIN_GAINS.size),
     "g": ("R", N_GAINS),
     "pulses": ("R", "p", 4),
     "tau_max": ("R",),
-    "motor": ("R", 8),
+    "motor": ("R", MOTOR.size),
 }
 
 
@@ -355,15 +339,17 @@ def check_batch_arrays(a: dict, out: np.ndarray) -> None:
     if R < 1:
         raise ValueError("x0: expected shape (R, 7) with R >= 1 runs, got shape (0, 7)")
     check_array("out", out, (R, len(BATCH_COLUMNS)))
-    m = check_array("ref", a["ref"], ("m", n, 11))["m"]
+    w = REF_ROW.size
+    m = check_array("ref", a["ref"], ("m", n, w))["m"]
     if m not in (1, R):
         raise ValueError(
-            f"ref: expected shape (1, {n}, 11) or ({R}, {n}, 11), got shape {a['ref'].shape}"
+            f"ref: expected shape (1, {n}, {w}) or ({R}, {n}, {w}), got shape {a['ref'].shape}"
         )
-    q = check_array("noise", a["noise"], ("q", "k", 5))
+    q = check_array("noise", a["noise"], ("q", "k", NOISE.size))
     if q["q"] not in (1, R) or q["k"] not in (0, n):
         raise ValueError(
-            f"noise: expected shape (1 or {R}, 0 or {n}, 5), got shape {a['noise'].shape}"
+            f"noise: expected shape (1 or {R}, 0 or {n}, {NOISE.size}), got shape "
+            f"{a['noise'].shape}"
         )
 
 
@@ -374,32 +360,22 @@ def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
     check_batch_arrays(a, out)
     R = a["x0"].shape[0]
     kind, frame = int(a["kind"]), int(a["frame"])
-    motor_on = bool(np.any(a["motor"][:, 0] != 0.0))
+    motor_on = bool(np.any(a["motor"][:, MOTOR["on"]] != 0.0))
     switch = int(a["g"][0, G_SWITCH])
     if np.any(a["g"][:, G_SWITCH] != switch):
         raise ValueError("switching: must be the same for every run of a batch")
     threads = threads or len(os.sched_getaffinity(0))
     args = (
-        a["x0"],
-        a["t"],
-        a["ref"],
-        a["truep"],
-        a["nomp"],
-        a["kp"],
+        BatchArrays.of(a),
         kind,
-        a["g"],
-        a["pulses"],
         frame,
         int(a["n_sub"]),
-        a["tau_max"],
         float(a["state_bound"]),
-        a["motor"],
-        a["noise"],
         motor_on,
         switch,
         out,
     )
-    constants = {8: kind, 11: frame, 17: motor_on, 18: switch}
+    constants = soa_constants(kind, frame, motor_on, switch)
     starts = range(0, R, LANES)
     kernel = _specialised(constants)
     if kernel is None:  # first use: compile (or load from the cache) on the first block

@@ -28,6 +28,8 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from ..engine.layouts import MOTOR
+
 __all__ = ["MotorParams", "NoiseParams"]
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
@@ -59,12 +61,24 @@ class MotorParams(BaseModel):
     kc: float = Field(0.15, ge=0, allow_inf_nan=False, description="current-loop gain [V/A]")
 
     def as_array(self) -> np.ndarray:
-        """Kernel layout: (enabled, Ra, La, Kt, Kb, N, v_max, kc)."""
-        return np.array([1.0, self.Ra, self.La, self.Kt, self.Kb, self.N, self.v_max, self.kc])
+        """Kernel layout (:data:`smctrack.engine.layouts.MOTOR`): (on, Ra, La, Kt, Kb, N, v_max,
+        kc)."""
+        return np.array(
+            MOTOR.tuple(
+                on=1.0,
+                ra=self.Ra,
+                la=self.La,
+                kt=self.Kt,
+                kb=self.Kb,
+                gear=self.N,
+                v_max=self.v_max,
+                kc=self.kc,
+            )
+        )
 
 
 #: kernel layout of "no motor"
-NO_MOTOR = np.zeros(8)
+NO_MOTOR = np.zeros(MOTOR.size)
 
 
 class NoiseParams(BaseModel):

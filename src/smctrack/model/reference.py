@@ -45,6 +45,8 @@ from pydantic import (
     model_validator,
 )
 
+from ..engine.layouts import REFERENCE
+
 __all__ = [
     "Curve",
     "Sinusoid",
@@ -63,7 +65,7 @@ __all__ = [
 ]
 
 #: column order of ReferenceSamples.data (the compiled kernel reads this layout)
-REF_COLUMNS = ("x", "y", "phi", "u", "w", "u_dot", "w_dot", "x_dot", "y_dot")
+REF_COLUMNS = REFERENCE.fields  # names and units: smctrack.engine.layouts.REFERENCE
 
 #: a tangent speed below this [m/s] counts as "at rest" (the heading is then undefined)
 REST_SPEED = 1e-9
@@ -528,7 +530,8 @@ class FunctionCurve(Curve):
 def augment_reference(data: np.ndarray) -> np.ndarray:
     """Reference rows as the kernels read them: the 9 columns plus cos(phi_r), sin(phi_r)."""
     data = np.atleast_2d(np.asarray(data, dtype=float))
-    return np.column_stack([data[:, :9], np.cos(data[:, 2]), np.sin(data[:, 2])])
+    phi = data[:, REFERENCE["phi"]]
+    return np.column_stack([data[:, : REFERENCE.size], np.cos(phi), np.sin(phi)])
 
 
 @dataclass(frozen=True)

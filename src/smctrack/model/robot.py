@@ -23,6 +23,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..engine.layouts import ROBOT
 from ..engine.shapes import float_vector
 from ..engine.vmath import vsincos
 
@@ -96,23 +97,28 @@ class RobotParams(BaseModel):
         )
 
     def as_array(self) -> np.ndarray:
-        """Flat layout used by the compiled kernels: (mbar, Ibar, m_c d, d, r, b) and the
-        reciprocals 1/mbar, 1/Ibar, 1/r, 1/b (the kernels multiply instead of dividing)."""
+        """Flat layout used by the compiled kernels (:data:`smctrack.engine.layouts.ROBOT`):
+        mbar, Ibar, m_c d, d, r, b and the reciprocals 1/mbar, 1/Ibar, 1/r, 1/b (the kernels
+        multiply instead of dividing)."""
         mbar, ibar = self.mbar, self.Ibar
         return np.array(
-            [
-                mbar,
-                ibar,
-                self.m_c * self.d,
-                self.d,
-                self.r,
-                self.b,
-                1.0 / mbar,
-                1.0 / ibar,
-                1.0 / self.r,
-                1.0 / self.b,
-            ]
+            ROBOT.tuple(
+                mbar=mbar,
+                ibar=ibar,
+                mcd=self.m_c * self.d,
+                d=self.d,
+                r=self.r,
+                b=self.b,
+                inv_mbar=1.0 / mbar,
+                inv_ibar=1.0 / ibar,
+                inv_r=1.0 / self.r,
+                inv_b=1.0 / self.b,
+            )
         )
+
+    def layout(self) -> tuple:
+        """:meth:`as_array` as the ``Robot`` namedtuple the compiled physics takes."""
+        return ROBOT.of(self.as_array())
 
 
 class Uncertainty(BaseModel):
@@ -133,29 +139,25 @@ class Uncertainty(BaseModel):
 # --------------------------------------------------------------------------------------------
 # compiled physics (written once; the Python API and the closed-loop kernel both call these)
 
-#: indices into RobotParams.as_array()
-P_MBAR, P_IBAR, P_MCD, P_D, P_R, P_B, P_INV_MBAR, P_INV_IBAR, P_INV_R, P_INV_B = range(10)
-N_ROBOT = 10
-
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _wheel_to_reduced(tau_r, tau_l, p):
     """taubar = Bbar tau."""
-    return (tau_r + tau_l) * p[P_INV_R], p[P_B] * (tau_r - tau_l) * p[P_INV_R]
+    return (tau_r + tau_l) * p.inv_r, p.b * (tau_r - tau_l) * p.inv_r
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _reduced_to_wheel(force, torque, p):
     """tau = Bbar^-1 taubar."""
-    half_r = 0.5 * p[P_R]
-    tb = torque * p[P_INV_B]
+    half_r = 0.5 * p.r
+    tb = torque * p.inv_b
     return half_r * (force + tb), half_r * (force - tb)
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _wheel_speeds(u, w, p):
     """Wheel angular velocities (omega_r, omega_l) [rad/s] = ((u +- b w) / r)."""
-    return (u + p[P_B] * w) * p[P_INV_R], (u - p[P_B] * w) * p[P_INV_R]
+    return (u + p.b * w) * p.inv_r, (u - p.b * w) * p.inv_r
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -168,9 +170,9 @@ def _inverse_dynamics(du, dw, u, w, f_ext, t_ext, p):
     (V_d' + accel) + Cbar0 V), the kinematic-only baseline with the true plant and the
     disturbance (the torque the true plant needs for V = V_d).
     """
-    mcd = p[P_MCD]
-    force = p[P_MBAR] * du - mcd * w * w - f_ext
-    torque = p[P_IBAR] * dw + mcd * u * w - t_ext
+    mcd = p.mcd
+    force = p.mbar * du - mcd * w * w - f_ext
+    torque = p.ibar * dw + mcd * u * w - t_ext
     return _reduced_to_wheel(force, torque, p)
 
 
@@ -178,16 +180,16 @@ def _inverse_dynamics(du, dw, u, w, f_ext, t_ext, p):
 def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 
-    ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d; ``p`` is the
-    layout of :meth:`RobotParams.as_array`.  Returns a 5-tuple; pure, no side effects.
+    ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d; ``p`` a
+    ``Robot`` (:data:`smctrack.engine.layouts.ROBOT`).  Returns a 5-tuple; pure, no side effects.
     """
-    d = p[P_D]
+    d = p.d
     return (
         u * c - d * w * s,
         u * s + d * w * c,
         w,
-        (force + p[P_MCD] * w * w) * p[P_INV_MBAR],
-        (torque - p[P_MCD] * u * w) * p[P_INV_IBAR],
+        (force + p.mcd * w * w) * p.inv_mbar,
+        (torque - p.mcd * u * w) * p.inv_ibar,
     )
 
 
@@ -213,7 +215,7 @@ def plant_derivative(state, torque, params: RobotParams, disturbance=(0.0, 0.0))
     X = float_vector("state", state, 5)
     tau = float_vector("torque", torque, 2)
     dist = float_vector("disturbance", disturbance, 2)
-    p = params.as_array()
+    p = params.layout()
     f, t = _wheel_to_reduced(float(tau[0]), float(tau[1]), p)
     return _rhs_array(X, f + float(dist[0]), t + float(dist[1]), p)
 
@@ -239,44 +241,3 @@ def wheel_to_reduced(tau, params: RobotParams) -> np.ndarray:
 def reduced_to_wheel(taubar, params: RobotParams) -> np.ndarray:
     """Map reduced (force, torque) (..., 2) to wheel torques = Bbar^-1 taubar."""
     return np.asarray(taubar, dtype=float) @ np.linalg.inv(params.B).T
-
-
-# tuples of parameter arrays: passed by value into compiled calls (no reference counting)
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _t6(a):
-    return (a[0], a[1], a[2], a[3], a[4], a[5])
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _trobot(a):
-    """RobotParams.as_array() as a tuple."""
-    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8], a[9])
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _t8(a):
-    return (a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7])
-
-
-@njit(cache=True, error_model="numpy", forceinline=True)
-def _t16(a):
-    return (
-        a[0],
-        a[1],
-        a[2],
-        a[3],
-        a[4],
-        a[5],
-        a[6],
-        a[7],
-        a[8],
-        a[9],
-        a[10],
-        a[11],
-        a[12],
-        a[13],
-        a[14],
-        a[15],
-    )

@@ -1,0 +1,591 @@
+"""Every vector the compiled kernels read or write, with named fields, defined once.
+
+A :class:`Layout` is an ordered list of float fields with their units.  From it come its size,
+the index of each field, slices of neighbouring fields, a ``namedtuple`` class (the kernels pass
+these by value: no reference counting in the hot loop, and ``p.inv_r`` compiles to the same
+register read as ``p[8]`` did) and two compiled converters generated from the field list:
+``pack(a)`` (a float64 array -> the namedtuple) and, for the structure-of-arrays kernel,
+``gather(W, row, lane)`` (fields stored ``LANES`` apart from row ``row`` -> the namedtuple).
+
+Layouts of the closed loop (units in :data:`LAYOUTS`' field docs):
+
+* :data:`ROBOT` (``RobotParams.as_array()``), :data:`KIN_GAINS` (``KinematicGains.as_array()``),
+  :data:`MOTOR` (``MotorParams.as_array()``), :data:`REF_ROW` (a row of
+  ``ReferenceSamples.kernel_rows``), :data:`NOISE` (a row of ``NoiseParams.sample``);
+* :data:`STATE` (the plant state), :data:`CSTATE` (the controller state), :data:`STEP` (the
+  signals of one controller step), :data:`SIGNALS` (a row of ``Result.data``), :data:`ACC` (the
+  batch kernels' metric accumulators), :data:`BATCH_ROW` (a row of a batch's metric output);
+* :data:`WORK`: the rows of the structure-of-arrays work buffer, blocks of the layouts above.
+
+The law gains are the laws' own vector (:mod:`smctrack.control.smc`); it travels as a plain
+tuple of ``N_GAINS`` (:func:`tuple_packer`).
+
+Bundles (namedtuples of the above) replace long positional argument lists:
+:class:`Measured` (what the controller reads at a sample), :class:`ControlParams` (the
+controller's parameters), :class:`PlantParams` (the true plant's), :class:`Tick` (one sample's
+times) and :class:`RunArrays` (the arrays of one closed-loop run).
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numba import njit, types
+from numba.core import cgutils
+from numba.core.errors import RequireLiteralValue, TypingError
+from numba.extending import intrinsic
+from numba.np.arrayobj import load_item
+
+from ..control.smc import N_GAINS
+
+__all__ = [
+    "Layout",
+    "Blocks",
+    "LAYOUTS",
+    "ROBOT",
+    "KIN_GAINS",
+    "KIN_OUT",
+    "MOTOR",
+    "REFERENCE",
+    "REF_ROW",
+    "NOISE",
+    "STATE",
+    "CSTATE",
+    "STEP",
+    "SIGNALS",
+    "ACC",
+    "BATCH_ROW",
+    "HOLD",
+    "DIST",
+    "WORK",
+    "LANES",
+    "Measured",
+    "ControlParams",
+    "PlantParams",
+    "Tick",
+    "RunArrays",
+    "BatchArrays",
+    "tuple_packer",
+    "tuple_gatherer",
+]
+
+_J = njit(cache=True, error_model="numpy", forceinline=True)
+
+
+@intrinsic
+def load_tuple(typingctx, arr, start, stride, length):
+    """``(arr[start], arr[start + stride], ...)``, ``length`` (a compile-time constant) values of
+    a 1-D array, read straight into registers: no bounds or wraparound checks and no temporary
+    (``numba.np.unsafe.ndarray.to_fixed_tuple`` builds its tuple in memory, which keeps LLVM
+    from vectorising the structure-of-arrays lane loops)."""
+    if not isinstance(length, types.IntegerLiteral):
+        raise RequireLiteralValue("load_tuple: length must be a constant")
+    if not isinstance(arr, types.Array) or arr.ndim != 1:
+        raise TypingError("load_tuple: expected a 1-D array")
+    n = int(length.literal_value)
+    sig = types.UniTuple(arr.dtype, n)(arr, start, stride, length)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        b = context.cast(builder, args[1], signature.args[1], types.intp)
+        step = context.cast(builder, args[2], signature.args[2], types.intp)
+        shape = cgutils.unpack_tuple(builder, ary.shape)
+        strides = cgutils.unpack_tuple(builder, ary.strides)
+        out = context.get_constant_undef(signature.return_type)
+        for j in range(n):
+            idx = builder.add(b, builder.mul(step, context.get_constant(types.intp, j)))
+            ptr = cgutils.get_item_pointer2(
+                context, builder, ary.data, shape, strides, aryty.layout, [idx], False, False
+            )
+            out = builder.insert_value(out, load_item(context, builder, aryty, ptr), j)
+        return out
+
+    return sig, codegen
+
+
+def _load_tuple_py(arr, start, stride, length):
+    return tuple(arr[start + stride * j] for j in range(length))
+
+
+#: plain-Python stand-ins of the compiled intrinsics used here (:mod:`smctrack.engine.purepy`)
+PY_EQUIVALENTS = {load_tuple: _load_tuple_py}
+
+
+def tuple_packer(n: int):
+    """Compiled ``a -> (a[0], ..., a[n-1])`` for a float64 array ``a`` of at least ``n``."""
+
+    @_J
+    def pack(a):
+        return load_tuple(a, 0, 1, n)
+
+    return pack
+
+
+def tuple_gatherer(n: int):
+    """Compiled ``(W, row, lane) -> (W[row * LANES + lane], W[(row + 1) * LANES + lane], ...)``
+    (``n`` values) for the structure-of-arrays work buffer ``W``."""
+
+    @_J
+    def gather(W, row, i):
+        return load_tuple(W, row * LANES + i, LANES, n)
+
+    return gather
+
+
+def _packer(cls, n: int):
+    @_J
+    def pack(a):
+        return cls(*load_tuple(a, 0, 1, n))
+
+    return pack
+
+
+def _gatherer(cls, n: int, lanes: int):
+    @_J
+    def gather(W, row, i):
+        return cls(*load_tuple(W, row * lanes + i, lanes, n))
+
+    return gather
+
+
+class Layout:
+    """Named float fields of one kernel vector, in order.
+
+    ``fields``: ``(name, doc)`` pairs, the doc giving the unit in brackets.  ``name`` is the
+    namedtuple's class name; each is bound to that name in this module too (numba pickles it by
+    reference when it caches a kernel that uses it).
+    """
+
+    def __init__(self, name: str, fields: tuple[tuple[str, str], ...]):
+        self.name = name
+        self.fields = tuple(f for f, _ in fields)
+        self.docs = dict(fields)
+        self.size = len(self.fields)
+        self.index = {f: i for i, f in enumerate(self.fields)}
+        if len(self.index) != self.size:
+            raise ValueError(f"{name}: field names repeat")
+        self.tuple = namedtuple(name, self.fields, module=__name__)  # type: ignore[misc]
+        self.tuple.__doc__ = f"{name}: " + ", ".join(f"{f} {d}" for f, d in fields)
+        self.pack = _packer(self.tuple, self.size)
+        self.gather = _gatherer(self.tuple, self.size, LANES)
+        self.zero = self.tuple(*([0.0] * self.size))
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, field: str) -> int:
+        return self.index[field]
+
+    def span(self, first: str, last: str) -> slice:
+        """The slice of the fields ``first`` to ``last`` (both included)."""
+        return slice(self.index[first], self.index[last] + 1)
+
+    def of(self, a) -> tuple:
+        """The namedtuple of a float array of this layout, in Python (``ValueError`` when it
+        has another length)."""
+        a = np.asarray(a, dtype=float)
+        if a.shape != (self.size,):
+            raise ValueError(f"{self.name}: expected {self.size} values, got shape {a.shape}")
+        return self.tuple(*(float(v) for v in a))
+
+    def __repr__(self) -> str:
+        return f"Layout({self.name}, {self.size} fields)"
+
+
+#: robots per block of the structure-of-arrays kernel (one SIMD loop runs over them)
+LANES = 16
+
+ROBOT = Layout(
+    "Robot",
+    (
+        ("mbar", "reduced mass m + 2 I_w / r^2 [kg]"),
+        ("ibar", "reduced inertia I + 2 b^2 I_w / r^2 [kg m^2]"),
+        ("mcd", "m_c d [kg m]"),
+        ("d", "offset of the tracked point [m]"),
+        ("r", "wheel radius [m]"),
+        ("b", "half axle width [m]"),
+        ("inv_mbar", "1 / mbar [1/kg]"),
+        ("inv_ibar", "1 / ibar [1/(kg m^2)]"),
+        ("inv_r", "1 / r [1/m]"),
+        ("inv_b", "1 / b [1/m]"),
+    ),
+)
+KIN_GAINS = Layout(
+    "KinGains",
+    (
+        ("k1", "gain on e1 [1/s]"),
+        ("k2", "gain on e2 [1/s]"),
+        ("gamma_d", "adaptation gain [-] (0: estimate frozen)"),
+        ("dhat0", "initial estimate of d [m]"),
+        ("dhat_min", "projection lower bound [m] (-inf: none)"),
+        ("dhat_max", "projection upper bound [m] (inf: none)"),
+    ),
+)
+MOTOR = Layout(
+    "Motor",
+    (
+        ("on", "1 with a motor model, 0 for an ideal torque source [-]"),
+        ("ra", "armature resistance [ohm]"),
+        ("la", "armature inductance [H]"),
+        ("kt", "torque constant [N m/A]"),
+        ("kb", "back-EMF constant [V s/rad]"),
+        ("gear", "gear ratio N [-]"),
+        ("v_max", "supply voltage [V]"),
+        ("kc", "current-loop gain [V/A]"),
+    ),
+)
+_REF_FIELDS = (
+    ("x", "reference x_r [m]"),
+    ("y", "reference y_r [m]"),
+    ("phi", "reference heading phi_r [rad]"),
+    ("u", "reference speed u_r [m/s]"),
+    ("w", "reference turn rate w_r [rad/s]"),
+    ("u_dot", "u_r' [m/s^2]"),
+    ("w_dot", "w_r' [rad/s^2]"),
+    ("x_dot", "x_r' [m/s]"),
+    ("y_dot", "y_r' [m/s]"),
+)
+#: one reference sample (``ReferenceSamples.data``, ``REF_COLUMNS``)
+REFERENCE = Layout("Reference", _REF_FIELDS)
+#: a reference row as the kernels read it: the sample plus cos, sin of phi_r
+REF_ROW = Layout(
+    "RefRow", (*_REF_FIELDS, ("cos_phi", "cos(phi_r) [-]"), ("sin_phi", "sin(phi_r) [-]"))
+)
+NOISE = Layout(
+    "Noise",
+    (
+        ("x", "noise on x [m]"),
+        ("y", "noise on y [m]"),
+        ("phi", "noise on phi [rad]"),
+        ("u", "noise on u [m/s]"),
+        ("w", "noise on w [rad/s]"),
+    ),
+)
+STATE = Layout(
+    "State",
+    (
+        ("x", "tracked point x [m]"),
+        ("y", "tracked point y [m]"),
+        ("phi", "heading [rad]"),
+        ("u", "linear velocity [m/s]"),
+        ("w", "angular velocity [rad/s]"),
+        ("i_r", "right motor current [A] (0 without a motor)"),
+        ("i_l", "left motor current [A] (0 without a motor)"),
+    ),
+)
+CSTATE = Layout(
+    "CState",
+    (
+        ("eps1_u", "integral velocity error, u channel [m]"),
+        ("eps1_w", "integral velocity error, w channel [rad]"),
+        ("dhat", "estimate of d [m]"),
+        ("s0_u", "initial surface value, u channel (eq. 33)"),
+        ("s0_w", "initial surface value, w channel (eq. 33)"),
+        ("z_u", "internal state of the law, u channel"),
+        ("z_w", "internal state of the law, w channel"),
+    ),
+)
+STEP = Layout(
+    "Step",
+    (
+        ("e1", "tracking error, robot frame [m] (eq. 7)"),
+        ("e2", "tracking error, robot frame [m]"),
+        ("e3", "heading error [rad]"),
+        ("u_d", "velocity command [m/s] (eq. 9)"),
+        ("w_d", "velocity command [rad/s]"),
+        ("u_d_dot", "analytic u_d' [m/s^2]"),
+        ("w_d_dot", "analytic w_d' [rad/s^2]"),
+        ("s1", "sliding surface, u channel [m/s]"),
+        ("s2", "sliding surface, w channel [rad/s]"),
+        ("eps1_u", "integral velocity error, u channel [m] (eq. 14)"),
+        ("eps1_w", "integral velocity error, w channel [rad]"),
+        ("dhat", "estimate of d [m]"),
+        ("tau_r_cmd", "commanded right wheel torque, before limits [N m]"),
+        ("tau_l_cmd", "commanded left wheel torque, before limits [N m]"),
+    ),
+)
+#: what the kinematic law returns (eq. 7, 9, 10)
+KIN_OUT = Layout(
+    "KinOut",
+    (*((f, STEP.docs[f]) for f in STEP.fields[:7]), ("dhat_dot", "dhat' [m/s] (eq. 10)")),
+)
+SIGNALS = Layout(
+    "Signals",
+    (
+        ("x", "plant x at t_k [m]"),
+        ("y", "plant y [m]"),
+        ("phi", "plant heading [rad]"),
+        ("u", "plant linear velocity [m/s]"),
+        ("w", "plant angular velocity [rad/s]"),
+        *((f, STEP.docs[f]) for f in STEP.fields[:7]),
+        ("tau_r", "applied right wheel torque (after limits), held per period [N m]"),
+        ("tau_l", "applied left wheel torque [N m]"),
+        *((f, STEP.docs[f]) for f in STEP.fields[7:12]),
+        ("dist_f", "disturbance force at t_k, reduced [N]"),
+        ("dist_t", "disturbance torque at t_k, reduced [N m]"),
+        *((f, STEP.docs[f]) for f in STEP.fields[12:]),
+        ("i_r", "right motor current [A] (0 without a motor model)"),
+        ("i_l", "left motor current [A]"),
+        ("v_r", "right motor voltage held over the period [V]"),
+        ("v_l", "left motor voltage held over the period [V]"),
+    ),
+)
+ACC = Layout(
+    "Acc",
+    (
+        ("iae_u", "integral of |u_d - u| [m]"),
+        ("iae_w", "integral of |w_d - w| [rad]"),
+        ("isv_r", "integral of tau_r^2 [N^2 m^2 s]"),
+        ("isv_l", "integral of tau_l^2 [N^2 m^2 s]"),
+        ("peak", "peak |tau| [N m]"),
+        ("pe2", "integral of the squared position error [m^2 s]"),
+        ("tv", "total variation of the torques [N m]"),
+        ("sat", "saturated samples [-]"),
+        ("last_r", "last held tau_r [N m]"),
+        ("last_l", "last held tau_l [N m]"),
+        ("pe_sq", "squared position error of the last sample [m^2]"),
+    ),
+)
+BATCH_ROW = Layout(
+    "BatchRow",
+    (
+        ("iae_u", "integral absolute error of u [m]"),
+        ("iae_w", "integral absolute error of w [rad]"),
+        ("isv_r", "integral squared torque, right [N^2 m^2 s]"),
+        ("isv_l", "integral squared torque, left [N^2 m^2 s]"),
+        ("peak_abs_torque", "peak applied |tau| [N m]"),
+        ("final_position_error", "position error at the end [m]"),
+        ("rms_position_error", "RMS position error [m]"),
+        ("chattering", "torque total variation per second / 2 [N m/s]"),
+        ("status", "1 diverged, 0 not [-]"),
+        ("t_stop", "time of the last sample run [s]"),
+        ("saturated_fraction", "fraction of saturated samples [-]"),
+    ),
+)
+HOLD = Layout(
+    "Hold",
+    (
+        ("tau_r", "held right wheel torque [N m]"),
+        ("tau_l", "held left wheel torque [N m]"),
+        ("v_r", "held right motor voltage [V]"),
+        ("v_l", "held left motor voltage [V]"),
+    ),
+)
+DIST = Layout(
+    "Dist",
+    (
+        ("a0", "disturbance channel 0 at the substep start (its own frame)"),
+        ("a1", "channel 1 at the substep start"),
+        ("b0", "channel 0 at the substep midpoint"),
+        ("b1", "channel 1 at the substep midpoint"),
+        ("c0", "channel 0 at the substep end"),
+        ("c1", "channel 1 at the substep end"),
+    ),
+)
+
+#: every layout above, by name
+LAYOUTS = {
+    lay.name: lay
+    for lay in (
+        ROBOT,
+        KIN_GAINS,
+        KIN_OUT,
+        MOTOR,
+        REFERENCE,
+        REF_ROW,
+        NOISE,
+        STATE,
+        CSTATE,
+        STEP,
+        SIGNALS,
+        ACC,
+        BATCH_ROW,
+        HOLD,
+        DIST,
+    )
+}
+
+
+# the namedtuple classes, under their own names (see Layout)
+Robot = ROBOT.tuple
+KinGains = KIN_GAINS.tuple
+KinOut = KIN_OUT.tuple
+Motor = MOTOR.tuple
+Reference = REFERENCE.tuple
+RefRow = REF_ROW.tuple
+Noise = NOISE.tuple
+State = STATE.tuple
+CState = CSTATE.tuple
+Step = STEP.tuple
+Signals = SIGNALS.tuple
+Acc = ACC.tuple
+BatchRow = BATCH_ROW.tuple
+Hold = HOLD.tuple
+Dist = DIST.tuple
+assert all(globals()[k] is v.tuple for k, v in LAYOUTS.items())
+
+
+# the compiled converters under plain names (numba resolves module globals, not attributes)
+pack_robot = ROBOT.pack
+pack_kin_gains = KIN_GAINS.pack
+pack_motor = MOTOR.pack
+pack_reference = REFERENCE.pack
+pack_ref_row = REF_ROW.pack
+pack_noise = NOISE.pack
+pack_state = STATE.pack
+pack_cstate = CSTATE.pack
+pack_signals = SIGNALS.pack
+pack_acc = ACC.pack
+pack_dist = DIST.pack
+pack_hold = HOLD.pack
+pack_batch_row = BATCH_ROW.pack
+pack_step = STEP.pack
+pack_kin_out = KIN_OUT.pack
+gather_robot = ROBOT.gather
+gather_kin_gains = KIN_GAINS.gather
+gather_motor = MOTOR.gather
+gather_ref_row = REF_ROW.gather
+gather_noise = NOISE.gather
+gather_state = STATE.gather
+gather_cstate = CSTATE.gather
+gather_acc = ACC.gather
+gather_dist = DIST.gather
+gather_hold = HOLD.gather
+ZERO_NOISE = NOISE.zero
+ZERO_ACC = ACC.zero
+ZERO_MOTOR = MOTOR.zero
+
+
+@dataclass(frozen=True)
+class Blocks:
+    """Consecutive blocks of rows (``(name, rows)``), e.g. the structure-of-arrays work buffer:
+    ``offset[name]`` is the first row of a block, ``rows`` the total."""
+
+    blocks: tuple[tuple[str, int], ...]
+
+    @property
+    def offset(self) -> dict[str, int]:
+        out, row = {}, 0
+        for name, n in self.blocks:
+            out[name] = row
+            row += n
+        return out
+
+    @property
+    def rows(self) -> int:
+        return sum(n for _, n in self.blocks)
+
+    def offsets(self):
+        """The offsets as a namedtuple (a compile-time constant when a kernel reads it)."""
+        return namedtuple("WorkRows", [n for n, _ in self.blocks])(**self.offset)
+
+
+#: rows of the structure-of-arrays work buffer (``W[row * LANES + lane]``), in order
+WORK = Blocks(
+    (
+        ("x", STATE.size),
+        ("cs", CSTATE.size),
+        ("acc", ACC.size),
+        ("hold", HOLD.size),
+        ("dist", DIST.size),
+        ("ref", REF_ROW.size),
+        ("noise", NOISE.size),
+        ("truep", ROBOT.size),
+        ("nomp", ROBOT.size),
+        ("kin", KIN_GAINS.size),
+        ("gains", N_GAINS),
+        ("motor", MOTOR.size),
+        ("tau_max", 1),
+        ("alive", 1),
+        ("kstop", 1),
+    )
+)
+
+
+class Measured(NamedTuple):
+    """What the controller reads at a sample: the measured pose (x [m], y [m], phi [rad]) with
+    (c, s) = (cos phi, sin phi), velocities (u [m/s], w [rad/s]) and the velocity (xdot,
+    ydot) [m/s] of the tracked point."""
+
+    x: float
+    y: float
+    phi: float
+    c: float
+    s: float
+    u: float
+    w: float
+    xdot: float
+    ydot: float
+
+
+class ControlParams(NamedTuple):
+    """The controller's parameters: kinematic gains (a ``KinGains``), the law's gain tuple,
+    the nominal robot (a ``Robot``) and the torque limit [N m] (inf: none)."""
+
+    kin: tuple
+    gains: tuple
+    nominal: tuple
+    tau_max: float
+
+
+class PlantParams(NamedTuple):
+    """The true plant: robot (a ``Robot``) and motor (a ``Motor``; ``on`` = 0: none)."""
+
+    robot: tuple
+    motor: tuple
+
+
+class Tick(NamedTuple):
+    """One control sample: time t_k [s], period h [s] after it, t_k - t_0 [s], first and last
+    sample of the run."""
+
+    t: float
+    h: float
+    t_rel: float
+    first: bool
+    last: bool
+
+
+class RunArrays(NamedTuple):
+    """The arrays of one closed-loop run as the kernels take them (n samples, p pulses): ``x0``
+    (7: a ``State``), ``t`` (n), ``ref`` (n, 11: ``RefRow``), ``truep`` and ``nomp`` (10:
+    ``Robot``), ``kin`` (6: ``KinGains``), ``g`` (the law's gains), ``pulses`` (p, 4),
+    ``motor`` (8: ``Motor``), ``noise`` (n or 0, 5: ``Noise``)."""
+
+    x0: np.ndarray
+    t: np.ndarray
+    ref: np.ndarray
+    truep: np.ndarray
+    nomp: np.ndarray
+    kin: np.ndarray
+    g: np.ndarray
+    pulses: np.ndarray
+    motor: np.ndarray
+    noise: np.ndarray
+
+
+class BatchArrays(NamedTuple):
+    """The arrays of R runs as the batch kernels take them: the fields of :class:`RunArrays`
+    with a leading run axis R (``t`` shared; ``ref`` (1 or R, n, 11), ``noise`` (1 or R, n or
+    0, 5)) and the torque limits ``tau_max`` (R) [N m]."""
+
+    x0: np.ndarray
+    t: np.ndarray
+    ref: np.ndarray
+    truep: np.ndarray
+    nomp: np.ndarray
+    kin: np.ndarray
+    g: np.ndarray
+    pulses: np.ndarray
+    motor: np.ndarray
+    noise: np.ndarray
+    tau_max: np.ndarray
+
+    @classmethod
+    def of(cls, a: dict) -> BatchArrays:
+        """From :func:`smctrack.engine.batch.batch_arrays` output."""
+        return cls(*(a[f] for f in cls._fields))
