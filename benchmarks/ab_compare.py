@@ -1,0 +1,109 @@
+"""A/B timing of two smctrack source trees in the same run: one worker process per tree, the
+measurements alternating A B A B ...; prints min and median of each figure and the
+host-speed index (plain Python path, ns/step) measured in every round.
+
+    python benchmarks/ab_compare.py OLD/src NEW/src [--rounds 7] [--runs 1000]
+
+Figures (as benchmarks/bench.py [1] and [4]): one paper run (tntsm, 30 s at 1 kHz) compiled
+[ms]; a batch of ``--runs`` paper runs, structure of arrays and one run per thread
+[M robot-steps/s].
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+
+WORKER = r"""
+import json, sys, time
+import smctrack as st
+from smctrack.engine.batch import batch_arrays, run_batch_arrays
+
+n_runs = int(sys.argv[1])
+setup = st.builtin_scenario("paper").setups(["tntsm"])[0]
+ref = setup.reference_samples()
+n_steps = ref.t.size - 1
+s_idx = st.Setup(**{**setup.__dict__, "final_time": 0.2})
+unc = [st.Uncertainty(m_c=1.0 + 0.4 * i / n_runs, I_c=1.2) for i in range(n_runs)]
+setups = [st.Setup(**{**setup.__dict__, "uncertainty": u}) for u in unc]
+arrays = batch_arrays(setups, ref)
+st.simulate(setup, reference=ref)
+st.simulate(s_idx, backend="python")
+for layout in ("soa", "per-run"):
+    run_batch_arrays(batch_arrays(setups[:2], ref), layout)
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+jobs = {
+    "one_run_ms": lambda: timed(lambda: st.simulate(setup, reference=ref)) * 1e3,
+    "index_ns": lambda: timed(lambda: st.simulate(s_idx, backend="python")) / 200 * 1e9,
+    "soa_Msteps": lambda: n_runs * n_steps / 1e6 / timed(lambda: run_batch_arrays(arrays, "soa")),
+    "per_run_Msteps": lambda: n_runs * n_steps / 1e6
+    / timed(lambda: run_batch_arrays(arrays, "per-run")),
+}
+print("ready", flush=True)
+for line in sys.stdin:
+    print(json.dumps({"job": line.strip(), "value": jobs[line.strip()]()}), flush=True)
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("trees", nargs=2, help="the src folders of A and B")
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--runs", type=int, default=1000)
+    args = ap.parse_args()
+    workers = {}
+    for name, src in zip("AB", args.trees, strict=True):
+        env = {**os.environ, "PYTHONPATH": os.path.abspath(src)}
+        p = subprocess.Popen(
+            [sys.executable, "-c", WORKER, str(args.runs)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        workers[name] = p
+    jobs = ("one_run_ms", "index_ns", "soa_Msteps", "per_run_Msteps")
+    vals: dict = {(w, j): [] for w in workers for j in jobs}
+    for _ in range(args.rounds):
+        for job in jobs:
+            for w, p in workers.items():  # A B, then B A in the next job: no fixed order bias
+                assert p.stdin is not None and p.stdout is not None
+                p.stdin.write(job + "\n")
+                p.stdin.flush()
+                vals[(w, job)].append(json.loads(p.stdout.readline())["value"])
+        workers = dict(reversed(list(workers.items())))
+    for p in workers.values():
+        assert p.stdin is not None
+        p.stdin.close()
+        p.wait()
+    out = {}
+    for job in jobs:
+        best = max if job.endswith("Msteps") else min
+        row = {}
+        for w in "AB":
+            xs = vals[(w, job)]
+            row[w] = {"best": best(xs), "median": statistics.median(xs), "n": len(xs)}
+        row["B/A best"] = row["B"]["best"] / row["A"]["best"]
+        out[job] = row
+        print(
+            f"{job:15s} A best {row['A']['best']:8.2f} median {row['A']['median']:8.2f} | "
+            f"B best {row['B']['best']:8.2f} median {row['B']['median']:8.2f} | "
+            f"B/A best {row['B/A best']:.3f}"
+        )
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

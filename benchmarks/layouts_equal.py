@@ -1,0 +1,77 @@
+"""Bit-for-bit check of a kernel refactoring: dump, then compare, the full signals and metrics of
+the built-in ``paper`` and ``realistic`` scenarios (every controller), single runs (compiled, and
+the plain Python path on a short run) and batches (both layouts).
+
+    PYTHONPATH=OLD/src python benchmarks/layouts_equal.py dump old.npz
+    PYTHONPATH=NEW/src python benchmarks/layouts_equal.py dump new.npz
+    python benchmarks/layouts_equal.py compare old.npz new.npz     # exit 1 on any difference
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import numpy as np
+
+
+def dump(path: str) -> None:
+    import smctrack as st
+    from smctrack.engine.batch import batch_arrays, run_batch_arrays
+
+    arrays: dict[str, np.ndarray] = {}
+    for name in ("paper", "realistic"):
+        sc = st.builtin_scenario(name)
+        for setup in sc.setups():
+            key = f"{name}/{setup.label}"
+            res = st.simulate(setup)
+            arrays[f"{key}/single"] = res.data
+            m = st.compute_metrics(res)
+            arrays[f"{key}/metrics"] = np.array(
+                [np.nan if m[k] is None else m[k] for k in st.METRIC_KEYS]
+            )
+            short = dataclasses.replace(setup, final_time=0.05)
+            arrays[f"{key}/python"] = st.simulate(short, backend="python").data
+            runs = [
+                dataclasses.replace(
+                    setup,
+                    final_time=3.0,
+                    uncertainty=st.Uncertainty(m_c=f, I_c=2.2 - f),
+                    initial=(0.01 * i, -0.02 * i, 1.0 + 0.05 * i, 0.0, 0.0),
+                )
+                for i, f in enumerate(np.linspace(0.8, 1.4, 19))
+            ]
+            a = batch_arrays(runs)
+            arrays[f"{key}/soa"] = run_batch_arrays(a, "soa")
+            arrays[f"{key}/per-run"] = run_batch_arrays(a, "per-run")
+    # the controller outside the simulator (TrackingController.step and step_into)
+    setup = st.builtin_scenario("paper").setups(["tntsm"])[0]
+    ref = st.reference_robot(setup.reference, np.arange(50) * 1e-3, d=0.3)
+    ctrl = st.TrackingController(setup.controller, setup.kinematic, setup.robot, 1e-3, 30.0)
+    state, bufs, rows = ctrl.init(), ctrl.buffers(), []
+    for k in range(50):
+        meas = np.array([0.01 * k, 0.0, 1.0, 0.1, 0.02 * k])
+        out, state = ctrl.step(k * 1e-3, ref.data[k], meas, [0.1, 0.01], state)
+        ctrl.step_into(k * 1e-3, ref.data[k], meas, 0.1, 0.01, bufs)
+        rows.append(np.concatenate([*(np.atleast_1d(out[f]) for f in out), state, bufs.array]))
+    arrays["controller/steps"] = np.array(rows)
+    np.savez(path, **arrays)
+    print(f"{path}: {len(arrays)} arrays")
+
+
+def compare(old: str, new: str) -> int:
+    a, b = np.load(old), np.load(new)
+    bad = sorted(set(a.files) ^ set(b.files))
+    for k in sorted(set(a.files) & set(b.files)):
+        x, y = a[k], b[k]
+        if x.shape != y.shape or x.tobytes() != y.tobytes():
+            bad.append(k)
+    print(f"{len(a.files)} arrays compared; {len(bad)} differ" + (f": {bad}" if bad else ""))
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "dump":
+        dump(sys.argv[2])
+    else:
+        sys.exit(compare(sys.argv[2], sys.argv[3]))
