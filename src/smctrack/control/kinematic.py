@@ -111,7 +111,7 @@ def _kinematic(ref, m, dhat, kin):
 
     ref: one reference row (a ``RefRow``: ReferenceSamples.data plus cos phi_r, sin phi_r);
     m: the measurements (a :class:`~smctrack.engine.layouts.Measured`); kin: the gains (a
-    ``Kinematic``).  Returns (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
+    ``KinGains``).  Returns a ``KinOut``: (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
     """
     xr, yr, phr, ur, wr = ref.x, ref.y, ref.phi, ref.u, ref.w
     urd, wrd, xrd, yrd = ref.u_dot, ref.w_dot, ref.x_dot, ref.y_dot

@@ -108,7 +108,7 @@ def load_tuple(typingctx, arr, start, stride, length):
 
 
 def _load_tuple_py(arr, start, stride, length):
-    return tuple(arr[start + stride * j] for j in range(length))
+    return tuple(arr[start : start + stride * (length - 1) + 1 : stride])
 
 
 #: plain-Python stand-ins of the compiled intrinsics used here (:mod:`smctrack.engine.purepy`)
