@@ -6,7 +6,8 @@ host-speed index (plain Python path, ns/step) measured in every round.
 
 Figures (as benchmarks/bench.py [1] and [4]): one paper run (tntsm, 30 s at 1 kHz) compiled
 [ms]; a batch of ``--runs`` paper runs, structure of arrays and one run per thread
-[M robot-steps/s].
+[M robot-steps/s]; each also as CPU time of the process (all threads), which a host shared with
+other jobs disturbs far less than the wall time.
 """
 
 from __future__ import annotations
@@ -37,19 +38,33 @@ for layout in ("soa", "per-run"):
     run_batch_arrays(batch_arrays(setups[:2], ref), layout)
 
 
-def timed(fn):
-    t0 = time.perf_counter()
+def timed(fn):  # (wall seconds, CPU seconds of the process: all threads) of one call
+    t0, c0 = time.perf_counter(), time.process_time()
     fn()
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
-jobs = {
-    "one_run_ms": lambda: timed(lambda: st.simulate(setup, reference=ref)) * 1e3,
-    "index_ns": lambda: timed(lambda: st.simulate(s_idx, backend="python")) / 200 * 1e9,
-    "soa_Msteps": lambda: n_runs * n_steps / 1e6 / timed(lambda: run_batch_arrays(arrays, "soa")),
-    "per_run_Msteps": lambda: n_runs * n_steps / 1e6
-    / timed(lambda: run_batch_arrays(arrays, "per-run")),
-}
+def one_run():
+    wall, cpu = timed(lambda: st.simulate(setup, reference=ref))
+    return {"one_run_ms": wall * 1e3, "one_run_cpu_ms": cpu * 1e3}
+
+
+def index():
+    wall, cpu = timed(lambda: st.simulate(s_idx, backend="python"))
+    return {"index_ns": wall / 200 * 1e9, "index_cpu_ns": cpu / 200 * 1e9}
+
+
+def batch(layout):
+    def job():
+        wall, cpu = timed(lambda: run_batch_arrays(arrays, layout))
+        work = n_runs * n_steps
+        cpu_ns = cpu / work * 1e9
+        return {f"{layout}_Msteps": work / 1e6 / wall, f"{layout}_cpu_ns_per_step": cpu_ns}
+
+    return job
+
+
+jobs = {"one_run": one_run, "index": index, "soa": batch("soa"), "per-run": batch("per-run")}
 print("ready", flush=True)
 for line in sys.stdin:
     print(json.dumps({"job": line.strip(), "value": jobs[line.strip()]()}), flush=True)
@@ -74,31 +89,32 @@ def main() -> None:
         )
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
         workers[name] = p
-    jobs = ("one_run_ms", "index_ns", "soa_Msteps", "per_run_Msteps")
-    vals: dict = {(w, j): [] for w in workers for j in jobs}
+    jobs = ("one_run", "index", "soa", "per-run")
+    vals: dict = {}
     for _ in range(args.rounds):
         for job in jobs:
             for w, p in workers.items():  # A B, then B A in the next job: no fixed order bias
                 assert p.stdin is not None and p.stdout is not None
                 p.stdin.write(job + "\n")
                 p.stdin.flush()
-                vals[(w, job)].append(json.loads(p.stdout.readline())["value"])
+                for fig, v in json.loads(p.stdout.readline())["value"].items():
+                    vals.setdefault(fig, {}).setdefault(w, []).append(v)
         workers = dict(reversed(list(workers.items())))
     for p in workers.values():
         assert p.stdin is not None
         p.stdin.close()
         p.wait()
     out = {}
-    for job in jobs:
+    for job in vals:
         best = max if job.endswith("Msteps") else min
         row = {}
         for w in "AB":
-            xs = vals[(w, job)]
+            xs = vals[job][w]
             row[w] = {"best": best(xs), "median": statistics.median(xs), "n": len(xs)}
         row["B/A best"] = row["B"]["best"] / row["A"]["best"]
         out[job] = row
         print(
-            f"{job:15s} A best {row['A']['best']:8.2f} median {row['A']['median']:8.2f} | "
+            f"{job:24s} A best {row['A']['best']:8.2f} median {row['A']['median']:8.2f} | "
             f"B best {row['B']['best']:8.2f} median {row['B']['median']:8.2f} | "
             f"B/A best {row['B/A best']:.3f}"
         )
