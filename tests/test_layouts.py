@@ -40,6 +40,18 @@ def test_tuple_packer_and_gatherer_for_vectors_without_names():
     assert L.tuple_gatherer(3)(W, 4, 1) == tuple(W[[65, 81, 97]])
 
 
+def test_pack_reads_past_no_end_under_numba_boundscheck():
+    """In the NUMBA_BOUNDSCHECK=1 run (make test-bounds) the converters check their reads too."""
+    from numba.core import config
+
+    if not config.BOUNDSCHECK:
+        pytest.skip("runs under NUMBA_BOUNDSCHECK=1 (make test-bounds)")
+    with pytest.raises(IndexError):
+        L.ROBOT.pack(np.zeros(6))
+    with pytest.raises(IndexError):
+        L.STATE.gather(np.zeros(L.LANES * 6), 0, 3)
+
+
 def test_layouts_reject_arrays_of_another_length():
     with pytest.raises(ValueError, match=r"^Robot: expected 10 values, got shape \(6,\)$"):
         L.ROBOT.of(np.zeros(6))

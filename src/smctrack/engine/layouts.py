@@ -78,7 +78,8 @@ _J = njit(cache=True, error_model="numpy", forceinline=True)
 @intrinsic
 def load_tuple(typingctx, arr, start, stride, length):
     """``(arr[start], arr[start + stride], ...)``, ``length`` (a compile-time constant) values of
-    a 1-D array, read straight into registers: no bounds or wraparound checks and no temporary
+    a 1-D array, read straight into registers: no wraparound, bounds checks only under
+    ``NUMBA_BOUNDSCHECK=1`` (as numba's own indexing), and no temporary
     (``numba.np.unsafe.ndarray.to_fixed_tuple`` builds its tuple in memory, which keeps LLVM
     from vectorising the structure-of-arrays lane loops)."""
     if not isinstance(length, types.IntegerLiteral):
@@ -99,7 +100,15 @@ def load_tuple(typingctx, arr, start, stride, length):
         for j in range(n):
             idx = builder.add(b, builder.mul(step, context.get_constant(types.intp, j)))
             ptr = cgutils.get_item_pointer2(
-                context, builder, ary.data, shape, strides, aryty.layout, [idx], False, False
+                context,
+                builder,
+                ary.data,
+                shape,
+                strides,
+                aryty.layout,
+                [idx],
+                wraparound=False,
+                boundscheck=context.enable_boundscheck,  # NUMBA_BOUNDSCHECK=1
             )
             out = builder.insert_value(out, load_item(context, builder, aryty, ptr), j)
         return out
