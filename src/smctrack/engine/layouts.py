@@ -30,7 +30,7 @@ from __future__ import annotations
 
 from collections import namedtuple
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numba import njit, types
@@ -129,7 +129,7 @@ def tuple_packer(n: int):
 
     @_J
     def pack(a):
-        return load_tuple(a, 0, 1, n)
+        return load_tuple(a, 0, 1, n)  # type: ignore[call-arg]  # an @intrinsic
 
     return pack
 
@@ -140,7 +140,7 @@ def tuple_gatherer(n: int):
 
     @_J
     def gather(W, row, i):
-        return load_tuple(W, row * LANES + i, LANES, n)
+        return load_tuple(W, row * LANES + i, LANES, n)  # type: ignore[call-arg]  # an @intrinsic
 
     return gather
 
@@ -148,7 +148,7 @@ def tuple_gatherer(n: int):
 def _packer(cls, n: int):
     @_J
     def pack(a):
-        return cls(*load_tuple(a, 0, 1, n))
+        return cls(*load_tuple(a, 0, 1, n))  # type: ignore[call-arg]  # an @intrinsic
 
     return pack
 
@@ -156,7 +156,7 @@ def _packer(cls, n: int):
 def _gatherer(cls, n: int, lanes: int):
     @_J
     def gather(W, row, i):
-        return cls(*load_tuple(W, row * lanes + i, lanes, n))
+        return cls(*load_tuple(W, row * lanes + i, lanes, n))  # type: ignore[call-arg]  # an @intrinsic
 
     return gather
 
@@ -177,11 +177,13 @@ class Layout:
         self.index = {f: i for i, f in enumerate(self.fields)}
         if len(self.index) != self.size:
             raise ValueError(f"{name}: field names repeat")
-        self.tuple = namedtuple(name, self.fields, module=__name__)  # type: ignore[misc]
+        # built from the field list: a static checker sees Any (the fields are runtime data)
+        make: Any = namedtuple
+        self.tuple: Any = make(name, self.fields, module=__name__)
         self.tuple.__doc__ = f"{name}: " + ", ".join(f"{f} {d}" for f, d in fields)
         self.pack = _packer(self.tuple, self.size)
         self.gather = _gatherer(self.tuple, self.size, LANES)
-        self.zero = self.tuple(*([0.0] * self.size))
+        self.zero: Any = self.tuple(*([0.0] * self.size))
 
     def __len__(self) -> int:
         return self.size
@@ -193,7 +195,7 @@ class Layout:
         """The slice of the fields ``first`` to ``last`` (both included)."""
         return slice(self.index[first], self.index[last] + 1)
 
-    def of(self, a) -> tuple:
+    def of(self, a) -> Any:
         """The namedtuple of a float array of this layout, in Python (``ValueError`` when it
         has another length)."""
         a = np.asarray(a, dtype=float)

@@ -19,6 +19,8 @@ State layout everywhere: ``(x, y, phi, u, w)``; torque layout: ``(tau_r, tau_l)`
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
@@ -116,7 +118,7 @@ class RobotParams(BaseModel):
             )
         )
 
-    def layout(self) -> tuple:
+    def layout(self) -> Any:
         """:meth:`as_array` as the ``Robot`` namedtuple the compiled physics takes."""
         return ROBOT.of(self.as_array())
 
