@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from .control.controller import _control, _gains, _init_cstate
+from .control.controller import _control, _init_cstate
 from .control.kinematic import KinematicGains
 from .control.smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
 from .engine.layouts import (
@@ -45,6 +45,7 @@ from .engine.layouts import (
     Signals,
     State,
     Tick,
+    load_tuple,
     pack_kin_gains,
     pack_motor,
     pack_noise,
@@ -396,7 +397,8 @@ def _tick(t, k):
 @njit(cache=True, error_model="numpy", forceinline=True)
 def _params(a, tau_max):
     """(ControlParams, PlantParams) of a run's arrays ``a`` (a ``RunArrays``)."""
-    ctrl = ControlParams(pack_kin_gains(a.kin), _gains(a.g), pack_robot(a.nomp), tau_max)
+    gains: tuple = load_tuple(a.g, 0, 1, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
+    ctrl = ControlParams(pack_kin_gains(a.kin), gains, pack_robot(a.nomp), tau_max)
     return ctrl, PlantParams(pack_robot(a.truep), pack_motor(a.motor))
 
 

@@ -34,6 +34,7 @@ from ..engine.layouts import (
     Measured,
     RefRow,
     Step,
+    load_tuple,
     pack_cstate,
     pack_kin_gains,
     pack_robot,
@@ -50,7 +51,6 @@ __all__ = ["TrackingController", "StepOutput", "StepBuffers"]
 
 #: signals returned by one step, in this order (the simulator writes them to its result)
 STEP_SIGNALS = STEP.fields
-_gains = tuple_packer(N_GAINS)
 _ref_sample = tuple_packer(REFERENCE.size)
 
 
@@ -101,11 +101,11 @@ def _control(t_rel, h, first, ref, m, cs, par, kind):
 _PAR = Blocks(
     (
         ("kin", KIN_GAINS.size),
-        ("gains", N_GAINS),
         ("nominal", ROBOT.size),
         ("tau_max", 1),
         ("h", 1),
         ("kind", 1),
+        ("gains", 0),  # the law's N_GAINS, last: no offset depends on their number
     )
 )
 #: the controller state as stored by :class:`TrackingController`: a ``CState`` and a "first
@@ -118,13 +118,14 @@ _P, _B = _PAR.offsets(), _BUF.offsets()
 def _control_py(t_rel, ref, X, xdot, ydot, cs, par, out):
     """One step for TrackingController.
 
-    ``ref``: a reference row (REF_COLUMNS); ``par``: the layout ``_PAR``.  Writes the buffer
+    ``ref``: a reference row (REF_COLUMNS); ``par``: the layout ``_PAR`` (the law's gains
+    last).  Writes the buffer
     ``_BUF``: the next state (first = 0), the signals and tau_r, tau_l.  ``cs`` is read
     completely before ``out`` is written, so ``cs`` may be ``out`` itself (step_into).
     """
     cp = ControlParams(
         pack_kin_gains(par[_P.kin :]),
-        _gains(par[_P.gains :]),
+        load_tuple(par, _P.gains, 1, N_GAINS),  # type: ignore[call-arg]  # an @intrinsic
         pack_robot(par[_P.nominal :]),
         par[_P.tau_max],
     )
@@ -213,9 +214,9 @@ class TrackingController:
         check_array("dynamic", self._g, (N_GAINS,))
         check_array("nominal", self._nomp, (ROBOT.size,))
         self._par = np.concatenate(
-            [self._kin, self._g, self._nomp, [self._tmax, self._h, self.spec.code]]
+            [self._kin, self._nomp, [self._tmax, self._h, self.spec.code], self._g]
         )
-        assert self._par.shape == (_PAR.rows,)
+        assert self._par.shape == (_PAR.rows + N_GAINS,)
         self._n_out = _BUF.rows
 
     def init(self) -> np.ndarray:

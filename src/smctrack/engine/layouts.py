@@ -17,8 +17,11 @@ Layouts of the closed loop (units in :data:`LAYOUTS`' field docs):
   batch kernels' metric accumulators), :data:`BATCH_ROW` (a row of a batch's metric output);
 * :data:`WORK`: the rows of the structure-of-arrays work buffer, blocks of the layouts above.
 
-The law gains are the laws' own vector (:mod:`smctrack.control.smc`); it travels as a plain
-tuple of ``N_GAINS`` (:func:`tuple_packer`).
+The law gains are the laws' own vector (:mod:`smctrack.control.smc`), of ``N_GAINS``: the
+kernels read it as a plain tuple with ``load_tuple(g, start, stride, N_GAINS)``, ``N_GAINS``
+a global of the kernel's own module (a law registered at run time relinks it), and the
+structure-of-arrays kernel keeps it in a buffer of its own, so that no layout here depends on
+its length.
 
 Bundles (namedtuples of the above) replace long positional argument lists:
 :class:`Measured` (what the controller reads at a sample), :class:`ControlParams` (the
@@ -38,8 +41,6 @@ from numba.core import cgutils
 from numba.core.errors import RequireLiteralValue, TypingError
 from numba.extending import intrinsic
 from numba.np.arrayobj import load_item
-
-from ..control.smc import N_GAINS
 
 __all__ = [
     "Layout",
@@ -508,7 +509,6 @@ WORK = Blocks(
         ("truep", ROBOT.size),
         ("nomp", ROBOT.size),
         ("kin", KIN_GAINS.size),
-        ("gains", N_GAINS),
         ("motor", MOTOR.size),
         ("tau_max", 1),
         ("alive", 1),

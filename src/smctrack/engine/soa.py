@@ -71,11 +71,11 @@ from .layouts import (
     gather_ref_row,
     gather_robot,
     gather_state,
+    load_tuple,
     pack_kin_gains,
     pack_motor,
     pack_robot,
     pack_state,
-    tuple_gatherer,
 )
 from .shapes import check_array
 
@@ -87,7 +87,6 @@ N_ROWS = WORK.rows
 _N_REF, _N_NOISE = REF_ROW.size, NOISE.size
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
-_g16 = tuple_gatherer(N_GAINS)
 
 
 @intrinsic
@@ -112,6 +111,12 @@ assert G_SWITCH == 8
 def _with_switch(g, code):
     """Gains with the switching code replaced by the (compile-time) constant ``code``."""
     return g[:8] + (code,) + g[9:]
+
+
+@_J
+def _gains_of_lane(WG, i):
+    """The law gains of lane i (``N_GAINS``, a global here: a registered law relinks it)."""
+    return load_tuple(WG, i, LANES, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
 
 
 @_J
@@ -140,12 +145,14 @@ def _fill_dist(W, PL, n_pulses, ts, slot):
 @njit(cache=True, error_model="numpy", nogil=True)
 def _soa_setup(lo, hi, b):
     """The work buffer ``W`` of runs lo..hi-1 of the batch ``b`` (a ``BatchArrays``) at t0,
-    their pulses ``PL`` (lanes inside) and the run of each lane (padding lanes repeat the
+    their law gains ``WG`` (one row of LANES per gain: a buffer of its own, whose length is the
+    law's), pulses ``PL`` (lanes inside) and the run of each lane (padding lanes repeat the
     block's first run)."""
     n = b.t.shape[0]
     n_real = hi - lo
     n_pulses = b.pulses.shape[1]
     W = np.zeros(N_ROWS * LANES)
+    WG = np.zeros(N_GAINS * LANES)
     PL = np.empty(max(1, n_pulses) * 4 * LANES)
     run = np.empty(LANES, dtype=np.int64)
     for i in range(LANES):
@@ -157,7 +164,7 @@ def _soa_setup(lo, hi, b):
         _put(W, _ROW.nomp, i, pack_robot(b.nomp[r]))
         _put(W, _ROW.kin, i, pack_kin_gains(b.kin[r]))
         for j in range(N_GAINS):
-            W[(_ROW.gains + j) * LANES + i] = b.g[r, j]
+            WG[j * LANES + i] = b.g[r, j]
         _put(W, _ROW.motor, i, pack_motor(b.motor[r]))
         W[_ROW.tau_max * LANES + i] = b.tau_max[r]
         W[_ROW.alive * LANES + i] = 1.0
@@ -165,7 +172,7 @@ def _soa_setup(lo, hi, b):
         for p in range(n_pulses):
             for c in range(4):
                 PL[(4 * p + c) * LANES + i] = b.pulses[r, p, c]
-    return W, PL, run
+    return W, WG, PL, run
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -194,7 +201,7 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
     t, ref, noise = b.t, b.ref, b.noise
     n = t.shape[0]
     n_pulses = b.pulses.shape[1]
-    W, PL, run = _soa_setup(lo, hi, b)
+    W, WG, PL, run = _soa_setup(lo, hi, b)
     per_ref = ref.shape[0] > 1
     per_noise = noise.shape[0] > 1
     has_noise = noise.shape[1] > 0
@@ -224,7 +231,7 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
             D = gather_dist(W, _ROW.dist, i)
             ctrl = ControlParams(
                 gather_kin_gains(W, _ROW.kin, i),
-                _with_switch(_g16(W, _ROW.gains, i), float(switch)),
+                _with_switch(_gains_of_lane(WG, i), float(switch)),
                 gather_robot(W, _ROW.nomp, i),
                 tmax,
             )
