@@ -90,7 +90,7 @@ _CODE = "a kernel code is only compared by name; the new value collides with no 
 _PQ_LINE = "if not (self.q < self.p < 2 * self.q and 1.0 < self.p / self.q < 2.0):"
 _SIG_LINE = "return p if x > 0.0 else (-p if x < 0.0 else 0.0)"
 _SIGA_LINE = "sig_a = pa if eps2 > 0.0 else (-pa if eps2 < 0.0 else 0.0)"
-_PROJ_LINE = "if (dhat <= kp[K_DMIN] and dd < 0.0) or (dhat >= kp[K_DMAX] and dd > 0.0):"
+_PROJ_LINE = "if (dhat <= kin.dhat_min and dd < 0.0) or (dhat >= kin.dhat_max and dd > 0.0):"
 EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
     ("control/smc.py", "", "CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13", 40, "13>14"): _CODE,
     ("control/smc.py", "", "NTSM, NFTSM, TNTSM = 0, 1, 2", 27, "2>3"): _CODE

@@ -267,7 +267,7 @@ def compile_estimate(scenario, batch: bool = False) -> float:
     kind, disturbance frame, motor, switching function).
     """
     from .control.smc import CONTROLLERS, G_SWITCH
-    from .engine.soa import _soa_block
+    from .engine.soa import _soa_block, soa_constants
     from .simulate import _closed_loop
 
     setups = scenario.setups()
@@ -285,12 +285,12 @@ def compile_estimate(scenario, batch: bool = False) -> float:
         for setup in setups:
             spec = CONTROLLERS[setup.controller.kind]
             at = G_SWITCH if spec.builtin else spec.switch_index
-            constants = {
-                8: spec.code,
-                11: setup.disturbance.frame_code,
-                17: setup.motor is not None,
-                18: 0 if at is None else int(setup.controller.as_array()[at]),
-            }
+            constants = soa_constants(
+                kind=spec.code,
+                frame=setup.disturbance.frame_code,
+                motor_on=setup.motor is not None,
+                switch=0 if at is None else int(setup.controller.as_array()[at]),
+            )
             soa = kernel_of(setup, _soa_block)
             if needs_compile(soa, constants):
                 pending.add((id(soa), *constants.values()))

@@ -66,7 +66,8 @@ def tuple_with(typingctx, tup, index, value):
 
 
 def _strided_tuple_py(buf, start, stride, length):
-    return tuple(float(buf[start + j * stride]) for j in range(length))
+    # one slice, not a generator per tuple (the plain path builds several tuples per sample)
+    return tuple(buf[start : start + stride * (length - 1) + 1 : stride].tolist())
 
 
 def _tuple_with_py(tup, index, value):

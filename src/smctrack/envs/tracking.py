@@ -171,7 +171,7 @@ class EnvConfig:
         if self.per_episode_reference:
             ref = np.repeat(ref, num, axis=0)
         shared = {k: a[k] for k in ("t", "kind", "frame", "n_sub", "state_bound")}
-        params = {k: a[k] for k in ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max")}
+        params = {k: a[k] for k in ("x0", "truep", "nomp", "kin", "g", "pulses", "tau_max")}
         params["motor"] = a["motor"]
         params["noise"] = (
             np.zeros((num, n, 5)) if self.sc.noise is not None else np.zeros((1, 0, 5))
