@@ -87,7 +87,7 @@ def _registered_law(st, batch_arrays, run_batch_arrays) -> dict[str, np.ndarray]
 
     st.register_law(PDParams, pd_channel, title="PD", equations="test law", color="#000")
     try:
-        base = st.builtin_scenario("paper").setups(["ctc"])[0]
+        base = st.builtin_scenario("paper").setups()[0]
         setup = dataclasses.replace(base, controller=PDParams(), final_time=1.0)
         out = {"registered/single": st.simulate(setup).data}
         runs = [

@@ -16,6 +16,7 @@ from click.testing import CliRunner
 import smctrack as st
 from smctrack import simulate_mujoco as pm
 from smctrack.cli import main
+from smctrack.engine.layouts import MOTOR
 from smctrack.result import SIGNAL_COLUMNS
 
 mujoco = pytest.importorskip("mujoco")
@@ -154,13 +155,13 @@ def test_the_kinematic_baseline_runs_unchanged_on_either_plant():
 
 
 def test_current_step_is_exact_for_a_held_wheel_speed():
-    motor = st.MotorParams().as_array()
+    motor = MOTOR.of(st.MotorParams().as_array())
     i, v, om, dt = 2.0, 12.0, 30.0, 5e-4
-    ra, la, kb, n = motor[1], motor[2], motor[4], motor[5]
+    ra, la, kb, n = motor.ra, motor.la, motor.kb, motor.gear
     fine = i
     for _ in range(20000):  # the ODE La i' = v - Ra i - Kb N om, tiny Euler steps
         fine += dt / 20000 * (v - ra * fine - kb * n * om) / la
-    assert pm._current_step(i, v, om, dt, tuple(motor)) == pytest.approx(fine, rel=1e-4)
+    assert pm._current_step(i, v, om, dt, motor) == pytest.approx(fine, rel=1e-4)
 
 
 # ------------------------------------------------------------------------------------------
