@@ -17,6 +17,7 @@ from gymnasium.utils.env_checker import check_env  # noqa: E402
 import smctrack as st  # noqa: E402
 from smctrack.envs import (  # noqa: E402
     ENV_ID,
+    MAX_SAMPLE_BYTES,
     OBS_NAMES,
     PathTrackingEnv,
     PathTrackingVectorEnv,
@@ -210,7 +211,14 @@ def test_render_draws_an_rgb_frame():
 @pytest.mark.parametrize(
     "kwargs,message",
     [
-        ({"scenario": "nosuch"}, "scenario: "),
+        ({"scenario": "nosuch"}, "scenario: no built-in scenario 'nosuch' (known: "),
+        ({"scenario": "nosuch.toml"}, "scenario: nosuch.toml: no such file"),
+        ({"scenario": 3}, "scenario: expected a built-in name, a TOML file or a Scenario"),
+        ({"reward_weights": "abc"}, "reward_weights: expected 3 finite numbers >= 0"),
+        ({"reward_weights": (1.0, "x", 2.0)}, "reward_weights: expected 3 finite numbers >= 0"),
+        ({"reward_weights": (1.0, float("nan"), 2.0)}, "reward_weights: expected 3 finite"),
+        ({"torque_bound": "big"}, "torque_bound: expected a number, got 'big'"),
+        ({"divergence_penalty": None}, "divergence_penalty: expected a number, got None"),
         ({"action": "force"}, "action: must be one of ('torque', 'residual'), got 'force'"),
         ({"controller": "pid"}, "controller: unknown 'pid' (known: "),
         ({"controller": "kinematic"}, "controller: the kinematic-only bound takes no torques"),
@@ -223,6 +231,71 @@ def test_bad_arguments_name_the_argument(kwargs, message):
     with pytest.raises(ValueError) as err:
         PathTrackingEnv(**kwargs)
     assert str(err.value).startswith(message)
+    assert "scenario: scenario:" not in str(err.value)
+
+
+def test_a_nan_action_is_refused_not_turned_into_reverse_torque():
+    """A NaN once clipped to -bound (full reverse torque) and, in residual mode, overrode the
+    law; now the step refuses it and the episode is left as it was."""
+    for action in ("torque", "residual"):
+        env = PathTrackingEnv(scenario=_paper(0.01), action=action)
+        env.reset(seed=0)
+        env.step(np.zeros(2))
+        for bad in ([np.nan, np.nan], [0.0, np.nan], [np.inf, 0.0], [-np.inf, -np.inf]):
+            with pytest.raises(ValueError, match=r"^action: must be finite \(shape \(2,\)"):
+                env.step(np.array(bad, dtype=np.float32))
+        obs, r, *_ = env.step(np.zeros(2))  # the episode goes on from where it was
+        assert np.isfinite(obs).all() and np.isfinite(r)
+        assert env.episode_result().n == 3
+
+
+def test_a_nan_action_in_the_vector_env_names_the_env():
+    venv = PathTrackingVectorEnv(num_envs=5, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    a = np.zeros((5, 2))
+    a[3, 1] = np.nan
+    with pytest.raises(ValueError, match=r"^action: must be finite .*got \[0.0, nan\] for env 3$"):
+        venv.step(a)
+    a[4, 0] = np.inf
+    with pytest.raises(ValueError, match=r"for env 3 \(and 1 more envs\)$"):
+        venv.step(a)
+    obs, r, *_ = venv.step(np.zeros((5, 2)))
+    assert np.isfinite(r).all() and (venv.unwrapped._batch.k == 1).all()
+
+
+@pytest.mark.parametrize(
+    "action,shape",
+    [
+        (np.zeros(3), "(3,)"),
+        (0.0, "()"),
+        (np.zeros((1, 2)), "(1, 2)"),
+        (np.zeros((2, 1)), "(2, 1)"),
+    ],
+)
+def test_a_wrong_shape_action_names_the_argument_and_the_shape(action, shape):
+    env = PathTrackingEnv(scenario=_paper(0.01))
+    env.reset(seed=0)
+    with pytest.raises(ValueError) as err:
+        env.step(action)
+    assert str(err.value) == (
+        "action: expected shape (2,) (tau_r, tau_l per robot) [N m], each finite, clipped to "
+        f"+-50, got shape {shape}"
+    )
+
+
+@pytest.mark.parametrize("action", [np.zeros((2, 2)), np.zeros(6), np.zeros((3, 3)), 1.0])
+def test_a_wrong_shape_vector_action_names_num_envs_shape(action):
+    venv = PathTrackingVectorEnv(num_envs=3, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^action: expected shape \(3, 2\) .* got shape"):
+        venv.step(action)
+
+
+def test_a_non_numeric_action_names_the_argument():
+    env = PathTrackingEnv(scenario=_paper(0.01))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^action: expected numbers of shape \(2,\)"):
+        env.step(["a", "b"])
 
 
 @pytest.mark.parametrize("num_envs", [0, -3, 2.5, True])
@@ -235,6 +308,49 @@ def test_bad_num_envs(num_envs):
 def test_bad_threads(threads):
     with pytest.raises(ValueError, match=r"^threads: must be an integer >= 1 or None, got"):
         PathTrackingVectorEnv(num_envs=2, threads=threads, scenario=_paper(0.01))
+
+
+def test_a_vector_env_needing_more_than_the_sample_bound_is_refused_before_allocating():
+    """Realistic (noise) at N = 4,096 and 30 s would keep (N, 30001, 5) noise doubles, 4.9 GB:
+    refused with the bytes needed, naming num_envs; the check precedes any allocation."""
+    sc = st.builtin_scenario("realistic")
+    assert MAX_SAMPLE_BYTES == 2e9
+    with pytest.raises(ValueError) as err:
+        PathTrackingVectorEnv(num_envs=4096, scenario=sc)
+    assert str(err.value) == (
+        "num_envs: 4096 robots of this scenario keep 4.92 GB of noise and reference samples "
+        "(30001 samples each), more than max_sample_bytes = 2 GB: use fewer robots or a shorter "
+        "final_time, or raise max_sample_bytes"
+    )
+
+
+def test_max_sample_bytes_bounds_noise_and_per_robot_references():
+    real = _realistic(0.3)  # 301 samples; noise per robot, one shared reference
+    need = 8 * 301 * (11 + 10 * 5)
+    with pytest.raises(ValueError, match=r"^num_envs: 10 robots of this scenario keep"):
+        PathTrackingVectorEnv(num_envs=10, scenario=real, max_sample_bytes=need - 1)
+    venv = PathTrackingVectorEnv(num_envs=10, scenario=real, max_sample_bytes=need)
+    bt = venv.unwrapped._batch
+    assert bt.params["noise"].nbytes + bt.ref.nbytes == need and bt.ref.shape[0] == 1
+    # a drawn robot.d changes the path: one reference per robot, counted
+    sc = _paper(0.3)
+    vary = {
+        **sc.model_dump()["sweep"]["vary"],
+        "robot.d": {"dist": "uniform", "low": 0.1, "high": 0.2},
+    }
+    drawn_d = sc.with_changes(sweep={"vary": vary})
+    with pytest.raises(ValueError, match=r"^num_envs: 10 robots"):
+        PathTrackingVectorEnv(num_envs=10, scenario=drawn_d, max_sample_bytes=8 * 301 * 11 * 9)
+    venv = PathTrackingVectorEnv(num_envs=10, scenario=drawn_d, max_sample_bytes=8 * 301 * 11 * 10)
+    assert venv.unwrapped._batch.ref.shape == (10, 301, 11)
+    # without such a draw all robots share one reference
+    assert PathTrackingVectorEnv(num_envs=10, scenario=sc).unwrapped._batch.ref.shape[0] == 1
+
+
+@pytest.mark.parametrize("bad", [0, -1.0, float("nan"), "2e9", True])
+def test_bad_max_sample_bytes(bad):
+    with pytest.raises(ValueError, match=r"^max_sample_bytes: must be a number > 0, got"):
+        PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01), max_sample_bytes=bad)
 
 
 def test_a_drawn_time_grid_is_refused():
