@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
+from .engine.layouts import MOTOR, Signals, pack_motor, pack_robot, pack_step
 from .model.plant import PlantParams, plant_problems
 from .model.robot import RobotParams, _wheel_speeds
 from .result import COL, SIGNAL_COLUMNS, Result
@@ -282,10 +283,9 @@ def open_loop(
 @njit(cache=True, error_model="numpy")
 def _current_step(i, v, omega_wheel, dt, motor):
     """Motor current after dt under voltage v with the wheel speed held (exact for La i' =
-    v - Ra i - Kb N omega; actuation.py's motor model)."""
-    ra, la, kb, gear = motor[1], motor[2], motor[4], motor[5]
-    i_ss = (v - kb * gear * omega_wheel) / ra
-    return i_ss + (i - i_ss) * math.exp(-dt * ra / la)
+    v - Ra i - Kb N omega; actuation.py's motor model; ``motor`` a ``Motor``)."""
+    i_ss = (v - motor.kb * motor.gear * omega_wheel) / motor.ra
+    return i_ss + (i - i_ss) * math.exp(-dt * motor.ra / motor.la)
 
 
 def _diverged_reason(
@@ -324,10 +324,8 @@ def _diverged_reason(
     return None
 
 
-#: columns of result.SIGNAL_COLUMNS that _record writes
-_C_X, _C_E1, _C_TR, _C_S1, _C_DF, _C_TRC, _C_IR, _C_SLIP = (
-    COL[k] for k in ("x", "e1", "tau_r", "s1", "dist_f", "tau_r_cmd", "i_r", "slip_r")
-)
+#: the slip columns of result.SIGNAL_COLUMNS
+_C_SLIP = COL["slip_r"]
 
 
 @njit(cache=True, error_model="numpy")
@@ -371,47 +369,61 @@ def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, d
     torque left, force x, force y, yaw torque) to apply: the held torques, or with a motor
     N Kt i as the currents follow the held voltages (the engine's wheel speeds at t held over
     the period), plus the disturbance at the step's start (reduced force along the heading)."""
+    rp, mt, st = pack_robot(truep), pack_motor(motor), pack_step(sig)
+    motor_on = mt.on != 0.0
     tr, tl = tau[0], tau[1]
     vr = vl = 0.0
     ir, il = cur[0], cur[1]
-    if motor[0] != 0.0:
-        om_r, om_l = _wheel_speeds(meas[3], meas[4], truep)  # measured
-        vr = _motor_voltage(tr, ir, om_r, motor)
-        vl = _motor_voltage(tl, il, om_l, motor)
-        tr, tl = motor[5] * motor[3] * ir, motor[5] * motor[3] * il
-    d0, d1 = _disturbance_reduced(t, pulses, frame, truep)
-    row[_C_X] = m[M_X]
-    row[_C_X + 1] = m[M_Y]
-    row[_C_X + 2] = phi
-    row[_C_X + 3] = m[M_U]
-    row[_C_X + 4] = m[M_W]
-    for i in range(7):
-        row[_C_E1 + i] = sig[i]
-    for i in range(5):
-        row[_C_S1 + i] = sig[7 + i]
-    row[_C_TR] = tr
-    row[_C_TR + 1] = tl
-    row[_C_DF] = d0
-    row[_C_DF + 1] = d1
-    row[_C_TRC] = sig[12]
-    row[_C_TRC + 1] = sig[13]
-    row[_C_IR] = ir
-    row[_C_IR + 1] = il
-    row[_C_IR + 2] = vr
-    row[_C_IR + 3] = vl
-    row[_C_SLIP] = m[M_SLIP_R]
-    row[_C_SLIP + 1] = m[M_SLIP_L]
+    if motor_on:
+        om_r, om_l = _wheel_speeds(meas[3], meas[4], rp)  # measured
+        vr = _motor_voltage(tr, ir, om_r, mt)
+        vl = _motor_voltage(tl, il, om_l, mt)
+        tr, tl = mt.gear * mt.kt * ir, mt.gear * mt.kt * il
+    d0, d1 = _disturbance_reduced(t, pulses, frame, rp)
+    rec = Signals(
+        x=m[M_X],
+        y=m[M_Y],
+        phi=phi,
+        u=m[M_U],
+        w=m[M_W],
+        e1=st.e1,
+        e2=st.e2,
+        e3=st.e3,
+        u_d=st.u_d,
+        w_d=st.w_d,
+        u_d_dot=st.u_d_dot,
+        w_d_dot=st.w_d_dot,
+        tau_r=tr,
+        tau_l=tl,
+        s1=st.s1,
+        s2=st.s2,
+        eps1_u=st.eps1_u,
+        eps1_w=st.eps1_w,
+        dhat=st.dhat,
+        dist_f=d0,
+        dist_t=d1,
+        tau_r_cmd=st.tau_r_cmd,
+        tau_l_cmd=st.tau_l_cmd,
+        i_r=ir,
+        i_l=il,
+        v_r=vr,
+        v_l=vl,
+        slip_r=m[M_SLIP_R],
+        slip_l=m[M_SLIP_L],
+    )
+    for i in range(len(rec)):
+        row[i] = rec[i]
     c, s = math.cos(phi), math.sin(phi)
     for j in range(sched.shape[0]):
-        if motor[0] != 0.0:
-            sched[j, 0] = motor[5] * motor[3] * ir
-            sched[j, 1] = motor[5] * motor[3] * il
-            ir = _current_step(ir, vr, qvel[6], dt, motor)
-            il = _current_step(il, vl, qvel[7], dt, motor)
+        if motor_on:
+            sched[j, 0] = mt.gear * mt.kt * ir
+            sched[j, 1] = mt.gear * mt.kt * il
+            ir = _current_step(ir, vr, qvel[6], dt, mt)
+            il = _current_step(il, vl, qvel[7], dt, mt)
         else:
             sched[j, 0] = tr
             sched[j, 1] = tl
-        f, tq = _disturbance_reduced(t + j * dt, pulses, frame, truep)
+        f, tq = _disturbance_reduced(t + j * dt, pulses, frame, rp)
         sched[j, 2] = f * c
         sched[j, 3] = f * s
         sched[j, 4] = tq
@@ -514,7 +526,8 @@ def simulate_mujoco(
             _apply(sched, j, dctrl, xfrc)
             mj_step(model, data)
     n_ok = last + 1
-    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, motor[6])
+    v_max = motor[MOTOR["v_max"]]
+    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, v_max)
     sl = np.abs(out[:n_ok, _C_SLIP : _C_SLIP + 2])
     meta: dict[str, Any] = {
         "saturated_fraction": float(sat),

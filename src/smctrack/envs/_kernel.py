@@ -27,12 +27,33 @@ import numpy as np
 from numba import njit
 
 from ..control.controller import _init_cstate
-from ..control.smc import KINEMATIC
+from ..control.smc import KINEMATIC, N_GAINS
+from ..engine.layouts import (
+    ACC,
+    CSTATE,
+    HOLD,
+    REF_ROW,
+    STATE,
+    ZERO_ACC,
+    ZERO_NOISE,
+    ControlParams,
+    PlantParams,
+    Signals,
+    pack_acc,
+    pack_cstate,
+    pack_hold,
+    pack_kin_gains,
+    pack_motor,
+    pack_noise,
+    pack_ref_row,
+    pack_robot,
+    pack_signals,
+    pack_state,
+)
+from ..engine.tuples import strided_tuple
 from ..model.robot import _wheel_speeds
 from ..simulate import (
-    ACC0,
     BATCH_COLUMNS,
-    N_ACC,
     N_SIGNALS,
     _accumulate,
     _disturbance_reduced,
@@ -42,6 +63,7 @@ from ..simulate import (
     _period,
     _rk4_hold,
     _sample,
+    _tick,
     _weights,
 )
 
@@ -54,132 +76,89 @@ ACTION_MODES = ("torque", "residual")
 RUNNING, DIVERGED, FINISHED = 0, 1, 2
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
-
-if N_SIGNALS != 29:  # pragma: no cover - a signal added to SIGNAL_COLUMNS must reach _r29
-    raise ImportError(f"envs._kernel reads 29 signal columns, SIGNAL_COLUMNS has {N_SIGNALS}")
-
-
-@_J
-def _r29(a, i):
-    """Row i of (N, N_SIGNALS) as a tuple (SIGNAL_COLUMNS has 29 columns: checked below)."""
-    return (
-        a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5], a[i, 6], a[i, 7], a[i, 8],
-        a[i, 9], a[i, 10], a[i, 11], a[i, 12], a[i, 13], a[i, 14], a[i, 15], a[i, 16],
-        a[i, 17], a[i, 18], a[i, 19], a[i, 20], a[i, 21], a[i, 22], a[i, 23], a[i, 24],
-        a[i, 25], a[i, 26], a[i, 27], a[i, 28],
-    )  # fmt: skip
-
-
-@_J
-def _r6(a, i):
-    return (a[i, 0], a[i, 1], a[i, 2], a[i, 3], a[i, 4], a[i, 5])
-
-
-@_J
-def _r7(a, i):
-    return _r6(a, i) + (a[i, 6],)
-
-
-@_J
-def _r8(a, i):
-    return _r7(a, i) + (a[i, 7],)
-
-
-@_J
-def _r10(a, i):
-    return _r8(a, i) + (a[i, 8], a[i, 9])
-
-
-@_J
-def _r11(a, i):
-    return _r10(a, i) + (a[i, 10],)
-
-
-@_J
-def _r16(a, i):
-    return _r11(a, i) + (a[i, 11], a[i, 12], a[i, 13], a[i, 14], a[i, 15])
-
-
-@_J
-def _ref_row(ref, r, k):
-    return (
-        ref[r, k, 0], ref[r, k, 1], ref[r, k, 2], ref[r, k, 3], ref[r, k, 4], ref[r, k, 5],
-        ref[r, k, 6], ref[r, k, 7], ref[r, k, 8], ref[r, k, 9], ref[r, k, 10],
-    )  # fmt: skip
+#: reference columns of the observation
+_REF_U, _REF_W = REF_ROW["u"], REF_ROW["w"]
 
 
 @_J
 def _nz_row(noise, q, k):
+    """The ``Noise`` of robot row ``q`` at sample k (zero without noise)."""
     if noise.shape[1] > 0:
-        return (noise[q, k, 0], noise[q, k, 1], noise[q, k, 2], noise[q, k, 3], noise[q, k, 4])
-    return (0.0, 0.0, 0.0, 0.0, 0.0)
+        return pack_noise(noise[q, k])
+    return ZERO_NOISE
 
 
 @_J
 def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
-    """A row of SIGNAL_COLUMNS with the applied and commanded torques and the voltages set."""
-    return rec[:12] + (tr, tl) + rec[14:21] + (cmd_r, cmd_l) + rec[23:25] + (vr, vl) + rec[27:]
+    """The ``Signals`` ``rec`` with the applied and commanded torques and the voltages set."""
+    return Signals(
+        rec.x, rec.y, rec.phi, rec.u, rec.w, rec.e1, rec.e2, rec.e3, rec.u_d, rec.w_d,
+        rec.u_d_dot, rec.w_d_dot, tr, tl, rec.s1, rec.s2, rec.eps1_u, rec.eps1_w, rec.dhat,
+        rec.dist_f, rec.dist_t, cmd_r, cmd_l, rec.i_r, rec.i_l, vr, vl, rec.slip_r, rec.slip_l,
+    )  # fmt: skip
 
 
 @_J
 def _robot_period(
-    start, k, a_r, a_l, residual, t, ref, r, noise, q, x0, tp, npar, kpt, kind, gt, pulses,
-    frame, n_sub, tau_max, state_bound, mt, X, cs, acc, pend, hold, res, i,
+    start, k, a_r, a_l, residual, t, ref, r, noise, q, x0, ctrl, plant, kind, pulses,
+    frame, n_sub, state_bound, X, cs, acc, pend, hold, res, i,
 ):  # fmt: skip
     """One robot: ``start`` an episode (sample 0) or step from pending sample ``k`` with action
-    (a_r, a_l) [N m].  ``pend`` (the pending sample's row of SIGNAL_COLUMNS), ``hold`` (its law
-    torques and voltages), X, cs and acc are the robot's state (tuples); the parameters are
-    tuples too, the reference is row ``r`` of ``ref``, the noise row ``q`` of ``noise``.  An
-    episode that ends writes its metric row (BATCH_COLUMNS) into ``res[i]``.
+    (a_r, a_l) [N m].  ``pend`` (the pending sample's ``Signals``), ``hold`` (its law torques
+    and voltages, a ``Hold``), X (``State``), cs (``CState``) and acc (``Acc``) are the robot's
+    state; ``ctrl`` and ``plant`` its :class:`~smctrack.engine.layouts.ControlParams` and
+    :class:`~smctrack.engine.layouts.PlantParams`, the reference is row ``r`` of ``ref``, the
+    noise row ``q`` of ``noise``.  An episode that ends writes its metric row (BATCH_COLUMNS)
+    into ``res[i]``.
 
     Returns (X, cs, acc, pend, hold, k_next, status, rec) with ``rec`` sample k as applied.
     The only function of this module that calls the kernel pieces of ``smctrack.simulate``.
     """
     n = t.shape[0]
-    motor_on = mt[0] != 0.0
+    mt, tau_max = plant.motor, ctrl.tau_max
+    motor_on = mt.on != 0.0
     status = RUNNING
     rec = pend
     if start:
         X = x0
-        cs = _init_cstate(kpt)
-        acc = ACC0
+        cs = _init_cstate(ctrl.kin)
+        acc = ZERO_ACC
         kn = 0
     else:
         # 1. the action into sample k's torques
-        cmd_r = a_r + (pend[21] if residual else 0.0)
-        cmd_l = a_l + (pend[22] if residual else 0.0)
+        cmd_r = a_r + (pend.tau_r_cmd if residual else 0.0)
+        cmd_l = a_l + (pend.tau_l_cmd if residual else 0.0)
         tr = min(tau_max, max(-tau_max, cmd_r))
         tl = min(tau_max, max(-tau_max, cmd_l))
-        vr, vl = hold[2], hold[3]
+        vr, vl = hold.v_r, hold.v_l
         if motor_on:  # the current loop drives the new command; the wheels feel the currents
             nz = _nz_row(noise, q, k)
-            om_r, om_l = _wheel_speeds(X[3] + nz[3], X[4] + nz[4], tp)
-            vr = _motor_voltage(tr, X[5], om_r, mt)
-            vl = _motor_voltage(tl, X[6], om_l, mt)
-            tr, tl = pend[12], pend[13]
+            om_r, om_l = _wheel_speeds(X.u + nz.u, X.w + nz.w, plant.robot)
+            vr = _motor_voltage(tr, X.i_r, om_r, mt)
+            vl = _motor_voltage(tl, X.i_l, om_l, mt)
+            tr, tl = pend.tau_r, pend.tau_l
         rec = _with_torques(pend, tr, tl, cmd_r, cmd_l, vr, vl)
         # 2. metrics of sample k, then the plant over [t_k, t_k+1]
         wt, hk = _weights(t, k)
-        acc = _accumulate(acc, rec, wt, hk, k, True, tau_max, motor_on, mt[6])
+        acc = _accumulate(acc, rec, wt, hk, k, True, tau_max, motor_on, mt.v_max)
         X = _rk4_hold(
-            X, tr, tl, vr, vl, t[k], _period(t, k), n_sub, tp, pulses, frame, mt, kind == KINEMATIC
+            X, tr, tl, vr, vl, t[k], _period(t, k), n_sub, plant, pulses, frame, kind == KINEMATIC
         )
         kn = k + 1
         if _diverged(X, state_bound):
             _finish(acc, t[n - 1] - t[0], True, t[k], k + 1, res[i])
             return X, cs, acc, pend, hold, k, DIVERGED, rec
     # 3. measure and control at sample kn (pending until the next action)
-    d0, d1 = _disturbance_reduced(t[kn], pulses, frame, tp)
-    X, cs, pend, tr, tl, vr, vl = _sample(
-        t[kn] - t[0], _period(t, kn), kn == 0, X, cs, _ref_row(ref, r, kn), _nz_row(noise, q, kn),
-        d0, d1, tp, npar, kpt, kind, gt, tau_max, mt, motor_on,
+    dist = _disturbance_reduced(t[kn], pulses, frame, plant.robot)
+    X, cs, pend, hold = _sample(
+        _tick(t, kn), X, cs, pack_ref_row(ref[r, kn]), _nz_row(noise, q, kn), dist, ctrl,
+        plant, kind, motor_on,
     )  # fmt: skip
-    hold = (tr, tl, vr, vl)
     if kn + 1 == n:  # the grid's last sample: no torque is held after it
         if not residual:
-            pend = _with_torques(pend, 0.0, 0.0, 0.0, 0.0, pend[25], pend[26])
+            pend = _with_torques(pend, 0.0, 0.0, 0.0, 0.0, pend.v_r, pend.v_l)
         wt, hk = _weights(t, kn)
-        acc = _accumulate(acc, pend, wt, hk, kn, False, tau_max, motor_on, mt[6])
+        acc = _accumulate(acc, pend, wt, hk, kn, False, tau_max, motor_on, mt.v_max)
         _finish(acc, t[n - 1] - t[0], False, t[n - 1], n, res[i])
         status = FINISHED
     return X, cs, acc, pend, hold, kn, status, rec
@@ -187,7 +166,7 @@ def _robot_period(
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _step_robots(
-    lo, hi, action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kp, kind,
+    lo, hi, action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kin, kind,
     g, pulses, frame, n_sub, tau_max, state_bound, motor,
     X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
 ):  # fmt: skip
@@ -202,21 +181,24 @@ def _step_robots(
         k = k_of[i]
         q = i if per_noise else 0
         r = ref_of[i]
+        gains: tuple = strided_tuple(g[i], 0, 1, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
+        ctrl = ControlParams(pack_kin_gains(kin[i]), gains, pack_robot(nomp[i]), tau_max[i])
+        plant = PlantParams(pack_robot(truep[i]), pack_motor(motor[i]))
         Xi, csi, acci, p, hd, kn, st, rec = _robot_period(
             start[i], k, action[i, 0], action[i, 1], residual, t, ref, r, noise, q,
-            _r7(x0, i), _r10(truep, i), _r10(nomp, i), _r6(kp, i), kind, _r16(g, i), pulses[i],
-            frame, n_sub, tau_max[i], state_bound, _r8(motor, i),
-            _r7(X, i), _r7(cs, i), _r11(acc, i), _r29(pend, i), (hold[i, 0], hold[i, 1],
-            hold[i, 2], hold[i, 3]), res, i,
+            pack_state(x0[i]), ctrl, plant, kind, pulses[i], frame, n_sub, state_bound,
+            pack_state(X[i]), pack_cstate(cs[i]), pack_acc(acc[i]), pack_signals(pend[i]),
+            pack_hold(hold[i]), res, i,
         )  # fmt: skip
-        for j in range(7):
+        for j in range(len(Xi)):
             X[i, j] = Xi[j]
+        for j in range(len(csi)):
             cs[i, j] = csi[j]
-        for j in range(N_ACC):
+        for j in range(len(acci)):
             acc[i, j] = acci[j]
         for j in range(N_SIGNALS):
             pend[i, j] = p[j]
-        for j in range(4):
+        for j in range(len(hd)):
             hold[i, j] = hd[j]
         k_of[i] = kn
         status[i] = st
@@ -231,26 +213,26 @@ def _step_robots(
             reward[i] = -penalty
             continue
         nz = _nz_row(noise, q, kn)
-        mu, mw = p[3] + nz[3], p[4] + nz[4]
-        eu, ew = p[8] - mu, p[9] - mw
-        obs[i, 0] = p[5]
-        obs[i, 1] = p[6]
-        obs[i, 2] = p[7]
+        mu, mw = p.u + nz.u, p.w + nz.w
+        eu, ew = p.u_d - mu, p.w_d - mw
+        obs[i, 0] = p.e1
+        obs[i, 1] = p.e2
+        obs[i, 2] = p.e3
         obs[i, 3] = eu
         obs[i, 4] = ew
         obs[i, 5] = mu
         obs[i, 6] = mw
-        obs[i, 7] = ref[r, kn, 3]
-        obs[i, 8] = ref[r, kn, 4]
+        obs[i, 7] = ref[r, kn, _REF_U]
+        obs[i, 8] = ref[r, kn, _REF_W]
         obs[i, 9] = (t[kn] - t[0]) / dur
         if start[i]:
             reward[i] = 0.0
         else:
             h = t[k + 1] - t[k]
             reward[i] = -h * (
-                w_pos * (p[5] * p[5] + p[6] * p[6])
+                w_pos * (p.e1 * p.e1 + p.e2 * p.e2)
                 + w_vel * (eu * eu + ew * ew)
-                + w_tau * (rec[12] * rec[12] + rec[13] * rec[13])
+                + w_tau * (rec.tau_r * rec.tau_r + rec.tau_l * rec.tau_l)
             )
 
 
@@ -264,7 +246,7 @@ class RobotBatch:
     """The arrays of N robots the step kernel reads and writes (one row a robot).
 
     ``params``: the per-robot parameters of :func:`smctrack.batch.batch_arrays` (``x0``,
-    ``truep``, ``nomp``, ``kp``, ``g``, ``pulses``, ``tau_max``, ``motor``; ``noise`` (N, n, 5)
+    ``truep``, ``nomp``, ``kin``, ``g``, ``pulses``, ``tau_max``, ``motor``; ``noise`` (N, n, 5)
     or (1, 0, 5)), ``ref`` (M, n, 11) with ``ref_of`` (N,) the row of each robot, ``shared``
     (``t``, ``kind``, ``frame``, ``n_sub``, ``state_bound``).  The rest is the robots' state.
     """
@@ -291,11 +273,11 @@ class RobotBatch:
 
     def __post_init__(self):
         N = self.params["x0"].shape[0]
-        self.X = np.zeros((N, 7))
-        self.cs = np.zeros((N, 7))
-        self.acc = np.zeros((N, N_ACC))
+        self.X = np.zeros((N, STATE.size))
+        self.cs = np.zeros((N, CSTATE.size))
+        self.acc = np.zeros((N, ACC.size))
         self.pend = np.zeros((N, N_SIGNALS))
-        self.hold = np.zeros((N, 4))
+        self.hold = np.zeros((N, HOLD.size))
         self.k = np.zeros(N, dtype=np.int64)
         self.status = np.zeros(N, dtype=np.int64)
         self.obs = np.zeros((N, N_OBS), dtype=np.float32)
@@ -308,7 +290,7 @@ class RobotBatch:
         s, p = self.shared, self.params
         args = (
             action, start, self.residual, self.weights, s["t"], self.ref, self.ref_of,
-            p["noise"], p["x0"], p["truep"], p["nomp"], p["kp"], s["kind"], p["g"], p["pulses"],
+            p["noise"], p["x0"], p["truep"], p["nomp"], p["kin"], s["kind"], p["g"], p["pulses"],
             s["frame"], s["n_sub"], p["tau_max"], s["state_bound"], p["motor"],
             self.X, self.cs, self.acc, self.pend, self.hold, self.k, self.status, self.obs,
             self.reward, self.res, self.record,

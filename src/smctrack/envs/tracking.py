@@ -220,7 +220,7 @@ class EnvConfig:
         if self.per_episode_reference:
             ref = np.repeat(ref, num, axis=0)
         shared = {k: a[k] for k in ("t", "kind", "frame", "n_sub", "state_bound")}
-        rows = ("x0", "truep", "nomp", "kp", "g", "pulses", "tau_max", "motor")
+        rows = ("x0", "truep", "nomp", "kin", "g", "pulses", "tau_max", "motor")
         params = {k: np.repeat(a[k], num, axis=0) for k in rows}
         params["noise"] = (
             np.zeros((num, n, 5)) if self.sc.noise is not None else np.zeros((1, 0, 5))
