@@ -3,6 +3,7 @@ vectorised by the compiler."""
 
 import dataclasses
 import re
+import types
 
 import numpy as np
 import pytest
@@ -127,3 +128,32 @@ def test_the_lane_loops_are_vectorised(paper):
     assert len(packed) > 100, "the lane loops were not vectorised"
     assert int(packed[0]) >= 2
     np.testing.assert_array_equal(out, run_batch_arrays(a, "per-run"))
+
+
+def test_a_signal_while_looking_up_the_specialisation_is_not_turned_into_a_key_error():
+    """A Ctrl-C / SIGTERM (raised as KeyboardInterrupt) inside a signature's ``__hash__`` while
+    the batch kernel looks up its compiled specialisation must reach the CLI's handler (exit
+    130 / 143), not become the ``KeyError`` that ``OrderedDict.items()`` makes of it."""
+    import collections
+
+    from smctrack.engine.soa import _specialised
+
+    class Sig(tuple):
+        calls = -1  # hashes left before the "signal" (-1: none)
+
+        def __hash__(self):
+            Sig.calls -= 1
+            if Sig.calls == 0:
+                raise KeyboardInterrupt
+            return tuple.__hash__(self)
+
+    class Kernel:
+        overloads = collections.OrderedDict()
+
+    entry = types.SimpleNamespace(entry_point="entry")
+    Kernel.overloads[Sig((1, 2))] = entry
+    assert _specialised({0: None}, Kernel) == "entry"
+    for n in (1, 2):  # the signal in the first or the second hash of the key
+        Sig.calls = n
+        with pytest.raises(KeyboardInterrupt):
+            _specialised({0: None}, Kernel)

@@ -313,10 +313,16 @@ def _specialised(constants: dict, kernel=_soa_block):
     law) for these constants (None before the first call).
 
     Calling the dispatcher with ``literally`` arguments re-runs type inference on every call
-    (~0.2 s); the entry point of the matching overload is called directly instead."""
-    for sig, cres in kernel.overloads.items():
+    (~0.2 s); the entry point of the matching overload is called directly instead.
+
+    The overloads are walked by key and then indexed: iterating an ``OrderedDict``'s items
+    hashes each key a second time inside ``PyDict_GetItem``, which swallows an exception raised
+    in the key's Python ``__hash__`` (numba types have one) and reports a ``KeyError`` instead,
+    so a Ctrl-C or SIGTERM landing there crashed a sweep with exit status 1 (seen in CI)."""
+    overloads = kernel.overloads
+    for sig in list(overloads):
         if all(getattr(sig[i], "literal_value", None) == v for i, v in constants.items()):
-            return cres.entry_point
+            return overloads[sig].entry_point
     return None
 
 
