@@ -9,7 +9,9 @@ Each mutant is one small change of one module's syntax tree:
 * a numeric constant changed: 0 -> 1, 1 -> 0, any other x -> x + 1.
 
 Docstrings, annotations, decorators, ``__all__``, pydantic ``Field(...)`` arguments (the bounds
-are checked by the validation tests) and ``raise`` statements (error messages) are not mutated.
+are checked by the validation tests), the default tuning ranges ``Tunable(...)`` (search-space
+settings of ``smctrack tune``, not law or plant behaviour) and ``raise`` statements (error
+messages) are not mutated.
 Mutants listed in :data:`EQUIVALENT` (changes that cannot alter behaviour, each with its reason)
 are reported but not run.
 
@@ -187,7 +189,7 @@ class Mutant:
 
 def _skipped_nodes(tree: ast.Module) -> set[int]:
     """ids of nodes that are not mutated (docstrings, annotations, decorators, Field(...)
-    bounds, raise statements, __all__)."""
+    bounds, Tunable(...) ranges, raise statements, __all__)."""
     roots: list[ast.AST] = []
     for node in ast.walk(tree):
         body = getattr(node, "body", None)
@@ -212,7 +214,7 @@ def _skipped_nodes(tree: ast.Module) -> set[int]:
             roots.append(node.annotation)
         if isinstance(node, ast.Raise | ast.JoinedStr):
             roots.append(node)
-        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Field":
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) in ("Field", "Tunable"):
             roots.append(node)
         if isinstance(node, ast.Assign) and any(
             getattr(t, "id", None) == "__all__" for t in node.targets

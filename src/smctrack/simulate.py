@@ -270,6 +270,45 @@ def _motor_voltage(tau, i, omega_wheel, motor):
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
+def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
+    """One sample's row (layout ``SIGNALS``) from the plant ``state`` (``STATE``) at t_k, the
+    controller step's signals ``sig`` (``STEP``), the held inputs ``hold`` (``HOLD``), the
+    disturbance (d0, d1) at t_k and the wheel slip (0 on the reduced plant); shared by this
+    closed loop and the MuJoCo plant's (:mod:`smctrack.simulate_mujoco`)."""
+    return Signals(
+        x=state.x,
+        y=state.y,
+        phi=state.phi,
+        u=state.u,
+        w=state.w,
+        e1=sig.e1,
+        e2=sig.e2,
+        e3=sig.e3,
+        u_d=sig.u_d,
+        w_d=sig.w_d,
+        u_d_dot=sig.u_d_dot,
+        w_d_dot=sig.w_d_dot,
+        tau_r=hold.tau_r,
+        tau_l=hold.tau_l,
+        s1=sig.s1,
+        s2=sig.s2,
+        eps1_u=sig.eps1_u,
+        eps1_w=sig.eps1_w,
+        dhat=sig.dhat,
+        dist_f=d0,
+        dist_t=d1,
+        tau_r_cmd=sig.tau_r_cmd,
+        tau_l_cmd=sig.tau_l_cmd,
+        i_r=state.i_r,
+        i_l=state.i_l,
+        v_r=hold.v_r,
+        v_l=hold.v_l,
+        slip_r=slip_r,
+        slip_l=slip_l,
+    )
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
     """The controller's part of one sample: measure, control, actuate.
 
@@ -306,38 +345,8 @@ def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
         vl = _motor_voltage(tl, il, om_l, motor)
         tr = motor.gear * motor.kt * ir  # torque actually on the wheels at t_k
         tl = motor.gear * motor.kt * il
-    rec = Signals(
-        x=x,
-        y=y,
-        phi=phi,
-        u=u,
-        w=w,
-        e1=sig.e1,
-        e2=sig.e2,
-        e3=sig.e3,
-        u_d=sig.u_d,
-        w_d=sig.w_d,
-        u_d_dot=sig.u_d_dot,
-        w_d_dot=sig.w_d_dot,
-        tau_r=tr,
-        tau_l=tl,
-        s1=sig.s1,
-        s2=sig.s2,
-        eps1_u=sig.eps1_u,
-        eps1_w=sig.eps1_w,
-        dhat=sig.dhat,
-        dist_f=d0,
-        dist_t=d1,
-        tau_r_cmd=sig.tau_r_cmd,
-        tau_l_cmd=sig.tau_l_cmd,
-        i_r=ir,
-        i_l=il,
-        v_r=vr,
-        v_l=vl,
-        slip_r=0.0,  # wheel slip: none on the reduced plant
-        slip_l=0.0,
-    )
-    return State(x, y, phi, u, w, ir, il), cs, rec, Hold(tr, tl, vr, vl)
+    state, hold = State(x, y, phi, u, w, ir, il), Hold(tr, tl, vr, vl)
+    return state, cs, _signals(state, sig, hold, d0, d1, 0.0, 0.0), hold  # no slip: reduced
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)

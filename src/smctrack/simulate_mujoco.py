@@ -27,11 +27,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
-from .engine.layouts import MOTOR, Signals, pack_motor, pack_robot, pack_step
+from .engine.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
 from .model.plant import PlantParams, plant_problems
 from .model.robot import RobotParams, _wheel_speeds
 from .result import COL, SIGNAL_COLUMNS, Result
-from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction
+from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction, _signals
 
 if TYPE_CHECKING:
     from .model.reference import ReferenceSamples
@@ -380,37 +380,8 @@ def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, d
         vl = _motor_voltage(tl, il, om_l, mt)
         tr, tl = mt.gear * mt.kt * ir, mt.gear * mt.kt * il
     d0, d1 = _disturbance_reduced(t, pulses, frame, rp)
-    rec = Signals(
-        x=m[M_X],
-        y=m[M_Y],
-        phi=phi,
-        u=m[M_U],
-        w=m[M_W],
-        e1=st.e1,
-        e2=st.e2,
-        e3=st.e3,
-        u_d=st.u_d,
-        w_d=st.w_d,
-        u_d_dot=st.u_d_dot,
-        w_d_dot=st.w_d_dot,
-        tau_r=tr,
-        tau_l=tl,
-        s1=st.s1,
-        s2=st.s2,
-        eps1_u=st.eps1_u,
-        eps1_w=st.eps1_w,
-        dhat=st.dhat,
-        dist_f=d0,
-        dist_t=d1,
-        tau_r_cmd=st.tau_r_cmd,
-        tau_l_cmd=st.tau_l_cmd,
-        i_r=ir,
-        i_l=il,
-        v_r=vr,
-        v_l=vl,
-        slip_r=m[M_SLIP_R],
-        slip_l=m[M_SLIP_L],
-    )
+    state = State(m[M_X], m[M_Y], phi, m[M_U], m[M_W], ir, il)
+    rec = _signals(state, st, Hold(tr, tl, vr, vl), d0, d1, m[M_SLIP_R], m[M_SLIP_L])
     for i in range(len(rec)):
         row[i] = rec[i]
     c, s = math.cos(phi), math.sin(phi)
