@@ -150,7 +150,7 @@ EQUIVALENT: dict[tuple[str, str, str, int, str], str] = {
     (
         "control/smc.py",
         "_surface_term",
-        "sing = q if ae >= fl else g[G_FLOOR_POW]",
+        "sing = q if ae >= fl else g[_G.floor_pow]",
         20,
         "GtE>Gt",
     ): "max(|eps2|, delta)^(1-alpha) is continuous: at |eps2| = delta both branches are "

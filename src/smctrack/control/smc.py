@@ -41,6 +41,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..engine.layouts import Layout
 from ..engine.shapes import check_array
 from ..engine.vmath import vexp, vpow, vtanh
 from .registry import LAWS, ControllerSpec
@@ -66,26 +67,34 @@ Switching = Literal["sign", "sat", "tanh"]
 
 #: kernel codes of the dynamic laws
 NTSM, NFTSM, TNTSM = 0, 1, 2
-#: layout of the gain vector read by the kernel
-(
-    G_ETA,
-    G_KAPPA,
-    G_LAM,
-    G_ALPHA,
-    G_MU,
-    G_GAMMA,
-    G_THETA,
-    G_FLOOR,
-    G_SWITCH,
-    G_PHI,
-    G_C,
-    G_K1,
-    G_K2,
-    G_KP,
-    G_KD,
-    G_FLOOR_POW,
-) = range(16)
-N_GAINS = 16
+#: the gain vector of the built-in laws (a law registered at run time brings its own), read by
+#: the kernels through ``_G``: ``g[_G.lam]``
+GAINS = Layout(
+    "Gains",
+    (
+        ("eta", "linear reaching gain (NTSM, NFTSM, T-NTSM, linear SMC)"),
+        ("kappa", "switching gain (NTSM, NFTSM, T-NTSM, linear SMC)"),
+        ("lam", "lambda' of the terminal surfaces"),
+        ("alpha", "p/q of the terminal surfaces"),
+        ("mu", "NFTSM's fast-term gain"),
+        ("gamma", "NFTSM's fast-term exponent"),
+        ("theta", "T-NTSM's decay rate [1/s]"),
+        ("floor", "T-NTSM's floor delta on |eps2|"),
+        ("switch", "switching function code (0 sign, 1 sat, 2 tanh)"),
+        ("phi", "boundary-layer width of sat/tanh"),
+        ("c", "slope of the linear surfaces (linear SMC, super-twisting) [1/s]"),
+        ("k1", "super-twisting's k1"),
+        ("k2", "super-twisting's k2"),
+        ("kp", "CTC's position gain [1/s^2]"),
+        ("kd", "CTC's velocity gain [1/s]"),
+        ("floor_pow", "delta^(1 - p/q), T-NTSM's floored singular factor, computed once"),
+    ),
+)
+_G = GAINS.positions()
+N_GAINS = GAINS.size
+#: where the switching code sits (a global by this name: the relinked kernels of a registered
+#: law replace it, see smctrack.engine.relink)
+G_SWITCH = GAINS["switch"]
 #: kernel codes of the baseline laws
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 #: the laws compiled into the kernels (see :func:`_channel_law`)
@@ -168,8 +177,8 @@ class _SMCParams(LawParams):
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)
-        g[G_ETA], g[G_KAPPA], g[G_LAM], g[G_ALPHA] = self.eta, self.kappa, self.lam, self.alpha
-        g[G_SWITCH], g[G_PHI] = SWITCHING[self.switching], self.boundary_layer
+        g[_G.eta], g[_G.kappa], g[_G.lam], g[_G.alpha] = self.eta, self.kappa, self.lam, self.alpha
+        g[_G.switch], g[_G.phi] = SWITCHING[self.switching], self.boundary_layer
         return g
 
 
@@ -224,7 +233,7 @@ class NFTSMParams(_SMCParams):
 
     def as_array(self) -> np.ndarray:
         g = super().as_array()
-        g[G_MU], g[G_GAMMA] = self.mu, self.gamma
+        g[_G.mu], g[_G.gamma] = self.mu, self.gamma
         return g
 
 
@@ -259,8 +268,8 @@ class TNTSMParams(_SMCParams):
 
     def as_array(self) -> np.ndarray:
         g = super().as_array()
-        g[G_THETA], g[G_FLOOR] = self.theta, self.singular_floor
-        g[G_FLOOR_POW] = self.singular_floor ** (1.0 - self.alpha)  # delta^(1-alpha), once
+        g[_G.theta], g[_G.floor] = self.theta, self.singular_floor
+        g[_G.floor_pow] = self.singular_floor ** (1.0 - self.alpha)  # delta^(1-alpha), once
         return g
 
 
@@ -279,7 +288,7 @@ class CTCParams(LawParams):
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)
-        g[G_KP], g[G_KD] = self.kp, self.kd
+        g[_G.kp], g[_G.kd] = self.kp, self.kd
         return g
 
 
@@ -305,8 +314,8 @@ class LinearSMCParams(LawParams):
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)
-        g[G_C], g[G_ETA], g[G_KAPPA] = self.c, self.eta, self.kappa
-        g[G_SWITCH], g[G_PHI] = SWITCHING[self.switching], self.boundary_layer
+        g[_G.c], g[_G.eta], g[_G.kappa] = self.c, self.eta, self.kappa
+        g[_G.switch], g[_G.phi] = SWITCHING[self.switching], self.boundary_layer
         return g
 
 
@@ -330,7 +339,7 @@ class SuperTwistingParams(LawParams):
 
     def as_array(self) -> np.ndarray:
         g = np.zeros(N_GAINS)
-        g[G_C], g[G_K1], g[G_K2] = self.c, self.k1, self.k2
+        g[_G.c], g[_G.k1], g[_G.k2] = self.c, self.k1, self.k2
         return g
 
 
@@ -352,17 +361,17 @@ class KinematicOnlyParams(LawParams):
 CONTROLLERS = LAWS
 for _spec in (
     ControllerSpec(
-        "ntsm", NTSMParams, "NTSM", "(16), (22)", NTSM, "#1f77b4", switch_index=G_SWITCH
+        "ntsm", NTSMParams, "NTSM", "(16), (22)", NTSM, "#1f77b4", switch_index=_G.switch
     ),
     ControllerSpec(
-        "nftsm", NFTSMParams, "NFTSM", "(24), (25)", NFTSM, "#2ca02c", switch_index=G_SWITCH
+        "nftsm", NFTSMParams, "NFTSM", "(24), (25)", NFTSM, "#2ca02c", switch_index=_G.switch
     ),
     ControllerSpec(
-        "tntsm", TNTSMParams, "T-NTSM", "(33), (34)", TNTSM, "#d62728", switch_index=G_SWITCH
+        "tntsm", TNTSMParams, "T-NTSM", "(33), (34)", TNTSM, "#d62728", switch_index=_G.switch
     ),
     ControllerSpec("ctc", CTCParams, "CTC", "Lewis, Dawson & Abdallah 2004", CTC),
     ControllerSpec(
-        "lsmc", LinearSMCParams, "linear SMC", "Slotine & Li 1991", LSMC, switch_index=G_SWITCH
+        "lsmc", LinearSMCParams, "linear SMC", "Slotine & Li 1991", LSMC, switch_index=_G.switch
     ),
     ControllerSpec("sta", SuperTwistingParams, "super-twisting", "Levant 1993", STA),
     ControllerSpec(
@@ -410,7 +419,7 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     Returns (s, accel) so that taubar_i = Mbar0_i (V_d'_i + accel) + (Cbar0 V)_i.
     One pow per channel: |e|^(2-alpha) = e^2 / |e|^alpha and |e|^(1-alpha) = |e| / |e|^alpha.
     """
-    lam, alpha = g[G_LAM], g[G_ALPHA]
+    lam, alpha = g[_G.lam], g[_G.alpha]
     la = lam * alpha
     ae = abs(eps2)
     pa = vpow(ae, alpha)  # |eps2|^alpha
@@ -421,18 +430,18 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
         s = eps1 + lam * sig_a
         a = num / la
     elif kind == NFTSM:
-        mu, gam = g[G_MU], g[G_GAMMA]
+        mu, gam = g[_G.mu], g[_G.gamma]
         a1 = abs(eps1)
         pg1 = vpow(a1, gam - 1.0)  # |eps1|^(gamma-1)
         s = eps1 + mu * eps1 * pg1 + lam * sig_a  # eps1 |eps1|^(gamma-1) = sig^gamma(eps1)
         a = (1.0 + mu * gam * pg1) * num / la
     else:  # TNTSM
-        decay = vexp(-g[G_THETA] * t) * s0
+        decay = vexp(-g[_G.theta] * t) * s0
         s = eps1 + lam * sig_a - decay
-        fl = g[G_FLOOR]
-        sing = q if ae >= fl else g[G_FLOOR_POW]  # max(|eps2|, delta)^(1-alpha)
-        a = (num + g[G_THETA] * decay * sing) / la
-    return s, a + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI])
+        fl = g[_G.floor]
+        sing = q if ae >= fl else g[_G.floor_pow]  # max(|eps2|, delta)^(1-alpha)
+        a = (num + g[_G.theta] * decay * sing) / la
+    return s, a + g[_G.eta] * s + g[_G.kappa] * _switch(s, int(g[_G.switch]), g[_G.phi])
 
 
 @njit(cache=True, error_model="numpy", forceinline=True)
@@ -445,18 +454,22 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
         s, a = _surface_term(kind, g, t, eps1, eps2, s0)
         return s, a, z
     if kind == CTC:
-        kp, kd = g[G_KP], g[G_KD]
+        kp, kd = g[_G.kp], g[_G.kd]
         return eps2 + (kp / kd) * eps1, kd * eps2 + kp * eps1, z
     if kind == LSMC:
-        c = g[G_C]
+        c = g[_G.c]
         s = eps2 + c * eps1
-        return s, c * eps2 + g[G_ETA] * s + g[G_KAPPA] * _switch(s, int(g[G_SWITCH]), g[G_PHI]), z
+        return (
+            s,
+            c * eps2 + g[_G.eta] * s + g[_G.kappa] * _switch(s, int(g[_G.switch]), g[_G.phi]),
+            z,
+        )
     if kind == STA:
-        c = g[G_C]
+        c = g[_G.c]
         s = eps2 + c * eps1
         sq = math.sqrt(abs(s))
         sgn = 1.0 if s > 0.0 else (-1.0 if s < 0.0 else 0.0)
-        return s, c * eps2 + g[G_K1] * sq * sgn + z, z + h * g[G_K2] * sgn
+        return s, c * eps2 + g[_G.k1] * sq * sgn + z, z + h * g[_G.k2] * sgn
     return 0.0, 0.0, z  # KINEMATIC: the simulator imposes V = V_d
 
 
@@ -464,7 +477,7 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
 def _initial_offset(kind, g, eps1, eps2):
     """s0 of eq. (33): the value of the time-invariant part of the surface at t = 0."""
     if kind == TNTSM:
-        return eps1 + g[G_LAM] * _sig(eps2, g[G_ALPHA])
+        return eps1 + g[_G.lam] * _sig(eps2, g[_G.alpha])
     return 0.0
 
 

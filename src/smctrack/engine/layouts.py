@@ -141,6 +141,11 @@ class Layout:
     def __getitem__(self, field: str) -> int:
         return self.index[field]
 
+    def positions(self) -> Any:
+        """The fields' indices as a namedtuple (a compile-time constant when a kernel reads
+        it: ``g[P.lam]``)."""
+        return namedtuple(f"{self.name}Index", self.fields)(*range(self.size))
+
     def span(self, first: str, last: str) -> slice:
         """The slice of the fields ``first`` to ``last`` (both included)."""
         return slice(self.index[first], self.index[last] + 1)

@@ -104,9 +104,6 @@ def _prefer_wide_vectors(typingctx):
     return sig, codegen
 
 
-assert G_SWITCH == 8
-
-
 @_J
 def _with_switch(g, code):
     """Gains with the switching code (at ``G_SWITCH``) replaced by the compile-time ``code``."""
