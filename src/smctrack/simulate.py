@@ -851,8 +851,28 @@ def simulate(
     n_ok = last + 1
     vmax = MOTOR.of(motor).v_max
     sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, vmax)
-    meta = {
-        "saturated_fraction": float(sat),
+    return run_result(setup, t, out, ref.data, n_ok, bool(status), sat)
+
+
+def run_result(
+    setup: Setup,
+    t: np.ndarray,
+    data: np.ndarray,
+    ref: np.ndarray,
+    n_ok: int,
+    diverged: bool,
+    saturated: float,
+    fallback_label: str | None = None,
+    **meta,
+) -> Result:
+    """The :class:`~smctrack.Result` of one closed-loop run of ``setup``: its first ``n_ok``
+    samples (``data`` rows of ``SIGNAL_COLUMNS``, ``ref`` rows of the reference), stopped at
+    the last of them when it ``diverged``, and the run's settings in ``meta``; ``meta``
+    keywords add to or replace them (the MuJoCo plant's engine steps, slip, ...).  Shared by
+    :func:`simulate`, the MuJoCo plant and the Gymnasium environment."""
+    spec = CONTROLLERS[setup.controller.kind]
+    settings: dict = {
+        "saturated_fraction": float(saturated),
         "period": setup.period,
         "substeps": setup.substeps,
         "torque_limit": setup.torque_limit,
@@ -862,11 +882,11 @@ def simulate(
     }
     return Result(
         t=t[:n_ok],
-        data=out[:n_ok],
-        ref=ref.data[:n_ok],
+        data=data[:n_ok],
+        ref=ref[:n_ok],
         controller=spec.name,
-        label=setup.label or spec.name,
-        status=STATUS[int(status)],
-        t_stop=float(t[last]) if status else None,
-        meta=meta,
+        label=setup.label or fallback_label or spec.name,
+        status=STATUS[int(diverged)],
+        t_stop=float(t[n_ok - 1]) if diverged else None,
+        meta=settings | meta,
     )

@@ -31,7 +31,13 @@ from .engine.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_ste
 from .model.plant import PlantParams, plant_problems
 from .model.robot import RobotParams, _wheel_speeds
 from .result import COL, SIGNAL_COLUMNS, Result
-from .simulate import _disturbance_reduced, _motor_voltage, _saturated_fraction, _signals
+from .simulate import (
+    _disturbance_reduced,
+    _motor_voltage,
+    _saturated_fraction,
+    _signals,
+    run_result,
+)
 
 if TYPE_CHECKING:
     from .model.reference import ReferenceSamples
@@ -500,30 +506,15 @@ def simulate_mujoco(
     v_max = motor[MOTOR["v_max"]]
     sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, v_max)
     sl = np.abs(out[:n_ok, _C_SLIP : _C_SLIP + 2])
-    meta: dict[str, Any] = {
-        "saturated_fraction": float(sat),
-        "period": setup.period,
-        "substeps": n_sub,
-        "torque_limit": setup.torque_limit,
-        "true_d": true.d,
-        "motor": setup.motor is not None,
-        "noise": setup.noise is not None,
+    extra: dict[str, Any] = {
+        "substeps": n_sub,  # engine steps per control period
         "plant": plant.model_dump(),
         "slip_max": float(sl.max()),
         "slip_rms": float(np.sqrt(np.mean(sl**2))),
     }
     if reason is not None:
-        meta["diverged_reason"] = reason
-    return Result(
-        t=t[:n_ok],
-        data=out[:n_ok],
-        ref=ref.data[:n_ok],
-        controller=spec.name,
-        label=setup.label or spec.name,
-        status="diverged" if reason is not None else "ok",
-        t_stop=float(t[last]) if reason is not None else None,
-        meta=meta,
-    )
+        extra["diverged_reason"] = reason
+    return run_result(setup, t, out, ref.data, n_ok, reason is not None, sat, **extra)
 
 
 def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]:

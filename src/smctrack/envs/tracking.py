@@ -19,8 +19,8 @@ from gymnasium import spaces
 from ..control.smc import CONTROLLERS, KINEMATIC, LawParams
 from ..engine.batch import batch_arrays
 from ..metrics import compute_metrics
-from ..result import STATUS, Result
-from ..simulate import N_SIGNALS, Setup
+from ..result import Result
+from ..simulate import N_SIGNALS, Setup, run_result
 from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
 from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch
@@ -329,24 +329,15 @@ class PathTrackingEnv(gym.Env):
             data[k] = bt.pend[0]  # the pending sample, before the action
         diverged = st == DIVERGED
         sat = float(bt.res[0, 10]) if self._done else float("nan")
-        setup = self.episode_setup
-        return Result(
-            t=self._t[:n].copy(),
-            data=data,
-            ref=self._ref.data[:n],
-            controller=CONTROLLERS[setup.controller.kind].name,
-            label=setup.label or self.config.controller,
-            status=STATUS[int(diverged)],
-            t_stop=float(self._t[k]) if diverged else None,
-            meta={
-                "saturated_fraction": sat,
-                "period": setup.period,
-                "substeps": setup.substeps,
-                "torque_limit": setup.torque_limit,
-                "true_d": setup.true_robot.d,
-                "motor": setup.motor is not None,
-                "noise": setup.noise is not None,
-            },
+        return run_result(
+            self.episode_setup,
+            self._t[:n].copy(),
+            data,
+            self._ref.data,
+            n,
+            diverged,
+            sat,
+            fallback_label=self.config.controller,
         )
 
     def render(self):
