@@ -139,19 +139,31 @@ def kernel_hash(package_dir: Path = PACKAGE_DIR) -> str:
     """16 hex digits of SHA-256 over the names and the code of :func:`kernel_sources` (their
     syntax trees: editing a comment or a docstring keeps the cache); recomputed when a file of
     the package changes size or modification time."""
-    stamps = tuple(
-        (name, p.stat().st_mtime_ns, p.stat().st_size)
-        for name, p in _package_files(package_dir).items()
-    )
-    return _hash_of(package_dir, stamps)
+    return _hash_of(package_dir, _stamps(package_dir))
+
+
+def _stamps(package_dir: Path) -> tuple[tuple[str, int, int], ...]:
+    """(path relative to the package, mtime [ns], size) of every .py file of the package
+    (subpackages too), sorted: what the hashes are keyed on.  The locator asks for
+    :func:`kernel_hash` once per compiled function (about 100 times at import), so this is
+    one ``os.walk`` and one ``stat`` per file."""
+    out = []
+    for root, dirs, files in os.walk(package_dir):
+        dirs[:] = [d for d in dirs if d != "__pycache__"]
+        rel = Path(root).relative_to(package_dir).as_posix()
+        for f in files:
+            if f.endswith(".py"):
+                st = os.stat(os.path.join(root, f))
+                out.append((f if rel == "." else f"{rel}/{f}", st.st_mtime_ns, st.st_size))
+    return tuple(sorted(out))
 
 
 @functools.cache
-def _code_hash_of(files: tuple, stamps: tuple) -> str:
-    """(``stamps``, the files' sizes and times, only key the cache.)"""
+def _code_hash_of(package_dir: Path, stamps: tuple) -> str:
+    """(``stamps``, the files' names, sizes and times, key the cache.)"""
     h = hashlib.sha256()
-    for name, path in files:
-        h.update(name.encode() + b"\0" + Path(path).read_bytes() + b"\0")
+    for name, _, _ in stamps:
+        h.update(name.encode() + b"\0" + (package_dir / name).read_bytes() + b"\0")
     return h.hexdigest()[:16]
 
 
@@ -159,10 +171,7 @@ def code_hash(package_dir: Path = PACKAGE_DIR) -> str:
     """16 hex digits of SHA-256 over every .py file of the package (subpackages too): what
     results depend on beyond the inputs (a sweep's fingerprint includes it, so ``--resume`` never
     mixes chunks computed by two versions of a law, a metric or the draws)."""
-    paths = sorted(package_dir.rglob("*.py"))
-    files = tuple((p.relative_to(package_dir).as_posix(), str(p)) for p in paths)
-    stamps = tuple((p.stat().st_mtime_ns, p.stat().st_size) for p in paths)
-    return _code_hash_of(files, stamps)
+    return _code_hash_of(package_dir, _stamps(package_dir))
 
 
 def cache_dir(package_dir: Path = PACKAGE_DIR) -> Path:
