@@ -511,8 +511,10 @@ def compare_bar_figures(
     colors: Mapping[str, str] | None = None,
     keys=None,
     references=(),
+    tick_labels: Mapping[str, str] | None = None,
 ) -> dict[str, Path]:
-    """One grouped bar chart per metric: trajectories on the axis, one bar per controller.
+    """One grouped bar chart per metric: trajectories (cases) on the axis, one bar per
+    controller; ``tick_labels`` names a case on the axis (default: its key).
 
     ``metrics[trajectory][controller]`` as :func:`smctrack.compute_metrics` returns them;
     diverged runs get a red cross instead of a bar; the controllers of ``references`` (ideal
@@ -540,7 +542,7 @@ def compare_bar_figures(
         log = bool(pos) and max(pos) / min(pos) > 50
         diverged = _bars(ax, metrics, key, trajs, ctrls, colors, width)
         _bound_lines(ax, metrics, key, trajs, refs)
-        ax.set_xticks(np.arange(len(trajs)), trajs)
+        ax.set_xticks(np.arange(len(trajs)), [(tick_labels or {}).get(t, t) for t in trajs])
         if log:
             ax.set_yscale("log")
         d = METRICS.get(key)

@@ -188,20 +188,26 @@ def _rank(x) -> str:
 
 
 def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
+    """The overall ranking: a score (rank) column per trajectory, or with conditions per
+    condition (its mean rank over its cases x metrics)."""
     rk, trajs = doc["ranking"], list(doc["metrics"])
+    conds = list(doc.get("conditions", ()))
+    cols, score, rank = (
+        (conds, rk["condition_score"], rk["condition_rank"])
+        if conds
+        else (trajs, rk["trajectory_score"], rk["trajectory_rank"])
+    )
     head = (
         ["rank", "controller", "score (mean rank)"]
-        + [f"{t}: score (rank)" for t in trajs]
+        + [f"{t}: score (rank)" for t in cols]
         + ["diverged runs"]
     )
     rows = []
     for c in rk["order"]:
         cells = [str(rk["rank"][c]), title_of(c), _score(rk["score"][c])]
-        for t in trajs:
-            if c in rk["trajectory_score"][t]:
-                cells.append(
-                    f"{_score(rk['trajectory_score'][t][c])} ({rk['trajectory_rank'][t][c]})"
-                )
+        for t in cols:
+            if score[t].get(c) is not None:
+                cells.append(f"{_score(score[t][c])} ({rank[t][c]})")
             else:
                 cells.append("-")
         cells.append(f"{rk['diverged'][c]} / {len(trajs)}")
@@ -213,7 +219,7 @@ def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
                 "ref.",
                 f"{title_of(c)} ({REFERENCE_NOTE})",
                 "-",
-                *("-" for _ in trajs),
+                *("-" for _ in cols),
                 f"{n_div} / {len(trajs)}",
             ]
         )
@@ -267,12 +273,66 @@ def _reference_lines(doc: dict) -> list[str]:
     ]
 
 
+def _what_ran(doc: dict) -> str:
+    """'N controllers x M trajectories' (with conditions: 'x K conditions = C cases')."""
+    n = f"{len(doc['controllers'])} controllers x "
+    if "conditions" not in doc:
+        return n + f"{len(doc['metrics'])} trajectories"
+    return (
+        n + f"{len(doc['trajectories'])} trajectories x {len(doc['conditions'])} conditions "
+        f"({len(doc['metrics'])} cases: each condition on its trajectories)"
+    )
+
+
+def _overrides_text(cond: dict) -> str:
+    return ", ".join(f"{k} = {v:g}" for k, v in cond["overrides"].items()) or "the scenario as is"
+
+
+def _conditions_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
+    head = ["condition", "overrides", "trajectories"]
+    return head, [
+        [n, _overrides_text(c), ", ".join(c["trajectories"])]
+        for n, c in doc.get("conditions", {}).items()
+    ]
+
+
+def _case_title(doc: dict, case: str) -> tuple[str, str, str]:
+    """(trajectory, its kind, the condition's name and overrides or '') of a case."""
+    where = doc.get("cases", {}).get(case, {"trajectory": case, "condition": None})
+    t, c = where["trajectory"], where["condition"]
+    kind = doc["trajectories"].get(t, {}).get("kind", "")
+    cond = "" if c is None else f"{c}: {_overrides_text(doc['conditions'][c])}"
+    return t, kind, cond
+
+
+def _error_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
+    """RMS position error per controller (rows) and case (columns), 'diverged' where it did."""
+    cases = list(doc["metrics"])
+    rk = doc["ranking"]
+    head = ["controller", *(c.replace("@", " @ ") for c in cases)]
+    rows = []
+    for c in [*rk["order"], *rk.get("references", ())]:
+        cells = [title_of(c)]
+        for k in cases:
+            m = doc["metrics"][k].get(c)
+            if m is None:
+                cells.append("-")
+            elif m.get("status") == "diverged":
+                cells.append("diverged")
+            else:
+                cells.append(_g(m.get("rms_position_error")))
+        rows.append(cells)
+    return head, rows
+
+
 def compare_markdown(doc: dict) -> str:
-    """ranking.md: the overall ranking and one table per trajectory (value (rank) per metric)."""
+    """ranking.md: the overall ranking and one table per trajectory (value (rank) per metric);
+    with conditions, the conditions, the overall ranking per condition, the RMS position error
+    per case and one table per case."""
     lines = [
         f"# Controller comparison: {doc['scenario']}",
         "",
-        f"{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
+        f"{_what_ran(doc)}, "
         f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same plant, "
         f"disturbances and seeds; start pose `{doc['initial']}` to each path.",
         "",
@@ -288,11 +348,16 @@ def compare_markdown(doc: dict) -> str:
         "## Overall ranking",
         "",
     ]
+    if "conditions" in doc:
+        lines[-2:-2] = ["## Conditions", "", *_md_table(*_conditions_rows(doc)), ""]
     lines += _md_table(*_compare_overview_rows(doc))
+    if "conditions" in doc:
+        lines += ["", "## RMS position error [m] per case", ""]
+        lines += _md_table(*_error_rows(doc))
     for t in doc["metrics"]:
-        kind = doc["trajectories"].get(t, {}).get("kind", "")
-        lines += ["", f"## Trajectory `{t}` ({kind})", ""]
-        lines += _md_table(*_compare_traj_rows(doc, t))
+        traj, kind, cond = _case_title(doc, t)
+        lines += ["", f"## Trajectory `{traj}` ({kind})" + (f", condition {cond}" if cond else "")]
+        lines += [""] + _md_table(*_compare_traj_rows(doc, t))
     lines.append("")
     return "\n".join(lines)
 
@@ -483,7 +548,7 @@ def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
     """report.html of ``compare``: the ranking, per-trajectory tables, overlays and bar charts."""
     body = [
         f"<h1>Controller comparison: {_e(doc['scenario'])}</h1>",
-        f"<p>{len(doc['controllers'])} controllers x {len(doc['metrics'])} trajectories, "
+        f"<p>{_e(_what_ran(doc))}, "
         f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same "
         f"plant, disturbances and seeds; start pose <code>{_e(doc['initial'])}</code> to "
         "each path.</p>",
@@ -492,20 +557,29 @@ def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
         f"{100 * doc['ranking']['tie_tolerance']:g} %.</p>",
         "<h2>Overall ranking</h2>",
     ]
+    if "conditions" in doc:
+        body[-1:-1] = ["<h2>Conditions</h2>", _html_table(*_conditions_rows(doc))]
     head, rows = _compare_overview_rows(doc)
     body.append(_html_table(head, rows, row_classes=_ref_rows(rows)))
+    if "conditions" in doc:
+        head, rows = _error_rows(doc)
+        body += ["<h2>RMS position error [m] per case</h2>", _html_table(head, rows)]
     body += [f"<p class=note>{_e(line)}</p>" for line in _reference_lines(doc) if line]
     body += ["<details><summary>Metric definitions</summary>", _definitions_html(), "</details>"]
     for t in doc["metrics"]:
-        kind = doc["trajectories"].get(t, {}).get("kind", "")
+        traj, kind, cond = _case_title(doc, t)
         head, rows = _compare_traj_rows(doc, t)
         classes = {i: {2: "diverged"} for i, r in enumerate(rows) if r[2].startswith("diverged")}
         body += [
-            f"<h2>Trajectory <code>{_e(t)}</code> ({_e(kind)})</h2>",
+            f"<h2>Trajectory <code>{_e(traj)}</code> ({_e(kind)})"
+            + (f", condition {_e(cond)}" if cond else "")
+            + "</h2>",
             _html_table(head, rows, classes, _ref_rows(rows)),
         ]
         if t in path_figs:
-            body.append(_figure(path_figs[t], f"Paths on {t}"))
+            body.append(
+                _figure(path_figs[t], f"Paths on {traj}" + (f", condition {cond}" if cond else ""))
+            )
     if bar_figs:
         body.append("<h2>Metrics per trajectory</h2>")
         body += [_figure(p, METRICS[k].name if k in METRICS else k) for k, p in bar_figs.items()]

@@ -26,7 +26,7 @@ MISSING_NOTE = (
     "note: {name} not written: Parquet output needs pyarrow (pip install 'smctrack[parquet]')"
 )
 #: columns that hold text; every other column but ``run`` is read as float64
-TEXT_COLUMNS = ("controller", "status", "trajectory", "trajectory_kind", "role")
+TEXT_COLUMNS = ("controller", "status", "trajectory", "trajectory_kind", "condition", "role")
 BLOCK_SIZE = 1 << 22  # bytes of CSV per streamed block
 
 

@@ -2,18 +2,24 @@
 
 What runs is the scenario's ``[compare]`` table (see ``docs/scenario-format.md``): every selected
 controller on every selected trajectory, each run built from the scenario's own settings with only
-the reference (and, for ``initial = "relative"``, the start pose) replaced.
+the reference (and, for ``initial = "relative"``, the start pose) replaced.  Named
+``[compare.conditions.NAME]`` (field overrides, :func:`~.scenario.condition_scenario`) multiply the
+trajectories: each condition runs on its trajectories, and a *case* is one (trajectory,
+condition) pair, keyed ``TRAJECTORY@CONDITION`` (:func:`case_key`); without conditions a case is
+a trajectory, keyed by its name.
 
 Ranking (:func:`rank_table`), lower is better for every metric of :data:`METRIC_KEYS`:
 
-* per trajectory and metric, the controllers are ranked 1..n by value; values tied within the
-  relative tolerance ``tie_tolerance`` (default 1 %, as the claims) of the best value of their
-  group share the mean of their places (fractional ranking: 1, 2.5, 2.5, 4);
+* per case (a trajectory, or a trajectory under a condition) and metric, the controllers are
+  ranked 1..n by value; values tied within the relative tolerance ``tie_tolerance`` (default
+  1 %, as the claims) of the best value of their group share the mean of their places
+  (fractional ranking: 1, 2.5, 2.5, 4);
 * runs that diverged have no metrics and take the last places (sharing them); a metric that is
   n/a for a run that finished (None or NaN) gives that run no rank for it;
-* a controller's score on a trajectory is its mean rank over ``rank_metrics``; its overall score is
-  its mean rank over all (trajectory, metric) pairs; the overall rank orders the scores (ties: fewer
-  diverged runs first, then equal rank);
+* a controller's score on a case is its mean rank over ``rank_metrics``; its overall score is
+  its mean rank over all (case, metric) pairs; the overall rank orders the scores (ties: fewer
+  diverged runs first, then equal rank); with conditions, a condition's score is the mean rank
+  over its cases' (case, metric) pairs, ranked the same way;
 * an ideal bound (a registry entry with ``ideal_bound``, the kinematic-only baseline) is no
   realisable controller: it is run and reported as a reference row (a reference line in the bar
   charts) but takes no place in the ranking.
@@ -25,8 +31,8 @@ Simulation is here, figures in :mod:`smctrack.output.plots`, tables and HTML in
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,10 +43,11 @@ from ..output.io import atomic_write_json, atomic_write_text
 from ..result import Result
 from ..simulate import Setup, simulate
 from .claims import REL_TOL
-from .scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name
+from .scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name, condition_scenario
 
 __all__ = [
     "ComparePlan",
+    "case_key",
     "compare_plan",
     "start_state",
     "on_curve",
@@ -70,6 +77,22 @@ class ComparePlan:
     rank_metrics: tuple[str, ...]
     tie_tolerance: float = REL_TOL
     references: tuple[str, ...] = ()  # labels of ideal bounds: reported, not ranked
+    #: condition name -> the trajectories it runs on (empty: no conditions)
+    conditions: dict[str, tuple[str, ...]] = field(default_factory=dict)
+
+    @property
+    def cases(self) -> dict[str, tuple[str, str | None]]:
+        """Case key -> (trajectory, condition or None), in run order: without conditions the
+        trajectories; with them, condition by condition (file order), each on its trajectories."""
+        if not self.conditions:
+            return {t: (t, None) for t in self.trajectories}
+        return {case_key(t, c): (t, c) for c, trajs in self.conditions.items() for t in trajs}
+
+
+def case_key(trajectory: str, condition: str | None) -> str:
+    """The key (and file-name part) of a case: ``TRAJECTORY@CONDITION``, or the trajectory's
+    name without a condition ('@' is in no name, so the key splits back uniquely)."""
+    return trajectory if condition is None else f"{trajectory}@{condition}"
 
 
 def compare_plan(scenario: Scenario) -> ComparePlan:
@@ -82,6 +105,10 @@ def compare_plan(scenario: Scenario) -> ComparePlan:
         n: scenario.reference if n == OWN_REFERENCE else scenario.trajectories[n] for n in names
     }
     controllers = tuple(c.controllers if c and c.controllers else scenario.controllers)
+    conditions = {
+        name: tuple(cond.trajectories or names)
+        for name, cond in ((c.conditions or {}) if c else {}).items()
+    }
     return ComparePlan(
         controllers=controllers,
         trajectories=curves,
@@ -91,6 +118,7 @@ def compare_plan(scenario: Scenario) -> ComparePlan:
         references=tuple(
             lab for lab in controllers if CONTROLLERS[scenario.controllers[lab].kind].ideal_bound
         ),
+        conditions=conditions,
     )
 
 
@@ -157,23 +185,29 @@ def run_compare(
     progress: Progress | None = None,
     on_results: Callable[[str, dict[str, Result]], None] | None = None,
 ) -> dict[str, dict[str, dict]]:
-    """Simulate the plan; returns metrics[trajectory][controller] (:func:`compute_metrics`).
+    """Simulate the plan; returns metrics[case][controller] (:func:`compute_metrics`; a case is
+    a trajectory, or ``TRAJECTORY@CONDITION`` with conditions, :attr:`ComparePlan.cases`).
 
-    Every reference robot is sampled before the first simulation, so a bad path fails fast.
-    ``on_results(trajectory, {controller: Result})`` sees each trajectory's runs (e.g. to draw
-    them) before they are released.
+    Each condition's runs are built from :func:`~.scenario.condition_scenario` (its overrides
+    applied), started as on its scenario.  Every reference robot is sampled before the first
+    simulation, so a bad path fails fast.  ``on_results(case, {controller: Result})`` sees each
+    case's runs (e.g. to draw them) before they are released.
     """
     plan = compare_plan(scenario)
-    base = scenario.setups(list(plan.controllers))
+    variants = {None: scenario} | {c: condition_scenario(scenario, c) for c in plan.conditions}
+    bases = {c: v.setups(list(plan.controllers)) for c, v in variants.items()}
     runs = {}
-    for name, curve in plan.trajectories.items():
+    for name, (traj, cond) in plan.cases.items():
+        variant = variants[cond]
+        curve = variant.reference if traj == OWN_REFERENCE else variant.trajectories[traj]
         if progress:
             progress(f"reference robot for trajectory {name}")
-        setups = [on_curve(scenario, s, curve, plan.initial) for s in base]
+        setups = [on_curve(variant, s, curve, plan.initial) for s in bases[cond]]
         try:
             ref = setups[0].reference_samples()
         except ValueError as exc:
-            where = "reference" if name == OWN_REFERENCE else f"trajectories.{name}"
+            where = "reference" if traj == OWN_REFERENCE else f"trajectories.{traj}"
+            where += "" if cond is None else f" (compare.conditions.{cond})"
             raise ValueError(f"{where}: {exc}") from None
         runs[name] = (setups, ref)
     table: dict[str, dict[str, dict]] = {}
@@ -237,14 +271,18 @@ def rank_table(
     keys: tuple[str, ...] = METRIC_KEYS,
     tie_tolerance: float = REL_TOL,
     references: tuple[str, ...] = (),
+    conditions: Mapping[str, Sequence[str]] | None = None,
 ) -> dict:
-    """Ranks of metrics[trajectory][controller] (module docstring has the definition).
+    """Ranks of metrics[case][controller] (module docstring has the definition; a case is a
+    trajectory, or a trajectory under a condition).
 
-    Returns ``ranks[traj][ctrl][key]``, ``trajectory_score[traj][ctrl]`` (mean rank),
-    ``trajectory_rank[traj][ctrl]``, ``score[ctrl]`` (overall mean rank), ``rank[ctrl]``,
+    Returns ``ranks[case][ctrl][key]``, ``trajectory_score[case][ctrl]`` (mean rank),
+    ``trajectory_rank[case][ctrl]``, ``score[ctrl]`` (overall mean rank), ``rank[ctrl]``,
     ``diverged[ctrl]`` (number of diverged runs), ``order`` (controllers, best first) and
     ``references``: the controllers of ``references`` found in ``metrics``, left out of all the
-    rest (ideal bounds, reported beside the ranking).
+    rest (ideal bounds, reported beside the ranking).  With ``conditions`` (name -> its case
+    keys) also ``condition_score[cond][ctrl]`` (mean rank over its cases x metrics) and
+    ``condition_rank[cond][ctrl]``.
     """
     ranks, tscore, trank = {}, {}, {}
     ctrls: list[str] = []
@@ -270,6 +308,21 @@ def rank_table(
     }
     rank = _competition({c: (score[c], diverged[c]) for c in ctrls})
     order = sorted(ctrls, key=lambda c: (rank[c], ctrls.index(c)))
+    extra: dict[str, dict] = {}
+    if conditions:
+        cscore: dict[str, dict] = {}
+        crank: dict[str, dict] = {}
+        for cond, cases in conditions.items():
+            cscore[cond] = {
+                c: _mean(r for k in cases if c in ranks[k] for r in ranks[k][c].values())
+                for c in ctrls
+            }
+            div = {
+                c: sum(1 for k in cases if c in metrics[k] and _failed(metrics[k][c]))
+                for c in ctrls
+            }
+            crank[cond] = _competition({c: (cscore[cond][c], div[c]) for c in ctrls})
+        extra = {"condition_score": cscore, "condition_rank": crank}
     return {
         "keys": list(keys),
         "tie_tolerance": tie_tolerance,
@@ -281,6 +334,7 @@ def rank_table(
         "diverged": diverged,
         "order": order,
         "references": refs,
+        **extra,
     }
 
 
@@ -288,16 +342,25 @@ def ranking_csv(
     metrics: Mapping[str, Mapping[str, Mapping]],
     ranking: dict,
     kinds: Mapping[str, str] | None = None,
+    cases: Mapping[str, tuple[str, str | None]] | None = None,
 ) -> str:
-    """One row per (trajectory, controller): role (``ranked`` or ``ideal bound``), status, every
-    metric, its rank, the scores (empty for an ideal bound)."""
+    """One row per (case, controller): role (``ranked`` or ``ideal bound``), status, every
+    metric, its rank, the scores (empty for an ideal bound).  With conditions (``cases``: key ->
+    (trajectory, condition), :attr:`ComparePlan.cases`) a ``condition`` column follows the
+    trajectory's, the case's scores stay in ``trajectory_score``/``_rank`` and the condition's
+    follow as ``condition_score``/``_rank``."""
     kinds = kinds or {}
     keys = ranking["keys"]
+    split = bool(cases) and any(c is not None for _, c in (cases or {}).values())
     head = (
-        ["trajectory", "trajectory_kind", "controller", "role", "status", "t_stop"]
+        ["trajectory", "trajectory_kind"]
+        + (["condition"] if split else [])
+        + ["controller", "role", "status", "t_stop"]
         + list(REPORTED_KEYS)
         + [f"rank_{k}" for k in keys]
-        + ["trajectory_score", "trajectory_rank", "overall_score", "overall_rank"]
+        + ["trajectory_score", "trajectory_rank"]
+        + (["condition_score", "condition_rank"] if split else [])
+        + ["overall_score", "overall_rank"]
     )
 
     def cell(v):
@@ -314,26 +377,29 @@ def ranking_csv(
                 continue
             m = row[c]
             ranked = c in ranking["rank"]
-            vals = (
-                [
-                    traj,
-                    kinds.get(traj, ""),
-                    c,
-                    "ranked" if ranked else "ideal bound",
-                    m.get("status"),
-                    m.get("t_stop"),
+            path, cond = (cases or {}).get(traj, (traj, None))
+            scores: list = [None] * (4 if split else 2)
+            if ranked:
+                scores[:2] = [
+                    ranking["trajectory_score"][traj][c],
+                    ranking["trajectory_rank"][traj][c],
                 ]
+                if split and cond is not None:
+                    scores[2:] = [
+                        ranking["condition_score"][cond][c],
+                        ranking["condition_rank"][cond][c],
+                    ]
+            vals = (
+                [path, kinds.get(path, "")]
+                + ([cond] if split else [])
+                + [c, "ranked" if ranked else "ideal bound", m.get("status"), m.get("t_stop")]
                 + [m.get(k) for k in REPORTED_KEYS]
                 + (
                     [ranking["ranks"][traj][c][k] for k in keys]
-                    + [
-                        ranking["trajectory_score"][traj][c],
-                        ranking["trajectory_rank"][traj][c],
-                        ranking["score"][c],
-                        ranking["rank"][c],
-                    ]
+                    + scores
+                    + [ranking["score"][c], ranking["rank"][c]]
                     if ranked
-                    else [None] * (len(keys) + 4)
+                    else [None] * (len(keys) + len(scores) + 2)
                 )
             )
             lines.append(",".join(_csv_quote(cell(v)) for v in vals))
@@ -345,9 +411,12 @@ def _csv_quote(s: str) -> str:
 
 
 def slug(name: str) -> str:
-    """A trajectory name as a file name: names are file-safe once validated
-    (:func:`~smctrack.studies.scenario.check_name`), so this is the name itself, or ValueError."""
-    return check_name(name)
+    """A case key (a trajectory name, or ``TRAJECTORY@CONDITION``) as a file name: names are
+    file-safe once validated (:func:`~smctrack.studies.scenario.check_name`) and so is '@', so
+    this is the key itself, or ValueError."""
+    for part in name.split("@") if name.count("@") == 1 else [name]:
+        check_name(part)
+    return name
 
 
 def compare(
@@ -378,6 +447,7 @@ def _compare_into(
 
     out_dir = Path(out_dir)
     plan = compare_plan(scenario)
+    cases = plan.cases
     path_figs: dict[str, Path] = {}
     colors = None
     draw: Callable[[str, dict[str, Result]], None] | None = None
@@ -387,18 +457,23 @@ def _compare_into(
         colors = plots.palette(plan.controllers)
 
         def draw_paths(name: str, results: dict[str, Result]) -> None:
+            traj, cond = cases[name]
+            title = f"{traj} ({plan.trajectories[traj].kind})"
             path_figs[name] = plots.compare_path_figure(
                 results,
                 out_dir / f"paths_{slug(name)}.png",
-                f"{name} ({plan.trajectories[name].kind})",
+                title if cond is None else f"{title}, condition {cond}",
                 colors,
             )
 
         draw = draw_paths
     metrics = run_compare(scenario, progress, on_results=draw)
-    ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance, plan.references)
+    by_condition = {c: [case_key(t, c) for t in ts] for c, ts in plan.conditions.items()}
+    ranking = rank_table(
+        metrics, plan.rank_metrics, plan.tie_tolerance, plan.references, by_condition or None
+    )
     kinds = {n: c.kind for n, c in plan.trajectories.items()}
-    doc = {
+    doc: dict = {
         "scenario": scenario.name,
         "period": scenario.control.period,
         "final_time": scenario.final_time,
@@ -410,10 +485,17 @@ def _compare_into(
         "metrics": metrics,
         "ranking": ranking,
     }
+    if plan.conditions:
+        assert scenario.compare is not None and scenario.compare.conditions is not None
+        doc["conditions"] = {
+            c: {"trajectories": list(ts), "overrides": scenario.compare.conditions[c].overrides}
+            for c, ts in plan.conditions.items()
+        }
+        doc["cases"] = {k: {"trajectory": t, "condition": c} for k, (t, c) in cases.items()}
     written = [
         atomic_write_json(out_dir / "compare.json", doc),
         atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
-        atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds)),
+        atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds, cases)),
     ]
     written += [
         p
@@ -426,7 +508,12 @@ def _compare_into(
         if progress:
             progress("drawing figures")
         bar_figs = plots.compare_bar_figures(
-            metrics, out_dir, colors, ranking["keys"], references=plan.references
+            metrics,
+            out_dir,
+            colors,
+            ranking["keys"],
+            references=plan.references,
+            tick_labels={k: f"{t}\n{c}" for k, (t, c) in cases.items() if c is not None},
         )
         written += list(bar_figs.values())
     if html:

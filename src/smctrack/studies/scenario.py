@@ -25,6 +25,7 @@ from pydantic import (
     Field,
     ValidationError,
     field_validator,
+    model_serializer,
     model_validator,
 )
 from pydantic.fields import FieldInfo
@@ -39,7 +40,7 @@ from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from ..simulate_mujoco import model_problems
-from .distributions import SweepSpec, field_paths
+from .distributions import SweepSpec, field_paths, set_field
 from .errors import FieldProblems, ScenarioError, error_lines, field_path, oneline, path_segment
 from .tunespec import TuneSpec, tune_problems
 
@@ -52,6 +53,8 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "CompareSettings",
+    "CompareCondition",
+    "condition_scenario",
     "load_scenario",
     "loads_scenario",
     "dump_scenario",
@@ -184,6 +187,59 @@ def _unique(v: tuple[str, ...] | None, what: str):
     return v
 
 
+class CompareCondition(BaseModel):
+    """One ``[compare.conditions.NAME]`` table: field overrides of the scenario, each a dotted
+    path to a number as ``[sweep.vary]`` takes it (``"plant.friction" = 0.3``), and optionally
+    ``trajectories``, the paths this condition runs on (default: all of ``[compare]``'s).
+
+    The TOML table is flat; the model keeps the overrides apart in ``overrides`` and writes them
+    back flat (``model_dump``), so a dumped scenario reads back equal.
+    """
+
+    model_config = _STRICT
+    trajectories: tuple[str, ...] | None = Field(
+        None, min_length=1, description="names of compare.trajectories; default: all of them"
+    )
+    overrides: dict[str, float] = Field(
+        {}, description="dotted path of a number -> its value in this condition"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _split(cls, data: Any):
+        """Every key but ``trajectories`` is an override; its value must be a finite number
+        (problems at the override's own path, as the file writes it)."""
+        if (
+            not isinstance(data, dict)
+            or set(data) <= {"trajectories", "overrides"}
+            and (isinstance(data.get("overrides"), dict))
+        ):
+            return data
+        rest = {k: v for k, v in data.items() if k != "trajectories"}
+        bad = [
+            (path_segment(k), f"must be a finite number (the field's new value), got {v!r}")
+            for k, v in rest.items()
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
+        ]
+        if bad:
+            raise FieldProblems(bad)
+        out: dict[str, Any] = {"overrides": {k: float(v) for k, v in rest.items()}}
+        if "trajectories" in data:
+            out["trajectories"] = data["trajectories"]
+        return out
+
+    @model_serializer(mode="wrap")
+    def _flat(self, handler):
+        d = handler(self)
+        out = {} if d.get("trajectories") is None else {"trajectories": d["trajectories"]}
+        return {**out, **d["overrides"]}
+
+    @field_validator("trajectories")
+    @classmethod
+    def _no_repeats(cls, v):
+        return _unique(v, "name")
+
+
 class CompareSettings(BaseModel):
     """What ``smctrack compare`` runs: controllers x trajectories, and how it ranks them."""
 
@@ -205,6 +261,11 @@ class CompareSettings(BaseModel):
         lt=1,
         allow_inf_nan=False,
         description="relative tolerance within which values tie",
+    )
+    conditions: dict[Name, CompareCondition] | None = Field(
+        None,
+        min_length=1,
+        description="named sets of field overrides; each multiplies the trajectories",
     )
 
     @field_validator("trajectories", "controllers")
@@ -309,6 +370,14 @@ class Scenario(BaseModel):
                         f"compare.trajectories: unknown trajectory {n!r} "
                         f"(known: {', '.join(known)})"
                     )
+            paths = self.compare.trajectories or known
+            for cname, cond in (self.compare.conditions or {}).items():
+                for n in cond.trajectories or ():
+                    if n not in paths:
+                        raise ValueError(
+                            f"compare.conditions.{cname}.trajectories: unknown trajectory "
+                            f"{n!r} (known: {', '.join(paths)})"
+                        )
             for n in self.compare.controllers or ():
                 if n not in self.controllers:
                     raise ValueError(
@@ -441,7 +510,10 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
     if sc.sweep is not None:
         out.extend(_sweep_problems(sc))
     out.extend(tune_problems(sc))
-    return out + _paths_problems(sc)
+    out.extend(_paths_problems(sc))
+    if not out and sc.compare is not None and sc.compare.conditions:
+        out.extend(_condition_problems(sc))
+    return out
 
 
 def _grid_problems(sc: Scenario) -> list[tuple[str, str]]:
@@ -578,6 +650,74 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
             out.append(
                 (field_path(["sweep", "vary", path]), str(exc).removeprefix(f"sweep.vary.{path}: "))
             )
+    return out
+
+
+def _override_data(sc: Scenario) -> dict:
+    """The scenario as plain (JSON-mode) data that a condition's overrides apply to: without the
+    tables that say how to study it ([compare], [sweep], [tune])."""
+    data = sc.model_dump(mode="json", exclude_none=True)
+    for table in ("compare", "sweep", "tune"):
+        data.pop(table, None)
+    return data
+
+
+def _apply_overrides(sc: Scenario, name: str) -> Scenario:
+    """The scenario under condition ``name`` (raises ``ValueError`` with a ``(path, message)``
+    pair as its argument for a bad path, ``ValidationError`` for an invalid result)."""
+    assert sc.compare is not None and sc.compare.conditions is not None
+    cond = sc.compare.conditions[name]
+    data = _override_data(sc)
+    for path, value in cond.overrides.items():
+        try:
+            keys = field_paths(data, path)
+        except ValueError as exc:
+            where = field_path(["compare", "conditions", name, path])
+            raise ValueError((where, str(exc).removeprefix(f"sweep.vary.{path}: "))) from None
+        for k in keys:
+            set_field(data, k, value)
+    data["compare"] = sc.compare.model_dump(mode="json", exclude_none=True)
+    data["compare"].pop("conditions", None)
+    return Scenario.model_validate(data)
+
+
+def condition_scenario(sc: Scenario, name: str) -> Scenario:
+    """The scenario under ``[compare.conditions.NAME]``: its overrides applied (as ``[sweep.vary]``
+    applies a draw), validated, without conditions (``ValueError`` for an unknown name).
+
+    Examples:
+        >>> import smctrack as st
+        >>> sc = st.builtin_scenario("mujoco")
+        >>> condition_scenario(sc, "mu_0_1").plant.friction
+        0.1
+    """
+    conds = (sc.compare.conditions if sc.compare else None) or {}
+    if name not in conds:
+        raise ValueError(
+            f"compare.conditions: no condition {name!r} (known: {', '.join(conds) or 'none'})"
+        )
+    return _apply_overrides(sc, name)
+
+
+def _condition_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """Each ``[compare.conditions.NAME]``: its paths name numbers of the scenario, and the
+    scenario under it is valid (an invalid value is reported at its override's path)."""
+    assert sc.compare is not None and sc.compare.conditions is not None
+    out: list[tuple[str, str]] = []
+    for name, cond in sc.compare.conditions.items():
+        try:
+            _apply_overrides(sc, name)
+        except ValidationError as exc:
+            for line in validation_error_lines(exc):
+                hit = next((p for p in cond.overrides if line.startswith(f"{p}: ")), None)
+                if hit is not None:
+                    where = field_path(["compare", "conditions", name, hit])
+                    out.append((where, line.removeprefix(f"{hit}: ")))
+                else:
+                    where = field_path(["compare", "conditions", name])
+                    out.append((where, f"the scenario under this condition is invalid: {line}"))
+        except ValueError as exc:
+            out.append(exc.args[0])
     return out
 
 
