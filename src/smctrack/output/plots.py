@@ -551,7 +551,8 @@ def compare_bar_figures(
             if d is None
             else (" (lower is better)" if d.lower_is_better else " (higher is better)")
         )
-        ax.set(ylabel=d.label if d else key, title=f"{d.name if d else key} per trajectory{better}")
+        per = "per trajectory and condition" if tick_labels else "per trajectory"
+        ax.set(ylabel=d.label if d else key, title=f"{d.name if d else key} {per}{better}")
         handles = _bar_legend(ctrls, refs, colors, diverged)
         fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)))
         written[key] = _save(fig, out_dir / f"bar_{key}.png")

@@ -296,6 +296,21 @@ def _conditions_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
     ]
 
 
+#: how conditions enter the ranking (ranking.md and report.html, with conditions)
+CONDITIONS_RULE = (
+    "With conditions each trajectory under each of its conditions is one case, ranked as a "
+    "trajectory is; a condition's score is the mean rank over its cases x metrics, the overall "
+    "score the mean over all cases x metrics."
+)
+
+
+#: what the slip table shows
+SLIP_NOTE = (
+    "Rim speed minus ground speed of each wheel (Result.slip), RMS over the run and both "
+    "wheels; zero on the reduced plant, whose wheels roll."
+)
+
+
 def _case_title(doc: dict, case: str) -> tuple[str, str, str]:
     """(trajectory, its kind, the condition's name and overrides or '') of a case."""
     where = doc.get("cases", {}).get(case, {"trajectory": case, "condition": None})
@@ -305,8 +320,9 @@ def _case_title(doc: dict, case: str) -> tuple[str, str, str]:
     return t, kind, cond
 
 
-def _error_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
-    """RMS position error per controller (rows) and case (columns), 'diverged' where it did."""
+def _case_rows(doc: dict, value) -> tuple[list[str], list[list[str]]]:
+    """``value(case, controller)`` per controller (rows) and case (columns); 'diverged' where
+    the run did, '-' where it did not run."""
     cases = list(doc["metrics"])
     rk = doc["ranking"]
     head = ["controller", *(c.replace("@", " @ ") for c in cases)]
@@ -320,9 +336,21 @@ def _error_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
             elif m.get("status") == "diverged":
                 cells.append("diverged")
             else:
-                cells.append(_g(m.get("rms_position_error")))
+                cells.append(_g(value(k, c)))
         rows.append(cells)
     return head, rows
+
+
+def _error_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
+    return _case_rows(doc, lambda k, c: doc["metrics"][k][c].get("rms_position_error"))
+
+
+def _slip_rows(doc: dict) -> tuple[list[str], list[list[str]]] | None:
+    """RMS wheel slip per case, or None when no run slipped (the reduced plant)."""
+    slip = doc.get("slip_rms", {})
+    if not any(v for row in slip.values() for v in row.values()):
+        return None
+    return _case_rows(doc, lambda k, c: slip.get(k, {}).get(c))
 
 
 def compare_markdown(doc: dict) -> str:
@@ -349,11 +377,16 @@ def compare_markdown(doc: dict) -> str:
         "",
     ]
     if "conditions" in doc:
-        lines[-2:-2] = ["## Conditions", "", *_md_table(*_conditions_rows(doc)), ""]
+        table = _md_table(*_conditions_rows(doc))
+        lines[-2:-2] = ["## Conditions", "", CONDITIONS_RULE, "", *table, ""]
     lines += _md_table(*_compare_overview_rows(doc))
     if "conditions" in doc:
         lines += ["", "## RMS position error [m] per case", ""]
         lines += _md_table(*_error_rows(doc))
+        slip = _slip_rows(doc)
+        if slip:
+            lines += ["", "## RMS wheel slip [m/s] per case (not ranked)", "", SLIP_NOTE, ""]
+            lines += _md_table(*slip)
     for t in doc["metrics"]:
         traj, kind, cond = _case_title(doc, t)
         lines += ["", f"## Trajectory `{traj}` ({kind})" + (f", condition {cond}" if cond else "")]
@@ -558,12 +591,23 @@ def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
         "<h2>Overall ranking</h2>",
     ]
     if "conditions" in doc:
-        body[-1:-1] = ["<h2>Conditions</h2>", _html_table(*_conditions_rows(doc))]
+        body[-1:-1] = [
+            "<h2>Conditions</h2>",
+            f"<p class=note>{_e(CONDITIONS_RULE)}</p>",
+            _html_table(*_conditions_rows(doc)),
+        ]
     head, rows = _compare_overview_rows(doc)
     body.append(_html_table(head, rows, row_classes=_ref_rows(rows)))
     if "conditions" in doc:
         head, rows = _error_rows(doc)
         body += ["<h2>RMS position error [m] per case</h2>", _html_table(head, rows)]
+        slip = _slip_rows(doc)
+        if slip:
+            body += [
+                "<h2>RMS wheel slip [m/s] per case (not ranked)</h2>",
+                f"<p class=note>{_e(SLIP_NOTE)}</p>",
+                _html_table(*slip),
+            ]
     body += [f"<p class=note>{_e(line)}</p>" for line in _reference_lines(doc) if line]
     body += ["<details><summary>Metric definitions</summary>", _definitions_html(), "</details>"]
     for t in doc["metrics"]:

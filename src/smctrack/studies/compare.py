@@ -227,6 +227,13 @@ def run_compare(
     return table
 
 
+def slip_rms(result: Result) -> float:
+    """RMS over time and both wheels of the slip (rim speed minus ground speed) [m/s]: 0 on the
+    reduced plant, whose wheels roll."""
+    s = result.slip
+    return float(np.sqrt(np.mean(np.square(s)))) if s.size else 0.0
+
+
 def _failed(m: Mapping) -> bool:
     return m.get("status") == "diverged" or all(m.get(k) is None for k in METRIC_KEYS)
 
@@ -467,7 +474,16 @@ def _compare_into(
             )
 
         draw = draw_paths
-    metrics = run_compare(scenario, progress, on_results=draw)
+    slip: dict[str, dict[str, float]] = {}
+    seen = draw
+    if plan.conditions:  # the study of conditions also reports the wheels' slip
+
+        def seen(name: str, results: dict[str, Result]) -> None:
+            slip[name] = {lab: slip_rms(r) for lab, r in results.items()}
+            if draw:
+                draw(name, results)
+
+    metrics = run_compare(scenario, progress, on_results=seen)
     by_condition = {c: [case_key(t, c) for t in ts] for c, ts in plan.conditions.items()}
     ranking = rank_table(
         metrics, plan.rank_metrics, plan.tie_tolerance, plan.references, by_condition or None
@@ -492,6 +508,7 @@ def _compare_into(
             for c, ts in plan.conditions.items()
         }
         doc["cases"] = {k: {"trajectory": t, "condition": c} for k, (t, c) in cases.items()}
+        doc["slip_rms"] = slip
     written = [
         atomic_write_json(out_dir / "compare.json", doc),
         atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
