@@ -210,3 +210,11 @@ def test_a_bad_condition_is_one_error_line_and_nothing_is_written(tmp_path, tabl
     assert res.exit_code == 2
     assert res.output == f"error: {f}: {line}\n"
     assert not out.exists()
+
+
+def test_the_python_api_frame_has_a_condition_column(with_conditions):
+    pytest.importorskip("pandas")
+    res = st.compare(with_conditions)
+    got = list(dict.fromkeys(zip(res.frame["trajectory"], res.frame["condition"], strict=True)))
+    assert got == [tuple(c.split("@")) for c in compare_plan(with_conditions).cases]
+    assert list(res.frame.columns[:3]) == ["trajectory", "condition", "controller"]

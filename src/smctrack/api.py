@@ -44,7 +44,9 @@ class CompareResult:
     ``frame``: one row per (trajectory, controller): ``status``, ``t_stop`` [s], every metric
     of :data:`~smctrack.METRIC_KEYS` (units as in :mod:`smctrack.metrics`), ``rank_METRIC`` for
     each ranked metric, ``trajectory_score`` (mean rank on that trajectory) and
-    ``trajectory_rank``.  ``ranking``: one row per controller, best first, indexed by
+    ``trajectory_rank``; with ``[compare.conditions]`` one row per (trajectory, condition,
+    controller), a ``condition`` column after ``trajectory`` and the case's scores in
+    ``trajectory_score``/``_rank``.  ``ranking``: one row per controller, best first, indexed by
     controller: ``score`` (mean rank over trajectories x metrics, lower is better), ``rank``
     and ``diverged`` (number of diverged runs).  ``out``: the folder written, or None.
     """
@@ -84,11 +86,12 @@ def compare(
         >>> res.frame.pivot(index="trajectory", columns="controller",
         ...                 values="rms_position_error")      # doctest: +SKIP
     """
+    from .studies.compare import case_key, compare_plan, rank_table, run_compare
     from .studies.compare import compare as write_compare
-    from .studies.compare import compare_plan, rank_table, run_compare
 
     pd = _pandas()
     sc = _scenario(scenario)
+    plan = compare_plan(sc)
     if out is not None:
         out = Path(out)
         res = write_compare(
@@ -96,18 +99,23 @@ def compare(
         )
         metrics, ranking = res["metrics"], res["ranking"]
     else:
-        plan = compare_plan(sc)
         metrics = run_compare(sc, progress)
-        ranking = rank_table(metrics, plan.rank_metrics, plan.tie_tolerance)
+        groups = {c: [case_key(t, c) for t in ts] for c, ts in plan.conditions.items()}
+        ranking = rank_table(
+            metrics, plan.rank_metrics, plan.tie_tolerance, conditions=groups or None
+        )
+    cases = plan.cases
     rows = []
     for traj, per in metrics.items():
+        path, cond = cases[traj]
+        where = {"trajectory": path} | ({"condition": cond} if plan.conditions else {})
         for ctrl in ranking["order"]:
             if ctrl not in per:
                 continue
             m = per[ctrl]
             rows.append(
                 {
-                    "trajectory": traj,
+                    **where,
                     "controller": ctrl,
                     "status": m.get("status"),
                     "t_stop": m.get("t_stop"),
