@@ -687,6 +687,7 @@ def condition_scenario(sc: Scenario, name: str) -> Scenario:
 
     Examples:
         >>> import smctrack as st
+        >>> from smctrack.studies.scenario import condition_scenario
         >>> sc = st.builtin_scenario("mujoco")
         >>> condition_scenario(sc, "mu_0_1").plant.friction
         0.1
