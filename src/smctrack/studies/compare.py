@@ -48,6 +48,7 @@ from .scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name, cond
 __all__ = [
     "ComparePlan",
     "case_key",
+    "slip_rms",
     "compare_plan",
     "start_state",
     "on_curve",
