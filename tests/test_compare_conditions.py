@@ -218,3 +218,12 @@ def test_the_python_api_frame_has_a_condition_column(with_conditions):
     got = list(dict.fromkeys(zip(res.frame["trajectory"], res.frame["condition"], strict=True)))
     assert got == [tuple(c.split("@")) for c in compare_plan(with_conditions).cases]
     assert list(res.frame.columns[:3]) == ["trajectory", "condition", "controller"]
+
+
+def test_condition_names_differing_only_in_case_are_refused(short):
+    with pytest.raises(st.ScenarioError) as err:
+        short.with_changes(compare={"conditions": {"wet": {}, "Wet": {}}})
+    assert err.value.lines == [
+        "short-conditions (changed): compare.conditions.Wet: differs from 'wet' only in case "
+        "(the two would name the same file on a case-insensitive file system); rename one"
+    ]

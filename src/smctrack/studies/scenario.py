@@ -620,6 +620,7 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
     for table, names in (
         ("controllers", list(sc.controllers)),
         ("trajectories", [OWN_REFERENCE, *sc.trajectories]),
+        ("compare.conditions", list((sc.compare.conditions if sc.compare else None) or ())),
     ):
         seen: dict[str, str] = {}
         for n in names:
@@ -627,7 +628,7 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
             if first != n:
                 out.append(
                     (
-                        field_path([table, n]),
+                        field_path([*table.split("."), n]),
                         f"differs from '{first}' only in case (the two would name the same "
                         "file on a case-insensitive file system); rename one",
                     )
