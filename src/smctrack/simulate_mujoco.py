@@ -22,11 +22,13 @@ settles on the floor for ``settle`` seconds with zero torque.
 from __future__ import annotations
 
 import math
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numba import njit
 
+from .control.controller import _B, _PAR, _control_py
 from .engine.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
 from .model.plant import PlantParams, plant_problems
 from .model.robot import RobotParams, _wheel_speeds
@@ -418,18 +420,156 @@ def _apply(sched, j, ctrl, xfrc):
     xfrc[5] = sched[j, 4]
 
 
+#: :func:`_mj_loop`'s outcomes: the last sample reached, a sample whose state failed the quick
+#: checks (:func:`_diverged_reason` decides), MuJoCo stopped with an error after a sample
+LOOP_DONE, LOOP_CHECK, LOOP_ERROR = 0, 1, 2
+
+
+@njit(cache=True, error_model="numpy")
+def _mj_loop(mj_step, model, data, engine, err, k0, skip, phi, t, ref_rows, noise, geo, par,
+             bufs, truep, motor, pulses, frame, dt, held, m, meas, cur, out, sched):  # fmt: skip
+    """The closed loop of :func:`simulate_mujoco` from sample ``k0`` on, compiled: per control
+    period the same steps as the Python loop there (:func:`_measured`, the controller's
+    :func:`~smctrack.control.controller._control_py`, :func:`_record`, the engine's steps by
+    MuJoCo's C function ``mj_step(const mjModel*, mjData*)``), so the results are the same.
+
+    ``mj_step``: that function (ctypes, of the library the bindings loaded); ``model``, ``data``:
+    the ``mjModel*`` and ``mjData*`` addresses; ``engine`` = (qpos, qvel, ctrl, the chassis'
+    xfrc_applied row, the warning counters), views into that mjData; ``err[0]`` is set by the
+    error handler :func:`simulate_mujoco` installs.  ``skip``: a sample whose quick check is
+    not repeated (it passed :func:`_diverged_reason`).  Returns (outcome, sample, phi): the
+    sample reached and the unwrapped heading before it (``LOOP_CHECK``: to measure it again).
+    """
+    qpos, qvel, dctrl, xfrc, warn = engine
+    sig = bufs[_B.step :]
+    tau = bufs[_B.tau : _B.tau + 2]
+    n_sub = sched.shape[0]
+    last = t.size - 1
+    for k in range(k0, t.size):
+        phi_k, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
+        if k != 0 and k != skip and not ok:
+            return LOOP_CHECK, k, phi
+        phi = phi_k
+        _control_py(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs, par, bufs)
+        _record(t[k], phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, dt,
+                out[k], sched)  # fmt: skip
+        if k == last:
+            break
+        if held:
+            dctrl[0] = sched[0, 0]
+            dctrl[1] = sched[0, 1]
+            for _ in range(n_sub):
+                mj_step(model, data)
+                if err[0] != 0:
+                    return LOOP_ERROR, k, phi
+        else:
+            for j in range(n_sub):
+                _apply(sched, j, dctrl, xfrc)
+                mj_step(model, data)
+                if err[0] != 0:
+                    return LOOP_ERROR, k, phi
+    return LOOP_DONE, last, phi
+
+
+def _engine_library(mujoco):
+    """MuJoCo's C library as the Python bindings loaded it (``RTLD_NOLOAD``: only an instance
+    already in the process, so the compiled loop and the bindings share one library and its
+    handlers), or None where it cannot be opened (the Python loop runs instead)."""
+    import ctypes
+    import os
+    from pathlib import Path
+
+    folder = Path(mujoco.__file__).parent
+    mode = getattr(os, "RTLD_NOLOAD", 0) | ctypes.RTLD_LOCAL
+    for path in sorted(folder.glob("libmujoco.so*")) + sorted(folder.glob("libmujoco*.dylib")):
+        try:
+            lib = ctypes.CDLL(str(path), mode=mode)
+            mj_step = lib.mj_step
+        except (OSError, AttributeError):
+            continue
+        # the bindings' warning handler (set by _mujoco) is seen through this handle
+        if ctypes.c_void_p.in_dll(lib, "mju_user_warning").value is None:
+            continue
+        mj_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+        mj_step.restype = None
+        return lib
+    return None
+
+
+#: one compiled loop at a time installs MuJoCo's process-wide handlers (threads of one process)
+_HANDLERS_LOCK = threading.Lock()
+
+
+class _EngineHandlers:
+    """MuJoCo's legacy error and warning handlers (``mju_user_error``, ``mju_user_warning``)
+    while the compiled loop runs, outside the bindings' own interception: an error sets
+    ``err[0]`` and is kept (the loop stops after that ``mj_step``; MuJoCo's contract is that
+    ``mju_error`` does not return, so the run's engine state is not used again), warnings are
+    kept and given as :func:`_engine_warning` after the loop (a Python warning raised inside a C
+    callback could not propagate).  A context manager; restores the previous handlers.  The
+    handlers are process-wide: one loop at a time holds them (``_HANDLERS_LOCK``)."""
+
+    def __init__(self, lib):
+        import ctypes
+
+        self._lib = lib
+        self.err = np.zeros(1, dtype=np.int64)
+        self.errors: list[str] = []
+        self.warnings: list[str] = []
+        proto = ctypes.CFUNCTYPE(None, ctypes.c_char_p)
+        self._on_error = proto(self._error)
+        self._on_warning = proto(self._warning)
+        self._slots = [
+            (ctypes.c_void_p.in_dll(lib, name), ctypes.cast(fn, ctypes.c_void_p).value)
+            for name, fn in (
+                ("mju_user_error", self._on_error),
+                ("mju_user_warning", self._on_warning),
+            )
+        ]
+        self._saved: list[int | None] = []
+
+    def _error(self, msg: bytes) -> None:
+        self.err[0] = 1
+        self.errors.append(msg.decode(errors="replace"))
+
+    def _warning(self, msg: bytes) -> None:
+        self.warnings.append(msg.decode(errors="replace"))
+
+    def __enter__(self):
+        _HANDLERS_LOCK.acquire()
+        self._saved = [slot.value for slot, _ in self._slots]
+        for slot, fn in self._slots:
+            slot.value = fn
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for (slot, _), old in zip(self._slots, self._saved, strict=True):
+            slot.value = old
+        _HANDLERS_LOCK.release()
+        for w in self.warnings:
+            _engine_warning(w)
+
+
+def _error_reason(message: str) -> str:
+    return f"the engine stopped with an error ({' '.join(message.split())})"
+
+
 def simulate_mujoco(
-    setup: Setup, ref: ReferenceSamples, capture: dict[int, np.ndarray | None] | None = None
+    setup: Setup,
+    ref: ReferenceSamples,
+    capture: dict[int, np.ndarray | None] | None = None,
+    compiled: bool = True,
 ) -> Result:
     """One closed loop of ``setup`` on the MuJoCo plant (``setup.plant``), reference samples
     ``ref`` on the setup's grid; the same :class:`~smctrack.Result` as the reduced plant.
 
     Per control period: the engine's state is measured (:func:`_measured`), the controller
-    steps (:meth:`TrackingController.step_into`), the inputs of the period are set
-    (:func:`_record`) and the engine makes its steps: one call for held torques, one per step
-    with a motor or a disturbance (the torque or the force changes within the period).
-    ``capture``: sample indices whose engine positions (``qpos``) are copied into it (for
-    :func:`render`)."""
+    steps (:meth:`TrackingController.step_into`'s compiled step), the inputs of the period are
+    set (:func:`_record`) and the engine makes its steps.  The loop runs compiled
+    (:func:`_mj_loop`, calling MuJoCo's C library directly); the Python loop (``compiled=False``,
+    or when the library cannot be opened, or with ``capture``) is its reference, with the same
+    results bit for bit.  ``capture``: sample indices whose engine positions (``qpos``) are
+    copied into it (for :func:`render`)."""
     from .control.controller import TrackingController
     from .control.smc import CONTROLLERS, KINEMATIC
     from .model.actuation import NO_MOTOR
@@ -478,30 +618,59 @@ def simulate_mujoco(
     xfrc = data.xfrc_applied[model.body("chassis").id]
     qpos, qvel, dctrl = data.qpos, data.qvel, data.ctrl
     warn = data.warning.number
-    step_into, mj_step = ctrl.step_into, mujoco.mj_step
     reason = None
     last = t.size - 1
-    for k in range(t.size):
-        phi, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
-        if k and not ok:
-            reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
-            if reason is not None:
-                last = k - 1
+    lib = _engine_library(mujoco) if compiled and not capture else None
+    if lib is not None:
+        loop = (
+            _mj_loop
+            if spec.builtin
+            else CONTROLLERS.kernel(spec.name, _mj_loop, ctrl._par.size - _PAR.rows)
+        )
+        engine = (qpos, qvel, dctrl, xfrc, warn)
+        k, skip = 0, -1
+        with _EngineHandlers(lib) as handlers:
+            while True:
+                outcome, k, phi = loop(lib.mj_step, model._address, data._address, engine,
+                                       handlers.err, k, skip, phi, t, ref_rows, noise, geo,
+                                       ctrl._par, bufs.array, tp, motor, pulses, frame,
+                                       plant.timestep, held, m, meas, cur, out, sched)  # fmt: skip
+                if outcome == LOOP_CHECK:
+                    reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
+                    if reason is None:
+                        skip = k
+                        continue
+                    last = k - 1
+                elif outcome == LOOP_ERROR:
+                    reason, last = _error_reason(handlers.errors[0]), k
                 break
-        if capture and k in capture:
-            capture[k] = qpos.copy()
-        step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
-        _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
-                plant.timestep, out[k], sched)  # fmt: skip
-        if k == t.size - 1:
-            break
-        if held:
-            dctrl[:] = sched[0, :2]
-            mj_step(model, data, nstep=n_sub)
-            continue
-        for j in range(n_sub):
-            _apply(sched, j, dctrl, xfrc)
-            mj_step(model, data)
+    else:
+        step_into, mj_step = ctrl.step_into, mujoco.mj_step
+        for k in range(t.size):
+            phi, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
+            if k and not ok:
+                reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
+                if reason is not None:
+                    last = k - 1
+                    break
+            if capture and k in capture:
+                capture[k] = qpos.copy()
+            step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
+            _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
+                    plant.timestep, out[k], sched)  # fmt: skip
+            if k == t.size - 1:
+                break
+            try:
+                if held:
+                    dctrl[:] = sched[0, :2]
+                    mj_step(model, data, nstep=n_sub)
+                    continue
+                for j in range(n_sub):
+                    _apply(sched, j, dctrl, xfrc)
+                    mj_step(model, data)
+            except mujoco.FatalError as exc:
+                reason, last = _error_reason(str(exc)), k
+                break
     n_ok = last + 1
     v_max = motor[MOTOR["v_max"]]
     sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, v_max)
