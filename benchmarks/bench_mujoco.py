@@ -1,97 +1,153 @@
 """Speed of the MuJoCo plant: one 30 s run at 1 kHz, its ratio to the reduced kernel, and the
-Python-side cost of the loop per control period against the engine's own step time.
+cost of the loop per control period against the engine's own step time.
 
-    PYTHONPATH=src python benchmarks/bench_mujoco.py            # ~30 s
+    PYTHONPATH=src python benchmarks/bench_mujoco.py [--rounds 7] [--json FILE]   # ~1 min
 
 The run is T-NTSM of the built-in ``mujoco`` scenario (the paper's task and gains with a boundary
-layer and 30 N m limits; the paper's own unlimited torques lift the robot off the floor within
-0.1 s, which would time a run of 60 samples).  Three measurements, median of ``REPEATS``:
+layer, DC motors and 30 N m limits; the paper's own unlimited torques lift the robot off the floor
+within 0.1 s, which would time a run of 60 samples).  Each round times, one after the other
+(interleaved, so that the host's speed changes hit all alike; min and median over the rounds):
 
-* ``run``: :func:`smctrack.simulate` on the MuJoCo plant (30,001 samples, 2 engine steps each);
+* ``run``: :func:`smctrack.simulate` on the MuJoCo plant (30,001 samples, 2 engine steps each):
+  the compiled loop (``simulate_mujoco._mj_loop``);
+* ``python_loop``: the same run with the reference Python loop (``compiled=False``);
 * ``reduced``: the same setup on the reduced plant (the compiled kernel);
-* ``engine``: the same model and torques stepped by MuJoCo alone (the recorded torques replayed
-  open loop, one ``mj_step(nstep=2)`` per period: the engine's time plus one call per period).
+* ``engine``: MuJoCo alone as the issue defines it: the model built and settled as in a run,
+  then stepped with fixed torques (the run's first), one ``mj_step(nstep=60000)`` call;
+* ``replay``: MuJoCo alone on the run's own torques (built and settled likewise), per period 2
+  ``mj_step`` from a compiled loop (the C function, as the run calls it), for reference.
 
 The loop's overhead per period is (run - engine) / periods; its share is overhead / (engine /
-periods).
+periods); ``min`` / ``median`` take each timing's min / median over the rounds, ``paired_*`` the
+min / median of the differences within each round.  ``loop_cache`` says whether this process
+loaded the compiled loop from numba's disk cache or compiled it (``first_call_s``: the first
+run, load or compile included).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import mujoco
 import numpy as np
+from numba import njit
 
 import smctrack as st
 from smctrack import simulate_mujoco as pm
 
-REPEATS = 3
+
+@njit
+def _replay(mj_step, model, data, ctrl, tau, n_sub):
+    for k in range(tau.shape[0]):
+        ctrl[0] = tau[k, 0]
+        ctrl[1] = tau[k, 1]
+        for _ in range(n_sub):
+            mj_step(model, data)
 
 
-def _median(fn) -> float:
-    times = []
-    for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+def _stats(xs: list[float]) -> dict:
+    return {"min": min(xs), "median": statistics.median(xs)}
 
 
-def main() -> dict:
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=7, help="interleaved rounds (default 7)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures to FILE")
+    args = ap.parse_args(argv)
+
     sc = st.builtin_scenario("mujoco")
     setup = sc.setups(["tntsm"])[0]
     red_setup = dataclasses.replace(setup, plant=st.PlantParams())
     reduced = st.simulate(red_setup)  # compiles the kernel (cached on disk)
     ref = setup.reference_samples()
+    t0 = time.perf_counter()
     res = st.simulate(setup, reference=ref)
+    first = time.perf_counter() - t0
+    stats = pm._mj_loop.stats
+    cache = "hit" if stats.cache_hits and not stats.cache_misses else "compiled"
     assert res.status != "diverged", res.meta
     true, plant = setup.true_robot, setup.plant
     n_sub = plant.substeps(setup.period)
     tau = np.ascontiguousarray(res.torque[:-1])
-
-    def engine():
-        model = pm.build_model(true, plant)
-        data = pm.settled(model, true, plant, setup.initial)
-        ctrl = data.ctrl
-        for k in range(tau.shape[0]):
-            ctrl[:] = tau[k]
-            mujoco.mj_step(model, data, nstep=n_sub)
-
-    def engine_alone():  # no Python per period at all: one call, constant torque
-        model = pm.build_model(true, plant)
-        data = pm.settled(model, true, plant, setup.initial)
-        data.ctrl[:] = tau[0]
-        mujoco.mj_step(model, data, nstep=n_sub * tau.shape[0])
-
-    t_run = _median(lambda: st.simulate(setup, reference=ref))
-    t_red = _median(lambda: st.simulate(red_setup, reference=ref))
-    t_eng = _median(engine)
-    t_alone = _median(engine_alone)
     periods = tau.shape[0]
-    overhead = (t_run - t_eng) / periods
-    step = t_eng / periods
-    out = {
-        "run_s": t_run,
-        "reduced_s": t_red,
-        "ratio_to_reduced": t_run / t_red,
-        "engine_replay_s": t_eng,
-        "engine_one_call_s": t_alone,
+    lib = pm._engine_library(pm._mujoco())
+    assert lib is not None, "libmujoco cannot be opened: no compiled loop to time"
+
+    def fresh():
+        model = pm.build_model(true, plant)
+        return model, pm.settled(model, true, plant, setup.initial)
+
+    def engine():  # the model built and settled as in a run
+        model, data = fresh()
+        data.ctrl[:] = tau[0]
+        mujoco.mj_step(model, data, nstep=n_sub * periods)
+
+    def replay():
+        model, data = fresh()
+        _replay(lib.mj_step, model._address, data._address, data.ctrl, tau, n_sub)
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        fn()
+        return time.perf_counter() - t0
+
+    def python_loop():
+        return pm.simulate_mujoco(setup, ref, compiled=False)
+
+    same = np.array_equal(python_loop().data, res.data)
+    replay()  # compile the replay loop
+    times: dict[str, list[float]] = {k: [] for k in ("run", "python_loop", "reduced")}
+    times |= {"engine": [], "replay": []}
+    for _ in range(args.rounds):
+        times["run"].append(timed(lambda: st.simulate(setup, reference=ref)))
+        times["python_loop"].append(timed(python_loop))
+        times["reduced"].append(timed(lambda: st.simulate(red_setup, reference=ref)))
+        times["engine"].append(timed(engine))
+        times["replay"].append(timed(replay))
+    fig = {k: _stats(v) for k, v in times.items()}
+    out: dict = {"seconds": fig}
+    for q in ("min", "median"):
+        eng = fig["engine"][q] / periods
+        out[q] = {
+            "run_s": fig["run"][q],
+            "ratio_to_reduced": fig["run"][q] / fig["reduced"][q],
+            "engine_us_per_period": 1e6 * eng,
+            "loop_overhead_us_per_period": 1e6 * (fig["run"][q] / periods - eng),
+            "overhead_share_of_engine": (fig["run"][q] / periods - eng) / eng,
+            "python_loop_overhead_us_per_period": 1e6 * (fig["python_loop"][q] / periods - eng),
+            "python_loop_share_of_engine": (fig["python_loop"][q] / periods - eng) / eng,
+            "replay_us_per_period": 1e6 * fig["replay"][q] / periods,
+        }
+    # the same differences taken within each round (paired: the host's drift between rounds cancels)
+    eng = np.array(times["engine"]) / periods
+    for name in ("run", "python_loop"):
+        diff = np.array(times[name]) / periods - eng
+        share = diff / eng
+        out[f"paired_{name}"] = {
+            "overhead_us_per_period": _stats(list(1e6 * diff)),
+            "share_of_engine": _stats(list(share)),
+        }
+    out |= {
+        "rounds": args.rounds,
         "periods": periods,
         "engine_steps_per_period": n_sub,
-        "engine_us_per_period": 1e6 * step,
-        "loop_overhead_us_per_period": 1e6 * overhead,
-        "overhead_share_of_engine": overhead / step,
+        "compiled_equals_python_loop": same,
+        "loop_cache": cache,
+        "first_call_s": first,
         "status": res.status,
         "reduced_status": reduced.status,
         "mujoco": mujoco.__version__,
     }
     json.dump(out, sys.stdout, indent=2)
     print()
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
     return out
 
 
