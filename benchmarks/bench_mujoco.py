@@ -15,7 +15,10 @@ within 0.1 s, which would time a run of 60 samples).  Each round times, one afte
 * ``engine``: MuJoCo alone as the issue defines it: the model built and settled as in a run,
   then stepped with fixed torques (the run's first), one ``mj_step(nstep=60000)`` call;
 * ``replay``: MuJoCo alone on the run's own torques (built and settled likewise), per period 2
-  ``mj_step`` from a compiled loop (the C function, as the run calls it), for reference.
+  ``mj_step`` from a compiled loop (the C function, as the run calls it), for reference;
+* ``loop_alone``: the run with ``mj_step`` replaced by a no-op (the engine's state stays at the
+  start, the loop does all its other work): the loop's own cost measured directly, not as a
+  difference of two large, noisy times.
 
 The loop's overhead per period is (run - engine) / periods; its share is overhead / (engine /
 periods); ``min`` / ``median`` take each timing's min / median over the rounds, ``paired_*`` the
@@ -27,6 +30,7 @@ run, load or compile included).
 from __future__ import annotations
 
 import argparse
+import ctypes
 import dataclasses
 import json
 import statistics
@@ -36,7 +40,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from numba import njit
+from numba import cfunc, njit, types
 
 import smctrack as st
 from smctrack import simulate_mujoco as pm
@@ -49,6 +53,23 @@ def _replay(mj_step, model, data, ctrl, tau, n_sub):
         ctrl[1] = tau[k, 1]
         for _ in range(n_sub):
             mj_step(model, data)
+
+
+@cfunc(types.void(types.voidptr, types.voidptr))
+def _no_step(model, data):  # an mj_step that leaves the engine as it is
+    pass
+
+
+class _NoEngine:
+    """The engine library with ``mj_step`` replaced by :func:`_no_step` (other names: the
+    library's own, so the loop's handlers are installed as in a run)."""
+
+    def __init__(self, lib):
+        self._lib = lib
+        self.mj_step = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(_no_step.address)
+
+    def __getattr__(self, name):
+        return getattr(self._lib, name)
 
 
 def _stats(xs: list[float]) -> dict:
@@ -100,16 +121,26 @@ def main(argv: list[str] | None = None) -> dict:
     def python_loop():
         return pm.simulate_mujoco(setup, ref, compiled=False)
 
+    def loop_alone():  # the compiled loop with a no-op engine: the state stays at the start
+        real = pm._engine_library
+        pm._engine_library = lambda mj: _NoEngine(real(mj))
+        try:
+            pm.simulate_mujoco(setup, ref)
+        finally:
+            pm._engine_library = real
+
     same = np.array_equal(python_loop().data, res.data)
+    loop_alone()
     replay()  # compile the replay loop
     times: dict[str, list[float]] = {k: [] for k in ("run", "python_loop", "reduced")}
-    times |= {"engine": [], "replay": []}
+    times |= {"engine": [], "replay": [], "loop_alone": []}
     for _ in range(args.rounds):
         times["run"].append(timed(lambda: st.simulate(setup, reference=ref)))
         times["python_loop"].append(timed(python_loop))
         times["reduced"].append(timed(lambda: st.simulate(red_setup, reference=ref)))
         times["engine"].append(timed(engine))
         times["replay"].append(timed(replay))
+        times["loop_alone"].append(timed(loop_alone))
     fig = {k: _stats(v) for k, v in times.items()}
     out: dict = {"seconds": fig}
     for q in ("min", "median"):
@@ -123,6 +154,8 @@ def main(argv: list[str] | None = None) -> dict:
             "python_loop_overhead_us_per_period": 1e6 * (fig["python_loop"][q] / periods - eng),
             "python_loop_share_of_engine": (fig["python_loop"][q] / periods - eng) / eng,
             "replay_us_per_period": 1e6 * fig["replay"][q] / periods,
+            "loop_alone_us_per_period": 1e6 * fig["loop_alone"][q] / periods,
+            "loop_alone_share_of_engine": fig["loop_alone"][q] / fig["engine"][q],
         }
     # the same differences taken within each round (paired: the host's drift between rounds cancels)
     eng = np.array(times["engine"]) / periods
