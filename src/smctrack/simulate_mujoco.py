@@ -14,7 +14,9 @@ The closed loop (:func:`simulate_mujoco`, what :func:`smctrack.simulate` runs fo
 torques with :class:`smctrack.TrackingController` and holds them over the engine's steps (ZOH);
 measurement noise, motors (current loop and currents) and disturbances apply as on the reduced
 plant, and the :class:`~smctrack.Result` has the same signals and metrics.  Before t0 the robot
-settles on the floor for ``settle`` seconds with zero torque.
+settles on the floor for ``settle`` seconds with zero torque.  The loop over the periods runs in
+one compiled call (:func:`_mj_loop`, MuJoCo's C ``mj_step`` called from numba); the Python loop
+is its reference, with the same results.
 
 ``mujoco`` is imported only when a model is built (the ``smctrack[mujoco]`` extra).
 """
@@ -512,7 +514,6 @@ class _EngineHandlers:
     def __init__(self, lib):
         import ctypes
 
-        self._lib = lib
         self.err = np.zeros(1, dtype=np.int64)
         self.errors: list[str] = []
         self.warnings: list[str] = []
