@@ -5,16 +5,20 @@ Robots are processed in blocks of :data:`LANES`.  A block's state lives in one f
 ...; the blocks of rows are :data:`smctrack.engine.layouts.WORK`, each lane's values are read
 back as the same named tuples the single-run kernel passes).  :func:`_soa_setup` fills the
 buffer, :func:`_soa_finish` turns its accumulators into metric rows; in between, every sample
-of the closed loop is a few short loops over the lanes:
+of the closed loop is a few short loops over the lanes, each a compiled function of its own
+(the vector env of :mod:`smctrack.envs` builds its control period from the same ones):
 
-1. the reference and noise rows of the sample are copied into the buffer;
-2. the disturbance pulses are evaluated at the sample time (pulse loop outside, lanes inside);
-3. control: :func:`smctrack.simulate._sample` for each lane, then the metric accumulators
-   (:func:`smctrack.simulate._accumulate`);
-4. for each RK4 substep: the disturbance at the stage times, then
+1. :func:`_sample_rows`: the reference and noise rows of the sample into the buffer;
+2. :func:`_fill_dist`: the disturbance pulses at the sample time (pulse loop outside, lanes
+   inside);
+3. :func:`_control_lane` for each lane (:func:`smctrack.simulate._sample`), then
+   :func:`_accumulate_lane` (:func:`smctrack.simulate._accumulate`);
+4. :func:`_integrate_lanes`: for each RK4 substep the disturbance at the stage times, then
    :func:`smctrack.simulate._substep` for each lane;
-5. the divergence check (a diverged lane keeps running, its metrics are frozen).
+5. :func:`_check_divergence` (a diverged lane keeps running, its metrics are frozen).
 
+The pieces take the sample's time as a number (the batch's lanes are at one sample) or as one
+value per lane (the vector env's robots are each at their own sample; :func:`_lane`).
 The lane loops call the very same compiled pieces as the single-run kernel (the physics is
 written once), inlined by LLVM; with branch-free elementary functions (:mod:`smctrack.engine.vmath`)
 and the controller kind and actuator compiled in as constants (``numba.literally``) LLVM turns
@@ -31,7 +35,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numba
 import numpy as np
 from numba import njit, types
-from numba.extending import intrinsic
+from numba.extending import intrinsic, overload
 
 from ..control.controller import _init_cstate
 from ..control.smc import CONTROLLERS, G_SWITCH, KINEMATIC, N_GAINS
@@ -57,6 +61,7 @@ from .layouts import (
     ROBOT,
     STATE,
     WORK,
+    ZERO_ACC,
     BatchArrays,
     ControlParams,
     PlantParams,
@@ -85,6 +90,8 @@ __all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT", "soa_consta
 _ROW = WORK.offsets()
 N_ROWS = WORK.rows
 _N_REF, _N_NOISE = REF_ROW.size, NOISE.size
+#: the row of the motors' voltage limit
+_V_MAX = _ROW.motor + MOTOR["v_max"]
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
 
@@ -122,9 +129,37 @@ def _put(W, row, i, values):
         W[(row + j) * LANES + i] = values[j]
 
 
+def _lane(v, i):
+    """Lane i's value of ``v``: ``v`` itself where the lanes share it (a number: the batch
+    kernel's lanes are at one sample), else ``v[i]`` (an array of LANES: the vector env's lanes
+    are each at their own sample)."""
+    return v if np.ndim(v) == 0 else v[i]
+
+
+@overload(_lane)
+def _lane_compiled(v, i):
+    if isinstance(v, types.Array):
+        return lambda v, i: v[i]
+    return lambda v, i: v
+
+
 @_J
-def _fill_dist(W, PL, n_pulses, ts, slot):
-    """Pulses of every lane at time ts into the disturbance slot (0, 1, 2)."""
+def _stage_time(tk, h, i, js, n_sub, stage):
+    """Time of RK4 stage ``stage`` (0 start, 1 midpoint, 2 end) of substep ``js`` (of n_sub) of
+    lane i, whose sample is at ``tk`` with period ``h`` (each a number or per lane)."""
+    hs = _lane(h, i) / n_sub
+    ts = _lane(tk, i) + js * hs
+    if stage == 0:
+        return ts
+    if stage == 1:
+        return ts + 0.5 * hs
+    return ts + hs
+
+
+@_J
+def _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, stage, slot):
+    """Pulses of every lane at the time of stage ``stage`` of substep js (:func:`_stage_time`;
+    substep 0's stage 0 is the sample time) into the disturbance slot (0, 1, 2)."""
     r0 = (_ROW.dist + 2 * slot) * LANES
     for i in range(LANES):
         W[r0 + i] = 0.0
@@ -133,10 +168,148 @@ def _fill_dist(W, PL, n_pulses, ts, slot):
         b = 4 * p * LANES
         for i in range(LANES):
             a, c = _pulse_value(
-                ts, PL[b + i], PL[b + LANES + i], PL[b + 2 * LANES + i], PL[b + 3 * LANES + i]
+                _stage_time(tk, h, i, js, n_sub, stage),
+                PL[b + i],
+                PL[b + LANES + i],
+                PL[b + 2 * LANES + i],
+                PL[b + 3 * LANES + i],
             )
             W[r0 + i] += a
             W[r0 + LANES + i] += c
+
+
+@_J
+def _load_lane(W, WG, PL, i, r, b, n):
+    """Lane i of the work buffer at t0 from run ``r`` of the batch ``b`` (a ``BatchArrays``,
+    ``n`` samples): its state, controller state, parameters, gains (``WG``) and pulses
+    (``PL``); zero accumulators, alive."""
+    _put(W, _ROW.x, i, pack_state(b.x0[r]))
+    _put(W, _ROW.cs, i, _init_cstate(pack_kin_gains(b.kin[r])))
+    _put(W, _ROW.acc, i, ZERO_ACC)
+    _put(W, _ROW.truep, i, pack_robot(b.truep[r]))
+    _put(W, _ROW.nomp, i, pack_robot(b.nomp[r]))
+    _put(W, _ROW.kin, i, pack_kin_gains(b.kin[r]))
+    for j in range(N_GAINS):
+        WG[j * LANES + i] = b.g[r, j]
+    _put(W, _ROW.motor, i, pack_motor(b.motor[r]))
+    W[_ROW.tau_max * LANES + i] = b.tau_max[r]
+    W[_ROW.alive * LANES + i] = 1.0
+    W[_ROW.kstop * LANES + i] = n - 1
+    for p in range(b.pulses.shape[1]):
+        for c in range(4):
+            PL[(4 * p + c) * LANES + i] = b.pulses[r, p, c]
+
+
+@_J
+def _sample_rows(W, ref, noise, run, k):
+    """The reference (and noise) rows of sample ``k`` (a number, or per lane) of each lane's
+    run (``run``) into the buffer; ``ref`` (1 or R, n, 11), ``noise`` (1 or R, n or 0, 5)."""
+    per_ref = ref.shape[0] > 1
+    per_noise = noise.shape[0] > 1
+    for j in range(_N_REF):
+        if per_ref:
+            for i in range(LANES):
+                W[(_ROW.ref + j) * LANES + i] = ref[run[i], _lane(k, i), j]
+        else:
+            for i in range(LANES):
+                W[(_ROW.ref + j) * LANES + i] = ref[0, _lane(k, i), j]
+    if noise.shape[1] > 0:
+        for j in range(_N_NOISE):
+            for i in range(LANES):
+                W[(_ROW.noise + j) * LANES + i] = noise[run[i] if per_noise else 0, _lane(k, i), j]
+
+
+@_J
+def _control_lane(W, WG, i, tick, frame, kind, motor_on, switch):
+    """Measure, control and actuate lane i at its sample ``tick`` (``simulate._sample``):
+    writes its state, controller state and held inputs; returns the sample's ``Signals``."""
+    tp = gather_robot(W, _ROW.truep, i)
+    mt = gather_motor(W, _ROW.motor, i)
+    D = gather_dist(W, _ROW.dist, i)
+    ctrl = ControlParams(
+        gather_kin_gains(W, _ROW.kin, i),
+        _with_switch(_gains_of_lane(WG, i), float(switch)),
+        gather_robot(W, _ROW.nomp, i),
+        W[_ROW.tau_max * LANES + i],
+    )
+    X, cs, rec, hold = _sample(
+        tick,
+        gather_state(W, _ROW.x, i),
+        gather_cstate(W, _ROW.cs, i),
+        gather_ref_row(W, _ROW.ref, i),
+        gather_noise(W, _ROW.noise, i),
+        _dist_reduced(D.a0, D.a1, frame, tp),
+        ctrl,
+        PlantParams(tp, mt),
+        kind,
+        motor_on,
+    )
+    _put(W, _ROW.x, i, X)
+    _put(W, _ROW.cs, i, cs)
+    _put(W, _ROW.hold, i, hold)
+    return rec
+
+
+@_J
+def _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on):
+    """Add sample k (``rec``, its ``Signals``) to lane i's metric accumulators
+    (``simulate._accumulate``); a lane that is no longer alive keeps its metrics."""
+    acc = gather_acc(W, _ROW.acc, i)
+    vmax = W[_V_MAX * LANES + i]
+    tmax = W[_ROW.tau_max * LANES + i]
+    nxt = _accumulate(acc, rec, wt, hk, k, held, tmax, motor_on, vmax)
+    alive = W[_ROW.alive * LANES + i] != 0.0
+    for j in range(len(acc)):
+        W[(_ROW.acc + j) * LANES + i] = nxt[j] if alive else acc[j]
+
+
+@_J
+def _integrate_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, ideal):
+    """Integrate every lane from its sample (at ``tk``, period ``h``: numbers, or per lane)
+    over one period with its held inputs: ``n_sub`` RK4 substeps (``simulate._substep``), the
+    disturbance at the stage times.  Substep 0 starts from the disturbance slot 0 filled at
+    the sample time."""
+    for js in range(n_sub):
+        if js > 0:
+            _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 0, 0)
+        _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 1, 1)
+        _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 2, 2)
+        for i in range(LANES):
+            tp = gather_robot(W, _ROW.truep, i)
+            D = gather_dist(W, _ROW.dist, i)
+            hold = gather_hold(W, _ROW.hold, i)
+            fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, tp)
+            X = _substep(
+                gather_state(W, _ROW.x, i),
+                fb,
+                tb,
+                hold.v_r,
+                hold.v_l,
+                _lane(h, i) / n_sub,
+                PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+                _dist_reduced(D.a0, D.a1, frame, tp),
+                _dist_reduced(D.b0, D.b1, frame, tp),
+                _dist_reduced(D.c0, D.c1, frame, tp),
+                motor_on,
+                ideal,
+            )
+            _put(W, _ROW.x, i, X)
+
+
+@_J
+def _check_divergence(W, state_bound, k):
+    """Lanes whose state left ``state_bound`` (``simulate._diverged``) stop being alive (their
+    metrics freeze), with ``kstop`` = their sample ``k`` (a number, or per lane); returns the
+    number of lanes still alive."""
+    n_alive = 0
+    for i in range(LANES):
+        alive = W[_ROW.alive * LANES + i] != 0.0
+        if alive and _diverged(gather_state(W, _ROW.x, i), state_bound):
+            W[_ROW.alive * LANES + i] = 0.0
+            W[_ROW.kstop * LANES + i] = _lane(k, i)
+        else:
+            n_alive += alive
+    return n_alive
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -155,20 +328,7 @@ def _soa_setup(lo, hi, b):
     for i in range(LANES):
         r = lo + i if i < n_real else lo
         run[i] = r
-        _put(W, _ROW.x, i, pack_state(b.x0[r]))
-        _put(W, _ROW.cs, i, _init_cstate(pack_kin_gains(b.kin[r])))
-        _put(W, _ROW.truep, i, pack_robot(b.truep[r]))
-        _put(W, _ROW.nomp, i, pack_robot(b.nomp[r]))
-        _put(W, _ROW.kin, i, pack_kin_gains(b.kin[r]))
-        for j in range(N_GAINS):
-            WG[j * LANES + i] = b.g[r, j]
-        _put(W, _ROW.motor, i, pack_motor(b.motor[r]))
-        W[_ROW.tau_max * LANES + i] = b.tau_max[r]
-        W[_ROW.alive * LANES + i] = 1.0
-        W[_ROW.kstop * LANES + i] = n - 1
-        for p in range(n_pulses):
-            for c in range(4):
-                PL[(4 * p + c) * LANES + i] = b.pulses[r, p, c]
+        _load_lane(W, WG, PL, i, r, b, n)
     return W, WG, PL, run
 
 
@@ -199,96 +359,20 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
     n = t.shape[0]
     n_pulses = b.pulses.shape[1]
     W, WG, PL, run = _soa_setup(lo, hi, b)
-    per_ref = ref.shape[0] > 1
-    per_noise = noise.shape[0] > 1
-    has_noise = noise.shape[1] > 0
     for k in range(n):
         h = _period(t, k)
-        hs = h / n_sub
         tick = Tick(t[k], h, t[k] - t[0], k == 0, k + 1 == n)
         held = k + 1 < n
         wt, hk = _weights(t, k)
-        for j in range(_N_REF):  # this sample's reference (and noise) rows
-            if per_ref:
-                for i in range(LANES):
-                    W[(_ROW.ref + j) * LANES + i] = ref[run[i], k, j]
-            else:
-                v = ref[0, k, j]
-                for i in range(LANES):
-                    W[(_ROW.ref + j) * LANES + i] = v
-        if has_noise:
-            for j in range(_N_NOISE):
-                for i in range(LANES):
-                    W[(_ROW.noise + j) * LANES + i] = noise[run[i] if per_noise else 0, k, j]
-        _fill_dist(W, PL, n_pulses, t[k], 0)
-        for i in range(LANES):  # control
-            tp = gather_robot(W, _ROW.truep, i)
-            mt = gather_motor(W, _ROW.motor, i)
-            tmax = W[_ROW.tau_max * LANES + i]
-            D = gather_dist(W, _ROW.dist, i)
-            ctrl = ControlParams(
-                gather_kin_gains(W, _ROW.kin, i),
-                _with_switch(_gains_of_lane(WG, i), float(switch)),
-                gather_robot(W, _ROW.nomp, i),
-                tmax,
-            )
-            X, cs, rec, hold = _sample(
-                tick,
-                gather_state(W, _ROW.x, i),
-                gather_cstate(W, _ROW.cs, i),
-                gather_ref_row(W, _ROW.ref, i),
-                gather_noise(W, _ROW.noise, i),
-                _dist_reduced(D.a0, D.a1, frame, tp),
-                ctrl,
-                PlantParams(tp, mt),
-                kind,
-                motor_on,
-            )
-            acc = gather_acc(W, _ROW.acc, i)
-            nxt = _accumulate(acc, rec, wt, hk, k, held, tmax, motor_on, mt.v_max)
-            alive = W[_ROW.alive * LANES + i] != 0.0
-            for j in range(len(acc)):
-                W[(_ROW.acc + j) * LANES + i] = nxt[j] if alive else acc[j]
-            _put(W, _ROW.x, i, X)
-            _put(W, _ROW.cs, i, cs)
-            _put(W, _ROW.hold, i, hold)
+        _sample_rows(W, ref, noise, run, k)
+        _fill_dist(W, PL, n_pulses, t[k], h, 0, n_sub, 0, 0)
+        for i in range(LANES):  # control, then the metrics of the sample
+            rec = _control_lane(W, WG, i, tick, frame, kind, motor_on, switch)
+            _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on)
         if not held:
             break
-        for js in range(n_sub):  # integrate to t_{k+1}
-            ts = t[k] + js * hs
-            if js > 0:
-                _fill_dist(W, PL, n_pulses, ts, 0)
-            _fill_dist(W, PL, n_pulses, ts + 0.5 * hs, 1)
-            _fill_dist(W, PL, n_pulses, ts + hs, 2)
-            for i in range(LANES):
-                tp = gather_robot(W, _ROW.truep, i)
-                D = gather_dist(W, _ROW.dist, i)
-                hold = gather_hold(W, _ROW.hold, i)
-                fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, tp)
-                X = _substep(
-                    gather_state(W, _ROW.x, i),
-                    fb,
-                    tb,
-                    hold.v_r,
-                    hold.v_l,
-                    hs,
-                    PlantParams(tp, gather_motor(W, _ROW.motor, i)),
-                    _dist_reduced(D.a0, D.a1, frame, tp),
-                    _dist_reduced(D.b0, D.b1, frame, tp),
-                    _dist_reduced(D.c0, D.c1, frame, tp),
-                    motor_on,
-                    ideal,
-                )
-                _put(W, _ROW.x, i, X)
-        n_alive = 0
-        for i in range(LANES):  # divergence: freeze the lane's metrics
-            alive = W[_ROW.alive * LANES + i] != 0.0
-            if alive and _diverged(gather_state(W, _ROW.x, i), state_bound):
-                W[_ROW.alive * LANES + i] = 0.0
-                W[_ROW.kstop * LANES + i] = k
-            else:
-                n_alive += alive
-        if n_alive == 0:
+        _integrate_lanes(W, PL, n_pulses, t[k], h, n_sub, frame, motor_on, ideal)
+        if _check_divergence(W, state_bound, k) == 0:
             break
     _soa_finish(lo, hi, W, t, out)
 
