@@ -100,7 +100,9 @@ _J = njit(cache=True, error_model="numpy", forceinline=True)
 def _prefer_wide_vectors(typingctx):
     """Let LLVM use the widest vectors the CPU has in the calling function (AVX-512: 8 robots
     per instruction).  LLVM's default on Intel server cores is 256 bits, a tuning choice for
-    code that mixes vector and scalar work; the lane loops are nothing but vector work."""
+    code that mixes vector and scalar work; the lane loops are nothing but vector work.  Every
+    compiled function with a lane loop calls it: numba optimises (vectorises) each function in
+    a module of its own before a caller inlines it."""
     sig = types.void()
 
     def codegen(context, builder, signature, args):
@@ -136,7 +138,7 @@ def _lane(v, i):
     return v if np.ndim(v) == 0 else v[i]
 
 
-@overload(_lane)
+@overload(_lane, inline="always")
 def _lane_compiled(v, i):
     if isinstance(v, types.Array):
         return lambda v, i: v[i]
@@ -160,6 +162,7 @@ def _stage_time(tk, h, i, js, n_sub, stage):
 def _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, stage, slot):
     """Pulses of every lane at the time of stage ``stage`` of substep js (:func:`_stage_time`;
     substep 0's stage 0 is the sample time) into the disturbance slot (0, 1, 2)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     r0 = (_ROW.dist + 2 * slot) * LANES
     for i in range(LANES):
         W[r0 + i] = 0.0
@@ -204,6 +207,7 @@ def _load_lane(W, WG, PL, i, r, b, n):
 def _sample_rows(W, ref, noise, run, k):
     """The reference (and noise) rows of sample ``k`` (a number, or per lane) of each lane's
     run (``run``) into the buffer; ``ref`` (1 or R, n, 11), ``noise`` (1 or R, n or 0, 5)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     per_ref = ref.shape[0] > 1
     per_noise = noise.shape[0] > 1
     for j in range(_N_REF):
@@ -269,6 +273,7 @@ def _integrate_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, ideal):
     over one period with its held inputs: ``n_sub`` RK4 substeps (``simulate._substep``), the
     disturbance at the stage times.  Substep 0 starts from the disturbance slot 0 filled at
     the sample time."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     for js in range(n_sub):
         if js > 0:
             _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 0, 0)
@@ -301,6 +306,7 @@ def _check_divergence(W, state_bound, k):
     """Lanes whose state left ``state_bound`` (``simulate._diverged``) stop being alive (their
     metrics freeze), with ``kstop`` = their sample ``k`` (a number, or per lane); returns the
     number of lanes still alive."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     n_alive = 0
     for i in range(LANES):
         alive = W[_ROW.alive * LANES + i] != 0.0
