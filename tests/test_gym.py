@@ -123,12 +123,13 @@ def test_reset_draws_the_sweep_values_and_same_seed_same_episode():
     assert not np.array_equal(a[0], c[0])
 
 
-def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset():
-    sc, N, steps = _paper(0.05), 4, 120  # episodes of 50 steps: two autoresets
-    venv = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="torque")
-    obs, info = venv.reset(seed=100)
-    rng = np.random.default_rng(0)
-    acts = rng.uniform(-20, 20, (steps, N, 2))
+def _vector_equals_single_envs(sc, action, acts, seed):
+    """Step a vector env of ``acts.shape[1]`` robots with ``acts`` and each robot's single env
+    (seed ``seed + i``) alike: the same observations, rewards, ends and metrics (through
+    next-step autoresets).  Returns the (step, robots) of the episodes' ends."""
+    steps, N = acts.shape[:2]
+    venv = PathTrackingVectorEnv(num_envs=N, scenario=sc, action=action)
+    obs, info = venv.reset(seed=seed)
     V = {"obs": [obs], "r": [], "te": [], "tr": []}
     metrics = []
     for k in range(steps):
@@ -137,11 +138,10 @@ def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset
             V[key].append(v)
         if "metrics" in info:
             metrics.append((k, info["metrics"], info["_metrics"]))
-    assert [k for k, _, _ in metrics] == [49, 100]
     for i in range(N):
-        env = PathTrackingEnv(scenario=sc, action="torque")
-        o, _ = env.reset(seed=100 + i)
-        obs_i, r_i, ended = [o], [], []
+        env = PathTrackingEnv(scenario=sc, action=action)
+        o, _ = env.reset(seed=seed + i)
+        obs_i, r_i, te_i, tr_i, ended = [o], [], [], [], []
         restart = False
         for k in range(steps):
             if restart:  # next-step autoreset: reward 0, not done
@@ -154,13 +154,39 @@ def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset
             restart = te or tr
             obs_i.append(o)
             r_i.append(r)
+            te_i.append(te)
+            tr_i.append(tr)
         np.testing.assert_array_equal(np.array(obs_i), np.array(V["obs"])[:, i])
         np.testing.assert_array_equal(np.array(r_i), np.array(V["r"])[:, i])
-        for (_, m, mask), single in zip(metrics, ended, strict=True):
-            assert mask[i]
-            assert m[i]["status"] == single["status"]
+        np.testing.assert_array_equal(np.array(te_i), np.array(V["te"])[:, i])
+        np.testing.assert_array_equal(np.array(tr_i), np.array(V["tr"])[:, i])
+        mine = [(m[i], k) for k, m, mask in metrics if mask[i]]
+        assert len(mine) == len(ended)
+        for (m, _), single in zip(mine, ended, strict=True):
+            assert m["status"] == single["status"]
             for key in st.METRIC_KEYS:
-                assert m[i][key] == pytest.approx(single[key], rel=1e-12, abs=1e-14)
+                if single[key] is None:  # not defined for a diverged run
+                    assert m[key] is None, (key, m[key])
+                else:
+                    assert m[key] == pytest.approx(single[key], rel=1e-12, abs=1e-14)
+    return [(k, np.flatnonzero(mask)) for k, _, mask in metrics]
+
+
+def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset():
+    sc, N, steps = _paper(0.05), 4, 120  # episodes of 50 steps: two autoresets
+    acts = np.random.default_rng(0).uniform(-20, 20, (steps, N, 2))
+    ends = _vector_equals_single_envs(sc, "torque", acts, seed=100)
+    assert [k for k, _ in ends] == [49, 100]
+
+
+def test_vector_robots_each_at_their_own_sample_equal_the_single_env():
+    """Robots that diverge at different steps restart apart: the lanes of one block are at
+    different samples (and one block is padded), each still its single env bit for bit."""
+    sc = _paper(0.5, control={"period": 0.01})  # too slow a sample: diverges, when varies
+    N, steps = 20, 150
+    acts = np.random.default_rng(0).uniform(-1, 1, (steps, N, 2)) * np.linspace(0, 20, N)[:, None]
+    ends = _vector_equals_single_envs(sc, "residual", acts, seed=3)
+    assert len({tuple(robots) for _, robots in ends}) > 5  # not in step
 
 
 def test_vector_env_on_threads_equals_one_thread():

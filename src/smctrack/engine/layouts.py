@@ -15,7 +15,8 @@ Layouts of the closed loop (units in :data:`LAYOUTS`' field docs):
 * :data:`STATE` (the plant state), :data:`CSTATE` (the controller state), :data:`STEP` (the
   signals of one controller step), :data:`SIGNALS` (a row of ``Result.data``), :data:`ACC` (the
   batch kernels' metric accumulators), :data:`BATCH_ROW` (a row of a batch's metric output);
-* :data:`WORK`: the rows of the structure-of-arrays work buffer, blocks of the layouts above.
+* :data:`WORK`: the rows of the structure-of-arrays work buffer, blocks of the layouts above;
+  :data:`ENV_WORK` the vector env's (WORK's rows and a few more).
 
 The law gains are the laws' own vector (:mod:`smctrack.control.smc`), of ``N_GAINS``: the
 kernels read it as a plain tuple with ``strided_tuple(g, start, stride, N_GAINS)``, ``N_GAINS``
@@ -60,6 +61,7 @@ __all__ = [
     "HOLD",
     "DIST",
     "WORK",
+    "ENV_WORK",
     "LANES",
     "Measured",
     "ControlParams",
@@ -427,6 +429,7 @@ gather_cstate = CSTATE.gather
 gather_acc = ACC.gather
 gather_dist = DIST.gather
 gather_hold = HOLD.gather
+gather_signals = SIGNALS.gather
 ZERO_NOISE = NOISE.zero
 ZERO_ACC = ACC.zero
 ZERO_MOTOR = MOTOR.zero
@@ -473,6 +476,20 @@ WORK = Blocks(
         ("tau_max", 1),
         ("alive", 1),
         ("kstop", 1),
+    )
+)
+
+
+#: the vector env's work buffer (:mod:`smctrack.envs._kernel`): :data:`WORK`'s rows (same
+#: offsets), then the pending sample's ``Signals``, the torques applied over the last step and
+#: per-lane sample times of the step
+ENV_WORK = Blocks(
+    (
+        *WORK.blocks,
+        ("pend", SIGNALS.size),
+        ("applied", 2),
+        ("tk", 1),
+        ("h", 1),
     )
 )
 

@@ -1,20 +1,30 @@
-"""One control period of N robots, compiled (the step of the Gymnasium envs).
+"""One control period of N robots, compiled and lane-parallel (the step of the Gymnasium envs).
 
 ``smctrack.soa`` runs whole simulations; an environment needs the loop cut open at the control
-samples, with the action mixed into the torques between the controller and the plant.  The state
-of each robot between calls lives in named arrays (:class:`RobotBatch`), one row a robot.
+samples, with the action mixed into the torques between the controller and the plant.  The
+robots are kept in blocks of :data:`~smctrack.engine.layouts.LANES`, each in a work buffer of
+the structure-of-arrays kernel's layout (:data:`~smctrack.engine.layouts.ENV_WORK`: the rows of
+``WORK`` and the pending sample), between calls; a step runs the per-sample pieces of
+:mod:`smctrack.engine.soa` over the lanes of each block, so that LLVM vectorises it as it does
+the batch kernel.  Each robot is at its own sample (episodes end and restart apart), so the
+pieces get the lanes' times one per lane.
 
 A step of robot i (pending sample k, measured and controlled at the end of the previous call):
 
 1. the action is mixed into the pending sample's torques (``torque``: the action is the wheel
-   torque; ``residual``: it is added to the law's command), then limited by the torque limit;
-2. sample k is added to the metric accumulators and the plant is integrated to t_{k+1};
-3. on divergence (``simulate``'s rule) the episode terminates; else sample k+1 is measured and
-   controlled (the next pending sample), and at the grid's last sample the episode ends
-   (truncation) with that sample accumulated as ``simulate`` does.
+   torque; ``residual``: it is added to the law's command), then limited by the torque limit
+   (:func:`_mix_lane`, between the batch kernel's control and accumulation);
+2. sample k is added to the metric accumulators and the plant is integrated to t_{k+1}
+   (``_accumulate_lane``, ``_integrate_lanes``);
+3. on divergence (``simulate``'s rule, ``_check_divergence``) the episode terminates; else
+   sample k+1 is measured and controlled (``_sample_rows``, ``_fill_dist``, ``_control_lane``:
+   the next pending sample), and at the grid's last sample the episode ends (truncation) with
+   that sample accumulated as ``simulate`` does.
 
-Every call into the private pieces of :mod:`smctrack.simulate` and :mod:`smctrack.controller`
-is in :func:`_robot_period`: the physics, the laws and the metric definitions are written once.
+A robot that starts an episode is loaded into its lane (``_load_lane``: autoreset writes one
+lane) and controlled at sample 0.  Every lane of a block runs every piece (a starting lane's
+step 1-2 is overwritten by its load); a block's padding lanes repeat its first robot.  The
+physics, the laws and the metric definitions are written once, in :mod:`smctrack.simulate`.
 """
 
 from __future__ import annotations
@@ -23,49 +33,43 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numba import njit
 
-from ..control.controller import _init_cstate
-from ..control.smc import KINEMATIC, N_GAINS
+from ..control.smc import CONTROLLERS, G_SWITCH
 from ..engine.layouts import (
-    ACC,
-    CSTATE,
-    HOLD,
+    ENV_WORK,
+    LANES,
+    MOTOR,
     REF_ROW,
     STATE,
-    ZERO_ACC,
-    ZERO_NOISE,
-    ControlParams,
-    PlantParams,
+    WORK,
+    BatchArrays,
+    Hold,
     Signals,
-    pack_acc,
-    pack_cstate,
-    pack_hold,
-    pack_kin_gains,
-    pack_motor,
-    pack_noise,
-    pack_ref_row,
-    pack_robot,
-    pack_signals,
-    pack_state,
+    gather_acc,
+    gather_hold,
+    gather_motor,
+    gather_noise,
+    gather_robot,
+    gather_signals,
+    gather_state,
 )
-from ..engine.tuples import strided_tuple
+from ..engine.soa import (
+    _accumulate_lane,
+    _check_divergence,
+    _control_lane,
+    _fill_dist,
+    _integrate_lanes,
+    _load_lane,
+    _prefer_wide_vectors,
+    _put,
+    _sample_rows,
+    _specialised,
+)
 from ..model.robot import _wheel_speeds
-from ..simulate import (
-    BATCH_COLUMNS,
-    N_SIGNALS,
-    _accumulate,
-    _disturbance_reduced,
-    _diverged,
-    _finish,
-    _motor_voltage,
-    _period,
-    _rk4_hold,
-    _sample,
-    _tick,
-    _weights,
-)
+from ..simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _period, _tick, _weights
 
 #: observation vector (:data:`OBS_NAMES`), see docs/gym.md
 OBS_NAMES = ("e1", "e2", "e3", "e_u", "e_w", "u", "w", "u_r", "w_r", "phase")
@@ -76,16 +80,12 @@ ACTION_MODES = ("torque", "residual")
 RUNNING, DIVERGED, FINISHED = 0, 1, 2
 
 _J = njit(cache=True, error_model="numpy", forceinline=True)
+#: first row of each block of the env's work buffer (WORK's rows first, at the same offsets)
+_ROW = ENV_WORK.offsets()
+N_ROWS = ENV_WORK.rows
+assert all(getattr(_ROW, name) == row for name, row in WORK.offset.items())
 #: reference columns of the observation
 _REF_U, _REF_W = REF_ROW["u"], REF_ROW["w"]
-
-
-@_J
-def _nz_row(noise, q, k):
-    """The ``Noise`` of robot row ``q`` at sample k (zero without noise)."""
-    if noise.shape[1] > 0:
-        return pack_noise(noise[q, k])
-    return ZERO_NOISE
 
 
 @_J
@@ -99,172 +99,200 @@ def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
 
 
 @_J
-def _robot_period(
-    start, k, a_r, a_l, residual, t, ref, r, noise, q, x0, ctrl, plant, kind, pulses,
-    frame, n_sub, state_bound, X, cs, acc, pend, hold, res, i,
+def _mix_lane(W, i, a_r, a_l, residual, motor_on):
+    """Step 1 of lane i: the action (a_r, a_l) [N m] into its pending sample's torques, limited
+    by the torque limit; with a motor the new command drives the current loop (the wheels feel
+    the currents).  Writes the sample as applied over the pending row, the held inputs and the
+    applied torques; returns the applied ``Signals``."""
+    pend = gather_signals(W, _ROW.pend, i)
+    tau_max = W[_ROW.tau_max * LANES + i]
+    cmd_r = a_r + (pend.tau_r_cmd if residual else 0.0)
+    cmd_l = a_l + (pend.tau_l_cmd if residual else 0.0)
+    tr = min(tau_max, max(-tau_max, cmd_r))
+    tl = min(tau_max, max(-tau_max, cmd_l))
+    hold = gather_hold(W, _ROW.hold, i)
+    vr, vl = hold.v_r, hold.v_l
+    if motor_on:
+        X = gather_state(W, _ROW.x, i)
+        nz = gather_noise(W, _ROW.noise, i)
+        mt = gather_motor(W, _ROW.motor, i)
+        om_r, om_l = _wheel_speeds(X.u + nz.u, X.w + nz.w, gather_robot(W, _ROW.truep, i))
+        vr = _motor_voltage(tr, X.i_r, om_r, mt)
+        vl = _motor_voltage(tl, X.i_l, om_l, mt)
+        tr, tl = pend.tau_r, pend.tau_l
+    rec = _with_torques(pend, tr, tl, cmd_r, cmd_l, vr, vl)
+    _put(W, _ROW.pend, i, rec)
+    _put(W, _ROW.hold, i, Hold(tr, tl, vr, vl))
+    W[_ROW.applied * LANES + i] = tr
+    W[(_ROW.applied + 1) * LANES + i] = tl
+    return rec
+
+
+@_J
+def _set_times(W, t, K):
+    """The lanes' sample times and periods (rows ``tk``, ``h``) at samples ``K`` (per lane)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    for i in range(LANES):
+        W[_ROW.tk * LANES + i] = t[K[i]]
+        W[_ROW.h * LANES + i] = _period(t, K[i])
+
+
+@_J
+def _block(
+    blk, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch, residual,
+    n_sub, state_bound, weights, k_of, status, obs, reward, res, record,
 ):  # fmt: skip
-    """One robot: ``start`` an episode (sample 0) or step from pending sample ``k`` with action
-    (a_r, a_l) [N m].  ``pend`` (the pending sample's ``Signals``), ``hold`` (its law torques
-    and voltages, a ``Hold``), X (``State``), cs (``CState``) and acc (``Acc``) are the robot's
-    state; ``ctrl`` and ``plant`` its :class:`~smctrack.engine.layouts.ControlParams` and
-    :class:`~smctrack.engine.layouts.PlantParams`, the reference is row ``r`` of ``ref``, the
-    noise row ``q`` of ``noise``.  An episode that ends writes its metric row (BATCH_COLUMNS)
-    into ``res[i]``.
-
-    Returns (X, cs, acc, pend, hold, k_next, status, rec) with ``rec`` sample k as applied.
-    The only function of this module that calls the kernel pieces of ``smctrack.simulate``.
-    """
-    n = t.shape[0]
-    mt, tau_max = plant.motor, ctrl.tau_max
-    motor_on = mt.on != 0.0
-    status = RUNNING
-    rec = pend
-    if start:
-        X = x0
-        cs = _init_cstate(ctrl.kin)
-        acc = ZERO_ACC
-        kn = 0
-    else:
-        # 1. the action into sample k's torques
-        cmd_r = a_r + (pend.tau_r_cmd if residual else 0.0)
-        cmd_l = a_l + (pend.tau_l_cmd if residual else 0.0)
-        tr = min(tau_max, max(-tau_max, cmd_r))
-        tl = min(tau_max, max(-tau_max, cmd_l))
-        vr, vl = hold.v_r, hold.v_l
-        if motor_on:  # the current loop drives the new command; the wheels feel the currents
-            nz = _nz_row(noise, q, k)
-            om_r, om_l = _wheel_speeds(X.u + nz.u, X.w + nz.w, plant.robot)
-            vr = _motor_voltage(tr, X.i_r, om_r, mt)
-            vl = _motor_voltage(tl, X.i_l, om_l, mt)
-            tr, tl = pend.tau_r, pend.tau_l
-        rec = _with_torques(pend, tr, tl, cmd_r, cmd_l, vr, vl)
-        # 2. metrics of sample k, then the plant over [t_k, t_k+1]
-        wt, hk = _weights(t, k)
-        acc = _accumulate(acc, rec, wt, hk, k, True, tau_max, motor_on, mt.v_max)
-        X = _rk4_hold(
-            X, tr, tl, vr, vl, t[k], _period(t, k), n_sub, plant, pulses, frame, kind == KINEMATIC
-        )
-        kn = k + 1
-        if _diverged(X, state_bound):
-            _finish(acc, t[n - 1] - t[0], True, t[k], k + 1, res[i])
-            return X, cs, acc, pend, hold, k, DIVERGED, rec
-    # 3. measure and control at sample kn (pending until the next action)
-    dist = _disturbance_reduced(t[kn], pulses, frame, plant.robot)
-    X, cs, pend, hold = _sample(
-        _tick(t, kn), X, cs, pack_ref_row(ref[r, kn]), _nz_row(noise, q, kn), dist, ctrl,
-        plant, kind, motor_on,
-    )  # fmt: skip
-    if kn + 1 == n:  # the grid's last sample: no torque is held after it
-        if not residual:
-            pend = _with_torques(pend, 0.0, 0.0, 0.0, 0.0, pend.v_r, pend.v_l)
-        wt, hk = _weights(t, kn)
-        acc = _accumulate(acc, pend, wt, hk, kn, False, tau_max, motor_on, mt.v_max)
-        _finish(acc, t[n - 1] - t[0], False, t[n - 1], n, res[i])
-        status = FINISHED
-    return X, cs, acc, pend, hold, kn, status, rec
-
-
-@njit(cache=True, error_model="numpy", nogil=True)
-def _step_robots(
-    lo, hi, action, start, residual, weights, t, ref, ref_of, noise, x0, truep, nomp, kin, kind,
-    g, pulses, frame, n_sub, tau_max, state_bound, motor,
-    X, cs, acc, pend, hold, k_of, status, obs, reward, res, record,
-):  # fmt: skip
-    """Start (``start[i]``) or step robots lo..hi-1 by one control period (arrays of
-    :class:`RobotBatch`); writes ``obs``, ``reward``, ``status``, the finished robots' metric
-    rows into ``res`` and, when ``record`` has rows, robot 0's applied rows into it."""
+    """Start (``start[r]``) or step the robots of block ``blk`` by one control period."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    t = b.t
     n = t.shape[0]
     dur = t[n - 1] - t[0]
+    n_pulses = b.pulses.shape[1]
+    W, WG, PL, run = Wb[blk], WGb[blk], PLb[blk], runs[blk]
+    K, Kn = Ks[blk, 0], Ks[blk, 1]
+    tk = W[_ROW.tk * LANES : (_ROW.tk + 1) * LANES]
+    h = W[_ROW.h * LANES : (_ROW.h + 1) * LANES]
+    n_start = 0
+    for i in range(LANES):
+        K[i] = k_of[run[i]]
+        n_start += start[run[i]]
+    if n_start < LANES:  # 1.-2. (the lanes that start are loaded over it below)
+        _set_times(W, t, K)
+        for i in range(LANES):
+            r = run[i]
+            rec = _mix_lane(W, i, action[r, 0], action[r, 1], residual, motor_on)
+            wt, hk = _weights(t, K[i])
+            _accumulate_lane(W, i, rec, wt, hk, K[i], True, motor_on)
+        if record.shape[0] > 0 and run[0] == 0 and not start[0]:
+            for j in range(N_SIGNALS):
+                record[K[0], j] = W[(_ROW.pend + j) * LANES]
+        _integrate_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, False)
+        _check_divergence(W, state_bound, K)
+    for i in range(LANES):  # 3. the lanes' next sample: 0 for a new episode
+        r = run[i]
+        if start[r]:
+            _load_lane(W, WG, PL, i, r, b, n)
+            Kn[i] = 0
+        elif W[_ROW.alive * LANES + i] == 0.0:
+            Kn[i] = K[i]  # diverged: measured again (never read) but not advanced
+        else:
+            Kn[i] = K[i] + 1
+    _set_times(W, t, Kn)
+    _sample_rows(W, b.ref, b.noise, run, Kn)
+    _fill_dist(W, PL, n_pulses, tk, h, 0, n_sub, 0, 0)
+    for i in range(LANES):
+        rec = _control_lane(W, WG, i, _tick(t, Kn[i]), frame, kind, motor_on, switch)
+        _put(W, _ROW.pend, i, rec)
     w_pos, w_vel, w_tau, penalty = weights[0], weights[1], weights[2], weights[3]
-    per_noise = noise.shape[0] > 1
-    for i in range(lo, hi):
-        k = k_of[i]
-        q = i if per_noise else 0
-        r = ref_of[i]
-        gains: tuple = strided_tuple(g[i], 0, 1, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
-        ctrl = ControlParams(pack_kin_gains(kin[i]), gains, pack_robot(nomp[i]), tau_max[i])
-        plant = PlantParams(pack_robot(truep[i]), pack_motor(motor[i]))
-        Xi, csi, acci, p, hd, kn, st, rec = _robot_period(
-            start[i], k, action[i, 0], action[i, 1], residual, t, ref, r, noise, q,
-            pack_state(x0[i]), ctrl, plant, kind, pulses[i], frame, n_sub, state_bound,
-            pack_state(X[i]), pack_cstate(cs[i]), pack_acc(acc[i]), pack_signals(pend[i]),
-            pack_hold(hold[i]), res, i,
-        )  # fmt: skip
-        for j in range(len(Xi)):
-            X[i, j] = Xi[j]
-        for j in range(len(csi)):
-            cs[i, j] = csi[j]
-        for j in range(len(acci)):
-            acc[i, j] = acci[j]
-        for j in range(N_SIGNALS):
-            pend[i, j] = p[j]
-        for j in range(len(hd)):
-            hold[i, j] = hd[j]
-        k_of[i] = kn
-        status[i] = st
-        if i == 0 and record.shape[0] > 0:
-            if not start[i]:
-                for j in range(N_SIGNALS):
-                    record[k, j] = rec[j]
-            if st == FINISHED:
+    lo = blk * LANES
+    for i in range(min(LANES, k_of.shape[0] - lo)):  # the block's robots (not its padding)
+        r = lo + i
+        k, kn = K[i], Kn[i]
+        if not start[r] and W[_ROW.alive * LANES + i] == 0.0:
+            _finish(gather_acc(W, _ROW.acc, i), dur, True, t[k], k + 1, res[r])
+            status[r] = DIVERGED
+            k_of[r] = k
+            reward[r] = -penalty
+            continue  # the observation stays the last finite one
+        status[r] = RUNNING
+        k_of[r] = kn
+        p = gather_signals(W, _ROW.pend, i)
+        if kn + 1 == n:  # the grid's last sample: no torque is held after it
+            if not residual:
+                p = _with_torques(p, 0.0, 0.0, 0.0, 0.0, p.v_r, p.v_l)
+                _put(W, _ROW.pend, i, p)
+            wt, hk = _weights(t, kn)
+            _accumulate_lane(W, i, p, wt, hk, kn, False, motor_on)
+            _finish(gather_acc(W, _ROW.acc, i), dur, False, t[n - 1], n, res[r])
+            status[r] = FINISHED
+            if r == 0 and record.shape[0] > 0:
                 for j in range(N_SIGNALS):
                     record[kn, j] = p[j]
-        if st == DIVERGED:
-            reward[i] = -penalty
-            continue
-        nz = _nz_row(noise, q, kn)
+        nz = gather_noise(W, _ROW.noise, i)
         mu, mw = p.u + nz.u, p.w + nz.w
         eu, ew = p.u_d - mu, p.w_d - mw
-        obs[i, 0] = p.e1
-        obs[i, 1] = p.e2
-        obs[i, 2] = p.e3
-        obs[i, 3] = eu
-        obs[i, 4] = ew
-        obs[i, 5] = mu
-        obs[i, 6] = mw
-        obs[i, 7] = ref[r, kn, _REF_U]
-        obs[i, 8] = ref[r, kn, _REF_W]
-        obs[i, 9] = (t[kn] - t[0]) / dur
-        if start[i]:
-            reward[i] = 0.0
+        obs[r, 0] = p.e1
+        obs[r, 1] = p.e2
+        obs[r, 2] = p.e3
+        obs[r, 3] = eu
+        obs[r, 4] = ew
+        obs[r, 5] = mu
+        obs[r, 6] = mw
+        obs[r, 7] = W[(_ROW.ref + _REF_U) * LANES + i]
+        obs[r, 8] = W[(_ROW.ref + _REF_W) * LANES + i]
+        obs[r, 9] = (t[kn] - t[0]) / dur
+        if start[r]:
+            reward[r] = 0.0
         else:
-            h = t[k + 1] - t[k]
-            reward[i] = -h * (
+            tr = W[_ROW.applied * LANES + i]
+            tl = W[(_ROW.applied + 1) * LANES + i]
+            reward[r] = -(t[k + 1] - t[k]) * (
                 w_pos * (p.e1 * p.e1 + p.e2 * p.e2)
                 + w_vel * (eu * eu + ew * ew)
-                + w_tau * (rec.tau_r * rec.tau_r + rec.tau_l * rec.tau_l)
+                + w_tau * (tr * tr + tl * tl)
             )
 
 
-#: robots per task of a step spread over threads; a batch of at most this many runs on the
-#: calling thread
-BLOCK = 64
+@njit(cache=True, error_model="numpy", nogil=True)
+def _step_blocks(
+    b0, b1, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch, residual,
+    n_sub, state_bound, weights, k_of, status, obs, reward, res, record,
+):  # fmt: skip
+    """Start or step the robots of blocks b0..b1-1 (arrays of :class:`RobotBatch`); writes
+    ``obs``, ``reward``, ``status``, ``k_of``, the finished robots' metric rows into ``res`` and,
+    when ``record`` has rows, robot 0's applied rows into it.  ``kind``, ``frame``,
+    ``motor_on``, ``switch`` and ``residual`` are compile-time constants, as in the batch
+    kernel."""
+    numba.literally(kind)
+    numba.literally(frame)
+    numba.literally(motor_on)
+    numba.literally(switch)
+    numba.literally(residual)
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    for blk in range(b0, b1):
+        _block(
+            blk, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch,
+            residual, n_sub, state_bound, weights, k_of, status, obs, reward, res, record,
+        )  # fmt: skip
+
+
+#: the compile-time constants of :func:`_step_blocks`, by argument position
+_LITERALS = {"kind": 10, "frame": 11, "motor_on": 12, "switch": 13, "residual": 14}
+#: blocks of LANES robots per task of a step spread over threads; a batch of at most this many
+#: blocks runs on the calling thread
+BLOCKS = 4
 
 
 @dataclass
 class RobotBatch:
-    """The arrays of N robots the step kernel reads and writes (one row a robot).
+    """N robots of the step kernel: their parameters, in rows, and their state, in blocks.
 
     ``params``: the per-robot parameters of :func:`smctrack.batch.batch_arrays` (``x0``,
     ``truep``, ``nomp``, ``kin``, ``g``, ``pulses``, ``tau_max``, ``motor``; ``noise`` (N, n, 5)
-    or (1, 0, 5)), ``ref`` (M, n, 11) with ``ref_of`` (N,) the row of each robot, ``shared``
-    (``t``, ``kind``, ``frame``, ``n_sub``, ``state_bound``).  The rest is the robots' state.
+    or (1, 0, 5)), ``ref`` (1 or N, n, 11: one shared, or one per robot), ``shared`` (``t``,
+    ``kind``, ``frame``, ``n_sub``, ``state_bound``).  A robot's parameters are read into its
+    lane when it starts an episode.  The state: one work buffer of ``ENV_WORK`` per block of
+    LANES robots (``W``; the law gains ``WG`` and pulses ``PL`` in buffers of their own), each
+    robot's sample ``k`` and ``status``, the step's ``obs``, ``reward`` and the metric rows
+    ``res`` of the episodes that ended.
     """
 
     shared: dict
     params: dict
     ref: np.ndarray
-    ref_of: np.ndarray
     residual: bool
     weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty
     record: np.ndarray  # (n, N_SIGNALS) rows of robot 0, or (0, N_SIGNALS)
     threads: int = field(default_factory=lambda: len(os.sched_getaffinity(0)))
     _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
-    X: np.ndarray = field(init=False)
-    cs: np.ndarray = field(init=False)
-    acc: np.ndarray = field(init=False)
-    pend: np.ndarray = field(init=False)
-    hold: np.ndarray = field(init=False)
+    _kernel: object = field(default=None, init=False, repr=False)
+    _lit: tuple = field(default=(), init=False, repr=False)
+    arrays: BatchArrays = field(init=False)
+    W: np.ndarray = field(init=False)
+    WG: np.ndarray = field(init=False)
+    PL: np.ndarray = field(init=False)
+    runs: np.ndarray = field(init=False)
+    lane_k: np.ndarray = field(init=False)
     k: np.ndarray = field(init=False)
     status: np.ndarray = field(init=False)
     obs: np.ndarray = field(init=False)
@@ -272,41 +300,103 @@ class RobotBatch:
     res: np.ndarray = field(init=False)
 
     def __post_init__(self):
-        N = self.params["x0"].shape[0]
-        self.X = np.zeros((N, STATE.size))
-        self.cs = np.zeros((N, CSTATE.size))
-        self.acc = np.zeros((N, ACC.size))
-        self.pend = np.zeros((N, N_SIGNALS))
-        self.hold = np.zeros((N, HOLD.size))
+        p = self.params
+        N = p["x0"].shape[0]
+        nb = -(-N // LANES)
+        self.W = np.zeros((nb, N_ROWS * LANES))
+        self.WG = np.zeros((nb, p["g"].shape[1] * LANES))
+        self.PL = np.zeros((nb, max(1, p["pulses"].shape[1]) * 4 * LANES))
+        lanes = np.arange(nb * LANES).reshape(nb, LANES)
+        self.runs = np.where(lanes < N, lanes, (lanes // LANES * LANES)[:, :1])
+        self.lane_k = np.zeros((nb, 2, LANES), dtype=np.int64)
         self.k = np.zeros(N, dtype=np.int64)
         self.status = np.zeros(N, dtype=np.int64)
         self.obs = np.zeros((N, N_OBS), dtype=np.float32)
         self.reward = np.zeros(N)
         self.res = np.full((N, len(BATCH_COLUMNS)), np.nan)
+        self.arrays = BatchArrays.of({**p, "t": self.shared["t"], "ref": self.ref})
+
+    def state(self, i: int) -> np.ndarray:
+        """Robot i's plant state (``STATE``)."""
+        return self._lane_rows(i, _ROW.x, STATE.size)
+
+    def pending(self, i: int) -> np.ndarray:
+        """Robot i's pending sample (``SIGNALS``): measured and controlled, before the action."""
+        return self._lane_rows(i, _ROW.pend, N_SIGNALS)
+
+    def _lane_rows(self, i: int, row: int, size: int) -> np.ndarray:
+        blk, lane = divmod(i, LANES)
+        return self.W[blk, row * LANES + lane : (row + size) * LANES : LANES].copy()
+
+    def reloaded(self) -> None:
+        """Robots' parameters changed (a new episode): look the compile-time constants up
+        again at the next step."""
+        self._kernel = None
+
+    def constants(self) -> dict[str, object]:
+        """The compile-time constants of the robots' step (``ValueError`` if the robots'
+        switching codes differ: they would need different kernels)."""
+        s, p = self.shared, self.params
+        kind = int(s["kind"])
+        spec = CONTROLLERS.of_code(kind)
+        at = G_SWITCH if spec.builtin else spec.switch_index
+        switch = 0 if at is None else int(p["g"][0, at])
+        if at is not None and np.any(p["g"][:, at] != switch):
+            raise ValueError("switching: must be the same for every robot of a vector env")
+        return {
+            "kind": kind,
+            "frame": int(s["frame"]),
+            "motor_on": bool(np.any(p["motor"][:, MOTOR["on"]] != 0.0)),
+            "switch": switch,
+            "residual": bool(self.residual),
+        }
+
+    def _compiled(self):
+        """The compiled step for the robots' constants (compiled, or loaded from the cache, on
+        first use; a law registered at run time gets the kernel relinked to it)."""
+        if self._kernel is None:
+            c = self.constants()
+            spec = CONTROLLERS.of_code(int(c["kind"]))
+            base = (
+                _step_blocks
+                if spec.builtin
+                else CONTROLLERS.kernel(spec.name, _step_blocks, self.params["g"].shape[1])
+            )
+            self._lit = tuple(c[name] for name in _LITERALS)
+            positions = {_LITERALS[name]: c[name] for name in _LITERALS}
+            kernel = _specialised(positions, base)
+            if kernel is None:
+                self._call(base, 0, 0, np.zeros((0, 2)), np.zeros(0, dtype=bool))
+                kernel = _specialised(positions, base)
+            self._kernel = kernel
+        return self._kernel
+
+    def _call(self, kernel, b0, b1, action, start):
+        s = self.shared
+        kernel(
+            b0, b1, action, start, self.arrays, self.W, self.WG, self.PL, self.runs,
+            self.lane_k, *self._lit, int(s["n_sub"]), float(s["state_bound"]), self.weights,
+            self.k, self.status, self.obs, self.reward, self.res, self.record,
+        )  # fmt: skip
 
     def step(self, action: np.ndarray, start: np.ndarray) -> None:
         """Start the robots where ``start`` (bool (N,)) is set, step the others with
-        ``action`` (N, 2) [N m]: one compiled call."""
-        s, p = self.shared, self.params
-        args = (
-            action, start, self.residual, self.weights, s["t"], self.ref, self.ref_of,
-            p["noise"], p["x0"], p["truep"], p["nomp"], p["kin"], s["kind"], p["g"], p["pulses"],
-            s["frame"], s["n_sub"], p["tau_max"], s["state_bound"], p["motor"],
-            self.X, self.cs, self.acc, self.pend, self.hold, self.k, self.status, self.obs,
-            self.reward, self.res, self.record,
-        )  # fmt: skip
-        N = action.shape[0]
-        if N <= BLOCK or self.threads <= 1:
-            _step_robots(0, N, *args)
+        ``action`` (N, 2) [N m]: one compiled call per task of :data:`BLOCKS` blocks."""
+        kernel = self._compiled()
+        action = np.ascontiguousarray(action, dtype=np.float64)
+        start = np.ascontiguousarray(start, dtype=np.bool_)
+        nb = self.W.shape[0]
+        if nb <= BLOCKS or self.threads <= 1:
+            self._call(kernel, 0, nb, action, start)
             return
         # tasks taken from a shared iterator by the calling thread and the pool's threads: a
         # thread that the OS holds back (the cores are shared) delays at most one task
-        size = max(BLOCK, -(-N // (4 * self.threads)))
-        tasks = iter(range(0, N, size))
+        size = max(BLOCKS, -(-nb // (4 * self.threads)))
+        tasks = iter(range(0, nb, size))
 
         def work():
-            for lo in tasks:
-                _step_robots(lo, min(N, lo + size), *args)
+            for b0 in tasks:
+                self._call(kernel, b0, min(nb, b0 + size), action, start)
 
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.threads - 1)

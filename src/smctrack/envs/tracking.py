@@ -229,7 +229,6 @@ class EnvConfig:
             shared=shared,
             params=params,
             ref=ref,
-            ref_of=np.arange(num) if self.per_episode_reference else np.zeros(num, np.int64),
             residual=self.action == "residual",
             weights=np.array([*self.reward_weights, self.divergence_penalty]),
             record=np.zeros((n if record else 0, N_SIGNALS)),
@@ -247,6 +246,7 @@ class EnvConfig:
                 batch.params[k][i] = a[k][0]
         if self.per_episode_reference:
             batch.ref[i] = a["ref"][0]
+        batch.reloaded()
         return ref
 
     def spaces(self) -> tuple[spaces.Box, spaces.Box]:
@@ -295,7 +295,7 @@ class PathTrackingEnv(gym.Env):
         self._done = False
         info = {
             "t": float(self._t[0]),
-            "state": self._batch.X[0, :5].copy(),
+            "state": self._batch.state(0)[:5],
             "episode_seed": episode_seed,
             "drawn": values,
         }
@@ -309,8 +309,7 @@ class PathTrackingEnv(gym.Env):
         st = int(self._batch.status[0])
         terminated, truncated = st == DIVERGED, st == FINISHED
         k = int(self._batch.k[0])
-        X = self._batch.X[0, :5]
-        info = {"t": float(self._t[k]), "state": X.copy()}
+        info = {"t": float(self._t[k]), "state": self._batch.state(0)[:5]}
         if terminated or truncated:
             self._done = True
             info["metrics"] = compute_metrics(self.episode_result())
@@ -326,7 +325,7 @@ class PathTrackingEnv(gym.Env):
         n = k + 1
         data = bt.record[:n].copy()
         if not self._done:
-            data[k] = bt.pend[0]  # the pending sample, before the action
+            data[k] = bt.pending(0)  # the pending sample, before the action
         diverged = st == DIVERGED
         sat = float(bt.res[0, 10]) if self._done else float("nan")
         return run_result(
