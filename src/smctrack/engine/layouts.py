@@ -482,7 +482,9 @@ WORK = Blocks(
 
 #: the vector env's work buffer (:mod:`smctrack.envs._kernel`): :data:`WORK`'s rows (same
 #: offsets), then the pending sample's ``Signals``, the torques applied over the last step and
-#: per-lane sample times of the step
+#: each lane's times: t_k [s], the period h after it [s], its RK4 substep h / n_sub [s], the
+#: trapezoid weight of sample k [s] and the length of the held interval after it [s]
+#: (``simulate._weights``)
 ENV_WORK = Blocks(
     (
         *WORK.blocks,
@@ -490,6 +492,9 @@ ENV_WORK = Blocks(
         ("applied", 2),
         ("tk", 1),
         ("h", 1),
+        ("hs", 1),
+        ("wt", 1),
+        ("hk", 1),
     )
 )
 

@@ -146,10 +146,10 @@ def _lane_compiled(v, i):
 
 
 @_J
-def _stage_time(tk, h, i, js, n_sub, stage):
-    """Time of RK4 stage ``stage`` (0 start, 1 midpoint, 2 end) of substep ``js`` (of n_sub) of
-    lane i, whose sample is at ``tk`` with period ``h`` (each a number or per lane)."""
-    hs = _lane(h, i) / n_sub
+def _stage_time(tk, hs, i, js, stage):
+    """Time of RK4 stage ``stage`` (0 start, 1 midpoint, 2 end) of substep ``js`` of lane i,
+    whose sample is at ``tk`` with substeps of ``hs`` (each a number or per lane)."""
+    hs = _lane(hs, i)
     ts = _lane(tk, i) + js * hs
     if stage == 0:
         return ts
@@ -159,7 +159,7 @@ def _stage_time(tk, h, i, js, n_sub, stage):
 
 
 @_J
-def _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, stage, slot):
+def _fill_dist(W, PL, n_pulses, tk, hs, js, stage, slot):
     """Pulses of every lane at the time of stage ``stage`` of substep js (:func:`_stage_time`;
     substep 0's stage 0 is the sample time) into the disturbance slot (0, 1, 2)."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
@@ -171,7 +171,7 @@ def _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, stage, slot):
         b = 4 * p * LANES
         for i in range(LANES):
             a, c = _pulse_value(
-                _stage_time(tk, h, i, js, n_sub, stage),
+                _stage_time(tk, hs, i, js, stage),
                 PL[b + i],
                 PL[b + LANES + i],
                 PL[b + 2 * LANES + i],
@@ -268,17 +268,17 @@ def _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on):
 
 
 @_J
-def _integrate_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, ideal):
-    """Integrate every lane from its sample (at ``tk``, period ``h``: numbers, or per lane)
-    over one period with its held inputs: ``n_sub`` RK4 substeps (``simulate._substep``), the
+def _integrate_lanes(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal):
+    """Integrate every lane from its sample (at ``tk``, substeps of ``hs``: numbers, or per
+    lane) over one period with its held inputs: ``n_sub`` RK4 substeps (``simulate._substep``), the
     disturbance at the stage times.  Substep 0 starts from the disturbance slot 0 filled at
     the sample time."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     for js in range(n_sub):
         if js > 0:
-            _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 0, 0)
-        _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 1, 1)
-        _fill_dist(W, PL, n_pulses, tk, h, js, n_sub, 2, 2)
+            _fill_dist(W, PL, n_pulses, tk, hs, js, 0, 0)
+        _fill_dist(W, PL, n_pulses, tk, hs, js, 1, 1)
+        _fill_dist(W, PL, n_pulses, tk, hs, js, 2, 2)
         for i in range(LANES):
             tp = gather_robot(W, _ROW.truep, i)
             D = gather_dist(W, _ROW.dist, i)
@@ -290,7 +290,7 @@ def _integrate_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, ideal):
                 tb,
                 hold.v_r,
                 hold.v_l,
-                _lane(h, i) / n_sub,
+                _lane(hs, i),
                 PlantParams(tp, gather_motor(W, _ROW.motor, i)),
                 _dist_reduced(D.a0, D.a1, frame, tp),
                 _dist_reduced(D.b0, D.b1, frame, tp),
@@ -367,17 +367,18 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
     W, WG, PL, run = _soa_setup(lo, hi, b)
     for k in range(n):
         h = _period(t, k)
+        hs = h / n_sub
         tick = Tick(t[k], h, t[k] - t[0], k == 0, k + 1 == n)
         held = k + 1 < n
         wt, hk = _weights(t, k)
         _sample_rows(W, ref, noise, run, k)
-        _fill_dist(W, PL, n_pulses, t[k], h, 0, n_sub, 0, 0)
+        _fill_dist(W, PL, n_pulses, t[k], hs, 0, 0, 0)
         for i in range(LANES):  # control, then the metrics of the sample
             rec = _control_lane(W, WG, i, tick, frame, kind, motor_on, switch)
             _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on)
         if not held:
             break
-        _integrate_lanes(W, PL, n_pulses, t[k], h, n_sub, frame, motor_on, ideal)
+        _integrate_lanes(W, PL, n_pulses, t[k], hs, n_sub, frame, motor_on, ideal)
         if _check_divergence(W, state_bound, k) == 0:
             break
     _soa_finish(lo, hi, W, t, out)

@@ -17,7 +17,7 @@ from numba.core import cgutils
 from numba.core.errors import RequireLiteralValue
 from numba.extending import intrinsic
 
-__all__ = ["strided_tuple", "tuple_with", "PY_EQUIVALENTS"]
+__all__ = ["strided_tuple", "strided_store", "tuple_with", "PY_EQUIVALENTS"]
 
 
 @intrinsic
@@ -52,6 +52,37 @@ def strided_tuple(typingctx, buf, start, stride, length):
 
 
 @intrinsic
+def strided_store(typingctx, buf, start, stride, values):
+    """buf[start + j stride] = values[j] for each item of the tuple ``values``, straight-line
+    (a loop over a long tuple's items is not unrolled, and keeps the lane loop around it
+    scalar); ``stride`` is a constant.  No bounds check unless numba's is on."""
+    if not (isinstance(stride, types.IntegerLiteral) and isinstance(values, types.BaseTuple)):
+        raise RequireLiteralValue("strided_store: stride must be a constant")
+    step = int(stride.literal_value)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        first = context.cast(builder, args[1], signature.args[1], types.intp)
+        for j, ty in enumerate(values.types):
+            idx = builder.add(first, context.get_constant(types.intp, j * step))
+            ptr = cgutils.get_item_pointer(
+                context,
+                builder,
+                aryty,
+                ary,
+                [idx],
+                wraparound=False,
+                boundscheck=context.enable_boundscheck,
+            )
+            val = context.cast(builder, builder.extract_value(args[3], j), ty, aryty.dtype)
+            builder.store(val, ptr)
+        return context.get_dummy_value()
+
+    return types.void(buf, start, stride, values), codegen
+
+
+@intrinsic
 def tuple_with(typingctx, tup, index, value):
     """``tup`` with item ``index`` (a constant) replaced by ``value`` (one insert, no copy)."""
     if not (isinstance(index, types.IntegerLiteral) and isinstance(tup, types.UniTuple)):
@@ -70,6 +101,10 @@ def _strided_tuple_py(buf, start, stride, length):
     return tuple(buf[start : start + stride * (length - 1) + 1 : stride].tolist())
 
 
+def _strided_store_py(buf, start, stride, values):
+    buf[start : start + stride * (len(values) - 1) + 1 : stride] = values
+
+
 def _tuple_with_py(tup, index, value):
     return tup[:index] + (value,) + tup[index + 1 :]
 
@@ -77,5 +112,6 @@ def _tuple_with_py(tup, index, value):
 #: plain-Python versions, for :mod:`smctrack.engine.purepy`
 PY_EQUIVALENTS: dict[Any, Callable[..., Any]] = {
     strided_tuple: _strided_tuple_py,
+    strided_store: _strided_store_py,
     tuple_with: _tuple_with_py,
 }

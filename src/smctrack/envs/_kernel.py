@@ -29,6 +29,7 @@ physics, the laws and the metric definitions are written once, in :mod:`smctrack
 
 from __future__ import annotations
 
+import inspect
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -48,6 +49,7 @@ from ..engine.layouts import (
     BatchArrays,
     Hold,
     Signals,
+    Tick,
     gather_acc,
     gather_hold,
     gather_motor,
@@ -68,8 +70,9 @@ from ..engine.soa import (
     _sample_rows,
     _specialised,
 )
+from ..engine.tuples import strided_store
 from ..model.robot import _wheel_speeds
-from ..simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _period, _tick, _weights
+from ..simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _period, _weights
 
 #: observation vector (:data:`OBS_NAMES`), see docs/gym.md
 OBS_NAMES = ("e1", "e2", "e3", "e_u", "e_w", "u", "w", "u_r", "w_r", "phase")
@@ -99,6 +102,12 @@ def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
 
 
 @_J
+def _put_signals(W, i, rec):
+    """Lane i's pending row := the ``Signals`` ``rec`` (straight-line stores)."""
+    strided_store(W, _ROW.pend * LANES + i, LANES, rec)  # type: ignore[call-arg]  # an @intrinsic
+
+
+@_J
 def _mix_lane(W, i, a_r, a_l, residual, motor_on):
     """Step 1 of lane i: the action (a_r, a_l) [N m] into its pending sample's torques, limited
     by the torque limit; with a motor the new command drives the current loop (the wheels feel
@@ -121,7 +130,7 @@ def _mix_lane(W, i, a_r, a_l, residual, motor_on):
         vl = _motor_voltage(tl, X.i_l, om_l, mt)
         tr, tl = pend.tau_r, pend.tau_l
     rec = _with_torques(pend, tr, tl, cmd_r, cmd_l, vr, vl)
-    _put(W, _ROW.pend, i, rec)
+    _put_signals(W, i, rec)
     _put(W, _ROW.hold, i, Hold(tr, tl, vr, vl))
     W[_ROW.applied * LANES + i] = tr
     W[(_ROW.applied + 1) * LANES + i] = tl
@@ -129,18 +138,34 @@ def _mix_lane(W, i, a_r, a_l, residual, motor_on):
 
 
 @_J
-def _set_times(W, t, K):
-    """The lanes' sample times and periods (rows ``tk``, ``h``) at samples ``K`` (per lane)."""
+def _set_times(W, t, K, n_sub):
+    """Each lane's times at its sample ``K[i]`` into the rows ``tk``, ``h``, ``hs``, ``wt``, ``hk``
+    (the lane loops that follow read them: no gathers from ``t`` there)."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     for i in range(LANES):
-        W[_ROW.tk * LANES + i] = t[K[i]]
-        W[_ROW.h * LANES + i] = _period(t, K[i])
+        k = K[i]
+        W[_ROW.tk * LANES + i] = t[k]
+        h = _period(t, k)
+        W[_ROW.h * LANES + i] = h
+        W[_ROW.hs * LANES + i] = h / n_sub
+        wt, hk = _weights(t, k)
+        W[_ROW.wt * LANES + i] = wt
+        W[_ROW.hk * LANES + i] = hk
+
+
+@_J
+def _lane_tick(W, i, t0, first):
+    """Lane i's ``Tick`` from its times (rows ``tk``, ``h``); ``first``: it is at sample 0
+    (``last`` is not read by the control)."""
+    tk = W[_ROW.tk * LANES + i]
+    return Tick(tk, W[_ROW.h * LANES + i], tk - t0, first, False)
 
 
 @_J
 def _block(
     blk, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch, residual,
-    n_sub, state_bound, weights, k_of, status, obs, reward, res, record,
+    n_sub, state_bound, weights, k_of, status, obs, reward, terminated, truncated, t_now, res,
+    record,
 ):  # fmt: skip
     """Start (``start[r]``) or step the robots of block ``blk`` by one control period."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
@@ -151,22 +176,25 @@ def _block(
     W, WG, PL, run = Wb[blk], WGb[blk], PLb[blk], runs[blk]
     K, Kn = Ks[blk, 0], Ks[blk, 1]
     tk = W[_ROW.tk * LANES : (_ROW.tk + 1) * LANES]
-    h = W[_ROW.h * LANES : (_ROW.h + 1) * LANES]
+    hs = W[_ROW.hs * LANES : (_ROW.hs + 1) * LANES]
+    bound = weights[4]
     n_start = 0
     for i in range(LANES):
         K[i] = k_of[run[i]]
         n_start += start[run[i]]
     if n_start < LANES:  # 1.-2. (the lanes that start are loaded over it below)
-        _set_times(W, t, K)
+        _set_times(W, t, K, n_sub)
         for i in range(LANES):
             r = run[i]
-            rec = _mix_lane(W, i, action[r, 0], action[r, 1], residual, motor_on)
-            wt, hk = _weights(t, K[i])
+            a_r = min(bound, max(-bound, action[r, 0]))  # the action box
+            a_l = min(bound, max(-bound, action[r, 1]))
+            rec = _mix_lane(W, i, a_r, a_l, residual, motor_on)
+            wt, hk = W[_ROW.wt * LANES + i], W[_ROW.hk * LANES + i]
             _accumulate_lane(W, i, rec, wt, hk, K[i], True, motor_on)
         if record.shape[0] > 0 and run[0] == 0 and not start[0]:
             for j in range(N_SIGNALS):
                 record[K[0], j] = W[(_ROW.pend + j) * LANES]
-        _integrate_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, False)
+        _integrate_lanes(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, False)
         _check_divergence(W, state_bound, K)
     for i in range(LANES):  # 3. the lanes' next sample: 0 for a new episode
         r = run[i]
@@ -177,14 +205,20 @@ def _block(
             Kn[i] = K[i]  # diverged: measured again (never read) but not advanced
         else:
             Kn[i] = K[i] + 1
-    _set_times(W, t, Kn)
+    _set_times(W, t, Kn, n_sub)
     _sample_rows(W, b.ref, b.noise, run, Kn)
-    _fill_dist(W, PL, n_pulses, tk, h, 0, n_sub, 0, 0)
-    for i in range(LANES):
-        rec = _control_lane(W, WG, i, _tick(t, Kn[i]), frame, kind, motor_on, switch)
-        _put(W, _ROW.pend, i, rec)
+    _fill_dist(W, PL, n_pulses, tk, hs, 0, 0, 0)
+    if n_start == 0:  # no lane at sample 0: the law's first-sample branch compiled out
+        for i in range(LANES):
+            tick = _lane_tick(W, i, t[0], False)
+            _put_signals(W, i, _control_lane(W, WG, i, tick, frame, kind, motor_on, switch))
+    else:
+        for i in range(LANES):
+            tick = _lane_tick(W, i, t[0], Kn[i] == 0)
+            _put_signals(W, i, _control_lane(W, WG, i, tick, frame, kind, motor_on, switch))
     w_pos, w_vel, w_tau, penalty = weights[0], weights[1], weights[2], weights[3]
     lo = blk * LANES
+    n_ended = 0
     for i in range(min(LANES, k_of.shape[0] - lo)):  # the block's robots (not its padding)
         r = lo + i
         k, kn = K[i], Kn[i]
@@ -193,18 +227,22 @@ def _block(
             status[r] = DIVERGED
             k_of[r] = k
             reward[r] = -penalty
+            terminated[r], truncated[r], t_now[r] = True, False, t[k]
+            n_ended += 1
             continue  # the observation stays the last finite one
         status[r] = RUNNING
         k_of[r] = kn
+        terminated[r], truncated[r], t_now[r] = False, kn + 1 == n, t[kn]
         p = gather_signals(W, _ROW.pend, i)
         if kn + 1 == n:  # the grid's last sample: no torque is held after it
             if not residual:
                 p = _with_torques(p, 0.0, 0.0, 0.0, 0.0, p.v_r, p.v_l)
-                _put(W, _ROW.pend, i, p)
-            wt, hk = _weights(t, kn)
+                _put_signals(W, i, p)
+            wt, hk = W[_ROW.wt * LANES + i], W[_ROW.hk * LANES + i]
             _accumulate_lane(W, i, p, wt, hk, kn, False, motor_on)
             _finish(gather_acc(W, _ROW.acc, i), dur, False, t[n - 1], n, res[r])
             status[r] = FINISHED
+            n_ended += 1
             if r == 0 and record.shape[0] > 0:
                 for j in range(N_SIGNALS):
                     record[kn, j] = p[j]
@@ -231,33 +269,52 @@ def _block(
                 + w_vel * (eu * eu + ew * ew)
                 + w_tau * (tr * tr + tl * tl)
             )
+    return n_ended
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _step_blocks(
     b0, b1, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch, residual,
-    n_sub, state_bound, weights, k_of, status, obs, reward, res, record,
+    n_sub, state_bound, weights, k_of, status, obs, reward, terminated, truncated, t_now, res,
+    record,
 ):  # fmt: skip
     """Start or step the robots of blocks b0..b1-1 (arrays of :class:`RobotBatch`); writes
-    ``obs``, ``reward``, ``status``, ``k_of``, the finished robots' metric rows into ``res`` and,
-    when ``record`` has rows, robot 0's applied rows into it.  ``kind``, ``frame``,
-    ``motor_on``, ``switch`` and ``residual`` are compile-time constants, as in the batch
-    kernel."""
+    ``obs``, ``reward``, ``status`` (and as ``terminated``, ``truncated``), ``k_of`` with its
+    time ``t_now``, the finished robots' metric rows into ``res`` and, when ``record`` has rows,
+    robot 0's applied rows into it; returns the number of robots whose episode ended.
+    ``kind``, ``frame``, ``motor_on``, ``switch`` and ``residual`` are compile-time constants,
+    as in the batch kernel."""
     numba.literally(kind)
     numba.literally(frame)
     numba.literally(motor_on)
     numba.literally(switch)
     numba.literally(residual)
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    n_ended = 0
     for blk in range(b0, b1):
-        _block(
+        n_ended += _block(
             blk, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch,
-            residual, n_sub, state_bound, weights, k_of, status, obs, reward, res, record,
+            residual, n_sub, state_bound, weights, k_of, status, obs, reward, terminated,
+            truncated, t_now, res, record,
         )  # fmt: skip
+    return n_ended
 
 
-#: the compile-time constants of :func:`_step_blocks`, by argument position
-_LITERALS = {"kind": 10, "frame": 11, "motor_on": 12, "switch": 13, "residual": 14}
+@njit(cache=True, error_model="numpy")
+def first_bad_action(action):
+    """The first robot of ``action`` (N, 2) with a non-finite value, or -1."""
+    for i in range(action.shape[0]):
+        if not (np.isfinite(action[i, 0]) and np.isfinite(action[i, 1])):
+            return i
+    return -1
+
+
+#: the compile-time constants of :func:`_step_blocks`, by argument position (consecutive)
+_LITERALS = {
+    name: i
+    for i, name in enumerate(inspect.signature(_step_blocks.py_func).parameters)
+    if name in ("kind", "frame", "motor_on", "switch", "residual")
+}
 #: blocks of LANES robots per task of a step spread over threads; a batch of at most this many
 #: blocks runs on the calling thread
 BLOCKS = 4
@@ -273,15 +330,16 @@ class RobotBatch:
     ``kind``, ``frame``, ``n_sub``, ``state_bound``).  A robot's parameters are read into its
     lane when it starts an episode.  The state: one work buffer of ``ENV_WORK`` per block of
     LANES robots (``W``; the law gains ``WG`` and pulses ``PL`` in buffers of their own), each
-    robot's sample ``k`` and ``status``, the step's ``obs``, ``reward`` and the metric rows
-    ``res`` of the episodes that ended.
+    robot's sample ``k`` and ``status``, the step's ``obs``, ``reward``, ``terminated``,
+    ``truncated``, the time ``t_now`` of each robot's sample and the metric rows ``res`` of the
+    episodes that ended.
     """
 
     shared: dict
     params: dict
     ref: np.ndarray
     residual: bool
-    weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty
+    weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty, action bound [N m]
     record: np.ndarray  # (n, N_SIGNALS) rows of robot 0, or (0, N_SIGNALS)
     threads: int = field(default_factory=lambda: len(os.sched_getaffinity(0)))
     _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
@@ -297,6 +355,9 @@ class RobotBatch:
     status: np.ndarray = field(init=False)
     obs: np.ndarray = field(init=False)
     reward: np.ndarray = field(init=False)
+    terminated: np.ndarray = field(init=False)
+    truncated: np.ndarray = field(init=False)
+    t_now: np.ndarray = field(init=False)
     res: np.ndarray = field(init=False)
 
     def __post_init__(self):
@@ -313,6 +374,9 @@ class RobotBatch:
         self.status = np.zeros(N, dtype=np.int64)
         self.obs = np.zeros((N, N_OBS), dtype=np.float32)
         self.reward = np.zeros(N)
+        self.terminated = np.zeros(N, dtype=bool)
+        self.truncated = np.zeros(N, dtype=bool)
+        self.t_now = np.zeros(N)
         self.res = np.full((N, len(BATCH_COLUMNS)), np.nan)
         self.arrays = BatchArrays.of({**p, "t": self.shared["t"], "ref": self.ref})
 
@@ -371,39 +435,38 @@ class RobotBatch:
             self._kernel = kernel
         return self._kernel
 
-    def _call(self, kernel, b0, b1, action, start):
+    def _call(self, kernel, b0, b1, action, start) -> int:
         s = self.shared
-        kernel(
+        return kernel(
             b0, b1, action, start, self.arrays, self.W, self.WG, self.PL, self.runs,
             self.lane_k, *self._lit, int(s["n_sub"]), float(s["state_bound"]), self.weights,
-            self.k, self.status, self.obs, self.reward, self.res, self.record,
+            self.k, self.status, self.obs, self.reward, self.terminated, self.truncated,
+            self.t_now, self.res, self.record,
         )  # fmt: skip
 
-    def step(self, action: np.ndarray, start: np.ndarray) -> None:
+    def step(self, action: np.ndarray, start: np.ndarray) -> int:
         """Start the robots where ``start`` (bool (N,)) is set, step the others with
-        ``action`` (N, 2) [N m]: one compiled call per task of :data:`BLOCKS` blocks."""
+        ``action`` (N, 2) [N m, finite; clipped to the action box here]: one compiled call per
+        task of :data:`BLOCKS` blocks.  Returns the number of robots whose episode ended."""
         kernel = self._compiled()
         action = np.ascontiguousarray(action, dtype=np.float64)
         start = np.ascontiguousarray(start, dtype=np.bool_)
         nb = self.W.shape[0]
         if nb <= BLOCKS or self.threads <= 1:
-            self._call(kernel, 0, nb, action, start)
-            return
+            return self._call(kernel, 0, nb, action, start)
         # tasks taken from a shared iterator by the calling thread and the pool's threads: a
         # thread that the OS holds back (the cores are shared) delays at most one task
         size = max(BLOCKS, -(-nb // (4 * self.threads)))
         tasks = iter(range(0, nb, size))
 
-        def work():
-            for b0 in tasks:
-                self._call(kernel, b0, min(nb, b0 + size), action, start)
+        def work() -> int:
+            return sum(self._call(kernel, b0, min(nb, b0 + size), action, start) for b0 in tasks)
 
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.threads - 1)
         helpers = [self._pool.submit(work) for _ in range(self.threads - 1)]
-        work()
-        for f in helpers:
-            f.result()
+        n_ended = work()
+        return n_ended + sum(f.result() for f in helpers)
 
     def close(self) -> None:
         """Stop the helper threads (a later step starts them again)."""

@@ -230,7 +230,7 @@ class EnvConfig:
             params=params,
             ref=ref,
             residual=self.action == "residual",
-            weights=np.array([*self.reward_weights, self.divergence_penalty]),
+            weights=np.array([*self.reward_weights, self.divergence_penalty, self.bound]),
             record=np.zeros((n if record else 0, N_SIGNALS)),
         )
 

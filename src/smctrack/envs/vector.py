@@ -14,7 +14,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..engine.batch import rows_to_metrics
-from ._kernel import DIVERGED, FINISHED, RUNNING
+from ._kernel import first_bad_action
 from .tracking import EnvConfig, check_actions
 
 __all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES"]
@@ -77,7 +77,8 @@ class PathTrackingVectorEnv(VectorEnv):
             self._batch.threads = int(threads)
         self._t = self._batch.shared["t"]
         self._rngs: list[np.random.Generator] = []
-        self._restart = np.zeros(self.num_envs, dtype=bool)
+        self._none = np.zeros(self.num_envs, dtype=bool)  # no robot restarts (never written)
+        self._restart, self._n_restart = self._none, 0
         self._seeds = np.zeros(self.num_envs, dtype=np.int64)
 
     def _new_episodes(self, robots) -> None:
@@ -103,35 +104,46 @@ class PathTrackingVectorEnv(VectorEnv):
         self._rngs = [seeding.np_random(s)[0] for s in seeds]
         self._new_episodes(range(N))
         self._batch.step(np.zeros((N, 2)), np.ones(N, dtype=bool))
-        self._restart[:] = False
+        self._restart, self._n_restart = self._none, 0
         info = {"t": np.full(N, self._t[0]), "episode_seed": self._seeds.copy()}
         return self._batch.obs.copy(), info
 
     def close_extras(self, **kwargs):
         self._batch.close()
 
+    def _checked(self, actions) -> np.ndarray:
+        """The actions as a (N, 2) float array, or the ``ValueError`` of :func:`check_actions`
+        (the kernel clips them to the box)."""
+        try:
+            a = np.ascontiguousarray(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.shape != (self.num_envs, 2) or first_bad_action(a) >= 0:
+            return check_actions(actions, self.num_envs, self.config.bound)  # raises
+        return a
+
     def step(self, actions):
         if not self._rngs:
             raise RuntimeError("step: call reset() first")
-        a = check_actions(actions, self.num_envs, self.config.bound)
-        restart = self._restart.copy()
-        if restart.any():
+        a = self._checked(actions)
+        restart, n_restart = self._restart, self._n_restart
+        if n_restart:
             self._new_episodes(np.flatnonzero(restart))
         bt = self._batch
-        bt.step(a, restart)
-        st = bt.status
-        terminated = st == DIVERGED
-        truncated = st == FINISHED
-        self._restart = st != RUNNING
-        info: dict = {"t": self._t[bt.k]}
-        if restart.any():
+        n_ended = bt.step(a, restart)
+        info: dict = {"t": bt.t_now.copy()}
+        if n_restart:
             info["episode_seed"] = self._seeds.copy()
-            info["_episode_seed"] = restart
-        if self._restart.any():
+            info["_episode_seed"] = restart.copy()
+        self._n_restart = n_ended
+        if n_ended:
+            self._restart = bt.terminated | bt.truncated
             ended = np.flatnonzero(self._restart)
             metrics = np.full(self.num_envs, None, dtype=object)
             for i, m in zip(ended, rows_to_metrics(bt.res[ended]), strict=True):
                 metrics[i] = m
             info["metrics"] = metrics
             info["_metrics"] = self._restart.copy()
-        return bt.obs.copy(), bt.reward.copy(), terminated, truncated, info
+        else:
+            self._restart = self._none
+        return bt.obs.copy(), bt.reward.copy(), bt.terminated.copy(), bt.truncated.copy(), info
