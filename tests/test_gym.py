@@ -7,6 +7,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -410,3 +411,45 @@ def test_without_the_extra_one_line_names_smctrack_gym():
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
     assert last == "ImportError: smctrack.envs needs gymnasium: pip install 'smctrack[gym]'"
+
+
+class _PDParams(st.LawParams):
+    """A PD law registered at run time (test only), with a gain vector longer than the
+    built-in laws'."""
+
+    kind: Literal["pdgym"] = "pdgym"
+    kp: float = 100.0
+    kd: float = 20.0
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(17)
+        g[0], g[16] = self.kp, self.kd
+        return g
+
+
+def _pd_channel(g, t, h, eps1, eps2, s0, z):
+    return eps2 + (g[0] / g[16]) * eps1, g[16] * eps2 + g[0] * eps1, z
+
+
+def test_a_registered_law_runs_in_the_step_relinked_to_it():
+    """The step kernel is relinked to a law registered at run time, as simulate_batch's is:
+    the zero residual reproduces simulate of that law bit for bit, in the single env and in a
+    vector env of two blocks."""
+    st.register_law(_PDParams, _pd_channel)
+    try:
+        sc = _paper(0.05).with_changes(controllers={"pd": {"kind": "pdgym", "kp": 60.0}})
+        env = PathTrackingEnv(scenario=sc, action="residual", controller="pd")
+        _, _, terminated, truncated, _ = _run_zero(env, seed=2)
+        assert truncated and not terminated
+        ref = st.simulate(env.episode_setup)
+        np.testing.assert_array_equal(env.episode_result().data, ref.data)
+        venv = PathTrackingVectorEnv(num_envs=20, scenario=sc, action="residual", controller="pd")
+        obs, _ = venv.reset(seed=2)
+        o1, _ = env.reset(seed=2 + 17)
+        np.testing.assert_array_equal(obs[17], o1)
+        for _ in range(10):
+            obs, *_ = venv.step(np.zeros((20, 2)))
+            o1, *_ = env.step(np.zeros(2))
+        np.testing.assert_array_equal(obs[17], o1)
+    finally:
+        st.unregister_law("pdgym")
