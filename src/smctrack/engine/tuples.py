@@ -53,18 +53,21 @@ def strided_tuple(typingctx, buf, start, stride, length):
 
 @intrinsic
 def strided_store(typingctx, buf, start, stride, values):
-    """buf[start + j stride] = values[j] for each item of the tuple ``values``, straight-line
+    """buf[start + j stride] = values[j] for each item of the tuple ``values`` (of one type),
+    straight-line
     (a loop over a long tuple's items is not unrolled, and keeps the lane loop around it
     scalar); ``stride`` is a constant.  No bounds check unless numba's is on."""
-    if not (isinstance(stride, types.IntegerLiteral) and isinstance(values, types.BaseTuple)):
-        raise RequireLiteralValue("strided_store: stride must be a constant")
+    homogeneous = isinstance(values, types.UniTuple | types.NamedUniTuple)
+    if not (isinstance(stride, types.IntegerLiteral) and homogeneous):
+        raise RequireLiteralValue("strided_store: stride must be a constant, values a tuple")
     step = int(stride.literal_value)
+    n, ty = values.count, values.dtype
 
     def codegen(context, builder, signature, args):
         aryty = signature.args[0]
         ary = context.make_array(aryty)(context, builder, args[0])
         first = context.cast(builder, args[1], signature.args[1], types.intp)
-        for j, ty in enumerate(values.types):
+        for j in range(n):
             idx = builder.add(first, context.get_constant(types.intp, j * step))
             ptr = cgutils.get_item_pointer(
                 context,

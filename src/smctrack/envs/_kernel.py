@@ -33,6 +33,7 @@ import inspect
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numba
 import numpy as np
@@ -397,7 +398,7 @@ class RobotBatch:
         again at the next step."""
         self._kernel = None
 
-    def constants(self) -> dict[str, object]:
+    def constants(self) -> dict[str, Any]:
         """The compile-time constants of the robots' step (``ValueError`` if the robots'
         switching codes differ: they would need different kernels)."""
         s, p = self.shared, self.params
