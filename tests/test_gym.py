@@ -453,3 +453,16 @@ def test_a_registered_law_runs_in_the_step_relinked_to_it():
         np.testing.assert_array_equal(obs[17], o1)
     finally:
         st.unregister_law("pdgym")
+
+
+def test_robots_of_one_vector_env_with_different_switching_are_refused():
+    """The switching function is a compile-time constant of the step, shared by the robots."""
+    from smctrack.control.smc import G_SWITCH
+
+    venv = PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    bt = venv.unwrapped._batch
+    bt.params["g"][1, G_SWITCH] += 1.0  # as an episode drawing another switching would load
+    bt.reloaded()
+    with pytest.raises(ValueError, match="^switching: must be the same for every robot"):
+        venv.step(np.zeros((2, 2)))
