@@ -7,6 +7,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -123,12 +124,13 @@ def test_reset_draws_the_sweep_values_and_same_seed_same_episode():
     assert not np.array_equal(a[0], c[0])
 
 
-def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset():
-    sc, N, steps = _paper(0.05), 4, 120  # episodes of 50 steps: two autoresets
-    venv = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="torque")
-    obs, info = venv.reset(seed=100)
-    rng = np.random.default_rng(0)
-    acts = rng.uniform(-20, 20, (steps, N, 2))
+def _vector_equals_single_envs(sc, action, acts, seed):
+    """Step a vector env of ``acts.shape[1]`` robots with ``acts`` and each robot's single env
+    (seed ``seed + i``) alike: the same observations, rewards, ends and metrics (through
+    next-step autoresets).  Returns the (step, robots) of the episodes' ends."""
+    steps, N = acts.shape[:2]
+    venv = PathTrackingVectorEnv(num_envs=N, scenario=sc, action=action)
+    obs, info = venv.reset(seed=seed)
     V = {"obs": [obs], "r": [], "te": [], "tr": []}
     metrics = []
     for k in range(steps):
@@ -137,11 +139,10 @@ def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset
             V[key].append(v)
         if "metrics" in info:
             metrics.append((k, info["metrics"], info["_metrics"]))
-    assert [k for k, _, _ in metrics] == [49, 100]
     for i in range(N):
-        env = PathTrackingEnv(scenario=sc, action="torque")
-        o, _ = env.reset(seed=100 + i)
-        obs_i, r_i, ended = [o], [], []
+        env = PathTrackingEnv(scenario=sc, action=action)
+        o, _ = env.reset(seed=seed + i)
+        obs_i, r_i, te_i, tr_i, ended = [o], [], [], [], []
         restart = False
         for k in range(steps):
             if restart:  # next-step autoreset: reward 0, not done
@@ -154,13 +155,39 @@ def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset
             restart = te or tr
             obs_i.append(o)
             r_i.append(r)
+            te_i.append(te)
+            tr_i.append(tr)
         np.testing.assert_array_equal(np.array(obs_i), np.array(V["obs"])[:, i])
         np.testing.assert_array_equal(np.array(r_i), np.array(V["r"])[:, i])
-        for (_, m, mask), single in zip(metrics, ended, strict=True):
-            assert mask[i]
-            assert m[i]["status"] == single["status"]
+        np.testing.assert_array_equal(np.array(te_i), np.array(V["te"])[:, i])
+        np.testing.assert_array_equal(np.array(tr_i), np.array(V["tr"])[:, i])
+        mine = [(m[i], k) for k, m, mask in metrics if mask[i]]
+        assert len(mine) == len(ended)
+        for (m, _), single in zip(mine, ended, strict=True):
+            assert m["status"] == single["status"]
             for key in st.METRIC_KEYS:
-                assert m[i][key] == pytest.approx(single[key], rel=1e-12, abs=1e-14)
+                if single[key] is None:  # not defined for a diverged run
+                    assert m[key] is None, (key, m[key])
+                else:
+                    assert m[key] == pytest.approx(single[key], rel=1e-12, abs=1e-14)
+    return [(k, np.flatnonzero(mask)) for k, _, mask in metrics]
+
+
+def test_vector_robot_i_equals_the_single_env_with_seed_plus_i_through_autoreset():
+    sc, N, steps = _paper(0.05), 4, 120  # episodes of 50 steps: two autoresets
+    acts = np.random.default_rng(0).uniform(-20, 20, (steps, N, 2))
+    ends = _vector_equals_single_envs(sc, "torque", acts, seed=100)
+    assert [k for k, _ in ends] == [49, 100]
+
+
+def test_vector_robots_each_at_their_own_sample_equal_the_single_env():
+    """Robots that diverge at different steps restart apart: the lanes of one block are at
+    different samples (and one block is padded), each still its single env bit for bit."""
+    sc = _paper(0.5, control={"period": 0.01})  # too slow a sample: diverges, when varies
+    N, steps = 20, 150
+    acts = np.random.default_rng(0).uniform(-1, 1, (steps, N, 2)) * np.linspace(0, 20, N)[:, None]
+    ends = _vector_equals_single_envs(sc, "residual", acts, seed=3)
+    assert len({tuple(robots) for _, robots in ends}) > 5  # not in step
 
 
 def test_vector_env_on_threads_equals_one_thread():
@@ -384,3 +411,58 @@ def test_without_the_extra_one_line_names_smctrack_gym():
     assert out.returncode != 0
     last = out.stderr.strip().splitlines()[-1]
     assert last == "ImportError: smctrack.envs needs gymnasium: pip install 'smctrack[gym]'"
+
+
+class _PDParams(st.LawParams):
+    """A PD law registered at run time (test only), with a gain vector longer than the
+    built-in laws'."""
+
+    kind: Literal["pdgym"] = "pdgym"
+    kp: float = 100.0
+    kd: float = 20.0
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(17)
+        g[0], g[16] = self.kp, self.kd
+        return g
+
+
+def _pd_channel(g, t, h, eps1, eps2, s0, z):
+    return eps2 + (g[0] / g[16]) * eps1, g[16] * eps2 + g[0] * eps1, z
+
+
+def test_a_registered_law_runs_in_the_step_relinked_to_it():
+    """The step kernel is relinked to a law registered at run time, as simulate_batch's is:
+    the zero residual reproduces simulate of that law bit for bit, in the single env and in a
+    vector env of two blocks."""
+    st.register_law(_PDParams, _pd_channel)
+    try:
+        sc = _paper(0.05).with_changes(controllers={"pd": {"kind": "pdgym", "kp": 60.0}})
+        env = PathTrackingEnv(scenario=sc, action="residual", controller="pd")
+        _, _, terminated, truncated, _ = _run_zero(env, seed=2)
+        assert truncated and not terminated
+        ref = st.simulate(env.episode_setup)
+        np.testing.assert_array_equal(env.episode_result().data, ref.data)
+        venv = PathTrackingVectorEnv(num_envs=20, scenario=sc, action="residual", controller="pd")
+        obs, _ = venv.reset(seed=2)
+        o1, _ = env.reset(seed=2 + 17)
+        np.testing.assert_array_equal(obs[17], o1)
+        for _ in range(10):
+            obs, *_ = venv.step(np.zeros((20, 2)))
+            o1, *_ = env.step(np.zeros(2))
+        np.testing.assert_array_equal(obs[17], o1)
+    finally:
+        st.unregister_law("pdgym")
+
+
+def test_robots_of_one_vector_env_with_different_switching_are_refused():
+    """The switching function is a compile-time constant of the step, shared by the robots."""
+    from smctrack.control.smc import G_SWITCH
+
+    venv = PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    bt = venv.unwrapped._batch
+    bt.params["g"][1, G_SWITCH] += 1.0  # as an episode drawing another switching would load
+    bt.reloaded()
+    with pytest.raises(ValueError, match="^switching: must be the same for every robot"):
+        venv.step(np.zeros((2, 2)))
