@@ -138,6 +138,7 @@ def sweep(
     resume: bool = False,
     scheduler=None,
     progress: Callable[[int, int], None] | None = None,
+    precision: str | None = None,
 ) -> SweepResult:
     """Monte-Carlo sweep over the scenario's ``[sweep.vary]`` table.
 
@@ -146,6 +147,8 @@ def sweep(
     default True with ``out``; ``resume`` keeps its finished chunks); without ``out`` the
     chunks go through a temporary folder that is removed before returning.  ``scheduler``: a
     Dask distributed address or client.  ``progress(done_runs, total_runs)`` after each chunk.
+    ``precision``: the batch kernel, "exact" or "fast" (default: the scenario's
+    ``sweep.precision``, docs/scenario-format.md).
 
     Examples:
         >>> import smctrack as st
@@ -155,7 +158,10 @@ def sweep(
     from .studies.sweep import SweepPlan, read_rows, run_sweep, worst_run_results
 
     pd = _pandas()
-    plan = SweepPlan.from_scenario(_scenario(scenario), runs=runs, seed=seed, chunk_size=chunk_size)
+    sc = _scenario(scenario)
+    if precision is not None and sc.sweep is not None:
+        sc = sc.with_changes(sweep={"precision": precision})
+    plan = SweepPlan.from_scenario(sc, runs=runs, seed=seed, chunk_size=chunk_size)
 
     def run_into(folder: Path):
         summary = run_sweep(plan, folder, resume=resume, scheduler=scheduler, progress=progress)
@@ -206,12 +212,15 @@ def tune(
     all: bool = False,  # noqa: A002 - the CLI's --all
     figures: bool | None = None,
     overwrite: bool = False,
+    precision: str | None = None,
 ) -> TuneResult:
     """Tune the gains of ``controller`` (a label or several; ``all=True``: every controller,
     then ``compare`` on the tuned gains) as ``smctrack tune`` does (docs/tuning.md).
 
     Without ``out`` the study goes through a temporary folder removed before returning
-    (``figures`` default: only with ``out``).  Needs the ``tune`` and ``pandas`` extras.
+    (``figures`` default: only with ``out``).  ``precision``: the batch kernel, "exact" or
+    "fast" (default: the scenario's ``tune.precision``).  Needs the ``tune`` and ``pandas``
+    extras.
 
     Examples:
         >>> import smctrack as st
@@ -223,6 +232,8 @@ def tune(
 
     pd = _pandas()
     sc = _scenario(scenario)
+    if precision is not None:
+        sc = sc.with_changes(tune={"precision": precision})
     if all:
         labels = tunable_labels(sc)
     elif controller is None:

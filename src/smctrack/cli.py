@@ -227,6 +227,24 @@ def _with_plant(sc, plant: str | None):
     return sc if plant is None else sc.with_changes(plant={"kind": plant})
 
 
+def _precision_option(table: str):
+    return click.option(
+        "--precision",
+        type=click.Choice(["exact", "fast"]),
+        default=None,
+        help=f"batch kernel (default: the scenario's {table}.precision, else exact): fast = "
+        "fast-math, metrics within 1e-10 relative (docs/results.md)",
+    )
+
+
+def _with_precision(sc, table: str, precision: str | None):
+    """The scenario with ``[table] precision`` replaced by ``--precision`` (a missing [sweep]
+    table is left for the sweep to report)."""
+    if precision is None or (table == "sweep" and sc.sweep is None):
+        return sc
+    return sc.with_changes(**{table: {"precision": precision}})
+
+
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="smctrack")
 def main():
@@ -594,6 +612,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
 )
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_plant_option
+@_precision_option("sweep")
 @_guard
 def sweep(
     scenario,
@@ -607,6 +626,7 @@ def sweep(
     scheduler_timeout,
     figures,
     plant,
+    precision,
 ):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table: runs.csv,
     summary.md, summary.json and figures in --out, streamed in chunks (--resume continues).
@@ -621,7 +641,7 @@ def sweep(
     from .studies.reproduce import resolve_scenario
     from .studies.sweep import SweepPlan, connect_scheduler, run_sweep, summary_markdown
 
-    sc = _with_plant(resolve_scenario(scenario), plant)
+    sc = _with_precision(_with_plant(resolve_scenario(scenario), plant), "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
     con = _console()
     if scheduler is None:  # a cluster's workers compile on their own
@@ -682,6 +702,7 @@ def sweep(
 )
 @click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
 @_overwrite_option
+@_precision_option("tune")
 @_guard
 def tune(
     scenario,
@@ -697,6 +718,7 @@ def tune(
     workers,
     figures,
     overwrite,
+    precision,
 ):
     """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
     --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
@@ -711,7 +733,7 @@ def tune(
     from .studies.reproduce import resolve_scenario
     from .studies.tune import run_tune, search_space, tunable_labels
 
-    sc = resolve_scenario(scenario)
+    sc = _with_precision(resolve_scenario(scenario), "tune", precision)
     if all_ and controllers:
         raise ValueError("--all: give either --all or --controller, not both")
     if not all_ and not controllers:

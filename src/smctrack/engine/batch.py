@@ -24,6 +24,7 @@ from ..metrics import METRIC_KEYS, run_status
 from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
 from ..simulate import BATCH_COLUMNS, Setup, _batch
+from .fastmath import check_precision
 from .layouts import BATCH_ROW, BatchArrays
 from .soa import check_batch_arrays, run_soa
 
@@ -102,18 +103,25 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
 LAYOUTS = ("soa", "per-run")
 
 
-def run_batch_arrays(a: dict, layout: str = "soa", threads: int | None = None) -> np.ndarray:
+def run_batch_arrays(
+    a: dict, layout: str = "soa", threads: int | None = None, precision: str = "exact"
+) -> np.ndarray:
     """Run a compiled batch kernel on :func:`batch_arrays` output: (R, len(BATCH_COLUMNS)).
 
     ``threads``: cores to use for the ``"soa"`` layout (default all); ``"per-run"`` uses
-    numba's thread count.  The arrays are checked against the kernels' layout first
-    (:func:`smctrack.engine.soa.check_batch_arrays`: ``ValueError`` naming the argument).
+    numba's thread count.  ``precision``: ``"exact"`` (default) or ``"fast"``, the fast-math
+    variant of the ``"soa"`` kernel (:mod:`smctrack.engine.fastmath`).  The arrays are checked
+    against the kernels' layout first (:func:`smctrack.engine.soa.check_batch_arrays`:
+    ``ValueError`` naming the argument).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")
+    check_precision(precision)
+    if precision != "exact" and layout != "soa":
+        raise ValueError(f"precision: {precision!r} runs the 'soa' layout only")
     out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
     if layout == "soa":
-        return run_soa(a, out, threads)
+        return run_soa(a, out, threads, precision)
     spec = CONTROLLERS.of_code(int(a["kind"]))
     n_gains = N_GAINS if spec.builtin else a["g"].shape[-1]
     kernel = _batch if spec.builtin else CONTROLLERS.kernel(spec.name, _batch, n_gains)
@@ -144,6 +152,7 @@ def simulate_batch(
     reference: ReferenceSamples | None = None,
     layout: str = "soa",
     threads: int | None = None,
+    precision: str = "exact",
 ) -> list[dict]:
     """Metrics of many runs of one controller kind in one compiled call: one dict per setup,
     as :func:`compute_metrics` gives, less ``peak_abs_torque_command`` (no signals are kept,
@@ -151,7 +160,9 @@ def simulate_batch(
 
     All setups must share the controller kind, disturbance frame, time grid and having a
     motor or not.  ``layout="soa"`` (default): 16 runs per SIMD loop, blocks spread over
-    ``threads`` cores (default all); ``"per-run"``: one run per thread.  ``reference``:
+    ``threads`` cores (default all); ``"per-run"``: one run per thread.  ``precision="fast"``:
+    the opt-in fast-math SoA kernel (metrics within 1e-10 relative of the default ``"exact"``
+    on the paper scenario, docs/results.md; compiled once per process).  ``reference``:
     samples shared by every run.  The first batch of each controller kind compiles its own
     specialisation (seconds, cached on disk).
 
@@ -163,4 +174,5 @@ def simulate_batch(
         >>> [m["status"] for m in st.simulate_batch(runs)]
         ['ok', 'ok', 'ok']
     """
-    return rows_to_metrics(run_batch_arrays(batch_arrays(setups, reference), layout, threads))
+    arrays = batch_arrays(setups, reference)
+    return rows_to_metrics(run_batch_arrays(arrays, layout, threads, precision))

@@ -48,6 +48,7 @@ from ..simulate import (
     _substep,
     _weights,
 )
+from .fastmath import check_precision, fast_variant
 from .layouts import (
     KIN_GAINS,
     LANES,
@@ -364,16 +365,22 @@ def check_batch_arrays(a: dict, out: np.ndarray, n_gains: int = N_GAINS) -> None
         )
 
 
-def run_soa(a: dict, out: np.ndarray, threads: int | None = None) -> np.ndarray:
+def run_soa(
+    a: dict, out: np.ndarray, threads: int | None = None, precision: str = "exact"
+) -> np.ndarray:
     """Run the batch of :func:`smctrack.engine.batch.batch_arrays` output ``a`` into ``out``
     (R, len(BATCH_COLUMNS)), blocks of LANES spread over ``threads`` (default: all cores).
     The arrays are checked first (:func:`check_batch_arrays`).  A law registered at run time
-    runs the kernel relinked to it (:meth:`~smctrack.control.registry.LawRegistry.kernel`)."""
+    runs the kernel relinked to it (:meth:`~smctrack.control.registry.LawRegistry.kernel`);
+    ``precision="fast"`` its fast-math variant (:func:`smctrack.engine.fastmath.fast_variant`)."""
+    check_precision(precision)
     kind, frame = int(a["kind"]), int(a["frame"])
     spec = CONTROLLERS.of_code(kind)
     n_gains = N_GAINS if spec.builtin else a["g"].shape[-1]
     check_batch_arrays(a, out, n_gains)
     soa = _soa_block if spec.builtin else CONTROLLERS.kernel(spec.name, _soa_block, n_gains)
+    if precision == "fast":
+        soa = fast_variant(soa)
     R = a["x0"].shape[0]
     motor_on = bool(np.any(a["motor"][:, MOTOR["on"]] != 0.0))
     at = G_SWITCH if spec.builtin else spec.switch_index

@@ -279,7 +279,8 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
 
             metrics = run_metrics(setups, ref_shared)
         else:
-            metrics = rows_to_metrics(run_batch_arrays(batch_arrays(setups, ref_shared)))
+            arrays = batch_arrays(setups, ref_shared)
+            metrics = rows_to_metrics(run_batch_arrays(arrays, precision=plan.spec.precision))
         for i, values, m in zip(indices, drawn, metrics, strict=True):
             rows.append({"run": i, "controller": label, **values, **m})
     return rows

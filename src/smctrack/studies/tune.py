@@ -141,6 +141,7 @@ class DrawSet:
     seed: int
     draws: int
     threads: int | None = None
+    precision: str = "exact"  # the [tune] table's: the batch kernel's
 
     @classmethod
     def build(cls, scenario: Scenario, label: str, draws: int, seed: int) -> DrawSet:
@@ -157,7 +158,8 @@ class DrawSet:
         )
         setups = [s.setups([label])[0] for s in scenarios]
         arrays = batch_arrays(setups, plan.base_reference if shared else None)
-        return cls(label, scenario.controllers[label], arrays, seed, draws)
+        precision = "exact" if scenario.tune is None else scenario.tune.precision
+        return cls(label, scenario.controllers[label], arrays, seed, draws, precision=precision)
 
     def run(self, law: LawParams) -> np.ndarray:
         """Batch rows (K, len(BATCH_COLUMNS)) of ``law`` on every draw."""
@@ -167,7 +169,7 @@ class DrawSet:
             raise ValueError(f"{law.kind}: not the kind of controller {self.label!r}")
         a = dict(self.arrays)
         a["g"] = np.ascontiguousarray(np.broadcast_to(law.as_array(), (self.draws, N_GAINS)))
-        return run_batch_arrays(a, threads=self.threads)
+        return run_batch_arrays(a, threads=self.threads, precision=self.precision)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,400 @@
+"""The opt-in fast-math batch path (``precision="fast"``): the same closed loop with vector math of
+a few ulp instead of <= 1 ulp, compiled with fast-math flags.
+
+Where the time of the exact SoA kernel goes (200 paper runs, TNTSM, measured by replacing each
+elementary function by a trivial one, ``benchmarks/bench.py``): the 8 ``vsincos``, 2 ``vpow``
+and 2 ``vexp`` of a robot-step take about 85 % of it; everything else runs at ~80 M
+robot-steps/s.  So the fast path replaces the elementary functions, by one of two routes:
+
+* ``"svml"``: Intel SVML's AVX-512 routines that NumPy's x86-64 wheel exports from
+  ``numpy._core._multiarray_umath`` (``__svml_pow8``, ``__svml_sin8``, ``__svml_cos8``,
+  ``__svml_exp8``, ``__svml_log8``, ``__svml_tanh8``; the default, not the ``_ha``, accuracy:
+  <= 4 ulp), made known to LLVM with ``llvmlite.binding.add_symbol``.  An ``@intrinsic`` emits a
+  call to a scalar function (libm's, for a loop that is not vectorised) whose
+  ``vector-function-abi-variant`` attribute names the 8-lane SVML routine, so the loop
+  vectoriser calls it on 8 robots at once.  Used only where every routine is exported and the
+  CPU has AVX-512F (:func:`svml_present`).
+* ``"poly"`` (the default, and the fallback of "svml"): the :mod:`~smctrack.engine.vmath`
+  functions, shortened: ``fsincos`` without the reduction's tail word and the tiny and
+  out-of-domain branches (<= 2 ulp for |x| < 2^20 pi/2, NaN for inf/NaN); ``fexp`` a
+  division-free degree-12 Taylor polynomial after the same reduction (<= 2 ulp); ``flog``
+  fdlibm's without the subnormal scaling (<= 1 ulp for normal x); ``fpow = fexp(a flog x)``;
+  ``ftanh`` from ``fexp``.  Accuracy checked in ``tests/test_fastmath.py``.
+
+Every compiled function of the kernel is rebuilt from its own source (as
+:mod:`~smctrack.engine.relink` does for registered laws) with the elementary functions replaced
+and the fast-math flags :data:`FLAGS` -- numba's ``fastmath`` is per function, so each function
+of the inlined chain gets it.  The flags leave out ``nnan`` and ``ninf`` (the divergence check
+and the functions' special cases still see NaN and inf) and ``reassoc``, which folds the
+``x + 1.5 2^52 - 1.5 2^52`` rounding of the argument reductions away (the metrics of the
+paper runs were off by up to 100x with it).  The copies of disk-cached functions are cached
+under names of their own (``<name>__fast_poly``); a kernel relinked to a registered law is
+compiled once per process, as its exact one is.  The exact path is not touched: its kernels,
+bits and cache stay as they are.  The metric differences against it are in docs/results.md.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import importlib
+import types as pytypes
+from typing import Any
+
+import llvmlite.binding as ll
+from llvmlite import ir
+from numba import njit, types
+from numba.core.caching import NullCache
+from numba.core.registry import CPUDispatcher
+from numba.extending import intrinsic
+
+from .vmath import (
+    _C1,
+    _C2,
+    _C3,
+    _C4,
+    _C5,
+    _C6,
+    _EXP_MAX,
+    _EXP_MIN,
+    _INF,
+    _INVLN2,
+    _INVPIO2,
+    _LG1,
+    _LG2,
+    _LG3,
+    _LG4,
+    _LG5,
+    _LG6,
+    _LG7,
+    _LN2_HI,
+    _LN2_LO,
+    _MAGIC,
+    _MAGIC_BITS,
+    _MANT,
+    _NAN,
+    _ONE_BITS,
+    _PIO2_1,
+    _PIO2_1T,
+    _S1,
+    _S2,
+    _S3,
+    _S4,
+    _S5,
+    _S6,
+    _SQRT2,
+    _f2i,
+    _i2f,
+)
+
+__all__ = [
+    "PRECISIONS",
+    "ROUTES",
+    "FLAGS",
+    "check_precision",
+    "svml_symbols",
+    "DEFAULT_ROUTE",
+    "svml_present",
+    "resolve_route",
+    "fast_overrides",
+    "fast_variant",
+]
+
+#: the values of ``precision``: the default ``"exact"`` (<= 1 ulp vmath, bit for bit the
+#: single-run kernel) and ``"fast"``
+PRECISIONS = ("exact", "fast")
+#: the routes of the fast path (module docstring)
+ROUTES = ("svml", "poly")
+#: the route ``precision="fast"`` takes: "poly" ran 1.6-1.9x faster than "svml" on 200 paper
+#: runs (docs/results.md); "svml" stays selectable (``fast_variant(kernel, "svml")``)
+DEFAULT_ROUTE = "poly"
+#: numba's ``fastmath="fast"`` less ``nnan`` and ``ninf``
+FLAGS = {"contract", "arcp", "nsz", "afn"}
+
+#: the SVML routines (8 lanes of double) the "svml" route calls, with their arity and the libm
+#: function a loop that is not vectorised calls instead
+_SVML = {"pow": 2, "sin": 1, "cos": 1, "exp": 1, "log": 1, "tanh": 1}
+
+
+def check_precision(precision: object) -> str:
+    """``precision`` if it is one of :data:`PRECISIONS`, else ``ValueError`` naming it."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision: must be one of {PRECISIONS}, got {precision!r}")
+    return str(precision)
+
+
+def svml_symbols() -> dict[str, int]:
+    """Addresses of the SVML routines ``__svml_<name>8`` in NumPy's ``_multiarray_umath`` and of
+    their libm scalar counterparts, by symbol name; empty where one of them is missing or the
+    CPU lacks AVX-512F (the "svml" route falls back to "poly" then)."""
+    if not ll.get_host_cpu_features().get("avx512f", False):
+        return {}
+    try:
+        umath = importlib.import_module("numpy._core._multiarray_umath")
+        lib = ctypes.CDLL(umath.__file__)
+        libm = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
+        out = {}
+        for name in _SVML:
+            out[f"__svml_{name}8"] = ctypes.cast(getattr(lib, f"__svml_{name}8"), ctypes.c_void_p)
+            out[f"smctrack_{name}"] = ctypes.cast(getattr(libm, name), ctypes.c_void_p)
+    except (ImportError, OSError, AttributeError):
+        return {}
+    return {k: v.value for k, v in out.items() if v.value}
+
+
+def svml_present() -> bool:
+    """Whether :func:`svml_symbols` finds every routine the "svml" route calls."""
+    return len(svml_symbols()) == 2 * len(_SVML)
+
+
+def resolve_route(route: str = DEFAULT_ROUTE) -> str:
+    """``route``, or "poly" where it is "svml" and SVML is absent (:func:`svml_present`)."""
+    if route not in ROUTES:
+        raise ValueError(f"route: must be one of {ROUTES}, got {route!r}")
+    return "svml" if route == "svml" and svml_present() else "poly"
+
+
+# --------------------------------------------------------------------------------------------
+# route "svml": scalar calls the loop vectoriser turns into 8-lane SVML calls
+
+
+def _declare_svml(module: ir.Module) -> None:
+    """Declare the SVML routines and their scalar stand-ins in ``module`` (once): the scalar
+    ones carry the ``vector-function-abi-variant`` mapping to the 8-lane ones, which
+    ``llvm.compiler.used`` keeps until the vectoriser has run."""
+    if "smctrack_pow" in module.globals:
+        return
+    d = ir.DoubleType()
+    v8 = ir.VectorType(d, 8)
+    vectors = []
+    for name, n in _SVML.items():
+        vec = ir.Function(module, ir.FunctionType(v8, [v8] * n), f"__svml_{name}8")
+        fn = ir.Function(module, ir.FunctionType(d, [d] * n), f"smctrack_{name}")
+        fn.attributes.add("nounwind")
+        fn.attributes.add("readnone")
+        # key="value" and newer attributes, which llvmlite's attribute set does not list
+        set.add(fn.attributes, "willreturn")
+        abi = f"_ZGV_LLVM_N8{'v' * n}_smctrack_{name}(__svml_{name}8)"
+        set.add(fn.attributes, f'"vector-function-abi-variant"="{abi}"')
+        vectors.append(vec)
+    i8p = ir.IntType(8).as_pointer()
+    used = ir.GlobalVariable(module, ir.ArrayType(i8p, len(vectors)), "llvm.compiler.used")
+    used.linkage = "appending"
+    used.section = "llvm.metadata"
+    used.initializer = ir.Constant(
+        ir.ArrayType(i8p, len(vectors)), [v.bitcast(i8p) for v in vectors]
+    )
+
+
+def _svml_call(name: str):
+    """An intrinsic computing libm's ``name`` of float64 arguments, vectorised to SVML's."""
+    n = _SVML[name]
+
+    def codegen(context, builder, signature, args):
+        _declare_svml(builder.module)
+        xs = [
+            context.cast(builder, a, t, types.float64)
+            for a, t in zip(args, signature.args, strict=True)
+        ]
+        return builder.call(builder.module.globals[f"smctrack_{name}"], xs)
+
+    if n == 1:
+
+        def typer1(typingctx, x):
+            return types.float64(x), codegen
+
+        return intrinsic(typer1)
+
+    def typer2(typingctx, x, a):
+        return types.float64(x, a), codegen
+
+    return intrinsic(typer2)
+
+
+_s_pow, _s_sin, _s_cos = _svml_call("pow"), _svml_call("sin"), _svml_call("cos")
+_s_exp, _s_log, _s_tanh = _svml_call("exp"), _svml_call("log"), _svml_call("tanh")
+
+_F = njit(error_model="numpy", forceinline=True, fastmath=set(FLAGS))
+
+
+@_F
+def svml_sincos(x):
+    """(sin x, cos x) by SVML."""
+    return _s_sin(x), _s_cos(x)
+
+
+@_F
+def svml_exp(x):
+    return _s_exp(x)
+
+
+@_F
+def svml_log(x):
+    return _s_log(x)
+
+
+@_F
+def svml_pow(x, a):
+    """x^a (IEEE pow: 0 at x = 0 for a > 0, 1 for a = 0)."""
+    return _s_pow(x, a)
+
+
+@_F
+def svml_tanh(x):
+    return _s_tanh(x)
+
+
+# --------------------------------------------------------------------------------------------
+# route "poly": shorter vmath
+
+# 1/k! for the degree-12 Taylor polynomial of e^r on |r| <= ln2/2 (remainder <= 1.7e-16)
+_E2, _E3, _E4 = 1.0 / 2, 1.0 / 6, 1.0 / 24
+_E5, _E6, _E7, _E8 = 1.0 / 120, 1.0 / 720, 1.0 / 5040, 1.0 / 40320
+_E9, _E10, _E11, _E12 = 1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800, 1.0 / 479001600
+
+
+@_F
+def fsincos(x):
+    """(sin x, cos x): vmath's without the tail word and the special branches (<= 2 ulp)."""
+    kf = x * _INVPIO2 + _MAGIC
+    q = _f2i(kf) & 3
+    fn = kf - _MAGIC
+    y = (x - fn * _PIO2_1) - fn * _PIO2_1T
+    z = y * y
+    v = z * y
+    sn = y + v * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+    cn = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))
+    odd = (q & 1) != 0
+    s = cn if odd else sn
+    c = sn if odd else cn
+    s = -s if (q & 2) != 0 else s
+    c = -c if ((q + 1) & 2) != 0 else c
+    return s, c
+
+
+@_F
+def fexp(x):
+    """e^x: a degree-12 polynomial, no division (<= 2 ulp); inf above 709.8, 0 below -745.1."""
+    big = x > _EXP_MAX
+    small = x < _EXP_MIN
+    xc = 0.0 if big or small or x != x else x
+    kf = xc * _INVLN2 + _MAGIC
+    k = _f2i(kf) - _MAGIC_BITS
+    fk = kf - _MAGIC
+    r = (xc - fk * _LN2_HI) - fk * _LN2_LO
+    p = _E8 + r * (_E9 + r * (_E10 + r * (_E11 + r * _E12)))
+    p = _E4 + r * (_E5 + r * (_E6 + r * (_E7 + r * p)))
+    y = 1.0 + r * (1.0 + r * (_E2 + r * (_E3 + r * p)))
+    k1 = k >> 1
+    y = y * _i2f((k1 + 1023) << 52) * _i2f((k - k1 + 1023) << 52)
+    if big:
+        y = _INF
+    elif small:
+        y = 0.0
+    elif x != x:
+        y = x
+    return y
+
+
+@_F
+def flog(x):
+    """Natural logarithm of a normal or zero x: fdlibm's (<= 1 ulp); -inf at 0, NaN below."""
+    bits = _f2i(x)
+    k = (bits >> 52) - 1023
+    m = _i2f((bits & _MANT) | _ONE_BITS)
+    big = m > _SQRT2
+    m = 0.5 * m if big else m
+    dk = float(k + 1 if big else k)
+    f = m - 1.0
+    hfsq = 0.5 * f * f
+    s = f / (2.0 + f)
+    z = s * s
+    w = z * z
+    t1 = w * (_LG2 + w * (_LG4 + w * _LG6))
+    t2 = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7)))
+    y = dk * _LN2_HI - ((hfsq - (s * (hfsq + t2 + t1) + dk * _LN2_LO)) - f)
+    if x == 0.0:
+        y = -_INF
+    elif not x > 0.0:
+        y = _NAN
+    elif x == _INF:
+        y = x
+    return y
+
+
+@_F
+def fpow(x, a):
+    """x^a for x >= 0 (0 at x = 0 for a > 0; 1 for a = 0)."""
+    return 1.0 if a == 0.0 else fexp(a * flog(x))
+
+
+@_F
+def ftanh(x):
+    t = 1.0 - 2.0 / (fexp(2.0 * abs(x)) + 1.0)
+    return -t if x < 0.0 else t
+
+
+def fast_overrides(route: str) -> dict[str, Any]:
+    """The module globals a fast kernel sees in place of the :mod:`.vmath` functions."""
+    if route == "svml":
+        return {
+            "vsincos": svml_sincos,
+            "vexp": svml_exp,
+            "vlog": svml_log,
+            "vpow": svml_pow,
+            "vtanh": svml_tanh,
+        }
+    if route == "poly":
+        return {"vsincos": fsincos, "vexp": fexp, "vlog": flog, "vpow": fpow, "vtanh": ftanh}
+    raise ValueError(f"route: must be one of {ROUTES}, got {route!r}")
+
+
+def _rebuilt(
+    fn: CPUDispatcher, overrides: dict[str, Any], tag: str, cache: bool = True
+) -> CPUDispatcher:
+    """A copy of ``fn`` and of every compiled function it reaches, compiled with :data:`FLAGS`
+    and seeing ``overrides`` in place of their module globals of those names.  A copy of a
+    disk-cached function is cached too, under its name with ``__<tag>`` appended (numba's
+    cache keys on the name and the bytecode, which the copy shares with the original);
+    ``cache=False``: none is (compiled afresh, its code can be inspected)."""
+    memo: dict[int, CPUDispatcher] = {}
+
+    def convert(obj):
+        if not isinstance(obj, CPUDispatcher):
+            return obj
+        key = id(obj)
+        if key not in memo:
+            py = obj.py_func
+            env: dict = {}
+            new = pytypes.FunctionType(
+                py.__code__, env, py.__name__, py.__defaults__, py.__closure__
+            )
+            new.__qualname__ = f"{py.__qualname__}__{tag}"
+            new.__module__ = py.__module__
+            options = {k: v for k, v in obj.targetoptions.items() if k != "nopython"}
+            options["fastmath"] = set(FLAGS)
+            cached = not isinstance(getattr(obj, "_cache", None), NullCache)
+            options["cache"] = cache and cached
+            memo[key] = njit(**options)(new)
+            env.update(py.__globals__)
+            for name, val in py.__globals__.items():
+                env[name] = overrides[name] if name in overrides else convert(val)
+        return memo[key]
+
+    return convert(fn)
+
+
+def fast_variant(kernel: Any, route: str = DEFAULT_ROUTE) -> Any:
+    """``kernel`` (a compiled batch kernel, built-in or relinked to a registered law) with fast
+    math by ``route`` ("svml" falls back to "poly" where SVML is absent,
+    :func:`resolve_route`); built once per process and route, compiled at its first call."""
+    return _fast_variant(kernel, resolve_route(route))
+
+
+@functools.cache
+def _fast_variant(kernel: Any, route: str) -> Any:
+    if route == "svml":
+        for name, address in svml_symbols().items():
+            ll.add_symbol(name, address)
+    return _rebuilt(kernel, fast_overrides(route), f"fast_{route}")

@@ -1,0 +1,238 @@
+"""The opt-in fast-math batch path (``precision="fast"``, smctrack.engine.fastmath)."""
+
+import dataclasses
+import re
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import smctrack as st
+from smctrack import dump_scenario
+from smctrack.cli import main
+from smctrack.engine import fastmath
+from smctrack.engine.batch import batch_arrays, run_batch_arrays
+from smctrack.engine.layouts import BatchArrays
+from smctrack.engine.soa import _soa_block
+from smctrack.simulate import BATCH_COLUMNS
+
+
+def _batch(paper, n, final_time=1.0, label="tntsm"):
+    base = paper.with_changes(final_time=final_time).setups([label])[0]
+    rng = np.random.default_rng(5)
+    return batch_arrays(
+        [
+            dataclasses.replace(
+                base,
+                uncertainty=st.Uncertainty(m_c=m, I_c=i),
+                initial=(*base.initial[:2], base.initial[2] + dphi, *base.initial[3:]),
+            )
+            for m, i, dphi in zip(
+                rng.uniform(0.8, 1.4, n),
+                rng.uniform(0.8, 1.4, n),
+                rng.uniform(-0.2, 0.2, n),
+                strict=True,
+            )
+        ]
+    )
+
+
+def _rel(fast, exact):
+    """Largest relative difference of each column (0 where both are equal, NaN included)."""
+    same = (fast == exact) | (np.isnan(fast) & np.isnan(exact))
+    d = np.abs(fast - exact) / np.maximum(np.abs(exact), np.finfo(float).tiny)
+    return np.where(same, 0.0, d).max(axis=0)
+
+
+@pytest.fixture(scope="module")
+def thousand(paper):
+    a = _batch(paper, 1000)
+    return a, run_batch_arrays(a), run_batch_arrays(a, precision="fast")
+
+
+def test_every_metric_of_a_1000_run_batch_is_within_1e10_of_exact(thousand):
+    a, exact, fast = thousand
+    assert (exact[:, BATCH_COLUMNS.index("status")] == 0).all()
+    rel = _rel(fast, exact)
+    assert rel.max() <= 1e-10, dict(zip(BATCH_COLUMNS, rel, strict=True))
+
+
+def test_the_fast_path_is_not_the_exact_kernel(thousand):
+    """Not silently the same code: the results differ (by rounding), and the kernel is another."""
+    a, exact, fast = thousand
+    assert not np.array_equal(fast, exact)
+    assert fastmath.fast_variant(_soa_block) is not _soa_block
+
+
+def test_simulate_batch_takes_precision(paper):
+    runs = paper.with_changes(final_time=0.3).setups(["ntsm"]) * 3
+    fast = st.simulate_batch(runs, precision="fast")
+    exact = st.simulate_batch(runs)
+    for f, e in zip(fast, exact, strict=True):
+        assert f["status"] == e["status"]
+        assert f["iae_u"] == pytest.approx(e["iae_u"], rel=1e-10)
+
+
+@pytest.mark.parametrize("bad", ["quick", "FAST", None, 1])
+def test_a_bad_precision_is_one_value_error_naming_it(paper, bad):
+    a = _batch(paper, 2, final_time=0.01)
+    with pytest.raises(ValueError, match=r"^precision: must be one of \('exact', 'fast'\)"):
+        run_batch_arrays(a, precision=bad)
+
+
+def test_fast_runs_the_soa_layout_only(paper):
+    a = _batch(paper, 2, final_time=0.01)
+    with pytest.raises(ValueError, match="^precision: 'fast' runs the 'soa' layout only"):
+        run_batch_arrays(a, "per-run", precision="fast")
+
+
+@pytest.mark.simd
+def test_the_fast_kernel_is_vectorised(paper):
+    """The fast variant's lane loops are packed double arithmetic too (8 wide on AVX-512).
+    (Compiled afresh, uncached, so that its IR can be inspected.)"""
+    a = _batch(paper, 2, final_time=0.01)
+    k = fastmath._rebuilt(_soa_block, fastmath.fast_overrides("poly"), "inspect", cache=False)
+    out = np.empty((2, len(BATCH_COLUMNS)))
+    k(0, 2, BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], False, 0, out)
+    ir = k.inspect_llvm(k.signatures[0])
+    packed = re.findall(r"fmul [a-z ]*<(\d+) x double>", ir)
+    assert len(packed) > 100, "the lane loops were not vectorised"
+    assert max(int(w) for w in packed) >= 4
+    assert "afn" in ir and "contract" in ir  # compiled with the fast-math flags
+    assert "nnan" not in ir and "reassoc" not in ir
+    assert _rel(out, run_batch_arrays(a)).max() <= 1e-10
+
+
+def test_without_svml_the_svml_route_falls_back_to_poly(monkeypatch):
+    monkeypatch.setattr(fastmath, "svml_symbols", lambda: {})
+    assert not fastmath.svml_present()
+    assert fastmath.resolve_route("svml") == "poly"
+    assert fastmath.fast_variant(_soa_block, "svml") is fastmath.fast_variant(_soa_block, "poly")
+    with pytest.raises(ValueError, match="^route: must be one of"):
+        fastmath.resolve_route("avx")
+
+
+@pytest.mark.skipif(not fastmath.svml_present(), reason="no SVML in this NumPy / no AVX-512F")
+def test_the_svml_route_calls_8_lane_svml_and_stays_within_1e10(paper):
+    a = _batch(paper, 32)
+    exact = run_batch_arrays(a)
+    from smctrack.engine import soa
+
+    out = np.empty_like(exact)
+    orig = soa.fast_variant
+    soa.fast_variant = lambda kernel: fastmath.fast_variant(kernel, "svml")
+    try:
+        soa.run_soa(a, out, precision="fast")
+    finally:
+        soa.fast_variant = orig
+    assert _rel(out, exact).max() <= 1e-10
+    assert not np.array_equal(out, exact)
+    k = fastmath._rebuilt(_soa_block, fastmath.fast_overrides("svml"), "inspect", cache=False)
+    short = _batch(paper, 2, final_time=0.01)
+    k(
+        0,
+        2,
+        BatchArrays.of(short),
+        short["kind"],
+        short["frame"],
+        short["n_sub"],
+        short["state_bound"],
+        False,
+        0,
+        np.empty((2, len(BATCH_COLUMNS))),
+    )
+    ir = k.inspect_llvm(k.signatures[0])
+    assert re.search(r"call [a-z ]*<8 x double> @__svml_pow8\(", ir)
+    assert re.search(r"call [a-z ]*<8 x double> @__svml_sin8\(", ir)
+
+
+def _ulps(got, want):
+    return np.abs(got - want) / np.spacing(np.abs(want))
+
+
+def test_poly_functions_are_within_their_documented_accuracy():
+    rng = np.random.default_rng(0)
+    n = 20_000
+    x = rng.uniform(-1000.0, 1000.0, n)
+    sc = np.array([fastmath.fsincos(v) for v in x])
+    ulp_s = _ulps(sc[:, 0], np.sin(x))
+    ulp_c = _ulps(sc[:, 1], np.cos(x))
+    # near a zero of sin / cos the result is absolute-accurate: judge those against 1
+    big_s, big_c = np.abs(np.sin(x)) > 1e-3, np.abs(np.cos(x)) > 1e-3
+    assert ulp_s[big_s].max() <= 2 and ulp_c[big_c].max() <= 2
+    assert np.abs(sc[:, 0] - np.sin(x)).max() <= 4e-16 * 1000
+    e = rng.uniform(-700.0, 700.0, n)
+    assert _ulps(np.array([fastmath.fexp(v) for v in e]), np.exp(e)).max() <= 2
+    lg = np.exp(rng.uniform(-700.0, 700.0, n))
+    assert _ulps(np.array([fastmath.flog(v) for v in lg]), np.log(lg)).max() <= 1
+    b, p = rng.uniform(0.0, 10.0, n), rng.uniform(0.3, 1.5, n)
+    got = np.array([fastmath.fpow(u, v) for u, v in zip(b, p, strict=True)])
+    np.testing.assert_allclose(got, b**p, rtol=1e-14)
+    specials = [(fastmath.fexp(1000.0), np.inf), (fastmath.fexp(-1000.0), 0.0)]
+    specials += [(fastmath.flog(0.0), -np.inf), (fastmath.fpow(0.0, 0.5), 0.0)]
+    specials += [(fastmath.fpow(3.0, 0.0), 1.0)]
+    for got_v, want_v in specials:
+        assert got_v == want_v
+    assert np.isnan(fastmath.flog(-1.0)) and np.isnan(fastmath.fexp(np.nan))
+    assert all(np.isnan(fastmath.fsincos(v)[0]) for v in (np.nan, np.inf))
+
+
+def test_sweep_precision_field_reaches_the_kernel(paper):
+    from smctrack.studies.sweep import SweepPlan, compute_chunk
+
+    sc = paper.with_changes(final_time=0.5)
+    toml = dump_scenario(sc.model_copy(update={"sweep": None})) + (
+        '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n'
+    )
+    exact = compute_chunk(SweepPlan(toml, 20, 0), range(20))
+    fast = compute_chunk(
+        SweepPlan(toml.replace("[sweep]\n", '[sweep]\nprecision = "fast"\n'), 20, 0), range(20)
+    )
+    assert [r["run"] for r in fast] == [r["run"] for r in exact]
+    assert any(f["iae_u"] != e["iae_u"] for f, e in zip(fast, exact, strict=True))
+    for f, e in zip(fast, exact, strict=True):
+        assert f["iae_u"] == pytest.approx(e["iae_u"], rel=1e-10)
+
+
+def test_tune_precision_field_reaches_the_kernel(paper):
+    from smctrack.studies.tune import DrawSet
+
+    sc = paper.with_changes(final_time=0.3)
+    sc = sc.with_changes(
+        sweep={"vary": {"uncertainty.m_c": {"dist": "uniform", "low": 0.8, "high": 1.4}}}
+    )
+    exact = DrawSet.build(sc, "tntsm", 4, 0)
+    fast = DrawSet.build(sc.with_changes(tune={"precision": "fast"}), "tntsm", 4, 0)
+    assert (exact.precision, fast.precision) == ("exact", "fast")
+    e, f = exact.run(exact.base), fast.run(fast.base)
+    assert not np.array_equal(e, f)
+    assert _rel(f, e).max() <= 1e-10
+
+
+@pytest.mark.parametrize("table", ["sweep", "tune"])
+def test_a_bad_precision_field_is_one_error_line(paper, tmp_path, table):
+    sc = paper.with_changes(final_time=0.2)
+    text = dump_scenario(sc.model_copy(update={"sweep": None, "tune": None}))
+    text += '\n[sweep]\nprecision = "quick"\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\n'
+    text += "low = 0.8\nhigh = 1.4\n"
+    if table == "tune":
+        text = text.replace('precision = "quick"\n', "") + '[tune]\nprecision = "quick"\n'
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    out = tmp_path / "o"
+    args = ["sweep", str(f), "--runs", "4"] if table == "sweep" else ["tune", str(f)]
+    if table == "tune":
+        args += ["--controller", "tntsm", "--trials", "1"]
+    res = CliRunner().invoke(main, [*args, "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("error: ") and "bad.toml" in lines[0]
+    assert f"{table}.precision" in lines[0] and "'exact'" in lines[0] and "'fast'" in lines[0]
+    assert not out.exists()
+
+
+def test_a_bad_precision_option_exits_2(paper, tmp_path):
+    res = CliRunner().invoke(main, ["sweep", "paper", "--precision", "quick", "--out", "o"])
+    assert res.exit_code == 2
+    assert "--precision" in res.output and "'quick'" in res.output
