@@ -64,7 +64,7 @@ def main() -> None:
     from scipy.integrate import solve_ivp
 
     import smctrack as st
-    from smctrack.engine.batch import batch_arrays, run_batch_arrays
+    from smctrack.engine.batch import BATCH_COLUMNS, batch_arrays, run_batch_arrays
     from smctrack.model.robot import plant_derivative
 
     fig: dict = {
@@ -175,10 +175,30 @@ def main() -> None:
     arrays = batch_arrays(setups, ref)
     for layout in ("soa", "per-run"):  # compile / load cache
         run_batch_arrays(batch_arrays(setups[:2], ref), layout)
+    from smctrack.engine import fastmath, soa
+
+    def fast(route):
+        """The precision="fast" SoA kernel by ``route`` ("svml" falls back to "poly")."""
+        kernel = fastmath.fast_variant(soa._soa_block, route)
+        out = np.empty((arrays["x0"].shape[0], len(BATCH_COLUMNS)))
+        orig = soa.fast_variant
+        soa.fast_variant = lambda k: kernel
+        try:
+            return soa.run_soa(arrays, out, precision="fast")
+        finally:
+            soa.fast_variant = orig
+
+    fast_routes = {"fast": fastmath.DEFAULT_ROUTE, "fast-svml": "svml"}
+    fig["fast_svml_present"] = fastmath.svml_present()
+    for name, route in fast_routes.items():  # compile / load cache (time of the first call)
+        t0 = time.perf_counter()
+        fast(route)
+        fig[f"batch_{name.replace('-', '_')}_first_call_s"] = time.perf_counter() - t0
     t = interleaved(
         {
             "soa": lambda: run_batch_arrays(arrays, "soa"),
             "per-run": lambda: run_batch_arrays(arrays, "per-run"),
+            **{name: (lambda r=route: fast(r)) for name, route in fast_routes.items()},
             "index": host_index,
         },
         2 if args.quick else 3,
@@ -193,6 +213,20 @@ def main() -> None:
         "median": work / statistics.median(t["per-run"]),
     }
     fig["batch_soa_speedup"] = stats([p / s for p, s in zip(t["per-run"], t["soa"], strict=True)])
+    exact = run_batch_arrays(arrays, "soa")
+    for name, route in fast_routes.items():
+        key = name.replace("-", "_")
+        fig[f"batch_{key}_Msteps"] = {
+            "max": work / min(t[name]),
+            "median": work / statistics.median(t[name]),
+        }
+        fig[f"batch_{key}_speedup"] = stats([e / f for e, f in zip(t["soa"], t[name], strict=True)])
+        res = fast(route)
+        same = (res == exact) | (np.isnan(res) & np.isnan(exact))
+        rel = np.where(same, 0.0, np.abs(res - exact) / np.maximum(np.abs(exact), 1e-300))
+        fig[f"batch_{key}_max_rel_diff"] = dict(
+            zip(BATCH_COLUMNS, rel.max(axis=0).tolist(), strict=True)
+        )
     print(
         f"[4] batch of {n_runs} paper runs, structure of arrays: best "
         f"{fig['batch_soa_Msteps']['max']:.1f} / median {fig['batch_soa_Msteps']['median']:.1f}"
@@ -201,6 +235,16 @@ def main() -> None:
         f"{fig['batch_per_run_Msteps']['median']:.1f} -> SoA "
         f"{fmt(fig['batch_soa_speedup'], 'x', 1)} faster"
     )
+    for name in fast_routes:
+        key = name.replace("-", "_")
+        worst = max(fig[f"batch_{key}_max_rel_diff"].values())
+        print(
+            f'    precision="fast" ({name}{"" if fig["fast_svml_present"] else ", no SVML: poly"}'
+            f"): best {fig[f'batch_{key}_Msteps']['max']:.1f} / median "
+            f"{fig[f'batch_{key}_Msteps']['median']:.1f} M robot-steps/s -> "
+            f"{fmt(fig[f'batch_{key}_speedup'], 'x', 2)} the exact SoA kernel; largest relative "
+            f"metric difference {worst:.1e}; first call {fig[f'batch_{key}_first_call_s']:.1f} s"
+        )
 
     # 5. a 1,000-run sweep of the paper scenario (3 controllers), results written ------------------
     from smctrack.studies.scenario import dump_scenario

@@ -2,10 +2,13 @@
 
 import dataclasses
 import re
+from typing import Literal
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from numba import njit
+from pydantic import Field
 
 import smctrack as st
 from smctrack import dump_scenario
@@ -236,3 +239,35 @@ def test_a_bad_precision_option_exits_2(paper, tmp_path):
     res = CliRunner().invoke(main, ["sweep", "paper", "--precision", "quick", "--out", "o"])
     assert res.exit_code == 2
     assert "--precision" in res.output and "'quick'" in res.output
+
+
+class _PDParams(st.LawParams):
+    """PD on the integrated velocity error (test only), the CTC law written anew."""
+
+    kind: Literal["pd_fast"] = "pd_fast"
+    kp: float = Field(100.0, gt=0, allow_inf_nan=False)
+    kd: float = Field(20.0, gt=0, allow_inf_nan=False)
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.kp, self.kd])
+
+
+@njit
+def _pd_channel(g, t, h, eps1, eps2, s0, z):
+    return eps2 + (g[0] / g[1]) * eps1, g[1] * eps2 + g[0] * eps1, z
+
+
+def test_a_registered_law_runs_the_fast_path_too(paper):
+    st.register_law(_PDParams, _pd_channel, title="PD (fast test)", equations="test law")
+    try:
+        base = paper.with_changes(final_time=0.5).setups(["tntsm"])[0]
+        runs = [
+            dataclasses.replace(base, controller=_PDParams(kp=k), uncertainty=st.Uncertainty(m_c=m))
+            for k, m in zip((50.0, 100.0, 150.0), (0.9, 1.0, 1.2), strict=True)
+        ]
+        a = batch_arrays(runs)
+        exact, fast = run_batch_arrays(a), run_batch_arrays(a, precision="fast")
+        assert not np.array_equal(exact, fast)
+        assert _rel(fast, exact).max() <= 1e-10
+    finally:
+        st.unregister_law("pd_fast")

@@ -1,10 +1,12 @@
 """The opt-in fast-math batch path (``precision="fast"``): the same closed loop with vector math of
 a few ulp instead of <= 1 ulp, compiled with fast-math flags.
 
-Where the time of the exact SoA kernel goes (200 paper runs, TNTSM, measured by replacing each
-elementary function by a trivial one, ``benchmarks/bench.py``): the 8 ``vsincos``, 2 ``vpow``
-and 2 ``vexp`` of a robot-step take about 85 % of it; everything else runs at ~80 M
-robot-steps/s.  So the fast path replaces the elementary functions, by one of two routes:
+Where the exact SoA kernel's time goes (``benchmarks/profile_soa.py``: each elementary function
+computed twice, the extra time per robot-step; 200 paper runs, TNTSM, one thread, min of 5
+interleaved rounds on a busy host, +-30 %): of 79 ns per robot-step, the 8 ``vsincos`` take
+~28 ns, the 2 ``vpow`` ~28 ns and the exps (2 of the law, 2 inside the pows) ~34 ns -- some
+three quarters of the step.  So the fast path replaces the elementary functions, by one of
+two routes:
 
 * ``"svml"``: Intel SVML's AVX-512 routines that NumPy's x86-64 wheel exports from
   ``numpy._core._multiarray_umath`` (``__svml_pow8``, ``__svml_sin8``, ``__svml_cos8``,
