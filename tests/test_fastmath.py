@@ -271,3 +271,24 @@ def test_a_registered_law_runs_the_fast_path_too(paper):
         assert _rel(fast, exact).max() <= 1e-10
     finally:
         st.unregister_law("pd_fast")
+
+
+def test_sweep_precision_option_runs_the_fast_kernel(tmp_path):
+    import csv
+
+    f = tmp_path / "short.toml"
+    sc = st.builtin_scenario("paper").with_changes(final_time=0.3, name="short")
+    f.write_text(dump_scenario(sc))
+    rows = {}
+    for p in ("exact", "fast"):
+        out = tmp_path / p
+        args = ["sweep", str(f), "--runs", "4", "--precision", p, "--no-figures"]
+        res = CliRunner().invoke(main, [*args, "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        with open(out / "runs.csv", newline="") as fh:
+            rows[p] = list(csv.DictReader(fh))
+    e, fa = rows["exact"], rows["fast"]
+    assert [r["run"] for r in e] == [r["run"] for r in fa] and len(e) == 12
+    iae = [(float(a["iae_u"]), float(b["iae_u"])) for a, b in zip(e, fa, strict=True)]
+    assert any(x != y for x, y in iae)
+    assert all(y == pytest.approx(x, rel=1e-10) for x, y in iae)
