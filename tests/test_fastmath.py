@@ -292,3 +292,19 @@ def test_sweep_precision_option_runs_the_fast_kernel(tmp_path):
     iae = [(float(a["iae_u"]), float(b["iae_u"])) for a, b in zip(e, fa, strict=True)]
     assert any(x != y for x, y in iae)
     assert all(y == pytest.approx(x, rel=1e-10) for x, y in iae)
+
+
+def test_the_default_precision_leaves_the_scenario_text_as_it_was():
+    """Sweep fingerprints and tune identities hash the scenario text: "exact" (the default, and
+    ``--precision exact``) must not change it, so earlier sweeps and studies still resume."""
+    from smctrack.cli import _with_precision
+
+    sc = st.builtin_scenario("paper")
+    text = dump_scenario(sc)
+    assert "precision" not in text
+    for table in ("sweep", "tune"):
+        assert dump_scenario(_with_precision(sc, table, "exact")) == dump_scenario(
+            sc.with_changes(**{table: {}})
+        )
+        fast = dump_scenario(_with_precision(sc, table, "fast"))
+        assert 'precision = "fast"' in fast

@@ -160,7 +160,7 @@ def sweep(
     pd = _pandas()
     sc = _scenario(scenario)
     if precision is not None and sc.sweep is not None:
-        sc = sc.with_changes(sweep={"precision": precision})
+        sc = sc.with_changes(sweep={"precision": None if precision == "exact" else precision})
     plan = SweepPlan.from_scenario(sc, runs=runs, seed=seed, chunk_size=chunk_size)
 
     def run_into(folder: Path):
@@ -233,7 +233,7 @@ def tune(
     pd = _pandas()
     sc = _scenario(scenario)
     if precision is not None:
-        sc = sc.with_changes(tune={"precision": precision})
+        sc = sc.with_changes(tune={"precision": None if precision == "exact" else precision})
     if all:
         labels = tunable_labels(sc)
     elif controller is None:

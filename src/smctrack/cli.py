@@ -238,11 +238,12 @@ def _precision_option(table: str):
 
 
 def _with_precision(sc, table: str, precision: str | None):
-    """The scenario with ``[table] precision`` replaced by ``--precision`` (a missing [sweep]
-    table is left for the sweep to report)."""
+    """The scenario with ``[table] precision`` replaced by ``--precision`` ("exact" as the
+    field's default, None, so that the scenario text is the same as without the option; a
+    missing [sweep] table is left for the sweep to report)."""
     if precision is None or (table == "sweep" and sc.sweep is None):
         return sc
-    return sc.with_changes(**{table: {"precision": precision}})
+    return sc.with_changes(**{table: {"precision": None if precision == "exact" else precision}})
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

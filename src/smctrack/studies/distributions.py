@@ -72,8 +72,9 @@ class SweepSpec(BaseModel):
     vary: dict[str, Distribution] = Field(min_length=1)
     runs: int = Field(100, ge=1, le=10_000_000, description="default number of runs")
     seed: int = Field(0, ge=0, description="default root seed")
-    precision: Literal["exact", "fast"] = Field(
-        "exact", description="batch kernel: exact (<= 1 ulp) or fast-math (docs/results.md)"
+    # None is "exact" and is left out of the scenario text (sweep fingerprints, tune identities)
+    precision: Literal["exact", "fast"] | None = Field(
+        None, description="batch kernel: exact (<= 1 ulp, default) or fast-math (docs/results.md)"
     )
 
 

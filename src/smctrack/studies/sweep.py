@@ -280,7 +280,9 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
             metrics = run_metrics(setups, ref_shared)
         else:
             arrays = batch_arrays(setups, ref_shared)
-            metrics = rows_to_metrics(run_batch_arrays(arrays, precision=plan.spec.precision))
+            metrics = rows_to_metrics(
+                run_batch_arrays(arrays, precision=plan.spec.precision or "exact")
+            )
         for i, values, m in zip(indices, drawn, metrics, strict=True):
             rows.append({"run": i, "controller": label, **values, **m})
     return rows

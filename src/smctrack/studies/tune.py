@@ -158,7 +158,7 @@ class DrawSet:
         )
         setups = [s.setups([label])[0] for s in scenarios]
         arrays = batch_arrays(setups, plan.base_reference if shared else None)
-        precision = "exact" if scenario.tune is None else scenario.tune.precision
+        precision = (scenario.tune and scenario.tune.precision) or "exact"
         return cls(label, scenario.controllers[label], arrays, seed, draws, precision=precision)
 
     def run(self, law: LawParams) -> np.ndarray:

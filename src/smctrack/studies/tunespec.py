@@ -128,8 +128,9 @@ class TuneSpec(BaseModel):
     validation_draws: int = Field(64, ge=1, le=100_000, description="M, held-out draws")
     validation_seed: int | None = Field(None, ge=0, description="default: seed + 1")
     max_q: int = Field(15, ge=3, le=99, description="largest q of the (p, q) pairs")
-    precision: Literal["exact", "fast"] = Field(
-        "exact", description="batch kernel: exact (<= 1 ulp) or fast-math (docs/results.md)"
+    # None is "exact" and is left out of the scenario text (sweep fingerprints, tune identities)
+    precision: Literal["exact", "fast"] | None = Field(
+        None, description="batch kernel: exact (<= 1 ulp, default) or fast-math (docs/results.md)"
     )
     gains: dict[str, dict[str, GainRange]] = {}
     objective: TuneObjective = TuneObjective()
