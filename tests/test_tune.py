@@ -184,6 +184,78 @@ def test_same_seed_gives_the_same_best_trial(short, tmp_path, small_tuning):
     assert a["best_trials"] == b["best_trials"] and a["best_gains"] == b["best_gains"]
 
 
+def _stored(db: Path) -> dict:
+    """Every stored trial by number: state, parameters (value, distribution), values, user and
+    system attributes (what a study's trials are, without ids and times)."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        number = dict(con.execute("SELECT trial_id, number FROM trials"))
+        out = {n: {"state": s} for n, s in con.execute("SELECT number, state FROM trials")}
+        for table, cols in (
+            ("trial_params", "param_name, param_value, distribution_json"),
+            ("trial_values", "objective, value, value_type"),
+            ("trial_user_attributes", "key, value_json"),
+            ("trial_system_attributes", "key, value_json"),
+        ):
+            for tid, *row in con.execute(f"SELECT trial_id, {cols} FROM {table} ORDER BY 2"):
+                out[number[tid]].setdefault(table, []).append(tuple(row))
+        return out
+    finally:
+        con.close()
+
+
+@pytest.mark.parametrize("case", ["tpe", "random-failing"])
+def test_the_own_study_stores_what_optunas_optimize_stores(short, tmp_path, case):
+    # the default storage samples from an in-memory copy and writes each trial through in two
+    # transactions; --storage runs Optuna's study.optimize on the database: same trials stored
+    sc, label, sampler = short, "tntsm", "tpe"
+    if case == "random-failing":  # failed trials (every draw diverged) beside finished ones
+        sc = short.with_changes(
+            controllers={"ctc": {"kind": "ctc"}},
+            tune={"gains": {"ctc": {"kd": {"low": 1.0, "high": 1e5}}}},
+        )
+        label, sampler = "ctc", "random"
+    kw = dict(trials=14, draws=2, seed=5, sampler=sampler, figures=False)
+    run_tune(sc, tmp_path / "own", [label], **kw)
+    shared = tmp_path / "shared.db"
+    run_tune(sc, tmp_path / "opt", [label], storage=f"sqlite:///{shared}", **kw)
+    own, opt = _stored(tmp_path / "own" / "study.db"), _stored(shared)
+    assert sorted(own) == list(range(14))
+    assert own == opt
+    states = {t["state"] for t in own.values()}
+    assert "COMPLETE" in states and (case == "tpe" or states == {"COMPLETE", "FAIL"})
+    if case == "tpe":  # TPE's relative sampling ran (its attributes are stored) after startup
+        assert any("trial_system_attributes" in t for t in own.values())
+
+
+def test_a_trial_of_the_own_study_costs_a_few_sql_statements(short, tmp_path, monkeypatch):
+    # Optuna's RDB storage issues ~57 statements per trial (each suggest, attribute and state a
+    # transaction; the trials read back for sampling and tell); written through: ~6, no reads
+    from sqlalchemy import event
+
+    from smctrack.studies import tune
+
+    rdb = tune._rdb
+    seen: list[str] = []
+
+    def counting(optuna, url, own):
+        storage = rdb(optuna, url, own)
+        event.listen(
+            storage.engine, "before_cursor_execute", lambda c, cur, sql, *a: seen.append(sql)
+        )
+        return storage
+
+    monkeypatch.setattr(tune, "_rdb", counting)
+    counts = {}
+    for n in (4, 12):
+        seen.clear()
+        run_tune(short, tmp_path / f"n{n}", ["tntsm"], trials=n, draws=2, figures=False)
+        counts[n] = (len(seen), sum(q.lstrip().upper().startswith("SELECT") for q in seen))
+    per_trial = [(counts[12][i] - counts[4][i]) / 8 for i in (0, 1)]
+    assert per_trial[0] <= 8, per_trial
+    assert per_trial[1] <= 1, per_trial
+
+
 def test_a_trial_whose_draws_all_diverge_fails_with_its_reason_and_the_study_goes_on(
     short, tmp_path
 ):
@@ -582,6 +654,33 @@ def test_st_tune_returns_the_tuned_scenario_and_writes_nothing_without_out(
         res.scenario.controllers["tntsm"].model_dump(mode="json")
         == (res.doc["controllers"]["tntsm"]["best_gains"][0])
     )
+
+
+def test_all_with_controller_is_refused_alike_by_the_cli_and_st_tune(short, short_file, tmp_path):
+    import smctrack as st
+
+    message = "--all: give either --all or --controller, not both"
+    out = tmp_path / "o"
+    res = CliRunner().invoke(
+        main,
+        [
+            "tune",
+            str(short_file),
+            "--all",
+            "--controller",
+            "tntsm",
+            "--trials",
+            "2",
+            "--out",
+            str(out),
+        ],
+    )
+    assert (res.exit_code, res.output) == (2, f"error: {message}\n")
+    for controller in ("tntsm", ["tntsm", "ntsm"]):
+        with pytest.raises(ValueError) as err:
+            st.tune(short, controller, all=True, trials=2, draws=2, out=out)
+        assert str(err.value) == message
+    assert not out.exists()
 
 
 def test_without_optuna_one_line_names_the_extra(short_file, tmp_path, monkeypatch):

@@ -219,8 +219,10 @@ def tune(
         >>> res.scenario.controllers["tntsm"]                        # doctest: +SKIP
     """
     from .studies.scenario import load_scenario
-    from .studies.tune import run_tune, tunable_labels
+    from .studies.tune import ALL_AND_CONTROLLER, run_tune, tunable_labels
 
+    if all and controller:
+        raise ValueError(ALL_AND_CONTROLLER)
     pd = _pandas()
     sc = _scenario(scenario)
     if all:

@@ -709,11 +709,11 @@ def tune(
       smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
     """
     from .studies.reproduce import resolve_scenario
-    from .studies.tune import run_tune, search_space, tunable_labels
+    from .studies.tune import ALL_AND_CONTROLLER, run_tune, search_space, tunable_labels
 
     sc = resolve_scenario(scenario)
     if all_ and controllers:
-        raise ValueError("--all: give either --all or --controller, not both")
+        raise ValueError(ALL_AND_CONTROLLER)
     if not all_ and not controllers:
         raise ValueError("--controller: missing; name the controller to tune (or --all)")
     labels = tunable_labels(sc) if all_ else list(dict.fromkeys(controllers))

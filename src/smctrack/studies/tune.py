@@ -76,6 +76,8 @@ __all__ = [
 
 OPTUNA_MISSING = "smctrack tune needs Optuna: pip install 'smctrack[tune]'"
 CMAES_MISSING = "--sampler: cmaes needs the cmaes package: pip install 'smctrack[tune]'"
+#: --all with --controller (or ``all=True`` with ``controller``), refused by the CLI and the API
+ALL_AND_CONTROLLER = "--all: give either --all or --controller, not both"
 
 
 # --------------------------------------------------------------------------------------------
@@ -448,6 +450,202 @@ def _counted(t) -> bool:
     return t.state in done and not t.user_attrs.get("interrupted")
 
 
+def _attributed(trial, fn, *args):
+    """``fn(*args)``; a failure's reason (or a Ctrl-C) recorded as user attributes of
+    ``trial`` before it propagates."""
+    try:
+        return fn(*args)
+    except TrialFailed as exc:
+        trial.set_user_attr("fail_reason", str(exc))
+        raise
+    except KeyboardInterrupt:
+        trial.set_user_attr("interrupted", True)
+        trial.set_user_attr("fail_reason", "interrupted")
+        raise
+
+
+def _insert_trial(rdb, study_id: int, t) -> int:
+    """Write the FrozenTrial ``t`` as a new trial of study ``study_id`` of the RDB storage
+    ``rdb`` in one transaction (the trial, then its parameters, attributes and values, each an
+    executemany); its trial id.  What ``RDBStorage.create_new_trial(study_id, template_trial=t)``
+    stores, without its three statements per parameter (the distributions' compatibility is
+    checked by the in-memory copy, which holds every trial); the number is ``t``'s."""
+    from optuna.distributions import distribution_to_json
+    from optuna.storages._rdb import models
+    from optuna.storages._rdb.storage import _create_scoped_session
+
+    with _create_scoped_session(rdb.scoped_session) as session:
+        trial = models.TrialModel(study_id=study_id, number=t.number, state=t.state)
+        trial.datetime_start = t.datetime_start  # the model stores them as naive UTC
+        trial.datetime_complete = t.datetime_complete
+        session.add(trial)
+        session.flush()  # the trial id
+        tid = trial.trial_id
+        params = [
+            {
+                "trial_id": tid,
+                "param_name": name,
+                "param_value": t.distributions[name].to_internal_repr(value),
+                "distribution_json": distribution_to_json(t.distributions[name]),
+            }
+            for name, value in t.params.items()
+        ]
+        _insert_rows(session, models.TrialParamModel, params)
+        _insert_attrs(session, models.TrialSystemAttributeModel, tid, t.system_attrs)
+        _insert_attrs(session, models.TrialUserAttributeModel, tid, t.user_attrs)
+        _insert_values(session, tid, t.values)
+    return tid
+
+
+def _finish_trial(rdb, tid: int, t, written) -> None:
+    """Store the end of the running trial ``tid`` as the finished FrozenTrial ``t`` has it
+    (state, completion time, values, the user attributes not in ``written``, those stored
+    when it started) in one transaction, as ``set_trial_user_attr`` and
+    ``set_trial_state_values`` do in several."""
+    from optuna.storages._rdb import models
+    from optuna.storages._rdb.storage import _create_scoped_session
+
+    with _create_scoped_session(rdb.scoped_session) as session:
+        trial = models.TrialModel.find_or_raise_by_id(tid, session, for_update=True)
+        rdb.check_trial_is_updatable(tid, trial.state)
+        new = {k: v for k, v in t.user_attrs.items() if k not in written}
+        _insert_attrs(session, models.TrialUserAttributeModel, tid, new)
+        _insert_values(session, tid, t.values)
+        trial.state = t.state
+        trial.datetime_complete = t.datetime_complete
+
+
+def _insert_rows(session, model, rows: list[dict]) -> None:
+    if rows:
+        from sqlalchemy import insert
+
+        session.execute(insert(model), rows)
+
+
+def _insert_attrs(session, model, tid: int, attrs: dict) -> None:
+    rows = [{"trial_id": tid, "key": k, "value_json": json.dumps(v)} for k, v in attrs.items()]
+    _insert_rows(session, model, rows)
+
+
+def _insert_values(session, tid: int, values) -> None:
+    from optuna.storages._rdb import models
+
+    rows = []
+    for objective, v in enumerate(values or ()):
+        stored, kind = models.TrialValueModel.value_to_stored_repr(v)
+        rows.append({"trial_id": tid, "objective": objective, "value": stored, "value_type": kind})
+    _insert_rows(session, models.TrialValueModel, rows)
+
+
+class WriteThrough:
+    """A study in this process's own RDB storage, sampled from an in-memory copy.
+
+    Optuna's RDB storage costs ~50 SQL statements per trial (each suggest and attribute a
+    transaction, the trials read back for every sampling step and tell), 20 ms of Python per
+    trial, ten times the TPE sampling itself.  Here the sampler works on an
+    :class:`optuna.storages.InMemoryStorage` study holding the same trials (the stored ones
+    copied in, then each new one), so it draws exactly what it would draw from the database,
+    and every trial is written through in three transactions: created RUNNING with its
+    parameters (and the sampler's attributes) before the kernel runs, then its user attributes
+    and its final state and values.  The database holds what :meth:`optuna.Study.optimize`
+    writes, at the same moments for what a kill can interrupt (a trial killed in the kernel is
+    RUNNING with its parameters).  Only for a storage no other process writes (the folder's
+    lock): the numbering of the copy and of the database must agree."""
+
+    def __init__(self, optuna, study, storage):
+        self.optuna = optuna
+        self.rdb = storage
+        self.study_id = storage.get_study_id_from_name(study.study_name)
+        self.mem = optuna.create_study(
+            storage=optuna.storages.InMemoryStorage(),
+            sampler=study.sampler,
+            directions=study.directions,
+            study_name=study.study_name,
+        )
+        self.mem.add_trials(study.get_trials(deepcopy=False))
+        #: held from a trial's ask to its row in the database, so that both number alike
+        self.lock = threading.Lock()
+        #: the user attributes stored with each running trial's row
+        self.written: dict[int, set[str]] = {}
+
+    def _running(self, trial):
+        """The copy's frozen trial of ``trial`` (running: its parameters and the sampler's
+        attributes so far)."""
+        running = (self.optuna.trial.TrialState.RUNNING,)
+        return next(t for t in self.mem.get_trials(False, running) if t.number == trial.number)
+
+    def _finish(self, trial, row: int | None, values) -> None:
+        """Tell the copy (values None: failed; a value that is not finite fails the trial as
+        ``optimize`` does) and write the finished trial through."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if values is None:
+                done = self.mem.tell(trial, state=self.optuna.trial.TrialState.FAIL)
+            else:
+                done = self.mem.tell(trial, values)
+        if row is None:  # failed before its row was written: the whole trial at once
+            _insert_trial(self.rdb, self.study_id, done)
+        else:
+            _finish_trial(self.rdb, row, done, self.written.pop(row))
+
+    def one(self, pick, measure) -> None:
+        """Run one trial.  A TrialFailed fails the trial and is swallowed; any other exception
+        (a Ctrl-C included) fails it and propagates."""
+        row = None
+        with self.lock:
+            trial = self.mem.ask()
+            try:
+                law = _attributed(trial, pick, trial)
+                running = self._running(trial)
+                row = _insert_trial(self.rdb, self.study_id, running)
+                self.written[row] = set(running.user_attrs)
+            except BaseException as exc:
+                self._finish(trial, row, None)
+                if isinstance(exc, TrialFailed):
+                    return
+                raise
+        try:
+            values = _attributed(trial, measure, trial, law)
+        except BaseException as exc:
+            self._finish(trial, row, None)
+            if isinstance(exc, TrialFailed):
+                return
+            raise
+        self._finish(trial, row, values)
+
+    def run(self, n: int, workers: int, pick, measure, stop: list, count=None) -> None:
+        """``n`` trials, ``workers`` at a time (threads), until ``stop`` holds a signal;
+        ``count(k)`` once k of them have finished."""
+        left, finished, failed = [n], [0], []
+        claim = threading.Lock()
+
+        def worker() -> None:
+            while True:
+                with claim:
+                    if stop or failed or left[0] <= 0:
+                        return
+                    left[0] -= 1
+                try:
+                    self.one(pick, measure)
+                except BaseException:
+                    failed.append(True)  # the other workers finish their trial, then stop
+                    raise
+                with claim:
+                    finished[0] += 1
+                    k = finished[0]
+                if count is not None:
+                    count(k)
+
+        if workers == 1:
+            worker()
+            return
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(workers) as pool:
+            for f in [pool.submit(worker) for _ in range(workers)]:
+                f.result()
+
+
 @dataclass
 class TuneRun:
     """One controller's tuning, as :func:`run_tune` returns it."""
@@ -518,31 +716,28 @@ def optimize(
             study._storage.set_trial_user_attr(t._trial_id, "fail_reason", "interrupted")
             study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
     kernel = [0.0]
-
     ran = [0]
 
-    def evaluate(trial):
+    def pick(trial) -> LawParams:
         ran[0] += 1
-        try:
-            law = suggest(trial, space, drawset.base, spec.max_q)
-            t0 = time.perf_counter()
-            rows = drawset.run(law)
-            kernel[0] += time.perf_counter() - t0
-            sc = objective.score(rows)
-            trial.set_user_attr(
-                "draws",
-                {"diverged": sc.diverged, "saturated": sc.saturated, "risk": sc.metric_risk},
-            )
-            if sc.diverged == sc.draws:
-                raise TrialFailed(f"all {sc.draws} draws diverged")
-        except TrialFailed as exc:
-            trial.set_user_attr("fail_reason", str(exc))
-            raise
-        except KeyboardInterrupt:
-            trial.set_user_attr("interrupted", True)
-            trial.set_user_attr("fail_reason", "interrupted")
-            raise
+        return suggest(trial, space, drawset.base, spec.max_q)
+
+    def measure(trial, law: LawParams):
+        t0 = time.perf_counter()
+        rows = drawset.run(law)
+        kernel[0] += time.perf_counter() - t0
+        sc = objective.score(rows)
+        trial.set_user_attr(
+            "draws",
+            {"diverged": sc.diverged, "saturated": sc.saturated, "risk": sc.metric_risk},
+        )
+        if sc.diverged == sc.draws:
+            raise TrialFailed(f"all {sc.draws} draws diverged")
         return sc.values if multi else sc.values[0]
+
+    def evaluate(trial):  # the shared storage's objective, for study.optimize
+        law = _attributed(trial, pick, trial)
+        return _attributed(trial, measure, trial, law)
 
     done = sum(map(_counted, study.get_trials(deepcopy=False)))
     remaining = max(0, trials - done)
@@ -570,9 +765,11 @@ def optimize(
         )
 
     with _deferred_signals(stop):
-        if own_storage:  # this process alone: exactly the remaining trials
+        if own_storage:  # this process alone: exactly the remaining trials, sampled in memory
             if remaining:
-                run(remaining)
+                mirror = WriteThrough(optuna, study, storage)
+                count = (lambda n: progress(done + n, trials)) if progress is not None else None
+                mirror.run(remaining, workers, pick, measure, stop, count)
         else:  # other processes may run trials of the study: count theirs before each batch
             while not stop:
                 # a trial whose process died fails once its heartbeat is older than the grace
