@@ -2,9 +2,10 @@
 
     python benchmarks/bench_tune.py [--trials 200] [--draws 64] [--controller tntsm] [--json F]
 
-Prints trials/s, the wall time of the trials (``study.optimize``) and of the whole job (draws
-built, baseline, held-out validation, outputs), and the fraction of the trials' time spent
-outside the batch kernel (Optuna's sampling and SQLite storage, the objective's numpy).  The
+Prints trials/s, the wall time of the trials and of the whole job (draws built, baseline,
+held-out validation, outputs), and the fraction of the trials' time spent outside the batch
+kernel (Optuna's sampling and SQLite storage, the objective's numpy): 1 - (time inside
+``DrawSet.run``) / (wall time of the trials), with that outside time per trial in ms.  The
 kernels are compiled (and cached) by a one-trial warm-up first, outside the timings.
 """
 
@@ -60,6 +61,7 @@ def main() -> None:
         "trials_seconds": opt,
         "job_seconds": wall,
         "outside_kernel_fraction": 1.0 - kernel / opt,
+        "outside_kernel_ms_per_trial": 1000 * (opt - kernel) / args.trials,
         "held_out": {
             "tuned": d["validation"]["tuned"][0]["values"],
             "untuned": d["validation"]["untuned"]["values"],
@@ -67,7 +69,10 @@ def main() -> None:
     }
     print(f"{args.scenario} {args.controller}: {args.trials} trials x {args.draws} draws")
     print(f"  trials: {opt:.1f} s ({res['trials_per_s']:.2f} trials/s); whole job {wall:.1f} s")
-    print(f"  outside the kernel: {100 * res['outside_kernel_fraction']:.1f} % of the trials' time")
+    print(
+        f"  outside the kernel: {100 * res['outside_kernel_fraction']:.1f} % of the trials' time "
+        f"({res['outside_kernel_ms_per_trial']:.1f} ms per trial)"
+    )
     print(
         f"  held-out score: tuned {res['held_out']['tuned']} vs untuned "
         f"{res['held_out']['untuned']}"

@@ -540,17 +540,19 @@ def _insert_values(session, tid: int, values) -> None:
 class WriteThrough:
     """A study in this process's own RDB storage, sampled from an in-memory copy.
 
-    Optuna's RDB storage costs ~50 SQL statements per trial (each suggest and attribute a
-    transaction, the trials read back for every sampling step and tell), 20 ms of Python per
-    trial, ten times the TPE sampling itself.  Here the sampler works on an
-    :class:`optuna.storages.InMemoryStorage` study holding the same trials (the stored ones
-    copied in, then each new one), so it draws exactly what it would draw from the database,
-    and every trial is written through in three transactions: created RUNNING with its
-    parameters (and the sampler's attributes) before the kernel runs, then its user attributes
-    and its final state and values.  The database holds what :meth:`optuna.Study.optimize`
-    writes, at the same moments for what a kill can interrupt (a trial killed in the kernel is
-    RUNNING with its parameters).  Only for a storage no other process writes (the folder's
-    lock): the numbering of the copy and of the database must agree."""
+    Through :meth:`optuna.Study.optimize`, the RDB storage costs ~54 SQL statements per trial
+    (each suggestion, attribute and state its own transaction of ORM queries; the trials read
+    back for sampling and for tell): about 20 ms of Python per trial, eight times TPE's own
+    sampling.  Here the sampler works on an :class:`optuna.storages.InMemoryStorage` study
+    holding the same trials (the stored ones copied in, then each new one), so it draws what
+    it would draw from the database, and each trial is written through in two transactions,
+    6 statements, no reads (:func:`_insert_trial`, :func:`_finish_trial`): created RUNNING
+    with its parameters and the sampler's attributes before the kernel runs, then finished
+    with its user attributes, state and values.  The database holds what ``optimize`` would
+    have stored, and a kill finds the same there (a trial killed in the kernel is RUNNING with
+    its parameters; every finished trial is committed).  Only for a storage no other process
+    writes (the folder's lock): the copy and the database number the trials alike because
+    each trial's ask and its row are made under one lock."""
 
     def __init__(self, optuna, study, storage):
         self.optuna = optuna
@@ -616,7 +618,8 @@ class WriteThrough:
     def run(self, n: int, workers: int, pick, measure, stop: list, count=None) -> None:
         """``n`` trials, ``workers`` at a time (threads), until ``stop`` holds a signal;
         ``count(k)`` once k of them have finished."""
-        left, finished, failed = [n], [0], []
+        left, finished = [n], [0]
+        failed: list[BaseException] = []
         claim = threading.Lock()
 
         def worker() -> None:
@@ -627,8 +630,8 @@ class WriteThrough:
                     left[0] -= 1
                 try:
                     self.one(pick, measure)
-                except BaseException:
-                    failed.append(True)  # the other workers finish their trial, then stop
+                except BaseException as exc:
+                    failed.append(exc)  # the other workers finish their trial, then stop
                     raise
                 with claim:
                     finished[0] += 1
