@@ -662,7 +662,7 @@ class TuneRun:
     validation: list[dict]
     untuned_validation: dict
     seconds: float
-    optimize_seconds: float  # the trials' wall time (study.optimize)
+    optimize_seconds: float  # the trials' wall time (sampling and storage included)
     kernel_seconds: float  # of it, in the batch kernel
     trials_run: int
     files: list[Path] = field(default_factory=list)
