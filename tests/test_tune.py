@@ -256,6 +256,33 @@ def test_a_trial_of_the_own_study_costs_a_few_sql_statements(short, tmp_path, mo
     assert per_trial[1] <= 1, per_trial
 
 
+def test_a_second_ctrl_c_inside_a_trials_first_write_leaves_one_failed_trial(
+    short, tmp_path, monkeypatch
+):
+    # a KeyboardInterrupt after the trial's row was flushed, before its commit: rolled back, and
+    # the trial is stored once, failed and marked interrupted (not also as a RUNNING half-row)
+    from smctrack.studies import tune
+
+    insert = tune._insert_rows
+    raised: list[bool] = []
+
+    def interrupted(session, model, rows):
+        if model.__tablename__ == "trial_params" and not raised:
+            raised.append(True)
+            raise KeyboardInterrupt
+        return insert(session, model, rows)
+
+    monkeypatch.setattr(tune, "_insert_rows", interrupted)
+    out = tmp_path / "c"
+    with pytest.raises(KeyboardInterrupt):
+        run_tune(short, out, ["tntsm"], trials=3, draws=2, figures=False)
+    monkeypatch.setattr(tune, "_insert_rows", insert)
+    assert _db_trials(out / "study.db") == [(0, "FAIL")]
+    stored = _stored(out / "study.db")[0]
+    assert ("interrupted", "true") in stored["trial_user_attributes"]
+    assert len(stored["trial_params"]) == len(search_space(short, "tntsm"))
+
+
 def test_a_trial_whose_draws_all_diverge_fails_with_its_reason_and_the_study_goes_on(
     short, tmp_path
 ):

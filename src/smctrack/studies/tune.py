@@ -459,8 +459,26 @@ def _attributed(trial, fn, *args):
         trial.set_user_attr("fail_reason", str(exc))
         raise
     except KeyboardInterrupt:
-        trial.set_user_attr("interrupted", True)
-        trial.set_user_attr("fail_reason", "interrupted")
+        _mark_interrupted(trial)
+        raise
+
+
+def _mark_interrupted(trial) -> None:
+    """Mark ``trial`` as cut off by Ctrl-C: failed, and not counted towards --trials."""
+    trial.set_user_attr("interrupted", True)
+    trial.set_user_attr("fail_reason", "interrupted")
+
+
+@contextlib.contextmanager
+def _transaction(rdb):
+    """A session of the RDB storage ``rdb``, committed at the end, rolled back on any exception
+    (a Ctrl-C included: the trial written next must not land in a half-made one)."""
+    session = rdb.scoped_session()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
         raise
 
 
@@ -472,9 +490,8 @@ def _insert_trial(rdb, study_id: int, t) -> int:
     checked by the in-memory copy, which holds every trial); the number is ``t``'s."""
     from optuna.distributions import distribution_to_json
     from optuna.storages._rdb import models
-    from optuna.storages._rdb.storage import _create_scoped_session
 
-    with _create_scoped_session(rdb.scoped_session) as session:
+    with _transaction(rdb) as session:
         trial = models.TrialModel(study_id=study_id, number=t.number, state=t.state)
         trial.datetime_start = t.datetime_start  # the model stores them as naive UTC
         trial.datetime_complete = t.datetime_complete
@@ -503,9 +520,8 @@ def _finish_trial(rdb, tid: int, t, written) -> None:
     when it started) in one transaction, as ``set_trial_user_attr`` and
     ``set_trial_state_values`` do in several."""
     from optuna.storages._rdb import models
-    from optuna.storages._rdb.storage import _create_scoped_session
 
-    with _create_scoped_session(rdb.scoped_session) as session:
+    with _transaction(rdb) as session:
         trial = models.TrialModel.find_or_raise_by_id(tid, session, for_update=True)
         rdb.check_trial_is_updatable(tid, trial.state)
         new = {k: v for k, v in t.user_attrs.items() if k not in written}
@@ -602,18 +618,25 @@ class WriteThrough:
                 row = _insert_trial(self.rdb, self.study_id, running)
                 self.written[row] = set(running.user_attrs)
             except BaseException as exc:
-                self._finish(trial, row, None)
+                self._failed(trial, row, exc)
                 if isinstance(exc, TrialFailed):
                     return
                 raise
         try:
             values = _attributed(trial, measure, trial, law)
         except BaseException as exc:
-            self._finish(trial, row, None)
+            self._failed(trial, row, exc)
             if isinstance(exc, TrialFailed):
                 return
             raise
         self._finish(trial, row, values)
+
+    def _failed(self, trial, row: int | None, exc: BaseException) -> None:
+        """Finish ``trial`` as failed by ``exc``; a Ctrl-C in this class's own writes (outside
+        the objective) marks it interrupted too."""
+        if isinstance(exc, KeyboardInterrupt) and "interrupted" not in trial.user_attrs:
+            _mark_interrupted(trial)
+        self._finish(trial, row, None)
 
     def run(self, n: int, workers: int, pick, measure, stop: list, count=None) -> None:
         """``n`` trials, ``workers`` at a time (threads), until ``stop`` holds a signal;
