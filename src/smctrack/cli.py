@@ -122,6 +122,74 @@ def _compile_notice(con, scenario, batch: bool = False) -> None:
         con.print(f"compiling kernels (first run only, about {seconds:.0f} s)")
 
 
+@contextlib.contextmanager
+def _compiling_status(con):
+    """While numba compiles a kernel that is neither in memory nor in the kernel cache on disk
+    (:func:`smctrack.jitcache.needs_compile`): the status "compiling (first run only)" on
+    stderr.  Cache loads and numba's retyping of ``literally`` arguments show nothing."""
+    from numba.core import event, types
+
+    from .jitcache import needs_compile
+
+    class Listener(event.Listener):
+        depth = 0
+        status = None
+
+        def on_start(self, ev):
+            self.depth += 1
+            if self.depth > 1 or self.status is not None:
+                return  # a helper compiled inside a kernel's compilation
+            lits = {
+                i: a.literal_value
+                for i, a in enumerate(ev.data.get("args", ()))
+                if isinstance(a, types.Literal)
+            }
+            if needs_compile(ev.data["dispatcher"], lits):
+                self.status = con.status("compiling (first run only)")
+                self.status.start()
+
+        def on_end(self, ev):
+            self.depth -= 1
+            if self.depth == 0 and self.status is not None:
+                self.status.stop()
+                self.status = None
+
+    listener = Listener()
+    event.register("numba:compile", listener)
+    try:
+        yield
+    finally:
+        event.unregister("numba:compile", listener)
+        if listener.status is not None:
+            listener.status.stop()
+
+
+def _instrumented(fn):
+    """The command runs under :func:`_compiling_status`; with ``--profile`` it also prints the
+    seconds of its phases and compilations (:mod:`smctrack.profiling`) to stderr."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, profile: bool = False, **kwargs):
+        con = _console()
+        if not profile:
+            with _compiling_status(con):
+                return fn(*args, **kwargs)
+        from .profiling import profiling
+
+        with profiling() as prof, _compiling_status(con):
+            out = fn(*args, **kwargs)
+        con.print(prof.table())
+        return out
+
+    return click.option(
+        "--profile",
+        is_flag=True,
+        help="print the seconds of each phase (compile, reference, kernel, figures, writing) "
+        "and of each compiled kernel to stderr",
+    )(wrapper)
+
+
 def _parquet_note(name: str) -> None:
     """One line when a Parquet table was skipped for want of pyarrow (smctrack.output.tables)."""
     from .output.tables import MISSING_NOTE, have_pyarrow
@@ -294,6 +362,7 @@ def show(name):
 @_plant_option
 @_overwrite_option
 @_guard
+@_instrumented
 def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     """Run every controller of SCENARIO (a .toml file or a built-in name): metrics.json,
     a metrics table and Figs. 2-7 style plots in --out.
@@ -322,8 +391,10 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
         write_run_outputs(sc, results, out_dir, signals=signals)
         if figures:
             from .output.plots import paper_figures
+            from .profiling import phase
 
-            out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
+            with phase("figures"):
+                out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
     doc = metrics_document(sc, results)
     click.echo(metrics_table_markdown(doc["controllers"]))
     for note in _run_notes(doc["controllers"], sc, results=results):
@@ -351,6 +422,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
 @_overwrite_option
 @_guard
+@_instrumented
 def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     """Reproduce the paper's simulation study: Table I, Figs. 2-7, the claims with verdicts,
     the sensitivity study and report.html, in --out.
@@ -396,6 +468,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
 @_plant_option
 @_overwrite_option
 @_guard
+@_instrumented
 def compare(scenario, out_dir, figures, plant, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.
@@ -595,6 +668,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_plant_option
 @_guard
+@_instrumented
 def sweep(
     scenario,
     runs,
@@ -643,7 +717,10 @@ def sweep(
                 scheduler_timeout=scheduler_timeout,
             )
             if figures:
-                _sweep_figures(plan, summary, Path(out_dir))
+                from .profiling import phase
+
+                with phase("figures"):
+                    _sweep_figures(plan, summary, Path(out_dir))
     finally:
         if client is not None:
             client.close()

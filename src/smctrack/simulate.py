@@ -69,6 +69,7 @@ from .model.robot import (
     _wheel_speeds,
     _wheel_to_reduced,
 )
+from .profiling import phase
 from .result import SIGNAL_COLUMNS, STATUS, Result
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
@@ -807,7 +808,8 @@ def simulate(
     """
     x0 = np.asarray(setup.initial, dtype=float)  # checked by Setup
     t = setup.grid()
-    ref = reference if reference is not None else setup.reference_samples(t)
+    with phase("reference"):
+        ref = reference if reference is not None else setup.reference_samples(t)
     if ref.t.shape != t.shape:
         raise ValueError("reference: samples do not match the run's time grid")
     # the kinematic-only baseline imposes V = V_d (an ideal bound, no plant dynamics): it
@@ -839,18 +841,19 @@ def simulate(
         "out": out,
     }
     check_loop_arrays(a, gains.size if not spec.builtin else N_GAINS)
-    status, last = kernel(
-        RunArrays(*(a[f] for f in RunArrays._fields)),
-        spec.code,
-        setup.disturbance.frame_code,
-        int(setup.substeps),
-        tau_max,
-        float(setup.state_bound),
-        out,
-    )
-    n_ok = last + 1
-    vmax = MOTOR.of(motor).v_max
-    sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, vmax)
+    with phase("kernel"):
+        status, last = kernel(
+            RunArrays(*(a[f] for f in RunArrays._fields)),
+            spec.code,
+            setup.disturbance.frame_code,
+            int(setup.substeps),
+            tau_max,
+            float(setup.state_bound),
+            out,
+        )
+        n_ok = last + 1
+        vmax = MOTOR.of(motor).v_max
+        sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, vmax)
     return run_result(setup, t, out, ref.data, n_ok, bool(status), sat)
 
 

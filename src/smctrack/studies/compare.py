@@ -34,6 +34,7 @@ import numpy as np
 from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
 from ..model.reference import Curve, start_heading
 from ..output.io import atomic_write_json, atomic_write_text
+from ..profiling import phase
 from ..result import Result
 from ..simulate import Setup, simulate
 from .claims import REL_TOL
@@ -171,7 +172,8 @@ def run_compare(
             progress(f"reference robot for trajectory {name}")
         setups = [on_curve(scenario, s, curve, plan.initial) for s in base]
         try:
-            ref = setups[0].reference_samples()
+            with phase("reference"):
+                ref = setups[0].reference_samples()
         except ValueError as exc:
             where = "reference" if name == OWN_REFERENCE else f"trajectories.{name}"
             raise ValueError(f"{where}: {exc}") from None
@@ -186,9 +188,11 @@ def run_compare(
                 )
             r = simulate(s, reference=ref)
             results[r.label] = r  # the setup's label
-        table[name] = {lab: compute_metrics(r) for lab, r in results.items()}
+        with phase("metrics"):
+            table[name] = {lab: compute_metrics(r) for lab, r in results.items()}
         if on_results:
-            on_results(name, results)
+            with phase("figures"):
+                on_results(name, results)
         del results
     return table
 
@@ -410,29 +414,32 @@ def _compare_into(
         "metrics": metrics,
         "ranking": ranking,
     }
-    written = [
-        atomic_write_json(out_dir / "compare.json", doc),
-        atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
-        atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds)),
-    ]
-    written += [
-        p
-        for p in [tables.csv_to_parquet(out_dir / "ranking.csv", out_dir / "ranking.parquet")]
-        if p
-    ]
+    with phase("writing"):
+        written = [
+            atomic_write_json(out_dir / "compare.json", doc),
+            atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
+            atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds)),
+        ]
+        written += [
+            p
+            for p in [tables.csv_to_parquet(out_dir / "ranking.csv", out_dir / "ranking.parquet")]
+            if p
+        ]
     written += list(path_figs.values())
     bar_figs: dict[str, Path] = {}
     if figures:
         if progress:
             progress("drawing figures")
-        bar_figs = plots.compare_bar_figures(
-            metrics, out_dir, colors, ranking["keys"], references=plan.references
-        )
+        with phase("figures"):
+            bar_figs = plots.compare_bar_figures(
+                metrics, out_dir, colors, ranking["keys"], references=plan.references
+            )
         written += list(bar_figs.values())
     if html:
-        written.append(
-            atomic_write_text(
-                out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)
+        with phase("writing"):
+            written.append(
+                atomic_write_text(
+                    out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)
+                )
             )
-        )
     return {"metrics": metrics, "ranking": ranking, "files": [str(p) for p in written]}

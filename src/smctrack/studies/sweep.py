@@ -40,6 +40,7 @@ from ..metrics import METRIC_KEYS
 from ..model.reference import CsvPath
 from ..output import tables
 from ..output.io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
+from ..profiling import phase
 from ..result import RUN_STATUSES
 from .distributions import Distribution, SweepSpec, draw_values, field_paths, run_rng, set_field
 from .scenario import (
@@ -260,10 +261,11 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
     sc0 = plan.scenario
     indices = list(indices)
     scenarios, drawn = [], []
-    for i in indices:
-        sc, values = plan.run_scenario(i)
-        scenarios.append(sc)
-        drawn.append(values)
+    with phase("draw runs"):
+        for i in indices:
+            sc, values = plan.run_scenario(i)
+            scenarios.append(sc)
+            drawn.append(values)
     rows = []
     ref_shared = None
     same_path = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
@@ -271,15 +273,21 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
         (sc.reference, sc.robot.d, sc.final_time, sc.control.period) == same_path
         for sc in scenarios
     ):
-        ref_shared = plan.base_reference  # the runs share the reference robot: build it once
+        with phase("reference"):
+            ref_shared = plan.base_reference  # the runs share the reference robot: build once
     for label in sc0.controllers:
-        setups = [sc.setups([label])[0] for sc in scenarios]
+        with phase("draw runs"):
+            setups = [sc.setups([label])[0] for sc in scenarios]
         if sc0.plant.kind == "mujoco":  # no batch kernel: one engine run after another
             from ..simulate_mujoco import run_metrics
 
-            metrics = run_metrics(setups, ref_shared)
+            with phase("kernel"):
+                metrics = run_metrics(setups, ref_shared)
         else:
-            metrics = rows_to_metrics(run_batch_arrays(batch_arrays(setups, ref_shared)))
+            with phase("reference"):  # (the batch arrays; the references unless shared)
+                arrays = batch_arrays(setups, ref_shared)
+            with phase("kernel"):
+                metrics = rows_to_metrics(run_batch_arrays(arrays))
         for i, values, m in zip(indices, drawn, metrics, strict=True):
             rows.append({"run": i, "controller": label, **values, **m})
     return rows
@@ -577,10 +585,11 @@ def _sweep_into(
 
     def finish(ci: int, rows: list[dict]):
         nonlocal done_runs, done_chunks
-        data = _chunk_bytes(rows, cols, labels)
-        path, rpath = _chunk_paths(chunk_dir, ci)
-        atomic_write_bytes(path, data)
-        atomic_write_json(rpath, _chunk_record(plan, ci, chunks[ci], labels, data))
+        with phase("writing"):
+            data = _chunk_bytes(rows, cols, labels)
+            path, rpath = _chunk_paths(chunk_dir, ci)
+            atomic_write_bytes(path, data)
+            atomic_write_json(rpath, _chunk_record(plan, ci, chunks[ci], labels, data))
         done_runs += len(chunks[ci])
         done_chunks += 1
         if progress:
@@ -608,7 +617,8 @@ def _sweep_into(
         elif todo:
             _run_distributed(plan, todo, scheduler, finish, scheduler_timeout)
         elapsed = time.perf_counter() - t0
-        summary = _aggregate(plan, out_dir, cols, labels)
+        with phase("writing"):  # runs.csv from the chunks, the summary
+            summary = _aggregate(plan, out_dir, cols, labels)
         summary["elapsed_s"] = elapsed
         summary["runs"] = plan.runs
         summary["chunks"] = len(chunks)

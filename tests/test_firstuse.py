@@ -1,0 +1,128 @@
+"""First use: the per-phase profile (``--profile``) and the "compiling (first run only)" status
+that shows only while numba really compiles."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+from click.testing import CliRunner
+
+from smctrack import dump_scenario, profiling
+from smctrack.cli import main
+from smctrack.profiling import PHASES, phase
+
+SWEEP = '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n'
+
+
+class _Clock:
+    """A perf_counter that moves only when told to."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_phases_are_exclusive_and_compile_is_its_own(monkeypatch):
+    clock = _Clock()
+    monkeypatch.setattr(profiling.time, "perf_counter", clock)
+    with profiling.profiling() as prof:
+        with phase("kernel"):
+            clock.now += 1.0
+            prof.compile_started()  # numba compiles inside the kernel phase
+            prof.compile_started()  # a helper inside the kernel's compilation
+            clock.now += 4.0
+            prof.compile_ended("helper")
+            prof.compile_ended("_soa_block[kind=0]")
+            clock.now += 2.0
+            with phase("writing"):
+                clock.now += 0.5
+        clock.now += 0.25
+    assert prof.phases == {"kernel": 3.0, "compile": 4.0, "writing": 0.5}
+    assert prof.compiles == {"_soa_block[kind=0]": 4.0}  # top-level compilations only
+    rows = dict(prof.rows())
+    assert rows["other"] == 0.25 and rows["total"] == 7.75
+    assert list(rows)[: len(PHASES)] == list(PHASES)  # every named phase, 0 when absent
+
+
+def test_phase_without_a_profile_does_nothing():
+    with phase("kernel"):
+        pass
+    assert profiling._CURRENT.get() is None
+
+
+@pytest.fixture(scope="module")
+def short_sweep(paper, tmp_path_factory):
+    f = tmp_path_factory.mktemp("fu") / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.5, name="short")) + SWEEP)
+    return f
+
+
+def _table_rows(text: str) -> dict[str, float]:
+    """phase -> seconds of the profile table in ``text``."""
+    rows = {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.split("│")]
+        if len(cells) >= 4 and cells[1] and cells[2]:
+            rows[cells[1]] = float(cells[2])
+    return rows
+
+
+def test_sweep_profile_lists_the_phases(short_sweep, tmp_path):
+    out = tmp_path / "o"
+    res = CliRunner().invoke(
+        main, ["sweep", str(short_sweep), "--runs", "20", "--out", str(out), "--profile"]
+    )
+    assert res.exit_code == 0, res.output
+    rows = _table_rows(res.output)
+    assert set(PHASES) | {"draw runs", "other", "total"} <= set(rows), rows
+    for p in ("draw runs", "reference", "kernel", "figures", "writing"):
+        assert rows[p] > 0.0, (p, rows)  # each phase was timed where it happens
+    # the profile goes to stderr only: the folder holds what a sweep without --profile writes
+    plain = tmp_path / "p"
+    CliRunner().invoke(main, ["sweep", str(short_sweep), "--runs", "20", "--out", str(plain)])
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in plain.iterdir())
+
+
+def test_compare_profile_lists_the_phases(compare_scenario_file, tmp_path):
+    res = CliRunner().invoke(
+        main,
+        ["compare", str(compare_scenario_file), "--out", str(tmp_path / "o"), "--profile"],
+    )
+    assert res.exit_code == 0, res.output
+    rows = _table_rows(res.output)
+    assert set(PHASES) | {"metrics", "other", "total"} <= set(rows), rows
+    for p in ("reference", "kernel", "metrics", "figures", "writing"):
+        assert rows[p] > 0.0, (p, rows)
+
+
+def test_compiling_status_on_a_cold_cache_only(paper, tmp_path):
+    """A fresh kernel cache: the status shows while the closed loop compiles; the second
+    process loads everything from the cache and shows nothing."""
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.05, name="short")))
+    env = {
+        **os.environ,
+        "SMCTRACK_CACHE_DIR": str(tmp_path / "cache"),
+        "TTY_COMPATIBLE": "1",  # rich draws its status as on a terminal
+        "TTY_INTERACTIVE": "1",
+    }
+    cmd = [sys.executable, "-m", "smctrack.cli", "simulate", str(f), "--no-figures"]
+    runs = [
+        subprocess.run(
+            [*cmd, "--out", str(tmp_path / f"o{i}")],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+        for i in range(2)
+    ]
+    assert [r.returncode for r in runs] == [0, 0], runs[0].stderr
+    assert "compiling (first run only)" in runs[0].stderr
+    assert "compiling (first run only)" not in runs[1].stderr, runs[1].stderr
+    assert "compiling kernels" not in runs[1].stderr  # nor the notice before the run
