@@ -12,7 +12,7 @@ from click.testing import CliRunner
 
 from smctrack import dump_scenario, profiling
 from smctrack.cli import main
-from smctrack.profiling import PHASES, phase
+from smctrack.profiling import PHASES, Profile, phase
 
 SWEEP = '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n'
 
@@ -47,6 +47,17 @@ def test_phases_are_exclusive_and_compile_is_its_own(monkeypatch):
     rows = dict(prof.rows())
     assert rows["other"] == 0.25 and rows["total"] == 7.75
     assert list(rows)[: len(PHASES)] == list(PHASES)  # every named phase, 0 when absent
+
+
+def test_a_compile_is_named_by_its_literal_arguments():
+    """numba may compile a ``literally`` kernel again inside its first compile event: the
+    entry is named by the specialisation with the literal arguments."""
+    prof = Profile()
+    prof.compile_started()
+    prof.compile_started()
+    prof.compile_ended("_soa_block[kind=2, frame=0]")
+    prof.compile_ended("_soa_block")
+    assert list(prof.compiles) == ["_soa_block[kind=2, frame=0]"]
 
 
 def test_phase_without_a_profile_does_nothing():

@@ -42,6 +42,7 @@ class Profile:
     wall: float = 0.0
     _stack: list[list] = field(default_factory=list, repr=False)  # [name, start, inner]
     _depth: int = field(default=0, repr=False)  # nesting of numba's compile events
+    _names: list[str] = field(default_factory=list, repr=False)  # those of the open one
 
     def enter(self, name: str) -> None:
         self._stack.append([name, time.perf_counter(), 0.0])
@@ -61,9 +62,16 @@ class Profile:
         self._depth += 1
 
     def compile_ended(self, what: str) -> None:
+        """End of a compile event named ``what``.  A top-level event is filed under the name
+        with the most literal arguments among it and its nested events of the same function
+        (numba compiles a ``literally`` kernel again, nested in its first compile event)."""
         self._depth -= 1
+        self._names.append(what)
         if self._depth == 0:
-            self.compiles[what] = self.compiles.get(what, 0.0) + self.leave()
+            base = what.split("[", 1)[0]
+            name = max((n for n in self._names if n.split("[", 1)[0] == base), key=len)
+            self._names.clear()
+            self.compiles[name] = self.compiles.get(name, 0.0) + self.leave()
 
     @property
     def compile_seconds(self) -> float:
