@@ -6,10 +6,11 @@ interleaved (baseline, new, baseline, new, ...).
 
     python benchmarks/bench_firstuse.py --baseline /tmp/base/src [--rounds 2] [--json FILE]
 
-``--baseline`` is a folder holding an older ``smctrack`` package (e.g. ``git archive HEAD src |
-tar -x -C /tmp/base``); without it only these sources are measured.  The last warm and the
-last cold run of these sources are repeated with ``--profile`` and their per-phase tables
-printed (stderr of the command; the profiled runs are not in the timings).  Every output and
+``--baseline`` and ``--new`` (default: this checkout's ``src``) are folders holding a
+``smctrack`` package (e.g. ``git archive HEAD src | tar -x -C /tmp/base``); without
+``--baseline`` only the new sources are measured.  One cold and one warm run of the new sources
+are repeated with ``--profile`` and their per-phase tables printed (stderr of the command; not
+in the timings).  Every output and
 cache folder is a temporary folder, removed at the end.
 """
 
@@ -51,10 +52,14 @@ def run(src: Path, args: list[str], cache: Path, out: Path, extra=()) -> tuple[f
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--baseline", type=Path, default=None, help="folder with the old smctrack")
+    ap.add_argument(
+        "--new", type=Path, default=SRC, help="folder with the new smctrack (default: ../src)"
+    )
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    variants = {"new": SRC} if args.baseline is None else {"baseline": args.baseline, "new": SRC}
+    new = args.new
+    variants = {"new": new} if args.baseline is None else {"baseline": args.baseline, "new": new}
     times: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
@@ -81,7 +86,7 @@ def main() -> None:
         for case, cmd in CASES.items():  # where the seconds go, these sources
             cache = tmp_path / f"cache-profile-{case}"
             for label in ("cold", "warm"):
-                _, err = run(SRC, cmd, cache, tmp_path / f"out-p-{case}", ["--profile"])
+                _, err = run(new, cmd, cache, tmp_path / f"out-p-{case}", ["--profile"])
                 table = err[err.find("profile (") :]
                 print(f"\n{case}, {label}, --profile:\n{table}")
     if args.json:

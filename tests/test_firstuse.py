@@ -137,3 +137,148 @@ def test_compiling_status_on_a_cold_cache_only(paper, tmp_path):
     assert "compiling (first run only)" in runs[0].stderr
     assert "compiling (first run only)" not in runs[1].stderr, runs[1].stderr
     assert "compiling kernels" not in runs[1].stderr  # nor the notice before the run
+
+
+def test_every_compiled_function_has_its_own_name():
+    """numba names a compiled function's symbol after its module, qualified name, argument
+    types and a counter of the compiling process; functions made by one factory ``def`` each
+    get their own qualified name, so code cached by different processes never shares a symbol
+    (a kernel linked against the wrong closure failed: "Function type returns [6 x double] but
+    resty=[8 x double]")."""
+    import collections
+    import importlib
+    import pkgutil
+
+    from numba.core.registry import CPUDispatcher
+
+    import smctrack
+    from smctrack.engine.layouts import Layout
+
+    found = []
+    for m in pkgutil.walk_packages(smctrack.__path__, "smctrack."):
+        if m.name.endswith(("__main__", "simulate_mujoco")) or ".envs" in m.name:
+            continue  # optional extras
+        for v in vars(importlib.import_module(m.name)).values():
+            if isinstance(v, CPUDispatcher):
+                found.append(v)
+            elif isinstance(v, Layout):
+                found += [v.pack, v.gather]
+    names = collections.Counter(
+        (d.py_func.__module__, d.py_func.__qualname__) for d in {id(d): d for d in found}.values()
+    )
+    assert len(names) > 50
+    assert [k for k, n in names.items() if n > 1] == []
+
+
+# --------------------------------------------------------------------------------------------
+# compiling the kernels of a sweep in parallel processes (smctrack.precompile)
+
+
+def test_shares_balance_the_compile_times():
+    from smctrack.precompile import Job, plan_shares
+
+    jobs = [Job("loop", "a"), Job("soa", "a"), Job("soa", "b"), Job("soa", "c")]
+    # a process's first batch specialisation costs 11 s, its next 6 s, the closed loop 9 s
+    assert plan_shares(jobs, 2) == [
+        [Job("soa", "a"), Job("soa", "c")],
+        [Job("soa", "b"), Job("loop", "a")],
+    ]
+    assert plan_shares(jobs, 1) == [[Job("soa", "a"), Job("soa", "b"), Job("soa", "c"), jobs[0]]]
+    assert plan_shares([], 4) == []
+
+
+def test_nothing_pending_once_compiled(short_sweep):
+    from smctrack import load_scenario
+    from smctrack.precompile import compile_jobs, pending_jobs, precompile
+
+    sc = load_scenario(short_sweep)
+    compile_jobs(sc, pending_jobs(sc))
+    assert pending_jobs(sc) == []
+    assert precompile(sc) == 0  # no child process started
+
+
+@pytest.mark.parametrize("raw", ["0", "two"])
+def test_compile_processes_is_checked(raw, monkeypatch):
+    from smctrack.precompile import compile_processes
+
+    monkeypatch.setenv("SMCTRACK_COMPILE_PROCESSES", raw)
+    with pytest.raises(ValueError, match="SMCTRACK_COMPILE_PROCESSES: must be a whole number"):
+        compile_processes()
+
+
+def _cold_env(tmp_path) -> dict:
+    return {
+        **os.environ,
+        "SMCTRACK_CACHE_DIR": str(tmp_path / "cache"),
+        "SMCTRACK_COMPILE_PROCESSES": "2",
+    }
+
+
+def test_parallel_compile_gives_the_serial_bits(short_sweep, tmp_path, monkeypatch):
+    """A fresh cache filled by two processes (this sweep's and a child's) gives the runs.csv
+    of a sweep that compiled everything in one process."""
+    cold = subprocess.run(
+        [sys.executable, "-m", "smctrack.cli", "sweep", str(short_sweep), "--runs", "20"]
+        + ["--out", str(tmp_path / "par")],
+        env=_cold_env(tmp_path),
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert cold.returncode == 0, cold.stderr
+    monkeypatch.setenv("SMCTRACK_COMPILE_PROCESSES", "1")
+    res = CliRunner().invoke(
+        main, ["sweep", str(short_sweep), "--runs", "20", "--out", str(tmp_path / "ser")]
+    )
+    assert res.exit_code == 0, res.output
+    for name in ("runs.csv", "summary.json"):
+        par, ser = (tmp_path / d / name for d in ("par", "ser"))
+        if name == "summary.json":  # (elapsed_s differs)
+            import json
+
+            a, b = (json.loads(p.read_text()) for p in (par, ser))
+            a.pop("elapsed_s"), b.pop("elapsed_s")
+            assert a == b
+        else:
+            assert par.read_bytes() == ser.read_bytes()
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        text = open(f"/proc/{pid}/task/{pid}/children").read()
+    except OSError:
+        return []
+    return [int(c) for c in text.split()]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="reads /proc (Linux)")
+def test_sigterm_ends_the_compile_processes(short_sweep, tmp_path):
+    import signal
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "smctrack.cli", "sweep", str(short_sweep), "--runs", "20"]
+        + ["--out", str(tmp_path / "o")],
+        env=_cold_env(tmp_path),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    deadline = time.monotonic() + 300
+    kids: list[int] = []
+    while not kids and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+        kids = _children(proc.pid)
+    assert kids, "no compile process started"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert b"Traceback" not in err
+    assert not any(_alive(k) for k in kids)  # terminated and reaped by the sweep

@@ -706,6 +706,7 @@ def sweep(
     try:
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
+            _precompiled(plan.scenario, scheduler is None, loop=figures),
             _sweep_bar(con, plan.runs, t0) as progress,
         ):
             summary = run_sweep(
@@ -838,6 +839,20 @@ def tune(
         )
     _parquet_note("trials.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@contextlib.contextmanager
+def _precompiled(scenario, enabled: bool, loop: bool):
+    """Compile the batch kernels of ``scenario`` (and with ``loop`` the closed loop of the
+    figures) in parallel processes first, when they are not cached
+    (:func:`smctrack.precompile.precompile`)."""
+    if enabled:
+        from .precompile import precompile
+        from .profiling import phase
+
+        with phase("compile, other processes"):  # (this process's share: "compile")
+            precompile(scenario, batch=True, loop=loop)
+    yield
 
 
 @contextlib.contextmanager

@@ -20,6 +20,7 @@ shared directory would hand unchecked code to a checked run and the reverse.
 from __future__ import annotations
 
 import ast
+import fcntl
 import functools
 import hashlib
 import os
@@ -218,16 +219,44 @@ class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLo
         return super().from_function(py_func, py_file)
 
 
+def _locked_save(save):
+    """numba's ``IndexDataCacheFile.save`` under an exclusive lock on ``<cache dir>/.lock`` for
+    smctrack's cache folders.  The save reads the function's index, picks the next free data
+    file name, writes the index and then the data: two processes saving two specialisations of
+    one function at once (:mod:`smctrack.precompile`) could lose an entry or, worse, file one
+    specialisation's code under the other's key."""
+
+    @functools.wraps(save)
+    def locked(self, key, data):
+        path = Path(self._cache_path)
+        if path.parent != cache_root():
+            return save(self, key, data)  # not one of smctrack's cache folders
+        path.mkdir(parents=True, exist_ok=True)
+        with open(path / ".lock", "a+b") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                return save(self, key, data)
+            finally:
+                fcntl.flock(lock, fcntl.LOCK_UN)
+
+    locked._smctrack_locked = True  # type: ignore[attr-defined]
+    return locked
+
+
 def install() -> None:
-    """Put :class:`KernelCacheLocator` first in numba's locator list (idempotent).  Must run
-    before the package's ``@njit(cache=True)`` functions are defined: importing this module
-    does it, and ``smctrack/__init__`` imports it first."""
+    """Put :class:`KernelCacheLocator` first in numba's locator list and serialise the saves
+    into smctrack's cache folders across processes (:func:`_locked_save`); idempotent.  Must
+    run before the package's ``@njit(cache=True)`` functions are defined: importing this
+    module does it, and ``smctrack/__init__`` imports it first."""
     classes = caching.CacheImpl._locator_classes
     if not any(
         c.__name__ == KernelCacheLocator.__name__ and c.__module__ == KernelCacheLocator.__module__
         for c in classes
     ):
         classes.insert(0, KernelCacheLocator)
+    index_file = caching.IndexDataCacheFile
+    if not getattr(index_file.save, "_smctrack_locked", False):
+        index_file.save = _locked_save(index_file.save)  # type: ignore[method-assign]
 
 
 install()

@@ -74,41 +74,47 @@ __all__ = [
 _J = njit(cache=True, error_model="numpy", forceinline=True)
 
 
+def _compiled(fn, name: str):
+    """``fn`` compiled (:data:`_J`) under its own qualified name ``name``.  The factories below
+    make many functions from one ``def``; numba names a compiled function's symbol after its
+    qualified name, its argument types and a counter of the process that compiled it, so two
+    closures compiled in different processes (the kernel cache holds code of many processes)
+    could share a symbol, and a kernel linked in a third process could call the wrong one."""
+    fn.__qualname__ = name
+    return _J(fn)
+
+
 def tuple_packer(n: int):
     """Compiled ``a -> (a[0], ..., a[n-1])`` for a float64 array ``a`` of at least ``n``."""
 
-    @_J
     def pack(a):
         return strided_tuple(a, 0, 1, n)  # type: ignore[call-arg]  # an @intrinsic
 
-    return pack
+    return _compiled(pack, f"tuple_packer_{n}")
 
 
 def tuple_gatherer(n: int):
     """Compiled ``(W, row, lane) -> (W[row * LANES + lane], W[(row + 1) * LANES + lane], ...)``
     (``n`` values) for the structure-of-arrays work buffer ``W``."""
 
-    @_J
     def gather(W, row, i):
         return strided_tuple(W, row * LANES + i, LANES, n)  # type: ignore[call-arg]  # an @intrinsic
 
-    return gather
+    return _compiled(gather, f"tuple_gatherer_{n}")
 
 
 def _packer(cls, n: int):
-    @_J
     def pack(a):
         return cls(*strided_tuple(a, 0, 1, n))  # type: ignore[call-arg]  # an @intrinsic
 
-    return pack
+    return _compiled(pack, f"pack_{cls.__name__}")
 
 
 def _gatherer(cls, n: int, lanes: int):
-    @_J
     def gather(W, row, i):
         return cls(*strided_tuple(W, row * lanes + i, lanes, n))  # type: ignore[call-arg]  # an @intrinsic
 
-    return gather
+    return _compiled(gather, f"gather_{cls.__name__}_{lanes}")
 
 
 class Layout:

@@ -1,0 +1,170 @@
+"""Compile a command's pending kernels in parallel processes that fill the kernel cache.
+
+On a fresh install a sweep compiles one structure-of-arrays specialisation per controller
+kind (and the closed loop for its worst-run figures) one after another.  :func:`precompile`
+shares the kernels that are neither in memory nor on disk (:func:`smctrack.jitcache.needs_compile`)
+among this process and ``SMCTRACK_COMPILE_PROCESSES - 1`` child processes (default: one per
+usable core; 1 compiles everything here, as before).  Each process compiles its share by
+running it once on one run of the scenario; the children only fill the disk cache, from which
+this process then loads their kernels: the code is the one the serial path compiles, so
+results are the same bits.  numba's cache saves are serialised by a file lock
+(:func:`smctrack.jitcache.install`).  The children are terminated when this process is
+interrupted (Ctrl-C, SIGTERM) and ignore Ctrl-C themselves.
+
+A child is ``python -m smctrack.precompile`` reading ``{"scenario": TOML, "jobs": [...]}`` as
+JSON on stdin; it writes nothing but the kernel cache.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass
+
+from .jitcache import COMPILE_SECONDS, needs_compile
+
+__all__ = ["Job", "pending_jobs", "plan_shares", "precompile", "compile_processes"]
+
+
+@dataclass(frozen=True)
+class Job:
+    """One kernel to compile: ``what`` is ``"soa"`` (the batch specialisation of controller
+    ``label``) or ``"loop"`` (the single-run closed loop, shared by every built-in law)."""
+
+    what: str
+    label: str
+
+
+def compile_processes() -> int:
+    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1), default the usable cores."""
+    raw = os.environ.get("SMCTRACK_COMPILE_PROCESSES", "")
+    try:
+        n = int(raw) if raw else len(os.sched_getaffinity(0))
+    except ValueError:
+        raise ValueError(
+            f"SMCTRACK_COMPILE_PROCESSES: must be a whole number >= 1, got {raw!r}"
+        ) from None
+    if n < 1:
+        raise ValueError(f"SMCTRACK_COMPILE_PROCESSES: must be a whole number >= 1, got {raw!r}")
+    return n
+
+
+def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
+    """The kernels running ``scenario`` needs that are neither in memory nor in the disk cache:
+    with ``batch`` each controller's batch specialisation, with ``loop`` the closed loop.
+    Laws registered at run time are left out (their relinked kernels are never on disk)."""
+    from .control.smc import CONTROLLERS, G_SWITCH
+    from .engine.soa import _soa_block, soa_constants
+    from .simulate import _closed_loop
+
+    jobs: list[Job] = []
+    seen: set[object] = set()
+    for setup in scenario.setups():
+        spec = CONTROLLERS[setup.controller.kind]
+        if not spec.builtin or setup.plant.kind == "mujoco":
+            continue
+        if batch:
+            constants = soa_constants(
+                kind=spec.code,
+                frame=setup.disturbance.frame_code,
+                motor_on=setup.motor is not None,
+                switch=int(setup.controller.as_array()[G_SWITCH]),
+            )
+            key = tuple(constants.values())
+            if key not in seen and needs_compile(_soa_block, constants):
+                seen.add(key)
+                jobs.append(Job("soa", setup.label))
+        if loop and "loop" not in seen and needs_compile(_closed_loop):
+            seen.add("loop")
+            jobs.append(Job("loop", setup.label))
+    return jobs
+
+
+def plan_shares(jobs: list[Job], processes: int) -> list[list[Job]]:
+    """``jobs`` shared among at most ``processes`` processes (the first is this one), each job
+    to the least loaded so far (the batch jobs first) by the compile times of
+    :data:`~smctrack.jitcache.COMPILE_SECONDS`: a process's first batch specialisation costs
+    more than its next ones (they share the helpers compiled with it)."""
+    shares: list[list[Job]] = [[] for _ in range(max(1, min(processes, len(jobs))))]
+    load = [0.0] * len(shares)
+    for job in sorted(jobs, key=lambda j: j.what != "soa"):
+        i = min(range(len(shares)), key=lambda k: (load[k], k))
+        if job.what == "loop":
+            cost = COMPILE_SECONDS["closed_loop"]
+        else:
+            first = not any(j.what == "soa" for j in shares[i])
+            cost = COMPILE_SECONDS["soa_first" if first else "soa_next"]
+        shares[i].append(job)
+        load[i] += cost
+    return [s for s in shares if s]
+
+
+def compile_jobs(scenario, jobs: list[Job]) -> None:
+    """Compile ``jobs`` here: each runs once on one run of ``scenario``."""
+    from .engine.batch import batch_arrays, run_batch_arrays
+    from .simulate import simulate
+
+    for job in jobs:
+        setup = scenario.setups([job.label])[0]
+        if job.what == "soa":
+            run_batch_arrays(batch_arrays([setup]), threads=1)
+        else:
+            simulate(setup)
+
+
+def precompile(scenario, batch: bool = True, loop: bool = True) -> int:
+    """Compile the kernels of :func:`pending_jobs` in :func:`compile_processes` processes;
+    returns the number of child processes used (0: nothing pending, or one process)."""
+    from .studies.scenario import dump_scenario
+
+    jobs = pending_jobs(scenario, batch, loop)
+    shares = plan_shares(jobs, compile_processes())
+    if len(shares) <= 1:
+        return 0  # the command compiles what it needs as it goes
+    payload = [
+        json.dumps({"scenario": dump_scenario(scenario), "jobs": [[j.what, j.label] for j in s]})
+        for s in shares[1:]
+    ]
+    children: list[subprocess.Popen] = []
+    try:
+        for text in payload:
+            child = subprocess.Popen(
+                [sys.executable, "-m", "smctrack.precompile"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+            children.append(child)
+            assert child.stdin is not None
+            child.stdin.write(text.encode())
+            child.stdin.close()
+        compile_jobs(scenario, shares[0])
+        for child in children:
+            child.wait()  # a child that failed leaves its kernels to this process
+    finally:
+        for child in children:
+            if child.poll() is None:
+                child.terminate()
+        for child in children:
+            try:
+                child.wait(timeout=10)
+            except subprocess.TimeoutExpired:  # pragma: no cover - a child stuck in LLVM
+                child.kill()
+                child.wait()
+    return len(children)
+
+
+def _child() -> None:
+    """``python -m smctrack.precompile``: compile the jobs given on stdin (JSON)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent ends it on Ctrl-C
+    from .studies.scenario import loads_scenario
+
+    doc = json.loads(sys.stdin.read())
+    compile_jobs(loads_scenario(doc["scenario"]), [Job(w, lab) for w, lab in doc["jobs"]])
+
+
+if __name__ == "__main__":
+    _child()
