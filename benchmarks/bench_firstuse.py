@@ -33,9 +33,12 @@ CASES = {
 }
 
 
-def run(src: Path, args: list[str], cache: Path, out: Path, extra=()) -> tuple[float, str]:
+def run(
+    src: Path, args: list[str], cache: Path, out: Path, extra=(), env_extra=None
+) -> tuple[float, str]:
     """(wall seconds, stderr) of ``python -m smctrack.cli ARGS --out OUT --overwrite``."""
     env = {**os.environ, "PYTHONPATH": str(src), "SMCTRACK_CACHE_DIR": str(cache)}
+    env.update(env_extra or {})
     t0 = time.perf_counter()
     p = subprocess.run(
         [sys.executable, "-m", "smctrack.cli", *args, "--out", str(out), "--overwrite", *extra],
@@ -56,34 +59,47 @@ def main() -> None:
         "--new", type=Path, default=SRC, help="folder with the new smctrack (default: ../src)"
     )
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--cases", nargs="+", choices=list(CASES), default=list(CASES))
+    ap.add_argument("--no-profile", action="store_true", help="skip the --profile tables")
+    ap.add_argument(
+        "--serial-too",
+        action="store_true",
+        help="also the new sources with SMCTRACK_COMPILE_PROCESSES=1 (no parallel compile)",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     new = args.new
     variants = {"new": new} if args.baseline is None else {"baseline": args.baseline, "new": new}
+    if args.serial_too:
+        variants["new-serial"] = new
     times: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp_path = Path(tmp)
         for r in range(args.rounds):
-            for case, cmd in CASES.items():
+            for case in args.cases:
+                cmd = CASES[case]
                 for name, src in variants.items():
                     cache = tmp_path / f"cache-{name}-{case}-{r}"
                     out = tmp_path / f"out-{name}-{case}"
-                    cold, _ = run(src, cmd, cache, out)
-                    warm, _ = run(src, cmd, cache, out)
+                    serial = {"SMCTRACK_COMPILE_PROCESSES": "1"} if name == "new-serial" else {}
+                    cold, _ = run(src, cmd, cache, out, env_extra=serial)
+                    warm, _ = run(src, cmd, cache, out, env_extra=serial)
                     times.setdefault(f"{case} cold {name}", []).append(cold)
                     times.setdefault(f"{case} warm {name}", []).append(warm)
                     print(
-                        f"round {r + 1} {case:7s} {name:8s} cold {cold:6.1f} s  warm {warm:5.1f} s"
+                        f"round {r + 1} {case} {name}: cold {cold:6.1f} s, warm {warm:5.1f} s",
+                        flush=True,
                     )
         print()
         for key, xs in times.items():
             print(f"{key:24s} min {min(xs):6.1f} s  median {statistics.median(xs):6.1f} s")
-        for case in CASES:
+        for case in args.cases:
             for n in variants:
                 cold = statistics.median(times[f"{case} cold {n}"])
                 warm = statistics.median(times[f"{case} warm {n}"])
                 print(f"{case} {n}: cold / warm (medians) = {cold / warm:.2f}x")
-        for case, cmd in CASES.items():  # where the seconds go, these sources
+        for case in [] if args.no_profile else args.cases:  # where the seconds go
+            cmd = CASES[case]
             cache = tmp_path / f"cache-profile-{case}"
             for label in ("cold", "warm"):
                 _, err = run(new, cmd, cache, tmp_path / f"out-p-{case}", ["--profile"])

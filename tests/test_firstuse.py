@@ -282,3 +282,13 @@ def test_sigterm_ends_the_compile_processes(short_sweep, tmp_path):
     assert proc.returncode == 143, err
     assert b"Traceback" not in err
     assert not any(_alive(k) for k in kids)  # terminated and reaped by the sweep
+
+
+def test_the_table_shows_the_literal_arguments():
+    from rich.console import Console
+
+    prof = Profile(wall=1.0)
+    prof.compiles["_soa_block[kind=2, frame=0]"] = 0.5
+    con = Console(width=200, record=True)
+    con.print(prof.table())
+    assert "_soa_block[kind=2, frame=0]" in con.export_text()  # (not read as rich markup)

@@ -87,6 +87,7 @@ class Profile:
 
     def table(self):
         """A rich table: the phases, then each compiled specialisation."""
+        from rich.markup import escape
         from rich.table import Table
 
         t = Table(title="profile (seconds; phases exclusive of the phases inside them)")
@@ -97,7 +98,7 @@ class Profile:
             share = f"{100 * s / self.wall:.0f} %" if self.wall > 0 else "-"
             t.add_row(name, f"{s:.3f}", share)
         for what, s in sorted(self.compiles.items(), key=lambda kv: -kv[1]):
-            t.add_row(f"  {COMPILE}: {what}", f"{s:.3f}", "")
+            t.add_row(f"  {COMPILE}: {escape(what)}", f"{s:.3f}", "")  # [...] is not markup
         return t
 
 
