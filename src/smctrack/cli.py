@@ -145,7 +145,7 @@ def _compiling_status(con):
                 if isinstance(a, types.Literal)
             }
             if needs_compile(ev.data["dispatcher"], lits):
-                self.status = con.status("compiling (first run only)")
+                self.status = _compiling_status_line(con)
                 self.status.start()
 
         def on_end(self, ev):
@@ -162,6 +162,11 @@ def _compiling_status(con):
         event.unregister("numba:compile", listener)
         if listener.status is not None:
             listener.status.stop()
+
+
+def _compiling_status_line(con):
+    """The status "compiling (first run only)" (while other processes compile)."""
+    return con.status("compiling (first run only)")
 
 
 def _instrumented(fn):
@@ -706,7 +711,7 @@ def sweep(
     try:
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
-            _precompiled(plan.scenario, scheduler is None, loop=figures),
+            _precompiled(con, plan.scenario, scheduler is None, loop=figures),
             _sweep_bar(con, plan.runs, t0) as progress,
         ):
             summary = run_sweep(
@@ -842,7 +847,7 @@ def tune(
 
 
 @contextlib.contextmanager
-def _precompiled(scenario, enabled: bool, loop: bool):
+def _precompiled(con, scenario, enabled: bool, loop: bool):
     """Compile the batch kernels of ``scenario`` (and with ``loop`` the closed loop of the
     figures) in parallel processes first, when they are not cached
     (:func:`smctrack.precompile.precompile`)."""
@@ -851,7 +856,7 @@ def _precompiled(scenario, enabled: bool, loop: bool):
         from .profiling import phase
 
         with phase("compile, other processes"):  # (this process's share: "compile")
-            precompile(scenario, batch=True, loop=loop)
+            precompile(scenario, batch=True, loop=loop, waiting=lambda: _compiling_status_line(con))
     yield
 
 

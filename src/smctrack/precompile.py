@@ -3,8 +3,10 @@
 On a fresh install a sweep compiles one structure-of-arrays specialisation per controller
 kind (and the closed loop for its worst-run figures) one after another.  :func:`precompile`
 shares the kernels that are neither in memory nor on disk (:func:`smctrack.jitcache.needs_compile`)
-among this process and ``SMCTRACK_COMPILE_PROCESSES - 1`` child processes (default: one per
-usable core; 1 compiles everything here, as before).  Each process compiles its share by
+among this process and ``SMCTRACK_COMPILE_PROCESSES - 1`` child processes (default 1: this
+process compiles everything as it goes, as before; on the shared 2-core host of
+``docs/results.md`` two processes were not faster, so the parallel path is opt-in).  Each
+process compiles its share by
 running it once on one run of the scenario; the children only fill the disk cache, from which
 this process then loads their kernels: the code is the one the serial path compiles, so
 results are the same bits.  numba's cache saves are serialised by a file lock
@@ -17,6 +19,7 @@ JSON on stdin; it writes nothing but the kernel cache.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -39,10 +42,10 @@ class Job:
 
 
 def compile_processes() -> int:
-    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1), default the usable cores."""
+    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1), default 1 (no child process)."""
     raw = os.environ.get("SMCTRACK_COMPILE_PROCESSES", "")
     try:
-        n = int(raw) if raw else len(os.sched_getaffinity(0))
+        n = int(raw) if raw else 1
     except ValueError:
         raise ValueError(
             f"SMCTRACK_COMPILE_PROCESSES: must be a whole number >= 1, got {raw!r}"
@@ -115,9 +118,11 @@ def compile_jobs(scenario, jobs: list[Job]) -> None:
             simulate(setup)
 
 
-def precompile(scenario, batch: bool = True, loop: bool = True) -> int:
+def precompile(scenario, batch: bool = True, loop: bool = True, waiting=None) -> int:
     """Compile the kernels of :func:`pending_jobs` in :func:`compile_processes` processes;
-    returns the number of child processes used (0: nothing pending, or one process)."""
+    returns the number of child processes used (0: nothing pending, or one process).
+    ``waiting()``, a context manager (e.g. a status line), is entered while this process waits
+    for the children."""
     from .studies.scenario import dump_scenario
 
     jobs = pending_jobs(scenario, batch, loop)
@@ -142,8 +147,9 @@ def precompile(scenario, batch: bool = True, loop: bool = True) -> int:
             child.stdin.write(text.encode())
             child.stdin.close()
         compile_jobs(scenario, shares[0])
-        for child in children:
-            child.wait()  # a child that failed leaves its kernels to this process
+        with waiting() if waiting is not None else contextlib.nullcontext():
+            for child in children:
+                child.wait()  # a child that failed leaves its kernels to this process
     finally:
         for child in children:
             if child.poll() is None:
