@@ -122,6 +122,79 @@ def _compile_notice(con, scenario, batch: bool = False) -> None:
         con.print(f"compiling kernels (first run only, about {seconds:.0f} s)")
 
 
+@contextlib.contextmanager
+def _compiling_status(con):
+    """While numba compiles a kernel that is neither in memory nor in the kernel cache on disk
+    (:func:`smctrack.jitcache.needs_compile`): the status "compiling (first run only)" on
+    stderr.  Cache loads and numba's retyping of ``literally`` arguments show nothing."""
+    from numba.core import event, types
+
+    from .jitcache import needs_compile
+
+    class Listener(event.Listener):
+        depth = 0
+        status = None
+
+        def on_start(self, ev):
+            self.depth += 1
+            if self.depth > 1 or self.status is not None:
+                return  # a helper compiled inside a kernel's compilation
+            lits = {
+                i: a.literal_value
+                for i, a in enumerate(ev.data.get("args", ()))
+                if isinstance(a, types.Literal)
+            }
+            if needs_compile(ev.data["dispatcher"], lits):
+                self.status = _compiling_status_line(con)
+                self.status.start()
+
+        def on_end(self, ev):
+            self.depth -= 1
+            if self.depth == 0 and self.status is not None:
+                self.status.stop()
+                self.status = None
+
+    listener = Listener()
+    event.register("numba:compile", listener)
+    try:
+        yield
+    finally:
+        event.unregister("numba:compile", listener)
+        if listener.status is not None:
+            listener.status.stop()
+
+
+def _compiling_status_line(con):
+    """The status "compiling (first run only)" (while other processes compile)."""
+    return con.status("compiling (first run only)")
+
+
+def _instrumented(fn):
+    """The command runs under :func:`_compiling_status`; with ``--profile`` it also prints the
+    seconds of its phases and compilations (:mod:`smctrack.profiling`) to stderr."""
+    import functools
+
+    @functools.wraps(fn)
+    def wrapper(*args, profile: bool = False, **kwargs):
+        con = _console()
+        if not profile:
+            with _compiling_status(con):
+                return fn(*args, **kwargs)
+        from .profiling import profiling
+
+        with profiling() as prof, _compiling_status(con):
+            out = fn(*args, **kwargs)
+        con.print(prof.table())
+        return out
+
+    return click.option(
+        "--profile",
+        is_flag=True,
+        help="print the seconds of each phase (compile, reference, kernel, figures, writing) "
+        "and of each compiled kernel to stderr",
+    )(wrapper)
+
+
 def _parquet_note(name: str) -> None:
     """One line when a Parquet table was skipped for want of pyarrow (smctrack.output.tables)."""
     from .output.tables import MISSING_NOTE, have_pyarrow
@@ -313,6 +386,7 @@ def show(name):
 @_plant_option
 @_overwrite_option
 @_guard
+@_instrumented
 def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     """Run every controller of SCENARIO (a .toml file or a built-in name): metrics.json,
     a metrics table and Figs. 2-7 style plots in --out.
@@ -341,8 +415,10 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
         write_run_outputs(sc, results, out_dir, signals=signals)
         if figures:
             from .output.plots import paper_figures
+            from .profiling import phase
 
-            out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
+            with phase("figures"):
+                out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
     doc = metrics_document(sc, results)
     click.echo(metrics_table_markdown(doc["controllers"]))
     for note in _run_notes(doc["controllers"], sc, results=results):
@@ -370,6 +446,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
 @_overwrite_option
 @_guard
+@_instrumented
 def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     """Reproduce the paper's simulation study: Table I, Figs. 2-7, the claims with verdicts,
     the sensitivity study and report.html, in --out.
@@ -415,6 +492,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
 @_plant_option
 @_overwrite_option
 @_guard
+@_instrumented
 def compare(scenario, out_dir, figures, plant, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.
@@ -615,6 +693,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
 @_plant_option
 @_precision_option("sweep")
 @_guard
+@_instrumented
 def sweep(
     scenario,
     runs,
@@ -653,6 +732,7 @@ def sweep(
     try:
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
+            _precompiled(con, plan.scenario, scheduler is None, loop=figures),
             _sweep_bar(con, plan.runs, t0) as progress,
         ):
             summary = run_sweep(
@@ -664,7 +744,10 @@ def sweep(
                 scheduler_timeout=scheduler_timeout,
             )
             if figures:
-                _sweep_figures(plan, summary, Path(out_dir))
+                from .profiling import phase
+
+                with phase("figures"):
+                    _sweep_figures(plan, summary, Path(out_dir))
     finally:
         if client is not None:
             client.close()
@@ -784,6 +867,20 @@ def tune(
         )
     _parquet_note("trials.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@contextlib.contextmanager
+def _precompiled(con, scenario, enabled: bool, loop: bool):
+    """Compile the batch kernels of ``scenario`` (and with ``loop`` the closed loop of the
+    figures) in parallel processes first, when they are not cached
+    (:func:`smctrack.precompile.precompile`)."""
+    if enabled:
+        from .precompile import precompile
+        from .profiling import phase
+
+        with phase("compile, other processes"):  # (this process's share: "compile")
+            precompile(scenario, batch=True, loop=loop, waiting=lambda: _compiling_status_line(con))
+    yield
 
 
 @contextlib.contextmanager

@@ -40,6 +40,7 @@ import numpy as np
 from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
 from ..model.reference import Curve, start_heading
 from ..output.io import atomic_write_json, atomic_write_text
+from ..profiling import phase
 from ..result import Result
 from ..simulate import Setup, simulate
 from .claims import REL_TOL
@@ -205,7 +206,8 @@ def run_compare(
             progress(f"reference robot for trajectory {name}")
         setups = [on_curve(variant, s, curve, plan.initial) for s in bases[cond]]
         try:
-            ref = setups[0].reference_samples()
+            with phase("reference"):
+                ref = setups[0].reference_samples()
         except ValueError as exc:
             where = "reference" if traj == OWN_REFERENCE else f"trajectories.{traj}"
             where += "" if cond is None else f" (compare.conditions.{cond})"
@@ -221,9 +223,11 @@ def run_compare(
                 )
             r = simulate(s, reference=ref)
             results[r.label] = r  # the setup's label
-        table[name] = {lab: compute_metrics(r) for lab, r in results.items()}
+        with phase("metrics"):
+            table[name] = {lab: compute_metrics(r) for lab, r in results.items()}
         if on_results:
-            on_results(name, results)
+            with phase("figures"):
+                on_results(name, results)
         del results
     return table
 
@@ -510,34 +514,39 @@ def _compare_into(
         }
         doc["cases"] = {k: {"trajectory": t, "condition": c} for k, (t, c) in cases.items()}
         doc["slip_rms"] = slip
-    written = [
-        atomic_write_json(out_dir / "compare.json", doc),
-        atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
-        atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds, cases)),
-    ]
-    written += [
-        p
-        for p in [tables.csv_to_parquet(out_dir / "ranking.csv", out_dir / "ranking.parquet")]
-        if p
-    ]
+    with phase("writing"):
+        written = [
+            atomic_write_json(out_dir / "compare.json", doc),
+            atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
+            atomic_write_text(
+                out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds, cases)
+            ),
+        ]
+        written += [
+            p
+            for p in [tables.csv_to_parquet(out_dir / "ranking.csv", out_dir / "ranking.parquet")]
+            if p
+        ]
     written += list(path_figs.values())
     bar_figs: dict[str, Path] = {}
     if figures:
         if progress:
             progress("drawing figures")
-        bar_figs = plots.compare_bar_figures(
-            metrics,
-            out_dir,
-            colors,
-            ranking["keys"],
-            references=plan.references,
-            tick_labels={k: f"{t}\n{c}" for k, (t, c) in cases.items() if c is not None},
-        )
+        with phase("figures"):
+            bar_figs = plots.compare_bar_figures(
+                metrics,
+                out_dir,
+                colors,
+                ranking["keys"],
+                references=plan.references,
+                tick_labels={k: f"{t}\n{c}" for k, (t, c) in cases.items() if c is not None},
+            )
         written += list(bar_figs.values())
     if html:
-        written.append(
-            atomic_write_text(
-                out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)
+        with phase("writing"):
+            written.append(
+                atomic_write_text(
+                    out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)
+                )
             )
-        )
     return {"metrics": metrics, "ranking": ranking, "files": [str(p) for p in written]}
