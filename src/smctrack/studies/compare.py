@@ -518,9 +518,7 @@ def _compare_into(
         written = [
             atomic_write_json(out_dir / "compare.json", doc),
             atomic_write_text(out_dir / "ranking.md", report.compare_markdown(doc)),
-            atomic_write_text(
-                out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds, cases)
-            ),
+            atomic_write_text(out_dir / "ranking.csv", ranking_csv(metrics, ranking, kinds, cases)),
         ]
         written += [
             p
