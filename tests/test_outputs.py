@@ -316,6 +316,34 @@ def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word)
     assert not (out / MARKER_NAME).exists()
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_ctrl_c_that_python_drops_still_ends_the_sweep(sweep_file, tmp_path, monkeypatch):
+    """Python drops an exception raised in a ``__del__`` ("Exception ignored in ..."): a Ctrl-C
+    whose KeyboardInterrupt was raised there let a sweep run to its end with exit status 0 (seen
+    once in a test run); the command's handler remembers the signal and the sweep ends at the
+    next chunk."""
+    import smctrack.studies.sweep as sw
+
+    real, calls = sw.compute_chunk, []
+
+    class Dropped:  # the handler's KeyboardInterrupt is raised here, and Python drops it
+        def __del__(self):
+            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+
+    def chunk(plan, c):
+        calls.append(len(c))
+        if len(calls) == 2:
+            Dropped()
+        return real(plan, c)
+
+    monkeypatch.setattr(sw, "compute_chunk", chunk)
+    out = tmp_path / "s"
+    res = _run("sweep", sweep_file, "--out", out, "--runs", 40, "--chunk-size", 4, "--no-figures")
+    assert res.exit_code == 130, res.output
+    assert "interrupted: kept 2 of 10 chunks; rerun with --resume to finish" in res.output
+    assert len(calls) == 2 and (out / MARKER_NAME).is_file()
+
+
 def test_rerun_of_the_same_job_replaces_its_files_and_drops_the_stale_ones(tmp_path):
     out = tmp_path / "o"
     with output_folder(out, "simulate", "J"):

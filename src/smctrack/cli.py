@@ -226,8 +226,40 @@ class _Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread so that every job cleans up as on Ctrl-C."""
 
 
-def _on_sigterm(signum, frame):
-    raise _Terminated()
+class _SignalLatch:
+    """The SIGINT / SIGTERM handlers of a command, which remember the signal.
+
+    Each raises its exception in the main thread as Python's own handler does; a long job also
+    calls :meth:`check` between its steps (a sweep after every chunk), which raises it again if
+    it was lost -- Python drops an exception raised inside a ``__del__`` method or a weakref
+    callback ("Exception ignored in ..."), and a Ctrl-C landing there let a sweep run to its
+    end with exit status 0 (seen in a test run)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    def handler(self, signum, frame):
+        import signal
+
+        self.signum = signum
+        raise _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    def check(self) -> None:
+        import signal
+
+        if self.signum is not None:
+            raise _Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
+
+
+_LATCH = "smctrack.signals"  # the command's _SignalLatch in click's ctx.meta
+
+
+def _check_signals() -> None:
+    """Raises a signal the running command received but lost (see :class:`_SignalLatch`)."""
+    ctx = click.get_current_context(silent=True)
+    latch = ctx.meta.get(_LATCH) if ctx is not None else None
+    if latch is not None:
+        latch.check()
 
 
 class _Group(click.Group):
@@ -237,7 +269,8 @@ class _Group(click.Group):
     def invoke(self, ctx):
         import signal
 
-        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+        latch = ctx.meta[_LATCH] = _SignalLatch()
+        previous = {s: signal.signal(s, latch.handler) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt as exc:
@@ -247,7 +280,8 @@ class _Group(click.Group):
             click.echo(f"{what}: {_interrupt_note(chain)}", err=True)
             raise click.exceptions.Exit(code) from None
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
 
 
 def _chain(exc: BaseException | None) -> list[BaseException]:
@@ -910,6 +944,7 @@ def _sweep_bar(con, runs: int, t0: float):
         start: dict[str, int] = {}
 
         def progress(done, total):
+            _check_signals()  # a Ctrl-C that Python dropped ends the sweep here
             start.setdefault("done", done)
             dt = time.perf_counter() - t0
             rate = (done - start["done"]) / dt if dt > 0 and done > start["done"] else 0.0
