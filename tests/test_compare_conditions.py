@@ -129,6 +129,7 @@ def test_compare_cli_shows_the_conditions_in_every_output(with_conditions, tmp_p
     assert res.exit_code == 0, res.output
     cases = ["reference@nominal", "line@nominal", "reference@heavy", "reference@kick", "line@kick"]
     assert "nominal: score (rank)" in res.output and "kick: score (rank)" in res.output
+    assert "mean rank over cases (trajectory x condition) x metrics" in res.output
     doc = json.loads((out / "compare.json").read_text())
     assert list(doc["metrics"]) == cases
     assert doc["conditions"]["heavy"] == {
@@ -166,6 +167,7 @@ def test_without_conditions_the_outputs_have_no_condition_fields(short, tmp_path
     out = tmp_path / "out"
     res = CliRunner().invoke(main, ["compare", str(f), "--out", str(out), "--no-figures"])
     assert res.exit_code == 0, res.output
+    assert "mean rank over trajectories x metrics" in res.output
     doc = json.loads((out / "compare.json").read_text())
     assert list(doc["metrics"]) == ["reference", "line"]
     assert "conditions" not in doc and "cases" not in doc

@@ -552,7 +552,9 @@ def compare(scenario, out_dir, figures, plant, overwrite):
     )
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
-    click.echo("Overall ranking (mean rank over trajectories x metrics, lower is better)\n")
+    conditions = sc.compare is not None and bool(sc.compare.conditions)
+    over = "cases (trajectory x condition)" if conditions else "trajectories"
+    click.echo(f"Overall ranking (mean rank over {over} x metrics, lower is better)\n")
     click.echo(overall + "\n")
     _parquet_note("ranking.parquet")
     con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
