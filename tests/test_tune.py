@@ -228,6 +228,28 @@ def test_the_own_study_stores_what_optunas_optimize_stores(short, tmp_path, case
         assert any("trial_system_attributes" in t for t in own.values())
 
 
+def test_an_optuna_outside_the_checked_versions_runs_optimize(short, tmp_path, monkeypatch):
+    # WriteThrough writes Optuna's private table models: on a version it was not checked on,
+    # the own study falls back to study.optimize, and stores the same trials
+    import optuna
+
+    from smctrack.studies import tune
+
+    kw = dict(trials=6, draws=2, seed=3, figures=False)
+    run_tune(short, tmp_path / "a", ["tntsm"], **kw)
+
+    def refused(*args):
+        raise AssertionError("WriteThrough used")
+
+    monkeypatch.setattr(tune, "WriteThrough", refused)
+    monkeypatch.setattr(optuna, "__version__", "6.0.0")
+    assert not tune.write_through_supported(optuna)
+    run_tune(short, tmp_path / "b", ["tntsm"], **kw)
+    assert _stored(tmp_path / "a" / "study.db") == _stored(tmp_path / "b" / "study.db")
+    monkeypatch.setattr(optuna, "__version__", "5.1.0")
+    assert tune.write_through_supported(optuna)
+
+
 def test_a_trial_of_the_own_study_costs_a_few_sql_statements(short, tmp_path, monkeypatch):
     # Optuna's RDB storage issues ~57 statements per trial (each suggest, attribute and state a
     # transaction; the trials read back for sampling and tell); written through: ~6, no reads

@@ -555,6 +555,22 @@ def _insert_values(session, tid: int, values) -> None:
     _insert_rows(session, models.TrialValueModel, rows)
 
 
+#: the Optuna versions (lowest, first one above) whose RDB table models :class:`WriteThrough`
+#: writes (private: ``optuna.storages._rdb.models``; checked against ``study.optimize`` by
+#: tests/test_tune.py on 5.1); with any other version the own study runs ``study.optimize``
+WRITE_THROUGH_OPTUNA = ((5, 0), (6, 0))
+
+
+def write_through_supported(optuna) -> bool:
+    """Whether the installed Optuna is one :class:`WriteThrough` was checked on."""
+    try:
+        version = tuple(int(v) for v in optuna.__version__.split(".")[:2])
+    except ValueError:  # a development version
+        return False
+    low, high = WRITE_THROUGH_OPTUNA
+    return low <= version < high
+
+
 class WriteThrough:
     """A study in this process's own RDB storage, sampled from an in-memory copy.
 
@@ -793,7 +809,10 @@ def optimize(
         )
 
     with _deferred_signals(stop):
-        if own_storage:  # this process alone: exactly the remaining trials, sampled in memory
+        if own_storage and not write_through_supported(optuna):  # Optuna's own way, slower
+            if remaining:
+                run(remaining)
+        elif own_storage:  # this process alone: exactly the remaining trials, sampled in memory
             if remaining:
                 mirror = WriteThrough(optuna, study, storage)
                 count = (lambda n: progress(done + n, trials)) if progress is not None else None
