@@ -296,3 +296,40 @@ def test_a_registered_trajectory_runs_through_a_scenario_and_compare():
         st.loads_scenario(TRAJ)
     with pytest.raises(ValueError, match="library"):
         st.unregister_trajectory("circle")
+
+
+def test_fingerprints_carry_the_code_of_the_registered_laws(pd_law, scenario_file):
+    # a sweep, a tuning study or an output folder of a registered law must not be resumed into
+    # (or mixed with) results of the law's older code: their fingerprints hold its digest
+    from smctrack.control.registry import laws_digest
+    from smctrack.output.outdir import job_fingerprint
+    from smctrack.studies.sweep import SweepPlan
+    from smctrack.studies.tune import study_identity
+
+    sc = st.load_scenario(scenario_file)
+
+    def prints():
+        return (
+            SweepPlan(sc, runs=8, seed=0, chunk_size=4).fingerprint,
+            job_fingerprint("compare", sc),
+            study_identity(sc, "pd", 4, 0)["code"],
+        )
+
+    before = prints()
+    assert laws_digest(["ctc", "ntsm"]) == "" and laws_digest(["pd", "ctc"]).startswith("pd=")
+    assert prints() == before  # the same code: the same fingerprints
+
+    @njit
+    def pd_channel_v2(g, t, h, eps1, eps2, s0, z):  # another law under the same name
+        kp, kd = g[0], g[N_PD - 1]
+        return eps2 + (kp / kd) * eps1, 2.0 * kd * eps2 + kp * eps1, z
+
+    st.unregister_law("pd")
+    try:
+        st.register_law(PDParams, pd_channel_v2, title="PD", equations="test law", color="#000")
+        after = prints()
+    finally:
+        st.unregister_law("pd")
+        LAWS.register(pd_law)
+    assert all(a != b for a, b in zip(after, before, strict=True)), (before, after)
+    assert prints() == before

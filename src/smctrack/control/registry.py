@@ -20,7 +20,11 @@ compiled once per process and law, inlined as the built-in laws are.
 
 from __future__ import annotations
 
+import hashlib
+import inspect
 import itertools
+import json
+import marshal
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -29,7 +33,14 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from .smc import LawParams
 
-__all__ = ["ControllerSpec", "LawRegistry", "LAWS", "register_law", "unregister_law"]
+__all__ = [
+    "ControllerSpec",
+    "LawRegistry",
+    "LAWS",
+    "register_law",
+    "unregister_law",
+    "laws_digest",
+]
 
 #: first kernel code handed to a law registered at run time (built-in codes are below it)
 FIRST_REGISTERED_CODE = 100
@@ -64,6 +75,30 @@ class ControllerSpec:
     def builtin(self) -> bool:
         """Compiled into the kernels (no ``channel`` of its own)."""
         return self.channel is None
+
+    def digest(self) -> str:
+        """sha256 (16 hex) of what a registered law's results depend on besides its gains: the
+        code and source of ``channel`` and ``offset`` and the schema of its parameters ("" for
+        a built-in law, whose code is in :func:`smctrack.jitcache.code_hash`).  Functions the
+        law calls are not followed: change the law's own code, or re-register it under a new
+        name, when they change."""
+        if self.builtin:
+            return ""
+        h = hashlib.sha256(f"{self.name}|{self.switch_index}".encode())
+        for fn in (self.channel, self.offset):
+            f = getattr(fn, "py_func", fn)  # a numba dispatcher: its Python function
+            code = getattr(f, "__code__", None)
+            if code is None:
+                h.update(b"|")
+                continue
+            h.update(marshal.dumps(code))
+            try:
+                h.update(inspect.getsource(code).encode())
+            except (OSError, TypeError):  # no source (an interactive session): the code alone
+                pass
+        schema = self.params.model_json_schema()
+        h.update(json.dumps(schema, sort_keys=True, default=str).encode())
+        return h.hexdigest()[:16]
 
 
 @dataclass
@@ -238,3 +273,12 @@ def unregister_law(name: str) -> None:
     Scenarios naming it no longer load; tests call it to leave no trace
     (or use ``LAWS.registered(spec)``, a context manager)."""
     LAWS.unregister(name)
+
+
+def laws_digest(kinds) -> str:
+    """The digests (:meth:`ControllerSpec.digest`) of the registered laws among ``kinds`` (law
+    names), as ``name=digest`` joined by commas; "" when every law is built in.  Fingerprints of
+    outputs (sweeps, tuning studies, output folders) include it, so that results of a law whose
+    code changed are not resumed into or mixed with the old ones."""
+    specs = sorted({LAWS[k].name: LAWS[k] for k in kinds if k in LAWS}.items())
+    return ",".join(f"{n}={d}" for n, spec in specs if (d := spec.digest()))

@@ -78,8 +78,9 @@ class UnsafePath(OutputError):
 
 
 def job_fingerprint(command: str, scenario=None, **options) -> str:
-    """sha256 of what a job's outputs depend on: the command, the scenario (its canonical TOML and
-    the contents of every data file it read) and the options."""
+    """sha256 of what a job's outputs depend on: the command, the scenario (its canonical TOML, the
+    contents of every data file it read, the code of the registered laws it runs) and the
+    options."""
     h = hashlib.sha256(command.encode())
     if scenario is not None:
         from ..studies.scenario import dump_scenario
@@ -87,6 +88,11 @@ def job_fingerprint(command: str, scenario=None, **options) -> str:
         h.update(dump_scenario(scenario).encode())
         for blob in _data_of(scenario):
             h.update(hashlib.sha256(blob).digest())
+        from ..control.registry import laws_digest
+
+        laws = laws_digest(c.kind for c in scenario.controllers.values())
+        if laws:  # the code of the registered laws it runs (unchanged fingerprints without)
+            h.update(laws.encode())
     h.update(json.dumps(options, sort_keys=True, default=str).encode())
     return h.hexdigest()[:20]
 

@@ -174,13 +174,16 @@ class SweepPlan:
     @property
     def fingerprint(self) -> str:
         """What the sweep's results depend on: the scenario, the contents of its data files,
-        runs, seed, chunk size and the package's code (:func:`smctrack.jitcache.code_hash`)."""
+        runs, seed, chunk size, the package's code (:func:`smctrack.jitcache.code_hash`) and the
+        code of the registered laws it runs (:func:`~smctrack.control.registry.laws_digest`)."""
+        from ..control.registry import laws_digest
         from ..jitcache import code_hash
 
         files = "|".join(f"{f}={digest}" for f, digest in self.data_files)
+        laws = laws_digest(c.kind for c in self.scenario.controllers.values())
         h = hashlib.sha256(
             f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}|"
-            f"{files}|{code_hash()}".encode()
+            f"{files}|{code_hash()}{'|' + laws if laws else ''}".encode()
         ).hexdigest()
         return h[:16]
 

@@ -325,9 +325,11 @@ def study_identity(
 ) -> dict:
     """What a study's trials depend on; a resumed or joined study must carry the same.  The
     scenario's hash leaves out ``[tune] draws`` and ``seed`` (compared on their own)."""
+    from ..control.registry import laws_digest
     from ..jitcache import code_hash
     from .scenario import dump_scenario
 
+    law_kind = scenario.controllers[label].kind if label in scenario.controllers else label
     spec = scenario.tune or _default_spec()
     plain = spec.model_copy(update={"draws": TuneSpec().draws, "seed": TuneSpec().seed})
     text = dump_scenario(scenario.model_copy(update={"tune": plain}))
@@ -338,7 +340,7 @@ def study_identity(
         "draws": draws,
         "seed": seed,
         "sampler": sampler,
-        "code": code_hash(),
+        "code": code_hash() + (f"|{laws}" if (laws := laws_digest([law_kind])) else ""),
     }
 
 
