@@ -252,6 +252,8 @@ def test_render_draws_an_rgb_frame():
         ({"reward_weights": (1.0, 2.0)}, "reward_weights: expected 3 finite numbers >= 0"),
         ({"torque_bound": -1.0}, "torque_bound: must be a finite number > 0, got -1.0"),
         ({"render_mode": "human"}, "render_mode: must be None or 'rgb_array', got 'human'"),
+        ({"precision": "quick"}, "precision: must be one of ('exact', 'fast'), got 'quick'"),
+        ({"precision": None}, "precision: must be one of ('exact', 'fast'), got None"),
     ],
 )
 def test_bad_arguments_name_the_argument(kwargs, message):
@@ -323,6 +325,76 @@ def test_a_non_numeric_action_names_the_argument():
     env.reset(seed=0)
     with pytest.raises(ValueError, match=r"^action: expected numbers of shape \(2,\)"):
         env.step(["a", "b"])
+
+
+def _rel(fast, exact):
+    """Largest relative difference (0 where both are equal)."""
+    fast, exact = np.asarray(fast, dtype=float), np.asarray(exact, dtype=float)
+    d = np.abs(fast - exact) / np.maximum(np.abs(exact), np.finfo(float).tiny)
+    return float(np.where(fast == exact, 0.0, d).max())
+
+
+def _metrics_rel(fast: dict, exact: dict) -> float:
+    assert fast["status"] == exact["status"]
+    rel = 0.0
+    for key in st.METRIC_KEYS:
+        if exact[key] is None:
+            assert fast[key] is None, key
+        else:
+            rel = max(rel, _rel(fast[key], exact[key]))
+    return rel
+
+
+def test_vector_env_precision_fast_is_within_1e10_of_exact():
+    """``precision="fast"`` (through ``make_vec``): the fast-math step kernel, not the exact
+    one (the bits differ), with every episode metric and reward within 1e-10 relative of
+    exact and the float32 observations within their rounding; 20 robots (two blocks, drawn
+    episodes), random residuals, through an autoreset."""
+    sc, N, steps = _paper(0.1), 20, 105  # episodes of 100 steps
+    acts = np.random.default_rng(3).uniform(-2, 2, (steps, N, 2))
+    out = {}
+    for precision in ("exact", "fast"):
+        venv = gym.make_vec(
+            ENV_ID, num_envs=N, vectorization_mode="vector_entry_point", scenario=sc,
+            precision=precision,
+        )  # fmt: skip
+        obs, _ = venv.reset(seed=21)
+        rec: dict = {"obs": [obs], "r": [], "metrics": []}
+        for a in acts:
+            obs, r, te, tr, info = venv.step(a)
+            rec["obs"].append(obs)
+            rec["r"].append(r)
+            if "metrics" in info:
+                rec["metrics"].append(info["metrics"][info["_metrics"]])
+        rec["kernel"] = venv.unwrapped._batch._compiled()
+        out[precision] = rec
+        venv.close()
+    exact, fast = out["exact"], out["fast"]
+    assert fast["kernel"] is not exact["kernel"]
+    assert not np.array_equal(np.array(fast["r"]), np.array(exact["r"]))
+    assert _rel(fast["r"], exact["r"]) <= 1e-10
+    np.testing.assert_allclose(np.array(fast["obs"]), np.array(exact["obs"]), rtol=2**-22, atol=0)
+    assert [m.size for m in exact["metrics"]] == [N]  # every robot's episode ended once
+    assert len(fast["metrics"]) == 1
+    rel = [_metrics_rel(f, e) for f, e in zip(fast["metrics"][0], exact["metrics"][0], strict=True)]
+    assert max(rel) <= 1e-10 and max(rel) > 0.0
+
+
+def test_single_env_precision_fast_is_within_1e10_of_exact():
+    """The single env shares the step kernel: ``gymnasium.make(..., precision="fast")``."""
+    metrics, kernels = {}, {}
+    for precision in ("exact", "fast"):
+        env = gym.make(ENV_ID, scenario=_paper(0.05), precision=precision)
+        metrics[precision] = _run_zero(env, seed=4)[-1]["metrics"]
+        kernels[precision] = env.unwrapped._batch._compiled()
+    assert kernels["fast"] is not kernels["exact"]
+    assert _metrics_rel(metrics["fast"], metrics["exact"]) <= 1e-10
+
+
+@pytest.mark.parametrize("bad", ["Fast", 1, None])
+def test_vector_env_bad_precision_names_the_argument(bad):
+    with pytest.raises(ValueError, match=r"^precision: must be one of \('exact', 'fast'\), got"):
+        PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01), precision=bad)
 
 
 @pytest.mark.parametrize("num_envs", [0, -3, 2.5, True])

@@ -40,6 +40,7 @@ import numpy as np
 from numba import njit
 
 from ..control.smc import CONTROLLERS, G_SWITCH
+from ..engine.fastmath import fast_variant
 from ..engine.layouts import (
     ENV_WORK,
     LANES,
@@ -342,6 +343,7 @@ class RobotBatch:
     residual: bool
     weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty, action bound [N m]
     record: np.ndarray  # (n, N_SIGNALS) rows of robot 0, or (0, N_SIGNALS)
+    precision: str = "exact"  # "fast": the fast-math variant of the step (fastmath.fast_variant)
     threads: int = field(default_factory=lambda: len(os.sched_getaffinity(0)))
     _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
     _kernel: object = field(default=None, init=False, repr=False)
@@ -418,7 +420,9 @@ class RobotBatch:
 
     def _compiled(self):
         """The compiled step for the robots' constants (compiled, or loaded from the cache, on
-        first use; a law registered at run time gets the kernel relinked to it)."""
+        first use; a law registered at run time gets the kernel relinked to it; ``precision``
+        "fast" its fast-math variant, built once per process and cached on disk as the
+        batch's fast kernels are)."""
         if self._kernel is None:
             c = self.constants()
             spec = CONTROLLERS.of_code(int(c["kind"]))
@@ -427,6 +431,8 @@ class RobotBatch:
                 if spec.builtin
                 else CONTROLLERS.kernel(spec.name, _step_blocks, self.params["g"].shape[1])
             )
+            if self.precision == "fast":
+                base = fast_variant(base)
             self._lit = tuple(c[name] for name in _LITERALS)
             positions = {_LITERALS[name]: c[name] for name in _LITERALS}
             kernel = _specialised(positions, base)

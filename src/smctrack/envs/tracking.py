@@ -18,6 +18,7 @@ from gymnasium import spaces
 
 from ..control.smc import CONTROLLERS, KINEMATIC, LawParams
 from ..engine.batch import batch_arrays
+from ..engine.fastmath import check_precision
 from ..metrics import compute_metrics
 from ..result import Result
 from ..simulate import N_SIGNALS, Setup, run_result
@@ -96,7 +97,9 @@ class EnvConfig:
     loop gives the observation in both modes and its torques the base of ``residual``),
     ``reward_weights`` (w_pos, w_vel, w_tau >= 0), ``torque_bound`` [N m] of the action box
     (default: the scenario's torque limit, else :data:`DEFAULT_TORQUE_BOUND`) and
-    ``divergence_penalty`` (the reward of the step that diverges is minus it).
+    ``divergence_penalty`` (the reward of the step that diverges is minus it), ``precision``
+    (``"exact"``, the default: bit for bit ``simulate``; ``"fast"``: the step kernel's
+    fast-math variant, :func:`smctrack.engine.fastmath.fast_variant`).
     ``ValueError`` naming the argument for any bad one."""
 
     scenario: Scenario | str = "paper"
@@ -105,8 +108,10 @@ class EnvConfig:
     reward_weights: tuple[float, ...] = (1.0, 0.1, 1e-6)
     torque_bound: float | None = None
     divergence_penalty: float = 100.0
+    precision: str = "exact"
 
     def __post_init__(self):
+        check_precision(self.precision)
         sc = _resolve(self.scenario)
         object.__setattr__(self, "scenario", sc)
         if self.action not in ACTION_MODES:
@@ -230,6 +235,7 @@ class EnvConfig:
             params=params,
             ref=ref,
             residual=self.action == "residual",
+            precision=self.precision,
             weights=np.array([*self.reward_weights, self.divergence_penalty, self.bound]),
             record=np.zeros((n if record else 0, N_SIGNALS)),
         )
