@@ -191,7 +191,8 @@ def test_vector_robots_each_at_their_own_sample_equal_the_single_env():
 
 
 def test_vector_env_on_threads_equals_one_thread():
-    """200 robots: tasks of 64 spread over threads (the pool) give the same bits."""
+    """200 robots (13 blocks) in three contiguous ranges on three threads (the pool) give the
+    same bits as one thread."""
     sc = _paper(0.02)
     envs = [PathTrackingVectorEnv(num_envs=200, scenario=sc, threads=t) for t in (1, 3)]
     outs = [[e.reset(seed=4)[0]] for e in envs]
@@ -203,6 +204,29 @@ def test_vector_env_on_threads_equals_one_thread():
         np.testing.assert_array_equal(x, y)
     for e in envs:
         e.close()
+
+
+def test_vector_env_threads_one_per_1024_robots_by_default(monkeypatch):
+    """Default ``threads``: one thread per 1,024 robots (ROBOTS_PER_THREAD), up to the cores;
+    at 1,024 robots a step stays on the calling thread (no pool), where it used to spread
+    over every core.  An explicit ``threads`` is used as given (at most one per block)."""
+    from smctrack.envs import _kernel
+
+    monkeypatch.setattr(_kernel.os, "sched_getaffinity", lambda pid: set(range(8)))
+    sc = _paper(0.01)
+    venv = PathTrackingVectorEnv(num_envs=1024, scenario=sc)
+    venv.reset(seed=0)
+    venv.step(np.zeros((1024, 2)))
+    assert venv._batch._pool is None
+    got = {
+        (N, t): PathTrackingVectorEnv(num_envs=N, scenario=sc, threads=t)._batch.n_threads()
+        for N, t in [(64, None), (1024, None), (2047, None), (2048, None), (4096, None),
+                     (20000, None), (200, 3), (20, 5), (4096, 1)]
+    }  # fmt: skip
+    assert got == {
+        (64, None): 1, (1024, None): 1, (2047, None): 1, (2048, None): 2, (4096, None): 4,
+        (20000, None): 8, (200, 3): 3, (20, 5): 2, (4096, 1): 1,
+    }  # fmt: skip
 
 
 def test_vector_env_spaces_autoreset_and_seeding():

@@ -317,9 +317,11 @@ _LITERALS = {
     for i, name in enumerate(inspect.signature(_step_blocks.py_func).parameters)
     if name in ("kind", "frame", "motor_on", "switch", "residual")
 }
-#: blocks of LANES robots per task of a step spread over threads; a batch of at most this many
-#: blocks runs on the calling thread
-BLOCKS = 4
+#: robots per thread of a step whose thread count is automatic (``threads`` None): a step of N
+#: robots uses ``min(cores, N // ROBOTS_PER_THREAD)`` threads, at least one.  The state of
+#: 1,024 robots (1.2 MB of work buffers) stays in one core's 2 MB L2 between steps, and a
+#: second thread costs a hand-off of 10-20 us per step (docs/gym.md, "Threads")
+ROBOTS_PER_THREAD = 1024
 
 
 @dataclass
@@ -344,7 +346,7 @@ class RobotBatch:
     weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty, action bound [N m]
     record: np.ndarray  # (n, N_SIGNALS) rows of robot 0, or (0, N_SIGNALS)
     precision: str = "exact"  # "fast": the fast-math variant of the step (fastmath.fast_variant)
-    threads: int = field(default_factory=lambda: len(os.sched_getaffinity(0)))
+    threads: int | None = None  # None: automatic (ROBOTS_PER_THREAD), else exactly this many
     _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
     _kernel: object = field(default=None, init=False, repr=False)
     _lit: tuple = field(default=(), init=False, repr=False)
@@ -451,28 +453,37 @@ class RobotBatch:
             self.t_now, self.res, self.record,
         )  # fmt: skip
 
+    def n_threads(self) -> int:
+        """Threads a step uses: ``threads`` where it is set, else one per
+        :data:`ROBOTS_PER_THREAD` robots up to the cores this process may use, at least one;
+        never more than the blocks."""
+        nb = self.W.shape[0]
+        if self.threads is not None:
+            return max(1, min(self.threads, nb))
+        cores = len(os.sched_getaffinity(0))
+        return max(1, min(cores, nb, self.k.shape[0] // ROBOTS_PER_THREAD))
+
     def step(self, action: np.ndarray, start: np.ndarray) -> int:
         """Start the robots where ``start`` (bool (N,)) is set, step the others with
-        ``action`` (N, 2) [N m, finite; clipped to the action box here]: one compiled call per
-        task of :data:`BLOCKS` blocks.  Returns the number of robots whose episode ended."""
+        ``action`` (N, 2) [N m, finite; clipped to the action box here]: one compiled call on
+        the calling thread, or on :meth:`n_threads` threads one call each over a contiguous
+        range of blocks, the same range at every step (a block's buffers stay in the cache of
+        the core that steps it).  Returns the number of robots whose episode ended."""
         kernel = self._compiled()
         action = np.ascontiguousarray(action, dtype=np.float64)
         start = np.ascontiguousarray(start, dtype=np.bool_)
         nb = self.W.shape[0]
-        if nb <= BLOCKS or self.threads <= 1:
+        T = self.n_threads()
+        if T <= 1:
             return self._call(kernel, 0, nb, action, start)
-        # tasks taken from a shared iterator by the calling thread and the pool's threads: a
-        # thread that the OS holds back (the cores are shared) delays at most one task
-        size = max(BLOCKS, -(-nb // (4 * self.threads)))
-        tasks = iter(range(0, nb, size))
-
-        def work() -> int:
-            return sum(self._call(kernel, b0, min(nb, b0 + size), action, start) for b0 in tasks)
-
+        cuts = [nb * j // T for j in range(T + 1)]
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(self.threads - 1)
-        helpers = [self._pool.submit(work) for _ in range(self.threads - 1)]
-        n_ended = work()
+            self._pool = ThreadPoolExecutor(T - 1)
+        helpers = [
+            self._pool.submit(self._call, kernel, cuts[j], cuts[j + 1], action, start)
+            for j in range(1, T)
+        ]
+        n_ended = self._call(kernel, cuts[0], cuts[1], action, start)
         return n_ended + sum(f.result() for f in helpers)
 
     def close(self) -> None:

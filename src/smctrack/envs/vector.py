@@ -26,7 +26,8 @@ MAX_SAMPLE_BYTES = 2e9
 
 class PathTrackingVectorEnv(VectorEnv):
     """``num_envs`` robots of a scenario (arguments of :class:`~smctrack.envs.EnvConfig`);
-    ``threads``: cores a step uses (default all; batches of at most 64 robots use one);
+    ``threads``: threads a step uses (default None: one per
+    :data:`~smctrack.envs._kernel.ROBOTS_PER_THREAD` robots, up to the cores; docs/gym.md);
     ``max_sample_bytes``: the bound of :meth:`EnvConfig.sample_bytes` (``ValueError`` naming
     ``num_envs`` above it).
 
