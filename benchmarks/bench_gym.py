@@ -5,10 +5,12 @@ Gymnasium's ``SyncVectorEnv`` of the single env at the same N, in the same run, 
 
 The paper scenario (with its [sweep.vary] draws) shortened to ``--final-time`` seconds (default
 1 s: the SyncVectorEnv of 4,096 single envs keeps 4,096 signal records), ``residual`` action at
-zero.  At each N the vector env on all cores, the vector env on one thread and the
-SyncVectorEnv are timed in alternating rounds; no timed window crosses an episode end
-(the reset cost is printed apart, per robot).  The host-speed index of benchmarks/bench.py (the
-plain Python path's ns per step of a short paper run) is measured in every round.
+zero.  At each N the vector env (default threads: one per 1,024 robots), the vector env on one
+thread, on every core (``threads`` = the cores, forced), with ``precision="fast"`` (default
+threads) and the SyncVectorEnv are timed in alternating rounds; no timed window crosses an
+episode end (the reset cost is printed apart, per robot).  The host-speed index of
+benchmarks/bench.py (the plain Python path's ns per step of a short paper run) is measured in
+every round.
 """
 
 from __future__ import annotations
@@ -76,6 +78,9 @@ def main() -> None:
     warm = PathTrackingVectorEnv(num_envs=2, scenario=sc, action="residual")
     warm.reset(seed=0)  # compile or load the kernels before anything is timed
     warm.step(np.zeros((2, 2)))
+    warm = PathTrackingVectorEnv(num_envs=2, scenario=sc, action="residual", precision="fast")
+    warm.reset(seed=0)
+    warm.step(np.zeros((2, 2)))
 
     # CPU time per robot-step on one thread (thread_time: what other processes on the host do
     # not change much): the env's step kernel and the SoA batch kernel of whole runs
@@ -112,6 +117,11 @@ def main() -> None:
         t_vec_reset = time.perf_counter() - t0
         one = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="residual", threads=1)
         one.reset(seed=0)
+        cores = len(os.sched_getaffinity(0))
+        allc = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="residual", threads=cores)
+        allc.reset(seed=0)
+        fast = PathTrackingVectorEnv(num_envs=N, scenario=sc, action="residual", precision="fast")
+        fast.reset(seed=0)
         t0 = time.perf_counter()
         sync = gym.vector.SyncVectorEnv(
             [lambda: PathTrackingEnv(scenario=sc, action="residual") for _ in range(N)]
@@ -122,17 +132,30 @@ def main() -> None:
         calls_sync = max(2, min(calls_vec, 4000 // N))
         timed(vec, 10, N)  # warm up (compiled code, caches)
         timed(one, 10, N)
+        timed(allc, 10, N)
+        timed(fast, 10, N)
         timed(sync, 2, N)
-        v, v1, s = [], [], []
+        v, v1, vc, vf, s = [], [], [], [], []
         for _ in range(rounds):
             v.append(timed(vec, calls_vec, N))
             v1.append(timed(one, calls_vec, N))
+            vc.append(timed(allc, calls_vec, N))
+            vf.append(timed(fast, calls_vec, N))
             s.append(timed(sync, calls_sync, N))
             host_index()
         ratio = [a / b for a, b in zip(v, s, strict=True)]
+        fast_ratio = [a / b for a, b in zip(vf, v, strict=True)]
         row = {
+            "vector_threads": vec.unwrapped._batch.n_threads(),
             "vector": {"max": max(v), "median": statistics.median(v)},
             "vector_one_thread": {"max": max(v1), "median": statistics.median(v1)},
+            "vector_all_cores": {"max": max(vc), "median": statistics.median(vc)},
+            "vector_fast": {"max": max(vf), "median": statistics.median(vf)},
+            "fast_over_exact": {
+                "min": min(fast_ratio),
+                "median": statistics.median(fast_ratio),
+                "max": max(fast_ratio),
+            },
             "sync": {"max": max(s), "median": statistics.median(s)},
             "ratio": {"max": max(ratio), "median": statistics.median(ratio)},
             "vector_reset_ms_per_robot": t_vec_reset / N * 1e3,
@@ -141,15 +164,18 @@ def main() -> None:
         fig["sizes"][N] = row
         print(
             f"  N = {N:5d}: vector {row['vector']['max']:.3g} / {row['vector']['median']:.3g} "
-            f"(one thread {row['vector_one_thread']['max']:.3g} / "
-            f"{row['vector_one_thread']['median']:.3g}), "
+            f"({row['vector_threads']} thread(s); one thread {row['vector_one_thread']['max']:.3g}"
+            f" / {row['vector_one_thread']['median']:.3g}, {cores} threads "
+            f"{row['vector_all_cores']['max']:.3g} / {row['vector_all_cores']['median']:.3g}; "
+            f"fast {row['vector_fast']['max']:.3g} / {row['vector_fast']['median']:.3g}: "
+            f"{row['fast_over_exact']['median']:.2f}x exact), "
             f"SyncVectorEnv {row['sync']['max']:.3g} / {row['sync']['median']:.3g} (best / "
             f"median): {row['ratio']['median']:.0f}x (median of the rounds' ratios); "
             f"reset {row['vector_reset_ms_per_robot']:.2f} ms per robot"
         )
-        for env in (sync, vec, one):
+        for env in (sync, vec, one, allc, fast):
             env.close()
-        del sync, vec, one
+        del sync, vec, one, allc, fast
     fig["host_index_ns_per_step"] = {"min": min(index_ns), "median": statistics.median(index_ns)}
     print(
         f"host-speed index: min {min(index_ns):.0f} / median {statistics.median(index_ns):.0f} "
