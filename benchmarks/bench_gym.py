@@ -68,8 +68,12 @@ def main() -> None:
         st.simulate(s_idx, backend="python")
         index_ns.append((time.perf_counter() - t0) / 200 * 1e9)
 
-    def timed(env, calls: int, N: int) -> float:
+    def timed(env, calls: int, N: int, warm: int = 0) -> float:
+        """env-steps/s of ``calls`` steps, after ``warm`` untimed ones (the caches: the env
+        timed before it in a round has evicted them)."""
         a = np.zeros((N, 2))
+        for _ in range(warm):
+            env.step(a)
         t0 = time.perf_counter()
         for _ in range(calls):
             env.step(a)
@@ -83,29 +87,40 @@ def main() -> None:
     warm.step(np.zeros((2, 2)))
 
     # CPU time per robot-step on one thread (thread_time: what other processes on the host do
-    # not change much): the env's step kernel and the SoA batch kernel of whole runs
+    # not change much): the env's step kernel, exact and fast, and the SoA batch kernel of
+    # whole runs, interleaved
     from smctrack.engine.batch import batch_arrays, run_batch_arrays
 
     one = PathTrackingVectorEnv(num_envs=1024, scenario=sc, action="residual", threads=1)
     one.reset(seed=0)
+    onef = PathTrackingVectorEnv(
+        num_envs=1024, scenario=sc, action="residual", threads=1, precision="fast"
+    )
+    onef.reset(seed=0)
     arrays = batch_arrays([one.config.setup_of(sc)] * 256)
     run_batch_arrays(arrays, "soa", threads=1)
-    env_ns, soa_ns = [], []
+    env_ns, fast_ns, soa_ns = [], [], []
     for _ in range(rounds):
         t0 = time.thread_time()
         timed(one, 100, 1024)
         env_ns.append((time.thread_time() - t0) / (100 * 1024) * 1e9)
         t0 = time.thread_time()
+        timed(onef, 100, 1024)
+        fast_ns.append((time.thread_time() - t0) / (100 * 1024) * 1e9)
+        t0 = time.thread_time()
         run_batch_arrays(arrays, "soa", threads=1)
         soa_ns.append((time.thread_time() - t0) / (256 * n_steps) * 1e9)
     one.close()
+    onef.close()
     fig["cpu_ns_per_robot_step"] = {
         "env_step_kernel": {"min": min(env_ns), "median": statistics.median(env_ns)},
+        "env_step_kernel_fast": {"min": min(fast_ns), "median": statistics.median(fast_ns)},
         "soa_batch_kernel": {"min": min(soa_ns), "median": statistics.median(soa_ns)},
     }
     print(
         f"CPU per robot-step, one thread: env step kernel {min(env_ns):.0f} / "
-        f"{statistics.median(env_ns):.0f} ns, SoA batch kernel (whole runs) {min(soa_ns):.0f} / "
+        f"{statistics.median(env_ns):.0f} ns (precision='fast' {min(fast_ns):.0f} / "
+        f"{statistics.median(fast_ns):.0f} ns), SoA batch kernel (whole runs) {min(soa_ns):.0f} / "
         f"{statistics.median(soa_ns):.0f} ns (min / median)"
     )
 
@@ -128,7 +143,7 @@ def main() -> None:
         )
         sync.reset(seed=0)
         t_sync_reset = time.perf_counter() - t0
-        calls_vec = min(150, (n_steps - 20) // rounds)
+        calls_vec = min(150, (n_steps - 40) // rounds)
         calls_sync = max(2, min(calls_vec, 4000 // N))
         timed(vec, 10, N)  # warm up (compiled code, caches)
         timed(one, 10, N)
@@ -137,10 +152,10 @@ def main() -> None:
         timed(sync, 2, N)
         v, v1, vc, vf, s = [], [], [], [], []
         for _ in range(rounds):
-            v.append(timed(vec, calls_vec, N))
-            v1.append(timed(one, calls_vec, N))
-            vc.append(timed(allc, calls_vec, N))
-            vf.append(timed(fast, calls_vec, N))
+            v.append(timed(vec, calls_vec, N, 3))
+            v1.append(timed(one, calls_vec, N, 3))
+            vc.append(timed(allc, calls_vec, N, 3))
+            vf.append(timed(fast, calls_vec, N, 3))
             s.append(timed(sync, calls_sync, N))
             host_index()
         ratio = [a / b for a, b in zip(v, s, strict=True)]

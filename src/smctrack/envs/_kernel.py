@@ -348,6 +348,7 @@ class RobotBatch:
     precision: str = "exact"  # "fast": the fast-math variant of the step (fastmath.fast_variant)
     threads: int | None = None  # None: automatic (ROBOTS_PER_THREAD), else exactly this many
     _pool: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
+    _cores: int = field(default=1, init=False, repr=False)
     _kernel: object = field(default=None, init=False, repr=False)
     _lit: tuple = field(default=(), init=False, repr=False)
     arrays: BatchArrays = field(init=False)
@@ -384,6 +385,7 @@ class RobotBatch:
         self.t_now = np.zeros(N)
         self.res = np.full((N, len(BATCH_COLUMNS)), np.nan)
         self.arrays = BatchArrays.of({**p, "t": self.shared["t"], "ref": self.ref})
+        self._cores = len(os.sched_getaffinity(0))  # once: a syscall costs ~1 us a step
 
     def state(self, i: int) -> np.ndarray:
         """Robot i's plant state (``STATE``)."""
@@ -455,13 +457,12 @@ class RobotBatch:
 
     def n_threads(self) -> int:
         """Threads a step uses: ``threads`` where it is set, else one per
-        :data:`ROBOTS_PER_THREAD` robots up to the cores this process may use, at least one;
-        never more than the blocks."""
+        :data:`ROBOTS_PER_THREAD` robots up to the cores this process could use when the batch
+        was made, at least one; never more than the blocks."""
         nb = self.W.shape[0]
         if self.threads is not None:
             return max(1, min(self.threads, nb))
-        cores = len(os.sched_getaffinity(0))
-        return max(1, min(cores, nb, self.k.shape[0] // ROBOTS_PER_THREAD))
+        return max(1, min(self._cores, nb, self.k.shape[0] // ROBOTS_PER_THREAD))
 
     def step(self, action: np.ndarray, start: np.ndarray) -> int:
         """Start the robots where ``start`` (bool (N,)) is set, step the others with
