@@ -116,7 +116,7 @@ def test_without_svml_the_svml_route_falls_back_to_poly(monkeypatch):
 
 
 @pytest.mark.skipif(not fastmath.svml_present(), reason="no SVML in this NumPy / no AVX-512F")
-def test_the_svml_route_calls_8_lane_svml_and_stays_within_1e10(paper):
+def test_the_svml_route_stays_within_1e10(paper):
     a = _batch(paper, 32)
     exact = run_batch_arrays(a)
     from smctrack.engine import soa
@@ -130,6 +130,11 @@ def test_the_svml_route_calls_8_lane_svml_and_stays_within_1e10(paper):
         soa.fast_variant = orig
     assert _rel(out, exact).max() <= 1e-10
     assert not np.array_equal(out, exact)
+
+
+@pytest.mark.simd
+@pytest.mark.skipif(not fastmath.svml_present(), reason="no SVML in this NumPy / no AVX-512F")
+def test_the_svml_route_calls_the_8_lane_routines(paper):
     k = fastmath._rebuilt(_soa_block, fastmath.fast_overrides("svml"), "inspect", cache=False)
     short = _batch(paper, 2, final_time=0.01)
     k(
