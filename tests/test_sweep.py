@@ -1,6 +1,7 @@
 """Batch kernel and Monte-Carlo sweeps: agreement, determinism, resume, Dask."""
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -277,3 +278,27 @@ def test_batch_rejects_a_reference_of_another_grid(paper):
     other = dataclasses.replace(s, final_time=0.4).reference_samples()
     with pytest.raises(ValueError, match="reference: samples do not match"):
         simulate_batch([s], reference=other)
+
+
+def test_a_chunk_whose_runs_all_diverged_is_summarised(paper, tmp_path):
+    # every metric cell of such a chunk is empty: its text column had dtype <U1, and the
+    # "nan" written into the empty cells became "n" (the sweep failed at the end with exit 2)
+    from smctrack.cli import main
+
+    sc = paper.with_changes(
+        final_time=0.3,
+        disturbance={"pulses": [{"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 1e12}]},
+        controllers={"ntsm": paper.controllers["ntsm"].model_dump()},
+    )
+    f = tmp_path / "div.toml"
+    vary = '[sweep]\nruns = 4\n\n[sweep.vary."uncertainty.m_c"]\n'
+    vary += 'dist = "uniform"\nlow = 0.8\nhigh = 1.4\n'
+    f.write_text(dump_scenario(sc) + vary)
+    out = tmp_path / "out"
+    args = ["sweep", str(f), "--runs", "4", "--chunk-size", "2", "--out", str(out), "--no-figures"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    rows = (out / "runs.csv").read_text().splitlines()[1:]
+    assert len(rows) == 4 * len(sc.controllers) and all(",diverged," in r for r in rows)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"] == 4

@@ -471,8 +471,10 @@ class SweepColumns:
         for k in METRIC_KEYS:
             text = np.array(fields[cols.index(k)], dtype=str)
             missing = text == ""
-            text[missing] = "nan"
-            self.values[k][:, sl] = text.astype(np.float64).reshape(shape).T
+            # (np.where, not text[missing] = "nan": a column of empty cells, every run of the
+            # chunk diverged, has dtype <U1 and would store "n")
+            values = np.where(missing, "nan", text).astype(np.float64)
+            self.values[k][:, sl] = values.reshape(shape).T
             self.present[k][:, sl] = ~missing.reshape(shape).T
         codes = {s: i for i, s in enumerate(STATUSES)}
         st = np.array([codes.get(s, -1) for s in fields[cols.index("status")]], dtype=np.int8)
