@@ -258,15 +258,18 @@ _E9, _E10, _E11, _E12 = 1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800, 1.0 / 47900
 
 @_F
 def fsincos(x):
-    """(sin x, cos x): vmath's without the tail word and the special branches (<= 2 ulp)."""
+    """(sin x, cos x): vmath's without the tail word and the special branches, the polynomials
+    in Estrin's scheme (<= 2 ulp)."""
     kf = x * _INVPIO2 + _MAGIC
     q = _f2i(kf) & 3
     fn = kf - _MAGIC
     y = (x - fn * _PIO2_1) - fn * _PIO2_1T
     z = y * y
     v = z * y
-    sn = y + v * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
-    cn = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))
+    z2 = z * z
+    z4 = z2 * z2
+    sn = y + v * ((_S1 + z * _S2) + z2 * (_S3 + z * _S4) + z4 * (_S5 + z * _S6))
+    cn = 1.0 - 0.5 * z + z2 * ((_C1 + z * _C2) + z2 * (_C3 + z * _C4) + z4 * (_C5 + z * _C6))
     odd = (q & 1) != 0
     s = cn if odd else sn
     c = sn if odd else cn
@@ -277,7 +280,8 @@ def fsincos(x):
 
 @_F
 def fexp(x):
-    """e^x: a degree-12 polynomial, no division (<= 2 ulp); inf above 709.8, 0 below -745.1."""
+    """e^x: a degree-12 polynomial in Estrin's scheme, no division (<= 2 ulp); inf above 709.8, 0
+    below -745.1."""
     big = x > _EXP_MAX
     small = x < _EXP_MIN
     xc = 0.0 if big or small or x != x else x
@@ -285,9 +289,12 @@ def fexp(x):
     k = _f2i(kf) - _MAGIC_BITS
     fk = kf - _MAGIC
     r = (xc - fk * _LN2_HI) - fk * _LN2_LO
-    p = _E8 + r * (_E9 + r * (_E10 + r * (_E11 + r * _E12)))
-    p = _E4 + r * (_E5 + r * (_E6 + r * (_E7 + r * p)))
-    y = 1.0 + r * (1.0 + r * (_E2 + r * (_E3 + r * p)))
+    r2 = r * r
+    r4 = r2 * r2
+    b0 = (_E2 + r * _E3) + r2 * (_E4 + r * _E5)
+    b1 = (_E6 + r * _E7) + r2 * (_E8 + r * _E9)
+    b2 = (_E10 + r * _E11) + r2 * _E12
+    y = 1.0 + (r + r2 * ((b0 + r4 * b1) + (r4 * r4) * b2))  # Estrin: 5 deep, not 12
     k1 = k >> 1
     y = y * _i2f((k1 + 1023) << 52) * _i2f((k - k1 + 1023) << 52)
     if big:
