@@ -180,6 +180,30 @@ def test_poly_functions_are_within_their_documented_accuracy():
     assert all(np.isnan(fastmath.fsincos(v)[0]) for v in (np.nan, np.inf))
 
 
+def test_fast_exp_and_pow_over_the_whole_double_range():
+    """fexp (argument clamped, overflow/underflow by the scaling) and fpow (2^(a log2 x), the
+    special cases at the end) against numpy on 10^5 points each, to the ends of the range."""
+    rng = np.random.default_rng(1)
+    n = 100_000
+    e = np.concatenate([rng.uniform(-745.0, 709.7, n), rng.uniform(-1.0, 1.0, n // 10)])
+    assert _ulps(np.array([fastmath.fexp(v) for v in e]), np.exp(e)).max() <= 2
+    edge = [709.78, 709.79, 710.0, 1e308, -745.1, -745.2, -746.0, -1e308, -np.inf, np.inf, 0.0]
+    with np.errstate(over="ignore"):
+        assert [fastmath.fexp(v) for v in edge] == np.exp(edge).tolist()
+    x, a = np.exp(rng.uniform(-700.0, 700.0, n)), rng.uniform(-1.0, 1.0, n)
+    want = x**a
+    got = np.array([fastmath.fpow(u, v) for u, v in zip(x, a, strict=True)])
+    bound = (np.abs(a * np.log(x)) + 1.0) * 2.0**-52
+    assert (np.abs(got - want) / want <= 1.1 * bound).all()
+    cases = [(0.0, 0.5), (0.0, -0.5), (0.0, 0.0), (3.0, 0.0), (np.inf, 0.5), (np.inf, -0.5)]
+    cases += [(1e300, 2.0), (1e-300, 2.0), (2.0, 1024.0), (2.0, -1074.0), (2.0, -1075.0)]
+    cases += [(2.0, 1023.5), (1e-300, 1.5), (7.0, 1.0), (1.0, 0.7)]
+    with np.errstate(over="ignore", under="ignore", divide="ignore"):
+        for u, v in cases:
+            assert fastmath.fpow(u, v) == pytest.approx(np.float64(u) ** v, rel=1e-15), (u, v)
+    assert np.isnan(fastmath.fpow(-1.0, 0.5)) and np.isnan(fastmath.fpow(np.nan, 0.5))
+
+
 def test_sweep_precision_field_reaches_the_kernel(paper):
     from smctrack.studies.sweep import SweepPlan, compute_chunk
 

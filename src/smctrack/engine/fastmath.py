@@ -58,8 +58,6 @@ from .vmath import (
     _C4,
     _C5,
     _C6,
-    _EXP_MAX,
-    _EXP_MIN,
     _INF,
     _INVLN2,
     _INVPIO2,
@@ -254,6 +252,9 @@ def svml_tanh(x):
 _E2, _E3, _E4 = 1.0 / 2, 1.0 / 6, 1.0 / 24
 _E5, _E6, _E7, _E8 = 1.0 / 120, 1.0 / 720, 1.0 / 5040, 1.0 / 40320
 _E9, _E10, _E11, _E12 = 1.0 / 362880, 1.0 / 3628800, 1.0 / 39916800, 1.0 / 479001600
+_LN2 = 6.93147180559945286227e-01
+# fexp's argument range: e^x rounds to 0 below -745.2 and overflows above 709.8
+_FEXP_LO, _FEXP_HI = -746.0, 710.0
 
 
 @_F
@@ -279,31 +280,36 @@ def fsincos(x):
 
 
 @_F
-def fexp(x):
-    """e^x: a degree-12 polynomial in Estrin's scheme, no division (<= 2 ulp); inf above 709.8, 0
-    below -745.1."""
-    big = x > _EXP_MAX
-    small = x < _EXP_MIN
-    xc = 0.0 if big or small or x != x else x
-    kf = xc * _INVLN2 + _MAGIC
-    k = _f2i(kf) - _MAGIC_BITS
-    fk = kf - _MAGIC
-    r = (xc - fk * _LN2_HI) - fk * _LN2_LO
+def _fexp_poly(r):
+    """e^r for |r| <= ln2/2: the degree-12 Taylor polynomial in Estrin's scheme (5 deep, not 12
+    as Horner's), no division."""
     r2 = r * r
     r4 = r2 * r2
     b0 = (_E2 + r * _E3) + r2 * (_E4 + r * _E5)
     b1 = (_E6 + r * _E7) + r2 * (_E8 + r * _E9)
     b2 = (_E10 + r * _E11) + r2 * _E12
-    y = 1.0 + (r + r2 * ((b0 + r4 * b1) + (r4 * r4) * b2))  # Estrin: 5 deep, not 12
+    return 1.0 + (r + r2 * ((b0 + r4 * b1) + (r4 * r4) * b2))
+
+
+@_F
+def _fscale(y, k):
+    """y 2^k for y in [0.7, 1.5] and -1076 <= k <= 1025, as two normal factors: rounds to a
+    subnormal or 0 below, overflows to inf above the double range."""
     k1 = k >> 1
-    y = y * _i2f((k1 + 1023) << 52) * _i2f((k - k1 + 1023) << 52)
-    if big:
-        y = _INF
-    elif small:
-        y = 0.0
-    elif x != x:
-        y = x
-    return y
+    return y * _i2f((k1 + 1023) << 52) * _i2f((k - k1 + 1023) << 52)
+
+
+@_F
+def fexp(x):
+    """e^x (<= 2 ulp): the argument clamped to [-746, 710], where e^x rounds to 0 and
+    overflows to inf by themselves (no compare-and-select of those cases), NaN for NaN."""
+    xc = min(max(x, _FEXP_LO), _FEXP_HI)
+    kf = xc * _INVLN2 + _MAGIC
+    k = _f2i(kf) - _MAGIC_BITS
+    fk = kf - _MAGIC
+    r = (xc - fk * _LN2_HI) - fk * _LN2_LO
+    y = _fscale(_fexp_poly(r), k)
+    return x if x != x else y
 
 
 @_F
@@ -334,8 +340,37 @@ def flog(x):
 
 @_F
 def fpow(x, a):
-    """x^a for x >= 0 (0 at x = 0 for a > 0; 1 for a = 0)."""
-    return 1.0 if a == 0.0 else fexp(a * flog(x))
+    """x^a = 2^(a log2 x) for x >= 0 (0 at x = 0 for a > 0, inf for a < 0; 1 for a = 0):
+    relative error <= (|a ln x| + 1) 2^-52, as vmath's vpow, for normal x (subnormal x: the
+    log of 2^-1023 (1 + mantissa)).  ``flog``'s kernel without its special cases, then
+    ``fexp``'s polynomial on t - round(t), t = a log2 x clamped to [-1076, 1025] (no second
+    Cody-Waite reduction: t - round(t) is exact), the special cases once at the end."""
+    bits = _f2i(x)
+    k = (bits >> 52) - 1023
+    m = _i2f((bits & _MANT) | _ONE_BITS)
+    big = m > _SQRT2
+    m = 0.5 * m if big else m
+    dk = float(k + 1 if big else k)
+    f = m - 1.0
+    hfsq = 0.5 * f * f
+    s = f / (2.0 + f)
+    z = s * s
+    w = z * z
+    t1 = w * (_LG2 + w * (_LG4 + w * _LG6))
+    t2 = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7)))
+    lnm = f - (hfsq - s * (hfsq + t2 + t1))  # ln m, m in [sqrt(2)/2, sqrt(2))
+    t = min(max(a * dk + a * (lnm * _INVLN2), -1076.0), 1025.0)
+    kf = t + _MAGIC
+    y = _fscale(_fexp_poly((t - (kf - _MAGIC)) * _LN2), _f2i(kf) - _MAGIC_BITS)
+    if a == 0.0:
+        y = 1.0
+    elif x == 0.0:
+        y = 0.0 if a > 0.0 else _INF
+    elif x == _INF:
+        y = _INF if a > 0.0 else 0.0
+    elif not x >= 0.0:  # negative or NaN
+        y = _NAN
+    return y
 
 
 @_F
