@@ -2,11 +2,12 @@
 measurements alternating A B A B ...; prints min and median of each figure and the
 host-speed index (plain Python path, ns/step) measured in every round.
 
-    python benchmarks/ab_compare.py OLD/src NEW/src [--rounds 7] [--runs 1000]
+    python benchmarks/ab_compare.py OLD/src NEW/src [--rounds 7] [--runs 1000] [--fast-only]
 
 Figures (as benchmarks/bench.py [1] and [4]): one paper run (tntsm, 30 s at 1 kHz) compiled
 [ms]; a batch of ``--runs`` paper runs, structure of arrays and one run per thread
-[M robot-steps/s]; each also as CPU time of the process (all threads), which a host shared with
+[M robot-steps/s], and the same batch with ``precision="fast"`` (``fast``; ``--fast-only``: that
+and the index only); each also as CPU time of the process (all threads), which a host shared with
 other jobs disturbs far less than the wall time.
 """
 
@@ -36,6 +37,7 @@ st.simulate(setup, reference=ref)
 st.simulate(s_idx, backend="python")
 for layout in ("soa", "per-run"):
     run_batch_arrays(batch_arrays(setups[:2], ref), layout)
+run_batch_arrays(batch_arrays(setups[:2], ref), precision="fast")
 
 
 def timed(fn):  # (wall seconds, CPU seconds of the process: all threads) of one call
@@ -54,17 +56,19 @@ def index():
     return {"index_ns": wall / 200 * 1e9, "index_cpu_ns": cpu / 200 * 1e9}
 
 
-def batch(layout):
+def batch(layout, precision="exact"):
+    name = layout if precision == "exact" else precision
     def job():
-        wall, cpu = timed(lambda: run_batch_arrays(arrays, layout))
+        wall, cpu = timed(lambda: run_batch_arrays(arrays, layout, precision=precision))
         work = n_runs * n_steps
         cpu_ns = cpu / work * 1e9
-        return {f"{layout}_Msteps": work / 1e6 / wall, f"{layout}_cpu_ns_per_step": cpu_ns}
+        return {f"{name}_Msteps": work / 1e6 / wall, f"{name}_cpu_ns_per_step": cpu_ns}
 
     return job
 
 
 jobs = {"one_run": one_run, "index": index, "soa": batch("soa"), "per-run": batch("per-run")}
+jobs["fast"] = batch("soa", "fast")
 print("ready", flush=True)
 for line in sys.stdin:
     print(json.dumps({"job": line.strip(), "value": jobs[line.strip()]()}), flush=True)
@@ -76,6 +80,7 @@ def main() -> None:
     ap.add_argument("trees", nargs=2, help="the src folders of A and B")
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--runs", type=int, default=1000)
+    ap.add_argument("--fast-only", action="store_true", help='only precision="fast" and the index')
     args = ap.parse_args()
     workers = {}
     for name, src in zip("AB", args.trees, strict=True):
@@ -89,7 +94,7 @@ def main() -> None:
         )
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
         workers[name] = p
-    jobs = ("one_run", "index", "soa", "per-run")
+    jobs = ("index", "fast") if args.fast_only else ("one_run", "index", "soa", "per-run", "fast")
     vals: dict = {}
     for _ in range(args.rounds):
         for job in jobs:
