@@ -18,10 +18,19 @@ two routes:
   CPU has AVX-512F (:func:`svml_present`).
 * ``"poly"`` (the default, and the fallback of "svml"): the :mod:`~smctrack.engine.vmath`
   functions, shortened: ``fsincos`` without the reduction's tail word and the tiny and
-  out-of-domain branches (<= 2 ulp for |x| < 2^20 pi/2, NaN for inf/NaN); ``fexp`` a
-  division-free degree-12 Taylor polynomial after the same reduction (<= 2 ulp); ``flog``
-  fdlibm's without the subnormal scaling (<= 1 ulp for normal x); ``fpow = fexp(a flog x)``;
-  ``ftanh`` from ``fexp``.  Accuracy checked in ``tests/test_fastmath.py``.
+  out-of-domain branches, its polynomials in Estrin's scheme (<= 2 ulp for |x| < 2^20 pi/2,
+  NaN for inf/NaN); ``fexp`` a division-free degree-12 Taylor polynomial in Estrin's scheme
+  after the same reduction, the argument clamped to [-746, 710] so that 0 and inf come out of
+  the scaling (<= 2 ulp); ``flog`` fdlibm's without the subnormal scaling (<= 1 ulp for normal
+  x); ``fpow(x, a) = 2^(a log2 x)``: flog's kernel, then fexp's polynomial on t - round(t)
+  (exact; no second Cody-Waite reduction), the special cases once at the end (relative error
+  <= (|a ln x| + 1) 2^-52, as vmath's); ``ftanh`` from ``fexp``.  Accuracy checked in
+  ``tests/test_fastmath.py`` against numpy (2 10^4 to 10^5 points per function).
+
+Speed (docs/results.md, "precision=fast"): the fast path ran 1.4-1.9x the exact kernel on
+this 2-core host; the Estrin polynomials and the leaner fpow and fexp of session 5 gained a
+further 2-10 % (interleaved A/B, 200 paper runs; see there for each lever measured, and for
+why issue 15's 70 M robot-steps/s was not reached on this host).
 
 Every compiled function of the kernel is rebuilt from its own source (as
 :mod:`~smctrack.engine.relink` does for registered laws) with the elementary functions replaced
