@@ -278,6 +278,7 @@ def test_render_draws_an_rgb_frame():
         ({"render_mode": "human"}, "render_mode: must be None or 'rgb_array', got 'human'"),
         ({"precision": "quick"}, "precision: must be one of ('exact', 'fast'), got 'quick'"),
         ({"precision": None}, "precision: must be one of ('exact', 'fast'), got None"),
+        ({"scenario": "mujoco"}, "scenario: plant.kind: the environments step the reduced plant"),
     ],
 )
 def test_bad_arguments_name_the_argument(kwargs, message):

@@ -114,6 +114,12 @@ class EnvConfig:
         check_precision(self.precision)
         sc = _resolve(self.scenario)
         object.__setattr__(self, "scenario", sc)
+        if sc.plant.kind != "reduced":  # (the env stepped the reduced plant without saying so)
+            raise ValueError(
+                f"scenario: plant.kind: the environments step the reduced plant's compiled "
+                f"kernel; the {sc.plant.kind} plant has none (use a scenario with [plant] kind = "
+                '"reduced")'
+            )
         if self.action not in ACTION_MODES:
             raise ValueError(f"action: must be one of {ACTION_MODES}, got {self.action!r}")
         known = sorted(set(sc.controllers) | set(CONTROLLERS))

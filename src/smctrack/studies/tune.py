@@ -1289,6 +1289,12 @@ def run_tune(
         raise ValueError(
             f"{scenario.name}: sweep: tune draws from [sweep.vary]; the scenario has none"
         )
+    if scenario.plant.kind != "reduced":  # (it ran the reduced plant without saying so)
+        raise ValueError(
+            f"{scenario.name}: plant.kind: tune evaluates trials with the reduced plant's batch "
+            f'kernel; the {scenario.plant.kind} plant has none (set [plant] kind = "reduced" to '
+            "tune on the reduced model, then check best.toml on the engine with compare)"
+        )
     draws = spec.draws if draws is None else draws
     seed = spec.seed if seed is None else seed
     if seed == spec.validation_seed:
