@@ -197,6 +197,16 @@ def test_without_conditions_the_outputs_have_no_condition_fields(short, tmp_path
             "value), got 'low'",
         ),
         (
+            '"final_time" = 1.0',
+            'compare.conditions.wet.final_time: the cases of a compare share one time grid '
+            "(final_time and control.period cannot be overridden)",
+        ),
+        (
+            '"control.period" = 0.002',
+            'compare.conditions.wet."control.period": the cases of a compare share one time '
+            "grid (final_time and control.period cannot be overridden)",
+        ),
+        (
             'trajectories = ["moon"]',
             "compare.conditions.wet.trajectories: unknown trajectory 'moon' "
             "(known: reference, circle, eight)",

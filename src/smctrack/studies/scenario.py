@@ -663,6 +663,10 @@ def _override_data(sc: Scenario) -> dict:
     return data
 
 
+#: fields a condition cannot override: compare's outputs report one time grid for every case
+_SHARED_GRID = ("final_time", "control.period")
+
+
 def _apply_overrides(sc: Scenario, name: str) -> Scenario:
     """The scenario under condition ``name`` (raises ``ValueError`` with a ``(path, message)``
     pair as its argument for a bad path, ``ValidationError`` for an invalid result)."""
@@ -670,6 +674,15 @@ def _apply_overrides(sc: Scenario, name: str) -> Scenario:
     cond = sc.compare.conditions[name]
     data = _override_data(sc)
     for path, value in cond.overrides.items():
+        if path.startswith(_SHARED_GRID):  # (compare reports one final time and period)
+            where = field_path(["compare", "conditions", name, path])
+            raise ValueError(
+                (
+                    where,
+                    "the cases of a compare share one time grid (final_time and "
+                    "control.period cannot be overridden)",
+                )
+            )
         try:
             keys = field_paths(data, path)
         except ValueError as exc:
