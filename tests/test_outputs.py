@@ -316,12 +316,13 @@ def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word)
     assert not (out / MARKER_NAME).exists()
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_a_ctrl_c_that_python_drops_still_ends_the_sweep(sweep_file, tmp_path, monkeypatch):
     """Python drops an exception raised in a ``__del__`` ("Exception ignored in ..."): a Ctrl-C
     whose KeyboardInterrupt was raised there let a sweep run to its end with exit status 0 (seen
     once in a test run); the command's handler remembers the signal and the sweep ends at the
-    next chunk."""
+    next chunk, and Python's "Exception ignored" report of it is kept quiet (a warning turned
+    into an error here)."""
     import smctrack.studies.sweep as sw
 
     real, calls = sw.compute_chunk, []

@@ -244,6 +244,19 @@ class _SignalLatch:
         self.signum = signum
         raise _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
+    def unraisable(self, hook):
+        """A ``sys.unraisablehook`` that keeps quiet about the signal's own exception when
+        Python drops it (numba's compile callbacks are ctypes callbacks: a Ctrl-C landing in
+        one printed a traceback before the one line); :meth:`check` raises it again."""
+
+        def quiet(unraisable):
+            if not (
+                self.signum is not None and isinstance(unraisable.exc_value, KeyboardInterrupt)
+            ):
+                hook(unraisable)
+
+        return quiet
+
     def check(self) -> None:
         import signal
 
@@ -271,6 +284,8 @@ class _Group(click.Group):
 
         latch = ctx.meta[_LATCH] = _SignalLatch()
         previous = {s: signal.signal(s, latch.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        hook = sys.unraisablehook
+        sys.unraisablehook = latch.unraisable(hook)
         try:
             return super().invoke(ctx)
         except KeyboardInterrupt as exc:
@@ -280,6 +295,7 @@ class _Group(click.Group):
             click.echo(f"{what}: {_interrupt_note(chain)}", err=True)
             raise click.exceptions.Exit(code) from None
         finally:
+            sys.unraisablehook = hook
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
 
