@@ -151,6 +151,8 @@ def test_compare_cli_shows_the_conditions_in_every_output(with_conditions, tmp_p
         assert int(r["condition_rank"]) == rk["condition_rank"]["heavy"][r["controller"]]
     md = (out / "ranking.md").read_text()
     assert "## Conditions" in md and "| heavy | uncertainty.m_c = 2 | reference |" in md
+    assert "2 trajectories x 3 conditions (5 cases" in md
+    assert "within a condition the same plant, disturbances and seeds" in md
     assert "## Trajectory `line` (line), condition kick: disturbance.pulses.0.amplitude = 40" in md
     html = (out / "report.html").read_text()
     assert "<h2>Conditions</h2>" in html and "condition heavy: uncertainty.m_c = 2" in html
@@ -198,7 +200,7 @@ def test_without_conditions_the_outputs_have_no_condition_fields(short, tmp_path
         ),
         (
             '"final_time" = 1.0',
-            'compare.conditions.wet.final_time: the cases of a compare share one time grid '
+            "compare.conditions.wet.final_time: the cases of a compare share one time grid "
             "(final_time and control.period cannot be overridden)",
         ),
         (

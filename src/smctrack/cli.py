@@ -545,12 +545,16 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
 @_instrumented
 def compare(scenario, out_dir, figures, plant, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
-    ranking.csv, compare.json, figures and report.html in --out.
+    ranking.csv, compare.json, figures and report.html in --out.  Named
+    [compare.conditions.NAME] tables (field overrides, e.g. "plant.friction" = 0.3) multiply
+    the trajectories; the ranking is then per trajectory and condition, per condition and
+    overall (docs/scenario-format.md).
 
     \b
     Examples:
       smctrack compare realistic --out out/compare
       smctrack compare library --out out/library --no-figures
+      smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
     from .studies.compare import compare as run
     from .studies.reproduce import resolve_scenario

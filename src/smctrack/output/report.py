@@ -278,10 +278,15 @@ def _what_ran(doc: dict) -> str:
     n = f"{len(doc['controllers'])} controllers x "
     if "conditions" not in doc:
         return n + f"{len(doc['metrics'])} trajectories"
+    t, c, k = len(doc["trajectories"]), len(doc["conditions"]), len(doc["metrics"])
     return (
-        n + f"{len(doc['trajectories'])} trajectories x {len(doc['conditions'])} conditions "
-        f"({len(doc['metrics'])} cases: each condition on its trajectories)"
+        n + f"{_count(t, 'trajectory', 'trajectories')} x {_count(c, 'condition')} "
+        f"({_count(k, 'case')}: each condition on its trajectories)"
     )
+
+
+def _count(n: int, one: str, many: str | None = None) -> str:
+    return f"{n} {one if n == 1 else (many or one + 's')}"
 
 
 def _overrides_text(cond: dict) -> str:
@@ -361,8 +366,13 @@ def compare_markdown(doc: dict) -> str:
         f"# Controller comparison: {doc['scenario']}",
         "",
         f"{_what_ran(doc)}, "
-        f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same plant, "
-        f"disturbances and seeds; start pose `{doc['initial']}` to each path.",
+        f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, "
+        + (
+            "within a condition the same plant, disturbances and seeds"
+            if "conditions" in doc
+            else "same plant, disturbances and seeds"
+        )
+        + f"; start pose `{doc['initial']}` to each path.",
         "",
         RANKING_RULE,
         "",
