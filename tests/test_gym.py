@@ -471,6 +471,19 @@ def test_max_sample_bytes_bounds_noise_and_per_robot_references():
     assert PathTrackingVectorEnv(num_envs=10, scenario=sc).unwrapped._batch.ref.shape[0] == 1
 
 
+def test_a_huge_num_envs_is_refused_before_allocating():
+    # (numpy raised a bare MemoryError for the work buffers; found by the review)
+    from smctrack.envs._kernel import N_ROWS
+
+    with pytest.raises(ValueError) as err:
+        PathTrackingVectorEnv(num_envs=10**9, scenario=_paper(0.01))
+    assert str(err.value) == (
+        f"num_envs: 1000000000 robots keep {8 * N_ROWS * 1e9 / 1e9:.3g} GB of state "
+        f"({8 * N_ROWS} bytes each), more than max_sample_bytes = 2 GB: use fewer robots, or "
+        "raise max_sample_bytes"
+    )
+
+
 @pytest.mark.parametrize("bad", [0, -1.0, float("nan"), "2e9", True])
 def test_bad_max_sample_bytes(bad):
     with pytest.raises(ValueError, match=r"^max_sample_bytes: must be a number > 0, got"):

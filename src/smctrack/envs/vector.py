@@ -14,7 +14,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..engine.batch import rows_to_metrics
-from ._kernel import first_bad_action
+from ..engine.layouts import LANES
+from ._kernel import N_ROWS, first_bad_action
 from .tracking import EnvConfig, check_actions
 
 __all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES"]
@@ -59,6 +60,13 @@ class PathTrackingVectorEnv(VectorEnv):
             and max_sample_bytes > 0
         ):
             raise ValueError(f"max_sample_bytes: must be a number > 0, got {max_sample_bytes!r}")
+        state = 8 * N_ROWS * LANES * -(-int(num_envs) // LANES)  # the blocks' work buffers
+        if state > max_sample_bytes:  # (a bare MemoryError from numpy before)
+            raise ValueError(
+                f"num_envs: {num_envs} robots keep {state / 1e9:.3g} GB of state "
+                f"({8 * N_ROWS} bytes each), more than max_sample_bytes = "
+                f"{max_sample_bytes / 1e9:.3g} GB: use fewer robots, or raise max_sample_bytes"
+            )
         self.config = EnvConfig(**kwargs)
         need = self.config.sample_bytes(int(num_envs))
         if need > max_sample_bytes:
