@@ -1,6 +1,7 @@
 """The opt-in fast-math batch path (``precision="fast"``, smctrack.engine.fastmath)."""
 
 import dataclasses
+import json
 import re
 from typing import Literal
 
@@ -316,6 +317,11 @@ def test_sweep_precision_option_runs_the_fast_kernel(tmp_path):
         assert res.exit_code == 0, res.output
         with open(out / "runs.csv", newline="") as fh:
             rows[p] = list(csv.DictReader(fh))
+        # the outputs say which kernel ran (summary.md only when it is not the default)
+        assert json.loads((out / "summary.json").read_text())["precision"] == p
+        assert json.loads((out / "sweep.json").read_text())["precision"] == p
+        md = (out / "summary.md").read_text()
+        assert ("Batch kernel precision: fast" in md) == (p == "fast")
     e, fa = rows["exact"], rows["fast"]
     assert [r["run"] for r in e] == [r["run"] for r in fa] and len(e) == 12
     iae = [(float(a["iae_u"]), float(b["iae_u"])) for a, b in zip(e, fa, strict=True)]

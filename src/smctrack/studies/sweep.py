@@ -628,6 +628,7 @@ def _sweep_into(
             summary = _aggregate(plan, out_dir, cols, labels)
         summary["elapsed_s"] = elapsed
         summary["runs"] = plan.runs
+        summary["precision"] = _precision_ran(plan)
         summary["chunks"] = len(chunks)
         summary["kept_chunks"] = len(chunks) - len(todo)
         summary["recomputed_chunks"] = bad
@@ -639,6 +640,13 @@ def _sweep_into(
     except KeyboardInterrupt:
         raise SweepInterrupted(done_chunks, len(chunks)) from None
     return summary
+
+
+def _precision_ran(plan: SweepPlan) -> str:
+    """The batch kernel's precision the runs use ("exact" on the MuJoCo plant, which has none)."""
+    if plan.scenario.plant.kind != "reduced":
+        return "exact"
+    return plan.spec.precision or "exact"
 
 
 def _write_manifest(plan: SweepPlan, out_dir: Path) -> None:
@@ -653,6 +661,7 @@ def _write_manifest(plan: SweepPlan, out_dir: Path) -> None:
         "vary": sorted(plan.spec.vary),
         "data_files": dict(plan.data_files),
         "code": code_hash(),
+        "precision": _precision_ran(plan),
     }
     (out_dir / "chunks").mkdir(parents=True, exist_ok=True)
     atomic_write_json(out_dir / "sweep.json", manifest)
@@ -806,6 +815,8 @@ def summarize_columns(c: SweepColumns) -> dict:
 
 def summary_markdown(summary: dict) -> str:
     lines = [f"# Sweep summary ({summary.get('runs', '?')} runs)", ""]
+    if summary.get("precision", "exact") != "exact":
+        lines += [f"Batch kernel precision: {summary['precision']} (docs/results.md).", ""]
     for label, e in summary["controllers"].items():
         st = e["status"]
         lines += [

@@ -1352,6 +1352,7 @@ def run_tune(
         "sampler": sampler,
         "trials": trials,
         "workers": workers,
+        "precision": (scenario.tune and scenario.tune.precision) or "exact",
         "controllers": {},
     }
     with output_folder(out, "tune", job, overwrite=overwrite, resume=resume) as folder:
