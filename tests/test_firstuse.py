@@ -111,6 +111,25 @@ def test_compare_profile_lists_the_phases(compare_scenario_file, tmp_path):
         assert rows[p] > 0.0, (p, rows)
 
 
+def test_reproduce_and_mujoco_profiles_time_figures_and_the_engine(paper, tmp_path):
+    # (the figures of reproduce and the MuJoCo loop fell into "other"; found by the review)
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.5, name="short")))
+    out = tmp_path / "r"
+    args = ["reproduce", "--scenario", str(f), "--no-sensitivity", "--out", str(out), "--profile"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert _table_rows(res.output)["figures"] > 0.0
+    pytest.importorskip("mujoco")
+    mj = tmp_path / "mj.toml"
+    sc = paper.with_changes(final_time=0.05, name="mj", plant={"kind": "mujoco", "settle": 0.05})
+    mj.write_text(dump_scenario(sc))
+    args = ["simulate", str(mj), "--out", str(tmp_path / "m"), "--no-figures", "--profile"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert _table_rows(res.output)["kernel"] > 0.0
+
+
 def test_compiling_status_on_a_cold_cache_only(paper, tmp_path):
     """A fresh kernel cache: the status shows while the closed loop compiles; the second
     process loads everything from the cache and shows nothing."""

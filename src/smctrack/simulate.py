@@ -819,7 +819,8 @@ def simulate(
             raise ValueError("plant: the mujoco plant runs with the compiled controller only")
         from .simulate_mujoco import simulate_mujoco
 
-        return simulate_mujoco(setup, ref)
+        with phase("kernel"):  # the engine's closed loop
+            return simulate_mujoco(setup, ref)
     spec = CONTROLLERS[setup.controller.kind]
     gains = setup.controller.as_array()
     kernel = _loop_kernel(backend, channel_law, spec, gains.size)

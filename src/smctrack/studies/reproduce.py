@@ -12,6 +12,7 @@ from typing import Any
 
 from ..metrics import compute_metrics
 from ..output.io import atomic_write_json, atomic_write_text
+from ..profiling import phase
 from ..result import Result
 from ..simulate import simulate
 from .claims import claims_markdown, evaluate_claims
@@ -288,7 +289,8 @@ def _reproduce_into(
             }
             del res
         written.append(atomic_write_json(out_dir / "sensitivity.json", sens))
-    written += figures()  # the report embeds them
+    with phase("figures"):  # (waiting for the workers that draw them)
+        written += figures()  # the report embeds them
     written.append(
         atomic_write_text(
             out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)
