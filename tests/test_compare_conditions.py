@@ -241,3 +241,34 @@ def test_condition_names_differing_only_in_case_are_refused(short):
         "short-conditions (changed): compare.conditions.Wet: differs from 'wet' only in case "
         "(the two would name the same file on a case-insensitive file system); rename one"
     ]
+
+
+def test_fields_the_plant_ignores_get_a_note(short, tmp_path):
+    # plant.* overrides on the reduced plant, and precision = "fast" on the MuJoCo plant, were
+    # accepted without a word (found by the review)
+    from smctrack.cli import _no_effect_notes
+
+    sc = short.with_changes(compare={"conditions": {"wet": {"plant.friction": 0.3}, "dry": {}}})
+    f = tmp_path / "wet.toml"
+    f.write_text(st.dump_scenario(sc))
+    res = CliRunner().invoke(
+        main, ["compare", str(f), "--out", str(tmp_path / "o"), "--no-figures"]
+    )
+    assert res.exit_code == 0, res.output
+    note = (
+        "note: compare.conditions.wet: plant.friction change only the MuJoCo plant; on the "
+        "reduced plant they have no effect"
+    )
+    assert note in res.output and "compare.conditions.dry" not in res.output
+    assert _no_effect_notes(short) == []
+    mj = st.builtin_scenario("mujoco")
+    assert _no_effect_notes(mj) == []
+    assert _no_effect_notes(mj.with_changes(sweep={"precision": "fast"})) == [
+        'note: sweep.precision: "fast" applies to the batch kernel; the mujoco plant runs the '
+        "engine, at its own precision"
+    ]
+    assert _no_effect_notes(mj.with_changes(plant={"kind": "reduced"}))[-1] == (
+        "note: sweep.vary: plant.friction, plant.payload_mass, plant.payload_y, "
+        "plant.caster_friction, plant.slope change only the MuJoCo plant; on the reduced plant "
+        "they have no effect"
+    )

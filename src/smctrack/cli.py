@@ -203,6 +203,34 @@ def _parquet_note(name: str) -> None:
         click.echo(MISSING_NOTE.format(name=name), err=True)
 
 
+def _no_effect_notes(sc) -> list[str]:
+    """A ``note:`` line for each field the scenario sets that the chosen plant ignores: the
+    ``[plant]`` fields (other than kind) on the reduced plant, in [compare.conditions] and
+    [sweep.vary]; ``[sweep] precision`` on the MuJoCo plant (it has no batch kernel)."""
+    out = []
+    if sc.plant.kind == "reduced":
+        conds = (sc.compare.conditions if sc.compare else None) or {}
+        for name, cond in conds.items():
+            paths = [p for p in cond.overrides if p.startswith("plant.")]
+            if paths:
+                out.append(
+                    f"note: compare.conditions.{name}: {', '.join(paths)} change only the MuJoCo "
+                    "plant; on the reduced plant they have no effect"
+                )
+        paths = [p for p in (sc.sweep.vary if sc.sweep else {}) if p.startswith("plant.")]
+        if paths:
+            out.append(
+                f"note: sweep.vary: {', '.join(paths)} change only the MuJoCo plant; on the "
+                "reduced plant they have no effect"
+            )
+    elif sc.sweep is not None and sc.sweep.precision == "fast":
+        out.append(
+            f'note: sweep.precision: "fast" applies to the batch kernel; the {sc.plant.kind} '
+            "plant runs the engine, at its own precision"
+        )
+    return out
+
+
 def _saturation_note(m: dict, scenario) -> str:
     """Which limit a saturated run hit: the torque limit bounds the commanded torque, a motor's
     applied torque can overshoot it (metrics.py); otherwise the motor voltage saturated."""
@@ -561,6 +589,8 @@ def compare(scenario, out_dir, figures, plant, overwrite):
 
     con = _console()
     sc = _with_plant(resolve_scenario(scenario), plant)
+    for line in _no_effect_notes(sc):
+        click.echo(line, err=True)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     res = run(
@@ -779,6 +809,8 @@ def sweep(
 
     sc = _with_precision(_with_plant(resolve_scenario(scenario), plant), "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
+    for line in _no_effect_notes(sc):
+        click.echo(line, err=True)
     con = _console()
     if scheduler is None:  # a cluster's workers compile on their own
         _compile_notice(con, sc, batch=True)
