@@ -322,8 +322,9 @@ def fexp(x):
 
 
 @_F
-def flog(x):
-    """Natural logarithm of a normal or zero x: fdlibm's (<= 1 ulp); -inf at 0, NaN below."""
+def _flog_parts(x):
+    """fdlibm's log kernel for a normal x = 2^k m, m in [sqrt(2)/2, sqrt(2)): (k, f, hfsq, r)
+    with f = m - 1, hfsq = f^2 / 2 and ln m = f - (hfsq - r) (shared by flog and fpow)."""
     bits = _f2i(x)
     k = (bits >> 52) - 1023
     m = _i2f((bits & _MANT) | _ONE_BITS)
@@ -337,7 +338,14 @@ def flog(x):
     w = z * z
     t1 = w * (_LG2 + w * (_LG4 + w * _LG6))
     t2 = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7)))
-    y = dk * _LN2_HI - ((hfsq - (s * (hfsq + t2 + t1) + dk * _LN2_LO)) - f)
+    return dk, f, hfsq, s * (hfsq + t2 + t1)
+
+
+@_F
+def flog(x):
+    """Natural logarithm of a normal or zero x: fdlibm's (<= 1 ulp); -inf at 0, NaN below."""
+    dk, f, hfsq, r = _flog_parts(x)
+    y = dk * _LN2_HI - ((hfsq - (r + dk * _LN2_LO)) - f)
     if x == 0.0:
         y = -_INF
     elif not x > 0.0:
@@ -354,20 +362,8 @@ def fpow(x, a):
     log of 2^-1023 (1 + mantissa)).  ``flog``'s kernel without its special cases, then
     ``fexp``'s polynomial on t - round(t), t = a log2 x clamped to [-1076, 1025] (no second
     Cody-Waite reduction: t - round(t) is exact), the special cases once at the end."""
-    bits = _f2i(x)
-    k = (bits >> 52) - 1023
-    m = _i2f((bits & _MANT) | _ONE_BITS)
-    big = m > _SQRT2
-    m = 0.5 * m if big else m
-    dk = float(k + 1 if big else k)
-    f = m - 1.0
-    hfsq = 0.5 * f * f
-    s = f / (2.0 + f)
-    z = s * s
-    w = z * z
-    t1 = w * (_LG2 + w * (_LG4 + w * _LG6))
-    t2 = z * (_LG1 + w * (_LG3 + w * (_LG5 + w * _LG7)))
-    lnm = f - (hfsq - s * (hfsq + t2 + t1))  # ln m, m in [sqrt(2)/2, sqrt(2))
+    dk, f, hfsq, r = _flog_parts(x)
+    lnm = f - (hfsq - r)  # ln m, m in [sqrt(2)/2, sqrt(2))
     t = min(max(a * dk + a * (lnm * _INVLN2), -1076.0), 1025.0)
     kf = t + _MAGIC
     y = _fscale(_fexp_poly((t - (kf - _MAGIC)) * _LN2), _f2i(kf) - _MAGIC_BITS)
