@@ -23,12 +23,13 @@ test: $(STAMP)
 
 ## run the tests with numba's bounds checks compiled in (an index past an array's end raises
 ## IndexError instead of reading whatever memory follows), all but the `simd` ones (their vector
-## code is what bounds checks change), with throw-away kernel caches: numba's cache index does
-## not tell checked code from unchecked code
+## code is what bounds checks change) and the `recompiles` ones (fast-math copies of the same
+## sources, fresh-cache runs), with throw-away kernel caches: numba's cache index does not tell
+## checked code from unchecked code
 test-bounds: $(STAMP)
 	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
 	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
-	$(BIN)/python -m pytest -m "not simd"
+	$(BIN)/python -m pytest -m "not simd and not recompiles"
 
 ## ruff: lint and formatting (the same checks as .ci/run and .pre-commit-config.yaml)
 lint: $(STAMP)

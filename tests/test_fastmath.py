@@ -20,6 +20,9 @@ from smctrack.engine.layouts import BatchArrays
 from smctrack.engine.soa import _soa_block
 from smctrack.simulate import BATCH_COLUMNS
 
+#: every test here compiles fast-math copies of the kernels (left out of make test-bounds)
+pytestmark = pytest.mark.recompiles
+
 
 def _batch(paper, n, final_time=1.0, label="tntsm"):
     base = paper.with_changes(final_time=final_time).setups([label])[0]

@@ -130,6 +130,7 @@ def test_reproduce_and_mujoco_profiles_time_figures_and_the_engine(paper, tmp_pa
     assert _table_rows(res.output)["kernel"] > 0.0
 
 
+@pytest.mark.recompiles
 def test_compiling_status_on_a_cold_cache_only(paper, tmp_path):
     """A fresh kernel cache: the status shows while the closed loop compiles; the second
     process loads everything from the cache and shows nothing."""
@@ -233,6 +234,7 @@ def _cold_env(tmp_path) -> dict:
     }
 
 
+@pytest.mark.recompiles
 def test_parallel_compile_gives_the_serial_bits(short_sweep, tmp_path, monkeypatch):
     """A fresh cache filled by two processes (this sweep's and a child's) gives the runs.csv
     of a sweep that compiled everything in one process."""
@@ -279,6 +281,7 @@ def _alive(pid: int) -> bool:
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="reads /proc (Linux)")
+@pytest.mark.recompiles
 def test_sigterm_ends_the_compile_processes(short_sweep, tmp_path):
     import signal
     import time

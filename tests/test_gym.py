@@ -370,6 +370,7 @@ def _metrics_rel(fast: dict, exact: dict) -> float:
     return rel
 
 
+@pytest.mark.recompiles
 def test_vector_env_precision_fast_is_within_1e10_of_exact():
     """``precision="fast"`` (through ``make_vec``): the fast-math step kernel, not the exact
     one (the bits differ), with every episode metric and reward within 1e-10 relative of
@@ -405,6 +406,7 @@ def test_vector_env_precision_fast_is_within_1e10_of_exact():
     assert max(rel) <= 1e-10 and max(rel) > 0.0
 
 
+@pytest.mark.recompiles
 def test_single_env_precision_fast_is_within_1e10_of_exact():
     """The single env shares the step kernel: ``gymnasium.make(..., precision="fast")``."""
     metrics, kernels = {}, {}
