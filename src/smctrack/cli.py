@@ -267,10 +267,8 @@ class _SignalLatch:
         self.signum: int | None = None
 
     def handler(self, signum, frame):
-        import signal
-
         self.signum = signum
-        raise _Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+        self.check()
 
     def unraisable(self, hook):
         """A ``sys.unraisablehook`` that keeps quiet about the signal's own exception when
