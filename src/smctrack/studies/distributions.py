@@ -77,6 +77,11 @@ class SweepSpec(BaseModel):
         None, description="batch kernel: exact (<= 1 ulp, default) or fast-math (docs/results.md)"
     )
 
+    @property
+    def kernel_precision(self) -> str:
+        """The batch kernel's precision: ``precision``, "exact" when unset."""
+        return self.precision or "exact"
+
 
 def field_paths(data: dict, path: str) -> list[tuple]:
     """Concrete key paths matched by a dotted path (``*`` matches every key of a table)."""

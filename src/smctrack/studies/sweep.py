@@ -291,7 +291,7 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
                 arrays = batch_arrays(setups, ref_shared)
             with phase("kernel"):
                 metrics = rows_to_metrics(
-                    run_batch_arrays(arrays, precision=plan.spec.precision or "exact")
+                    run_batch_arrays(arrays, precision=plan.spec.kernel_precision)
                 )
         for i, values, m in zip(indices, drawn, metrics, strict=True):
             rows.append({"run": i, "controller": label, **values, **m})
@@ -646,7 +646,7 @@ def _precision_ran(plan: SweepPlan) -> str:
     """The batch kernel's precision the runs use ("exact" on the MuJoCo plant, which has none)."""
     if plan.scenario.plant.kind != "reduced":
         return "exact"
-    return plan.spec.precision or "exact"
+    return plan.spec.kernel_precision
 
 
 def _write_manifest(plan: SweepPlan, out_dir: Path) -> None:

@@ -160,7 +160,7 @@ class DrawSet:
         )
         setups = [s.setups([label])[0] for s in scenarios]
         arrays = batch_arrays(setups, plan.base_reference if shared else None)
-        precision = (scenario.tune and scenario.tune.precision) or "exact"
+        precision = (scenario.tune or _default_spec()).kernel_precision
         return cls(label, scenario.controllers[label], arrays, seed, draws, precision=precision)
 
     def run(self, law: LawParams) -> np.ndarray:
@@ -1352,7 +1352,7 @@ def run_tune(
         "sampler": sampler,
         "trials": trials,
         "workers": workers,
-        "precision": (scenario.tune and scenario.tune.precision) or "exact",
+        "precision": spec.kernel_precision,
         "controllers": {},
     }
     with output_folder(out, "tune", job, overwrite=overwrite, resume=resume) as folder:

@@ -135,6 +135,11 @@ class TuneSpec(BaseModel):
     gains: dict[str, dict[str, GainRange]] = {}
     objective: TuneObjective = TuneObjective()
 
+    @property
+    def kernel_precision(self) -> str:
+        """The batch kernel's precision: ``precision``, "exact" when unset."""
+        return self.precision or "exact"
+
     @model_validator(mode="after")
     def _seeds(self):
         if self.validation_seed is not None and self.validation_seed == self.seed:
