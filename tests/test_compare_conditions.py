@@ -156,6 +156,7 @@ def test_compare_cli_shows_the_conditions_in_every_output(with_conditions, tmp_p
     assert "## Trajectory `line` (line), condition kick: disturbance.pulses.0.amplitude = 40" in md
     html = (out / "report.html").read_text()
     assert "<h2>Conditions</h2>" in html and "condition heavy: uncertainty.m_c = 2" in html
+    assert "within a condition the same plant, disturbances and seeds" in html
     for c in cases:
         assert (out / f"paths_{c}.png").stat().st_size > 0
     pq = pytest.importorskip("pyarrow.parquet")

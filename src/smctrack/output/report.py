@@ -285,6 +285,12 @@ def _what_ran(doc: dict) -> str:
     )
 
 
+def _what_is_shared(doc: dict) -> str:
+    """What the runs of a comparison share (conditions change the plant or the disturbances)."""
+    same = "same plant, disturbances and seeds"
+    return f"within a condition the {same}" if "conditions" in doc else same
+
+
 def _count(n: int, one: str, many: str | None = None) -> str:
     return f"{n} {one if n == 1 else (many or one + 's')}"
 
@@ -367,12 +373,7 @@ def compare_markdown(doc: dict) -> str:
         "",
         f"{_what_ran(doc)}, "
         f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, "
-        + (
-            "within a condition the same plant, disturbances and seeds"
-            if "conditions" in doc
-            else "same plant, disturbances and seeds"
-        )
-        + f"; start pose `{doc['initial']}` to each path.",
+        f"{_what_is_shared(doc)}; start pose `{doc['initial']}` to each path.",
         "",
         RANKING_RULE,
         "",
@@ -592,8 +593,8 @@ def compare_html(doc: dict, path_figs: dict, bar_figs: dict) -> str:
     body = [
         f"<h1>Controller comparison: {_e(doc['scenario'])}</h1>",
         f"<p>{_e(_what_ran(doc))}, "
-        f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, same "
-        f"plant, disturbances and seeds; start pose <code>{_e(doc['initial'])}</code> to "
+        f"final time {doc['final_time']:g} s, control period {doc['period']:g} s, "
+        f"{_e(_what_is_shared(doc))}; start pose <code>{_e(doc['initial'])}</code> to "
         "each path.</p>",
         f"<p class=note>{_e(RANKING_RULE)} Ranked metrics: "
         f"{_e(', '.join(doc['ranking']['keys']))}; tie tolerance "
