@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from smctrack import CTCParams, KinematicOnlyParams, Setup, simulate
+from smctrack.engine.jit import python_callable
 from smctrack.engine.layouts import ROBOT, Motor, PlantParams, Robot, State
 from smctrack.model.actuation import MotorParams, NoiseParams
 from smctrack.simulate import NO_MOTOR, _rk4_hold
@@ -22,14 +23,18 @@ def test_motor_current_step_response_closed_form():
     X = State(*(0.0,) * 7)
     v, h, n = 12.0, 1e-4, 200
     for k in range(n):
-        X = _rk4_hold(X, 0.0, 0.0, v, -v, k * h, h, 1, plant, np.zeros((0, 4)), 0, False)
+        X = python_callable(_rk4_hold)(
+            X, 0.0, 0.0, v, -v, k * h, h, 1, plant, np.zeros((0, 4)), 0, False
+        )
     t = n * h
     expect = v / m.Ra * (1 - math.exp(-m.Ra * t / m.La))
     assert X[5] == pytest.approx(expect, rel=1e-9)
     assert X[6] == pytest.approx(-expect, rel=1e-9)
     # without the motor the currents stay zero
     plant = PlantParams(Robot(*p), Motor(*NO_MOTOR))
-    Y = _rk4_hold(State(*(0.0,) * 7), 1.0, 1.0, v, v, 0.0, h, 1, plant, np.zeros((0, 4)), 0, False)
+    Y = python_callable(_rk4_hold)(
+        State(*(0.0,) * 7), 1.0, 1.0, v, v, 0.0, h, 1, plant, np.zeros((0, 4)), 0, False
+    )
     assert Y[5] == 0.0 and Y[6] == 0.0
 
 

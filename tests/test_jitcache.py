@@ -63,6 +63,25 @@ def test_kernel_sources_hold_the_laws_and_not_the_cli():
     assert not names & {"cli.py", "plots.py", "report.py", "jitcache.py", "__init__.py"}
 
 
+def test_a_module_of_pieces_alone_is_a_kernel_source(tmp_path):
+    """A module whose compiled functions are all ``@piece`` (engine/jit.py) imports no numba
+    itself, yet its code is compiled into the kernels: it must be hashed even when no other
+    kernel module imports it."""
+    pkg = tmp_path / "pkg"
+    (pkg / "engine").mkdir(parents=True)
+    (pkg / "engine" / "jit.py").write_text("from numba import njit\npiece = njit()\n")
+    (pkg / "model").mkdir()
+    (pkg / "model" / "law.py").write_text(
+        "from ..engine.jit import piece\n\n\n@piece\ndef f(x):\n    return x\n"
+    )
+    (pkg / "cli.py").write_text("X = 1\n")
+    names = {p.relative_to(pkg).as_posix() for p in jitcache.kernel_sources(pkg)}
+    assert names == {"engine/jit.py", "model/law.py"}
+    assert "model/disturbance.py" in {
+        p.relative_to(jitcache.PACKAGE_DIR).as_posix() for p in jitcache.kernel_sources()
+    }
+
+
 def test_cache_root_is_overridable(monkeypatch, tmp_path):
     monkeypatch.setenv("SMCTRACK_CACHE_DIR", str(tmp_path / "c"))
     assert jitcache.cache_root() == tmp_path / "c"

@@ -8,6 +8,7 @@ import pytest
 
 import smctrack as st
 from smctrack.engine import layouts as L
+from smctrack.engine.jit import python_callable
 from smctrack.engine.purepy import pure_python
 from smctrack.model.reference import REF_COLUMNS
 from smctrack.result import SIGNAL_COLUMNS
@@ -19,14 +20,14 @@ def test_pack_and_gather_keep_every_field_in_order(name):
     from its own lane only."""
     lay = L.LAYOUTS[name]
     a = np.arange(lay.size, dtype=float) * 1.5 + 0.25
-    packed = lay.pack(a)
+    packed = python_callable(lay.pack)(a)
     assert type(packed) is lay.tuple and packed == tuple(a)
     assert pure_python(lay.pack)(a) == tuple(a)
     assert lay.of(a) == tuple(a) and type(lay.of(a)) is lay.tuple
     W = np.arange((lay.size + 3) * L.LANES, dtype=float)
     row, lane = 2, 5
     want = tuple(W[(row + j) * L.LANES + lane] for j in range(lay.size))
-    assert lay.gather(W, row, lane) == want
+    assert python_callable(lay.gather)(W, row, lane) == want
     assert pure_python(lay.gather)(W, row, lane) == want
     assert lay.zero == (0.0,) * lay.size
     # the namedtuple classes are module attributes under their own names (numba pickles them)
@@ -35,9 +36,9 @@ def test_pack_and_gather_keep_every_field_in_order(name):
 
 def test_tuple_packer_and_gatherer_for_vectors_without_names():
     a = np.linspace(0.0, 1.0, 16)
-    assert L.tuple_packer(16)(a) == tuple(a)
+    assert python_callable(L.tuple_packer(16))(a) == tuple(a)
     W = np.arange(20 * L.LANES, dtype=float)
-    assert L.tuple_gatherer(3)(W, 4, 1) == tuple(W[[65, 81, 97]])
+    assert python_callable(L.tuple_gatherer(3))(W, 4, 1) == tuple(W[[65, 81, 97]])
 
 
 def test_pack_reads_past_no_end_under_numba_boundscheck():
@@ -47,9 +48,9 @@ def test_pack_reads_past_no_end_under_numba_boundscheck():
     if not config.BOUNDSCHECK:
         pytest.skip("runs under NUMBA_BOUNDSCHECK=1 (make test-bounds)")
     with pytest.raises(IndexError):
-        L.ROBOT.pack(np.zeros(6))
+        python_callable(L.ROBOT.pack)(np.zeros(6))
     with pytest.raises(IndexError):
-        L.STATE.gather(np.zeros(L.LANES * 6), 0, 3)
+        python_callable(L.STATE.gather)(np.zeros(L.LANES * 6), 0, 3)
 
 
 def test_layouts_reject_arrays_of_another_length():

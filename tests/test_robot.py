@@ -114,7 +114,10 @@ def test_inverse_dynamics_inverts_the_plant():
     kinematic baseline's true-plant torque) gives the torque under which plant_derivative
     accelerates at the asked rate, with and without an external input."""
     from smctrack import RobotParams
+    from smctrack.engine.jit import python_callable
     from smctrack.model.robot import _inverse_dynamics
+
+    _inverse_dynamics = python_callable(_inverse_dynamics)
 
     params = RobotParams().perturbed(Uncertainty(m_c=1.3, I_c=0.8, m_w=1.1))
     p = params.layout()
@@ -132,7 +135,13 @@ def test_wheel_speeds_do_the_work_of_the_reduced_inputs():
     """robot._wheel_speeds (motor back-EMF and current loop) is the transpose of Bbar: the wheel
     torques do the work of the reduced inputs, tau . omega = taubar . V."""
     from smctrack import RobotParams
+    from smctrack.engine.jit import python_callable
     from smctrack.model.robot import _wheel_speeds, _wheel_to_reduced
+
+    _wheel_speeds, _wheel_to_reduced = (
+        python_callable(_wheel_speeds),
+        python_callable(_wheel_to_reduced),
+    )
 
     p = RobotParams().layout()
     u, w, tau_r, tau_l = 0.7, -1.3, 2.0, -0.5
@@ -165,7 +174,13 @@ def test_kinetic_energy_changes_at_the_input_power(robot):
 def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
     """The kernels' taubar = Bbar tau and tau = Bbar^-1 taubar (the ones the closed loop uses)
     against the matrix Bbar."""
+    from smctrack.engine.jit import python_callable
     from smctrack.model.robot import _reduced_to_wheel, _wheel_to_reduced
+
+    _reduced_to_wheel, _wheel_to_reduced = (
+        python_callable(_reduced_to_wheel),
+        python_callable(_wheel_to_reduced),
+    )
 
     p = robot.layout()
     for tau in ([3.0, -1.5], [0.2, 7.0], [-4.0, -4.0]):

@@ -96,12 +96,16 @@ def _package_files(package_dir: Path) -> dict[str, Path]:
 
 
 def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
-    """The package's .py files (subpackages included) that import numba (they define the
-    kernels; this module aside) and the package modules they import at module level,
-    transitively; sorted."""
+    """The package's .py files (subpackages included) that import numba or
+    :mod:`smctrack.engine.jit` (they define the kernels; this module aside) and the package
+    modules they import at module level, transitively; sorted."""
     files = _package_files(package_dir)
     parsed = {name: _imports(p, package_dir) for name, p in files.items()}
-    todo = [name for name, (numba, _) in parsed.items() if numba and name != "jitcache"]
+    todo = [
+        name
+        for name, (numba, local) in parsed.items()
+        if (numba or "engine.jit" in local) and name != "jitcache"
+    ]
     seen: set[str] = set()
     while todo:
         name = todo.pop()

@@ -23,6 +23,7 @@ from numba import njit, prange
 from .control.controller import _control, _init_cstate
 from .control.kinematic import KinematicGains
 from .control.smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
+from .engine.jit import piece
 from .engine.layouts import (
     BATCH_ROW,
     KIN_GAINS,
@@ -96,7 +97,7 @@ def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
     return t0 + period * np.arange(n + 1)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _dist_reduced(d0, d1, frame, truep):
     """A disturbance of ``frame`` (0 reduced, 1 wheel) as reduced (force, torque)."""
     if frame == 1:
@@ -104,13 +105,13 @@ def _dist_reduced(d0, d1, frame, truep):
     return d0, d1
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _disturbance_reduced(t, pulses, frame, truep):
     d0, d1 = _pulses_at(t, pulses)
     return _dist_reduced(d0, d1, frame, truep)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
     """One RK4 step of the mechanics under held reduced inputs (fb, tb) plus the reduced
     disturbance da, db, dc at the stage times t, t + hs/2, t + hs.
@@ -135,7 +136,7 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
     return x, y, phi, u, w
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
     """Derivative of (x, y, phi, u, w, i_r, i_l) with voltage-driven motors (actuation.py);
     ``motor`` a ``Motor``."""
@@ -154,7 +155,7 @@ def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
     )
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
     """One RK4 step of mechanics + motor currents under held voltages.
 
@@ -211,7 +212,7 @@ def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
     )
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
     """One RK4 substep of length hs of the held plant, X a ``State`` (x, y, phi, u, w, i_r, i_l).
 
@@ -245,7 +246,7 @@ def _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
     return State(x, y, phi, u, w, ir, il)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, plant, pulses, frame, ideal):
     """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 substeps."""
     truep = plant.robot
@@ -261,7 +262,7 @@ def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, plant, pulses, frame, ideal)
     return X
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _motor_voltage(tau, i, omega_wheel, motor):
     """Current loop: v = clip(Ra i_ref + Kb N omega + kc (i_ref - i), +-v_max)."""
     gear, kt = motor.gear, motor.kt
@@ -270,7 +271,7 @@ def _motor_voltage(tau, i, omega_wheel, motor):
     return min(motor.v_max, max(-motor.v_max, v))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
     """One sample's row (layout ``SIGNALS``) from the plant ``state`` (``STATE``) at t_k, the
     controller step's signals ``sig`` (``STEP``), the held inputs ``hold`` (``HOLD``), the
@@ -309,7 +310,7 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
     )
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
     """The controller's part of one sample: measure, control, actuate.
 
@@ -350,7 +351,7 @@ def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
     return state, cs, _signals(state, sig, hold, d0, d1, 0.0, 0.0), hold  # no slip: reduced
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, frame, n_sub):
     """One sample of the closed loop: control at t_k, then (unless ``tick.last``) integrate to
     t_{k+1} (arguments as :func:`_sample`; the disturbance ``pulses`` of ``frame``, ``n_sub``
@@ -378,20 +379,20 @@ def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, frame, n_sub):
     return Xn, cs, rec
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _noise_row(a, k):
     if a.shape[0] > 0:
         return pack_noise(a[k])
     return ZERO_NOISE
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _period(t, k):
     n = t.shape[0]
     return t[k + 1] - t[k] if k + 1 < n else t[k] - t[k - 1]
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _diverged(X, bound):
     """True when a state component is non-finite or beyond ``bound`` (branch-free)."""
     ok = True
@@ -400,14 +401,14 @@ def _diverged(X, bound):
     return not ok
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _tick(t, k):
     """The :class:`~smctrack.engine.layouts.Tick` of sample k of the grid t."""
     n = t.shape[0]
     return Tick(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _params(a, tau_max):
     """(ControlParams, PlantParams) of a run's arrays ``a`` (a ``RunArrays``)."""
     gains: tuple = strided_tuple(a.g, 0, 1, N_GAINS)  # type: ignore[call-arg]  # an @intrinsic
@@ -455,7 +456,7 @@ BATCH_COLUMNS = BATCH_ROW.fields
 N_SIGNALS = SIGNALS.size
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _saturated(rec, tau_max, motor_on, vmax):
     """The saturation flag of one sample (``rec``: a row of SIGNAL_COLUMNS): the commanded
     torque beyond ``tau_max`` or, with a motor (``motor_on``), a voltage at ``vmax``.  The one
@@ -477,7 +478,7 @@ def _saturated_fraction(out, n_ok, tau_max, motor_on, vmax):
     return n / n_ok
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     """Add sample k to the metrics of :mod:`smctrack.metrics` (same definitions: trapezoidal IAE
     and RMS with weight ``wt``, exact ISV of the torques held over [t_k, t_k + hk) when ``held``).
@@ -501,7 +502,7 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
     return Acc(iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _finish(acc, dur, diverged, t_stop, n_done, res):
     """Write the metrics (a ``BatchRow``) of accumulators ``acc`` (an ``Acc``) into ``res``."""
     row = BatchRow(
@@ -521,7 +522,7 @@ def _finish(acc, dur, diverged, t_stop, n_done, res):
         res[j] = row[j]
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _weights(t, k):
     """(trapezoid weight of sample k, length of the held interval after it)."""
     n = t.shape[0]

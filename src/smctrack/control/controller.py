@@ -22,6 +22,7 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
+from ..engine.jit import piece
 from ..engine.layouts import (
     CSTATE,
     KIN_GAINS,
@@ -54,13 +55,13 @@ STEP_SIGNALS = STEP.fields
 _ref_sample = tuple_packer(REFERENCE.size)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _init_cstate(kin):
     """Controller state at t0 (a ``CState``) for kinematic gains ``kin`` (a ``KinGains``)."""
     return CState(0.0, 0.0, kin.dhat0, 0.0, 0.0, 0.0, 0.0)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _control(t_rel, h, first, ref, m, cs, par, kind):
     """One control step at sample time t_rel (time since t0), period h, law ``kind``.
 

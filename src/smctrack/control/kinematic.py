@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..engine.jit import piece
 from ..engine.layouts import (
     KIN_GAINS,
     KIN_OUT,
@@ -105,7 +106,7 @@ class KinematicGains(BaseModel):
         )
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _kinematic(ref, m, dhat, kin):
     """Eq. (7), (9), (10) and the analytic V_d'.
 

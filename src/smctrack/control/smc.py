@@ -41,6 +41,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..engine.jit import piece
 from ..engine.layouts import Layout
 from ..engine.shapes import check_array
 from ..engine.vmath import vexp, vpow, vtanh
@@ -391,14 +392,14 @@ del _spec
 # compiled laws
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _sig(x, a):
     """sig^a(x) = |x|^a sign(x), exactly 0 at x = 0 for a > 0."""
     p = vpow(abs(x), a)
     return p if x > 0.0 else (-p if x < 0.0 else 0.0)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _switch(s, code, phi):
     if code == 0:
         if s > 0.0:
@@ -412,7 +413,7 @@ def _switch(s, code, phi):
     return vtanh(s / phi)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _surface_term(kind, g, t, eps1, eps2, s0):
     """One channel: surface s and the acceleration a + eta s + kappa sw(s) of the law.
 
@@ -444,7 +445,7 @@ def _surface_term(kind, g, t, eps1, eps2, s0):
     return s, a + g[_G.eta] * s + g[_G.kappa] * _switch(s, int(g[_G.switch]), g[_G.phi])
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     """One channel of any registered law: returns (s, accel, z_next).
 
@@ -473,7 +474,7 @@ def _channel_law(kind, g, t, h, eps1, eps2, s0, z):
     return 0.0, 0.0, z  # KINEMATIC: the simulator imposes V = V_d
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _initial_offset(kind, g, eps1, eps2):
     """s0 of eq. (33): the value of the time-invariant part of the surface at t = 0."""
     if kind == TNTSM:

@@ -60,6 +60,7 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
 
+from .jit import keep_kind
 from .vmath import (
     _C1,
     _C2,
@@ -425,7 +426,7 @@ def _rebuilt(
             options["fastmath"] = set(FLAGS)
             cached = not isinstance(getattr(obj, "_cache", None), NullCache)
             options["cache"] = cache and cached
-            memo[key] = njit(**options)(new)
+            memo[key] = keep_kind(obj, njit(**options)(new))
             env.update(py.__globals__)
             for name, val in py.__globals__.items():
                 env[name] = overrides[name] if name in overrides else convert(val)

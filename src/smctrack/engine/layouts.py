@@ -37,8 +37,8 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
-from numba import njit
 
+from .jit import piece
 from .tuples import strided_tuple
 
 __all__ = [
@@ -73,7 +73,7 @@ __all__ = [
     "tuple_gatherer",
 ]
 
-_J = njit(cache=True, error_model="numpy", forceinline=True)
+_J = piece
 
 
 def _compiled(fn, name: str):

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 from numba import njit
 from numba.core.registry import CPUDispatcher
 
+from .jit import PIECE_OPTIONS, as_piece, keep_kind
 from .purepy import pure_python
 
 if TYPE_CHECKING:
@@ -67,7 +68,7 @@ def relinked(fn: CPUDispatcher, overrides: dict[str, Any]) -> CPUDispatcher:
             options: dict[str, Any] = {
                 k: v for k, v in obj.targetoptions.items() if k not in ("cache", "nopython")
             }
-            memo[key] = njit(**options)(new)
+            memo[key] = keep_kind(obj, njit(**options)(new))
             env.update(py.__globals__)  # builtins and module names; compiled callees below
             for name, val in py.__globals__.items():
                 env[name] = overrides[name] if name in overrides else convert(val)
@@ -87,9 +88,13 @@ def law_overrides(spec: ControllerSpec, n_gains: int, compiled: bool) -> dict[st
     channel, offset = spec.channel, spec.offset or _zero_offset
     assert channel is not None
     if compiled:
-        opts: dict[str, Any] = {"error_model": "numpy", "forceinline": True}
-        ch = njit(**opts)(channel.py_func if isinstance(channel, CPUDispatcher) else channel)
-        off = njit(**opts)(offset.py_func if isinstance(offset, CPUDispatcher) else offset)
+        opts: dict[str, Any] = {**PIECE_OPTIONS, "cache": False}
+        ch = as_piece(
+            njit(**opts)(channel.py_func if isinstance(channel, CPUDispatcher) else channel)
+        )
+        off = as_piece(
+            njit(**opts)(offset.py_func if isinstance(offset, CPUDispatcher) else offset)
+        )
     else:
         ch, off = pure_python(channel), pure_python(offset)
 
@@ -102,7 +107,7 @@ def law_overrides(spec: ControllerSpec, n_gains: int, compiled: bool) -> dict[st
     def same_gains(g, code):
         return g
 
-    wrap = njit(error_model="numpy", forceinline=True) if compiled else (lambda f: f)
+    wrap = (lambda f: as_piece(njit(**opts)(f))) if compiled else (lambda f: f)
     out: dict[str, Callable | int] = {
         "_channel_law": wrap(channel_law),
         "_initial_offset": wrap(initial_offset),

@@ -53,6 +53,7 @@ from ..simulate import (
     _weights,
 )
 from .fastmath import check_precision, fast_variant
+from .jit import piece
 from .layouts import (
     KIN_GAINS,
     LANES,
@@ -94,7 +95,7 @@ _N_REF, _N_NOISE = REF_ROW.size, NOISE.size
 #: the row of the motors' voltage limit
 _V_MAX = _ROW.motor + MOTOR["v_max"]
 
-_J = njit(cache=True, error_model="numpy", forceinline=True)
+_J = piece
 
 
 @intrinsic

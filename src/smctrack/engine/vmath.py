@@ -27,8 +27,10 @@ from __future__ import annotations
 
 import struct
 
-from numba import njit, types
+from numba import types
 from numba.extending import intrinsic
+
+from .jit import piece
 
 __all__ = ["vsincos", "vexp", "vlog", "vpow", "vtanh"]
 
@@ -110,7 +112,7 @@ _INF = float("inf")
 _NAN = float("nan")
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def vsincos(x):
     """(sin x, cos x)."""
     tiny = abs(x) < _SC_TINY
@@ -143,7 +145,7 @@ def vsincos(x):
     return s, c
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def vexp(x):
     """e^x."""
     big = x > _EXP_MAX
@@ -172,7 +174,7 @@ def vexp(x):
     return y
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def vlog(x):
     """Natural logarithm."""
     sub = x < _TINY
@@ -200,13 +202,13 @@ def vlog(x):
     return y
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def vpow(x, a):
     """x^a for x >= 0 (exactly 0 at x = 0 when a > 0; 1 for a = 0)."""
     return 1.0 if a == 0.0 else vexp(a * vlog(x))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def vtanh(x):
     """Hyperbolic tangent (absolute error <= 2^-52)."""
     t = 1.0 - 2.0 / (vexp(2.0 * abs(x)) + 1.0)

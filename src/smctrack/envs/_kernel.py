@@ -41,6 +41,7 @@ from numba import njit
 
 from ..control.smc import CONTROLLERS, G_SWITCH
 from ..engine.fastmath import fast_variant
+from ..engine.jit import piece
 from ..engine.layouts import (
     ENV_WORK,
     LANES,
@@ -84,7 +85,7 @@ ACTION_MODES = ("torque", "residual")
 #: episode state of a robot after a step
 RUNNING, DIVERGED, FINISHED = 0, 1, 2
 
-_J = njit(cache=True, error_model="numpy", forceinline=True)
+_J = piece
 #: first row of each block of the env's work buffer (WORK's rows first, at the same offsets)
 _ROW = ENV_WORK.offsets()
 N_ROWS = ENV_WORK.rows

@@ -21,6 +21,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..engine.jit import piece
 from ..engine.shapes import check_array
 
 __all__ = ["Pulse", "Disturbance"]
@@ -90,15 +91,12 @@ class Disturbance(BaseModel):
     def evaluate(self, t) -> np.ndarray:
         """Channel values at times t, shape (len(t), 2), in this disturbance's own frame."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        out = np.zeros((t.size, 2))
         arr = self.as_array()
         check_array("pulses", arr, ("p", 4))
-        for k in range(t.size):
-            out[k] = _pulses_at(t[k], arr)
-        return out
+        return _pulses_on(t, arr)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _pulse_value(t, start, width, channel, amplitude):
     """One pulse (a row of Disturbance.as_array()) at time t, as (channel 0, channel 1)."""
     on = (start <= t) & (t < start + width)
@@ -106,7 +104,7 @@ def _pulse_value(t, start, width, channel, amplitude):
     return (v, 0.0) if channel == 0.0 else (0.0, v)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _pulses_at(t, pulses):
     """Sum of the pulses on each of the two channels at time t."""
     d0 = 0.0
@@ -116,3 +114,12 @@ def _pulses_at(t, pulses):
         d0 += a
         d1 += b
     return d0, d1
+
+
+@njit(cache=True, error_model="numpy")
+def _pulses_on(t, pulses):
+    """:func:`_pulses_at` at each time of the vector t: shape (len(t), 2)."""
+    out = np.zeros((t.size, 2))
+    for k in range(t.size):
+        out[k, 0], out[k, 1] = _pulses_at(t[k], pulses)
+    return out

@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..engine.jit import piece
 from ..engine.layouts import ROBOT
 from ..engine.shapes import float_vector
 from ..engine.vmath import vsincos
@@ -142,13 +143,13 @@ class Uncertainty(BaseModel):
 # compiled physics (written once; the Python API and the closed-loop kernel both call these)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _wheel_to_reduced(tau_r, tau_l, p):
     """taubar = Bbar tau."""
     return (tau_r + tau_l) * p.inv_r, p.b * (tau_r - tau_l) * p.inv_r
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _reduced_to_wheel(force, torque, p):
     """tau = Bbar^-1 taubar."""
     half_r = 0.5 * p.r
@@ -156,13 +157,13 @@ def _reduced_to_wheel(force, torque, p):
     return half_r * (force + tb), half_r * (force - tb)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _wheel_speeds(u, w, p):
     """Wheel angular velocities (omega_r, omega_l) [rad/s] = ((u +- b w) / r)."""
     return (u + p.b * w) * p.inv_r, (u - p.b * w) * p.inv_r
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _inverse_dynamics(du, dw, u, w, f_ext, t_ext, p):
     """Wheel torques (tau_r, tau_l) under which the model ``p`` at velocities (u, w), with the
     reduced external input (f_ext, t_ext) acting too, accelerates at (du, dw): the inverse of
@@ -178,7 +179,7 @@ def _inverse_dynamics(du, dw, u, w, f_ext, t_ext, p):
     return _reduced_to_wheel(force, torque, p)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 
@@ -195,7 +196,7 @@ def _rhs_cs(c, s, u, w, force, torque, p):
     )
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@piece
 def _rhs(phi, u, w, force, torque, p):
     """Plant derivative at heading phi (see :func:`_rhs_cs`)."""
     s, c = vsincos(phi)
@@ -203,8 +204,10 @@ def _rhs(phi, u, w, force, torque, p):
 
 
 @njit(cache=True, error_model="numpy")
-def _rhs_array(X, force, torque, p):
-    return np.array(_rhs(X[2], X[3], X[4], force, torque, p))
+def _rhs_array(X, tau_r, tau_l, dist_force, dist_torque, p):
+    """:func:`_rhs` of the state vector X under wheel torques plus a reduced disturbance."""
+    force, torque = _wheel_to_reduced(tau_r, tau_l, p)
+    return np.array(_rhs(X[2], X[3], X[4], force + dist_force, torque + dist_torque, p))
 
 
 def plant_derivative(state, torque, params: RobotParams, disturbance=(0.0, 0.0)) -> np.ndarray:
@@ -218,8 +221,7 @@ def plant_derivative(state, torque, params: RobotParams, disturbance=(0.0, 0.0))
     tau = float_vector("torque", torque, 2)
     dist = float_vector("disturbance", disturbance, 2)
     p = params.layout()
-    f, t = _wheel_to_reduced(float(tau[0]), float(tau[1]), p)
-    return _rhs_array(X, f + float(dist[0]), t + float(dist[1]), p)
+    return _rhs_array(X, float(tau[0]), float(tau[1]), float(dist[0]), float(dist[1]), p)
 
 
 def kinetic_energy(state, params: RobotParams) -> float | np.ndarray:
