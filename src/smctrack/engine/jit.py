@@ -44,25 +44,25 @@ class Piece(CPUDispatcher):
         )
 
 
-def as_piece(dispatcher: CPUDispatcher) -> CPUDispatcher:
+def as_piece(dispatcher: Any) -> Any:
     """``dispatcher`` (compiled with :data:`PIECE_OPTIONS`-like options) as a :class:`Piece`."""
     dispatcher.__class__ = Piece
     return dispatcher
 
 
-def piece(func: Callable) -> CPUDispatcher:
+def piece(func: Callable) -> Any:
     """Decorator: compile ``func`` as a kernel piece with :data:`PIECE_OPTIONS`."""
     return as_piece(njit(**PIECE_OPTIONS)(func))
 
 
-def keep_kind(original: Any, copy: CPUDispatcher) -> CPUDispatcher:
+def keep_kind(original: Any, copy: Any) -> Any:
     """``copy`` (a recompiled copy of ``original``, engine/relink.py and engine/fastmath.py) as a
     :class:`Piece` where ``original`` is one."""
     return as_piece(copy) if isinstance(original, Piece) else copy
 
 
 @functools.cache
-def python_callable(fn: CPUDispatcher) -> CPUDispatcher:
+def python_callable(fn: CPUDispatcher) -> Callable[..., Any]:
     """A compiled function that Python can call, running the piece ``fn`` (for tests and
     notebooks; compiled at its first call, not cached on disk)."""
 

@@ -87,14 +87,16 @@ def law_overrides(spec: ControllerSpec, n_gains: int, compiled: bool) -> dict[st
     switching-code position ``G_SWITCH`` (or a batch kernel that leaves the gains as they are)."""
     channel, offset = spec.channel, spec.offset or _zero_offset
     assert channel is not None
+
+    def wrap(f: Callable) -> Callable:
+        """``f`` as a kernel piece of this process (not disk-cached), or as plain Python."""
+        if not compiled:
+            return f
+        return as_piece(njit(**{**PIECE_OPTIONS, "cache": False})(f))
+
     if compiled:
-        opts: dict[str, Any] = {**PIECE_OPTIONS, "cache": False}
-        ch = as_piece(
-            njit(**opts)(channel.py_func if isinstance(channel, CPUDispatcher) else channel)
-        )
-        off = as_piece(
-            njit(**opts)(offset.py_func if isinstance(offset, CPUDispatcher) else offset)
-        )
+        ch = wrap(channel.py_func if isinstance(channel, CPUDispatcher) else channel)
+        off = wrap(offset.py_func if isinstance(offset, CPUDispatcher) else offset)
     else:
         ch, off = pure_python(channel), pure_python(offset)
 
@@ -107,7 +109,6 @@ def law_overrides(spec: ControllerSpec, n_gains: int, compiled: bool) -> dict[st
     def same_gains(g, code):
         return g
 
-    wrap = (lambda f: as_piece(njit(**opts)(f))) if compiled else (lambda f: f)
     out: dict[str, Callable | int] = {
         "_channel_law": wrap(channel_law),
         "_initial_offset": wrap(initial_offset),
