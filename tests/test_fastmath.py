@@ -346,3 +346,83 @@ def test_the_default_precision_leaves_the_scenario_text_as_it_was():
         )
         fast = dump_scenario(_with_precision(sc, table, "fast"))
         assert 'precision = "fast"' in fast
+
+
+# --------------------------------------------------------------------------------------------
+# the RK4 of one sincos (fastmath._rk4_torque_rot, soa._integrate_lanes_rot)
+
+
+@njit(fastmath=set(fastmath.FLAGS))
+def _rotations(s, c, d):
+    out = np.empty((2, s.size))
+    for i in range(s.size):
+        out[0, i], out[1, i] = fastmath.frotate(s[i], c[i], d[i])
+    return out
+
+
+def test_the_rotation_by_a_small_angle_is_within_an_ulp_of_one():
+    """frotate(sin phi, cos phi, d) against numpy's long-double sin and cos of phi + d, 10^5
+    points with |d| <= _ROT_MAX (the tiny and zero steps included)."""
+    rng = np.random.default_rng(2)
+    n = 100_000
+    phi = rng.uniform(-50.0, 50.0, n)
+    m = fastmath._ROT_MAX
+    d = np.concatenate([rng.uniform(-m, m, n - 1000), rng.uniform(-1e-6, 1e-6, 998), [0.0, m]])
+    got = _rotations(np.sin(phi), np.cos(phi), d)
+    angle = phi.astype(np.longdouble) + d.astype(np.longdouble)
+    assert np.abs(got[0] - np.sin(angle)).max() <= 2.0**-52  # measured 0.51 ulp of 1
+    assert np.abs(got[1] - np.cos(angle)).max() <= 2.0**-52
+
+
+def test_the_rotated_rk4_step_matches_the_one_of_four_sincos(paper):
+    from smctrack.engine.layouts import pack_robot
+    from smctrack.simulate import _rk4_torque
+
+    truep = pack_robot(_batch(paper, 1, final_time=0.01)["truep"][0])
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        x, y, phi = rng.uniform(-5.0, 5.0, 3) * (1.0, 1.0, 10.0)
+        u, w = rng.uniform(-2.0, 2.0), rng.uniform(-20.0, 20.0)
+        fb, tb = rng.uniform(-30.0, 30.0, 2)
+        da, db, dc = (tuple(rng.uniform(-5.0, 5.0, 2)) for _ in range(3))
+        hs = 1e-3
+        want = np.array(_rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc))
+        got, ok = fastmath._rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+        assert ok
+        np.testing.assert_allclose(np.array(got), want, rtol=1e-14, atol=1e-15)
+    # angle steps beyond _ROT_MAX (a big step, a fast spin, a non-finite rate): not ok
+    for hs, w in ((0.1, 5.0), (1e-3, 200.0), (1e-3, np.inf)):
+        _, ok = fastmath._rk4_torque_rot(0.0, 0.0, 1.0, 0.0, w, 0.0, 0.0, hs, truep, da, db, dc)
+        assert not ok, (hs, w)
+
+
+def test_a_batch_of_big_angle_steps_takes_the_fallback_and_stays_within_1e10(paper):
+    """Period 2 ms, initial spins up to 100 rad/s (three of the four runs diverge): the angle
+    steps exceed _ROT_MAX, those lanes are integrated with four sincos.  Without the fallback
+    (_ROT_MAX = inf) the same batch is off by 1e-3."""
+    base = paper.with_changes(final_time=1.0).setups(["tntsm"])[0]
+    runs = [
+        dataclasses.replace(
+            base,
+            period=0.002,
+            initial=(*base.initial[:4], w),
+            uncertainty=st.Uncertainty(m_c=m),
+        )
+        for w, m in ((100.0, 1.0), (-100.0, 1.1), (50.0, 0.9), (0.0, 1.2))
+    ]
+    a = batch_arrays(runs)
+    exact, fast = run_batch_arrays(a), run_batch_arrays(a, precision="fast")
+    assert _rel(fast, exact).max() <= 1e-10  # measured 4e-12
+    from smctrack.engine import soa
+
+    no_fallback = fastmath._rebuilt(
+        _soa_block, {**fastmath.fast_overrides("poly"), "_ROT_MAX": np.inf}, "nofb", cache=False
+    )
+    out = np.empty_like(exact)
+    orig = soa.fast_variant
+    soa.fast_variant = lambda kernel: no_fallback
+    try:
+        soa.run_soa(a, out, precision="fast")
+    finally:
+        soa.fast_variant = orig
+    assert _rel(out, exact).max() > 1e-6

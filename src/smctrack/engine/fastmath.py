@@ -60,6 +60,7 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
 
+from ..model.robot import _rhs_cs
 from .vmath import (
     _C1,
     _C2,
@@ -384,6 +385,53 @@ def ftanh(x):
     return -t if x < 0.0 else t
 
 
+# 1/k! with alternating signs: sin d = d (1 + z (_R3 + z (_R5 + z _R7))), cos d - 1 =
+# z (_Q2 + z (_Q4 + z (_Q6 + z _Q8))), z = d^2 (remainders <= 6e-18, 3e-20 for |d| <= _ROT_MAX)
+_R3, _R5, _R7 = -1.0 / 6, 1.0 / 120, -1.0 / 5040
+_Q2, _Q4, _Q6, _Q8 = -1.0 / 2, 1.0 / 24, -1.0 / 720, 1.0 / 40320
+#: the largest angle step |d| :func:`frotate` is used for
+_ROT_MAX = 0.05
+
+
+@_F
+def frotate(s, c, d):
+    """(sin(phi + d), cos(phi + d)) from (s, c) = (sin phi, cos phi) for |d| <= _ROT_MAX:
+    the rotation by d with sin d and cos d - 1 by their Taylor polynomials of degree 7 and 8."""
+    z = d * d
+    sd = d + d * z * (_R3 + z * (_R5 + z * _R7))
+    cm = z * (_Q2 + z * (_Q4 + z * (_Q6 + z * _Q8)))
+    return s + (s * cm + c * sd), c + (c * cm - s * sd)
+
+
+@_F
+def _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
+    """``simulate._rk4_torque`` with one ``fsincos``: the later stages' (sin, cos) are the
+    first's rotated by the stage's angle step d (:func:`frotate`, d = fl(phi + h k) - phi, so
+    that the angle is the one the exact path rounds to).  Returns the new (x, y, phi, u, w)
+    and whether every |d| <= :data:`_ROT_MAX` (False: the result is not to be used; NaN
+    steps count as True, the result is NaN then as on the exact path)."""
+    hh = 0.5 * hs
+    s0, c0 = fsincos(phi)
+    a = _rhs_cs(c0, s0, u, w, fb + da[0], tb + da[1], truep)
+    d2 = (phi + hh * a[2]) - phi
+    sn, cn = frotate(s0, c0, d2)
+    b = _rhs_cs(cn, sn, u + hh * a[3], w + hh * a[4], fb + db[0], tb + db[1], truep)
+    d3 = (phi + hh * b[2]) - phi
+    sn, cn = frotate(s0, c0, d3)
+    c = _rhs_cs(cn, sn, u + hh * b[3], w + hh * b[4], fb + db[0], tb + db[1], truep)
+    d4 = (phi + hs * c[2]) - phi
+    sn, cn = frotate(s0, c0, d4)
+    e = _rhs_cs(cn, sn, u + hs * c[3], w + hs * c[4], fb + dc[0], tb + dc[1], truep)
+    k = hs / 6.0
+    x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
+    y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
+    phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
+    u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
+    w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
+    big = (abs(d2) > _ROT_MAX) | (abs(d3) > _ROT_MAX) | (abs(d4) > _ROT_MAX)
+    return (x, y, phi, u, w), not big
+
+
 def fast_overrides(route: str) -> dict[str, Any]:
     """The module globals a fast kernel sees in place of the :mod:`.vmath` functions."""
     if route == "svml":
@@ -400,10 +448,16 @@ def fast_overrides(route: str) -> dict[str, Any]:
 
 
 def _rebuilt(
-    fn: CPUDispatcher, overrides: dict[str, Any], tag: str, cache: bool = True
+    fn: CPUDispatcher,
+    overrides: dict[str, Any],
+    tag: str,
+    cache: bool = True,
+    kept: tuple[CPUDispatcher, ...] = (),
 ) -> CPUDispatcher:
     """A copy of ``fn`` and of every compiled function it reaches, compiled with :data:`FLAGS`
-    and seeing ``overrides`` in place of their module globals of those names.  A copy of a
+    and seeing ``overrides`` in place of their module globals of those names.  A function that
+    its module's ``FAST_VARIANTS`` maps (by name) to another is replaced by the copy of that
+    one (engine/soa.py: the RK4 of one sincos), unless it is one of ``kept``.  A copy of a
     disk-cached function is cached too, under its name with ``__<tag>`` appended (numba's
     cache keys on the name and the bytecode, which the copy shares with the original);
     ``cache=False``: none is (compiled afresh, its code can be inspected)."""
@@ -412,6 +466,9 @@ def _rebuilt(
     def convert(obj):
         if not isinstance(obj, CPUDispatcher):
             return obj
+        variant = obj.py_func.__globals__.get("FAST_VARIANTS", {}).get(obj.py_func.__name__)
+        if variant is not None and variant is not obj and obj not in kept:
+            return convert(variant)
         key = id(obj)
         if key not in memo:
             py = obj.py_func
@@ -428,7 +485,7 @@ def _rebuilt(
             memo[key] = njit(**options)(new)
             env.update(py.__globals__)
             for name, val in py.__globals__.items():
-                env[name] = overrides[name] if name in overrides else convert(val)
+                env[name] = convert(overrides[name] if name in overrides else val)
         return memo[key]
 
     return convert(fn)

@@ -34,7 +34,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic, overload
 
 from ..control.controller import _init_cstate
@@ -52,7 +54,7 @@ from ..simulate import (
     _substep,
     _weights,
 )
-from .fastmath import check_precision, fast_variant
+from .fastmath import _rk4_torque_rot, check_precision, fast_variant
 from .layouts import (
     KIN_GAINS,
     LANES,
@@ -66,6 +68,7 @@ from .layouts import (
     BatchArrays,
     ControlParams,
     PlantParams,
+    State,
     Tick,
     gather_acc,
     gather_cstate,
@@ -317,6 +320,100 @@ def _check_divergence(W, state_bound, k):
         else:
             n_alive += alive
     return n_alive
+
+
+@intrinsic
+def _lane_flags(typingctx):
+    """A pointer to LANES doubles on the stack of the calling function (allocated once, at its
+    entry; no heap allocation, aliasing no array): one flag per lane."""
+    sig = types.CPointer(types.float64)()
+
+    def codegen(context, builder, signature, args):
+        return cgutils.alloca_once(builder, ir.DoubleType(), size=LANES)
+
+    return sig, codegen
+
+
+@_J
+def _substep_rot(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
+    """The fast path's ``simulate._substep``: the torque-source RK4 by
+    :func:`~smctrack.engine.fastmath._rk4_torque_rot` (one sincos, not four); returns
+    (State, ok), ``ok`` False where that RK4's angle steps were too large for it (the state
+    is then not to be used)."""
+    if ideal or motor_on:
+        return _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal), True
+    x, y, phi, u, w, ir_, il = X
+    r, ok = _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, plant.robot, da, db, dc)
+    return State(r[0], r[1], r[2], r[3], r[4], ir_, il), ok
+
+
+@_J
+def _lane_inputs(W, i, frame):
+    """Lane i's arguments of ``simulate._substep`` after the state: its held reduced inputs
+    and voltages, plant and the reduced disturbance at the three stage times."""
+    tp = gather_robot(W, _ROW.truep, i)
+    D = gather_dist(W, _ROW.dist, i)
+    hold = gather_hold(W, _ROW.hold, i)
+    fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, tp)
+    return (
+        fb,
+        tb,
+        hold.v_r,
+        hold.v_l,
+        PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+        _dist_reduced(D.a0, D.a1, frame, tp),
+        _dist_reduced(D.b0, D.b1, frame, tp),
+        _dist_reduced(D.c0, D.c1, frame, tp),
+    )
+
+
+@_J
+def _integrate_lanes_rot(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal):
+    """The fast path's :func:`_integrate_lanes` (:data:`FAST_VARIANTS`): each substep by
+    :func:`_substep_rot`.  A lane whose angle steps were too large for it keeps its state in
+    the vector loop and is integrated by ``simulate._substep`` (four sincos) after it, in a
+    loop that runs only when some lane needs it (a very large step, a diverging run)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    redo = _lane_flags()  # an @intrinsic: a stack buffer of LANES doubles
+    for js in range(n_sub):
+        if js > 0:
+            _fill_dist(W, PL, n_pulses, tk, hs, js, 0, 0)
+        _fill_dist(W, PL, n_pulses, tk, hs, js, 1, 1)
+        _fill_dist(W, PL, n_pulses, tk, hs, js, 2, 2)
+        n_redo = 0
+        for i in range(LANES):
+            X0 = gather_state(W, _ROW.x, i)
+            fb, tb, vr, vl, plant, da, db, dc = _lane_inputs(W, i, frame)
+            X, ok = _substep_rot(
+                X0, fb, tb, vr, vl, _lane(hs, i), plant, da, db, dc, motor_on, ideal
+            )
+            _put(W, _ROW.x, i, X if ok else X0)
+            redo[i] = 0.0 if ok else 1.0
+            n_redo += not ok
+        if n_redo > 0:
+            for i in range(LANES):
+                if redo[i] != 0.0:
+                    fb, tb, vr, vl, plant, da, db, dc = _lane_inputs(W, i, frame)
+                    X = _substep(
+                        gather_state(W, _ROW.x, i),
+                        fb,
+                        tb,
+                        vr,
+                        vl,
+                        _lane(hs, i),
+                        plant,
+                        da,
+                        db,
+                        dc,
+                        motor_on,
+                        ideal,
+                    )
+                    _put(W, _ROW.x, i, X)
+
+
+#: what the fast-math copy of a kernel (:func:`smctrack.engine.fastmath.fast_variant`) calls in
+#: place of this module's functions of these names
+FAST_VARIANTS = {"_integrate_lanes": _integrate_lanes_rot}
 
 
 @njit(cache=True, error_model="numpy", nogil=True)

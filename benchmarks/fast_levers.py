@@ -1,0 +1,176 @@
+"""A/B of structural levers of the fast-math batch path, each against the fast path as it is.
+
+    python benchmarks/fast_levers.py [--runs 200] [--rounds 7] [--threads 1] [LEVER ...]
+
+Each lever is a copy of the fast SoA kernel (``fastmath._rebuilt(..., cache=False)``) with more
+module globals replaced (:data:`LEVERS`); every copy, the baseline included, is compiled afresh
+in this process and timed interleaved with it (A B A B ..., the order alternating by round) on
+the same arrays (paper scenario, TNTSM, platform mass 1.0-1.4x); printed: the speed-up over the
+baseline per round (min / median), the best and median M robot-steps/s, and the largest
+relative metric difference against the exact kernel on the same runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+from numba import njit
+
+import smctrack as st
+from smctrack.engine import fastmath, layouts
+from smctrack.engine import soa as soa_mod
+from smctrack.engine.batch import batch_arrays
+from smctrack.engine.soa import _soa_block, run_soa
+from smctrack.simulate import BATCH_COLUMNS
+
+
+def _in_soa(src: str, name: str):
+    """A compiled function of ``src`` seeing engine/soa.py's module globals (an experiment)."""
+    env = dict(vars(soa_mod))
+    exec(src, env)
+    return njit(error_model="numpy", forceinline=True)(env[name])
+
+
+_FILL_RT = """
+def _fill_dist_rt(W, PL, n_pulses, tk, hs, js, stage, slot):
+    _prefer_wide_vectors()
+    nl = PL.size // (4 * max(1, n_pulses))  # == LANES, but not known to LLVM
+    r0 = (_ROW.dist + 2 * slot) * LANES
+    for i in range(nl):
+        W[r0 + i] = 0.0
+        W[r0 + LANES + i] = 0.0
+    for p in range(n_pulses):
+        b = 4 * p * LANES
+        for i in range(nl):
+            a, c = _pulse_value(
+                _stage_time(tk, hs, i, js, stage),
+                PL[b + i],
+                PL[b + LANES + i],
+                PL[b + 2 * LANES + i],
+                PL[b + 3 * LANES + i],
+            )
+            W[r0 + i] += a
+            W[r0 + LANES + i] += c
+"""
+
+_ROWS_BCAST = """
+def _sample_rows_bcast(W, ref, noise, run, k):
+    _prefer_wide_vectors()
+    per_ref = ref.shape[0] > 1
+    per_noise = noise.shape[0] > 1
+    for j in range(_N_REF):
+        if per_ref:
+            for i in range(LANES):
+                W[(_ROW.ref + j) * LANES + i] = ref[run[i], _lane(k, i), j]
+        else:
+            v = ref[0, k, j]
+            for i in range(LANES):
+                W[(_ROW.ref + j) * LANES + i] = v
+    if noise.shape[1] > 0:
+        for j in range(_N_NOISE):
+            for i in range(LANES):
+                W[(_ROW.noise + j) * LANES + i] = noise[run[i] if per_noise else 0, _lane(k, i), j]
+"""
+
+
+def _lanes(n_lanes: int) -> dict:
+    """LANES and the work buffer's gathers (whose stride is a closure constant) for n_lanes."""
+    out: dict = {"LANES": n_lanes}
+    for name, fn in vars(soa_mod).items():
+        if name.startswith("gather_"):
+            cells = dict(zip(fn.py_func.__code__.co_freevars, fn.py_func.__closure__, strict=True))
+            out[name] = layouts._gatherer(
+                cells["cls"].cell_contents, cells["n"].cell_contents, n_lanes
+            )
+    return out
+
+
+#: name -> (the globals a lever replaces on top of the fast path's, fastmath.fast_overrides;
+#: the functions it keeps where the fast path calls their FAST_VARIANTS)
+LEVERS: dict[str, tuple[dict, tuple]] = {
+    # the fast path before session 6: four fsincos per RK4 substep
+    "no-rotate": ({}, (soa_mod._integrate_lanes,)),
+    # the pulse loop with a trip count LLVM does not know (vectorised, not unrolled)
+    "fill-rt": ({"_fill_dist": _in_soa(_FILL_RT, "_fill_dist_rt")}, ()),
+    # the shared reference row read once per row, then stored to every lane
+    "rows-bcast": ({"_sample_rows": _in_soa(_ROWS_BCAST, "_sample_rows_bcast")}, ()),
+    # other block widths (the work buffer's gathers included)
+    "lanes8": (_lanes(8), ()),
+    "lanes32": (_lanes(32), ()),
+}
+
+
+def _rel(a, b):
+    same = (a == b) | (np.isnan(a) & np.isnan(b))
+    d = np.abs(a - b) / np.maximum(np.abs(b), np.finfo(float).tiny)
+    return float(np.where(same, 0.0, d).max())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("levers", nargs="*", default=list(LEVERS))
+    ap.add_argument("--runs", type=int, default=200)
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    setup = st.builtin_scenario("paper").setups(["tntsm"])[0]
+    ref = setup.reference_samples()
+    n = args.runs
+    setups = [
+        st.Setup(**{**setup.__dict__, "uncertainty": st.Uncertainty(m_c=1.0 + 0.4 * i / n)})
+        for i in range(n)
+    ]
+    a = batch_arrays(setups, ref)
+    steps = n * (ref.t.size - 1)
+    fm = fastmath.fast_overrides("poly")
+    kernels = {"fast": fastmath._rebuilt(_soa_block, fm, "lever0", cache=False)}
+    for i, name in enumerate(args.levers):
+        extra, kept = LEVERS[name]
+        kernels[name] = fastmath._rebuilt(
+            _soa_block, {**fm, **extra}, f"lever{i + 1}", cache=False, kept=kept
+        )
+
+    def runner(kernel, lanes):
+        def run():
+            old = soa_mod._soa_block, soa_mod.LANES
+            soa_mod._soa_block, soa_mod.LANES = kernel, lanes
+            try:
+                return run_soa(a, np.empty((n, len(BATCH_COLUMNS))), args.threads)
+            finally:
+                soa_mod._soa_block, soa_mod.LANES = old
+
+        return run
+
+    fns = {
+        k: runner(v, LEVERS[k][0].get("LANES", soa_mod.LANES) if k in LEVERS else soa_mod.LANES)
+        for k, v in kernels.items()
+    }
+    exact = run_soa(a, np.empty((n, len(BATCH_COLUMNS))), args.threads)
+    diff = {}
+    for k, f in fns.items():
+        t0 = time.perf_counter()
+        diff[k] = _rel(f(), exact)
+        print(f"{k}: compiled in {time.perf_counter() - t0:.1f} s", flush=True)
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    order = list(fns)
+    for r in range(args.rounds):
+        for k in order if r % 2 == 0 else order[::-1]:
+            t0 = time.perf_counter()
+            fns[k]()
+            times[k].append(time.perf_counter() - t0)
+    print(f"\n{n} paper runs (TNTSM), {args.threads} thread(s), {args.rounds} interleaved rounds")
+    for k, v in times.items():
+        ratios = [b / x for b, x in zip(times["fast"], v, strict=True)]
+        print(
+            f"{k:14s} best {steps / min(v) / 1e6:6.2f} / median "
+            f"{steps / statistics.median(v) / 1e6:6.2f} M robot-steps/s; speed-up over fast "
+            f"min {min(ratios):.3f} / median {statistics.median(ratios):.3f}; "
+            f"metric difference vs exact {diff[k]:.1e}"
+        )
+
+
+if __name__ == "__main__":
+    main()
