@@ -96,6 +96,7 @@ from .vmath import (
     _SQRT2,
     _f2i,
     _i2f,
+    vsincos,
 )
 
 __all__ = [
@@ -405,13 +406,13 @@ def frotate(s, c, d):
 
 @_F
 def _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
-    """``simulate._rk4_torque`` with one ``fsincos``: the later stages' (sin, cos) are the
+    """``simulate._rk4_torque`` with one sincos, not four: the later stages' (sin, cos) are the
     first's rotated by the stage's angle step d (:func:`frotate`, d = fl(phi + h k) - phi, so
     that the angle is the one the exact path rounds to).  Returns the new (x, y, phi, u, w)
     and whether every |d| <= :data:`_ROT_MAX` (False: the result is not to be used; NaN
     steps count as True, the result is NaN then as on the exact path)."""
     hh = 0.5 * hs
-    s0, c0 = fsincos(phi)
+    s0, c0 = vsincos(phi)  # the route's sincos in a fast kernel (fast_overrides)
     a = _rhs_cs(c0, s0, u, w, fb + da[0], tb + da[1], truep)
     d2 = (phi + hh * a[2]) - phi
     sn, cn = frotate(s0, c0, d2)
