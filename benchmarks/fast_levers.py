@@ -5,9 +5,11 @@
 Each lever is a copy of the fast SoA kernel (``fastmath._rebuilt(..., cache=False)``) with more
 module globals replaced (:data:`LEVERS`); every copy, the baseline included, is compiled afresh
 in this process and timed interleaved with it (A B A B ..., the order alternating by round) on
-the same arrays (paper scenario, TNTSM, platform mass 1.0-1.4x); printed: the speed-up over the
-baseline per round (min / median), the best and median M robot-steps/s, and the largest
-relative metric difference against the exact kernel on the same runs.
+the same arrays (paper scenario, TNTSM, platform mass 1.0-1.4x).  Printed for each: best and
+median M robot-steps/s, the speed-up over the baseline per round (the baseline's time over the
+lever's: min / median / max) and the largest relative metric difference against the exact
+kernel on the same runs.  ``no-rotate`` is the fast path before session 6 (four sincos per RK4
+substep); the others are experiments, not kept (docs/results.md, "precision=fast").
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ import statistics
 import time
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 import smctrack as st
 from smctrack.engine import fastmath, layouts
@@ -55,6 +58,27 @@ def _fill_dist_rt(W, PL, n_pulses, tk, hs, js, stage, slot):
             W[r0 + i] += a
             W[r0 + LANES + i] += c
 """
+
+_NO_PULSES = """
+def _fill_dist_none(W, PL, n_pulses, tk, hs, js, stage, slot):
+    _prefer_wide_vectors()
+    r0 = (_ROW.dist + 2 * slot) * LANES
+    for i in range(LANES):
+        W[r0 + i] = 0.0
+        W[r0 + LANES + i] = 0.0
+"""
+
+
+@intrinsic
+def _prefer_256(typingctx):
+    """LLVM's 256-bit vectors (4 lanes of double) in the calling function."""
+
+    def codegen(context, builder, signature, args):
+        set.add(builder.function.attributes, '"prefer-vector-width"="256"')
+        return context.get_dummy_value()
+
+    return types.void(), codegen
+
 
 _ROWS_BCAST = """
 def _sample_rows_bcast(W, ref, noise, run, k):
@@ -95,11 +119,15 @@ LEVERS: dict[str, tuple[dict, tuple]] = {
     "no-rotate": ({}, (soa_mod._integrate_lanes,)),
     # the pulse loop with a trip count LLVM does not know (vectorised, not unrolled)
     "fill-rt": ({"_fill_dist": _in_soa(_FILL_RT, "_fill_dist_rt")}, ()),
+    # no disturbance pulses at all (results wrong: what the pulse loops cost at most)
+    "no-pulses": ({"_fill_dist": _in_soa(_NO_PULSES, "_fill_dist_none")}, ()),
     # the shared reference row read once per row, then stored to every lane
     "rows-bcast": ({"_sample_rows": _in_soa(_ROWS_BCAST, "_sample_rows_bcast")}, ()),
     # other block widths (the work buffer's gathers included)
     "lanes8": (_lanes(8), ()),
     "lanes32": (_lanes(32), ()),
+    # 256-bit vectors (ymm) instead of AVX-512's 512
+    "ymm": ({"_prefer_wide_vectors": _prefer_256}, ()),
 }
 
 
@@ -167,7 +195,8 @@ def main() -> None:
         print(
             f"{k:14s} best {steps / min(v) / 1e6:6.2f} / median "
             f"{steps / statistics.median(v) / 1e6:6.2f} M robot-steps/s; speed-up over fast "
-            f"min {min(ratios):.3f} / median {statistics.median(ratios):.3f}; "
+            f"min {min(ratios):.3f} / median {statistics.median(ratios):.3f} / max "
+            f"{max(ratios):.3f}; "
             f"metric difference vs exact {diff[k]:.1e}"
         )
 

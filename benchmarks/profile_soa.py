@@ -9,7 +9,8 @@ the same: bit for bit for the exact kernel, within 1e-10 for the fast one, whose
 into FMAs may differ between copies) runs beside the plain copy, interleaved (A B A B ...);
 the extra time per robot-step is that function's share.  For the exact kernel (vmath) and the
 fast one (``precision="fast"``, engine/fastmath.py).  Paper scenario, TNTSM: per robot-step
-8 sincos (controller 2, kinematic 1, sample 1, RK4 4), 2 pow (each an exp and a log) and
+8 sincos (controller 2, kinematic 1, sample 1, RK4 4; the fast kernel's RK4 computes 1 and
+rotates it for the other stages, fastmath._rk4_torque_rot), 2 pow (each an exp and a log) and
 2 exp; "2x vexp" doubles the exp inside pow too.
 """
 

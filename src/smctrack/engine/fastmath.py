@@ -27,10 +27,20 @@ two routes:
   <= (|a ln x| + 1) 2^-52, as vmath's); ``ftanh`` from ``fexp``.  Accuracy checked in
   ``tests/test_fastmath.py`` against numpy (2 10^4 to 10^5 points per function).
 
+Beyond the functions, one change of structure: the RK4 substep of the torque-source plant takes
+one sincos, not four (:func:`_rk4_torque_rot`).  Its later stages' (sin, cos) are the first
+stage's rotated by the stage's angle step d = fl(phi + h k) - phi (:func:`frotate`: sin d and
+cos d - 1 by Taylor polynomials of degree 7 and 8, within an ulp of 1 for |d| <= 0.05; d is
+~1e-3 in the paper runs).  Where some stage's |d| exceeds :data:`_ROT_MAX` (a big step, a fast
+spin, a diverging run), that lane keeps its state in the vector loop and is integrated with four
+sincos right after it (``engine/soa.py``'s ``_integrate_lanes_rot``, which the fast copy calls
+in place of ``_integrate_lanes``: that module's ``FAST_VARIANTS``); each lane's result depends
+on its own steps only, never on the other lanes of its block.
+
 Speed (docs/results.md, "precision=fast"): the fast path ran 1.4-1.9x the exact kernel on
 this 2-core host; the Estrin polynomials and the leaner fpow and fexp of session 5 gained a
-further 2-10 % (interleaved A/B, 200 paper runs; see there for each lever measured, and for
-why issue 15's 70 M robot-steps/s was not reached on this host).
+further 2-10 %, the one-sincos RK4 of session 6 another ~3 % (one thread; interleaved A/B,
+200 paper runs; see there for each lever measured, and for the 70 M robot-steps/s of issue 15).
 
 Every compiled function of the kernel is rebuilt from its own source (as
 :mod:`~smctrack.engine.relink` does for registered laws) with the elementary functions replaced
