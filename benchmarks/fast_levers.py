@@ -15,6 +15,7 @@ substep); the others are experiments, not kept (docs/results.md, "precision=fast
 from __future__ import annotations
 
 import argparse
+import inspect
 import statistics
 import time
 
@@ -23,6 +24,7 @@ from numba import njit, types
 from numba.extending import intrinsic
 
 import smctrack as st
+from smctrack.control import smc
 from smctrack.engine import fastmath, layouts
 from smctrack.engine import soa as soa_mod
 from smctrack.engine.batch import batch_arrays
@@ -30,11 +32,21 @@ from smctrack.engine.soa import _soa_block, run_soa
 from smctrack.simulate import BATCH_COLUMNS
 
 
-def _in_soa(src: str, name: str):
-    """A compiled function of ``src`` seeing engine/soa.py's module globals (an experiment)."""
-    env = dict(vars(soa_mod))
+def _in_soa(src: str, name: str, module=soa_mod):
+    """A compiled function of ``src`` seeing ``module``'s globals (engine/soa.py's by default;
+    an experiment)."""
+    env = dict(vars(module))
     exec(src, env)
     return njit(error_model="numpy", forceinline=True)(env[name])
+
+
+def _law_without_division():
+    """smc._surface_term with |e| / |e|^alpha replaced by a product (results wrong: what that
+    division costs at most)."""
+    src = inspect.getsource(smc._surface_term.py_func).split("\n", 1)[1]  # no decorator
+    src = src.replace("q = ae / pa if", "q = ae * pa if")
+    assert "ae * pa" in src
+    return {"_surface_term": _in_soa(src, "_surface_term", smc)}
 
 
 _FILL_RT = """
@@ -121,6 +133,8 @@ LEVERS: dict[str, tuple[dict, tuple]] = {
     "fill-rt": ({"_fill_dist": _in_soa(_FILL_RT, "_fill_dist_rt")}, ()),
     # no disturbance pulses at all (results wrong: what the pulse loops cost at most)
     "no-pulses": ({"_fill_dist": _in_soa(_NO_PULSES, "_fill_dist_none")}, ()),
+    # the law's |e| / |e|^alpha as a product (results wrong: what those divisions cost at most)
+    "law-no-division": (_law_without_division(), ()),
     # the shared reference row read once per row, then stored to every lane
     "rows-bcast": ({"_sample_rows": _in_soa(_ROWS_BCAST, "_sample_rows_bcast")}, ()),
     # other block widths (the work buffer's gathers included)
