@@ -18,7 +18,7 @@ from smctrack.engine import fastmath
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
 from smctrack.engine.layouts import BatchArrays
 from smctrack.engine.soa import _soa_block
-from smctrack.simulate import BATCH_COLUMNS
+from smctrack.simulate import BATCH_COLUMNS, _rk4_torque
 
 #: every test here compiles fast-math copies of the kernels (left out of make test-bounds)
 pytestmark = pytest.mark.recompiles
@@ -374,26 +374,33 @@ def test_the_rotation_by_a_small_angle_is_within_an_ulp_of_one():
     assert np.abs(got[1] - np.cos(angle)).max() <= 2.0**-52
 
 
+@njit
+def _both_rk4(v, hs, truep):
+    """(simulate._rk4_torque, fastmath._rk4_torque_rot) of the state and inputs ``v``
+    (x, y, phi, u, w, fb, tb, then the three stage disturbances); compiled, so that neither
+    needs a Python wrapper of its own."""
+    x, y, phi, u, w, fb, tb = v[0], v[1], v[2], v[3], v[4], v[5], v[6]
+    da, db, dc = (v[7], v[8]), (v[9], v[10]), (v[11], v[12])
+    want = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+    got, ok = fastmath._rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+    return np.array(want), np.array(got), ok
+
+
 def test_the_rotated_rk4_step_matches_the_one_of_four_sincos(paper):
     from smctrack.engine.layouts import pack_robot
-    from smctrack.simulate import _rk4_torque
 
     truep = pack_robot(_batch(paper, 1, final_time=0.01)["truep"][0])
     rng = np.random.default_rng(3)
+    scale = np.array([5.0, 5.0, 50.0, 2.0, 20.0, 30.0, 30.0] + [5.0] * 6)
     for _ in range(300):
-        x, y, phi = rng.uniform(-5.0, 5.0, 3) * (1.0, 1.0, 10.0)
-        u, w = rng.uniform(-2.0, 2.0), rng.uniform(-20.0, 20.0)
-        fb, tb = rng.uniform(-30.0, 30.0, 2)
-        da, db, dc = (tuple(rng.uniform(-5.0, 5.0, 2)) for _ in range(3))
-        hs = 1e-3
-        want = np.array(_rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc))
-        got, ok = fastmath._rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+        want, got, ok = _both_rk4(rng.uniform(-1.0, 1.0, 13) * scale, 1e-3, truep)
         assert ok
-        np.testing.assert_allclose(np.array(got), want, rtol=1e-14, atol=1e-15)
+        np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
     # angle steps beyond _ROT_MAX (a big step, a fast spin, a non-finite rate): not ok
     for hs, w in ((0.1, 5.0), (1e-3, 200.0), (1e-3, np.inf)):
-        _, ok = fastmath._rk4_torque_rot(0.0, 0.0, 1.0, 0.0, w, 0.0, 0.0, hs, truep, da, db, dc)
-        assert not ok, (hs, w)
+        v = np.zeros(13)
+        v[2], v[4] = 1.0, w
+        assert not _both_rk4(v, hs, truep)[2], (hs, w)
 
 
 def test_a_batch_of_big_angle_steps_takes_the_fallback_and_stays_within_1e10(paper):
