@@ -16,9 +16,18 @@ from smctrack import dump_scenario
 from smctrack.cli import main
 from smctrack.engine import fastmath
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
+from smctrack.engine.jit import python_callable
 from smctrack.engine.layouts import BatchArrays
 from smctrack.engine.soa import _soa_block
-from smctrack.simulate import BATCH_COLUMNS
+from smctrack.simulate import BATCH_COLUMNS, _rk4_torque
+
+#: the fast functions, callable from Python (they are kernel pieces)
+py_fexp, py_flog, py_fpow, py_fsincos = (
+    python_callable(fastmath.fexp),
+    python_callable(fastmath.flog),
+    python_callable(fastmath.fpow),
+    python_callable(fastmath.fsincos),
+)
 
 #: every test here compiles fast-math copies of the kernels (left out of make test-bounds)
 pytestmark = pytest.mark.recompiles
@@ -166,7 +175,7 @@ def test_poly_functions_are_within_their_documented_accuracy():
     rng = np.random.default_rng(0)
     n = 20_000
     x = rng.uniform(-1000.0, 1000.0, n)
-    sc = np.array([fastmath.fsincos(v) for v in x])
+    sc = np.array([py_fsincos(v) for v in x])
     ulp_s = _ulps(sc[:, 0], np.sin(x))
     ulp_c = _ulps(sc[:, 1], np.cos(x))
     # near a zero of sin / cos the result is absolute-accurate: judge those against 1
@@ -174,19 +183,25 @@ def test_poly_functions_are_within_their_documented_accuracy():
     assert ulp_s[big_s].max() <= 2 and ulp_c[big_c].max() <= 2
     assert np.abs(sc[:, 0] - np.sin(x)).max() <= 4e-16 * 1000
     e = rng.uniform(-700.0, 700.0, n)
-    assert _ulps(np.array([fastmath.fexp(v) for v in e]), np.exp(e)).max() <= 2
+    assert _ulps(np.array([py_fexp(v) for v in e]), np.exp(e)).max() <= 2
     lg = np.exp(rng.uniform(-700.0, 700.0, n))
-    assert _ulps(np.array([fastmath.flog(v) for v in lg]), np.log(lg)).max() <= 1
+    assert _ulps(np.array([py_flog(v) for v in lg]), np.log(lg)).max() <= 1
     b, p = rng.uniform(0.0, 10.0, n), rng.uniform(0.3, 1.5, n)
-    got = np.array([fastmath.fpow(u, v) for u, v in zip(b, p, strict=True)])
+    got = np.array([py_fpow(u, v) for u, v in zip(b, p, strict=True)])
     np.testing.assert_allclose(got, b**p, rtol=1e-14)
-    specials = [(fastmath.fexp(1000.0), np.inf), (fastmath.fexp(-1000.0), 0.0)]
-    specials += [(fastmath.flog(0.0), -np.inf), (fastmath.fpow(0.0, 0.5), 0.0)]
-    specials += [(fastmath.fpow(3.0, 0.0), 1.0)]
+    specials = [
+        (py_fexp(1000.0), np.inf),
+        (py_fexp(-1000.0), 0.0),
+    ]
+    specials += [
+        (py_flog(0.0), -np.inf),
+        (py_fpow(0.0, 0.5), 0.0),
+    ]
+    specials += [(py_fpow(3.0, 0.0), 1.0)]
     for got_v, want_v in specials:
         assert got_v == want_v
-    assert np.isnan(fastmath.flog(-1.0)) and np.isnan(fastmath.fexp(np.nan))
-    assert all(np.isnan(fastmath.fsincos(v)[0]) for v in (np.nan, np.inf))
+    assert np.isnan(py_flog(-1.0)) and np.isnan(py_fexp(np.nan))
+    assert all(np.isnan(py_fsincos(v)[0]) for v in (np.nan, np.inf))
 
 
 def test_fast_exp_and_pow_over_the_whole_double_range():
@@ -195,13 +210,13 @@ def test_fast_exp_and_pow_over_the_whole_double_range():
     rng = np.random.default_rng(1)
     n = 100_000
     e = np.concatenate([rng.uniform(-745.0, 709.7, n), rng.uniform(-1.0, 1.0, n // 10)])
-    assert _ulps(np.array([fastmath.fexp(v) for v in e]), np.exp(e)).max() <= 2
+    assert _ulps(np.array([py_fexp(v) for v in e]), np.exp(e)).max() <= 2
     edge = [709.78, 709.79, 710.0, 1e308, -745.1, -745.2, -746.0, -1e308, -np.inf, np.inf, 0.0]
     with np.errstate(over="ignore"):
-        assert [fastmath.fexp(v) for v in edge] == np.exp(edge).tolist()
+        assert [py_fexp(v) for v in edge] == np.exp(edge).tolist()
     x, a = np.exp(rng.uniform(-700.0, 700.0, n)), rng.uniform(-1.0, 1.0, n)
     want = x**a
-    got = np.array([fastmath.fpow(u, v) for u, v in zip(x, a, strict=True)])
+    got = np.array([py_fpow(u, v) for u, v in zip(x, a, strict=True)])
     bound = (np.abs(a * np.log(x)) + 1.0) * 2.0**-52
     assert (np.abs(got - want) / want <= 1.1 * bound).all()
     cases = [(0.0, 0.5), (0.0, -0.5), (0.0, 0.0), (3.0, 0.0), (np.inf, 0.5), (np.inf, -0.5)]
@@ -209,8 +224,8 @@ def test_fast_exp_and_pow_over_the_whole_double_range():
     cases += [(2.0, 1023.5), (1e-300, 1.5), (7.0, 1.0), (1.0, 0.7)]
     with np.errstate(over="ignore", under="ignore", divide="ignore"):
         for u, v in cases:
-            assert fastmath.fpow(u, v) == pytest.approx(np.float64(u) ** v, rel=1e-15), (u, v)
-    assert np.isnan(fastmath.fpow(-1.0, 0.5)) and np.isnan(fastmath.fpow(np.nan, 0.5))
+            assert py_fpow(u, v) == pytest.approx(np.float64(u) ** v, rel=1e-15), (u, v)
+    assert np.isnan(py_fpow(-1.0, 0.5)) and np.isnan(py_fpow(np.nan, 0.5))
 
 
 def test_sweep_precision_field_reaches_the_kernel(paper):
@@ -346,3 +361,90 @@ def test_the_default_precision_leaves_the_scenario_text_as_it_was():
         )
         fast = dump_scenario(_with_precision(sc, table, "fast"))
         assert 'precision = "fast"' in fast
+
+
+# --------------------------------------------------------------------------------------------
+# the RK4 of one sincos (fastmath._rk4_torque_rot, soa._integrate_lanes_rot)
+
+
+@njit(fastmath=set(fastmath.FLAGS))
+def _rotations(s, c, d):
+    out = np.empty((2, s.size))
+    for i in range(s.size):
+        out[0, i], out[1, i] = fastmath.frotate(s[i], c[i], d[i])
+    return out
+
+
+def test_the_rotation_by_a_small_angle_is_within_an_ulp_of_one():
+    """frotate(sin phi, cos phi, d) against numpy's long-double sin and cos of phi + d, 10^5
+    points with |d| <= _ROT_MAX (the tiny and zero steps included)."""
+    rng = np.random.default_rng(2)
+    n = 100_000
+    phi = rng.uniform(-50.0, 50.0, n)
+    m = fastmath._ROT_MAX
+    d = np.concatenate([rng.uniform(-m, m, n - 1000), rng.uniform(-1e-6, 1e-6, 998), [0.0, m]])
+    got = _rotations(np.sin(phi), np.cos(phi), d)
+    angle = phi.astype(np.longdouble) + d.astype(np.longdouble)
+    assert np.abs(got[0] - np.sin(angle)).max() <= 2.0**-52  # measured 0.51 ulp of 1
+    assert np.abs(got[1] - np.cos(angle)).max() <= 2.0**-52
+
+
+@njit
+def _both_rk4(v, hs, truep):
+    """(simulate._rk4_torque, fastmath._rk4_torque_rot) of the state and inputs ``v``
+    (x, y, phi, u, w, fb, tb, then the three stage disturbances); compiled, so that neither
+    needs a Python wrapper of its own."""
+    x, y, phi, u, w, fb, tb = v[0], v[1], v[2], v[3], v[4], v[5], v[6]
+    da, db, dc = (v[7], v[8]), (v[9], v[10]), (v[11], v[12])
+    want = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+    got, ok = fastmath._rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+    return np.array(want), np.array(got), ok
+
+
+def test_the_rotated_rk4_step_matches_the_one_of_four_sincos(paper):
+    from smctrack.engine.layouts import pack_robot
+
+    truep = python_callable(pack_robot)(_batch(paper, 1, final_time=0.01)["truep"][0])
+    rng = np.random.default_rng(3)
+    scale = np.array([5.0, 5.0, 50.0, 2.0, 20.0, 30.0, 30.0] + [5.0] * 6)
+    for _ in range(300):
+        want, got, ok = _both_rk4(rng.uniform(-1.0, 1.0, 13) * scale, 1e-3, truep)
+        assert ok
+        np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-15)
+    # angle steps beyond _ROT_MAX (a big step, a fast spin, a non-finite rate): not ok
+    for hs, w in ((0.1, 5.0), (1e-3, 200.0), (1e-3, np.inf)):
+        v = np.zeros(13)
+        v[2], v[4] = 1.0, w
+        assert not _both_rk4(v, hs, truep)[2], (hs, w)
+
+
+def test_a_batch_of_big_angle_steps_takes_the_fallback_and_stays_within_1e10(paper):
+    """Period 2 ms, initial spins up to 100 rad/s (three of the four runs diverge): the angle
+    steps exceed _ROT_MAX, those lanes are integrated with four sincos.  Without the fallback
+    (_ROT_MAX = inf) the same batch is off by 1e-3."""
+    base = paper.with_changes(final_time=1.0).setups(["tntsm"])[0]
+    runs = [
+        dataclasses.replace(
+            base,
+            period=0.002,
+            initial=(*base.initial[:4], w),
+            uncertainty=st.Uncertainty(m_c=m),
+        )
+        for w, m in ((100.0, 1.0), (-100.0, 1.1), (50.0, 0.9), (0.0, 1.2))
+    ]
+    a = batch_arrays(runs)
+    exact, fast = run_batch_arrays(a), run_batch_arrays(a, precision="fast")
+    assert _rel(fast, exact).max() <= 1e-10  # measured 4e-12
+    from smctrack.engine import soa
+
+    no_fallback = fastmath._rebuilt(
+        _soa_block, {**fastmath.fast_overrides("poly"), "_ROT_MAX": np.inf}, "nofb", cache=False
+    )
+    out = np.empty_like(exact)
+    orig = soa.fast_variant
+    soa.fast_variant = lambda kernel: no_fallback
+    try:
+        soa.run_soa(a, out, precision="fast")
+    finally:
+        soa.fast_variant = orig
+    assert _rel(out, exact).max() > 1e-6

@@ -51,19 +51,19 @@ def _package_dispatchers():
 def test_every_inlined_function_of_the_package_is_a_piece():
     """forceinline without the piece options would compile the unused Python wrapper again
     (a third of a fresh install's compile time); a piece without them would crash on a Python
-    call.  The fast-math copies of engine/fastmath.py are built from pieces and checked there."""
+    call.  The fast functions of engine/fastmath.py are pieces compiled in memory (a fast
+    kernel caches its own copies)."""
     found = list(_package_dispatchers())
     assert len(found) > 40
     for module, name, d in found:
         inline = d.targetoptions.get("forceinline", False)
-        if module == "smctrack.engine.fastmath":
-            continue
         assert inline == isinstance(d, Piece), f"{module}.{name}"
         if inline:
             for key, value in PIECE_OPTIONS.items():
                 if key != "cache":  # numba keeps it out of targetoptions
                     assert d.targetoptions.get(key) == value, f"{module}.{name}: {key}"
-            assert not isinstance(d._cache, NullCache), f"{module}.{name}: cache"
+            fast = module == "smctrack.engine.fastmath"
+            assert isinstance(d._cache, NullCache) == fast, f"{module}.{name}: cache"
 
 
 def test_relinked_and_fast_copies_stay_pieces():

@@ -27,10 +27,23 @@ two routes:
   <= (|a ln x| + 1) 2^-52, as vmath's); ``ftanh`` from ``fexp``.  Accuracy checked in
   ``tests/test_fastmath.py`` against numpy (2 10^4 to 10^5 points per function).
 
+Beyond the functions, one change of structure: the RK4 substep of the torque-source plant takes
+one sincos, not four (:func:`_rk4_torque_rot`).  Its later stages' (sin, cos) are the first
+stage's rotated by the stage's angle step d = fl(phi + h k) - phi (:func:`frotate`: sin d and
+cos d - 1 by Taylor polynomials of degree 7 and 8, within an ulp of 1 for |d| <= 0.05; d is
+~1e-3 in the paper runs).  Where some stage's |d| exceeds :data:`_ROT_MAX` (a big step, a fast
+spin, a diverging run), that lane keeps its state in the vector loop and is integrated with four
+sincos right after it (``engine/soa.py``'s ``_integrate_lanes_rot``, which the fast copy calls
+in place of ``_integrate_lanes``: that module's ``FAST_VARIANTS``); each lane's result depends
+on its own steps only, never on the other lanes of its block.
+
 Speed (docs/results.md, "precision=fast"): the fast path ran 1.4-1.9x the exact kernel on
 this 2-core host; the Estrin polynomials and the leaner fpow and fexp of session 5 gained a
-further 2-10 % (interleaved A/B, 200 paper runs; see there for each lever measured, and for
-why issue 15's 70 M robot-steps/s was not reached on this host).
+further 2-10 %, the one-sincos RK4 of session 6 another ~3 % (one thread; interleaved A/B,
+200 paper runs; see there for each lever measured).  Last ``bench.py --quick`` (session 6,
+12:36 UTC, 200 paper runs, 2 threads, load 1.2-1.7): exact 26.7 M robot-steps/s best, fast
+41.0 M (1.48x min / 1.63x median per round); issue 15's 70 M is not reached on this host
+(best with 2 threads: 57 M; 45 M on one thread).
 
 Every compiled function of the kernel is rebuilt from its own source (as
 :mod:`~smctrack.engine.relink` does for registered laws) with the elementary functions replaced
@@ -60,7 +73,8 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
 
-from .jit import keep_kind
+from ..model.robot import _rhs_cs
+from .jit import PIECE_OPTIONS, as_piece, keep_kind
 from .vmath import (
     _C1,
     _C2,
@@ -96,6 +110,7 @@ from .vmath import (
     _SQRT2,
     _f2i,
     _i2f,
+    vsincos,
 )
 
 __all__ = [
@@ -225,7 +240,11 @@ def _svml_call(name: str):
 _s_pow, _s_sin, _s_cos = _svml_call("pow"), _svml_call("sin"), _svml_call("cos")
 _s_exp, _s_log, _s_tanh = _svml_call("exp"), _svml_call("log"), _svml_call("tanh")
 
-_F = njit(error_model="numpy", forceinline=True, fastmath=set(FLAGS))
+
+#: decorator of the fast functions: kernel pieces (engine/jit.py) with :data:`FLAGS`, compiled
+#: in memory only (a fast kernel caches its own copies)
+def _F(func):
+    return as_piece(njit(**{**PIECE_OPTIONS, "cache": False, "fastmath": set(FLAGS)})(func))
 
 
 @_F
@@ -385,6 +404,53 @@ def ftanh(x):
     return -t if x < 0.0 else t
 
 
+# 1/k! with alternating signs: sin d = d (1 + z (_R3 + z (_R5 + z _R7))), cos d - 1 =
+# z (_Q2 + z (_Q4 + z (_Q6 + z _Q8))), z = d^2 (remainders <= 6e-18, 3e-20 for |d| <= _ROT_MAX)
+_R3, _R5, _R7 = -1.0 / 6, 1.0 / 120, -1.0 / 5040
+_Q2, _Q4, _Q6, _Q8 = -1.0 / 2, 1.0 / 24, -1.0 / 720, 1.0 / 40320
+#: the largest angle step |d| :func:`frotate` is used for
+_ROT_MAX = 0.05
+
+
+@_F
+def frotate(s, c, d):
+    """(sin(phi + d), cos(phi + d)) from (s, c) = (sin phi, cos phi) for |d| <= _ROT_MAX:
+    the rotation by d with sin d and cos d - 1 by their Taylor polynomials of degree 7 and 8."""
+    z = d * d
+    sd = d + d * z * (_R3 + z * (_R5 + z * _R7))
+    cm = z * (_Q2 + z * (_Q4 + z * (_Q6 + z * _Q8)))
+    return s + (s * cm + c * sd), c + (c * cm - s * sd)
+
+
+@_F
+def _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
+    """``simulate._rk4_torque`` with one sincos, not four: the later stages' (sin, cos) are the
+    first's rotated by the stage's angle step d (:func:`frotate`, d = fl(phi + h k) - phi, so
+    that the angle is the one the exact path rounds to).  Returns the new (x, y, phi, u, w)
+    and whether every |d| <= :data:`_ROT_MAX` (False: the result is not to be used; NaN
+    steps count as True, the result is NaN then as on the exact path)."""
+    hh = 0.5 * hs
+    s0, c0 = vsincos(phi)  # the route's sincos in a fast kernel (fast_overrides)
+    a = _rhs_cs(c0, s0, u, w, fb + da[0], tb + da[1], truep)
+    d2 = (phi + hh * a[2]) - phi
+    sn, cn = frotate(s0, c0, d2)
+    b = _rhs_cs(cn, sn, u + hh * a[3], w + hh * a[4], fb + db[0], tb + db[1], truep)
+    d3 = (phi + hh * b[2]) - phi
+    sn, cn = frotate(s0, c0, d3)
+    c = _rhs_cs(cn, sn, u + hh * b[3], w + hh * b[4], fb + db[0], tb + db[1], truep)
+    d4 = (phi + hs * c[2]) - phi
+    sn, cn = frotate(s0, c0, d4)
+    e = _rhs_cs(cn, sn, u + hs * c[3], w + hs * c[4], fb + dc[0], tb + dc[1], truep)
+    k = hs / 6.0
+    x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
+    y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
+    phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
+    u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
+    w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
+    big = (abs(d2) > _ROT_MAX) | (abs(d3) > _ROT_MAX) | (abs(d4) > _ROT_MAX)
+    return (x, y, phi, u, w), not big
+
+
 def fast_overrides(route: str) -> dict[str, Any]:
     """The module globals a fast kernel sees in place of the :mod:`.vmath` functions."""
     if route == "svml":
@@ -401,10 +467,16 @@ def fast_overrides(route: str) -> dict[str, Any]:
 
 
 def _rebuilt(
-    fn: CPUDispatcher, overrides: dict[str, Any], tag: str, cache: bool = True
+    fn: CPUDispatcher,
+    overrides: dict[str, Any],
+    tag: str,
+    cache: bool = True,
+    kept: tuple[CPUDispatcher, ...] = (),
 ) -> CPUDispatcher:
     """A copy of ``fn`` and of every compiled function it reaches, compiled with :data:`FLAGS`
-    and seeing ``overrides`` in place of their module globals of those names.  A copy of a
+    and seeing ``overrides`` in place of their module globals of those names.  A function that
+    its module's ``FAST_VARIANTS`` maps (by name) to another is replaced by the copy of that
+    one (engine/soa.py: the RK4 of one sincos), unless it is one of ``kept``.  A copy of a
     disk-cached function is cached too, under its name with ``__<tag>`` appended (numba's
     cache keys on the name and the bytecode, which the copy shares with the original);
     ``cache=False``: none is (compiled afresh, its code can be inspected)."""
@@ -413,6 +485,9 @@ def _rebuilt(
     def convert(obj):
         if not isinstance(obj, CPUDispatcher):
             return obj
+        variant = obj.py_func.__globals__.get("FAST_VARIANTS", {}).get(obj.py_func.__name__)
+        if variant is not None and variant is not obj and obj not in kept:
+            return convert(variant)
         key = id(obj)
         if key not in memo:
             py = obj.py_func
@@ -429,7 +504,7 @@ def _rebuilt(
             memo[key] = keep_kind(obj, njit(**options)(new))
             env.update(py.__globals__)
             for name, val in py.__globals__.items():
-                env[name] = overrides[name] if name in overrides else convert(val)
+                env[name] = convert(overrides[name] if name in overrides else val)
         return memo[key]
 
     return convert(fn)
