@@ -67,6 +67,7 @@ from .model.robot import (
     _inverse_dynamics,
     _rhs,
     _rhs_cs,
+    _rk4_update,
     _wheel_speeds,
     _wheel_to_reduced,
 )
@@ -127,13 +128,7 @@ def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
     c = _rhs_cs(cn, sn, u + hh * b[3], w + hh * b[4], fb + db[0], tb + db[1], truep)
     sn, cn = vsincos(phi + hs * c[2])
     e = _rhs_cs(cn, sn, u + hs * c[3], w + hs * c[4], fb + dc[0], tb + dc[1], truep)
-    k = hs / 6.0
-    x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
-    y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
-    phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
-    u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
-    w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
-    return x, y, phi, u, w
+    return _rk4_update(x, y, phi, u, w, a, b, c, e, hs)
 
 
 @piece

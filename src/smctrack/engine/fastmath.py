@@ -73,7 +73,7 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
 
-from ..model.robot import _rhs_cs
+from ..model.robot import _rhs_cs, _rk4_update
 from .jit import PIECE_OPTIONS, as_piece, keep_kind
 from .vmath import (
     _C1,
@@ -441,14 +441,8 @@ def _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
     d4 = (phi + hs * c[2]) - phi
     sn, cn = frotate(s0, c0, d4)
     e = _rhs_cs(cn, sn, u + hs * c[3], w + hs * c[4], fb + dc[0], tb + dc[1], truep)
-    k = hs / 6.0
-    x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
-    y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
-    phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
-    u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
-    w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
     big = (abs(d2) > _ROT_MAX) | (abs(d3) > _ROT_MAX) | (abs(d4) > _ROT_MAX)
-    return (x, y, phi, u, w), not big
+    return _rk4_update(x, y, phi, u, w, a, b, c, e, hs), not big
 
 
 def fast_overrides(route: str) -> dict[str, Any]:

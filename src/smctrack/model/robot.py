@@ -197,6 +197,19 @@ def _rhs_cs(c, s, u, w, force, torque, p):
 
 
 @piece
+def _rk4_update(x, y, phi, u, w, a, b, c, e, hs):
+    """The RK4 step of (x, y, phi, u, w) over hs from its four stage derivatives a, b, c, e
+    (each as :func:`_rhs_cs` returns it): x + hs/6 (a + 2 b + 2 c + e)."""
+    k = hs / 6.0
+    x += k * (a[0] + 2.0 * b[0] + 2.0 * c[0] + e[0])
+    y += k * (a[1] + 2.0 * b[1] + 2.0 * c[1] + e[1])
+    phi += k * (a[2] + 2.0 * b[2] + 2.0 * c[2] + e[2])
+    u += k * (a[3] + 2.0 * b[3] + 2.0 * c[3] + e[3])
+    w += k * (a[4] + 2.0 * b[4] + 2.0 * c[4] + e[4])
+    return x, y, phi, u, w
+
+
+@piece
 def _rhs(phi, u, w, force, torque, p):
     """Plant derivative at heading phi (see :func:`_rhs_cs`)."""
     s, c = vsincos(phi)
