@@ -209,6 +209,11 @@ def test_without_conditions_the_outputs_have_no_condition_fields(short, tmp_path
             'compare.conditions.wet."control.period": the cases of a compare share one time '
             "grid (final_time and control.period cannot be overridden)",
         ),
+        (  # an integer field: it would run rounded to 9 while the outputs said 9.4
+            '"control.substeps" = 9.4',
+            'compare.conditions.wet."control.substeps": must be a whole number, the field is '
+            "an integer (got 9.4)",
+        ),
         (
             'trajectories = ["moon"]',
             "compare.conditions.wet.trajectories: unknown trajectory 'moon' "

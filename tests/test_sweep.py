@@ -12,9 +12,11 @@ from smctrack import (
     CONTROLLERS,
     METRIC_KEYS,
     NTSMParams,
+    ScenarioError,
     Setup,
     compute_metrics,
     dump_scenario,
+    loads_scenario,
     simulate,
 )
 from smctrack.engine.batch import (
@@ -302,3 +304,33 @@ def test_a_chunk_whose_runs_all_diverged_is_summarised(paper, tmp_path):
     assert len(rows) == 4 * len(sc.controllers) and all(",diverged," in r for r in rows)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"] == 4
+
+
+def test_an_integer_field_is_varied_with_whole_numbers_and_recorded_as_run(paper):
+    """A draw for an integer field runs rounded: runs.csv records the rounded value, a choice of
+    non-whole values is refused, and one path over integer and other fields is refused."""
+    base = dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 4\n"
+    plan = SweepPlan(
+        base + '[sweep.vary."control.substeps"]\ndist = "uniform"\nlow = 1.0\nhigh = 3.0\n', 4, 3
+    )
+    for i in range(4):
+        sc, values = plan.run_scenario(i)
+        assert values["control.substeps"] == sc.control.substeps  # (it said 2.37..., ran 2)
+        assert isinstance(values["control.substeps"], int)
+    with pytest.raises(ScenarioError) as err:
+        loads_scenario(
+            base + '[sweep.vary."control.substeps"]\ndist = "choice"\nvalues = [2.0, 9.4]\n',
+            "f.toml",
+        )
+    assert err.value.lines == [
+        'f.toml: sweep.vary."control.substeps".values: must be a whole number, the field is an '
+        "integer (got 9.4)"
+    ]
+    with pytest.raises(ScenarioError) as err:
+        loads_scenario(
+            base + '[sweep.vary."control.*"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n', "f.toml"
+        )
+    assert err.value.lines == [
+        'f.toml: sweep.vary."control.*": matches integer and non-integer fields (an integer '
+        "field runs a rounded draw); vary them under separate paths"
+    ]

@@ -19,6 +19,8 @@ __all__ = [
     "SweepSpec",
     "field_paths",
     "set_field",
+    "field_kinds",
+    "whole_number_problem",
     "run_rng",
     "draw_values",
 ]
@@ -112,14 +114,34 @@ def field_paths(data: dict, path: str) -> list[tuple]:
     return out
 
 
-def set_field(data: dict, keys: tuple, value: float) -> None:
-    """Set the number at ``keys`` (as :func:`field_paths` gives) to ``value``, rounded for an
-    integer field."""
-    node = data
-    for p in keys[:-1]:
+def _node(data: dict, keys: tuple) -> Any:
+    node: Any = data
+    for p in keys:
         node = node[p]
+    return node
+
+
+def set_field(data: dict, keys: tuple, value: float) -> float:
+    """Set the number at ``keys`` (as :func:`field_paths` gives) to ``value``, rounded for an
+    integer field; returns the value set (what the run uses)."""
+    node = _node(data, keys[:-1])
     old = node[keys[-1]]
     node[keys[-1]] = int(round(value)) if isinstance(old, int) else float(value)
+    return node[keys[-1]]
+
+
+def field_kinds(data: dict, keys: list[tuple]) -> set[str]:
+    """``"integer"`` and / or ``"number"``: the kinds of the fields at ``keys`` (as
+    :func:`field_paths` gives them)."""
+    return {"integer" if isinstance(_node(data, k), int) else "number" for k in keys}
+
+
+def whole_number_problem(data: dict, keys: list[tuple], value: float) -> str | None:
+    """The message when ``value`` is not a whole number and a field at ``keys`` is an integer
+    (it would be rounded: the run would not use the value given), else None."""
+    if "integer" in field_kinds(data, keys) and not float(value).is_integer():
+        return f"must be a whole number, the field is an integer (got {value!r})"
+    return None
 
 
 def run_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:

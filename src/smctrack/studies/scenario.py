@@ -40,7 +40,13 @@ from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from ..simulate_mujoco import model_problems
-from .distributions import SweepSpec, field_paths, set_field
+from .distributions import (
+    SweepSpec,
+    field_kinds,
+    field_paths,
+    set_field,
+    whole_number_problem,
+)
 from .errors import FieldProblems, ScenarioError, error_lines, field_path, oneline, path_segment
 from .tunespec import TuneSpec, tune_problems
 
@@ -644,13 +650,26 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
     out: list[tuple[str, str]] = []
     if sc.sweep is None:
         return out
-    for path in sc.sweep.vary:
+    for path, dist in sc.sweep.vary.items():
+        where = field_path(["sweep", "vary", path])
         try:
-            field_paths(data, path)
+            keys = field_paths(data, path)
         except ValueError as exc:
+            out.append((where, str(exc).removeprefix(f"sweep.vary.{path}: ")))
+            continue
+        kinds = field_kinds(data, keys)
+        if len(kinds) > 1:  # one drawn value, one column of runs.csv: one kind of field
             out.append(
-                (field_path(["sweep", "vary", path]), str(exc).removeprefix(f"sweep.vary.{path}: "))
+                (
+                    where,
+                    "matches integer and non-integer fields (an integer field runs a rounded "
+                    "draw); vary them under separate paths",
+                )
             )
+        elif kinds == {"integer"} and dist.values is not None:
+            bad = next((v for v in dist.values if whole_number_problem(data, keys, v)), None)
+            if bad is not None:
+                out.append((f"{where}.values", whole_number_problem(data, keys, bad) or ""))
     return out
 
 
@@ -688,6 +707,9 @@ def _apply_overrides(sc: Scenario, name: str) -> Scenario:
         except ValueError as exc:
             where = field_path(["compare", "conditions", name, path])
             raise ValueError((where, str(exc).removeprefix(f"sweep.vary.{path}: "))) from None
+        whole = whole_number_problem(data, keys, value)
+        if whole is not None:  # (it would run rounded while the outputs report the value)
+            raise ValueError((field_path(["compare", "conditions", name, path]), whole))
         for k in keys:
             set_field(data, k, value)
     data["compare"] = sc.compare.model_dump(mode="json", exclude_none=True)

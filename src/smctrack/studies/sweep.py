@@ -231,7 +231,9 @@ def run_scenario_of(
     touched = set()
     for path, v in values.items():
         for keys in field_paths(data, path):
-            set_field(data, keys, v)
+            # the value the run uses (an integer field's draw rounded; the scenario's check
+            # keeps integer and other fields under separate paths)
+            values[path] = set_field(data, keys, v)
             touched.add(keys[:2] if keys[0] == "trajectories" else keys[:1])
     shared = curves or {}
     for keys, curve in shared.items():
