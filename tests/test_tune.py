@@ -1002,6 +1002,21 @@ def test_resume_with_other_draws_seed_or_sampler_names_the_option(short, tmp_pat
         with pytest.raises(ValueError) as err:
             run_tune(short, out, ["tntsm"], trials=3, resume=True, figures=False, **args)
         assert str(err.value) == head + what + "; use a new --out"
+    # another precision (or any other field) said "another scenario contents" (found by review)
+    fast = short.with_changes(tune={"precision": "fast"})
+    with pytest.raises(ValueError) as err:
+        run_tune(fast, out, ["tntsm"], trials=3, draws=2, resume=True, figures=False)
+    assert str(err.value) == (
+        f'{db}: --resume: [tune] precision: the study was run with "exact", this run asks for '
+        '"fast" (or --precision); use a new --out'
+    )
+    heavier = short.with_changes(robot={"m_c": 20.0})
+    with pytest.raises(ValueError) as err:
+        run_tune(heavier, out, ["tntsm"], trials=3, draws=2, resume=True, figures=False)
+    assert str(err.value) == (
+        f"{db}: --resume: robot: the study was made with another robot (scenario 'short', "
+        "controller 'tntsm'); use a new --out"
+    )
 
 
 @pytest.mark.parametrize(

@@ -332,36 +332,65 @@ def study_identity(
     law_kind = scenario.controllers[label].kind if label in scenario.controllers else label
     spec = scenario.tune or _default_spec()
     plain = spec.model_copy(update={"draws": TuneSpec().draws, "seed": TuneSpec().seed})
-    text = dump_scenario(scenario.model_copy(update={"tune": plain}))
+    unseeded = scenario.model_copy(update={"tune": plain})
+    text = dump_scenario(unseeded)
+    tables = unseeded.model_dump(mode="json", exclude_none=True)
     return {
         "scenario": scenario.name,
         "scenario_sha": hashlib.sha256(text.encode()).hexdigest()[:16],
+        # a digest per top-level field, so that a refused resume names the one that changed
+        "scenario_fields": {
+            k: hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:12]
+            for k, v in tables.items()
+        },
         "controller": label,
         "draws": draws,
         "seed": seed,
         "sampler": sampler,
+        "precision": spec.kernel_precision,
         "code": code_hash() + (f"|{laws}" if (laws := laws_digest([law_kind])) else ""),
     }
 
 
+#: identity keys that a study of an earlier smctrack may lack (then not compared on their own)
+_NEWER_KEYS = ("sampler", "precision")
+
+
 def _mismatch(where: str, stored: dict, want: dict) -> str | None:
+    """The one line that says how ``stored`` (a study's identity) differs from ``want``."""
     for key, what in (
         ("scenario", "scenario"),
         ("controller", "controller"),
         ("draws", "--draws"),
         ("seed", "--seed"),
         ("sampler", "--sampler"),
+        ("precision", "precision"),
         ("scenario_sha", "scenario contents"),
         ("code", "smctrack code"),
     ):
-        if key == "sampler" and key not in stored:  # a study of an earlier smctrack
+        if key in _NEWER_KEYS and key not in stored:  # a study of an earlier smctrack
             continue
-        if stored.get(key) != want.get(key):
+        if stored.get(key) == want.get(key):
+            continue
+        if key == "precision":  # ([tune] precision or --precision)
             return (
-                f"{where}: the study was made for scenario {stored.get('scenario')!r}, "
-                f"controller {stored.get('controller')!r} with another {what} "
-                f"({stored.get(key)!r}, this run: {want.get(key)!r}); use a new --out"
+                f'{where}: [tune] precision: the study was run with "{stored[key]}", this run '
+                f'asks for "{want.get(key)}" (or --precision); use a new --out'
             )
+        if key == "scenario_sha" and isinstance(stored.get("scenario_fields"), dict):
+            old, new = stored["scenario_fields"], want.get("scenario_fields", {})
+            field = next((k for k in dict.fromkeys([*new, *old]) if old.get(k) != new.get(k)), None)
+            if field is not None:
+                return (
+                    f"{where}: {field}: the study was made with another {field} (scenario "
+                    f"{stored.get('scenario')!r}, controller {stored.get('controller')!r}); "
+                    "use a new --out"
+                )
+        return (
+            f"{where}: the study was made for scenario {stored.get('scenario')!r}, "
+            f"controller {stored.get('controller')!r} with another {what} "
+            f"({stored.get(key)!r}, this run: {want.get(key)!r}); use a new --out"
+        )
     return None
 
 
