@@ -119,7 +119,9 @@ def test_sweep_never_deletes_another_sweeps_chunks(sweep_file, tmp_path):
     for extra in ([], ["--resume"]):
         res = _run("sweep", sweep_file, "--out", out, "--seed", 5, "--no-figures", *extra)
         assert res.exit_code == 2, res.output
-        assert "another `smctrack sweep` job" in _errors(res)[0]
+        assert ("another sweep: --seed: " if extra else "another `smctrack sweep` job") in (
+            _errors(res)[0]
+        )
         assert {p.name: p.read_bytes() for p in (out / "chunks").iterdir()} == chunks
         assert (out / "runs.csv").read_bytes() == runs
     res = _run("sweep", sweep_file, "--out", out, "--seed", 5, "--no-figures", "--overwrite")

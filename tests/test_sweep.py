@@ -184,8 +184,43 @@ def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(
     assert calls == [[4, 5]]  # only the missing chunk ran
     run_sweep(plan, tmp_path / "fresh")
     assert _csv(tmp_path / "s") == _csv(tmp_path / "fresh")
-    with pytest.raises(ValueError, match="another `smctrack sweep` job"):
+    with pytest.raises(ValueError, match="--seed: the sweep there ran with 11, this run has 99"):
         run_sweep(SweepPlan(sweep_toml, 6, 99, chunk_size=2), tmp_path / "s", resume=True)
+
+
+def test_resume_ignores_fields_no_run_reads_and_names_the_field_that_changed(sweep_toml, tmp_path):
+    """--resume after an edit of the description, [compare] or [tune] keeps every chunk; after
+    an edit of a field the runs read it is refused with one line naming that field (it said
+    only 'another `smctrack sweep` job' and refused both)."""
+    from smctrack.cli import main
+
+    out = tmp_path / "s"
+    run_sweep(SweepPlan(sweep_toml, 4, 11, chunk_size=2), out)
+    before = _csv(out)
+    harmless = (
+        sweep_toml.replace('description = "', 'description = "edited: ', 1)
+        + '\n[compare]\ncontrollers = ["ntsm"]\n\n[tune]\ndraws = 5\n'
+    )
+    assert harmless != sweep_toml
+    summary = run_sweep(SweepPlan(harmless, 4, 11, chunk_size=2), out, resume=True)
+    assert (summary["kept_chunks"], summary["computed_chunks"]) == (2, 0)
+    assert _csv(out) == before
+    edited = tmp_path / "edited.toml"
+    sc = loads_scenario(sweep_toml)
+    eta = sc.controllers["ntsm"].eta
+    edited.write_text(dump_scenario(sc.with_changes(controllers={"ntsm": {"eta": eta + 10.0}})))
+    res = CliRunner().invoke(
+        main,
+        ["sweep", str(edited), "--runs", "4", "--seed", "11", "--chunk-size", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 2
+    assert res.output.splitlines()[-1] == (
+        f"error: {out}: --resume: the folder holds another sweep: controllers.ntsm.eta: the "
+        f"sweep there ran with {eta!r}, this run has {eta + 10.0!r}; use a new --out, or "
+        "--overwrite without --resume to replace it"
+    )
+    assert _csv(out) == before
 
 
 def test_dask_local_cluster_gives_identical_results(sweep_toml, tmp_path):
@@ -231,6 +266,10 @@ def test_sweep_cli_end_to_end(sweep_toml, tmp_path):
             "low <= high",
         ),
         ('[sweep.vary."uncertainty.m_c"]\ndist = "normal"\nmean = 1.0\n', "std"),
+        (  # the runs are built without [compare] and [tune] (their edits keep --resume)
+            '[sweep.vary."tune.objective.level"]\ndist = "uniform"\nlow = 0.5\nhigh = 0.6\n',
+            'sweep.vary."tune.objective.level": the [tune] table does not enter a sweep\'s runs',
+        ),
     ],
 )
 def test_sweep_spec_errors(paper, tmp_path, extra, needle):

@@ -91,8 +91,12 @@ def test_fingerprint_covers_the_contents_of_csv_files(paper, tmp_path):
     again = SweepPlan(toml, 2, 0, 1)
     assert again.scenario_toml == plan.scenario_toml
     assert again.fingerprint != plan.fingerprint
-    with pytest.raises(ValueError, match="another `smctrack sweep` job"):
+    with pytest.raises(ValueError) as err:
         run_sweep(again, tmp_path / "s", resume=True)
+    assert str(err.value).startswith(
+        f"{tmp_path / 's'}: --resume: the folder holds another sweep: {f.resolve()}: the "
+        "file's contents changed (sha256 "
+    )
 
 
 def test_csv_file_is_read_once_per_sweep(paper, tmp_path, monkeypatch):
@@ -440,7 +444,7 @@ def test_resume_never_mixes_chunks_of_another_version_of_the_code(
 
     out = _copy(done, tmp_path)
     monkeypatch.setattr(jc, "code_hash", lambda *a: "an edited law")
-    with pytest.raises(ValueError, match="another `smctrack sweep` job"):
+    with pytest.raises(ValueError, match="another sweep: the smctrack code: the sweep there ran"):
         run_sweep(SweepPlan(toml, 6, 5, chunk_size=2), out, resume=True)
 
 

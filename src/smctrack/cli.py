@@ -803,7 +803,13 @@ def sweep(
     """
     from .output.outdir import output_folder
     from .studies.reproduce import resolve_scenario
-    from .studies.sweep import SweepPlan, connect_scheduler, run_sweep, summary_markdown
+    from .studies.sweep import (
+        SweepPlan,
+        check_resume,
+        connect_scheduler,
+        run_sweep,
+        summary_markdown,
+    )
 
     sc = _with_precision(_with_plant(resolve_scenario(scenario), plant), "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
@@ -816,6 +822,8 @@ def sweep(
     # the cluster first: an address that does not answer is bad input, found before --out
     client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)
     try:
+        if resume:  # another sweep in --out: name what differs, before the folder is touched
+            check_resume(plan, out_dir)
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
             _precompiled(con, plan.scenario, scheduler is None, loop=figures),

@@ -645,13 +645,16 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
 def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
     """[sweep.vary] paths that name no numeric field of the scenario (checked at load, not at the
     first run)."""
-    data = sc.model_dump(mode="json", exclude_none=True)
-    data.pop("sweep", None)
+    data = _override_data(sc)  # (the runs of a sweep are built without these tables)
     out: list[tuple[str, str]] = []
     if sc.sweep is None:
         return out
     for path, dist in sc.sweep.vary.items():
         where = field_path(["sweep", "vary", path])
+        table = path.split(".", 1)[0]
+        if table in _STUDY_TABLES:
+            out.append((where, f"the [{table}] table does not enter a sweep's runs"))
+            continue
         try:
             keys = field_paths(data, path)
         except ValueError as exc:
@@ -673,11 +676,15 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
     return out
 
 
+#: the tables that say how to study the scenario: no field of theirs enters a run
+_STUDY_TABLES = ("compare", "sweep", "tune")
+
+
 def _override_data(sc: Scenario) -> dict:
-    """The scenario as plain (JSON-mode) data that a condition's overrides apply to: without the
-    tables that say how to study it ([compare], [sweep], [tune])."""
+    """The scenario as plain (JSON-mode) data that a condition's overrides (and a sweep's draws)
+    apply to: without the tables that say how to study it ([compare], [sweep], [tune])."""
     data = sc.model_dump(mode="json", exclude_none=True)
-    for table in ("compare", "sweep", "tune"):
+    for table in _STUDY_TABLES:
         data.pop(table, None)
     return data
 

@@ -15,9 +15,11 @@ keeps the chunks whose manifest and contents check out and recomputes the others
 and ``runs.csv`` are streamed from the chunk files (column arrays, never one dict per row), and
 fail with one line unless every (run, controller) appears exactly once.
 
-The fingerprint covers the scenario text, runs, seed, chunk size and the contents (sha256) of
-every file the scenario reads (CSV paths); those files are parsed once per sweep and the parsed
-curves are shared by the runs.
+The fingerprint covers the scenario (without the fields no run reads, :data:`RESUME_IGNORES`),
+runs, seed, chunk size, the code and the contents (sha256) of every file the scenario reads (CSV
+paths), and a refused ``--resume`` names the first of them that differs
+(:func:`resume_refusal`); the data files are parsed once per sweep and the parsed curves are
+shared by the runs.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import io
 import itertools
 import json
 import time
+import tomllib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import cached_property
@@ -65,7 +68,17 @@ __all__ = [
     "draw_values",
     "run_rng",
     "read_columns",
+    "RESUME_IGNORES",
+    "resume_refusal",
+    "check_resume",
 ]
+
+#: scenario fields that no run of a sweep reads (its runs are built from the scenario without
+#: them, and [sweep] runs / seed enter as the plan's runs and seed): a sweep's fingerprint leaves
+#: them out, so editing them does not refuse --resume (docs/outputs.md)
+RESUME_IGNORES = ("description", "assumptions", "compare", "tune", "sweep.runs", "sweep.seed")
+#: the tables a sweep's runs are built without (no field of theirs enters a run)
+_NOT_RUN = ("sweep", "compare", "tune")
 
 #: the statuses of a run, in the order of the summary's counts
 STATUSES = RUN_STATUSES
@@ -144,10 +157,11 @@ class SweepPlan:
 
     @cached_property
     def base_data(self) -> dict:
-        """The scenario as plain (JSON-mode) data without its [sweep] table: what each run's
-        draws are applied to (run_scenario_of copies it)."""
+        """The scenario as plain (JSON-mode) data without its [sweep], [compare] and [tune]
+        tables: what each run's draws are applied to (run_scenario_of copies it)."""
         base = self.scenario.model_dump(mode="json", exclude_none=True)
-        base.pop("sweep", None)
+        for table in _NOT_RUN:  # (a run's validation would check [compare] and [tune] again)
+            base.pop(table, None)
         return base
 
     @cached_property
@@ -171,18 +185,25 @@ class SweepPlan:
         files = sorted({c.file for c in self.curves.values() if _is_file_curve(c)})
         return tuple((f, _file_sha256(f)) for f in files)
 
+    @cached_property
+    def run_data(self) -> dict:
+        """The scenario text's data without the fields no run reads (:data:`RESUME_IGNORES`)."""
+        return _without_ignored(tomllib.loads(self.scenario_toml))
+
     @property
     def fingerprint(self) -> str:
-        """What the sweep's results depend on: the scenario, the contents of its data files,
-        runs, seed, chunk size, the package's code (:func:`smctrack.jitcache.code_hash`) and the
-        code of the registered laws it runs (:func:`~smctrack.control.registry.laws_digest`)."""
+        """What the sweep's results depend on: the scenario (without :data:`RESUME_IGNORES`), the
+        contents of its data files, runs, seed, chunk size, the package's code
+        (:func:`smctrack.jitcache.code_hash`) and the code of the registered laws it runs
+        (:func:`~smctrack.control.registry.laws_digest`)."""
         from ..control.registry import laws_digest
         from ..jitcache import code_hash
 
         files = "|".join(f"{f}={digest}" for f, digest in self.data_files)
         laws = laws_digest(c.kind for c in self.scenario.controllers.values())
+        text = json.dumps(self.run_data, sort_keys=True)
         h = hashlib.sha256(
-            f"{self.scenario_toml}|{self.runs}|{self.seed}|{self.chunk_size}|"
+            f"{text}|{self.runs}|{self.seed}|{self.chunk_size}|"
             f"{files}|{code_hash()}{'|' + laws if laws else ''}".encode()
         ).hexdigest()
         return h[:16]
@@ -196,6 +217,98 @@ class SweepPlan:
     def run_scenario(self, index: int):
         """The validated Scenario of run ``index`` and its drawn values."""
         return run_scenario_of(self.base_data, self.spec, self.seed, index, self.curves)
+
+
+def _without_ignored(data: dict) -> dict:
+    """Plain scenario data without :data:`RESUME_IGNORES` (a copy)."""
+    out = json.loads(json.dumps(data))
+    for path in RESUME_IGNORES:
+        *head, last = path.split(".")
+        node = out
+        for k in head:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
+
+
+def _first_difference(old: Any, new: Any, path: tuple = ()) -> tuple[tuple, Any, Any] | None:
+    """(key path, old value, new value) of the first difference of two plain data trees (a
+    missing value is None), else None."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in dict.fromkeys([*new, *old]):
+            hit = _first_difference(old.get(k), new.get(k), (*path, k))
+            if hit is not None:
+                return hit
+        return None
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        for i, (a, b) in enumerate(zip(old, new, strict=True)):
+            hit = _first_difference(a, b, (*path, i))
+            if hit is not None:
+                return hit
+        return None
+    return None if old == new else (path, old, new)
+
+
+def _shown(v: Any) -> str:
+    if v is None:
+        return "not set"
+    if isinstance(v, dict):
+        return "a table"
+    text = json.dumps(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def resume_refusal(plan: SweepPlan, out_dir) -> str | None:
+    """Why ``--resume`` of ``plan`` into ``out_dir`` must be refused, naming the first thing that
+    differs from the sweep recorded there (``sweep.json``, ``scenario.toml``): a scenario field,
+    the data files, runs, seed, chunk size or smctrack code; None when the folder holds no sweep
+    of ours to compare with, or the same sweep."""
+    from .errors import field_path, oneline
+
+    out = Path(out_dir)
+    try:
+        old = json.loads((out / "sweep.json").read_text())
+        old_text = (out / "scenario.toml").read_text()
+        old_data = _without_ignored(tomllib.loads(old_text))
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(old, dict) or old.get("fingerprint") == plan.fingerprint:
+        return None
+    from ..jitcache import code_hash
+
+    why = None
+    hit = _first_difference(old_data, plan.run_data)
+    if hit is not None:
+        keys, was, now = hit
+        why = f"{field_path(list(keys))}: the sweep there ran with {_shown(was)}, this run has "
+        why += _shown(now)
+    else:
+        files = old.get("data_files") if isinstance(old.get("data_files"), dict) else {}
+        for f, digest in plan.data_files:
+            if f in files and files[f] != digest:
+                why = (
+                    f"{f}: the file's contents changed (sha256 {str(files[f])[:12]}... there, "
+                    f"{digest[:12]}... now)"
+                )
+                break
+    if why is None:
+        for key, what, now in (
+            ("runs", "--runs", plan.runs),
+            ("seed", "--seed", plan.seed),
+            ("chunk_size", "--chunk-size", plan.chunk_size),
+            ("code", "the smctrack code", code_hash()),
+        ):
+            if key in old and old[key] != now:
+                why = f"{what}: the sweep there ran with {_shown(old[key])}, this run has "
+                why += _shown(now)
+                break
+    if why is None:  # (e.g. the code of a registered law)
+        return None
+    return oneline(
+        f"{out}: --resume: the folder holds another sweep: {why}; use a new --out, or "
+        "--overwrite without --resume to replace it"
+    )
 
 
 def _is_file_curve(curve) -> TypeGuard[CsvPath]:
@@ -576,8 +689,20 @@ def run_sweep(
     if not scheduler_timeout > 0:
         raise ValueError(f"scheduler_timeout: must be > 0 s, got {scheduler_timeout}")
     plan.spec  # validates  # noqa: B018
+    if resume:
+        check_resume(plan, out_dir)
     with claim(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume):
         return _sweep_into(plan, Path(out_dir), scheduler, progress, scheduler_timeout, resume)
+
+
+def check_resume(plan: SweepPlan, out_dir) -> None:
+    """:class:`~smctrack.output.outdir.OutputNotEmpty` naming what differs when ``out_dir`` holds
+    another sweep (:func:`resume_refusal`); before the folder is touched."""
+    from ..output.outdir import OutputNotEmpty
+
+    why = resume_refusal(plan, out_dir)
+    if why is not None:
+        raise OutputNotEmpty(why)
 
 
 def _sweep_into(
