@@ -93,3 +93,35 @@ def test_console_script_runs():
         check=False,
     )
     assert res.returncode == 0 and "reproduce" in res.stdout
+
+
+def test_errors_of_a_scenario_changed_by_plant_name_its_source(paper, tmp_path):
+    """--plant (and --precision) errors name the file and the option (they said 'odd
+    (changed)'), and --plant keeps the file's other [plant] fields (it dropped them)."""
+    from smctrack import builtin_scenario
+
+    odd = paper.with_changes(final_time=0.7, name="odd", control={"period": 0.0007})
+    f = tmp_path / "odd.toml"
+    f.write_text(dump_scenario(odd))
+    res = CliRunner().invoke(
+        main, ["compare", str(f), "--plant", "mujoco", "--out", str(tmp_path / "o")]
+    )
+    assert res.exit_code == 2
+    assert res.output == (
+        f"error: {f} (with --plant mujoco): plant.timestep: must divide control.period = "
+        "0.0007 s into a whole number of engine steps, got 0.0005 s (1.4 steps)\n"
+    )
+    assert not (tmp_path / "o").exists()
+    from smctrack.cli import _with_options, _with_plant
+
+    coarse = paper.with_changes(plant={"timestep": 0.0007})  # (no effect on the reduced plant)
+    with pytest.raises(ValueError) as err:
+        _with_plant(coarse, "mujoco", "coarse.toml")
+    assert err.value.lines == [
+        "coarse.toml (with --plant mujoco): plant.timestep: must divide control.period = "
+        "0.001 s into a whole number of engine steps, got 0.0007 s (1.42857 steps)"
+    ]
+    sweep = odd.model_copy(update={"sweep": builtin_scenario("paper").sweep})
+    with pytest.raises(ValueError) as err:
+        _with_options(sweep, "odd.toml", "mujoco", "sweep", "fast")
+    assert err.value.lines[0].startswith("odd.toml (with --plant mujoco --precision fast): ")

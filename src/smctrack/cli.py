@@ -371,9 +371,30 @@ _plant_option = click.option(
 )
 
 
-def _with_plant(sc, plant: str | None):
-    """The scenario with ``[plant] kind`` replaced by ``--plant`` (validated again)."""
-    return sc if plant is None else sc.with_changes(plant={"kind": plant})
+def _with_plant(sc, plant: str | None, source: str | None = None):
+    """The scenario with ``[plant] kind`` replaced by ``--plant`` (validated again; its other
+    ``[plant]`` fields kept); errors name ``source`` (the file or built-in name) and the option."""
+    return _with_options(sc, source, plant=plant)
+
+
+def _with_options(
+    sc, source: str | None, plant: str | None = None, table: str = "", precision: str | None = None
+):
+    """The scenario with ``--plant`` (``[plant] kind``, the table's other fields kept) and
+    ``--precision`` (``[table] precision``, see :func:`_with_precision`) applied, validated
+    again; an error line names ``source`` and the options, e.g.
+    ``realistic (with --plant mujoco): plant.timestep: ...``."""
+    update: dict = {}
+    given = []
+    if plant is not None:
+        update["plant"] = {**sc.plant.model_dump(mode="python"), "kind": plant}
+        given.append(f"--plant {plant}")
+    if precision is not None and not (table == "sweep" and sc.sweep is None):
+        update[table] = {"precision": None if precision == "exact" else precision}
+        given.append(f"--precision {precision}")
+    if not update:
+        return sc
+    return sc.with_changes(f"{source or sc.name} (with {' '.join(given)})", **update)
 
 
 def _precision_option(table: str):
@@ -386,13 +407,11 @@ def _precision_option(table: str):
     )
 
 
-def _with_precision(sc, table: str, precision: str | None):
+def _with_precision(sc, table: str, precision: str | None, source: str | None = None):
     """The scenario with ``[table] precision`` replaced by ``--precision`` ("exact" as the
     field's default, None, so that the scenario text is the same as without the option; a
     missing [sweep] table is left for the sweep to report)."""
-    if precision is None or (table == "sweep" and sc.sweep is None):
-        return sc
-    return sc.with_changes(**{table: {"precision": None if precision == "exact" else precision}})
+    return _with_options(sc, source, table=table, precision=precision)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -482,7 +501,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     )
 
     con = _console()
-    sc = _with_plant(resolve_scenario(scenario), plant)
+    sc = _with_plant(resolve_scenario(scenario), plant, scenario)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
@@ -586,7 +605,7 @@ def compare(scenario, out_dir, figures, plant, overwrite):
     from .studies.reproduce import resolve_scenario
 
     con = _console()
-    sc = _with_plant(resolve_scenario(scenario), plant)
+    sc = _with_plant(resolve_scenario(scenario), plant, scenario)
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     _compile_notice(con, sc)
@@ -730,7 +749,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
     from .studies.compare import single_setup
     from .studies.reproduce import resolve_scenario
 
-    sc = _with_plant(resolve_scenario(source), plant)
+    sc = _with_plant(resolve_scenario(source), plant, source)
     _compile_notice(con, sc)
     setup = single_setup(sc, controller, trajectory)
     con.print(f"[dim]simulating {setup.label} (h = {setup.period:g} s)[/dim]")
@@ -811,7 +830,7 @@ def sweep(
         summary_markdown,
     )
 
-    sc = _with_precision(_with_plant(resolve_scenario(scenario), plant), "sweep", precision)
+    sc = _with_options(resolve_scenario(scenario), scenario, plant, "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
@@ -911,7 +930,7 @@ def tune(
     from .studies.reproduce import resolve_scenario
     from .studies.tune import ALL_AND_CONTROLLER, run_tune, search_space, tunable_labels
 
-    sc = _with_precision(resolve_scenario(scenario), "tune", precision)
+    sc = _with_precision(resolve_scenario(scenario), "tune", precision, scenario)
     if all_ and controllers:
         raise ValueError(ALL_AND_CONTROLLER)
     if not all_ and not controllers:

@@ -416,11 +416,12 @@ class Scenario(BaseModel):
             for lab in labels
         ]
 
-    def with_changes(self, **update) -> Scenario:
+    def with_changes(self, source: str | None = None, /, **update) -> Scenario:
         """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``.
 
         A table whose ``kind`` changes (e.g. ``reference={"kind": "circle"}``) is replaced whole.
-        Raises :class:`ScenarioError` (lines start with ``<name> (changed)``) when invalid.
+        Raises :class:`ScenarioError` when invalid; its lines start with ``source`` (positional,
+        e.g. ``"my.toml (with --plant mujoco)"``), by default ``<name> (changed)``.
         """
         data = self.model_dump(mode="python")
         for key, val in update.items():
@@ -431,7 +432,8 @@ class Scenario(BaseModel):
         try:
             return _validate(data)
         except ValidationError as exc:
-            raise ScenarioError(validation_error_lines(exc, f"{self.name} (changed)")) from None
+            label = f"{self.name} (changed)" if source is None else source
+            raise ScenarioError(validation_error_lines(exc, label)) from None
 
 
 def _merge(a: dict, b: dict) -> dict:
