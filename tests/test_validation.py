@@ -299,6 +299,46 @@ def test_bad_input_gives_this_exact_line(case):
     assert line in _lines(text), _lines(text)
 
 
+@pytest.mark.parametrize(
+    "table,lines",
+    [
+        (  # pydantic's own text: "Tuple should have at least 1 item after validation, not 0"
+            "[compare.conditions.wet]\ntrajectories = []\n",
+            ["s.toml: compare.conditions.wet.trajectories: must be an array of at least 1 strings"],
+        ),
+        (  # and a second line saying the array is too short
+            "[compare]\ntrajectories = [1]\n",
+            ["s.toml: compare.trajectories[0]: must be a string, got 1 (integer)"],
+        ),
+        (
+            "[compare.conditions.wet]\ntrajectories = [1]\n",
+            ["s.toml: compare.conditions.wet.trajectories[0]: must be a string, got 1 (integer)"],
+        ),
+        (  # one "missing" line per missing cell, without the allowed values
+            '[reference]\nkind = "waypoints"\npoints = [[0.0, 0.0, 0.0], []]\n',
+            ["s.toml: reference.points[1]: must be an array of 3 numbers, got 0"],
+        ),
+        (
+            '[reference]\nkind = "waypoints"\npoints = [[0.0, 0.0, 0.0], [1.0, 2.0]]\n',
+            ["s.toml: reference.points[1]: must be an array of 3 numbers, got 2"],
+        ),
+        (
+            '[reference]\nkind = "waypoints"\npoints = 3\n',
+            ["s.toml: reference.points: must be an array of arrays, got 3 (integer)"],
+        ),
+        (  # "got ()"
+            '[compare.conditions.wet]\n"robot.m_c" = []\n',
+            [
+                's.toml: compare.conditions.wet."robot.m_c": must be a finite number (the '
+                "field's new value), got an array"
+            ],
+        ),
+    ],
+)
+def test_empty_and_short_arrays_give_one_house_style_line(table, lines):
+    assert _lines(H + C + table) == lines
+
+
 def test_several_problems_give_one_line_each():
     text = (
         H + "[robot]\nm_c = -1.0\nb = true\nmass = 2\n[control]\nperiod = nan\n" + C + "p = 7.0\n"

@@ -99,6 +99,15 @@ def field_path(parts: list) -> str:
     return out
 
 
+def _optional_of(ann):
+    """X of ``X | None`` (``ann`` itself otherwise)."""
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(ann) if a is not type(None)]
+        if len(args) == 1:
+            return args[0]
+    return ann
+
+
 def _walk(schema: type[BaseModel], loc: tuple) -> tuple[list, type | None, Any]:
     """Follow a pydantic error location through the model ``schema``.
 
@@ -112,6 +121,7 @@ def _walk(schema: type[BaseModel], loc: tuple) -> tuple[list, type | None, Any]:
     i = 0
     while i < len(loc):
         part = loc[i]
+        node = _optional_of(node)  # X | None: the location continues inside X
         if _is_model(node):
             kind = node.model_fields.get("kind")
             if part not in node.model_fields and kind is not None and kind.default == part:
@@ -236,8 +246,12 @@ def _allowed(parent, target, schema: type[BaseModel] | None = None) -> str:
     if origin in (tuple, list):
         items = typing.get_args(ann)
         item = items[0] if items else None
+        if getattr(item, "__metadata__", ()):  # Annotated[float, ...]
+            item = typing.get_args(item)[0]
         names: dict[Any, str] = {str: "strings", float: "numbers", int: "integers"}
         what = "tables" if _models_in(item) else names.get(item, "values")
+        if typing.get_origin(item) in (tuple, list):
+            what = "arrays"
         fixed = origin is tuple and items and Ellipsis not in items
         n = str(len(items)) if fixed else _count(meta)
         return f"an array of {n} {what}" if n else f"an array of {what}"
@@ -346,6 +360,11 @@ def _error_lines(err: ErrorDetails, schema: type[BaseModel]) -> list[tuple[str, 
             return [(kpath, f"missing; must be one of {expected}{hint}")]
         tag = ctx.get("tag")
         return [(kpath, f'must be one of {expected}, got "{tag}"{_did_you_mean(tag, tags)}')]
+    if kind == "missing" and loc and isinstance(loc[-1], int):  # an item of a fixed-size array
+        shown, parent, target = _walk(schema, loc[:-1])
+        allowed = _allowed(parent, target, schema)
+        got = f", got {len(value)}" if isinstance(value, list | tuple) else ""
+        return [(field_path(shown), f"must be {allowed or 'a longer array'}{got}")]
     if kind == "missing":
         return [(path, f"missing; must be {allowed}" if allowed else "missing")]
     if kind == "literal_error":
@@ -381,8 +400,11 @@ def error_lines(exc: Exception, schema: type[BaseModel], source: str | None = No
         return [oneline(head + ln) for ln in exc.lines]
     if not isinstance(exc, ValidationError):
         return [oneline(f"{head}{exc}")]
-    return [
-        oneline(f"{head}{path}: {msg}")
-        for err in exc.errors(include_url=False)
-        for path, msg in _error_lines(err, schema)
-    ]
+    errors = exc.errors(include_url=False)
+    # an array whose items failed is also "too short after validation": its items' lines say it
+    within = {tuple(e["loc"][:n]) for e in errors for n in range(len(e["loc"]))}
+    errors = [e for e in errors if not (e["type"] == "too_short" and tuple(e["loc"]) in within)]
+    lines = (
+        oneline(f"{head}{path}: {msg}") for err in errors for path, msg in _error_lines(err, schema)
+    )
+    return list(dict.fromkeys(lines))  # (the missing items of one array give one line)

@@ -193,6 +193,10 @@ def _unique(v: tuple[str, ...] | None, what: str):
     return v
 
 
+def _is_array(v) -> bool:
+    return isinstance(v, list | tuple)
+
+
 class CompareCondition(BaseModel):
     """One ``[compare.conditions.NAME]`` table: field overrides of the scenario, each a dotted
     path to a number as ``[sweep.vary]`` takes it (``"plant.friction" = 0.3``), and optionally
@@ -223,7 +227,11 @@ class CompareCondition(BaseModel):
             return data
         rest = {k: v for k, v in data.items() if k != "trajectories"}
         bad = [
-            (path_segment(k), f"must be a finite number (the field's new value), got {v!r}")
+            (
+                path_segment(k),
+                "must be a finite number (the field's new value), got "
+                + ("a table" if isinstance(v, dict) else "an array" if _is_array(v) else repr(v)),
+            )
             for k, v in rest.items()
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
         ]
