@@ -188,6 +188,32 @@ def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(
         run_sweep(SweepPlan(sweep_toml, 6, 99, chunk_size=2), tmp_path / "s", resume=True)
 
 
+def test_the_kept_count_of_an_interrupt_is_what_resume_keeps(sweep_toml, tmp_path):
+    """Interrupted, rerun without --resume and interrupted again: the count printed is what a
+    --resume then keeps (it counted only the chunks the second run had written: 1, not 2)."""
+    from smctrack.cli import _interrupt_note
+    from smctrack.studies.sweep import SweepInterrupted
+
+    plan, out = SweepPlan(sweep_toml, 6, 11, chunk_size=2), tmp_path / "s"
+
+    def stop_at(runs):
+        def progress(done, total):
+            if done >= runs:
+                raise KeyboardInterrupt
+
+        return progress
+
+    with pytest.raises(SweepInterrupted) as err:
+        run_sweep(plan, out, progress=stop_at(4))  # chunks 0 and 1 on disk
+    assert err.value.done_chunks == 2
+    with pytest.raises(SweepInterrupted) as err:
+        run_sweep(plan, out, progress=stop_at(2))  # chunk 0 written again, chunk 1 still there
+    assert err.value.done_chunks == 2
+    assert _interrupt_note([err.value]).startswith("kept 2 of 3 chunks")
+    summary = run_sweep(plan, out, resume=True)
+    assert (summary["kept_chunks"], summary["computed_chunks"]) == (2, 1)
+
+
 def test_resume_ignores_fields_no_run_reads_and_names_the_field_that_changed(sweep_toml, tmp_path):
     """--resume after an edit of the description, [compare] or [tune] keeps every chunk; after
     an edit of a field the runs read it is refused with one line naming that field (it said

@@ -85,7 +85,8 @@ STATUSES = RUN_STATUSES
 
 
 class SweepInterrupted(KeyboardInterrupt):
-    """The sweep was interrupted; every finished chunk is on disk (``--resume`` keeps them)."""
+    """The sweep was interrupted; every finished chunk is on disk (``--resume`` keeps them):
+    ``done_chunks`` counts the chunks a ``--resume`` would keep."""
 
     def __init__(self, done_chunks: int, total_chunks: int):
         super().__init__(f"sweep interrupted: {done_chunks} of {total_chunks} chunks on disk")
@@ -715,17 +716,20 @@ def _sweep_into(
     header = _header(cols)
     chunks = plan.chunks()
     todo, bad = [], 0
-    done_runs = done_chunks = 0  # known good on disk (verified, or written by this call)
+    done_runs = 0
+    good: set[int] = set()  # chunks known good on disk (verified, or written by this call)
+    checked: set[int] = set()  # chunks whose state on disk is known (good, or found bad)
 
     def finish(ci: int, rows: list[dict]):
-        nonlocal done_runs, done_chunks
+        nonlocal done_runs
         with phase("writing"):
             data = _chunk_bytes(rows, cols, labels)
             path, rpath = _chunk_paths(chunk_dir, ci)
             atomic_write_bytes(path, data)
             atomic_write_json(rpath, _chunk_record(plan, ci, chunks[ci], labels, data))
         done_runs += len(chunks[ci])
-        done_chunks += 1
+        good.add(ci)
+        checked.add(ci)
         if progress:
             progress(done_runs, plan.runs)
 
@@ -738,10 +742,12 @@ def _sweep_into(
             )
             if problem is None:
                 done_runs += len(c)
-                done_chunks += 1
+                good.add(ci)
             else:
                 todo.append((ci, c))
                 bad += problem not in ("missing", "not resuming")
+            if resume:
+                checked.add(ci)
         if progress:
             progress(done_runs, plan.runs)
         t0 = time.perf_counter()
@@ -765,7 +771,14 @@ def _sweep_into(
     except SweepInterrupted:
         raise
     except KeyboardInterrupt:
-        raise SweepInterrupted(done_chunks, len(chunks)) from None
+        # what a later --resume keeps: also the chunks of an earlier run of this sweep that a
+        # rerun without --resume had not written again yet (they are verified the same way)
+        kept = len(good) + sum(
+            _chunk_problem(plan, chunk_dir, ci, c, labels, header) is None
+            for ci, c in enumerate(chunks)
+            if ci not in checked
+        )
+        raise SweepInterrupted(kept, len(chunks)) from None
     return summary
 
 
