@@ -285,7 +285,8 @@ def resume_refusal(plan: SweepPlan, out_dir) -> str | None:
         why = f"{field_path(list(keys))}: the sweep there ran with {_shown(was)}, this run has "
         why += _shown(now)
     else:
-        files = old.get("data_files") if isinstance(old.get("data_files"), dict) else {}
+        recorded = old.get("data_files")
+        files: dict = recorded if isinstance(recorded, dict) else {}
         for f, digest in plan.data_files:
             if f in files and files[f] != digest:
                 why = (
