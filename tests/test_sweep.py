@@ -12,9 +12,11 @@ from smctrack import (
     CONTROLLERS,
     METRIC_KEYS,
     NTSMParams,
+    ScenarioError,
     Setup,
     compute_metrics,
     dump_scenario,
+    loads_scenario,
     simulate,
 )
 from smctrack.engine.batch import (
@@ -182,8 +184,69 @@ def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(
     assert calls == [[4, 5]]  # only the missing chunk ran
     run_sweep(plan, tmp_path / "fresh")
     assert _csv(tmp_path / "s") == _csv(tmp_path / "fresh")
-    with pytest.raises(ValueError, match="another `smctrack sweep` job"):
+    with pytest.raises(ValueError, match="--seed: the sweep there ran with 11, this run has 99"):
         run_sweep(SweepPlan(sweep_toml, 6, 99, chunk_size=2), tmp_path / "s", resume=True)
+
+
+def test_the_kept_count_of_an_interrupt_is_what_resume_keeps(sweep_toml, tmp_path):
+    """Interrupted, rerun without --resume and interrupted again: the count printed is what a
+    --resume then keeps (it counted only the chunks the second run had written: 1, not 2)."""
+    from smctrack.cli import _interrupt_note
+    from smctrack.studies.sweep import SweepInterrupted
+
+    plan, out = SweepPlan(sweep_toml, 6, 11, chunk_size=2), tmp_path / "s"
+
+    def stop_at(runs):
+        def progress(done, total):
+            if done >= runs:
+                raise KeyboardInterrupt
+
+        return progress
+
+    with pytest.raises(SweepInterrupted) as err:
+        run_sweep(plan, out, progress=stop_at(4))  # chunks 0 and 1 on disk
+    assert err.value.done_chunks == 2
+    with pytest.raises(SweepInterrupted) as err:
+        run_sweep(plan, out, progress=stop_at(2))  # chunk 0 written again, chunk 1 still there
+    assert err.value.done_chunks == 2
+    assert _interrupt_note([err.value]).startswith("kept 2 of 3 chunks")
+    summary = run_sweep(plan, out, resume=True)
+    assert (summary["kept_chunks"], summary["computed_chunks"]) == (2, 1)
+
+
+def test_resume_ignores_fields_no_run_reads_and_names_the_field_that_changed(sweep_toml, tmp_path):
+    """--resume after an edit of the description, [compare] or [tune] keeps every chunk; after
+    an edit of a field the runs read it is refused with one line naming that field (it said
+    only 'another `smctrack sweep` job' and refused both)."""
+    from smctrack.cli import main
+
+    out = tmp_path / "s"
+    run_sweep(SweepPlan(sweep_toml, 4, 11, chunk_size=2), out)
+    before = _csv(out)
+    harmless = (
+        sweep_toml.replace('description = "', 'description = "edited: ', 1)
+        + '\n[compare]\ncontrollers = ["ntsm"]\n\n[tune]\ndraws = 5\n'
+    )
+    assert harmless != sweep_toml
+    summary = run_sweep(SweepPlan(harmless, 4, 11, chunk_size=2), out, resume=True)
+    assert (summary["kept_chunks"], summary["computed_chunks"]) == (2, 0)
+    assert _csv(out) == before
+    edited = tmp_path / "edited.toml"
+    sc = loads_scenario(sweep_toml)
+    eta = sc.controllers["ntsm"].eta
+    edited.write_text(dump_scenario(sc.with_changes(controllers={"ntsm": {"eta": eta + 10.0}})))
+    res = CliRunner().invoke(
+        main,
+        ["sweep", str(edited), "--runs", "4", "--seed", "11", "--chunk-size", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 2
+    assert res.output.splitlines()[-1] == (
+        f"error: {out}: --resume: the folder holds another sweep: controllers.ntsm.eta: the "
+        f"sweep there ran with {eta!r}, this run has {eta + 10.0!r}; use a new --out, or "
+        "--overwrite without --resume to replace it"
+    )
+    assert _csv(out) == before
 
 
 def test_dask_local_cluster_gives_identical_results(sweep_toml, tmp_path):
@@ -229,6 +292,10 @@ def test_sweep_cli_end_to_end(sweep_toml, tmp_path):
             "low <= high",
         ),
         ('[sweep.vary."uncertainty.m_c"]\ndist = "normal"\nmean = 1.0\n', "std"),
+        (  # the runs are built without [compare] and [tune] (their edits keep --resume)
+            '[sweep.vary."tune.objective.level"]\ndist = "uniform"\nlow = 0.5\nhigh = 0.6\n',
+            'sweep.vary."tune.objective.level": the [tune] table does not enter a sweep\'s runs',
+        ),
     ],
 )
 def test_sweep_spec_errors(paper, tmp_path, extra, needle):
@@ -302,3 +369,33 @@ def test_a_chunk_whose_runs_all_diverged_is_summarised(paper, tmp_path):
     assert len(rows) == 4 * len(sc.controllers) and all(",diverged," in r for r in rows)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"] == 4
+
+
+def test_an_integer_field_is_varied_with_whole_numbers_and_recorded_as_run(paper):
+    """A draw for an integer field runs rounded: runs.csv records the rounded value, a choice of
+    non-whole values is refused, and one path over integer and other fields is refused."""
+    base = dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 4\n"
+    plan = SweepPlan(
+        base + '[sweep.vary."control.substeps"]\ndist = "uniform"\nlow = 1.0\nhigh = 3.0\n', 4, 3
+    )
+    for i in range(4):
+        sc, values = plan.run_scenario(i)
+        assert values["control.substeps"] == sc.control.substeps  # (it said 2.37..., ran 2)
+        assert isinstance(values["control.substeps"], int)
+    with pytest.raises(ScenarioError) as err:
+        loads_scenario(
+            base + '[sweep.vary."control.substeps"]\ndist = "choice"\nvalues = [2.0, 9.4]\n',
+            "f.toml",
+        )
+    assert err.value.lines == [
+        'f.toml: sweep.vary."control.substeps".values: must be a whole number, the field is an '
+        "integer (got 9.4)"
+    ]
+    with pytest.raises(ScenarioError) as err:
+        loads_scenario(
+            base + '[sweep.vary."control.*"]\ndist = "uniform"\nlow = 1.0\nhigh = 2.0\n', "f.toml"
+        )
+    assert err.value.lines == [
+        'f.toml: sweep.vary."control.*": matches integer and non-integer fields (an integer '
+        "field runs a rounded draw); vary them under separate paths"
+    ]

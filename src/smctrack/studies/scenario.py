@@ -40,7 +40,13 @@ from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from ..simulate import Setup
 from ..simulate_mujoco import model_problems
-from .distributions import SweepSpec, field_paths, set_field
+from .distributions import (
+    SweepSpec,
+    field_kinds,
+    field_paths,
+    set_field,
+    whole_number_problem,
+)
 from .errors import FieldProblems, ScenarioError, error_lines, field_path, oneline, path_segment
 from .tunespec import TuneSpec, tune_problems
 
@@ -187,6 +193,10 @@ def _unique(v: tuple[str, ...] | None, what: str):
     return v
 
 
+def _is_array(v) -> bool:
+    return isinstance(v, list | tuple)
+
+
 class CompareCondition(BaseModel):
     """One ``[compare.conditions.NAME]`` table: field overrides of the scenario, each a dotted
     path to a number as ``[sweep.vary]`` takes it (``"plant.friction" = 0.3``), and optionally
@@ -217,7 +227,11 @@ class CompareCondition(BaseModel):
             return data
         rest = {k: v for k, v in data.items() if k != "trajectories"}
         bad = [
-            (path_segment(k), f"must be a finite number (the field's new value), got {v!r}")
+            (
+                path_segment(k),
+                "must be a finite number (the field's new value), got "
+                + ("a table" if isinstance(v, dict) else "an array" if _is_array(v) else repr(v)),
+            )
             for k, v in rest.items()
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
         ]
@@ -410,11 +424,12 @@ class Scenario(BaseModel):
             for lab in labels
         ]
 
-    def with_changes(self, **update) -> Scenario:
+    def with_changes(self, source: str | None = None, /, **update) -> Scenario:
         """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``.
 
         A table whose ``kind`` changes (e.g. ``reference={"kind": "circle"}``) is replaced whole.
-        Raises :class:`ScenarioError` (lines start with ``<name> (changed)``) when invalid.
+        Raises :class:`ScenarioError` when invalid; its lines start with ``source`` (positional,
+        e.g. ``"my.toml (with --plant mujoco)"``), by default ``<name> (changed)``.
         """
         data = self.model_dump(mode="python")
         for key, val in update.items():
@@ -425,7 +440,8 @@ class Scenario(BaseModel):
         try:
             return _validate(data)
         except ValidationError as exc:
-            raise ScenarioError(validation_error_lines(exc, f"{self.name} (changed)")) from None
+            label = f"{self.name} (changed)" if source is None else source
+            raise ScenarioError(validation_error_lines(exc, label)) from None
 
 
 def _merge(a: dict, b: dict) -> dict:
@@ -639,26 +655,46 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
 def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
     """[sweep.vary] paths that name no numeric field of the scenario (checked at load, not at the
     first run)."""
-    data = sc.model_dump(mode="json", exclude_none=True)
-    data.pop("sweep", None)
+    data = _override_data(sc)  # (the runs of a sweep are built without these tables)
     out: list[tuple[str, str]] = []
     if sc.sweep is None:
         return out
-    for path in sc.sweep.vary:
+    for path, dist in sc.sweep.vary.items():
+        where = field_path(["sweep", "vary", path])
+        table = path.split(".", 1)[0]
+        if table in _STUDY_TABLES:
+            out.append((where, f"the [{table}] table does not enter a sweep's runs"))
+            continue
         try:
-            field_paths(data, path)
+            keys = field_paths(data, path)
         except ValueError as exc:
+            out.append((where, str(exc).removeprefix(f"sweep.vary.{path}: ")))
+            continue
+        kinds = field_kinds(data, keys)
+        if len(kinds) > 1:  # one drawn value, one column of runs.csv: one kind of field
             out.append(
-                (field_path(["sweep", "vary", path]), str(exc).removeprefix(f"sweep.vary.{path}: "))
+                (
+                    where,
+                    "matches integer and non-integer fields (an integer field runs a rounded "
+                    "draw); vary them under separate paths",
+                )
             )
+        elif kinds == {"integer"} and dist.values is not None:
+            bad = next((v for v in dist.values if whole_number_problem(data, keys, v)), None)
+            if bad is not None:
+                out.append((f"{where}.values", whole_number_problem(data, keys, bad) or ""))
     return out
 
 
+#: the tables that say how to study the scenario: no field of theirs enters a run
+_STUDY_TABLES = ("compare", "sweep", "tune")
+
+
 def _override_data(sc: Scenario) -> dict:
-    """The scenario as plain (JSON-mode) data that a condition's overrides apply to: without the
-    tables that say how to study it ([compare], [sweep], [tune])."""
+    """The scenario as plain (JSON-mode) data that a condition's overrides (and a sweep's draws)
+    apply to: without the tables that say how to study it ([compare], [sweep], [tune])."""
     data = sc.model_dump(mode="json", exclude_none=True)
-    for table in ("compare", "sweep", "tune"):
+    for table in _STUDY_TABLES:
         data.pop(table, None)
     return data
 
@@ -688,6 +724,9 @@ def _apply_overrides(sc: Scenario, name: str) -> Scenario:
         except ValueError as exc:
             where = field_path(["compare", "conditions", name, path])
             raise ValueError((where, str(exc).removeprefix(f"sweep.vary.{path}: "))) from None
+        whole = whole_number_problem(data, keys, value)
+        if whole is not None:  # (it would run rounded while the outputs report the value)
+            raise ValueError((field_path(["compare", "conditions", name, path]), whole))
         for k in keys:
             set_field(data, k, value)
     data["compare"] = sc.compare.model_dump(mode="json", exclude_none=True)
