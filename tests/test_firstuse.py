@@ -198,13 +198,49 @@ def test_shares_balance_the_compile_times():
     from smctrack.precompile import Job, plan_shares
 
     jobs = [Job("loop", "a"), Job("soa", "a"), Job("soa", "b"), Job("soa", "c")]
-    # a process's first batch specialisation costs 11 s, its next 6 s, the closed loop 9 s
+    # a process's first batch specialisation costs 7 s, its next 2 s, the closed loop 4 s
     assert plan_shares(jobs, 2) == [
         [Job("soa", "a"), Job("soa", "c")],
         [Job("soa", "b"), Job("loop", "a")],
     ]
     assert plan_shares(jobs, 1) == [[Job("soa", "a"), Job("soa", "b"), Job("soa", "c"), jobs[0]]]
     assert plan_shares([], 4) == []
+
+
+def test_share_seconds_are_the_most_loaded_process():
+    from smctrack.jitcache import share_seconds
+
+    kinds = ["loop", "soa", "soa", "soa"]
+    assert share_seconds(kinds, 1) == 4.0 + 7.0 + 2.0 + 2.0
+    assert share_seconds(kinds, 2) == max(7.0 + 2.0, 7.0 + 4.0)
+    assert share_seconds(kinds, 4) == 7.0
+    assert share_seconds([], 2) == 0.0
+
+
+def test_the_estimate_of_a_cold_sweep_counts_its_compile_processes(paper, monkeypatch):
+    from smctrack import jitcache
+
+    monkeypatch.setattr(jitcache, "needs_compile", lambda kernel, constants=None: True)
+    assert jitcache.compile_estimate(paper) == 4.0  # the closed loop
+    assert jitcache.compile_estimate(paper, batch=True) == 15.0  # 3 kinds and the loop
+    assert jitcache.compile_estimate(paper, batch=True, processes=2) == 11.0
+    assert jitcache.compile_estimate(paper, batch=True, processes=4) == 7.0
+
+
+@pytest.mark.parametrize(
+    "cores, load, want",
+    [(2, 0.3, 2), (2, 1.2, 2), (2, 1.6, 1), (2, 6.0, 1), (16, 0.5, 4), (1, 0.0, 1), (8, 6.4, 3)],
+)
+def test_compile_processes_default_to_the_idle_cores(cores, load, want, monkeypatch):
+    """One more process per idle core (cores less the load average, rounded), at most 4: on the
+    idle 2-core host two processes cut a cold sweep by a fifth, on the busy one they lost."""
+    from smctrack import precompile
+
+    monkeypatch.delenv("SMCTRACK_COMPILE_PROCESSES", raising=False)
+    monkeypatch.setattr(precompile, "cores_and_load", lambda: (cores, load))
+    assert precompile.compile_processes() == want
+    monkeypatch.setenv("SMCTRACK_COMPILE_PROCESSES", "3")
+    assert precompile.compile_processes() == 3
 
 
 def test_nothing_pending_once_compiled(short_sweep):

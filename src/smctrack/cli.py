@@ -113,13 +113,15 @@ def _run_notes(
     return notes
 
 
-def _compile_notice(con, scenario, batch: bool = False) -> None:
-    """Say so before a run that must first compile its kernels (first run of these sources)."""
+def _compile_notice(con, scenario, batch: bool = False, processes: int = 1) -> None:
+    """Say so before a run that must first compile its kernels (first run of these sources);
+    ``processes``: how many compile a sweep's kernels (:mod:`smctrack.precompile`)."""
     from .jitcache import compile_estimate
 
-    seconds = compile_estimate(scenario, batch=batch)
+    seconds = compile_estimate(scenario, batch=batch, processes=processes)
     if seconds > 0:
-        con.print(f"compiling kernels (first run only, about {seconds:.0f} s)")
+        where = f" in {processes} processes" if processes > 1 else ""
+        con.print(f"compiling kernels (first run only, about {seconds:.0f} s{where})")
 
 
 @contextlib.contextmanager
@@ -835,8 +837,12 @@ def sweep(
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     con = _console()
+    processes = 1
     if scheduler is None:  # a cluster's workers compile on their own
-        _compile_notice(con, sc, batch=True)
+        from .precompile import compile_processes
+
+        processes = compile_processes()
+        _compile_notice(con, sc, batch=True, processes=processes)
     t0 = time.perf_counter()
     # the cluster first: an address that does not answer is bad input, found before --out
     client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)
@@ -845,7 +851,7 @@ def sweep(
             check_resume(plan, out_dir)
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
-            _precompiled(con, plan.scenario, scheduler is None, loop=figures),
+            _precompiled(con, plan.scenario, scheduler is None, figures, processes),
             _sweep_bar(con, plan.runs, t0) as progress,
         ):
             summary = run_sweep(
@@ -983,16 +989,18 @@ def tune(
 
 
 @contextlib.contextmanager
-def _precompiled(con, scenario, enabled: bool, loop: bool):
+def _precompiled(con, scenario, enabled: bool, loop: bool, processes: int):
     """Compile the batch kernels of ``scenario`` (and with ``loop`` the closed loop of the
-    figures) in parallel processes first, when they are not cached
+    figures) in ``processes`` parallel processes first, when they are not cached
     (:func:`smctrack.precompile.precompile`)."""
     if enabled:
         from .precompile import precompile
         from .profiling import phase
 
         with phase("compile, other processes"):  # (this process's share: "compile")
-            precompile(scenario, batch=True, loop=loop, waiting=lambda: _compiling_status_line(con))
+            precompile(
+                scenario, True, loop, lambda: _compiling_status_line(con), processes=processes
+            )
     yield
 
 

@@ -295,18 +295,50 @@ def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool
     return not any(key[1] == magic and key[2][0] == code and matches(key[0]) for key in index)
 
 
-#: measured cold compile times [s] on 2 shared cores (numba 0.68): the closed loop of
-#: ``simulate`` 9 s; the first structure-of-arrays batch specialisation 11 s, each further 6 s
-COMPILE_SECONDS = {"closed_loop": 9.0, "soa_first": 11.0, "soa_next": 6.0}
+#: measured cold compile times [s] on the idle 2-core host of docs/results.md (numba 0.68,
+#: session 6): the closed loop of ``simulate`` 4 s; a process's first structure-of-arrays
+#: batch specialisation 7 s, each further 2 s (they share the pieces compiled with the first)
+COMPILE_SECONDS = {"closed_loop": 4.0, "soa_first": 7.0, "soa_next": 2.0}
 
 
-def compile_estimate(scenario, batch: bool = False) -> float:
+def share_compiles(kinds: list[str], processes: int) -> list[list[int]]:
+    """The compile jobs ``kinds`` (each ``"soa"`` or ``"loop"``) shared among at most
+    ``processes`` processes: lists of job indices, the first for this process; each job to the
+    least loaded process so far (the batch jobs first), by :data:`COMPILE_SECONDS`."""
+    shares: list[list[int]] = [[] for _ in range(max(1, min(processes, len(kinds))))]
+    load = [0.0] * len(shares)
+    for j in sorted(range(len(kinds)), key=lambda j: kinds[j] != "soa"):
+        i = min(range(len(shares)), key=lambda k: (load[k], k))
+        load[i] += _cost(kinds[j], [kinds[m] for m in shares[i]])
+        shares[i].append(j)
+    return [s for s in shares if s]
+
+
+def _cost(kind: str, before: list[str]) -> float:
+    """Seconds of the compile job ``kind`` in a process that compiled ``before`` already."""
+    if kind == "loop":
+        return COMPILE_SECONDS["closed_loop"]
+    return COMPILE_SECONDS["soa_next" if "soa" in before else "soa_first"]
+
+
+def share_seconds(kinds: list[str], processes: int) -> float:
+    """The wall seconds of compiling ``kinds`` in :func:`share_compiles`'s shares (the most
+    loaded process's)."""
+    shares = share_compiles(kinds, processes)
+    return max(
+        (sum(_cost(kinds[j], [kinds[m] for m in s[:n]]) for n, j in enumerate(s)) for s in shares),
+        default=0.0,
+    )
+
+
+def compile_estimate(scenario, batch: bool = False, processes: int = 1) -> float:
     """Seconds of kernel compilation that running ``scenario`` will take before its first
     result (0.0 when every kernel it needs is compiled in memory or cached on disk).
 
     Single runs (``simulate``, ``reproduce``, ``compare``, ``animate``) need the closed loop;
     with ``batch`` (``sweep``) each controller also needs its batch specialisation (controller
-    kind, disturbance frame, motor, switching function).
+    kind, disturbance frame, motor, switching function), compiled in ``processes`` processes
+    (:mod:`smctrack.precompile`; laws registered at run time compile in this one).
     """
     from .control.smc import CONTROLLERS, G_SWITCH
     from .engine.soa import _soa_block, soa_constants
@@ -321,23 +353,35 @@ def compile_estimate(scenario, batch: bool = False) -> float:
         return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
 
     loops = {id(k): k for k in (kernel_of(s, _closed_loop) for s in setups)}.values()
-    seconds = COMPILE_SECONDS["closed_loop"] * sum(needs_compile(k) for k in loops)
-    if batch:
-        pending = set()
-        for setup in setups:
-            spec = CONTROLLERS[setup.controller.kind]
-            at = G_SWITCH if spec.builtin else spec.switch_index
-            constants = soa_constants(
-                kind=spec.code,
-                frame=setup.disturbance.frame_code,
-                motor_on=setup.motor is not None,
-                switch=0 if at is None else int(setup.controller.as_array()[at]),
-            )
-            soa = kernel_of(setup, _soa_block)
-            if needs_compile(soa, constants):
-                pending.add((id(soa), *constants.values()))
-        if pending:
-            seconds += COMPILE_SECONDS["soa_first"] + COMPILE_SECONDS["soa_next"] * (
-                len(pending) - 1
-            )
-    return seconds
+    n_loops = sum(needs_compile(k) for k in loops)
+    if not batch:
+        return COMPILE_SECONDS["closed_loop"] * n_loops
+    # what smctrack.precompile shares among processes (built-in laws, reduced plant: their
+    # batch specialisations and the closed loop); the rest compiles in this process
+    shared: list[str] = []
+    here = ["loop"] * n_loops
+    seen = set()
+    for setup in setups:
+        spec = CONTROLLERS[setup.controller.kind]
+        at = G_SWITCH if spec.builtin else spec.switch_index
+        constants = soa_constants(
+            kind=spec.code,
+            frame=setup.disturbance.frame_code,
+            motor_on=setup.motor is not None,
+            switch=0 if at is None else int(setup.controller.as_array()[at]),
+        )
+        soa = kernel_of(setup, _soa_block)
+        key = (id(soa), *constants.values())
+        if key in seen or not needs_compile(soa, constants):
+            continue
+        seen.add(key)
+        if spec.builtin and setup.plant.kind != "mujoco":
+            shared.append("soa")
+            if "loop" in here and _closed_loop in loops and needs_compile(_closed_loop):
+                here.remove("loop")
+                shared.append("loop")
+        else:
+            here.append("soa")
+    if processes <= 1 or len(shared) <= 1:
+        return share_seconds(shared + here, 1)
+    return share_seconds(shared, processes) + share_seconds(here, 1)

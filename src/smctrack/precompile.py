@@ -3,10 +3,12 @@
 On a fresh install a sweep compiles one structure-of-arrays specialisation per controller
 kind (and the closed loop for its worst-run figures) one after another.  :func:`precompile`
 shares the kernels that are neither in memory nor on disk (:func:`smctrack.jitcache.needs_compile`)
-among this process and ``SMCTRACK_COMPILE_PROCESSES - 1`` child processes (default 1: this
-process compiles everything as it goes, as before; on the shared 2-core host of
-``docs/results.md`` two processes were not faster, so the parallel path is opt-in).  Each
-process compiles its share by
+among this process and up to :func:`compile_processes` - 1 child processes: by default one per
+idle core, at most :data:`MAX_PROCESSES` (two processes on the idle 2-core host of
+``docs/results.md`` cut a cold 1,000-run paper sweep from 20.3 to 16.1 s; on the same host
+busy with other work they were slower than one, so a machine whose load average leaves less
+than half a core idle compiles in this process alone); ``SMCTRACK_COMPILE_PROCESSES=N`` fixes
+the number (1: no child process).  Each process compiles its share by
 running it once on one run of the scenario; the children only fill the disk cache, from which
 this process then loads their kernels: the code is the one the serial path compiles, so
 results are the same bits.  numba's cache saves are serialised by a file lock
@@ -27,9 +29,17 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from .jitcache import COMPILE_SECONDS, needs_compile
+from .jitcache import needs_compile, share_compiles
 
-__all__ = ["Job", "pending_jobs", "plan_shares", "precompile", "compile_processes"]
+__all__ = [
+    "Job",
+    "MAX_PROCESSES",
+    "pending_jobs",
+    "plan_shares",
+    "precompile",
+    "compile_processes",
+    "cores_and_load",
+]
 
 
 @dataclass(frozen=True)
@@ -41,11 +51,35 @@ class Job:
     label: str
 
 
-def compile_processes() -> int:
-    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1), default 1 (no child process)."""
-    raw = os.environ.get("SMCTRACK_COMPILE_PROCESSES", "")
+#: the most processes the default of :func:`compile_processes` uses (a sweep's kernels: one
+#: batch specialisation per controller kind and the closed loop)
+MAX_PROCESSES = 4
+
+
+def cores_and_load() -> tuple[int, float]:
+    """(the cores this process may use, the machine's 1-minute load average: its runnable
+    processes, 0.0 where unknown)."""
     try:
-        n = int(raw) if raw else 1
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # pragma: no cover - Windows
+        load = 0.0
+    return cores, load
+
+
+def compile_processes() -> int:
+    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1); by default this process and one more per idle
+    core (cores less the load average, rounded), at most the cores and :data:`MAX_PROCESSES`:
+    1 (no child process) where less than half a core is idle."""
+    raw = os.environ.get("SMCTRACK_COMPILE_PROCESSES", "")
+    if not raw:
+        cores, load = cores_and_load()
+        return max(1, min(MAX_PROCESSES, cores, round(cores - load) + 1))
+    try:
+        n = int(raw)
     except ValueError:
         raise ValueError(
             f"SMCTRACK_COMPILE_PROCESSES: must be a whole number >= 1, got {raw!r}"
@@ -90,19 +124,9 @@ def plan_shares(jobs: list[Job], processes: int) -> list[list[Job]]:
     """``jobs`` shared among at most ``processes`` processes (the first is this one), each job
     to the least loaded so far (the batch jobs first) by the compile times of
     :data:`~smctrack.jitcache.COMPILE_SECONDS`: a process's first batch specialisation costs
-    more than its next ones (they share the helpers compiled with it)."""
-    shares: list[list[Job]] = [[] for _ in range(max(1, min(processes, len(jobs))))]
-    load = [0.0] * len(shares)
-    for job in sorted(jobs, key=lambda j: j.what != "soa"):
-        i = min(range(len(shares)), key=lambda k: (load[k], k))
-        if job.what == "loop":
-            cost = COMPILE_SECONDS["closed_loop"]
-        else:
-            first = not any(j.what == "soa" for j in shares[i])
-            cost = COMPILE_SECONDS["soa_first" if first else "soa_next"]
-        shares[i].append(job)
-        load[i] += cost
-    return [s for s in shares if s]
+    more than its next ones (they share the pieces compiled with it)
+    (:func:`smctrack.jitcache.share_compiles`)."""
+    return [[jobs[i] for i in share] for share in share_compiles([j.what for j in jobs], processes)]
 
 
 def compile_jobs(scenario, jobs: list[Job]) -> None:
@@ -118,15 +142,18 @@ def compile_jobs(scenario, jobs: list[Job]) -> None:
             simulate(setup)
 
 
-def precompile(scenario, batch: bool = True, loop: bool = True, waiting=None) -> int:
-    """Compile the kernels of :func:`pending_jobs` in :func:`compile_processes` processes;
-    returns the number of child processes used (0: nothing pending, or one process).
+def precompile(
+    scenario, batch: bool = True, loop: bool = True, waiting=None, processes: int | None = None
+) -> int:
+    """Compile the kernels of :func:`pending_jobs` in ``processes`` (default
+    :func:`compile_processes`) processes; returns the number of child processes used (0:
+    nothing pending, or one process).
     ``waiting()``, a context manager (e.g. a status line), is entered while this process waits
     for the children."""
     from .studies.scenario import dump_scenario
 
     jobs = pending_jobs(scenario, batch, loop)
-    shares = plan_shares(jobs, compile_processes())
+    shares = plan_shares(jobs, compile_processes() if processes is None else processes)
     if len(shares) <= 1:
         return 0  # the command compiles what it needs as it goes
     payload = [

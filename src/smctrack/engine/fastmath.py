@@ -40,10 +40,10 @@ on its own steps only, never on the other lanes of its block.
 Speed (docs/results.md, "precision=fast"): the fast path ran 1.4-1.9x the exact kernel on
 this 2-core host; the Estrin polynomials and the leaner fpow and fexp of session 5 gained a
 further 2-10 %, the one-sincos RK4 of session 6 another ~3 % (one thread; interleaved A/B,
-200 paper runs; see there for each lever measured).  Last ``bench.py --quick`` (session 6,
-12:36 UTC, 200 paper runs, 2 threads, load 1.2-1.7): exact 26.7 M robot-steps/s best, fast
-41.0 M (1.48x min / 1.63x median per round); issue 15's 70 M is not reached on this host
-(best with 2 threads: 57 M; 45 M on one thread).
+200 paper runs; 2 threads, 1,000 runs: +9.7 %; see there for each lever measured).
+``bench.py`` in the quiet window of session 6 (12:58 UTC, 1,000 paper runs, 2 threads):
+exact 47.0 best / 46.3 median M robot-steps/s, fast 78.3 / 76.5 M (1.63x min / 1.69x median
+per round): issue 15's >= 70 M is met there (on a busy host the same kernel ran 41 M).
 
 Every compiled function of the kernel is rebuilt from its own source (as
 :mod:`~smctrack.engine.relink` does for registered laws) with the elementary functions replaced
