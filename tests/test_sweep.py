@@ -311,6 +311,24 @@ def test_sweep_spec_errors(paper, tmp_path, extra, needle):
     _ = np
 
 
+def test_varying_the_noise_seed_is_refused(tmp_path):
+    """Each run of a sweep draws its own noise seed (run_scenario_of): a [sweep.vary] of
+    noise.seed would be overwritten in every run while runs.csv recorded the draw."""
+    from smctrack.cli import main
+    from smctrack.studies.reproduce import builtin_scenario
+
+    sc = builtin_scenario("realistic").with_changes(final_time=0.2)
+    assert sc.noise is not None
+    f = tmp_path / "bad.toml"
+    f.write_text(
+        dump_scenario(sc) + '\n[sweep.vary."noise.seed"]\ndist = "choice"\nvalues = [1, 2]\n'
+    )
+    res = CliRunner().invoke(main, ["sweep", str(f), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2, res.output
+    assert 'sweep.vary."noise.seed": noise.seed is drawn for each run' in res.output
+    assert "Traceback" not in res.output and not (tmp_path / "o").exists()
+
+
 def test_sweep_of_a_scenario_with_a_csv_path(tmp_path):
     """Scenario data with file paths survives the per-run copy (library: a CSV trajectory)."""
     from smctrack.studies.reproduce import builtin_scenario

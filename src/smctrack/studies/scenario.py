@@ -670,6 +670,15 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
         except ValueError as exc:
             out.append((where, str(exc).removeprefix(f"sweep.vary.{path}: ")))
             continue
+        if ("noise", "seed") in keys:  # (run_scenario_of sets it: a draw would be ignored)
+            out.append(
+                (
+                    where,
+                    "noise.seed is drawn for each run from the sweep's seed (--seed or "
+                    "[sweep] seed); it cannot be varied",
+                )
+            )
+            continue
         kinds = field_kinds(data, keys)
         if len(kinds) > 1:  # one drawn value, one column of runs.csv: one kind of field
             out.append(
