@@ -119,8 +119,8 @@ def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_
 
     calls = []
 
-    def estimate(scenario, batch=False):
-        calls.append(batch)
+    def estimate(scenario, batch=False, processes=1):
+        calls.append((batch, processes))
         return seconds
 
     monkeypatch.setattr(jitcache, "compile_estimate", estimate)
@@ -128,9 +128,34 @@ def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_
         main, ["simulate", str(short_file), "--out", str(tmp_path / "o"), "--no-figures"]
     )
     assert res.exit_code == 0, res.output
-    assert calls == [False]
+    assert calls == [(False, 1)]
     notice = "compiling kernels (first run only, about 12 s)"
     assert (notice in res.output) == (seconds > 0)
+
+
+def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
+    short_file, tmp_path, monkeypatch
+):
+    from smctrack import jitcache, precompile
+
+    calls = []
+
+    def estimate(scenario, batch=False, processes=1):
+        calls.append((batch, processes))
+        return 12.0
+
+    monkeypatch.setattr(jitcache, "compile_estimate", estimate)
+    monkeypatch.setattr(precompile, "compile_processes", lambda: 2)
+    monkeypatch.setattr(precompile, "precompile", lambda *a, **k: 0)  # (no child process here)
+    f = tmp_path / "sweep.toml"
+    vary = '[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
+    f.write_text(short_file.read_text() + "\n[sweep]\n" + vary)
+    res = CliRunner().invoke(
+        main, ["sweep", str(f), "--runs", "2", "--no-figures", "--out", str(tmp_path / "o")]
+    )
+    assert res.exit_code == 0, res.output
+    assert calls == [(True, 2)]
+    assert "compiling kernels (first run only, about 12 s in 2 processes)" in res.output
 
 
 NEEDS = """
