@@ -119,11 +119,11 @@ def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_
 
     calls = []
 
-    def estimate(scenario, batch=False, processes=1):
+    def plan(scenario, batch=False, processes=1, loop=True):
         calls.append((batch, processes))
-        return seconds
+        return seconds, 1
 
-    monkeypatch.setattr(jitcache, "compile_estimate", estimate)
+    monkeypatch.setattr(jitcache, "compile_plan", plan)
     res = CliRunner().invoke(
         main, ["simulate", str(short_file), "--out", str(tmp_path / "o"), "--no-figures"]
     )
@@ -140,11 +140,11 @@ def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
 
     calls = []
 
-    def estimate(scenario, batch=False, processes=1):
-        calls.append((batch, processes))
-        return 12.0
+    def plan(scenario, batch=False, processes=1, loop=True):
+        calls.append((batch, processes, loop))
+        return 12.0, 2
 
-    monkeypatch.setattr(jitcache, "compile_estimate", estimate)
+    monkeypatch.setattr(jitcache, "compile_plan", plan)
     monkeypatch.setattr(precompile, "compile_processes", lambda: 2)
     monkeypatch.setattr(precompile, "precompile", lambda *a, **k: 0)  # (no child process here)
     f = tmp_path / "sweep.toml"
@@ -154,7 +154,7 @@ def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
         main, ["sweep", str(f), "--runs", "2", "--no-figures", "--out", str(tmp_path / "o")]
     )
     assert res.exit_code == 0, res.output
-    assert calls == [(True, 2)]
+    assert calls == [(True, 2, False)]  # (--no-figures: no closed loop)
     assert "compiling kernels (first run only, about 12 s in 2 processes)" in res.output
 
 

@@ -225,6 +225,35 @@ def test_the_estimate_of_a_cold_sweep_counts_its_compile_processes(paper, monkey
     assert jitcache.compile_estimate(paper, batch=True) == 15.0  # 3 kinds and the loop
     assert jitcache.compile_estimate(paper, batch=True, processes=2) == 11.0
     assert jitcache.compile_estimate(paper, batch=True, processes=4) == 7.0
+    assert jitcache.compile_estimate(paper, batch=True, loop=False) == 11.0  # --no-figures
+    assert jitcache.compile_plan(paper, batch=True, processes=4) == (7.0, 4)
+    assert jitcache.compile_plan(paper, batch=True, processes=4, loop=False) == (7.0, 3)
+    assert jitcache.compile_plan(paper, batch=True, processes=1) == (15.0, 1)
+
+
+def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypatch):
+    """[sweep] precision = "fast" runs the fast-math copy of the batch kernel: the parallel
+    precompile and the estimate ask for it, not for the exact kernel the sweep never runs."""
+    from smctrack import jitcache, precompile
+    from smctrack.engine.fastmath import fast_variant
+    from smctrack.engine.soa import _soa_block
+
+    asked = []
+
+    def needs(kernel, constants=None):
+        asked.append(kernel)
+        return True
+
+    monkeypatch.setattr(jitcache, "needs_compile", needs)
+    monkeypatch.setattr(precompile, "needs_compile", needs)
+    vary = {"uncertainty.m_c": {"dist": "uniform", "low": 0.9, "high": 1.1}}
+    fast = paper.with_changes(sweep={"precision": "fast", "vary": vary})
+    precompile.pending_jobs(fast)
+    jitcache.compile_plan(fast, batch=True, processes=2)
+    assert fast_variant(_soa_block) in asked and _soa_block not in asked
+    asked.clear()
+    precompile.pending_jobs(paper)
+    assert _soa_block in asked and fast_variant(_soa_block) not in asked
 
 
 @pytest.mark.parametrize(

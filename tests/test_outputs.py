@@ -119,9 +119,10 @@ def test_sweep_never_deletes_another_sweeps_chunks(sweep_file, tmp_path):
     for extra in ([], ["--resume"]):
         res = _run("sweep", sweep_file, "--out", out, "--seed", 5, "--no-figures", *extra)
         assert res.exit_code == 2, res.output
-        assert ("another sweep: --seed: " if extra else "another `smctrack sweep` job") in (
-            _errors(res)[0]
-        )
+        want = "another `smctrack sweep` job"
+        if extra:
+            want = "another sweep: --seed or [sweep] seed: "
+        assert want in _errors(res)[0]
         assert {p.name: p.read_bytes() for p in (out / "chunks").iterdir()} == chunks
         assert (out / "runs.csv").read_bytes() == runs
     res = _run("sweep", sweep_file, "--out", out, "--seed", 5, "--no-figures", "--overwrite")
@@ -191,6 +192,25 @@ def test_interrupted_reproduce_is_marked_incomplete(short, tmp_path, monkeypatch
     res = _run("reproduce", "--scenario", short, "--out", out, "--no-sensitivity")
     assert res.exit_code == 0, res.output
     assert not (out / MARKER_NAME).exists() and _manifest(out)["complete"]
+
+
+def test_an_interrupt_before_any_output_says_nothing_was_written(short, tmp_path, monkeypatch):
+    """Ctrl-C before the job wrote a file (e.g. while a sweep's kernels compile in other
+    processes): the folder this call made is gone, so the line must not say it is marked
+    INCOMPLETE."""
+    from smctrack.studies import reproduce
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(reproduce, "run_scenario", boom)
+    out = tmp_path / "new"
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == 130
+    assert "interrupted: nothing was written to the output folder; rerun the command" in (
+        res.output
+    )
+    assert "INCOMPLETE" not in res.output and not out.exists()
 
 
 def test_failure_before_any_output_leaves_no_folder(tmp_path):

@@ -184,8 +184,17 @@ def test_interrupted_sweep_resumes_without_losing_or_redoing_runs(
     assert calls == [[4, 5]]  # only the missing chunk ran
     run_sweep(plan, tmp_path / "fresh")
     assert _csv(tmp_path / "s") == _csv(tmp_path / "fresh")
-    with pytest.raises(ValueError, match="--seed: the sweep there ran with 11, this run has 99"):
+    seed_line = r"--seed or \[sweep\] seed: the sweep there ran with 11, this run has 99"
+    with pytest.raises(ValueError, match=seed_line):
         run_sweep(SweepPlan(sweep_toml, 6, 99, chunk_size=2), tmp_path / "s", resume=True)
+
+
+def test_a_resume_with_another_precision_names_the_option(sweep_toml, tmp_path):
+    run_sweep(SweepPlan(sweep_toml, 2, 11, chunk_size=2), tmp_path / "s")
+    fast = sweep_toml.replace("[sweep]\n", '[sweep]\nprecision = "fast"\n', 1)
+    want = r'\[sweep\] precision \(or --precision\): the sweep there ran with "exact", this run '
+    with pytest.raises(ValueError, match=want + 'has "fast"'):
+        run_sweep(SweepPlan(fast, 2, 11, chunk_size=2), tmp_path / "s", resume=True)
 
 
 def test_the_kept_count_of_an_interrupt_is_what_resume_keeps(sweep_toml, tmp_path):
@@ -292,6 +301,15 @@ def test_sweep_cli_end_to_end(sweep_toml, tmp_path):
             "low <= high",
         ),
         ('[sweep.vary."uncertainty.m_c"]\ndist = "normal"\nmean = 1.0\n', "std"),
+        (  # one batch kernel runs every run of a sweep on one time grid
+            '[sweep.vary."control.substeps"]\ndist = "uniform"\nlow = 1.0\nhigh = 3.0\n',
+            'sweep.vary."control.substeps": the time grid (control.period, control.substeps, '
+            "final_time) is shared by every run of a sweep",
+        ),
+        (
+            '[sweep.vary."final_time"]\ndist = "choice"\nvalues = [0.2, 0.4]\n',
+            "sweep.vary.final_time: the time grid",
+        ),
         (  # the runs are built without [compare] and [tune] (their edits keep --resume)
             '[sweep.vary."tune.objective.level"]\ndist = "uniform"\nlow = 0.5\nhigh = 0.6\n',
             'sweep.vary."tune.objective.level": the [tune] table does not enter a sweep\'s runs',
@@ -393,20 +411,18 @@ def test_an_integer_field_is_varied_with_whole_numbers_and_recorded_as_run(paper
     """A draw for an integer field runs rounded: runs.csv records the rounded value, a choice of
     non-whole values is refused, and one path over integer and other fields is refused."""
     base = dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 4\n"
-    plan = SweepPlan(
-        base + '[sweep.vary."control.substeps"]\ndist = "uniform"\nlow = 1.0\nhigh = 3.0\n', 4, 3
-    )
+    p = "controllers.ntsm.p"  # an odd integer, 7 in the paper (p/q in (1, 2): 7 is the only one)
+    plan = SweepPlan(base + f'[sweep.vary."{p}"]\ndist = "uniform"\nlow = 6.6\nhigh = 7.4\n', 4, 3)
     for i in range(4):
         sc, values = plan.run_scenario(i)
-        assert values["control.substeps"] == sc.control.substeps  # (it said 2.37..., ran 2)
-        assert isinstance(values["control.substeps"], int)
+        assert values[p] == sc.controllers["ntsm"].p == 7  # (it said 6.9..., ran 7)
+        assert isinstance(values[p], int)
     with pytest.raises(ScenarioError) as err:
         loads_scenario(
-            base + '[sweep.vary."control.substeps"]\ndist = "choice"\nvalues = [2.0, 9.4]\n',
-            "f.toml",
+            base + f'[sweep.vary."{p}"]\ndist = "choice"\nvalues = [7.0, 9.4]\n', "f.toml"
         )
     assert err.value.lines == [
-        'f.toml: sweep.vary."control.substeps".values: must be a whole number, the field is an '
+        f'f.toml: sweep.vary."{p}".values: must be a whole number, the field is an '
         "integer (got 9.4)"
     ]
     with pytest.raises(ScenarioError) as err:

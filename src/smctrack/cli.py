@@ -113,14 +113,17 @@ def _run_notes(
     return notes
 
 
-def _compile_notice(con, scenario, batch: bool = False, processes: int = 1) -> None:
+def _compile_notice(
+    con, scenario, batch: bool = False, processes: int = 1, loop: bool = True
+) -> None:
     """Say so before a run that must first compile its kernels (first run of these sources);
-    ``processes``: how many compile a sweep's kernels (:mod:`smctrack.precompile`)."""
-    from .jitcache import compile_estimate
+    ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.precompile`),
+    ``loop``: whether a sweep compiles the closed loop (its worst-run figures)."""
+    from .jitcache import compile_plan
 
-    seconds = compile_estimate(scenario, batch=batch, processes=processes)
+    seconds, n = compile_plan(scenario, batch=batch, processes=processes, loop=loop)
     if seconds > 0:
-        where = f" in {processes} processes" if processes > 1 else ""
+        where = f" in {n} processes" if n > 1 else ""
         con.print(f"compiling kernels (first run only, about {seconds:.0f} s{where})")
 
 
@@ -345,6 +348,8 @@ def _interrupt_note(chain: list[BaseException]) -> str:
             return f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to finish"
     if any(getattr(e, "tune_interrupted", False) for e in chain):
         return "every finished trial is in the study; rerun with --resume to continue"
+    if any(getattr(e, "nothing_written", False) for e in chain):  # (outdir.output_folder)
+        return "nothing was written to the output folder; rerun the command"
     return "the output folder is marked INCOMPLETE; rerun the command to complete it"
 
 
@@ -842,7 +847,7 @@ def sweep(
         from .precompile import compile_processes
 
         processes = compile_processes()
-        _compile_notice(con, sc, batch=True, processes=processes)
+        _compile_notice(con, sc, batch=True, processes=processes, loop=figures)
     t0 = time.perf_counter()
     # the cluster first: an address that does not answer is bad input, found before --out
     client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)

@@ -39,6 +39,8 @@ __all__ = [
     "install",
     "needs_compile",
     "compile_estimate",
+    "compile_plan",
+    "precision_of",
     "COMPILE_SECONDS",
 ]
 
@@ -331,17 +333,31 @@ def share_seconds(kinds: list[str], processes: int) -> float:
     )
 
 
-def compile_estimate(scenario, batch: bool = False, processes: int = 1) -> float:
+def precision_of(scenario) -> str:
+    """The batch kernel's precision of a sweep of ``scenario`` (``[sweep] precision``)."""
+    return "exact" if scenario.sweep is None else scenario.sweep.kernel_precision
+
+
+def compile_estimate(scenario, batch: bool = False, processes: int = 1, loop: bool = True) -> float:
     """Seconds of kernel compilation that running ``scenario`` will take before its first
     result (0.0 when every kernel it needs is compiled in memory or cached on disk).
 
     Single runs (``simulate``, ``reproduce``, ``compare``, ``animate``) need the closed loop;
     with ``batch`` (``sweep``) each controller also needs its batch specialisation (controller
-    kind, disturbance frame, motor, switching function), compiled in ``processes`` processes
-    (:mod:`smctrack.precompile`; laws registered at run time compile in this one).
+    kind, disturbance frame, motor, switching function; the fast-math copy for ``[sweep]
+    precision = "fast"``), compiled in ``processes`` processes (:mod:`smctrack.precompile`; laws
+    registered at run time compile in this one), and the closed loop only with ``loop`` (the
+    worst-run figures).
     """
+    return compile_plan(scenario, batch, processes, loop)[0]
+
+
+def compile_plan(
+    scenario, batch: bool = False, processes: int = 1, loop: bool = True
+) -> tuple[float, int]:
+    """(:func:`compile_estimate`, the number of processes that will compile: 1, or the shares
+    of :func:`share_compiles` when more than one job can be shared)."""
     from .control.smc import CONTROLLERS, G_SWITCH
-    from .engine.soa import _soa_block, soa_constants
     from .simulate import _closed_loop
 
     setups = scenario.setups()
@@ -353,9 +369,13 @@ def compile_estimate(scenario, batch: bool = False, processes: int = 1) -> float
         return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
 
     loops = {id(k): k for k in (kernel_of(s, _closed_loop) for s in setups)}.values()
-    n_loops = sum(needs_compile(k) for k in loops)
+    n_loops = sum(needs_compile(k) for k in loops) if loop or not batch else 0
     if not batch:
-        return COMPILE_SECONDS["closed_loop"] * n_loops
+        return COMPILE_SECONDS["closed_loop"] * n_loops, 1
+    from .engine.fastmath import fast_variant
+    from .engine.soa import _soa_block, soa_constants
+
+    fast = precision_of(scenario) == "fast"
     # what smctrack.precompile shares among processes (built-in laws, reduced plant: their
     # batch specialisations and the closed loop); the rest compiles in this process
     shared: list[str] = []
@@ -371,6 +391,7 @@ def compile_estimate(scenario, batch: bool = False, processes: int = 1) -> float
             switch=0 if at is None else int(setup.controller.as_array()[at]),
         )
         soa = kernel_of(setup, _soa_block)
+        soa = fast_variant(soa) if fast else soa
         key = (id(soa), *constants.values())
         if key in seen or not needs_compile(soa, constants):
             continue
@@ -383,5 +404,6 @@ def compile_estimate(scenario, batch: bool = False, processes: int = 1) -> float
         else:
             here.append("soa")
     if processes <= 1 or len(shared) <= 1:
-        return share_seconds(shared + here, 1)
-    return share_seconds(shared, processes) + share_seconds(here, 1)
+        return share_seconds(shared + here, 1), 1
+    n = len(share_compiles(shared, processes))
+    return share_seconds(shared, processes) + share_seconds(here, 1), n

@@ -3,8 +3,8 @@
 On a fresh install a sweep compiles one structure-of-arrays specialisation per controller
 kind (and the closed loop for its worst-run figures) one after another.  :func:`precompile`
 shares the kernels that are neither in memory nor on disk (:func:`smctrack.jitcache.needs_compile`)
-among this process and up to :func:`compile_processes` - 1 child processes: by default one per
-idle core, at most :data:`MAX_PROCESSES` (two processes on the idle 2-core host of
+among this process and up to :func:`compile_processes` - 1 child processes: by default one
+child per idle core, at most :data:`MAX_PROCESSES` processes (two on the idle 2-core host of
 ``docs/results.md`` cut a cold 1,000-run paper sweep from 20.3 to 16.1 s; on the same host
 busy with other work they were slower than one, so a machine whose load average leaves less
 than half a core idle compiles in this process alone); ``SMCTRACK_COMPILE_PROCESSES=N`` fixes
@@ -29,7 +29,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from .jitcache import needs_compile, share_compiles
+from .jitcache import needs_compile, precision_of, share_compiles
 
 __all__ = [
     "Job",
@@ -71,9 +71,10 @@ def cores_and_load() -> tuple[int, float]:
 
 
 def compile_processes() -> int:
-    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1); by default this process and one more per idle
-    core (cores less the load average, rounded), at most the cores and :data:`MAX_PROCESSES`:
-    1 (no child process) where less than half a core is idle."""
+    """``$SMCTRACK_COMPILE_PROCESSES`` (>= 1); by default this process plus one per idle core
+    (the cores less the load average, rounded), at most the cores and :data:`MAX_PROCESSES`:
+    1 (no child process) where less than half a core is idle.  A container's CPU quota is not
+    seen (only the affinity mask)."""
     raw = os.environ.get("SMCTRACK_COMPILE_PROCESSES", "")
     if not raw:
         cores, load = cores_and_load()
@@ -89,14 +90,24 @@ def compile_processes() -> int:
     return n
 
 
+def _batch_kernel(scenario):
+    """(the built-in batch kernel a sweep of ``scenario`` runs: the exact one or its fast-math
+    copy by ``[sweep] precision``, :func:`smctrack.engine.soa.soa_constants`)."""
+    from .engine.fastmath import fast_variant
+    from .engine.soa import _soa_block, soa_constants
+
+    fast = precision_of(scenario) == "fast"
+    return (fast_variant(_soa_block) if fast else _soa_block), soa_constants
+
+
 def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
     """The kernels running ``scenario`` needs that are neither in memory nor in the disk cache:
     with ``batch`` each controller's batch specialisation, with ``loop`` the closed loop.
     Laws registered at run time are left out (their relinked kernels are never on disk)."""
     from .control.smc import CONTROLLERS, G_SWITCH
-    from .engine.soa import _soa_block, soa_constants
     from .simulate import _closed_loop
 
+    soa_kernel, soa_constants = _batch_kernel(scenario)
     jobs: list[Job] = []
     seen: set[object] = set()
     for setup in scenario.setups():
@@ -111,7 +122,7 @@ def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
                 switch=int(setup.controller.as_array()[G_SWITCH]),
             )
             key = tuple(constants.values())
-            if key not in seen and needs_compile(_soa_block, constants):
+            if key not in seen and needs_compile(soa_kernel, constants):
                 seen.add(key)
                 jobs.append(Job("soa", setup.label))
         if loop and "loop" not in seen and needs_compile(_closed_loop):
@@ -137,7 +148,7 @@ def compile_jobs(scenario, jobs: list[Job]) -> None:
     for job in jobs:
         setup = scenario.setups([job.label])[0]
         if job.what == "soa":
-            run_batch_arrays(batch_arrays([setup]), threads=1)
+            run_batch_arrays(batch_arrays([setup]), threads=1, precision=precision_of(scenario))
         else:
             simulate(setup)
 

@@ -345,7 +345,7 @@ def output_folder(
         out._write_manifest(complete=True)
         (root / JOURNAL_NAME).unlink(missing_ok=True)
         (root / MARKER_NAME).unlink(missing_ok=True)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             wrote = out is not None and started and bool(out.owned())
             if out is not None and wrote:  # record what the job left, marked incomplete
@@ -356,6 +356,8 @@ def output_folder(
             if created and not wrote:  # a folder this call made and nothing went into
                 (root / LOCK_NAME).unlink(missing_ok=True)
                 root.rmdir()
+            if not wrote:  # (the CLI's interrupt line says so instead of "marked INCOMPLETE")
+                exc.nothing_written = True  # type: ignore[attr-defined]
         raise
     finally:
         if token is not None:

@@ -653,8 +653,9 @@ def _name_problems(sc: Scenario) -> list[tuple[str, str]]:
 
 
 def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
-    """[sweep.vary] paths that name no numeric field of the scenario (checked at load, not at the
-    first run)."""
+    """[sweep.vary] paths that name no numeric field of the scenario, or fields a sweep cannot
+    vary (the study tables, the time grid, the noise seed, integer fields with non-whole
+    values); checked at load, not at the first run."""
     data = _override_data(sc)  # (the runs of a sweep are built without these tables)
     out: list[tuple[str, str]] = []
     if sc.sweep is None:
@@ -670,15 +671,6 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
         except ValueError as exc:
             out.append((where, str(exc).removeprefix(f"sweep.vary.{path}: ")))
             continue
-        if ("noise", "seed") in keys:  # (run_scenario_of sets it: a draw would be ignored)
-            out.append(
-                (
-                    where,
-                    "noise.seed is drawn for each run from the sweep's seed (--seed or "
-                    "[sweep] seed); it cannot be varied",
-                )
-            )
-            continue
         kinds = field_kinds(data, keys)
         if len(kinds) > 1:  # one drawn value, one column of runs.csv: one kind of field
             out.append(
@@ -688,7 +680,27 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
                     "draw); vary them under separate paths",
                 )
             )
-        elif kinds == {"integer"} and dist.values is not None:
+            continue
+        if set(keys) & _GRID_FIELDS and not _one_value(dist):
+            out.append(
+                (
+                    where,
+                    "the time grid (control.period, control.substeps, final_time) is shared by "
+                    "every run of a sweep (one batch kernel runs them): draw one value of it "
+                    "or set it in the scenario",
+                )
+            )
+            continue
+        if ("noise", "seed") in keys:  # (run_scenario_of sets it: a draw would be ignored)
+            out.append(
+                (
+                    where,
+                    "noise.seed is drawn for each run from the sweep's seed (--seed or "
+                    "[sweep] seed); it cannot be varied",
+                )
+            )
+            continue
+        if kinds == {"integer"} and dist.values is not None:
             bad = next((v for v in dist.values if whole_number_problem(data, keys, v)), None)
             if bad is not None:
                 out.append((f"{where}.values", whole_number_problem(data, keys, bad) or ""))
@@ -697,6 +709,17 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
 
 #: the tables that say how to study the scenario: no field of theirs enters a run
 _STUDY_TABLES = ("compare", "sweep", "tune")
+#: the fields of the time grid, which every run of one batch shares (engine/batch.py)
+_GRID_FIELDS = {("control", "period"), ("control", "substeps"), ("final_time",)}
+
+
+def _one_value(dist) -> bool:
+    """Whether the draws of ``dist`` (a :class:`~.distributions.Distribution`) are all the same."""
+    if dist.dist == "choice":
+        return len(set(dist.values or ())) == 1
+    if dist.dist == "uniform":
+        return dist.low == dist.high
+    return dist.std == 0.0
 
 
 def _override_data(sc: Scenario) -> dict:

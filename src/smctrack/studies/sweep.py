@@ -282,8 +282,10 @@ def resume_refusal(plan: SweepPlan, out_dir) -> str | None:
     hit = _first_difference(old_data, plan.run_data)
     if hit is not None:
         keys, was, now = hit
-        why = f"{field_path(list(keys))}: the sweep there ran with {_shown(was)}, this run has "
-        why += _shown(now)
+        where = field_path(list(keys))
+        if tuple(keys) == ("sweep", "precision"):  # (not set: the default, exact)
+            was, now, where = was or "exact", now or "exact", "[sweep] precision (or --precision)"
+        why = f"{where}: the sweep there ran with {_shown(was)}, this run has {_shown(now)}"
     else:
         recorded = old.get("data_files")
         files: dict = recorded if isinstance(recorded, dict) else {}
@@ -296,8 +298,8 @@ def resume_refusal(plan: SweepPlan, out_dir) -> str | None:
                 break
     if why is None:
         for key, what, now in (
-            ("runs", "--runs", plan.runs),
-            ("seed", "--seed", plan.seed),
+            ("runs", "--runs or [sweep] runs", plan.runs),
+            ("seed", "--seed or [sweep] seed", plan.seed),
             ("chunk_size", "--chunk-size", plan.chunk_size),
             ("code", "the smctrack code", code_hash()),
         ):
