@@ -40,6 +40,8 @@ __all__ = [
     "needs_compile",
     "compile_estimate",
     "compile_plan",
+    "sweep_kernels",
+    "shareable",
     "precision_of",
     "COMPILE_SECONDS",
 ]
@@ -352,36 +354,36 @@ def compile_estimate(scenario, batch: bool = False, processes: int = 1, loop: bo
     return compile_plan(scenario, batch, processes, loop)[0]
 
 
-def compile_plan(
-    scenario, batch: bool = False, processes: int = 1, loop: bool = True
-) -> tuple[float, int]:
-    """(:func:`compile_estimate`, the number of processes that will compile: 1, or the shares
-    of :func:`share_compiles` when more than one job can be shared)."""
+def _kernel_of(setup, base):
+    """``base``, or its copy linked to the law registered at run time that ``setup`` runs
+    (never on disk)."""
+    from .control.smc import CONTROLLERS
+
+    spec = CONTROLLERS[setup.controller.kind]
+    n_gains = setup.controller.as_array().size
+    return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
+
+
+def shareable(setup) -> bool:
+    """Whether :mod:`smctrack.precompile` may compile ``setup``'s kernels in another process
+    (a built-in law on the reduced plant: its kernels are on disk once compiled)."""
+    from .control.smc import CONTROLLERS
+
+    return CONTROLLERS[setup.controller.kind].builtin and setup.plant.kind != "mujoco"
+
+
+def sweep_kernels(scenario):
+    """One ``(setup, kernel, constants)`` per distinct batch specialisation that a sweep of
+    ``scenario`` runs: ``kernel`` the batch kernel (a registered law's relinked copy, the
+    fast-math copy for ``[sweep] precision = "fast"``), ``constants`` its
+    :func:`~smctrack.engine.soa.soa_constants`, ``setup`` the first setup that runs it."""
     from .control.smc import CONTROLLERS, G_SWITCH
-    from .simulate import _closed_loop
-
-    setups = scenario.setups()
-
-    def kernel_of(setup, base):
-        """``base``, or its copy linked to a law registered at run time (never on disk)."""
-        spec = CONTROLLERS[setup.controller.kind]
-        n_gains = setup.controller.as_array().size
-        return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
-
-    loops = {id(k): k for k in (kernel_of(s, _closed_loop) for s in setups)}.values()
-    n_loops = sum(needs_compile(k) for k in loops) if loop or not batch else 0
-    if not batch:
-        return COMPILE_SECONDS["closed_loop"] * n_loops, 1
     from .engine.fastmath import fast_variant
     from .engine.soa import _soa_block, soa_constants
 
     fast = precision_of(scenario) == "fast"
-    # what smctrack.precompile shares among processes (built-in laws, reduced plant: their
-    # batch specialisations and the closed loop); the rest compiles in this process
-    shared: list[str] = []
-    here = ["loop"] * n_loops
     seen = set()
-    for setup in setups:
+    for setup in scenario.setups():
         spec = CONTROLLERS[setup.controller.kind]
         at = G_SWITCH if spec.builtin else spec.switch_index
         constants = soa_constants(
@@ -390,19 +392,36 @@ def compile_plan(
             motor_on=setup.motor is not None,
             switch=0 if at is None else int(setup.controller.as_array()[at]),
         )
-        soa = kernel_of(setup, _soa_block)
-        soa = fast_variant(soa) if fast else soa
-        key = (id(soa), *constants.values())
-        if key in seen or not needs_compile(soa, constants):
-            continue
-        seen.add(key)
-        if spec.builtin and setup.plant.kind != "mujoco":
-            shared.append("soa")
-            if "loop" in here and _closed_loop in loops and needs_compile(_closed_loop):
-                here.remove("loop")
-                shared.append("loop")
-        else:
-            here.append("soa")
+        kernel = _kernel_of(setup, _soa_block)
+        kernel = fast_variant(kernel) if fast else kernel
+        key = (id(kernel), *constants.values())
+        if key not in seen:
+            seen.add(key)
+            yield setup, kernel, constants
+
+
+def compile_plan(
+    scenario, batch: bool = False, processes: int = 1, loop: bool = True
+) -> tuple[float, int]:
+    """(:func:`compile_estimate`, the number of processes that will compile: 1, or the shares
+    of :func:`share_compiles` when more than one job can be shared)."""
+    from .simulate import _closed_loop
+
+    setups = scenario.setups()
+    loops = {id(k): k for k in (_kernel_of(s, _closed_loop) for s in setups)}.values()
+    pending_loops = [k for k in loops if (loop or not batch) and needs_compile(k)]
+    if not batch:
+        return COMPILE_SECONDS["closed_loop"] * len(pending_loops), 1
+    # what smctrack.precompile shares among processes (its pending_jobs); the rest compiles in
+    # this process
+    shared: list[str] = []
+    here: list[str] = []
+    for setup, kernel, constants in sweep_kernels(scenario):
+        if needs_compile(kernel, constants):
+            (shared if shareable(setup) else here).append("soa")
+    for k in pending_loops:
+        share = k is _closed_loop and any(shareable(s) for s in setups)
+        (shared if share else here).append("loop")
     if processes <= 1 or len(shared) <= 1:
         return share_seconds(shared + here, 1), 1
     n = len(share_compiles(shared, processes))

@@ -29,7 +29,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from .jitcache import needs_compile, precision_of, share_compiles
+from .jitcache import needs_compile, precision_of, share_compiles, shareable, sweep_kernels
 
 __all__ = [
     "Job",
@@ -90,44 +90,22 @@ def compile_processes() -> int:
     return n
 
 
-def _batch_kernel(scenario):
-    """(the built-in batch kernel a sweep of ``scenario`` runs: the exact one or its fast-math
-    copy by ``[sweep] precision``, :func:`smctrack.engine.soa.soa_constants`)."""
-    from .engine.fastmath import fast_variant
-    from .engine.soa import _soa_block, soa_constants
-
-    fast = precision_of(scenario) == "fast"
-    return (fast_variant(_soa_block) if fast else _soa_block), soa_constants
-
-
 def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
     """The kernels running ``scenario`` needs that are neither in memory nor in the disk cache:
-    with ``batch`` each controller's batch specialisation, with ``loop`` the closed loop.
-    Laws registered at run time are left out (their relinked kernels are never on disk)."""
-    from .control.smc import CONTROLLERS, G_SWITCH
+    with ``batch`` each controller's batch specialisation
+    (:func:`smctrack.jitcache.sweep_kernels`), with ``loop`` the closed loop.  Laws registered
+    at run time and the MuJoCo plant are left out (:func:`smctrack.jitcache.shareable`: their
+    kernels are never on disk)."""
     from .simulate import _closed_loop
 
-    soa_kernel, soa_constants = _batch_kernel(scenario)
     jobs: list[Job] = []
-    seen: set[object] = set()
-    for setup in scenario.setups():
-        spec = CONTROLLERS[setup.controller.kind]
-        if not spec.builtin or setup.plant.kind == "mujoco":
-            continue
-        if batch:
-            constants = soa_constants(
-                kind=spec.code,
-                frame=setup.disturbance.frame_code,
-                motor_on=setup.motor is not None,
-                switch=int(setup.controller.as_array()[G_SWITCH]),
-            )
-            key = tuple(constants.values())
-            if key not in seen and needs_compile(soa_kernel, constants):
-                seen.add(key)
+    if batch:
+        for setup, kernel, constants in sweep_kernels(scenario):
+            if shareable(setup) and needs_compile(kernel, constants):
                 jobs.append(Job("soa", setup.label))
-        if loop and "loop" not in seen and needs_compile(_closed_loop):
-            seen.add("loop")
-            jobs.append(Job("loop", setup.label))
+    first = next((s for s in scenario.setups() if shareable(s)), None)
+    if loop and first is not None and needs_compile(_closed_loop):
+        jobs.append(Job("loop", first.label))
     return jobs
 
 
