@@ -79,3 +79,46 @@ def test_relinked_and_fast_copies_stay_pieces():
     assert isinstance(fast, Piece)
     with pytest.raises(TypeError, match="kernel piece"):
         fast(*range(10))
+
+
+def test_runtime_arguments_compile_one_copy_for_every_constant():
+    """Each constant passed to a piece has its own literal type, so numba compiles one copy per
+    value; a ``runtime`` argument is typed by its type alone.  The results are the same."""
+
+    def body(x, stage):
+        return x + 0.5 * stage if stage > 0 else x
+
+    per_value = piece(body)
+    shared = piece(runtime=("stage",))(body)
+
+    @njit
+    def kernel(x):
+        return per_value(x, 0) + per_value(x, 1) + per_value(x, 2), (
+            shared(x, 0) + shared(x, 1) + shared(x, 2)
+        )
+
+    a, b = kernel(1.0)
+    assert a == b == 4.5
+    assert len(per_value.overloads) == 3
+    assert len(shared.overloads) == 1
+    assert shared.runtime_positions == (1,)
+    with pytest.raises(TypeError, match="runtime names no argument: \\['phase'\\]"):
+        piece(runtime=("phase",))(body)
+
+
+def test_the_batch_kernel_compiles_one_disturbance_fill():
+    """soa._fill_dist and _stage_time are called with the RK4 stage and slot as constants; they
+    compile once (they were compiled four times each: 0.5 s of a fresh install's first sweep)."""
+    from smctrack.engine import soa
+
+    assert soa._fill_dist.runtime_positions == (5, 6, 7)
+    assert soa._stage_time.runtime_positions == (3, 4)
+    from smctrack.engine.fastmath import fast_variant
+
+    fast = fast_variant(soa._soa_block)
+    fills = [
+        d
+        for d in fast.py_func.__globals__.values()
+        if isinstance(d, Piece) and d.py_func.__name__ == "_fill_dist"
+    ]
+    assert fills and all(d.runtime_positions == (5, 6, 7) for d in fills)
