@@ -215,6 +215,22 @@ EXACT = {
         H + "[robot]\nmass_c = 30.0\n" + C,
         "s.toml: robot.mass_c: unknown key; did you mean 'm_c'?",
     ),
+    "unknown key spelt like its table's kind": (  # the key was taken for pydantic's tag
+        H + '[controllers.x]\nkind = "ntsm"\nntsm = 1\n',
+        "s.toml: controllers.x.ntsm: unknown key; 'ntsm' is this table's kind (kind = "
+        '"ntsm"), not a key (allowed keys: eta, kappa, lam, p, q, switching, boundary_layer, '
+        "kind)",
+    ),
+    "unknown key spelt like a trajectory's kind": (
+        H + C + "[trajectories.circle]\ncircle = 1.0\n",
+        "s.toml: trajectories.circle.circle: unknown key; 'circle' is this table's kind (kind = "
+        '"circle"), not a key (allowed keys: kind, cx, cy, radius, speed, phase, direction)',
+    ),
+    "unknown key spelt like the reference's kind": (
+        H + '[reference]\nkind = "sinusoid"\nsinusoid = 1.0\n' + C,
+        "s.toml: reference.sinusoid: unknown key; 'sinusoid' is this table's kind (kind = "
+        '"sinusoid"), not a key (allowed keys: kind, a, x0, y0, amplitude, omega)',
+    ),
     "unknown table": (
         H + "[robt]\nm_c = 30.0\n" + C,
         "s.toml: robt: unknown key; did you mean 'robot'?",

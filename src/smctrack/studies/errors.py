@@ -108,12 +108,15 @@ def _optional_of(ann):
     return ann
 
 
-def _walk(schema: type[BaseModel], loc: tuple) -> tuple[list, type | None, Any]:
+def _walk(
+    schema: type[BaseModel], loc: tuple, key_last: bool = False
+) -> tuple[list, type | None, Any]:
     """Follow a pydantic error location through the model ``schema``.
 
     Returns (the location as a user writes it, the model in which the last key was looked up,
     the FieldInfo or annotation of the last key), dropping the discriminator tags pydantic
-    inserts for tagged unions.
+    inserts for tagged unions.  With ``key_last`` the last element is the user's key (an unknown
+    key), never a tag, even when it is spelt like the table's kind.
     """
     node: Any = schema
     shown: list = []
@@ -124,7 +127,12 @@ def _walk(schema: type[BaseModel], loc: tuple) -> tuple[list, type | None, Any]:
         node = _optional_of(node)  # X | None: the location continues inside X
         if _is_model(node):
             kind = node.model_fields.get("kind")
-            if part not in node.model_fields and kind is not None and kind.default == part:
+            if (
+                part not in node.model_fields
+                and kind is not None
+                and kind.default == part
+                and not (key_last and i == len(loc) - 1)
+            ):
                 i += 1  # the tag pydantic inserts for a one-member tagged union
                 continue
             parent, target = node, node.model_fields.get(part)
@@ -290,6 +298,12 @@ def _unknown_key(key: str, parent) -> str:
                 f"unknown key for kind '{parent.model_fields['kind'].default}'; "
                 f"'{key}' is a parameter of {', '.join(owners)}"
             )
+    tag = getattr(parent.model_fields.get("kind"), "default", None) if parent else None
+    if tag is not None and key == tag:  # e.g. ntsm = 1 in a table of kind "ntsm"
+        return (
+            f"unknown key; '{key}' is this table's kind (kind = \"{key}\"), not a key "
+            f"(allowed keys: {', '.join(known)})"
+        )
     close = difflib.get_close_matches(key, known, n=1)
     return "unknown key" + (f"; did you mean '{close[0]}'?" if close else "")
 
@@ -326,7 +340,8 @@ def _error_lines(err: ErrorDetails, schema: type[BaseModel]) -> list[tuple[str, 
     ctx = err.get("ctx") or {}
     if loc and loc[-1] == "[key]":  # a table key (a controller label, a trajectory name)
         loc = loc[:-1]
-    shown, parent, target = _walk(schema, loc) if loc else ([], None, None)
+    keyed = kind == "extra_forbidden"
+    shown, parent, target = _walk(schema, loc, key_last=keyed) if loc else ([], None, None)
     path = field_path(shown)
     allowed = _allowed(parent, target, schema)
     if kind == "value_error":
