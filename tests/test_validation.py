@@ -320,7 +320,14 @@ def test_bad_input_gives_this_exact_line(case):
     [
         (  # pydantic's own text: "Tuple should have at least 1 item after validation, not 0"
             "[compare.conditions.wet]\ntrajectories = []\n",
-            ["s.toml: compare.conditions.wet.trajectories: must be an array of at least 1 strings"],
+            [
+                "s.toml: compare.conditions.wet.trajectories: must be an array of at least one "
+                "string"
+            ],
+        ),
+        (  # a table: "at least one entry", not "at least 1 entry"
+            "[sweep]\nvary = {}\n",
+            ["s.toml: sweep.vary: must be a table of at least one entry"],
         ),
         (  # and a second line saying the array is too short
             "[compare]\ntrajectories = [1]\n",

@@ -217,6 +217,16 @@ def _num(x) -> str:
 _NOTES = {"p": "odd, with 1 < p/q < 2", "q": "odd, with 1 < p/q < 2", "gamma": "> p/q"}
 
 
+_SINGULAR = {
+    "strings": "string",
+    "numbers": "number",
+    "integers": "integer",
+    "tables": "table",
+    "arrays": "array",
+    "values": "value",
+}
+
+
 def _count(meta) -> str:
     """'at least 1' / '2 or 3' / 'at most 4' from a field's length limits, or ''."""
     lo = next((m.min_length for m in meta if isinstance(m, at.MinLen)), None)
@@ -250,6 +260,8 @@ def _allowed(parent, target, schema: type[BaseModel] | None = None) -> str:
             return "a table of at least one controller table ([controllers.NAME])"
         n = _count(meta)
         noun = "entry" if n.split(" ")[-1] == "1" else "entries"
+        if n in ("1", "at least 1", "at most 1"):
+            n = n.replace("1", "one")
         return f"a table of {n} {noun}" if n else "a table"
     if origin in (tuple, list):
         items = typing.get_args(ann)
@@ -262,6 +274,8 @@ def _allowed(parent, target, schema: type[BaseModel] | None = None) -> str:
             what = "arrays"
         fixed = origin is tuple and items and Ellipsis not in items
         n = str(len(items)) if fixed else _count(meta)
+        if n in ("1", "at least 1", "at most 1"):  # "at least one string", not "1 strings"
+            n, what = n.replace("1", "one"), _SINGULAR[what]
         return f"an array of {n} {what}" if n else f"an array of {what}"
     if _models_in(ann):
         return "a table"
