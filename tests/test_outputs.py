@@ -367,6 +367,112 @@ def test_a_ctrl_c_that_python_drops_still_ends_the_sweep(sweep_file, tmp_path, m
     assert len(calls) == 2 and (out / MARKER_NAME).is_file()
 
 
+def _swallowed_signal_then_numba_error(sig):
+    """What a signal landing in numba's compile callbacks does (seen 1 in 14 Ctrl-Cs of a cold
+    `simulate paper`): the handler runs and its exception is swallowed inside a ctypes callback,
+    then numba's cache save fails with ``RuntimeError: no compiled object yet``."""
+    try:
+        signal.getsignal(sig)(sig, None)
+    except KeyboardInterrupt:
+        pass
+    raise RuntimeError("no compiled object yet for <Library '_substep' at 0x7feb4a46bbd0>")
+
+
+@pytest.mark.parametrize(
+    "sig,code,word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
+def test_an_error_after_a_signal_ends_as_the_interrupt(
+    short, tmp_path, monkeypatch, sig, code, word
+):
+    from smctrack.studies import reproduce
+
+    monkeypatch.setattr(
+        reproduce, "run_scenario", lambda *a, **k: _swallowed_signal_then_numba_error(sig)
+    )
+    out = tmp_path / "new"
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == code, (res.output, res.exception)
+    assert res.output.strip().splitlines()[-1] == (
+        f"{word}: nothing was written to the output folder; rerun the command"
+    )
+    assert not out.exists() and "RuntimeError" not in res.output
+    monkeypatch.undo()
+    assert _run("simulate", short, "--out", out, "--no-figures").exit_code == 0
+
+
+def test_an_error_after_a_signal_ends_the_sweep_as_the_interrupt(sweep_file, tmp_path, monkeypatch):
+    """The sweep keeps its finished chunks and says so, as for any other Ctrl-C."""
+    import smctrack.studies.sweep as sw
+
+    real, calls = sw.compute_chunk, []
+
+    def chunk(plan, c):
+        calls.append(len(c))
+        if len(calls) == 2:
+            _swallowed_signal_then_numba_error(signal.SIGINT)
+        return real(plan, c)
+
+    monkeypatch.setattr(sw, "compute_chunk", chunk)
+    out = tmp_path / "s"
+    args = ("sweep", sweep_file, "--out", out, "--runs", 40, "--chunk-size", 4, "--no-figures")
+    res = _run(*args)
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert res.output.strip().splitlines()[-1] == (
+        "interrupted: kept 1 of 10 chunks; rerun with --resume to finish"
+    )
+    assert (out / MARKER_NAME).is_file()
+    monkeypatch.undo()
+    res = _run(*args, "--resume")
+    assert res.exit_code == 0 and "kept 1 of 10 chunks" in res.output, res.output
+
+
+def test_a_failure_without_a_signal_is_not_taken_for_one(short, tmp_path, monkeypatch):
+    from smctrack.studies import reproduce
+
+    def boom(*a, **k):
+        raise RuntimeError("a real bug")
+
+    monkeypatch.setattr(reproduce, "run_scenario", boom)
+    res = _run("simulate", short, "--out", tmp_path / "o", "--no-figures")
+    assert res.exit_code == 1 and isinstance(res.exception, RuntimeError)
+
+
+@pytest.mark.recompiles
+def test_a_signal_lost_in_a_numba_compile_leaves_a_working_cache(short, tmp_path):
+    """The real compile path on a cold kernel cache: numba's cache save fails after the swallowed
+    signal; the command ends with the one line and 130, and the next run uses the same cache."""
+    env = {**_env(), "SMCTRACK_CACHE_DIR": str(tmp_path / "cache")}
+    code = textwrap.dedent(f"""
+        import signal, sys
+        from numba.core import codegen
+        from smctrack.cli import main
+
+        def serialize(self):
+            try:
+                signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+            except KeyboardInterrupt:
+                pass
+            raise RuntimeError(f"no compiled object yet for {{self}}")
+
+        codegen.CPUCodeLibrary.serialize_using_object_code = serialize
+        sys.argv = ["smctrack", "simulate", {str(short)!r}, "--out", {str(tmp_path / "o")!r},
+                    "--no-figures"]
+        main()
+        """)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False
+    )
+    assert proc.returncode == 130, proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stderr.strip().splitlines()[-1] == (
+        "interrupted: nothing was written to the output folder; rerun the command"
+    )
+    args = ["simulate", str(short), "--out", str(tmp_path / "o"), "--no-figures"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "smctrack.cli", *args], env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_rerun_of_the_same_job_replaces_its_files_and_drops_the_stale_ones(tmp_path):
     out = tmp_path / "o"
     with output_folder(out, "simulate", "J"):

@@ -55,7 +55,11 @@ def _guard(fn):
 
         source = kwargs.get("scenario") or kwargs.get("source")
         try:
-            return fn(*args, **kwargs)
+            try:
+                return fn(*args, **kwargs)
+            except Exception:
+                _check_signals()  # an error after a Ctrl-C or SIGTERM ends as that signal
+                raise
         except ScenarioError as exc:
             _fail(exc.lines)
         except ValidationError as exc:
@@ -294,16 +298,33 @@ class _SignalLatch:
         if self.signum is not None:
             raise _Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
 
+    def fired(self) -> bool:
+        """Whether a signal arrived: an exception raised after it is taken as the signal's (a
+        Ctrl-C landing in numba's compile callbacks is swallowed there, and the compile then
+        fails with ``RuntimeError: no compiled object yet``)."""
+        return self.signum is not None
+
 
 _LATCH = "smctrack.signals"  # the command's _SignalLatch in click's ctx.meta
 
 
+def _latch() -> _SignalLatch | None:
+    """The running command's :class:`_SignalLatch`, if any."""
+    ctx = click.get_current_context(silent=True)
+    return ctx.meta.get(_LATCH) if ctx is not None else None
+
+
 def _check_signals() -> None:
     """Raises a signal the running command received but lost (see :class:`_SignalLatch`)."""
-    ctx = click.get_current_context(silent=True)
-    latch = ctx.meta.get(_LATCH) if ctx is not None else None
+    latch = _latch()
     if latch is not None:
         latch.check()
+
+
+def _signal_fired() -> bool:
+    """Whether the running command received SIGINT or SIGTERM (:meth:`_SignalLatch.fired`)."""
+    latch = _latch()
+    return latch is not None and latch.fired()
 
 
 class _Group(click.Group):
@@ -318,10 +339,14 @@ class _Group(click.Group):
         hook = sys.unraisablehook
         sys.unraisablehook = latch.unraisable(hook)
         try:
-            return super().invoke(ctx)
+            try:
+                return super().invoke(ctx)
+            except Exception:
+                latch.check()  # an error after the signal is the signal's (see fired())
+                raise
         except KeyboardInterrupt as exc:
             chain = _chain(exc)  # (a sweep re-raises the signal's exception as SweepInterrupted)
-            term = any(isinstance(e, _Terminated) for e in chain)
+            term = latch.signum == signal.SIGTERM or any(isinstance(e, _Terminated) for e in chain)
             code, what = (143, "terminated") if term else (130, "interrupted")
             click.echo(f"{what}: {_interrupt_note(chain)}", err=True)
             raise click.exceptions.Exit(code) from None
@@ -866,6 +891,7 @@ def sweep(
                 scheduler=client,
                 progress=progress,
                 scheduler_timeout=scheduler_timeout,
+                interrupted=_signal_fired,
             )
             if figures:
                 from .profiling import phase
@@ -962,23 +988,27 @@ def tune(
                 con.print(f"[dim]{label}: {done}/{total} trials[/dim]")
 
     try:
-        doc = run_tune(
-            sc,
-            out_dir,
-            labels,
-            trials,
-            draws=draws,
-            seed=seed,
-            sampler=sampler,
-            storage=storage,
-            resume=resume,
-            workers=workers,
-            overwrite=overwrite,
-            figures=figures,
-            compare=all_,
-            progress=progress,
-            on_start=lambda: _compile_notice(con, tuned_only, batch=True),
-        )
+        try:
+            doc = run_tune(
+                sc,
+                out_dir,
+                labels,
+                trials,
+                draws=draws,
+                seed=seed,
+                sampler=sampler,
+                storage=storage,
+                resume=resume,
+                workers=workers,
+                overwrite=overwrite,
+                figures=figures,
+                compare=all_,
+                progress=progress,
+                on_start=lambda: _compile_notice(con, tuned_only, batch=True),
+            )
+        except Exception:  # an error after a signal is the signal's (_SignalLatch.fired)
+            _check_signals()
+            raise
     except KeyboardInterrupt as exc:
         exc.tune_interrupted = True  # type: ignore[attr-defined]
         raise

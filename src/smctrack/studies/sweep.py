@@ -674,6 +674,7 @@ def run_sweep(
     progress: Callable[[int, int], None] | None = None,
     overwrite: bool = False,
     scheduler_timeout: float = 10.0,
+    interrupted: Callable[[], bool] | None = None,
 ) -> dict:
     """Run (or resume) a sweep into ``out_dir``; returns the summary.
 
@@ -686,7 +687,10 @@ def run_sweep(
     manifest and contents check out, else they are recomputed: ``summary["chunks"]``,
     ``["kept_chunks"]``, ``["recomputed_chunks"]`` (found bad and redone) and
     ``["computed_chunks"]`` (all chunks simulated by this call) count them.  An interrupt raises
-    :class:`SweepInterrupted` once every finished chunk is on disk.
+    :class:`SweepInterrupted` once every finished chunk is on disk; so does any other exception
+    while ``interrupted()`` is true (the CLI's signal handler had fired: a Ctrl-C that lands in
+    numba's compile callbacks is swallowed there, and the compile then fails with a
+    ``RuntimeError``).
     """
     from ..output.outdir import claim
 
@@ -696,7 +700,9 @@ def run_sweep(
     if resume:
         check_resume(plan, out_dir)
     with claim(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume):
-        return _sweep_into(plan, Path(out_dir), scheduler, progress, scheduler_timeout, resume)
+        return _sweep_into(
+            plan, Path(out_dir), scheduler, progress, scheduler_timeout, resume, interrupted
+        )
 
 
 def check_resume(plan: SweepPlan, out_dir) -> None:
@@ -710,7 +716,13 @@ def check_resume(plan: SweepPlan, out_dir) -> None:
 
 
 def _sweep_into(
-    plan: SweepPlan, out_dir: Path, scheduler, progress, scheduler_timeout: float, resume: bool
+    plan: SweepPlan,
+    out_dir: Path,
+    scheduler,
+    progress,
+    scheduler_timeout: float,
+    resume: bool,
+    interrupted: Callable[[], bool] | None,
 ) -> dict:
     chunk_dir = out_dir / "chunks"
     _write_manifest(plan, out_dir)
@@ -773,7 +785,9 @@ def _sweep_into(
         atomic_write_text(out_dir / "summary.md", summary_markdown(summary))
     except SweepInterrupted:
         raise
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Exception) as exc:
+        if not isinstance(exc, KeyboardInterrupt) and not (interrupted and interrupted()):
+            raise
         # what a later --resume keeps: also the chunks of an earlier run of this sweep that a
         # rerun without --resume had not written again yet (they are verified the same way)
         kept = len(good) + sum(
