@@ -258,6 +258,41 @@ def test_resume_ignores_fields_no_run_reads_and_names_the_field_that_changed(swe
     assert _csv(out) == before
 
 
+def test_resume_ignores_the_noise_seed_that_no_run_reads(sweep_toml, tmp_path):
+    """Each run draws its noise seed from the sweep's seed (run_scenario_of), so an edit of
+    noise.seed alone resumes with every chunk kept and the same rows; an edit of the noise's
+    std is still refused, naming the field (noise.seed refused --resume)."""
+    from smctrack.cli import main
+
+    sc = loads_scenario(sweep_toml)
+    noisy = sc.with_changes(noise={"pose_std": [0.001, 0.001, 0.002], "seed": 3})
+    text = dump_scenario(noisy)
+    out = tmp_path / "s"
+    run_sweep(SweepPlan(text, 4, 11, chunk_size=2), out)
+    before = _csv(out)
+    reseeded = dump_scenario(noisy.with_changes(noise={"seed": 99}))
+    assert reseeded != text
+    summary = run_sweep(SweepPlan(reseeded, 4, 11, chunk_size=2), out, resume=True)
+    assert (summary["kept_chunks"], summary["computed_chunks"]) == (2, 0)
+    assert _csv(out) == before
+    fresh = tmp_path / "fresh"  # the same rows computed anew from the edited seed
+    run_sweep(SweepPlan(reseeded, 4, 11, chunk_size=2), fresh)
+    assert _csv(fresh) == before
+    edited = tmp_path / "edited.toml"
+    edited.write_text(dump_scenario(noisy.with_changes(noise={"pose_std": [0.002, 0.001, 0.002]})))
+    res = CliRunner().invoke(
+        main,
+        ["sweep", str(edited), "--runs", "4", "--seed", "11", "--chunk-size", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 2
+    assert res.output.splitlines()[-1] == (
+        f"error: {out}: --resume: the folder holds another sweep: noise.pose_std[0]: the sweep "
+        "there ran with 0.001, this run has 0.002; use a new --out, or --overwrite without "
+        "--resume to replace it"
+    )
+
+
 def test_dask_local_cluster_gives_identical_results(sweep_toml, tmp_path):
     distributed = pytest.importorskip("distributed")
     plan = SweepPlan(sweep_toml, 6, 11, chunk_size=2)

@@ -74,9 +74,18 @@ __all__ = [
 ]
 
 #: scenario fields that no run of a sweep reads (its runs are built from the scenario without
-#: them, and [sweep] runs / seed enter as the plan's runs and seed): a sweep's fingerprint leaves
-#: them out, so editing them does not refuse --resume (docs/outputs.md)
-RESUME_IGNORES = ("description", "assumptions", "compare", "tune", "sweep.runs", "sweep.seed")
+#: them, [sweep] runs / seed enter as the plan's runs and seed, and each run's noise.seed is
+#: drawn from the sweep's seed by run_scenario_of): a sweep's fingerprint leaves them out, so
+#: editing them does not refuse --resume (docs/outputs.md)
+RESUME_IGNORES = (
+    "description",
+    "assumptions",
+    "compare",
+    "tune",
+    "sweep.runs",
+    "sweep.seed",
+    "noise.seed",
+)
 #: the tables a sweep's runs are built without (no field of theirs enters a run)
 _NOT_RUN = ("sweep", "compare", "tune")
 
