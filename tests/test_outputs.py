@@ -426,6 +426,46 @@ def test_an_error_after_a_signal_ends_the_sweep_as_the_interrupt(sweep_file, tmp
     assert res.exit_code == 0 and "kept 1 of 10 chunks" in res.output, res.output
 
 
+def test_a_signal_dropped_in_the_last_step_still_ends_the_command(short, tmp_path, monkeypatch):
+    """The swallowed signal without an error after it (seen once in 12 Ctrl-Cs of a cold
+    `simulate paper`: the compile went on and the command wrote everything, exit status 0): the
+    folder is not marked complete and the command ends as interrupted."""
+    from smctrack.studies import reproduce
+
+    real = reproduce.run_scenario
+
+    def dropped(*a, **k):
+        results = real(*a, **k)
+        try:
+            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+        except KeyboardInterrupt:
+            pass
+        return results
+
+    monkeypatch.setattr(reproduce, "run_scenario", dropped)
+    out = tmp_path / "o"
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == 130, (res.output, res.exception)
+    assert res.output.strip().splitlines()[-1] == (
+        "interrupted: the output folder is marked INCOMPLETE; rerun the command to complete it"
+    )
+    assert (out / MARKER_NAME).is_file() and not _manifest(out)["complete"]
+    monkeypatch.undo()
+    assert _run("simulate", short, "--out", out, "--no-figures").exit_code == 0
+    assert not (out / MARKER_NAME).exists() and _manifest(out)["complete"]
+
+
+def test_the_interrupt_line_of_a_sweep_or_tune_folder_says_resume():
+    """As the INCOMPLETE file says: a sweep or tune interrupted outside its chunks or trials
+    (e.g. while its kernels compile) completes with --resume."""
+    from smctrack.cli import _interrupt_note
+
+    for command, how in (("sweep", " with --resume"), ("tune", " with --resume"), ("simulate", "")):
+        assert _interrupt_note([KeyboardInterrupt()], command) == (
+            f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
+        )
+
+
 def test_a_failure_without_a_signal_is_not_taken_for_one(short, tmp_path, monkeypatch):
     from smctrack.studies import reproduce
 

@@ -334,13 +334,16 @@ class _Group(click.Group):
     def invoke(self, ctx):
         import signal
 
+        from .output.outdir import completion_check
+
         latch = ctx.meta[_LATCH] = _SignalLatch()
         previous = {s: signal.signal(s, latch.handler) for s in (signal.SIGINT, signal.SIGTERM)}
         hook = sys.unraisablehook
         sys.unraisablehook = latch.unraisable(hook)
         try:
             try:
-                return super().invoke(ctx)
+                with completion_check(latch.check):  # (no folder is complete after a signal)
+                    return super().invoke(ctx)
             except Exception:
                 latch.check()  # an error after the signal is the signal's (see fired())
                 raise
@@ -348,7 +351,7 @@ class _Group(click.Group):
             chain = _chain(exc)  # (a sweep re-raises the signal's exception as SweepInterrupted)
             term = latch.signum == signal.SIGTERM or any(isinstance(e, _Terminated) for e in chain)
             code, what = (143, "terminated") if term else (130, "interrupted")
-            click.echo(f"{what}: {_interrupt_note(chain)}", err=True)
+            click.echo(f"{what}: {_interrupt_note(chain, ctx.invoked_subcommand)}", err=True)
             raise click.exceptions.Exit(code) from None
         finally:
             sys.unraisablehook = hook
@@ -365,7 +368,7 @@ def _chain(exc: BaseException | None) -> list[BaseException]:
     return out
 
 
-def _interrupt_note(chain: list[BaseException]) -> str:
+def _interrupt_note(chain: list[BaseException], command: str | None = None) -> str:
     from .studies.sweep import SweepInterrupted  # imported with the package already
 
     for e in chain:
@@ -375,7 +378,15 @@ def _interrupt_note(chain: list[BaseException]) -> str:
         return "every finished trial is in the study; rerun with --resume to continue"
     if any(getattr(e, "nothing_written", False) for e in chain):  # (outdir.output_folder)
         return "nothing was written to the output folder; rerun the command"
-    return "the output folder is marked INCOMPLETE; rerun the command to complete it"
+    how = " with --resume" if command in ("sweep", "tune") else ""  # (as the INCOMPLETE file)
+    return f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
+
+
+def _progress_line(con, message: str) -> None:
+    """A dim progress line; first raises a signal Python dropped (:class:`_SignalLatch`), so the
+    job ends before its next run rather than at its end."""
+    _check_signals()
+    con.print(f"[dim]{message}[/dim]")
 
 
 _out_dir_option = click.option(
@@ -538,7 +549,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
     with output_folder(out_dir, "simulate", job, overwrite=overwrite) as out:
-        results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
+        results = run_scenario(sc, progress=lambda m: _progress_line(con, m))
         write_run_outputs(sc, results, out_dir, signals=signals)
         if figures:
             from .output.plots import paper_figures
@@ -595,7 +606,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     res = run(
         out_dir,
         sc,
-        progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+        progress=lambda m: _progress_line(con, m),
         sensitivity=sensitivity,
         signals=signals,
         overwrite=overwrite,
@@ -645,7 +656,7 @@ def compare(scenario, out_dir, figures, plant, overwrite):
     res = run(
         sc,
         out_dir,
-        progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+        progress=lambda m: _progress_line(con, m),
         figures=figures,
         overwrite=overwrite,
     )

@@ -22,6 +22,7 @@ resolves
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import datetime
 import errno
 import fcntl
@@ -30,7 +31,7 @@ import json
 import os
 import re
 import stat
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +45,7 @@ __all__ = [
     "OutputFolder",
     "output_folder",
     "claim",
+    "completion_check",
     "job_fingerprint",
     "LOCK_NAME",
     "MANIFEST_NAME",
@@ -59,6 +61,10 @@ _RESERVED = frozenset({LOCK_NAME, MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME})
 _TMP = re.compile(r"(?:(.*)/)?\.(.+)\.[A-Za-z0-9_]{8}\.tmp")
 
 _ACTIVE = ACTIVE_FOLDER  # what smctrack.output.io checks its writes against
+#: what every output folder calls before it marks itself complete (:func:`completion_check`)
+_CHECKS: contextvars.ContextVar[tuple[Callable[[], None], ...]] = contextvars.ContextVar(
+    "smctrack_completion_checks", default=()
+)
 
 
 class OutputError(ValueError):
@@ -339,6 +345,8 @@ def output_folder(
         _write_marker(root, command)
         token = _ACTIVE.set(out)
         yield out
+        for check in _CHECKS.get():  # (e.g. a Ctrl-C that Python dropped: marked incomplete)
+            check()
         if out.refresh:  # the earlier run's files this run did not write again are stale
             _remove_owned(root, set(out.kept) - out.written)
             out.kept = []
@@ -417,6 +425,19 @@ def _write_marker(root: Path, command: str) -> None:
             + " to complete them.\n"
         ).encode(),
     )
+
+
+@contextlib.contextmanager
+def completion_check(check: Callable[[], None]) -> Iterator[None]:
+    """Within this block every output folder calls ``check()`` once its job is done, before it
+    marks itself complete: an exception ``check`` raises fails the job there, and the folder is
+    left as for any other failure.  The CLI's check raises a SIGINT / SIGTERM that Python
+    dropped (inside numba's compile callbacks), which had let the job finish with status 0."""
+    token = _CHECKS.set((*_CHECKS.get(), check))
+    try:
+        yield
+    finally:
+        _CHECKS.reset(token)
 
 
 def active() -> OutputFolder | None:
