@@ -1019,6 +1019,43 @@ def test_resume_with_other_draws_seed_or_sampler_names_the_option(short, tmp_pat
     )
 
 
+def test_resume_ignores_fields_no_trial_reads_and_names_a_real_edit(short, short_file, tmp_path):
+    """--resume after an edit of the description, the assumptions or [sweep] runs / seed alone
+    continues the study (description alone refused it, while a sweep resumed through it); an
+    edit of a gain is still refused, naming the field."""
+    out = tmp_path / "r"
+    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    sweep = short.sweep.model_dump(mode="python")
+    harmless = short.with_changes(
+        description="edited",
+        assumptions={"final_time": "an edited assumption"},
+        sweep={**sweep, "runs": sweep["runs"] + 7, "seed": sweep["seed"] + 1},
+    )
+    assert dump_scenario(harmless) != dump_scenario(short)
+    edited = tmp_path / "edited.toml"
+    edited.write_text(dump_scenario(harmless))
+    res = CliRunner().invoke(
+        main,
+        ["tune", str(edited), "--controller", "tntsm", "--trials", "3", "--draws", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 0, res.output
+    assert len(_trials(out)) == 3
+    eta = short.controllers["ntsm"].eta
+    edited.write_text(dump_scenario(harmless.with_changes(controllers={"ntsm": {"eta": eta + 1}})))
+    res = CliRunner().invoke(
+        main,
+        ["tune", str(edited), "--controller", "tntsm", "--trials", "4", "--draws", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 2
+    assert res.output.splitlines()[-1] == (
+        f"error: {out / 'study.db'}: --resume: controllers: the study was made with another "
+        "controllers (scenario 'short', controller 'tntsm'); use a new --out"
+    )
+    assert len(_trials(out)) == 3
+
+
 @pytest.mark.parametrize(
     "kw,message",
     [

@@ -47,6 +47,7 @@ __all__ = [
     "claim",
     "completion_check",
     "job_fingerprint",
+    "without_fields",
     "LOCK_NAME",
     "MANIFEST_NAME",
     "MARKER_NAME",
@@ -83,15 +84,22 @@ class UnsafePath(OutputError):
     """A write would land outside the output folder (or on one of its bookkeeping files)."""
 
 
-def job_fingerprint(command: str, scenario=None, **options) -> str:
+def job_fingerprint(command: str, scenario=None, *, unread: Iterable[str] = (), **options) -> str:
     """sha256 of what a job's outputs depend on: the command, the scenario (its canonical TOML, the
     contents of every data file it read, the code of the registered laws it runs) and the
-    options."""
+    options.  ``unread``: dotted scenario fields the job provably never reads (e.g.
+    :data:`smctrack.studies.tune.RESUME_IGNORES`), left out (:func:`without_fields`) so that
+    editing them does not make it another job."""
     h = hashlib.sha256(command.encode())
     if scenario is not None:
         from ..studies.scenario import dump_scenario
 
-        h.update(dump_scenario(scenario).encode())
+        unread = tuple(unread)
+        if unread:
+            data = without_fields(scenario.model_dump(mode="json", exclude_none=True), unread)
+            h.update(json.dumps(data, sort_keys=True).encode())
+        else:
+            h.update(dump_scenario(scenario).encode())
         for blob in _data_of(scenario):
             h.update(hashlib.sha256(blob).digest())
         from ..control.registry import laws_digest
@@ -101,6 +109,20 @@ def job_fingerprint(command: str, scenario=None, **options) -> str:
             h.update(laws.encode())
     h.update(json.dumps(options, sort_keys=True, default=str).encode())
     return h.hexdigest()[:20]
+
+
+def without_fields(data: dict, paths: Iterable[str]) -> dict:
+    """A copy of plain scenario data without the dotted fields ``paths`` (``"sweep.seed"``);
+    those absent are skipped."""
+    out = json.loads(json.dumps(data))
+    for path in paths:
+        *head, last = path.split(".")
+        node = out
+        for k in head:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
 
 
 def _data_of(scenario) -> Iterator[bytes]:

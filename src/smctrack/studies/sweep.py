@@ -231,15 +231,9 @@ class SweepPlan:
 
 def _without_ignored(data: dict) -> dict:
     """Plain scenario data without :data:`RESUME_IGNORES` (a copy)."""
-    out = json.loads(json.dumps(data))
-    for path in RESUME_IGNORES:
-        *head, last = path.split(".")
-        node = out
-        for k in head:
-            node = node.get(k) if isinstance(node, dict) else None
-        if isinstance(node, dict):
-            node.pop(last, None)
-    return out
+    from ..output.outdir import without_fields
+
+    return without_fields(data, RESUME_IGNORES)
 
 
 def _first_difference(old: Any, new: Any, path: tuple = ()) -> tuple[tuple, Any, Any] | None:

@@ -72,12 +72,18 @@ __all__ = [
     "tune_problems",
     "tunable_labels",
     "OPTUNA_MISSING",
+    "RESUME_IGNORES",
 ]
 
 OPTUNA_MISSING = "smctrack tune needs Optuna: pip install 'smctrack[tune]'"
 CMAES_MISSING = "--sampler: cmaes needs the cmaes package: pip install 'smctrack[tune]'"
 #: --all with --controller (or ``all=True`` with ``controller``), refused by the CLI and the API
 ALL_AND_CONTROLLER = "--all: give either --all or --controller, not both"
+#: scenario fields that no trial of a tune reads (its draws are a sweep plan of ``draws`` runs
+#: with the tuning seed, DrawSet.build) and that every output of a run is written from again:
+#: a study's identity and the tune folder's job leave them out, so editing them does not refuse
+#: --resume (as :data:`smctrack.studies.sweep.RESUME_IGNORES`; docs/tuning.md)
+RESUME_IGNORES = ("description", "assumptions", "sweep.runs", "sweep.seed")
 
 
 # --------------------------------------------------------------------------------------------
@@ -327,14 +333,14 @@ def study_identity(
     scenario's hash leaves out ``[tune] draws`` and ``seed`` (compared on their own)."""
     from ..control.registry import laws_digest
     from ..jitcache import code_hash
-    from .scenario import dump_scenario
+    from ..output.outdir import without_fields
 
     law_kind = scenario.controllers[label].kind if label in scenario.controllers else label
     spec = scenario.tune or _default_spec()
     plain = spec.model_copy(update={"draws": TuneSpec().draws, "seed": TuneSpec().seed})
     unseeded = scenario.model_copy(update={"tune": plain})
-    text = dump_scenario(unseeded)
-    tables = unseeded.model_dump(mode="json", exclude_none=True)
+    tables = without_fields(unseeded.model_dump(mode="json", exclude_none=True), RESUME_IGNORES)
+    text = json.dumps(tables, sort_keys=True)
     return {
         "scenario": scenario.name,
         "scenario_sha": hashlib.sha256(text.encode()).hexdigest()[:16],
@@ -379,7 +385,14 @@ def _mismatch(where: str, stored: dict, want: dict) -> str | None:
             )
         if key == "scenario_sha" and isinstance(stored.get("scenario_fields"), dict):
             old, new = stored["scenario_fields"], want.get("scenario_fields", {})
-            field = next((k for k in dict.fromkeys([*new, *old]) if old.get(k) != new.get(k)), None)
+            field = next(
+                (
+                    k
+                    for k in dict.fromkeys([*new, *old])
+                    if old.get(k) != new.get(k) and k not in RESUME_IGNORES  # (older studies)
+                ),
+                None,
+            )
             if field is not None:
                 return (
                     f"{where}: {field}: the study was made with another {field} (scenario "
@@ -1366,6 +1379,7 @@ def run_tune(
     job = job_fingerprint(
         "tune",
         scenario,
+        unread=RESUME_IGNORES,
         controllers=controllers,
         sampler=sampler,
         storage=storage,
