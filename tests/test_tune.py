@@ -1056,6 +1056,21 @@ def test_resume_ignores_fields_no_trial_reads_and_names_a_real_edit(short, short
     assert len(_trials(out)) == 3
 
 
+def test_a_study_that_hashed_every_field_is_not_said_to_differ_in_one(short):
+    """A study made before RESUME_IGNORES hashed [sweep] with its runs and seed: its digest of
+    'sweep' differs although the sweep did not change, so the line must not name it."""
+    from smctrack.studies.tune import _mismatch, study_identity
+
+    want = study_identity(short, "tntsm", 2, 0)
+    old = {**want, "scenario_sha": "0" * 16}
+    old["scenario_fields"] = {**want["scenario_fields"], "sweep": "0" * 12}
+    del old["unread"]
+    assert _mismatch("db", old, want) == (
+        "db: the study was made for scenario 'short', controller 'tntsm' with another scenario "
+        f"contents ('{'0' * 16}', this run: '{want['scenario_sha']}'); use a new --out"
+    )
+
+
 @pytest.mark.parametrize(
     "kw,message",
     [

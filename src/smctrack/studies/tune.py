@@ -344,6 +344,8 @@ def study_identity(
     return {
         "scenario": scenario.name,
         "scenario_sha": hashlib.sha256(text.encode()).hexdigest()[:16],
+        # the fields left out of both (a study of an earlier smctrack hashed them all)
+        "unread": list(RESUME_IGNORES),
         # a digest per top-level field, so that a refused resume names the one that changed
         "scenario_fields": {
             k: hashlib.sha256(json.dumps(v, sort_keys=True).encode()).hexdigest()[:12]
@@ -383,14 +385,14 @@ def _mismatch(where: str, stored: dict, want: dict) -> str | None:
                 f'{where}: [tune] precision: the study was run with "{stored[key]}", this run '
                 f'asks for "{want.get(key)}" (or --precision); use a new --out'
             )
-        if key == "scenario_sha" and isinstance(stored.get("scenario_fields"), dict):
+        if (
+            key == "scenario_sha"
+            and isinstance(stored.get("scenario_fields"), dict)
+            and stored.get("unread") == want.get("unread")  # (digests of the same data)
+        ):
             old, new = stored["scenario_fields"], want.get("scenario_fields", {})
             field = next(
-                (
-                    k
-                    for k in dict.fromkeys([*new, *old])
-                    if old.get(k) != new.get(k) and k not in RESUME_IGNORES  # (older studies)
-                ),
+                (k for k in dict.fromkeys([*new, *old]) if old.get(k) != new.get(k)),
                 None,
             )
             if field is not None:
