@@ -1019,6 +1019,58 @@ def test_resume_with_other_draws_seed_or_sampler_names_the_option(short, tmp_pat
     )
 
 
+def test_resume_ignores_fields_no_trial_reads_and_names_a_real_edit(short, short_file, tmp_path):
+    """--resume after an edit of the description, the assumptions or [sweep] runs / seed alone
+    continues the study (description alone refused it, while a sweep resumed through it); an
+    edit of a gain is still refused, naming the field."""
+    out = tmp_path / "r"
+    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    sweep = short.sweep.model_dump(mode="python")
+    harmless = short.with_changes(
+        description="edited",
+        assumptions={"final_time": "an edited assumption"},
+        sweep={**sweep, "runs": sweep["runs"] + 7, "seed": sweep["seed"] + 1},
+    )
+    assert dump_scenario(harmless) != dump_scenario(short)
+    edited = tmp_path / "edited.toml"
+    edited.write_text(dump_scenario(harmless))
+    res = CliRunner().invoke(
+        main,
+        ["tune", str(edited), "--controller", "tntsm", "--trials", "3", "--draws", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 0, res.output
+    assert len(_trials(out)) == 3
+    eta = short.controllers["ntsm"].eta
+    edited.write_text(dump_scenario(harmless.with_changes(controllers={"ntsm": {"eta": eta + 1}})))
+    res = CliRunner().invoke(
+        main,
+        ["tune", str(edited), "--controller", "tntsm", "--trials", "4", "--draws", "2"]
+        + ["--out", str(out), "--resume", "--no-figures"],
+    )
+    assert res.exit_code == 2
+    assert res.output.splitlines()[-1] == (
+        f"error: {out / 'study.db'}: --resume: controllers: the study was made with another "
+        "controllers (scenario 'short', controller 'tntsm'); use a new --out"
+    )
+    assert len(_trials(out)) == 3
+
+
+def test_a_study_that_hashed_every_field_is_not_said_to_differ_in_one(short):
+    """A study made before RESUME_IGNORES hashed [sweep] with its runs and seed: its digest of
+    'sweep' differs although the sweep did not change, so the line must not name it."""
+    from smctrack.studies.tune import _mismatch, study_identity
+
+    want = study_identity(short, "tntsm", 2, 0)
+    old = {**want, "scenario_sha": "0" * 16}
+    old["scenario_fields"] = {**want["scenario_fields"], "sweep": "0" * 12}
+    del old["unread"]
+    assert _mismatch("db", old, want) == (
+        "db: the study was made for scenario 'short', controller 'tntsm' with another scenario "
+        f"contents ('{'0' * 16}', this run: '{want['scenario_sha']}'); use a new --out"
+    )
+
+
 @pytest.mark.parametrize(
     "kw,message",
     [

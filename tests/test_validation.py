@@ -215,6 +215,22 @@ EXACT = {
         H + "[robot]\nmass_c = 30.0\n" + C,
         "s.toml: robot.mass_c: unknown key; did you mean 'm_c'?",
     ),
+    "unknown key spelt like its table's kind": (  # the key was taken for pydantic's tag
+        H + '[controllers.x]\nkind = "ntsm"\nntsm = 1\n',
+        "s.toml: controllers.x.ntsm: unknown key; 'ntsm' is this table's kind (kind = "
+        '"ntsm"), not a key (allowed keys: eta, kappa, lam, p, q, switching, boundary_layer, '
+        "kind)",
+    ),
+    "unknown key spelt like a trajectory's kind": (
+        H + C + "[trajectories.circle]\ncircle = 1.0\n",
+        "s.toml: trajectories.circle.circle: unknown key; 'circle' is this table's kind (kind = "
+        '"circle"), not a key (allowed keys: kind, cx, cy, radius, speed, phase, direction)',
+    ),
+    "unknown key spelt like the reference's kind": (
+        H + '[reference]\nkind = "sinusoid"\nsinusoid = 1.0\n' + C,
+        "s.toml: reference.sinusoid: unknown key; 'sinusoid' is this table's kind (kind = "
+        '"sinusoid"), not a key (allowed keys: kind, a, x0, y0, amplitude, omega)',
+    ),
     "unknown table": (
         H + "[robt]\nm_c = 30.0\n" + C,
         "s.toml: robt: unknown key; did you mean 'robot'?",
@@ -304,7 +320,14 @@ def test_bad_input_gives_this_exact_line(case):
     [
         (  # pydantic's own text: "Tuple should have at least 1 item after validation, not 0"
             "[compare.conditions.wet]\ntrajectories = []\n",
-            ["s.toml: compare.conditions.wet.trajectories: must be an array of at least 1 strings"],
+            [
+                "s.toml: compare.conditions.wet.trajectories: must be an array of at least one "
+                "string"
+            ],
+        ),
+        (  # a table: "at least one entry", not "at least 1 entry"
+            "[sweep]\nvary = {}\n",
+            ["s.toml: sweep.vary: must be a table of at least one entry"],
         ),
         (  # and a second line saying the array is too short
             "[compare]\ntrajectories = [1]\n",

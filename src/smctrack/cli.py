@@ -55,7 +55,11 @@ def _guard(fn):
 
         source = kwargs.get("scenario") or kwargs.get("source")
         try:
-            return fn(*args, **kwargs)
+            try:
+                return fn(*args, **kwargs)
+            except Exception:
+                _check_signals()  # an error after a Ctrl-C or SIGTERM ends as that signal
+                raise
         except ScenarioError as exc:
             _fail(exc.lines)
         except ValidationError as exc:
@@ -294,16 +298,33 @@ class _SignalLatch:
         if self.signum is not None:
             raise _Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
 
+    def fired(self) -> bool:
+        """Whether a signal arrived: an exception raised after it is taken as the signal's (a
+        Ctrl-C landing in numba's compile callbacks is swallowed there, and the compile then
+        fails with ``RuntimeError: no compiled object yet``)."""
+        return self.signum is not None
+
 
 _LATCH = "smctrack.signals"  # the command's _SignalLatch in click's ctx.meta
 
 
+def _latch() -> _SignalLatch | None:
+    """The running command's :class:`_SignalLatch`, if any."""
+    ctx = click.get_current_context(silent=True)
+    return ctx.meta.get(_LATCH) if ctx is not None else None
+
+
 def _check_signals() -> None:
     """Raises a signal the running command received but lost (see :class:`_SignalLatch`)."""
-    ctx = click.get_current_context(silent=True)
-    latch = ctx.meta.get(_LATCH) if ctx is not None else None
+    latch = _latch()
     if latch is not None:
         latch.check()
+
+
+def _signal_fired() -> bool:
+    """Whether the running command received SIGINT or SIGTERM (:meth:`_SignalLatch.fired`)."""
+    latch = _latch()
+    return latch is not None and latch.fired()
 
 
 class _Group(click.Group):
@@ -313,17 +334,24 @@ class _Group(click.Group):
     def invoke(self, ctx):
         import signal
 
+        from .output.outdir import completion_check
+
         latch = ctx.meta[_LATCH] = _SignalLatch()
         previous = {s: signal.signal(s, latch.handler) for s in (signal.SIGINT, signal.SIGTERM)}
         hook = sys.unraisablehook
         sys.unraisablehook = latch.unraisable(hook)
         try:
-            return super().invoke(ctx)
+            try:
+                with completion_check(latch.check):  # (no folder is complete after a signal)
+                    return super().invoke(ctx)
+            except Exception:
+                latch.check()  # an error after the signal is the signal's (see fired())
+                raise
         except KeyboardInterrupt as exc:
             chain = _chain(exc)  # (a sweep re-raises the signal's exception as SweepInterrupted)
-            term = any(isinstance(e, _Terminated) for e in chain)
+            term = latch.signum == signal.SIGTERM or any(isinstance(e, _Terminated) for e in chain)
             code, what = (143, "terminated") if term else (130, "interrupted")
-            click.echo(f"{what}: {_interrupt_note(chain)}", err=True)
+            click.echo(f"{what}: {_interrupt_note(chain, ctx.invoked_subcommand)}", err=True)
             raise click.exceptions.Exit(code) from None
         finally:
             sys.unraisablehook = hook
@@ -340,7 +368,7 @@ def _chain(exc: BaseException | None) -> list[BaseException]:
     return out
 
 
-def _interrupt_note(chain: list[BaseException]) -> str:
+def _interrupt_note(chain: list[BaseException], command: str | None = None) -> str:
     from .studies.sweep import SweepInterrupted  # imported with the package already
 
     for e in chain:
@@ -350,7 +378,15 @@ def _interrupt_note(chain: list[BaseException]) -> str:
         return "every finished trial is in the study; rerun with --resume to continue"
     if any(getattr(e, "nothing_written", False) for e in chain):  # (outdir.output_folder)
         return "nothing was written to the output folder; rerun the command"
-    return "the output folder is marked INCOMPLETE; rerun the command to complete it"
+    how = " with --resume" if command in ("sweep", "tune") else ""  # (as the INCOMPLETE file)
+    return f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
+
+
+def _progress_line(con, message: str) -> None:
+    """A dim progress line; first raises a signal Python dropped (:class:`_SignalLatch`), so the
+    job ends before its next run rather than at its end."""
+    _check_signals()
+    con.print(f"[dim]{message}[/dim]")
 
 
 _out_dir_option = click.option(
@@ -513,7 +549,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
     with output_folder(out_dir, "simulate", job, overwrite=overwrite) as out:
-        results = run_scenario(sc, progress=lambda m: con.print(f"[dim]{m}[/dim]"))
+        results = run_scenario(sc, progress=lambda m: _progress_line(con, m))
         write_run_outputs(sc, results, out_dir, signals=signals)
         if figures:
             from .output.plots import paper_figures
@@ -570,7 +606,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     res = run(
         out_dir,
         sc,
-        progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+        progress=lambda m: _progress_line(con, m),
         sensitivity=sensitivity,
         signals=signals,
         overwrite=overwrite,
@@ -620,7 +656,7 @@ def compare(scenario, out_dir, figures, plant, overwrite):
     res = run(
         sc,
         out_dir,
-        progress=lambda m: con.print(f"[dim]{m}[/dim]"),
+        progress=lambda m: _progress_line(con, m),
         figures=figures,
         overwrite=overwrite,
     )
@@ -866,6 +902,7 @@ def sweep(
                 scheduler=client,
                 progress=progress,
                 scheduler_timeout=scheduler_timeout,
+                interrupted=_signal_fired,
             )
             if figures:
                 from .profiling import phase
@@ -962,23 +999,27 @@ def tune(
                 con.print(f"[dim]{label}: {done}/{total} trials[/dim]")
 
     try:
-        doc = run_tune(
-            sc,
-            out_dir,
-            labels,
-            trials,
-            draws=draws,
-            seed=seed,
-            sampler=sampler,
-            storage=storage,
-            resume=resume,
-            workers=workers,
-            overwrite=overwrite,
-            figures=figures,
-            compare=all_,
-            progress=progress,
-            on_start=lambda: _compile_notice(con, tuned_only, batch=True),
-        )
+        try:
+            doc = run_tune(
+                sc,
+                out_dir,
+                labels,
+                trials,
+                draws=draws,
+                seed=seed,
+                sampler=sampler,
+                storage=storage,
+                resume=resume,
+                workers=workers,
+                overwrite=overwrite,
+                figures=figures,
+                compare=all_,
+                progress=progress,
+                on_start=lambda: _compile_notice(con, tuned_only, batch=True),
+            )
+        except Exception:  # an error after a signal is the signal's (_SignalLatch.fired)
+            _check_signals()
+            raise
     except KeyboardInterrupt as exc:
         exc.tune_interrupted = True  # type: ignore[attr-defined]
         raise

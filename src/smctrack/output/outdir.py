@@ -22,6 +22,7 @@ resolves
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import datetime
 import errno
 import fcntl
@@ -30,7 +31,7 @@ import json
 import os
 import re
 import stat
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,7 +45,9 @@ __all__ = [
     "OutputFolder",
     "output_folder",
     "claim",
+    "completion_check",
     "job_fingerprint",
+    "without_fields",
     "LOCK_NAME",
     "MANIFEST_NAME",
     "MARKER_NAME",
@@ -59,6 +62,10 @@ _RESERVED = frozenset({LOCK_NAME, MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME})
 _TMP = re.compile(r"(?:(.*)/)?\.(.+)\.[A-Za-z0-9_]{8}\.tmp")
 
 _ACTIVE = ACTIVE_FOLDER  # what smctrack.output.io checks its writes against
+#: what every output folder calls before it marks itself complete (:func:`completion_check`)
+_CHECKS: contextvars.ContextVar[tuple[Callable[[], None], ...]] = contextvars.ContextVar(
+    "smctrack_completion_checks", default=()
+)
 
 
 class OutputError(ValueError):
@@ -77,15 +84,22 @@ class UnsafePath(OutputError):
     """A write would land outside the output folder (or on one of its bookkeeping files)."""
 
 
-def job_fingerprint(command: str, scenario=None, **options) -> str:
+def job_fingerprint(command: str, scenario=None, *, unread: Iterable[str] = (), **options) -> str:
     """sha256 of what a job's outputs depend on: the command, the scenario (its canonical TOML, the
     contents of every data file it read, the code of the registered laws it runs) and the
-    options."""
+    options.  ``unread``: dotted scenario fields the job provably never reads (e.g.
+    :data:`smctrack.studies.tune.RESUME_IGNORES`), left out (:func:`without_fields`) so that
+    editing them does not make it another job."""
     h = hashlib.sha256(command.encode())
     if scenario is not None:
         from ..studies.scenario import dump_scenario
 
-        h.update(dump_scenario(scenario).encode())
+        unread = tuple(unread)
+        if unread:
+            data = without_fields(scenario.model_dump(mode="json", exclude_none=True), unread)
+            h.update(json.dumps(data, sort_keys=True).encode())
+        else:
+            h.update(dump_scenario(scenario).encode())
         for blob in _data_of(scenario):
             h.update(hashlib.sha256(blob).digest())
         from ..control.registry import laws_digest
@@ -95,6 +109,20 @@ def job_fingerprint(command: str, scenario=None, **options) -> str:
             h.update(laws.encode())
     h.update(json.dumps(options, sort_keys=True, default=str).encode())
     return h.hexdigest()[:20]
+
+
+def without_fields(data: dict, paths: Iterable[str]) -> dict:
+    """A copy of plain scenario data without the dotted fields ``paths`` (``"sweep.seed"``);
+    those absent are skipped."""
+    out = json.loads(json.dumps(data))
+    for path in paths:
+        *head, last = path.split(".")
+        node = out
+        for k in head:
+            node = node.get(k) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return out
 
 
 def _data_of(scenario) -> Iterator[bytes]:
@@ -339,6 +367,8 @@ def output_folder(
         _write_marker(root, command)
         token = _ACTIVE.set(out)
         yield out
+        for check in _CHECKS.get():  # (e.g. a Ctrl-C that Python dropped: marked incomplete)
+            check()
         if out.refresh:  # the earlier run's files this run did not write again are stale
             _remove_owned(root, set(out.kept) - out.written)
             out.kept = []
@@ -417,6 +447,19 @@ def _write_marker(root: Path, command: str) -> None:
             + " to complete them.\n"
         ).encode(),
     )
+
+
+@contextlib.contextmanager
+def completion_check(check: Callable[[], None]) -> Iterator[None]:
+    """Within this block every output folder calls ``check()`` once its job is done, before it
+    marks itself complete: an exception ``check`` raises fails the job there, and the folder is
+    left as for any other failure.  The CLI's check raises a SIGINT / SIGTERM that Python
+    dropped (inside numba's compile callbacks), which had let the job finish with status 0."""
+    token = _CHECKS.set((*_CHECKS.get(), check))
+    try:
+        yield
+    finally:
+        _CHECKS.reset(token)
 
 
 def active() -> OutputFolder | None:
