@@ -2,10 +2,7 @@
 refused with a TypeError from Python, callable through python_callable."""
 
 import importlib
-import os
 import pkgutil
-import subprocess
-import sys
 
 import pytest
 from numba import njit
@@ -125,51 +122,3 @@ def test_the_batch_kernel_compiles_one_disturbance_fill():
         if isinstance(d, Piece) and d.py_func.__name__ == "_fill_dist"
     ]
     assert fills and all(d.runtime_positions == (5, 6, 7) for d in fills)
-
-
-def test_a_piece_keeps_ir_not_machine_code_and_comes_back_from_the_disk_cache(tmp_path):
-    """A piece's library holds its LLVM IR for the kernels that inline it (no machine code);
-    its disk-cache entry is that IR, from which a later process compiles a new kernel."""
-    module = tmp_path / "pieces_mod.py"
-    module.write_text(
-        "from numba import njit\n"
-        "from smctrack.engine.jit import piece\n"
-        "@piece\n"
-        "def cube(x):\n"
-        "    return x * x * x\n"
-        "@njit(cache=True)\n"
-        "def first(x):\n"
-        "    return cube(x) + 1.0\n"
-        "@njit\n"
-        "def second(x):\n"
-        "    return cube(x) - 1.0\n"
-    )
-    code = (
-        "import sys; sys.path.insert(0, sys.argv[1]); import pieces_mod as m\n"
-        "from smctrack.engine.jit import PieceLibrary\n"
-        "f = m.first if sys.argv[2] == 'first' else m.second\n"
-        "print(f(2.0), sum(m.cube._cache_hits.values()))\n"
-        "lib = next(iter(m.cube.overloads.values())).library\n"
-        "print(type(lib) is PieceLibrary, lib._codegen._engine.is_symbol_defined("
-        "next(iter(m.cube.overloads.values())).fndesc.mangled_name))\n"
-    )
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
-    run = [sys.executable, "-c", code, str(tmp_path)]
-    one = subprocess.run([*run, "first"], env=env, capture_output=True, text=True, check=True)
-    assert one.stdout.split() == ["9.0", "0", "True", "False"]  # compiled; no machine code
-    two = subprocess.run([*run, "second"], env=env, capture_output=True, text=True, check=True)
-    assert two.stdout.split() == ["7.0", "1", "True", "False"]  # from the cache: a new kernel
-
-
-def test_the_lane_loops_keep_numbas_finalisation_and_the_rest_do_not():
-    """engine/jit.py: kernels linking the lane-loop pieces' prepared IR compile to faster code;
-    every other piece is compiled into a PieceLibrary."""
-    from smctrack.engine import soa
-    from smctrack.engine.jit import _PieceCompiler
-    from smctrack.envs import _kernel
-
-    for module, name, d in _package_dispatchers():
-        if isinstance(d, Piece):
-            lanes = module in (soa.__name__, _kernel.__name__)
-            assert d.machine_code == lanes, f"{module}.{name}"
-            assert (d._compiler.pipeline_class is _PieceCompiler) != lanes, f"{module}.{name}"

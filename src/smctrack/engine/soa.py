@@ -98,7 +98,7 @@ _N_REF, _N_NOISE = REF_ROW.size, NOISE.size
 #: the row of the motors' voltage limit
 _V_MAX = _ROW.motor + MOTOR["v_max"]
 
-_J = piece(machine_code=True)  # the lane loops: engine/jit.py
+_J = piece
 
 
 @intrinsic
@@ -150,7 +150,7 @@ def _lane_compiled(v, i):
     return lambda v, i: v
 
 
-@piece(runtime=("js", "stage"), machine_code=True)
+@piece(runtime=("js", "stage"))
 def _stage_time(tk, hs, i, js, stage):
     """Time of RK4 stage ``stage`` (0 start, 1 midpoint, 2 end) of substep ``js`` of lane i,
     whose sample is at ``tk`` with substeps of ``hs`` (each a number or per lane)."""
@@ -163,7 +163,7 @@ def _stage_time(tk, hs, i, js, stage):
     return ts + hs
 
 
-@piece(runtime=("js", "stage", "slot"), machine_code=True)
+@piece(runtime=("js", "stage", "slot"))
 def _fill_dist(W, PL, n_pulses, tk, hs, js, stage, slot):
     """Pulses of every lane at the time of stage ``stage`` of substep js (:func:`_stage_time`;
     substep 0's stage 0 is the sample time) into the disturbance slot (0, 1, 2)."""

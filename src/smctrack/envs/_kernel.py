@@ -85,7 +85,7 @@ ACTION_MODES = ("torque", "residual")
 #: episode state of a robot after a step
 RUNNING, DIVERGED, FINISHED = 0, 1, 2
 
-_J = piece(machine_code=True)  # the lane loops: engine/jit.py
+_J = piece
 #: first row of each block of the env's work buffer (WORK's rows first, at the same offsets)
 _ROW = ENV_WORK.offsets()
 N_ROWS = ENV_WORK.rows
