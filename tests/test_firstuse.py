@@ -208,12 +208,14 @@ def test_shares_balance_the_compile_times():
 
 
 def test_share_seconds_are_the_most_loaded_process():
+    from smctrack.jitcache import COMPILE_SECONDS as S
     from smctrack.jitcache import share_seconds
 
+    loop, first, nxt = S["closed_loop"], S["soa_first"], S["soa_next"]
     kinds = ["loop", "soa", "soa", "soa"]
-    assert share_seconds(kinds, 1) == 4.0 + 7.0 + 2.0 + 2.0
-    assert share_seconds(kinds, 2) == max(7.0 + 2.0, 7.0 + 4.0)
-    assert share_seconds(kinds, 4) == 7.0
+    assert share_seconds(kinds, 1) == loop + first + nxt + nxt
+    assert share_seconds(kinds, 2) == max(first + nxt, first + loop)
+    assert share_seconds(kinds, 4) == max(first, loop)
     assert share_seconds([], 2) == 0.0
 
 
@@ -221,14 +223,19 @@ def test_the_estimate_of_a_cold_sweep_counts_its_compile_processes(paper, monkey
     from smctrack import jitcache
 
     monkeypatch.setattr(jitcache, "needs_compile", lambda kernel, constants=None: True)
-    assert jitcache.compile_estimate(paper) == 4.0  # the closed loop
-    assert jitcache.compile_estimate(paper, batch=True) == 15.0  # 3 kinds and the loop
-    assert jitcache.compile_estimate(paper, batch=True, processes=2) == 11.0
-    assert jitcache.compile_estimate(paper, batch=True, processes=4) == 7.0
-    assert jitcache.compile_estimate(paper, batch=True, loop=False) == 11.0  # --no-figures
-    assert jitcache.compile_plan(paper, batch=True, processes=4) == (7.0, 4)
-    assert jitcache.compile_plan(paper, batch=True, processes=4, loop=False) == (7.0, 3)
-    assert jitcache.compile_plan(paper, batch=True, processes=1) == (15.0, 1)
+    S = jitcache.COMPILE_SECONDS
+    loop, first, nxt = S["closed_loop"], S["soa_first"], S["soa_next"]
+    assert jitcache.compile_estimate(paper) == loop
+    every = first + 2 * nxt + loop  # 3 kinds and the loop in one process
+    assert jitcache.compile_estimate(paper, batch=True) == every
+    # two processes: a kind in each, the third with the first, the loop in the other
+    two = max(first + nxt, first + loop)
+    assert jitcache.compile_estimate(paper, batch=True, processes=2) == two
+    assert jitcache.compile_estimate(paper, batch=True, processes=4) == max(first, loop)
+    assert jitcache.compile_estimate(paper, batch=True, loop=False) == first + 2 * nxt
+    assert jitcache.compile_plan(paper, batch=True, processes=4) == (max(first, loop), 4)
+    assert jitcache.compile_plan(paper, batch=True, processes=4, loop=False) == (first, 3)
+    assert jitcache.compile_plan(paper, batch=True, processes=1) == (every, 1)
 
 
 def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypatch):
