@@ -460,10 +460,53 @@ def test_the_interrupt_line_of_a_sweep_or_tune_folder_says_resume():
     (e.g. while its kernels compile) completes with --resume."""
     from smctrack.cli import _interrupt_note
 
+    left = KeyboardInterrupt()
+    left.left_incomplete = True  # (outdir.output_folder)
     for command, how in (("sweep", " with --resume"), ("tune", " with --resume"), ("simulate", "")):
-        assert _interrupt_note([KeyboardInterrupt()], command) == (
+        assert _interrupt_note([left], command) == (
             f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
         )
+
+
+def test_an_interrupt_before_the_folder_is_opened_leaves_it_as_it_was(
+    sweep_file, tmp_path, monkeypatch
+):
+    """A Ctrl-C while the scenario loads: the line must not say that the folder (here a complete
+    sweep of the same job) is marked INCOMPLETE and tell to resume it."""
+    from smctrack.studies import reproduce
+
+    out = tmp_path / "s"
+    assert _run("sweep", sweep_file, "--runs", "8", "--out", out, "--no-figures").exit_code == 0
+    before = _manifest(out)
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(reproduce, "resolve_scenario", boom)
+    res = _run("sweep", sweep_file, "--runs", "8", "--out", out, "--no-figures", "--overwrite")
+    assert res.exit_code == 130
+    assert res.output.strip().splitlines()[-1] == (
+        "interrupted: nothing was written to the output folder; rerun the command"
+    )
+    assert _manifest(out) == before and before["complete"] and not (out / MARKER_NAME).exists()
+
+
+def test_an_interrupt_after_the_job_finished_says_the_folder_is_complete(
+    short, tmp_path, monkeypatch
+):
+    from smctrack.output import report
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(report, "metrics_table_markdown", boom)
+    out = tmp_path / "o"
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert res.exit_code == 130
+    assert res.output.strip().splitlines()[-1] == (
+        f"interrupted: after the job had finished: {out} is complete"
+    )
+    assert _manifest(out)["complete"] and not (out / MARKER_NAME).exists()
 
 
 def test_a_failure_without_a_signal_is_not_taken_for_one(short, tmp_path, monkeypatch):
@@ -605,3 +648,30 @@ def test_short_runs_draw_no_pulse_after_their_end(paper, tmp_path):
     fig = _fig_errors(_plt(), list(run_scenario(sc).values()), sc.disturbance.pulses)
     ax = fig.axes[0]
     assert ax.get_xlim()[1] < 0.5 and not ax.patches
+
+
+def test_a_command_started_with_ctrl_c_ignored_keeps_it_ignored(short, tmp_path, monkeypatch):
+    """A job started with SIGINT ignored (``cmd &`` in a non-interactive shell) stays
+    uninterruptible by Ctrl-C, as its parent asked; SIGTERM still ends it with one line."""
+    from smctrack.studies import reproduce
+
+    seen = {}
+    real = reproduce.run_scenario
+
+    def spy(*a, **k):
+        seen["int"], seen["term"] = (
+            signal.getsignal(signal.SIGINT),
+            signal.getsignal(signal.SIGTERM),
+        )
+        return real(*a, **k)
+
+    monkeypatch.setattr(reproduce, "run_scenario", spy)
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        res = _run("simulate", short, "--out", tmp_path / "o", "--no-figures")
+        after = signal.getsignal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert res.exit_code == 0, res.output
+    assert seen["int"] is signal.SIG_IGN and after is signal.SIG_IGN
+    assert callable(seen["term"]) and seen["term"] is not signal.SIG_DFL

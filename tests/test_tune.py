@@ -1108,3 +1108,22 @@ def test_a_tune_whose_every_trial_diverges_says_what_to_do(short, tmp_path, monk
         "the ranges in [tune.gains], then rerun with --overwrite (--resume would only add "
         "trials to these failed ones)"
     )
+
+
+def test_an_error_after_a_deferred_signal_ends_the_study_as_the_signal():
+    """A Ctrl-C while a trial runs is deferred until the trial is stored; an error raised
+    before the study stops (a bug, a bad input) must still end it as the interrupt, as the CLI
+    treats any error after a signal (docs/outputs.md)."""
+    import signal as sig
+
+    from smctrack.studies.tune import _deferred_signals
+
+    with pytest.raises(KeyboardInterrupt) as info:
+        with _deferred_signals([]):
+            sig.raise_signal(sig.SIGINT)  # deferred: recorded, the block goes on
+            raise ValueError("controllers.ntsm.eta: a failure after the signal")
+    assert isinstance(info.value.__context__, ValueError)
+    assert sig.getsignal(sig.SIGINT) is sig.default_int_handler
+    with pytest.raises(ValueError):  # without a signal an error stays the error
+        with _deferred_signals([]):
+            raise ValueError("no signal")

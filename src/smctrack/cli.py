@@ -334,15 +334,21 @@ class _Group(click.Group):
     def invoke(self, ctx):
         import signal
 
-        from .output.outdir import completion_check
+        from .output.outdir import completion_check, recording_completions
 
         latch = ctx.meta[_LATCH] = _SignalLatch()
-        previous = {s: signal.signal(s, latch.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        completed: list = []
+        previous = {
+            s: signal.signal(s, latch.handler)
+            for s in (signal.SIGINT, signal.SIGTERM)
+            if signal.getsignal(s) is not signal.SIG_IGN  # (e.g. `cmd &` in a script: kept)
+        }
         hook = sys.unraisablehook
         sys.unraisablehook = latch.unraisable(hook)
         try:
             try:
-                with completion_check(latch.check):  # (no folder is complete after a signal)
+                # (no folder is complete after a signal; which ones completed before it)
+                with completion_check(latch.check), recording_completions() as completed:
                     return super().invoke(ctx)
             except Exception:
                 latch.check()  # an error after the signal is the signal's (see fired())
@@ -351,7 +357,8 @@ class _Group(click.Group):
             chain = _chain(exc)  # (a sweep re-raises the signal's exception as SweepInterrupted)
             term = latch.signum == signal.SIGTERM or any(isinstance(e, _Terminated) for e in chain)
             code, what = (143, "terminated") if term else (130, "interrupted")
-            click.echo(f"{what}: {_interrupt_note(chain, ctx.invoked_subcommand)}", err=True)
+            note = _interrupt_note(chain, ctx.invoked_subcommand, completed)
+            click.echo(f"{what}: {note}", err=True)
             raise click.exceptions.Exit(code) from None
         finally:
             sys.unraisablehook = hook
@@ -368,18 +375,29 @@ def _chain(exc: BaseException | None) -> list[BaseException]:
     return out
 
 
-def _interrupt_note(chain: list[BaseException], command: str | None = None) -> str:
+def _interrupt_note(
+    chain: list[BaseException], command: str | None = None, completed: list | None = None
+) -> str:
+    """What the interrupt left: from the exception ``chain`` (tagged by
+    :func:`smctrack.output.outdir.output_folder`: ``left_incomplete`` or ``nothing_written``)
+    and the folders ``completed`` before it."""
     from .studies.sweep import SweepInterrupted  # imported with the package already
 
     for e in chain:
         if isinstance(e, SweepInterrupted):
             return f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to finish"
-    if any(getattr(e, "tune_interrupted", False) for e in chain):
-        return "every finished trial is in the study; rerun with --resume to continue"
-    if any(getattr(e, "nothing_written", False) for e in chain):  # (outdir.output_folder)
-        return "nothing was written to the output folder; rerun the command"
-    how = " with --resume" if command in ("sweep", "tune") else ""  # (as the INCOMPLETE file)
-    return f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
+
+    def tagged(name: str) -> bool:
+        return any(getattr(e, name, False) for e in chain)
+
+    if tagged("left_incomplete"):
+        if tagged("tune_interrupted"):
+            return "every finished trial is in the study; rerun with --resume to continue"
+        how = " with --resume" if command in ("sweep", "tune") else ""  # (as the INCOMPLETE file)
+        return f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
+    if completed and not tagged("nothing_written"):
+        return f"after the job had finished: {completed[-1]} is complete"
+    return "nothing was written to the output folder; rerun the command"
 
 
 def _progress_line(con, message: str) -> None:

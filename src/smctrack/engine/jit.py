@@ -51,7 +51,7 @@ class Piece(CPUDispatcher):
         """numba's typing of a call from compiled code: the ``runtime`` arguments' literal
         types (constants) are widened to their types first, so one copy serves them all."""
         if self.runtime_positions:
-            pysig, args = self._compiler.fold_argument_types(args, kws)
+            _, args = self._compiler.fold_argument_types(args, kws)  # type: ignore[attr-defined]
             kws = {}
             args = tuple(
                 types.unliteral(a) if i in self.runtime_positions else a for i, a in enumerate(args)

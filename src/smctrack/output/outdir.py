@@ -46,6 +46,7 @@ __all__ = [
     "output_folder",
     "claim",
     "completion_check",
+    "recording_completions",
     "job_fingerprint",
     "without_fields",
     "LOCK_NAME",
@@ -65,6 +66,10 @@ _ACTIVE = ACTIVE_FOLDER  # what smctrack.output.io checks its writes against
 #: what every output folder calls before it marks itself complete (:func:`completion_check`)
 _CHECKS: contextvars.ContextVar[tuple[Callable[[], None], ...]] = contextvars.ContextVar(
     "smctrack_completion_checks", default=()
+)
+#: where output folders record that they completed (:func:`recording_completions`)
+_COMPLETED: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar(
+    "smctrack_completed_folders", default=None
 )
 
 
@@ -375,6 +380,9 @@ def output_folder(
         out._write_manifest(complete=True)
         (root / JOURNAL_NAME).unlink(missing_ok=True)
         (root / MARKER_NAME).unlink(missing_ok=True)
+        completed = _COMPLETED.get()
+        if completed is not None:
+            completed.append(root)
     except BaseException as exc:
         with contextlib.suppress(OSError):
             wrote = out is not None and started and bool(out.owned())
@@ -386,7 +394,10 @@ def output_folder(
             if created and not wrote:  # a folder this call made and nothing went into
                 (root / LOCK_NAME).unlink(missing_ok=True)
                 root.rmdir()
-            if not wrote:  # (the CLI's interrupt line says so instead of "marked INCOMPLETE")
+            # what the folder was left as, for the CLI's interrupt line
+            if wrote:
+                exc.left_incomplete = True  # type: ignore[attr-defined]
+            else:
                 exc.nothing_written = True  # type: ignore[attr-defined]
         raise
     finally:
@@ -460,6 +471,18 @@ def completion_check(check: Callable[[], None]) -> Iterator[None]:
         yield
     finally:
         _CHECKS.reset(token)
+
+
+@contextlib.contextmanager
+def recording_completions() -> Iterator[list[Path]]:
+    """Within this block every output folder that completes appends its path to the yielded
+    list (the CLI tells an interrupt after its job finished from one before it began)."""
+    done: list[Path] = []
+    token = _COMPLETED.set(done)
+    try:
+        yield done
+    finally:
+        _COMPLETED.reset(token)
 
 
 def active() -> OutputFolder | None:

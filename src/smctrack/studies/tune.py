@@ -471,19 +471,28 @@ def _deferred_signals(got: list[int]):
             raise KeyboardInterrupt
         got.append(signum)
 
+    def raise_signal():
+        handler = previous[got[0]]
+        if callable(handler):
+            handler(got[0], None)
+        raise KeyboardInterrupt
+
     for sig in (signal.SIGINT, signal.SIGTERM):
         if signal.getsignal(sig) is not signal.SIG_IGN:
             previous[sig] = signal.signal(sig, on_signal)
     try:
         yield got
+    except Exception:
+        if got:  # an error after the deferred signal ends the study as that signal
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+            raise_signal()
+        raise
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     if got:
-        handler = previous[got[0]]
-        if callable(handler):
-            handler(got[0], None)
-        raise KeyboardInterrupt
+        raise_signal()
 
 
 def _counted(t) -> bool:
