@@ -196,3 +196,22 @@ def test_compile_estimate_is_zero_once_compiled(short_file):
     sc = load_scenario(short_file)
     simulate(sc.setups()[0])
     assert jitcache.compile_estimate(sc) == 0.0
+
+
+def test_a_refused_resume_prints_no_compile_notice(short_file, tmp_path, monkeypatch):
+    """--resume into a folder of another sweep is refused before anything compiles: no
+    "compiling kernels" line above the error."""
+    from smctrack import jitcache
+
+    f = tmp_path / "sweep.toml"
+    vary = '[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
+    f.write_text(short_file.read_text() + "\n[sweep]\n" + vary)
+    out = tmp_path / "o"
+    args = ["sweep", str(f), "--runs", "2", "--no-figures", "--out", str(out)]
+    assert CliRunner().invoke(main, args).exit_code == 0
+    f.write_text(f.read_text().replace("high = 1.1", "high = 1.2"))
+    monkeypatch.setattr(jitcache, "compile_plan", lambda *a, **k: (12.0, 1))
+    res = CliRunner().invoke(main, [*args, "--resume"])
+    assert res.exit_code == 2, res.output
+    assert "compiling kernels" not in res.output
+    assert res.output.strip().splitlines()[-1].startswith("error: ")

@@ -286,7 +286,8 @@ EXACT = {
     ),
     "newline in a key (escaped, still one line)": (
         H + '[controllers."a\\nb"]\nkind = "ntsm"\nfoo = 1\n',
-        's.toml: controllers."a\\nb".foo: unknown key',
+        's.toml: controllers."a\\nb".foo: unknown key '
+        "(allowed keys: eta, kappa, lam, p, q, switching, boundary_layer, kind)",
     ),
     "unicode key": (
         H + '[robot]\n"m_c\u00e9" = 1.0\n' + C,

@@ -901,13 +901,14 @@ def sweep(
         from .precompile import compile_processes
 
         processes = compile_processes()
-        _compile_notice(con, sc, batch=True, processes=processes, loop=figures)
     t0 = time.perf_counter()
     # the cluster first: an address that does not answer is bad input, found before --out
     client = None if scheduler is None else connect_scheduler(scheduler, scheduler_timeout)
     try:
         if resume:  # another sweep in --out: name what differs, before the folder is touched
             check_resume(plan, out_dir)
+        if scheduler is None:  # (after a refusal of --resume: nothing will compile then)
+            _compile_notice(con, sc, batch=True, processes=processes, loop=figures)
         with (
             output_folder(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume),
             _precompiled(con, plan.scenario, scheduler is None, figures, processes),

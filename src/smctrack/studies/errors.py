@@ -319,7 +319,9 @@ def _unknown_key(key: str, parent) -> str:
             f"(allowed keys: {', '.join(known)})"
         )
     close = difflib.get_close_matches(key, known, n=1)
-    return "unknown key" + (f"; did you mean '{close[0]}'?" if close else "")
+    if close:
+        return f"unknown key; did you mean '{close[0]}'?"
+    return f"unknown key (allowed keys: {', '.join(known)})" if known else "unknown key"
 
 
 def _did_you_mean(value, options) -> str:
