@@ -463,19 +463,17 @@ def _deferred_signals(got: list[int]):
         return
     previous: dict[int, Any] = {}
 
+    def raise_signal(signum, frame=None):
+        """The signal's own handler (it raises), else KeyboardInterrupt."""
+        handler = previous[signum]
+        if callable(handler):
+            handler(signum, frame)
+        raise KeyboardInterrupt
+
     def on_signal(signum, frame):
         if got:  # the second one: do not wait
-            handler = previous[signum]
-            if callable(handler):
-                handler(signum, frame)
-            raise KeyboardInterrupt
+            raise_signal(signum, frame)
         got.append(signum)
-
-    def raise_signal():
-        handler = previous[got[0]]
-        if callable(handler):
-            handler(got[0], None)
-        raise KeyboardInterrupt
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         if signal.getsignal(sig) is not signal.SIG_IGN:
@@ -484,15 +482,13 @@ def _deferred_signals(got: list[int]):
         yield got
     except Exception:
         if got:  # an error after the deferred signal ends the study as that signal
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
-            raise_signal()
+            raise_signal(got[0])
         raise
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     if got:
-        raise_signal()
+        raise_signal(got[0])
 
 
 def _counted(t) -> bool:
