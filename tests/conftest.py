@@ -1,6 +1,17 @@
+import signal
+
 import pytest
 
 from smctrack import RobotParams, builtin_scenario, dump_scenario
+
+
+def pytest_configure(config):
+    """Python's Ctrl-C handler for the whole run: a run started in the background (``make test
+    &`` in a script, a CI runner without a terminal) inherits SIGINT ignored, which the command
+    keeps (as it should), so the tests of its Ctrl-C handling would see no signal at all; the
+    subprocesses of the tests then start with the default action, as from a terminal."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import pytest
@@ -282,59 +281,56 @@ def test_npz_result_save_outside_the_folder_is_refused(paper, tmp_path):
 # -- signals ------------------------------------------------------------------------------------
 
 
+def _command(args, hook: str = "", env=None) -> subprocess.CompletedProcess:
+    """``smctrack ARGS`` through the command's entry point (:mod:`smctrack.__main__`, its
+    signal handler installed first) in a fresh process, after running the Python code ``hook``
+    there (which patches the code path under test, e.g. to send the process a real signal from
+    inside it: deterministic, where a timer in the test races the job)."""
+    code = textwrap.dedent(hook) + textwrap.dedent(f"""
+        import sys
+        from smctrack.__main__ import main as _entry
+        sys.argv = ["smctrack", *{[str(a) for a in args]!r}]
+        _entry()
+        """)
+    return subprocess.run(
+        [sys.executable, "-c", code], env=env or _env(), capture_output=True, text=True
+    )
+
+
+def _signal_after_chunk(n: int, sig: int) -> str:
+    """A hook for :func:`_command`: the process sends itself ``sig`` as the sweep's chunk ``n``
+    (counting from 1) is written."""
+    return f"""
+        import os, smctrack.studies.sweep as sw
+        _real, _n = sw.compute_chunk, [0]
+        def _chunk(plan, c):
+            _n[0] += 1
+            rows = _real(plan, c)
+            if _n[0] == {n}:
+                os.kill(os.getpid(), {int(sig)})
+            return rows
+        sw.compute_chunk = _chunk
+        """
+
+
 @pytest.mark.parametrize(
     "sig,code,word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
 )
 def test_signal_exit_codes_and_sweep_note(sweep_file, tmp_path, sig, code, word):
+    """A real signal to the process, sent from inside the sweep as its third chunk is
+    computed: the sweep keeps the two chunks before it, says so, and --resume finishes."""
     out = tmp_path / "s"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "smctrack.cli",
-            "sweep",
-            str(sweep_file),
-            "--out",
-            str(out),
-            "--runs",
-            "4000",
-            "--chunk-size",
-            "4",
-            "--no-figures",
-        ],
-        stderr=subprocess.PIPE,
-        stdout=subprocess.DEVNULL,
-        text=True,
-        env=_env(),
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and len(list(out.glob("chunks/chunk_*.json"))) < 2:
-        time.sleep(0.05)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    args = ["sweep", sweep_file, "--out", out, "--runs", 40, "--chunk-size", 4, "--no-figures"]
+    proc = _command(args, _signal_after_chunk(3, sig))
+    err = proc.stderr
     assert proc.returncode == code, err
     last = err.strip().splitlines()[-1]
-    assert last.startswith(f"{word}: kept ") and last.endswith(
-        " of 1000 chunks; rerun with --resume to finish"
-    ), last
-    kept = int(last.split()[2])
-    # chunks with their manifests (a chunk written just before the signal may lack its own)
-    assert kept >= 2 and kept == len(list(out.glob("chunks/chunk_*.json")))
+    assert last == f"{word}: kept 2 of 10 chunks; rerun with --resume to finish", last
+    assert len(list(out.glob("chunks/chunk_*.json"))) == 2
     assert (out / MARKER_NAME).is_file() and "Traceback" not in err
-    res = _run(
-        "sweep",
-        sweep_file,
-        "--out",
-        out,
-        "--runs",
-        4000,
-        "--chunk-size",
-        4,
-        "--no-figures",
-        "--resume",
-    )
+    res = _run(*args, "--resume")
     assert res.exit_code == 0, res.output
-    assert f"kept {kept} of 1000 chunks" in res.output
+    assert "kept 2 of 10 chunks" in res.output
     assert not (out / MARKER_NAME).exists()
 
 
@@ -351,7 +347,7 @@ def test_a_ctrl_c_that_python_drops_still_ends_the_sweep(sweep_file, tmp_path, m
 
     class Dropped:  # the handler's KeyboardInterrupt is raised here, and Python drops it
         def __del__(self):
-            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+            signal.raise_signal(signal.SIGINT)
 
     def chunk(plan, c):
         calls.append(len(c))
@@ -372,7 +368,7 @@ def _swallowed_signal_then_numba_error(sig):
     `simulate paper`): the handler runs and its exception is swallowed inside a ctypes callback,
     then numba's cache save fails with ``RuntimeError: no compiled object yet``."""
     try:
-        signal.getsignal(sig)(sig, None)
+        signal.raise_signal(sig)
     except KeyboardInterrupt:
         pass
     raise RuntimeError("no compiled object yet for <Library '_substep' at 0x7feb4a46bbd0>")
@@ -437,7 +433,7 @@ def test_a_signal_dropped_in_the_last_step_still_ends_the_command(short, tmp_pat
     def dropped(*a, **k):
         results = real(*a, **k)
         try:
-            signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+            signal.raise_signal(signal.SIGINT)
         except KeyboardInterrupt:
             pass
         return results
@@ -532,7 +528,7 @@ def test_a_signal_lost_in_a_numba_compile_leaves_a_working_cache(short, tmp_path
 
         def serialize(self):
             try:
-                signal.getsignal(signal.SIGINT)(signal.SIGINT, None)
+                signal.raise_signal(signal.SIGINT)
             except KeyboardInterrupt:
                 pass
             raise RuntimeError(f"no compiled object yet for {{self}}")

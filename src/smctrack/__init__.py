@@ -5,60 +5,155 @@ the dynamic-law parameters), the plant :func:`plant_derivative`, references, the
 (:class:`Setup`, :func:`simulate`), the :class:`Result`, metrics, claims and scenarios.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from __future__ import annotations
 
-try:
-    __version__ = version("smctrack")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0+unknown"
+import importlib
+import sys
+import types
 
-from . import jitcache  # noqa: F401  (first: registers the kernel cache before any @njit)
-from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
-from .control.controller import TrackingController
-from .control.kinematic import KinematicGains, kinematic_law
-from .control.registry import ControllerSpec, register_law, unregister_law
-from .control.smc import (
-    CONTROLLERS,
-    CTCParams,
-    KinematicOnlyParams,
-    LawParams,
-    LinearSMCParams,
-    NFTSMParams,
-    NTSMParams,
-    SuperTwistingParams,
-    TNTSMParams,
-)
-from .engine.batch import simulate_batch
-from .metrics import METRIC_KEYS, compute_metrics
-from .model.actuation import MotorParams, NoiseParams
-from .model.disturbance import Disturbance, Pulse
-from .model.plant import PlantParams
-from .model.reference import (
-    TRAJECTORIES,
-    Circle,
-    CsvPath,
-    FigureEight,
-    FunctionCurve,
-    Line,
-    ReferenceSamples,
-    Sinusoid,
-    Waypoints,
-    reference_robot,
-)
-from .model.robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
-from .result import Result
-from .simulate import Setup, rk4_plant, simulate, time_grid
-from .studies.claims import evaluate_claims
-from .studies.reproduce import builtin_scenario, check_reproducible, reproduce, run_scenario
-from .studies.scenario import (
-    Scenario,
-    ScenarioError,
-    dump_scenario,
-    load_scenario,
-    loads_scenario,
-    register_trajectory,
-    unregister_trajectory,
-)
+TYPE_CHECKING = False  # (typing.TYPE_CHECKING without importing typing: start-up time)
+
+#: where each public name lives (module relative to the package: names); ``import smctrack``
+#: imports none of them, each is imported on first use (PEP 562), so that the command line's
+#: ``--version``, ``--help``, ``scenarios`` and ``show`` start without numba
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "api": (
+        "CompareResult",
+        "SweepResult",
+        "TuneResult",
+        "compare",
+        "sweep",
+        "tune",
+    ),
+    "control.controller": ("TrackingController",),
+    "control.kinematic": (
+        "KinematicGains",
+        "kinematic_law",
+    ),
+    "control.registry": (
+        "ControllerSpec",
+        "register_law",
+        "unregister_law",
+    ),
+    "control.smc": (
+        "CONTROLLERS",
+        "CTCParams",
+        "KinematicOnlyParams",
+        "LawParams",
+        "LinearSMCParams",
+        "NFTSMParams",
+        "NTSMParams",
+        "SuperTwistingParams",
+        "TNTSMParams",
+    ),
+    "engine.batch": ("simulate_batch",),
+    "metrics": (
+        "METRIC_KEYS",
+        "compute_metrics",
+    ),
+    "model.actuation": (
+        "MotorParams",
+        "NoiseParams",
+    ),
+    "model.disturbance": (
+        "Disturbance",
+        "Pulse",
+    ),
+    "model.plant": ("PlantParams",),
+    "model.reference": (
+        "TRAJECTORIES",
+        "Circle",
+        "CsvPath",
+        "FigureEight",
+        "FunctionCurve",
+        "Line",
+        "ReferenceSamples",
+        "Sinusoid",
+        "Waypoints",
+        "reference_robot",
+    ),
+    "model.robot": (
+        "RobotParams",
+        "Uncertainty",
+        "kinetic_energy",
+        "plant_derivative",
+    ),
+    "result": ("Result",),
+    "simulate": (
+        "Setup",
+        "rk4_plant",
+        "simulate",
+        "time_grid",
+    ),
+    "studies.claims": ("evaluate_claims",),
+    "studies.reproduce": (
+        "builtin_scenario",
+        "check_reproducible",
+        "reproduce",
+        "run_scenario",
+    ),
+    "studies.scenario": (
+        "Scenario",
+        "ScenarioError",
+        "dump_scenario",
+        "load_scenario",
+        "loads_scenario",
+        "register_trajectory",
+        "unregister_trajectory",
+    ),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+if TYPE_CHECKING:  # what the names are, for type checkers and editors
+    from typing import Any
+
+    __version__: str
+    from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
+    from .control.controller import TrackingController
+    from .control.kinematic import KinematicGains, kinematic_law
+    from .control.registry import ControllerSpec, register_law, unregister_law
+    from .control.smc import (
+        CONTROLLERS,
+        CTCParams,
+        KinematicOnlyParams,
+        LawParams,
+        LinearSMCParams,
+        NFTSMParams,
+        NTSMParams,
+        SuperTwistingParams,
+        TNTSMParams,
+    )
+    from .engine.batch import simulate_batch
+    from .metrics import METRIC_KEYS, compute_metrics
+    from .model.actuation import MotorParams, NoiseParams
+    from .model.disturbance import Disturbance, Pulse
+    from .model.plant import PlantParams
+    from .model.reference import (
+        TRAJECTORIES,
+        Circle,
+        CsvPath,
+        FigureEight,
+        FunctionCurve,
+        Line,
+        ReferenceSamples,
+        Sinusoid,
+        Waypoints,
+        reference_robot,
+    )
+    from .model.robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
+    from .result import Result
+    from .simulate import Setup, rk4_plant, simulate, time_grid
+    from .studies.claims import evaluate_claims
+    from .studies.reproduce import builtin_scenario, check_reproducible, reproduce, run_scenario
+    from .studies.scenario import (
+        Scenario,
+        ScenarioError,
+        dump_scenario,
+        load_scenario,
+        loads_scenario,
+        register_trajectory,
+        unregister_trajectory,
+    )
 
 __all__ = [
     "__version__",
@@ -123,3 +218,51 @@ __all__ = [
     "CompareResult",
     "SweepResult",
 ]
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("smctrack")
+    except PackageNotFoundError:  # pragma: no cover - running from a source tree
+        return "0.0.0+unknown"
+
+
+def _is_submodule(name: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(f"{__name__}.{name}") is not None
+
+
+def __getattr__(name: str) -> Any:
+    """The public name ``name``, imported from its module on first use; a subpackage or
+    module of the package (``smctrack.jitcache``) is imported as ``import smctrack.X`` would."""
+    if name == "__version__":
+        value: Any = _version()
+    elif name in _MODULE_OF:
+        value = getattr(importlib.import_module("." + _MODULE_OF[name], __name__), name)
+    elif not name.startswith("__") and _is_submodule(name):
+        return importlib.import_module("." + name, __name__)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+class _Package(types.ModuleType):
+    """``smctrack`` itself: importing the submodule ``smctrack.simulate`` binds it as an
+    attribute of the package, where ``smctrack.simulate`` is the function; this keeps the
+    function (as the eager ``from .simulate import simulate`` did)."""
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if isinstance(value, types.ModuleType) and _MODULE_OF.get(name) == name:
+            value = getattr(value, name)
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from . import __version__
+from .signals import SignalLatch, Terminated, exit_code, installed
 
 __all__ = ["main"]
 
@@ -48,11 +48,6 @@ def _guard(fn):
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        from pydantic import ValidationError
-
-        from .output.outdir import OutputError
-        from .studies.scenario import ScenarioError, validation_error_lines
-
         source = kwargs.get("scenario") or kwargs.get("source")
         try:
             try:
@@ -60,33 +55,52 @@ def _guard(fn):
             except Exception:
                 _check_signals()  # an error after a Ctrl-C or SIGTERM ends as that signal
                 raise
-        except ScenarioError as exc:
-            _fail(exc.lines)
-        except ValidationError as exc:
-            _fail(validation_error_lines(exc, source))
-        except OutputError as exc:
-            _fail([str(exc)])
-        except ValueError as exc:
-            _fail([_with_source(str(exc), source)])
-        except OSError as exc:
-            where = f"{exc.filename}: " if exc.filename else ""
-            _fail([f"cannot write the outputs: {where}{exc.strerror or exc}"], code=1)
-        except RecursionError:
-            _fail([f"{source or 'input'}: nested too deeply to read"])
-        except MemoryError as exc:
-            hint = (
-                str(exc)
-                if str(exc).startswith("out of memory")
-                else _OOM_HINTS.get(fn.__name__, _OOM_DEFAULT)
-            )
-            _fail([hint], code=1)
+        except (ValueError, OSError, RecursionError, MemoryError) as exc:
+            _fail_for(exc, source, fn.__name__)
+            raise
 
     return wrapper
+
+
+def _fail_for(exc: Exception, source: str | None, command: str) -> None:
+    """Exits with the one line (or lines) of a validation error, an unusable output folder,
+    an unreadable input or a failure to write (status 2, or 1 for writes and memory); returns
+    for any other error.  Tells them apart by the modules already loaded (an error of a module
+    that was never imported cannot have been raised), so that a bad argument is reported
+    without importing pydantic or the simulator."""
+    pydantic = sys.modules.get("pydantic")
+    scenario = sys.modules.get("smctrack.studies.scenario")
+    outdir = sys.modules.get("smctrack.output.outdir")
+
+    if scenario is not None and isinstance(exc, scenario.ScenarioError):
+        _fail(exc.lines)
+    elif pydantic is not None and isinstance(exc, pydantic.ValidationError):
+        from .studies.scenario import validation_error_lines
+
+        _fail(validation_error_lines(exc, source))
+    elif outdir is not None and isinstance(exc, outdir.OutputError):
+        _fail([str(exc)])
+    elif isinstance(exc, ValueError):
+        _fail([_with_source(str(exc), source)])
+    elif isinstance(exc, OSError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        _fail([f"cannot write the outputs: {where}{exc.strerror or exc}"], code=1)
+    elif isinstance(exc, RecursionError):
+        _fail([f"{source or 'input'}: nested too deeply to read"])
+    elif isinstance(exc, MemoryError):
+        hint = (
+            str(exc)
+            if str(exc).startswith("out of memory")
+            else _OOM_HINTS.get(command, _OOM_DEFAULT)
+        )
+        _fail([hint], code=1)
 
 
 def _with_source(message: str, source: str | None) -> str:
     """``message`` prefixed with the scenario's file (or built-in name) when it is about one of
     the scenario's fields (a problem found while running, e.g. building a reference robot)."""
+    if not source or "smctrack.studies.scenario" not in sys.modules:
+        return message  # (no scenario was read)
     from .studies.scenario import Scenario
 
     head = message.split(":", 1)[0].split(".", 1)[0]
@@ -259,56 +273,10 @@ def _saturation_note(m: dict, scenario) -> str:
     return f"the motor voltage reached motor.v_max ({v_max:g} V) during the run{peaks}"
 
 
-class _Terminated(KeyboardInterrupt):
-    """SIGTERM, raised in the main thread so that every job cleans up as on Ctrl-C."""
-
-
-class _SignalLatch:
-    """The SIGINT / SIGTERM handlers of a command, which remember the signal.
-
-    Each raises its exception in the main thread as Python's own handler does; a long job also
-    calls :meth:`check` between its steps (a sweep after every chunk), which raises it again if
-    it was lost -- Python drops an exception raised inside a ``__del__`` method or a weakref
-    callback ("Exception ignored in ..."), and a Ctrl-C landing there let a sweep run to its
-    end with exit status 0 (seen in a test run)."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-
-    def handler(self, signum, frame):
-        self.signum = signum
-        self.check()
-
-    def unraisable(self, hook):
-        """A ``sys.unraisablehook`` that keeps quiet about the signal's own exception when
-        Python drops it (numba's compile callbacks are ctypes callbacks: a Ctrl-C landing in
-        one printed a traceback before the one line); :meth:`check` raises it again."""
-
-        def quiet(unraisable):
-            if not (
-                self.signum is not None and isinstance(unraisable.exc_value, KeyboardInterrupt)
-            ):
-                hook(unraisable)
-
-        return quiet
-
-    def check(self) -> None:
-        import signal
-
-        if self.signum is not None:
-            raise _Terminated() if self.signum == signal.SIGTERM else KeyboardInterrupt()
-
-    def fired(self) -> bool:
-        """Whether a signal arrived: an exception raised after it is taken as the signal's (a
-        Ctrl-C landing in numba's compile callbacks is swallowed there, and the compile then
-        fails with ``RuntimeError: no compiled object yet``)."""
-        return self.signum is not None
-
-
 _LATCH = "smctrack.signals"  # the command's _SignalLatch in click's ctx.meta
 
 
-def _latch() -> _SignalLatch | None:
+def _latch() -> SignalLatch | None:
     """The running command's :class:`_SignalLatch`, if any."""
     ctx = click.get_current_context(silent=True)
     return ctx.meta.get(_LATCH) if ctx is not None else None
@@ -336,34 +304,40 @@ class _Group(click.Group):
 
         from .output.outdir import completion_check, recording_completions
 
-        latch = ctx.meta[_LATCH] = _SignalLatch()
+        latch = installed()  # the entry point's (smctrack.__main__), in place since start-up
+        own = latch is None
+        if latch is None:  # called as a function (tests, scripts): handlers for this call
+            latch = SignalLatch().install()
+        ctx.meta[_LATCH] = latch
         completed: list = []
-        previous = {
-            s: signal.signal(s, latch.handler)
-            for s in (signal.SIGINT, signal.SIGTERM)
-            if signal.getsignal(s) is not signal.SIG_IGN  # (e.g. `cmd &` in a script: kept)
-        }
         hook = sys.unraisablehook
         sys.unraisablehook = latch.unraisable(hook)
         try:
             try:
-                # (no folder is complete after a signal; which ones completed before it)
-                with completion_check(latch.check), recording_completions() as completed:
+                # (a signal during start-up raises on entry; no folder is complete after a
+                # signal; which ones completed before it)
+                with (
+                    latch.raising(),
+                    completion_check(latch.check),
+                    recording_completions() as completed,
+                ):
+                    latch.completed = completed
                     return super().invoke(ctx)
             except Exception:
                 latch.check()  # an error after the signal is the signal's (see fired())
                 raise
         except KeyboardInterrupt as exc:
             chain = _chain(exc)  # (a sweep re-raises the signal's exception as SweepInterrupted)
-            term = latch.signum == signal.SIGTERM or any(isinstance(e, _Terminated) for e in chain)
-            code, what = (143, "terminated") if term else (130, "interrupted")
+            term = latch.signum == signal.SIGTERM or any(isinstance(e, Terminated) for e in chain)
+            code, what = exit_code(signal.SIGTERM if term else signal.SIGINT)
             note = _interrupt_note(chain, ctx.invoked_subcommand, completed)
             click.echo(f"{what}: {note}", err=True)
+            latch.reported = True
             raise click.exceptions.Exit(code) from None
         finally:
             sys.unraisablehook = hook
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
+            if own:
+                latch.restore()
 
 
 def _chain(exc: BaseException | None) -> list[BaseException]:
@@ -381,10 +355,10 @@ def _interrupt_note(
     """What the interrupt left: from the exception ``chain`` (tagged by
     :func:`smctrack.output.outdir.output_folder`: ``left_incomplete`` or ``nothing_written``)
     and the folders ``completed`` before it."""
-    from .studies.sweep import SweepInterrupted  # imported with the package already
-
+    # (imports nothing: a signal can land inside an import and leave its module half-made)
+    sweep = sys.modules.get("smctrack.studies.sweep")  # no SweepInterrupted without it
     for e in chain:
-        if isinstance(e, SweepInterrupted):
+        if sweep is not None and isinstance(e, sweep.SweepInterrupted):
             return f"kept {e.done_chunks} of {e.total_chunks} chunks; rerun with --resume to finish"
 
     def tagged(name: str) -> bool:
@@ -475,8 +449,26 @@ def _with_precision(sc, table: str, precision: str | None, source: str | None = 
     return _with_options(sc, source, table=table, precision=precision)
 
 
+def _print_version(ctx, param, value) -> None:
+    """``--version``: the installed package's version, looked up only when asked (reading the
+    package metadata costs a tenth of a second)."""
+    if not value or ctx.resilient_parsing:
+        return
+    from . import __version__
+
+    click.echo(f"smctrack, version {__version__}")
+    ctx.exit()
+
+
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="smctrack")
+@click.option(
+    "--version",
+    is_flag=True,
+    expose_value=False,
+    is_eager=True,
+    callback=_print_version,
+    help="Show the version and exit.",
+)
 def main():
     """smctrack: sliding-mode path tracking of wheeled mobile robots.
 
@@ -507,7 +499,7 @@ def scenarios():
     Example:
       smctrack scenarios
     """
-    from .studies.reproduce import builtin_descriptions
+    from .studies.builtins import builtin_descriptions
 
     items = builtin_descriptions()
     width = max(map(len, items))
@@ -527,7 +519,7 @@ def show(name):
     Example:
       smctrack show paper > my.toml && smctrack simulate my.toml --out out/my
     """
-    from .studies.reproduce import builtin_scenario_text
+    from .studies.builtins import builtin_scenario_text
 
     click.echo(builtin_scenario_text(name, portable=True), nl=False)
 
@@ -1123,5 +1115,7 @@ def _kept_note(summary: dict) -> str:
     )
 
 
-if __name__ == "__main__":  # pragma: no cover
-    main()
+if __name__ == "__main__":  # pragma: no cover  (python -m smctrack.cli: as the command)
+    from smctrack.signals import run
+
+    run(lambda: main(prog_name="smctrack"))

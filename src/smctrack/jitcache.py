@@ -255,7 +255,8 @@ def install() -> None:
     """Put :class:`KernelCacheLocator` first in numba's locator list and serialise the saves
     into smctrack's cache folders across processes (:func:`_locked_save`); idempotent.  Must
     run before the package's ``@njit(cache=True)`` functions are defined: importing this
-    module does it, and ``smctrack/__init__`` imports it first."""
+    module does it, and the subpackages that define kernels (``control``, ``engine``,
+    ``model``) import it first."""
     classes = caching.CacheImpl._locator_classes
     if not any(
         c.__name__ == KernelCacheLocator.__name__ and c.__module__ == KernelCacheLocator.__module__

@@ -3,3 +3,5 @@ registry (:mod:`.smc`) and the compiled controller step (:mod:`.controller`).
 
 The public names are exported from ``smctrack`` itself.
 """
+
+from .. import jitcache  # noqa: F401  (first: the kernel cache, before any @njit is defined)

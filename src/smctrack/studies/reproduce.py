@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import re
 from collections.abc import Callable
 from dataclasses import replace
 from importlib import resources
@@ -15,6 +13,13 @@ from ..output.io import atomic_write_json, atomic_write_text
 from ..profiling import phase
 from ..result import Result
 from ..simulate import simulate
+from .builtins import (
+    BUILTIN_SCENARIOS,
+    _scenario_dir,  # noqa: F401  (the package's scenario folder; tests read it from here)
+    builtin_descriptions,
+    builtin_path,
+    builtin_scenario_text,
+)
 from .claims import claims_markdown, evaluate_claims
 from .paper import PAPER_CONTROLLERS, PAPER_TABLE_I
 from .scenario import Scenario, ScenarioError, load_scenario
@@ -43,13 +48,6 @@ SENSITIVITY_VARIANTS: dict[str, dict[str, Any]] = {
 Progress = Callable[[str], None]
 
 
-def _scenario_dir():
-    return resources.files("smctrack") / "scenarios"
-
-
-BUILTIN_SCENARIOS = ("paper", "realistic", "library", "mujoco")
-
-
 def builtin_scenario(name: str) -> Scenario:
     """A scenario shipped with the package, by name: ``paper`` (the paper's study),
     ``realistic`` (its task with motors, limits, noise and seven controllers), ``library``
@@ -62,43 +60,8 @@ def builtin_scenario(name: str) -> Scenario:
         >>> st.builtin_scenario("paper").control.period
         0.001
     """
-    with resources.as_file(_builtin_path(name)) as p:
+    with resources.as_file(builtin_path(name)) as p:
         return load_scenario(p)
-
-
-def _builtin_path(name: str):
-    """The shipped file of a built-in scenario (ValueError for any other name)."""
-    path = _scenario_dir() / f"{name}.toml"
-    if name not in BUILTIN_SCENARIOS or not path.is_file():
-        raise ValueError(
-            f"scenario: no built-in scenario '{name}' (known: {', '.join(BUILTIN_SCENARIOS)})"
-        )
-    return path
-
-
-def builtin_scenario_text(name: str, portable: bool = False) -> str:
-    """The TOML text of a built-in scenario, exactly as shipped (comments included); loading
-    it gives :func:`builtin_scenario` ``(name)``.  With ``portable`` the data files it names
-    relative to itself (the library's CSV path) are named by their absolute path in the installed
-    package, so that the text still loads when saved anywhere else (``smctrack show``)."""
-    path = _builtin_path(name)
-    text = path.read_text(encoding="utf-8")
-    if not portable:
-        return text
-
-    def absolute(m: re.Match) -> str:
-        data = Path(str(path)).parent / m[2]
-        if Path(m[2]).is_absolute() or not data.is_file():
-            return m[0]
-        return f"{m[1]}{json.dumps(str(data.resolve()))}  # shipped with smctrack"
-
-    return re.sub(r'(?m)^(\s*file\s*=\s*)"([^"\n]+)"', absolute, text)
-
-
-def builtin_descriptions() -> dict[str, str]:
-    """name -> the ``description`` of each built-in scenario, in :data:`BUILTIN_SCENARIOS`
-    order."""
-    return {name: builtin_scenario(name).description for name in BUILTIN_SCENARIOS}
 
 
 def resolve_scenario(name_or_path) -> Scenario:
