@@ -1127,3 +1127,349 @@ def test_an_error_after_a_deferred_signal_ends_the_study_as_the_signal():
     with pytest.raises(ValueError):  # without a signal an error stays the error
         with _deferred_signals([]):
             raise ValueError("no signal")
+
+
+# -- a study is never replaced, repeated, shared past its lock or read back damaged -----------
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """The paper's scenario over 1 s: a trial on one or two draws takes milliseconds."""
+    return builtin_scenario("paper").with_changes(final_time=1.0, name="tiny")
+
+
+@pytest.fixture(scope="module")
+def tiny_file(tiny, tmp_path_factory):
+    f = tmp_path_factory.mktemp("tiny") / "tiny.toml"
+    f.write_text(dump_scenario(tiny))
+    return f
+
+
+def _tune_args(scenario_file, out, *extra, trials=4):
+    return [
+        "tune",
+        str(scenario_file),
+        "--controller",
+        "ntsm",
+        "--trials",
+        str(trials),
+        "--draws",
+        "1",
+        "--out",
+        str(out),
+        "--no-figures",
+        *extra,
+    ]
+
+
+def _snapshot(folder: Path) -> dict:
+    """Every entry of ``folder``: a regular file's bytes, else its type."""
+    out = {}
+    for p in sorted(folder.rglob("*")):
+        st = os.lstat(p)
+        key = p.relative_to(folder).as_posix()
+        out[key] = p.read_bytes() if p.is_file() and not p.is_symlink() else oct(st.st_mode)
+    return out
+
+
+def _params(folder: Path) -> list[tuple]:
+    """The gain set of each trial of trials.csv (its parameter columns), by number."""
+    rows = _trials(folder)
+    names = [k for k in rows[0] if k not in _NOT_PARAMS and not k.startswith("risk_")]
+    return [tuple(r[k] for k in names) for r in rows]
+
+
+_NOT_PARAMS = {"number", "state", "score", "diverged", "saturated", "seconds", "fail_reason"}
+
+
+def test_a_rerun_without_resume_refuses_to_replace_the_study(tiny, tiny_file, tmp_path):
+    out = tmp_path / "d"
+    run_tune(tiny, out, ["ntsm"], trials=3, draws=1, figures=False)
+    before = _snapshot(out)
+    res = CliRunner().invoke(main, _tune_args(tiny_file, out, trials=2))
+    assert res.exit_code == 2, res.output
+    assert res.output == (
+        f"error: {out / 'study.db'}: holds the study of an earlier tune; use --resume to "
+        "continue it (a larger --trials adds trials), --overwrite to replace it, or another "
+        "--out\n"
+    )
+    assert _snapshot(out) == before  # the 3 trials are still there, nothing was touched
+    res = CliRunner().invoke(main, _tune_args(tiny_file, out, "--overwrite", trials=2))
+    assert res.exit_code == 0, res.output
+    assert [n for n, _ in _db_trials(out / "study.db")] == [0, 1]
+
+
+@pytest.mark.parametrize("sampler", ["tpe", "random", "cmaes"])
+def test_a_resumed_study_continues_the_samplers_stream(tiny, tmp_path, sampler):
+    # the sampler restarted from --seed drew trials 0-3's gains again as trials 4-7
+    import shutil
+
+    import optuna
+
+    kw = dict(draws=1, seed=3, sampler=sampler, figures=False)
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_tune(tiny, a, ["ntsm"], trials=4, **kw)
+    shutil.copytree(a, b)
+    run_tune(tiny, a, ["ntsm"], trials=8, resume=True, **kw)
+    gains = _params(a)
+    assert len(gains) == 8 and len(set(gains)) == 8, gains
+    # the same seed and the same interruptions give the same trials
+    run_tune(tiny, b, ["ntsm"], trials=8, resume=True, **kw)
+    assert _params(b) == gains
+    # and a plain Optuna reads the same study back
+    study = optuna.load_study(study_name="tune-ntsm", storage=f"sqlite:///{a / 'study.db'}")
+    assert [t.number for t in study.get_trials()] == list(range(8))
+
+
+def test_a_storage_in_another_smctrack_folder_is_refused(tiny, tiny_file, tmp_path):
+    import fcntl
+
+    from smctrack.output.outdir import LOCK_NAME
+
+    tc = tmp_path / "tc"
+    run_tune(tiny, tc, ["ntsm"], trials=2, draws=1, figures=False)
+    (tc / "sub").mkdir()
+    before = _snapshot(tc)
+    # the lock held, as while that tune runs
+    fd = os.open(tc / LOCK_NAME, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        for url in (
+            f"sqlite:///{tc / 'study.db'}",
+            f"sqlite:///{tc / 'sub' / '..' / 'study.db'}",
+            f"sqlite:///{tc / 'sub' / 'other.db'}",
+        ):
+            out = tmp_path / "tc2"
+            res = CliRunner().invoke(main, _tune_args(tiny_file, out, "--storage", url))
+            assert res.exit_code == 2, res.output
+            assert res.output == (
+                f"error: --storage: {url!r} lies in {tc}, the output folder of another "
+                "smctrack job (its files are that job's alone); use a database outside "
+                "smctrack's output folders, or that folder as --out with --resume\n"
+            )
+            assert not out.exists()
+    finally:
+        os.close(fd)
+    assert _snapshot(tc) == before
+    # a database outside any output folder is still shared as before
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    res = CliRunner().invoke(main, _tune_args(tiny_file, tmp_path / "x", "--storage", url))
+    assert res.exit_code == 0, res.output
+
+
+def test_the_own_study_never_writes_a_second_row_for_a_number(tiny, tmp_path, monkeypatch):
+    # another process adds a trial to the study between two of this one's: the next trial is
+    # refused with one line (no row for it), rather than stored beside the other's number
+    import optuna
+
+    from smctrack.studies import tune
+
+    out = tmp_path / "t"
+    db = out / "study.db"
+    insert = tune._insert_trial
+    calls: list[int] = []
+
+    def intruded(rdb, study_id, t):
+        calls.append(t.number)
+        if len(calls) == 3:
+            other = optuna.load_study(study_name="tune-ntsm", storage=f"sqlite:///{db}")
+            other.ask()  # number 2, RUNNING, written by "another process"
+        return insert(rdb, study_id, t)
+
+    monkeypatch.setattr(tune, "_insert_trial", intruded)
+    with pytest.raises(ValueError) as err:
+        run_tune(tiny, out, ["ntsm"], trials=5, draws=1, figures=False)
+    assert str(err.value) == (
+        f"{db}: trial 2: the study holds 3 trials, not 2: another process writes it; "
+        "nothing was written for this trial"
+    )
+    numbers = [n for n, _ in _db_trials(db)]
+    assert numbers == [0, 1, 2]
+
+
+def test_a_stale_duplicate_row_is_renumbered_and_every_trial_listed_once(tiny, tmp_path):
+    # a RUNNING row of a dead process beside the COMPLETE trial of the same number (left by a
+    # --storage into a running tune's study.db): Optuna read only the RUNNING one back, so
+    # --resume kept it RUNNING and trials.csv omitted the finished trial
+    import optuna
+
+    out = tmp_path / "t"
+    db = out / "study.db"
+    run_tune(tiny, out, ["ntsm"], trials=3, draws=1, figures=False)
+    con = sqlite3.connect(db)
+    con.execute(
+        "INSERT INTO trials (number, study_id, state, datetime_start) "
+        "VALUES (1, 1, 'RUNNING', '2026-01-01 00:00:00')"
+    )
+    con.commit()
+    con.close()
+    complete = [r["score"] for r in _trials(out)]
+    run_tune(tiny, out, ["ntsm"], trials=5, draws=1, figures=False, resume=True)
+    rows = _trials(out)
+    assert [int(r["number"]) for r in rows] == list(range(6))
+    assert [r["score"] for r in rows[:3]] == complete  # the finished trials, as they were
+    assert (rows[3]["state"], rows[3]["fail_reason"]) == ("FAIL", "interrupted")
+    assert [s for _, s in _db_trials(db)].count("RUNNING") == 0
+    study = optuna.load_study(study_name="tune-ntsm", storage=f"sqlite:///{db}")
+    assert [t.number for t in study.get_trials()] == list(range(6))
+
+
+@pytest.fixture(scope="module")
+def tiny_study(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "base"
+    run_tune(tiny, out, ["ntsm"], trials=3, draws=1, figures=False)
+    return out
+
+
+def _sql(*statements):
+    def apply(db: Path) -> None:
+        con = sqlite3.connect(db)
+        for s in statements:
+            con.execute(s)
+        con.commit()
+        con.close()
+
+    return apply
+
+
+def _bytes_at(offset: int, n: int):
+    def apply(db: Path) -> None:
+        b = bytearray(db.read_bytes())
+        b[offset : offset + n] = bytes(range(256)) * (n // 256) + bytes(n % 256)
+        db.write_bytes(bytes(b))
+
+    return apply
+
+
+def _replace_by_schema(db: Path) -> None:
+    db.unlink()
+    _sql("CREATE TABLE foo (x)")(db)
+
+
+def _directory(db: Path) -> None:
+    db.unlink()
+    db.mkdir()
+
+
+def _fifo(suffix: str):
+    return lambda db: os.mkfifo(f"{db}{suffix}")
+
+
+NO_STUDY = "restore it from a copy, or use --overwrite without --resume to start a new study"
+NOT_REGULAR = (
+    "the study database and SQLite's side files must be regular files (move it away, or "
+    "choose another --out)"
+)
+CORRUPT = {
+    "truncated": (
+        lambda db: db.write_bytes(db.read_bytes()[:20000]),
+        f"--resume: not a readable Optuna study database (database disk image is malformed); "
+        f"{NO_STUDY}",
+    ),
+    "empty": (
+        lambda db: db.write_bytes(b""),
+        "--resume: not a readable Optuna study database (no such table: "
+        f"study_user_attributes); {NO_STUDY}",
+    ),
+    "garbage": (
+        lambda db: db.write_bytes(bytes(range(256)) * 200),
+        f"--resume: not a readable Optuna study database (file is not a database); {NO_STUDY}",
+    ),
+    "damaged page": (
+        _bytes_at(4096 * 3, 4096),
+        f"--resume: not a readable Optuna study database (database disk image is malformed); "
+        f"{NO_STUDY}",
+    ),
+    "wrong schema": (
+        _replace_by_schema,
+        "--resume: not a readable Optuna study database (no such table: "
+        f"study_user_attributes); {NO_STUDY}",
+    ),
+    "no values table": (
+        _sql("DROP TABLE trial_values"),
+        f"--resume: study 'tune-ntsm': not Optuna's tables (no such table: trial_values); "
+        f"{NO_STUDY}",
+    ),
+    "nan value": (
+        _sql("UPDATE trial_values SET value = 'nan' WHERE trial_id = 2"),
+        f"--resume: study 'tune-ntsm': trial 1: objective 0 is 'nan', not a number; {NO_STUDY}",
+    ),
+    "null value": (
+        _sql("UPDATE trial_values SET value = NULL WHERE trial_id = 2"),
+        f"--resume: study 'tune-ntsm': trial 1: objective 0 is NULL, not a number; {NO_STUDY}",
+    ),
+    "complete without values": (
+        _sql("DELETE FROM trial_values WHERE trial_id = 3"),
+        f"--resume: study 'tune-ntsm': trial 2 is COMPLETE with 0 value(s), not 1; {NO_STUDY}",
+    ),
+    "attribute not json": (
+        _sql("UPDATE study_user_attributes SET value_json = '{bad'"),
+        "--resume: study 'tune-ntsm': an attribute is not JSON (Expecting property name "
+        f"enclosed in double quotes: line 1 column 2 (char 1)); {NO_STUDY}",
+    ),
+    "distribution not json": (
+        _sql("UPDATE trial_params SET distribution_json = '{bad' WHERE trial_id = 1"),
+        "--resume: study 'tune-ntsm': Optuna cannot read it back (Expecting property name "
+        f"enclosed in double quotes: line 1 column 2 (char 1)); {NO_STUDY}",
+    ),
+    "unknown state": (
+        _sql("UPDATE trials SET state = 'WHAT' WHERE trial_id = 1"),
+        "--resume: study 'tune-ntsm': Optuna cannot read it back ('WHAT' is not among the "
+        "defined enum values. Enum name: trialstate. Possible values: RUNNING, COMPLETE, "
+        f"PRUNED, ..., WAITING); {NO_STUDY}",
+    ),
+    "schema version": (
+        _sql("UPDATE alembic_version SET version_num = 'v9.9.9'"),
+        "--resume: study 'tune-ntsm': Optuna cannot read it back (The runtime optuna version",
+    ),
+    "a directory": (_directory, f"is a directory; {NOT_REGULAR}"),
+    "deleted": (
+        lambda db: db.unlink(),
+        "--resume: missing, though {out}/.smctrack.json lists it (the study of an earlier "
+        "run); restore it, or use --overwrite without --resume to start a new study",
+    ),
+}
+FIFOS = {"journal fifo": "-journal", "wal fifo": "-wal", "shm fifo": "-shm"}
+
+
+@pytest.mark.parametrize("case", [*CORRUPT, *FIFOS])
+def test_a_damaged_study_is_one_line_and_leaves_the_folder_as_it_was(
+    tiny_study, tiny_file, tmp_path, case
+):
+    import shutil
+
+    out = tmp_path / "c"
+    shutil.copytree(tiny_study, out)
+    db = out / "study.db"
+    if case in FIFOS:
+        _fifo(FIFOS[case])(db)
+        where, message = Path(f"{db}{FIFOS[case]}"), f"is a FIFO; {NOT_REGULAR}"
+    else:
+        damage, message = CORRUPT[case]
+        damage(db)
+        where, message = db, message.replace("{out}", str(out))
+    before = _snapshot(out)
+    for extra in (["--resume"], []):  # continued, or (without --resume) replaced: neither
+        if case == "deleted" and not extra:
+            continue  # (no study left to keep: a rerun starts a new one)
+        args = _tune_args(tiny_file, out, *extra)
+        if case in FIFOS:  # a subprocess: SQLite would block for ever opening the FIFO
+            r = subprocess.run(
+                [sys.executable, "-m", "smctrack.cli", *args],
+                env=_env(),
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            code, output = r.returncode, r.stderr
+        else:
+            res = CliRunner().invoke(main, args)
+            code, output = res.exit_code, res.output
+        assert code == 2, output
+        lines = output.splitlines()
+        assert len(lines) == 1, output
+        if extra or case in FIFOS or case == "a directory":
+            assert lines[0].startswith(f"error: {where}: {message}"), lines[0]
+        else:  # without --resume: the study is kept, whatever its state
+            assert lines[0].startswith(f"error: {db}: holds the study of an earlier tune")
+        assert _snapshot(out) == before

@@ -30,6 +30,7 @@ import math
 import os
 import signal
 import sqlite3
+import stat
 import threading
 import time
 import warnings
@@ -409,37 +410,115 @@ def _mismatch(where: str, stored: dict, want: dict) -> str | None:
     return None
 
 
-def check_sqlite_study(db: Path, study_name: str, want: dict) -> None:
-    """Read ``db`` (read-only) and raise ValueError when its study ``study_name`` was made for
-    other inputs (before anything is written)."""
+#: the way out of a study database that cannot be continued (a refused --resume)
+_UNREADABLE_WAY_OUT = (
+    "restore it from a copy, or use --overwrite without --resume to start a new study"
+)
+
+
+def _kind(mode: int) -> str:
+    for test, what in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISLNK, "a symbolic link"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return what
+    return "not a regular file"
+
+
+def check_db_files(out: Path) -> None:
+    """ValueError when ``OUT/study.db`` or one of SQLite's side files (``-journal``, ``-wal``,
+    ``-shm``) exists and is not a regular file: SQLite would open a FIFO and block, follow a
+    link out of the folder, or fail on a directory with a traceback (checked before SQLite,
+    or smctrack, opens any of them)."""
+    for name in DB_FILES:
+        p = out / name
+        try:
+            mode = os.lstat(p).st_mode
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            raise ValueError(f"{p}: cannot read it: {exc.strerror}") from None
+        if not stat.S_ISREG(mode):
+            raise ValueError(
+                f"{p}: is {_kind(mode)}; the study database and SQLite's side files must be "
+                "regular files (move it away, or choose another --out)"
+            )
+
+
+def check_study_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    """The default storage's refusals before the folder is touched: a study database or side
+    file that is not a regular file; an earlier study without ``resume`` or ``overwrite`` (its
+    trials are accumulated compute); ``resume`` of a folder whose manifest lists a study
+    database that is gone (it would start a new study silently)."""
+    from ..output.outdir import MANIFEST_NAME, _read_manifest
+
+    check_db_files(out)
+    db = out / "study.db"
+    if db.exists():
+        if not resume and not overwrite:
+            raise ValueError(
+                f"{db}: holds the study of an earlier tune; use --resume to continue it (a "
+                "larger --trials adds trials), --overwrite to replace it, or another --out"
+            )
+        return
+    manifest = _read_manifest(out) if out.is_dir() else None
+    if resume and manifest is not None and "study.db" in manifest["files"]:
+        raise ValueError(
+            f"{db}: --resume: missing, though {out / MANIFEST_NAME} lists it (the study of an "
+            "earlier run); restore it, or use --overwrite without --resume to start a new study"
+        )
+
+
+def check_sqlite_study(db: Path, study_name: str, want: dict, objectives: int = 1) -> None:
+    """Read ``db`` (a copy of it) and raise ValueError, one line naming ``db``, when its study
+    ``study_name`` was made for other inputs or cannot be continued: not an SQLite database,
+    damaged pages, not Optuna's schema (or another version's), a trial value that is not a
+    number, a finished trial without its values, anything Optuna cannot read back (before
+    anything is written)."""
     if not db.is_file():
         return
     import shutil
     import tempfile
 
-    # read a copy: SQLite would create -shm / -wal files beside a WAL database even read-only
+    check_db_files(db.parent)
+    # read a copy: SQLite would create -shm / -wal files beside a WAL database even read-only,
+    # and roll a hot journal back into the original
     with tempfile.TemporaryDirectory(prefix="smctrack-study-") as tmp:
-        for suffix in ("", "-wal"):
+        copy = Path(tmp) / "study.db"
+        for suffix in ("", "-journal", "-wal"):
             if Path(f"{db}{suffix}").is_file():
                 shutil.copyfile(f"{db}{suffix}", Path(tmp) / f"study.db{suffix}")
-        rows, names = _study_attrs(Path(tmp) / "study.db", db, study_name)
-    attrs = {k: json.loads(v) for k, v in rows}
-    if "smctrack" not in attrs:
-        if names:
+        rows, names = _study_attrs(copy, db, study_name)
+        try:
+            attrs = {k: json.loads(v) for k, v in rows}
+        except ValueError as exc:
             raise ValueError(
-                f"{db}: --resume: holds no study {study_name!r} (it holds "
-                f"{', '.join(map(repr, names))}): another controller; use a new --out"
-            )
-        return
-    msg = _mismatch(f"{db}: --resume", attrs["smctrack"], want)
-    if msg:
-        raise ValueError(msg)
+                f"{db}: --resume: study {study_name!r}: an attribute is not JSON ({exc}); "
+                + _UNREADABLE_WAY_OUT
+            ) from None
+        if "smctrack" not in attrs:
+            if names:
+                raise ValueError(
+                    f"{db}: --resume: holds no study {study_name!r} (it holds "
+                    f"{', '.join(map(repr, names))}): another controller; use a new --out"
+                )
+            return
+        msg = _mismatch(f"{db}: --resume", attrs["smctrack"], want)
+        if msg:
+            raise ValueError(msg)
+        _check_trials(copy, db, study_name, objectives)
 
 
 def _study_attrs(copy: Path, db: Path, study_name: str) -> tuple[list, list]:
     try:
         con = sqlite3.connect(copy)
         try:
+            bad = [r[0] for r in con.execute("PRAGMA quick_check")]
+            if bad != ["ok"]:
+                raise sqlite3.DatabaseError(f"damaged: {bad[0]}")
             rows = con.execute(
                 "SELECT a.key, a.value_json FROM study_user_attributes a JOIN studies s "
                 "ON a.study_id = s.study_id WHERE s.study_name = ?",
@@ -449,8 +528,55 @@ def _study_attrs(copy: Path, db: Path, study_name: str) -> tuple[list, list]:
         finally:
             con.close()
     except sqlite3.Error as exc:
-        raise ValueError(f"{db}: --resume: not an Optuna study database ({exc})") from None
+        raise ValueError(
+            f"{db}: --resume: not a readable Optuna study database ({exc}); " + _UNREADABLE_WAY_OUT
+        ) from None
     return rows, names
+
+
+def _check_trials(copy: Path, db: Path, study_name: str, objectives: int) -> None:
+    """ValueError naming ``db`` when a trial of ``study_name`` in ``copy`` cannot be read back:
+    first by SQL (a value that is not a number, a finished trial without its values), then
+    through Optuna itself (every trial loaded, as the resumed study loads them)."""
+
+    def refuse(what: str) -> None:
+        raise ValueError(f"{db}: --resume: study {study_name!r}: {what}; {_UNREADABLE_WAY_OUT}")
+
+    try:
+        con = sqlite3.connect(copy)
+        try:
+            sid = "(SELECT study_id FROM studies WHERE study_name = ?)"
+            bad = con.execute(
+                "SELECT t.number, v.objective, quote(v.value) FROM trial_values v JOIN trials t "
+                f"ON v.trial_id = t.trial_id WHERE t.study_id = {sid} AND v.value_type = "
+                "'FINITE' AND typeof(v.value) NOT IN ('real', 'integer') ORDER BY t.number",
+                (study_name,),
+            ).fetchone()
+            if bad is not None:
+                refuse(f"trial {bad[0]}: objective {bad[1]} is {bad[2]}, not a number")
+            short = con.execute(
+                "SELECT t.number, count(v.trial_value_id) FROM trials t LEFT JOIN trial_values "
+                f"v ON v.trial_id = t.trial_id WHERE t.study_id = {sid} AND t.state = "
+                "'COMPLETE' GROUP BY t.trial_id HAVING count(v.trial_value_id) != ? "
+                "ORDER BY t.number",
+                (study_name, objectives),
+            ).fetchone()
+            if short is not None:
+                refuse(f"trial {short[0]} is COMPLETE with {short[1]} value(s), not {objectives}")
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        refuse(f"not Optuna's tables ({exc})")
+    optuna = _optuna()
+    try:
+        rdb = optuna.storages.RDBStorage(f"sqlite:///{copy}")
+        try:
+            study = optuna.load_study(study_name=study_name, storage=rdb)
+            study.get_trials(deepcopy=False)
+        finally:
+            rdb.engine.dispose()
+    except Exception as exc:  # Optuna's and SQLAlchemy's errors, of any class
+        refuse(f"Optuna cannot read it back ({_first_line(exc)})")
 
 
 @contextlib.contextmanager
@@ -535,6 +661,37 @@ def _transaction(rdb):
         raise
 
 
+def _renumber_duplicates(rdb, study_id: int) -> int:
+    """Give each trial whose number an earlier row of study ``study_id`` already has (written
+    by another process beside this study's own, e.g. a --storage of an earlier smctrack) a new
+    number above the others, keeping the finished row's number; how many were renumbered.
+    Optuna reads one trial per number (the last row), so a RUNNING duplicate hid the finished
+    trial from --resume and trials.csv; renumbered, every row is read back and a stale RUNNING
+    one is then failed as interrupted.  Nothing else of the rows changes."""
+    from optuna.storages._rdb import models
+    from sqlalchemy import select, update
+
+    m = models.TrialModel
+    with _transaction(rdb) as session:
+        rows = session.execute(
+            select(m.trial_id, m.number, m.state).where(m.study_id == study_id)
+        ).all()
+        groups: dict[int, list] = {}
+        for r in rows:
+            if r.number is not None:
+                groups.setdefault(r.number, []).append(r)
+        top = max(groups, default=-1) + 1
+        moved = 0
+        for _, group in sorted(groups.items()):
+            # the finished row keeps the number (the first such), the others move
+            keep_first = sorted(group, key=lambda r: (r.state.name == "RUNNING", r.trial_id))
+            for r in keep_first[1:]:
+                session.execute(update(m).where(m.trial_id == r.trial_id).values(number=top))
+                top += 1
+                moved += 1
+    return moved
+
+
 def _insert_trial(rdb, study_id: int, t) -> int:
     """Write the FrozenTrial ``t`` as a new trial of study ``study_id`` of the RDB storage
     ``rdb`` in one transaction (the trial, then its parameters, attributes and values, each an
@@ -543,14 +700,32 @@ def _insert_trial(rdb, study_id: int, t) -> int:
     checked by the in-memory copy, which holds every trial); the number is ``t``'s."""
     from optuna.distributions import distribution_to_json
     from optuna.storages._rdb import models
+    from sqlalchemy import func, insert, literal, select
 
+    m = models.TrialModel
     with _transaction(rdb) as session:
-        trial = models.TrialModel(study_id=study_id, number=t.number, state=t.state)
-        trial.datetime_start = t.datetime_start  # the model stores them as naive UTC
-        trial.datetime_complete = t.datetime_complete
-        session.add(trial)
-        session.flush()  # the trial id
-        tid = trial.trial_id
+        # the row only where its number is the one Optuna gives a new trial, the count of the
+        # study's trials (one statement; a number already there means another process writes
+        # the study: no second row for it)
+        count = select(func.count()).select_from(m).where(m.study_id == study_id)
+        cols = {
+            "study_id": study_id,
+            "number": t.number,
+            "state": t.state,
+            "datetime_start": t.datetime_start,  # the model stores them as naive UTC
+            "datetime_complete": t.datetime_complete,
+        }
+        row = select(*(literal(v, type_=m.__table__.c[k].type) for k, v in cols.items()))
+        res = session.execute(
+            insert(m).from_select(list(cols), row.where(count.scalar_subquery() == t.number))
+        )
+        if res.rowcount != 1:
+            there = session.execute(count).scalar()
+            raise StudyConflict(
+                f"trial {t.number}: the study holds {there} trials, not {t.number}: another "
+                "process writes it; nothing was written for this trial"
+            )
+        tid = res.lastrowid
         params = [
             {
                 "trial_id": tid,
@@ -686,6 +861,8 @@ class WriteThrough:
                 running = self._running(trial)
                 row = _insert_trial(self.rdb, self.study_id, running)
                 self.written[row] = set(running.user_attrs)
+            except StudyConflict:
+                raise  # (no row of this trial may be written)
             except BaseException as exc:
                 self._failed(trial, row, exc)
                 if isinstance(exc, TrialFailed):
@@ -806,10 +983,15 @@ def optimize(
         if msg:
             raise ValueError(msg)
     if own_storage:  # the folder's lock says no other tune uses this study: a RUNNING trial died
+        _renumber_duplicates(storage, study._study_id)
         for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
             study._storage.set_trial_user_attr(t._trial_id, "interrupted", True)
             study._storage.set_trial_user_attr(t._trial_id, "fail_reason", "interrupted")
             study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)
+    # a resumed (or joined) study continues the sampler's stream rather than restarting it
+    study.sampler = _sampler(
+        optuna, sampler, stream_seed(seed, len(study.get_trials(deepcopy=False))), multi
+    )
     kernel = [0.0]
     ran = [0]
 
@@ -1253,6 +1435,71 @@ def _rdb(optuna, url: str, own: bool):
     return rdb
 
 
+class StudyConflict(RuntimeError):
+    """The study's database holds a trial this process did not expect (another process writes
+    the study it owns): nothing is written over it."""
+
+
+@contextlib.contextmanager
+def _storage_errors(where):
+    """Optuna's, SQLAlchemy's and SQLite's errors inside the block as one line naming
+    ``where`` (the study's file, or the --storage URL), a ValueError."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    optuna = _optuna()
+    try:
+        yield
+    except (optuna.exceptions.OptunaError, SQLAlchemyError, sqlite3.Error, StudyConflict) as exc:
+        name = f"--storage {where!r}" if isinstance(where, str) else str(where)
+        raise ValueError(f"{name}: {_first_line(exc)}") from None
+
+
+def check_storage_target(storage: str, out: Path) -> None:
+    """ValueError when the SQLite file of ``storage`` lies inside an smctrack output folder
+    other than ``out`` (a folder with smctrack's lock or manifest file, e.g. another tune's
+    ``study.db``): that folder is its job's alone, and its lock is not this process's to take.
+    Other URLs (a server database, SQLite in memory) are not files and pass."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    from ..output.outdir import LOCK_NAME, MANIFEST_NAME
+
+    try:
+        url = make_url(storage)
+    except (ArgumentError, ValueError):
+        return  # not a URL: opening it says so
+    name = url.database or ""
+    if not url.drivername.startswith("sqlite") or name in ("", ":memory:"):
+        return
+    if name.startswith("file:"):  # an SQLite URI filename (uri=true)
+        name = name[len("file:") :].split("?", 1)[0]
+        if name.startswith("//"):
+            name = name[2:]
+        if not name or name == ":memory:" or url.query.get("mode") == "memory":
+            return
+    path = Path(os.path.realpath(name))
+    mine = Path(os.path.realpath(out))
+    for folder in path.parents:
+        if folder == mine:
+            return  # this job's own folder: its lock is this job's
+        if (folder / LOCK_NAME).exists() or (folder / MANIFEST_NAME).exists():
+            raise ValueError(
+                f"--storage: {storage!r} lies in {folder}, the output folder of another "
+                "smctrack job (its files are that job's alone); use a database outside "
+                "smctrack's output folders, or that folder as --out with --resume"
+            )
+
+
+def stream_seed(seed: int, trials_so_far: int) -> int:
+    """The sampler's seed for a study that holds ``trials_so_far`` trials: ``seed`` for a new
+    study, else one derived from both, so that a resumed study continues with new draws (the
+    sampler restarted from ``seed`` drew the earlier trials' gains again) and the same seed
+    with the same interruptions gives the same trials."""
+    if trials_so_far == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, trials_so_far]).generate_state(1)[0])
+
+
 #: the allowed ranges of run_tune's counts (the CLI's click ranges): (low, high or None)
 COUNT_RANGES: dict[str, tuple[int, int | None]] = {
     "trials": (1, 1_000_000),
@@ -1360,15 +1607,19 @@ def run_tune(
     scenario = scenario.with_changes(tune=tuned_spec.model_dump(mode="python"))
     own = storage is None
     rdb = None
+    if own:
+        check_study_folder(out, resume, overwrite)
     if own and resume:
         for lab in controllers:
             check_sqlite_study(
                 out / "study.db",
                 f"tune-{lab}",
                 study_identity(scenario, lab, draws, seed, sampler),
+                len(spec.objective.names),
             )
     elif not own:  # another database: opened and checked before anything is written
         assert storage is not None
+        check_storage_target(storage, out)
         try:
             rdb = _rdb(optuna, storage, own=False)
             summaries = {x.study_name: x.user_attrs for x in optuna.get_all_study_summaries(rdb)}
@@ -1413,27 +1664,30 @@ def run_tune(
             # and stay so whenever SQLite (re)creates or leaves them: accepted for this job's
             # reruns and resumes even where they appear after the manifest was written
             folder.accepted = sorted({*folder.accepted, *DB_FILES[1:]})
+            check_db_files(out)  # (again, under the lock: nothing swapped in since)
             if not resume:
                 for name in DB_FILES:
                     (out / name).unlink(missing_ok=True)
         if rdb is None:
-            rdb = _rdb(optuna, url, own)
+            with _storage_errors(out / "study.db" if own else storage):
+                rdb = _rdb(optuna, url, own)
         tuned = scenario
         for lab in controllers:
             cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
-            run = optimize(
-                scenario,
-                lab,
-                trials,
-                rdb,
-                f"tune-{lab}",
-                draws,
-                seed,
-                sampler,
-                workers,
-                own_storage=own,
-                progress=cb,
-            )
+            with _storage_errors(out / "study.db" if own else storage):
+                run = optimize(
+                    scenario,
+                    lab,
+                    trials,
+                    rdb,
+                    f"tune-{lab}",
+                    draws,
+                    seed,
+                    sampler,
+                    workers,
+                    own_storage=own,
+                    progress=cb,
+                )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
