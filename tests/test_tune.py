@@ -1229,6 +1229,7 @@ def test_a_storage_in_another_smctrack_folder_is_refused(tiny, tiny_file, tmp_pa
     tc = tmp_path / "tc"
     run_tune(tiny, tc, ["ntsm"], trials=2, draws=1, figures=False)
     (tc / "sub").mkdir()
+    (tmp_path / "link.db").symlink_to(tc / "study.db")
     before = _snapshot(tc)
     # the lock held, as while that tune runs
     fd = os.open(tc / LOCK_NAME, os.O_RDWR)
@@ -1238,6 +1239,7 @@ def test_a_storage_in_another_smctrack_folder_is_refused(tiny, tiny_file, tmp_pa
             f"sqlite:///{tc / 'study.db'}",
             f"sqlite:///{tc / 'sub' / '..' / 'study.db'}",
             f"sqlite:///{tc / 'sub' / 'other.db'}",
+            f"sqlite:///{tmp_path / 'link.db'}",  # resolved
         ):
             out = tmp_path / "tc2"
             res = CliRunner().invoke(main, _tune_args(tiny_file, out, "--storage", url))

@@ -432,7 +432,9 @@ def check_db_files(out: Path) -> None:
     """ValueError when ``OUT/study.db`` or one of SQLite's side files (``-journal``, ``-wal``,
     ``-shm``) exists and is not a regular file: SQLite would open a FIFO and block, follow a
     link out of the folder, or fail on a directory with a traceback (checked before SQLite,
-    or smctrack, opens any of them)."""
+    or smctrack, opens any of them; a folder that is not one yet holds none)."""
+    if not out.is_dir():
+        return
     for name in DB_FILES:
         p = out / name
         try:
