@@ -37,7 +37,7 @@ import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
@@ -541,7 +541,7 @@ def _check_trials(copy: Path, db: Path, study_name: str, objectives: int) -> Non
     first by SQL (a value that is not a number, a finished trial without its values), then
     through Optuna itself (every trial loaded, as the resumed study loads them)."""
 
-    def refuse(what: str) -> None:
+    def refuse(what: str) -> NoReturn:
         raise ValueError(f"{db}: --resume: study {study_name!r}: {what}; {_UNREADABLE_WAY_OUT}")
 
     try:
