@@ -71,6 +71,31 @@ def test_diverged_result_status(paper):
     assert r.status == "diverged" and not r.ok and "diverged at t = " in repr(r)
 
 
+def test_a_run_that_diverges_at_its_first_sample_shows_and_converts(tmp_path):
+    """One sample: repr, the notebook table, summary, pandas, the plot and a saved copy."""
+    from smctrack import NTSMParams, Setup
+
+    r = simulate(Setup(controller=NTSMParams(), period=1.0, final_time=5.0))
+    assert (r.n, r.status, r.t_stop, r.period) == (1, "diverged", 0.0, 1.0)
+    text = repr(r)  # (IndexError: the period was t[1] - t[0])
+    assert "1 samples" in text and "h = 1 s" in text and "diverged at t = 0 s" in text
+    assert "rms_position_error=-" in text
+    d = r.summary()
+    assert d["period"] == 1.0 and d["rms_position_error"] is None
+    assert r._repr_html_().count("<tr>") == len(d)
+    fig = r.plot()
+    assert len(fig.axes) == 3 and all(len(ax.lines[0].get_xdata()) == 1 for ax in fig.axes)
+    assert all(ax.lines[0].get_marker() == "o" for ax in fig.axes)  # one point: visible
+    assert "diverged at t = 0 s" in fig.get_suptitle()
+    back = Result.load(r.save(tmp_path / "r.npz"))
+    assert repr(back) == text
+    bare = Result(r.t, r.data, r.ref, "ntsm", "x", status="diverged", t_stop=0.0)
+    assert np.isnan(bare.period) and "h = nan s" in repr(bare)  # no setting to tell
+    pd = pytest.importorskip("pandas")
+    df = r.to_pandas()
+    assert isinstance(df, pd.DataFrame) and len(df) == 1
+
+
 def test_to_pandas_and_its_alias(run):
     pd = pytest.importorskip("pandas")
     df = run.to_pandas()

@@ -233,8 +233,11 @@ class Result:
 
     @property
     def period(self) -> float:
-        """Control period h [s]."""
-        return float(self.t[1] - self.t[0])
+        """Control period h [s]: the step of ``t``; for a run of one sample (one that diverged
+        at its first sample) the setting it ran with (``meta["period"]``), NaN if unknown."""
+        if self.t.shape[0] >= 2:
+            return float(self.t[1] - self.t[0])
+        return float(self.meta.get("period", float("nan")))
 
     @property
     def duration(self) -> float:
@@ -376,17 +379,19 @@ class Result:
 
         fig = fig if fig is not None else Figure(figsize=(10, 4), layout="constrained")
         path, err, tau = fig.subplots(1, 3)
-        path.plot(self.ref_pose[:, 0], self.ref_pose[:, 1], "k--", lw=1, label="reference")
-        path.plot(self.pose[:, 0], self.pose[:, 1], lw=1.5, label=self.label)
+        mark = {"marker": "o"} if self.n < 2 else {}  # (a run stopped at its first sample)
+        path.plot(self.ref_pose[:, 0], self.ref_pose[:, 1], "k--", lw=1, label="reference", **mark)
+        path.plot(self.pose[:, 0], self.pose[:, 1], lw=1.5, label=self.label, **mark)
         path.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="path")
         path.legend(loc="best", fontsize="small")
-        err.plot(self.t, self.position_error)
+        err.plot(self.t, self.position_error, **mark)
         err.set(xlabel="t [s]", ylabel="position error [m]", title="tracking error")
-        tau.plot(self.t, self.torque[:, 0], lw=1, label="right")
-        tau.plot(self.t, self.torque[:, 1], lw=1, label="left")
+        tau.plot(self.t, self.torque[:, 0], lw=1, label="right", **mark)
+        tau.plot(self.t, self.torque[:, 1], lw=1, label="left", **mark)
         tau.set(xlabel="t [s]", ylabel="torque [N m]", title="wheel torques")
         tau.legend(loc="best", fontsize="small")
-        fig.suptitle(f"{self.label} ({self.controller}): {self.status}")
+        stop = f" at t = {self.t_stop:g} s" if self.t_stop is not None else ""
+        fig.suptitle(f"{self.label} ({self.controller}): {self.status}{stop}")
         return fig
 
     def to_csv(self, path, every: int = 1) -> Path:
