@@ -127,7 +127,7 @@ def test_same_start_error_and_same_disturbance_on_every_path(compare_scenario_fi
 
 def test_compare_cli_writes_ranked_tables_and_figures(compare_run):
     res, out = compare_run
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 3, res.output  # finished, "wild" diverged (test_exit_status.py)
     assert "Overall ranking" in res.output and "T-NTSM" in res.output
     for name in (
         "compare.json",

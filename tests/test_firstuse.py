@@ -104,7 +104,7 @@ def test_compare_profile_lists_the_phases(compare_scenario_file, tmp_path):
         main,
         ["compare", str(compare_scenario_file), "--out", str(tmp_path / "o"), "--profile"],
     )
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 3, res.output  # ("wild" diverges; the profile is printed all the same)
     rows = _table_rows(res.output)
     assert set(PHASES) | {"metrics", "other", "total"} <= set(rows), rows
     for p in ("reference", "kernel", "metrics", "figures", "writing"):

@@ -308,7 +308,7 @@ def test_simulate_warns_with_the_engines_reason_for_a_stop(tmp_path):
     res = CliRunner().invoke(
         main, ["simulate", str(f), "--plant", "mujoco", "--out", str(out), "--no-figures"]
     )
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 3, res.output  # finished, with a diverged run
     warn = [ln for ln in res.output.splitlines() if ln.startswith("warning: ntsm: diverged")]
     assert len(warn) == 1 and "a wheel spins at" in warn[0], res.output
     doc = json.loads((out / "metrics.json").read_text())

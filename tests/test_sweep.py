@@ -435,7 +435,11 @@ def test_a_chunk_whose_runs_all_diverged_is_summarised(paper, tmp_path):
     out = tmp_path / "out"
     args = ["sweep", str(f), "--runs", "4", "--chunk-size", "2", "--out", str(out), "--no-figures"]
     res = CliRunner().invoke(main, args)
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 3, res.output  # finished; every run diverged (--fail-on 1)
+    n = len(sc.controllers)
+    assert res.output.strip().endswith(
+        f"{4 * n} runs (4 draws x {n} controllers), {4 * n} diverged (100%) (exit status 3)"
+    )
     rows = (out / "runs.csv").read_text().splitlines()[1:]
     assert len(rows) == 4 * len(sc.controllers) and all(",diverged," in r for r in rows)
     summary = json.loads((out / "summary.json").read_text())

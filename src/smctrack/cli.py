@@ -26,6 +26,35 @@ def _fail(lines, code: int = 2):
     sys.exit(code)
 
 
+#: the exit status of a job that ran to its end (its outputs complete) but whose runs diverged
+#: (simulate, reproduce, compare: any run; sweep: at least --fail-on of them; tune: every trial
+#: of a controller failed); docs/outputs.md "Exit codes"
+DIVERGED_EXIT = 3
+
+
+def _finish(
+    con, wrote: str, runs: int, diverged: int, noun: str = "runs", fail=None, share=False
+) -> None:
+    """The command's last line, ``wrote ...; N runs, K diverged`` (``share``: with the
+    percentage); exit status :data:`DIVERGED_EXIT` when ``fail`` (default: any run diverged),
+    which the line says."""
+    fail = diverged > 0 if fail is None else fail
+    what = "failed" if noun.startswith("trials") else "diverged"
+    tail = f"{runs} {noun}, " + (f"{diverged} {what}" if diverged else f"none {what}")
+    if share and diverged:
+        tail += f" ({100 * diverged / runs:.3g}%)"
+    if fail:
+        tail += f" (exit status {DIVERGED_EXIT})"
+    con.print(f"{wrote}; {tail}", markup=False, highlight=False, soft_wrap=True)
+    if fail:
+        raise click.exceptions.Exit(DIVERGED_EXIT)
+
+
+def _count_diverged(metrics) -> tuple[int, int]:
+    """(runs, diverged runs) of a ``{label: metrics}`` document."""
+    return len(metrics), sum(m.get("status") == "diverged" for m in metrics.values())
+
+
 _OOM_HINTS = {
     "sweep": "out of memory in the sweep: use a smaller --chunk-size (memory of the simulations "
     "in flight) or fewer --runs (memory of the aggregation)",
@@ -191,8 +220,12 @@ def _instrumented(fn):
                 return fn(*args, **kwargs)
         from .profiling import profiling
 
-        with profiling() as prof, _compiling_status(con):
-            out = fn(*args, **kwargs)
+        try:
+            with profiling() as prof, _compiling_status(con):
+                out = fn(*args, **kwargs)
+        except click.exceptions.Exit:  # finished, with diverged runs (DIVERGED_EXIT)
+            con.print(prof.table())
+            raise
         con.print(prof.table())
         return out
 
@@ -579,7 +612,11 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     click.echo(metrics_table_markdown(doc["controllers"]))
     for note in _run_notes(doc["controllers"], sc, results=results):
         click.echo(f"warning: {note}", err=True)
-    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+    _finish(
+        con,
+        f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s",
+        *_count_diverged(doc["controllers"]),
+    )
 
 
 @main.command(short_help="Reproduce the paper's study (Table I, Figs. 2-7, claims).")
@@ -613,7 +650,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
       smctrack reproduce --scenario my.toml --out out/mine --no-sensitivity
     """
     from .studies.claims import claims_markdown
-    from .studies.reproduce import check_reproducible, resolve_scenario
+    from .studies.reproduce import SENSITIVITY_VARIANTS, check_reproducible, resolve_scenario
     from .studies.reproduce import reproduce as run
 
     con = _console()
@@ -634,7 +671,17 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[: 4 + len(res["claims"]) + 2]))
     for note in _run_notes(res["metrics"], sc, "; the claims are inconclusive"):
         click.echo(f"warning: {note}", err=True)
-    con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
+    runs, diverged = _count_diverged(res["metrics"])
+    for variant, entry in res["sensitivity"].items():  # (the first is the study itself)
+        if SENSITIVITY_VARIANTS.get(variant):
+            n, k = _count_diverged(entry["metrics"])
+            runs, diverged = runs + n, diverged + k
+            if k:
+                click.echo(
+                    f"warning: sensitivity study {variant!r}: {k} of {n} runs diverged", err=True
+                )
+    wrote = f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s"
+    _finish(con, wrote, runs, diverged)
 
 
 @main.command(short_help="Rank controllers x trajectories ([compare] table).")
@@ -685,7 +732,11 @@ def compare(scenario, out_dir, figures, plant, overwrite):
     click.echo(f"Overall ranking (mean rank over {over} x metrics, lower is better)\n")
     click.echo(overall + "\n")
     _parquet_note("ranking.parquet")
-    con.print(f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s")
+    runs = sum(len(row) for row in res["metrics"].values())
+    diverged = sum(res["ranking"]["diverged"].values())
+    what = "cases x controllers" if conditions else "trajectories x controllers"
+    wrote = f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s"
+    _finish(con, wrote, runs, diverged, f"runs ({what})")
 
 
 @main.command(short_help="Animate a saved run or a scenario (GIF, MP4, PNG).")
@@ -853,6 +904,14 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
     show_default=True,
     help="seconds to wait for the Dask scheduler to answer and for a worker to join",
 )
+@click.option(
+    "--fail-on",
+    type=click.FloatRange(0, 1),
+    default=1.0,
+    show_default=True,
+    help=f"exit with status {DIVERGED_EXIT} when at least this fraction of the runs (run x "
+    "controller) diverged: 0 = any diverged run, 1 = all of them",
+)
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_plant_option
 @_precision_option("sweep")
@@ -868,6 +927,7 @@ def sweep(
     overwrite,
     scheduler,
     scheduler_timeout,
+    fail_on,
     figures,
     plant,
     precision,
@@ -935,7 +995,13 @@ def sweep(
     if resume:
         con.print(_kept_note(summary))
     _parquet_note("runs.parquet")
-    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+    counts = [e["status"] for e in summary["controllers"].values()]
+    runs = sum(sum(c.values()) for c in counts)
+    diverged = sum(c["diverged"] for c in counts)
+    fail = diverged > 0 and diverged >= fail_on * runs
+    noun = f"runs ({plan.runs} draws x {len(counts)} controller{'s' * (len(counts) > 1)})"
+    wrote = f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s"
+    _finish(con, wrote, runs, diverged, noun, fail, share=True)
 
 
 @main.command(short_help="Tune a controller's gains on Monte-Carlo draws (Optuna).")
@@ -995,7 +1061,13 @@ def tune(
       smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
     """
     from .studies.reproduce import resolve_scenario
-    from .studies.tune import ALL_AND_CONTROLLER, run_tune, search_space, tunable_labels
+    from .studies.tune import (
+        ALL_AND_CONTROLLER,
+        NoScoredTrial,
+        run_tune,
+        search_space,
+        tunable_labels,
+    )
 
     sc = _with_precision(resolve_scenario(scenario), "tune", precision, scenario)
     if all_ and controllers:
@@ -1042,6 +1114,8 @@ def tune(
     except KeyboardInterrupt as exc:
         exc.tune_interrupted = True  # type: ignore[attr-defined]
         raise
+    except NoScoredTrial as exc:  # the study ran; every trial failed (the folder: INCOMPLETE)
+        _fail([str(exc)], code=DIVERGED_EXIT)
     for label, d in doc["controllers"].items():
         v = d["validation"]
         click.echo(
@@ -1050,7 +1124,16 @@ def tune(
             f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])})"
         )
     _parquet_note("trials.parquet")
-    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+    states = [d["trial_states"] for d in doc["controllers"].values()]
+    noun = "trials" + (f" ({len(states)} controllers)" if len(states) > 1 else "")
+    _finish(
+        con,
+        f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s",
+        sum(sum(s.values()) for s in states),
+        sum(s.get("FAIL", 0) for s in states),
+        noun,
+        fail=False,  # (a failed trial is a finding of the study; exit 3: every trial failed)
+    )
 
 
 @contextlib.contextmanager

@@ -64,6 +64,7 @@ __all__ = [
     "TuneObjective",
     "TuneSpec",
     "TrialFailed",
+    "NoScoredTrial",
     "search_space",
     "odd_pairs",
     "DrawSet",
@@ -93,6 +94,11 @@ RESUME_IGNORES = ("description", "assumptions", "sweep.runs", "sweep.seed")
 class TrialFailed(RuntimeError):
     """A trial that cannot be scored (every draw diverged, or invalid gains); Optuna records
     it as failed with this reason and the study goes on."""
+
+
+class NoScoredTrial(ValueError):
+    """Every trial of a controller failed (every draw diverged in every trial): the study ran,
+    but there are no tuned gains (``smctrack tune`` exits with status 3)."""
 
 
 def metric_columns(rows: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
@@ -885,7 +891,7 @@ def optimize(
     t_opt = time.perf_counter() - t_opt
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
-        raise ValueError(
+        raise NoScoredTrial(
             f"{label}: no trial finished with a score (every draw diverged in every trial); "
             "narrow the ranges in [tune.gains], then rerun with --overwrite (--resume would "
             "only add trials to these failed ones)"
