@@ -437,6 +437,86 @@ def test_cli_connects_before_touching_the_output_folder(toml, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def _dask_process(*args: str):
+    """``dask scheduler`` / ``dask worker`` (their modules), in its own session, quiet."""
+    import subprocess
+    import sys
+
+    return subprocess.Popen(
+        [sys.executable, "-m", *args, "--no-dashboard"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+@pytest.mark.parametrize("victim", ["worker", "scheduler"])
+def test_a_cluster_killed_mid_sweep_ends_with_one_line_and_resumes(victim, done, toml, tmp_path):
+    """SIGKILL of the last worker (Dask waited for another forever) or of the scheduler (a
+    FutureCancelledError traceback) mid-sweep: one line within a bounded time, exit 1, the
+    folder INCOMPLETE, and --resume (here without a cluster) keeps the finished chunks."""
+    pytest.importorskip("distributed")
+    import subprocess
+    import sys
+
+    f = tmp_path / "s.toml"
+    f.write_text(toml)  # (the kernels are cached: `done` ran this sweep)
+    out = tmp_path / "o"
+    port = _unused_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    timeout = 3
+    procs = {}
+    try:
+        procs["scheduler"] = _dask_process(
+            "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port", str(port)
+        )
+        procs["worker"] = _dask_process(
+            "distributed.cli.dask_worker", addr, "--nthreads", "1", "--no-nanny"
+        )
+        args = ["sweep", str(f), "--runs", "300", "--seed", "5", "--chunk-size", "1"]
+        args += ["--out", str(out), "--no-figures", "--scheduler", addr]
+        sweep = subprocess.Popen(
+            [sys.executable, "-m", "smctrack.cli", *args, "--scheduler-timeout", str(timeout)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        procs["sweep"] = sweep
+        deadline = time.monotonic() + 40
+        while len(list(out.glob("chunks/chunk_*.csv"))) < 2 and sweep.poll() is None:
+            assert time.monotonic() < deadline, "no chunk was written within 40 s"
+            time.sleep(0.05)
+        procs[victim].kill()
+        t0 = time.monotonic()
+        _, err = sweep.communicate(timeout=4 * timeout + 20)
+        took = time.monotonic() - t0
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+    lines = [ln for ln in err.replace("\r", "\n").splitlines() if ln.strip()]
+    assert sweep.returncode == 1, err
+    assert "Traceback" not in err and "Task exception" not in err, err
+    why = (
+        f"the Dask scheduler {addr} has had no worker for {timeout} s (--scheduler-timeout)"
+        if victim == "worker"
+        else f"lost the connection to the Dask scheduler {addr} mid-sweep"
+    )
+    assert lines[-1].startswith(f"error: {why}; kept "), err
+    assert lines[-1].endswith(
+        " of 300 chunks; rerun with --resume to finish (on another cluster, or without --scheduler)"
+    )
+    kept = int(lines[-1].split("; kept ")[1].split()[0])
+    assert 2 <= kept < 300 and took < 3 * timeout + 10, (kept, took)
+    assert (out / "INCOMPLETE").exists() and not (out / "runs.csv").exists()
+    summary = run_sweep(SweepPlan(toml, 300, 5, chunk_size=1), out, resume=True)
+    assert summary["kept_chunks"] == kept and summary["computed_chunks"] == 300 - kept
+    assert not (out / "INCOMPLETE").exists()
+    rows = read_columns(out / "runs.csv")
+    assert rows.status.shape == (3, 300)
+
+
 def test_resume_never_mixes_chunks_of_another_version_of_the_code(
     done, toml, tmp_path, monkeypatch
 ):

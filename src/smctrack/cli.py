@@ -81,6 +81,7 @@ def _guard(fn):
 
         from .output.outdir import OutputError
         from .studies.scenario import ScenarioError, validation_error_lines
+        from .studies.sweep import ClusterLost
 
         source = kwargs.get("scenario") or kwargs.get("source")
         try:
@@ -95,6 +96,8 @@ def _guard(fn):
             _fail(validation_error_lines(exc, source))
         except OutputError as exc:
             _fail([str(exc)])
+        except ClusterLost as exc:  # a Dask cluster gone mid-sweep: not bad input
+            _fail([str(exc)], code=1)
         except ValueError as exc:
             _fail([_with_source(str(exc), source)])
         except OSError as exc:
@@ -902,7 +905,8 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
     type=click.FloatRange(0, 3600, min_open=True),
     default=10.0,
     show_default=True,
-    help="seconds to wait for the Dask scheduler to answer and for a worker to join",
+    help="seconds to wait for the Dask scheduler to answer and for a worker to join (also "
+    "mid-sweep: with no worker for this long the sweep gives up, --resume continues it)",
 )
 @click.option(
     "--fail-on",
@@ -990,7 +994,9 @@ def sweep(
                     _sweep_figures(plan, summary, Path(out_dir))
     finally:
         if client is not None:
-            client.close()
+            from .studies.sweep import close_client
+
+            close_client(client, scheduler_timeout)
     click.echo(summary_markdown(summary))
     if resume:
         con.print(_kept_note(summary))

@@ -24,6 +24,7 @@ shared by the runs.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -32,6 +33,7 @@ import json
 import time
 import tomllib
 from collections.abc import Callable, Iterable
+from concurrent.futures import CancelledError
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -61,6 +63,7 @@ __all__ = [
     "SweepColumns",
     "SweepInterrupted",
     "SchedulerError",
+    "ClusterLost",
     "connect_scheduler",
     "SweepIntegrityError",
     "run_sweep",
@@ -105,6 +108,16 @@ class SweepInterrupted(KeyboardInterrupt):
 
 class SchedulerError(ValueError, ConnectionError):
     """The Dask scheduler cannot be reached, or has no workers."""
+
+
+class ClusterLost(RuntimeError):
+    """The Dask cluster went away mid-sweep: the scheduler's connection was lost, no worker was
+    left for ``scheduler_timeout`` seconds, or a chunk killed every worker that ran it.  The
+    finished chunks are on disk (``--resume`` keeps them); the message says how many."""
+
+
+#: seconds between two looks at a Dask cluster while a sweep waits for its chunks
+CLUSTER_POLL_S = 0.5
 
 
 class SweepIntegrityError(ValueError):
@@ -684,10 +697,12 @@ def run_sweep(
     ``progress(done_runs, total_runs)`` is called after each chunk.  With ``scheduler`` (a Dask
     distributed address, or a ``distributed.Client``) the chunks run on that cluster;
     :class:`SchedulerError` when it does not answer, or has no worker, within
-    ``scheduler_timeout`` seconds.  ``out_dir`` is locked and checked as
-    :func:`smctrack.output.outdir.output_folder` describes: finished chunks of the same sweep are
-    kept only with ``resume`` (a folder of another job needs ``overwrite``), and only when their
-    manifest and contents check out, else they are recomputed: ``summary["chunks"]``,
+    ``scheduler_timeout`` seconds; :class:`ClusterLost` when it goes away mid-sweep (the
+    scheduler's connection lost, or no worker for ``scheduler_timeout`` seconds).  ``out_dir``
+    is locked and checked as :func:`smctrack.output.outdir.output_folder` describes: finished
+    chunks of the same sweep are kept only with ``resume`` (a folder of another job needs
+    ``overwrite``), and only when their manifest and contents check out, else they are
+    recomputed: ``summary["chunks"]``,
     ``["kept_chunks"]``, ``["recomputed_chunks"]`` (found bad and redone) and
     ``["computed_chunks"]`` (all chunks simulated by this call) count them.  An interrupt raises
     :class:`SweepInterrupted` once every finished chunk is on disk; so does any other exception
@@ -789,16 +804,24 @@ def _sweep_into(
     except SweepInterrupted:
         raise
     except (KeyboardInterrupt, Exception) as exc:
+
+        def kept() -> int:
+            # what a later --resume keeps: also the chunks of an earlier run of this sweep that
+            # a rerun without --resume had not written again yet (verified the same way)
+            return len(good) + sum(
+                _chunk_problem(plan, chunk_dir, ci, c, labels, header) is None
+                for ci, c in enumerate(chunks)
+                if ci not in checked
+            )
+
         if not isinstance(exc, KeyboardInterrupt) and not (interrupted and interrupted()):
+            if isinstance(exc, ClusterLost):
+                raise ClusterLost(
+                    f"{exc}; kept {kept()} of {len(chunks)} chunks; rerun with --resume to "
+                    "finish (on another cluster, or without --scheduler)"
+                ) from None
             raise
-        # what a later --resume keeps: also the chunks of an earlier run of this sweep that a
-        # rerun without --resume had not written again yet (they are verified the same way)
-        kept = len(good) + sum(
-            _chunk_problem(plan, chunk_dir, ci, c, labels, header) is None
-            for ci, c in enumerate(chunks)
-            if ci not in checked
-        )
-        raise SweepInterrupted(kept, len(chunks)) from None
+        raise SweepInterrupted(kept(), len(chunks)) from None
     return summary
 
 
@@ -919,7 +942,7 @@ def connect_scheduler(address: str, timeout: float = 10.0):
 
 
 def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -> None:
-    from distributed import Client, as_completed
+    from distributed import Client
 
     own = not isinstance(scheduler, Client)
     if own:
@@ -935,14 +958,118 @@ def _run_distributed(plan: SweepPlan, todo, scheduler, finish, timeout: float) -
             ) from None
     futures = {}
     try:
-        futures = {client.submit(compute_chunk, plan, list(c), pure=False): ci for ci, c in todo}
-        for fut in as_completed(futures):
-            finish(futures[fut], fut.result())
+        with _quiet_cluster():
+            futures = {
+                client.submit(compute_chunk, plan, list(c), pure=False): ci for ci, c in todo
+            }
+            try:
+                _gather_chunks(client, futures, finish, timeout)
+            except (OSError, RuntimeError, CancelledError) as exc:
+                from distributed.comm import CommClosedError
+
+                lost = isinstance(exc, CommClosedError | CancelledError)
+                if isinstance(exc, ClusterLost) or not (lost or client.status != "running"):
+                    raise  # (a chunk's own error, or the sweep's)
+                raise ClusterLost(
+                    f"lost the connection to the Dask scheduler {_scheduler_address(client)} "
+                    "mid-sweep"
+                ) from None
     finally:
-        if futures:
-            client.cancel(list(futures))
+        if futures and client.status == "running":
+            with _quiet_cluster(), contextlib.suppress(Exception):  # (the cluster may be gone)
+                client.cancel(list(futures))
         if own:
-            client.close()
+            close_client(client, timeout)
+
+
+def close_client(client, timeout: float) -> None:
+    """Close a ``distributed.Client`` within about ``timeout`` seconds, quietly (its scheduler
+    may be gone)."""
+    with _quiet_cluster(), contextlib.suppress(Exception):
+        client.close(timeout=timeout)
+
+
+def _gather_chunks(client, futures: dict, finish, timeout: float) -> None:
+    """``finish(chunk, rows)`` for each future as it completes.  Dask waits for a worker
+    forever: :class:`ClusterLost` when none is left for ``timeout`` seconds, or a chunk killed
+    every worker that ran it; a lost scheduler raises Dask's errors (``CancelledError``,
+    ``CommClosedError``), which :func:`_run_distributed` reports as :class:`ClusterLost`."""
+    from distributed import wait
+    from distributed.scheduler import KilledWorker
+
+    addr = _scheduler_address(client)
+    pending = set(futures)
+    alone_since: float | None = None
+    while pending:
+        try:
+            done, pending = wait(pending, timeout=CLUSTER_POLL_S, return_when="FIRST_COMPLETED")
+        except TimeoutError:
+            done = set()
+        finished = 0
+        # (bounded: a finished chunk's rows die with the worker that holds them, and Dask
+        # then waits for a worker to compute the chunk again)
+        deadline = time.monotonic() + max(CLUSTER_POLL_S, min(timeout, 5.0))
+        for fut in done:
+            try:
+                rows = fut.result(timeout=max(0.05, deadline - time.monotonic()))
+            except TimeoutError:
+                pending.add(fut)
+                continue
+            except KilledWorker:
+                raise ClusterLost(
+                    f"chunk {futures[fut]}: every Dask worker that ran it died ({addr})"
+                ) from None
+            finish(futures[fut], rows)
+            finished += 1
+        if finished or not pending:
+            alone_since = None
+            continue
+        if client.status != "running":
+            raise CancelledError("scheduler-connection-lost")
+        now = time.monotonic()
+        alone_since = None if client.nthreads() else (alone_since or now)
+        if alone_since is not None and now - alone_since >= timeout:
+            raise ClusterLost(
+                f"the Dask scheduler {addr} has had no worker for {timeout:g} s "
+                "(--scheduler-timeout)"
+            )
+
+
+class _DaskTaskNoise:
+    """Drops asyncio's "Task exception was never retrieved" records of Dask's own tasks (an
+    ``AllExit`` of a gather whose worker died), which Python logs when it collects the task,
+    possibly after the sweep has ended."""
+
+    def filter(self, record) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not (exc is not None and type(exc).__module__.startswith("distributed"))
+
+
+def _scheduler_address(client) -> str:
+    return client.scheduler.address if client.scheduler is not None else "?"
+
+
+@contextlib.contextmanager
+def _quiet_cluster():
+    """Dask's and asyncio's log records (a worker or scheduler that dies mid-sweep prints
+    reconnection attempts and "Task exception was never retrieved" tracebacks) are dropped
+    while the sweep talks to the cluster: :class:`ClusterLost` says it in one line."""
+    import logging
+
+    roots = ("distributed", "asyncio", "tornado")
+    names = [n for n in logging.root.manager.loggerDict if n.split(".", 1)[0] in roots]
+    loggers = [logging.getLogger(n) for n in {*roots, *names}]  # (each may set its own level)
+    levels = [lg.level for lg in loggers]
+    aio = logging.getLogger("asyncio")
+    if not any(isinstance(f, _DaskTaskNoise) for f in aio.filters):
+        aio.addFilter(_DaskTaskNoise())  # (kept: the task may be collected after the sweep)
+    for lg in loggers:
+        lg.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
 
 
 def summarize(rows: list[dict]) -> dict:
