@@ -838,7 +838,8 @@ def test_cli_simulate_diverged_run_is_reported_not_a_traceback(runner, tmp_path,
     res = runner.invoke(
         main, ["simulate", str(diverging_file), "--out", str(out), "--no-figures", "--signals"]
     )
-    assert res.exit_code == 0 and res.exception is None, res.output
+    assert res.exit_code == 3 and "Traceback" not in res.output, res.output  # finished, diverged
+    assert isinstance(res.exception, SystemExit)  # (click's exit, no error)
     warnings = [ln for ln in res.output.splitlines() if ln.startswith("warning: ")]
     assert len(warnings) == 3
     assert warnings[0] == (
@@ -879,7 +880,7 @@ def test_cli_reproduce_diverged_run_claims_inconclusive_all_files_atomic(
             "--signals",
         ],
     )
-    assert res.exit_code == 0 and res.exception is None, res.output
+    assert res.exit_code == 3 and isinstance(res.exception, SystemExit), res.output  # diverged
     assert (
         "warning: tntsm: diverged at t = 0.05 s (state non-finite or beyond "
         "control.state_bound = 1000); its metrics are null; the claims are inconclusive"
