@@ -578,3 +578,80 @@ def test_robots_of_one_vector_env_with_different_switching_are_refused():
     bt.reloaded()
     with pytest.raises(ValueError, match="^switching: must be the same for every robot"):
         venv.step(np.zeros((2, 2)))
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        (
+            {"reward_weights": (1e308,) * 3},
+            "reward_weights: (1e+308, 1e+308, 1e+308) let the reward of a step reach -inf (at "
+            "most 1e+300 in magnitude allowed",
+        ),
+        ({"reward_weights": (0.0, 0.0, 1e300), "torque_bound": 1e38}, "reward_weights: "),
+        (
+            {"torque_bound": 1e300},
+            "torque_bound: at most 3.403e+38 N m (the action box is float32)",
+        ),
+        (
+            {"scenario": _paper(0.01, control={"torque_limit": 1e300})},
+            "torque_bound: the scenario's control.torque_limit = 1e+300 N m is beyond the float32",
+        ),
+    ],
+)
+def test_weights_and_bounds_that_overflow_are_refused(kwargs, message):
+    """(1e308,)*3 was accepted and gave reward -inf; torque_bound = 1e300 gave Gymnasium's
+    'Box low is out of bounds'."""
+    with pytest.raises(ValueError) as err:
+        PathTrackingEnv(**kwargs)
+    assert str(err.value).startswith(message), str(err.value)
+
+
+def test_the_largest_weights_allowed_keep_the_reward_finite():
+    from smctrack.envs.tracking import MAX_STEP_REWARD, EnvConfig
+
+    cfg = EnvConfig(scenario=_paper(0.01), reward_weights=(1e200, 0.0, 1e250))
+    assert 0 < cfg.worst_reward() <= MAX_STEP_REWARD
+    env = PathTrackingEnv(scenario=_paper(0.01), reward_weights=(1e290, 1e290, 1e290))
+    env.reset(seed=0)
+    _, r, *_ = env.step(np.full(2, 50.0))
+    assert np.isfinite(r)
+
+
+@pytest.mark.parametrize(
+    "action,message",
+    [
+        ([10**400, 0], "got a number beyond the float range (+-1.8e308)"),
+        (np.array([1 + 2j, 0]), "got dtype complex128 (real numbers only)"),
+        ([1j, 0], "got dtype complex128 (real numbers only)"),
+        (np.array(["1", "2"]), "got dtype <U1 (real numbers only)"),
+    ],
+)
+def test_overflowing_and_complex_actions_are_a_value_error(action, message):
+    """[10**400, 0] raised OverflowError; complex actions were taken with a ComplexWarning
+    (their imaginary part dropped)."""
+    env = PathTrackingEnv(scenario=_paper(0.01))
+    env.reset(seed=0)
+    venv = PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01))
+    venv.reset(seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match=r"^action: ") as err:
+            env.step(action)
+        assert str(err.value).endswith(message)
+        with pytest.raises(ValueError, match=r"^action: ") as err:
+            venv.step([action, action] if isinstance(action, list) else np.stack([action] * 2))
+        assert str(err.value).endswith(message)
+    assert env.episode_result().n == 1 and (venv.unwrapped._batch.k == 0).all()
+
+
+def test_reset_refuses_unknown_options():
+    """reset(options=...) ignored every option silently."""
+    env = PathTrackingEnv(scenario=_paper(0.01))
+    venv = PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01))
+    for e in (env, venv):
+        for options in ({"foo": 1}, {"reset_mask": np.ones(2, bool)}, "x"):
+            with pytest.raises(ValueError, match=r"^options: unknown reset option .*allowed: none"):
+                e.reset(seed=0, options=options)
+        e.reset(seed=0, options=None)
+        e.reset(seed=0, options={})

@@ -26,10 +26,24 @@ from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
 from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch
 
-__all__ = ["EnvConfig", "PathTrackingEnv", "DEFAULT_TORQUE_BOUND", "check_actions"]
+__all__ = [
+    "EnvConfig",
+    "PathTrackingEnv",
+    "DEFAULT_TORQUE_BOUND",
+    "MAX_TORQUE_BOUND",
+    "MAX_STEP_REWARD",
+    "check_actions",
+    "check_reset_options",
+]
 
 #: the action bound [N m] when the scenario has no torque limit and none is given
 DEFAULT_TORQUE_BOUND = 50.0
+#: the largest action bound [N m]: the action box is float32
+MAX_TORQUE_BOUND = float(np.finfo(np.float32).max)
+#: the largest |reward| of a step that the weights may allow (:meth:`EnvConfig.worst_reward`)
+MAX_STEP_REWARD = 1e300
+#: the options ``reset`` takes (none: ``reset(options=...)`` refuses any other key)
+RESET_OPTIONS: tuple[str, ...] = ()
 #: [sweep.vary] paths that would change the time grid shared by all episodes
 _GRID_FIELDS = ("final_time", "control.period", "control.substeps", "control.state_bound")
 #: [sweep.vary] paths after which each episode needs its own reference samples
@@ -71,9 +85,23 @@ def check_actions(action, num_envs: int | None, bound: float) -> np.ndarray:
     shape = (2,) if num_envs is None else (num_envs, 2)
     want = f"shape {shape} (tau_r, tau_l per robot) [N m], each finite, clipped to +-{bound:g}"
     try:
-        a = np.asarray(action, dtype=float)
+        raw = action if isinstance(action, np.ndarray) else np.asarray(action)
+    except (TypeError, ValueError, OverflowError):  # ragged lists, ...
+        raw = None
+    # complex values (converted with a ComplexWarning, their imaginary part dropped) and text
+    if raw is not None and raw.dtype.kind not in "biufO":
+        raise ValueError(
+            f"action: expected numbers of {want}, got dtype {raw.dtype} (real numbers only)"
+        )
+    try:
+        a = np.asarray(raw if raw is not None else action, dtype=float)
+    except OverflowError:  # (10**400)
+        raise ValueError(
+            f"action: expected {want}, got a number beyond the float range (+-1.8e308)"
+        ) from None
     except (TypeError, ValueError):
-        raise ValueError(f"action: expected numbers of {want}, got {action!r:.80}") from None
+        got = " ".join(repr(action).split())
+        raise ValueError(f"action: expected numbers of {want}, got {got:.80}") from None
     if a.shape != shape:
         raise ValueError(f"action: expected {want}, got shape {a.shape}")
     bad = ~np.isfinite(a)
@@ -87,6 +115,19 @@ def check_actions(action, num_envs: int | None, bound: float) -> np.ndarray:
             f"{int(envs[0])}{more}"
         )
     return np.clip(a.reshape(-1, 2), -bound, bound)
+
+
+def check_reset_options(options) -> None:
+    """``ValueError`` naming the allowed options (:data:`RESET_OPTIONS`: none) for any
+    ``reset(options=...)`` other than None or an empty dict (they were ignored silently)."""
+    if options is None or (isinstance(options, dict) and not options):
+        return
+    allowed = ", ".join(RESET_OPTIONS) or "none"
+    got = sorted(map(repr, options)) if isinstance(options, dict) else [repr(options)]
+    raise ValueError(
+        f"options: unknown reset option {', '.join(got)[:120]} (allowed: {allowed}; "
+        "an episode's draw is set by seed=)"
+    )
 
 
 @dataclass(frozen=True)
@@ -141,7 +182,28 @@ class EnvConfig:
             tb = _number("torque_bound", self.torque_bound)
             if not (math.isfinite(tb) and tb > 0):
                 raise ValueError(f"torque_bound: must be a finite number > 0, got {tb}")
+            if tb > MAX_TORQUE_BOUND:  # (Gymnasium: "Box low is out of bounds")
+                raise ValueError(
+                    f"torque_bound: at most {MAX_TORQUE_BOUND:.4g} N m (the action box is "
+                    f"float32), got {tb:g}"
+                )
             object.__setattr__(self, "torque_bound", tb)
+        elif self.bound > MAX_TORQUE_BOUND:
+            raise ValueError(
+                f"torque_bound: the scenario's control.torque_limit = {self.bound:g} N m is "
+                f"beyond the float32 action box (at most {MAX_TORQUE_BOUND:.4g}); give "
+                "torque_bound"
+            )
+        worst = self.worst_reward()
+        if not worst <= MAX_STEP_REWARD:
+            scale = self._reward_scale()
+            most = ", ".join(f"{MAX_STEP_REWARD / (3 * v):.3g}" for v in scale)
+            raise ValueError(
+                f"reward_weights: {self.reward_weights!r} let the reward of a step reach "
+                f"{-worst:.3g} (at most {MAX_STEP_REWARD:.0e} in magnitude allowed, for errors "
+                f"up to 2 x control.state_bound and torques up to the bound); each weight at "
+                f"most ({most})"
+            )
         pen = _number("divergence_penalty", self.divergence_penalty)
         if not (math.isfinite(pen) and pen >= 0):
             raise ValueError(f"divergence_penalty: must be a finite number >= 0, got {pen}")
@@ -152,6 +214,19 @@ class EnvConfig:
                     f"scenario: sweep.vary.{path}: the episodes of an environment share one "
                     "time grid (final_time and [control] cannot be drawn)"
                 )
+
+    def _reward_scale(self) -> tuple[float, float, float]:
+        """What each weight multiplies in the largest |reward| of a step: the period times
+        the squared errors (position, velocity) at 2 x ``control.state_bound`` (the run
+        diverges beyond the bound) and the squared torques at the action bound (2 wheels)."""
+        h, e, b = self.sc.control.period, 2.0 * self.sc.control.state_bound, self.bound
+        return h * 2.0 * (e * e), h * 2.0 * (e * e), h * 2.0 * (b * b)  # (inf, not an error)
+
+    def worst_reward(self) -> float:
+        """The largest |reward| of a step (not of the diverging step: ``divergence_penalty``)
+        that :attr:`reward_weights` allow (at most :data:`MAX_STEP_REWARD`)."""
+        scale = self._reward_scale()
+        return sum(w * v for w, v in zip(self.reward_weights, scale, strict=True) if w > 0)
 
     @property
     def sc(self) -> Scenario:
@@ -298,6 +373,7 @@ class PathTrackingEnv(gym.Env):
         self.episode_setup: Setup | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        check_reset_options(options)
         super().reset(seed=seed)
         episode_seed = int(self.np_random.integers(2**62))
         sc, values, setup = self.config.episode(episode_seed)

@@ -16,7 +16,7 @@ from gymnasium.vector.utils import batch_space
 from ..engine.batch import rows_to_metrics
 from ..engine.layouts import LANES
 from ._kernel import N_ROWS, first_bad_action
-from .tracking import EnvConfig, check_actions
+from .tracking import EnvConfig, check_actions, check_reset_options
 
 __all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES"]
 
@@ -99,6 +99,7 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options=None):
         """``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot."""
+        check_reset_options(options)
         super().reset(seed=int(seed) if isinstance(seed, int | np.integer) else None)
         N = self.num_envs
         seeds: list[int | None]
@@ -122,14 +123,14 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def _checked(self, actions) -> np.ndarray:
         """The actions as a (N, 2) float array, or the ``ValueError`` of :func:`check_actions`
-        (the kernel clips them to the box)."""
-        try:
+        (the kernel clips them to the box).  A real array of the right shape takes the fast
+        path; anything else (lists, complex or object arrays) goes through
+        :func:`check_actions`."""
+        if isinstance(actions, np.ndarray) and actions.dtype.kind == "f":
             a = np.ascontiguousarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            a = None
-        if a is None or a.shape != (self.num_envs, 2) or first_bad_action(a) >= 0:
-            return check_actions(actions, self.num_envs, self.config.bound)  # raises
-        return a
+            if a.shape == (self.num_envs, 2) and first_bad_action(a) < 0:
+                return a
+        return check_actions(actions, self.num_envs, self.config.bound)  # converts or raises
 
     def step(self, actions):
         if not self._rngs:
