@@ -224,3 +224,23 @@ def test_side_panels_draw_the_plots_envelope(saved_run):
             assert ye.max() == y.max() and ye.min() == y.min() and np.all(np.isin(te, t))
     finally:
         scene.close()
+
+
+def test_a_path_too_far_to_draw_is_one_line(tmp_path):
+    """Finite samples near 1e308 overflowed matplotlib's axis limits ('Axis limits cannot be
+    NaN or Inf', with a RuntimeWarning)."""
+    from smctrack.result import SIGNAL_COLUMNS, Result
+
+    t = np.linspace(0.0, 1.0, 5)
+    data = np.zeros((5, len(SIGNAL_COLUMNS)))
+    data[:, 0] = 1e308
+    npz = Result(t=t, data=data, ref=np.zeros((5, 9)), controller="ntsm", label="far").save(
+        tmp_path / "far.npz"
+    )
+    out = tmp_path / "f.png"
+    res = CliRunner().invoke(main, ["animate", str(npz), "--out", str(out), "--still", "0"])
+    assert res.exit_code == 2
+    assert res.output.splitlines() == [
+        "error: far: the path reaches |x| or |y| = 1e+308 m, too far to draw (at most 1e+100 m)"
+    ]
+    assert not out.exists()

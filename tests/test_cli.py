@@ -125,3 +125,41 @@ def test_errors_of_a_scenario_changed_by_plant_name_its_source(paper, tmp_path):
     with pytest.raises(ValueError) as err:
         _with_options(sweep, "odd.toml", "mujoco", "sweep", "fast")
     assert err.value.lines[0].startswith("odd.toml (with --plant mujoco --precision fast): ")
+
+
+@pytest.mark.parametrize(
+    "args, line",
+    [
+        (
+            ["sweep", "paper", "--runs", "0", "--out", "o"],
+            "error: Invalid value for '--runs': 0 is not in the range 1<=x<=10000000 "
+            "(see 'smctrack sweep --help')",
+        ),
+        (
+            ["sweep", "paper", "--rns", "3"],
+            "error: No such option '--rns'. (Did you mean one of: '--resume', '--runs'?) "
+            "(see 'smctrack sweep --help')",
+        ),
+        (["sweep"], "error: Missing argument 'SCENARIO' (see 'smctrack sweep --help')"),
+        (["nosuch"], "error: No such command 'nosuch' (see 'smctrack --help')"),
+        (["--bogus"], "error: No such option '--bogus' (see 'smctrack --help')"),
+        (
+            ["tune", "paper", "--all", "--trials", "3", "--out", "o", "--sampler", "x"],
+            "error: Invalid value for '--sampler': 'x' is not one of 'tpe', 'cmaes', 'random' "
+            "(see 'smctrack tune --help')",
+        ),
+    ],
+)
+def test_a_bad_option_is_one_error_line_with_status_2(args, line, tmp_path, monkeypatch):
+    """click's four-line usage block became one 'error:' line, as every other error."""
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(main, args, prog_name="smctrack")
+    assert res.exit_code == 2, res.output
+    assert res.output.splitlines() == [line]
+    assert not (tmp_path / "o").exists()
+
+
+def test_help_still_shows_the_usage():
+    for args in (["--help"], ["sweep", "--help"], ["sweep", "-h"]):
+        res = CliRunner().invoke(main, args, prog_name="smctrack")
+        assert res.exit_code == 0 and res.output.startswith("Usage: smctrack"), res.output

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from scipy.interpolate import CubicSpline
 
 import smctrack
 from smctrack import CONTROLLERS, ScenarioError, dump_scenario, load_scenario, loads_scenario
@@ -522,6 +523,10 @@ CSV_VALUES = [
     "\ufeff1",
     "1.5.2",
     "--1",
+    "1e308",
+    "-1e308",
+    "1e10",
+    "1e-10",
 ]
 
 
@@ -602,6 +607,9 @@ def test_fuzz_csv_path_files(tmp_path):
             counts["ok"] += 1
             assert rows.ndim == 2 and rows.shape[1] == 3 and rows.shape[0] >= 2
             assert np.all(np.isfinite(rows)) and np.all(np.diff(rows[:, 0]) > 0)
+            with np.errstate(all="raise"):  # the spline of an accepted file is finite
+                sp = CubicSpline(rows[:, 0], rows[:, 1:], axis=0, bc_type="natural")
+                assert np.all(np.isfinite(sp.c))
         except Exception as exc:  # noqa: BLE001 - the point of the test
             unexpected.append((k, f"{type(exc).__name__}: {exc}"[:300], raw[:300]))
     assert not unexpected, f"{len(unexpected)} unexpected, first: {unexpected[:3]}"
@@ -669,6 +677,9 @@ def _npz_arrays(rng: np.random.Generator) -> dict:
                 {"robot": 1},
                 {"robot": {"d": -1}},
                 {"true_d": "x"},
+                "\ud800",
+                "\x1b[2J",
+                "x" * 300,
             ],
         )
     elif op == 3:  # header of another type
@@ -691,6 +702,11 @@ def _npz_arrays(rng: np.random.Generator) -> dict:
         arrays["extra"] = np.zeros(3)
     elif op == 5:  # non-finite or unordered times
         arrays["t"] = arrays["t"][::-1].copy() if rng.random() < 0.5 else np.full(n, np.nan)
+    elif op == 6:  # a non-finite or a huge sample
+        k = _pick(rng, ["data", "ref"])
+        arrays[k][int(rng.integers(n)), int(rng.integers(arrays[k].shape[1]))] = _pick(
+            rng, [np.inf, -np.inf, np.nan, 1e308]
+        )
     return {**arrays, "header": np.array(json.dumps(header))}
 
 
@@ -779,6 +795,20 @@ def test_fuzz_corpus_npz(name):
     with pytest.raises(ResultFileError) as exc:
         Result.load(path)
     assert str(exc.value).startswith(f"{path}: not a saved smctrack result: {expect}"), exc.value
+
+
+@pytest.mark.parametrize("name", sorted(n for n, e in NPZ_EXPECT.items() if e != "ok"))
+def test_fuzz_corpus_npz_through_animate(name, tmp_path):
+    """animate on each bad file: exit 2 and Result.load's line, naming the file (a lone
+    surrogate in the label gave a matplotlib traceback, an all-inf file 'error: math domain
+    error', a 900k-character label drew for 2 minutes)."""
+    path = NPZ_DIR / name
+    out = tmp_path / "f.png"
+    res = CliRunner().invoke(main, ["animate", str(path), "--out", str(out), "--still", "0"])
+    assert res.exit_code == 2 and isinstance(res.exception, SystemExit), res.output
+    (line,) = res.output.splitlines()
+    assert line.startswith(f"error: {path}: not a saved smctrack result: {NPZ_EXPECT[name]}")
+    assert not out.exists()
 
 
 def test_fuzz_corpus_of_every_kind_is_present():

@@ -327,9 +327,33 @@ def _signal_fired() -> bool:
     return latch is not None and latch.fired()
 
 
+class _UsageLine(click.UsageError):
+    """A bad option or argument as one ``error:`` line naming the help to read (exit status 2,
+    as click's own usage errors; click prints a usage block of four lines)."""
+
+    def show(self, file=None) -> None:
+        ctx = self.ctx
+        where = f" (see '{ctx.command_path if ctx is not None else 'smctrack'} --help')"
+        message = " ".join(self.format_message().split()).rstrip(".")
+        click.echo(f"error: {message}{where}", file=file, err=file is None)
+
+
+def _one_line_usage(exc: click.UsageError) -> click.UsageError:
+    """``exc`` as a :class:`_UsageLine` (the help shown for a bare ``smctrack`` stays)."""
+    if isinstance(exc, _UsageLine | click.exceptions.NoArgsIsHelpError):
+        return exc
+    return _UsageLine(exc.format_message(), ctx=exc.ctx)
+
+
 class _Group(click.Group):
     """The command group: Ctrl-C exits with status 130 and SIGTERM with 143, each with one line
-    (a sweep says how many chunks it kept), never a traceback."""
+    (a sweep says how many chunks it kept), never a traceback; a usage error is one line."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent, **extra)
+        except click.UsageError as exc:  # the group's own options
+            raise _one_line_usage(exc) from None
 
     def invoke(self, ctx):
         import signal
@@ -349,7 +373,10 @@ class _Group(click.Group):
             try:
                 # (no folder is complete after a signal; which ones completed before it)
                 with completion_check(latch.check), recording_completions() as completed:
-                    return super().invoke(ctx)
+                    try:
+                        return super().invoke(ctx)
+                    except click.UsageError as exc:  # a command's options and arguments
+                        raise _one_line_usage(exc) from None
             except Exception:
                 latch.check()  # an error after the signal is the signal's (see fired())
                 raise

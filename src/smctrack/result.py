@@ -19,6 +19,9 @@ __all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
 MAX_RESULT_SAMPLES = 10_000_001
 #: most characters of a saved result's JSON header (names, status, meta)
 MAX_HEADER_CHARS = 1_000_000
+#: most characters of a saved result's ``label`` and ``controller`` (printable text: they are
+#: drawn in figure titles, where a 900k-character label took 2 minutes and 1.2 GB)
+MAX_LABEL_CHARS = 200
 
 #: columns of the kernel's output matrix, in order (one row per control sample t_k; names and
 #: units: :data:`smctrack.engine.layouts.SIGNALS`; the last two, slip_r and slip_l, are zero on
@@ -148,6 +151,14 @@ def _parse_header(text: str) -> dict:
         if key in header and (not isinstance(header[key], types) or isinstance(header[key], bool)):
             raise ValueError(
                 f"header: {key}: expected {_TYPE_NAMES[key]}, got {type(header[key]).__name__}"
+            )
+    for key in ("controller", "label"):
+        text = header[key]
+        if not text or len(text) > MAX_LABEL_CHARS or not text.isprintable():
+            raise ValueError(
+                f"header: {key}: expected printable text of 1 to {MAX_LABEL_CHARS} characters, "
+                f"got {len(text)} characters"
+                + ("" if text.isprintable() else f" ({_unprintable(text)})")
             )
     status = header.get("status", "ok")
     if status not in RUN_STATUSES:
@@ -435,6 +446,8 @@ class Result:
 
         Every array's dtype, shape and length is checked against the layout (at most
         :data:`MAX_RESULT_SAMPLES` samples) before its data is read; pickles are never loaded.
+        Every value must be finite, ``label`` and ``controller`` printable text of at most
+        :data:`MAX_LABEL_CHARS` characters.
         Raises :class:`ResultFileError` (a ValueError) for anything else.
         """
         path = Path(path)
@@ -473,11 +486,37 @@ class Result:
                 raise ResultFileError(path, f"damaged zip archive: {_reason(exc)}") from None
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise ResultFileError(path, "t: the times are not finite and strictly increasing")
+        for key, arr, names in (("data", data, SIGNAL_COLUMNS), ("ref", ref, REFERENCE.fields)):
+            bad = _first_non_finite(arr)
+            if bad is not None:  # a run records finite samples only (divergence stops it)
+                raise ResultFileError(
+                    path,
+                    f"{key}: non-finite value {arr[bad]} at row {bad[0]}, column "
+                    f"{names[bad[1]]}: a saved run holds finite samples only",
+                )
         if data.shape[1] == LEGACY_COLUMNS:  # saved before the slip columns: no slip
             data = np.hstack(
                 [data, np.zeros((data.shape[0], len(SIGNAL_COLUMNS) - LEGACY_COLUMNS))]
             )
         return cls(t=t, data=data, ref=ref, **header)
+
+
+def _unprintable(text: str) -> str:
+    """The first character of ``text`` that is not printable, as an escape, and its index."""
+    i = next(i for i, c in enumerate(text) if not c.isprintable())
+    return f"{ascii(text[i])} at index {i}"
+
+
+def _first_non_finite(a: np.ndarray) -> tuple[int, int] | None:
+    """(row, column) of the first non-finite value of a 2-D array, or None; reads it in
+    blocks of rows (no copy of the whole array)."""
+    if np.isfinite(a.min()) and np.isfinite(a.max()):  # NaN propagates, infinities show
+        return None
+    for start in range(0, a.shape[0], 65536):
+        bad = np.argwhere(~np.isfinite(a[start : start + 65536]))
+        if bad.size:
+            return start + int(bad[0, 0]), int(bad[0, 1])
+    return None  # pragma: no cover - min/max said otherwise
 
 
 def _reason(exc: BaseException) -> str:

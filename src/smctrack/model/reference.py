@@ -69,6 +69,12 @@ REF_COLUMNS = REFERENCE.fields  # names and units: smctrack.engine.layouts.REFER
 
 #: a tangent speed below this [m/s] counts as "at rest" (the heading is then undefined)
 REST_SPEED = 1e-9
+#: largest |t| [s], |x|, |y| [m] of a row of a spline path (waypoints, CSV): with
+#: :data:`MIN_PATH_STEP` the spline's slopes and coefficients stay finite (1e308 overflowed them)
+MAX_PATH_VALUE = 1e9
+#: shortest time step between two rows of a spline path [s] (a step of 5e-324 s overflowed
+#: the slope (x_{i+1} - x_i) / (t_{i+1} - t_i))
+MIN_PATH_STEP = 1e-9
 
 
 class Curve:
@@ -326,6 +332,16 @@ class _SplineCurve(Curve):
             )
 
 
+def _check_value(v: float, column: str) -> str | None:
+    """Why a row's value cannot enter a spline path (None when it can)."""
+    if not math.isfinite(v):
+        return "non-finite value"
+    if abs(v) > MAX_PATH_VALUE:
+        unit = "s" if column == "t" else "m"
+        return f"value out of range (|{column}| <= {MAX_PATH_VALUE:g} {unit} allowed)"
+    return None
+
+
 def _check_times(t: np.ndarray, where: Callable[[int], str]) -> None:
     if t.size < 2:
         raise ValueError(f"expected at least 2 rows (t, x, y), got {t.size}")
@@ -334,6 +350,14 @@ def _check_times(t: np.ndarray, where: Callable[[int], str]) -> None:
         i = int(bad[0]) + 1
         raise ValueError(
             f"times must increase strictly: {where(i)} has t = {t[i]:g} after t = {t[i - 1]:g}"
+        )
+    short = np.flatnonzero(np.diff(t) < MIN_PATH_STEP)
+    if short.size:
+        i = int(short[0]) + 1
+        raise ValueError(
+            f"time step too short: {where(i)} has t = {float(t[i])!r} after t = "
+            f"{float(t[i - 1])!r}, a step of {t[i] - t[i - 1]:.3g} s (at least "
+            f"{MIN_PATH_STEP:g} s allowed)"
         )
 
 
@@ -358,6 +382,11 @@ class Waypoints(BaseModel, _SplineCurve):
     @field_validator("points")
     @classmethod
     def _times_increase(cls, v):
+        for i, p in enumerate(v):
+            for col, x in zip("txy", p, strict=True):
+                why = _check_value(x, col)
+                if why:
+                    raise ValueError(f"point {i}: {col} = {x!r}: {why}")
         _check_times(np.array([p[0] for p in v], dtype=float), lambda i: f"point {i}")
         return v
 
@@ -422,8 +451,9 @@ def read_path_csv(path) -> np.ndarray:
     UTF-8 text (a leading byte-order mark is ignored).  Lines that are blank or start with '#'
     are skipped.  A first line that is not numeric is a header naming the columns (``t``, ``x``,
     ``y`` in any order, others ignored); without a header the first three columns are t, x, y.
-    Every row has as many cells as the first one; t, x, y are finite numbers and t increases
-    strictly.  Raises ValueError naming the file, the line and the column.
+    Every row has as many cells as the first one; t, x, y are finite numbers within
+    +-:data:`MAX_PATH_VALUE` and t increases strictly, by at least :data:`MIN_PATH_STEP`.
+    Raises ValueError naming the file, the line and the column.
     """
     path = Path(path)
     reader = csv.reader(io.StringIO(_path_text(path), newline=""))
@@ -459,10 +489,9 @@ def read_path_csv(path) -> np.ndarray:
                     raise ValueError(
                         f"line {no}: not a number in column {k} ({i + 1}): {_cell(cells[i])}"
                     ) from None
-                if not math.isfinite(v):
-                    raise ValueError(
-                        f"line {no}: non-finite value in column {k} ({i + 1}): {_cell(cells[i])}"
-                    )
+                why = _check_value(v, k)
+                if why:
+                    raise ValueError(f"line {no}: {why} in column {k} ({i + 1}): {_cell(cells[i])}")
                 vals.append(v)
             rows.append(vals)
             lines.append(no)

@@ -38,6 +38,8 @@ WHEEL_COLOR = "#222222"
 FORMATS = (".gif", ".mp4")
 #: points drawn per signal of the side panels (:func:`smctrack.output.plots.envelope`)
 ENVELOPE_POINTS = 1200
+#: largest |x|, |y| [m] a frame can draw (matplotlib's axis limits overflow near 1e308)
+MAX_DRAWN = 1e100
 
 
 @dataclass(frozen=True)
@@ -139,6 +141,12 @@ class _Scene:
         xy = np.vstack([ref[:, :2], r.pose[:, :2]])
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
+        reach = float(np.max(np.abs(np.r_[lo, hi])))
+        if not reach <= MAX_DRAWN:
+            raise ValueError(
+                f"{r.label}: the path reaches |x| or |y| = {reach:.3g} m, too far to draw "
+                f"(at most {MAX_DRAWN:g} m)"
+            )
         pad = 1.3 * (g.b + g.r) + 0.05 * max(hi - lo)
         ax.set(
             xlim=(lo[0] - pad, hi[0] + pad),

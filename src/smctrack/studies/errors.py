@@ -419,6 +419,9 @@ def _error_lines(err: ErrorDetails, schema: type[BaseModel]) -> list[tuple[str, 
         return [(path, f"must be {allowed}, got {_value(value)}")]
     if kind in ("too_short", "too_long", "string_too_short"):
         return [(path, f"must be {allowed}" if allowed else err["msg"])]
+    if kind == "string_too_long" and isinstance(value, str):
+        most = err.get("ctx", {}).get("max_length")
+        return [(path, f"at most {most} characters allowed, got {len(value)}")]
     return [(path or "(top level)", err["msg"])]
 
 

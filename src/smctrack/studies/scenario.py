@@ -38,6 +38,7 @@ from ..model.disturbance import Disturbance
 from ..model.plant import PlantParams, plant_problems
 from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
+from ..result import MAX_LABEL_CHARS
 from ..simulate import Setup
 from ..simulate_mujoco import model_problems
 from .distributions import (
@@ -71,6 +72,8 @@ __all__ = [
     "MAX_RK4_STEPS",
     "MAX_HEADING_STIFFNESS",
     "MAX_NAME_LENGTH",
+    "MAX_TEXT_LENGTH",
+    "MAX_LABEL_LENGTH",
     "MAX_NESTING",
     "MAX_PATH_CYCLES",
     "MIN_SAMPLES_PER_CYCLE",
@@ -96,6 +99,11 @@ MAX_PATH_CYCLES = 1e4
 MIN_SAMPLES_PER_CYCLE = 10
 #: longest controller label, trajectory name or scenario name (labels become file names)
 MAX_NAME_LENGTH = 64
+#: longest free text of a scenario: its ``description`` and each ``assumptions`` entry (keys:
+#: :data:`MAX_LABEL_LENGTH`); reports print them whole
+MAX_TEXT_LENGTH = 2000
+#: longest ``assumptions`` key (and label or controller name of a saved result, result.py)
+MAX_LABEL_LENGTH = MAX_LABEL_CHARS
 #: deepest nesting of tables and arrays in a scenario file (the schema needs 5:
 #: trajectories.NAME.points[i][j])
 MAX_NESTING = 32
@@ -313,7 +321,7 @@ class Scenario(BaseModel):
 
     model_config = _STRICT
     name: Name = Field(min_length=1)
-    description: str = ""
+    description: str = Field("", max_length=MAX_TEXT_LENGTH)
     final_time: float = Field(30.0, gt=0, le=1e5, allow_inf_nan=False, description="[s]")
     robot: RobotParams = RobotParams()
     uncertainty: Uncertainty = Uncertainty()
@@ -331,6 +339,21 @@ class Scenario(BaseModel):
     compare: CompareSettings | None = None
     tune: TuneSpec | None = None
     assumptions: dict[str, str] = {}
+
+    @field_validator("assumptions")
+    @classmethod
+    def _short_assumptions(cls, v: dict[str, str]) -> dict[str, str]:
+        for key, text in v.items():
+            if len(key) > MAX_LABEL_LENGTH:
+                raise ValueError(
+                    f"a key of at most {MAX_LABEL_LENGTH} characters, got one of {len(key)} "
+                    f"({key[:20]!r}...)"
+                )
+            if len(text) > MAX_TEXT_LENGTH:
+                raise ValueError(
+                    f"{key[:60]}: a text of at most {MAX_TEXT_LENGTH} characters, got {len(text)}"
+                )
+        return v
 
     @model_validator(mode="before")
     @classmethod
