@@ -579,6 +579,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
       smctrack simulate paper --out out/paper
       smctrack simulate my.toml --out out/my --signals --no-figures
     """
+    from .memory import check_runs_memory
     from .output.outdir import job_fingerprint, output_folder
     from .output.report import metrics_table_markdown
     from .studies.reproduce import (
@@ -590,6 +591,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
 
     con = _console()
     sc = _with_plant(resolve_scenario(scenario), plant, scenario)
+    check_runs_memory(sc, signals=signals, figures=figures)  # before any notice or folder
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
@@ -689,11 +691,13 @@ def compare(scenario, out_dir, figures, plant, overwrite):
       smctrack compare library --out out/library --no-figures
       smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
+    from .studies.compare import check_compare_memory
     from .studies.compare import compare as run
     from .studies.reproduce import resolve_scenario
 
     con = _console()
     sc = _with_plant(resolve_scenario(scenario), plant, scenario)
+    check_compare_memory(sc, figures)  # before any notice
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     _compile_notice(con, sc)
@@ -913,6 +917,7 @@ def sweep(
     from .studies.sweep import (
         SweepPlan,
         check_resume,
+        check_sweep_memory,
         connect_scheduler,
         run_sweep,
         summary_markdown,
@@ -920,6 +925,7 @@ def sweep(
 
     sc = _with_options(resolve_scenario(scenario), scenario, plant, "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
+    check_sweep_memory(plan, local=scheduler is None)  # before any notice or connection
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     con = _console()

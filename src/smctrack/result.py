@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .engine.layouts import REFERENCE, SIGNALS
+from .memory import MemoryBudgetError
 
 __all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
 
@@ -110,6 +111,19 @@ def _check_members(zf: zipfile.ZipFile) -> int:
             f"characters, got shape {shape} dtype {dtype.str!r}"
         )
     return n
+
+
+def _check_load_memory(path: Path, n: int, zf: zipfile.ZipFile) -> None:
+    """:func:`smctrack.memory.check_memory` of loading (and drawing) ``n`` samples, from the
+    members' headers, before any data is read (a 15 MB file of 1e7 samples took 4 GB)."""
+    from .memory import ENV_VAR, LOAD_DOUBLES, PROCESS_BYTES, check_memory
+
+    width = 1 + _REF_WIDTH + len(SIGNAL_COLUMNS)
+    check_memory(
+        PROCESS_BYTES + 8 * n * (width + LOAD_DOUBLES),
+        f"{path}: a saved result of {n} samples",
+        f"raise {ENV_VAR} to load it",
+    )
 
 
 def _read(zf: zipfile.ZipFile, key: str) -> np.ndarray:
@@ -468,9 +482,12 @@ class Result:
                         else "empty file"
                     )
                 with zipfile.ZipFile(fh) as zf:
-                    _check_members(zf)
+                    n = _check_members(zf)
+                    _check_load_memory(path, n, zf)
                     header = _parse_header(str(_read(zf, "header")))
                     t, data, ref = (_read(zf, k) for k in ("t", "data", "ref"))
+            except MemoryBudgetError:
+                raise
             except ValueError as exc:  # the checks above, or numpy's of an .npy header
                 raise ResultFileError(path, _reason(exc)) from None
             except (

@@ -76,6 +76,14 @@ class PathTrackingVectorEnv(VectorEnv):
                 f"each), more than max_sample_bytes = {max_sample_bytes / 1e9:.3g} GB: use "
                 "fewer robots or a shorter final_time, or raise max_sample_bytes"
             )
+        from ..memory import ENV_VAR, PROCESS_BYTES, VECTOR_ROBOT_BYTES, check_memory
+
+        check_memory(  # (1e6 robots reset for minutes, then kept 3 GB)
+            PROCESS_BYTES + int(num_envs) * VECTOR_ROBOT_BYTES + need,
+            f"num_envs: {num_envs} robots",
+            f"use fewer robots, or raise {ENV_VAR}",
+            verb="need",
+        )
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.single_observation_space, self.single_action_space = self.config.spaces()

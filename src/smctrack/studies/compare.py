@@ -182,6 +182,28 @@ def single_setup(
     return on_curve(scenario, setup, curve, compare_plan(scenario).initial)
 
 
+def check_compare_memory(scenario: Scenario, figures: bool = True) -> None:
+    """:func:`~smctrack.memory.check_runs_memory` of :func:`compare` (before anything runs)."""
+    plan = compare_plan(scenario)
+    variants = {None: scenario} | {c: condition_scenario(scenario, c) for c in plan.conditions}
+    _check_memory(plan, variants, figures)
+
+
+def _check_memory(plan: ComparePlan, variants: dict, figures: bool) -> None:
+    """:func:`~smctrack.memory.check_runs_memory` of a comparison: every case's reference
+    robot is kept from the start, and one case's runs (one per controller) at a time."""
+    from ..memory import check_runs_memory, samples_of
+
+    n = max(samples_of(v) for v in variants.values())
+    check_runs_memory(
+        scenario=variants[None],
+        runs=len(plan.controllers),
+        references=len(plan.cases),
+        figures=figures,
+        samples=n,
+    )
+
+
 def run_compare(
     scenario: Scenario,
     progress: Progress | None = None,
@@ -197,6 +219,7 @@ def run_compare(
     """
     plan = compare_plan(scenario)
     variants = {None: scenario} | {c: condition_scenario(scenario, c) for c in plan.conditions}
+    _check_memory(plan, variants, figures=False)
     bases = {c: v.setups(list(plan.controllers)) for c, v in variants.items()}
     runs = {}
     for name, (traj, cond) in plan.cases.items():
@@ -447,6 +470,7 @@ def compare(
     """
     from ..output.outdir import claim, job_fingerprint
 
+    check_compare_memory(scenario, figures)  # before the folder is touched
     job = job_fingerprint("compare", scenario, figures=figures, html=html)
     with claim(out_dir, "compare", job, overwrite=overwrite):
         return _compare_into(scenario, out_dir, progress, figures, html)

@@ -119,6 +119,9 @@ def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[s
         >>> sorted(res)
         ['nftsm', 'ntsm', 'tntsm']
     """
+    from ..memory import check_runs_memory
+
+    check_runs_memory(scenario)  # every controller's run is kept (before the reference robot)
     setups = scenario.setups()
     ref = setups[0].reference_samples()
     results = {}
@@ -185,12 +188,14 @@ REPRODUCE_CONTROLLERS = PAPER_CONTROLLERS
 
 
 def check_reproducible(
-    scenario: Scenario, sensitivity: bool = True, source: str | None = None
+    scenario: Scenario, sensitivity: bool = True, source: str | None = None, signals: bool = False
 ) -> None:
     """Raise :class:`~smctrack.ScenarioError` (one line per problem, ``SOURCE: field: message``)
     unless :func:`reproduce` can run ``scenario``: it needs the controllers ntsm, nftsm and
     tntsm and, with ``sensitivity``, every variant of :data:`SENSITIVITY_VARIANTS` must be a
-    valid scenario too.  ``source`` names the scenario in the lines (default its name).
+    valid scenario too.  ``source`` names the scenario in the lines (default its name).  Then
+    :class:`~smctrack.memory.MemoryBudgetError` when its runs (``signals``: saved too) or a
+    variant's exceed the memory budget.
 
     Examples:
         >>> import smctrack as st
@@ -206,6 +211,7 @@ def check_reproducible(
             ]
         )
     if not sensitivity:
+        _check_memory(scenario, sensitivity, signals)
         return
     lines = []
     for label, changes in SENSITIVITY_VARIANTS.items():
@@ -219,6 +225,17 @@ def check_reproducible(
             ]
     if lines:
         raise ScenarioError(lines)
+    _check_memory(scenario, sensitivity, signals)
+
+
+def _check_memory(scenario: Scenario, sensitivity: bool, signals: bool) -> None:
+    from ..memory import check_runs_memory
+
+    check_runs_memory(scenario, signals=signals, figures=True)
+    if sensitivity:  # (h = 0.1 ms: ten times the samples)
+        for changes in SENSITIVITY_VARIANTS.values():
+            if changes:
+                check_runs_memory(_variant(scenario, changes))
 
 
 def reproduce(
@@ -248,7 +265,7 @@ def reproduce(
     from ..output.outdir import claim, job_fingerprint
 
     scenario = scenario or builtin_scenario("paper")
-    check_reproducible(scenario, sensitivity)  # before anything is written
+    check_reproducible(scenario, sensitivity, signals=signals)  # before anything is written
     job = job_fingerprint("reproduce", scenario, sensitivity=sensitivity, signals=signals)
     with claim(out_dir, "reproduce", job, overwrite=overwrite) as out:
         res = _reproduce_into(Path(out_dir), scenario, progress, sensitivity, signals)

@@ -29,6 +29,7 @@ import hashlib
 import io
 import itertools
 import json
+import os
 import time
 import tomllib
 from collections.abc import Callable, Iterable
@@ -227,6 +228,10 @@ class SweepPlan:
     def run_scenario(self, index: int):
         """The validated Scenario of run ``index`` and its drawn values."""
         return run_scenario_of(self.base_data, self.spec, self.seed, index, self.curves)
+
+
+#: [sweep.vary] paths after which each run needs its own reference robot
+_PATH_FIELDS = ("reference", "robot.d", "trajectories", "final_time", "control.period")
 
 
 def _without_ignored(data: dict) -> dict:
@@ -477,6 +482,22 @@ def _chunk_paths(chunk_dir: Path, ci: int) -> tuple[Path, Path]:
     return chunk_dir / f"chunk_{ci:06d}.csv", chunk_dir / f"chunk_{ci:06d}.json"
 
 
+def _chunks_on_disk(chunk_dir: Path) -> set[int]:
+    """The numbers of the chunk files in ``chunk_dir`` (one listing of the folder)."""
+    try:
+        names = os.listdir(chunk_dir)
+    except OSError:
+        return set()
+    return {
+        int(name[6:12])
+        for name in names
+        if len(name) == 16
+        and name.startswith("chunk_")
+        and name.endswith(".csv")
+        and name[6:12].isdigit()
+    }
+
+
 def _chunk_record(plan: SweepPlan, ci: int, runs: range, labels, data: bytes) -> dict:
     return {
         "fingerprint": plan.fingerprint,
@@ -700,12 +721,49 @@ def run_sweep(
     if not scheduler_timeout > 0:
         raise ValueError(f"scheduler_timeout: must be > 0 s, got {scheduler_timeout}")
     plan.spec  # validates  # noqa: B018
+    check_sweep_memory(plan, local=scheduler is None)  # before the folder is touched
     if resume:
         check_resume(plan, out_dir)
     with claim(out_dir, "sweep", plan.fingerprint, overwrite=overwrite, resume=resume):
         return _sweep_into(
             plan, Path(out_dir), scheduler, progress, scheduler_timeout, resume, interrupted
         )
+
+
+def sweep_bytes(plan: SweepPlan, local: bool = True) -> float:
+    """The estimated peak of a sweep (docs/outputs.md, "Memory budget"): the aggregation's
+    columns of every run x controller and, when the chunks run here (``local``), one chunk's
+    runs (their scenarios and setups) with their reference and noise samples."""
+    from ..memory import (
+        PROCESS_BYTES,
+        REFERENCE_DOUBLES,
+        SWEEP_CELL_BYTES,
+        SWEEP_RUN_BYTES,
+        samples_of,
+    )
+
+    sc = plan.scenario
+    need = PROCESS_BYTES + plan.runs * len(sc.controllers) * SWEEP_CELL_BYTES
+    if local:
+        chunk = min(plan.chunk_size, plan.runs)
+        per_run_ref = any(p.startswith(_PATH_FIELDS) for p in plan.spec.vary)
+        doubles = REFERENCE_DOUBLES * (chunk if per_run_ref else 1)
+        doubles += 5 * chunk if sc.noise is not None else 0
+        need += chunk * SWEEP_RUN_BYTES + 8 * samples_of(sc) * doubles
+    return need
+
+
+def check_sweep_memory(plan: SweepPlan, local: bool = True) -> None:
+    """:func:`~smctrack.memory.check_memory` of :func:`sweep_bytes`, naming ``--runs``."""
+    from ..memory import ENV_VAR, check_memory
+
+    check_memory(
+        sweep_bytes(plan, local),
+        f"--runs: {plan.runs} runs x {len(plan.scenario.controllers)} controllers "
+        f"(--chunk-size {plan.chunk_size})",
+        f"use fewer --runs (or a smaller --chunk-size), or raise {ENV_VAR}",
+        verb="need",
+    )
 
 
 def check_resume(plan: SweepPlan, out_dir) -> None:
@@ -793,10 +851,13 @@ def _sweep_into(
             raise
         # what a later --resume keeps: also the chunks of an earlier run of this sweep that a
         # rerun without --resume had not written again yet (they are verified the same way)
+        # (only the chunk files on disk: checking each of 39,063 chunks of --runs 1e7 for its
+        # file took seconds after the Ctrl-C)
+        on_disk = _chunks_on_disk(chunk_dir)
         kept = len(good) + sum(
-            _chunk_problem(plan, chunk_dir, ci, c, labels, header) is None
-            for ci, c in enumerate(chunks)
-            if ci not in checked
+            _chunk_problem(plan, chunk_dir, ci, chunks[ci], labels, header) is None
+            for ci in sorted(on_disk - checked)
+            if ci < len(chunks)
         )
         raise SweepInterrupted(kept, len(chunks)) from None
     return summary
