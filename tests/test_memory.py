@@ -144,7 +144,7 @@ def test_a_vector_env_beyond_the_budget_is_refused_before_allocating(budget):
 
     budget("1G")
     sc = st.builtin_scenario("paper").with_changes(final_time=0.01)
-    with pytest.raises(MemoryBudgetError, match=r"^num_envs: 1000000 robots need about 3.45 GB"):
+    with pytest.raises(MemoryBudgetError, match=r"^num_envs: 1000000 robots need about 4.25 GB"):
         PathTrackingVectorEnv(num_envs=1_000_000, scenario=sc)
 
 
@@ -169,3 +169,10 @@ def test_an_interrupt_of_a_sweep_of_many_chunks_checks_only_the_files_on_disk(
         sweep.run_sweep(plan, tmp_path / "o")
     assert err.value.done_chunks == 0 and err.value.total_chunks == 5000
     assert calls == []
+
+
+def test_a_single_run_checks_its_samples(budget):
+    budget("300M")
+    with pytest.raises(MemoryBudgetError, match=r"^final_time: a run of 1000001 samples needs"):
+        st.simulate(st.Setup(final_time=1000.0))
+    assert st.simulate(st.Setup(final_time=0.01)).n == 11

@@ -125,8 +125,8 @@ SWEEP_CELL_BYTES = 190
 #: measured for chunks of 4096 runs
 SWEEP_RUN_BYTES = 100e3
 #: bytes per robot of a vector env besides its samples (work buffers, parameters, its
-#: generator): 3.0 kB measured (num_envs 1e4 -> 4e4: peak 284 -> 375 MB)
-VECTOR_ROBOT_BYTES = 3200
+#: generator): num_envs 1e4 / 4e4 / 1.5e5 peaked at 284 / 375 / 797 MB (3.0-3.8 kB a robot)
+VECTOR_ROBOT_BYTES = 4000
 #: bytes per sample, and once, of the figures of the runs (matplotlib's paths)
 FIGURE_BYTES_PER_SAMPLE, FIGURE_BYTES = 100, 50e6
 

@@ -802,8 +802,15 @@ def simulate(
     than the kernel: pass ``backend="python"`` with it; with the default backend the run still
     takes the Python path but warns (``UserWarning``) that it does.
     """
+    from .memory import ENV_VAR, check_memory, runs_bytes
+
     x0 = np.asarray(setup.initial, dtype=float)  # checked by Setup
     t = setup.grid()
+    check_memory(  # before the reference robot and the signals are allocated
+        runs_bytes(t.size, 1, 0 if reference is not None else 1),
+        f"final_time: a run of {t.size} samples",
+        f"use a shorter final_time or a longer control.period, or raise {ENV_VAR}",
+    )
     with phase("reference"):
         ref = reference if reference is not None else setup.reference_samples(t)
     if ref.t.shape != t.shape:

@@ -78,7 +78,7 @@ class PathTrackingVectorEnv(VectorEnv):
             )
         from ..memory import ENV_VAR, PROCESS_BYTES, VECTOR_ROBOT_BYTES, check_memory
 
-        check_memory(  # (1e6 robots reset for minutes, then kept 3 GB)
+        check_memory(  # (1e6 robots reset for minutes, then kept 4 GB)
             PROCESS_BYTES + int(num_envs) * VECTOR_ROBOT_BYTES + need,
             f"num_envs: {num_envs} robots",
             f"use fewer robots, or raise {ENV_VAR}",
