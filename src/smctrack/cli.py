@@ -331,9 +331,33 @@ def _signal_fired() -> bool:
     return latch is not None and latch.fired()
 
 
+class _UsageLine(click.UsageError):
+    """A bad option or argument as one ``error:`` line naming the help to read (exit status 2,
+    as click's own usage errors; click prints a usage block of four lines)."""
+
+    def show(self, file=None) -> None:
+        ctx = self.ctx
+        where = f" (see '{ctx.command_path if ctx is not None else 'smctrack'} --help')"
+        message = " ".join(self.format_message().split()).rstrip(".")
+        click.echo(f"error: {message}{where}", file=file, err=file is None)
+
+
+def _one_line_usage(exc: click.UsageError) -> click.UsageError:
+    """``exc`` as a :class:`_UsageLine` (the help shown for a bare ``smctrack`` stays)."""
+    if isinstance(exc, _UsageLine | click.exceptions.NoArgsIsHelpError):
+        return exc
+    return _UsageLine(exc.format_message(), ctx=exc.ctx)
+
+
 class _Group(click.Group):
     """The command group: Ctrl-C exits with status 130 and SIGTERM with 143, each with one line
-    (a sweep says how many chunks it kept), never a traceback."""
+    (a sweep says how many chunks it kept), never a traceback; a usage error is one line."""
+
+    def make_context(self, info_name, args, parent=None, **extra):
+        try:
+            return super().make_context(info_name, args, parent, **extra)
+        except click.UsageError as exc:  # the group's own options
+            raise _one_line_usage(exc) from None
 
     def invoke(self, ctx):
         import signal
@@ -358,7 +382,10 @@ class _Group(click.Group):
                     recording_completions() as completed,
                 ):
                     latch.completed = completed
-                    return super().invoke(ctx)
+                    try:
+                        return super().invoke(ctx)
+                    except click.UsageError as exc:  # a command's options and arguments
+                        raise _one_line_usage(exc) from None
             except Exception:
                 latch.check()  # an error after the signal is the signal's (see fired())
                 raise
@@ -580,6 +607,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
       smctrack simulate paper --out out/paper
       smctrack simulate my.toml --out out/my --signals --no-figures
     """
+    from .memory import check_runs_memory
     from .output.outdir import job_fingerprint, output_folder
     from .output.report import metrics_table_markdown
     from .studies.reproduce import (
@@ -591,6 +619,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
 
     con = _console()
     sc = _with_plant(resolve_scenario(scenario), plant, scenario)
+    check_runs_memory(sc, signals=signals, figures=figures)  # before any notice or folder
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
@@ -704,11 +733,13 @@ def compare(scenario, out_dir, figures, plant, overwrite):
       smctrack compare library --out out/library --no-figures
       smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
+    from .studies.compare import check_compare_memory
     from .studies.compare import compare as run
     from .studies.reproduce import resolve_scenario
 
     con = _console()
     sc = _with_plant(resolve_scenario(scenario), plant, scenario)
+    check_compare_memory(sc, figures)  # before any notice
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     _compile_notice(con, sc)
@@ -942,6 +973,7 @@ def sweep(
     from .studies.sweep import (
         SweepPlan,
         check_resume,
+        check_sweep_memory,
         connect_scheduler,
         run_sweep,
         summary_markdown,
@@ -949,6 +981,7 @@ def sweep(
 
     sc = _with_options(resolve_scenario(scenario), scenario, plant, "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
+    check_sweep_memory(plan, local=scheduler is None)  # before any notice or connection
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     con = _console()

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .engine.layouts import REFERENCE, SIGNALS
+from .memory import MemoryBudgetError
 
 __all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
 
@@ -19,6 +20,9 @@ __all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
 MAX_RESULT_SAMPLES = 10_000_001
 #: most characters of a saved result's JSON header (names, status, meta)
 MAX_HEADER_CHARS = 1_000_000
+#: most characters of a saved result's ``label`` and ``controller`` (printable text: they are
+#: drawn in figure titles, where a 900k-character label took 2 minutes and 1.2 GB)
+MAX_LABEL_CHARS = 200
 
 #: columns of the kernel's output matrix, in order (one row per control sample t_k; names and
 #: units: :data:`smctrack.engine.layouts.SIGNALS`; the last two, slip_r and slip_l, are zero on
@@ -109,6 +113,19 @@ def _check_members(zf: zipfile.ZipFile) -> int:
     return n
 
 
+def _check_load_memory(path: Path, n: int, zf: zipfile.ZipFile) -> None:
+    """:func:`smctrack.memory.check_memory` of loading (and drawing) ``n`` samples, from the
+    members' headers, before any data is read (a 15 MB file of 1e7 samples took 4 GB)."""
+    from .memory import ENV_VAR, LOAD_DOUBLES, PROCESS_BYTES, check_memory
+
+    width = 1 + _REF_WIDTH + len(SIGNAL_COLUMNS)
+    check_memory(
+        PROCESS_BYTES + 8 * n * (width + LOAD_DOUBLES),
+        f"{path}: a saved result of {n} samples",
+        f"raise {ENV_VAR} to load it",
+    )
+
+
 def _read(zf: zipfile.ZipFile, key: str) -> np.ndarray:
     with zf.open(f"{key}.npy") as fh:
         return np.lib.format.read_array(fh, allow_pickle=False)
@@ -148,6 +165,14 @@ def _parse_header(text: str) -> dict:
         if key in header and (not isinstance(header[key], types) or isinstance(header[key], bool)):
             raise ValueError(
                 f"header: {key}: expected {_TYPE_NAMES[key]}, got {type(header[key]).__name__}"
+            )
+    for key in ("controller", "label"):
+        text = header[key]
+        if not text or len(text) > MAX_LABEL_CHARS or not text.isprintable():
+            raise ValueError(
+                f"header: {key}: expected printable text of 1 to {MAX_LABEL_CHARS} characters, "
+                f"got {len(text)} characters"
+                + ("" if text.isprintable() else f" ({_unprintable(text)})")
             )
     status = header.get("status", "ok")
     if status not in RUN_STATUSES:
@@ -440,6 +465,8 @@ class Result:
 
         Every array's dtype, shape and length is checked against the layout (at most
         :data:`MAX_RESULT_SAMPLES` samples) before its data is read; pickles are never loaded.
+        Every value must be finite, ``label`` and ``controller`` printable text of at most
+        :data:`MAX_LABEL_CHARS` characters.
         Raises :class:`ResultFileError` (a ValueError) for anything else.
         """
         path = Path(path)
@@ -460,9 +487,12 @@ class Result:
                         else "empty file"
                     )
                 with zipfile.ZipFile(fh) as zf:
-                    _check_members(zf)
+                    n = _check_members(zf)
+                    _check_load_memory(path, n, zf)
                     header = _parse_header(str(_read(zf, "header")))
                     t, data, ref = (_read(zf, k) for k in ("t", "data", "ref"))
+            except MemoryBudgetError:
+                raise
             except ValueError as exc:  # the checks above, or numpy's of an .npy header
                 raise ResultFileError(path, _reason(exc)) from None
             except (
@@ -478,11 +508,37 @@ class Result:
                 raise ResultFileError(path, f"damaged zip archive: {_reason(exc)}") from None
         if not (np.all(np.isfinite(t)) and np.all(np.diff(t) > 0)):
             raise ResultFileError(path, "t: the times are not finite and strictly increasing")
+        for key, arr, names in (("data", data, SIGNAL_COLUMNS), ("ref", ref, REFERENCE.fields)):
+            bad = _first_non_finite(arr)
+            if bad is not None:  # a run records finite samples only (divergence stops it)
+                raise ResultFileError(
+                    path,
+                    f"{key}: non-finite value {arr[bad]} at row {bad[0]}, column "
+                    f"{names[bad[1]]}: a saved run holds finite samples only",
+                )
         if data.shape[1] == LEGACY_COLUMNS:  # saved before the slip columns: no slip
             data = np.hstack(
                 [data, np.zeros((data.shape[0], len(SIGNAL_COLUMNS) - LEGACY_COLUMNS))]
             )
         return cls(t=t, data=data, ref=ref, **header)
+
+
+def _unprintable(text: str) -> str:
+    """The first character of ``text`` that is not printable, as an escape, and its index."""
+    i = next(i for i, c in enumerate(text) if not c.isprintable())
+    return f"{ascii(text[i])} at index {i}"
+
+
+def _first_non_finite(a: np.ndarray) -> tuple[int, int] | None:
+    """(row, column) of the first non-finite value of a 2-D array, or None; reads it in
+    blocks of rows (no copy of the whole array)."""
+    if np.isfinite(a.min()) and np.isfinite(a.max()):  # NaN propagates, infinities show
+        return None
+    for start in range(0, a.shape[0], 65536):
+        bad = np.argwhere(~np.isfinite(a[start : start + 65536]))
+        if bad.size:
+            return start + int(bad[0, 0]), int(bad[0, 1])
+    return None  # pragma: no cover - min/max said otherwise
 
 
 def _reason(exc: BaseException) -> str:

@@ -16,7 +16,7 @@ from gymnasium.vector.utils import batch_space
 from ..engine.batch import rows_to_metrics
 from ..engine.layouts import LANES
 from ._kernel import N_ROWS, first_bad_action
-from .tracking import EnvConfig, check_actions
+from .tracking import EnvConfig, check_actions, check_reset_options
 
 __all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES"]
 
@@ -76,6 +76,14 @@ class PathTrackingVectorEnv(VectorEnv):
                 f"each), more than max_sample_bytes = {max_sample_bytes / 1e9:.3g} GB: use "
                 "fewer robots or a shorter final_time, or raise max_sample_bytes"
             )
+        from ..memory import ENV_VAR, PROCESS_BYTES, VECTOR_ROBOT_BYTES, check_memory
+
+        check_memory(  # (1e6 robots reset for minutes, then kept 4 GB)
+            PROCESS_BYTES + int(num_envs) * VECTOR_ROBOT_BYTES + need,
+            f"num_envs: {num_envs} robots",
+            f"use fewer robots, or raise {ENV_VAR}",
+            verb="need",
+        )
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.single_observation_space, self.single_action_space = self.config.spaces()
@@ -99,6 +107,7 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options=None):
         """``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot."""
+        check_reset_options(options)
         super().reset(seed=int(seed) if isinstance(seed, int | np.integer) else None)
         N = self.num_envs
         seeds: list[int | None]
@@ -122,14 +131,14 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def _checked(self, actions) -> np.ndarray:
         """The actions as a (N, 2) float array, or the ``ValueError`` of :func:`check_actions`
-        (the kernel clips them to the box)."""
-        try:
+        (the kernel clips them to the box).  A real array of the right shape takes the fast
+        path; anything else (lists, complex or object arrays) goes through
+        :func:`check_actions`."""
+        if isinstance(actions, np.ndarray) and actions.dtype.kind == "f":
             a = np.ascontiguousarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            a = None
-        if a is None or a.shape != (self.num_envs, 2) or first_bad_action(a) >= 0:
-            return check_actions(actions, self.num_envs, self.config.bound)  # raises
-        return a
+            if a.shape == (self.num_envs, 2) and first_bad_action(a) < 0:
+                return a
+        return check_actions(actions, self.num_envs, self.config.bound)  # converts or raises
 
     def step(self, actions):
         if not self._rngs:
