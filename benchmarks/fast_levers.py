@@ -8,7 +8,7 @@ in this process and timed interleaved with it (A B A B ..., the order alternatin
 the same arrays (paper scenario, TNTSM, platform mass 1.0-1.4x).  Printed for each: best and
 median M robot-steps/s, the speed-up over the baseline per round (the baseline's time over the
 lever's: min / median / max) and the largest relative metric difference against the exact
-kernel on the same runs.  ``no-rotate`` is the fast path before session 6 (four sincos per RK4
+kernel on the same runs.  ``no-rotate`` is the fast path before ``f97ddaa`` (four sincos per RK4
 substep); the others are experiments, not kept (docs/results.md, "precision=fast").
 """
 
@@ -127,7 +127,7 @@ def _lanes(n_lanes: int) -> dict:
 #: name -> (the globals a lever replaces on top of the fast path's, fastmath.fast_overrides;
 #: the functions it keeps where the fast path calls their FAST_VARIANTS)
 LEVERS: dict[str, tuple[dict, tuple]] = {
-    # the fast path before session 6: four fsincos per RK4 substep
+    # the fast path before f97ddaa: four fsincos per RK4 substep
     "no-rotate": ({}, (soa_mod._integrate_lanes,)),
     # the pulse loop with a trip count LLVM does not know (vectorised, not unrolled)
     "fill-rt": ({"_fill_dist": _in_soa(_FILL_RT, "_fill_dist_rt")}, ()),

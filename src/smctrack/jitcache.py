@@ -301,8 +301,9 @@ def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool
 
 
 #: measured cold compile times [s] on the idle 2-core host of docs/results.md (numba 0.68,
-#: session 7): the closed loop of ``simulate`` 4 s; a process's first structure-of-arrays
-#: batch specialisation 6 s, each further 2 s (they share the pieces compiled with the first)
+#: 2026-12-15, 15:31-15:38 UTC): the closed loop of ``simulate`` 4 s; a process's first
+#: structure-of-arrays batch specialisation 6 s, each further 2 s (they share the pieces
+#: compiled with the first)
 COMPILE_SECONDS = {"closed_loop": 4.0, "soa_first": 6.0, "soa_next": 2.0}
 
 

@@ -38,10 +38,10 @@ in place of ``_integrate_lanes``: that module's ``FAST_VARIANTS``); each lane's 
 on its own steps only, never on the other lanes of its block.
 
 Speed (docs/results.md, "precision=fast"): the fast path ran 1.4-1.9x the exact kernel on
-this 2-core host; the Estrin polynomials and the leaner fpow and fexp of session 5 gained a
-further 2-10 %, the one-sincos RK4 of session 6 another ~3 % (one thread; interleaved A/B,
+this 2-core host; the Estrin polynomials and the leaner fpow and fexp gained a
+further 2-10 %, the one-sincos RK4 (``f97ddaa``) another ~3 % (one thread; interleaved A/B,
 200 paper runs; 2 threads, 1,000 runs: +9.7 %; see there for each lever measured).
-``bench.py`` in the quiet window of session 6 (12:58 UTC, 1,000 paper runs, 2 threads):
+``bench.py`` on a quiet host (2026-12-15, 12:58 UTC, 1,000 paper runs, 2 threads):
 exact 47.0 best / 46.3 median M robot-steps/s, fast 78.3 / 76.5 M (1.63x min / 1.69x median
 per round): issue 15's >= 70 M is met there (on a busy host the same kernel ran 41 M).
 
