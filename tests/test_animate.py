@@ -149,7 +149,10 @@ def test_animate_a_named_trajectory_of_a_scenario(compare_scenario_file, tmp_pat
 @pytest.mark.parametrize(
     "args,needle",
     [
-        (["--controller", "nope", "--out", "x.gif"], "controller: 'nope' is not in the scenario"),
+        (
+            ["--controller", "nope", "--out", "x.gif"],
+            "controller: no controller 'nope' in the scenario",
+        ),
         (["--out", "x.avi"], "out: expected a .gif or .mp4"),
         (["--out", "x.png", "--still", "99"], "still: the time must be in [0, 3] s"),
         (["--out", "x.gif", "--still", "1"], "a still frame is a .png"),

@@ -101,7 +101,7 @@ def test_one_controller_on_a_trajectory_is_the_run_compare_makes(compare_scenari
     assert single_setup(sc) == sc.setups()[0]  # default: the first controller, [reference]
     with pytest.raises(ValueError, match="^trajectory: 'reference' is not in"):
         single_setup(sc, trajectory="reference")  # the scenario's own path is the default
-    with pytest.raises(ValueError, match="^controller: 'x' is not in the scenario"):
+    with pytest.raises(ValueError, match="^controller: no controller 'x' in the scenario"):
         single_setup(sc, "x")
 
 

@@ -515,7 +515,7 @@ def test_bad_controller_options(short_file, tmp_path):
     cases = [
         (
             ["--controller", "zzz"],
-            "--controller: unknown controller 'zzz' (known: ntsm, nftsm, tntsm)",
+            "--controller: no controller 'zzz' in the scenario (known: ntsm, nftsm, tntsm)",
         ),
         ([], "--controller: missing; name the controller to tune (or --all)"),
     ]

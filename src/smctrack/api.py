@@ -55,6 +55,33 @@ class CompareResult:
     ranking: object
     out: Path | None = None
 
+    def __repr__(self) -> str:
+        r: Any = self.ranking
+        f: Any = self.frame
+        cases = len(f) // max(len(r), 1) if len(r) else 0
+        best = f"; best {r.index[0]} (score {r['score'].iloc[0]:.2f})" if len(r) else ""
+        where = f", out={str(self.out)!r}" if self.out is not None else ""
+        return (
+            f"<CompareResult: {len(r)} controllers x {cases} cases, "
+            f"{int(r['diverged'].sum()) if len(r) else 0} diverged runs{best}{where}>"
+        )
+
+    def _repr_html_(self) -> str:
+        import html
+
+        r: Any = self.ranking
+        return (
+            f"<p>{html.escape(repr(self))}<br>score: mean rank over cases x metrics, lower is "
+            f"better</p>{r.to_html()}"
+        )
+
+    def plot(self, fig=None):
+        """A matplotlib Figure of :attr:`ranking`: one bar per controller, lower is better
+        (``fig``: draw into this Figure)."""
+        from .output.plots import ranking_figure
+
+        return ranking_figure(self.ranking, fig)
+
 
 @dataclass(frozen=True)
 class SweepResult:
@@ -69,6 +96,36 @@ class SweepResult:
     frame: object
     summary: object
     out: Path | None = None
+
+    def __repr__(self) -> str:
+        f: Any = self.frame
+        ctrls = list(dict.fromkeys(f["controller"])) if len(f) else []
+        runs = len(f) // max(len(ctrls), 1)
+        diverged = int((f["status"] == "diverged").sum()) if len(f) else 0
+        where = f", out={str(self.out)!r}" if self.out is not None else ""
+        return (
+            f"<SweepResult: {runs} runs x {len(ctrls)} controllers "
+            f"({', '.join(map(str, ctrls))}), {diverged} diverged{where}>"
+        )
+
+    def _repr_html_(self) -> str:
+        import html
+
+        s: Any = self.summary
+        table = s.pivot(index="metric", columns="controller", values="p50")
+        return (
+            f"<p>{html.escape(repr(self))}<br>median (p50) of each metric over the runs</p>"
+            f"{table.to_html()}"
+        )
+
+    def plot(self, metric: str = "rms_position_error", fig=None):
+        """A matplotlib Figure of ``metric``'s distribution per controller over the runs
+        (``fig``: draw into this Figure)."""
+        from .output.plots import metric_distribution_figure
+
+        if metric not in METRIC_KEYS:
+            raise ValueError(f"metric: must be one of {', '.join(METRIC_KEYS)}, got {metric!r}")
+        return metric_distribution_figure(self.frame, metric, fig)
 
 
 def compare(
@@ -204,6 +261,12 @@ class TuneResult:
     trials: object
     doc: dict
     out: Path | None
+
+    def __repr__(self) -> str:
+        t: Any = self.trials
+        labels = list(dict.fromkeys(t["controller"])) if len(t) else []
+        where = f", out={str(self.out)!r}" if self.out is not None else ""
+        return f"<TuneResult: {', '.join(map(str, labels))}; {len(t)} trials{where}>"
 
 
 def tune(

@@ -406,6 +406,39 @@ _plant_option = click.option(
 )
 
 
+_set_option = click.option(
+    "--set",
+    "sets",
+    multiple=True,
+    metavar="PATH=VALUE",
+    help="change a field of the scenario, validated as the file is (repeatable): "
+    "final_time=5, control.period=2e-3, controllers.ntsm.eta=2.5, controllers.*.switching=sat",
+)
+
+_controllers_option = click.option(
+    "--controller",
+    "controllers",
+    multiple=True,
+    metavar="LABEL",
+    help="run only this controller (repeatable; its label, or its law's title such as T-NTSM)",
+)
+
+
+def _resolve(source, sets=(), controllers=()):
+    """The scenario ``source`` (a file or a built-in name) with ``--set`` and ``--controller``
+    applied, validated; errors name the source and the options."""
+    from .studies.reproduce import resolve_scenario
+
+    sc = resolve_scenario(source)
+    if sets:
+        sc = sc.with_settings(sets, str(source))
+    if controllers:
+        sc = sc.with_controllers(
+            controllers, f"{source} (with --controller {' '.join(controllers)})"
+        )
+    return sc
+
+
 def _with_plant(sc, plant: str | None, source: str | None = None):
     """The scenario with ``[plant] kind`` replaced by ``--plant`` (validated again; its other
     ``[plant]`` fields kept); errors name ``source`` (the file or built-in name) and the option."""
@@ -532,10 +565,12 @@ def show(name):
 )
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
 @_plant_option
+@_set_option
+@_controllers_option
 @_overwrite_option
 @_guard
 @_instrumented
-def simulate(scenario, out_dir, signals, figures, plant, overwrite):
+def simulate(scenario, out_dir, signals, figures, plant, sets, controllers, overwrite):
     """Run every controller of SCENARIO (a .toml file or a built-in name): metrics.json,
     a metrics table and Figs. 2-7 style plots in --out.
 
@@ -543,18 +578,18 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     Examples:
       smctrack simulate paper --out out/paper
       smctrack simulate my.toml --out out/my --signals --no-figures
+      smctrack simulate paper --out out/short --set final_time=5 --controller tntsm
     """
     from .output.outdir import job_fingerprint, output_folder
     from .output.report import metrics_table_markdown
     from .studies.reproduce import (
         metrics_document,
-        resolve_scenario,
         run_scenario,
         write_run_outputs,
     )
 
     con = _console()
-    sc = _with_plant(resolve_scenario(scenario), plant, scenario)
+    sc = _with_plant(_resolve(scenario, sets, controllers), plant, scenario)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     job = job_fingerprint("simulate", sc, signals=signals, figures=figures)
@@ -592,10 +627,11 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     help="rerun at h = 0.1 ms and with a boundary layer",
 )
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
+@_set_option
 @_overwrite_option
 @_guard
 @_instrumented
-def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
+def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
     """Reproduce the paper's simulation study: Table I, Figs. 2-7, the claims with verdicts,
     the sensitivity study and report.html, in --out.
 
@@ -605,12 +641,12 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
       smctrack reproduce --scenario my.toml --out out/mine --no-sensitivity
     """
     from .studies.claims import claims_markdown
-    from .studies.reproduce import check_reproducible, resolve_scenario
+    from .studies.reproduce import check_reproducible
     from .studies.reproduce import reproduce as run
 
     con = _console()
     t0 = time.perf_counter()
-    sc = resolve_scenario(scenario)
+    sc = _resolve(scenario, sets)
     check_reproducible(sc, sensitivity, source=str(scenario))  # before anything is written
     _compile_notice(con, sc)
     res = run(
@@ -638,10 +674,12 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     help="path overlays per trajectory and a bar chart per metric",
 )
 @_plant_option
+@_set_option
+@_controllers_option
 @_overwrite_option
 @_guard
 @_instrumented
-def compare(scenario, out_dir, figures, plant, overwrite):
+def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.  Named
     [compare.conditions.NAME] tables (field overrides, e.g. "plant.friction" = 0.3) multiply
@@ -655,10 +693,9 @@ def compare(scenario, out_dir, figures, plant, overwrite):
       smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
     from .studies.compare import compare as run
-    from .studies.reproduce import resolve_scenario
 
     con = _console()
-    sc = _with_plant(resolve_scenario(scenario), plant, scenario)
+    sc = _with_plant(_resolve(scenario, sets, controllers), plant, scenario)
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     _compile_notice(con, sc)
@@ -729,9 +766,12 @@ def compare(scenario, out_dir, figures, plant, overwrite):
     help="write only the frame at this time [s], as a PNG",
 )
 @_plant_option
+@_set_option
 @click.option("--overwrite", is_flag=True, help="replace FILE if it exists already")
 @_guard
-def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, overwrite):
+def animate(
+    source, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, sets, overwrite
+):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
     of which one controller is simulated.  .mp4 needs ffmpeg.  --plant mujoco renders the
     engine's own view (headless OpenGL: MUJOCO_GL=egl or osmesa).
@@ -752,10 +792,10 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     if out_file.exists() and not overwrite:  # (the command writes one file, never another's)
         raise OutputError(f"{out_file}: exists already; use --overwrite to replace it")
     if plant == "mujoco":  # the engine's own view
-        _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con)
+        _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con, sets)
         con.print(f"wrote {out_file} in {time.perf_counter() - t0:.1f} s")
         return
-    result, robot = _load_run(source, controller, trajectory, con, plant)
+    result, robot = _load_run(source, controller, trajectory, con, plant, sets)
     if still_t is not None:
         path = anim.still(result, out_file, still_t, dpi=dpi, robot=robot)
     else:
@@ -764,45 +804,49 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     con.print(f"wrote {path} in {time.perf_counter() - t0:.1f} s")
 
 
-def _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con):
+def _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con, sets):
     """``animate --plant mujoco``: MuJoCo renders the run (a camera following the robot)."""
     from .output.animate import engine_view
 
     if Path(source).suffix == ".npz":
         raise ValueError("source: --plant mujoco renders a scenario's run, not a saved result")
-    setup, _ = _load_setup(source, controller, trajectory, con, "mujoco")
+    setup, _ = _load_setup(source, controller, trajectory, con, "mujoco", sets)
     engine_view(setup, out_file, frames, fps, dpi, still_t, log=con.print)
 
 
 def _load_run(
-    source: str, controller: str | None, trajectory: str | None, con, plant: str | None = None
+    source: str,
+    controller: str | None,
+    trajectory: str | None,
+    con,
+    plant: str | None = None,
+    sets=(),
 ):
     """(Result, RobotParams or None) from a saved .npz or by simulating a scenario."""
     from .result import Result
 
     p = Path(source)
     if p.suffix == ".npz":
-        if controller is not None or trajectory is not None or plant is not None:
+        if controller is not None or trajectory is not None or plant is not None or sets:
             raise ValueError(
-                "source: --controller, --trajectory and --plant only apply when SOURCE is a "
-                "scenario"
+                "source: --controller, --trajectory, --plant and --set only apply when SOURCE "
+                "is a scenario"
             )
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
     from .simulate import simulate
 
-    setup, robot = _load_setup(source, controller, trajectory, con, plant)
+    setup, robot = _load_setup(source, controller, trajectory, con, plant, sets)
     return simulate(setup), robot
 
 
-def _load_setup(source: str, controller: str | None, trajectory: str | None, con, plant):
+def _load_setup(source: str, controller: str | None, trajectory: str | None, con, plant, sets=()):
     """(Setup, nominal RobotParams) of one controller of the scenario ``source``, on
     ``trajectory`` when given."""
     from .studies.compare import single_setup
-    from .studies.reproduce import resolve_scenario
 
-    sc = _with_plant(resolve_scenario(source), plant, source)
+    sc = _with_plant(_resolve(source, sets), plant, source)
     _compile_notice(con, sc)
     setup = single_setup(sc, controller, trajectory)
     con.print(f"[dim]simulating {setup.label} (h = {setup.period:g} s)[/dim]")
@@ -848,6 +892,8 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
 @click.option("--figures/--no-figures", default=True, help="distribution and worst-run plots")
 @_plant_option
 @_precision_option("sweep")
+@_set_option
+@_controllers_option
 @_guard
 @_instrumented
 def sweep(
@@ -863,6 +909,8 @@ def sweep(
     figures,
     plant,
     precision,
+    sets,
+    controllers,
 ):
     """Monte-Carlo sweep over the distributions of SCENARIO's [sweep.vary] table: runs.csv,
     summary.md, summary.json and figures in --out, streamed in chunks (--resume continues).
@@ -874,7 +922,6 @@ def sweep(
       smctrack sweep realistic --runs 10000 --seed 7 --out out/big --resume
     """
     from .output.outdir import output_folder
-    from .studies.reproduce import resolve_scenario
     from .studies.sweep import (
         SweepPlan,
         check_resume,
@@ -883,7 +930,7 @@ def sweep(
         summary_markdown,
     )
 
-    sc = _with_options(resolve_scenario(scenario), scenario, plant, "sweep", precision)
+    sc = _with_options(_resolve(scenario, sets, controllers), scenario, plant, "sweep", precision)
     plan = SweepPlan.from_scenario(sc, runs, seed, chunk_size, source=str(scenario))
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
@@ -959,6 +1006,7 @@ def sweep(
 @click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
 @_overwrite_option
 @_precision_option("tune")
+@_set_option
 @_guard
 def tune(
     scenario,
@@ -975,6 +1023,7 @@ def tune(
     figures,
     overwrite,
     precision,
+    sets,
 ):
     """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
     --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
@@ -986,15 +1035,18 @@ def tune(
       smctrack tune paper --controller tntsm --trials 400 --out out/tune --resume
       smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
     """
-    from .studies.reproduce import resolve_scenario
     from .studies.tune import ALL_AND_CONTROLLER, run_tune, search_space, tunable_labels
 
-    sc = _with_precision(resolve_scenario(scenario), "tune", precision, scenario)
+    sc = _with_precision(_resolve(scenario, sets), "tune", precision, scenario)
     if all_ and controllers:
         raise ValueError(ALL_AND_CONTROLLER)
     if not all_ and not controllers:
         raise ValueError("--controller: missing; name the controller to tune (or --all)")
-    labels = tunable_labels(sc) if all_ else list(dict.fromkeys(controllers))
+    labels = (
+        tunable_labels(sc)
+        if all_
+        else list(dict.fromkeys(sc.controller_label(c, "--controller") for c in controllers))
+    )
     for label in labels:
         search_space(sc, label)  # bad input before anything is printed or written
     # the batch kernels of the tuned controllers (the others run only in --all's compare)

@@ -730,3 +730,60 @@ def _worst_runs_figure(plt, worst: dict, worst_key: str):
     )
     fig.suptitle(f"Worst run of each controller: the largest {d.name}")
     return fig
+
+
+def ranking_figure(ranking, fig=None):
+    """A Figure of a compare ranking (``CompareResult.ranking``: one row per controller, best
+    first, with ``score``, the mean rank over cases x metrics, and ``diverged``): one bar per
+    controller, lower is better, the value written on each bar."""
+    from matplotlib.figure import Figure
+
+    labels = [str(c) for c in ranking.index]
+    colors = palette(labels)
+    fig = fig if fig is not None else Figure(figsize=(6, 0.45 * len(labels) + 1.2))
+    ax = fig.subplots()
+    y = np.arange(len(labels))
+    scores = np.asarray(ranking["score"], dtype=float)
+    ax.barh(y, scores, color=[colors[c] for c in labels])
+    for yi, v, d in zip(y, scores, ranking["diverged"], strict=True):
+        ax.text(v, yi, f" {v:.2f}" + (f" ({int(d)} diverged)" if d else ""), va="center")
+    ax.set_yticks(y, [title_of(c) for c in labels])
+    ax.invert_yaxis()  # best on top
+    ax.set_xlabel("score: mean rank over cases x metrics (lower is better)")
+    ax.set_xlim(0, max(scores.max(initial=0.0) * 1.25, 1.0))
+    fig.set_layout_engine("constrained")
+    return fig
+
+
+def metric_distribution_figure(frame, metric: str, fig=None):
+    """A Figure of one metric's distribution per controller over a sweep's runs
+    (``SweepResult.frame``): a box per controller (5-95 % whiskers) over the runs that did not
+    diverge, on a log axis when the values span more than two decades."""
+    from matplotlib.figure import Figure
+
+    from ..metrics import METRICS
+
+    labels = list(dict.fromkeys(str(c) for c in frame["controller"]))
+    colors = palette(labels)
+    data = []
+    for lab in labels:
+        v = np.asarray(frame.loc[frame["controller"] == lab, metric], dtype=float)
+        data.append(v[np.isfinite(v)])
+    fig = fig if fig is not None else Figure(figsize=(6, 3.5))
+    ax = fig.subplots()
+    box = ax.boxplot(
+        data, whis=(5, 95), patch_artist=True, showfliers=False, medianprops={"color": "k"}
+    )
+    for patch, lab in zip(box["boxes"], labels, strict=True):
+        patch.set(facecolor=colors[lab], alpha=0.6)
+    ax.set_xticks(range(1, len(labels) + 1), [title_of(c) for c in labels])
+    values = np.concatenate(data) if data else np.array([])
+    positive = values[values > 0]
+    if positive.size and positive.max() > 100 * positive.min():
+        ax.set_yscale("log")
+    unit = METRICS[metric].unit if metric in METRICS else ""
+    ax.set_ylabel(f"{metric} [{unit}]" if unit else metric)
+    n = len(frame) // max(len(labels), 1)
+    ax.set_title(f"{metric} over {n} runs (box: 25-75 %, whiskers: 5-95 %)", fontsize="medium")
+    fig.set_layout_engine("constrained")
+    return fig

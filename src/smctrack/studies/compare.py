@@ -164,12 +164,9 @@ def single_setup(
     """The Setup of one controller of ``scenario`` (by label; default the first) on its
     ``[reference]``, or on ``[trajectories.NAME]`` started as compare starts it
     (``smctrack animate``).  ``ValueError`` naming an unknown controller or trajectory."""
-    label = controller or next(iter(scenario.controllers))
-    if label not in scenario.controllers:
-        raise ValueError(
-            f"controller: '{label}' is not in the scenario "
-            f"(known: {', '.join(scenario.controllers)})"
-        )
+    label = (
+        scenario.controller_label(controller) if controller else next(iter(scenario.controllers))
+    )
     setup = scenario.setups([label])[0]
     if trajectory is None:
         return setup

@@ -332,6 +332,11 @@ class Scenario(BaseModel):
     tune: TuneSpec | None = None
     assumptions: dict[str, str] = {}
 
+    @field_validator("controllers", mode="after")
+    @classmethod
+    def _named_labels(cls, v: dict) -> dict:
+        return ControllerTables(v)
+
     @model_validator(mode="before")
     @classmethod
     def _kind_from_label(cls, data: Any):
@@ -424,6 +429,79 @@ class Scenario(BaseModel):
             for lab in labels
         ]
 
+    def controller_label(self, name: str, option: str = "controller") -> str:
+        """The label of the controller ``name`` names: a label of ``[controllers]``, the same
+        label in another case, or a law's title (``"T-NTSM"``) that one controller has.
+        ``ValueError`` (``"OPTION: ..."``, the known labels and the closest) otherwise."""
+        if name in self.controllers:
+            return name
+        folded = name.casefold()
+        for pick in (
+            [lab for lab in self.controllers if lab.casefold() == folded],
+            [
+                lab
+                for lab, law in self.controllers.items()
+                if law.kind in CONTROLLERS and CONTROLLERS[law.kind].title.casefold() == folded
+            ],
+        ):
+            if len(pick) == 1:
+                return pick[0]
+        raise ValueError(f"{option}: {unknown_controller(name, self.controllers)}")
+
+    def with_controllers(self, names, source: str | None = None, /) -> Scenario:
+        """A validated copy with only the controllers ``names`` (labels or titles, see
+        :meth:`controller_label`), in that order; ``[compare] controllers`` and ``[tune.gains]``
+        keep the entries of those controllers (``ValueError`` naming an unknown one)."""
+        labels = list(dict.fromkeys(self.controller_label(n, "--controller") for n in names))
+        data = self.model_dump(mode="python")
+        data["controllers"] = {lab: data["controllers"][lab] for lab in labels}
+        if data.get("compare") and data["compare"].get("controllers"):
+            kept = [c for c in data["compare"]["controllers"] if c in labels]
+            data["compare"]["controllers"] = kept or None
+        if data.get("tune") and data["tune"].get("gains"):
+            data["tune"]["gains"] = {k: v for k, v in data["tune"]["gains"].items() if k in labels}
+        try:
+            return _validate(data)
+        except ValidationError as exc:
+            label = source or f"{self.name} (with --controller {' '.join(labels)})"
+            raise ScenarioError(validation_error_lines(exc, label)) from None
+
+    def with_settings(self, settings, source: str | None = None, /) -> Scenario:
+        """A validated copy with each ``"PATH=VALUE"`` of ``settings`` applied (``smctrack ...
+        --set``): PATH a dotted field path as ``[sweep.vary]`` takes it (``*`` for every key of
+        a table: ``controllers.*.boundary_layer=0.05``), VALUE a TOML value (``5``, ``1e-4``,
+        ``"sat"``, ``[1, 2]``, ``{kind = "circle"}``; a bare word is a string).  A table whose
+        ``kind`` changes is replaced whole, as in :meth:`with_changes`.  Raises
+        :class:`ScenarioError`, its lines starting with ``source`` and the settings."""
+        settings = list(settings)
+        label = source or self.name
+        where = f"{label} (with {' '.join('--set ' + s for s in settings)})"
+        data = self.model_dump(mode="python")
+        update: dict = {}
+        parsed = [(text, *_parse_setting(text)) for text in settings]
+        kinds = {
+            p.split(".")[1]
+            for _, p, _ in parsed
+            if p.startswith("controllers.") and p.count(".") == 2 and p.endswith(".kind")
+        }
+        for text, path, _ in parsed:  # a typo'd label is named as such (not as a new table)
+            head = path.split(".")
+            if head[0] == "controllers" and len(head) > 2 and head[1] != "*":
+                lab = head[1]
+                if lab not in self.controllers and lab not in kinds and lab not in CONTROLLERS:
+                    raise ScenarioError(
+                        [f"--set {text}: {unknown_controller(lab, self.controllers)}"]
+                    )
+        for text, path, value in parsed:
+            for keys in _setting_paths(data, path, text):
+                node = update
+                for k in keys[:-1]:
+                    node = node.setdefault(k, {})
+                    if not isinstance(node, dict):  # (an earlier --set gave a whole value)
+                        raise ScenarioError([f"--set {text}: {'.'.join(keys)} is set twice"])
+                node[keys[-1]] = value
+        return self.with_changes(where, **update)
+
     def with_changes(self, source: str | None = None, /, **update) -> Scenario:
         """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``.
 
@@ -442,6 +520,87 @@ class Scenario(BaseModel):
         except ValidationError as exc:
             label = f"{self.name} (changed)" if source is None else source
             raise ScenarioError(validation_error_lines(exc, label)) from None
+
+
+class ControllerTables(dict):
+    """``Scenario.controllers``: label -> law parameters, in the file's order; a missing label
+    is a ``KeyError`` naming the known labels and the closest one."""
+
+    def __missing__(self, key):
+        raise KeyError(unknown_controller(key, self))
+
+
+def unknown_controller(name, labels) -> str:
+    """``"no controller 'tnstm' in the scenario (known: ntsm, tntsm); did you mean 'tntsm'?"``"""
+    import difflib
+
+    known = list(labels)
+    close = difflib.get_close_matches(str(name), known, n=1)
+    hint = f"; did you mean '{close[0]}'?" if close else ""
+    return f"no controller {name!r} in the scenario (known: {', '.join(known)}){hint}"
+
+
+_SETTING_PATH = re.compile(r"[A-Za-z_*][\w*-]*(?:\.[A-Za-z0-9_*][\w*-]*)*")
+
+
+def _parse_setting(text: str) -> tuple[str, Any]:
+    """(dotted path, value) of a ``--set PATH=VALUE`` (one-line ``ScenarioError`` otherwise)."""
+    path, eq, raw = str(text).partition("=")
+    path = path.strip()
+    if not eq or not _SETTING_PATH.fullmatch(path):
+        raise ScenarioError(
+            [
+                f"--set {text}: must be PATH=VALUE with PATH a dotted field path (final_time=5, "
+                "controllers.ntsm.eta=2.5, control.period=1e-4)"
+            ]
+        )
+    raw = raw.strip()
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not re.fullmatch(r"[\w.+-]+", raw):
+            raise ScenarioError(
+                [
+                    f"--set {text}: {raw!r} is not a TOML value (a number, a quoted string, true, "
+                    "an array [..] or a table {..})"
+                ]
+            ) from None
+        value = raw  # a bare word: the string (switching=sat)
+    return path, value
+
+
+def _setting_paths(data: dict, path: str, text: str) -> list[tuple]:
+    """The key paths of the scenario data a ``--set`` path names: ``*`` stands for every key
+    of a table; a path may end in a key the table does not have yet (validation names it if
+    the table knows no such field)."""
+    out: list[tuple] = [()]
+    for part in path.split("."):
+        nxt: list[tuple] = []
+        for prefix in out:
+            node: Any = data
+            for k in prefix:
+                node = node.get(k) if isinstance(node, dict) else None
+            if part == "*":
+                if not isinstance(node, dict) or not node:
+                    where = ".".join(prefix) or "the scenario"
+                    raise ScenarioError(
+                        [
+                            f"--set {text}: '*' must stand for the keys of a "
+                            f"table, {where} is not one"
+                        ]
+                    )
+                nxt += [(*prefix, k) for k in node]
+            elif node is None or isinstance(node, dict):
+                nxt.append((*prefix, part))
+            else:
+                raise ScenarioError(
+                    [
+                        f"--set {text}: {'.'.join(prefix)} is a value, not a table "
+                        f"(set {'.'.join(prefix)}=VALUE)"
+                    ]
+                )
+        out = nxt
+    return out
 
 
 def _merge(a: dict, b: dict) -> dict:

@@ -146,6 +146,19 @@ class SweepPlan:
             raise ValueError(
                 f"{source or scenario.name}: sweep: the scenario has no [sweep.vary] table"
             )
+        # (the limits of [sweep] runs / seed and of the CLI's --runs, --seed, --chunk-size)
+        for name, value, low, high in (
+            ("runs", runs, 1, 10_000_000),
+            ("seed", seed, 0, None),
+            ("chunk_size", chunk_size, 1, 100_000),
+        ):
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise ValueError(f"{name}: must be a whole number, got {value!r}")
+            if value < low or (high is not None and value > high):
+                bounds = f"in [{low}, {high}]" if high else f">= {low}"
+                raise ValueError(f"{name}: must be {bounds}, got {value}")
         return cls(
             dump_scenario(scenario),
             scenario.sweep.runs if runs is None else runs,

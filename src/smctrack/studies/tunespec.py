@@ -225,14 +225,11 @@ def _space_of(law: LawParams, spec: TuneSpec | None, label: str) -> dict[str, Tu
 def search_space(scenario: Scenario, label: str) -> dict[str, Tunable]:
     """The gains of controller ``label`` that tune searches: the law's declared defaults
     (``TUNABLE`` of its parameter class) with the scenario's ``[tune.gains.LABEL]`` applied."""
-    if label not in scenario.controllers:
-        raise ValueError(
-            f"--controller: unknown controller {label!r} (known: {', '.join(scenario.controllers)})"
-        )
+    label = scenario.controller_label(label)  # (a title such as T-NTSM names its label)
     law = scenario.controllers[label]
     space = _space_of(law, scenario.tune, label)
     if not space:
-        raise ValueError(f"--controller: {label} ({law.kind}) has no tunable gains")
+        raise ValueError(f"controller: {label} ({law.kind}) has no tunable gains")
     return space
 
 
