@@ -124,13 +124,50 @@ def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_
         return seconds, 1
 
     monkeypatch.setattr(jitcache, "compile_plan", plan)
+    monkeypatch.setattr(jitcache, "host_load", lambda: (0.5, 2))  # an idle host
     res = CliRunner().invoke(
         main, ["simulate", str(short_file), "--out", str(tmp_path / "o"), "--no-figures"]
     )
     assert res.exit_code == 0, res.output
     assert calls == [(False, 1)]
-    notice = "compiling kernels (first run only, about 12 s)"
+    notice = "compiling kernels (first run only, about 12 s; measured on 2 idle cores)"
     assert (notice in res.output) == (seconds > 0)
+
+
+@pytest.mark.parametrize(
+    ("load", "cores", "processes", "expect"),
+    [
+        (0.0, 2, 1, "about 12 s; measured on 2 idle cores"),
+        (
+            5.0,
+            2,
+            1,
+            "about 36 s: 12 s on 2 idle cores, longer at this host's load of 5.0 on 2 cores",
+        ),
+        (3.0, 4, 1, "about 12 s; measured on 2 idle cores"),
+        (
+            3.0,
+            2,
+            3,
+            "about 36 s in 3 processes: 12 s on 2 idle cores, longer at this host's "
+            "load of 3.0 on 2 cores",
+        ),
+    ],
+)
+def test_the_compile_notice_says_what_it_is_based_on_and_scales_by_the_load(
+    load, cores, processes, expect, monkeypatch
+):
+    """The estimate names the host it was measured on; on a loaded host it is scaled by
+    (load + compiling processes) / cores, and says so."""
+    from rich.console import Console
+
+    from smctrack import cli, jitcache
+
+    monkeypatch.setattr(jitcache, "compile_plan", lambda *a, **k: (12.0, processes))
+    monkeypatch.setattr(jitcache, "host_load", lambda: (load, cores))
+    con = Console(record=True, width=300)
+    cli._compile_notice(con, None)
+    assert con.export_text().strip() == f"compiling kernels (first run only, {expect})"
 
 
 def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
@@ -145,6 +182,7 @@ def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
         return 12.0, 2
 
     monkeypatch.setattr(jitcache, "compile_plan", plan)
+    monkeypatch.setattr(jitcache, "host_load", lambda: (0.0, 4))
     monkeypatch.setattr(precompile, "compile_processes", lambda: 2)
     monkeypatch.setattr(precompile, "precompile", lambda *a, **k: 0)  # (no child process here)
     f = tmp_path / "sweep.toml"
@@ -155,7 +193,8 @@ def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
     )
     assert res.exit_code == 0, res.output
     assert calls == [(True, 2, False)]  # (--no-figures: no closed loop)
-    assert "compiling kernels (first run only, about 12 s in 2 processes)" in res.output
+    notice = "compiling kernels (first run only, about 12 s in 2 processes; measured on 2 idle"
+    assert notice in res.output
 
 
 NEEDS = """

@@ -134,15 +134,27 @@ def _run_notes(
 def _compile_notice(
     con, scenario, batch: bool = False, processes: int = 1, loop: bool = True
 ) -> None:
-    """Say so before a run that must first compile its kernels (first run of these sources);
+    """Say so before a run that must first compile its kernels (first run of these sources):
+    the seconds measured on an idle host (:data:`~smctrack.jitcache.COMPILE_SECONDS`), scaled
+    by this host's load (:func:`~smctrack.jitcache.load_factor`) and saying so;
     ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.precompile`),
     ``loop``: whether a sweep compiles the closed loop (its worst-run figures)."""
-    from .jitcache import compile_plan
+    from .jitcache import COMPILE_HOST, compile_plan, host_load, load_factor
 
     seconds, n = compile_plan(scenario, batch=batch, processes=processes, loop=loop)
     if seconds > 0:
         where = f" in {n} processes" if n > 1 else ""
-        con.print(f"compiling kernels (first run only, about {seconds:.0f} s{where})")
+        load, cores = host_load()
+        factor = load_factor(n, load, cores)
+        if factor < 1.25:  # (within the spread of the measurement)
+            basis = f"; measured on {COMPILE_HOST}"
+        else:
+            basis = (
+                f": {seconds:.0f} s on {COMPILE_HOST}, longer at this host's load of "
+                f"{load:.1f} on {cores} cores"
+            )
+            seconds *= factor
+        con.print(f"compiling kernels (first run only, about {seconds:.0f} s{where}{basis})")
 
 
 @contextlib.contextmanager

@@ -44,6 +44,9 @@ __all__ = [
     "shareable",
     "precision_of",
     "COMPILE_SECONDS",
+    "COMPILE_HOST",
+    "host_load",
+    "load_factor",
 ]
 
 #: the directory of the smctrack package whose kernels this module caches
@@ -304,6 +307,32 @@ def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool
 #: session 7): the closed loop of ``simulate`` 4 s; a process's first structure-of-arrays
 #: batch specialisation 6 s, each further 2 s (they share the pieces compiled with the first)
 COMPILE_SECONDS = {"closed_loop": 4.0, "soa_first": 6.0, "soa_next": 2.0}
+#: the host that :data:`COMPILE_SECONDS` was measured on, as the compile notice names it
+COMPILE_HOST = "2 idle cores"
+
+
+def host_load() -> tuple[float, int]:
+    """(the host's 1-minute load average, the cores this process may run on); load 0.0 where
+    the system does not report one."""
+    try:
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):  # pragma: no cover - no load average on this system
+        load = 0.0
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        cores = os.cpu_count() or 1
+    return load, max(1, cores)
+
+
+def load_factor(processes: int = 1, load: float | None = None, cores: int | None = None) -> float:
+    """How many times longer than on an idle host compiling in ``processes`` processes takes
+    on a host with ``load`` runnable processes on average over ``cores`` (default:
+    :func:`host_load`): each compiling process gets ``cores / (load + processes)`` of a core,
+    at most a whole one; 1.0 on an idle host."""
+    if load is None or cores is None:
+        load, cores = host_load()
+    return max(1.0, (load + max(1, processes)) / max(1, cores))
 
 
 def share_compiles(kinds: list[str], processes: int) -> list[list[int]]:
