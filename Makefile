@@ -2,23 +2,35 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
+VENV_STAMP := $(VENV)/.venv-stamp
+# the package alone (its own dependencies: what `make reproduce` needs)
 STAMP  := $(VENV)/.installed-stamp
+# and the test extras (`make test`, `lint`, `typecheck`, `bench`: pytest, ruff, mypy, the
+# optional backends the tests exercise)
+TEST_STAMP := $(VENV)/.test-stamp
 DOCS_STAMP := $(VENV)/.docs-stamp
 
 .PHONY: reproduce test test-bounds lint typecheck bench docs clean
 
-$(STAMP): pyproject.toml
+$(VENV_STAMP):
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(VENV_STAMP)
+
+$(STAMP): pyproject.toml $(VENV_STAMP)
+	$(BIN)/python -m pip install --quiet -e .
 	touch $(STAMP)
 
-## reproduce the paper's simulation study into out/reproduce
+$(TEST_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(TEST_STAMP)
+
+## reproduce the paper's simulation study into out/reproduce (the package alone, no extras)
 reproduce: $(STAMP)
 	$(BIN)/smctrack reproduce --out out/reproduce --overwrite
 
 ## run the test suite
-test: $(STAMP)
+test: $(TEST_STAMP)
 	$(BIN)/python -m pytest
 
 ## run the tests with numba's bounds checks compiled in (an index past an array's end raises
@@ -26,21 +38,21 @@ test: $(STAMP)
 ## code is what bounds checks change) and the `recompiles` ones (fast-math copies of the same
 ## sources, fresh-cache runs), with throw-away kernel caches: numba's cache index does not tell
 ## checked code from unchecked code
-test-bounds: $(STAMP)
+test-bounds: $(TEST_STAMP)
 	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
 	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
 	$(BIN)/python -m pytest -m "not simd and not recompiles"
 
 ## ruff: lint and formatting (the same checks as .ci/run and .pre-commit-config.yaml)
-lint: $(STAMP)
+lint: $(TEST_STAMP)
 	$(BIN)/ruff check src tests benchmarks tools examples
 	$(BIN)/ruff format --check src tests benchmarks tools examples
 
 ## type-check src/smctrack (mypy with the pydantic plugin, configured in pyproject.toml)
-typecheck: $(STAMP)
+typecheck: $(TEST_STAMP)
 	$(BIN)/mypy
 
-bench: $(STAMP)
+bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/bench.py
 
 $(DOCS_STAMP): $(STAMP)

@@ -5,6 +5,7 @@ import doctest
 import inspect
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -123,3 +124,36 @@ def test_readme_gym_section_runs_on_its_own(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.count("rms position error") == 3
+
+
+def test_the_all_extra_is_every_other_extra():
+    """README: `all` is "all of the above"."""
+    import tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    (spec,) = extras["all"]
+    named = set(re.fullmatch(r"smctrack\[(.*)\]", spec).group(1).split(","))
+    assert named == set(extras) - {"all"}
+
+
+def _make_plan(target: str, tmp_path) -> list[str]:
+    """The pip install lines that ``make TARGET`` would run in a checkout without a venv."""
+    res = subprocess.run(
+        ["make", "-n", "-C", str(ROOT), target, f"VENV={tmp_path / 'venv'}"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return [ln for ln in res.stdout.splitlines() if "pip install" in ln and "--upgrade" not in ln]
+
+
+@pytest.mark.skipif(not shutil.which("make"), reason="needs make")
+def test_make_reproduce_installs_the_package_alone_and_make_test_the_test_extras(tmp_path):
+    """The paper's study needs no extra: make reproduce installs `.` only (its own stamp),
+    make test adds `.[test]`."""
+    reproduce = _make_plan("reproduce", tmp_path)
+    assert reproduce and all(ln.endswith(" -e .") for ln in reproduce), reproduce
+    test = _make_plan("test", tmp_path)
+    assert test[-1].endswith("-e '.[test]'"), test
