@@ -95,3 +95,32 @@ def test_sweep_and_compare_write_parquet_with_units(tmp_path, sweep_cli_args, co
     assert rk.num_rows == 9 and "overall_rank" in rk.column_names
     units = tables.read_units(out / "ranking.parquet")
     assert units["peak_abs_torque_command"] == "N m" and "rank_iae_u" not in units
+
+
+def test_the_drawn_parameters_of_runs_parquet_carry_their_units(tmp_path, paper):
+    """The [sweep.vary] columns get the unit the schema documents for their field: a heading
+    in rad, a pulse's start in s, its amplitude in N (channel u) or N m (w), the mass factor 1."""
+    from click.testing import CliRunner
+
+    from smctrack import dump_scenario
+    from smctrack.cli import main
+
+    vary = {
+        "uncertainty.m_c": "1",
+        "initial.phi": "rad",
+        "disturbance.pulses.0.start": "s",
+        "disturbance.pulses.0.amplitude": "N",
+        "disturbance.pulses.1.amplitude": "N m",
+    }
+    spec = "".join(
+        f'\n[sweep.vary."{k}"]\ndist = "normal"\nmean = {v}\nstd = 0.0\n'
+        for k, v in zip(vary, [1.0, 1.0, 9.0, 10.0, 5.0], strict=True)
+    )
+    f = tmp_path / "s.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.2)) + "\n[sweep]\nruns = 2\n" + spec)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(main, ["sweep", str(f), "--out", str(out), "--no-figures"])
+    assert res.exit_code == 0, res.output
+    units = tables.read_units(out / "runs.parquet")
+    assert {k: units.get(k) for k in vary} == vary
+    assert units["rms_position_error"] == "m"

@@ -667,6 +667,7 @@ def compare(scenario, out_dir, figures, plant, overwrite):
       smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
     from .studies.compare import compare as run
+    from .studies.compare import compare_plan
     from .studies.reproduce import resolve_scenario
 
     con = _console()
@@ -675,13 +676,9 @@ def compare(scenario, out_dir, figures, plant, overwrite):
         click.echo(line, err=True)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
-    res = run(
-        sc,
-        out_dir,
-        progress=lambda m: _progress_line(con, m),
-        figures=figures,
-        overwrite=overwrite,
-    )
+    plan = compare_plan(sc)
+    with _runs_bar(con, len(plan.cases) * len(plan.controllers)) as progress:
+        res = run(sc, out_dir, progress=progress, figures=figures, overwrite=overwrite)
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     conditions = sc.compare is not None and bool(sc.compare.conditions)
@@ -999,7 +996,14 @@ def tune(
       smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
     """
     from .studies.reproduce import resolve_scenario
-    from .studies.tune import ALL_AND_CONTROLLER, run_tune, search_space, tunable_labels
+    from .studies.tune import (
+        ALL_AND_CONTROLLER,
+        TuneSpec,
+        run_tune,
+        score_words,
+        search_space,
+        tunable_labels,
+    )
 
     sc = _with_precision(resolve_scenario(scenario), "tune", precision, scenario)
     if all_ and controllers:
@@ -1013,13 +1017,20 @@ def tune(
     tuned_only = sc.model_copy(update={"controllers": {k: sc.controllers[k] for k in labels}})
     con = _console()
     t0 = time.perf_counter()
-    last: dict[str, int] = {}
+    started: set[str] = set()
+    spec = sc.tune or TuneSpec()
+    k = spec.draws if draws is None else draws
 
     def progress(label, done, total):
-        if done != last.get(label):
-            last[label] = done
-            if done == total or done % max(1, total // 10) == 0:
-                con.print(f"[dim]{label}: {done}/{total} trials[/dim]")
+        if label not in started:  # what the score is, once per controller
+            started.add(label)
+            had = f"; {done} of them in the study already" if done else ""
+            names = ", ".join(spec.objective.names)
+            words = score_words(spec.objective, k)
+            con.print(f"[dim]{label}: {total} trials{had}; {names} = {words}[/dim]")
+
+    def on_trial(label, t):
+        con.print(_trial_line(label, t))
 
     try:
         try:
@@ -1039,6 +1050,7 @@ def tune(
                 compare=all_,
                 progress=progress,
                 on_start=lambda: _compile_notice(con, tuned_only, batch=True),
+                on_trial=on_trial,
             )
         except Exception:  # an error after a signal is the signal's (_SignalLatch.fired)
             _check_signals()
@@ -1046,15 +1058,38 @@ def tune(
     except KeyboardInterrupt as exc:
         exc.tune_interrupted = True  # type: ignore[attr-defined]
         raise
+    held = spec.validation_draws
     for label, d in doc["controllers"].items():
         v = d["validation"]
+        names = ", ".join(spec.objective.names)
         click.echo(
-            f"{label}: best trial {d['best_trials'][0]}; held-out "
+            f"{label}: best trial {d['best_trials'][0]}; held-out {names} "
             f"{', '.join(f'{x:.4g}' for x in v['tuned'][0]['values'])} (untuned "
-            f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])})"
+            f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])}): "
+            f"{score_words(spec.objective, held, fresh=True)}"
         )
     _parquet_note("trials.parquet")
     con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+def _trial_line(label: str, t) -> str:
+    """One line of tune's progress per finished trial (a :class:`~smctrack.studies.tune.
+    TrialNote`): its score, or FAILED and why; the best so far."""
+
+    def fmt(values) -> str:
+        return ", ".join(f"{x:.4g}" for x in values)
+
+    head = f"{label}: trial {t.number} ({t.done}/{t.total})"
+    if t.values is None:
+        what = f"[yellow]FAILED[/yellow] ({t.fail_reason or 'no reason recorded'})"
+    else:
+        what = f"score {fmt(t.values)}"
+    if t.best_number is not None:
+        new = " (this one)" if t.best_number == t.number else f" (trial {t.best_number})"
+        what += f"; best {fmt(t.best_values)}{new}"
+    elif t.front:
+        what += f"; Pareto front: {t.front} trial{'s' if t.front > 1 else ''}"
+    return f"[dim]{head}:[/dim] {what}"
 
 
 @contextlib.contextmanager
@@ -1107,6 +1142,45 @@ def _sweep_bar(con, runs: int, t0: float):
             bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
 
         yield progress
+
+
+@contextlib.contextmanager
+def _runs_bar(con, runs: int):
+    """A progress bar of compare's ``runs`` simulations (controllers x cases), the step in hand
+    beside it; yields the ``progress(message)`` callback of :func:`~smctrack.studies.compare.
+    compare`, each of whose runs starts with a message "simulating ..."."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (
+        TextColumn("compare"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        TextColumn("[dim]{task.fields[step]}[/dim]"),
+    )
+    with Progress(*columns, console=con) as bar:
+        task = bar.add_task("compare", total=runs, step="")
+        started = [0]
+
+        def progress(message: str) -> None:
+            _check_signals()  # (as _progress_line: a dropped Ctrl-C ends the job here)
+            if message.startswith("simulating "):
+                bar.update(task, completed=started[0], step=message.removeprefix("simulating "))
+                started[0] += 1
+            else:  # a reference robot, the figures: no run
+                bar.update(task, completed=min(started[0], runs), step=message)
+
+        yield progress
+        bar.update(task, completed=runs, step="")
 
 
 def _sweep_figures(plan, summary: dict, out_dir: Path) -> None:

@@ -3,7 +3,8 @@
 Each is converted from the CSV file the command writes anyway, streaming block by block
 (``pyarrow.csv.open_csv``), so a sweep's table of any size needs memory for one block only.  The
 units of the metric columns (:data:`smctrack.metrics.METRICS`, and ``t_stop`` in s) are stored in
-the Parquet schema: per field as metadata ``unit`` and for the whole table as JSON under
+the Parquet schema (and those the caller names: a sweep's drawn parameters, a tune's trial
+columns): per field as metadata ``unit`` and for the whole table as JSON under
 ``smctrack.units``.
 
 Parquet needs pyarrow (``pip install 'smctrack[parquet]'``).  Without it no Parquet file is
@@ -26,7 +27,16 @@ MISSING_NOTE = (
     "note: {name} not written: Parquet output needs pyarrow (pip install 'smctrack[parquet]')"
 )
 #: columns that hold text; every other column but ``run`` is read as float64
-TEXT_COLUMNS = ("controller", "status", "trajectory", "trajectory_kind", "condition", "role")
+TEXT_COLUMNS = (
+    "controller",
+    "status",
+    "trajectory",
+    "trajectory_kind",
+    "condition",
+    "role",
+    "state",
+    "fail_reason",
+)
 BLOCK_SIZE = 1 << 22  # bytes of CSV per streamed block
 
 
@@ -47,12 +57,13 @@ def column_units(names) -> dict[str, str]:
     return {n: units[n] for n in names if n in units}
 
 
-def _types(pa, names, inferred) -> dict:
-    """run: int64; text columns (and columns pyarrow reads as text): string; the rest float64
-    (a column whose first block holds only integers or is empty must not fix its type)."""
+def _types(pa, names, inferred, integers=()) -> dict:
+    """run (and ``integers``): int64; text columns (and columns pyarrow reads as text): string;
+    the rest float64 (a column whose first block holds only integers or is empty must not fix
+    its type)."""
     out = {}
     for name in names:
-        if name == "run":
+        if name == "run" or name in integers:
             out[name] = pa.int64()
         elif name in TEXT_COLUMNS or pa.types.is_string(inferred.field(name).type):
             out[name] = pa.string()
@@ -61,10 +72,18 @@ def _types(pa, names, inferred) -> dict:
     return out
 
 
-def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path | None:
+def csv_to_parquet(
+    csv_path,
+    parquet_path,
+    block_size: int = BLOCK_SIZE,
+    units: dict[str, str] | None = None,
+    integers: tuple[str, ...] = (),
+) -> Path | None:
     """Convert ``csv_path`` (a header row, then values; empty = missing) to ``parquet_path``,
-    block by block, with the units in the schema.  Written atomically
-    (:func:`smctrack.output.io.atomic_path`).  Returns the path, or None when pyarrow is missing."""
+    block by block, with the units in the schema (:func:`column_units`, and ``units`` of
+    further columns, e.g. a sweep's drawn parameters); the ``integers`` columns as int64.
+    Written atomically (:func:`smctrack.output.io.atomic_path`).  Returns the path, or None when
+    pyarrow is missing."""
     if not have_pyarrow():
         return None
     import pyarrow as pa
@@ -77,11 +96,11 @@ def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path
         inferred = probe.schema
     names = inferred.names
     convert = pcsv.ConvertOptions(
-        column_types=_types(pa, names, inferred),
+        column_types=_types(pa, names, inferred, integers),
         strings_can_be_null=True,
         quoted_strings_can_be_null=False,
     )
-    units = column_units(names)
+    units = column_units(names) | {n: u for n, u in (units or {}).items() if n in names}
     with (
         atomic_path(parquet_path) as tmp,
         pcsv.open_csv(csv_path, read_options=read, convert_options=convert) as reader,

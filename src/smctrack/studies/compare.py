@@ -193,7 +193,8 @@ def run_compare(
     Each condition's runs are built from :func:`~.scenario.condition_scenario` (its overrides
     applied), started as on its scenario.  Every reference robot is sampled before the first
     simulation, so a bad path fails fast.  ``on_results(case, {controller: Result})`` sees each
-    case's runs (e.g. to draw them) before they are released.
+    case's runs (e.g. to draw them) before they are released.  ``progress(message)`` sees each
+    step: each run's message starts with "simulating " (the CLI's progress bar counts them).
     """
     plan = compare_plan(scenario)
     variants = {None: scenario} | {c: condition_scenario(scenario, c) for c in plan.conditions}

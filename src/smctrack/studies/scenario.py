@@ -165,11 +165,11 @@ class InitialState(BaseModel):
     """Initial plant state: pose of the tracked point and velocities."""
 
     model_config = _STRICT
-    x: float = Field(0.0, allow_inf_nan=False)
-    y: float = Field(0.0, allow_inf_nan=False)
-    phi: float = Field(math.pi / 3, allow_inf_nan=False)
-    u: float = Field(0.0, allow_inf_nan=False)
-    w: float = Field(0.0, allow_inf_nan=False)
+    x: float = Field(0.0, allow_inf_nan=False, description="[m]")
+    y: float = Field(0.0, allow_inf_nan=False, description="[m]")
+    phi: float = Field(math.pi / 3, allow_inf_nan=False, description="heading [rad]")
+    u: float = Field(0.0, allow_inf_nan=False, description="forward speed [m/s]")
+    w: float = Field(0.0, allow_inf_nan=False, description="turn rate [rad/s]")
 
     def as_tuple(self):
         return (self.x, self.y, self.phi, self.u, self.w)

@@ -29,6 +29,7 @@ import hashlib
 import io
 import itertools
 import json
+import re
 import time
 import tomllib
 from collections.abc import Callable, Iterable
@@ -833,10 +834,52 @@ def _aggregate(plan: SweepPlan, out_dir: Path, cols: list[str], labels) -> dict:
     with atomic_open(out_dir / "runs.csv") as fh:
         fh.write((_header(cols) + "\n").encode())
         columns = _stream_chunks(plan, out_dir / "chunks", cols, labels, fh.write)
-    tables.csv_to_parquet(out_dir / "runs.csv", out_dir / "runs.parquet")  # None w/o pyarrow
+    tables.csv_to_parquet(  # None without pyarrow
+        out_dir / "runs.csv", out_dir / "runs.parquet", units=vary_units(plan.scenario)
+    )
     summary = summarize_columns(columns)
     summary["worst"] = worst_of_columns(columns)
     return summary
+
+
+_UNIT = re.compile(r"\[([^\]]+)\]")
+
+
+def field_unit(scenario: Scenario, path: str) -> str | None:
+    """The unit of the scenario field at the dotted ``path`` (as in ``[sweep.vary]``) where the
+    schema documents one: ``[unit]`` in the field's description; ``1`` for the factors of
+    ``[uncertainty]``; a pulse's amplitude in N on channel u, else N m; None otherwise."""
+    from ..model.disturbance import Pulse
+    from ..model.robot import Uncertainty
+
+    *head, name = path.split(".")
+    obj: Any = scenario
+    try:
+        for part in head:
+            if isinstance(obj, list | tuple):
+                obj = obj[int(part)]
+            elif isinstance(obj, dict):
+                obj = obj[part]
+            else:
+                obj = getattr(obj, part)
+    except (AttributeError, IndexError, KeyError, ValueError):
+        return None
+    if isinstance(obj, Uncertainty):
+        return "1"
+    if isinstance(obj, Pulse) and name == "amplitude":
+        return "N" if obj.channel == "u" else "N m"
+    field = getattr(type(obj), "model_fields", {}).get(name)
+    found = _UNIT.search((field.description or "") if field is not None else "")
+    return found.group(1) if found else None
+
+
+def vary_units(scenario: Scenario) -> dict[str, str]:
+    """The units of the drawn-parameter columns of ``scenario``'s runs.csv (those of its
+    ``[sweep.vary]`` paths that the schema documents, :func:`field_unit`)."""
+    if scenario.sweep is None:
+        return {}
+    units = {p: field_unit(scenario, p) for p in scenario.sweep.vary}
+    return {p: u for p, u in units.items() if u is not None}
 
 
 def worst_runs(rows: list[dict], key: str = "rms_position_error") -> dict[str, int | None]:

@@ -816,8 +816,10 @@ class WriteThrough:
     writes (the folder's lock): the copy and the database number the trials alike because
     each trial's ask and its row are made under one lock."""
 
-    def __init__(self, optuna, study, storage):
+    def __init__(self, optuna, study, storage, notify=None):
         self.optuna = optuna
+        #: ``notify(frozen_trial, study)`` after each trial is written (the in-memory copy)
+        self.notify = notify
         self.rdb = storage
         self.study_id = storage.get_study_id_from_name(study.study_name)
         self.mem = optuna.create_study(
@@ -851,6 +853,8 @@ class WriteThrough:
             _insert_trial(self.rdb, self.study_id, done)
         else:
             _finish_trial(self.rdb, row, done, self.written.pop(row))
+        if self.notify is not None:
+            self.notify(done, self.mem)
 
     def one(self, pick, measure) -> None:
         """Run one trial.  A TrialFailed fails the trial and is swallowed; any other exception
@@ -939,6 +943,47 @@ class TuneRun:
     files: list[Path] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class TrialNote:
+    """One finished trial, as the progress of a tune reports it (``on_trial`` of
+    :func:`optimize` and :func:`run_tune`)."""
+
+    number: int
+    #: the trials counted towards --trials so far (this one included), of ``total``
+    done: int
+    total: int
+    #: its objective values; None when it failed
+    values: tuple[float, ...] | None
+    #: why it failed ("all 4 draws diverged"); "" when it did not
+    fail_reason: str
+    #: the best trial so far and its values (one objective); None before one completes, and
+    #: with several objectives
+    best_number: int | None
+    best_values: tuple[float, ...] | None
+    #: the number of trials on the Pareto front so far (several objectives; else 0)
+    front: int = 0
+
+
+def score_words(objective: TuneObjective, draws: int, fresh: bool = False) -> str:
+    """What a trial's score (each of the Pareto scores) is, in words: the risk measure over
+    ``draws`` (``fresh``: held-out) draws of the per-draw cost, the cost's scale, and that
+    lower is better."""
+    o = objective
+    if o.risk == "mean":
+        what = "the mean"
+    elif o.risk == "quantile":
+        what = f"the {o.level:g} quantile"
+    else:
+        what = f"the mean of the worst {100 * (1 - o.level):g} %"
+    over = f"over {draws}{' fresh' if fresh else ''} draws"
+    if o.pareto is None:
+        cost = "the weighted metrics, each divided by its mean with the untuned gains"
+        return f"{what} {over} of the cost ({cost}); lower is better"
+    return (
+        f"{what} {over} of each metric divided by its mean with the untuned gains; lower is better"
+    )
+
+
 def optimize(
     scenario: Scenario,
     label: str,
@@ -951,8 +996,12 @@ def optimize(
     workers: int = 1,
     own_storage: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    on_trial: Callable[[TrialNote], None] | None = None,
 ) -> TuneRun:
-    """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials."""
+    """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials;
+    ``progress(done, trials)`` at the start and as trials finish, ``on_trial(note)`` after each
+    finished trial of this process (:class:`TrialNote`: its score or why it failed, the best
+    so far)."""
     optuna = _optuna()
     spec = scenario.tune or _default_spec()
     space = search_space(scenario, label)
@@ -1020,12 +1069,47 @@ def optimize(
 
     done = sum(map(_counted, study.get_trials(deepcopy=False)))
     remaining = max(0, trials - done)
+    noted = [done]
+    note_lock = threading.Lock()
+
+    def note(trial, study_) -> None:
+        """``on_trial`` of a finished trial (``study_`` holds it)."""
+        if on_trial is None or not _counted(trial):
+            return
+        with note_lock:
+            noted[0] += 1
+            n = noted[0]
+        complete = trial.state == optuna.trial.TrialState.COMPLETE
+        best_number = best_values = None
+        front = 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if multi:
+                front = len(study_.best_trials)
+            else:
+                with contextlib.suppress(ValueError):  # (no trial completed yet)
+                    best = study_.best_trial
+                    best_number, best_values = best.number, tuple(best.values)
+        values = tuple(trial.values) if complete and trial.values is not None else None
+        on_trial(
+            TrialNote(
+                trial.number,
+                min(n, trials),
+                trials,
+                values,
+                "" if complete else _fail_reason(trial),
+                best_number,
+                best_values,
+                front,
+            )
+        )
 
     stop: list[int] = []
 
-    def on_trial(study_, trial):
+    def on_trial_done(study_, trial):
         if stop:
             study_.stop()
+        note(trial, study_)
         if progress is not None:
             progress(sum(map(_counted, study_.get_trials(deepcopy=False))), trials)
 
@@ -1039,7 +1123,7 @@ def optimize(
             n_trials=n,
             n_jobs=workers,
             catch=(TrialFailed,),
-            callbacks=[on_trial],
+            callbacks=[on_trial_done],
             gc_after_trial=False,
         )
 
@@ -1049,7 +1133,7 @@ def optimize(
                 run(remaining)
         elif own_storage:  # this process alone: exactly the remaining trials, sampled in memory
             if remaining:
-                mirror = WriteThrough(optuna, study, storage)
+                mirror = WriteThrough(optuna, study, storage, note)
                 count = (lambda n: progress(done + n, trials)) if progress is not None else None
                 mirror.run(remaining, workers, pick, measure, stop, count)
         else:  # other processes may run trials of the study: count theirs before each batch
@@ -1173,6 +1257,27 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
     return buf.getvalue()
 
 
+#: the integer columns of trials.csv (int64 in trials.parquet; empty where a trial failed
+#: before its draws ran)
+TRIALS_INTEGERS = ("number", "diverged", "saturated")
+
+
+def trials_units(run: TuneRun, names: tuple[str, ...]) -> dict[str, str]:
+    """The units of trials.csv's columns: ``seconds`` in s; the objective values and the
+    ``risk_*`` columns ``1`` (costs divided by the untuned gains' means, the scales); the gains
+    whose field documents a unit (``[1/s]`` in its description)."""
+    from .sweep import _UNIT
+
+    units = {"seconds": "s", **{n: "1" for n in names}}
+    units |= {f"risk_{k}": "1" for k in OBJECTIVE_METRICS}
+    fields = type(run.best[0]).model_fields if run.best else {}
+    for k in run.space:
+        found = _UNIT.search(fields[k].description or "") if k in fields else None
+        if found:
+            units[k] = found.group(1)
+    return units
+
+
 def validation_markdown(run: TuneRun, spec: TuneSpec, names: tuple[str, ...]) -> str:
     o = spec.objective
     what = f"{o.risk}" + ("" if o.risk == "mean" else f" at level {o.level:g}")
@@ -1294,7 +1399,12 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         atomic_write_text(folder / "trials.csv", trials_csv(run, names)),
         atomic_write_text(folder / "validation.md", validation_markdown(run, spec, names)),
     ]
-    pq = tables.csv_to_parquet(folder / "trials.csv", folder / "trials.parquet")
+    pq = tables.csv_to_parquet(
+        folder / "trials.csv",
+        folder / "trials.parquet",
+        units=trials_units(run, names),
+        integers=TRIALS_INTEGERS,
+    )
     if pq:
         files.append(pq)
     if figures:
@@ -1568,11 +1678,13 @@ def run_tune(
     compare: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
     on_start: Callable[[], None] | None = None,
+    on_trial: Callable[[str, TrialNote], None] | None = None,
 ) -> dict:
     """Tune each of ``controllers`` with the same budget into ``out`` (one controller: its files
     at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``, and with
     ``compare`` run ``compare`` on the tuned gains into ``out/compare``.  Returns tune.json's
-    document.  ``on_start()`` is called once the inputs are checked, before any work."""
+    document.  ``on_start()`` is called once the inputs are checked, before any work;
+    ``progress(label, done, trials)`` and ``on_trial(label, note)`` as in :func:`optimize`."""
     from ..output.io import atomic_write_json, atomic_write_text
     from ..output.outdir import job_fingerprint, output_folder
     from .scenario import dump_scenario
@@ -1676,6 +1788,7 @@ def run_tune(
         tuned = scenario
         for lab in controllers:
             cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
+            tcb = None if on_trial is None else (lambda t, lab=lab: on_trial(lab, t))
             with _storage_errors(out / "study.db" if own else storage):
                 run = optimize(
                     scenario,
@@ -1689,6 +1802,7 @@ def run_tune(
                     workers,
                     own_storage=own,
                     progress=cb,
+                    on_trial=tcb,
                 )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)

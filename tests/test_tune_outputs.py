@@ -1,0 +1,99 @@
+"""What tune and compare tell the user and what tune's files hold: the progress of each trial
+(its score, the failed ones and why, the best so far), compare's progress bar, trials.parquet's
+types and units, best.toml's header, and the study's attributes in study.db."""
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from smctrack import dump_scenario
+from smctrack.cli import main
+from smctrack.studies.reproduce import builtin_scenario
+
+pytest.importorskip("optuna")
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    """The paper's scenario over 1 s: a trial on a few draws takes milliseconds."""
+    return builtin_scenario("paper").with_changes(final_time=1.0, name="tiny")
+
+
+@pytest.fixture(scope="module")
+def diverging_file(tiny, tmp_path_factory):
+    """CTC with kd up to 1e5: some trials diverge on every draw (they fail)."""
+    sc = tiny.with_changes(
+        controllers={"ctc": {"kind": "ctc"}},
+        tune={"gains": {"ctc": {"kd": {"low": 1.0, "high": 1e5}}}},
+    )
+    f = tmp_path_factory.mktemp("div") / "div.toml"
+    f.write_text(dump_scenario(sc))
+    return f
+
+
+@pytest.fixture(scope="module")
+def diverging_run(diverging_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("divout") / "t"
+    args = ["tune", str(diverging_file), "--controller", "ctc", "--trials", "12", "--draws", "4"]
+    res = CliRunner().invoke(
+        main, [*args, "--sampler", "random", "--out", str(out), "--no-figures"]
+    )
+    assert res.exit_code == 0, res.output
+    return res, out
+
+
+def test_tune_progress_says_each_trials_score_which_failed_and_the_best_so_far(diverging_run):
+    res, out = diverging_run
+    lines = res.output.splitlines()
+    trial_lines = [ln for ln in lines if ln.startswith("ctc: trial ")]
+    assert len(trial_lines) == 12
+    failed = [ln for ln in trial_lines if "FAILED (all 4 draws diverged)" in ln]
+    scored = [ln for ln in trial_lines if ": score " in ln]
+    assert failed and scored and len(failed) + len(scored) == 12
+    assert all("; best " in ln for ln in scored)
+    assert any(ln.startswith("ctc: trial 0 (1/12): ") for ln in trial_lines)
+    # what the score is, once, before the trials (the console wraps long lines)
+    text = " ".join(res.output.split())
+    assert text.count("ctc: 12 trials; score = the mean of the worst 25 % over 4 draws") == 1
+    assert "each divided by its mean with the untuned gains); lower is better" in text
+
+
+def test_tunes_held_out_line_says_what_the_score_is_and_that_lower_is_better(diverging_run):
+    res, _ = diverging_run
+    (line,) = [ln for ln in res.output.splitlines() if "held-out" in ln]
+    assert line.startswith("ctc: best trial ") and "held-out score " in line
+    assert "over 64 fresh draws" in line and "lower is better" in line
+
+
+def test_compare_shows_one_progress_bar_not_a_line_per_run(compare_scenario_file, tmp_path):
+    from smctrack.studies.compare import compare_plan
+    from smctrack.studies.scenario import load_scenario
+
+    plan = compare_plan(load_scenario(compare_scenario_file))
+    n = len(plan.cases) * len(plan.controllers)
+    args = ["compare", str(compare_scenario_file), "--out", str(tmp_path / "o"), "--no-figures"]
+    res = CliRunner().invoke(main, args)
+    assert res.exit_code == 0, res.output
+    assert "simulating" not in res.output
+    assert f"{n}/{n}" in res.output
+
+
+def test_trials_parquet_has_integer_counts_text_reasons_and_units(diverging_run):
+    """number, diverged, saturated are int64 (integers in the CSV too); seconds in s, the
+    scores and risks dimensionless (1), the gain kd in 1/s."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    from smctrack.output import tables
+
+    _, out = diverging_run
+    schema = pq.read_schema(out / "trials.parquet")
+    for name in ("number", "diverged", "saturated"):
+        assert str(schema.field(name).type) == "int64", name
+    assert str(schema.field("seconds").type) == "double"
+    assert str(schema.field("fail_reason").type) == "string"  # (text, even when all empty)
+    units = tables.read_units(out / "trials.parquet")
+    assert units["seconds"] == "s" and units["score"] == "1" and units["risk_isv"] == "1"
+    assert units["kd"] == "1/s"
+    assert json.loads(schema.metadata[b"smctrack.units"]) == units
+    table = pq.read_table(out / "trials.parquet")
+    assert table.column("number").to_pylist() == list(range(12))
