@@ -172,7 +172,7 @@ def test_outputs_and_best_toml_loads_with_the_tuned_gains(small_tuning):
     rows = _trials(out)
     assert [int(r["number"]) for r in rows] == list(range(20))
     best_row = rows[doc["controllers"]["tntsm"]["best_trials"][0]]
-    assert float(best_row["eta"]) == gains["eta"]
+    assert float(f"{float(best_row['eta']):.6g}") == gains["eta"]  # (best.toml's: 6 digits)
 
 
 def test_same_seed_gives_the_same_best_trial(short, tmp_path, small_tuning):

@@ -97,3 +97,59 @@ def test_trials_parquet_has_integer_counts_text_reasons_and_units(diverging_run)
     assert json.loads(schema.metadata[b"smctrack.units"]) == units
     table = pq.read_table(out / "trials.parquet")
     assert table.column("number").to_pylist() == list(range(12))
+
+
+@pytest.fixture(scope="module")
+def tntsm_run(tiny, tmp_path_factory):
+    from smctrack.studies.tune import run_tune
+
+    out = tmp_path_factory.mktemp("tntsm") / "t"
+    doc = run_tune(tiny, out, ["tntsm"], trials=4, draws=2, seed=3, figures=False)
+    return out, doc
+
+
+def test_best_toml_has_a_header_naming_the_study_trial_and_scores(tntsm_run):
+    out, doc = tntsm_run
+    d = doc["controllers"]["tntsm"]
+    text = (out / "best.toml").read_text()
+    header = " ".join(ln.lstrip("# ") for ln in text.split("\n\n", 1)[0].splitlines())
+    assert text.startswith("# The scenario 'tiny' with the gains tuned by smctrack tune")
+    assert f"study tune-tntsm, trial {d['best_trials'][0]}: score " in header
+    held = d["validation"]["tuned"][0]["values"][0]
+    assert f"held-out score {held:.4g} (untuned " in header and "on 64 fresh draws" in header
+    assert "score: the mean of the worst 25 %" in header and "lower is better" in header
+    assert "studies in study.db" in header
+
+
+def test_best_toml_gains_are_rounded_and_the_held_out_score_is_theirs(tntsm_run, tiny):
+    """6 significant digits, and the held-out validation ran those very gains."""
+    from smctrack.studies.scenario import load_scenario
+    from smctrack.studies.tune import DrawSet, Objective, TuneSpec
+
+    out, doc = tntsm_run
+    d = doc["controllers"]["tntsm"]
+    law = load_scenario(out / "best.toml").controllers["tntsm"]
+    for k in ("eta", "kappa", "lam", "theta", "singular_floor"):
+        v = getattr(law, k)
+        assert v == float(f"{v:.6g}"), k
+    assert d["best_gains_rounded"][0] and law.model_dump(mode="json") == d["best_gains"][0]
+    # the held-out score of the written gains, recomputed
+    spec = TuneSpec(draws=2, seed=3)
+    objective = Objective(spec.objective, d["scales"])
+    held = DrawSet.build(tiny, "tntsm", spec.validation_draws, spec.held_out_seed)
+    assert objective.score(held.run(law)).values[0] == d["validation"]["tuned"][0]["values"][0]
+
+
+def test_best_toml_assumptions_do_not_contradict_the_tuned_gains(tntsm_run, tiny):
+    from smctrack.studies.scenario import load_scenario
+
+    out, doc = tntsm_run
+    best = load_scenario(out / "best.toml")
+    assert "controllers.tntsm.singular_floor" in tiny.assumptions  # ("floored at 1e-3")
+    assert "controllers.tntsm.singular_floor" not in best.assumptions
+    note = best.assumptions["controllers.tntsm"]
+    trial = doc["controllers"]["tntsm"]["best_trials"][0]
+    assert f"tuned by smctrack tune (study tune-tntsm, trial {trial})" in note
+    assert "singular_floor" in note and "theta" in note
+    assert best.description.endswith("(gains of tntsm tuned by smctrack tune)")
+    assert best.assumptions["robot"] == tiny.assumptions["robot"]  # the others kept

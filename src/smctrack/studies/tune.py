@@ -31,6 +31,7 @@ import os
 import signal
 import sqlite3
 import stat
+import textwrap
 import threading
 import time
 import warnings
@@ -279,6 +280,26 @@ def law_with(base: LawParams, vals: dict[str, Any]) -> LawParams:
         return type(base).model_validate({**base.model_dump(), **vals})
     except ValueError as exc:
         raise TrialFailed(f"invalid gains {vals}: {exc}") from None
+
+
+#: significant digits of the tuned gains in best.toml and tune.json: the held-out validation
+#: scores these rounded gains (a trial's own score, in trials.csv, is of its unrounded ones)
+GAIN_DIGITS = 6
+
+
+def rounded_gains(law: LawParams, space: dict[str, Tunable]) -> tuple[LawParams, bool]:
+    """(``law`` with its tuned real gains rounded to :data:`GAIN_DIGITS` significant digits,
+    True), or (``law``, False) where the rounded gains break a constraint of the law (e.g.
+    gamma > p/q by less than the rounding)."""
+    vals = {
+        k: float(f"{v:.{GAIN_DIGITS}g}")
+        for k in space
+        if isinstance(v := getattr(law, k, None), float) and math.isfinite(v)
+    }
+    try:
+        return type(law).model_validate({**law.model_dump(), **vals}), True
+    except ValueError:
+        return law, False
 
 
 def params_to_law(base: LawParams, space: dict[str, Tunable], params: dict) -> LawParams:
@@ -941,6 +962,9 @@ class TuneRun:
     kernel_seconds: float  # of it, in the batch kernel
     trials_run: int
     files: list[Path] = field(default_factory=list)
+    #: per best trial: whether ``best`` holds its gains rounded to :data:`GAIN_DIGITS` (False:
+    #: rounding broke a constraint of the law, the gains are the trial's own)
+    rounded: list[bool] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -1161,7 +1185,9 @@ def optimize(
     bests = study.best_trials if multi else [study.best_trial]
     # the Pareto points by the sum of their (normalised) objectives: best.toml holds the first
     bests = sorted(bests, key=lambda t: (sum(t.values), t.number))[:10]
-    laws = [params_to_law(drawset.base, space, t.params) for t in bests]
+    # the gains as best.toml writes them (rounded), so that the held-out scores are theirs
+    written = [rounded_gains(params_to_law(drawset.base, space, t.params), space) for t in bests]
+    laws = [law for law, _ in written]
     # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
     held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
     held.threads = cores
@@ -1180,6 +1206,7 @@ def optimize(
         t_opt,
         kernel[0],
         ran[0],
+        rounded=[r for _, r in written],
     )
 
 
@@ -1421,6 +1448,8 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "objectives": list(names),
         "best_trials": run.best_numbers,
         "best_gains": [law.model_dump(mode="json") for law in run.best],
+        # (True: rounded to GAIN_DIGITS significant digits, and validated so)
+        "best_gains_rounded": run.rounded,
         "best_values": [list(run.study.trials[n].values) for n in run.best_numbers],
         "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
         "trial_states": states,
@@ -1430,6 +1459,78 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "kernel_seconds": run.kernel_seconds,
         "scales": run.objective.scales,
     }
+
+
+def _gain_fields(space: dict[str, Tunable]) -> list[str]:
+    """The law's fields that ``space`` tunes (an odd-ratio pair: p and q)."""
+    out = []
+    for name, t in space.items():
+        out += ["p", "q"] if t.scale == "odd-ratio" else [name]
+    return out
+
+
+def tuned_scenario(tuned: Scenario, doc: dict, spaces: dict[str, dict[str, Tunable]]) -> Scenario:
+    """``tuned`` (the scenario with the best gains) with its description and ``[assumptions]``
+    saying so: the assumptions about a tuned gain (``controllers.LABEL.FIELD``) replaced by one
+    naming the study and trial (they described the scenario's own values)."""
+    assumptions = dict(tuned.assumptions)
+    for lab, space in spaces.items():
+        d = doc["controllers"][lab]
+        fields = _gain_fields(space)
+        for f in fields:
+            assumptions.pop(f"controllers.{lab}.{f}", None)
+        old = assumptions.pop(f"controllers.{lab}", None)
+        assumptions[f"controllers.{lab}"] = (
+            f"{', '.join(fields)} tuned by smctrack tune (study tune-{lab}, trial "
+            f"{d['best_trials'][0]}), replacing the values of scenario {doc['scenario']!r}."
+            + (f" {old}" if old else "")
+        )
+    labels = ", ".join(spaces)
+    description = f"{tuned.description} (gains of {labels} tuned by smctrack tune)".strip()
+    return type(tuned).model_validate(
+        {**tuned.model_dump(mode="python"), "assumptions": assumptions, "description": description}
+    )
+
+
+def best_toml(tuned: Scenario, doc: dict, spec: TuneSpec, where: str) -> str:
+    """best.toml: a header naming the study, each controller's trial and scores (and what the
+    score is), then the tuned scenario (:func:`~smctrack.studies.scenario.dump_scenario`)."""
+    from .scenario import dump_scenario
+
+    names = ", ".join(spec.objective.names)
+
+    def fmt(values) -> str:
+        return ", ".join(f"{x:.4g}" for x in values)
+
+    lines = [
+        f"# The scenario {doc['scenario']!r} with the gains tuned by smctrack tune: "
+        f"{doc['trials']} trials per controller, sampler {doc['sampler']} (seed {doc['seed']}), "
+        f"each trial on the same {doc['draws']} draws of [sweep.vary]; studies in {where}.",
+    ]
+    rounded = True
+    for lab, d in doc["controllers"].items():
+        v = d["validation"]
+        rounded &= bool(d.get("best_gains_rounded", [False])[0])
+        lines.append(
+            f"# {lab}: study tune-{lab}, trial {d['best_trials'][0]}: {names} "
+            f"{fmt(d['best_values'][0])} on the tuning draws; held-out {names} "
+            f"{fmt(v['tuned'][0]['values'])} (untuned {fmt(v['untuned']['values'])}) on "
+            f"{v['untuned']['draws']} fresh draws (seed {spec.held_out_seed})."
+        )
+    lines.append(f"# {names}: {score_words(spec.objective, doc['draws'])}.")
+    if rounded:
+        lines.append(
+            f"# Gains rounded to {GAIN_DIGITS} significant digits; the held-out scores are "
+            "those of these rounded gains (the trial's own score is of its unrounded gains, "
+            "as in trials.csv and the study)."
+        )
+    else:
+        lines.append(
+            "# Gains in full precision (rounding them broke a constraint of a law); the "
+            "held-out scores are those of these gains."
+        )
+    wrapped = [textwrap.fill(ln, 99, subsequent_indent="#   ") for ln in lines]
+    return "\n".join(wrapped) + "\n\n" + dump_scenario(tuned)
 
 
 def tune_html(doc: dict, scenario: Scenario, folders: dict[str, Path]) -> str:
@@ -1687,7 +1788,6 @@ def run_tune(
     ``progress(label, done, trials)`` and ``on_trial(label, note)`` as in :func:`optimize`."""
     from ..output.io import atomic_write_json, atomic_write_text
     from ..output.outdir import job_fingerprint, output_folder
-    from .scenario import dump_scenario
 
     _optuna()
     out = Path(out)
@@ -1807,7 +1907,10 @@ def run_tune(
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
-        atomic_write_text(out / "best.toml", dump_scenario(tuned))
+        spaces = {lab: search_space(scenario, lab) for lab in controllers}
+        tuned = tuned_scenario(tuned, doc, spaces)
+        where = "study.db" if own else "the --storage database"
+        atomic_write_text(out / "best.toml", best_toml(tuned, doc, spec, where))
         if len(controllers) > 1:  # every controller's held-out table in one place
             atomic_write_text(
                 out / "validation.md",
