@@ -153,3 +153,72 @@ def test_best_toml_assumptions_do_not_contradict_the_tuned_gains(tntsm_run, tiny
     assert "singular_floor" in note and "theta" in note
     assert best.description.endswith("(gains of tntsm tuned by smctrack tune)")
     assert best.assumptions["robot"] == tiny.assumptions["robot"]  # the others kept
+
+
+def test_study_db_holds_scalar_trial_attributes_and_the_tuning_scales(tntsm_run):
+    """optuna-dashboard lists (and sorts) scalar user attributes: one per count, risk and mean
+    metric, not one nested blob; the study holds the scales the costs were divided by."""
+    import optuna
+
+    out, doc = tntsm_run
+    study = optuna.load_study(study_name="tune-tntsm", storage=f"sqlite:///{out / 'study.db'}")
+    complete = [t for t in study.trials if t.state.name == "COMPLETE"]
+    assert complete
+    for t in complete:
+        assert all(isinstance(v, int | float) for v in t.user_attrs.values()), t.user_attrs
+        assert "draws" not in t.user_attrs
+        assert {"diverged", "saturated", "risk_isv", "mean_rms_position_error"} <= set(t.user_attrs)
+    scales = {k.removeprefix("scale_"): v for k, v in study.user_attrs.items() if "scale_" in k}
+    assert scales == doc["controllers"]["tntsm"]["scales"]
+
+
+def test_a_study_of_the_nested_draws_attribute_still_resumes_and_lists(tiny_file, tmp_path):
+    """A study.db written before the scalar attributes (each trial's one ``draws`` attribute,
+    no scales on the study) resumes: trials.csv lists its trials' counts and risks as before,
+    and the study gains the scales."""
+    import csv
+    import sqlite3
+
+    out = tmp_path / "t"
+    args = ["tune", str(tiny_file), "--controller", "ntsm", "--draws", "2", "--out", str(out)]
+    first = CliRunner().invoke(main, [*args, "--trials", "3", "--no-figures"])
+    assert first.exit_code == 0, first.output
+    with open(out / "trials.csv", newline="") as fh:
+        before = list(csv.DictReader(fh))
+    con = sqlite3.connect(out / "study.db")
+    with con:
+        rows = con.execute("SELECT trial_id, key, value_json FROM trial_user_attributes").fetchall()
+        by_trial: dict[int, dict] = {}
+        for tid, key, value in rows:
+            by_trial.setdefault(tid, {})[key] = json.loads(value)
+        for tid, attrs in by_trial.items():
+            risk = {k.removeprefix("risk_"): v for k, v in attrs.items() if k.startswith("risk_")}
+            blob = {"diverged": attrs["diverged"], "saturated": attrs["saturated"], "risk": risk}
+            con.execute("DELETE FROM trial_user_attributes WHERE trial_id = ?", (tid,))
+            con.execute(
+                "INSERT INTO trial_user_attributes (trial_id, key, value_json) VALUES (?, ?, ?)",
+                (tid, "draws", json.dumps(blob)),
+            )
+        con.execute("DELETE FROM study_user_attributes WHERE key LIKE 'scale_%'")
+    con.close()
+    again = CliRunner().invoke(main, [*args, "--trials", "5", "--no-figures", "--resume"])
+    assert again.exit_code == 0, again.output
+    with open(out / "trials.csv", newline="") as fh:
+        after = list(csv.DictReader(fh))
+    assert len(after) == 5
+    for old, new in zip(before, after, strict=False):
+        assert {k: new[k] for k in old if k != "seconds"} == {
+            k: v for k, v in old.items() if k != "seconds"
+        }
+    assert all(r["risk_isv"] and r["diverged"] for r in after)
+    con = sqlite3.connect(out / "study.db")
+    keys = {k for (k,) in con.execute("SELECT key FROM study_user_attributes")}
+    con.close()
+    assert "scale_rms_position_error" in keys
+
+
+@pytest.fixture(scope="module")
+def tiny_file(tiny, tmp_path_factory):
+    f = tmp_path_factory.mktemp("tiny") / "tiny.toml"
+    f.write_text(dump_scenario(tiny))
+    return f

@@ -1049,6 +1049,8 @@ def optimize(
         study.set_user_attr("smctrack", ident)
         study.set_user_attr("objective", spec.objective.model_dump(mode="json"))
         study.set_metric_names(list(spec.objective.names))
+        for key, value in scale_attrs(objective).items():
+            study.set_user_attr(key, value)
     else:
         msg = _mismatch(f"study {study_name!r}", stored, ident)
         if msg is None and study.user_attrs.get("objective") != spec.objective.model_dump(
@@ -1057,6 +1059,10 @@ def optimize(
             msg = f"study {study_name!r}: was made with another [tune.objective]; use a new --out"
         if msg:
             raise ValueError(msg)
+        attrs = study.user_attrs
+        for key, value in scale_attrs(objective).items():  # (a study of an earlier version)
+            if key not in attrs:
+                study.set_user_attr(key, value)
     if own_storage:  # the folder's lock says no other tune uses this study: a RUNNING trial died
         _renumber_duplicates(storage, study._study_id)
         for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
@@ -1079,10 +1085,8 @@ def optimize(
         rows = drawset.run(law)
         kernel[0] += time.perf_counter() - t0
         sc = objective.score(rows)
-        trial.set_user_attr(
-            "draws",
-            {"diverged": sc.diverged, "saturated": sc.saturated, "risk": sc.metric_risk},
-        )
+        for key, value in score_attrs(sc).items():
+            trial.set_user_attr(key, value)
         if sc.diverged == sc.draws:
             raise TrialFailed(f"all {sc.draws} draws diverged")
         return sc.values if multi else sc.values[0]
@@ -1210,6 +1214,34 @@ def optimize(
     )
 
 
+def score_attrs(s: Score) -> dict[str, Any]:
+    """A trial's user attributes in the study: one scalar each, so that optuna-dashboard
+    lists and sorts them: ``diverged`` and ``saturated`` (draws), ``risk_METRIC`` (the risk
+    measure of that metric's cost alone, as ``trials.csv``) and ``mean_METRIC`` (its mean over
+    the finished draws, in the metric's unit; absent when every draw diverged)."""
+    attrs: dict[str, Any] = {"diverged": s.diverged, "saturated": s.saturated}
+    attrs |= {f"risk_{k}": v for k, v in s.metric_risk.items()}
+    attrs |= {f"mean_{k}": v for k, v in s.metric_mean.items() if v is not None}
+    return attrs
+
+
+def scale_attrs(objective: Objective) -> dict[str, float]:
+    """The study's user attributes ``scale_METRIC``: the tuning scales (each metric's mean
+    over the tuning draws with the untuned gains, that the costs divide by)."""
+    return {f"scale_{k}": v for k, v in objective.scales.items()}
+
+
+def trial_draws(t) -> tuple[int | None, int | None, dict[str, float]]:
+    """(diverged, saturated, risk per metric) of a stored trial: its scalar attributes
+    (:func:`score_attrs`), or the one ``draws`` attribute of studies written before them."""
+    old = t.user_attrs.get("draws")
+    if isinstance(old, dict):
+        return old.get("diverged"), old.get("saturated"), dict(old.get("risk", {}))
+    a = t.user_attrs
+    risk = {k: a[f"risk_{k}"] for k in OBJECTIVE_METRICS if f"risk_{k}" in a}
+    return a.get("diverged"), a.get("saturated"), risk
+
+
 def _score_doc(s: Score) -> dict:
     return {
         "values": list(s.values),
@@ -1265,8 +1297,7 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
     w.writerow(cols)
     for t in trials:
         vals = t.values or [None] * len(names)
-        d = t.user_attrs.get("draws", {})
-        r = d.get("risk", {})
+        diverged, saturated, r = trial_draws(t)
         dur = t.duration.total_seconds() if t.duration is not None else None
         w.writerow(
             [
@@ -1274,8 +1305,8 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
                 t.state.name,
                 *vals,
                 *(r.get(k) for k in OBJECTIVE_METRICS),
-                d.get("diverged"),
-                d.get("saturated"),
+                diverged,
+                saturated,
                 *(t.params.get(k) for k in params),
                 dur,
                 _fail_reason(t),
