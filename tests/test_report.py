@@ -134,3 +134,36 @@ def test_narrow_report_does_not_widen_the_page(which, request, tmp_path):
     assert width, proc.stderr[-2000:]
     page, window = int(width.group(1)), int(width.group(2))
     assert window < 600 and page <= window  # (Chromium's narrowest window is about 500 px)
+
+
+def _table_i_metrics(nftsm_isv_l: float) -> dict:
+    row = {"iae_u": 1.233, "iae_w": 1.233, "isv_l": 5.658e6, "isv_r": 6.292e4}
+    return {
+        "tntsm": {**row, "iae_u": 1.261},
+        "ntsm": dict(row),
+        "nftsm": {**row, "isv_l": nftsm_isv_l},
+    }
+
+
+@pytest.mark.parametrize(("nftsm_isv_l", "agree"), [(5.6581e6, True), (5.8e6, False)])
+def test_table_i_says_why_its_isv_is_not_the_papers_and_why_ntsm_and_nftsm_agree(
+    nftsm_isv_l, agree
+):
+    """table.md: the ISV column beside the paper's values of about 1 gets its note; the
+    NTSM / NFTSM note only where the two agree to 4 digits."""
+    from smctrack.output.report import table_i_markdown
+
+    text = table_i_markdown(_table_i_metrics(nftsm_isv_l))
+    assert "Note: ISV: the paper's values (1.04-1.81)" in text
+    assert "evidently another normalisation" in text and "docs/results.md" in text
+    assert ("Note: NTSM and NFTSM agree to within 2e-05" in text) == agree
+    if agree:
+        assert "mu sig^gamma(eps1)" in text and "sign(s) is the same at every sample" in text
+
+
+def test_report_html_notes_table_i_like_table_md(reproduce_run):
+    out = _run(reproduce_run)
+    page = (out / "report.html").read_text()
+    table = page.split("<h2>Table I", 1)[1].split("<h2>", 1)[0]
+    assert "evidently another normalisation" in table
+    assert "evidently another normalisation" in (out / "table.md").read_text()

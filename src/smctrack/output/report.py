@@ -40,8 +40,54 @@ def _g(x) -> str:
     return "n/a" if x is None else f"{x:.4g}"
 
 
+#: why smctrack's ISV values are not the paper's (docs/results.md, "Table I")
+ISV_NOTE = (
+    "ISV: the paper's values ({lo:.3g}-{hi:.3g}) cannot be integral tau^2 dt of this plant in "
+    "N^2 m^2 s: a torque of RMS T over the paper's 30 s task gives T^2 x 30 s, and the "
+    "switching term "
+    "Mbar0 kappa sign(s) alone makes tau_l chatter at about +-435 N m at 1 kHz "
+    "(435^2 x 30 = 5.7e6).  The paper's ISV is evidently another normalisation, which it does "
+    "not state: compare the controllers' order, not the values (docs/results.md)."
+)
+#: why NTSM and NFTSM agree (measured on the paper's task and the library's paths)
+NTSM_NFTSM_NOTE = (
+    "NTSM and NFTSM agree to within {rel:.1g} (relative) here: NFTSM's surface is NTSM's plus "
+    "mu sig^gamma(eps1) (docs/model.md), and eps1, the integral of eps2 from eps1(0) = 0, stays "
+    "small while eps2 chatters about 0.  On the paper's task |eps1| stays below about 3e-3, so "
+    "with mu = 30, gamma = 2.1 the added term is below about 1.2e-4: the two surfaces differ by "
+    "at most 2.4e-6 (|s| up to 3.4), sign(s) is the same at every sample, and the wheel torques "
+    "differ by under 2e-3 N m; on each of the library's six paths every metric agrees within "
+    "6e-6."
+)
+
+
+def _close_pair(metrics: dict, a: str, b: str) -> float | None:
+    """The largest relative difference of ``a``'s and ``b``'s Table I values, or None."""
+    if a not in metrics or b not in metrics:
+        return None
+    rel = []
+    for c in TABLE_I_COLUMNS:
+        x, y = metrics[a].get(c), metrics[b].get(c)
+        if x is None or y is None or not max(abs(x), abs(y)) > 0:
+            return None
+        rel.append(abs(x - y) / max(abs(x), abs(y)))
+    return max(rel)
+
+
+def table_i_notes(metrics: dict) -> list[str]:
+    """The notes under Table I: why the ISV values are not the paper's, and why NTSM and NFTSM
+    agree where they agree to 4 digits (relative difference below 5e-5)."""
+    isv = [row[c] for row in PAPER_TABLE_I.values() for c in TABLE_I_COLUMNS if "isv" in c]
+    notes = [ISV_NOTE.format(lo=min(isv), hi=max(isv))]
+    rel = _close_pair(metrics, "ntsm", "nftsm")
+    if rel is not None and rel < 5e-5:
+        notes.append(NTSM_NFTSM_NOTE.format(rel=max(rel, 1e-16)))
+    return notes
+
+
 def table_i_markdown(metrics: dict) -> str:
-    """Our Table I beside the paper's (same rows and columns as the paper)."""
+    """Our Table I beside the paper's (same rows and columns as the paper), with its notes
+    (:func:`table_i_notes`)."""
     cols = TABLE_I_COLUMNS
     heads = ("IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r")
     lines = [
@@ -59,6 +105,8 @@ def table_i_markdown(metrics: dict) -> str:
         cells = [f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols]
         lines.append(f"| {title_of(k)} | " + " | ".join(cells) + " |")
     lines.append("")
+    for note in table_i_notes(metrics):
+        lines += [f"Note: {note}", ""]
     return "\n".join(lines)
 
 
@@ -559,6 +607,7 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
         _html_table(
             ["controller", "IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r"], rows
         ),
+        *(f"<p class=note>{_e(note)}</p>" for note in table_i_notes(metrics)),
         "<h2>All metrics</h2>",
         _html_table(*_metrics_rows(metrics)),
         "<details><summary>Metric definitions</summary>",
