@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import click
 import pytest
 
 import smctrack
@@ -157,3 +158,49 @@ def test_make_reproduce_installs_the_package_alone_and_make_test_the_test_extras
     assert reproduce and all(ln.endswith(" -e .") for ln in reproduce), reproduce
     test = _make_plan("test", tmp_path)
     assert test[-1].endswith("-e '.[test]'"), test
+
+
+def test_readme_synopses_name_every_option_of_each_command():
+    """The README's command-line block lists each command's options (--plant, --profile,
+    --precision included)."""
+    from smctrack.cli import main
+
+    text = README.read_text(encoding="utf-8")
+    block = re.search(r"## Command line\n+```bash\n(.*?)```", text, flags=re.S).group(1)
+    synopsis: dict[str, str] = {}
+    name = None
+    for line in block.splitlines():
+        if line.startswith("smctrack "):
+            name = line.split()[1]
+            synopsis[name] = synopsis.get(name, "") + " " + line
+        elif line.startswith(" ") and name:
+            synopsis[name] += " " + line
+    for cmd_name in ("simulate", "reproduce", "compare", "animate", "sweep", "tune"):
+        cmd = main.commands[cmd_name]
+        for p in cmd.params:
+            if not isinstance(p, click.Option) or p.name == "help":
+                continue
+            flags = [*p.opts, *p.secondary_opts]
+            assert any(re.search(rf"{re.escape(f)}(?![\w-])", synopsis[cmd_name]) for f in flags), (
+                cmd_name,
+                flags,
+            )
+
+
+@pytest.mark.parametrize(
+    ("command", "files"),
+    [
+        ("sweep", ["runs.csv", "runs.parquet", "sweep.json", "scenario.toml", "summary.json"]),
+        ("tune", ["best.toml", "trials.parquet", "tune.json", "report.html", "validation.md"]),
+    ],
+)
+def test_readme_lists_the_outputs_of_sweep_and_tune(command, files):
+    text = README.read_text(encoding="utf-8")
+    bullet = re.split(rf"\n- `{command}[` ]", text, maxsplit=1)[1].split("\n- `", 1)[0]
+    for f in files:
+        assert f"`{f}`" in bullet, f
+
+
+def test_outputs_md_says_resume_is_for_sweep_and_tune():
+    text = (ROOT / "docs" / "outputs.md").read_text(encoding="utf-8")
+    assert "**`--resume`** (sweep and tune" in text and "(sweep only)" not in text
