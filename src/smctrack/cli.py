@@ -1027,7 +1027,8 @@ def tune(
             had = f"; {done} of them in the study already" if done else ""
             names = ", ".join(spec.objective.names)
             words = score_words(spec.objective, k)
-            con.print(f"[dim]{label}: {total} trials{had}; {names} = {words}[/dim]")
+            what = f"scores ({names})" if len(spec.objective.names) > 1 else names
+            con.print(f"[dim]{label}: {total} trials{had}; {what} = {words}[/dim]")
 
     def on_trial(label, t):
         con.print(_trial_line(label, t))
@@ -1083,7 +1084,7 @@ def _trial_line(label: str, t) -> str:
     if t.values is None:
         what = f"[yellow]FAILED[/yellow] ({t.fail_reason or 'no reason recorded'})"
     else:
-        what = f"score {fmt(t.values)}"
+        what = f"score{'s' if len(t.values) > 1 else ''} {fmt(t.values)}"
     if t.best_number is not None:
         new = " (this one)" if t.best_number == t.number else f" (trial {t.best_number})"
         what += f"; best {fmt(t.best_values)}{new}"
