@@ -1077,12 +1077,14 @@ def _trial_line(label: str, t) -> str:
     """One line of tune's progress per finished trial (a :class:`~smctrack.studies.tune.
     TrialNote`): its score, or FAILED and why; the best so far."""
 
+    from rich.markup import escape
+
     def fmt(values) -> str:
         return ", ".join(f"{x:.4g}" for x in values)
 
-    head = f"{label}: trial {t.number} ({t.done}/{t.total})"
-    if t.values is None:
-        what = f"[yellow]FAILED[/yellow] ({t.fail_reason or 'no reason recorded'})"
+    head = escape(f"{label}: trial {t.number} ({t.done}/{t.total})")
+    if t.values is None:  # (a reason may quote brackets: "invalid gains {...}: [type=...]")
+        what = f"[yellow]FAILED[/yellow] ({escape(t.fail_reason or 'no reason recorded')})"
     else:
         what = f"score{'s' if len(t.values) > 1 else ''} {fmt(t.values)}"
     if t.best_number is not None:
@@ -1150,6 +1152,7 @@ def _runs_bar(con, runs: int):
     """A progress bar of compare's ``runs`` simulations (controllers x cases), the step in hand
     beside it; yields the ``progress(message)`` callback of :func:`~smctrack.studies.compare.
     compare`, each of whose runs starts with a message "simulating ..."."""
+    from rich.markup import escape
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -1174,11 +1177,12 @@ def _runs_bar(con, runs: int):
 
         def progress(message: str) -> None:
             _check_signals()  # (as _progress_line: a dropped Ctrl-C ends the job here)
+            step = escape(message.removeprefix("simulating "))
             if message.startswith("simulating "):
-                bar.update(task, completed=started[0], step=message.removeprefix("simulating "))
+                bar.update(task, completed=started[0], step=step)
                 started[0] += 1
             else:  # a reference robot, the figures: no run
-                bar.update(task, completed=min(started[0], runs), step=message)
+                bar.update(task, completed=min(started[0], runs), step=step)
 
         yield progress
         bar.update(task, completed=runs, step="")
