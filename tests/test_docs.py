@@ -5,10 +5,12 @@ import doctest
 import inspect
 import os
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import click
 import pytest
 
 import smctrack
@@ -123,3 +125,82 @@ def test_readme_gym_section_runs_on_its_own(tmp_path):
     )
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.count("rms position error") == 3
+
+
+def test_the_all_extra_is_every_other_extra():
+    """README: `all` is "all of the above"."""
+    import tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    (spec,) = extras["all"]
+    named = set(re.fullmatch(r"smctrack\[(.*)\]", spec).group(1).split(","))
+    assert named == set(extras) - {"all"}
+
+
+def _make_plan(target: str, tmp_path) -> list[str]:
+    """The pip install lines that ``make TARGET`` would run in a checkout without a venv."""
+    res = subprocess.run(
+        ["make", "-n", "-C", str(ROOT), target, f"VENV={tmp_path / 'venv'}"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return [ln for ln in res.stdout.splitlines() if "pip install" in ln and "--upgrade" not in ln]
+
+
+@pytest.mark.skipif(not shutil.which("make"), reason="needs make")
+def test_make_reproduce_installs_the_package_alone_and_make_test_the_test_extras(tmp_path):
+    """The paper's study needs no extra: make reproduce installs `.` only (its own stamp),
+    make test adds `.[test]`."""
+    reproduce = _make_plan("reproduce", tmp_path)
+    assert reproduce and all(ln.endswith(" -e .") for ln in reproduce), reproduce
+    test = _make_plan("test", tmp_path)
+    assert test[-1].endswith("-e '.[test]'"), test
+
+
+def test_readme_synopses_name_every_option_of_each_command():
+    """The README's command-line block lists each command's options (--plant, --profile,
+    --precision included)."""
+    from smctrack.cli import main
+
+    text = README.read_text(encoding="utf-8")
+    block = re.search(r"## Command line\n+```bash\n(.*?)```", text, flags=re.S).group(1)
+    synopsis: dict[str, str] = {}
+    name = None
+    for line in block.splitlines():
+        if line.startswith("smctrack "):
+            name = line.split()[1]
+            synopsis[name] = synopsis.get(name, "") + " " + line
+        elif line.startswith(" ") and name:
+            synopsis[name] += " " + line
+    for cmd_name in ("simulate", "reproduce", "compare", "animate", "sweep", "tune"):
+        cmd = main.commands[cmd_name]
+        for p in cmd.params:
+            if not isinstance(p, click.Option) or p.name == "help":
+                continue
+            flags = [*p.opts, *p.secondary_opts]
+            assert any(re.search(rf"{re.escape(f)}(?![\w-])", synopsis[cmd_name]) for f in flags), (
+                cmd_name,
+                flags,
+            )
+
+
+@pytest.mark.parametrize(
+    ("command", "files"),
+    [
+        ("sweep", ["runs.csv", "runs.parquet", "sweep.json", "scenario.toml", "summary.json"]),
+        ("tune", ["best.toml", "trials.parquet", "tune.json", "report.html", "validation.md"]),
+    ],
+)
+def test_readme_lists_the_outputs_of_sweep_and_tune(command, files):
+    text = README.read_text(encoding="utf-8")
+    bullet = re.split(rf"\n- `{command}[` ]", text, maxsplit=1)[1].split("\n- `", 1)[0]
+    for f in files:
+        assert f"`{f}`" in bullet, f
+
+
+def test_outputs_md_says_resume_is_for_sweep_and_tune():
+    text = (ROOT / "docs" / "outputs.md").read_text(encoding="utf-8")
+    assert "**`--resume`** (sweep and tune" in text and "(sweep only)" not in text

@@ -166,15 +166,27 @@ def _run_notes(
 def _compile_notice(
     con, scenario, batch: bool = False, processes: int = 1, loop: bool = True
 ) -> None:
-    """Say so before a run that must first compile its kernels (first run of these sources);
+    """Say so before a run that must first compile its kernels (first run of these sources):
+    the seconds measured on an idle host (:data:`~smctrack.jitcache.COMPILE_SECONDS`), scaled
+    by this host's load (:func:`~smctrack.jitcache.load_factor`) and saying so;
     ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.precompile`),
     ``loop``: whether a sweep compiles the closed loop (its worst-run figures)."""
-    from .jitcache import compile_plan
+    from .jitcache import COMPILE_HOST, compile_plan, host_load, load_factor
 
     seconds, n = compile_plan(scenario, batch=batch, processes=processes, loop=loop)
     if seconds > 0:
         where = f" in {n} processes" if n > 1 else ""
-        con.print(f"compiling kernels (first run only, about {seconds:.0f} s{where})")
+        load, cores = host_load()
+        factor = load_factor(n, load, cores)
+        if factor < 1.25:  # (within the spread of the measurement)
+            basis = f"; measured on {COMPILE_HOST}"
+        else:
+            basis = (
+                f": {seconds:.0f} s on {COMPILE_HOST}, longer at this host's load of "
+                f"{load:.1f} on {cores} cores"
+            )
+            seconds *= factor
+        con.print(f"compiling kernels (first run only, about {seconds:.0f} s{where}{basis})")
 
 
 @contextlib.contextmanager
@@ -771,7 +783,7 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
       smctrack compare library --out out/library --no-figures
       smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
-    from .studies.compare import check_compare_memory
+    from .studies.compare import check_compare_memory, compare_plan
     from .studies.compare import compare as run
 
     con = _console()
@@ -781,13 +793,9 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
         click.echo(line, err=True)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
-    res = run(
-        sc,
-        out_dir,
-        progress=lambda m: _progress_line(con, m),
-        figures=figures,
-        overwrite=overwrite,
-    )
+    plan = compare_plan(sc)
+    with _runs_bar(con, len(plan.cases) * len(plan.controllers)) as progress:
+        res = run(sc, out_dir, progress=progress, figures=figures, overwrite=overwrite)
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     conditions = sc.compare is not None and bool(sc.compare.conditions)
@@ -1143,7 +1151,9 @@ def tune(
     from .studies.tune import (
         ALL_AND_CONTROLLER,
         NoScoredTrial,
+        TuneSpec,
         run_tune,
+        score_words,
         search_space,
         tunable_labels,
     )
@@ -1164,13 +1174,21 @@ def tune(
     tuned_only = sc.model_copy(update={"controllers": {k: sc.controllers[k] for k in labels}})
     con = _console()
     t0 = time.perf_counter()
-    last: dict[str, int] = {}
+    started: set[str] = set()
+    spec = sc.tune or TuneSpec()
+    k = spec.draws if draws is None else draws
 
     def progress(label, done, total):
-        if done != last.get(label):
-            last[label] = done
-            if done == total or done % max(1, total // 10) == 0:
-                con.print(f"[dim]{label}: {done}/{total} trials[/dim]")
+        if label not in started:  # what the score is, once per controller
+            started.add(label)
+            had = f"; {done} of them in the study already" if done else ""
+            names = ", ".join(spec.objective.names)
+            words = score_words(spec.objective, k)
+            what = f"scores ({names})" if len(spec.objective.names) > 1 else names
+            con.print(f"[dim]{label}: {total} trials{had}; {what} = {words}[/dim]")
+
+    def on_trial(label, t):
+        con.print(_trial_line(label, t))
 
     try:
         try:
@@ -1190,6 +1208,7 @@ def tune(
                 compare=all_,
                 progress=progress,
                 on_start=lambda: _compile_notice(con, tuned_only, batch=True),
+                on_trial=on_trial,
             )
         except Exception:  # an error after a signal is the signal's (_SignalLatch.fired)
             _check_signals()
@@ -1199,12 +1218,15 @@ def tune(
         raise
     except NoScoredTrial as exc:  # the study ran; every trial failed (the folder: INCOMPLETE)
         _fail([str(exc)], code=DIVERGED_EXIT)
+    held = spec.validation_draws
     for label, d in doc["controllers"].items():
         v = d["validation"]
+        names = ", ".join(spec.objective.names)
         click.echo(
-            f"{label}: best trial {d['best_trials'][0]}; held-out "
+            f"{label}: best trial {d['best_trials'][0]}; held-out {names} "
             f"{', '.join(f'{x:.4g}' for x in v['tuned'][0]['values'])} (untuned "
-            f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])})"
+            f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])}): "
+            f"{score_words(spec.objective, held, fresh=True)}"
         )
     _parquet_note("trials.parquet")
     states = [d["trial_states"] for d in doc["controllers"].values()]
@@ -1217,6 +1239,28 @@ def tune(
         noun,
         fail=False,  # (a failed trial is a finding of the study; exit 3: every trial failed)
     )
+
+
+def _trial_line(label: str, t) -> str:
+    """One line of tune's progress per finished trial (a :class:`~smctrack.studies.tune.
+    TrialNote`): its score, or FAILED and why; the best so far."""
+
+    from rich.markup import escape
+
+    def fmt(values) -> str:
+        return ", ".join(f"{x:.4g}" for x in values)
+
+    head = escape(f"{label}: trial {t.number} ({t.done}/{t.total})")
+    if t.values is None:  # (a reason may quote brackets: "invalid gains {...}: [type=...]")
+        what = f"[yellow]FAILED[/yellow] ({escape(t.fail_reason or 'no reason recorded')})"
+    else:
+        what = f"score{'s' if len(t.values) > 1 else ''} {fmt(t.values)}"
+    if t.best_number is not None:
+        new = " (this one)" if t.best_number == t.number else f" (trial {t.best_number})"
+        what += f"; best {fmt(t.best_values)}{new}"
+    elif t.front:
+        what += f"; Pareto front: {t.front} trial{'s' if t.front > 1 else ''}"
+    return f"[dim]{head}:[/dim] {what}"
 
 
 @contextlib.contextmanager
@@ -1269,6 +1313,47 @@ def _sweep_bar(con, runs: int, t0: float):
             bar.update(task, completed=done, rate=f"{rate:.0f}" if rate else "-")
 
         yield progress
+
+
+@contextlib.contextmanager
+def _runs_bar(con, runs: int):
+    """A progress bar of compare's ``runs`` simulations (controllers x cases), the step in hand
+    beside it; yields the ``progress(message)`` callback of :func:`~smctrack.studies.compare.
+    compare`, each of whose runs starts with a message "simulating ..."."""
+    from rich.markup import escape
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    columns = (
+        TextColumn("compare"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        TextColumn("[dim]{task.fields[step]}[/dim]"),
+    )
+    with Progress(*columns, console=con) as bar:
+        task = bar.add_task("compare", total=runs, step="")
+        started = [0]
+
+        def progress(message: str) -> None:
+            _check_signals()  # (as _progress_line: a dropped Ctrl-C ends the job here)
+            step = escape(message.removeprefix("simulating "))
+            if message.startswith("simulating "):
+                bar.update(task, completed=started[0], step=step)
+                started[0] += 1
+            else:  # a reference robot, the figures: no run
+                bar.update(task, completed=min(started[0], runs), step=step)
+
+        yield progress
+        bar.update(task, completed=runs, step="")
 
 
 def _sweep_figures(plan, summary: dict, out_dir: Path) -> None:

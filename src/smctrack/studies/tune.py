@@ -31,6 +31,7 @@ import os
 import signal
 import sqlite3
 import stat
+import textwrap
 import threading
 import time
 import warnings
@@ -285,6 +286,26 @@ def law_with(base: LawParams, vals: dict[str, Any]) -> LawParams:
         return type(base).model_validate({**base.model_dump(), **vals})
     except ValueError as exc:
         raise TrialFailed(f"invalid gains {vals}: {exc}") from None
+
+
+#: significant digits of the tuned gains in best.toml and tune.json: the held-out validation
+#: scores these rounded gains (a trial's own score, in trials.csv, is of its unrounded ones)
+GAIN_DIGITS = 6
+
+
+def rounded_gains(law: LawParams, space: dict[str, Tunable]) -> tuple[LawParams, bool]:
+    """(``law`` with its tuned real gains rounded to :data:`GAIN_DIGITS` significant digits,
+    True), or (``law``, False) where the rounded gains break a constraint of the law (e.g.
+    gamma > p/q by less than the rounding)."""
+    vals = {
+        k: float(f"{v:.{GAIN_DIGITS}g}")
+        for k in space
+        if isinstance(v := getattr(law, k, None), float) and math.isfinite(v)
+    }
+    try:
+        return type(law).model_validate({**law.model_dump(), **vals}), True
+    except ValueError:
+        return law, False
 
 
 def params_to_law(base: LawParams, space: dict[str, Tunable], params: dict) -> LawParams:
@@ -822,8 +843,10 @@ class WriteThrough:
     writes (the folder's lock): the copy and the database number the trials alike because
     each trial's ask and its row are made under one lock."""
 
-    def __init__(self, optuna, study, storage):
+    def __init__(self, optuna, study, storage, notify=None):
         self.optuna = optuna
+        #: ``notify(frozen_trial, study)`` after each trial is written (the in-memory copy)
+        self.notify = notify
         self.rdb = storage
         self.study_id = storage.get_study_id_from_name(study.study_name)
         self.mem = optuna.create_study(
@@ -857,6 +880,8 @@ class WriteThrough:
             _insert_trial(self.rdb, self.study_id, done)
         else:
             _finish_trial(self.rdb, row, done, self.written.pop(row))
+        if self.notify is not None:
+            self.notify(done, self.mem)
 
     def one(self, pick, measure) -> None:
         """Run one trial.  A TrialFailed fails the trial and is swallowed; any other exception
@@ -943,6 +968,50 @@ class TuneRun:
     kernel_seconds: float  # of it, in the batch kernel
     trials_run: int
     files: list[Path] = field(default_factory=list)
+    #: per best trial: whether ``best`` holds its gains rounded to :data:`GAIN_DIGITS` (False:
+    #: rounding broke a constraint of the law, the gains are the trial's own)
+    rounded: list[bool] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TrialNote:
+    """One finished trial, as the progress of a tune reports it (``on_trial`` of
+    :func:`optimize` and :func:`run_tune`)."""
+
+    number: int
+    #: the trials counted towards --trials so far (this one included), of ``total``
+    done: int
+    total: int
+    #: its objective values; None when it failed
+    values: tuple[float, ...] | None
+    #: why it failed ("all 4 draws diverged"); "" when it did not
+    fail_reason: str
+    #: the best trial so far and its values (one objective); None before one completes, and
+    #: with several objectives
+    best_number: int | None
+    best_values: tuple[float, ...] | None
+    #: the number of trials on the Pareto front so far (several objectives; else 0)
+    front: int = 0
+
+
+def score_words(objective: TuneObjective, draws: int, fresh: bool = False) -> str:
+    """What a trial's score (each of the Pareto scores) is, in words: the risk measure over
+    ``draws`` (``fresh``: held-out) draws of the per-draw cost, the cost's scale, and that
+    lower is better."""
+    o = objective
+    if o.risk == "mean":
+        what = "the mean"
+    elif o.risk == "quantile":
+        what = f"the {o.level:g} quantile"
+    else:
+        what = f"the mean of the worst {100 * (1 - o.level):g} %"
+    over = f"over {draws}{' fresh' if fresh else ''} draws"
+    if o.pareto is None:
+        cost = "the weighted metrics, each divided by its mean with the untuned gains"
+        return f"{what} {over} of the cost ({cost}); lower is better"
+    return (
+        f"{what} {over} of each metric divided by its mean with the untuned gains; lower is better"
+    )
 
 
 def optimize(
@@ -957,8 +1026,12 @@ def optimize(
     workers: int = 1,
     own_storage: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    on_trial: Callable[[TrialNote], None] | None = None,
 ) -> TuneRun:
-    """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials."""
+    """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials;
+    ``progress(done, trials)`` at the start and as trials finish, ``on_trial(note)`` after each
+    finished trial of this process (:class:`TrialNote`: its score or why it failed, the best
+    so far)."""
     optuna = _optuna()
     spec = scenario.tune or _default_spec()
     space = search_space(scenario, label)
@@ -982,6 +1055,8 @@ def optimize(
         study.set_user_attr("smctrack", ident)
         study.set_user_attr("objective", spec.objective.model_dump(mode="json"))
         study.set_metric_names(list(spec.objective.names))
+        for key, value in scale_attrs(objective).items():
+            study.set_user_attr(key, value)
     else:
         msg = _mismatch(f"study {study_name!r}", stored, ident)
         if msg is None and study.user_attrs.get("objective") != spec.objective.model_dump(
@@ -990,6 +1065,10 @@ def optimize(
             msg = f"study {study_name!r}: was made with another [tune.objective]; use a new --out"
         if msg:
             raise ValueError(msg)
+        attrs = study.user_attrs
+        for key, value in scale_attrs(objective).items():  # (a study of an earlier version)
+            if key not in attrs:
+                study.set_user_attr(key, value)
     if own_storage:  # the folder's lock says no other tune uses this study: a RUNNING trial died
         _renumber_duplicates(storage, study._study_id)
         for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
@@ -1012,10 +1091,8 @@ def optimize(
         rows = drawset.run(law)
         kernel[0] += time.perf_counter() - t0
         sc = objective.score(rows)
-        trial.set_user_attr(
-            "draws",
-            {"diverged": sc.diverged, "saturated": sc.saturated, "risk": sc.metric_risk},
-        )
+        for key, value in score_attrs(sc).items():
+            trial.set_user_attr(key, value)
         if sc.diverged == sc.draws:
             raise TrialFailed(f"all {sc.draws} draws diverged")
         return sc.values if multi else sc.values[0]
@@ -1026,12 +1103,47 @@ def optimize(
 
     done = sum(map(_counted, study.get_trials(deepcopy=False)))
     remaining = max(0, trials - done)
+    noted = [done]
+    note_lock = threading.Lock()
+
+    def note(trial, study_) -> None:
+        """``on_trial`` of a finished trial (``study_`` holds it)."""
+        if on_trial is None or not _counted(trial):
+            return
+        with note_lock:
+            noted[0] += 1
+            n = noted[0]
+        complete = trial.state == optuna.trial.TrialState.COMPLETE
+        best_number = best_values = None
+        front = 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            if multi:
+                front = len(study_.best_trials)
+            else:
+                with contextlib.suppress(ValueError):  # (no trial completed yet)
+                    best = study_.best_trial
+                    best_number, best_values = best.number, tuple(best.values)
+        values = tuple(trial.values) if complete and trial.values is not None else None
+        on_trial(
+            TrialNote(
+                trial.number,
+                min(n, trials),
+                trials,
+                values,
+                "" if complete else _fail_reason(trial),
+                best_number,
+                best_values,
+                front,
+            )
+        )
 
     stop: list[int] = []
 
-    def on_trial(study_, trial):
+    def on_trial_done(study_, trial):
         if stop:
             study_.stop()
+        note(trial, study_)
         if progress is not None:
             progress(sum(map(_counted, study_.get_trials(deepcopy=False))), trials)
 
@@ -1045,7 +1157,7 @@ def optimize(
             n_trials=n,
             n_jobs=workers,
             catch=(TrialFailed,),
-            callbacks=[on_trial],
+            callbacks=[on_trial_done],
             gc_after_trial=False,
         )
 
@@ -1055,7 +1167,7 @@ def optimize(
                 run(remaining)
         elif own_storage:  # this process alone: exactly the remaining trials, sampled in memory
             if remaining:
-                mirror = WriteThrough(optuna, study, storage)
+                mirror = WriteThrough(optuna, study, storage, note)
                 count = (lambda n: progress(done + n, trials)) if progress is not None else None
                 mirror.run(remaining, workers, pick, measure, stop, count)
         else:  # other processes may run trials of the study: count theirs before each batch
@@ -1083,7 +1195,9 @@ def optimize(
     bests = study.best_trials if multi else [study.best_trial]
     # the Pareto points by the sum of their (normalised) objectives: best.toml holds the first
     bests = sorted(bests, key=lambda t: (sum(t.values), t.number))[:10]
-    laws = [params_to_law(drawset.base, space, t.params) for t in bests]
+    # the gains as best.toml writes them (rounded), so that the held-out scores are theirs
+    written = [rounded_gains(params_to_law(drawset.base, space, t.params), space) for t in bests]
+    laws = [law for law, _ in written]
     # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
     held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
     held.threads = cores
@@ -1102,7 +1216,36 @@ def optimize(
         t_opt,
         kernel[0],
         ran[0],
+        rounded=[r for _, r in written],
     )
+
+
+def score_attrs(s: Score) -> dict[str, Any]:
+    """A trial's user attributes in the study: one scalar each, so that optuna-dashboard
+    lists and sorts them: ``diverged`` and ``saturated`` (draws), ``risk_METRIC`` (the risk
+    measure of that metric's cost alone, as ``trials.csv``) and ``mean_METRIC`` (its mean over
+    the finished draws, in the metric's unit; absent when every draw diverged)."""
+    attrs: dict[str, Any] = {"diverged": s.diverged, "saturated": s.saturated}
+    attrs |= {f"risk_{k}": v for k, v in s.metric_risk.items()}
+    attrs |= {f"mean_{k}": v for k, v in s.metric_mean.items() if v is not None}
+    return attrs
+
+
+def scale_attrs(objective: Objective) -> dict[str, float]:
+    """The study's user attributes ``scale_METRIC``: the tuning scales (each metric's mean
+    over the tuning draws with the untuned gains, that the costs divide by)."""
+    return {f"scale_{k}": v for k, v in objective.scales.items()}
+
+
+def trial_draws(t) -> tuple[int | None, int | None, dict[str, float]]:
+    """(diverged, saturated, risk per metric) of a stored trial: its scalar attributes
+    (:func:`score_attrs`), or the one ``draws`` attribute of studies written before them."""
+    old = t.user_attrs.get("draws")
+    if isinstance(old, dict):
+        return old.get("diverged"), old.get("saturated"), dict(old.get("risk", {}))
+    a = t.user_attrs
+    risk = {k: a[f"risk_{k}"] for k in OBJECTIVE_METRICS if f"risk_{k}" in a}
+    return a.get("diverged"), a.get("saturated"), risk
 
 
 def _score_doc(s: Score) -> dict:
@@ -1160,8 +1303,7 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
     w.writerow(cols)
     for t in trials:
         vals = t.values or [None] * len(names)
-        d = t.user_attrs.get("draws", {})
-        r = d.get("risk", {})
+        diverged, saturated, r = trial_draws(t)
         dur = t.duration.total_seconds() if t.duration is not None else None
         w.writerow(
             [
@@ -1169,14 +1311,35 @@ def trials_csv(run: TuneRun, names: tuple[str, ...]) -> str:
                 t.state.name,
                 *vals,
                 *(r.get(k) for k in OBJECTIVE_METRICS),
-                d.get("diverged"),
-                d.get("saturated"),
+                diverged,
+                saturated,
                 *(t.params.get(k) for k in params),
                 dur,
                 _fail_reason(t),
             ]
         )
     return buf.getvalue()
+
+
+#: the integer columns of trials.csv (int64 in trials.parquet; empty where a trial failed
+#: before its draws ran)
+TRIALS_INTEGERS = ("number", "diverged", "saturated")
+
+
+def trials_units(run: TuneRun, names: tuple[str, ...]) -> dict[str, str]:
+    """The units of trials.csv's columns: ``seconds`` in s; the objective values and the
+    ``risk_*`` columns ``1`` (costs divided by the untuned gains' means, the scales); the gains
+    whose field documents a unit (``[1/s]`` in its description)."""
+    from .sweep import _UNIT
+
+    units = {"seconds": "s", **{n: "1" for n in names}}
+    units |= {f"risk_{k}": "1" for k in OBJECTIVE_METRICS}
+    fields = type(run.best[0]).model_fields if run.best else {}
+    for k in run.space:
+        found = _UNIT.search(fields[k].description or "") if k in fields else None
+        if found:
+            units[k] = found.group(1)
+    return units
 
 
 def validation_markdown(run: TuneRun, spec: TuneSpec, names: tuple[str, ...]) -> str:
@@ -1300,7 +1463,12 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         atomic_write_text(folder / "trials.csv", trials_csv(run, names)),
         atomic_write_text(folder / "validation.md", validation_markdown(run, spec, names)),
     ]
-    pq = tables.csv_to_parquet(folder / "trials.csv", folder / "trials.parquet")
+    pq = tables.csv_to_parquet(
+        folder / "trials.csv",
+        folder / "trials.parquet",
+        units=trials_units(run, names),
+        integers=TRIALS_INTEGERS,
+    )
     if pq:
         files.append(pq)
     if figures:
@@ -1317,6 +1485,8 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "objectives": list(names),
         "best_trials": run.best_numbers,
         "best_gains": [law.model_dump(mode="json") for law in run.best],
+        # (True: rounded to GAIN_DIGITS significant digits, and validated so)
+        "best_gains_rounded": run.rounded,
         "best_values": [list(run.study.trials[n].values) for n in run.best_numbers],
         "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
         "trial_states": states,
@@ -1326,6 +1496,78 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "kernel_seconds": run.kernel_seconds,
         "scales": run.objective.scales,
     }
+
+
+def _gain_fields(space: dict[str, Tunable]) -> list[str]:
+    """The law's fields that ``space`` tunes (an odd-ratio pair: p and q)."""
+    out = []
+    for name, t in space.items():
+        out += ["p", "q"] if t.scale == "odd-ratio" else [name]
+    return out
+
+
+def tuned_scenario(tuned: Scenario, doc: dict, spaces: dict[str, dict[str, Tunable]]) -> Scenario:
+    """``tuned`` (the scenario with the best gains) with its description and ``[assumptions]``
+    saying so: the assumptions about a tuned gain (``controllers.LABEL.FIELD``) replaced by one
+    naming the study and trial (they described the scenario's own values)."""
+    assumptions = dict(tuned.assumptions)
+    for lab, space in spaces.items():
+        d = doc["controllers"][lab]
+        fields = _gain_fields(space)
+        for f in fields:
+            assumptions.pop(f"controllers.{lab}.{f}", None)
+        old = assumptions.pop(f"controllers.{lab}", None)
+        assumptions[f"controllers.{lab}"] = (
+            f"{', '.join(fields)} tuned by smctrack tune (study tune-{lab}, trial "
+            f"{d['best_trials'][0]}), replacing the values of scenario {doc['scenario']!r}."
+            + (f" {old}" if old else "")
+        )
+    labels = ", ".join(spaces)
+    description = f"{tuned.description} (gains of {labels} tuned by smctrack tune)".strip()
+    return type(tuned).model_validate(
+        {**tuned.model_dump(mode="python"), "assumptions": assumptions, "description": description}
+    )
+
+
+def best_toml(tuned: Scenario, doc: dict, spec: TuneSpec, where: str) -> str:
+    """best.toml: a header naming the study, each controller's trial and scores (and what the
+    score is), then the tuned scenario (:func:`~smctrack.studies.scenario.dump_scenario`)."""
+    from .scenario import dump_scenario
+
+    names = ", ".join(spec.objective.names)
+
+    def fmt(values) -> str:
+        return ", ".join(f"{x:.4g}" for x in values)
+
+    lines = [
+        f"# The scenario {doc['scenario']!r} with the gains tuned by smctrack tune: "
+        f"{doc['trials']} trials per controller, sampler {doc['sampler']} (seed {doc['seed']}), "
+        f"each trial on the same {doc['draws']} draws of [sweep.vary]; studies in {where}.",
+    ]
+    rounded = True
+    for lab, d in doc["controllers"].items():
+        v = d["validation"]
+        rounded &= bool(d.get("best_gains_rounded", [False])[0])
+        lines.append(
+            f"# {lab}: study tune-{lab}, trial {d['best_trials'][0]}: {names} "
+            f"{fmt(d['best_values'][0])} on the tuning draws; held-out {names} "
+            f"{fmt(v['tuned'][0]['values'])} (untuned {fmt(v['untuned']['values'])}) on "
+            f"{v['untuned']['draws']} fresh draws (seed {spec.held_out_seed})."
+        )
+    lines.append(f"# {names}: {score_words(spec.objective, doc['draws'])}.")
+    if rounded:
+        lines.append(
+            f"# Gains rounded to {GAIN_DIGITS} significant digits; the held-out scores are "
+            "those of these rounded gains (the trial's own score is of its unrounded gains, "
+            "as in trials.csv and the study)."
+        )
+    else:
+        lines.append(
+            "# Gains in full precision (rounding them broke a constraint of a law); the "
+            "held-out scores are those of these gains."
+        )
+    wrapped = [textwrap.fill(ln, 99, subsequent_indent="#   ") for ln in lines]
+    return "\n".join(wrapped) + "\n\n" + dump_scenario(tuned)
 
 
 def tune_html(doc: dict, scenario: Scenario, folders: dict[str, Path]) -> str:
@@ -1574,14 +1816,15 @@ def run_tune(
     compare: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
     on_start: Callable[[], None] | None = None,
+    on_trial: Callable[[str, TrialNote], None] | None = None,
 ) -> dict:
     """Tune each of ``controllers`` with the same budget into ``out`` (one controller: its files
     at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``, and with
     ``compare`` run ``compare`` on the tuned gains into ``out/compare``.  Returns tune.json's
-    document.  ``on_start()`` is called once the inputs are checked, before any work."""
+    document.  ``on_start()`` is called once the inputs are checked, before any work;
+    ``progress(label, done, trials)`` and ``on_trial(label, note)`` as in :func:`optimize`."""
     from ..output.io import atomic_write_json, atomic_write_text
     from ..output.outdir import job_fingerprint, output_folder
-    from .scenario import dump_scenario
 
     _optuna()
     out = Path(out)
@@ -1682,6 +1925,7 @@ def run_tune(
         tuned = scenario
         for lab in controllers:
             cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
+            tcb = None if on_trial is None else (lambda t, lab=lab: on_trial(lab, t))
             with _storage_errors(out / "study.db" if own else storage):
                 run = optimize(
                     scenario,
@@ -1695,11 +1939,15 @@ def run_tune(
                     workers,
                     own_storage=own,
                     progress=cb,
+                    on_trial=tcb,
                 )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
-        atomic_write_text(out / "best.toml", dump_scenario(tuned))
+        spaces = {lab: search_space(scenario, lab) for lab in controllers}
+        tuned = tuned_scenario(tuned, doc, spaces)
+        where = "study.db" if own else "the --storage database"
+        atomic_write_text(out / "best.toml", best_toml(tuned, doc, spec, where))
         if len(controllers) > 1:  # every controller's held-out table in one place
             atomic_write_text(
                 out / "validation.md",
