@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import time
 from pathlib import Path
@@ -757,8 +758,9 @@ def animate(source, out_file, controller, trajectory, frames, fps, dpi, still_t,
     con = _console()
     t0 = time.perf_counter()
     anim.check_output(out_file, still=still_t is not None)  # before any simulation
-    if out_file.exists() and not overwrite:  # (the command writes one file, never another's)
-        raise OutputError(f"{out_file}: exists already; use --overwrite to replace it")
+    if os.path.lexists(out_file) and not overwrite:  # (one file, never another's; a link too)
+        what = "is a symbolic link" if out_file.is_symlink() else "exists already"
+        raise OutputError(f"{out_file}: {what}; use --overwrite to replace it")
     if plant == "mujoco":  # the engine's own view
         _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, still_t, con)
         con.print(f"wrote {out_file} in {time.perf_counter() - t0:.1f} s")

@@ -15,8 +15,13 @@ inside :func:`output_folder`:
 - **Completeness.** ``OUT/INCOMPLETE`` exists from the start of the job until it has finished; an
   interrupted or failed job leaves it (and a manifest with ``"complete": false``) behind.
 - **Confinement.** While the job runs, :mod:`smctrack.output.io`'s writers refuse any path that
-resolves
-  outside ``OUT`` (:class:`UnsafePath`), whatever name a caller built.
+  resolves outside ``OUT`` (:class:`UnsafePath`), whatever name a caller built, and write through
+  the descriptor of ``OUT`` opened once (``O_NOFOLLOW`` on every component below it), so that a
+  component swapped for a symbolic link during the job cannot redirect a write.
+- **Links.** ``OUT`` itself must not be a symbolic link (its parents may be).  No file is ever
+  written in place through a hard link: outputs and the manifest are replaced by a rename, the
+  journal is created afresh (``O_EXCL``) by each job, and a lock file that has other hard links
+  (or is not a regular file) is refused.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .io import ACTIVE_FOLDER, _atomic_write_unchecked
+from .io import ACTIVE_FOLDER, DIR_FLAGS, READ_FLAGS, walk, write_in
 
 __all__ = [
     "OutputError",
@@ -151,7 +156,17 @@ class OutputFolder:
     refresh: bool = False  # remove the kept files this job does not write again, at its end
     accepted: list[str] = field(default_factory=list)  # files not smctrack's, there at the start
     written: set[str] = field(default_factory=set)
+    #: the folder's descriptor (every write and read of the job goes through it)
+    dir_fd: int = -1
     _present: set[str] = field(default_factory=set, repr=False)
+    _real: Path | None = field(default=None, repr=False)
+    _journal: int | None = field(default=None, repr=False)
+
+    @property
+    def real_root(self) -> Path:
+        if self._real is None:
+            self._real = Path(os.path.realpath(self.root))
+        return self._real
 
     # -- used by the writers ---------------------------------------------------------------
     def check(self, path) -> Path:
@@ -159,7 +174,7 @@ class OutputFolder:
         p = Path(path)
         full = p if p.is_absolute() else Path.cwd() / p
         resolved = Path(os.path.realpath(full))
-        root = Path(os.path.realpath(self.root))
+        root = self.real_root
         if resolved == root or not resolved.is_relative_to(root):
             raise UnsafePath(f"{path}: refusing to write outside the output folder {self.root}")
         rel = resolved.relative_to(root).as_posix()
@@ -167,23 +182,70 @@ class OutputFolder:
             raise UnsafePath(f"{path}: reserved for smctrack's bookkeeping of {self.root}")
         return resolved
 
+    def parts(self, target: Path) -> tuple[str, ...]:
+        """The components of ``target`` (as :meth:`check` returns it) below the folder."""
+        return target.relative_to(self.real_root).parts
+
+    def parts_of(self, path) -> tuple[str, ...] | None:
+        """The components of ``path`` below the folder, as named (symbolic links not resolved;
+        the parent resolved when the name does not start with the folder's); None outside."""
+        p = Path(os.path.abspath(path))
+        root = Path(os.path.abspath(self.root))
+        if not p.is_relative_to(root):
+            p = Path(os.path.realpath(p.parent), p.name)
+            root = self.real_root
+        if p == root or not p.is_relative_to(root):
+            return None
+        return p.relative_to(root).parts
+
     def intend(self, target: Path) -> None:
         """Journal ``target`` (checked, absolute) as this job's before it is written."""
-        rel = target.relative_to(Path(os.path.realpath(self.root))).as_posix()
+        rel = target.relative_to(self.real_root).as_posix()
         if rel not in self.written:
             self.written.add(rel)
-            fd = os.open(
-                self.root / JOURNAL_NAME,
-                os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW,
-                0o644,
-            )
-            with os.fdopen(fd, "a", encoding="utf-8") as fh:
-                fh.write(rel + "\n")
+            if self._journal is None:
+                self._open_journal()
+            assert self._journal is not None
+            os.write(self._journal, (rel + "\n").encode())
+
+    def _open_journal(self) -> None:
+        """A new journal (``O_EXCL``: never a file that was there, such as a hard link to one
+        outside), held open for the job: its forked workers append through the same
+        descriptor."""
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(JOURNAL_NAME, dir_fd=self.dir_fd)
+        flags = os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+        try:
+            self._journal = os.open(JOURNAL_NAME, flags, 0o644, dir_fd=self.dir_fd)
+        except FileExistsError:  # made by another process between the unlink and the open
+            raise OutputError(
+                f"{self.root / JOURNAL_NAME}: appeared while the job opened its folder; "
+                "smctrack's journal must be its own (remove it and rerun)"
+            ) from None
+
+    def in_place(self, name: str) -> Path:
+        """``root / name`` (checked) for a writer that opens it by path and writes into it
+        (SQLite's ``study.db`` and side files): :class:`OutputError` when it exists and is not
+        a regular file, or shares its contents with another hard link (maybe outside)."""
+        path = self.path(name)
+        parts = self.parts_of(self.root / name) or self.parts(path)
+        try:
+            fd = walk(self.dir_fd, parts[:-1], False, self.root)
+        except FileNotFoundError:
+            return path
+        try:
+            st = os.stat(parts[-1], dir_fd=fd, follow_symlinks=False)
+        except FileNotFoundError:
+            return path
+        finally:
+            os.close(fd)
+        _check_own(self.root / name, st)
+        return path
 
     def record(self, paths: Iterable) -> None:
         """Note files as written by this job (for writers outside this process, e.g. forked
         figure workers; writers in this process journal their files themselves)."""
-        root = Path(os.path.realpath(self.root))
+        root = self.real_root
         for p in paths:
             rp = Path(os.path.realpath(p))
             if rp.is_relative_to(root):
@@ -195,11 +257,8 @@ class OutputFolder:
 
     # -- bookkeeping ---------------------------------------------------------------------------
     def _files_now(self) -> set[str]:
-        return {
-            p.relative_to(self.root).as_posix()
-            for p in self.root.rglob("*")
-            if p.is_file() and p.relative_to(self.root).as_posix() not in _RESERVED
-        }
+        """Everything in the folder but folders (symbolic links, FIFOs too) and bookkeeping."""
+        return {f for f in _entries(self.dir_fd) if f not in _RESERVED}
 
     def owned(self) -> list[str]:
         """Every file of this job: kept from before (resume), written, or new in the folder."""
@@ -215,9 +274,65 @@ class OutputFolder:
             "files": self.owned(),
             "accepted": self.accepted,
         }
-        _atomic_write_unchecked(
-            self.root / MANIFEST_NAME, (json.dumps(doc, indent=2) + "\n").encode()
+        write_in(
+            self.dir_fd,
+            MANIFEST_NAME,
+            (json.dumps(doc, indent=2) + "\n").encode(),
+            self.root / MANIFEST_NAME,
         )
+
+
+def _entries(dir_fd: int, prefix: str = "") -> Iterator[str]:
+    """The names below the folder ``dir_fd`` of everything but folders, walked through
+    descriptors (a symbolic link is a name, never followed)."""
+    with os.scandir(dir_fd) as it:
+        entries = [(e.name, e.is_dir(follow_symlinks=False)) for e in it]
+    for name, is_dir in entries:
+        if not is_dir:
+            yield prefix + name
+            continue
+        try:
+            sub = os.open(name, DIR_FLAGS, dir_fd=dir_fd)
+        except OSError:  # swapped for something else meanwhile
+            yield prefix + name
+            continue
+        try:
+            yield from _entries(sub, f"{prefix}{name}/")
+        finally:
+            os.close(sub)
+
+
+def _check_own(path: Path, st: os.stat_result) -> None:
+    """:class:`OutputError` unless ``st`` is a regular file that no other name shares."""
+    if stat.S_ISLNK(st.st_mode):
+        raise OutputError(f"{path}: is a symbolic link; smctrack never writes through one")
+    if not stat.S_ISREG(st.st_mode):
+        raise OutputError(f"{path}: is not a regular file (remove it)")
+    if st.st_nlink > 1:
+        raise OutputError(
+            f"{path}: has {st.st_nlink} hard links (another name, maybe outside the folder, "
+            "shares its contents); smctrack writes into this file, so it must be its own: "
+            "remove it"
+        )
+
+
+def _read_own(dir_fd: int, name: str) -> bytes | None:
+    """The bytes of the bookkeeping file ``name``; None when it is missing, a symbolic link
+    (smctrack writes its files itself, atomically), not a regular file, or unreadable."""
+    try:
+        fd = os.open(name, READ_FLAGS, dir_fd=dir_fd)
+    except OSError:
+        return None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            return None
+        os.set_blocking(fd, True)
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            return fh.read()
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
 
 
 def _version() -> str:
@@ -226,13 +341,13 @@ def _version() -> str:
     return __version__
 
 
-def _read_manifest(root: Path) -> dict | None:
-    path = root / MANIFEST_NAME
+def _read_manifest(dir_fd: int) -> dict | None:
+    data = _read_own(dir_fd, MANIFEST_NAME)
+    if data is None:
+        return None
     try:
-        if path.is_symlink():  # not smctrack's (it writes the file itself, atomically)
-            return None
-        doc = json.loads(path.read_text())
-    except (OSError, ValueError, RecursionError):
+        doc = json.loads(data)
+    except (ValueError, RecursionError):
         return None
     if not isinstance(doc, dict) or not isinstance(doc.get("files"), list):
         return None
@@ -240,15 +355,11 @@ def _read_manifest(root: Path) -> dict | None:
     return doc
 
 
-def _read_journal(root: Path) -> set[str]:
-    path = root / JOURNAL_NAME
-    try:
-        if path.is_symlink():
-            return set()
-        text = path.read_text(encoding="utf-8", errors="replace")
-    except OSError:
+def _read_journal(dir_fd: int) -> set[str]:
+    data = _read_own(dir_fd, JOURNAL_NAME)
+    if data is None:
         return set()
-    lines = text.split("\n")
+    lines = data.decode("utf-8", errors="replace").split("\n")
     return {ln for ln in lines[:-1] if ln}  # the last line is complete only if "\n"-terminated
 
 
@@ -262,20 +373,34 @@ def _leftover_tmp(files: set[str], owned: set[str]) -> set[str]:
     return out
 
 
-def _remove_owned(root: Path, files: Iterable[str]) -> None:
-    """Delete the listed files (only regular files inside ``root``) and folders left empty."""
-    rroot = Path(os.path.realpath(root))
-    parents: set[Path] = set()
+def _remove_owned(dir_fd: int, root: Path, files: Iterable[str]) -> None:
+    """Delete the listed files (only regular files below the folder ``dir_fd``, reached through
+    real folders) and folders left empty."""
+    parents: set[tuple[str, ...]] = set()
     for f in files:
-        p = root / f
-        rp = Path(os.path.realpath(p))
-        if not rp.is_relative_to(rroot) or rp == rroot or p.is_symlink() or not p.is_file():
+        parts = Path(f).parts
+        if not parts or any(p in ("..", ".", "/") for p in parts):
             continue
-        p.unlink(missing_ok=True)
-        parents.update(q for q in p.parents if q != root and q.is_relative_to(root))
-    for d in sorted(parents, key=lambda q: len(q.parts), reverse=True):
-        with contextlib.suppress(OSError):
-            d.rmdir()  # only when empty
+        try:
+            fd = walk(dir_fd, parts[:-1], False, root)
+        except (OSError, OutputError):
+            continue
+        try:
+            if not stat.S_ISREG(os.stat(parts[-1], dir_fd=fd, follow_symlinks=False).st_mode):
+                continue
+            os.unlink(parts[-1], dir_fd=fd)
+        except OSError:
+            continue
+        finally:
+            os.close(fd)
+        parents.update(parts[:i] for i in range(1, len(parts)))
+    for d in sorted(parents, key=len, reverse=True):
+        with contextlib.suppress(OSError, OutputError):
+            fd = walk(dir_fd, d[:-1], False, root)
+            try:
+                os.rmdir(d[-1], dir_fd=fd)  # only when empty
+            finally:
+                os.close(fd)
 
 
 #: the lock files this process holds open: a forked child closes its copies (it must not keep
@@ -293,21 +418,31 @@ def _close_inherited_locks() -> None:
 os.register_at_fork(after_in_child=_close_inherited_locks)
 
 
-def _lock(root: Path, command: str):
-    """Open and lock ``root/.smctrack.lock``; :class:`OutputBusy` when another process holds it.
-    The lock file is never followed through a symbolic link, and must be a regular file."""
+def _lock(dir_fd: int, root: Path, command: str):
+    """Open and lock ``root/.smctrack.lock`` (``dir_fd``: the folder's descriptor);
+    :class:`OutputBusy` when another process holds it.  The lock file is never followed through
+    a symbolic link, must be a regular file and must have no other hard link (the holder's pid
+    is written into it: never into a file another name, maybe outside, shares)."""
+    flags = os.O_RDWR | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
     try:
-        fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        try:
+            fd = os.open(LOCK_NAME, flags | os.O_CREAT | os.O_EXCL, 0o644, dir_fd=dir_fd)
+        except FileExistsError:
+            fd = os.open(LOCK_NAME, flags, dir_fd=dir_fd)
     except OSError as exc:
         if exc.errno != errno.ELOOP:
+            if exc.filename is None:
+                exc.filename = str(root / LOCK_NAME)
             raise
         raise OutputError(
             f"{root / LOCK_NAME}: is a symbolic link; smctrack's lock file must be "
             "a regular file (remove it)"
         ) from None
-    if not stat.S_ISREG(os.fstat(fd).st_mode):
+    try:
+        _check_own(root / LOCK_NAME, os.fstat(fd))
+    except OutputError:
         os.close(fd)
-        raise OutputError(f"{root / LOCK_NAME}: is not a regular file (remove it)")
+        raise
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
@@ -320,6 +455,11 @@ def _lock(root: Path, command: str):
             f"{root}: in use by another smctrack command ({who}); wait for it to "
             "finish or choose another --out"
         ) from None
+    try:
+        _check_own(root / LOCK_NAME, os.fstat(fd))  # (not linked while we waited for it)
+    except OutputError:
+        os.close(fd)
+        raise
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
     _HELD.add(fd)
@@ -349,37 +489,53 @@ def output_folder(
     (the ones it did not write again are removed when it finishes).
     """
     root = Path(path)
+    if root.is_symlink():
+        raise _symlinked(root)
     if root.exists() and not root.is_dir():
         raise OutputError(f"{root}: exists and is not a folder")
     created = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
-    fd = _lock(root, command)
+    try:
+        dir_fd = os.open(root, DIR_FLAGS)
+    except OSError as exc:
+        if exc.errno in (errno.ELOOP, errno.ENOTDIR):  # swapped meanwhile
+            raise (
+                _symlinked(root)
+                if root.is_symlink()
+                else OutputError(f"{root}: exists and is not a folder")
+            ) from None
+        raise
+    try:
+        fd = _lock(dir_fd, root, command)
+    except BaseException:
+        os.close(dir_fd)
+        raise
     token, out = None, None
     started = False  # the folder's bookkeeping is this job's
     try:
-        out = OutputFolder(root, command, job)
+        out = OutputFolder(root, command, job, dir_fd=dir_fd)
         old, owned_before, same_job = _admit(out, overwrite, resume)
         if same_job:  # kept as results (resume), or replaced as the job rewrites them
             out.kept = sorted(owned_before)
             out.refresh = not resume
         else:
-            _remove_owned(root, owned_before)
+            _remove_owned(dir_fd, root, owned_before)
         out._present = out._files_now()
         out.accepted = sorted(out._present - set(out.kept))
         started = True
         out._write_manifest(complete=False)
-        (root / JOURNAL_NAME).unlink(missing_ok=True)
-        _write_marker(root, command)
+        out._open_journal()
+        _write_marker(dir_fd, root, command)
         token = _ACTIVE.set(out)
         yield out
         for check in _CHECKS.get():  # (e.g. a Ctrl-C that Python dropped: marked incomplete)
             check()
         if out.refresh:  # the earlier run's files this run did not write again are stale
-            _remove_owned(root, set(out.kept) - out.written)
+            _remove_owned(dir_fd, root, set(out.kept) - out.written)
             out.kept = []
         out._write_manifest(complete=True)
-        (root / JOURNAL_NAME).unlink(missing_ok=True)
-        (root / MARKER_NAME).unlink(missing_ok=True)
+        _unlink(dir_fd, JOURNAL_NAME)
+        _unlink(dir_fd, MARKER_NAME)
         completed = _COMPLETED.get()
         if completed is not None:
             completed.append(root)
@@ -390,9 +546,9 @@ def output_folder(
                 out._write_manifest(complete=False)
             elif started:  # nothing written: leave no bookkeeping of this job
                 for name in (MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME):
-                    (root / name).unlink(missing_ok=True)
+                    _unlink(dir_fd, name)
             if created and not wrote:  # a folder this call made and nothing went into
-                (root / LOCK_NAME).unlink(missing_ok=True)
+                _unlink(dir_fd, LOCK_NAME)
                 root.rmdir()
             # what the folder was left as, for the CLI's interrupt line
             if wrote:
@@ -403,8 +559,25 @@ def output_folder(
     finally:
         if token is not None:
             _ACTIVE.reset(token)
+        if out is not None and out._journal is not None:
+            os.close(out._journal)
         _HELD.discard(fd)
         os.close(fd)  # releases the lock
+        os.close(dir_fd)
+
+
+def _symlinked(root: Path) -> OutputError:
+    """The refusal of an output folder that is a symbolic link (its parents may be)."""
+    real = os.path.realpath(root)
+    return OutputError(
+        f"{root}: is a symbolic link (to {os.readlink(root)}); smctrack writes only into a real "
+        f"folder, never through a link: pass the folder's real path ({real}) instead"
+    )
+
+
+def _unlink(dir_fd: int, name: str) -> None:
+    with contextlib.suppress(FileNotFoundError):
+        os.unlink(name, dir_fd=dir_fd)
 
 
 def _admit(out: OutputFolder, overwrite: bool, resume: bool) -> tuple[dict | None, set, bool]:
@@ -413,12 +586,12 @@ def _admit(out: OutputFolder, overwrite: bool, resume: bool) -> tuple[dict | Non
     left; returns (the earlier manifest, the files an earlier job wrote, whether it was this
     job)."""
     root, command, job = out.root, out.command, out.job
-    old = _read_manifest(root)
+    old = _read_manifest(out.dir_fd)
     present = out._files_now()
-    listed = (set(old["files"]) if old else set()) | _read_journal(root)
+    listed = (set(old["files"]) if old else set()) | _read_journal(out.dir_fd)
     if listed and old is None:  # a journal without a manifest: not a job we can name
         old = {"command": "?", "job": None, "files": []}
-    _remove_owned(root, _leftover_tmp(present, listed))  # debris of a killed job
+    _remove_owned(out.dir_fd, root, _leftover_tmp(present, listed))  # debris of a killed job
     present = out._files_now()
     owned_before = listed & present
     same_job = old is not None and old.get("command") == command and old.get("job") == job
@@ -446,17 +619,19 @@ def _admit(out: OutputFolder, overwrite: bool, resume: bool) -> tuple[dict | Non
     return old, owned_before, same_job
 
 
-def _write_marker(root: Path, command: str) -> None:
+def _write_marker(dir_fd: int, root: Path, command: str) -> None:
     """The INCOMPLETE marker: who started writing the folder, and how to complete it."""
     stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-    _atomic_write_unchecked(
-        root / MARKER_NAME,
+    write_in(
+        dir_fd,
+        MARKER_NAME,
         (
             f"smctrack {command} (pid {os.getpid()}) started writing this folder at {stamp} "
             "and has not finished: the files here are incomplete. Rerun the command"
             + (" with --resume" if command in ("sweep", "tune") else "")
             + " to complete them.\n"
         ).encode(),
+        root / MARKER_NAME,
     )
 
 

@@ -471,10 +471,12 @@ def _definitions_html() -> str:
 
 def _figure(path, caption: str) -> str:
     """An <img> with the PNG at ``path`` embedded as a data URI ('' when the file is missing)."""
-    p = Path(path)
-    if not p.is_file():
+    from .io import read_regular
+
+    try:
+        data = base64.b64encode(read_regular(path)).decode("ascii")
+    except OSError:
         return ""
-    data = base64.b64encode(p.read_bytes()).decode("ascii")
     return (
         f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
         f"<figcaption>{_e(caption)}</figcaption></figure>"

@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from ..metrics import METRICS
-from .io import atomic_path
+from .io import atomic_open, open_regular
 
 __all__ = ["have_pyarrow", "csv_to_parquet", "read_units", "column_units", "MISSING_NOTE"]
 
@@ -63,8 +63,8 @@ def _types(pa, names, inferred) -> dict:
 
 def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path | None:
     """Convert ``csv_path`` (a header row, then values; empty = missing) to ``parquet_path``,
-    block by block, with the units in the schema.  Written atomically
-    (:func:`smctrack.output.io.atomic_path`).  Returns the path, or None when pyarrow is missing."""
+    block by block, with the units in the schema.  Written atomically, through a file handle
+    (:func:`smctrack.output.io.atomic_open`).  Returns the path, or None when pyarrow is missing."""
     if not have_pyarrow():
         return None
     import pyarrow as pa
@@ -73,7 +73,7 @@ def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path
 
     csv_path, parquet_path = Path(csv_path), Path(parquet_path)
     read = pcsv.ReadOptions(block_size=block_size)
-    with pcsv.open_csv(csv_path, read_options=read) as probe:
+    with open_regular(csv_path, follow=True) as fh, pcsv.open_csv(fh, read_options=read) as probe:
         inferred = probe.schema
     names = inferred.names
     convert = pcsv.ConvertOptions(
@@ -83,8 +83,9 @@ def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path
     )
     units = column_units(names)
     with (
-        atomic_path(parquet_path) as tmp,
-        pcsv.open_csv(csv_path, read_options=read, convert_options=convert) as reader,
+        atomic_open(parquet_path) as out,
+        open_regular(csv_path, follow=True) as src,
+        pcsv.open_csv(src, read_options=read, convert_options=convert) as reader,
     ):
         schema = pa.schema(
             [
@@ -93,7 +94,7 @@ def csv_to_parquet(csv_path, parquet_path, block_size: int = BLOCK_SIZE) -> Path
             ],
             metadata={"smctrack.units": json.dumps(units), "smctrack.source": csv_path.name},
         )
-        with pq.ParquetWriter(tmp, schema) as writer:
+        with pq.ParquetWriter(out, schema) as writer:
             for batch in reader:
                 writer.write_batch(pa.RecordBatch.from_arrays(batch.columns, schema=schema))
     return parquet_path

@@ -42,7 +42,16 @@ import numpy as np
 from ..metrics import METRIC_KEYS
 from ..model.reference import CsvPath
 from ..output import tables
-from ..output.io import atomic_open, atomic_write_bytes, atomic_write_json, atomic_write_text
+from ..output.io import (
+    NotRegularFile,
+    atomic_open,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    makedirs,
+    open_regular,
+    read_regular,
+)
 from ..profiling import phase
 from ..result import RUN_STATUSES
 from .distributions import Distribution, SweepSpec, draw_values, field_paths, run_rng, set_field
@@ -272,8 +281,8 @@ def resume_refusal(plan: SweepPlan, out_dir) -> str | None:
 
     out = Path(out_dir)
     try:
-        old = json.loads((out / "sweep.json").read_text())
-        old_text = (out / "scenario.toml").read_text()
+        old = json.loads(read_regular(out / "sweep.json"))
+        old_text = read_regular(out / "scenario.toml").decode()
         old_data = _without_ignored(tomllib.loads(old_text))
     except (OSError, ValueError, RecursionError):
         return None
@@ -460,7 +469,10 @@ def _parse_rows(lines: Iterable[str], where: str) -> list[dict]:
 def read_rows(path: Path) -> list[dict]:
     """The rows of a sweep CSV file (runs.csv or a chunk) as dicts; ValueError naming the line
     of a short or malformed row."""
-    with open(path, newline="") as fh:
+    with (
+        open_regular(path, follow=True) as raw,
+        io.TextIOWrapper(raw, encoding="utf-8", newline="") as fh,
+    ):
         return _parse_rows(fh, str(path))
 
 
@@ -527,11 +539,16 @@ def _chunk_problem(
 ) -> str | None:
     """Why chunk ``ci`` cannot be kept (None when it checks out)."""
     path, mpath = _chunk_paths(chunk_dir, ci)
-    if not path.exists():
-        return "missing"
     try:
-        record = json.loads(mpath.read_text())
-        data = path.read_bytes()
+        data = read_regular(path)  # (a FIFO there must not block: damaged, recomputed)
+    except FileNotFoundError:
+        return "missing"
+    except NotRegularFile:
+        return "not a regular file"
+    except OSError:
+        return "unreadable"
+    try:
+        record = json.loads(read_regular(mpath))
     except (OSError, ValueError, RecursionError):
         return "no readable manifest"
     if record != _chunk_record(plan, ci, runs, labels, data):
@@ -611,10 +628,15 @@ def _stream_chunks(plan: SweepPlan, chunk_dir: Path, cols: list[str], labels, si
     for ci, runs in enumerate(plan.chunks()):
         path, mpath = _chunk_paths(chunk_dir, ci)
         try:
-            data = path.read_bytes()
+            data = read_regular(path)
         except FileNotFoundError:
             raise SweepIntegrityError(
                 f"{path}: missing: runs {runs.start}..{runs.stop - 1} have no results"
+            ) from None
+        except NotRegularFile:
+            raise SweepIntegrityError(
+                f"{path}: not a regular file: runs {runs.start}..{runs.stop - 1} have no "
+                "results (rerun with --resume)"
             ) from None
         body, problem = _split_chunk(data, header)
         if body is not None:
@@ -637,9 +659,12 @@ def read_columns(path, block_runs: int = 4096) -> SweepColumns:
     """The columns of a runs.csv file, read ``block_runs`` runs at a time (never one dict per
     row); SweepIntegrityError unless it holds runs 0..n-1 x its controllers, each once."""
     path = Path(path)
-    with open(path, "rb") as fh:
+    with open_regular(path, follow=True) as fh:
         nrows = sum(block.count(b"\n") for block in iter(lambda: fh.read(1 << 22), b"")) - 1
-    with open(path, newline="", encoding="utf-8") as fh:
+    with (
+        open_regular(path, follow=True) as raw,
+        io.TextIOWrapper(raw, encoding="utf-8", newline="") as fh,
+    ):
         reader = csv.reader(fh)
         cols = next(reader, [])
         first = list(itertools.islice(reader, 1))
@@ -823,7 +848,7 @@ def _write_manifest(plan: SweepPlan, out_dir: Path) -> None:
         "code": code_hash(),
         "precision": _precision_ran(plan),
     }
-    (out_dir / "chunks").mkdir(parents=True, exist_ok=True)
+    makedirs(out_dir / "chunks")
     atomic_write_json(out_dir / "sweep.json", manifest)
     atomic_write_text(out_dir / "scenario.toml", plan.scenario_toml)
 

@@ -1101,11 +1101,11 @@ def _importance_png(run: TuneRun, path: Path) -> Path:
 def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool = True) -> dict:
     """trials.csv (.parquet), validation.md, figures and the run's summary (returned)."""
     from ..output import tables
-    from ..output.io import atomic_write_text
+    from ..output.io import atomic_write_text, makedirs
 
     spec = scenario.tune or _default_spec()
     names = spec.objective.names
-    folder.mkdir(parents=True, exist_ok=True)
+    makedirs(folder)
     files = [
         atomic_write_text(folder / "trials.csv", trials_csv(run, names)),
         atomic_write_text(folder / "validation.md", validation_markdown(run, spec, names)),
@@ -1324,7 +1324,7 @@ def run_tune(
     at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``, and with
     ``compare`` run ``compare`` on the tuned gains into ``out/compare``.  Returns tune.json's
     document.  ``on_start()`` is called once the inputs are checked, before any work."""
-    from ..output.io import atomic_write_json, atomic_write_text
+    from ..output.io import atomic_write_json, atomic_write_text, makedirs
     from ..output.outdir import job_fingerprint, output_folder
     from .scenario import dump_scenario
 
@@ -1416,6 +1416,8 @@ def run_tune(
             if not resume:
                 for name in DB_FILES:
                     (out / name).unlink(missing_ok=True)
+            for name in DB_FILES:  # SQLite writes them in place: never through a link
+                folder.in_place(name)
         if rdb is None:
             rdb = _rdb(optuna, url, own)
         tuned = scenario
@@ -1446,7 +1448,7 @@ def run_tune(
         if compare:
             from .compare import _compare_into
 
-            (out / "compare").mkdir(exist_ok=True)
+            makedirs(out / "compare")
             res = _compare_into(tuned, out / "compare", None, figures, True)
             doc["compare"] = res["ranking"]
         atomic_write_json(out / "tune.json", doc)
