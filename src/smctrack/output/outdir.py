@@ -173,7 +173,10 @@ class OutputFolder:
         """``path`` made absolute; :class:`UnsafePath` unless it lies inside the folder."""
         p = Path(path)
         full = p if p.is_absolute() else Path.cwd() / p
-        resolved = Path(os.path.realpath(full))
+        try:
+            resolved = Path(os.path.realpath(full))
+        except OSError:  # (a component changed while it was resolved: a link swapped in)
+            raise UnsafePath(f"{path}: changed while it was checked; refusing to write") from None
         root = self.real_root
         if resolved == root or not resolved.is_relative_to(root):
             raise UnsafePath(f"{path}: refusing to write outside the output folder {self.root}")
