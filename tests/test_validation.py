@@ -942,7 +942,9 @@ def _half_writer(monkeypatch, exc=_Boom):
             self.fh.flush()
             raise exc("interrupted mid-write")
 
-    monkeypatch.setattr(smctrack.output.io.os, "fdopen", lambda fd, mode: Half(real(fd, mode)))
+    monkeypatch.setattr(
+        smctrack.output.io.os, "fdopen", lambda fd, mode, **kw: Half(real(fd, mode, **kw))
+    )
 
 
 @pytest.mark.parametrize("exc", [_Boom, KeyboardInterrupt, OSError])
@@ -964,7 +966,7 @@ def test_failed_rename_keeps_the_old_file_and_no_temp(tmp_path, monkeypatch):
     target = tmp_path / "table.md"
     atomic_write_text(target, "old\n")
 
-    def no_rename(src, dst):
+    def no_rename(src, dst, **kw):
         raise OSError("disk full")
 
     monkeypatch.setattr(smctrack.output.io.os, "replace", no_rename)

@@ -256,7 +256,7 @@ def open_regular(path, follow: bool = False) -> BinaryIO:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
             raise NotRegularFile(errno.EINVAL, "not a regular file", str(path))
         os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
+        return open(fd, "rb")  # (the caller closes it)
     except BaseException:
         os.close(fd)
         raise

@@ -330,7 +330,7 @@ def _read_own(dir_fd: int, name: str) -> bytes | None:
         if not stat.S_ISREG(os.fstat(fd).st_mode):
             return None
         os.set_blocking(fd, True)
-        with os.fdopen(fd, "rb", closefd=False) as fh:
+        with open(fd, "rb", closefd=False) as fh:
             return fh.read()
     except OSError:
         return None
