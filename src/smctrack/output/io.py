@@ -60,10 +60,12 @@ class NotRegularFile(OSError):
     """A file smctrack was to read is a FIFO, a device, a socket or a folder."""
 
 
-def _unsafe(message: str) -> Exception:
-    from .outdir import UnsafePath
+class OutputError(ValueError):
+    """The output folder cannot be used as asked (one line, naming the folder)."""
 
-    return UnsafePath(message)
+
+class UnsafePath(OutputError):
+    """A write would land outside the output folder (or on one of its bookkeeping files)."""
 
 
 def walk(dir_fd: int, parts, create: bool, where: Path) -> int:
@@ -86,7 +88,7 @@ def walk(dir_fd: int, parts, create: bool, where: Path) -> int:
                 if exc.errno not in (errno.ELOOP, errno.ENOTDIR):
                     raise
                 sub = Path(where, *parts[: i + 1])
-                raise _unsafe(
+                raise UnsafePath(
                     f"{sub}: is a symbolic link or not a folder; refusing to write through it "
                     f"(only real folders below {where} are written)"
                 ) from None
@@ -231,7 +233,7 @@ def makedirs(path) -> Path:
     root = Path(os.path.realpath(out.root))
     if full != root:
         if not full.is_relative_to(root):
-            raise _unsafe(f"{path}: refusing to make a folder outside the output folder {out.root}")
+            raise UnsafePath(f"{path}: refusing to make a folder outside the output folder {out.root}")
         os.close(walk(out.dir_fd, full.relative_to(root).parts, True, out.root))
     return path
 

@@ -40,7 +40,7 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .io import ACTIVE_FOLDER, DIR_FLAGS, READ_FLAGS, walk, write_in
+from .io import ACTIVE_FOLDER, DIR_FLAGS, READ_FLAGS, OutputError, UnsafePath, walk, write_in
 
 __all__ = [
     "OutputError",
@@ -78,20 +78,12 @@ _COMPLETED: contextvars.ContextVar[list[Path] | None] = contextvars.ContextVar(
 )
 
 
-class OutputError(ValueError):
-    """The output folder cannot be used as asked (one line, naming the folder)."""
-
-
 class OutputBusy(OutputError):
     """Another smctrack process holds the folder's lock."""
 
 
 class OutputNotEmpty(OutputError):
     """The folder holds files that are not this job's (use ``overwrite``)."""
-
-
-class UnsafePath(OutputError):
-    """A write would land outside the output folder (or on one of its bookkeeping files)."""
 
 
 def job_fingerprint(command: str, scenario=None, *, unread: Iterable[str] = (), **options) -> str:
