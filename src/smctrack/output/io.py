@@ -233,7 +233,9 @@ def makedirs(path) -> Path:
     root = Path(os.path.realpath(out.root))
     if full != root:
         if not full.is_relative_to(root):
-            raise UnsafePath(f"{path}: refusing to make a folder outside the output folder {out.root}")
+            raise UnsafePath(
+                f"{path}: refusing to make a folder outside the output folder {out.root}"
+            )
         os.close(walk(out.dir_fd, full.relative_to(root).parts, True, out.root))
     return path
 
