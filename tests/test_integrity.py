@@ -139,6 +139,16 @@ def test_a_linked_bookkeeping_file_is_never_written_through(short, tmp_path, nam
         assert not (out / name).exists() or (out / name).stat().st_nlink == 1
 
 
+@pytest.mark.parametrize("name", BOOKKEEPING)
+def test_a_folder_in_place_of_a_bookkeeping_file_is_one_line(short, tmp_path, name):
+    """(It was `cannot write the outputs: ..smctrack.json.RANDOM.tmp: Is a directory`, exit 1.)"""
+    out = tmp_path / "o"
+    (out / name).mkdir(parents=True)
+    res = _run("simulate", short, "--out", out, "--no-figures")
+    assert _refused_or_safe(res) == "refused"
+    assert _errors(res)[0].startswith(f"error: {out / name}: ") and (out / name).is_dir()
+
+
 def test_a_hard_link_made_to_the_lock_while_it_is_held_is_not_written(tmp_path):
     """The holder's pid goes only into a lock file that no other name shares: a job started
     after someone linked the lock elsewhere refuses it."""

@@ -164,8 +164,9 @@ def atomic_fd(dir_fd: int, name: str, where: Path) -> Iterator[tuple[int, str]]:
     except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp, dir_fd=dir_fd)
-        if isinstance(exc, OSError) and exc.errno is not None and exc.filename is None:
-            exc.filename = str(where)  # e.g. ENOSPC on a write: say which file
+        if isinstance(exc, OSError) and exc.errno is not None:
+            exc.filename = str(where)  # e.g. ENOSPC on a write: say which file (not the tmp)
+            exc.filename2 = None
         raise
 
 

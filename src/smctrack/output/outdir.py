@@ -425,9 +425,10 @@ def _lock(dir_fd: int, root: Path, command: str):
         except FileExistsError:
             fd = os.open(LOCK_NAME, flags, dir_fd=dir_fd)
     except OSError as exc:
+        if exc.errno == errno.EISDIR:
+            raise OutputError(f"{root / LOCK_NAME}: is not a regular file (remove it)") from None
         if exc.errno != errno.ELOOP:
-            if exc.filename is None:
-                exc.filename = str(root / LOCK_NAME)
+            exc.filename = str(root / LOCK_NAME)
             raise
         raise OutputError(
             f"{root / LOCK_NAME}: is a symbolic link; smctrack's lock file must be "
@@ -509,6 +510,13 @@ def output_folder(
     started = False  # the folder's bookkeeping is this job's
     try:
         out = OutputFolder(root, command, job, dir_fd=dir_fd)
+        for name in (MANIFEST_NAME, JOURNAL_NAME, MARKER_NAME):  # (replaced, never written into)
+            with contextlib.suppress(FileNotFoundError):
+                if stat.S_ISDIR(os.stat(name, dir_fd=dir_fd, follow_symlinks=False).st_mode):
+                    raise OutputError(
+                        f"{root / name}: is a folder; smctrack's bookkeeping file must be a "
+                        "file (remove it)"
+                    )
         old, owned_before, same_job = _admit(out, overwrite, resume)
         if same_job:  # kept as results (resume), or replaced as the job rewrites them
             out.kept = sorted(owned_before)
