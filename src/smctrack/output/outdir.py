@@ -451,12 +451,7 @@ def _lock(dir_fd: int, root: Path, command: str):
             f"{root}: in use by another smctrack command ({who}); wait for it to "
             "finish or choose another --out"
         ) from None
-    try:
-        _check_own(root / LOCK_NAME, os.fstat(fd))  # (not linked while we waited for it)
-    except OutputError:
-        os.close(fd)
-        raise
-    os.ftruncate(fd, 0)
+    os.ftruncate(fd, 0)  # (its inode had one name when opened: a link made since names ours)
     os.pwrite(fd, f"{os.getpid()} {command}\n".encode(), 0)
     _HELD.add(fd)
     return fd
