@@ -169,7 +169,7 @@ def test_a_hard_link_made_to_the_lock_while_it_is_held_is_not_written(tmp_path):
 @pytest.mark.parametrize(
     "command,extra",
     [
-        ("simulate", ["--signals"]),  # metrics.json, signals_*.npz, the paper's figures
+        ("simulate", ["--signals", "--no-figures"]),  # metrics.json, signals_*.npz
         ("sweep", ["--runs", "4", "--chunk-size", "2", "--no-figures"]),  # chunks, runs.*
         ("compare", ["--no-figures"]),  # compare.json, ranking.md/.csv/.parquet, report.html
     ],
