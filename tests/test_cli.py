@@ -137,7 +137,7 @@ def test_errors_of_a_scenario_changed_by_plant_name_its_source(paper, tmp_path):
         ),
         (
             ["sweep", "paper", "--rns", "3"],
-            "error: No such option '--rns'. (Did you mean one of: '--resume', '--runs'?) "
+            "error: No such option '--rns'. (Did you mean one of: '--resume', '--runs', '--set'?) "
             "(see 'smctrack sweep --help')",
         ),
         (["sweep"], "error: Missing argument 'SCENARIO' (see 'smctrack sweep --help')"),

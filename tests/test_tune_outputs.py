@@ -74,7 +74,7 @@ def test_compare_shows_one_progress_bar_not_a_line_per_run(compare_scenario_file
     n = len(plan.cases) * len(plan.controllers)
     args = ["compare", str(compare_scenario_file), "--out", str(tmp_path / "o"), "--no-figures"]
     res = CliRunner().invoke(main, args)
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 3, res.output  # (finished; its "wild" controller diverges)
     assert "simulating" not in res.output
     assert f"{n}/{n}" in res.output
 

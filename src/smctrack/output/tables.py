@@ -18,7 +18,7 @@ import json
 from pathlib import Path
 
 from ..metrics import METRICS
-from .io import atomic_path
+from .io import atomic_open, open_regular
 
 __all__ = ["have_pyarrow", "csv_to_parquet", "read_units", "column_units", "MISSING_NOTE"]
 
@@ -82,8 +82,8 @@ def csv_to_parquet(
     """Convert ``csv_path`` (a header row, then values; empty = missing) to ``parquet_path``,
     block by block, with the units in the schema (:func:`column_units`, and ``units`` of
     further columns, e.g. a sweep's drawn parameters); the ``integers`` columns as int64.
-    Written atomically (:func:`smctrack.output.io.atomic_path`).  Returns the path, or None when
-    pyarrow is missing."""
+    Written atomically, through a file handle (:func:`smctrack.output.io.atomic_open`).
+    Returns the path, or None when pyarrow is missing."""
     if not have_pyarrow():
         return None
     import pyarrow as pa
@@ -92,7 +92,7 @@ def csv_to_parquet(
 
     csv_path, parquet_path = Path(csv_path), Path(parquet_path)
     read = pcsv.ReadOptions(block_size=block_size)
-    with pcsv.open_csv(csv_path, read_options=read) as probe:
+    with open_regular(csv_path, follow=True) as fh, pcsv.open_csv(fh, read_options=read) as probe:
         inferred = probe.schema
     names = inferred.names
     convert = pcsv.ConvertOptions(
@@ -102,8 +102,9 @@ def csv_to_parquet(
     )
     units = column_units(names) | {n: u for n, u in (units or {}).items() if n in names}
     with (
-        atomic_path(parquet_path) as tmp,
-        pcsv.open_csv(csv_path, read_options=read, convert_options=convert) as reader,
+        atomic_open(parquet_path) as out,
+        open_regular(csv_path, follow=True) as src,
+        pcsv.open_csv(src, read_options=read, convert_options=convert) as reader,
     ):
         schema = pa.schema(
             [
@@ -112,7 +113,7 @@ def csv_to_parquet(
             ],
             metadata={"smctrack.units": json.dumps(units), "smctrack.source": csv_path.name},
         )
-        with pq.ParquetWriter(tmp, schema) as writer:
+        with pq.ParquetWriter(out, schema) as writer:
             for batch in reader:
                 writer.write_batch(pa.RecordBatch.from_arrays(batch.columns, schema=schema))
     return parquet_path

@@ -482,7 +482,7 @@ def check_study_folder(out: Path, resume: bool, overwrite: bool) -> None:
     file that is not a regular file; an earlier study without ``resume`` or ``overwrite`` (its
     trials are accumulated compute); ``resume`` of a folder whose manifest lists a study
     database that is gone (it would start a new study silently)."""
-    from ..output.outdir import MANIFEST_NAME, _read_manifest
+    from ..output.outdir import MANIFEST_NAME, read_manifest
 
     check_db_files(out)
     db = out / "study.db"
@@ -493,7 +493,7 @@ def check_study_folder(out: Path, resume: bool, overwrite: bool) -> None:
                 "larger --trials adds trials), --overwrite to replace it, or another --out"
             )
         return
-    manifest = _read_manifest(out) if out.is_dir() else None
+    manifest = read_manifest(out)
     if resume and manifest is not None and "study.db" in manifest["files"]:
         raise ValueError(
             f"{db}: --resume: missing, though {out / MANIFEST_NAME} lists it (the study of an "
@@ -1454,11 +1454,11 @@ def _importance_png(run: TuneRun, path: Path) -> Path:
 def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool = True) -> dict:
     """trials.csv (.parquet), validation.md, figures and the run's summary (returned)."""
     from ..output import tables
-    from ..output.io import atomic_write_text
+    from ..output.io import atomic_write_text, makedirs
 
     spec = scenario.tune or _default_spec()
     names = spec.objective.names
-    folder.mkdir(parents=True, exist_ok=True)
+    makedirs(folder)
     files = [
         atomic_write_text(folder / "trials.csv", trials_csv(run, names)),
         atomic_write_text(folder / "validation.md", validation_markdown(run, spec, names)),
@@ -1823,7 +1823,7 @@ def run_tune(
     ``compare`` run ``compare`` on the tuned gains into ``out/compare``.  Returns tune.json's
     document.  ``on_start()`` is called once the inputs are checked, before any work;
     ``progress(label, done, trials)`` and ``on_trial(label, note)`` as in :func:`optimize`."""
-    from ..output.io import atomic_write_json, atomic_write_text
+    from ..output.io import atomic_write_json, atomic_write_text, makedirs
     from ..output.outdir import job_fingerprint, output_folder
 
     _optuna()
@@ -1919,6 +1919,8 @@ def run_tune(
             if not resume:
                 for name in DB_FILES:
                     (out / name).unlink(missing_ok=True)
+            for name in DB_FILES:  # SQLite writes them in place: never through a link
+                folder.in_place(name)
         if rdb is None:
             with _storage_errors(out / "study.db" if own else storage):
                 rdb = _rdb(optuna, url, own)
@@ -1956,7 +1958,7 @@ def run_tune(
         if compare:
             from .compare import _compare_into
 
-            (out / "compare").mkdir(exist_ok=True)
+            makedirs(out / "compare")
             res = _compare_into(tuned, out / "compare", None, figures, True)
             doc["compare"] = res["ranking"]
         atomic_write_json(out / "tune.json", doc)
