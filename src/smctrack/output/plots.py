@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..result import Result
+from . import style
 
 __all__ = [
     "paper_figures",
@@ -38,36 +39,39 @@ _DASHES = (
 )
 _MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
 DISTURBANCE = "disturbance pulse"
+#: file -> caption (the captions are the document's: report.md and report.html write them as
+#: text, the images carry none)
 FIGURES = {
-    "fig2_trajectory.png": "Fig. 2: trajectory tracking",
-    "fig3_errors.png": "Fig. 3: tracking errors e1, e2, e3",
-    "fig4_linear_velocity.png": "Fig. 4: desired and actual linear velocity",
-    "fig5_angular_velocity.png": "Fig. 5: desired and actual angular velocity",
-    "fig6_torques.png": "Fig. 6: input torques",
-    "fig7_surfaces.png": "Fig. 7: sliding manifolds s1, s2",
+    "fig2_trajectory.png": "Fig. 2: trajectory tracking: the reference and each controller's path",
+    "fig3_errors.png": "Fig. 3: tracking errors (a) e1, (b) e2, (c) e3",
+    "fig4_linear_velocity.png": (
+        "Fig. 4: desired and actual linear velocity, one panel per controller; the y range "
+        "shows the whole run, the start-up from u = 0 included"
+    ),
+    "fig5_angular_velocity.png": "Fig. 5: desired and actual angular velocity, one panel per "
+    "controller",
+    "fig6_torques.png": (
+        f"Fig. 6: input torques tau_r, tau_l per controller (its colour), and both over "
+        f"{ZOOM_PERIODS} control periods from the middle of the run (right column)"
+    ),
+    "fig7_surfaces.png": (
+        f"Fig. 7: sliding variables s1, s2, and both over {ZOOM_PERIODS} control periods; one "
+        "y scale per column. The terminal laws' surfaces are in units of the integrated "
+        "velocity error (m, rad). T-NTSM's surface is 0 at t = 0 by construction (its "
+        "time-varying term cancels the initial value), so its row has no reaching peak"
+    ),
     "fig_dhat.png": "Estimate of d (adaptive law)",
 }
 
 
 def _plt():
+    """pyplot on the Agg backend with the figures' style (:data:`smctrack.output.style.RC`)."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update(
-        {
-            "figure.dpi": 110,
-            "figure.constrained_layout.use": True,
-            "axes.grid": True,
-            "grid.alpha": 0.3,
-            "axes.spines.top": False,
-            "axes.spines.right": False,
-            "font.size": 9,
-            "legend.fontsize": 8,
-            "legend.frameon": False,
-        }
-    )
+    plt.rcParams.update(style.RC)
     return plt
 
 
@@ -93,15 +97,13 @@ def envelope(t, y, max_points: int = 2000):
 
 
 def fixed_color(label: str) -> str | None:
-    """The registry's colour of the law named ``label`` (the paper's three have one), or None."""
-    from ..control.smc import CONTROLLERS
-
-    spec = CONTROLLERS.get(label)
-    return spec.color if spec is not None else None
+    """The registry's colour of the law named ``label`` (:func:`smctrack.output.style.law_color`)."""
+    return style.law_color(label)
 
 
-def _color(label: str, i: int) -> str:
-    return fixed_color(label) or f"C{i}"
+def colors_of(runs) -> dict[str, str]:
+    """Label -> colour of the runs (:func:`smctrack.output.style.palette`, their kinds)."""
+    return style.palette([r.label for r in runs], {r.label: r.controller for r in runs})
 
 
 def panel_letter(i: int) -> str:
@@ -141,28 +143,9 @@ def _title(r: Result) -> str:
     return title_of(r.label)
 
 
-_TAB10 = (
-    "#1f77b4",
-    "#ff7f0e",
-    "#2ca02c",
-    "#d62728",
-    "#9467bd",
-    "#8c564b",
-    "#e377c2",
-    "#7f7f7f",
-    "#bcbd22",
-    "#17becf",
-)
-
-
-def palette(labels) -> dict[str, str]:
-    """One colour per label: a law's own (registry) colour, the others distinct from them."""
-    fixed = {lab: fixed_color(lab) for lab in labels}
-    out = {lab: c for lab, c in fixed.items() if c is not None}
-    free = [c for c in _TAB10 if c not in out.values()]
-    for i, lab in enumerate(lab for lab in labels if lab not in out):
-        out[lab] = free[i % len(free)]
-    return {lab: out[lab] for lab in labels}
+def palette(labels, kinds=None) -> dict[str, str]:
+    """One colour per label, the same in every figure (:func:`smctrack.output.style.palette`)."""
+    return style.palette(labels, kinds)
 
 
 def _shade(ax, pulses):
@@ -190,77 +173,107 @@ def _disturbance_handles(pulses) -> list:
     return [Patch(color="0.85", alpha=0.5, lw=0, label=DISTURBANCE)] if len(pulses) else []
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: Path, fmt: str | None = None) -> Path:
+    """Write ``fig`` to ``path`` in ``fmt`` (default: :func:`smctrack.output.style.current_format`;
+    the suffix follows the format) atomically; returns the path written."""
     import io
 
     from .io import atomic_write_bytes
 
+    fmt = fmt or style.current_format()
+    path = style.with_format(path, fmt)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png")  # constrained layout (a tight bbox would draw twice)
+    # constrained layout (a tight bbox would draw twice); no dates: the same figure, same bytes
+    meta = {"png": {"Software": None}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}
+    fig.savefig(buf, format=fmt, metadata=meta[fmt])
     _plt().close(fig)
     return atomic_write_bytes(path, buf.getvalue())
 
 
+def _legend_below(fig, handles=None, ncol: int = 4, **kw):
+    """The figure's legend under the axes, on a background (never on the data)."""
+    if handles is None:
+        handles, labels = fig.axes[0].get_legend_handles_labels()
+        kw.setdefault("labels", labels)
+    return fig.legend(
+        handles=handles, loc="outside lower center", ncol=min(ncol, max(1, len(handles))), **kw
+    )
+
+
+def _letter(ax, i: int, text: str = "") -> None:
+    """Panel letter (and name) above the axes, on the left: never on the data."""
+    ax.set_title(f"({panel_letter(i)})" + (f" {text}" if text else ""), loc="left")
+
+
 def _fig_trajectory(plt, runs, pulses):
     ref = runs[0]
-    fig, ax = plt.subplots(figsize=(8, 2.6))
-    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference")
+    colors = colors_of(runs)
+    fig, ax = plt.subplots(figsize=(style.DOUBLE_COLUMN, 2.3))
+    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.2, label="reference")
     for i, r in enumerate(runs):
-        ax.plot(
-            r["x"], r["y"], color=_color(r.label, i), label=_title(r), **line_style(i, len(runs))
-        )
-    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=FIGURES["fig2_trajectory.png"])
+        ax.plot(r["x"], r["y"], color=colors[r.label], label=_title(r), **line_style(i, len(runs)))
+    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=3)
+    ax.set(xlabel="$x$ [m]", ylabel="$y$ [m]")
     ax.set_aspect("equal", adjustable="datalim")  # equal scales, the axes fill the figure
-    fig.legend(loc="outside lower center", ncol=len(runs) + 1)
+    _legend_below(fig, ncol=len(runs) + 1)
     return fig
 
 
 def _fig_errors(plt, runs, pulses):
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.5), sharex=True)
-    for j, (name, unit) in enumerate([("e1", "m"), ("e2", "m"), ("e3", "rad")]):
+    colors = colors_of(runs)
+    fig, axes = plt.subplots(3, 1, figsize=(style.SINGLE_COLUMN, 4.4), sharex=True)
+    names = [("e_1", "m"), ("e_2", "m"), ("e_3", "rad")]
+    for j, (name, unit) in enumerate(names):
         for i, r in enumerate(runs):
             axes[j].plot(
                 *envelope(r.t, r.error[:, j]),
-                color=_color(r.label, i),
+                color=colors[r.label],
                 label=_title(r),
                 **line_style(i, len(runs)),
             )
-        _shade(axes[j], pulses)
-        axes[j].set_ylabel(f"{name} [{unit}]")
-    axes[0].legend(ncol=len(runs) + 1)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(FIGURES["fig3_errors.png"])
+        dist = _shade(axes[j], pulses)
+        axes[j].set_ylabel(f"${name}$ [{unit}]")
+        _letter(axes[j], j)
+    axes[-1].set_xlabel("$t$ [s]")
+    handles, labels = axes[0].get_legend_handles_labels()
+    handles = handles[: len(runs)] + dist
+    _legend_below(fig, handles, ncol=2)
     return fig
 
 
 def _fig_velocity(plt, runs, pulses, fname, j, sym, unit):
-    """Figs. 4, 5: one panel per controller, desired and actual."""
-    fig, axes = plt.subplots(len(runs), 1, figsize=(7, 2.2 * len(runs)), sharex=True, squeeze=False)
+    """Figs. 4, 5: one panel per controller, desired and actual (the y range shows the whole
+    run, the start-up from rest included)."""
+    from matplotlib.lines import Line2D
+
+    colors = colors_of(runs)
+    fig, axes = plt.subplots(
+        len(runs),
+        1,
+        figsize=(style.SINGLE_COLUMN, 1.25 * len(runs) + 0.75),
+        sharex=True,
+        squeeze=False,
+    )
+    dist: list = []
     for i, r in enumerate(runs):
         ax = axes[i, 0]
-        ax.plot(
-            *envelope(r.t, r.velocity[:, j]),
-            color=_color(r.label, i),
-            lw=0.9,
-            label=f"{sym} (actual)",
-        )
-        ax.plot(
-            *envelope(r.t, r.velocity_cmd[:, j]),
-            color="k",
-            ls="--",
-            lw=1.2,
-            zorder=3,
-            label=f"{sym}_d (desired)",
-        )
-        dist = _shade(ax, pulses)
-        lo, hi = np.percentile(np.r_[r.velocity_cmd[:, j], r.velocity[:, j]], [0.5, 99.5])
-        pad = 0.15 * (hi - lo + 1e-9)
-        ax.set_ylim(lo - pad, hi + pad)
-        ax.set(ylabel=f"{sym} [{unit}]", title=f"({panel_letter(i)}) {_title(r)}")
-        ax.legend(loc="upper right", ncol=3 if dist else 2)
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle(FIGURES[fname])
+        ax.plot(*envelope(r.t, r.velocity[:, j]), color=colors[r.label], lw=0.8)
+        ax.plot(*envelope(r.t, r.velocity_cmd[:, j]), color="k", ls="--", lw=1.0, zorder=3)
+        dist = _shade(ax, pulses) or dist
+        both = np.r_[r.velocity_cmd[:, j], r.velocity[:, j]]
+        both = both[np.isfinite(both)]
+        if both.size:
+            lo, hi = float(both.min()), float(both.max())
+            pad = 0.06 * (hi - lo + 1e-9)
+            ax.set_ylim(lo - pad, hi + pad)
+        ax.set_ylabel(f"${sym}$ [{unit}]")
+        _letter(ax, i, _title(r))
+    axes[-1, 0].set_xlabel("$t$ [s]")
+    handles = [
+        Line2D([], [], color="0.35", lw=1.2, label=f"${sym}$ (actual, controller colour)"),
+        Line2D([], [], color="k", ls="--", lw=1.0, label=f"${sym}_d$ (desired)"),
+    ]
+    _legend_below(fig, handles + dist, ncol=2)
     return fig
 
 
@@ -272,55 +285,75 @@ def _chatter_window(r: Result) -> tuple[np.ndarray, float]:
     return sel, float(r.t[k0])
 
 
-_PAIR_STYLE = (("#9467bd", "-"), ("#ff7f0e", (0, (4, 1.5))))
+#: line style of the two channels of Figs. 6 and 7 (the colour is the controller's)
+_PAIR_STYLE = ("-", (0, (3, 1.5)))
+#: units of the sliding variables s1 (u channel), s2 (w channel) per law: the terminal laws'
+#: surfaces are in units of eps1 (an integrated velocity error), the linear ones' of eps2
+SURFACE_UNITS = {
+    **dict.fromkeys(("ntsm", "nftsm", "tntsm"), ("m", "rad")),
+    **dict.fromkeys(("ctc", "lsmc", "sta"), ("m/s", "rad/s")),
+}
 
 
-def _pair_figure(plt, runs, pulses, fname, signal, names, unit, steps):
+def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
     """One row per run: each of the two channels of ``signal(r)`` over the whole run in a panel
-    of its own (same y scale), and both over ZOOM_PERIODS control periods, so that the
-    chattering of each shows (drawn as steps when the values are held over the period)."""
+    of its own, and both over ZOOM_PERIODS control periods, so that the chattering of each
+    shows (drawn as steps when the values are held over the period).  All in the controller's
+    colour; the channels differ by line style.  Rows whose channels have the same units share
+    one y scale per column.  ``units(r)``: the two units of the run's channels."""
     from matplotlib.lines import Line2D
     from matplotlib.ticker import MaxNLocator
 
+    colors = colors_of(runs)
     fig, axes = plt.subplots(
         len(runs),
         3,
-        figsize=(11, 2.3 * len(runs)),
+        figsize=(style.DOUBLE_COLUMN, 1.45 * len(runs) + 0.6),
         squeeze=False,
-        gridspec_kw={"width_ratios": [2.2, 2.2, 1.4]},
+        gridspec_kw={"width_ratios": [2.1, 2.1, 1.5]},
     )
+    first: dict = {}
     for i, r in enumerate(runs):
         y = signal(r)
-        for j, (color, _) in enumerate(_PAIR_STYLE):
+        color = colors[r.label]
+        unit = units(r)
+        for j, ls in enumerate(_PAIR_STYLE):
             ax = axes[i, j]
-            ax.plot(*envelope(r.t[: len(y)], y[:, j]), lw=0.6, color=color)
+            ax.plot(*envelope(r.t[: len(y)], y[:, j]), lw=0.6, color=color, ls="-")
             _shade(ax, pulses)
-            ax.set_title(f"({panel_letter(2 * i + j)}) {_title(r)}: {names[j]}")
-            ax.set_ylabel(f"{names[j]} [{unit}]" if unit else names[j])
-        axes[i, 1].sharey(axes[i, 0])
+            _letter(ax, 3 * i + j, f"{_title(r)}: {names[j]}")
+            ax.set_ylabel(f"{names[j]} [{unit[j]}]" if unit[j] else f"{names[j]} [-]")
+            key = (j, unit[j])
+            if key in first:
+                ax.sharey(first[key])
+            else:
+                first[key] = ax
         sel, ta = _chatter_window(r)
         sel = sel[: len(y)]
         ax = axes[i, 2]
-        for j, (color, ls) in enumerate(_PAIR_STYLE):
+        for j, ls in enumerate(_PAIR_STYLE):
             ax.plot(
                 1e3 * (r.t[: len(y)][sel] - ta),
                 y[sel, j],
                 color=color,
                 ls=ls,
-                lw=1.1,
-                **({"drawstyle": "steps-post"} if steps else {"marker": ".", "ms": 4}),
+                lw=1.0,
+                alpha=1.0 if j == 0 else 0.8,
+                **({"drawstyle": "steps-post"} if steps else {"marker": ".", "ms": 3}),
             )
-        ax.set_title(f"{ZOOM_PERIODS} control periods")
-        ax.set_xlabel(f"t - {ta:g} s [ms]")
-        ax.xaxis.set_major_locator(MaxNLocator(5))
+        _letter(ax, 3 * i + 2, f"{ZOOM_PERIODS} periods from {ta:.2f} s")
+        same = unit[0] == unit[1]
+        ax.set_ylabel(f"{both} [{unit[0]}]" if same and unit[0] else f"{both} [-]")
+        ax.xaxis.set_major_locator(MaxNLocator(4))
+        if i == len(runs) - 1:
+            ax.set_xlabel("time in the window [ms]")
     for ax in axes[-1, :2]:
-        ax.set_xlabel("t [s]")
+        ax.set_xlabel("$t$ [s]")
     handles = [
-        Line2D([], [], color=c, ls=ls, lw=1.2, label=n)
-        for n, (c, ls) in zip(names, _PAIR_STYLE, strict=True)
+        Line2D([], [], color="0.3", ls=ls, lw=1.2, label=f"{n} ({w})")
+        for n, ls, w in zip(names, _PAIR_STYLE, ("solid", "dashed"), strict=True)
     ]
-    fig.legend(handles=handles + _disturbance_handles(pulses), loc="outside lower center", ncol=3)
-    fig.suptitle(FIGURES[fname])
+    _legend_below(fig, handles + _disturbance_handles(pulses), ncol=3)
     return fig
 
 
@@ -330,10 +363,10 @@ def _fig_torques(plt, runs, pulses):
         plt,
         runs,
         pulses,
-        "fig6_torques.png",
         lambda r: r.torque[:-1],
-        ("tau_r", "tau_l"),
-        "N m",
+        (r"$\tau_r$", r"$\tau_l$"),
+        r"$\tau$",
+        lambda r: ("N m", "N m"),
         steps=True,
     )
 
@@ -341,24 +374,32 @@ def _fig_torques(plt, runs, pulses):
 def _fig_surfaces(plt, runs, pulses):
     """Fig. 7: s1 and s2, each in its own panel, and both over a few control periods."""
     return _pair_figure(
-        plt, runs, pulses, "fig7_surfaces.png", lambda r: r.surface, ("s1", "s2"), "", steps=False
+        plt,
+        runs,
+        pulses,
+        lambda r: r.surface,
+        ("$s_1$", "$s_2$"),
+        "$s$",
+        lambda r: SURFACE_UNITS.get(r.controller, ("", "")),
+        steps=False,
     )
 
 
 def _fig_dhat(plt, runs, pulses):
     ref = runs[0]
-    fig, ax = plt.subplots(figsize=(7, 2.8))
+    colors = colors_of(runs)
+    fig, ax = plt.subplots(figsize=(style.SINGLE_COLUMN, 2.2))
     for i, r in enumerate(runs):
         ax.plot(
             *envelope(r.t, r.dhat),
-            color=_color(r.label, i),
+            color=colors[r.label],
             label=_title(r),
             **line_style(i, len(runs)),
         )
     if "true_d" in ref.meta:
-        ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true d")
-    ax.set(xlabel="t [s]", ylabel="d-hat [m]", title=FIGURES["fig_dhat.png"])
-    ax.legend(ncol=len(runs) + 1)
+        ax.axhline(ref.meta["true_d"], color="k", ls="--", lw=1, label="true $d$")
+    ax.set(xlabel="$t$ [s]", ylabel=r"$\hat{d}$ [m]")
+    _legend_below(fig, ncol=2)
     return fig
 
 
@@ -374,9 +415,10 @@ _PAPER: dict[str, tuple[Callable[..., Any], tuple]] = {
 _JOB: dict = {}  # what forked figure workers read (inherited, never pickled)
 
 
-def _draw_paper_figure(name: str, runs, out_dir: Path, pulses) -> Path:
+def _draw_paper_figure(name: str, runs, out_dir: Path, pulses, fmt: str = "png") -> Path:
     fn, extra = _PAPER[name]
-    return _save(fn(_plt(), runs, pulses, *extra), out_dir / name)
+    with style.context():
+        return _save(fn(_plt(), runs, pulses, *extra), out_dir / name, fmt)
 
 
 def _draw_forked(name: str) -> Path:
@@ -402,12 +444,17 @@ def _forked_worker_init() -> None:
 
 
 def start_paper_figures(
-    results: Mapping[str, Result], out_dir, pulses=(), workers: int | None = None
+    results: Mapping[str, Result],
+    out_dir,
+    pulses=(),
+    workers: int | None = None,
+    fmt: str | None = None,
 ) -> Callable[[], list[Path]]:
     """Start drawing Figs. 2-7 and the d-hat figure into ``out_dir``; returns ``wait()``, which
     returns the written paths.  With ``workers`` > 1 (default: the CPU count) and a fork-capable
     OS the figures are drawn by forked worker processes while the caller goes on (matplotlib
-    spends most of a figure in Python); otherwise they are drawn here, before returning."""
+    spends most of a figure in Python); otherwise they are drawn here, before returning.
+    ``fmt``: png, pdf or svg (default :func:`smctrack.output.style.current_format`)."""
     import multiprocessing as mp
     import os
 
@@ -416,6 +463,7 @@ def start_paper_figures(
         "runs": list(results.values()),
         "out_dir": Path(out_dir),
         "pulses": tuple(pulses),
+        "fmt": style.current_format() if fmt is None else fmt,
     }
     names = list(_PAPER)
     if workers is None:
@@ -442,10 +490,14 @@ def start_paper_figures(
 
 
 def paper_figures(
-    results: Mapping[str, Result], out_dir, pulses=(), workers: int | None = 1
+    results: Mapping[str, Result],
+    out_dir,
+    pulses=(),
+    workers: int | None = 1,
+    fmt: str | None = None,
 ) -> list[Path]:
     """Write Figs. 2-7 (and the d-hat figure) for the runs in ``results`` into ``out_dir``."""
-    return start_paper_figures(results, out_dir, pulses, workers)()
+    return start_paper_figures(results, out_dir, pulses, workers, fmt)()
 
 
 ERROR_WINDOWS = 150  # windows of the RMS position-error curve of the path figures
@@ -463,46 +515,75 @@ def _windowed_rms(t, x, windows: int):
 def compare_path_figure(
     results: Mapping[str, Result], path, title: str, colors: Mapping[str, str] | None = None
 ) -> Path:
-    """Overlay of the reference and every controller's path on one trajectory (each controller
-    with its own dash pattern and markers), and below it each one's position error |(e1, e2)|
-    over time on a log scale, where paths too close to tell apart on the map separate."""
+    """Small multiples of the paths on one trajectory: one map per controller (its path in
+    its colour and line style over the reference and, in light grey, the others), and below
+    them every controller's position error |(e1, e2)| over time on a log scale, where paths too
+    close to tell apart on a map separate.  ``title`` names the trajectory (for the caption;
+    the image has none)."""
     plt = _plt()
     runs = list(results.values())
-    colors = colors or palette([r.label for r in runs])
+    colors = colors or colors_of(runs)
     ref = max(runs, key=lambda r: r.n)
     # limits: the reference and the runs that finished (a diverged path may run off far away)
     xy = np.vstack([ref.ref[:, :2], *(r.pose[:, :2] for r in runs if r.ok)])
     xy = xy[np.all(np.isfinite(xy), axis=1)]
     lo, hi = xy.min(axis=0), xy.max(axis=0)
-    pad = 0.08 * max(hi - lo) + 0.1
+    pad = 0.06 * max(hi - lo) + 0.05
     span = hi - lo + 2 * pad
-    map_h = float(np.clip(5.4 * span[1] / span[0], 1.6, 5.5))  # the map's height at equal scales
-    fig, (ax, ax_e) = plt.subplots(
-        2, 1, figsize=(7.5, map_h + 2.6), gridspec_kw={"height_ratios": [map_h, 2.0]}
-    )
-    ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=1.6, label="reference", zorder=4)
-    for i, r in enumerate(runs):
-        lab = _title(r) + ("" if r.ok else f" (diverged at {r.t_stop:g} s)")
-        style = line_style(i, len(runs))
-        ax.plot(r["x"], r["y"], color=colors.get(r.label), label=lab, **style)
-        ax_e.plot(
-            *_windowed_rms(r.t, np.hypot(r["e1"], r["e2"]), ERROR_WINDOWS),
-            color=colors.get(r.label),
-            **style,
-        )
-        if not r.ok:
-            ax.plot(r["x"][-1], r["y"][-1], "x", color=colors.get(r.label), ms=8, mew=2)
-    ax.plot(ref["x"][0], ref["y"][0], "ko", ms=4)
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Paths: {title}", aspect="equal")
-    ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad))
-    ax_e.set(
-        xlabel="t [s]",
-        ylabel="|(e1, e2)| [m]",
-        yscale="log",
-        title=f"position error (RMS over {ERROR_WINDOWS} windows of the run)",
-    )
-    fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper")
-    return _save(fig, Path(path))
+    ncol = min(4, len(runs))
+    nrow = math.ceil(len(runs) / ncol)
+    cell_w = style.DOUBLE_COLUMN / ncol
+    cell_h = float(np.clip(cell_w * span[1] / span[0], 0.9, 2.4)) + 0.35
+    with style.context():
+        fig = plt.figure(figsize=(style.DOUBLE_COLUMN, nrow * cell_h + 2.3))
+        gs = fig.add_gridspec(nrow + 1, ncol, height_ratios=[cell_h] * nrow + [1.6])
+        ax_e = fig.add_subplot(gs[nrow, :])
+        for i, r in enumerate(runs):
+            ax = fig.add_subplot(gs[i // ncol, i % ncol])
+            ax.plot(ref.ref[:, 0], ref.ref[:, 1], "k--", lw=0.9, zorder=4)
+            for o in runs:
+                if o is not r:
+                    ax.plot(o["x"], o["y"], color="0.8", lw=0.6, zorder=1)
+            lab = _title(r) + ("" if r.ok else f" (diverged at {r.t_stop:g} s)")
+            style_i = line_style(i, len(runs))
+            ax.plot(r["x"], r["y"], color=colors.get(r.label), zorder=3, **style_i)
+            if not r.ok:
+                ax.plot(r["x"][-1], r["y"][-1], "x", color=colors.get(r.label), ms=6, mew=1.5)
+            ax.plot(ref["x"][0], ref["y"][0], "ko", ms=3)
+            ax.set(xlim=(lo[0] - pad, hi[0] + pad), ylim=(lo[1] - pad, hi[1] + pad))
+            ax.set_aspect("equal", adjustable="box")
+            _letter(ax, i, lab)
+            if i % ncol == 0:
+                ax.set_ylabel("$y$ [m]")
+            if i // ncol == nrow - 1 or i + ncol >= len(runs):
+                ax.set_xlabel("$x$ [m]")
+            ax_e.plot(
+                *_windowed_rms(r.t, np.hypot(r["e1"], r["e2"]), ERROR_WINDOWS),
+                color=colors.get(r.label),
+                label=lab,
+                **style_i,
+            )
+        ax_e.set(xlabel="$t$ [s]", ylabel=r"$|(e_1, e_2)|$ [m]", yscale="log")
+        ax_e.yaxis.set_major_formatter(style.eng_formatter())
+        ax_e.yaxis.set_minor_formatter(style.eng_formatter())
+        _letter(ax_e, len(runs), f"position error (RMS over {ERROR_WINDOWS} windows)")
+        handles, labels = ax_e.get_legend_handles_labels()
+        from matplotlib.lines import Line2D
+
+        handles.insert(0, Line2D([], [], color="k", ls="--", lw=0.9))
+        labels.insert(0, "reference")
+        fig.legend(handles, labels, loc="outside lower center", ncol=4)
+        return _save(fig, Path(path))
+
+
+def _relative(v: float, best: float) -> str:
+    """A value and its difference to the best of its group: ``5.12`` / ``5.21 (+1.8 %)``."""
+    text = style.short_number(v)
+    if v == best:
+        text += " (best)"
+    elif best and np.isfinite(best):
+        text += f" ({100.0 * (v / best - 1.0):+.1f} %)"
+    return text
 
 
 def compare_bar_figures(
@@ -513,14 +594,16 @@ def compare_bar_figures(
     references=(),
     tick_labels: Mapping[str, str] | None = None,
 ) -> dict[str, Path]:
-    """One grouped bar chart per metric: trajectories (cases) on the axis, one bar per
-    controller; ``tick_labels`` names a case on the axis (default: its key).
+    """One figure per metric: a panel per trajectory (case; ``tick_labels`` names it, default
+    its key) with a horizontal bar per controller on a linear axis, each bar labelled with its
+    value and its difference to the best of the panel in %, so that differences of 1 % read.
 
     ``metrics[trajectory][controller]`` as :func:`smctrack.compute_metrics` returns them;
-    diverged runs get a red cross instead of a bar; the controllers of ``references`` (ideal
-    bounds) get a black dashed line across their trajectory's group instead of a bar.  Titles
-    and axis labels come from :data:`smctrack.metrics.METRICS`.  Log scale when the values span
-    > 50x.
+    diverged runs get the word "diverged" instead of a bar; the controllers of ``references``
+    (ideal bounds) get a hatched, unranked bar.  The axis label comes from
+    :data:`smctrack.metrics.METRICS` (units in mathtext).  A panel whose values span > 50x is
+    drawn on a log axis.  No error bars: each value is one run (there is no uncertainty to
+    show).
     """
     from ..metrics import METRIC_KEYS, METRICS
 
@@ -533,98 +616,87 @@ def compare_bar_figures(
     colors = colors or palette(ctrls)
     refs = [c for c in ctrls if c in references]
     ctrls = [c for c in ctrls if c not in refs]
-    width = 0.8 / max(1, len(ctrls))
+    rows = ctrls + refs
+    ncol = min(3, len(trajs))
+    nrow = math.ceil(len(trajs) / ncol)
+    panel_h = 0.17 * len(rows) + 0.5
     written = {}
     for key in keys or METRIC_KEYS:
-        fig, ax = plt.subplots(figsize=(max(6.0, 0.35 * len(trajs) * len(ctrls) + 1.5), 3.6))
-        vals = [metrics[t][c].get(key) for t in trajs for c in ctrls + refs if c in metrics[t]]
-        pos = [v for v in vals if v is not None and np.isfinite(v) and v > 0]
-        log = bool(pos) and max(pos) / min(pos) > 50
-        diverged = _bars(ax, metrics, key, trajs, ctrls, colors, width)
-        _bound_lines(ax, metrics, key, trajs, refs)
-        ax.set_xticks(np.arange(len(trajs)), [(tick_labels or {}).get(t, t) for t in trajs])
-        if log:
-            ax.set_yscale("log")
         d = METRICS.get(key)
-        better = (
-            ""
-            if d is None
-            else (" (lower is better)" if d.lower_is_better else " (higher is better)")
-        )
-        per = "per trajectory and condition" if tick_labels else "per trajectory"
-        ax.set(ylabel=d.label if d else key, title=f"{d.name if d else key} {per}{better}")
-        handles = _bar_legend(ctrls, refs, colors, diverged)
-        fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles)))
-        written[key] = _save(fig, out_dir / f"bar_{key}.png")
+        with style.context():
+            fig, axes = plt.subplots(
+                nrow,
+                ncol,
+                figsize=(style.DOUBLE_COLUMN, nrow * panel_h + 0.55),
+                squeeze=False,
+                sharey=True,
+            )
+            for n, t in enumerate(trajs):
+                ax = axes.flat[n]
+                _bar_panel(ax, metrics[t], key, ctrls, refs, colors, d)
+                _letter(ax, n, (tick_labels or {}).get(t, t))
+            for ax in list(axes.flat)[len(trajs) :]:
+                ax.set_visible(False)
+            ys = np.arange(len(rows))
+            axes[0, 0].set_yticks(
+                ys, [title_of(c) + (" (bound)" if c in refs else "") for c in rows]
+            )
+            axes[0, 0].invert_yaxis()
+            better = "" if d is None else ("lower" if d.lower_is_better else "higher")
+            unit = style.unit_tex(d.unit) if d else ""
+            label = f"{d.name} [{unit}]" if d else key
+            fig.supxlabel(
+                label + (f"; {better} is better; (%): difference to the best" if d else "")
+            )
+            written[key] = _save(fig, out_dir / f"bar_{key}.png")
     return written
 
 
-def _bars(ax, metrics, key: str, trajs, ctrls, colors, width: float) -> bool:
-    """The bars of metric ``key`` (a red cross where a run diverged): whether one did."""
-    diverged = False
-    for j, c in enumerate(ctrls):
-        xs = np.arange(len(trajs)) + (j - (len(ctrls) - 1) / 2) * width
-        for i, t in enumerate(trajs):
-            m = metrics[t].get(c)
-            if m is None:
-                continue
-            v = m.get(key)
-            if v is None or not np.isfinite(v):
-                if m.get("status") == "diverged":
-                    diverged = True
-                    ax.plot(
-                        xs[i],
-                        0.02,
-                        "x",
-                        color="#c00000",
-                        ms=8,
-                        mew=2,
-                        clip_on=False,
-                        transform=ax.get_xaxis_transform(),
-                    )
-                continue
-            ax.bar(xs[i], v, width, color=colors[c])
-    return diverged
-
-
-def _bound_lines(ax, metrics, key: str, trajs, refs) -> None:
-    """A dashed line across each trajectory's group per ideal bound (``refs``)."""
-    for j, c in enumerate(refs):
-        for i, t in enumerate(trajs):
-            v = metrics[t].get(c, {}).get(key)
-            if v is not None and np.isfinite(v):
-                ax.hlines(
-                    v,
-                    i - 0.45,
-                    i + 0.45,
-                    colors="k",
-                    linestyles=_DASHES[1 + j],
-                    lw=1.4,
-                    zorder=3,
-                )
-
-
-def _bar_legend(ctrls, refs, colors, diverged: bool) -> list:
-    """Legend handles: a patch per controller, a dashed line per ideal bound, the cross."""
-    from matplotlib.artist import Artist
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
-    handles: list[Artist] = [Patch(color=colors[c], label=title_of(c)) for c in ctrls]
-    handles += [
-        Line2D(
-            [],
-            [],
-            color="k",
-            ls=_DASHES[1 + j],
-            lw=1.4,
-            label=f"{title_of(c)} (ideal bound, not ranked)",
+def _bar_panel(ax, row, key, ctrls, refs, colors, d) -> None:
+    """One case of :func:`compare_bar_figures`: a bar and a value label per controller."""
+    vals = {}
+    for c in ctrls + refs:
+        m = row.get(c)
+        v = None if m is None else m.get(key)
+        vals[c] = v if v is not None and np.isfinite(v) else None
+    ranked = [v for c, v in vals.items() if v is not None and c in ctrls]
+    lower = d is None or d.lower_is_better
+    best = (min(ranked) if lower else max(ranked)) if ranked else float("nan")
+    shown = [v for v in vals.values() if v is not None]
+    pos = [v for v in shown if v > 0]
+    log = bool(pos) and len(pos) == len(shown) and max(pos) / min(pos) > 50
+    left = 10 ** math.floor(math.log10(min(pos))) if log else 0.0
+    for y, c in enumerate(ctrls + refs):
+        v = vals[c]
+        if v is None:
+            m = row.get(c)
+            word = "diverged" if m is not None and m.get("status") == "diverged" else "no value"
+            ax.text(left if log else 0.0, y, f" {word}", va="center", color="#c00000")
+            continue
+        bound = c in refs
+        ax.barh(
+            y,
+            v - left,
+            left=left,
+            height=0.72,
+            color="white" if bound else colors[c],
+            edgecolor="k" if bound else colors[c],
+            hatch="////" if bound else None,
+            lw=0.6,
         )
-        for j, c in enumerate(refs)
-    ]
-    if diverged:
-        handles.append(Line2D([], [], ls="", marker="x", color="#c00000", mew=2, label="diverged"))
-    return handles
+        text = style.short_number(v) + " (bound)" if bound else _relative(v, best)
+        ax.annotate(
+            text, (v, y), xytext=(2, 0), textcoords="offset points", va="center", fontsize=8
+        )
+    top = max(shown) if shown else 1.0
+    if log:
+        ax.set_xscale("log")
+        lo, hi = math.log10(left), math.log10(top)
+        ax.set_xlim(left, 10 ** (lo + (hi - lo) / 0.5))
+    else:
+        ax.set_xlim(0.0, (top if top > 0 else 1.0) / 0.5)  # the labels fit beside the bars
+        ax.xaxis.set_major_formatter(style.eng_formatter())
+    ax.grid(axis="y", visible=False)
 
 
 def sweep_figures(
@@ -642,47 +714,81 @@ def sweep_figures(
         columns = SweepColumns.from_rows(columns)
     plt = _plt()
     out_dir = Path(out_dir)
-    written = [_save(_distributions_figure(plt, columns), out_dir / "distributions.png")]
-    if worst:
-        written.append(_save(_worst_runs_figure(plt, worst, worst_key), out_dir / "worst_runs.png"))
+    with style.context():
+        written = [_save(_distributions_figure(plt, columns), out_dir / "distributions.png")]
+        if worst:
+            written.append(
+                _save(_worst_runs_figure(plt, worst, worst_key), out_dir / "worst_runs.png")
+            )
     return written
 
 
+#: most points per controller of the strip plots of distributions.png (a random subset beyond)
+STRIP_POINTS = 400
+
+
 def _distributions_figure(plt, columns):
-    """A box plot per metric, one box per controller (log scale when the values span > 50x)."""
+    """A violin and a strip of the runs per metric and controller, horizontal (the controller
+    names read unrotated); on a log10 axis when the values span > 50x and are positive."""
     from ..metrics import METRIC_KEYS, METRICS
 
     labels = list(columns.labels)
-    ncol = 4
+    colors = palette(labels)
+    ncol = 2
     nrow = math.ceil(len(METRIC_KEYS) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.8 * nrow), squeeze=False)
-    for ax, key in zip(axes.flat, METRIC_KEYS, strict=False):
+    panel_h = 0.28 * len(labels) + 0.75
+    fig, axes = plt.subplots(
+        nrow,
+        ncol,
+        figsize=(style.DOUBLE_COLUMN, panel_h * nrow + 0.3),
+        squeeze=False,
+        sharey=True,
+    )
+    rng = np.random.default_rng(0)
+    for n, (ax, key) in enumerate(zip(axes.flat, METRIC_KEYS, strict=False)):
         data = [columns.metric(key, lab) for lab in labels]
-        keep = [i for i, d in enumerate(data) if d.size]
-        if keep:
-            bp = ax.boxplot(
-                [data[i] for i in keep],
-                tick_labels=[title_of(labels[i]) for i in keep],
-                showfliers=True,
-                patch_artist=True,
-                widths=0.6,
-                medianprops={"color": "k", "lw": 1.8, "gid": "median"},
+        data = [d[np.isfinite(d)] for d in data]
+        shown = [d for d in data if d.size]
+        log = bool(shown) and all(bool((d > 0).all()) for d in shown)
+        log = log and max(d.max() for d in shown) > 50 * min(d.min() for d in shown)
+        for i, d in enumerate(data):
+            if not d.size:
+                ax.text(0.02, i, "no finished run", va="center", transform=ax.get_yaxis_transform())
+                continue
+            x = np.log10(d) if log else d
+            if np.ptp(x) > 0:
+                vp = ax.violinplot(x, [i], vert=False, widths=0.8, showextrema=False)
+                for body in vp["bodies"]:
+                    body.set_facecolor(colors[labels[i]])
+                    body.set_edgecolor(colors[labels[i]])
+                    body.set_alpha(0.35)
+            pick = x if x.size <= STRIP_POINTS else rng.choice(x, STRIP_POINTS, replace=False)
+            ax.plot(
+                pick,
+                i + rng.uniform(-0.18, 0.18, pick.size),
+                ls="",
+                marker="o",
+                ms=1.8,
+                alpha=0.6,
+                color=colors[labels[i]],
             )
-            for patch, i in zip(bp["boxes"], keep, strict=True):
-                patch.set_facecolor(_color(labels[i], i))
-                patch.set_alpha(0.45)
-        ax.set(title=METRICS[key].name, ylabel=f"{METRICS[key].symbol} [{METRICS[key].unit}]")
-        ax.tick_params(axis="x", rotation=30, labelsize=7)
-        positive = all(bool((d > 0).all()) for d in data)
-        if (
-            positive
-            and keep
-            and max(d.max() for d in data if d.size) > 50 * min(d.min() for d in data if d.size)
-        ):
-            ax.set_yscale("log")
+            ax.plot([np.median(x)], [i], ls="", marker="|", ms=9, mew=1.6, color="k", gid="median")
+        unit = style.unit_tex(METRICS[key].unit)
+        ax.set_xlabel(f"{METRICS[key].symbol} [{unit}]" + (", log scale" if log else ""))
+        _letter(ax, n, METRICS[key].name)
+        if log:
+            from matplotlib.ticker import FuncFormatter, MaxNLocator
+
+            ax.xaxis.set_major_locator(MaxNLocator(5, integer=True))
+            ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _p: f"$10^{{{v:g}}}$"))
+        else:
+            ax.xaxis.set_major_formatter(style.eng_formatter())
+        ax.grid(axis="y", visible=False)
+    axes[0, 0].set_yticks(np.arange(len(labels)), [title_of(lab) for lab in labels])
+    axes[0, 0].invert_yaxis()
     for ax in list(axes.flat)[len(METRIC_KEYS) :]:
         ax.set_visible(False)
-    fig.suptitle(f"Metric distributions over {columns.runs} runs")
+    fig.supxlabel(f"{columns.runs} runs per controller; |: median", fontsize=8)
     return fig
 
 
@@ -695,11 +801,15 @@ def _worst_runs_figure(plt, worst: dict, worst_key: str):
     d = METRICS[worst_key]
     ncol = min(3, len(worst))
     nrow = math.ceil(len(worst) / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.3 * ncol, 3.3 * nrow + 0.4), squeeze=False)
+    cell = style.DOUBLE_COLUMN / ncol
+    fig, axes = plt.subplots(
+        nrow, ncol, figsize=(style.DOUBLE_COLUMN, 0.85 * cell * nrow + 0.5), squeeze=False
+    )
+    colors = palette(list(worst))
     for ax, (i, (label, (idx, r))) in zip(axes.flat, enumerate(worst.items()), strict=False):
         ax.plot(r.ref[:, 0], r.ref[:, 1], "k--", lw=1.2)
-        ax.plot(r["x"], r["y"], color=_color(label, i), lw=1.3)
-        ax.plot(r["x"][0], r["y"][0], "o", color=_color(label, i), ms=4)
+        ax.plot(r["x"], r["y"], color=colors[label], lw=1.1)
+        ax.plot(r["x"][0], r["y"][0], "o", color=colors[label], ms=3)
         v = compute_metrics(r)[worst_key]
         why = f"diverged at t = {r.t_stop:g} s" if not r.ok else f"{d.symbol} = {v:.3g} {d.unit}"
         ax.set(
