@@ -397,6 +397,29 @@ _overwrite_option = click.option(
 )
 
 
+def _format_option(fn):
+    """``--format png|pdf|svg``: the format of the command's figures (the command runs inside
+    :func:`smctrack.output.style.figure_format`)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*args, fig_format: str = "png", **kwargs):
+        from .output.style import figure_format
+
+        with figure_format(fig_format):
+            return fn(*args, **kwargs)
+
+    return click.option(
+        "--format",
+        "fig_format",
+        type=click.Choice(["png", "pdf", "svg"]),
+        default="png",
+        show_default=True,
+        help="figure format: png, or vector pdf / svg (report.html embeds png and svg, and "
+        "links pdf figures)",
+    )(run)
+
+
 _plant_option = click.option(
     "--plant",
     type=click.Choice(["reduced", "mujoco"]),
@@ -532,6 +555,7 @@ def show(name):
 )
 @click.option("--figures/--no-figures", default=True, help="write Figs. 2-7 style plots")
 @_plant_option
+@_format_option
 @_overwrite_option
 @_guard
 @_instrumented
@@ -592,6 +616,7 @@ def simulate(scenario, out_dir, signals, figures, plant, overwrite):
     help="rerun at h = 0.1 ms and with a boundary layer",
 )
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
+@_format_option
 @_overwrite_option
 @_guard
 @_instrumented
@@ -638,6 +663,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, overwrite):
     help="path overlays per trajectory and a bar chart per metric",
 )
 @_plant_option
+@_format_option
 @_overwrite_option
 @_guard
 @_instrumented
@@ -836,6 +862,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
     is_flag=True,
     help="keep the finished (verified) chunks of an interrupted run of the same sweep",
 )
+@_format_option
 @_overwrite_option
 @click.option("--scheduler", default=None, help="Dask distributed scheduler address")
 @click.option(
@@ -957,6 +984,7 @@ def sweep(
     help="trials evaluated in parallel (threads) on the one study",
 )
 @click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
+@_format_option
 @_overwrite_option
 @_precision_option("tune")
 @_guard

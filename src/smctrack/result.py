@@ -369,24 +369,42 @@ class Result:
     to_frame = to_pandas  # the earlier name
 
     def plot(self, fig=None):
-        """A matplotlib Figure of the run: path against the reference, position error [m] and
-        wheel torques [N m] over time.  ``fig``: draw into this Figure instead of a new one.
-        matplotlib is imported here only (simulating never plots)."""
+        """A matplotlib Figure of the run, in the style of the commands' figures
+        (:mod:`smctrack.output.style`): path against the reference, position error [m], and
+        the wheel torques [N m] in a panel each.  ``fig``: draw into this Figure instead of a
+        new one (double-column width, 7.16 in).  Save it with ``r.plot().savefig("run.pdf")``
+        (or ``.svg``, ``.png``).  matplotlib is imported here only (simulating never plots)."""
         from matplotlib.figure import Figure
 
-        fig = fig if fig is not None else Figure(figsize=(10, 4), layout="constrained")
-        path, err, tau = fig.subplots(1, 3)
-        path.plot(self.ref_pose[:, 0], self.ref_pose[:, 1], "k--", lw=1, label="reference")
-        path.plot(self.pose[:, 0], self.pose[:, 1], lw=1.5, label=self.label)
-        path.set(xlabel="x [m]", ylabel="y [m]", aspect="equal", title="path")
-        path.legend(loc="best", fontsize="small")
-        err.plot(self.t, self.position_error)
-        err.set(xlabel="t [s]", ylabel="position error [m]", title="tracking error")
-        tau.plot(self.t, self.torque[:, 0], lw=1, label="right")
-        tau.plot(self.t, self.torque[:, 1], lw=1, label="left")
-        tau.set(xlabel="t [s]", ylabel="torque [N m]", title="wheel torques")
-        tau.legend(loc="best", fontsize="small")
-        fig.suptitle(f"{self.label} ({self.controller}): {self.status}")
+        from .output import style
+        from .output.plots import envelope, title_of
+
+        color = style.color_of(self.label, self.controller)
+        name = title_of(self.label)
+        with style.context():
+            if fig is None:
+                fig = Figure(figsize=(style.DOUBLE_COLUMN, 3.0), layout="constrained")
+            grid = fig.add_gridspec(2, 3, width_ratios=[1.3, 1, 1])
+            path = fig.add_subplot(grid[:, 0])
+            err = fig.add_subplot(grid[:, 1])
+            tau_r = fig.add_subplot(grid[0, 2])
+            tau_l = fig.add_subplot(grid[1, 2], sharex=tau_r, sharey=tau_r)
+            path.plot(self.ref_pose[:, 0], self.ref_pose[:, 1], "k--", lw=1.0, label="reference")
+            path.plot(self.pose[:, 0], self.pose[:, 1], color=color, lw=1.3, label=name)
+            path.set(xlabel="$x$ [m]", ylabel="$y$ [m]", aspect="equal")
+            path.set_title("(a) path", loc="left")
+            err.plot(*envelope(self.t, self.position_error), color=color)
+            err.set(xlabel="$t$ [s]", ylabel=r"$|(e_1, e_2)|$ [m]")
+            err.set_title("(b) position error", loc="left")
+            held = slice(None, -1) if self.n > 1 else slice(None)
+            for j, (ax, wheel) in enumerate(((tau_r, "right"), (tau_l, "left"))):
+                ax.plot(*envelope(self.t[held], self.torque[held, j]), color=color, lw=0.6)
+                ax.set_ylabel(rf"$\tau_{wheel[0]}$ [N m]")
+                ax.set_title(f"({'cd'[j]}) {wheel} wheel torque", loc="left")
+            tau_r.tick_params(labelbottom=False)
+            tau_l.set_xlabel("$t$ [s]")
+            fig.legend(*path.get_legend_handles_labels(), loc="outside lower center", ncol=2)
+            fig.suptitle(f"{name} ({self.controller}): {self.status}")
         return fig
 
     def to_csv(self, path, every: int = 1) -> Path:

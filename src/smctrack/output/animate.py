@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..result import Result
+from . import style
 from .io import atomic_write_bytes
 
 __all__ = [
@@ -122,7 +123,8 @@ class _Scene:
         ref = r.ref
         sel = _thin(r.n)
         ax.plot(ref[sel, 0], ref[sel, 1], "k--", lw=1.2, label="reference")
-        (self.trail,) = ax.plot([], [], color="#1f77b4", lw=1.4, label="tracked point")
+        color = style.color_of(r.label, r.controller)
+        (self.trail,) = ax.plot([], [], color=color, lw=1.4, label="tracked point (trail)")
         (self.refpt,) = ax.plot([], [], "kx", ms=8, mew=2, label="reference point", zorder=6)
         self.platform = Polygon(
             np.zeros((4, 2)), closed=True, fc=PLATFORM_COLOR, ec="k", lw=0.8, zorder=4
@@ -135,7 +137,7 @@ class _Scene:
             ax.add_patch(p)
         (self.axle,) = ax.plot([], [], color="k", lw=1.0, zorder=5)
         (self.arm,) = ax.plot([], [], color="k", lw=1.0, zorder=5)
-        (self.point,) = ax.plot([], [], "o", color="#1f77b4", mec="k", ms=6, zorder=7)
+        (self.point,) = ax.plot([], [], "o", color=color, mec="k", ms=6, zorder=7)
         xy = np.vstack([ref[:, :2], r.pose[:, :2]])
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         lo, hi = xy.min(axis=0), xy.max(axis=0)
@@ -148,21 +150,30 @@ class _Scene:
             ylabel="y [m]",
         )
         ax.set_title(f"{title_of(r.label)}" + ("" if r.ok else f" (diverged at {r.t_stop:g} s)"))
-        ax.legend(loc="upper left", fontsize=7)
+        ax.legend(loc="upper left", fontsize=8, framealpha=0.85)
         self.time = ax.text(0.99, 0.02, "", transform=ax.transAxes, ha="right", va="bottom")
         held = slice(None, -1) if r.n > 1 else slice(None)
-        for j, (name, col) in enumerate((("tau_r", "#9467bd"), ("tau_l", "#ff7f0e"))):
+        color = style.color_of(r.label, r.controller)
+        for j, (name, col, ls) in enumerate(
+            ((r"$\tau_r$", color, "-"), (r"$\tau_l$", "0.25", (0, (3, 1.5))))
+        ):
             at.plot(
                 *envelope(r.t[held], r.torque[held, j], ENVELOPE_POINTS),
                 lw=0.6,
                 color=col,
-                alpha=0.7,
+                ls=ls,
+                alpha=0.8,
                 label=name,
             )
-        at.set(ylabel="torque [N m]", title="wheel torques")
-        at.legend(loc="lower right", ncol=2, fontsize=7, framealpha=0.8, frameon=True)
-        ae.plot(*envelope(r.t, r.position_error, ENVELOPE_POINTS), color="#2ca02c", lw=1.0)
-        ae.set(xlabel="t [s]", ylabel="|(e1, e2)| [m]", title="position error")
+        at.set(ylabel="torque [N m]")
+        at.set_title("wheel torques", loc="left")
+        # the legend above the panel, right of its title: never on the curves
+        at.legend(
+            loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=2, frameon=False, borderaxespad=0.1
+        )
+        ae.plot(*envelope(r.t, r.position_error, ENVELOPE_POINTS), color=color, lw=1.0)
+        ae.set(xlabel="$t$ [s]", ylabel=r"$|(e_1, e_2)|$ [m]")
+        ae.set_title("position error", loc="left")
         self.cursors = [a.axvline(r.t[0], color="#c00000", lw=1.2) for a in (at, ae)]
 
     def artists(self):
@@ -354,6 +365,117 @@ def still(result: Result, out, t: float, dpi: float = 110.0, robot=None) -> Path
     return atomic_write_bytes(out, buf.getvalue())
 
 
+#: colours (RGBA) of the reference path and the trail drawn into the engine's view
+REFERENCE_RGBA = (0.1, 0.1, 0.1, 1.0)
+TRAIL_RGBA = (0.12, 0.47, 0.71, 1.0)
+#: most segments of the reference path and of the trail in one frame
+PATH_SEGMENTS = 300
+
+
+def add_path(scene, xy: np.ndarray, rgba, width: float = 0.012, z: float = 0.004) -> int:
+    """Append the polyline ``xy`` (n, 2) [m], a little above the floor, to an ``MjvScene`` as
+    thin capsules (as many as the scene has room for); returns the number added."""
+    from ..simulate_mujoco import _mujoco
+
+    mujoco = _mujoco()
+    xy = np.asarray(xy, dtype=float)
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    if xy.shape[0] > PATH_SEGMENTS + 1:
+        xy = xy[np.unique(np.linspace(0, xy.shape[0] - 1, PATH_SEGMENTS + 1).astype(int))]
+    added = 0
+    for a, b in zip(xy[:-1], xy[1:], strict=True):
+        if scene.ngeom >= scene.maxgeom or np.allclose(a, b):
+            continue
+        g = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(
+            g,
+            mujoco.mjtGeom.mjGEOM_CAPSULE,
+            np.zeros(3),
+            np.zeros(3),
+            np.zeros(9),
+            np.asarray(rgba, dtype=np.float32),
+        )
+        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width, np.r_[a, z], np.r_[b, z])
+        scene.ngeom += 1
+        added += 1
+    return added
+
+
+def label_frame(image: np.ndarray, lines: list[str]) -> np.ndarray:
+    """``image`` (h, w, 3) with ``lines`` of text on a white box in its top left corner."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    im = Image.fromarray(image)
+    draw = ImageDraw.Draw(im)
+    size = max(11, image.shape[0] // 28)
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: the bitmap font
+        font = ImageFont.load_default()
+    text = "\n".join(lines)
+    box = draw.multiline_textbbox((8, 6), text, font=font)
+    draw.rectangle((box[0] - 4, box[1] - 3, box[2] + 4, box[3] + 3), fill=(255, 255, 255))
+    draw.multiline_text((8, 6), text, fill=(0, 0, 0), font=font)
+    return np.asarray(im)
+
+
+def render_view(
+    setup, frames: np.ndarray, width: int = 640, height: int = 480
+) -> tuple[Result, list[np.ndarray]]:
+    """:func:`smctrack.simulate_mujoco.render` with the run drawn in: run ``setup`` on the
+    MuJoCo plant and render the engine's own view (a camera following
+    the chassis) at the sample indices ``frames``: (the result, RGB frames (height, width, 3)
+    of the samples the run reached), each with the reference path (dark), the tracked point's
+    trail so far (blue), and the controller, plant and time written in a corner.  Needs an
+    OpenGL context: headless, ``MUJOCO_GL=egl`` (or ``osmesa``) set before mujoco is first
+    imported; ``RuntimeError`` naming it otherwise (GLFW's own warnings are not shown)."""
+    import warnings
+
+    from ..simulate_mujoco import _mujoco, build_model, simulate_mujoco
+    from .plots import title_of
+
+    mujoco = _mujoco()
+    capture: dict[int, np.ndarray | None] = {int(k): None for k in frames}
+    result = simulate_mujoco(setup, setup.reference_samples(), capture=capture)
+    model = build_model(setup.true_robot, setup.plant)
+    model.vis.global_.offwidth = max(width, int(model.vis.global_.offwidth))
+    model.vis.global_.offheight = max(height, int(model.vis.global_.offheight))
+    data = mujoco.MjData(model)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # glfw's GLFWError warnings: the error says it
+            renderer = mujoco.Renderer(model, height, width)
+    except Exception as exc:  # noqa: BLE001 - any GL failure: no context
+        raise RuntimeError(
+            "the engine's view needs an OpenGL context: set MUJOCO_GL=egl (or osmesa) "
+            f"for a headless one ({' '.join(str(exc).split())[:160]})"
+        ) from None
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = model.body("chassis").id
+    cam.distance, cam.elevation, cam.azimuth = 6.0, -35.0, 120.0
+    name = f"{title_of(result.label)} on the MuJoCo plant"
+    images = []
+    try:
+        for k in sorted(capture):
+            q = capture[k]
+            if q is None:  # after the run stopped
+                continue
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=cam)
+            add_path(renderer.scene, result.ref[:, :2], REFERENCE_RGBA, width=0.008)
+            add_path(renderer.scene, result.pose[: k + 1, :2], TRAIL_RGBA)
+            image = renderer.render().copy()
+            t = float(result.t[min(k, result.n - 1)])
+            images.append(
+                label_frame(image, [name, f"t = {t:.2f} s", "dark: reference, blue: tracked point"])
+            )
+    finally:
+        renderer.close()
+    return result, images
+
+
 def engine_view(
     setup, out, frames: int, fps: float, dpi: float, still_t: float | None = None, log=None
 ) -> Path:
@@ -369,7 +491,6 @@ def engine_view(
 
     if "mujoco" not in sys.modules:  # headless rendering unless the user chose a backend
         os.environ.setdefault("MUJOCO_GL", "egl")
-    from ..simulate_mujoco import render
 
     out = Path(out)
     t = setup.grid()
@@ -383,7 +504,7 @@ def engine_view(
     if log is not None:
         log(f"[dim]simulating and rendering {idx.size} frames[/dim]")
     try:
-        _, images = render(setup, idx, width=int(640 * scale), height=int(480 * scale))
+        _, images = render_view(setup, idx, width=int(640 * scale), height=int(480 * scale))
     except RuntimeError as exc:
         raise ValueError(f"plant: {exc}") from None
     if still_t is not None:

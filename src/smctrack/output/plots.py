@@ -97,7 +97,7 @@ def envelope(t, y, max_points: int = 2000):
 
 
 def fixed_color(label: str) -> str | None:
-    """The registry's colour of the law named ``label`` (:func:`smctrack.output.style.law_color`)."""
+    """The registry colour of the law ``label`` (:func:`smctrack.output.style.law_color`)."""
     return style.law_color(label)
 
 
@@ -317,7 +317,7 @@ def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
         y = signal(r)
         color = colors[r.label]
         unit = units(r)
-        for j, ls in enumerate(_PAIR_STYLE):
+        for j in range(2):
             ax = axes[i, j]
             ax.plot(*envelope(r.t[: len(y)], y[:, j]), lw=0.6, color=color, ls="-")
             _shade(ax, pulses)

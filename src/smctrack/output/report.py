@@ -13,6 +13,7 @@ from pathlib import Path
 from ..metrics import METRICS, REPORTED_KEYS
 from ..studies.claims import REL_TOL
 from ..studies.paper import PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_ORDER
+from . import style
 from .plots import FIGURES, title_of
 
 __all__ = [
@@ -162,7 +163,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
         for label, s in sensitivity.items():
             lines += [f"### {label}", "", metrics_table_markdown(s["metrics"])]
     lines += ["", "## Figures", ""]
-    lines += [f"- [{title}]({name})" for name, title in FIGURES.items()]
+    lines += [f"- [{title}]({style.with_format(name).name})" for name, title in FIGURES.items()]
     lines.append("")
     return "\n".join(lines)
 
@@ -469,16 +470,37 @@ def _definitions_html() -> str:
     return _html_table(["key", "metric", "symbol", "unit", "meaning", "better"], rows)
 
 
-def _figure(path, caption: str) -> str:
-    """An <img> with the PNG at ``path`` embedded as a data URI ('' when the file is missing)."""
+_MIME = {".png": "image/png", ".svg": "image/svg+xml"}
+
+
+def _figure_file(path) -> Path | None:
+    """The figure ``path`` names in the format it was written in (``--format``: the same stem
+    as .png, .svg or .pdf), or None."""
+    from .style import FORMATS
+
     p = Path(path)
-    if not p.is_file():
+    for q in (p, *(p.with_suffix("." + f) for f in FORMATS)):
+        if q.is_file():
+            return q
+    return None
+
+
+def _figure(path, caption: str) -> str:
+    """The figure at ``path`` (in whichever format it was written) with its caption as text: a
+    PNG or SVG embedded as a data URI, a PDF linked by its file name (browsers do not show PDFs
+    as images); '' when the file is missing."""
+    p = _figure_file(path)
+    if p is None:
         return ""
+    cap = f"<figcaption>{_e(caption)}</figcaption>"
+    mime = _MIME.get(p.suffix.lower())
+    if mime is None:
+        return (
+            f'<figure><p><a href="{_e(p.name)}">{_e(p.name)}</a> (PDF, beside this page)</p>'
+            f"{cap}</figure>"
+        )
     data = base64.b64encode(p.read_bytes()).decode("ascii")
-    return (
-        f'<figure><img alt="{_e(caption)}" src="data:image/png;base64,{data}">'
-        f"<figcaption>{_e(caption)}</figcaption></figure>"
-    )
+    return f'<figure><img alt="{_e(caption)}" src="data:{mime};base64,{data}">{cap}</figure>'
 
 
 def _page(title: str, body: list[str]) -> str:

@@ -1215,23 +1215,55 @@ def validation_markdown(run: TuneRun, spec: TuneSpec, names: tuple[str, ...]) ->
 
 
 def _history_png(run: TuneRun, path: Path, names) -> Path:
-    from ..output.plots import _plt, _save
+    """Score per trial and the running best; trials without a score (failed: every draw
+    diverged, invalid gains, interrupted) are marked at the top of each panel."""
+    from matplotlib.ticker import MaxNLocator
+
+    from ..output import style
+    from ..output.plots import _legend_below, _plt, _save
 
     plt = _plt()
-    trials = [t for t in run.study.get_trials(deepcopy=False) if t.values is not None]
-    fig, axes = plt.subplots(len(names), 1, figsize=(6.4, 2.4 * len(names)), squeeze=False)
-    for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
-        x = np.array([t.number for t in trials])
-        y = np.array([t.values[j] for t in trials])
-        ax.scatter(x, y, s=8, alpha=0.6, label="trial")
-        if y.size:
-            ax.step(x, np.minimum.accumulate(y), where="post", color="C3", label="running best")
-        ax.set_yscale("log")
-        ax.set_xlabel("trial")
-        ax.set_ylabel(name)
-        ax.legend()
-    axes[0, 0].set_title(f"tune {run.label}: score per trial")
-    return _save(fig, path)
+    every = run.study.get_trials(deepcopy=False)
+    trials = [t for t in every if t.values is not None]
+    failed = np.array([t.number for t in every if t.values is None and t.state.name != "RUNNING"])
+    with style.context():
+        fig, axes = plt.subplots(
+            len(names),
+            1,
+            figsize=(style.SINGLE_COLUMN, 1.7 * len(names) + 0.7),
+            squeeze=False,
+            sharex=True,
+        )
+        for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
+            x = np.array([t.number for t in trials])
+            y = np.array([t.values[j] for t in trials])
+            ax.plot(x, y, ls="", marker="o", ms=3, alpha=0.7, color="#1f77b4", label="trial")
+            if y.size:
+                best = np.minimum.accumulate(y)
+                ax.step(x, best, where="post", color="#d62728", label="running best")
+                pos = y[np.isfinite(y) & (y > 0)]
+                if pos.size and pos.max() > 20 * pos.min():  # decades: log, plain tick labels
+                    ax.set_yscale("log")
+                    ax.yaxis.set_minor_formatter(style.eng_formatter())
+                ax.yaxis.set_major_formatter(style.eng_formatter())
+            if failed.size:
+                ax.plot(
+                    failed,
+                    np.full(failed.size, 0.97),
+                    ls="",
+                    marker="x",
+                    ms=5,
+                    mew=1.3,
+                    color="#c00000",
+                    transform=ax.get_xaxis_transform(),
+                    clip_on=False,
+                    label=f"failed, no score ({failed.size})",
+                )
+            ax.set_ylabel(f"{name} (lower is better)")
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        axes[-1, 0].set_xlabel("trial")
+        _legend_below(fig, ncol=3)
+        return _save(fig, path)
 
 
 def _pareto_png(run: TuneRun, path: Path, names) -> Path:
@@ -1392,7 +1424,7 @@ def tune_html(doc: dict, scenario: Scenario, folders: dict[str, Path]) -> str:
             _html_table(["gain", "scenario", "tuned"], gains),
         ]
         for name, cap in (
-            ("history.png", "score per trial, running best"),
+            ("history.png", "score per trial, running best; failed trials (no score) marked x"),
             ("pareto.png", "Pareto front"),
             ("importance.png", "parameter importance"),
         ):
