@@ -723,6 +723,13 @@ def sweep_figures(
     return written
 
 
+def _horizontal() -> dict:
+    import matplotlib
+
+    new = tuple(int(v) for v in matplotlib.__version__.split(".")[:2]) >= (3, 10)
+    return {"orientation": "horizontal"} if new else {"vert": False}
+
+
 #: most points per controller of the strip plots of distributions.png (a random subset beyond)
 STRIP_POINTS = 400
 
@@ -745,6 +752,7 @@ def _distributions_figure(plt, columns):
         sharey=True,
     )
     rng = np.random.default_rng(0)
+    horizontal = _horizontal()
     for n, (ax, key) in enumerate(zip(axes.flat, METRIC_KEYS, strict=False)):
         data = [columns.metric(key, lab) for lab in labels]
         data = [d[np.isfinite(d)] for d in data]
@@ -757,7 +765,7 @@ def _distributions_figure(plt, columns):
                 continue
             x = np.log10(d) if log else d
             if np.ptp(x) > 0:
-                vp = ax.violinplot(x, [i], vert=False, widths=0.8, showextrema=False)
+                vp = ax.violinplot(x, [i], widths=0.8, showextrema=False, **horizontal)
                 for body in vp["bodies"]:
                     body.set_facecolor(colors[labels[i]])
                     body.set_edgecolor(colors[labels[i]])
