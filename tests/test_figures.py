@@ -10,7 +10,7 @@ import pytest
 from smctrack import METRIC_KEYS, simulate
 from smctrack.metrics import METRICS, metric_definitions_markdown
 from smctrack.model.disturbance import Pulse
-from smctrack.output import plots
+from smctrack.output import plots, style
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -20,7 +20,7 @@ def captured(monkeypatch):
     """The matplotlib figures the plotting functions save, by file name (kept open)."""
     figs = {}
 
-    def keep(fig, path):
+    def keep(fig, path, fmt=None):
         figs[Path(path).name] = fig
         return Path(path)
 
@@ -59,9 +59,9 @@ def test_docs_table_of_metrics_matches_the_definitions():
 def test_bar_titles_and_labels_come_from_the_metric_table(captured, tmp_path):
     plots.compare_bar_figures(_metrics(p={"a": 1.0, "b": 2.0}), tmp_path)
     for key in METRIC_KEYS:
-        ax = captured[f"bar_{key}.png"].axes[0]
-        assert ax.get_ylabel() == METRICS[key].label  # e.g. "chattering [N m/s]"
-        assert ax.get_title().startswith(METRICS[key].name) and "_" not in ax.get_title()
+        d = METRICS[key]
+        label = captured[f"bar_{key}.png"].get_supxlabel()  # e.g. "chattering [N m/s]; ..."
+        assert label.startswith(f"{d.name} [{style.unit_tex(d.unit)}]; lower is better")
 
 
 def test_panel_letters_never_repeat(captured, runs, tmp_path):
@@ -82,7 +82,7 @@ def test_panel_letters_never_repeat(captured, runs, tmp_path):
         ),
         tmp_path / "f4.png",
     )
-    letters = [ax.get_title().split(")")[0] + ")" for ax in captured["f4.png"].axes]
+    letters = [ax.get_title(loc="left").split(")")[0] + ")" for ax in captured["f4.png"].axes]
     assert letters == [f"({c})" for c in "abcdefg"]
 
 
@@ -103,11 +103,12 @@ def test_torques_get_a_panel_each_and_a_few_period_zoom(captured, runs, tmp_path
     axes = np.array(fig.axes).reshape(3, 3)
     for row in axes:
         assert len(row[0].get_lines()) == len(row[1].get_lines()) == 1  # tau_r, tau_l alone
-        assert row[0].get_title().endswith("tau_r") and row[1].get_title().endswith("tau_l")
+        assert row[0].get_title(loc="left").endswith(r"$\tau_r$")
+        assert row[1].get_title(loc="left").endswith(r"$\tau_l$")
         t = row[2].get_lines()[0].get_xdata()
         assert t.size == plots.ZOOM_PERIODS + 1  # a few control periods
     labels = [t.get_text() for t in fig.legends[0].get_texts()]
-    assert labels == ["tau_r", "tau_l", plots.DISTURBANCE]
+    assert labels == [r"$\tau_r$ (solid)", r"$\tau_l$ (dashed)", plots.DISTURBANCE]
 
 
 def test_disturbance_bands_are_in_the_legend(captured, runs, tmp_path):
@@ -146,18 +147,18 @@ def test_worst_runs_name_the_metric_and_fill_the_figure(captured, runs, tmp_path
         if ax.get_visible():
             med = [ln for ln in ax.get_lines() if ln.get_gid() == "median"]
             assert len(med) == 3 and all(ln.get_color() == "k" for ln in med), ax.get_title()
-            box = {tuple(p.get_facecolor()[:3]) for p in ax.patches}
-            assert (0.0, 0.0, 0.0) not in box  # black medians on coloured boxes
-            assert ax.get_ylabel().endswith("]")  # with its unit
+            assert "]" in ax.get_xlabel()  # with its unit
 
 
 def test_ideal_bound_is_a_reference_line_not_a_bar(captured, tmp_path):
     metrics = _metrics(p={"a": 1.0, "b": 2.0, "kin": 0.5}, q={"a": 3.0, "b": 2.0, "kin": 0.1})
     plots.compare_bar_figures(metrics, tmp_path, references=("kin",))
     fig = captured["bar_iae_u.png"]
-    ax = fig.axes[0]
-    assert len(ax.patches) == 4  # a, b on two trajectories
-    segs = [s for c in ax.collections for s in c.get_segments()]
-    assert sorted(round(s[0][1], 6) for s in segs) == [0.1, 0.5]
-    labels = [t.get_text() for t in fig.legends[0].get_texts()]
-    assert labels[-1] == "kin (ideal bound, not ranked)"
+    p, q = fig.axes[:2]  # a panel per trajectory
+    for ax, bound in ((p, 0.5), (q, 0.1)):
+        assert len(ax.patches) == 3  # a, b and the bound
+        hatched = [b for b in ax.patches if b.get_hatch()]
+        assert len(hatched) == 1 and hatched[0].get_width() == pytest.approx(bound)
+        texts = [t.get_text() for t in ax.texts]
+        assert f"{bound:g} (bound)" in texts  # labelled, not ranked against the best
+    assert [t.get_text() for t in p.get_yticklabels()][-1] == "kin (bound)"

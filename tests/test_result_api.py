@@ -100,7 +100,7 @@ def test_plot_returns_a_figure_and_simulating_never_imports_pyplot(run):
     from matplotlib.figure import Figure
 
     fig = run.plot()
-    assert isinstance(fig, Figure) and len(fig.axes) == 3
+    assert isinstance(fig, Figure) and len(fig.axes) == 4  # path, error, a panel per wheel
     code = (
         "import sys, smctrack as st; st.simulate(st.Setup(final_time=0.01));"
         "print('matplotlib' in sys.modules)"

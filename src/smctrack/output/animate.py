@@ -163,6 +163,7 @@ class _Scene:
                 color=col,
                 ls=ls,
                 alpha=0.8,
+                zorder=3 - j,  # the right wheel's on top of the left's
                 label=name,
             )
         at.set(ylabel="torque [N m]")

@@ -124,9 +124,9 @@ def line_style(i: int, n: int = 1) -> dict:
     return {
         "ls": _DASHES[i % len(_DASHES)],
         "marker": _MARKERS[i % len(_MARKERS)],
-        "ms": 4,
+        "ms": 3,
         "markevery": (0.03 + 0.09 * (i % 8) / 8, 0.09),
-        "lw": max(0.9, 2.0 - 0.25 * i),
+        "lw": max(0.7, 1.5 - 0.2 * i),
         "mfc": "none" if i % 2 else None,
     }
 
@@ -343,7 +343,10 @@ def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
             )
         _letter(ax, 3 * i + 2, f"{ZOOM_PERIODS} periods from {ta:.2f} s")
         same = unit[0] == unit[1]
-        ax.set_ylabel(f"{both} [{unit[0]}]" if same and unit[0] else f"{both} [-]")
+        if same:
+            ax.set_ylabel(f"{both} [{unit[0] or '-'}]")
+        else:  # e.g. s1 [m] and s2 [rad]
+            ax.set_ylabel(f"{names[0]} [{unit[0] or '-'}], {names[1]} [{unit[1] or '-'}]")
         ax.xaxis.set_major_locator(MaxNLocator(4))
         if i == len(runs) - 1:
             ax.set_xlabel("time in the window [ms]")
