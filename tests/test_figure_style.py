@@ -239,3 +239,45 @@ def test_engine_view_draws_paths_into_the_scene_and_labels_frames():
     assert add_path(scene, np.c_[t, t**2], (0, 0, 0, 1)) == 19 and scene.ngeom == 19
     im = label_frame(np.zeros((120, 200, 3), np.uint8), ["NTSM", "t = 1.00 s"])
     assert im.shape == (120, 200, 3) and im[:20, :60].max() == 255  # the white label box
+
+
+def test_engine_view_without_opengl_is_one_error_and_no_glfw_warnings(monkeypatch, tmp_path):
+    pytest.importorskip("mujoco")
+    import warnings
+
+    import mujoco
+
+    import smctrack as st
+    from smctrack.output.animate import engine_view
+
+    class GLFWError(UserWarning):
+        pass
+
+    def no_context(*args, **kwargs):
+        warnings.warn("(65550) b'X11: The DISPLAY environment variable is missing'", GLFWError)
+        warnings.warn("(65537) b'The GLFW library is not initialized'", GLFWError)
+        raise mujoco.FatalError("an OpenGL platform library has not been loaded")
+
+    monkeypatch.setattr(mujoco, "Renderer", no_context)
+    setup = st.builtin_scenario("mujoco").with_changes(final_time=0.05).setups()[0]
+    with warnings.catch_warnings(record=True) as seen, pytest.raises(ValueError, match="OpenGL"):
+        warnings.simplefilter("always")
+        engine_view(setup, tmp_path / "x.png", frames=1, fps=10, dpi=50, still_t=0.0)
+    assert [str(w.message) for w in seen] == []
+
+
+def test_animation_torque_legend_is_off_the_curves(runs):
+    from smctrack.output.animate import _Scene, geometry_of
+
+    r = runs["ntsm"]
+    scene = _Scene(r, geometry_of(r), 50)
+    try:
+        scene.fig.canvas.draw()
+        at = next(ax for ax in scene.fig.axes if ax.get_title(loc="left") == "wheel torques")
+        leg = at.get_legend()
+        assert not leg.get_window_extent().overlaps(at.get_window_extent().shrunk(1.0, 0.98))
+        right, left = at.get_lines()[:2]
+        assert right.get_zorder() > left.get_zorder()  # the right wheel is not hidden
+        assert right.get_color() == style.law_color("ntsm")
+    finally:
+        scene.close()
