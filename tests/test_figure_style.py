@@ -254,8 +254,10 @@ def test_engine_view_without_opengl_is_one_error_and_no_glfw_warnings(monkeypatc
         pass
 
     def no_context(*args, **kwargs):
-        warnings.warn("(65550) b'X11: The DISPLAY environment variable is missing'", GLFWError)
-        warnings.warn("(65537) b'The GLFW library is not initialized'", GLFWError)
+        warnings.warn(
+            "(65550) b'X11: The DISPLAY environment variable is missing'", GLFWError, stacklevel=2
+        )
+        warnings.warn("(65537) b'The GLFW library is not initialized'", GLFWError, stacklevel=2)
         raise mujoco.FatalError("an OpenGL platform library has not been loaded")
 
     monkeypatch.setattr(mujoco, "Renderer", no_context)
