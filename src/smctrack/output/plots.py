@@ -71,7 +71,7 @@ def _plt():
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
 
-    plt.rcParams.update(style.RC)
+    plt.rcParams.update(style.RC)  # type: ignore[arg-type]
     return plt
 
 

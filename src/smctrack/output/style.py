@@ -20,6 +20,7 @@ import contextvars
 import re
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 __all__ = [
     "SINGLE_COLUMN",
@@ -47,7 +48,7 @@ DOUBLE_COLUMN = 7.16
 MIN_FONT_PT = 8.0
 
 #: matplotlib rcParams of every figure (:func:`context`)
-RC: dict[str, object] = {
+RC: dict[str, Any] = {
     "figure.dpi": 200,
     "savefig.dpi": 300,
     "figure.constrained_layout.use": True,
@@ -115,7 +116,7 @@ def context():
     """A matplotlib ``rc_context`` with :data:`RC`: ``with style.context(): ...``."""
     import matplotlib
 
-    return matplotlib.rc_context(RC)
+    return matplotlib.rc_context(RC)  # type: ignore[arg-type]
 
 
 def law_color(name: str) -> str | None:
