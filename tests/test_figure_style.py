@@ -211,7 +211,7 @@ def test_simulate_format_writes_vector_figures(paper, tmp_path, fmt):
     for p in files:
         data = p.read_bytes()
         if fmt == "pdf":
-            assert data.startswith(b"%PDF")
+            assert data.startswith(b"%PDF") and b"/Type3" not in data  # TrueType fonts
         else:
             assert ET.fromstring(data).tag.endswith("svg")
             assert "Fig. " not in data.decode()
