@@ -313,6 +313,7 @@ def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
         gridspec_kw={"width_ratios": [2.1, 2.1, 1.5]},
     )
     first: dict = {}
+    dist: list = []  # the legend's disturbance entry, when a pulse falls within a run
     for i, r in enumerate(runs):
         y = signal(r)
         color = colors[r.label]
@@ -320,7 +321,7 @@ def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
         for j in range(2):
             ax = axes[i, j]
             ax.plot(*envelope(r.t[: len(y)], y[:, j]), lw=0.6, color=color, ls="-")
-            _shade(ax, pulses)
+            dist = _shade(ax, pulses) or dist
             _letter(ax, 3 * i + j, f"{_title(r)}: {names[j]}")
             ax.set_ylabel(f"{names[j]} [{unit[j]}]" if unit[j] else f"{names[j]} [-]")
             key = (j, unit[j])
@@ -356,7 +357,7 @@ def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
         Line2D([], [], color="0.3", ls=ls, lw=1.2, label=f"{n} ({w})")
         for n, ls, w in zip(names, _PAIR_STYLE, ("solid", "dashed"), strict=True)
     ]
-    _legend_below(fig, handles + _disturbance_handles(pulses), ncol=3)
+    _legend_below(fig, handles + dist, ncol=3)
     return fig
 
 
