@@ -283,3 +283,24 @@ def test_animation_torque_legend_is_off_the_curves(runs):
         assert right.get_color() == style.law_color("ntsm")
     finally:
         scene.close()
+
+
+def test_no_disturbance_entry_for_a_pulse_after_the_run(runs, captured):
+    from smctrack.model.disturbance import Pulse
+
+    late = (Pulse(start=9.0, width=2.0, channel="u", amplitude=10.0),)  # the runs end at 0.2 s
+    for fn in (plots._fig_torques, plots._fig_surfaces):
+        fig = fn(plots._plt(), list(runs.values()), late)
+        texts = [t.get_text() for leg in fig.legends for t in leg.get_texts()]
+        assert plots.DISTURBANCE not in texts
+    plots._plt().close("all")
+
+
+def test_report_shows_a_png_at_its_print_size(runs, tmp_path):
+    from smctrack.output.report import _figure
+
+    with style.context():
+        fig = plots._fig_errors(plots._plt(), list(runs.values()), ())
+        path = plots._save(fig, tmp_path / "f.png", "png")
+    html = _figure(path, "cap")
+    assert f'width="{int(style.SINGLE_COLUMN * 300) // 2}"' in html  # 150 px per inch

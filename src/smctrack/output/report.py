@@ -499,8 +499,12 @@ def _figure(path, caption: str) -> str:
             f'<figure><p><a href="{_e(p.name)}">{_e(p.name)}</a> (PDF, beside this page)</p>'
             f"{cap}</figure>"
         )
-    data = base64.b64encode(p.read_bytes()).decode("ascii")
-    return f'<figure><img alt="{_e(caption)}" src="data:{mime};base64,{data}">{cap}</figure>'
+    raw = p.read_bytes()
+    size = ""
+    if raw[:8] == b"\x89PNG\r\n\x1a\n" and raw[12:16] == b"IHDR":  # at half its pixels:
+        size = f' width="{int.from_bytes(raw[16:20], "big") // 2}"'  # 150 px per inch at 300 dpi
+    data = base64.b64encode(raw).decode("ascii")
+    return f'<figure><img alt="{_e(caption)}"{size} src="data:{mime};base64,{data}">{cap}</figure>'
 
 
 def _page(title: str, body: list[str]) -> str:
