@@ -367,13 +367,13 @@ def still(result: Result, out, t: float, dpi: float = 110.0, robot=None) -> Path
 
 
 #: colours (RGBA) of the reference path and the trail drawn into the engine's view
-REFERENCE_RGBA = (0.1, 0.1, 0.1, 1.0)
-TRAIL_RGBA = (0.12, 0.47, 0.71, 1.0)
+REFERENCE_RGBA = (0.95, 0.55, 0.05, 1.0)  # orange: stands out on the grey floor
+TRAIL_RGBA = (0.1, 0.35, 0.9, 1.0)
 #: most segments of the reference path and of the trail in one frame
 PATH_SEGMENTS = 300
 
 
-def add_path(scene, xy: np.ndarray, rgba, width: float = 0.012, z: float = 0.004) -> int:
+def add_path(scene, xy: np.ndarray, rgba, width: float = 0.02, z: float = 0.025) -> int:
     """Append the polyline ``xy`` (n, 2) [m], a little above the floor, to an ``MjvScene`` as
     thin capsules (as many as the scene has room for); returns the number added."""
     from ..simulate_mujoco import _mujoco
@@ -426,7 +426,7 @@ def render_view(
     """:func:`smctrack.simulate_mujoco.render` with the run drawn in: run ``setup`` on the
     MuJoCo plant and render the engine's own view (a camera following
     the chassis) at the sample indices ``frames``: (the result, RGB frames (height, width, 3)
-    of the samples the run reached), each with the reference path (dark), the tracked point's
+    of the samples the run reached), each with the reference path (orange), the tracked point's
     trail so far (blue), and the controller, plant and time written in a corner.  Needs an
     OpenGL context: headless, ``MUJOCO_GL=egl`` (or ``osmesa``) set before mujoco is first
     imported; ``RuntimeError`` naming it otherwise (GLFW's own warnings are not shown)."""
@@ -465,12 +465,14 @@ def render_view(
             data.qpos[:] = q
             mujoco.mj_forward(model, data)
             renderer.update_scene(data, camera=cam)
-            add_path(renderer.scene, result.ref[:, :2], REFERENCE_RGBA, width=0.008)
+            add_path(renderer.scene, result.ref[:, :2], REFERENCE_RGBA)
             add_path(renderer.scene, result.pose[: k + 1, :2], TRAIL_RGBA)
             image = renderer.render().copy()
             t = float(result.t[min(k, result.n - 1)])
             images.append(
-                label_frame(image, [name, f"t = {t:.2f} s", "dark: reference, blue: tracked point"])
+                label_frame(
+                    image, [name, f"t = {t:.2f} s", "orange: reference, blue: tracked point"]
+                )
             )
     finally:
         renderer.close()
