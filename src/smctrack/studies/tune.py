@@ -1267,12 +1267,13 @@ def _history_png(run: TuneRun, path: Path, names) -> Path:
 
 
 def _pareto_png(run: TuneRun, path: Path, names) -> Path:
+    from ..output import style
     from ..output.plots import _plt, _save
 
     plt = _plt()
     trials = [t for t in run.study.get_trials(deepcopy=False) if t.values is not None]
     front = {t.number for t in run.study.best_trials}
-    fig, ax = plt.subplots(figsize=(5.2, 4.2))
+    fig, ax = plt.subplots(figsize=(style.SINGLE_COLUMN, 3.0))
     v = np.array([t.values for t in trials])
     on = np.array([t.number in front for t in trials])
     c = v[:, 2] if v.shape[1] > 2 else None
@@ -1292,10 +1293,11 @@ def _pareto_png(run: TuneRun, path: Path, names) -> Path:
 def _importance_png(run: TuneRun, path: Path) -> Path:
     import optuna
 
+    from ..output import style
     from ..output.plots import _plt, _save
 
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5.2, 3.2))
+    fig, ax = plt.subplots(figsize=(style.SINGLE_COLUMN, 2.6))
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # PED-ANOVA's note on "low targets"
