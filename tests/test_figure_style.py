@@ -304,3 +304,14 @@ def test_report_shows_a_png_at_its_print_size(runs, tmp_path):
         path = plots._save(fig, tmp_path / "f.png", "png")
     html = _figure(path, "cap")
     assert f'width="{int(style.SINGLE_COLUMN * 300) // 2}"' in html  # 150 px per inch
+
+
+def test_a_label_keeps_its_colour_whatever_else_is_plotted():
+    import smctrack as st
+
+    laws = {style.law_color(n) for n in st.CONTROLLERS}
+    assert len(laws) == len(st.CONTROLLERS)  # every law its own colour
+    alone = style.palette(["fast"])["fast"]
+    assert alone not in laws  # a label that is no law's name never looks like a law
+    assert style.palette(["ntsm", "ctc", "fast"])["fast"] == alone
+    assert style.palette(["ctc"])["ctc"] == style.palette(["tntsm", "lsmc", "ctc"])["ctc"]

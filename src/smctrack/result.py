@@ -379,7 +379,7 @@ class Result:
         from .output import style
         from .output.plots import envelope, title_of
 
-        color = style.color_of(self.label, self.controller)
+        color = style.palette([self.label])[self.label]
         name = title_of(self.label)
         with style.context():
             if fig is None:

@@ -123,7 +123,7 @@ class _Scene:
         ref = r.ref
         sel = _thin(r.n)
         ax.plot(ref[sel, 0], ref[sel, 1], "k--", lw=1.2, label="reference")
-        color = style.color_of(r.label, r.controller)
+        color = style.palette([r.label])[r.label]
         (self.trail,) = ax.plot([], [], color=color, lw=1.4, label="tracked point (trail)")
         (self.refpt,) = ax.plot([], [], "kx", ms=8, mew=2, label="reference point", zorder=6)
         self.platform = Polygon(
@@ -153,7 +153,7 @@ class _Scene:
         ax.legend(loc="upper left", fontsize=8, framealpha=0.85)
         self.time = ax.text(0.99, 0.02, "", transform=ax.transAxes, ha="right", va="bottom")
         held = slice(None, -1) if r.n > 1 else slice(None)
-        color = style.color_of(r.label, r.controller)
+        color = style.palette([r.label])[r.label]
         for j, (name, col, ls) in enumerate(
             ((r"$\tau_r$", color, "-"), (r"$\tau_l$", "0.25", (0, (3, 1.5))))
         ):

@@ -102,8 +102,9 @@ def fixed_color(label: str) -> str | None:
 
 
 def colors_of(runs) -> dict[str, str]:
-    """Label -> colour of the runs (:func:`smctrack.output.style.palette`, their kinds)."""
-    return style.palette([r.label for r in runs], {r.label: r.controller for r in runs})
+    """Label -> colour of the runs (:func:`smctrack.output.style.palette` of their labels: the
+    same as every other figure of the same controllers gives them)."""
+    return style.palette([r.label for r in runs])
 
 
 def panel_letter(i: int) -> str:
@@ -143,9 +144,9 @@ def _title(r: Result) -> str:
     return title_of(r.label)
 
 
-def palette(labels, kinds=None) -> dict[str, str]:
+def palette(labels) -> dict[str, str]:
     """One colour per label, the same in every figure (:func:`smctrack.output.style.palette`)."""
-    return style.palette(labels, kinds)
+    return style.palette(labels)
 
 
 def _shade(ax, pulses):

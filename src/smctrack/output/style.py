@@ -30,7 +30,6 @@ __all__ = [
     "FORMATS",
     "context",
     "law_color",
-    "color_of",
     "palette",
     "figure_format",
     "current_format",
@@ -136,28 +135,18 @@ def law_color(name: str) -> str | None:
     return free[plain.index(name) % len(free)]
 
 
-def color_of(label: str, kind: str | None = None) -> str:
-    """The colour of a controller label: its law's (the label, else ``kind``), else grey."""
-    return law_color(label) or (law_color(kind) if kind else None) or "#555555"
+def palette(labels) -> dict[str, str]:
+    """One colour per label, the same in every figure of every command: a label that names a
+    law gets the law's colour (:func:`law_color`), the others, in order, the colours of
+    :data:`_FREE` that no registered law has (then any)."""
+    from ..control.smc import CONTROLLERS
 
-
-def palette(labels, kinds=None) -> dict[str, str]:
-    """One colour per label: a label that names a law gets the law's colour (:func:`law_color`);
-    another label its ``kinds[label]`` law's colour unless a label before it took that colour,
-    else a colour no label has."""
-    kinds = kinds or {}
     labels = list(labels)
     out = {lab: c for lab in labels if (c := law_color(lab)) is not None}
-    used = set(out.values())
-    spare = [c for c in (*_FREE, "#1f77b4", "#2ca02c", "#d62728") if c not in used]
-    for lab in labels:
-        if lab in out:
-            continue
-        c = law_color(kinds.get(lab, "")) if kinds.get(lab) else None
-        if c is None or c in used:
-            c = spare.pop(0) if spare else "#555555"
-        out[lab] = c
-        used.add(c)
+    taken = {law_color(n) for n in CONTROLLERS}
+    spare = [c for c in _FREE if c not in taken] or list(_FREE)
+    for i, lab in enumerate(lab for lab in labels if lab not in out):
+        out[lab] = spare[i % len(spare)]
     return {lab: out[lab] for lab in labels}
 
 
