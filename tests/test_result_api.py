@@ -84,7 +84,7 @@ def test_a_run_that_diverges_at_its_first_sample_shows_and_converts(tmp_path):
     assert d["period"] == 1.0 and d["rms_position_error"] is None
     assert r._repr_html_().count("<tr>") == len(d)
     fig = r.plot()
-    assert len(fig.axes) == 3 and all(len(ax.lines[0].get_xdata()) == 1 for ax in fig.axes)
+    assert len(fig.axes) == 4 and all(len(ax.lines[0].get_xdata()) == 1 for ax in fig.axes)
     assert all(ax.lines[0].get_marker() == "o" for ax in fig.axes)  # one point: visible
     assert "diverged at t = 0 s" in fig.get_suptitle()
     back = Result.load(r.save(tmp_path / "r.npz"))
@@ -125,7 +125,7 @@ def test_plot_returns_a_figure_and_simulating_never_imports_pyplot(run):
     from matplotlib.figure import Figure
 
     fig = run.plot()
-    assert isinstance(fig, Figure) and len(fig.axes) == 3
+    assert isinstance(fig, Figure) and len(fig.axes) == 4  # path, error, a panel per wheel
     code = (
         "import sys, smctrack as st; st.simulate(st.Setup(final_time=0.01));"
         "print('matplotlib' in sys.modules)"

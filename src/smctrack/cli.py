@@ -473,6 +473,29 @@ _overwrite_option = click.option(
 )
 
 
+def _format_option(fn):
+    """``--format png|pdf|svg``: the format of the command's figures (the command runs inside
+    :func:`smctrack.output.style.figure_format`)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(*args, fig_format: str = "png", **kwargs):
+        from .output.style import figure_format
+
+        with figure_format(fig_format):
+            return fn(*args, **kwargs)
+
+    return click.option(
+        "--format",
+        "fig_format",
+        type=click.Choice(["png", "pdf", "svg"]),
+        default="png",
+        show_default=True,
+        help="figure format: png, or vector pdf / svg (report.html embeds png and svg, and "
+        "links pdf figures)",
+    )(run)
+
+
 _plant_option = click.option(
     "--plant",
     type=click.Choice(["reduced", "mujoco"]),
@@ -643,6 +666,7 @@ def show(name):
 @_plant_option
 @_set_option
 @_controllers_option
+@_format_option
 @_overwrite_option
 @_guard
 @_instrumented
@@ -710,6 +734,7 @@ def simulate(scenario, out_dir, signals, figures, plant, sets, controllers, over
 )
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
 @_set_option
+@_format_option
 @_overwrite_option
 @_guard
 @_instrumented
@@ -768,6 +793,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
 @_plant_option
 @_set_option
 @_controllers_option
+@_format_option
 @_overwrite_option
 @_guard
 @_instrumented
@@ -905,6 +931,8 @@ def _engine_view(source, controller, trajectory, out_file, frames, fps, dpi, sti
 
     if Path(source).suffix == ".npz":
         raise ValueError("source: --plant mujoco renders a scenario's run, not a saved result")
+    if "mujoco" not in sys.modules:  # headless rendering unless the user chose a backend (set
+        os.environ.setdefault("MUJOCO_GL", "egl")  # before the scenario's check imports mujoco)
     setup, _ = _load_setup(source, controller, trajectory, con, "mujoco", sets)
     engine_view(setup, out_file, frames, fps, dpi, still_t, log=con.print)
 
@@ -975,6 +1003,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
     is_flag=True,
     help="keep the finished (verified) chunks of an interrupted run of the same sweep",
 )
+@_format_option
 @_overwrite_option
 @click.option("--scheduler", default=None, help="Dask distributed scheduler address")
 @click.option(
@@ -1119,6 +1148,7 @@ def sweep(
     help="trials evaluated in parallel (threads) on the one study",
 )
 @click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
+@_format_option
 @_overwrite_option
 @_precision_option("tune")
 @_set_option
