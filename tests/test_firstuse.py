@@ -336,14 +336,6 @@ def test_parallel_compile_gives_the_serial_bits(short_sweep, tmp_path, monkeypat
             assert par.read_bytes() == ser.read_bytes()
 
 
-def _children(pid: int) -> list[int]:
-    try:
-        text = open(f"/proc/{pid}/task/{pid}/children").read()
-    except OSError:
-        return []
-    return [int(c) for c in text.split()]
-
-
 def _alive(pid: int) -> bool:
     try:
         state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
@@ -355,26 +347,36 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not os.path.exists("/proc/self/task"), reason="reads /proc (Linux)")
 @pytest.mark.recompiles
 def test_sigterm_ends_the_compile_processes(short_sweep, tmp_path):
-    import signal
-    import time
+    """SIGTERM while the compile processes run (sent by the command's process to itself as it
+    starts its own share of the compile, once its children are started: no timer races the
+    compile): exit 143, one line, and every child terminated and reaped."""
+    import textwrap
 
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "smctrack.cli", "sweep", str(short_sweep), "--runs", "20"]
-        + ["--out", str(tmp_path / "o")],
-        env=_cold_env(tmp_path),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+    kids_file = tmp_path / "kids"
+    hook = textwrap.dedent(f"""
+        import os, signal, sys
+        import smctrack.precompile as pc
+        _real = pc.compile_jobs
+        def _compile(scenario, jobs):
+            pid = os.getpid()
+            kids = open(f"/proc/{{pid}}/task/{{pid}}/children").read().split()
+            open({str(kids_file)!r}, "w").write(" ".join(kids))
+            os.kill(pid, signal.SIGTERM)
+            return _real(scenario, jobs)
+        pc.compile_jobs = _compile
+        from smctrack.__main__ import main
+        sys.argv = ["smctrack", "sweep", {str(short_sweep)!r}, "--runs", "20", "--out",
+                    {str(tmp_path / "o")!r}]
+        main()
+        """)
+    proc = subprocess.run(
+        [sys.executable, "-c", hook], env=_cold_env(tmp_path), capture_output=True, timeout=300
     )
-    deadline = time.monotonic() + 300
-    kids: list[int] = []
-    while not kids and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-        kids = _children(proc.pid)
+    kids = [int(k) for k in kids_file.read_text().split()]
     assert kids, "no compile process started"
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 143, err
-    assert b"Traceback" not in err
+    assert proc.returncode == 143, proc.stderr
+    assert b"Traceback" not in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1].startswith(b"terminated: "), proc.stderr
     assert not any(_alive(k) for k in kids)  # terminated and reaped by the sweep
 
 
