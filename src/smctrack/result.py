@@ -405,7 +405,7 @@ class Result:
         from matplotlib.figure import Figure
 
         from .output import style
-        from .output.plots import envelope, title_of
+        from .output.style import envelope, title_of
 
         color = style.palette([self.label])[self.label]
         mark = {"marker": "o"} if self.n < 2 else {}  # (a run stopped at its first sample)

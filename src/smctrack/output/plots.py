@@ -12,6 +12,7 @@ import numpy as np
 
 from ..result import Result
 from . import style
+from .style import envelope, title_of  # (here too: the figures' helpers, one copy)
 
 __all__ = [
     "paper_figures",
@@ -75,27 +76,6 @@ def _plt():
     return plt
 
 
-def envelope(t, y, max_points: int = 2000):
-    """Points to draw for a long signal: per bin its minimum and maximum, in time order.
-
-    A chattering signal keeps its band exactly (every local extreme of a bin is drawn) while the
-    figure gets a few thousand points instead of 10^5; short signals are returned unchanged.
-    """
-    t = np.asarray(t)
-    y = np.asarray(y)
-    n = y.shape[0]
-    bins = max_points // 2
-    if n <= max_points:
-        return t, y
-    w = n // bins
-    m = bins * w
-    blocks = y[:m].reshape(bins, w)
-    base = np.arange(bins) * w
-    lo, hi = base + np.argmin(blocks, axis=1), base + np.argmax(blocks, axis=1)
-    idx = np.unique(np.concatenate([lo, hi, np.arange(m, n)]))  # sorted, no repeats
-    return t[idx], y[idx]
-
-
 def fixed_color(label: str) -> str | None:
     """The registry colour of the law ``label`` (:func:`smctrack.output.style.law_color`)."""
     return style.law_color(label)
@@ -130,14 +110,6 @@ def line_style(i: int, n: int = 1) -> dict:
         "lw": max(0.7, 1.5 - 0.2 * i),
         "mfc": "none" if i % 2 else None,
     }
-
-
-def title_of(label: str) -> str:
-    """Display name of a controller label: the registry's title of that law, or the label."""
-    from ..control.smc import CONTROLLERS
-
-    spec = CONTROLLERS.get(label)
-    return getattr(spec, "title", label) if spec is not None else label
 
 
 def _title(r: Result) -> str:

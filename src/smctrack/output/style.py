@@ -22,6 +22,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "SINGLE_COLUMN",
     "DOUBLE_COLUMN",
@@ -202,3 +204,32 @@ def eng_formatter():
     from matplotlib.ticker import FuncFormatter
 
     return FuncFormatter(lambda v, _pos: short_number(v))
+
+
+def envelope(t, y, max_points: int = 2000):
+    """Points to draw for a long signal: per bin its minimum and maximum, in time order.
+
+    A chattering signal keeps its band exactly (every local extreme of a bin is drawn) while the
+    figure gets a few thousand points instead of 10^5; short signals are returned unchanged.
+    """
+    t = np.asarray(t)
+    y = np.asarray(y)
+    n = y.shape[0]
+    bins = max_points // 2
+    if n <= max_points:
+        return t, y
+    w = n // bins
+    m = bins * w
+    blocks = y[:m].reshape(bins, w)
+    base = np.arange(bins) * w
+    lo, hi = base + np.argmin(blocks, axis=1), base + np.argmax(blocks, axis=1)
+    idx = np.unique(np.concatenate([lo, hi, np.arange(m, n)]))  # sorted, no repeats
+    return t[idx], y[idx]
+
+
+def title_of(label: str) -> str:
+    """Display name of a controller label: the registry's title of that law, or the label."""
+    from ..control.smc import CONTROLLERS
+
+    spec = CONTROLLERS.get(label)
+    return getattr(spec, "title", label) if spec is not None else label
