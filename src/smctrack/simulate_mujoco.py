@@ -55,7 +55,6 @@ __all__ = [
     "open_loop",
     "simulate_mujoco",
     "run_metrics",
-    "render",
     "MUJOCO_EXTRA",
 ]
 
@@ -702,43 +701,3 @@ def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]
             row["t_stop"] = m["t_stop"]
         out.append(row)
     return out
-
-
-def render(
-    setup: Setup, frames: np.ndarray, width: int = 640, height: int = 480
-) -> tuple[Result, list[np.ndarray]]:
-    """Run ``setup`` on the MuJoCo plant and render the engine's own view (a camera following
-    the chassis) at the sample indices ``frames``: (the result, RGB frames (height, width, 3)
-    of the samples the run reached).  Needs an OpenGL context: headless, ``MUJOCO_GL=egl`` (or
-    ``osmesa``) set before mujoco is first imported; ``RuntimeError`` naming it otherwise."""
-    mujoco = _mujoco()
-    capture: dict[int, np.ndarray | None] = {int(k): None for k in frames}
-    result = simulate_mujoco(setup, setup.reference_samples(), capture=capture)
-    model = build_model(setup.true_robot, setup.plant)
-    model.vis.global_.offwidth = max(width, int(model.vis.global_.offwidth))
-    model.vis.global_.offheight = max(height, int(model.vis.global_.offheight))
-    data = mujoco.MjData(model)
-    try:
-        renderer = mujoco.Renderer(model, height, width)
-    except Exception as exc:  # noqa: BLE001 - any GL failure: no context
-        raise RuntimeError(
-            "the engine's view needs an OpenGL context: set MUJOCO_GL=egl (or osmesa) "
-            f"for a headless one ({' '.join(str(exc).split())[:160]})"
-        ) from None
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
-    cam.trackbodyid = model.body("chassis").id
-    cam.distance, cam.elevation, cam.azimuth = 6.0, -35.0, 120.0
-    images = []
-    try:
-        for k in sorted(capture):
-            q = capture[k]
-            if q is None:  # after the run stopped
-                continue
-            data.qpos[:] = q
-            mujoco.mj_forward(model, data)
-            renderer.update_scene(data, camera=cam)
-            images.append(renderer.render().copy())
-    finally:
-        renderer.close()
-    return result, images

@@ -431,8 +431,7 @@ def label_frame(image: np.ndarray, lines: list[str]) -> np.ndarray:
 def render_view(
     setup, frames: np.ndarray, width: int = 640, height: int = 480
 ) -> tuple[Result, list[np.ndarray]]:
-    """:func:`smctrack.simulate_mujoco.render` with the run drawn in: run ``setup`` on the
-    MuJoCo plant and render the engine's own view (a camera following
+    """Run ``setup`` on the MuJoCo plant and render the engine's own view (a camera following
     the chassis) at the sample indices ``frames``: (the result, RGB frames (height, width, 3)
     of the samples the run reached), each with the reference path (orange), the tracked point's
     trail so far (blue), and the controller, plant and time written in a corner.  Needs an
