@@ -1311,29 +1311,36 @@ def _precompiled(con, scenario, enabled: bool, loop: bool, processes: int):
     yield
 
 
-@contextlib.contextmanager
-def _sweep_bar(con, runs: int, t0: float):
-    """A progress bar of the sweep's runs (with runs/s since ``t0`` over the runs this call
-    computes); yields the ``progress(done, total)`` callback for :func:`run_sweep`."""
+def _bar_columns(name: str, rate: str | None = None, after: str | None = None) -> tuple:
+    """The columns of a command's rich progress bar: its name, the bar, done / total, ``rate``
+    (a text column), elapsed and remaining time, then ``after``."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
-        Progress,
         TextColumn,
         TimeElapsedColumn,
         TimeRemainingColumn,
     )
 
-    columns = (
-        TextColumn("sweep"),
+    return (
+        TextColumn(name),
         BarColumn(),
         MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]} runs/s"),
+        *([TextColumn(rate)] if rate else []),
         TimeElapsedColumn(),
         TextColumn("ETA"),
         TimeRemainingColumn(),
+        *([TextColumn(after)] if after else []),
     )
-    with Progress(*columns, console=con) as bar:
+
+
+@contextlib.contextmanager
+def _sweep_bar(con, runs: int, t0: float):
+    """A progress bar of the sweep's runs (with runs/s since ``t0`` over the runs this call
+    computes); yields the ``progress(done, total)`` callback for :func:`run_sweep`."""
+    from rich.progress import Progress
+
+    with Progress(*_bar_columns("sweep", "{task.fields[rate]} runs/s"), console=con) as bar:
         task = bar.add_task("sweep", total=runs, rate="-")
         start: dict[str, int] = {}
 
@@ -1353,24 +1360,9 @@ def _runs_bar(con, runs: int):
     beside it; yields the ``progress(message)`` callback of :func:`~smctrack.studies.compare.
     compare`, each of whose runs starts with a message "simulating ..."."""
     from rich.markup import escape
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from rich.progress import Progress
 
-    columns = (
-        TextColumn("compare"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-        TextColumn("[dim]{task.fields[step]}[/dim]"),
-    )
+    columns = _bar_columns("compare", after="[dim]{task.fields[step]}[/dim]")
     with Progress(*columns, console=con) as bar:
         task = bar.add_task("compare", total=runs, step="")
         started = [0]
