@@ -1475,3 +1475,81 @@ def test_a_damaged_study_is_one_line_and_leaves_the_folder_as_it_was(
         else:  # without --resume: the study is kept, whatever its state
             assert lines[0].startswith(f"error: {db}: holds the study of an earlier tune")
         assert _snapshot(out) == before
+
+
+#: a FIFO or a link put at a study file after check_db_files looked (the check made a no-op)
+_RACED = """
+import sys
+from pathlib import Path
+import smctrack.studies.tune as t
+if {raced}:
+    t.check_db_files = lambda out: None
+try:
+    {call}
+except ValueError as exc:
+    print(exc)
+    sys.exit(2)
+print("no error")
+"""
+
+
+def _run_raced(call: str, timeout: float = 30, raced: bool = True) -> subprocess.CompletedProcess:
+    """``call`` (in ``smctrack.studies.tune``, as ``t``; ``raced``: with check_db_files a
+    no-op) in a subprocess, so that a blocked open fails the test with ``TimeoutExpired``
+    rather than hanging pytest."""
+    return subprocess.run(
+        [sys.executable, "-c", _RACED.format(call=call, raced=raced)],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+@pytest.mark.parametrize("suffix", ["", "-journal", "-wal"])
+@pytest.mark.parametrize("kind", ["fifo", "symlink"])
+def test_the_resume_check_reads_only_regular_study_files(tiny_study, tmp_path, suffix, kind):
+    """The read-only copy of study.db and its -journal / -wal opens each as a regular file only:
+    a FIFO (it would block the copy) or a link (followed out of the folder) swapped in after
+    check_db_files looked is one line naming it (a FIFO or link was skipped or followed)."""
+    import shutil
+
+    out = tmp_path / "c"
+    shutil.copytree(tiny_study, out)
+    db = out / "study.db"
+    target = Path(f"{db}{suffix}")
+    target.unlink(missing_ok=True)
+    if kind == "fifo":
+        os.mkfifo(target)
+    else:
+        outside = tmp_path / "outside.db"
+        shutil.copyfile(tiny_study / "study.db", outside)
+        target.symlink_to(outside)
+    before = _snapshot(out)
+    r = _run_raced(f"t.check_sqlite_study(Path({str(db)!r}), 'tune-ntsm', {{}})")
+    assert r.returncode == 2, r.stdout + r.stderr
+    what = "a FIFO" if kind == "fifo" else "a symbolic link"
+    assert r.stdout.splitlines() == [
+        f"{target}: is {what}; {NOT_REGULAR}",
+    ], r.stdout + r.stderr
+    assert _snapshot(out) == before
+
+
+@pytest.mark.parametrize("suffix", ["-wal", "-journal"])
+def test_closing_the_wal_never_waits_on_a_fifo(tmp_path, suffix):
+    """_close_wal at the end of a tune connects to study.db, and SQLite would open a FIFO put at
+    study.db-wal (or -journal) during the job and block for ever reading it: one line naming
+    it instead, within seconds."""
+    db = tmp_path / "study.db"
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA journal_mode=WAL")
+    con.execute("CREATE TABLE x (v)")
+    con.execute("INSERT INTO x VALUES (1)")
+    con.commit()
+    con.close()
+    os.mkfifo(f"{db}{suffix}")
+    t0 = time.monotonic()
+    r = _run_raced(f"t._close_wal(Path({str(db)!r}))", timeout=20, raced=False)
+    assert time.monotonic() - t0 < 20
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stdout.splitlines() == [f"{db}{suffix}: is a FIFO; {NOT_REGULAR}"]

@@ -471,10 +471,35 @@ def check_db_files(out: Path) -> None:
         except OSError as exc:
             raise ValueError(f"{p}: cannot read it: {exc.strerror}") from None
         if not stat.S_ISREG(mode):
-            raise ValueError(
-                f"{p}: is {_kind(mode)}; the study database and SQLite's side files must be "
-                "regular files (move it away, or choose another --out)"
-            )
+            raise ValueError(_not_regular(p, mode))
+
+
+def _not_regular(p: Path, mode: int) -> str:
+    return (
+        f"{p}: is {_kind(mode)}; the study database and SQLite's side files must be "
+        "regular files (move it away, or choose another --out)"
+    )
+
+
+def _open_db_file(p: Path):
+    """``p`` (the study database or a side file) opened for reading when it is a regular file
+    (:func:`~smctrack.output.io.open_regular`: no FIFO can block the open, no link is
+    followed), None when it does not exist; ValueError naming it otherwise (a FIFO or a link
+    swapped in after :func:`check_db_files` looked)."""
+    from ..output.io import open_regular
+
+    try:
+        return open_regular(p)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        try:
+            mode = os.lstat(p).st_mode
+        except OSError:
+            raise ValueError(f"{p}: cannot read it: {exc.strerror or exc}") from None
+        if stat.S_ISREG(mode):
+            raise ValueError(f"{p}: cannot read it: {exc.strerror or exc}") from None
+        raise ValueError(_not_regular(p, mode)) from None
 
 
 def check_study_folder(out: Path, resume: bool, overwrite: bool) -> None:
@@ -507,19 +532,23 @@ def check_sqlite_study(db: Path, study_name: str, want: dict, objectives: int = 
     damaged pages, not Optuna's schema (or another version's), a trial value that is not a
     number, a finished trial without its values, anything Optuna cannot read back (before
     anything is written)."""
-    if not db.is_file():
-        return
     import shutil
     import tempfile
 
     check_db_files(db.parent)
     # read a copy: SQLite would create -shm / -wal files beside a WAL database even read-only,
-    # and roll a hot journal back into the original
+    # and roll a hot journal back into the original.  Each file is opened as a regular file
+    # only (a FIFO or a link swapped in since the check is refused, never waited on)
     with tempfile.TemporaryDirectory(prefix="smctrack-study-") as tmp:
         copy = Path(tmp) / "study.db"
         for suffix in ("", "-journal", "-wal"):
-            if Path(f"{db}{suffix}").is_file():
-                shutil.copyfile(f"{db}{suffix}", Path(tmp) / f"study.db{suffix}")
+            src = _open_db_file(Path(f"{db}{suffix}"))
+            if src is None:
+                if not suffix:
+                    return  # no study yet
+                continue
+            with src, open(Path(tmp) / f"study.db{suffix}", "wb") as dst:
+                shutil.copyfileobj(src, dst)
         rows, names = _study_attrs(copy, db, study_name)
         try:
             attrs = {k: json.loads(v) for k, v in rows}
@@ -1820,7 +1849,10 @@ DB_FILES = ("study.db", "study.db-journal", "study.db-wal", "study.db-shm")
 def _close_wal(db: Path) -> None:
     """Fold ``db``'s write-ahead log back in and leave it in rollback-journal mode, so that no
     -wal / -shm file outlives the job (a resume turns WAL on again).  Best effort: a connection
-    still open elsewhere keeps them, and they are accepted as the job's files anyway."""
+    still open elsewhere keeps them, and they are accepted as the job's files anyway.
+    ValueError (:func:`check_db_files`) when the database or a side file is not a regular file
+    (SQLite would block on a FIFO there)."""
+    check_db_files(db.parent)
     if not db.is_file():
         return
     try:
