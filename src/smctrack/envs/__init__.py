@@ -14,7 +14,7 @@ except ImportError:  # pragma: no cover - exercised by a subprocess test
 
 from ._kernel import ACTION_MODES, OBS_NAMES
 from .tracking import DEFAULT_TORQUE_BOUND, EnvConfig, PathTrackingEnv
-from .vector import MAX_SAMPLE_BYTES, PathTrackingVectorEnv
+from .vector import MAX_RESET_S, MAX_SAMPLE_BYTES, PathTrackingVectorEnv
 
 __all__ = [
     "ENV_ID",
@@ -22,6 +22,7 @@ __all__ = [
     "OBS_NAMES",
     "DEFAULT_TORQUE_BOUND",
     "MAX_SAMPLE_BYTES",
+    "MAX_RESET_S",
     "EnvConfig",
     "PathTrackingEnv",
     "PathTrackingVectorEnv",

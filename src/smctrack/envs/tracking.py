@@ -48,6 +48,16 @@ RESET_OPTIONS: tuple[str, ...] = ()
 _GRID_FIELDS = ("final_time", "control.period", "control.substeps", "control.state_bound")
 #: [sweep.vary] paths after which each episode needs its own reference samples
 _REF_FIELDS = ("reference", "robot.d", "trajectories")
+#: robots whose drawn setups one batch_arrays call turns into rows (EnvConfig.load_episodes)
+LOAD_CHUNK = 4096
+#: seconds of a reset (or an autoreset) per robot, measured on the 2-core test host, busy
+#: (docs/gym.md, "Cost and limits"): its generator and episode seed, its rows
+#: (:meth:`EnvConfig.reset_seconds`)
+RESET_S_ROBOT = 3e-5
+#: ... and with [sweep.vary]: the robot's drawn scenario, validated, and its setup
+RESET_S_DRAWN_ROBOT = 2.5e-4
+#: ... per sample of a robot's noise samples, and of its reference samples (a drawn path)
+RESET_S_NOISE_SAMPLE, RESET_S_REFERENCE_SAMPLE = 1e-7, 1.7e-6
 
 
 def _resolve(scenario) -> Scenario:
@@ -281,7 +291,9 @@ class EnvConfig:
         table the scenario itself, with its noise (if any) seeded from ``episode_seed``."""
         if self.plan is not None:
             p = self.plan
-            sc, values = run_scenario_of(p.base_data, p.spec, episode_seed, 0, p.curves)
+            sc, values = run_scenario_of(
+                p.base_data, p.spec, episode_seed, 0, p.curves, p.key_paths
+            )
         else:
             sc, values = self.sc, {}
             if sc.noise is not None:
@@ -296,6 +308,22 @@ class EnvConfig:
         n = self.base_reference.t.size
         refs = num if self.per_episode_reference else 1
         return 8 * n * (11 * refs + (5 * num if self.sc.noise is not None else 0))
+
+    def reset_seconds(self) -> tuple[float, str]:
+        """(the estimated seconds a reset takes per robot, what they are spent on): the
+        constants :data:`RESET_S_ROBOT` ... measured on the test host."""
+        n = self.base_reference.t.size
+        per, what = RESET_S_ROBOT, ["its generator"]
+        if self.plan is not None:
+            per += RESET_S_DRAWN_ROBOT
+            what = ["its [sweep.vary] draw validated as a scenario of its own"]
+        if self.sc.noise is not None:
+            per += n * RESET_S_NOISE_SAMPLE
+            what.append(f"{n} noise samples")
+        if self.per_episode_reference:
+            per += n * RESET_S_REFERENCE_SAMPLE
+            what.append(f"{n} reference samples")
+        return per, ", ".join(what)
 
     def batch(self, num: int, record: bool) -> RobotBatch:
         """Kernel arrays for ``num`` robots of the base scenario (rows are reloaded per episode
@@ -335,6 +363,58 @@ class EnvConfig:
             batch.ref[i] = a["ref"][0]
         batch.reloaded()
         return ref
+
+    @cached_property
+    def base_rows(self) -> dict:
+        """The kernel rows of the undrawn scenario (:func:`batch_arrays` of its setup): every
+        episode's rows when the scenario has no [sweep.vary] (but the noise)."""
+        return batch_arrays([self.base_setup], self.base_reference)
+
+    def load_episodes(self, batch: RobotBatch, robots, episode_seeds) -> None:
+        """Write the episodes of ``episode_seeds`` into the rows of ``robots`` (sequences of
+        the same length): for each, the rows :meth:`load` writes for :meth:`episode` of its
+        seed, bit for bit, with what the robots share built once.  Without [sweep.vary] no
+        scenario is validated per robot: every row is :attr:`base_rows`, only the noise
+        samples (if any) are drawn per robot.  With it each robot's scenario is drawn and
+        validated as ``smctrack sweep`` does a run (:meth:`episode`), and its rows are built
+        by one :func:`batch_arrays` call per :data:`LOAD_CHUNK` robots (one time grid, no
+        reference samples unless a draw changes the path)."""
+        robots = np.asarray(robots, dtype=np.int64).reshape(-1)
+        seeds = [int(s) for s in episode_seeds]
+        if len(seeds) != robots.size:
+            raise ValueError(f"episode_seeds: expected {robots.size} seeds, got {len(seeds)}")
+        P = batch.params
+        n = batch.shared["t"].size
+        noisy = P["noise"].shape[1] > 0
+        if self.plan is None:
+            base = self.base_rows
+            for k in P:
+                if k != "noise":
+                    P[k][robots] = base[k][0]
+            noise = self.sc.noise
+            if noisy and noise is not None:
+                for i, s in zip(robots, seeds, strict=True):  # the seed episode() gives it
+                    P["noise"][i] = noise.sample(n, int(run_rng(s, 0, 1).integers(2**62)))
+            batch.reloaded()
+            return
+        for lo in range(0, robots.size, LOAD_CHUNK):
+            idx = robots[lo : lo + LOAD_CHUNK]
+            setups = [self.episode(s)[2] for s in seeds[lo : lo + LOAD_CHUNK]]
+            # the rows but the noise and the reference (which no other row depends on)
+            # (without the noise, drawn into the robots' rows below, not for the whole chunk)
+            a = batch_arrays(
+                [dataclasses.replace(s, noise=None) for s in setups] if noisy else setups,
+                self.base_reference,
+            )
+            for k in P:
+                if k != "noise":
+                    P[k][idx] = a[k]
+            for i, setup in zip(idx, setups, strict=True):
+                if noisy and setup.noise is not None:
+                    P["noise"][i] = setup.noise.sample(n)
+                if self.per_episode_reference:
+                    batch.ref[i] = setup.reference_samples().kernel_rows
+        batch.reloaded()
 
     def spaces(self) -> tuple[spaces.Box, spaces.Box]:
         """(observation space, action space) of one robot."""

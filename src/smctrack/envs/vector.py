@@ -18,11 +18,17 @@ from ..engine.layouts import LANES
 from ._kernel import N_ROWS, first_bad_action
 from .tracking import EnvConfig, check_actions, check_reset_options
 
-__all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES"]
+__all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES", "MAX_RESET_S"]
 
 #: default bound [bytes] of the per-robot noise and reference samples a vector env keeps
 #: (``max_sample_bytes``, docs/gym.md)
 MAX_SAMPLE_BYTES = 2e9
+#: default bound [s] of the estimated time of a reset (``max_reset_s``, docs/gym.md)
+MAX_RESET_S = 60.0
+
+
+def _seconds(x: float) -> str:
+    return f"{x:.0f}" if x >= 10 else f"{x:.2g}"
 
 
 class PathTrackingVectorEnv(VectorEnv):
@@ -30,7 +36,8 @@ class PathTrackingVectorEnv(VectorEnv):
     ``threads``: threads a step uses (default None: one per
     :data:`~smctrack.envs._kernel.ROBOTS_PER_THREAD` robots, up to the cores; docs/gym.md);
     ``max_sample_bytes``: the bound of :meth:`EnvConfig.sample_bytes` (``ValueError`` naming
-    ``num_envs`` above it).
+    ``num_envs`` above it); ``max_reset_s``: the bound of the estimated time of a reset
+    (:meth:`EnvConfig.reset_seconds` per robot; ``ValueError`` naming ``num_envs`` above it).
 
     ``info`` of a step: ``t`` (N,) [s]; where an episode ended, ``metrics`` (an object array:
     the dict of :func:`smctrack.simulate_batch` for that robot, None elsewhere) with its mask
@@ -45,6 +52,7 @@ class PathTrackingVectorEnv(VectorEnv):
         render_mode: str | None = None,
         threads: int | None = None,
         max_sample_bytes: float = MAX_SAMPLE_BYTES,
+        max_reset_s: float = MAX_RESET_S,
         **kwargs,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
@@ -60,6 +68,10 @@ class PathTrackingVectorEnv(VectorEnv):
             and max_sample_bytes > 0
         ):
             raise ValueError(f"max_sample_bytes: must be a number > 0, got {max_sample_bytes!r}")
+        if isinstance(max_reset_s, bool) or not (
+            isinstance(max_reset_s, int | float | np.integer | np.floating) and max_reset_s > 0
+        ):
+            raise ValueError(f"max_reset_s: must be a number > 0, got {max_reset_s!r}")
         state = 8 * N_ROWS * LANES * -(-int(num_envs) // LANES)  # the blocks' work buffers
         if state > max_sample_bytes:  # (a bare MemoryError from numpy before)
             raise ValueError(
@@ -84,6 +96,15 @@ class PathTrackingVectorEnv(VectorEnv):
             f"use fewer robots, or raise {ENV_VAR}",
             verb="need",
         )
+        per, what = self.config.reset_seconds()
+        if num_envs * per > max_reset_s:  # (1e6 robots of a drawn scenario reset for minutes)
+            hint = " (or a scenario without [sweep.vary])" if self.config.plan else ""
+            raise ValueError(
+                f"num_envs: {num_envs} robots of this scenario take about "
+                f"{_seconds(num_envs * per)} s to reset ({per * 1e3:.2g} ms a robot: {what}; "
+                f"as long when all their episodes end together), more than max_reset_s = "
+                f"{max_reset_s:g} s: use fewer robots{hint}, or raise max_reset_s"
+            )
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.single_observation_space, self.single_action_space = self.config.spaces()
@@ -100,10 +121,11 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def _new_episodes(self, robots) -> None:
         """Draw and load the next episode of each robot in ``robots`` from its generator."""
-        for i in robots:
-            self._seeds[i] = int(self._rngs[i].integers(2**62))
-            _, _, setup = self.config.episode(int(self._seeds[i]))
-            self.config.load(self._batch, int(i), setup)
+        robots = np.asarray(robots, dtype=np.int64).reshape(-1)
+        rngs = self._rngs
+        seeds = [int(rngs[i].integers(2**62)) for i in robots.tolist()]
+        self._seeds[robots] = seeds
+        self.config.load_episodes(self._batch, robots, seeds)
 
     def reset(self, *, seed=None, options=None):
         """``seed``: None, an int (robot i gets ``seed + i``) or one seed per robot."""

@@ -261,9 +261,17 @@ class SweepPlan:
             for i in range(0, self.runs, self.chunk_size)
         ]
 
+    @cached_property
+    def key_paths(self) -> dict[str, list[tuple]]:
+        """The concrete key paths of each ``[sweep.vary]`` path in :attr:`base_data`
+        (:func:`~smctrack.studies.distributions.field_paths`), looked up once per plan."""
+        return {path: field_paths(self.base_data, path) for path in self.spec.vary}
+
     def run_scenario(self, index: int):
         """The validated Scenario of run ``index`` and its drawn values."""
-        return run_scenario_of(self.base_data, self.spec, self.seed, index, self.curves)
+        return run_scenario_of(
+            self.base_data, self.spec, self.seed, index, self.curves, self.key_paths
+        )
 
 
 #: [sweep.vary] paths after which each run needs its own reference robot
@@ -380,30 +388,40 @@ def run_scenario_of(
     seed: int,
     index: int,
     curves: dict[tuple, ReferenceParams] | None = None,
+    key_paths: dict[str, list[tuple]] | None = None,
 ):
     """The validated Scenario of run ``index`` and its drawn values.
+
+    ``key_paths``: :func:`field_paths` of ``base`` for every ``[sweep.vary]`` path
+    (:attr:`SweepPlan.key_paths`), the same for every run: looked up once, not per run.
 
     ``curves`` (key path -> parsed path, :attr:`SweepPlan.curves`): the paths that no draw
     changes are shared as they are (a CSV file is not read again); a changed CSV path is read
     again and must hold the same rows as the shared one.
     """
     values = draw_values(spec, seed, index)
-    data = json.loads(json.dumps(base))  # deep copy of plain data
+    # a copy of the plain data along the paths it changes (the rest shared with ``base``,
+    # which nothing writes to): the same tree as a deep copy, in a fraction of its time
+    data = dict(base)
+    copied = {id(data)}
     touched = set()
     for path, v in values.items():
-        for keys in field_paths(data, path):
+        for keys in key_paths[path] if key_paths is not None else field_paths(data, path):
             # the value the run uses (an integer field's draw rounded; the scenario's check
             # keeps integer and other fields under separate paths)
+            _copy_along(data, keys, copied)
             values[path] = set_field(data, keys, v)
             touched.add(keys[:2] if keys[0] == "trajectories" else keys[:1])
     shared = curves or {}
     for keys, curve in shared.items():
         if keys not in touched:
+            _copy_along(data, keys, copied)
             node = data
             for p in keys[:-1]:
                 node = node[p]
             node[keys[-1]] = curve
     if data.get("noise") is not None:  # each run its own noise stream
+        _copy_along(data, ("noise", "seed"), copied)
         data["noise"]["seed"] = int(run_rng(seed, index, 1).integers(2**62))
     try:
         sc = Scenario.model_validate(data)
@@ -418,6 +436,20 @@ def run_scenario_of(
         if _is_file_curve(old) and _is_file_curve(new) and new._rows != old._rows:
             raise ValueError(f"{'.'.join(keys)}.file: {old.file} changed during the sweep")
     return sc, values
+
+
+def _copy_along(data: dict, keys: tuple, copied: set[int]) -> None:
+    """Replace each container of ``data`` on the way to ``keys`` (not the value itself) by a
+    shallow copy, once (``copied``: the ids of the copies made so far), so that a value set at
+    ``keys`` leaves the tree ``data`` was copied from as it was."""
+    node: Any = data
+    for k in keys[:-1]:
+        child = node[k]
+        if id(child) not in copied:
+            child = dict(child) if isinstance(child, dict) else list(child)
+            node[k] = child
+            copied.add(id(child))
+        node = child
 
 
 def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
