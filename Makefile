@@ -37,11 +37,19 @@ test: $(TEST_STAMP)
 ## IndexError instead of reading whatever memory follows), all but the `simd` ones (their vector
 ## code is what bounds checks change) and the `recompiles` ones (fast-math copies of the same
 ## sources, fresh-cache runs), with throw-away kernel caches: numba's cache index does not tell
-## checked code from unchecked code
+## checked code from unchecked code.  The test files of BOUNDS_SKIP are left out: they check
+## the command line, the output folders, the studies' files, figures and docs, and run the
+## kernels only as the files kept here do (sweep, compare, simulate, the envs), not with other
+## shapes (it keeps the CI run short)
+BOUNDS_SKIP := test_tune.py test_tune_outputs.py test_integrity.py test_outputs.py \
+	test_sweep_integrity.py test_sweep_crash.py test_docs.py test_startup.py test_cli.py \
+	test_cli_discovery.py test_figure_style.py test_figures.py test_report.py test_animate.py \
+	test_exit_status.py test_overrides.py test_architecture.py test_tables.py test_types.py
 test-bounds: $(TEST_STAMP)
 	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
 	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
-	$(BIN)/python -m pytest -m "not simd and not recompiles"
+	$(BIN)/python -m pytest -m "not simd and not recompiles" \
+		$(foreach f,$(BOUNDS_SKIP),--ignore=tests/$(f))
 
 ## ruff: lint and formatting (the same checks as .ci/run and .pre-commit-config.yaml)
 lint: $(TEST_STAMP)
