@@ -247,3 +247,21 @@ def test_a_path_too_far_to_draw_is_one_line(tmp_path):
         "error: far: the path reaches |x| or |y| = 1e+308 m, too far to draw (at most 1e+100 m)"
     ]
     assert not out.exists()
+
+
+def test_a_label_with_dollar_signs_is_drawn_as_written(saved_run, tmp_path):
+    """A saved result's label is free text: '$' would be parsed as matplotlib's mathematics
+    (a 4-line ParseSyntaxException for '$\\frac{$'); it is drawn as it is written."""
+    import dataclasses
+
+    from smctrack import Result
+
+    r = dataclasses.replace(Result.load(saved_run[1]), label="$\\frac{$")
+    src = r.save(tmp_path / "dollar.npz")
+    res = CliRunner().invoke(
+        main, ["animate", str(src), "--still", "1", "--out", str(tmp_path / "d.png")]
+    )
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fig = r.plot()
+    fig.canvas.draw()  # (the title and legend are laid out: parsed)

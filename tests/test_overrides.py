@@ -90,6 +90,8 @@ def test_controllers_by_label_case_or_title(paper):
     assert list(sub.controllers) == ["tntsm", "ntsm"]
     with pytest.raises(KeyError, match="did you mean 'tntsm'"):
         paper.controllers["tnstm"]  # noqa: B018
+    with pytest.raises(KeyError, match="'T-NTSM' is the title of 'tntsm'"):
+        paper.controllers["T-NTSM"]  # noqa: B018
 
 
 def test_a_subset_keeps_the_compare_and_tune_entries_of_its_controllers():

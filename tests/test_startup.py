@@ -218,6 +218,31 @@ def test_a_signal_after_the_command_wrote_its_outputs_says_they_are_complete(
     assert json.loads((out / ".smctrack.json").read_text())["complete"]
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_during_the_shutdown_neither_kills_nor_changes_the_status(sig):
+    """Once the exit status is decided the signals are ignored, process-wide, through Python's
+    finalisation (which puts back the default action of a handled signal: a Ctrl-C there
+    killed the process with no line). Sent from an atexit function (the shutdown), the signal
+    leaves the status as decided."""
+    proc = _python(f"""
+        import atexit, os, signal, sys
+        from smctrack import signals as _signals
+
+        def late():
+            print(signal.getsignal(signal.SIGINT) is signal.SIG_IGN,
+                  signal.getsignal(signal.SIGTERM) is signal.SIG_IGN, flush=True)
+            os.kill(os.getpid(), {int(sig)})
+
+        def command():
+            atexit.register(late)
+            sys.exit(0)
+
+        _signals.run(command)
+        """)
+    assert proc.returncode == 0, (proc.returncode, proc.stderr)
+    assert proc.stdout.split() == ["True", "True"] and proc.stderr == ""
+
+
 def test_a_signal_ignored_at_start_stays_ignored_by_the_entry_point():
     """``cmd &`` in a script starts the command with SIGINT ignored: the entry point keeps it
     so (the job runs to its end), and handles SIGTERM."""

@@ -1250,6 +1250,20 @@ def test_a_storage_in_another_smctrack_folder_is_refused(tiny, tiny_file, tmp_pa
                 "smctrack's output folders, or that folder as --out with --resume\n"
             )
             assert not out.exists()
+        # a hard link made outside the folder: the file is the same study
+        os.link(tc / "study.db", tmp_path / "hard.db")
+        try:
+            url = f"sqlite:///{tmp_path / 'hard.db'}"
+            res = CliRunner().invoke(
+                main, _tune_args(tiny_file, tmp_path / "tc3", "--storage", url)
+            )
+            assert res.exit_code == 2 and res.output == (
+                f"error: --storage: {tmp_path / 'hard.db'} has 2 hard links: one may be another "
+                "smctrack job's study (a folder's files are that job's alone); use a copy of the "
+                "file\n"
+            ), res.output
+        finally:
+            os.unlink(tmp_path / "hard.db")
     finally:
         os.close(fd)
     assert _snapshot(tc) == before
@@ -1403,6 +1417,11 @@ CORRUPT = {
     "complete without values": (
         _sql("DELETE FROM trial_values WHERE trial_id = 3"),
         f"--resume: study 'tune-ntsm': trial 2 is COMPLETE with 0 value(s), not 1; {NO_STUDY}",
+    ),
+    "complete without a parameter": (
+        _sql("DELETE FROM trial_params WHERE trial_id = 3"),
+        "--resume: study 'tune-ntsm': trial 2 is COMPLETE without its parameter(s) eta, kappa, "
+        f"lam, pq; {NO_STUDY}",
     ),
     "attribute not json": (
         _sql("UPDATE study_user_attributes SET value_json = '{bad'"),

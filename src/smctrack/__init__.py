@@ -251,7 +251,8 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    """The public names and the module's own dunders (not the helpers of this module)."""
+    return sorted({n for n in globals() if n.startswith("__")} | set(__all__))
 
 
 class _Package(types.ModuleType):

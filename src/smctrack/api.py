@@ -62,7 +62,7 @@ class CompareResult:
         best = f"; best {r.index[0]} (score {r['score'].iloc[0]:.2f})" if len(r) else ""
         where = f", out={str(self.out)!r}" if self.out is not None else ""
         return (
-            f"<CompareResult: {len(r)} controllers x {cases} cases, "
+            f"<CompareResult: {len(r)} controllers x {cases} case{'s' if cases != 1 else ''}, "
             f"{int(r['diverged'].sum()) if len(r) else 0} diverged runs{best}{where}>"
         )
 

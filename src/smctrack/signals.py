@@ -155,11 +155,12 @@ def run(main: Callable[[], object]) -> None:
             latch.signum = latch.signum or signal.SIGINT
     except KeyboardInterrupt:  # (a second signal while the first one's exception unwound)
         latch.signum = latch.signum or signal.SIGINT
-    # the exit status is decided now: a signal from here on waits, and dies with the process
-    # (Python's finalisation puts back the default handlers, which would kill it silently)
-    signal.pthread_sigmask(signal.SIG_BLOCK, HANDLED)
-    if latch.signum is None and set(signal.sigpending()) & set(HANDLED):
-        latch.signum = min(set(signal.sigpending()) & set(HANDLED))
+    # the exit status is decided now: from here on a signal is ignored, in every thread (the
+    # disposition is the process's) and through Python's finalisation, which keeps an ignored
+    # signal ignored but puts back the default action of a handled one (a Ctrl-C during the
+    # shutdown killed the process with no line); signal.signal runs a pending handler first
+    for s in latch._previous:
+        signal.signal(s, signal.SIG_IGN)
     if latch.signum is not None:
         status, word = exit_code(latch.signum)
         if not latch.reported:

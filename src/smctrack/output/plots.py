@@ -315,7 +315,7 @@ def _pair_figure(plt, runs, pulses, signal, names, both, units, steps):
                 alpha=1.0 if j == 0 else 0.8,
                 **({"drawstyle": "steps-post"} if steps else {"marker": ".", "ms": 3}),
             )
-        _letter(ax, 3 * i + 2, f"{ZOOM_PERIODS} periods from {ta:.2f} s")
+        _letter(ax, 3 * i + 2, f"{ZOOM_PERIODS} periods, {ta:.2f} s")
         same = unit[0] == unit[1]
         if same:
             ax.set_ylabel(f"{both} [{unit[0] or '-'}]")

@@ -232,4 +232,8 @@ def title_of(label: str) -> str:
     from ..control.smc import CONTROLLERS
 
     spec = CONTROLLERS.get(label)
-    return getattr(spec, "title", label) if spec is not None else label
+    if spec is not None:
+        return getattr(spec, "title", label)
+    # (a label of a saved result or of Python code may hold '$', which matplotlib would parse
+    # as mathematics and fail on: drawn as it is written; scenario labels have no '$')
+    return label.replace("$", r"\$")

@@ -550,7 +550,13 @@ class ControllerTables(dict):
     is a ``KeyError`` naming the known labels and the closest one."""
 
     def __missing__(self, key):
-        raise KeyError(unknown_controller(key, self))
+        titled = [
+            lab
+            for lab, law in self.items()
+            if law.kind in CONTROLLERS and CONTROLLERS[law.kind].title == key
+        ]
+        hint = f"; {key!r} is the title of {titled[0]!r}" if len(titled) == 1 else ""
+        raise KeyError(unknown_controller(key, self) + hint)
 
 
 def unknown_controller(name, labels) -> str:

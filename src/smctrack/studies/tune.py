@@ -308,6 +308,11 @@ def rounded_gains(law: LawParams, space: dict[str, Tunable]) -> tuple[LawParams,
         return law, False
 
 
+def param_names(space: dict[str, Tunable]) -> set[str]:
+    """The names of the Optuna parameters a trial of ``space`` draws (:func:`suggest`)."""
+    return {name if t.above is None else f"{name}_minus_{t.above}" for name, t in space.items()}
+
+
 def params_to_law(base: LawParams, space: dict[str, Tunable], params: dict) -> LawParams:
     """The law of a finished trial's ``params`` (as :func:`suggest` drew them)."""
     vals: dict[str, Any] = {}
@@ -526,7 +531,9 @@ def check_study_folder(out: Path, resume: bool, overwrite: bool) -> None:
         )
 
 
-def check_sqlite_study(db: Path, study_name: str, want: dict, objectives: int = 1) -> None:
+def check_sqlite_study(
+    db: Path, study_name: str, want: dict, objectives: int = 1, params: set[str] | None = None
+) -> None:
     """Read ``db`` (a copy of it) and raise ValueError, one line naming ``db``, when its study
     ``study_name`` was made for other inputs or cannot be continued: not an SQLite database,
     damaged pages, not Optuna's schema (or another version's), a trial value that is not a
@@ -567,7 +574,7 @@ def check_sqlite_study(db: Path, study_name: str, want: dict, objectives: int = 
         msg = _mismatch(f"{db}: --resume", attrs["smctrack"], want)
         if msg:
             raise ValueError(msg)
-        _check_trials(copy, db, study_name, objectives)
+        _check_trials(copy, db, study_name, objectives, params)
 
 
 def _study_attrs(copy: Path, db: Path, study_name: str) -> tuple[list, list]:
@@ -592,10 +599,13 @@ def _study_attrs(copy: Path, db: Path, study_name: str) -> tuple[list, list]:
     return rows, names
 
 
-def _check_trials(copy: Path, db: Path, study_name: str, objectives: int) -> None:
+def _check_trials(
+    copy: Path, db: Path, study_name: str, objectives: int, params: set[str] | None = None
+) -> None:
     """ValueError naming ``db`` when a trial of ``study_name`` in ``copy`` cannot be read back:
     first by SQL (a value that is not a number, a finished trial without its values), then
-    through Optuna itself (every trial loaded, as the resumed study loads them)."""
+    through Optuna itself (every trial loaded, as the resumed study loads them; a finished
+    trial without one of the ``params`` its gains are made of)."""
 
     def refuse(what: str) -> NoReturn:
         raise ValueError(f"{db}: --resume: study {study_name!r}: {what}; {_UNREADABLE_WAY_OUT}")
@@ -630,11 +640,15 @@ def _check_trials(copy: Path, db: Path, study_name: str, objectives: int) -> Non
         rdb = optuna.storages.RDBStorage(f"sqlite:///{copy}")
         try:
             study = optuna.load_study(study_name=study_name, storage=rdb)
-            study.get_trials(deepcopy=False)
+            trials = study.get_trials(deepcopy=False)
         finally:
             rdb.engine.dispose()
     except Exception as exc:  # Optuna's and SQLAlchemy's errors, of any class
         refuse(f"Optuna cannot read it back ({_first_line(exc)})")
+    for t in trials if params else ():
+        missing = sorted(params - set(t.params)) if params else []
+        if t.state == optuna.trial.TrialState.COMPLETE and missing:
+            refuse(f"trial {t.number} is COMPLETE without its parameter(s) {', '.join(missing)}")
 
 
 @contextlib.contextmanager
@@ -1770,8 +1784,9 @@ def _storage_errors(where):
 def check_storage_target(storage: str, out: Path) -> None:
     """ValueError when the SQLite file of ``storage`` lies inside an smctrack output folder
     other than ``out`` (a folder with smctrack's lock or manifest file, e.g. another tune's
-    ``study.db``): that folder is its job's alone, and its lock is not this process's to take.
-    Other URLs (a server database, SQLite in memory) are not files and pass."""
+    ``study.db``): that folder is its job's alone, and its lock is not this process's to take;
+    also when the file has another hard link (which may lie in such a folder).  Other URLs (a
+    server database, SQLite in memory) are not files and pass."""
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError
 
@@ -1792,6 +1807,15 @@ def check_storage_target(storage: str, out: Path) -> None:
             return
     path = Path(os.path.realpath(name))
     mine = Path(os.path.realpath(out))
+    try:
+        links = os.stat(path).st_nlink
+    except OSError:
+        links = 1  # (not there yet: SQLite creates it)
+    if links > 1:  # another name of the file may lie in another job's folder
+        raise ValueError(
+            f"--storage: {path} has {links} hard links: one may be another smctrack job's "
+            "study (a folder's files are that job's alone); use a copy of the file"
+        )
     for folder in path.parents:
         if folder == mine:
             return  # this job's own folder: its lock is this job's
@@ -1933,6 +1957,7 @@ def run_tune(
                 f"tune-{lab}",
                 study_identity(scenario, lab, draws, seed, sampler),
                 len(spec.objective.names),
+                param_names(search_space(scenario, lab)),
             )
     elif not own:  # another database: opened and checked before anything is written
         assert storage is not None
