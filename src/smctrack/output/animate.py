@@ -109,17 +109,7 @@ class _Scene:
         self.r, self.g = r, g
         self._trail_idx = _thin(r.n)
         self.fig = fig = plt.figure(figsize=(10, 4.6), dpi=dpi)
-        gs = fig.add_gridspec(
-            2,
-            2,
-            width_ratios=[1.6, 1],
-            hspace=0.45,
-            wspace=0.22,
-            left=0.07,
-            right=0.98,
-            top=0.92,
-            bottom=0.11,
-        )
+        gs = fig.add_gridspec(2, 2, width_ratios=[1.6, 1])
         ax = fig.add_subplot(gs[:, 0])
         at, ae = fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[1, 1])
         ref = r.ref
@@ -184,6 +174,13 @@ class _Scene:
         ae.set(xlabel="$t$ [s]", ylabel=r"$|(e_1, e_2)|$ [m]")
         ae.set_title("position error", loc="left")
         self.cursors = [a.axvline(r.t[0], color="#c00000", lw=1.2) for a in (at, ae)]
+        # laid out once, labels and legends inside the frame, then frozen: every frame keeps
+        # the same axes (and a frame need not lay the figure out again)
+        fig.set_layout_engine("constrained", h_pad=0.06, w_pad=0.06, hspace=0.12, wspace=0.06)
+        self.time.set_text(f"t = {r.t[-1]:.2f} s")  # (its widest text, for the layout)
+        fig.canvas.draw()
+        fig.set_layout_engine("none")
+        self.time.set_text("")
 
     def artists(self):
         return [
