@@ -221,3 +221,13 @@ def test_study_results_have_short_reprs_html_and_plots(paper):
     assert isinstance(fig, Figure) and fig.axes[0].get_ylabel().startswith("isv_r")
     with pytest.raises(ValueError, match="^metric: must be one of"):
         sw.plot("nope")
+
+
+def test_an_option_named_like_a_field_points_to_set(tmp_path):
+    res = _run("simulate", "paper", "--out", tmp_path / "o", "--final-time", "5")
+    assert res.exit_code == 2 and _errors(res) == [
+        "error: No such option '--final-time'. (to change the scenario's final_time: --set "
+        "final_time=VALUE) (see 'smctrack simulate --help')"
+    ], res.output
+    res = _run("simulate", "paper", "--out", tmp_path / "o", "--frob", "5")
+    assert res.exit_code == 2 and "--set" not in res.output

@@ -359,7 +359,39 @@ def _one_line_usage(exc: click.UsageError) -> click.UsageError:
     """``exc`` as a :class:`_UsageLine` (the help shown for a bare ``smctrack`` stays)."""
     if isinstance(exc, _UsageLine | click.exceptions.NoArgsIsHelpError):
         return exc
-    return _UsageLine(exc.format_message(), ctx=exc.ctx)
+    message = exc.format_message()
+    if isinstance(exc, click.NoSuchOption) and exc.ctx is not None:
+        field = _scenario_field(exc.option_name)
+        if field and any(p.name == "sets" for p in exc.ctx.command.params):
+            message += f" (to change the scenario's {field}: --set {field}=VALUE)"
+    return _UsageLine(message, ctx=exc.ctx)
+
+
+def _scenario_field(option: str) -> str | None:
+    """The dotted scenario field an unknown option such as ``--final-time`` or
+    ``--control.period`` names (read from the paper scenario's file: no schema is imported for
+    a usage error), else None."""
+    import tomllib
+
+    from .studies.builtins import builtin_scenario_text
+
+    want = option.lstrip("-").replace("-", "_")
+    paths: set[str] = set()
+
+    def walk(table: dict, prefix: str) -> None:
+        for k, v in table.items():
+            paths.add(prefix + k)
+            if isinstance(v, dict):
+                walk(v, f"{prefix}{k}.")
+
+    try:
+        walk(tomllib.loads(builtin_scenario_text("paper")), "")
+    except (ValueError, OSError):  # pragma: no cover - the shipped file
+        return None
+    if want in paths:
+        return want
+    tails = sorted(p for p in paths if p.rsplit(".", 1)[-1] == want and "." in p)
+    return tails[0] if len(tails) == 1 else None
 
 
 class _Group(click.Group):
