@@ -227,7 +227,7 @@ def test_an_option_named_like_a_field_points_to_set(tmp_path):
     res = _run("simulate", "paper", "--out", tmp_path / "o", "--final-time", "5")
     assert res.exit_code == 2 and _errors(res) == [
         "error: No such option '--final-time'. (to change the scenario's final_time: --set "
-        "final_time=VALUE) (see 'smctrack simulate --help')"
+        "final_time=VALUE) (see 'main simulate --help')"  # (CliRunner's program name)
     ], res.output
     res = _run("simulate", "paper", "--out", tmp_path / "o", "--frob", "5")
     assert res.exit_code == 2 and "--set" not in res.output
