@@ -1,4 +1,5 @@
 import signal
+from pathlib import Path
 
 import pytest
 
@@ -80,3 +81,43 @@ def reproduce_run(paper, tmp_path_factory):
         main, ["reproduce", "--scenario", str(f), "--out", str(out), "--no-sensitivity"]
     )
     return res, out
+
+
+@pytest.fixture
+def short(paper, tmp_path):
+    """0.3 s of the paper's task as a scenario file (test files that need another define their
+    own ``short``)."""
+    f = tmp_path / "short.toml"
+    f.write_text(dump_scenario(paper.with_changes(final_time=0.3, name="short")))
+    return f
+
+
+@pytest.fixture
+def sweep_file(paper, tmp_path):
+    """0.3 s, one pulse, NTSM alone, with test_sweep's [sweep] table, as a scenario file."""
+    from test_sweep import SWEEP
+
+    sc = paper.with_changes(
+        final_time=0.3,
+        disturbance={"pulses": [{"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 10.0}]},
+        controllers={"ntsm": paper.controllers["ntsm"].model_dump()},
+    )
+    f = tmp_path / "sweep.toml"
+    f.write_text(dump_scenario(sc) + SWEEP)
+    return f
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    """The matplotlib figures the plotting functions save, by file name (kept open)."""
+    from smctrack.output import plots
+
+    figs = {}
+
+    def keep(fig, path, fmt=None):
+        figs[Path(path).name] = fig
+        return Path(path)
+
+    monkeypatch.setattr(plots, "_save", keep)
+    yield figs
+    plots._plt().close("all")

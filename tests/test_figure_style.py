@@ -12,20 +12,6 @@ from smctrack import METRIC_KEYS, simulate
 from smctrack.output import plots, style
 
 
-@pytest.fixture
-def captured(monkeypatch):
-    """The figures the plotting functions save, by file name (kept open)."""
-    figs = {}
-
-    def keep(fig, path, fmt=None):
-        figs[Path(path).name] = fig
-        return Path(path)
-
-    monkeypatch.setattr(plots, "_save", keep)
-    yield figs
-    plots._plt().close("all")
-
-
 @pytest.fixture(scope="module")
 def runs(paper):
     """0.2 s of the paper's task for its three controllers, and a CTC run."""

@@ -15,20 +15,6 @@ from smctrack.output import plots, style
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
-@pytest.fixture
-def captured(monkeypatch):
-    """The matplotlib figures the plotting functions save, by file name (kept open)."""
-    figs = {}
-
-    def keep(fig, path, fmt=None):
-        figs[Path(path).name] = fig
-        return Path(path)
-
-    monkeypatch.setattr(plots, "_save", keep)
-    yield figs
-    plots._plt().close("all")
-
-
 @pytest.fixture(scope="module")
 def runs(paper):
     """0.3 s of the paper's task for NTSM and NFTSM (whose curves coincide) and T-NTSM."""

@@ -97,27 +97,6 @@ def _files(out: Path) -> list[str]:
     return json.loads((out / MANIFEST_NAME).read_text())["files"]
 
 
-@pytest.fixture
-def short(paper, tmp_path):
-    f = tmp_path / "short.toml"
-    f.write_text(dump_scenario(paper.with_changes(final_time=0.3, name="short")))
-    return f
-
-
-@pytest.fixture
-def sweep_file(paper, tmp_path):
-    from test_sweep import SWEEP
-
-    sc = paper.with_changes(
-        final_time=0.3,
-        disturbance={"pulses": [{"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 10.0}]},
-        controllers={"ntsm": paper.controllers["ntsm"].model_dump()},
-    )
-    f = tmp_path / "sweep.toml"
-    f.write_text(dump_scenario(sc) + SWEEP)
-    return f
-
-
 # -- the bookkeeping files ----------------------------------------------------------------------
 
 

@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from smctrack import dump_scenario
 from smctrack.cli import main
 from smctrack.output.io import atomic_write_text
 from smctrack.output.outdir import (
@@ -24,27 +23,6 @@ from smctrack.output.outdir import (
 )
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
-
-
-@pytest.fixture
-def short(paper, tmp_path):
-    f = tmp_path / "short.toml"
-    f.write_text(dump_scenario(paper.with_changes(final_time=0.3, name="short")))
-    return f
-
-
-@pytest.fixture
-def sweep_file(paper, tmp_path):
-    from test_sweep import SWEEP
-
-    sc = paper.with_changes(
-        final_time=0.3,
-        disturbance={"pulses": [{"start": 0.1, "width": 0.1, "channel": "u", "amplitude": 10.0}]},
-        controllers={"ntsm": paper.controllers["ntsm"].model_dump()},
-    )
-    f = tmp_path / "sweep.toml"
-    f.write_text(dump_scenario(sc) + SWEEP)
-    return f
 
 
 def _run(*args):

@@ -29,7 +29,14 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from .jitcache import needs_compile, precision_of, share_compiles, shareable, sweep_kernels
+from .jitcache import (
+    host_load,
+    needs_compile,
+    precision_of,
+    share_compiles,
+    shareable,
+    sweep_kernels,
+)
 
 __all__ = [
     "Job",
@@ -58,15 +65,8 @@ MAX_PROCESSES = 4
 
 def cores_and_load() -> tuple[int, float]:
     """(the cores this process may use, the machine's 1-minute load average: its runnable
-    processes, 0.0 where unknown)."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):  # pragma: no cover - Windows
-        load = 0.0
+    processes, 0.0 where unknown): :func:`smctrack.jitcache.host_load`."""
+    load, cores = host_load()
     return cores, load
 
 

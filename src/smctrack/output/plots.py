@@ -76,11 +76,6 @@ def _plt():
     return plt
 
 
-def fixed_color(label: str) -> str | None:
-    """The registry colour of the law ``label`` (:func:`smctrack.output.style.law_color`)."""
-    return style.law_color(label)
-
-
 def colors_of(runs) -> dict[str, str]:
     """Label -> colour of the runs (:func:`smctrack.output.style.palette` of their labels: the
     same as every other figure of the same controllers gives them)."""
