@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from .signals import SignalLatch, Terminated, exit_code, installed
+from .signals import SignalLatch, Terminated, exit_code, installed, what_was_left
 
 __all__ = ["main"]
 
@@ -477,9 +477,7 @@ def _interrupt_note(
             return "every finished trial is in the study; rerun with --resume to continue"
         how = " with --resume" if command in ("sweep", "tune") else ""  # (as the INCOMPLETE file)
         return f"the output folder is marked INCOMPLETE; rerun the command{how} to complete it"
-    if completed and not tagged("nothing_written"):
-        return f"after the job had finished: {completed[-1]} is complete"
-    return "nothing was written to the output folder; rerun the command"
+    return what_was_left([] if tagged("nothing_written") else completed or [])
 
 
 def _progress_line(con, message: str) -> None:

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from collections.abc import Callable
     from pathlib import Path
 
-__all__ = ["Terminated", "SignalLatch", "HANDLED", "exit_code", "installed"]
+__all__ = ["Terminated", "SignalLatch", "HANDLED", "exit_code", "installed", "what_was_left", "run"]
 
 #: the signals the command handles
 HANDLED = (signal.SIGINT, signal.SIGTERM)
@@ -131,11 +131,11 @@ def installed() -> SignalLatch | None:
     return _INSTALLED[-1] if _INSTALLED else None
 
 
-def after_command_line(latch: SignalLatch) -> str:
-    """What a signal that arrived outside the command (while it started, or after it ended)
-    left: the folder it completed, else nothing."""
-    if latch.completed:
-        return f"after the job had finished: {latch.completed[-1]} is complete"
+def what_was_left(completed) -> str:
+    """What a signal left where no folder was left incomplete: the last of the folders
+    ``completed`` (after the job had finished), else nothing."""
+    if completed:
+        return f"after the job had finished: {completed[-1]} is complete"
     return "nothing was written to the output folder; rerun the command"
 
 
@@ -165,7 +165,7 @@ def run(main: Callable[[], object]) -> None:
         status, word = exit_code(latch.signum)
         if not latch.reported:
             try:
-                print(f"{word}: {after_command_line(latch)}", file=sys.stderr, flush=True)
+                print(f"{word}: {what_was_left(latch.completed)}", file=sys.stderr, flush=True)
             except Exception:  # (stderr closed: the status still says it)
                 pass
         code = status
