@@ -43,7 +43,7 @@ import numpy as np
 from numba import cfunc, njit, types
 
 import smctrack as st
-from smctrack import simulate_mujoco as pm
+from smctrack.engine import simulate_mujoco as pm
 
 
 @njit

@@ -25,11 +25,12 @@ from numba.extending import intrinsic
 
 import smctrack as st
 from smctrack.control import smc
-from smctrack.engine import fastmath, layouts
+from smctrack.engine import fastmath
 from smctrack.engine import soa as soa_mod
 from smctrack.engine.batch import batch_arrays
+from smctrack.engine.simulate import BATCH_COLUMNS
 from smctrack.engine.soa import _soa_block, run_soa
-from smctrack.simulate import BATCH_COLUMNS
+from smctrack.kernel import layouts
 
 
 def _in_soa(src: str, name: str, module=soa_mod):

@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 import smctrack as st
-from smctrack import simulate_mujoco as pm
+from smctrack.engine import simulate_mujoco as pm
 
 KEYS = (
     "rms_position_error",

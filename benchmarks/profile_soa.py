@@ -27,10 +27,10 @@ import smctrack as st
 from smctrack.control.smc import N_GAINS
 from smctrack.engine import fastmath
 from smctrack.engine.batch import batch_arrays
-from smctrack.engine.relink import relinked
+from smctrack.engine.simulate import BATCH_COLUMNS
 from smctrack.engine.soa import _soa_block, run_soa
-from smctrack.engine.vmath import vexp, vpow, vsincos
-from smctrack.simulate import BATCH_COLUMNS
+from smctrack.kernel.relink import relinked
+from smctrack.kernel.vmath import vexp, vpow, vsincos
 
 _J = njit(error_model="numpy", forceinline=True)
 

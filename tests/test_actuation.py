@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from smctrack import CTCParams, KinematicOnlyParams, Setup, simulate
-from smctrack.engine.jit import python_callable
-from smctrack.engine.layouts import ROBOT, Motor, PlantParams, Robot, State
+from smctrack.engine.simulate import NO_MOTOR, _rk4_hold
+from smctrack.kernel.jit import python_callable
+from smctrack.kernel.layouts import ROBOT, Motor, PlantParams, Robot, State
 from smctrack.model.actuation import MotorParams, NoiseParams
-from smctrack.simulate import NO_MOTOR, _rk4_hold
 
 
 def test_motor_current_step_response_closed_form():

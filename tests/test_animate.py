@@ -232,7 +232,7 @@ def test_side_panels_draw_the_plots_envelope(saved_run):
 def test_a_path_too_far_to_draw_is_one_line(tmp_path):
     """Finite samples near 1e308 overflowed matplotlib's axis limits ('Axis limits cannot be
     NaN or Inf', with a RuntimeWarning)."""
-    from smctrack.result import SIGNAL_COLUMNS, Result
+    from smctrack.engine.result import SIGNAL_COLUMNS, Result
 
     t = np.linspace(0.0, 1.0, 5)
     data = np.zeros((5, len(SIGNAL_COLUMNS)))

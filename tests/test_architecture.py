@@ -115,7 +115,7 @@ def test_the_graph_reader_finds_a_cycle():
     assert cycles({"a": {"b"}, "b": set()}) == []
     graph = import_graph(local=True)
     assert "smctrack.studies.reproduce" in graph["smctrack.cli"]  # a function-local import
-    assert "smctrack.simulate" in graph["smctrack.studies.scenario"]
+    assert "smctrack.engine.simulate" in graph["smctrack.studies.scenario"]
 
 
 def test_no_import_cycle_between_modules_at_import_time():

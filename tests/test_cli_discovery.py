@@ -115,7 +115,7 @@ def short_file(paper, tmp_path):
 
 @pytest.mark.parametrize("seconds", [12.0, 0.0])
 def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_path, monkeypatch):
-    from smctrack import jitcache
+    from smctrack.kernel import jitcache
 
     calls = []
 
@@ -161,7 +161,8 @@ def test_the_compile_notice_says_what_it_is_based_on_and_scales_by_the_load(
     (load + compiling processes) / cores, and says so."""
     from rich.console import Console
 
-    from smctrack import cli, jitcache
+    from smctrack import cli
+    from smctrack.kernel import jitcache
 
     monkeypatch.setattr(jitcache, "compile_plan", lambda *a, **k: (12.0, processes))
     monkeypatch.setattr(jitcache, "host_load", lambda: (load, cores))
@@ -173,7 +174,8 @@ def test_the_compile_notice_says_what_it_is_based_on_and_scales_by_the_load(
 def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
     short_file, tmp_path, monkeypatch
 ):
-    from smctrack import jitcache, precompile
+    from smctrack.engine import precompile
+    from smctrack.kernel import jitcache
 
     calls = []
 
@@ -200,7 +202,7 @@ def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
 NEEDS = """
 import sys
 sys.path.insert(0, {d!r})
-from smctrack import jitcache
+from smctrack.kernel import jitcache
 import probe_mod
 print(jitcache.needs_compile(probe_mod.f))
 probe_mod.f(1.0)
@@ -230,7 +232,8 @@ def test_needs_compile_reads_the_on_disk_index(tmp_path):
 
 
 def test_compile_estimate_is_zero_once_compiled(short_file):
-    from smctrack import jitcache, simulate
+    from smctrack import simulate
+    from smctrack.kernel import jitcache
 
     sc = load_scenario(short_file)
     simulate(sc.setups()[0])
@@ -240,7 +243,7 @@ def test_compile_estimate_is_zero_once_compiled(short_file):
 def test_a_refused_resume_prints_no_compile_notice(short_file, tmp_path, monkeypatch):
     """--resume into a folder of another sweep is refused before anything compiles: no
     "compiling kernels" line above the error."""
-    from smctrack import jitcache
+    from smctrack.kernel import jitcache
 
     f = tmp_path / "sweep.toml"
     vary = '[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'

@@ -97,7 +97,7 @@ def test_sweep_exits_3_from_the_fail_on_fraction(sweep_file, tmp_path):
 def test_tune_exits_3_when_every_trial_failed(tmp_path, monkeypatch):
     pytest.importorskip("optuna")
     from smctrack import builtin_scenario
-    from smctrack.simulate import BATCH_COLUMNS
+    from smctrack.engine.simulate import BATCH_COLUMNS
     from smctrack.studies.tune import DrawSet
 
     def diverged(self, law):

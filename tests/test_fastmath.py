@@ -16,10 +16,10 @@ from smctrack import dump_scenario
 from smctrack.cli import main
 from smctrack.engine import fastmath
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
-from smctrack.engine.jit import python_callable
-from smctrack.engine.layouts import BatchArrays
+from smctrack.engine.simulate import BATCH_COLUMNS, _rk4_torque
 from smctrack.engine.soa import _soa_block
-from smctrack.simulate import BATCH_COLUMNS, _rk4_torque
+from smctrack.kernel.jit import python_callable
+from smctrack.kernel.layouts import BatchArrays
 
 #: the fast functions, callable from Python (they are kernel pieces)
 py_fexp, py_flog, py_fpow, py_fsincos = (
@@ -402,7 +402,7 @@ def _both_rk4(v, hs, truep):
 
 
 def test_the_rotated_rk4_step_matches_the_one_of_four_sincos(paper):
-    from smctrack.engine.layouts import pack_robot
+    from smctrack.kernel.layouts import pack_robot
 
     truep = python_callable(pack_robot)(_batch(paper, 1, final_time=0.01)["truep"][0])
     rng = np.random.default_rng(3)

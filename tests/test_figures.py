@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from smctrack import METRIC_KEYS, simulate
-from smctrack.metrics import METRICS, metric_definitions_markdown
+from smctrack.engine.metrics import METRICS, metric_definitions_markdown
 from smctrack.model.disturbance import Pulse
 from smctrack.output import plots, style
 

@@ -10,9 +10,10 @@ import sys
 import pytest
 from click.testing import CliRunner
 
-from smctrack import dump_scenario, profiling
+from smctrack import dump_scenario
 from smctrack.cli import main
-from smctrack.profiling import PHASES, Profile, phase
+from smctrack.engine import profiling
+from smctrack.engine.profiling import PHASES, Profile, phase
 
 SWEEP = '\n[sweep]\n[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.8\nhigh = 1.4\n'
 
@@ -172,7 +173,7 @@ def test_every_compiled_function_has_its_own_name():
     from numba.core.registry import CPUDispatcher
 
     import smctrack
-    from smctrack.engine.layouts import Layout
+    from smctrack.kernel.layouts import Layout
 
     found = []
     for m in pkgutil.walk_packages(smctrack.__path__, "smctrack."):
@@ -191,11 +192,11 @@ def test_every_compiled_function_has_its_own_name():
 
 
 # --------------------------------------------------------------------------------------------
-# compiling the kernels of a sweep in parallel processes (smctrack.precompile)
+# compiling the kernels of a sweep in parallel processes (smctrack.engine.precompile)
 
 
 def test_shares_balance_the_compile_times():
-    from smctrack.precompile import Job, plan_shares
+    from smctrack.engine.precompile import Job, plan_shares
 
     jobs = [Job("loop", "a"), Job("soa", "a"), Job("soa", "b"), Job("soa", "c")]
     # a process's first batch specialisation costs 7 s, its next 2 s, the closed loop 4 s
@@ -208,8 +209,8 @@ def test_shares_balance_the_compile_times():
 
 
 def test_share_seconds_are_the_most_loaded_process():
-    from smctrack.jitcache import COMPILE_SECONDS as S
-    from smctrack.jitcache import share_seconds
+    from smctrack.kernel.jitcache import COMPILE_SECONDS as S
+    from smctrack.kernel.jitcache import share_seconds
 
     loop, first, nxt = S["closed_loop"], S["soa_first"], S["soa_next"]
     kinds = ["loop", "soa", "soa", "soa"]
@@ -220,7 +221,7 @@ def test_share_seconds_are_the_most_loaded_process():
 
 
 def test_the_estimate_of_a_cold_sweep_counts_its_compile_processes(paper, monkeypatch):
-    from smctrack import jitcache
+    from smctrack.kernel import jitcache
 
     monkeypatch.setattr(jitcache, "needs_compile", lambda kernel, constants=None: True)
     S = jitcache.COMPILE_SECONDS
@@ -241,9 +242,10 @@ def test_the_estimate_of_a_cold_sweep_counts_its_compile_processes(paper, monkey
 def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypatch):
     """[sweep] precision = "fast" runs the fast-math copy of the batch kernel: the parallel
     precompile and the estimate ask for it, not for the exact kernel the sweep never runs."""
-    from smctrack import jitcache, precompile
+    from smctrack.engine import precompile
     from smctrack.engine.fastmath import fast_variant
     from smctrack.engine.soa import _soa_block
+    from smctrack.kernel import jitcache
 
     asked = []
 
@@ -270,7 +272,7 @@ def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypa
 def test_compile_processes_default_to_the_idle_cores(cores, load, want, monkeypatch):
     """One more process per idle core (cores less the load average, rounded), at most 4: on the
     idle 2-core host two processes cut a cold sweep by a fifth, on the busy one they lost."""
-    from smctrack import precompile
+    from smctrack.engine import precompile
 
     monkeypatch.delenv("SMCTRACK_COMPILE_PROCESSES", raising=False)
     monkeypatch.setattr(precompile, "cores_and_load", lambda: (cores, load))
@@ -281,7 +283,7 @@ def test_compile_processes_default_to_the_idle_cores(cores, load, want, monkeypa
 
 def test_nothing_pending_once_compiled(short_sweep):
     from smctrack import load_scenario
-    from smctrack.precompile import compile_jobs, pending_jobs, precompile
+    from smctrack.engine.precompile import compile_jobs, pending_jobs, precompile
 
     sc = load_scenario(short_sweep)
     compile_jobs(sc, pending_jobs(sc))
@@ -291,7 +293,7 @@ def test_nothing_pending_once_compiled(short_sweep):
 
 @pytest.mark.parametrize("raw", ["0", "two"])
 def test_compile_processes_is_checked(raw, monkeypatch):
-    from smctrack.precompile import compile_processes
+    from smctrack.engine.precompile import compile_processes
 
     monkeypatch.setenv("SMCTRACK_COMPILE_PROCESSES", raw)
     with pytest.raises(ValueError, match="SMCTRACK_COMPILE_PROCESSES: must be a whole number"):
@@ -355,7 +357,7 @@ def test_sigterm_ends_the_compile_processes(short_sweep, tmp_path):
     kids_file = tmp_path / "kids"
     hook = textwrap.dedent(f"""
         import os, signal, sys
-        import smctrack.precompile as pc
+        import smctrack.engine.precompile as pc
         _real = pc.compile_jobs
         def _compile(scenario, jobs):
             pid = os.getpid()

@@ -26,9 +26,9 @@ from scipy.interpolate import CubicSpline
 import smctrack
 from smctrack import CONTROLLERS, ScenarioError, dump_scenario, load_scenario, loads_scenario
 from smctrack.cli import main
+from smctrack.engine.result import SIGNAL_COLUMNS, Result, ResultFileError
 from smctrack.model.reference import read_path_csv
 from smctrack.output.animate import geometry_of
-from smctrack.result import SIGNAL_COLUMNS, Result, ResultFileError
 from smctrack.studies.compare import slug
 from smctrack.studies.reproduce import write_run_outputs
 

@@ -16,6 +16,7 @@ gym = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 import smctrack as st  # noqa: E402
+from smctrack.engine.result import SIGNAL_COLUMNS  # noqa: E402
 from smctrack.envs import (  # noqa: E402
     ENV_ID,
     MAX_SAMPLE_BYTES,
@@ -23,7 +24,6 @@ from smctrack.envs import (  # noqa: E402
     PathTrackingEnv,
     PathTrackingVectorEnv,
 )
-from smctrack.result import SIGNAL_COLUMNS  # noqa: E402
 from smctrack.studies.sweep import draw_values  # noqa: E402
 
 SRC = str(Path(st.__file__).resolve().parent.parent)

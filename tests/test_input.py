@@ -21,8 +21,8 @@ import smctrack
 from smctrack import ScenarioError, load_scenario, loads_scenario
 from smctrack.cli import main
 from smctrack.control.smc import NTSMParams
+from smctrack.engine.result import MAX_RESULT_SAMPLES, SIGNAL_COLUMNS, Result, ResultFileError
 from smctrack.model.reference import read_path_csv
-from smctrack.result import MAX_RESULT_SAMPLES, SIGNAL_COLUMNS, Result, ResultFileError
 from smctrack.studies.compare import slug
 from smctrack.studies.scenario import (
     MAX_NAME_LENGTH,

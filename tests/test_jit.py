@@ -1,4 +1,4 @@
-"""Kernel pieces (smctrack.engine.jit): compiled into the kernels without Python entry points,
+"""Kernel pieces (smctrack.kernel.jit): compiled into the kernels without Python entry points,
 refused with a TypeError from Python, callable through python_callable."""
 
 import importlib
@@ -10,8 +10,8 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 
 import smctrack
-from smctrack.engine.jit import PIECE_OPTIONS, Piece, piece, python_callable
-from smctrack.engine.vmath import vsincos
+from smctrack.kernel.jit import PIECE_OPTIONS, Piece, piece, python_callable
+from smctrack.kernel.vmath import vsincos
 
 
 def test_a_piece_runs_inside_a_kernel_and_refuses_a_python_call():
@@ -37,7 +37,7 @@ def test_python_callable_runs_a_package_piece():
 
 def _package_dispatchers():
     for info in pkgutil.walk_packages(smctrack.__path__, "smctrack."):
-        if info.name.endswith("__main__") or info.name == "smctrack.precompile":
+        if info.name.endswith("__main__") or info.name == "smctrack.engine.precompile":
             continue
         try:
             module = importlib.import_module(info.name)
@@ -68,8 +68,8 @@ def test_every_inlined_function_of_the_package_is_a_piece():
 
 def test_relinked_and_fast_copies_stay_pieces():
     from smctrack.engine.fastmath import fast_overrides
-    from smctrack.engine.relink import relinked
-    from smctrack.simulate import _sample
+    from smctrack.engine.simulate import _sample
+    from smctrack.kernel.relink import relinked
 
     copy = relinked(_sample, {"vsincos": vsincos})
     assert isinstance(copy, Piece) and copy is not _sample

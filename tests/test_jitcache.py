@@ -7,12 +7,12 @@ import sys
 from pathlib import Path
 
 import smctrack
-from smctrack import jitcache
+from smctrack.kernel import jitcache
 
 PROBE = """
 import smctrack as st
-from smctrack import jitcache
-from smctrack.simulate import _closed_loop
+from smctrack.kernel import jitcache
+from smctrack.engine.simulate import _closed_loop
 print(jitcache.cache_dir())
 r = st.simulate(st.Setup(controller=st.CTCParams(), final_time=0.2))
 print(repr(float(abs(r.torque).sum())))
@@ -64,19 +64,19 @@ def test_kernel_sources_hold_the_laws_and_not_the_cli():
 
 
 def test_a_module_of_pieces_alone_is_a_kernel_source(tmp_path):
-    """A module whose compiled functions are all ``@piece`` (engine/jit.py) imports no numba
+    """A module whose compiled functions are all ``@piece`` (kernel/jit.py) imports no numba
     itself, yet its code is compiled into the kernels: it must be hashed even when no other
     kernel module imports it."""
     pkg = tmp_path / "pkg"
-    (pkg / "engine").mkdir(parents=True)
-    (pkg / "engine" / "jit.py").write_text("from numba import njit\npiece = njit()\n")
+    (pkg / "kernel").mkdir(parents=True)
+    (pkg / "kernel" / "jit.py").write_text("from numba import njit\npiece = njit()\n")
     (pkg / "model").mkdir()
     (pkg / "model" / "law.py").write_text(
-        "from ..engine.jit import piece\n\n\n@piece\ndef f(x):\n    return x\n"
+        "from ..kernel.jit import piece\n\n\n@piece\ndef f(x):\n    return x\n"
     )
     (pkg / "cli.py").write_text("X = 1\n")
     names = {p.relative_to(pkg).as_posix() for p in jitcache.kernel_sources(pkg)}
-    assert names == {"engine/jit.py", "model/law.py"}
+    assert names == {"kernel/jit.py", "model/law.py"}
     assert "model/disturbance.py" in {
         p.relative_to(jitcache.PACKAGE_DIR).as_posix() for p in jitcache.kernel_sources()
     }
@@ -89,7 +89,7 @@ def test_cache_root_is_overridable(monkeypatch, tmp_path):
 
 
 def test_the_package_kernels_are_cached_outside_the_source_tree():
-    from smctrack.simulate import _closed_loop
+    from smctrack.engine.simulate import _closed_loop
 
     path = Path(_closed_loop._cache.cache_path)
     assert path == jitcache.cache_dir()

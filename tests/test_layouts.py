@@ -1,4 +1,4 @@
-"""The named kernel layouts (smctrack.engine.layouts): one definition of every vector the
+"""The named kernel layouts (smctrack.kernel.layouts): one definition of every vector the
 kernels read or write, converters generated from the field lists."""
 
 import inspect
@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 import smctrack as st
-from smctrack.engine import layouts as L
-from smctrack.engine.jit import python_callable
-from smctrack.engine.purepy import pure_python
+from smctrack.engine.result import SIGNAL_COLUMNS
+from smctrack.kernel import layouts as L
+from smctrack.kernel.jit import python_callable
+from smctrack.kernel.purepy import pure_python
 from smctrack.model.reference import REF_COLUMNS
-from smctrack.result import SIGNAL_COLUMNS
 
 
 @pytest.mark.parametrize("name", sorted(L.LAYOUTS))

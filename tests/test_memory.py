@@ -1,5 +1,5 @@
-"""The memory budget (smctrack.memory, docs/outputs.md "Memory budget"): jobs estimate what they
-allocate and refuse above the budget with one line, before their folder is touched; and a
+"""The memory budget (smctrack.engine.memory, docs/outputs.md "Memory budget"): jobs estimate
+what they allocate and refuse above the budget with one line, before their folder is touched; and a
 sweep of many chunks honours an interrupt without checking every chunk."""
 
 import numpy as np
@@ -7,10 +7,10 @@ import pytest
 from click.testing import CliRunner
 
 import smctrack as st
-from smctrack import memory
 from smctrack.cli import main
-from smctrack.memory import MemoryBudgetError, check_memory, memory_budget, runs_bytes
-from smctrack.result import SIGNAL_COLUMNS, Result
+from smctrack.engine import memory
+from smctrack.engine.memory import MemoryBudgetError, check_memory, memory_budget, runs_bytes
+from smctrack.engine.result import SIGNAL_COLUMNS, Result
 
 
 @pytest.fixture
@@ -112,7 +112,7 @@ def test_animate_checks_the_npz_headers_before_reading_the_data(budget, tmp_path
         label="ntsm",
     ).save(tmp_path / "r.npz")
     budget("100M")
-    import smctrack.result as result
+    import smctrack.engine.result as result
 
     monkeypatch.setattr(result, "_read", lambda *a: pytest.fail("read before the check"))
     res = CliRunner().invoke(

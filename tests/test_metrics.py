@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from smctrack import compute_metrics, simulate
-from smctrack.metrics import integral_abs, integral_square_held, rms, total_variation_rate
+from smctrack.engine.metrics import integral_abs, integral_square_held, rms, total_variation_rate
 
 
 def test_iae_of_sine_is_four_over_two_pi():

@@ -1,5 +1,5 @@
-"""The MuJoCo plant (smctrack.simulate_mujoco): the engine's model against the reduced one, the
-closed loop behind simulate / compare / sweep, bad input."""
+"""The MuJoCo plant (smctrack.engine.simulate_mujoco): the engine's model against the reduced
+one, the closed loop behind simulate / compare / sweep, bad input."""
 
 import builtins
 import dataclasses
@@ -14,10 +14,10 @@ import pytest
 from click.testing import CliRunner
 
 import smctrack as st
-from smctrack import simulate_mujoco as pm
 from smctrack.cli import main
-from smctrack.engine.layouts import MOTOR
-from smctrack.result import SIGNAL_COLUMNS
+from smctrack.engine import simulate_mujoco as pm
+from smctrack.engine.result import SIGNAL_COLUMNS
+from smctrack.kernel.layouts import MOTOR
 
 mujoco = pytest.importorskip("mujoco")
 

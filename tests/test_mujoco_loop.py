@@ -12,7 +12,7 @@ from numba import njit
 from pydantic import Field
 
 import smctrack as st
-from smctrack import simulate_mujoco as pm
+from smctrack.engine import simulate_mujoco as pm
 
 mujoco = pytest.importorskip("mujoco")
 

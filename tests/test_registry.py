@@ -23,10 +23,10 @@ from pydantic import BaseModel, ConfigDict, Field
 import smctrack as st
 from smctrack.control.registry import LAWS, ControllerSpec
 from smctrack.engine.batch import batch_arrays
+from smctrack.engine.simulate import _closed_loop
 from smctrack.engine.soa import _soa_block
-from smctrack.jitcache import COMPILE_SECONDS, compile_estimate, needs_compile
+from smctrack.kernel.jitcache import COMPILE_SECONDS, compile_estimate, needs_compile
 from smctrack.model.reference import Curve
-from smctrack.simulate import _closed_loop
 
 N_PD = 17  # one more than the built-in laws' gain vector
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from smctrack import LinearSMCParams, Result, compute_metrics, simulate
-from smctrack.metrics import run_status
+from smctrack.engine.metrics import run_status
 
 
 @pytest.fixture(scope="module")

@@ -114,7 +114,7 @@ def test_inverse_dynamics_inverts_the_plant():
     kinematic baseline's true-plant torque) gives the torque under which plant_derivative
     accelerates at the asked rate, with and without an external input."""
     from smctrack import RobotParams
-    from smctrack.engine.jit import python_callable
+    from smctrack.kernel.jit import python_callable
     from smctrack.model.robot import _inverse_dynamics
 
     _inverse_dynamics = python_callable(_inverse_dynamics)
@@ -135,7 +135,7 @@ def test_wheel_speeds_do_the_work_of_the_reduced_inputs():
     """robot._wheel_speeds (motor back-EMF and current loop) is the transpose of Bbar: the wheel
     torques do the work of the reduced inputs, tau . omega = taubar . V."""
     from smctrack import RobotParams
-    from smctrack.engine.jit import python_callable
+    from smctrack.kernel.jit import python_callable
     from smctrack.model.robot import _wheel_speeds, _wheel_to_reduced
 
     _wheel_speeds, _wheel_to_reduced = (
@@ -174,7 +174,7 @@ def test_kinetic_energy_changes_at_the_input_power(robot):
 def test_compiled_wheel_maps_are_inverse_and_match_B(robot):
     """The kernels' taubar = Bbar tau and tau = Bbar^-1 taubar (the ones the closed loop uses)
     against the matrix Bbar."""
-    from smctrack.engine.jit import python_callable
+    from smctrack.kernel.jit import python_callable
     from smctrack.model.robot import _reduced_to_wheel, _wheel_to_reduced
 
     _reduced_to_wheel, _wheel_to_reduced = (

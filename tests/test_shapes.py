@@ -10,10 +10,10 @@ import pytest
 import smctrack as st
 from smctrack.control.smc import NTSMParams, surface_and_term
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
-from smctrack.engine.shapes import check_array, float_vector
+from smctrack.engine.result import SIGNAL_COLUMNS
+from smctrack.engine.simulate import check_loop_arrays
+from smctrack.kernel.shapes import check_array, float_vector
 from smctrack.model.robot import RobotParams
-from smctrack.result import SIGNAL_COLUMNS
-from smctrack.simulate import check_loop_arrays
 
 
 def test_check_array_names_the_argument_and_the_expected_shape():
@@ -191,8 +191,8 @@ def test_bounds_checks_are_compiled_in_under_numba_boundscheck():
     from numba import njit
     from numba.core import config
 
-    from smctrack import jitcache
-    from smctrack.simulate import _rk4_plant_run
+    from smctrack.engine.simulate import _rk4_plant_run
+    from smctrack.kernel import jitcache
 
     if not config.BOUNDSCHECK:
         pytest.skip("runs under NUMBA_BOUNDSCHECK=1 (make test-bounds)")

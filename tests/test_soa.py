@@ -11,8 +11,8 @@ from numba import njit
 
 from smctrack import CONTROLLERS, Disturbance, Pulse, Uncertainty
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
-from smctrack.engine.layouts import BatchArrays
 from smctrack.engine.soa import LANES, _soa_block
+from smctrack.kernel.layouts import BatchArrays
 from smctrack.model.actuation import MotorParams, NoiseParams
 from smctrack.model.reference import Circle
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 import smctrack as st
-from smctrack.jitcache import PACKAGE_DIR
+from smctrack.kernel.jitcache import PACKAGE_DIR
 
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 HEAVY = ("numba", "numpy", "pydantic", "scipy", "matplotlib")
@@ -88,15 +88,15 @@ def test_the_public_names_are_the_eager_ones():
     proc = _python("""
         import types
         import smctrack as st
-        import smctrack.simulate_mujoco  # imports the submodule smctrack.simulate
-        import smctrack.simulate
+        import smctrack.engine.simulate_mujoco  # imports the submodule smctrack.engine.simulate
+        import smctrack.engine.simulate
         from smctrack import *  # noqa
-        from smctrack.simulate import simulate as f
+        from smctrack.engine.simulate import simulate as f
         assert st.simulate is f and isinstance(st.simulate, types.FunctionType), st.simulate
         assert set(st.__all__) <= set(dir(st))
         for name in st.__all__:
             assert getattr(st, name) is not None, name
-        assert isinstance(st.jitcache, types.ModuleType)  # a submodule by attribute
+        assert isinstance(st.kernel, types.ModuleType)  # a submodule by attribute
         assert isinstance(st.__version__, str)
         try:
             st.no_such_name
@@ -123,13 +123,13 @@ def _kernel_modules() -> list[str]:
 def test_every_kernel_module_registers_the_kernel_cache_when_imported_first():
     """numba picks a function's cache locator when the function is defined: whichever kernel
     module a program imports first, each cached dispatcher of the package files its kernels
-    in smctrack's cache (:mod:`smctrack.jitcache`), not beside the sources."""
+    in smctrack's cache (:mod:`smctrack.kernel.jitcache`), not beside the sources."""
     modules = _kernel_modules()
     assert len(modules) >= 10 and "smctrack.model.robot" in modules
     script = """
         import importlib, sys
         importlib.import_module(sys.argv[1])
-        from smctrack.jitcache import KernelCacheLocator
+        from smctrack.kernel.jitcache import KernelCacheLocator
         from numba.core.registry import CPUDispatcher
         bad, n = [], 0
         for name, mod in list(sys.modules.items()):
@@ -145,7 +145,7 @@ def test_every_kernel_module_registers_the_kernel_cache_when_imported_first():
         """
     total = 0
     for module in modules:
-        if module.startswith("smctrack.envs") or module == "smctrack.simulate_mujoco":
+        if module.startswith("smctrack.envs") or module == "smctrack.engine.simulate_mujoco":
             continue  # (optional extras; they import the engine and the model first)
         proc = subprocess.run(
             [sys.executable, "-c", textwrap.dedent(script), module],

@@ -26,7 +26,7 @@ from smctrack.engine.batch import (
     run_batch_arrays,
     simulate_batch,
 )
-from smctrack.metrics import REPORTED_KEYS
+from smctrack.engine.metrics import REPORTED_KEYS
 from smctrack.model.actuation import MotorParams, NoiseParams
 from smctrack.studies.sweep import SweepPlan, draw_values, read_rows, run_sweep
 

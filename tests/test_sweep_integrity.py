@@ -520,7 +520,7 @@ def test_a_cluster_killed_mid_sweep_ends_with_one_line_and_resumes(victim, done,
 def test_resume_never_mixes_chunks_of_another_version_of_the_code(
     done, toml, tmp_path, monkeypatch
 ):
-    import smctrack.jitcache as jc
+    import smctrack.kernel.jitcache as jc
 
     out = _copy(done, tmp_path)
     monkeypatch.setattr(jc, "code_hash", lambda *a: "an edited law")

@@ -5,7 +5,7 @@ import io
 
 import pytest
 
-from smctrack.metrics import METRICS
+from smctrack.engine.metrics import METRICS
 from smctrack.output import tables
 
 pq = pytest.importorskip("pyarrow.parquet")

@@ -115,7 +115,7 @@ def test_risk_measures():
 
 
 def test_diverged_and_saturated_draws_are_penalised_not_dropped():
-    from smctrack.simulate import BATCH_COLUMNS
+    from smctrack.engine.simulate import BATCH_COLUMNS
 
     rows = np.ones((4, len(BATCH_COLUMNS)))
     rows[:, BATCH_COLUMNS.index("status")] = 0
@@ -909,7 +909,7 @@ def test_two_processes_on_one_sqlite_storage_finish_n_trials_in_all(short_file, 
 
 
 def test_a_diverged_draw_never_scores_better_than_a_finished_one():
-    from smctrack.simulate import BATCH_COLUMNS
+    from smctrack.engine.simulate import BATCH_COLUMNS
 
     rows = np.ones((4, len(BATCH_COLUMNS)))
     rows[:, BATCH_COLUMNS.index("status")] = 0
@@ -1092,7 +1092,7 @@ def test_st_tune_checks_its_arguments_like_the_cli(short, tmp_path, kw, message)
 
 
 def test_a_tune_whose_every_trial_diverges_says_what_to_do(short, tmp_path, monkeypatch):
-    from smctrack.simulate import BATCH_COLUMNS
+    from smctrack.engine.simulate import BATCH_COLUMNS
     from smctrack.studies.tune import DrawSet
 
     def diverged(self, law):

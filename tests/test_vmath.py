@@ -1,4 +1,4 @@
-"""The branch-free elementary functions of smctrack.engine.vmath against numpy (libm)."""
+"""The branch-free elementary functions of smctrack.kernel.vmath against numpy (libm)."""
 
 import math
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from numba import njit
 
-from smctrack.engine import vmath
-from smctrack.engine.purepy import pure_python
+from smctrack.kernel import vmath
+from smctrack.kernel.purepy import pure_python
 
 EPS = np.finfo(float).eps
 

@@ -18,7 +18,7 @@ are reported but not run.
 Every mutant is written into a fresh COPY of ``src/smctrack`` in a temporary folder (the real
 sources are never touched) and a fast test selection runs against it with ``PYTHONPATH`` at the
 copy and a fresh ``SMCTRACK_CACHE_DIR`` / ``NUMBA_CACHE_DIR``: the kernel cache is keyed by a hash
-of the kernel sources (:mod:`smctrack.jitcache`), so a mutant always compiles its own kernels
+of the kernel sources (:mod:`smctrack.kernel.jitcache`), so a mutant always compiles its own kernels
 (about 10-20 s on 2 cores).  The selection is the mutated module's own test file first, then
 test_simulate.py and the other two (``pytest -x``: the first failure kills the mutant).  A mutant
 whose tests run past ``--timeout`` counts as killed by timeout.  The unmutated copy, in the same

@@ -8,8 +8,6 @@ the dynamic-law parameters), the plant :func:`plant_derivative`, references, the
 from __future__ import annotations
 
 import importlib
-import sys
-import types
 
 TYPE_CHECKING = False  # (typing.TYPE_CHECKING without importing typing: start-up time)
 
@@ -47,7 +45,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "TNTSMParams",
     ),
     "engine.batch": ("simulate_batch",),
-    "metrics": (
+    "engine.metrics": (
         "METRIC_KEYS",
         "compute_metrics",
     ),
@@ -78,8 +76,8 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "kinetic_energy",
         "plant_derivative",
     ),
-    "result": ("Result",),
-    "simulate": (
+    "engine.result": ("Result",),
+    "engine.simulate": (
         "Setup",
         "rk4_plant",
         "simulate",
@@ -124,7 +122,9 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
         TNTSMParams,
     )
     from .engine.batch import simulate_batch
-    from .metrics import METRIC_KEYS, compute_metrics
+    from .engine.metrics import METRIC_KEYS, compute_metrics
+    from .engine.result import Result
+    from .engine.simulate import Setup, rk4_plant, simulate, time_grid
     from .model.actuation import MotorParams, NoiseParams
     from .model.disturbance import Disturbance, Pulse
     from .model.plant import PlantParams
@@ -141,8 +141,6 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
         reference_robot,
     )
     from .model.robot import RobotParams, Uncertainty, kinetic_energy, plant_derivative
-    from .result import Result
-    from .simulate import Setup, rk4_plant, simulate, time_grid
     from .studies.claims import evaluate_claims
     from .studies.reproduce import builtin_scenario, check_reproducible, reproduce, run_scenario
     from .studies.scenario import (
@@ -237,7 +235,8 @@ def _is_submodule(name: str) -> bool:
 
 def __getattr__(name: str) -> Any:
     """The public name ``name``, imported from its module on first use; a subpackage or
-    module of the package (``smctrack.jitcache``) is imported as ``import smctrack.X`` would."""
+    module of the package (``smctrack.kernel.jitcache``) is imported as ``import smctrack.X``
+    would."""
     if name == "__version__":
         value: Any = _version()
     elif name in _MODULE_OF:
@@ -253,17 +252,3 @@ def __getattr__(name: str) -> Any:
 def __dir__() -> list[str]:
     """The public names and the module's own dunders (not the helpers of this module)."""
     return sorted({n for n in globals() if n.startswith("__")} | set(__all__))
-
-
-class _Package(types.ModuleType):
-    """``smctrack`` itself: importing the submodule ``smctrack.simulate`` binds it as an
-    attribute of the package, where ``smctrack.simulate`` is the function; this keeps the
-    function (as the eager ``from .simulate import simulate`` did)."""
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        if isinstance(value, types.ModuleType) and _MODULE_OF.get(name) == name:
-            value = getattr(value, name)
-        super().__setattr__(name, value)
-
-
-sys.modules[__name__].__class__ = _Package

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .metrics import METRIC_KEYS
+from .engine.metrics import METRIC_KEYS
 from .studies.scenario import Scenario
 
 __all__ = ["CompareResult", "SweepResult", "TuneResult", "compare", "sweep", "tune"]
@@ -42,8 +42,8 @@ class CompareResult:
     """What :func:`compare` returns.
 
     ``frame``: one row per (trajectory, controller): ``status``, ``t_stop`` [s], every metric
-    of :data:`~smctrack.METRIC_KEYS` (units as in :mod:`smctrack.metrics`), ``rank_METRIC`` for
-    each ranked metric, ``trajectory_score`` (mean rank on that trajectory) and
+    of :data:`~smctrack.METRIC_KEYS` (units as in :mod:`smctrack.engine.metrics`),
+    ``rank_METRIC`` for each ranked metric, ``trajectory_score`` (mean rank on that trajectory) and
     ``trajectory_rank``; with ``[compare.conditions]`` one row per (trajectory, condition,
     controller), a ``condition`` column after ``trajectory`` and the case's scores in
     ``trajectory_score``/``_rank``.  ``ranking``: one row per controller, best first, indexed by

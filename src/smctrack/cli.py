@@ -168,11 +168,11 @@ def _compile_notice(
     con, scenario, batch: bool = False, processes: int = 1, loop: bool = True
 ) -> None:
     """Say so before a run that must first compile its kernels (first run of these sources):
-    the seconds measured on an idle host (:data:`~smctrack.jitcache.COMPILE_SECONDS`), scaled
-    by this host's load (:func:`~smctrack.jitcache.load_factor`) and saying so;
-    ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.precompile`),
+    the seconds measured on an idle host (:data:`~smctrack.kernel.jitcache.COMPILE_SECONDS`), scaled
+    by this host's load (:func:`~smctrack.kernel.jitcache.load_factor`) and saying so;
+    ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.engine.precompile`),
     ``loop``: whether a sweep compiles the closed loop (its worst-run figures)."""
-    from .jitcache import COMPILE_HOST, compile_plan, host_load, load_factor
+    from .kernel.jitcache import COMPILE_HOST, compile_plan, host_load, load_factor
 
     seconds, n = compile_plan(scenario, batch=batch, processes=processes, loop=loop)
     if seconds > 0:
@@ -193,11 +193,11 @@ def _compile_notice(
 @contextlib.contextmanager
 def _compiling_status(con):
     """While numba compiles a kernel that is neither in memory nor in the kernel cache on disk
-    (:func:`smctrack.jitcache.needs_compile`): the status "compiling (first run only)" on
+    (:func:`smctrack.kernel.jitcache.needs_compile`): the status "compiling (first run only)" on
     stderr.  Cache loads and numba's retyping of ``literally`` arguments show nothing."""
     from numba.core import event, types
 
-    from .jitcache import needs_compile
+    from .kernel.jitcache import needs_compile
 
     class Listener(event.Listener):
         depth = 0
@@ -239,7 +239,7 @@ def _compiling_status_line(con):
 
 def _instrumented(fn):
     """The command runs under :func:`_compiling_status`; with ``--profile`` it also prints the
-    seconds of its phases and compilations (:mod:`smctrack.profiling`) to stderr."""
+    seconds of its phases and compilations (:mod:`smctrack.engine.profiling`) to stderr."""
     import functools
 
     @functools.wraps(fn)
@@ -248,7 +248,7 @@ def _instrumented(fn):
         if not profile:
             with _compiling_status(con):
                 return fn(*args, **kwargs)
-        from .profiling import profiling
+        from .engine.profiling import profiling
 
         try:
             with profiling() as prof, _compiling_status(con):
@@ -710,7 +710,7 @@ def simulate(scenario, out_dir, signals, figures, plant, sets, controllers, over
       smctrack simulate my.toml --out out/my --signals --no-figures
       smctrack simulate paper --out out/short --set final_time=5 --controller tntsm
     """
-    from .memory import check_runs_memory
+    from .engine.memory import check_runs_memory
     from .output.outdir import job_fingerprint, output_folder
     from .output.report import metrics_table_markdown
     from .studies.reproduce import (
@@ -729,8 +729,8 @@ def simulate(scenario, out_dir, signals, figures, plant, sets, controllers, over
         results = run_scenario(sc, progress=lambda m: _progress_line(con, m))
         write_run_outputs(sc, results, out_dir, signals=signals)
         if figures:
+            from .engine.profiling import phase
             from .output.plots import paper_figures
-            from .profiling import phase
 
             with phase("figures"):
                 out.record(paper_figures(results, out_dir, sc.disturbance.pulses))
@@ -976,7 +976,7 @@ def _load_run(
     sets=(),
 ):
     """(Result, RobotParams or None) from a saved .npz or by simulating a scenario."""
-    from .result import Result
+    from .engine.result import Result
 
     p = Path(source)
     if p.suffix == ".npz":
@@ -988,7 +988,7 @@ def _load_run(
         if not p.is_file():
             raise ValueError(f"{p}: no such file")
         return Result.load(p), None  # ResultFileError: "FILE: not a saved smctrack result: ..."
-    from .simulate import simulate
+    from .engine.simulate import simulate
 
     setup, robot = _load_setup(source, controller, trajectory, con, plant, sets)
     return simulate(setup), robot
@@ -1103,7 +1103,7 @@ def sweep(
     con = _console()
     processes = 1
     if scheduler is None:  # a cluster's workers compile on their own
-        from .precompile import compile_processes
+        from .engine.precompile import compile_processes
 
         processes = compile_processes()
     t0 = time.perf_counter()
@@ -1129,7 +1129,7 @@ def sweep(
                 interrupted=_signal_fired,
             )
             if figures:
-                from .profiling import phase
+                from .engine.profiling import phase
 
                 with phase("figures"):
                     _sweep_figures(plan, summary, Path(out_dir))
@@ -1329,10 +1329,10 @@ def _trial_line(label: str, t) -> str:
 def _precompiled(con, scenario, enabled: bool, loop: bool, processes: int):
     """Compile the batch kernels of ``scenario`` (and with ``loop`` the closed loop of the
     figures) in ``processes`` parallel processes first, when they are not cached
-    (:func:`smctrack.precompile.precompile`)."""
+    (:func:`smctrack.engine.precompile.precompile`)."""
     if enabled:
-        from .precompile import precompile
-        from .profiling import phase
+        from .engine.precompile import precompile
+        from .engine.profiling import phase
 
         with phase("compile, other processes"):  # (this process's share: "compile")
             precompile(

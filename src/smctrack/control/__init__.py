@@ -4,4 +4,4 @@ registry (:mod:`.smc`) and the compiled controller step (:mod:`.controller`).
 The public names are exported from ``smctrack`` itself.
 """
 
-from .. import jitcache  # noqa: F401  (first: the kernel cache, before any @njit is defined)
+from .. import kernel  # noqa: F401  (first: the kernel cache, before any @njit is defined)

@@ -22,8 +22,8 @@ from typing import ClassVar
 import numpy as np
 from numba import njit
 
-from ..engine.jit import piece
-from ..engine.layouts import (
+from ..kernel.jit import piece
+from ..kernel.layouts import (
     CSTATE,
     KIN_GAINS,
     REFERENCE,
@@ -40,9 +40,9 @@ from ..engine.layouts import (
     pack_robot,
     tuple_packer,
 )
-from ..engine.shapes import check_array, float_vector
-from ..engine.tuples import strided_tuple
-from ..engine.vmath import vsincos
+from ..kernel.shapes import check_array, float_vector
+from ..kernel.tuples import strided_tuple
+from ..kernel.vmath import vsincos
 from ..model.reference import REF_COLUMNS
 from ..model.robot import RobotParams, _inverse_dynamics
 from .kinematic import KinematicGains, _kinematic

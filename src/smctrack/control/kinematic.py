@@ -37,8 +37,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..engine.jit import piece
-from ..engine.layouts import (
+from ..kernel.jit import piece
+from ..kernel.layouts import (
     KIN_GAINS,
     KIN_OUT,
     KinOut,
@@ -46,8 +46,8 @@ from ..engine.layouts import (
     pack_kin_gains,
     pack_ref_row,
 )
-from ..engine.shapes import float_vector
-from ..engine.vmath import vsincos
+from ..kernel.shapes import float_vector
+from ..kernel.vmath import vsincos
 from ..model.reference import REF_COLUMNS, augment_reference
 
 __all__ = ["KinematicGains", "kinematic_law"]
@@ -91,7 +91,7 @@ class KinematicGains(BaseModel):
         return self
 
     def as_array(self) -> np.ndarray:
-        """Layout read by the compiled kernel (:data:`smctrack.engine.layouts.KIN_GAINS`)."""
+        """Layout read by the compiled kernel (:data:`smctrack.kernel.layouts.KIN_GAINS`)."""
         lo = -math.inf if self.dhat_min is None else self.dhat_min
         hi = math.inf if self.dhat_max is None else self.dhat_max
         return np.array(
@@ -111,7 +111,7 @@ def _kinematic(ref, m, dhat, kin):
     """Eq. (7), (9), (10) and the analytic V_d'.
 
     ref: one reference row (a ``RefRow``: ReferenceSamples.data plus cos phi_r, sin phi_r);
-    m: the measurements (a :class:`~smctrack.engine.layouts.Measured`); kin: the gains (a
+    m: the measurements (a :class:`~smctrack.kernel.layouts.Measured`); kin: the gains (a
     ``KinGains``).  Returns a ``KinOut``: (e1, e2, e3, u_d, w_d, u_d', w_d', dhat').
     """
     xr, yr, phr, ur, wr = ref.x, ref.y, ref.phi, ref.u, ref.w

@@ -14,7 +14,7 @@ its per-channel function instead::
 
 (``g``: the gain tuple of ``as_array()``, ``t`` time since the start, ``h`` the control period,
 ``accel`` enters taubar = Mbar0 (V_d' + accel) + Cbar0 V, ``z`` a per-channel state.)  The
-kernels are relinked to call it in place of the built-in dispatch (:mod:`smctrack.engine.relink`):
+kernels are relinked to call it in place of the built-in dispatch (:mod:`smctrack.kernel.relink`):
 compiled once per process and law, inlined as the built-in laws are.
 """
 
@@ -79,7 +79,7 @@ class ControllerSpec:
     def digest(self) -> str:
         """sha256 (16 hex) of what a registered law's results depend on besides its gains: the
         code and source of ``channel`` and ``offset`` and the schema of its parameters ("" for
-        a built-in law, whose code is in :func:`smctrack.jitcache.code_hash`).  Functions the
+        a built-in law, whose code is in :func:`smctrack.kernel.jitcache.code_hash`).  Functions the
         law calls are not followed: change the law's own code, or re-register it under a new
         name, when they change."""
         if self.builtin:
@@ -228,7 +228,7 @@ class LawRegistry(Mapping[str, ControllerSpec]):
         entry = self._entries[name]
         key = (base.py_func.__qualname__, n_gains, compiled)
         if key not in entry.kernels:
-            from ..engine.relink import law_kernel
+            from ..kernel.relink import law_kernel
 
             entry.kernels[key] = law_kernel(base, entry.spec, n_gains, compiled)
         return entry.kernels[key]

@@ -41,10 +41,10 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..engine.jit import piece
-from ..engine.layouts import Layout
-from ..engine.shapes import check_array
-from ..engine.vmath import vexp, vpow, vtanh
+from ..kernel.jit import piece
+from ..kernel.layouts import Layout
+from ..kernel.shapes import check_array
+from ..kernel.vmath import vexp, vpow, vtanh
 from .registry import LAWS, ControllerSpec
 
 __all__ = [
@@ -94,7 +94,7 @@ GAINS = Layout(
 _G = GAINS.positions()
 N_GAINS = GAINS.size
 #: where the switching code sits (a global by this name: the relinked kernels of a registered
-#: law replace it, see smctrack.engine.relink)
+#: law replace it, see smctrack.kernel.relink)
 G_SWITCH = GAINS["switch"]
 #: kernel codes of the baseline laws
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13

@@ -20,12 +20,12 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..control.smc import CONTROLLERS, N_GAINS
-from ..metrics import METRIC_KEYS, run_status
+from ..kernel.layouts import BATCH_ROW, BatchArrays
 from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
-from ..simulate import BATCH_COLUMNS, Setup, _batch
 from .fastmath import check_precision
-from .layouts import BATCH_ROW, BatchArrays
+from .metrics import METRIC_KEYS, run_status
+from .simulate import BATCH_COLUMNS, Setup, _batch
 from .soa import check_batch_arrays, run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
@@ -132,7 +132,7 @@ def run_batch_arrays(
 
 def rows_to_metrics(rows: np.ndarray) -> list[dict]:
     """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs; the
-    metrics of METRIC_KEYS, the status by :func:`smctrack.metrics.run_status`)."""
+    metrics of METRIC_KEYS, the status by :func:`smctrack.engine.metrics.run_status`)."""
     out = []
     for values in rows:
         row = BATCH_ROW.of(values)

@@ -16,7 +16,7 @@ two routes:
   ``vector-function-abi-variant`` attribute names the 8-lane SVML routine, so the loop
   vectoriser calls it on 8 robots at once.  Used only where every routine is exported and the
   CPU has AVX-512F (:func:`svml_present`).
-* ``"poly"`` (the default, and the fallback of "svml"): the :mod:`~smctrack.engine.vmath`
+* ``"poly"`` (the default, and the fallback of "svml"): the :mod:`~smctrack.kernel.vmath`
   functions, shortened: ``fsincos`` without the reduction's tail word and the tiny and
   out-of-domain branches, its polynomials in Estrin's scheme (<= 2 ulp for |x| < 2^20 pi/2,
   NaN for inf/NaN); ``fexp`` a division-free degree-12 Taylor polynomial in Estrin's scheme
@@ -46,7 +46,7 @@ exact 47.0 best / 46.3 median M robot-steps/s, fast 78.3 / 76.5 M (1.63x min / 1
 per round): issue 15's >= 70 M is met there (on a busy host the same kernel ran 41 M).
 
 Every compiled function of the kernel is rebuilt from its own source (as
-:mod:`~smctrack.engine.relink` does for registered laws) with the elementary functions replaced
+:mod:`~smctrack.kernel.relink` does for registered laws) with the elementary functions replaced
 and the fast-math flags :data:`FLAGS` -- numba's ``fastmath`` is per function, so each function
 of the inlined chain gets it.  The flags leave out ``nnan`` and ``ninf`` (the divergence check
 and the functions' special cases still see NaN and inf) and ``reassoc``, which folds the
@@ -73,9 +73,8 @@ from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
 
-from ..model.robot import _rhs_cs, _rk4_update
-from .jit import PIECE_OPTIONS, as_piece, keep_kind
-from .vmath import (
+from ..kernel.jit import PIECE_OPTIONS, as_piece, keep_kind
+from ..kernel.vmath import (
     _C1,
     _C2,
     _C3,
@@ -112,6 +111,7 @@ from .vmath import (
     _i2f,
     vsincos,
 )
+from ..model.robot import _rhs_cs, _rk4_update
 
 __all__ = [
     "PRECISIONS",
@@ -241,7 +241,7 @@ _s_pow, _s_sin, _s_cos = _svml_call("pow"), _svml_call("sin"), _svml_call("cos")
 _s_exp, _s_log, _s_tanh = _svml_call("exp"), _svml_call("log"), _svml_call("tanh")
 
 
-#: decorator of the fast functions: kernel pieces (engine/jit.py) with :data:`FLAGS`, compiled
+#: decorator of the fast functions: kernel pieces (kernel/jit.py) with :data:`FLAGS`, compiled
 #: in memory only (a fast kernel caches its own copies)
 def _F(func):
     return as_piece(njit(**{**PIECE_OPTIONS, "cache": False, "fastmath": set(FLAGS)})(func))

@@ -2,7 +2,7 @@
 
 Robots are processed in blocks of :data:`LANES`.  A block's state lives in one flat work buffer
 ``W`` with one row per quantity (``W[row * LANES + lane]``: x of 16 robots, then y of 16 robots,
-...; the blocks of rows are :data:`smctrack.engine.layouts.WORK`, each lane's values are read
+...; the blocks of rows are :data:`smctrack.kernel.layouts.WORK`, each lane's values are read
 back as the same named tuples the single-run kernel passes).  :func:`_soa_setup` fills the
 buffer, :func:`_soa_finish` turns its accumulators into metric rows; in between, every sample
 of the closed loop is a few short loops over the lanes, each a compiled function of its own
@@ -11,16 +11,16 @@ of the closed loop is a few short loops over the lanes, each a compiled function
 1. :func:`_sample_rows`: the reference and noise rows of the sample into the buffer;
 2. :func:`_fill_dist`: the disturbance pulses at the sample time (pulse loop outside, lanes
    inside);
-3. :func:`_control_lane` for each lane (:func:`smctrack.simulate._sample`), then
-   :func:`_accumulate_lane` (:func:`smctrack.simulate._accumulate`);
+3. :func:`_control_lane` for each lane (:func:`smctrack.engine.simulate._sample`), then
+   :func:`_accumulate_lane` (:func:`smctrack.engine.simulate._accumulate`);
 4. :func:`_integrate_lanes`: for each RK4 substep the disturbance at the stage times, then
-   :func:`smctrack.simulate._substep` for each lane;
+   :func:`smctrack.engine.simulate._substep` for each lane;
 5. :func:`_check_divergence` (a diverged lane keeps running, its metrics are frozen).
 
 The pieces take the sample's time as a number (the batch's lanes are at one sample) or as one
 value per lane (the vector env's robots are each at their own sample; :func:`_lane`).
 The lane loops call the very same compiled pieces as the single-run kernel (the physics is
-written once), inlined by LLVM; with branch-free elementary functions (:mod:`smctrack.engine.vmath`)
+written once), inlined by LLVM; with branch-free elementary functions (:mod:`smctrack.kernel.vmath`)
 and the controller kind and actuator compiled in as constants (``numba.literally``) LLVM turns
 each lane loop into SIMD instructions.  Blocks run on all cores (threads; the kernel releases
 the GIL).  Results equal the one-robot-per-thread kernel (``simulate._batch``) bit for bit.
@@ -41,22 +41,8 @@ from numba.extending import intrinsic, overload
 
 from ..control.controller import _init_cstate
 from ..control.smc import CONTROLLERS, G_SWITCH, KINEMATIC, N_GAINS
-from ..model.disturbance import _pulse_value
-from ..model.robot import _wheel_to_reduced
-from ..simulate import (
-    BATCH_COLUMNS,
-    _accumulate,
-    _dist_reduced,
-    _diverged,
-    _finish,
-    _period,
-    _sample,
-    _substep,
-    _weights,
-)
-from .fastmath import _rk4_torque_rot, check_precision, fast_variant
-from .jit import piece
-from .layouts import (
+from ..kernel.jit import piece
+from ..kernel.layouts import (
     KIN_GAINS,
     LANES,
     MOTOR,
@@ -86,12 +72,26 @@ from .layouts import (
     pack_robot,
     pack_state,
 )
-from .shapes import check_array
-from .tuples import strided_tuple, tuple_with
+from ..kernel.shapes import check_array
+from ..kernel.tuples import strided_tuple, tuple_with
+from ..model.disturbance import _pulse_value
+from ..model.robot import _wheel_to_reduced
+from .fastmath import _rk4_torque_rot, check_precision, fast_variant
+from .simulate import (
+    BATCH_COLUMNS,
+    _accumulate,
+    _dist_reduced,
+    _diverged,
+    _finish,
+    _period,
+    _sample,
+    _substep,
+    _weights,
+)
 
 __all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT", "soa_constants"]
 
-#: first row of each block of the work buffer (:data:`smctrack.engine.layouts.WORK`)
+#: first row of each block of the work buffer (:data:`smctrack.kernel.layouts.WORK`)
 _ROW = WORK.offsets()
 N_ROWS = WORK.rows
 _N_REF, _N_NOISE = REF_ROW.size, NOISE.size

@@ -2,8 +2,8 @@
 
 ``smctrack.soa`` runs whole simulations; an environment needs the loop cut open at the control
 samples, with the action mixed into the torques between the controller and the plant.  The
-robots are kept in blocks of :data:`~smctrack.engine.layouts.LANES`, each in a work buffer of
-the structure-of-arrays kernel's layout (:data:`~smctrack.engine.layouts.ENV_WORK`: the rows of
+robots are kept in blocks of :data:`~smctrack.kernel.layouts.LANES`, each in a work buffer of
+the structure-of-arrays kernel's layout (:data:`~smctrack.kernel.layouts.ENV_WORK`: the rows of
 ``WORK`` and the pending sample), between calls; a step runs the per-sample pieces of
 :mod:`smctrack.engine.soa` over the lanes of each block, so that LLVM vectorises it as it does
 the batch kernel.  Each robot is at its own sample (episodes end and restart apart), so the
@@ -41,8 +41,21 @@ from numba import njit
 
 from ..control.smc import CONTROLLERS, G_SWITCH
 from ..engine.fastmath import fast_variant
-from ..engine.jit import piece
-from ..engine.layouts import (
+from ..engine.simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _period, _weights
+from ..engine.soa import (
+    _accumulate_lane,
+    _check_divergence,
+    _control_lane,
+    _fill_dist,
+    _integrate_lanes,
+    _load_lane,
+    _prefer_wide_vectors,
+    _put,
+    _sample_rows,
+    _specialised,
+)
+from ..kernel.jit import piece
+from ..kernel.layouts import (
     ENV_WORK,
     LANES,
     MOTOR,
@@ -61,21 +74,8 @@ from ..engine.layouts import (
     gather_signals,
     gather_state,
 )
-from ..engine.soa import (
-    _accumulate_lane,
-    _check_divergence,
-    _control_lane,
-    _fill_dist,
-    _integrate_lanes,
-    _load_lane,
-    _prefer_wide_vectors,
-    _put,
-    _sample_rows,
-    _specialised,
-)
-from ..engine.tuples import strided_store
+from ..kernel.tuples import strided_store
 from ..model.robot import _wheel_speeds
-from ..simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _period, _weights
 
 #: observation vector (:data:`OBS_NAMES`), see docs/gym.md
 OBS_NAMES = ("e1", "e2", "e3", "e_u", "e_w", "u", "w", "u_r", "w_r", "phase")

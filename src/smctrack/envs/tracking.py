@@ -19,9 +19,9 @@ from gymnasium import spaces
 from ..control.smc import CONTROLLERS, KINEMATIC, LawParams
 from ..engine.batch import batch_arrays
 from ..engine.fastmath import check_precision
-from ..metrics import compute_metrics
-from ..result import Result
-from ..simulate import N_SIGNALS, Setup, run_result
+from ..engine.metrics import compute_metrics
+from ..engine.result import Result
+from ..engine.simulate import N_SIGNALS, Setup, run_result
 from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
 from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch

@@ -14,7 +14,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from ..engine.batch import rows_to_metrics
-from ..engine.layouts import LANES
+from ..kernel.layouts import LANES
 from ._kernel import N_ROWS, first_bad_action
 from .tracking import EnvConfig, check_actions, check_reset_options
 
@@ -88,7 +88,7 @@ class PathTrackingVectorEnv(VectorEnv):
                 f"each), more than max_sample_bytes = {max_sample_bytes / 1e9:.3g} GB: use "
                 "fewer robots or a shorter final_time, or raise max_sample_bytes"
             )
-        from ..memory import ENV_VAR, PROCESS_BYTES, VECTOR_ROBOT_BYTES, check_memory
+        from ..engine.memory import ENV_VAR, PROCESS_BYTES, VECTOR_ROBOT_BYTES, check_memory
 
         check_memory(  # (1e6 robots reset for minutes, then kept 4 GB)
             PROCESS_BYTES + int(num_envs) * VECTOR_ROBOT_BYTES + need,

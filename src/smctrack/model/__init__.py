@@ -4,4 +4,4 @@
 The public names are exported from ``smctrack`` itself.
 """
 
-from .. import jitcache  # noqa: F401  (first: the kernel cache, before any @njit is defined)
+from .. import kernel  # noqa: F401  (first: the kernel cache, before any @njit is defined)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from ..engine.layouts import MOTOR
+from ..kernel.layouts import MOTOR
 
 __all__ = ["MotorParams", "NoiseParams"]
 
@@ -61,7 +61,7 @@ class MotorParams(BaseModel):
     kc: float = Field(0.15, ge=0, allow_inf_nan=False, description="current-loop gain [V/A]")
 
     def as_array(self) -> np.ndarray:
-        """Kernel layout (:data:`smctrack.engine.layouts.MOTOR`): (on, Ra, La, Kt, Kb, N, v_max,
+        """Kernel layout (:data:`smctrack.kernel.layouts.MOTOR`): (on, Ra, La, Kt, Kb, N, v_max,
         kc)."""
         return np.array(
             MOTOR.tuple(

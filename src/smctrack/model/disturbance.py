@@ -21,8 +21,8 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from ..engine.jit import piece
-from ..engine.shapes import check_array
+from ..kernel.jit import piece
+from ..kernel.shapes import check_array
 
 __all__ = ["Pulse", "Disturbance"]
 

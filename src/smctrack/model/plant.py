@@ -1,5 +1,5 @@
 """The ``[plant]`` table: which plant the closed loop drives (the reduced model or MuJoCo) and
-the MuJoCo model's settings.  The engine itself is in :mod:`smctrack.simulate_mujoco`; this
+the MuJoCo model's settings.  The engine itself is in :mod:`smctrack.engine.simulate_mujoco`; this
 module needs pydantic only, so that :class:`smctrack.Setup` can hold the table without importing
 it."""
 

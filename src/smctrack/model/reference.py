@@ -45,7 +45,7 @@ from pydantic import (
     model_validator,
 )
 
-from ..engine.layouts import REFERENCE
+from ..kernel.layouts import REFERENCE
 
 __all__ = [
     "Curve",
@@ -65,7 +65,7 @@ __all__ = [
 ]
 
 #: column order of ReferenceSamples.data (the compiled kernel reads this layout)
-REF_COLUMNS = REFERENCE.fields  # names and units: smctrack.engine.layouts.REFERENCE
+REF_COLUMNS = REFERENCE.fields  # names and units: smctrack.kernel.layouts.REFERENCE
 
 #: a tangent speed below this [m/s] counts as "at rest" (the heading is then undefined)
 REST_SPEED = 1e-9

@@ -25,10 +25,10 @@ import numpy as np
 from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..engine.jit import piece
-from ..engine.layouts import ROBOT
-from ..engine.shapes import float_vector
-from ..engine.vmath import vsincos
+from ..kernel.jit import piece
+from ..kernel.layouts import ROBOT
+from ..kernel.shapes import float_vector
+from ..kernel.vmath import vsincos
 
 __all__ = [
     "RobotParams",
@@ -100,7 +100,7 @@ class RobotParams(BaseModel):
         )
 
     def as_array(self) -> np.ndarray:
-        """Flat layout used by the compiled kernels (:data:`smctrack.engine.layouts.ROBOT`):
+        """Flat layout used by the compiled kernels (:data:`smctrack.kernel.layouts.ROBOT`):
         mbar, Ibar, m_c d, d, r, b and the reciprocals 1/mbar, 1/Ibar, 1/r, 1/b (the kernels
         multiply instead of dividing)."""
         mbar, ibar = self.mbar, self.Ibar
@@ -184,7 +184,7 @@ def _rhs_cs(c, s, u, w, force, torque, p):
     """Plant derivative (eq. 1-3) with (c, s) = (cos phi, sin phi) and velocities (u, w).
 
     ``force`` and ``torque`` are the total generalized inputs Bbar tau + taubar_d; ``p`` a
-    ``Robot`` (:data:`smctrack.engine.layouts.ROBOT`).  Returns a 5-tuple; pure, no side effects.
+    ``Robot`` (:data:`smctrack.kernel.layouts.ROBOT`).  Returns a 5-tuple; pure, no side effects.
     """
     d = p.d
     return (

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..result import Result
+from ..engine.result import Result
 from . import style
 from .io import atomic_write_bytes
 
@@ -381,7 +381,7 @@ PATH_SEGMENTS = 300
 def add_path(scene, xy: np.ndarray, rgba, width: float = 0.02, z: float = 0.025) -> int:
     """Append the polyline ``xy`` (n, 2) [m], a little above the floor, to an ``MjvScene`` as
     thin capsules (as many as the scene has room for); returns the number added."""
-    from ..simulate_mujoco import _mujoco
+    from ..engine.simulate_mujoco import _mujoco
 
     mujoco = _mujoco()
     xy = np.asarray(xy, dtype=float)
@@ -436,7 +436,7 @@ def render_view(
     imported; ``RuntimeError`` naming it otherwise (GLFW's own warnings are not shown)."""
     import warnings
 
-    from ..simulate_mujoco import _mujoco, build_model, simulate_mujoco
+    from ..engine.simulate_mujoco import _mujoco, build_model, simulate_mujoco
     from .plots import title_of
 
     mujoco = _mujoco()

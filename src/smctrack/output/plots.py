@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from ..result import Result
+from ..engine.result import Result
 from . import style
 from .style import envelope, title_of  # (here too: the figures' helpers, one copy)
 
@@ -573,11 +573,11 @@ def compare_bar_figures(
     ``metrics[trajectory][controller]`` as :func:`smctrack.compute_metrics` returns them;
     diverged runs get the word "diverged" instead of a bar; the controllers of ``references``
     (ideal bounds) get a hatched, unranked bar.  The axis label comes from
-    :data:`smctrack.metrics.METRICS` (units in mathtext).  A panel whose values span > 50x is
+    :data:`smctrack.engine.metrics.METRICS` (units in mathtext).  A panel whose values span > 50x is
     drawn on a log axis.  No error bars: each value is one run (there is no uncertainty to
     show).
     """
-    from ..metrics import METRIC_KEYS, METRICS
+    from ..engine.metrics import METRIC_KEYS, METRICS
 
     plt = _plt()
     out_dir = Path(out_dir)
@@ -709,7 +709,7 @@ STRIP_POINTS = 400
 def _distributions_figure(plt, columns):
     """A violin and a strip of the runs per metric and controller, horizontal (the controller
     names read unrotated); on a log10 axis when the values span > 50x and are positive."""
-    from ..metrics import METRIC_KEYS, METRICS
+    from ..engine.metrics import METRIC_KEYS, METRICS
 
     labels = list(columns.labels)
     colors = palette(labels)
@@ -776,7 +776,7 @@ def _worst_runs_figure(plt, worst: dict, worst_key: str):
     """The path of each controller's worst run beside the reference."""
     from matplotlib.lines import Line2D
 
-    from ..metrics import METRICS, compute_metrics
+    from ..engine.metrics import METRICS, compute_metrics
 
     d = METRICS[worst_key]
     ncol = min(3, len(worst))
@@ -851,7 +851,7 @@ def metric_distribution_figure(frame, metric: str, fig=None):
     diverge, on a log axis when the values span more than two decades."""
     from matplotlib.figure import Figure
 
-    from ..metrics import METRICS
+    from ..engine.metrics import METRICS
 
     labels = list(dict.fromkeys(str(c) for c in frame["controller"]))
     colors = palette(labels)

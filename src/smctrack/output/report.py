@@ -10,7 +10,7 @@ import base64
 import html
 from pathlib import Path
 
-from ..metrics import METRICS, REPORTED_KEYS
+from ..engine.metrics import METRICS, REPORTED_KEYS
 from ..studies.claims import REL_TOL
 from ..studies.paper import PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_ORDER
 from . import style
@@ -112,7 +112,8 @@ def table_i_markdown(metrics: dict) -> str:
 
 
 def _heading(key: str) -> str:
-    """A metric's table heading, ``symbol [unit]`` (from :data:`smctrack.metrics.METRICS`)."""
+    """A metric's table heading, ``symbol [unit]`` (from
+    :data:`smctrack.engine.metrics.METRICS`)."""
     return METRICS[key].heading if key in METRICS else key
 
 
@@ -164,7 +165,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
         "## All metrics",
         "",
         metrics_table_markdown(metrics),
-        "Definitions (`smctrack.metrics.METRICS`):",
+        "Definitions (`smctrack.engine.metrics.METRICS`):",
         "",
         _definitions_markdown(),
         "",
@@ -217,7 +218,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
 
 
 def _definitions_markdown() -> str:
-    from ..metrics import metric_definitions_markdown
+    from ..engine.metrics import metric_definitions_markdown
 
     return metric_definitions_markdown()
 

@@ -2,8 +2,8 @@
 
 Each is converted from the CSV file the command writes anyway, streaming block by block
 (``pyarrow.csv.open_csv``), so a sweep's table of any size needs memory for one block only.  The
-units of the metric columns (:data:`smctrack.metrics.METRICS`, and ``t_stop`` in s) are stored in
-the Parquet schema (and those the caller names: a sweep's drawn parameters, a tune's trial
+units of the metric columns (:data:`smctrack.engine.metrics.METRICS`, and ``t_stop`` in s) are
+stored in the Parquet schema (and those the caller names: a sweep's drawn parameters, a tune's trial
 columns): per field as metadata ``unit`` and for the whole table as JSON under
 ``smctrack.units``.
 
@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..metrics import METRICS
+from ..engine.metrics import METRICS
 from .io import atomic_open, open_regular
 
 __all__ = ["have_pyarrow", "csv_to_parquet", "read_units", "column_units", "MISSING_NOTE"]

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..metrics import compute_metrics
-from ..result import Result
+from ..engine.metrics import compute_metrics
+from ..engine.result import Result
 from .paper import BASELINES, PROPOSED
 
 __all__ = [

@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
+from ..engine.metrics import METRIC_KEYS, REPORTED_KEYS, compute_metrics
+from ..engine.profiling import phase
+from ..engine.result import Result
+from ..engine.simulate import Setup, simulate
 from ..model.reference import Curve, start_heading
 from ..output.io import atomic_write_json, atomic_write_text
-from ..profiling import phase
-from ..result import Result
-from ..simulate import Setup, simulate
 from .claims import REL_TOL
 from .scenario import OWN_REFERENCE, ReferenceParams, Scenario, check_name, condition_scenario
 
@@ -180,16 +180,17 @@ def single_setup(
 
 
 def check_compare_memory(scenario: Scenario, figures: bool = True) -> None:
-    """:func:`~smctrack.memory.check_runs_memory` of :func:`compare` (before anything runs)."""
+    """:func:`~smctrack.engine.memory.check_runs_memory` of :func:`compare` (before anything
+    runs)."""
     plan = compare_plan(scenario)
     variants = {None: scenario} | {c: condition_scenario(scenario, c) for c in plan.conditions}
     _check_memory(plan, variants, figures)
 
 
 def _check_memory(plan: ComparePlan, variants: dict, figures: bool) -> None:
-    """:func:`~smctrack.memory.check_runs_memory` of a comparison: every case's reference
+    """:func:`~smctrack.engine.memory.check_runs_memory` of a comparison: every case's reference
     robot is kept from the start, and one case's runs (one per controller) at a time."""
-    from ..memory import check_runs_memory, samples_of
+    from ..engine.memory import check_runs_memory, samples_of
 
     n = max(samples_of(v) for v in variants.values())
     check_runs_memory(

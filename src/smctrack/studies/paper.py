@@ -27,7 +27,7 @@ PAPER_CONTROLLERS = (*BASELINES, PROPOSED)
 #: the rows of Table I as the paper prints them
 TABLE_I_ORDER = ("tntsm", "nftsm", "ntsm")
 
-#: the columns of Table I (metric keys of :data:`smctrack.metrics.METRICS`)
+#: the columns of Table I (metric keys of :data:`smctrack.engine.metrics.METRICS`)
 TABLE_I_COLUMNS = ("iae_u", "iae_w", "isv_l", "isv_r")
 
 #: Table I of the paper, as printed (IAE of u_d - u and w_d - w; ISV of tau_l and tau_r)

@@ -8,11 +8,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ..metrics import compute_metrics
+from ..engine.metrics import compute_metrics
+from ..engine.profiling import phase
+from ..engine.result import Result
+from ..engine.simulate import simulate
 from ..output.io import atomic_write_json, atomic_write_text
-from ..profiling import phase
-from ..result import Result
-from ..simulate import simulate
 from .builtins import (
     BUILTIN_SCENARIOS,
     _scenario_dir,  # noqa: F401  (the package's scenario folder; tests read it from here)
@@ -52,7 +52,7 @@ def builtin_scenario(name: str) -> Scenario:
     """A scenario shipped with the package, by name: ``paper`` (the paper's study),
     ``realistic`` (its task with motors, limits, noise and seven controllers), ``library``
     (the paper's controllers on every kind of path) or ``mujoco`` (the task on the MuJoCo
-    plant, :mod:`smctrack.simulate_mujoco`).  ``smctrack scenarios`` lists them and
+    plant, :mod:`smctrack.engine.simulate_mujoco`).  ``smctrack scenarios`` lists them and
     ``smctrack show NAME`` prints the file.
 
     Examples:
@@ -82,7 +82,7 @@ def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[s
         >>> sorted(res)
         ['nftsm', 'ntsm', 'tntsm']
     """
-    from ..memory import check_runs_memory
+    from ..engine.memory import check_runs_memory
 
     check_runs_memory(scenario)  # every controller's run is kept (before the reference robot)
     setups = scenario.setups()
@@ -157,7 +157,7 @@ def check_reproducible(
     unless :func:`reproduce` can run ``scenario``: it needs the controllers ntsm, nftsm and
     tntsm and, with ``sensitivity``, every variant of :data:`SENSITIVITY_VARIANTS` must be a
     valid scenario too.  ``source`` names the scenario in the lines (default its name).  Then
-    :class:`~smctrack.memory.MemoryBudgetError` when its runs (``signals``: saved too) or a
+    :class:`~smctrack.engine.memory.MemoryBudgetError` when its runs (``signals``: saved too) or a
     variant's exceed the memory budget.
 
     Examples:
@@ -192,7 +192,7 @@ def check_reproducible(
 
 
 def _check_memory(scenario: Scenario, sensitivity: bool, signals: bool) -> None:
-    from ..memory import check_runs_memory
+    from ..engine.memory import check_runs_memory
 
     check_runs_memory(scenario, signals=signals, figures=True)
     if sensitivity:  # (h = 0.1 ms: ten times the samples)

@@ -32,15 +32,15 @@ from pydantic.fields import FieldInfo
 
 from ..control.kinematic import KinematicGains
 from ..control.smc import CONTROLLERS, LawParams
-from ..metrics import METRIC_KEYS
+from ..engine.metrics import METRIC_KEYS
+from ..engine.result import MAX_LABEL_CHARS
+from ..engine.simulate import Setup
+from ..engine.simulate_mujoco import model_problems
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
 from ..model.plant import PlantParams, plant_problems
 from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
-from ..result import MAX_LABEL_CHARS
-from ..simulate import Setup
-from ..simulate_mujoco import model_problems
 from .distributions import (
     SweepSpec,
     field_kinds,

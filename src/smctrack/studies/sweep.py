@@ -43,7 +43,9 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from ..metrics import METRIC_KEYS
+from ..engine.metrics import METRIC_KEYS
+from ..engine.profiling import phase
+from ..engine.result import RUN_STATUSES
 from ..model.reference import CsvPath
 from ..output import tables
 from ..output.io import (
@@ -56,8 +58,6 @@ from ..output.io import (
     open_regular,
     read_regular,
 )
-from ..profiling import phase
-from ..result import RUN_STATUSES
 from .distributions import Distribution, SweepSpec, draw_values, field_paths, run_rng, set_field
 from .scenario import (
     ReferenceParams,
@@ -241,10 +241,10 @@ class SweepPlan:
     def fingerprint(self) -> str:
         """What the sweep's results depend on: the scenario (without :data:`RESUME_IGNORES`), the
         contents of its data files, runs, seed, chunk size, the package's code
-        (:func:`smctrack.jitcache.code_hash`) and the code of the registered laws it runs
+        (:func:`smctrack.kernel.jitcache.code_hash`) and the code of the registered laws it runs
         (:func:`~smctrack.control.registry.laws_digest`)."""
         from ..control.registry import laws_digest
-        from ..jitcache import code_hash
+        from ..kernel.jitcache import code_hash
 
         files = "|".join(f"{f}={digest}" for f, digest in self.data_files)
         laws = laws_digest(c.kind for c in self.scenario.controllers.values())
@@ -328,7 +328,7 @@ def resume_refusal(plan: SweepPlan, out_dir) -> str | None:
         return None
     if not isinstance(old, dict) or old.get("fingerprint") == plan.fingerprint:
         return None
-    from ..jitcache import code_hash
+    from ..kernel.jitcache import code_hash
 
     why = None
     hit = _first_difference(old_data, plan.run_data)
@@ -477,7 +477,7 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
         with phase("draw runs"):
             setups = [sc.setups([label])[0] for sc in scenarios]
         if sc0.plant.kind == "mujoco":  # no batch kernel: one engine run after another
-            from ..simulate_mujoco import run_metrics
+            from ..engine.simulate_mujoco import run_metrics
 
             with phase("kernel"):
                 metrics = run_metrics(setups, ref_shared)
@@ -820,7 +820,7 @@ def sweep_bytes(plan: SweepPlan, local: bool = True) -> float:
     """The estimated peak of a sweep (docs/outputs.md, "Memory budget"): the aggregation's
     columns of every run x controller and, when the chunks run here (``local``), one chunk's
     runs (their scenarios and setups) with their reference and noise samples."""
-    from ..memory import (
+    from ..engine.memory import (
         PROCESS_BYTES,
         REFERENCE_DOUBLES,
         SWEEP_CELL_BYTES,
@@ -840,8 +840,8 @@ def sweep_bytes(plan: SweepPlan, local: bool = True) -> float:
 
 
 def check_sweep_memory(plan: SweepPlan, local: bool = True) -> None:
-    """:func:`~smctrack.memory.check_memory` of :func:`sweep_bytes`, naming ``--runs``."""
-    from ..memory import ENV_VAR, check_memory
+    """:func:`~smctrack.engine.memory.check_memory` of :func:`sweep_bytes`, naming ``--runs``."""
+    from ..engine.memory import ENV_VAR, check_memory
 
     check_memory(
         sweep_bytes(plan, local),
@@ -966,7 +966,7 @@ def _precision_ran(plan: SweepPlan) -> str:
 
 def _write_manifest(plan: SweepPlan, out_dir: Path) -> None:
     """sweep.json (what the results depend on) and scenario.toml; creates ``chunks/``."""
-    from ..jitcache import code_hash
+    from ..kernel.jitcache import code_hash
 
     manifest = {
         "fingerprint": plan.fingerprint,
@@ -1057,7 +1057,7 @@ def worst_of_columns(c: SweepColumns, key: str = "rms_position_error") -> dict[s
 
 def worst_run_results(plan: SweepPlan, worst: dict[str, int | None]) -> dict:
     """Re-simulate each controller's worst run with full signals (for its figure)."""
-    from ..simulate import simulate
+    from ..engine.simulate import simulate
 
     out = {}
     for label, idx in worst.items():

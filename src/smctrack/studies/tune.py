@@ -105,7 +105,7 @@ class NoScoredTrial(ValueError):
 
 def metric_columns(rows: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """(metric -> per-draw values, diverged mask, saturated fraction) of batch rows."""
-    from ..simulate import BATCH_COLUMNS
+    from ..engine.simulate import BATCH_COLUMNS
 
     c = {k: rows[:, i] for i, k in enumerate(BATCH_COLUMNS)}
     m = {
@@ -365,7 +365,7 @@ def study_identity(
     """What a study's trials depend on; a resumed or joined study must carry the same.  The
     scenario's hash leaves out ``[tune] draws`` and ``seed`` (compared on their own)."""
     from ..control.registry import laws_digest
-    from ..jitcache import code_hash
+    from ..kernel.jitcache import code_hash
     from ..output.outdir import without_fields
 
     law_kind = scenario.controllers[label].kind if label in scenario.controllers else label

@@ -4,7 +4,7 @@ Why not libm: a call to ``sin``/``pow`` cannot be vectorised by LLVM without a v
 library (this numba build has no SVML), and on the machines we measured libm's ``pow`` costs
 as much as the rest of a control step.  These versions are straight-line double arithmetic plus
 two bit casts, so a loop across robots compiles to SIMD instructions, and they run the same
-in the compiled kernels and in the plain-Python path (:mod:`smctrack.engine.purepy`), which keeps
+in the compiled kernels and in the plain-Python path (:mod:`smctrack.kernel.purepy`), which keeps
 the two bit-identical.
 
 Accuracy (checked in ``tests/test_vmath.py`` against numpy on 10^6 points):

@@ -30,10 +30,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
-from .control.controller import _B, _PAR, _control_py
-from .engine.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
-from .model.plant import PlantParams, plant_problems
-from .model.robot import RobotParams, _wheel_speeds
+from ..control.controller import _B, _PAR, _control_py
+from ..kernel.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
+from ..model.plant import PlantParams, plant_problems
+from ..model.robot import RobotParams, _wheel_speeds
 from .result import COL, SIGNAL_COLUMNS, Result
 from .simulate import (
     _disturbance_reduced,
@@ -44,7 +44,7 @@ from .simulate import (
 )
 
 if TYPE_CHECKING:
-    from .model.reference import ReferenceSamples
+    from ..model.reference import ReferenceSamples
     from .simulate import Setup
 
 __all__ = [
@@ -570,9 +570,9 @@ def simulate_mujoco(
     or when the library cannot be opened, or with ``capture``) is its reference, with the same
     results bit for bit.  ``capture``: sample indices whose engine positions (``qpos``) are
     copied into it (for :func:`render`)."""
-    from .control.controller import TrackingController
-    from .control.smc import CONTROLLERS, KINEMATIC
-    from .model.actuation import NO_MOTOR
+    from ..control.controller import TrackingController
+    from ..control.smc import CONTROLLERS, KINEMATIC
+    from ..model.actuation import NO_MOTOR
 
     mujoco = _mujoco()
     plant = setup.plant

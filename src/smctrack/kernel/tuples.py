@@ -112,7 +112,7 @@ def _tuple_with_py(tup, index, value):
     return tup[:index] + (value,) + tup[index + 1 :]
 
 
-#: plain-Python versions, for :mod:`smctrack.engine.purepy`
+#: plain-Python versions, for :mod:`smctrack.kernel.purepy`
 PY_EQUIVALENTS: dict[Any, Callable[..., Any]] = {
     strided_tuple: _strided_tuple_py,
     strided_store: _strided_store_py,

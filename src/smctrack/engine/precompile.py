@@ -1,21 +1,21 @@
 """Compile a command's pending kernels in parallel processes that fill the kernel cache.
 
-On a fresh install a sweep compiles one structure-of-arrays specialisation per controller
-kind (and the closed loop for its worst-run figures) one after another.  :func:`precompile`
-shares the kernels that are neither in memory nor on disk (:func:`smctrack.jitcache.needs_compile`)
-among this process and up to :func:`compile_processes` - 1 child processes: by default one
-child per idle core, at most :data:`MAX_PROCESSES` processes (two on the idle 2-core host of
-``docs/results.md`` cut a cold 1,000-run paper sweep from 20.3 to 16.1 s; on the same host
-busy with other work they were slower than one, so a machine whose load average leaves less
-than half a core idle compiles in this process alone); ``SMCTRACK_COMPILE_PROCESSES=N`` fixes
-the number (1: no child process).  Each process compiles its share by
-running it once on one run of the scenario; the children only fill the disk cache, from which
-this process then loads their kernels: the code is the one the serial path compiles, so
-results are the same bits.  numba's cache saves are serialised by a file lock
-(:func:`smctrack.jitcache.install`).  The children are terminated when this process is
-interrupted (Ctrl-C, SIGTERM) and ignore Ctrl-C themselves.
+On a fresh install a sweep compiles one structure-of-arrays specialisation per controller kind
+(and the closed loop for its worst-run figures) one after another.  :func:`precompile` shares
+the kernels that are neither in memory nor on disk
+(:func:`smctrack.kernel.jitcache.needs_compile`) among this process and up to
+:func:`compile_processes` - 1 child processes: by default one child per idle core, at most
+:data:`MAX_PROCESSES` processes (two on the idle 2-core host of ``docs/results.md`` cut a cold
+1,000-run paper sweep from 20.3 to 16.1 s; on the same host busy with other work they were
+slower than one, so a machine whose load average leaves less than half a core idle compiles in
+this process alone); ``SMCTRACK_COMPILE_PROCESSES=N`` fixes the number (1: no child process).
+Each process compiles its share by running it once on one run of the scenario; the children only
+fill the disk cache, from which this process then loads their kernels: the code is the one the
+serial path compiles, so results are the same bits.  numba's cache saves are serialised by a
+file lock (:func:`smctrack.kernel.jitcache.install`).  The children are terminated when this
+process is interrupted (Ctrl-C, SIGTERM) and ignore Ctrl-C themselves.
 
-A child is ``python -m smctrack.precompile`` reading ``{"scenario": TOML, "jobs": [...]}`` as
+A child is ``python -m smctrack.engine.precompile`` reading ``{"scenario": TOML, "jobs": [...]}`` as
 JSON on stdin; it writes nothing but the kernel cache.
 """
 
@@ -29,7 +29,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from .jitcache import (
+from ..kernel.jitcache import (
     host_load,
     needs_compile,
     precision_of,
@@ -65,7 +65,7 @@ MAX_PROCESSES = 4
 
 def cores_and_load() -> tuple[int, float]:
     """(the cores this process may use, the machine's 1-minute load average: its runnable
-    processes, 0.0 where unknown): :func:`smctrack.jitcache.host_load`."""
+    processes, 0.0 where unknown): :func:`smctrack.kernel.jitcache.host_load`."""
     load, cores = host_load()
     return cores, load
 
@@ -93,9 +93,9 @@ def compile_processes() -> int:
 def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
     """The kernels running ``scenario`` needs that are neither in memory nor in the disk cache:
     with ``batch`` each controller's batch specialisation
-    (:func:`smctrack.jitcache.sweep_kernels`), with ``loop`` the closed loop.  Laws registered
-    at run time and the MuJoCo plant are left out (:func:`smctrack.jitcache.shareable`: their
-    kernels are never on disk)."""
+    (:func:`smctrack.kernel.jitcache.sweep_kernels`), with ``loop`` the closed loop.
+    Laws registered at run time and the MuJoCo plant are left out
+    (:func:`smctrack.kernel.jitcache.shareable`: their kernels are never on disk)."""
     from .simulate import _closed_loop
 
     jobs: list[Job] = []
@@ -112,15 +112,15 @@ def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
 def plan_shares(jobs: list[Job], processes: int) -> list[list[Job]]:
     """``jobs`` shared among at most ``processes`` processes (the first is this one), each job
     to the least loaded so far (the batch jobs first) by the compile times of
-    :data:`~smctrack.jitcache.COMPILE_SECONDS`: a process's first batch specialisation costs
+    :data:`~smctrack.kernel.jitcache.COMPILE_SECONDS`: a process's first batch specialisation costs
     more than its next ones (they share the pieces compiled with it)
-    (:func:`smctrack.jitcache.share_compiles`)."""
+    (:func:`smctrack.kernel.jitcache.share_compiles`)."""
     return [[jobs[i] for i in share] for share in share_compiles([j.what for j in jobs], processes)]
 
 
 def compile_jobs(scenario, jobs: list[Job]) -> None:
     """Compile ``jobs`` here: each runs once on one run of ``scenario``."""
-    from .engine.batch import batch_arrays, run_batch_arrays
+    from .batch import batch_arrays, run_batch_arrays
     from .simulate import simulate
 
     for job in jobs:
@@ -139,7 +139,7 @@ def precompile(
     nothing pending, or one process).
     ``waiting()``, a context manager (e.g. a status line), is entered while this process waits
     for the children."""
-    from .studies.scenario import dump_scenario
+    from ..studies.scenario import dump_scenario
 
     jobs = pending_jobs(scenario, batch, loop)
     shares = plan_shares(jobs, compile_processes() if processes is None else processes)
@@ -153,7 +153,7 @@ def precompile(
     try:
         for text in payload:
             child = subprocess.Popen(
-                [sys.executable, "-m", "smctrack.precompile"],
+                [sys.executable, "-m", "smctrack.engine.precompile"],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
@@ -180,9 +180,9 @@ def precompile(
 
 
 def _child() -> None:
-    """``python -m smctrack.precompile``: compile the jobs given on stdin (JSON)."""
+    """``python -m smctrack.engine.precompile``: compile the jobs given on stdin (JSON)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent ends it on Ctrl-C
-    from .studies.scenario import loads_scenario
+    from ..studies.scenario import loads_scenario
 
     doc = json.loads(sys.stdin.read())
     compile_jobs(loads_scenario(doc["scenario"]), [Job(w, lab) for w, lab in doc["jobs"]])

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .engine.layouts import REFERENCE, SIGNALS
+from ..kernel.layouts import REFERENCE, SIGNALS
 from .memory import MemoryBudgetError
 
 __all__ = ["Result", "ResultFileError", "SIGNAL_COLUMNS", "MAX_RESULT_SAMPLES"]
@@ -25,15 +25,15 @@ MAX_HEADER_CHARS = 1_000_000
 MAX_LABEL_CHARS = 200
 
 #: columns of the kernel's output matrix, in order (one row per control sample t_k; names and
-#: units: :data:`smctrack.engine.layouts.SIGNALS`; the last two, slip_r and slip_l, are zero on
-#: the reduced plant, whose wheels cannot slip, and measured by smctrack.simulate_mujoco)
+#: units: :data:`smctrack.kernel.layouts.SIGNALS`; the last two, slip_r and slip_l, are zero on
+#: the reduced plant, whose wheels cannot slip, and measured by smctrack.engine.simulate_mujoco)
 SIGNAL_COLUMNS = SIGNALS.fields
 COL = SIGNALS.index
 #: columns of a result saved before the slip columns (it loads with zero slip)
 LEGACY_COLUMNS = COL["slip_r"]
 
 STATUS = {0: "ok", 1: "diverged"}
-#: every status a run can end with (:func:`smctrack.metrics.run_status`), in report order
+#: every status a run can end with (:func:`smctrack.engine.metrics.run_status`), in report order
 RUN_STATUSES = ("ok", "saturated", "diverged")
 #: number of reference columns (reference.REF_COLUMNS)
 _REF_WIDTH = REFERENCE.size
@@ -114,7 +114,7 @@ def _check_members(zf: zipfile.ZipFile) -> int:
 
 
 def _check_load_memory(path: Path, n: int, zf: zipfile.ZipFile) -> None:
-    """:func:`smctrack.memory.check_memory` of loading (and drawing) ``n`` samples, from the
+    """:func:`smctrack.engine.memory.check_memory` of loading (and drawing) ``n`` samples, from the
     members' headers, before any data is read (a 15 MB file of 1e7 samples took 4 GB)."""
     from .memory import ENV_VAR, LOAD_DOUBLES, PROCESS_BYTES, check_memory
 
@@ -186,7 +186,7 @@ def _parse_header(text: str) -> dict:
     if "robot" in meta:
         from pydantic import ValidationError
 
-        from .model.robot import RobotParams
+        from ..model.robot import RobotParams
 
         try:
             RobotParams.model_validate(meta["robot"])
@@ -376,7 +376,7 @@ class Result:
 
     def to_columns(self) -> dict[str, np.ndarray]:
         """All signals as flat columns (reference columns prefixed ``ref_``)."""
-        from .model.reference import REF_COLUMNS
+        from ..model.reference import REF_COLUMNS
 
         cols = {"t": self.t}
         cols.update({name: self.data[:, i] for i, name in enumerate(SIGNAL_COLUMNS)})
@@ -404,8 +404,8 @@ class Result:
         (or ``.svg``, ``.png``).  matplotlib is imported here only (simulating never plots)."""
         from matplotlib.figure import Figure
 
-        from .output import style
-        from .output.style import envelope, title_of
+        from ..output import style
+        from ..output.style import envelope, title_of
 
         color = style.palette([self.label])[self.label]
         mark = {"marker": "o"} if self.n < 2 else {}  # (a run stopped at its first sample)
@@ -444,7 +444,7 @@ class Result:
         row of their names) to a CSV file; 10 significant digits."""
         import io
 
-        from .output.io import atomic_write_text
+        from ..output.io import atomic_write_text
 
         if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 1:
             raise ValueError(f"every: must be an integer >= 1, got {every!r}")
@@ -464,7 +464,7 @@ class Result:
         """Save to a compressed .npz that :meth:`load` reads back."""
         import io
 
-        from .output.io import atomic_write_bytes
+        from ..output.io import atomic_write_bytes
 
         buf = io.BytesIO()
         header = {

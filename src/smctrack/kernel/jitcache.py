@@ -50,7 +50,7 @@ __all__ = [
 ]
 
 #: the directory of the smctrack package whose kernels this module caches
-PACKAGE_DIR = Path(__file__).resolve().parent
+PACKAGE_DIR = Path(__file__).resolve().parent.parent
 
 
 def cache_root() -> Path:
@@ -104,14 +104,14 @@ def _package_files(package_dir: Path) -> dict[str, Path]:
 
 def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
     """The package's .py files (subpackages included) that import numba or
-    :mod:`smctrack.engine.jit` (they define the kernels; this module aside) and the package
+    :mod:`smctrack.kernel.jit` (they define the kernels; this module aside) and the package
     modules they import at module level, transitively; sorted."""
     files = _package_files(package_dir)
     parsed = {name: _imports(p, package_dir) for name, p in files.items()}
     todo = [
         name
         for name, (numba, local) in parsed.items()
-        if (numba or "engine.jit" in local) and name != "jitcache"
+        if (numba or "kernel.jit" in local) and name != "kernel.jitcache"
     ]
     seen: set[str] = set()
     while todo:
@@ -199,7 +199,7 @@ def _package_root(path: Path) -> Path | None:
     """The smctrack package folder that holds ``path`` (in a subpackage or at the top), or
     None for a file outside it."""
     for parent in path.parents:
-        if parent.name == "smctrack" and (parent / "jitcache.py").is_file():
+        if parent.name == "smctrack" and (parent / "kernel" / "jitcache.py").is_file():
             return parent
     return None
 
@@ -234,7 +234,7 @@ def _locked_save(save):
     """numba's ``IndexDataCacheFile.save`` under an exclusive lock on ``<cache dir>/.lock`` for
     smctrack's cache folders.  The save reads the function's index, picks the next free data
     file name, writes the index and then the data: two processes saving two specialisations of
-    one function at once (:mod:`smctrack.precompile`) could lose an entry or, worse, file one
+    one function at once (:mod:`smctrack.engine.precompile`) could lose an entry or, worse, file one
     specialisation's code under the other's key."""
 
     @functools.wraps(save)
@@ -378,9 +378,9 @@ def compile_estimate(scenario, batch: bool = False, processes: int = 1, loop: bo
     Single runs (``simulate``, ``reproduce``, ``compare``, ``animate``) need the closed loop;
     with ``batch`` (``sweep``) each controller also needs its batch specialisation (controller
     kind, disturbance frame, motor, switching function; the fast-math copy for ``[sweep]
-    precision = "fast"``), compiled in ``processes`` processes (:mod:`smctrack.precompile`; laws
-    registered at run time compile in this one), and the closed loop only with ``loop`` (the
-    worst-run figures).
+    precision = "fast"``), compiled in ``processes`` processes
+    (:mod:`smctrack.engine.precompile`; laws registered at run time compile in this one), and
+    the closed loop only with ``loop`` (the worst-run figures).
     """
     return compile_plan(scenario, batch, processes, loop)[0]
 
@@ -388,7 +388,7 @@ def compile_estimate(scenario, batch: bool = False, processes: int = 1, loop: bo
 def _kernel_of(setup, base):
     """``base``, or its copy linked to the law registered at run time that ``setup`` runs
     (never on disk)."""
-    from .control.smc import CONTROLLERS
+    from ..control.smc import CONTROLLERS
 
     spec = CONTROLLERS[setup.controller.kind]
     n_gains = setup.controller.as_array().size
@@ -396,9 +396,9 @@ def _kernel_of(setup, base):
 
 
 def shareable(setup) -> bool:
-    """Whether :mod:`smctrack.precompile` may compile ``setup``'s kernels in another process
+    """Whether :mod:`smctrack.engine.precompile` may compile ``setup``'s kernels in another process
     (a built-in law on the reduced plant: its kernels are on disk once compiled)."""
-    from .control.smc import CONTROLLERS
+    from ..control.smc import CONTROLLERS
 
     return CONTROLLERS[setup.controller.kind].builtin and setup.plant.kind != "mujoco"
 
@@ -408,9 +408,9 @@ def sweep_kernels(scenario):
     ``scenario`` runs: ``kernel`` the batch kernel (a registered law's relinked copy, the
     fast-math copy for ``[sweep] precision = "fast"``), ``constants`` its
     :func:`~smctrack.engine.soa.soa_constants`, ``setup`` the first setup that runs it."""
-    from .control.smc import CONTROLLERS, G_SWITCH
-    from .engine.fastmath import fast_variant
-    from .engine.soa import _soa_block, soa_constants
+    from ..control.smc import CONTROLLERS, G_SWITCH
+    from ..engine.fastmath import fast_variant
+    from ..engine.soa import _soa_block, soa_constants
 
     fast = precision_of(scenario) == "fast"
     seen = set()
@@ -436,15 +436,15 @@ def compile_plan(
 ) -> tuple[float, int]:
     """(:func:`compile_estimate`, the number of processes that will compile: 1, or the shares
     of :func:`share_compiles` when more than one job can be shared)."""
-    from .simulate import _closed_loop
+    from ..engine.simulate import _closed_loop
 
     setups = scenario.setups()
     loops = {id(k): k for k in (_kernel_of(s, _closed_loop) for s in setups)}.values()
     pending_loops = [k for k in loops if (loop or not batch) and needs_compile(k)]
     if not batch:
         return COMPILE_SECONDS["closed_loop"] * len(pending_loops), 1
-    # what smctrack.precompile shares among processes (its pending_jobs); the rest compiles in
-    # this process
+    # what smctrack.engine.precompile shares among processes (its pending_jobs); the rest
+    # compiles in this process
     shared: list[str] = []
     here: list[str] = []
     for setup, kernel, constants in sweep_kernels(scenario):

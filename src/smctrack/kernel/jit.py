@@ -30,7 +30,7 @@ from numba.core.registry import CPUDispatcher
 
 __all__ = ["PIECE_OPTIONS", "Piece", "piece", "as_piece", "keep_kind", "python_callable"]
 
-#: numba options of a kernel piece (module docstring); disk-cached (:mod:`smctrack.jitcache`)
+#: numba options of a kernel piece (module docstring); disk-cached (:mod:`smctrack.kernel.jitcache`)
 PIECE_OPTIONS: dict[str, Any] = {
     "cache": True,
     "error_model": "numpy",
@@ -62,7 +62,7 @@ class Piece(CPUDispatcher):
         name = self.py_func.__qualname__
         raise TypeError(
             f"{name} is a kernel piece, compiled into the kernels only (no Python entry point): "
-            f"call {name}.py_func, or smctrack.engine.jit.python_callable({name})"
+            f"call {name}.py_func, or smctrack.kernel.jit.python_callable({name})"
         )
 
 

@@ -5,8 +5,8 @@ Every numba-compiled function keeps its Python original (``dispatcher.py_func``)
 their module globals) as plain Python functions, so the "plain path" is not a second copy of the
 physics: the compiled/plain agreement test checks the compiler, not two implementations.  It also
 lets a user replace one piece -- e.g. the per-channel law -- with their own Python function.
-The bit-cast intrinsics of :mod:`smctrack.engine.vmath` map to their ``struct`` equivalents, the
-array-to-tuple intrinsics of :mod:`smctrack.engine.tuples` to tuple slicing.
+The bit-cast intrinsics of :mod:`smctrack.kernel.vmath` map to their ``struct`` equivalents, the
+array-to-tuple intrinsics of :mod:`smctrack.kernel.tuples` to tuple slicing.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ import math
 import os
 import re
 
-from .engine.layouts import REFERENCE, SIGNALS
+from ..kernel.layouts import REFERENCE, SIGNALS
 
 __all__ = [
     "ENV_VAR",

@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from .control.controller import _control, _init_cstate
-from .control.kinematic import KinematicGains
-from .control.smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
-from .engine.jit import piece
-from .engine.layouts import (
+from ..control.controller import _control, _init_cstate
+from ..control.kinematic import KinematicGains
+from ..control.smc import CONTROLLERS, KINEMATIC, N_GAINS, LawParams, NTSMParams
+from ..kernel.jit import piece
+from ..kernel.layouts import (
     BATCH_ROW,
     KIN_GAINS,
     MOTOR,
@@ -54,14 +54,14 @@ from .engine.layouts import (
     pack_signals,
     pack_state,
 )
-from .engine.shapes import check_array, float_vector
-from .engine.tuples import strided_tuple
-from .engine.vmath import vsincos
-from .model.actuation import NO_MOTOR, MotorParams, NoiseParams
-from .model.disturbance import Disturbance, _pulses_at
-from .model.plant import PlantParams as PlantSpec
-from .model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
-from .model.robot import (
+from ..kernel.shapes import check_array, float_vector
+from ..kernel.tuples import strided_tuple
+from ..kernel.vmath import vsincos
+from ..model.actuation import NO_MOTOR, MotorParams, NoiseParams
+from ..model.disturbance import Disturbance, _pulses_at
+from ..model.plant import PlantParams as PlantSpec
+from ..model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
+from ..model.robot import (
     RobotParams,
     Uncertainty,
     _inverse_dynamics,
@@ -213,7 +213,7 @@ def _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
 
     Without a motor the reduced inputs (fb, tb) are held; with one (``motor_on``) the voltages
     (vr, vl) are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
-    ``plant``: :class:`~smctrack.engine.layouts.PlantParams`; (da, db, dc): the reduced
+    ``plant``: :class:`~smctrack.kernel.layouts.PlantParams`; (da, db, dc): the reduced
     disturbance (force, torque) at the stage times t, t + hs/2, t + hs.
     Each case is its own straight-line RK4 so that the compiler sees no per-stage branches.
     The ``ideal`` one is written here, apart from the other two, because with V held u and w
@@ -271,7 +271,7 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
     """One sample's row (layout ``SIGNALS``) from the plant ``state`` (``STATE``) at t_k, the
     controller step's signals ``sig`` (``STEP``), the held inputs ``hold`` (``HOLD``), the
     disturbance (d0, d1) at t_k and the wheel slip (0 on the reduced plant); shared by this
-    closed loop and the MuJoCo plant's (:mod:`smctrack.simulate_mujoco`)."""
+    closed loop and the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`)."""
     return Signals(
         x=state.x,
         y=state.y,
@@ -309,11 +309,11 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
 def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
     """The controller's part of one sample: measure, control, actuate.
 
-    ``tick``: a :class:`~smctrack.engine.layouts.Tick`; ``X``: the plant's ``State``; ``cs``
+    ``tick``: a :class:`~smctrack.kernel.layouts.Tick`; ``X``: the plant's ``State``; ``cs``
     the controller's ``CState``; ``ref`` (a ``RefRow``) and ``nz`` (a ``Noise``) this sample's
     rows; ``dist``: the reduced disturbance (force, torque) at the sample time; ``ctrl``:
-    :class:`~smctrack.engine.layouts.ControlParams`; ``plant``:
-    :class:`~smctrack.engine.layouts.PlantParams`; ``kind`` the law's code, ``motor_on``
+    :class:`~smctrack.kernel.layouts.ControlParams`; ``plant``:
+    :class:`~smctrack.kernel.layouts.PlantParams`; ``kind`` the law's code, ``motor_on``
     whether ``plant.motor`` is on.  Returns (X, cs_next, rec, hold): X is the state the plant
     holds from here (the kinematic-only baseline imposes V = V_d), ``rec`` the ``Signals`` at
     this sample (a row of result.SIGNAL_COLUMNS), ``hold`` the held inputs (a ``Hold``).
@@ -398,7 +398,7 @@ def _diverged(X, bound):
 
 @piece
 def _tick(t, k):
-    """The :class:`~smctrack.engine.layouts.Tick` of sample k of the grid t."""
+    """The :class:`~smctrack.kernel.layouts.Tick` of sample k of the grid t."""
     n = t.shape[0]
     return Tick(t[k], _period(t, k), t[k] - t[0], k == 0, k + 1 == n)
 
@@ -413,7 +413,7 @@ def _params(a, tau_max):
 
 @njit(cache=True, error_model="numpy")
 def _closed_loop(a, kind, frame, n_sub, tau_max, state_bound, out):
-    """Run the loop of one run's arrays ``a`` (a :class:`~smctrack.engine.layouts.RunArrays`)
+    """Run the loop of one run's arrays ``a`` (a :class:`~smctrack.kernel.layouts.RunArrays`)
     over its grid ``a.t`` with law ``kind``, disturbance ``frame``, ``n_sub`` RK4 substeps, the
     torque limit ``tau_max``; fills ``out`` (n, len(SIGNAL_COLUMNS)).
 
@@ -475,8 +475,9 @@ def _saturated_fraction(out, n_ok, tau_max, motor_on, vmax):
 
 @piece
 def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
-    """Add sample k to the metrics of :mod:`smctrack.metrics` (same definitions: trapezoidal IAE
-    and RMS with weight ``wt``, exact ISV of the torques held over [t_k, t_k + hk) when ``held``).
+    """Add sample k to the metrics of :mod:`smctrack.engine.metrics` (same definitions:
+    trapezoidal IAE and RMS with weight ``wt``, exact ISV of the torques held over
+    [t_k, t_k + hk) when ``held``).
     """
     iae_u, iae_w, isv_r, isv_l, peak, pe2, tv, sat, last_r, last_l, pe_sq = acc
     iae_u += wt * abs(rec.u_d - rec.u)
@@ -566,7 +567,7 @@ def _run_metrics(a, kind, frame, n_sub, tau_max, state_bound, res):
 
 @njit(cache=True, error_model="numpy", parallel=True)
 def _batch(b, kind, frame, n_sub, state_bound, out):
-    """Many runs of one controller kind (``b``: a :class:`~smctrack.engine.layouts.BatchArrays`),
+    """Many runs of one controller kind (``b``: a :class:`~smctrack.kernel.layouts.BatchArrays`),
     one run per thread at a time (the baseline of the structure-of-arrays kernel in
     :mod:`smctrack.engine.soa`, which takes the same arrays).
     """
@@ -662,7 +663,7 @@ class Setup:
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
     diverged), optional ``motor`` and ``noise``, the ``plant`` (the reduced model or
-    MuJoCo: :mod:`smctrack.simulate_mujoco`).  Frozen: derive variants with
+    MuJoCo: :mod:`smctrack.engine.simulate_mujoco`).  Frozen: derive variants with
     ``dataclasses.replace``; an invalid ``substeps``, ``torque_limit`` or ``initial`` raises
     ``ValueError`` when the Setup is made.
 
@@ -753,13 +754,13 @@ _PLAIN: dict = {}
 
 
 def plain_kernel(channel_law=None):
-    """The closed-loop kernel as plain Python (see :mod:`smctrack.engine.purepy`), optionally with a
+    """The closed-loop kernel as plain Python (see :mod:`smctrack.kernel.purepy`), optionally with a
     user-supplied per-channel law ``channel_law(kind, g, t, h, eps1, eps2, s0, z) -> (s, accel,
     z_next)`` in place of the built-in ones (accel enters taubar = Mbar0 (V_d' + accel) + Cbar0 V).
     """
     key = id(channel_law)
     if key not in _PLAIN:
-        from .engine.purepy import pure_python
+        from ..kernel.purepy import pure_python
 
         over = {"_channel_law": channel_law} if channel_law is not None else {}
         _PLAIN[key] = (channel_law, pure_python(_closed_loop, over))
