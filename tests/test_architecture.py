@@ -1,5 +1,5 @@
-"""The package's import structure: no import cycles where the design has none, a CLI that only
-parses and calls, and the public names kept where they were.
+"""The package's import structure: the layers of tests/layers.toml (no import of a higher layer,
+no cycle), a CLI that only parses and calls, and the public names kept where they were.
 
 The import graph is read with ``ast`` from the sources (imports inside functions included: a
 function-local import hides a cycle from Python, not from a reader)."""
@@ -7,6 +7,7 @@ function-local import hides a cycle from Python, not from a reader)."""
 from __future__ import annotations
 
 import ast
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ import pytest
 import smctrack
 
 ROOT = Path(smctrack.__file__).parent
+LAYERS_FILE = Path(__file__).with_name("layers.toml")
 
 
 def _module_name(path: Path) -> str:
@@ -64,18 +66,56 @@ def _targets(module: str, node: ast.Import | ast.ImportFrom) -> list[tuple[str, 
     return out
 
 
-def import_graph(local: bool) -> dict[str, set[str]]:
-    """module -> the smctrack modules it imports (package ``__init__`` files left out: they
-    only collect names)."""
+def import_graph(local: bool, packages: bool = False) -> dict[str, set[str]]:
+    """module -> the smctrack modules it imports; ``packages``: with the package ``__init__``
+    files (as importers and as imported modules), else without them (they only collect
+    names)."""
     graph = {}
     for m, path in MODULES.items():
-        if m in PACKAGES:
+        if m in PACKAGES and not packages:
             continue
         tree = ast.parse(path.read_text(encoding="utf-8"))
         graph[m] = {
-            t for n in _imports(tree, local) for t, _ in _targets(m, n) if t not in PACKAGES
+            t
+            for n in _imports(tree, local)
+            for t, _ in _targets(m, n)
+            if packages or t not in PACKAGES
         } - {m}
     return graph
+
+
+def read_layers(path: Path = LAYERS_FILE) -> tuple[dict[str, int], dict[tuple[str, str], str]]:
+    """(layer entry -> its height, door (importer, imported) -> reason) of a layers file."""
+    doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    height = {layer: i for i, layer in enumerate(doc["order"])}
+    assert set(height) == set(doc["layers"]), "order and [layers] name the same layers"
+    entries = {e: height[layer] for layer, es in doc["layers"].items() for e in es}
+    doors = {}
+    for edge, reason in doc.get("doors", {}).items():
+        a, b = (s.strip() for s in edge.split("->"))
+        doors[(a, b)] = reason
+    return entries, doors
+
+
+def layer_of(module: str, entries: dict[str, int]) -> int | None:
+    """The height of ``module``'s layer: its longest entry (``smctrack`` alone: the package's
+    ``__init__``), or None."""
+    best = None
+    for e in entries:
+        if module == e or (e != "smctrack" and module.startswith(e + ".")):
+            if best is None or len(e) > len(best):
+                best = e
+    return None if best is None else entries[best]
+
+
+def layer_breaks(graph, entries, doors) -> list[str]:
+    """Every import of a higher layer that is not a door, as ``a -> b``."""
+    return sorted(
+        f"{a} -> {b}"
+        for a, deps in graph.items()
+        for b in deps
+        if layer_of(b, entries) > layer_of(a, entries) and (a, b) not in doors
+    )
 
 
 def cycles(graph: dict[str, set[str]]) -> list[set[str]]:
@@ -122,6 +162,45 @@ def test_no_import_cycle_between_modules_at_import_time():
     assert cycles(import_graph(local=False)) == []
 
 
+def test_every_module_is_in_a_layer():
+    entries, _ = read_layers()
+    assert [m for m in sorted(MODULES) if layer_of(m, entries) is None] == []
+    assert all(m in MODULES for m in entries), "every entry of layers.toml is a module"
+
+
+def test_no_module_imports_a_higher_layer():
+    """Through imports inside functions and ``__init__`` files too: the only imports of a
+    higher layer are the doors of layers.toml."""
+    entries, doors = read_layers()
+    graph = import_graph(local=True, packages=True)
+    assert layer_breaks(graph, entries, doors) == []
+    for a, b in doors:
+        assert b in graph[a], f"the door {a} -> {b} is not used: remove it from layers.toml"
+        top = import_graph(local=False, packages=True)[a]
+        assert b not in top, f"the door {a} -> {b} must be an import inside a function"
+
+
+def test_no_import_cycle_at_all():
+    """No cycle through imports inside functions and ``__init__`` files either (the doors
+    aside: a method of the result object may hand over to output/)."""
+    _, doors = read_layers()
+    graph = import_graph(local=True, packages=True)
+    graph = {a: {b for b in deps if (a, b) not in doors} for a, deps in graph.items()}
+    assert [sorted(c) for c in cycles(graph)] == []
+
+
+def test_the_layer_check_catches_an_output_to_studies_import(tmp_path):
+    """The check fails on an import of a higher layer added on purpose (output -> studies)."""
+    entries, doors = read_layers()
+    graph = import_graph(local=True, packages=True)
+    graph["smctrack.output.plots"] = graph["smctrack.output.plots"] | {"smctrack.studies.sweep"}
+    assert layer_breaks(graph, entries, doors) == [
+        "smctrack.output.plots -> smctrack.studies.sweep"
+    ]
+    assert layer_breaks({"smctrack.kernel.jit": {"smctrack.model.robot"}}, entries, {}) != []
+    assert layer_breaks({"smctrack.engine.batch": {"smctrack.kernel.jit"}}, entries, {}) == []
+
+
 @pytest.mark.parametrize(
     "a, b",
     [
@@ -134,20 +213,6 @@ def test_report_and_reproduce_scenario_and_sweep_are_not_in_one_cycle(a, b):
     schema in studies/distributions.py."""
     shared = [c for c in cycles(import_graph(local=True)) if {a, b} <= c]
     assert not shared, f"{a} and {b} import each other (through {sorted(shared[0])})"
-
-
-def test_no_cycle_crosses_a_subpackage():
-    """Through imports inside functions too, the subpackages (and the top-level modules) form
-    layers: a cycle may only join modules of one package (today: ``Result.summary`` and
-    metrics.py, which reads a Result).  The output folder's writes no longer go back through
-    outdir (the active folder lives in io), so the schema, the engine and the output modules
-    form no cycle."""
-    crossing = [
-        sorted(c)
-        for c in cycles(import_graph(local=True))
-        if len({m.rsplit(".", 1)[0] for m in c}) > 1
-    ]
-    assert crossing == []
 
 
 @pytest.mark.parametrize(

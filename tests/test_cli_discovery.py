@@ -115,7 +115,7 @@ def short_file(paper, tmp_path):
 
 @pytest.mark.parametrize("seconds", [12.0, 0.0])
 def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_path, monkeypatch):
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
     calls = []
 
@@ -123,8 +123,8 @@ def test_compile_notice_only_when_kernels_must_compile(seconds, short_file, tmp_
         calls.append((batch, processes))
         return seconds, 1
 
-    monkeypatch.setattr(jitcache, "compile_plan", plan)
-    monkeypatch.setattr(jitcache, "host_load", lambda: (0.5, 2))  # an idle host
+    monkeypatch.setattr(precompile, "compile_plan", plan)
+    monkeypatch.setattr(precompile, "host_load", lambda: (0.5, 2))  # an idle host
     res = CliRunner().invoke(
         main, ["simulate", str(short_file), "--out", str(tmp_path / "o"), "--no-figures"]
     )
@@ -162,10 +162,10 @@ def test_the_compile_notice_says_what_it_is_based_on_and_scales_by_the_load(
     from rich.console import Console
 
     from smctrack import cli
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
-    monkeypatch.setattr(jitcache, "compile_plan", lambda *a, **k: (12.0, processes))
-    monkeypatch.setattr(jitcache, "host_load", lambda: (load, cores))
+    monkeypatch.setattr(precompile, "compile_plan", lambda *a, **k: (12.0, processes))
+    monkeypatch.setattr(precompile, "host_load", lambda: (load, cores))
     con = Console(record=True, width=300)
     cli._compile_notice(con, None)
     assert con.export_text().strip() == f"compiling kernels (first run only, {expect})"
@@ -174,8 +174,7 @@ def test_the_compile_notice_says_what_it_is_based_on_and_scales_by_the_load(
 def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
     short_file, tmp_path, monkeypatch
 ):
-    from smctrack.engine import precompile
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
     calls = []
 
@@ -183,8 +182,8 @@ def test_the_compile_notice_of_a_sweep_names_its_compile_processes(
         calls.append((batch, processes, loop))
         return 12.0, 2
 
-    monkeypatch.setattr(jitcache, "compile_plan", plan)
-    monkeypatch.setattr(jitcache, "host_load", lambda: (0.0, 4))
+    monkeypatch.setattr(precompile, "compile_plan", plan)
+    monkeypatch.setattr(precompile, "host_load", lambda: (0.0, 4))
     monkeypatch.setattr(precompile, "compile_processes", lambda: 2)
     monkeypatch.setattr(precompile, "precompile", lambda *a, **k: 0)  # (no child process here)
     f = tmp_path / "sweep.toml"
@@ -233,17 +232,17 @@ def test_needs_compile_reads_the_on_disk_index(tmp_path):
 
 def test_compile_estimate_is_zero_once_compiled(short_file):
     from smctrack import simulate
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
     sc = load_scenario(short_file)
     simulate(sc.setups()[0])
-    assert jitcache.compile_estimate(sc) == 0.0
+    assert precompile.compile_estimate(sc) == 0.0
 
 
 def test_a_refused_resume_prints_no_compile_notice(short_file, tmp_path, monkeypatch):
     """--resume into a folder of another sweep is refused before anything compiles: no
     "compiling kernels" line above the error."""
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
     f = tmp_path / "sweep.toml"
     vary = '[sweep.vary."uncertainty.m_c"]\ndist = "uniform"\nlow = 0.9\nhigh = 1.1\n'
@@ -252,7 +251,7 @@ def test_a_refused_resume_prints_no_compile_notice(short_file, tmp_path, monkeyp
     args = ["sweep", str(f), "--runs", "2", "--no-figures", "--out", str(out)]
     assert CliRunner().invoke(main, args).exit_code == 0
     f.write_text(f.read_text().replace("high = 1.1", "high = 1.2"))
-    monkeypatch.setattr(jitcache, "compile_plan", lambda *a, **k: (12.0, 1))
+    monkeypatch.setattr(precompile, "compile_plan", lambda *a, **k: (12.0, 1))
     res = CliRunner().invoke(main, [*args, "--resume"])
     assert res.exit_code == 2, res.output
     assert "compiling kernels" not in res.output

@@ -10,6 +10,7 @@ import pytest
 
 from smctrack import METRIC_KEYS, simulate
 from smctrack.output import plots, style
+from smctrack.studies.sweep import SweepColumns
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +152,7 @@ def test_sweep_distributions_are_violins_on_a_log_axis_for_decades(captured, run
                 | {"isv_r": isv * (1 + 0.1 * rng.random()), "chattering": 5.1e5 + i}
                 | {"status": "ok", "t_stop": None}
             )
-    plots.sweep_figures(rows, {}, tmp_path)
+    plots.sweep_figures(SweepColumns.from_rows(rows), {}, tmp_path)
     fig = captured["distributions.png"]
     axes = [ax for ax in fig.axes if ax.get_visible()]
     isv = next(ax for ax in axes if "right torque" in ax.get_title(loc="left"))

@@ -11,6 +11,7 @@ from smctrack import METRIC_KEYS, simulate
 from smctrack.engine.metrics import METRICS, metric_definitions_markdown
 from smctrack.model.disturbance import Pulse
 from smctrack.output import plots, style
+from smctrack.studies.sweep import SweepColumns
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
@@ -119,7 +120,7 @@ def test_worst_runs_name_the_metric_and_fill_the_figure(captured, runs, tmp_path
         for c in runs
     ]
     worst = {lab: (0, r) for lab, r in runs.items()}
-    plots.sweep_figures(rows, worst, tmp_path)
+    plots.sweep_figures(SweepColumns.from_rows(rows), worst, tmp_path)
     fig = captured["worst_runs.png"]
     titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
     assert len(titles) == 3 and all("RMS e = " in t and " m," in t for t in titles)

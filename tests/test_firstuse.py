@@ -192,11 +192,11 @@ def test_every_compiled_function_has_its_own_name():
 
 
 # --------------------------------------------------------------------------------------------
-# compiling the kernels of a sweep in parallel processes (smctrack.engine.precompile)
+# compiling the kernels of a sweep in parallel processes (smctrack.studies.precompile)
 
 
 def test_shares_balance_the_compile_times():
-    from smctrack.engine.precompile import Job, plan_shares
+    from smctrack.studies.precompile import Job, plan_shares
 
     jobs = [Job("loop", "a"), Job("soa", "a"), Job("soa", "b"), Job("soa", "c")]
     # a process's first batch specialisation costs 7 s, its next 2 s, the closed loop 4 s
@@ -209,8 +209,8 @@ def test_shares_balance_the_compile_times():
 
 
 def test_share_seconds_are_the_most_loaded_process():
-    from smctrack.kernel.jitcache import COMPILE_SECONDS as S
-    from smctrack.kernel.jitcache import share_seconds
+    from smctrack.studies.precompile import COMPILE_SECONDS as S
+    from smctrack.studies.precompile import share_seconds
 
     loop, first, nxt = S["closed_loop"], S["soa_first"], S["soa_next"]
     kinds = ["loop", "soa", "soa", "soa"]
@@ -221,31 +221,30 @@ def test_share_seconds_are_the_most_loaded_process():
 
 
 def test_the_estimate_of_a_cold_sweep_counts_its_compile_processes(paper, monkeypatch):
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
-    monkeypatch.setattr(jitcache, "needs_compile", lambda kernel, constants=None: True)
-    S = jitcache.COMPILE_SECONDS
+    monkeypatch.setattr(precompile, "needs_compile", lambda kernel, constants=None: True)
+    S = precompile.COMPILE_SECONDS
     loop, first, nxt = S["closed_loop"], S["soa_first"], S["soa_next"]
-    assert jitcache.compile_estimate(paper) == loop
+    assert precompile.compile_estimate(paper) == loop
     every = first + 2 * nxt + loop  # 3 kinds and the loop in one process
-    assert jitcache.compile_estimate(paper, batch=True) == every
+    assert precompile.compile_estimate(paper, batch=True) == every
     # two processes: a kind in each, the third with the first, the loop in the other
     two = max(first + nxt, first + loop)
-    assert jitcache.compile_estimate(paper, batch=True, processes=2) == two
-    assert jitcache.compile_estimate(paper, batch=True, processes=4) == max(first, loop)
-    assert jitcache.compile_estimate(paper, batch=True, loop=False) == first + 2 * nxt
-    assert jitcache.compile_plan(paper, batch=True, processes=4) == (max(first, loop), 4)
-    assert jitcache.compile_plan(paper, batch=True, processes=4, loop=False) == (first, 3)
-    assert jitcache.compile_plan(paper, batch=True, processes=1) == (every, 1)
+    assert precompile.compile_estimate(paper, batch=True, processes=2) == two
+    assert precompile.compile_estimate(paper, batch=True, processes=4) == max(first, loop)
+    assert precompile.compile_estimate(paper, batch=True, loop=False) == first + 2 * nxt
+    assert precompile.compile_plan(paper, batch=True, processes=4) == (max(first, loop), 4)
+    assert precompile.compile_plan(paper, batch=True, processes=4, loop=False) == (first, 3)
+    assert precompile.compile_plan(paper, batch=True, processes=1) == (every, 1)
 
 
 def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypatch):
     """[sweep] precision = "fast" runs the fast-math copy of the batch kernel: the parallel
     precompile and the estimate ask for it, not for the exact kernel the sweep never runs."""
-    from smctrack.engine import precompile
     from smctrack.engine.fastmath import fast_variant
     from smctrack.engine.soa import _soa_block
-    from smctrack.kernel import jitcache
+    from smctrack.studies import precompile
 
     asked = []
 
@@ -253,12 +252,11 @@ def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypa
         asked.append(kernel)
         return True
 
-    monkeypatch.setattr(jitcache, "needs_compile", needs)
     monkeypatch.setattr(precompile, "needs_compile", needs)
     vary = {"uncertainty.m_c": {"dist": "uniform", "low": 0.9, "high": 1.1}}
     fast = paper.with_changes(sweep={"precision": "fast", "vary": vary})
     precompile.pending_jobs(fast)
-    jitcache.compile_plan(fast, batch=True, processes=2)
+    precompile.compile_plan(fast, batch=True, processes=2)
     assert fast_variant(_soa_block) in asked and _soa_block not in asked
     asked.clear()
     precompile.pending_jobs(paper)
@@ -272,7 +270,7 @@ def test_a_fast_sweep_precompiles_and_estimates_the_fast_kernels(paper, monkeypa
 def test_compile_processes_default_to_the_idle_cores(cores, load, want, monkeypatch):
     """One more process per idle core (cores less the load average, rounded), at most 4: on the
     idle 2-core host two processes cut a cold sweep by a fifth, on the busy one they lost."""
-    from smctrack.engine import precompile
+    from smctrack.studies import precompile
 
     monkeypatch.delenv("SMCTRACK_COMPILE_PROCESSES", raising=False)
     monkeypatch.setattr(precompile, "cores_and_load", lambda: (cores, load))
@@ -283,7 +281,7 @@ def test_compile_processes_default_to_the_idle_cores(cores, load, want, monkeypa
 
 def test_nothing_pending_once_compiled(short_sweep):
     from smctrack import load_scenario
-    from smctrack.engine.precompile import compile_jobs, pending_jobs, precompile
+    from smctrack.studies.precompile import compile_jobs, pending_jobs, precompile
 
     sc = load_scenario(short_sweep)
     compile_jobs(sc, pending_jobs(sc))
@@ -293,7 +291,7 @@ def test_nothing_pending_once_compiled(short_sweep):
 
 @pytest.mark.parametrize("raw", ["0", "two"])
 def test_compile_processes_is_checked(raw, monkeypatch):
-    from smctrack.engine.precompile import compile_processes
+    from smctrack.studies.precompile import compile_processes
 
     monkeypatch.setenv("SMCTRACK_COMPILE_PROCESSES", raw)
     with pytest.raises(ValueError, match="SMCTRACK_COMPILE_PROCESSES: must be a whole number"):
@@ -357,7 +355,7 @@ def test_sigterm_ends_the_compile_processes(short_sweep, tmp_path):
     kids_file = tmp_path / "kids"
     hook = textwrap.dedent(f"""
         import os, signal, sys
-        import smctrack.engine.precompile as pc
+        import smctrack.studies.precompile as pc
         _real = pc.compile_jobs
         def _compile(scenario, jobs):
             pid = os.getpid()

@@ -37,7 +37,7 @@ def test_python_callable_runs_a_package_piece():
 
 def _package_dispatchers():
     for info in pkgutil.walk_packages(smctrack.__path__, "smctrack."):
-        if info.name.endswith("__main__") or info.name == "smctrack.engine.precompile":
+        if info.name.endswith("__main__") or info.name == "smctrack.studies.precompile":
             continue
         try:
             module = importlib.import_module(info.name)

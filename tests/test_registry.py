@@ -25,8 +25,9 @@ from smctrack.control.registry import LAWS, ControllerSpec
 from smctrack.engine.batch import batch_arrays
 from smctrack.engine.simulate import _closed_loop
 from smctrack.engine.soa import _soa_block
-from smctrack.kernel.jitcache import COMPILE_SECONDS, compile_estimate, needs_compile
+from smctrack.kernel.jitcache import needs_compile
 from smctrack.model.reference import Curve
+from smctrack.studies.precompile import COMPILE_SECONDS, compile_estimate
 
 N_PD = 17  # one more than the built-in laws' gain vector
 

@@ -152,8 +152,10 @@ def test_table_i_says_why_its_isv_is_not_the_papers_and_why_ntsm_and_nftsm_agree
     """table.md: the ISV column beside the paper's values of about 1 gets its note; the
     NTSM / NFTSM note only where the two agree to 4 digits."""
     from smctrack.output.report import table_i_markdown
+    from smctrack.studies.reproduce import table_i
 
-    text = table_i_markdown(_table_i_metrics(nftsm_isv_l))
+    metrics = _table_i_metrics(nftsm_isv_l)
+    text = table_i_markdown(metrics, table_i(metrics))
     assert "Note: ISV: the paper's values (1.04-1.81)" in text
     assert "evidently another normalisation" in text and "docs/results.md" in text
     assert ("Note: NTSM and NFTSM agree to within 2e-05" in text) == agree

@@ -218,15 +218,6 @@ __all__ = [
 ]
 
 
-def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("smctrack")
-    except PackageNotFoundError:  # pragma: no cover - running from a source tree
-        return "0.0.0+unknown"
-
-
 def _is_submodule(name: str) -> bool:
     import importlib.util
 
@@ -238,7 +229,9 @@ def __getattr__(name: str) -> Any:
     module of the package (``smctrack.kernel.jitcache``) is imported as ``import smctrack.X``
     would."""
     if name == "__version__":
-        value: Any = _version()
+        from ._version import version
+
+        value: Any = version()
     elif name in _MODULE_OF:
         value = getattr(importlib.import_module("." + _MODULE_OF[name], __name__), name)
     elif not name.startswith("__") and _is_submodule(name):

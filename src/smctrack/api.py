@@ -240,8 +240,10 @@ def sweep(
         summary, rows = run_into(out)
         if figures is None or figures:
             from .output.plots import sweep_figures
+            from .studies.sweep import SweepColumns
 
-            sweep_figures(rows, worst_run_results(plan, summary["worst"]), out)
+            columns = SweepColumns.from_rows(rows)
+            sweep_figures(columns, worst_run_results(plan, summary["worst"]), out)
     stats = [
         {"controller": label, "metric": k, **(entry[k] or {})}
         for label, entry in summary["controllers"].items()

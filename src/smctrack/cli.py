@@ -168,11 +168,12 @@ def _compile_notice(
     con, scenario, batch: bool = False, processes: int = 1, loop: bool = True
 ) -> None:
     """Say so before a run that must first compile its kernels (first run of these sources):
-    the seconds measured on an idle host (:data:`~smctrack.kernel.jitcache.COMPILE_SECONDS`), scaled
-    by this host's load (:func:`~smctrack.kernel.jitcache.load_factor`) and saying so;
-    ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.engine.precompile`),
+    the seconds measured on an idle host
+    (:data:`~smctrack.studies.precompile.COMPILE_SECONDS`), scaled by this host's load
+    (:func:`~smctrack.studies.precompile.load_factor`) and saying so;
+    ``processes``: how many may compile a sweep's kernels (:mod:`smctrack.studies.precompile`),
     ``loop``: whether a sweep compiles the closed loop (its worst-run figures)."""
-    from .kernel.jitcache import COMPILE_HOST, compile_plan, host_load, load_factor
+    from .studies.precompile import COMPILE_HOST, compile_plan, host_load, load_factor
 
     seconds, n = compile_plan(scenario, batch=batch, processes=processes, loop=loop)
     if seconds > 0:
@@ -1103,7 +1104,7 @@ def sweep(
     con = _console()
     processes = 1
     if scheduler is None:  # a cluster's workers compile on their own
-        from .engine.precompile import compile_processes
+        from .studies.precompile import compile_processes
 
         processes = compile_processes()
     t0 = time.perf_counter()
@@ -1329,10 +1330,10 @@ def _trial_line(label: str, t) -> str:
 def _precompiled(con, scenario, enabled: bool, loop: bool, processes: int):
     """Compile the batch kernels of ``scenario`` (and with ``loop`` the closed loop of the
     figures) in ``processes`` parallel processes first, when they are not cached
-    (:func:`smctrack.engine.precompile.precompile`)."""
+    (:func:`smctrack.studies.precompile.precompile`)."""
     if enabled:
-        from .engine.precompile import precompile
         from .engine.profiling import phase
+        from .studies.precompile import precompile
 
         with phase("compile, other processes"):  # (this process's share: "compile")
             precompile(

@@ -25,10 +25,10 @@ from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
 from .fastmath import check_precision
 from .metrics import METRIC_KEYS, run_status
-from .simulate import BATCH_COLUMNS, Setup, _batch
+from .simulate import BATCH_COLUMNS, Setup, _batch, simulate
 from .soa import check_batch_arrays, run_soa
 
-__all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS"]
+__all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS", "mujoco_metrics"]
 
 
 def _check_compatible(setups: Sequence[Setup]) -> None:
@@ -176,3 +176,19 @@ def simulate_batch(
     """
     arrays = batch_arrays(setups, reference)
     return rows_to_metrics(run_batch_arrays(arrays, layout, threads, precision))
+
+
+def mujoco_metrics(setups, reference=None) -> list[dict]:
+    """The metrics of :data:`~smctrack.METRIC_KEYS`, ``status`` and ``t_stop`` of each setup
+    run on the MuJoCo plant, as the sweep's batch rows give them (one engine run after the
+    other: the engine has no batch kernel)."""
+    from .metrics import compute_metrics
+
+    out = []
+    for s in setups:
+        m = compute_metrics(simulate(s, reference=reference))
+        row = {**{k: m[k] for k in METRIC_KEYS}, "status": m["status"]}
+        if m["status"] == "diverged":
+            row["t_stop"] = m["t_stop"]
+        out.append(row)
+    return out

@@ -26,10 +26,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .result import COL, Result
+from ..kernel.layouts import SIGNALS
+
+if TYPE_CHECKING:
+    from .result import Result
+
+COL = SIGNALS.index
 
 __all__ = [
     "METRIC_KEYS",

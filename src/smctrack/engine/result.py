@@ -398,86 +398,29 @@ class Result:
 
     def plot(self, fig=None):
         """A matplotlib Figure of the run, in the style of the commands' figures
-        (:mod:`smctrack.output.style`): path against the reference, position error [m], and
-        the wheel torques [N m] in a panel each.  ``fig``: draw into this Figure instead of a
-        new one (double-column width, 7.16 in).  Save it with ``r.plot().savefig("run.pdf")``
-        (or ``.svg``, ``.png``).  matplotlib is imported here only (simulating never plots)."""
-        from matplotlib.figure import Figure
+        (:func:`smctrack.output.plots.result_figure`): path against the reference, position
+        error [m], and the wheel torques [N m] in a panel each.  ``fig``: draw into this Figure
+        instead of a new one (double-column width, 7.16 in).  Save it with
+        ``r.plot().savefig("run.pdf")`` (or ``.svg``, ``.png``).  matplotlib is imported here
+        only (simulating never plots)."""
+        from ..output.plots import result_figure
 
-        from ..output import style
-        from ..output.style import envelope, title_of
-
-        color = style.palette([self.label])[self.label]
-        mark = {"marker": "o"} if self.n < 2 else {}  # (a run stopped at its first sample)
-        name = title_of(self.label)
-        with style.context():
-            if fig is None:
-                fig = Figure(figsize=(style.DOUBLE_COLUMN, 3.0), layout="constrained")
-            grid = fig.add_gridspec(2, 3, width_ratios=[1.3, 1, 1])
-            path = fig.add_subplot(grid[:, 0])
-            err = fig.add_subplot(grid[:, 1])
-            tau_r = fig.add_subplot(grid[0, 2])
-            tau_l = fig.add_subplot(grid[1, 2], sharex=tau_r, sharey=tau_r)
-            path.plot(
-                self.ref_pose[:, 0], self.ref_pose[:, 1], "k--", lw=1.0, label="reference", **mark
-            )
-            path.plot(self.pose[:, 0], self.pose[:, 1], color=color, lw=1.3, label=name, **mark)
-            path.set(xlabel="$x$ [m]", ylabel="$y$ [m]", aspect="equal")
-            path.set_title("(a) path", loc="left")
-            err.plot(*envelope(self.t, self.position_error), color=color, **mark)
-            err.set(xlabel="$t$ [s]", ylabel=r"$|(e_1, e_2)|$ [m]")
-            err.set_title("(b) position error", loc="left")
-            held = slice(None, -1) if self.n > 1 else slice(None)
-            for j, (ax, wheel) in enumerate(((tau_r, "right"), (tau_l, "left"))):
-                ax.plot(*envelope(self.t[held], self.torque[held, j]), color=color, lw=0.6, **mark)
-                ax.set_ylabel(rf"$\tau_{wheel[0]}$ [N m]")
-                ax.set_title(f"({'cd'[j]}) {wheel} wheel torque", loc="left")
-            tau_r.tick_params(labelbottom=False)
-            tau_l.set_xlabel("$t$ [s]")
-            fig.legend(*path.get_legend_handles_labels(), loc="outside lower center", ncol=2)
-            stop = f" at t = {self.t_stop:g} s" if self.t_stop is not None else ""
-            fig.suptitle(f"{name} ({self.controller}): {self.status}{stop}")
-        return fig
+        return result_figure(self, fig)
 
     def to_csv(self, path, every: int = 1) -> Path:
         """Write every ``every``-th sample of all signals (:meth:`to_columns`, with a header
-        row of their names) to a CSV file; 10 significant digits."""
-        import io
+        row of their names) to a CSV file; 10 significant digits
+        (:func:`smctrack.output.runfiles.write_signals_csv`)."""
+        from ..output.runfiles import write_signals_csv
 
-        from ..output.io import atomic_write_text
-
-        if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 1:
-            raise ValueError(f"every: must be an integer >= 1, got {every!r}")
-        cols = self.to_columns()
-        buf = io.StringIO()
-        np.savetxt(
-            buf,
-            np.column_stack(list(cols.values()))[::every],
-            fmt="%.17g",
-            delimiter=",",
-            header=",".join(cols),
-            comments="",
-        )
-        return atomic_write_text(path, buf.getvalue())
+        return write_signals_csv(self, path, every)
 
     def save(self, path) -> Path:
-        """Save to a compressed .npz that :meth:`load` reads back."""
-        import io
+        """Save to a compressed .npz that :meth:`load` reads back
+        (:func:`smctrack.output.runfiles.write_result_npz`)."""
+        from ..output.runfiles import write_result_npz
 
-        from ..output.io import atomic_write_bytes
-
-        buf = io.BytesIO()
-        header = {
-            "controller": self.controller,
-            "label": self.label,
-            "status": self.status,
-            "t_stop": self.t_stop,
-            "meta": self.meta,
-        }
-        np.savez_compressed(
-            buf, t=self.t, data=self.data, ref=self.ref, header=np.array(json.dumps(header))
-        )
-        return atomic_write_bytes(path, buf.getvalue())
+        return write_result_npz(self, path)
 
     @classmethod
     def load(cls, path) -> Result:

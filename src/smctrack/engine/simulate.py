@@ -43,7 +43,6 @@ from ..kernel.layouts import (
     Measured,
     PlantParams,
     RunArrays,
-    Signals,
     State,
     Tick,
     pack_kin_gains,
@@ -51,14 +50,13 @@ from ..kernel.layouts import (
     pack_noise,
     pack_ref_row,
     pack_robot,
-    pack_signals,
     pack_state,
 )
 from ..kernel.shapes import check_array, float_vector
 from ..kernel.tuples import strided_tuple
 from ..kernel.vmath import vsincos
 from ..model.actuation import NO_MOTOR, MotorParams, NoiseParams
-from ..model.disturbance import Disturbance, _pulses_at
+from ..model.disturbance import Disturbance
 from ..model.plant import PlantParams as PlantSpec
 from ..model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from ..model.robot import (
@@ -72,7 +70,15 @@ from ..model.robot import (
     _wheel_to_reduced,
 )
 from .profiling import phase
-from .result import SIGNAL_COLUMNS, STATUS, Result
+from .records import (
+    _disturbance_reduced,
+    _motor_voltage,
+    _saturated,
+    _saturated_fraction,
+    _signals,
+    run_result,
+)
+from .result import SIGNAL_COLUMNS, Result
 
 __all__ = ["Setup", "simulate", "time_grid", "rk4_plant"]
 
@@ -96,20 +102,6 @@ def time_grid(t0: float, final_time: float, period: float) -> np.ndarray:
             f"final_time: must be a whole number of control periods, got {final_time} / {period}"
         )
     return t0 + period * np.arange(n + 1)
-
-
-@piece
-def _dist_reduced(d0, d1, frame, truep):
-    """A disturbance of ``frame`` (0 reduced, 1 wheel) as reduced (force, torque)."""
-    if frame == 1:
-        return _wheel_to_reduced(d0, d1, truep)
-    return d0, d1
-
-
-@piece
-def _disturbance_reduced(t, pulses, frame, truep):
-    d0, d1 = _pulses_at(t, pulses)
-    return _dist_reduced(d0, d1, frame, truep)
 
 
 @piece
@@ -258,54 +250,6 @@ def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, plant, pulses, frame, ideal)
 
 
 @piece
-def _motor_voltage(tau, i, omega_wheel, motor):
-    """Current loop: v = clip(Ra i_ref + Kb N omega + kc (i_ref - i), +-v_max)."""
-    gear, kt = motor.gear, motor.kt
-    i_ref = tau / (gear * kt)
-    v = motor.ra * i_ref + motor.kb * gear * omega_wheel + motor.kc * (i_ref - i)
-    return min(motor.v_max, max(-motor.v_max, v))
-
-
-@piece
-def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
-    """One sample's row (layout ``SIGNALS``) from the plant ``state`` (``STATE``) at t_k, the
-    controller step's signals ``sig`` (``STEP``), the held inputs ``hold`` (``HOLD``), the
-    disturbance (d0, d1) at t_k and the wheel slip (0 on the reduced plant); shared by this
-    closed loop and the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`)."""
-    return Signals(
-        x=state.x,
-        y=state.y,
-        phi=state.phi,
-        u=state.u,
-        w=state.w,
-        e1=sig.e1,
-        e2=sig.e2,
-        e3=sig.e3,
-        u_d=sig.u_d,
-        w_d=sig.w_d,
-        u_d_dot=sig.u_d_dot,
-        w_d_dot=sig.w_d_dot,
-        tau_r=hold.tau_r,
-        tau_l=hold.tau_l,
-        s1=sig.s1,
-        s2=sig.s2,
-        eps1_u=sig.eps1_u,
-        eps1_w=sig.eps1_w,
-        dhat=sig.dhat,
-        dist_f=d0,
-        dist_t=d1,
-        tau_r_cmd=sig.tau_r_cmd,
-        tau_l_cmd=sig.tau_l_cmd,
-        i_r=state.i_r,
-        i_l=state.i_l,
-        v_r=hold.v_r,
-        v_l=hold.v_l,
-        slip_r=slip_r,
-        slip_l=slip_l,
-    )
-
-
-@piece
 def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
     """The controller's part of one sample: measure, control, actuate.
 
@@ -449,28 +393,6 @@ def _closed_loop(a, kind, frame, n_sub, tau_max, state_bound, out):
 BATCH_COLUMNS = BATCH_ROW.fields
 #: columns of a run's signals (result.SIGNAL_COLUMNS)
 N_SIGNALS = SIGNALS.size
-
-
-@piece
-def _saturated(rec, tau_max, motor_on, vmax):
-    """The saturation flag of one sample (``rec``: a row of SIGNAL_COLUMNS): the commanded
-    torque beyond ``tau_max`` or, with a motor (``motor_on``), a voltage at ``vmax``.  The one
-    definition behind ``saturated_fraction`` (single runs and batches alike)."""
-    return (
-        (abs(rec.tau_r_cmd) > tau_max)
-        | (abs(rec.tau_l_cmd) > tau_max)
-        | (motor_on & ((abs(rec.v_r) >= vmax) | (abs(rec.v_l) >= vmax)))
-    )
-
-
-@njit(cache=True, error_model="numpy")
-def _saturated_fraction(out, n_ok, tau_max, motor_on, vmax):
-    """Fraction of the first ``n_ok`` rows of a run's signals (SIGNAL_COLUMNS) that are
-    :func:`_saturated`."""
-    n = 0
-    for k in range(n_ok):
-        n += _saturated(pack_signals(out[k]), tau_max, motor_on, vmax)
-    return n / n_ok
 
 
 @piece
@@ -860,41 +782,3 @@ def simulate(
         vmax = MOTOR.of(motor).v_max
         sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, vmax)
     return run_result(setup, t, out, ref.data, n_ok, bool(status), sat)
-
-
-def run_result(
-    setup: Setup,
-    t: np.ndarray,
-    data: np.ndarray,
-    ref: np.ndarray,
-    n_ok: int,
-    diverged: bool,
-    saturated: float,
-    fallback_label: str | None = None,
-    **meta,
-) -> Result:
-    """The :class:`~smctrack.Result` of one closed-loop run of ``setup``: its first ``n_ok``
-    samples (``data`` rows of ``SIGNAL_COLUMNS``, ``ref`` rows of the reference), stopped at
-    the last of them when it ``diverged``, and the run's settings in ``meta``; ``meta``
-    keywords add to or replace them (the MuJoCo plant's engine steps, slip, ...).  Shared by
-    :func:`simulate`, the MuJoCo plant and the Gymnasium environment."""
-    spec = CONTROLLERS[setup.controller.kind]
-    settings: dict = {
-        "saturated_fraction": float(saturated),
-        "period": setup.period,
-        "substeps": setup.substeps,
-        "torque_limit": setup.torque_limit,
-        "true_d": setup.true_robot.d,
-        "motor": setup.motor is not None,
-        "noise": setup.noise is not None,
-    }
-    return Result(
-        t=t[:n_ok],
-        data=data[:n_ok],
-        ref=ref[:n_ok],
-        controller=spec.name,
-        label=setup.label or fallback_label or spec.name,
-        status=STATUS[int(diverged)],
-        t_stop=float(t[n_ok - 1]) if diverged else None,
-        meta=settings | meta,
-    )

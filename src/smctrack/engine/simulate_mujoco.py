@@ -34,14 +34,14 @@ from ..control.controller import _B, _PAR, _control_py
 from ..kernel.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
 from ..model.plant import PlantParams, plant_problems
 from ..model.robot import RobotParams, _wheel_speeds
-from .result import COL, SIGNAL_COLUMNS, Result
-from .simulate import (
+from .records import (
     _disturbance_reduced,
     _motor_voltage,
     _saturated_fraction,
     _signals,
     run_result,
 )
+from .result import COL, SIGNAL_COLUMNS, Result
 
 if TYPE_CHECKING:
     from ..model.reference import ReferenceSamples
@@ -54,7 +54,6 @@ __all__ = [
     "build_model",
     "open_loop",
     "simulate_mujoco",
-    "run_metrics",
     "MUJOCO_EXTRA",
 ]
 
@@ -684,20 +683,3 @@ def simulate_mujoco(
     if reason is not None:
         extra["diverged_reason"] = reason
     return run_result(setup, t, out, ref.data, n_ok, reason is not None, sat, **extra)
-
-
-def run_metrics(setups, reference: ReferenceSamples | None = None) -> list[dict]:
-    """The metrics of :data:`~smctrack.METRIC_KEYS`, ``status`` and ``t_stop`` of each setup
-    run on the MuJoCo plant, as the sweep's batch rows give them (one engine run after the
-    other: the engine has no batch kernel)."""
-    from .metrics import METRIC_KEYS, compute_metrics
-    from .simulate import simulate
-
-    out = []
-    for s in setups:
-        m = compute_metrics(simulate(s, reference=reference))
-        row = {**{k: m[k] for k in METRIC_KEYS}, "status": m["status"]}
-        if m["status"] == "diverged":
-            row["t_stop"] = m["t_stop"]
-        out.append(row)
-    return out

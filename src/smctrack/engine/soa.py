@@ -77,10 +77,10 @@ from ..kernel.tuples import strided_tuple, tuple_with
 from ..model.disturbance import _pulse_value
 from ..model.robot import _wheel_to_reduced
 from .fastmath import _rk4_torque_rot, check_precision, fast_variant
+from .records import _dist_reduced
 from .simulate import (
     BATCH_COLUMNS,
     _accumulate,
-    _dist_reduced,
     _diverged,
     _finish,
     _period,

@@ -38,15 +38,6 @@ __all__ = [
     "cache_dir",
     "install",
     "needs_compile",
-    "compile_estimate",
-    "compile_plan",
-    "sweep_kernels",
-    "shareable",
-    "precision_of",
-    "COMPILE_SECONDS",
-    "COMPILE_HOST",
-    "host_load",
-    "load_factor",
 ]
 
 #: the directory of the smctrack package whose kernels this module caches
@@ -234,8 +225,8 @@ def _locked_save(save):
     """numba's ``IndexDataCacheFile.save`` under an exclusive lock on ``<cache dir>/.lock`` for
     smctrack's cache folders.  The save reads the function's index, picks the next free data
     file name, writes the index and then the data: two processes saving two specialisations of
-    one function at once (:mod:`smctrack.engine.precompile`) could lose an entry or, worse, file one
-    specialisation's code under the other's key."""
+    one function at once (:mod:`smctrack.studies.precompile`) could lose an entry or, worse,
+    file one specialisation's code under the other's key."""
 
     @functools.wraps(save)
     def locked(self, key, data):
@@ -301,159 +292,3 @@ def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool
     magic = dispatcher.targetctx.codegen().magic_tuple()
     code = hashlib.sha256(dispatcher.py_func.__code__.co_code).hexdigest()
     return not any(key[1] == magic and key[2][0] == code and matches(key[0]) for key in index)
-
-
-#: measured cold compile times [s] on the idle 2-core host of docs/results.md (numba 0.68,
-#: 2026-12-15, 15:31-15:38 UTC): the closed loop of ``simulate`` 4 s; a process's first
-#: structure-of-arrays batch specialisation 6 s, each further 2 s (they share the pieces
-#: compiled with the first)
-COMPILE_SECONDS = {"closed_loop": 4.0, "soa_first": 6.0, "soa_next": 2.0}
-#: the host that :data:`COMPILE_SECONDS` was measured on, as the compile notice names it
-COMPILE_HOST = "2 idle cores"
-
-
-def host_load() -> tuple[float, int]:
-    """(the host's 1-minute load average, the cores this process may run on); load 0.0 where
-    the system does not report one."""
-    try:
-        load = os.getloadavg()[0]
-    except (AttributeError, OSError):  # pragma: no cover - no load average on this system
-        load = 0.0
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        cores = os.cpu_count() or 1
-    return load, max(1, cores)
-
-
-def load_factor(processes: int = 1, load: float | None = None, cores: int | None = None) -> float:
-    """How many times longer than on an idle host compiling in ``processes`` processes takes
-    on a host with ``load`` runnable processes on average over ``cores`` (default:
-    :func:`host_load`): each compiling process gets ``cores / (load + processes)`` of a core,
-    at most a whole one; 1.0 on an idle host."""
-    if load is None or cores is None:
-        load, cores = host_load()
-    return max(1.0, (load + max(1, processes)) / max(1, cores))
-
-
-def share_compiles(kinds: list[str], processes: int) -> list[list[int]]:
-    """The compile jobs ``kinds`` (each ``"soa"`` or ``"loop"``) shared among at most
-    ``processes`` processes: lists of job indices, the first for this process; each job to the
-    least loaded process so far (the batch jobs first), by :data:`COMPILE_SECONDS`."""
-    shares: list[list[int]] = [[] for _ in range(max(1, min(processes, len(kinds))))]
-    load = [0.0] * len(shares)
-    for j in sorted(range(len(kinds)), key=lambda j: kinds[j] != "soa"):
-        i = min(range(len(shares)), key=lambda k: (load[k], k))
-        load[i] += _cost(kinds[j], [kinds[m] for m in shares[i]])
-        shares[i].append(j)
-    return [s for s in shares if s]
-
-
-def _cost(kind: str, before: list[str]) -> float:
-    """Seconds of the compile job ``kind`` in a process that compiled ``before`` already."""
-    if kind == "loop":
-        return COMPILE_SECONDS["closed_loop"]
-    return COMPILE_SECONDS["soa_next" if "soa" in before else "soa_first"]
-
-
-def share_seconds(kinds: list[str], processes: int) -> float:
-    """The wall seconds of compiling ``kinds`` in :func:`share_compiles`'s shares (the most
-    loaded process's)."""
-    shares = share_compiles(kinds, processes)
-    return max(
-        (sum(_cost(kinds[j], [kinds[m] for m in s[:n]]) for n, j in enumerate(s)) for s in shares),
-        default=0.0,
-    )
-
-
-def precision_of(scenario) -> str:
-    """The batch kernel's precision of a sweep of ``scenario`` (``[sweep] precision``)."""
-    return "exact" if scenario.sweep is None else scenario.sweep.kernel_precision
-
-
-def compile_estimate(scenario, batch: bool = False, processes: int = 1, loop: bool = True) -> float:
-    """Seconds of kernel compilation that running ``scenario`` will take before its first
-    result (0.0 when every kernel it needs is compiled in memory or cached on disk).
-
-    Single runs (``simulate``, ``reproduce``, ``compare``, ``animate``) need the closed loop;
-    with ``batch`` (``sweep``) each controller also needs its batch specialisation (controller
-    kind, disturbance frame, motor, switching function; the fast-math copy for ``[sweep]
-    precision = "fast"``), compiled in ``processes`` processes
-    (:mod:`smctrack.engine.precompile`; laws registered at run time compile in this one), and
-    the closed loop only with ``loop`` (the worst-run figures).
-    """
-    return compile_plan(scenario, batch, processes, loop)[0]
-
-
-def _kernel_of(setup, base):
-    """``base``, or its copy linked to the law registered at run time that ``setup`` runs
-    (never on disk)."""
-    from ..control.smc import CONTROLLERS
-
-    spec = CONTROLLERS[setup.controller.kind]
-    n_gains = setup.controller.as_array().size
-    return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
-
-
-def shareable(setup) -> bool:
-    """Whether :mod:`smctrack.engine.precompile` may compile ``setup``'s kernels in another process
-    (a built-in law on the reduced plant: its kernels are on disk once compiled)."""
-    from ..control.smc import CONTROLLERS
-
-    return CONTROLLERS[setup.controller.kind].builtin and setup.plant.kind != "mujoco"
-
-
-def sweep_kernels(scenario):
-    """One ``(setup, kernel, constants)`` per distinct batch specialisation that a sweep of
-    ``scenario`` runs: ``kernel`` the batch kernel (a registered law's relinked copy, the
-    fast-math copy for ``[sweep] precision = "fast"``), ``constants`` its
-    :func:`~smctrack.engine.soa.soa_constants`, ``setup`` the first setup that runs it."""
-    from ..control.smc import CONTROLLERS, G_SWITCH
-    from ..engine.fastmath import fast_variant
-    from ..engine.soa import _soa_block, soa_constants
-
-    fast = precision_of(scenario) == "fast"
-    seen = set()
-    for setup in scenario.setups():
-        spec = CONTROLLERS[setup.controller.kind]
-        at = G_SWITCH if spec.builtin else spec.switch_index
-        constants = soa_constants(
-            kind=spec.code,
-            frame=setup.disturbance.frame_code,
-            motor_on=setup.motor is not None,
-            switch=0 if at is None else int(setup.controller.as_array()[at]),
-        )
-        kernel = _kernel_of(setup, _soa_block)
-        kernel = fast_variant(kernel) if fast else kernel
-        key = (id(kernel), *constants.values())
-        if key not in seen:
-            seen.add(key)
-            yield setup, kernel, constants
-
-
-def compile_plan(
-    scenario, batch: bool = False, processes: int = 1, loop: bool = True
-) -> tuple[float, int]:
-    """(:func:`compile_estimate`, the number of processes that will compile: 1, or the shares
-    of :func:`share_compiles` when more than one job can be shared)."""
-    from ..engine.simulate import _closed_loop
-
-    setups = scenario.setups()
-    loops = {id(k): k for k in (_kernel_of(s, _closed_loop) for s in setups)}.values()
-    pending_loops = [k for k in loops if (loop or not batch) and needs_compile(k)]
-    if not batch:
-        return COMPILE_SECONDS["closed_loop"] * len(pending_loops), 1
-    # what smctrack.engine.precompile shares among processes (its pending_jobs); the rest
-    # compiles in this process
-    shared: list[str] = []
-    here: list[str] = []
-    for setup, kernel, constants in sweep_kernels(scenario):
-        if needs_compile(kernel, constants):
-            (shared if shareable(setup) else here).append("soa")
-    for k in pending_loops:
-        share = k is _closed_loop and any(shareable(s) for s in setups)
-        (shared if share else here).append("loop")
-    if processes <= 1 or len(shared) <= 1:
-        return share_seconds(shared + here, 1), 1
-    n = len(share_compiles(shared, processes))
-    return share_seconds(shared, processes) + share_seconds(here, 1), n

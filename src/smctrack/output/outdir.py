@@ -93,15 +93,13 @@ def job_fingerprint(command: str, scenario=None, *, unread: Iterable[str] = (), 
     :data:`smctrack.studies.tune.RESUME_IGNORES`), left out (:func:`without_fields`) so that
     editing them does not make it another job."""
     h = hashlib.sha256(command.encode())
-    if scenario is not None:
-        from ..studies.scenario import dump_scenario
-
+    if scenario is not None:  # a smctrack.Scenario
         unread = tuple(unread)
         if unread:
             data = without_fields(scenario.model_dump(mode="json", exclude_none=True), unread)
             h.update(json.dumps(data, sort_keys=True).encode())
         else:
-            h.update(dump_scenario(scenario).encode())
+            h.update(scenario.dumps().encode())
         for blob in _data_of(scenario):
             h.update(hashlib.sha256(blob).digest())
         from ..control.registry import laws_digest
@@ -331,9 +329,9 @@ def _read_own(dir_fd: int, name: str) -> bytes | None:
 
 
 def _version() -> str:
-    from .. import __version__
+    from .._version import version
 
-    return __version__
+    return version()
 
 
 def _read_manifest(dir_fd: int) -> dict | None:

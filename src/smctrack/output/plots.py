@@ -676,14 +676,11 @@ def sweep_figures(
 ) -> list[Path]:
     """Distributions of every metric per controller, and each controller's worst run.
 
-    ``columns``: the sweep's :class:`smctrack.studies.sweep.SweepColumns` (or its rows as dicts);
+    ``columns``: the sweep's :class:`smctrack.studies.sweep.SweepColumns` (``labels``,
+    ``metric(key, label)``, ``status``);
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
     :func:`smctrack.studies.sweep.worst_runs` picks it).
     """
-    from ..studies.sweep import SweepColumns
-
-    if not isinstance(columns, SweepColumns):
-        columns = SweepColumns.from_rows(columns)
     plt = _plt()
     out_dir = Path(out_dir)
     with style.context():
@@ -876,4 +873,42 @@ def metric_distribution_figure(frame, metric: str, fig=None):
     n = len(frame) // max(len(labels), 1)
     ax.set_title(f"{metric} over {n} runs (box: 25-75 %, whiskers: 5-95 %)", fontsize="medium")
     fig.set_layout_engine("constrained")
+    return fig
+
+
+def result_figure(result: Result, fig=None):
+    """:meth:`smctrack.Result.plot`: a Figure of one run (path against the reference, position
+    error [m], the wheel torques [N m]), drawn into ``fig`` or a new double-column one."""
+    from matplotlib.figure import Figure
+
+    color = style.palette([result.label])[result.label]
+    mark = {"marker": "o"} if result.n < 2 else {}  # (a run stopped at its first sample)
+    name = title_of(result.label)
+    with style.context():
+        if fig is None:
+            fig = Figure(figsize=(style.DOUBLE_COLUMN, 3.0), layout="constrained")
+        grid = fig.add_gridspec(2, 3, width_ratios=[1.3, 1, 1])
+        path = fig.add_subplot(grid[:, 0])
+        err = fig.add_subplot(grid[:, 1])
+        tau_r = fig.add_subplot(grid[0, 2])
+        tau_l = fig.add_subplot(grid[1, 2], sharex=tau_r, sharey=tau_r)
+        path.plot(
+            result.ref_pose[:, 0], result.ref_pose[:, 1], "k--", lw=1.0, label="reference", **mark
+        )
+        path.plot(result.pose[:, 0], result.pose[:, 1], color=color, lw=1.3, label=name, **mark)
+        path.set(xlabel="$x$ [m]", ylabel="$y$ [m]", aspect="equal")
+        path.set_title("(a) path", loc="left")
+        err.plot(*envelope(result.t, result.position_error), color=color, **mark)
+        err.set(xlabel="$t$ [s]", ylabel=r"$|(e_1, e_2)|$ [m]")
+        err.set_title("(b) position error", loc="left")
+        held = slice(None, -1) if result.n > 1 else slice(None)
+        for j, (ax, wheel) in enumerate(((tau_r, "right"), (tau_l, "left"))):
+            ax.plot(*envelope(result.t[held], result.torque[held, j]), color=color, lw=0.6, **mark)
+            ax.set_ylabel(rf"$\tau_{wheel[0]}$ [N m]")
+            ax.set_title(f"({'cd'[j]}) {wheel} wheel torque", loc="left")
+        tau_r.tick_params(labelbottom=False)
+        tau_l.set_xlabel("$t$ [s]")
+        fig.legend(*path.get_legend_handles_labels(), loc="outside lower center", ncol=2)
+        stop = f" at t = {result.t_stop:g} s" if result.t_stop is not None else ""
+        fig.suptitle(f"{name} ({result.controller}): {result.status}{stop}")
     return fig

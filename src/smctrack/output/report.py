@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import base64
 import html
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..engine.metrics import METRICS, REPORTED_KEYS
-from ..studies.claims import REL_TOL
-from ..studies.paper import PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_ORDER
 from . import style
 from .plots import FIGURES, title_of
 
 __all__ = [
+    "PaperTable",
     "table_i_markdown",
     "metrics_table_markdown",
     "study_markdown",
@@ -41,58 +42,31 @@ def _g(x) -> str:
     return "n/a" if x is None else f"{x:.4g}"
 
 
-#: why smctrack's ISV values are not the paper's (docs/results.md, "Table I")
-ISV_NOTE = (
-    "ISV: the paper's values ({lo:.3g}-{hi:.3g}) cannot be integral tau^2 dt of this plant in "
-    "N^2 m^2 s: a torque of RMS T over the paper's 30 s task gives T^2 x 30 s, and the "
-    "switching term "
-    "Mbar0 kappa sign(s) alone makes tau_l chatter at about +-435 N m at 1 kHz "
-    "(435^2 x 30 = 5.7e6).  The paper's ISV is evidently another normalisation, which it does "
-    "not state: compare the controllers' order, not the values (docs/results.md)."
-)
-#: why NTSM and NFTSM agree (measured on the paper's task and the library's paths)
-NTSM_NFTSM_NOTE = (
-    "NTSM and NFTSM agree to within {rel:.1g} (relative) here: NFTSM's surface is NTSM's plus "
-    "mu sig^gamma(eps1) (docs/model.md), and eps1, the integral of eps2 from eps1(0) = 0, stays "
-    "small while eps2 chatters about 0.  On the paper's task |eps1| stays below about 3e-3, so "
-    "with mu = 30, gamma = 2.1 the added term is below about 1.2e-4: the two surfaces differ by "
-    "at most 2.4e-6 (|s| up to 3.4), sign(s) is the same at every sample, and the wheel torques "
-    "differ by under 2e-3 N m; on each of the library's six paths every metric agrees within "
-    "6e-6."
-)
+@dataclass(frozen=True)
+class PaperTable:
+    """A table a paper prints, shown beside this run's values: ``rows`` (controller labels, in
+    the paper's order), ``columns`` (metric keys) with their ``headings``, the ``printed``
+    values (row -> column -> value), the ``notes`` printed under it and ``tie_tol``, the
+    relative difference within which the claims call two values a tie.  The study that owns
+    the table builds it (:func:`smctrack.studies.reproduce.table_i`); this module only lays
+    it out."""
+
+    title: str
+    rows: tuple[str, ...]
+    columns: tuple[str, ...]
+    headings: tuple[str, ...]
+    printed: Mapping[str, Mapping[str, float]]
+    notes: tuple[str, ...] = ()
+    tie_tol: float = 0.0
 
 
-def _close_pair(metrics: dict, a: str, b: str) -> float | None:
-    """The largest relative difference of ``a``'s and ``b``'s Table I values, or None."""
-    if a not in metrics or b not in metrics:
-        return None
-    rel = []
-    for c in TABLE_I_COLUMNS:
-        x, y = metrics[a].get(c), metrics[b].get(c)
-        if x is None or y is None or not max(abs(x), abs(y)) > 0:
-            return None
-        rel.append(abs(x - y) / max(abs(x), abs(y)))
-    return max(rel)
-
-
-def table_i_notes(metrics: dict) -> list[str]:
-    """The notes under Table I: why the ISV values are not the paper's, and why NTSM and NFTSM
-    agree where they agree to 4 digits (relative difference below 5e-5)."""
-    isv = [row[c] for row in PAPER_TABLE_I.values() for c in TABLE_I_COLUMNS if "isv" in c]
-    notes = [ISV_NOTE.format(lo=min(isv), hi=max(isv))]
-    rel = _close_pair(metrics, "ntsm", "nftsm")
-    if rel is not None and rel < 5e-5:
-        notes.append(NTSM_NFTSM_NOTE.format(rel=max(rel, 1e-16)))
-    return notes
-
-
-def table_i_markdown(metrics: dict) -> str:
-    """Our Table I beside the paper's (same rows and columns as the paper), with its notes
-    (:func:`table_i_notes`)."""
-    cols = TABLE_I_COLUMNS
-    heads = ("IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r")
+def table_i_markdown(metrics: dict, table: PaperTable) -> str:
+    """Our values beside the paper's ``table`` (same rows and columns as the paper), with its
+    notes."""
+    cols = table.columns
+    heads = table.headings
     lines = [
-        "# Table I: quantitative analysis under uncertainties and external disturbances",
+        f"# {table.title}",
         "",
         "smctrack's values (this run) and, in brackets, the paper's.  IAE = integral |V_d - V| dt "
         "[m, rad]; ISV = integral tau^2 dt [N^2 m^2 s].",
@@ -100,13 +74,13 @@ def table_i_markdown(metrics: dict) -> str:
         "| controller | " + " | ".join(heads) + " |",
         "|---|" + "---|" * len(cols),
     ]
-    for k in TABLE_I_ORDER:
+    for k in table.rows:
         if k not in metrics:
             continue
-        cells = [f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols]
+        cells = [f"{_g(metrics[k][c])} ({table.printed[k][c]})" for c in cols]
         lines.append(f"| {title_of(k)} | " + " | ".join(cells) + " |")
     lines.append("")
-    for note in table_i_notes(metrics):
+    for note in table.notes:
         lines += [f"Note: {note}", ""]
     return "\n".join(lines)
 
@@ -137,7 +111,9 @@ def _ranking(metrics: dict, key: str) -> str:
     return " < ".join(title_of(k) for _, k in sorted(vals))
 
 
-def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> str:
+def study_markdown(
+    scenario, metrics: dict, claims: list, sensitivity: dict, table: PaperTable
+) -> str:
     lines = [
         f"# smctrack reproduction: {scenario.name}",
         "",
@@ -160,7 +136,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
     lines += [f"- `{k}`: {v}" for k, v in scenario.assumptions.items()]
     lines += [
         "",
-        table_i_markdown(metrics).replace("# Table I", "## Table I", 1),
+        table_i_markdown(metrics, table).replace("# ", "## ", 1),
         "",
         "## All metrics",
         "",
@@ -171,7 +147,7 @@ def study_markdown(scenario, metrics: dict, claims: list, sensitivity: dict) -> 
         "",
         "## Claims",
         "",
-        f"Ties within {REL_TOL:.0%}; criteria and numbers in `claims.md`.",
+        f"Ties within {table.tie_tol:.0%}; criteria and numbers in `claims.md`.",
         "",
         "| claim | verdict |",
         "|---|---|",
@@ -600,7 +576,9 @@ def _claims_html(claims: list) -> str:
     return "\n".join(out)
 
 
-def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir) -> str:
+def study_html(
+    scenario, metrics: dict, claims: list, sensitivity: dict, out_dir, table: PaperTable
+) -> str:
     """report.html of ``reproduce``: setup, Table I, metrics, claims, sensitivity, figures."""
     out_dir = Path(out_dir)
     body = [
@@ -628,25 +606,23 @@ def study_html(scenario, metrics: dict, claims: list, sensitivity: dict, out_dir
             )
             + "</ul>"
         )
-    cols = TABLE_I_COLUMNS
+    cols = table.columns
     rows = [
-        [title_of(k), *(f"{_g(metrics[k][c])} ({PAPER_TABLE_I[k][c]})" for c in cols)]
-        for k in TABLE_I_ORDER
+        [title_of(k), *(f"{_g(metrics[k][c])} ({table.printed[k][c]})" for c in cols)]
+        for k in table.rows
         if k in metrics
     ]
     body += [
-        "<h2>Table I: ours (paper's)</h2>",
-        _html_table(
-            ["controller", "IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r"], rows
-        ),
-        *(f"<p class=note>{_e(note)}</p>" for note in table_i_notes(metrics)),
+        f"<h2>{_e(table.title.split(':')[0])}: ours (paper's)</h2>",
+        _html_table(["controller", *table.headings], rows),
+        *(f"<p class=note>{_e(note)}</p>" for note in table.notes),
         "<h2>All metrics</h2>",
         _html_table(*_metrics_rows(metrics)),
         "<details><summary>Metric definitions</summary>",
         _definitions_html(),
         "</details>",
         "<h2>Claims of the paper, checked</h2>",
-        f"<p class=note>Ties within {REL_TOL:.0%}; verdicts are computed from this run.</p>",
+        f"<p class=note>Ties within {table.tie_tol:.0%}; verdicts are computed from this run.</p>",
         _claims_html(claims),
     ]
     if sensitivity:

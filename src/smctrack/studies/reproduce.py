@@ -13,6 +13,7 @@ from ..engine.profiling import phase
 from ..engine.result import Result
 from ..engine.simulate import simulate
 from ..output.io import atomic_write_json, atomic_write_text
+from ..output.report import PaperTable
 from .builtins import (
     BUILTIN_SCENARIOS,
     _scenario_dir,  # noqa: F401  (the package's scenario folder; tests read it from here)
@@ -20,8 +21,8 @@ from .builtins import (
     builtin_path,
     builtin_scenario_text,
 )
-from .claims import claims_markdown, evaluate_claims
-from .paper import PAPER_CONTROLLERS, PAPER_TABLE_I
+from .claims import REL_TOL, claims_markdown, evaluate_claims
+from .paper import PAPER_CONTROLLERS, PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_ORDER
 from .scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
@@ -46,6 +47,65 @@ SENSITIVITY_VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 Progress = Callable[[str], None]
+
+
+#: why smctrack's ISV values are not the paper's (docs/results.md, "Table I")
+ISV_NOTE = (
+    "ISV: the paper's values ({lo:.3g}-{hi:.3g}) cannot be integral tau^2 dt of this plant in "
+    "N^2 m^2 s: a torque of RMS T over the paper's 30 s task gives T^2 x 30 s, and the "
+    "switching term "
+    "Mbar0 kappa sign(s) alone makes tau_l chatter at about +-435 N m at 1 kHz "
+    "(435^2 x 30 = 5.7e6).  The paper's ISV is evidently another normalisation, which it does "
+    "not state: compare the controllers' order, not the values (docs/results.md)."
+)
+#: why NTSM and NFTSM agree (measured on the paper's task and the library's paths)
+NTSM_NFTSM_NOTE = (
+    "NTSM and NFTSM agree to within {rel:.1g} (relative) here: NFTSM's surface is NTSM's plus "
+    "mu sig^gamma(eps1) (docs/model.md), and eps1, the integral of eps2 from eps1(0) = 0, stays "
+    "small while eps2 chatters about 0.  On the paper's task |eps1| stays below about 3e-3, so "
+    "with mu = 30, gamma = 2.1 the added term is below about 1.2e-4: the two surfaces differ by "
+    "at most 2.4e-6 (|s| up to 3.4), sign(s) is the same at every sample, and the wheel torques "
+    "differ by under 2e-3 N m; on each of the library's six paths every metric agrees within "
+    "6e-6."
+)
+
+
+def _close_pair(metrics: dict, a: str, b: str) -> float | None:
+    """The largest relative difference of ``a``'s and ``b``'s Table I values, or None."""
+    if a not in metrics or b not in metrics:
+        return None
+    rel = []
+    for c in TABLE_I_COLUMNS:
+        x, y = metrics[a].get(c), metrics[b].get(c)
+        if x is None or y is None or not max(abs(x), abs(y)) > 0:
+            return None
+        rel.append(abs(x - y) / max(abs(x), abs(y)))
+    return max(rel)
+
+
+def table_i_notes(metrics: dict) -> list[str]:
+    """The notes under Table I: why the ISV values are not the paper's, and why NTSM and NFTSM
+    agree where they agree to 4 digits (relative difference below 5e-5)."""
+    isv = [row[c] for row in PAPER_TABLE_I.values() for c in TABLE_I_COLUMNS if "isv" in c]
+    notes = [ISV_NOTE.format(lo=min(isv), hi=max(isv))]
+    rel = _close_pair(metrics, "ntsm", "nftsm")
+    if rel is not None and rel < 5e-5:
+        notes.append(NTSM_NFTSM_NOTE.format(rel=max(rel, 1e-16)))
+    return notes
+
+
+def table_i(metrics: dict) -> PaperTable:
+    """The paper's Table I (:data:`~smctrack.studies.paper.PAPER_TABLE_I`) to print beside
+    ``metrics`` (controller label -> metric -> value), with :func:`table_i_notes`."""
+    return PaperTable(
+        title="Table I: quantitative analysis under uncertainties and external disturbances",
+        rows=TABLE_I_ORDER,
+        columns=TABLE_I_COLUMNS,
+        headings=("IAE (u_d - u)", "IAE (w_d - w)", "ISV tau_l", "ISV tau_r"),
+        printed=PAPER_TABLE_I,
+        notes=tuple(table_i_notes(metrics)),
+        tie_tol=REL_TOL,
+    )
 
 
 def builtin_scenario(name: str) -> Scenario:
@@ -249,7 +309,8 @@ def _reproduce_into(
     written.append(atomic_write_json(out_dir / "claims.json", {"claims": claims}))
     written.append(atomic_write_text(out_dir / "claims.md", claims_markdown(claims)))
     metrics = metrics_document(scenario, results)["controllers"]
-    written.append(atomic_write_text(out_dir / "table.md", report.table_i_markdown(metrics)))
+    table = table_i(metrics)
+    written.append(atomic_write_text(out_dir / "table.md", report.table_i_markdown(metrics, table)))
     if progress:
         progress("drawing figures")
     figures = plots.start_paper_figures(results, out_dir, pulses)  # drawn while we go on
@@ -273,12 +334,13 @@ def _reproduce_into(
         written += figures()  # the report embeds them
     written.append(
         atomic_write_text(
-            out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens)
+            out_dir / "report.md", report.study_markdown(scenario, metrics, claims, sens, table)
         )
     )
     written.append(
         atomic_write_text(
-            out_dir / "report.html", report.study_html(scenario, metrics, claims, sens, out_dir)
+            out_dir / "report.html",
+            report.study_html(scenario, metrics, claims, sens, out_dir, table),
         )
     )
     return {

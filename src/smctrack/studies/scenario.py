@@ -525,6 +525,11 @@ class Scenario(BaseModel):
                 node[keys[-1]] = value
         return self.with_changes(where, **update)
 
+    def dumps(self) -> str:
+        """The scenario as canonical TOML (:func:`dump_scenario`): what a job's fingerprint
+        hashes."""
+        return dump_scenario(self)
+
     def with_changes(self, source: str | None = None, /, **update) -> Scenario:
         """A validated copy with nested fields replaced, e.g. ``{"control": {"period": 1e-4}}``.
 

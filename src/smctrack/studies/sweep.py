@@ -477,10 +477,10 @@ def compute_chunk(plan: SweepPlan, indices: Iterable[int]) -> list[dict]:
         with phase("draw runs"):
             setups = [sc.setups([label])[0] for sc in scenarios]
         if sc0.plant.kind == "mujoco":  # no batch kernel: one engine run after another
-            from ..engine.simulate_mujoco import run_metrics
+            from ..engine.batch import mujoco_metrics
 
             with phase("kernel"):
-                metrics = run_metrics(setups, ref_shared)
+                metrics = mujoco_metrics(setups, ref_shared)
         else:
             with phase("reference"):  # (the batch arrays; the references unless shared)
                 arrays = batch_arrays(setups, ref_shared)
