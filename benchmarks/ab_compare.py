@@ -3,6 +3,7 @@ measurements alternating A B A B ...; prints min and median of each figure and t
 host-speed index (plain Python path, ns/step) measured in every round.
 
     python benchmarks/ab_compare.py OLD/src NEW/src [--rounds 7] [--runs 1000] [--fast-only]
+                                      [--no-history]
 
 Figures (as benchmarks/bench.py [1] and [4]): one paper run (tntsm, 30 s at 1 kHz) compiled
 [ms]; a batch of ``--runs`` paper runs, structure of arrays and one run per thread
@@ -19,6 +20,8 @@ import os
 import statistics
 import subprocess
 import sys
+
+import _history
 
 WORKER = r"""
 import json, sys, time
@@ -81,6 +84,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--fast-only", action="store_true", help='only precision="fast" and the index')
+    _history.add_arguments(ap)
     args = ap.parse_args()
     workers = {}
     for name, src in zip("AB", args.trees, strict=True):
@@ -124,6 +128,8 @@ def main() -> None:
             f"B/A best {row['B/A best']:.3f}"
         )
     print(json.dumps(out))
+    trees = {"A": os.path.abspath(args.trees[0]), "B": os.path.abspath(args.trees[1])}
+    _history.record(args, "ab_compare", {"trees": trees, "runs": args.runs, "figures": out})
 
 
 if __name__ == "__main__":

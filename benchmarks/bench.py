@@ -1,7 +1,7 @@
 """smctrack benchmarks: every figure is measured in this one run, ratios against baselines
 measured in the same run on the same machine, interleaved (A B A B ...).
 
-    python benchmarks/bench.py [--quick] [--json FILE]
+    python benchmarks/bench.py [--quick] [--history FILE | --no-history]
 
 This host's speed varies by up to 3x within an hour, so each measurement is repeated in rounds
 that alternate it with its baseline, and min and median are printed. A host-speed index (the
@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import itertools
-import json
 import math
 import os
 import statistics
@@ -32,6 +31,7 @@ import time
 import tracemalloc
 from pathlib import Path
 
+import _history
 import numpy as np
 
 
@@ -57,7 +57,7 @@ def fmt(s: dict, unit: str, digits: int = 2) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer rounds, shorter baselines")
-    ap.add_argument("--json", type=Path, default=None, help="also write every figure to FILE")
+    _history.add_arguments(ap)
     args = ap.parse_args()
 
     import numba
@@ -334,9 +334,7 @@ def main() -> None:
         f"spread over the whole run): {fmt(fig['host_index_ns_per_step'], 'ns/step', 0)}; "
         "a slower host shows a larger index"
     )
-    if args.json:
-        args.json.write_text(json.dumps(fig, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    _history.record(args, "bench", fig)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ each cold (an empty kernel cache: a fresh ``SMCTRACK_CACHE_DIR``, what a fresh i
 then warm (the same cache again), for these sources and for a baseline copy of the sources,
 interleaved (baseline, new, baseline, new, ...).
 
-    python benchmarks/bench_firstuse.py --baseline /tmp/base/src [--rounds 2] [--json FILE]
+    python benchmarks/bench_firstuse.py --baseline /tmp/base/src [--rounds 2] [--no-history]
 
 ``--baseline`` and ``--new`` (default: this checkout's ``src``) are folders holding a
 ``smctrack`` package (e.g. ``git archive HEAD src | tar -x -C /tmp/base``); without
@@ -17,7 +17,6 @@ cache folder is a temporary folder, removed at the end.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -25,6 +24,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import _history
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 CASES = {
@@ -66,7 +67,7 @@ def main() -> None:
         action="store_true",
         help="also the new sources with SMCTRACK_COMPILE_PROCESSES=1 (no parallel compile)",
     )
-    ap.add_argument("--json", type=Path, default=None)
+    _history.add_arguments(ap)
     args = ap.parse_args()
     new = args.new
     variants = {"new": new} if args.baseline is None else {"baseline": args.baseline, "new": new}
@@ -105,8 +106,8 @@ def main() -> None:
                 _, err = run(new, cmd, cache, tmp_path / f"out-p-{case}", ["--profile"])
                 table = err[err.find("profile (") :]
                 print(f"\n{case}, {label}, --profile:\n{table}")
-    if args.json:
-        args.json.write_text(json.dumps(times, indent=1) + "\n")
+    sources = {name: str(src) for name, src in variants.items()}
+    _history.record(args, "bench_firstuse", {"sources": sources, "seconds": times})
 
 
 if __name__ == "__main__":

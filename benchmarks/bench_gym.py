@@ -1,7 +1,7 @@
 """Env-steps/s of the Gymnasium vector env (the compiled step kernel on arrays of N robots) beside
 Gymnasium's ``SyncVectorEnv`` of the single env at the same N, in the same run, interleaved.
 
-    python benchmarks/bench_gym.py [--quick] [--json FILE]
+    python benchmarks/bench_gym.py [--quick] [--history FILE | --no-history]
 
 The paper scenario (with its [sweep.vary] draws) shortened to ``--final-time`` seconds (default
 1 s: the SyncVectorEnv of 4,096 single envs keeps 4,096 signal records), ``residual`` action at
@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import statistics
 import time
-from pathlib import Path
 
+import _history
 import numpy as np
 
 
@@ -30,7 +29,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="N = 1, 64 only, fewer rounds")
     ap.add_argument("--final-time", type=float, default=1.0, help="episode length [s]")
-    ap.add_argument("--json", type=Path, default=None, help="also write every figure to FILE")
+    _history.add_arguments(ap)
     args = ap.parse_args()
 
     import gymnasium as gym
@@ -196,8 +195,7 @@ def main() -> None:
         f"host-speed index: min {min(index_ns):.0f} / median {statistics.median(index_ns):.0f} "
         "ns per step (plain Python path, as benchmarks/bench.py)"
     )
-    if args.json:
-        args.json.write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    _history.record(args, "bench_gym", fig)
 
 
 if __name__ == "__main__":

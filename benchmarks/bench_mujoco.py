@@ -1,7 +1,7 @@
 """Speed of the MuJoCo plant: one 30 s run at 1 kHz, its ratio to the reduced kernel, and the
 cost of the loop per control period against the engine's own step time.
 
-    PYTHONPATH=src python benchmarks/bench_mujoco.py [--rounds 7] [--json FILE]   # ~1 min
+    PYTHONPATH=src python benchmarks/bench_mujoco.py [--rounds 7] [--no-history]   # ~1 min
 
 The run is T-NTSM of the built-in ``mujoco`` scenario (the paper's task and gains with a boundary
 layer, DC motors and 30 N m limits; the paper's own unlimited torques lift the robot off the floor
@@ -36,8 +36,8 @@ import json
 import statistics
 import sys
 import time
-from pathlib import Path
 
+import _history
 import mujoco
 import numpy as np
 from numba import cfunc, njit, types
@@ -79,7 +79,7 @@ def _stats(xs: list[float]) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=7, help="interleaved rounds (default 7)")
-    ap.add_argument("--json", type=Path, default=None, help="also write the figures to FILE")
+    _history.add_arguments(ap)
     args = ap.parse_args(argv)
 
     sc = st.builtin_scenario("mujoco")
@@ -179,8 +179,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     json.dump(out, sys.stdout, indent=2)
     print()
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+    _history.record(args, "bench_mujoco", out)
     return out
 
 

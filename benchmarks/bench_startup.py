@@ -2,7 +2,7 @@
 ``scenarios``, ``show paper`` and an error for a bad argument (``show nope``), for these sources
 and for a baseline copy of the sources, interleaved (baseline, new, baseline, new, ...).
 
-    python benchmarks/bench_startup.py [--baseline /tmp/base/src] [--rounds 9] [--json FILE]
+    python benchmarks/bench_startup.py [--baseline /tmp/base/src] [--rounds 9] [--no-history]
 
 ``--baseline`` and ``--new`` (default: this checkout's ``src``) are folders holding a
 ``smctrack`` package (e.g. ``git archive a8b7621 src | tar -x -C /tmp/base``).  Each command
@@ -14,13 +14,14 @@ median seconds.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import _history
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 CASES = {
@@ -46,7 +47,7 @@ def main() -> None:
     ap.add_argument("--baseline", type=Path)
     ap.add_argument("--new", type=Path, default=SRC)
     ap.add_argument("--rounds", type=int, default=9)
-    ap.add_argument("--json", type=Path)
+    _history.add_arguments(ap)
     a = ap.parse_args()
     trees = {"new": a.new} | ({"baseline": a.baseline} if a.baseline else {})
     times: dict[str, dict[str, list[float]]] = {t: {c: [] for c in CASES} for t in trees}
@@ -71,8 +72,7 @@ def main() -> None:
             for tree in trees
         )
         print(f"{case:20s} (min / median)  {row}")
-    if a.json:
-        a.json.write_text(json.dumps(out, indent=2) + "\n")
+    _history.record(a, "bench_startup", out)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Speed of ``smctrack tune`` on the realistic scenario (30 s at 1 kHz, motors, noise).
 
-    python benchmarks/bench_tune.py [--trials 200] [--draws 64] [--controller tntsm] [--json F]
+    python benchmarks/bench_tune.py [--trials 200] [--draws 64] [--controller tntsm] [--no-history]
 
 Prints trials/s, the wall time of the trials and of the whole job (draws built, baseline,
 held-out validation, outputs), and the fraction of the trials' time spent outside the batch
@@ -12,10 +12,11 @@ kernels are compiled (and cached) by a one-trial warm-up first, outside the timi
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
 from pathlib import Path
+
+import _history
 
 
 def main() -> None:
@@ -24,7 +25,7 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=64)
     ap.add_argument("--controller", default="tntsm")
     ap.add_argument("--scenario", default="realistic")
-    ap.add_argument("--json", type=Path, default=None, help="also write the figures to FILE")
+    _history.add_arguments(ap)
     args = ap.parse_args()
 
     import smctrack as st
@@ -77,8 +78,7 @@ def main() -> None:
         f"  held-out score: tuned {res['held_out']['tuned']} vs untuned "
         f"{res['held_out']['untuned']}"
     )
-    if args.json:
-        args.json.write_text(json.dumps(res, indent=2) + "\n")
+    _history.record(args, "bench_tune", res)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """precision="fast" against "exact": metric differences and speed on 1,000 paper runs.
 
-    python benchmarks/fast_precision.py [--runs 1000] [--rounds 3] [--json FILE]
+    python benchmarks/fast_precision.py [--runs 1000] [--rounds 3] [--no-history]
 
 For each controller of the paper scenario: a batch of ``--runs`` paper runs (platform mass
 1.0-1.4x, inertia 1.2x, as benchmarks/bench.py's batch) through the exact SoA kernel and its
@@ -13,11 +13,10 @@ the fast variant's first call in this process (compile, or load from the kernel 
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 
+import _history
 import numpy as np
 
 import smctrack as st
@@ -28,7 +27,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--json", type=Path, default=None)
+    _history.add_arguments(ap)
     args = ap.parse_args()
     sc = st.builtin_scenario("paper")
     doc: dict = {"runs": args.runs, "rounds": args.rounds, "controllers": {}}
@@ -87,8 +86,7 @@ def main() -> None:
             f"; fast / exact per round min {d['speedup']['min']:.2f} / median "
             f"{d['speedup']['median']:.2f}; fast first call {d['fast_first_call_s']:.1f} s"
         )
-    if args.json:
-        args.json.write_text(json.dumps(doc, indent=1))
+    _history.record(args, "fast_precision", doc)
 
 
 if __name__ == "__main__":

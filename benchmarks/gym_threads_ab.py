@@ -3,21 +3,20 @@ from a shared iterator by every core, ``old``) against the current one (``auto``
 1,024 robots; ``two``: two threads on contiguous block ranges, forced) and one thread, in
 interleaved rounds in one process, env-steps/s best / median.
 
-    python benchmarks/gym_threads_ab.py [--json FILE] [N ...]
+    python benchmarks/gym_threads_ab.py [--no-history] [N ...]
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import statistics
 import time
 import types
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
+import _history
 import numpy as np
 
 
@@ -46,7 +45,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sizes", nargs="*", type=int, default=[64, 1024, 2048, 4096])
     ap.add_argument("--rounds", type=int, default=7)
-    ap.add_argument("--json", type=Path, default=None)
+    _history.add_arguments(ap)
     args = ap.parse_args()
 
     import smctrack as st
@@ -96,8 +95,7 @@ def main() -> None:
         for e in envs.values():
             e.close()
     fig["load_after"] = os.getloadavg()
-    if args.json:
-        args.json.write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    _history.record(args, "gym_threads_ab", fig)
 
 
 if __name__ == "__main__":
