@@ -14,8 +14,9 @@ A record::
 1-, 5- and 15-minute load averages at the end of the run, ``numbers`` what the script measured
 (its own keys; a baseline's sources are named there), ``note`` optional free text.  Records
 taken before the scripts wrote this file were converted from their result files and from the
-text of docs/results.md; their ``host.cpu`` is ``null`` (not recorded) and ``note`` says where
-``commit`` came from.
+text of docs/results.md: their ``host.cpu`` and ``host.load`` are ``null`` (not recorded),
+``host.load_range`` is the load average's range as noted then, ``date`` is only a day where no
+time was noted, and ``note`` says where ``commit`` came from.
 
     python benchmarks/_history.py [BENCHMARK] [--all]   # the latest record (of each benchmark)
 """

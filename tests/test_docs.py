@@ -204,3 +204,21 @@ def test_readme_lists_the_outputs_of_sweep_and_tune(command, files):
 def test_outputs_md_says_resume_is_for_sweep_and_tune():
     text = (ROOT / "docs" / "outputs.md").read_text(encoding="utf-8")
     assert "**`--resume`** (sweep and tune" in text and "(sweep only)" not in text
+
+
+def test_benchmark_history_records_and_the_files_docs_cite():
+    """benchmarks/history.jsonl is one JSON record per line with the fields benchmarks/_history.py
+    documents; every benchmarks/ file the docs name exists."""
+    import json
+
+    lines = (ROOT / "benchmarks" / "history.jsonl").read_text(encoding="utf-8").splitlines()
+    assert lines
+    for ln in lines:
+        rec = json.loads(ln)
+        assert {"date", "commit", "host", "benchmark", "command", "numbers"} <= set(rec), ln[:80]
+        assert re.fullmatch(r"\d{4}-\d\d-\d\d(T\d\d:\d\d(:\d\d)?\+00:00)?", rec["date"]), rec
+        assert isinstance(rec["numbers"], dict) and rec["numbers"], rec["benchmark"]
+    docs = [ROOT / "README.md", ROOT / "CONTRIBUTING.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    for doc in docs:
+        for name in re.findall(r"benchmarks/[\w./-]+\.(?:py|jsonl|json)\b", doc.read_text("utf-8")):
+            assert (ROOT / name).exists(), (doc.name, name)
