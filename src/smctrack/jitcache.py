@@ -390,9 +390,7 @@ def _kernel_of(setup, base):
     (never on disk)."""
     from .control.smc import CONTROLLERS
 
-    spec = CONTROLLERS[setup.controller.kind]
-    n_gains = setup.controller.as_array().size
-    return base if spec.builtin else CONTROLLERS.kernel(spec.name, base, n_gains)
+    return CONTROLLERS[setup.controller.kind].kernel(base)
 
 
 def shareable(setup) -> bool:

@@ -766,7 +766,7 @@ def plain_kernel(channel_law=None):
     return _PLAIN[key][1]
 
 
-def _loop_kernel(backend: str, channel_law, spec, n_gains: int):
+def _loop_kernel(backend: str, channel_law, spec):
     """The closed-loop kernel :func:`simulate` runs for the law ``spec``: compiled, or the
     plain Python path (for ``backend="python"`` and for a ``channel_law``, with a warning unless
     asked for); a law registered at run time gets the kernel relinked to its channel function."""
@@ -782,7 +782,7 @@ def _loop_kernel(backend: str, channel_law, spec, n_gains: int):
     if not spec.builtin:
         if channel_law is not None:
             raise ValueError(f"channel_law: {spec.name!r} is a registered law with its own channel")
-        return CONTROLLERS.kernel(spec.name, _closed_loop, n_gains, backend == "compiled")
+        return spec.kernel(_closed_loop, backend == "compiled")
     if backend == "compiled" and channel_law is None:
         return _closed_loop
     return plain_kernel(channel_law)
@@ -826,7 +826,7 @@ def simulate(
             return simulate_mujoco(setup, ref)
     spec = CONTROLLERS[setup.controller.kind]
     gains = setup.controller.as_array()
-    kernel = _loop_kernel(backend, channel_law, spec, gains.size)
+    kernel = _loop_kernel(backend, channel_law, spec)
     out = np.empty((t.size, len(SIGNAL_COLUMNS)))  # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
@@ -844,7 +844,7 @@ def simulate(
         "noise": noise,
         "out": out,
     }
-    check_loop_arrays(a, gains.size if not spec.builtin else N_GAINS)
+    check_loop_arrays(a, spec.n_gains)
     with phase("kernel"):
         status, last = kernel(
             RunArrays(*(a[f] for f in RunArrays._fields)),

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numba import njit
 
-from .control.controller import _B, _PAR, _control_py
+from .control.controller import _B, _control_py
 from .engine.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
 from .model.plant import PlantParams, plant_problems
 from .model.robot import RobotParams, _wheel_speeds
@@ -622,11 +622,7 @@ def simulate_mujoco(
     last = t.size - 1
     lib = _engine_library(mujoco) if compiled and not capture else None
     if lib is not None:
-        loop = (
-            _mj_loop
-            if spec.builtin
-            else CONTROLLERS.kernel(spec.name, _mj_loop, ctrl._par.size - _PAR.rows)
-        )
+        loop = spec.kernel(_mj_loop)
         engine = (qpos, qvel, dctrl, xfrc, warn)
         k, skip = 0, -1
         with _EngineHandlers(lib) as handlers:

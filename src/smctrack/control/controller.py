@@ -212,13 +212,9 @@ class TrackingController:
         self._h = float(period)
         self._tmax = math.inf if torque_limit is None else float(torque_limit)
         check_array("kinematic", self._kin, (KIN_GAINS.size,))
-        n_gains = N_GAINS if self.spec.builtin else self._g.size  # a registered law's own
+        n_gains = self.spec.n_gains
         check_array("dynamic", self._g, (n_gains,))
-        self._kernel = (
-            _control_py
-            if self.spec.builtin
-            else CONTROLLERS.kernel(self.spec.name, _control_py, n_gains)
-        )
+        self._kernel = self.spec.kernel(_control_py)
         check_array("nominal", self._nomp, (ROBOT.size,))
         self._par = np.concatenate(
             [self._kin, self._nomp, [self._tmax, self._h, self.spec.code], self._g]

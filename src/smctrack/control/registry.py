@@ -16,6 +16,10 @@ its per-channel function instead::
 ``accel`` enters taubar = Mbar0 (V_d' + accel) + Cbar0 V, ``z`` a per-channel state.)  The
 kernels are relinked to call it in place of the built-in dispatch (:mod:`smctrack.engine.relink`):
 compiled once per process and law, inlined as the built-in laws are.
+
+Everything a caller needs of a law is on its spec: its gain count (:attr:`ControllerSpec.n_gains`),
+the gains ``smctrack tune`` searches (:attr:`ControllerSpec.tunable`) and the kernel to run
+(:meth:`ControllerSpec.kernel`).
 """
 
 from __future__ import annotations
@@ -25,16 +29,20 @@ import inspect
 import itertools
 import json
 import marshal
+import math
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from functools import cached_property
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 if TYPE_CHECKING:
     from .smc import LawParams
 
 __all__ = [
     "ControllerSpec",
+    "Tunable",
+    "tunable_from_fields",
     "LawRegistry",
     "LAWS",
     "register_law",
@@ -44,6 +52,59 @@ __all__ = [
 
 #: first kernel code handed to a law registered at run time (built-in codes are below it)
 FIRST_REGISTERED_CODE = 100
+#: decades either side of a field's default in a search range derived from its bounds
+#: (:func:`tunable_from_fields`)
+DEFAULT_DECADES = 2
+
+
+class Tunable(NamedTuple):
+    """A tunable gain's default search range (``smctrack tune``, :mod:`smctrack.studies.tune`).
+
+    ``scale``: ``"log"`` or ``"linear"`` sampling in [low, high]; ``"odd-ratio"`` (key ``pq``):
+    the pair of odd integers (p, q) with low < p/q < high, one choice among the valid pairs;
+    ``above="pq"``: the value sampled is the offset above p/q (NFTSM's gamma > p/q).
+    """
+
+    low: float
+    high: float
+    scale: str = "log"
+    above: str | None = None
+
+
+def _bounds(info) -> tuple[float | None, float | None]:
+    """(lower, upper) limits of a pydantic field (gt / ge, lt / le), None where it has none."""
+    lo = hi = None
+    for m in info.metadata:
+        for name in ("gt", "ge"):
+            if getattr(m, name, None) is not None:
+                lo = float(getattr(m, name))
+        for name in ("lt", "le"):
+            if getattr(m, name, None) is not None:
+                hi = float(getattr(m, name))
+    return lo, hi
+
+
+def tunable_from_fields(params: type[LawParams]) -> dict[str, Tunable]:
+    """The search space of a law that declares no ``TUNABLE``, from its fields' bounds: each
+    ``float`` field with a finite default v, bounded on both sides, linear between its bounds;
+    bounded below by 0 or more only (``gt=0``, say) with v > 0, log-scale over
+    [max(bound, v / 100), 100 v] (:data:`DEFAULT_DECADES` decades either side).  Other fields
+    (ints, tags, unbounded floats) are not tuned: declare ``TUNABLE`` to tune them."""
+    out: dict[str, Tunable] = {}
+    for name, info in params.model_fields.items():
+        v = info.default
+        if name == "kind" or info.annotation is not float or not isinstance(v, int | float):
+            continue
+        lo, hi = _bounds(info)
+        span = 10.0**DEFAULT_DECADES
+        if not math.isfinite(v) or lo is None:
+            continue
+        if hi is not None:
+            if lo < hi:
+                out[name] = Tunable(lo, hi, "linear")
+        elif lo >= 0 and v > 0 and v * span > lo:
+            out[name] = Tunable(max(lo, v / span), v * span, "log")
+    return out
 
 
 @dataclass(frozen=True)
@@ -75,6 +136,33 @@ class ControllerSpec:
     def builtin(self) -> bool:
         """Compiled into the kernels (no ``channel`` of its own)."""
         return self.channel is None
+
+    @cached_property
+    def n_gains(self) -> int:
+        """The length of the law's gain vector, ``as_array()`` of its default parameters (the
+        built-in laws' ``N_GAINS``-long shared vector; a registered law's own length, the same
+        for every value of its parameters)."""
+        return len(self.params.model_validate({}).as_array())
+
+    @property
+    def tunable(self) -> dict[str, Tunable]:
+        """The gains ``smctrack tune`` searches by default: the ``TUNABLE`` its params class
+        declares (``{}``: none), else the ranges :func:`tunable_from_fields` derives from the
+        fields' bounds."""
+        from .smc import LawParams
+
+        declared = self.params.TUNABLE
+        if declared is LawParams.TUNABLE:  # not declared by the law
+            return tunable_from_fields(self.params)
+        return dict(declared)
+
+    def kernel(self, base: Any, compiled: bool = True) -> Any:
+        """The kernel to run this law: ``base`` itself (a compiled kernel) for a built-in law,
+        else ``base`` relinked to the law's channel (:meth:`LawRegistry.kernel`, built once per
+        process), compiled or plain Python."""
+        if self.builtin:  # (a built-in law's plain Python path is the caller's: purepy)
+            return base
+        return LAWS.kernel(self.name, base, self.n_gains, compiled)
 
     def digest(self) -> str:
         """sha256 (16 hex) of what a registered law's results depend on besides its gains: the
@@ -165,6 +253,13 @@ class LawRegistry(Mapping[str, ControllerSpec]):
                 raise ValueError(f"register: channel and offset of {spec.name!r} must be callable")
             if spec.ideal_bound:
                 raise ValueError("register: only the built-in kinematic law is an ideal bound")
+            try:
+                spec.n_gains  # noqa: B018 - read once: the defaults must give the gain vector
+            except Exception as exc:
+                raise ValueError(
+                    f"register: {spec.params.__name__}() must build with its defaults and give "
+                    f"as_array() (its gain count): {exc}"
+                ) from None
             spec = replace(spec, code=next(self._codes))
         self._entries[spec.name] = _Entry(spec)
         self._changed()

@@ -35,7 +35,7 @@ with boundary-layer width phi.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, ClassVar, Literal, NamedTuple
+from typing import TYPE_CHECKING, ClassVar, Literal
 
 import numpy as np
 from numba import njit
@@ -45,7 +45,7 @@ from ..engine.jit import piece
 from ..engine.layouts import Layout
 from ..engine.shapes import check_array
 from ..engine.vmath import vexp, vpow, vtanh
-from .registry import LAWS, ControllerSpec
+from .registry import LAWS, ControllerSpec, Tunable
 
 __all__ = [
     "LawParams",
@@ -102,20 +102,6 @@ CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 BUILTIN_CODES = frozenset({NTSM, NFTSM, TNTSM, CTC, LSMC, STA, KINEMATIC})
 
 
-class Tunable(NamedTuple):
-    """A tunable gain's default search range (``smctrack tune``, :mod:`smctrack.studies.tune`).
-
-    ``scale``: ``"log"`` or ``"linear"`` sampling in [low, high]; ``"odd-ratio"`` (key ``pq``):
-    the pair of odd integers (p, q) with low < p/q < high, one choice among the valid pairs;
-    ``above="pq"``: the value sampled is the offset above p/q (NFTSM's gamma > p/q).
-    """
-
-    low: float
-    high: float
-    scale: str = "log"
-    above: str | None = None
-
-
 class LawParams(BaseModel):
     """Base of every dynamic-law parameter set (the type of ``Setup.controller``): frozen,
     unknown keys rejected.
@@ -137,7 +123,8 @@ class LawParams(BaseModel):
         # to the front of every law's fields (and of its dumped table)
         kind: str
 
-    #: the gains ``smctrack tune`` searches, with default ranges (none: not tunable)
+    #: the gains ``smctrack tune`` searches, with default ranges (``{}``: not tunable); a law
+    #: that declares none is searched over its fields' bounds (``ControllerSpec.tunable``)
     TUNABLE: ClassVar[dict[str, Tunable]] = {}
 
     def as_array(self) -> np.ndarray:  # pragma: no cover - abstract

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..control.smc import CONTROLLERS, N_GAINS
+from ..control.smc import CONTROLLERS
 from ..metrics import METRIC_KEYS, run_status
 from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
@@ -123,9 +123,8 @@ def run_batch_arrays(
     if layout == "soa":
         return run_soa(a, out, threads, precision)
     spec = CONTROLLERS.of_code(int(a["kind"]))
-    n_gains = N_GAINS if spec.builtin else a["g"].shape[-1]
-    kernel = _batch if spec.builtin else CONTROLLERS.kernel(spec.name, _batch, n_gains)
-    check_batch_arrays(a, out, n_gains)
+    check_batch_arrays(a, out, spec.n_gains)
+    kernel = spec.kernel(_batch)
     kernel(BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
     return out
 

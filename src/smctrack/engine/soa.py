@@ -565,9 +565,8 @@ def run_soa(
     check_precision(precision)
     kind, frame = int(a["kind"]), int(a["frame"])
     spec = CONTROLLERS.of_code(kind)
-    n_gains = N_GAINS if spec.builtin else a["g"].shape[-1]
-    check_batch_arrays(a, out, n_gains)
-    soa = _soa_block if spec.builtin else CONTROLLERS.kernel(spec.name, _soa_block, n_gains)
+    check_batch_arrays(a, out, spec.n_gains)
+    soa = spec.kernel(_soa_block)
     if precision == "fast":
         soa = fast_variant(soa)
     R = a["x0"].shape[0]

@@ -431,11 +431,7 @@ class RobotBatch:
         if self._kernel is None:
             c = self.constants()
             spec = CONTROLLERS.of_code(int(c["kind"]))
-            base = (
-                _step_blocks
-                if spec.builtin
-                else CONTROLLERS.kernel(spec.name, _step_blocks, self.params["g"].shape[1])
-            )
+            base = spec.kernel(_step_blocks)
             if self.precision == "fast":
                 base = fast_variant(base)
             self._lit = tuple(c[name] for name in _LITERALS)

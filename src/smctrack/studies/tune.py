@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 
-from ..control.smc import CONTROLLERS, N_GAINS, LawParams, Tunable
+from ..control.smc import CONTROLLERS, LawParams, Tunable
 from .tunespec import (  # noqa: F401  (re-exported: the schema side of tune)
     OBJECTIVE_METRICS,
     RISKS,
@@ -184,7 +184,8 @@ class DrawSet:
         if CONTROLLERS[law.kind].code != self.arrays["kind"]:
             raise ValueError(f"{law.kind}: not the kind of controller {self.label!r}")
         a = dict(self.arrays)
-        a["g"] = np.ascontiguousarray(np.broadcast_to(law.as_array(), (self.draws, N_GAINS)))
+        n_gains = CONTROLLERS[law.kind].n_gains  # the law's own gain vector
+        a["g"] = np.ascontiguousarray(np.broadcast_to(law.as_array(), (self.draws, n_gains)))
         return run_batch_arrays(a, threads=self.threads, precision=self.precision)
 
 

@@ -1,7 +1,7 @@
 """The ``[tune]`` table of a scenario (schema side of ``smctrack tune``): gain ranges, the
-objective and its risk measure, and the search space of a law (its declared ``TUNABLE`` gains,
-narrowed or widened by the table).  Imports no study code, so the scenario schema can hold it;
-the tuning itself is :mod:`smctrack.studies.tune`.  See docs/tuning.md.
+objective and its risk measure, and the search space of a law (its declared ``TUNABLE`` gains, or
+its fields' bounds, narrowed or widened by the table).  Imports no study code, so the scenario
+schema can hold it; the tuning itself is :mod:`smctrack.studies.tune`.  See docs/tuning.md.
 """
 
 from __future__ import annotations
@@ -175,14 +175,15 @@ def _field_floor(cls: type[LawParams], name: str) -> tuple[float, bool] | None:
 def _space_of(law: LawParams, spec: TuneSpec | None, label: str) -> dict[str, Tunable]:
     """The merged search space; ValueError('tune.gains...: ...') on a bad override."""
     cls = type(law)
-    space = dict(cls.TUNABLE)
+    declared = CONTROLLERS[law.kind].tunable  # TUNABLE, or the fields' bounds
+    space = dict(declared)
     if getattr(law, "switching", None) == "sign":
         space.pop("boundary_layer", None)  # unused by the sign switching function
     over = {} if spec is None else spec.gains.get(label, {})
     for name, rng in over.items():
         where = f"tune.gains.{label}.{name}"
-        if name not in cls.TUNABLE:
-            known = ", ".join(cls.TUNABLE) or "none"
+        if name not in declared:
+            known = ", ".join(declared) or "none"
             raise ValueError(f"{where}: unknown gain of {law.kind} (tunable: {known})")
         if name not in space:
             raise ValueError(f"{where}: not used with switching = 'sign'; remove it")
@@ -223,8 +224,9 @@ def _space_of(law: LawParams, spec: TuneSpec | None, label: str) -> dict[str, Tu
 
 
 def search_space(scenario: Scenario, label: str) -> dict[str, Tunable]:
-    """The gains of controller ``label`` that tune searches: the law's declared defaults
-    (``TUNABLE`` of its parameter class) with the scenario's ``[tune.gains.LABEL]`` applied."""
+    """The gains of controller ``label`` that tune searches: the law's defaults
+    (:attr:`~smctrack.control.registry.ControllerSpec.tunable`: the ``TUNABLE`` of its parameter
+    class, or ranges from its fields' bounds) with the scenario's ``[tune.gains.LABEL]`` applied."""
     label = scenario.controller_label(label)  # (a title such as T-NTSM names its label)
     law = scenario.controllers[label]
     space = _space_of(law, scenario.tune, label)
@@ -238,7 +240,7 @@ def tunable_labels(scenario: Scenario) -> list[str]:
     return [
         lab
         for lab, law in scenario.controllers.items()
-        if type(law).TUNABLE and not CONTROLLERS[law.kind].ideal_bound
+        if CONTROLLERS[law.kind].tunable and not CONTROLLERS[law.kind].ideal_bound
     ]
 
 
