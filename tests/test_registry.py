@@ -1,11 +1,14 @@
 """Adding a control law touches one place: a law defined in this file only, registered through
 the public API, runs through a scenario file, ``simulate`` (compiled and plain),
-``simulate_batch`` (both layouts) and ``compare``.
+``simulate_batch`` (both layouts), ``compare``, ``sweep``, ``tune``, the Gym environment, the
+``TrackingController`` and the MuJoCo plant.
 
-The law: PD on the integrated velocity error, accel = kp eps1 + kd eps2, reported surface
-s = eps2 + (kp / kd) eps1 -- the computed-torque law (``ctc``) written anew, so every result
-must equal CTC's with the same kp, kd, and another gain must change them.  Its gain vector has
-17 entries (kd last), longer than the built-in laws' 16: no packer elsewhere needs an edit.
+The law is CONTRIBUTING.md's example: PD on the integrated velocity error, accel = kp eps1 +
+kd eps2, reported surface s = eps2 + (kp / kd) eps1 -- the computed-torque law (``ctc``) written
+anew, so every result must equal CTC's with the same kp, kd, and another gain must change them
+(the law's own channel ran, not the built-in dispatch).  Its gain vector has 2 entries, shorter
+than the built-in laws' 16, and it declares no ``TUNABLE``: tune searches its fields' bounds.  A
+second law with 17 gains (longer than the built-in vector) checks that no packer assumes 16.
 """
 
 from __future__ import annotations
@@ -21,32 +24,51 @@ from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
 import smctrack as st
-from smctrack.control.registry import LAWS, ControllerSpec
+from smctrack.control.registry import LAWS, ControllerSpec, Tunable
+from smctrack.control.smc import N_GAINS
 from smctrack.engine.batch import batch_arrays
 from smctrack.engine.soa import _soa_block
 from smctrack.jitcache import COMPILE_SECONDS, compile_estimate, needs_compile
 from smctrack.model.reference import Curve
 from smctrack.simulate import _closed_loop
 
-N_PD = 17  # one more than the built-in laws' gain vector
 
-
-class PDParams(st.LawParams):
-    """PD law on the integrated velocity error (test only): accel = kp eps1 + kd eps2."""
+class PDParams(st.LawParams):  # CONTRIBUTING.md's example law, as written there
+    """PD on the integrated velocity error: accel = kp eps1 + kd eps2."""
 
     kind: Literal["pd"] = "pd"
     kp: float = Field(100.0, gt=0, allow_inf_nan=False)
     kd: float = Field(20.0, gt=0, allow_inf_nan=False)
 
     def as_array(self) -> np.ndarray:
-        g = np.zeros(N_PD)
-        g[0], g[N_PD - 1] = self.kp, self.kd
-        return g
+        return np.array([self.kp, self.kd])
 
 
 @njit
 def pd_channel(g, t, h, eps1, eps2, s0, z):
-    kp, kd = g[0], g[N_PD - 1]
+    """One channel (u or w): returns (surface s, accel, next per-channel state z)."""
+    return eps2 + (g[0] / g[1]) * eps1, g[0] * eps1 + g[1] * eps2, z
+
+
+N_LONG = 17  # one more than the built-in laws' gain vector
+
+
+class LongPDParams(st.LawParams):
+    """The same PD law with a 17-entry gain vector (kd last)."""
+
+    kind: Literal["pd17"] = "pd17"
+    kp: float = Field(100.0, gt=0, allow_inf_nan=False)
+    kd: float = Field(20.0, gt=0, allow_inf_nan=False)
+
+    def as_array(self) -> np.ndarray:
+        g = np.zeros(N_LONG)
+        g[0], g[N_LONG - 1] = self.kp, self.kd
+        return g
+
+
+@njit
+def long_pd_channel(g, t, h, eps1, eps2, s0, z):
+    kp, kd = g[0], g[N_LONG - 1]
     return eps2 + (kp / kd) * eps1, kd * eps2 + kp * eps1, z
 
 
@@ -157,6 +179,7 @@ def test_compare_ranks_the_registered_law_with_the_others(scenario_file):
             a, b = frame.loc[(traj, "pd"), metric], frame.loc[(traj, "ctc"), metric]
             assert a == pytest.approx(b, rel=1e-12, abs=1e-12), (traj, metric)
     assert res.ranking.loc["pd", "score"] == res.ranking.loc["ctc", "score"]
+    assert frame.loc[("reference", "pd_soft"), "iae_u"] != frame.loc[("reference", "pd"), "iae_u"]
 
 
 def test_the_tracking_controller_runs_a_registered_law(pd_law):
@@ -198,10 +221,10 @@ def test_the_relinked_kernels_compile_in_memory_and_the_built_in_ones_stay_cache
 def test_the_lane_loops_of_a_registered_law_are_vectorised(setups, pd_law):
     a = batch_arrays([setups["pd"]])
     st.simulate_batch([setups["pd"]])
-    soa = st.CONTROLLERS.kernel("pd", _soa_block, N_PD)
+    soa = st.CONTROLLERS["pd"].kernel(_soa_block)
     ir = soa.inspect_llvm(soa.signatures[0])
     assert len(re.findall(r"fmul <(\d+) x double>", ir)) > 100, "not vectorised"
-    assert a["g"].shape == (1, N_PD)
+    assert a["g"].shape == (1, 2)
 
 
 def test_registration_is_checked_and_leaves_no_trace():
@@ -219,12 +242,142 @@ def test_registration_is_checked_and_leaves_no_trace():
         LAWS.register(ControllerSpec("bad", Bad, "x", ""))
     with pytest.raises(ValueError, match="built-in"):
         st.unregister_law("ctc")
+
+    class NoDefault(st.LawParams):
+        kind: Literal["nodef"] = "nodef"
+        k: float
+
+        def as_array(self):
+            return np.array([self.k])
+
+    with pytest.raises(ValueError, match=r"NoDefault\(\) must build with its defaults"):
+        st.register_law(NoDefault, pd_channel)  # its gain count is unknown
+    assert "nodef" not in st.CONTROLLERS
     before = list(st.CONTROLLERS)
     with LAWS.registered(ControllerSpec("bad", Bad, "x", "", channel=pd_channel)):
         assert isinstance(st.loads_scenario(SCENARIO_BAD).controllers["b"], Bad)
     assert list(st.CONTROLLERS) == before
     with pytest.raises(st.ScenarioError, match="kind: must be one of"):
         st.loads_scenario(SCENARIO_BAD)
+
+
+def test_the_spec_owns_its_gain_count_tunable_space_and_kernel(pd_law):
+    ctc = st.CONTROLLERS["ctc"]
+    assert pd_law.n_gains == 2 and ctc.n_gains == N_GAINS
+    assert ctc.tunable == st.CTCParams.TUNABLE  # declared: as declared
+    # declared nowhere: two decades either side of the default, above the bound gt=0
+    assert pd_law.tunable == {"kp": Tunable(1.0, 1e4, "log"), "kd": Tunable(0.2, 2000.0, "log")}
+    assert st.CONTROLLERS["kinematic"].tunable == {}
+    assert ctc.kernel(_closed_loop) is _closed_loop
+    relinked = pd_law.kernel(_closed_loop)
+    assert relinked is not _closed_loop and pd_law.kernel(_closed_loop) is relinked
+
+
+def test_a_search_space_from_field_bounds():
+    from smctrack.control.registry import tunable_from_fields
+
+    class P(st.LawParams):
+        kind: Literal["p"] = "p"
+        a: float = Field(0.5, gt=0, lt=1)  # both bounds: linear between them
+        b: float = Field(3.0, ge=1.0)  # a floor only: log, 2 decades, not below the floor
+        c: float = 2.0  # unbounded: not tuned
+        n: int = Field(3, gt=0)  # not a float: not tuned
+        off: float = Field(0.0, ge=0)  # default 0: no decades around it
+
+        def as_array(self):
+            return np.array([self.a])
+
+    assert tunable_from_fields(P) == {
+        "a": Tunable(0.0, 1.0, "linear"),
+        "b": Tunable(1.0, 300.0, "log"),
+    }
+
+
+@pytest.fixture(scope="module")
+def study(pd_law):
+    """The test scenario over 0.5 s with a [sweep.vary] table and a tiny [tune] table."""
+    return st.loads_scenario(SCENARIO).with_changes(
+        final_time=0.5,
+        sweep={"vary": {"uncertainty.m_c": {"dist": "uniform", "low": 0.8, "high": 1.4}}},
+        tune={"draws": 2, "validation_draws": 1},
+    )
+
+
+def test_sweep_runs_the_registered_law_s_own_channel(study):
+    pytest.importorskip("pandas")
+    frame = st.sweep(study, runs=2, seed=3).frame
+    rows = {c: frame[frame["controller"] == c].reset_index(drop=True) for c in frame["controller"]}
+    assert len(rows["pd"]) == 2 and set(rows["pd"]["status"]) == {"ok"}
+    for metric in st.METRIC_KEYS:
+        a, b = rows["pd"][metric].to_numpy(), rows["ctc"][metric].to_numpy()
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=metric)
+    assert np.all(rows["pd_soft"]["iae_u"].to_numpy() != rows["pd"]["iae_u"].to_numpy())
+    assert rows["pd"]["iae_u"][0] != rows["pd"]["iae_u"][1]  # the draws differ
+
+
+def test_tune_searches_a_law_without_tunable_over_its_field_bounds(study, monkeypatch, tmp_path):
+    pytest.importorskip("optuna")
+    pytest.importorskip("pandas")
+    from smctrack.studies.tune import DrawSet, search_space
+
+    monkeypatch.chdir(tmp_path)
+    assert search_space(study, "pd") == st.CONTROLLERS["pd"].tunable
+    res = st.tune(study, "pd", trials=2, draws=1)
+    assert len(res.trials) == 2 and res.trials["score"].nunique() == 2  # the gains mattered
+    best = res.scenario.controllers["pd"]
+    assert isinstance(best, PDParams) and 1.0 <= best.kp <= 1e4 and 0.2 <= best.kd <= 2000.0
+    # a tuning trial runs the law's own channel: CTC's rows with the same gains
+    pd_draws, ctc_draws = DrawSet.build(study, "pd", 2, 0), DrawSet.build(study, "ctc", 2, 0)
+    a = pd_draws.run(PDParams(kp=best.kp, kd=best.kd))
+    np.testing.assert_allclose(a, ctc_draws.run(st.CTCParams(kp=best.kp, kd=best.kd)), 0, 1e-12)
+    assert not np.array_equal(a, pd_draws.run(PDParams(kp=40.0)))
+
+
+def _zero_residual_episode(env, seed=1):
+    env.reset(seed=seed)
+    while True:
+        *_, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        if terminated or truncated:
+            return env.episode_result()
+
+
+def test_the_gym_env_runs_the_registered_law(study):
+    pytest.importorskip("gymnasium")
+    from smctrack.envs import PathTrackingEnv
+
+    sc = study.with_changes(final_time=0.2)
+    envs = {k: PathTrackingEnv(scenario=sc, action="residual", controller=k) for k in ("pd", "ctc")}
+    got = {k: _zero_residual_episode(env) for k, env in envs.items()}
+    np.testing.assert_allclose(got["pd"].data, got["ctc"].data, rtol=0, atol=1e-12)
+    ref = st.simulate(envs["pd"].unwrapped.episode_setup)
+    np.testing.assert_array_equal(got["pd"].data, ref.data)
+
+
+def test_the_mujoco_plant_runs_the_registered_law(study):
+    mujoco = pytest.importorskip("mujoco")
+    from smctrack.simulate_mujoco import _engine_library
+
+    sc = study.with_changes(final_time=0.3, plant={"kind": "mujoco"})
+    runs = {s.label: st.simulate(s) for s in sc.setups()}
+    assert runs["pd"].meta["plant"]["kind"] == "mujoco" and runs["pd"].ok
+    np.testing.assert_allclose(runs["pd"].data, runs["ctc"].data, rtol=0, atol=1e-12)
+    assert np.max(np.abs(runs["pd_soft"]["e2"] - runs["pd"]["e2"])) > 1e-6
+    if _engine_library(mujoco) is not None:  # the compiled loop, relinked to the law
+        assert any(k[0] == "_mj_loop" for k in LAWS._entries["pd"].kernels)
+
+
+def test_a_law_with_a_longer_gain_vector_than_the_built_in_one(setups):
+    ctc = dataclasses.replace(setups["ctc"], final_time=0.5)
+    with LAWS.registered(ControllerSpec("pd17", LongPDParams, "PD", "", channel=long_pd_channel)):
+        assert st.CONTROLLERS["pd17"].n_gains == N_LONG
+        long = dataclasses.replace(ctc, controller=LongPDParams(), label="pd17")
+        np.testing.assert_allclose(st.simulate(long).data, st.simulate(ctc).data, 0, 1e-12)
+        soft = (dataclasses.replace(long, controller=LongPDParams(kp=40.0)),)
+        m_long = st.simulate_batch([long, *soft])
+        m_ctc = st.simulate_batch([ctc, dataclasses.replace(ctc, controller=st.CTCParams(kp=40.0))])
+        for a, b in zip(m_long, m_ctc, strict=True):
+            assert a["iae_u"] == pytest.approx(b["iae_u"], rel=1e-12, abs=1e-12)
+        assert m_long[0]["iae_u"] != m_long[1]["iae_u"]
 
 
 SCENARIO_BAD = 'name = "b"\nfinal_time = 1.0\n[controllers.b]\nkind = "bad"\n'
@@ -321,8 +474,7 @@ def test_fingerprints_carry_the_code_of_the_registered_laws(pd_law, scenario_fil
 
     @njit
     def pd_channel_v2(g, t, h, eps1, eps2, s0, z):  # another law under the same name
-        kp, kd = g[0], g[N_PD - 1]
-        return eps2 + (kp / kd) * eps1, 2.0 * kd * eps2 + kp * eps1, z
+        return eps2 + (g[0] / g[1]) * eps1, g[0] * eps1 + 2.0 * g[1] * eps2, z
 
     st.unregister_law("pd")
     try:
