@@ -227,8 +227,9 @@ class LawRegistry(Mapping[str, ControllerSpec]):
     # -- changes
     def register(self, spec: ControllerSpec) -> ControllerSpec:
         """Add a law; returns its entry (with its kernel ``code``).  ``ValueError`` when the
-        name is taken, the params class does not carry ``kind = name``, or a law without
-        ``channel`` is not one of the built-in kernel codes."""
+        name is taken, the params class does not carry ``kind = name``, a law without
+        ``channel`` is not one of the built-in kernel codes, or a registered law's params do
+        not build with their defaults (its :attr:`~ControllerSpec.n_gains` is read from them)."""
         from .smc import BUILTIN_CODES, LawParams
 
         if spec.name in self._entries:
