@@ -119,6 +119,8 @@ class ControllerSpec:
     switching-function code (0 sign, 1 sat, 2 tanh) in its gain vector, if it has one (the
     batch kernel compiles one specialisation per code).  ``code`` is the kernel's number for
     the law: fixed for built-in laws, assigned by :meth:`LawRegistry.register` otherwise.
+    What the engines need of a law is read from here: :attr:`n_gains`, :attr:`tunable` and
+    :meth:`kernel`.
     """
 
     name: str
