@@ -30,6 +30,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     ),
     "control.registry": (
         "ControllerSpec",
+        "LawParams",
         "register_law",
         "unregister_law",
     ),
@@ -37,7 +38,6 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "CONTROLLERS",
         "CTCParams",
         "KinematicOnlyParams",
-        "LawParams",
         "LinearSMCParams",
         "NFTSMParams",
         "NTSMParams",
@@ -109,12 +109,11 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
     from .control.controller import TrackingController
     from .control.kinematic import KinematicGains, kinematic_law
-    from .control.registry import ControllerSpec, register_law, unregister_law
+    from .control.registry import ControllerSpec, LawParams, register_law, unregister_law
     from .control.smc import (
         CONTROLLERS,
         CTCParams,
         KinematicOnlyParams,
-        LawParams,
         LinearSMCParams,
         NFTSMParams,
         NTSMParams,

@@ -16,6 +16,10 @@ its per-channel function instead::
 ``accel`` enters taubar = Mbar0 (V_d' + accel) + Cbar0 V, ``z`` a per-channel state.)  The
 kernels are relinked to call it in place of the built-in dispatch (:mod:`smctrack.kernel.relink`):
 compiled once per process and law, inlined as the built-in laws are.
+
+Everything a caller needs of a law is on its spec: its gain count (:attr:`ControllerSpec.n_gains`),
+the gains ``smctrack tune`` searches (:attr:`ControllerSpec.tunable`) and the kernel to run
+(:meth:`ControllerSpec.kernel`).
 """
 
 from __future__ import annotations
@@ -25,16 +29,20 @@ import inspect
 import itertools
 import json
 import marshal
+import math
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any
+from functools import cached_property
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
-if TYPE_CHECKING:
-    from .smc import LawParams
+import numpy as np
+from pydantic import BaseModel, ConfigDict
 
 __all__ = [
     "ControllerSpec",
+    "Tunable",
+    "tunable_from_fields",
     "LawRegistry",
     "LAWS",
     "register_law",
@@ -44,6 +52,87 @@ __all__ = [
 
 #: first kernel code handed to a law registered at run time (built-in codes are below it)
 FIRST_REGISTERED_CODE = 100
+#: decades either side of a field's default in a search range derived from its bounds
+#: (:func:`tunable_from_fields`)
+DEFAULT_DECADES = 2
+
+
+class Tunable(NamedTuple):
+    """A tunable gain's default search range (``smctrack tune``, :mod:`smctrack.studies.tune`).
+
+    ``scale``: ``"log"`` or ``"linear"`` sampling in [low, high]; ``"odd-ratio"`` (key ``pq``):
+    the pair of odd integers (p, q) with low < p/q < high, one choice among the valid pairs;
+    ``above="pq"``: the value sampled is the offset above p/q (NFTSM's gamma > p/q).
+    """
+
+    low: float
+    high: float
+    scale: str = "log"
+    above: str | None = None
+
+
+def _bounds(info) -> tuple[float | None, float | None]:
+    """(lower, upper) limits of a pydantic field (gt / ge, lt / le), None where it has none."""
+    lo = hi = None
+    for m in info.metadata:
+        for name in ("gt", "ge"):
+            if getattr(m, name, None) is not None:
+                lo = float(getattr(m, name))
+        for name in ("lt", "le"):
+            if getattr(m, name, None) is not None:
+                hi = float(getattr(m, name))
+    return lo, hi
+
+
+def tunable_from_fields(params: type[LawParams]) -> dict[str, Tunable]:
+    """The search space of a law that declares no ``TUNABLE``, from its fields' bounds: each
+    ``float`` field with a finite default v, bounded on both sides, linear between its bounds;
+    bounded below by 0 or more only (``gt=0``, say) with v > 0, log-scale over
+    [max(bound, v / 100), 100 v] (:data:`DEFAULT_DECADES` decades either side).  Other fields
+    (ints, tags, unbounded floats) are not tuned: declare ``TUNABLE`` to tune them."""
+    out: dict[str, Tunable] = {}
+    for name, info in params.model_fields.items():
+        v = info.default
+        if name == "kind" or info.annotation is not float or not isinstance(v, int | float):
+            continue
+        lo, hi = _bounds(info)
+        span = 10.0**DEFAULT_DECADES
+        if not math.isfinite(v) or lo is None:
+            continue
+        if hi is not None:
+            if lo < hi:
+                out[name] = Tunable(lo, hi, "linear")
+        elif lo >= 0 and v > 0 and v * span > lo:
+            out[name] = Tunable(max(lo, v / span), v * span, "log")
+    return out
+
+
+class LawParams(BaseModel):
+    """Base of every dynamic-law parameter set (the type of ``Setup.controller``): frozen,
+    unknown keys rejected.
+
+    Each law sets ``kind`` (its key in ``CONTROLLERS``, a literal tag) and ``as_array()`` (the
+    gain vector its kernel reads).
+
+    Examples:
+        >>> import smctrack as st
+        >>> law = st.TNTSMParams()
+        >>> isinstance(law, st.LawParams), law.kind, st.CONTROLLERS[law.kind].params is type(law)
+        (True, 'tntsm', True)
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    if TYPE_CHECKING:
+        # declared for the type checker only: as a pydantic field here it would move ``kind``
+        # to the front of every law's fields (and of its dumped table)
+        kind: str
+
+    #: the gains ``smctrack tune`` searches, with default ranges (none: not tunable)
+    TUNABLE: ClassVar[dict[str, Tunable]] = {}
+
+    def as_array(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
 
 
 @dataclass(frozen=True)
@@ -58,6 +147,8 @@ class ControllerSpec:
     switching-function code (0 sign, 1 sat, 2 tanh) in its gain vector, if it has one (the
     batch kernel compiles one specialisation per code).  ``code`` is the kernel's number for
     the law: fixed for built-in laws, assigned by :meth:`LawRegistry.register` otherwise.
+    What the engines need of a law is read from here: :attr:`n_gains`, :attr:`tunable` and
+    :meth:`kernel`.
     """
 
     name: str
@@ -75,6 +166,31 @@ class ControllerSpec:
     def builtin(self) -> bool:
         """Compiled into the kernels (no ``channel`` of its own)."""
         return self.channel is None
+
+    @cached_property
+    def n_gains(self) -> int:
+        """The length of the law's gain vector, ``as_array()`` of its default parameters (the
+        built-in laws' ``N_GAINS``-long shared vector; a registered law's own length, the same
+        for every value of its parameters)."""
+        return len(self.params.model_validate({}).as_array())
+
+    @property
+    def tunable(self) -> dict[str, Tunable]:
+        """The gains ``smctrack tune`` searches by default: the ``TUNABLE`` its params class
+        declares (``{}``: none), else the ranges :func:`tunable_from_fields` derives from the
+        fields' bounds."""
+        declared = self.params.TUNABLE
+        if declared is LawParams.TUNABLE:  # not declared by the law
+            return tunable_from_fields(self.params)
+        return dict(declared)
+
+    def kernel(self, base: Any, compiled: bool = True) -> Any:
+        """The kernel to run this law: ``base`` itself (a compiled kernel) for a built-in law,
+        else ``base`` relinked to the law's channel (:meth:`LawRegistry.kernel`, built once per
+        process), compiled or plain Python."""
+        if self.builtin:  # (a built-in law's plain Python path is the caller's: purepy)
+            return base
+        return LAWS.kernel(self.name, base, self.n_gains, compiled)
 
     def digest(self) -> str:
         """sha256 (16 hex) of what a registered law's results depend on besides its gains: the
@@ -137,12 +253,12 @@ class LawRegistry(Mapping[str, ControllerSpec]):
         return f"LawRegistry({list(self._entries)})"
 
     # -- changes
-    def register(self, spec: ControllerSpec) -> ControllerSpec:
+    def register(self, spec: ControllerSpec, *, builtin: bool = False) -> ControllerSpec:
         """Add a law; returns its entry (with its kernel ``code``).  ``ValueError`` when the
-        name is taken, the params class does not carry ``kind = name``, or a law without
-        ``channel`` is not one of the built-in kernel codes."""
-        from .smc import BUILTIN_CODES, LawParams
-
+        name is taken, the params class does not carry ``kind = name``, a law has no
+        ``channel`` (only the built-in laws, compiled into the kernels under their codes, come
+        without one: :meth:`register_builtin`), or a registered law's params do not build with
+        their defaults (its :attr:`~ControllerSpec.n_gains` is read from them)."""
         if spec.name in self._entries:
             raise ValueError(f"register: a law named {spec.name!r} is registered already")
         if not (isinstance(spec.params, type) and issubclass(spec.params, LawParams)):
@@ -154,9 +270,7 @@ class LawRegistry(Mapping[str, ControllerSpec]):
                 f'kind: Literal["{spec.name}"] = "{spec.name}"'
             )
         if spec.channel is None:
-            if spec.code not in BUILTIN_CODES or any(
-                e.spec.code == spec.code for e in self._entries.values()
-            ):
+            if not builtin or any(e.spec.code == spec.code for e in self._entries.values()):
                 raise ValueError(f"register: {spec.name!r} needs a channel function")
         else:
             if not callable(spec.channel) or (
@@ -165,10 +279,22 @@ class LawRegistry(Mapping[str, ControllerSpec]):
                 raise ValueError(f"register: channel and offset of {spec.name!r} must be callable")
             if spec.ideal_bound:
                 raise ValueError("register: only the built-in kinematic law is an ideal bound")
+            try:
+                spec.n_gains  # noqa: B018 - read once: the defaults must give the gain vector
+            except Exception as exc:
+                raise ValueError(
+                    f"register: {spec.params.__name__}() must build with its defaults and give "
+                    f"as_array() (its gain count): {exc}"
+                ) from None
             spec = replace(spec, code=next(self._codes))
         self._entries[spec.name] = _Entry(spec)
         self._changed()
         return spec
+
+    def register_builtin(self, spec: ControllerSpec) -> ControllerSpec:
+        """Add a law compiled into the kernels under ``spec.code`` (``smctrack.control.smc``
+        registers its own laws so); its code must be free."""
+        return self.register(spec, builtin=True)
 
     def unregister(self, name: str) -> None:
         """Remove a law registered at run time (built-in laws stay)."""

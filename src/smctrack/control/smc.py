@@ -35,17 +35,17 @@ with boundary-layer width phi.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, ClassVar, Literal, NamedTuple
+from typing import ClassVar, Literal
 
 import numpy as np
 from numba import njit
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from ..kernel.jit import piece
 from ..kernel.layouts import Layout
 from ..kernel.shapes import check_array
 from ..kernel.vmath import vexp, vpow, vtanh
-from .registry import LAWS, ControllerSpec
+from .registry import LAWS, ControllerSpec, LawParams, Tunable
 
 __all__ = [
     "LawParams",
@@ -100,48 +100,6 @@ G_SWITCH = GAINS["switch"]
 CTC, LSMC, STA, KINEMATIC = 10, 11, 12, 13
 #: the laws compiled into the kernels (see :func:`_channel_law`)
 BUILTIN_CODES = frozenset({NTSM, NFTSM, TNTSM, CTC, LSMC, STA, KINEMATIC})
-
-
-class Tunable(NamedTuple):
-    """A tunable gain's default search range (``smctrack tune``, :mod:`smctrack.studies.tune`).
-
-    ``scale``: ``"log"`` or ``"linear"`` sampling in [low, high]; ``"odd-ratio"`` (key ``pq``):
-    the pair of odd integers (p, q) with low < p/q < high, one choice among the valid pairs;
-    ``above="pq"``: the value sampled is the offset above p/q (NFTSM's gamma > p/q).
-    """
-
-    low: float
-    high: float
-    scale: str = "log"
-    above: str | None = None
-
-
-class LawParams(BaseModel):
-    """Base of every dynamic-law parameter set (the type of ``Setup.controller``): frozen,
-    unknown keys rejected.
-
-    Each law sets ``kind`` (its key in ``CONTROLLERS``, a literal tag) and ``as_array()`` (the
-    gain vector its kernel reads).
-
-    Examples:
-        >>> import smctrack as st
-        >>> law = st.TNTSMParams()
-        >>> isinstance(law, st.LawParams), law.kind, st.CONTROLLERS[law.kind].params is type(law)
-        (True, 'tntsm', True)
-    """
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    if TYPE_CHECKING:
-        # declared for the type checker only: as a pydantic field here it would move ``kind``
-        # to the front of every law's fields (and of its dumped table)
-        kind: str
-
-    #: the gains ``smctrack tune`` searches, with default ranges (none: not tunable)
-    TUNABLE: ClassVar[dict[str, Tunable]] = {}
-
-    def as_array(self) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
 
 
 class _SMCParams(LawParams):
@@ -384,7 +342,7 @@ for _spec in (
         ideal_bound=True,
     ),
 ):
-    LAWS.register(_spec)
+    LAWS.register_builtin(_spec)
 del _spec
 
 
