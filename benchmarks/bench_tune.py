@@ -28,26 +28,20 @@ def main() -> None:
     args = ap.parse_args()
 
     import smctrack as st
-    from smctrack.studies.tune import run_tune
+    from smctrack.studies.tune import TuneOptions, run_tune
 
     sc = st.builtin_scenario(args.scenario)
     with tempfile.TemporaryDirectory(prefix="bench-tune-") as tmp:
         run_tune(
             sc.with_changes(final_time=1.0),
             Path(tmp) / "warm",
-            [args.controller],
-            trials=1,
-            draws=2,
-            figures=False,
+            TuneOptions([args.controller], trials=1, draws=2, figures=False),
         )  # compile outside the timings
         t0 = time.perf_counter()
         doc = run_tune(
             sc,
             Path(tmp) / "t",
-            [args.controller],
-            trials=args.trials,
-            draws=args.draws,
-            figures=False,
+            TuneOptions([args.controller], trials=args.trials, draws=args.draws, figures=False),
         )
         wall = time.perf_counter() - t0
     d = doc["controllers"][args.controller]

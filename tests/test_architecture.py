@@ -210,3 +210,73 @@ def test_public_names_stay_where_they_were():
     assert reproduce.REPRODUCE_CONTROLLERS == paper.PAPER_CONTROLLERS == ("ntsm", "nftsm", "tntsm")
     assert scenario.ScenarioError is errors.ScenarioError is smctrack.ScenarioError
     assert scenario.validation_error_lines is not None
+
+
+def test_tune_and_sweep_keep_the_names_of_their_split_modules():
+    """tune.py and sweep.py are split by concern (objective, sampling, storage, write-through,
+    signals; plan, Dask cluster; their files in output/); the names are still importable from
+    them, the same objects."""
+    pytest.importorskip("optuna")
+    from smctrack.output import sweep_files, tune_files
+    from smctrack.studies import (
+        sweep,
+        sweep_cluster,
+        sweep_plan,
+        tune,
+        tune_objective,
+        tune_sampling,
+        tune_signals,
+        tune_storage,
+        tune_writethrough,
+    )
+
+    assert all(hasattr(tune, n) for n in tune.__all__)
+    for new, names in (
+        (tune_objective, ["Objective", "Score", "TrialFailed", "NoScoredTrial", "risk"]),
+        (tune_sampling, ["suggest", "stream_seed", "GAIN_DIGITS", "OPTUNA_MISSING"]),
+        (tune_storage, ["study_identity", "check_db_files", "RESUME_IGNORES", "_mismatch"]),
+        (tune_writethrough, ["WriteThrough", "WRITE_THROUGH_OPTUNA", "write_through_supported"]),
+        (tune_signals, ["_deferred_signals"]),
+        (tune_files, ["tune_html", "finished_trials"]),
+    ):
+        assert all(getattr(tune, n) is getattr(new, n) for n in names), new.__name__
+    for new, names in (
+        (sweep_plan, ["SweepPlan", "run_scenario_of", "RESUME_IGNORES"]),
+        (sweep_cluster, ["connect_scheduler", "close_client", "ClusterLost", "SchedulerError"]),
+        (sweep_files, ["SweepColumns", "read_columns", "read_rows", "summary_markdown"]),
+        (sweep_files, ["SweepIntegrityError", "summarize", "worst_runs", "STATUSES"]),
+    ):
+        assert all(getattr(sweep, n) is getattr(new, n) for n in names), new.__name__
+
+
+@pytest.mark.parametrize("module", ["smctrack.output.tune_files", "smctrack.output.sweep_files"])
+def test_the_files_of_tune_and_sweep_are_written_without_study_code(module):
+    """The writers of tune's and sweep's results (output/) get what they write as data: they
+    import nothing of smctrack.studies, not even inside a function."""
+    deps = import_graph(local=True)[module]
+    assert not {d for d in deps if d.startswith("smctrack.studies")}, deps
+
+
+def _positional(fn: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
+    return len(fn.args.posonlyargs) + len(fn.args.args)
+
+
+@pytest.mark.parametrize(
+    "module", ["studies.tune", "studies.sweep", "output.tune_files", "output.sweep_files"]
+)
+def test_tune_and_sweep_take_at_most_ten_positional_parameters(module):
+    """The runner takes one options object (TuneOptions) or keyword-only arguments: no function
+    of tune's and sweep's modules, nor smctrack.tune and ``smctrack tune``, takes more than ten
+    positional parameters."""
+    paths = [p for m, p in MODULES.items() if m.startswith(f"smctrack.{module}")]
+    funcs = [
+        (p.name, n.name, _positional(n))
+        for p in paths
+        for n in ast.walk(ast.parse(p.read_text(encoding="utf-8")))
+        if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)
+    ]
+    for name, path in (("tune", "api.py"), ("tune", "cli.py")):
+        tree = ast.parse((ROOT / path).read_text(encoding="utf-8"))
+        fn = next(n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == name)
+        funcs.append((path, name, _positional(fn)))
+    assert funcs and [f for f in funcs if f[2] > 10] == []

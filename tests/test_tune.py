@@ -21,6 +21,7 @@ from smctrack.cli import main  # noqa: E402
 from smctrack.studies.tune import (  # noqa: E402
     Objective,
     TuneObjective,
+    TuneOptions,
     odd_pairs,
     risk,
     run_tune,
@@ -136,7 +137,7 @@ def test_diverged_and_saturated_draws_are_penalised_not_dropped():
 @pytest.fixture(scope="module")
 def small_tuning(short, tmp_path_factory):
     out = tmp_path_factory.mktemp("tune") / "t"
-    doc = run_tune(short, out, ["tntsm"], trials=20, draws=8, seed=0)
+    doc = run_tune(short, out, TuneOptions(["tntsm"], trials=20, draws=8, seed=0))
     return out, doc
 
 
@@ -178,7 +179,7 @@ def test_outputs_and_best_toml_loads_with_the_tuned_gains(small_tuning):
 def test_same_seed_gives_the_same_best_trial(short, tmp_path, small_tuning):
     _, doc = small_tuning
     again = run_tune(
-        short, tmp_path / "again", ["tntsm"], trials=20, draws=8, seed=0, figures=False
+        short, tmp_path / "again", TuneOptions(["tntsm"], trials=20, draws=8, seed=0, figures=False)
     )
     a, b = doc["controllers"]["tntsm"], again["controllers"]["tntsm"]
     assert a["best_trials"] == b["best_trials"] and a["best_gains"] == b["best_gains"]
@@ -216,9 +217,9 @@ def test_the_own_study_stores_what_optunas_optimize_stores(short, tmp_path, case
         )
         label, sampler = "ctc", "random"
     kw = dict(trials=14, draws=2, seed=5, sampler=sampler, figures=False)
-    run_tune(sc, tmp_path / "own", [label], **kw)
+    run_tune(sc, tmp_path / "own", TuneOptions([label], **kw))
     shared = tmp_path / "shared.db"
-    run_tune(sc, tmp_path / "opt", [label], storage=f"sqlite:///{shared}", **kw)
+    run_tune(sc, tmp_path / "opt", TuneOptions([label], storage=f"sqlite:///{shared}", **kw))
     own, opt = _stored(tmp_path / "own" / "study.db"), _stored(shared)
     assert sorted(own) == list(range(14))
     assert own == opt
@@ -236,7 +237,7 @@ def test_an_optuna_outside_the_checked_versions_runs_optimize(short, tmp_path, m
     from smctrack.studies import tune
 
     kw = dict(trials=6, draws=2, seed=3, figures=False)
-    run_tune(short, tmp_path / "a", ["tntsm"], **kw)
+    run_tune(short, tmp_path / "a", TuneOptions(["tntsm"], **kw))
 
     def refused(*args):
         raise AssertionError("WriteThrough used")
@@ -244,7 +245,7 @@ def test_an_optuna_outside_the_checked_versions_runs_optimize(short, tmp_path, m
     monkeypatch.setattr(tune, "WriteThrough", refused)
     monkeypatch.setattr(optuna, "__version__", "6.0.0")
     assert not tune.write_through_supported(optuna)
-    run_tune(short, tmp_path / "b", ["tntsm"], **kw)
+    run_tune(short, tmp_path / "b", TuneOptions(["tntsm"], **kw))
     assert _stored(tmp_path / "a" / "study.db") == _stored(tmp_path / "b" / "study.db")
     monkeypatch.setattr(optuna, "__version__", "5.1.0")
     assert tune.write_through_supported(optuna)
@@ -271,7 +272,9 @@ def test_a_trial_of_the_own_study_costs_a_few_sql_statements(short, tmp_path, mo
     counts = {}
     for n in (4, 12):
         seen.clear()
-        run_tune(short, tmp_path / f"n{n}", ["tntsm"], trials=n, draws=2, figures=False)
+        run_tune(
+            short, tmp_path / f"n{n}", TuneOptions(["tntsm"], trials=n, draws=2, figures=False)
+        )
         counts[n] = (len(seen), sum(q.lstrip().upper().startswith("SELECT") for q in seen))
     per_trial = [(counts[12][i] - counts[4][i]) / 8 for i in (0, 1)]
     assert per_trial[0] <= 8, per_trial
@@ -283,9 +286,9 @@ def test_a_second_ctrl_c_inside_a_trials_first_write_leaves_one_failed_trial(
 ):
     # a KeyboardInterrupt after the trial's row was flushed, before its commit: rolled back, and
     # the trial is stored once, failed and marked interrupted (not also as a RUNNING half-row)
-    from smctrack.studies import tune
+    from smctrack.studies import tune_writethrough
 
-    insert = tune._insert_rows
+    insert = tune_writethrough._insert_rows
     raised: list[bool] = []
 
     def interrupted(session, model, rows):
@@ -294,11 +297,11 @@ def test_a_second_ctrl_c_inside_a_trials_first_write_leaves_one_failed_trial(
             raise KeyboardInterrupt
         return insert(session, model, rows)
 
-    monkeypatch.setattr(tune, "_insert_rows", interrupted)
+    monkeypatch.setattr(tune_writethrough, "_insert_rows", interrupted)
     out = tmp_path / "c"
     with pytest.raises(KeyboardInterrupt):
-        run_tune(short, out, ["tntsm"], trials=3, draws=2, figures=False)
-    monkeypatch.setattr(tune, "_insert_rows", insert)
+        run_tune(short, out, TuneOptions(["tntsm"], trials=3, draws=2, figures=False))
+    monkeypatch.setattr(tune_writethrough, "_insert_rows", insert)
     assert _db_trials(out / "study.db") == [(0, "FAIL")]
     stored = _stored(out / "study.db")[0]
     assert ("interrupted", "true") in stored["trial_user_attributes"]
@@ -313,7 +316,7 @@ def test_a_trial_whose_draws_all_diverge_fails_with_its_reason_and_the_study_goe
         tune={"gains": {"ctc": {"kd": {"low": 1.0, "high": 1e5}}}},
     )
     out = tmp_path / "div"
-    run_tune(sc, out, ["ctc"], trials=12, draws=4, sampler="random", figures=False)
+    run_tune(sc, out, TuneOptions(["ctc"], trials=12, draws=4, sampler="random", figures=False))
     rows = _trials(out)
     states = {r["state"] for r in rows}
     assert len(rows) == 12 and states == {"COMPLETE", "FAIL"}
@@ -546,7 +549,7 @@ def test_a_mujoco_scenario_is_refused(short, tmp_path):
 
 def test_resume_of_a_study_for_another_controller_or_scenario(short, short_file, tmp_path):
     out = tmp_path / "r"
-    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    run_tune(short, out, TuneOptions(["tntsm"], trials=2, draws=2, figures=False))
     files = sorted(p.name for p in out.iterdir())
     db = out / "study.db"
     res = CliRunner().invoke(
@@ -651,7 +654,7 @@ def test_a_signal_stops_after_the_trial_in_flight_and_keeps_every_trial(
 def test_pareto_mode_gives_a_front_and_validates_each_point(short, tmp_path):
     sc = short.with_changes(tune={"objective": {"pareto": ["rms_position_error", "isv"]}})
     out = tmp_path / "p"
-    doc = run_tune(sc, out, ["tntsm"], trials=8, draws=4)
+    doc = run_tune(sc, out, TuneOptions(["tntsm"], trials=8, draws=4))
     d = doc["controllers"]["tntsm"]
     assert d["objectives"] == ["rms_position_error", "isv"]
     assert len(d["best_trials"]) == len(d["validation"]["tuned"]) >= 1
@@ -693,7 +696,7 @@ def test_pareto_mode_refuses_cmaes(short_file, tmp_path):
 
 def test_several_controllers_share_the_budget_and_best_toml_holds_each(short, tmp_path):
     out = tmp_path / "two"
-    doc = run_tune(short, out, ["ntsm", "tntsm"], trials=3, draws=2, figures=False)
+    doc = run_tune(short, out, TuneOptions(["ntsm", "tntsm"], trials=3, draws=2, figures=False))
     best = load_scenario(out / "best.toml")
     for lab in ("ntsm", "tntsm"):
         assert len(_trials(out / lab)) == 3
@@ -773,8 +776,12 @@ def test_processes_on_one_storage_share_the_study_and_a_bad_storage_is_one_line(
     short, short_file, tmp_path
 ):
     url = f"sqlite:///{tmp_path / 'shared.db'}"
-    run_tune(short, tmp_path / "a", ["tntsm"], trials=3, draws=2, storage=url, figures=False)
-    doc = run_tune(short, tmp_path / "b", ["tntsm"], trials=5, draws=2, storage=url, figures=False)
+    run_tune(
+        short, tmp_path / "a", TuneOptions(["tntsm"], trials=3, draws=2, storage=url, figures=False)
+    )
+    doc = run_tune(
+        short, tmp_path / "b", TuneOptions(["tntsm"], trials=5, draws=2, storage=url, figures=False)
+    )
     assert doc["controllers"]["tntsm"]["trials_run"] == 2  # joined: 3 there, 2 more
     assert [int(r["number"]) for r in _trials(tmp_path / "b")] == list(range(5))
     assert not (tmp_path / "b" / "study.db").exists()
@@ -927,7 +934,7 @@ def test_a_diverged_draw_never_scores_better_than_a_finished_one():
 
 def test_cmaes_runs_trials_and_without_cmaes_is_one_line(short, short_file, tmp_path, monkeypatch):
     out = tmp_path / "c"
-    run_tune(short, out, ["tntsm"], trials=4, draws=2, sampler="cmaes", figures=False)
+    run_tune(short, out, TuneOptions(["tntsm"], trials=4, draws=2, sampler="cmaes", figures=False))
     rows = _trials(out)
     assert len(rows) == 4 and {r["state"] for r in rows} <= {"COMPLETE", "FAIL"}
     assert any(r["state"] == "COMPLETE" for r in rows)
@@ -954,7 +961,9 @@ def test_a_stale_running_trial_on_a_shared_storage_is_waited_for_and_not_listed(
 
     db = tmp_path / "shared.db"
     url = f"sqlite:///{db}"
-    run_tune(short, tmp_path / "a", ["tntsm"], trials=2, draws=2, storage=url, figures=False)
+    run_tune(
+        short, tmp_path / "a", TuneOptions(["tntsm"], trials=2, draws=2, storage=url, figures=False)
+    )
     # a process killed in the middle of a trial: RUNNING, its last heartbeat long ago
     storage = optuna.storages.RDBStorage(url, heartbeat_interval=10, grace_period=60)
     trial = optuna.load_study(study_name="tune-tntsm", storage=storage).ask()
@@ -965,7 +974,9 @@ def test_a_stale_running_trial_on_a_shared_storage_is_waited_for_and_not_listed(
     con.commit()
     con.close()
     monkeypatch.setattr(tune_mod, "SHARED_POLL_S", 0.05)
-    doc = run_tune(short, tmp_path / "b", ["tntsm"], trials=4, draws=2, storage=url, figures=False)
+    doc = run_tune(
+        short, tmp_path / "b", TuneOptions(["tntsm"], trials=4, draws=2, storage=url, figures=False)
+    )
     states = [s for _, s in _db_trials(db)]
     assert states.count("RUNNING") == 0 and len(states) == 4  # 2, the stale one, 1 more
     rows = _trials(tmp_path / "b")
@@ -984,13 +995,13 @@ def test_sqlite_side_files_stay_the_jobs_own_for_a_resume(small_tuning, tmp_path
     shutil.copytree(out, copy)
     for side in ("study.db-wal", "study.db-shm"):  # left by a connection closed late
         (copy / side).write_bytes(b"")
-    doc = run_tune(short, copy, ["tntsm"], trials=21, draws=8, seed=0, resume=True)
+    doc = run_tune(short, copy, TuneOptions(["tntsm"], trials=21, draws=8, seed=0, resume=True))
     assert doc["controllers"]["tntsm"]["trials_run"] == 1
 
 
 def test_resume_with_other_draws_seed_or_sampler_names_the_option(short, tmp_path):
     out = tmp_path / "r"
-    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    run_tune(short, out, TuneOptions(["tntsm"], trials=2, draws=2, figures=False))
     db = out / "study.db"
     head = f"{db}: --resume: the study was made for scenario 'short', controller 'tntsm' with "
     for kw, what in (
@@ -1000,19 +1011,23 @@ def test_resume_with_other_draws_seed_or_sampler_names_the_option(short, tmp_pat
     ):
         args = {"draws": 2, **kw}
         with pytest.raises(ValueError) as err:
-            run_tune(short, out, ["tntsm"], trials=3, resume=True, figures=False, **args)
+            run_tune(
+                short, out, TuneOptions(["tntsm"], trials=3, resume=True, figures=False, **args)
+            )
         assert str(err.value) == head + what + "; use a new --out"
     # another precision (or any other field) said "another scenario contents" (found by review)
     fast = short.with_changes(tune={"precision": "fast"})
     with pytest.raises(ValueError) as err:
-        run_tune(fast, out, ["tntsm"], trials=3, draws=2, resume=True, figures=False)
+        run_tune(fast, out, TuneOptions(["tntsm"], trials=3, draws=2, resume=True, figures=False))
     assert str(err.value) == (
         f'{db}: --resume: [tune] precision: the study was run with "exact", this run asks for '
         '"fast" (or --precision); use a new --out'
     )
     heavier = short.with_changes(robot={"m_c": 20.0})
     with pytest.raises(ValueError) as err:
-        run_tune(heavier, out, ["tntsm"], trials=3, draws=2, resume=True, figures=False)
+        run_tune(
+            heavier, out, TuneOptions(["tntsm"], trials=3, draws=2, resume=True, figures=False)
+        )
     assert str(err.value) == (
         f"{db}: --resume: robot: the study was made with another robot (scenario 'short', "
         "controller 'tntsm'); use a new --out"
@@ -1024,7 +1039,7 @@ def test_resume_ignores_fields_no_trial_reads_and_names_a_real_edit(short, short
     continues the study (description alone refused it, while a sweep resumed through it); an
     edit of a gain is still refused, naming the field."""
     out = tmp_path / "r"
-    run_tune(short, out, ["tntsm"], trials=2, draws=2, figures=False)
+    run_tune(short, out, TuneOptions(["tntsm"], trials=2, draws=2, figures=False))
     sweep = short.sweep.model_dump(mode="python")
     harmless = short.with_changes(
         description="edited",
@@ -1102,7 +1117,7 @@ def test_a_tune_whose_every_trial_diverges_says_what_to_do(short, tmp_path, monk
 
     monkeypatch.setattr(DrawSet, "run", diverged)
     with pytest.raises(ValueError) as err:
-        run_tune(short, tmp_path / "d", ["tntsm"], trials=2, draws=2, figures=False)
+        run_tune(short, tmp_path / "d", TuneOptions(["tntsm"], trials=2, draws=2, figures=False))
     assert str(err.value) == (
         "tntsm: no trial finished with a score (every draw diverged in every trial); narrow "
         "the ranges in [tune.gains], then rerun with --overwrite (--resume would only add "
@@ -1184,7 +1199,7 @@ _NOT_PARAMS = {"number", "state", "score", "diverged", "saturated", "seconds", "
 
 def test_a_rerun_without_resume_refuses_to_replace_the_study(tiny, tiny_file, tmp_path):
     out = tmp_path / "d"
-    run_tune(tiny, out, ["ntsm"], trials=3, draws=1, figures=False)
+    run_tune(tiny, out, TuneOptions(["ntsm"], trials=3, draws=1, figures=False))
     before = _snapshot(out)
     res = CliRunner().invoke(main, _tune_args(tiny_file, out, trials=2))
     assert res.exit_code == 2, res.output
@@ -1208,13 +1223,13 @@ def test_a_resumed_study_continues_the_samplers_stream(tiny, tmp_path, sampler):
 
     kw = dict(draws=1, seed=3, sampler=sampler, figures=False)
     a, b = tmp_path / "a", tmp_path / "b"
-    run_tune(tiny, a, ["ntsm"], trials=4, **kw)
+    run_tune(tiny, a, TuneOptions(["ntsm"], trials=4, **kw))
     shutil.copytree(a, b)
-    run_tune(tiny, a, ["ntsm"], trials=8, resume=True, **kw)
+    run_tune(tiny, a, TuneOptions(["ntsm"], trials=8, resume=True, **kw))
     gains = _params(a)
     assert len(gains) == 8 and len(set(gains)) == 8, gains
     # the same seed and the same interruptions give the same trials
-    run_tune(tiny, b, ["ntsm"], trials=8, resume=True, **kw)
+    run_tune(tiny, b, TuneOptions(["ntsm"], trials=8, resume=True, **kw))
     assert _params(b) == gains
     # and a plain Optuna reads the same study back
     study = optuna.load_study(study_name="tune-ntsm", storage=f"sqlite:///{a / 'study.db'}")
@@ -1227,7 +1242,7 @@ def test_a_storage_in_another_smctrack_folder_is_refused(tiny, tiny_file, tmp_pa
     from smctrack.output.outdir import LOCK_NAME
 
     tc = tmp_path / "tc"
-    run_tune(tiny, tc, ["ntsm"], trials=2, draws=1, figures=False)
+    run_tune(tiny, tc, TuneOptions(["ntsm"], trials=2, draws=1, figures=False))
     (tc / "sub").mkdir()
     (tmp_path / "link.db").symlink_to(tc / "study.db")
     before = _snapshot(tc)
@@ -1278,11 +1293,11 @@ def test_the_own_study_never_writes_a_second_row_for_a_number(tiny, tmp_path, mo
     # refused with one line (no row for it), rather than stored beside the other's number
     import optuna
 
-    from smctrack.studies import tune
+    from smctrack.studies import tune_writethrough
 
     out = tmp_path / "t"
     db = out / "study.db"
-    insert = tune._insert_trial
+    insert = tune_writethrough._insert_trial
     calls: list[int] = []
 
     def intruded(rdb, study_id, t):
@@ -1292,9 +1307,9 @@ def test_the_own_study_never_writes_a_second_row_for_a_number(tiny, tmp_path, mo
             other.ask()  # number 2, RUNNING, written by "another process"
         return insert(rdb, study_id, t)
 
-    monkeypatch.setattr(tune, "_insert_trial", intruded)
+    monkeypatch.setattr(tune_writethrough, "_insert_trial", intruded)
     with pytest.raises(ValueError) as err:
-        run_tune(tiny, out, ["ntsm"], trials=5, draws=1, figures=False)
+        run_tune(tiny, out, TuneOptions(["ntsm"], trials=5, draws=1, figures=False))
     assert str(err.value) == (
         f"{db}: trial 2: the study holds 3 trials, not 2: another process writes it; "
         "nothing was written for this trial"
@@ -1311,7 +1326,7 @@ def test_a_stale_duplicate_row_is_renumbered_and_every_trial_listed_once(tiny, t
 
     out = tmp_path / "t"
     db = out / "study.db"
-    run_tune(tiny, out, ["ntsm"], trials=3, draws=1, figures=False)
+    run_tune(tiny, out, TuneOptions(["ntsm"], trials=3, draws=1, figures=False))
     con = sqlite3.connect(db)
     con.execute(
         "INSERT INTO trials (number, study_id, state, datetime_start) "
@@ -1320,7 +1335,7 @@ def test_a_stale_duplicate_row_is_renumbered_and_every_trial_listed_once(tiny, t
     con.commit()
     con.close()
     complete = [r["score"] for r in _trials(out)]
-    run_tune(tiny, out, ["ntsm"], trials=5, draws=1, figures=False, resume=True)
+    run_tune(tiny, out, TuneOptions(["ntsm"], trials=5, draws=1, figures=False, resume=True))
     rows = _trials(out)
     assert [int(r["number"]) for r in rows] == list(range(6))
     assert [r["score"] for r in rows[:3]] == complete  # the finished trials, as they were
@@ -1333,7 +1348,7 @@ def test_a_stale_duplicate_row_is_renumbered_and_every_trial_listed_once(tiny, t
 @pytest.fixture(scope="module")
 def tiny_study(tiny, tmp_path_factory):
     out = tmp_path_factory.mktemp("study") / "base"
-    run_tune(tiny, out, ["ntsm"], trials=3, draws=1, figures=False)
+    run_tune(tiny, out, TuneOptions(["ntsm"], trials=3, draws=1, figures=False))
     return out
 
 
@@ -1500,7 +1515,7 @@ def test_a_damaged_study_is_one_line_and_leaves_the_folder_as_it_was(
 _RACED = """
 import sys
 from pathlib import Path
-import smctrack.studies.tune as t
+import smctrack.studies.tune_storage as t
 if {raced}:
     t.check_db_files = lambda out: None
 try:
@@ -1513,7 +1528,7 @@ print("no error")
 
 
 def _run_raced(call: str, timeout: float = 30, raced: bool = True) -> subprocess.CompletedProcess:
-    """``call`` (in ``smctrack.studies.tune``, as ``t``; ``raced``: with check_db_files a
+    """``call`` (in ``smctrack.studies.tune_storage``, as ``t``; ``raced``: with check_db_files a
     no-op) in a subprocess, so that a blocked open fails the test with ``TimeoutExpired``
     rather than hanging pytest."""
     return subprocess.run(

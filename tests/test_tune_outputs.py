@@ -101,10 +101,10 @@ def test_trials_parquet_has_integer_counts_text_reasons_and_units(diverging_run)
 
 @pytest.fixture(scope="module")
 def tntsm_run(tiny, tmp_path_factory):
-    from smctrack.studies.tune import run_tune
+    from smctrack.studies.tune import TuneOptions, run_tune
 
     out = tmp_path_factory.mktemp("tntsm") / "t"
-    doc = run_tune(tiny, out, ["tntsm"], trials=4, draws=2, seed=3, figures=False)
+    doc = run_tune(tiny, out, TuneOptions(["tntsm"], trials=4, draws=2, seed=3, figures=False))
     return out, doc
 
 

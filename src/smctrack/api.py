@@ -274,6 +274,7 @@ def tune(
     controller: str | list[str] | None = None,
     trials: int = 100,
     out=None,
+    *,
     draws: int | None = None,
     seed: int | None = None,
     sampler: str = "tpe",
@@ -299,7 +300,7 @@ def tune(
         >>> res.scenario.controllers["tntsm"]                        # doctest: +SKIP
     """
     from .studies.scenario import load_scenario
-    from .studies.tune import ALL_AND_CONTROLLER, run_tune, tunable_labels
+    from .studies.tune import ALL_AND_CONTROLLER, TuneOptions, run_tune, tunable_labels
 
     if all and controller:
         raise ValueError(ALL_AND_CONTROLLER)
@@ -313,7 +314,11 @@ def tune(
         raise ValueError("controller: name the controller to tune (or all=True)")
     else:
         labels = [controller] if isinstance(controller, str) else list(controller)
-    kw: dict[str, Any] = dict(
+    if out is not None and figures is None:
+        figures = True
+    options = TuneOptions(
+        labels,
+        trials=trials,
         draws=draws,
         seed=seed,
         sampler=sampler,
@@ -321,11 +326,12 @@ def tune(
         resume=resume,
         workers=workers,
         overwrite=overwrite,
+        figures=bool(figures),
         compare=all,
     )
 
     def run_into(folder: Path):
-        doc = run_tune(sc, folder, labels, trials, figures=bool(figures), **kw)
+        doc = run_tune(sc, folder, options)
         subs = {lab: folder if len(labels) == 1 else folder / lab for lab in labels}
         frame = pd.concat(
             [pd.read_csv(subs[lab] / "trials.csv").assign(controller=lab) for lab in labels],
@@ -337,6 +343,5 @@ def tune(
         with tempfile.TemporaryDirectory(prefix="smctrack-tune-") as tmp:
             doc, frame, best = run_into(Path(tmp) / "tune")
         return TuneResult(best, frame, doc, None)
-    figures = True if figures is None else figures
     doc, frame, best = run_into(Path(out))
     return TuneResult(best, frame, doc, Path(out))

@@ -1183,23 +1183,7 @@ def sweep(
 @_precision_option("tune")
 @_set_option
 @_guard
-def tune(
-    scenario,
-    controllers,
-    all_,
-    trials,
-    out_dir,
-    draws,
-    seed,
-    sampler,
-    storage,
-    resume,
-    workers,
-    figures,
-    overwrite,
-    precision,
-    sets,
-):
+def tune(scenario, controllers, all_, out_dir, precision, sets, **options):
     """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
     --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
     risk measure.  best.toml, trials.csv, validation.md, figures and study.db in --out.
@@ -1209,10 +1193,14 @@ def tune(
       smctrack tune paper --controller tntsm --trials 200 --out out/tune
       smctrack tune paper --controller tntsm --trials 400 --out out/tune --resume
       smctrack tune realistic --all --trials 100 --draws 32 --out out/tune-all
+
+    (``options``: the click options that are :class:`~smctrack.studies.tune.TuneOptions`'
+    fields, by name.)
     """
     from .studies.tune import (
         ALL_AND_CONTROLLER,
         NoScoredTrial,
+        TuneOptions,
         TuneSpec,
         run_tune,
         score_words,
@@ -1232,13 +1220,14 @@ def tune(
     )
     for label in labels:
         search_space(sc, label)  # bad input before anything is printed or written
+    opts = TuneOptions(labels, compare=all_, **options)
     # the batch kernels of the tuned controllers (the others run only in --all's compare)
     tuned_only = sc.model_copy(update={"controllers": {k: sc.controllers[k] for k in labels}})
     con = _console()
     t0 = time.perf_counter()
     started: set[str] = set()
     spec = sc.tune or TuneSpec()
-    k = spec.draws if draws is None else draws
+    k = spec.draws if opts.draws is None else opts.draws
 
     def progress(label, done, total):
         if label not in started:  # what the score is, once per controller
@@ -1257,17 +1246,7 @@ def tune(
             doc = run_tune(
                 sc,
                 out_dir,
-                labels,
-                trials,
-                draws=draws,
-                seed=seed,
-                sampler=sampler,
-                storage=storage,
-                resume=resume,
-                workers=workers,
-                overwrite=overwrite,
-                figures=figures,
-                compare=all_,
+                opts,
                 progress=progress,
                 on_start=lambda: _compile_notice(con, tuned_only, batch=True),
                 on_trial=on_trial,

@@ -680,7 +680,7 @@ def sweep_figures(
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
     :func:`smctrack.studies.sweep.worst_runs` picks it).
     """
-    from ..studies.sweep import SweepColumns
+    from .sweep_files import SweepColumns
 
     if not isinstance(columns, SweepColumns):
         columns = SweepColumns.from_rows(columns)

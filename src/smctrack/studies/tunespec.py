@@ -260,3 +260,7 @@ def tune_problems(sc: Scenario) -> list[tuple[str, str]]:
             path, msg = str(exc).split(": ", 1)
             out.append((path, msg))
     return out
+
+
+def _default_spec() -> TuneSpec:
+    return TuneSpec()
