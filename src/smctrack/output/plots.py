@@ -676,7 +676,7 @@ def sweep_figures(
 ) -> list[Path]:
     """Distributions of every metric per controller, and each controller's worst run.
 
-    ``columns``: the sweep's :class:`smctrack.studies.sweep.SweepColumns` (``labels``,
+    ``columns``: the sweep's :class:`smctrack.output.sweep_files.SweepColumns` (``labels``,
     ``metric(key, label)``, ``status``);
     ``worst``: label -> (run index, Result), the run with the largest ``worst_key`` (as
     :func:`smctrack.studies.sweep.worst_runs` picks it).
