@@ -18,6 +18,8 @@ TYPE_CHECKING = False  # (typing.TYPE_CHECKING without importing typing: start-u
 #: ``--version``, ``--help``, ``scenarios`` and ``show`` start without numba
 _EXPORTS: dict[str, tuple[str, ...]] = {
     "api": (
+        "identify",
+        "excite",
         "CompareResult",
         "SweepResult",
         "TuneResult",
@@ -108,7 +110,16 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from typing import Any
 
     __version__: str
-    from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
+    from .api import (
+        CompareResult,
+        SweepResult,
+        TuneResult,
+        compare,
+        excite,
+        identify,
+        sweep,
+        tune,
+    )
     from .control.controller import TrackingController
     from .control.kinematic import KinematicGains, kinematic_law
     from .control.registry import ControllerSpec, register_law, unregister_law
@@ -214,6 +225,8 @@ __all__ = [
     "compare",
     "sweep",
     "tune",
+    "identify",
+    "excite",
     "TuneResult",
     "CompareResult",
     "SweepResult",

@@ -17,7 +17,16 @@ from typing import Any
 from .metrics import METRIC_KEYS
 from .studies.scenario import Scenario
 
-__all__ = ["CompareResult", "SweepResult", "TuneResult", "compare", "sweep", "tune"]
+__all__ = [
+    "CompareResult",
+    "SweepResult",
+    "TuneResult",
+    "compare",
+    "sweep",
+    "tune",
+    "identify",
+    "excite",
+]
 
 
 def _pandas():
@@ -340,3 +349,59 @@ def tune(
     figures = True if figures is None else figures
     doc, frame, best = run_into(Path(out))
     return TuneResult(best, frame, doc, Path(out))
+
+
+def identify(
+    log,
+    out=None,
+    robot=None,
+    holdout: float = 0.2,
+    segment: float = 2.0,
+    figures: bool = True,
+    overwrite: bool = False,
+):
+    """Identify the reduced model's base parameters (mbar, Ibar, m_c d) from the log file
+    ``log`` as ``smctrack identify`` does (docs/identify.md): returns an
+    :class:`~smctrack.studies.identify.Identification` (``.theta``, ``.se``, ``.cov``,
+    ``.interval()``, ``.robot``, ``.holdout``, ``.document()``).  With ``out`` the folder gets
+    robot.toml, identify.md, identify.json and the figures.  ``robot``: the geometry (b, r, d)
+    and prior, a :class:`~smctrack.RobotParams`, a robot.toml, a scenario file or a built-in
+    name (default: the standard robot).
+
+    Examples:
+        >>> import smctrack as st
+        >>> ident = st.identify("log.csv", robot="paper")       # doctest: +SKIP
+        >>> ident.theta, ident.se                              # doctest: +SKIP
+    """
+    from .studies.identify import identify as run
+
+    return run(log, out, robot, holdout, segment, figures, overwrite)
+
+
+def excite(
+    scenario="paper",
+    out=None,
+    simulate: bool = False,
+    figures: bool = True,
+    overwrite: bool = False,
+    **limits,
+):
+    """Design a persistently exciting torque profile on ``scenario``'s nominal robot as
+    ``smctrack excite`` does; ``limits``: the fields of
+    :class:`~smctrack.studies.excite.ExciteSpec` (duration, torque_limit, speed_limit,
+    turn_limit, space, period, bandwidth, fade, noise, seed, segment; the sample time is the
+    scenario's control period).  ``simulate``: also play it on the scenario's true plant and
+    write log.csv (with ``out``).  Returns (Excitation, excite.json's content).
+
+    Examples:
+        >>> import smctrack as st
+        >>> exc, doc = st.excite("paper", duration=20.0)       # doctest: +SKIP
+        >>> doc["expected"]["parameters"]["mbar"]["se"]        # doctest: +SKIP
+    """
+    from .studies.excite import ExciteSpec, run_excite
+
+    sc = _scenario(scenario)
+    limits.setdefault("sample", sc.control.period)
+    if sc.control.torque_limit is not None:
+        limits.setdefault("torque_limit", sc.control.torque_limit)
+    return run_excite(ExciteSpec(**limits), sc, out, simulate, figures, overwrite)

@@ -1303,6 +1303,195 @@ def tune(
     )
 
 
+@main.command(short_help="Identify the robot's reduced model from a log (robot.toml).")
+@click.argument("log", metavar="LOG.csv")
+@_out_dir_option
+@click.option(
+    "--robot",
+    default=None,
+    metavar="FILE|NAME",
+    help="the robot's geometry (b, r; d unless the log has the pose) and the prior: a "
+    "robot.toml, a scenario file or a built-in name (default: the standard robot)",
+)
+@click.option(
+    "--holdout",
+    type=click.FloatRange(0, 0.9),
+    default=0.2,
+    show_default=True,
+    help="fraction of the log, at its end, kept out of the fit for the prediction check",
+)
+@click.option(
+    "--segment",
+    type=click.FloatRange(0.01, 3600),
+    default=2.0,
+    show_default=True,
+    help="seconds over which the velocities are integrated from a free start value",
+)
+@click.option("--figures/--no-figures", default=True, help="held-out prediction and residuals")
+@_format_option
+@_overwrite_option
+@_guard
+def identify(log, out_dir, robot, holdout, segment, figures, overwrite):
+    """Fit the reduced model's base parameters (mbar, Ibar, m_c d) to LOG.csv (time, wheel
+    torques, wheel speeds or angles, optionally the pose; columns named with units,
+    docs/identify.md): robot.toml (a [robot] table a scenario includes with [robot] include),
+    identify.md, identify.json and figures in --out.
+
+    \b
+    Examples:
+      smctrack identify log.csv --out out/id --robot paper
+      smctrack excite paper --out out/ex --simulate && smctrack identify out/ex/log.csv --out out/id
+    """
+    from .studies.identify import BASE_PARAMETERS
+    from .studies.identify import identify as run
+
+    con = _console()
+    t0 = time.perf_counter()
+    ident = run(log, out_dir, robot, holdout, segment, figures, overwrite)
+    lo = ident.interval()
+    for i, (_, name, unit) in enumerate(BASE_PARAMETERS):
+        click.echo(
+            f"{name:>6} = {ident.theta[i]:.6g} {unit}  (se {ident.se[i]:.3g}, 95 % "
+            f"[{lo[i, 0]:.6g}, {lo[i, 1]:.6g}])"
+        )
+    if ident.holdout:
+        h = ident.holdout["identified"]
+        click.echo(
+            f"held-out RMS error: u {h['rms_u']:.3g} m/s, w {h['rms_w']:.3g} rad/s "
+            f"(prior: {ident.holdout['prior']['rms_u']:.3g}, {ident.holdout['prior']['rms_w']:.3g})"
+        )
+    for note in ident.notes:
+        click.echo(f"note: {note}", err=True)
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
+@main.command(short_help="Design an exciting torque profile for identify (and log it).")
+@click.argument("scenario", default="paper")
+@_out_dir_option
+@click.option(
+    "--duration",
+    type=click.FloatRange(1, 3600),
+    default=60.0,
+    show_default=True,
+    help="length of the profile [s]",
+)
+@click.option(
+    "--torque-limit",
+    type=click.FloatRange(0, 1e4, min_open=True),
+    default=None,
+    help="largest wheel torque [N m] (default: the scenario's control.torque_limit, else 10)",
+)
+@click.option(
+    "--speed-limit",
+    type=click.FloatRange(0, 100, min_open=True),
+    default=0.5,
+    show_default=True,
+    help="largest forward speed |u| [m/s]",
+)
+@click.option(
+    "--turn-limit",
+    type=click.FloatRange(0, 100, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="largest turn rate |w| [rad/s]",
+)
+@click.option(
+    "--space",
+    type=click.FloatRange(0, 1e4, min_open=True),
+    default=3.0,
+    show_default=True,
+    help="largest distance from the start [m]",
+)
+@click.option(
+    "--bandwidth",
+    type=click.FloatRange(0, 100, min_open=True),
+    default=1.0,
+    show_default=True,
+    help="highest frequency of the multisines [Hz]",
+)
+@click.option(
+    "--noise",
+    type=click.FloatRange(0, 100),
+    default=0.05,
+    show_default=True,
+    help="wheel-speed noise std [rad/s]: of the expected covariance and of --simulate's log",
+)
+@click.option(
+    "--seed",
+    type=click.IntRange(0),
+    default=0,
+    show_default=True,
+    help="seed of the phases and of the log's noise",
+)
+@click.option(
+    "--simulate",
+    is_flag=True,
+    help="also play the profile open loop on the scenario's true plant and write log.csv",
+)
+@_plant_option
+@click.option("--figures/--no-figures", default=True, help="the profile and its motion")
+@_format_option
+@_overwrite_option
+@_guard
+def excite(
+    scenario,
+    out_dir,
+    duration,
+    torque_limit,
+    speed_limit,
+    turn_limit,
+    space,
+    bandwidth,
+    noise,
+    seed,
+    simulate,
+    plant,
+    figures,
+    overwrite,
+):
+    """Design a persistently exciting wheel-torque profile for SCENARIO's robot (the design
+    model: its nominal [robot]; sampled at its control period) within the limits, with the
+    parameter covariance identify would report: excitation.csv (t, tau_r, tau_l, to play on
+    the robot), excite.md, excite.json and excitation.png in --out.  --simulate also writes
+    log.csv, the profile played on the scenario's true plant (robot x uncertainty; --plant
+    mujoco: on MuJoCo).
+
+    \b
+    Examples:
+      smctrack excite paper --out out/ex --torque-limit 5
+      smctrack excite mujoco --out out/ex --simulate     # log.csv from the MuJoCo plant
+    """
+    from .studies.excite import ExciteSpec, run_excite
+
+    con = _console()
+    t0 = time.perf_counter()
+    sc = _with_plant(_resolve(scenario), plant, scenario)
+    limit = torque_limit or sc.control.torque_limit or 10.0
+    spec = ExciteSpec(
+        duration=duration,
+        torque_limit=limit,
+        speed_limit=speed_limit,
+        turn_limit=turn_limit,
+        space=space,
+        bandwidth=bandwidth,
+        noise=noise,
+        seed=seed,
+        sample=sc.control.period,
+    )
+    exc, doc = run_excite(spec, sc, out_dir, simulate, figures, overwrite)
+    for q in doc["expected"]["parameters"].values():
+        click.echo(
+            f"{q['name']:>6}: expected se {q['se']:.3g} {q['unit']} "
+            f"({100 * q['relative_se']:.2g} %)"
+        )
+    p = exc.peaks
+    click.echo(
+        f"peaks: torque {p['torque']:.3g} N m, u {p['u']:.3g} m/s, w {p['w']:.3g} rad/s, "
+        f"distance {p['distance']:.3g} m"
+    )
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s")
+
+
 def _trial_line(label: str, t) -> str:
     """One line of tune's progress per finished trial (a :class:`~smctrack.studies.tune.
     TrialNote`): its score, or FAILED and why; the best so far."""

@@ -1148,6 +1148,7 @@ def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenar
     deep = _too_deep(data, MAX_NESTING)
     if deep is not None:
         raise ScenarioError([oneline(f"{source}: {field_path(deep)}: {too_deep}")])
+    data = _with_include(data, source, base_dir)
     try:
         sc = _validate(data, base_dir)
     except ValidationError as exc:
@@ -1155,6 +1156,69 @@ def loads_scenario(text: str, source: str = "<string>", base_dir=None) -> Scenar
     except RecursionError:  # pragma: no cover - the nesting is bounded above
         raise ScenarioError([oneline(f"{source}: {too_deep}")]) from None
     return sc
+
+
+#: the tables a ``[robot] include`` file may hold (what ``smctrack identify`` writes)
+INCLUDE_TABLES = ("robot", "uncertainty")
+
+
+def _with_include(data: dict, source: str, base_dir) -> dict:
+    """``[robot] include = "FILE"``: the [robot] (and [uncertainty]) tables of FILE (a path
+    relative to the scenario's folder; robot.toml of ``smctrack identify``), each key
+    overridden by the scenario's own keys of that table.  The included values are validated
+    against FILE (one line per problem naming it)."""
+    robot = data.get("robot")
+    if not isinstance(robot, dict) or "include" not in robot:
+        return data
+    name = robot["include"]
+    where = f"{source}: robot.include"
+    if not isinstance(name, str) or not name:
+        raise ScenarioError([f"{where}: must be a file name (a string), got {name!r}"])
+    path = Path(base_dir or ".") / name
+    try:
+        if path.exists() and not path.is_file():
+            raise ScenarioError([oneline(f"{where}: {path}: not a regular file")])
+        inc = tomllib.loads(path.read_text(encoding="utf-8-sig"))
+    except FileNotFoundError:
+        raise ScenarioError(
+            [
+                oneline(
+                    f"{where}: {path}: no such file (the path is relative to the scenario's folder)"
+                )
+            ]
+        ) from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError([oneline(f"{where}: {path}: not valid TOML: {exc}")]) from None
+    except OSError as exc:
+        raise ScenarioError(
+            [oneline(f"{where}: {path}: cannot read: {exc.strerror or exc}")]
+        ) from None
+    allowed = " and ".join(f"[{t}]" for t in INCLUDE_TABLES)
+    problems = [
+        f"{path}: [{k}]: an included file holds only {allowed}"
+        for k in inc
+        if k not in INCLUDE_TABLES
+    ]
+    if not isinstance(inc.get("robot"), dict):
+        problems.append(f"{path}: no [robot] table (robot.include names a robot.toml)")
+    elif "include" in inc["robot"]:
+        problems.append(f"{path}: robot.include: an included file cannot include another")
+    for table, cls in (("robot", RobotParams), ("uncertainty", Uncertainty)):
+        if not problems and isinstance(inc.get(table), dict):
+            try:
+                cls.model_validate(inc[table], strict=True)
+            except ValidationError as exc:
+                problems += [f"{path}: {table}.{line}" for line in error_lines(exc, cls, None)]
+        elif table in inc and not isinstance(inc[table], dict):
+            problems.append(f"{path}: {table}: must be a table")
+    if problems:
+        raise ScenarioError([oneline(p) for p in problems])
+    out = dict(data)
+    out["robot"] = {**inc["robot"], **{k: v for k, v in robot.items() if k != "include"}}
+    if "uncertainty" in inc:
+        own = data.get("uncertainty")
+        out["uncertainty"] = {**inc["uncertainty"], **(own if isinstance(own, dict) else {})}
+    return out
 
 
 def _too_deep(data, most: int) -> list | None:
