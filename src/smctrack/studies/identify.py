@@ -511,13 +511,16 @@ def _solve(sig: _Signals, seg: np.ndarray, theta0: np.ndarray):
     for _ in range(3):  # the noise weights from the residuals of the previous pass
         for _ in range(50):  # Gauss-Newton (the model is nearly linear: a few steps)
             res, J = _output_error(theta, cen, scale)
-            step, *_ = np.linalg.lstsq(J * np.abs(theta), -res, rcond=None)
-            step = step * np.abs(theta)
-            new = theta + step
-            if new[0] <= 0 or new[1] <= 0:  # stay in mbar, Ibar > 0
-                new = theta + 0.5 * step
-            theta = new
-            if np.all(np.abs(step) <= 1e-14 * np.abs(theta) + 1e-300):
+            size = np.maximum(np.abs(theta), np.abs(theta0))
+            with np.errstate(all="ignore"):
+                step, *_ = np.linalg.lstsq(J * size, -res, rcond=1e-12)
+            step = step * size
+            if not np.all(np.isfinite(step)):
+                break  # (a log that excites nothing: the check after the fit names it)
+            # at most half the parameter's size per step: mbar, Ibar stay > 0
+            step *= min(1.0, float(np.min(0.5 * size / np.maximum(np.abs(step), 1e-300))))
+            theta = theta + step
+            if np.all(np.abs(step) <= 1e-14 * size):
                 break
         res, _ = _output_error(theta, cen, np.ones(2))
         dof = max(n - int(seg.max()) - 1 - 2, 1)
@@ -531,17 +534,19 @@ def _solve(sig: _Signals, seg: np.ndarray, theta0: np.ndarray):
 
 def _covariance(J: np.ndarray, res: np.ndarray, dof: int, theta: np.ndarray):
     """(cov, singular values, directions) of the weighted Jacobian; the directions are those of
-    relative changes (columns scaled by theta)."""
+    relative changes (columns scaled by theta).  A parameter with weight in a direction the
+    data do not determine (singular value below 1e-10 of the largest) has an infinite variance;
+    the others the variance of the pseudo-inverse."""
     s2 = float(res @ res) / max(dof, 1)
-    Js = J * theta
-    _, sv, vt = np.linalg.svd(Js, full_matrices=False)
-    with np.errstate(divide="ignore", over="ignore"):
-        inv = np.where(sv > sv[0] * 1e-13, 1.0 / sv**2, np.inf)
-    cov_rel = (vt.T * inv) @ vt if np.all(np.isfinite(inv)) else None
-    if cov_rel is None:
-        cov = np.full((3, 3), np.inf)
-    else:
-        cov = s2 * cov_rel * np.outer(theta, theta)
+    size = np.where(theta != 0, np.abs(theta), 1.0)
+    _, sv, vt = np.linalg.svd(J * size, full_matrices=False)
+    null = ~(sv > sv[0] * 1e-10) if sv[0] > 0 else np.ones(sv.size, bool)
+    keep = ~null
+    cov_rel = (vt[keep].T / sv[keep] ** 2) @ vt[keep]
+    cov = s2 * cov_rel * np.outer(size, size)
+    lost = np.any(np.abs(vt[null]) > 1e-3, axis=0) if null.any() else np.zeros(3, bool)
+    cov[lost, :] = np.inf
+    cov[:, lost] = np.inf
     return cov, sv, vt
 
 
@@ -623,7 +628,8 @@ def identify_log(
     corr = np.where(np.isfinite(corr), corr, np.nan)
     # relative to the smaller of the estimate and the prior: a parameter the log does not
     # excite can drift to a large value whose standard error looks small beside it
-    rel = se / np.minimum(np.abs(theta), np.abs(theta0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = se / np.minimum(np.abs(theta), np.abs(theta0))
     poor = [i for i in range(3) if not rel[i] <= MAX_RELATIVE_SE]
     if poor:
         u, w = sig.u, sig.w
