@@ -13,6 +13,7 @@ nav:
   - Model and errata: model.md
   - Scenario file format: scenario-format.md
   - MuJoCo plant: mujoco.md
+  - Identifying your robot: identify.md
   - Results: results.md
   - Gymnasium environment: gym.md
   - Tuning: tuning.md

@@ -644,6 +644,15 @@ def identify_log(
             ]
         )
     notes = []
+    m = res.size // 2
+    for what, part in (("u", res[:m]), ("w", res[m:])):
+        far = int(np.count_nonzero(np.abs(part) > 5.0))
+        if far > 1e-3 * m:  # white Gaussian noise: 6e-7 of the samples
+            notes.append(
+                f"{far} samples of {what} lie beyond 5 standard deviations of the fit (heavy "
+                "tails: wheel slip, encoder glitches?); the standard errors assume white noise "
+                "and the estimate is biased by them"
+            )
     de = _estimate_d(log, sig.u, sig.w, seg, idx)
     d, d_se = (geo.d, None) if de is None else de
     if de is not None and not d > 0:
