@@ -175,7 +175,16 @@ def test_readme_synopses_name_every_option_of_each_command():
             synopsis[name] = synopsis.get(name, "") + " " + line
         elif line.startswith(" ") and name:
             synopsis[name] += " " + line
-    for cmd_name in ("simulate", "reproduce", "compare", "animate", "sweep", "tune"):
+    for cmd_name in (
+        "simulate",
+        "reproduce",
+        "compare",
+        "animate",
+        "sweep",
+        "tune",
+        "excite",
+        "identify",
+    ):
         cmd = main.commands[cmd_name]
         for p in cmd.params:
             if not isinstance(p, click.Option) or p.name == "help":

@@ -862,7 +862,12 @@ def load_geometry(source) -> RobotParams:
         except ValidationError as exc:
             lines = error_lines(exc, RobotParams, None)
             raise ScenarioError([f"{p}: robot.{line}" for line in lines]) from None
-    return resolve_scenario(source).robot
+    try:
+        return resolve_scenario(source).robot
+    except ScenarioError:
+        raise
+    except ValueError as exc:  # (not a file: a built-in name that does not exist)
+        raise ValueError(f"--robot: {str(exc).removeprefix('scenario: ')}") from None
 
 
 # --------------------------------------------------------------------------------------------
