@@ -200,6 +200,14 @@ def test_a_missing_log_is_one_line(tmp_path):
     assert res.output == f"error: {tmp_path / 'nope.csv'}: no such file\n"
 
 
+def test_an_unknown_robot_is_one_line_of_the_option(tmp_path, excitation):
+    f = _write(tmp_path / "log.csv", csv_text(*simulate_log(excitation, TRUE, seed=1)))
+    res = _cli(["identify", str(f), "--out", str(tmp_path / "o"), "--robot", "papr"])
+    assert res.exit_code == 2
+    assert res.output.startswith("error: --robot: no built-in scenario 'papr'"), res.output
+    assert len(res.output.splitlines()) == 1
+
+
 def test_excite_simulate_identify_include_runs_end_to_end(tmp_path):
     """excite --simulate (reduced plant, the paper's 1.2 x robot) -> identify -> a scenario
     including robot.toml, which runs."""
