@@ -1189,6 +1189,10 @@ def _with_include(data: dict, source: str, base_dir) -> dict:
         ) from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise ScenarioError([oneline(f"{where}: {path}: not valid TOML: {exc}")]) from None
+    except RecursionError:
+        raise ScenarioError(
+            [oneline(f"{where}: {path}: not valid TOML: nested too deeply")]
+        ) from None
     except OSError as exc:
         raise ScenarioError(
             [oneline(f"{where}: {path}: cannot read: {exc.strerror or exc}")]
