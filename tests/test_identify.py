@@ -299,3 +299,25 @@ def test_identify_from_a_mujoco_log_runs_and_reports_the_gap(tmp_path):
     rel = (ident.theta - base_parameters(true)) / base_parameters(true)
     assert np.all(np.abs(rel) < 0.1), rel  # close, not exact: a model the fit does not know
     assert ident.holdout["identified"]["rms_u"] < ident.holdout["prior"]["rms_u"]
+
+
+def test_identify_follows_the_output_folder_rules(tmp_path, excitation):
+    """The same job again replaces its files; another log's job is refused unless
+    --overwrite; files smctrack did not write stay."""
+    logs = [
+        _write(tmp_path / f"log{s}.csv", csv_text(*simulate_log(excitation, TRUE, seed=s)))
+        for s in (1, 2)
+    ]
+    out = tmp_path / "o"
+    args = ["--out", str(out), "--no-figures"]
+    assert _cli(["identify", str(logs[0]), *args]).exit_code == 0
+    assert _cli(["identify", str(logs[0]), *args]).exit_code == 0  # the same job again
+    res = _cli(["identify", str(logs[1]), *args])
+    assert res.exit_code == 2 and "another `smctrack identify` job" in res.output, res.output
+    (out / "mine.txt").write_text("keep")
+    first = (out / "identify.json").read_text()
+    res = _cli(["identify", str(logs[1]), *args, "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert (out / "identify.json").read_text() != first
+    assert (out / "mine.txt").read_text() == "keep"
+    assert not (out / "INCOMPLETE").exists()
