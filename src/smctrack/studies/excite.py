@@ -37,7 +37,17 @@ from .identify import (
     base_parameters,
 )
 
-__all__ = ["ExciteSpec", "Excitation", "design", "expected_covariance", "simulate_log"]
+__all__ = [
+    "ExciteSpec",
+    "Excitation",
+    "design",
+    "expected_covariance",
+    "simulate_log",
+    "run_excite",
+    "csv_text",
+    "excite_markdown",
+    "excite_figure",
+]
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 

@@ -57,6 +57,9 @@ __all__ = [
     "load_geometry",
     "predict_velocities",
     "write_identify_outputs",
+    "identify_markdown",
+    "identify_figures",
+    "identify",
 ]
 
 #: the base parameters: name, as printed, unit
