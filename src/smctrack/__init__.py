@@ -16,6 +16,8 @@ TYPE_CHECKING = False  # (typing.TYPE_CHECKING without importing typing: start-u
 #: ``--version``, ``--help``, ``scenarios`` and ``show`` start without numba
 _EXPORTS: dict[str, tuple[str, ...]] = {
     "api": (
+        "identify",
+        "excite",
         "CompareResult",
         "SweepResult",
         "TuneResult",
@@ -106,7 +108,16 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from typing import Any
 
     __version__: str
-    from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
+    from .api import (
+        CompareResult,
+        SweepResult,
+        TuneResult,
+        compare,
+        excite,
+        identify,
+        sweep,
+        tune,
+    )
     from .control.controller import TrackingController
     from .control.kinematic import KinematicGains, kinematic_law
     from .control.registry import ControllerSpec, LawParams, register_law, unregister_law
@@ -211,6 +222,8 @@ __all__ = [
     "compare",
     "sweep",
     "tune",
+    "identify",
+    "excite",
     "TuneResult",
     "CompareResult",
     "SweepResult",
