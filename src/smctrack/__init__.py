@@ -24,6 +24,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "compare",
         "sweep",
         "tune",
+        "validate",
     ),
     "control.controller": ("TrackingController",),
     "control.kinematic": (
@@ -108,7 +109,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from typing import Any
 
     __version__: str
-    from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune
+    from .api import CompareResult, SweepResult, TuneResult, compare, sweep, tune, validate
     from .control.controller import TrackingController
     from .control.kinematic import KinematicGains, kinematic_law
     from .control.registry import ControllerSpec, register_law, unregister_law
@@ -214,6 +215,7 @@ __all__ = [
     "compare",
     "sweep",
     "tune",
+    "validate",
     "TuneResult",
     "CompareResult",
     "SweepResult",

@@ -340,3 +340,36 @@ def tune(
     figures = True if figures is None else figures
     doc, frame, best = run_into(Path(out))
     return TuneResult(best, frame, doc, Path(out))
+
+
+def validate(
+    scenario,
+    controller: str | list[str] | None = None,
+    out=None,
+    draws: int | None = None,
+    seed: int | None = None,
+    threshold: float = 0.2,
+    mujoco: bool | None = None,
+    overwrite: bool = False,
+) -> dict:
+    """The robustness checks of ``smctrack validate`` (docs/tuning.md): the scenario's gains of
+    each ``controller`` (default all) re-run on ``draws`` draws of ``[sweep.vary]`` with the
+    control period +-20 %, ten times the substeps, measurement noise and the MuJoCo plant
+    (``mujoco``: default when installed); a metric whose mean moves by more than ``threshold``
+    is flagged fragile.  Returns validation.json's document; with ``out`` also writes
+    validation.md and validation.json there.
+
+    Examples:
+        >>> import smctrack as st
+        >>> doc = st.validate("paper", "tntsm", draws=4)            # doctest: +SKIP
+        >>> doc["controllers"]["tntsm"]["fragile"]                  # doctest: +SKIP
+    """
+    from .studies.robustness import validate as run
+
+    sc = _scenario(scenario)
+    if controller is not None:
+        labels = [controller] if isinstance(controller, str) else list(controller)
+        labels = [sc.controller_label(c, "controller") for c in labels]
+    else:
+        labels = None
+    return run(sc, out, labels, draws, seed, threshold, mujoco, overwrite)

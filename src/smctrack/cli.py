@@ -867,6 +867,60 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
     _finish(con, wrote, runs, diverged, f"runs ({what})")
 
 
+@main.command(
+    short_help="Robustness checks of a scenario's gains (period, substeps, noise, plant)."
+)
+@click.argument("scenario")
+@_out_dir_option
+@_controllers_option
+@click.option(
+    "--draws",
+    type=click.IntRange(1, 100_000),
+    default=None,
+    help="draws of [sweep.vary] (default: [sweep] runs, at most 64)",
+)
+@click.option("--seed", type=click.IntRange(0), default=None, help="default: [sweep] seed")
+@click.option(
+    "--threshold",
+    type=click.FloatRange(0, 10, min_open=True, max_open=True),
+    default=0.2,
+    show_default=True,
+    help="relative change of a metric's mean beyond which it is fragile",
+)
+@click.option(
+    "--mujoco/--no-mujoco", default=None, help="the MuJoCo plant check (default: if installed)"
+)
+@_set_option
+@_overwrite_option
+@_guard
+def validate(scenario, out_dir, controllers, draws, seed, threshold, mujoco, sets, overwrite):
+    """Re-run SCENARIO's gains on draws of [sweep.vary] under perturbations of the evaluation
+    (control period +-20 %, substeps x10, measurement noise, the MuJoCo plant) and flag every
+    metric that moves by more than --threshold as fragile: validation.md and validation.json in
+    --out (docs/tuning.md).
+
+    \b
+    Examples:
+      smctrack validate out/tune/best.toml --out out/validate
+      smctrack validate paper --controller tntsm --draws 16 --out out/validate-paper
+    """
+    from .studies.robustness import fragile_line
+    from .studies.robustness import validate as run
+
+    con = _console()
+    sc = _resolve(scenario, sets, controllers)
+    t0 = time.perf_counter()
+    doc = run(
+        sc, out_dir, draws=draws, seed=seed, threshold=threshold, mujoco=mujoco, overwrite=overwrite
+    )
+    for d in doc["controllers"].values():
+        click.echo(
+            fragile_line(d)
+            or f"{d['controller']}: no metric moves by more than {100 * threshold:g} %"
+        )
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s", markup=False, highlight=False)
+
+
 @main.command(short_help="Animate a saved run or a scenario (GIF, MP4, PNG).")
 @click.argument("source")
 @click.option(
@@ -1178,6 +1232,12 @@ def sweep(
     help="trials evaluated in parallel (threads) on the one study",
 )
 @click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
+@click.option(
+    "--robust",
+    is_flag=True,
+    help="score each trial over its draws under the robustness perturbations too "
+    "([tune] robust = true; docs/tuning.md)",
+)
 @_format_option
 @_overwrite_option
 @_precision_option("tune")
@@ -1199,6 +1259,7 @@ def tune(
     overwrite,
     precision,
     sets,
+    robust,
 ):
     """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
     --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
@@ -1221,6 +1282,8 @@ def tune(
     )
 
     sc = _with_precision(_resolve(scenario, sets), "tune", precision, scenario)
+    if robust:  # (the robustness checks' perturbations as extra draws, studies.robustness)
+        sc = sc.with_changes(f"{scenario} (with --robust)", tune={"robust": True})
     if all_ and controllers:
         raise ValueError(ALL_AND_CONTROLLER)
     if not all_ and not controllers:
@@ -1290,6 +1353,8 @@ def tune(
             f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])}): "
             f"{score_words(spec.objective, held, fresh=True)}"
         )
+        if d.get("fragile"):  # (robustness checks of the held-out draws, validation.md)
+            click.echo(d["fragile"])
     _parquet_note("trials.parquet")
     states = [d["trial_states"] for d in doc["controllers"].values()]
     noun = "trials" + (f" ({len(states)} controllers)" if len(states) > 1 else "")

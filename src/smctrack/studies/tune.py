@@ -43,6 +43,7 @@ from typing import TYPE_CHECKING, Any, NoReturn
 import numpy as np
 
 from ..control.smc import CONTROLLERS, N_GAINS, LawParams, Tunable
+from . import robustness  # the robustness checks of validation and the robust objective
 from .tunespec import (  # noqa: F401  (re-exported: the schema side of tune)
     OBJECTIVE_METRICS,
     RISKS,
@@ -1080,7 +1081,7 @@ def optimize(
     space = search_space(scenario, label)
     ident = study_identity(scenario, label, draws, seed, sampler)
     t_start = time.perf_counter()
-    drawset = DrawSet.build(scenario, label, draws, seed)
+    drawset = robustness.tuning_draws(scenario, label, draws, seed)  # [tune] robust: expanded
     cores = os.cpu_count() or 1
     drawset.threads = max(1, cores // max(1, workers))
     objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
@@ -2036,6 +2037,7 @@ def run_tune(
                 )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
+            robustness.after_tune(doc["controllers"][lab], run, scenario, sub)  # fragile flags
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
         spaces = {lab: search_space(scenario, lab) for lab in controllers}
         tuned = tuned_scenario(tuned, doc, spaces)

@@ -132,6 +132,12 @@ class TuneSpec(BaseModel):
     precision: Literal["exact", "fast"] | None = Field(
         None, description="batch kernel: exact (<= 1 ulp, default) or fast-math (docs/results.md)"
     )
+    # None is false and is left out of the scenario text (as precision)
+    robust: bool | None = Field(
+        None,
+        description="score each trial over its draws under the robustness checks' "
+        "perturbations too (smctrack.studies.robustness.tuning_draws)",
+    )
     gains: dict[str, dict[str, GainRange]] = {}
     objective: TuneObjective = TuneObjective()
 
