@@ -825,9 +825,16 @@ def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
 @_controllers_option
 @_format_option
 @_overwrite_option
+@click.option(
+    "--draws",
+    type=click.IntRange(1, 10_000),
+    default=1,
+    help="K common-random-number draws of [sweep.vary]: means, 95 % intervals, paired "
+    "differences (default 1: one run per case)",
+)
 @_guard
 @_instrumented
-def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
+def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite, draws):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.  Named
     [compare.conditions.NAME] tables (field overrides, e.g. "plant.friction" = 0.3) multiply
@@ -846,13 +853,17 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
     con = _console()
     sc = _with_plant(_resolve(scenario, sets, controllers), plant, scenario)
     check_compare_memory(sc, figures)  # before any notice
+    if draws > 1:
+        from .studies.compare_draws import check_draws
+
+        check_draws(sc, draws)
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     plan = compare_plan(sc)
-    with _runs_bar(con, len(plan.cases) * len(plan.controllers)) as progress:
-        res = run(sc, out_dir, progress=progress, figures=figures, overwrite=overwrite)
+    with _runs_bar(con, len(plan.cases) * len(plan.controllers) * draws) as progress:
+        res = run(sc, out_dir, progress=progress, figures=figures, overwrite=overwrite, draws=draws)
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     conditions = sc.compare is not None and bool(sc.compare.conditions)
@@ -860,7 +871,7 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
     click.echo(f"Overall ranking (mean rank over {over} x metrics, lower is better)\n")
     click.echo(overall + "\n")
     _parquet_note("ranking.parquet")
-    runs = sum(len(row) for row in res["metrics"].values())
+    runs = sum(len(row) for row in res["metrics"].values()) * draws
     diverged = sum(res["ranking"]["diverged"].values())
     what = "cases x controllers" if conditions else "trajectories x controllers"
     wrote = f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s"

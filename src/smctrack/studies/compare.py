@@ -459,9 +459,11 @@ def compare(
     figures: bool = True,
     html: bool = True,
     overwrite: bool = False,
+    draws: int = 1,
 ) -> dict:
     """Run the comparison and write compare.json, ranking.md/.csv (and ranking.parquet with
-    pyarrow), figures and report.html.
+    pyarrow), figures and report.html.  ``draws`` > 1: on that many draws of [sweep.vary],
+    with intervals (:mod:`smctrack.studies.compare_draws`; compare.json, ranking.md/.csv).
 
     ``out_dir`` is locked and checked as :func:`smctrack.output.outdir.output_folder` describes (a
     folder holding another job's files needs ``overwrite=True``).
@@ -469,8 +471,18 @@ def compare(
     from ..output.outdir import claim, job_fingerprint
 
     check_compare_memory(scenario, figures)  # before the folder is touched
+    if draws > 1:
+        from .compare_draws import check_draws
+
+        check_draws(scenario, draws)
     job = job_fingerprint("compare", scenario, figures=figures, html=html)
+    if draws > 1:  # (draws = 1 keeps the fingerprint of before)
+        job = job_fingerprint("compare", scenario, figures=figures, html=html, draws=draws)
     with claim(out_dir, "compare", job, overwrite=overwrite):
+        if draws > 1:  # (common random numbers and intervals: studies/compare_draws.py)
+            from .compare_draws import compare_draws
+
+            return compare_draws(scenario, out_dir, draws, progress)
         return _compare_into(scenario, out_dir, progress, figures, html)
 
 

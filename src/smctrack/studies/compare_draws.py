@@ -1,0 +1,196 @@
+"""``compare --draws K``: the comparison on K common-random-number draws, with intervals.
+
+Draw i is run i of ``smctrack sweep`` with the scenario's ``[sweep] seed`` (the fields of
+``[sweep.vary]`` drawn from (seed, i)); every controller runs every case on every draw, so the
+controllers' metrics pair draw by draw.  Per case, controller and metric: the mean over the
+draws that finished and its bootstrap 95 % interval (:func:`~.stats.mean_ci`).  The ranking is
+:func:`~.compare.rank_table` of those means; per case and metric, and overall (the per-draw
+overall scores), each controller is set against the next one in that order by the *paired*
+bootstrap interval of their per-draw difference (:func:`~.stats.paired_difference`): a tie
+where it contains 0, significant where it does not.  With K = 1 :func:`~.compare.compare`
+runs as before (this module is not used).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from ..metrics import METRIC_KEYS
+from .stats import LEVEL, mean_ci, paired_difference
+
+__all__ = ["check_draws", "draw_scenarios", "compare_draws", "paired_markdown"]
+
+
+def check_draws(scenario, draws: int) -> None:
+    """ValueError when ``draws`` > 1 and ``scenario`` has nothing to draw from."""
+    if draws > 1 and scenario.sweep is None:
+        raise ValueError(f"{scenario.name}: --draws: needs a [sweep.vary] table to draw from")
+
+
+def draw_scenarios(scenario, draws: int) -> list:
+    """The K scenarios of the draws (run i of a sweep with ``[sweep] seed``), each with the
+    ``[compare]`` table of ``scenario`` (a sweep's runs are built without it)."""
+    from .sweep import SweepPlan
+
+    check_draws(scenario, draws)
+    plan = SweepPlan.from_scenario(scenario, runs=draws)
+    return [
+        plan.run_scenario(i)[0].model_copy(update={"compare": scenario.compare})
+        for i in range(draws)
+    ]
+
+
+def _values(per_draw: list[dict], case: str, ctrl: str, key: str) -> np.ndarray:
+    out = []
+    for m in per_draw:
+        row = m[case].get(ctrl, {})
+        v = None if row.get("status") == "diverged" else row.get(key)
+        out.append(np.nan if v is None else float(v))
+    return np.array(out)
+
+
+def _adjacent(order: list[str], series: dict[str, np.ndarray]) -> list[dict]:
+    """Each controller of ``order`` against the next: the paired difference next - this."""
+    rows = []
+    for a, b in zip(order, order[1:], strict=False):
+        d = paired_difference(series[b], series[a])
+        rows.append({"better": a, "worse": b, **d})
+    return rows
+
+
+def compare_draws(
+    scenario, out_dir, draws: int, progress: Callable[[str], None] | None = None
+) -> dict:
+    """Run the comparison on ``draws`` draws and write compare.json, ranking.md and
+    ranking.csv (of the means) with the intervals; returns ``{"metrics", "ranking", "files"}``
+    as :func:`~.compare.compare`.  The caller holds the output folder."""
+    from ..output import report
+    from ..output.io import atomic_write_json, atomic_write_text
+    from .compare import case_key, compare_plan, rank_table, ranking_csv, run_compare
+
+    out_dir = Path(out_dir)
+    plan = compare_plan(scenario)
+    per_draw = []
+    for i, sc in enumerate(draw_scenarios(scenario, draws)):
+        if progress:
+            progress(f"draw {i + 1}/{draws}")
+        per_draw.append(run_compare(sc, progress))
+    cases = list(per_draw[0])
+    ctrls = list(plan.controllers)
+    keys = plan.rank_metrics
+    by_condition = {c: [case_key(t, c) for t in ts] for c, ts in plan.conditions.items()}
+    means: dict[str, dict[str, dict]] = {}
+    stats: dict[str, dict[str, dict]] = {}
+    for case in cases:
+        means[case], stats[case] = {}, {}
+        for c in ctrls:
+            st = {k: mean_ci(_values(per_draw, case, c, k)) for k in METRIC_KEYS}
+            n_div = sum(1 for m in per_draw if m[case][c].get("status") == "diverged")
+            row: dict = {k: st[k]["mean"] for k in METRIC_KEYS}
+            row["status"] = "diverged" if n_div == draws else "ok"
+            row["diverged_draws"] = n_div
+            means[case][c], stats[case][c] = row, st
+    ranking = rank_table(means, keys, plan.tie_tolerance, plan.references, by_condition or None)
+    ranked = ranking["order"]
+    paired: dict[str, dict[str, list]] = {}
+    for case in cases:
+        paired[case] = {}
+        for k in keys:
+            r = ranking["ranks"][case]
+            order = sorted(ranked, key=lambda c: (r[c][k], ranked.index(c)))  # noqa: B023
+            series = {c: _values(per_draw, case, c, k) for c in order}
+            paired[case][k] = _adjacent(order, series)
+    draw_scores = [
+        rank_table(m, keys, plan.tie_tolerance, plan.references)["score"] for m in per_draw
+    ]
+    score_series = {
+        c: np.array([np.nan if s.get(c) is None else s[c] for s in draw_scores]) for c in ranked
+    }
+    overall = _adjacent(ranked, score_series)
+    doc: dict = {
+        "scenario": scenario.name,
+        "period": scenario.control.period,
+        "final_time": scenario.final_time,
+        "initial": plan.initial,
+        "trajectories": {n: c.model_dump(mode="json") for n, c in plan.trajectories.items()},
+        "controllers": {
+            lab: scenario.controllers[lab].model_dump(mode="json") for lab in plan.controllers
+        },
+        "draws": draws,
+        "seed": scenario.sweep.seed if scenario.sweep else None,
+        "confidence_level": LEVEL,
+        "metrics": means,
+        "intervals": stats,
+        "ranking": ranking,
+        "paired": paired,
+        "paired_overall": overall,
+        "overall_score_ci": {c: mean_ci(score_series[c]) for c in ranked},
+    }
+    if plan.conditions:
+        assert scenario.compare is not None and scenario.compare.conditions is not None
+        doc["conditions"] = {
+            c: {"trajectories": list(ts), "overrides": scenario.compare.conditions[c].overrides}
+            for c, ts in plan.conditions.items()
+        }
+        doc["cases"] = {k: {"trajectory": t, "condition": c} for k, (t, c) in plan.cases.items()}
+        doc["slip_rms"] = {}
+    kinds = {n: c.kind for n, c in plan.trajectories.items()}
+    md = report.compare_markdown(doc) + "\n" + paired_markdown(doc)
+    written = [
+        atomic_write_json(out_dir / "compare.json", doc),
+        atomic_write_text(out_dir / "ranking.md", md),
+        atomic_write_text(out_dir / "ranking.csv", ranking_csv(means, ranking, kinds, plan.cases)),
+    ]
+    return {"metrics": means, "ranking": ranking, "files": [str(p) for p in written]}
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.4g}"
+
+
+def paired_markdown(doc: dict) -> str:
+    """The statistics section of ranking.md: the overall score's interval per controller, and
+    per case and metric each controller against the next (paired difference, interval,
+    significant or tie)."""
+    pct = f"{100 * doc['confidence_level']:g} %"
+    lines = [
+        f"## Statistics over {doc['draws']} draws",
+        "",
+        f"Each value above is the mean over {doc['draws']} common-random-number draws of "
+        f"[sweep.vary] (seed {doc['seed']}). Below: the {pct} bootstrap interval of each "
+        "controller's overall score (mean rank per draw), and each controller against the next "
+        "in the order: the mean of the paired per-draw difference (next minus this; > 0: this "
+        f"one is better) with its paired bootstrap {pct} interval; **significant** where the "
+        "interval excludes 0, *tie* where it contains 0.",
+        "",
+        "### Overall",
+        "",
+        "| controller | score | interval |",
+        "|---|---|---|",
+    ]
+    for c, s in doc["overall_score_ci"].items():
+        lines.append(f"| {c} | {_fmt(s['mean'])} | [{_fmt(s['low'])}, {_fmt(s['high'])}] |")
+    lines += ["", *_pair_rows(doc["paired_overall"])]
+    for case, per in doc["paired"].items():
+        lines += ["", f"### {case}", ""]
+        for k, rows in per.items():
+            lines += [f"{k}:", "", *_pair_rows(rows), ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _pair_rows(rows: list[dict]) -> list[str]:
+    out = ["| better | worse | difference | interval | |", "|---|---|---|---|---|"]
+    for r in rows:
+        mark = (
+            "n/a"
+            if r["significant"] is None
+            else ("**significant**" if r["significant"] else "*tie*")
+        )
+        out.append(
+            f"| {r['better']} | {r['worse']} | {_fmt(r['mean'])} | "
+            f"[{_fmt(r['low'])}, {_fmt(r['high'])}] | {mark} |"
+        )
+    return out
