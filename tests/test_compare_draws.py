@@ -17,13 +17,22 @@ def _short(tmp_path):
 
 
 def test_draws_1_writes_todays_files_byte_for_byte(tmp_path):
+    """--draws 1 (and no --draws) writes what the compare of before (``_compare_into``, the
+    one-run-per-case path) writes, byte for byte."""
+    from smctrack.studies.compare import _compare_into
+    from smctrack.studies.scenario import load_scenario
+
     f = _short(tmp_path)
-    a, b = tmp_path / "a", tmp_path / "b"
+    a, b, ref = tmp_path / "a", tmp_path / "b", tmp_path / "ref"
     base = ["compare", str(f), "--no-figures"]
     assert CliRunner().invoke(main, [*base, "--out", str(a)]).exit_code == 0
     assert CliRunner().invoke(main, [*base, "--draws", "1", "--out", str(b)]).exit_code == 0
-    for name in ("compare.json", "ranking.md", "ranking.csv"):
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    ref.mkdir()
+    _compare_into(load_scenario(f), ref, None, False, True)
+    for name in ("compare.json", "ranking.md", "ranking.csv", "report.html"):
+        old = (ref / name).read_bytes()
+        assert (a / name).read_bytes() == old and (b / name).read_bytes() == old, name
+    assert b"Statistics over" not in (b / "ranking.md").read_bytes()
 
 
 def test_draws_k_reports_means_intervals_and_paired_differences(tmp_path):
@@ -31,6 +40,8 @@ def test_draws_k_reports_means_intervals_and_paired_differences(tmp_path):
     out = tmp_path / "k"
     res = CliRunner().invoke(main, ["compare", str(f), "--draws", "4", "--out", str(out)])
     assert res.exit_code == 0, res.output
+    assert "Over 4 draws (95 % intervals; paired bootstrap)" in res.output
+    assert (out / "bar_rms_position_error.png").exists() and (out / "report.html").exists()
     doc = json.loads((out / "compare.json").read_text())
     assert doc["draws"] == 4
     iv = doc["intervals"]["reference"]["ntsm"]["rms_position_error"]
@@ -53,3 +64,26 @@ def test_draws_need_a_sweep_table(tmp_path):
         main, ["compare", str(f), "--draws", "3", "--out", str(tmp_path / "o")]
     )
     assert res.exit_code == 2 and res.output.startswith("error: ")
+
+
+def test_bar_panels_get_error_bars_from_the_intervals():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.container import ErrorbarContainer
+
+    from smctrack.metrics import METRICS
+    from smctrack.output.plots import _bar_panel
+
+    row = {"a": {"iae_u": 1.0}, "b": {"iae_u": 2.0}}
+    iv = {"a": {"iae_u": {"low": 0.8, "high": 1.3}}, "b": {"iae_u": {"low": 1.5, "high": 2.2}}}
+    colors = {"a": "C0", "b": "C1"}
+    fig, ax = plt.subplots()
+    _bar_panel(ax, row, "iae_u", ["a", "b"], [], colors, METRICS["iae_u"], iv)
+    bars = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    assert len(bars) == 2
+    fig2, ax2 = plt.subplots()
+    _bar_panel(ax2, row, "iae_u", ["a", "b"], [], colors, METRICS["iae_u"])  # one run: none
+    assert not [c for c in ax2.containers if isinstance(c, ErrorbarContainer)]
+    plt.close("all")

@@ -870,6 +870,9 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite, dra
     over = "cases (trajectory x condition)" if conditions else "trajectories"
     click.echo(f"Overall ranking (mean rank over {over} x metrics, lower is better)\n")
     click.echo(overall + "\n")
+    if draws > 1:  # the overall scores' intervals and the neighbours' paired differences
+        stats = md.split("### Overall", 1)[1].split("\n### ", 1)[0].strip()
+        click.echo(f"Over {draws} draws (95 % intervals; paired bootstrap)\n\n{stats}\n")
     _parquet_note("ranking.parquet")
     runs = sum(len(row) for row in res["metrics"].values()) * draws
     diverged = sum(res["ranking"]["diverged"].values())

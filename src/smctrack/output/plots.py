@@ -565,6 +565,7 @@ def compare_bar_figures(
     keys=None,
     references=(),
     tick_labels: Mapping[str, str] | None = None,
+    intervals: Mapping[str, Mapping[str, Mapping]] | None = None,
 ) -> dict[str, Path]:
     """One figure per metric: a panel per trajectory (case; ``tick_labels`` names it, default
     its key) with a horizontal bar per controller on a linear axis, each bar labelled with its
@@ -574,8 +575,9 @@ def compare_bar_figures(
     diverged runs get the word "diverged" instead of a bar; the controllers of ``references``
     (ideal bounds) get a hatched, unranked bar.  The axis label comes from
     :data:`smctrack.metrics.METRICS` (units in mathtext).  A panel whose values span > 50x is
-    drawn on a log axis.  No error bars: each value is one run (there is no uncertainty to
-    show).
+    drawn on a log axis.  ``intervals[trajectory][controller][metric]`` (``{"low", "high"}``,
+    ``compare --draws``: the values are means over draws) adds an error bar per bar; without
+    it no error bars: each value is one run (there is no uncertainty to show).
     """
     from ..metrics import METRIC_KEYS, METRICS
 
@@ -605,7 +607,8 @@ def compare_bar_figures(
             )
             for n, t in enumerate(trajs):
                 ax = axes.flat[n]
-                _bar_panel(ax, metrics[t], key, ctrls, refs, colors, d)
+                iv = None if intervals is None else intervals.get(t)
+                _bar_panel(ax, metrics[t], key, ctrls, refs, colors, d, iv)
                 _letter(ax, n, (tick_labels or {}).get(t, t))
             for ax in list(axes.flat)[len(trajs) :]:
                 ax.set_visible(False)
@@ -624,8 +627,9 @@ def compare_bar_figures(
     return written
 
 
-def _bar_panel(ax, row, key, ctrls, refs, colors, d) -> None:
-    """One case of :func:`compare_bar_figures`: a bar and a value label per controller."""
+def _bar_panel(ax, row, key, ctrls, refs, colors, d, iv=None) -> None:
+    """One case of :func:`compare_bar_figures`: a bar and a value label per controller (and
+    with ``iv``, controller -> metric -> interval, an error bar)."""
     vals = {}
     for c in ctrls + refs:
         m = row.get(c)
@@ -657,8 +661,15 @@ def _bar_panel(ax, row, key, ctrls, refs, colors, d) -> None:
             lw=0.6,
         )
         text = style.short_number(v) + " (bound)" if bound else _relative(v, best)
+        at = v
+        ci = None if iv is None else (iv.get(c) or {}).get(key)
+        if ci and ci.get("low") is not None and ci.get("high") is not None:
+            lo, hi = min(ci["low"], v), max(ci["high"], v)
+            ax.errorbar(v, y, xerr=[[v - lo], [hi - v]], fmt="none", ecolor="k", lw=0.8, capsize=2)
+            at = hi
+            shown.append(hi)
         ax.annotate(
-            text, (v, y), xytext=(2, 0), textcoords="offset points", va="center", fontsize=8
+            text, (at, y), xytext=(2, 0), textcoords="offset points", va="center", fontsize=8
         )
     top = max(shown) if shown else 1.0
     if log:

@@ -482,7 +482,7 @@ def compare(
         if draws > 1:  # (common random numbers and intervals: studies/compare_draws.py)
             from .compare_draws import compare_draws
 
-            return compare_draws(scenario, out_dir, draws, progress)
+            return compare_draws(scenario, out_dir, draws, progress, figures, html)
         return _compare_into(scenario, out_dir, progress, figures, html)
 
 

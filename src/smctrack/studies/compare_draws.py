@@ -62,22 +62,45 @@ def _adjacent(order: list[str], series: dict[str, np.ndarray]) -> list[dict]:
 
 
 def compare_draws(
-    scenario, out_dir, draws: int, progress: Callable[[str], None] | None = None
+    scenario,
+    out_dir,
+    draws: int,
+    progress: Callable[[str], None] | None = None,
+    figures: bool = True,
+    html: bool = True,
 ) -> dict:
-    """Run the comparison on ``draws`` draws and write compare.json, ranking.md and
-    ranking.csv (of the means) with the intervals; returns ``{"metrics", "ranking", "files"}``
-    as :func:`~.compare.compare`.  The caller holds the output folder."""
-    from ..output import report
+    """Run the comparison on ``draws`` draws and write compare.json, ranking.md, ranking.csv
+    (and .parquet) of the means with the intervals, the bar charts of the means with their
+    intervals as error bars, the path overlays of the first draw and report.html; returns
+    ``{"metrics", "ranking", "files"}`` as :func:`~.compare.compare`.  The caller holds the
+    output folder."""
+    from ..output import report, tables
     from ..output.io import atomic_write_json, atomic_write_text
-    from .compare import case_key, compare_plan, rank_table, ranking_csv, run_compare
+    from ..result import Result
+    from .compare import case_key, compare_plan, rank_table, ranking_csv, run_compare, slug
 
     out_dir = Path(out_dir)
     plan = compare_plan(scenario)
+    path_figs: dict[str, Path] = {}
+    colors = None
+    draw: Callable[[str, dict[str, Result]], None] | None = None
+    if figures:
+        from ..output import plots
+
+        colors = plots.palette(plan.controllers)
+
+        def draw_paths(name: str, results: dict[str, Result]) -> None:
+            traj, cond = plan.cases[name]
+            title = f"{traj} ({plan.trajectories[traj].kind})"
+            title += "" if cond is None else f", condition {cond}"
+            path_figs[name] = plots.compare_path_figure(
+                results, out_dir / f"paths_{slug(name)}.png", f"{title}, draw 0", colors
+            )
+
+        draw = draw_paths
     per_draw = []
     for i, sc in enumerate(draw_scenarios(scenario, draws)):
-        if progress:
-            progress(f"draw {i + 1}/{draws}")
-        per_draw.append(run_compare(sc, progress))
+        per_draw.append(run_compare(sc, progress, on_results=draw if i == 0 else None))
     cases = list(per_draw[0])
     ctrls = list(plan.controllers)
     keys = plan.rank_metrics
@@ -144,6 +167,27 @@ def compare_draws(
         atomic_write_text(out_dir / "ranking.md", md),
         atomic_write_text(out_dir / "ranking.csv", ranking_csv(means, ranking, kinds, plan.cases)),
     ]
+    pq = tables.csv_to_parquet(out_dir / "ranking.csv", out_dir / "ranking.parquet")
+    written += [pq] if pq else []
+    written += list(path_figs.values())
+    bar_figs: dict[str, Path] = {}
+    if figures:
+        bar_figs = plots.compare_bar_figures(
+            means,
+            out_dir,
+            colors,
+            ranking["keys"],
+            references=plan.references,
+            tick_labels={k: f"{t}\n{c}" for k, (t, c) in plan.cases.items() if c is not None},
+            intervals=stats,
+        )
+        written += list(bar_figs.values())
+    if html:
+        written.append(
+            atomic_write_text(
+                out_dir / "report.html", report.compare_html(doc, path_figs, bar_figs)
+            )
+        )
     return {"metrics": means, "ranking": ranking, "files": [str(p) for p in written]}
 
 
