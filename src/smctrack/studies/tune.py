@@ -44,6 +44,7 @@ import numpy as np
 
 from ..control.smc import CONTROLLERS, N_GAINS, LawParams, Tunable
 from . import robustness  # the robustness checks of validation and the robust objective
+from .assumptions import rewrite_tuned  # [assumptions] that name a tuned field of several laws
 from .tunespec import (  # noqa: F401  (re-exported: the schema side of tune)
     OBJECTIVE_METRICS,
     RISKS,
@@ -2041,6 +2042,7 @@ def run_tune(
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
         spaces = {lab: search_space(scenario, lab) for lab in controllers}
         tuned = tuned_scenario(tuned, doc, spaces)
+        tuned = rewrite_tuned(tuned, {k: _gain_fields(v) for k, v in spaces.items()})
         where = "study.db" if own else "the --storage database"
         atomic_write_text(out / "best.toml", best_toml(tuned, doc, spec, where))
         if len(controllers) > 1:  # every controller's held-out table in one place
