@@ -195,11 +195,11 @@ def tuned(tmp_path_factory):
         mp.setattr(rb, "tuning_draws", spy)
         res = CliRunner().invoke(main, [*args, "--robust", "--no-figures", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    return res, out, made
+    return res, out, made, f
 
 
 def test_tune_validation_carries_the_robustness_checks(tuned):
-    res, out, _ = tuned
+    res, out, _, _ = tuned
     doc = json.loads((out / "tune.json").read_text())
     entry = doc["controllers"]["ntsm"]
     check = entry["robustness"]
@@ -212,7 +212,18 @@ def test_tune_validation_carries_the_robustness_checks(tuned):
 
 
 def test_robust_tune_scores_every_trial_over_the_perturbed_draws(tuned):
-    _, out, made = tuned
+    _, out, made, _ = tuned
     (drawset,) = made
     assert isinstance(drawset, rb.RobustDrawSet) and drawset.draws == 2 * 5
     assert "robust = true" in (out / "best.toml").read_text()
+
+
+def test_robust_is_part_of_the_studys_identity(tuned):
+    """A --resume of the robust study without --robust is refused, nothing written."""
+    _, out, _, f = tuned
+    before = (out / "study.db").read_bytes()
+    args = ["tune", str(f), "--controller", "ntsm", "--trials", "4", "--draws", "2", "--resume"]
+    res = CliRunner().invoke(main, [*args, "--no-figures", "--out", str(out)])
+    assert res.exit_code == 2 and res.output.startswith("error: ")
+    assert "--resume" in res.output and "tune" in res.output
+    assert (out / "study.db").read_bytes() == before
