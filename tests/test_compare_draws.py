@@ -48,8 +48,12 @@ def test_draws_k_reports_means_intervals_and_paired_differences(tmp_path):
     assert iv["n"] == 4 and iv["low"] <= iv["mean"] <= iv["high"]
     assert doc["metrics"]["reference"]["ntsm"]["rms_position_error"] == iv["mean"]
     pairs = doc["paired_overall"]
-    assert [p["better"] for p in pairs] == doc["ranking"]["order"][:-1]
+    scores = doc["overall_score_ci"]
+    assert [p["better"] for p in pairs] == sorted(scores, key=lambda c: scores[c]["mean"])[:-1]
     assert all(p["significant"] in (True, False) for p in pairs)
+    for per in doc["paired"].values():  # each metric's neighbours in the order of the means
+        for rows in per.values():
+            assert all(r["mean"] is None or r["mean"] >= -1e-12 for r in rows)
     md = (out / "ranking.md").read_text()
     assert "## Statistics over 4 draws" in md and ("*tie*" in md or "**significant**" in md)
     assert "4 runs" not in res.output and "12 runs" in res.output

@@ -5,10 +5,10 @@ Draw i is run i of ``smctrack sweep`` with the scenario's ``[sweep] seed`` (the 
 controllers' metrics pair draw by draw.  Per case, controller and metric: the mean over the
 draws that finished and its bootstrap 95 % interval (:func:`~.stats.mean_ci`).  The ranking is
 :func:`~.compare.rank_table` of those means; per case and metric, and overall (the per-draw
-overall scores), each controller is set against the next one in that order by the *paired*
-bootstrap interval of their per-draw difference (:func:`~.stats.paired_difference`): a tie
-where it contains 0, significant where it does not.  With K = 1 :func:`~.compare.compare`
-runs as before (this module is not used).
+overall scores), each controller is set against the next one in the order of their means
+(lowest first) by the *paired* bootstrap interval of their per-draw difference
+(:func:`~.stats.paired_difference`): a tie where it contains 0, significant where it does not.
+With K = 1 :func:`~.compare.compare` runs as before (this module is not used).
 """
 
 from __future__ import annotations
@@ -50,6 +50,16 @@ def _values(per_draw: list[dict], case: str, ctrl: str, key: str) -> np.ndarray:
         v = None if row.get("status") == "diverged" else row.get(key)
         out.append(np.nan if v is None else float(v))
     return np.array(out)
+
+
+def _by_mean(ctrls: list[str], series: dict[str, np.ndarray]) -> list[str]:
+    """``ctrls`` by the mean of their finite values (lowest first; none finite: last)."""
+
+    def key(c: str) -> tuple:
+        v = series[c][np.isfinite(series[c])]
+        return (0, float(np.mean(v)), ctrls.index(c)) if v.size else (1, 0.0, ctrls.index(c))
+
+    return sorted(ctrls, key=key)
 
 
 def _adjacent(order: list[str], series: dict[str, np.ndarray]) -> list[dict]:
@@ -122,17 +132,15 @@ def compare_draws(
     for case in cases:
         paired[case] = {}
         for k in keys:
-            r = ranking["ranks"][case]
-            order = sorted(ranked, key=lambda c: (r[c][k], ranked.index(c)))  # noqa: B023
-            series = {c: _values(per_draw, case, c, k) for c in order}
-            paired[case][k] = _adjacent(order, series)
+            series = {c: _values(per_draw, case, c, k) for c in ranked}
+            paired[case][k] = _adjacent(_by_mean(ranked, series), series)
     draw_scores = [
         rank_table(m, keys, plan.tie_tolerance, plan.references)["score"] for m in per_draw
     ]
     score_series = {
         c: np.array([np.nan if s.get(c) is None else s[c] for s in draw_scores]) for c in ranked
     }
-    overall = _adjacent(ranked, score_series)
+    overall = _adjacent(_by_mean(ranked, score_series), score_series)
     doc: dict = {
         "scenario": scenario.name,
         "period": scenario.control.period,
