@@ -42,6 +42,8 @@ __all__ = [
     "integral_square_held",
     "rms",
     "total_variation_rate",
+    "rms_after",
+    "time_to_reach",
     "compute_metrics",
     "run_status",
 ]
@@ -168,6 +170,30 @@ def rms(t: np.ndarray, x: np.ndarray) -> float:
 def total_variation_rate(t: np.ndarray, x: np.ndarray) -> float:
     """Total variation sum |x_k+1 - x_k| divided by the duration."""
     return float(np.sum(np.abs(np.diff(x))) / (t[-1] - t[0]))
+
+
+def rms_after(t: np.ndarray, x: np.ndarray, t_settle: float) -> float | None:
+    """The steady-state RMS of ``x``: :func:`rms` over the samples with t >= ``t_settle``
+    (e.g. ``rms_after(r.t, r.position_error, 10.0)``, so that the initial error does not
+    decide it); None with fewer than two such samples."""
+    t, x = np.asarray(t), np.asarray(x)
+    keep = t >= t_settle
+    return rms(t[keep], x[keep]) if np.count_nonzero(keep) >= 2 else None
+
+
+def time_to_reach(
+    t: np.ndarray, x: np.ndarray, radius: float = 0.05, stay: bool = False
+) -> float | None:
+    """The first sample time with |x| <= ``radius`` (e.g. the position error within 5 cm);
+    ``stay``: the first from which |x| stays within it to the end.  None when never."""
+    inside = np.abs(np.asarray(x)) <= radius
+    if stay:
+        out = np.flatnonzero(~inside)
+        if out.size == 0:
+            return float(t[0])
+        return float(t[out[-1] + 1]) if out[-1] + 1 < inside.size else None
+    first = np.flatnonzero(inside)
+    return float(t[first[0]]) if first.size else None
 
 
 def commanded_torque(result: Result) -> np.ndarray:
