@@ -24,6 +24,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "compare",
         "sweep",
         "tune",
+        "validate",
     ),
     "control.controller": ("TrackingController",),
     "control.kinematic": (
@@ -117,6 +118,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
         identify,
         sweep,
         tune,
+        validate,
     )
     from .control.controller import TrackingController
     from .control.kinematic import KinematicGains, kinematic_law
@@ -224,6 +226,7 @@ __all__ = [
     "tune",
     "identify",
     "excite",
+    "validate",
     "TuneResult",
     "CompareResult",
     "SweepResult",

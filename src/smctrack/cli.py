@@ -826,9 +826,16 @@ def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
 @_controllers_option
 @_format_option
 @_overwrite_option
+@click.option(
+    "--draws",
+    type=click.IntRange(1, 10_000),
+    default=1,
+    help="K common-random-number draws of [sweep.vary]: means, 95 % intervals, paired "
+    "differences (default 1: one run per case)",
+)
 @_guard
 @_instrumented
-def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
+def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite, draws):
     """Run SCENARIO's controllers x trajectories ([compare] table) and rank them: ranking.md,
     ranking.csv, compare.json, figures and report.html in --out.  Named
     [compare.conditions.NAME] tables (field overrides, e.g. "plant.friction" = 0.3) multiply
@@ -842,30 +849,91 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite):
       smctrack compare mujoco --out out/mujoco    # the MuJoCo study: friction, payload, slope
     """
     from .studies.compare import check_compare_memory, compare_plan
-    from .studies.compare import compare as run
+    from .studies.compare_job import compare as run
 
     con = _console()
     sc = _with_plant(_resolve(scenario, sets, controllers), plant, scenario)
     check_compare_memory(sc, figures)  # before any notice
+    if draws > 1:
+        from .studies.compare_draws import check_draws
+
+        check_draws(sc, draws)
     for line in _no_effect_notes(sc):
         click.echo(line, err=True)
     _compile_notice(con, sc)
     t0 = time.perf_counter()
     plan = compare_plan(sc)
-    with _runs_bar(con, len(plan.cases) * len(plan.controllers)) as progress:
-        res = run(sc, out_dir, progress=progress, figures=figures, overwrite=overwrite)
+    with _runs_bar(con, len(plan.cases) * len(plan.controllers) * draws) as progress:
+        res = run(sc, out_dir, progress=progress, figures=figures, overwrite=overwrite, draws=draws)
     md = (Path(out_dir) / "ranking.md").read_text()
     overall = md.split("## Overall ranking", 1)[1].split("\n## ", 1)[0].strip()
     conditions = sc.compare is not None and bool(sc.compare.conditions)
     over = "cases (trajectory x condition)" if conditions else "trajectories"
     click.echo(f"Overall ranking (mean rank over {over} x metrics, lower is better)\n")
     click.echo(overall + "\n")
+    if draws > 1:  # the overall scores' intervals and the neighbours' paired differences
+        stats = md.split("### Overall", 1)[1].split("\n### ", 1)[0].strip()
+        click.echo(f"Over {draws} draws (95 % intervals; paired bootstrap)\n\n{stats}\n")
     _parquet_note("ranking.parquet")
-    runs = sum(len(row) for row in res["metrics"].values())
+    runs = sum(len(row) for row in res["metrics"].values()) * draws
     diverged = sum(res["ranking"]["diverged"].values())
     what = "cases x controllers" if conditions else "trajectories x controllers"
     wrote = f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s"
     _finish(con, wrote, runs, diverged, f"runs ({what})")
+
+
+@main.command(
+    short_help="Robustness checks of a scenario's gains (period, substeps, noise, plant)."
+)
+@click.argument("scenario")
+@_out_dir_option
+@_controllers_option
+@click.option(
+    "--draws",
+    type=click.IntRange(1, 100_000),
+    default=None,
+    help="draws of [sweep.vary] (default: [sweep] runs, at most 64)",
+)
+@click.option("--seed", type=click.IntRange(0), default=None, help="default: [sweep] seed")
+@click.option(
+    "--threshold",
+    type=click.FloatRange(0, 10, min_open=True, max_open=True),
+    default=0.2,
+    show_default=True,
+    help="relative change of a metric's mean beyond which it is fragile",
+)
+@click.option(
+    "--mujoco/--no-mujoco", default=None, help="the MuJoCo plant check (default: if installed)"
+)
+@_set_option
+@_overwrite_option
+@_guard
+def validate(scenario, out_dir, controllers, draws, seed, threshold, mujoco, sets, overwrite):
+    """Re-run SCENARIO's gains on draws of [sweep.vary] under perturbations of the evaluation
+    (control period +-20 %, substeps x10, measurement noise, the MuJoCo plant) and flag every
+    metric that moves by more than --threshold as fragile: validation.md and validation.json in
+    --out (docs/tuning.md).
+
+    \b
+    Examples:
+      smctrack validate out/tune/best.toml --out out/validate
+      smctrack validate paper --controller tntsm --draws 16 --out out/validate-paper
+    """
+    from .studies.robustness import fragile_line
+    from .studies.robustness import validate as run
+
+    con = _console()
+    sc = _resolve(scenario, sets, controllers)
+    t0 = time.perf_counter()
+    doc = run(
+        sc, out_dir, draws=draws, seed=seed, threshold=threshold, mujoco=mujoco, overwrite=overwrite
+    )
+    for d in doc["controllers"].values():
+        click.echo(
+            fragile_line(d)
+            or f"{d['controller']}: no metric moves by more than {100 * threshold:g} %"
+        )
+    con.print(f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s", markup=False, highlight=False)
 
 
 @main.command(short_help="Animate a saved run or a scenario (GIF, MP4, PNG).")
@@ -1179,12 +1247,18 @@ def sweep(
     help="trials evaluated in parallel (threads) on the one study",
 )
 @click.option("--figures/--no-figures", default=True, help="history, importance, Pareto plots")
+@click.option(
+    "--robust",
+    is_flag=True,
+    help="score each trial over its draws under the robustness perturbations too "
+    "([tune] robust = true; docs/tuning.md)",
+)
 @_format_option
 @_overwrite_option
 @_precision_option("tune")
 @_set_option
 @_guard
-def tune(scenario, controllers, all_, out_dir, precision, sets, **options):
+def tune(scenario, controllers, all_, out_dir, precision, sets, robust, **options):
     """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
     --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
     risk measure.  best.toml, trials.csv, validation.md, figures and study.db in --out.
@@ -1210,6 +1284,8 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, **options):
     )
 
     sc = _with_precision(_resolve(scenario, sets), "tune", precision, scenario)
+    if robust:  # (the robustness checks' perturbations as extra draws, studies.robustness)
+        sc = sc.with_changes(f"{scenario} (with --robust)", tune={"robust": True})
     if all_ and controllers:
         raise ValueError(ALL_AND_CONTROLLER)
     if not all_ and not controllers:
@@ -1270,6 +1346,8 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, **options):
             f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])}): "
             f"{score_words(spec.objective, held, fresh=True)}"
         )
+        if d.get("fragile"):  # (robustness checks of the held-out draws, validation.md)
+            click.echo(d["fragile"])
     _parquet_note("trials.parquet")
     states = [d["trial_states"] for d in doc["controllers"].values()]
     noun = "trials" + (f" ({len(states)} controllers)" if len(states) > 1 else "")

@@ -57,7 +57,6 @@ __all__ = [
     "run_compare",
     "rank_table",
     "ranking_csv",
-    "compare",
     "COMPARE_FILES",
 ]
 
@@ -451,28 +450,6 @@ def slug(name: str) -> str:
     for part in name.split("@") if name.count("@") == 1 else [name]:
         check_name(part)
     return name
-
-
-def compare(
-    scenario: Scenario,
-    out_dir,
-    progress: Progress | None = None,
-    figures: bool = True,
-    html: bool = True,
-    overwrite: bool = False,
-) -> dict:
-    """Run the comparison and write compare.json, ranking.md/.csv (and ranking.parquet with
-    pyarrow), figures and report.html.
-
-    ``out_dir`` is locked and checked as :func:`smctrack.output.outdir.output_folder` describes (a
-    folder holding another job's files needs ``overwrite=True``).
-    """
-    from ..output.outdir import claim, job_fingerprint
-
-    check_compare_memory(scenario, figures)  # before the folder is touched
-    job = job_fingerprint("compare", scenario, figures=figures, html=html)
-    with claim(out_dir, "compare", job, overwrite=overwrite):
-        return _compare_into(scenario, out_dir, progress, figures, html)
 
 
 def _compare_into(

@@ -38,10 +38,11 @@ from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from ..control.smc import CONTROLLERS, LawParams, Tunable
+from ..control.smc import LawParams, Tunable
 from ..output.tune_files import _fail_reason, finished_trials, tune_html, write_tune_files
+from . import robustness  # the robustness checks of validation and the robust objective
+from .assumptions import rewrite_tuned  # [assumptions] that name a tuned field of several laws
+from .tune_draws import DrawSet, check_vary  # noqa: F401  (re-exported: the trials' draws)
 from .tune_objective import (  # noqa: F401  (re-exported: the objective)
     NoScoredTrial,
     Objective,
@@ -134,66 +135,6 @@ ALL_AND_CONTROLLER = "--all: give either --all or --controller, not both"
 
 
 # --------------------------------------------------------------------------------------------
-# evaluation
-
-
-def check_vary(plan, label: str) -> None:
-    """ValueError when the [sweep.vary] table of ``plan`` (a SweepPlan) varies a gain of
-    controller ``label``, which tune sets itself."""
-    from .distributions import field_paths
-
-    for path in plan.spec.vary:
-        if any(k[:2] == ("controllers", label) for k in field_paths(plan.base_data, path)):
-            raise ValueError(
-                f"sweep.vary.{path}: varies a gain of controller {label!r}, which tune "
-                "sets; remove it from [sweep.vary] to tune this controller"
-            )
-
-
-@dataclass
-class DrawSet:
-    """The batch arrays of K draws of a scenario for one controller (built once per study);
-    :meth:`run` evaluates a gain set on all of them in one compiled call."""
-
-    label: str
-    base: LawParams
-    arrays: dict
-    seed: int
-    draws: int
-    threads: int | None = None
-    precision: str = "exact"  # the [tune] table's: the batch kernel's
-
-    @classmethod
-    def build(cls, scenario: Scenario, label: str, draws: int, seed: int) -> DrawSet:
-        from ..engine.batch import batch_arrays
-        from .sweep import SweepPlan
-
-        plan = SweepPlan.from_scenario(scenario, runs=draws, seed=seed)
-        check_vary(plan, label)
-        scenarios = [plan.run_scenario(i)[0] for i in range(draws)]
-        sc0 = plan.scenario
-        same = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
-        shared = all(
-            (s.reference, s.robot.d, s.final_time, s.control.period) == same for s in scenarios
-        )
-        setups = [s.setups([label])[0] for s in scenarios]
-        arrays = batch_arrays(setups, plan.base_reference if shared else None)
-        precision = (scenario.tune or _default_spec()).kernel_precision
-        return cls(label, scenario.controllers[label], arrays, seed, draws, precision=precision)
-
-    def run(self, law: LawParams) -> np.ndarray:
-        """Batch rows (K, len(BATCH_COLUMNS)) of ``law`` on every draw."""
-        from ..engine.batch import run_batch_arrays
-
-        if CONTROLLERS[law.kind].code != self.arrays["kind"]:
-            raise ValueError(f"{law.kind}: not the kind of controller {self.label!r}")
-        a = dict(self.arrays)
-        n_gains = CONTROLLERS[law.kind].n_gains  # the law's own gain vector
-        a["g"] = np.ascontiguousarray(np.broadcast_to(law.as_array(), (self.draws, n_gains)))
-        return run_batch_arrays(a, threads=self.threads, precision=self.precision)
-
-
-# --------------------------------------------------------------------------------------------
 # the study
 
 
@@ -264,7 +205,7 @@ def optimize(
     space = search_space(scenario, label)
     ident = study_identity(scenario, label, draws, seed, sampler)
     t_start = time.perf_counter()
-    drawset = DrawSet.build(scenario, label, draws, seed)
+    drawset = robustness.tuning_draws(scenario, label, draws, seed)  # [tune] robust: expanded
     cores = os.cpu_count() or 1
     drawset.threads = max(1, cores // max(1, workers))
     objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
@@ -769,9 +710,11 @@ def run_tune(
                 )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
+            robustness.after_tune(doc["controllers"][lab], run, scenario, sub)  # fragile flags
             tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
         spaces = {lab: search_space(scenario, lab) for lab in controllers}
         tuned = tuned_scenario(tuned, doc, spaces)
+        tuned = rewrite_tuned(tuned, {k: _gain_fields(v) for k, v in spaces.items()})
         where = "study.db" if own else "the --storage database"
         atomic_write_text(out / "best.toml", best_toml(tuned, doc, spec, where))
         if len(controllers) > 1:  # every controller's held-out table in one place
