@@ -25,7 +25,7 @@ from numba.extending import intrinsic
 
 import smctrack as st
 from smctrack.control import smc
-from smctrack.engine import fastmath, layouts
+from smctrack.engine import fastmath, layouts, numba_compat
 from smctrack.engine import soa as soa_mod
 from smctrack.engine.batch import batch_arrays
 from smctrack.engine.soa import _soa_block, run_soa
@@ -86,7 +86,7 @@ def _prefer_256(typingctx):
     """LLVM's 256-bit vectors (4 lanes of double) in the calling function."""
 
     def codegen(context, builder, signature, args):
-        set.add(builder.function.attributes, '"prefer-vector-width"="256"')
+        numba_compat.add_function_attribute(builder.function, '"prefer-vector-width"="256"')
         return context.get_dummy_value()
 
     return types.void(), codegen

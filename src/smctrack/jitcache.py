@@ -20,15 +20,16 @@ shared directory would hand unchecked code to a checked run and the reverse.
 from __future__ import annotations
 
 import ast
+import contextlib
 import fcntl
 import functools
 import hashlib
 import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
 
-from numba.core import caching, config
-from numba.misc.appdirs import AppDirs
+from .engine import numba_compat
 
 __all__ = [
     "PACKAGE_DIR",
@@ -37,6 +38,7 @@ __all__ = [
     "kernel_hash",
     "cache_dir",
     "install",
+    "installed",
     "needs_compile",
     "compile_estimate",
     "compile_plan",
@@ -57,10 +59,10 @@ def cache_root() -> Path:
     """The folder that holds one sub-folder of compiled kernels per kernel-source hash."""
     if os.environ.get("SMCTRACK_CACHE_DIR"):
         return Path(os.environ["SMCTRACK_CACHE_DIR"]).expanduser()
-    numba_dir = config.CACHE_DIR  # type: ignore[attr-defined]  # set when numba reads the env
+    numba_dir = numba_compat.numba_setting("CACHE_DIR")
     if numba_dir:
         return Path(numba_dir) / "smctrack"
-    return Path(AppDirs(appname="smctrack", appauthor=False).user_cache_dir)
+    return numba_compat.user_cache_dir("smctrack")
 
 
 _NUMBA_IMPORT = re.compile(r"^(?:import numba\b|from numba\b)", re.M)
@@ -190,7 +192,7 @@ def cache_dir(package_dir: Path = PACKAGE_DIR) -> Path:
     """The folder of the compiled kernels of the current sources; ``<hash>-boundscheck`` when
     numba compiles with bounds checks (``NUMBA_BOUNDSCHECK=1``), whose code numba's cache
     index does not tell apart from the unchecked code."""
-    checked = config.BOUNDSCHECK  # type: ignore[attr-defined]  # set when numba reads the env
+    checked = numba_compat.numba_setting("BOUNDSCHECK")
     suffix = "-boundscheck" if checked else ""
     return cache_root() / (kernel_hash(package_dir) + suffix)
 
@@ -204,71 +206,64 @@ def _package_root(path: Path) -> Path | None:
     return None
 
 
-class KernelCacheLocator(caching._SourceFileBackedLocatorMixin, caching._CacheLocator):
-    """numba cache locator for functions defined in the smctrack package: the cache folder and
-    the source stamp are the hash of all kernel sources (:func:`kernel_hash`)."""
-
-    def __init__(self, py_func, py_file):
-        self._py_file = py_file
-        self._lineno = py_func.__code__.co_firstlineno
-        package = _package_root(Path(py_file).resolve())
-        assert package is not None  # from_function admits only the package's files
-        self._package = package
-        self._cache_path = str(cache_dir(self._package))
-
-    def get_cache_path(self):
-        return self._cache_path
-
-    def get_source_stamp(self):
-        return kernel_hash(self._package)
-
-    @classmethod
-    def from_function(cls, py_func, py_file):
-        p = Path(py_file)
-        if not (p.is_file() and _package_root(p.resolve()) is not None):
-            return None  # not one of our modules: numba's own locators decide
-        return super().from_function(py_func, py_file)
+def _admits(py_file: str) -> bool:
+    """Whether ``py_file`` is a file of an smctrack package (whose kernels the locator files)."""
+    p = Path(py_file)
+    return p.is_file() and _package_root(p.resolve()) is not None
 
 
-def _locked_save(save):
-    """numba's ``IndexDataCacheFile.save`` under an exclusive lock on ``<cache dir>/.lock`` for
-    smctrack's cache folders.  The save reads the function's index, picks the next free data
-    file name, writes the index and then the data: two processes saving two specialisations of
-    one function at once (:mod:`smctrack.precompile`) could lose an entry or, worse, file one
+def _folder_of(py_file: str) -> str:
+    package = _package_root(Path(py_file).resolve())
+    assert package is not None  # the locator admits only the package's files
+    return str(cache_dir(package))
+
+
+def _stamp_of(py_file: str) -> str:
+    package = _package_root(Path(py_file).resolve())
+    assert package is not None
+    return kernel_hash(package)
+
+
+#: numba cache locator for functions defined in the smctrack package: the cache folder and
+#: the source stamp are the hash of all kernel sources (:func:`kernel_hash`); None where
+#: numba's caching internals have changed (numba's own cache is used then:
+#: :mod:`smctrack.engine.numba_compat`)
+KernelCacheLocator = numba_compat.cache_locator(_admits, _folder_of, _stamp_of)
+
+
+@contextlib.contextmanager
+def _save_lock(cache_path: str) -> Iterator[None]:
+    """An exclusive lock on ``<cache dir>/.lock`` while numba saves into one of smctrack's
+    cache folders.  The save reads the function's index, picks the next free data file name,
+    writes the index and then the data: two processes saving two specialisations of one
+    function at once (:mod:`smctrack.precompile`) could lose an entry or, worse, file one
     specialisation's code under the other's key."""
-
-    @functools.wraps(save)
-    def locked(self, key, data):
-        path = Path(self._cache_path)
-        if path.parent != cache_root():
-            return save(self, key, data)  # not one of smctrack's cache folders
-        path.mkdir(parents=True, exist_ok=True)
-        with open(path / ".lock", "a+b") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            try:
-                return save(self, key, data)
-            finally:
-                fcntl.flock(lock, fcntl.LOCK_UN)
-
-    locked._smctrack_locked = True  # type: ignore[attr-defined]
-    return locked
+    path = Path(cache_path)
+    if path.parent != cache_root():
+        yield  # not one of smctrack's cache folders
+        return
+    path.mkdir(parents=True, exist_ok=True)
+    with open(path / ".lock", "a+b") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
-def install() -> None:
+def install() -> bool:
     """Put :class:`KernelCacheLocator` first in numba's locator list and serialise the saves
-    into smctrack's cache folders across processes (:func:`_locked_save`); idempotent.  Must
+    into smctrack's cache folders across processes (:func:`_save_lock`); idempotent.  Must
     run before the package's ``@njit(cache=True)`` functions are defined: importing this
     module does it, and the subpackages that define kernels (``control``, ``engine``,
-    ``model``) import it first."""
-    classes = caching.CacheImpl._locator_classes
-    if not any(
-        c.__name__ == KernelCacheLocator.__name__ and c.__module__ == KernelCacheLocator.__module__
-        for c in classes
-    ):
-        classes.insert(0, KernelCacheLocator)
-    index_file = caching.IndexDataCacheFile
-    if not getattr(index_file.save, "_smctrack_locked", False):
-        index_file.save = _locked_save(index_file.save)  # type: ignore[method-assign]
+    ``model``) import it first.  False where numba's caching internals have changed: numba's
+    own cache is used then, after one warning (:mod:`smctrack.engine.numba_compat`)."""
+    return numba_compat.install_cache(KernelCacheLocator, _save_lock)
+
+
+def installed() -> bool:
+    """Whether smctrack's kernel cache is in place (:func:`install`)."""
+    return numba_compat.cache_installed()
 
 
 install()
@@ -291,16 +286,8 @@ def needs_compile(dispatcher, literals: dict[int, object] | None = None) -> bool
 
     if any(matches(sig) for sig in dispatcher.overloads):
         return False
-    cache = getattr(dispatcher, "_cache", None)
-    if cache is None or not hasattr(cache, "_cache_file"):
-        return True
-    try:
-        index = cache._cache_file._load_index()
-    except (OSError, EOFError, ValueError):  # pragma: no cover - unreadable index
-        return True
-    magic = dispatcher.targetctx.codegen().magic_tuple()
-    code = hashlib.sha256(dispatcher.py_func.__code__.co_code).hexdigest()
-    return not any(key[1] == magic and key[2][0] == code and matches(key[0]) for key in index)
+    on_disk = numba_compat.disk_signatures(dispatcher)
+    return on_disk is None or not any(matches(sig) for sig in on_disk)
 
 
 #: measured cold compile times [s] on the idle 2-core host of docs/results.md (numba 0.68,
@@ -397,10 +384,12 @@ def _kernel_of(setup, base):
 
 def shareable(setup) -> bool:
     """Whether :mod:`smctrack.precompile` may compile ``setup``'s kernels in another process
-    (a built-in law on the reduced plant: its kernels are on disk once compiled)."""
+    (a built-in law on the reduced plant: its kernels are on disk once compiled; and the
+    kernel cache in place, whose saves are locked: :func:`installed`)."""
     from .control.smc import CONTROLLERS
 
-    return CONTROLLERS[setup.controller.kind].builtin and setup.plant.kind != "mujoco"
+    spec = CONTROLLERS[setup.controller.kind]
+    return spec.builtin and setup.plant.kind != "mujoco" and installed()
 
 
 def sweep_kernels(scenario):

@@ -63,17 +63,16 @@ import ctypes
 import ctypes.util
 import functools
 import importlib
-import types as pytypes
 from typing import Any
 
 import llvmlite.binding as ll
 from llvmlite import ir
 from numba import njit, types
-from numba.core.caching import NullCache
 from numba.core.registry import CPUDispatcher
 from numba.extending import intrinsic
 
 from ..model.robot import _rhs_cs, _rk4_update
+from . import numba_compat
 from .jit import PIECE_OPTIONS, as_piece, keep_kind
 from .vmath import (
     _C1,
@@ -174,10 +173,12 @@ def svml_present() -> bool:
 
 
 def resolve_route(route: str = DEFAULT_ROUTE) -> str:
-    """``route``, or "poly" where it is "svml" and SVML is absent (:func:`svml_present`)."""
+    """``route``, or "poly" where it is "svml" and SVML is absent (:func:`svml_present`) or
+    llvmlite cannot attach the vector variants (:mod:`.numba_compat`, ``llvm_attributes``)."""
     if route not in ROUTES:
         raise ValueError(f"route: must be one of {ROUTES}, got {route!r}")
-    return "svml" if route == "svml" and svml_present() else "poly"
+    svml = route == "svml" and svml_present()
+    return "svml" if svml and numba_compat.available("llvm_attributes") else "poly"
 
 
 # --------------------------------------------------------------------------------------------
@@ -199,9 +200,9 @@ def _declare_svml(module: ir.Module) -> None:
         fn.attributes.add("nounwind")
         fn.attributes.add("readnone")
         # key="value" and newer attributes, which llvmlite's attribute set does not list
-        set.add(fn.attributes, "willreturn")
+        numba_compat.add_function_attribute(fn, "willreturn")
         abi = f"_ZGV_LLVM_N8{'v' * n}_smctrack_{name}(__svml_{name}8)"
-        set.add(fn.attributes, f'"vector-function-abi-variant"="{abi}"')
+        numba_compat.add_function_attribute(fn, f'"vector-function-abi-variant"="{abi}"')
         vectors.append(vec)
     i8p = ir.IntType(8).as_pointer()
     used = ir.GlobalVariable(module, ir.ArrayType(i8p, len(vectors)), "llvm.compiler.used")
@@ -485,16 +486,12 @@ def _rebuilt(
         key = id(obj)
         if key not in memo:
             py = obj.py_func
-            env: dict = {}
-            new = pytypes.FunctionType(
-                py.__code__, env, py.__name__, py.__defaults__, py.__closure__
-            )
+            new, env = numba_compat.copy_function(obj)
             new.__qualname__ = f"{py.__qualname__}__{tag}"
             new.__module__ = py.__module__
-            options = {k: v for k, v in obj.targetoptions.items() if k != "nopython"}
+            options = numba_compat.jit_options(obj)
             options["fastmath"] = set(FLAGS)
-            cached = not isinstance(getattr(obj, "_cache", None), NullCache)
-            options["cache"] = cache and cached
+            options["cache"] = cache and numba_compat.disk_cached(obj)
             memo[key] = keep_kind(obj, njit(**options)(new))
             env.update(py.__globals__)
             for name, val in py.__globals__.items():
@@ -507,8 +504,13 @@ def _rebuilt(
 def fast_variant(kernel: Any, route: str = DEFAULT_ROUTE) -> Any:
     """``kernel`` (a compiled batch kernel, built-in or relinked to a registered law) with fast
     math by ``route`` ("svml" falls back to "poly" where SVML is absent,
-    :func:`resolve_route`); built once per process and route, compiled at its first call."""
-    return _fast_variant(kernel, resolve_route(route))
+    :func:`resolve_route`); built once per process and route, compiled at its first call.
+    ``kernel`` itself (exact math) where numba no longer compiles such copies
+    (:mod:`.numba_compat`, ``recompile``: one warning says so)."""
+    route = resolve_route(route)
+    if not numba_compat.available("recompile"):
+        return kernel
+    return _fast_variant(kernel, route)
 
 
 @functools.cache

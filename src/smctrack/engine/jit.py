@@ -28,6 +28,8 @@ from typing import Any
 from numba import njit, types
 from numba.core.registry import CPUDispatcher
 
+from . import numba_compat
+
 __all__ = ["PIECE_OPTIONS", "Piece", "piece", "as_piece", "keep_kind", "python_callable"]
 
 #: numba options of a kernel piece (module docstring); disk-cached (:mod:`smctrack.jitcache`)
@@ -51,8 +53,7 @@ class Piece(CPUDispatcher):
         """numba's typing of a call from compiled code: the ``runtime`` arguments' literal
         types (constants) are widened to their types first, so one copy serves them all."""
         if self.runtime_positions:
-            _, args = self._compiler.fold_argument_types(args, kws)  # type: ignore[attr-defined]
-            kws = {}
+            args, kws = numba_compat.fold_arguments(self, args, kws)
             args = tuple(
                 types.unliteral(a) if i in self.runtime_positions else a for i, a in enumerate(args)
             )

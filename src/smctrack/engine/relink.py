@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 from numba import njit
 from numba.core.registry import CPUDispatcher
 
+from . import numba_compat
 from .jit import PIECE_OPTIONS, as_piece, keep_kind
 from .purepy import pure_python
 
@@ -52,7 +53,12 @@ def _names_of(code: types.CodeType) -> set[str]:
 
 def relinked(fn: CPUDispatcher, overrides: dict[str, Any]) -> CPUDispatcher:
     """A compiled copy of ``fn`` whose functions (``fn`` and, recursively, the compiled functions
-    it calls) see ``overrides`` in place of their module globals of those names."""
+    it calls) see ``overrides`` in place of their module globals of those names
+    (:class:`~smctrack.engine.numba_compat.NumbaCompatError` where numba no longer compiles
+    such copies)."""
+    numba_compat.require(
+        "recompile", 'a law registered at run time runs with backend="python" on this numba'
+    )
     names = set(overrides)
     reach: dict[int, bool] = {}
     memo: dict[int, CPUDispatcher] = {}
@@ -63,11 +69,9 @@ def relinked(fn: CPUDispatcher, overrides: dict[str, Any]) -> CPUDispatcher:
         key = id(obj)
         if key not in memo:
             py = obj.py_func
-            env: dict = {}
-            new = types.FunctionType(py.__code__, env, py.__name__, py.__defaults__, py.__closure__)
-            options: dict[str, Any] = {
-                k: v for k, v in obj.targetoptions.items() if k not in ("cache", "nopython")
-            }
+            new, env = numba_compat.copy_function(obj)
+            options = numba_compat.jit_options(obj)
+            options.pop("cache", None)
             memo[key] = keep_kind(obj, njit(**options)(new))
             env.update(py.__globals__)  # builtins and module names; compiled callees below
             for name, val in py.__globals__.items():

@@ -54,6 +54,7 @@ from ..simulate import (
     _substep,
     _weights,
 )
+from . import numba_compat
 from .fastmath import _rk4_torque_rot, check_precision, fast_variant
 from .jit import piece
 from .layouts import (
@@ -111,8 +112,9 @@ def _prefer_wide_vectors(typingctx):
     sig = types.void()
 
     def codegen(context, builder, signature, args):
-        # a key="value" attribute, which llvmlite's attribute set does not list
-        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        # a key="value" attribute, which llvmlite's attribute set does not list (none where
+        # llvmlite no longer takes one: LLVM's default width, the same results)
+        numba_compat.add_function_attribute(builder.function, '"prefer-vector-width"="512"')
         return context.get_dummy_value()
 
     return sig, codegen
