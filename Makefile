@@ -10,7 +10,7 @@ STAMP  := $(VENV)/.installed-stamp
 TEST_STAMP := $(VENV)/.test-stamp
 DOCS_STAMP := $(VENV)/.docs-stamp
 
-.PHONY: reproduce test test-bounds lint typecheck bench docs clean
+.PHONY: reproduce test test-bounds test-newest lint typecheck bench docs clean
 
 $(VENV_STAMP):
 	$(PYTHON) -m venv $(VENV)
@@ -50,6 +50,26 @@ test-bounds: $(TEST_STAMP)
 	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
 	$(BIN)/python -m pytest -m "not simd and not recompiles" \
 		$(foreach f,$(BOUNDS_SKIP),--ignore=tests/$(f))
+
+## run the kernels' tests (NEWEST_TESTS) on the newest numba and llvmlite the package registry
+## has, past the pin on numba in pyproject.toml: a throw-away venv that sees .venv's packages
+## and holds the newest numba and llvmlite (and what they need, where .venv's is too old),
+## with throw-away kernel caches.  A pass on a new numba release is the go-ahead to raise the
+## pin and engine/numba_compat.py's TESTED_NUMBA
+NEWEST_TESTS := test_numba_compat.py test_jit.py test_jitcache.py test_soa.py test_simulate.py \
+	test_fastmath.py::test_simulate_batch_takes_precision \
+	test_fastmath.py::test_poly_functions_are_within_their_documented_accuracy
+test-newest: $(TEST_STAMP)
+	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
+	$(BIN)/python -m venv "$$d/venv" && \
+	site='import sysconfig; print(sysconfig.get_path("purelib"))' && \
+	$(BIN)/python -c "$$site" > "$$("$$d/venv/bin/python" -c "$$site")/smctrack-dev.pth" && \
+	"$$d/venv/bin/python" -m pip install --quiet --disable-pip-version-check --upgrade \
+		numba llvmlite && \
+	"$$d/venv/bin/python" -c 'import numba as n, llvmlite as l; print("numba", n.__version__, \
+	"llvmlite", l.__version__)' && \
+	PYTHONPATH=src SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" \
+	"$$d/venv/bin/python" -m pytest -x -p no:cacheprovider $(foreach f,$(NEWEST_TESTS),tests/$(f))
 
 ## ruff: lint and formatting (the same checks as .ci/run and .pre-commit-config.yaml)
 lint: $(TEST_STAMP)

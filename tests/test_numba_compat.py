@@ -45,7 +45,6 @@ def _compat_warnings(record) -> list[str]:
 
 def test_every_probe_passes_on_the_installed_numba():
     assert numba_compat.features() == {f: None for f in numba_compat.FEATURES}
-    assert numba_compat.tested()
     assert jitcache.installed() and jitcache.KernelCacheLocator is not None
     assert caching.CacheImpl._locator_classes[0] is jitcache.KernelCacheLocator
     assert getattr(caching.IndexDataCacheFile.save, "_smctrack_locked", False)
@@ -73,6 +72,7 @@ def test_the_numba_pin_ends_below_the_next_release_after_the_tested_range():
 def test_numba_versions_are_read_as_major_minor():
     assert numba_compat.numba_version("0.68.1") == (0, 68)
     assert numba_compat.numba_version("0.69.0rc1") == (0, 69)
+    assert numba_compat.numba_version("0.70rc1") == (0, 70)
     assert numba_compat.tested("0.59.0") and numba_compat.tested("0.68.9")
     assert not numba_compat.tested("0.69.0") and not numba_compat.tested("0.58.1")
 
@@ -207,10 +207,13 @@ def test_a_setting_or_index_numba_lacks_reads_as_unknown(monkeypatch, tmp_path):
 
 
 def test_the_disk_index_is_read_through_the_wall():
+    import smctrack as st
     from smctrack.simulate import _closed_loop
 
+    st.simulate(st.Setup(controller=st.CTCParams(), final_time=0.01))  # compiled or loaded
     sigs = numba_compat.disk_signatures(_closed_loop)
-    assert sigs is not None and len(sigs) >= 1  # compiled (and cached) by the tests before
+    assert sigs is not None and len(sigs) >= 1
+    assert not jitcache.needs_compile(_closed_loop)
 
 
 # --------------------------------------------------------------------------------------------

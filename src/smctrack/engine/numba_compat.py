@@ -42,6 +42,7 @@ import functools
 import hashlib
 import inspect
 import os
+import re
 import types as pytypes
 import warnings
 from collections.abc import Callable
@@ -110,8 +111,11 @@ class NumbaCompatError(RuntimeError):
 
 def numba_version(version: str | None = None) -> tuple[int, int]:
     """(major, minor) of numba's version string (default: the installed numba)."""
-    parts = (numba.__version__ if version is None else version).split(".")
-    return int(parts[0]), int("".join(c for c in parts[1] if c.isdigit()) or 0)
+    v = numba.__version__ if version is None else version
+    m = re.match(r"(\d+)\.(\d+)", v)
+    if m is None:
+        raise ValueError(f"numba version: expected MAJOR.MINOR..., got {v!r}")
+    return int(m[1]), int(m[2])
 
 
 def tested(version: str | None = None) -> bool:
