@@ -182,6 +182,14 @@ def test_an_llvmlite_that_drops_unknown_attributes_turns_them_off_with_one_warni
     assert len(fn.attributes) == 0
 
 
+def test_without_smctrack_s_cache_no_kernel_compiles_in_another_process(monkeypatch, paper):
+    """numba's own saves are not locked: smctrack.precompile must not share the compiles."""
+    setup = paper.setups(["tntsm"])[0]
+    assert jitcache.shareable(setup)
+    monkeypatch.setattr(numba_compat, "_CACHE_INSTALLED", False)
+    assert not jitcache.installed() and not jitcache.shareable(setup)
+
+
 def test_a_setting_or_index_numba_lacks_reads_as_unknown(monkeypatch, tmp_path):
     from numba.core import config
 
