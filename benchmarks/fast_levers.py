@@ -30,7 +30,7 @@ from smctrack.engine import soa as soa_mod
 from smctrack.engine.batch import batch_arrays
 from smctrack.engine.simulate import BATCH_COLUMNS
 from smctrack.engine.soa import _soa_block, run_soa
-from smctrack.kernel import layouts
+from smctrack.kernel import layouts, numba_compat
 
 
 def _in_soa(src: str, name: str, module=soa_mod):
@@ -87,7 +87,7 @@ def _prefer_256(typingctx):
     """LLVM's 256-bit vectors (4 lanes of double) in the calling function."""
 
     def codegen(context, builder, signature, args):
-        set.add(builder.function.attributes, '"prefer-vector-width"="256"')
+        numba_compat.add_function_attribute(builder.function, '"prefer-vector-width"="256"')
         return context.get_dummy_value()
 
     return types.void(), codegen

@@ -41,6 +41,7 @@ from numba.extending import intrinsic, overload
 
 from ..control.controller import _init_cstate
 from ..control.smc import CONTROLLERS, G_SWITCH, KINEMATIC, N_GAINS
+from ..kernel import numba_compat
 from ..kernel.jit import piece
 from ..kernel.layouts import (
     KIN_GAINS,
@@ -111,8 +112,9 @@ def _prefer_wide_vectors(typingctx):
     sig = types.void()
 
     def codegen(context, builder, signature, args):
-        # a key="value" attribute, which llvmlite's attribute set does not list
-        set.add(builder.function.attributes, '"prefer-vector-width"="512"')
+        # a key="value" attribute, which llvmlite's attribute set does not list (none where
+        # llvmlite no longer takes one: LLVM's default width, the same results)
+        numba_compat.add_function_attribute(builder.function, '"prefer-vector-width"="512"')
         return context.get_dummy_value()
 
     return sig, codegen

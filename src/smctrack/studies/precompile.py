@@ -29,7 +29,7 @@ import subprocess
 import sys
 from dataclasses import dataclass
 
-from ..kernel.jitcache import needs_compile
+from ..kernel.jitcache import installed, needs_compile
 
 __all__ = [
     "compile_estimate",
@@ -142,11 +142,13 @@ def _kernel_of(setup, base):
 
 
 def shareable(setup) -> bool:
-    """Whether :func:`precompile` may compile ``setup``'s kernels in another process
-    (a built-in law on the reduced plant: its kernels are on disk once compiled)."""
+    """Whether :func:`precompile` may compile ``setup``'s kernels in another process (a
+    built-in law on the reduced plant: its kernels are on disk once compiled; and the kernel
+    cache in place, whose saves are locked: :func:`smctrack.kernel.jitcache.installed`)."""
     from ..control.smc import CONTROLLERS
 
-    return CONTROLLERS[setup.controller.kind].builtin and setup.plant.kind != "mujoco"
+    spec = CONTROLLERS[setup.controller.kind]
+    return spec.builtin and setup.plant.kind != "mujoco" and installed()
 
 
 def sweep_kernels(scenario):
