@@ -646,12 +646,14 @@ def test_overflowing_and_complex_actions_are_a_value_error(action, message):
 
 
 def test_reset_refuses_unknown_options():
-    """reset(options=...) ignored every option silently."""
+    """reset(options=...) ignored every option silently; the vector env takes reset_mask
+    (tests/test_gym_rl.py), the single env none."""
     env = PathTrackingEnv(scenario=_paper(0.01))
     venv = PathTrackingVectorEnv(num_envs=2, scenario=_paper(0.01))
-    for e in (env, venv):
-        for options in ({"foo": 1}, {"reset_mask": np.ones(2, bool)}, "x"):
-            with pytest.raises(ValueError, match=r"^options: unknown reset option .*allowed: none"):
+    for e, allowed in ((env, "none"), (venv, "reset_mask")):
+        bad = [{"foo": 1}, "x"] + ([{"reset_mask": np.ones(2, bool)}] if e is env else [])
+        for options in bad:
+            with pytest.raises(ValueError, match=rf"^options: unknown reset option .*allowed: {allowed}"):
                 e.reset(seed=0, options=options)
         e.reset(seed=0, options=None)
         e.reset(seed=0, options={})

@@ -31,9 +31,10 @@ from __future__ import annotations
 
 import inspect
 import os
+from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numba
 import numpy as np
@@ -80,10 +81,12 @@ from ..simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _perio
 #: observation vector (:data:`OBS_NAMES`), see docs/gym.md
 OBS_NAMES = ("e1", "e2", "e3", "e_u", "e_w", "u", "w", "u_r", "w_r", "phase")
 N_OBS = len(OBS_NAMES)
+#: the observation's columns by name (a compile-time constant in the kernel: ``obs[r, _O.e1]``)
+_O = namedtuple("ObsIndex", OBS_NAMES)(*range(N_OBS))
 #: action modes (index = code)
 ACTION_MODES = ("torque", "residual")
-#: episode state of a robot after a step
-RUNNING, DIVERGED, FINISHED = 0, 1, 2
+#: episode state of a robot after a step (``HELD``: left alone by a partial start)
+RUNNING, DIVERGED, FINISHED, HELD = 0, 1, 2, 3
 
 _J = piece
 #: first row of each block of the env's work buffer (WORK's rows first, at the same offsets)
@@ -92,6 +95,63 @@ N_ROWS = ENV_WORK.rows
 assert all(getattr(_ROW, name) == row for name, row in WORK.offset.items())
 #: reference columns of the observation
 _REF_U, _REF_W = REF_ROW["u"], REF_ROW["w"]
+
+
+class StepInputs(NamedTuple):
+    """What a step is given: ``action`` (N, 2) (unclipped; the box is ``StepParams``') and
+    ``start`` (N) bool: the robots that start an episode (their action is ignored)."""
+
+    action: np.ndarray
+    start: np.ndarray
+
+
+class EnvBuffers(NamedTuple):
+    """The blocks' state between steps (nb blocks of LANES robots): the work buffers ``W``
+    (nb, ``ENV_WORK.rows`` * LANES), the law gains ``WG`` and the pulses ``PL`` of each lane,
+    ``runs`` (nb, LANES) the robot of each lane (padding lanes repeat the block's first) and
+    ``lane_k`` (nb, 2, LANES) each lane's sample before and after the step."""
+
+    W: np.ndarray
+    WG: np.ndarray
+    PL: np.ndarray
+    runs: np.ndarray
+    lane_k: np.ndarray
+
+
+class EnvOutputs(NamedTuple):
+    """What a step writes, per robot: its sample ``k_of`` with its time ``t_now`` [s], its
+    ``status`` (``RUNNING``, ``DIVERGED``, ``FINISHED``) and as ``terminated``, ``truncated``,
+    ``obs`` (N, N_OBS) float32, ``reward``, the metric rows ``res`` of the episodes that ended;
+    ``record``: robot 0's applied rows (n, N_SIGNALS), or (0, N_SIGNALS) for none."""
+
+    k_of: np.ndarray
+    status: np.ndarray
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    t_now: np.ndarray
+    res: np.ndarray
+    record: np.ndarray
+
+
+class StepParams(NamedTuple):
+    """The numbers of a step: RK4 substeps ``n_sub`` and ``state_bound`` (the scenario's),
+    the reward weights ``w_pos``, ``w_vel``, ``w_tau`` and the ``penalty`` of a divergence,
+    the action box ``act_lim`` and its unit ``act_scale`` [N m] (an action is
+    ``clip(a, -act_lim, act_lim) * act_scale``), and the observation's ``obs_scale`` (N_OBS)
+    and bound ``obs_clip`` (an observation is ``clip(x * obs_scale, -obs_clip, obs_clip)``)."""
+
+    n_sub: int
+    state_bound: float
+    w_pos: float
+    w_vel: float
+    w_tau: float
+    penalty: float
+    act_lim: float
+    act_scale: float
+    obs_clip: float
+    obs_scale: np.ndarray
 
 
 @_J
@@ -165,22 +225,33 @@ def _lane_tick(W, i, t0, first):
 
 
 @_J
-def _block(
-    blk, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch, residual,
-    n_sub, state_bound, weights, k_of, status, obs, reward, terminated, truncated, t_now, res,
-    record,
-):  # fmt: skip
-    """Start (``start[r]``) or step the robots of block ``blk`` by one control period."""
+def _obs_value(x, prm, j):
+    """Observation column j of the value x: scaled and bounded (``StepParams``)."""
+    return min(prm.obs_clip, max(-prm.obs_clip, x * prm.obs_scale[j]))
+
+
+@_J
+def _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
+    """Start (``inp.start[r]``) or step the robots of block ``blk`` by one control period
+    (bundles: :class:`StepInputs`, ``BatchArrays``, :class:`EnvBuffers`, :class:`StepParams`,
+    :class:`EnvOutputs`).  A robot whose episode has ended and that does not start is left
+    as it is (its lane computes, its outputs are not written)."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    action, start = inp.action, inp.start
+    k_of, status, obs, reward = out.k_of, out.status, out.obs, out.reward
+    terminated, truncated, t_now, res, record = (
+        out.terminated, out.truncated, out.t_now, out.res, out.record
+    )  # fmt: skip
+    n_sub = prm.n_sub
     t = b.t
     n = t.shape[0]
     dur = t[n - 1] - t[0]
     n_pulses = b.pulses.shape[1]
-    W, WG, PL, run = Wb[blk], WGb[blk], PLb[blk], runs[blk]
-    K, Kn = Ks[blk, 0], Ks[blk, 1]
+    W, WG, PL, run = buf.W[blk], buf.WG[blk], buf.PL[blk], buf.runs[blk]
+    K, Kn = buf.lane_k[blk, 0], buf.lane_k[blk, 1]
     tk = W[_ROW.tk * LANES : (_ROW.tk + 1) * LANES]
     hs = W[_ROW.hs * LANES : (_ROW.hs + 1) * LANES]
-    bound = weights[4]
+    lim, scale = prm.act_lim, prm.act_scale
     n_start = 0
     for i in range(LANES):
         K[i] = k_of[run[i]]
@@ -189,8 +260,8 @@ def _block(
         _set_times(W, t, K, n_sub)
         for i in range(LANES):
             r = run[i]
-            a_r = min(bound, max(-bound, action[r, 0]))  # the action box
-            a_l = min(bound, max(-bound, action[r, 1]))
+            a_r = min(lim, max(-lim, action[r, 0])) * scale  # the action box
+            a_l = min(lim, max(-lim, action[r, 1])) * scale
             rec = _mix_lane(W, i, a_r, a_l, residual, motor_on)
             wt, hk = W[_ROW.wt * LANES + i], W[_ROW.hk * LANES + i]
             _accumulate_lane(W, i, rec, wt, hk, K[i], True, motor_on)
@@ -198,14 +269,14 @@ def _block(
             for j in range(N_SIGNALS):
                 record[K[0], j] = W[(_ROW.pend + j) * LANES]
         _integrate_lanes(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, False)
-        _check_divergence(W, state_bound, K)
+        _check_divergence(W, prm.state_bound, K)
     for i in range(LANES):  # 3. the lanes' next sample: 0 for a new episode
         r = run[i]
         if start[r]:
             _load_lane(W, WG, PL, i, r, b, n)
             Kn[i] = 0
-        elif W[_ROW.alive * LANES + i] == 0.0:
-            Kn[i] = K[i]  # diverged: measured again (never read) but not advanced
+        elif W[_ROW.alive * LANES + i] == 0.0 or status[r] != RUNNING:
+            Kn[i] = K[i]  # diverged or ended: measured again (never read) but not advanced
         else:
             Kn[i] = K[i] + 1
     _set_times(W, t, Kn, n_sub)
@@ -219,17 +290,18 @@ def _block(
         for i in range(LANES):
             tick = _lane_tick(W, i, t[0], Kn[i] == 0)
             _put_signals(W, i, _control_lane(W, WG, i, tick, frame, kind, motor_on, switch))
-    w_pos, w_vel, w_tau, penalty = weights[0], weights[1], weights[2], weights[3]
     lo = blk * LANES
     n_ended = 0
     for i in range(min(LANES, k_of.shape[0] - lo)):  # the block's robots (not its padding)
         r = lo + i
         k, kn = K[i], Kn[i]
+        if not start[r] and status[r] != RUNNING:
+            continue  # ended before this step and not restarted: left as it was
         if not start[r] and W[_ROW.alive * LANES + i] == 0.0:
             _finish(gather_acc(W, _ROW.acc, i), dur, True, t[k], k + 1, res[r])
             status[r] = DIVERGED
             k_of[r] = k
-            reward[r] = -penalty
+            reward[r] = -prm.penalty
             terminated[r], truncated[r], t_now[r] = True, False, t[k]
             n_ended += 1
             continue  # the observation stays the last finite one
@@ -252,41 +324,37 @@ def _block(
         nz = gather_noise(W, _ROW.noise, i)
         mu, mw = p.u + nz.u, p.w + nz.w
         eu, ew = p.u_d - mu, p.w_d - mw
-        obs[r, 0] = p.e1
-        obs[r, 1] = p.e2
-        obs[r, 2] = p.e3
-        obs[r, 3] = eu
-        obs[r, 4] = ew
-        obs[r, 5] = mu
-        obs[r, 6] = mw
-        obs[r, 7] = W[(_ROW.ref + _REF_U) * LANES + i]
-        obs[r, 8] = W[(_ROW.ref + _REF_W) * LANES + i]
-        obs[r, 9] = (t[kn] - t[0]) / dur
+        obs[r, _O.e1] = _obs_value(p.e1, prm, _O.e1)
+        obs[r, _O.e2] = _obs_value(p.e2, prm, _O.e2)
+        obs[r, _O.e3] = _obs_value(p.e3, prm, _O.e3)
+        obs[r, _O.e_u] = _obs_value(eu, prm, _O.e_u)
+        obs[r, _O.e_w] = _obs_value(ew, prm, _O.e_w)
+        obs[r, _O.u] = _obs_value(mu, prm, _O.u)
+        obs[r, _O.w] = _obs_value(mw, prm, _O.w)
+        obs[r, _O.u_r] = _obs_value(W[(_ROW.ref + _REF_U) * LANES + i], prm, _O.u_r)
+        obs[r, _O.w_r] = _obs_value(W[(_ROW.ref + _REF_W) * LANES + i], prm, _O.w_r)
+        obs[r, _O.phase] = (t[kn] - t[0]) / dur
         if start[r]:
             reward[r] = 0.0
         else:
             tr = W[_ROW.applied * LANES + i]
             tl = W[(_ROW.applied + 1) * LANES + i]
             reward[r] = -(t[k + 1] - t[k]) * (
-                w_pos * (p.e1 * p.e1 + p.e2 * p.e2)
-                + w_vel * (eu * eu + ew * ew)
-                + w_tau * (tr * tr + tl * tl)
+                prm.w_pos * (p.e1 * p.e1 + p.e2 * p.e2)
+                + prm.w_vel * (eu * eu + ew * ew)
+                + prm.w_tau * (tr * tr + tl * tl)
             )
     return n_ended
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _step_blocks(
-    b0, b1, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch, residual,
-    n_sub, state_bound, weights, k_of, status, obs, reward, terminated, truncated, t_now, res,
-    record,
-):  # fmt: skip
-    """Start or step the robots of blocks b0..b1-1 (arrays of :class:`RobotBatch`); writes
-    ``obs``, ``reward``, ``status`` (and as ``terminated``, ``truncated``), ``k_of`` with its
-    time ``t_now``, the finished robots' metric rows into ``res`` and, when ``record`` has rows,
-    robot 0's applied rows into it; returns the number of robots whose episode ended.
-    ``kind``, ``frame``, ``motor_on``, ``switch`` and ``residual`` are compile-time constants,
-    as in the batch kernel."""
+def _step_blocks(b0, b1, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
+    """Start or step the robots of blocks b0..b1-1 (the bundles of :func:`_block`); writes
+    ``out``'s ``obs``, ``reward``, ``status`` (and as ``terminated``, ``truncated``), ``k_of``
+    with its time ``t_now``, the finished robots' metric rows into ``res`` and, when
+    ``record`` has rows, robot 0's applied rows into it; returns the number of robots whose
+    episode ended.  ``kind``, ``frame``, ``motor_on``, ``switch`` and ``residual`` are
+    compile-time constants, as in the batch kernel."""
     numba.literally(kind)
     numba.literally(frame)
     numba.literally(motor_on)
@@ -295,12 +363,19 @@ def _step_blocks(
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     n_ended = 0
     for blk in range(b0, b1):
-        n_ended += _block(
-            blk, action, start, b, Wb, WGb, PLb, runs, Ks, kind, frame, motor_on, switch,
-            residual, n_sub, state_bound, weights, k_of, status, obs, reward, terminated,
-            truncated, t_now, res, record,
-        )  # fmt: skip
+        n_ended += _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out)
     return n_ended
+
+
+def _runs_of(blocks: np.ndarray) -> list[tuple[int, int]]:
+    """The sorted block indices ``blocks`` as contiguous ranges [lo, hi)."""
+    out: list[tuple[int, int]] = []
+    for b in blocks.tolist():
+        if out and out[-1][1] == b:
+            out[-1] = (out[-1][0], b + 1)
+        else:
+            out.append((b, b + 1))
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -344,7 +419,7 @@ class RobotBatch:
     params: dict
     ref: np.ndarray
     residual: bool
-    weights: np.ndarray  # w_pos, w_vel, w_tau, divergence penalty, action bound [N m]
+    step_params: StepParams  # n_sub and state_bound are replaced by the shared ones
     record: np.ndarray  # (n, N_SIGNALS) rows of robot 0, or (0, N_SIGNALS)
     precision: str = "exact"  # "fast": the fast-math variant of the step (fastmath.fast_variant)
     threads: int | None = None  # None: automatic (ROBOTS_PER_THREAD), else exactly this many
@@ -353,6 +428,8 @@ class RobotBatch:
     _kernel: object = field(default=None, init=False, repr=False)
     _lit: tuple = field(default=(), init=False, repr=False)
     arrays: BatchArrays = field(init=False)
+    buffers: EnvBuffers = field(init=False)
+    outputs: EnvOutputs = field(init=False)
     W: np.ndarray = field(init=False)
     WG: np.ndarray = field(init=False)
     PL: np.ndarray = field(init=False)
@@ -386,6 +463,17 @@ class RobotBatch:
         self.t_now = np.zeros(N)
         self.res = np.full((N, len(BATCH_COLUMNS)), np.nan)
         self.arrays = BatchArrays.of({**p, "t": self.shared["t"], "ref": self.ref})
+        self.buffers = EnvBuffers(self.W, self.WG, self.PL, self.runs, self.lane_k)
+        self.outputs = EnvOutputs(
+            self.k, self.status, self.obs, self.reward, self.terminated, self.truncated,
+            self.t_now, self.res, self.record,
+        )  # fmt: skip
+        s = self.shared
+        self.step_params = self.step_params._replace(
+            n_sub=int(s["n_sub"]),
+            state_bound=float(s["state_bound"]),
+            obs_scale=np.ascontiguousarray(self.step_params.obs_scale, dtype=np.float64),
+        )
         self._cores = len(os.sched_getaffinity(0))  # once: a syscall costs ~1 us a step
 
     def state(self, i: int) -> np.ndarray:
@@ -442,19 +530,15 @@ class RobotBatch:
             positions = {_LITERALS[name]: c[name] for name in _LITERALS}
             kernel = _specialised(positions, base)
             if kernel is None:
-                self._call(base, 0, 0, np.zeros((0, 2)), np.zeros(0, dtype=bool))
+                self._call(base, 0, 0, StepInputs(np.zeros((0, 2)), np.zeros(0, dtype=bool)))
                 kernel = _specialised(positions, base)
             self._kernel = kernel
         return self._kernel
 
-    def _call(self, kernel, b0, b1, action, start) -> int:
-        s = self.shared
+    def _call(self, kernel, b0, b1, inp: StepInputs) -> int:
         return kernel(
-            b0, b1, action, start, self.arrays, self.W, self.WG, self.PL, self.runs,
-            self.lane_k, *self._lit, int(s["n_sub"]), float(s["state_bound"]), self.weights,
-            self.k, self.status, self.obs, self.reward, self.terminated, self.truncated,
-            self.t_now, self.res, self.record,
-        )  # fmt: skip
+            b0, b1, inp, self.arrays, self.buffers, *self._lit, self.step_params, self.outputs
+        )
 
     def n_threads(self) -> int:
         """Threads a step uses: ``threads`` where it is set, else one per
@@ -472,21 +556,50 @@ class RobotBatch:
         range of blocks, the same range at every step (a block's buffers stay in the cache of
         the core that steps it).  Returns the number of robots whose episode ended."""
         kernel = self._compiled()
-        action = np.ascontiguousarray(action, dtype=np.float64)
-        start = np.ascontiguousarray(start, dtype=np.bool_)
+        inp = StepInputs(
+            np.ascontiguousarray(action, dtype=np.float64),
+            np.ascontiguousarray(start, dtype=np.bool_),
+        )
         nb = self.W.shape[0]
         T = self.n_threads()
         if T <= 1:
-            return self._call(kernel, 0, nb, action, start)
+            return self._call(kernel, 0, nb, inp)
         cuts = [nb * j // T for j in range(T + 1)]
         if self._pool is None:
             self._pool = ThreadPoolExecutor(T - 1)
         helpers = [
-            self._pool.submit(self._call, kernel, cuts[j], cuts[j + 1], action, start)
-            for j in range(1, T)
+            self._pool.submit(self._call, kernel, cuts[j], cuts[j + 1], inp) for j in range(1, T)
         ]
-        n_ended = self._call(kernel, cuts[0], cuts[1], action, start)
+        n_ended = self._call(kernel, cuts[0], cuts[1], inp)
         return n_ended + sum(f.result() for f in helpers)
+
+    def start_only(self, robots: np.ndarray) -> None:
+        """Start the episodes of ``robots`` (bool (N,), their rows loaded) and leave every
+        other robot as it was, bit for bit: the blocks that hold such a robot are run with the
+        others held (status ``HELD``: neither advanced nor written) and their lanes' buffers
+        put back (a lane's state is its own: the lanes that start are those of a full step)."""
+        start = np.ascontiguousarray(robots, dtype=np.bool_)
+        if not start.any():
+            return
+        kernel = self._compiled()
+        blocks = np.flatnonzero(start[self.runs].any(axis=1))
+        keep_lanes = ~start[self.runs[blocks]]  # (blocks, LANES)
+        saved = [(a, a[blocks].copy()) for a in (self.W, self.WG, self.PL)]
+        status = self.status.copy()
+        self.status[~start] = HELD
+        inp = StepInputs(np.zeros((start.size, 2)), start)
+        try:
+            for lo, hi in _runs_of(blocks):
+                self._call(kernel, lo, hi, inp)
+        finally:
+            self.status[~start] = status[~start]
+        for a, old in saved:  # the held lanes' buffers as they were
+            rows = a.shape[1] // LANES
+            new = a[blocks].reshape(blocks.size, rows, LANES)
+            prev = old.reshape(blocks.size, rows, LANES)
+            mask = np.broadcast_to(keep_lanes[:, None, :], new.shape)
+            new[mask] = prev[mask]
+            a[blocks] = new.reshape(blocks.size, rows * LANES)
 
     def close(self) -> None:
         """Stop the helper threads (a later step starts them again)."""

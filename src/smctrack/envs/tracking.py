@@ -24,7 +24,16 @@ from ..result import Result
 from ..simulate import N_SIGNALS, Setup, run_result
 from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
-from ._kernel import ACTION_MODES, DIVERGED, FINISHED, N_OBS, OBS_NAMES, RobotBatch
+from ._kernel import (
+    ACTION_MODES,
+    DIVERGED,
+    FINISHED,
+    N_OBS,
+    OBS_NAMES,
+    RUNNING,
+    RobotBatch,
+    StepParams,
+)
 
 __all__ = [
     "EnvConfig",
@@ -34,6 +43,9 @@ __all__ = [
     "MAX_STEP_REWARD",
     "check_actions",
     "check_reset_options",
+    "check_keywords",
+    "OBS_SCALES",
+    "OBS_CLIP",
 ]
 
 #: the action bound [N m] when the scenario has no torque limit and none is given
@@ -42,8 +54,25 @@ DEFAULT_TORQUE_BOUND = 50.0
 MAX_TORQUE_BOUND = float(np.finfo(np.float32).max)
 #: the largest |reward| of a step that the weights may allow (:meth:`EnvConfig.worst_reward`)
 MAX_STEP_REWARD = 1e300
-#: the options ``reset`` takes (none: ``reset(options=...)`` refuses any other key)
+#: the options ``reset`` takes (the single env: none; ``reset(options=...)`` refuses any other
+#: key; the vector env takes ``reset_mask``, :data:`smctrack.envs.vector.VECTOR_RESET_OPTIONS`)
 RESET_OPTIONS: tuple[str, ...] = ()
+#: the scale of each observation column with ``normalize_obs=True`` (docs/gym.md): the
+#: observation is x / scale, clipped to +-:data:`OBS_CLIP` (the phase is in [0, 1] already)
+OBS_SCALES = {
+    "e1": 0.1,  # m
+    "e2": 0.1,  # m
+    "e3": 0.5,  # rad
+    "e_u": 0.5,  # m/s
+    "e_w": 1.0,  # rad/s
+    "u": 0.5,  # m/s
+    "w": 1.0,  # rad/s
+    "u_r": 0.5,  # m/s
+    "w_r": 1.0,  # rad/s
+    "phase": 1.0,
+}
+#: the bound of a normalised observation (``normalize_obs=True``)
+OBS_CLIP = 10.0
 #: [sweep.vary] paths that would change the time grid shared by all episodes
 _GRID_FIELDS = ("final_time", "control.period", "control.substeps", "control.state_bound")
 #: [sweep.vary] paths after which each episode needs its own reference samples
@@ -127,13 +156,28 @@ def check_actions(action, num_envs: int | None, bound: float) -> np.ndarray:
     return np.clip(a.reshape(-1, 2), -bound, bound)
 
 
-def check_reset_options(options) -> None:
-    """``ValueError`` naming the allowed options (:data:`RESET_OPTIONS`: none) for any
-    ``reset(options=...)`` other than None or an empty dict (they were ignored silently)."""
-    if options is None or (isinstance(options, dict) and not options):
+def check_keywords(kwargs: dict, extra: tuple[str, ...] = ()) -> None:
+    """``ValueError`` naming an unknown keyword argument of the environments and the allowed
+    ones (:class:`EnvConfig`'s fields and ``extra``, the env's own) instead of a bare
+    ``TypeError`` from the config."""
+    known = [f.name for f in dataclasses.fields(EnvConfig)]
+    unknown = sorted(set(kwargs) - set(known))
+    if unknown:
+        allowed = ", ".join(sorted([*known, *extra]))
+        raise ValueError(
+            f"{unknown[0]}: unknown argument of the environment (allowed: {allowed})"
+        )
+
+
+def check_reset_options(options, allowed_keys: tuple[str, ...] = RESET_OPTIONS) -> None:
+    """``ValueError`` naming the allowed options (``allowed_keys``; the single env's
+    :data:`RESET_OPTIONS`: none) for any ``reset(options=...)`` other than None, an empty
+    dict or a dict of allowed keys (they were ignored silently)."""
+    if options is None or (isinstance(options, dict) and not (set(options) - set(allowed_keys))):
         return
-    allowed = ", ".join(RESET_OPTIONS) or "none"
-    got = sorted(map(repr, options)) if isinstance(options, dict) else [repr(options)]
+    allowed = ", ".join(allowed_keys) or "none"
+    bad = (set(options) - set(allowed_keys)) if isinstance(options, dict) else None
+    got = sorted(map(repr, bad)) if bad is not None else [repr(options)]
     raise ValueError(
         f"options: unknown reset option {', '.join(got)[:120]} (allowed: {allowed}; "
         "an episode's draw is set by seed=)"
@@ -160,9 +204,28 @@ class EnvConfig:
     torque_bound: float | None = None
     divergence_penalty: float = 100.0
     precision: str = "exact"
+    agent_period: int = 1
+    action_scale: float | None = None
+    normalize_obs: bool = False
 
     def __post_init__(self):
         check_precision(self.precision)
+        k = self.agent_period
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 1 <= k <= 10**6:
+            raise ValueError(f"agent_period: must be an integer >= 1 (control periods), got {k!r}")
+        object.__setattr__(self, "agent_period", int(k))
+        if self.action_scale is not None:
+            a = _number("action_scale", self.action_scale)
+            if not (math.isfinite(a) and 0 < a <= MAX_TORQUE_BOUND):
+                raise ValueError(f"action_scale: must be a finite number > 0 [N m], got {a}")
+            if self.torque_bound is not None:
+                raise ValueError(
+                    "action_scale: give torque_bound (an action in N m) or action_scale (an "
+                    "action in [-1, 1] times action_scale N m), not both"
+                )
+            object.__setattr__(self, "action_scale", a)
+        if not isinstance(self.normalize_obs, bool | np.bool_):
+            raise ValueError(f"normalize_obs: must be True or False, got {self.normalize_obs!r}")
         sc = _resolve(self.scenario)
         object.__setattr__(self, "scenario", sc)
         if sc.plant.kind != "reduced":  # (the env stepped the reduced plant without saying so)
@@ -229,7 +292,8 @@ class EnvConfig:
         """What each weight multiplies in the largest |reward| of a step: the period times
         the squared errors (position, velocity) at 2 x ``control.state_bound`` (the run
         diverges beyond the bound) and the squared torques at the action bound (2 wheels)."""
-        h, e, b = self.sc.control.period, 2.0 * self.sc.control.state_bound, self.bound
+        h = self.sc.control.period * self.agent_period
+        e, b = 2.0 * self.sc.control.state_bound, max(self.bound, self.action_scale or 0.0)
         return h * 2.0 * (e * e), h * 2.0 * (e * e), h * 2.0 * (b * b)  # (inf, not an error)
 
     def worst_reward(self) -> float:
@@ -261,6 +325,36 @@ class EnvConfig:
             return float(self.torque_bound)
         limit = self.sc.control.torque_limit
         return float(limit) if limit is not None else DEFAULT_TORQUE_BOUND
+
+    @property
+    def action_limit(self) -> float:
+        """The action box's bound: :attr:`bound` [N m], or 1 with ``action_scale``."""
+        return 1.0 if self.action_scale is not None else self.bound
+
+    @property
+    def max_episode_steps(self) -> int:
+        """Agent steps of an episode that runs to the scenario's final time."""
+        n = self.base_reference.t.size - 1  # control periods
+        return -(-n // self.agent_period)
+
+    def step_params(self) -> StepParams:
+        """The numbers of the kernel's step (``n_sub`` and ``state_bound`` are the batch's)."""
+        scale = np.ones(N_OBS)
+        if self.normalize_obs:
+            scale = np.array([1.0 / OBS_SCALES[name] for name in OBS_NAMES])
+        w_pos, w_vel, w_tau = self.reward_weights
+        return StepParams(
+            n_sub=1,
+            state_bound=0.0,
+            w_pos=w_pos,
+            w_vel=w_vel,
+            w_tau=w_tau,
+            penalty=float(self.divergence_penalty),
+            act_lim=self.action_limit,
+            act_scale=1.0 if self.action_scale is None else float(self.action_scale),
+            obs_clip=OBS_CLIP if self.normalize_obs else math.inf,
+            obs_scale=scale,
+        )
 
     @property
     def per_episode_reference(self) -> bool:
@@ -345,7 +439,7 @@ class EnvConfig:
             ref=ref,
             residual=self.action == "residual",
             precision=self.precision,
-            weights=np.array([*self.reward_weights, self.divergence_penalty, self.bound]),
+            step_params=self.step_params(),
             record=np.zeros((n if record else 0, N_SIGNALS)),
         )
 
@@ -418,10 +512,11 @@ class EnvConfig:
 
     def spaces(self) -> tuple[spaces.Box, spaces.Box]:
         """(observation space, action space) of one robot."""
-        lo = np.full(N_OBS, -np.inf, dtype=np.float32)
-        hi = np.full(N_OBS, np.inf, dtype=np.float32)
+        c = OBS_CLIP if self.normalize_obs else np.inf
+        lo = np.full(N_OBS, -c, dtype=np.float32)
+        hi = np.full(N_OBS, c, dtype=np.float32)
         lo[-1], hi[-1] = 0.0, 1.0  # phase
-        b = self.bound
+        b = self.action_limit
         return (
             spaces.Box(lo, hi, dtype=np.float32),
             spaces.Box(-b, b, shape=(2,), dtype=np.float32),
@@ -443,6 +538,7 @@ class PathTrackingEnv(gym.Env):
     def __init__(self, render_mode: str | None = None, **kwargs):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
+        check_keywords(kwargs, ("render_mode",))
         self.config = EnvConfig(**kwargs)
         self.render_mode = render_mode
         self.observation_space, self.action_space = self.config.spaces()
@@ -472,8 +568,15 @@ class PathTrackingEnv(gym.Env):
     def step(self, action):
         if self._done:
             raise RuntimeError("step: the episode is over; call reset() first")
-        a = check_actions(action, None, self.config.bound)
-        self._batch.step(a, np.zeros(1, dtype=bool))
+        a = check_actions(action, None, self.config.action_limit)
+        bt, hold = self._batch, np.zeros(1, dtype=bool)
+        bt.step(a, hold)
+        reward = float(bt.reward[0])
+        for _ in range(1, self.config.agent_period):  # the action held over the agent period
+            if bt.status[0] != RUNNING:
+                break
+            bt.step(a, hold)
+            reward += float(bt.reward[0])
         st = int(self._batch.status[0])
         terminated, truncated = st == DIVERGED, st == FINISHED
         k = int(self._batch.k[0])
@@ -481,7 +584,7 @@ class PathTrackingEnv(gym.Env):
         if terminated or truncated:
             self._done = True
             info["metrics"] = compute_metrics(self.episode_result())
-        return self._batch.obs[0].copy(), float(self._batch.reward[0]), terminated, truncated, info
+        return self._batch.obs[0].copy(), reward, terminated, truncated, info
 
     def episode_result(self) -> Result:
         """The episode so far as a :class:`~smctrack.Result` (the signals of the applied
