@@ -653,7 +653,9 @@ def test_reset_refuses_unknown_options():
     for e, allowed in ((env, "none"), (venv, "reset_mask")):
         bad = [{"foo": 1}, "x"] + ([{"reset_mask": np.ones(2, bool)}] if e is env else [])
         for options in bad:
-            with pytest.raises(ValueError, match=rf"^options: unknown reset option .*allowed: {allowed}"):
+            with pytest.raises(
+                ValueError, match=rf"^options: unknown reset option .*allowed: {allowed}"
+            ):
                 e.reset(seed=0, options=options)
         e.reset(seed=0, options=None)
         e.reset(seed=0, options={})

@@ -13,8 +13,9 @@ import pytest
 
 gym = pytest.importorskip("gymnasium")
 
-import smctrack as st  # noqa: E402
 from gymnasium.vector import AutoresetMode, SyncVectorEnv  # noqa: E402
+
+import smctrack as st  # noqa: E402
 from smctrack.envs import (  # noqa: E402
     OBS_CLIP,
     OBS_NAMES,
@@ -106,9 +107,7 @@ def test_reset_without_a_seed_goes_on_with_the_seeded_stream():
     _same(seeds[0], seeds[1], "two runs of reset(seed=0), reset(), reset()")
     sync = _sync(3, AutoresetMode.NEXT_STEP, **kw)
     sync.reset(seed=0)
-    assert [list(sync.reset()[1]["episode_seed"]) for _ in range(2)] == [
-        list(s) for s in seeds[0]
-    ]
+    assert [list(sync.reset()[1]["episode_seed"]) for _ in range(2)] == [list(s) for s in seeds[0]]
 
 
 def test_reset_mask_resets_those_robots_only():
@@ -266,9 +265,10 @@ def test_the_sb3_adapter_gives_dummy_vec_env_transitions():
     seeded alike: the same observations, rewards, dones, terminal observations and
     TimeLimit.truncated over several autoresets (divergences and time limits)."""
     pytest.importorskip("stable_baselines3")
-    from smctrack.envs.sb3 import make_sb3_vec_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
     from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from smctrack.envs.sb3 import make_sb3_vec_env
 
     N, steps = 12, 80
     kw = {"scenario": _diverging(), "action": "residual", "agent_period": 2}

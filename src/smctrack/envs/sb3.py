@@ -63,7 +63,8 @@ def _adapter_class() -> type:
             options = [o for o in self._options if o]
             if options:
                 raise ValueError(
-                    f"options: the vector env's reset takes no per-robot options, got {options[0]!r}"
+                    "options: the vector env's reset takes no per-robot options, got "
+                    f"{options[0]!r}"
                 )
             obs, info = self.venv.reset(seed=seed)
             self.reset_infos = [{"episode_seed": int(s)} for s in info["episode_seed"]]

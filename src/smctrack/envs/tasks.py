@@ -17,7 +17,15 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-__all__ = ["TASKS", "Task", "task_scenario", "make_env", "make_vec_env", "EPISODE_S", "AGENT_PERIOD"]
+__all__ = [
+    "TASKS",
+    "Task",
+    "task_scenario",
+    "make_env",
+    "make_vec_env",
+    "EPISODE_S",
+    "AGENT_PERIOD",
+]
 
 #: the episode [s] of every task
 EPISODE_S = 6.0

@@ -164,9 +164,7 @@ def check_keywords(kwargs: dict, extra: tuple[str, ...] = ()) -> None:
     unknown = sorted(set(kwargs) - set(known))
     if unknown:
         allowed = ", ".join(sorted([*known, *extra]))
-        raise ValueError(
-            f"{unknown[0]}: unknown argument of the environment (allowed: {allowed})"
-        )
+        raise ValueError(f"{unknown[0]}: unknown argument of the environment (allowed: {allowed})")
 
 
 def check_reset_options(options, allowed_keys: tuple[str, ...] = RESET_OPTIONS) -> None:

@@ -154,7 +154,7 @@ class PathTrackingVectorEnv(VectorEnv):
         """Draw and load the next episode of each robot in ``robots`` from its generator."""
         robots = np.asarray(robots, dtype=np.int64).reshape(-1)
         rngs = self._rngs
-        seeds = [int(rngs[i].integers(2**62)) for i in robots.tolist()]  # type: ignore[union-attr]
+        seeds = [int(rngs[i].integers(2**62)) for i in robots.tolist()]
         self._seeds[robots] = seeds
         self.config.load_episodes(self._batch, robots, seeds)
 
