@@ -57,13 +57,24 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="training seeds")
     ap.add_argument("--eval", type=int, default=20, help="held-out evaluation seeds")
     ap.add_argument("--envs", type=int, default=16, help="robots of the training vector env")
+    ap.add_argument(
+        "--log-std-init",
+        type=float,
+        default=-1.0,
+        help="initial log std of the policy (0: SB3's default, a std of 1 = +-5 N m)",
+    )
+    ap.add_argument(
+        "--no-norm-reward",
+        action="store_true",
+        help="train on the raw rewards (default: VecNormalize's running scale)",
+    )
     ap.add_argument("--out", type=Path, required=True)
     a = ap.parse_args()
 
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.vec_env import VecMonitor
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     from smctrack.envs import TASKS
     from smctrack.envs.sb3 import make_sb3_vec_env
@@ -87,8 +98,18 @@ def main() -> None:
 
     runs = []
     for seed in range(a.seeds):
-        env = VecMonitor(make_sb3_vec_env(a.envs, **kwargs))
-        model = PPO("MlpPolicy", env, n_steps=256, batch_size=512, seed=seed, device="cpu")
+        env = VecMonitor(make_sb3_vec_env(a.envs, **kwargs))  # (raw returns in the curve)
+        if not a.no_norm_reward:
+            env = VecNormalize(env, norm_obs=False, norm_reward=True)
+        model = PPO(
+            "MlpPolicy",
+            env,
+            n_steps=256,
+            batch_size=512,
+            seed=seed,
+            device="cpu",
+            policy_kwargs={"log_std_init": a.log_std_init},
+        )
         curve = Curve()
         t0 = time.perf_counter()
         model.learn(total_timesteps=a.steps, callback=curve)
@@ -113,6 +134,8 @@ def main() -> None:
         "task": TASK,
         "steps_per_seed": a.steps,
         "envs": a.envs,
+        "log_std_init": a.log_std_init,
+        "norm_reward": not a.no_norm_reward,
         "eval_seeds": held_out,
         "zero_mean": float(zero.mean()),
         "zero": zero.tolist(),
@@ -129,14 +152,13 @@ def main() -> None:
     fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
     for r in runs:
         pts = np.array(r["curve"])
-        if pts.size:
-            k = max(1, len(pts) // 30)
-            x = pts[: len(pts) // k * k, 0].reshape(-1, k).mean(1)
-            y = pts[: len(pts) // k * k, 1].reshape(-1, k).mean(1)
-            ax.plot(x, y, label=f"PPO, seed {r['seed']}")
+        if pts.size:  # the mean return of the episodes that ended at the same step
+            x = np.unique(pts[:, 0])
+            y = np.array([pts[pts[:, 0] == v, 1].mean() for v in x])
+            ax.plot(x, y, marker=".", label=f"PPO, seed {r['seed']}")
     ax.axhline(zero.mean(), color="k", ls="--", label="zero residual (held-out mean)")
     ax.set_xlabel("agent steps")
-    ax.set_ylabel("episode return")
+    ax.set_ylabel(f"episode return (mean of the {a.envs} robots)")
     ax.set_title(f"{TASK}: training episodes")
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -98,11 +98,13 @@ _REF_U, _REF_W = REF_ROW["u"], REF_ROW["w"]
 
 
 class StepInputs(NamedTuple):
-    """What a step is given: ``action`` (N, 2) (unclipped; the box is ``StepParams``') and
-    ``start`` (N) bool: the robots that start an episode (their action is ignored)."""
+    """What a step is given: ``action`` (N, 2) (unclipped; the box is ``StepParams``'),
+    ``start`` (N) bool: the robots that start an episode (their action is ignored), and
+    ``idle`` (N) bool, all False (the ``start`` of the agent period's later control periods)."""
 
     action: np.ndarray
     start: np.ndarray
+    idle: np.ndarray
 
 
 class EnvBuffers(NamedTuple):
@@ -137,13 +139,15 @@ class EnvOutputs(NamedTuple):
 
 class StepParams(NamedTuple):
     """The numbers of a step: RK4 substeps ``n_sub`` and ``state_bound`` (the scenario's),
-    the reward weights ``w_pos``, ``w_vel``, ``w_tau`` and the ``penalty`` of a divergence,
+    the control periods of a step ``agent_period`` (the action held over them), the reward
+    weights ``w_pos``, ``w_vel``, ``w_tau`` and the ``penalty`` of a divergence,
     the action box ``act_lim`` and its unit ``act_scale`` [N m] (an action is
     ``clip(a, -act_lim, act_lim) * act_scale``), and the observation's ``obs_scale`` (N_OBS)
     and bound ``obs_clip`` (an observation is ``clip(x * obs_scale, -obs_clip, obs_clip)``)."""
 
     n_sub: int
     state_bound: float
+    agent_period: int
     w_pos: float
     w_vel: float
     w_tau: float
@@ -347,6 +351,45 @@ def _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
     return n_ended
 
 
+@_J
+def _agent_block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
+    """:func:`_block` ``prm.agent_period`` times over block ``blk`` (its buffers stay in the
+    core's cache): the action held, a robot whose episode ends within the periods left there,
+    a robot that starts held for the rest of the step (a start is a reset only); ``reward``
+    is the sum of the periods' rewards, added in order."""
+    n_ended = _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out)
+    if prm.agent_period == 1:
+        return n_ended
+    status, reward, start = out.status, out.reward, inp.start
+    lo = blk * LANES
+    m = min(LANES, status.shape[0] - lo)
+    acc = np.empty(LANES)
+    held = np.zeros(LANES, dtype=np.bool_)
+    ran = np.zeros(LANES, dtype=np.bool_)
+    for i in range(m):
+        acc[i] = reward[lo + i]
+        if start[lo + i] and status[lo + i] == RUNNING:
+            held[i] = True
+            status[lo + i] = HELD
+    later = StepInputs(inp.action, inp.idle, inp.idle)
+    for _ in range(1, prm.agent_period):
+        n_run = 0
+        for i in range(m):
+            ran[i] = status[lo + i] == RUNNING
+            n_run += ran[i]
+        if n_run == 0:
+            break
+        n_ended += _block(blk, later, b, buf, kind, frame, motor_on, switch, residual, prm, out)
+        for i in range(m):
+            if ran[i]:
+                acc[i] += reward[lo + i]
+    for i in range(m):
+        reward[lo + i] = acc[i]
+        if held[i]:
+            status[lo + i] = RUNNING
+    return n_ended
+
+
 @njit(cache=True, error_model="numpy", nogil=True)
 def _step_blocks(b0, b1, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
     """Start or step the robots of blocks b0..b1-1 (the bundles of :func:`_block`); writes
@@ -363,7 +406,7 @@ def _step_blocks(b0, b1, inp, b, buf, kind, frame, motor_on, switch, residual, p
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     n_ended = 0
     for blk in range(b0, b1):
-        n_ended += _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out)
+        n_ended += _agent_block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out)
     return n_ended
 
 
@@ -427,6 +470,7 @@ class RobotBatch:
     _cores: int = field(default=1, init=False, repr=False)
     _kernel: object = field(default=None, init=False, repr=False)
     _lit: tuple = field(default=(), init=False, repr=False)
+    _idle: np.ndarray = field(init=False, repr=False)
     arrays: BatchArrays = field(init=False)
     buffers: EnvBuffers = field(init=False)
     outputs: EnvOutputs = field(init=False)
@@ -463,6 +507,7 @@ class RobotBatch:
         self.t_now = np.zeros(N)
         self.res = np.full((N, len(BATCH_COLUMNS)), np.nan)
         self.arrays = BatchArrays.of({**p, "t": self.shared["t"], "ref": self.ref})
+        self._idle = np.zeros(N, dtype=np.bool_)
         self.buffers = EnvBuffers(self.W, self.WG, self.PL, self.runs, self.lane_k)
         self.outputs = EnvOutputs(
             self.k, self.status, self.obs, self.reward, self.terminated, self.truncated,
@@ -530,7 +575,8 @@ class RobotBatch:
             positions = {_LITERALS[name]: c[name] for name in _LITERALS}
             kernel = _specialised(positions, base)
             if kernel is None:
-                self._call(base, 0, 0, StepInputs(np.zeros((0, 2)), np.zeros(0, dtype=bool)))
+                none = np.zeros(0, dtype=bool)
+                self._call(base, 0, 0, StepInputs(np.zeros((0, 2)), none, none))
                 kernel = _specialised(positions, base)
             self._kernel = kernel
         return self._kernel
@@ -559,6 +605,7 @@ class RobotBatch:
         inp = StepInputs(
             np.ascontiguousarray(action, dtype=np.float64),
             np.ascontiguousarray(start, dtype=np.bool_),
+            self._idle,
         )
         nb = self.W.shape[0]
         T = self.n_threads()
@@ -587,7 +634,7 @@ class RobotBatch:
         saved = [(a, a[blocks].copy()) for a in (self.W, self.WG, self.PL)]
         status = self.status.copy()
         self.status[~start] = HELD
-        inp = StepInputs(np.zeros((start.size, 2)), start)
+        inp = StepInputs(np.zeros((start.size, 2)), start, self._idle)
         try:
             for lo, hi in _runs_of(blocks):
                 self._call(kernel, lo, hi, inp)

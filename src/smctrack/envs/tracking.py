@@ -30,7 +30,6 @@ from ._kernel import (
     FINISHED,
     N_OBS,
     OBS_NAMES,
-    RUNNING,
     RobotBatch,
     StepParams,
 )
@@ -344,6 +343,7 @@ class EnvConfig:
         return StepParams(
             n_sub=1,
             state_bound=0.0,
+            agent_period=self.agent_period,
             w_pos=w_pos,
             w_vel=w_vel,
             w_tau=w_tau,
@@ -567,14 +567,8 @@ class PathTrackingEnv(gym.Env):
         if self._done:
             raise RuntimeError("step: the episode is over; call reset() first")
         a = check_actions(action, None, self.config.action_limit)
-        bt, hold = self._batch, np.zeros(1, dtype=bool)
-        bt.step(a, hold)
-        reward = float(bt.reward[0])
-        for _ in range(1, self.config.agent_period):  # the action held over the agent period
-            if bt.status[0] != RUNNING:
-                break
-            bt.step(a, hold)
-            reward += float(bt.reward[0])
+        self._batch.step(a, np.zeros(1, dtype=bool))  # (agent_period control periods)
+        reward = float(self._batch.reward[0])
         st = int(self._batch.status[0])
         terminated, truncated = st == DIVERGED, st == FINISHED
         k = int(self._batch.k[0])

@@ -19,7 +19,7 @@ from gymnasium.vector.utils import batch_space
 
 from ..engine.batch import rows_to_metrics
 from ..engine.layouts import LANES
-from ._kernel import N_ROWS, RUNNING, first_bad_action
+from ._kernel import N_ROWS, first_bad_action
 from .tracking import EnvConfig, check_actions, check_keywords, check_reset_options
 
 __all__ = ["PathTrackingVectorEnv", "MAX_SAMPLE_BYTES", "MAX_RESET_S", "VECTOR_RESET_OPTIONS"]
@@ -237,21 +237,10 @@ class PathTrackingVectorEnv(VectorEnv):
 
     def _advance(self, a: np.ndarray, restart: np.ndarray) -> int:
         """One agent step: the robots of ``restart`` start (their episodes loaded), the others
-        hold ``a`` over ``agent_period`` control periods (a robot whose episode ends within
-        them is left there); the batch's ``reward`` is the sum over the periods.  Returns the
-        number of robots whose episode ended."""
-        bt = self._batch
-        n_ended = bt.step(a, restart)
-        if self.config.agent_period > 1:
-            reward = bt.reward.copy()
-            for _ in range(1, self.config.agent_period):
-                run = (bt.status == RUNNING) & ~restart
-                if not run.any():
-                    break
-                n_ended += bt.step(a, self._none)
-                reward[run] += bt.reward[run]
-            bt.reward[...] = reward
-        return n_ended
+        hold ``a`` over ``agent_period`` control periods in the kernel (a robot whose episode
+        ends within them is left there); the batch's ``reward`` is the sum over the periods.
+        Returns the number of robots whose episode ended."""
+        return self._batch.step(a, restart)
 
     def _metrics(self, ended: np.ndarray) -> np.ndarray:
         metrics = np.full(self.num_envs, None, dtype=object)
