@@ -58,6 +58,12 @@ def main() -> None:
     ap.add_argument("--eval", type=int, default=20, help="held-out evaluation seeds")
     ap.add_argument("--envs", type=int, default=16, help="robots of the training vector env")
     ap.add_argument(
+        "--eval-every",
+        type=int,
+        default=15_000,
+        help="agent steps between the held-out evaluations of the learning curve",
+    )
+    ap.add_argument(
         "--log-std-init",
         type=float,
         default=-1.0,
@@ -86,18 +92,28 @@ def main() -> None:
     zero = _returns(lambda o: np.zeros((o.shape[0], 2)), kwargs, held_out)
 
     class Curve(BaseCallback):
+        """The training episodes' returns, and every ``--eval-every`` steps the held-out
+        seeds' mean return difference to the zero residual (deterministic policy)."""
+
         def __init__(self):
             super().__init__()
             self.points: list[tuple[int, float]] = []
+            self.held: list[tuple[int, float]] = []
+            self._next = 0
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 if "episode" in info:
                     self.points.append((self.num_timesteps, float(info["episode"]["r"])))
+            if self.num_timesteps >= self._next:
+                self._next += a.eval_every
+                m = self.model
+                got = _returns(lambda o: m.predict(o, deterministic=True)[0], kwargs, held_out)
+                self.held.append((self.num_timesteps, float((got - zero).mean())))
             return True
 
     runs = []
-    for seed in range(a.seeds):
+    for seed in range(0, 100 * a.seeds, 100):  # robots seed..seed+envs-1: disjoint streams
         env = VecMonitor(make_sb3_vec_env(a.envs, **kwargs))  # (raw returns in the curve)
         if not a.no_norm_reward:
             env = VecNormalize(env, norm_obs=False, norm_reward=True)
@@ -121,9 +137,11 @@ def main() -> None:
             {
                 "seed": seed,
                 "train_s": wall,
+                "timesteps": model.num_timesteps,
                 "learned_mean": float(learned.mean()),
                 "diff_mean_ci95": _ci(d),
                 "curve": curve.points,
+                "held_out_curve": curve.held + [(model.num_timesteps, float(d.mean()))],
                 "learned": learned.tolist(),
             }
         )
@@ -149,17 +167,17 @@ def main() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=120)
     for r in runs:
-        pts = np.array(r["curve"])
-        if pts.size:  # the mean return of the episodes that ended at the same step
-            x = np.unique(pts[:, 0])
-            y = np.array([pts[pts[:, 0] == v, 1].mean() for v in x])
-            ax.plot(x, y, marker=".", label=f"PPO, seed {r['seed']}")
-    ax.axhline(zero.mean(), color="k", ls="--", label="zero residual (held-out mean)")
-    ax.set_xlabel("agent steps")
-    ax.set_ylabel(f"episode return (mean of the {a.envs} robots)")
-    ax.set_title(f"{TASK}: training episodes")
+        pts = np.array(r["held_out_curve"])
+        ax.plot(pts[:, 0], pts[:, 1], marker=".", label=f"PPO, training seed {r['seed']}")
+    m, lo, hi = out["pooled_diff_mean_ci95"]
+    ax.errorbar([runs[-1]["held_out_curve"][-1][0]], [m], yerr=[[m - lo], [hi - m]], color="k", capsize=4,
+                label="pooled, 95 % CI")  # fmt: skip
+    ax.axhline(0.0, color="k", ls="--", lw=0.8, label="zero residual (the law alone)")
+    ax.set_xlabel("agent steps (10 ms each)")
+    ax.set_ylabel("return - zero residual's")
+    ax.set_title(f"{TASK}: {a.eval} held-out episodes")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(a.out / "rl_ppo.png")

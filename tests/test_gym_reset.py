@@ -60,6 +60,7 @@ def _old_reset(env: PathTrackingVectorEnv, seed: int) -> np.ndarray:
         cfg.load(env._batch, i, cfg.setup_of(sc))
     env._batch.step(np.zeros((N, 2)), np.ones(N, dtype=bool))
     env._restart, env._n_restart = env._none, 0
+    env._was_reset = True
     return env._batch.obs.copy()
 
 
