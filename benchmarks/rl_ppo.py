@@ -172,8 +172,10 @@ def main() -> None:
         pts = np.array(r["held_out_curve"])
         ax.plot(pts[:, 0], pts[:, 1], marker=".", label=f"PPO, training seed {r['seed']}")
     m, lo, hi = out["pooled_diff_mean_ci95"]
-    ax.errorbar([runs[-1]["held_out_curve"][-1][0]], [m], yerr=[[m - lo], [hi - m]], color="k", capsize=4,
-                label="pooled, 95 % CI")  # fmt: skip
+    end = runs[-1]["held_out_curve"][-1][0]
+    ax.errorbar(
+        [end], [m], yerr=[[m - lo], [hi - m]], color="k", capsize=4, label="pooled, 95 % CI"
+    )
     ax.axhline(0.0, color="k", ls="--", lw=0.8, label="zero residual (the law alone)")
     ax.set_xlabel("agent steps (10 ms each)")
     ax.set_ylabel("return - zero residual's")
