@@ -22,9 +22,12 @@ A step of robot i (pending sample k, measured and controlled at the end of the p
    that sample accumulated as ``simulate`` does.
 
 A robot that starts an episode is loaded into its lane (``_load_lane``: autoreset writes one
-lane) and controlled at sample 0.  Every lane of a block runs every piece (a starting lane's
-step 1-2 is overwritten by its load); a block's padding lanes repeat its first robot.  The
-physics, the laws and the metric definitions are written once, in :mod:`smctrack.simulate`.
+lane) and controlled at sample 0.  A robot whose episode ended and that does not start is
+held: its lane computes, but it is neither advanced nor written (the later control periods of
+an agent step, :func:`_agent_block`, which runs a block's ``agent_period`` periods back to
+back while its buffers are in cache; a partial start, :meth:`RobotBatch.start_only`).  Every
+lane of a block runs every piece (a starting lane's step 1-2 is overwritten by its load); a
+block's padding lanes repeat its first robot.  The physics, the laws and the metric definitions are written once, in :mod:`smctrack.simulate`.
 """
 
 from __future__ import annotations
