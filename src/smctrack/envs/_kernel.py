@@ -27,7 +27,8 @@ held: its lane computes, but it is neither advanced nor written (the later contr
 an agent step, :func:`_agent_block`, which runs a block's ``agent_period`` periods back to
 back while its buffers are in cache; a partial start, :meth:`RobotBatch.start_only`).  Every
 lane of a block runs every piece (a starting lane's step 1-2 is overwritten by its load); a
-block's padding lanes repeat its first robot.  The physics, the laws and the metric definitions are written once, in :mod:`smctrack.simulate`.
+block's padding lanes repeat its first robot.  The physics, the laws and the metric
+definitions are written once, in :mod:`smctrack.simulate`.
 """
 
 from __future__ import annotations
