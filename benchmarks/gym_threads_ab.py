@@ -23,18 +23,21 @@ import numpy as np
 
 def old_step(self, action, start):
     """RobotBatch.step as it was before the thread rule (commit b239de2)."""
+    from smctrack.envs._kernel import StepInputs
+
     kernel = self._compiled()
     action = np.ascontiguousarray(action, dtype=np.float64)
     start = np.ascontiguousarray(start, dtype=np.bool_)
+    inp = StepInputs(action, start, np.zeros_like(start))
     nb = self.W.shape[0]
     threads = len(os.sched_getaffinity(0))
     if nb <= 4 or threads <= 1:
-        return self._call(kernel, 0, nb, action, start)
+        return self._call(kernel, 0, nb, inp)
     size = max(4, -(-nb // (4 * threads)))
     tasks = iter(range(0, nb, size))
 
     def work() -> int:
-        return sum(self._call(kernel, b0, min(nb, b0 + size), action, start) for b0 in tasks)
+        return sum(self._call(kernel, b0, min(nb, b0 + size), inp) for b0 in tasks)
 
     if self._pool is None:
         self._pool = ThreadPoolExecutor(threads - 1)

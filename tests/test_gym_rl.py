@@ -110,12 +110,17 @@ def test_reset_without_a_seed_goes_on_with_the_seeded_stream():
     assert [list(sync.reset()[1]["episode_seed"]) for _ in range(2)] == [list(s) for s in seeds[0]]
 
 
-def test_reset_mask_resets_those_robots_only():
+@pytest.mark.parametrize(
+    "extra", [{}, {"agent_period": 3, "action_scale": 20.0, "normalize_obs": True}]
+)
+def test_reset_mask_resets_those_robots_only(extra):
     """reset(options={"reset_mask": m}) reset every robot; now the others keep their
     episodes (state, sample, pending autoreset) bit for bit, as in SyncVectorEnv."""
     N = 19  # two blocks, the second padded
-    kw = {"scenario": _diverging(), "action": "residual"}
+    kw = {"scenario": _diverging(), "action": "residual", **extra}
     acts = np.random.default_rng(3).uniform(-1, 1, (70, N, 2)) * np.linspace(0, 25, N)[:, None]
+    if "action_scale" in extra:
+        acts = np.clip(acts / 20.0, -1, 1)
     m1 = np.zeros(N, bool)
     m1[[0, 5, 17]] = True
     m2 = ~m1
