@@ -115,13 +115,17 @@ class EnvBuffers(NamedTuple):
     """The blocks' state between steps (nb blocks of LANES robots): the work buffers ``W``
     (nb, ``ENV_WORK.rows`` * LANES), the law gains ``WG`` and the pulses ``PL`` of each lane,
     ``runs`` (nb, LANES) the robot of each lane (padding lanes repeat the block's first) and
-    ``lane_k`` (nb, 2, LANES) each lane's sample before and after the step."""
+    ``lane_k`` (nb, 2, LANES) each lane's sample before and after the step; ``acc`` (nb,
+    LANES) and ``flags`` (nb, 2, LANES) bool: the agent period's reward sums and its held and
+    running robots (:func:`_agent_block`)."""
 
     W: np.ndarray
     WG: np.ndarray
     PL: np.ndarray
     runs: np.ndarray
     lane_k: np.ndarray
+    acc: np.ndarray
+    flags: np.ndarray
 
 
 class EnvOutputs(NamedTuple):
@@ -360,48 +364,68 @@ def _agent_block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm,
     """:func:`_block` ``prm.agent_period`` times over block ``blk`` (its buffers stay in the
     core's cache): the action held, a robot whose episode ends within the periods left there,
     a robot that starts held for the rest of the step (a start is a reset only); ``reward``
-    is the sum of the periods' rewards, added in order."""
-    n_ended = _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out)
-    if prm.agent_period == 1:
-        return n_ended
+    is the sum of the periods' rewards, added in order (one call site: one inlined copy)."""
     status, reward, start = out.status, out.reward, inp.start
+    k = prm.agent_period
     lo = blk * LANES
     m = min(LANES, status.shape[0] - lo)
-    acc = np.empty(LANES)
-    held = np.zeros(LANES, dtype=np.bool_)
-    ran = np.zeros(LANES, dtype=np.bool_)
-    for i in range(m):
-        acc[i] = reward[lo + i]
-        if start[lo + i] and status[lo + i] == RUNNING:
-            held[i] = True
-            status[lo + i] = HELD
+    acc, held, ran = buf.acc[blk], buf.flags[blk, 0], buf.flags[blk, 1]
     later = StepInputs(inp.action, inp.idle, inp.idle)
-    for _ in range(1, prm.agent_period):
-        n_run = 0
+    n_ended = 0
+    for j in range(k):
+        if j > 0:
+            n_run = 0
+            for i in range(m):
+                ran[i] = status[lo + i] == RUNNING
+                n_run += ran[i]
+            if n_run == 0:
+                break
+        n_ended += _block(
+            blk, inp if j == 0 else later, b, buf, kind, frame, motor_on, switch, residual,
+            prm, out,
+        )  # fmt: skip
+        if k > 1:
+            for i in range(m):
+                if j == 0:
+                    acc[i] = reward[lo + i]
+                    held[i] = start[lo + i] and status[lo + i] == RUNNING
+                    if held[i]:
+                        status[lo + i] = HELD
+                elif ran[i]:
+                    acc[i] += reward[lo + i]
+    if k > 1:
         for i in range(m):
-            ran[i] = status[lo + i] == RUNNING
-            n_run += ran[i]
-        if n_run == 0:
-            break
-        n_ended += _block(blk, later, b, buf, kind, frame, motor_on, switch, residual, prm, out)
-        for i in range(m):
-            if ran[i]:
-                acc[i] += reward[lo + i]
-    for i in range(m):
-        reward[lo + i] = acc[i]
-        if held[i]:
-            status[lo + i] = RUNNING
+            reward[lo + i] = acc[i]
+            if held[i]:
+                status[lo + i] = RUNNING
     return n_ended
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
 def _step_blocks(b0, b1, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
-    """Start or step the robots of blocks b0..b1-1 (the bundles of :func:`_block`); writes
-    ``out``'s ``obs``, ``reward``, ``status`` (and as ``terminated``, ``truncated``), ``k_of``
-    with its time ``t_now``, the finished robots' metric rows into ``res`` and, when
-    ``record`` has rows, robot 0's applied rows into it; returns the number of robots whose
-    episode ended.  ``kind``, ``frame``, ``motor_on``, ``switch`` and ``residual`` are
-    compile-time constants, as in the batch kernel."""
+    """Start or step the robots of blocks b0..b1-1 by one control period (the bundles of
+    :func:`_block`); writes ``out``'s ``obs``, ``reward``, ``status`` (and as ``terminated``,
+    ``truncated``), ``k_of`` with its time ``t_now``, the finished robots' metric rows into
+    ``res`` and, when ``record`` has rows, robot 0's applied rows into it; returns the number
+    of robots whose episode ended.  ``kind``, ``frame``, ``motor_on``, ``switch`` and
+    ``residual`` are compile-time constants, as in the batch kernel."""
+    numba.literally(kind)
+    numba.literally(frame)
+    numba.literally(motor_on)
+    numba.literally(switch)
+    numba.literally(residual)
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    n_ended = 0
+    for blk in range(b0, b1):
+        n_ended += _block(blk, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out)
+    return n_ended
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _step_agent_blocks(b0, b1, inp, b, buf, kind, frame, motor_on, switch, residual, prm, out):
+    """:func:`_step_blocks` with ``prm.agent_period`` control periods per step
+    (:func:`_agent_block`); a kernel of its own: the agent loop around the inlined block made
+    the one-period step about 40 % slower."""
     numba.literally(kind)
     numba.literally(frame)
     numba.literally(motor_on)
@@ -512,7 +536,10 @@ class RobotBatch:
         self.res = np.full((N, len(BATCH_COLUMNS)), np.nan)
         self.arrays = BatchArrays.of({**p, "t": self.shared["t"], "ref": self.ref})
         self._idle = np.zeros(N, dtype=np.bool_)
-        self.buffers = EnvBuffers(self.W, self.WG, self.PL, self.runs, self.lane_k)
+        self.buffers = EnvBuffers(
+            self.W, self.WG, self.PL, self.runs, self.lane_k, np.zeros((nb, LANES)),
+            np.zeros((nb, 2, LANES), dtype=np.bool_),
+        )  # fmt: skip
         self.outputs = EnvOutputs(
             self.k, self.status, self.obs, self.reward, self.terminated, self.truncated,
             self.t_now, self.res, self.record,
@@ -568,10 +595,11 @@ class RobotBatch:
         if self._kernel is None:
             c = self.constants()
             spec = CONTROLLERS.of_code(int(c["kind"]))
+            step = _step_agent_blocks if self.step_params.agent_period > 1 else _step_blocks
             base = (
-                _step_blocks
+                step
                 if spec.builtin
-                else CONTROLLERS.kernel(spec.name, _step_blocks, self.params["g"].shape[1])
+                else CONTROLLERS.kernel(spec.name, step, self.params["g"].shape[1])
             )
             if self.precision == "fast":
                 base = fast_variant(base)
