@@ -174,7 +174,8 @@ def svml_present() -> bool:
 
 def resolve_route(route: str = DEFAULT_ROUTE) -> str:
     """``route``, or "poly" where it is "svml" and SVML is absent (:func:`svml_present`) or
-    llvmlite cannot attach the vector variants (:mod:`smctrack.kernel.numba_compat`, ``llvm_attributes``)."""
+    llvmlite cannot attach the vector variants (:mod:`smctrack.kernel.numba_compat`,
+    ``llvm_attributes``)."""
     if route not in ROUTES:
         raise ValueError(f"route: must be one of {ROUTES}, got {route!r}")
     svml = route == "svml" and svml_present()
