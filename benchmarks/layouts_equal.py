@@ -1,8 +1,10 @@
 """Bit-for-bit check of a kernel refactoring: dump, then compare, the full signals and metrics of
 the built-in ``paper`` and ``realistic`` scenarios (every controller), single runs (compiled, and
 the plain Python path on a short run) and batches (both layouts), the controller outside the
-simulator, and a law registered at run time (the relinked kernels: single run, SoA batch,
-controller step).
+simulator, a law registered at run time (the relinked kernels: single run, SoA batch,
+controller step, MuJoCo loop) and the MuJoCo plant (with the ``mujoco`` extra: the compiled loop
+and the Python loop of every law with motors, noise and a disturbance; held torques; a run that
+stops).
 
     PYTHONPATH=OLD/src python benchmarks/layouts_equal.py dump old.npz
     PYTHONPATH=NEW/src python benchmarks/layouts_equal.py dump new.npz
@@ -57,9 +59,48 @@ def dump(path: str) -> None:
         ctrl.step_into(k * 1e-3, ref.data[k], meas, 0.1, 0.01, bufs)
         rows.append(np.concatenate([*(np.atleast_1d(out[f]) for f in out), state, bufs.array]))
     arrays["controller/steps"] = np.array(rows)
+    arrays.update(_mujoco(st))
     arrays.update(_registered_law(st, batch_arrays, run_batch_arrays))
     np.savez(path, **arrays)
     print(f"{path}: {len(arrays)} arrays")
+
+
+def _mujoco(st) -> dict[str, np.ndarray]:
+    """The MuJoCo plant's runs (none without the mujoco package): the compiled loop and the
+    Python loop (``compiled=False``), each with its ``meta`` digits."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        return {}
+    from smctrack import simulate_mujoco as pm
+
+    def both(key, s):
+        ref = s.reference_samples()
+        for name, compiled in (("compiled", True), ("python", False)):
+            r = pm.simulate_mujoco(s, ref, compiled=compiled)
+            out[f"{key}/{name}"] = r.data
+            out[f"{key}/{name}/meta"] = np.array(
+                [r.meta["slip_max"], r.meta["slip_rms"], r.t_stop or -1.0, len(r.data)]
+            )
+
+    out: dict[str, np.ndarray] = {}
+    sc = st.builtin_scenario("realistic").with_changes(final_time=1.0)
+    pulse = st.Pulse(start=0.2, width=0.2, channel="w", amplitude=5.0)
+    for s in sc.setups():
+        if s.label == "kinematic":
+            continue
+        s = dataclasses.replace(
+            s, plant=st.PlantParams(kind="mujoco"), disturbance=st.Disturbance(pulses=(pulse,))
+        )
+        both(f"mujoco/{s.label}", s)
+        if s.label == "ctc":  # torques held over the period: no motor, no disturbance
+            held = dataclasses.replace(s, motor=None, noise=None, disturbance=st.Disturbance())
+            both("mujoco/held", held)
+    stops = st.builtin_scenario("paper").with_changes(final_time=0.5, plant={"kind": "mujoco"})
+    both("mujoco/stops", stops.setups(["ntsm"])[0])
+    for s in st.builtin_scenario("mujoco").with_changes(final_time=2.0).setups(["tntsm"]):
+        both("mujoco/scenario", s)
+    return out
 
 
 def _registered_law(st, batch_arrays, run_batch_arrays) -> dict[str, np.ndarray]:
@@ -103,6 +144,14 @@ def _registered_law(st, batch_arrays, run_batch_arrays) -> dict[str, np.ndarray]
             step, state = ctrl.step(k * 1e-3, ref.data[k], meas, [0.1, 0.01], state)
             rows.append(np.concatenate([*(np.atleast_1d(step[f]) for f in step), state]))
         out["registered/steps"] = np.array(rows)
+        try:
+            import mujoco  # noqa: F401
+        except ImportError:
+            return out
+        mj = dataclasses.replace(
+            setup, plant=st.PlantParams(kind="mujoco"), torque_limit=30.0, final_time=0.5
+        )
+        out["registered/mujoco"] = st.simulate(mj).data
         return out
     finally:
         st.unregister_law("pd")

@@ -127,3 +127,80 @@ def test_soa_constants_name_the_literal_arguments():
         "motor_on": True,
         "switch": 2,
     }
+
+
+def test_the_mujoco_layouts_name_the_generated_models_arrays():
+    """MJ_QPOS, MJ_QVEL, MJ_CTRL and MJ_XFRC against the compiled MJCF: the free joint's
+    position and quaternion, its velocities and the hinges where the layouts say, the actuators
+    in their order; a pose written by name is the one MuJoCo computes, and _measure reads it."""
+    mujoco = pytest.importorskip("mujoco")
+    from smctrack import simulate_mujoco as pm
+
+    robot = st.RobotParams()
+    model = pm.build_model(robot, st.PlantParams(kind="mujoco"))
+    assert (model.nq, model.nv, model.nu) == (L.MJ_QPOS.size, L.MJ_QVEL.size, L.MJ_CTRL.size)
+    root = model.joint("root")
+    assert root.type[0] == mujoco.mjtJoint.mjJNT_FREE
+    q0, v0 = int(root.qposadr[0]), int(root.dofadr[0])
+    # MuJoCo's free joint: position (3), then the quaternion (w, x, y, z); velocity: linear (3),
+    # then angular
+    assert L.MJ_QPOS.span("x", "z") == slice(q0, q0 + 3)
+    assert L.MJ_QPOS.span("qw", "qz") == slice(q0 + 3, q0 + 7)
+    assert L.MJ_QVEL.span("vx", "vz") == slice(v0, v0 + 3)
+    assert L.MJ_QVEL.span("wx", "wz") == slice(v0 + 3, v0 + 6)
+    for side in "rl":
+        hinge = model.joint(f"hinge_{side}")
+        assert hinge.type[0] == mujoco.mjtJoint.mjJNT_HINGE
+        assert int(hinge.qposadr[0]) == L.MJ_QPOS[f"hinge_{side}"]
+        assert int(hinge.dofadr[0]) == L.MJ_QVEL[f"hinge_{side}"]
+        act = model.actuator(f"tau_{side}")
+        assert act.id == L.MJ_CTRL[f"tau_{side}"] and act.trnid[0] == hinge.id
+    bad = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC")
+    assert pm.BAD_STATE_WARNINGS == tuple(int(getattr(mujoco.mjtWarning, w)) for w in bad)
+
+    # a start pose written by name: MuJoCo's own body pose and velocities agree
+    data = mujoco.MjData(model)
+    phi, u, w = 0.7, 0.3, 0.2
+    pm._set_start(data, (1.0, 2.0, phi, u, w), robot)
+    mujoco.mj_forward(model, data)
+    chassis = model.body("chassis").id
+    quat = data.qpos[L.MJ_QPOS.span("qw", "qz")]
+    np.testing.assert_array_equal(data.xquat[chassis], quat)
+    np.testing.assert_allclose(quat, [np.cos(phi / 2), 0.0, 0.0, np.sin(phi / 2)])
+    m = pm._measure(data.qpos, data.qvel, robot.layout())
+    assert type(m) is L.MJ_STATE.tuple
+    # the tracked point is the chassis' centre of mass (its inertial frame, d ahead)
+    np.testing.assert_allclose((m.x, m.y), (1.0, 2.0), atol=1e-12)
+    np.testing.assert_allclose((m.x, m.y), data.xipos[chassis][:2], atol=1e-12)
+    assert (m.phi, m.u, m.w, m.upz, m.z) == pytest.approx((phi, u, w, 1.0, robot.r))
+    assert (m.slip_r, m.slip_l) == pytest.approx((0.0, 0.0), abs=1e-12)  # rolls
+    vel = np.empty(6)  # the chassis' (angular, linear) velocity at its centre, world frame
+    mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_BODY, chassis, vel, 0)
+    c, s, d = np.cos(phi), np.sin(phi), robot.d
+    np.testing.assert_allclose(vel, [0, 0, w, u * c - d * w * s, u * s + d * w * c, 0], atol=1e-12)
+
+    # the loop's inputs land in the actuators and the chassis' force/torque slots by name
+    sched = np.zeros((1, L.MJ_INPUT.size))
+    for f, v in {"tau_r": 1.0, "tau_l": 2.0, "fx": 3.0, "fy": 4.0, "tz": 5.0}.items():
+        sched[0, L.MJ_INPUT[f]] = v
+    xfrc = data.xfrc_applied[chassis]
+    pm._apply(sched, 0, data.ctrl, xfrc)
+    assert data.ctrl[model.actuator("tau_r").id] == 1.0
+    assert data.ctrl[model.actuator("tau_l").id] == 2.0
+    np.testing.assert_array_equal(xfrc, [3.0, 4.0, 0.0, 0.0, 0.0, 5.0])
+    # MuJoCo reads the row as force, then torque: lifted, no gravity, at rest, no torques
+    model.opt.gravity[:] = 0.0
+    pm._set_start(data, (0.0, 0.0, 0.0, 0.0, 0.0), robot)
+    data.qpos[L.MJ_QPOS["z"]] = 1.0
+    data.ctrl[:] = 0.0
+    for f in ("fx", "tz"):
+        xfrc[:] = 0.0
+        xfrc[L.MJ_XFRC[f]] = 1.0
+        mujoco.mj_forward(model, data)
+        acc = data.qacc
+        if f == "fx":  # along the chassis' x axis through its centre: no turn
+            assert acc[L.MJ_QVEL["vx"]] > 0.0
+            assert np.abs(acc[L.MJ_QVEL.span("wx", "wz")]).max() < 1e-12
+        else:
+            assert acc[L.MJ_QVEL["wz"]] > 0.0
+            assert np.abs(acc[L.MJ_QVEL.span("wx", "wy")]).max() < 1e-12

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 import smctrack as st
 from smctrack import simulate_mujoco as pm
 from smctrack.cli import main
-from smctrack.engine.layouts import MOTOR
+from smctrack.engine.layouts import MJ_QPOS, MOTOR
 from smctrack.result import SIGNAL_COLUMNS
 
 mujoco = pytest.importorskip("mujoco")
@@ -137,14 +137,14 @@ def test_a_robot_lifted_off_the_floor_stops_as_diverged():
     robot = st.RobotParams()
     model = pm.build_model(robot, MJ)
     data = pm.settled(model, robot, MJ, (0.0, 0.0, 0.0, 0.0, 0.0))
-    m = np.empty(9)
-    z0 = float(data.qpos[2])
-    data.qpos[2] += 0.6 * robot.r
-    pm._measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
+    z_at = MJ_QPOS["z"]
+    z0 = float(data.qpos[z_at])
+    data.qpos[z_at] += 0.6 * robot.r
+    m = pm._measure(data.qpos, data.qvel, robot.layout())
     assert "left the floor" in pm._diverged_reason(m, data.qvel, robot, MJ, 1e4, z0)
-    data.qpos[2] = z0
-    data.qpos[3:7] = (math.cos(0.6), math.sin(0.6), 0.0, 0.0)  # rolled 69 deg
-    pm._measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
+    data.qpos[z_at] = z0
+    data.qpos[MJ_QPOS.span("qw", "qz")] = (math.cos(0.6), math.sin(0.6), 0.0, 0.0)  # 69 deg
+    m = pm._measure(data.qpos, data.qvel, robot.layout())
     assert "tipped over" in pm._diverged_reason(m, data.qvel, robot, MJ, 1e4, z0)
 
 

@@ -25,16 +25,39 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
+import numba
 import numpy as np
 from numba import njit
 
 from .control.controller import _B, _PAR, _control_py
-from .engine.layouts import MOTOR, Hold, State, pack_motor, pack_robot, pack_step
+from .engine.layouts import (
+    MEAS_STATE,
+    MJ_CTRL,
+    MJ_INPUT,
+    MJ_LIMITS,
+    MJ_QPOS,
+    MJ_QVEL,
+    MJ_STATE,
+    MJ_XFRC,
+    MOTOR,
+    ROBOT,
+    SIGNALS,
+    Hold,
+    MeasState,
+    MjState,
+    State,
+    pack_mj_qpos,
+    pack_mj_qvel,
+    pack_mj_state,
+    pack_noise,
+    pack_step,
+)
+from .engine.tuples import strided_store
 from .model.plant import PlantParams, plant_problems
 from .model.robot import RobotParams, _wheel_speeds
-from .result import COL, SIGNAL_COLUMNS, Result
+from .result import SIGNAL_COLUMNS, Result
 from .simulate import (
     _disturbance_reduced,
     _motor_voltage,
@@ -188,15 +211,27 @@ def model_problems(robot: RobotParams, plant: PlantParams) -> list[tuple[str, st
 # --------------------------------------------------------------------------------------------
 # the engine's state in the reduced model's terms
 
-#: layout of _measure's output
-M_X, M_Y, M_PHI, M_U, M_W, M_SLIP_R, M_SLIP_L, M_UPZ, M_Z = range(9)
+#: the chassis' position and orientation quaternion in ``qpos``, the wheel hinges' angles
+_POS, _QUAT, _HINGES = (
+    MJ_QPOS.span("x", "z"),
+    MJ_QPOS.span("qw", "qz"),
+    MJ_QPOS.span("hinge_r", "hinge_l"),
+)
+#: the wheel speeds in ``qvel``
+_V_R, _V_L = MJ_QVEL["hinge_r"], MJ_QVEL["hinge_l"]
+#: field positions, read as compile-time constants by the kernels
+_CT, _XF, _IN = MJ_CTRL.positions(), MJ_XFRC.positions(), MJ_INPUT.positions()
+_MS = MEAS_STATE.positions()
 
 
 @njit(cache=True, error_model="numpy")
-def _measure(qpos, qvel, d, b, r, out):
-    """Tracked point (x, y), yaw (in (-pi, pi]), u, w, wheel slips (rim speed - ground speed
-    [m/s], right then left), the chassis' up axis' z component and the axle height."""
-    qw, qx, qy, qz = qpos[3], qpos[4], qpos[5], qpos[6]
+def _measure(qpos, qvel, robot):
+    """The engine's state (``qpos``, ``qvel``: :data:`~smctrack.engine.layouts.MJ_QPOS`,
+    :data:`~smctrack.engine.layouts.MJ_QVEL`) as an ``MjState`` for the robot ``robot`` (a
+    ``Robot``: d, b, r): tracked point (x, y), yaw (in (-pi, pi]), u, w, wheel slips (rim speed
+    - ground speed [m/s]), the chassis' up axis' z component and the axle height."""
+    q, v = pack_mj_qpos(qpos), pack_mj_qvel(qvel)
+    qw, qx, qy, qz = q.qw, q.qx, q.qy, q.qz
     # the rotation matrix' x column (ahead) and z row (world z of the body axes)
     r00 = 1.0 - 2.0 * (qy * qy + qz * qz)
     r10 = 2.0 * (qx * qy + qw * qz)
@@ -205,18 +240,20 @@ def _measure(qpos, qvel, d, b, r, out):
     r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
     phi = math.atan2(r10, r00)
     c, s = math.cos(phi), math.sin(phi)
-    u = qvel[0] * c + qvel[1] * s
-    w = r20 * qvel[3] + r21 * qvel[4] + r22 * qvel[5]  # world z of the body angular velocity
-    out[M_X] = qpos[0] + d * r00
-    out[M_Y] = qpos[1] + d * r10
-    out[M_PHI] = phi
-    out[M_U] = u
-    out[M_W] = w
-    out[M_SLIP_R] = r * qvel[6] - (u + b * w)
-    out[M_SLIP_L] = r * qvel[7] - (u - b * w)
-    out[M_UPZ] = r22
-    out[M_Z] = qpos[2]
-    return phi
+    u = v.vx * c + v.vy * s
+    w = r20 * v.wx + r21 * v.wy + r22 * v.wz  # world z of the body angular velocity
+    d, b, r = robot.d, robot.b, robot.r
+    return MjState(
+        x=q.x + d * r00,
+        y=q.y + d * r10,
+        phi=phi,
+        u=u,
+        w=w,
+        slip_r=r * v.hinge_r - (u + b * w),
+        slip_l=r * v.hinge_l - (u - b * w),
+        upz=r22,
+        z=q.z,
+    )
 
 
 def _set_start(data, x0, robot: RobotParams) -> None:
@@ -224,13 +261,14 @@ def _set_start(data, x0, robot: RobotParams) -> None:
     u, w and the wheel speeds that roll without slip."""
     x, y, phi, u, w = x0
     c, s = math.cos(phi), math.sin(phi)
-    data.qpos[0:3] = (x - robot.d * c, y - robot.d * s, data.qpos[2])
-    data.qpos[3:7] = (math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2))
+    qv = MJ_QVEL
+    data.qpos[_POS] = (x - robot.d * c, y - robot.d * s, data.qpos[MJ_QPOS["z"]])
+    data.qpos[_QUAT] = (math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2))
     data.qvel[:] = 0.0
-    data.qvel[0:2] = (u * c, u * s)
-    data.qvel[5] = w
-    data.qvel[6] = (u + robot.b * w) / robot.r
-    data.qvel[7] = (u - robot.b * w) / robot.r
+    data.qvel[qv.span("vx", "vy")] = (u * c, u * s)
+    data.qvel[qv["wz"]] = w  # level: about the world's z
+    data.qvel[_V_R] = (u + robot.b * w) / robot.r
+    data.qvel[_V_L] = (u - robot.b * w) / robot.r
 
 
 def settled(model, robot: RobotParams, plant: PlantParams, x0):
@@ -243,17 +281,17 @@ def settled(model, robot: RobotParams, plant: PlantParams, x0):
     n = round(plant.settle / plant.timestep)
     if n:
         mujoco.mj_step(model, data, nstep=n)
-    z, quat = float(data.qpos[2]), data.qpos[3:7].copy()
+    z, quat = float(data.qpos[MJ_QPOS["z"]]), data.qpos[_QUAT].copy()
     # keep the settled height and tilt; pose and velocity as asked
     tilt = np.empty(4)
     yaw_q = np.array([math.cos(x0[2] / 2), 0.0, 0.0, -math.sin(x0[2] / 2)])
     mujoco.mju_mulQuat(tilt, yaw_q, quat)  # remove the start yaw: tilt only (small)
     _set_start(data, x0, robot)
-    data.qpos[2] = z
+    data.qpos[MJ_QPOS["z"]] = z
     q = np.empty(4)
-    mujoco.mju_mulQuat(q, data.qpos[3:7].copy(), tilt)
-    data.qpos[3:7] = q
-    data.qpos[7:9] = 0.0
+    mujoco.mju_mulQuat(q, data.qpos[_QUAT].copy(), tilt)
+    data.qpos[_QUAT] = q
+    data.qpos[_HINGES] = 0.0
     data.time = 0.0
     mujoco.mj_forward(model, data)
     return data
@@ -271,14 +309,14 @@ def open_loop(
     t = np.asarray(t, dtype=float)
     tau = np.asarray(torques, dtype=float)
     data = settled(model, robot, plant, state0)
-    m = np.empty(9)
+    rp = robot.layout()
     states, slips = np.empty((t.size, 5)), np.empty((t.size, 2))
     phi_prev = float(state0[2])
     for k in range(t.size):
-        yaw = _measure(data.qpos, data.qvel, robot.d, robot.b, robot.r, m)
-        phi_prev += math.remainder(yaw - phi_prev, 2 * math.pi)
-        states[k] = (m[M_X], m[M_Y], phi_prev, m[M_U], m[M_W])
-        slips[k] = (m[M_SLIP_R], m[M_SLIP_L])
+        m = _measure(data.qpos, data.qvel, rp)
+        phi_prev += math.remainder(m.phi - phi_prev, 2 * math.pi)
+        states[k] = (m.x, m.y, phi_prev, m.u, m.w)
+        slips[k] = (m.slip_r, m.slip_l)
         if k + 1 < t.size:
             data.ctrl[:] = tau[k]
             mujoco.mj_step(model, data, nstep=plant.substeps(t[k + 1] - t[k]))
@@ -298,7 +336,7 @@ def _current_step(i, v, omega_wheel, dt, motor):
 
 
 def _diverged_reason(
-    m: np.ndarray,
+    m: Any,
     qvel,
     robot: RobotParams,
     plant: PlantParams,
@@ -308,7 +346,8 @@ def _diverged_reason(
 ) -> str | None:
     """Why the run must stop (None: it goes on): the engine found its state unstable (and reset
     it), a non-finite or unbounded state, the chassis tipped over, the robot off the floor or a
-    wheel spinning faster than the engine resolves."""
+    wheel spinning faster than the engine resolves.  ``m``: the engine's state (an ``MjState``,
+    :func:`_measure`), ``qvel`` its velocities, ``warn`` its warning counters."""
     if warn is not None and any(warn[i] for i in BAD_STATE_WARNINGS):
         return (
             "the engine found its state unstable (a non-finite or huge position, velocity or "
@@ -316,17 +355,17 @@ def _diverged_reason(
         )
     if not np.all(np.isfinite(m)):
         return "the engine's state is not finite"
-    if max(abs(m[M_X]), abs(m[M_Y]), abs(m[M_U]), abs(m[M_W])) > bound:
+    if max(abs(m.x), abs(m.y), abs(m.u), abs(m.w)) > bound:
         return f"the state left control.state_bound = {bound:g}"
-    if m[M_UPZ] < math.cos(TIP_ANGLE):
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, m[M_UPZ]))))
+    if m.upz < math.cos(TIP_ANGLE):
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, m.upz))))
         return f"the robot tipped over (chassis tilted {tilt:.0f} deg)"
-    if m[M_Z] - z0 > LIFT_FRACTION * robot.r:
-        return f"the robot left the floor (axle {m[M_Z] - z0:.3g} m above its settled height)"
-    spin = max(abs(qvel[6]), abs(qvel[7]))
+    if m.z - z0 > LIFT_FRACTION * robot.r:
+        return f"the robot left the floor (axle {m.z - z0:.3g} m above its settled height)"
+    spin = max(abs(qvel[_V_R]), abs(qvel[_V_L]))
     if spin * plant.timestep > MAX_SPIN_PER_STEP:
         return (
-            f"a wheel spins at {spin:.0f} rad/s (slip {max(abs(m[M_SLIP_R]), abs(m[M_SLIP_L])):.3g}"
+            f"a wheel spins at {spin:.0f} rad/s (slip {max(abs(m.slip_r), abs(m.slip_l)):.3g}"
             f" m/s): beyond {MAX_SPIN_PER_STEP:g} rad per engine step the contact is not "
             "resolved (lower plant.timestep, or add a [motor] whose back-EMF bounds the speed)"
         )
@@ -334,79 +373,151 @@ def _diverged_reason(
 
 
 #: the slip columns of result.SIGNAL_COLUMNS
-_C_SLIP = COL["slip_r"]
+_C_SLIP = SIGNALS.span("slip_r", "slip_l")
+
+
+class EngineArrays(NamedTuple):
+    """Views into the run's ``mjData``: ``qpos`` (:data:`~smctrack.engine.layouts.MJ_QPOS`),
+    ``qvel`` (``MJ_QVEL``), ``ctrl`` (``MJ_CTRL``), the chassis' row of ``xfrc_applied``
+    (``MJ_XFRC``) and the warning counters ``warn`` (``data.warning.number``)."""
+
+    qpos: np.ndarray
+    qvel: np.ndarray
+    ctrl: np.ndarray
+    xfrc: np.ndarray
+    warn: np.ndarray
+
+
+class EngineCall(NamedTuple):
+    """What the compiled loop steps the engine with: MuJoCo's C function ``step`` =
+    ``mj_step(const mjModel*, mjData*)`` (ctypes, of the library the bindings loaded), the
+    ``model`` and ``data`` addresses, and ``err`` (``err[0]`` is set by the error handler,
+    :class:`_EngineHandlers`)."""
+
+    step: Any
+    model: int
+    data: int
+    err: np.ndarray
+
+
+class MjPlant(NamedTuple):
+    """The true plant as the loop's steps read it: ``robot`` (a ``Robot``), ``motor`` (a
+    ``Motor``; ``on`` = 0: none), the disturbance ``pulses`` (p, 4) of frame code ``frame``, the
+    engine's timestep ``dt`` [s] and the bounds of the quick check of each sample (an
+    ``MjLimits``)."""
+
+    robot: Any
+    motor: Any
+    pulses: np.ndarray
+    frame: int
+    dt: float
+    limits: Any
+
+
+class MjRun(NamedTuple):
+    """The run's inputs: the control grid ``t`` (n), the reference rows ``ref`` (n, 11: a
+    ``RefRow``'s first fields), the noise rows ``noise`` (n, 5: ``Noise``), the controller's
+    parameter vector ``par`` (``TrackingController``'s) and ``held``: the inputs are constant
+    over a period (no motor, no disturbance)."""
+
+    t: np.ndarray
+    ref: np.ndarray
+    noise: np.ndarray
+    par: np.ndarray
+    held: bool
+
+
+class MjWork(NamedTuple):
+    """The loop's buffers: ``bufs`` the controller's (``StepBuffers.array``: its state, the
+    step's signals and torques), ``m`` the engine's state at the sample (an ``MjState``),
+    ``meas`` the measured state (a ``MeasState``), ``cur`` the motor currents (i_r, i_l) [A],
+    ``out`` the result rows (n, len(SIGNAL_COLUMNS)), ``sched`` the inputs of each engine step
+    of the period (n_sub, 5: ``MjInput``)."""
+
+    bufs: np.ndarray
+    m: np.ndarray
+    meas: np.ndarray
+    cur: np.ndarray
+    out: np.ndarray
+    sched: np.ndarray
 
 
 @njit(cache=True, error_model="numpy")
-def _measured(qpos, qvel, warn, nz, geo, phi_prev, m, meas):
-    """The engine's state at a sample in the reduced model's terms into ``m`` (see
-    :func:`_measure`), the measured (x, y, phi, u, w) with noise row ``nz`` into ``meas``;
-    returns (phi unwrapped from ``phi_prev``, measured x', y' of the tracked point, ok).
-    ``warn``: MuJoCo's warning counters (``data.warning.number``).
-    ``geo`` = (d, b, r, highest axle, lowest up-axis z, fastest wheel, state bound); ``ok`` is
-    False when a quantity is not finite or beyond one of these (:func:`_diverged_reason`
-    says which)."""
-    yaw = _measure(qpos, qvel, geo[0], geo[1], geo[2], m)
-    dphi = yaw - phi_prev
+def _measured(engine, nz, plant, phi_prev, work):
+    """The engine's state at a sample (:func:`_measure`) into ``work.m``, the measured state
+    with noise row ``nz`` (a ``Noise``) into ``work.meas``; returns (phi unwrapped from
+    ``phi_prev``, measured x', y' of the tracked point, ok).  ``engine``: an
+    :class:`EngineArrays`, ``plant`` an :class:`MjPlant`, ``work`` an :class:`MjWork`.  ``ok``
+    is False when a quantity is not finite or beyond ``plant.limits`` or the engine warned of a
+    bad state (:func:`_diverged_reason` says which)."""
+    rp, lim = plant.robot, plant.limits
+    st = _measure(engine.qpos, engine.qvel, rp)
+    strided_store(work.m, 0, 1, st)  # type: ignore[call-arg]  # an @intrinsic
+    dphi = st.phi - phi_prev
     phi = phi_prev + (dphi - 2.0 * math.pi * math.floor(dphi / (2.0 * math.pi) + 0.5))
-    meas[0] = m[M_X] + nz[0]
-    meas[1] = m[M_Y] + nz[1]
-    meas[2] = phi + nz[2]
-    meas[3] = m[M_U] + nz[3]
-    meas[4] = m[M_W] + nz[4]
-    s, c = math.sin(meas[2]), math.cos(meas[2])
+    n = pack_noise(nz)
+    meas = MeasState(st.x + n.x, st.y + n.y, phi + n.phi, st.u + n.u, st.w + n.w)
+    strided_store(work.meas, 0, 1, meas)  # an @intrinsic
+    s, c = math.sin(meas.phi), math.cos(meas.phi)
+    v = pack_mj_qvel(engine.qvel)
     ok = (
-        (m[M_Z] <= geo[3])
-        & (m[M_UPZ] >= geo[4])
-        & (max(abs(qvel[6]), abs(qvel[7])) <= geo[5])
-        & (max(max(abs(m[M_X]), abs(m[M_Y])), max(abs(m[M_U]), abs(m[M_W]))) <= geo[6])
+        (st.z <= lim.z_max)
+        & (st.upz >= lim.upz_min)
+        & (max(abs(v.hinge_r), abs(v.hinge_l)) <= lim.spin_max)
+        & (max(max(abs(st.x), abs(st.y)), max(abs(st.u), abs(st.w))) <= lim.bound)
     )
-    for v in m:
-        ok = ok & math.isfinite(v)
-    for i in range(3, 6):  # BAD_STATE_WARNINGS
-        ok = ok & (warn[i] == 0)
-    return phi, meas[3] * c - geo[0] * meas[4] * s, meas[3] * s + geo[0] * meas[4] * c, ok
+    for x in st:
+        ok = ok & math.isfinite(x)
+    for i in BAD_STATE_WARNINGS:
+        ok = ok & (engine.warn[i] == 0)
+    d = rp.d
+    return phi, meas.u * c - d * meas.w * s, meas.u * s + d * meas.w * c, ok
 
 
 @njit(cache=True, error_model="numpy")
-def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, dt, row, sched):
+def _record(t, phi, engine, plant, work, row):
     """After the controller's step at sample time ``t``: the held inputs and this sample's row.
 
-    ``sig``: the step's signals (controller.STEP_SIGNALS), ``tau`` its torques; ``cur`` the
-    motor currents (i_r, i_l), advanced in place to the next sample.  Writes the row of
-    result.SIGNAL_COLUMNS and, per engine step j of the period, ``sched[j]`` = (torque right,
+    Reads the engine's state ``work.m``, the measured state ``work.meas`` and the step's signals
+    and torques in ``work.bufs`` (controller ``_BUF``); advances the motor currents
+    ``work.cur`` (i_r, i_l) in place to the next sample.  Writes ``row`` (result.SIGNAL_COLUMNS)
+    and, per engine step j of the period, ``work.sched[j]`` (an ``MjInput``: torque right,
     torque left, force x, force y, yaw torque) to apply: the held torques, or with a motor
     N Kt i as the currents follow the held voltages (the engine's wheel speeds at t held over
-    the period), plus the disturbance at the step's start (reduced force along the heading)."""
-    rp, mt, st = pack_robot(truep), pack_motor(motor), pack_step(sig)
+    the period), plus the disturbance at the step's start (reduced force along the heading).
+    Arguments as :func:`_measured`."""
+    rp, mt, pulses, frame, dt = plant.robot, plant.motor, plant.pulses, plant.frame, plant.dt
+    bufs, cur, sched = work.bufs, work.cur, work.sched
+    m, meas, st = pack_mj_state(work.m), work.meas, pack_step(bufs[_B.step :])
+    v = pack_mj_qvel(engine.qvel)
     motor_on = mt.on != 0.0
-    tr, tl = tau[0], tau[1]
+    tr, tl = bufs[_B.tau], bufs[_B.tau + 1]
     vr = vl = 0.0
     ir, il = cur[0], cur[1]
     if motor_on:
-        om_r, om_l = _wheel_speeds(meas[3], meas[4], rp)  # measured
+        om_r, om_l = _wheel_speeds(meas[_MS.u], meas[_MS.w], rp)  # measured
         vr = _motor_voltage(tr, ir, om_r, mt)
         vl = _motor_voltage(tl, il, om_l, mt)
         tr, tl = mt.gear * mt.kt * ir, mt.gear * mt.kt * il
     d0, d1 = _disturbance_reduced(t, pulses, frame, rp)
-    state = State(m[M_X], m[M_Y], phi, m[M_U], m[M_W], ir, il)
-    rec = _signals(state, st, Hold(tr, tl, vr, vl), d0, d1, m[M_SLIP_R], m[M_SLIP_L])
+    state = State(m.x, m.y, phi, m.u, m.w, ir, il)
+    rec = _signals(state, st, Hold(tr, tl, vr, vl), d0, d1, m.slip_r, m.slip_l)
     for i in range(len(rec)):
         row[i] = rec[i]
     c, s = math.cos(phi), math.sin(phi)
     for j in range(sched.shape[0]):
         if motor_on:
-            sched[j, 0] = mt.gear * mt.kt * ir
-            sched[j, 1] = mt.gear * mt.kt * il
-            ir = _current_step(ir, vr, qvel[6], dt, mt)
-            il = _current_step(il, vl, qvel[7], dt, mt)
+            sched[j, _IN.tau_r] = mt.gear * mt.kt * ir
+            sched[j, _IN.tau_l] = mt.gear * mt.kt * il
+            ir = _current_step(ir, vr, v.hinge_r, dt, mt)
+            il = _current_step(il, vl, v.hinge_l, dt, mt)
         else:
-            sched[j, 0] = tr
-            sched[j, 1] = tl
+            sched[j, _IN.tau_r] = tr
+            sched[j, _IN.tau_l] = tl
         f, tq = _disturbance_reduced(t + j * dt, pulses, frame, rp)
-        sched[j, 2] = f * c
-        sched[j, 3] = f * s
-        sched[j, 4] = tq
+        sched[j, _IN.fx] = f * c
+        sched[j, _IN.fy] = f * s
+        sched[j, _IN.tz] = tq
     cur[0] = ir
     cur[1] = il
 
@@ -414,11 +525,11 @@ def _record(t, phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, d
 @njit(cache=True, error_model="numpy")
 def _apply(sched, j, ctrl, xfrc):
     """Engine step j's inputs (a row of :func:`_record`'s schedule) into MuJoCo's arrays."""
-    ctrl[0] = sched[j, 0]
-    ctrl[1] = sched[j, 1]
-    xfrc[0] = sched[j, 2]
-    xfrc[1] = sched[j, 3]
-    xfrc[5] = sched[j, 4]
+    ctrl[_CT.tau_r] = sched[j, _IN.tau_r]
+    ctrl[_CT.tau_l] = sched[j, _IN.tau_l]
+    xfrc[_XF.fx] = sched[j, _IN.fx]
+    xfrc[_XF.fy] = sched[j, _IN.fy]
+    xfrc[_XF.tz] = sched[j, _IN.tz]
 
 
 #: :func:`_mj_loop`'s outcomes: the last sample reached, a sample whose state failed the quick
@@ -427,45 +538,40 @@ LOOP_DONE, LOOP_CHECK, LOOP_ERROR = 0, 1, 2
 
 
 @njit(cache=True, error_model="numpy")
-def _mj_loop(mj_step, model, data, engine, err, k0, skip, phi, t, ref_rows, noise, geo, par,
-             bufs, truep, motor, pulses, frame, dt, held, m, meas, cur, out, sched):  # fmt: skip
+def _mj_loop(call, engine, plant, run, work, k0, skip, phi):
     """The closed loop of :func:`simulate_mujoco` from sample ``k0`` on, compiled: per control
     period the same steps as the Python loop there (:func:`_measured`, the controller's
     :func:`~smctrack.control.controller._control_py`, :func:`_record`, the engine's steps by
-    MuJoCo's C function ``mj_step(const mjModel*, mjData*)``), so the results are the same.
+    MuJoCo's C function ``call.step``), so the results are the same.
 
-    ``mj_step``: that function (ctypes, of the library the bindings loaded); ``model``, ``data``:
-    the ``mjModel*`` and ``mjData*`` addresses; ``engine`` = (qpos, qvel, ctrl, the chassis'
-    xfrc_applied row, the warning counters), views into that mjData; ``err[0]`` is set by the
-    error handler :func:`simulate_mujoco` installs.  ``skip``: a sample whose quick check is
-    not repeated (it passed :func:`_diverged_reason`).  Returns (outcome, sample, phi): the
-    sample reached and the unwrapped heading before it (``LOOP_CHECK``: to measure it again).
+    ``call``: an :class:`EngineCall`; ``engine``, ``plant``, ``work``: as :func:`_measured`;
+    ``run``: an :class:`MjRun`.  ``skip``: a sample whose quick check is not repeated (it
+    passed :func:`_diverged_reason`).  Returns (outcome, sample, phi): the sample reached and
+    the unwrapped heading before it (``LOOP_CHECK``: to measure it again).
     """
-    qpos, qvel, dctrl, xfrc, warn = engine
-    sig = bufs[_B.step :]
-    tau = bufs[_B.tau : _B.tau + 2]
+    mj_step, model, data, err = call.step, call.model, call.data, call.err
+    t, sched, dctrl = run.t, work.sched, engine.ctrl
     n_sub = sched.shape[0]
     last = t.size - 1
     for k in range(k0, t.size):
-        phi_k, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
+        phi_k, xdot, ydot, ok = _measured(engine, run.noise[k], plant, phi, work)
         if k != 0 and k != skip and not ok:
             return LOOP_CHECK, k, phi
         phi = phi_k
-        _control_py(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs, par, bufs)
-        _record(t[k], phi, m, meas, qvel, sig, tau, cur, truep, motor, pulses, frame, dt,
-                out[k], sched)  # fmt: skip
+        _control_py(t[k] - t[0], run.ref[k], work.meas, xdot, ydot, work.bufs, run.par, work.bufs)
+        _record(t[k], phi, engine, plant, work, work.out[k])
         if k == last:
             break
-        if held:
-            dctrl[0] = sched[0, 0]
-            dctrl[1] = sched[0, 1]
+        if run.held:
+            dctrl[_CT.tau_r] = sched[0, _IN.tau_r]
+            dctrl[_CT.tau_l] = sched[0, _IN.tau_l]
             for _ in range(n_sub):
                 mj_step(model, data)
                 if err[0] != 0:
                     return LOOP_ERROR, k, phi
         else:
             for j in range(n_sub):
-                _apply(sched, j, dctrl, xfrc)
+                _apply(sched, j, dctrl, engine.xfrc)
                 mj_step(model, data)
                 if err[0] != 0:
                     return LOOP_ERROR, k, phi
@@ -550,6 +656,12 @@ class _EngineHandlers:
             _engine_warning(w)
 
 
+def _entry(fn, *args):
+    """The compiled entry point of ``fn`` for the types of ``args`` (compiled, or loaded from
+    the cache, at the first call): a call from Python past numba's dispatcher."""
+    return fn.compile(tuple(numba.typeof(a) for a in args))
+
+
 def _error_reason(message: str) -> str:
     return f"the engine stopped with an error ({' '.join(message.split())})"
 
@@ -593,31 +705,34 @@ def simulate_mujoco(
         torque_limit=setup.torque_limit,
     )
     bufs = ctrl.buffers()
-    sig = bufs.array[len(bufs.state) :]
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
     noise = np.zeros((t.size, 5)) if setup.noise is None else setup.noise.sample(t.size)
     pulses, frame = setup.disturbance.as_array(), setup.disturbance.frame_code
     held = setup.motor is None and pulses.shape[0] == 0  # constant inputs over a period
-    ref_rows = np.ascontiguousarray(ref.data)
     out = np.zeros((t.size, len(SIGNAL_COLUMNS)))
-    m, meas, cur = np.empty(9), np.empty(5), np.zeros(2)
-    sched = np.zeros((n_sub, 5))
     phi = float(setup.initial[2])
-    z0 = float(data.qpos[2])
+    z0 = float(data.qpos[MJ_QPOS["z"]])
     bound = setup.state_bound
-    geo = np.array(
-        [
-            *(true.d, true.b, true.r),
-            z0 + LIFT_FRACTION * true.r,
-            math.cos(TIP_ANGLE),
-            MAX_SPIN_PER_STEP / plant.timestep,
-            bound,
-        ]
+    limits = MJ_LIMITS.tuple(
+        z_max=z0 + LIFT_FRACTION * true.r,
+        upz_min=math.cos(TIP_ANGLE),
+        spin_max=MAX_SPIN_PER_STEP / plant.timestep,
+        bound=bound,
+    )
+    mplant = MjPlant(ROBOT.of(tp), MOTOR.of(motor), pulses, frame, plant.timestep, limits)
+    run = MjRun(t, np.ascontiguousarray(ref.data), noise, ctrl._par, held)
+    work = MjWork(
+        bufs.array,
+        np.empty(MJ_STATE.size),
+        np.empty(MEAS_STATE.size),
+        np.zeros(2),
+        out,
+        np.zeros((n_sub, MJ_INPUT.size)),
     )
     xfrc = data.xfrc_applied[model.body("chassis").id]
-    qpos, qvel, dctrl = data.qpos, data.qvel, data.ctrl
-    warn = data.warning.number
+    engine = EngineArrays(data.qpos, data.qvel, data.ctrl, xfrc, data.warning.number)
+    qvel, warn = engine.qvel, engine.warn
     reason = None
     last = t.size - 1
     lib = _engine_library(mujoco) if compiled and not capture else None
@@ -627,15 +742,13 @@ def simulate_mujoco(
             if spec.builtin
             else CONTROLLERS.kernel(spec.name, _mj_loop, ctrl._par.size - _PAR.rows)
         )
-        engine = (qpos, qvel, dctrl, xfrc, warn)
         k, skip = 0, -1
         with _EngineHandlers(lib) as handlers:
+            call = EngineCall(lib.mj_step, model._address, data._address, handlers.err)
             while True:
-                outcome, k, phi = loop(lib.mj_step, model._address, data._address, engine,
-                                       handlers.err, k, skip, phi, t, ref_rows, noise, geo,
-                                       ctrl._par, bufs.array, tp, motor, pulses, frame,
-                                       plant.timestep, held, m, meas, cur, out, sched)  # fmt: skip
+                outcome, k, phi = loop(call, engine, mplant, run, work, k, skip, phi)
                 if outcome == LOOP_CHECK:
+                    m = MJ_STATE.of(work.m)
                     reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
                     if reason is None:
                         skip = k
@@ -646,23 +759,34 @@ def simulate_mujoco(
                 break
     else:
         step_into, mj_step = ctrl.step_into, mujoco.mj_step
+        # numba types a namedtuple argument in Python at each call (microseconds): the Python
+        # loop calls the compiled functions' entry points for these argument types instead
+        measured = _entry(_measured, engine, noise[0], mplant, phi, work)
+        record = _entry(_record, t[0], phi, engine, mplant, work, out[0])
+        qpos, dctrl, sched, ref_rows, meas = (
+            engine.qpos,
+            engine.ctrl,
+            work.sched,
+            run.ref,
+            work.meas,
+        )
         for k in range(t.size):
-            phi, xdot, ydot, ok = _measured(qpos, qvel, warn, noise[k], geo, phi, m, meas)
+            phi, xdot, ydot, ok = measured(engine, noise[k], mplant, phi, work)
             if k and not ok:
-                reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
+                reason = _diverged_reason(MJ_STATE.of(work.m), qvel, true, plant, bound, z0, warn)
                 if reason is not None:
                     last = k - 1
                     break
             if capture and k in capture:
                 capture[k] = qpos.copy()
             step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
-            _record(t[k], phi, m, meas, qvel, sig, bufs.tau, cur, tp, motor, pulses, frame,
-                    plant.timestep, out[k], sched)  # fmt: skip
+            record(t[k], phi, engine, mplant, work, out[k])
             if k == t.size - 1:
                 break
             try:
                 if held:
-                    dctrl[:] = sched[0, :2]
+                    dctrl[MJ_CTRL["tau_r"]] = sched[0, MJ_INPUT["tau_r"]]
+                    dctrl[MJ_CTRL["tau_l"]] = sched[0, MJ_INPUT["tau_l"]]
                     mj_step(model, data, nstep=n_sub)
                     continue
                 for j in range(n_sub):
@@ -674,7 +798,7 @@ def simulate_mujoco(
     n_ok = last + 1
     v_max = motor[MOTOR["v_max"]]
     sat = _saturated_fraction(out, n_ok, tau_max, setup.motor is not None, v_max)
-    sl = np.abs(out[:n_ok, _C_SLIP : _C_SLIP + 2])
+    sl = np.abs(out[:n_ok, _C_SLIP])
     extra: dict[str, Any] = {
         "substeps": n_sub,  # engine steps per control period
         "plant": plant.model_dump(),

@@ -16,7 +16,12 @@ Layouts of the closed loop (units in :data:`LAYOUTS`' field docs):
   signals of one controller step), :data:`SIGNALS` (a row of ``Result.data``), :data:`ACC` (the
   batch kernels' metric accumulators), :data:`BATCH_ROW` (a row of a batch's metric output);
 * :data:`WORK`: the rows of the structure-of-arrays work buffer, blocks of the layouts above;
-  :data:`ENV_WORK` the vector env's (WORK's rows and a few more).
+  :data:`ENV_WORK` the vector env's (WORK's rows and a few more);
+* the MuJoCo plant's (:mod:`smctrack.simulate_mujoco`): :data:`MJ_QPOS`, :data:`MJ_QVEL`,
+  :data:`MJ_CTRL` and :data:`MJ_XFRC` (the engine's arrays of the generated model),
+  :data:`MJ_STATE` (its state in the reduced model's terms), :data:`MEAS_STATE` (the measured
+  state), :data:`MJ_LIMITS` (the quick divergence checks) and :data:`MJ_INPUT` (a row of the
+  inputs of one engine step).
 
 The law gains are the laws' own vector (:mod:`smctrack.control.smc`), of ``N_GAINS``: the
 kernels read it as a plain tuple with ``strided_tuple(g, start, stride, N_GAINS)``, ``N_GAINS``
@@ -62,6 +67,14 @@ __all__ = [
     "DIST",
     "WORK",
     "ENV_WORK",
+    "MJ_QPOS",
+    "MJ_QVEL",
+    "MJ_CTRL",
+    "MJ_XFRC",
+    "MJ_STATE",
+    "MEAS_STATE",
+    "MJ_LIMITS",
+    "MJ_INPUT",
     "LANES",
     "Measured",
     "ControlParams",
@@ -367,6 +380,104 @@ DIST = Layout(
     ),
 )
 
+# the MuJoCo plant (simulate_mujoco): the engine's arrays of the generated model (mjcf: a free
+# joint "root", then the hinges "hinge_r", "hinge_l"; the actuators "tau_r", "tau_l"), checked
+# against the compiled model by tests/test_layouts.py
+#: ``mjData.qpos``: the chassis' free joint (its frame is the axle midpoint), the wheel hinges
+MJ_QPOS = Layout(
+    "MjQpos",
+    (
+        ("x", "chassis frame (axle midpoint) x, world [m]"),
+        ("y", "chassis frame y, world [m]"),
+        ("z", "chassis frame height, world [m]"),
+        ("qw", "chassis orientation quaternion, scalar part [-]"),
+        ("qx", "orientation quaternion, x [-]"),
+        ("qy", "orientation quaternion, y [-]"),
+        ("qz", "orientation quaternion, z [-]"),
+        ("hinge_r", "right wheel angle [rad]"),
+        ("hinge_l", "left wheel angle [rad]"),
+    ),
+)
+#: ``mjData.qvel``: the free joint's (linear in the world frame, angular in the body's), hinges'
+MJ_QVEL = Layout(
+    "MjQvel",
+    (
+        ("vx", "chassis frame velocity, world x [m/s]"),
+        ("vy", "chassis frame velocity, world y [m/s]"),
+        ("vz", "chassis frame velocity, world z [m/s]"),
+        ("wx", "chassis angular velocity about its own x axis [rad/s]"),
+        ("wy", "chassis angular velocity about its own y axis (the axle) [rad/s]"),
+        ("wz", "chassis angular velocity about its own z axis [rad/s]"),
+        ("hinge_r", "right wheel speed [rad/s]"),
+        ("hinge_l", "left wheel speed [rad/s]"),
+    ),
+)
+#: ``mjData.ctrl``: the actuators
+MJ_CTRL = Layout(
+    "MjCtrl",
+    (("tau_r", "right wheel torque [N m]"), ("tau_l", "left wheel torque [N m]")),
+)
+#: a row of ``mjData.xfrc_applied`` (the chassis'): force, then torque, world frame
+MJ_XFRC = Layout(
+    "MjXfrc",
+    (
+        ("fx", "force, world x [N]"),
+        ("fy", "force, world y [N]"),
+        ("fz", "force, world z [N]"),
+        ("tx", "torque about world x [N m]"),
+        ("ty", "torque about world y [N m]"),
+        ("tz", "torque about world z [N m]"),
+    ),
+)
+#: the engine's state at a sample in the reduced model's terms
+MJ_STATE = Layout(
+    "MjState",
+    (
+        ("x", "tracked point x [m]"),
+        ("y", "tracked point y [m]"),
+        ("phi", "yaw in (-pi, pi] [rad]"),
+        ("u", "linear velocity along the heading [m/s]"),
+        ("w", "yaw rate (world z of the angular velocity) [rad/s]"),
+        ("slip_r", "right wheel slip: rim speed r omega - ground speed u + b w [m/s]"),
+        ("slip_l", "left wheel slip: r omega - (u - b w) [m/s]"),
+        ("upz", "world z of the chassis' up axis [-] (1: level)"),
+        ("z", "axle height [m]"),
+    ),
+)
+#: what the controller reads: the measured state (``TrackingController.step``'s
+#: ``state_meas``)
+MEAS_STATE = Layout(
+    "MeasState",
+    (
+        ("x", "measured x [m]"),
+        ("y", "measured y [m]"),
+        ("phi", "measured heading [rad]"),
+        ("u", "measured linear velocity [m/s]"),
+        ("w", "measured angular velocity [rad/s]"),
+    ),
+)
+#: the bounds of the MuJoCo loop's quick check of each sample (simulate_mujoco._measured)
+MJ_LIMITS = Layout(
+    "MjLimits",
+    (
+        ("z_max", "highest axle [m]"),
+        ("upz_min", "lowest world z of the chassis' up axis [-]"),
+        ("spin_max", "fastest wheel [rad/s]"),
+        ("bound", "largest |x|, |y|, |u|, |w| (control.state_bound)"),
+    ),
+)
+#: the inputs of one engine step: wheel torques and the disturbance on the chassis
+MJ_INPUT = Layout(
+    "MjInput",
+    (
+        ("tau_r", "right wheel torque [N m]"),
+        ("tau_l", "left wheel torque [N m]"),
+        ("fx", "disturbance force, world x [N]"),
+        ("fy", "disturbance force, world y [N]"),
+        ("tz", "disturbance torque about world z [N m]"),
+    ),
+)
+
 #: every layout above, by name
 LAYOUTS = {
     lay.name: lay
@@ -386,6 +497,14 @@ LAYOUTS = {
         BATCH_ROW,
         HOLD,
         DIST,
+        MJ_QPOS,
+        MJ_QVEL,
+        MJ_CTRL,
+        MJ_XFRC,
+        MJ_STATE,
+        MEAS_STATE,
+        MJ_LIMITS,
+        MJ_INPUT,
     )
 }
 
@@ -406,6 +525,14 @@ Acc = ACC.tuple
 BatchRow = BATCH_ROW.tuple
 Hold = HOLD.tuple
 Dist = DIST.tuple
+MjQpos = MJ_QPOS.tuple
+MjQvel = MJ_QVEL.tuple
+MjCtrl = MJ_CTRL.tuple
+MjXfrc = MJ_XFRC.tuple
+MjState = MJ_STATE.tuple
+MeasState = MEAS_STATE.tuple
+MjLimits = MJ_LIMITS.tuple
+MjInput = MJ_INPUT.tuple
 assert all(globals()[k] is v.tuple for k, v in LAYOUTS.items())
 
 
@@ -425,6 +552,9 @@ pack_hold = HOLD.pack
 pack_batch_row = BATCH_ROW.pack
 pack_step = STEP.pack
 pack_kin_out = KIN_OUT.pack
+pack_mj_qpos = MJ_QPOS.pack
+pack_mj_qvel = MJ_QVEL.pack
+pack_mj_state = MJ_STATE.pack
 gather_robot = ROBOT.gather
 gather_kin_gains = KIN_GAINS.gather
 gather_motor = MOTOR.gather
