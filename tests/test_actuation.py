@@ -7,7 +7,7 @@ import pytest
 
 from smctrack import CTCParams, KinematicOnlyParams, Setup, simulate
 from smctrack.engine.jit import python_callable
-from smctrack.engine.layouts import ROBOT, Motor, PlantParams, Robot, State
+from smctrack.engine.layouts import ROBOT, Hold, Motor, PlantParams, Robot, State
 from smctrack.model.actuation import MotorParams, NoiseParams
 from smctrack.simulate import NO_MOTOR, _rk4_hold
 
@@ -24,7 +24,7 @@ def test_motor_current_step_response_closed_form():
     v, h, n = 12.0, 1e-4, 200
     for k in range(n):
         X = python_callable(_rk4_hold)(
-            X, 0.0, 0.0, v, -v, k * h, h, 1, plant, np.zeros((0, 4)), 0, False
+            X, Hold(0.0, 0.0, v, -v), k * h, h, 1, plant, np.zeros((0, 4)), 0, False
         )
     t = n * h
     expect = v / m.Ra * (1 - math.exp(-m.Ra * t / m.La))
@@ -33,7 +33,7 @@ def test_motor_current_step_response_closed_form():
     # without the motor the currents stay zero
     plant = PlantParams(Robot(*p), Motor(*NO_MOTOR))
     Y = python_callable(_rk4_hold)(
-        State(*(0.0,) * 7), 1.0, 1.0, v, v, 0.0, h, 1, plant, np.zeros((0, 4)), 0, False
+        State(*(0.0,) * 7), Hold(1.0, 1.0, v, v), 0.0, h, 1, plant, np.zeros((0, 4)), 0, False
     )
     assert Y[5] == 0.0 and Y[6] == 0.0
 

@@ -17,7 +17,7 @@ from smctrack.cli import main
 from smctrack.engine import fastmath
 from smctrack.engine.batch import batch_arrays, run_batch_arrays
 from smctrack.engine.jit import python_callable
-from smctrack.engine.layouts import BatchArrays
+from smctrack.engine.layouts import BatchArrays, Held, StageDist, State
 from smctrack.engine.soa import _soa_block
 from smctrack.simulate import BATCH_COLUMNS, _rk4_torque
 
@@ -394,10 +394,11 @@ def _both_rk4(v, hs, truep):
     """(simulate._rk4_torque, fastmath._rk4_torque_rot) of the state and inputs ``v``
     (x, y, phi, u, w, fb, tb, then the three stage disturbances); compiled, so that neither
     needs a Python wrapper of its own."""
-    x, y, phi, u, w, fb, tb = v[0], v[1], v[2], v[3], v[4], v[5], v[6]
-    da, db, dc = (v[7], v[8]), (v[9], v[10]), (v[11], v[12])
-    want = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
-    got, ok = fastmath._rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+    X = State(v[0], v[1], v[2], v[3], v[4], 0.0, 0.0)
+    held = Held(v[5], v[6], 0.0, 0.0)
+    dist = StageDist((v[7], v[8]), (v[9], v[10]), (v[11], v[12]))
+    want = _rk4_torque(X, held, hs, truep, dist)
+    got, ok = fastmath._rk4_torque_rot(X, held, hs, truep, dist)
     return np.array(want), np.array(got), ok
 
 

@@ -204,3 +204,23 @@ def test_the_mujoco_layouts_name_the_generated_models_arrays():
         else:
             assert acc[L.MJ_QVEL["wz"]] > 0.0
             assert np.abs(acc[L.MJ_QVEL.span("wx", "wy")]).max() < 1e-12
+
+
+def test_the_kernels_take_bundles_not_long_argument_lists():
+    """No compiled function of the closed loops (reduced and MuJoCo), the batch kernels and the
+    numba base takes more than 10 arguments: longer lists travel as named bundles."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    names = ["simulate", "simulate_mujoco", "control.controller", "control.smc", "model.robot"]
+    names += [f"engine.{m}" for m in ("batch", "soa", "fastmath", "layouts", "vmath", "tuples")]
+    long = {}
+    for name in names:
+        module = importlib.import_module(f"smctrack.{name}")
+        for attr, obj in vars(module).items():
+            if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == module.__name__:
+                n = obj.py_func.__code__.co_argcount
+                if n > 10:
+                    long[f"{name}.{attr}"] = n
+    assert long == {}

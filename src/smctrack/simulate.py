@@ -39,11 +39,13 @@ from .engine.layouts import (
     Acc,
     BatchRow,
     ControlParams,
+    Held,
     Hold,
     Measured,
     PlantParams,
     RunArrays,
     Signals,
+    StageDist,
     State,
     Tick,
     pack_kin_gains,
@@ -113,12 +115,17 @@ def _disturbance_reduced(t, pulses, frame, truep):
 
 
 @piece
-def _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
-    """One RK4 step of the mechanics under held reduced inputs (fb, tb) plus the reduced
-    disturbance da, db, dc at the stage times t, t + hs/2, t + hs.
+def _rk4_torque(X, held, hs, truep, dist):
+    """One RK4 step of the mechanics of ``X`` (a ``State``) under the held reduced inputs
+    ``held.fb``, ``held.tb`` (a :class:`~smctrack.engine.layouts.Held`) plus the reduced
+    disturbance ``dist`` (a :class:`~smctrack.engine.layouts.StageDist`); returns the new
+    (x, y, phi, u, w).
 
     Separate from :func:`_rk4_motor` because it is the default (torque-source) path: it carries
     only the five mechanical states through the stages, no motor currents or voltages."""
+    x, y, phi, u, w = X.x, X.y, X.phi, X.u, X.w
+    fb, tb = held.fb, held.tb
+    da, db, dc = dist
     hh = 0.5 * hs
     sn, cn = vsincos(phi)
     a = _rhs_cs(cn, sn, u, w, fb + da[0], tb + da[1], truep)
@@ -151,12 +158,15 @@ def _motor_rhs(phi, u, w, ir, il, vr, vl, d, truep, motor):
 
 
 @piece
-def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
-    """One RK4 step of mechanics + motor currents under held voltages.
+def _rk4_motor(X, held, hs, plant, dist):
+    """One RK4 step of mechanics + motor currents under the held voltages ``held.v_r``,
+    ``held.v_l`` (arguments as :func:`_substep`).
 
     Separate from :func:`_rk4_torque` because with a motor the currents are states of the ODE
     (the wheel torque N Kt i changes within the step) and the held inputs are voltages."""
     x, y, phi, u, w, ir, il = X
+    vr, vl, truep, motor = held.v_r, held.v_l, plant.robot, plant.motor
+    da, db, dc = dist
     hh = 0.5 * hs
     a = _motor_rhs(phi, u, w, ir, il, vr, vl, da, truep, motor)
     b = _motor_rhs(
@@ -208,13 +218,14 @@ def _rk4_motor(X, vr, vl, hs, truep, da, db, dc, motor):
 
 
 @piece
-def _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
+def _substep(X, held, hs, plant, dist, motor_on, ideal):
     """One RK4 substep of length hs of the held plant, X a ``State`` (x, y, phi, u, w, i_r, i_l).
 
-    Without a motor the reduced inputs (fb, tb) are held; with one (``motor_on``) the voltages
-    (vr, vl) are held and the currents integrated; ``ideal`` (kinematic-only baseline) holds V.
-    ``plant``: :class:`~smctrack.engine.layouts.PlantParams`; (da, db, dc): the reduced
-    disturbance (force, torque) at the stage times t, t + hs/2, t + hs.
+    ``held``: the held inputs (a :class:`~smctrack.engine.layouts.Held`): without a motor the
+    reduced inputs (fb, tb) act; with one (``motor_on``) the voltages (v_r, v_l) are held and
+    the currents integrated; ``ideal`` (kinematic-only baseline) holds V.  ``plant``:
+    :class:`~smctrack.engine.layouts.PlantParams`; ``dist``: the reduced disturbance at the
+    stage times (a :class:`~smctrack.engine.layouts.StageDist`).
     Each case is its own straight-line RK4 so that the compiler sees no per-stage branches.
     The ``ideal`` one is written here, apart from the other two, because with V held u and w
     are constant and phi is exact: its stages integrate the position only (k2 = k3, three
@@ -236,24 +247,28 @@ def _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
             il,
         )
     if motor_on:
-        return _rk4_motor(X, vr, vl, hs, truep, da, db, dc, plant.motor)
-    x, y, phi, u, w = _rk4_torque(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc)
+        return _rk4_motor(X, held, hs, plant, dist)
+    x, y, phi, u, w = _rk4_torque(X, held, hs, truep, dist)
     return State(x, y, phi, u, w, ir, il)
 
 
 @piece
-def _rk4_hold(X, tau_r, tau_l, vr, vl, t, h, n_sub, plant, pulses, frame, ideal):
-    """Integrate the plant over [t, t + h] with inputs held (ZOH), ``n_sub`` RK4 substeps."""
+def _rk4_hold(X, hold, t, h, n_sub, plant, pulses, frame, ideal):
+    """Integrate the plant over [t, t + h] with the inputs ``hold`` (a ``Hold``: wheel torques,
+    motor voltages) held (ZOH), ``n_sub`` RK4 substeps."""
     truep = plant.robot
     hs = h / n_sub
-    fb, tb = _wheel_to_reduced(tau_r, tau_l, truep)
+    fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, truep)
+    held = Held(fb, tb, hold.v_r, hold.v_l)
     motor_on = plant.motor.on != 0.0
     for j in range(n_sub):
         ts = t + j * hs
-        da = _disturbance_reduced(ts, pulses, frame, truep)
-        db = _disturbance_reduced(ts + 0.5 * hs, pulses, frame, truep)
-        dc = _disturbance_reduced(ts + hs, pulses, frame, truep)
-        X = _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal)
+        dist = StageDist(
+            _disturbance_reduced(ts, pulses, frame, truep),
+            _disturbance_reduced(ts + 0.5 * hs, pulses, frame, truep),
+            _disturbance_reduced(ts + hs, pulses, frame, truep),
+        )
+        X = _substep(X, held, hs, plant, dist, motor_on, ideal)
     return X
 
 
@@ -347,30 +362,20 @@ def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
 
 
 @piece
-def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, frame, n_sub):
-    """One sample of the closed loop: control at t_k, then (unless ``tick.last``) integrate to
-    t_{k+1} (arguments as :func:`_sample`; the disturbance ``pulses`` of ``frame``, ``n_sub``
-    RK4 substeps).  The parameter sets are tuples (passed by value: no reference counting in
+def _step(a, k, X, cs, ctrl, plant, kind, frame, n_sub):
+    """Sample ``k`` of the run ``a`` (a :class:`~smctrack.engine.layouts.RunArrays`: its grid,
+    reference and noise rows, disturbance pulses of ``frame``): control at t_k, then (unless it
+    is the last) integrate to t_{k+1} in ``n_sub`` RK4 substeps (the other arguments as
+    :func:`_sample`).  The parameter sets are tuples (passed by value: no reference counting in
     the hot loop).  Returns (X_next, cs_next, rec) with ``rec`` the ``Signals`` at t_k.
     """
-    dist = _disturbance_reduced(tick.t, pulses, frame, plant.robot)
+    tick = _tick(a.t, k)
+    ref, nz = pack_ref_row(a.ref[k]), _noise_row(a.noise, k)
+    dist = _disturbance_reduced(tick.t, a.pulses, frame, plant.robot)
     X, cs, rec, hold = _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, plant.motor.on != 0.0)
     if tick.last:
         return X, cs, rec
-    Xn = _rk4_hold(
-        X,
-        hold.tau_r,
-        hold.tau_l,
-        hold.v_r,
-        hold.v_l,
-        tick.t,
-        tick.h,
-        n_sub,
-        plant,
-        pulses,
-        frame,
-        kind == KINEMATIC,
-    )
+    Xn = _rk4_hold(X, hold, tick.t, tick.h, n_sub, plant, a.pulses, frame, kind == KINEMATIC)
     return Xn, cs, rec
 
 
@@ -425,19 +430,7 @@ def _closed_loop(a, kind, frame, n_sub, tau_max, state_bound, out):
     ctrl, plant = _params(a, tau_max)
     cs = _init_cstate(ctrl.kin)
     for k in range(n):
-        X, cs, rec = _step(
-            _tick(t, k),
-            X,
-            cs,
-            pack_ref_row(a.ref[k]),
-            _noise_row(a.noise, k),
-            ctrl,
-            plant,
-            kind,
-            a.pulses,
-            frame,
-            n_sub,
-        )
+        X, cs, rec = _step(a, k, X, cs, ctrl, plant, kind, frame, n_sub)
         for i in range(len(rec)):
             out[k, i] = rec[i]
         if k + 1 < n and _diverged(X, state_bound):
@@ -542,19 +535,7 @@ def _run_metrics(a, kind, frame, n_sub, tau_max, state_bound, res):
     diverged = False
     kstop = n - 1
     for k in range(n):
-        X, cs, rec = _step(
-            _tick(t, k),
-            X,
-            cs,
-            pack_ref_row(a.ref[k]),
-            _noise_row(a.noise, k),
-            ctrl,
-            plant,
-            kind,
-            a.pulses,
-            frame,
-            n_sub,
-        )
+        X, cs, rec = _step(a, k, X, cs, ctrl, plant, kind, frame, n_sub)
         wt, hk = _weights(t, k)
         acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)
         if k + 1 < n and _diverged(X, state_bound):
@@ -599,20 +580,8 @@ def _rk4_plant_run(x0, tau, t, n_sub, truep, pulses, frame):
     out[0] = x0
     plant = PlantParams(pack_robot(truep), ZERO_MOTOR)
     for k in range(n - 1):
-        X = _rk4_hold(
-            X,
-            tau[k, 0],
-            tau[k, 1],
-            0.0,
-            0.0,
-            t[k],
-            t[k + 1] - t[k],
-            n_sub,
-            plant,
-            pulses,
-            frame,
-            False,
-        )
+        hold = Hold(tau[k, 0], tau[k, 1], 0.0, 0.0)
+        X = _rk4_hold(X, hold, t[k], t[k + 1] - t[k], n_sub, plant, pulses, frame, False)
         for i in range(5):
             out[k + 1, i] = X[i]
     return out

@@ -423,12 +423,15 @@ def frotate(s, c, d):
 
 
 @_F
-def _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, truep, da, db, dc):
-    """``simulate._rk4_torque`` with one sincos, not four: the later stages' (sin, cos) are the
-    first's rotated by the stage's angle step d (:func:`frotate`, d = fl(phi + h k) - phi, so
-    that the angle is the one the exact path rounds to).  Returns the new (x, y, phi, u, w)
-    and whether every |d| <= :data:`_ROT_MAX` (False: the result is not to be used; NaN
-    steps count as True, the result is NaN then as on the exact path)."""
+def _rk4_torque_rot(X, held, hs, truep, dist):
+    """``simulate._rk4_torque`` (same arguments) with one sincos, not four: the later stages'
+    (sin, cos) are the first's rotated by the stage's angle step d (:func:`frotate`, d =
+    fl(phi + h k) - phi, so that the angle is the one the exact path rounds to).  Returns the
+    new (x, y, phi, u, w) and whether every |d| <= :data:`_ROT_MAX` (False: the result is not
+    to be used; NaN steps count as True, the result is NaN then as on the exact path)."""
+    x, y, phi, u, w = X.x, X.y, X.phi, X.u, X.w
+    fb, tb = held.fb, held.tb
+    da, db, dc = dist
     hh = 0.5 * hs
     s0, c0 = vsincos(phi)  # the route's sincos in a fast kernel (fast_overrides)
     a = _rhs_cs(c0, s0, u, w, fb + da[0], tb + da[1], truep)

@@ -32,7 +32,8 @@ its length.
 Bundles (namedtuples of the above) replace long positional argument lists:
 :class:`Measured` (what the controller reads at a sample), :class:`ControlParams` (the
 controller's parameters), :class:`PlantParams` (the true plant's), :class:`Tick` (one sample's
-times) and :class:`RunArrays` (the arrays of one closed-loop run).
+times), :class:`Held` and :class:`StageDist` (the inputs of one RK4 substep) and
+:class:`RunArrays` (the arrays of one closed-loop run).
 """
 
 from __future__ import annotations
@@ -80,6 +81,8 @@ __all__ = [
     "ControlParams",
     "PlantParams",
     "Tick",
+    "Held",
+    "StageDist",
     "RunArrays",
     "BatchArrays",
     "tuple_packer",
@@ -677,6 +680,26 @@ class Tick(NamedTuple):
     t_rel: float
     first: bool
     last: bool
+
+
+class Held(NamedTuple):
+    """The inputs held over an RK4 substep as the plant takes them: the reduced force ``fb``
+    [N] and torque ``tb`` [N m] of the held wheel torques, the held motor voltages ``v_r``,
+    ``v_l`` [V] (read with a motor only)."""
+
+    fb: float
+    tb: float
+    v_r: float
+    v_l: float
+
+
+class StageDist(NamedTuple):
+    """The reduced disturbance (force [N], torque [N m]) at the stage times of one RK4 substep
+    of length hs from t: ``start`` (t), ``mid`` (t + hs/2), ``end`` (t + hs)."""
+
+    start: tuple
+    mid: tuple
+    end: tuple
 
 
 class RunArrays(NamedTuple):

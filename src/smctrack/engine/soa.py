@@ -68,7 +68,9 @@ from .layouts import (
     ZERO_ACC,
     BatchArrays,
     ControlParams,
+    Held,
     PlantParams,
+    StageDist,
     State,
     Tick,
     gather_acc,
@@ -291,15 +293,14 @@ def _integrate_lanes(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal):
             fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, tp)
             X = _substep(
                 gather_state(W, _ROW.x, i),
-                fb,
-                tb,
-                hold.v_r,
-                hold.v_l,
+                Held(fb, tb, hold.v_r, hold.v_l),
                 _lane(hs, i),
                 PlantParams(tp, gather_motor(W, _ROW.motor, i)),
-                _dist_reduced(D.a0, D.a1, frame, tp),
-                _dist_reduced(D.b0, D.b1, frame, tp),
-                _dist_reduced(D.c0, D.c1, frame, tp),
+                StageDist(
+                    _dist_reduced(D.a0, D.a1, frame, tp),
+                    _dist_reduced(D.b0, D.b1, frame, tp),
+                    _dist_reduced(D.c0, D.c1, frame, tp),
+                ),
                 motor_on,
                 ideal,
             )
@@ -336,35 +337,34 @@ def _lane_flags(typingctx):
 
 
 @_J
-def _substep_rot(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal):
-    """The fast path's ``simulate._substep``: the torque-source RK4 by
+def _substep_rot(X, held, hs, plant, dist, motor_on, ideal):
+    """The fast path's ``simulate._substep`` (same arguments): the torque-source RK4 by
     :func:`~smctrack.engine.fastmath._rk4_torque_rot` (one sincos, not four); returns
     (State, ok), ``ok`` False where that RK4's angle steps were too large for it (the state
     is then not to be used)."""
     if ideal or motor_on:
-        return _substep(X, fb, tb, vr, vl, hs, plant, da, db, dc, motor_on, ideal), True
-    x, y, phi, u, w, ir_, il = X
-    r, ok = _rk4_torque_rot(x, y, phi, u, w, fb, tb, hs, plant.robot, da, db, dc)
-    return State(r[0], r[1], r[2], r[3], r[4], ir_, il), ok
+        return _substep(X, held, hs, plant, dist, motor_on, ideal), True
+    r, ok = _rk4_torque_rot(X, held, hs, plant.robot, dist)
+    return State(r[0], r[1], r[2], r[3], r[4], X.i_r, X.i_l), ok
 
 
 @_J
 def _lane_inputs(W, i, frame):
-    """Lane i's arguments of ``simulate._substep`` after the state: its held reduced inputs
-    and voltages, plant and the reduced disturbance at the three stage times."""
+    """Lane i's arguments of ``simulate._substep`` besides the state and the substep: its held
+    inputs (a ``Held``), plant and the reduced disturbance at the three stage times (a
+    ``StageDist``)."""
     tp = gather_robot(W, _ROW.truep, i)
     D = gather_dist(W, _ROW.dist, i)
     hold = gather_hold(W, _ROW.hold, i)
     fb, tb = _wheel_to_reduced(hold.tau_r, hold.tau_l, tp)
     return (
-        fb,
-        tb,
-        hold.v_r,
-        hold.v_l,
+        Held(fb, tb, hold.v_r, hold.v_l),
         PlantParams(tp, gather_motor(W, _ROW.motor, i)),
-        _dist_reduced(D.a0, D.a1, frame, tp),
-        _dist_reduced(D.b0, D.b1, frame, tp),
-        _dist_reduced(D.c0, D.c1, frame, tp),
+        StageDist(
+            _dist_reduced(D.a0, D.a1, frame, tp),
+            _dist_reduced(D.b0, D.b1, frame, tp),
+            _dist_reduced(D.c0, D.c1, frame, tp),
+        ),
     )
 
 
@@ -384,31 +384,17 @@ def _integrate_lanes_rot(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal)
         n_redo = 0
         for i in range(LANES):
             X0 = gather_state(W, _ROW.x, i)
-            fb, tb, vr, vl, plant, da, db, dc = _lane_inputs(W, i, frame)
-            X, ok = _substep_rot(
-                X0, fb, tb, vr, vl, _lane(hs, i), plant, da, db, dc, motor_on, ideal
-            )
+            held, plant, dist = _lane_inputs(W, i, frame)
+            X, ok = _substep_rot(X0, held, _lane(hs, i), plant, dist, motor_on, ideal)
             _put(W, _ROW.x, i, X if ok else X0)
             redo[i] = 0.0 if ok else 1.0
             n_redo += not ok
         if n_redo > 0:
             for i in range(LANES):
                 if redo[i] != 0.0:
-                    fb, tb, vr, vl, plant, da, db, dc = _lane_inputs(W, i, frame)
-                    X = _substep(
-                        gather_state(W, _ROW.x, i),
-                        fb,
-                        tb,
-                        vr,
-                        vl,
-                        _lane(hs, i),
-                        plant,
-                        da,
-                        db,
-                        dc,
-                        motor_on,
-                        ideal,
-                    )
+                    held, plant, dist = _lane_inputs(W, i, frame)
+                    X0 = gather_state(W, _ROW.x, i)
+                    X = _substep(X0, held, _lane(hs, i), plant, dist, motor_on, ideal)
                     _put(W, _ROW.x, i, X)
 
 
