@@ -3,12 +3,17 @@ measurements alternating A B A B ...; prints min and median of each figure and t
 host-speed index (plain Python path, ns/step) measured in every round.
 
     python benchmarks/ab_compare.py OLD/src NEW/src [--rounds 7] [--runs 1000] [--fast-only]
+                                    [--mujoco]
 
 Figures (as benchmarks/bench.py [1] and [4]): one paper run (tntsm, 30 s at 1 kHz) compiled
 [ms]; a batch of ``--runs`` paper runs, structure of arrays and one run per thread
 [M robot-steps/s], and the same batch with ``precision="fast"`` (``fast``; ``--fast-only``: that
 and the index only); each also as CPU time of the process (all threads), which a host shared with
-other jobs disturbs far less than the wall time.
+other jobs disturbs far less than the wall time.  ``--mujoco`` (with the ``mujoco`` extra): the
+MuJoCo plant instead, 5 s of T-NTSM of the ``mujoco`` scenario: the compiled loop (``mj_run``)
+and the Python loop (``mj_python``), and each with MuJoCo's step replaced by a no-op
+(``mj_loop_alone``, ``mj_python_alone``: the loops' own cost, which the engine's steps would
+otherwise hide).
 """
 
 from __future__ import annotations
@@ -69,6 +74,49 @@ def batch(layout, precision="exact"):
 
 jobs = {"one_run": one_run, "index": index, "soa": batch("soa"), "per-run": batch("per-run")}
 jobs["fast"] = batch("soa", "fast")
+if sys.argv[2:] == ["mujoco"]:
+    import ctypes
+
+    import mujoco
+    from numba import cfunc, types
+
+    from smctrack import simulate_mujoco as pm
+
+    @cfunc(types.void(types.voidptr, types.voidptr))
+    def no_step(model, data):  # an mj_step that leaves the engine as it is
+        pass
+
+    class NoEngine:  # the engine library with mj_step a no-op (its handlers as in a run)
+        def __init__(self, lib):
+            self._lib = lib
+            self.mj_step = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(no_step.address)
+
+        def __getattr__(self, name):
+            return getattr(self._lib, name)
+
+    mj_setup = st.builtin_scenario("mujoco").with_changes(final_time=5.0).setups(["tntsm"])[0]
+    mj_ref = mj_setup.reference_samples()
+
+    def mj(name, compiled, engine):
+        def job():
+            real_lib, real_step = pm._engine_library, mujoco.mj_step
+            if not engine:
+                pm._engine_library = lambda m: NoEngine(real_lib(m))
+                mujoco.mj_step = lambda model, data, nstep=1: None
+            try:
+                wall, cpu = timed(lambda: pm.simulate_mujoco(mj_setup, mj_ref, compiled=compiled))
+            finally:
+                pm._engine_library, mujoco.mj_step = real_lib, real_step
+            return {f"{name}_ms": wall * 1e3, f"{name}_cpu_ms": cpu * 1e3}
+
+        return job
+
+    jobs["mj_run"] = mj("mj_run", True, True)
+    jobs["mj_python"] = mj("mj_python", False, True)
+    jobs["mj_loop_alone"] = mj("mj_loop_alone", True, False)
+    jobs["mj_python_alone"] = mj("mj_python_alone", False, False)
+    for job in ("mj_run", "mj_python", "mj_loop_alone", "mj_python_alone"):
+        jobs[job]()  # compile or load the loops
 print("ready", flush=True)
 for line in sys.stdin:
     print(json.dumps({"job": line.strip(), "value": jobs[line.strip()]()}), flush=True)
@@ -81,12 +129,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--fast-only", action="store_true", help='only precision="fast" and the index')
+    ap.add_argument("--mujoco", action="store_true", help="the MuJoCo plant's loops and the index")
     args = ap.parse_args()
     workers = {}
     for name, src in zip("AB", args.trees, strict=True):
         env = {**os.environ, "PYTHONPATH": os.path.abspath(src)}
         p = subprocess.Popen(
-            [sys.executable, "-c", WORKER, str(args.runs)],
+            [sys.executable, "-c", WORKER, str(args.runs), *(["mujoco"] if args.mujoco else [])],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -94,7 +143,11 @@ def main() -> None:
         )
         assert p.stdout is not None and p.stdout.readline().strip() == "ready"
         workers[name] = p
-    jobs = ("index", "fast") if args.fast_only else ("one_run", "index", "soa", "per-run", "fast")
+    jobs: tuple[str, ...] = ("one_run", "index", "soa", "per-run", "fast")
+    if args.fast_only:
+        jobs = ("index", "fast")
+    elif args.mujoco:
+        jobs = ("index", "mj_run", "mj_python", "mj_loop_alone", "mj_python_alone")
     vals: dict = {}
     for _ in range(args.rounds):
         for job in jobs:

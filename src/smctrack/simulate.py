@@ -43,6 +43,7 @@ from .engine.layouts import (
     Hold,
     Measured,
     PlantParams,
+    Pulses,
     RunArrays,
     Signals,
     StageDist,
@@ -362,20 +363,20 @@ def _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, motor_on):
 
 
 @piece
-def _step(a, k, X, cs, ctrl, plant, kind, frame, n_sub):
-    """Sample ``k`` of the run ``a`` (a :class:`~smctrack.engine.layouts.RunArrays`: its grid,
-    reference and noise rows, disturbance pulses of ``frame``): control at t_k, then (unless it
-    is the last) integrate to t_{k+1} in ``n_sub`` RK4 substeps (the other arguments as
-    :func:`_sample`).  The parameter sets are tuples (passed by value: no reference counting in
-    the hot loop).  Returns (X_next, cs_next, rec) with ``rec`` the ``Signals`` at t_k.
+def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, n_sub):
+    """One sample of the closed loop: control at t_k, then (unless ``tick.last``) integrate to
+    t_{k+1} (arguments as :func:`_sample`; the disturbance ``pulses``, a
+    :class:`~smctrack.engine.layouts.Pulses`; ``n_sub`` RK4 substeps).  The parameter sets are
+    tuples (passed by value: no reference counting in the hot loop; a run's whole
+    ``RunArrays`` would cost one per array).  Returns (X_next, cs_next, rec) with ``rec`` the
+    ``Signals`` at t_k.
     """
-    tick = _tick(a.t, k)
-    ref, nz = pack_ref_row(a.ref[k]), _noise_row(a.noise, k)
-    dist = _disturbance_reduced(tick.t, a.pulses, frame, plant.robot)
+    table, frame = pulses.table, pulses.frame
+    dist = _disturbance_reduced(tick.t, table, frame, plant.robot)
     X, cs, rec, hold = _sample(tick, X, cs, ref, nz, dist, ctrl, plant, kind, plant.motor.on != 0.0)
     if tick.last:
         return X, cs, rec
-    Xn = _rk4_hold(X, hold, tick.t, tick.h, n_sub, plant, a.pulses, frame, kind == KINEMATIC)
+    Xn = _rk4_hold(X, hold, tick.t, tick.h, n_sub, plant, table, frame, kind == KINEMATIC)
     return Xn, cs, rec
 
 
@@ -428,9 +429,21 @@ def _closed_loop(a, kind, frame, n_sub, tau_max, state_bound, out):
     n = t.shape[0]
     X = pack_state(a.x0)
     ctrl, plant = _params(a, tau_max)
+    pulses = Pulses(a.pulses, frame)
     cs = _init_cstate(ctrl.kin)
     for k in range(n):
-        X, cs, rec = _step(a, k, X, cs, ctrl, plant, kind, frame, n_sub)
+        X, cs, rec = _step(
+            _tick(t, k),
+            X,
+            cs,
+            pack_ref_row(a.ref[k]),
+            _noise_row(a.noise, k),
+            ctrl,
+            plant,
+            kind,
+            pulses,
+            n_sub,
+        )
         for i in range(len(rec)):
             out[k, i] = rec[i]
         if k + 1 < n and _diverged(X, state_bound):
@@ -528,6 +541,7 @@ def _run_metrics(a, kind, frame, n_sub, tau_max, state_bound, res):
     n = t.shape[0]
     X = pack_state(a.x0)
     ctrl, plant = _params(a, tau_max)
+    pulses = Pulses(a.pulses, frame)
     cs = _init_cstate(ctrl.kin)
     motor_on = plant.motor.on != 0.0
     vmax = plant.motor.v_max
@@ -535,7 +549,18 @@ def _run_metrics(a, kind, frame, n_sub, tau_max, state_bound, res):
     diverged = False
     kstop = n - 1
     for k in range(n):
-        X, cs, rec = _step(a, k, X, cs, ctrl, plant, kind, frame, n_sub)
+        X, cs, rec = _step(
+            _tick(t, k),
+            X,
+            cs,
+            pack_ref_row(a.ref[k]),
+            _noise_row(a.noise, k),
+            ctrl,
+            plant,
+            kind,
+            pulses,
+            n_sub,
+        )
         wt, hk = _weights(t, k)
         acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)
         if k + 1 < n and _diverged(X, state_bound):

@@ -376,18 +376,6 @@ def _diverged_reason(
 _C_SLIP = SIGNALS.span("slip_r", "slip_l")
 
 
-class EngineArrays(NamedTuple):
-    """Views into the run's ``mjData``: ``qpos`` (:data:`~smctrack.engine.layouts.MJ_QPOS`),
-    ``qvel`` (``MJ_QVEL``), ``ctrl`` (``MJ_CTRL``), the chassis' row of ``xfrc_applied``
-    (``MJ_XFRC``) and the warning counters ``warn`` (``data.warning.number``)."""
-
-    qpos: np.ndarray
-    qvel: np.ndarray
-    ctrl: np.ndarray
-    xfrc: np.ndarray
-    warn: np.ndarray
-
-
 class EngineCall(NamedTuple):
     """What the compiled loop steps the engine with: MuJoCo's C function ``step`` =
     ``mj_step(const mjModel*, mjData*)`` (ctypes, of the library the bindings loaded), the
@@ -443,15 +431,15 @@ class MjWork(NamedTuple):
 
 
 @njit(cache=True, error_model="numpy")
-def _measured(engine, nz, plant, phi_prev, work):
+def _measured(qpos, qvel, warn, nz, plant, phi_prev, work):
     """The engine's state at a sample (:func:`_measure`) into ``work.m``, the measured state
     with noise row ``nz`` (a ``Noise``) into ``work.meas``; returns (phi unwrapped from
-    ``phi_prev``, measured x', y' of the tracked point, ok).  ``engine``: an
-    :class:`EngineArrays`, ``plant`` an :class:`MjPlant`, ``work`` an :class:`MjWork`.  ``ok``
-    is False when a quantity is not finite or beyond ``plant.limits`` or the engine warned of a
-    bad state (:func:`_diverged_reason` says which)."""
+    ``phi_prev``, measured x', y' of the tracked point, ok).  ``warn``: MuJoCo's warning
+    counters (``data.warning.number``); ``plant``: an :class:`MjPlant`, ``work`` an
+    :class:`MjWork`.  ``ok`` is False when a quantity is not finite or beyond ``plant.limits``
+    or the engine warned of a bad state (:func:`_diverged_reason` says which)."""
     rp, lim = plant.robot, plant.limits
-    st = _measure(engine.qpos, engine.qvel, rp)
+    st = _measure(qpos, qvel, rp)
     strided_store(work.m, 0, 1, st)  # type: ignore[call-arg]  # an @intrinsic
     dphi = st.phi - phi_prev
     phi = phi_prev + (dphi - 2.0 * math.pi * math.floor(dphi / (2.0 * math.pi) + 0.5))
@@ -459,7 +447,7 @@ def _measured(engine, nz, plant, phi_prev, work):
     meas = MeasState(st.x + n.x, st.y + n.y, phi + n.phi, st.u + n.u, st.w + n.w)
     strided_store(work.meas, 0, 1, meas)  # an @intrinsic
     s, c = math.sin(meas.phi), math.cos(meas.phi)
-    v = pack_mj_qvel(engine.qvel)
+    v = pack_mj_qvel(qvel)
     ok = (
         (st.z <= lim.z_max)
         & (st.upz >= lim.upz_min)
@@ -469,13 +457,13 @@ def _measured(engine, nz, plant, phi_prev, work):
     for x in st:
         ok = ok & math.isfinite(x)
     for i in BAD_STATE_WARNINGS:
-        ok = ok & (engine.warn[i] == 0)
+        ok = ok & (warn[i] == 0)
     d = rp.d
     return phi, meas.u * c - d * meas.w * s, meas.u * s + d * meas.w * c, ok
 
 
 @njit(cache=True, error_model="numpy")
-def _record(t, phi, engine, plant, work, row):
+def _record(t, phi, qvel, plant, work, row):
     """After the controller's step at sample time ``t``: the held inputs and this sample's row.
 
     Reads the engine's state ``work.m``, the measured state ``work.meas`` and the step's signals
@@ -489,7 +477,7 @@ def _record(t, phi, engine, plant, work, row):
     rp, mt, pulses, frame, dt = plant.robot, plant.motor, plant.pulses, plant.frame, plant.dt
     bufs, cur, sched = work.bufs, work.cur, work.sched
     m, meas, st = pack_mj_state(work.m), work.meas, pack_step(bufs[_B.step :])
-    v = pack_mj_qvel(engine.qvel)
+    v = pack_mj_qvel(qvel)
     motor_on = mt.on != 0.0
     tr, tl = bufs[_B.tau], bufs[_B.tau + 1]
     vr = vl = 0.0
@@ -544,22 +532,26 @@ def _mj_loop(call, engine, plant, run, work, k0, skip, phi):
     :func:`~smctrack.control.controller._control_py`, :func:`_record`, the engine's steps by
     MuJoCo's C function ``call.step``), so the results are the same.
 
-    ``call``: an :class:`EngineCall`; ``engine``, ``plant``, ``work``: as :func:`_measured`;
-    ``run``: an :class:`MjRun`.  ``skip``: a sample whose quick check is not repeated (it
-    passed :func:`_diverged_reason`).  Returns (outcome, sample, phi): the sample reached and
-    the unwrapped heading before it (``LOOP_CHECK``: to measure it again).
+    ``call``: an :class:`EngineCall`; ``engine`` = (qpos, qvel, ctrl, the chassis'
+    xfrc_applied row, the warning counters), views into the run's mjData
+    (:data:`~smctrack.engine.layouts.MJ_QPOS`, ``MJ_QVEL``, ``MJ_CTRL``, ``MJ_XFRC``);
+    ``plant``, ``work``: as :func:`_measured`; ``run``: an :class:`MjRun`.  ``skip``: a sample
+    whose quick check is not repeated (it passed :func:`_diverged_reason`).  Returns (outcome,
+    sample, phi): the sample reached and the unwrapped heading before it (``LOOP_CHECK``: to
+    measure it again).
     """
     mj_step, model, data, err = call.step, call.model, call.data, call.err
-    t, sched, dctrl = run.t, work.sched, engine.ctrl
+    qpos, qvel, dctrl, xfrc, warn = engine
+    t, sched = run.t, work.sched
     n_sub = sched.shape[0]
     last = t.size - 1
     for k in range(k0, t.size):
-        phi_k, xdot, ydot, ok = _measured(engine, run.noise[k], plant, phi, work)
+        phi_k, xdot, ydot, ok = _measured(qpos, qvel, warn, run.noise[k], plant, phi, work)
         if k != 0 and k != skip and not ok:
             return LOOP_CHECK, k, phi
         phi = phi_k
         _control_py(t[k] - t[0], run.ref[k], work.meas, xdot, ydot, work.bufs, run.par, work.bufs)
-        _record(t[k], phi, engine, plant, work, work.out[k])
+        _record(t[k], phi, qvel, plant, work, work.out[k])
         if k == last:
             break
         if run.held:
@@ -571,7 +563,7 @@ def _mj_loop(call, engine, plant, run, work, k0, skip, phi):
                     return LOOP_ERROR, k, phi
         else:
             for j in range(n_sub):
-                _apply(sched, j, dctrl, engine.xfrc)
+                _apply(sched, j, dctrl, xfrc)
                 mj_step(model, data)
                 if err[0] != 0:
                     return LOOP_ERROR, k, phi
@@ -731,8 +723,8 @@ def simulate_mujoco(
         np.zeros((n_sub, MJ_INPUT.size)),
     )
     xfrc = data.xfrc_applied[model.body("chassis").id]
-    engine = EngineArrays(data.qpos, data.qvel, data.ctrl, xfrc, data.warning.number)
-    qvel, warn = engine.qvel, engine.warn
+    qpos, qvel, dctrl = data.qpos, data.qvel, data.ctrl
+    warn = data.warning.number
     reason = None
     last = t.size - 1
     lib = _engine_library(mujoco) if compiled and not capture else None
@@ -742,6 +734,7 @@ def simulate_mujoco(
             if spec.builtin
             else CONTROLLERS.kernel(spec.name, _mj_loop, ctrl._par.size - _PAR.rows)
         )
+        engine = (qpos, qvel, dctrl, xfrc, warn)
         k, skip = 0, -1
         with _EngineHandlers(lib) as handlers:
             call = EngineCall(lib.mj_step, model._address, data._address, handlers.err)
@@ -761,17 +754,11 @@ def simulate_mujoco(
         step_into, mj_step = ctrl.step_into, mujoco.mj_step
         # numba types a namedtuple argument in Python at each call (microseconds): the Python
         # loop calls the compiled functions' entry points for these argument types instead
-        measured = _entry(_measured, engine, noise[0], mplant, phi, work)
-        record = _entry(_record, t[0], phi, engine, mplant, work, out[0])
-        qpos, dctrl, sched, ref_rows, meas = (
-            engine.qpos,
-            engine.ctrl,
-            work.sched,
-            run.ref,
-            work.meas,
-        )
+        measured = _entry(_measured, qpos, qvel, warn, noise[0], mplant, phi, work)
+        record = _entry(_record, t[0], phi, qvel, mplant, work, out[0])
+        sched, ref_rows, meas = work.sched, run.ref, work.meas
         for k in range(t.size):
-            phi, xdot, ydot, ok = measured(engine, noise[k], mplant, phi, work)
+            phi, xdot, ydot, ok = measured(qpos, qvel, warn, noise[k], mplant, phi, work)
             if k and not ok:
                 reason = _diverged_reason(MJ_STATE.of(work.m), qvel, true, plant, bound, z0, warn)
                 if reason is not None:
@@ -780,7 +767,7 @@ def simulate_mujoco(
             if capture and k in capture:
                 capture[k] = qpos.copy()
             step_into(t[k] - t[0], ref_rows[k], meas, xdot, ydot, bufs)
-            record(t[k], phi, engine, mplant, work, out[k])
+            record(t[k], phi, qvel, mplant, work, out[k])
             if k == t.size - 1:
                 break
             try:

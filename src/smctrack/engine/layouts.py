@@ -32,8 +32,8 @@ its length.
 Bundles (namedtuples of the above) replace long positional argument lists:
 :class:`Measured` (what the controller reads at a sample), :class:`ControlParams` (the
 controller's parameters), :class:`PlantParams` (the true plant's), :class:`Tick` (one sample's
-times), :class:`Held` and :class:`StageDist` (the inputs of one RK4 substep) and
-:class:`RunArrays` (the arrays of one closed-loop run).
+times), :class:`Held` and :class:`StageDist` (the inputs of one RK4 substep), :class:`Pulses`
+(a disturbance) and :class:`RunArrays` (the arrays of one closed-loop run).
 """
 
 from __future__ import annotations
@@ -83,6 +83,7 @@ __all__ = [
     "Tick",
     "Held",
     "StageDist",
+    "Pulses",
     "RunArrays",
     "BatchArrays",
     "tuple_packer",
@@ -700,6 +701,14 @@ class StageDist(NamedTuple):
     start: tuple
     mid: tuple
     end: tuple
+
+
+class Pulses(NamedTuple):
+    """A disturbance as the closed loop takes it: its pulses ``table`` (p, 4:
+    ``Disturbance.as_array()``) and the code of its ``frame`` (0 reduced, 1 wheel)."""
+
+    table: np.ndarray
+    frame: int
 
 
 class RunArrays(NamedTuple):
