@@ -12,7 +12,7 @@ pytest.importorskip("optuna")
 
 def test_a_tune_rewrites_an_assumption_about_a_field_it_tuned(tmp_path):
     from smctrack.studies.scenario import load_scenario
-    from smctrack.studies.tune import run_tune
+    from smctrack.studies.tune import TuneOptions, run_tune
 
     sc = builtin_scenario("paper").with_changes(
         final_time=1.0,
@@ -25,7 +25,7 @@ def test_a_tune_rewrites_an_assumption_about_a_field_it_tuned(tmp_path):
         },
         tune={"validation_draws": 2},
     )
-    run_tune(sc, tmp_path / "t", ["tntsm"], trials=2, draws=2, seed=3, figures=False)
+    run_tune(sc, tmp_path / "t", TuneOptions(["tntsm"], trials=2, draws=2, seed=3, figures=False))
     best = load_scenario(tmp_path / "t" / "best.toml")
     assert best.controllers["tntsm"].boundary_layer != 10.0
     a = best.assumptions

@@ -14,7 +14,7 @@ def _members(annotated) -> set:
 def test_setup_controller_is_typed_with_the_public_law_base():
     hints = typing.get_type_hints(st.Setup)
     assert hints["controller"] is st.LawParams
-    assert st.LawParams.__module__ == "smctrack.control.smc" and "LawParams" in st.__all__
+    assert st.LawParams.__module__ == "smctrack.control.registry" and "LawParams" in st.__all__
     for spec in st.CONTROLLERS.values():
         assert issubclass(spec.params, st.LawParams)
         assert spec.params().kind == spec.name

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..engine.result import Result
-from .io import atomic_write_bytes, atomic_write_text
+from . import io as files  # (looked up at each write: the atomic writers)
 
 __all__ = ["write_signals_csv", "write_result_npz"]
 
@@ -30,7 +30,7 @@ def write_signals_csv(result: Result, path, every: int = 1) -> Path:
         header=",".join(cols),
         comments="",
     )
-    return atomic_write_text(path, buf.getvalue())
+    return files.atomic_write_text(path, buf.getvalue())
 
 
 def write_result_npz(result: Result, path) -> Path:
@@ -47,4 +47,4 @@ def write_result_npz(result: Result, path) -> Path:
     np.savez_compressed(
         buf, t=result.t, data=result.data, ref=result.ref, header=np.array(json.dumps(header))
     )
-    return atomic_write_bytes(path, buf.getvalue())
+    return files.atomic_write_bytes(path, buf.getvalue())
