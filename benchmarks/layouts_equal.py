@@ -72,7 +72,10 @@ def _mujoco(st) -> dict[str, np.ndarray]:
         import mujoco  # noqa: F401
     except ImportError:
         return {}
-    from smctrack.engine import simulate_mujoco as pm
+    try:
+        from smctrack.engine import simulate_mujoco as pm
+    except ImportError:  # a tree from before the engine/ layout (the A side of a check)
+        from smctrack import simulate_mujoco as pm  # type: ignore[no-redef]
 
     def both(key, s):
         ref = s.reference_samples()
