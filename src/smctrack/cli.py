@@ -989,7 +989,7 @@ def validate(scenario, out_dir, controllers, draws, seed, threshold, mujoco, set
 @click.option("--overwrite", is_flag=True, help="replace FILE if it exists already")
 @_guard
 def animate(
-    source, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, sets, overwrite
+    source, *, out_file, controller, trajectory, frames, fps, dpi, still_t, plant, sets, overwrite
 ):
     """Animate a run: SOURCE is a saved result (.npz from simulate --signals) or a scenario,
     of which one controller is simulated.  .mp4 needs ffmpeg.  --plant mujoco renders the
@@ -1130,6 +1130,7 @@ def _load_setup(source: str, controller: str | None, trajectory: str | None, con
 @_instrumented
 def sweep(
     scenario,
+    *,
     runs,
     seed,
     out_dir,
@@ -1493,6 +1494,7 @@ def identify(log, out_dir, robot, holdout, segment, figures, overwrite):
 @_guard
 def excite(
     scenario,
+    *,
     out_dir,
     duration,
     torque_limit,
