@@ -40,11 +40,14 @@ test: $(TEST_STAMP)
 ## checked code from unchecked code.  The test files of BOUNDS_SKIP are left out: they check
 ## the command line, the output folders, the studies' files, figures and docs, and run the
 ## kernels only as the files kept here do (sweep, compare, simulate, the envs), not with other
-## shapes (it keeps the CI run short)
+## shapes (it keeps the CI run short); the identification, robustness, statistics and numba-wall
+## tests likewise run the kernels through the same entry points
 BOUNDS_SKIP := test_tune.py test_tune_outputs.py test_integrity.py test_outputs.py \
 	test_sweep_integrity.py test_sweep_crash.py test_docs.py test_startup.py test_cli.py \
 	test_cli_discovery.py test_figure_style.py test_figures.py test_report.py test_animate.py \
-	test_exit_status.py test_overrides.py test_architecture.py test_tables.py test_types.py
+	test_exit_status.py test_overrides.py test_architecture.py test_tables.py test_types.py \
+	test_identify.py test_robustness.py test_compare_draws.py test_stats.py test_numba_compat.py \
+	test_tuned_assumptions.py test_transient_metrics.py
 test-bounds: $(TEST_STAMP)
 	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
 	SMCTRACK_CACHE_DIR="$$d/smctrack" NUMBA_CACHE_DIR="$$d/numba" NUMBA_BOUNDSCHECK=1 \
