@@ -61,6 +61,7 @@ def test_kernel_sources_hold_the_laws_and_not_the_cli():
     names = {p.name for p in jitcache.kernel_sources()}
     assert {"smc.py", "simulate.py", "soa.py", "robot.py", "vmath.py", "result.py"} <= names
     assert not names & {"cli.py", "plots.py", "report.py", "jitcache.py", "__init__.py"}
+    assert "numba_compat.py" in names  # (``from ..kernel import numba_compat``: a submodule)
 
 
 def test_a_module_of_pieces_alone_is_a_kernel_source(tmp_path):

@@ -213,8 +213,15 @@ def test_the_kernels_take_bundles_not_long_argument_lists():
 
     from numba.core.registry import CPUDispatcher
 
-    names = ["simulate", "simulate_mujoco", "control.controller", "control.smc", "model.robot"]
-    names += [f"engine.{m}" for m in ("batch", "soa", "fastmath", "layouts", "vmath", "tuples")]
+    names = [
+        "engine.simulate",
+        "engine.simulate_mujoco",
+        "control.controller",
+        "control.smc",
+        "model.robot",
+    ]
+    names += [f"engine.{m}" for m in ("batch", "soa", "fastmath", "records")]
+    names += [f"kernel.{m}" for m in ("layouts", "vmath", "tuples")]
     long = {}
     for name in names:
         module = importlib.import_module(f"smctrack.{name}")

@@ -22,6 +22,7 @@ from numba.core import caching
 import smctrack
 from smctrack.kernel import jitcache, numba_compat
 from smctrack.kernel.numba_compat import NumbaCompatError, NumbaCompatWarning
+from smctrack.studies import precompile
 
 PACKAGE = Path(smctrack.__file__).parent
 ROOT = PACKAGE.parent.parent
@@ -184,9 +185,9 @@ def test_an_llvmlite_that_drops_unknown_attributes_turns_them_off_with_one_warni
 def test_without_smctrack_s_cache_no_kernel_compiles_in_another_process(monkeypatch, paper):
     """numba's own saves are not locked: smctrack.studies.precompile must not share the compiles."""
     setup = paper.setups(["tntsm"])[0]
-    assert jitcache.shareable(setup)
+    assert precompile.shareable(setup)
     monkeypatch.setattr(numba_compat, "_CACHE_INSTALLED", False)
-    assert not jitcache.installed() and not jitcache.shareable(setup)
+    assert not jitcache.installed() and not precompile.shareable(setup)
 
 
 def test_a_setting_or_index_numba_lacks_reads_as_unknown(monkeypatch, tmp_path):
@@ -325,7 +326,7 @@ def test_a_numba_without_the_cache_locator_imports_and_simulates_exactly(tmp_pat
         del numba.core.caching._CacheLocator
         """,
         """
-        from smctrack import jitcache
+        from smctrack.kernel import jitcache
         assert not jitcache.installed() and jitcache.KernelCacheLocator is None
         setup = smctrack.builtin_scenario("paper").with_changes(final_time=0.5).setups(
             ["tntsm"]

@@ -78,12 +78,12 @@ def _imports(path: Path, package_dir: Path) -> tuple[bool, set[str]]:
     local = set()
     for dots, module, names in _LOCAL_IMPORT.findall(text):
         base = pkg[: len(pkg) - (len(dots) - 1)] if len(dots) > 1 else pkg
+        prefix = [*base, module] if module else base
         if module:
-            local.add(".".join([*base, module]))
-        else:
-            for n in names.split(","):
-                if n.strip():
-                    local.add(".".join([*base, n.split(" as ")[0].strip()]))
+            local.add(".".join(prefix))
+        for n in names.split(","):  # (``from ..kernel import numba_compat``: a submodule too)
+            if n.strip():
+                local.add(".".join([*prefix, n.split(" as ")[0].strip()]))
     return bool(_NUMBA_IMPORT.search(text)), local
 
 
@@ -98,20 +98,26 @@ def _package_files(package_dir: Path) -> dict[str, Path]:
 def kernel_sources(package_dir: Path = PACKAGE_DIR) -> list[Path]:
     """The package's .py files (subpackages included) that import numba or
     :mod:`smctrack.kernel.jit` (they define the kernels; this module aside) and the package
-    modules they import at module level, transitively; sorted."""
+    modules they import at module level, transitively; sorted.  A package's ``__init__.py``
+    that imports no numba only binds names and is left out."""
     files = _package_files(package_dir)
     parsed = {name: _imports(p, package_dir) for name, p in files.items()}
+
+    def source(name: str) -> bool:
+        binder = files[name].name == "__init__.py" and not parsed[name][0]
+        return name != "kernel.jitcache" and not binder
+
     todo = [
         name
         for name, (numba, local) in parsed.items()
-        if (numba or "kernel.jit" in local) and name != "kernel.jitcache"
+        if (numba or "kernel.jit" in local) and source(name)
     ]
     seen: set[str] = set()
     while todo:
         name = todo.pop()
         if name not in seen:
             seen.add(name)
-            todo += [m for m in parsed[name][1] if m in files and m not in seen]
+            todo += [m for m in parsed[name][1] if m in files and m not in seen and source(m)]
     return sorted(files[name] for name in seen)
 
 
