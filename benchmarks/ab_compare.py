@@ -82,7 +82,10 @@ if sys.argv[2:] == ["mujoco"]:
     import mujoco
     from numba import cfunc, types
 
-    from smctrack import simulate_mujoco as pm
+    try:
+        from smctrack.engine import simulate_mujoco as pm
+    except ImportError:  # a tree from before the engine/ layout
+        from smctrack import simulate_mujoco as pm
 
     @cfunc(types.void(types.voidptr, types.voidptr))
     def no_step(model, data):  # an mj_step that leaves the engine as it is
