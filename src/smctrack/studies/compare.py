@@ -452,6 +452,21 @@ def slug(name: str) -> str:
     return name
 
 
+def doc_head(scenario: Scenario, plan) -> dict:
+    """The first keys of compare.json: the scenario, its period and final time, the initial
+    state, the trajectories and the controllers' gains (one run per case or ``--draws``)."""
+    return {
+        "scenario": scenario.name,
+        "period": scenario.control.period,
+        "final_time": scenario.final_time,
+        "initial": plan.initial,
+        "trajectories": {n: c.model_dump(mode="json") for n, c in plan.trajectories.items()},
+        "controllers": {
+            lab: scenario.controllers[lab].model_dump(mode="json") for lab in plan.controllers
+        },
+    }
+
+
 def _compare_into(
     scenario: Scenario, out_dir, progress: Progress | None, figures: bool, html: bool
 ) -> dict:
@@ -495,14 +510,7 @@ def _compare_into(
     )
     kinds = {n: c.kind for n, c in plan.trajectories.items()}
     doc: dict = {
-        "scenario": scenario.name,
-        "period": scenario.control.period,
-        "final_time": scenario.final_time,
-        "initial": plan.initial,
-        "trajectories": {n: c.model_dump(mode="json") for n, c in plan.trajectories.items()},
-        "controllers": {
-            lab: scenario.controllers[lab].model_dump(mode="json") for lab in plan.controllers
-        },
+        **doc_head(scenario, plan),
         "metrics": metrics,
         "ranking": ranking,
     }

@@ -19,7 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from ..engine.metrics import METRIC_KEYS
-from .compare import case_key, compare_plan, rank_table, ranking_csv, run_compare, slug
+from .compare import (
+    case_key,
+    compare_plan,
+    doc_head,
+    rank_table,
+    ranking_csv,
+    run_compare,
+    slug,
+)
 from .stats import LEVEL, mean_ci, paired_difference
 
 __all__ = ["check_draws", "draw_scenarios", "compare_draws", "paired_markdown"]
@@ -142,14 +150,7 @@ def compare_draws(
     }
     overall = _adjacent(_by_mean(ranked, score_series), score_series)
     doc: dict = {
-        "scenario": scenario.name,
-        "period": scenario.control.period,
-        "final_time": scenario.final_time,
-        "initial": plan.initial,
-        "trajectories": {n: c.model_dump(mode="json") for n, c in plan.trajectories.items()},
-        "controllers": {
-            lab: scenario.controllers[lab].model_dump(mode="json") for lab in plan.controllers
-        },
+        **doc_head(scenario, plan),
         "draws": draws,
         "seed": scenario.sweep.seed if scenario.sweep else None,
         "confidence_level": LEVEL,
