@@ -59,6 +59,17 @@ def test_draws_k_reports_means_intervals_and_paired_differences(tmp_path):
     assert "4 runs" not in res.output and "12 runs" in res.output
 
 
+def test_every_diverged_draw_counts_in_the_last_line_and_the_exit_status(tmp_path):
+    """A law that diverges on each of 3 draws: 3 diverged runs of 9, exit status 3 (not one
+    diverged case)."""
+    f = _short(tmp_path)
+    args = ["compare", str(f), "--draws", "3", "--set", "controllers.ntsm.eta=5000"]
+    res = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "d")])
+    assert res.exit_code == 3, res.output
+    last = res.output.strip().splitlines()[-1]
+    assert "9 runs (trajectories x controllers x 3 draws), 3 diverged (exit status 3)" in last
+
+
 def test_draws_need_a_sweep_table(tmp_path):
     sc = builtin_scenario("paper").with_changes(final_time=2.0, name="nosweep")
     data = dump_scenario(sc)

@@ -878,6 +878,10 @@ def compare(scenario, out_dir, figures, plant, sets, controllers, overwrite, dra
     runs = sum(len(row) for row in res["metrics"].values()) * draws
     diverged = sum(res["ranking"]["diverged"].values())
     what = "cases x controllers" if conditions else "trajectories x controllers"
+    if draws > 1:  # every diverged draw counts (the exit status), not only all-diverged cases
+        rows = [r for row in res["metrics"].values() for r in row.values()]
+        diverged = sum(int(r.get("diverged_draws", 0)) for r in rows)
+        what += f" x {draws} draws"
     wrote = f"wrote {len(res['files'])} files to {out_dir} in {time.perf_counter() - t0:.1f} s"
     _finish(con, wrote, runs, diverged, f"runs ({what})")
 
