@@ -522,8 +522,8 @@ def _format_option(fn):
         type=click.Choice(["png", "pdf", "svg"]),
         default="png",
         show_default=True,
-        help="figure format: png, or vector pdf / svg (report.html embeds png and svg, and "
-        "links pdf figures)",
+        help="figure format: png, or vector pdf / svg (a command's report.html embeds png and "
+        "svg figures and links pdf ones)",
     )(run)
 
 
@@ -1543,6 +1543,10 @@ def excite(
         sample=sc.control.period,
     )
     exc, doc = run_excite(spec, sc, out_dir, simulate, figures, overwrite)
+    click.echo(
+        f"expected standard errors of a fit to a log of this profile (wheel-speed noise "
+        f"{noise:g} rad/s, excite.md):"
+    )
     for q in doc["expected"]["parameters"].values():
         click.echo(
             f"{q['name']:>6}: expected se {q['se']:.3g} {q['unit']} "
