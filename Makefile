@@ -62,8 +62,16 @@ test-bounds: $(TEST_STAMP)
 NEWEST_TESTS := test_numba_compat.py test_jit.py test_jitcache.py test_soa.py test_simulate.py \
 	test_fastmath.py::test_simulate_batch_takes_precision \
 	test_fastmath.py::test_poly_functions_are_within_their_documented_accuracy
+## (when the newest numba on the index is the one .venv has, `make test` ran these tests on it
+## already: said, and skipped; NEWEST_FORCE=1 runs them anyway)
 test-newest: $(TEST_STAMP)
-	@d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
+	@newest=$$($(BIN)/python -m pip index versions numba 2>/dev/null | sed -n 's/^numba (\(.*\))$$/\1/p'); \
+	have=$$($(BIN)/python -c 'import numba; print(numba.__version__)'); \
+	if [ -z "$(NEWEST_FORCE)" ] && [ -n "$$newest" ] && [ "$$newest" = "$$have" ]; then \
+		echo "test-newest: numba $$have is the newest on the package index; make test ran the kernels' tests on it"; \
+		exit 0; \
+	fi; \
+	d=$$(mktemp -d) && trap 'rm -rf "$$d"' EXIT && \
 	$(BIN)/python -m venv "$$d/venv" && \
 	site='import sysconfig; print(sysconfig.get_path("purelib"))' && \
 	$(BIN)/python -c "$$site" > "$$("$$d/venv/bin/python" -c "$$site")/smctrack-dev.pth" && \
