@@ -467,6 +467,25 @@ def doc_head(scenario: Scenario, plan) -> dict:
     }
 
 
+def path_drawer(
+    plan: ComparePlan, out_dir: Path, path_figs: dict[str, Path], colors, note: str = ""
+) -> Callable[[str, dict[str, Result]], None]:
+    """:func:`run_compare`'s ``on_results`` that draws each case's paths figure
+    (``paths_CASE.png``, titled by trajectory, kind and condition, then ``note``) and keeps
+    its path in ``path_figs``."""
+    from ..output import plots
+
+    def draw_paths(name: str, results: dict[str, Result]) -> None:
+        traj, cond = plan.cases[name]
+        title = f"{traj} ({plan.trajectories[traj].kind})"
+        title += "" if cond is None else f", condition {cond}"
+        path_figs[name] = plots.compare_path_figure(
+            results, out_dir / f"paths_{slug(name)}.png", title + note, colors
+        )
+
+    return draw_paths
+
+
 def _compare_into(
     scenario: Scenario, out_dir, progress: Progress | None, figures: bool, html: bool
 ) -> dict:
@@ -482,18 +501,7 @@ def _compare_into(
         from ..output import plots
 
         colors = plots.palette(plan.controllers)
-
-        def draw_paths(name: str, results: dict[str, Result]) -> None:
-            traj, cond = cases[name]
-            title = f"{traj} ({plan.trajectories[traj].kind})"
-            path_figs[name] = plots.compare_path_figure(
-                results,
-                out_dir / f"paths_{slug(name)}.png",
-                title if cond is None else f"{title}, condition {cond}",
-                colors,
-            )
-
-        draw = draw_paths
+        draw = path_drawer(plan, out_dir, path_figs, colors)
     slip: dict[str, dict[str, float]] = {}
     seen = draw
     if plan.conditions:  # the study of conditions also reports the wheels' slip

@@ -23,10 +23,10 @@ from .compare import (
     case_key,
     compare_plan,
     doc_head,
+    path_drawer,
     rank_table,
     ranking_csv,
     run_compare,
-    slug,
 )
 from .stats import LEVEL, mean_ci, paired_difference
 
@@ -106,16 +106,7 @@ def compare_draws(
         from ..output import plots
 
         colors = plots.palette(plan.controllers)
-
-        def draw_paths(name: str, results: dict[str, Result]) -> None:
-            traj, cond = plan.cases[name]
-            title = f"{traj} ({plan.trajectories[traj].kind})"
-            title += "" if cond is None else f", condition {cond}"
-            path_figs[name] = plots.compare_path_figure(
-                results, out_dir / f"paths_{slug(name)}.png", f"{title}, draw 0", colors
-            )
-
-        draw = draw_paths
+        draw = path_drawer(plan, out_dir, path_figs, colors, ", draw 0")
     per_draw = []
     for i, sc in enumerate(draw_scenarios(scenario, draws)):
         per_draw.append(run_compare(sc, progress, on_results=draw if i == 0 else None))
