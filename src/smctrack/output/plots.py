@@ -661,15 +661,15 @@ def _bar_panel(ax, row, key, ctrls, refs, colors, d, iv=None) -> None:
             lw=0.6,
         )
         text = style.short_number(v) + " (bound)" if bound else _relative(v, best)
-        at = v
+        at, gap = v, 2  # (points between the bar, or its error bar's cap, and the label)
         ci = None if iv is None else (iv.get(c) or {}).get(key)
         if ci and ci.get("low") is not None and ci.get("high") is not None:
             lo, hi = min(ci["low"], v), max(ci["high"], v)
             ax.errorbar(v, y, xerr=[[v - lo], [hi - v]], fmt="none", ecolor="k", lw=0.8, capsize=2)
-            at = hi
+            at, gap = hi, 4
             shown.append(hi)
         ax.annotate(
-            text, (at, y), xytext=(2, 0), textcoords="offset points", va="center", fontsize=8
+            text, (at, y), xytext=(gap, 0), textcoords="offset points", va="center", fontsize=8
         )
     top = max(shown) if shown else 1.0
     if log:
