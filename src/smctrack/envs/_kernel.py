@@ -46,7 +46,8 @@ from numba import njit
 
 from ..control.smc import CONTROLLERS, G_SWITCH
 from ..engine.fastmath import fast_variant
-from ..engine.simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _motor_voltage, _period, _weights
+from ..engine.records import _motor_voltage
+from ..engine.simulate import BATCH_COLUMNS, N_SIGNALS, _finish, _period, _weights
 from ..engine.soa import (
     _accumulate_lane,
     _check_divergence,

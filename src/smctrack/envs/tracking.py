@@ -20,8 +20,9 @@ from ..control.smc import CONTROLLERS, KINEMATIC, LawParams
 from ..engine.batch import batch_arrays
 from ..engine.fastmath import check_precision
 from ..engine.metrics import compute_metrics
+from ..engine.records import run_result
 from ..engine.result import Result
-from ..engine.simulate import N_SIGNALS, Setup, run_result
+from ..engine.simulate import N_SIGNALS, Setup
 from ..studies.scenario import Scenario
 from ..studies.sweep import SweepPlan, run_rng, run_scenario_of
 from ._kernel import (
