@@ -41,6 +41,9 @@ def test_top_level_help_lists_whole_summaries_and_examples():
     for name in main.commands:
         assert f"\n  {name} " in commands
     assert "Examples:" in res.output and "smctrack show paper > my.toml" in res.output
+    examples = res.output.split("Examples:", 1)[1].split("Commands:", 1)[0]
+    for name in main.commands:  # every command has an example at the top level too
+        assert f"smctrack {name} " in examples, name
     # click truncates a summary at the first ". ": every one is a whole sentence
     for name, cmd in _commands():
         short = cmd.get_short_help_str(limit=200)

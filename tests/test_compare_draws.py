@@ -68,6 +68,13 @@ def test_every_diverged_draw_counts_in_the_last_line_and_the_exit_status(tmp_pat
     assert res.exit_code == 3, res.output
     last = res.output.strip().splitlines()[-1]
     assert "9 runs (trajectories x controllers x 3 draws), 3 diverged (exit status 3)" in last
+    # the report's overview counts draws too: NTSM's 3 of 3, not its one all-diverged case
+    from smctrack.output.report import _compare_overview_rows
+
+    doc = json.loads((tmp_path / "d" / "compare.json").read_text())
+    head, rows = _compare_overview_rows(doc)
+    cells = {r[1]: r[head.index("diverged runs")] for r in rows}
+    assert cells["NTSM"] == "3 / 3" and set(cells.values()) - {"3 / 3"} == {"0 / 3"}
 
 
 def test_draws_need_a_sweep_table(tmp_path):

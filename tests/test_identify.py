@@ -321,3 +321,14 @@ def test_identify_follows_the_output_folder_rules(tmp_path, excitation):
     assert (out / "identify.json").read_text() != first
     assert (out / "mine.txt").read_text() == "keep"
     assert not (out / "INCOMPLETE").exists()
+
+
+@pytest.mark.parametrize("duration", [3.0, 9.99])
+def test_an_excitation_shorter_than_one_multisine_period_is_one_error_line(duration, tmp_path):
+    """The lowest harmonic is 1 / period: a shorter profile cannot carry it (it was designed
+    silently before, its fit mostly fade)."""
+    res = _cli(["excite", "paper", "--out", str(tmp_path / "e"), "--duration", str(duration)])
+    assert res.exit_code == 2
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "duration" in lines[0]
+    assert "10 s" in lines[0] and not (tmp_path / "e").exists()

@@ -648,6 +648,9 @@ def main():
       smctrack compare realistic --out out/cmp   # controllers x paths, ranked
       smctrack sweep paper --runs 200 --out out/sweep
       smctrack tune paper --controller tntsm --trials 200 --out out/tune
+      smctrack validate out/tune/best.toml --out out/validate   # robustness checks
+      smctrack excite paper --out out/ex         # an excitation for your robot
+      smctrack identify log.csv --out out/id     # your robot's parameters from a log
       smctrack animate paper --out run.gif --controller tntsm
 
     Run "smctrack COMMAND --help" for the options of a command.

@@ -213,6 +213,16 @@ def _rank(x) -> str:
     return "-" if x is None else (f"{x:g}")
 
 
+def _diverged_cell(doc: dict, c: str, cases: list[str]) -> str:
+    """Controller ``c``'s diverged runs over ``cases``: "n / cases", or with ``--draws K``
+    the diverged draws over cases x K (a case counts as diverged only when every draw did)."""
+    draws = int(doc.get("draws") or 1)
+    if draws == 1:
+        return f"{doc['ranking']['diverged'][c]} / {len(cases)}"
+    n = sum(int(doc["metrics"][t].get(c, {}).get("diverged_draws", 0)) for t in cases)
+    return f"{n} / {len(cases) * draws}"
+
+
 def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
     """The overall ranking: a score (rank) column per trajectory, or with conditions per
     condition (its mean rank over its cases x metrics)."""
@@ -236,17 +246,18 @@ def _compare_overview_rows(doc: dict) -> tuple[list[str], list[list[str]]]:
                 cells.append(f"{_score(score[t][c])} ({rank[t][c]})")
             else:
                 cells.append("-")
-        cells.append(f"{rk['diverged'][c]} / {len(trajs)}")
+        cells.append(_diverged_cell(doc, c, trajs))
         rows.append(cells)
     for c in rk.get("references", ()):
         n_div = sum(1 for t in trajs if doc["metrics"][t].get(c, {}).get("status") == "diverged")
+        div = f"{n_div} / {len(trajs)}" if int(doc.get("draws") or 1) == 1 else None
         rows.append(
             [
                 "ref.",
                 f"{title_of(c)} ({REFERENCE_NOTE})",
                 "-",
                 *("-" for _ in cols),
-                f"{n_div} / {len(trajs)}",
+                div or _diverged_cell(doc, c, trajs),
             ]
         )
     return head, rows

@@ -24,7 +24,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..model.robot import RobotParams
 from .identify import (
@@ -76,6 +76,17 @@ class ExciteSpec(BaseModel):
     )
     seed: int = Field(0, ge=0, description="the phases' and noise's seed")
     segment: float = Field(2.0, gt=0, le=3600, allow_inf_nan=False, description="fit segment [s]")
+
+    @model_validator(mode="after")
+    def _long_enough(self):
+        # the lowest harmonic is 1 / period: a shorter profile does not hold one cycle of it;
+        # the fades in and out must leave part of the profile at full amplitude
+        if self.duration < self.period or self.duration <= 2.0 * self.fade:
+            raise ValueError(
+                f"duration: must be at least one multisine period ({self.period:g} s) and "
+                f"longer than the fades in and out (2 x {self.fade:g} s), got {self.duration:g} s"
+            )
+        return self
 
 
 class Excitation(BaseModel):
