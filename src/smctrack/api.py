@@ -296,14 +296,16 @@ def tune(
     figures: bool | None = None,
     overwrite: bool = False,
     precision: str | None = None,
+    kinematic: str | None = None,
 ) -> TuneResult:
     """Tune the gains of ``controller`` (a label or several; ``all=True``: every controller,
     then ``compare`` on the tuned gains) as ``smctrack tune`` does (docs/tuning.md).
 
     Without ``out`` the study goes through a temporary folder removed before returning
     (``figures`` default: only with ``out``).  ``precision``: the batch kernel, "exact" or
-    "fast" (default: the scenario's ``tune.precision``).  Needs the ``tune`` and ``pandas``
-    extras.
+    "fast" (default: the scenario's ``tune.precision``); ``kinematic``: "fixed", "shared" or
+    "joint" (default: the scenario's ``tune.kinematic``, else "fixed").  Needs the ``tune`` and
+    ``pandas`` extras.
 
     Examples:
         >>> import smctrack as st
@@ -319,6 +321,8 @@ def tune(
     sc = _scenario(scenario)
     if precision is not None:
         sc = sc.with_changes(tune={"precision": None if precision == "exact" else precision})
+    if kinematic is not None:
+        sc = sc.with_changes(tune={"kinematic": None if kinematic == "fixed" else kinematic})
     if all:
         labels = tunable_labels(sc)
     elif controller is None:

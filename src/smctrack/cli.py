@@ -1258,12 +1258,19 @@ def sweep(
     help="score each trial over its draws under the robustness perturbations too "
     "([tune] robust = true; docs/tuning.md)",
 )
+@click.option(
+    "--kinematic",
+    type=click.Choice(["fixed", "shared", "joint"]),
+    default=None,
+    help="the kinematic loop's k1, k2, adaptation_gain: kept (fixed), tuned once for every law "
+    "(shared) or with each law's gains (joint); default: [tune] kinematic, else fixed",
+)
 @_format_option
 @_overwrite_option
 @_precision_option("tune")
 @_set_option
 @_guard
-def tune(scenario, controllers, all_, out_dir, precision, sets, robust, **options):
+def tune(scenario, controllers, all_, out_dir, precision, sets, robust, kinematic, **options):
     """Tune the gains of a controller of SCENARIO with Optuna: each trial runs the same
     --draws draws of [sweep.vary] in one batch call and is scored by the [tune.objective]
     risk measure.  best.toml, trials.csv, validation.md, figures and study.db in --out.
@@ -1291,6 +1298,9 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, robust, **option
     sc = _with_precision(_resolve(scenario, sets), "tune", precision, scenario)
     if robust:  # (the robustness checks' perturbations as extra draws, studies.robustness)
         sc = sc.with_changes(f"{scenario} (with --robust)", tune={"robust": True})
+    if kinematic is not None:  # ("fixed" is the unset field: the scenario text of today's tune)
+        mode = None if kinematic == "fixed" else kinematic
+        sc = sc.with_changes(f"{scenario} (with --kinematic)", tune={"kinematic": mode})
     if all_ and controllers:
         raise ValueError(ALL_AND_CONTROLLER)
     if not all_ and not controllers:

@@ -32,6 +32,7 @@ e', dhat', u_r' and w_r'.  e' is evaluated from the *measured* velocity of the t
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import numpy as np
 from numba import njit
@@ -49,6 +50,7 @@ from ..kernel.layouts import (
 from ..kernel.shapes import float_vector
 from ..kernel.vmath import vsincos
 from ..model.reference import REF_COLUMNS, augment_reference
+from .registry import Tunable
 
 __all__ = ["KinematicGains", "kinematic_law"]
 
@@ -68,6 +70,16 @@ class KinematicGains(BaseModel):
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    #: the gains ``smctrack tune`` searches with ``[tune] kinematic = "joint"`` or ``"shared"``
+    #: (default ranges; ``[tune.kinematic_gains.NAME]`` narrows or widens them, docs/tuning.md):
+    #: two decades either side of 0.19 for k1, k2, and of the paper's 1 for gamma_d (0, which
+    #: freezes the estimate, lies outside a log range)
+    TUNABLE: ClassVar[dict[str, Tunable]] = {
+        "k1": Tunable(0.01, 10.0, "log"),
+        "k2": Tunable(0.01, 10.0, "log"),
+        "adaptation_gain": Tunable(0.01, 100.0, "log"),
+    }
 
     k1: float = Field(0.19, gt=0, allow_inf_nan=False)
     k2: float = Field(0.19, gt=0, allow_inf_nan=False)

@@ -182,8 +182,17 @@ def perturbations(
 # running
 
 
-def _with_law(scenario: Scenario, label: str, law: LawParams) -> Scenario:
-    return scenario.with_changes(controllers={label: law.model_dump(mode="python")})
+def _with_law(scenario: Scenario, label: str, law: LawParams, kin=None) -> Scenario:
+    """``scenario`` with controller ``label``'s gains ``law`` (and its kinematic loop ``kin``)."""
+    changes: dict[str, Any] = {"controllers": {label: law.model_dump(mode="python")}}
+    if kin is not None:
+        changes["kinematics"] = {label: kin.model_dump(mode="python")}
+    return scenario.with_changes(**changes)
+
+
+def _pair(gains) -> tuple[LawParams, Any]:
+    """(law, kinematic loop or None) of a gain set of :func:`check_gains`."""
+    return (gains, None) if isinstance(gains, LawParams) else (gains[0], gains[1])
 
 
 def _drawset(scenario: Scenario, label: str, draws: int, seed: int):
@@ -208,13 +217,15 @@ def _draw_scenarios(scenario: Scenario, draws: int, seed: int) -> list[Scenario]
     return [plan.run_scenario(i)[0] for i in range(draws)]
 
 
-def _engine_rows(scenario: Scenario, label: str, law: LawParams, draws: int, seed: int):
-    """Batch rows of ``law`` on the first ``draws`` draws, on the scenario's (MuJoCo) plant."""
+def _engine_rows(scenario: Scenario, label: str, law: LawParams, kin, draws: int, seed: int):
+    """Batch rows of ``law`` (with the kinematic loop ``kin``, None: the scenario's) on the
+    first ``draws`` draws, on the scenario's (MuJoCo) plant."""
     from ..engine.batch import mujoco_metrics as run_metrics
     from ..engine.simulate import BATCH_COLUMNS
 
     setups = [
-        s.setups([label])[0] for s in _draw_scenarios(_with_law(scenario, label, law), draws, seed)
+        s.setups([label])[0]
+        for s in _draw_scenarios(_with_law(scenario, label, law, kin), draws, seed)
     ]
     rows = np.zeros((len(setups), len(BATCH_COLUMNS)))
     for i, m in enumerate(run_metrics(setups)):
@@ -232,15 +243,16 @@ def _engine_rows(scenario: Scenario, label: str, law: LawParams, draws: int, see
 
 
 def _rows(
-    scenario: Scenario, label: str, laws: Sequence[LawParams], draws: int, seed: int, threads
+    scenario: Scenario, label: str, laws: Sequence[tuple], draws: int, seed: int, threads
 ) -> list[np.ndarray]:
-    """Batch rows (one array per law) of ``laws`` on the draws of ``scenario``."""
+    """Batch rows (one array per gain set) of ``laws``, (law, kinematic loop or None) pairs, on
+    the draws of ``scenario``."""
     if scenario.plant.kind == "reduced":
         ds = _drawset(scenario, label, draws, seed)
         ds.threads = threads
-        return [ds.run(law) for law in laws]
+        return [ds.run(law, kin) for law, kin in laws]
     n = min(draws, ENGINE_DRAWS)
-    return [_engine_rows(scenario, label, law, n, seed) for law in laws]
+    return [_engine_rows(scenario, label, law, kin, n, seed) for law, kin in laws]
 
 
 def _metrics(rows: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -269,7 +281,7 @@ def _relative(new: float | None, old: float | None) -> float | None:
 def check_gains(
     scenario: Scenario,
     label: str,
-    gains: dict[str, LawParams],
+    gains: dict[str, LawParams | tuple[LawParams, Any]],
     draws: int | None = None,
     seed: int | None = None,
     threshold: float = FRAGILE_THRESHOLD,
@@ -277,7 +289,8 @@ def check_gains(
     threads: int | None = None,
 ) -> dict:
     """The robustness check of controller ``label``'s gain sets ``gains`` (name -> law, e.g.
-    ``{"untuned": ..., "tuned": ...}``) on ``draws`` draws (default ``[sweep] runs``, at most
+    ``{"untuned": ..., "tuned": ...}``; a gain set may be a (law, KinematicGains) pair, the law
+    with its own kinematic loop) on ``draws`` draws (default ``[sweep] runs``, at most
     64) of ``[sweep.vary]`` with ``seed`` (default ``[sweep] seed``): the document that
     validation.json / tune.json hold (module docstring)."""
     if not 0 < threshold < 10 or not math.isfinite(threshold):
@@ -287,7 +300,8 @@ def check_gains(
     else:
         draws = min(scenario.sweep.runs, 64) if draws is None else draws
         seed = scenario.sweep.seed if seed is None else seed
-    names, laws = list(gains), list(gains.values())
+    names, laws = list(gains), [_pair(g) for g in gains.values()]
+    kins = dict(zip(names, laws, strict=True))
     perts, skipped = perturbations(scenario, mujoco)
     nominal = _rows(scenario, label, laws, draws, seed, threads)
     nom = [_metrics(r) for r in nominal]
@@ -298,7 +312,7 @@ def check_gains(
         "seed": seed,
         "threshold": threshold,
         "metrics": list(METRICS),
-        "gains": {g: law.model_dump(mode="json") for g, law in gains.items()},
+        "gains": {g: law.model_dump(mode="json") for g, (law, _) in zip(names, laws, strict=True)},
         "nominal": {
             g: {
                 "mean": {k: _mean(v[~bad]) for k, v in m.items()},
@@ -307,6 +321,11 @@ def check_gains(
             }
             for g, (m, bad) in zip(names, nom, strict=True)
         },
+        **(
+            {"kinematic": {g: k.model_dump(mode="json") for g, (_, k) in kins.items() if k}}
+            if any(k is not None for _, k in laws)
+            else {}
+        ),
         "perturbations": [],
         "skipped": skipped,
         "results": {},
@@ -467,10 +486,10 @@ class RobustDrawSet:
     def draws(self) -> int:
         return sum(p.draws for p in self.parts)
 
-    def run(self, law: LawParams) -> np.ndarray:
+    def run(self, law: LawParams, kin=None) -> np.ndarray:
         for p in self.parts:
             p.threads = self.threads
-        return np.vstack([p.run(law) for p in self.parts])
+        return np.vstack([p.run(law, kin) for p in self.parts])
 
 
 def tuning_draws(scenario: Scenario, label: str, draws: int, seed: int):
@@ -504,7 +523,11 @@ def after_tune(entry: dict, run, scenario: Scenario, folder: Path, threads=None)
     doc = check_gains(
         scenario,
         label,
-        {"untuned": scenario.controllers[label], "tuned": run.best[0]},
+        {
+            "untuned": scenario.controllers[label],
+            # (with the kinematic loop tuned with it: [tune] kinematic = "joint")
+            "tuned": run.best[0] if not run.kinematic else (run.best[0], run.kinematic[0]),
+        },
         spec.validation_draws,
         spec.held_out_seed,
         threads=threads,

@@ -328,6 +328,9 @@ class Scenario(BaseModel):
     initial: InitialState = InitialState()
     reference: ReferenceParams = Sinusoid()
     kinematic: KinematicGains = KinematicGains()
+    # [kinematics.LABEL]: controller LABEL's own kinematic loop (a field not given: [kinematic]'s);
+    # None (no table) is left out of the scenario text
+    kinematics: dict[Name, KinematicGains] | None = None
     disturbance: Disturbance = Disturbance()
     control: ControlSettings = ControlSettings()
     motor: MotorParams | None = None
@@ -378,6 +381,14 @@ class Scenario(BaseModel):
         ref = data.get("reference")
         if isinstance(ref, dict) and "kind" not in ref:
             data = {**data, "reference": {**ref, "kind": "sinusoid"}}
+        per = data.get("kinematics")
+        if isinstance(per, dict):  # [kinematics.LABEL]: the fields not given are [kinematic]'s
+            shared = data.get("kinematic", {})
+            if isinstance(shared, BaseModel):
+                shared = shared.model_dump()
+            if isinstance(shared, dict):
+                per = {k: {**shared, **v} if isinstance(v, dict) else v for k, v in per.items()}
+                data = {**data, "kinematics": per}
         return data
 
     @model_validator(mode="after")
@@ -437,7 +448,7 @@ class Scenario(BaseModel):
                 robot=self.robot,
                 uncertainty=self.uncertainty,
                 reference=self.reference,
-                kinematic=self.kinematic,
+                kinematic=self.kinematic_of(lab),
                 disturbance=self.disturbance,
                 initial=self.initial.as_tuple(),
                 period=self.control.period,
@@ -451,6 +462,11 @@ class Scenario(BaseModel):
             )
             for lab in labels
         ]
+
+    def kinematic_of(self, label: str) -> KinematicGains:
+        """The kinematic loop controller ``label`` runs: its ``[kinematics.LABEL]`` table, else
+        ``[kinematic]``."""
+        return (self.kinematics or {}).get(label, self.kinematic)
 
     def controller_label(self, name: str, option: str = "controller") -> str:
         """The label of the controller ``name`` names: a label of ``[controllers]``, the same
@@ -713,6 +729,11 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                 (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
             )
     out.extend(_name_problems(sc))
+    for lab in sc.kinematics or {}:
+        if lab not in sc.controllers:
+            out.append(
+                (f"kinematics.{lab}", f"unknown controller (known: {', '.join(sc.controllers)})")
+            )
     out.extend(plant_problems(sc.plant, sc.control.period))
     if not out:
         out.extend(model_problems(sc.robot.perturbed(sc.uncertainty), sc.plant))

@@ -38,11 +38,17 @@ from dataclasses import KW_ONLY, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ..control.kinematic import KinematicGains
 from ..control.smc import LawParams, Tunable
 from ..output.tune_files import _fail_reason, finished_trials, tune_html, write_tune_files
 from . import robustness  # the robustness checks of validation and the robust objective
 from .assumptions import rewrite_tuned  # [assumptions] that name a tuned field of several laws
-from .tune_draws import DrawSet, check_vary  # noqa: F401  (re-exported: the trials' draws)
+from .tune_draws import (  # noqa: F401  (re-exported: the trials' draws)
+    DrawSet,
+    check_vary,
+    check_vary_kinematic,
+)
+from .tune_kinematic import LOOP_LABEL
 from .tune_objective import (  # noqa: F401  (re-exported: the objective)
     NoScoredTrial,
     Objective,
@@ -61,12 +67,15 @@ from .tune_sampling import (  # noqa: F401  (re-exported: the sampler and the tr
     OPTUNA_MISSING,
     _optuna,
     _sampler,
+    kin_param_names,
     law_with,
     param_names,
+    params_to_kin,
     params_to_law,
     rounded_gains,
     stream_seed,
     suggest,
+    suggest_kinematic,
 )
 from .tune_signals import _deferred_signals
 from .tune_storage import (  # noqa: F401  (re-exported: the study's storage)
@@ -102,6 +111,7 @@ from .tunespec import (  # noqa: F401  (re-exported: the schema side of tune)
     TuneSpec,
     _default_spec,
     _space_of,
+    kinematic_space,
     odd_pairs,
     search_space,
     tunable_labels,
@@ -158,6 +168,9 @@ class TuneRun:
     #: per best trial: whether ``best`` holds its gains rounded to :data:`GAIN_DIGITS` (False:
     #: rounding broke a constraint of the law, the gains are the trial's own)
     rounded: list[bool] = field(default_factory=list)
+    #: per best trial, the kinematic loop tuned with it (``[tune] kinematic = "joint"``); None
+    #: when the study keeps the scenario's
+    kinematic: list[KinematicGains] | None = None
 
 
 @dataclass(frozen=True)
@@ -195,20 +208,31 @@ def optimize(
     own_storage: bool = False,
     progress: Callable[[int, int], None] | None = None,
     on_trial: Callable[[TrialNote], None] | None = None,
+    loop: Sequence[str] = (),
 ) -> TuneRun:
     """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials;
     ``progress(done, trials)`` at the start and as trials finish, ``on_trial(note)`` after each
     finished trial of this process (:class:`TrialNote`: its score or why it failed, the best
-    so far)."""
+    so far).  With ``loop`` (the laws' labels; ``label`` is then
+    :data:`~.tune_kinematic.LOOP_LABEL`) the study tunes the shared kinematic loop alone, each
+    trial scored by the mean of those laws' scores at their scenario gains
+    (:mod:`.tune_kinematic`)."""
+    from .tune_kinematic import LoopDraws
+
     optuna = _optuna()
     spec = scenario.tune or _default_spec()
-    space = search_space(scenario, label)
+    space = kinematic_space(spec) if loop else search_space(scenario, label)
     ident = study_identity(scenario, label, draws, seed, sampler)
     t_start = time.perf_counter()
-    drawset = robustness.tuning_draws(scenario, label, draws, seed)  # [tune] robust: expanded
     cores = os.cpu_count() or 1
-    drawset.threads = max(1, cores // max(1, workers))
-    objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
+    threads = max(1, cores // max(1, workers))
+    if loop:
+        lds = LoopDraws.build(scenario, loop, draws, seed, threads)
+        objective = lds.objective
+    else:
+        drawset = robustness.tuning_draws(scenario, label, draws, seed)  # [tune] robust: more
+        drawset.threads = threads
+        objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
     multi = spec.objective.pareto is not None
     directions = ["minimize"] * len(spec.objective.names)
     study = optuna.create_study(
@@ -249,16 +273,27 @@ def optimize(
     )
     kernel = [0.0]
     ran = [0]
+    # [tune] kinematic = "joint": each trial draws the kinematic loop with the law's gains
+    kspace = kinematic_space(spec) if spec.kinematic_mode == "joint" and not loop else {}
+    kin_base = scenario.kinematic if loop else scenario.kinematic_of(label)
 
-    def pick(trial) -> LawParams:
+    def pick(trial):
         ran[0] += 1
-        return suggest(trial, space, drawset.base, spec.max_q)
+        if loop:
+            return suggest_kinematic(trial, space, kin_base)
+        law = suggest(trial, space, drawset.base, spec.max_q)
+        return (law, suggest_kinematic(trial, kspace, kin_base)) if kspace else law
 
-    def measure(trial, law: LawParams):
+    def measure(trial, gains):
         t0 = time.perf_counter()
-        rows = drawset.run(law)
-        kernel[0] += time.perf_counter() - t0
-        sc = objective.score(rows)
+        if loop:
+            sc = lds.score(gains)
+            kernel[0] += time.perf_counter() - t0
+        else:
+            law, kin = gains if kspace else (gains, None)
+            rows = drawset.run(law, kin)
+            kernel[0] += time.perf_counter() - t0
+            sc = objective.score(rows)
         for key, value in score_attrs(sc).items():
             trial.set_user_attr(key, value)
         if sc.diverged == sc.draws:
@@ -364,13 +399,30 @@ def optimize(
     # the Pareto points by the sum of their (normalised) objectives: best.toml holds the first
     bests = sorted(bests, key=lambda t: (sum(t.values), t.number))[:10]
     # the gains as best.toml writes them (rounded), so that the held-out scores are theirs
-    written = [rounded_gains(params_to_law(drawset.base, space, t.params), space) for t in bests]
+    if loop:  # the shared kinematic loop: no law's gains
+        written: list[tuple[LawParams, bool]] = []
+        kins: list[KinematicGains] | None = [
+            params_to_kin(kin_base, space, t.params) for t in bests
+        ]
+        lds.threads = cores
+        m, hs = spec.validation_draws, spec.held_out_seed
+        untuned = lds.held_out(None, m, hs)
+        assert kins is not None
+        validation = [_score_doc(lds.held_out(k, m, hs)) for k in kins]
+    else:
+        written = [
+            rounded_gains(params_to_law(drawset.base, space, t.params), space) for t in bests
+        ]
+        kins = [params_to_kin(kin_base, kspace, t.params) for t in bests] if kspace else None
+        # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
+        held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
+        held.threads = cores
+        untuned = objective.score(held.run(held.base))
+        validation = [
+            _score_doc(objective.score(held.run(law, kins[i] if kins else None)))
+            for i, (law, _) in enumerate(written)
+        ]
     laws = [law for law, _ in written]
-    # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
-    held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
-    held.threads = cores
-    untuned = objective.score(held.run(held.base))
-    validation = [_score_doc(objective.score(held.run(law))) for law in laws]
     return TuneRun(
         label,
         study,
@@ -385,6 +437,7 @@ def optimize(
         kernel[0],
         ran[0],
         rounded=[r for _, r in written],
+        kinematic=kins,
     )
 
 
@@ -431,6 +484,12 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "best_gains": [law.model_dump(mode="json") for law in run.best],
         # (True: rounded to GAIN_DIGITS significant digits, and validated so)
         "best_gains_rounded": run.rounded,
+        # the kinematic loop tuned with the gains ([tune] kinematic = "joint" or "shared")
+        **(
+            {"best_kinematic": [k.model_dump(mode="json") for k in run.kinematic]}
+            if run.kinematic
+            else {}
+        ),
         "best_values": [list(run.study.trials[n].values) for n in run.best_numbers],
         "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
         "trial_states": states,
@@ -466,6 +525,43 @@ def tuned_scenario(tuned: Scenario, doc: dict, spaces: dict[str, dict[str, Tunab
             f"{d['best_trials'][0]}), replacing the values of scenario {doc['scenario']!r}."
             + (f" {old}" if old else "")
         )
+    mode = doc.get("kinematic", "fixed")
+    kin = ", ".join(KinematicGains.TUNABLE)  # (the tuned fields)
+
+    def values(entry: dict) -> str:  # the written values of a tuned loop
+        k = entry["best_kinematic"][0]
+        return ", ".join(f"{f} = {k[f]:g}" for f in KinematicGains.TUNABLE)
+
+    if mode == "shared":  # one loop for every law: [kinematic]
+        loop = doc["kinematic_loop"]
+        for f in KinematicGains.TUNABLE:
+            assumptions.pop(f"kinematic.{f}", None)
+        old = assumptions.pop("kinematic", None)
+        assumptions["kinematic"] = (
+            f"{values(loop)}: {kin} tuned once by smctrack tune for {', '.join(spaces)} (study "
+            f"tune-{LOOP_LABEL}, trial {loop['best_trials'][0]}: the mean of their scores at "
+            f"their own gains), replacing the values of scenario {doc['scenario']!r}; each "
+            "law's gains were then tuned with this loop." + (f" {old}" if old else "")
+        )
+    elif mode == "joint":  # a loop per law: [kinematics.LABEL]
+        for lab in spaces:
+            d = doc["controllers"][lab]
+            assumptions[f"kinematics.{lab}"] = (
+                f"{values(d)}: {lab}'s kinematic loop ({kin}), tuned with its gains by "
+                f"smctrack tune (study tune-{lab}, trial {d['best_trials'][0]})."
+            )
+        for f in KinematicGains.TUNABLE:  # (about [kinematic]: not the tuned laws' loops)
+            if (text := assumptions.get(f"kinematic.{f}")) is not None:
+                assumptions[f"kinematic.{f}"] = (
+                    f"{text.rstrip()} (Not for {', '.join(spaces)}: smctrack tune set their "
+                    f"{f}; see kinematics.LABEL.)"
+                )
+        old = assumptions.pop("kinematic", None)
+        assumptions["kinematic"] = (
+            f"The values of scenario {doc['scenario']!r} (not tuned), run by the controllers "
+            f"without a [kinematics.LABEL] table (the tuned ones, {', '.join(spaces)}, have "
+            "one)." + (f" {old}" if old else "")
+        )
     labels = ", ".join(spaces)
     description = f"{tuned.description} (gains of {labels} tuned by smctrack tune)".strip()
     return type(tuned).model_validate(
@@ -497,6 +593,19 @@ def best_toml(tuned: Scenario, doc: dict, spec: TuneSpec, where: str) -> str:
             f"{fmt(d['best_values'][0])} on the tuning draws; held-out {names} "
             f"{fmt(v['tuned'][0]['values'])} (untuned {fmt(v['untuned']['values'])}) on "
             f"{v['untuned']['draws']} fresh draws (seed {spec.held_out_seed})."
+        )
+    if doc.get("kinematic") == "joint":
+        lines.append(
+            "# The kinematic loop (k1, k2, adaptation_gain) tuned with each law's gains, same "
+            "budget: [kinematics.LABEL]."
+        )
+    elif doc.get("kinematic") == "shared":
+        loop = doc["kinematic_loop"]
+        lines.append(
+            f"# The kinematic loop (k1, k2, adaptation_gain) tuned once for every law (study "
+            f"tune-{LOOP_LABEL}, trial {loop['best_trials'][0]}, {fmt(loop['best_values'][0])}: "
+            "the mean of the laws' scores at their own gains), then each law with it: "
+            "[kinematic]."
         )
     lines.append(f"# {names}: {score_words(spec.objective, doc['draws'])}.")
     if rounded:
@@ -613,9 +722,19 @@ def run_tune(
     from .sweep import SweepPlan
 
     plan = SweepPlan.from_scenario(scenario)
+    mode = spec.kinematic_mode
+    kspace = kinematic_space(spec)
     for lab in controllers:  # bad input first
         search_space(scenario, lab)
         check_vary(plan, lab)
+        if mode != "fixed":
+            check_vary_kinematic(plan, lab)
+    if mode == "shared" and scenario.kinematics:
+        raise ValueError(
+            f'{scenario.name}: kinematics: [tune] kinematic = "shared" tunes the one '
+            "[kinematic] loop of every law; remove the [kinematics.LABEL] tables (or tune with "
+            'kinematic = "joint")'
+        )
     optuna = _optuna()
     _sampler(optuna, sampler, seed, spec.objective.pareto is not None)
     tuned_spec = spec.model_copy(update={"draws": draws, "seed": seed})
@@ -625,13 +744,17 @@ def run_tune(
     if own:
         check_study_folder(out, resume, overwrite)
     if own and resume:
-        for lab in controllers:
+        # (shared: the laws' studies were made with the tuned loop; optimize checks them)
+        for lab in [LOOP_LABEL] if mode == "shared" else controllers:
             check_sqlite_study(
                 out / "study.db",
                 f"tune-{lab}",
                 study_identity(scenario, lab, draws, seed, sampler),
                 len(spec.objective.names),
-                param_names(search_space(scenario, lab)),
+                kin_param_names(kspace)
+                if lab == LOOP_LABEL
+                else param_names(search_space(scenario, lab))
+                | (kin_param_names(kspace) if mode == "joint" else set()),
             )
     elif not own:  # another database: opened and checked before anything is written
         assert storage is not None
@@ -670,6 +793,7 @@ def run_tune(
         "trials": trials,
         "workers": workers,
         "precision": spec.kernel_precision,
+        **({} if mode == "fixed" else {"kinematic": mode}),
         "controllers": {},
     }
     with output_folder(out, "tune", job, overwrite=overwrite, resume=resume) as folder:
@@ -690,12 +814,35 @@ def run_tune(
             with _storage_errors(out / "study.db" if own else storage):
                 rdb = _rdb(optuna, url, own)
         tuned = scenario
-        for lab in controllers:
+        law_scenario = scenario  # (shared: with the tuned loop)
+        for lab in [LOOP_LABEL, *controllers] if mode == "shared" else controllers:
             cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
             tcb = None if on_trial is None else (lambda t, lab=lab: on_trial(lab, t))
+            if lab == LOOP_LABEL:  # the shared loop first, every law at its scenario gains
+                with _storage_errors(out / "study.db" if own else storage):
+                    run = optimize(
+                        scenario,
+                        lab,
+                        trials=trials,
+                        storage=rdb,
+                        study_name=f"tune-{lab}",
+                        draws=draws,
+                        seed=seed,
+                        sampler=sampler,
+                        workers=workers,
+                        own_storage=own,
+                        progress=cb,
+                        on_trial=tcb,
+                        loop=controllers,
+                    )
+                doc["kinematic_loop"] = write_outputs(run, scenario, out / LOOP_LABEL, figures)
+                assert run.kinematic is not None
+                kin = run.kinematic[0].model_dump(mode="python")
+                law_scenario = tuned = scenario.with_changes(kinematic=kin)
+                continue
             with _storage_errors(out / "study.db" if own else storage):
                 run = optimize(
-                    scenario,
+                    law_scenario,
                     lab,
                     trials=trials,
                     storage=rdb,
@@ -709,9 +856,12 @@ def run_tune(
                     on_trial=tcb,
                 )
             sub = out if len(controllers) == 1 else out / lab
-            doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
-            robustness.after_tune(doc["controllers"][lab], run, scenario, sub)  # fragile flags
-            tuned = tuned.with_changes(controllers={lab: run.best[0].model_dump(mode="python")})
+            doc["controllers"][lab] = write_outputs(run, law_scenario, sub, figures)
+            robustness.after_tune(doc["controllers"][lab], run, law_scenario, sub)  # fragile
+            changes: dict[str, Any] = {"controllers": {lab: run.best[0].model_dump(mode="python")}}
+            if run.kinematic:  # joint: the law's own loop
+                changes["kinematics"] = {lab: run.kinematic[0].model_dump(mode="python")}
+            tuned = tuned.with_changes(**changes)
         spaces = {lab: search_space(scenario, lab) for lab in controllers}
         tuned = tuned_scenario(tuned, doc, spaces)
         tuned = rewrite_tuned(tuned, {k: _gain_fields(v) for k, v in spaces.items()})

@@ -9,13 +9,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..control.kinematic import KinematicGains
 from ..control.smc import CONTROLLERS, LawParams
 from .tunespec import _default_spec
 
 if TYPE_CHECKING:
     from .scenario import Scenario
 
-__all__ = ["DrawSet", "check_vary"]
+__all__ = ["DrawSet", "check_vary", "check_vary_kinematic"]
 
 
 def check_vary(plan, label: str) -> None:
@@ -29,6 +30,22 @@ def check_vary(plan, label: str) -> None:
                 f"sweep.vary.{path}: varies a gain of controller {label!r}, which tune "
                 "sets; remove it from [sweep.vary] to tune this controller"
             )
+
+
+def check_vary_kinematic(plan, label: str) -> None:
+    """ValueError when the [sweep.vary] table of ``plan`` varies a gain of the kinematic loop
+    of controller ``label`` (``[kinematic]``, ``[kinematics.LABEL]``), which tune sets itself
+    with ``[tune] kinematic = "joint"`` or ``"shared"``."""
+    from .distributions import field_paths
+
+    for path in plan.spec.vary:
+        for k in field_paths(plan.base_data, path):
+            if k[:1] == ("kinematic",) or k[:2] == ("kinematics", label):
+                raise ValueError(
+                    f"sweep.vary.{path}: varies the kinematic loop, which tune sets with [tune] "
+                    'kinematic = "joint" or "shared"; remove it from [sweep.vary] or tune with '
+                    'kinematic = "fixed"'
+                )
 
 
 @dataclass
@@ -62,8 +79,9 @@ class DrawSet:
         precision = (scenario.tune or _default_spec()).kernel_precision
         return cls(label, scenario.controllers[label], arrays, seed, draws, precision=precision)
 
-    def run(self, law: LawParams) -> np.ndarray:
-        """Batch rows (K, len(BATCH_COLUMNS)) of ``law`` on every draw."""
+    def run(self, law: LawParams, kin: KinematicGains | None = None) -> np.ndarray:
+        """Batch rows (K, len(BATCH_COLUMNS)) of ``law`` on every draw, with the kinematic loop
+        ``kin`` (None: the scenario's)."""
         from ..engine.batch import run_batch_arrays
 
         if CONTROLLERS[law.kind].code != self.arrays["kind"]:
@@ -71,4 +89,6 @@ class DrawSet:
         a = dict(self.arrays)
         n_gains = CONTROLLERS[law.kind].n_gains  # the law's own gain vector
         a["g"] = np.ascontiguousarray(np.broadcast_to(law.as_array(), (self.draws, n_gains)))
+        if kin is not None:
+            a["kin"] = np.ascontiguousarray(np.broadcast_to(kin.as_array(), a["kin"].shape))
         return run_batch_arrays(a, threads=self.threads, precision=self.precision)

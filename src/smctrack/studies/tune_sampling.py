@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from ..control.kinematic import KinematicGains
 from ..control.smc import LawParams, Tunable
 from .tune_objective import TrialFailed
 from .tunespec import odd_pairs
@@ -128,3 +129,39 @@ def stream_seed(seed: int, trials_so_far: int) -> int:
     if trials_so_far == 0:
         return seed
     return int(np.random.SeedSequence([seed, trials_so_far]).generate_state(1)[0])
+
+
+#: the prefix of the kinematic loop's Optuna parameters (``kinematic.k1``): super-twisting's own
+#: gains are named k1 and k2 too
+KIN_PREFIX = "kinematic."
+
+
+def suggest_kinematic(trial, space: dict[str, Tunable], base: KinematicGains) -> KinematicGains:
+    """The trial's kinematic loop: every gain of ``space`` (:func:`~.tunespec.kinematic_space`)
+    drawn by ``trial`` as ``kinematic.NAME``, the rest from ``base``."""
+    vals = {
+        name: trial.suggest_float(KIN_PREFIX + name, t.low, t.high, log=t.scale == "log")
+        for name, t in space.items()
+    }
+    return kin_with(base, vals)
+
+
+def kin_with(base: KinematicGains, vals: dict[str, Any]) -> KinematicGains:
+    """``base`` with the values ``vals``, validated (TrialFailed when they are rejected)."""
+    try:
+        return KinematicGains.model_validate({**base.model_dump(), **vals})
+    except ValueError as exc:
+        raise TrialFailed(f"invalid kinematic gains {vals}: {exc}") from None
+
+
+def params_to_kin(base: KinematicGains, space: dict[str, Tunable], params: dict) -> KinematicGains:
+    """The kinematic loop of a finished trial's ``params``, rounded to :data:`GAIN_DIGITS`
+    significant digits (as best.toml writes it)."""
+    return kin_with(
+        base, {name: float(f"{params[KIN_PREFIX + name]:.{GAIN_DIGITS}g}") for name in space}
+    )
+
+
+def kin_param_names(space: dict[str, Tunable]) -> set[str]:
+    """The names of the Optuna parameters of the kinematic loop (:func:`suggest_kinematic`)."""
+    return {KIN_PREFIX + name for name in space}

@@ -44,6 +44,9 @@ def study_identity(
     unseeded = scenario.model_copy(update={"tune": plain})
     tables = without_fields(unseeded.model_dump(mode="json", exclude_none=True), RESUME_IGNORES)
     text = json.dumps(tables, sort_keys=True)
+    # [tune] kinematic, named on its own (only when not "fixed": a fixed study's identity is
+    # that of an earlier smctrack)
+    mode = {} if spec.kinematic_mode == "fixed" else {"kinematic": spec.kinematic_mode}
     return {
         "scenario": scenario.name,
         "scenario_sha": hashlib.sha256(text.encode()).hexdigest()[:16],
@@ -59,6 +62,7 @@ def study_identity(
         "seed": seed,
         "sampler": sampler,
         "precision": spec.kernel_precision,
+        **mode,
         "code": code_hash() + (f"|{laws}" if (laws := laws_digest([law_kind])) else ""),
     }
 
@@ -69,6 +73,12 @@ _NEWER_KEYS = ("sampler", "precision")
 
 def _mismatch(where: str, stored: dict, want: dict) -> str | None:
     """The one line that says how ``stored`` (a study's identity) differs from ``want``."""
+    old_mode, new_mode = stored.get("kinematic", "fixed"), want.get("kinematic", "fixed")
+    if old_mode != new_mode and stored.get("controller") == want.get("controller"):
+        return (
+            f'{where}: [tune] kinematic: the study was run with "{old_mode}", this run asks '
+            f'for "{new_mode}" (or --kinematic); use a new --out'
+        )
     for key, what in (
         ("scenario", "scenario"),
         ("controller", "controller"),

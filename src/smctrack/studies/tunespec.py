@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from ..control.kinematic import KinematicGains
 from ..control.smc import CONTROLLERS, LawParams, Tunable
 
 if TYPE_CHECKING:
@@ -20,10 +21,12 @@ __all__ = [
     "OBJECTIVE_METRICS",
     "RISKS",
     "SAMPLERS",
+    "KINEMATIC_MODES",
     "GainRange",
     "TuneObjective",
     "TuneSpec",
     "odd_pairs",
+    "kinematic_space",
     "search_space",
     "tunable_labels",
     "tune_problems",
@@ -40,6 +43,9 @@ OBJECTIVE_METRICS = (
     "final_position_error",
 )
 RISKS = ("mean", "quantile", "cvar")
+#: ``[tune] kinematic``: the kinematic loop kept (``fixed``), tuned once for every law and then
+#: kept while each law is tuned (``shared``), or tuned with each law's gains (``joint``)
+KINEMATIC_MODES = ("fixed", "shared", "joint")
 SAMPLERS = ("tpe", "cmaes", "random")
 
 
@@ -138,8 +144,21 @@ class TuneSpec(BaseModel):
         description="score each trial over its draws under the robustness checks' "
         "perturbations too (smctrack.studies.robustness.tuning_draws)",
     )
+    # None is "fixed" and is left out of the scenario text (as precision)
+    kinematic: Literal["fixed", "shared", "joint"] | None = Field(
+        None,
+        description="the kinematic loop's gains: fixed (default), shared (tuned once, then each "
+        "law) or joint (with each law's gains); docs/tuning.md",
+    )
     gains: dict[str, dict[str, GainRange]] = {}
+    # [tune.kinematic_gains.NAME]: the kinematic loop's ranges (None: the defaults, left out)
+    kinematic_gains: dict[str, GainRange] | None = None
     objective: TuneObjective = TuneObjective()
+
+    @property
+    def kinematic_mode(self) -> str:
+        """``kinematic``, "fixed" when unset."""
+        return self.kinematic or "fixed"
 
     @property
     def kernel_precision(self) -> str:
@@ -168,7 +187,9 @@ def odd_pairs(low: float, high: float, max_q: int) -> list[tuple[int, int]]:
     return sorted(out, key=out.__getitem__)
 
 
-def _field_floor(cls: type[LawParams], name: str) -> tuple[float, bool] | None:
+def _field_floor(
+    cls: type[LawParams] | type[KinematicGains], name: str
+) -> tuple[float, bool] | None:
     """(bound, strict) of a field's lower limit (gt / ge), if it has one."""
     for m in cls.model_fields[name].metadata:
         if getattr(m, "gt", None) is not None:
@@ -229,6 +250,35 @@ def _space_of(law: LawParams, spec: TuneSpec | None, label: str) -> dict[str, Tu
     return space
 
 
+def kinematic_space(spec: TuneSpec | None) -> dict[str, Tunable]:
+    """The kinematic loop's search space: :attr:`KinematicGains.TUNABLE` with the ranges of
+    ``[tune.kinematic_gains]``; ValueError('tune.kinematic_gains.NAME: ...') on a bad one."""
+    declared = KinematicGains.TUNABLE
+    space = dict(declared)
+    for name, rng in ((spec.kinematic_gains if spec else None) or {}).items():
+        where = f"tune.kinematic_gains.{name}"
+        if name not in declared:
+            raise ValueError(
+                f"{where}: unknown gain of the kinematic loop (tunable: {', '.join(declared)})"
+            )
+        d = declared[name]
+        low = d.low if rng.low is None else rng.low
+        high = d.high if rng.high is None else rng.high
+        scale = d.scale if rng.scale is None else rng.scale
+        if not low < high:
+            raise ValueError(
+                f"{where}: empty or inverted range low = {low:g}, high = {high:g} (need low < high)"
+            )
+        if scale == "log" and not low > 0:
+            raise ValueError(f"{where}.low: a log-scale range needs low > 0, got {low:g}")
+        floor = _field_floor(KinematicGains, name)
+        if floor is not None and (low < floor[0] or (floor[1] and low == floor[0])):
+            op = ">" if floor[1] else ">="
+            raise ValueError(f"{where}.low: {name} must be {op} {floor[0]:g}, got {low:g}")
+        space[name] = Tunable(low, high, scale)
+    return space
+
+
 def search_space(scenario: Scenario, label: str) -> dict[str, Tunable]:
     """The gains of controller ``label`` that tune searches: the law's defaults
     (:attr:`~smctrack.control.registry.ControllerSpec.tunable`: the ``TUNABLE`` of its parameter
@@ -256,6 +306,11 @@ def tune_problems(sc: Scenario) -> list[tuple[str, str]]:
     spec = sc.tune
     if spec is None:
         return out
+    try:
+        kinematic_space(spec)
+    except ValueError as exc:
+        path, msg = str(exc).split(": ", 1)
+        out.append((path, msg))
     for label in spec.gains:
         if label not in sc.controllers:
             out.append(
