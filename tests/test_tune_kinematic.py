@@ -229,3 +229,14 @@ def test_joint_refuses_a_sweep_that_varies_the_kinematic_loop(tiny, tmp_path):
     with pytest.raises(ValueError, match=r"sweep\.vary\.kinematic\.k1: varies the kinematic"):
         run_tune(sc, tmp_path / "v", TuneOptions(["ntsm"], trials=1, draws=2, figures=False))
     assert not (tmp_path / "v").exists()
+
+
+def test_a_shared_study_resumes_with_its_loop_and_refuses_joint(tiny, tmp_path):
+    sc = _mode(tiny, "shared")
+    out = tmp_path / "s"
+    opts = {"draws": 2, "figures": False}
+    first = run_tune(sc, out, TuneOptions(["ntsm"], trials=2, **opts))
+    again = run_tune(sc, out, TuneOptions(["ntsm"], trials=2, resume=True, **opts))
+    assert again["kinematic_loop"]["best_kinematic"] == first["kinematic_loop"]["best_kinematic"]
+    with pytest.raises(ValueError, match=r'kinematic: the study was run with "shared", this run'):
+        run_tune(_mode(tiny, "joint"), out, TuneOptions(["ntsm"], trials=2, resume=True, **opts))
