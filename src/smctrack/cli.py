@@ -1332,6 +1332,7 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, robust, **option
                 progress=progress,
                 on_start=lambda: _compile_notice(con, tuned_only, batch=True),
                 on_trial=on_trial,
+                on_estimate=click.echo,  # (the MuJoCo plant: the estimated wall time)
             )
         except Exception:  # an error after a signal is the signal's (_SignalLatch.fired)
             _check_signals()
@@ -1351,6 +1352,13 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, robust, **option
             f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])}): "
             f"{score_words(spec.objective, held, fresh=True)}"
         )
+        if "validation_reduced" in d:  # (a MuJoCo tune: held out on the reduced plant too)
+            r = d["validation_reduced"]
+            click.echo(
+                f"{label}: on the reduced plant: held-out {names} "
+                f"{', '.join(f'{x:.4g}' for x in r['tuned'][0]['values'])} (untuned "
+                f"{', '.join(f'{x:.4g}' for x in r['untuned']['values'])})"
+            )
         if d.get("fragile"):  # (robustness checks of the held-out draws, validation.md)
             click.echo(d["fragile"])
     _parquet_note("trials.parquet")

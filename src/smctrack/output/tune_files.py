@@ -107,13 +107,17 @@ def trials_csv(run: TuneRunData, names: tuple[str, ...], metrics: tuple[str, ...
 TRIALS_INTEGERS = ("number", "diverged", "saturated")
 
 
-def validation_markdown(run: TuneRunData, spec: Any, names: tuple[str, ...]) -> str:
+def validation_markdown(
+    run: TuneRunData, spec: Any, names: tuple[str, ...], plant: str | None = None
+) -> str:
     """validation.md: the held-out scores of the untuned and the best trials' gains
-    (``spec``: the ``[tune]`` table the run was made with)."""
+    (``spec``: the ``[tune]`` table the run was made with; ``plant``: the plant the scores are
+    of, named in the title, e.g. ``"reduced"`` for a MuJoCo tune's second table)."""
     o = spec.objective
     what = f"{o.risk}" + ("" if o.risk == "mean" else f" at level {o.level:g}")
+    on = "" if plant is None else f", on the {plant} plant"
     lines = [
-        f"# Held-out validation: {run.label}",
+        f"# Held-out validation: {run.label}{on}",
         "",
         f"{spec.validation_draws} fresh draws of [sweep.vary] (seed {spec.held_out_seed}; the "
         f"tuning used seed {spec.seed}); risk measure: {what}; lower is better.",

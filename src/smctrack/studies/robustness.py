@@ -319,13 +319,13 @@ def check_gains(
         except ValueError as exc:  # (e.g. a plant the scenario's settings do not fit)
             doc["skipped"].append({"name": p.name, "why": str(exc).splitlines()[0]})
             continue
-        doc["perturbations"].append(
-            {"name": p.name, "what": p.what, "draws": int(rows[0].shape[0])}
-        )
+        # the draws both runs have (the reduced plant of a MuJoCo scenario runs them all, its
+        # nominal the first ENGINE_DRAWS)
+        n = min(rows[0].shape[0], nominal[0].shape[0])
+        doc["perturbations"].append({"name": p.name, "what": p.what, "draws": int(n)})
         res: dict[str, dict] = {}
         for g, r, (m0, bad0) in zip(names, rows, nom, strict=True):
-            n = r.shape[0]
-            m1, bad1 = _metrics(r)
+            m1, bad1 = _metrics(r[:n])
             ok = ~bad0[:n] & ~bad1
             before = {k: _mean(v[:n][ok]) for k, v in m0.items()}
             after = {k: _mean(v[ok]) for k, v in m1.items()}
@@ -478,16 +478,16 @@ def tuning_draws(scenario: Scenario, label: str, draws: int, seed: int):
     ``draws`` draws, or with ``[tune] robust = true`` a :class:`RobustDrawSet` of the same
     draws nominal and under each perturbation of the reduced plant (the engine has no batch
     kernel: its check stays in validation)."""
-    from .tune_draws import DrawSet
+    from .tune_draws import build_draws
 
-    nominal = DrawSet.build(scenario, label, draws, seed)
+    nominal = build_draws(scenario, label, draws, seed)  # (on a MuJoCo scenario: engine runs)
     if not (scenario.tune and scenario.tune.robust):
         return nominal
     perts, _ = perturbations(scenario, engine=False)
     parts, names = [nominal], ["nominal"]
     for p in perts:
         sp = scenario.with_changes(f"{scenario.name} ({p.name})", **p.changes)
-        parts.append(DrawSet.build(sp, label, draws, seed))
+        parts.append(build_draws(sp, label, draws, seed))
         names.append(p.name)
     return RobustDrawSet(label, nominal.base, parts, names)
 

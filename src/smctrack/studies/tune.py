@@ -28,6 +28,7 @@ result files :mod:`smctrack.output.tune_files` (their names are importable from 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import textwrap
 import threading
@@ -42,7 +43,12 @@ from ..control.smc import LawParams, Tunable
 from ..output.tune_files import _fail_reason, finished_trials, tune_html, write_tune_files
 from . import robustness  # the robustness checks of validation and the robust objective
 from .assumptions import rewrite_tuned  # [assumptions] that name a tuned field of several laws
-from .tune_draws import DrawSet, check_vary  # noqa: F401  (re-exported: the trials' draws)
+from .tune_draws import (  # noqa: F401  (re-exported: the trials' draws)
+    DrawSet,
+    EngineDrawSet,
+    build_draws,
+    check_vary,
+)
 from .tune_objective import (  # noqa: F401  (re-exported: the objective)
     NoScoredTrial,
     Objective,
@@ -158,6 +164,9 @@ class TuneRun:
     #: per best trial: whether ``best`` holds its gains rounded to :data:`GAIN_DIGITS` (False:
     #: rounding broke a constraint of the law, the gains are the trial's own)
     rounded: list[bool] = field(default_factory=list)
+    #: a tune on the MuJoCo plant: the held-out validation on the reduced plant too,
+    #: ``{"untuned": score, "tuned": [score per best trial]}`` (None on the reduced plant)
+    validation_reduced: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -195,11 +204,13 @@ def optimize(
     own_storage: bool = False,
     progress: Callable[[int, int], None] | None = None,
     on_trial: Callable[[TrialNote], None] | None = None,
+    on_estimate: Callable[[str], None] | None = None,
 ) -> TuneRun:
     """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials;
     ``progress(done, trials)`` at the start and as trials finish, ``on_trial(note)`` after each
     finished trial of this process (:class:`TrialNote`: its score or why it failed, the best
-    so far)."""
+    so far); on the MuJoCo plant ``on_estimate(line)`` once before the trials, with the
+    estimated wall time (:func:`estimate_line`)."""
     optuna = _optuna()
     spec = scenario.tune or _default_spec()
     space = search_space(scenario, label)
@@ -208,7 +219,9 @@ def optimize(
     drawset = robustness.tuning_draws(scenario, label, draws, seed)  # [tune] robust: expanded
     cores = os.cpu_count() or 1
     drawset.threads = max(1, cores // max(1, workers))
+    t_base = time.perf_counter()
     objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
+    t_base = time.perf_counter() - t_base
     multi = spec.objective.pareto is not None
     directions = ["minimize"] * len(spec.objective.names)
     study = optuna.create_study(
@@ -271,6 +284,8 @@ def optimize(
 
     done = sum(map(_counted, study.get_trials(deepcopy=False)))
     remaining = max(0, trials - done)
+    if on_estimate is not None and scenario.plant.kind != "reduced":
+        on_estimate(estimate_line(scenario, label, drawset, t_base, remaining, multi))
     noted = [done]
     note_lock = threading.Lock()
 
@@ -367,10 +382,21 @@ def optimize(
     written = [rounded_gains(params_to_law(drawset.base, space, t.params), space) for t in bests]
     laws = [law for law, _ in written]
     # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
-    held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
+    held = build_draws(scenario, label, spec.validation_draws, spec.held_out_seed)
     held.threads = cores
     untuned = objective.score(held.run(held.base))
     validation = [_score_doc(objective.score(held.run(law))) for law in laws]
+    on_reduced = None
+    if scenario.plant.kind != "reduced":  # and on the reduced plant: the same draws, scales
+        reduced = scenario.with_changes(
+            f"{scenario.name} (reduced plant)", plant={"kind": "reduced"}
+        )
+        held_r = DrawSet.build(reduced, label, spec.validation_draws, spec.held_out_seed)
+        held_r.threads = cores
+        on_reduced = {
+            "untuned": _score_doc(objective.score(held_r.run(held_r.base))),
+            "tuned": [_score_doc(objective.score(held_r.run(law))) for law in laws],
+        }
     return TuneRun(
         label,
         study,
@@ -385,6 +411,37 @@ def optimize(
         kernel[0],
         ran[0],
         rounded=[r for _, r in written],
+        validation_reduced=on_reduced,
+    )
+
+
+def estimate_line(
+    scenario: Scenario, label: str, drawset, seconds: float, trials: int, multi: bool
+) -> str:
+    """One line with the estimated wall time of a tune on the MuJoCo plant: ``trials`` trials
+    on the draws of ``drawset`` (its baseline took ``seconds``; a run's time is the median of
+    its draws'), the held-out validation (untuned and tuned; up to 10 Pareto points with
+    several objectives) and the robustness checks' engine runs, one engine run at a time."""
+    spec = scenario.tune or _default_spec()
+    parts = getattr(drawset, "parts", [drawset])
+    timed = [t for p in parts for t in getattr(p, "run_seconds", [])]
+    per_run = (
+        float(sorted(timed)[(len(timed) - 1) // 2]) if timed else seconds / max(1, drawset.draws)
+    )
+    m = spec.validation_draws
+    held = m * (1 + (10 if multi else 1))
+    perts, _ = robustness.perturbations(scenario, engine=False)
+    n_checks = 2 * min(m, robustness.ENGINE_DRAWS) * (1 + len(perts))
+    runs = trials * drawset.draws + held + n_checks
+    total = per_run * runs
+    when = f"{total / 60:.0f} min" if total >= 120 else f"{total:.0f} s"
+    load = ""
+    with contextlib.suppress(OSError):
+        load = f"; host load {os.getloadavg()[0]:.1f} on {os.cpu_count() or 1} cores"
+    return (
+        f"{label}: estimated wall time about {when} on the MuJoCo plant: {trials} trials x "
+        f"{drawset.draws} draws, {held} held-out and at most {n_checks} robustness runs, "
+        f"{per_run:.2g} s a run (the untuned gains' median), one engine run at a time{load}"
     )
 
 
@@ -421,6 +478,24 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         units=trials_units(run, names),
         figures=figures,
     )
+    if run.validation_reduced is not None:  # a MuJoCo tune: held out on both plants
+        from ..output.io import atomic_write_text
+        from ..output.tune_files import validation_markdown
+
+        other = dataclasses.replace(
+            run,
+            validation=run.validation_reduced["tuned"],
+            untuned_validation=run.validation_reduced["untuned"],
+        )
+        atomic_write_text(
+            folder / "validation.md",
+            validation_markdown(run, spec, names, scenario.plant.kind)
+            + "\n"
+            + validation_markdown(other, spec, names, "reduced")
+            + "\nThe reduced plant's scores use the tuning scales (of the MuJoCo plant's "
+            "draws); the engine's fields of [sweep.vary] (friction, payload, caster, slope) "
+            "do nothing there.\n",
+        )
     states: dict[str, int] = {}
     for t in finished_trials(run.study):
         states[t.state.name] = states.get(t.state.name, 0) + 1
@@ -433,6 +508,11 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         "best_gains_rounded": run.rounded,
         "best_values": [list(run.study.trials[n].values) for n in run.best_numbers],
         "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
+        # (the scenario's plant; a MuJoCo tune: "validation_reduced", the reduced plant's too)
+        "plant": scenario.plant.kind,
+        **(
+            {} if run.validation_reduced is None else {"validation_reduced": run.validation_reduced}
+        ),
         "trial_states": states,
         "trials_run": run.trials_run,
         "seconds": run.seconds,
@@ -576,13 +656,14 @@ def run_tune(
     progress: Callable[[str, int, int], None] | None = None,
     on_start: Callable[[], None] | None = None,
     on_trial: Callable[[str, TrialNote], None] | None = None,
+    on_estimate: Callable[[str], None] | None = None,
 ) -> dict:
     """Tune each of ``options.controllers`` with the same budget into ``out`` (one controller:
     its files at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``,
     and with ``options.compare`` run ``compare`` on the tuned gains into ``out/compare``.
     Returns tune.json's document.  ``on_start()`` is called once the inputs are checked, before
-    any work; ``progress(label, done, trials)`` and ``on_trial(label, note)`` as in
-    :func:`optimize`."""
+    any work; ``progress(label, done, trials)``, ``on_trial(label, note)`` and
+    ``on_estimate(line)`` as in :func:`optimize`."""
     from ..output.io import atomic_write_json, atomic_write_text, makedirs
     from ..output.outdir import job_fingerprint, output_folder
 
@@ -599,12 +680,6 @@ def run_tune(
     if scenario.sweep is None:
         raise ValueError(
             f"{scenario.name}: sweep: tune draws from [sweep.vary]; the scenario has none"
-        )
-    if scenario.plant.kind != "reduced":  # (it ran the reduced plant without saying so)
-        raise ValueError(
-            f"{scenario.name}: plant.kind: tune evaluates trials with the reduced plant's batch "
-            f'kernel; the {scenario.plant.kind} plant has none (set [plant] kind = "reduced" to '
-            "tune on the reduced model, then check best.toml on the engine with compare)"
         )
     draws = spec.draws if draws is None else draws
     seed = spec.seed if seed is None else seed
@@ -707,6 +782,7 @@ def run_tune(
                     own_storage=own,
                     progress=cb,
                     on_trial=tcb,
+                    on_estimate=on_estimate,
                 )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, scenario, sub, figures)
