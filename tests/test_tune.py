@@ -530,23 +530,6 @@ def test_bad_controller_options(short_file, tmp_path):
         assert not out.exists()
 
 
-def test_a_mujoco_scenario_is_refused(short, tmp_path):
-    # tune's trials run the reduced plant's batch kernel: a [plant] kind = "mujoco" scenario was
-    # tuned on the reduced model without a word (found by the review)
-    f = tmp_path / "mj.toml"
-    f.write_text(dump_scenario(short.with_changes(plant={"kind": "mujoco"})))
-    out = tmp_path / "out"
-    res = CliRunner().invoke(
-        main, ["tune", str(f), "--controller", "tntsm", "--trials", "2", "--out", str(out)]
-    )
-    assert res.exit_code == 2 and res.output.count("\n") == 1, res.output
-    assert res.output.startswith(
-        f"error: {short.name}: plant.kind: tune evaluates trials with the reduced plant's batch "
-        "kernel; the mujoco plant has none"
-    ), res.output
-    assert not out.exists()
-
-
 def test_resume_of_a_study_for_another_controller_or_scenario(short, short_file, tmp_path):
     out = tmp_path / "r"
     run_tune(short, out, TuneOptions(["tntsm"], trials=2, draws=2, figures=False))

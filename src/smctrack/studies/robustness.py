@@ -477,7 +477,9 @@ def tuning_draws(scenario: Scenario, label: str, draws: int, seed: int):
     """The draws a tune scores its trials on: a :class:`~smctrack.studies.tune.DrawSet` of
     ``draws`` draws, or with ``[tune] robust = true`` a :class:`RobustDrawSet` of the same
     draws nominal and under each perturbation of the reduced plant (the engine has no batch
-    kernel: its check stays in validation)."""
+    kernel: its check stays in validation; on a MuJoCo scenario the draws run on the engine,
+    and a perturbation the scenario's settings do not allow is left out, as in
+    :func:`check_gains`)."""
     from .tune_draws import build_draws
 
     nominal = build_draws(scenario, label, draws, seed)  # (on a MuJoCo scenario: engine runs)
@@ -486,7 +488,10 @@ def tuning_draws(scenario: Scenario, label: str, draws: int, seed: int):
     perts, _ = perturbations(scenario, engine=False)
     parts, names = [nominal], ["nominal"]
     for p in perts:
-        sp = scenario.with_changes(f"{scenario.name} ({p.name})", **p.changes)
+        try:
+            sp = scenario.with_changes(f"{scenario.name} ({p.name})", **p.changes)
+        except ValueError:  # (as in check_gains: e.g. a period the engine's timestep misses)
+            continue
         parts.append(build_draws(sp, label, draws, seed))
         names.append(p.name)
     return RobustDrawSet(label, nominal.base, parts, names)

@@ -18,6 +18,7 @@ from ..control.smc import CONTROLLERS, LawParams
 from .tunespec import _default_spec
 
 if TYPE_CHECKING:
+    from ..model.reference import ReferenceSamples
     from .scenario import Scenario
 
 __all__ = ["DrawSet", "EngineDrawSet", "build_draws", "check_vary"]
@@ -93,7 +94,7 @@ class EngineDrawSet:
     setups: list
     seed: int
     draws: int
-    reference: object = None  # the draws' shared reference samples (None: each its own)
+    reference: ReferenceSamples | None = None  # the draws' shared samples (None: each its own)
     threads: int | None = None
     precision: str = "exact"
     run_seconds: list[float] = field(default_factory=list)
