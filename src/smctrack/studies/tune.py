@@ -2,7 +2,10 @@
 
 Each trial evaluates one gain set on the same K draws of the scenario's ``[sweep.vary]`` table
 (run i of a sweep with the tuning seed: common random numbers) in one call of the compiled batch
-kernel; only the gain matrix changes between trials.  Per draw d the cost is::
+kernel; only the gain matrix changes between trials.  On the MuJoCo plant (``[plant] kind =
+"mujoco"``) the draws run one engine run after the other (:class:`EngineDrawSet`), the CLI
+prints the estimated wall time first (:func:`estimate_line`), and the held-out draws are
+scored on the reduced plant too.  Per draw d the cost is::
 
     J_d = sum_m w_m m_d / s_m + saturated_penalty * f_d          (a draw that did not diverge)
     J_d = max(diverged_penalty, max of J over the trial's finished draws)   (a diverged draw)
