@@ -2,7 +2,10 @@
 
 Each trial evaluates one gain set on the same K draws of the scenario's ``[sweep.vary]`` table
 (run i of a sweep with the tuning seed: common random numbers) in one call of the compiled batch
-kernel; only the gain matrix changes between trials.  Per draw d the cost is::
+kernel; only the gain matrix changes between trials.  On the MuJoCo plant (``[plant] kind =
+"mujoco"``) the draws run one engine run after the other (:class:`EngineDrawSet`), the CLI
+prints the estimated wall time first (:func:`estimate_line`), and the held-out draws are
+scored on the reduced plant too.  Per draw d the cost is::
 
     J_d = sum_m w_m m_d / s_m + saturated_penalty * f_d          (a draw that did not diverge)
     J_d = max(diverged_penalty, max of J over the trial's finished draws)   (a diverged draw)
@@ -28,6 +31,7 @@ result files :mod:`smctrack.output.tune_files` (their names are importable from 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import textwrap
 import threading
@@ -45,6 +49,8 @@ from . import robustness  # the robustness checks of validation and the robust o
 from .assumptions import rewrite_tuned  # [assumptions] that name a tuned field of several laws
 from .tune_draws import (  # noqa: F401  (re-exported: the trials' draws)
     DrawSet,
+    EngineDrawSet,
+    build_draws,
     check_vary,
     check_vary_kinematic,
 )
@@ -171,6 +177,12 @@ class TuneRun:
     #: per best trial, the kinematic loop tuned with it (``[tune] kinematic = "joint"``); None
     #: when the study keeps the scenario's
     kinematic: list[KinematicGains] | None = None
+    #: a tune on the MuJoCo plant: the held-out validation on the reduced plant too,
+    #: ``{"untuned": score, "tuned": [score per best trial], "scales": ...}``, scored with the
+    #: scales of the reduced plant's own untuned run on those draws (None on the reduced plant)
+    validation_reduced: dict | None = None
+    #: the objective of :attr:`validation_reduced` (its scales)
+    reduced_objective: Objective | None = None
 
 
 @dataclass(frozen=True)
@@ -209,13 +221,15 @@ def optimize(
     progress: Callable[[int, int], None] | None = None,
     on_trial: Callable[[TrialNote], None] | None = None,
     loop: Sequence[str] = (),
+    on_estimate: Callable[[str], None] | None = None,
 ) -> TuneRun:
     """Run (or continue) the study of ``label`` until it holds ``trials`` counted trials;
     ``progress(done, trials)`` at the start and as trials finish, ``on_trial(note)`` after each
     finished trial of this process (:class:`TrialNote`: its score or why it failed, the best
-    so far).  With ``loop`` (the laws' labels; ``label`` is then
-    :data:`~.tune_kinematic.LOOP_LABEL`) the study tunes the shared kinematic loop alone, each
-    trial scored by the mean of those laws' scores at their scenario gains
+    so far); on the MuJoCo plant ``on_estimate(line)`` once before the trials, with the
+    estimated wall time (:func:`estimate_line`).  With ``loop`` (the laws' labels; ``label`` is
+    then :data:`~.tune_kinematic.LOOP_LABEL`) the study tunes the shared kinematic loop alone,
+    each trial scored by the mean of those laws' scores at their scenario gains
     (:mod:`.tune_kinematic`)."""
     from .tune_kinematic import LoopDraws
 
@@ -226,6 +240,7 @@ def optimize(
     t_start = time.perf_counter()
     cores = os.cpu_count() or 1
     threads = max(1, cores // max(1, workers))
+    t_base = time.perf_counter()  # (the baseline's wall time: the MuJoCo plant's estimate)
     if loop:
         lds = LoopDraws.build(scenario, loop, draws, seed, threads)
         objective = lds.objective
@@ -233,6 +248,7 @@ def optimize(
         drawset = robustness.tuning_draws(scenario, label, draws, seed)  # [tune] robust: more
         drawset.threads = threads
         objective = Objective.from_baseline(spec.objective, drawset.run(drawset.base))
+    t_base = time.perf_counter() - t_base
     multi = spec.objective.pareto is not None
     directions = ["minimize"] * len(spec.objective.names)
     study = optuna.create_study(
@@ -306,6 +322,9 @@ def optimize(
 
     done = sum(map(_counted, study.get_trials(deepcopy=False)))
     remaining = max(0, trials - done)
+    if on_estimate is not None and scenario.plant.kind != "reduced":
+        first, n_loop = (lds.sets[0], len(loop)) if loop else (drawset, 0)
+        on_estimate(estimate_line(scenario, label, first, t_base, remaining, multi, n_loop))
     noted = [done]
     note_lock = threading.Lock()
 
@@ -415,7 +434,7 @@ def optimize(
         ]
         kins = [params_to_kin(kin_base, kspace, t.params) for t in bests] if kspace else None
         # held-out validation: M fresh draws, tuned beside untuned, scored with the tuning scales
-        held = DrawSet.build(scenario, label, spec.validation_draws, spec.held_out_seed)
+        held = build_draws(scenario, label, spec.validation_draws, spec.held_out_seed)
         held.threads = cores
         untuned = objective.score(held.run(held.base))
         validation = [
@@ -423,6 +442,15 @@ def optimize(
             for i, (law, _) in enumerate(written)
         ]
     laws = [law for law, _ in written]
+    on_reduced: dict | None = None
+    reduced_objective: Objective | None = None
+    if scenario.plant.kind != "reduced":  # and on the reduced plant: the same fresh draws
+        pairs: list[tuple] = [(None, k) for k in kins or []] if loop else []
+        if not loop:
+            pairs = [(law, kins[i] if kins else None) for i, law in enumerate(laws)]
+        on_reduced, reduced_objective = reduced_validation(
+            scenario, list(loop) or [label], pairs, bool(loop), cores
+        )
     return TuneRun(
         label,
         study,
@@ -438,6 +466,85 @@ def optimize(
         ran[0],
         rounded=[r for _, r in written],
         kinematic=kins,
+        validation_reduced=on_reduced,
+        reduced_objective=reduced_objective,
+    )
+
+
+def reduced_validation(
+    scenario: Scenario, labels: list[str], gains: list[tuple], loop: bool, threads: int
+) -> tuple[dict, Objective]:
+    """The held-out validation of a MuJoCo tune on the reduced plant: the same fresh draws
+    (``[tune] validation_draws``, ``held_out_seed``) run by the reduced plant's batch kernel,
+    each of ``gains`` ((law or None: the scenario's, kinematic loop or None: the scenario's)
+    per best trial) scored with the scales of the reduced plant's own untuned run on those
+    draws (the untuned gains are its own baseline: the MuJoCo draws' scales would make every
+    score tiny).  With ``loop`` (the shared kinematic loop's study) the mean over the laws
+    ``labels``, each scaled by its own, as in the study.  Returns tune.json's
+    ``validation_reduced`` (``untuned``, ``tuned``, ``scales``) and its objective."""
+    from .tune_kinematic import LoopDraws, mean_score
+
+    spec = scenario.tune or _default_spec()
+    reduced = scenario.with_changes(f"{scenario.name} (reduced plant)", plant={"kind": "reduced"})
+    objectives, untuned, tuned = [], [], []
+    for lab in labels:
+        ds = DrawSet.build(reduced, lab, spec.validation_draws, spec.held_out_seed)
+        ds.threads = threads
+        base = ds.run(ds.base)
+        ob = Objective.from_baseline(spec.objective, base)
+        objectives.append(ob)
+        untuned.append(ob.score(base))
+        tuned.append([ob.score(ds.run(ds.base if law is None else law, kin)) for law, kin in gains])
+    objective = LoopDraws(reduced, labels, [], objectives).objective if loop else objectives[0]
+    doc = {
+        "untuned": _score_doc(mean_score(untuned)),
+        "tuned": [_score_doc(mean_score(list(t))) for t in zip(*tuned, strict=True)],
+        "scales": objective.scales,
+    }
+    return doc, objective
+
+
+def estimate_line(
+    scenario: Scenario,
+    label: str,
+    drawset,
+    seconds: float,
+    trials: int,
+    multi: bool,
+    loop_laws: int = 0,
+) -> str:
+    """One line with the estimated wall time of a tune on the MuJoCo plant: ``trials`` trials
+    on the draws of ``drawset`` (its baseline took ``seconds``; a run's time is the median of
+    its draws'), the held-out validation (untuned and tuned; up to 10 Pareto points with
+    several objectives) and the robustness checks' engine runs, one engine run at a time.
+    ``loop_laws``: the shared kinematic loop's study, whose trial runs that many laws on those
+    draws each, without robustness checks."""
+    spec = scenario.tune or _default_spec()
+    parts = getattr(drawset, "parts", [drawset])
+    timed = [t for p in parts for t in getattr(p, "run_seconds", [])]
+    per_run = (
+        float(sorted(timed)[(len(timed) - 1) // 2]) if timed else seconds / max(1, drawset.draws)
+    )
+    m = spec.validation_draws
+    laws = max(1, loop_laws)
+    held = m * (1 + (10 if multi else 1)) * laws
+    perts, _ = robustness.perturbations(scenario, engine=False)
+    n_checks = 0 if loop_laws else 2 * min(m, robustness.ENGINE_DRAWS) * (1 + len(perts))
+    runs = trials * drawset.draws * laws + held + n_checks
+    total = per_run * runs
+    when = f"{total / 60:.0f} min" if total >= 120 else f"{total:.0f} s"
+    load = ""
+    with contextlib.suppress(OSError):
+        load = f"; host load {os.getloadavg()[0]:.1f} on {os.cpu_count() or 1} cores"
+    return (
+        f"{label}: estimated wall time about {when} on the MuJoCo plant: {trials} trials x "
+        f"{drawset.draws} draws"
+        + (
+            f" x {laws} laws, {held} held-out runs"
+            if loop_laws
+            else f", {held} held-out and at most {n_checks} robustness runs"
+        )
+        + f", {per_run:.2g} s a run (the untuned gains' median), one engine run at a time{load}"
     )
 
 
@@ -474,6 +581,30 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         units=trials_units(run, names),
         figures=figures,
     )
+    if run.validation_reduced is not None:  # a MuJoCo tune: held out on both plants
+        from ..output.io import atomic_write_text
+        from ..output.tune_files import validation_markdown
+
+        assert run.reduced_objective is not None
+        other = dataclasses.replace(
+            run,
+            objective=run.reduced_objective,
+            validation=run.validation_reduced["tuned"],
+            untuned_validation=run.validation_reduced["untuned"],
+        )
+        atomic_write_text(
+            folder / "validation.md",
+            validation_markdown(run, spec, names, scenario.plant.kind)
+            + "\n"
+            + validation_markdown(
+                other, spec, names, "reduced", "scaled by its own untuned run on these draws"
+            )
+            + "\nThe reduced plant's scores are scaled by the means of its own untuned run on "
+            "the same held-out draws (tune.json: validation_reduced.scales), not by the "
+            "tuning scales of the MuJoCo plant's draws: its untuned row is its own baseline. "
+            "The engine's fields of [sweep.vary] (friction, payload, caster, slope) do "
+            "nothing there.\n",
+        )
     states: dict[str, int] = {}
     for t in finished_trials(run.study):
         states[t.state.name] = states.get(t.state.name, 0) + 1
@@ -492,6 +623,11 @@ def write_outputs(run: TuneRun, scenario: Scenario, folder: Path, figures: bool 
         ),
         "best_values": [list(run.study.trials[n].values) for n in run.best_numbers],
         "validation": {"untuned": run.untuned_validation, "tuned": run.validation},
+        # (the scenario's plant; a MuJoCo tune: "validation_reduced", the reduced plant's too)
+        "plant": scenario.plant.kind,
+        **(
+            {} if run.validation_reduced is None else {"validation_reduced": run.validation_reduced}
+        ),
         "trial_states": states,
         "trials_run": run.trials_run,
         "seconds": run.seconds,
@@ -685,13 +821,14 @@ def run_tune(
     progress: Callable[[str, int, int], None] | None = None,
     on_start: Callable[[], None] | None = None,
     on_trial: Callable[[str, TrialNote], None] | None = None,
+    on_estimate: Callable[[str], None] | None = None,
 ) -> dict:
     """Tune each of ``options.controllers`` with the same budget into ``out`` (one controller:
     its files at the top; several: one subfolder each), write ``best.toml`` and ``tune.json``,
     and with ``options.compare`` run ``compare`` on the tuned gains into ``out/compare``.
     Returns tune.json's document.  ``on_start()`` is called once the inputs are checked, before
-    any work; ``progress(label, done, trials)`` and ``on_trial(label, note)`` as in
-    :func:`optimize`."""
+    any work; ``progress(label, done, trials)``, ``on_trial(label, note)`` and
+    ``on_estimate(line)`` as in :func:`optimize`."""
     from ..output.io import atomic_write_json, atomic_write_text, makedirs
     from ..output.outdir import job_fingerprint, output_folder
 
@@ -708,12 +845,6 @@ def run_tune(
     if scenario.sweep is None:
         raise ValueError(
             f"{scenario.name}: sweep: tune draws from [sweep.vary]; the scenario has none"
-        )
-    if scenario.plant.kind != "reduced":  # (it ran the reduced plant without saying so)
-        raise ValueError(
-            f"{scenario.name}: plant.kind: tune evaluates trials with the reduced plant's batch "
-            f'kernel; the {scenario.plant.kind} plant has none (set [plant] kind = "reduced" to '
-            "tune on the reduced model, then check best.toml on the engine with compare)"
         )
     draws = spec.draws if draws is None else draws
     seed = spec.seed if seed is None else seed
@@ -834,6 +965,7 @@ def run_tune(
                         progress=cb,
                         on_trial=tcb,
                         loop=controllers,
+                        on_estimate=on_estimate,
                     )
                 doc["kinematic_loop"] = write_outputs(run, scenario, out / LOOP_LABEL, figures)
                 assert run.kinematic is not None
@@ -854,6 +986,7 @@ def run_tune(
                     own_storage=own,
                     progress=cb,
                     on_trial=tcb,
+                    on_estimate=on_estimate,
                 )
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, law_scenario, sub, figures)

@@ -94,11 +94,11 @@ class LoopDraws:
 
     def held_out(self, kin: KinematicGains | None, draws: int, seed: int) -> Score:
         """:meth:`score` on ``draws`` fresh draws with ``seed`` (the held-out validation)."""
-        from .tune_draws import DrawSet
+        from .tune_draws import build_draws
 
         if not self._held:
             for lab in self.labels:
-                ds = DrawSet.build(self.scenario, lab, draws, seed)
+                ds = build_draws(self.scenario, lab, draws, seed)
                 ds.threads = self.threads
                 self._held.append(ds)
         return mean_score(
