@@ -250,7 +250,7 @@ def _rows(
     if scenario.plant.kind == "reduced":
         ds = _drawset(scenario, label, draws, seed)
         ds.threads = threads
-        return [ds.run(law, kin) for law, kin in laws]
+        return [ds.run(law) if kin is None else ds.run(law, kin) for law, kin in laws]
     n = min(draws, ENGINE_DRAWS)
     return [_engine_rows(scenario, label, law, kin, n, seed) for law, kin in laws]
 
@@ -489,7 +489,7 @@ class RobustDrawSet:
     def run(self, law: LawParams, kin=None) -> np.ndarray:
         for p in self.parts:
             p.threads = self.threads
-        return np.vstack([p.run(law, kin) for p in self.parts])
+        return np.vstack([p.run(law) if kin is None else p.run(law, kin) for p in self.parts])
 
 
 def tuning_draws(scenario: Scenario, label: str, draws: int, seed: int):

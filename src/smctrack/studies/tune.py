@@ -291,7 +291,7 @@ def optimize(
             kernel[0] += time.perf_counter() - t0
         else:
             law, kin = gains if kspace else (gains, None)
-            rows = drawset.run(law, kin)
+            rows = drawset.run(law) if kin is None else drawset.run(law, kin)
             kernel[0] += time.perf_counter() - t0
             sc = objective.score(rows)
         for key, value in score_attrs(sc).items():
@@ -419,7 +419,7 @@ def optimize(
         held.threads = cores
         untuned = objective.score(held.run(held.base))
         validation = [
-            _score_doc(objective.score(held.run(law, kins[i] if kins else None)))
+            _score_doc(objective.score(held.run(law, kins[i]) if kins else held.run(law)))
             for i, (law, _) in enumerate(written)
         ]
     laws = [law for law, _ in written]
