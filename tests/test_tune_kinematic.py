@@ -240,3 +240,18 @@ def test_a_shared_study_resumes_with_its_loop_and_refuses_joint(tiny, tmp_path):
     assert again["kinematic_loop"]["best_kinematic"] == first["kinematic_loop"]["best_kinematic"]
     with pytest.raises(ValueError, match=r'kinematic: the study was run with "shared", this run'):
         run_tune(_mode(tiny, "joint"), out, TuneOptions(["ntsm"], trials=2, resume=True, **opts))
+
+
+def test_the_cli_says_what_the_shared_loop_scored(tiny, tmp_path):
+    f = tmp_path / "tiny.toml"
+    f.write_text(dump_scenario(tiny))
+    res = CliRunner().invoke(
+        main,
+        ["tune", str(f), "--controller", "ntsm", "--trials", "2", "--draws", "2"]
+        + ["--kinematic", "shared", "--no-figures", "--out", str(tmp_path / "o")],
+    )
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    loop = next(ln for ln in lines if ln.startswith("kinematic-loop: best trial"))
+    assert loop.endswith("(the mean over the tuned laws at their scenario gains)")
+    assert "4 trials (1 controller and the shared kinematic loop), none failed" in res.output

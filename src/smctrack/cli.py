@@ -1352,7 +1352,8 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, robust, kinemati
     except NoScoredTrial as exc:  # the study ran; every trial failed (the folder: INCOMPLETE)
         _fail([str(exc)], code=DIVERGED_EXIT)
     held = spec.validation_draws
-    for label, d in doc["controllers"].items():
+    loop = {"kinematic-loop": doc["kinematic_loop"]} if "kinematic_loop" in doc else {}
+    for label, d in {**loop, **doc["controllers"]}.items():  # (shared: the loop's study first)
         v = d["validation"]
         names = ", ".join(spec.objective.names)
         click.echo(
@@ -1360,12 +1361,17 @@ def tune(scenario, controllers, all_, out_dir, precision, sets, robust, kinemati
             f"{', '.join(f'{x:.4g}' for x in v['tuned'][0]['values'])} (untuned "
             f"{', '.join(f'{x:.4g}' for x in v['untuned']['values'])}): "
             f"{score_words(spec.objective, held, fresh=True)}"
+            + (" (the mean over the tuned laws at their scenario gains)" if label in loop else "")
         )
         if d.get("fragile"):  # (robustness checks of the held-out draws, validation.md)
             click.echo(d["fragile"])
     _parquet_note("trials.parquet")
-    states = [d["trial_states"] for d in doc["controllers"].values()]
-    noun = "trials" + (f" ({len(states)} controllers)" if len(states) > 1 else "")
+    states = [d["trial_states"] for d in [*loop.values(), *doc["controllers"].values()]]
+    n = len(doc["controllers"])
+    if loop:  # (shared: the loop's study and the laws')
+        noun = f"trials ({n} controller{'s' if n > 1 else ''} and the shared kinematic loop)"
+    else:
+        noun = "trials" + (f" ({n} controllers)" if n > 1 else "")
     _finish(
         con,
         f"wrote {out_dir} in {time.perf_counter() - t0:.1f} s",
