@@ -97,10 +97,19 @@ def _f(x: float) -> str:
     return repr(float(x))
 
 
-def mjcf(robot: RobotParams, plant: PlantParams) -> str:
+def mjcf(robot: RobotParams, plant: PlantParams, coulomb: float = 0.0, viscous: float = 0.0) -> str:
     """The MJCF text of the true plant ``robot`` (uncertainty already applied) in ``plant``'s
-    environment.  Frames: x ahead, y left, z up; the right wheel at y = -b."""
+    environment.  Frames: x ahead, y left, z up; the right wheel at y = -b.  ``coulomb`` [N m]
+    and ``viscous`` [N m s/rad]: the wheel friction of ``[actuation]``, on each wheel hinge as
+    MuJoCo's ``frictionloss`` (dry friction, a constraint whose force is bounded by it) and
+    ``damping`` (integrated implicitly by the implicit integrators); left out when 0, so that a
+    model without friction is the same as before they existed."""
     rb, p = robot, plant
+    hinge = "".join(
+        f' {name}="{_f(value)}"'
+        for name, value in (("frictionloss", coulomb), ("damping", viscous))
+        if value != 0
+    )
     g = 9.81
     gx, gz = -g * math.sin(p.slope), -g * math.cos(p.slope)
     condim = 6 if p.rolling_friction > 0 else 4 if p.torsional_friction > 0 else 3
@@ -120,7 +129,7 @@ def mjcf(robot: RobotParams, plant: PlantParams) -> str:
     wheels = "".join(
         f"""
       <body name="wheel_{side}" pos="0 {_f(sign * rb.b)} 0">
-        <joint name="hinge_{side}" type="hinge" axis="0 1 0"/>
+        <joint name="hinge_{side}" type="hinge" axis="0 1 0"{hinge}/>
         <inertial pos="0 0 0" mass="{_f(rb.m_w)}"
                   diaginertia="{_f(rb.I_m)} {_f(rb.I_w)} {_f(rb.I_m)}"/>
         <geom name="wheel_{side}" type="sphere" size="{_f(rb.r)}" mass="0" condim="{condim}"
@@ -183,12 +192,12 @@ def _engine_warning(message: str) -> None:
 BAD_STATE_WARNINGS = (3, 4, 5)  # mjWARN_BADQPOS, mjWARN_BADQVEL, mjWARN_BADQACC
 
 
-def build_model(robot: RobotParams, plant: PlantParams):
+def build_model(robot: RobotParams, plant: PlantParams, coulomb: float = 0.0, viscous: float = 0.0):
     """The compiled ``mujoco.MjModel`` of :func:`mjcf`; ``ValueError`` with MuJoCo's reason
     when it rejects the model (``ImportError`` naming the extra without mujoco)."""
     mujoco = _mujoco()
     try:
-        return mujoco.MjModel.from_xml_string(mjcf(robot, plant))
+        return mujoco.MjModel.from_xml_string(mjcf(robot, plant, coulomb, viscous))
     except ValueError as exc:
         reason = " ".join(str(exc).split())
         raise ValueError(f"MuJoCo rejects the generated model: {reason}") from None
@@ -297,14 +306,20 @@ def settled(model, robot: RobotParams, plant: PlantParams, x0):
 
 
 def open_loop(
-    robot: RobotParams, plant: PlantParams, state0, torques, t
+    robot: RobotParams,
+    plant: PlantParams,
+    state0,
+    torques,
+    t,
+    coulomb: float = 0.0,
+    viscous: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Drive the engine open loop with wheel torques (len(t) - 1, 2) [N m] held over each
     interval of ``t`` (whose steps the timestep must divide); returns the states (x, y, phi,
     u, w) at ``t`` (phi unwrapped) and the wheel slips (len(t), 2) [m/s].  The counterpart of
-    :func:`smctrack.rk4_plant`."""
+    :func:`smctrack.rk4_plant`.  ``coulomb``, ``viscous``: wheel friction (:func:`mjcf`)."""
     mujoco = _mujoco()
-    model = build_model(robot, plant)
+    model = build_model(robot, plant, coulomb, viscous)
     t = np.asarray(t, dtype=float)
     tau = np.asarray(torques, dtype=float)
     data = settled(model, robot, plant, state0)
