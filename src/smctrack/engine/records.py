@@ -52,7 +52,16 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
     """One sample's row (layout ``SIGNALS``) from the plant ``state`` (``STATE``) at t_k, the
     controller step's signals ``sig`` (``STEP``), the held inputs ``hold`` (``HOLD``), the
     disturbance (d0, d1) at t_k and the wheel slip (0 on the reduced plant); shared by this
-    closed loop and the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`)."""
+    closed loop and the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`).  The
+    controller's estimates are the state's (no realism pack: :func:`_signals_est`)."""
+    est = (state.x, state.y, state.phi, state.u, state.w)
+    return _signals_est(state, sig, hold, d0, d1, slip_r, slip_l, est)
+
+
+@piece
+def _signals_est(state, sig, hold, d0, d1, slip_r, slip_l, est):
+    """:func:`_signals` with the controller's estimate ``est`` = (x_hat, y_hat, phi_hat,
+    u_hat, w_hat) of the realism pack (:func:`smctrack.engine.chain.sense`)."""
     return Signals(
         x=state.x,
         y=state.y,
@@ -83,6 +92,11 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
         v_l=hold.v_l,
         slip_r=slip_r,
         slip_l=slip_l,
+        x_hat=est[0],
+        y_hat=est[1],
+        phi_hat=est[2],
+        u_hat=est[3],
+        w_hat=est[4],
     )
 
 

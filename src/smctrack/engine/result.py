@@ -31,6 +31,10 @@ SIGNAL_COLUMNS = SIGNALS.fields
 COL = SIGNALS.index
 #: columns of a result saved before the slip columns (it loads with zero slip)
 LEGACY_COLUMNS = COL["slip_r"]
+#: columns of a result saved before the realism pack's estimates (they load as the true state)
+PRE_REALISM_COLUMNS = COL["x_hat"]
+#: the estimate columns and the true state's columns they equal without the realism pack
+ESTIMATE_OF = {"x_hat": "x", "y_hat": "y", "phi_hat": "phi", "u_hat": "u", "w_hat": "w"}
 
 STATUS = {0: "ok", 1: "diverged"}
 #: every status a run can end with (:func:`smctrack.engine.metrics.run_status`), in report order
@@ -83,12 +87,21 @@ def _check_members(zf: zipfile.ZipFile) -> int:
             start = fh.tell()
         if dtype != np.dtype(float):
             raise ValueError(f"{key}: expected float64 values, got dtype {dtype.str!r}")
-        widths = () if width is None else (width, LEGACY_COLUMNS) if key == "data" else (width,)
+        widths = (
+            ()
+            if width is None
+            else (width, PRE_REALISM_COLUMNS, LEGACY_COLUMNS)
+            if key == "data"
+            else (width,)
+        )
         ok = (len(shape) == 1) if width is None else (len(shape) == 2 and shape[1] in widths)
         if not ok:
             need = "(n,)" if width is None else f"(n, {width})"
             if key == "data":
-                need += f" (or (n, {LEGACY_COLUMNS}): saved before the slip columns)"
+                need += (
+                    f" (or (n, {PRE_REALISM_COLUMNS}): saved before the estimate columns, "
+                    f"(n, {LEGACY_COLUMNS}): before the slip columns)"
+                )
             raise ValueError(f"{key}: expected shape {need}, got {shape}")
         if n is None:
             n = shape[0]
@@ -481,8 +494,10 @@ class Result:
                 )
         if data.shape[1] == LEGACY_COLUMNS:  # saved before the slip columns: no slip
             data = np.hstack(
-                [data, np.zeros((data.shape[0], len(SIGNAL_COLUMNS) - LEGACY_COLUMNS))]
+                [data, np.zeros((data.shape[0], PRE_REALISM_COLUMNS - LEGACY_COLUMNS))]
             )
+        if data.shape[1] == PRE_REALISM_COLUMNS:  # before the estimates: the true state
+            data = np.hstack([data, data[:, [COL[v] for v in ESTIMATE_OF.values()]]])
         return cls(t=t, data=data, ref=ref, **header)
 
 

@@ -34,11 +34,13 @@ from ..kernel.layouts import (
     SIGNALS,
     STATE,
     ZERO_ACC,
+    ZERO_EST_ACC,
     ZERO_MOTOR,
     ZERO_NOISE,
     Acc,
     BatchRow,
     ControlParams,
+    EstAcc,
     Held,
     Hold,
     Measured,
@@ -61,6 +63,7 @@ from ..kernel.vmath import vsincos
 from ..model.actuation import NO_MOTOR, MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
 from ..model.plant import PlantParams as PlantSpec
+from ..model.realism import ActuationParams, SensingParams
 from ..model.reference import Curve, ReferenceSamples, Sinusoid, reference_robot
 from ..model.robot import (
     RobotParams,
@@ -428,7 +431,14 @@ def _accumulate(acc, rec, wt, hk, k, held, tau_max, motor_on, vmax):
 
 @piece
 def _finish(acc, dur, diverged, t_stop, n_done, res):
-    """Write the metrics (a ``BatchRow``) of accumulators ``acc`` (an ``Acc``) into ``res``."""
+    """Write the metrics (a ``BatchRow``) of accumulators ``acc`` (an ``Acc``) into ``res``
+    (the realism pack's metrics 0: :func:`_finish_est`)."""
+    _finish_est(acc, ZERO_EST_ACC, dur, diverged, t_stop, n_done, res)
+
+
+@piece
+def _finish_est(acc, est, dur, diverged, t_stop, n_done, res):
+    """:func:`_finish` with the realism pack's accumulators ``est`` (an ``EstAcc``)."""
     row = BatchRow(
         iae_u=acc.iae_u,
         iae_w=acc.iae_w,
@@ -441,9 +451,23 @@ def _finish(acc, dur, diverged, t_stop, n_done, res):
         status=1.0 if diverged else 0.0,
         t_stop=t_stop,
         saturated_fraction=acc.sat / n_done,
+        speed_estimate_rms=math.sqrt(est.eu2 / dur),
+        turn_estimate_rms=math.sqrt(est.ew2 / dur),
+        odometry_drift=est.drift,
     )
     for j in range(len(row)):
         res[j] = row[j]
+
+
+@piece
+def _accumulate_est(est, rec, wt):
+    """Add sample ``rec`` (a ``Signals``) with trapezoid weight ``wt`` to the realism pack's
+    accumulators ``est`` (an ``EstAcc``): (u_hat - u)^2, (w_hat - w)^2, and the odometry
+    drift |(x_hat, y_hat) - (x, y)| of the sample (the last one is kept)."""
+    du = rec.u_hat - rec.u
+    dw = rec.w_hat - rec.w
+    drift = math.hypot(rec.x_hat - rec.x, rec.y_hat - rec.y)
+    return EstAcc(est.eu2 + wt * du * du, est.ew2 + wt * dw * dw, drift)
 
 
 @piece
@@ -579,7 +603,8 @@ class Setup:
     [s] (a whole number of periods), RK4 ``substeps`` per period, ``torque_limit`` [N m]
     (None: unlimited), start time ``t0`` [s], ``state_bound`` (beyond it the run stops as
     diverged), optional ``motor`` and ``noise``, the ``plant`` (the reduced model or
-    MuJoCo: :mod:`smctrack.engine.simulate_mujoco`).  Frozen: derive variants with
+    MuJoCo: :mod:`smctrack.engine.simulate_mujoco`), the realism pack's optional ``sensing``
+    and ``actuation`` (:mod:`smctrack.model.realism`).  Frozen: derive variants with
     ``dataclasses.replace``; an invalid ``substeps``, ``torque_limit`` or ``initial`` raises
     ``ValueError`` when the Setup is made.
 
@@ -607,6 +632,8 @@ class Setup:
     motor: MotorParams | None = None  # None: ideal torque source
     noise: NoiseParams | None = None  # None: exact measurements
     plant: PlantSpec = field(default_factory=PlantSpec)  # kind "reduced" or "mujoco"
+    sensing: SensingParams | None = None  # None: the true state (model/realism.py)
+    actuation: ActuationParams | None = None  # None: the command acts at once, no friction
 
     def __post_init__(self):
         """Check the fields that no parameter class checks (``ValueError`` naming the field), so
@@ -618,6 +645,25 @@ class Setup:
         x0 = np.asarray(self.initial, dtype=float)
         if x0.shape != (5,) or not np.all(np.isfinite(x0)):
             raise ValueError("initial: expected 5 finite numbers (x, y, phi, u, w)")
+        if self.sensing is not None:
+            self.sensing.check_period(self.period)
+        if (
+            self.actuation is not None
+            and self.actuation.bandwidth is not None
+            and self.motor is not None
+        ):
+            raise ValueError(
+                "actuation.bandwidth: not with a motor model (the current loop sets the "
+                "torque's bandwidth); remove one of them"
+            )
+
+    @property
+    def realism(self) -> bool:
+        """Whether the realism pack is on (a ``sensing`` or ``actuation`` with a field set)."""
+        return bool(
+            (self.sensing is not None and self.sensing.on)
+            or (self.actuation is not None and self.actuation.on)
+        )
 
     @property
     def true_robot(self) -> RobotParams:

@@ -15,6 +15,9 @@ Layouts of the closed loop (units in :data:`LAYOUTS`' field docs):
 * :data:`STATE` (the plant state), :data:`CSTATE` (the controller state), :data:`STEP` (the
   signals of one controller step), :data:`SIGNALS` (a row of ``Result.data``), :data:`ACC` (the
   batch kernels' metric accumulators), :data:`BATCH_ROW` (a row of a batch's metric output);
+* the realism pack's (:mod:`smctrack.model.realism`, :mod:`smctrack.engine.chain`):
+  :data:`SENSING`, :data:`ACTUATION` (the tables' ``as_array()``), :data:`CHAIN` (the state the
+  chain carries between samples) and :data:`EST_ACC` (its metrics' accumulators);
 * :data:`WORK`: the rows of the structure-of-arrays work buffer, blocks of the layouts above;
   :data:`ENV_WORK` the vector env's (WORK's rows and a few more);
 * the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`): :data:`MJ_QPOS`, :data:`MJ_QVEL`,
@@ -33,7 +36,8 @@ Bundles (namedtuples of the above) replace long positional argument lists:
 :class:`Measured` (what the controller reads at a sample), :class:`ControlParams` (the
 controller's parameters), :class:`PlantParams` (the true plant's), :class:`Tick` (one sample's
 times), :class:`Held` and :class:`StageDist` (the inputs of one RK4 substep), :class:`Pulses`
-(a disturbance) and :class:`RunArrays` (the arrays of one closed-loop run).
+(a disturbance), :class:`RunArrays` (the arrays of one closed-loop run) and :class:`Realism`
+(the realism pack's arrays of one run; :class:`BatchRealism` of a batch).
 """
 
 from __future__ import annotations
@@ -66,6 +70,10 @@ __all__ = [
     "BATCH_ROW",
     "HOLD",
     "DIST",
+    "EST_ACC",
+    "SENSING",
+    "ACTUATION",
+    "CHAIN",
     "WORK",
     "ENV_WORK",
     "MJ_QPOS",
@@ -86,6 +94,8 @@ __all__ = [
     "Pulses",
     "RunArrays",
     "BatchArrays",
+    "Realism",
+    "BatchRealism",
     "tuple_packer",
     "tuple_gatherer",
 ]
@@ -329,6 +339,11 @@ SIGNALS = Layout(
             "reduced plant)",
         ),
         ("slip_l", "left wheel slip: r omega - (u - b w) [m/s] (0 on the reduced plant)"),
+        ("x_hat", "the controller's estimate of x before [noise] and delays [m] (x: no realism)"),
+        ("y_hat", "estimate of y [m]"),
+        ("phi_hat", "estimate of the heading [rad]"),
+        ("u_hat", "estimate of u [m/s] (from the encoders)"),
+        ("w_hat", "estimate of w [rad/s]"),
     ),
 )
 ACC = Layout(
@@ -361,6 +376,71 @@ BATCH_ROW = Layout(
         ("status", "1 diverged, 0 not [-]"),
         ("t_stop", "time of the last sample run [s]"),
         ("saturated_fraction", "fraction of saturated samples [-]"),
+        ("speed_estimate_rms", "RMS of u_hat - u [m/s] (0 without realism)"),
+        ("turn_estimate_rms", "RMS of w_hat - w [rad/s]"),
+        ("odometry_drift", "final |(x_hat, y_hat) - (x, y)| [m]"),
+    ),
+)
+#: the estimate errors' accumulators of a run with the realism pack (beside ``ACC``)
+EST_ACC = Layout(
+    "EstAcc",
+    (
+        ("eu2", "integral of (u_hat - u)^2 [m^2/s]"),
+        ("ew2", "integral of (w_hat - w)^2 [rad^2/s]"),
+        ("drift", "|(x_hat, y_hat) - (x, y)| of the last sample [m]"),
+    ),
+)
+#: the ``[sensing]`` table (``SensingParams.as_array()``)
+SENSING = Layout(
+    "Sensing",
+    (
+        ("encoder_cpr", "encoder counts per wheel revolution [-] (0: no encoders)"),
+        ("velocity_filter", "low-pass time constant of the encoder speed [s] (0: none)"),
+        ("measurement_delay", "measurement delay [samples]"),
+        ("pose", "pose source: 0 true, 1 odometry, 2 fused [-]"),
+        ("external_rate", "rate of the external pose fixes [Hz] (0: none)"),
+        ("external_noise_xy", "std of a fix's x and y [m]"),
+        ("external_noise_phi", "std of a fix's heading [rad]"),
+        ("fusion_gain", "weight g of a fix, pose += g (fix - pose) [-]"),
+    ),
+)
+#: the ``[actuation]`` table (``ActuationParams.as_array()``)
+ACTUATION = Layout(
+    "Actuation",
+    (
+        ("delay", "command delay [samples]"),
+        ("delay_fraction", "extra command delay, fraction of a period [-]"),
+        ("slew_rate", "torque slew-rate limit [N m/s] (inf: none)"),
+        ("dead_zone", "dead zone [N m]"),
+        ("coulomb", "Coulomb friction per wheel [N m]"),
+        ("viscous", "viscous friction per wheel [N m s/rad]"),
+        ("friction_speed", "regularisation speed of the Coulomb friction's sign [rad/s]"),
+        ("lag_time", "time constant of the torque lag, 1 / (2 pi bandwidth) [s] (0: none)"),
+    ),
+)
+#: the state the sensing and actuation chain carries from one sample to the next
+#: (:mod:`smctrack.engine.chain`)
+CHAIN = Layout(
+    "Chain",
+    (
+        ("th_r", "true right wheel angle since t_0 [rad]"),
+        ("th_l", "true left wheel angle [rad]"),
+        ("om_r", "true right wheel speed at the last sample [rad/s]"),
+        ("om_l", "true left wheel speed at the last sample [rad/s]"),
+        ("q_r", "encoder angle (quantised) of the right wheel at the last sample [rad]"),
+        ("q_l", "encoder angle of the left wheel [rad]"),
+        ("ve_r", "right wheel speed estimate [rad/s]"),
+        ("ve_l", "left wheel speed estimate [rad/s]"),
+        ("x", "pose estimate x [m]"),
+        ("y", "pose estimate y [m]"),
+        ("phi", "pose estimate heading [rad]"),
+        ("fix", "index floor(t_rel rate) of the last external fix [-]"),
+        ("sl_r", "right actuator value after the slew limit, last sample [N m]"),
+        ("sl_l", "left actuator value after the slew limit [N m]"),
+        ("act_r", "right actuator value held since the last arrival (after the dead zone) [N m]"),
+        ("act_l", "left actuator value held since the last arrival [N m]"),
+        ("hv_r", "right motor voltage held since the last arrival [V]"),
+        ("hv_l", "left motor voltage held since the last arrival [V]"),
     ),
 )
 HOLD = Layout(
@@ -501,6 +581,10 @@ LAYOUTS = {
         BATCH_ROW,
         HOLD,
         DIST,
+        EST_ACC,
+        SENSING,
+        ACTUATION,
+        CHAIN,
         MJ_QPOS,
         MJ_QVEL,
         MJ_CTRL,
@@ -529,6 +613,10 @@ Acc = ACC.tuple
 BatchRow = BATCH_ROW.tuple
 Hold = HOLD.tuple
 Dist = DIST.tuple
+EstAcc = EST_ACC.tuple
+Sensing = SENSING.tuple
+Actuation = ACTUATION.tuple
+Chain = CHAIN.tuple
 MjQpos = MJ_QPOS.tuple
 MjQvel = MJ_QVEL.tuple
 MjCtrl = MJ_CTRL.tuple
@@ -570,6 +658,15 @@ gather_acc = ACC.gather
 gather_dist = DIST.gather
 gather_hold = HOLD.gather
 gather_signals = SIGNALS.gather
+pack_sensing = SENSING.pack
+pack_actuation = ACTUATION.pack
+pack_chain = CHAIN.pack
+pack_est_acc = EST_ACC.pack
+gather_sensing = SENSING.gather
+gather_actuation = ACTUATION.gather
+gather_chain = CHAIN.gather
+gather_est_acc = EST_ACC.gather
+ZERO_EST_ACC = EST_ACC.zero
 ZERO_NOISE = NOISE.zero
 ZERO_ACC = ACC.zero
 ZERO_MOTOR = MOTOR.zero
@@ -750,3 +847,30 @@ class BatchArrays(NamedTuple):
     def of(cls, a: dict) -> BatchArrays:
         """From :func:`smctrack.engine.batch.batch_arrays` output."""
         return cls(*(a[f] for f in cls._fields))
+
+
+class Realism(NamedTuple):
+    """The realism pack's arrays of one run (:mod:`smctrack.engine.chain`): ``sensing``
+    (``SENSING``), ``actuation`` (``ACTUATION``), ``fixes`` (n or 0, 3: the external fixes'
+    noise on x, y, phi, ``SensingParams.sample_fixes``), and the two ring buffers the kernel
+    fills: ``meas`` (L_m, 5: the measurements x, y, phi, u, w of the last L_m samples,
+    L_m >= measurement_delay + 1) and ``cmd`` (L_c, 2: the torque commands, L_c >= delay + 1)."""
+
+    sensing: np.ndarray
+    actuation: np.ndarray
+    fixes: np.ndarray
+    meas: np.ndarray
+    cmd: np.ndarray
+
+
+class BatchRealism(NamedTuple):
+    """The realism pack's arrays of R runs: ``sensing`` (R, ``SENSING``), ``actuation`` (R,
+    ``ACTUATION``), ``fixes`` (1 or R, n or 0, 3); each run's ring buffers are sized by the
+    batch's largest delays (``meas_rows`` = largest measurement_delay + 1, ``cmd_rows`` = largest
+    delay + 1)."""
+
+    sensing: np.ndarray
+    actuation: np.ndarray
+    fixes: np.ndarray
+    meas_rows: int
+    cmd_rows: int
