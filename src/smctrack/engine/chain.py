@@ -42,6 +42,7 @@ __all__ = [
     "fix_index",
     "chain_start",
     "sense",
+    "sense_wheels",
     "delay_measurement",
     "delay_command",
     "slew",
@@ -181,6 +182,13 @@ def sense(ch, X, h, t_rel, first, fix, sen, truep, nomp):
         th_r, th_l = 0.0, 0.0
     else:
         th_r, th_l = wheel_angles(ch.th_r, ch.th_l, ch.om_r, ch.om_l, om_r, om_l, h)
+    return sense_wheels(ch, th_r, th_l, om_r, om_l, X, h, t_rel, first, fix, sen, nomp)
+
+
+@piece
+def sense_wheels(ch, th_r, th_l, om_r, om_l, X, h, t_rel, first, fix, sen, nomp):
+    """Steps 2-4 of a sample (:func:`sense`) from the true wheel angles (th_r, th_l) [rad]
+    since t_0 and wheel speeds (om_r, om_l) [rad/s] (the MuJoCo plant's hinges: with slip)."""
     cpr = sen.encoder_cpr
     q_r, q_l = quantise(th_r, cpr), quantise(th_l, cpr)
     ve_r, ve_l = om_r, om_l  # k = 0: the true initial speeds (difference and filter state)
