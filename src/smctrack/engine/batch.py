@@ -20,12 +20,13 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..control.smc import CONTROLLERS
-from ..kernel.layouts import BATCH_ROW, BatchArrays
+from ..kernel.layouts import ACTUATION, BATCH_ROW, SENSING, BatchArrays, BatchRealism
+from ..kernel.shapes import check_array
 from ..model.actuation import NO_MOTOR
 from ..model.reference import ReferenceSamples
 from .fastmath import check_precision
-from .metrics import METRIC_KEYS, run_status
-from .simulate import BATCH_COLUMNS, Setup, _batch, simulate
+from .metrics import METRIC_KEYS, REALISM_METRIC_KEYS, run_status
+from .simulate import BATCH_COLUMNS, Setup, _batch, _batch_rx, realism_arrays, simulate
 from .soa import check_batch_arrays, run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS", "mujoco_metrics"]
@@ -79,7 +80,7 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         )
     else:
         noise = np.zeros((1, 0, 5))
-    return {
+    out = {
         "x0": np.array([[*s.initial, 0.0, 0.0] for s in setups], dtype=float),
         "t": t,
         "ref": ref,
@@ -98,6 +99,28 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         "motor": np.stack([NO_MOTOR if s.motor is None else s.motor.as_array() for s in setups]),
         "noise": noise,
     }
+    if any(s.realism for s in setups):
+        out["realism"] = realism_batch(setups, t.size)
+    return out
+
+
+def realism_batch(setups: Sequence[Setup], n: int) -> BatchRealism:
+    """The realism pack's arrays of a batch (:class:`~smctrack.kernel.layouts.BatchRealism`:
+    one row per run, off for a run without the pack; the fixes' noise of each run from its own
+    seed, shared (1, ...) when no run's fixes have noise)."""
+    rx = [realism_arrays(s, n) for s in setups]
+    fixes = (
+        np.stack([r.fixes if r.fixes.shape[0] else np.zeros((n, 3)) for r in rx])
+        if any(r.fixes.shape[0] for r in rx)
+        else np.zeros((1, 0, 3))
+    )
+    return BatchRealism(
+        np.stack([r.sensing for r in rx]),
+        np.stack([r.actuation for r in rx]),
+        fixes,
+        max(r.meas.shape[0] for r in rx),
+        max(r.cmd.shape[0] for r in rx),
+    )
 
 
 LAYOUTS = ("soa", "per-run")
@@ -120,27 +143,53 @@ def run_batch_arrays(
     if precision != "exact" and layout != "soa":
         raise ValueError(f"precision: {precision!r} runs the 'soa' layout only")
     out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
-    if layout == "soa":
+    rx = a.get("realism")
+    if layout == "soa" and rx is None:
         return run_soa(a, out, threads, precision)
+    # with the realism pack the batch runs one run per thread (the SoA lanes do not yet)
     spec = CONTROLLERS.of_code(int(a["kind"]))
     check_batch_arrays(a, out, spec.n_gains)
-    kernel = spec.kernel(_batch)
-    kernel(BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
+    if rx is None:
+        kernel = spec.kernel(_batch)
+        kernel(BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
+    else:
+        check_realism_arrays(rx, a["x0"].shape[0], a["t"].size)
+        kernel = spec.kernel(_batch_rx)
+        kernel(BatchArrays.of(a), rx, a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
     return out
 
 
-def rows_to_metrics(rows: np.ndarray) -> list[dict]:
+def check_realism_arrays(rx: BatchRealism, R: int, n: int) -> None:
+    """Check a batch's realism arrays against the layouts (``ValueError`` naming the array)."""
+    check_array("realism.sensing", rx.sensing, (R, SENSING.size))
+    check_array("realism.actuation", rx.actuation, (R, ACTUATION.size))
+    m = rx.fixes.shape[1] if rx.fixes.ndim == 3 else -1
+    check_array("realism.fixes", rx.fixes, (1 if rx.fixes.shape[0] == 1 else R, m, 3))
+    if m not in (0, n):
+        raise ValueError(f"realism.fixes: expected {n} or 0 rows per run, got {m}")
+    delays = rx.sensing[:, SENSING["measurement_delay"]], rx.actuation[:, ACTUATION["delay"]]
+    for name, rows, d in (
+        ("meas_rows", rx.meas_rows, delays[0]),
+        ("cmd_rows", rx.cmd_rows, delays[1]),
+    ):
+        if rows < np.max(d) + 1:
+            raise ValueError(f"realism.{name}: must be >= the largest delay + 1, got {rows}")
+
+
+def rows_to_metrics(rows: np.ndarray, realism: bool = False) -> list[dict]:
     """Batch rows as the dicts of :func:`smctrack.compute_metrics` (None for diverged runs; the
-    metrics of METRIC_KEYS, the status by :func:`smctrack.engine.metrics.run_status`)."""
+    metrics of METRIC_KEYS, and with ``realism`` those of REALISM_METRIC_KEYS, the status by
+    :func:`smctrack.engine.metrics.run_status`)."""
+    keys = METRIC_KEYS + (REALISM_METRIC_KEYS if realism else ())
     out = []
     for values in rows:
         row = BATCH_ROW.of(values)
         m: dict[str, float | str | None]
         if row.status != 0:
-            m = {k: None for k in METRIC_KEYS}
+            m = {k: None for k in keys}
             m.update(status="diverged", t_stop=row.t_stop)
         else:
-            m = {k: getattr(row, k) for k in METRIC_KEYS}
+            m = {k: getattr(row, k) for k in keys}
             m["status"] = run_status(False, row.saturated_fraction)
         out.append(m)
     return out
@@ -158,7 +207,9 @@ def simulate_batch(
     the commanded torques neither).
 
     All setups must share the controller kind, disturbance frame, time grid and having a
-    motor or not.  ``layout="soa"`` (default): 16 runs per SIMD loop, blocks spread over
+    motor or not.  With the realism pack (a setup's ``sensing`` / ``actuation``) each dict
+    has the metrics of :data:`~smctrack.engine.metrics.REALISM_METRIC_KEYS` too.
+    ``layout="soa"`` (default): 16 runs per SIMD loop, blocks spread over
     ``threads`` cores (default all); ``"per-run"``: one run per thread.  ``precision="fast"``:
     the opt-in fast-math SoA kernel (metrics within 1e-10 relative of the default ``"exact"``
     on the paper scenario, docs/results.md; compiled once per process).  ``reference``:
@@ -174,7 +225,8 @@ def simulate_batch(
         ['ok', 'ok', 'ok']
     """
     arrays = batch_arrays(setups, reference)
-    return rows_to_metrics(run_batch_arrays(arrays, layout, threads, precision))
+    rows = run_batch_arrays(arrays, layout, threads, precision)
+    return rows_to_metrics(rows, "realism" in arrays)
 
 
 def mujoco_metrics(setups, reference=None) -> list[dict]:

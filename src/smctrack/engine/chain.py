@@ -14,7 +14,8 @@ Per sample k (``first`` = k == 0), in the loop's order:
   w_hat) from the true ``State``;
 * add ``[noise]``, then :func:`delay_measurement` (step 6): what the controller reads;
 * the controller; then :func:`delay_command` (step 8) and :func:`actuate` (steps 9-10): the
-  actuator values before (:func:`held_before`) and after the arrival;
+  actuator values before (:func:`held_before`) and after the arrival (kept by
+  :func:`chain_actuated`);
 * :func:`rk4_chain_hold` (steps 8, 11, 12): the plant over [t_k, t_k + h], split at
   t_k + f h, each substep :func:`rk4_chain_torque` (torque lag and friction at every stage) or
   :func:`rk4_chain_motor` (a motor, and friction).
@@ -47,6 +48,8 @@ __all__ = [
     "slew",
     "dead_zone",
     "actuate",
+    "chain_actuated",
+    "fix_row",
     "held_before",
     "wheel_friction",
     "friction_reduced",
@@ -281,6 +284,40 @@ def actuate(ch, c_r, c_l, h, act):
     sl_r = slew(ch.sl_r, c_r, act.slew_rate, h)
     sl_l = slew(ch.sl_l, c_l, act.slew_rate, h)
     return sl_r, sl_l, dead_zone(sl_r, act.dead_zone), dead_zone(sl_l, act.dead_zone)
+
+
+@piece
+def chain_actuated(ch, sl_r, sl_l, a_r, a_l, v_r, v_l):
+    """``ch`` after this sample's arrival: the slew state (sl_r, sl_l), the actuator values
+    (a_r, a_l) [N m] and motor voltages (v_r, v_l) [V] held from now on."""
+    return Chain(
+        ch.th_r,
+        ch.th_l,
+        ch.om_r,
+        ch.om_l,
+        ch.q_r,
+        ch.q_l,
+        ch.ve_r,
+        ch.ve_l,
+        ch.x,
+        ch.y,
+        ch.phi,
+        ch.fix,
+        sl_r,
+        sl_l,
+        a_r,
+        a_l,
+        v_r,
+        v_l,
+    )
+
+
+@piece
+def fix_row(fixes, k):
+    """Sample k's row (x, y, phi) of the fixes' noise ``fixes`` (n or 0, 3; 0 rows: none)."""
+    if fixes.shape[0] > 0:
+        return fixes[k, 0], fixes[k, 1], fixes[k, 2]
+    return 0.0, 0.0, 0.0
 
 
 @piece

@@ -12,7 +12,10 @@ Definitions (t_f = run length, signals on the control grid):
   :func:`compute_metrics` reports it: the batch kernels (sweeps) compute :data:`METRIC_KEYS`;
 * ``final_position_error``: |(e1, e2)| at t_f [m];  ``rms_position_error``: RMS of it over the run;
 * ``chattering``: total variation of the torques per second, averaged over the two wheels,
-  (TV(tau_r) + TV(tau_l)) / (2 t_f) [N m / s].
+  (TV(tau_r) + TV(tau_l)) / (2 t_f) [N m / s];
+* with the realism pack only (:data:`REALISM_METRIC_KEYS`): ``speed_estimate_rms`` and
+  ``turn_estimate_rms``, the RMS of u_hat - u and w_hat - w (trapezoidal), and
+  ``odometry_drift``, |(x_hat, y_hat) - (x, y)| at t_f [m].
 
 :data:`METRICS` holds one :class:`MetricDef` per metric (name, symbol, unit, meaning); figure
 titles, axis labels, report tables and the table in ``docs/results.md`` are derived from it.
@@ -40,6 +43,8 @@ COL = SIGNALS.index
 __all__ = [
     "METRIC_KEYS",
     "REPORTED_KEYS",
+    "REALISM_METRIC_KEYS",
+    "REALISM_METRICS",
     "METRICS",
     "MetricDef",
     "metric_definitions_markdown",
@@ -139,12 +144,42 @@ _DEFS = (
         "not ranked)",
     ),
 )
+#: the realism pack's metrics (model/realism.py): reported for a run with the pack only
+_REALISM_DEFS = (
+    MetricDef(
+        "speed_estimate_rms",
+        "speed estimate error",
+        "RMS(u_hat - u)",
+        "m/s",
+        "root mean square of the encoder speed estimate's error over the run",
+    ),
+    MetricDef(
+        "turn_estimate_rms",
+        "turn-rate estimate error",
+        "RMS(w_hat - w)",
+        "rad/s",
+        "root mean square of the encoder turn-rate estimate's error over the run",
+    ),
+    MetricDef(
+        "odometry_drift",
+        "odometry drift",
+        "e_odo(t_f)",
+        "m",
+        "distance between the pose estimate and the true position at the final time",
+    ),
+)
 #: every metric's definition, by key
 METRICS: dict[str, MetricDef] = {d.key: d for d in _DEFS}
+#: the realism pack's metrics' definitions, by key (apart: tables of runs without the pack
+#: keep their columns)
+REALISM_METRICS: dict[str, MetricDef] = {d.key: d for d in _REALISM_DEFS}
 #: the ranked metrics, the ones the batch kernels compute too (all but peak_abs_torque_command)
 METRIC_KEYS = tuple(METRICS)[:8]
-#: every metric :func:`compute_metrics` reports
+#: every metric :func:`compute_metrics` reports (without the realism pack)
 REPORTED_KEYS = tuple(METRICS)
+#: the realism pack's metrics (the batch kernels compute them too), reported and ranked only
+#: for runs with the pack (``Result.meta["realism"]``); 0 without it
+REALISM_METRIC_KEYS = tuple(REALISM_METRICS)
 
 
 def metric_definitions_markdown() -> str:
@@ -217,15 +252,16 @@ def commanded_torque(result: Result) -> np.ndarray:
 
 
 def compute_metrics(result: Result) -> dict:
-    """The metrics of :data:`REPORTED_KEYS` plus ``status`` (``ok``, ``saturated`` or
-    ``diverged``).
+    """The metrics of :data:`REPORTED_KEYS` (and, for a run with the realism pack, of
+    :data:`REALISM_METRIC_KEYS`) plus ``status`` (``ok``, ``saturated`` or ``diverged``).
 
     All metrics are None for a run that diverged (with its ``t_stop``); a single metric that
     overflowed is None too.  No value is ever NaN or infinite.
     """
+    keys = REPORTED_KEYS + (REALISM_METRIC_KEYS if result.meta.get("realism") else ())
     if not result.ok:
         return {
-            **{k: None for k in REPORTED_KEYS},
+            **{k: None for k in keys},
             "status": result.status,
             "t_stop": result.t_stop,
         }
@@ -263,4 +299,11 @@ def _run_metrics(result: Result) -> dict:
         * (total_variation_rate(t, tau[:-1, 0]) + total_variation_rate(t, tau[:-1, 1])),
         "peak_abs_torque_command": float(np.max(np.abs(commanded_torque(result)[:-1]))),
     }
+    if result.meta.get("realism"):
+        d = result.data
+        m["speed_estimate_rms"] = rms(t, d[:, COL["u_hat"]] - d[:, COL["u"]])
+        m["turn_estimate_rms"] = rms(t, d[:, COL["w_hat"]] - d[:, COL["w"]])
+        m["odometry_drift"] = float(
+            math.hypot(d[-1, COL["x_hat"]] - d[-1, COL["x"]], d[-1, COL["y_hat"]] - d[-1, COL["y"]])
+        )
     return m

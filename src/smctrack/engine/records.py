@@ -148,6 +148,8 @@ def run_result(
         "motor": setup.motor is not None,
         "noise": setup.noise is not None,
     }
+    if setup.realism:  # absent without the pack: the files of such runs keep their bytes
+        settings["realism"] = True
     return Result(
         t=t[:n_ok],
         data=data[:n_ok],

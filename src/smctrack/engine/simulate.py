@@ -46,15 +46,18 @@ from ..kernel.layouts import (
     Measured,
     PlantParams,
     Pulses,
+    Realism,
     RunArrays,
     StageDist,
     State,
     Tick,
+    pack_actuation,
     pack_kin_gains,
     pack_motor,
     pack_noise,
     pack_ref_row,
     pack_robot,
+    pack_sensing,
     pack_state,
 )
 from ..kernel.shapes import check_array, float_vector
@@ -75,6 +78,17 @@ from ..model.robot import (
     _wheel_speeds,
     _wheel_to_reduced,
 )
+from .chain import (
+    actuate,
+    chain_actuated,
+    chain_start,
+    delay_command,
+    delay_measurement,
+    fix_row,
+    held_before,
+    rk4_chain_hold,
+    sense,
+)
 from .profiling import phase
 from .records import (
     _disturbance_reduced,
@@ -82,6 +96,7 @@ from .records import (
     _saturated,
     _saturated_fraction,
     _signals,
+    _signals_est,
     run_result,
 )
 from .result import SIGNAL_COLUMNS, Result
@@ -328,6 +343,82 @@ def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, n_sub):
 
 
 @piece
+def _sample_rx(tick, k, X, cs, ch, ref, nz, fix, dist, ctrl, plant, kind, motor_on, rp, rx):
+    """:func:`_sample` with the realism pack (:mod:`smctrack.model.realism`'s order): sense
+    (:func:`~smctrack.engine.chain.sense`), add ``nz``, delay the measurement, control, delay
+    and shape the command.  ``k`` the sample's index, ``ch`` the ``Chain``, ``fix`` this
+    sample's fix noise, ``rp`` = (``Sensing``, ``Actuation``), ``rx`` the run's ``Realism``
+    (its ring buffers).  Returns (X, cs_next, chain, rec, before, after): ``before`` /
+    ``after`` the actuator values (tau_r, tau_l, v_r, v_l) held over [t_k, t_k + f h) and
+    from there on.  ``rec``'s tau_r, tau_l: the value that arrives at this sample (with a
+    bandwidth: the lagged torque at t_k; with a motor: N Kt i), its estimates those of
+    ``sense`` (before ``[noise]`` and the delays)."""
+    sen, act = rp
+    x, y, phi, u, w, ir, il = X
+    truep, motor = plant.robot, plant.motor
+    d0, d1 = dist
+    ch, est = sense(ch, X, tick.h, tick.t_rel, tick.first, fix, sen, truep, ctrl.nominal)
+    meas = (est[0] + nz.x, est[1] + nz.y, est[2] + nz.phi, est[3] + nz.u, est[4] + nz.w)
+    mx, my, mphi, mu_, mw = delay_measurement(rx.meas, k, int(sen.measurement_delay), meas)
+    s, c = vsincos(mphi)
+    dpos = truep.d
+    xdot = mu_ * c - dpos * mw * s
+    ydot = mu_ * s + dpos * mw * c
+    m = Measured(mx, my, mphi, c, s, mu_, mw, xdot, ydot)
+    tr, tl, cs, sig = _control(tick.t_rel, tick.h, tick.first, ref, m, cs, ctrl, kind)
+    before = held_before(ch)
+    vr = 0.0
+    vl = 0.0
+    if kind == KINEMATIC:
+        # V = V_d over the period (no actuator acts): the torque the true plant would need
+        u, w = sig.u_d, sig.w_d
+        tr, tl = _inverse_dynamics(sig.u_d_dot, sig.w_d_dot, u, w, d0, d1, truep)
+        after = (tr, tl, 0.0, 0.0)
+    else:
+        c_r, c_l = delay_command(rx.cmd, k, int(act.delay), tr, tl)
+        sl_r, sl_l, a_r, a_l = actuate(ch, c_r, c_l, tick.h, act)
+        tr, tl = a_r, a_l
+        if motor_on:
+            om_r, om_l = _wheel_speeds(mu_, mw, truep)  # measured
+            vr = _motor_voltage(a_r, ir, om_r, motor)
+            vl = _motor_voltage(a_l, il, om_l, motor)
+            tr = motor.gear * motor.kt * ir  # torque actually on the wheels at t_k
+            tl = motor.gear * motor.kt * il
+        elif act.lag_time > 0.0:
+            tr, tl = ir, il  # the lagged wheel torque at t_k (the lag's state)
+        after = (a_r, a_l, vr, vl)
+        ch = chain_actuated(ch, sl_r, sl_l, a_r, a_l, vr, vl)
+    state, hold = State(x, y, phi, u, w, ir, il), Hold(tr, tl, vr, vl)
+    rec = _signals_est(state, sig, hold, d0, d1, 0.0, 0.0, est)
+    return state, cs, ch, rec, before, after
+
+
+@piece
+def _step_rx(tick, k, X, cs, ch, ref, nz, fix, ctrl, plant, kind, pulses, n_sub, rp, rx):
+    """:func:`_step` with the realism pack (arguments as :func:`_sample_rx`): the plant over
+    [t_k, t_{k+1}] by :func:`~smctrack.engine.chain.rk4_chain_hold` (the kinematic-only
+    baseline as without the pack).  Returns (X_next, cs_next, chain, rec)."""
+    table, frame = pulses.table, pulses.frame
+    truep = plant.robot
+    motor_on = plant.motor.on != 0.0
+    dist = _disturbance_reduced(tick.t, table, frame, truep)
+    X, cs, ch, rec, before, after = _sample_rx(
+        tick, k, X, cs, ch, ref, nz, fix, dist, ctrl, plant, kind, motor_on, rp, rx
+    )
+    if tick.last:
+        return X, cs, ch, rec
+    if kind == KINEMATIC:
+        hold = Hold(after[0], after[1], 0.0, 0.0)
+        Xn = _rk4_hold(X, hold, tick.t, tick.h, n_sub, plant, table, frame, True)
+    else:
+        _, act = rp
+        Xn = rk4_chain_hold(
+            X, before, after, tick.t, tick.h, n_sub, plant, table, frame, act, motor_on
+        )
+    return Xn, cs, ch, rec
+
+
+@piece
 def _noise_row(a, k):
     if a.shape[0] > 0:
         return pack_noise(a[k])
@@ -390,6 +481,44 @@ def _closed_loop(a, kind, frame, n_sub, tau_max, state_bound, out):
             kind,
             pulses,
             n_sub,
+        )
+        for i in range(len(rec)):
+            out[k, i] = rec[i]
+        if k + 1 < n and _diverged(X, state_bound):
+            return 1, k
+    return 0, n - 1
+
+
+@njit(cache=True, error_model="numpy")
+def _closed_loop_rx(a, rx, kind, frame, n_sub, tau_max, state_bound, out):
+    """:func:`_closed_loop` with the realism pack: ``rx`` the run's
+    :class:`~smctrack.kernel.layouts.Realism` (a separate kernel, so that the loop without
+    the pack stays exactly :func:`_closed_loop`)."""
+    t = a.t
+    n = t.shape[0]
+    X = pack_state(a.x0)
+    ctrl, plant = _params(a, tau_max)
+    pulses = Pulses(a.pulses, frame)
+    cs = _init_cstate(ctrl.kin)
+    rp = (pack_sensing(rx.sensing), pack_actuation(rx.actuation))
+    ch = chain_start(X)
+    for k in range(n):
+        X, cs, ch, rec = _step_rx(
+            _tick(t, k),
+            k,
+            X,
+            cs,
+            ch,
+            pack_ref_row(a.ref[k]),
+            _noise_row(a.noise, k),
+            fix_row(rx.fixes, k),
+            ctrl,
+            plant,
+            kind,
+            pulses,
+            n_sub,
+            rp,
+            rx,
         )
         for i in range(len(rec)):
             out[k, i] = rec[i]
@@ -517,6 +646,52 @@ def _run_metrics(a, kind, frame, n_sub, tau_max, state_bound, res):
     _finish(acc, t[n - 1] - t[0], diverged, t[kstop], kstop + 1, res)
 
 
+@njit(cache=True, error_model="numpy")
+def _run_metrics_rx(a, rx, kind, frame, n_sub, tau_max, state_bound, res):
+    """:func:`_run_metrics` with the realism pack (``rx`` as :func:`_closed_loop_rx`), with
+    its metrics (:func:`_accumulate_est`)."""
+    t = a.t
+    n = t.shape[0]
+    X = pack_state(a.x0)
+    ctrl, plant = _params(a, tau_max)
+    pulses = Pulses(a.pulses, frame)
+    cs = _init_cstate(ctrl.kin)
+    motor_on = plant.motor.on != 0.0
+    vmax = plant.motor.v_max
+    rp = (pack_sensing(rx.sensing), pack_actuation(rx.actuation))
+    ch = chain_start(X)
+    acc = ZERO_ACC
+    est = ZERO_EST_ACC
+    diverged = False
+    kstop = n - 1
+    for k in range(n):
+        X, cs, ch, rec = _step_rx(
+            _tick(t, k),
+            k,
+            X,
+            cs,
+            ch,
+            pack_ref_row(a.ref[k]),
+            _noise_row(a.noise, k),
+            fix_row(rx.fixes, k),
+            ctrl,
+            plant,
+            kind,
+            pulses,
+            n_sub,
+            rp,
+            rx,
+        )
+        wt, hk = _weights(t, k)
+        acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)
+        est = _accumulate_est(est, rec, wt)
+        if k + 1 < n and _diverged(X, state_bound):
+            diverged = True
+            kstop = k
+            break
+    _finish_est(acc, est, t[n - 1] - t[0], diverged, t[kstop], kstop + 1, res)
+
+
 @njit(cache=True, error_model="numpy", parallel=True)
 def _batch(b, kind, frame, n_sub, state_bound, out):
     """Many runs of one controller kind (``b``: a :class:`~smctrack.kernel.layouts.BatchArrays`),
@@ -541,6 +716,40 @@ def _batch(b, kind, frame, n_sub, state_bound, out):
             noise[noise_of[r]],
         )
         _run_metrics(run, kind, frame, n_sub, tau_max[r], state_bound, out[r])
+
+
+@njit(cache=True, error_model="numpy", parallel=True)
+def _batch_rx(b, brx, kind, frame, n_sub, state_bound, out):
+    """:func:`_batch` with the realism pack: ``brx`` a
+    :class:`~smctrack.kernel.layouts.BatchRealism` (each run's ring buffers sized by the
+    batch's largest delays)."""
+    x0, t, ref, truep, nomp, kin, g, pulses, motor, noise, tau_max = b
+    R = x0.shape[0]
+    ref_of = np.arange(R) if ref.shape[0] > 1 else np.zeros(R, dtype=np.int64)
+    noise_of = np.arange(R) if noise.shape[0] > 1 else np.zeros(R, dtype=np.int64)
+    fixes = brx.fixes
+    fix_of = np.arange(R) if fixes.shape[0] > 1 else np.zeros(R, dtype=np.int64)
+    for r in prange(R):
+        run = RunArrays(
+            x0[r],
+            t,
+            ref[ref_of[r]],
+            truep[r],
+            nomp[r],
+            kin[r],
+            g[r],
+            pulses[r],
+            motor[r],
+            noise[noise_of[r]],
+        )
+        rx = Realism(
+            brx.sensing[r],
+            brx.actuation[r],
+            fixes[fix_of[r]],
+            np.zeros((brx.meas_rows, 5)),
+            np.zeros((brx.cmd_rows, 2)),
+        )
+        _run_metrics_rx(run, rx, kind, frame, n_sub, tau_max[r], state_bound, out[r])
 
 
 @njit(cache=True, error_model="numpy")
@@ -715,24 +924,29 @@ def check_loop_arrays(a: dict, n_gains: int = N_GAINS) -> None:
 _PLAIN: dict = {}
 
 
-def plain_kernel(channel_law=None):
-    """The closed-loop kernel as plain Python (see :mod:`smctrack.kernel.purepy`), optionally with a
-    user-supplied per-channel law ``channel_law(kind, g, t, h, eps1, eps2, s0, z) -> (s, accel,
-    z_next)`` in place of the built-in ones (accel enters taubar = Mbar0 (V_d' + accel) + Cbar0 V).
+def plain_kernel(channel_law=None, base=None):
+    """The closed-loop kernel ``base`` (default :func:`_closed_loop`; or
+    :func:`_closed_loop_rx`) as plain Python (see :mod:`smctrack.kernel.purepy`), optionally
+    with a user-supplied per-channel law ``channel_law(kind, g, t, h, eps1, eps2, s0, z) -> (s,
+    accel, z_next)`` in place of the built-in ones (accel enters taubar = Mbar0 (V_d' + accel)
+    + Cbar0 V).
     """
-    key = id(channel_law)
+    base = _closed_loop if base is None else base
+    key = (id(channel_law), base.py_func.__qualname__)
     if key not in _PLAIN:
         from ..kernel.purepy import pure_python
 
         over = {"_channel_law": channel_law} if channel_law is not None else {}
-        _PLAIN[key] = (channel_law, pure_python(_closed_loop, over))
+        _PLAIN[key] = (channel_law, pure_python(base, over))
     return _PLAIN[key][1]
 
 
-def _loop_kernel(backend: str, channel_law, spec):
-    """The closed-loop kernel :func:`simulate` runs for the law ``spec``: compiled, or the
-    plain Python path (for ``backend="python"`` and for a ``channel_law``, with a warning unless
-    asked for); a law registered at run time gets the kernel relinked to its channel function."""
+def _loop_kernel(backend: str, channel_law, spec, base=None):
+    """The closed-loop kernel :func:`simulate` runs for the law ``spec``: ``base`` (default
+    :func:`_closed_loop`) compiled, or the plain Python path (for ``backend="python"`` and for
+    a ``channel_law``, with a warning unless asked for); a law registered at run time gets the
+    kernel relinked to its channel function."""
+    base = _closed_loop if base is None else base
     if backend not in ("compiled", "python"):
         raise ValueError(f"backend: must be 'compiled' or 'python', got {backend!r}")
     if channel_law is not None and backend == "compiled":
@@ -745,10 +959,25 @@ def _loop_kernel(backend: str, channel_law, spec):
     if not spec.builtin:
         if channel_law is not None:
             raise ValueError(f"channel_law: {spec.name!r} is a registered law with its own channel")
-        return spec.kernel(_closed_loop, backend == "compiled")
+        return spec.kernel(base, backend == "compiled")
     if backend == "compiled" and channel_law is None:
-        return _closed_loop
-    return plain_kernel(channel_law)
+        return base
+    return plain_kernel(channel_law, base)
+
+
+def realism_arrays(setup: Setup, n: int) -> Realism:
+    """The realism pack's arrays of one run of ``setup`` over ``n`` samples (its ring buffers
+    sized by its own delays; the fixes' noise from the run's ``[noise]`` seed, else 0)."""
+    sen = setup.sensing if setup.sensing is not None else SensingParams()
+    act = setup.actuation if setup.actuation is not None else ActuationParams()
+    seed = setup.noise.seed if setup.noise is not None else 0
+    return Realism(
+        sen.as_array(),
+        act.as_array(),
+        sen.sample_fixes(n, seed),
+        np.zeros((sen.measurement_delay + 1, NOISE.size)),
+        np.zeros((act.delay + 1, 2)),
+    )
 
 
 def simulate(
@@ -789,7 +1018,8 @@ def simulate(
             return simulate_mujoco(setup, ref)
     spec = CONTROLLERS[setup.controller.kind]
     gains = setup.controller.as_array()
-    kernel = _loop_kernel(backend, channel_law, spec)
+    realism = setup.realism
+    kernel = _loop_kernel(backend, channel_law, spec, _closed_loop_rx if realism else None)
     out = np.empty((t.size, len(SIGNAL_COLUMNS)))  # rows after a divergence are cut off
     tau_max = math.inf if setup.torque_limit is None else float(setup.torque_limit)
     motor = NO_MOTOR if setup.motor is None else setup.motor.as_array()
@@ -808,9 +1038,12 @@ def simulate(
         "out": out,
     }
     check_loop_arrays(a, spec.n_gains)
+    arrays: tuple = (RunArrays(*(a[f] for f in RunArrays._fields)),)
+    if realism:  # a kernel of its own: without the pack the loop is exactly _closed_loop
+        arrays += (realism_arrays(setup, t.size),)
     with phase("kernel"):
         status, last = kernel(
-            RunArrays(*(a[f] for f in RunArrays._fields)),
+            *arrays,
             spec.code,
             setup.disturbance.frame_code,
             int(setup.substeps),
