@@ -48,6 +48,7 @@ from ..kernel.layouts import (
     MeasState,
     MjState,
     State,
+    pack_chain,
     pack_mj_qpos,
     pack_mj_qvel,
     pack_mj_state,
@@ -57,11 +58,22 @@ from ..kernel.layouts import (
 from ..kernel.tuples import strided_store
 from ..model.plant import PlantParams, plant_problems
 from ..model.robot import RobotParams, _wheel_speeds
+from .chain import (
+    actuate,
+    chain_actuated,
+    delay_command,
+    delay_measurement,
+    fix_row,
+    held_before,
+    lag,
+    sense_wheels,
+)
 from .records import (
     _disturbance_reduced,
     _motor_voltage,
     _saturated_fraction,
     _signals,
+    _signals_est,
     run_result,
 )
 from .result import SIGNAL_COLUMNS, Result
@@ -461,6 +473,15 @@ def _measured(qpos, qvel, warn, nz, plant, phi_prev, work):
     meas = MeasState(st.x + n.x, st.y + n.y, phi + n.phi, st.u + n.u, st.w + n.w)
     strided_store(work.meas, 0, 1, meas)  # an @intrinsic
     s, c = math.sin(meas.phi), math.cos(meas.phi)
+    ok = _quick_check(st, qvel, warn, lim)
+    d = rp.d
+    return phi, meas.u * c - d * meas.w * s, meas.u * s + d * meas.w * c, ok
+
+
+@njit(cache=True, error_model="numpy")
+def _quick_check(st, qvel, warn, lim):
+    """Whether the engine's state ``st`` (an ``MjState``) and wheel speeds pass the quick
+    checks of ``lim`` (an ``MjLimits``) and the engine gave no bad-state warning."""
     v = pack_mj_qvel(qvel)
     ok = (
         (st.z <= lim.z_max)
@@ -472,8 +493,7 @@ def _measured(qpos, qvel, warn, nz, plant, phi_prev, work):
         ok = ok & math.isfinite(x)
     for i in BAD_STATE_WARNINGS:
         ok = ok & (warn[i] == 0)
-    d = rp.d
-    return phi, meas.u * c - d * meas.w * s, meas.u * s + d * meas.w * c, ok
+    return ok
 
 
 @njit(cache=True, error_model="numpy")
@@ -584,6 +604,193 @@ def _mj_loop(call, engine, plant, run, work, k0, skip, phi):
     return LOOP_DONE, last, phi
 
 
+# --------------------------------------------------------------------------------------------
+# the realism pack (model/realism.py) on the engine: the chain's pieces (engine/chain.py)
+# around the same measurement, controller step and engine steps as above
+
+
+class MjPack(NamedTuple):
+    """The realism pack of a run on the engine: ``sensing`` (a ``Sensing``), ``actuation`` (an
+    ``Actuation``), ``nominal`` (the controller's ``Robot``: the estimates' r, b, d), the
+    control period ``h`` [s], ``switch``: the engine step of a period at which the command that
+    arrives in it takes over (round(delay_fraction x steps), 0 without a fraction), ``fixes``
+    (n or 0, 3: the external fixes' noise), the ring buffers ``meas`` (L_m, 5) and ``cmd``
+    (L_c, 2) of :class:`~smctrack.kernel.layouts.Realism`, and the carried state: ``chain``
+    (``CHAIN``) and ``est`` (5: this sample's estimate x_hat ... w_hat, before ``[noise]`` and
+    the delays).  The torque lag's state is ``MjWork.cur`` (the motor currents' slots: the
+    bandwidth is refused with a motor), as it is the State's i_r, i_l on the reduced plant."""
+
+    sensing: Any
+    actuation: Any
+    nominal: Any
+    h: float
+    switch: int
+    fixes: np.ndarray
+    meas: np.ndarray
+    cmd: np.ndarray
+    chain: np.ndarray
+    est: np.ndarray
+
+
+@njit(cache=True, error_model="numpy")
+def _measured_rx(qpos, qvel, warn, nz, plant, phi_prev, work, pack, k, t_rel):
+    """:func:`_measured` with the realism pack, steps 1-6 of :mod:`smctrack.model.realism`: the
+    wheel angles are the hinges' (``qpos``, 0 at t_0: :func:`settled`) and their speeds the
+    hinges' (with slip), then :func:`~smctrack.engine.chain.sense_wheels` (encoders, speed
+    and pose estimates) into ``pack.chain`` and ``pack.est``, ``[noise]`` row ``nz`` added and
+    :func:`~smctrack.engine.chain.delay_measurement`: what the controller reads, into
+    ``work.meas``.  ``k`` the sample's index, ``t_rel`` = t_k - t_0.  Returns as
+    :func:`_measured` (x', y' of the tracked point from what the controller reads)."""
+    rp, lim = plant.robot, plant.limits
+    st = _measure(qpos, qvel, rp)
+    strided_store(work.m, 0, 1, st)  # type: ignore[call-arg]  # an @intrinsic
+    dphi = st.phi - phi_prev
+    phi = phi_prev + (dphi - 2.0 * math.pi * math.floor(dphi / (2.0 * math.pi) + 0.5))
+    q, v = pack_mj_qpos(qpos), pack_mj_qvel(qvel)
+    X = State(st.x, st.y, phi, st.u, st.w, 0.0, 0.0)
+    sen = pack.sensing
+    ch, est = sense_wheels(
+        pack_chain(pack.chain),
+        q.hinge_r,
+        q.hinge_l,
+        v.hinge_r,
+        v.hinge_l,
+        X,
+        pack.h,
+        t_rel,
+        k == 0,
+        fix_row(pack.fixes, k),
+        sen,
+        pack.nominal,
+    )
+    strided_store(pack.chain, 0, 1, ch)  # an @intrinsic
+    strided_store(pack.est, 0, 1, est)  # an @intrinsic
+    n = pack_noise(nz)
+    noisy = (est[0] + n.x, est[1] + n.y, est[2] + n.phi, est[3] + n.u, est[4] + n.w)
+    mx, my, mphi, mu, mw = delay_measurement(pack.meas, k, int(sen.measurement_delay), noisy)
+    strided_store(work.meas, 0, 1, MeasState(mx, my, mphi, mu, mw))  # an @intrinsic
+    s, c = math.sin(mphi), math.cos(mphi)
+    ok = _quick_check(st, qvel, warn, lim)
+    d = rp.d
+    return phi, mu * c - d * mw * s, mu * s + d * mw * c, ok
+
+
+@njit(cache=True, error_model="numpy")
+def _lag_mean(tau0, c, dt, tc):
+    """The mean over an engine step ``dt`` of the torque lag (:func:`~smctrack.engine.chain.lag`)
+    from ``tau0`` toward ``c``: c + (tau0 - c) T / dt (1 - exp(-dt / T)), so that the engine,
+    which holds a torque over its step, gets the lag's exact impulse."""
+    x = dt / tc
+    return c + (tau0 - c) * (-math.expm1(-x) / x)
+
+
+@njit(cache=True, error_model="numpy")
+def _record_rx(t, phi, qvel, plant, work, row, pack, k):
+    """:func:`_record` with the realism pack, steps 8-11 of :mod:`smctrack.model.realism`: the
+    controller's command (after its torque limit) through
+    :func:`~smctrack.engine.chain.delay_command` and :func:`~smctrack.engine.chain.actuate`
+    (slew limit, dead zone); with a motor the current loop tracks the new actuator value.  Per
+    engine step j of the period the schedule holds the previous actuator value
+    (:func:`~smctrack.engine.chain.held_before`) for j < ``pack.switch`` and the new one from
+    there on (the fractional delay: the engine step nearest t_k + f h); with a bandwidth the
+    wheel torque of each step is the lag's mean over it (:func:`_lag_mean`, its state in
+    ``work.cur`` advanced exactly by :func:`~smctrack.engine.chain.lag`).  The row records, as
+    the reduced plant's: the torque that arrives at this sample (with a bandwidth the lagged
+    torque at t_k, with a motor N Kt i), the new voltages and the estimates ``pack.est``.
+    The wheel friction is the engine's (the hinges' ``frictionloss`` and ``damping``)."""
+    rp, mt, pulses, frame, dt = plant.robot, plant.motor, plant.pulses, plant.frame, plant.dt
+    bufs, cur, sched = work.bufs, work.cur, work.sched
+    m, meas, st = pack_mj_state(work.m), work.meas, pack_step(bufs[_B.step :])
+    v = pack_mj_qvel(qvel)
+    act = pack.actuation
+    motor_on = mt.on != 0.0
+    lagged = act.lag_time > 0.0
+    ch = pack_chain(pack.chain)
+    c_r, c_l = delay_command(pack.cmd, k, int(act.delay), bufs[_B.tau], bufs[_B.tau + 1])
+    sl_r, sl_l, a_r, a_l = actuate(ch, c_r, c_l, pack.h, act)
+    b_r, b_l, bv_r, bv_l = held_before(ch)
+    ir, il = cur[0], cur[1]
+    tr, tl = a_r, a_l
+    vr = vl = 0.0
+    if motor_on:
+        om_r, om_l = _wheel_speeds(meas[_MS.u], meas[_MS.w], rp)  # measured
+        vr = _motor_voltage(a_r, ir, om_r, mt)
+        vl = _motor_voltage(a_l, il, om_l, mt)
+        tr, tl = mt.gear * mt.kt * ir, mt.gear * mt.kt * il
+    elif lagged:
+        tr, tl = ir, il  # the lagged wheel torque at t_k
+    strided_store(pack.chain, 0, 1, chain_actuated(ch, sl_r, sl_l, a_r, a_l, vr, vl))
+    d0, d1 = _disturbance_reduced(t, pulses, frame, rp)
+    state = State(m.x, m.y, phi, m.u, m.w, ir, il)
+    e = pack.est
+    est = (e[0], e[1], e[2], e[3], e[4])
+    rec = _signals_est(state, st, Hold(tr, tl, vr, vl), d0, d1, m.slip_r, m.slip_l, est)
+    for i in range(len(rec)):
+        row[i] = rec[i]
+    c, s = math.cos(phi), math.sin(phi)
+    tc = act.lag_time
+    for j in range(sched.shape[0]):
+        early = j < pack.switch
+        cr, cl = (b_r, b_l) if early else (a_r, a_l)
+        if motor_on:
+            hr, hl = (bv_r, bv_l) if early else (vr, vl)
+            sched[j, _IN.tau_r] = mt.gear * mt.kt * ir
+            sched[j, _IN.tau_l] = mt.gear * mt.kt * il
+            ir = _current_step(ir, hr, v.hinge_r, dt, mt)
+            il = _current_step(il, hl, v.hinge_l, dt, mt)
+        elif lagged:
+            sched[j, _IN.tau_r] = _lag_mean(ir, cr, dt, tc)
+            sched[j, _IN.tau_l] = _lag_mean(il, cl, dt, tc)
+            ir, il = lag(ir, cr, dt, tc), lag(il, cl, dt, tc)
+        else:
+            sched[j, _IN.tau_r] = cr
+            sched[j, _IN.tau_l] = cl
+        f, tq = _disturbance_reduced(t + j * dt, pulses, frame, rp)
+        sched[j, _IN.fx] = f * c
+        sched[j, _IN.fy] = f * s
+        sched[j, _IN.tz] = tq
+    cur[0] = ir
+    cur[1] = il
+
+
+@njit(cache=True, error_model="numpy")
+def _mj_loop_rx(call, engine, plant, run, work, k0, skip, phi, pack):
+    """:func:`_mj_loop` with the realism pack ``pack`` (an :class:`MjPack`): the same steps
+    with :func:`_measured_rx` and :func:`_record_rx` (a separate kernel, so that the loop
+    without the pack stays exactly :func:`_mj_loop`)."""
+    mj_step, model, data, err = call.step, call.model, call.data, call.err
+    qpos, qvel, dctrl, xfrc, warn = engine
+    t, sched = run.t, work.sched
+    n_sub = sched.shape[0]
+    last = t.size - 1
+    for k in range(k0, t.size):
+        t_rel = t[k] - t[0]
+        phi_k, xdot, ydot, ok = _measured_rx(
+            qpos, qvel, warn, run.noise[k], plant, phi, work, pack, k, t_rel
+        )
+        if k != 0 and k != skip and not ok:
+            return LOOP_CHECK, k, phi
+        phi = phi_k
+        _control_py(t_rel, run.ref[k], work.meas, xdot, ydot, work.bufs, run.par, work.bufs)
+        _record_rx(t[k], phi, qvel, plant, work, work.out[k], pack, k)
+        if k == last:
+            break
+        if run.held:
+            dctrl[_CT.tau_r] = sched[0, _IN.tau_r]
+            dctrl[_CT.tau_l] = sched[0, _IN.tau_l]
+            for _ in range(n_sub):
+                mj_step(model, data)
+                if err[0] != 0:
+                    return LOOP_ERROR, k, phi
+        else:
+            for j in range(n_sub):
+                _apply(sched, j, dctrl, xfrc)
+                mj_step(model, data)
+                if err[0] != 0:
+                    return LOOP_ERROR, k, phi
+    return LOOP_DONE, last, phi
+
+
 def _engine_library(mujoco):
     """MuJoCo's C library as the Python bindings loaded it (``RTLD_NOLOAD``: only an instance
     already in the process, so the compiled loop and the bindings share one library and its
@@ -672,6 +879,32 @@ def _error_reason(message: str) -> str:
     return f"the engine stopped with an error ({' '.join(message.split())})"
 
 
+def _pack(setup: Setup, n: int, n_sub: int) -> MjPack:
+    """The realism pack of ``setup``'s run of ``n`` samples on the engine (``n_sub`` engine
+    steps a period): its kernel layouts and arrays (:func:`smctrack.engine.simulate.
+    realism_arrays`, the reduced plant's: the same ring buffers and fixes)."""
+    from ..kernel.layouts import ACTUATION, CHAIN, SENSING
+    from .simulate import realism_arrays
+
+    rx = realism_arrays(setup, n)
+    act = ACTUATION.of(rx.actuation)
+    chain = np.zeros(CHAIN.size)  # chain.chain_start: the pose estimate at the true pose
+    chain[CHAIN.span("x", "phi")] = setup.initial[:3]
+    chain[CHAIN["fix"]] = -1.0
+    return MjPack(
+        SENSING.of(rx.sensing),
+        act,
+        ROBOT.of(setup.robot.as_array()),
+        float(setup.period),
+        round(act.delay_fraction * n_sub),
+        rx.fixes,
+        rx.meas,
+        rx.cmd,
+        chain,
+        np.zeros(5),
+    )
+
+
 def simulate_mujoco(
     setup: Setup,
     ref: ReferenceSamples,
@@ -701,7 +934,9 @@ def simulate_mujoco(
     tp = true.as_array()
     t = setup.grid()
     n_sub = plant.substeps(setup.period)
-    model = build_model(true, plant)
+    act = setup.actuation
+    friction = (0.0, 0.0) if act is None else (act.coulomb, act.viscous)
+    model = build_model(true, plant, *friction)
     data = settled(model, true, plant, setup.initial)
     ctrl = TrackingController(
         setup.controller,
@@ -716,6 +951,9 @@ def simulate_mujoco(
     noise = np.zeros((t.size, 5)) if setup.noise is None else setup.noise.sample(t.size)
     pulses, frame = setup.disturbance.as_array(), setup.disturbance.frame_code
     held = setup.motor is None and pulses.shape[0] == 0  # constant inputs over a period
+    pack = _pack(setup, t.size, n_sub) if setup.realism else None
+    if pack is not None:  # a fractional delay or a torque lag: inputs that change in a period
+        held = held and pack.switch == 0 and pack.actuation.lag_time == 0.0
     out = np.zeros((t.size, len(SIGNAL_COLUMNS)))
     phi = float(setup.initial[2])
     z0 = float(data.qpos[MJ_QPOS["z"]])
@@ -743,13 +981,14 @@ def simulate_mujoco(
     last = t.size - 1
     lib = _engine_library(mujoco) if compiled and not capture else None
     if lib is not None:
-        loop = spec.kernel(_mj_loop)
+        loop = spec.kernel(_mj_loop if pack is None else _mj_loop_rx)
         engine = (qpos, qvel, dctrl, xfrc, warn)
         k, skip = 0, -1
+        extra = () if pack is None else (pack,)
         with _EngineHandlers(lib) as handlers:
             call = EngineCall(lib.mj_step, model._address, data._address, handlers.err)
             while True:
-                outcome, k, phi = loop(call, engine, mplant, run, work, k, skip, phi)
+                outcome, k, phi = loop(call, engine, mplant, run, work, k, skip, phi, *extra)
                 if outcome == LOOP_CHECK:
                     m = MJ_STATE.of(work.m)
                     reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
@@ -764,8 +1003,19 @@ def simulate_mujoco(
         step_into, mj_step = ctrl.step_into, mujoco.mj_step
         # numba types a namedtuple argument in Python at each call (microseconds): the Python
         # loop calls the compiled functions' entry points for these argument types instead
-        measured = _entry(_measured, qpos, qvel, warn, noise[0], mplant, phi, work)
-        record = _entry(_record, t[0], phi, qvel, mplant, work, out[0])
+        if pack is None:
+            measured = _entry(_measured, qpos, qvel, warn, noise[0], mplant, phi, work)
+            record = _entry(_record, t[0], phi, qvel, mplant, work, out[0])
+        else:  # the same calls with the pack and the sample's index (and time)
+            m_rx = _entry(_measured_rx, qpos, qvel, warn, noise[0], mplant, phi, work, pack, 0, 0.0)
+            r_rx = _entry(_record_rx, t[0], phi, qvel, mplant, work, out[0], pack, 0)
+
+            def measured(qpos, qvel, warn, nz, mplant, phi, work):
+                return m_rx(qpos, qvel, warn, nz, mplant, phi, work, pack, k, t[k] - t[0])
+
+            def record(t_k, phi, qvel, mplant, work, row):
+                r_rx(t_k, phi, qvel, mplant, work, row, pack, k)
+
         sched, ref_rows, meas = work.sched, run.ref, work.meas
         for k in range(t.size):
             phi, xdot, ydot, ok = measured(qpos, qvel, warn, noise[k], mplant, phi, work)
