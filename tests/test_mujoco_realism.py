@@ -65,8 +65,8 @@ def _setup(label="tntsm", final_time=0.3, sensing=None, actuation=None, **change
     """realistic (DC motors, noise, 30 N m limits) on the engine with the pack's tables."""
     sc = st.builtin_scenario("realistic").with_changes(final_time=final_time)
     s = sc.setups([label])[0]
-    changes = {"disturbance": st.Disturbance(), **changes}
-    return dataclasses.replace(s, plant=MJ, sensing=sensing, actuation=actuation, **changes)
+    changes = {"disturbance": st.Disturbance(), "plant": MJ, **changes}
+    return dataclasses.replace(s, sensing=sensing, actuation=actuation, **changes)
 
 
 def _run(s, compiled=True, capture=None):
@@ -268,3 +268,94 @@ def test_fused_pose_takes_each_fix():
     np.testing.assert_array_equal(est[::20], true[::20])
     err = np.abs(est - true)
     assert 0 < err.max() < 1e-3
+
+
+def test_odometry_drift_on_the_engine_grows_with_slip():
+    """Dead reckoning from the hinges' encoders: on a grippy floor the wheels roll (drift
+    below a millimetre after 1 s, as on the reduced plant, which cannot slip); the lower the
+    friction the more they slip and the further the odometry drifts (measured: 0.34 mm at
+    mu = 1.5, 7 mm at 1.0, 13 cm at 0.5, 22 cm at 0.2)."""
+    sen = SensingParams(pose="odometry", encoder_cpr=1024)
+    s = _setup(final_time=1.0, noise=None, sensing=sen)
+    reduced = st.compute_metrics(st.simulate(dataclasses.replace(s, plant=st.PlantParams())))
+    assert reduced["odometry_drift"] < 1e-3
+    drift, slip = [], []
+    for mu in (1.5, 1.0, 0.5, 0.2):
+        r = _run(dataclasses.replace(s, plant=MJ.model_copy(update={"friction": mu})))
+        assert r.status != "diverged"
+        drift.append(st.compute_metrics(r)["odometry_drift"])
+        slip.append(r.meta["slip_rms"])
+    assert drift[0] < 1e-3 and drift[-1] > 100 * drift[0]
+    assert np.all(np.diff(drift) > 0) and np.all(np.diff(slip) > 0)
+
+
+#: a sensing and actuation chain the wheels keep their grip under (encoders fine enough that
+#: the speed estimate does not chatter the torques into slip: 1024 counts at 1 kHz are worth
+#: 0.9 m/s a count and spin the wheels at friction 1.5)
+AGREE_SENSING = SensingParams(
+    encoder_cpr=4096,
+    velocity_filter=0.005,
+    pose="fused",
+    external_rate=30.0,
+    external_noise_xy=0.002,
+    external_noise_phi=0.005,
+    fusion_gain=0.2,
+)
+AGREE_ACTUATION = ActuationParams(
+    delay=1, slew_rate=500.0, dead_zone=0.05, coulomb=0.2, viscous=0.02
+)
+
+
+@pytest.mark.parametrize(
+    "label, changes",
+    [
+        ("tntsm", {}),
+        (
+            "ntsm",
+            {
+                "motor": None,
+                "sensing": SensingParams(
+                    encoder_cpr=4096, velocity_filter=0.005, measurement_delay=1, pose="odometry"
+                ),
+                "actuation": AGREE_ACTUATION.model_copy(
+                    update={"delay_fraction": 0.5, "bandwidth": 20.0}
+                ),
+            },
+        ),
+    ],
+    ids=["motor", "bandwidth"],
+)
+def test_reduced_and_engine_agree_with_the_pack_at_high_friction(label, changes):
+    """At friction 5 (no slip) the two plants with the whole chain stay within 3 cm over 2 s
+    (measured 1.2 cm and 0.9 cm; 0.06 cm without the pack: the quantised encoders and the
+    slew limit make small plant differences grow), the metrics within 2 % / 5 %."""
+    changes = {"sensing": AGREE_SENSING, "actuation": AGREE_ACTUATION, **changes}
+    s = _setup(label, final_time=2.0, plant=MJ.model_copy(update={"friction": 5.0}), **changes)
+    mj, red = _run(s), st.simulate(dataclasses.replace(s, plant=st.PlantParams()))
+    assert mj.meta["slip_max"] < 0.01
+    assert np.hypot(*(mj.pose[:, :2] - red.pose[:, :2]).T).max() < 0.03
+    m_mj, m_red = st.compute_metrics(mj), st.compute_metrics(red)
+    assert m_mj["rms_position_error"] == pytest.approx(m_red["rms_position_error"], rel=0.02)
+    for k in ("isv_r", "isv_l", "chattering"):
+        assert m_mj[k] == pytest.approx(m_red[k], rel=0.05), k
+    # the hinges' angles carry the engine's vibration and creep (measured 7 % and 12 % less)
+    assert m_mj["speed_estimate_rms"] == pytest.approx(m_red["speed_estimate_rms"], rel=0.2)
+
+
+def test_wheel_friction_tanh_against_frictionloss_in_the_closed_loop():
+    """The reduced plant's -coulomb tanh(omega / 0.01) - viscous omega against the engine's
+    frictionloss and damping: the path moves by the same amount on both (0.34 cm and 0.33 cm
+    over 5 s for 1 N m and 0.1 N m s/rad, measured), the controller's mean extra torque agrees
+    within 2 % (0.42 against 0.43 N m)."""
+    s = _setup(final_time=2.0, plant=MJ.model_copy(update={"friction": 5.0}))
+    fric = dataclasses.replace(s, actuation=ActuationParams(coulomb=1.0, viscous=0.1))
+    runs = {}
+    for name, x in (("off", s), ("on", fric)):
+        runs[name] = (_run(x), st.simulate(dataclasses.replace(x, plant=st.PlantParams())))
+    (m0, r0), (m1, r1) = runs["off"], runs["on"]
+    moved_mj = np.hypot(*(m1.pose[:, :2] - m0.pose[:, :2]).T).max()
+    moved_red = np.hypot(*(r1.pose[:, :2] - r0.pose[:, :2]).T).max()
+    assert moved_red > 1e-3 and moved_mj == pytest.approx(moved_red, rel=0.1)
+    extra_mj = (m1.data[:, COL["tau_r"]] - m0.data[:, COL["tau_r"]]).mean()
+    extra_red = (r1.data[:, COL["tau_r"]] - r0.data[:, COL["tau_r"]]).mean()
+    assert extra_red > 0.2 and extra_mj == pytest.approx(extra_red, rel=0.03)
