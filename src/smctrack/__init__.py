@@ -61,6 +61,10 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "Pulse",
     ),
     "model.plant": ("PlantParams",),
+    "model.realism": (
+        "ActuationParams",
+        "SensingParams",
+    ),
     "model.reference": (
         "TRAJECTORIES",
         "Circle",
@@ -140,6 +144,7 @@ if TYPE_CHECKING:  # what the names are, for type checkers and editors
     from .model.actuation import MotorParams, NoiseParams
     from .model.disturbance import Disturbance, Pulse
     from .model.plant import PlantParams
+    from .model.realism import ActuationParams, SensingParams
     from .model.reference import (
         TRAJECTORIES,
         Circle,
@@ -186,6 +191,8 @@ __all__ = [
     "unregister_law",
     "MotorParams",
     "NoiseParams",
+    "SensingParams",
+    "ActuationParams",
     "PlantParams",
     "Disturbance",
     "Pulse",

@@ -322,6 +322,19 @@ class Result:
         return self.data[:, COL["slip_r"] : COL["slip_l"] + 1]
 
     @property
+    def pose_estimate(self):
+        """(n, 3): the controller's pose estimate x_hat, y_hat [m], phi_hat [rad] before
+        ``[noise]`` and delays (the realism pack's ``[sensing] pose``; the plant's pose
+        without it)."""
+        return self.data[:, SIGNALS.span("x_hat", "phi_hat")]
+
+    @property
+    def velocity_estimate(self):
+        """(n, 2): the controller's estimate u_hat [m/s], w_hat [rad/s] (from the encoders of
+        ``[sensing]``; the plant's u, w without them)."""
+        return self.data[:, SIGNALS.span("u_hat", "w_hat")]
+
+    @property
     def position_error(self) -> np.ndarray:
         """(n,): Euclidean distance of the tracked point from the reference point [m]."""
         return np.hypot(self["e1"], self["e2"])
@@ -388,13 +401,21 @@ class Result:
         return f"<table><caption>smctrack Result</caption>{rows}</table>"
 
     def to_columns(self) -> dict[str, np.ndarray]:
-        """All signals as flat columns (reference columns prefixed ``ref_``)."""
+        """All signals as flat columns (reference columns prefixed ``ref_``); the estimate
+        columns (x_hat ... w_hat) only for a run with the realism pack (without it they
+        repeat the state)."""
         from ..model.reference import REF_COLUMNS
 
         cols = {"t": self.t}
-        cols.update({name: self.data[:, i] for i, name in enumerate(SIGNAL_COLUMNS)})
+        names = SIGNAL_COLUMNS if self.realism else SIGNAL_COLUMNS[:PRE_REALISM_COLUMNS]
+        cols.update({name: self.data[:, i] for i, name in enumerate(names)})
         cols.update({f"ref_{name}": self.ref[:, i] for i, name in enumerate(REF_COLUMNS)})
         return cols
+
+    @property
+    def realism(self) -> bool:
+        """Whether the run had the realism pack (model/realism.py) on."""
+        return bool(self.meta.get("realism", False))
 
     def to_pandas(self):
         """A pandas DataFrame of :meth:`to_columns`, one row per sample (needs the ``pandas``

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..engine.result import Result
+from ..engine.result import PRE_REALISM_COLUMNS, Result
 from . import io as files  # (looked up at each write: the atomic writers)
 
 __all__ = ["write_signals_csv", "write_result_npz"]
@@ -44,7 +44,9 @@ def write_result_npz(result: Result, path) -> Path:
         "t_stop": result.t_stop,
         "meta": result.meta,
     }
+    # without the realism pack the estimate columns repeat the state: saved as before them
+    data = result.data if result.realism else result.data[:, :PRE_REALISM_COLUMNS]
     np.savez_compressed(
-        buf, t=result.t, data=result.data, ref=result.ref, header=np.array(json.dumps(header))
+        buf, t=result.t, data=data, ref=result.ref, header=np.array(json.dumps(header))
     )
     return files.atomic_write_bytes(path, buf.getvalue())
