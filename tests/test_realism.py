@@ -222,3 +222,78 @@ def test_setup_refuses_a_fix_rate_above_the_control_rate_and_bandwidth_with_a_mo
         dataclasses.replace(base, sensing=SensingParams(pose="fused", external_rate=1500.0))
     with pytest.raises(ValueError, match=r"^actuation.bandwidth: not with a motor model"):
         dataclasses.replace(base, motor=st.MotorParams(), actuation=ActuationParams(bandwidth=10.0))
+
+
+# --- the scenario tables ------------------------------------------------------------------
+
+H = 'name = "x"\n[controllers.ntsm]\n'
+
+
+@pytest.mark.parametrize(
+    "table, line",
+    [
+        (
+            "[sensing]\nmeasurement_delay = -1\n",
+            "sensing.measurement_delay: must be an integer in [0, 1000], got -1",
+        ),
+        ("[sensing]\nencoder_cpr = 0\n", "sensing.encoder_cpr: must be an integer >= 1, got 0"),
+        (
+            '[sensing]\npose = "fused"\n',
+            'sensing.external_rate: required with pose = "fused" (> 0 Hz)',
+        ),
+        (
+            '[sensing]\npose = "fused"\nexternal_rate = 5000\n',
+            "sensing.external_rate: must be > 0 and <= the control rate 1 / control.period = "
+            "1000 Hz, got 5000",
+        ),
+        (
+            "[sensing]\nfusion_gain = 0\n",
+            "sensing.fusion_gain: must be a finite number in (0, 1], got 0",
+        ),
+        (
+            "[actuation]\ndelay = 1.5\n",
+            "actuation.delay: must be an integer in [0, 1000], got 1.5 (float)",
+        ),
+        (
+            "[actuation]\ndelay_fraction = 1.0\n",
+            "actuation.delay_fraction: must be a finite number in [0, 1), got 1.0",
+        ),
+        (
+            "[actuation]\nslew_rate = 0\n",
+            "actuation.slew_rate: must be a finite number > 0, got 0",
+        ),
+        (
+            "[actuation]\nbandwidth = 10\n[motor]\n",
+            "actuation.bandwidth: not with a [motor] table (its current loop sets the torque's "
+            "bandwidth): remove one of them",
+        ),
+        ("[actuation]\ndleay = 1\n", "actuation.dleay: unknown key; did you mean 'delay'?"),
+    ],
+)
+def test_bad_values_are_one_line_naming_the_field_and_range(table, line):
+    with pytest.raises(st.ScenarioError) as exc:
+        st.loads_scenario(H + table, "s.toml")
+    assert exc.value.lines == [f"s.toml: {line}"]
+
+
+def test_cli_exits_2_on_a_bad_realism_table(tmp_path):
+    from click.testing import CliRunner
+
+    from smctrack.cli import main
+
+    f = tmp_path / "bad.toml"
+    f.write_text(H + "[actuation]\ndelay = -2\n[sensing]\nencoder_cpr = 0\n")
+    res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(tmp_path / "o")])
+    assert res.exit_code == 2
+    lines = [ln for ln in res.output.splitlines() if ln.strip()]
+    assert len(lines) == 2 and all(ln.startswith("error: ") for ln in lines)
+    assert not (tmp_path / "o").exists()
+
+
+def test_scenario_tables_reach_the_setups():
+    sc = st.loads_scenario(
+        H + "[sensing]\nencoder_cpr = 512\n[actuation]\ndelay = 2\ncoulomb = 0.1\n"
+    )
+    (s,) = sc.setups()
+    assert s.sensing == SensingParams(encoder_cpr=512) and s.actuation.delay == 2 and s.realism
+    assert not st.loads_scenario(H).setups()[0].realism

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..engine.metrics import METRICS, REPORTED_KEYS
+from ..engine.metrics import METRICS, REALISM_METRIC_KEYS, REALISM_METRICS, REPORTED_KEYS
 from . import style
 from .plots import FIGURES, title_of
 
@@ -88,20 +88,27 @@ def table_i_markdown(metrics: dict, table: PaperTable) -> str:
 def _heading(key: str) -> str:
     """A metric's table heading, ``symbol [unit]`` (from
     :data:`smctrack.engine.metrics.METRICS`)."""
-    return METRICS[key].heading if key in METRICS else key
+    defs = {**METRICS, **REALISM_METRICS}
+    return defs[key].heading if key in defs else key
+
+
+def _shown_keys(metrics: dict) -> tuple[str, ...]:
+    """The reported metrics, and the realism pack's where a run has them (runs with the pack:
+    tables of runs without it keep their columns)."""
+    extra = any(REALISM_METRIC_KEYS[0] in m for m in metrics.values())
+    return REPORTED_KEYS + (REALISM_METRIC_KEYS if extra else ())
 
 
 def metrics_table_markdown(metrics: dict) -> str:
     """Every reported metric of each controller, headed by symbol and unit."""
+    keys = _shown_keys(metrics)
     lines = [
-        "| controller | " + " | ".join(_heading(k) for k in REPORTED_KEYS) + " | status |",
-        "|---|" + "---|" * (len(REPORTED_KEYS) + 1),
+        "| controller | " + " | ".join(_heading(k) for k in keys) + " | status |",
+        "|---|" + "---|" * (len(keys) + 1),
     ]
     for k, m in metrics.items():
         lines.append(
-            f"| {title_of(k)} | "
-            + " | ".join(_g(m.get(c)) for c in REPORTED_KEYS)
-            + f" | {m['status']} |"
+            f"| {title_of(k)} | " + " | ".join(_g(m.get(c)) for c in keys) + f" | {m['status']} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -548,10 +555,11 @@ def _page(title: str, body: list[str]) -> str:
 
 
 def _metrics_rows(metrics: dict) -> tuple[list[str], list[list[str]], dict]:
-    head = ["controller", *(_heading(k) for k in REPORTED_KEYS), "status"]
+    keys = _shown_keys(metrics)
+    head = ["controller", *(_heading(k) for k in keys), "status"]
     rows, classes = [], {}
     for i, (k, m) in enumerate(metrics.items()):
-        rows.append([title_of(k), *(_g(m.get(c)) for c in REPORTED_KEYS), m["status"]])
+        rows.append([title_of(k), *(_g(m.get(c)) for c in keys), m["status"]])
         if m["status"] == "diverged":
             classes[i] = {len(head) - 1: "diverged"}
     return head, rows, classes

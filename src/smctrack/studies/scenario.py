@@ -39,6 +39,7 @@ from ..engine.simulate_mujoco import model_problems
 from ..model.actuation import MotorParams, NoiseParams
 from ..model.disturbance import Disturbance
 from ..model.plant import PlantParams, plant_problems
+from ..model.realism import ActuationParams, SensingParams
 from ..model.reference import TRAJECTORIES, Circle, Curve, Sinusoid
 from ..model.robot import RobotParams, Uncertainty
 from .distributions import (
@@ -332,6 +333,8 @@ class Scenario(BaseModel):
     control: ControlSettings = ControlSettings()
     motor: MotorParams | None = None
     noise: NoiseParams | None = None
+    sensing: SensingParams | None = None
+    actuation: ActuationParams | None = None
     plant: PlantParams = PlantParams()
     sweep: SweepSpec | None = None
     controllers: dict[Name, ControllerParams] = Field(min_length=1)
@@ -448,6 +451,8 @@ class Scenario(BaseModel):
                 motor=self.motor,
                 noise=self.noise,
                 plant=self.plant,
+                sensing=self.sensing,
+                actuation=self.actuation,
             )
             for lab in labels
         ]
@@ -713,6 +718,7 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
                 (f"initial.{k}", f"must lie within control.state_bound = {bound:g}, got {v:g}")
             )
     out.extend(_name_problems(sc))
+    out.extend(_realism_problems(sc))
     out.extend(plant_problems(sc.plant, sc.control.period))
     if not out:
         out.extend(model_problems(sc.robot.perturbed(sc.uncertainty), sc.plant))
@@ -722,6 +728,29 @@ def _cross_field_problems(sc: Scenario) -> list[tuple[str, str]]:
     out.extend(_paths_problems(sc))
     if not out and sc.compare is not None and sc.compare.conditions:
         out.extend(_condition_problems(sc))
+    return out
+
+
+def _realism_problems(sc: Scenario) -> list[tuple[str, str]]:
+    """The realism pack's tables against the control period and the motor."""
+    out: list[tuple[str, str]] = []
+    sen, act, h = sc.sensing, sc.actuation, sc.control.period
+    if sen is not None and sen.external_rate is not None and sen.external_rate > (1 + 1e-9) / h:
+        out.append(
+            (
+                "sensing.external_rate",
+                f"must be > 0 and <= the control rate 1 / control.period = {1 / h:g} Hz, "
+                f"got {sen.external_rate:g}",
+            )
+        )
+    if act is not None and act.bandwidth is not None and sc.motor is not None:
+        out.append(
+            (
+                "actuation.bandwidth",
+                "not with a [motor] table (its current loop sets the torque's bandwidth): "
+                "remove one of them",
+            )
+        )
     return out
 
 
