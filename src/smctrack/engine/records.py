@@ -13,15 +13,16 @@ from numba import njit
 
 from ..control.smc import CONTROLLERS
 from ..kernel.jit import piece
-from ..kernel.layouts import Signals, pack_signals
+from ..kernel.layouts import NOISE, Realism, Signals, pack_signals
 from ..model.disturbance import _pulses_at
+from ..model.realism import ActuationParams, SensingParams
 from ..model.robot import _wheel_to_reduced
 from .result import STATUS, Result
 
 if TYPE_CHECKING:
     from .simulate import Setup
 
-__all__ = ["run_result"]
+__all__ = ["run_result", "realism_arrays"]
 
 
 @piece
@@ -159,4 +160,20 @@ def run_result(
         status=STATUS[int(diverged)],
         t_stop=float(t[n_ok - 1]) if diverged else None,
         meta=settings | meta,
+    )
+
+
+def realism_arrays(setup: Setup, n: int) -> Realism:
+    """The realism pack's arrays of one run of ``setup`` over ``n`` samples (its ring buffers
+    sized by its own delays; the fixes' noise from the run's ``[noise]`` seed, else 0), the
+    same on both plants."""
+    sen = setup.sensing if setup.sensing is not None else SensingParams()
+    act = setup.actuation if setup.actuation is not None else ActuationParams()
+    seed = setup.noise.seed if setup.noise is not None else 0
+    return Realism(
+        sen.as_array(),
+        act.as_array(),
+        sen.sample_fixes(n, seed),
+        np.zeros((sen.measurement_delay + 1, NOISE.size)),
+        np.zeros((act.delay + 1, 2)),
     )

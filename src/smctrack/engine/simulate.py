@@ -97,6 +97,7 @@ from .records import (
     _saturated_fraction,
     _signals,
     _signals_est,
+    realism_arrays,
     run_result,
 )
 from .result import SIGNAL_COLUMNS, Result
@@ -963,21 +964,6 @@ def _loop_kernel(backend: str, channel_law, spec, base=None):
     if backend == "compiled" and channel_law is None:
         return base
     return plain_kernel(channel_law, base)
-
-
-def realism_arrays(setup: Setup, n: int) -> Realism:
-    """The realism pack's arrays of one run of ``setup`` over ``n`` samples (its ring buffers
-    sized by its own delays; the fixes' noise from the run's ``[noise]`` seed, else 0)."""
-    sen = setup.sensing if setup.sensing is not None else SensingParams()
-    act = setup.actuation if setup.actuation is not None else ActuationParams()
-    seed = setup.noise.seed if setup.noise is not None else 0
-    return Realism(
-        sen.as_array(),
-        act.as_array(),
-        sen.sample_fixes(n, seed),
-        np.zeros((sen.measurement_delay + 1, NOISE.size)),
-        np.zeros((act.delay + 1, 2)),
-    )
 
 
 def simulate(

@@ -74,6 +74,7 @@ from .records import (
     _saturated_fraction,
     _signals,
     _signals_est,
+    realism_arrays,
     run_result,
 )
 from .result import SIGNAL_COLUMNS, Result
@@ -719,7 +720,8 @@ def _record_rx(t, phi, qvel, plant, work, row, pack, k):
         tr, tl = mt.gear * mt.kt * ir, mt.gear * mt.kt * il
     elif lagged:
         tr, tl = ir, il  # the lagged wheel torque at t_k
-    strided_store(pack.chain, 0, 1, chain_actuated(ch, sl_r, sl_l, a_r, a_l, vr, vl))
+    new = chain_actuated(ch, sl_r, sl_l, a_r, a_l, vr, vl)
+    strided_store(pack.chain, 0, 1, new)  # type: ignore[call-arg]  # an @intrinsic
     d0, d1 = _disturbance_reduced(t, pulses, frame, rp)
     state = State(m.x, m.y, phi, m.u, m.w, ir, il)
     e = pack.est
@@ -881,10 +883,9 @@ def _error_reason(message: str) -> str:
 
 def _pack(setup: Setup, n: int, n_sub: int) -> MjPack:
     """The realism pack of ``setup``'s run of ``n`` samples on the engine (``n_sub`` engine
-    steps a period): its kernel layouts and arrays (:func:`smctrack.engine.simulate.
+    steps a period): its kernel layouts and arrays (:func:`smctrack.engine.records.
     realism_arrays`, the reduced plant's: the same ring buffers and fixes)."""
     from ..kernel.layouts import ACTUATION, CHAIN, SENSING
-    from .simulate import realism_arrays
 
     rx = realism_arrays(setup, n)
     act = ACTUATION.of(rx.actuation)
@@ -984,11 +985,11 @@ def simulate_mujoco(
         loop = spec.kernel(_mj_loop if pack is None else _mj_loop_rx)
         engine = (qpos, qvel, dctrl, xfrc, warn)
         k, skip = 0, -1
-        extra = () if pack is None else (pack,)
+        pack_arg = () if pack is None else (pack,)
         with _EngineHandlers(lib) as handlers:
             call = EngineCall(lib.mj_step, model._address, data._address, handlers.err)
             while True:
-                outcome, k, phi = loop(call, engine, mplant, run, work, k, skip, phi, *extra)
+                outcome, k, phi = loop(call, engine, mplant, run, work, k, skip, phi, *pack_arg)
                 if outcome == LOOP_CHECK:
                     m = MJ_STATE.of(work.m)
                     reason = _diverged_reason(m, qvel, true, plant, bound, z0, warn)
