@@ -359,3 +359,20 @@ def test_wheel_friction_tanh_against_frictionloss_in_the_closed_loop():
     extra_mj = (m1.data[:, COL["tau_r"]] - m0.data[:, COL["tau_r"]]).mean()
     extra_red = (r1.data[:, COL["tau_r"]] - r0.data[:, COL["tau_r"]]).mean()
     assert extra_red > 0.2 and extra_mj == pytest.approx(extra_red, rel=0.03)
+
+
+def test_mujoco_metrics_rows_carry_the_realism_metrics():
+    """The sweep's rows of engine runs: with the pack on a setup every row has the realism
+    metrics (a setup without it: 0), equal to compute_metrics of the run."""
+    from smctrack.engine.batch import mujoco_metrics
+    from smctrack.engine.metrics import METRIC_KEYS, REALISM_METRIC_KEYS
+
+    s = _setup(final_time=0.2, sensing=SensingParams(pose="odometry", encoder_cpr=1024))
+    off = dataclasses.replace(s, sensing=None)
+    on_row, off_row = mujoco_metrics([s, off])
+    m = st.compute_metrics(_run(s))
+    for k in METRIC_KEYS + REALISM_METRIC_KEYS:
+        assert on_row[k] == m[k], k
+    assert on_row["odometry_drift"] > 0 and on_row["speed_estimate_rms"] > 0
+    assert all(off_row[k] == 0.0 for k in REALISM_METRIC_KEYS)
+    assert set(mujoco_metrics([off])[0]) == {*METRIC_KEYS, "status"}

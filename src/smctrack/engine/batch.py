@@ -232,13 +232,17 @@ def simulate_batch(
 def mujoco_metrics(setups, reference=None) -> list[dict]:
     """The metrics of :data:`~smctrack.METRIC_KEYS`, ``status`` and ``t_stop`` of each setup
     run on the MuJoCo plant, as the sweep's batch rows give them (one engine run after the
-    other: the engine has no batch kernel)."""
+    other: the engine has no batch kernel).  With the realism pack on a setup, every row has
+    the metrics of :data:`~smctrack.engine.metrics.REALISM_METRIC_KEYS` too (0 for a setup
+    without it), as :func:`simulate_batch`'s."""
     from .metrics import compute_metrics
 
+    keys = METRIC_KEYS + (REALISM_METRIC_KEYS if any(s.realism for s in setups) else ())
     out = []
     for s in setups:
         m = compute_metrics(simulate(s, reference=reference))
-        row = {**{k: m[k] for k in METRIC_KEYS}, "status": m["status"]}
+        off = None if m["status"] == "diverged" else 0.0  # a run without the pack: 0
+        row = {**{k: m.get(k, off) for k in keys}, "status": m["status"]}
         if m["status"] == "diverged":
             row["t_stop"] = m["t_stop"]
         out.append(row)
