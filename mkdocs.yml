@@ -12,6 +12,7 @@ nav:
   - Home: index.md
   - Model and errata: model.md
   - Scenario file format: scenario-format.md
+  - Realism pack: realism.md
   - MuJoCo plant: mujoco.md
   - Identifying your robot: identify.md
   - Results: results.md

@@ -83,7 +83,8 @@ def test_show_unknown_name_is_one_error_line():
     res = CliRunner().invoke(main, ["show", "nope"])
     assert res.exit_code == 2
     assert res.output.strip().splitlines() == [
-        "error: scenario: no built-in scenario 'nope' (known: paper, realistic, library, mujoco)"
+        "error: scenario: no built-in scenario 'nope' "
+        "(known: paper, realistic, robot-realistic, library, mujoco)"
     ]
 
 

@@ -297,3 +297,27 @@ def test_scenario_tables_reach_the_setups():
     (s,) = sc.setups()
     assert s.sensing == SensingParams(encoder_cpr=512) and s.actuation.delay == 2 and s.realism
     assert not st.loads_scenario(H).setups()[0].realism
+
+
+def test_robot_realistic_runs_with_the_pack_and_states_its_sources():
+    sc = st.builtin_scenario("robot-realistic")
+    assert sc.sensing.encoder_cpr == 1024 and sc.actuation.delay == 1
+    assert sc.sensing.external_rate == 30.0 and sc.sensing.pose == "fused"
+    for key in ("sensing.encoder_cpr", "sensing.pose", "actuation.delay", "actuation.friction"):
+        assert key in sc.assumptions
+    # realistic with the two tables, nothing else changed
+    real = st.builtin_scenario("realistic")
+    assert (
+        sc.model_copy(
+            update={
+                "sensing": None,
+                "actuation": None,
+                "name": "realistic",
+                "description": real.description,
+                "assumptions": real.assumptions,
+            }
+        )
+        == real
+    )
+    r = st.simulate(sc.with_changes(final_time=0.2).setups(["ctc"])[0])
+    assert r.ok and r.realism and st.compute_metrics(r)["speed_estimate_rms"] > 0

@@ -15,7 +15,7 @@ from pathlib import Path
 __all__ = ["BUILTIN_SCENARIOS", "builtin_path", "builtin_scenario_text", "builtin_descriptions"]
 
 #: the built-in scenarios, in the order ``smctrack scenarios`` lists them
-BUILTIN_SCENARIOS = ("paper", "realistic", "library", "mujoco")
+BUILTIN_SCENARIOS = ("paper", "realistic", "robot-realistic", "library", "mujoco")
 
 
 def _scenario_dir():
