@@ -1,5 +1,7 @@
 """Claim verdicts: computed from runs, and the verdict logic itself."""
 
+import json
+
 import pytest
 
 from smctrack import evaluate_claims
@@ -39,3 +41,43 @@ def test_claims_need_all_three(short_results):
     results, sc = short_results
     with pytest.raises(ValueError, match="missing"):
         evaluate_claims({"ntsm": results["ntsm"]})
+
+
+def test_claims_markdown_takes_more_verdict_columns(short_results):
+    from smctrack.studies.claims import claims_markdown
+
+    results, sc = short_results
+    claims = evaluate_claims(results, sc.disturbance.pulses, sc.robot.d)
+    plain = claims_markdown(claims)
+    assert claims_markdown(claims, columns={}) == plain
+    other = [{**c, "verdict": "holds"} for c in claims]
+    md = claims_markdown(claims, columns={"with the realism pack, reduced": other})
+    lines = md.splitlines()
+    assert lines[4] == "| claim | source | verdict | with the realism pack, reduced |"
+    assert lines[5] == "|---|---|---|---|"
+    for c, line in zip(claims, lines[6 : 6 + len(claims)], strict=True):
+        assert line == f"| {c['claim']} | {c['source']} | **{c['verdict']}** | holds |"
+    assert "## with the realism pack, reduced" in md
+    assert plain[plain.index("\n## ") :].rstrip("\n") in md  # the sections as before
+
+
+def test_realism_claims_run_the_pack_on_both_plants(tmp_path, monkeypatch):
+    pytest.importorskip("mujoco")
+    from smctrack import builtin_scenario
+    from smctrack.studies import reproduce as rp
+
+    short = builtin_scenario("robot-realistic").with_changes(final_time=0.5)
+    assert short.sensing.on and short.actuation.on
+    cols = rp.realism_claims(short)
+    assert list(cols) == ["with the realism pack, reduced", "with the realism pack, mujoco"]
+    ids = [c["id"] for c in cols["with the realism pack, reduced"]]
+    assert ids == [c["id"] for c in cols["with the realism pack, mujoco"]] and ids
+    # reproduce --realism: the columns in claims.md and claims.json (here on the short run)
+    monkeypatch.setattr(rp, "realism_claims", lambda progress=None: cols)
+    paper = builtin_scenario("paper").with_changes(final_time=0.5)
+    res = rp.reproduce(tmp_path / "rep", paper, sensitivity=False, realism=True)
+    assert res["realism"] == cols
+    md = (tmp_path / "rep" / "claims.md").read_text()
+    assert "| verdict | with the realism pack, reduced | with the realism pack, mujoco |" in md
+    doc = json.loads((tmp_path / "rep" / "claims.json").read_text())
+    assert set(doc) == {"claims", "realism"}

@@ -764,12 +764,18 @@ def simulate(scenario, out_dir, signals, figures, plant, sets, controllers, over
     help="rerun at h = 0.1 ms and with a boundary layer",
 )
 @click.option("--signals/--no-signals", default=False, help="save every signal (.npz)")
+@click.option(
+    "--realism/--no-realism",
+    default=False,
+    help="also re-check the claims with the realism pack (robot-realistic) on the reduced and "
+    "the MuJoCo plant: columns of claims.md (needs the mujoco extra)",
+)
 @_set_option
 @_format_option
 @_overwrite_option
 @_guard
 @_instrumented
-def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
+def reproduce(out_dir, scenario, sensitivity, signals, realism, sets, overwrite):
     """Reproduce the paper's simulation study: Table I, Figs. 2-7, the claims with verdicts,
     the sensitivity study and report.html, in --out.
 
@@ -777,6 +783,7 @@ def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
     Examples:
       smctrack reproduce --out out/reproduce
       smctrack reproduce --scenario my.toml --out out/mine --no-sensitivity
+      smctrack reproduce --out out/reproduce --realism   # claims with the realism pack too
     """
     from .studies.claims import claims_markdown
     from .studies.reproduce import SENSITIVITY_VARIANTS, check_reproducible
@@ -794,10 +801,12 @@ def reproduce(out_dir, scenario, sensitivity, signals, sets, overwrite):
         sensitivity=sensitivity,
         signals=signals,
         overwrite=overwrite,
+        realism=realism,
     )
     table = (Path(out_dir) / "table.md").read_text()
     click.echo(table)
-    click.echo("\n".join(claims_markdown(res["claims"]).splitlines()[: 4 + len(res["claims"]) + 2]))
+    summary = claims_markdown(res["claims"], columns=res.get("realism"))
+    click.echo("\n".join(summary.splitlines()[: 4 + len(res["claims"]) + 2]))
     for note in _run_notes(res["metrics"], sc, "; the claims are inconclusive"):
         click.echo(f"warning: {note}", err=True)
     runs, diverged = _count_diverged(res["metrics"])

@@ -397,16 +397,30 @@ def _fmt(x) -> str:
     return str(x)
 
 
-def claims_markdown(claims: list, title: str = "Claims of the paper, checked") -> str:
+def claims_markdown(
+    claims: list,
+    title: str = "Claims of the paper, checked",
+    columns: dict[str, list] | None = None,
+) -> str:
+    """``claims`` (:func:`evaluate_claims`) as Markdown: the summary table, then each claim's
+    criterion and evidence.  ``columns``: more verdicts of the same claims, header -> claims
+    (e.g. the claims re-checked with the realism pack, :func:`smctrack.studies.reproduce.
+    realism_claims`), as further columns of the summary table and a section of their own."""
+    columns = columns or {}
     lines = [
         f"# {title}",
         "",
         f"Ties: within {REL_TOL:.0%}. Verdicts are computed from the run; see `claims.json`.",
         "",
-        "| claim | source | verdict |",
-        "|---|---|---|",
+        "| claim | source | verdict |" + "".join(f" {h} |" for h in columns),
+        "|---|---|---|" + "---|" * len(columns),
     ]
-    lines += [f"| {c['claim']} | {c['source']} | **{c['verdict']}** |" for c in claims]
+    by_id = {h: {c["id"]: c["verdict"] for c in cs} for h, cs in columns.items()}
+    lines += [
+        f"| {c['claim']} | {c['source']} | **{c['verdict']}** |"
+        + "".join(f" {by_id[h].get(c['id'], '-')} |" for h in columns)
+        for c in claims
+    ]
     lines.append("")
     for c in claims:
         lines += [
@@ -419,4 +433,10 @@ def claims_markdown(claims: list, title: str = "Claims of the paper, checked") -
         ]
         lines += [f"- {k}: {_fmt(v)}" for k, v in c["evidence"].items()]
         lines.append("")
+    for h, cs in columns.items():
+        lines += [f"## {h}", ""]
+        for c in cs:
+            lines += [f"### {c['id']}: {c['verdict']}", ""]
+            lines += [f"- {k}: {_fmt(v)}" for k, v in c["evidence"].items()]
+            lines.append("")
     return "\n".join(lines)

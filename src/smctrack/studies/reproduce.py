@@ -22,7 +22,14 @@ from .builtins import (
     builtin_scenario_text,
 )
 from .claims import REL_TOL, claims_markdown, evaluate_claims
-from .paper import PAPER_CONTROLLERS, PAPER_TABLE_I, TABLE_I_COLUMNS, TABLE_I_ORDER
+from .paper import (
+    BASELINES,
+    PAPER_CONTROLLERS,
+    PAPER_TABLE_I,
+    PROPOSED,
+    TABLE_I_COLUMNS,
+    TABLE_I_ORDER,
+)
 from .scenario import Scenario, ScenarioError, load_scenario
 
 __all__ = [
@@ -33,6 +40,7 @@ __all__ = [
     "run_scenario",
     "write_run_outputs",
     "reproduce",
+    "realism_claims",
     "check_reproducible",
     "REPRODUCE_CONTROLLERS",
     "SENSITIVITY_VARIANTS",
@@ -261,6 +269,41 @@ def _check_memory(scenario: Scenario, sensitivity: bool, signals: bool) -> None:
                 check_runs_memory(_variant(scenario, changes))
 
 
+#: the realism pack's re-check of the claims: the scenario (its sensing and actuation chain) and
+#: the plants it runs on (:func:`realism_claims`)
+REALISM_SCENARIO = "robot-realistic"
+REALISM_PLANTS = ("reduced", "mujoco")
+
+
+def realism_claims(
+    scenario: Scenario | None = None,
+    plants: tuple[str, ...] = REALISM_PLANTS,
+    progress: Progress | None = None,
+) -> dict[str, list]:
+    """The paper's claims re-checked with the realism pack: NTSM, NFTSM and T-NTSM of
+    ``scenario`` (default the built-in ``robot-realistic``: the realistic drive behind a small
+    robot's encoders, fused pose, one sample of delay, dead band and friction) on each of
+    ``plants``; header ("with the realism pack, reduced" ...) -> :func:`evaluate_claims`'s
+    claims, for :func:`~smctrack.studies.claims.claims_markdown`'s ``columns``."""
+    sc = scenario or builtin_scenario(REALISM_SCENARIO)
+    labels = [PROPOSED, *BASELINES]
+    out = {}
+    for plant in plants:
+        v = sc.with_changes(plant={"kind": plant}) if plant != sc.plant.kind else sc
+        setups = v.setups(labels)
+        ref = setups[0].reference_samples()
+        results = {}
+        for s in setups:
+            if progress:
+                progress(f"simulating {s.label} with the realism pack on the {plant} plant")
+            r = simulate(s, reference=ref)
+            results[r.label] = r
+        out[f"with the realism pack, {plant}"] = evaluate_claims(
+            results, v.disturbance.pulses, v.robot.d
+        )
+    return out
+
+
 def reproduce(
     out_dir,
     scenario: Scenario | None = None,
@@ -268,13 +311,16 @@ def reproduce(
     sensitivity: bool = True,
     signals: bool = False,
     overwrite: bool = False,
+    realism: bool = False,
 ) -> dict:
     """The paper study into ``out_dir``: metrics.json, Table I, Figs. 2-7, the claims with
     verdicts, the sensitivity section (unless ``sensitivity=False``) and report.html, as
     ``smctrack reproduce`` writes them.  ``scenario`` (default the built-in ``paper``) needs
     controllers ntsm, nftsm and tntsm, and valid sensitivity variants (:func:`check_reproducible`,
     checked before anything is written); ``signals`` also saves every run's signals (.npz).
-    Returns a dict with ``metrics``, ``claims`` and the written ``files``.
+    Returns a dict with ``metrics``, ``claims`` and the written ``files``.  ``realism``: the
+    claims also re-checked with the realism pack on both plants (:func:`realism_claims`: columns
+    of claims.md, ``"realism"`` in claims.json and in the result; needs the mujoco extra).
 
     ``out_dir`` is locked and checked as :func:`smctrack.output.outdir.output_folder` describes (a
     folder
@@ -289,15 +335,28 @@ def reproduce(
 
     scenario = scenario or builtin_scenario("paper")
     check_reproducible(scenario, sensitivity, signals=signals)  # before anything is written
-    job = job_fingerprint("reproduce", scenario, sensitivity=sensitivity, signals=signals)
+    if realism:  # before anything is written
+        from ..engine.simulate_mujoco import _mujoco
+
+        try:
+            _mujoco()
+        except ImportError as exc:
+            raise ValueError(f"realism: the claims on the MuJoCo plant need it: {exc}") from None
+    extra: dict[str, Any] = {"realism": True} if realism else {}  # without: the job of before
+    job = job_fingerprint("reproduce", scenario, sensitivity=sensitivity, signals=signals, **extra)
     with claim(out_dir, "reproduce", job, overwrite=overwrite) as out:
-        res = _reproduce_into(Path(out_dir), scenario, progress, sensitivity, signals)
+        res = _reproduce_into(Path(out_dir), scenario, progress, sensitivity, signals, realism)
         out.record(res["files"])  # figures are drawn by forked workers
     return res
 
 
 def _reproduce_into(
-    out_dir: Path, scenario: Scenario, progress: Progress | None, sensitivity: bool, signals: bool
+    out_dir: Path,
+    scenario: Scenario,
+    progress: Progress | None,
+    sensitivity: bool,
+    signals: bool,
+    realism: bool = False,
 ) -> dict:
     from ..output import plots, report
 
@@ -306,8 +365,11 @@ def _reproduce_into(
     results = run_scenario(scenario, progress)
     written = write_run_outputs(scenario, results, out_dir, signals=signals)
     claims = evaluate_claims(results, pulses, true_d)
-    written.append(atomic_write_json(out_dir / "claims.json", {"claims": claims}))
-    written.append(atomic_write_text(out_dir / "claims.md", claims_markdown(claims)))
+    columns = realism_claims(progress=progress) if realism else {}
+    doc: dict[str, Any] = {"claims": claims, **({"realism": columns} if realism else {})}
+    written.append(atomic_write_json(out_dir / "claims.json", doc))
+    text = claims_markdown(claims, columns=columns)
+    written.append(atomic_write_text(out_dir / "claims.md", text))
     metrics = metrics_document(scenario, results)["controllers"]
     table = table_i(metrics)
     written.append(atomic_write_text(out_dir / "table.md", report.table_i_markdown(metrics, table)))
@@ -346,6 +408,7 @@ def _reproduce_into(
     return {
         "metrics": metrics,
         "claims": claims,
+        **({"realism": columns} if realism else {}),
         "sensitivity": sens,
         "files": [str(p) for p in written],
     }
