@@ -136,7 +136,7 @@ def test_plot_returns_a_figure_and_simulating_never_imports_pyplot(run):
 
 def test_every_signal_property_documents_its_unit():
     for name, attr in vars(Result).items():
-        if isinstance(attr, property) and name not in ("n", "ok"):
+        if isinstance(attr, property) and name not in ("n", "ok", "realism"):
             assert "[" in (attr.__doc__ or ""), name
 
 

@@ -174,6 +174,7 @@ def _with_torques(rec, tr, tl, cmd_r, cmd_l, vr, vl):
         rec.x, rec.y, rec.phi, rec.u, rec.w, rec.e1, rec.e2, rec.e3, rec.u_d, rec.w_d,
         rec.u_d_dot, rec.w_d_dot, tr, tl, rec.s1, rec.s2, rec.eps1_u, rec.eps1_w, rec.dhat,
         rec.dist_f, rec.dist_t, cmd_r, cmd_l, rec.i_r, rec.i_l, vr, vl, rec.slip_r, rec.slip_l,
+        rec.x_hat, rec.y_hat, rec.phi_hat, rec.u_hat, rec.w_hat,
     )  # fmt: skip
 
 

@@ -141,6 +141,14 @@ def _kernel_of(setup, base):
     return CONTROLLERS[setup.controller.kind].kernel(base)
 
 
+def _loop_base(setup):
+    """The closed-loop kernel ``simulate`` runs for ``setup``: the realism pack's
+    (``_closed_loop_rx``) when it has the pack on, else ``_closed_loop``."""
+    from ..engine.simulate import _closed_loop, _closed_loop_rx
+
+    return _closed_loop_rx if setup.realism else _closed_loop
+
+
 def shareable(setup) -> bool:
     """Whether :func:`precompile` may compile ``setup``'s kernels in another process (a
     built-in law on the reduced plant: its kernels are on disk once compiled; and the kernel
@@ -184,10 +192,10 @@ def compile_plan(
 ) -> tuple[float, int]:
     """(:func:`compile_estimate`, the number of processes that will compile: 1, or the shares
     of :func:`share_compiles` when more than one job can be shared)."""
-    from ..engine.simulate import _closed_loop
+    from ..engine.simulate import _closed_loop, _closed_loop_rx
 
     setups = scenario.setups()
-    loops = {id(k): k for k in (_kernel_of(s, _closed_loop) for s in setups)}.values()
+    loops = {id(k): k for k in (_kernel_of(s, _loop_base(s)) for s in setups)}.values()
     pending_loops = [k for k in loops if (loop or not batch) and needs_compile(k)]
     if not batch:
         return COMPILE_SECONDS["closed_loop"] * len(pending_loops), 1
@@ -198,7 +206,7 @@ def compile_plan(
         if needs_compile(kernel, constants):
             (shared if shareable(setup) else here).append("soa")
     for k in pending_loops:
-        share = k is _closed_loop and any(shareable(s) for s in setups)
+        share = (k is _closed_loop or k is _closed_loop_rx) and any(shareable(s) for s in setups)
         (shared if share else here).append("loop")
     if processes <= 1 or len(shared) <= 1:
         return share_seconds(shared + here, 1), 1
@@ -253,15 +261,13 @@ def pending_jobs(scenario, batch: bool = True, loop: bool = True) -> list[Job]:
     (:func:`sweep_kernels`), with ``loop`` the closed loop.
     Laws registered at run time and the MuJoCo plant are left out
     (:func:`shareable`: their kernels are never on disk)."""
-    from ..engine.simulate import _closed_loop
-
     jobs: list[Job] = []
     if batch:
         for setup, kernel, constants in sweep_kernels(scenario):
             if shareable(setup) and needs_compile(kernel, constants):
                 jobs.append(Job("soa", setup.label))
     first = next((s for s in scenario.setups() if shareable(s)), None)
-    if loop and first is not None and needs_compile(_closed_loop):
+    if loop and first is not None and needs_compile(_loop_base(first)):
         jobs.append(Job("loop", first.label))
     return jobs
 
