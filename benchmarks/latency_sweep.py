@@ -5,10 +5,10 @@ chain) with its ``[actuation] delay`` swept over 0 ... 300 samples (1 ms each), 
 law, on the reduced plant and on the MuJoCo plant; on MuJoCo also with the encoders replaced by
 the true wheel speeds (``encoder_cpr`` unset), since their speed estimate alone spins the
 terminal laws' wheels there.  A run *loses the path* when it diverges or its position error
-exceeds ``LOST`` = 5 cm anywhere in the last 10 s (after the disturbance pulses, 9-11 s and
-16-18 s; the path's own amplitude is 25 cm).  Prints a markdown table per plant (the largest
-position error of the last 10 s [cm] per delay, and the first delay that loses the path) and
-writes the figure ``latency_sweep.png`` into ``--out``.
+exceeds ``LOST`` = 5 cm anywhere in the last 5 s (well after the disturbance pulses, 9-11 s
+and 16-18 s, whose recovery still shows at 20 s; the path's own amplitude is 25 cm).  Prints a
+markdown table per plant (the largest position error of the last 5 s [cm] per delay, and the
+first delay that loses the path) and writes the figure ``latency_sweep.png`` into ``--out``.
 
     PYTHONPATH=src python benchmarks/latency_sweep.py --out /tmp/latency   # ~3-5 min, 2 cores
 """
@@ -28,7 +28,7 @@ LAWS = ("ntsm", "nftsm", "tntsm", "ctc", "lsmc", "sta")
 DELAYS = (0, 1, 2, 5, 10, 20, 30, 50, 80, 100, 120, 140, 160, 200, 250, 300)
 #: a run whose position error exceeds this in the last WINDOW seconds has lost the path [m]
 LOST = 0.05
-WINDOW = 10.0
+WINDOW = 5.0
 VARIANTS = {
     "reduced": ("reduced", True),
     "mujoco": ("mujoco", True),
