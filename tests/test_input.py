@@ -555,7 +555,8 @@ NPZ_CASES = {
     ),
     "1-D data": (
         lambda g: _npz(**{**GOOD, "data": np.zeros(5)}),
-        "data: expected shape (n, 29) (or (n, 27): saved before the slip columns), got (5,)",
+        "data: expected shape (n, 34) (or (n, 29): saved before the estimate columns, "
+        "(n, 27): before the slip columns), got (5,)",
     ),
     "other length": (
         lambda g: _npz(**{**GOOD, "ref": np.zeros((4, 9))}),

@@ -68,7 +68,7 @@ def _loop_arrays(setup):
         ("motor", np.zeros(8, dtype=np.float32), r"motor: .*, got dtype float32"),
         ("pulses", np.zeros((2, 3)), r"pulses: .* shape \(p, 4\), got shape \(2, 3\)"),
         ("noise", np.zeros((5, 5)), r"noise: expected shape \(0, 5\) or \(101, 5\)"),
-        ("out", np.zeros((101, 3)), r"out: .* shape \(101, 29\), got shape \(101, 3\)"),
+        ("out", np.zeros((101, 3)), r"out: .* shape \(101, 34\), got shape \(101, 3\)"),
     ],
 )
 def test_closed_loop_arrays_are_checked(name, bad, message):
@@ -130,15 +130,15 @@ def test_batch_output_and_empty_batches_are_checked():
     from smctrack.engine.soa import check_batch_arrays
 
     a = batch_arrays([st.Setup(final_time=0.1)])
-    check_batch_arrays(a, np.empty((1, 11)))
-    with pytest.raises(ValueError, match=r"out: .* shape \(1, 11\), got shape \(2, 11\)"):
-        check_batch_arrays(a, np.empty((2, 11)))
+    check_batch_arrays(a, np.empty((1, 14)))
+    with pytest.raises(ValueError, match=r"out: .* shape \(1, 14\), got shape \(2, 14\)"):
+        check_batch_arrays(a, np.empty((2, 14)))
     empty = {
         k: (v[:0] if k in ("x0", "truep", "nomp", "kin", "g", "pulses", "tau_max", "motor") else v)
         for k, v in a.items()
     }
     with pytest.raises(ValueError, match=r"x0: expected shape \(R, 7\) with R >= 1"):
-        check_batch_arrays(empty, np.empty((0, 11)))
+        check_batch_arrays(empty, np.empty((0, 14)))
 
 
 def test_python_helpers_check_their_vectors(robot):

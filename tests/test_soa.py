@@ -10,7 +10,7 @@ import pytest
 from numba import njit
 
 from smctrack import CONTROLLERS, Disturbance, Pulse, Uncertainty
-from smctrack.engine.batch import batch_arrays, run_batch_arrays
+from smctrack.engine.batch import BATCH_COLUMNS, batch_arrays, run_batch_arrays
 from smctrack.engine.soa import LANES, _soa_block
 from smctrack.kernel.layouts import BatchArrays
 from smctrack.model.actuation import MotorParams, NoiseParams
@@ -119,7 +119,7 @@ def test_the_lane_loops_are_vectorised(paper):
     base = paper.with_changes(final_time=0.01).setups(["ntsm"])[0]
     a = batch_arrays([base])
     fresh = njit(error_model="numpy", nogil=True)(_soa_block.py_func)
-    out = np.empty((1, 11))
+    out = np.empty((1, len(BATCH_COLUMNS)))
     fresh(
         0, 1, BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], False, 0, out
     )
