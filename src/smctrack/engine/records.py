@@ -13,15 +13,16 @@ from numba import njit
 
 from ..control.smc import CONTROLLERS
 from ..kernel.jit import piece
-from ..kernel.layouts import Signals, pack_signals
+from ..kernel.layouts import NOISE, Realism, Signals, pack_signals
 from ..model.disturbance import _pulses_at
+from ..model.realism import ActuationParams, SensingParams
 from ..model.robot import _wheel_to_reduced
 from .result import STATUS, Result
 
 if TYPE_CHECKING:
     from .simulate import Setup
 
-__all__ = ["run_result"]
+__all__ = ["run_result", "realism_arrays"]
 
 
 @piece
@@ -52,7 +53,16 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
     """One sample's row (layout ``SIGNALS``) from the plant ``state`` (``STATE``) at t_k, the
     controller step's signals ``sig`` (``STEP``), the held inputs ``hold`` (``HOLD``), the
     disturbance (d0, d1) at t_k and the wheel slip (0 on the reduced plant); shared by this
-    closed loop and the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`)."""
+    closed loop and the MuJoCo plant's (:mod:`smctrack.engine.simulate_mujoco`).  The
+    controller's estimates are the state's (no realism pack: :func:`_signals_est`)."""
+    est = (state.x, state.y, state.phi, state.u, state.w)
+    return _signals_est(state, sig, hold, d0, d1, slip_r, slip_l, est)
+
+
+@piece
+def _signals_est(state, sig, hold, d0, d1, slip_r, slip_l, est):
+    """:func:`_signals` with the controller's estimate ``est`` = (x_hat, y_hat, phi_hat,
+    u_hat, w_hat) of the realism pack (:func:`smctrack.engine.chain.sense`)."""
     return Signals(
         x=state.x,
         y=state.y,
@@ -83,6 +93,11 @@ def _signals(state, sig, hold, d0, d1, slip_r, slip_l):
         v_l=hold.v_l,
         slip_r=slip_r,
         slip_l=slip_l,
+        x_hat=est[0],
+        y_hat=est[1],
+        phi_hat=est[2],
+        u_hat=est[3],
+        w_hat=est[4],
     )
 
 
@@ -134,6 +149,8 @@ def run_result(
         "motor": setup.motor is not None,
         "noise": setup.noise is not None,
     }
+    if setup.realism:  # absent without the pack: the files of such runs keep their bytes
+        settings["realism"] = True
     return Result(
         t=t[:n_ok],
         data=data[:n_ok],
@@ -143,4 +160,20 @@ def run_result(
         status=STATUS[int(diverged)],
         t_stop=float(t[n_ok - 1]) if diverged else None,
         meta=settings | meta,
+    )
+
+
+def realism_arrays(setup: Setup, n: int) -> Realism:
+    """The realism pack's arrays of one run of ``setup`` over ``n`` samples (its ring buffers
+    sized by its own delays; the fixes' noise from the run's ``[noise]`` seed, else 0), the
+    same on both plants."""
+    sen = setup.sensing if setup.sensing is not None else SensingParams()
+    act = setup.actuation if setup.actuation is not None else ActuationParams()
+    seed = setup.noise.seed if setup.noise is not None else 0
+    return Realism(
+        sen.as_array(),
+        act.as_array(),
+        sen.sample_fixes(n, seed),
+        np.zeros((sen.measurement_delay + 1, NOISE.size)),
+        np.zeros((act.delay + 1, 2)),
     )

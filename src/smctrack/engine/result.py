@@ -31,6 +31,10 @@ SIGNAL_COLUMNS = SIGNALS.fields
 COL = SIGNALS.index
 #: columns of a result saved before the slip columns (it loads with zero slip)
 LEGACY_COLUMNS = COL["slip_r"]
+#: columns of a result saved before the realism pack's estimates (they load as the true state)
+PRE_REALISM_COLUMNS = COL["x_hat"]
+#: the estimate columns and the true state's columns they equal without the realism pack
+ESTIMATE_OF = {"x_hat": "x", "y_hat": "y", "phi_hat": "phi", "u_hat": "u", "w_hat": "w"}
 
 STATUS = {0: "ok", 1: "diverged"}
 #: every status a run can end with (:func:`smctrack.engine.metrics.run_status`), in report order
@@ -83,12 +87,21 @@ def _check_members(zf: zipfile.ZipFile) -> int:
             start = fh.tell()
         if dtype != np.dtype(float):
             raise ValueError(f"{key}: expected float64 values, got dtype {dtype.str!r}")
-        widths = () if width is None else (width, LEGACY_COLUMNS) if key == "data" else (width,)
+        widths = (
+            ()
+            if width is None
+            else (width, PRE_REALISM_COLUMNS, LEGACY_COLUMNS)
+            if key == "data"
+            else (width,)
+        )
         ok = (len(shape) == 1) if width is None else (len(shape) == 2 and shape[1] in widths)
         if not ok:
             need = "(n,)" if width is None else f"(n, {width})"
             if key == "data":
-                need += f" (or (n, {LEGACY_COLUMNS}): saved before the slip columns)"
+                need += (
+                    f" (or (n, {PRE_REALISM_COLUMNS}): saved before the estimate columns, "
+                    f"(n, {LEGACY_COLUMNS}): before the slip columns)"
+                )
             raise ValueError(f"{key}: expected shape {need}, got {shape}")
         if n is None:
             n = shape[0]
@@ -309,6 +322,19 @@ class Result:
         return self.data[:, COL["slip_r"] : COL["slip_l"] + 1]
 
     @property
+    def pose_estimate(self):
+        """(n, 3): the controller's pose estimate x_hat, y_hat [m], phi_hat [rad] before
+        ``[noise]`` and delays (the realism pack's ``[sensing] pose``; the plant's pose
+        without it)."""
+        return self.data[:, SIGNALS.span("x_hat", "phi_hat")]
+
+    @property
+    def velocity_estimate(self):
+        """(n, 2): the controller's estimate u_hat [m/s], w_hat [rad/s] (from the encoders of
+        ``[sensing]``; the plant's u, w without them)."""
+        return self.data[:, SIGNALS.span("u_hat", "w_hat")]
+
+    @property
     def position_error(self) -> np.ndarray:
         """(n,): Euclidean distance of the tracked point from the reference point [m]."""
         return np.hypot(self["e1"], self["e2"])
@@ -375,13 +401,21 @@ class Result:
         return f"<table><caption>smctrack Result</caption>{rows}</table>"
 
     def to_columns(self) -> dict[str, np.ndarray]:
-        """All signals as flat columns (reference columns prefixed ``ref_``)."""
+        """All signals as flat columns (reference columns prefixed ``ref_``); the estimate
+        columns (x_hat ... w_hat) only for a run with the realism pack (without it they
+        repeat the state)."""
         from ..model.reference import REF_COLUMNS
 
         cols = {"t": self.t}
-        cols.update({name: self.data[:, i] for i, name in enumerate(SIGNAL_COLUMNS)})
+        names = SIGNAL_COLUMNS if self.realism else SIGNAL_COLUMNS[:PRE_REALISM_COLUMNS]
+        cols.update({name: self.data[:, i] for i, name in enumerate(names)})
         cols.update({f"ref_{name}": self.ref[:, i] for i, name in enumerate(REF_COLUMNS)})
         return cols
+
+    @property
+    def realism(self) -> bool:
+        """Whether the run had the realism pack (model/realism.py) on."""
+        return bool(self.meta.get("realism", False))
 
     def to_pandas(self):
         """A pandas DataFrame of :meth:`to_columns`, one row per sample (needs the ``pandas``
@@ -481,8 +515,10 @@ class Result:
                 )
         if data.shape[1] == LEGACY_COLUMNS:  # saved before the slip columns: no slip
             data = np.hstack(
-                [data, np.zeros((data.shape[0], len(SIGNAL_COLUMNS) - LEGACY_COLUMNS))]
+                [data, np.zeros((data.shape[0], PRE_REALISM_COLUMNS - LEGACY_COLUMNS))]
             )
+        if data.shape[1] == PRE_REALISM_COLUMNS:  # before the estimates: the true state
+            data = np.hstack([data, data[:, [COL[v] for v in ESTIMATE_OF.values()]]])
         return cls(t=t, data=data, ref=ref, **header)
 
 
