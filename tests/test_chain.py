@@ -367,3 +367,19 @@ def test_delay_fraction_splits_the_interval():
     force = lambda tau: 2 * tau / p.r  # noqa: E731  (both wheels, reduced force)
     expect = (0.25 * H * force(1.0) + 0.75 * H * force(3.0)) / truep.mbar
     assert Y.u == pytest.approx(expect, rel=1e-12)
+
+
+def test_sense_angles_dead_reckons_measured_wheel_angles_even_when_they_slip():
+    """From wheel angles (the MuJoCo plant's hinges): wheels spinning in place on a robot that
+    does not move make the odometry run off by r theta, the drift that slip causes."""
+    sen = sensing(encoder_cpr=4096, pose="odometry")
+    X = State(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # the robot stands still
+    ch = py["chain_start"](X)
+    om = 5.0  # rad/s, both wheels, slipping
+    for k in range(200):
+        th = om * k * H
+        ch, est = py["sense_angles"](
+            ch, X, th, th, om, om, H, k * H, k == 0, (0.0, 0.0, 0.0), sen, NOMINAL
+        )
+    q = py["quantise"](om * 199 * H, 4096.0)
+    assert est[0] == pytest.approx(NOMINAL.r * q, abs=1e-12) and est[1] == 0.0

@@ -11,7 +11,7 @@ parameters arrive as ``Sensing`` / ``Actuation`` namedtuples (layouts ``SENSING`
 Per sample k (``first`` = k == 0), in the loop's order:
 
 * :func:`sense` (steps 1-4): the new ``Chain`` and the estimate (x_hat, y_hat, phi_hat, u_hat,
-  w_hat) from the true ``State``;
+  w_hat) from the true ``State`` (:func:`sense_angles` from measured wheel angles, MuJoCo's);
 * add ``[noise]``, then :func:`delay_measurement` (step 6): what the controller reads;
 * the controller; then :func:`delay_command` (step 8) and :func:`actuate` (steps 9-10): the
   actuator values before (:func:`held_before`) and after the arrival (kept by
@@ -43,6 +43,7 @@ __all__ = [
     "fix_index",
     "chain_start",
     "sense",
+    "sense_angles",
     "delay_measurement",
     "delay_command",
     "slew",
@@ -172,7 +173,8 @@ def chain_start(X):
 
 @piece
 def sense(ch, X, h, t_rel, first, fix, sen, truep, nomp):
-    """Steps 1-4 of a sample: the wheel angles, encoders, speed estimate and pose estimate.
+    """Steps 1-4 of a sample on the reduced plant: the wheel angles integrated from the true
+    wheel speeds, then :func:`sense_angles`.
 
     ``ch`` the ``Chain`` after the last sample (:func:`chain_start` at k = 0), ``X`` the true
     ``State``, ``h`` the control period [s], ``t_rel`` = t_k - t_0 [s], ``first`` k == 0,
@@ -184,6 +186,15 @@ def sense(ch, X, h, t_rel, first, fix, sen, truep, nomp):
         th_r, th_l = 0.0, 0.0
     else:
         th_r, th_l = wheel_angles(ch.th_r, ch.th_l, ch.om_r, ch.om_l, om_r, om_l, h)
+    return sense_angles(ch, X, th_r, th_l, om_r, om_l, h, t_rel, first, fix, sen, nomp)
+
+
+@piece
+def sense_angles(ch, X, th_r, th_l, om_r, om_l, h, t_rel, first, fix, sen, nomp):
+    """Steps 2-4 of a sample from the true wheel angles (th_r, th_l) [rad] (0 at t_0) and
+    speeds (om_r, om_l) [rad/s] (read at k = 0 only, where they start the speed estimate):
+    the reduced plant's :func:`sense`, the MuJoCo plant's hinge angles.  Other arguments and
+    the result as :func:`sense`."""
     cpr = sen.encoder_cpr
     q_r, q_l = quantise(th_r, cpr), quantise(th_l, cpr)
     ve_r, ve_l = om_r, om_l  # k = 0: the true initial speeds (difference and filter state)
