@@ -80,7 +80,7 @@ def test_simulate_refuses_above_the_budget_before_the_folder(budget, paper, tmp_
     budget("4G")
     out = tmp_path / "o"
     res = CliRunner().invoke(main, ["simulate", str(f), "--out", str(out)])
-    line = _one_error_line(res, f"{f}: final_time: 3 runs of 10000001 samples need about 9.78 GB")
+    line = _one_error_line(res, f"{f}: final_time: 3 runs of 10000001 samples need about 11 GB")
     assert line.endswith(
         "(SMCTRACK_MEMORY_BUDGET=4G); use a shorter final_time or a longer control.period, or "
         "raise SMCTRACK_MEMORY_BUDGET"
