@@ -16,7 +16,7 @@ from click.testing import CliRunner
 import smctrack as st
 from smctrack.cli import main
 from smctrack.engine import simulate_mujoco as pm
-from smctrack.engine.result import SIGNAL_COLUMNS
+from smctrack.engine.result import LEGACY_COLUMNS, SIGNAL_COLUMNS
 from smctrack.kernel.layouts import MJ_QPOS, MOTOR
 
 mujoco = pytest.importorskip("mujoco")
@@ -319,10 +319,12 @@ def test_a_result_saved_before_the_slip_columns_loads_with_zero_slip(tmp_path):
     r = st.simulate(st.Setup(final_time=0.01))
     f = tmp_path / "old.npz"
     header = {"controller": r.controller, "label": r.label, "status": r.status, "meta": {}}
-    np.savez(f, t=r.t, data=r.data[:, :-2], ref=r.ref, header=np.array(json.dumps(header)))
+    cut = LEGACY_COLUMNS  # the columns before slip_r
+    np.savez(f, t=r.t, data=r.data[:, :cut], ref=r.ref, header=np.array(json.dumps(header)))
     old = st.Result.load(f)
     assert old.data.shape == r.data.shape and not old.slip.any()
-    np.testing.assert_array_equal(old.data[:, :-2], r.data[:, :-2])
+    np.testing.assert_array_equal(old.data[:, :cut], r.data[:, :cut])
+    np.testing.assert_array_equal(old.velocity_estimate, r.velocity)  # estimates: the state
 
 
 def test_an_unstable_engine_state_stops_the_run_and_writes_no_log(tmp_path, monkeypatch):
