@@ -135,7 +135,9 @@ def run_batch_arrays(
     numba's thread count.  ``precision``: ``"exact"`` (default) or ``"fast"``, the fast-math
     variant of the ``"soa"`` kernel (:mod:`smctrack.engine.fastmath`).  The arrays are checked
     against the kernels' layout first (:func:`smctrack.engine.soa.check_batch_arrays`:
-    ``ValueError`` naming the argument).
+    ``ValueError`` naming the argument).  A batch with the realism pack (``a["realism"]``)
+    runs the per-run kernel with the pack (:func:`smctrack.engine.simulate._batch_rx`,
+    exact precision) whatever the layout.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")
