@@ -66,7 +66,7 @@ from .chain import (
     fix_row,
     held_before,
     lag,
-    sense_wheels,
+    sense_angles,
 )
 from .records import (
     _disturbance_reduced,
@@ -637,7 +637,7 @@ class MjPack(NamedTuple):
 def _measured_rx(qpos, qvel, warn, nz, plant, phi_prev, work, pack, k, t_rel):
     """:func:`_measured` with the realism pack, steps 1-6 of :mod:`smctrack.model.realism`: the
     wheel angles are the hinges' (``qpos``, 0 at t_0: :func:`settled`) and their speeds the
-    hinges' (with slip), then :func:`~smctrack.engine.chain.sense_wheels` (encoders, speed
+    hinges' (with slip), then :func:`~smctrack.engine.chain.sense_angles` (encoders, speed
     and pose estimates) into ``pack.chain`` and ``pack.est``, ``[noise]`` row ``nz`` added and
     :func:`~smctrack.engine.chain.delay_measurement`: what the controller reads, into
     ``work.meas``.  ``k`` the sample's index, ``t_rel`` = t_k - t_0.  Returns as
@@ -650,13 +650,13 @@ def _measured_rx(qpos, qvel, warn, nz, plant, phi_prev, work, pack, k, t_rel):
     q, v = pack_mj_qpos(qpos), pack_mj_qvel(qvel)
     X = State(st.x, st.y, phi, st.u, st.w, 0.0, 0.0)
     sen = pack.sensing
-    ch, est = sense_wheels(
+    ch, est = sense_angles(
         pack_chain(pack.chain),
+        X,
         q.hinge_r,
         q.hinge_l,
         v.hinge_r,
         v.hinge_l,
-        X,
         pack.h,
         t_rel,
         k == 0,
