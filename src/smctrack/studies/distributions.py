@@ -9,6 +9,7 @@ draws of run i (:func:`draw_values` from :func:`run_rng`, applied to plain scena
 from __future__ import annotations
 
 import math
+import typing
 from typing import Any, Literal
 
 import numpy as np
@@ -85,21 +86,70 @@ class SweepSpec(BaseModel):
         return self.precision or "exact"
 
 
-def field_paths(data: dict, path: str) -> list[tuple]:
-    """Concrete key paths matched by a dotted path (``*`` matches every key of a table)."""
+def _optional_number(annotation: Any) -> type | None:
+    """``int`` or ``float`` where ``annotation`` is ``int | None`` or ``float | None``."""
+    args = typing.get_args(annotation)
+    rest = [a for a in args if a is not type(None)]
+    if len(rest) < len(args) and len(rest) == 1 and rest[0] in (int, float):
+        return rest[0]
+    return None
+
+
+def _table_model(annotation: Any) -> type[BaseModel] | None:
+    """The model class of a table field of one kind (``Model`` or ``Model | None``), else None
+    (a union of several kinds of table is not one schema)."""
+    args = typing.get_args(annotation) or (annotation,)
+    models = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
+    rest = [a for a in args if a is not type(None) and a not in models]
+    return models[0] if len(models) == 1 and not rest else None
+
+
+def _unset_field(node: dict, part: str, schema: type[BaseModel] | None) -> Any:
+    """Where ``schema`` (the model of the table ``node``) declares ``part`` an optional number
+    (``int | None``, ``float | None``) that ``node`` leaves unset (None, which the data omits),
+    add it to ``node`` as 0 or 0.0 of its type, for a draw to set, and return that; None
+    otherwise."""
+    field = schema.model_fields.get(part) if schema is not None else None
+    if field is None or node.get(part) is not None:
+        return None
+    number = _optional_number(field.annotation)
+    if number is None:
+        return None
+    node[part] = number(0)
+    return node[part]
+
+
+def _child_schema(schema: type[BaseModel] | None, part: Any) -> type[BaseModel] | None:
+    field = schema.model_fields.get(part) if schema is not None and isinstance(part, str) else None
+    return _table_model(field.annotation) if field is not None else None
+
+
+def field_paths(data: dict, path: str, schema: type[BaseModel] | None = None) -> list[tuple]:
+    """Concrete key paths matched by a dotted path (``*`` matches every key of a table).
+
+    ``schema`` (the model of ``data``, e.g. :class:`smctrack.Scenario`): an optional number
+    that the data leaves unset (``sensing.encoder_cpr`` None: left out of the data) is still a
+    field: it is added to ``data`` as 0 or 0.0 of its type (``int | None``: an integer) for the
+    draw or override to set, so that every optional number of a table can be varied and an
+    integer field stays an integer."""
     out: list[tuple] = [()]
+    models: dict[tuple, type[BaseModel] | None] = {(): schema}
     for part in path.split("."):
         nxt: list[tuple] = []
         for prefix in out:
             node: Any = data
             for p in prefix:
                 node = node[p]
+            model = models.get(prefix)
             if part == "*":
                 if not isinstance(node, dict):
                     raise ValueError(f"sweep.vary.{path}: '*' must stand for the keys of a table")
                 nxt += [(*prefix, k) for k in node]
-            elif isinstance(node, dict) and part in node:
+            elif isinstance(node, dict) and (
+                _unset_field(node, part, model) is not None or part in node
+            ):
                 nxt.append((*prefix, part))
+                models[(*prefix, part)] = _child_schema(model, part)
             elif isinstance(node, list | tuple) and part.isdigit() and int(part) < len(node):
                 nxt.append((*prefix, int(part)))
             else:

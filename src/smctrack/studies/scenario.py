@@ -860,7 +860,7 @@ def _sweep_problems(sc: Scenario) -> list[tuple[str, str]]:
             out.append((where, f"the [{table}] table does not enter a sweep's runs"))
             continue
         try:
-            keys = field_paths(data, path)
+            keys = field_paths(data, path, Scenario)
         except ValueError as exc:
             out.append((where, str(exc).removeprefix(f"sweep.vary.{path}: ")))
             continue
@@ -945,7 +945,7 @@ def _apply_overrides(sc: Scenario, name: str) -> Scenario:
                 )
             )
         try:
-            keys = field_paths(data, path)
+            keys = field_paths(data, path, Scenario)
         except ValueError as exc:
             where = field_path(["compare", "conditions", name, path])
             raise ValueError((where, str(exc).removeprefix(f"sweep.vary.{path}: "))) from None

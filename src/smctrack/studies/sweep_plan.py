@@ -173,7 +173,7 @@ class SweepPlan:
     def key_paths(self) -> dict[str, list[tuple]]:
         """The concrete key paths of each ``[sweep.vary]`` path in :attr:`base_data`
         (:func:`~smctrack.studies.distributions.field_paths`), looked up once per plan."""
-        return {path: field_paths(self.base_data, path) for path in self.spec.vary}
+        return {path: field_paths(self.base_data, path, Scenario) for path in self.spec.vary}
 
     def run_scenario(self, index: int):
         """The validated Scenario of run ``index`` and its drawn values."""
@@ -232,7 +232,8 @@ def run_scenario_of(
     copied = {id(data)}
     touched = set()
     for path, v in values.items():
-        for keys in key_paths[path] if key_paths is not None else field_paths(data, path):
+        keys_of = key_paths[path] if key_paths is not None else field_paths(data, path, Scenario)
+        for keys in keys_of:
             # the value the run uses (an integer field's draw rounded; the scenario's check
             # keeps integer and other fields under separate paths)
             _copy_along(data, keys, copied)

@@ -21,10 +21,8 @@ __all__ = ["DrawSet", "check_vary"]
 def check_vary(plan, label: str) -> None:
     """ValueError when the [sweep.vary] table of ``plan`` (a SweepPlan) varies a gain of
     controller ``label``, which tune sets itself."""
-    from .distributions import field_paths
-
     for path in plan.spec.vary:
-        if any(k[:2] == ("controllers", label) for k in field_paths(plan.base_data, path)):
+        if any(k[:2] == ("controllers", label) for k in plan.key_paths[path]):
             raise ValueError(
                 f"sweep.vary.{path}: varies a gain of controller {label!r}, which tune "
                 "sets; remove it from [sweep.vary] to tune this controller"
