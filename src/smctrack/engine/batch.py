@@ -22,11 +22,12 @@ import numpy as np
 from ..control.smc import CONTROLLERS
 from ..kernel.layouts import BATCH_ROW, BatchArrays
 from ..model.actuation import NO_MOTOR
+from ..model.realism import ActuationParams, SensingParams
 from ..model.reference import ReferenceSamples
 from .fastmath import check_precision
 from .metrics import METRIC_KEYS, run_status
-from .simulate import BATCH_COLUMNS, Setup, _batch, simulate
-from .soa import check_batch_arrays, run_soa
+from .simulate import BATCH_COLUMNS, Setup, _batch, _batch_rx, simulate
+from .soa import batch_realism, check_batch_arrays, run_soa
 
 __all__ = ["simulate_batch", "batch_arrays", "BATCH_COLUMNS", "mujoco_metrics"]
 
@@ -79,7 +80,24 @@ def batch_arrays(setups: Sequence[Setup], reference: ReferenceSamples | None = N
         )
     else:
         noise = np.zeros((1, 0, 5))
+    realism = any(s.realism for s in setups)
+    sensing = [s.sensing or SensingParams() for s in setups]
+    if any(sen.sample_fixes(1).shape[0] for sen in sensing):
+        fixes = np.stack(
+            [
+                sen.sample_fixes(t.size, s.noise.seed if s.noise is not None else 0)
+                if sen.sample_fixes(1).shape[0]
+                else np.zeros((t.size, 3))
+                for s, sen in zip(setups, sensing, strict=True)
+            ]
+        )
+    else:
+        fixes = np.zeros((1, 0, 3))
     return {
+        "realism": realism,
+        "sensing": np.stack([sen.as_array() for sen in sensing]),
+        "actuation": np.stack([(s.actuation or ActuationParams()).as_array() for s in setups]),
+        "fixes": fixes,
         "x0": np.array([[*s.initial, 0.0, 0.0] for s in setups], dtype=float),
         "t": t,
         "ref": ref,
@@ -124,6 +142,11 @@ def run_batch_arrays(
         return run_soa(a, out, threads, precision)
     spec = CONTROLLERS.of_code(int(a["kind"]))
     check_batch_arrays(a, out, spec.n_gains)
+    rz = batch_realism(a)
+    if rz is not None:
+        kernel = spec.kernel(_batch_rx)
+        kernel(BatchArrays.of(a), rz, a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
+        return out
     kernel = spec.kernel(_batch)
     kernel(BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
     return out

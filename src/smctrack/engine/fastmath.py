@@ -73,6 +73,7 @@ from numba.extending import intrinsic
 
 from ..kernel import numba_compat
 from ..kernel.jit import PIECE_OPTIONS, as_piece, keep_kind
+from ..kernel.layouts import State
 from ..kernel.vmath import (
     _C1,
     _C2,
@@ -110,7 +111,8 @@ from ..kernel.vmath import (
     _i2f,
     vsincos,
 )
-from ..model.robot import _rhs_cs, _rk4_update
+from ..model.robot import _rhs_cs, _rk4_update, _wheel_to_reduced
+from .chain import friction_reduced, lag
 
 __all__ = [
     "PRECISIONS",
@@ -448,6 +450,45 @@ def _rk4_torque_rot(X, held, hs, truep, dist):
     e = _rhs_cs(cn, sn, u + hs * c[3], w + hs * c[4], fb + dc[0], tb + dc[1], truep)
     big = (abs(d2) > _ROT_MAX) | (abs(d3) > _ROT_MAX) | (abs(d4) > _ROT_MAX)
     return _rk4_update(x, y, phi, u, w, a, b, c, e, hs), not big
+
+
+@_F
+def _rk4_chain_torque_rot(X, c_r, c_l, hs, truep, dist, act):
+    """``chain.rk4_chain_torque`` (same arguments: the torque lag and the wheel friction at
+    every stage) with one sincos, not four, as :func:`_rk4_torque_rot`.  Returns (the new
+    ``State``, whether every |d| <= :data:`_ROT_MAX`)."""
+    x, y, phi, u, w, lr, ll = X
+    tc = act.lag_time
+    hh = 0.5 * hs
+    on = tc > 0.0
+    t1r, t1l = (lr, ll) if on else (c_r, c_l)
+    t2r, t2l = lag(lr, c_r, hh, tc), lag(ll, c_l, hh, tc)
+    t4r, t4l = lag(lr, c_r, hs, tc), lag(ll, c_l, hs, tc)
+    f1, g1 = _wheel_to_reduced(t1r, t1l, truep)
+    f2, g2 = _wheel_to_reduced(t2r, t2l, truep)
+    f4, g4 = _wheel_to_reduced(t4r, t4l, truep)
+    da, db, dc = dist
+    ff, fg = friction_reduced(u, w, truep, act)
+    s0, c0 = vsincos(phi)  # the route's sincos in a fast kernel (fast_overrides)
+    a = _rhs_cs(c0, s0, u, w, f1 + ff + da[0], g1 + fg + da[1], truep)
+    ub, wb = u + hh * a[3], w + hh * a[4]
+    ff, fg = friction_reduced(ub, wb, truep, act)
+    d2 = (phi + hh * a[2]) - phi
+    sn, cn = frotate(s0, c0, d2)
+    b = _rhs_cs(cn, sn, ub, wb, f2 + ff + db[0], g2 + fg + db[1], truep)
+    uc, wc = u + hh * b[3], w + hh * b[4]
+    ff, fg = friction_reduced(uc, wc, truep, act)
+    d3 = (phi + hh * b[2]) - phi
+    sn, cn = frotate(s0, c0, d3)
+    c = _rhs_cs(cn, sn, uc, wc, f2 + ff + db[0], g2 + fg + db[1], truep)
+    ue, we = u + hs * c[3], w + hs * c[4]
+    ff, fg = friction_reduced(ue, we, truep, act)
+    d4 = (phi + hs * c[2]) - phi
+    sn, cn = frotate(s0, c0, d4)
+    e = _rhs_cs(cn, sn, ue, we, f4 + ff + dc[0], g4 + fg + dc[1], truep)
+    x, y, phi, u, w = _rk4_update(x, y, phi, u, w, a, b, c, e, hs)
+    big = (abs(d2) > _ROT_MAX) | (abs(d3) > _ROT_MAX) | (abs(d4) > _ROT_MAX)
+    return State(x, y, phi, u, w, t4r if on else lr, t4l if on else ll), not big
 
 
 def fast_overrides(route: str) -> dict[str, Any]:

@@ -44,55 +44,80 @@ from ..control.smc import CONTROLLERS, G_SWITCH, KINEMATIC, N_GAINS
 from ..kernel import numba_compat
 from ..kernel.jit import piece
 from ..kernel.layouts import (
+    ACTUATION,
+    CHAIN,
+    EST_ACC,
+    HOLD,
     KIN_GAINS,
     LANES,
     MOTOR,
     NOISE,
     REF_ROW,
     ROBOT,
+    SENSING,
     STATE,
     WORK,
     ZERO_ACC,
     BatchArrays,
+    BatchRealism,
+    Blocks,
     ControlParams,
     Held,
     PlantParams,
+    Realism,
     StageDist,
     State,
     Tick,
     gather_acc,
+    gather_actuation,
+    gather_chain,
     gather_cstate,
     gather_dist,
+    gather_est_acc,
     gather_hold,
     gather_kin_gains,
     gather_motor,
     gather_noise,
     gather_ref_row,
     gather_robot,
+    gather_sensing,
     gather_state,
+    pack_actuation,
     pack_kin_gains,
     pack_motor,
     pack_robot,
+    pack_sensing,
     pack_state,
 )
 from ..kernel.shapes import check_array
 from ..kernel.tuples import strided_tuple, tuple_with
 from ..model.disturbance import _pulse_value
 from ..model.robot import _wheel_to_reduced
-from .fastmath import _rk4_torque_rot, check_precision, fast_variant
+from .chain import chain_start, rk4_chain_motor, rk4_chain_torque
+from .fastmath import _rk4_chain_torque_rot, _rk4_torque_rot, check_precision, fast_variant
 from .records import _dist_reduced
 from .simulate import (
     BATCH_COLUMNS,
     _accumulate,
+    _accumulate_est,
     _diverged,
     _finish,
+    _finish_est,
     _period,
     _sample,
+    _sample_rx,
     _substep,
     _weights,
 )
 
-__all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT", "soa_constants"]
+__all__ = [
+    "LANES",
+    "run_soa",
+    "check_batch_arrays",
+    "batch_realism",
+    "BATCH_LAYOUT",
+    "soa_constants",
+]
 
 #: first row of each block of the work buffer (:data:`smctrack.kernel.layouts.WORK`)
 _ROW = WORK.offsets()
@@ -400,9 +425,252 @@ def _integrate_lanes_rot(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal)
                     _put(W, _ROW.x, i, X)
 
 
+# --------------------------------------------------------------------------------------------
+# the realism pack (:mod:`smctrack.engine.chain`): a kernel of its own, _soa_block_rx
+
+#: rows of the realism pack's work buffer ``C`` (``C[row * LANES + lane]``, beside ``W``): the
+#: ``Chain`` each lane carries, its estimate metrics' accumulators, its ``[sensing]`` and
+#: ``[actuation]``, the sample's fix noise, the actuator values held before this sample's
+#: arrival, and the start and substep of the current part of the split interval
+CHAIN_WORK = Blocks(
+    (
+        ("chain", CHAIN.size),
+        ("est", EST_ACC.size),
+        ("sen", SENSING.size),
+        ("act", ACTUATION.size),
+        ("fix", 3),
+        ("before", HOLD.size),
+        ("ts", 1),
+        ("hs", 1),
+    )
+)
+_CROW = CHAIN_WORK.offsets()
+N_CHAIN_ROWS = CHAIN_WORK.rows
+#: the ring buffers' widths: a measurement (x, y, phi, u, w), a command (tau_r, tau_l)
+_MEAS, _CMD = 5, 2
+_DF = ACTUATION["delay_fraction"]
+
+
+@intrinsic
+def _lane_ring(typingctx, buf, i, rows, cols):
+    """Lane i's ring buffer in ``buf`` (the lanes' rings interleaved, ``buf[(a * cols + b) *
+    LANES + i]``) as a (rows, cols) array view for :func:`smctrack.engine.chain.delay_measurement`
+    and ``delay_command``: no allocation, no reference count (its meminfo is null), so the
+    lane loops that call them stay free of both."""
+    view = types.Array(types.float64, 2, "A")
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(signature.args[0])(context, builder, args[0])
+        start, n_rows, n_cols = (
+            context.cast(builder, v, t, types.intp)
+            for v, t in zip(args[1:], signature.args[1:], strict=True)
+        )
+        item = context.get_constant(types.intp, 8)
+        lanes = context.get_constant(types.intp, LANES)
+        out = context.make_array(view)(context, builder)
+        context.populate_array(
+            out,
+            data=builder.gep(src.data, [start]),
+            shape=cgutils.pack_array(builder, [n_rows, n_cols]),
+            strides=cgutils.pack_array(
+                builder, [builder.mul(builder.mul(n_cols, lanes), item), builder.mul(lanes, item)]
+            ),
+            itemsize=item,
+            meminfo=None,
+        )
+        return out._getvalue()
+
+    return view(buf, i, rows, cols), codegen
+
+
+@_J
+def _lane_realism(RM, RC, i):
+    """Lane i's ``Realism`` as :func:`smctrack.engine.simulate._sample_rx` reads it: its ring
+    buffers (the other fields, which it does not read, are the same view)."""
+    meas = _lane_ring(RM, i, RM.shape[0] // (_MEAS * LANES), _MEAS)  # type: ignore[call-arg]
+    cmd = _lane_ring(RC, i, RC.shape[0] // (_CMD * LANES), _CMD)  # type: ignore[call-arg]
+    return Realism(meas, meas, meas, meas, cmd)
+
+
+@_J
+def _fix_rows(C, fixes, run, k):
+    """The fix noise of sample ``k`` of each lane's run into the rows ``fix`` (``fixes`` (1 or
+    R, n or 0, 3); none: the rows stay 0, as ``chain.fix_row`` gives)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    if fixes.shape[1] > 0:
+        per = fixes.shape[0] > 1
+        for j in range(3):
+            for i in range(LANES):
+                C[(_CROW.fix + j) * LANES + i] = fixes[run[i] if per else 0, k, j]
+
+
+@_J
+def _control_lane_rx(W, WG, C, RM, RC, i, tick, k, frame, kind, motor_on, switch):
+    """:func:`_control_lane` with the realism pack: lane i's sample by
+    :func:`smctrack.engine.simulate._sample_rx` (its chain, rings and parameters in ``C``,
+    ``RM``, ``RC``); writes the actuator values after the arrival into ``W``'s held inputs and
+    those before it into ``C``'s ``before``; returns the sample's ``Signals``."""
+    tp = gather_robot(W, _ROW.truep, i)
+    D = gather_dist(W, _ROW.dist, i)
+    ctrl = ControlParams(
+        gather_kin_gains(W, _ROW.kin, i),
+        _with_switch(_gains_of_lane(WG, i), float(switch)),
+        gather_robot(W, _ROW.nomp, i),
+        W[_ROW.tau_max * LANES + i],
+    )
+    fix = (
+        C[_CROW.fix * LANES + i],
+        C[(_CROW.fix + 1) * LANES + i],
+        C[(_CROW.fix + 2) * LANES + i],
+    )
+    X, cs, ch, rec, before, after = _sample_rx(
+        tick,
+        k,
+        gather_state(W, _ROW.x, i),
+        gather_cstate(W, _ROW.cs, i),
+        gather_chain(C, _CROW.chain, i),
+        gather_ref_row(W, _ROW.ref, i),
+        gather_noise(W, _ROW.noise, i),
+        fix,
+        _dist_reduced(D.a0, D.a1, frame, tp),
+        ctrl,
+        PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+        kind,
+        motor_on,
+        (gather_sensing(C, _CROW.sen, i), gather_actuation(C, _CROW.act, i)),
+        _lane_realism(RM, RC, i),
+    )
+    _put(W, _ROW.x, i, X)
+    _put(W, _ROW.cs, i, cs)
+    _put(W, _ROW.hold, i, after)
+    _put(C, _CROW.chain, i, ch)
+    _put(C, _CROW.before, i, before)
+    return rec
+
+
+@_J
+def _accumulate_est_lane(W, C, i, rec, wt):
+    """Add sample ``rec`` to lane i's estimate metrics (``simulate._accumulate_est``); a lane
+    that is no longer alive keeps them."""
+    est = gather_est_acc(C, _CROW.est, i)
+    nxt = _accumulate_est(est, rec, wt)
+    alive = W[_ROW.alive * LANES + i] != 0.0
+    for j in range(len(est)):
+        C[(_CROW.est + j) * LANES + i] = nxt[j] if alive else est[j]
+
+
+@_J
+def _part_times(C, tk, h, n_sub, part):
+    """Each lane's start and substep of part ``part`` of the period [tk, tk + h] split at
+    tk + f h (``chain.rk4_chain_hold``: part 0 [tk, tk + f h), part 1 the rest, the whole
+    period where f = 0) into the rows ``ts``, ``hs``."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    for i in range(LANES):
+        fh = C[(_CROW.act + _DF) * LANES + i] * h
+        C[_CROW.ts * LANES + i] = tk if part == 0 else tk + fh
+        C[_CROW.hs * LANES + i] = (fh if part == 0 else h - fh) / n_sub
+
+
+@_J
+def _lane_inputs_rx(W, C, i, frame, part):
+    """Lane i's held actuator values of part ``part`` (``before`` for part 0, else the new
+    ones), ``Actuation``, plant and reduced disturbance at the stage times (a ``StageDist``)."""
+    tp = gather_robot(W, _ROW.truep, i)
+    D = gather_dist(W, _ROW.dist, i)
+    held = gather_hold(C, _CROW.before, i) if part == 0 else gather_hold(W, _ROW.hold, i)
+    return (
+        held,
+        gather_actuation(C, _CROW.act, i),
+        PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+        StageDist(
+            _dist_reduced(D.a0, D.a1, frame, tp),
+            _dist_reduced(D.b0, D.b1, frame, tp),
+            _dist_reduced(D.c0, D.c1, frame, tp),
+        ),
+    )
+
+
+@_J
+def _segment_lanes(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
+    """Part ``part`` of the period of every lane (:func:`_part_times`; ``chain._chain_segment``):
+    ``n_sub`` RK4 substeps of ``chain.rk4_chain_torque`` (``rk4_chain_motor`` with a motor),
+    the disturbance at the stage times.  A lane without a split (f = 0) keeps its state in
+    part 0."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    _part_times(C, tk, h, n_sub, part)
+    ts = C[_CROW.ts * LANES : (_CROW.ts + 1) * LANES]
+    hs = C[_CROW.hs * LANES : (_CROW.hs + 1) * LANES]
+    for js in range(n_sub):
+        _fill_dist(W, PL, n_pulses, ts, hs, js, 0, 0)
+        _fill_dist(W, PL, n_pulses, ts, hs, js, 1, 1)
+        _fill_dist(W, PL, n_pulses, ts, hs, js, 2, 2)
+        for i in range(LANES):
+            X0 = gather_state(W, _ROW.x, i)
+            held, act, plant, dist = _lane_inputs_rx(W, C, i, frame, part)
+            if motor_on:
+                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs[i], plant, dist, act)
+            else:
+                X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs[i], plant.robot, dist, act)
+            _put(W, _ROW.x, i, X0 if part == 0 and not act.delay_fraction > 0.0 else X)
+
+
+@_J
+def _segment_lanes_rot(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
+    """The fast path's :func:`_segment_lanes` (:data:`FAST_VARIANTS`): each torque-driven
+    substep by :func:`~smctrack.engine.fastmath._rk4_chain_torque_rot` (one sincos), a lane
+    whose angle steps were too large for it by ``chain.rk4_chain_torque`` after the vector
+    loop (as :func:`_integrate_lanes_rot`)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    redo = _lane_flags()  # an @intrinsic: a stack buffer of LANES doubles
+    _part_times(C, tk, h, n_sub, part)
+    ts = C[_CROW.ts * LANES : (_CROW.ts + 1) * LANES]
+    hs = C[_CROW.hs * LANES : (_CROW.hs + 1) * LANES]
+    for js in range(n_sub):
+        _fill_dist(W, PL, n_pulses, ts, hs, js, 0, 0)
+        _fill_dist(W, PL, n_pulses, ts, hs, js, 1, 1)
+        _fill_dist(W, PL, n_pulses, ts, hs, js, 2, 2)
+        n_redo = 0
+        for i in range(LANES):
+            X0 = gather_state(W, _ROW.x, i)
+            held, act, plant, dist = _lane_inputs_rx(W, C, i, frame, part)
+            ok = True
+            if motor_on:
+                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs[i], plant, dist, act)
+            else:
+                X, ok = _rk4_chain_torque_rot(
+                    X0, held.tau_r, held.tau_l, hs[i], plant.robot, dist, act
+                )
+            keep = (part == 0 and not act.delay_fraction > 0.0) or not ok
+            _put(W, _ROW.x, i, X0 if keep else X)
+            redo[i] = 0.0 if ok else 1.0
+            n_redo += not ok
+        if n_redo > 0:
+            for i in range(LANES):
+                if redo[i] != 0.0:
+                    X0 = gather_state(W, _ROW.x, i)
+                    held, act, plant, dist = _lane_inputs_rx(W, C, i, frame, part)
+                    X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs[i], plant.robot, dist, act)
+                    skip = part == 0 and not act.delay_fraction > 0.0
+                    _put(W, _ROW.x, i, X0 if skip else X)
+
+
+@_J
+def _integrate_lanes_rx(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on):
+    """Integrate every lane over one period with the realism pack
+    (``chain.rk4_chain_hold``): the part before the command's arrival at tk + f h where some
+    lane has f > 0, then the rest."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    n_split = 0
+    for i in range(LANES):
+        n_split += C[(_CROW.act + _DF) * LANES + i] > 0.0
+    if n_split > 0:
+        _segment_lanes(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, 0)
+    _segment_lanes(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, 1)
+
+
 #: what the fast-math copy of a kernel (:func:`smctrack.engine.fastmath.fast_variant`) calls in
 #: place of this module's functions of these names
-FAST_VARIANTS = {"_integrate_lanes": _integrate_lanes_rot}
+FAST_VARIANTS = {"_integrate_lanes": _integrate_lanes_rot, "_segment_lanes": _segment_lanes_rot}
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -469,6 +737,78 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
         if _check_divergence(W, state_bound, k) == 0:
             break
     _soa_finish(lo, hi, W, t, out)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_setup_rx(lo, hi, b, rz, run):
+    """The realism pack's buffers of runs lo..hi-1 (lanes of ``run``) at t0: the work buffer
+    ``C`` (:data:`CHAIN_WORK`: each lane's ``chain.chain_start``, ``[sensing]``,
+    ``[actuation]``), the ring buffers of the measurements ``RM`` and the commands ``RC``
+    (``rz.meas_rows`` and ``rz.cmd_rows`` per lane, lanes inside)."""
+    C = np.zeros(N_CHAIN_ROWS * LANES)
+    RM = np.zeros(rz.meas_rows * _MEAS * LANES)
+    RC = np.zeros(rz.cmd_rows * _CMD * LANES)
+    for i in range(LANES):
+        r = run[i]
+        _put(C, _CROW.chain, i, chain_start(pack_state(b.x0[r])))
+        _put(C, _CROW.sen, i, pack_sensing(rz.sensing[r]))
+        _put(C, _CROW.act, i, pack_actuation(rz.actuation[r]))
+    return C, RM, RC
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_finish_rx(lo, hi, W, C, t, out):
+    """:func:`_soa_finish` with the realism pack's metrics (``simulate._finish_est``)."""
+    n = t.shape[0]
+    dur = t[n - 1] - t[0]
+    for i in range(hi - lo):
+        kstop = int(W[_ROW.kstop * LANES + i])
+        diverged = W[_ROW.alive * LANES + i] == 0.0
+        acc, est = gather_acc(W, _ROW.acc, i), gather_est_acc(C, _CROW.est, i)
+        _finish_est(acc, est, dur, diverged, t[kstop], kstop + 1, out[lo + i])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_block_rx(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out, rz):
+    """:func:`_soa_block` with the realism pack (``rz`` a
+    :class:`~smctrack.kernel.layouts.BatchRealism`): each sample by
+    ``simulate._sample_rx`` and the period by ``chain.rk4_chain_hold`` (the kinematic-only
+    baseline as without the pack), as the per-run kernel ``simulate._batch_rx`` does, bit for
+    bit.  A kernel of its own (the compile-time constants at the same positions), so that
+    :func:`_soa_block` stays what it is without the pack."""
+    numba.literally(kind)
+    numba.literally(frame)
+    numba.literally(motor_on)
+    numba.literally(switch)
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    ideal = kind == KINEMATIC
+    t, ref, noise = b.t, b.ref, b.noise
+    n = t.shape[0]
+    n_pulses = b.pulses.shape[1]
+    W, WG, PL, run = _soa_setup(lo, hi, b)
+    C, RM, RC = _soa_setup_rx(lo, hi, b, rz, run)
+    for k in range(n):
+        h = _period(t, k)
+        hs = h / n_sub
+        tick = Tick(t[k], h, t[k] - t[0], k == 0, k + 1 == n)
+        held = k + 1 < n
+        wt, hk = _weights(t, k)
+        _sample_rows(W, ref, noise, run, k)
+        _fix_rows(C, rz.fixes, run, k)
+        _fill_dist(W, PL, n_pulses, t[k], hs, 0, 0, 0)
+        for i in range(LANES):  # control, then the metrics of the sample
+            rec = _control_lane_rx(W, WG, C, RM, RC, i, tick, k, frame, kind, motor_on, switch)
+            _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on)
+            _accumulate_est_lane(W, C, i, rec, wt)
+        if not held:
+            break
+        if ideal:  # V = V_d: no actuator acts
+            _integrate_lanes(W, PL, n_pulses, t[k], hs, n_sub, frame, motor_on, True)
+        else:
+            _integrate_lanes_rx(W, C, PL, n_pulses, t[k], h, n_sub, frame, motor_on)
+        if _check_divergence(W, state_bound, k) == 0:
+            break
+    _soa_finish_rx(lo, hi, W, C, t, out)
 
 
 #: the arguments of :func:`_soa_block` that are compile-time constants
@@ -542,6 +882,22 @@ def check_batch_arrays(a: dict, out: np.ndarray, n_gains: int = N_GAINS) -> None
         )
 
 
+def batch_realism(a: dict) -> BatchRealism | None:
+    """The realism pack's arrays of :func:`smctrack.engine.batch.batch_arrays` output ``a`` as
+    the kernels take them (the ring buffers sized by the batch's largest delays), or None
+    where no run of the batch has the pack on (``a["realism"]`` false: today's kernels run)."""
+    if not a.get("realism"):
+        return None
+    sen, act = a["sensing"], a["actuation"]
+    return BatchRealism(
+        sen,
+        act,
+        a["fixes"],
+        int(sen[:, SENSING["measurement_delay"]].max()) + 1,
+        int(act[:, ACTUATION["delay"]].max()) + 1,
+    )
+
+
 def run_soa(
     a: dict, out: np.ndarray, threads: int | None = None, precision: str = "exact"
 ) -> np.ndarray:
@@ -554,7 +910,8 @@ def run_soa(
     kind, frame = int(a["kind"]), int(a["frame"])
     spec = CONTROLLERS.of_code(kind)
     check_batch_arrays(a, out, spec.n_gains)
-    soa = spec.kernel(_soa_block)
+    rz = batch_realism(a)
+    soa = spec.kernel(_soa_block if rz is None else _soa_block_rx)
     if precision == "fast":
         soa = fast_variant(soa)
     R = a["x0"].shape[0]
@@ -573,6 +930,7 @@ def run_soa(
         motor_on,
         switch,
         out,
+        *(() if rz is None else (rz,)),
     )
     constants = soa_constants(kind, frame, motor_on, switch)
     starts = range(0, R, LANES)
