@@ -90,7 +90,7 @@ from ..kernel.layouts import (
     pack_state,
 )
 from ..kernel.shapes import check_array
-from ..kernel.tuples import strided_tuple, tuple_with
+from ..kernel.tuples import strided_store, strided_tuple, tuple_with
 from ..model.disturbance import _pulse_value
 from ..model.robot import _wheel_to_reduced
 from .chain import chain_start, rk4_chain_motor, rk4_chain_torque
@@ -428,33 +428,37 @@ def _integrate_lanes_rot(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal)
 # --------------------------------------------------------------------------------------------
 # the realism pack (:mod:`smctrack.engine.chain`): a kernel of its own, _soa_block_rx
 
-#: rows of the realism pack's work buffer ``C`` (``C[row * LANES + lane]``, beside ``W``): the
-#: ``Chain`` each lane carries, its estimate metrics' accumulators, its ``[sensing]`` and
-#: ``[actuation]``, the sample's fix noise, the actuator values held before this sample's
-#: arrival, and the start and substep of the current part of the split interval
-CHAIN_WORK = Blocks(
+#: rows of the work buffer of :func:`_soa_block_rx`: :data:`WORK`'s rows (same offsets), then
+#: the ``Chain`` each lane carries, its estimate metrics' accumulators, its ``[sensing]`` and
+#: ``[actuation]``, the sample's fix noise and the actuator values held before this sample's
+#: arrival; the ring
+#: buffers follow (:func:`_ring_rows`).  One buffer: LLVM vectorises a lane loop that writes
+#: two buffers that may alias only behind run-time checks, which it gives up on for this many
+#: (two buffers ran the pack 4-5x slower).
+RX_WORK = Blocks(
     (
+        *WORK.blocks,
         ("chain", CHAIN.size),
         ("est", EST_ACC.size),
         ("sen", SENSING.size),
         ("act", ACTUATION.size),
         ("fix", 3),
         ("before", HOLD.size),
-        ("ts", 1),
-        ("hs", 1),
     )
 )
-_CROW = CHAIN_WORK.offsets()
-N_CHAIN_ROWS = CHAIN_WORK.rows
+_CROW = RX_WORK.offsets()
+N_RX_ROWS = RX_WORK.rows
+assert all(getattr(_CROW, name) == row for name, row in WORK.offset.items())
 #: the ring buffers' widths: a measurement (x, y, phi, u, w), a command (tau_r, tau_l)
 _MEAS, _CMD = 5, 2
 _DF = ACTUATION["delay_fraction"]
 
 
 @intrinsic
-def _lane_ring(typingctx, buf, i, rows, cols):
-    """Lane i's ring buffer in ``buf`` (the lanes' rings interleaved, ``buf[(a * cols + b) *
-    LANES + i]``) as a (rows, cols) array view for :func:`smctrack.engine.chain.delay_measurement`
+def _lane_ring(typingctx, buf, start, rows, cols):
+    """The ring buffer of one lane in ``buf`` (the lanes' rings interleaved: element (a, b) at
+    ``buf[start + (a * cols + b) * LANES]``, ``start`` = the ring's first row * LANES + lane) as
+    a (rows, cols) array view for :func:`smctrack.engine.chain.delay_measurement`
     and ``delay_command``: no allocation, no reference count (its meminfo is null), so the
     lane loops that call them stay free of both."""
     view = types.Array(types.float64, 2, "A")
@@ -480,20 +484,29 @@ def _lane_ring(typingctx, buf, i, rows, cols):
         )
         return out._getvalue()
 
-    return view(buf, i, rows, cols), codegen
+    return view(buf, start, rows, cols), codegen
 
 
 @_J
-def _lane_realism(RM, RC, i):
+def _ring_rows(rz):
+    """(first row of the measurements' ring, its rows, first row of the commands', its rows)
+    in the work buffer of :func:`_soa_block_rx` (``rz`` a ``BatchRealism``)."""
+    return N_RX_ROWS, rz.meas_rows, N_RX_ROWS + _MEAS * rz.meas_rows, rz.cmd_rows
+
+
+@_J
+def _lane_realism(W, rings, i):
     """Lane i's ``Realism`` as :func:`smctrack.engine.simulate._sample_rx` reads it: its ring
-    buffers (the other fields, which it does not read, are the same view)."""
-    meas = _lane_ring(RM, i, RM.shape[0] // (_MEAS * LANES), _MEAS)  # type: ignore[call-arg]
-    cmd = _lane_ring(RC, i, RC.shape[0] // (_CMD * LANES), _CMD)  # type: ignore[call-arg]
+    buffers in ``W`` (``rings``: :func:`_ring_rows`; the other fields, which it does not read,
+    are the same view)."""
+    m0, lm, c0, lc = rings
+    meas = _lane_ring(W, m0 * LANES + i, lm, _MEAS)  # type: ignore[call-arg]  # an @intrinsic
+    cmd = _lane_ring(W, c0 * LANES + i, lc, _CMD)  # type: ignore[call-arg]  # an @intrinsic
     return Realism(meas, meas, meas, meas, cmd)
 
 
 @_J
-def _fix_rows(C, fixes, run, k):
+def _fix_rows(W, fixes, run, k):
     """The fix noise of sample ``k`` of each lane's run into the rows ``fix`` (``fixes`` (1 or
     R, n or 0, 3); none: the rows stay 0, as ``chain.fix_row`` gives)."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
@@ -501,15 +514,15 @@ def _fix_rows(C, fixes, run, k):
         per = fixes.shape[0] > 1
         for j in range(3):
             for i in range(LANES):
-                C[(_CROW.fix + j) * LANES + i] = fixes[run[i] if per else 0, k, j]
+                W[(_CROW.fix + j) * LANES + i] = fixes[run[i] if per else 0, k, j]
 
 
 @_J
-def _control_lane_rx(W, WG, C, RM, RC, i, tick, k, frame, kind, motor_on, switch):
+def _control_lane_rx(W, WG, rings, i, tick, k, frame, kind, motor_on, switch):
     """:func:`_control_lane` with the realism pack: lane i's sample by
-    :func:`smctrack.engine.simulate._sample_rx` (its chain, rings and parameters in ``C``,
-    ``RM``, ``RC``); writes the actuator values after the arrival into ``W``'s held inputs and
-    those before it into ``C``'s ``before``; returns the sample's ``Signals``."""
+    :func:`smctrack.engine.simulate._sample_rx` (its chain, parameters and rings, ``rings``
+    of :func:`_ring_rows`, in ``W``); writes the actuator values after the arrival into the
+    held inputs and those before it into ``before``; returns the sample's ``Signals``."""
     tp = gather_robot(W, _ROW.truep, i)
     D = gather_dist(W, _ROW.dist, i)
     ctrl = ControlParams(
@@ -519,16 +532,16 @@ def _control_lane_rx(W, WG, C, RM, RC, i, tick, k, frame, kind, motor_on, switch
         W[_ROW.tau_max * LANES + i],
     )
     fix = (
-        C[_CROW.fix * LANES + i],
-        C[(_CROW.fix + 1) * LANES + i],
-        C[(_CROW.fix + 2) * LANES + i],
+        W[_CROW.fix * LANES + i],
+        W[(_CROW.fix + 1) * LANES + i],
+        W[(_CROW.fix + 2) * LANES + i],
     )
     X, cs, ch, rec, before, after = _sample_rx(
         tick,
         k,
         gather_state(W, _ROW.x, i),
         gather_cstate(W, _ROW.cs, i),
-        gather_chain(C, _CROW.chain, i),
+        gather_chain(W, _CROW.chain, i),
         gather_ref_row(W, _ROW.ref, i),
         gather_noise(W, _ROW.noise, i),
         fix,
@@ -537,50 +550,76 @@ def _control_lane_rx(W, WG, C, RM, RC, i, tick, k, frame, kind, motor_on, switch
         PlantParams(tp, gather_motor(W, _ROW.motor, i)),
         kind,
         motor_on,
-        (gather_sensing(C, _CROW.sen, i), gather_actuation(C, _CROW.act, i)),
-        _lane_realism(RM, RC, i),
+        (gather_sensing(W, _CROW.sen, i), gather_actuation(W, _CROW.act, i)),
+        _lane_realism(W, rings, i),
     )
     _put(W, _ROW.x, i, X)
     _put(W, _ROW.cs, i, cs)
     _put(W, _ROW.hold, i, after)
-    _put(C, _CROW.chain, i, ch)
-    _put(C, _CROW.before, i, before)
+    # (straight-line stores: _put's loop over the Chain's 18 items kept the lane loop scalar)
+    strided_store(W, _CROW.chain * LANES + i, LANES, ch)  # type: ignore[call-arg]
+    _put(W, _CROW.before, i, before)
     return rec
 
 
 @_J
-def _accumulate_est_lane(W, C, i, rec, wt):
+def _accumulate_est_lane(W, i, rec, wt):
     """Add sample ``rec`` to lane i's estimate metrics (``simulate._accumulate_est``); a lane
     that is no longer alive keeps them."""
-    est = gather_est_acc(C, _CROW.est, i)
+    est = gather_est_acc(W, _CROW.est, i)
     nxt = _accumulate_est(est, rec, wt)
     alive = W[_ROW.alive * LANES + i] != 0.0
     for j in range(len(est)):
-        C[(_CROW.est + j) * LANES + i] = nxt[j] if alive else est[j]
+        W[(_CROW.est + j) * LANES + i] = nxt[j] if alive else est[j]
 
 
 @_J
-def _part_times(C, tk, h, n_sub, part):
-    """Each lane's start and substep of part ``part`` of the period [tk, tk + h] split at
-    tk + f h (``chain.rk4_chain_hold``: part 0 [tk, tk + f h), part 1 the rest, the whole
-    period where f = 0) into the rows ``ts``, ``hs``."""
+def _part_time(W, i, tk, h, n_sub, part):
+    """(start, substep) of lane i's part ``part`` of the period [tk, tk + h] split at tk + f h
+    (``chain.rk4_chain_hold``: part 0 [tk, tk + f h) in ``n_sub`` substeps, part 1 the rest:
+    the whole period where f = 0).  Computed where it is used (a row of per-lane times read
+    back through an array view kept the lane loops scalar)."""
+    fh = W[(_CROW.act + _DF) * LANES + i] * h
+    if part == 0:
+        return tk, fh / n_sub
+    return tk + fh, (h - fh) / n_sub
+
+
+@_J
+def _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, stage, slot):
+    """:func:`_fill_dist` at the stage times of substep js of each lane's part ``part``
+    (:func:`_part_time`)."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    r0 = (_ROW.dist + 2 * slot) * LANES
     for i in range(LANES):
-        fh = C[(_CROW.act + _DF) * LANES + i] * h
-        C[_CROW.ts * LANES + i] = tk if part == 0 else tk + fh
-        C[_CROW.hs * LANES + i] = (fh if part == 0 else h - fh) / n_sub
+        W[r0 + i] = 0.0
+        W[r0 + LANES + i] = 0.0
+    for p in range(n_pulses):
+        b = 4 * p * LANES
+        for i in range(LANES):
+            ts, hs = _part_time(W, i, tk, h, n_sub, part)
+            a, c = _pulse_value(
+                _stage_time(ts, hs, i, js, stage),
+                PL[b + i],
+                PL[b + LANES + i],
+                PL[b + 2 * LANES + i],
+                PL[b + 3 * LANES + i],
+            )
+            W[r0 + i] += a
+            W[r0 + LANES + i] += c
 
 
 @_J
-def _lane_inputs_rx(W, C, i, frame, part):
+def _lane_inputs_rx(W, i, frame, part):
     """Lane i's held actuator values of part ``part`` (``before`` for part 0, else the new
     ones), ``Actuation``, plant and reduced disturbance at the stage times (a ``StageDist``)."""
     tp = gather_robot(W, _ROW.truep, i)
     D = gather_dist(W, _ROW.dist, i)
-    held = gather_hold(C, _CROW.before, i) if part == 0 else gather_hold(W, _ROW.hold, i)
+    # (a row chosen before the loads: a load under a branch keeps the lane loop scalar)
+    held = gather_hold(W, _CROW.before if part == 0 else _ROW.hold, i)
     return (
         held,
-        gather_actuation(C, _CROW.act, i),
+        gather_actuation(W, _CROW.act, i),
         PlantParams(tp, gather_motor(W, _ROW.motor, i)),
         StageDist(
             _dist_reduced(D.a0, D.a1, frame, tp),
@@ -591,54 +630,54 @@ def _lane_inputs_rx(W, C, i, frame, part):
 
 
 @_J
-def _segment_lanes(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
-    """Part ``part`` of the period of every lane (:func:`_part_times`; ``chain._chain_segment``):
+def _fill_stages_rx(W, PL, n_pulses, tk, h, n_sub, part, js):
+    """The disturbance at the three stage times of substep js of each lane's part."""
+    _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, 0, 0)
+    _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, 1, 1)
+    _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, 2, 2)
+
+
+@_J
+def _segment_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
+    """Part ``part`` of the period of every lane (:func:`_part_time`; ``chain._chain_segment``):
     ``n_sub`` RK4 substeps of ``chain.rk4_chain_torque`` (``rk4_chain_motor`` with a motor),
     the disturbance at the stage times.  A lane without a split (f = 0) keeps its state in
     part 0."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
-    _part_times(C, tk, h, n_sub, part)
-    ts = C[_CROW.ts * LANES : (_CROW.ts + 1) * LANES]
-    hs = C[_CROW.hs * LANES : (_CROW.hs + 1) * LANES]
     for js in range(n_sub):
-        _fill_dist(W, PL, n_pulses, ts, hs, js, 0, 0)
-        _fill_dist(W, PL, n_pulses, ts, hs, js, 1, 1)
-        _fill_dist(W, PL, n_pulses, ts, hs, js, 2, 2)
+        _fill_stages_rx(W, PL, n_pulses, tk, h, n_sub, part, js)
         for i in range(LANES):
             X0 = gather_state(W, _ROW.x, i)
-            held, act, plant, dist = _lane_inputs_rx(W, C, i, frame, part)
+            held, act, plant, dist = _lane_inputs_rx(W, i, frame, part)
+            hs = _part_time(W, i, tk, h, n_sub, part)[1]
             if motor_on:
-                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs[i], plant, dist, act)
+                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs, plant, dist, act)
             else:
-                X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs[i], plant.robot, dist, act)
+                X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs, plant.robot, dist, act)
             _put(W, _ROW.x, i, X0 if part == 0 and not act.delay_fraction > 0.0 else X)
 
 
 @_J
-def _segment_lanes_rot(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
+def _segment_lanes_rot(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
     """The fast path's :func:`_segment_lanes` (:data:`FAST_VARIANTS`): each torque-driven
     substep by :func:`~smctrack.engine.fastmath._rk4_chain_torque_rot` (one sincos), a lane
     whose angle steps were too large for it by ``chain.rk4_chain_torque`` after the vector
     loop (as :func:`_integrate_lanes_rot`)."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     redo = _lane_flags()  # an @intrinsic: a stack buffer of LANES doubles
-    _part_times(C, tk, h, n_sub, part)
-    ts = C[_CROW.ts * LANES : (_CROW.ts + 1) * LANES]
-    hs = C[_CROW.hs * LANES : (_CROW.hs + 1) * LANES]
     for js in range(n_sub):
-        _fill_dist(W, PL, n_pulses, ts, hs, js, 0, 0)
-        _fill_dist(W, PL, n_pulses, ts, hs, js, 1, 1)
-        _fill_dist(W, PL, n_pulses, ts, hs, js, 2, 2)
+        _fill_stages_rx(W, PL, n_pulses, tk, h, n_sub, part, js)
         n_redo = 0
         for i in range(LANES):
             X0 = gather_state(W, _ROW.x, i)
-            held, act, plant, dist = _lane_inputs_rx(W, C, i, frame, part)
+            held, act, plant, dist = _lane_inputs_rx(W, i, frame, part)
+            hs = _part_time(W, i, tk, h, n_sub, part)[1]
             ok = True
             if motor_on:
-                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs[i], plant, dist, act)
+                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs, plant, dist, act)
             else:
                 X, ok = _rk4_chain_torque_rot(
-                    X0, held.tau_r, held.tau_l, hs[i], plant.robot, dist, act
+                    X0, held.tau_r, held.tau_l, hs, plant.robot, dist, act
                 )
             keep = (part == 0 and not act.delay_fraction > 0.0) or not ok
             _put(W, _ROW.x, i, X0 if keep else X)
@@ -648,24 +687,25 @@ def _segment_lanes_rot(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
             for i in range(LANES):
                 if redo[i] != 0.0:
                     X0 = gather_state(W, _ROW.x, i)
-                    held, act, plant, dist = _lane_inputs_rx(W, C, i, frame, part)
-                    X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs[i], plant.robot, dist, act)
+                    held, act, plant, dist = _lane_inputs_rx(W, i, frame, part)
+                    hs = _part_time(W, i, tk, h, n_sub, part)[1]
+                    X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs, plant.robot, dist, act)
                     skip = part == 0 and not act.delay_fraction > 0.0
                     _put(W, _ROW.x, i, X0 if skip else X)
 
 
 @_J
-def _integrate_lanes_rx(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on):
+def _integrate_lanes_rx(W, PL, n_pulses, tk, h, n_sub, frame, motor_on):
     """Integrate every lane over one period with the realism pack
     (``chain.rk4_chain_hold``): the part before the command's arrival at tk + f h where some
     lane has f > 0, then the rest."""
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
     n_split = 0
     for i in range(LANES):
-        n_split += C[(_CROW.act + _DF) * LANES + i] > 0.0
+        n_split += W[(_CROW.act + _DF) * LANES + i] > 0.0
     if n_split > 0:
-        _segment_lanes(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, 0)
-    _segment_lanes(W, C, PL, n_pulses, tk, h, n_sub, frame, motor_on, 1)
+        _segment_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, 0)
+    _segment_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, 1)
 
 
 #: what the fast-math copy of a kernel (:func:`smctrack.engine.fastmath.fast_variant`) calls in
@@ -740,31 +780,37 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _soa_setup_rx(lo, hi, b, rz, run):
-    """The realism pack's buffers of runs lo..hi-1 (lanes of ``run``) at t0: the work buffer
-    ``C`` (:data:`CHAIN_WORK`: each lane's ``chain.chain_start``, ``[sensing]``,
-    ``[actuation]``), the ring buffers of the measurements ``RM`` and the commands ``RC``
-    (``rz.meas_rows`` and ``rz.cmd_rows`` per lane, lanes inside)."""
-    C = np.zeros(N_CHAIN_ROWS * LANES)
-    RM = np.zeros(rz.meas_rows * _MEAS * LANES)
-    RC = np.zeros(rz.cmd_rows * _CMD * LANES)
+def _soa_setup_rx(lo, hi, b, rz):
+    """:func:`_soa_setup` for :func:`_soa_block_rx`: its work buffer ``W`` (:data:`RX_WORK`,
+    then the ring buffers, :func:`_ring_rows`) with each lane's ``chain.chain_start``,
+    ``[sensing]`` and ``[actuation]`` too."""
+    n = b.t.shape[0]
+    n_real = hi - lo
+    n_pulses = b.pulses.shape[1]
+    m0, lm, c0, lc = _ring_rows(rz)
+    W = np.zeros((c0 + _CMD * lc) * LANES)
+    WG = np.zeros(N_GAINS * LANES)
+    PL = np.empty(max(1, n_pulses) * 4 * LANES)
+    run = np.empty(LANES, dtype=np.int64)
     for i in range(LANES):
-        r = run[i]
-        _put(C, _CROW.chain, i, chain_start(pack_state(b.x0[r])))
-        _put(C, _CROW.sen, i, pack_sensing(rz.sensing[r]))
-        _put(C, _CROW.act, i, pack_actuation(rz.actuation[r]))
-    return C, RM, RC
+        r = lo + i if i < n_real else lo
+        run[i] = r
+        _load_lane(W, WG, PL, i, r, b, n)
+        _put(W, _CROW.chain, i, chain_start(pack_state(b.x0[r])))
+        _put(W, _CROW.sen, i, pack_sensing(rz.sensing[r]))
+        _put(W, _CROW.act, i, pack_actuation(rz.actuation[r]))
+    return W, WG, PL, run
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _soa_finish_rx(lo, hi, W, C, t, out):
+def _soa_finish_rx(lo, hi, W, t, out):
     """:func:`_soa_finish` with the realism pack's metrics (``simulate._finish_est``)."""
     n = t.shape[0]
     dur = t[n - 1] - t[0]
     for i in range(hi - lo):
         kstop = int(W[_ROW.kstop * LANES + i])
         diverged = W[_ROW.alive * LANES + i] == 0.0
-        acc, est = gather_acc(W, _ROW.acc, i), gather_est_acc(C, _CROW.est, i)
+        acc, est = gather_acc(W, _ROW.acc, i), gather_est_acc(W, _CROW.est, i)
         _finish_est(acc, est, dur, diverged, t[kstop], kstop + 1, out[lo + i])
 
 
@@ -785,8 +831,8 @@ def _soa_block_rx(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, 
     t, ref, noise = b.t, b.ref, b.noise
     n = t.shape[0]
     n_pulses = b.pulses.shape[1]
-    W, WG, PL, run = _soa_setup(lo, hi, b)
-    C, RM, RC = _soa_setup_rx(lo, hi, b, rz, run)
+    W, WG, PL, run = _soa_setup_rx(lo, hi, b, rz)
+    rings = _ring_rows(rz)
     for k in range(n):
         h = _period(t, k)
         hs = h / n_sub
@@ -794,21 +840,21 @@ def _soa_block_rx(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, 
         held = k + 1 < n
         wt, hk = _weights(t, k)
         _sample_rows(W, ref, noise, run, k)
-        _fix_rows(C, rz.fixes, run, k)
+        _fix_rows(W, rz.fixes, run, k)
         _fill_dist(W, PL, n_pulses, t[k], hs, 0, 0, 0)
         for i in range(LANES):  # control, then the metrics of the sample
-            rec = _control_lane_rx(W, WG, C, RM, RC, i, tick, k, frame, kind, motor_on, switch)
+            rec = _control_lane_rx(W, WG, rings, i, tick, k, frame, kind, motor_on, switch)
             _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on)
-            _accumulate_est_lane(W, C, i, rec, wt)
+            _accumulate_est_lane(W, i, rec, wt)
         if not held:
             break
         if ideal:  # V = V_d: no actuator acts
             _integrate_lanes(W, PL, n_pulses, t[k], hs, n_sub, frame, motor_on, True)
         else:
-            _integrate_lanes_rx(W, C, PL, n_pulses, t[k], h, n_sub, frame, motor_on)
+            _integrate_lanes_rx(W, PL, n_pulses, t[k], h, n_sub, frame, motor_on)
         if _check_divergence(W, state_bound, k) == 0:
             break
-    _soa_finish_rx(lo, hi, W, C, t, out)
+    _soa_finish_rx(lo, hi, W, t, out)
 
 
 #: the arguments of :func:`_soa_block` that are compile-time constants
