@@ -11,10 +11,11 @@ parameters arrive as ``Sensing`` / ``Actuation`` namedtuples (layouts ``SENSING`
 Per sample k (``first`` = k == 0), in the loop's order:
 
 * :func:`sense` (steps 1-4): the new ``Chain`` and the estimate (x_hat, y_hat, phi_hat, u_hat,
-  w_hat) from the true ``State``;
+  w_hat) from the true ``State`` (:func:`sense_angles` from measured wheel angles, MuJoCo's);
 * add ``[noise]``, then :func:`delay_measurement` (step 6): what the controller reads;
 * the controller; then :func:`delay_command` (step 8) and :func:`actuate` (steps 9-10): the
-  actuator values before (:func:`held_before`) and after the arrival;
+  actuator values before (:func:`held_before`) and after the arrival (kept by
+  :func:`chain_actuated`);
 * :func:`rk4_chain_hold` (steps 8, 11, 12): the plant over [t_k, t_k + h], split at
   t_k + f h, each substep :func:`rk4_chain_torque` (torque lag and friction at every stage) or
   :func:`rk4_chain_motor` (a motor, and friction).
@@ -42,11 +43,14 @@ __all__ = [
     "fix_index",
     "chain_start",
     "sense",
+    "sense_angles",
     "delay_measurement",
     "delay_command",
     "slew",
     "dead_zone",
     "actuate",
+    "chain_actuated",
+    "fix_row",
     "held_before",
     "wheel_friction",
     "friction_reduced",
@@ -169,7 +173,8 @@ def chain_start(X):
 
 @piece
 def sense(ch, X, h, t_rel, first, fix, sen, truep, nomp):
-    """Steps 1-4 of a sample: the wheel angles, encoders, speed estimate and pose estimate.
+    """Steps 1-4 of a sample on the reduced plant: the wheel angles integrated from the true
+    wheel speeds, then :func:`sense_angles`.
 
     ``ch`` the ``Chain`` after the last sample (:func:`chain_start` at k = 0), ``X`` the true
     ``State``, ``h`` the control period [s], ``t_rel`` = t_k - t_0 [s], ``first`` k == 0,
@@ -181,6 +186,15 @@ def sense(ch, X, h, t_rel, first, fix, sen, truep, nomp):
         th_r, th_l = 0.0, 0.0
     else:
         th_r, th_l = wheel_angles(ch.th_r, ch.th_l, ch.om_r, ch.om_l, om_r, om_l, h)
+    return sense_angles(ch, X, th_r, th_l, om_r, om_l, h, t_rel, first, fix, sen, nomp)
+
+
+@piece
+def sense_angles(ch, X, th_r, th_l, om_r, om_l, h, t_rel, first, fix, sen, nomp):
+    """Steps 2-4 of a sample from the true wheel angles (th_r, th_l) [rad] (0 at t_0) and
+    speeds (om_r, om_l) [rad/s] (read at k = 0 only, where they start the speed estimate):
+    the reduced plant's :func:`sense`, the MuJoCo plant's hinge angles.  Other arguments and
+    the result as :func:`sense`."""
     cpr = sen.encoder_cpr
     q_r, q_l = quantise(th_r, cpr), quantise(th_l, cpr)
     ve_r, ve_l = om_r, om_l  # k = 0: the true initial speeds (difference and filter state)
@@ -281,6 +295,40 @@ def actuate(ch, c_r, c_l, h, act):
     sl_r = slew(ch.sl_r, c_r, act.slew_rate, h)
     sl_l = slew(ch.sl_l, c_l, act.slew_rate, h)
     return sl_r, sl_l, dead_zone(sl_r, act.dead_zone), dead_zone(sl_l, act.dead_zone)
+
+
+@piece
+def chain_actuated(ch, sl_r, sl_l, a_r, a_l, v_r, v_l):
+    """``ch`` after this sample's arrival: the slew state (sl_r, sl_l), the actuator values
+    (a_r, a_l) [N m] and motor voltages (v_r, v_l) [V] held from now on."""
+    return Chain(
+        ch.th_r,
+        ch.th_l,
+        ch.om_r,
+        ch.om_l,
+        ch.q_r,
+        ch.q_l,
+        ch.ve_r,
+        ch.ve_l,
+        ch.x,
+        ch.y,
+        ch.phi,
+        ch.fix,
+        sl_r,
+        sl_l,
+        a_r,
+        a_l,
+        v_r,
+        v_l,
+    )
+
+
+@piece
+def fix_row(fixes, k):
+    """Sample k's row (x, y, phi) of the fixes' noise ``fixes`` (n or 0, 3; 0 rows: none)."""
+    if fixes.shape[0] > 0:
+        return fixes[k, 0], fixes[k, 1], fixes[k, 2]
+    return 0.0, 0.0, 0.0
 
 
 @piece

@@ -59,7 +59,6 @@ from ..kernel.layouts import (
     WORK,
     ZERO_ACC,
     BatchArrays,
-    BatchRealism,
     Blocks,
     ControlParams,
     Held,
@@ -114,7 +113,6 @@ __all__ = [
     "LANES",
     "run_soa",
     "check_batch_arrays",
-    "batch_realism",
     "BATCH_LAYOUT",
     "soa_constants",
 ]
@@ -928,22 +926,6 @@ def check_batch_arrays(a: dict, out: np.ndarray, n_gains: int = N_GAINS) -> None
         )
 
 
-def batch_realism(a: dict) -> BatchRealism | None:
-    """The realism pack's arrays of :func:`smctrack.engine.batch.batch_arrays` output ``a`` as
-    the kernels take them (the ring buffers sized by the batch's largest delays), or None
-    where no run of the batch has the pack on (``a["realism"]`` false: today's kernels run)."""
-    if not a.get("realism"):
-        return None
-    sen, act = a["sensing"], a["actuation"]
-    return BatchRealism(
-        sen,
-        act,
-        a["fixes"],
-        int(sen[:, SENSING["measurement_delay"]].max()) + 1,
-        int(act[:, ACTUATION["delay"]].max()) + 1,
-    )
-
-
 def run_soa(
     a: dict, out: np.ndarray, threads: int | None = None, precision: str = "exact"
 ) -> np.ndarray:
@@ -956,7 +938,7 @@ def run_soa(
     kind, frame = int(a["kind"]), int(a["frame"])
     spec = CONTROLLERS.of_code(kind)
     check_batch_arrays(a, out, spec.n_gains)
-    rz = batch_realism(a)
+    rz = a.get("realism")  # a BatchRealism where a run has the realism pack on
     soa = spec.kernel(_soa_block if rz is None else _soa_block_rx)
     if precision == "fast":
         soa = fast_variant(soa)
