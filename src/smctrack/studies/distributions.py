@@ -104,19 +104,35 @@ def _table_model(annotation: Any) -> type[BaseModel] | None:
     return models[0] if len(models) == 1 and not rest else None
 
 
+def _off_by_default(model: type[BaseModel]) -> bool:
+    """Whether a table of ``model`` left out of a scenario means the same as the table at its
+    defaults: its defaults are off (an ``on`` property that is False, as ``[sensing]`` and
+    ``[actuation]`` have; not ``[motor]``, whose absence means no motor)."""
+    try:
+        return getattr(model(), "on", None) is False
+    except ValueError:  # (a model without defaults for every field)
+        return False
+
+
 def _unset_field(node: dict, part: str, schema: type[BaseModel] | None) -> Any:
-    """Where ``schema`` (the model of the table ``node``) declares ``part`` an optional number
-    (``int | None``, ``float | None``) that ``node`` leaves unset (None, which the data omits),
-    add it to ``node`` as 0 or 0.0 of its type, for a draw to set, and return that; None
-    otherwise."""
+    """Where ``schema`` (the model of the table ``node``) declares ``part`` and ``node`` leaves
+    it out (or holds None: unset), add it to ``node`` for a draw to set and return what was
+    added: an empty table for a table that is off by default (:func:`_off_by_default`), 0 or
+    0.0 for an optional number (``int | None``, ``float | None``, by its type), the default of
+    a number with one (the fields of a table added here); None otherwise."""
     field = schema.model_fields.get(part) if schema is not None else None
     if field is None or node.get(part) is not None:
         return None
-    number = _optional_number(field.annotation)
-    if number is None:
-        return None
-    node[part] = number(0)
-    return node[part]
+    model = _table_model(field.annotation)
+    if model is not None:
+        if not _off_by_default(model):
+            return None
+        node[part] = {}
+    elif (number := _optional_number(field.annotation)) is not None:
+        node[part] = number(0)
+    elif isinstance(field.default, int | float) and not isinstance(field.default, bool):
+        node[part] = field.default
+    return node.get(part)
 
 
 def _child_schema(schema: type[BaseModel] | None, part: Any) -> type[BaseModel] | None:
@@ -127,11 +143,11 @@ def _child_schema(schema: type[BaseModel] | None, part: Any) -> type[BaseModel] 
 def field_paths(data: dict, path: str, schema: type[BaseModel] | None = None) -> list[tuple]:
     """Concrete key paths matched by a dotted path (``*`` matches every key of a table).
 
-    ``schema`` (the model of ``data``, e.g. :class:`smctrack.Scenario`): an optional number
-    that the data leaves unset (``sensing.encoder_cpr`` None: left out of the data) is still a
-    field: it is added to ``data`` as 0 or 0.0 of its type (``int | None``: an integer) for the
-    draw or override to set, so that every optional number of a table can be varied and an
-    integer field stays an integer."""
+    ``schema`` (the model of ``data``, e.g. :class:`smctrack.Scenario`): a field that the data
+    leaves unset is still a field, added to ``data`` for the draw or override to set
+    (:func:`_unset_field`): an optional number (``sensing.encoder_cpr`` None: left out of the
+    data) as 0 or 0.0 of its type, so that an integer field stays an integer, and a table that
+    is off by default (``[sensing]``, ``[actuation]`` absent) with its fields' defaults."""
     out: list[tuple] = [()]
     models: dict[tuple, type[BaseModel] | None] = {(): schema}
     for part in path.split("."):
