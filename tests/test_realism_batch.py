@@ -138,3 +138,17 @@ def test_a_bad_realism_override_is_one_line_naming_it(paper, value):
         _tiny(paper, compare={"conditions": {"late": {"actuation.delay": value}}})
     assert 'compare.conditions.late."actuation.delay": ' in str(exc.value)
     assert len(str(exc.value).splitlines()) == 1
+
+
+def test_the_environments_refuse_a_scenario_with_the_pack(paper):
+    """The step kernel has no chain yet: a scenario with [sensing] / [actuation] (or drawing
+    their fields) is one ValueError naming the table, not a run without the chain."""
+    pytest.importorskip("gymnasium")
+    from smctrack.envs import EnvConfig
+
+    with pytest.raises(ValueError, match=r"^scenario: actuation: the environments do not run"):
+        EnvConfig(scenario=_tiny(paper, actuation={"delay": 1}))
+    vary = {"vary": {"sensing.encoder_cpr": {"dist": "choice", "values": [1024.0]}}}
+    with pytest.raises(ValueError, match=r"^scenario: sweep.vary.sensing.encoder_cpr: the env"):
+        EnvConfig(scenario=_tiny(paper, sweep=vary))
+    EnvConfig(scenario=_tiny(paper))  # without the pack: as before

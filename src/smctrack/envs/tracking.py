@@ -232,6 +232,15 @@ class EnvConfig:
                 f"kernel; the {sc.plant.kind} plant has none (use a scenario with [plant] kind = "
                 '"reduced")'
             )
+        vary = sc.sweep.vary if sc.sweep else {}
+        pack = [t for t in ("sensing", "actuation") if getattr(sc, t) is not None]
+        pack += [f"sweep.vary.{p}" for p in vary if p.startswith(("sensing.", "actuation."))]
+        if pack:  # (the step kernel would run without the chain, silently)
+            raise ValueError(
+                f"scenario: {pack[0]}: the environments do not run the realism pack "
+                "([sensing], [actuation]) yet; use a scenario without those tables (simulate, "
+                "simulate_batch, sweep and compare run it)"
+            )
         if self.action not in ACTION_MODES:
             raise ValueError(f"action: must be one of {ACTION_MODES}, got {self.action!r}")
         known = sorted(set(sc.controllers) | set(CONTROLLERS))

@@ -166,9 +166,11 @@ def sweep_kernels(scenario):
     :func:`~smctrack.engine.soa.soa_constants`, ``setup`` the first setup that runs it."""
     from ..control.smc import CONTROLLERS, G_SWITCH
     from ..engine.fastmath import fast_variant
-    from ..engine.soa import _soa_block, soa_constants
+    from ..engine.soa import _soa_block, _soa_block_rx, soa_constants
 
     fast = precision_of(scenario) == "fast"
+    vary = scenario.sweep.vary if scenario.sweep else {}
+    drawn = any(p.startswith(("sensing.", "actuation.")) for p in vary)  # the pack's kernel
     seen = set()
     for setup in scenario.setups():
         spec = CONTROLLERS[setup.controller.kind]
@@ -179,7 +181,7 @@ def sweep_kernels(scenario):
             motor_on=setup.motor is not None,
             switch=0 if at is None else int(setup.controller.as_array()[at]),
         )
-        kernel = _kernel_of(setup, _soa_block)
+        kernel = _kernel_of(setup, _soa_block_rx if setup.realism or drawn else _soa_block)
         kernel = fast_variant(kernel) if fast else kernel
         key = (id(kernel), *constants.values())
         if key not in seen:
