@@ -31,6 +31,7 @@ from __future__ import annotations
 import inspect
 import os
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numba
 import numpy as np
@@ -498,8 +499,8 @@ def _lane_realism(W, rings, i):
     buffers in ``W`` (``rings``: :func:`_ring_rows`; the other fields, which it does not read,
     are the same view)."""
     m0, lm, c0, lc = rings
-    meas = _lane_ring(W, m0 * LANES + i, lm, _MEAS)  # type: ignore[call-arg]  # an @intrinsic
-    cmd = _lane_ring(W, c0 * LANES + i, lc, _CMD)  # type: ignore[call-arg]  # an @intrinsic
+    meas: Any = _lane_ring(W, m0 * LANES + i, lm, _MEAS)  # type: ignore[call-arg]  # an @intrinsic
+    cmd: Any = _lane_ring(W, c0 * LANES + i, lc, _CMD)  # an @intrinsic
     return Realism(meas, meas, meas, meas, cmd)
 
 
