@@ -136,8 +136,8 @@ def run_batch_arrays(
     variant of the ``"soa"`` kernel (:mod:`smctrack.engine.fastmath`).  The arrays are checked
     against the kernels' layout first (:func:`smctrack.engine.soa.check_batch_arrays`:
     ``ValueError`` naming the argument).  A batch with the realism pack (``a["realism"]``)
-    runs the per-run kernel with the pack (:func:`smctrack.engine.simulate._batch_rx`,
-    exact precision) whatever the layout.
+    runs the kernels with the pack: ``"soa"`` :func:`smctrack.engine.soa._soa_block_rx` (both
+    precisions), ``"per-run"`` :func:`smctrack.engine.simulate._batch_rx`; the same bits.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")
