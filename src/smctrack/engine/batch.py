@@ -136,8 +136,8 @@ def run_batch_arrays(
     variant of the ``"soa"`` kernel (:mod:`smctrack.engine.fastmath`).  The arrays are checked
     against the kernels' layout first (:func:`smctrack.engine.soa.check_batch_arrays`:
     ``ValueError`` naming the argument).  A batch with the realism pack (``a["realism"]``)
-    runs the per-run kernel with the pack (:func:`smctrack.engine.simulate._batch_rx`,
-    exact precision) whatever the layout.
+    runs the kernels with the pack: ``"soa"`` :func:`smctrack.engine.soa._soa_block_rx` (both
+    precisions), ``"per-run"`` :func:`smctrack.engine.simulate._batch_rx`; the same bits.
     """
     if layout not in LAYOUTS:
         raise ValueError(f"layout: must be one of {LAYOUTS}, got {layout!r}")
@@ -146,16 +146,16 @@ def run_batch_arrays(
         raise ValueError(f"precision: {precision!r} runs the 'soa' layout only")
     out = np.empty((a["x0"].shape[0], len(BATCH_COLUMNS)))
     rx = a.get("realism")
-    if layout == "soa" and rx is None:
+    if rx is not None:
+        check_realism_arrays(rx, a["x0"].shape[0], a["t"].size)
+    if layout == "soa":
         return run_soa(a, out, threads, precision)
-    # with the realism pack the batch runs one run per thread (the SoA lanes do not yet)
     spec = CONTROLLERS.of_code(int(a["kind"]))
     check_batch_arrays(a, out, spec.n_gains)
     if rx is None:
         kernel = spec.kernel(_batch)
         kernel(BatchArrays.of(a), a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
     else:
-        check_realism_arrays(rx, a["x0"].shape[0], a["t"].size)
         kernel = spec.kernel(_batch_rx)
         kernel(BatchArrays.of(a), rx, a["kind"], a["frame"], a["n_sub"], a["state_bound"], out)
     return out

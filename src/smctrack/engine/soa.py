@@ -31,6 +31,7 @@ from __future__ import annotations
 import inspect
 import os
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numba
 import numpy as np
@@ -44,55 +45,78 @@ from ..control.smc import CONTROLLERS, G_SWITCH, KINEMATIC, N_GAINS
 from ..kernel import numba_compat
 from ..kernel.jit import piece
 from ..kernel.layouts import (
+    ACTUATION,
+    CHAIN,
+    EST_ACC,
+    HOLD,
     KIN_GAINS,
     LANES,
     MOTOR,
     NOISE,
     REF_ROW,
     ROBOT,
+    SENSING,
     STATE,
     WORK,
     ZERO_ACC,
     BatchArrays,
+    Blocks,
     ControlParams,
     Held,
     PlantParams,
+    Realism,
     StageDist,
     State,
     Tick,
     gather_acc,
+    gather_actuation,
+    gather_chain,
     gather_cstate,
     gather_dist,
+    gather_est_acc,
     gather_hold,
     gather_kin_gains,
     gather_motor,
     gather_noise,
     gather_ref_row,
     gather_robot,
+    gather_sensing,
     gather_state,
+    pack_actuation,
     pack_kin_gains,
     pack_motor,
     pack_robot,
+    pack_sensing,
     pack_state,
 )
 from ..kernel.shapes import check_array
-from ..kernel.tuples import strided_tuple, tuple_with
+from ..kernel.tuples import strided_store, strided_tuple, tuple_with
 from ..model.disturbance import _pulse_value
 from ..model.robot import _wheel_to_reduced
-from .fastmath import _rk4_torque_rot, check_precision, fast_variant
+from .chain import chain_start, rk4_chain_motor, rk4_chain_torque
+from .fastmath import _rk4_chain_torque_rot, _rk4_torque_rot, check_precision, fast_variant
 from .records import _dist_reduced
 from .simulate import (
     BATCH_COLUMNS,
     _accumulate,
+    _accumulate_est,
     _diverged,
     _finish,
+    _finish_est,
     _period,
     _sample,
+    _sample_rx,
     _substep,
     _weights,
 )
 
-__all__ = ["LANES", "run_soa", "check_batch_arrays", "BATCH_LAYOUT", "soa_constants"]
+__all__ = [
+    "LANES",
+    "run_soa",
+    "check_batch_arrays",
+    "BATCH_LAYOUT",
+    "soa_constants",
+]
 
 #: first row of each block of the work buffer (:data:`smctrack.kernel.layouts.WORK`)
 _ROW = WORK.offsets()
@@ -400,9 +424,292 @@ def _integrate_lanes_rot(W, PL, n_pulses, tk, hs, n_sub, frame, motor_on, ideal)
                     _put(W, _ROW.x, i, X)
 
 
+# --------------------------------------------------------------------------------------------
+# the realism pack (:mod:`smctrack.engine.chain`): a kernel of its own, _soa_block_rx
+
+#: rows of the work buffer of :func:`_soa_block_rx`: :data:`WORK`'s rows (same offsets), then
+#: the ``Chain`` each lane carries, its estimate metrics' accumulators, its ``[sensing]`` and
+#: ``[actuation]``, the sample's fix noise and the actuator values held before this sample's
+#: arrival; the ring
+#: buffers follow (:func:`_ring_rows`).  One buffer: LLVM vectorises a lane loop that writes
+#: two buffers that may alias only behind run-time checks, which it gives up on for this many
+#: (two buffers ran the pack 4-5x slower).
+RX_WORK = Blocks(
+    (
+        *WORK.blocks,
+        ("chain", CHAIN.size),
+        ("est", EST_ACC.size),
+        ("sen", SENSING.size),
+        ("act", ACTUATION.size),
+        ("fix", 3),
+        ("before", HOLD.size),
+    )
+)
+_CROW = RX_WORK.offsets()
+N_RX_ROWS = RX_WORK.rows
+assert all(getattr(_CROW, name) == row for name, row in WORK.offset.items())
+#: the ring buffers' widths: a measurement (x, y, phi, u, w), a command (tau_r, tau_l)
+_MEAS, _CMD = 5, 2
+_DF = ACTUATION["delay_fraction"]
+
+
+@intrinsic
+def _lane_ring(typingctx, buf, start, rows, cols):
+    """The ring buffer of one lane in ``buf`` (the lanes' rings interleaved: element (a, b) at
+    ``buf[start + (a * cols + b) * LANES]``, ``start`` = the ring's first row * LANES + lane) as
+    a (rows, cols) array view for :func:`smctrack.engine.chain.delay_measurement`
+    and ``delay_command``: no allocation, no reference count (its meminfo is null), so the
+    lane loops that call them stay free of both."""
+    view = types.Array(types.float64, 2, "A")
+
+    def codegen(context, builder, signature, args):
+        src = context.make_array(signature.args[0])(context, builder, args[0])
+        start, n_rows, n_cols = (
+            context.cast(builder, v, t, types.intp)
+            for v, t in zip(args[1:], signature.args[1:], strict=True)
+        )
+        item = context.get_constant(types.intp, 8)
+        lanes = context.get_constant(types.intp, LANES)
+        out = context.make_array(view)(context, builder)
+        context.populate_array(
+            out,
+            data=builder.gep(src.data, [start]),
+            shape=cgutils.pack_array(builder, [n_rows, n_cols]),
+            strides=cgutils.pack_array(
+                builder, [builder.mul(builder.mul(n_cols, lanes), item), builder.mul(lanes, item)]
+            ),
+            itemsize=item,
+            meminfo=None,
+        )
+        return out._getvalue()
+
+    return view(buf, start, rows, cols), codegen
+
+
+@_J
+def _ring_rows(rz):
+    """(first row of the measurements' ring, its rows, first row of the commands', its rows)
+    in the work buffer of :func:`_soa_block_rx` (``rz`` a ``BatchRealism``)."""
+    return N_RX_ROWS, rz.meas_rows, N_RX_ROWS + _MEAS * rz.meas_rows, rz.cmd_rows
+
+
+@_J
+def _lane_realism(W, rings, i):
+    """Lane i's ``Realism`` as :func:`smctrack.engine.simulate._sample_rx` reads it: its ring
+    buffers in ``W`` (``rings``: :func:`_ring_rows`; the other fields, which it does not read,
+    are the same view)."""
+    m0, lm, c0, lc = rings
+    meas: Any = _lane_ring(W, m0 * LANES + i, lm, _MEAS)  # type: ignore[call-arg]  # an @intrinsic
+    cmd: Any = _lane_ring(W, c0 * LANES + i, lc, _CMD)  # an @intrinsic
+    return Realism(meas, meas, meas, meas, cmd)
+
+
+@_J
+def _fix_rows(W, fixes, run, k):
+    """The fix noise of sample ``k`` of each lane's run into the rows ``fix`` (``fixes`` (1 or
+    R, n or 0, 3); none: the rows stay 0, as ``chain.fix_row`` gives)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    if fixes.shape[1] > 0:
+        per = fixes.shape[0] > 1
+        for j in range(3):
+            for i in range(LANES):
+                W[(_CROW.fix + j) * LANES + i] = fixes[run[i] if per else 0, k, j]
+
+
+@_J
+def _control_lane_rx(W, WG, rings, i, tick, k, frame, kind, motor_on, switch):
+    """:func:`_control_lane` with the realism pack: lane i's sample by
+    :func:`smctrack.engine.simulate._sample_rx` (its chain, parameters and rings, ``rings``
+    of :func:`_ring_rows`, in ``W``); writes the actuator values after the arrival into the
+    held inputs and those before it into ``before``; returns the sample's ``Signals``."""
+    tp = gather_robot(W, _ROW.truep, i)
+    D = gather_dist(W, _ROW.dist, i)
+    ctrl = ControlParams(
+        gather_kin_gains(W, _ROW.kin, i),
+        _with_switch(_gains_of_lane(WG, i), float(switch)),
+        gather_robot(W, _ROW.nomp, i),
+        W[_ROW.tau_max * LANES + i],
+    )
+    fix = (
+        W[_CROW.fix * LANES + i],
+        W[(_CROW.fix + 1) * LANES + i],
+        W[(_CROW.fix + 2) * LANES + i],
+    )
+    X, cs, ch, rec, before, after = _sample_rx(
+        tick,
+        k,
+        gather_state(W, _ROW.x, i),
+        gather_cstate(W, _ROW.cs, i),
+        gather_chain(W, _CROW.chain, i),
+        gather_ref_row(W, _ROW.ref, i),
+        gather_noise(W, _ROW.noise, i),
+        fix,
+        _dist_reduced(D.a0, D.a1, frame, tp),
+        ctrl,
+        PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+        kind,
+        motor_on,
+        (gather_sensing(W, _CROW.sen, i), gather_actuation(W, _CROW.act, i)),
+        _lane_realism(W, rings, i),
+    )
+    _put(W, _ROW.x, i, X)
+    _put(W, _ROW.cs, i, cs)
+    _put(W, _ROW.hold, i, after)
+    # (straight-line stores: _put's loop over the Chain's 18 items kept the lane loop scalar)
+    strided_store(W, _CROW.chain * LANES + i, LANES, ch)  # type: ignore[call-arg]
+    _put(W, _CROW.before, i, before)
+    return rec
+
+
+@_J
+def _accumulate_est_lane(W, i, rec, wt):
+    """Add sample ``rec`` to lane i's estimate metrics (``simulate._accumulate_est``); a lane
+    that is no longer alive keeps them."""
+    est = gather_est_acc(W, _CROW.est, i)
+    nxt = _accumulate_est(est, rec, wt)
+    alive = W[_ROW.alive * LANES + i] != 0.0
+    for j in range(len(est)):
+        W[(_CROW.est + j) * LANES + i] = nxt[j] if alive else est[j]
+
+
+@_J
+def _part_time(W, i, tk, h, n_sub, part):
+    """(start, substep) of lane i's part ``part`` of the period [tk, tk + h] split at tk + f h
+    (``chain.rk4_chain_hold``: part 0 [tk, tk + f h) in ``n_sub`` substeps, part 1 the rest:
+    the whole period where f = 0).  Computed where it is used (a row of per-lane times read
+    back through an array view kept the lane loops scalar)."""
+    fh = W[(_CROW.act + _DF) * LANES + i] * h
+    if part == 0:
+        return tk, fh / n_sub
+    return tk + fh, (h - fh) / n_sub
+
+
+@_J
+def _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, stage, slot):
+    """:func:`_fill_dist` at the stage times of substep js of each lane's part ``part``
+    (:func:`_part_time`)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    r0 = (_ROW.dist + 2 * slot) * LANES
+    for i in range(LANES):
+        W[r0 + i] = 0.0
+        W[r0 + LANES + i] = 0.0
+    for p in range(n_pulses):
+        b = 4 * p * LANES
+        for i in range(LANES):
+            ts, hs = _part_time(W, i, tk, h, n_sub, part)
+            a, c = _pulse_value(
+                _stage_time(ts, hs, i, js, stage),
+                PL[b + i],
+                PL[b + LANES + i],
+                PL[b + 2 * LANES + i],
+                PL[b + 3 * LANES + i],
+            )
+            W[r0 + i] += a
+            W[r0 + LANES + i] += c
+
+
+@_J
+def _lane_inputs_rx(W, i, frame, part):
+    """Lane i's held actuator values of part ``part`` (``before`` for part 0, else the new
+    ones), ``Actuation``, plant and reduced disturbance at the stage times (a ``StageDist``)."""
+    tp = gather_robot(W, _ROW.truep, i)
+    D = gather_dist(W, _ROW.dist, i)
+    # (a row chosen before the loads: a load under a branch keeps the lane loop scalar)
+    held = gather_hold(W, _CROW.before if part == 0 else _ROW.hold, i)
+    return (
+        held,
+        gather_actuation(W, _CROW.act, i),
+        PlantParams(tp, gather_motor(W, _ROW.motor, i)),
+        StageDist(
+            _dist_reduced(D.a0, D.a1, frame, tp),
+            _dist_reduced(D.b0, D.b1, frame, tp),
+            _dist_reduced(D.c0, D.c1, frame, tp),
+        ),
+    )
+
+
+@_J
+def _fill_stages_rx(W, PL, n_pulses, tk, h, n_sub, part, js):
+    """The disturbance at the three stage times of substep js of each lane's part."""
+    _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, 0, 0)
+    _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, 1, 1)
+    _fill_dist_rx(W, PL, n_pulses, tk, h, n_sub, part, js, 2, 2)
+
+
+@_J
+def _segment_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
+    """Part ``part`` of the period of every lane (:func:`_part_time`; ``chain._chain_segment``):
+    ``n_sub`` RK4 substeps of ``chain.rk4_chain_torque`` (``rk4_chain_motor`` with a motor),
+    the disturbance at the stage times.  A lane without a split (f = 0) keeps its state in
+    part 0."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    for js in range(n_sub):
+        _fill_stages_rx(W, PL, n_pulses, tk, h, n_sub, part, js)
+        for i in range(LANES):
+            X0 = gather_state(W, _ROW.x, i)
+            held, act, plant, dist = _lane_inputs_rx(W, i, frame, part)
+            hs = _part_time(W, i, tk, h, n_sub, part)[1]
+            if motor_on:
+                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs, plant, dist, act)
+            else:
+                X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs, plant.robot, dist, act)
+            _put(W, _ROW.x, i, X0 if part == 0 and not act.delay_fraction > 0.0 else X)
+
+
+@_J
+def _segment_lanes_rot(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, part):
+    """The fast path's :func:`_segment_lanes` (:data:`FAST_VARIANTS`): each torque-driven
+    substep by :func:`~smctrack.engine.fastmath._rk4_chain_torque_rot` (one sincos), a lane
+    whose angle steps were too large for it by ``chain.rk4_chain_torque`` after the vector
+    loop (as :func:`_integrate_lanes_rot`)."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    redo = _lane_flags()  # an @intrinsic: a stack buffer of LANES doubles
+    for js in range(n_sub):
+        _fill_stages_rx(W, PL, n_pulses, tk, h, n_sub, part, js)
+        n_redo = 0
+        for i in range(LANES):
+            X0 = gather_state(W, _ROW.x, i)
+            held, act, plant, dist = _lane_inputs_rx(W, i, frame, part)
+            hs = _part_time(W, i, tk, h, n_sub, part)[1]
+            ok = True
+            if motor_on:
+                X = rk4_chain_motor(X0, held.v_r, held.v_l, hs, plant, dist, act)
+            else:
+                X, ok = _rk4_chain_torque_rot(
+                    X0, held.tau_r, held.tau_l, hs, plant.robot, dist, act
+                )
+            keep = (part == 0 and not act.delay_fraction > 0.0) or not ok
+            _put(W, _ROW.x, i, X0 if keep else X)
+            redo[i] = 0.0 if ok else 1.0
+            n_redo += not ok
+        if n_redo > 0:
+            for i in range(LANES):
+                if redo[i] != 0.0:
+                    X0 = gather_state(W, _ROW.x, i)
+                    held, act, plant, dist = _lane_inputs_rx(W, i, frame, part)
+                    hs = _part_time(W, i, tk, h, n_sub, part)[1]
+                    X = rk4_chain_torque(X0, held.tau_r, held.tau_l, hs, plant.robot, dist, act)
+                    skip = part == 0 and not act.delay_fraction > 0.0
+                    _put(W, _ROW.x, i, X0 if skip else X)
+
+
+@_J
+def _integrate_lanes_rx(W, PL, n_pulses, tk, h, n_sub, frame, motor_on):
+    """Integrate every lane over one period with the realism pack
+    (``chain.rk4_chain_hold``): the part before the command's arrival at tk + f h where some
+    lane has f > 0, then the rest."""
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    n_split = 0
+    for i in range(LANES):
+        n_split += W[(_CROW.act + _DF) * LANES + i] > 0.0
+    if n_split > 0:
+        _segment_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, 0)
+    _segment_lanes(W, PL, n_pulses, tk, h, n_sub, frame, motor_on, 1)
+
+
 #: what the fast-math copy of a kernel (:func:`smctrack.engine.fastmath.fast_variant`) calls in
 #: place of this module's functions of these names
-FAST_VARIANTS = {"_integrate_lanes": _integrate_lanes_rot}
+FAST_VARIANTS = {"_integrate_lanes": _integrate_lanes_rot, "_segment_lanes": _segment_lanes_rot}
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
@@ -469,6 +776,84 @@ def _soa_block(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out
         if _check_divergence(W, state_bound, k) == 0:
             break
     _soa_finish(lo, hi, W, t, out)
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_setup_rx(lo, hi, b, rz):
+    """:func:`_soa_setup` for :func:`_soa_block_rx`: its work buffer ``W`` (:data:`RX_WORK`,
+    then the ring buffers, :func:`_ring_rows`) with each lane's ``chain.chain_start``,
+    ``[sensing]`` and ``[actuation]`` too."""
+    n = b.t.shape[0]
+    n_real = hi - lo
+    n_pulses = b.pulses.shape[1]
+    m0, lm, c0, lc = _ring_rows(rz)
+    W = np.zeros((c0 + _CMD * lc) * LANES)
+    WG = np.zeros(N_GAINS * LANES)
+    PL = np.empty(max(1, n_pulses) * 4 * LANES)
+    run = np.empty(LANES, dtype=np.int64)
+    for i in range(LANES):
+        r = lo + i if i < n_real else lo
+        run[i] = r
+        _load_lane(W, WG, PL, i, r, b, n)
+        _put(W, _CROW.chain, i, chain_start(pack_state(b.x0[r])))
+        _put(W, _CROW.sen, i, pack_sensing(rz.sensing[r]))
+        _put(W, _CROW.act, i, pack_actuation(rz.actuation[r]))
+    return W, WG, PL, run
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_finish_rx(lo, hi, W, t, out):
+    """:func:`_soa_finish` with the realism pack's metrics (``simulate._finish_est``)."""
+    n = t.shape[0]
+    dur = t[n - 1] - t[0]
+    for i in range(hi - lo):
+        kstop = int(W[_ROW.kstop * LANES + i])
+        diverged = W[_ROW.alive * LANES + i] == 0.0
+        acc, est = gather_acc(W, _ROW.acc, i), gather_est_acc(W, _CROW.est, i)
+        _finish_est(acc, est, dur, diverged, t[kstop], kstop + 1, out[lo + i])
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _soa_block_rx(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out, rz):
+    """:func:`_soa_block` with the realism pack (``rz`` a
+    :class:`~smctrack.kernel.layouts.BatchRealism`): each sample by
+    ``simulate._sample_rx`` and the period by ``chain.rk4_chain_hold`` (the kinematic-only
+    baseline as without the pack), as the per-run kernel ``simulate._batch_rx`` does, bit for
+    bit.  A kernel of its own (the compile-time constants at the same positions), so that
+    :func:`_soa_block` stays what it is without the pack."""
+    numba.literally(kind)
+    numba.literally(frame)
+    numba.literally(motor_on)
+    numba.literally(switch)
+    _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    ideal = kind == KINEMATIC
+    t, ref, noise = b.t, b.ref, b.noise
+    n = t.shape[0]
+    n_pulses = b.pulses.shape[1]
+    W, WG, PL, run = _soa_setup_rx(lo, hi, b, rz)
+    rings = _ring_rows(rz)
+    for k in range(n):
+        h = _period(t, k)
+        hs = h / n_sub
+        tick = Tick(t[k], h, t[k] - t[0], k == 0, k + 1 == n)
+        held = k + 1 < n
+        wt, hk = _weights(t, k)
+        _sample_rows(W, ref, noise, run, k)
+        _fix_rows(W, rz.fixes, run, k)
+        _fill_dist(W, PL, n_pulses, t[k], hs, 0, 0, 0)
+        for i in range(LANES):  # control, then the metrics of the sample
+            rec = _control_lane_rx(W, WG, rings, i, tick, k, frame, kind, motor_on, switch)
+            _accumulate_lane(W, i, rec, wt, hk, k, held, motor_on)
+            _accumulate_est_lane(W, i, rec, wt)
+        if not held:
+            break
+        if ideal:  # V = V_d: no actuator acts
+            _integrate_lanes(W, PL, n_pulses, t[k], hs, n_sub, frame, motor_on, True)
+        else:
+            _integrate_lanes_rx(W, PL, n_pulses, t[k], h, n_sub, frame, motor_on)
+        if _check_divergence(W, state_bound, k) == 0:
+            break
+    _soa_finish_rx(lo, hi, W, t, out)
 
 
 #: the arguments of :func:`_soa_block` that are compile-time constants
@@ -554,7 +939,8 @@ def run_soa(
     kind, frame = int(a["kind"]), int(a["frame"])
     spec = CONTROLLERS.of_code(kind)
     check_batch_arrays(a, out, spec.n_gains)
-    soa = spec.kernel(_soa_block)
+    rz = a.get("realism")  # a BatchRealism where a run has the realism pack on
+    soa = spec.kernel(_soa_block if rz is None else _soa_block_rx)
     if precision == "fast":
         soa = fast_variant(soa)
     R = a["x0"].shape[0]
@@ -573,6 +959,7 @@ def run_soa(
         motor_on,
         switch,
         out,
+        *(() if rz is None else (rz,)),
     )
     constants = soa_constants(kind, frame, motor_on, switch)
     starts = range(0, R, LANES)

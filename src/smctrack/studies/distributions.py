@@ -9,6 +9,7 @@ draws of run i (:func:`draw_values` from :func:`run_rng`, applied to plain scena
 from __future__ import annotations
 
 import math
+import typing
 from typing import Any, Literal
 
 import numpy as np
@@ -85,21 +86,86 @@ class SweepSpec(BaseModel):
         return self.precision or "exact"
 
 
-def field_paths(data: dict, path: str) -> list[tuple]:
-    """Concrete key paths matched by a dotted path (``*`` matches every key of a table)."""
+def _optional_number(annotation: Any) -> type | None:
+    """``int`` or ``float`` where ``annotation`` is ``int | None`` or ``float | None``."""
+    args = typing.get_args(annotation)
+    rest = [a for a in args if a is not type(None)]
+    if len(rest) < len(args) and len(rest) == 1 and rest[0] in (int, float):
+        return rest[0]
+    return None
+
+
+def _table_model(annotation: Any) -> type[BaseModel] | None:
+    """The model class of a table field of one kind (``Model`` or ``Model | None``), else None
+    (a union of several kinds of table is not one schema)."""
+    args = typing.get_args(annotation) or (annotation,)
+    models = [a for a in args if isinstance(a, type) and issubclass(a, BaseModel)]
+    rest = [a for a in args if a is not type(None) and a not in models]
+    return models[0] if len(models) == 1 and not rest else None
+
+
+def _off_by_default(model: type[BaseModel]) -> bool:
+    """Whether a table of ``model`` left out of a scenario means the same as the table at its
+    defaults: its defaults are off (an ``on`` property that is False, as ``[sensing]`` and
+    ``[actuation]`` have; not ``[motor]``, whose absence means no motor)."""
+    try:
+        return getattr(model(), "on", None) is False
+    except ValueError:  # (a model without defaults for every field)
+        return False
+
+
+def _unset_field(node: dict, part: str, schema: type[BaseModel] | None) -> Any:
+    """Where ``schema`` (the model of the table ``node``) declares ``part`` and ``node`` leaves
+    it out (or holds None: unset), add it to ``node`` for a draw to set and return what was
+    added: an empty table for a table that is off by default (:func:`_off_by_default`), 0 or
+    0.0 for an optional number (``int | None``, ``float | None``, by its type), the default of
+    a number with one (the fields of a table added here); None otherwise."""
+    field = schema.model_fields.get(part) if schema is not None else None
+    if field is None or node.get(part) is not None:
+        return None
+    model = _table_model(field.annotation)
+    if model is not None:
+        if not _off_by_default(model):
+            return None
+        node[part] = {}
+    elif (number := _optional_number(field.annotation)) is not None:
+        node[part] = number(0)
+    elif isinstance(field.default, int | float) and not isinstance(field.default, bool):
+        node[part] = field.default
+    return node.get(part)
+
+
+def _child_schema(schema: type[BaseModel] | None, part: Any) -> type[BaseModel] | None:
+    field = schema.model_fields.get(part) if schema is not None and isinstance(part, str) else None
+    return _table_model(field.annotation) if field is not None else None
+
+
+def field_paths(data: dict, path: str, schema: type[BaseModel] | None = None) -> list[tuple]:
+    """Concrete key paths matched by a dotted path (``*`` matches every key of a table).
+
+    ``schema`` (the model of ``data``, e.g. :class:`smctrack.Scenario`): a field that the data
+    leaves unset is still a field, added to ``data`` for the draw or override to set
+    (:func:`_unset_field`): an optional number (``sensing.encoder_cpr`` None: left out of the
+    data) as 0 or 0.0 of its type, so that an integer field stays an integer, and a table that
+    is off by default (``[sensing]``, ``[actuation]`` absent) with its fields' defaults."""
     out: list[tuple] = [()]
+    models: dict[tuple, type[BaseModel] | None] = {(): schema}
     for part in path.split("."):
         nxt: list[tuple] = []
         for prefix in out:
             node: Any = data
             for p in prefix:
                 node = node[p]
+            model = models.get(prefix)
             if part == "*":
                 if not isinstance(node, dict):
                     raise ValueError(f"sweep.vary.{path}: '*' must stand for the keys of a table")
                 nxt += [(*prefix, k) for k in node]
-            elif isinstance(node, dict) and part in node:
+            elif isinstance(node, dict) and (
+                _unset_field(node, part, model) is not None or part in node
+            ):
                 nxt.append((*prefix, part))
+                models[(*prefix, part)] = _child_schema(model, part)
             elif isinstance(node, list | tuple) and part.isdigit() and int(part) < len(node):
                 nxt.append((*prefix, int(part)))
             else:
