@@ -48,6 +48,7 @@ from ..kernel.layouts import (
     Pulses,
     Realism,
     RunArrays,
+    RxStep,
     StageDist,
     State,
     Tick,
@@ -344,16 +345,17 @@ def _step(tick, X, cs, ref, nz, ctrl, plant, kind, pulses, n_sub):
 
 
 @piece
-def _sample_rx(tick, k, X, cs, ch, ref, nz, fix, dist, ctrl, plant, kind, motor_on, rp, rx):
+def _sample_rx(tick, X, cs, ref, dist, ctrl, plant, kind, motor_on, sx):
     """:func:`_sample` with the realism pack (:mod:`smctrack.model.realism`'s order): sense
-    (:func:`~smctrack.engine.chain.sense`), add ``nz``, delay the measurement, control, delay
-    and shape the command.  ``k`` the sample's index, ``ch`` the ``Chain``, ``fix`` this
-    sample's fix noise, ``rp`` = (``Sensing``, ``Actuation``), ``rx`` the run's ``Realism``
-    (its ring buffers).  Returns (X, cs_next, chain, rec, before, after): ``before`` /
+    (:func:`~smctrack.engine.chain.sense`), add ``[noise]``, delay the measurement, control,
+    delay and shape the command.  ``sx``: the sample's :class:`~smctrack.kernel.layouts.RxStep`
+    (its index, the ``Chain``, the noise and fix rows, the parameters, the ring buffers); other
+    arguments as :func:`_sample`.  Returns (X, cs_next, chain, rec, before, after): ``before`` /
     ``after`` the actuator values (tau_r, tau_l, v_r, v_l) held over [t_k, t_k + f h) and
     from there on.  ``rec``'s tau_r, tau_l: the value that arrives at this sample (with a
     bandwidth: the lagged torque at t_k; with a motor: N Kt i), its estimates those of
     ``sense`` (before ``[noise]`` and the delays)."""
+    k, ch, nz, fix, rp, rx = sx
     sen, act = rp
     x, y, phi, u, w, ir, il = X
     truep, motor = plant.robot, plant.motor
@@ -395,7 +397,7 @@ def _sample_rx(tick, k, X, cs, ch, ref, nz, fix, dist, ctrl, plant, kind, motor_
 
 
 @piece
-def _step_rx(tick, k, X, cs, ch, ref, nz, fix, ctrl, plant, kind, pulses, n_sub, rp, rx):
+def _step_rx(tick, X, cs, ref, ctrl, plant, kind, pulses, n_sub, sx):
     """:func:`_step` with the realism pack (arguments as :func:`_sample_rx`): the plant over
     [t_k, t_{k+1}] by :func:`~smctrack.engine.chain.rk4_chain_hold` (the kinematic-only
     baseline as without the pack).  Returns (X_next, cs_next, chain, rec)."""
@@ -404,7 +406,7 @@ def _step_rx(tick, k, X, cs, ch, ref, nz, fix, ctrl, plant, kind, pulses, n_sub,
     motor_on = plant.motor.on != 0.0
     dist = _disturbance_reduced(tick.t, table, frame, truep)
     X, cs, ch, rec, before, after = _sample_rx(
-        tick, k, X, cs, ch, ref, nz, fix, dist, ctrl, plant, kind, motor_on, rp, rx
+        tick, X, cs, ref, dist, ctrl, plant, kind, motor_on, sx
     )
     if tick.last:
         return X, cs, ch, rec
@@ -412,7 +414,7 @@ def _step_rx(tick, k, X, cs, ch, ref, nz, fix, ctrl, plant, kind, pulses, n_sub,
         hold = Hold(after[0], after[1], 0.0, 0.0)
         Xn = _rk4_hold(X, hold, tick.t, tick.h, n_sub, plant, table, frame, True)
     else:
-        _, act = rp
+        _, act = sx.rp
         Xn = rk4_chain_hold(
             X, before, after, tick.t, tick.h, n_sub, plant, table, frame, act, motor_on
         )
@@ -506,20 +508,15 @@ def _closed_loop_rx(a, rx, kind, frame, n_sub, tau_max, state_bound, out):
     for k in range(n):
         X, cs, ch, rec = _step_rx(
             _tick(t, k),
-            k,
             X,
             cs,
-            ch,
             pack_ref_row(a.ref[k]),
-            _noise_row(a.noise, k),
-            fix_row(rx.fixes, k),
             ctrl,
             plant,
             kind,
             pulses,
             n_sub,
-            rp,
-            rx,
+            RxStep(k, ch, _noise_row(a.noise, k), fix_row(rx.fixes, k), rp, rx),
         )
         for i in range(len(rec)):
             out[k, i] = rec[i]
@@ -668,20 +665,15 @@ def _run_metrics_rx(a, rx, kind, frame, n_sub, tau_max, state_bound, res):
     for k in range(n):
         X, cs, ch, rec = _step_rx(
             _tick(t, k),
-            k,
             X,
             cs,
-            ch,
             pack_ref_row(a.ref[k]),
-            _noise_row(a.noise, k),
-            fix_row(rx.fixes, k),
             ctrl,
             plant,
             kind,
             pulses,
             n_sub,
-            rp,
-            rx,
+            RxStep(k, ch, _noise_row(a.noise, k), fix_row(rx.fixes, k), rp, rx),
         )
         wt, hk = _weights(t, k)
         acc = _accumulate(acc, rec, wt, hk, k, k + 1 < n, tau_max, motor_on, vmax)

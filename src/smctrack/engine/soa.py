@@ -65,6 +65,7 @@ from ..kernel.layouts import (
     Held,
     PlantParams,
     Realism,
+    RxStep,
     StageDist,
     State,
     Tick,
@@ -537,20 +538,22 @@ def _control_lane_rx(W, WG, rings, i, tick, k, frame, kind, motor_on, switch):
     )
     X, cs, ch, rec, before, after = _sample_rx(
         tick,
-        k,
         gather_state(W, _ROW.x, i),
         gather_cstate(W, _ROW.cs, i),
-        gather_chain(W, _CROW.chain, i),
         gather_ref_row(W, _ROW.ref, i),
-        gather_noise(W, _ROW.noise, i),
-        fix,
         _dist_reduced(D.a0, D.a1, frame, tp),
         ctrl,
         PlantParams(tp, gather_motor(W, _ROW.motor, i)),
         kind,
         motor_on,
-        (gather_sensing(W, _CROW.sen, i), gather_actuation(W, _CROW.act, i)),
-        _lane_realism(W, rings, i),
+        RxStep(
+            k,
+            gather_chain(W, _CROW.chain, i),
+            gather_noise(W, _ROW.noise, i),
+            fix,
+            (gather_sensing(W, _CROW.sen, i), gather_actuation(W, _CROW.act, i)),
+            _lane_realism(W, rings, i),
+        ),
     )
     _put(W, _ROW.x, i, X)
     _put(W, _ROW.cs, i, cs)
@@ -814,9 +817,9 @@ def _soa_finish_rx(lo, hi, W, t, out):
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _soa_block_rx(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, out, rz):
-    """:func:`_soa_block` with the realism pack (``rz`` a
-    :class:`~smctrack.kernel.layouts.BatchRealism`): each sample by
+def _soa_block_rx(lo, hi, brz, kind, frame, n_sub, state_bound, motor_on, switch, out):
+    """:func:`_soa_block` with the realism pack: ``brz`` = (the ``BatchArrays``, its
+    :class:`~smctrack.kernel.layouts.BatchRealism`); each sample by
     ``simulate._sample_rx`` and the period by ``chain.rk4_chain_hold`` (the kinematic-only
     baseline as without the pack), as the per-run kernel ``simulate._batch_rx`` does, bit for
     bit.  A kernel of its own (the compile-time constants at the same positions), so that
@@ -826,6 +829,7 @@ def _soa_block_rx(lo, hi, b, kind, frame, n_sub, state_bound, motor_on, switch, 
     numba.literally(motor_on)
     numba.literally(switch)
     _prefer_wide_vectors()  # type: ignore[call-arg]  # an @intrinsic: numba passes typingctx
+    b, rz = brz
     ideal = kind == KINEMATIC
     t, ref, noise = b.t, b.ref, b.noise
     n = t.shape[0]
@@ -950,8 +954,9 @@ def run_soa(
     if at is not None and np.any(a["g"][:, at] != switch):
         raise ValueError("switching: must be the same for every run of a batch")
     threads = threads or len(os.sched_getaffinity(0))
+    b = BatchArrays.of(a)
     args = (
-        BatchArrays.of(a),
+        b if rz is None else (b, rz),  # the pack's kernel takes the pair
         kind,
         frame,
         int(a["n_sub"]),
@@ -959,7 +964,6 @@ def run_soa(
         motor_on,
         switch,
         out,
-        *(() if rz is None else (rz,)),
     )
     constants = soa_constants(kind, frame, motor_on, switch)
     starts = range(0, R, LANES)

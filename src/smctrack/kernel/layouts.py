@@ -849,6 +849,21 @@ class BatchArrays(NamedTuple):
         return cls(*(a[f] for f in cls._fields))
 
 
+class RxStep(NamedTuple):
+    """The realism pack's inputs of one sample (:func:`smctrack.engine.simulate._sample_rx`):
+    the sample's index ``k``, the carried ``Chain`` ``ch``, this sample's ``[noise]`` row
+    ``nz`` (a ``Noise``) and external-fix noise ``fix`` (x [m], y [m], phi [rad]), the
+    parameters ``rp`` = (``Sensing``, ``Actuation``) and the run's ``rx`` (a :class:`Realism`
+    or a lane's view of it: the ring buffers)."""
+
+    k: int
+    ch: tuple
+    nz: tuple
+    fix: tuple
+    rp: tuple
+    rx: tuple
+
+
 class Realism(NamedTuple):
     """The realism pack's arrays of one run (:mod:`smctrack.engine.chain`): ``sensing``
     (``SENSING``), ``actuation`` (``ACTUATION``), ``fixes`` (n or 0, 3: the external fixes'
