@@ -946,48 +946,35 @@ def run_tune(
                 rdb = _rdb(optuna, url, own)
         tuned = scenario
         law_scenario = scenario  # (shared: with the tuned loop)
+
+        def study(lab, cb, tcb) -> dict:  # optimize's arguments shared by every study
+            return dict(
+                trials=trials,
+                storage=rdb,
+                study_name=f"tune-{lab}",
+                draws=draws,
+                seed=seed,
+                sampler=sampler,
+                workers=workers,
+                own_storage=own,
+                progress=cb,
+                on_trial=tcb,
+                on_estimate=on_estimate,
+            )
+
         for lab in [LOOP_LABEL, *controllers] if mode == "shared" else controllers:
             cb = None if progress is None else (lambda d, n, lab=lab: progress(lab, d, n))
             tcb = None if on_trial is None else (lambda t, lab=lab: on_trial(lab, t))
             if lab == LOOP_LABEL:  # the shared loop first, every law at its scenario gains
                 with _storage_errors(out / "study.db" if own else storage):
-                    run = optimize(
-                        scenario,
-                        lab,
-                        trials=trials,
-                        storage=rdb,
-                        study_name=f"tune-{lab}",
-                        draws=draws,
-                        seed=seed,
-                        sampler=sampler,
-                        workers=workers,
-                        own_storage=own,
-                        progress=cb,
-                        on_trial=tcb,
-                        loop=controllers,
-                        on_estimate=on_estimate,
-                    )
+                    run = optimize(scenario, lab, **study(lab, cb, tcb), loop=controllers)
                 doc["kinematic_loop"] = write_outputs(run, scenario, out / LOOP_LABEL, figures)
                 assert run.kinematic is not None
                 kin = run.kinematic[0].model_dump(mode="python")
                 law_scenario = tuned = scenario.with_changes(kinematic=kin)
                 continue
             with _storage_errors(out / "study.db" if own else storage):
-                run = optimize(
-                    law_scenario,
-                    lab,
-                    trials=trials,
-                    storage=rdb,
-                    study_name=f"tune-{lab}",
-                    draws=draws,
-                    seed=seed,
-                    sampler=sampler,
-                    workers=workers,
-                    own_storage=own,
-                    progress=cb,
-                    on_trial=tcb,
-                    on_estimate=on_estimate,
-                )
+                run = optimize(law_scenario, lab, **study(lab, cb, tcb))
             sub = out if len(controllers) == 1 else out / lab
             doc["controllers"][lab] = write_outputs(run, law_scenario, sub, figures)
             robustness.after_tune(doc["controllers"][lab], run, law_scenario, sub)  # fragile

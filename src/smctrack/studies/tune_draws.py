@@ -145,7 +145,7 @@ class EngineDrawSet:
         """Batch rows (K, len(BATCH_COLUMNS)) of ``law`` on every draw with the kinematic loop
         ``kin`` (None: the scenario's), as the batch kernel gives them (``status`` 1 for a
         diverged run, ``saturated_fraction`` of the run)."""
-        from ..engine.metrics import compute_metrics
+        from ..engine.metrics import REALISM_METRIC_KEYS, compute_metrics
         from ..engine.simulate import BATCH_COLUMNS, simulate
 
         if law.kind != self.base.kind:
@@ -167,6 +167,8 @@ class EngineDrawSet:
                     rows[i, j] = m.get("t_stop") or 0.0
                 elif k == "saturated_fraction":
                     rows[i, j] = result.meta.get("saturated_fraction", 0.0)
+                elif k not in m and k in REALISM_METRIC_KEYS:  # as the batch kernel: 0 without
+                    rows[i, j] = 0.0  # the realism pack
                 else:
                     v = m.get(k)
                     rows[i, j] = math.nan if v is None else v
