@@ -109,3 +109,19 @@ def test_bar_panels_get_error_bars_from_the_intervals():
     _bar_panel(ax2, row, "iae_u", ["a", "b"], [], colors, METRICS["iae_u"])  # one run: none
     assert not [c for c in ax2.containers if isinstance(c, ErrorbarContainer)]
     plt.close("all")
+
+
+def test_draws_report_every_metric_the_runs_report_not_only_the_ranked_ones(tmp_path):
+    """With motors each run reports its peak torque command; over draws it was left out (the
+    report's column read n/a) because only the ranked metrics were averaged."""
+    sc = builtin_scenario("realistic").with_changes(final_time=1.0, name="m")
+    f = tmp_path / "m.toml"
+    f.write_text(dump_scenario(sc))
+    res = CliRunner().invoke(
+        main, ["compare", str(f), "--draws", "2", "--out", str(tmp_path / "d")]
+    )
+    assert res.exit_code == 0, res.output
+    doc = json.loads((tmp_path / "d" / "compare.json").read_text())
+    row = doc["metrics"]["reference"]["ntsm"]
+    assert row["peak_abs_torque_command"] is not None and row["peak_abs_torque_command"] > 0
+    assert doc["intervals"]["reference"]["ntsm"]["peak_abs_torque_command"]["low"] is not None

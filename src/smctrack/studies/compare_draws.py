@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..engine.metrics import METRIC_KEYS
+from ..engine.metrics import METRIC_KEYS, REALISM_METRIC_KEYS, REPORTED_KEYS
 from .compare import (
     case_key,
     compare_plan,
@@ -119,9 +119,16 @@ def compare_draws(
     for case in cases:
         means[case], stats[case] = {}, {}
         for c in ctrls:
-            st = {k: mean_ci(_values(per_draw, case, c, k)) for k in METRIC_KEYS}
+            # every metric the runs report (the peak torque command with a motor, the realism
+            # pack's metrics with the pack), not only the ranked ones
+            reported = [
+                k
+                for k in (*REPORTED_KEYS, *REALISM_METRIC_KEYS)
+                if k in METRIC_KEYS or any(k in m[case][c] for m in per_draw)
+            ]
+            st = {k: mean_ci(_values(per_draw, case, c, k)) for k in reported}
             n_div = sum(1 for m in per_draw if m[case][c].get("status") == "diverged")
-            row: dict = {k: st[k]["mean"] for k in METRIC_KEYS}
+            row: dict = {k: st[k]["mean"] for k in reported}
             row["status"] = "diverged" if n_div == draws else "ok"
             row["diverged_draws"] = n_div
             means[case][c], stats[case][c] = row, st
