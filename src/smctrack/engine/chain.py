@@ -55,6 +55,7 @@ __all__ = [
     "wheel_friction",
     "friction_reduced",
     "lag",
+    "lag_stages",
     "rk4_chain_torque",
     "rk4_chain_motor",
     "rk4_chain_hold",
@@ -363,21 +364,34 @@ def lag(tau0, c, dt, tc):
 
 
 @piece
+def lag_stages(lr, ll, c_r, c_l, hs, act, truep):
+    """The wheel torques of one RK4 substep of length ``hs`` under the actuator values
+    (c_r, c_l) held, as the reduced (force, torque) at the stage times 0, hs/2 and hs: with a
+    torque lag (``act.lag_time`` > 0) the lagged torques from their state (lr, ll), else the held
+    values; fourth, the lag's state at the end of the substep ((lr, ll) without a lag)."""
+    tc = act.lag_time
+    on = tc > 0.0
+    hh = 0.5 * hs
+    t1r, t1l = (lr, ll) if on else (c_r, c_l)
+    t2r, t2l = lag(lr, c_r, hh, tc), lag(ll, c_l, hh, tc)
+    t4r, t4l = lag(lr, c_r, hs, tc), lag(ll, c_l, hs, tc)
+    return (
+        _wheel_to_reduced(t1r, t1l, truep),
+        _wheel_to_reduced(t2r, t2l, truep),
+        _wheel_to_reduced(t4r, t4l, truep),
+        (t4r if on else lr, t4l if on else ll),
+    )
+
+
+@piece
 def rk4_chain_torque(X, c_r, c_l, hs, truep, dist, act):
     """One RK4 substep of length ``hs`` of the torque-driven plant under the actuator values
     (c_r, c_l) [N m] held: the wheel torques lag them (``act.lag_time`` > 0: the lag's state is
     ``X.i_r``, ``X.i_l``, evaluated exactly at the stage times) and the wheel friction acts at
     every stage; ``dist`` a ``StageDist``.  Returns the new ``State``."""
     x, y, phi, u, w, lr, ll = X
-    tc = act.lag_time
     hh = 0.5 * hs
-    on = tc > 0.0
-    t1r, t1l = (lr, ll) if on else (c_r, c_l)
-    t2r, t2l = lag(lr, c_r, hh, tc), lag(ll, c_l, hh, tc)
-    t4r, t4l = lag(lr, c_r, hs, tc), lag(ll, c_l, hs, tc)
-    f1, g1 = _wheel_to_reduced(t1r, t1l, truep)
-    f2, g2 = _wheel_to_reduced(t2r, t2l, truep)
-    f4, g4 = _wheel_to_reduced(t4r, t4l, truep)
+    (f1, g1), (f2, g2), (f4, g4), (nr, nl) = lag_stages(lr, ll, c_r, c_l, hs, act, truep)
     da, db, dc = dist
     ff, fg = friction_reduced(u, w, truep, act)
     sn, cn = vsincos(phi)
@@ -395,7 +409,7 @@ def rk4_chain_torque(X, c_r, c_l, hs, truep, dist, act):
     sn, cn = vsincos(phi + hs * c[2])
     e = _rhs_cs(cn, sn, ue, we, f4 + ff + dc[0], g4 + fg + dc[1], truep)
     x, y, phi, u, w = _rk4_update(x, y, phi, u, w, a, b, c, e, hs)
-    return State(x, y, phi, u, w, t4r if on else lr, t4l if on else ll)
+    return State(x, y, phi, u, w, nr, nl)
 
 
 @piece

@@ -111,8 +111,8 @@ from ..kernel.vmath import (
     _i2f,
     vsincos,
 )
-from ..model.robot import _rhs_cs, _rk4_update, _wheel_to_reduced
-from .chain import friction_reduced, lag
+from ..model.robot import _rhs_cs, _rk4_update
+from .chain import friction_reduced, lag_stages
 
 __all__ = [
     "PRECISIONS",
@@ -458,15 +458,8 @@ def _rk4_chain_torque_rot(X, c_r, c_l, hs, truep, dist, act):
     every stage) with one sincos, not four, as :func:`_rk4_torque_rot`.  Returns (the new
     ``State``, whether every |d| <= :data:`_ROT_MAX`)."""
     x, y, phi, u, w, lr, ll = X
-    tc = act.lag_time
     hh = 0.5 * hs
-    on = tc > 0.0
-    t1r, t1l = (lr, ll) if on else (c_r, c_l)
-    t2r, t2l = lag(lr, c_r, hh, tc), lag(ll, c_l, hh, tc)
-    t4r, t4l = lag(lr, c_r, hs, tc), lag(ll, c_l, hs, tc)
-    f1, g1 = _wheel_to_reduced(t1r, t1l, truep)
-    f2, g2 = _wheel_to_reduced(t2r, t2l, truep)
-    f4, g4 = _wheel_to_reduced(t4r, t4l, truep)
+    (f1, g1), (f2, g2), (f4, g4), (nr, nl) = lag_stages(lr, ll, c_r, c_l, hs, act, truep)
     da, db, dc = dist
     ff, fg = friction_reduced(u, w, truep, act)
     s0, c0 = vsincos(phi)  # the route's sincos in a fast kernel (fast_overrides)
@@ -488,7 +481,7 @@ def _rk4_chain_torque_rot(X, c_r, c_l, hs, truep, dist, act):
     e = _rhs_cs(cn, sn, ue, we, f4 + ff + dc[0], g4 + fg + dc[1], truep)
     x, y, phi, u, w = _rk4_update(x, y, phi, u, w, a, b, c, e, hs)
     big = (abs(d2) > _ROT_MAX) | (abs(d3) > _ROT_MAX) | (abs(d4) > _ROT_MAX)
-    return State(x, y, phi, u, w, t4r if on else lr, t4l if on else ll), not big
+    return State(x, y, phi, u, w, nr, nl), not big
 
 
 def fast_overrides(route: str) -> dict[str, Any]:
