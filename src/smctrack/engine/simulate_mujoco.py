@@ -555,6 +555,29 @@ def _apply(sched, j, ctrl, xfrc):
     xfrc[_XF.tz] = sched[j, _IN.tz]
 
 
+@njit(cache=True, error_model="numpy")
+def _engine_period(call, dctrl, xfrc, sched, held):
+    """One control period of engine steps (``call``: an :class:`EngineCall`): per step j its
+    inputs ``sched[j]`` into MuJoCo's ``dctrl`` and ``xfrc`` (:func:`_apply`), or with
+    ``held`` (constant torques, no disturbance) the first row's torques once; False when MuJoCo
+    stopped with an error."""
+    mj_step, model, data, err = call.step, call.model, call.data, call.err
+    if held:
+        dctrl[_CT.tau_r] = sched[0, _IN.tau_r]
+        dctrl[_CT.tau_l] = sched[0, _IN.tau_l]
+        for _ in range(sched.shape[0]):
+            mj_step(model, data)
+            if err[0] != 0:
+                return False
+    else:
+        for j in range(sched.shape[0]):
+            _apply(sched, j, dctrl, xfrc)
+            mj_step(model, data)
+            if err[0] != 0:
+                return False
+    return True
+
+
 #: :func:`_mj_loop`'s outcomes: the last sample reached, a sample whose state failed the quick
 #: checks (:func:`_diverged_reason` decides), MuJoCo stopped with an error after a sample
 LOOP_DONE, LOOP_CHECK, LOOP_ERROR = 0, 1, 2
@@ -575,10 +598,8 @@ def _mj_loop(call, engine, plant, run, work, k0, skip, phi):
     sample, phi): the sample reached and the unwrapped heading before it (``LOOP_CHECK``: to
     measure it again).
     """
-    mj_step, model, data, err = call.step, call.model, call.data, call.err
     qpos, qvel, dctrl, xfrc, warn = engine
     t, sched = run.t, work.sched
-    n_sub = sched.shape[0]
     last = t.size - 1
     for k in range(k0, t.size):
         phi_k, xdot, ydot, ok = _measured(qpos, qvel, warn, run.noise[k], plant, phi, work)
@@ -589,19 +610,8 @@ def _mj_loop(call, engine, plant, run, work, k0, skip, phi):
         _record(t[k], phi, qvel, plant, work, work.out[k])
         if k == last:
             break
-        if run.held:
-            dctrl[_CT.tau_r] = sched[0, _IN.tau_r]
-            dctrl[_CT.tau_l] = sched[0, _IN.tau_l]
-            for _ in range(n_sub):
-                mj_step(model, data)
-                if err[0] != 0:
-                    return LOOP_ERROR, k, phi
-        else:
-            for j in range(n_sub):
-                _apply(sched, j, dctrl, xfrc)
-                mj_step(model, data)
-                if err[0] != 0:
-                    return LOOP_ERROR, k, phi
+        if not _engine_period(call, dctrl, xfrc, sched, run.held):
+            return LOOP_ERROR, k, phi
     return LOOP_DONE, last, phi
 
 
@@ -760,10 +770,8 @@ def _mj_loop_rx(call, engine, plant, run, work, k0, skip, phi, pack):
     """:func:`_mj_loop` with the realism pack ``pack`` (an :class:`MjPack`): the same steps
     with :func:`_measured_rx` and :func:`_record_rx` (a separate kernel, so that the loop
     without the pack stays exactly :func:`_mj_loop`)."""
-    mj_step, model, data, err = call.step, call.model, call.data, call.err
     qpos, qvel, dctrl, xfrc, warn = engine
     t, sched = run.t, work.sched
-    n_sub = sched.shape[0]
     last = t.size - 1
     for k in range(k0, t.size):
         t_rel = t[k] - t[0]
@@ -777,19 +785,8 @@ def _mj_loop_rx(call, engine, plant, run, work, k0, skip, phi, pack):
         _record_rx(t[k], phi, qvel, plant, work, work.out[k], pack, k)
         if k == last:
             break
-        if run.held:
-            dctrl[_CT.tau_r] = sched[0, _IN.tau_r]
-            dctrl[_CT.tau_l] = sched[0, _IN.tau_l]
-            for _ in range(n_sub):
-                mj_step(model, data)
-                if err[0] != 0:
-                    return LOOP_ERROR, k, phi
-        else:
-            for j in range(n_sub):
-                _apply(sched, j, dctrl, xfrc)
-                mj_step(model, data)
-                if err[0] != 0:
-                    return LOOP_ERROR, k, phi
+        if not _engine_period(call, dctrl, xfrc, sched, run.held):
+            return LOOP_ERROR, k, phi
     return LOOP_DONE, last, phi
 
 
