@@ -52,6 +52,25 @@ def check_vary_kinematic(plan, label: str) -> None:
                 )
 
 
+def _draw_setups(
+    scenario: Scenario, label: str, draws: int, seed: int
+) -> tuple[list, ReferenceSamples | None]:
+    """The setups of ``label`` on the first ``draws`` runs of the scenario's sweep with
+    ``seed``, and the reference samples they share (None when a draw changes the path)."""
+    from .sweep import SweepPlan
+
+    plan = SweepPlan.from_scenario(scenario, runs=draws, seed=seed)
+    check_vary(plan, label)
+    scenarios = [plan.run_scenario(i)[0] for i in range(draws)]
+    sc0 = plan.scenario
+    same = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
+    shared = all(
+        (s.reference, s.robot.d, s.final_time, s.control.period) == same for s in scenarios
+    )
+    setups = [s.setups([label])[0] for s in scenarios]
+    return setups, plan.base_reference if shared else None
+
+
 @dataclass
 class DrawSet:
     """The batch arrays of K draws of a scenario for one controller (built once per study);
@@ -68,18 +87,9 @@ class DrawSet:
     @classmethod
     def build(cls, scenario: Scenario, label: str, draws: int, seed: int) -> DrawSet:
         from ..engine.batch import batch_arrays
-        from .sweep import SweepPlan
 
-        plan = SweepPlan.from_scenario(scenario, runs=draws, seed=seed)
-        check_vary(plan, label)
-        scenarios = [plan.run_scenario(i)[0] for i in range(draws)]
-        sc0 = plan.scenario
-        same = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
-        shared = all(
-            (s.reference, s.robot.d, s.final_time, s.control.period) == same for s in scenarios
-        )
-        setups = [s.setups([label])[0] for s in scenarios]
-        arrays = batch_arrays(setups, plan.base_reference if shared else None)
+        setups, reference = _draw_setups(scenario, label, draws, seed)
+        arrays = batch_arrays(setups, reference)
         precision = (scenario.tune or _default_spec()).kernel_precision
         return cls(label, scenario.controllers[label], arrays, seed, draws, precision=precision)
 
@@ -119,17 +129,7 @@ class EngineDrawSet:
 
     @classmethod
     def build(cls, scenario: Scenario, label: str, draws: int, seed: int) -> EngineDrawSet:
-        from .sweep import SweepPlan
-
-        plan = SweepPlan.from_scenario(scenario, runs=draws, seed=seed)
-        check_vary(plan, label)
-        scenarios = [plan.run_scenario(i)[0] for i in range(draws)]
-        sc0 = plan.scenario
-        same = (sc0.reference, sc0.robot.d, sc0.final_time, sc0.control.period)
-        shared = all(
-            (s.reference, s.robot.d, s.final_time, s.control.period) == same for s in scenarios
-        )
-        setups = [s.setups([label])[0] for s in scenarios]
+        setups, reference = _draw_setups(scenario, label, draws, seed)
         precision = (scenario.tune or _default_spec()).kernel_precision
         return cls(
             label,
@@ -137,7 +137,7 @@ class EngineDrawSet:
             setups,
             seed,
             draws,
-            plan.base_reference if shared else None,
+            reference,
             precision=precision,
         )
 
