@@ -140,9 +140,12 @@ def resolve_scenario(name_or_path) -> Scenario:
     return builtin_scenario(str(name_or_path))
 
 
-def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[str, Result]:
-    """Simulate every controller of ``scenario`` on its ``[reference]``: label -> Result (the
-    reference robot is sampled once for all).  ``progress(message)`` sees each run start.
+def run_scenario(
+    scenario: Scenario, progress: Progress | None = None, only: list[str] | None = None
+) -> dict[str, Result]:
+    """Simulate every controller of ``scenario`` (or those labelled ``only``) on its
+    ``[reference]``: label -> Result (the reference robot is sampled once for all).
+    ``progress(message)`` sees each run start.
 
     Examples:
         >>> import smctrack as st
@@ -153,7 +156,7 @@ def run_scenario(scenario: Scenario, progress: Progress | None = None) -> dict[s
     from ..engine.memory import check_runs_memory
 
     check_runs_memory(scenario)  # every controller's run is kept (before the reference robot)
-    setups = scenario.setups()
+    setups = scenario.setups(only)
     ref = setups[0].reference_samples()
     results = {}
     for s in setups:
@@ -290,14 +293,12 @@ def realism_claims(
     out = {}
     for plant in plants:
         v = sc.with_changes(plant={"kind": plant}) if plant != sc.plant.kind else sc
-        setups = v.setups(labels)
-        ref = setups[0].reference_samples()
-        results = {}
-        for s in setups:
+
+        def say(message: str, plant: str = plant) -> None:
             if progress:
-                progress(f"simulating {s.label} with the realism pack on the {plant} plant")
-            r = simulate(s, reference=ref)
-            results[r.label] = r
+                progress(f"{message}, with the realism pack on the {plant} plant")
+
+        results = run_scenario(v, say, only=labels)
         out[f"with the realism pack, {plant}"] = evaluate_claims(
             results, v.disturbance.pulses, v.robot.d
         )
